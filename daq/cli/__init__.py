@@ -1,0 +1,56 @@
+"""The ``armcal`` command line.
+
+Each command group lives in its own module with a ``register(subparsers,
+common)`` function; :data:`COMMAND_MODULES` lists them.  :func:`main` turns
+every :class:`calibrate.errors.ArmcalError` into one line on stderr and the
+error's exit code: a user never sees a traceback for something they caused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from calibrate.errors import ArmcalError
+
+COMMAND_MODULES: tuple[str, ...] = (
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML configuration file (default: $ARMCAL_CONFIG; built-in station defaults)",
+    )
+    parser = argparse.ArgumentParser(
+        prog="armcal",
+        description="Acquisition, capture and calibration for the three-joint measuring arm.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub, common)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ArmcalError as err:
+        print(f"armcal {args.command}: error: {err}", file=sys.stderr)
+        return err.exit_code
+    except KeyboardInterrupt:
+        print(f"armcal {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,79 @@
+"""Runtime settings, layered: command-line flags over environment variables
+over the ``[armcal]`` table of a TOML file over built-in defaults.
+
+Environment variables: ``ARMCAL_DB``, ``ARMCAL_SOCKET``, ``ARMCAL_PORT``,
+``ARMCAL_BAUD``, ``ARMCAL_RATE_HZ``, ``ARMCAL_CONFIG`` (the TOML file itself).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from calibrate.errors import ConfigError
+from calibrate.station import StationConfig, read_toml, station_from_mapping
+
+
+def default_data_dir() -> Path:
+    """The user's data directory for armcal (XDG_DATA_HOME/armcal)."""
+    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
+    return Path(base) / "armcal"
+
+
+def default_runtime_dir() -> Path:
+    """Where the daemon's socket lives by default (XDG_RUNTIME_DIR or /tmp)."""
+    base = os.environ.get("XDG_RUNTIME_DIR")
+    if base:
+        return Path(base) / "armcal"
+    return Path("/tmp") / f"armcal-{os.getuid()}"
+
+
+class Settings(BaseModel):
+    """The settings every command may use."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    db: Path = Field(default_factory=lambda: default_data_dir() / "armcal.sqlite")
+    socket: Path = Field(default_factory=lambda: default_runtime_dir() / "armcal.sock")
+    port: str | None = None
+    baud: int = Field(115200, gt=0)
+    rate_hz: int = Field(100, gt=0)
+    settle_s: float = Field(0.3, gt=0)
+    settle_timeout_s: float = Field(10.0, gt=0)
+    station: StationConfig = StationConfig()
+
+
+_ENV = {
+    "db": "ARMCAL_DB",
+    "socket": "ARMCAL_SOCKET",
+    "port": "ARMCAL_PORT",
+    "baud": "ARMCAL_BAUD",
+    "rate_hz": "ARMCAL_RATE_HZ",
+}
+
+
+def load_settings(config_path: str | Path | None = None, **flags: Any) -> Settings:
+    """Resolve the settings.  ``flags`` whose value is None are not given."""
+    config_path = config_path or os.environ.get("ARMCAL_CONFIG")
+    values: dict[str, Any] = {}
+    station: StationConfig = StationConfig()
+    if config_path:
+        data = read_toml(config_path)
+        table = data.get("armcal", {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"{config_path}: 'armcal' must be a table")
+        values.update(table)
+        station = station_from_mapping(data.get("station", {}), source=str(config_path))
+    for key, var in _ENV.items():
+        if os.environ.get(var):
+            values[key] = os.environ[var]
+    values.update({k: v for k, v in flags.items() if v is not None})
+    try:
+        return Settings(**values, station=station)
+    except ValidationError as err:
+        first = err.errors()[0]
+        loc = ".".join(str(p) for p in first["loc"])
+        raise ConfigError(f"invalid setting '{loc}': {first['msg']}") from err
