@@ -1,0 +1,139 @@
+"""A simulated arm: manufacturing errors, capture plans and encoder readings.
+
+Used by the tests, the benchmark and the simulated board: perturb the nominal
+arm the way manufacturing does, plan a well-spread capture session on the
+plate, and produce the counts the 10-bit encoders of that (true) arm would
+read with the tip in each hole.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from calibrate.ik import ELBOWS, inverse_kinematics_deg
+from calibrate.kinematics import angles_to_counts
+from calibrate.params import A, ALPHA, D, ZERO, nominal_vector
+from calibrate.station import StationConfig, all_holes, plate_hole
+
+PlanEntry = tuple[str, float, str]  # (hole label, height_mm, elbow)
+
+
+def _uniform_magnitude(rng: np.random.Generator, n: int, lo: float, hi: float) -> np.ndarray:
+    """Values with |v| uniform in [lo, hi] and a random sign."""
+    return rng.uniform(lo, hi, n) * rng.choice([-1.0, 1.0], n)
+
+
+def perturbed_arm(
+    station: StationConfig,
+    rng: np.random.Generator,
+    length_error_m: tuple[float, float] = (0.5e-3, 2e-3),
+    twist_error_deg: tuple[float, float] = (0.2, 1.0),
+    zero_error_deg: tuple[float, float] = (0.1, 0.9),
+    perturb_de: bool = False,
+) -> np.ndarray:
+    """A realistic "true" arm: the nominal one with manufacturing errors.
+
+    Parameters
+    ----------
+    station : StationConfig
+        Supplies the nominal parameters.
+    rng : numpy.random.Generator
+        Source of randomness.
+    length_error_m : (float, float)
+        Range of |error| of each length a0..a3, d1..d3 (m), random sign.
+    twist_error_deg : (float, float)
+        Range of |error| of each twist alpha0..alpha2 (deg), random sign.
+    zero_error_deg : (float, float)
+        Range of |error| of each encoder zero (deg), random sign.
+    perturb_de : bool
+        Also perturb ``de`` and ``alpha3`` (the tip offset along the last
+        axis and its twist).  Off by default: the probe tip is on the last
+        link's axis by construction.
+
+    Returns
+    -------
+    ndarray, shape (15,)
+        The true parameters (deg and m, ``PARAM_NAMES`` order).
+    """
+    p = nominal_vector(station).copy()
+    n_twist = 4 if perturb_de else 3
+    p[ALPHA][:n_twist] += _uniform_magnitude(rng, n_twist, *twist_error_deg)
+    p[A] += _uniform_magnitude(rng, 4, *length_error_m)
+    n_d = 4 if perturb_de else 3
+    p[D][:n_d] += _uniform_magnitude(rng, n_d, *length_error_m)
+    p[ZERO] += _uniform_magnitude(rng, 3, *zero_error_deg)
+    return p
+
+
+def capture_plan(station: StationConfig, n: int, rng: np.random.Generator) -> list[PlanEntry]:
+    """A well-spread capture plan of ``n`` poses.
+
+    Heights cycle through every plate height; each full cycle of heights
+    is taken with the elbow up, the next with it down, and so on; holes are drawn without replacement from the
+    whole plate (corners and centre alike).
+
+    Returns
+    -------
+    list of (hole_label, height_mm, elbow)
+    """
+    if n < 0:
+        raise ValueError("n must be >= 0")
+    heights = list(station.plate.heights_mm)
+    labels = [h.label for h in all_holes(station.plate, heights[0])]
+    plan: list[PlanEntry] = []
+    order = rng.permutation(len(labels))
+    k = 0
+    for i in range(n):
+        if k == len(order):
+            order, k = rng.permutation(len(labels)), 0
+        height = heights[i % len(heights)]
+        elbow = ELBOWS[(i // len(heights)) % 2]
+        plan.append((labels[order[k]], float(height), elbow))
+        k += 1
+    return plan
+
+
+def simulate_poses(
+    true_params: np.ndarray,
+    station: StationConfig,
+    plan: list[PlanEntry],
+    rng: np.random.Generator,
+    jitter_counts: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The encoder counts the true arm reads with its tip in each planned hole.
+
+    Parameters
+    ----------
+    true_params : ndarray, shape (15,)
+        The true arm (its encoder zeros are the true mounting zeros).
+    station : StationConfig
+        Plate geometry, joint limits and the encoder signs and resolution.
+    plan : list of (hole_label, height_mm, elbow)
+        As from :func:`capture_plan`.
+    rng : numpy.random.Generator
+        Used for the jitter.
+    jitter_counts : float
+        Standard deviation (in counts) of Gaussian noise added to each joint
+        angle before the encoder truncates it (the operator's seating of the
+        tip, backlash).  0 gives pure 10-bit quantisation.
+
+    Returns
+    -------
+    counts : ndarray of int, shape (N, 3)
+        Truncated encoder counts, 0..counts_per_turn-1.
+    targets_m : ndarray, shape (N, 3)
+        The hole centres in frame 0, metres.
+    """
+    p = np.asarray(true_params, dtype=float)
+    enc = station.encoders
+    step_deg = 360.0 / enc.counts_per_turn
+    angles = np.empty((len(plan), 3))
+    targets = np.empty((len(plan), 3))
+    for k, (label, height_mm, elbow) in enumerate(plan):
+        hole = plate_hole(station.plate, label, height_mm)
+        targets[k] = hole.position_m
+        angles[k] = inverse_kinematics_deg(p, targets[k], elbow, station)
+    if jitter_counts > 0:
+        angles = angles + rng.normal(0.0, jitter_counts * step_deg, angles.shape)
+    counts = angles_to_counts(angles, p[ZERO], enc.signs, enc.counts_per_turn)
+    return counts.reshape(-1, 3), targets

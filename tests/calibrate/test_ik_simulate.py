@@ -1,0 +1,103 @@
+"""Inverse kinematics and the simulated arm."""
+
+import numpy as np
+import pytest
+
+from calibrate.errors import InputError
+from calibrate.ik import elbow_of, inverse_kinematics_deg
+from calibrate.kinematics import counts_to_angles_deg, forward_kinematics_m, tip_from_counts_m
+from calibrate.params import ZERO, nominal_vector
+from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
+from calibrate.station import StationConfig, all_holes
+
+STATION = StationConfig()
+NOMINAL = nominal_vector(STATION)
+PERTURBED = perturbed_arm(STATION, np.random.default_rng(7))
+
+
+@pytest.mark.parametrize("arm", ["nominal", "perturbed"])
+@pytest.mark.parametrize("elbow", ["up", "down"])
+@pytest.mark.parametrize("height_mm", STATION.plate.heights_mm)
+def test_ik_round_trips_every_hole(arm, elbow, height_mm):
+    params = NOMINAL if arm == "nominal" else PERTURBED
+    for hole in all_holes(STATION.plate, height_mm):
+        angles = inverse_kinematics_deg(params, hole.position_m, elbow, STATION)
+        tip = forward_kinematics_m(params, angles[None, :])[0]
+        assert np.linalg.norm(tip - hole.position_m) < 1e-9, hole.label
+        assert elbow_of(angles) == elbow
+        for value, (lo, hi) in zip(angles, STATION.arm.joint_limits_deg):
+            assert lo <= value <= hi
+
+
+def test_elbow_is_the_sign_of_theta3():
+    assert elbow_of(np.array([0.0, 0.0, 10.0])) == "up"
+    assert elbow_of(np.array([0.0, 0.0, -10.0])) == "down"
+    assert elbow_of(np.array([[0, 0, 5.0], [0, 0, -5.0]])).tolist() == ["up", "down"]
+
+
+def test_unreachable_point_is_an_input_error():
+    with pytest.raises(InputError, match="out of the arm's reach"):
+        inverse_kinematics_deg(NOMINAL, [0.5, 0.0, 0.0], "up", STATION)
+    with pytest.raises(InputError, match="reach"):
+        inverse_kinematics_deg(NOMINAL, [-0.51, 0.0, 0.10], "down", STATION)
+
+
+def test_joint_limit_is_an_input_error():
+    limited = STATION.model_copy(
+        update={"arm": STATION.arm.model_copy(update={"joint_limits_deg": ((-10, 10), (-120, 120), (-170, 170))})}
+    )
+    with pytest.raises(InputError, match="joint limit"):
+        inverse_kinematics_deg(NOMINAL, [-0.3, -0.14, 0.0], "up", limited)
+
+
+def test_perturbed_arm_has_realistic_errors():
+    rng = np.random.default_rng(1)
+    diff = perturbed_arm(STATION, rng) - NOMINAL
+    lengths = np.abs(diff[[4, 5, 6, 7, 8, 9, 10]])
+    assert np.all((lengths >= 0.5e-3) & (lengths <= 2e-3))
+    assert np.all((np.abs(diff[:3]) >= 0.2) & (np.abs(diff[:3]) <= 1.0))
+    assert diff[3] == 0.0 and diff[11] == 0.0
+    assert np.all(np.abs(diff[ZERO]) < 1.0)
+
+
+def test_capture_plan_is_spread():
+    plan = capture_plan(STATION, 60, np.random.default_rng(2))
+    assert len(plan) == 60
+    assert {h for _, h, _ in plan} == set(STATION.plate.heights_mm)
+    assert [e for *_, e in plan].count("up") == 30
+    for height in STATION.plate.heights_mm:
+        elbows = {e for _, h, e in plan if h == height}
+        assert elbows == {"up", "down"}
+    assert len({label for label, *_ in plan}) == 60
+
+
+@pytest.mark.parametrize("signs", [(1, 1, 1), (1, -1, 1)])
+def test_simulated_counts_are_the_true_arms_truncated_readings(signs):
+    station = STATION.model_copy(
+        update={"encoders": STATION.encoders.model_copy(update={"signs": signs})}
+    )
+    rng = np.random.default_rng(3)
+    plan = capture_plan(station, 30, rng)
+    counts, targets = simulate_poses(PERTURBED, station, plan, rng)
+    assert counts.dtype.kind == "i" and counts.shape == (30, 3)
+    assert np.all((counts >= 0) & (counts <= 1023))
+    # reading back with the true zeros is off by less than one count per joint
+    step = 360.0 / 1024
+    true_angles = np.array(
+        [inverse_kinematics_deg(PERTURBED, t, e, station) for t, (_, _, e) in zip(targets, plan)]
+    )
+    read = counts_to_angles_deg(counts, PERTURBED[ZERO], signs)
+    delta = (true_angles - read) * np.asarray(signs)
+    delta = (delta + 180) % 360 - 180
+    assert np.all((delta >= -1e-9) & (delta < step + 1e-9))
+    # and the tip predicted from them lies within the quantisation error
+    tips = tip_from_counts_m(PERTURBED, counts, signs)
+    assert np.max(np.linalg.norm(tips - targets, axis=1)) < 0.46 * np.deg2rad(3 * step)
+
+
+def test_jitter_moves_readings():
+    plan = capture_plan(STATION, 20, np.random.default_rng(4))
+    c0, _ = simulate_poses(PERTURBED, STATION, plan, np.random.default_rng(5))
+    c1, _ = simulate_poses(PERTURBED, STATION, plan, np.random.default_rng(5), jitter_counts=2.0)
+    assert np.any(c0 != c1)
+    assert np.max(np.abs(c0 - c1)) < 20
