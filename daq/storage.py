@@ -1,0 +1,609 @@
+"""The station's database: capture sessions, tagged poses and calibrations.
+
+One SQLite file, opened through :func:`open_store`.  The schema is created and
+upgraded by sqlite-utils :class:`~sqlite_utils.migrations.Migrations` (set
+``"armcal"``; a new version of the schema is a new migration function at the
+end of this module, never an edit of an applied one).  The file is in WAL mode,
+so a reader (the nightly calibration) reads while a writer (a capture session)
+writes; every connection waits up to :data:`BUSY_TIMEOUT_S` for a lock instead
+of failing at once, and runs with ``synchronous=FULL`` so that a commit is on
+disk before the call that made it returns.
+
+Every write is one ``BEGIN IMMEDIATE`` transaction: it either happens whole or
+not at all, and a kill -9 at any moment leaves no half-written row.
+
+API (rows are frozen pydantic models)::
+
+    store = open_store(path)                       # -> Store; StorageError if unusable
+    sid = store.start_session(operator=None, board_serial=None, firmware=None,
+                              station_json=None, source="capture")
+    store.end_session(sid)
+    store.session(sid) -> StoredSession;  store.sessions() -> list[StoredSession]
+
+    pid = store.add_pose(PoseRecord(...))          # committed before it returns
+    pids = store.add_poses([PoseRecord(...), ...]) # all or none, one transaction
+    sid, pids = store.import_poses(records, operator=None, station_json=None)
+                                                   # session + poses, all or none
+    store.exclude_pose(pid, "wrong hole")          # soft delete, row kept
+    store.include_pose(pid)                        # undo the exclusion
+    store.pose(pid) -> StoredPose
+    store.poses(include_excluded=False, session_id=None) -> list[StoredPose]
+    store.pose_count(include_excluded=False) -> int
+
+    cid = store.add_calibration(report_dict, values15, pose_ids, method="lm",
+                                param_set="full", seed=0, station_json=None,
+                                activate=True, reason="...")
+    store.calibrations() -> list[StoredCalibration]   # oldest first
+    store.calibration(cid) -> StoredCalibration
+    store.active_calibration() -> StoredCalibration | None
+    store.set_active(cid, reason="rollback")       # exactly one row is active
+    store.activations() -> list[dict]              # history of set_active
+
+Poses are never deleted (a trigger refuses ``DELETE``); at most one calibration
+is active (a partial unique index refuses a second).  A :class:`Store` may be
+shared between threads; its calls are serialised by a lock.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+from sqlite_utils import Database
+from sqlite_utils.migrations import Migrations
+
+from calibrate.errors import InputError, StorageError
+from calibrate.params import PARAM_NAMES
+
+BUSY_TIMEOUT_S = 10.0
+
+migrations = Migrations("armcal")
+
+
+def utc_now() -> str:
+    """The current UTC time as ISO 8601 with microseconds and a ``Z``."""
+    return datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+# --------------------------------------------------------------------- rows
+
+
+class _Row(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class PoseRecord(_Row):
+    """What a capture or an import writes: one tagged pose.
+
+    ``x_m, y_m, z_m`` are the known tip position (the plate hole's centre, or
+    given directly); ``count1..3`` the encoder counts; ``word1..3`` the raw
+    16-bit encoder words (None for imports); ``angle*_deg`` the joint angles
+    with the station's nominal encoder zeros.
+    """
+
+    session_id: int | None = None
+    hole: str | None = None
+    height_mm: float | None = None
+    x_m: float
+    y_m: float
+    z_m: float
+    elbow: Literal["up", "down"] | None = None
+    count1: int = Field(ge=0)
+    count2: int = Field(ge=0)
+    count3: int = Field(ge=0)
+    word1: int | None = Field(None, ge=0, le=0xFFFF)
+    word2: int | None = Field(None, ge=0, le=0xFFFF)
+    word3: int | None = Field(None, ge=0, le=0xFFFF)
+    angle1_deg: float | None = None
+    angle2_deg: float | None = None
+    angle3_deg: float | None = None
+    status: str | None = None
+    t_us: int | None = None
+    host_utc: str | None = None
+    host_monotonic_s: float | None = None
+    window_n: int | None = Field(None, ge=0)
+    window_spread_counts: int | None = Field(None, ge=0)
+    forced: bool = False
+    note: str | None = None
+
+    @property
+    def counts(self) -> tuple[int, int, int]:
+        return (self.count1, self.count2, self.count3)
+
+    @property
+    def position_m(self) -> tuple[float, float, float]:
+        return (self.x_m, self.y_m, self.z_m)
+
+
+class StoredPose(PoseRecord):
+    """A pose as stored: the record plus its id and bookkeeping."""
+
+    id: int
+    created_utc: str
+    excluded: bool = False
+    excluded_reason: str | None = None
+    excluded_utc: str | None = None
+
+
+class StoredSession(_Row):
+    """A capture session, or the session an import created."""
+
+    id: int
+    operator: str | None
+    started_utc: str
+    ended_utc: str | None
+    board_serial: str | None
+    firmware: str | None
+    station_json: str | None
+    source: Literal["capture", "import"]
+
+
+class StoredCalibration(_Row):
+    """A stored calibration: the fit's values and report, and its status."""
+
+    id: int
+    created_utc: str
+    method: str
+    param_set: str
+    seed: int | None
+    values: tuple[float, ...]  # 15, PARAM_NAMES order, deg and m
+    report: dict[str, Any]  # CalibrationReport.to_dict()
+    pose_ids: tuple[int, ...]
+    n_poses: int
+    holdout_sum_rms_m: float | None
+    sum_rms_estimated_m: float | None
+    active: bool
+    promoted: bool
+    promoted_reason: str | None
+    activated_utc: str | None
+    station_json: str | None
+
+    @property
+    def values_by_name(self) -> dict[str, float]:
+        return dict(zip(PARAM_NAMES, self.values))
+
+
+_POSE_COLUMNS = tuple(PoseRecord.model_fields)
+_STORED_POSE_COLUMNS = ("id", *_POSE_COLUMNS, "created_utc", "excluded", "excluded_reason", "excluded_utc")
+
+
+# --------------------------------------------------------------- migrations
+
+
+@migrations()
+def m001_initial(db: Database) -> None:
+    """Sessions, poses, calibrations and the activation history."""
+    db.execute(
+        """CREATE TABLE sessions (
+            id INTEGER PRIMARY KEY,
+            operator TEXT,
+            started_utc TEXT NOT NULL,
+            ended_utc TEXT,
+            board_serial TEXT,
+            firmware TEXT,
+            station_json TEXT,
+            source TEXT NOT NULL CHECK (source IN ('capture', 'import'))
+        )"""
+    )
+    db.execute(
+        """CREATE TABLE poses (
+            id INTEGER PRIMARY KEY,
+            session_id INTEGER REFERENCES sessions(id),
+            hole TEXT,
+            height_mm REAL,
+            x_m REAL NOT NULL,
+            y_m REAL NOT NULL,
+            z_m REAL NOT NULL,
+            elbow TEXT CHECK (elbow IS NULL OR elbow IN ('up', 'down')),
+            count1 INTEGER NOT NULL CHECK (count1 >= 0),
+            count2 INTEGER NOT NULL CHECK (count2 >= 0),
+            count3 INTEGER NOT NULL CHECK (count3 >= 0),
+            word1 INTEGER, word2 INTEGER, word3 INTEGER,
+            angle1_deg REAL, angle2_deg REAL, angle3_deg REAL,
+            status TEXT,
+            t_us INTEGER,
+            host_utc TEXT,
+            host_monotonic_s REAL,
+            window_n INTEGER,
+            window_spread_counts INTEGER,
+            forced INTEGER NOT NULL DEFAULT 0,
+            note TEXT,
+            excluded INTEGER NOT NULL DEFAULT 0,
+            excluded_reason TEXT,
+            excluded_utc TEXT,
+            created_utc TEXT NOT NULL
+        )"""
+    )
+    db.execute("CREATE INDEX idx_poses_session ON poses(session_id)")
+    db.execute(
+        """CREATE TRIGGER poses_never_deleted BEFORE DELETE ON poses
+           BEGIN SELECT RAISE(ABORT, 'poses are never deleted; exclude them instead'); END"""
+    )
+    db.execute(
+        """CREATE TABLE calibrations (
+            id INTEGER PRIMARY KEY,
+            created_utc TEXT NOT NULL,
+            method TEXT NOT NULL,
+            param_set TEXT NOT NULL,
+            seed INTEGER,
+            values_json TEXT NOT NULL,
+            report_json TEXT NOT NULL,
+            pose_ids_json TEXT NOT NULL,
+            n_poses INTEGER NOT NULL,
+            holdout_sum_rms_m REAL,
+            sum_rms_estimated_m REAL,
+            active INTEGER NOT NULL DEFAULT 0 CHECK (active IN (0, 1)),
+            promoted INTEGER NOT NULL DEFAULT 0,
+            promoted_reason TEXT,
+            activated_utc TEXT,
+            station_json TEXT
+        )"""
+    )
+    db.execute("CREATE UNIQUE INDEX idx_calibrations_one_active ON calibrations(active) WHERE active = 1")
+    db.execute(
+        """CREATE TABLE activations (
+            id INTEGER PRIMARY KEY,
+            calibration_id INTEGER NOT NULL REFERENCES calibrations(id),
+            activated_utc TEXT NOT NULL,
+            reason TEXT
+        )"""
+    )
+
+
+# -------------------------------------------------------------------- store
+
+
+def open_store(path: str | Path) -> Store:
+    """Open (creating if needed) the database at ``path`` and bring its schema up to date.
+
+    Parameters
+    ----------
+    path : str or Path
+        The SQLite file.  Its parent directory is created if missing.
+
+    Returns
+    -------
+    Store
+
+    Raises
+    ------
+    StorageError
+        When the path is a directory, not a database, unreadable, or the
+        schema cannot be applied.
+    """
+    p = Path(path).expanduser()
+    if p.is_dir():
+        raise StorageError(f"database path {p} is a directory, not a file")
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise StorageError(f"cannot create the directory for database {p}: {err.strerror}") from err
+    conn = None
+    try:
+        conn = sqlite3.connect(
+            str(p), timeout=BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=False
+        )
+        conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
+        mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+        if str(mode).lower() != "wal":
+            raise StorageError(f"database {p} cannot be put in WAL mode (journal mode is {mode})")
+        conn.execute("PRAGMA synchronous = FULL")
+        conn.execute("PRAGMA foreign_keys = ON")
+        db = Database(conn)
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            migrations.apply(db)
+            conn.execute("COMMIT")
+        except BaseException:
+            if conn.in_transaction:
+                conn.execute("ROLLBACK")
+            raise
+    except StorageError:
+        if conn is not None:
+            conn.close()
+        raise
+    except sqlite3.DatabaseError as err:
+        if conn is not None:
+            conn.close()
+        raise StorageError(f"cannot open database {p}: {err}") from err
+    return Store(p, db)
+
+
+class Store:
+    """A connection to the station's database; see the module docstring."""
+
+    def __init__(self, path: Path, db: Database):
+        self.path = path
+        self.db = db
+        self._lock = threading.RLock()
+
+    # -- plumbing
+
+    def close(self) -> None:
+        """Close the connection."""
+        with self._lock:
+            self.db.close()
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @contextmanager
+    def _write(self) -> Iterator[sqlite3.Connection]:
+        """One ``BEGIN IMMEDIATE`` transaction: committed whole or rolled back."""
+        with self._lock:
+            conn = self.db.conn
+            if conn.in_transaction:  # nested call: part of the outer transaction
+                yield conn
+                return
+            try:
+                conn.execute("BEGIN IMMEDIATE")
+                try:
+                    yield conn
+                    conn.execute("COMMIT")
+                except BaseException:
+                    if conn.in_transaction:
+                        conn.execute("ROLLBACK")
+                    raise
+            except sqlite3.Error as err:
+                raise StorageError(f"cannot write to database {self.path}: {err}") from err
+
+    def _query(self, sql: str, params: Sequence[Any] = ()) -> list[dict[str, Any]]:
+        with self._lock:
+            try:
+                cur = self.db.conn.execute(sql, params)
+                names = [d[0] for d in cur.description]
+                return [dict(zip(names, row)) for row in cur.fetchall()]
+            except sqlite3.Error as err:
+                raise StorageError(f"cannot read database {self.path}: {err}") from err
+
+    # -- sessions
+
+    def start_session(
+        self,
+        operator: str | None = None,
+        board_serial: str | None = None,
+        firmware: str | None = None,
+        station_json: str | None = None,
+        source: Literal["capture", "import"] = "capture",
+        started_utc: str | None = None,
+    ) -> int:
+        """Record the start of a session and return its id."""
+        if source not in ("capture", "import"):
+            raise ValueError(f"source must be 'capture' or 'import', not {source!r}")
+        with self._write() as conn:
+            cur = conn.execute(
+                "INSERT INTO sessions (operator, started_utc, board_serial, firmware, station_json, source)"
+                " VALUES (?, ?, ?, ?, ?, ?)",
+                (operator, started_utc or utc_now(), board_serial, firmware, station_json, source),
+            )
+            return int(cur.lastrowid)
+
+    def end_session(self, session_id: int, ended_utc: str | None = None) -> None:
+        """Record the end of a session."""
+        with self._write() as conn:
+            cur = conn.execute(
+                "UPDATE sessions SET ended_utc = ? WHERE id = ?", (ended_utc or utc_now(), session_id)
+            )
+            if cur.rowcount == 0:
+                raise InputError(f"no session with id {session_id}")
+
+    def session(self, session_id: int) -> StoredSession:
+        """The session with this id (InputError if there is none)."""
+        rows = self._query("SELECT * FROM sessions WHERE id = ?", (session_id,))
+        if not rows:
+            raise InputError(f"no session with id {session_id}")
+        return StoredSession(**rows[0])
+
+    def sessions(self) -> list[StoredSession]:
+        """Every session, oldest first."""
+        return [StoredSession(**r) for r in self._query("SELECT * FROM sessions ORDER BY id")]
+
+    # -- poses
+
+    def _insert_pose(self, conn: sqlite3.Connection, rec: PoseRecord, created_utc: str) -> int:
+        values = rec.model_dump()
+        cols = (*_POSE_COLUMNS, "created_utc")
+        cur = conn.execute(
+            f"INSERT INTO poses ({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))})",
+            [values[c] for c in _POSE_COLUMNS] + [created_utc],
+        )
+        return int(cur.lastrowid)
+
+    def add_pose(self, rec: PoseRecord) -> int:
+        """Store one pose in its own transaction; it is on disk when this returns.
+
+        Returns
+        -------
+        int
+            The new pose's id.
+        """
+        with self._write() as conn:
+            return self._insert_pose(conn, rec, utc_now())
+
+    def add_poses(self, recs: Sequence[PoseRecord]) -> list[int]:
+        """Store several poses in one transaction: all of them, or none."""
+        now = utc_now()
+        with self._write() as conn:
+            return [self._insert_pose(conn, r, now) for r in recs]
+
+    def import_poses(
+        self,
+        recs: Sequence[PoseRecord],
+        operator: str | None = None,
+        station_json: str | None = None,
+        note: str | None = None,
+    ) -> tuple[int, list[int]]:
+        """Create an ``import`` session holding ``recs``, all in one transaction.
+
+        Returns
+        -------
+        (session_id, pose_ids)
+        """
+        with self._write():
+            sid = self.start_session(operator=operator, station_json=station_json, source="import")
+            ids = self.add_poses([r.model_copy(update={"session_id": sid}) for r in recs])
+            self.end_session(sid)
+        return sid, ids
+
+    def exclude_pose(self, pose_id: int, reason: str) -> None:
+        """Exclude a pose from calibration (soft delete: the row stays)."""
+        with self._write() as conn:
+            cur = conn.execute(
+                "UPDATE poses SET excluded = 1, excluded_reason = ?, excluded_utc = ? WHERE id = ?",
+                (reason, utc_now(), pose_id),
+            )
+            if cur.rowcount == 0:
+                raise InputError(f"no pose with id {pose_id}")
+
+    def include_pose(self, pose_id: int) -> None:
+        """Undo :meth:`exclude_pose`."""
+        with self._write() as conn:
+            cur = conn.execute(
+                "UPDATE poses SET excluded = 0, excluded_reason = NULL, excluded_utc = NULL WHERE id = ?",
+                (pose_id,),
+            )
+            if cur.rowcount == 0:
+                raise InputError(f"no pose with id {pose_id}")
+
+    def pose(self, pose_id: int) -> StoredPose:
+        """The pose with this id, excluded or not (InputError if there is none)."""
+        rows = self._query("SELECT * FROM poses WHERE id = ?", (pose_id,))
+        if not rows:
+            raise InputError(f"no pose with id {pose_id}")
+        return StoredPose(**rows[0])
+
+    def poses(self, include_excluded: bool = False, session_id: int | None = None) -> list[StoredPose]:
+        """Stored poses in id order; by default only those not excluded."""
+        where, params = [], []
+        if not include_excluded:
+            where.append("excluded = 0")
+        if session_id is not None:
+            where.append("session_id = ?")
+            params.append(session_id)
+        sql = "SELECT * FROM poses" + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY id"
+        return [StoredPose(**r) for r in self._query(sql, params)]
+
+    def pose_count(self, include_excluded: bool = False) -> int:
+        """How many poses are stored (by default, not counting excluded ones)."""
+        sql = "SELECT count(*) AS n FROM poses" + ("" if include_excluded else " WHERE excluded = 0")
+        return int(self._query(sql)[0]["n"])
+
+    # -- calibrations
+
+    def add_calibration(
+        self,
+        report: dict[str, Any],
+        values: Sequence[float],
+        pose_ids: Sequence[int],
+        *,
+        method: str,
+        param_set: str,
+        seed: int | None = None,
+        station_json: str | None = None,
+        activate: bool = False,
+        reason: str | None = None,
+    ) -> int:
+        """Store a calibration and, when ``activate``, make it the active one.
+
+        Parameters
+        ----------
+        report : dict
+            ``CalibrationReport.to_dict()``; its ``holdout_sum_rms_m`` and
+            ``sum_rms_estimated_m`` are copied into their own columns.
+        values : sequence of 15 floats
+            Estimated parameters in ``PARAM_NAMES`` order (deg and m).
+        pose_ids : sequence of int
+            The poses the fit used.
+        activate : bool
+            Promote it: it becomes the only active calibration.
+        reason : str
+            Why it was (or was not) promoted.
+
+        Returns
+        -------
+        int
+            The calibration's id.
+        """
+        vals = [float(v) for v in values]
+        if len(vals) != len(PARAM_NAMES):
+            raise ValueError(f"expected {len(PARAM_NAMES)} parameter values, got {len(vals)}")
+        try:
+            report_json = json.dumps(report, allow_nan=False)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"calibration report is not JSON-able: {err}") from err
+        ids = [int(i) for i in pose_ids]
+        now = utc_now()
+        with self._write() as conn:
+            cur = conn.execute(
+                "INSERT INTO calibrations (created_utc, method, param_set, seed, values_json, report_json,"
+                " pose_ids_json, n_poses, holdout_sum_rms_m, sum_rms_estimated_m, promoted,"
+                " promoted_reason, station_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    now, method, param_set, seed, json.dumps(dict(zip(PARAM_NAMES, vals))), report_json,
+                    json.dumps(ids), len(ids), report.get("holdout_sum_rms_m"),
+                    report.get("sum_rms_estimated_m"), int(bool(activate)), reason, station_json,
+                ),
+            )
+            cid = int(cur.lastrowid)
+            if activate:
+                self.set_active(cid, reason=reason)
+            return cid
+
+    def set_active(self, calibration_id: int, reason: str | None = None) -> None:
+        """Make this calibration the only active one (promotion or rollback)."""
+        with self._write() as conn:
+            if not conn.execute("SELECT 1 FROM calibrations WHERE id = ?", (calibration_id,)).fetchone():
+                raise InputError(f"no calibration with id {calibration_id}")
+            now = utc_now()
+            conn.execute("UPDATE calibrations SET active = 0 WHERE active = 1")
+            conn.execute(
+                "UPDATE calibrations SET active = 1, activated_utc = ? WHERE id = ?", (now, calibration_id)
+            )
+            conn.execute(
+                "INSERT INTO activations (calibration_id, activated_utc, reason) VALUES (?, ?, ?)",
+                (calibration_id, now, reason),
+            )
+
+    @staticmethod
+    def _calibration_row(r: dict[str, Any]) -> StoredCalibration:
+        by_name = json.loads(r["values_json"])
+        return StoredCalibration(
+            id=r["id"], created_utc=r["created_utc"], method=r["method"], param_set=r["param_set"],
+            seed=r["seed"], values=tuple(float(by_name[n]) for n in PARAM_NAMES),
+            report=json.loads(r["report_json"]), pose_ids=tuple(json.loads(r["pose_ids_json"])),
+            n_poses=r["n_poses"], holdout_sum_rms_m=r["holdout_sum_rms_m"],
+            sum_rms_estimated_m=r["sum_rms_estimated_m"], active=bool(r["active"]),
+            promoted=bool(r["promoted"]), promoted_reason=r["promoted_reason"],
+            activated_utc=r["activated_utc"], station_json=r["station_json"],
+        )
+
+    def calibrations(self) -> list[StoredCalibration]:
+        """Every stored calibration, oldest first."""
+        return [self._calibration_row(r) for r in self._query("SELECT * FROM calibrations ORDER BY id")]
+
+    def calibration(self, calibration_id: int) -> StoredCalibration:
+        """The calibration with this id (InputError if there is none)."""
+        rows = self._query("SELECT * FROM calibrations WHERE id = ?", (calibration_id,))
+        if not rows:
+            raise InputError(f"no calibration with id {calibration_id}")
+        return self._calibration_row(rows[0])
+
+    def active_calibration(self) -> StoredCalibration | None:
+        """The active calibration, or None when none has been promoted."""
+        rows = self._query("SELECT * FROM calibrations WHERE active = 1")
+        return self._calibration_row(rows[0]) if rows else None
+
+    def activations(self) -> list[dict[str, Any]]:
+        """The history of :meth:`set_active`, oldest first."""
+        return self._query("SELECT * FROM activations ORDER BY id")
+

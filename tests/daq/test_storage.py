@@ -1,0 +1,216 @@
+"""The station database: schema, transactions, soft deletes, durability."""
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+
+import pytest
+
+from calibrate.errors import InputError, StorageError
+from calibrate.params import PARAM_NAMES
+from daq.storage import PoseRecord, migrations, open_store
+
+
+def _pose(i: int, **extra) -> PoseRecord:
+    return PoseRecord(
+        hole="C7", height_mm=40.0, x_m=-0.26, y_m=-0.02, z_m=0.04, elbow="up",
+        count1=i % 1024, count2=(2 * i) % 1024, count3=(3 * i) % 1024, note=f"pose {i}", **extra,
+    )
+
+
+@pytest.fixture
+def store(tmp_path):
+    s = open_store(tmp_path / "sub" / "armcal.sqlite")
+    yield s
+    s.close()
+
+
+def test_open_creates_parent_dir_and_wal_schema(tmp_path):
+    path = tmp_path / "a" / "b" / "db.sqlite"
+    with open_store(path) as s:
+        assert path.exists()
+        assert s.db.conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+        assert s.db.conn.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+        assert {"sessions", "poses", "calibrations", "activations"} <= set(s.db.table_names())
+
+
+def test_migrations_are_idempotent_on_reopen(tmp_path):
+    path = tmp_path / "db.sqlite"
+    with open_store(path) as s:
+        pid = s.add_pose(_pose(1))
+        applied = [m.name for m in migrations.applied(s.db)]
+    with open_store(path) as s:
+        assert [m.name for m in migrations.applied(s.db)] == applied
+        assert migrations.pending(s.db) == []
+        assert s.pose(pid).count1 == 1
+        assert s.pose_count() == 1
+
+
+def test_directory_or_non_database_is_a_storage_error(tmp_path):
+    with pytest.raises(StorageError, match="is a directory"):
+        open_store(tmp_path)
+    junk = tmp_path / "junk.sqlite"
+    junk.write_bytes(b"not a database at all " * 200)
+    with pytest.raises(StorageError, match="not a database"):
+        open_store(junk)
+
+
+def test_add_poses_is_all_or_none(store):
+    store.add_pose(_pose(0))
+    bad = PoseRecord.model_construct(**{**_pose(9).model_dump(), "count1": -1})
+    with pytest.raises(StorageError):
+        store.add_poses([_pose(1), _pose(2), bad])
+    assert [p.note for p in store.poses(include_excluded=True)] == ["pose 0"]
+    with pytest.raises(StorageError):
+        store.import_poses([_pose(3), bad], operator="ann")
+    assert store.sessions() == []
+    assert store.pose_count(include_excluded=True) == 1
+
+
+def test_import_poses_makes_an_import_session(store):
+    sid, ids = store.import_poses([_pose(1), _pose(2)], operator="ann", station_json="{}")
+    session = store.session(sid)
+    assert session.source == "import" and session.operator == "ann" and session.ended_utc
+    assert [p.id for p in store.poses(session_id=sid)] == ids
+    assert all(p.session_id == sid for p in store.poses())
+
+
+def test_exclude_and_include_keep_the_row(store):
+    ids = store.add_poses([_pose(i) for i in range(3)])
+    store.exclude_pose(ids[1], "named the wrong hole")
+    assert [p.id for p in store.poses()] == [ids[0], ids[2]]
+    assert store.pose_count() == 2 and store.pose_count(include_excluded=True) == 3
+    p = store.pose(ids[1])
+    assert p.excluded and p.excluded_reason == "named the wrong hole" and p.excluded_utc
+    assert p.note == "pose 1"
+    store.include_pose(ids[1])
+    assert [p.id for p in store.poses()] == ids and not store.pose(ids[1]).excluded
+    with pytest.raises(InputError):
+        store.exclude_pose(999, "x")
+    with pytest.raises(sqlite3.IntegrityError, match="never deleted"):
+        store.db.conn.execute("DELETE FROM poses WHERE id = ?", (ids[0],))
+    assert store.pose_count(include_excluded=True) == 3
+
+
+def _calibrate(store, activate, value=0.0, reason="test"):
+    report = {"holdout_sum_rms_m": 0.001, "sum_rms_estimated_m": 0.0008, "method": "lm"}
+    return store.add_calibration(
+        report, [value] * 15, [1, 2, 3], method="lm", param_set="full", seed=4,
+        station_json="{}", activate=activate, reason=reason,
+    )
+
+
+def test_only_one_calibration_is_active(store):
+    assert store.active_calibration() is None
+    c1 = _calibrate(store, True, 1.0, "first")
+    c2 = _calibrate(store, True, 2.0, "better")
+    c3 = _calibrate(store, False, 3.0, "worse")
+    assert store.active_calibration().id == c2
+    store.set_active(c1, reason="rollback")
+    active = [c.id for c in store.calibrations() if c.active]
+    assert active == [c1]
+    assert [a["calibration_id"] for a in store.activations()] == [c1, c2, c1]
+    cal = store.calibration(c3)
+    assert not cal.active and not cal.promoted and cal.promoted_reason == "worse"
+    assert cal.values == (3.0,) * 15 and list(cal.values_by_name) == list(PARAM_NAMES)
+    assert cal.pose_ids == (1, 2, 3) and cal.n_poses == 3 and cal.seed == 4
+    assert cal.holdout_sum_rms_m == 0.001 and cal.report["method"] == "lm"
+    with pytest.raises(sqlite3.IntegrityError):
+        store.db.conn.execute("UPDATE calibrations SET active = 1")
+    with pytest.raises(InputError):
+        store.set_active(999)
+    assert store.active_calibration().id == c1
+
+
+@pytest.mark.timeout(60)
+def test_reader_reads_while_a_writer_holds_a_transaction(tmp_path):
+    path = tmp_path / "db.sqlite"
+    writer, reader = open_store(path), open_store(path)
+    try:
+        writer.add_pose(_pose(0))
+        with writer._write() as conn:
+            writer._insert_pose(conn, _pose(1), "2026-01-01T00:00:00Z")
+            # the write lock is held: a reader still sees the committed state at once
+            assert [p.note for p in reader.poses()] == ["pose 0"]
+            assert reader.pose_count() == 1
+        assert reader.pose_count() == 2
+    finally:
+        writer.close()
+        reader.close()
+
+
+@pytest.mark.timeout(60)
+def test_a_second_writer_waits_for_the_lock(tmp_path):
+    path = tmp_path / "db.sqlite"
+    first, second = open_store(path), open_store(path)
+    done = []
+    try:
+        with first._write() as conn:
+            first._insert_pose(conn, _pose(1), "2026-01-01T00:00:00Z")
+            t = threading.Thread(target=lambda: done.append(second.add_pose(_pose(2))))
+            t.start()
+            time.sleep(0.3)
+        t.join(30)
+        assert len(done) == 1
+        assert [p.note for p in first.poses()] == ["pose 1", "pose 2"]
+    finally:
+        first.close()
+        second.close()
+
+
+_WRITER = textwrap.dedent(
+    """
+    import sys
+    from daq.storage import PoseRecord, open_store
+    store = open_store(sys.argv[1])
+    k = 0
+    while True:
+        k += 1
+        recs = [PoseRecord(hole="A1", height_mm=0.0, x_m=k * 1e-3, y_m=-k * 1e-3, z_m=0.0,
+                           count1=k % 1024, count2=j, count3=(k * 7) % 1024, note=f"{k}:{j}")
+                for j in range(3)]
+        ids = store.add_poses(recs)
+        single = store.add_pose(recs[0].model_copy(update={"note": f"{k}:single"}))
+        print(*ids, single, flush=True)
+    """
+)
+
+
+@pytest.mark.timeout(120)
+def test_kill_9_of_a_writer_loses_no_committed_pose_and_leaves_no_partial_one(tmp_path):
+    path = tmp_path / "db.sqlite"
+    open_store(path).close()
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _WRITER, str(path)], stdout=subprocess.PIPE, text=True,
+    )
+    printed = []
+    try:
+        for _ in range(40):
+            line = proc.stdout.readline()
+            assert line, "writer died early"
+            printed.extend(int(t) for t in line.split())
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(30)
+        proc.stdout.close()
+    with open_store(path) as s:
+        rows = s.poses(include_excluded=True)
+    by_id = {p.id: p for p in rows}
+    assert set(printed) <= set(by_id)
+    groups: dict[int, list[str]] = {}
+    for p in rows:
+        k, tag = p.note.split(":")
+        k = int(k)
+        assert (p.x_m, p.y_m, p.count1, p.count3) == pytest.approx((k * 1e-3, -k * 1e-3, k % 1024, (k * 7) % 1024))
+        assert p.created_utc and p.hole == "A1"
+        groups.setdefault(k, []).append(tag)
+    for k, tags in groups.items():
+        # a batch is whole; the single pose may be missing only for the last batch
+        assert sorted(t for t in tags if t != "single") == ["0", "1", "2"], k
+        assert tags.count("single") == 1 or k == max(groups)
+    assert len(printed) == 4 * 40
