@@ -1,0 +1,293 @@
+"""When a new calibration replaces the active one, and which poses look mis-tagged.
+
+Pure decisions, no I/O: the nightly job (:mod:`daq.nightly`) gathers the
+figures and stores the outcome.
+
+A new fit is promoted (``mode="auto"``) only when
+
+* it converged,
+* its parameters are identifiable: its scaled Jacobian's condition number is
+  below :attr:`PromotionPolicy.max_condition` and it leaves no parameter
+  unidentified that the active calibration had identified,
+* its held-out (cross-validated) ΣRMS beats the active calibration's ΣRMS on
+  the same poses by :attr:`PromotionPolicy.min_gain_m` (and by
+  :attr:`PromotionPolicy.min_gain_rel` of it).  With no active calibration
+  the baseline is the nominal arm.
+
+Otherwise the active calibration is kept, and the reason says why.
+
+The outlier guard (:func:`find_outliers`) flags poses whose residual is far
+beyond the others: more than ``k_sigma`` robust sigmas (1.4826 · MAD of the
+residual lengths) above their median *and* more than ``min_residual_m``.
+A mis-tagged hole (20 mm pitch) or a forgotten gauge block (40 mm) stands far
+out of a calibrated arm's few-millimetre quantisation floor.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from calibrate.params import PARAM_NAMES
+
+PromoteMode = Literal["auto", "never", "always"]
+PROMOTE_MODES: tuple[str, ...] = ("auto", "never", "always")
+
+MAD_TO_SIGMA = 1.4826
+
+
+@dataclass(frozen=True)
+class PromotionPolicy:
+    """How demanding promotion is.
+
+    Attributes
+    ----------
+    mode : {"auto", "never", "always"}
+        ``auto`` judges the fit; ``never`` only stores it; ``always`` makes it
+        active whatever its figures (an operator's explicit choice).
+    min_gain_m : float
+        The new held-out ΣRMS must be at least this much (m) below the
+        baseline's ΣRMS.
+    min_gain_rel : float
+        ... and at least this fraction of the baseline's ΣRMS below it.
+    max_condition : float
+        Largest acceptable condition number of the scaled Jacobian.
+    """
+
+    mode: PromoteMode = "auto"
+    min_gain_m: float = 0.0
+    min_gain_rel: float = 0.0
+    max_condition: float = 1e6
+
+    def __post_init__(self) -> None:
+        if self.mode not in PROMOTE_MODES:
+            raise ValueError(f"mode must be one of {PROMOTE_MODES}, not {self.mode!r}")
+
+
+@dataclass(frozen=True)
+class ActiveEvaluation:
+    """The baseline a new fit must beat, evaluated on the new fit's poses.
+
+    Attributes
+    ----------
+    label : str
+        ``"calibration 7"`` or ``"nominal"``, for messages.
+    sum_rms_m : float
+        ΣRMS (m) of the baseline's predicted tips on the same poses.
+    identified : tuple of bool or None
+        Which of the 15 parameters the baseline calibration identified
+        (None for the nominal arm: nothing to lose).
+    calibration_id : int or None
+        The active calibration's id (None for the nominal arm).
+    """
+
+    label: str
+    sum_rms_m: float
+    identified: tuple[bool, ...] | None = None
+    calibration_id: int | None = None
+
+
+def _get(report: Any, name: str, default: Any = None) -> Any:
+    """A field of a CalibrationReport or of its ``to_dict()`` form."""
+    if isinstance(report, Mapping):
+        return report.get(name, default)
+    return getattr(report, name, default)
+
+
+def report_identified(report: Any) -> tuple[bool, ...] | None:
+    """The 15 identified flags of a report (object or dict), or None if absent."""
+    ident = _get(report, "identified")
+    if ident is None:
+        params = _get(report, "parameters")
+        if isinstance(params, Mapping) and all(n in params for n in PARAM_NAMES):
+            return tuple(bool(params[n].get("identified", False)) for n in PARAM_NAMES)
+        return None
+    if isinstance(ident, Mapping):
+        return tuple(bool(ident.get(n, False)) for n in PARAM_NAMES)
+    return tuple(bool(v) for v in ident)
+
+
+def report_free(report: Any) -> tuple[bool, ...] | None:
+    """The 15 free (fitted) flags of a report, or None if absent."""
+    free = _get(report, "free")
+    if free is None:
+        return None
+    if isinstance(free, Mapping):
+        return tuple(bool(free.get(n, False)) for n in PARAM_NAMES)
+    return tuple(bool(v) for v in free)
+
+
+def _mm(value_m: float) -> str:
+    return f"{value_m * 1e3:.3f} mm"
+
+
+def decide_promotion(
+    new_report: Any,
+    active_eval: ActiveEvaluation,
+    policy: PromotionPolicy = PromotionPolicy(),
+    outliers: Sequence[Outlier] = (),
+) -> tuple[bool, str]:
+    """Decide whether a new calibration becomes the active one.
+
+    Parameters
+    ----------
+    new_report : CalibrationReport or dict
+        The new fit; reads ``converged``, ``condition_number``,
+        ``identified``, ``holdout_sum_rms_m`` and ``sum_rms_estimated_m``.
+    active_eval : ActiveEvaluation
+        The baseline on the same poses: the active calibration, or the
+        nominal arm when none is active.
+    policy : PromotionPolicy
+        Mode and thresholds.
+    outliers : sequence of Outlier
+        Poses the outlier guard flagged and that are still in the fit.  Any
+        of them blocks an ``auto`` promotion.
+
+    Returns
+    -------
+    (promote, reason) : (bool, str)
+        ``reason`` is one sentence a person reads in the journal.
+    """
+    mode = policy.mode
+    if mode == "never":
+        return False, "not promoted: --promote never"
+    if mode == "always":
+        return True, "promoted: --promote always"
+    if _get(new_report, "converged", True) is False:
+        msg = _get(new_report, "message") or "the optimiser did not converge"
+        return False, f"not promoted: the fit did not converge ({msg}); {active_eval.label} kept"
+    if outliers:
+        names = ", ".join(o.describe() for o in outliers)
+        return False, (
+            f"not promoted: outlier pose(s) {names}; re-tag or exclude them, or run with "
+            f"--robust or --exclude-outliers; {active_eval.label} kept"
+        )
+    cond = _get(new_report, "condition_number")
+    if cond is not None and (not np.isfinite(cond) or cond > policy.max_condition):
+        return False, (
+            f"not promoted: parameters poorly determined (condition number {float(cond):.3g} "
+            f"> {policy.max_condition:.3g}); {active_eval.label} kept"
+        )
+    new_ident = report_identified(new_report)
+    if active_eval.identified is not None and new_ident is not None:
+        lost = [n for n, was, now in zip(PARAM_NAMES, active_eval.identified, new_ident) if was and not now]
+        if lost:
+            return False, (
+                f"not promoted: {', '.join(lost)} no longer identifiable from these poses "
+                f"({active_eval.label} identified them); {active_eval.label} kept"
+            )
+    holdout = _get(new_report, "holdout_sum_rms_m")
+    basis = "held-out"
+    if holdout is None:
+        if active_eval.calibration_id is not None:
+            return False, (
+                f"not promoted: too few poses for a held-out error, so it cannot be shown "
+                f"better than {active_eval.label}; {active_eval.label} kept"
+            )
+        holdout = _get(new_report, "sum_rms_estimated_m")
+        basis = "in-sample (too few poses for held-out)"
+        if holdout is None:
+            return False, "not promoted: the report has no error figure to judge it by"
+    new_err = float(holdout)
+    base_err = float(active_eval.sum_rms_m)
+    needed = max(policy.min_gain_m, policy.min_gain_rel * base_err)
+    if not np.isfinite(new_err) or new_err >= base_err - needed:
+        return False, (
+            f"not promoted: {basis} ΣRMS {_mm(new_err)} is not better than {active_eval.label}'s "
+            f"{_mm(base_err)} on the same poses; {active_eval.label} kept"
+        )
+    return True, (
+        f"promoted: {basis} ΣRMS {_mm(new_err)} beats {active_eval.label}'s "
+        f"{_mm(base_err)} on the same poses"
+    )
+
+
+# ------------------------------------------------------------- outlier guard
+
+
+@dataclass(frozen=True)
+class Outlier:
+    """A pose whose residual stands far out of the others."""
+
+    pose_id: int | None
+    hole: str | None
+    height_mm: float | None
+    elbow: str | None
+    residual_m: float
+    robust_sigma_m: float
+
+    def describe(self) -> str:
+        """``"pose 12 (C7 @ 40 mm, up): 18.3 mm"``."""
+        where = []
+        if self.hole:
+            where.append(self.hole + (f" @ {self.height_mm:g} mm" if self.height_mm is not None else ""))
+        if self.elbow:
+            where.append(self.elbow)
+        tag = f" ({', '.join(where)})" if where else ""
+        ident = f"pose {self.pose_id}" if self.pose_id is not None else "a pose"
+        return f"{ident}{tag}: {self.residual_m * 1e3:.1f} mm"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "pose_id": self.pose_id, "hole": self.hole, "height_mm": self.height_mm,
+            "elbow": self.elbow, "residual_m": self.residual_m, "robust_sigma_m": self.robust_sigma_m,
+        }
+
+
+def robust_sigma_m(lengths_m: np.ndarray) -> float:
+    """1.4826 · median absolute deviation of residual lengths (m)."""
+    lengths = np.asarray(lengths_m, dtype=float)
+    if lengths.size == 0:
+        return 0.0
+    return float(MAD_TO_SIGMA * np.median(np.abs(lengths - np.median(lengths))))
+
+
+def find_outliers(
+    residuals_m: np.ndarray,
+    pose_ids: Sequence[int | None] | None = None,
+    holes: Sequence[str | None] | None = None,
+    heights_mm: Sequence[float | None] | None = None,
+    elbows: Sequence[str | None] | None = None,
+    k_sigma: float = 5.0,
+    min_residual_m: float = 5e-3,
+) -> list[Outlier]:
+    """Poses whose residual is far beyond the others (likely mis-tagged).
+
+    Parameters
+    ----------
+    residuals_m : ndarray, shape (N, 3)
+        Per-pose residual (predicted minus known tip, m) of a fit.
+    pose_ids, holes, heights_mm, elbows : sequences of length N, optional
+        Names for the message.
+    k_sigma : float
+        How many robust sigmas above the median a residual length must be.
+    min_residual_m : float
+        ... and how long it must be at least (m), so that a very tight fit
+        does not flag ordinary quantisation error.
+
+    Returns
+    -------
+    list of Outlier
+        Largest residual first; empty when fewer than 4 poses.
+    """
+    res = np.asarray(residuals_m, dtype=float).reshape(-1, 3)
+    n = res.shape[0]
+    if n < 4:
+        return []
+    lengths = np.linalg.norm(res, axis=1)
+    med = float(np.median(lengths))
+    sigma = robust_sigma_m(lengths)
+    limit = max(med + k_sigma * sigma, min_residual_m)
+    ids = list(pose_ids) if pose_ids is not None else [None] * n
+    hs = list(holes) if holes is not None else [None] * n
+    zs = list(heights_mm) if heights_mm is not None else [None] * n
+    es = list(elbows) if elbows is not None else [None] * n
+    found = [
+        Outlier(ids[k], hs[k], zs[k], es[k], float(lengths[k]), sigma)
+        for k in np.argsort(-lengths)
+        if lengths[k] > limit
+    ]
+    return found
