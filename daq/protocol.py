@@ -256,18 +256,21 @@ class FrameParser:
     """Streaming frame parser: feed it arbitrary chunks, get whole frames back.
 
     Counters (cumulative): ``crc_errors``, ``bad_length`` (LEN over 64 or
-    wrong for its TYPE), ``unknown_type``, ``dropped_bytes`` (bytes skipped
-    while searching for a frame, garbage and dropped SOFs alike) and
-    ``frames``.
+    wrong for its TYPE), ``unknown_type``, ``truncated`` (partial frames
+    given up by :meth:`flush`), ``dropped_bytes`` (bytes skipped while
+    searching for a frame, garbage and dropped SOFs alike) and ``frames``.
     """
 
-    __slots__ = ("_buf", "crc_errors", "bad_length", "unknown_type", "dropped_bytes", "frames")
+    __slots__ = (
+        "_buf", "crc_errors", "bad_length", "unknown_type", "truncated", "dropped_bytes", "frames",
+    )
 
     def __init__(self) -> None:
         self._buf = bytearray()
         self.crc_errors = 0
         self.bad_length = 0
         self.unknown_type = 0
+        self.truncated = 0
         self.dropped_bytes = 0
         self.frames = 0
 
@@ -279,6 +282,23 @@ class FrameParser:
     def reset(self) -> None:
         """Forget any partial frame (after the port was reopened)."""
         self._buf.clear()
+
+    def flush(self) -> list[Frame]:
+        """The stream went quiet: give up on the partial frame held back.
+
+        A frame truncated on the link makes the parser wait for LEN + 5
+        bytes, holding back any good frame that followed it.  When no byte
+        has arrived for a while (the driver's idle timeout) that partial
+        frame will never complete: drop its SOF, as for a CRC mismatch, and
+        return every intact frame found in what is left.
+        """
+        out: list[Frame] = []
+        while self._buf:
+            self.truncated += 1
+            self.dropped_bytes += 1
+            del self._buf[0]
+            out.extend(self.feed(b""))
+        return out
 
     def feed(self, data: bytes) -> list[Frame]:
         """Add bytes; return every whole, intact frame they complete, in order."""
