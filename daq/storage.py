@@ -14,7 +14,7 @@ not at all, and a kill -9 at any moment leaves no half-written row.
 
 API (rows are frozen pydantic models)::
 
-    store = open_store(path)                       # -> Store; StorageError if unusable
+    store = open_store(path, create=True)          # -> Store; StorageError if unusable
     sid = store.start_session(operator=None, board_serial=None, firmware=None,
                               station_json=None, source="capture")
     store.end_session(sid)
@@ -260,13 +260,16 @@ def m001_initial(db: Database) -> None:
 # -------------------------------------------------------------------- store
 
 
-def open_store(path: str | Path) -> Store:
+def open_store(path: str | Path, create: bool = True) -> Store:
     """Open (creating if needed) the database at ``path`` and bring its schema up to date.
 
     Parameters
     ----------
     path : str or Path
         The SQLite file.  Its parent directory is created if missing.
+    create : bool
+        When False, a missing file is a :class:`StorageError` instead of
+        a new, empty database (for commands that only read).
 
     Returns
     -------
@@ -281,6 +284,8 @@ def open_store(path: str | Path) -> Store:
     p = Path(path).expanduser()
     if p.is_dir():
         raise StorageError(f"database path {p} is a directory, not a file")
+    if not create and not p.exists():
+        raise StorageError(f"database {p} does not exist (import or capture poses first)")
     try:
         p.parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:

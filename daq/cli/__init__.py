@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from calibrate.errors import ArmcalError
 
 COMMAND_MODULES: tuple[str, ...] = (
+    "daq.cli.data_cmds",
 )
 
 

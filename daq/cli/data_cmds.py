@@ -1,0 +1,299 @@
+"""``armcal import``, ``armcal calibrate`` and ``armcal predict``: poses in, a calibrated arm out.
+
+``import`` loads tagged poses from CSV into the database (all rows or none);
+``calibrate`` fits the stored, non-excluded poses, stores the result and
+decides whether it becomes the active calibration (:func:`decide_promotion`);
+``predict`` turns encoder counts into tip positions with the active (or a
+chosen, or the nominal) arm model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import math
+import sys
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from calibrate.errors import CalibrationError, InputError
+from calibrate.kinematics import tip_from_counts_m
+from calibrate.params import PARAM_NAMES, PARAM_SETS, nominal_vector
+from daq.csvio import XYZ_COLUMNS, read_counts_csv, read_pose_csv, write_csv
+from daq.settings import Settings, load_settings
+from daq.storage import Store, open_store
+
+METHODS = ("lm", "pso", "ga", "qpso", "sapso")
+MIN_POSES = 4
+DB_HELP = (
+    "SQLite database (default: $ARMCAL_DB, then 'db' in the [armcal] table of the "
+    "config file, then armcal.sqlite in the user's data directory)"
+)
+
+
+def _settings(args: argparse.Namespace) -> Settings:
+    return load_settings(getattr(args, "config", None), db=getattr(args, "db", None))
+
+
+# ------------------------------------------------------------------ import
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    """Import tagged poses from a CSV file: every row, or none."""
+    settings = _settings(args)
+    station = settings.station
+    records = read_pose_csv(args.file, station)
+    with open_store(settings.db) as store:
+        session_id, ids = store.import_poses(
+            records, operator=args.operator, station_json=station.model_dump_json()
+        )
+        total, kept = store.pose_count(include_excluded=True), store.pose_count()
+    excluded = f", {total - kept} of them excluded" if total != kept else ""
+    print(
+        f"imported {len(ids)} pose{'s' if len(ids) != 1 else ''} from {args.file} "
+        f"(session {session_id}); {total} pose{'s' if total != 1 else ''} stored in {settings.db}{excluded}"
+    )
+    return 0
+
+
+# --------------------------------------------------------------- calibrate
+
+
+@dataclass(frozen=True)
+class Promotion:
+    """Whether a new calibration becomes the active one, and why."""
+
+    promote: bool
+    reason: str
+
+
+def decide_promotion(store: Store, report: Any, args: argparse.Namespace) -> Promotion:
+    """Decide whether the calibration just fitted becomes active.
+
+    There is no promotion policy yet: every calibration is promoted.
+
+    Parameters
+    ----------
+    store : Store
+        The database (holding the active calibration to compare with).
+    report : CalibrationReport
+        The new fit.
+    args : argparse.Namespace
+        The command's options.
+    """
+    return Promotion(True, "no promotion policy yet")
+
+
+def _finite_or_none(value: Any) -> Any:
+    """JSON-safe copy: non-finite floats become None, numpy scalars plain numbers."""
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_none(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _finite_or_none(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    """Fit the stored poses, store the calibration and report it."""
+    if args.method not in METHODS:
+        raise InputError(f"unknown method {args.method!r} (choose one of {', '.join(METHODS)})")
+    if args.params not in PARAM_SETS:
+        raise InputError(f"unknown parameter set {args.params!r} (choose one of {', '.join(PARAM_SETS)})")
+    settings = _settings(args)
+    station = settings.station
+    with open_store(settings.db, create=False) as store:
+        poses = store.poses()
+        if len(poses) < MIN_POSES:
+            raise CalibrationError(
+                f"{len(poses)} pose{'s' if len(poses) != 1 else ''} usable in {settings.db}; "
+                f"calibration needs at least {MIN_POSES} (import or capture more)"
+            )
+        from calibrate.fit import run_calibration  # pulls in scipy; only this command needs it
+
+        counts = np.array([p.counts for p in poses], dtype=int)
+        targets = np.array([p.position_m for p in poses], dtype=float)
+        report = run_calibration(
+            counts, targets, station, method=args.method, param_set=args.params,
+            seed=args.seed, polish=args.polish,
+        )
+        result = _finite_or_none(report.to_dict())
+        decision = decide_promotion(store, report, args)
+        cid = store.add_calibration(
+            result, np.asarray(report.estimated, dtype=float), [p.id for p in poses],
+            method=args.method, param_set=args.params, seed=args.seed,
+            station_json=station.model_dump_json(), activate=decision.promote, reason=decision.reason,
+        )
+    result.update(calibration_id=cid, promoted=decision.promote, promoted_reason=decision.reason)
+    if args.json:
+        print(json.dumps(result, allow_nan=False))
+    else:
+        print(format_report(result))
+    return 0
+
+
+def _mm(v: float | None) -> str:
+    return "-" if v is None else f"{v * 1000.0:.4f}"
+
+
+def _pct(v: float | None) -> str:
+    return "-" if v is None else f"{v:.1f} %"
+
+
+def format_report(r: dict[str, Any]) -> str:
+    """A calibration report as text, laid out like the source paper's tables.
+
+    Parameters
+    ----------
+    r : dict
+        ``CalibrationReport.to_dict()`` (JSON-safe), optionally with
+        ``calibration_id``, ``promoted`` and ``promoted_reason``.
+    """
+    lines = []
+    head = f"calibration {r['calibration_id']}: " if "calibration_id" in r else ""
+    lines.append(
+        f"{head}method {r['method']}, parameter set {r['params']}, {r['n_poses']} poses"
+        + (f", seed {r['seed']}" if r.get("seed") is not None else "")
+    )
+    lines.append("")
+    lines.append(f"{'':16}{'nominal':>12}{'estimated':>12}{'improvement':>14}")
+    nom, est, imp = r["rms_nominal_m"], r["rms_estimated_m"], r["improvement_pct"]
+    for i, axis in enumerate("xyz"):
+        lines.append(f"RMS {axis} (mm)".ljust(16) + f"{_mm(nom[i]):>12}{_mm(est[i]):>12}{_pct(imp[i]):>14}")
+    lines.append(
+        "ΣRMS (mm)".ljust(16)
+        + f"{_mm(r['sum_rms_nominal_m']):>12}{_mm(r['sum_rms_estimated_m']):>12}{_pct(r['sum_improvement_pct']):>14}"
+    )
+    if r.get("max_error_nominal_m") is not None and r.get("max_error_estimated_m") is not None:
+        lines.append(
+            "max error (mm)".ljust(16) + f"{_mm(r['max_error_nominal_m']):>12}{_mm(r['max_error_estimated_m']):>12}"
+        )
+    holdout = r.get("holdout_sum_rms_m")
+    if holdout is None:
+        lines.append("held-out ΣRMS: not available (too few poses for cross-validation)")
+    else:
+        lines.append(f"held-out ΣRMS (mm): {_mm(holdout)}  (cross-validated: poses not used in their own fit)")
+    lines.append("")
+    cost = r.get("final_cost")
+    lines.append(
+        f"iterations {r['iterations']}, evaluations {r['evaluations']}, final cost "
+        f"{'-' if cost is None else f'{cost:.6g}'}, time {r['elapsed_s'] * 1000.0:.1f} ms"
+        + (f", condition number {r['condition_number']:.3g}" if r.get("condition_number") is not None else "")
+    )
+    lines.append("")
+    lines.append(f"{'parameter':<10}{'unit':<6}{'nominal':>14}{'estimated':>14}{'std error':>12}  identified")
+    params = r.get("parameters", {})
+    for name in PARAM_NAMES:
+        p = params.get(name)
+        if p is None:
+            continue
+        scale, unit = (1000.0, "mm") if p.get("unit") == "m" else (1.0, p.get("unit", ""))
+        std = p.get("std")
+        lines.append(
+            f"{name:<10}{unit:<6}{p['nominal'] * scale:>14.5f}{p['value'] * scale:>14.5f}"
+            f"{'-' if std is None else f'{std * scale:.5f}':>12}  {'yes' if p.get('identified') else 'no'}"
+        )
+    notes = r.get("notes") or r.get("warnings") or []
+    for note in notes if isinstance(notes, list) else [notes]:
+        lines.append(f"note: {note}")
+    if "promoted" in r:
+        lines.append("")
+        state = "active" if r["promoted"] else "stored, not active"
+        lines.append(f"calibration {r.get('calibration_id')} {state}: {r.get('promoted_reason')}")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------- predict
+
+
+def cmd_predict(args: argparse.Namespace) -> int:
+    """Write the CSV with the tip position of every row added."""
+    settings = _settings(args)
+    station = settings.station
+    enc = station.encoders
+    table = read_counts_csv(args.csv, enc.counts_per_turn)
+    if args.nominal:
+        params = nominal_vector(station)
+    else:
+        with open_store(settings.db, create=False) as store:
+            if args.calibration is not None:
+                cal = store.calibration(args.calibration)
+            else:
+                cal = store.active_calibration()
+                if cal is None:
+                    raise InputError(
+                        f"no active calibration in {settings.db}; run 'armcal calibrate' first "
+                        "or pass --nominal for the nominal arm"
+                    )
+        params = np.array(cal.values, dtype=float)
+    tips = tip_from_counts_m(params, table.counts, enc.signs, enc.counts_per_turn)
+    renames = {h: f"given_{h}" for h in table.fieldnames if h.lower() in XYZ_COLUMNS}
+    fieldnames = [renames.get(h, h) for h in table.fieldnames] + list(XYZ_COLUMNS)
+    out_rows = []
+    for row, tip in zip(table.rows, tips):
+        out = {renames.get(k, k): v for k, v in row.items()}
+        out.update({c: f"{v:.9f}" for c, v in zip(XYZ_COLUMNS, tip)})
+        out_rows.append(out)
+    buf = io.StringIO()
+    write_csv(buf, fieldnames, out_rows)
+    sys.stdout.write(buf.getvalue())
+    sys.stdout.flush()
+    return 0
+
+
+# ---------------------------------------------------------------- register
+
+
+def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    """Add ``import``, ``calibrate`` and ``predict`` to the ``armcal`` parser."""
+    p = subparsers.add_parser(
+        "import", parents=[common], help="import tagged poses from a CSV file (all rows or none)",
+        description="Import tagged poses from CSV. Columns: count1,count2,count3 and either "
+        "hole,height_mm (a plate tag such as C7,40) or x_m,y_m,z_m; optional elbow (up/down) and "
+        "note. A bad row is reported with its line number and nothing is imported.",
+    )
+    p.add_argument("file", metavar="FILE.csv", help="CSV file with a header row")
+    p.add_argument("--db", metavar="DB", help=DB_HELP)
+    p.add_argument("--operator", metavar="NAME", help="who took the poses (stored with the import)")
+    p.set_defaults(func=cmd_import)
+
+    p = subparsers.add_parser(
+        "calibrate", parents=[common], help="fit the stored poses and store the calibration",
+        description="Fit the arm's kinematic parameters to the stored, non-excluded poses, "
+        "store the calibration and print a report: RMS per axis with nominal and estimated "
+        "parameters, improvement, held-out error, and each parameter with its standard error.",
+    )
+    p.add_argument("--db", metavar="DB", help=DB_HELP)
+    p.add_argument(
+        "--method", default="lm", metavar="|".join(METHODS),
+        help="identification method: lm (Levenberg-Marquardt, default), pso, ga, qpso or sapso",
+    )
+    p.add_argument(
+        "--params", default="full", metavar="|".join(PARAM_SETS),
+        help="parameter set: full (12 link parameters and 3 encoder zeros, default) or paper12",
+    )
+    p.add_argument("--seed", type=int, default=0, metavar="N", help="random seed of the swarm methods (default 0)")
+    p.add_argument("--polish", action="store_true", help="finish a swarm or genetic fit with lm")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the text report")
+    p.set_defaults(func=cmd_calibrate)
+
+    p = subparsers.add_parser(
+        "predict", parents=[common], help="tip positions from encoder counts in a CSV file",
+        description="Read count1,count2,count3 rows from CSV and write them to stdout with the tip "
+        "position x_m,y_m,z_m added (frame 0, metres), using the active calibration unless told "
+        "otherwise. Input columns named x_m, y_m or z_m are kept as given_x_m, ...",
+    )
+    p.add_argument("--db", metavar="DB", help=DB_HELP)
+    p.add_argument("--csv", required=True, metavar="FILE", help="CSV file with count1,count2,count3 columns")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--calibration", type=int, metavar="ID", help="use this stored calibration")
+    which.add_argument("--nominal", action="store_true", help="use the nominal arm model (no database needed)")
+    p.set_defaults(func=cmd_predict)

@@ -1,0 +1,271 @@
+"""``armcal import``, ``calibrate`` and ``predict``, driven as a user would."""
+
+import csv
+import io
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from calibrate.kinematics import tip_from_counts_m
+from calibrate.params import PARAM_NAMES, nominal_vector
+from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
+from calibrate.station import StationConfig
+from daq.cli import main
+from daq.storage import PoseRecord, open_store
+
+STATION = StationConfig()
+HEADER = "count1,count2,count3,hole,height_mm,elbow,note"
+
+
+def _simulated(n: int, seed: int = 1):
+    rng = np.random.default_rng(seed)
+    true = perturbed_arm(STATION, rng)
+    plan = capture_plan(STATION, n, rng)
+    counts, targets = simulate_poses(true, STATION, plan, rng)
+    return true, plan, counts, targets
+
+
+def _tag_csv(path, plan, counts):
+    lines = [HEADER] + [
+        f"{c[0]},{c[1]},{c[2]},{hole},{height:g},{elbow},pose {i}"
+        for i, ((hole, height, elbow), c) in enumerate(zip(plan, counts))
+    ]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _run(capsys, *argv):
+    rc = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def _one_line(err: str) -> str:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+def _armcal(*argv, env=None, timeout=120):
+    return subprocess.run(
+        ["armcal", *[str(a) for a in argv]], capture_output=True, text=True, timeout=timeout,
+        env={**os.environ, **(env or {})},
+    )
+
+
+@pytest.fixture
+def sim():
+    return _simulated(24)
+
+
+# ------------------------------------------------------------------ import
+
+
+def test_import_plate_tags_stores_every_row(tmp_path, capsys, sim):
+    _, plan, counts, targets = sim
+    db = tmp_path / "db.sqlite"
+    rc, out, err = _run(capsys, "import", "--db", db, "--operator", "ann", _tag_csv(tmp_path / "p.csv", plan, counts))
+    assert rc == 0 and err == ""
+    assert "imported 24 poses" in out and "24 poses stored" in out
+    with open_store(db) as s:
+        poses = s.poses()
+        session = s.session(poses[0].session_id)
+    assert session.source == "import" and session.operator == "ann"
+    assert StationConfig.model_validate_json(session.station_json) == STATION
+    assert [p.counts for p in poses] == [tuple(int(v) for v in c) for c in counts]
+    assert np.allclose([p.position_m for p in poses], targets)
+    assert [(p.hole, p.height_mm, p.elbow) for p in poses] == [(h, z, e) for h, z, e in plan]
+    assert poses[3].note == "pose 3" and poses[0].word1 is None
+    assert poses[0].angle1_deg == pytest.approx(-180.0 + counts[0][0] * 360 / 1024)
+    # a second import adds to the total
+    rc, out, _ = _run(capsys, "import", "--db", db, _tag_csv(tmp_path / "q.csv", plan[:2], counts[:2]))
+    assert rc == 0 and "imported 2 poses" in out and "26 poses stored" in out
+
+
+def test_import_xyz_columns(tmp_path, capsys):
+    path = tmp_path / "xyz.csv"
+    path.write_text("x_m,y_m,z_m,count1,count2,count3,elbow\n-0.1,0.02,0.04,1,2,3,down\n-0.2,0.0,0,4,5,6,\n")
+    db = tmp_path / "db.sqlite"
+    assert _run(capsys, "import", "--db", db, path)[0] == 0
+    with open_store(db) as s:
+        poses = s.poses()
+    assert [p.position_m for p in poses] == [(-0.1, 0.02, 0.04), (-0.2, 0.0, 0.0)]
+    assert [p.elbow for p in poses] == ["down", None] and poses[0].hole is None
+
+
+def test_import_uses_armcal_db_from_the_environment(tmp_path, capsys, monkeypatch, sim):
+    _, plan, counts, _ = sim
+    db = tmp_path / "env" / "db.sqlite"
+    monkeypatch.setenv("ARMCAL_DB", str(db))
+    assert _run(capsys, "import", _tag_csv(tmp_path / "p.csv", plan[:5], counts[:5]))[0] == 0
+    with open_store(db) as s:
+        assert s.pose_count() == 5
+
+
+GOOD = "512,600,700,C7,40,up,ok"
+
+
+@pytest.mark.parametrize(
+    "body,line,fragment",
+    [
+        (f"{HEADER}\n{GOOD}\n512,600,1024,C7,40,up,x\n", 3, "count3 1024 is outside 0..1023"),
+        (f"{HEADER}\n-1,600,700,C7,40,up,x\n", 2, "count1 -1 is outside"),
+        (f"{HEADER}\n{GOOD}\n{GOOD}\n1,2,3,K7,40,up,x\n", 4, "not on the plate"),
+        (f"{HEADER}\n1,2,3,C7,20,up,x\n", 2, "not a plate height"),
+        (f"{HEADER}\n1,two,3,C7,40,up,x\n", 2, "count2 'two' is not a whole number"),
+        (f"{HEADER}\n1,2,3,C7,forty,up,x\n", 2, "height_mm 'forty' is not a number"),
+        (f"{HEADER}\n{GOOD}\n1,2\n", 3, "has 2 fields"),
+        (f"{HEADER}\n1,2,3,C7,40,sideways,x\n", 2, "elbow"),
+        (f"{HEADER}\n\n{GOOD}\n1,2,3,,,up,x\n", 4, "hole is empty"),
+        ("count1,count2,hole,height_mm\n1,2,C7,40\n", 1, "missing column count3"),
+        ("count1,count2,count3,hole\n1,2,3,C7\n", 1, "either hole,height_mm or x_m,y_m,z_m"),
+    ],
+)
+def test_a_bad_row_imports_nothing(tmp_path, capsys, body, line, fragment):
+    db = tmp_path / "db.sqlite"
+    with open_store(db) as s:
+        s.add_pose(PoseRecord(x_m=0, y_m=0, z_m=0, count1=1, count2=2, count3=3))
+    path = tmp_path / "bad.csv"
+    path.write_text(body)
+    rc, out, err = _run(capsys, "import", "--db", db, path)
+    msg = _one_line(err)
+    assert rc == 2 and out == ""
+    assert f"line {line}:" in msg and fragment in msg
+    if line > 1:
+        assert "nothing was imported" in msg
+    with open_store(db) as s:
+        assert s.pose_count(include_excluded=True) == 1 and len(s.sessions()) == 0
+
+
+@pytest.mark.parametrize("body,fragment", [("", "is empty"), ("  \n", "is empty"), (f"{HEADER}\n", "no rows")])
+def test_empty_file_is_refused(tmp_path, capsys, body, fragment):
+    path = tmp_path / "empty.csv"
+    path.write_text(body)
+    rc, out, err = _run(capsys, "import", "--db", tmp_path / "db.sqlite", path)
+    assert rc == 2 and fragment in _one_line(err)
+    assert not (tmp_path / "db.sqlite").exists()
+
+
+def test_missing_file_is_one_line(tmp_path, capsys):
+    rc, _, err = _run(capsys, "import", "--db", tmp_path / "db.sqlite", tmp_path / "nope.csv")
+    assert rc == 2 and "does not exist" in _one_line(err)
+
+
+def test_database_that_is_a_directory_is_one_line(tmp_path, capsys, sim):
+    _, plan, counts, _ = sim
+    rc, _, err = _run(capsys, "import", "--db", tmp_path, _tag_csv(tmp_path / "p.csv", plan, counts))
+    assert rc == 4 and "is a directory" in _one_line(err)
+
+
+@pytest.mark.timeout(120)
+def test_import_through_the_console_script(tmp_path, sim):
+    _, plan, counts, _ = sim
+    db = tmp_path / "db.sqlite"
+    good = _tag_csv(tmp_path / "p.csv", plan, counts)
+    r = _armcal("import", "--db", db, good)
+    assert r.returncode == 0 and "imported 24 poses" in r.stdout and r.stderr == ""
+    bad = tmp_path / "bad.csv"
+    bad.write_text(f"{HEADER}\n{GOOD}\n1,2,3,Z9,40,up,x\n")
+    r = _armcal("import", "--db", db, bad)
+    assert r.returncode == 2 and r.stdout == ""
+    assert "line 3" in _one_line(r.stderr) and r.stderr.startswith("armcal import: error:")
+    with open_store(db) as s:
+        assert s.pose_count() == 24
+
+
+# ----------------------------------------------------------------- predict
+
+
+def _counts_csv(path, counts, extra_xyz=None):
+    lines = ["id,count1,count2,count3" + (",x_m,y_m,z_m" if extra_xyz is not None else "")]
+    for i, c in enumerate(counts):
+        tail = "," + ",".join(f"{v:g}" for v in extra_xyz[i]) if extra_xyz is not None else ""
+        lines.append(f"p{i},{c[0]},{c[1]},{c[2]}{tail}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _read_out(out):
+    rows = list(csv.DictReader(io.StringIO(out)))
+    xyz = np.array([[float(r[c]) for c in ("x_m", "y_m", "z_m")] for r in rows])
+    return rows, xyz
+
+
+def test_predict_nominal_needs_no_database(tmp_path, capsys, sim):
+    _, _, counts, _ = sim
+    rc, out, err = _run(capsys, "predict", "--nominal", "--db", tmp_path / "none.sqlite",
+                        "--csv", _counts_csv(tmp_path / "c.csv", counts))
+    assert rc == 0 and err == ""
+    rows, xyz = _read_out(out)
+    assert list(rows[0]) == ["id", "count1", "count2", "count3", "x_m", "y_m", "z_m"]
+    assert [r["id"] for r in rows] == [f"p{i}" for i in range(len(counts))]
+    assert np.allclose(xyz, tip_from_counts_m(nominal_vector(STATION), counts), atol=1e-9)
+    assert not (tmp_path / "none.sqlite").exists()
+
+
+def _store_calibration(db, values, activate=True):
+    with open_store(db) as s:
+        return s.add_calibration({"sum_rms_estimated_m": 0.001}, values, [], method="lm",
+                                 param_set="full", activate=activate, reason="test")
+
+
+def test_predict_uses_the_active_calibration_or_the_one_named(tmp_path, capsys, sim):
+    true, _, counts, targets = sim
+    db = tmp_path / "db.sqlite"
+    wrong = nominal_vector(STATION).copy()
+    wrong[4] += 0.01  # a0 off by 10 mm
+    c_wrong = _store_calibration(db, wrong)
+    c_true = _store_calibration(db, true)
+    path = _counts_csv(tmp_path / "c.csv", counts, extra_xyz=targets)
+    rc, out, _ = _run(capsys, "predict", "--db", db, "--csv", path)
+    assert rc == 0
+    rows, xyz = _read_out(out)
+    assert np.allclose(xyz, tip_from_counts_m(true, counts), atol=1e-9)
+    assert float(rows[0]["given_x_m"]) == pytest.approx(targets[0][0])
+    # the true arm predicts the plate holes to within the 10-bit quantisation (a few mm)
+    err_true = np.linalg.norm(xyz - targets, axis=1)
+    assert err_true.max() < 5e-3
+    rc, out, _ = _run(capsys, "predict", "--db", db, "--csv", path, "--calibration", c_wrong)
+    assert rc == 0
+    assert np.allclose(_read_out(out)[1], tip_from_counts_m(wrong, counts), atol=1e-9)
+    assert c_true != c_wrong
+
+
+def test_predict_without_active_calibration_is_one_line(tmp_path, capsys, sim):
+    _, _, counts, _ = sim
+    db = tmp_path / "db.sqlite"
+    _store_calibration(db, nominal_vector(STATION), activate=False)
+    path = _counts_csv(tmp_path / "c.csv", counts)
+    rc, out, err = _run(capsys, "predict", "--db", db, "--csv", path)
+    assert rc == 2 and out == "" and "--nominal" in _one_line(err)
+    rc, out, err = _run(capsys, "predict", "--db", db, "--csv", path, "--calibration", 42)
+    assert rc == 2 and out == "" and "no calibration with id 42" in _one_line(err)
+    rc, out, err = _run(capsys, "predict", "--db", tmp_path / "missing.sqlite", "--csv", path)
+    assert rc == 4 and out == "" and "does not exist" in _one_line(err)
+    assert not (tmp_path / "missing.sqlite").exists()
+
+
+def test_predict_bad_row_writes_nothing(tmp_path, capsys):
+    path = tmp_path / "c.csv"
+    path.write_text("count1,count2,count3\n1,2,3\n4,5,6\n7,8,2000\n")
+    rc, out, err = _run(capsys, "predict", "--nominal", "--csv", path)
+    assert rc == 2 and out == "" and "line 4" in _one_line(err)
+    path.write_text("count1,count3\n1,2\n")
+    rc, out, err = _run(capsys, "predict", "--nominal", "--csv", path)
+    assert rc == 2 and out == "" and "missing column count2" in _one_line(err)
+
+
+@pytest.mark.timeout(120)
+def test_predict_through_the_console_script(tmp_path, sim):
+    _, _, counts, _ = sim
+    path = _counts_csv(tmp_path / "c.csv", counts[:3])
+    r = _armcal("predict", "--nominal", "--csv", path)
+    assert r.returncode == 0 and r.stderr == ""
+    assert np.allclose(_read_out(r.stdout)[1], tip_from_counts_m(nominal_vector(STATION), counts[:3]), atol=1e-9)
+    r = _armcal("predict", "--db", tmp_path / "nothing.sqlite", "--csv", path)
+    assert r.returncode == 4 and r.stdout == "" and "does not exist" in _one_line(r.stderr)
