@@ -1,0 +1,90 @@
+"""The simulated true arm behind the board's encoders (pure computation).
+
+The arm is a 15-vector of true parameters (link geometry and the true encoder
+mounting zeros).  Its pose is set by plate hole, height and elbow (inverse
+kinematics of the TRUE arm) or by joint angles; the encoders read the
+truncated 10-bit counts of the true joint angles.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from calibrate.ik import inverse_kinematics_deg
+from calibrate.kinematics import angles_to_counts, forward_kinematics_m, wrap_deg
+from calibrate.params import ZERO
+from calibrate.station import StationConfig, plate_hole
+
+DEFAULT_POSE = ("E8", 0.0, "up")
+
+
+@dataclass(frozen=True)
+class ArmPose:
+    """One pose of the true arm: joint angles, the counts they read, the true tip."""
+
+    angles_deg: tuple[float, float, float]
+    counts: tuple[int, int, int]
+    tip_m: tuple[float, float, float]
+    hole: str | None = None
+    height_mm: float | None = None
+    elbow: str | None = None
+
+
+class SimulatedArm:
+    """The true arm: pose in, encoder counts out.
+
+    Parameters
+    ----------
+    station : StationConfig
+        Plate, joint limits, encoder signs and resolution.
+    true_params : ndarray, shape (15,)
+        The true arm (deg and m, ``PARAM_NAMES`` order); entries 12..14 are the
+        true encoder zeros.
+    """
+
+    def __init__(self, station: StationConfig, true_params: np.ndarray) -> None:
+        p = np.asarray(true_params, dtype=float)
+        if p.shape != (15,) or not np.all(np.isfinite(p)):
+            raise ValueError("true_params must be 15 finite numbers")
+        self.station = station
+        self.true_params = p
+        self.pose = self._pose_from_angles(np.zeros(3))
+
+    def _pose_from_angles(self, angles_deg: np.ndarray, **where: object) -> ArmPose:
+        enc = self.station.encoders
+        a = wrap_deg(np.asarray(angles_deg, dtype=float).reshape(3))
+        counts = angles_to_counts(a[None, :], self.true_params[ZERO], enc.signs, enc.counts_per_turn)[0]
+        tip = forward_kinematics_m(self.true_params, a[None, :])[0]
+        return ArmPose(
+            angles_deg=tuple(float(x) for x in a),
+            counts=tuple(int(c) for c in counts),
+            tip_m=tuple(float(x) for x in tip),
+            **where,
+        )
+
+    def set_joint_angles_deg(self, angles_deg: tuple[float, float, float]) -> ArmPose:
+        """Put the joints at ``angles_deg`` (degrees, any range; wrapped)."""
+        a = np.asarray(angles_deg, dtype=float)
+        if a.shape != (3,) or not np.all(np.isfinite(a)):
+            raise ValueError("joint angles must be three finite numbers (degrees)")
+        self.pose = self._pose_from_angles(a)
+        return self.pose
+
+    def set_pose(self, hole: str, height_mm: float, elbow: str) -> ArmPose:
+        """Rest the tip in ``hole`` at plate height ``height_mm`` with the given elbow.
+
+        Raises
+        ------
+        InputError
+            Unknown hole or height, or a pose the true arm cannot reach.
+        ValueError
+            An elbow other than ``"up"``/``"down"``.
+        """
+        target = plate_hole(self.station.plate, hole, height_mm)
+        angles = inverse_kinematics_deg(self.true_params, np.array(target.position_m), elbow, self.station)
+        self.pose = self._pose_from_angles(
+            angles, hole=target.label, height_mm=target.height_mm, elbow=elbow
+        )
+        return self.pose
