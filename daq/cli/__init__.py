@@ -17,6 +17,7 @@ from calibrate.errors import ArmcalError
 
 COMMAND_MODULES: tuple[str, ...] = (
     "daq.cli.data_cmds",
+    "daq.cli.nightly_cmds",
 )
 
 

@@ -1,0 +1,388 @@
+"""Calibration history and use: ``calibrations``, ``activate``, ``export``, ``report``,
+``compare`` and ``measure``.
+
+``calibrations`` lists what the nightly job stored and why each was or was
+not promoted; ``activate`` rolls back or forward; ``export`` writes a
+calibration's parameters for other tools; ``report`` renders the HTML page
+with its plots; ``compare`` runs the five methods on the same poses;
+``measure`` shows the live tip position through the daemon with the active
+calibration and the uncertainty it implies.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibrate.errors import CalibrationError, InputError
+from calibrate.params import PARAM_SETS
+from daq.export import FORMATS, export_calibration
+from daq.settings import Settings, load_settings
+from daq.storage import Store, StoredCalibration, open_store
+
+DB_HELP = "SQLite database (default: $ARMCAL_DB, the config file's [armcal] db, or the user's data directory)"
+METHODS = ("lm", "pso", "ga", "qpso", "sapso")
+
+
+def _settings(args: argparse.Namespace) -> Settings:
+    return load_settings(
+        getattr(args, "config", None), db=getattr(args, "db", None), socket=getattr(args, "socket", None)
+    )
+
+
+def _mm(v: float | None, width: int = 0) -> str:
+    return ("-" if v is None else f"{v * 1e3:.3f}").rjust(width)
+
+
+def _pick(store: Store, cid: int | None) -> StoredCalibration:
+    """The calibration asked for, else the active one, else a clear error."""
+    if cid is not None:
+        return store.calibration(cid)
+    cal = store.active_calibration()
+    if cal is None:
+        raise InputError(f"no active calibration in {store.path}; give a calibration ID (see armcal calibrations)")
+    return cal
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+# ------------------------------------------------------------ calibrations
+
+
+def calibration_summary(cal: StoredCalibration) -> dict[str, Any]:
+    """One history row as a JSON-able dict."""
+    return {
+        "id": cal.id, "created_utc": cal.created_utc, "method": cal.method, "params": cal.param_set,
+        "n_poses": cal.n_poses, "sum_rms_estimated_m": cal.sum_rms_estimated_m,
+        "holdout_sum_rms_m": cal.holdout_sum_rms_m, "active": cal.active, "promoted": cal.promoted,
+        "promotion_reason": cal.promoted_reason, "activated_utc": cal.activated_utc,
+    }
+
+
+def cmd_calibrations(args: argparse.Namespace) -> int:
+    """List the stored calibrations, oldest first, the active one marked."""
+    settings = _settings(args)
+    with open_store(settings.db, create=False) as store:
+        cals = store.calibrations()
+    if args.json:
+        print(json.dumps([calibration_summary(c) for c in cals], allow_nan=False))
+        return 0
+    if not cals:
+        print(f"no calibrations in {settings.db} (run armcal calibrate)")
+        return 0
+    print(f"{'':2}{'id':>4}  {'created (UTC)':<20} {'method':<6} {'params':<8}{'poses':>6}"
+          f"{'ΣRMS mm':>9}{'held-out':>9}  reason")
+    for c in cals:
+        print(f"{'*' if c.active else ' ':2}{c.id:>4}  {c.created_utc[:19]:<20} {c.method:<6} {c.param_set:<8}"
+              f"{c.n_poses:>6}{_mm(c.sum_rms_estimated_m, 9)}{_mm(c.holdout_sum_rms_m, 9)}  {c.promoted_reason or ''}")
+    print("* active")
+    return 0
+
+
+def cmd_activate(args: argparse.Namespace) -> int:
+    """Make a stored calibration the active one (rollback or roll forward)."""
+    settings = _settings(args)
+    with open_store(settings.db, create=False) as store:
+        before = store.active_calibration()
+        cal = store.calibration(args.id)
+        reason = args.reason or (
+            f"activated by hand (was {'calibration ' + str(before.id) if before else 'none'})"
+        )
+        store.set_active(cal.id, reason=reason)
+    print(f"calibration {cal.id} ({cal.method}, {cal.param_set}, {cal.created_utc[:19]}) is now active; "
+          f"before: {'calibration ' + str(before.id) if before else 'none'}")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """Write a calibration's parameters with units and standard errors."""
+    settings = _settings(args)
+    with open_store(settings.db, create=False) as store:
+        cal = _pick(store, args.id)
+    text = export_calibration(cal, args.format)
+    if args.out:
+        _write_atomic(Path(args.out), text)
+        print(f"wrote calibration {cal.id} as {args.format} to {args.out}", file=sys.stderr)
+    else:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    return 0
+
+
+# ------------------------------------------------------------------ report
+
+
+def other_histories(store: Store, cal: StoredCalibration) -> dict[str, list[float]]:
+    """Best-cost histories of the latest other run of each method on the same poses."""
+    out: dict[str, list[float]] = {}
+    for other in reversed(store.calibrations()):
+        if other.id == cal.id or other.pose_ids != cal.pose_ids:
+            continue
+        label = f"{other.method} (calibration {other.id})"
+        if any(k.startswith(other.method + " ") for k in out):
+            continue
+        hist = other.report.get("history") or []
+        if hist:
+            out[label] = [float(h) for h in hist]
+    return out
+
+
+def build_report(store: Store, cal: StoredCalibration, settings: Settings, out_dir: Path) -> list[Path]:
+    """Write the report of ``cal`` (poses from the store) into ``out_dir``."""
+    from daq.report import report_data, write_report  # matplotlib: only here
+
+    poses = []
+    for pid in cal.pose_ids:
+        try:
+            poses.append(store.pose(pid))
+        except InputError:
+            continue
+    data = report_data(cal, poses, settings.station, other_histories(store, cal))
+    return write_report(data, settings.station, out_dir)
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    """Write the HTML report with its PNG plots."""
+    settings = _settings(args)
+    with open_store(settings.db, create=False) as store:
+        cal = _pick(store, args.id)
+        files = build_report(store, cal, settings, Path(args.out))
+    print(f"report of calibration {cal.id} written to {files[0]}")
+    return 0
+
+
+# ----------------------------------------------------------------- compare
+
+
+def compare_methods(counts, targets_m, station, param_set="full", seed=0, polish=False, progress=True):
+    """Run every method on the same poses; a list of JSON-safe report dicts."""
+    from calibrate.fit import run_calibration
+    from daq.nightly import Progress, json_safe
+
+    rows = []
+    for method in METHODS:
+        bar = Progress(f"{method}", enabled=None if progress else False)
+        rep = run_calibration(counts, targets_m, station, method=method, param_set=param_set, seed=seed,
+                              polish=polish, callback=bar)
+        bar.done()
+        rows.append(json_safe(rep.to_dict()))
+    return rows
+
+
+def format_comparison(rows: list[dict[str, Any]]) -> str:
+    """The paper's comparison (Tables 2-9 shape) of method reports side by side."""
+    names = [r["method"] for r in rows]
+    w = 11
+    out = [f"{'':22}" + "".join(n.rjust(w) for n in names)]
+
+    def line(label: str, vals: list[str]) -> None:
+        out.append(label.ljust(22) + "".join(v.rjust(w) for v in vals))
+
+    first = rows[0]
+    for k, ax in enumerate("xyz"):
+        line(f"RMS {ax} nominal (mm)", [_mm(first["rms_nominal_m"][k])] * len(rows))
+        line(f"RMS {ax} estimated (mm)", [_mm(r["rms_estimated_m"][k]) for r in rows])
+        line(f"improvement {ax}", [f"{r['improvement_pct'][k]:.1f} %" for r in rows])
+    line("ΣRMS nominal (mm)", [_mm(first["sum_rms_nominal_m"])] * len(rows))
+    line("ΣRMS estimated (mm)", [_mm(r["sum_rms_estimated_m"]) for r in rows])
+    line("ΣRMS improvement", [f"{r['sum_improvement_pct']:.1f} %" for r in rows])
+    line("held-out ΣRMS (mm)", [_mm(r.get("holdout_sum_rms_m")) for r in rows])
+    line("iterations", [str(r["iterations"]) for r in rows])
+    line("evaluations", [str(r["evaluations"]) for r in rows])
+    line("final cost (mm²)", [f"{r['final_cost']:.5g}" if r.get("final_cost") is not None else "-" for r in rows])
+    line("time (ms)", [f"{r['elapsed_s'] * 1e3:.1f}" for r in rows])
+    best = min(rows, key=lambda r: (r.get("holdout_sum_rms_m") is None, r.get("holdout_sum_rms_m") or 0.0,
+                                    r["sum_rms_estimated_m"]))
+    out.append(f"\n{first['n_poses']} poses, parameter set {first['params']}; lowest held-out error: {best['method']}")
+    if first.get("holdout_sum_rms_m") is None:
+        out.append("held-out error not available: too few poses for cross-validation")
+    return "\n".join(out)
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    """Run all five methods on the stored poses and print them side by side."""
+    if args.params not in PARAM_SETS:
+        raise InputError(f"unknown parameter set {args.params!r} (choose one of {', '.join(PARAM_SETS)})")
+    from daq.nightly import MIN_POSES, pose_arrays
+
+    settings = _settings(args)
+    with open_store(settings.db, create=False) as store:
+        poses = store.poses()
+    if len(poses) < MIN_POSES:
+        raise CalibrationError(f"{len(poses)} poses usable in {settings.db}; comparing methods needs at least {MIN_POSES}")
+    counts, targets = pose_arrays(poses)
+    rows = compare_methods(counts, targets, settings.station, args.params, args.seed, args.polish,
+                           progress=not args.json)
+    if args.json:
+        print(json.dumps({"n_poses": len(poses), "params": args.params, "seed": args.seed, "methods": rows},
+                         allow_nan=False))
+    else:
+        print(format_comparison(rows))
+    return 0
+
+
+# ----------------------------------------------------------------- measure
+
+
+def measurement(counts, params15, cov, station, label: str) -> dict[str, Any]:
+    """Tip position and its 1-sigma uncertainty per axis for one reading's counts.
+
+    The calibration's share is :func:`calibrate.fit.tip_uncertainty_m` (the
+    parameter covariance carried to the tip); the quantisation share is a
+    count's uniform error (±half a count, sigma = count/sqrt(12)) carried
+    through the joint Jacobian.  They add in quadrature.
+    """
+    from calibrate.jacobian import tip_jacobian
+    from calibrate.kinematics import tip_from_counts_m
+    from calibrate.params import ZERO
+
+    enc = station.encoders
+    c = np.asarray(counts, dtype=float).reshape(1, 3)
+    p = np.asarray(params15, dtype=float)
+    tip = tip_from_counts_m(p, c, enc.signs, enc.counts_per_turn)[0]
+    if cov is not None:
+        from calibrate.fit import tip_uncertainty_m
+
+        cal_sigma = np.asarray(tip_uncertainty_m(p, np.asarray(cov, dtype=float), c, station), dtype=float).reshape(-1)[:3]
+    else:
+        cal_sigma = np.full(3, np.nan)
+    jac = tip_jacobian(p, c, enc.signs, enc.counts_per_turn)[0][:, ZERO]  # m per deg of each joint
+    count_deg = 360.0 / enc.counts_per_turn
+    q_sigma = np.sqrt(np.sum((jac * count_deg / np.sqrt(12.0)) ** 2, axis=1))
+    total = np.sqrt(np.nan_to_num(cal_sigma) ** 2 + q_sigma**2)
+    return {
+        "counts": [int(v) for v in c[0]], "tip_m": tip.tolist(), "sigma_m": total.tolist(),
+        "sigma_calibration_m": [None if not np.isfinite(v) else float(v) for v in cal_sigma],
+        "sigma_quantisation_m": q_sigma.tolist(), "calibration": label,
+    }
+
+
+def _measure_model(args: argparse.Namespace, settings: Settings, client) -> tuple[np.ndarray, Any, str]:
+    from calibrate.params import nominal_vector
+
+    db = args.db
+    if db is None:
+        status = client.request("status")
+        db = status.get("db") or (status.get("daemon") or {}).get("db") or str(settings.db)
+    with open_store(db, create=False) as store:
+        cal = store.active_calibration()
+    if cal is None:
+        return nominal_vector(settings.station), None, "nominal (no active calibration)"
+    cov = cal.report.get("covariance")
+    return np.array(cal.values, dtype=float), cov, f"calibration {cal.id}"
+
+
+def _reading_counts(reading: dict[str, Any]) -> list[int] | None:
+    data = reading.get("reading", reading)
+    counts = data.get("counts")
+    valid = data.get("valid")
+    if counts is None or (valid is not None and not all(valid)):
+        return None
+    return [int(c) for c in counts]
+
+
+def cmd_measure(args: argparse.Namespace) -> int:
+    """Show the live tip position with the active calibration and its uncertainty."""
+    from daq.ipc import DaemonClient
+
+    settings = _settings(args)
+    with DaemonClient(settings.socket) as client:
+        params, cov, label = _measure_model(args, settings, client)
+        live = sys.stdout.isatty() and not args.once and not args.json
+        while True:
+            counts = _reading_counts(client.request("latest"))
+            if counts is None:
+                if args.once:
+                    raise InputError("the daemon has no valid reading (encoder status bad or board not streaming)")
+                time.sleep(0.2)
+                continue
+            m = measurement(counts, params, cov, settings.station, label)
+            if args.json:
+                print(json.dumps(m, allow_nan=False), flush=True)
+            else:
+                t, s = np.array(m["tip_m"]) * 1e3, np.array(m["sigma_m"]) * 1e3
+                text = (f"x {t[0]:9.3f} ± {s[0]:.3f}  y {t[1]:9.3f} ± {s[1]:.3f}  z {t[2]:9.3f} ± {s[2]:.3f} mm"
+                        f"  (counts {m['counts'][0]} {m['counts'][1]} {m['counts'][2]}; {label})")
+                print(("\r" + text + "\x1b[K") if live else text, end="" if live else "\n", flush=True)
+            if args.once:
+                return 0
+            time.sleep(0.2 if live else 1.0)
+
+
+# ---------------------------------------------------------------- register
+
+
+def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    """Add the history, export, report, compare and measure commands."""
+    p = subparsers.add_parser("calibrations", parents=[common], help="list the stored calibrations",
+                              description="List every stored calibration, oldest first: when, method, "
+                              "parameter set, poses, in-sample and held-out ΣRMS, which is active and why "
+                              "each was or was not promoted.")
+    p.add_argument("--db", metavar="DB", help=DB_HELP)
+    p.add_argument("--json", action="store_true", help="print a JSON array")
+    p.set_defaults(func=cmd_calibrations)
+
+    p = subparsers.add_parser("activate", parents=[common], help="make a stored calibration the active one",
+                              description="Roll back (or forward) to a stored calibration: it becomes the "
+                              "one predict, measure and capture use.")
+    p.add_argument("id", type=int, metavar="ID", help="calibration id (see armcal calibrations)")
+    p.add_argument("--db", metavar="DB", help=DB_HELP)
+    p.add_argument("--reason", help="why (kept in the activation history)")
+    p.set_defaults(func=cmd_activate)
+
+    p = subparsers.add_parser("export", parents=[common], help="write a calibration's parameters (JSON or CSV)",
+                              description="Write the parameters of a calibration (default: the active one) "
+                              "with their units, nominal values, standard errors and identifiability.")
+    p.add_argument("id", type=int, nargs="?", metavar="ID", help="calibration id (default: the active one)")
+    p.add_argument("--db", metavar="DB", help=DB_HELP)
+    p.add_argument("--format", choices=FORMATS, default="json", help="json (default) or csv")
+    p.add_argument("--out", metavar="FILE", help="write to FILE instead of stdout")
+    p.set_defaults(func=cmd_export)
+
+    p = subparsers.add_parser("report", parents=[common], help="write the HTML report with plots",
+                              description="Write DIR/index.html (self-contained) and its PNG plots: per-pose "
+                              "error per axis, best cost per iteration, plate map of residuals, parameter table.")
+    p.add_argument("id", type=int, nargs="?", metavar="ID", help="calibration id (default: the active one)")
+    p.add_argument("--db", metavar="DB", help=DB_HELP)
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
+    p.set_defaults(func=cmd_report)
+
+    p = subparsers.add_parser("compare", parents=[common], help="run all five methods on the stored poses",
+                              description="Fit the stored poses with lm, pso, ga, qpso and sapso and print "
+                              "the comparison: RMS per axis nominal vs estimated, ΣRMS, improvement, "
+                              "held-out error, iterations, final cost and time. Nothing is stored.")
+    p.add_argument("--db", metavar="DB", help=DB_HELP)
+    p.add_argument("--params", default="full", metavar="|".join(PARAM_SETS), help="parameter set (default full)")
+    p.add_argument("--seed", type=int, default=0, metavar="N", help="random seed (default 0)")
+    p.add_argument("--polish", action="store_true", help="finish each swarm or genetic fit with lm")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_compare)
+
+    p = subparsers.add_parser("measure", parents=[common], help="live tip position with the active calibration",
+                              description="Read the latest encoder counts from the daemon and show the tip "
+                              "position with the active calibration and its 1-sigma uncertainty per axis "
+                              "(calibration covariance and ±half-count quantisation).")
+    p.add_argument("--socket", metavar="PATH", help="daemon socket (default: $ARMCAL_SOCKET or the runtime dir)")
+    p.add_argument("--db", metavar="DB", help="database with the active calibration (default: the daemon's)")
+    p.add_argument("--once", action="store_true", help="one reading, then exit")
+    p.add_argument("--json", action="store_true", help="JSON lines (one object with --once)")
+    p.set_defaults(func=cmd_measure)

@@ -1,0 +1,109 @@
+"""A stored calibration's parameters, written for other tools (JSON or CSV) and read back.
+
+JSON::
+
+    {"format": "armcal-calibration", "version": 1, "calibration_id": 3, "method": "lm",
+     "param_set": "full", "created_utc": "...", "active": true,
+     "parameters": {"alpha0": {"value": 0.12, "unit": "deg", "std": 0.01,
+                               "nominal": 0.0, "identified": true}, ...}}
+
+CSV: ``name,unit,value,std,nominal,identified``, one row per parameter in
+:data:`calibrate.params.PARAM_NAMES` order.  Values keep every digit
+(``repr`` of the float), so a file read back gives the same parameters.
+Units are those of the parameter (``deg`` or ``m``); ``std`` is empty where
+no standard error is known (a parameter held fixed or not identifiable).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from typing import Any
+
+from calibrate.errors import InputError
+from calibrate.params import PARAM_NAMES, PARAM_UNITS
+
+FORMATS = ("json", "csv")
+EXPORT_FORMAT = "armcal-calibration"
+CSV_COLUMNS = ("name", "unit", "value", "std", "nominal", "identified")
+
+
+def _finite(v: Any) -> float | None:
+    if v is None:
+        return None
+    f = float(v)
+    return f if math.isfinite(f) else None
+
+
+def export_rows(calibration: Any) -> list[dict[str, Any]]:
+    """One dict per parameter: name, unit, value, std, nominal, identified."""
+    params = (calibration.report or {}).get("parameters") or {}
+    rows = []
+    for name, unit, value in zip(PARAM_NAMES, PARAM_UNITS, calibration.values):
+        info = params.get(name) or {}
+        rows.append({
+            "name": name, "unit": unit, "value": float(value), "std": _finite(info.get("std")),
+            "nominal": _finite(info.get("nominal")), "identified": bool(info.get("identified", False)),
+        })
+    return rows
+
+
+def export_calibration(calibration: Any, fmt: str = "json") -> str:
+    """The text of an export of ``calibration`` (a StoredCalibration) in ``fmt``."""
+    if fmt not in FORMATS:
+        raise InputError(f"unknown export format {fmt!r} (choose json or csv)")
+    rows = export_rows(calibration)
+    if fmt == "json":
+        doc = {
+            "format": EXPORT_FORMAT, "version": 1, "calibration_id": calibration.id,
+            "method": calibration.method, "param_set": calibration.param_set,
+            "created_utc": calibration.created_utc, "active": calibration.active,
+            "n_poses": calibration.n_poses,
+            "parameters": {r["name"]: {k: r[k] for k in CSV_COLUMNS[1:]} for r in rows},
+        }
+        return json.dumps(doc, indent=2, allow_nan=False) + "\n"
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(CSV_COLUMNS)
+    for r in rows:
+        w.writerow([
+            r["name"], r["unit"], repr(r["value"]), "" if r["std"] is None else repr(r["std"]),
+            "" if r["nominal"] is None else repr(r["nominal"]), "yes" if r["identified"] else "no",
+        ])
+    return buf.getvalue()
+
+
+def read_export(text: str) -> dict[str, float]:
+    """Parameter values (name -> value, deg and m) from an export in either format.
+
+    Raises
+    ------
+    InputError
+        When the text is neither format or a parameter is missing.
+    """
+    stripped = text.lstrip()
+    values: dict[str, float] = {}
+    if stripped.startswith("{"):
+        try:
+            doc = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise InputError(f"calibration export is not valid JSON: {err}") from err
+        if doc.get("format") != EXPORT_FORMAT:
+            raise InputError("not an armcal calibration export (missing \"format\": \"armcal-calibration\")")
+        for name, info in (doc.get("parameters") or {}).items():
+            values[name] = float(info["value"])
+    else:
+        reader = csv.DictReader(io.StringIO(text))
+        if reader.fieldnames is None or "name" not in reader.fieldnames or "value" not in reader.fieldnames:
+            raise InputError("not an armcal calibration export (CSV needs name and value columns)")
+        for line, row in enumerate(reader, start=2):
+            try:
+                values[row["name"]] = float(row["value"])
+            except (TypeError, ValueError) as err:
+                raise InputError(f"line {line}: value {row.get('value')!r} is not a number") from err
+    missing = [n for n in PARAM_NAMES if n not in values]
+    if missing:
+        raise InputError(f"calibration export lacks parameters {', '.join(missing)}")
+    return {n: values[n] for n in PARAM_NAMES}

@@ -1,0 +1,267 @@
+"""The nightly recalibration: fit the stored poses, guard, store, and promote only when better.
+
+:func:`calibrate_and_promote` is what ``armcal calibrate`` and ``armcal demo``
+run.  It reads the non-excluded poses, fits them
+(:func:`calibrate.fit.run_calibration`), looks for outlier poses
+(:func:`daq.promotion.find_outliers`), evaluates the active calibration (or
+the nominal arm) on the same poses, lets :func:`daq.promotion.decide_promotion`
+judge, and stores the calibration with its promotion reason, all in one
+transaction (soft exclusions of outlier poses included).
+
+Outcome and exit code (for a scheduler)::
+
+    promoted                          0
+    kept the active one on purpose    0   (not better, not identifiable, --promote never)
+    outlier pose(s) block promotion   3   (CalibrationError's code; calibration stored, not active)
+    fit did not converge              3   (stored, not active)
+    too few poses, no database, ...   the error's code (nothing stored)
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, TextIO
+
+import numpy as np
+
+from calibrate.errors import CalibrationError
+from calibrate.kinematics import tip_from_counts_m
+from calibrate.params import nominal_vector
+from calibrate.station import StationConfig
+from daq.promotion import (
+    ActiveEvaluation,
+    Outlier,
+    PromotionPolicy,
+    decide_promotion,
+    find_outliers,
+    report_identified,
+)
+from daq.storage import Store, StoredPose
+
+MIN_POSES = 4
+MAX_EXCLUSION_ROUNDS = 3
+
+
+@dataclass
+class NightlyResult:
+    """What a nightly run did."""
+
+    report: Any  # CalibrationReport
+    result: dict[str, Any]  # JSON-safe: report.to_dict() plus the fields below
+    calibration_id: int
+    promoted: bool
+    reason: str
+    outliers: list[Outlier] = field(default_factory=list)
+    excluded: list[Outlier] = field(default_factory=list)
+    baseline: ActiveEvaluation | None = None
+    exit_code: int = 0
+
+    def log_line(self) -> str:
+        """One line for the journal summarising the run."""
+        r = self.result
+        held = r.get("holdout_sum_rms_m")
+        held_txt = f"held-out ΣRMS {held * 1e3:.3f} mm" if held is not None else "no held-out error"
+        parts = [
+            f"calibration {self.calibration_id} ({r.get('method')}, {r.get('params')}, "
+            f"{r.get('n_poses')} poses): ΣRMS {r['sum_rms_estimated_m'] * 1e3:.3f} mm in-sample, {held_txt}",
+        ]
+        if self.excluded:
+            parts.append("excluded " + ", ".join(o.describe() for o in self.excluded))
+        elif self.outliers and not self.exit_code:
+            parts.append("outliers (robust fit) " + ", ".join(o.describe() for o in self.outliers))
+        parts.append(self.reason)
+        return "; ".join(parts)
+
+
+def json_safe(value: Any) -> Any:
+    """A JSON-able copy: numpy to plain numbers and lists, non-finite floats to None."""
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return json_safe(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def pose_arrays(poses: list[StoredPose]) -> tuple[np.ndarray, np.ndarray]:
+    """(counts (N,3) int, targets (N,3) m) of stored poses."""
+    counts = np.array([p.counts for p in poses], dtype=int).reshape(-1, 3)
+    targets = np.array([p.position_m for p in poses], dtype=float).reshape(-1, 3)
+    return counts, targets
+
+
+def sum_rms_m(params15: np.ndarray, counts: np.ndarray, targets_m: np.ndarray, station: StationConfig) -> float:
+    """ΣRMS (m): length of the per-axis RMS vector of a parameter vector's errors on the poses."""
+    enc = station.encoders
+    err = tip_from_counts_m(np.asarray(params15, float), counts, enc.signs, enc.counts_per_turn) - targets_m
+    return float(np.linalg.norm(np.sqrt(np.mean(err**2, axis=0))))
+
+
+def baseline_on(store: Store, counts: np.ndarray, targets_m: np.ndarray, station: StationConfig) -> ActiveEvaluation:
+    """The active calibration (or the nominal arm) evaluated on these poses."""
+    active = store.active_calibration()
+    if active is None:
+        return ActiveEvaluation("nominal", sum_rms_m(nominal_vector(station), counts, targets_m, station))
+    return ActiveEvaluation(
+        f"active calibration {active.id}",
+        sum_rms_m(np.array(active.values), counts, targets_m, station),
+        identified=report_identified(active.report),
+        calibration_id=active.id,
+    )
+
+
+def _residuals_m(report: Any, counts: np.ndarray, targets_m: np.ndarray, station: StationConfig) -> np.ndarray:
+    res = getattr(report, "residuals_estimated_m", None)
+    if res is not None and np.shape(res) == targets_m.shape:
+        return np.asarray(res, dtype=float)
+    enc = station.encoders
+    return tip_from_counts_m(np.asarray(report.estimated, float), counts, enc.signs, enc.counts_per_turn) - targets_m
+
+
+def calibrate_and_promote(
+    store: Store,
+    station: StationConfig,
+    method: str = "lm",
+    param_set: str = "full",
+    seed: int = 0,
+    polish: bool = False,
+    promote: str = "auto",
+    robust: bool = False,
+    exclude_outliers: bool = False,
+    callback: Callable[[int, float], object] | None = None,
+    policy: PromotionPolicy | None = None,
+    outlier_k_sigma: float = 5.0,
+    outlier_min_m: float = 5e-3,
+) -> NightlyResult:
+    """Run one nightly recalibration on ``store``.
+
+    Parameters
+    ----------
+    store : Store
+        The station database.
+    station : StationConfig
+        Nominal arm and encoder mounting.
+    method, param_set, seed, polish
+        As for :func:`calibrate.fit.run_calibration`.
+    promote : {"auto", "never", "always"}
+        The promotion mode (see :mod:`daq.promotion`).
+    robust : bool
+        Fit with a robust loss (``soft_l1``): outlier poses are flagged but
+        weigh little, so they do not block promotion.
+    exclude_outliers : bool
+        Exclude flagged poses (soft delete with the reason) and refit without
+        them.
+    callback : callable(iteration, best_cost), optional
+        Progress of each fit.
+    policy : PromotionPolicy, optional
+        Thresholds; its mode is replaced by ``promote``.
+
+    Returns
+    -------
+    NightlyResult
+
+    Raises
+    ------
+    CalibrationError
+        Fewer than 4 usable poses (before or after excluding outliers).
+    """
+    from calibrate.fit import run_calibration  # scipy: only when fitting
+
+    policy = PromotionPolicy(mode=promote) if policy is None else PromotionPolicy(
+        mode=promote, min_gain_m=policy.min_gain_m, min_gain_rel=policy.min_gain_rel,
+        max_condition=policy.max_condition,
+    )
+    poses = store.poses()
+    excluded: list[Outlier] = []
+    loss = "soft_l1" if robust else "linear"
+    for _round in range(MAX_EXCLUSION_ROUNDS + 1):
+        if len(poses) < MIN_POSES:
+            what = f" after excluding {len(excluded)} outlier pose(s)" if excluded else ""
+            raise CalibrationError(
+                f"{len(poses)} pose{'s' if len(poses) != 1 else ''} usable{what}; calibration needs "
+                f"at least {MIN_POSES} (import or capture more)"
+            )
+        counts, targets = pose_arrays(poses)
+        report = run_calibration(
+            counts, targets, station, method=method, param_set=param_set, seed=seed,
+            polish=polish, loss=loss, callback=callback,
+        )
+        residuals = _residuals_m(report, counts, targets, station)
+        outliers = find_outliers(
+            residuals, [p.id for p in poses], [p.hole for p in poses], [p.height_mm for p in poses],
+            [p.elbow for p in poses], k_sigma=outlier_k_sigma, min_residual_m=outlier_min_m,
+        )
+        if not (outliers and exclude_outliers) or _round == MAX_EXCLUSION_ROUNDS:
+            break
+        excluded.extend(outliers)
+        flagged = {o.pose_id for o in outliers}
+        poses = [p for p in poses if p.id not in flagged]
+
+    baseline = baseline_on(store, counts, targets, station)
+    blocking = [] if robust else outliers
+    promoted, reason = decide_promotion(report, baseline, policy, outliers=blocking)
+    failed = bool(blocking) or getattr(report, "converged", True) is False
+    result = json_safe(report.to_dict())
+    result["outliers"] = [o.to_dict() for o in outliers]
+    result["excluded_outliers"] = [o.to_dict() for o in excluded]
+    result["loss"] = loss
+    result["baseline"] = {"label": baseline.label, "sum_rms_m": baseline.sum_rms_m,
+                          "calibration_id": baseline.calibration_id}
+    with store._write():  # exclusions and the calibration: all or nothing
+        for o in excluded:
+            store.exclude_pose(o.pose_id, f"outlier in nightly calibration: residual {o.residual_m * 1e3:.1f} mm "
+                                          f"(robust sigma {o.robust_sigma_m * 1e3:.2f} mm); mis-tagged?")
+        cid = store.add_calibration(
+            result, np.asarray(report.estimated, dtype=float), [p.id for p in poses],
+            method=method, param_set=param_set, seed=seed, station_json=station.model_dump_json(),
+            activate=promoted and not failed, reason=reason,
+        )
+    promoted = promoted and not failed
+    result.update(calibration_id=cid, promoted=promoted, promoted_reason=reason, promotion_reason=reason)
+    return NightlyResult(
+        report=report, result=result, calibration_id=cid, promoted=promoted, reason=reason,
+        outliers=outliers, excluded=excluded, baseline=baseline,
+        exit_code=CalibrationError.exit_code if failed else 0,
+    )
+
+
+class Progress:
+    """Iteration and best cost of a long fit on a terminal; silent otherwise.
+
+    Use as the ``callback`` of a fit; call :meth:`done` after it.
+    """
+
+    def __init__(self, label: str, stream: TextIO | None = None, enabled: bool | None = None,
+                 interval_s: float = 0.1):
+        self.stream = stream if stream is not None else sys.stderr
+        self.enabled = self.stream.isatty() if enabled is None else enabled
+        self.label = label
+        self.interval_s = interval_s
+        self._last = 0.0
+        self._shown = False
+
+    def __call__(self, iteration: int, best_cost: float) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if now - self._last < self.interval_s:
+            return
+        self._last = now
+        self.stream.write(f"\r{self.label}: iteration {iteration}, best cost {best_cost:.6g} mm²\x1b[K")
+        self.stream.flush()
+        self._shown = True
+
+    def done(self) -> None:
+        if self._shown:
+            self.stream.write("\r\x1b[K")
+            self.stream.flush()
+            self._shown = False

@@ -1,0 +1,382 @@
+"""The calibration report a person looks at: one HTML page and its PNG plots.
+
+:func:`report_data` gathers what a page needs from a stored calibration and
+the poses it used (the per-pose errors are recomputed from the stored
+parameters and the poses' counts, so any stored calibration can be shown);
+:func:`write_report` renders it into a directory::
+
+    DIR/index.html            self-contained (the plots are also embedded)
+    DIR/errors_per_axis.png   per-pose error per axis, nominal vs estimated
+    DIR/convergence.png       best cost per iteration (and other runs)
+    DIR/plate_map.png         captured holes and their residuals, per height
+
+Plots use matplotlib's Agg canvas directly (no global backend, no display).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from calibrate.kinematics import tip_from_counts_m
+from calibrate.params import PARAM_NAMES, PARAM_UNITS, nominal_vector
+from calibrate.station import StationConfig, all_holes
+
+PLOT_FILES = ("errors_per_axis.png", "convergence.png", "plate_map.png")
+AXES = ("x", "y", "z")
+
+
+@dataclass(frozen=True)
+class ReportData:
+    """Everything a report page shows, in SI units (m, deg)."""
+
+    title: str
+    method: str
+    param_set: str
+    nominal: np.ndarray  # (15,)
+    estimated: np.ndarray  # (15,)
+    std: np.ndarray  # (15,), nan where unknown
+    identified: np.ndarray  # (15,) bool
+    free: np.ndarray  # (15,) bool
+    pose_ids: tuple[int | None, ...]
+    holes: tuple[str | None, ...]
+    heights_mm: tuple[float | None, ...]
+    elbows: tuple[str | None, ...]
+    targets_m: np.ndarray  # (N, 3)
+    errors_nominal_m: np.ndarray  # (N, 3) predicted - target
+    errors_estimated_m: np.ndarray  # (N, 3)
+    history: tuple[float, ...] = ()
+    other_histories: dict[str, tuple[float, ...]] = field(default_factory=dict)
+    holdout_sum_rms_m: float | None = None
+    summary: dict[str, Any] = field(default_factory=dict)
+    status: str = ""
+
+
+def rms_m(errors_m: np.ndarray) -> np.ndarray:
+    """Per-axis RMS (paper Eq. 5) of (N, 3) errors."""
+    e = np.asarray(errors_m, dtype=float).reshape(-1, 3)
+    return np.sqrt(np.mean(e**2, axis=0))
+
+
+def _vector(report: Mapping[str, Any], key: str, fallback: np.ndarray) -> np.ndarray:
+    """A 15-vector from a report dict: a list, or a name -> value map."""
+    v = report.get(key)
+    if isinstance(v, Mapping):
+        return np.array([float(v.get(n, np.nan)) if v.get(n) is not None else np.nan for n in PARAM_NAMES])
+    if isinstance(v, Sequence) and len(v) == len(PARAM_NAMES):
+        return np.array([np.nan if x is None else float(x) for x in v])
+    return fallback
+
+
+def _param_field(report: Mapping[str, Any], name: str, default: Any) -> np.ndarray | None:
+    params = report.get("parameters")
+    if isinstance(params, Mapping) and all(n in params for n in PARAM_NAMES):
+        vals = [params[n].get(name, default) for n in PARAM_NAMES]
+        return np.array([default if v is None else v for v in vals])
+    return None
+
+
+def report_data(
+    calibration: Any,
+    poses: Sequence[Any],
+    station: StationConfig,
+    other_histories: Mapping[str, Sequence[float]] | None = None,
+) -> ReportData:
+    """Gather a report from a stored calibration and the poses it used.
+
+    Parameters
+    ----------
+    calibration : daq.storage.StoredCalibration
+        Reads ``values``, ``report`` (``CalibrationReport.to_dict()``), ``method``,
+        ``param_set``, ``id``, ``created_utc``, ``active``, ``promoted_reason``.
+    poses : sequence of daq.storage.StoredPose
+        The poses to show (normally those of ``calibration.pose_ids``).
+    station : StationConfig
+        Nominal arm and encoder mounting.
+    other_histories : mapping of label to best-cost history, optional
+        Other runs to draw in the convergence plot.
+    """
+    rep: Mapping[str, Any] = calibration.report or {}
+    nominal = _vector(rep, "nominal", nominal_vector(station))
+    estimated = np.asarray(calibration.values, dtype=float)
+    std = _param_field(rep, "std", np.nan)
+    std = np.asarray(std, dtype=float) if std is not None else _vector(rep, "std", np.full(15, np.nan))
+    ident = _param_field(rep, "identified", False)
+    if ident is None:
+        ident = _vector(rep, "identified", np.zeros(15))
+    free = rep.get("free")
+    free_arr = _vector(rep, "free", np.isfinite(std).astype(float)) if free is not None else np.asarray(ident)
+    enc = station.encoders
+    counts = np.array([p.counts for p in poses], dtype=float).reshape(-1, 3)
+    targets = np.array([p.position_m for p in poses], dtype=float).reshape(-1, 3)
+    if len(poses):
+        pred_nom = tip_from_counts_m(nominal, counts, enc.signs, enc.counts_per_turn)
+        pred_est = tip_from_counts_m(estimated, counts, enc.signs, enc.counts_per_turn)
+    else:
+        pred_nom = pred_est = np.zeros((0, 3))
+    history = tuple(float(c) for c in (rep.get("history") or ()))
+    status = "active" if calibration.active else "not active"
+    if calibration.promoted_reason:
+        status += f" — {calibration.promoted_reason}"
+    return ReportData(
+        title=f"Calibration {calibration.id} ({calibration.method}, {calibration.param_set}), "
+        f"{calibration.created_utc}",
+        method=calibration.method,
+        param_set=calibration.param_set,
+        nominal=np.asarray(nominal, dtype=float),
+        estimated=estimated,
+        std=std,
+        identified=np.asarray(ident, dtype=bool),
+        free=np.asarray(free_arr, dtype=bool),
+        pose_ids=tuple(getattr(p, "id", None) for p in poses),
+        holes=tuple(p.hole for p in poses),
+        heights_mm=tuple(p.height_mm for p in poses),
+        elbows=tuple(p.elbow for p in poses),
+        targets_m=targets,
+        errors_nominal_m=pred_nom - targets,
+        errors_estimated_m=pred_est - targets,
+        history=history,
+        other_histories={k: tuple(float(c) for c in v) for k, v in (other_histories or {}).items()},
+        holdout_sum_rms_m=rep.get("holdout_sum_rms_m"),
+        summary={k: rep.get(k) for k in ("iterations", "evaluations", "elapsed_s", "final_cost",
+                                         "condition_number", "converged")},
+        status=status,
+    )
+
+
+# ------------------------------------------------------------------- plots
+
+
+def _png(fig: Figure) -> bytes:
+    FigureCanvasAgg(fig)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    return buf.getvalue()
+
+
+def plot_errors_per_axis(data: ReportData) -> bytes:
+    """Per-pose position error (mm) per axis, nominal vs estimated (paper Figs. 4-5, 12-15)."""
+    fig = Figure(figsize=(9, 7), layout="constrained")
+    axes = fig.subplots(3, 1, sharex=True)
+    n = data.errors_nominal_m.shape[0]
+    idx = np.arange(1, n + 1)
+    for k, ax in enumerate(axes):
+        ax.plot(idx, data.errors_nominal_m[:, k] * 1e3, "o-", color="0.55", ms=4, lw=1, label="nominal")
+        ax.plot(idx, data.errors_estimated_m[:, k] * 1e3, "s-", color="tab:blue", ms=4, lw=1,
+                label=f"estimated ({data.method})")
+        ax.axhline(0.0, color="k", lw=0.6)
+        ax.set_ylabel(f"{AXES[k]} error (mm)")
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[-1].set_xlabel("pose")
+    fig.suptitle("Position error per pose: predicted − plate hole")
+    return _png(fig)
+
+
+def plot_convergence(data: ReportData) -> bytes:
+    """Best cost per iteration of this run, with other runs for comparison (Figs. 8, 11)."""
+    fig = Figure(figsize=(8, 4.5), layout="constrained")
+    ax = fig.subplots()
+    drawn = False
+    for label, hist in data.other_histories.items():
+        if len(hist):
+            ax.plot(np.arange(1, len(hist) + 1), hist, lw=1, alpha=0.7, label=label)
+            drawn = True
+    if data.history:
+        ax.plot(np.arange(1, len(data.history) + 1), data.history, "-", color="k", lw=2,
+                marker="o" if len(data.history) < 30 else None, ms=3, label=f"this run ({data.method})")
+        drawn = True
+    if drawn:
+        positive = [c for h in (data.history, *data.other_histories.values()) for c in h if c > 0]
+        if positive and max(positive) / min(positive) > 20:
+            ax.set_yscale("log")
+        ax.legend(fontsize=8)
+    else:
+        ax.text(0.5, 0.5, "no iteration history stored", ha="center", va="center", transform=ax.transAxes)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("best cost E (mm²)")
+    ax.grid(True, alpha=0.3)
+    ax.set_title("Best cost per iteration")
+    return _png(fig)
+
+
+def plot_plate_map(data: ReportData, station: StationConfig) -> bytes:
+    """Captured holes on the plate, coloured by residual, with x-y residual arrows, per height."""
+    heights = sorted({h for h in data.heights_mm if h is not None}) or [None]
+    fig = Figure(figsize=(4.2 * len(heights) + 1.2, 5.6), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(heights), sharey=True))
+    res = np.linalg.norm(data.errors_estimated_m, axis=1) * 1e3
+    vmax = float(res.max()) if res.size else 1.0
+    grid = all_holes(station.plate, station.plate.heights_mm[0])
+    gx = np.array([h.x_m for h in grid]) * 1e3
+    gy = np.array([h.y_m for h in grid]) * 1e3
+    span = max(np.ptp(gx), np.ptp(gy), 1.0)
+    scale = 0.08 * span / max(vmax, 1e-6)  # longest arrow ~8% of the plate
+    sc = None
+    for ax, h in zip(axes, heights):
+        ax.scatter(gx, gy, s=6, color="0.85", zorder=1)
+        sel = np.array([hh == h for hh in data.heights_mm], dtype=bool)
+        for elbow, marker in (("up", "o"), ("down", "^"), (None, "s")):
+            m = sel & np.array([e == elbow for e in data.elbows], dtype=bool)
+            if not m.any():
+                continue
+            x, y = data.targets_m[m, 0] * 1e3, data.targets_m[m, 1] * 1e3
+            sc = ax.scatter(x, y, c=res[m], cmap="viridis", vmin=0.0, vmax=vmax, marker=marker, s=60,
+                            edgecolors="k", linewidths=0.5, zorder=3, label=f"elbow {elbow or '?'}")
+            ax.quiver(x, y, data.errors_estimated_m[m, 0] * 1e3 * scale,
+                      data.errors_estimated_m[m, 1] * 1e3 * scale, angles="xy", scale_units="xy",
+                      scale=1.0, width=0.004, color="tab:red", zorder=4)
+        ax.set_title(f"plate at {h:g} mm" if h is not None else "poses")
+        ax.set_xlabel("x (mm)")
+        ax.set_aspect("equal")
+        ax.legend(fontsize=7, loc="upper right")
+    axes[0].set_ylabel("y (mm)")
+    if sc is not None:
+        fig.colorbar(sc, ax=list(axes), label="|residual| with estimated parameters (mm)")
+    fig.suptitle(f"Captured holes; arrows: x-y residual (×{scale:.0f})")
+    return _png(fig)
+
+
+# -------------------------------------------------------------------- html
+
+
+def _fmt_param(value: float, unit: str) -> str:
+    if not np.isfinite(value):
+        return "—"
+    return f"{value:.4f} °" if unit == "deg" else f"{value * 1e3:.4f} mm"
+
+
+def _summary_rows(data: ReportData) -> str:
+    rn, re_ = rms_m(data.errors_nominal_m), rms_m(data.errors_estimated_m)
+    rows = []
+    for k, ax in enumerate(AXES):
+        imp = 100.0 * (rn[k] - re_[k]) / rn[k] if rn[k] > 0 else float("nan")
+        rows.append(f"<tr><td>RMS {ax}</td><td>{rn[k]*1e3:.3f}</td><td>{re_[k]*1e3:.3f}</td>"
+                    f"<td>{imp:.1f} %</td></tr>")
+    sn, se = float(np.linalg.norm(rn)), float(np.linalg.norm(re_))
+    imp = 100.0 * (sn - se) / sn if sn > 0 else float("nan")
+    rows.append(f"<tr><th>ΣRMS</th><th>{sn*1e3:.3f}</th><th>{se*1e3:.3f}</th><th>{imp:.1f} %</th></tr>")
+    ho = data.holdout_sum_rms_m
+    rows.append("<tr><td>held-out ΣRMS</td><td></td><td>"
+                + (f"{ho*1e3:.3f}" if ho is not None else "too few poses") + "</td><td></td></tr>")
+    return "\n".join(rows)
+
+
+def render_html(data: ReportData, images: Mapping[str, bytes]) -> str:
+    """The report page; ``images`` maps file name to PNG bytes (embedded as data URIs)."""
+    esc = html.escape
+    facts = [f"<li>status: {esc(data.status)}</li>", f"<li>poses: {len(data.pose_ids)}</li>"]
+    for key, val in data.summary.items():
+        if val is not None:
+            shown = f"{val:.4g}" if isinstance(val, float) else str(val)
+            facts.append(f"<li>{esc(key.replace('_', ' '))}: {esc(shown)}</li>")
+    prow = []
+    for i, name in enumerate(PARAM_NAMES):
+        unit = PARAM_UNITS[i]
+        if data.identified[i]:
+            note = "identified"
+        elif data.free[i]:
+            note = "<b>not identifiable</b> (held at nominal or lumped)"
+        else:
+            note = "fixed"
+        prow.append(
+            f"<tr><td>{name}</td><td>{unit}</td><td>{_fmt_param(data.nominal[i], unit)}</td>"
+            f"<td>{_fmt_param(data.estimated[i], unit)}</td><td>{_fmt_param(data.std[i], unit)}</td>"
+            f"<td>{note}</td></tr>"
+        )
+    pose_rows = []
+    en = np.linalg.norm(data.errors_nominal_m, axis=1) * 1e3
+    ee = np.linalg.norm(data.errors_estimated_m, axis=1) * 1e3
+    for k in range(len(data.pose_ids)):
+        h = data.heights_mm[k]
+        pose_rows.append(
+            f"<tr><td>{k + 1}</td><td>{data.pose_ids[k] if data.pose_ids[k] is not None else ''}</td>"
+            f"<td>{esc(data.holes[k] or '')}</td><td>{'' if h is None else f'{h:g}'}</td>"
+            f"<td>{esc(data.elbows[k] or '')}</td><td>{en[k]:.3f}</td><td>{ee[k]:.3f}</td></tr>"
+        )
+    figs = []
+    captions = {
+        "errors_per_axis.png": "Position error of every pose per axis, nominal and estimated parameters.",
+        "convergence.png": "Best cost per iteration.",
+        "plate_map.png": "Plate map of captured holes, coloured by residual; arrows show the x-y residual.",
+    }
+    for name, png in images.items():
+        uri = "data:image/png;base64," + base64.b64encode(png).decode("ascii")
+        figs.append(f'<figure><img src="{uri}" alt="{esc(name)}"><figcaption>{esc(captions.get(name, name))}'
+                    f' (<a href="{esc(name)}">{esc(name)}</a>)</figcaption></figure>')
+    return f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>{esc(data.title)}</title>
+<style>
+body {{ font-family: sans-serif; margin: 2em; max-width: 1100px; }}
+table {{ border-collapse: collapse; margin: 1em 0; }}
+td, th {{ border: 1px solid #bbb; padding: 0.2em 0.6em; text-align: right; }}
+td:first-child, th:first-child {{ text-align: left; }}
+img {{ max-width: 100%; }}
+figure {{ margin: 1.5em 0; }}
+</style></head>
+<body>
+<h1>{esc(data.title)}</h1>
+<ul>{''.join(facts)}</ul>
+<h2>Error (mm)</h2>
+<table><tr><th></th><th>nominal</th><th>estimated</th><th>improvement</th></tr>
+{_summary_rows(data)}
+</table>
+<h2>Plots</h2>
+{''.join(figs)}
+<h2>Parameters ({esc(data.param_set)})</h2>
+<table><tr><th>parameter</th><th>unit</th><th>nominal</th><th>estimated</th><th>std error</th><th></th></tr>
+{''.join(prow)}
+</table>
+<h2>Poses</h2>
+<table><tr><th>#</th><th>pose id</th><th>hole</th><th>height (mm)</th><th>elbow</th>
+<th>|error| nominal (mm)</th><th>|error| estimated (mm)</th></tr>
+{''.join(pose_rows)}
+</table>
+</body></html>
+"""
+
+
+def write_report(data: ReportData, station: StationConfig, out_dir: str | Path) -> list[Path]:
+    """Render the plots and the page into ``out_dir`` (created if needed).
+
+    Every file is written to a temporary name and renamed into place, so a
+    failure leaves the previous report (if any) whole.
+
+    Returns
+    -------
+    list of Path
+        ``index.html`` first, then the PNG files.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    images = {
+        "errors_per_axis.png": plot_errors_per_axis(data),
+        "convergence.png": plot_convergence(data),
+        "plate_map.png": plot_plate_map(data, station),
+    }
+    files: dict[str, bytes] = dict(images)
+    files["index.html"] = render_html(data, images).encode("utf-8")
+    written: list[Path] = []
+    for name in ("index.html", *images):
+        fd, tmp = tempfile.mkstemp(prefix=f".{name}.", dir=out)
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(files[name])
+            os.chmod(tmp, 0o644)
+            os.replace(tmp, out / name)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        written.append(out / name)
+    return written
