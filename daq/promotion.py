@@ -14,7 +14,9 @@ A new fit is promoted (``mode="auto"``) only when
   :attr:`PromotionPolicy.min_gain_rel` of it).  With no active calibration
   the baseline is the nominal arm.
 
-Otherwise the active calibration is kept, and the reason says why.
+Otherwise the active calibration is kept, and the reason says why.  A fit
+that did not converge, or that still holds an outlier pose, is never
+promoted, not even with ``mode="always"``.
 
 The outlier guard (:func:`find_outliers`) flags poses whose residual is far
 beyond the others: more than ``k_sigma`` robust sigmas (1.4826 · MAD of the
@@ -154,8 +156,6 @@ def decide_promotion(
     mode = policy.mode
     if mode == "never":
         return False, "not promoted: --promote never"
-    if mode == "always":
-        return True, "promoted: --promote always"
     if _get(new_report, "converged", True) is False:
         msg = _get(new_report, "message") or "the optimiser did not converge"
         return False, f"not promoted: the fit did not converge ({msg}); {active_eval.label} kept"
@@ -165,6 +165,8 @@ def decide_promotion(
             f"not promoted: outlier pose(s) {names}; re-tag or exclude them, or run with "
             f"--robust or --exclude-outliers; {active_eval.label} kept"
         )
+    if mode == "always":
+        return True, "promoted: --promote always"
     cond = _get(new_report, "condition_number")
     if cond is not None and (not np.isfinite(cond) or cond > policy.max_condition):
         return False, (
