@@ -1,0 +1,161 @@
+"""The promotion policy and the outlier guard (pure functions)."""
+
+import numpy as np
+import pytest
+
+from calibrate.params import PARAM_NAMES
+from daq.promotion import (
+    ActiveEvaluation,
+    Outlier,
+    PromotionPolicy,
+    decide_promotion,
+    find_outliers,
+    report_identified,
+    robust_sigma_m,
+)
+
+IDENT12 = tuple(n not in ("alpha3", "d3", "de") for n in PARAM_NAMES)
+
+
+def _report(holdout=1.0e-3, insample=0.9e-3, cond=50.0, identified=IDENT12, converged=True):
+    return {
+        "holdout_sum_rms_m": holdout, "sum_rms_estimated_m": insample, "condition_number": cond,
+        "identified": list(identified), "converged": converged, "message": "ok",
+    }
+
+
+ACTIVE = ActiveEvaluation("active calibration 3", 1.5e-3, identified=IDENT12, calibration_id=3)
+NOMINAL = ActiveEvaluation("nominal", 6.0e-3)
+
+
+def test_promotes_a_better_fit_and_says_by_how_much():
+    ok, reason = decide_promotion(_report(holdout=1.0e-3), ACTIVE)
+    assert ok
+    assert "1.000 mm" in reason and "1.500 mm" in reason and "held-out" in reason
+
+
+def test_refuses_a_worse_fit_and_keeps_the_active_one():
+    ok, reason = decide_promotion(_report(holdout=1.6e-3), ACTIVE)
+    assert not ok
+    assert "not better" in reason and "active calibration 3 kept" in reason
+
+
+def test_equal_error_is_not_better():
+    ok, _ = decide_promotion(_report(holdout=1.5e-3), ACTIVE)
+    assert not ok
+
+
+def test_margin_is_required_when_configured():
+    policy = PromotionPolicy(min_gain_rel=0.5)
+    assert not decide_promotion(_report(holdout=1.0e-3), ACTIVE, policy)[0]  # 33 % better < 50 %
+    assert decide_promotion(_report(holdout=0.7e-3), ACTIVE, policy)[0]
+
+
+def test_refuses_a_fit_that_loses_an_identified_parameter():
+    lost = tuple(v and n != "zero2" for n, v in zip(PARAM_NAMES, IDENT12))
+    ok, reason = decide_promotion(_report(holdout=0.5e-3, identified=lost), ACTIVE)
+    assert not ok
+    assert "zero2" in reason and "identifiable" in reason
+
+
+def test_refuses_an_ill_conditioned_fit():
+    ok, reason = decide_promotion(_report(holdout=0.5e-3, cond=1e9), ACTIVE)
+    assert not ok
+    assert "condition number" in reason
+
+
+def test_refuses_a_fit_that_did_not_converge_even_when_always():
+    for mode in ("auto", "always"):
+        ok, reason = decide_promotion(_report(converged=False), ACTIVE, PromotionPolicy(mode=mode))
+        assert not ok
+        assert "did not converge" in reason
+
+
+def test_never_and_always():
+    assert decide_promotion(_report(holdout=0.1e-3), ACTIVE, PromotionPolicy(mode="never")) == (
+        False, "not promoted: --promote never")
+    ok, reason = decide_promotion(_report(holdout=9e-3), ACTIVE, PromotionPolicy(mode="always"))
+    assert ok and "always" in reason
+    with pytest.raises(ValueError):
+        PromotionPolicy(mode="sometimes")
+
+
+def test_first_calibration_is_judged_against_nominal():
+    assert decide_promotion(_report(holdout=1e-3), NOMINAL)[0]
+    ok, reason = decide_promotion(_report(holdout=7e-3), NOMINAL)
+    assert not ok and "nominal" in reason
+
+
+def test_without_held_out_error():
+    # no active calibration: in-sample against nominal, and it says so
+    ok, reason = decide_promotion(_report(holdout=None, insample=1e-3), NOMINAL)
+    assert ok and "in-sample" in reason
+    # an active calibration is not replaced on in-sample evidence
+    ok, reason = decide_promotion(_report(holdout=None, insample=1e-4), ACTIVE)
+    assert not ok and "too few poses" in reason
+
+
+def test_outliers_block_auto_and_always():
+    out = [Outlier(12, "C7", 40.0, "up", 0.0183, 0.0004)]
+    for mode in ("auto", "always"):
+        ok, reason = decide_promotion(_report(holdout=0.5e-3), ACTIVE, PromotionPolicy(mode=mode), outliers=out)
+        assert not ok
+        assert "pose 12 (C7 @ 40 mm, up): 18.3 mm" in reason and "--exclude-outliers" in reason
+
+
+def test_report_identified_reads_dict_forms():
+    params = {n: {"identified": v} for n, v in zip(PARAM_NAMES, IDENT12)}
+    assert report_identified({"parameters": params}) == IDENT12
+    assert report_identified({"identified": dict(zip(PARAM_NAMES, IDENT12))}) == IDENT12
+    assert report_identified({}) is None
+
+
+# ------------------------------------------------------------- outlier guard
+
+
+def _residuals(n=30, sigma_m=0.8e-3, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.normal(0.0, sigma_m, (n, 3))
+
+
+def test_flags_a_mis_tag_by_pose_id_and_hole():
+    res = _residuals()
+    res[7] += (0.015, -0.006, 0.0)  # the neighbouring hole, less what the fit absorbed
+    ids = list(range(100, 130))
+    holes = [f"C{k % 15 + 1}" for k in range(30)]
+    found = find_outliers(res, ids, holes, [40.0] * 30, ["down"] * 30)
+    assert [o.pose_id for o in found] == [107]
+    assert found[0].hole == "C8" and found[0].elbow == "down"
+    assert found[0].residual_m == pytest.approx(np.linalg.norm(res[7]))
+    assert "pose 107 (C8 @ 40 mm, down)" in found[0].describe()
+
+
+def test_flags_several_largest_first():
+    res = _residuals(seed=1)
+    res[3, 2] += 0.040  # a forgotten gauge block
+    res[20, 0] -= 0.020
+    found = find_outliers(res, list(range(30)))
+    assert [o.pose_id for o in found] == [3, 20]
+
+
+def test_no_outlier_in_ordinary_quantisation_noise():
+    for seed in range(20):
+        assert find_outliers(_residuals(n=40, seed=seed)) == []
+
+
+def test_small_spread_does_not_flag_below_the_absolute_floor():
+    res = _residuals(sigma_m=1e-5)
+    res[0] += 1e-3  # 100 sigma, but only 1 mm: not a mis-tag
+    assert find_outliers(res) == []
+    assert [o.pose_id for o in find_outliers(res, list(range(30)), min_residual_m=0.5e-3)] == [0]
+
+
+def test_too_few_poses_for_a_robust_sigma():
+    assert find_outliers(np.array([[0.0, 0, 0], [0.05, 0, 0], [0, 0, 0]])) == []
+
+
+def test_robust_sigma_is_the_scaled_mad():
+    rng = np.random.default_rng(3)
+    x = np.abs(rng.normal(0.0, 1.0, 20000)) + 5.0
+    assert robust_sigma_m(np.concatenate([x, [1e6] * 50])) == pytest.approx(
+        1.4826 * np.median(np.abs(x - np.median(x))), rel=0.02)
