@@ -1,0 +1,49 @@
+"""The paper's error measures (Eq. 5-6), honestly: in-sample and held out."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def rms_per_axis_m(residuals_m: np.ndarray) -> np.ndarray:
+    """Eq. 5 per axis: sqrt(mean(residual^2)) over poses, (3,) metres."""
+    r = np.asarray(residuals_m, dtype=float).reshape(-1, 3)
+    return np.sqrt(np.mean(r * r, axis=0))
+
+
+def sum_rms_m(rms_m: np.ndarray) -> float:
+    """ΣRMS: the length of the per-axis RMS vector (metres)."""
+    return float(np.linalg.norm(rms_m))
+
+
+def improvement_pct(before: np.ndarray | float, after: np.ndarray | float) -> np.ndarray:
+    """Eq. 6: (RMS_n - RMS_e) / RMS_n * 100; 0 where RMS_n is 0."""
+    b = np.asarray(before, dtype=float)
+    a = np.asarray(after, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.where(b > 0, (b - a) / b * 100.0, 0.0)
+    return out
+
+
+def max_error_m(residuals_m: np.ndarray) -> float:
+    """Largest tip error over the poses (vector length, metres)."""
+    r = np.asarray(residuals_m, dtype=float).reshape(-1, 3)
+    return float(np.max(np.linalg.norm(r, axis=1))) if len(r) else 0.0
+
+
+MIN_POSES = 4
+#: fewest poses for a held-out error: every training fold must keep 4 poses
+#: more than it needs to fit at all
+MIN_POSES_HOLDOUT = 8
+
+
+def cv_folds(n_poses: int, rng: np.random.Generator, max_folds: int = 5) -> list[np.ndarray] | None:
+    """Held-out index sets: leave-one-out below 10 poses, else ``max_folds`` folds.
+
+    Returns ``None`` when there are fewer than :data:`MIN_POSES_HOLDOUT` poses.
+    """
+    if n_poses < MIN_POSES_HOLDOUT:
+        return None
+    k = n_poses if n_poses < 10 else max_folds
+    order = rng.permutation(n_poses)
+    return [np.sort(f) for f in np.array_split(order, k)]

@@ -1,0 +1,167 @@
+"""The identification problem in well-scaled units, as pure functions.
+
+An optimiser works on ``x``: the free parameters in millimetres (lengths)
+and degrees (angles), never metres: a cost of 1e-5 m^2 breaks tolerances.
+The cost is the paper's Eq. 3, ``E = sum_k |target_k - tip_k|^2`` in mm^2.
+
+Swarm evaluation
+----------------
+Each joint transform is affine in ``(cos phi_i, sin phi_i)`` of the
+measured encoder angle ``phi_i = sign_i * count_i * 360 / counts_per_turn``
+(the zero offset rotates into the coefficients), so the tip is exactly
+
+    tip(params, pose) = sum_b B[pose, b] * K[params, b, :]
+
+with 27 pose basis terms ``B`` (products of ``1, cos phi_i, sin phi_i``)
+and coefficients ``K`` depending on the parameters only.  A swarm of P
+particles is then one (N, 27) x (27, 3P) matrix product: the same cost,
+exactly, at a fraction of the price of chaining the DH transforms.  With
+the Gram matrix ``G = B^T B`` and the residuals ``R0`` of a reference
+parameter vector (coefficients ``K0``), the cost needs no pass over the
+poses at all::
+
+    E(K) = sum |B (K - K0) - R0|^2
+         = tr(dK^T G dK) - 2 tr(dK^T B^T R0) + |R0|^2,   dK = K - K0
+
+which :meth:`Problem.swarm_cost` evaluates for the whole swarm at once
+(the reference keeps the cancellation harmless: tested against the direct
+sum to 1e-9 relative).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from calibrate.jacobian import tip_jacobian
+from calibrate.kinematics import tip_from_counts_m
+from calibrate.params import ALPHA, A, D, IS_ANGLE, N_PARAMS, ZERO
+
+#: multiply a 15-vector in deg/m by this to get deg/mm
+SCALE = np.where(IS_ANGLE, 1.0, 1000.0)
+
+
+def pose_basis(counts: np.ndarray, signs, counts_per_turn: int) -> np.ndarray:
+    """The (N, 27) basis of products of (1, cos phi_i, sin phi_i), joint 1 slowest."""
+    phi = np.deg2rad(np.asarray(counts, float) * np.asarray(signs, float) * 360.0 / counts_per_turn)
+    trig = np.stack([np.ones_like(phi), np.cos(phi), np.sin(phi)], axis=-1)  # (N,3,3)
+    b = trig[:, 0, :, None, None] * trig[:, 1, None, :, None] * trig[:, 2, None, None, :]
+    return b.reshape(len(phi), 27)
+
+
+def _link_terms(alpha_rad, a_m, d_m, zero_rad):
+    """(P, 3, 4, 4): the link transform's constant, cos-phi and sin-phi parts."""
+    p = alpha_rad.shape[0]
+    ca, sa = np.cos(alpha_rad), np.sin(alpha_rad)
+    cz, sz = np.cos(zero_rad), np.sin(zero_rad)
+    base = np.zeros((p, 4, 4))  # RotX(alpha) . TransX(a)
+    base[:, 0, 0] = 1.0
+    base[:, 1, 1], base[:, 1, 2], base[:, 2, 1], base[:, 2, 2] = ca, -sa, sa, ca
+    base[:, 0, 3] = a_m
+    base[:, 3, 3] = 1.0
+    rot = np.zeros((p, 3, 4, 4))  # RotZ parts, TransZ(d) folded in
+    rot[:, 0, 2, 2] = 1.0
+    rot[:, 0, 2, 3] = d_m
+    rot[:, 0, 3, 3] = 1.0
+    # cos(phi) * [cz Mc + sz Ms] + sin(phi) * [-sz Mc + cz Ms]
+    for k, (c, s) in ((1, (cz, sz)), (2, (-sz, cz))):
+        rot[:, k, 0, 0], rot[:, k, 0, 1] = c, -s
+        rot[:, k, 1, 0], rot[:, k, 1, 1] = s, c
+    return base[:, None] @ rot
+
+
+def tip_coefficients(params: np.ndarray) -> np.ndarray:
+    """(P, 27, 3) coefficients ``K`` with ``tip = B @ K`` (metres)."""
+    pr = np.atleast_2d(np.asarray(params, dtype=float))
+    alpha = np.deg2rad(pr[:, ALPHA])
+    a, d = pr[:, A], pr[:, D]
+    zero = np.deg2rad(pr[:, ZERO])
+    ca3, sa3 = np.cos(alpha[:, 3]), np.sin(alpha[:, 3])
+    tip3 = np.stack([a[:, 3], -sa3 * d[:, 3], ca3 * d[:, 3], np.ones_like(ca3)], axis=-1)  # (P,4)
+    l3 = _link_terms(alpha[:, 2], a[:, 2], d[:, 2], zero[:, 2])
+    l2 = _link_terms(alpha[:, 1], a[:, 1], d[:, 1], zero[:, 1])
+    l1 = _link_terms(alpha[:, 0], a[:, 0], d[:, 0], zero[:, 0])[:, :, :3, :]
+    q = (l3 * tip3[:, None, None, :]).sum(-1)  # (P,3w,4)
+    q = np.einsum("pvij,pwj->pvwi", l2, q, optimize=True)  # (P,3v,3w,4)
+    q = np.einsum("puij,pvwj->puvwi", l1, q, optimize=True)  # (P,3u,3v,3w,3)
+    return q.reshape(pr.shape[0], 27, 3)
+
+
+@dataclass(frozen=True)
+class Problem:
+    """Data and free parameters of one fit; every method is pure in ``x``.
+
+    ``x`` holds the free parameters (``free_idx``) in deg and mm; the others
+    stay at ``base`` (deg and m).
+    """
+
+    counts: np.ndarray
+    targets_m: np.ndarray
+    base: np.ndarray
+    free_idx: np.ndarray
+    signs: tuple[int, int, int] = (1, 1, 1)
+    counts_per_turn: int = 1024
+    _basis: np.ndarray = field(init=False, repr=False, compare=False)
+    _gram: tuple = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        basis = pose_basis(self.counts, self.signs, self.counts_per_turn)
+        object.__setattr__(self, "_basis", basis)
+        k0 = tip_coefficients(self.base)[0] * 1000.0  # mm
+        r0 = self.targets_m * 1000.0 - basis @ k0  # (N,3) mm
+        object.__setattr__(self, "_gram", (basis.T @ basis, basis.T @ r0, float(np.sum(r0 * r0)), k0))
+
+    @property
+    def n_poses(self) -> int:
+        return int(self.counts.shape[0])
+
+    @property
+    def scale(self) -> np.ndarray:
+        return SCALE[self.free_idx]
+
+    def x_of(self, params15: np.ndarray) -> np.ndarray:
+        """Scaled free parameters (deg, mm) of a 15-vector."""
+        return np.asarray(params15, float)[self.free_idx] * self.scale
+
+    def params_of(self, x: np.ndarray) -> np.ndarray:
+        """15-vector(s) (deg, m) from scaled free parameters, shape (k,) or (P, k)."""
+        x = np.asarray(x, dtype=float)
+        out = np.broadcast_to(self.base, x.shape[:-1] + (N_PARAMS,)).copy()
+        out[..., self.free_idx] = x / self.scale
+        return out
+
+    def residuals_mm(self, x: np.ndarray) -> np.ndarray:
+        """(3N,) target - predicted tip, mm."""
+        tip = tip_from_counts_m(self.params_of(x), self.counts, self.signs, self.counts_per_turn)
+        return ((self.targets_m - tip) * 1000.0).ravel()
+
+    def jacobian_mm(self, x: np.ndarray) -> np.ndarray:
+        """(3N, k) d residuals_mm / d x (analytic)."""
+        jac = tip_jacobian(self.params_of(x), self.counts, self.signs, self.counts_per_turn)
+        return -(jac[:, :, self.free_idx] * (1000.0 / self.scale)).reshape(-1, len(self.free_idx))
+
+    def cost(self, x: np.ndarray) -> float:
+        """E (Eq. 3) in mm^2 at one point."""
+        r = self.residuals_mm(x)
+        return float(r @ r)
+
+    def swarm_cost(self, xs: np.ndarray) -> np.ndarray:
+        """E (mm^2) for a whole swarm ``xs`` (P, k) in one vectorised call.
+
+        Uses the Gram form of the module docstring: cost independent of N.
+        """
+        gram, btr, r0sq, k0 = self._gram
+        dk = tip_coefficients(self.params_of(np.atleast_2d(xs))) * 1000.0 - k0  # (P,27,3)
+        quad = np.einsum("pbj,pbj->p", dk, gram @ dk)
+        lin = np.einsum("pbj,bj->p", dk, btr)
+        return np.maximum(quad - 2.0 * lin + r0sq, 0.0)
+
+    def swarm_cost_direct(self, xs: np.ndarray) -> np.ndarray:
+        """E (mm^2) for a swarm by the direct sum over poses (reference)."""
+        xs = np.atleast_2d(xs)
+        coef = tip_coefficients(self.params_of(xs))  # (P,27,3)
+        p = coef.shape[0]
+        tips = self._basis @ coef.transpose(1, 0, 2).reshape(27, 3 * p)  # (N, 3P)
+        res = tips.reshape(-1, p, 3) - self.targets_m[:, None, :]
+        return np.einsum("npj,npj->p", res, res) * 1e6

@@ -1,0 +1,276 @@
+"""The paper's population methods: PSO, GA, QPSO and SA-PSO.
+
+All share the contract of :mod:`calibrate.solvers` and evaluate the whole
+swarm or population in one vectorised call per iteration
+(:meth:`calibrate.problem.Problem.swarm_cost`).
+
+Search space
+------------
+``space="whitened"`` (the default) searches in coordinates ``u`` with
+``x = x0 + V S^-1 u`` where ``J0 = U S V^T`` is the scaled Jacobian at the
+start (nominal): a unit step along any axis moves the residual by about
+1 mm, so the cost is close to isotropic and the swarms' fixed coefficients
+work on every parameter alike.  The box is ``|u_i| <= |r0|`` (the nominal
+residual norm, mm), which contains every point the linearised model rates
+better than nominal; a point outside ``bounds`` (deg, mm) is penalised
+(clipping it would leave flat plateaus that trap the swarm).  ``space="physical"`` searches directly in ``bounds``.
+Particle 0 starts at nominal, as in the paper.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from calibrate.problem import Problem
+from calibrate.solvers import Callback, SolverResult
+
+
+@dataclass(frozen=True)
+class _Space:
+    x0: np.ndarray
+    basis: np.ndarray  # (k, k): x = x0 + u @ basis.T
+    lo: np.ndarray  # u box
+    hi: np.ndarray
+    x_lo: np.ndarray
+    x_hi: np.ndarray
+
+    def to_x(self, u: np.ndarray) -> np.ndarray:
+        return self.x0 + u @ self.basis.T
+
+    def penalty(self, x: np.ndarray) -> np.ndarray:
+        """1e6 per (deg or mm)^2 outside ``bounds``: keeps the search inside
+        the box without the flat plateaus that clipping would create."""
+        excess = np.maximum(x - self.x_hi, 0.0) + np.maximum(self.x_lo - x, 0.0)
+        return 1e6 * np.sum(excess * excess, axis=-1)
+
+
+def _space(problem: Problem, bounds, space: str) -> _Space:
+    x_lo, x_hi = (np.asarray(b, float) for b in bounds)
+    x0 = np.clip(problem.x_of(problem.base), x_lo, x_hi)
+    k = len(x0)
+    if space == "physical":
+        return _Space(x0, np.eye(k), x_lo - x0, x_hi - x0, x_lo, x_hi)
+    if space != "whitened":
+        raise ValueError(f"space must be 'whitened' or 'physical', not {space!r}")
+    jac = problem.jacobian_mm(x0)
+    _, s, vt = np.linalg.svd(jac, full_matrices=False)
+    basis = vt.T / s
+    r0 = float(np.linalg.norm(problem.residuals_mm(x0)))
+    half = np.full(k, max(r0, 1e-3))
+    return _Space(x0, basis, -half, half, x_lo, x_hi)
+
+
+class _Tracker:
+    """Evaluations, best-ever point and history; calls the callback."""
+
+    def __init__(self, problem: Problem, space: _Space, callback: Callback | None):
+        self.problem, self.space, self.callback = problem, space, callback
+        self.evaluations = 0
+        self.best_u: np.ndarray | None = None
+        self.best_cost = np.inf
+        self.history: list[float] = []
+        self.start = time.perf_counter()
+
+    def cost(self, u: np.ndarray) -> np.ndarray:
+        x = self.space.to_x(u)
+        c = self.problem.swarm_cost(x) + self.space.penalty(x)
+        self.evaluations += len(u)
+        i = int(np.argmin(c))
+        if c[i] < self.best_cost:
+            self.best_cost, self.best_u = float(c[i]), u[i].copy()
+        return c
+
+    def end_iteration(self, iteration: int) -> bool:
+        self.history.append(self.best_cost)
+        if self.callback is not None:
+            return bool(self.callback(iteration, self.best_cost))
+        return False
+
+    def result(self, iterations: int, name: str) -> SolverResult:
+        hist = np.array(self.history)
+        tail = hist[-max(2, len(hist) // 10):] if len(hist) else hist
+        converged = bool(len(tail) > 1 and tail[0] - tail[-1] <= 1e-6 * max(tail[-1], 1e-12))
+        x = self.space.to_x(self.best_u[None, :])[0]
+        return SolverResult(
+            x=x, cost=self.problem.cost(x), history=hist,
+            evaluations=self.evaluations, iterations=iterations,
+            elapsed_s=time.perf_counter() - self.start, converged=converged,
+            message=f"{name}: {iterations} iterations, {'collapsed' if converged else 'still improving'}",
+        )
+
+
+def _init_swarm(rng, sp: _Space, n: int) -> np.ndarray:
+    u = rng.uniform(sp.lo, sp.hi, (n, len(sp.lo)))
+    u[0] = 0.0  # nominal
+    return u
+
+
+def _pso_loop(problem, rng, bounds, callback, iterations, swarm_size, space, name,
+              inertia, accept=None, crossover=False):
+    """The PSO core shared by pso, qpso and sapso (Eq. 7-8).
+
+    ``inertia(k)`` gives w per iteration; ``accept(k, worse_by)`` the
+    Metropolis acceptance mask (SA-PSO); ``crossover`` the QPSO step.
+    """
+    sp = _space(problem, bounds, space)
+    tr = _Tracker(problem, sp, callback)
+    dim = len(sp.lo)
+    vmax = 0.2 * (sp.hi - sp.lo)
+    x = _init_swarm(rng, sp, swarm_size)
+    v = rng.uniform(-vmax, vmax, x.shape) * 0.1
+    f = tr.cost(x)
+    pbest, pcost = x.copy(), f.copy()
+    g = int(np.argmin(pcost))
+    gbest, gcost = pbest[g].copy(), pcost[g]
+    k = 0
+    for k in range(1, iterations + 1):
+        w = inertia(k)
+        r1, r2 = rng.random((2, swarm_size, dim))
+        v = w * v + 2.0 * r1 * (pbest - x) + 2.0 * r2 * (gbest - x)  # Eq. 8, c1 = c2 = 2
+        v = np.clip(v, -vmax, vmax)
+        x = x + v  # Eq. 7
+        out = (x < sp.lo) | (x > sp.hi)
+        x = np.clip(x, sp.lo, sp.hi)
+        v[out] = 0.0
+        batch = x
+        if crossover:  # QPSO: quadratic crossover of the best and two other personal bests
+            child = _quadratic_child(rng, pbest, pcost, sp)
+            batch = np.vstack([x, child[None, :]])
+        fb = tr.cost(batch)
+        f = fb[:swarm_size]
+        if crossover:
+            worst = int(np.argmax(f))
+            if fb[-1] < f[worst]:
+                x[worst], f[worst], v[worst] = batch[-1], fb[-1], 0.0
+        better = f < pcost
+        if accept is not None:  # SA-PSO Step 3: accept a worse point with P = exp(-df/T)
+            better |= accept(k, f - pcost)
+        pbest[better], pcost[better] = x[better], f[better]
+        g = int(np.argmin(pcost))
+        if pcost[g] < gcost:
+            gbest, gcost = pbest[g].copy(), pcost[g]
+        elif accept is not None:  # SA-PSO Step 4: the global best may move to a worse p_i
+            cand = int(rng.integers(swarm_size))
+            if accept(k, np.array([pcost[cand] - gcost]))[0]:
+                gbest, gcost = pbest[cand].copy(), pcost[cand]
+        if tr.end_iteration(k):
+            break
+    return tr.result(k, name)
+
+
+def _quadratic_child(rng, pbest, pcost, sp: _Space) -> np.ndarray:
+    """Eq. 11 as intended: per coordinate, the vertex of the parabola through
+    (a, f(a)), (b, f(b)), (c, f(c)); ``a`` the best, ``b, c`` two others."""
+    ia = int(np.argmin(pcost))
+    others = np.delete(np.arange(len(pcost)), ia)
+    ib, ic = rng.choice(others, 2, replace=False)
+    a, b, c = pbest[ia], pbest[ib], pbest[ic]
+    fa, fb, fc = pcost[ia], pcost[ib], pcost[ic]
+    num = (b * b - c * c) * fa + (c * c - a * a) * fb + (a * a - b * b) * fc
+    den = (b - c) * fa + (c - a) * fb + (a - b) * fc
+    scale = (np.abs(b - c) + np.abs(c - a) + np.abs(a - b)) * max(fa, fb, fc)
+    ok = np.abs(den) > 1e-12 * np.maximum(scale, 1e-300)
+    child = np.where(ok, 0.5 * num / np.where(ok, den, 1.0), a)
+    return np.clip(child, sp.lo, sp.hi)
+
+
+def solve_pso(problem: Problem, rng: np.random.Generator, bounds, callback: Callback | None = None,
+              iterations: int = 400, swarm_size: int = 40, space: str = "whitened",
+              w_start: float = 1.0, w_end: float = 0.5) -> SolverResult:
+    """Particle swarm optimisation, Eq. 7-9: c1 = c2 = 2, w falls linearly 1.0 -> 0.5."""
+    def inertia(k):  # Eq. 9
+        return (w_start - w_end) * (iterations - k) / iterations + w_end
+    return _pso_loop(problem, rng, bounds, callback, iterations, swarm_size, space, "pso", inertia)
+
+
+def solve_qpso(problem: Problem, rng: np.random.Generator, bounds, callback: Callback | None = None,
+               iterations: int = 400, swarm_size: int = 40, space: str = "whitened",
+               w_start: float = 1.0, w_end: float = 0.5) -> SolverResult:
+    """PSO plus the quadratic crossover (Eq. 11): the offspring replaces the worst particle if better."""
+    def inertia(k):
+        return (w_start - w_end) * (iterations - k) / iterations + w_end
+    return _pso_loop(problem, rng, bounds, callback, iterations, swarm_size, space, "qpso",
+                     inertia, crossover=True)
+
+
+def solve_sapso(problem: Problem, rng: np.random.Generator, bounds, callback: Callback | None = None,
+                iterations: int = 108, swarm_size: int = 200, space: str = "whitened",
+                w0: float = 1.0, beta: float = 2.0, anneal_n: float = 1.0,
+                cooling: float = 1e-6) -> SolverResult:
+    """Simulated-annealing PSO, Eq. 12-14.
+
+    ``T(k) = T0 * alpha ** (k ** (1/anneal_n))`` (Eq. 13) with ``alpha``
+    chosen so that T falls by ``cooling`` over the run (it really cools),
+    ``T0`` the spread (std) of the initial swarm's costs;
+    ``w = w0 * (1 - (T0 - T) / (beta * T0))`` (Eq. 14): 1.0 -> 0.5.
+    """
+    alpha = cooling ** (1.0 / iterations ** (1.0 / anneal_n))
+    state = {"t0": None}
+
+    def temperature(k):
+        return state["t0"] * alpha ** (k ** (1.0 / anneal_n))
+
+    def inertia(k):
+        if state["t0"] is None:
+            return w0
+        return w0 * (1.0 - (state["t0"] - temperature(k)) / (beta * state["t0"]))
+
+    def accept(k, worse_by):
+        if state["t0"] is None:
+            return np.zeros(worse_by.shape, bool)
+        t = temperature(k)
+        prob = np.exp(-np.maximum(worse_by, 0.0) / t)
+        return (worse_by > 0) & (rng.random(worse_by.shape) < prob)
+
+    def cb(k, best):
+        return callback(k, best) if callback is not None else False
+
+    # T0 from the initial swarm: peek at its costs through a first tracker call
+    sp = _space(problem, bounds, space)
+    probe = _init_swarm(np.random.default_rng(rng.integers(2**63)), sp, swarm_size)
+    state["t0"] = float(np.std(problem.swarm_cost(sp.to_x(probe)))) or 1.0
+    res = _pso_loop(problem, rng, bounds, cb, iterations, swarm_size, space, "sapso", inertia, accept)
+    return res.__class__(**{**res.__dict__, "evaluations": res.evaluations + swarm_size})
+
+
+def solve_ga(problem: Problem, rng: np.random.Generator, bounds, callback: Callback | None = None,
+             iterations: int = 800, population: int = 24, space: str = "whitened",
+             elite: int = 2, crossover_rate: float = 0.9, mutation_rate: float = 0.1) -> SolverResult:
+    """Real-coded genetic algorithm.
+
+    Tournament selection (size 2), blend crossover (BLX-0.5) with
+    probability ``crossover_rate``, Gaussian mutation of each gene with
+    probability ``mutation_rate`` whose width shrinks from 10% of the box to
+    0.1% over the run, and ``elite`` best individuals kept unchanged.
+    """
+    sp = _space(problem, bounds, space)
+    tr = _Tracker(problem, sp, callback)
+    dim = len(sp.lo)
+    width = sp.hi - sp.lo
+    pop = _init_swarm(rng, sp, population)
+    fit = tr.cost(pop)
+    n_child = population - elite
+    k = 0
+    for k in range(1, iterations + 1):
+        order = np.argsort(fit)
+        picks = rng.integers(population, size=(2, n_child, 2))
+        parents = np.where(fit[picks[..., 0]] < fit[picks[..., 1]], picks[..., 0], picks[..., 1])
+        p1, p2 = pop[parents[0]], pop[parents[1]]
+        lam = rng.uniform(-0.5, 1.5, (n_child, dim))
+        mix = rng.random(n_child) < crossover_rate
+        child = np.where(mix[:, None], p1 + lam * (p2 - p1), p1)
+        sigma = width * 0.1 * (0.001 / 0.1) ** (k / iterations)
+        mutate = rng.random((n_child, dim)) < mutation_rate
+        child = child + mutate * rng.normal(0.0, 1.0, (n_child, dim)) * sigma
+        child = np.clip(child, sp.lo, sp.hi)
+        pop = np.vstack([pop[order[:elite]], child])
+        fit = np.concatenate([fit[order[:elite]], tr.cost(child)])
+        if tr.end_iteration(k):
+            break
+    return tr.result(k, "ga")
+
+
+SWARM_SOLVERS = {"pso": solve_pso, "ga": solve_ga, "qpso": solve_qpso, "sapso": solve_sapso}
