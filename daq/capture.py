@@ -1,0 +1,397 @@
+"""The pure logic of a capture: is the arm still, is the tag right, what next.
+
+Nothing here touches a port, a socket or a database: the daemon hands in the
+readings it holds and the poses already taken, and gets back a stable reading
+(or why there is none), a checked plate hole (or an :class:`InputError` that
+says what is wrong with the tag), and suggestions for the next poses.
+
+A reading is anything with the attributes of :class:`daq.driver.Reading`
+that are used here: ``counts``, ``words``, ``valid``, ``reasons``,
+``warnings``, ``t_us``, ``host_utc`` and ``host_monotonic_s``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from calibrate.errors import InputError
+from calibrate.ik import ELBOWS
+from calibrate.kinematics import tip_from_counts_m
+from calibrate.station import Plate, PlateHole, StationConfig, all_holes, plate_hole
+
+MIN_POSES_FOR_CALIBRATION = 4
+MIN_WINDOW_READINGS = 3
+
+Tag = tuple[str, float, str]  # (hole label, height_mm, elbow)
+
+
+# ------------------------------------------------------------ stable reading
+
+
+@dataclass(frozen=True)
+class StableReading:
+    """The median of a settled window of readings.
+
+    ``counts`` are the per-joint (low) medians, so each is a count the
+    encoder really read; ``words`` are, per joint, the raw word of a reading
+    in the window whose count is that median.  ``t_us``, ``host_utc`` and
+    ``host_monotonic_s`` are those of the window's last reading.
+    """
+
+    counts: tuple[int, int, int]
+    words: tuple[int, int, int]
+    window_n: int
+    spread_counts: int
+    t_us: int
+    host_utc: str
+    host_monotonic_s: float
+
+
+def _circular_offsets(values: np.ndarray, counts_per_turn: int) -> np.ndarray:
+    """Counts of one joint as offsets from its first value, across the 1023 -> 0 wrap."""
+    half = counts_per_turn // 2
+    return (values - values[0] + half) % counts_per_turn - half
+
+
+def stable_reading(
+    readings: Sequence[Any],
+    now_s: float,
+    settle_s: float,
+    *,
+    tolerance_counts: int = 1,
+    max_gap_s: float = 0.25,
+    counts_per_turn: int = 1024,
+) -> tuple[StableReading | None, str | None]:
+    """The stable reading over the last ``settle_s`` seconds, or why there is none.
+
+    Parameters
+    ----------
+    readings : sequence of Reading
+        Recent readings in arrival order (host monotonic clock).
+    now_s : float
+        The host monotonic time the window ends at, seconds.
+    settle_s : float
+        Length of the settle window, seconds.
+    tolerance_counts : int
+        Largest spread (max - min) of a joint's counts inside the window.
+    max_gap_s : float
+        Largest time without a reading, inside the window or before
+        ``now_s``, that still counts as a continuous stream.
+    counts_per_turn : int
+        Encoder resolution (wrap of the counts).
+
+    Returns
+    -------
+    (StableReading, None) or (None, str)
+        The median of the window when every reading in it has three valid
+        words, no magnet-movement warning and counts within
+        ``tolerance_counts``; otherwise None and a one-line reason.
+    """
+    if not readings:
+        return None, "no readings from the board yet"
+    last = readings[-1]
+    if now_s - last.host_monotonic_s > max_gap_s:
+        return None, f"no reading from the board for {now_s - last.host_monotonic_s:.1f} s"
+    start = now_s - settle_s
+    if readings[0].host_monotonic_s > start:
+        have = now_s - readings[0].host_monotonic_s
+        return None, f"only {have:.2f} s of readings so far (settle window {settle_s:g} s)"
+    window = [r for r in readings if r.host_monotonic_s >= start]
+    times = [start] + [r.host_monotonic_s for r in window] + [now_s]
+    gap = max(b - a for a, b in zip(times, times[1:]))
+    if gap > max_gap_s:
+        return None, f"the stream was interrupted for {gap:.2f} s inside the settle window"
+    if len(window) < MIN_WINDOW_READINGS:
+        return None, f"only {len(window)} readings in the settle window (need {MIN_WINDOW_READINGS})"
+    for j in range(3):
+        bad = [r.reasons[j] or "invalid" for r in window if not r.valid[j]]
+        if bad:
+            return None, (
+                f"joint {j + 1} encoder reading invalid ({bad[-1]}) in {len(bad)} of "
+                f"{len(window)} readings"
+            )
+    for j in range(3):
+        if any(r.warnings[j] for r in window):
+            return None, f"joint {j + 1} encoder reports the magnet moving (MagINC/MagDEC)"
+    counts = np.array([r.counts for r in window], dtype=int)
+    medians: list[int] = []
+    words: list[int] = []
+    spread = 0
+    for j in range(3):
+        off = _circular_offsets(counts[:, j], counts_per_turn)
+        s = int(off.max() - off.min())
+        if s > tolerance_counts:
+            deg = s * 360.0 / counts_per_turn
+            return None, f"joint {j + 1} moved {s} counts ({deg:.2f} deg) within {settle_s:g} s"
+        spread = max(spread, s)
+        k = int(np.argsort(off, kind="stable")[(len(off) - 1) // 2])  # low median, a real reading
+        medians.append(int(counts[k, j]))
+        words.append(int(window[k].words[j]))
+    return (
+        StableReading(
+            counts=(medians[0], medians[1], medians[2]),
+            words=(words[0], words[1], words[2]),
+            window_n=len(window),
+            spread_counts=spread,
+            t_us=int(last.t_us),
+            host_utc=str(last.host_utc),
+            host_monotonic_s=float(last.host_monotonic_s),
+        ),
+        None,
+    )
+
+
+# ---------------------------------------------------------------- the tag
+
+_HEIGHT_RE = re.compile(r"^([+-]?\d+(?:\.\d*)?)(?:mm)?$", re.IGNORECASE)
+
+
+def parse_tag(text: str) -> tuple[str, float, str | None]:
+    """Parse an operator's tag such as ``"C7 40"`` or ``"C7 40 down"``.
+
+    Returns
+    -------
+    (hole_label, height_mm, elbow or None)
+
+    Raises
+    ------
+    InputError
+        When the text is not ``HOLE HEIGHT [up|down]``.
+    """
+    parts = text.split()
+    if len(parts) not in (2, 3):
+        raise InputError(f"{text.strip()!r} is not a tag: type a hole and a height, like 'C7 40' or 'C7 40 down'")
+    m = _HEIGHT_RE.match(parts[1])
+    if not m:
+        raise InputError(f"height {parts[1]!r} is not a number of millimetres (like 0, 40 or 80)")
+    elbow = None
+    if len(parts) == 3:
+        elbow = parts[2].lower()
+        if elbow not in ELBOWS:
+            raise InputError(f"elbow {parts[2]!r} is not 'up' or 'down'")
+    return parts[0].upper(), float(m.group(1)), elbow
+
+
+def check_tag(plate: Plate, hole: str, height_mm: float, elbow: str | None, taken: Iterable[Tag]) -> PlateHole:
+    """Check a tag before anything is measured or stored.
+
+    Parameters
+    ----------
+    plate : Plate
+        The plate's geometry and heights.
+    hole, height_mm : str, float
+        What the operator named.
+    elbow : {"up", "down"} or None
+        The elbow configuration if already known (None: checked later).
+    taken : iterable of (hole, height_mm, elbow)
+        The poses of this session that are not undone.
+
+    Returns
+    -------
+    PlateHole
+
+    Raises
+    ------
+    InputError
+        The hole is not on the plate, the height is not one the plate can
+        have, or the same hole, height and elbow were already captured.
+    """
+    target = plate_hole(plate, hole, height_mm)
+    if elbow is not None:
+        if elbow not in ELBOWS:
+            raise InputError(f"elbow {elbow!r} is not 'up' or 'down'")
+        check_not_taken(target, elbow, taken)
+    return target
+
+
+def check_not_taken(target: PlateHole, elbow: str, taken: Iterable[Tag]) -> None:
+    """Refuse a hole already captured at this height and elbow in this session."""
+    for label, h, e in taken:
+        if label == target.label and abs(float(h) - target.height_mm) < 1e-9 and e == elbow:
+            raise InputError(
+                f"{target.label} at {target.height_mm:g} mm with the elbow {elbow} is already captured "
+                f"in this session: take another hole, the other elbow, or undo the earlier pose"
+            )
+
+
+@dataclass(frozen=True)
+class HoleMatch:
+    """A plate hole and the predicted tip's distance from it."""
+
+    hole: PlateHole
+    distance_m: float
+
+    def describe(self) -> str:
+        return f"{self.hole.label} at {self.hole.height_mm:g} mm ({self.distance_m * 1e3:.1f} mm away)"
+
+
+def nearest_holes(plate: Plate, tip_m: Sequence[float]) -> list[HoleMatch]:
+    """The hole nearest the tip at each plate height, nearest first."""
+    x, y, z = (float(v) for v in tip_m)
+    ci = int(np.clip(round((x - plate.origin_x_m) / plate.pitch_m), 0, len(plate.columns) - 1))
+    ri = int(np.clip(round((y - plate.origin_y_m) / plate.pitch_m), 0, plate.rows - 1))
+    label = f"{plate.columns[ci]}{ri + 1}"
+    out = []
+    for h in plate.heights_mm:
+        hole = plate_hole(plate, label, h)
+        out.append(HoleMatch(hole, math.dist((x, y, z), hole.position_m)))
+    return sorted(out, key=lambda m: m.distance_m)
+
+
+@dataclass(frozen=True)
+class PositionCheck:
+    """Where the tip is predicted to be, against the hole the operator named."""
+
+    tip_m: tuple[float, float, float]
+    named: PlateHole
+    distance_m: float
+    tolerance_m: float
+    nearest: tuple[HoleMatch, ...]  # one per plate height, nearest first
+    model: str  # "calibration N" or "nominal"
+
+    @property
+    def ok(self) -> bool:
+        return self.distance_m <= self.tolerance_m
+
+    @property
+    def likely(self) -> HoleMatch:
+        return self.nearest[0]
+
+    def message(self) -> str:
+        """Why the tag was refused, and what the arm's position suggests."""
+        named = f"{self.named.label} at {self.named.height_mm:g} mm"
+        text = (
+            f"the tip is {self.distance_m * 1e3:.1f} mm from {named} (tolerance "
+            f"{self.tolerance_m * 1e3:.1f} mm, {self.model} model): it is most likely "
+            f"{self.likely.describe()}"
+        )
+        lh = self.likely.hole.height_mm
+        if lh < self.named.height_mm:
+            text += f"; is a gauge block missing (plate at {lh:g} mm, not {self.named.height_mm:g} mm)?"
+        elif lh > self.named.height_mm:
+            text += f"; is an extra gauge block under the plate (at {lh:g} mm, not {self.named.height_mm:g} mm)?"
+        return text
+
+
+def check_position(
+    station: StationConfig,
+    params15: np.ndarray,
+    counts: Sequence[int],
+    named: PlateHole,
+    tolerance_m: float,
+    model: str = "nominal",
+) -> PositionCheck:
+    """Predict the tip from ``counts`` with ``params15`` and compare it with ``named``.
+
+    Parameters
+    ----------
+    station : StationConfig
+        Plate geometry and encoder signs and resolution.
+    params15 : ndarray, shape (15,)
+        The active calibration's parameters, or the nominal ones.
+    counts : sequence of 3 int
+        The stable reading's counts.
+    named : PlateHole
+        The hole the operator named.
+    tolerance_m : float
+        Largest distance between prediction and hole accepted as a match.
+    model : str
+        Name of the model used, for the message.
+    """
+    enc = station.encoders
+    tip = tip_from_counts_m(np.asarray(params15, float), np.asarray([counts], float), enc.signs, enc.counts_per_turn)[0]
+    tip_t = (float(tip[0]), float(tip[1]), float(tip[2]))
+    return PositionCheck(
+        tip_m=tip_t,
+        named=named,
+        distance_m=math.dist(tip_t, named.position_m),
+        tolerance_m=float(tolerance_m),
+        nearest=tuple(nearest_holes(station.plate, tip_t)),
+        model=model,
+    )
+
+
+# ------------------------------------------------------------ capture plan
+
+
+def calibration_possible(n_poses: int) -> bool:
+    """Whether enough poses are stored for a calibration to be attempted."""
+    return n_poses >= MIN_POSES_FOR_CALIBRATION
+
+
+@dataclass(frozen=True)
+class Suggestion:
+    """A pose worth taking next, and why."""
+
+    hole: str
+    height_mm: float
+    elbow: str
+    why: str
+
+    def tag(self) -> str:
+        return f"{self.hole} {self.height_mm:g} {self.elbow}"
+
+
+def suggest_next(station: StationConfig, taken: Sequence[Tag], n: int = 5) -> list[Suggestion]:
+    """Which poses to take next for a well-determined fit.
+
+    Greedy: each suggestion goes to the (height, elbow) combination with the
+    fewest poses so far (so every height and both elbows fill up evenly),
+    at the hole farthest from every hole already taken or suggested (so the
+    poses spread over the whole plate, corners first).
+
+    Parameters
+    ----------
+    station : StationConfig
+        The plate.
+    taken : sequence of (hole, height_mm, elbow)
+        Poses of the session (not undone).
+    n : int
+        How many suggestions.
+
+    Returns
+    -------
+    list of Suggestion
+    """
+    plate = station.plate
+    holes = all_holes(plate, plate.heights_mm[0])
+    xy = np.array([(h.x_m, h.y_m) for h in holes])
+    index = {h.label: i for i, h in enumerate(holes)}
+    cells = [(float(h), e) for h in plate.heights_mm for e in ELBOWS]
+    count = {c: 0 for c in cells}
+    used: dict[tuple[float, str], set[str]] = {c: set() for c in cells}
+    points: list[int] = []
+    for label, h, e in taken:
+        key = (float(h), e)
+        if key in count:
+            count[key] += 1
+            used[key].add(label)
+        if label in index:
+            points.append(index[label])
+    centre = xy.mean(axis=0)
+    out: list[Suggestion] = []
+    for _ in range(n):
+        cell = min(cells, key=lambda c: count[c])  # first of the least filled, in plate order
+        if points:
+            d = np.min(np.linalg.norm(xy[:, None, :] - xy[None, points, :], axis=2), axis=1)
+        else:
+            d = np.linalg.norm(xy - centre, axis=1)
+        d = np.where([h.label in used[cell] for h in holes], -1.0, d)
+        k = int(np.argmax(d))
+        why = (
+            f"{count[cell]} pose(s) so far at {cell[0]:g} mm with the elbow {cell[1]}; "
+            f"{d[k] * 1e3:.0f} mm from the nearest hole taken"
+            if points
+            else f"no pose yet; a corner of the plate"
+        )
+        out.append(Suggestion(holes[k].label, cell[0], cell[1], why))
+        count[cell] += 1
+        used[cell].add(holes[k].label)
+        points.append(k)
+    return out

@@ -1,0 +1,244 @@
+"""The daemon's local socket protocol (JSON lines) and a client for it.
+
+A client connects to the daemon's Unix socket and first reads one greeting
+line::
+
+    {"armcal": "daemon", "protocol": 1, "pid": 1234, "version": "0.1.0", ...}
+
+then sends requests, one JSON object a line, each with an ``id`` (echoed in
+the reply) and a ``cmd``::
+
+    {"id": 1, "cmd": "status"}
+    {"id": 2, "cmd": "latest"}
+    {"id": 3, "cmd": "capture", "hole": "C7", "height_mm": 40, "elbow": "up",
+     "operator": "ana", "force": false, "note": null}
+    {"id": 4, "cmd": "undo"}
+    {"id": 5, "cmd": "list"}
+    {"id": 6, "cmd": "subscribe", "rate_hz": 5}
+
+Every request gets exactly one reply::
+
+    {"id": 3, "ok": true, "result": {...}}
+    {"id": 3, "ok": false, "error": {"type": "InputError", "message": "...", "refused": true, ...}}
+
+After ``subscribe`` the connection carries ``{"event": "reading", "data":
+{...}}`` lines (and ``{"event": "board", ...}`` on resets, unplugs and
+reconnects) until it is closed; events a slow client cannot take are dropped
+and counted by the daemon, never queued without bound.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from calibrate import errors
+from calibrate.errors import ArmcalError, InputError, ProtocolError, TransportError
+
+PROTOCOL_VERSION = 1
+MAX_LINE_BYTES = 1 << 20
+
+
+class DaemonNotRunning(TransportError):
+    """No daemon answers at the socket."""
+
+    def __init__(self, socket_path: str | Path, detail: str = ""):
+        self.socket_path = str(socket_path)
+        extra = f" ({detail})" if detail else ""
+        super().__init__(f"no daemon at {socket_path}{extra}: start it with armcal serve")
+
+
+class CaptureRefused(InputError):
+    """The daemon refused a capture; ``detail`` holds its reasons (hole it most likely is, ...)."""
+
+    def __init__(self, message: str, detail: dict[str, Any] | None = None):
+        super().__init__(message)
+        self.detail = detail or {}
+
+
+def encode_message(obj: dict[str, Any]) -> bytes:
+    """One JSON line (UTF-8, no NaN) for the socket."""
+    return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode() + b"\n"
+
+
+def decode_message(line: bytes) -> dict[str, Any]:
+    """Parse one JSON line into an object.
+
+    Raises
+    ------
+    ProtocolError
+        When the line is not a JSON object.
+    """
+    try:
+        obj = json.loads(line)
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ProtocolError(f"not a JSON line: {err}") from err
+    if not isinstance(obj, dict):
+        raise ProtocolError("a message must be a JSON object")
+    return obj
+
+
+def error_payload(err: BaseException) -> dict[str, Any]:
+    """The ``error`` member of a failed reply, from an exception."""
+    out: dict[str, Any] = {"type": type(err).__name__, "message": str(err)}
+    if isinstance(err, CaptureRefused):
+        out["type"] = "InputError"
+        out["refused"] = True
+        out.update(err.detail)
+    elif isinstance(err, ArmcalError):
+        out["refused"] = isinstance(err, InputError)
+        for base in type(err).__mro__:
+            if base.__module__ == errors.__name__:
+                out["type"] = base.__name__
+                break
+    return out
+
+
+def error_from_payload(payload: dict[str, Any]) -> ArmcalError:
+    """The project error a failed reply stands for."""
+    message = str(payload.get("message", "the daemon refused the request"))
+    kind = payload.get("type", "ArmcalError")
+    if payload.get("refused"):
+        detail = {k: v for k, v in payload.items() if k not in ("type", "message", "refused")}
+        return CaptureRefused(message, detail)
+    cls = getattr(errors, str(kind), None)
+    if isinstance(cls, type) and issubclass(cls, ArmcalError):
+        return cls(message)
+    return ArmcalError(message)
+
+
+class DaemonClient:
+    """A connection to the daemon.
+
+    Parameters
+    ----------
+    socket_path : str or Path
+        The daemon's Unix socket.
+    timeout_s : float
+        How long to wait for a reply (captures wait for the arm to settle:
+        pass a longer ``timeout_s`` to :meth:`request` for them).
+
+    Raises
+    ------
+    DaemonNotRunning
+        From :meth:`connect` when nothing answers at the socket.
+    """
+
+    def __init__(self, socket_path: str | Path, timeout_s: float = 5.0):
+        self.socket_path = Path(socket_path)
+        self.timeout_s = timeout_s
+        self.greeting: dict[str, Any] = {}
+        self._sock: socket.socket | None = None
+        self._file = None
+        self._next_id = 1
+
+    def connect(self) -> dict[str, Any]:
+        """Connect and read the greeting; returns it."""
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        sock.settimeout(self.timeout_s)
+        try:
+            sock.connect(str(self.socket_path))
+        except FileNotFoundError as err:
+            sock.close()
+            raise DaemonNotRunning(self.socket_path) from err
+        except (ConnectionRefusedError, socket.timeout) as err:
+            sock.close()
+            raise DaemonNotRunning(self.socket_path, "nothing answers") from err
+        except OSError as err:
+            sock.close()
+            raise DaemonNotRunning(self.socket_path, err.strerror or str(err)) from err
+        self._sock = sock
+        self._file = sock.makefile("rb")
+        greeting = self._read()
+        if greeting.get("armcal") != "daemon":
+            self.close()
+            raise ProtocolError(f"{self.socket_path} is not an armcal daemon socket")
+        if greeting.get("protocol") != PROTOCOL_VERSION:
+            self.close()
+            raise ProtocolError(
+                f"the daemon at {self.socket_path} speaks protocol {greeting.get('protocol')}, "
+                f"this client {PROTOCOL_VERSION}"
+            )
+        self.greeting = greeting
+        return greeting
+
+    def __enter__(self) -> DaemonClient:
+        if self._sock is None:
+            self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Close the connection."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+    def _read(self) -> dict[str, Any]:
+        assert self._file is not None
+        try:
+            line = self._file.readline(MAX_LINE_BYTES)
+        except socket.timeout as err:
+            raise TransportError(f"the daemon at {self.socket_path} did not answer in time") from err
+        except OSError as err:
+            raise TransportError(f"lost the daemon at {self.socket_path}: {err}") from err
+        if not line:
+            raise TransportError(f"the daemon at {self.socket_path} closed the connection")
+        return decode_message(line)
+
+    def request(self, cmd: str, timeout_s: float | None = None, **args: Any) -> dict[str, Any]:
+        """Send one request and return its ``result``.
+
+        Raises
+        ------
+        CaptureRefused
+            When the daemon refused a capture or an undo (bad tag, not settled,...).
+        ArmcalError
+            The daemon's other errors, as the same class.
+        TransportError
+            When the connection is lost or the reply does not come in time.
+        """
+        if self._sock is None:
+            self.connect()
+        assert self._sock is not None
+        rid = self._next_id
+        self._next_id += 1
+        msg = {"id": rid, "cmd": cmd, **{k: v for k, v in args.items() if v is not None}}
+        self._sock.settimeout(timeout_s if timeout_s is not None else self.timeout_s)
+        try:
+            self._sock.sendall(encode_message(msg))
+        except OSError as err:
+            raise TransportError(f"lost the daemon at {self.socket_path}: {err}") from err
+        while True:
+            reply = self._read()
+            if "event" in reply:
+                continue
+            if reply.get("id") != rid:
+                raise ProtocolError(f"reply to request {reply.get('id')!r}, expected {rid}")
+            break
+        self._sock.settimeout(self.timeout_s)
+        if reply.get("ok"):
+            return dict(reply.get("result") or {})
+        raise error_from_payload(dict(reply.get("error") or {}))
+
+    def subscribe(self, rate_hz: float = 5.0) -> Iterator[dict[str, Any]]:
+        """Ask for the reading stream; yields every event until the connection closes.
+
+        The connection serves nothing else afterwards: use another client
+        for requests.
+        """
+        self.request("subscribe", rate_hz=rate_hz)
+        assert self._sock is not None
+        while True:
+            try:
+                yield self._read()
+            except TransportError:
+                return

@@ -1,0 +1,166 @@
+"""The pure capture logic: stable windows, tags, most-likely hole, next poses."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from calibrate.errors import InputError
+from calibrate.params import nominal_vector
+from calibrate.simulate import perturbed_arm, simulate_poses
+from calibrate.station import StationConfig, plate_hole
+from daq import capture
+from daq.protocol import encode_word
+
+STATION = StationConfig()
+
+
+@dataclass(frozen=True)
+class R:
+    """The fields of a driver Reading that the capture logic uses."""
+
+    counts: tuple[int, int, int]
+    host_monotonic_s: float
+    valid: tuple[bool, bool, bool] = (True, True, True)
+    reasons: tuple = (None, None, None)
+    warnings: tuple[bool, bool, bool] = (False, False, False)
+    t_us: int = 0
+    host_utc: str = "2026-01-01T00:00:00Z"
+
+    @property
+    def words(self) -> tuple[int, int, int]:
+        return tuple(encode_word(c) for c in self.counts)
+
+
+def stream(counts_list, start_s=0.0, period_s=0.01, **kw):
+    return [R(tuple(c), start_s + i * period_s, t_us=i * 10_000, **kw) for i, c in enumerate(counts_list)]
+
+
+def test_still_arm_gives_the_low_median_of_the_window():
+    counts = [(500 + (i % 2), 300, 700 - (i % 3 == 0)) for i in range(100)]
+    rs = stream(counts)
+    now = rs[-1].host_monotonic_s + 0.001
+    stable, reason = capture.stable_reading(rs, now, 0.3)
+    assert reason is None
+    window = [r for r in rs if r.host_monotonic_s >= now - 0.3]
+    assert stable.window_n == len(window)
+    for j in range(3):
+        vals = sorted(r.counts[j] for r in window)
+        assert stable.counts[j] == vals[(len(vals) - 1) // 2]
+        assert stable.words[j] == encode_word(stable.counts[j])
+    assert stable.spread_counts == 1
+    assert stable.t_us == rs[-1].t_us and stable.host_monotonic_s == rs[-1].host_monotonic_s
+
+
+def test_counts_across_the_wrap_are_still():
+    rs = stream([(1023 if i % 2 else 0, 10, 10) for i in range(60)])
+    stable, reason = capture.stable_reading(rs, rs[-1].host_monotonic_s, 0.3)
+    assert reason is None and stable.counts[0] in (0, 1023) and stable.spread_counts == 1
+
+
+def test_a_moving_joint_is_named():
+    rs = stream([(500, 300 + i // 10, 700) for i in range(100)])
+    stable, reason = capture.stable_reading(rs, rs[-1].host_monotonic_s, 0.3)
+    assert stable is None and reason.startswith("joint 2 moved 3 counts")
+
+
+def test_movement_before_the_window_does_not_matter():
+    rs = stream([(500, 300 if i > 40 else i, 700) for i in range(100)])
+    stable, reason = capture.stable_reading(rs, rs[-1].host_monotonic_s, 0.3)
+    assert reason is None and stable.counts == (500, 300, 700)
+
+
+def test_invalid_word_and_magnet_warning_are_named():
+    good = stream([(500, 300, 700)] * 100)
+    bad = good[:-5] + [
+        R(r.counts, r.host_monotonic_s, valid=(True, True, False), reasons=(None, None, "ocf")) for r in good[-5:]
+    ]
+    stable, reason = capture.stable_reading(bad, bad[-1].host_monotonic_s, 0.3)
+    assert stable is None and reason.startswith("joint 3 encoder reading invalid (ocf)")
+    warn = good[:-1] + [R(good[-1].counts, good[-1].host_monotonic_s, warnings=(True, False, False))]
+    stable, reason = capture.stable_reading(warn, warn[-1].host_monotonic_s, 0.3)
+    assert stable is None and "joint 1" in reason and "magnet" in reason
+
+
+def test_too_little_history_stale_stream_and_gaps_are_refused():
+    rs = stream([(500, 300, 700)] * 10)  # 0.09 s of readings
+    assert capture.stable_reading(rs, rs[-1].host_monotonic_s, 0.3)[1].startswith("only 0.09 s")
+    rs = stream([(500, 300, 700)] * 100)
+    assert "no reading from the board for 1.0 s" in capture.stable_reading(rs, rs[-1].host_monotonic_s + 1.0, 0.3)[1]
+    gappy = [r for r in rs if not 0.70 < r.host_monotonic_s < 0.97]
+    assert "interrupted" in capture.stable_reading(gappy, gappy[-1].host_monotonic_s, 0.3)[1]
+    assert capture.stable_reading([], 0.0, 0.3) == (None, "no readings from the board yet")
+
+
+def test_parse_tag():
+    assert capture.parse_tag("c7 40") == ("C7", 40.0, None)
+    assert capture.parse_tag(" J15 80mm down ") == ("J15", 80.0, "down")
+    for bad in ("C7", "C7 forty", "C7 40 sideways", "C7 40 up extra"):
+        with pytest.raises(InputError):
+            capture.parse_tag(bad)
+
+
+def test_tags_the_plate_cannot_have_are_refused():
+    plate = STATION.plate
+    with pytest.raises(InputError, match="not on the plate"):
+        capture.check_tag(plate, "K7", 40, None, [])
+    with pytest.raises(InputError, match="not a plate height"):
+        capture.check_tag(plate, "C7", 20, None, [])
+    taken = [("C7", 40.0, "up")]
+    with pytest.raises(InputError, match="already captured"):
+        capture.check_tag(plate, "C7", 40, "up", taken)
+    assert capture.check_tag(plate, "C7", 40, "down", taken).label == "C7"
+    assert capture.check_tag(plate, "C7", 0, "up", taken).height_mm == 0.0
+
+
+@pytest.fixture(scope="module")
+def true_arm():
+    return perturbed_arm(STATION, np.random.default_rng(3))
+
+
+def counts_at(params, hole, height, elbow):
+    counts, _ = simulate_poses(params, STATION, [(hole, float(height), elbow)], np.random.default_rng(0))
+    return counts[0]
+
+
+def test_a_right_tag_matches_with_the_true_arm(true_arm):
+    c = counts_at(true_arm, "D9", 80, "down")
+    chk = capture.check_position(STATION, true_arm, c, plate_hole(STATION.plate, "D9", 80), 6e-3)
+    assert chk.ok and chk.distance_m < 4e-3 and chk.likely.hole.label == "D9" and chk.likely.hole.height_mm == 80
+
+
+def test_a_neighbouring_hole_is_refused_with_the_hole_it_is(true_arm):
+    c = counts_at(true_arm, "D9", 40, "up")
+    chk = capture.check_position(STATION, true_arm, c, plate_hole(STATION.plate, "D10", 40), 6e-3, "calibration 1")
+    assert not chk.ok
+    assert (chk.likely.hole.label, chk.likely.hole.height_mm) == ("D9", 40.0)
+    assert "most likely D9 at 40 mm" in chk.message() and "gauge" not in chk.message()
+
+
+def test_a_missing_gauge_block_is_told(true_arm):
+    c = counts_at(true_arm, "G4", 0, "up")  # operator thinks the plate is at 40 mm
+    chk = capture.check_position(STATION, nominal_vector(STATION), c, plate_hole(STATION.plate, "G4", 40), 15e-3)
+    assert not chk.ok
+    assert (chk.likely.hole.label, chk.likely.hole.height_mm) == ("G4", 0.0)
+    assert "gauge block missing" in chk.message()
+    assert [m.hole.height_mm for m in chk.nearest] == [0.0, 40.0, 80.0]
+
+
+def test_suggestions_fill_every_height_and_elbow_and_spread():
+    sugg = capture.suggest_next(STATION, [], n=6)
+    cells = {(s.height_mm, s.elbow) for s in sugg}
+    assert cells == {(h, e) for h in (0.0, 40.0, 80.0) for e in ("up", "down")}
+    holes = [plate_hole(STATION.plate, s.hole, 0) for s in sugg]
+    xy = np.array([(h.x_m, h.y_m) for h in holes])
+    pair = np.linalg.norm(xy[:, None] - xy[None], axis=2)[np.triu_indices(6, 1)]
+    assert pair.min() >= 0.05  # spread over the plate, not clustered
+    taken = [("A1", 0.0, "up"), ("A1", 0.0, "down"), ("J15", 40.0, "up")]
+    nxt = capture.suggest_next(STATION, taken, n=3)
+    assert {(s.height_mm, s.elbow) for s in nxt} == {(40.0, "down"), (80.0, "up"), (80.0, "down")}
+    assert all(s.hole not in ("A1", "J15") for s in nxt)
+
+
+def test_calibration_possible_from_four_poses():
+    assert not capture.calibration_possible(3) and capture.calibration_possible(4)
