@@ -387,7 +387,16 @@ class SimulatedBoard:
     # ---------------------------------------------------------------- faults
 
     def set_fault_rates(self, rates: dict[Fault | str, float], jitter_counts: int | None = None) -> None:
-        """Draw per-frame faults at random with these probabilities (0 turns one off)."""
+        """Draw per-frame faults at random with these probabilities, replacing any set before.
+
+        Parameters
+        ----------
+        rates : dict
+            Fault (or name) to probability per frame, for the faults in
+            :data:`firmware_sim.faults.RATE_FAULTS`; an empty dict turns them off.
+        jitter_counts : int, optional
+            Also set the constant count jitter (+-counts); None leaves it.
+        """
         parsed: dict[Fault, float] = {}
         for name, rate in rates.items():
             fault = fault_from_name(name)
@@ -398,8 +407,7 @@ class SimulatedBoard:
             parsed[fault] = float(rate)
 
         def apply(now: float) -> None:
-            self._rates.update(parsed)
-            self._rates = {f: r for f, r in self._rates.items() if r > 0}
+            self._rates = {f: r for f, r in parsed.items() if r > 0}
             if jitter_counts is not None:
                 self._jitter = int(jitter_counts)
 

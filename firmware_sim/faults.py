@@ -79,7 +79,7 @@ def fault_from_name(name: str | Fault) -> Fault:
     return fault
 
 
-def parse_fault_rates(spec: str) -> tuple[dict[Fault, float], int]:
+def parse_fault_rates(spec: str) -> tuple[dict[Fault, float], int | None]:
     """Parse a soak-run fault spec such as ``"bitflip=0.01,garbage=0.01,jitter=1"``.
 
     Parameters
@@ -93,8 +93,8 @@ def parse_fault_rates(spec: str) -> tuple[dict[Fault, float], int]:
     -------
     rates : dict of Fault to float
         Probability per frame of each per-frame fault.
-    jitter_counts : int
-        Count jitter, 0 when not given.
+    jitter_counts : int or None
+        Count jitter, None when the spec does not set it.
 
     Raises
     ------
@@ -102,7 +102,7 @@ def parse_fault_rates(spec: str) -> tuple[dict[Fault, float], int]:
         On an unknown name, a malformed item or a value out of range.
     """
     rates: dict[Fault, float] = {}
-    jitter = 0
+    jitter: int | None = None
     for item in (part.strip() for part in spec.split(",")):
         if not item:
             continue
