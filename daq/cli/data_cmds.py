@@ -126,9 +126,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             seed=args.seed, polish=args.polish,
         )
         result = _finite_or_none(report.to_dict())
+        # the best cost per iteration is kept for the report's convergence plot
+        stored = {**result, "history": _finite_or_none(np.asarray(report.history, dtype=float))}
         decision = decide_promotion(store, report, args)
         cid = store.add_calibration(
-            result, np.asarray(report.estimated, dtype=float), [p.id for p in poses],
+            stored, np.asarray(report.estimated, dtype=float), [p.id for p in poses],
             method=args.method, param_set=args.params, seed=args.seed,
             station_json=station.model_dump_json(), activate=decision.promote, reason=decision.reason,
         )
@@ -177,17 +179,22 @@ def format_report(r: dict[str, Any]) -> str:
             "max error (mm)".ljust(16) + f"{_mm(r['max_error_nominal_m']):>12}{_mm(r['max_error_estimated_m']):>12}"
         )
     holdout = r.get("holdout_sum_rms_m")
+    how = r.get("holdout_note") or "cross-validated: each pose predicted by a fit without it"
     if holdout is None:
-        lines.append("held-out ΣRMS: not available (too few poses for cross-validation)")
+        lines.append(f"held-out ΣRMS: not available: {r.get('holdout_note') or 'too few poses'}")
     else:
-        lines.append(f"held-out ΣRMS (mm): {_mm(holdout)}  (cross-validated: poses not used in their own fit)")
+        lines.append(f"held-out ΣRMS (mm): {_mm(holdout)}  ({how})")
     lines.append("")
     cost = r.get("final_cost")
+    unit = r.get("final_cost_unit", "")
     lines.append(
         f"iterations {r['iterations']}, evaluations {r['evaluations']}, final cost "
-        f"{'-' if cost is None else f'{cost:.6g}'}, time {r['elapsed_s'] * 1000.0:.1f} ms"
+        f"{'-' if cost is None else f'{cost:.6g}'}{' ' + unit if unit else ''}, "
+        f"time {r['elapsed_s'] * 1000.0:.1f} ms"
         + (f", condition number {r['condition_number']:.3g}" if r.get("condition_number") is not None else "")
     )
+    if r.get("converged") is False:
+        lines.append("warning: the fit did not converge")
     lines.append("")
     lines.append(f"{'parameter':<10}{'unit':<6}{'nominal':>14}{'estimated':>14}{'std error':>12}  identified")
     params = r.get("parameters", {})

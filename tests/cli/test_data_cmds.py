@@ -269,3 +269,109 @@ def test_predict_through_the_console_script(tmp_path, sim):
     assert np.allclose(_read_out(r.stdout)[1], tip_from_counts_m(nominal_vector(STATION), counts[:3]), atol=1e-9)
     r = _armcal("predict", "--db", tmp_path / "nothing.sqlite", "--csv", path)
     assert r.returncode == 4 and r.stdout == "" and "does not exist" in _one_line(r.stderr)
+
+
+# --------------------------------------------------------------- calibrate
+
+CONTRACT_KEYS = {
+    "method", "params", "n_poses", "rms_nominal_m", "rms_estimated_m", "sum_rms_nominal_m",
+    "sum_rms_estimated_m", "improvement_pct", "sum_improvement_pct", "holdout_sum_rms_m",
+    "iterations", "evaluations", "elapsed_s", "final_cost", "calibration_id", "promoted", "parameters",
+}
+
+
+@pytest.fixture
+def imported_db(tmp_path, capsys):
+    _, plan, counts, _ = _simulated(30, seed=7)
+    db = tmp_path / "db.sqlite"
+    assert _run(capsys, "import", "--db", db, _tag_csv(tmp_path / "p.csv", plan, counts))[0] == 0
+    return db
+
+
+def test_calibrate_refuses_too_few_poses(tmp_path, capsys, sim):
+    _, plan, counts, _ = sim
+    db = tmp_path / "db.sqlite"
+    _run(capsys, "import", "--db", db, _tag_csv(tmp_path / "p.csv", plan[:3], counts[:3]))
+    rc, out, err = _run(capsys, "calibrate", "--db", db)
+    msg = _one_line(err)
+    assert rc == 3 and out == "" and "3 poses" in msg and "at least 4" in msg
+    with open_store(db) as s:
+        assert s.calibrations() == []
+
+
+@pytest.mark.parametrize(
+    "argv,code,fragment",
+    [
+        (["--method", "newton"], 2, "unknown method 'newton'"),
+        (["--params", "paper9"], 2, "unknown parameter set 'paper9'"),
+    ],
+)
+def test_calibrate_bad_option_is_one_line(imported_db, capsys, argv, code, fragment):
+    rc, out, err = _run(capsys, "calibrate", "--db", imported_db, *argv)
+    assert rc == code and out == "" and fragment in _one_line(err)
+
+
+def test_calibrate_missing_database_is_not_created(tmp_path, capsys):
+    rc, _, err = _run(capsys, "calibrate", "--db", tmp_path / "none.sqlite")
+    assert rc == 4 and "does not exist" in _one_line(err)
+    assert not (tmp_path / "none.sqlite").exists()
+
+
+def test_calibrate_json_stores_and_activates(imported_db, capsys):
+    with open_store(imported_db) as s:
+        ids = [p.id for p in s.poses()]
+        s.exclude_pose(ids[5], "test: wrong hole")
+    rc, out, err = _run(capsys, "calibrate", "--db", imported_db, "--json")
+    assert rc == 0 and err == ""
+    result = json.loads(out)
+    assert CONTRACT_KEYS <= set(result)
+    assert result["method"] == "lm" and result["params"] == "full" and result["n_poses"] == 29
+    assert len(result["rms_nominal_m"]) == 3 and len(result["improvement_pct"]) == 3
+    assert result["sum_rms_estimated_m"] < result["sum_rms_nominal_m"]
+    assert result["holdout_sum_rms_m"] is not None
+    assert result["holdout_sum_rms_m"] < result["sum_rms_nominal_m"]
+    assert set(result["parameters"]) == set(PARAM_NAMES)
+    for p in result["parameters"].values():
+        assert {"value", "nominal", "std", "unit", "identified"} <= set(p)
+    assert result["promoted"] is True
+    with open_store(imported_db) as s:
+        cal = s.active_calibration()
+        assert cal.id == result["calibration_id"] and cal.method == "lm" and cal.param_set == "full"
+        assert list(cal.pose_ids) == [i for i in ids if i != ids[5]]
+        assert cal.values == pytest.approx([result["parameters"][n]["value"] for n in PARAM_NAMES])
+        assert cal.report["sum_rms_estimated_m"] == result["sum_rms_estimated_m"]
+    # a second calibration (a swarm method) is stored and becomes the active one
+    rc, out, _ = _run(capsys, "calibrate", "--db", imported_db, "--json", "--method", "pso", "--seed", 3)
+    second = json.loads(out)
+    assert rc == 0 and second["method"] == "pso" and second["calibration_id"] != result["calibration_id"]
+    with open_store(imported_db) as s:
+        assert s.active_calibration().id == second["calibration_id"] and len(s.calibrations()) == 2
+        assert s.calibration(second["calibration_id"]).seed == 3
+
+
+def test_calibrate_text_report_reads_like_the_paper(imported_db, capsys):
+    rc, out, err = _run(capsys, "calibrate", "--db", imported_db, "--params", "paper12")
+    assert rc == 0 and err == ""
+    for fragment in ("RMS x (mm)", "RMS y (mm)", "RMS z (mm)", "ΣRMS (mm)", "held-out ΣRMS", "iterations",
+                     "final cost", "std error", "identified", "paper12"):
+        assert fragment in out
+    table = [line.split()[0] for line in out.splitlines() if line.split()[:1] and line.split()[0] in PARAM_NAMES]
+    assert table == list(PARAM_NAMES)
+
+
+@pytest.mark.timeout(120)
+def test_calibrate_through_the_console_script(imported_db, tmp_path, sim):
+    r = _armcal("calibrate", "--db", imported_db, "--json")
+    assert r.returncode == 0, r.stderr
+    result = json.loads(r.stdout)
+    assert CONTRACT_KEYS <= set(result)
+    # the stored calibration is then the one predict uses
+    _, _, counts, _ = sim
+    path = _counts_csv(tmp_path / "c.csv", counts[:4])
+    p = _armcal("predict", "--db", imported_db, "--csv", path)
+    values = np.array([result["parameters"][n]["value"] for n in PARAM_NAMES])
+    assert np.allclose(_read_out(p.stdout)[1], tip_from_counts_m(values, counts[:4]), atol=1e-9)
+    empty = tmp_path / "empty.sqlite"
+    open_store(empty).close()
+    r = _armcal("calibrate", "--db", empty)
+    assert r.returncode == 3 and r.stdout == "" and "0 poses" in _one_line(r.stderr)
