@@ -1,0 +1,203 @@
+"""What the host learns from the frames of one board: readings and link counters.
+
+Pure (no port, no thread): :class:`LinkTracker` takes the frames a
+:class:`daq.protocol.FrameParser` produced and turns every SAMPLE into a
+:class:`Reading` (raw words, counts, validity, joint angles) while keeping
+the :class:`LinkStats` counters exact: sequence gaps (wrap 65535 -> 0),
+overruns, invalid encoder words by reason, board resets.  The driver runs it
+on its reading thread; the golden-trace tests replay recorded bytes through
+it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from calibrate.kinematics import counts_to_angles_deg
+from calibrate.station import EncoderMounting
+from daq.protocol import INVALID_REASONS, EncoderWord, FrameParser, Sample
+
+SEQ_MODULO = 1 << 16
+
+
+@dataclass(frozen=True, slots=True)
+class Reading:
+    """One intact SAMPLE frame, decoded.
+
+    ``angles_deg[i]`` is ``None`` where ``valid[i]`` is false; ``reasons[i]``
+    then says why (``parity``, ``ocf``, ``cof``, ``lin``, ``magnet_range``).
+    ``warnings[i]`` is true when MagINC or MagDEC alone is set (magnet moving).
+    ``host_monotonic_s`` and ``host_utc`` are when the host received it.
+    """
+
+    seq: int
+    t_us: int
+    flags: int
+    words: tuple[int, int, int]
+    counts: tuple[int, int, int]
+    valid: tuple[bool, bool, bool]
+    reasons: tuple[str | None, str | None, str | None]
+    warnings: tuple[bool, bool, bool]
+    angles_deg: tuple[float | None, float | None, float | None]
+    host_monotonic_s: float
+    host_utc: str
+
+    @property
+    def streamed(self) -> bool:
+        return bool(self.flags & 0x01)
+
+    @property
+    def overrun(self) -> bool:
+        return bool(self.flags & 0x02)
+
+    @property
+    def all_valid(self) -> bool:
+        return all(self.valid)
+
+    def as_record(self) -> dict:
+        """The JSON-ready record ``armcal monitor --jsonl`` prints."""
+        return {
+            "seq": self.seq,
+            "t_us": self.t_us,
+            "counts": list(self.counts),
+            "valid": list(self.valid),
+            "angles_deg": list(self.angles_deg),
+            "flags": self.flags,
+            "words": list(self.words),
+            "host_utc": self.host_utc,
+        }
+
+
+@dataclass
+class LinkStats:
+    """Cumulative counters of one driver (or one replayed trace).
+
+    ``lost_samples`` counts the SAMPLE frames missing from the sequence
+    (gaps between consecutive ``seq``, wrapping 65535 -> 0), whether lost
+    on the link or dropped by the board (``overruns`` counts the SAMPLE
+    frames that carried the OVERRUN flag).  ``seq`` restarts after a BOOT
+    and after a reconnect: neither is a gap.  A ``seq`` that goes backwards
+    without a BOOT is counted in ``seq_discontinuities``, not as a loss.
+    """
+
+    samples: int = 0
+    crc_errors: int = 0
+    bad_frames: int = 0
+    truncated_frames: int = 0
+    dropped_bytes: int = 0
+    lost_samples: int = 0
+    overruns: int = 0
+    invalid_readings: int = 0
+    invalid_by_reason: dict[str, int] = field(
+        default_factory=lambda: {r: 0 for r in INVALID_REASONS}
+    )
+    magnet_warnings: int = 0
+    board_resets: int = 0
+    seq_discontinuities: int = 0
+    reconnects: int = 0
+    disconnects: int = 0
+    stalls: int = 0
+    retries: int = 0
+
+    def snapshot(self) -> dict:
+        """A plain dict copy (for JSON and for comparing before and after)."""
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        out["invalid_by_reason"] = dict(self.invalid_by_reason)
+        return out
+
+    def absorb_parser(self, parser: FrameParser) -> None:
+        """Copy the counters of the (one, long-lived) frame parser."""
+        self.crc_errors = parser.crc_errors
+        self.bad_frames = parser.bad_length + parser.unknown_type
+        self.truncated_frames = parser.truncated
+        self.dropped_bytes = parser.dropped_bytes
+
+
+class LinkTracker:
+    """Turns SAMPLE frames into :class:`Reading` objects and counts what they show.
+
+    Parameters
+    ----------
+    mounting : EncoderMounting
+        How counts map to joint angles (``station.encoders``).
+    """
+
+    def __init__(self, mounting: EncoderMounting | None = None) -> None:
+        self.mounting = mounting or EncoderMounting()
+        self.stats = LinkStats()
+        self._last_seq: int | None = None
+        self._zeros = np.asarray(self.mounting.zeros_deg, dtype=float)
+        self._signs = np.asarray(self.mounting.signs, dtype=float)
+
+    def restart_sequence(self) -> None:
+        """The next SAMPLE starts a new sequence (after BOOT or a reconnect)."""
+        self._last_seq = None
+
+    def on_boot(self) -> None:
+        """The board reset: count it; its ``seq`` restarts at 0."""
+        self.stats.board_resets += 1
+        self.restart_sequence()
+
+    def _track_seq(self, seq: int) -> None:
+        last = self._last_seq
+        self._last_seq = seq
+        if last is None:
+            return
+        gap = (seq - last - 1) % SEQ_MODULO
+        if gap >= SEQ_MODULO // 2:  # went backwards (or repeated): not a loss
+            self.stats.seq_discontinuities += 1
+        else:
+            self.stats.lost_samples += gap
+
+    def readings(
+        self, samples: list[Sample], host_monotonic_s: float, host_utc: str
+    ) -> list[Reading]:
+        """Readings for consecutive SAMPLE frames received together.
+
+        Parameters
+        ----------
+        samples : list of Sample
+            Intact SAMPLE frames in arrival order.
+        host_monotonic_s, host_utc : float, str
+            When the host received the bytes that completed them.
+        """
+        if not samples:
+            return []
+        stats = self.stats
+        decoded = [[EncoderWord.decode(w) for w in s.words] for s in samples]
+        counts = np.array([[w.count for w in ws] for ws in decoded], dtype=float)
+        angles = counts_to_angles_deg(
+            counts, self._zeros, self._signs, self.mounting.counts_per_turn
+        ).tolist()
+        out = []
+        for s, ws, ang in zip(samples, decoded, angles):
+            self._track_seq(s.seq)
+            stats.samples += 1
+            if s.flags & 0x02:
+                stats.overruns += 1
+            reasons = tuple(w.invalid_reason for w in ws)
+            valid = tuple(r is None for r in reasons)
+            for r in reasons:
+                if r is not None:
+                    stats.invalid_readings += 1
+                    stats.invalid_by_reason[r] = stats.invalid_by_reason.get(r, 0) + 1
+            warnings = tuple(w.magnet_warning for w in ws)
+            stats.magnet_warnings += sum(warnings)
+            out.append(
+                Reading(
+                    seq=s.seq,
+                    t_us=s.t_us,
+                    flags=s.flags,
+                    words=s.words,
+                    counts=tuple(w.count for w in ws),
+                    valid=valid,
+                    reasons=reasons,
+                    warnings=warnings,
+                    angles_deg=tuple(a if v else None for a, v in zip(ang, valid)),
+                    host_monotonic_s=host_monotonic_s,
+                    host_utc=host_utc,
+                )
+            )
+        return out

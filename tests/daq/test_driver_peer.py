@@ -1,0 +1,229 @@
+"""The driver against a minimal scripted peer: handshake checks, errors, URLs.
+
+The peer speaks just enough ENC3 on a pty (or a TCP socket, for the
+``socket://`` URL) to exercise the driver's own decisions: which boards it
+accepts, how it fails on a missing or silent port, how it retries a lost
+answer.  The full fault matrix runs against the simulated board in
+``test_driver_sim.py``.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+import time
+
+import pytest
+
+from calibrate.errors import BoardTimeout, InputError, ProtocolError, TransportError
+from daq.driver import BoardDriver
+from daq.protocol import (
+    Ack, FrameParser, FrameType, Ident, Info, Read, Sample, Start, Stop, encode_word,
+)
+
+
+class Peer:
+    """A scripted board on a file descriptor (pty master or socket)."""
+
+    def __init__(self, fd: int, info: Info | None = None, ignore_first: int = 0):
+        self.fd = fd
+        self.info = info or Info(1, 1, 4, 3, 10, "PEER0001", 500)
+        self.ignore_first = ignore_first  # commands not answered (lost answers)
+        self.commands: list = []
+        self.seq = 0
+        self.rate_hz = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _sample(self, streamed: bool) -> bytes:
+        s = Sample(self.seq, self.seq * 1000, 1 if streamed else 0,
+                   (encode_word(512), encode_word(256), encode_word(self.seq % 1024)))
+        self.seq = (self.seq + 1) & 0xFFFF
+        return s.encode()
+
+    def _run(self):
+        parser = FrameParser()
+        next_t = time.monotonic()
+        os.set_blocking(self.fd, False)
+        while not self._stop.is_set():
+            try:
+                data = os.read(self.fd, 256)
+            except BlockingIOError:
+                data = b""
+            except OSError:
+                return
+            out = b""
+            for f in parser.feed(data):
+                self.commands.append(f)
+                if len(self.commands) <= self.ignore_first:
+                    continue
+                if isinstance(f, Ident):
+                    out += self.info.encode()
+                elif isinstance(f, Start):
+                    self.rate_hz = f.rate_hz
+                    out += Ack(FrameType.START, 0).encode()
+                    next_t = time.monotonic()
+                elif isinstance(f, Stop):
+                    self.rate_hz = 0
+                    out += Ack(FrameType.STOP, 0).encode()
+                elif isinstance(f, Read):
+                    out += self._sample(False)
+            if self.rate_hz and time.monotonic() >= next_t:
+                out += self._sample(True)
+                next_t += 1.0 / self.rate_hz
+            if out:
+                try:
+                    os.write(self.fd, out)
+                except OSError:
+                    return
+            time.sleep(0.002)
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(2)
+
+
+@pytest.fixture
+def pty_peer(request):
+    peers = []
+    fds = []
+
+    def make(**kw):
+        master, slave = os.openpty()
+        fds.extend([master, slave])
+        peer = Peer(master, **kw)
+        peers.append(peer)
+        return os.ttyname(slave), peer
+
+    yield make
+    for p in peers:
+        p.close()
+    for fd in fds:
+        try:
+            os.close(fd)
+        except OSError:
+            pass
+
+
+@pytest.mark.timeout(20)
+def test_handshake_stream_read_and_stop(pty_peer):
+    path, peer = pty_peer()
+    with BoardDriver(path, rate_hz=200) as drv:
+        assert drv.info.serial == "PEER0001" and drv.info.max_rate_hz == 500
+        drv.start()
+        got = [drv.get(timeout_s=5) for _ in range(20)]
+        assert all(r is not None for r in got)
+        seqs = [r.seq for r in got]
+        assert seqs == list(range(seqs[0], seqs[0] + 20))
+        r = got[0]
+        assert r.counts[:2] == (512, 256) and r.valid == (True, True, True)
+        assert r.angles_deg[0] == pytest.approx(0.0) and r.angles_deg[1] == pytest.approx(-90.0)
+        assert r.host_utc.endswith("+00:00") and r.host_monotonic_s > 0
+        drv.stop()
+        while drv.get(timeout_s=0.3) is not None:  # frames queued before the ACK
+            pass
+        one = drv.read_one()
+        assert not one.streamed and one.valid == (True, True, True)
+        assert drv.stats.lost_samples == 0 and drv.stats.crc_errors == 0
+
+
+@pytest.mark.timeout(20)
+def test_lost_answer_is_retried(pty_peer):
+    path, peer = pty_peer(ignore_first=2)
+    with BoardDriver(path, ack_timeout_s=0.2, retries=3) as drv:
+        assert drv.info.serial == "PEER0001"
+        assert drv.stats.retries == 2
+    assert sum(isinstance(c, Ident) for c in peer.commands) == 3
+
+
+@pytest.mark.timeout(20)
+@pytest.mark.parametrize("info", [
+    Info(2, 1, 0, 3, 10, "V2BOARD", 500),
+    Info(1, 1, 0, 2, 10, "TWOENC", 500),
+    Info(1, 1, 0, 3, 12, "TWELVEB", 500),
+])
+def test_wrong_board_is_a_protocol_error(pty_peer, info):
+    path, _ = pty_peer(info=info)
+    drv = BoardDriver(path)
+    with pytest.raises(ProtocolError, match="protocol"):
+        drv.open()
+    assert drv._thread is None and drv._ser is None
+
+
+@pytest.mark.timeout(20)
+def test_rate_above_board_max_is_refused_before_sending(pty_peer):
+    path, peer = pty_peer()
+    with BoardDriver(path) as drv:
+        with pytest.raises(InputError, match="500"):
+            drv.start(2000)
+    assert not any(isinstance(c, Start) for c in peer.commands)
+
+
+@pytest.mark.timeout(20)
+def test_silent_port_times_out_within_seconds():
+    master, slave = os.openpty()
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(BoardTimeout, match="IDENT"):
+            BoardDriver(os.ttyname(slave), ack_timeout_s=0.3, retries=2).open()
+        assert time.monotonic() - t0 < 8
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+@pytest.mark.timeout(20)
+def test_missing_port_names_it(tmp_path):
+    path = str(tmp_path / "ttyNOPE")
+    with pytest.raises(TransportError, match="no such port .*ttyNOPE"):
+        BoardDriver(path).open()
+
+
+def test_permission_message_mentions_dialout():
+    from daq.driver import describe_open_error
+
+    err = PermissionError(13, "Permission denied")
+    assert "dialout" in describe_open_error("/dev/ttyACM0", err)
+
+
+@pytest.mark.timeout(20)
+def test_busy_port_is_reported(pty_peer):
+    path, _ = pty_peer()
+    with BoardDriver(path):
+        with pytest.raises(TransportError, match="in use"):
+            BoardDriver(path).open()
+
+
+@pytest.mark.timeout(20)
+def test_socket_url_shares_the_code_path():
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    port = server.getsockname()[1]
+    holder = {}
+
+    def accept():
+        conn, _ = server.accept()
+        holder["conn"] = conn
+        holder["peer"] = Peer(conn.fileno())
+
+    t = threading.Thread(target=accept, daemon=True)
+    t.start()
+    try:
+        with BoardDriver(f"socket://127.0.0.1:{port}", rate_hz=100) as drv:
+            drv.start()
+            assert drv.get(timeout_s=5) is not None
+    finally:
+        t.join(2)
+        if "peer" in holder:
+            holder["peer"].close()
+            holder["conn"].close()
+        server.close()
+
+
+@pytest.mark.timeout(20)
+def test_loop_url_opens_but_an_echo_is_not_a_board():
+    with pytest.raises(BoardTimeout):
+        BoardDriver("loop://", ack_timeout_s=0.2, retries=1).open()
