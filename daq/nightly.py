@@ -211,6 +211,7 @@ def calibrate_and_promote(
     promoted, reason = decide_promotion(report, baseline, policy, outliers=blocking)
     failed = bool(blocking) or getattr(report, "converged", True) is False
     result = json_safe(report.to_dict())
+    result["history"] = json_safe(np.asarray(getattr(report, "history", ()), dtype=float))
     result["outliers"] = [o.to_dict() for o in outliers]
     result["excluded_outliers"] = [o.to_dict() for o in excluded]
     result["loss"] = loss

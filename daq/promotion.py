@@ -157,8 +157,9 @@ def decide_promotion(
     if mode == "never":
         return False, "not promoted: --promote never"
     if _get(new_report, "converged", True) is False:
-        msg = _get(new_report, "message") or "the optimiser did not converge"
-        return False, f"not promoted: the fit did not converge ({msg}); {active_eval.label} kept"
+        its = _get(new_report, "iterations")
+        detail = f"its convergence test failed after {its} iterations" if its is not None else "its convergence test failed"
+        return False, f"not promoted: the fit did not converge ({detail}); {active_eval.label} kept"
     if outliers:
         names = ", ".join(o.describe() for o in outliers)
         return False, (

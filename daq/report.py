@@ -115,8 +115,9 @@ def report_data(
     ident = _param_field(rep, "identified", False)
     if ident is None:
         ident = _vector(rep, "identified", np.zeros(15))
-    free = rep.get("free")
-    free_arr = _vector(rep, "free", np.isfinite(std).astype(float)) if free is not None else np.asarray(ident)
+    free_arr = _param_field(rep, "free", False)
+    if free_arr is None:
+        free_arr = _vector(rep, "free", np.asarray(ident, dtype=float))
     enc = station.encoders
     counts = np.array([p.counts for p in poses], dtype=float).reshape(-1, 3)
     targets = np.array([p.position_m for p in poses], dtype=float).reshape(-1, 3)

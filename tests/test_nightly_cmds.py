@@ -1,0 +1,230 @@
+"""The nightly recalibration on a database of simulated poses, and the history commands."""
+
+import json
+
+import numpy as np
+import pytest
+
+from calibrate.errors import CalibrationError
+from calibrate.params import INDEX, PARAM_NAMES
+from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
+from calibrate.station import StationConfig
+from daq.cli import main
+from daq.export import read_export
+from daq.nightly import calibrate_and_promote
+from daq.storage import PoseRecord, open_store
+
+STATION = StationConfig()
+
+
+def _records(true_params, n, seed):
+    rng = np.random.default_rng(seed)
+    plan = capture_plan(STATION, n, rng)
+    counts, targets = simulate_poses(true_params, STATION, plan, rng)
+    return [
+        PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2],
+                   count1=int(c[0]), count2=int(c[1]), count3=int(c[2]))
+        for (h, z, e), c, t in zip(plan, counts, targets)
+    ]
+
+
+@pytest.fixture
+def true_arm():
+    return perturbed_arm(STATION, np.random.default_rng(11))
+
+
+@pytest.fixture
+def db(tmp_path, true_arm):
+    path = tmp_path / "armcal.sqlite"
+    with open_store(path) as store:
+        store.import_poses(_records(true_arm, 24, seed=1))
+    return path
+
+
+def _run(argv, capsys):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.mark.timeout(120)
+def test_first_fit_is_promoted_against_nominal_and_a_rerun_keeps_it(db):
+    with open_store(db) as store:
+        first = calibrate_and_promote(store, STATION)
+        assert first.promoted and first.exit_code == 0
+        assert "beats nominal" in first.reason
+        assert store.active_calibration().id == first.calibration_id
+        again = calibrate_and_promote(store, STATION)
+        assert not again.promoted and again.exit_code == 0
+        assert f"active calibration {first.calibration_id} kept" in again.reason
+        assert store.active_calibration().id == first.calibration_id
+        stored = store.calibration(again.calibration_id)
+        assert not stored.active and stored.promoted_reason == again.reason
+        assert stored.report["history"]  # kept for the report
+    line = again.log_line()
+    assert "\n" not in line and "held-out ΣRMS" in line and "kept" in line
+
+
+@pytest.mark.timeout(120)
+def test_a_drifted_arm_gets_the_new_calibration(db, true_arm):
+    with open_store(db) as store:
+        old = calibrate_and_promote(store, STATION)
+        for p in store.poses():
+            store.exclude_pose(p.id, "before the encoder of joint 2 was remounted")
+        drifted = true_arm.copy()
+        drifted[INDEX["zero2"]] += 0.8
+        store.import_poses(_records(drifted, 24, seed=2))
+        new = calibrate_and_promote(store, STATION)
+        assert new.promoted, new.reason
+        assert f"active calibration {old.calibration_id}'s" in new.reason
+        assert store.active_calibration().id == new.calibration_id
+        assert new.baseline.sum_rms_m > new.result["holdout_sum_rms_m"]
+
+
+@pytest.mark.timeout(120)
+def test_refuses_a_fit_that_identifies_less_than_the_active_one(db):
+    with open_store(db) as store:
+        full = calibrate_and_promote(store, STATION, param_set="full")
+        fewer = calibrate_and_promote(store, STATION, param_set="paper12")
+        assert not fewer.promoted and fewer.exit_code == 0
+        assert "zero1" in fewer.reason and "no longer identifiable" in fewer.reason
+        assert store.active_calibration().id == full.calibration_id
+
+
+@pytest.mark.timeout(120)
+def test_never_stores_without_promoting(db):
+    with open_store(db) as store:
+        res = calibrate_and_promote(store, STATION, promote="never")
+        assert not res.promoted and res.exit_code == 0
+        assert store.active_calibration() is None
+        assert len(store.calibrations()) == 1
+
+
+def _mis_tag(db):
+    """Re-tag one stored pose as the hole one row up (20 mm off): what a slip looks like."""
+    with open_store(db) as store:
+        victim = store.poses()[5]
+        store.exclude_pose(victim.id, "replaced by its mis-tagged copy")
+        rec = PoseRecord(**{k: getattr(victim, k) for k in PoseRecord.model_fields})
+        (new_id,) = store.add_poses([rec.model_copy(update={"y_m": victim.y_m + 0.020, "note": "mis-tag"})])
+    return new_id
+
+
+@pytest.mark.timeout(120)
+def test_an_outlier_blocks_promotion_and_is_named(db):
+    bad = _mis_tag(db)
+    with open_store(db) as store:
+        res = calibrate_and_promote(store, STATION)
+        assert [o.pose_id for o in res.outliers] == [bad]
+        assert not res.promoted and res.exit_code == CalibrationError.exit_code
+        assert f"pose {bad} (" in res.reason and "--exclude-outliers" in res.reason
+        assert store.active_calibration() is None
+        assert not store.pose(bad).excluded  # nothing done behind the operator's back
+        assert res.result["outliers"][0]["pose_id"] == bad
+
+
+@pytest.mark.timeout(120)
+def test_exclude_outliers_soft_excludes_and_refits(db):
+    bad = _mis_tag(db)
+    with open_store(db) as store:
+        res = calibrate_and_promote(store, STATION, exclude_outliers=True)
+        assert [o.pose_id for o in res.excluded] == [bad]
+        assert res.promoted and res.exit_code == 0
+        pose = store.pose(bad)
+        assert pose.excluded and "outlier" in pose.excluded_reason
+        cal = store.calibration(res.calibration_id)
+        assert bad not in cal.pose_ids and cal.n_poses == 23
+        assert cal.sum_rms_estimated_m < 2e-3
+
+
+@pytest.mark.timeout(120)
+def test_robust_fit_flags_but_is_not_blocked(db):
+    bad = _mis_tag(db)
+    with open_store(db) as store:
+        res = calibrate_and_promote(store, STATION, robust=True)
+        assert res.result["loss"] == "soft_l1"
+        assert [o.pose_id for o in res.outliers] == [bad]
+        assert res.exit_code == 0
+        assert not store.pose(bad).excluded
+
+
+@pytest.mark.timeout(60)
+def test_too_few_poses(tmp_path, true_arm):
+    with open_store(tmp_path / "few.sqlite") as store:
+        store.import_poses(_records(true_arm, 3, seed=1))
+        with pytest.raises(CalibrationError, match="3 poses usable.*at least 4"):
+            calibrate_and_promote(store, STATION)
+        assert store.calibrations() == []
+
+
+# ------------------------------------------------------------------ CLI
+
+
+@pytest.mark.timeout(120)
+def test_history_rollback_and_export_round_trip(db, capsys, tmp_path):
+    with open_store(db) as store:
+        a = calibrate_and_promote(store, STATION).calibration_id
+        for p in store.poses()[:4]:
+            store.exclude_pose(p.id, "test")
+        b = calibrate_and_promote(store, STATION, promote="always").calibration_id
+    code, out, _ = _run(["calibrations", "--db", db, "--json"], capsys)
+    rows = json.loads(out)
+    assert code == 0 and [r["id"] for r in rows] == [a, b]
+    assert [r["active"] for r in rows] == [False, True]
+    assert rows[1]["promotion_reason"] == "promoted: --promote always"
+    assert rows[0]["holdout_sum_rms_m"] > 0 and rows[0]["n_poses"] == 24
+
+    code, out, _ = _run(["calibrations", "--db", db], capsys)
+    active_rows = [line.split() for line in out.splitlines() if line.startswith("* ") and line[2:].strip()]
+    assert code == 0 and [r[1] for r in active_rows if r[1].isdigit()] == [str(b)]
+
+    code, out, _ = _run(["activate", a, "--db", db], capsys)  # rollback
+    assert code == 0 and f"calibration {a}" in out
+    with open_store(db) as store:
+        assert store.active_calibration().id == a
+        values = store.calibration(a).values
+        history = store.activations()
+    assert history[-1]["calibration_id"] == a and "by hand" in history[-1]["reason"]
+
+    code, out, _ = _run(["export", "--db", db], capsys)  # default: the active one
+    doc = json.loads(out)
+    assert doc["calibration_id"] == a
+    assert doc["parameters"]["a0"]["unit"] == "m" and doc["parameters"]["zero1"]["unit"] == "deg"
+    assert doc["parameters"]["zero1"]["std"] > 0
+    assert tuple(read_export(out).values()) == values  # exact round trip
+
+    target = tmp_path / "cal.csv"
+    code, _, _ = _run(["export", b, "--db", db, "--format", "csv", "--out", target], capsys)
+    text = target.read_text()
+    assert code == 0 and text.splitlines()[0] == "name,unit,value,std,nominal,identified"
+    with open_store(db) as store:
+        assert tuple(read_export(text).values()) == store.calibration(b).values
+    assert [line.split(",")[0] for line in text.splitlines()[1:]] == list(PARAM_NAMES)
+
+
+def test_activate_and_export_errors(db, capsys, tmp_path):
+    code, _, err = _run(["activate", "99", "--db", db], capsys)
+    assert code == 2 and "no calibration with id 99" in err and "Traceback" not in err
+    code, _, err = _run(["export", "--db", db], capsys)
+    assert code == 2 and "no active calibration" in err
+    code, _, err = _run(["calibrations", "--db", tmp_path / "missing.sqlite"], capsys)
+    assert code != 0 and "does not exist" in err
+    assert not (tmp_path / "missing.sqlite").exists()
+
+
+@pytest.mark.timeout(180)
+def test_compare_runs_every_method_on_the_same_poses(tmp_path, true_arm, capsys):
+    path = tmp_path / "c.sqlite"
+    with open_store(path) as store:
+        store.import_poses(_records(true_arm, 16, seed=3))
+    code, out, _ = _run(["compare", "--db", path, "--json", "--seed", "2"], capsys)
+    doc = json.loads(out)
+    assert code == 0 and doc["n_poses"] == 16
+    methods = [m["method"] for m in doc["methods"]]
+    assert methods == ["lm", "pso", "ga", "qpso", "sapso"]
+    for m in doc["methods"]:
+        assert m["n_poses"] == 16 and m["holdout_sum_rms_m"] is not None
+        assert m["sum_rms_estimated_m"] < m["sum_rms_nominal_m"]
+        assert m["iterations"] > 0 and m["elapsed_s"] > 0
+    with open_store(path) as store:
+        assert store.calibrations() == []  # compare stores nothing
