@@ -5,7 +5,6 @@ import io
 import json
 import os
 import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -375,3 +374,20 @@ def test_calibrate_through_the_console_script(imported_db, tmp_path, sim):
     open_store(empty).close()
     r = _armcal("calibrate", "--db", empty)
     assert r.returncode == 3 and r.stdout == "" and "0 poses" in _one_line(r.stderr)
+
+
+def test_station_and_database_come_from_the_config_file(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("ARMCAL_DB", raising=False)
+    db = tmp_path / "from-config.sqlite"
+    config = tmp_path / "armcal.toml"
+    config.write_text(f'[armcal]\ndb = "{db}"\n\n[station.plate]\nheights_mm = [0, 20]\n')
+    path = tmp_path / "p.csv"
+    path.write_text(f"{HEADER}\n1,2,3,C7,20,up,raised on a 20 mm block\n")
+    # 20 mm is not a height of the default plate ...
+    rc, _, err = _run(capsys, "import", "--db", tmp_path / "other.sqlite", path)
+    assert rc == 2 and "not a plate height" in _one_line(err)
+    # ... but is one of the configured plate, and the database is the configured one
+    rc, out, err = _run(capsys, "import", "--config", config, path)
+    assert rc == 0 and str(db) in out
+    with open_store(db) as s:
+        assert s.poses()[0].z_m == pytest.approx(0.020)

@@ -214,3 +214,27 @@ def test_kill_9_of_a_writer_loses_no_committed_pose_and_leaves_no_partial_one(tm
         assert sorted(t for t in tags if t != "single") == ["0", "1", "2"], k
         assert tags.count("single") == 1 or k == max(groups)
     assert len(printed) == 4 * 40
+
+
+@pytest.mark.timeout(60)
+def test_concurrent_first_opens_apply_the_schema_once(tmp_path):
+    path = tmp_path / "fresh.sqlite"
+    results, errors = [], []
+
+    def opener():
+        try:
+            s = open_store(path)
+            results.append(s.pose_count())
+            s.close()
+        except Exception as err:  # reported below
+            errors.append(err)
+
+    threads = [threading.Thread(target=opener) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert errors == [] and results == [0, 0, 0, 0]
+    with open_store(path) as s:
+        rows = list(s.db["_sqlite_migrations"].rows)
+    assert [r["name"] for r in rows] == [m.name for m in migrations._migrations]
