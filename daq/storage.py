@@ -47,6 +47,7 @@ shared between threads; its calls are serialised by a lock.
 from __future__ import annotations
 
 import json
+import math
 import sqlite3
 import threading
 from collections.abc import Iterator, Sequence
@@ -255,6 +256,21 @@ def m001_initial(db: Database) -> None:
             reason TEXT
         )"""
     )
+
+
+def _finite(value: Any) -> float | None:
+    return float(value) if value is not None and math.isfinite(float(value)) else None
+
+
+def _json_safe(value: Any) -> Any:
+    """A copy with non-finite floats as None and tuples as lists."""
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 
 # -------------------------------------------------------------------- store
@@ -523,8 +539,10 @@ class Store:
         Parameters
         ----------
         report : dict
-            ``CalibrationReport.to_dict()``; its ``holdout_sum_rms_m`` and
+            ``CalibrationReport.to_dict()`` (plus anything else worth
+            keeping, e.g. ``history``); its ``holdout_sum_rms_m`` and
             ``sum_rms_estimated_m`` are copied into their own columns.
+            Non-finite floats are stored as null (JSON has no NaN).
         values : sequence of 15 floats
             Estimated parameters in ``PARAM_NAMES`` order (deg and m).
         pose_ids : sequence of int
@@ -543,7 +561,7 @@ class Store:
         if len(vals) != len(PARAM_NAMES):
             raise ValueError(f"expected {len(PARAM_NAMES)} parameter values, got {len(vals)}")
         try:
-            report_json = json.dumps(report, allow_nan=False)
+            report_json = json.dumps(_json_safe(report), allow_nan=False)
         except (TypeError, ValueError) as err:
             raise ValueError(f"calibration report is not JSON-able: {err}") from err
         ids = [int(i) for i in pose_ids]
@@ -555,8 +573,8 @@ class Store:
                 " promoted_reason, station_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     now, method, param_set, seed, json.dumps(dict(zip(PARAM_NAMES, vals))), report_json,
-                    json.dumps(ids), len(ids), report.get("holdout_sum_rms_m"),
-                    report.get("sum_rms_estimated_m"), int(bool(activate)), reason, station_json,
+                    json.dumps(ids), len(ids), _finite(report.get("holdout_sum_rms_m")),
+                    _finite(report.get("sum_rms_estimated_m")), int(bool(activate)), reason, station_json,
                 ),
             )
             cid = int(cur.lastrowid)

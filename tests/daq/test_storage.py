@@ -238,3 +238,13 @@ def test_concurrent_first_opens_apply_the_schema_once(tmp_path):
     with open_store(path) as s:
         rows = list(s.db["_sqlite_migrations"].rows)
     assert [r["name"] for r in rows] == [m.name for m in migrations._migrations]
+
+
+def test_non_finite_report_numbers_are_stored_as_null(store):
+    report = {"sum_rms_estimated_m": float("nan"), "parameters": {"alpha3": {"std": float("inf")}}}
+    cid = store.add_calibration(report, [0.0] * 15, [1], method="lm", param_set="full")
+    cal = store.calibration(cid)
+    assert cal.sum_rms_estimated_m is None and cal.report["parameters"]["alpha3"]["std"] is None
+    assert not cal.active and store.active_calibration() is None
+    with pytest.raises(ValueError, match="15 parameter values"):
+        store.add_calibration({}, [0.0] * 12, [], method="lm", param_set="full")
