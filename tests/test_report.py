@@ -1,0 +1,122 @@
+"""The HTML report and its plots, from calibrations stored by the nightly job."""
+
+import base64
+import re
+from html.parser import HTMLParser
+
+import numpy as np
+import pytest
+from matplotlib.image import imread
+
+from calibrate.params import PARAM_NAMES
+from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
+from calibrate.station import StationConfig
+from daq.cli import main
+from daq.nightly import calibrate_and_promote
+from daq.report import PLOT_FILES
+from daq.storage import PoseRecord, open_store
+
+STATION = StationConfig()
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def db(tmp_path_factory):
+    path = tmp_path_factory.mktemp("report") / "armcal.sqlite"
+    rng = np.random.default_rng(5)
+    true = perturbed_arm(STATION, rng)
+    plan = capture_plan(STATION, 24, rng)
+    counts, targets = simulate_poses(true, STATION, plan, rng)
+    recs = [
+        PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2],
+                   count1=int(c[0]), count2=int(c[1]), count3=int(c[2]))
+        for (h, z, e), c, t in zip(plan, counts, targets)
+    ]
+    with open_store(path) as store:
+        store.import_poses(recs)
+        ids = {m: calibrate_and_promote(store, STATION, method=m, promote="never").calibration_id
+               for m in ("lm", "pso")}
+        store.set_active(ids["lm"], reason="test")
+    return path, ids
+
+
+class _Collect(HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.tags, self.imgs, self.cells = [], [], []
+        self._in_cell = False
+
+    def handle_starttag(self, tag, attrs):
+        self.tags.append(tag)
+        if tag == "img":
+            self.imgs.append(dict(attrs)["src"])
+        self._in_cell = tag in ("td", "th")
+
+    def handle_data(self, data):
+        if self._in_cell:
+            self.cells.append(data.strip())
+
+
+def _check_png(data: bytes):
+    assert data[:8] == PNG_SIGNATURE
+    assert len(data) > 10_000  # a real plot, not an empty canvas
+    from io import BytesIO
+
+    img = imread(BytesIO(data), format="png")
+    assert img.shape[0] > 300 and img.shape[1] > 400
+    rgb = img[..., :3].reshape(-1, 3)
+    colours = np.unique(np.round(rgb * 255).astype(np.uint8), axis=0)
+    assert len(colours) > 20  # lines, markers and text, not a blank image
+    # something other than the white background covers a fair share of it
+    assert np.mean(np.any(rgb < 0.9, axis=1)) > 0.01
+
+
+@pytest.mark.timeout(120)
+def test_report_writes_html_and_plots(db, tmp_path, capsys):
+    path, ids = db
+    out = tmp_path / "rep"
+    assert main(["report", "--db", str(path), "--out", str(out)]) == 0  # active: lm
+    assert "index.html" in capsys.readouterr().out
+    for name in PLOT_FILES:
+        _check_png((out / name).read_bytes())
+    html = (out / "index.html").read_text(encoding="utf-8")
+    assert html.startswith("<!DOCTYPE html>") and html.rstrip().endswith("</html>")
+    parsed = _Collect()
+    parsed.feed(html)
+    assert {"html", "head", "body", "table", "img"} <= set(parsed.tags)
+    # self-contained: every plot embedded, no external resources
+    assert len(parsed.imgs) == len(PLOT_FILES)
+    for src in parsed.imgs:
+        assert src.startswith("data:image/png;base64,")
+        _check_png(base64.b64decode(src.split(",", 1)[1]))
+    assert not re.search(r'(src|href)="https?:', html)
+    for name in PARAM_NAMES:
+        assert name in parsed.cells
+    with open_store(path) as store:
+        cal = store.calibration(ids["lm"])
+    n_unidentified = sum(p["free"] and not p["identified"] for p in cal.report["parameters"].values())
+    assert n_unidentified >= 1  # alpha3 (and a d) cannot be told apart at this arm
+    assert html.count("not identifiable") == n_unidentified
+    assert f"Calibration {ids['lm']} (lm" in html
+    assert "ΣRMS" in html and "held-out" in html
+    # one row per pose
+    assert html.count("<tr><td>") >= 24 + len(PARAM_NAMES)
+
+
+@pytest.mark.timeout(120)
+def test_report_of_a_swarm_shows_its_history_and_the_other_runs(db, tmp_path, capsys):
+    path, ids = db
+    out = tmp_path / "pso"
+    assert main(["report", str(ids["pso"]), "--db", str(path), "--out", str(out)]) == 0
+    _check_png((out / "convergence.png").read_bytes())
+    html = (out / "index.html").read_text(encoding="utf-8")
+    assert "(pso" in html and "not active" in html
+
+
+def test_report_without_active_calibration_is_a_clear_error(tmp_path, capsys):
+    path = tmp_path / "empty.sqlite"
+    open_store(path).close()
+    assert main(["report", "--db", str(path), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "no active calibration" in err and "Traceback" not in err
+    assert not (tmp_path / "r").exists()
