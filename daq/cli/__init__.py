@@ -19,6 +19,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "daq.cli.data_cmds",
     "daq.cli.nightly_cmds",
     "daq.cli.sim_cmds",
+    "daq.cli.board_cmds",
 )
 
 

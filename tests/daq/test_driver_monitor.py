@@ -1,0 +1,126 @@
+"""``armcal monitor`` end to end, in a subprocess, against the simulated board."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+
+from daq.protocol import BootReason
+
+board_mod = pytest.importorskip("firmware_sim.board")
+SimulatedBoard, Fault = board_mod.SimulatedBoard, board_mod.Fault
+
+MONITOR = [sys.executable, "-m", "daq", "monitor"]
+
+
+def run_monitor(args, timeout_s=40):
+    env = dict(os.environ)
+    env.pop("ARMCAL_PORT", None)
+    env.pop("ARMCAL_CONFIG", None)
+    return subprocess.run(MONITOR + args, capture_output=True, text=True, timeout=timeout_s,
+                          env=env, stdin=subprocess.DEVNULL)
+
+
+def parse_jsonl(stdout):
+    lines = [json.loads(line) for line in stdout.splitlines()]
+    assert lines and "summary" in lines[-1]
+    assert all("summary" not in line for line in lines[:-1])
+    return lines[:-1], lines[-1]["summary"]
+
+
+@pytest.mark.timeout(60)
+def test_jsonl_count_every_line_matches_the_board():
+    with SimulatedBoard(seed=3) as board:
+        board.inject(Fault.ENCODER_STATUS, joint=2, flag="lin", count=500)
+        proc = run_monitor(["--port", board.link, "--rate", "200", "--count", "150", "--jsonl"])
+        assert proc.returncode == 0, proc.stderr
+        time.sleep(0.2)
+        assert not board.streaming  # STOP was sent
+        sent = {s.seq: s for s in board.sent if s.intact}
+    rows, summary = parse_jsonl(proc.stdout)
+    assert len(rows) == 150 == summary["samples"]
+    seqs = [r["seq"] for r in rows]
+    assert seqs == list(range(seqs[0], seqs[0] + 150))
+    for r in rows:
+        s = sent[r["seq"]]
+        assert r["t_us"] == s.t_us and r["words"] == list(s.words)
+        assert r["valid"] == [True, True, False] and r["angles_deg"][2] is None
+        assert all(isinstance(a, float) for a in r["angles_deg"][:2])
+        assert all(isinstance(c, int) for c in r["counts"])
+    assert summary["invalid_readings"] == 150
+    for key in ("crc_errors", "lost_samples", "board_resets", "reconnects"):
+        assert summary[key] == 0
+
+
+@pytest.mark.timeout(60)
+def test_jsonl_keeps_going_across_reset_and_unplug():
+    with SimulatedBoard(seed=4) as board:
+        env = dict(os.environ)
+        env.pop("ARMCAL_CONFIG", None)
+        proc = subprocess.Popen(
+            MONITOR + ["--port", board.link, "--rate", "100", "--duration", "6", "--jsonl"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+            stdin=subprocess.DEVNULL,
+        )
+        try:
+            deadline = time.monotonic() + 15
+            while not board.streaming:
+                assert time.monotonic() < deadline and proc.poll() is None
+                time.sleep(0.05)
+            time.sleep(0.8)
+            board.inject(Fault.BIT_FLIP, count=2)
+            time.sleep(0.5)
+            board.inject(Fault.RESET, reason=BootReason.BROWN_OUT)
+            time.sleep(1.0)
+            board.inject(Fault.UNPLUG, seconds=1.0)
+            out, err = proc.communicate(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+        expected = [s.seq for s in board.sent if s.intact and s.flags & 1]
+    assert proc.returncode == 0, err
+    rows, summary = parse_jsonl(out)
+    assert [r["seq"] for r in rows] == expected
+    assert summary["samples"] == len(expected)
+    assert summary["crc_errors"] == 2 and summary["lost_samples"] == 2
+    assert summary["board_resets"] >= 1 and summary["reconnects"] == 1
+    assert "board reset (brown-out)" in err and "board back on" in err
+
+
+@pytest.mark.timeout(30)
+def test_missing_port_is_one_line_and_nonzero(tmp_path):
+    t0 = time.monotonic()
+    proc = run_monitor(["--port", str(tmp_path / "ttyGONE"), "--jsonl"])
+    assert proc.returncode != 0 and proc.stdout == ""
+    assert proc.stderr.count("\n") == 1 and "ttyGONE" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert time.monotonic() - t0 < 15
+
+
+@pytest.mark.timeout(30)
+def test_silent_port_is_one_line_and_nonzero():
+    master, slave = os.openpty()
+    try:
+        proc = run_monitor(["--port", os.ttyname(slave), "--count", "5"])
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert proc.returncode == 7, proc.stderr  # BoardTimeout
+    assert proc.stderr.count("\n") == 1 and "did not answer IDENT" in proc.stderr
+
+
+@pytest.mark.timeout(60)
+def test_human_view_prints_plain_lines_when_not_a_tty():
+    with SimulatedBoard(seed=5) as board:
+        proc = run_monitor(["--port", board.link, "--rate", "100", "--count", "10"])
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert len(lines) == 11 and lines[-1].startswith("summary: ")
+    assert all(line.startswith("seq ") and "angles_deg" in line for line in lines[:-1])
+    assert "\r" not in proc.stdout
