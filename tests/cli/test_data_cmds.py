@@ -391,3 +391,19 @@ def test_station_and_database_come_from_the_config_file(tmp_path, capsys, monkey
     assert rc == 0 and str(db) in out
     with open_store(db) as s:
         assert s.poses()[0].z_m == pytest.approx(0.020)
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize(
+    "argv,fragment",
+    [
+        (["import"], "required: FILE.csv"),
+        (["calibrate", "--seed", "x"], "invalid int value"),
+        (["predict", "--nominal", "--calibration", "3", "--csv", "c.csv"], "not allowed with"),
+    ],
+)
+def test_usage_errors_are_one_line(argv, fragment):
+    r = _armcal(*argv)
+    assert r.returncode == 2 and r.stdout == ""
+    line = _one_line(r.stderr)
+    assert fragment in line and "--help" in line
