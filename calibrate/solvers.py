@@ -44,8 +44,8 @@ class SolverResult:
         Wall time of the solver.
     converged : bool
         ``lm``: scipy's convergence test passed; swarms: the run completed
-        with the swarm collapsed (best cost unchanged to 1e-6 relative over
-        the last 10% of iterations).
+        with the best cost settled (it improved by at most 0.1% over the
+        last 10% of iterations); a polished run reports lm's test.
     message : str
     """
 

@@ -92,7 +92,7 @@ class _Tracker:
     def result(self, iterations: int, name: str) -> SolverResult:
         hist = np.array(self.history)
         tail = hist[-max(2, len(hist) // 10):] if len(hist) else hist
-        converged = bool(len(tail) > 1 and tail[0] - tail[-1] <= 1e-6 * max(tail[-1], 1e-12))
+        converged = bool(len(tail) > 1 and tail[0] - tail[-1] <= 1e-3 * max(tail[-1], 1e-12))
         x = self.space.to_x(self.best_u[None, :])[0]
         return SolverResult(
             x=x, cost=self.problem.cost(x), history=hist,

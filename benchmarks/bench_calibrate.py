@@ -1,0 +1,135 @@
+"""Benchmark of the calibration methods against naive baselines, same process.
+
+Run:  python3 benchmarks/bench_calibrate.py [--quick]
+
+For 12 and 200 simulated poses (a perturbed arm, 10-bit truncated readings
+at plate holes, both elbows, all heights) it prints each method's wall time,
+final cost (Eq. 3, mm^2), evaluations and held-out ΣRMS, unpolished and
+polished, next to:
+
+* lm baseline: scipy ``least_squares`` with a numeric (2-point) Jacobian and
+  a residual that loops over the poses in Python;
+* swarm baseline: the same swarm code and seed, but the cost evaluated one
+  particle at a time (a loop over particles, each vectorised over poses).
+
+Targets: lm < 10 ms at 200 poses and >= 10x faster than its baseline; each
+swarm < 0.2 s at the paper's iteration counts, unpolished within 5% of lm's
+cost, polished within 0.1%.  Times are the median of a few repeats.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import least_squares
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from calibrate.fit import METHODS, run_calibration  # noqa: E402
+from calibrate.identify import analyse  # noqa: E402
+from calibrate.kinematics import forward_kinematics_m, counts_to_angles_deg  # noqa: E402
+from calibrate.params import N_PARAMS, free_mask, nominal_vector  # noqa: E402
+from calibrate.problem import Problem  # noqa: E402
+from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses  # noqa: E402
+from calibrate.solvers import solve  # noqa: E402
+from calibrate.station import StationConfig  # noqa: E402
+
+PAPER_ITERATIONS = {"pso": 400, "ga": 800, "qpso": 400, "sapso": 108}
+
+
+class LoopProblem(Problem):
+    """The same problem with the swarm evaluated particle by particle."""
+
+    def swarm_cost(self, xs):
+        return np.array([self.cost(x) for x in np.atleast_2d(xs)])
+
+
+def baseline_lm(problem: Problem):
+    """least_squares, 2-point numeric Jacobian, residuals by a per-pose loop."""
+    start = time.perf_counter()
+    x0 = problem.x_of(problem.base)
+
+    def residuals(x):
+        params = problem.params_of(x)
+        out = []
+        for count, target in zip(problem.counts, problem.targets_m):
+            angles = counts_to_angles_deg(count[None, :], params[12:15], problem.signs, problem.counts_per_turn)
+            out.append((target - forward_kinematics_m(params, angles)[0]) * 1000.0)
+        return np.concatenate(out)
+
+    res = least_squares(residuals, x0, jac="2-point", method="lm", xtol=1e-12, ftol=1e-12, gtol=1e-12)
+    return time.perf_counter() - start, float(2 * res.cost), int(res.nfev)
+
+
+def timed(fn, repeats):
+    runs = [fn() for _ in range(repeats)]
+    return statistics.median(r.elapsed_s for r in runs), runs[0]
+
+
+def bench(n_poses: int, repeats: int, quick: bool) -> None:
+    station = StationConfig()
+    rng = np.random.default_rng(2011)
+    true = perturbed_arm(station, rng)
+    counts, targets = simulate_poses(true, station, capture_plan(station, n_poses, rng), rng)
+    nominal = nominal_vector(station)
+    full = Problem(counts, targets, nominal, np.arange(N_PARAMS))
+    ident = analyse(full.jacobian_mm(full.x_of(nominal)), free_mask("full"), n_poses)
+    idx = np.flatnonzero(ident.identified)
+    problem = Problem(counts, targets, nominal, idx)
+    loop_problem = LoopProblem(counts, targets, nominal, idx)
+
+    print(f"\n== {n_poses} poses, {len(idx)} identified parameters, nominal cost "
+          f"{problem.cost(problem.x_of(nominal)):.1f} mm^2 ==")
+    head = f"{'method':<14}{'wall ms':>10}{'cost mm^2':>14}{'vs lm':>10}{'evals':>9}{'held-out ΣRMS mm':>19}"
+    print(head)
+    print("-" * len(head))
+
+    solve("lm", problem, np.random.default_rng(0))  # warm-up
+    lm_t, lm = timed(lambda: solve("lm", problem, np.random.default_rng(0)), max(repeats, 5))
+    holdout = {}
+    for method in METHODS:
+        for pol in ((False,) if method == "lm" else (False, True)):
+            rep = run_calibration(counts, targets, station, method=method, seed=1, polish=pol)
+            holdout[(method, pol)] = rep.holdout_sum_rms_m
+
+    def row(label, wall_s, cost, evals, hold):
+        hold_txt = "-" if hold is None else f"{hold * 1e3:.4f}"
+        print(f"{label:<14}{wall_s * 1e3:>10.2f}{cost:>14.4f}{cost / lm.cost:>10.5f}{evals:>9d}{hold_txt:>19}")
+
+    row("lm", lm_t, lm.cost, lm.evaluations, holdout[("lm", False)])
+    base_t, base_cost, base_nfev = baseline_lm(problem)
+    row("  baseline", base_t, base_cost, base_nfev, None)
+    print(f"  -> lm is {base_t / lm_t:.1f}x faster than least_squares + numeric Jacobian + per-pose loop")
+
+    for method in METHODS[1:]:
+        iters = PAPER_ITERATIONS[method]
+        t_plain, plain = timed(lambda: solve(method, problem, np.random.default_rng(1)), repeats)
+        t_pol, pol = timed(lambda: solve(method, problem, np.random.default_rng(1), polish=True), repeats)
+        row(f"{method} ({iters})", t_plain, plain.cost, plain.evaluations, holdout[(method, False)])
+        row(f"{method}+polish", t_pol, pol.cost, pol.evaluations, holdout[(method, True)])
+        if quick and n_poses > 12:
+            continue
+        start = time.perf_counter()
+        loop = solve(method, loop_problem, np.random.default_rng(1))
+        t_loop = time.perf_counter() - start
+        row("  baseline", t_loop, loop.cost, loop.evaluations, None)
+        print(f"  -> vectorised {method} is {t_loop / t_plain:.1f}x faster than a per-particle loop")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="one repeat, swarm baselines at 12 poses only")
+    args = ap.parse_args(argv)
+    repeats = 1 if args.quick else 3
+    for n in (12, 200):
+        bench(n, repeats, args.quick)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

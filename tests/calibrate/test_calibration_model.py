@@ -1,0 +1,85 @@
+"""The model pieces under the fit: Jacobian, swarm cost, solver contract."""
+
+import numpy as np
+import pytest
+
+from calibrate.identify import analyse
+from calibrate.jacobian import tip_jacobian
+from calibrate.kinematics import tip_from_counts_m
+from calibrate.params import N_PARAMS, free_mask, nominal_vector
+from calibrate.problem import Problem
+from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
+from calibrate.solvers import SolverResult, solve
+from calibrate.station import StationConfig
+
+STATION = StationConfig()
+NOMINAL = nominal_vector(STATION)
+
+
+@pytest.fixture(scope="module")
+def data():
+    rng = np.random.default_rng(99)
+    true = perturbed_arm(STATION, rng, perturb_de=True)
+    counts, targets = simulate_poses(true, STATION, capture_plan(STATION, 40, rng), rng)
+    return true, counts, targets
+
+
+@pytest.mark.parametrize("signs", [(1, 1, 1), (-1, 1, -1)])
+def test_analytic_jacobian_matches_finite_differences(data, signs):
+    true, counts, _ = data
+    jac = tip_jacobian(true, counts, signs)
+    assert jac.shape == (40, 3, N_PARAMS)
+    for j in range(N_PARAMS):
+        h = 1e-6
+        dp = np.zeros(N_PARAMS)
+        dp[j] = h
+        fd = (tip_from_counts_m(true + dp, counts, signs) - tip_from_counts_m(true - dp, counts, signs)) / (2 * h)
+        np.testing.assert_allclose(jac[:, :, j], fd, atol=1e-8, err_msg=f"parameter {j}")
+
+
+def test_swarm_cost_equals_the_direct_sum(data):
+    true, counts, targets = data
+    problem = Problem(counts, targets, NOMINAL, np.arange(N_PARAMS))
+    rng = np.random.default_rng(0)
+    xs = problem.x_of(true) + rng.normal(0, 0.5, (25, N_PARAMS))
+    direct = np.array([problem.cost(x) for x in xs])
+    np.testing.assert_allclose(problem.swarm_cost(xs), direct, rtol=1e-9)
+    np.testing.assert_allclose(problem.swarm_cost_direct(xs), direct, rtol=1e-9)
+
+
+def _problem(data):
+    _, counts, targets = data
+    full = Problem(counts, targets, NOMINAL, np.arange(N_PARAMS))
+    ident = analyse(full.jacobian_mm(full.x_of(NOMINAL)), free_mask("full"), len(counts))
+    return Problem(counts, targets, NOMINAL, np.flatnonzero(ident.identified))
+
+
+@pytest.mark.parametrize("method", ["lm", "pso", "ga", "qpso", "sapso"])
+def test_solver_contract(data, method):
+    problem = _problem(data)
+    calls = []
+    settings = {} if method == "lm" else {"iterations": 60}
+    res = solve(method, problem, np.random.default_rng(5), callback=lambda k, c: calls.append((k, c)),
+                **settings)
+    assert isinstance(res, SolverResult)
+    assert res.cost == pytest.approx(problem.cost(res.x))
+    assert np.all(np.diff(res.history) <= 0) and res.history[-1] == pytest.approx(res.cost)
+    assert len(calls) == len(res.history) and calls[-1][1] == res.history[-1]
+    assert res.evaluations >= res.iterations > 0 and res.elapsed_s > 0
+    again = solve(method, problem, np.random.default_rng(5), **settings)
+    np.testing.assert_array_equal(again.x, res.x)  # seeded: reproducible
+
+
+def test_callback_can_stop_a_swarm(data):
+    problem = _problem(data)
+    res = solve("pso", problem, np.random.default_rng(1), callback=lambda k, c: k >= 7)
+    assert res.iterations == 7 and len(res.history) == 7
+
+
+@pytest.mark.parametrize("method", ["pso", "ga", "qpso", "sapso"])
+def test_polish_reaches_lm(data, method):
+    problem = _problem(data)
+    lm = solve("lm", problem, np.random.default_rng(0))
+    res = solve(method, problem, np.random.default_rng(2), polish=True, iterations=40)
+    assert res.cost <= lm.cost * 1.001
+    assert "polished" in res.message

@@ -1,0 +1,177 @@
+"""Solvers: perturb a known arm, simulate 10-bit readings at plate holes, fit.
+
+The quantisation floor is the error of the *true* arm on the same truncated
+readings, with each encoder zero moved by the half count that truncation
+biases every reading by (the fitted zeros absorb exactly that).  It is what
+a perfect calibration would achieve on poses it has never seen.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from calibrate.errors import CalibrationError, InputError
+from calibrate.fit import (
+    METHODS, CalibrationReport, evaluate_params, predict_tip_m, run_calibration, tip_uncertainty_m,
+)
+from calibrate.params import INDEX, ZERO, nominal_vector
+from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
+from calibrate.station import StationConfig
+
+STATION = StationConfig()
+NOMINAL = nominal_vector(STATION)
+HALF_COUNT_DEG = 0.5 * 360.0 / 1024
+
+
+def floor_params(true_params, station=STATION):
+    p = true_params.copy()
+    p[ZERO] += HALF_COUNT_DEG * np.asarray(station.encoders.signs)
+    return p
+
+
+@pytest.fixture(scope="module")
+def arm60():
+    rng = np.random.default_rng(2011)
+    true = perturbed_arm(STATION, rng)
+    counts, targets = simulate_poses(true, STATION, capture_plan(STATION, 60, rng), rng)
+    floor = evaluate_params(floor_params(true), counts, targets, STATION)["sum_rms_m"]
+    return true, counts, targets, floor
+
+
+@pytest.fixture(scope="module")
+def lm60(arm60):
+    _, counts, targets, _ = arm60
+    return run_calibration(counts, targets, STATION, method="lm")
+
+
+@pytest.fixture(scope="module", params=METHODS)
+def fitted(request, arm60):
+    _, counts, targets, _ = arm60
+    return run_calibration(counts, targets, STATION, method=request.param, seed=3)
+
+
+def test_every_method_beats_nominal_on_held_out_poses(fitted):
+    assert fitted.holdout_sum_rms_m is not None
+    assert fitted.holdout_sum_rms_m < 0.5 * fitted.sum_rms_nominal_m
+    assert fitted.sum_rms_estimated_m < fitted.sum_rms_nominal_m
+    assert np.all(fitted.improvement_pct > 0)
+
+
+def test_every_method_reaches_lms_cost(fitted, lm60):
+    assert fitted.final_cost <= lm60.final_cost * 1.03
+    assert fitted.final_cost >= lm60.final_cost * (1 - 1e-6)  # lm is the least-squares optimum
+
+
+def test_lm_full_reaches_the_quantisation_floor(lm60, arm60):
+    *_, floor = arm60
+    assert lm60.holdout_sum_rms_m <= 1.10 * floor
+    assert lm60.converged
+
+
+def test_fitted_parameters_agree_with_the_true_arm_within_their_errors(lm60, arm60):
+    true = floor_params(arm60[0])
+    est, std = lm60.estimated, lm60.std
+    # d2 stands for d2 + d3 + de (the others are held at nominal)
+    expected = true.copy()
+    expected[INDEX["d2"]] = true[8 + 1:12].sum() - NOMINAL[10] - NOMINAL[11]
+    ident = lm60.identified
+    z = np.abs(est - expected)[ident] / std[ident]
+    assert np.all(z < 5), dict(zip(np.flatnonzero(ident), z.round(2)))
+
+
+def test_identifiability_at_the_nominal_arm(lm60):
+    assert lm60.identified.sum() == 12
+    for name in ("alpha3", "d3", "de"):
+        assert not lm60.identified[INDEX[name]]
+        assert np.isnan(lm60.std[INDEX[name]])
+        assert lm60.estimated[INDEX[name]] == NOMINAL[INDEX[name]]
+    assert "d2 + d3 + de" in lm60.identified_combinations
+    assert any("alpha3" in n and "no effect" in n for n in lm60.notes)
+    assert 1 < lm60.condition_number < 1e3
+    assert np.all(lm60.covariance[INDEX["d3"]] == 0)
+
+
+def test_paper12_holds_the_zeros(arm60):
+    _, counts, targets, _ = arm60
+    rep = run_calibration(counts, targets, STATION, param_set="paper12", holdout=False)
+    assert rep.identified.sum() == 9
+    assert np.all(rep.estimated[ZERO] == NOMINAL[ZERO])
+    assert rep.holdout_sum_rms_m is None and "not requested" in rep.holdout_note
+
+
+def test_fewer_than_four_poses_is_refused(arm60):
+    _, counts, targets, _ = arm60
+    with pytest.raises(CalibrationError, match=r"only 3 poses.*4 are needed"):
+        run_calibration(counts[:3], targets[:3], STATION)
+
+
+def test_four_poses_fit_only_what_they_determine(arm60):
+    _, counts, targets, _ = arm60
+    rep = run_calibration(counts[:4], targets[:4], STATION)
+    assert rep.identified.sum() == 11
+    assert any("only 4 poses" in n and "held at nominal" in n for n in rep.notes)
+    assert rep.holdout_sum_rms_m is None and "too few poses" in rep.holdout_note
+    assert np.all(np.isfinite(rep.std[rep.identified]))
+
+
+def test_bad_inputs():
+    counts = np.full((6, 3), 512)
+    targets = np.zeros((6, 3))
+    with pytest.raises(InputError, match="unknown method 'newton'"):
+        run_calibration(counts, targets, STATION, method="newton")
+    with pytest.raises(InputError, match="parameter set"):
+        run_calibration(counts, targets, STATION, param_set="all")
+    bad = targets.copy()
+    bad[2, 1] = np.nan
+    with pytest.raises(CalibrationError, match="non-finite"):
+        run_calibration(counts, bad, STATION)
+    with pytest.raises(CalibrationError, match="shape"):
+        run_calibration(counts[:, :2], targets[:, :2], STATION)
+
+
+def test_small_data_uses_leave_one_out(arm60):
+    _, counts, targets, _ = arm60
+    rep = run_calibration(counts[:9], targets[:9], STATION)
+    assert "leave-one-out" in rep.holdout_note and rep.holdout_sum_rms_m > 0
+
+
+def test_report_round_trips_through_json(lm60, arm60):
+    d = json.loads(json.dumps(lm60.to_dict()))
+    for key in ("method", "params", "n_poses", "rms_nominal_m", "rms_estimated_m", "sum_rms_nominal_m",
+                "sum_rms_estimated_m", "improvement_pct", "sum_improvement_pct", "holdout_sum_rms_m",
+                "iterations", "evaluations", "elapsed_s", "final_cost", "parameters"):
+        assert key in d
+    assert d["parameters"]["a0"]["unit"] == "m" and d["parameters"]["zero1"]["unit"] == "deg"
+    assert d["parameters"]["alpha3"]["std"] is None and not d["parameters"]["alpha3"]["identified"]
+    back = CalibrationReport.from_dict(d)
+    _, counts, _, _ = arm60
+    np.testing.assert_allclose(predict_tip_m(back.estimated, counts, STATION),
+                               predict_tip_m(lm60.estimated, counts, STATION), atol=1e-12)
+    np.testing.assert_allclose(back.covariance, lm60.covariance)
+
+
+def test_tip_uncertainty_is_small_and_consistent(lm60, arm60):
+    _, counts, _, _ = arm60
+    sigma = tip_uncertainty_m(lm60.estimated, lm60.covariance, counts, STATION)
+    assert sigma.shape == (60, 3)
+    assert np.all(sigma >= 0) and np.all(sigma < 1e-3)
+    assert np.all(tip_uncertainty_m(lm60.estimated, np.zeros((15, 15)), counts, STATION) == 0)
+
+
+def test_robust_loss_resists_an_outlier(arm60):
+    true, counts, targets, _ = arm60
+    spoiled = targets.copy()
+    spoiled[5] += [0.0, 0.0, 0.015]  # tip seated on the wrong gauge block
+    plain = run_calibration(counts, spoiled, STATION, holdout=False)
+    robust = run_calibration(counts, spoiled, STATION, loss="huber", holdout=False)
+    clean = np.delete(np.arange(60), 5)
+    reference = run_calibration(counts[clean], targets[clean], STATION, holdout=False)
+    plain_err, robust_err, best = (
+        evaluate_params(r.estimated, counts[clean], targets[clean], STATION)["sum_rms_m"]
+        for r in (plain, robust, reference)
+    )
+    assert plain_err > 1.05 * best  # the outlier drags the plain fit
+    assert robust_err < 1.02 * best  # huber all but ignores it
+    swarm = run_calibration(counts, spoiled, STATION, method="pso", loss="huber", holdout=False)
+    assert any("lm only" in n for n in swarm.notes)
