@@ -43,6 +43,10 @@ class Settings(BaseModel):
     rate_hz: int = Field(100, gt=0)
     settle_s: float = Field(0.3, gt=0)
     settle_timeout_s: float = Field(10.0, gt=0)
+    # a capture tag is refused when the tip, predicted from the reading, is
+    # farther than this from the named hole (active calibration / nominal model)
+    tag_tolerance_mm: float = Field(6.0, gt=0)
+    tag_tolerance_nominal_mm: float = Field(15.0, gt=0)
     station: StationConfig = StationConfig()
 
 

@@ -1,0 +1,132 @@
+"""``armcal serve``, ``armcal capture`` and ``armcal status``.
+
+``serve`` runs the acquisition daemon in the foreground (systemd runs it as
+``Type=notify``); ``capture`` and ``status`` talk to it over its socket.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+from calibrate.errors import InputError
+from daq.ipc import CaptureRefused, DaemonClient
+from daq.settings import load_settings
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    p = sub.add_parser("serve", parents=[common], help="run the acquisition daemon (owns the board)",
+                       description="Open the board, stream, and serve capture clients on a local socket.")
+    p.add_argument("--port", help="the board: device path, /dev/serial/by-id/... or a pyserial URL ($ARMCAL_PORT)")
+    p.add_argument("--db", help="the station database ($ARMCAL_DB)")
+    p.add_argument("--socket", metavar="PATH", help="the daemon's Unix socket ($ARMCAL_SOCKET)")
+    p.add_argument("--rate", type=int, metavar="HZ", help="streaming rate ($ARMCAL_RATE_HZ, default 100)")
+    p.add_argument("--operator", help="operator of the first capture session")
+    p.add_argument("--verbose", action="store_true", help="log debug lines too")
+    p.set_defaults(func=cmd_serve)
+
+    c = sub.add_parser("capture", parents=[common], help="capture tagged poses through the daemon",
+                       description="Without --hole: an interactive session at the arm. With --hole and "
+                                   "--height: one capture for scripts (exit 0 when stored).")
+    c.add_argument("--socket", metavar="PATH", help="the daemon's socket ($ARMCAL_SOCKET)")
+    c.add_argument("--operator", help="who is capturing (recorded with the session)")
+    c.add_argument("--hole", help="plate hole, like C7")
+    c.add_argument("--height", type=float, metavar="MM", help="plate height in mm (0, 40 or 80)")
+    c.add_argument("--elbow", choices=("up", "down"), help="elbow configuration (default: read from the arm)")
+    c.add_argument("--force", action="store_true",
+                   help="store the pose even though it does not match the named hole (recorded as forced)")
+    c.add_argument("--note", help="free text stored with the pose")
+    c.add_argument("--json", action="store_true", help="print the stored pose as JSON")
+    c.set_defaults(func=cmd_capture)
+
+    s = sub.add_parser("status", parents=[common], help="daemon and board health, poses, active calibration")
+    s.add_argument("--socket", metavar="PATH", help="the daemon's socket ($ARMCAL_SOCKET)")
+    s.add_argument("--json", action="store_true", help="print the status as JSON")
+    s.set_defaults(func=cmd_status)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import logging
+
+    from daq.daemon import Daemon, configure_logging
+
+    settings = load_settings(args.config, db=args.db, socket=args.socket, port=args.port, rate_hz=args.rate)
+    configure_logging(level=logging.DEBUG if args.verbose else logging.INFO)
+    return Daemon(settings, operator=args.operator).run()
+
+
+def describe_pose(result: dict[str, Any]) -> str:
+    """One line for a stored pose."""
+    p = result["pose"]
+    counts = " ".join(str(p[f"count{i}"]) for i in (1, 2, 3))
+    forced = " FORCED" if p.get("forced") else ""
+    possible = "calibration possible" if result.get("calibration_possible") else "calibration needs at least 4 poses"
+    return (
+        f"stored pose {p['id']}{forced}: {p['hole']} at {p['height_mm']:g} mm, elbow {p['elbow']} "
+        f"(counts {counts}; {p['window_n']} readings, spread {p['window_spread_counts']} count; "
+        f"tip {result['distance_mm']:.1f} mm from the hole, {result['model']} model); "
+        f"{result['session_poses']} in this session, {result['pose_count']} stored, {possible}"
+    )
+
+
+def cmd_capture(args: argparse.Namespace) -> int:
+    settings = load_settings(args.config, socket=args.socket)
+    if args.hole is None:
+        if args.height is not None or args.elbow or args.force:
+            raise InputError("--height, --elbow and --force need --hole")
+        from daq.cli.capture_session import run_session
+
+        return run_session(settings, operator=args.operator)
+    if args.height is None:
+        raise InputError("--hole needs --height (plate height in mm, like 40)")
+    with DaemonClient(settings.socket) as client:
+        try:
+            result = client.request(
+                "capture", timeout_s=settings.settle_timeout_s + 15.0, hole=args.hole,
+                height_mm=args.height, elbow=args.elbow, operator=args.operator,
+                force=args.force or None, note=args.note,
+            )
+        except CaptureRefused as err:
+            if args.json:
+                print(json.dumps({"stored": False, "reason": str(err), **err.detail}))
+            raise
+    if args.json:
+        print(json.dumps({"stored": True, **result}))
+    else:
+        print(describe_pose(result))
+    return 0
+
+
+def format_status(st: dict[str, Any]) -> str:
+    """The status as a few human lines."""
+    d, b, p, c = st["daemon"], st["board"], st["poses"], st["calibration"]
+    info = b.get("info") or {}
+    stats = b.get("stats") or {}
+    counters = ", ".join(f"{k} {v}" for k, v in stats.items() if not isinstance(v, dict))
+    lines = [
+        f"daemon: pid {d['pid']}, up {d['uptime_s']:.0f} s, socket {d['socket']}, "
+        f"{d['clients']} client(s), {d['dropped_events']} stream event(s) dropped",
+        f"board: {'connected' if b['connected'] else 'NOT CONNECTED'} on {b['port']}, serial "
+        f"{info.get('serial')}, firmware {info.get('firmware')}"
+        + (f", last reading {b['last_reading_age_s']:.2f} s ago" if b.get("last_reading_age_s") is not None else ""),
+        f"link: {counters or 'no counters'}",
+        f"poses: {p['stored']} stored ({p['session']} this session, operator {d['operator']}); "
+        + ("calibration possible" if p["calibration_possible"] else "calibration needs at least 4 poses"),
+        f"db: {d['db']}",
+        "calibration: none active (nominal model)" if c is None else
+        f"calibration: {c['id']} active since {c['activated_utc']} ({c['method']}, {c['param_set']}, "
+        f"{c['n_poses']} poses)",
+    ]
+    return "\n".join(lines)
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    settings = load_settings(args.config, socket=args.socket)
+    with DaemonClient(settings.socket) as client:
+        st = client.request("status")
+    if args.json:
+        print(json.dumps(st, indent=2))
+    else:
+        print(format_status(st))
+    return 0

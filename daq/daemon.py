@@ -1,0 +1,526 @@
+"""The acquisition daemon: owns the board, keeps recent readings, serves clients.
+
+``armcal serve`` runs one :class:`Daemon`.  It opens the board through
+:class:`daq.driver.BoardDriver` (which reopens the port by itself after an
+unplug and restarts streaming after a board reset), keeps the last few
+seconds of readings, and serves clients on a local Unix socket with the
+JSON-lines protocol of :mod:`daq.ipc`.
+
+Threads: the driver's reading thread only appends to a deque; one thread
+accepts clients; each client has a reader thread (requests and replies) and a
+writer thread draining a bounded queue of stream events, so a slow or dead
+client loses its own events (counted) and never holds up acquisition or the
+other clients.  Captures are serialised by a lock; each tagged pose is
+committed to the database before its reply is sent.
+
+Logging goes to stderr, one line per event with a ``<N>`` syslog priority
+prefix that journald reads; readiness is told to systemd through
+``$NOTIFY_SOCKET`` when it is set.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import fcntl
+import logging
+import os
+import queue
+import signal
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from calibrate.errors import ArmcalError, ConfigError, InputError, TransportError
+from daq import daemon_ops
+from daq.ipc import PROTOCOL_VERSION, decode_message, encode_message, error_payload
+from daq.settings import Settings
+from daq.storage import open_store
+
+log = logging.getLogger("armcal.daemon")
+
+WINDOW_S = 10.0  # seconds of readings kept
+SUBSCRIBER_QUEUE = 64
+SEND_TIMEOUT_S = 10.0  # a client that takes nothing for this long is dropped
+SEND_BUFFER_BYTES = 32768  # per client: a stalled subscriber fills it quickly, then loses events
+MAX_SUBSCRIBE_HZ = 30.0
+
+_SYSLOG_PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3, logging.CRITICAL: 2}
+
+
+class JournalFormatter(logging.Formatter):
+    """``<N>message``: one line, a syslog priority prefix, no colour."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        prio = _SYSLOG_PRIORITY.get(record.levelno, 6)
+        text = record.getMessage().replace("\n", " ")
+        return f"<{prio}>{text}"
+
+
+def configure_logging(stream=None, level: int = logging.INFO) -> None:
+    """Send the daemon's log to stderr in the journald-friendly form."""
+    handler = logging.StreamHandler(stream or sys.stderr)
+    handler.setFormatter(JournalFormatter())
+    root = logging.getLogger("armcal")
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+    root.propagate = False
+
+
+def sd_notify(message: str) -> bool:
+    """Send ``message`` (e.g. ``"READY=1"``) to systemd, if ``$NOTIFY_SOCKET`` is set."""
+    addr = os.environ.get("NOTIFY_SOCKET")
+    if not addr:
+        return False
+    if addr.startswith("@"):
+        addr = "\0" + addr[1:]
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+            s.sendto(message.encode(), addr)
+        return True
+    except OSError as err:
+        log.warning("cannot notify systemd at %s: %s", os.environ.get("NOTIFY_SOCKET"), err)
+        return False
+
+
+def as_dict(obj: Any) -> dict[str, Any]:
+    """A plain dict of a dataclass, pydantic model or simple object (for JSON)."""
+    if obj is None:
+        return {}
+    if dataclasses.is_dataclass(obj):
+        return dataclasses.asdict(obj)
+    if hasattr(obj, "model_dump"):
+        return obj.model_dump()
+    if hasattr(obj, "_asdict"):
+        return obj._asdict()
+    return {k: v for k, v in vars(obj).items() if not k.startswith("_")}
+
+
+class _Client:
+    """One connected client: its socket, send lock and bounded event queue."""
+
+    def __init__(self, daemon: Daemon, sock: socket.socket, number: int):
+        self.daemon = daemon
+        self.sock = sock
+        self.number = number
+        self.send_lock = threading.Lock()
+        self.events: queue.Queue[bytes | None] = queue.Queue(SUBSCRIBER_QUEUE)
+        self.subscribed = False
+        self.period_s = 0.2
+        self.next_due = 0.0
+        self.dropped = 0
+        self.closed = threading.Event()
+
+    def send(self, obj: dict[str, Any]) -> None:
+        data = encode_message(obj)
+        with self.send_lock:
+            self.sock.sendall(data)
+
+    def offer(self, data: bytes) -> None:
+        """Queue a stream event; drop it (and count) when the client is behind."""
+        try:
+            self.events.put_nowait(data)
+        except queue.Full:
+            self.dropped += 1
+            self.daemon.dropped_events += 1
+
+    def close(self) -> None:
+        if self.closed.is_set():
+            return
+        self.closed.set()
+        try:
+            self.events.put_nowait(None)
+        except queue.Full:
+            pass
+        try:
+            self.sock.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+        self.sock.close()
+
+    def run_reader(self) -> None:
+        try:
+            self.send(self.daemon.greeting())
+            with self.sock.makefile("rb") as fh:
+                while not self.closed.is_set():
+                    line = fh.readline(1 << 20)
+                    if not line:
+                        break
+                    if not line.strip():
+                        continue
+                    self.send(self.daemon.handle_line(line, self))
+        except OSError:
+            pass
+        finally:
+            self.close()
+            self.daemon.forget(self)
+
+    def run_writer(self) -> None:
+        while not self.closed.is_set():
+            data = self.events.get()
+            if data is None:
+                break
+            try:
+                with self.send_lock:
+                    self.sock.sendall(data)
+            except OSError:
+                self.close()
+                break
+
+
+class Daemon:
+    """The acquisition daemon.
+
+    Parameters
+    ----------
+    settings : Settings
+        Port, baud, rate, database, socket, settle and tag tolerances, station.
+    operator : str, optional
+        Operator of the first capture session.
+    driver_factory : callable, optional
+        ``driver_factory(port, baud=, station=, rate_hz=, on_sample=, on_event=)``
+        returning a :class:`daq.driver.BoardDriver`-like object (tests).
+    """
+
+    def __init__(self, settings: Settings, operator: str | None = None,
+                 driver_factory: Callable[..., Any] | None = None):
+        self.settings = settings
+        self.station = settings.station
+        self.operator = operator
+        self._driver_factory = driver_factory
+        self.socket_path = Path(settings.socket)
+        self.lock_path = self.socket_path.with_name(self.socket_path.name + ".lock")
+        self.readings: collections.deque = collections.deque(maxlen=int(WINDOW_S * settings.rate_hz) + 16)
+        self._readings_lock = threading.Lock()
+        self.stop_event = threading.Event()
+        self.capture_lock = threading.Lock()
+        self.clients: set[_Client] = set()
+        self._clients_lock = threading.Lock()
+        self._client_number = 0
+        self.dropped_events = 0
+        self.board_events: collections.Counter = collections.Counter()
+        self.started_monotonic = time.monotonic()
+        self.driver: Any = None
+        self.store: Any = None
+        self.session_id: int | None = None
+        self.session_operator: str | None = None
+        self._lock_fd: int | None = None
+        self._listener: socket.socket | None = None
+        self._socket_inode: int | None = None
+        self._threads: list[threading.Thread] = []
+
+    # ------------------------------------------------------------ lifecycle
+
+    def _take_lock(self) -> None:
+        self.socket_path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o660)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise TransportError(
+                f"another armcal daemon (pid {holder}) already serves {self.socket_path} "
+                f"(lock {self.lock_path})"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._lock_fd = fd
+
+    def _bind(self) -> None:
+        path = self.socket_path
+        if path.exists() or path.is_symlink():
+            probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            probe.settimeout(1.0)
+            try:
+                probe.connect(str(path))
+            except OSError:
+                path.unlink()  # a stale socket left by a killed daemon
+            else:
+                raise TransportError(f"a daemon already answers at {path}; stop it first")
+            finally:
+                probe.close()
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        old = os.umask(0o117)
+        try:
+            sock.bind(str(path))
+        except OSError as err:
+            sock.close()
+            raise TransportError(f"cannot create the socket {path}: {err.strerror}") from err
+        finally:
+            os.umask(old)
+        os.chmod(path, 0o660)
+        sock.listen(16)
+        sock.settimeout(0.5)
+        self._socket_inode = os.stat(path).st_ino
+        self._listener = sock
+
+    def _open_driver(self) -> None:
+        if not self.settings.port:
+            raise ConfigError("no board port: give --port, ARMCAL_PORT or 'port' in the [armcal] table")
+        factory = self._driver_factory
+        if factory is None:
+            from daq.driver import BoardDriver as factory  # noqa: N813
+        self.driver = factory(
+            self.settings.port, baud=self.settings.baud, station=self.station,
+            rate_hz=self.settings.rate_hz, on_sample=self._on_sample, on_event=self._on_event,
+        )
+        self.driver.open()
+        self.driver.start()
+
+    def start(self) -> None:
+        """Take the lock, open the database and the board, bind the socket, start serving.
+
+        Raises
+        ------
+        TransportError
+            Another daemon holds the socket or the board, or the board cannot be opened.
+        StorageError, ConfigError
+            The database cannot be used, or the settings are incomplete.
+        """
+        try:
+            self._take_lock()
+            self.store = open_store(self.settings.db)
+            self._open_driver()
+            self.new_session(self.operator)
+            self._bind()
+        except BaseException:
+            self.close()
+            raise
+        for target, name in ((self._accept_loop, "accept"), (self._broadcast_loop, "broadcast")):
+            t = threading.Thread(target=target, name=f"armcal-{name}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        info = self.board_info()
+        log.info(
+            "serving socket=%s db=%s port=%s board=%s firmware=%s rate_hz=%s session=%s",
+            self.socket_path, self.settings.db, self.settings.port, info.get("serial"),
+            info.get("firmware"), self.settings.rate_hz, self.session_id,
+        )
+        sd_notify(f"READY=1\nSTATUS=serving {self.socket_path}\nMAINPID={os.getpid()}")
+
+    def run(self) -> int:
+        """Start, serve until SIGTERM or SIGINT, stop cleanly; returns the exit code."""
+        def _stop(signum, _frame):
+            log.info("stopping on %s", signal.Signals(signum).name)
+            self.stop_event.set()
+
+        old = {s: signal.signal(s, _stop) for s in (signal.SIGTERM, signal.SIGINT)}
+        try:
+            self.start()
+            while not self.stop_event.wait(0.5):
+                pass
+        finally:
+            self.close()
+            for s, h in old.items():
+                signal.signal(s, h)
+        return 0
+
+    def close(self) -> None:
+        """Stop serving: remove the socket, end the session, close board and database."""
+        self.stop_event.set()
+        if self._listener is not None:
+            sd_notify("STOPPING=1")
+            self._listener.close()
+            self._listener = None
+            try:
+                if os.stat(self.socket_path).st_ino == self._socket_inode:
+                    self.socket_path.unlink()
+            except FileNotFoundError:
+                pass
+        with self._clients_lock:
+            clients = list(self.clients)
+        for c in clients:
+            c.close()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self._threads.clear()
+        if self.driver is not None:
+            for step in ("stop", "close"):
+                try:
+                    getattr(self.driver, step)()
+                except Exception as err:  # the board may already be gone
+                    log.warning("board %s failed while stopping: %s", step, err)
+            self.driver = None
+        if self.store is not None:
+            if self.session_id is not None:
+                self.store.end_session(self.session_id)
+                log.info("session %s ended", self.session_id)
+                self.session_id = None
+            self.store.close()
+            self.store = None
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)
+            self._lock_fd = None
+
+    def __enter__(self) -> Daemon:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------ the board
+
+    def _on_sample(self, reading: Any) -> None:
+        with self._readings_lock:
+            self.readings.append(reading)
+
+    def snapshot(self, n: int) -> list[Any]:
+        """The last ``n`` readings, oldest first."""
+        with self._readings_lock:
+            k = len(self.readings)
+            return [self.readings[i] for i in range(max(0, k - n), k)]
+
+    def log_capture(self, pose: Any, check: Any) -> None:
+        log.info(
+            "pose %s stored session=%s hole=%s height_mm=%g elbow=%s counts=%s window_n=%s "
+            "distance_mm=%.2f forced=%d",
+            pose.id, pose.session_id, pose.hole, pose.height_mm, pose.elbow, list(pose.counts),
+            pose.window_n, check.distance_m * 1e3, pose.forced,
+        )
+
+    def _on_event(self, kind: str, detail: dict[str, Any] | None = None) -> None:
+        self.board_events[kind] += 1
+        detail = detail or {}
+        level = logging.INFO if kind in ("reconnected",) else logging.WARNING
+        log.log(level, "board %s %s", kind, " ".join(f"{k}={v}" for k, v in detail.items()))
+        data = encode_message({"event": "board", "kind": kind, "detail": _jsonable(detail)})
+        with self._clients_lock:
+            subs = [c for c in self.clients if c.subscribed]
+        for c in subs:
+            c.offer(data)
+
+    def board_info(self) -> dict[str, Any]:
+        info = getattr(self.driver, "info", None)
+        if info is None:
+            return {}
+        out = as_dict(info)
+        out["firmware"] = getattr(info, "firmware", None)
+        return _jsonable(out)
+
+    # ------------------------------------------------------------ sessions
+
+    def new_session(self, operator: str | None) -> int:
+        """End the current capture session (if any) and start one for ``operator``."""
+        if self.session_id is not None:
+            self.store.end_session(self.session_id)
+            log.info("session %s ended", self.session_id)
+        info = self.board_info()
+        self.session_id = self.store.start_session(
+            operator=operator, board_serial=info.get("serial"), firmware=info.get("firmware"),
+            station_json=self.station.model_dump_json(),
+        )
+        self.session_operator = operator
+        log.info("session %s started operator=%s", self.session_id, operator)
+        return self.session_id
+
+    # ------------------------------------------------------------ clients
+
+    def greeting(self) -> dict[str, Any]:
+        """The first line every client reads."""
+        return {
+            "armcal": "daemon", "protocol": PROTOCOL_VERSION, "pid": os.getpid(),
+            "version": _version(), "socket": str(self.socket_path), "port": self.settings.port,
+            "board": self.board_info(), "session_id": self.session_id,
+        }
+
+    def _accept_loop(self) -> None:
+        while not self.stop_event.is_set():
+            listener = self._listener
+            if listener is None:
+                break
+            try:
+                conn, _ = listener.accept()
+            except socket.timeout:
+                continue
+            except OSError:
+                break
+            conn.settimeout(None)
+            conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, _timeval(SEND_TIMEOUT_S))
+            conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
+            with self._clients_lock:
+                self._client_number += 1
+                client = _Client(self, conn, self._client_number)
+                self.clients.add(client)
+            for target in (client.run_reader, client.run_writer):
+                threading.Thread(target=target, name=f"armcal-client-{client.number}", daemon=True).start()
+
+    def forget(self, client: _Client) -> None:
+        with self._clients_lock:
+            self.clients.discard(client)
+
+    def _broadcast_loop(self) -> None:
+        last_seq = None
+        while not self.stop_event.wait(1.0 / MAX_SUBSCRIBE_HZ):
+            with self._clients_lock:
+                subs = [c for c in self.clients if c.subscribed]
+            if not subs or not self.readings:
+                continue
+            reading = self.readings[-1]
+            now = time.monotonic()
+            due = [c for c in subs if now >= c.next_due]
+            if not due or (reading.seq, reading.host_monotonic_s) == last_seq:
+                continue
+            last_seq = (reading.seq, reading.host_monotonic_s)
+            data = encode_message({"event": "reading", "data": daemon_ops.reading_dict(self, reading)})
+            for c in due:
+                c.next_due = now + c.period_s
+                c.offer(data)
+
+    def handle_line(self, line: bytes, client: _Client) -> dict[str, Any]:
+        """Answer one request line (never raises)."""
+        rid = None
+        try:
+            req = decode_message(line)
+            rid = req.get("id")
+            cmd = req.get("cmd")
+            if not isinstance(cmd, str) or cmd not in daemon_ops.COMMANDS:
+                raise InputError(f"unknown command {cmd!r} (known: {', '.join(sorted(daemon_ops.COMMANDS))})")
+            if cmd == "subscribe":
+                rate = float(req.get("rate_hz") or 5.0)
+                client.period_s = 1.0 / min(max(rate, 0.1), MAX_SUBSCRIBE_HZ)
+                client.subscribed = True
+                return {"id": rid, "ok": True, "result": {"rate_hz": 1.0 / client.period_s}}
+            return {"id": rid, "ok": True, "result": daemon_ops.COMMANDS[cmd](self, req)}
+        except ArmcalError as err:
+            return {"id": rid, "ok": False, "error": error_payload(err)}
+        except Exception as err:  # a bug must not kill the client thread silently
+            log.exception("request failed: %s", err)
+            return {"id": rid, "ok": False, "error": {"type": "ArmcalError", "message": f"internal error: {err}"}}
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("armcal")
+    except Exception:
+        return "unknown"
+
+
+def _timeval(seconds: float) -> bytes:
+    import struct
+
+    sec = int(seconds)
+    return struct.pack("ll", sec, int((seconds - sec) * 1e6))
+
+
+def _jsonable(obj: Any) -> Any:
+    """Make numpy scalars, tuples, bytes and enums JSON-able."""
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (str, int, float, bool)) or obj is None:
+        if isinstance(obj, float) and obj != obj:
+            return None
+        return obj
+    if hasattr(obj, "item"):
+        return obj.item()
+    if hasattr(obj, "name") and hasattr(obj, "value"):
+        return obj.name
+    return str(obj)

@@ -1,0 +1,250 @@
+"""What the daemon does for each request: capture, undo, list, status, latest.
+
+Each command is ``handler(daemon, request) -> result dict`` in
+:data:`COMMANDS`; it raises a project error (a refused capture is a
+:class:`daq.ipc.CaptureRefused`) that the daemon turns into a failed reply.
+The pure decisions (is the arm still, is the tag right, what to take next)
+are in :mod:`daq.capture`; this module only gathers their inputs and stores
+the result.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from calibrate.errors import InputError
+from calibrate.ik import elbow_of
+from calibrate.kinematics import counts_to_angles_deg, forward_kinematics_m
+from calibrate.params import ZERO, nominal_vector
+from daq import capture
+from daq.ipc import CaptureRefused
+from daq.storage import PoseRecord
+
+MODEL_REFRESH_S = 2.0
+
+
+def current_model(daemon: Any, refresh: bool = False) -> tuple[np.ndarray, str, float]:
+    """``(params15, name, tolerance_m)``: the active calibration, or the nominal arm."""
+    cached = getattr(daemon, "_model_cache", None)
+    now = time.monotonic()
+    if cached and not refresh and now - cached[0] < MODEL_REFRESH_S:
+        return cached[1]
+    cal = daemon.store.active_calibration()
+    s = daemon.settings
+    if cal is not None:
+        model = (np.asarray(cal.values, float), f"calibration {cal.id}", s.tag_tolerance_mm / 1000.0)
+    else:
+        model = (nominal_vector(daemon.station), "nominal", s.tag_tolerance_nominal_mm / 1000.0)
+    daemon._model_cache = (now, model)
+    return model
+
+
+def _angles_deg(daemon: Any, params15: np.ndarray, counts: Any) -> np.ndarray:
+    enc = daemon.station.encoders
+    return counts_to_angles_deg(np.asarray(counts, float), params15[ZERO], enc.signs, enc.counts_per_turn)
+
+
+def reading_dict(daemon: Any, r: Any) -> dict[str, Any]:
+    """A reading as the protocol sends it, with angles and tip from the current model."""
+    params, model, _ = current_model(daemon)
+    out: dict[str, Any] = {
+        "seq": int(r.seq), "t_us": int(r.t_us), "flags": int(r.flags),
+        "words": [int(w) for w in r.words], "counts": [int(c) for c in r.counts],
+        "valid": [bool(v) for v in r.valid], "reasons": list(r.reasons),
+        "warnings": [bool(w) for w in r.warnings], "host_utc": r.host_utc,
+        "host_monotonic_s": float(r.host_monotonic_s),
+        "age_s": round(time.monotonic() - float(r.host_monotonic_s), 3), "model": model,
+        "angles_deg": None, "tip_m": None, "elbow": None,
+    }
+    if all(r.valid):
+        ang = _angles_deg(daemon, params, r.counts)
+        out["angles_deg"] = [round(float(a), 4) for a in ang]
+        out["tip_m"] = [round(float(v), 6) for v in forward_kinematics_m(params, ang[None, :])[0]]
+        out["elbow"] = str(elbow_of(ang))
+    return out
+
+
+def _taken(daemon: Any) -> list[capture.Tag]:
+    poses = daemon.store.poses(session_id=daemon.session_id)
+    return [(p.hole, p.height_mm, p.elbow) for p in poses if p.hole and p.elbow]
+
+
+def wait_stable(daemon: Any, timeout_s: float) -> capture.StableReading:
+    """Wait until the settle window is stable; refuse with the reason at the timeout.
+
+    The window must end with a reading received after the request, so a
+    capture never uses only what the board sent before the operator asked.
+    """
+    s = daemon.settings
+    asked = time.monotonic()
+    deadline = asked + timeout_s
+    max_gap_s = max(0.25, 5.0 / s.rate_hz)
+    keep = int((s.settle_s + 1.0) * s.rate_hz) + 8
+    while True:
+        snapshot = daemon.snapshot(keep)
+        stable, reason = capture.stable_reading(snapshot, time.monotonic(), s.settle_s, max_gap_s=max_gap_s)
+        if stable is not None and stable.host_monotonic_s > asked:  # read after the operator asked
+            return stable
+        if time.monotonic() >= deadline or daemon.stop_event.is_set():
+            raise CaptureRefused(
+                f"the arm did not settle within {timeout_s:g} s: {reason}",
+                {"reason": "not_settled", "why": reason},
+            )
+        time.sleep(0.05)
+
+
+def cmd_capture(daemon: Any, req: dict[str, Any]) -> dict[str, Any]:
+    """Check the tag, wait for a stable reading, check it against the hole, store it."""
+    hole, height = req.get("hole"), req.get("height_mm")
+    if hole is None or height is None:
+        raise InputError("a capture needs a hole and a height_mm")
+    try:
+        height = float(height)
+    except (TypeError, ValueError):
+        raise InputError(f"height {height!r} is not a number of millimetres") from None
+    elbow = req.get("elbow")
+    force = bool(req.get("force"))
+    operator = req.get("operator")
+    with daemon.capture_lock:
+        if operator and operator != daemon.session_operator:
+            daemon.new_session(operator)
+        taken = _taken(daemon)
+        target = capture.check_tag(daemon.station.plate, str(hole), height, elbow, taken)
+        timeout_s = float(req.get("settle_timeout_s") or daemon.settings.settle_timeout_s)
+        stable = wait_stable(daemon, timeout_s)
+        params, model, tolerance_m = current_model(daemon, refresh=True)
+        angles_model = _angles_deg(daemon, params, stable.counts)
+        seen_elbow = str(elbow_of(angles_model))
+        forced: list[str] = []
+        if elbow is not None and elbow != seen_elbow:
+            msg = f"the arm is elbow {seen_elbow}, not elbow {elbow} as tagged"
+            if not force:
+                raise CaptureRefused(msg + " (give --force to store it anyway)", {"reason": "elbow", "elbow_seen": seen_elbow})
+            forced.append(msg)
+        elbow = elbow or seen_elbow
+        capture.check_not_taken(target, elbow, taken)
+        check = capture.check_position(daemon.station, params, stable.counts, target, tolerance_m, model)
+        likely = {"hole": check.likely.hole.label, "height_mm": check.likely.hole.height_mm,
+                  "distance_mm": round(check.likely.distance_m * 1e3, 2)}
+        if not check.ok:
+            if not force:
+                raise CaptureRefused(
+                    check.message() + " (give --force to store it anyway)",
+                    {"reason": "position", "likely": likely, "distance_mm": round(check.distance_m * 1e3, 2)},
+                )
+            forced.append(check.message())
+        nominal = nominal_vector(daemon.station)
+        angles_nominal = _angles_deg(daemon, nominal, stable.counts)
+        rec = PoseRecord(
+            session_id=daemon.session_id, hole=target.label, height_mm=target.height_mm,
+            x_m=target.x_m, y_m=target.y_m, z_m=target.z_m, elbow=elbow,
+            count1=stable.counts[0], count2=stable.counts[1], count3=stable.counts[2],
+            word1=stable.words[0], word2=stable.words[1], word3=stable.words[2],
+            angle1_deg=float(angles_nominal[0]), angle2_deg=float(angles_nominal[1]),
+            angle3_deg=float(angles_nominal[2]),
+            status="forced: " + "; ".join(forced) if forced else "ok",
+            t_us=stable.t_us, host_utc=stable.host_utc, host_monotonic_s=stable.host_monotonic_s,
+            window_n=stable.window_n, window_spread_counts=stable.spread_counts,
+            forced=bool(forced), note=req.get("note"),
+        )
+        pid = daemon.store.add_pose(rec)  # committed before the reply says stored
+        pose = daemon.store.pose(pid)
+    daemon.log_capture(pose, check)
+    n_session = len(_taken(daemon))
+    total = daemon.store.pose_count()
+    return {
+        "pose": pose.model_dump(), "predicted_tip_m": list(check.tip_m),
+        "distance_mm": round(check.distance_m * 1e3, 3), "model": model, "likely": likely,
+        "session_id": daemon.session_id, "session_poses": n_session, "pose_count": total,
+        "calibration_possible": capture.calibration_possible(total),
+    }
+
+
+def cmd_undo(daemon: Any, req: dict[str, Any]) -> dict[str, Any]:
+    """Exclude the last pose of this session that is not already excluded (soft delete)."""
+    with daemon.capture_lock:
+        poses = daemon.store.poses(session_id=daemon.session_id)
+        if not poses:
+            raise CaptureRefused("nothing to undo: no pose stored in this session", {"reason": "nothing_to_undo"})
+        last = poses[-1]
+        daemon.store.exclude_pose(last.id, str(req.get("reason") or "undone by the operator"))
+        pose = daemon.store.pose(last.id)
+    return {"pose": pose.model_dump(), "session_poses": len(poses) - 1, "pose_count": daemon.store.pose_count()}
+
+
+def cmd_list(daemon: Any, req: dict[str, Any]) -> dict[str, Any]:
+    """The poses of this session (undone ones marked), counts and suggestions."""
+    poses = daemon.store.poses(include_excluded=True, session_id=daemon.session_id)
+    rows = [
+        {"id": p.id, "hole": p.hole, "height_mm": p.height_mm, "elbow": p.elbow, "counts": list(p.counts),
+         "forced": p.forced, "excluded": p.excluded, "created_utc": p.created_utc}
+        for p in poses
+    ]
+    total = daemon.store.pose_count()
+    return {"session_id": daemon.session_id, "operator": daemon.session_operator, "poses": rows,
+            "session_poses": sum(not p.excluded for p in poses), "pose_count": total,
+            "calibration_possible": capture.calibration_possible(total)}
+
+
+def cmd_next(daemon: Any, req: dict[str, Any]) -> dict[str, Any]:
+    """Suggestions of the poses to take next."""
+    n = int(req.get("n") or 5)
+    sugg = capture.suggest_next(daemon.station, _taken(daemon), n=max(1, min(n, 30)))
+    return {"suggestions": [{"hole": s.hole, "height_mm": s.height_mm, "elbow": s.elbow, "why": s.why} for s in sugg]}
+
+
+def cmd_session(daemon: Any, req: dict[str, Any]) -> dict[str, Any]:
+    """Start a new capture session (for an operator)."""
+    with daemon.capture_lock:
+        sid = daemon.new_session(req.get("operator"))
+    return {"session_id": sid, "operator": daemon.session_operator}
+
+
+def cmd_latest(daemon: Any, req: dict[str, Any]) -> dict[str, Any]:
+    """The last reading received from the board."""
+    last = daemon.snapshot(1)
+    if not last:
+        raise InputError("no reading from the board yet")
+    return {"reading": reading_dict(daemon, last[-1])}
+
+
+def cmd_status(daemon: Any, req: dict[str, Any]) -> dict[str, Any]:
+    """Daemon, board and database health."""
+    from daq.daemon import as_dict, _jsonable
+
+    drv = daemon.driver
+    last = daemon.snapshot(1)
+    cal = daemon.store.active_calibration()
+    total = daemon.store.pose_count()
+    with daemon._clients_lock:
+        clients = list(daemon.clients)
+    return _jsonable({
+        "daemon": {
+            "pid": __import__("os").getpid(), "socket": str(daemon.socket_path), "db": str(daemon.settings.db),
+            "uptime_s": round(time.monotonic() - daemon.started_monotonic, 1), "clients": len(clients),
+            "subscribers": sum(c.subscribed for c in clients), "dropped_events": daemon.dropped_events,
+            "session_id": daemon.session_id, "operator": daemon.session_operator,
+        },
+        "board": {
+            "port": daemon.settings.port, "connected": bool(getattr(drv, "connected", False)),
+            "info": daemon.board_info(), "stats": as_dict(getattr(drv, "stats", None)),
+            "events": dict(daemon.board_events),
+            "last_reading_age_s": round(time.monotonic() - last[-1].host_monotonic_s, 3) if last else None,
+        },
+        "poses": {"stored": total, "session": len(_taken(daemon)),
+                  "calibration_possible": capture.calibration_possible(total)},
+        "calibration": None if cal is None else {
+            "id": cal.id, "created_utc": cal.created_utc, "method": cal.method, "param_set": cal.param_set,
+            "n_poses": cal.n_poses, "holdout_sum_rms_m": cal.holdout_sum_rms_m,
+            "activated_utc": cal.activated_utc,
+        },
+    })
+
+
+COMMANDS = {
+    "capture": cmd_capture, "undo": cmd_undo, "list": cmd_list, "next": cmd_next,
+    "session": cmd_session, "latest": cmd_latest, "status": cmd_status, "subscribe": None,
+}

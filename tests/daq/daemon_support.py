@@ -1,0 +1,100 @@
+"""Helpers shared by the daemon and capture-session tests (not a test module)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+from daq.daemon import Daemon
+from daq.ipc import DaemonClient
+from daq.settings import Settings
+from firmware_sim.board import SimulatedBoard
+
+ARMCAL = [sys.executable, "-c", "import sys; from daq.cli import main; sys.exit(main())"]
+
+
+def wait_for(pred, timeout_s: float = 15.0, interval_s: float = 0.02, what: str = "condition"):
+    """Poll ``pred`` until it returns something truthy; fail the test at the timeout."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = pred()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(interval_s)
+
+
+@contextmanager
+def sim_board(tmp_path: Path, seed: int = 1, **kw):
+    board = SimulatedBoard(seed=seed, link=str(tmp_path / "enc3"), **kw)
+    board.start()
+    try:
+        yield board
+    finally:
+        board.stop()
+
+
+def settings_for(tmp_path: Path, board: SimulatedBoard, **kw) -> Settings:
+    values = dict(db=tmp_path / "armcal.sqlite", socket=tmp_path / "run" / "armcal.sock",
+                  port=board.link, rate_hz=100, settle_timeout_s=5.0)
+    values.update(kw)
+    return Settings(**values)
+
+
+@contextmanager
+def running_daemon(settings: Settings, operator: str | None = "tester"):
+    daemon = Daemon(settings, operator=operator)
+    daemon.start()
+    try:
+        yield daemon
+    finally:
+        daemon.close()
+
+
+def latest_counts(client: DaemonClient):
+    try:
+        return tuple(client.request("latest")["reading"]["counts"])
+    except Exception:
+        return None
+
+
+def move_to(board: SimulatedBoard, client: DaemonClient, hole: str, height_mm: float, elbow: str) -> tuple:
+    """Rest the simulated tip in a hole and wait until the daemon reads the new counts."""
+    board.set_pose(hole=hole, height_mm=height_mm, elbow=elbow)
+    want = tuple(int(c) for c in board.counts)
+    wait_for(lambda: latest_counts(client) == want, what=f"the daemon to read {hole} {height_mm} {elbow}")
+    return want
+
+
+@contextmanager
+def serve_process(settings: Settings, *extra: str, env: dict | None = None):
+    """``armcal serve`` as a subprocess; killed (and waited for) on exit."""
+    cmd = [*ARMCAL, "serve", "--port", str(settings.port), "--db", str(settings.db),
+           "--socket", str(settings.socket), "--rate", str(settings.rate_hz), *extra]
+    full_env = {**os.environ, **(env or {})}
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=full_env, text=True)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+        proc.communicate(timeout=10)
+
+
+def wait_for_socket(proc: subprocess.Popen, socket_path: Path, timeout_s: float = 20.0) -> dict:
+    def up():
+        if proc.poll() is not None:
+            raise AssertionError(f"armcal serve exited {proc.returncode}: {proc.stderr.read()}")
+        try:
+            with DaemonClient(socket_path, timeout_s=2.0) as c:
+                return c.greeting
+        except Exception:
+            return None
+
+    return wait_for(up, timeout_s, 0.1, what=f"armcal serve at {socket_path}")

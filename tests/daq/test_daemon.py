@@ -1,0 +1,255 @@
+"""The daemon in this process, over the simulated board on a real pty.
+
+Captures go through the socket exactly as a client sends them; the rows are
+read back from SQLite through a second connection.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import stat
+import subprocess
+import threading
+
+import pytest
+from daemon_support import ARMCAL, move_to, running_daemon, settings_for, sim_board, wait_for
+
+from calibrate.errors import TransportError
+from calibrate.station import plate_hole
+from daq.daemon import Daemon
+from daq.ipc import CaptureRefused, DaemonClient
+from daq.protocol import BootReason, EncoderWord
+from daq.storage import open_store
+from firmware_sim.board import Fault
+
+PLAN = [("B3", 0.0, "up"), ("H12", 40.0, "down"), ("E7", 80.0, "up"), ("I2", 0.0, "down"),
+        ("A14", 40.0, "up"), ("F9", 80.0, "down")]
+
+
+def capture_at(board, client, hole, height, elbow, **kw):
+    counts = move_to(board, client, hole, height, elbow)
+    result = client.request("capture", timeout_s=30, hole=hole, height_mm=height, **kw)
+    return counts, result
+
+
+def assert_row_is_capture(row, counts, hole, height, elbow, station):
+    target = plate_hole(station.plate, hole, height)
+    assert (row.hole, row.height_mm, row.elbow) == (target.label, height, elbow)
+    assert (row.x_m, row.y_m, row.z_m) == target.position_m
+    assert row.counts == counts
+    assert [EncoderWord.decode(w).count for w in (row.word1, row.word2, row.word3)] == list(counts)
+    assert row.window_n >= 10 and row.window_spread_counts == 0
+    assert not row.excluded and not row.forced and row.status == "ok"
+
+
+@pytest.mark.timeout(90)
+def test_captures_hole_to_hole_are_stored_exactly(tmp_path):
+    with sim_board(tmp_path) as board:
+        settings = settings_for(tmp_path, board)
+        with running_daemon(settings, operator="ana") as daemon, DaemonClient(settings.socket) as client:
+            assert client.greeting["armcal"] == "daemon" and client.greeting["protocol"] == 1
+            assert client.greeting["board"]["serial"] == "SIM00001"
+            assert stat.S_IMODE(os.stat(settings.socket).st_mode) == 0o660
+            taken = []
+            for hole, height, elbow in PLAN[:4]:
+                counts, r = capture_at(board, client, hole, height, elbow)
+                assert r["pose"]["elbow"] == elbow  # inferred from the angles
+                taken.append((counts, r))
+            assert r["session_poses"] == 4 and r["calibration_possible"] is True
+            sid = daemon.session_id
+        with open_store(settings.db) as store:
+            rows = store.poses(include_excluded=True)
+            assert [p.id for p in rows] == [r["pose"]["id"] for _, r in taken]
+            for row, (counts, r), (hole, height, elbow) in zip(rows, taken, PLAN):
+                assert row.model_dump() == r["pose"]  # the reply is the committed row
+                assert_row_is_capture(row, counts, hole, height, elbow, settings.station)
+                assert row.session_id == sid
+            session = store.session(sid)
+            assert session.operator == "ana" and session.board_serial == "SIM00001"
+            assert session.firmware == "1.4" and session.ended_utc is not None
+            assert json.loads(session.station_json)["plate"]["pitch_m"] == 0.02
+    assert not settings.socket.exists()
+
+
+@pytest.mark.timeout(90)
+def test_wrong_hole_and_missing_gauge_block_are_refused_and_force_is_recorded(tmp_path):
+    with sim_board(tmp_path, seed=4) as board:
+        settings = settings_for(tmp_path, board)
+        with open_store(settings.db) as store:  # a calibration as good as the true arm
+            cal = store.add_calibration({}, board.true_params, [], method="lm", param_set="full", activate=True)
+        with running_daemon(settings) as _, DaemonClient(settings.socket) as client:
+            move_to(board, client, "D9", 40, "up")
+            with pytest.raises(CaptureRefused, match=r"most likely D9 at 40 mm") as wrong:
+                client.request("capture", timeout_s=30, hole="D10", height_mm=40)
+            assert wrong.value.detail["likely"]["hole"] == "D9"
+            assert f"calibration {cal}" in str(wrong.value)
+            move_to(board, client, "G4", 0, "down")  # the operator forgot the 40 mm block
+            with pytest.raises(CaptureRefused, match=r"gauge block missing") as gauge:
+                client.request("capture", timeout_s=30, hole="G4", height_mm=40)
+            assert gauge.value.detail["likely"] == {"hole": "G4", "height_mm": 0.0,
+                                                    "distance_mm": gauge.value.detail["likely"]["distance_mm"]}
+            with pytest.raises(CaptureRefused, match="not elbow up"):
+                client.request("capture", timeout_s=30, hole="G4", height_mm=0, elbow="up")
+            assert client.request("list")["poses"] == []
+            forced = client.request("capture", timeout_s=30, hole="G4", height_mm=40, force=True, note="test")
+            assert forced["pose"]["forced"] is True and forced["pose"]["status"].startswith("forced: ")
+            assert forced["pose"]["note"] == "test"
+        with open_store(settings.db) as store:
+            rows = store.poses()
+            assert len(rows) == 1 and rows[0].forced and rows[0].hole == "G4" and rows[0].height_mm == 40.0
+
+
+@pytest.mark.timeout(90)
+def test_bad_tags_duplicates_and_undo(tmp_path):
+    with sim_board(tmp_path) as board:
+        settings = settings_for(tmp_path, board)
+        with running_daemon(settings) as _, DaemonClient(settings.socket) as client:
+            for hole, height, msg in (("K7", 0, "not on the plate"), ("C7", 20, "not a plate height"),
+                                      ("7C", 0, "not a plate label")):
+                with pytest.raises(CaptureRefused, match=msg):
+                    client.request("capture", hole=hole, height_mm=height)
+            with pytest.raises(CaptureRefused, match="nothing to undo"):
+                client.request("undo")
+            _, first = capture_at(board, client, "C7", 40, "up")
+            with pytest.raises(CaptureRefused, match="already captured"):
+                client.request("capture", timeout_s=30, hole="C7", height_mm=40)
+            undone = client.request("undo")
+            assert undone["pose"]["id"] == first["pose"]["id"] and undone["pose"]["excluded"] is True
+            again = client.request("capture", timeout_s=30, hole="C7", height_mm=40)
+            listed = client.request("list")
+            assert [(p["id"], p["excluded"]) for p in listed["poses"]] == [
+                (first["pose"]["id"], True), (again["pose"]["id"], False)]
+            assert listed["session_poses"] == 1 and listed["calibration_possible"] is False
+            nxt = client.request("next", n=5)["suggestions"]
+            assert len(nxt) == 5 and ("C7", 40.0, "up") not in [(s["hole"], s["height_mm"], s["elbow"]) for s in nxt]
+        with open_store(settings.db) as store:
+            assert store.pose_count() == 1 and store.pose_count(include_excluded=True) == 2
+
+
+@pytest.mark.timeout(90)
+def test_an_arm_that_does_not_settle_is_refused_with_the_reason(tmp_path):
+    with sim_board(tmp_path) as board:
+        settings = settings_for(tmp_path, board)
+        with running_daemon(settings) as _, DaemonClient(settings.socket) as client:
+            move_to(board, client, "C7", 40, "up")
+            board.inject(Fault.JITTER, counts=3)
+            with pytest.raises(CaptureRefused, match=r"did not settle within 1 s: joint \d moved") as moved:
+                client.request("capture", timeout_s=30, hole="C7", height_mm=40, settle_timeout_s=1.0)
+            board.inject(Fault.JITTER, counts=0)
+            board.inject(Fault.ENCODER_STATUS, joint=1, flag="ocf", count=300)  # 3 s at 100 Hz
+            with pytest.raises(CaptureRefused, match=r"did not settle within 1 s: joint 2 encoder reading invalid \(ocf\)"):
+                client.request("capture", timeout_s=30, hole="C7", height_mm=40, settle_timeout_s=1.0)
+            assert moved.value.detail["reason"] == "not_settled"
+            assert client.request("list")["poses"] == []
+
+
+@pytest.mark.timeout(120)
+def test_unplug_and_board_reset_mid_session_lose_nothing(tmp_path):
+    with sim_board(tmp_path) as board:
+        settings = settings_for(tmp_path, board)
+        with running_daemon(settings) as daemon, DaemonClient(settings.socket) as client:
+            done = [capture_at(board, client, *PLAN[i]) for i in range(2)]
+            board.inject(Fault.UNPLUG, seconds=1.5)
+            wait_for(lambda: not client.request("status")["board"]["connected"], what="the unplug to be seen")
+            with pytest.raises(CaptureRefused, match="no reading from the board"):
+                client.request("capture", timeout_s=30, hole=PLAN[2][0], height_mm=PLAN[2][1], settle_timeout_s=0.5)
+            wait_for(lambda: client.request("status")["board"]["connected"], what="the board to come back")
+            done += [capture_at(board, client, *PLAN[i]) for i in (2, 3)]
+            board.inject(Fault.RESET, reason=BootReason.BROWN_OUT)
+            wait_for(lambda: client.request("status")["board"]["stats"]["board_resets"] == 1, what="the reset")
+            done += [capture_at(board, client, *PLAN[i]) for i in (4, 5)]
+            st = client.request("status")
+            assert st["board"]["stats"]["reconnects"] >= 1 and st["board"]["stats"]["disconnects"] >= 1
+            assert st["board"]["events"].get("boot") == 1 and st["poses"]["session"] == 6
+            sid = daemon.session_id
+        with open_store(settings.db) as store:
+            rows = store.poses(session_id=sid)
+            assert len(rows) == 6
+            for row, (counts, r), (hole, height, elbow) in zip(rows, done, PLAN):
+                assert row.model_dump() == r["pose"]
+                assert_row_is_capture(row, counts, hole, height, elbow, settings.station)
+
+
+@pytest.mark.timeout(120)
+def test_a_stalled_subscriber_loses_events_not_acquisition(tmp_path, monkeypatch):
+    monkeypatch.setattr("daq.daemon.SUBSCRIBER_QUEUE", 4)
+    with sim_board(tmp_path) as board:
+        settings = settings_for(tmp_path, board)
+        with running_daemon(settings) as daemon:
+            stalled = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+            stalled.connect(str(settings.socket))
+            stalled.sendall(b'{"id": 1, "cmd": "subscribe", "rate_hz": 30}\n')  # and never reads
+            try:
+                with DaemonClient(settings.socket) as client:
+                    live = DaemonClient(settings.socket)
+                    events = live.subscribe(rate_hz=10)
+                    assert next(e for e in events if e.get("event") == "reading")["data"]["tip_m"] is not None
+                    wait_for(lambda: client.request("status")["daemon"]["dropped_events"] > 0, timeout_s=60,
+                             interval_s=0.5, what="events to be dropped for the stalled client")
+                    before = client.request("status")["board"]["stats"]["samples"]
+                    capture_at(board, client, "C7", 40, "up")
+                    after = client.request("status")["board"]["stats"]["samples"]
+                    assert after > before and client.request("status")["daemon"]["subscribers"] == 2
+                    fresh = [e for _, e in zip(range(3), events)]
+                    assert all(e["event"] == "reading" and e["data"]["age_s"] < 1.0 for e in fresh)
+                    live.close()
+            finally:
+                stalled.close()
+            assert daemon.store.pose_count() == 1
+
+
+@pytest.mark.timeout(60)
+def test_a_second_daemon_on_the_same_socket_or_board_refuses(tmp_path):
+    with sim_board(tmp_path) as board:
+        settings = settings_for(tmp_path, board)
+        with running_daemon(settings):
+            with pytest.raises(TransportError, match="another armcal daemon"):
+                Daemon(settings).start()
+            other = settings.model_copy(update={"socket": tmp_path / "other.sock", "db": tmp_path / "o.sqlite"})
+            with pytest.raises(TransportError) as busy:
+                Daemon(other).start()
+            assert not other.socket.exists()
+            assert "in use" in str(busy.value)
+            with DaemonClient(settings.socket) as client:
+                assert client.request("status")["board"]["connected"]
+
+
+@pytest.mark.timeout(180)
+def test_the_nightly_calibration_reads_while_a_session_captures(tmp_path):
+    with sim_board(tmp_path, seed=2) as board:
+        settings = settings_for(tmp_path, board)
+        plan = [(h, z, e) for h, z, e in (("A1", 0.0, "up"), ("J15", 40.0, "down"), ("J1", 80.0, "up"),
+                                          ("A15", 0.0, "down"), ("E8", 40.0, "up"), ("C12", 80.0, "down"),
+                                          ("H4", 0.0, "up"), ("B6", 40.0, "down"))]
+        plan += [(h, z, "down" if e == "up" else "up") for h, z, e in plan]
+        results = []
+        with running_daemon(settings) as _, DaemonClient(settings.socket) as client:
+            for entry in plan[:10]:
+                capture_at(board, client, *entry)
+            stop = threading.Event()
+
+            def capture_rest():
+                for entry in plan[10:]:
+                    capture_at(board, client, *entry)
+                stop.set()
+
+            writer = threading.Thread(target=capture_rest)
+            writer.start()
+            try:
+                while not stop.is_set() or not results:
+                    proc = subprocess.run([*ARMCAL, "calibrate", "--db", str(settings.db), "--json"],
+                                          capture_output=True, text=True, timeout=120)
+                    results.append(proc)
+            finally:
+                writer.join(timeout=60)
+        assert all(p.returncode == 0 for p in results), [p.stderr for p in results]
+        reports = [json.loads(p.stdout) for p in results]
+        sizes = [r["n_poses"] for r in reports]
+        assert all(10 <= n <= len(plan) for n in sizes) and sizes == sorted(sizes)
+        assert all(r["converged"] and r["sum_rms_estimated_m"] < r["sum_rms_nominal_m"] for r in reports)
+        with open_store(settings.db) as store:
+            assert store.pose_count() == len(plan)
+            assert len(store.calibrations()) == len(results)
