@@ -2,8 +2,8 @@
 
 One SQLite file, opened through :func:`open_store`.  The schema is created and
 upgraded by sqlite-utils :class:`~sqlite_utils.migrations.Migrations` (set
-``"armcal"``; a new version of the schema is a new migration function at the
-end of this module, never an edit of an applied one).  The file is in WAL mode,
+``"armcal"`` in :mod:`daq.schema`; a new version of the schema is a new
+migration function there, never an edit of an applied one).  The file is in WAL mode,
 so a reader (the nightly calibration) reads while a writer (a capture session)
 writes; every connection waits up to :data:`BUSY_TIMEOUT_S` for a lock instead
 of failing at once, and runs with ``synchronous=FULL`` so that a commit is on
@@ -56,206 +56,25 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
 from sqlite_utils import Database
-from sqlite_utils.migrations import Migrations
 
 from calibrate.errors import InputError, StorageError
 from calibrate.params import PARAM_NAMES
+from daq.schema import (
+    POSE_COLUMNS, PoseRecord, StoredCalibration, StoredPose, StoredSession, migrations,
+)
+
+__all__ = [
+    "BUSY_TIMEOUT_S", "PoseRecord", "Store", "StoredCalibration", "StoredPose", "StoredSession",
+    "migrations", "open_store", "utc_now",
+]
 
 BUSY_TIMEOUT_S = 10.0
-
-migrations = Migrations("armcal")
 
 
 def utc_now() -> str:
     """The current UTC time as ISO 8601 with microseconds and a ``Z``."""
     return datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
-
-
-# --------------------------------------------------------------------- rows
-
-
-class _Row(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class PoseRecord(_Row):
-    """What a capture or an import writes: one tagged pose.
-
-    ``x_m, y_m, z_m`` are the known tip position (the plate hole's centre, or
-    given directly); ``count1..3`` the encoder counts; ``word1..3`` the raw
-    16-bit encoder words (None for imports); ``angle*_deg`` the joint angles
-    with the station's nominal encoder zeros.
-    """
-
-    session_id: int | None = None
-    hole: str | None = None
-    height_mm: float | None = None
-    x_m: float
-    y_m: float
-    z_m: float
-    elbow: Literal["up", "down"] | None = None
-    count1: int = Field(ge=0)
-    count2: int = Field(ge=0)
-    count3: int = Field(ge=0)
-    word1: int | None = Field(None, ge=0, le=0xFFFF)
-    word2: int | None = Field(None, ge=0, le=0xFFFF)
-    word3: int | None = Field(None, ge=0, le=0xFFFF)
-    angle1_deg: float | None = None
-    angle2_deg: float | None = None
-    angle3_deg: float | None = None
-    status: str | None = None
-    t_us: int | None = None
-    host_utc: str | None = None
-    host_monotonic_s: float | None = None
-    window_n: int | None = Field(None, ge=0)
-    window_spread_counts: int | None = Field(None, ge=0)
-    forced: bool = False
-    note: str | None = None
-
-    @property
-    def counts(self) -> tuple[int, int, int]:
-        return (self.count1, self.count2, self.count3)
-
-    @property
-    def position_m(self) -> tuple[float, float, float]:
-        return (self.x_m, self.y_m, self.z_m)
-
-
-class StoredPose(PoseRecord):
-    """A pose as stored: the record plus its id and bookkeeping."""
-
-    id: int
-    created_utc: str
-    excluded: bool = False
-    excluded_reason: str | None = None
-    excluded_utc: str | None = None
-
-
-class StoredSession(_Row):
-    """A capture session, or the session an import created."""
-
-    id: int
-    operator: str | None
-    started_utc: str
-    ended_utc: str | None
-    board_serial: str | None
-    firmware: str | None
-    station_json: str | None
-    source: Literal["capture", "import"]
-
-
-class StoredCalibration(_Row):
-    """A stored calibration: the fit's values and report, and its status."""
-
-    id: int
-    created_utc: str
-    method: str
-    param_set: str
-    seed: int | None
-    values: tuple[float, ...]  # 15, PARAM_NAMES order, deg and m
-    report: dict[str, Any]  # CalibrationReport.to_dict()
-    pose_ids: tuple[int, ...]
-    n_poses: int
-    holdout_sum_rms_m: float | None
-    sum_rms_estimated_m: float | None
-    active: bool
-    promoted: bool
-    promoted_reason: str | None
-    activated_utc: str | None
-    station_json: str | None
-
-    @property
-    def values_by_name(self) -> dict[str, float]:
-        return dict(zip(PARAM_NAMES, self.values))
-
-
-_POSE_COLUMNS = tuple(PoseRecord.model_fields)
-_STORED_POSE_COLUMNS = ("id", *_POSE_COLUMNS, "created_utc", "excluded", "excluded_reason", "excluded_utc")
-
-
-# --------------------------------------------------------------- migrations
-
-
-@migrations()
-def m001_initial(db: Database) -> None:
-    """Sessions, poses, calibrations and the activation history."""
-    db.execute(
-        """CREATE TABLE sessions (
-            id INTEGER PRIMARY KEY,
-            operator TEXT,
-            started_utc TEXT NOT NULL,
-            ended_utc TEXT,
-            board_serial TEXT,
-            firmware TEXT,
-            station_json TEXT,
-            source TEXT NOT NULL CHECK (source IN ('capture', 'import'))
-        )"""
-    )
-    db.execute(
-        """CREATE TABLE poses (
-            id INTEGER PRIMARY KEY,
-            session_id INTEGER REFERENCES sessions(id),
-            hole TEXT,
-            height_mm REAL,
-            x_m REAL NOT NULL,
-            y_m REAL NOT NULL,
-            z_m REAL NOT NULL,
-            elbow TEXT CHECK (elbow IS NULL OR elbow IN ('up', 'down')),
-            count1 INTEGER NOT NULL CHECK (count1 >= 0),
-            count2 INTEGER NOT NULL CHECK (count2 >= 0),
-            count3 INTEGER NOT NULL CHECK (count3 >= 0),
-            word1 INTEGER, word2 INTEGER, word3 INTEGER,
-            angle1_deg REAL, angle2_deg REAL, angle3_deg REAL,
-            status TEXT,
-            t_us INTEGER,
-            host_utc TEXT,
-            host_monotonic_s REAL,
-            window_n INTEGER,
-            window_spread_counts INTEGER,
-            forced INTEGER NOT NULL DEFAULT 0,
-            note TEXT,
-            excluded INTEGER NOT NULL DEFAULT 0,
-            excluded_reason TEXT,
-            excluded_utc TEXT,
-            created_utc TEXT NOT NULL
-        )"""
-    )
-    db.execute("CREATE INDEX idx_poses_session ON poses(session_id)")
-    db.execute(
-        """CREATE TRIGGER poses_never_deleted BEFORE DELETE ON poses
-           BEGIN SELECT RAISE(ABORT, 'poses are never deleted; exclude them instead'); END"""
-    )
-    db.execute(
-        """CREATE TABLE calibrations (
-            id INTEGER PRIMARY KEY,
-            created_utc TEXT NOT NULL,
-            method TEXT NOT NULL,
-            param_set TEXT NOT NULL,
-            seed INTEGER,
-            values_json TEXT NOT NULL,
-            report_json TEXT NOT NULL,
-            pose_ids_json TEXT NOT NULL,
-            n_poses INTEGER NOT NULL,
-            holdout_sum_rms_m REAL,
-            sum_rms_estimated_m REAL,
-            active INTEGER NOT NULL DEFAULT 0 CHECK (active IN (0, 1)),
-            promoted INTEGER NOT NULL DEFAULT 0,
-            promoted_reason TEXT,
-            activated_utc TEXT,
-            station_json TEXT
-        )"""
-    )
-    db.execute("CREATE UNIQUE INDEX idx_calibrations_one_active ON calibrations(active) WHERE active = 1")
-    db.execute(
-        """CREATE TABLE activations (
-            id INTEGER PRIMARY KEY,
-            calibration_id INTEGER NOT NULL REFERENCES calibrations(id),
-            activated_utc TEXT NOT NULL,
-            reason TEXT
-        )"""
-    )
 
 
 def _finite(value: Any) -> float | None:
@@ -433,10 +252,10 @@ class Store:
 
     def _insert_pose(self, conn: sqlite3.Connection, rec: PoseRecord, created_utc: str) -> int:
         values = rec.model_dump()
-        cols = (*_POSE_COLUMNS, "created_utc")
+        cols = (*POSE_COLUMNS, "created_utc")
         cur = conn.execute(
             f"INSERT INTO poses ({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))})",
-            [values[c] for c in _POSE_COLUMNS] + [created_utc],
+            [values[c] for c in POSE_COLUMNS] + [created_utc],
         )
         return int(cur.lastrowid)
 
