@@ -55,6 +55,7 @@ SAMPLE_FRAME_BYTES = 18
 LOOKAHEAD_S = 0.004   # frames are latched and written up to this much early, to batch wake-ups
 MIN_SLEEP_S = 0.002
 RESYNC_S = 0.25       # a board thread delayed longer than this re-bases its schedule
+COMMAND_TIMEOUT_S = 0.05  # inter-byte timeout: a partial command older than this is dropped
 _CALL_TIMEOUT_S = 10.0
 
 
@@ -171,6 +172,7 @@ class SimulatedBoard:
         self._stopping = False
         self._pty: PtyLink | None = None
         self._scanner = CommandScanner()
+        self._last_rx = 0.0
         self._sent: list[SentSample] = []
         self._recent: deque[tuple[int, SentSample]] = deque(maxlen=8192)
         self._bytes_written = 0
@@ -700,7 +702,12 @@ class SimulatedBoard:
                     except (BlockingIOError, OSError):
                         data = b""
                     now = time.monotonic()
+                    self._last_rx = now
                     for ftype, payload in self._scanner.feed(data):
+                        self._command(ftype, payload, now)
+                now = time.monotonic()
+                while self._scanner.pending and now - self._last_rx >= COMMAND_TIMEOUT_S:
+                    for ftype, payload in self._scanner.expire():
                         self._command(ftype, payload, now)
 
     def _tick(self, now: float) -> None:
@@ -765,6 +772,8 @@ class SimulatedBoard:
                 times.append(self._txq[0].due - LOOKAHEAD_S)
             if self._blocked:
                 times.append(now + 0.05)
+            if self._scanner.pending:
+                times.append(self._last_rx + COMMAND_TIMEOUT_S)
         if self._calls:
             return 0.0
         if not times:

@@ -133,6 +133,25 @@ class CommandScanner:
     def reset(self) -> None:
         self._buf.clear()
 
+    @property
+    def pending(self) -> int:
+        """Bytes held back waiting for the rest of a frame."""
+        return len(self._buf)
+
+    def expire(self) -> list[tuple[int, bytes]]:
+        """Give up on the partial frame held back (the host went quiet in the middle).
+
+        A false SOF whose LEN promises more bytes than ever come would otherwise
+        hold up the real command behind it; like the board's inter-byte
+        timeout, drop that SOF and scan the rest again.
+        """
+        if not self._buf:
+            return []
+        rest = bytes(self._buf[1:])
+        self._buf.clear()
+        self.dropped_bytes += 1
+        return self.feed(rest)
+
     def feed(self, data: bytes) -> list[tuple[int, bytes]]:
         """Add bytes; return ``(type, payload)`` of every intact frame completed."""
         buf = self._buf

@@ -1,0 +1,255 @@
+"""Every fault is visible on the wire as specified, and the ground-truth log says so."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import pytest
+import serial
+
+from calibrate.errors import InputError
+from conftest import Client
+from daq.protocol import (
+    Ack, AckStatus, Boot, BootReason, EncoderWord, FrameParser, FrameType, Ident, Info, Read,
+    Sample, Start, Stop,
+)
+from firmware_sim import corrupt
+from firmware_sim.board import SimulatedBoard
+from firmware_sim.faults import ENCODER_FLAGS, Fault, parse_fault_rates
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def stream(client: Client, rate_hz: int, n: int, timeout_s: float = 15.0) -> None:
+    client.send(Start(rate_hz))
+    client.collect(lambda fr: sum(isinstance(f, Sample) for f in fr) >= n, timeout_s)
+
+
+def stop(client: Client, board: SimulatedBoard) -> None:
+    client.send(Stop())
+    client.collect(lambda fr: any(isinstance(f, Ack) and f.cmd == FrameType.STOP for f in fr))
+    # the board has put everything on the wire; read the rest
+    client.quiet(0.15)
+
+
+def delivered(client: Client) -> list[tuple[int, tuple[int, int, int]]]:
+    return [(s.seq, s.words) for s in client.samples()]
+
+
+def intact(board: SimulatedBoard) -> list[tuple[int, tuple[int, int, int]]]:
+    return [(s.seq, s.words) for s in board.sent if s.intact]
+
+
+@pytest.mark.parametrize("fault", [Fault.BIT_FLIP, Fault.DROP_BYTES])
+def test_corrupted_frames_are_lost_and_only_they(board, client, fault):
+    stream(client, 400, 20)
+    board.inject(fault, count=5)
+    stream(client, 400, 60)
+    stop(client, board)
+    sent = board.sent
+    bad = [s for s in sent if not s.intact]
+    assert len(bad) == 5 and all(s.fault == fault.value for s in bad)
+    assert delivered(client) == intact(board)
+    assert client.parser.crc_errors + client.parser.bad_length >= 5
+    assert board.stats[fault.value] == 1
+
+
+def test_garbage_between_frames_loses_nothing(board, client):
+    stream(client, 400, 10)
+    board.inject(Fault.GARBAGE, count=6)
+    stream(client, 400, 60)
+    stop(client, board)
+    assert all(s.intact for s in board.sent)
+    assert delivered(client) == intact(board)
+    assert client.parser.dropped_bytes >= 6
+
+
+def test_corruption_helpers_never_make_a_false_frame():
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    frames = [Sample(i, i * 1000, 1, (i, 0xA5A5, 0x00A5)).encode() for i in range(300)]
+    for i in range(len(frames) - 1):
+        nxt = frames[i + 1]
+        for wire in (corrupt.flip_bit(frames[i], rng), corrupt.drop_byte(frames[i], rng)):
+            assert FrameParser().feed(wire + nxt) == FrameParser().feed(nxt)
+        junk = corrupt.garbage_before(nxt, rng)
+        assert FrameParser().feed(junk + nxt) == FrameParser().feed(nxt)
+
+
+def test_lose_ack_swallows_the_next_answer_only(board, client):
+    board.inject(Fault.LOSE_ACK, count=1)
+    client.send(Ident())
+    assert client.quiet(0.3) == []
+    client.send(Ident())
+    assert isinstance(client.expect(Info), Info)
+    board.inject("lose_ack", count=1)
+    client.send(Start(200))
+    client.collect(lambda fr: sum(isinstance(f, Sample) for f in fr) >= 5)
+    assert not any(isinstance(f, Ack) for f in client.frames), "the START ACK was not swallowed"
+    assert board.streaming  # the command itself was carried out
+    client.send(Stop())
+    assert client.expect(Ack) == Ack(FrameType.STOP, AckStatus.OK)
+
+
+@pytest.mark.parametrize("flag", ENCODER_FLAGS)
+def test_encoder_status_sets_the_flag_for_count_samples(board, client, flag):
+    board.inject(Fault.ENCODER_STATUS, joint=1, flag=flag, count=2)
+    for _ in range(3):
+        client.send(Read())
+        client.expect(Sample)
+    words = [[EncoderWord.decode(w) for w in s.words] for s in client.samples()]
+    for k, row in enumerate(words):
+        assert row[0].valid and row[2].valid and not row[0].magnet_warning
+        w = row[1]
+        assert w.count == board.counts[1]
+        if k == 2:
+            assert w.valid and not w.magnet_warning
+        elif flag in ("mag_inc", "mag_dec"):
+            assert w.valid and w.magnet_warning and getattr(w, flag)
+        else:
+            assert w.invalid_reason == flag
+            assert w.parity_ok == (flag != "parity")
+
+
+def test_reset_sends_boot_stops_streaming_and_restarts_seq(board, client):
+    stream(client, 300, 20)
+    board.inject(Fault.RESET, reason=BootReason.BROWN_OUT)
+    boot = client.expect(Boot)
+    assert boot == Boot(BootReason.BROWN_OUT)
+    after = client.quiet(0.3)
+    assert not any(isinstance(f, Sample) for f in after)
+    assert not board.streaming
+    client.send(Read())
+    assert client.expect(Sample).seq == 0
+
+
+def test_overrun_skips_seq_and_flags_the_next_sample(board, client):
+    client.send(Read())
+    first = client.expect(Sample)
+    board.inject(Fault.OVERRUN, count=5)
+    client.send(Read())
+    second = client.expect(Sample)
+    client.send(Read())
+    third = client.expect(Sample)
+    assert second.seq == first.seq + 6 and second.overrun
+    assert third.seq == second.seq + 1 and not third.overrun
+
+
+def test_jitter_moves_counts_by_at_most_n(board, client):
+    board.inject(Fault.JITTER, counts=1)
+    stream(client, 500, 80)
+    board.inject(Fault.JITTER, counts=0)
+    stop(client, board)
+    true_counts = board.counts
+    diffs = set()
+    for s in client.samples():
+        for j, w in enumerate(s.words):
+            d = (EncoderWord.decode(w).count - true_counts[j] + 512) % 1024 - 512
+            diffs.add(d)
+    assert diffs <= {-1, 0, 1} and {-1, 1} & diffs
+    client.send(Read())
+    last = client.expect(Sample)
+    assert [EncoderWord.decode(w).count for w in last.words] == list(true_counts)
+
+
+def test_stall_stops_the_stream_without_closing_then_resumes(board, client):
+    stream(client, 400, 10)
+    board.inject(Fault.STALL, seconds=1.0)
+    client.quiet(0.1)  # what was already on the wire
+    silent = client.quiet(0.6)
+    assert silent == []
+    client.collect(lambda fr: sum(isinstance(f, Sample) for f in fr) >= 40, timeout_s=10)
+    stop(client, board)
+    seqs = [s.seq for s in client.samples()]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # nothing skipped, port stayed open
+    assert delivered(client) == intact(board)
+
+
+def test_unplug_moves_the_link_to_a_new_pty_that_comes_back_powered_on(board):
+    client = Client(board.link)
+    try:
+        stream(client, 300, 10)
+        old = board.device
+        board.inject(Fault.UNPLUG, seconds=1.0)
+        assert not os.path.lexists(board.link)
+        assert board.device is None
+        with pytest.raises(serial.SerialException):
+            for _ in range(50):
+                client.poll()
+        deadline = time.monotonic() + 10
+        while not os.path.lexists(board.link) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert os.path.realpath(board.link) == board.device != old
+    finally:
+        client.close()
+    # the ground truth knows which frames were still in the pty when it vanished
+    got = [(s.seq, s.words) for s in client.samples()]
+    assert got == intact(board)
+    fresh = Client(board.link)
+    try:
+        fresh.send(Ident())
+        assert isinstance(fresh.expect(Info), Info)
+        fresh.send(Read())
+        s = fresh.expect(Sample)
+        assert s.seq == 0 and not board.streaming
+    finally:
+        fresh.close()
+    assert board.stats["replugs"] == 1
+
+
+def test_replug_sends_boot_power_on(board):
+    fd = os.open(board.link, os.O_RDONLY | os.O_NOCTTY)
+    os.close(fd)
+    board.inject(Fault.UNPLUG, seconds=0.2)
+    deadline = time.monotonic() + 10
+    while not os.path.lexists(board.link) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    fd = os.open(board.link, os.O_RDONLY | os.O_NOCTTY)  # plain open: no input flush
+    try:
+        assert os.read(fd, 64) == Boot(BootReason.POWER_ON).encode()
+    finally:
+        os.close(fd)
+
+
+def test_random_rates_are_seeded_and_lose_only_what_they_corrupt():
+    runs = []
+    for _ in range(2):
+        with SimulatedBoard(seed=4) as b:
+            b.set_fault_rates({"bitflip": 0.1, "drop": 0.05, "garbage": 0.1, "status": 0.05})
+            c = Client(b.link)
+            try:
+                stream(c, 600, 150)
+                stop(c, b)
+                assert delivered(c) == intact(b)
+                runs.append([(s.seq, s.fault, s.words) for s in b.sent[:150]])
+                assert b.stats.get("bit_flip_random", 0) > 0
+            finally:
+                c.close()
+    assert runs[0] == runs[1]
+
+
+def test_fault_spec_parsing():
+    rates, jitter = parse_fault_rates("bitflip=0.01, garbage=0.02,jitter=1")
+    assert rates == {Fault.BIT_FLIP: 0.01, Fault.GARBAGE: 0.02} and jitter == 1
+    assert parse_fault_rates("") == ({}, None)
+    for bad in ("bitflip", "bitflip=x", "bitflip=2", "nosuch=0.1", "unplug=0.1", "jitter=0.5"):
+        with pytest.raises(InputError):
+            parse_fault_rates(bad)
+
+
+def test_bad_fault_parameters_are_refused(board):
+    with pytest.raises(InputError):
+        board.inject("nosuch")
+    with pytest.raises(InputError):
+        board.inject(Fault.BIT_FLIP, count=0)
+    with pytest.raises(InputError):
+        board.inject(Fault.ENCODER_STATUS, joint=3)
+    with pytest.raises(InputError):
+        board.inject(Fault.ENCODER_STATUS, flag="wobble")
+    with pytest.raises(InputError):
+        board.inject(Fault.STALL, minutes=1)
+    with pytest.raises(InputError):
+        board.inject(Fault.RESET, reason="meltdown")
+    assert board.stats == {}
