@@ -39,6 +39,9 @@ API (rows are frozen pydantic models)::
     store.set_active(cid, reason="rollback")       # exactly one row is active
     store.activations() -> list[dict]              # history of set_active
 
+    with store.transaction():                      # several calls, all or nothing
+        ...
+
 Poses are never deleted (a trigger refuses ``DELETE``); at most one calibration
 is active (a partial unique index refuses a second).  A :class:`Store` may be
 shared between threads; its calls are serialised by a lock.
@@ -51,7 +54,7 @@ import math
 import sqlite3
 import threading
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Literal
@@ -196,6 +199,17 @@ class Store:
                     raise
             except sqlite3.Error as err:
                 raise StorageError(f"cannot write to database {self.path}: {err}") from err
+
+    def transaction(self) -> AbstractContextManager[sqlite3.Connection]:
+        """Group several calls into one all-or-nothing ``BEGIN IMMEDIATE`` transaction.
+
+        Calls made inside the block join it; an exception rolls all of them back::
+
+            with store.transaction():
+                store.exclude_pose(pid, "outlier")
+                store.add_calibration(...)
+        """
+        return self._write()
 
     def _query(self, sql: str, params: Sequence[Any] = ()) -> list[dict[str, Any]]:
         with self._lock:

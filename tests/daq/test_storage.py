@@ -248,3 +248,17 @@ def test_non_finite_report_numbers_are_stored_as_null(store):
     assert not cal.active and store.active_calibration() is None
     with pytest.raises(ValueError, match="15 parameter values"):
         store.add_calibration({}, [0.0] * 12, [], method="lm", param_set="full")
+
+
+def test_transaction_groups_calls_all_or_nothing(store):
+    pid = store.add_pose(_pose(1))
+    with pytest.raises(RuntimeError):
+        with store.transaction():
+            store.exclude_pose(pid, "outlier")
+            _calibrate(store, True)
+            raise RuntimeError("the fit was refused after all")
+    assert not store.pose(pid).excluded and store.calibrations() == []
+    with store.transaction():
+        store.exclude_pose(pid, "outlier")
+        cid = _calibrate(store, True)
+    assert store.pose(pid).excluded and store.active_calibration().id == cid
