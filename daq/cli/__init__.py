@@ -18,6 +18,7 @@ from calibrate.errors import ArmcalError
 COMMAND_MODULES: tuple[str, ...] = (
     "daq.cli.data_cmds",
     "daq.cli.nightly_cmds",
+    "daq.cli.demo_cmd",
     "daq.cli.daemon_cmds",
     "daq.cli.sim_cmds",
     "daq.cli.board_cmds",

@@ -1,0 +1,234 @@
+"""``armcal demo``: the whole station job on this machine, with nothing configured.
+
+It starts the simulated ENC3 board on a pty (an arm with manufacturing
+errors the software does not know), runs the daemon (``armcal serve`` in a
+subprocess) on a temporary database and socket, moves the simulated arm
+through a capture plan as an operator would (both elbows, three plate
+heights) through the simulator's control socket, captures each pose through
+the daemon's socket as ``armcal capture --hole`` does, runs the nightly
+calibration (:func:`daq.nightly.calibrate_and_promote`, the code path of
+``armcal calibrate``), prints nominal against calibrated error, writes the
+report, and shuts everything down.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import TextIO
+
+import numpy as np
+
+from calibrate.errors import ArmcalError, TransportError
+
+DEFAULT_OUT = "armcal-demo-report"
+POSES = 36
+QUICK_POSES = 24
+VALIDATION_POSES = 60
+DAEMON_START_TIMEOUT_S = 30.0
+
+
+def _say(stream: TextIO, text: str = "") -> None:
+    stream.write(text + "\n")
+    stream.flush()
+
+
+def _start_daemon(tmp: Path, link: str, db: Path, sock: Path, settle_s: float) -> tuple[subprocess.Popen, Path]:
+    """``armcal serve`` in a subprocess; returns it once its socket answers."""
+    from daq.ipc import DaemonClient
+
+    cfg = tmp / "armcal.toml"
+    cfg.write_text(f"[armcal]\nsettle_s = {settle_s}\nsettle_timeout_s = 10.0\n")
+    log_path = tmp / "daemon.log"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ARMCAL_")}
+    env["PYTHONUNBUFFERED"] = "1"
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "daq", "serve", "--config", str(cfg), "--port", link, "--db", str(db),
+             "--socket", str(sock), "--operator", "demo"],
+            stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True,
+        )
+    deadline = time.monotonic() + DAEMON_START_TIMEOUT_S
+    while True:
+        if proc.poll() is not None:
+            tail = log_path.read_text(errors="replace").strip().splitlines()[-3:]
+            raise TransportError("the demo daemon exited at start: " + " | ".join(tail))
+        try:
+            with DaemonClient(sock, timeout_s=2.0) as client:
+                client.request("status")
+            return proc, log_path
+        except ArmcalError:
+            if time.monotonic() > deadline:
+                _stop_daemon(proc)
+                raise TransportError(f"the demo daemon did not answer within {DAEMON_START_TIMEOUT_S:g} s") from None
+            time.sleep(0.1)
+
+
+def _stop_daemon(proc: subprocess.Popen) -> int | None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=10.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5.0)
+    return proc.returncode
+
+
+def _capture_all(client, ctl: Path, plan, stream: TextIO, live: bool) -> tuple[int, list[str]]:
+    """Move the simulated arm to each planned hole and capture it; (stored, refusals)."""
+    from daq.ipc import CaptureRefused
+    from firmware_sim.control import send
+
+    stored, refused = 0, []
+    for k, (hole, height, elbow) in enumerate(plan, start=1):
+        reply = send(ctl, {"cmd": "pose", "hole": hole, "height_mm": height, "elbow": elbow})
+        if not reply.get("ok"):
+            refused.append(f"{hole} @ {height:g} mm {elbow}: simulator: {reply.get('error')}")
+            continue
+        try:
+            res = client.request("capture", timeout_s=30.0, hole=hole, height_mm=height, elbow=elbow,
+                                 operator="demo")
+        except CaptureRefused as err:
+            refused.append(f"{hole} @ {height:g} mm {elbow}: {err}")
+            if not live:
+                _say(stream, f"  pose {k:2}/{len(plan)} {hole:>3} @ {height:2g} mm, elbow {elbow:<4}: refused: {err}")
+            continue
+        stored += 1
+        pose = res["pose"]
+        text = (f"  pose {k:2}/{len(plan)} {hole:>3} @ {height:2g} mm, elbow {elbow:<4}: stored as pose "
+                f"{pose['id']}, counts {pose['count1']:4} {pose['count2']:4} {pose['count3']:4}, "
+                f"{res['distance_mm']:.1f} mm from the hole ({res['model']} model)")
+        if live:
+            stream.write("\r" + text + "\x1b[K")
+            stream.flush()
+        else:
+            _say(stream, text)
+    if live:
+        stream.write("\r\x1b[K")
+    return stored, refused
+
+
+def _validation(true_params, cal_values, station, seed: int) -> dict[str, np.ndarray]:
+    """Error on fresh simulated poses (never captured) with nominal and calibrated parameters."""
+    from calibrate.kinematics import tip_from_counts_m
+    from calibrate.params import nominal_vector
+    from calibrate.simulate import capture_plan, simulate_poses
+
+    rng = np.random.default_rng([seed, 99])
+    plan = capture_plan(station, VALIDATION_POSES, rng)
+    counts, targets = simulate_poses(true_params, station, plan, rng)
+    enc = station.encoders
+    out = {}
+    for name, p in (("nominal", nominal_vector(station)), ("calibrated", np.asarray(cal_values))):
+        err = tip_from_counts_m(p, counts, enc.signs, enc.counts_per_turn) - targets
+        out[name] = np.sqrt(np.mean(err**2, axis=0))
+    return out
+
+
+def format_comparison(result: dict, validation: dict[str, np.ndarray] | None) -> str:
+    """Nominal against calibrated error per axis, in mm, in-sample, held out and on fresh poses."""
+    rn, re_ = np.array(result["rms_nominal_m"]) * 1e3, np.array(result["rms_estimated_m"]) * 1e3
+    lines = [f"{'error (mm)':34}{'x':>8}{'y':>8}{'z':>8}{'ΣRMS':>9}"]
+
+    def row(label, v):
+        lines.append(f"{label:34}" + "".join(f"{x:8.3f}" for x in v) + f"{np.linalg.norm(v):9.3f}")
+
+    row("nominal arm, captured poses", rn)
+    row("calibrated, captured poses", re_)
+    ho = result.get("holdout_sum_rms_m")
+    lines.append(f"{'calibrated, held out (cross-val.)':34}{'':24}"
+                 + (f"{ho * 1e3:9.3f}" if ho is not None else "      n/a"))
+    if validation is not None:
+        row(f"nominal arm, {VALIDATION_POSES} fresh poses", validation["nominal"] * 1e3)
+        row(f"calibrated, {VALIDATION_POSES} fresh poses", validation["calibrated"] * 1e3)
+    imp = result.get("sum_improvement_pct")
+    if imp is not None:
+        lines.append(f"ΣRMS improvement on the captured poses: {imp:.1f} %")
+    return "\n".join(lines)
+
+
+def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = False,
+             stream: TextIO | None = None) -> int:
+    """Run the demo; returns the exit code (that of the nightly calibration)."""
+    from daq.cli.nightly_cmds import build_report
+    from daq.ipc import DaemonClient
+    from daq.nightly import calibrate_and_promote
+    from daq.settings import load_settings
+    from daq.storage import open_store
+    from calibrate.simulate import capture_plan
+    from firmware_sim.board import SimulatedBoard
+
+    stream = stream or sys.stdout
+    live = stream.isatty()
+    t0 = time.monotonic()
+    out = Path(out_dir)
+    tmp = Path(tempfile.mkdtemp(prefix="armcal-demo-"))
+    db, sock, ctl = tmp / "armcal.sqlite", tmp / "armcal.sock", tmp / "sim.sock"
+    settings = load_settings(None, db=str(db), socket=str(sock))
+    station = settings.station
+    board = SimulatedBoard(station=station, seed=seed, link=tmp / "enc3", control=ctl)
+    proc = None
+    try:
+        board.start()
+        _say(stream, f"simulated ENC3 board on {board.device} (link {board.link}), an arm with unknown "
+                     f"manufacturing errors (seed {seed})")
+        proc, log_path = _start_daemon(tmp, str(board.link), db, sock, settle_s=0.25 if quick else 0.3)
+        _say(stream, f"daemon (armcal serve, pid {proc.pid}) on {sock}, database {db}")
+        n = QUICK_POSES if quick else POSES
+        plan = capture_plan(station, n, np.random.default_rng([seed, 7]))
+        _say(stream, f"capturing {n} poses: both elbows, plate heights "
+                     f"{', '.join(f'{h:g}' for h in station.plate.heights_mm)} mm")
+        t_cap = time.monotonic()
+        with DaemonClient(sock, timeout_s=10.0) as client:
+            stored, refused = _capture_all(client, ctl, plan, stream, live)
+        _say(stream, f"captured {stored} poses in {time.monotonic() - t_cap:.1f} s"
+                     + (f"; {len(refused)} refused: " + "; ".join(refused) if refused else ""))
+        _say(stream, "nightly calibration (lm, full parameter set, promotion auto):")
+        with open_store(db) as store:
+            res = calibrate_and_promote(store, station, method="lm", param_set="full", seed=seed, promote="auto")
+            cal = store.calibration(res.calibration_id)
+            validation = _validation(board.true_params, cal.values, station, seed)
+            _say(stream, "  " + res.log_line())
+            _say(stream)
+            _say(stream, format_comparison(res.result, validation))
+            notes = res.result.get("notes") or []
+            for note in notes:
+                _say(stream, f"note: {note}")
+            files = build_report(store, cal, settings, out)
+        _say(stream)
+        _say(stream, f"report: {files[0]}")
+    finally:
+        code = _stop_daemon(proc) if proc is not None else None
+        board.stop()
+        shutil.rmtree(tmp, ignore_errors=True)
+    if code not in (0, None):
+        _say(stream, f"warning: the daemon exited with code {code}")
+    _say(stream, f"done in {time.monotonic() - t0:.1f} s; board and daemon stopped, temporary files removed")
+    return res.exit_code
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Run the whole job on a simulated board."""
+    return run_demo(args.out, args.seed, args.quick)
+
+
+def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    """Add ``demo`` to the ``armcal`` parser."""
+    p = subparsers.add_parser(
+        "demo", parents=[common], help="run the whole job on a simulated board (nothing to configure)",
+        description="Start a simulated board and the daemon on a temporary database, capture a plan of "
+        "poses through the daemon, run the nightly calibration, print nominal against calibrated error "
+        "and write the HTML report. Everything is stopped and removed afterwards, except the report.",
+    )
+    p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"report directory (default ./{DEFAULT_OUT})")
+    p.add_argument("--seed", type=int, default=0, metavar="N", help="seed of the simulated arm (default 0)")
+    p.add_argument("--quick", action="store_true", help=f"{QUICK_POSES} poses instead of {POSES}")
+    p.set_defaults(func=cmd_demo)
