@@ -1,0 +1,162 @@
+"""``armcal serve`` as a real process: systemd readiness, CLI clients, signals, kill -9."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import sqlite3
+import subprocess
+import threading
+import time
+
+import pytest
+from daemon_support import ARMCAL, move_to, serve_process, settings_for, sim_board, wait_for, wait_for_socket
+
+from daq.ipc import CaptureRefused, DaemonClient
+from daq.storage import open_store
+
+
+def armcal(*args, timeout_s=60):
+    return subprocess.run([*ARMCAL, *args], capture_output=True, text=True, timeout=timeout_s)
+
+
+@pytest.mark.timeout(120)
+def test_serve_notifies_systemd_serves_the_cli_and_stops_cleanly_on_sigterm(tmp_path):
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    notify.bind(str(tmp_path / "notify"))
+    notify.settimeout(30)
+    with sim_board(tmp_path) as board:
+        settings = settings_for(tmp_path, board)
+        with serve_process(settings, "--operator", "bo", env={"NOTIFY_SOCKET": str(tmp_path / "notify")}) as proc:
+            ready = notify.recv(4096).decode()
+            assert "READY=1" in ready.splitlines()
+            greeting = wait_for_socket(proc, settings.socket)
+            assert greeting["pid"] == proc.pid
+
+            with DaemonClient(settings.socket) as client:
+                counts = move_to(board, client, "E5", 80, "down")
+            sock = str(settings.socket)
+            ok = armcal("capture", "--socket", sock, "--hole", "E5", "--height", "80", "--json")
+            assert ok.returncode == 0, ok.stderr
+            stored = json.loads(ok.stdout)
+            assert stored["stored"] is True and stored["pose"]["hole"] == "E5"
+            assert [stored["pose"][f"count{i}"] for i in (1, 2, 3)] == list(counts)
+            again = armcal("capture", "--socket", sock, "--hole", "E5", "--height", "80")
+            assert again.returncode == 2 and "already captured" in again.stderr
+            assert len(again.stderr.strip().splitlines()) == 1
+            wrong = armcal("capture", "--socket", sock, "--hole", "J1", "--height", "0")
+            assert wrong.returncode == 2 and "most likely E5 at 80 mm" in wrong.stderr
+            human = armcal("capture", "--socket", sock, "--hole", "E5", "--height", "80", "--elbow", "down",
+                           "--operator", "cy")
+            assert human.returncode == 0 and human.stdout.startswith("stored pose 2: E5 at 80 mm, elbow down")
+
+            st = armcal("status", "--socket", sock, "--json")
+            assert st.returncode == 0
+            status = json.loads(st.stdout)
+            assert status["board"]["connected"] and status["poses"]["stored"] == 2
+            assert status["daemon"]["operator"] == "cy" and status["calibration"] is None
+            text = armcal("status", "--socket", sock)
+            assert "board: connected" in text.stdout and "poses: 2 stored" in text.stdout
+
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(timeout=20) == 0
+            err = proc.stderr.read()
+        assert not settings.socket.exists()
+        lines = err.strip().splitlines()
+        assert lines and all(line[0] == "<" and line[2] == ">" for line in lines), err
+        assert "\x1b" not in err and "stopping on SIGTERM" in err and "pose 1 stored" in err
+        with open_store(settings.db) as store:
+            sessions = store.sessions()
+            assert [s.operator for s in sessions] == ["bo", "cy"]
+            assert all(s.ended_utc for s in sessions)
+    notify.close()
+
+
+@pytest.mark.timeout(60)
+def test_clients_without_a_daemon_say_so_in_one_line(tmp_path):
+    sock = str(tmp_path / "nobody.sock")
+    for args in (("status", "--socket", sock), ("capture", "--socket", sock, "--hole", "C7", "--height", "0")):
+        proc = armcal(*args)
+        assert proc.returncode != 0
+        assert proc.stderr.strip().splitlines() == [
+            f"armcal {args[0]}: error: no daemon at {sock}: start it with armcal serve"]
+
+
+@pytest.mark.timeout(60)
+def test_a_second_serve_refuses_with_a_clear_message(tmp_path):
+    with sim_board(tmp_path) as board:
+        settings = settings_for(tmp_path, board)
+        with serve_process(settings) as proc:
+            wait_for_socket(proc, settings.socket)
+            second = armcal("serve", "--port", board.link, "--db", str(settings.db), "--socket", str(settings.socket))
+            assert second.returncode != 0 and "another armcal daemon" in second.stderr
+            third = armcal("serve", "--port", board.link, "--db", str(tmp_path / "x.sqlite"),
+                           "--socket", str(tmp_path / "x.sock"))
+            assert third.returncode != 0 and "in use" in third.stderr
+            assert not (tmp_path / "x.sock").exists()
+            assert proc.poll() is None
+
+
+PLAN = [("A1", 0.0, "up"), ("J15", 40.0, "down"), ("J1", 80.0, "up"), ("A15", 0.0, "down"),
+        ("E8", 40.0, "up"), ("C12", 80.0, "down"), ("H4", 0.0, "up"), ("B6", 40.0, "down")]
+
+
+@pytest.mark.timeout(150)
+def test_kill_9_mid_session_keeps_every_committed_pose_and_no_partial_one(tmp_path):
+    with sim_board(tmp_path) as board:
+        settings = settings_for(tmp_path, board)
+        acked: list[dict] = []
+        in_flight = threading.Event()
+        failures: list[BaseException] = []
+
+        def operator():
+            try:
+                with DaemonClient(settings.socket) as client:
+                    for hole, height, elbow in PLAN:
+                        move_to(board, client, hole, height, elbow)
+                        in_flight.set()
+                        acked.append(client.request("capture", timeout_s=30, hole=hole, height_mm=height)["pose"])
+                        in_flight.clear()
+            except (CaptureRefused, AssertionError) as err:
+                failures.append(err)
+            except Exception:
+                pass  # the daemon was killed under us: expected
+
+        with serve_process(settings) as proc:
+            wait_for_socket(proc, settings.socket)
+            worker = threading.Thread(target=operator)
+            worker.start()
+            wait_for(lambda: len(acked) >= 3 and in_flight.is_set(), timeout_s=60, interval_s=0.002,
+                     what="a capture in flight after three stored")
+            time.sleep(0.05)  # inside the settle wait, the commit, or the reply
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+            worker.join(timeout=30)
+        assert not failures, failures
+        n_acked = len(acked)
+        assert settings.socket.exists()  # left behind by the kill
+
+        with serve_process(settings) as proc:  # the restart takes over the stale socket and lock
+            wait_for_socket(proc, settings.socket)
+            with open_store(settings.db) as store:
+                rows = store.poses(include_excluded=True)
+                assert [r.model_dump() for r in rows[:n_acked]] == acked
+                assert n_acked <= len(rows) <= n_acked + 1  # a commit whose reply the kill cut off
+                for row, (hole, height, elbow) in zip(rows, PLAN):
+                    assert (row.hole, row.height_mm, row.elbow) == (hole, height, elbow)
+            with DaemonClient(settings.socket) as client:
+                hole, height, elbow = PLAN[-1]
+                move_to(board, client, hole, height, elbow)
+                assert client.request("capture", timeout_s=30, hole=hole, height_mm=height)["pose"]["id"] == len(rows) + 1
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(timeout=20) == 0
+        conn = sqlite3.connect(settings.db)
+        try:
+            assert conn.execute("PRAGMA integrity_check").fetchone() == ("ok",)
+            nulls = conn.execute("SELECT count(*) FROM poses WHERE hole IS NULL OR word1 IS NULL OR window_n IS NULL"
+                                 " OR host_utc IS NULL").fetchone()[0]
+            assert nulls == 0
+        finally:
+            conn.close()
