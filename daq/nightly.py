@@ -217,7 +217,7 @@ def calibrate_and_promote(
     result["loss"] = loss
     result["baseline"] = {"label": baseline.label, "sum_rms_m": baseline.sum_rms_m,
                           "calibration_id": baseline.calibration_id}
-    with store._write():  # exclusions and the calibration: all or nothing
+    with store.transaction():  # exclusions and the calibration: all or nothing
         for o in excluded:
             store.exclude_pose(o.pose_id, f"outlier in nightly calibration: residual {o.residual_m * 1e3:.1f} mm "
                                           f"(robust sigma {o.robust_sigma_m * 1e3:.2f} mm); mis-tagged?")
