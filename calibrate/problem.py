@@ -51,41 +51,51 @@ def pose_basis(counts: np.ndarray, signs, counts_per_turn: int) -> np.ndarray:
 
 
 def _link_terms(alpha_rad, a_m, d_m, zero_rad):
-    """(P, 3, 4, 4): the link transform's constant, cos-phi and sin-phi parts."""
-    p = alpha_rad.shape[0]
+    """(..., 3, 4, 4): the link transform's constant, cos-phi and sin-phi parts.
+
+    The arguments may have any common shape (here (P, 3): every particle,
+    joints 1..3 at once).
+    """
+    shape = np.shape(alpha_rad)
     ca, sa = np.cos(alpha_rad), np.sin(alpha_rad)
     cz, sz = np.cos(zero_rad), np.sin(zero_rad)
-    base = np.zeros((p, 4, 4))  # RotX(alpha) . TransX(a)
-    base[:, 0, 0] = 1.0
-    base[:, 1, 1], base[:, 1, 2], base[:, 2, 1], base[:, 2, 2] = ca, -sa, sa, ca
-    base[:, 0, 3] = a_m
-    base[:, 3, 3] = 1.0
-    rot = np.zeros((p, 3, 4, 4))  # RotZ parts, TransZ(d) folded in
-    rot[:, 0, 2, 2] = 1.0
-    rot[:, 0, 2, 3] = d_m
-    rot[:, 0, 3, 3] = 1.0
+    out = np.zeros((3, 4, 4) + shape)  # built with the small axes first: fast writes
+    # RotX(alpha) . TransX(a) . RotZ-part . TransZ(d), written out:
+    # constant part: the z row/column of RotZ and the translation
+    out[0, 0, 3] = a_m
+    out[0, 1, 2] = -sa
+    out[0, 1, 3] = -sa * d_m
+    out[0, 2, 2] = ca
+    out[0, 2, 3] = ca * d_m
+    out[0, 3, 3] = 1.0
     # cos(phi) * [cz Mc + sz Ms] + sin(phi) * [-sz Mc + cz Ms]
-    for k, (c, s) in ((1, (cz, sz)), (2, (-sz, cz))):
-        rot[:, k, 0, 0], rot[:, k, 0, 1] = c, -s
-        rot[:, k, 1, 0], rot[:, k, 1, 1] = s, c
-    return base[:, None] @ rot
+    for k, c, s in ((1, cz, sz), (2, -sz, cz)):
+        out[k, 0, 0], out[k, 0, 1] = c, -s
+        out[k, 1, 0], out[k, 1, 1] = ca * s, ca * c
+        out[k, 2, 0], out[k, 2, 1] = sa * s, sa * c
+    return np.moveaxis(out, (0, 1, 2), (-3, -2, -1))
 
 
 def tip_coefficients(params: np.ndarray) -> np.ndarray:
     """(P, 27, 3) coefficients ``K`` with ``tip = B @ K`` (metres)."""
     pr = np.atleast_2d(np.asarray(params, dtype=float))
+    n = pr.shape[0]
     alpha = np.deg2rad(pr[:, ALPHA])
     a, d = pr[:, A], pr[:, D]
-    zero = np.deg2rad(pr[:, ZERO])
+    links = np.ascontiguousarray(
+        _link_terms(alpha[:, :3], a[:, :3], d[:, :3], np.deg2rad(pr[:, ZERO]))
+    )  # (P, joint, 3, 4, 4)
     ca3, sa3 = np.cos(alpha[:, 3]), np.sin(alpha[:, 3])
-    tip3 = np.stack([a[:, 3], -sa3 * d[:, 3], ca3 * d[:, 3], np.ones_like(ca3)], axis=-1)  # (P,4)
-    l3 = _link_terms(alpha[:, 2], a[:, 2], d[:, 2], zero[:, 2])
-    l2 = _link_terms(alpha[:, 1], a[:, 1], d[:, 1], zero[:, 1])
-    l1 = _link_terms(alpha[:, 0], a[:, 0], d[:, 0], zero[:, 0])[:, :, :3, :]
-    q = (l3 * tip3[:, None, None, :]).sum(-1)  # (P,3w,4)
-    q = np.einsum("pvij,pwj->pvwi", l2, q, optimize=True)  # (P,3v,3w,4)
-    q = np.einsum("puij,pvwj->puvwi", l1, q, optimize=True)  # (P,3u,3v,3w,3)
-    return q.reshape(pr.shape[0], 27, 3)
+    tip3 = np.stack([a[:, 3], -sa3 * d[:, 3], ca3 * d[:, 3], np.ones(n)], axis=-1)  # (P,4)
+    # joint 3: (P,3w,4)
+    q = links[:, 2].reshape(n, 12, 4) @ tip3[:, :, None]
+    q = q.reshape(n, 3, 4)
+    # joint 2: (P, v, i, w) -> (P, v, w, i)
+    q = (links[:, 1].reshape(n, 12, 4) @ q.transpose(0, 2, 1)).reshape(n, 3, 4, 3)
+    q = q.transpose(0, 1, 3, 2).reshape(n, 9, 4)
+    # joint 1, first three rows only: (P, u, i, vw) -> (P, u, vw, i)
+    q = (links[:, 0, :, :3, :].reshape(n, 9, 4) @ q.transpose(0, 2, 1)).reshape(n, 3, 3, 9)
+    return q.transpose(0, 1, 3, 2).reshape(n, 27, 3)
 
 
 @dataclass(frozen=True)
@@ -153,7 +163,9 @@ class Problem:
         """
         gram, btr, r0sq, k0 = self._gram
         dk = tip_coefficients(self.params_of(np.atleast_2d(xs))) * 1000.0 - k0  # (P,27,3)
-        quad = np.einsum("pbj,pbj->p", dk, gram @ dk)
+        p = dk.shape[0]
+        flat = dk.transpose(1, 0, 2).reshape(27, 3 * p)  # one BLAS call for the swarm
+        quad = np.sum((flat * (gram @ flat)).reshape(27, p, 3), axis=(0, 2))
         lin = np.einsum("pbj,bj->p", dk, btr)
         return np.maximum(quad - 2.0 * lin + r0sq, 0.0)
 
