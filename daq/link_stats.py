@@ -21,6 +21,17 @@ from daq.protocol import INVALID_REASONS, EncoderWord, FrameParser, Sample
 
 SEQ_MODULO = 1 << 16
 
+_WORDS: dict[int, tuple[int, str | None, bool]] = {}
+
+
+def word_summary(word: int) -> tuple[int, str | None, bool]:
+    """``(count, invalid_reason, magnet_warning)`` of a raw word (memoised: 2**16 at most)."""
+    got = _WORDS.get(word)
+    if got is None:
+        w = EncoderWord.decode(word)
+        got = _WORDS[word] = (w.count, w.invalid_reason, w.magnet_warning)
+    return got
+
 
 @dataclass(frozen=True, slots=True)
 class Reading:
@@ -166,8 +177,9 @@ class LinkTracker:
         if not samples:
             return []
         stats = self.stats
-        decoded = [[EncoderWord.decode(w) for w in s.words] for s in samples]
-        counts = np.array([[w.count for w in ws] for ws in decoded], dtype=float)
+        summary = _WORDS.get
+        decoded = [[summary(w) or word_summary(w) for w in s.words] for s in samples]
+        counts = np.array([[w[0] for w in ws] for ws in decoded], dtype=float)
         angles = counts_to_angles_deg(
             counts, self._zeros, self._signs, self.mounting.counts_per_turn
         ).tolist()
@@ -177,13 +189,13 @@ class LinkTracker:
             stats.samples += 1
             if s.flags & 0x02:
                 stats.overruns += 1
-            reasons = tuple(w.invalid_reason for w in ws)
+            reasons = (ws[0][1], ws[1][1], ws[2][1])
             valid = tuple(r is None for r in reasons)
             for r in reasons:
                 if r is not None:
                     stats.invalid_readings += 1
                     stats.invalid_by_reason[r] = stats.invalid_by_reason.get(r, 0) + 1
-            warnings = tuple(w.magnet_warning for w in ws)
+            warnings = (ws[0][2], ws[1][2], ws[2][2])
             stats.magnet_warnings += sum(warnings)
             out.append(
                 Reading(
@@ -191,7 +203,7 @@ class LinkTracker:
                     t_us=s.t_us,
                     flags=s.flags,
                     words=s.words,
-                    counts=tuple(w.count for w in ws),
+                    counts=(ws[0][0], ws[1][0], ws[2][0]),
                     valid=valid,
                     reasons=reasons,
                     warnings=warnings,

@@ -76,7 +76,6 @@ def _summary(drv: BoardDriver, printed: int) -> dict:
     out = {k: snap[k] for k in SUMMARY_KEYS}
     out["samples"] = printed  # intact SAMPLE frames printed
     out["received"] = snap["samples"]  # including any after --count was reached
-    out["connected_at_end"] = drv.connected
     return out
 
 
@@ -137,6 +136,7 @@ def run_monitor(args: argparse.Namespace) -> int:
         pass
     finally:
         signal.signal(signal.SIGTERM, old_term)
+        connected_at_end = drv.connected
         try:
             if drv.connected and drv.streaming:
                 drv.stop()
@@ -146,6 +146,7 @@ def run_monitor(args: argparse.Namespace) -> int:
         finally:
             drv.close()
     summary = _summary(drv, printer.printed)
+    summary["connected_at_end"] = connected_at_end
     if args.jsonl:
         print(json.dumps({"summary": summary}), file=out, flush=True)
     else:
