@@ -1,0 +1,76 @@
+"""``armcal demo`` end to end, as a user runs it: a subprocess with nothing configured."""
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from daq.report import PLOT_FILES
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_demo_runs_the_whole_job_and_cleans_up(tmp_path):
+    out = tmp_path / "report"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ARMCAL_")}
+    env["HOME"] = str(tmp_path / "home")  # nothing configured, and nothing written to the real home
+    env["XDG_DATA_HOME"] = str(tmp_path / "home" / "data")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "daq", "demo", "--quick", "--seed", "3", "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path,
+        start_new_session=True,
+    )
+    try:
+        stdout, stderr = proc.communicate(timeout=200)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, 9)
+            proc.wait()
+    assert proc.returncode == 0, stderr + stdout
+    assert "Traceback" not in stderr
+
+    # every planned pose went through the daemon and was stored
+    m = re.search(r"captured (\d+) poses", stdout)
+    assert m and int(m.group(1)) == 24, stdout
+    assert "refused" not in stdout.split("captured")[1].splitlines()[0]
+    assert "elbow up" in stdout and "elbow down" in stdout
+    for h in ("@  0 mm", "@ 40 mm", "@ 80 mm"):
+        assert h in stdout
+
+    # the first calibration beats the nominal arm and is promoted
+    assert re.search(r"calibration 1 \(lm, full, 24 poses\).*promoted: held-out", stdout), stdout
+
+    def sum_rms(label: str) -> float:
+        line = next(line for line in stdout.splitlines() if line.startswith(label))
+        return float(line.split()[-1])
+
+    nominal = sum_rms("nominal arm, captured poses")
+    fresh_nominal = sum_rms("nominal arm, 60 fresh poses")
+    fresh_cal = sum_rms("calibrated, 60 fresh poses")
+    held = sum_rms("calibrated, held out")
+    assert fresh_cal < 0.3 * fresh_nominal and held < 0.3 * nominal
+
+    # the report is there
+    assert (out / "index.html").read_text(encoding="utf-8").startswith("<!DOCTYPE html>")
+    for name in PLOT_FILES:
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    # and everything was shut down and removed
+    daemon_pid = int(re.search(r"pid (\d+)\)", stdout).group(1))
+    assert not _pid_alive(daemon_pid)
+    tmp_db = Path(re.search(r"database (\S+)", stdout).group(1))
+    assert not tmp_db.parent.exists()
+    # nothing configured and no station data left behind (matplotlib may cache its fonts)
+    assert not (tmp_path / "home" / "data" / "armcal").exists()
+    assert not (tmp_path / "home" / ".local" / "share" / "armcal").exists()
