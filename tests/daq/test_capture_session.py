@@ -1,0 +1,121 @@
+"""The interactive capture session, driven through a pty as an operator would."""
+
+from __future__ import annotations
+
+import os
+import re
+import select
+import subprocess
+import time
+
+import pytest
+from daemon_support import ARMCAL, move_to, running_daemon, settings_for, sim_board
+
+from daq.ipc import DaemonClient
+from daq.storage import open_store
+
+ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+
+
+class Terminal:
+    """The master side of a pty running ``armcal capture``."""
+
+    def __init__(self, *args: str):
+        self.master, slave = os.openpty()
+        self.proc = subprocess.Popen([*ARMCAL, "capture", *args], stdin=slave, stdout=slave, stderr=slave,
+                                     start_new_session=True, close_fds=True)
+        os.close(slave)
+        self.seen = ""
+
+    def expect(self, pattern: str, timeout_s: float = 30.0) -> re.Match:
+        """Read until ``pattern`` appears in the text after the previous match."""
+        regex = re.compile(pattern)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            m = regex.search(self.seen)
+            if m:
+                self.seen = self.seen[m.end():]
+                return m
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise AssertionError(f"did not see {pattern!r}; the screen shows: {self.seen[-800:]!r}")
+            ready, _, _ = select.select([self.master], [], [], min(left, 0.5))
+            if ready:
+                try:
+                    data = os.read(self.master, 4096)
+                except OSError:  # the program ended and the pty closed
+                    data = b""
+                if not data and self.proc.poll() is not None:
+                    raise AssertionError(f"armcal capture exited {self.proc.returncode}; last: {self.seen[-800:]!r}")
+                self.seen += ANSI.sub("", data.decode(errors="replace")).replace("\r", "\n")
+
+    def type(self, text: str) -> None:
+        for ch in text:  # a person types one key at a time
+            os.write(self.master, ch.encode())
+        os.write(self.master, b"\r")
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(timeout=10)
+        os.close(self.master)
+
+
+@pytest.mark.timeout(120)
+def test_an_operator_session_at_the_terminal(tmp_path):
+    with sim_board(tmp_path) as board:
+        settings = settings_for(tmp_path, board)
+        with running_daemon(settings, operator=None) as daemon, DaemonClient(settings.socket) as client:
+            move_to(board, client, "C7", 40, "up")
+            term = Terminal("--socket", str(settings.socket), "--operator", "pat")
+            try:
+                term.expect(r"capture session \d+ \(operator pat\)")
+                m = term.expect(r"angles +(-?\d+\.\d\d) +(-?\d+\.\d\d) +(-?\d+\.\d\d) deg +tip ([-+]\d\.\d{4}) "
+                                r"([-+]\d\.\d{4}) ([-+]\d\.\d{4}) m +elbow up")
+                assert abs(float(m.group(4)) - (-0.26)) < 0.02 and abs(float(m.group(6)) - 0.04) < 0.02
+                term.type("help")
+                term.expect(r"quit +end the session")
+                term.type("C7 40")
+                term.expect(r"capturing C7 at 40 mm")
+                term.expect(r"stored pose 1: C7 at 40 mm, elbow up .* 1 in this session, 1 stored, "
+                            r"calibration needs at least 4 poses")
+                term.type("c7 40 up")
+                term.expect(r"REFUSED: C7 at 40 mm with the elbow up is already captured")
+                term.type("K7 0")
+                term.expect(r"REFUSED: hole 'K7' is not on the plate")
+                term.type("F12 0")
+                term.expect(r"REFUSED: the tip is [\d.]+ mm from F12 at 0 mm .* most likely C7 at 40 mm")
+                move_to(board, client, "H3", 0, "down")
+                term.type("H3 0")
+                term.expect(r"stored pose 2: H3 at 0 mm, elbow down")
+                term.type("list")
+                term.expect(r"pose +1 +C7 +40 mm +elbow up")
+                term.expect(r"pose +2 +H3 +0 mm +elbow down")
+                term.expect(r"2 pose\(s\) in this session, 2 stored in all")
+                term.type("undo")
+                term.expect(r"undone pose 2: H3 at 0 mm, elbow down \(kept in the database, excluded\); 1 in this session")
+                term.type("next")
+                term.expect(r"take next:\s+[A-J]\d+ (0|40|80) (up|down)")
+                term.type("count")
+                term.expect(r"1 pose\(s\) in this session, 1 stored in all; a calibration needs at least 4 poses")
+                term.type("quit")
+                term.expect(r"session ended")
+                assert term.proc.wait(timeout=20) == 0
+            finally:
+                term.close()
+            sid = daemon.session_id
+        with open_store(settings.db) as store:
+            assert store.session(sid).operator == "pat"
+            rows = store.poses(include_excluded=True, session_id=sid)
+            assert [(r.hole, r.height_mm, r.elbow, r.excluded) for r in rows] == [
+                ("C7", 40.0, "up", False), ("H3", 0.0, "down", True)]
+
+
+@pytest.mark.timeout(60)
+def test_the_session_says_when_no_daemon_runs(tmp_path):
+    term = Terminal("--socket", str(tmp_path / "none.sock"))
+    try:
+        term.expect(r"armcal capture: error: no daemon at .*none\.sock: start it with armcal serve")
+        assert term.proc.wait(timeout=20) != 0
+    finally:
+        term.close()
