@@ -228,3 +228,53 @@ def test_compare_runs_every_method_on_the_same_poses(tmp_path, true_arm, capsys)
         assert m["iterations"] > 0 and m["elapsed_s"] > 0
     with open_store(path) as store:
         assert store.calibrations() == []  # compare stores nothing
+
+
+# ----------------------------------------------------------------- measure
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_measure_once_through_the_daemon(tmp_path):
+    import subprocess
+    import sys
+
+    from daq.cli.demo_cmd import _start_daemon, _stop_daemon
+    from firmware_sim.board import SimulatedBoard
+
+    board = SimulatedBoard(station=STATION, seed=4, link=tmp_path / "enc3")
+    db, sock = tmp_path / "armcal.sqlite", tmp_path / "armcal.sock"
+    with open_store(db) as store:
+        store.import_poses(_records(board.true_params, 30, seed=6))
+        cal_id = calibrate_and_promote(store, STATION).calibration_id
+    proc = None
+    try:
+        board.start()
+        proc, _log = _start_daemon(tmp_path, str(board.link), db, sock, settle_s=0.3)
+        board.set_pose("C7", 40.0, "down")
+        run = subprocess.run(
+            [sys.executable, "-m", "daq", "measure", "--socket", str(sock), "--once", "--json"],
+            capture_output=True, text=True, timeout=60,
+        )
+        assert run.returncode == 0, run.stderr
+        m = json.loads(run.stdout)
+        assert m["calibration"] == f"calibration {cal_id}"
+        tip, true_tip = np.array(m["tip_m"]), np.asarray(board.true_tip_m)
+        sigma = np.array(m["sigma_m"])
+        cal_sigma = np.array(m["sigma_calibration_m"])
+        q_sigma = np.array(m["sigma_quantisation_m"])
+        assert np.all(cal_sigma > 0) and np.all(q_sigma > 0)
+        np.testing.assert_allclose(sigma, np.sqrt(cal_sigma**2 + q_sigma**2), rtol=1e-9)
+        # the calibrated arm measures the hole to within a few of its own sigmas (truncating
+        # encoders: the worst case is about a count, ~2.5 mm at full reach)
+        assert np.all(np.abs(tip - true_tip) < np.maximum(4 * sigma, 1.0e-3)), (tip - true_tip, sigma)
+        assert np.linalg.norm(tip - true_tip) < 3e-3
+    finally:
+        if proc is not None:
+            _stop_daemon(proc)
+        board.stop()
+
+
+def test_measure_without_a_daemon_is_a_clear_error(tmp_path, capsys):
+    code, _, err = _run(["measure", "--socket", tmp_path / "none.sock", "--once", "--json"], capsys)
+    assert code != 0 and "no daemon at" in err and "Traceback" not in err

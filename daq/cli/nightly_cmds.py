@@ -30,6 +30,7 @@ from daq.storage import Store, StoredCalibration, open_store
 
 DB_HELP = "SQLite database (default: $ARMCAL_DB, the config file's [armcal] db, or the user's data directory)"
 METHODS = ("lm", "pso", "ga", "qpso", "sapso")
+MEASURE_WAIT_S = 5.0
 
 
 def _settings(args: argparse.Namespace) -> Settings:
@@ -308,13 +309,21 @@ def cmd_measure(args: argparse.Namespace) -> int:
     with DaemonClient(settings.socket) as client:
         params, cov, label = _measure_model(args, settings, client)
         live = sys.stdout.isatty() and not args.once and not args.json
+        waiting_since = time.monotonic()
         while True:
-            counts = _reading_counts(client.request("latest"))
+            try:
+                counts = _reading_counts(client.request("latest"))
+            except InputError:  # no reading from the board yet
+                counts = None
             if counts is None:
-                if args.once:
-                    raise InputError("the daemon has no valid reading (encoder status bad or board not streaming)")
-                time.sleep(0.2)
+                if args.once and time.monotonic() - waiting_since > MEASURE_WAIT_S:
+                    raise InputError(
+                        f"the daemon has had no valid reading for {MEASURE_WAIT_S:g} s "
+                        "(board not streaming, or an encoder reports a bad status)"
+                    )
+                time.sleep(0.1)
                 continue
+            waiting_since = time.monotonic()
             m = measurement(counts, params, cov, settings.station, label)
             if args.json:
                 print(json.dumps(m, allow_nan=False), flush=True)
