@@ -90,6 +90,8 @@ class StoredSession(_Row):
     firmware: str | None
     station_json: str | None
     source: Literal["capture", "import"]
+    source_file: str | None = None  # import: the file's name as given
+    source_sha256: str | None = None  # import: SHA-256 of the file's bytes
 
 
 class StoredCalibration(_Row):
@@ -201,3 +203,11 @@ def m001_initial(db: Database) -> None:
             reason TEXT
         )"""
     )
+
+
+@migrations()
+def m002_import_source(db: Database) -> None:
+    """Remember which file an import came from, so the same file is not imported twice."""
+    db.execute("ALTER TABLE sessions ADD COLUMN source_file TEXT")
+    db.execute("ALTER TABLE sessions ADD COLUMN source_sha256 TEXT")
+    db.execute("CREATE INDEX idx_sessions_source_sha256 ON sessions(source_sha256)")

@@ -22,8 +22,10 @@ API (rows are frozen pydantic models)::
 
     pid = store.add_pose(PoseRecord(...))          # committed before it returns
     pids = store.add_poses([PoseRecord(...), ...]) # all or none, one transaction
-    sid, pids = store.import_poses(records, operator=None, station_json=None)
+    sid, pids = store.import_poses(records, operator=None, station_json=None,
+                                   source_file=None, source_sha256=None)
                                                    # session + poses, all or none
+    store.imports_of(sha256) -> list[StoredSession]  # earlier imports of a file
     store.exclude_pose(pid, "wrong hole")          # soft delete, row kept
     store.include_pose(pid)                        # undo the exclusion
     store.pose(pid) -> StoredPose
@@ -295,19 +297,39 @@ class Store:
         recs: Sequence[PoseRecord],
         operator: str | None = None,
         station_json: str | None = None,
-        note: str | None = None,
+        source_file: str | None = None,
+        source_sha256: str | None = None,
     ) -> tuple[int, list[int]]:
         """Create an ``import`` session holding ``recs``, all in one transaction.
+
+        Parameters
+        ----------
+        recs : sequence of PoseRecord
+            The poses; their ``session_id`` is set to the new session.
+        operator, station_json : str, optional
+            Stored with the session.
+        source_file, source_sha256 : str, optional
+            The imported file's name and the SHA-256 of its bytes
+            (see :meth:`imports_of`).
 
         Returns
         -------
         (session_id, pose_ids)
         """
-        with self._write():
+        with self._write() as conn:
             sid = self.start_session(operator=operator, station_json=station_json, source="import")
+            conn.execute(
+                "UPDATE sessions SET source_file = ?, source_sha256 = ? WHERE id = ?",
+                (source_file, source_sha256, sid),
+            )
             ids = self.add_poses([r.model_copy(update={"session_id": sid}) for r in recs])
             self.end_session(sid)
         return sid, ids
+
+    def imports_of(self, source_sha256: str) -> list[StoredSession]:
+        """The import sessions of a file with this SHA-256, oldest first."""
+        rows = self._query("SELECT * FROM sessions WHERE source_sha256 = ? ORDER BY id", (source_sha256,))
+        return [StoredSession(**r) for r in rows]
 
     def exclude_pose(self, pose_id: int, reason: str) -> None:
         """Exclude a pose from calibration (soft delete: the row stays)."""

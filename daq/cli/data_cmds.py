@@ -10,11 +10,13 @@ chosen, or the nominal) arm model.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import io
 import json
 import math
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -46,9 +48,25 @@ def cmd_import(args: argparse.Namespace) -> int:
     settings = _settings(args)
     station = settings.station
     records = read_pose_csv(args.file, station)
+    if args.check:
+        print(f"{args.file}: {len(records)} pose{'s' if len(records) != 1 else ''} would be imported; "
+              "nothing was written (--check)")
+        return 0
+    try:
+        digest = hashlib.sha256(Path(args.file).read_bytes()).hexdigest()
+    except OSError as err:
+        raise InputError(f"file {args.file} cannot be read: {err.strerror}") from err
     with open_store(settings.db) as store:
+        earlier = store.imports_of(digest)
+        if earlier and not args.again:
+            first = earlier[0]
+            raise InputError(
+                f"{args.file} was already imported into {settings.db} (session {first.id}, "
+                f"{first.started_utc}); give --again to import its poses a second time"
+            )
         session_id, ids = store.import_poses(
-            records, operator=args.operator, station_json=station.model_dump_json()
+            records, operator=args.operator, station_json=station.model_dump_json(),
+            source_file=str(args.file), source_sha256=digest,
         )
         total, kept = store.pose_count(include_excluded=True), store.pose_count()
     excluded = f", {total - kept} of them excluded" if total != kept else ""
@@ -281,6 +299,9 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("file", metavar="FILE.csv", help="CSV file with a header row")
     p.add_argument("--db", metavar="DB", help=DB_HELP)
     p.add_argument("--operator", metavar="NAME", help="who took the poses (stored with the import)")
+    p.add_argument("--check", action="store_true", help="only check the file; import nothing")
+    p.add_argument("--again", action="store_true",
+                   help="import a file that was imported before (its poses are then stored twice)")
     p.set_defaults(func=cmd_import)
 
     p = _one_line_errors(subparsers.add_parser(

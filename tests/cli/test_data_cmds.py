@@ -407,3 +407,26 @@ def test_usage_errors_are_one_line(argv, fragment):
     assert r.returncode == 2 and r.stdout == ""
     line = _one_line(r.stderr)
     assert fragment in line and "--help" in line
+
+
+def test_the_same_file_is_not_imported_twice_by_mistake(tmp_path, capsys, sim):
+    _, plan, counts, _ = sim
+    db = tmp_path / "db.sqlite"
+    path = _tag_csv(tmp_path / "p.csv", plan, counts)
+    assert _run(capsys, "import", "--db", db, path)[0] == 0
+    rc, out, err = _run(capsys, "import", "--db", db, path)
+    assert rc == 2 and out == "" and "already imported" in _one_line(err) and "--again" in err
+    with open_store(db) as s:
+        assert s.pose_count() == 24
+    rc, out, _ = _run(capsys, "import", "--db", db, path, "--again")
+    assert rc == 0 and "48 poses stored" in out
+    with open_store(db) as s:
+        assert [x.source_file for x in s.sessions()] == [str(path)] * 2
+
+
+def test_check_reads_the_file_and_writes_nothing(tmp_path, capsys, sim):
+    _, plan, counts, _ = sim
+    db = tmp_path / "db.sqlite"
+    rc, out, err = _run(capsys, "import", "--db", db, "--check", _tag_csv(tmp_path / "p.csv", plan, counts))
+    assert rc == 0 and "24 poses would be imported" in out and err == ""
+    assert not db.exists()

@@ -13,6 +13,8 @@ import pytest
 
 from calibrate.errors import InputError, StorageError
 from calibrate.params import PARAM_NAMES
+from sqlite_utils import Database
+
 from daq.storage import PoseRecord, migrations, open_store
 
 
@@ -262,3 +264,19 @@ def test_transaction_groups_calls_all_or_nothing(store):
         store.exclude_pose(pid, "outlier")
         cid = _calibrate(store, True)
     assert store.pose(pid).excluded and store.active_calibration().id == cid
+
+
+def test_an_older_database_is_upgraded_in_place(tmp_path):
+    path = tmp_path / "old.sqlite"
+    conn = sqlite3.connect(path, isolation_level=None)
+    old = Database(conn)
+    migrations.apply(old, stop_before="m002_import_source")
+    conn.execute("INSERT INTO sessions (started_utc, source) VALUES ('2026-01-01T00:00:00Z', 'capture')")
+    assert "source_sha256" not in old["sessions"].columns_dict
+    conn.close()
+    with open_store(path) as s:
+        assert [m.name for m in migrations.pending(s.db)] == []
+        (session,) = s.sessions()
+        assert session.source == "capture" and session.source_sha256 is None
+        sid, _ = s.import_poses([_pose(1)], source_file="p.csv", source_sha256="ab" * 32)
+        assert [x.id for x in s.imports_of("ab" * 32)] == [sid]
