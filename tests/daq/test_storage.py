@@ -184,7 +184,8 @@ _WRITER = textwrap.dedent(
 
 
 @pytest.mark.timeout(120)
-def test_kill_9_of_a_writer_loses_no_committed_pose_and_leaves_no_partial_one(tmp_path):
+@pytest.mark.parametrize("lines_before_kill", [3, 40])
+def test_kill_9_of_a_writer_loses_no_committed_pose_and_leaves_no_partial_one(tmp_path, lines_before_kill):
     path = tmp_path / "db.sqlite"
     open_store(path).close()
     proc = subprocess.Popen(
@@ -192,7 +193,7 @@ def test_kill_9_of_a_writer_loses_no_committed_pose_and_leaves_no_partial_one(tm
     )
     printed = []
     try:
-        for _ in range(40):
+        for _ in range(lines_before_kill):
             line = proc.stdout.readline()
             assert line, "writer died early"
             printed.extend(int(t) for t in line.split())
@@ -215,7 +216,7 @@ def test_kill_9_of_a_writer_loses_no_committed_pose_and_leaves_no_partial_one(tm
         # a batch is whole; the single pose may be missing only for the last batch
         assert sorted(t for t in tags if t != "single") == ["0", "1", "2"], k
         assert tags.count("single") == 1 or k == max(groups)
-    assert len(printed) == 4 * 40
+    assert len(printed) == 4 * lines_before_kill
 
 
 @pytest.mark.timeout(60)
