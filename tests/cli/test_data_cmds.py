@@ -430,3 +430,10 @@ def test_check_reads_the_file_and_writes_nothing(tmp_path, capsys, sim):
     rc, out, err = _run(capsys, "import", "--db", db, "--check", _tag_csv(tmp_path / "p.csv", plan, counts))
     assert rc == 0 and "24 poses would be imported" in out and err == ""
     assert not db.exists()
+
+
+def test_the_cli_offers_exactly_the_fit_methods():
+    from calibrate.fit import METHODS as FIT_METHODS
+    from daq.cli.data_cmds import METHODS
+
+    assert METHODS == FIT_METHODS
