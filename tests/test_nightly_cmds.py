@@ -278,3 +278,51 @@ def test_measure_once_through_the_daemon(tmp_path):
 def test_measure_without_a_daemon_is_a_clear_error(tmp_path, capsys):
     code, _, err = _run(["measure", "--socket", tmp_path / "none.sock", "--once", "--json"], capsys)
     assert code != 0 and "no daemon at" in err and "Traceback" not in err
+
+
+# ----------------------------------------------------------------- contrib
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("mode", ["system", "user"])
+def test_install_script_into_a_destdir(tmp_path, mode):
+    import shutil
+    import subprocess
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "contrib" / "install.sh"
+    env = {"PATH": str(Path(shutil.which("armcal")).parent) + ":/usr/bin:/bin", "HOME": str(tmp_path / "home")}
+    args = ["sh", str(script), "--destdir", str(tmp_path / "root")]
+    args += ["--user"] if mode == "user" else ["--run-as", "armcal"]
+    run = subprocess.run(args, capture_output=True, text=True, env=env, timeout=30)
+    assert run.returncode == 0, run.stderr
+    unit_dir = tmp_path / "root" / ("etc/systemd/system" if mode == "system" else
+                                    str(tmp_path / "home" / ".config/systemd/user").lstrip("/"))
+    units = {p.name: p.read_text() for p in unit_dir.iterdir()}
+    assert set(units) == {"armcal.service", "armcal-nightly.service", "armcal-nightly.timer"}
+    for text in units.values():
+        assert "@" not in text.replace("@ARMCAL", "")  # every placeholder filled in
+    assert "Persistent=true" in units["armcal-nightly.timer"]
+    assert "calibrate --promote auto" in units["armcal-nightly.service"]
+    assert " serve" in units["armcal.service"] and shutil.which("armcal") in units["armcal.service"]
+    if mode == "system":
+        assert "User=armcal" in units["armcal.service"] and "SupplementaryGroups=dialout" in units["armcal.service"]
+        assert "ARMCAL_DB=/var/lib/armcal/armcal.sqlite" in units["armcal-nightly.service"]
+    else:
+        assert "User=" not in units["armcal.service"] and "WantedBy=default.target" in units["armcal.service"]
+    assert "not enabled" in run.stdout  # a destdir install never touches systemctl
+
+
+def test_install_script_dry_run_changes_nothing(tmp_path):
+    import subprocess
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "contrib" / "install.sh"
+    run = subprocess.run(["sh", str(script), "--user", "--dry-run"], capture_output=True, text=True,
+                         env={"PATH": "/usr/local/bin:/usr/bin:/bin:" + str(Path(__import__("shutil").which("armcal")).parent),
+                              "HOME": str(tmp_path)}, timeout=30)
+    assert run.returncode == 0, run.stderr
+    assert "would run: systemctl --user enable --now armcal-nightly.timer" in run.stdout
+    assert list(tmp_path.iterdir()) == []
+    bad = subprocess.run(["sh", str(script), "--bogus"], capture_output=True, text=True, timeout=30)
+    assert bad.returncode == 2 and "unknown option --bogus" in bad.stderr
