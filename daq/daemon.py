@@ -36,7 +36,7 @@ from typing import Any, Callable
 
 from calibrate.errors import ArmcalError, ConfigError, InputError, TransportError
 from daq import daemon_ops
-from daq.ipc import PROTOCOL_VERSION, decode_message, encode_message, error_payload
+from daq.ipc import PROTOCOL_VERSION, CaptureRefused, decode_message, encode_message, error_payload
 from daq.settings import Settings
 from daq.storage import open_store
 
@@ -339,7 +339,8 @@ class Daemon:
             t.join(timeout=2.0)
         self._threads.clear()
         if self.driver is not None:
-            for step in ("stop", "close"):
+            steps = ("stop", "close") if getattr(self.driver, "connected", False) else ("close",)
+            for step in steps:
                 try:
                     getattr(self.driver, step)()
                 except Exception as err:  # the board may already be gone
@@ -473,7 +474,7 @@ class Daemon:
 
     def handle_line(self, line: bytes, client: _Client) -> dict[str, Any]:
         """Answer one request line (never raises)."""
-        rid = None
+        rid = cmd = None
         try:
             req = decode_message(line)
             rid = req.get("id")
@@ -487,6 +488,8 @@ class Daemon:
                 return {"id": rid, "ok": True, "result": {"rate_hz": 1.0 / client.period_s}}
             return {"id": rid, "ok": True, "result": daemon_ops.COMMANDS[cmd](self, req)}
         except ArmcalError as err:
+            if isinstance(err, CaptureRefused):
+                log.info("%s refused: %s", cmd, err)
             return {"id": rid, "ok": False, "error": error_payload(err)}
         except Exception as err:  # a bug must not kill the client thread silently
             log.exception("request failed: %s", err)

@@ -142,7 +142,8 @@ class CaptureSession:
                 force = cmd == "force"
                 self.capture(" ".join(words[1:]) if force else line, force)
         except CaptureRefused as err:
-            self.say(f"REFUSED: {err}")
+            tag = " ".join(words[1:]) if cmd == "force" else line.strip()
+            self.say("REFUSED: " + str(err).replace("give --force", f"type 'force {tag}'"))
         except ArmcalError as err:
             self.say(f"error: {err}")
         return True

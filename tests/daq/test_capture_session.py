@@ -84,7 +84,7 @@ def test_an_operator_session_at_the_terminal(tmp_path):
                 term.type("K7 0")
                 term.expect(r"REFUSED: hole 'K7' is not on the plate")
                 term.type("F12 0")
-                term.expect(r"REFUSED: the tip is [\d.]+ mm from F12 at 0 mm .* most likely C7 at 40 mm")
+                term.expect(r"REFUSED: the tip is [\d.]+ mm from F12 at 0 mm .* most likely C7 at 40 mm.*type .force F12 0. to store it anyway")
                 move_to(board, client, "H3", 0, "down")
                 term.type("H3 0")
                 term.expect(r"stored pose 2: H3 at 0 mm, elbow down")
@@ -119,3 +119,17 @@ def test_the_session_says_when_no_daemon_runs(tmp_path):
         assert term.proc.wait(timeout=20) != 0
     finally:
         term.close()
+
+
+@pytest.mark.timeout(90)
+def test_the_session_reads_tags_from_a_pipe_too(tmp_path):
+    with sim_board(tmp_path) as board:
+        settings = settings_for(tmp_path, board)
+        with running_daemon(settings) as _, DaemonClient(settings.socket) as client:
+            move_to(board, client, "B2", 80, "down")
+            proc = subprocess.run([*ARMCAL, "capture", "--socket", str(settings.socket)], input="B2 80\nlist\n",
+                                  capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 0, proc.stderr
+        assert "stored pose 1: B2 at 80 mm, elbow down" in proc.stdout
+        assert re.search(r"pose +1 +B2 +80 mm +elbow down", proc.stdout) and "session ended" in proc.stdout
+        assert "\x1b" not in proc.stdout
