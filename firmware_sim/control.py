@@ -68,15 +68,13 @@ def handle_request(board: SimulatedBoard, request: Any) -> dict[str, Any]:
             board.set_fault_rates(rates, jitter_counts=jitter)
             return {"ok": True, "rates": board.status()["rates"]}
         if cmd == "sent":
-            start = int(req.get("start", 0))
-            limit = int(req.get("limit", 1000))
-            sent = board.sent
+            first, entries = board.sent_since(int(req.get("start", 0)), int(req.get("limit", 1000)))
             rows = [
                 {"seq": s.seq, "t_us": s.t_us, "flags": s.flags, "words": list(s.words),
                  "intact": s.intact, "fault": s.fault}
-                for s in sent[start : start + max(0, limit)]
+                for s in entries
             ]
-            return {"ok": True, "total": len(sent), "start": start, "samples": rows}
+            return {"ok": True, "total": board.sent_count, "start": first, "samples": rows}
         raise InputError(f"unknown command {cmd!r} (status, pose, angles, fault, rates, sent)")
     except (ArmcalError, ValueError, TypeError) as err:
         return {"ok": False, "error": str(err)}

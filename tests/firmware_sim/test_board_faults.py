@@ -253,3 +253,29 @@ def test_bad_fault_parameters_are_refused(board):
     with pytest.raises(InputError):
         board.inject(Fault.RESET, reason="meltdown")
     assert board.stats == {}
+
+
+def test_a_host_that_stops_reading_makes_the_board_overrun(board, client):
+    client.send(Start(600))
+    client.expect(Ack)
+    time.sleep(1.5)  # not reading: the pty fills, then the board's own buffer
+    stream(client, 600, 1200, timeout_s=20)
+    stop(client, board)
+    samples = client.samples()
+    assert board.stats.get("internal_drops", 0) > 0
+    assert delivered(client) == intact(board)
+    for a, s in zip(samples, samples[1:]):
+        assert ((s.seq - a.seq) % 65536 != 1) == s.overrun
+
+
+def test_unplug_marks_every_unread_frame_lost(board):
+    client = Client(board.link)
+    try:
+        client.send(Start(600))
+        time.sleep(0.6)  # the host reads nothing at all
+        board.inject(Fault.UNPLUG, seconds=0.3)
+    finally:
+        client.close()
+    sent = board.sent
+    assert len(sent) > 100
+    assert [s.fault for s in sent] == ["unplug"] * len(sent)

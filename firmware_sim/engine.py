@@ -1,0 +1,439 @@
+"""The simulated board's behaviour on the wire, run by one thread.
+
+The thread reads the host's commands from the pty master, latches SAMPLE
+frames on schedule, and writes frames out paced to what the configured baud
+rate carries (``baud / 10`` bytes a second; a pty itself ignores the baud
+rate).  Frames wait in a transmit buffer of :data:`TX_BUFFER_BYTES`; a
+streamed sample that does not fit is dropped by the board itself and the next
+one carries the OVERRUN flag, as the spec says.  The pty applies back-pressure
+like USB-CDC: a host that stops reading fills the buffer and the board
+overruns.
+
+Everything that changes the board's state runs on this thread (other threads
+hand work to it with :meth:`BoardEngine._in_board`), so a fault injected
+"now" hits exactly the next frames.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from daq.protocol import (
+    FLAG_OVERRUN,
+    FLAG_STREAMED,
+    PAYLOAD_LENGTH,
+    Ack,
+    AckStatus,
+    Boot,
+    BootReason,
+    FrameType,
+    Info,
+    Sample,
+    encode_word,
+)
+from firmware_sim import corrupt
+from firmware_sim.arm import SimulatedArm
+from firmware_sim.faults import ENCODER_FLAGS, Fault
+from firmware_sim.wire import CommandScanner, PtyLink
+
+TX_BUFFER_BYTES = 512
+SAMPLE_FRAME_BYTES = 18
+LOOKAHEAD_S = 0.004   # frames are latched and written up to this much early, to batch wake-ups
+MIN_SLEEP_S = 0.002
+RESYNC_S = 0.25       # a board thread delayed longer than this re-bases its schedule
+COMMAND_TIMEOUT_S = 0.05  # inter-byte timeout: a partial command older than this is dropped
+PTY_WINDOW_BYTES = 4000   # most unread bytes let into the pty (what FIONREAD can see), see _flush
+THROTTLE_POLL_S = 0.005
+_CALL_TIMEOUT_S = 10.0
+
+
+@dataclass(slots=True)
+class SentSample:
+    """One SAMPLE the board put on the wire.
+
+    ``intact`` is False when a fault corrupted it (``fault`` says which) or
+    when it was still unread in the pty when the board was unplugged
+    (``fault == "unplug"``).
+    """
+
+    seq: int
+    words: tuple[int, int, int]
+    intact: bool
+    t_us: int
+    flags: int = 0
+    fault: str | None = None
+    monotonic_s: float = 0.0
+
+
+@dataclass
+class _Out:
+    data: bytes
+    due: float
+    sample: SentSample | None
+
+
+
+class BoardEngine:
+    """The board's state machine and its thread; :class:`SimulatedBoard` is the API.
+
+    The subclass sets the configuration attributes annotated below, then
+    calls :meth:`_init_engine`.
+    """
+
+    info: Info
+    max_rate_hz: int
+    _arm: SimulatedArm
+    _rng: np.random.Generator
+    _byte_s: float
+    _clock_start_us: int
+    _first_seq: int
+
+    def _init_engine(self, sent_limit: int | None) -> None:
+        self._lock = threading.RLock()
+        self._calls: deque[Callable[[float], None]] = deque()
+        self._wake_r, self._wake_w = -1, -1
+        self._thread: threading.Thread | None = None
+        self._stopping = False
+        self._pty: PtyLink | None = None
+        self._scanner = CommandScanner()
+        self._last_rx = 0.0
+        self._sent: deque[SentSample] = deque(maxlen=sent_limit)
+        self._sent_total = 0
+        self._recent: deque[tuple[int, SentSample]] = deque(maxlen=8192)
+        self._bytes_written = 0
+        self._stats: dict[str, int] = {}
+        self._reset_faults()
+        self._power_on_state(time.monotonic(), seq=self._first_seq)
+
+    # ------------------------------------------------------------------ state
+
+    def _reset_faults(self) -> None:
+        self._pending: dict[Fault, int] = {f: 0 for f in (Fault.BIT_FLIP, Fault.DROP_BYTES, Fault.GARBAGE, Fault.LOSE_ACK)}
+        self._status_faults: list[list[Any]] = []  # [joint, flag, remaining]
+        self._skip = 0
+        self._jitter = 0
+        self._rates: dict[Fault, float] = {}
+        self._stall_until: float | None = None
+        self._unplug_until: float | None = None
+        self._throttled = False
+
+    def _power_on_state(self, now: float, seq: int = 0) -> None:
+        self._seq = seq
+        self._boot_mono = now
+        self._streaming = False
+        self._rate_hz = 0
+        self._period_s = 0.0
+        self._next_latch = 0.0
+        self._overrun_flag = False
+        self._txq: deque[_Out] = deque()
+        self._queued_bytes = 0
+        self._blocked = False
+        self._wire_free = now
+        self._scanner.reset()
+
+    def _count(self, key: str, n: int = 1) -> None:
+        self._stats[key] = self._stats.get(key, 0) + n
+
+    def _wake(self) -> None:
+        try:
+            os.write(self._wake_w, b"\0")
+        except (BlockingIOError, OSError):
+            pass
+
+
+    # ------------------------------------------------------- board behaviour
+
+    def _reset(self, reason: BootReason, now: float) -> None:
+        self._power_on_state(now)
+        self._enqueue(Boot(reason).encode(), now)
+
+    def _stall(self, seconds: float, now: float) -> None:
+        self._stall_until = now + seconds
+
+    def _unplug(self, seconds: float, now: float) -> None:
+        if self._pty is None or not self._pty.plugged:
+            return
+        time.sleep(0.005)  # let the pty move what was just written to where FIONREAD counts it
+        unread = self._pty.unplug()
+        threshold = self._bytes_written - unread
+        for end, sample in reversed(self._recent):
+            if end <= threshold:
+                break
+            if sample.intact:
+                sample.intact = False
+                sample.fault = "unplug"
+                self._count("lost_in_unplug")
+        self._power_on_state(now)
+        self._stall_until = None
+        self._unplug_until = now + seconds
+
+    def _replug(self, now: float) -> None:
+        self._unplug_until = None
+        assert self._pty is not None
+        self._pty.plug()
+        self._count("replugs")
+        self._reset(BootReason.POWER_ON, now)
+
+    def _t_us(self, t: float) -> int:
+        return (self._clock_start_us + int(round((t - self._boot_mono) * 1e6))) & 0xFFFFFFFF
+
+    def _draw(self, fault: Fault) -> bool:
+        rate = self._rates.get(fault)
+        return bool(rate) and self._rng.random() < rate
+
+    def _words(self) -> tuple[int, int, int]:
+        counts = list(self._arm.pose.counts)
+        if self._jitter:
+            offsets = self._rng.integers(-self._jitter, self._jitter + 1, 3)
+            counts = [(c + int(o)) % 1024 for c, o in zip(counts, offsets)]
+        flags: list[set[str]] = [set(), set(), set()]
+        for entry in self._status_faults:
+            flags[entry[0]].add(entry[1])
+            entry[2] -= 1
+        self._status_faults = [e for e in self._status_faults if e[2] > 0]
+        if self._draw(Fault.ENCODER_STATUS):
+            self._count("encoder_status_random")
+            flags[int(self._rng.integers(0, 3))].add(ENCODER_FLAGS[int(self._rng.integers(0, len(ENCODER_FLAGS)))])
+        words = []
+        for c, f in zip(counts, flags):
+            rng_bad = "magnet_range" in f
+            words.append(encode_word(
+                c % 1024,
+                ocf="ocf" not in f,
+                cof="cof" in f,
+                lin="lin" in f,
+                mag_inc=rng_bad or "mag_inc" in f,
+                mag_dec=rng_bad or "mag_dec" in f,
+                parity_error="parity" in f,
+            ))
+        return (words[0], words[1], words[2])
+
+    def _latch(self, t: float, streamed: bool) -> None:
+        """Latch the encoders at time ``t`` and queue the SAMPLE."""
+        if streamed and self._draw(Fault.RESET):
+            self._count("reset_random")
+            self._reset(BootReason.WATCHDOG, t)
+            return
+        if streamed and self._draw(Fault.OVERRUN):
+            self._count("overrun_random")
+            self._skip += 1
+        if streamed and self._queued_bytes + SAMPLE_FRAME_BYTES > TX_BUFFER_BYTES:
+            self._seq = (self._seq + 1) & 0xFFFF
+            self._overrun_flag = True
+            self._count("internal_drops")
+            return
+        if self._skip:
+            self._seq = (self._seq + self._skip) & 0xFFFF
+            self._count("skipped_samples", self._skip)
+            self._skip = 0
+            self._overrun_flag = True
+        flags = (FLAG_STREAMED if streamed else 0) | (FLAG_OVERRUN if self._overrun_flag else 0)
+        self._overrun_flag = False
+        words = self._words()
+        t_us = self._t_us(t)
+        sample = Sample(self._seq, t_us, flags, words)
+        self._seq = (self._seq + 1) & 0xFFFF
+        frame = sample.encode()
+        meta = SentSample(sample.seq, words, True, t_us, flags)
+        if self._take(Fault.BIT_FLIP):
+            frame, meta.intact, meta.fault = corrupt.flip_bit(frame, self._rng), False, "bit_flip"
+        elif self._take(Fault.DROP_BYTES):
+            frame, meta.intact, meta.fault = corrupt.drop_byte(frame, self._rng), False, "drop_bytes"
+        self._enqueue(frame, t, meta)
+
+    def _take(self, fault: Fault) -> bool:
+        """Consume one pending ``fault`` (or draw it at its random rate)."""
+        if self._pending[fault] > 0:
+            self._pending[fault] -= 1
+            return True
+        if self._draw(fault):
+            self._count(f"{fault.value}_random")
+            return True
+        return False
+
+    def _enqueue(self, frame: bytes, t: float, sample: SentSample | None = None) -> None:
+        if self._take(Fault.GARBAGE):
+            frame = corrupt.garbage_before(frame, self._rng) + frame
+        due = max(t, self._wire_free) + len(frame) * self._byte_s
+        self._wire_free = due
+        self._txq.append(_Out(frame, due, sample))
+        self._queued_bytes += len(frame)
+
+    def _answer(self, frame: bytes, now: float) -> None:
+        """Queue an ACK or INFO, unless a LOSE_ACK fault swallows it."""
+        if self._take(Fault.LOSE_ACK):
+            self._count("answers_lost")
+            return
+        self._enqueue(frame, now)
+
+    def _command(self, ftype: int, payload: bytes, now: float) -> None:
+        self._count("commands")
+        expected = PAYLOAD_LENGTH.get(ftype)
+        if ftype not in (FrameType.IDENT, FrameType.START, FrameType.STOP, FrameType.READ):
+            self._count("unknown_commands")
+            self._answer(Ack(ftype, AckStatus.UNKNOWN_COMMAND).encode(), now)
+            return
+        if len(payload) != expected:
+            self._answer(Ack(ftype, AckStatus.BAD_ARGUMENT).encode(), now)
+            return
+        if ftype == FrameType.IDENT:
+            self._answer(self.info.encode(), now)
+        elif ftype == FrameType.START:
+            rate = payload[0] | (payload[1] << 8)
+            if not 1 <= rate <= self.max_rate_hz:
+                self._answer(Ack(ftype, AckStatus.BAD_ARGUMENT).encode(), now)
+                return
+            self._answer(Ack(ftype, AckStatus.OK).encode(), now)
+            if not self._streaming:
+                self._next_latch = now
+            self._streaming, self._rate_hz, self._period_s = True, rate, 1.0 / rate
+        elif ftype == FrameType.STOP:
+            self._streaming = False
+            self._answer(Ack(ftype, AckStatus.OK).encode(), now)
+        else:
+            self._latch(now, streamed=False)
+
+    # ------------------------------------------------------------ the thread
+
+    def _run(self) -> None:
+        while not self._stopping:
+            with self._lock:
+                now = time.monotonic()
+                while self._calls:
+                    self._calls.popleft()(now)
+                self._tick(now)
+                timeout = self._timeout(now)
+                master = self._pty.master if self._pty is not None else None
+                active = master is not None and self._stall_until is None
+                rfds = [self._wake_r] + ([master] if active else [])
+                wfds = [master] if active and self._blocked else []
+            try:
+                readable, writable, _ = select.select(rfds, wfds, [], timeout)
+            except (OSError, ValueError):
+                continue
+            if self._wake_r in readable:
+                try:
+                    os.read(self._wake_r, 512)
+                except BlockingIOError:
+                    pass
+            with self._lock:
+                if writable:
+                    self._blocked = False
+                if master is not None and master in readable and self._pty is not None and self._pty.master == master:
+                    try:
+                        data = os.read(master, 4096)
+                    except (BlockingIOError, OSError):
+                        data = b""
+                    now = time.monotonic()
+                    self._last_rx = now
+                    for ftype, payload in self._scanner.feed(data):
+                        self._command(ftype, payload, now)
+                now = time.monotonic()
+                while self._scanner.pending and now - self._last_rx >= COMMAND_TIMEOUT_S:
+                    for ftype, payload in self._scanner.expire():
+                        self._command(ftype, payload, now)
+
+    def _tick(self, now: float) -> None:
+        if self._unplug_until is not None:
+            if now < self._unplug_until:
+                return
+            self._replug(now)
+        if self._stall_until is not None:
+            if now < self._stall_until:
+                return
+            self._stall_until = None
+            self._wire_free = max(self._wire_free, now)
+            if self._streaming:
+                self._next_latch = now
+        if self._streaming:
+            if self._next_latch < now - RESYNC_S:
+                self._count("schedule_resyncs")
+                self._next_latch = now
+            horizon = now + LOOKAHEAD_S
+            while self._streaming and self._next_latch <= horizon:
+                t = self._next_latch
+                self._next_latch += self._period_s
+                self._latch(t, streamed=True)
+        self._flush(now)
+
+    def _flush(self, now: float) -> None:
+        """Write the frames that are due.
+
+        At most :data:`PTY_WINDOW_BYTES` unread bytes are let into the pty:
+        beyond the line discipline's buffer the kernel holds bytes where
+        FIONREAD cannot count them, and the ground truth at an unplug (which
+        unread frames die with the pty) must be exact.  A host that does not
+        read therefore back-pressures the board, as USB-CDC does.
+        """
+        pty = self._pty
+        self._throttled = False
+        if pty is None or pty.master is None or self._blocked or not self._txq:
+            return
+        horizon = now + LOOKAHEAD_S
+        room = None
+        while self._txq and self._txq[0].due <= horizon:
+            if room is None:
+                room = PTY_WINDOW_BYTES - pty.unread_bytes()
+            if room <= 0:
+                self._throttled = True
+                return
+            item = self._txq[0]
+            chunk = item.data[:room]
+            try:
+                n = os.write(pty.master, chunk)
+            except (BlockingIOError, OSError):
+                self._blocked = True
+                return
+            room -= n
+            self._bytes_written += n
+            self._queued_bytes -= n
+            self._count("bytes_sent", n)
+            if n < len(item.data):
+                item.data = item.data[n:]
+                if n < len(chunk):
+                    self._blocked = True
+                    return
+                continue
+            self._txq.popleft()
+            self._count("frames_sent")
+            if item.sample is not None:
+                item.sample.monotonic_s = now
+                self._sent.append(item.sample)
+                self._sent_total += 1
+                self._recent.append((self._bytes_written, item.sample))
+
+    def _timeout(self, now: float) -> float | None:
+        times: list[float] = []
+        if self._unplug_until is not None:
+            times.append(self._unplug_until)
+        elif self._stall_until is not None:
+            times.append(self._stall_until)
+        else:
+            if self._streaming:
+                times.append(self._next_latch - LOOKAHEAD_S)
+            if self._txq and not self._blocked:
+                times.append(self._txq[0].due - LOOKAHEAD_S)
+            if self._blocked:
+                times.append(now + 0.05)
+            if self._throttled:
+                times.append(now + THROTTLE_POLL_S)
+            if self._scanner.pending:
+                times.append(self._last_rx + COMMAND_TIMEOUT_S)
+        if self._calls:
+            return 0.0
+        if not times:
+            return None
+        wait = min(times) - now
+        if wait <= 0:
+            return 0.0
+        return max(wait, MIN_SLEEP_S)
+
