@@ -28,7 +28,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from calibrate.errors import CalibrationError
+from calibrate.errors import CalibrationError, InputError
 from calibrate.kinematics import tip_from_counts_m
 from calibrate.params import nominal_vector
 from calibrate.station import StationConfig
@@ -173,8 +173,18 @@ def calibrate_and_promote(
     ------
     CalibrationError
         Fewer than 4 usable poses (before or after excluding outliers).
+    InputError
+        ``robust`` with a method other than ``lm``, or with ``exclude_outliers``.
     """
     from calibrate.fit import run_calibration  # scipy: only when fitting
+
+    if robust and method != "lm":
+        raise InputError(
+            f"--robust needs --method lm (the robust loss is an lm option; {method} minimises the plain "
+            "sum of squares); use --exclude-outliers with the search methods"
+        )
+    if robust and exclude_outliers:
+        raise InputError("choose one of --robust and --exclude-outliers")
 
     policy = PromotionPolicy(mode=promote) if policy is None else PromotionPolicy(
         mode=promote, min_gain_m=policy.min_gain_m, min_gain_rel=policy.min_gain_rel,

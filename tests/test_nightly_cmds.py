@@ -326,3 +326,34 @@ def test_install_script_dry_run_changes_nothing(tmp_path):
     assert list(tmp_path.iterdir()) == []
     bad = subprocess.run(["sh", str(script), "--bogus"], capture_output=True, text=True, timeout=30)
     assert bad.returncode == 2 and "unknown option --bogus" in bad.stderr
+
+
+def test_robust_needs_lm_and_excludes_exclusion(db):
+    from calibrate.errors import InputError
+
+    with open_store(db) as store:
+        with pytest.raises(InputError, match="--robust needs --method lm"):
+            calibrate_and_promote(store, STATION, method="pso", robust=True)
+        with pytest.raises(InputError, match="one of --robust and --exclude-outliers"):
+            calibrate_and_promote(store, STATION, robust=True, exclude_outliers=True)
+        assert store.calibrations() == []
+
+
+def test_progress_only_on_a_terminal():
+    import io
+
+    from daq.nightly import Progress
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    quiet, loud = io.StringIO(), Tty()
+    for stream in (quiet, loud):
+        bar = Progress("pso", stream=stream, interval_s=0.0)
+        for i in range(3):
+            bar(i + 1, 100.0 / (i + 1))
+        bar.done()
+    assert quiet.getvalue() == ""
+    text = loud.getvalue()
+    assert "pso: iteration 3, best cost 33.3333 mm²" in text and text.endswith("\r\x1b[K")
