@@ -8,7 +8,8 @@ final cost (Eq. 3, mm^2), evaluations and held-out ΣRMS, unpolished and
 polished, next to:
 
 * lm baseline: scipy ``least_squares`` with a numeric (2-point) Jacobian and
-  a residual that loops over the poses in Python;
+  a residual that loops over the poses in Python (its "evals" are residual
+  calls, the finite differences included);
 * swarm baseline: the same swarm code and seed, but the cost evaluated one
   particle at a time (a loop over particles, each vectorised over poses).
 
@@ -30,7 +31,7 @@ from scipy.optimize import least_squares
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from calibrate.fit import METHODS, run_calibration  # noqa: E402
+from calibrate.fit import METHODS, evaluate_params, run_calibration  # noqa: E402
 from calibrate.identify import analyse  # noqa: E402
 from calibrate.kinematics import forward_kinematics_m, counts_to_angles_deg  # noqa: E402
 from calibrate.params import N_PARAMS, free_mask, nominal_vector  # noqa: E402
@@ -54,7 +55,10 @@ def baseline_lm(problem: Problem):
     start = time.perf_counter()
     x0 = problem.x_of(problem.base)
 
+    calls = [0]
+
     def residuals(x):
+        calls[0] += 1
         params = problem.params_of(x)
         out = []
         for count, target in zip(problem.counts, problem.targets_m):
@@ -63,7 +67,7 @@ def baseline_lm(problem: Problem):
         return np.concatenate(out)
 
     res = least_squares(residuals, x0, jac="2-point", method="lm", xtol=1e-12, ftol=1e-12, gtol=1e-12)
-    return time.perf_counter() - start, float(2 * res.cost), int(res.nfev)
+    return time.perf_counter() - start, float(2 * res.cost), calls[0]
 
 
 def timed(fn, repeats):
@@ -83,8 +87,13 @@ def bench(n_poses: int, repeats: int, quick: bool) -> None:
     problem = Problem(counts, targets, nominal, idx)
     loop_problem = LoopProblem(counts, targets, nominal, idx)
 
-    print(f"\n== {n_poses} poses, {len(idx)} identified parameters, nominal cost "
-          f"{problem.cost(problem.x_of(nominal)):.1f} mm^2 ==")
+    floor_params = true.copy()
+    floor_params[12:15] += 0.5 * 360.0 / 1024 * np.asarray(station.encoders.signs)
+    floor = evaluate_params(floor_params, counts, targets, station)["sum_rms_m"]
+    nominal_sum = evaluate_params(nominal, counts, targets, station)["sum_rms_m"]
+    print(f"\n== {n_poses} poses, {len(idx)} identified parameters; nominal cost "
+          f"{problem.cost(problem.x_of(nominal)):.1f} mm^2, nominal ΣRMS {nominal_sum * 1e3:.3f} mm, "
+          f"quantisation floor ΣRMS {floor * 1e3:.3f} mm ==")
     head = f"{'method':<14}{'wall ms':>10}{'cost mm^2':>14}{'vs lm':>10}{'evals':>9}{'held-out ΣRMS mm':>19}"
     print(head)
     print("-" * len(head))

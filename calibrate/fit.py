@@ -182,6 +182,9 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
                                              loss, callback)
     cov15, cond = _covariance(problem, result.x)
     notes = list(ident.notes)
+    if not free[12:15].any():
+        notes.append("encoder zeros held at nominal (parameter set "
+                     f"{param_set!r}): their mounting error stays in the arm")
     if method != "lm" and loss != "linear":
         notes.append(f"loss {loss!r} applies to lm only; {method} minimised the plain sum of squares")
     dof = 3 * len(counts) - int(ident.identified.sum())

@@ -76,7 +76,8 @@ class _Tracker:
 
     def cost(self, u: np.ndarray) -> np.ndarray:
         x = self.space.to_x(u)
-        c = self.problem.swarm_cost(x) + self.space.penalty(x)
+        self.last_plain = self.problem.swarm_cost(x)  # without the bounds penalty
+        c = self.last_plain + self.space.penalty(x)
         self.evaluations += len(u)
         i = int(np.argmin(c))
         if c[i] < self.best_cost:
@@ -109,11 +110,12 @@ def _init_swarm(rng, sp: _Space, n: int) -> np.ndarray:
 
 
 def _pso_loop(problem, rng, bounds, callback, iterations, swarm_size, space, name,
-              inertia, accept=None, crossover=False):
+              inertia, accept=None, crossover=False, on_start=None):
     """The PSO core shared by pso, qpso and sapso (Eq. 7-8).
 
     ``inertia(k)`` gives w per iteration; ``accept(k, worse_by)`` the
-    Metropolis acceptance mask (SA-PSO); ``crossover`` the QPSO step.
+    Metropolis acceptance mask (SA-PSO); ``crossover`` the QPSO step;
+    ``on_start(costs)`` sees the initial swarm's costs (without penalty).
     """
     sp = _space(problem, bounds, space)
     tr = _Tracker(problem, sp, callback)
@@ -122,13 +124,17 @@ def _pso_loop(problem, rng, bounds, callback, iterations, swarm_size, space, nam
     x = _init_swarm(rng, sp, swarm_size)
     v = rng.uniform(-vmax, vmax, x.shape) * 0.1
     f = tr.cost(x)
+    if on_start is not None:
+        on_start(tr.last_plain)
     pbest, pcost = x.copy(), f.copy()
     g = int(np.argmin(pcost))
     gbest, gcost = pbest[g].copy(), pcost[g]
     k = 0
     for k in range(1, iterations + 1):
         w = inertia(k)
-        r1, r2 = rng.random((2, swarm_size, dim))
+        if (k - 1) % 50 == 0:  # draw the random factors in blocks: fewer calls
+            block = rng.random((min(50, iterations - k + 1), 2, swarm_size, dim))
+        r1, r2 = block[(k - 1) % 50]
         v = w * v + 2.0 * r1 * (pbest - x) + 2.0 * r2 * (gbest - x)  # Eq. 8, c1 = c2 = 2
         v = np.clip(v, -vmax, vmax)
         x = x + v  # Eq. 7
@@ -166,7 +172,8 @@ def _quadratic_child(rng, pbest, pcost, sp: _Space) -> np.ndarray:
     (a, f(a)), (b, f(b)), (c, f(c)); ``a`` the best, ``b, c`` two others."""
     ia = int(np.argmin(pcost))
     others = np.delete(np.arange(len(pcost)), ia)
-    ib, ic = rng.choice(others, 2, replace=False)
+    pick = rng.permutation(len(others))[:2]
+    ib, ic = others[pick[0]], others[pick[1]]
     a, b, c = pbest[ia], pbest[ib], pbest[ic]
     fa, fb, fc = pcost[ia], pcost[ib], pcost[ic]
     num = (b * b - c * c) * fa + (c * c - a * a) * fb + (a * a - b * b) * fc
@@ -196,6 +203,23 @@ def solve_qpso(problem: Problem, rng: np.random.Generator, bounds, callback: Cal
                      inertia, crossover=True)
 
 
+def sapso_schedule(k, iterations: int, t0: float, cooling: float = 1e-6, anneal_n: float = 1.0,
+                   w0: float = 1.0, beta: float = 2.0):
+    """SA-PSO temperature (Eq. 13) and inertia (Eq. 14) at iteration(s) ``k``.
+
+    ``alpha = cooling ** (1 / iterations ** (1 / anneal_n))`` so that
+    ``T(iterations) = cooling * T0``: the schedule really cools.
+
+    Returns
+    -------
+    (T, w) : floats or ndarrays like ``k``
+    """
+    alpha = cooling ** (1.0 / iterations ** (1.0 / anneal_n))
+    temp = t0 * alpha ** (np.asarray(k, dtype=float) ** (1.0 / anneal_n))
+    w = w0 * (1.0 - (t0 - temp) / (beta * t0))
+    return temp, w
+
+
 def solve_sapso(problem: Problem, rng: np.random.Generator, bounds, callback: Callback | None = None,
                 iterations: int = 108, swarm_size: int = 200, space: str = "whitened",
                 w0: float = 1.0, beta: float = 2.0, anneal_n: float = 1.0,
@@ -207,33 +231,24 @@ def solve_sapso(problem: Problem, rng: np.random.Generator, bounds, callback: Ca
     ``T0`` the spread (std) of the initial swarm's costs;
     ``w = w0 * (1 - (T0 - T) / (beta * T0))`` (Eq. 14): 1.0 -> 0.5.
     """
-    alpha = cooling ** (1.0 / iterations ** (1.0 / anneal_n))
-    state = {"t0": None}
+    state = {"t0": 1.0}
 
-    def temperature(k):
-        return state["t0"] * alpha ** (k ** (1.0 / anneal_n))
+    def start(costs):
+        finite = costs[np.isfinite(costs)]
+        state["t0"] = float(np.std(finite)) if finite.size and np.std(finite) > 0 else 1.0
 
-    def inertia(k):
-        if state["t0"] is None:
-            return w0
-        return w0 * (1.0 - (state["t0"] - temperature(k)) / (beta * state["t0"]))
+    def temperature(k):  # Eq. 13
+        return sapso_schedule(k, iterations, state["t0"], cooling, anneal_n, w0, beta)[0]
 
-    def accept(k, worse_by):
-        if state["t0"] is None:
-            return np.zeros(worse_by.shape, bool)
-        t = temperature(k)
-        prob = np.exp(-np.maximum(worse_by, 0.0) / t)
+    def inertia(k):  # Eq. 14
+        return sapso_schedule(k, iterations, state["t0"], cooling, anneal_n, w0, beta)[1]
+
+    def accept(k, worse_by):  # Eq. 12
+        prob = np.exp(-np.maximum(worse_by, 0.0) / temperature(k))
         return (worse_by > 0) & (rng.random(worse_by.shape) < prob)
 
-    def cb(k, best):
-        return callback(k, best) if callback is not None else False
-
-    # T0 from the initial swarm: peek at its costs through a first tracker call
-    sp = _space(problem, bounds, space)
-    probe = _init_swarm(np.random.default_rng(rng.integers(2**63)), sp, swarm_size)
-    state["t0"] = float(np.std(problem.swarm_cost(sp.to_x(probe)))) or 1.0
-    res = _pso_loop(problem, rng, bounds, cb, iterations, swarm_size, space, "sapso", inertia, accept)
-    return res.__class__(**{**res.__dict__, "evaluations": res.evaluations + swarm_size})
+    return _pso_loop(problem, rng, bounds, callback, iterations, swarm_size, space, "sapso",
+                     inertia, accept, on_start=start)
 
 
 def solve_ga(problem: Problem, rng: np.random.Generator, bounds, callback: Callback | None = None,
@@ -255,16 +270,20 @@ def solve_ga(problem: Problem, rng: np.random.Generator, bounds, callback: Callb
     n_child = population - elite
     k = 0
     for k in range(1, iterations + 1):
+        if (k - 1) % 50 == 0:  # random draws in blocks of 50 generations: fewer calls
+            nb = min(50, iterations - k + 1)
+            picks_b = rng.integers(population, size=(nb, 2, n_child, 2))
+            lam_b = rng.uniform(-0.5, 1.5, (nb, n_child, dim))
+            mix_b = rng.random((nb, n_child)) < crossover_rate
+            mut_b = (rng.random((nb, n_child, dim)) < mutation_rate) * rng.normal(0.0, 1.0, (nb, n_child, dim))
+        j = (k - 1) % 50
         order = np.argsort(fit)
-        picks = rng.integers(population, size=(2, n_child, 2))
+        picks = picks_b[j]
         parents = np.where(fit[picks[..., 0]] < fit[picks[..., 1]], picks[..., 0], picks[..., 1])
         p1, p2 = pop[parents[0]], pop[parents[1]]
-        lam = rng.uniform(-0.5, 1.5, (n_child, dim))
-        mix = rng.random(n_child) < crossover_rate
-        child = np.where(mix[:, None], p1 + lam * (p2 - p1), p1)
+        child = np.where(mix_b[j][:, None], p1 + lam_b[j] * (p2 - p1), p1)
         sigma = width * 0.1 * (0.001 / 0.1) ** (k / iterations)
-        mutate = rng.random((n_child, dim)) < mutation_rate
-        child = child + mutate * rng.normal(0.0, 1.0, (n_child, dim)) * sigma
+        child = child + mut_b[j] * sigma
         child = np.clip(child, sp.lo, sp.hi)
         pop = np.vstack([pop[order[:elite]], child])
         fit = np.concatenate([fit[order[:elite]], tr.cost(child)])

@@ -83,3 +83,14 @@ def test_polish_reaches_lm(data, method):
     res = solve(method, problem, np.random.default_rng(2), polish=True, iterations=40)
     assert res.cost <= lm.cost * 1.001
     assert "polished" in res.message
+
+
+@pytest.mark.parametrize("anneal_n", [1.0, 2.0])
+def test_sapso_schedule_really_cools(anneal_n):
+    from calibrate.swarm import sapso_schedule
+
+    k = np.arange(0, 109)
+    temp, w = sapso_schedule(k, 108, t0=50.0, anneal_n=anneal_n)
+    assert temp[0] == pytest.approx(50.0) and temp[-1] == pytest.approx(50.0 * 1e-6)
+    assert np.all(np.diff(temp) < 0)
+    assert w[0] == pytest.approx(1.0) and w[-1] == pytest.approx(0.5, abs=1e-6)
