@@ -302,7 +302,20 @@ def _reading_counts(reading: dict[str, Any]) -> list[int] | None:
 
 
 def cmd_measure(args: argparse.Namespace) -> int:
-    """Show the live tip position with the active calibration and its uncertainty."""
+    """Show the live tip position with the active calibration and its uncertainty.
+
+    Ctrl-C ends the live display (exit 0).
+    """
+    try:
+        return _measure(args)
+    except KeyboardInterrupt:
+        if not args.once:
+            print(flush=True)
+            return 0
+        raise
+
+
+def _measure(args: argparse.Namespace) -> int:
     from daq.ipc import DaemonClient
 
     settings = _settings(args)
