@@ -120,8 +120,14 @@ class SimulatedBoard(BoardEngine):
         self._control_path = Path(control) if control is not None else None
         self._control = None
         self._boot_at_start = boot
-        self._first_seq = int(first_seq) & 0xFFFF
-        self._clock_start_us = int(clock_start_us) & 0xFFFFFFFF
+        if not 0 <= int(first_seq) <= 0xFFFF:
+            raise InputError(f"first_seq must be 0..65535, not {first_seq}")
+        if not 0 <= int(clock_start_us) <= 0xFFFFFFFF:
+            raise InputError(f"clock_start_us must be 0..2**32-1, not {clock_start_us}")
+        if sent_limit is not None and int(sent_limit) < 1:
+            raise InputError(f"sent_limit must be at least 1, not {sent_limit}")
+        self._first_seq = int(first_seq)
+        self._clock_start_us = int(clock_start_us)
         self._byte_s = 10.0 / self.baud
 
         self._init_engine(sent_limit)

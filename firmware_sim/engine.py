@@ -362,6 +362,11 @@ class BoardEngine:
             while self._streaming and self._next_latch <= horizon:
                 t = self._next_latch
                 self._next_latch += self._period_s
+                if self._queued_bytes + SAMPLE_FRAME_BYTES > TX_BUFFER_BYTES:
+                    # catching up after this thread was held up: what was due has
+                    # gone out on the wire by now; only a host that does not read
+                    # (pty full) leaves it queued and makes the board overrun
+                    self._flush(now)
                 self._latch(t, streamed=True)
         self._flush(now)
 

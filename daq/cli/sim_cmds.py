@@ -57,6 +57,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--pose", nargs=3, metavar=("HOLE", "HEIGHT_MM", "ELBOW"),
                    help="initial pose, e.g. --pose C7 40 up (default E8 0 up)")
     p.add_argument("--boot", action="store_true", help="send a BOOT (power-on) frame at start")
+    p.add_argument("--sent-limit", type=int, default=200_000, metavar="N",
+                   help="keep the newest N entries of the ground-truth log that sim-ctl sent "
+                        "returns (default 200000)")
     p.add_argument("--first-seq", type=int, default=0, metavar="N",
                    help="seq of the first sample (e.g. 65500 to see the wrap soon; default 0)")
     p.add_argument("--clock-start-us", type=int, default=0, metavar="US",
@@ -110,6 +113,8 @@ def run_sim(args: argparse.Namespace) -> int:
             pose = (hole, float(height), elbow)
         except ValueError as err:
             raise InputError(f"--pose height {height!r} is not a number (mm)") from err
+    if args.sent_limit < 1:
+        raise InputError(f"--sent-limit must be at least 1, not {args.sent_limit}")
     tmpdir = None
     control = args.control or os.environ.get(CONTROL_ENV)
     if not control:
@@ -121,6 +126,7 @@ def run_sim(args: argparse.Namespace) -> int:
         station=settings.station, seed=args.seed, link=args.link, baud=settings.baud,
         serial=args.serial, max_rate_hz=args.max_rate, control=control, boot=args.boot,
         first_seq=args.first_seq, clock_start_us=args.clock_start_us, pose=pose,
+        sent_limit=args.sent_limit,
     )
     try:
         board.set_fault_rates(rates, jitter_counts=jitter)
