@@ -21,7 +21,6 @@ prefix that journald reads; readiness is told to systemd through
 from __future__ import annotations
 
 import collections
-import dataclasses
 import fcntl
 import logging
 import os
@@ -36,7 +35,9 @@ from typing import Any, Callable
 
 from calibrate.errors import ArmcalError, ConfigError, InputError, TransportError
 from daq import daemon_ops
-from daq.ipc import PROTOCOL_VERSION, CaptureRefused, decode_message, encode_message, error_payload
+from daq.ipc import (
+    PROTOCOL_VERSION, CaptureRefused, as_dict, decode_message, encode_message, error_payload, jsonable,
+)
 from daq.settings import Settings
 from daq.storage import open_store
 
@@ -84,19 +85,6 @@ def sd_notify(message: str) -> bool:
     except OSError as err:
         log.warning("cannot notify systemd at %s: %s", os.environ.get("NOTIFY_SOCKET"), err)
         return False
-
-
-def as_dict(obj: Any) -> dict[str, Any]:
-    """A plain dict of a dataclass, pydantic model or simple object (for JSON)."""
-    if obj is None:
-        return {}
-    if dataclasses.is_dataclass(obj):
-        return dataclasses.asdict(obj)
-    if hasattr(obj, "model_dump"):
-        return obj.model_dump()
-    if hasattr(obj, "_asdict"):
-        return obj._asdict()
-    return {k: v for k, v in vars(obj).items() if not k.startswith("_")}
 
 
 class _Client:
@@ -389,7 +377,7 @@ class Daemon:
         detail = detail or {}
         level = logging.INFO if kind in ("reconnected",) else logging.WARNING
         log.log(level, "board %s %s", kind, " ".join(f"{k}={v}" for k, v in detail.items()))
-        data = encode_message({"event": "board", "kind": kind, "detail": _jsonable(detail)})
+        data = encode_message({"event": "board", "kind": kind, "detail": jsonable(detail)})
         with self._clients_lock:
             subs = [c for c in self.clients if c.subscribed]
         for c in subs:
@@ -401,7 +389,7 @@ class Daemon:
             return {}
         out = as_dict(info)
         out["firmware"] = getattr(info, "firmware", None)
-        return _jsonable(out)
+        return jsonable(out)
 
     # ------------------------------------------------------------ sessions
 
@@ -510,20 +498,3 @@ def _timeval(seconds: float) -> bytes:
 
     sec = int(seconds)
     return struct.pack("ll", sec, int((seconds - sec) * 1e6))
-
-
-def _jsonable(obj: Any) -> Any:
-    """Make numpy scalars, tuples, bytes and enums JSON-able."""
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (str, int, float, bool)) or obj is None:
-        if isinstance(obj, float) and obj != obj:
-            return None
-        return obj
-    if hasattr(obj, "item"):
-        return obj.item()
-    if hasattr(obj, "name") and hasattr(obj, "value"):
-        return obj.name
-    return str(obj)

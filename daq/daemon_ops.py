@@ -20,7 +20,7 @@ from calibrate.ik import elbow_of
 from calibrate.kinematics import counts_to_angles_deg, forward_kinematics_m
 from calibrate.params import ZERO, nominal_vector
 from daq import capture
-from daq.ipc import CaptureRefused
+from daq.ipc import CaptureRefused, as_dict, jsonable
 from daq.storage import PoseRecord
 
 MODEL_REFRESH_S = 2.0
@@ -213,15 +213,13 @@ def cmd_latest(daemon: Any, req: dict[str, Any]) -> dict[str, Any]:
 
 def cmd_status(daemon: Any, req: dict[str, Any]) -> dict[str, Any]:
     """Daemon, board and database health."""
-    from daq.daemon import as_dict, _jsonable
-
     drv = daemon.driver
     last = daemon.snapshot(1)
     cal = daemon.store.active_calibration()
     total = daemon.store.pose_count()
     with daemon._clients_lock:
         clients = list(daemon.clients)
-    return _jsonable({
+    return jsonable({
         "daemon": {
             "pid": __import__("os").getpid(), "socket": str(daemon.socket_path), "db": str(daemon.settings.db),
             "uptime_s": round(time.monotonic() - daemon.started_monotonic, 1), "clients": len(clients),

@@ -22,7 +22,7 @@ import time
 import tty
 from typing import Any, TextIO
 
-from calibrate.errors import ArmcalError
+from calibrate.errors import ArmcalError, TransportError
 from daq.capture import parse_tag
 from daq.cli.daemon_cmds import describe_pose
 from daq.ipc import CaptureRefused, DaemonClient
@@ -85,6 +85,7 @@ class CaptureSession:
         self.tty = stdin.isatty()
         self.buffer = ""
         self.session_poses = 0
+        self.lost = False
 
     # ------------------------------------------------------------- output
 
@@ -100,13 +101,30 @@ class CaptureSession:
 
     # ------------------------------------------------------------ the stream
 
-    def _follow(self) -> None:
-        assert self.stream is not None
-        for event in self.stream.subscribe(rate_hz=5):
-            if event.get("event") == "reading":
-                data = dict(event["data"])
-                data["_received_s"] = time.monotonic()
-                self.latest = data
+    def _follow(self, stream: DaemonClient) -> None:
+        try:
+            for event in stream.subscribe(rate_hz=5):
+                if event.get("event") == "reading":
+                    data = dict(event["data"])
+                    data["_received_s"] = time.monotonic()
+                    self.latest = data
+        except ArmcalError:
+            pass  # the live line ages and says so; the next command reconnects
+
+    def connect(self) -> None:
+        """Connect (again), start a capture session for the operator, follow the stream."""
+        self.client.close()
+        self.client.connect()
+        r = self.client.request("session", operator=self.operator)
+        if self.stream is not None:
+            self.stream.close()
+        self.stream = DaemonClient(self.settings.socket)
+        self.stream.connect()
+        threading.Thread(target=self._follow, args=(self.stream,), name="armcal-live", daemon=True).start()
+        self.lost = False
+        self.session_poses = 0
+        self.say(f"capture session {r['session_id']} (operator {r['operator'] or 'not given'}); "
+                 f"rest the tip in a hole and type its tag, like 'C7 40'; 'help' for commands")
 
     # ------------------------------------------------------------ commands
 
@@ -121,7 +139,10 @@ class CaptureSession:
                 return False
             if cmd in ("help", "?", "h"):
                 self.say(HELP)
-            elif cmd == "undo":
+                return True
+            if self.lost:
+                self.connect()
+            if cmd == "undo":
                 r = self.client.request("undo")
                 p = r["pose"]
                 self.session_poses = r["session_poses"]
@@ -144,6 +165,9 @@ class CaptureSession:
         except CaptureRefused as err:
             tag = " ".join(words[1:]) if cmd == "force" else line.strip()
             self.say("REFUSED: " + str(err).replace("give --force", f"type 'force {tag}'"))
+        except TransportError as err:
+            self.lost = True
+            self.say(f"error: {err}; the next command reconnects (a new capture session)")
         except ArmcalError as err:
             self.say(f"error: {err}")
         return True
@@ -176,18 +200,13 @@ class CaptureSession:
     # ------------------------------------------------------------ the loop
 
     def run(self) -> int:
-        self.client.connect()
-        r = self.client.request("session", operator=self.operator)
-        self.stream = DaemonClient(self.settings.socket)
-        self.stream.connect()
-        threading.Thread(target=self._follow, name="armcal-live", daemon=True).start()
-        self.say(f"capture session {r['session_id']} (operator {r['operator'] or 'not given'}); "
-                 f"rest the tip in a hole and type its tag, like 'C7 40'; 'help' for commands")
+        self.connect()
         try:
             return self._loop_tty() if self.tty else self._loop_lines()
         finally:
             self.client.close()
-            self.stream.close()
+            if self.stream is not None:
+                self.stream.close()
 
     def _loop_lines(self) -> int:
         while True:

@@ -133,3 +133,33 @@ def test_the_session_reads_tags_from_a_pipe_too(tmp_path):
         assert "stored pose 1: B2 at 80 mm, elbow down" in proc.stdout
         assert re.search(r"pose +1 +B2 +80 mm +elbow down", proc.stdout) and "session ended" in proc.stdout
         assert "\x1b" not in proc.stdout
+
+
+@pytest.mark.timeout(120)
+def test_the_session_reconnects_after_the_daemon_restarts(tmp_path):
+    from daq.daemon import Daemon
+
+    with sim_board(tmp_path) as board:
+        settings = settings_for(tmp_path, board)
+        first = Daemon(settings)
+        first.start()
+        term = Terminal("--socket", str(settings.socket), "--operator", "pat")
+        try:
+            term.expect(r"capture session 2 \(operator pat\)")
+            first.close()
+            second = Daemon(settings)
+            second.start()
+            try:
+                with DaemonClient(settings.socket) as client:
+                    move_to(board, client, "D4", 0, "up")
+                term.type("D4 0")
+                term.expect(r"error: .*the next command reconnects")
+                term.type("D4 0")
+                term.expect(r"capture session 4 \(operator pat\)")
+                term.expect(r"stored pose 1: D4 at 0 mm, elbow up")
+                term.type("quit")
+                assert term.proc.wait(timeout=20) == 0
+            finally:
+                second.close()
+        finally:
+            term.close()
