@@ -65,8 +65,8 @@ def _check_png(data: bytes):
     img = imread(BytesIO(data), format="png")
     assert img.shape[0] > 300 and img.shape[1] > 400
     rgb = img[..., :3].reshape(-1, 3)
-    colours = np.unique(np.round(rgb * 255).astype(np.uint8), axis=0)
-    assert len(colours) > 20  # lines, markers and text, not a blank image
+    packed = np.round(rgb * 255).astype(np.int64) @ np.array([65536, 256, 1])
+    assert len(np.unique(packed)) > 20  # lines, markers and text, not a blank image
     # something other than the white background covers a fair share of it
     assert np.mean(np.any(rgb < 0.9, axis=1)) > 0.01
 
