@@ -29,6 +29,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from calibrate.errors import InputError
 from calibrate.kinematics import tip_from_counts_m
 from calibrate.params import PARAM_NAMES, PARAM_UNITS, nominal_vector
 from calibrate.station import StationConfig, all_holes
@@ -360,7 +361,10 @@ def write_report(data: ReportData, station: StationConfig, out_dir: str | Path) 
         ``index.html`` first, then the PNG files.
     """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(f"cannot create the report directory {out}: {err.strerror or err}") from err
     images = {
         "errors_per_axis.png": plot_errors_per_axis(data),
         "convergence.png": plot_convergence(data),
@@ -370,12 +374,18 @@ def write_report(data: ReportData, station: StationConfig, out_dir: str | Path) 
     files["index.html"] = render_html(data, images).encode("utf-8")
     written: list[Path] = []
     for name in ("index.html", *images):
-        fd, tmp = tempfile.mkstemp(prefix=f".{name}.", dir=out)
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=f".{name}.", dir=out)
+        except OSError as err:
+            raise InputError(f"cannot write the report into {out}: {err.strerror or err}") from err
         try:
             with os.fdopen(fd, "wb") as fh:
                 fh.write(files[name])
             os.chmod(tmp, 0o644)
             os.replace(tmp, out / name)
+        except OSError as err:
+            Path(tmp).unlink(missing_ok=True)
+            raise InputError(f"cannot write {out / name}: {err.strerror or err}") from err
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise

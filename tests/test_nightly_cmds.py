@@ -357,3 +357,10 @@ def test_progress_only_on_a_terminal():
     assert quiet.getvalue() == ""
     text = loud.getvalue()
     assert "pso: iteration 3, best cost 33.3333 mm²" in text and text.endswith("\r\x1b[K")
+
+
+def test_demo_refuses_an_unwritable_report_dir_before_starting(tmp_path, capsys):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    code, out, err = _run(["demo", "--out", blocker / "rep"], capsys)
+    assert code == 2 and "cannot write the report into" in err and out == ""

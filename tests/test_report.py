@@ -120,3 +120,12 @@ def test_report_without_active_calibration_is_a_clear_error(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "no active calibration" in err and "Traceback" not in err
     assert not (tmp_path / "r").exists()
+
+
+def test_report_into_an_unwritable_place_is_one_line(db, tmp_path, capsys):
+    path, _ = db
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    assert main(["report", "--db", str(path), "--out", str(blocker / "rep")]) == 2
+    err = capsys.readouterr().err
+    assert "cannot create the report directory" in err and "Traceback" not in err

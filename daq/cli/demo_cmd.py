@@ -26,7 +26,7 @@ from typing import TextIO
 
 import numpy as np
 
-from calibrate.errors import ArmcalError, TransportError
+from calibrate.errors import ArmcalError, InputError, TransportError
 
 DEFAULT_OUT = "armcal-demo-report"
 POSES = 36
@@ -170,6 +170,12 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
     live = stream.isatty()
     t0 = time.monotonic()
     out = Path(out_dir)
+    try:  # refuse an unwritable report directory before doing the work
+        out.mkdir(parents=True, exist_ok=True)
+        probe = tempfile.NamedTemporaryFile(dir=out, prefix=".armcal-demo-")
+        probe.close()
+    except OSError as err:
+        raise InputError(f"cannot write the report into {out}: {err.strerror or err}") from err
     tmp = Path(tempfile.mkdtemp(prefix="armcal-demo-"))
     db, sock, ctl = tmp / "armcal.sqlite", tmp / "armcal.sock", tmp / "sim.sock"
     settings = load_settings(None, db=str(db), socket=str(sock))
