@@ -203,8 +203,11 @@ class Daemon:
     # ------------------------------------------------------------ lifecycle
 
     def _take_lock(self) -> None:
-        self.socket_path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o660)
+        try:
+            self.socket_path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o660)
+        except OSError as err:
+            raise TransportError(f"cannot create the lock file {self.lock_path}: {err.strerror}") from err
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
@@ -470,7 +473,10 @@ class Daemon:
             if not isinstance(cmd, str) or cmd not in daemon_ops.COMMANDS:
                 raise InputError(f"unknown command {cmd!r} (known: {', '.join(sorted(daemon_ops.COMMANDS))})")
             if cmd == "subscribe":
-                rate = float(req.get("rate_hz") or 5.0)
+                try:
+                    rate = float(req.get("rate_hz") or 5.0)
+                except (TypeError, ValueError):
+                    raise InputError(f"rate_hz {req.get('rate_hz')!r} is not a number") from None
                 client.period_s = 1.0 / min(max(rate, 0.1), MAX_SUBSCRIBE_HZ)
                 client.subscribed = True
                 return {"id": rid, "ok": True, "result": {"rate_hz": 1.0 / client.period_s}}

@@ -106,14 +106,17 @@ def cmd_capture(daemon: Any, req: dict[str, Any]) -> dict[str, Any]:
     except (TypeError, ValueError):
         raise InputError(f"height {height!r} is not a number of millimetres") from None
     elbow = req.get("elbow")
-    force = bool(req.get("force"))
+    force = req.get("force") is True
     operator = req.get("operator")
     with daemon.capture_lock:
         if operator and operator != daemon.session_operator:
             daemon.new_session(operator)
         taken = _taken(daemon)
         target = capture.check_tag(daemon.station.plate, str(hole), height, elbow, taken)
-        timeout_s = float(req.get("settle_timeout_s") or daemon.settings.settle_timeout_s)
+        try:
+            timeout_s = float(req.get("settle_timeout_s") or daemon.settings.settle_timeout_s)
+        except (TypeError, ValueError):
+            raise InputError(f"settle_timeout_s {req.get('settle_timeout_s')!r} is not a number") from None
         stable = wait_stable(daemon, timeout_s)
         params, model, tolerance_m = current_model(daemon, refresh=True)
         angles_model = _angles_deg(daemon, params, stable.counts)

@@ -160,3 +160,26 @@ def test_kill_9_mid_session_keeps_every_committed_pose_and_no_partial_one(tmp_pa
             assert nulls == 0
         finally:
             conn.close()
+
+
+@pytest.mark.timeout(60)
+def test_serve_takes_its_settings_from_the_config_file(tmp_path):
+    with sim_board(tmp_path) as board:
+        sock, db = tmp_path / "cfg.sock", tmp_path / "cfg.sqlite"
+        cfg = tmp_path / "armcal.toml"
+        cfg.write_text(f'[armcal]\nport = "{board.link}"\nsocket = "{sock}"\ndb = "{db}"\nrate_hz = 50\n'
+                       f'settle_s = 0.2\n')
+        proc = subprocess.Popen([*ARMCAL, "serve", "--config", str(cfg)], stderr=subprocess.PIPE, text=True)
+        try:
+            greeting = wait_for_socket(proc, sock)
+            assert greeting["port"] == board.link
+            st = json.loads(armcal("status", "--config", str(cfg), "--json").stdout)
+            assert st["daemon"]["db"] == str(db) and st["board"]["connected"]
+            with DaemonClient(sock) as client:
+                move_to(board, client, "J8", 40, "up")
+                pose = client.request("capture", timeout_s=30, hole="J8", height_mm=40)["pose"]
+            assert 8 <= pose["window_n"] <= 12  # 0.2 s at 50 Hz
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(timeout=20) == 0
+            proc.stderr.close()
