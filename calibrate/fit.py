@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from calibrate.errors import CalibrationError, InputError
-from calibrate.identify import analyse
+from calibrate.identify import POOR_CONDITION, analyse
 from calibrate.jacobian import tip_jacobian
 from calibrate.kinematics import tip_from_counts_m
 from calibrate.metrics import (
@@ -187,6 +187,11 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
                      f"{param_set!r}): their mounting error stays in the arm")
     if method != "lm" and loss != "linear":
         notes.append(f"loss {loss!r} applies to lm only; {method} minimised the plain sum of squares")
+    if cond > POOR_CONDITION:
+        notes.append(
+            f"poorly separated parameters (condition number {cond:.3g}): their standard errors are "
+            "large; capture poses at every plate height with both elbows"
+        )
     dof = 3 * len(counts) - int(ident.identified.sum())
     if dof <= 0:
         notes.append("no degrees of freedom left: standard errors cannot be estimated")

@@ -5,8 +5,10 @@ is: at the nominal arm alpha3 does nothing (de = 0), and d2, d3 and de all
 slide the tip along the same axis while alpha2 = alpha3 = 0, so only their
 sum is seen.  :func:`analyse` finds such directions itself from the
 column-scaled Jacobian, keeps a maximal well-conditioned subset of the free
-parameters (in a fixed order of preference), and describes what each kept
-parameter then stands for ("d2 + d3 + de").
+parameters (in a fixed order of preference; then, while the kept columns'
+smallest singular value is below :data:`DEPENDENCE_TOL`, drops the parameter
+dominating that direction), and describes what each kept parameter then
+stands for ("d2 + d3 + de").
 """
 
 from __future__ import annotations
@@ -25,8 +27,14 @@ PREFERENCE = (
     "alpha0", "alpha1", "alpha2", "alpha3",
 )
 #: a column whose component outside the kept columns' span is below this
-#: fraction of its length adds nothing the data can tell apart
-DEPENDENCE_TOL = 1e-6
+#: fraction of its length adds nothing the data can tell apart (its standard
+#: error would be 1000x that of a cleanly separated parameter or worse); on
+#: a well-spread plate session the smallest genuine fraction is about 0.1,
+#: on a single plate height alpha1's is about 0.004 (kept, and flagged by
+#: the condition number)
+DEPENDENCE_TOL = 1e-3
+#: above this condition number of the scaled Jacobian the report warns
+POOR_CONDITION = 1e3
 
 
 @dataclass(frozen=True)
@@ -96,6 +104,16 @@ def analyse(jac_scaled: np.ndarray, free: np.ndarray, n_poses: int) -> Identifia
             continue
         kept.append(j)
         basis = np.linalg.qr(unit_cols[:, kept])[0]
+    # a near-dependence among several kept columns (none nearly dependent on
+    # the ones before it) shows as a small singular value: drop the parameter
+    # that dominates its direction, latest in preference first on ties
+    while len(kept) > 1:
+        _, sv, vt = np.linalg.svd(unit_cols[:, kept], full_matrices=False)
+        if sv[-1] >= DEPENDENCE_TOL:
+            break
+        weight = np.abs(vt[-1])
+        drop = max(range(len(kept)), key=lambda i: (round(float(weight[i]), 6), i))
+        dependent.append(PARAM_NAMES[kept.pop(drop)])
     identified = np.zeros(len(PARAM_NAMES), dtype=bool)
     identified[kept] = True
 

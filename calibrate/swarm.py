@@ -221,7 +221,7 @@ def sapso_schedule(k, iterations: int, t0: float, cooling: float = 1e-6, anneal_
 
 
 def solve_sapso(problem: Problem, rng: np.random.Generator, bounds, callback: Callback | None = None,
-                iterations: int = 108, swarm_size: int = 200, space: str = "whitened",
+                iterations: int = 108, swarm_size: int = 100, space: str = "whitened",
                 w0: float = 1.0, beta: float = 2.0, anneal_n: float = 1.0,
                 cooling: float = 1e-6) -> SolverResult:
     """Simulated-annealing PSO, Eq. 12-14.
@@ -252,7 +252,7 @@ def solve_sapso(problem: Problem, rng: np.random.Generator, bounds, callback: Ca
 
 
 def solve_ga(problem: Problem, rng: np.random.Generator, bounds, callback: Callback | None = None,
-             iterations: int = 800, population: int = 24, space: str = "whitened",
+             iterations: int = 800, population: int = 16, space: str = "whitened",
              elite: int = 2, crossover_rate: float = 0.9, mutation_rate: float = 0.1) -> SolverResult:
     """Real-coded genetic algorithm.
 

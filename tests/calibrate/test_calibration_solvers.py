@@ -175,3 +175,14 @@ def test_robust_loss_resists_an_outlier(arm60):
     assert robust_err < 1.02 * best  # huber all but ignores it
     swarm = run_calibration(counts, spoiled, STATION, method="pso", loss="huber", holdout=False)
     assert any("lm only" in n for n in swarm.notes)
+
+
+def test_one_plate_height_is_flagged_as_poorly_conditioned():
+    rng = np.random.default_rng(5)
+    true = perturbed_arm(STATION, rng)
+    plan = [(label, 0.0, elbow) for label, _, elbow in capture_plan(STATION, 40, rng)]
+    counts, targets = simulate_poses(true, STATION, plan, rng)
+    rep = run_calibration(counts, targets, STATION, holdout=False)
+    assert rep.condition_number > 1e3
+    assert any("poorly separated" in n and "every plate height" in n for n in rep.notes)
+    assert rep.std[INDEX["alpha1"]] > 10 * rep.std[INDEX["alpha0"]]
