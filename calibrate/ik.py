@@ -2,7 +2,8 @@
 
 Elbow convention
 ----------------
-``"up"`` means theta_3 > 0, ``"down"`` means theta_3 < 0.  With the nominal
+``"up"`` means theta_3 > 0, ``"down"`` means theta_3 < 0 (``elbow_of`` calls
+theta_3 = 0 "down").  With the nominal
 model (alpha1 = -90 deg) a positive theta_3 puts joint 3 above the straight
 line from joint 2 to the tip, hence the name.  theta_3 = 0 (arm fully
 stretched) is a singularity that no plate hole needs.
@@ -55,7 +56,9 @@ def _seed_deg(params15: np.ndarray, tip_m: np.ndarray, elbow: str) -> np.ndarray
     r = np.hypot(q[0], q[1])
     h = q[2]
     c3 = (r * r + h * h - a2 * a2 - a3 * a3) / (2.0 * a2 * a3)
-    if not -1.0 < c3 < 1.0:
+    if abs(c3) < 1.0 + 1e-3:  # a perturbed arm reaches a little further or less far:
+        c3 = float(np.clip(c3, -1.0 + 1e-9, 1.0 - 1e-9))  # let Newton decide near the edge
+    else:
         raise InputError(
             f"tip position {np.round(tip_m, 6).tolist()} m is out of the arm's reach "
             f"(distance {np.hypot(r, h):.4f} m from joint 2; reach "

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from calibrate.errors import InputError
 from calibrate.ik import ELBOWS, inverse_kinematics_deg
 from calibrate.kinematics import angles_to_counts
 from calibrate.params import A, ALPHA, D, ZERO, nominal_vector
@@ -132,7 +133,10 @@ def simulate_poses(
     for k, (label, height_mm, elbow) in enumerate(plan):
         hole = plate_hole(station.plate, label, height_mm)
         targets[k] = hole.position_m
-        angles[k] = inverse_kinematics_deg(p, targets[k], elbow, station)
+        try:
+            angles[k] = inverse_kinematics_deg(p, targets[k], elbow, station)
+        except InputError as err:
+            raise InputError(f"plan entry {k + 1} ({hole.label} at {height_mm:g} mm, elbow {elbow}): {err}") from err
     if jitter_counts > 0:
         angles = angles + rng.normal(0.0, jitter_counts * step_deg, angles.shape)
     counts = angles_to_counts(angles, p[ZERO], enc.signs, enc.counts_per_turn)

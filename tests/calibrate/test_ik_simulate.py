@@ -101,3 +101,30 @@ def test_jitter_moves_readings():
     c1, _ = simulate_poses(PERTURBED, STATION, plan, np.random.default_rng(5), jitter_counts=2.0)
     assert np.any(c0 != c1)
     assert np.max(np.abs(c0 - c1)) < 20
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    col=st.sampled_from("ABCDEFGHIJ"),
+    row=st.integers(1, 15),
+    height=st.sampled_from([0.0, 40.0, 80.0]),
+    elbow=st.sampled_from(["up", "down"]),
+)
+def test_ik_round_trips_any_perturbed_arm(seed, col, row, height, elbow):
+    from calibrate.station import plate_hole
+
+    params = perturbed_arm(STATION, np.random.default_rng(seed), perturb_de=True)
+    hole = plate_hole(STATION.plate, f"{col}{row}", height)
+    angles = inverse_kinematics_deg(params, hole.position_m, elbow, STATION)
+    assert np.linalg.norm(forward_kinematics_m(params, angles[None])[0] - hole.position_m) < 1e-9
+    assert elbow_of(angles) == elbow
+
+
+def test_unreachable_plan_entry_names_the_hole():
+    far = STATION.model_copy(update={"plate": STATION.plate.model_copy(update={"origin_x_m": 0.2})})
+    with pytest.raises(InputError, match=r"plan entry 1 \(A1 at 0 mm, elbow up\)"):
+        simulate_poses(NOMINAL, far, [("A1", 0.0, "up")], np.random.default_rng(0))
