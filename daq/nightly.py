@@ -248,13 +248,18 @@ def calibrate_and_promote(
 class Progress:
     """Iteration and best cost of a long fit on a terminal; silent otherwise.
 
+    By default it shows only when both ``stream`` (stderr) and stdout are
+    terminals.
+
     Use as the ``callback`` of a fit; call :meth:`done` after it.
     """
 
     def __init__(self, label: str, stream: TextIO | None = None, enabled: bool | None = None,
                  interval_s: float = 0.1):
         self.stream = stream if stream is not None else sys.stderr
-        self.enabled = self.stream.isatty() if enabled is None else enabled
+        if enabled is None:  # a terminal on both: not under systemd, cron or a pipe
+            enabled = self.stream.isatty() and sys.stdout.isatty()
+        self.enabled = enabled
         self.label = label
         self.interval_s = interval_s
         self._last = 0.0
