@@ -339,7 +339,7 @@ def test_robust_needs_lm_and_excludes_exclusion(db):
         assert store.calibrations() == []
 
 
-def test_progress_only_on_a_terminal():
+def test_progress_only_on_a_terminal(monkeypatch):
     import io
 
     from daq.nightly import Progress
@@ -348,14 +348,19 @@ def test_progress_only_on_a_terminal():
         def isatty(self):
             return True
 
-    quiet, loud = io.StringIO(), Tty()
-    for stream in (quiet, loud):
+    def draw(stream):
         bar = Progress("pso", stream=stream, interval_s=0.0)
         for i in range(3):
             bar(i + 1, 100.0 / (i + 1))
         bar.done()
-    assert quiet.getvalue() == ""
-    text = loud.getvalue()
+        return stream.getvalue()
+
+    monkeypatch.setattr("sys.stdout", io.StringIO())
+    assert draw(io.StringIO()) == ""
+    assert draw(Tty()) == ""  # stdout piped (cron, systemd, | tee): quiet
+    monkeypatch.setattr("sys.stdout", Tty())
+    assert draw(io.StringIO()) == ""
+    text = draw(Tty())
     assert "pso: iteration 3, best cost 33.3333 mm²" in text and text.endswith("\r\x1b[K")
 
 
