@@ -99,7 +99,7 @@ class _Tracker:
             x=x, cost=self.problem.cost(x), history=hist,
             evaluations=self.evaluations, iterations=iterations,
             elapsed_s=time.perf_counter() - self.start, converged=converged,
-            message=f"{name}: {iterations} iterations, {'collapsed' if converged else 'still improving'}",
+            message=f"{name}: {iterations} iterations, {'settled' if converged else 'still improving'}",
         )
 
 

@@ -94,3 +94,16 @@ def test_sapso_schedule_really_cools(anneal_n):
     assert temp[0] == pytest.approx(50.0) and temp[-1] == pytest.approx(50.0 * 1e-6)
     assert np.all(np.diff(temp) < 0)
     assert w[0] == pytest.approx(1.0) and w[-1] == pytest.approx(0.5, abs=1e-6)
+
+
+def test_quadratic_crossover_finds_a_parabolas_vertex_and_guards_zero_denominators():
+    from calibrate.swarm import _quadratic_child, _Space
+
+    space = _Space(np.zeros(1), np.eye(1), np.full(1, -10.0), np.full(1, 10.0), np.full(1, -10.0), np.full(1, 10.0))
+    pbest = np.array([[2.5], [0.0], [5.0]])
+    cost = (pbest[:, 0] - 3.0) ** 2
+    child = _quadratic_child(np.random.default_rng(0), pbest, cost, space)
+    assert child == pytest.approx([3.0])
+    same = np.array([[1.0], [1.0], [1.0]])
+    child = _quadratic_child(np.random.default_rng(0), same, np.array([1.0, 2.0, 3.0]), space)
+    assert np.all(np.isfinite(child)) and child == pytest.approx([1.0])
