@@ -48,6 +48,7 @@ SUBSCRIBER_QUEUE = 64
 SEND_TIMEOUT_S = 10.0  # a client that takes nothing for this long is dropped
 SEND_BUFFER_BYTES = 32768  # per client: a stalled subscriber fills it quickly, then loses events
 MAX_SUBSCRIBE_HZ = 30.0
+MAX_CLIENTS = 64
 
 _SYSLOG_PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3, logging.CRITICAL: 2}
 
@@ -435,9 +436,19 @@ class Daemon:
             conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, _timeval(SEND_TIMEOUT_S))
             conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
             with self._clients_lock:
-                self._client_number += 1
-                client = _Client(self, conn, self._client_number)
-                self.clients.add(client)
+                full = len(self.clients) >= MAX_CLIENTS
+                if not full:
+                    self._client_number += 1
+                    client = _Client(self, conn, self._client_number)
+                    self.clients.add(client)
+            if full:
+                log.warning("client refused: already %d clients", MAX_CLIENTS)
+                try:
+                    conn.sendall(encode_message({**self.greeting(), "error": f"the daemon already serves {MAX_CLIENTS} clients"}))
+                except OSError:
+                    pass
+                conn.close()
+                continue
             for target in (client.run_reader, client.run_writer):
                 threading.Thread(target=target, name=f"armcal-client-{client.number}", daemon=True).start()
 

@@ -24,6 +24,7 @@ from daq.ipc import CaptureRefused, as_dict, jsonable
 from daq.storage import PoseRecord
 
 MODEL_REFRESH_S = 2.0
+FRESH_AFTER_S = 0.05
 
 
 def current_model(daemon: Any, refresh: bool = False) -> tuple[np.ndarray, str, float]:
@@ -75,18 +76,21 @@ def _taken(daemon: Any) -> list[capture.Tag]:
 def wait_stable(daemon: Any, timeout_s: float) -> capture.StableReading:
     """Wait until the settle window is stable; refuse with the reason at the timeout.
 
-    The window must end with a reading received after the request, so a
-    capture never uses only what the board sent before the operator asked.
+    The window must end with a reading received at least
+    :data:`FRESH_AFTER_S` (or three sample periods) after the request, so a
+    capture never rests only on what the board latched before it was asked.
     """
     s = daemon.settings
     asked = time.monotonic()
     deadline = asked + timeout_s
+    # readings already on their way when the request came may predate it: wait a little past them
+    fresh_after = asked + max(FRESH_AFTER_S, 3.0 / s.rate_hz)
     max_gap_s = max(0.25, 5.0 / s.rate_hz)
     keep = int((s.settle_s + 1.0) * s.rate_hz) + 8
     while True:
         snapshot = daemon.snapshot(keep)
         stable, reason = capture.stable_reading(snapshot, time.monotonic(), s.settle_s, max_gap_s=max_gap_s)
-        if stable is not None and stable.host_monotonic_s > asked:  # read after the operator asked
+        if stable is not None and stable.host_monotonic_s > fresh_after:
             return stable
         if time.monotonic() >= deadline or daemon.stop_event.is_set():
             raise CaptureRefused(

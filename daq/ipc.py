@@ -187,6 +187,9 @@ class DaemonClient:
         if greeting.get("armcal") != "daemon":
             self.close()
             raise ProtocolError(f"{self.socket_path} is not an armcal daemon socket")
+        if greeting.get("error"):
+            self.close()
+            raise TransportError(f"the daemon at {self.socket_path} refused the connection: {greeting['error']}")
         if greeting.get("protocol") != PROTOCOL_VERSION:
             self.close()
             raise ProtocolError(

@@ -253,3 +253,18 @@ def test_the_nightly_calibration_reads_while_a_session_captures(tmp_path):
         with open_store(settings.db) as store:
             assert store.pose_count() == len(plan)
             assert len(store.calibrations()) == len(results)
+
+
+@pytest.mark.timeout(60)
+def test_clients_beyond_the_limit_are_told_and_the_others_served(tmp_path, monkeypatch):
+    monkeypatch.setattr("daq.daemon.MAX_CLIENTS", 2)
+    with sim_board(tmp_path) as board:
+        settings = settings_for(tmp_path, board)
+        with running_daemon(settings), DaemonClient(settings.socket) as a, DaemonClient(settings.socket) as b:
+            with pytest.raises(TransportError, match="already serves 2 clients"):
+                DaemonClient(settings.socket).connect()
+            assert a.request("status")["daemon"]["clients"] == 2 and b.request("latest")["reading"]
+            b.close()
+            wait_for(lambda: a.request("status")["daemon"]["clients"] == 1, what="the closed client to go")
+            with DaemonClient(settings.socket) as c:
+                assert c.request("status")["daemon"]["clients"] == 2
