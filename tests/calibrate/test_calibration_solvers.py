@@ -186,3 +186,17 @@ def test_one_plate_height_is_flagged_as_poorly_conditioned():
     assert rep.condition_number > 1e3
     assert any("poorly separated" in n and "every plate height" in n for n in rep.notes)
     assert rep.std[INDEX["alpha1"]] > 10 * rep.std[INDEX["alpha0"]]
+
+
+def test_reversed_encoder_mounting_is_fitted_too():
+    station = STATION.model_copy(
+        update={"encoders": STATION.encoders.model_copy(update={"signs": (1, -1, -1)})}
+    )
+    rng = np.random.default_rng(17)
+    true = perturbed_arm(station, rng)
+    counts, targets = simulate_poses(true, station, capture_plan(station, 45, rng), rng)
+    floor = evaluate_params(floor_params(true, station), counts, targets, station)["sum_rms_m"]
+    rep = run_calibration(counts, targets, station)
+    assert rep.holdout_sum_rms_m <= 1.15 * floor
+    z = np.abs(rep.estimated[ZERO] - floor_params(true, station)[ZERO]) / rep.std[ZERO]
+    assert np.all(z < 4), z
