@@ -31,7 +31,7 @@ DEFAULT_FAULTS = {
     "lose_ack": 0.05,
     "encoder_status": 0.001,
     "overrun": 0.0005,
-    "reset": 0.00005,
+    "reset": 0.0002,
 }
 
 
@@ -69,7 +69,13 @@ def main() -> int:
             (args.seconds * 0.3, Fault.UNPLUG, {"seconds": 2.0}),
             (args.seconds * 0.6, Fault.STALL, {"seconds": 2.5}),
         ]
+        drop_times: list[tuple[float, int]] = []
+        drops_before = 0
         while (now := time.monotonic() - t0) < args.seconds:
+            drops = board.stats.get("internal_drops", 0)
+            if drops > drops_before:
+                drop_times.append((round(now, 1), drops - drops_before))
+                drops_before = drops
             while schedule and now >= schedule[0][0]:
                 _, fault, kw = schedule.pop(0)
                 board.inject(fault, **kw)
@@ -113,6 +119,8 @@ def main() -> int:
           f"stalls {st.stalls}, retries {st.retries}, bad_frames {st.bad_frames}, "
           f"dropped_bytes {st.dropped_bytes}")
     print(f"events: {', '.join(events) or 'none'}")
+    if drop_times:
+        print("transmit-buffer drops (s, n): " + ", ".join(f"{t}:{n}" for t, n in drop_times))
     print("PASS: every intact frame delivered, in order, nothing else" if exact else "FAIL")
     return 0 if exact else 1
 

@@ -227,6 +227,7 @@ class BoardDriver:
                 f"{self.info.serial} promises at {self.baud} baud"
             )
         self.rate_hz = rate
+        self._last_frame_t = time.monotonic()  # the stall clock starts now, not at IDENT
         self._want_stream = True
         try:
             self._call("START", Start(rate).encode(), _acks(FrameType.START))

@@ -130,6 +130,16 @@ def test_handshake_stream_read_and_stop(pty_peer):
 
 
 @pytest.mark.timeout(20)
+def test_start_long_after_open_is_not_a_stall(pty_peer):
+    path, _ = pty_peer()
+    with BoardDriver(path, rate_hz=100, stall_timeout_s=0.5) as drv:
+        time.sleep(1.0)  # idle, not streaming: silence is expected
+        drv.start()
+        assert all(drv.get(timeout_s=5) is not None for _ in range(30))
+        assert drv.stats.stalls == 0 and drv.stats.disconnects == 0
+
+
+@pytest.mark.timeout(20)
 def test_lost_answer_is_retried(pty_peer):
     path, peer = pty_peer(ignore_first=2)
     with BoardDriver(path, ack_timeout_s=0.2, retries=3) as drv:
