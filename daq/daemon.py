@@ -277,8 +277,8 @@ class Daemon:
             self._take_lock()
             self.store = open_store(self.settings.db)
             self._open_driver()
+            self._bind()  # clients wait in the backlog until the session below exists
             self.new_session(self.operator)
-            self._bind()
         except BaseException:
             self.close()
             raise

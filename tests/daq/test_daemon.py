@@ -268,3 +268,23 @@ def test_clients_beyond_the_limit_are_told_and_the_others_served(tmp_path, monke
             wait_for(lambda: a.request("status")["daemon"]["clients"] == 1, what="the closed client to go")
             with DaemonClient(settings.socket) as c:
                 assert c.request("status")["daemon"]["clients"] == 2
+
+
+@pytest.mark.timeout(60)
+def test_a_socket_someone_else_answers_is_not_taken_over(tmp_path):
+    with sim_board(tmp_path) as board:
+        settings = settings_for(tmp_path, board)
+        settings.socket.parent.mkdir(parents=True)
+        squatter = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        squatter.bind(str(settings.socket))
+        squatter.listen(1)
+        try:
+            with pytest.raises(TransportError, match="a daemon already answers at"):
+                Daemon(settings).start()
+            assert settings.socket.exists()
+        finally:
+            squatter.close()
+        with open_store(settings.db) as store:
+            assert store.sessions() == []
+        with running_daemon(settings), DaemonClient(settings.socket) as client:  # now stale: replaced
+            assert client.request("status")["board"]["connected"]
