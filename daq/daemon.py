@@ -339,12 +339,18 @@ class Daemon:
                     log.warning("board %s failed while stopping: %s", step, err)
             self.driver = None
         if self.store is not None:
-            if self.session_id is not None:
-                self.store.end_session(self.session_id)
-                log.info("session %s ended", self.session_id)
-                self.session_id = None
-            self.store.close()
-            self.store = None
+            # a capture in flight stops waiting (stop_event) or finishes its commit first
+            locked = self.capture_lock.acquire(timeout=10.0)
+            try:
+                if self.session_id is not None:
+                    self.store.end_session(self.session_id)
+                    log.info("session %s ended", self.session_id)
+                    self.session_id = None
+                self.store.close()
+                self.store = None
+            finally:
+                if locked:
+                    self.capture_lock.release()
         if self._lock_fd is not None:
             os.close(self._lock_fd)
             self._lock_fd = None

@@ -288,3 +288,32 @@ def test_a_socket_someone_else_answers_is_not_taken_over(tmp_path):
             assert store.sessions() == []
         with running_daemon(settings), DaemonClient(settings.socket) as client:  # now stale: replaced
             assert client.request("status")["board"]["connected"]
+
+
+@pytest.mark.timeout(60)
+def test_stopping_during_a_capture_stores_nothing_half_done(tmp_path):
+    with sim_board(tmp_path) as board:
+        settings = settings_for(tmp_path, board)
+        daemon = Daemon(settings)
+        daemon.start()
+        try:
+            board.inject(Fault.JITTER, counts=3)  # the arm never settles
+            outcome = []
+
+            def capture():
+                try:
+                    with DaemonClient(settings.socket) as client:
+                        client.request("capture", timeout_s=30, hole="C7", height_mm=40, settle_timeout_s=20)
+                except Exception as err:
+                    outcome.append(err)
+
+            worker = threading.Thread(target=capture)
+            worker.start()
+            wait_for(lambda: daemon.capture_lock.locked(), what="the capture to start waiting")
+        finally:
+            daemon.close()
+        worker.join(timeout=20)
+        assert len(outcome) == 1 and not isinstance(outcome[0], AssertionError)
+        with open_store(settings.db) as store:
+            assert store.pose_count(include_excluded=True) == 0
+            assert all(s.ended_utc for s in store.sessions())
