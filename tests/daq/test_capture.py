@@ -164,3 +164,27 @@ def test_suggestions_fill_every_height_and_elbow_and_spread():
 
 def test_calibration_possible_from_four_poses():
     assert not capture.calibration_possible(3) and capture.calibration_possible(4)
+
+
+@pytest.mark.parametrize("seed", [0, 2])
+def test_following_the_suggestions_gives_a_well_determined_fit(seed):
+    from calibrate.fit import predict_tip_m, run_calibration
+    from calibrate.simulate import capture_plan
+
+    arm = perturbed_arm(STATION, np.random.default_rng(seed))
+    held_plan = capture_plan(STATION, 60, np.random.default_rng(99))
+    held_counts, held_targets = simulate_poses(arm, STATION, held_plan, np.random.default_rng(1))
+
+    def held_out_rms_m(plan):
+        counts, targets = simulate_poses(arm, STATION, plan, np.random.default_rng(0))
+        report = run_calibration(counts, targets, STATION, holdout=False)
+        err = np.linalg.norm(predict_tip_m(report.estimated, held_counts, STATION) - held_targets, axis=1)
+        return float(np.sqrt(np.mean(err**2))), report.condition_number
+
+    suggested = [(s.hole, s.height_mm, s.elbow) for s in capture.suggest_next(STATION, [], n=12)]
+    one_height_one_elbow = [(h, 0.0, "up") for h in
+                            ("A1", "J15", "J1", "A15", "E8", "C12", "H4", "B6", "F3", "D14", "I10", "G7")]
+    rms_suggested, cond_suggested = held_out_rms_m(suggested)
+    rms_flat, cond_flat = held_out_rms_m(one_height_one_elbow)
+    assert rms_suggested < 2e-3  # about the 10-bit quantisation floor at this reach
+    assert rms_suggested * 3 < rms_flat and cond_suggested * 10 < cond_flat
