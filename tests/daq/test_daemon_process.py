@@ -97,6 +97,9 @@ def test_a_second_serve_refuses_with_a_clear_message(tmp_path):
             assert third.returncode != 0 and "in use" in third.stderr
             assert not (tmp_path / "x.sock").exists()
             assert proc.poll() is None
+            proc.send_signal(signal.SIGINT)  # Ctrl-C in the daemon's terminal
+            assert proc.wait(timeout=20) == 0
+            assert not settings.socket.exists() and "stopping on SIGINT" in proc.stderr.read()
 
 
 PLAN = [("A1", 0.0, "up"), ("J15", 40.0, "down"), ("J1", 80.0, "up"), ("A15", 0.0, "down"),
