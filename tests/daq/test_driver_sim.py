@@ -289,6 +289,7 @@ def test_every_fault_in_one_session():
         b.inject(Fault.OVERRUN, count=4)  # alone: a damaged frame would take its flag along
         run.wait_sent(20)
         b.inject(Fault.ENCODER_STATUS, joint=0, flag="cof", count=3)
+        run.wait_sent(10)  # a reset drops what is still queued in the board
         b.inject(Fault.RESET, reason=BootReason.WATCHDOG)
         run.wait_sent(30)
         b.inject(Fault.UNPLUG, seconds=1.0)
