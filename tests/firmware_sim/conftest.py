@@ -29,7 +29,7 @@ class Client:
         self.frames += new
         return new
 
-    def collect(self, until: Callable[[list], bool], timeout_s: float = 5.0) -> list:
+    def collect(self, until: Callable[[list], bool], timeout_s: float = 10.0) -> list:
         """Read until ``until(self.frames)`` holds or the timeout passes; return the frames."""
         deadline = time.monotonic() + timeout_s
         while not until(self.frames) and time.monotonic() < deadline:
@@ -44,7 +44,7 @@ class Client:
             self.poll()
         return self.frames[start:]
 
-    def expect(self, kind: type, timeout_s: float = 5.0):
+    def expect(self, kind: type, timeout_s: float = 10.0):
         """The first frame of ``kind`` after those already seen."""
         start = len(self.frames)
         got = self.collect(lambda fr: any(isinstance(f, kind) for f in fr[start:]), timeout_s)

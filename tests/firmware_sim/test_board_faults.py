@@ -28,7 +28,8 @@ def stream(client: Client, rate_hz: int, n: int, timeout_s: float = 15.0) -> Non
 
 def stop(client: Client, board: SimulatedBoard) -> None:
     client.send(Stop())
-    client.collect(lambda fr: any(isinstance(f, Ack) and f.cmd == FrameType.STOP for f in fr))
+    client.collect(lambda fr: any(isinstance(f, Ack) and f.cmd == FrameType.STOP for f in fr), 15.0)
+    assert any(isinstance(f, Ack) and f.cmd == FrameType.STOP for f in client.frames), "no ACK of STOP"
     # the board has put everything on the wire; read the rest
     client.quiet(0.15)
 
@@ -156,9 +157,9 @@ def test_jitter_moves_counts_by_at_most_n(board, client):
 
 def test_stall_stops_the_stream_without_closing_then_resumes(board, client):
     stream(client, 400, 10)
-    board.inject(Fault.STALL, seconds=1.0)
+    board.inject(Fault.STALL, seconds=2.0)
     client.quiet(0.1)  # what was already on the wire
-    silent = client.quiet(0.6)
+    silent = client.quiet(1.0)
     assert silent == []
     client.collect(lambda fr: sum(isinstance(f, Sample) for f in fr) >= 40, timeout_s=10)
     stop(client, board)
@@ -222,12 +223,14 @@ def test_random_rates_are_seeded_and_lose_only_what_they_corrupt():
             try:
                 stream(c, 600, 150)
                 stop(c, b)
-                assert delivered(c) == intact(b)
+                got, truth = delivered(c), intact(b)
+                assert got == truth, f"{len(got)} delivered, {len(truth)} intact; stats {b.stats}"
                 runs.append([(s.seq, s.fault, s.words) for s in b.sent[:150]])
                 assert b.stats.get("bit_flip_random", 0) > 0
             finally:
                 c.close()
-    assert runs[0] == runs[1]
+    diff = [k for k, (a, b_) in enumerate(zip(*runs)) if a != b_]
+    assert runs[0] == runs[1], f"runs differ from sample {diff[:1]}: {runs[0][diff[0]]} vs {runs[1][diff[0]]}" if diff else ""
 
 
 def test_fault_spec_parsing():
@@ -279,3 +282,14 @@ def test_unplug_marks_every_unread_frame_lost(board):
     sent = board.sent
     assert len(sent) > 100
     assert [s.fault for s in sent] == ["unplug"] * len(sent)
+
+
+def test_random_overruns_always_carry_the_flag(board, client):
+    board.set_fault_rates({"overrun": 0.05})
+    stream(client, 600, 300)
+    stop(client, board)
+    samples = client.samples()
+    assert board.stats.get("overrun_random", 0) > 0
+    assert sum(s.overrun for s in samples) == board.stats["overrun_random"]
+    for a, s in zip(samples, samples[1:]):
+        assert ((s.seq - a.seq) % 65536 != 1) == s.overrun

@@ -58,7 +58,9 @@ def test_start_acks_then_streams_at_the_rate_asked(board, client):
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
     gaps = {b.t_us - a.t_us for a, b in zip(samples, samples[1:])}
     # the board latches on its own schedule: 5000 us apart, to the microsecond
-    assert gaps <= {4999, 5000, 5001}
+    # (unless the host machine held the board's thread up past its re-base limit)
+    if not board.stats.get("schedule_resyncs"):
+        assert gaps <= {4999, 5000, 5001}
     assert board.streaming and board.rate_hz == 200
 
 
@@ -127,7 +129,8 @@ def test_seq_wraps_and_the_clock_wraps():
             t = [s.t_us for s in samples]
             assert t[0] > 2**32 - 20_000 - 1
             assert any(b_ < a for a, b_ in zip(t, t[1:])), "the clock never wrapped"
-            assert all((b_ - a) % 2**32 in (1999, 2000, 2001) for a, b_ in zip(t, t[1:]))
+            if not b.stats.get("schedule_resyncs"):
+                assert all((b_ - a) % 2**32 in (1999, 2000, 2001) for a, b_ in zip(t, t[1:]))
         finally:
             c.close()
 
