@@ -124,3 +124,30 @@ def test_human_view_prints_plain_lines_when_not_a_tty():
     assert len(lines) == 11 and lines[-1].startswith("summary: ")
     assert all(line.startswith("seq ") and "angles_deg" in line for line in lines[:-1])
     assert "\r" not in proc.stdout
+
+
+@pytest.mark.timeout(60)
+def test_live_view_on_a_terminal_refreshes_one_status_line():
+    master, slave = os.openpty()
+    try:
+        with SimulatedBoard(seed=6) as board:
+            proc = subprocess.run(MONITOR + ["--port", board.link, "--rate", "100", "--duration", "1.5"],
+                                  stdout=slave, stderr=subprocess.PIPE, text=True, timeout=40,
+                                  stdin=subprocess.DEVNULL)
+        os.set_blocking(master, False)
+        screen = b""
+        while True:
+            try:
+                chunk = os.read(master, 65536)
+            except (BlockingIOError, OSError):
+                break
+            if not chunk:
+                break
+            screen += chunk
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert proc.returncode == 0, proc.stderr
+    text = screen.decode()
+    assert text.count("\r\x1b[K") >= 3  # the status line was redrawn in place
+    assert "link ok" in text and "reconnects 0" in text and "summary: samples" in text
