@@ -308,6 +308,7 @@ class SimulatedBoard(BoardEngine):
                 "rates": {f.value: r for f, r in self._rates.items()},
                 "samples_sent": self._sent_total,
                 "stats": dict(self._stats),
+                "last_error": self.last_error,
             }
 
     # ------------------------------------------------------------------ pose

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from calibrate.errors import ArmcalError
 from daq.protocol import (
     FLAG_OVERRUN,
     FLAG_STREAMED,
@@ -81,7 +82,6 @@ class _Out:
     sample: SentSample | None
 
 
-
 class BoardEngine:
     """The board's state machine and its thread; :class:`SimulatedBoard` is the API.
 
@@ -96,6 +96,7 @@ class BoardEngine:
     _byte_s: float
     _clock_start_us: int
     _first_seq: int
+    last_error: str | None = None
 
     def _init_engine(self, sent_limit: int | None) -> None:
         self._lock = threading.RLock()
@@ -149,7 +150,6 @@ class BoardEngine:
         except (BlockingIOError, OSError):
             pass
 
-
     # ------------------------------------------------------- board behaviour
 
     def _reset(self, reason: BootReason, now: float) -> None:
@@ -177,9 +177,15 @@ class BoardEngine:
         self._unplug_until = now + seconds
 
     def _replug(self, now: float) -> None:
-        self._unplug_until = None
         assert self._pty is not None
-        self._pty.plug()
+        try:
+            self._pty.plug()
+        except ArmcalError as err:  # e.g. the link's directory vanished: try again soon
+            self._count("replug_failures")
+            self.last_error = str(err)
+            self._unplug_until = now + 1.0
+            return
+        self._unplug_until = None
         self._count("replugs")
         self._reset(BootReason.POWER_ON, now)
 
@@ -306,41 +312,47 @@ class BoardEngine:
 
     def _run(self) -> None:
         while not self._stopping:
-            with self._lock:
-                now = time.monotonic()
-                while self._calls:
-                    self._calls.popleft()(now)
-                self._tick(now)
-                timeout = self._timeout(now)
-                master = self._pty.master if self._pty is not None else None
-                active = master is not None and self._stall_until is None
-                rfds = [self._wake_r] + ([master] if active else [])
-                wfds = [master] if active and self._blocked else []
             try:
-                readable, writable, _ = select.select(rfds, wfds, [], timeout)
-            except (OSError, ValueError):
-                continue
-            if self._wake_r in readable:
+                self._step()
+            except Exception as err:  # keep the board alive; the error is reported in stats
+                self._count("errors")
+                self.last_error = f"{type(err).__name__}: {err}"
+                time.sleep(0.05)
+
+    def _step(self) -> None:
+        """One turn of the board: due work, then wait for a command, a wake-up or a timer."""
+        with self._lock:
+            now = time.monotonic()
+            while self._calls:
+                self._calls.popleft()(now)
+            self._tick(now)
+            timeout = self._timeout(now)
+            master = self._pty.master if self._pty is not None else None
+            active = master is not None and self._stall_until is None
+            rfds = [self._wake_r] + ([master] if active else [])
+            wfds = [master] if active and self._blocked else []
+        readable, writable, _ = select.select(rfds, wfds, [], timeout)
+        if self._wake_r in readable:
+            try:
+                os.read(self._wake_r, 512)
+            except BlockingIOError:
+                pass
+        with self._lock:
+            if writable:
+                self._blocked = False
+            if master is not None and master in readable and self._pty is not None and self._pty.master == master:
                 try:
-                    os.read(self._wake_r, 512)
+                    data = os.read(master, 4096)
                 except BlockingIOError:
-                    pass
-            with self._lock:
-                if writable:
-                    self._blocked = False
-                if master is not None and master in readable and self._pty is not None and self._pty.master == master:
-                    try:
-                        data = os.read(master, 4096)
-                    except (BlockingIOError, OSError):
-                        data = b""
-                    now = time.monotonic()
-                    self._last_rx = now
-                    for ftype, payload in self._scanner.feed(data):
-                        self._command(ftype, payload, now)
+                    data = b""
                 now = time.monotonic()
-                while self._scanner.pending and now - self._last_rx >= COMMAND_TIMEOUT_S:
-                    for ftype, payload in self._scanner.expire():
-                        self._command(ftype, payload, now)
+                self._last_rx = now
+                for ftype, payload in self._scanner.feed(data):
+                    self._command(ftype, payload, now)
+            now = time.monotonic()
+            while self._scanner.pending and now - self._last_rx >= COMMAND_TIMEOUT_S:
+                for ftype, payload in self._scanner.expire():
+                    self._command(ftype, payload, now)
 
     def _tick(self, now: float) -> None:
         if self._unplug_until is not None:

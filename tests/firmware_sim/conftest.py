@@ -65,6 +65,7 @@ def board():
     b.start()
     yield b
     b.stop()
+    assert "errors" not in b.stats, f"the board thread hit an error: {b.last_error}"
 
 
 @pytest.fixture
