@@ -336,19 +336,30 @@ class BoardDriver:
             cmd.then(cmd)
 
     def _answer(self, frame) -> bool:
-        """Give ``frame`` to the oldest command waiting for it."""
+        """Give ``frame`` to the oldest command waiting for it.
+
+        An ACK whose status is not 0 answers whichever command it names
+        (READ and IDENT included): BUSY leaves the command to be retried at
+        its deadline, any other status fails it with ProtocolError.
+        """
+        refused = isinstance(frame, Ack) and frame.status != AckStatus.OK
         with self._lock:
-            cmd = next((c for c in self._pending if c.matches(frame)), None)
+            if refused:
+                cmd = next((c for c in self._pending if c.frame[1] == frame.cmd), None)
+            else:
+                cmd = next((c for c in self._pending if c.matches(frame)), None)
         if cmd is None:
             return False
-        if isinstance(frame, Ack) and frame.status != AckStatus.OK:
+        if not refused:
+            self._finish(cmd, result=frame)
+        elif frame.status == AckStatus.BUSY:
+            self.stats.busy_answers += 1
+        else:
             try:
                 status = AckStatus(frame.status).name.lower().replace("_", " ")
             except ValueError:
                 status = f"status {frame.status}"
             self._finish(cmd, error=ProtocolError(f"board refused {cmd.name}: {status}"))
-        else:
-            self._finish(cmd, result=frame)
         return True
 
     def _check_pending(self, now: float) -> None:

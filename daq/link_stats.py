@@ -91,6 +91,8 @@ class LinkStats:
     frames that carried the OVERRUN flag).  ``seq`` restarts after a BOOT
     and after a reconnect: neither is a gap.  A ``seq`` that goes backwards
     without a BOOT is counted in ``seq_discontinuities``, not as a loss.
+    ``retries`` counts commands sent again for want of an answer,
+    ``busy_answers`` the ACKs with status BUSY (the command is retried).
     """
 
     samples: int = 0
@@ -111,6 +113,7 @@ class LinkStats:
     disconnects: int = 0
     stalls: int = 0
     retries: int = 0
+    busy_answers: int = 0
 
     def snapshot(self) -> dict:
         """A plain dict copy (for JSON and for comparing before and after)."""

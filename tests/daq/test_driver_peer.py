@@ -26,8 +26,10 @@ from daq.protocol import (
 class Peer:
     """A scripted board on a file descriptor (pty master or socket)."""
 
-    def __init__(self, fd: int, info: Info | None = None, ignore_first: int = 0):
+    def __init__(self, fd: int, info: Info | None = None, ignore_first: int = 0,
+                 refuse: dict | None = None):
         self.fd = fd
+        self.refuse = dict(refuse or {})  # TYPE -> [status, ...] answered instead, in turn
         self.info = info or Info(1, 1, 4, 3, 10, "PEER0001", 500)
         self.ignore_first = ignore_first  # commands not answered (lost answers)
         self.commands: list = []
@@ -58,6 +60,10 @@ class Peer:
             for f in parser.feed(data):
                 self.commands.append(f)
                 if len(self.commands) <= self.ignore_first:
+                    continue
+                ftype = f.encode()[1]
+                if self.refuse.get(ftype):
+                    out += Ack(ftype, self.refuse[ftype].pop(0)).encode()
                     continue
                 if isinstance(f, Ident):
                     out += self.info.encode()
@@ -169,6 +175,19 @@ def test_rate_above_board_max_is_refused_before_sending(pty_peer):
         with pytest.raises(InputError, match="500"):
             drv.start(2000)
     assert not any(isinstance(c, Start) for c in peer.commands)
+
+
+@pytest.mark.timeout(20)
+def test_refusals_fail_the_command_and_busy_is_retried(pty_peer):
+    path, peer = pty_peer(refuse={FrameType.START: [1], FrameType.READ: [3, 3]})
+    with BoardDriver(path, ack_timeout_s=0.2) as drv:
+        with pytest.raises(ProtocolError, match="refused START: bad argument"):
+            drv.start(100)
+        assert not drv.streaming
+        r = drv.read_one()  # answered BUSY twice, then a SAMPLE
+        assert not r.streamed
+        assert drv.stats.busy_answers == 2
+    assert sum(isinstance(c, Read) for c in peer.commands) == 3
 
 
 @pytest.mark.timeout(20)

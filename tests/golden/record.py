@@ -1,4 +1,4 @@
-"""Record the golden traces: ``python3 tests/golden/record.py``.
+"""Record the golden traces: ``python3 tests/golden/record.py [--chk-only]``.
 
 Hand-made traces are built from the spec's test vectors and known frames;
 the others are recorded from the simulated board on a real pty, read the
@@ -176,10 +176,11 @@ def sim_status_reset_overrun() -> None:
 
 
 def main() -> None:
-    hand_spec_vectors()
-    hand_wrap_and_truncation()
-    sim_link_faults()
-    sim_status_reset_overrun()
+    if "--chk-only" not in sys.argv[1:]:  # --chk-only: keep the recorded bytes, redo the .chk
+        hand_spec_vectors()
+        hand_wrap_and_truncation()
+        sim_link_faults()
+        sim_status_reset_overrun()
     for log in sorted(HERE.glob("*.log")):
         from golden import read_log
 
