@@ -114,7 +114,6 @@ class SimulatedBoard(BoardEngine):
             true_params = perturbed_arm(self.station, np.random.default_rng(self.seed))
         self._arm = SimulatedArm(self.station, true_params)
         self._arm.set_pose(*pose)
-        self._rng = np.random.default_rng([self.seed, 0x5EED])
         self._link_arg = Path(link) if link is not None else None
         self._tmpdir: str | None = None
         self._control_path = Path(control) if control is not None else None

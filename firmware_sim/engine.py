@@ -55,6 +55,9 @@ COMMAND_TIMEOUT_S = 0.05  # inter-byte timeout: a partial command older than thi
 PTY_WINDOW_BYTES = 4000   # most unread bytes let into the pty (what FIONREAD can see), see _flush
 THROTTLE_POLL_S = 0.005
 _CALL_TIMEOUT_S = 10.0
+_SAMPLE_FAULTS = (
+    Fault.RESET, Fault.OVERRUN, Fault.ENCODER_STATUS, Fault.BIT_FLIP, Fault.DROP_BYTES, Fault.GARBAGE,
+)
 
 
 @dataclass(slots=True)
@@ -91,14 +94,18 @@ class BoardEngine:
 
     info: Info
     max_rate_hz: int
+    seed: int
     _arm: SimulatedArm
-    _rng: np.random.Generator
     _byte_s: float
     _clock_start_us: int
     _first_seq: int
     last_error: str | None = None
 
     def _init_engine(self, sent_limit: int | None) -> None:
+        self._rng = np.random.default_rng([self.seed, 0x5EED])
+        self._answer_rng = np.random.default_rng([self.seed, 0xACC])
+        self._latch_index = 0
+        self._answer_index = 0
         self._lock = threading.RLock()
         self._calls: deque[Callable[[float], None]] = deque()
         self._wake_r, self._wake_w = -1, -1
@@ -154,7 +161,7 @@ class BoardEngine:
 
     def _reset(self, reason: BootReason, now: float) -> None:
         self._power_on_state(now)
-        self._enqueue(Boot(reason).encode(), now)
+        self._answer(Boot(reason).encode(), now, losable=False)
 
     def _stall(self, seconds: float, now: float) -> None:
         self._stall_until = now + seconds
@@ -192,44 +199,72 @@ class BoardEngine:
     def _t_us(self, t: float) -> int:
         return (self._clock_start_us + int(round((t - self._boot_mono) * 1e6))) & 0xFFFFFFFF
 
-    def _draw(self, fault: Fault) -> bool:
-        rate = self._rates.get(fault)
-        return bool(rate) and self._rng.random() < rate
+    # Randomness.  Whether each per-frame fault hits a frame is decided by one
+    # fixed-size draw per latched sample (from ``_rng``) or per answer (from
+    # ``_answer_rng``), whatever then happens to the frame; the details (which
+    # bit, which byte, the garbage, the joint) come from a generator keyed by
+    # the frame's index.  So a run's faults depend only on the seed and the
+    # sequence of latches and answers, not on when the host reads or sends.
 
-    def _words(self) -> tuple[int, int, int]:
+    def _draws(self, rng: np.random.Generator, faults: tuple[Fault, ...]) -> dict[Fault, bool]:
+        active = [f for f in faults if self._rates.get(f)]
+        if not active:
+            return {}
+        u = rng.random(len(active))
+        return {f: bool(x < self._rates[f]) for f, x in zip(active, u)}
+
+    def _detail_rng(self, stream: int, index: int) -> np.random.Generator:
+        return np.random.default_rng([self.seed, stream, index])
+
+    def _consume(self, fault: Fault, hit: dict[Fault, bool]) -> bool:
+        """Whether ``fault`` applies to this frame: a pending one first, else its random draw."""
+        if self._pending[fault] > 0:
+            self._pending[fault] -= 1
+            return True
+        if hit.get(fault):
+            self._count(f"{fault.value}_random")
+            return True
+        return False
+
+    def _words(
+        self, offsets: np.ndarray | None, status_hit: bool, detail: np.random.Generator | None
+    ) -> tuple[int, int, int]:
         counts = list(self._arm.pose.counts)
-        if self._jitter:
-            offsets = self._rng.integers(-self._jitter, self._jitter + 1, 3)
+        if offsets is not None:
             counts = [(c + int(o)) % 1024 for c, o in zip(counts, offsets)]
         flags: list[set[str]] = [set(), set(), set()]
         for entry in self._status_faults:
             flags[entry[0]].add(entry[1])
             entry[2] -= 1
         self._status_faults = [e for e in self._status_faults if e[2] > 0]
-        if self._draw(Fault.ENCODER_STATUS):
+        if status_hit and detail is not None:
             self._count("encoder_status_random")
-            flags[int(self._rng.integers(0, 3))].add(ENCODER_FLAGS[int(self._rng.integers(0, len(ENCODER_FLAGS)))])
+            flags[int(detail.integers(0, 3))].add(ENCODER_FLAGS[int(detail.integers(0, len(ENCODER_FLAGS)))])
         words = []
         for c, f in zip(counts, flags):
-            rng_bad = "magnet_range" in f
+            out_of_range = "magnet_range" in f
             words.append(encode_word(
                 c % 1024,
                 ocf="ocf" not in f,
                 cof="cof" in f,
                 lin="lin" in f,
-                mag_inc=rng_bad or "mag_inc" in f,
-                mag_dec=rng_bad or "mag_dec" in f,
+                mag_inc=out_of_range or "mag_inc" in f,
+                mag_dec=out_of_range or "mag_dec" in f,
                 parity_error="parity" in f,
             ))
         return (words[0], words[1], words[2])
 
     def _latch(self, t: float, streamed: bool) -> None:
         """Latch the encoders at time ``t`` and queue the SAMPLE."""
-        if streamed and self._draw(Fault.RESET):
+        index = self._latch_index
+        self._latch_index += 1
+        hit = self._draws(self._rng, _SAMPLE_FAULTS)
+        offsets = self._rng.integers(-self._jitter, self._jitter + 1, 3) if self._jitter else None
+        if streamed and hit.get(Fault.RESET):
             self._count("reset_random")
             self._reset(BootReason.WATCHDOG, t)
             return
-        if streamed and self._draw(Fault.OVERRUN):
+        if streamed and hit.get(Fault.OVERRUN):
             self._count("overrun_random")
             self._skip += 1
         if streamed and self._queued_bytes + SAMPLE_FRAME_BYTES > TX_BUFFER_BYTES:
@@ -242,44 +277,46 @@ class BoardEngine:
             self._count("skipped_samples", self._skip)
             self._skip = 0
             self._overrun_flag = True
+        status_hit = bool(hit.get(Fault.ENCODER_STATUS))
+        flip = self._consume(Fault.BIT_FLIP, hit)
+        drop = not flip and self._consume(Fault.DROP_BYTES, hit)
+        garbage = self._consume(Fault.GARBAGE, hit)
+        detail = self._detail_rng(1, index) if (status_hit or flip or drop or garbage) else None
         flags = (FLAG_STREAMED if streamed else 0) | (FLAG_OVERRUN if self._overrun_flag else 0)
         self._overrun_flag = False
-        words = self._words()
+        words = self._words(offsets, status_hit, detail)
         t_us = self._t_us(t)
         sample = Sample(self._seq, t_us, flags, words)
         self._seq = (self._seq + 1) & 0xFFFF
         frame = sample.encode()
         meta = SentSample(sample.seq, words, True, t_us, flags)
-        if self._take(Fault.BIT_FLIP):
-            frame, meta.intact, meta.fault = corrupt.flip_bit(frame, self._rng), False, "bit_flip"
-        elif self._take(Fault.DROP_BYTES):
-            frame, meta.intact, meta.fault = corrupt.drop_byte(frame, self._rng), False, "drop_bytes"
-        self._enqueue(frame, t, meta)
+        if flip:
+            frame, meta.intact, meta.fault = corrupt.flip_bit(frame, detail), False, "bit_flip"
+        elif drop:
+            frame, meta.intact, meta.fault = corrupt.drop_byte(frame, detail), False, "drop_bytes"
+        self._enqueue(frame, t, meta, detail if garbage else None)
 
-    def _take(self, fault: Fault) -> bool:
-        """Consume one pending ``fault`` (or draw it at its random rate)."""
-        if self._pending[fault] > 0:
-            self._pending[fault] -= 1
-            return True
-        if self._draw(fault):
-            self._count(f"{fault.value}_random")
-            return True
-        return False
-
-    def _enqueue(self, frame: bytes, t: float, sample: SentSample | None = None) -> None:
-        if self._take(Fault.GARBAGE):
-            frame = corrupt.garbage_before(frame, self._rng) + frame
+    def _enqueue(
+        self, frame: bytes, t: float, sample: SentSample | None = None,
+        garbage_rng: np.random.Generator | None = None,
+    ) -> None:
+        if garbage_rng is not None:
+            frame = corrupt.garbage_before(frame, garbage_rng) + frame
         due = max(t, self._wire_free) + len(frame) * self._byte_s
         self._wire_free = due
         self._txq.append(_Out(frame, due, sample))
         self._queued_bytes += len(frame)
 
-    def _answer(self, frame: bytes, now: float) -> None:
-        """Queue an ACK or INFO, unless a LOSE_ACK fault swallows it."""
-        if self._take(Fault.LOSE_ACK):
+    def _answer(self, frame: bytes, now: float, losable: bool = True) -> None:
+        """Queue an ACK, INFO or BOOT; a LOSE_ACK fault swallows an ACK or INFO."""
+        index = self._answer_index
+        self._answer_index += 1
+        hit = self._draws(self._answer_rng, (Fault.LOSE_ACK, Fault.GARBAGE))
+        if losable and self._consume(Fault.LOSE_ACK, hit):
             self._count("answers_lost")
             return
-        self._enqueue(frame, now)
+        garbage = self._consume(Fault.GARBAGE, hit)
+        self._enqueue(frame, now, None, self._detail_rng(2, index) if garbage else None)
 
     def _command(self, ftype: int, payload: bytes, now: float) -> None:
         self._count("commands")

@@ -225,12 +225,17 @@ def test_random_rates_are_seeded_and_lose_only_what_they_corrupt():
                 stop(c, b)
                 got, truth = delivered(c), intact(b)
                 assert got == truth, f"{len(got)} delivered, {len(truth)} intact; stats {b.stats}"
-                runs.append([(s.seq, s.fault, s.words) for s in b.sent[:150]])
+                runs.append({s.seq: (s.fault, s.words) for s in b.sent[:150]})
                 assert b.stats.get("bit_flip_random", 0) > 0
             finally:
                 c.close()
-    diff = [k for k, (a, b_) in enumerate(zip(*runs)) if a != b_]
-    assert runs[0] == runs[1], f"runs differ from sample {diff[:1]}: {runs[0][diff[0]]} vs {runs[1][diff[0]]}" if diff else ""
+    # the faults hit the same samples in the same way in both runs (a sample the
+    # board itself dropped on a loaded machine is simply absent from one run)
+    common = sorted(set(runs[0]) & set(runs[1]))
+    assert len(common) >= 100
+    differ = [q for q in common if runs[0][q] != runs[1][q]]
+    assert not differ, f"seq {differ[0]}: {runs[0][differ[0]]} vs {runs[1][differ[0]]}"
+    assert any(runs[0][q][0] for q in common)
 
 
 def test_fault_spec_parsing():
@@ -293,3 +298,24 @@ def test_random_overruns_always_carry_the_flag(board, client):
     assert sum(s.overrun for s in samples) == board.stats["overrun_random"]
     for a, s in zip(samples, samples[1:]):
         assert ((s.seq - a.seq) % 65536 != 1) == s.overrun
+
+
+def test_random_faults_do_not_depend_on_when_the_host_reads():
+    runs = []
+    for pause_s in (0.0, 1.2):
+        with SimulatedBoard(seed=6) as b:
+            b.set_fault_rates({"bitflip": 0.05, "garbage": 0.05, "status": 0.05}, jitter_counts=1)
+            c = Client(b.link)
+            try:
+                c.send(Start(600))
+                time.sleep(pause_s)  # a host that stops reading makes the board drop samples
+                stream(c, 600, 900, timeout_s=20)
+                stop(c, b)
+                runs.append(({s.seq: (s.fault, s.words) for s in b.sent}, b.stats.get("internal_drops", 0)))
+            finally:
+                c.close()
+    (first, _), (second, drops) = runs
+    assert drops > 0
+    common = sorted(set(first) & set(second))
+    assert len(common) >= 300
+    assert [first[q] for q in common] == [second[q] for q in common]
