@@ -48,7 +48,8 @@ from firmware_sim.wire import CommandScanner, PtyLink
 
 TX_BUFFER_BYTES = 512
 SAMPLE_FRAME_BYTES = 18
-LOOKAHEAD_S = 0.004   # frames are latched and written up to this much early, to batch wake-ups
+LOOKAHEAD_S = 0.004   # samples are latched up to this much early, to batch wake-ups
+WRITE_AHEAD_S = 0.008  # frames are written up to this much before their last bit leaves the wire
 MIN_SLEEP_S = 0.002
 RESYNC_S = 0.25       # a board thread delayed longer than this re-bases its schedule
 COMMAND_TIMEOUT_S = 0.05  # inter-byte timeout: a partial command older than this is dropped
@@ -432,7 +433,7 @@ class BoardEngine:
         self._throttled = False
         if pty is None or pty.master is None or self._blocked or not self._txq:
             return
-        horizon = now + LOOKAHEAD_S
+        horizon = now + WRITE_AHEAD_S
         room = None
         while self._txq and self._txq[0].due <= horizon:
             if room is None:
@@ -475,7 +476,7 @@ class BoardEngine:
             if self._streaming:
                 times.append(self._next_latch - LOOKAHEAD_S)
             if self._txq and not self._blocked:
-                times.append(self._txq[0].due - LOOKAHEAD_S)
+                times.append(self._txq[0].due - WRITE_AHEAD_S)
             if self._blocked:
                 times.append(now + 0.05)
             if self._throttled:
