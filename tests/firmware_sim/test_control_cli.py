@@ -159,3 +159,34 @@ def test_sim_ctl_without_a_socket_says_so():
     env = {k: v for k, v in os.environ.items() if k != "ARMCAL_SIM_CONTROL"}
     r = run_armcal("sim-ctl", "status", env=env)
     assert r.returncode == 2 and "--control" in r.stderr
+
+
+def test_sent_limit_keeps_the_newest_and_indexes_stay_absolute(tmp_path):
+    ctl = tmp_path / "ctl.sock"
+    with SimulatedBoard(sent_limit=5, control=ctl) as b:
+        c = Client(b.link)
+        try:
+            for _ in range(8):
+                c.send(Read())
+                c.expect(Sample)
+        finally:
+            c.close()
+        assert b.sent_count == 8
+        assert [s.seq for s in b.sent] == [3, 4, 5, 6, 7]
+        first, entries = b.sent_since(0, limit=2)
+        assert first == 3 and [s.seq for s in entries] == [3, 4]
+        assert b.sent_since(7)[1][0].seq == 7 and b.sent_since(8)[1] == []
+        r = send(ctl, {"cmd": "sent", "start": 6})
+        assert r["total"] == 8 and r["start"] == 6 and [s["seq"] for s in r["samples"]] == [6, 7]
+
+
+def test_time_faults_need_a_running_board():
+    from calibrate.errors import InputError
+    from firmware_sim.board import Fault
+
+    b = SimulatedBoard()
+    for kind in (Fault.UNPLUG, Fault.STALL, Fault.RESET):
+        with pytest.raises(InputError):
+            b.inject(kind)
+    b.inject(Fault.BIT_FLIP, count=2)  # frame faults may be armed before start
+    assert b.stats == {"bit_flip": 1}
