@@ -33,7 +33,7 @@ from firmware_sim.engine import (
     BoardEngine,
     SentSample,
 )
-from firmware_sim.faults import ENCODER_FLAGS, RATE_FAULTS, Fault, fault_from_name
+from firmware_sim.faults import RATE_FAULTS, Fault, fault_from_name, fault_params
 from firmware_sim.wire import PtyLink
 
 __all__ = ["SimulatedBoard", "Fault", "SentSample", "TX_BUFFER_BYTES"]
@@ -377,63 +377,10 @@ class SimulatedBoard(BoardEngine):
             Unknown fault or a bad parameter.
         """
         kind = fault_from_name(fault)
-        args = dict(params)
-
-        def pop_num(key: str, default: float, lo: float, hi: float, whole: bool) -> float:
-            value = args.pop(key, default)
-            try:
-                num = float(value)
-            except (TypeError, ValueError) as err:
-                raise InputError(f"{kind.value}: {key} must be a number, not {value!r}") from err
-            if not lo <= num <= hi or (whole and num != int(num)):
-                what = "a whole number" if whole else "a number"
-                raise InputError(f"{kind.value}: {key} must be {what} in [{lo:g}, {hi:g}], not {value!r}")
-            return int(num) if whole else num
-
-        if kind in self._pending:
-            n = pop_num("count", 1, 1, 1e6, True)
-            job = lambda now: self._pending.__setitem__(kind, self._pending[kind] + n)  # noqa: E731
-        elif kind is Fault.OVERRUN:
-            n = pop_num("count", 1, 1, 65535, True)
-            job = lambda now: setattr(self, "_skip", self._skip + n)  # noqa: E731
-        elif kind is Fault.ENCODER_STATUS:
-            joint = pop_num("joint", 0, 0, 2, True)
-            n = pop_num("count", 1, 1, 1e6, True)
-            flag = str(args.pop("flag", "ocf")).lower()
-            if flag not in ENCODER_FLAGS:
-                raise InputError(f"encoder_status: flag must be one of {', '.join(ENCODER_FLAGS)}, not {flag!r}")
-            job = lambda now: self._status_faults.append([joint, flag, n])  # noqa: E731
-        elif kind is Fault.JITTER:
-            n = pop_num("counts", 1, 0, 512, True)
-            job = lambda now: setattr(self, "_jitter", n)  # noqa: E731
-        elif kind is Fault.RESET:
-            value = args.pop("reason", BootReason.WATCHDOG)
-            try:
-                reason = BootReason[value.upper()] if isinstance(value, str) else BootReason(int(value))
-            except (KeyError, ValueError) as err:
-                names = ", ".join(r.name.lower() for r in BootReason)
-                raise InputError(f"reset: reason must be one of {names} (or 0..2), not {value!r}") from err
-            self._require_running(kind)
-            job = lambda now: self._reset(reason, now)  # noqa: E731
-        elif kind in (Fault.UNPLUG, Fault.STALL):
-            seconds = pop_num("seconds", 2.0 if kind is Fault.UNPLUG else 3.0, 0.0, 3600.0, False)
-            self._require_running(kind)
-            job = (lambda now: self._unplug(seconds, now)) if kind is Fault.UNPLUG else (
-                lambda now: self._stall(seconds, now))
-        else:  # pragma: no cover - every Fault is handled above
-            raise InputError(f"fault {kind.value} cannot be injected")
-        if args:
-            raise InputError(f"{kind.value}: unknown parameter(s) {', '.join(sorted(args))}")
-
-        def counted(now: float) -> None:
-            self._count(kind.value)
-            job(now)
-
-        self._in_board(counted)
-
-    def _require_running(self, kind: Fault) -> None:
-        if self._thread is None:
+        checked = fault_params(kind, params)
+        if kind in (Fault.RESET, Fault.UNPLUG, Fault.STALL) and self._thread is None:
             raise InputError(f"{kind.value}: the board is not running")
+        self._in_board(lambda now: self._arm_fault(kind, checked, now))
 
     def _in_board(self, fn: Callable[[float], None]) -> None:
         """Run ``fn(now)`` on the board thread (or here when it is not running) and wait."""

@@ -160,6 +160,24 @@ class BoardEngine:
 
     # ------------------------------------------------------- board behaviour
 
+    def _arm_fault(self, kind: Fault, p: dict[str, Any], now: float) -> None:
+        """Arm an injected fault (parameters checked by :func:`fault_params`)."""
+        self._count(kind.value)
+        if kind in self._pending:
+            self._pending[kind] += p["count"]
+        elif kind is Fault.OVERRUN:
+            self._skip += p["count"]
+        elif kind is Fault.ENCODER_STATUS:
+            self._status_faults.append([p["joint"], p["flag"], p["count"]])
+        elif kind is Fault.JITTER:
+            self._jitter = p["counts"]
+        elif kind is Fault.RESET:
+            self._reset(p["reason"], now)
+        elif kind is Fault.UNPLUG:
+            self._unplug(p["seconds"], now)
+        elif kind is Fault.STALL:
+            self._stall(p["seconds"], now)
+
     def _reset(self, reason: BootReason, now: float) -> None:
         self._power_on_state(now)
         self._answer(Boot(reason).encode(), now, losable=False)

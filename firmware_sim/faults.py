@@ -9,8 +9,10 @@ Both use the board's seeded generator, so a run is reproducible.
 from __future__ import annotations
 
 from enum import Enum
+from typing import Any
 
 from calibrate.errors import InputError
+from daq.protocol import BootReason
 
 
 class Fault(str, Enum):
@@ -129,3 +131,67 @@ def parse_fault_rates(spec: str) -> tuple[dict[Fault, float], int | None]:
             raise InputError(f"fault spec item {item!r}: a rate is a probability in [0, 1]")
         rates[fault] = number
     return rates, jitter
+
+
+def _number(fault: Fault, params: dict[str, Any], key: str, default: float,
+            lo: float, hi: float, whole: bool) -> Any:
+    value = params.pop(key, default)
+    try:
+        num = float(value)
+    except (TypeError, ValueError) as err:
+        raise InputError(f"{fault.value}: {key} must be a number, not {value!r}") from err
+    if not lo <= num <= hi or (whole and num != int(num)):
+        what = "a whole number" if whole else "a number"
+        raise InputError(f"{fault.value}: {key} must be {what} in [{lo:g}, {hi:g}], not {value!r}")
+    return int(num) if whole else num
+
+
+def fault_params(fault: Fault, params: dict[str, Any]) -> dict[str, Any]:
+    """Check and complete the parameters of a fault to inject.
+
+    Parameters
+    ----------
+    fault : Fault
+    params : dict
+        ``count`` (BIT_FLIP, DROP_BYTES, GARBAGE, LOSE_ACK, OVERRUN,
+        ENCODER_STATUS; default 1), ``joint`` (0..2, default 0) and ``flag``
+        (one of :data:`ENCODER_FLAGS`, default ``"ocf"``) for ENCODER_STATUS,
+        ``reason`` (BootReason, its name or number; default watchdog) for
+        RESET, ``seconds`` for UNPLUG (default 2) and STALL (default 3),
+        ``counts`` for JITTER (default 1).
+
+    Returns
+    -------
+    dict
+        Every parameter of that fault, with its default where not given.
+
+    Raises
+    ------
+    InputError
+        A parameter out of range, of the wrong type, or unknown for that fault.
+    """
+    args = dict(params)
+    out: dict[str, Any] = {}
+    if fault in (Fault.BIT_FLIP, Fault.DROP_BYTES, Fault.GARBAGE, Fault.LOSE_ACK, Fault.OVERRUN):
+        out["count"] = _number(fault, args, "count", 1, 1, 65535 if fault is Fault.OVERRUN else 1e6, True)
+    elif fault is Fault.ENCODER_STATUS:
+        out["joint"] = _number(fault, args, "joint", 0, 0, 2, True)
+        out["count"] = _number(fault, args, "count", 1, 1, 1e6, True)
+        flag = str(args.pop("flag", "ocf")).lower()
+        if flag not in ENCODER_FLAGS:
+            raise InputError(f"encoder_status: flag must be one of {', '.join(ENCODER_FLAGS)}, not {flag!r}")
+        out["flag"] = flag
+    elif fault is Fault.JITTER:
+        out["counts"] = _number(fault, args, "counts", 1, 0, 512, True)
+    elif fault is Fault.RESET:
+        value = args.pop("reason", BootReason.WATCHDOG)
+        try:
+            out["reason"] = BootReason[value.upper()] if isinstance(value, str) else BootReason(int(value))
+        except (KeyError, ValueError, TypeError) as err:
+            names = ", ".join(r.name.lower() for r in BootReason)
+            raise InputError(f"reset: reason must be one of {names} (or 0..2), not {value!r}") from err
+    else:  # UNPLUG, STALL
+        out["seconds"] = _number(fault, args, "seconds", 2.0 if fault is Fault.UNPLUG else 3.0, 0.0, 3600.0, False)
+    if args:
+        raise InputError(f"{fault.value}: unknown parameter(s) {', '.join(sorted(args))}")
+    return out
