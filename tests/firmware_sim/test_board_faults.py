@@ -9,7 +9,7 @@ import pytest
 import serial
 
 from calibrate.errors import InputError
-from conftest import Client
+from sim_client import Client
 from daq.protocol import (
     Ack, AckStatus, Boot, BootReason, EncoderWord, FrameParser, FrameType, Ident, Info, Read,
     Sample, Start, Stop,

@@ -7,7 +7,7 @@ import struct
 
 import pytest
 
-from conftest import Client
+from sim_client import Client
 from daq.protocol import (
     Ack, AckStatus, Boot, FrameType, Ident, Info, Read, Sample, Start, Stop, encode_frame,
 )

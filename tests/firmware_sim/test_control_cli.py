@@ -14,7 +14,7 @@ import time
 import pytest
 
 from calibrate.errors import TransportError
-from conftest import Client
+from sim_client import Client
 from daq.protocol import EncoderWord, Ident, Info, Read, Sample
 from firmware_sim.board import SimulatedBoard
 from firmware_sim.control import send
