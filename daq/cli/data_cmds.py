@@ -2,7 +2,7 @@
 
 ``import`` loads tagged poses from CSV into the database (all rows or none);
 ``calibrate`` fits the stored, non-excluded poses, stores the result and
-decides whether it becomes the active calibration (:func:`decide_promotion`);
+promotes it to active only when it is better (:mod:`daq.nightly`);
 ``predict`` turns encoder counts into tip positions with the active (or a
 chosen, or the nominal) arm model.
 """
@@ -13,23 +13,20 @@ import argparse
 import hashlib
 import io
 import json
-import math
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from calibrate.errors import CalibrationError, InputError
+from calibrate.errors import InputError
 from calibrate.kinematics import tip_from_counts_m
 from calibrate.params import PARAM_NAMES, PARAM_SETS, nominal_vector
 from daq.csvio import XYZ_COLUMNS, read_counts_csv, read_pose_csv, write_csv
 from daq.settings import Settings, load_settings
-from daq.storage import Store, open_store
+from daq.storage import open_store
 
 METHODS = ("lm", "pso", "ga", "qpso", "sapso")
-MIN_POSES = 4
 DB_HELP = (
     "SQLite database (default: $ARMCAL_DB, then 'db' in the [armcal] table of the "
     "config file, then armcal.sqlite in the user's data directory)"
@@ -80,84 +77,39 @@ def cmd_import(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------- calibrate
 
 
-@dataclass(frozen=True)
-class Promotion:
-    """Whether a new calibration becomes the active one, and why."""
-
-    promote: bool
-    reason: str
-
-
-def decide_promotion(store: Store, report: Any, args: argparse.Namespace) -> Promotion:
-    """Decide whether the calibration just fitted becomes active.
-
-    There is no promotion policy yet: every calibration is promoted.
-
-    Parameters
-    ----------
-    store : Store
-        The database (holding the active calibration to compare with).
-    report : CalibrationReport
-        The new fit.
-    args : argparse.Namespace
-        The command's options.
-    """
-    return Promotion(True, "no promotion policy yet")
-
-
-def _finite_or_none(value: Any) -> Any:
-    """JSON-safe copy: non-finite floats become None, numpy scalars plain numbers."""
-    if isinstance(value, dict):
-        return {k: _finite_or_none(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite_or_none(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _finite_or_none(value.tolist())
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    """Fit the stored poses, store the calibration and report it."""
+    """Fit the stored poses, store the calibration, promote it only when better, report it.
+
+    The fit, the outlier guard and the promotion decision are the nightly
+    job's (:func:`daq.nightly.calibrate_and_promote`); this prints the report
+    and one summary line on stderr for the journal, and returns the run's
+    exit code (0 promoted or kept on purpose, non-zero when a person should
+    look).
+    """
     if args.method not in METHODS:
         raise InputError(f"unknown method {args.method!r} (choose one of {', '.join(METHODS)})")
     if args.params not in PARAM_SETS:
         raise InputError(f"unknown parameter set {args.params!r} (choose one of {', '.join(PARAM_SETS)})")
     settings = _settings(args)
-    station = settings.station
-    with open_store(settings.db, create=False) as store:
-        poses = store.poses()
-        if len(poses) < MIN_POSES:
-            raise CalibrationError(
-                f"{len(poses)} pose{'s' if len(poses) != 1 else ''} usable in {settings.db}; "
-                f"calibration needs at least {MIN_POSES} (import or capture more)"
-            )
-        from calibrate.fit import run_calibration  # pulls in scipy; only this command needs it
+    from daq.nightly import Progress, calibrate_and_promote  # pulls in scipy; only this command needs it
 
-        counts = np.array([p.counts for p in poses], dtype=int)
-        targets = np.array([p.position_m for p in poses], dtype=float)
-        report = run_calibration(
-            counts, targets, station, method=args.method, param_set=args.params,
-            seed=args.seed, polish=args.polish,
-        )
-        result = _finite_or_none(report.to_dict())
-        # the best cost per iteration is kept for the report's convergence plot
-        stored = {**result, "history": _finite_or_none(np.asarray(report.history, dtype=float))}
-        decision = decide_promotion(store, report, args)
-        cid = store.add_calibration(
-            stored, np.asarray(report.estimated, dtype=float), [p.id for p in poses],
-            method=args.method, param_set=args.params, seed=args.seed,
-            station_json=station.model_dump_json(), activate=decision.promote, reason=decision.reason,
-        )
-    result.update(calibration_id=cid, promoted=decision.promote, promoted_reason=decision.reason)
+    progress = Progress(f"{args.method} fit", enabled=False if args.json else None)
+    with open_store(settings.db, create=False) as store:
+        try:
+            run = calibrate_and_promote(
+                store, settings.station, method=args.method, param_set=args.params, seed=args.seed,
+                polish=args.polish, promote=args.promote, robust=args.robust,
+                exclude_outliers=args.exclude_outliers, callback=progress,
+            )
+        finally:
+            progress.done()
+    result = {k: v for k, v in run.result.items() if k != "history"}
     if args.json:
         print(json.dumps(result, allow_nan=False))
     else:
         print(format_report(result))
-    return 0
+    print(f"armcal calibrate: {run.log_line()}", file=sys.stderr)
+    return run.exit_code
 
 
 def _mm(v: float | None) -> str:
@@ -322,6 +274,17 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("--seed", type=int, default=0, metavar="N", help="random seed of the swarm methods (default 0)")
     p.add_argument("--polish", action="store_true", help="finish a swarm or genetic fit with lm")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the text report")
+    p.add_argument(
+        "--promote", default="auto", choices=("auto", "never", "always"),
+        help="auto (default): make the new calibration active only when its held-out error beats the "
+        "active one on the same poses and its parameters are identifiable; never: store only; "
+        "always: make it active anyway (not when it failed to converge or holds an outlier)",
+    )
+    guard = p.add_mutually_exclusive_group()
+    guard.add_argument("--robust", action="store_true",
+                       help="fit with a robust loss (soft_l1, lm only): outlier poses are reported but weigh little")
+    guard.add_argument("--exclude-outliers", action="store_true",
+                       help="exclude outlier poses (soft delete, with the reason) and refit without them")
     p.set_defaults(func=cmd_calibrate)
 
     p = _one_line_errors(subparsers.add_parser(

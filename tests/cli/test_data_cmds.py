@@ -321,7 +321,8 @@ def test_calibrate_json_stores_and_activates(imported_db, capsys):
         ids = [p.id for p in s.poses()]
         s.exclude_pose(ids[5], "test: wrong hole")
     rc, out, err = _run(capsys, "calibrate", "--db", imported_db, "--json")
-    assert rc == 0 and err == ""
+    # stdout is the JSON object; stderr is the one summary line for the journal
+    assert rc == 0 and _one_line(err).startswith("armcal calibrate: calibration ")
     result = json.loads(out)
     assert CONTRACT_KEYS <= set(result)
     assert result["method"] == "lm" and result["params"] == "full" and result["n_poses"] == 29
@@ -339,18 +340,27 @@ def test_calibrate_json_stores_and_activates(imported_db, capsys):
         assert list(cal.pose_ids) == [i for i in ids if i != ids[5]]
         assert cal.values == pytest.approx([result["parameters"][n]["value"] for n in PARAM_NAMES])
         assert cal.report["sum_rms_estimated_m"] == result["sum_rms_estimated_m"]
-    # a second calibration (a swarm method) is stored and becomes the active one
+    # a second calibration (a swarm method) on the same poses is stored; its held-out
+    # error cannot beat the active fit's error on its own poses, so it is kept aside
     rc, out, _ = _run(capsys, "calibrate", "--db", imported_db, "--json", "--method", "pso", "--seed", 3)
     second = json.loads(out)
     assert rc == 0 and second["method"] == "pso" and second["calibration_id"] != result["calibration_id"]
+    assert second["promoted"] is False and second["promoted_reason"].startswith("not promoted")
     with open_store(imported_db) as s:
-        assert s.active_calibration().id == second["calibration_id"] and len(s.calibrations()) == 2
+        assert s.active_calibration().id == result["calibration_id"] and len(s.calibrations()) == 2
         assert s.calibration(second["calibration_id"]).seed == 3
+    # the operator can insist
+    rc, out, _ = _run(capsys, "calibrate", "--db", imported_db, "--json", "--method", "pso", "--seed", 3,
+                      "--promote", "always")
+    third = json.loads(out)
+    assert rc == 0 and third["promoted"] is True
+    with open_store(imported_db) as s:
+        assert s.active_calibration().id == third["calibration_id"]
 
 
 def test_calibrate_text_report_reads_like_the_paper(imported_db, capsys):
     rc, out, err = _run(capsys, "calibrate", "--db", imported_db, "--params", "paper12")
-    assert rc == 0 and err == ""
+    assert rc == 0 and _one_line(err).startswith("armcal calibrate: calibration ")
     for fragment in ("RMS x (mm)", "RMS y (mm)", "RMS z (mm)", "ΣRMS (mm)", "held-out ΣRMS", "iterations",
                      "final cost", "std error", "identified", "paper12"):
         assert fragment in out
