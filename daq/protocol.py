@@ -190,6 +190,22 @@ class Boot:
         return encode_frame(FrameType.BOOT, bytes((self.reason,)))
 
 
+@dataclass(frozen=True, slots=True)
+class RawFrame:
+    """An intact frame (CRC good) whose TYPE is unknown or whose LEN is wrong for it.
+
+    Only a lenient :class:`FrameParser` yields these: the board side, which
+    must answer an unknown command with ACK status 2 and a malformed one
+    with status 1.
+    """
+
+    ftype: int
+    payload: bytes
+
+    def encode(self) -> bytes:
+        return encode_frame(self.ftype, self.payload)
+
+
 Frame = Ident | Start | Stop | Read | Sample | Info | Ack | Boot
 
 PAYLOAD_LENGTH: dict[int, int] = {
@@ -255,6 +271,12 @@ def decode_frame(frame: bytes) -> Frame:
 class FrameParser:
     """Streaming frame parser: feed it arbitrary chunks, get whole frames back.
 
+    By default (the host's side) a frame must have a known TYPE and that
+    TYPE's payload length, or its SOF is dropped.  With ``lenient=True``
+    (the board's side) any LEN up to 64 is framed, and an intact frame whose
+    TYPE is unknown or whose length is wrong for it comes back as a
+    :class:`RawFrame`, so that it can be answered.
+
     Counters (cumulative): ``crc_errors``, ``bad_length`` (LEN over 64 or
     wrong for its TYPE), ``unknown_type``, ``truncated`` (partial frames
     given up by :meth:`flush`), ``dropped_bytes`` (bytes skipped while
@@ -262,11 +284,13 @@ class FrameParser:
     """
 
     __slots__ = (
-        "_buf", "crc_errors", "bad_length", "unknown_type", "truncated", "dropped_bytes", "frames",
+        "_buf", "_lenient", "crc_errors", "bad_length", "unknown_type", "truncated", "dropped_bytes",
+        "frames",
     )
 
-    def __init__(self) -> None:
+    def __init__(self, lenient: bool = False) -> None:
         self._buf = bytearray()
+        self._lenient = lenient
         self.crc_errors = 0
         self.bad_length = 0
         self.unknown_type = 0
@@ -283,7 +307,7 @@ class FrameParser:
         """Forget any partial frame (after the port was reopened)."""
         self._buf.clear()
 
-    def flush(self) -> list[Frame]:
+    def flush(self) -> list[Frame | RawFrame]:
         """The stream went quiet: give up on the partial frame held back.
 
         A frame truncated on the link makes the parser wait for LEN + 5
@@ -292,7 +316,7 @@ class FrameParser:
         frame will never complete: drop its SOF, as for a CRC mismatch, and
         return every intact frame found in what is left.
         """
-        out: list[Frame] = []
+        out: list[Frame | RawFrame] = []
         while self._buf:
             self.truncated += 1
             self.dropped_bytes += 1
@@ -300,14 +324,15 @@ class FrameParser:
             out.extend(self.feed(b""))
         return out
 
-    def feed(self, data: bytes) -> list[Frame]:
+    def feed(self, data: bytes) -> list[Frame | RawFrame]:
         """Add bytes; return every whole, intact frame they complete, in order."""
         buf = self._buf
         buf += data
-        out: list[Frame] = []
+        out: list[Frame | RawFrame] = []
         n = len(buf)
         i = 0
         lengths = PAYLOAD_LENGTH
+        lenient = self._lenient
         while True:
             j = buf.find(SOF, i)
             if j < 0:
@@ -321,12 +346,18 @@ class FrameParser:
             ftype = buf[j + 1]
             ln = buf[j + 2]
             expected = lengths.get(ftype)
-            if expected is None:
+            if lenient:
+                if ln > MAX_PAYLOAD:
+                    self.bad_length += 1
+                    self.dropped_bytes += 1
+                    i = j + 1
+                    continue
+            elif expected is None:
                 self.unknown_type += 1
                 self.dropped_bytes += 1
                 i = j + 1
                 continue
-            if ln != expected:
+            elif ln != expected:
                 self.bad_length += 1
                 self.dropped_bytes += 1
                 i = j + 1
@@ -340,7 +371,9 @@ class FrameParser:
                 self.dropped_bytes += 1
                 i = j + 1
                 continue
-            if ftype == FrameType.SAMPLE:
+            if ln != expected:  # lenient only: unknown TYPE or a length wrong for it
+                out.append(RawFrame(ftype, bytes(buf[j + 3 : end - 2])))
+            elif ftype == FrameType.SAMPLE:
                 seq, t_us, flags, w0, w1, w2 = _SAMPLE.unpack_from(buf, j + 3)
                 out.append(Sample(seq, t_us, flags, (w0, w1, w2)))
             else:

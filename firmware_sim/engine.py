@@ -31,20 +31,26 @@ from calibrate.errors import ArmcalError
 from daq.protocol import (
     FLAG_OVERRUN,
     FLAG_STREAMED,
-    PAYLOAD_LENGTH,
     Ack,
     AckStatus,
     Boot,
     BootReason,
+    Frame,
+    FrameParser,
     FrameType,
+    Ident,
     Info,
+    RawFrame,
+    Read,
     Sample,
+    Start,
+    Stop,
     encode_word,
 )
 from firmware_sim import corrupt
 from firmware_sim.arm import SimulatedArm
 from firmware_sim.faults import ENCODER_FLAGS, Fault
-from firmware_sim.wire import CommandScanner, PtyLink
+from firmware_sim.wire import PtyLink
 
 TX_BUFFER_BYTES = 512
 SAMPLE_FRAME_BYTES = 18
@@ -56,6 +62,7 @@ COMMAND_TIMEOUT_S = 0.05  # inter-byte timeout: a partial command older than thi
 PTY_WINDOW_BYTES = 4000   # most unread bytes let into the pty (what FIONREAD can see), see _flush
 THROTTLE_POLL_S = 0.005
 _CALL_TIMEOUT_S = 10.0
+_COMMANDS = (FrameType.IDENT, FrameType.START, FrameType.STOP, FrameType.READ)
 _SAMPLE_FAULTS = (
     Fault.RESET, Fault.OVERRUN, Fault.ENCODER_STATUS, Fault.BIT_FLIP, Fault.DROP_BYTES, Fault.GARBAGE,
 )
@@ -113,7 +120,7 @@ class BoardEngine:
         self._thread: threading.Thread | None = None
         self._stopping = False
         self._pty: PtyLink | None = None
-        self._scanner = CommandScanner()
+        self._scanner = FrameParser(lenient=True)  # the host's commands
         self._last_rx = 0.0
         self._sent: deque[SentSample] = deque(maxlen=sent_limit)
         self._sent_total = 0
@@ -337,32 +344,34 @@ class BoardEngine:
         garbage = self._consume(Fault.GARBAGE, hit)
         self._enqueue(frame, now, None, self._detail_rng(2, index) if garbage else None)
 
-    def _command(self, ftype: int, payload: bytes, now: float) -> None:
+    def _command(self, frame: Frame | RawFrame, now: float) -> None:
         self._count("commands")
-        expected = PAYLOAD_LENGTH.get(ftype)
-        if ftype not in (FrameType.IDENT, FrameType.START, FrameType.STOP, FrameType.READ):
-            self._count("unknown_commands")
-            self._answer(Ack(ftype, AckStatus.UNKNOWN_COMMAND).encode(), now)
+        if isinstance(frame, RawFrame):
+            if frame.ftype in _COMMANDS:  # a command with a payload length it does not have
+                self._answer(Ack(frame.ftype, AckStatus.BAD_ARGUMENT).encode(), now)
+            else:
+                self._count("unknown_commands")
+                self._answer(Ack(frame.ftype, AckStatus.UNKNOWN_COMMAND).encode(), now)
             return
-        if len(payload) != expected:
-            self._answer(Ack(ftype, AckStatus.BAD_ARGUMENT).encode(), now)
-            return
-        if ftype == FrameType.IDENT:
+        if isinstance(frame, Ident):
             self._answer(self.info.encode(), now)
-        elif ftype == FrameType.START:
-            rate = payload[0] | (payload[1] << 8)
-            if not 1 <= rate <= self.max_rate_hz:
-                self._answer(Ack(ftype, AckStatus.BAD_ARGUMENT).encode(), now)
+        elif isinstance(frame, Start):
+            if not 1 <= frame.rate_hz <= self.max_rate_hz:
+                self._answer(Ack(FrameType.START, AckStatus.BAD_ARGUMENT).encode(), now)
                 return
-            self._answer(Ack(ftype, AckStatus.OK).encode(), now)
+            self._answer(Ack(FrameType.START, AckStatus.OK).encode(), now)
             if not self._streaming:
                 self._next_latch = now
-            self._streaming, self._rate_hz, self._period_s = True, rate, 1.0 / rate
-        elif ftype == FrameType.STOP:
+            self._streaming, self._rate_hz, self._period_s = True, frame.rate_hz, 1.0 / frame.rate_hz
+        elif isinstance(frame, Stop):
             self._streaming = False
-            self._answer(Ack(ftype, AckStatus.OK).encode(), now)
-        else:
+            self._answer(Ack(FrameType.STOP, AckStatus.OK).encode(), now)
+        elif isinstance(frame, Read):
             self._latch(now, streamed=False)
+        else:  # a board-to-host frame sent to the board: not a command it knows
+            self._count("unknown_commands")
+            ftype = frame.encode()[1]
+            self._answer(Ack(ftype, AckStatus.UNKNOWN_COMMAND).encode(), now)
 
     # ------------------------------------------------------------ the thread
 
@@ -403,12 +412,12 @@ class BoardEngine:
                     data = b""
                 now = time.monotonic()
                 self._last_rx = now
-                for ftype, payload in self._scanner.feed(data):
-                    self._command(ftype, payload, now)
+                for frame in self._scanner.feed(data):
+                    self._command(frame, now)
             now = time.monotonic()
-            while self._scanner.pending and now - self._last_rx >= COMMAND_TIMEOUT_S:
-                for ftype, payload in self._scanner.expire():
-                    self._command(ftype, payload, now)
+            if self._scanner.pending and now - self._last_rx >= COMMAND_TIMEOUT_S:
+                for frame in self._scanner.flush():  # the host went quiet mid-frame
+                    self._command(frame, now)
 
     def _tick(self, now: float) -> None:
         if self._unplug_until is not None:

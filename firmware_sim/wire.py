@@ -1,5 +1,4 @@
-"""The board's side of the link: a raw pseudo-terminal behind a stable symlink,
-and the scanner for the host's commands.
+"""The board's side of the link: a raw pseudo-terminal behind a stable symlink.
 
 Like gpsd's ``gpsfake``, the board serves a real pty: the host opens the slave
 (``/dev/pts/N``) with pyserial exactly as it opens ``/dev/ttyACM0``.  The
@@ -17,7 +16,6 @@ import tty
 from pathlib import Path
 
 from calibrate.errors import InputError, TransportError
-from daq.protocol import MAX_PAYLOAD, SOF, crc16
 
 
 class PtyLink:
@@ -114,76 +112,3 @@ class PtyLink:
                 setattr(self, name, None)
         self.device = None
         self._remove_link()
-
-
-class CommandScanner:
-    """Finds the host's frames in the bytes it writes, whatever their TYPE.
-
-    Unlike :class:`daq.protocol.FrameParser` (the host's parser, which drops
-    frames of unknown TYPE), the board must see an intact frame of a TYPE it
-    does not know in order to answer it with ACK status 2.  Resynchronisation
-    is the spec's: a bad LEN or a CRC mismatch drops only the SOF byte.
-    """
-
-    def __init__(self) -> None:
-        self._buf = bytearray()
-        self.crc_errors = 0
-        self.dropped_bytes = 0
-
-    def reset(self) -> None:
-        self._buf.clear()
-
-    @property
-    def pending(self) -> int:
-        """Bytes held back waiting for the rest of a frame."""
-        return len(self._buf)
-
-    def expire(self) -> list[tuple[int, bytes]]:
-        """Give up on the partial frame held back (the host went quiet in the middle).
-
-        A false SOF whose LEN promises more bytes than ever come would otherwise
-        hold up the real command behind it; like the board's inter-byte
-        timeout, drop that SOF and scan the rest again.
-        """
-        if not self._buf:
-            return []
-        rest = bytes(self._buf[1:])
-        self._buf.clear()
-        self.dropped_bytes += 1
-        return self.feed(rest)
-
-    def feed(self, data: bytes) -> list[tuple[int, bytes]]:
-        """Add bytes; return ``(type, payload)`` of every intact frame completed."""
-        buf = self._buf
-        buf += data
-        out: list[tuple[int, bytes]] = []
-        i = 0
-        n = len(buf)
-        while True:
-            j = buf.find(SOF, i)
-            if j < 0:
-                self.dropped_bytes += n - i
-                i = n
-                break
-            self.dropped_bytes += j - i
-            if n - j < 3:
-                i = j
-                break
-            ln = buf[j + 2]
-            if ln > MAX_PAYLOAD:
-                self.dropped_bytes += 1
-                i = j + 1
-                continue
-            end = j + 5 + ln
-            if end > n:
-                i = j
-                break
-            if crc16(bytes(buf[j + 1 : end - 2])) != (buf[end - 2] | (buf[end - 1] << 8)):
-                self.crc_errors += 1
-                self.dropped_bytes += 1
-                i = j + 1
-                continue
-            out.append((buf[j + 1], bytes(buf[j + 3 : end - 2])))
-            i = end
-        del buf[:i]
-        return out

@@ -51,3 +51,21 @@ def test_magnet_movement_alone_is_a_warning_not_an_error():
     assert w.valid and w.magnet_warning
     assert EncoderWord.decode(encode_word(10, parity_error=True)).invalid_reason == "parity"
     assert EncoderWord.decode(encode_word(10, lin=True)).invalid_reason == "lin"
+
+
+def test_lenient_parser_returns_unknown_and_malformed_frames_for_the_board_to_answer():
+    from daq.protocol import RawFrame, encode_frame
+
+    unknown = encode_frame(0x7E, b"\x01\x02")
+    short_start = encode_frame(0x02, b"\x64")
+    stream = unknown + short_start + Ident().encode()
+    # the host's parser drops both and keeps the good frame after them
+    assert FrameParser().feed(stream) == [Ident()]
+    # the board's parser hands them over so they can be answered (ACK 2, ACK 1)
+    assert FrameParser(lenient=True).feed(stream) == [
+        RawFrame(0x7E, b"\x01\x02"), RawFrame(0x02, b"\x64"), Ident(),
+    ]
+    # a CRC mismatch is still dropped in both modes
+    bad = bytearray(unknown)
+    bad[-1] ^= 0x01
+    assert FrameParser(lenient=True).feed(bytes(bad) + Read().encode()) == [Read()]
