@@ -369,3 +369,34 @@ def test_demo_refuses_an_unwritable_report_dir_before_starting(tmp_path, capsys)
     blocker.write_text("")
     code, out, err = _run(["demo", "--out", blocker / "rep"], capsys)
     assert code == 2 and "cannot write the report into" in err and out == ""
+
+
+# ------------------------------------------------- armcal calibrate, the nightly job
+
+
+@pytest.mark.timeout(180)
+def test_calibrate_command_exit_codes_json_and_journal_line(db, capsys):
+    bad = _mis_tag(db)
+    code, out, err = _run(["calibrate", "--db", db, "--json"], capsys)
+    res = json.loads(out)
+    assert code == 3 and res["promoted"] is False
+    assert [o["pose_id"] for o in res["outliers"]] == [bad]
+    assert f"pose {bad}" in res["promotion_reason"]
+    assert err.count("\n") == 1 and err.startswith("armcal calibrate: calibration ")  # one journal line
+    assert f"pose {bad}" in err
+
+    code, out, err = _run(["calibrate", "--db", db, "--json", "--exclude-outliers"], capsys)
+    res = json.loads(out)
+    assert code == 0 and res["promoted"] is True and res["n_poses"] == 23
+    assert [o["pose_id"] for o in res["excluded_outliers"]] == [bad]
+    assert "excluded pose" in err and "promoted" in err
+
+    code, out, err = _run(["calibrate", "--db", db, "--json", "--promote", "never"], capsys)
+    res = json.loads(out)
+    assert code == 0 and res["promoted"] is False and res["promotion_reason"] == "not promoted: --promote never"
+    with open_store(db) as store:
+        assert store.active_calibration().id == res["calibration_id"] - 1
+
+    with pytest.raises(SystemExit) as exc:  # argparse refuses the pair
+        main(["calibrate", "--db", str(db), "--robust", "--exclude-outliers"])
+    assert exc.value.code == 2 and "not allowed with" in capsys.readouterr().err
