@@ -81,6 +81,22 @@ class Plate(_Model):
     heights_mm: tuple[float, ...] = (0.0, 40.0, 80.0)
     hole_tolerance_m: float = Field(10e-6, ge=0)
 
+    @field_validator("columns")
+    @classmethod
+    def _columns_are_letters(cls, v: str) -> str:
+        if not v or not v.isascii() or not v.isalpha() or len(set(v.upper())) != len(v):
+            raise ValueError("must be one or more distinct letters, like 'ABCDEFGHIJ'")
+        return v.upper()
+
+    @field_validator("heights_mm")
+    @classmethod
+    def _heights_are_gauge_blocks(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        if not v:
+            raise ValueError("at least one plate height is needed, like [0, 40, 80]")
+        if any(h < 0 for h in v) or len(set(v)) != len(v):
+            raise ValueError("heights must be distinct and not negative (mm above the lowest plate position)")
+        return v
+
 
 class StationConfig(_Model):
     """Everything the software knows about the station."""
@@ -154,8 +170,8 @@ def all_holes(plate: Plate, height_mm: float) -> list[PlateHole]:
 
 def _format_validation_error(err: ValidationError, source: str) -> str:
     first = err.errors()[0]
-    loc = ".".join(str(p) for p in first["loc"])
-    return f"{source}: invalid field 'station.{loc}': {first['msg']}"
+    loc = ".".join(["station", *(str(p) for p in first["loc"])])
+    return f"{source}: invalid field '{loc}': {first['msg']}"
 
 
 def station_from_mapping(data: dict[str, Any], source: str = "configuration") -> StationConfig:
