@@ -107,3 +107,21 @@ def test_quadratic_crossover_finds_a_parabolas_vertex_and_guards_zero_denominato
     same = np.array([[1.0], [1.0], [1.0]])
     child = _quadratic_child(np.random.default_rng(0), same, np.array([1.0, 2.0, 3.0]), space)
     assert np.all(np.isfinite(child)) and child == pytest.approx([1.0])
+
+
+@pytest.mark.parametrize("method,size_key,size", [("pso", "swarm_size", 40), ("ga", "population", 16),
+                                                  ("qpso", "swarm_size", 40), ("sapso", "swarm_size", 100)])
+def test_each_swarm_iteration_is_one_vectorised_cost_call(data, method, size_key, size):
+    base = _problem(data)
+    batches = []
+
+    class Counting(Problem):
+        def swarm_cost(self, xs):
+            batches.append(len(np.atleast_2d(xs)))
+            return super().swarm_cost(xs)
+
+    problem = Counting(base.counts, base.targets_m, base.base, base.free_idx)
+    res = solve(method, problem, np.random.default_rng(4), iterations=30)
+    assert len(batches) == res.iterations + 1  # the initial swarm, then one call per iteration
+    assert batches[0] == size and max(batches) <= size + 1  # QPSO's offspring rides in the same call
+    assert res.evaluations == sum(batches)
