@@ -200,3 +200,35 @@ def test_reversed_encoder_mounting_is_fitted_too():
     assert rep.holdout_sum_rms_m <= 1.15 * floor
     z = np.abs(rep.estimated[ZERO] - floor_params(true, station)[ZERO]) / rep.std[ZERO]
     assert np.all(z < 4), z
+
+
+def test_standard_errors_use_3n_minus_k_degrees_of_freedom(lm60, arm60):
+    from calibrate.problem import SCALE, Problem
+
+    _, counts, targets, _ = arm60
+    idx = np.flatnonzero(lm60.identified)
+    problem = Problem(counts, targets, lm60.estimated, idx)
+    x = problem.x_of(lm60.estimated)
+    r, jac = problem.residuals_mm(x), problem.jacobian_mm(x)
+    assert r @ r == pytest.approx(lm60.final_cost)
+    s2 = (r @ r) / (3 * 60 - len(idx))  # 180 coordinates, 12 fitted parameters
+    expected = np.sqrt(np.diag(s2 * np.linalg.inv(jac.T @ jac))) / SCALE[idx]
+    np.testing.assert_allclose(lm60.std[idx], expected, rtol=1e-6)
+
+
+def test_elapsed_s_is_the_fit_alone_without_cross_validation(arm60, monkeypatch):
+    import time
+
+    import calibrate.fit as fit
+
+    _, counts, targets, _ = arm60
+    slow_holdout = fit._holdout
+
+    def holdout_taking_a_second(*args, **kwargs):
+        time.sleep(1.0)
+        return slow_holdout(*args, **kwargs)
+
+    monkeypatch.setattr(fit, "_holdout", holdout_taking_a_second)
+    rep = run_calibration(counts, targets, STATION, method="lm")
+    assert rep.holdout_sum_rms_m is not None
+    assert 0 < rep.elapsed_s < 1.0  # an lm fit of 60 poses takes milliseconds
