@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import struct
+import time
 
 import pytest
 
@@ -171,3 +172,31 @@ def test_rates_at_the_spec_maximum_are_accepted():
     assert SimulatedBoard(baud=230400).max_rate_hz == 1280
     start = Start(640).encode()
     assert struct.unpack("<H", start[3:5])[0] == 640
+
+
+def test_the_board_paces_its_bytes_to_the_baud_rate():
+    # 19200 baud carries 1920 bytes a second (8N1), about 106 SAMPLE frames; the
+    # board is allowed 1000 Hz, so only pacing keeps a pty (which ignores the baud
+    # rate) from carrying ~18000 bytes a second.  A loaded machine can only slow
+    # the board down, so the upper bound is safe; the lower one is loose.
+    baud, byte_rate = 19200, 1920
+    with SimulatedBoard(baud=baud, max_rate_hz=1000) as b:
+        c = Client(b.link, baud)
+        try:
+            c.send(Start(1000))
+            c.expect(Ack)
+            first = b""
+            while not first:
+                first = c.port.read(4096)
+            t0 = time.monotonic()
+            received = 0
+            while (elapsed := time.monotonic() - t0) < 1.5:
+                received += len(c.port.read(4096))
+            c.send(Stop())
+        finally:
+            c.close()
+        # up to 8 ms of write-ahead and one whole frame on top of the wire time
+        ceiling = byte_rate * (elapsed + 0.008) * 1.05 + 2 * 18
+        assert received <= ceiling, f"{received} bytes in {elapsed:.2f} s at {baud} baud"
+        assert received >= 0.3 * byte_rate * elapsed, f"only {received} bytes in {elapsed:.2f} s"
+        assert b.stats["internal_drops"] > 0  # 1000 Hz does not fit: the board drops, flags OVERRUN
