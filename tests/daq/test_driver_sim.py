@@ -215,8 +215,12 @@ def test_unplug_for_a_few_seconds_reconnects_without_restart():
     with Run() as run:
         run.wait_sent(30)
         old_device = run.board.device
-        run.board.inject(Fault.UNPLUG, seconds=1.5)
+        t_unplug = time.monotonic()
+        run.board.inject(Fault.UNPLUG, seconds=3.0)  # a few seconds: the backoff reaches 1 s
+        run.wait_for(lambda: "disconnected" in run.events, 5.0, "the driver to see the port go")
+        assert run.drv.connected is False
         run.wait_for(lambda: run.drv.stats.reconnects == 1, 20.0, "reconnect")
+        assert time.monotonic() - t_unplug >= 3.0
         run.wait_sent(40)
         run.finish()
         assert run.board.device != old_device
