@@ -46,12 +46,17 @@ def test_jsonl_count_every_line_matches_the_board():
     assert len(rows) == 150 == summary["samples"]
     seqs = [r["seq"] for r in rows]
     assert seqs == list(range(seqs[0], seqs[0] + 150))
-    for r in rows:
+    for r in rows:  # the contract's keys, three of each, of the contract's types
+        assert {"seq", "t_us", "counts", "valid", "angles_deg"} <= r.keys()
+        assert len(r["counts"]) == len(r["valid"]) == len(r["angles_deg"]) == 3
+        assert all(isinstance(v, bool) for v in r["valid"])
         s = sent[r["seq"]]
         assert r["t_us"] == s.t_us and r["words"] == list(s.words)
         assert r["valid"] == [True, True, False] and r["angles_deg"][2] is None
         assert all(isinstance(a, float) for a in r["angles_deg"][:2])
         assert all(isinstance(c, int) for c in r["counts"])
+    assert {"samples", "crc_errors", "lost_samples", "invalid_readings", "board_resets",
+            "reconnects"} <= summary.keys()
     assert summary["invalid_readings"] == 150
     for key in ("crc_errors", "lost_samples", "board_resets", "reconnects"):
         assert summary[key] == 0
@@ -106,6 +111,7 @@ def test_missing_port_is_one_line_and_nonzero(tmp_path):
 @pytest.mark.timeout(30)
 def test_silent_port_is_one_line_and_nonzero():
     master, slave = os.openpty()
+    t0 = time.monotonic()
     try:
         proc = run_monitor(["--port", os.ttyname(slave), "--count", "5"])
     finally:
@@ -113,6 +119,9 @@ def test_silent_port_is_one_line_and_nonzero():
         os.close(slave)
     assert proc.returncode == 7, proc.stderr  # BoardTimeout
     assert proc.stderr.count("\n") == 1 and "did not answer IDENT" in proc.stderr
+    assert proc.stdout == "" and "Traceback" not in proc.stderr
+    # IDENT gives up after 4 x 0.5 s; the rest is interpreter start-up on a loaded machine
+    assert time.monotonic() - t0 < 15
 
 
 @pytest.mark.timeout(60)
