@@ -125,3 +125,34 @@ def test_each_swarm_iteration_is_one_vectorised_cost_call(data, method, size_key
     assert len(batches) == res.iterations + 1  # the initial swarm, then one call per iteration
     assert batches[0] == size and max(batches) <= size + 1  # QPSO's offspring rides in the same call
     assert res.evaluations == sum(batches)
+
+
+def _dh_matrix(alpha_deg, a_m, theta_deg, d_m):
+    """Craig's modified DH link transform RotX(alpha) TransX(a) RotZ(theta) TransZ(d), 4x4."""
+    ca, sa = np.cos(np.deg2rad(alpha_deg)), np.sin(np.deg2rad(alpha_deg))
+    ct, st = np.cos(np.deg2rad(theta_deg)), np.sin(np.deg2rad(theta_deg))
+    rot_x = np.array([[1, 0, 0, 0], [0, ca, -sa, 0], [0, sa, ca, 0], [0, 0, 0, 1]])
+    trans_x = np.eye(4)
+    trans_x[0, 3] = a_m
+    rot_z = np.array([[ct, -st, 0, 0], [st, ct, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    trans_z = np.eye(4)
+    trans_z[2, 3] = d_m
+    return rot_x @ trans_x @ rot_z @ trans_z
+
+
+def test_forward_kinematics_is_the_chain_of_modified_dh_matrices_for_p_arms_at_once():
+    from calibrate.kinematics import forward_kinematics_m
+
+    rng = np.random.default_rng(8)
+    arms = np.array([perturbed_arm(STATION, rng, perturb_de=True) for _ in range(4)])
+    angles = rng.uniform(-150, 150, (6, 3))
+    tips = forward_kinematics_m(arms, angles)
+    assert tips.shape == (4, 6, 3)
+    for p, arm in enumerate(arms):
+        np.testing.assert_allclose(forward_kinematics_m(arm, angles), tips[p], atol=1e-15)
+        for n, th in enumerate(angles):
+            chain = np.eye(4)
+            for i in range(3):
+                chain = chain @ _dh_matrix(arm[i], arm[4 + i], th[i], arm[8 + i])
+            chain = chain @ _dh_matrix(arm[3], arm[7], 0.0, arm[11])
+            np.testing.assert_allclose(tips[p, n], chain[:3, 3], atol=1e-12)
