@@ -254,10 +254,18 @@ class PositionCheck:
     tolerance_m: float
     nearest: tuple[HoleMatch, ...]  # one per plate height, nearest first
     model: str  # "calibration N" or "nominal"
+    margin_m: float = math.inf  # refuse when another hole is nearer than the named one by more
+
+    @property
+    def other_is_nearer(self) -> bool:
+        """Another hole is nearer the tip than the named one, by more than ``margin_m``."""
+        h = self.likely.hole
+        other = (h.label, h.height_mm) != (self.named.label, self.named.height_mm)
+        return other and self.distance_m - self.likely.distance_m > self.margin_m
 
     @property
     def ok(self) -> bool:
-        return self.distance_m <= self.tolerance_m
+        return self.distance_m <= self.tolerance_m and not self.other_is_nearer
 
     @property
     def likely(self) -> HoleMatch:
@@ -266,9 +274,15 @@ class PositionCheck:
     def message(self) -> str:
         """Why the tag was refused, and what the arm's position suggests."""
         named = f"{self.named.label} at {self.named.height_mm:g} mm"
+        if self.distance_m <= self.tolerance_m:  # refused only because another hole is clearly nearer
+            why = (
+                f"{self.model} model: more than {self.margin_m * 1e3:g} mm farther than from "
+                f"{self.likely.hole.label} at {self.likely.hole.height_mm:g} mm"
+            )
+        else:
+            why = f"tolerance {self.tolerance_m * 1e3:.1f} mm, {self.model} model"
         text = (
-            f"the tip is {self.distance_m * 1e3:.1f} mm from {named} (tolerance "
-            f"{self.tolerance_m * 1e3:.1f} mm, {self.model} model): it is most likely "
+            f"the tip is {self.distance_m * 1e3:.1f} mm from {named} ({why}): it is most likely "
             f"{self.likely.describe()}"
         )
         lh = self.likely.hole.height_mm
@@ -286,8 +300,15 @@ def check_position(
     named: PlateHole,
     tolerance_m: float,
     model: str = "nominal",
+    margin_m: float = math.inf,
 ) -> PositionCheck:
     """Predict the tip from ``counts`` with ``params15`` and compare it with ``named``.
+
+    The tag is accepted (``ok``) when the predicted tip is within
+    ``tolerance_m`` of the named hole and no other hole is nearer to it than
+    the named one by more than ``margin_m``.  The second test catches a
+    neighbouring hole (one pitch away) that the wide tolerance of the
+    uncalibrated arm would let through.
 
     Parameters
     ----------
@@ -303,6 +324,9 @@ def check_position(
         Largest distance between prediction and hole accepted as a match.
     model : str
         Name of the model used, for the message.
+    margin_m : float
+        How much nearer another hole must be than the named one for the
+        tag to be refused even inside the tolerance (default: never).
     """
     enc = station.encoders
     tip = tip_from_counts_m(np.asarray(params15, float), np.asarray([counts], float), enc.signs, enc.counts_per_turn)[0]
@@ -314,6 +338,7 @@ def check_position(
         tolerance_m=float(tolerance_m),
         nearest=tuple(nearest_holes(station.plate, tip_t)),
         model=model,
+        margin_m=float(margin_m),
     )
 
 

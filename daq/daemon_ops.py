@@ -133,7 +133,8 @@ def cmd_capture(daemon: Any, req: dict[str, Any]) -> dict[str, Any]:
             forced.append(msg)
         elbow = elbow or seen_elbow
         capture.check_not_taken(target, elbow, taken)
-        check = capture.check_position(daemon.station, params, stable.counts, target, tolerance_m, model)
+        check = capture.check_position(daemon.station, params, stable.counts, target, tolerance_m, model,
+                                       margin_m=daemon.settings.tag_nearer_margin_mm / 1000.0)
         likely = {"hole": check.likely.hole.label, "height_mm": check.likely.hole.height_mm,
                   "distance_mm": round(check.likely.distance_m * 1e3, 2)}
         if not check.ok:

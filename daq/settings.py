@@ -47,6 +47,9 @@ class Settings(BaseModel):
     # farther than this from the named hole (active calibration / nominal model)
     tag_tolerance_mm: float = Field(6.0, gt=0)
     tag_tolerance_nominal_mm: float = Field(15.0, gt=0)
+    # ... or when another hole is nearer the predicted tip than the named one
+    # by more than this (catches a neighbouring hole inside the nominal tolerance)
+    tag_nearer_margin_mm: float = Field(3.0, ge=0)
     station: StationConfig = StationConfig()
 
 

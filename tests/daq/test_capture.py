@@ -10,9 +10,10 @@ import pytest
 from calibrate.errors import InputError
 from calibrate.params import nominal_vector
 from calibrate.simulate import perturbed_arm, simulate_poses
-from calibrate.station import StationConfig, plate_hole
+from calibrate.station import StationConfig, all_holes, plate_hole
 from daq import capture
 from daq.protocol import encode_word
+from daq.settings import Settings
 
 STATION = StationConfig()
 
@@ -146,6 +147,52 @@ def test_a_missing_gauge_block_is_told(true_arm):
     assert (chk.likely.hole.label, chk.likely.hole.height_mm) == ("G4", 0.0)
     assert "gauge block missing" in chk.message()
     assert [m.hole.height_mm for m in chk.nearest] == [0.0, 40.0, 80.0]
+
+
+NOMINAL_TOL_M = Settings().tag_tolerance_nominal_mm / 1e3
+MARGIN_M = Settings().tag_nearer_margin_mm / 1e3
+
+
+def test_a_neighbour_inside_the_nominal_tolerance_is_refused_because_its_neighbour_is_nearer(true_arm):
+    c = counts_at(true_arm, "D8", 40, "up")
+    named = plate_hole(STATION.plate, "E8", 40)  # one pitch (20 mm) along +x
+    plain = capture.check_position(STATION, nominal_vector(STATION), c, named, NOMINAL_TOL_M)
+    assert plain.ok and plain.distance_m < NOMINAL_TOL_M  # the tolerance alone lets it through
+    chk = capture.check_position(STATION, nominal_vector(STATION), c, named, NOMINAL_TOL_M, margin_m=MARGIN_M)
+    assert not chk.ok and chk.other_is_nearer
+    assert (chk.likely.hole.label, chk.likely.hole.height_mm) == ("D8", 40.0)
+    assert "farther than from D8 at 40 mm" in chk.message() and "most likely D8 at 40 mm" in chk.message()
+
+
+def _plate_plan():
+    labels = [h.label for h in all_holes(STATION.plate, 0.0)]
+    return [(lab, z, e) for lab in labels for z in STATION.plate.heights_mm for e in ("up", "down")]
+
+
+def _neighbours(label):
+    cols, ci, row = STATION.plate.columns, STATION.plate.columns.index(label[0]), int(label[1:])
+    for dc, dr in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+        if 0 <= ci + dc < len(cols) and 1 <= row + dr <= STATION.plate.rows:
+            yield f"{cols[ci + dc]}{row + dr}"
+
+
+def test_over_the_whole_plate_the_margin_refuses_no_right_tag_and_most_neighbours(true_arm):
+    plan = _plate_plan()
+    counts, _ = simulate_poses(true_arm, STATION, plan, np.random.default_rng(0))
+    nominal = nominal_vector(STATION)
+    right = wrong_plain = wrong_margin = n_wrong = 0
+    for (label, z, _e), c in zip(plan, counts):
+        right += capture.check_position(
+            STATION, nominal, c, plate_hole(STATION.plate, label, z), NOMINAL_TOL_M, margin_m=MARGIN_M).ok
+        for nb in _neighbours(label):
+            named = plate_hole(STATION.plate, nb, z)
+            chk = capture.check_position(STATION, nominal, c, named, NOMINAL_TOL_M, margin_m=MARGIN_M)
+            n_wrong += 1
+            wrong_plain += chk.distance_m <= NOMINAL_TOL_M
+            wrong_margin += chk.ok
+    assert right == len(plan)  # every right tag of the uncalibrated arm is still accepted
+    assert wrong_plain > 0  # the tolerance alone misses some neighbours on this arm ...
+    assert wrong_margin < wrong_plain / 2, (wrong_plain, wrong_margin, n_wrong)  # ... the margin most of them
 
 
 def test_suggestions_fill_every_height_and_elbow_and_spread():
