@@ -17,7 +17,7 @@ from calibrate.kinematics import tip_from_counts_m
 from calibrate.metrics import (
     MIN_POSES, MIN_POSES_HOLDOUT, cv_folds, improvement_pct, max_error_m, rms_per_axis_m, sum_rms_m,
 )
-from calibrate.params import N_PARAMS, PARAM_SETS, free_mask, nominal_vector
+from calibrate.params import N_PARAMS, PARAM_NAMES, PARAM_SETS, free_mask, nominal_vector
 from calibrate.problem import SCALE, Problem
 from calibrate.report import CalibrationReport
 from calibrate.solvers import solve
@@ -70,8 +70,14 @@ def tip_uncertainty_m(params15: np.ndarray, covariance15: np.ndarray, counts: np
 def _check_inputs(counts, targets_m, method, param_set, loss):
     if method not in METHODS:
         raise InputError(f"unknown method {method!r} (choose one of {', '.join(METHODS)})")
-    if param_set not in PARAM_SETS:
-        raise InputError(f"unknown parameter set {param_set!r} (choose one of {', '.join(PARAM_SETS)})")
+    if isinstance(param_set, str):
+        if param_set not in PARAM_SETS:
+            raise InputError(f"unknown parameter set {param_set!r} (choose one of {', '.join(PARAM_SETS)})")
+    else:
+        names = tuple(param_set)
+        unknown = [n for n in names if n not in PARAM_NAMES]
+        if unknown or not names:
+            raise InputError(f"free parameters must be some of {', '.join(PARAM_NAMES)}; got {list(names)}")
     if loss not in LOSSES:
         raise InputError(f"unknown loss {loss!r} (choose one of {', '.join(LOSSES)})")
     try:
@@ -138,7 +144,7 @@ def _holdout(counts, targets, station, method, free, seed, polish, loss):
 
 
 def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm",
-                    param_set: str = "full", seed: int = 0, polish: bool = False,
+                    param_set: str | tuple[str, ...] = "full", seed: int = 0, polish: bool = False,
                     loss: str = "linear", callback=None, holdout: bool = True) -> CalibrationReport:
     """Fit the arm's parameters to measured poses.
 
@@ -151,7 +157,10 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
     station : StationConfig
         Nominal model and encoder mounting.
     method : {"lm", "pso", "ga", "qpso", "sapso"}
-    param_set : {"full", "paper12"}
+    param_set : {"full", "paper12"} or tuple of str
+        A named set, or the names of the parameters free to move (the
+        others are fixed at nominal; the report's ``param_set`` is then
+        the names joined by commas).
     seed : int
         Seeds the ``numpy.random.Generator`` of the swarms and of the folds.
     polish : bool
@@ -176,6 +185,8 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
     """
     counts, targets = _check_inputs(counts, targets_m, method, param_set, loss)
     free = free_mask(param_set)
+    if not isinstance(param_set, str):
+        param_set = ",".join(n for n, f in zip(PARAM_NAMES, free) if f)
     nominal = nominal_vector(station)
     rng = np.random.default_rng(seed)
     estimated, ident, problem, result = _fit(counts, targets, station, method, free, rng, polish,

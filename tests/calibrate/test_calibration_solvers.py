@@ -232,3 +232,18 @@ def test_elapsed_s_is_the_fit_alone_without_cross_validation(arm60, monkeypatch)
     rep = run_calibration(counts, targets, STATION, method="lm")
     assert rep.holdout_sum_rms_m is not None
     assert 0 < rep.elapsed_s < 1.0  # an lm fit of 60 poses takes milliseconds
+
+
+def test_any_parameter_can_be_fixed(arm60):
+    from calibrate.params import PARAM_NAMES
+
+    _, counts, targets, _ = arm60
+    free = tuple(n for n in PARAM_NAMES if n not in ("a0", "zero2"))
+    rep = run_calibration(counts, targets, STATION, param_set=free, holdout=False)
+    for name in ("a0", "zero2"):
+        assert not rep.free[INDEX[name]] and not rep.identified[INDEX[name]]
+        assert rep.estimated[INDEX[name]] == NOMINAL[INDEX[name]] and np.isnan(rep.std[INDEX[name]])
+    assert rep.identified.sum() == 10 and rep.param_set == ",".join(free)
+    assert rep.sum_rms_estimated_m < rep.sum_rms_nominal_m
+    with pytest.raises(InputError, match="free parameters must be some of"):
+        run_calibration(counts, targets, STATION, param_set=("a0", "a9"))
