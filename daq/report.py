@@ -200,9 +200,12 @@ def plot_convergence(data: ReportData) -> bytes:
                 marker="o" if len(data.history) < 30 else None, ms=3, label=f"this run ({data.method})")
         drawn = True
     if drawn:
-        positive = [c for h in (data.history, *data.other_histories.values()) for c in h if c > 0]
+        runs = [h for h in (data.history, *data.other_histories.values()) if len(h)]
+        positive = [c for h in runs for c in h if c > 0]
         if positive and max(positive) / min(positive) > 20:
             ax.set_yscale("log")
+        if max(map(len, runs)) > 20 * min(map(len, runs)):  # lm's few steps next to a swarm's hundreds
+            ax.set_xscale("log")
         ax.legend(fontsize=8)
     else:
         ax.text(0.5, 0.5, "no iteration history stored", ha="center", va="center", transform=ax.transAxes)
@@ -310,7 +313,7 @@ def render_html(data: ReportData, images: Mapping[str, bytes]) -> str:
     figs = []
     captions = {
         "errors_per_axis.png": "Position error of every pose per axis, nominal and estimated parameters.",
-        "convergence.png": "Best cost per iteration.",
+        "convergence.png": "Best cost per iteration of this fit and of the other methods on the same poses.",
         "plate_map.png": "Plate map of captured holes, coloured by residual; arrows show the x-y residual.",
     }
     for name, png in images.items():

@@ -148,6 +148,28 @@ def test_robust_fit_flags_but_is_not_blocked(db):
         assert not store.pose(bad).excluded
 
 
+@pytest.mark.timeout(120)
+def test_a_fit_that_did_not_converge_is_stored_not_promoted_and_exits_3(db, capsys, monkeypatch):
+    import dataclasses
+
+    import calibrate.fit
+
+    real = calibrate.fit.run_calibration
+
+    def stalled(*args, **kwargs):  # the real fit, its convergence test reported failed
+        return dataclasses.replace(real(*args, **kwargs), converged=False)
+
+    monkeypatch.setattr(calibrate.fit, "run_calibration", stalled)
+    code, out, err = _run(["calibrate", "--db", db, "--method", "sapso", "--json", "--promote", "always"], capsys)
+    res = json.loads(out)
+    assert code == CalibrationError.exit_code and res["promoted"] is False and res["converged"] is False
+    assert "did not converge" in res["promotion_reason"] and "--polish" in res["promotion_reason"]
+    assert err.count("\n") == 1 and "did not converge" in err
+    with open_store(db) as store:
+        assert store.active_calibration() is None
+        assert store.calibration(res["calibration_id"]).promoted_reason == res["promotion_reason"]
+
+
 @pytest.mark.timeout(60)
 def test_too_few_poses(tmp_path, true_arm):
     with open_store(tmp_path / "few.sqlite") as store:
@@ -224,10 +246,17 @@ def test_compare_runs_every_method_on_the_same_poses(tmp_path, true_arm, capsys)
     assert methods == ["lm", "pso", "ga", "qpso", "sapso"]
     for m in doc["methods"]:
         assert m["n_poses"] == 16 and m["holdout_sum_rms_m"] is not None
+        assert len(m["history"]) == m["iterations"] and m["history"][-1] == pytest.approx(m["final_cost"], rel=1e-6)
         assert m["sum_rms_estimated_m"] < m["sum_rms_nominal_m"]
         assert m["iterations"] > 0 and m["elapsed_s"] > 0
     with open_store(path) as store:
         assert store.calibrations() == []  # compare stores nothing
+    code, out, _ = _run(["compare", "--db", path, "--seed", "2"], capsys)
+    assert code == 0
+    for label in ("RMS x nominal (mm)", "ΣRMS improvement", "held-out ΣRMS (mm)", "iterations",
+                  "converged", "final cost (mm²)", "time (ms)"):
+        assert label in out
+    assert out.splitlines()[0].split() == ["lm", "pso", "ga", "qpso", "sapso"]
 
 
 # ----------------------------------------------------------------- measure

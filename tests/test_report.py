@@ -113,6 +113,29 @@ def test_report_of_a_swarm_shows_its_history_and_the_other_runs(db, tmp_path, ca
     assert "(pso" in html and "not active" in html
 
 
+@pytest.mark.timeout(120)
+def test_convergence_plot_has_every_method_on_the_same_poses(db, tmp_path, capsys):
+    from daq.cli.nightly_cmds import report_histories
+
+    path, ids = db
+    with open_store(path) as store:
+        cal = store.calibration(ids["lm"])
+        poses = [store.pose(i) for i in cal.pose_ids]
+        hist = report_histories(store, cal, poses, STATION)
+        # the stored pso run is used; ga, qpso and sapso are fitted for the plot, and nothing is stored
+        assert sorted(hist) == ["ga (same poses, not stored)", f"pso (calibration {ids['pso']})",
+                                "qpso (same poses, not stored)", "sapso (same poses, not stored)"]
+        assert all(len(h) > 20 and h[-1] <= h[0] for h in hist.values())
+        assert len(store.calibrations()) == 2
+        # runs just made (the demo's comparison) are used instead of fitting again
+        given = report_histories(store, cal, poses, STATION, fitted={"ga": [3.0, 2.0, 1.0]}, fit_missing=False)
+        assert given == {f"pso (calibration {ids['pso']})": hist[f"pso (calibration {ids['pso']})"],
+                         "ga (same poses, not stored)": [3.0, 2.0, 1.0]}
+    out = tmp_path / "stored-only"
+    assert main(["report", "--db", str(path), "--out", str(out), "--no-compare"]) == 0
+    _check_png((out / "convergence.png").read_bytes())
+
+
 def test_report_without_active_calibration_is_a_clear_error(tmp_path, capsys):
     path = tmp_path / "empty.sqlite"
     open_store(path).close()

@@ -154,8 +154,57 @@ def other_histories(store: Store, cal: StoredCalibration) -> dict[str, list[floa
     return out
 
 
-def build_report(store: Store, cal: StoredCalibration, settings: Settings, out_dir: Path) -> list[Path]:
-    """Write the report of ``cal`` (poses from the store) into ``out_dir``."""
+def report_histories(store: Store, cal: StoredCalibration, poses: list, station,
+                     fitted: dict[str, list[float]] | None = None,
+                     fit_missing: bool = True) -> dict[str, list[float]]:
+    """The other methods' best cost per iteration on ``cal``'s poses, for the convergence plot.
+
+    Parameters
+    ----------
+    store, cal
+        The database and the calibration reported.
+    poses : list of StoredPose
+        ``cal``'s poses.
+    station : StationConfig
+    fitted : dict of method -> history (mm²), optional
+        Runs just made on the same poses (``armcal demo``'s comparison).
+    fit_missing : bool
+        Fit each method that has neither a stored run on the same poses nor
+        an entry in ``fitted`` (seeded with ``cal``'s seed, no held-out
+        refits, nothing stored), so the plot shows every method (the paper's
+        Figs. 8 and 11).
+
+    Returns
+    -------
+    dict of label -> history
+        Stored runs are labelled ``"pso (calibration 4)"``, the others
+        ``"pso (same poses, not stored)"``.
+    """
+    out = other_histories(store, cal)
+    have = {label.split(" ", 1)[0] for label in out} | {cal.method}
+    for method, hist in (fitted or {}).items():
+        if method not in have and len(hist):
+            out[f"{method} (same poses, not stored)"] = [float(h) for h in hist]
+            have.add(method)
+    missing = [m for m in METHODS if m not in have]
+    if fit_missing and missing and len(poses) == len(cal.pose_ids) and len(poses) >= 4:
+        from calibrate.fit import run_calibration
+        from daq.nightly import pose_arrays
+
+        counts, targets = pose_arrays(poses)
+        for method in missing:
+            rep = run_calibration(counts, targets, station, method=method, param_set=cal.param_set,
+                                  seed=cal.seed or 0, holdout=False)
+            out[f"{method} (same poses, not stored)"] = [float(h) for h in rep.history]
+    return out
+
+
+def build_report(store: Store, cal: StoredCalibration, settings: Settings, out_dir: Path,
+                 fitted: dict[str, list[float]] | None = None, fit_missing: bool = True) -> list[Path]:
+    """Write the report of ``cal`` (poses from the store) into ``out_dir``.
+
+    ``fitted`` and ``fit_missing`` are those of :func:`report_histories`.
+    """
     from daq.report import report_data, write_report  # matplotlib: only here
 
     poses = []
@@ -164,7 +213,8 @@ def build_report(store: Store, cal: StoredCalibration, settings: Settings, out_d
             poses.append(store.pose(pid))
         except InputError:
             continue
-    data = report_data(cal, poses, settings.station, other_histories(store, cal))
+    histories = report_histories(store, cal, poses, settings.station, fitted, fit_missing)
+    data = report_data(cal, poses, settings.station, histories)
     return write_report(data, settings.station, out_dir)
 
 
@@ -173,7 +223,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     settings = _settings(args)
     with open_store(settings.db, create=False) as store:
         cal = _pick(store, args.id)
-        files = build_report(store, cal, settings, Path(args.out))
+        files = build_report(store, cal, settings, Path(args.out), fit_missing=not args.no_compare)
     print(f"report of calibration {cal.id} written to {files[0]}")
     return 0
 
@@ -182,7 +232,14 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def compare_methods(counts, targets_m, station, param_set="full", seed=0, polish=False, progress=True):
-    """Run every method on the same poses; a list of JSON-safe report dicts."""
+    """Run every method on the same poses.
+
+    Returns
+    -------
+    list of dict
+        One JSON-safe report per method (``CalibrationReport.to_dict()``)
+        with its ``history``: the best cost (mm²) per iteration.
+    """
     from calibrate.fit import run_calibration
     from daq.nightly import Progress, json_safe
 
@@ -192,7 +249,9 @@ def compare_methods(counts, targets_m, station, param_set="full", seed=0, polish
         rep = run_calibration(counts, targets_m, station, method=method, param_set=param_set, seed=seed,
                               polish=polish, callback=bar)
         bar.done()
-        rows.append(json_safe(rep.to_dict()))
+        row = json_safe(rep.to_dict())
+        row["history"] = json_safe(np.asarray(rep.history, dtype=float))
+        rows.append(row)
     return rows
 
 
@@ -215,6 +274,7 @@ def format_comparison(rows: list[dict[str, Any]]) -> str:
     line("ΣRMS improvement", [f"{r['sum_improvement_pct']:.1f} %" for r in rows])
     line("held-out ΣRMS (mm)", [_mm(r.get("holdout_sum_rms_m")) for r in rows])
     line("iterations", [str(r["iterations"]) for r in rows])
+    line("converged", ["yes" if r.get("converged") else "no" for r in rows])
     line("evaluations", [str(r["evaluations"]) for r in rows])
     line("final cost (mm²)", [f"{r['final_cost']:.5g}" if r.get("final_cost") is not None else "-" for r in rows])
     line("time (ms)", [f"{r['elapsed_s'] * 1e3:.1f}" for r in rows])
@@ -393,6 +453,9 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("id", type=int, nargs="?", metavar="ID", help="calibration id (default: the active one)")
     p.add_argument("--db", metavar="DB", help=DB_HELP)
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
+    p.add_argument("--no-compare", action="store_true",
+                   help="draw only stored runs in the convergence plot (by default each method without a "
+                   "stored run on the same poses is fitted for the plot, about a second, not stored)")
     p.set_defaults(func=cmd_report)
 
     p = subparsers.add_parser("compare", parents=[common], help="run all five methods on the stored poses",
