@@ -159,7 +159,9 @@ def decide_promotion(
     if _get(new_report, "converged", True) is False:
         its = _get(new_report, "iterations")
         detail = f"its convergence test failed after {its} iterations" if its is not None else "its convergence test failed"
-        return False, f"not promoted: the fit did not converge ({detail}); {active_eval.label} kept"
+        method = _get(new_report, "method")
+        hint = ("; --polish finishes a search method with lm" if method not in (None, "lm") else "")
+        return False, f"not promoted: the fit did not converge ({detail}){hint}; {active_eval.label} kept"
     if outliers:
         names = ", ".join(o.describe() for o in outliers)
         return False, (
