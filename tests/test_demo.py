@@ -61,6 +61,14 @@ def test_demo_runs_the_whole_job_and_cleans_up(tmp_path):
     held = sum_rms("calibrated, held out")
     assert fresh_cal < 0.3 * fresh_nominal and held < 0.3 * nominal
 
+    # the five methods side by side on the captured poses (the paper's table shape, plus held out)
+    table = stdout.split("the five methods on the same poses")[1].splitlines()
+    assert table[1].split() == ["lm", "pso", "ga", "qpso", "sapso"]
+    held_row = next(line for line in table if line.startswith("held-out ΣRMS (mm)"))
+    held_by_method = [float(v) for v in held_row.split()[3:]]
+    assert len(held_by_method) == 5 and max(held_by_method) < 0.3 * nominal
+    assert any(line.startswith("final cost (mm²)") for line in table)
+
     # the report is there
     assert (out / "index.html").read_text(encoding="utf-8").startswith("<!DOCTYPE html>")
     for name in PLOT_FILES:

@@ -7,8 +7,10 @@ through a capture plan as an operator would (both elbows, three plate
 heights) through the simulator's control socket, captures each pose through
 the daemon's socket as ``armcal capture --hole`` does, runs the nightly
 calibration (:func:`daq.nightly.calibrate_and_promote`, the code path of
-``armcal calibrate``), prints nominal against calibrated error, writes the
-report, and shuts everything down.
+``armcal calibrate``), prints nominal against calibrated error, runs the five
+methods on the captured poses and prints them side by side (``armcal
+compare``), writes the report (its convergence plot shows every method's best
+cost per iteration), and shuts everything down.
 """
 
 from __future__ import annotations
@@ -158,9 +160,10 @@ def format_comparison(result: dict, validation: dict[str, np.ndarray] | None) ->
 def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = False,
              stream: TextIO | None = None) -> int:
     """Run the demo; returns the exit code (that of the nightly calibration)."""
-    from daq.cli.nightly_cmds import build_report
+    from daq.cli.nightly_cmds import build_report, compare_methods
+    from daq.cli.nightly_cmds import format_comparison as format_method_comparison
     from daq.ipc import DaemonClient
-    from daq.nightly import calibrate_and_promote
+    from daq.nightly import calibrate_and_promote, pose_arrays
     from daq.settings import load_settings
     from daq.storage import open_store
     from calibrate.simulate import capture_plan
@@ -208,7 +211,12 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
             notes = res.result.get("notes") or []
             for note in notes:
                 _say(stream, f"note: {note}")
-            files = build_report(store, cal, settings, out)
+            _say(stream)
+            _say(stream, "the five methods on the same poses (armcal compare; the paper's Tables 2-9):")
+            counts, targets = pose_arrays([store.pose(pid) for pid in cal.pose_ids])
+            rows = compare_methods(counts, targets, station, cal.param_set, seed, progress=live)
+            _say(stream, format_method_comparison(rows))
+            files = build_report(store, cal, settings, out, fitted={r["method"]: r["history"] for r in rows})
         _say(stream)
         _say(stream, f"report: {files[0]}")
     finally:
@@ -232,7 +240,7 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
         "demo", parents=[common], help="run the whole job on a simulated board (nothing to configure)",
         description="Start a simulated board and the daemon on a temporary database, capture a plan of "
         "poses through the daemon, run the nightly calibration, print nominal against calibrated error "
-        "and write the HTML report. Everything is stopped and removed afterwards, except the report.",
+        "and the five methods side by side, and write the HTML report. Everything is stopped and removed afterwards, except the report.",
     )
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"report directory (default ./{DEFAULT_OUT})")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="seed of the simulated arm (default 0)")
