@@ -447,3 +447,24 @@ def test_the_cli_offers_exactly_the_fit_methods():
     from daq.cli.data_cmds import METHODS
 
     assert METHODS == FIT_METHODS
+
+
+@pytest.mark.parametrize("command", [["import", "p.csv"], ["calibrate"], ["predict", "--nominal", "--csv", "c.csv"]])
+@pytest.mark.parametrize(
+    "toml,field",
+    [("[station.arm]\na0_m = 'long'\n", "station.arm.a0_m"),
+     ("[station.plate]\ncolumns = ''\n", "station.plate.columns"),
+     ("[station.encoders]\nsigns = [1, 2, 1]\n", "station.encoders.signs")],
+)
+def test_a_bad_config_file_is_one_line_naming_the_field(tmp_path, capsys, monkeypatch, command, toml, field):
+    from calibrate.errors import ConfigError
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "p.csv").write_text(f"{HEADER}\n1,2,3,C7,40,up,x\n")
+    (tmp_path / "c.csv").write_text("count1,count2,count3\n1,2,3\n")
+    config = tmp_path / "bad.toml"
+    config.write_text(toml)
+    rc, out, err = _run(capsys, command[0], "--config", config, "--db", tmp_path / "db.sqlite", *command[1:])
+    assert rc == ConfigError.exit_code and out == ""
+    assert f"invalid field '{field}'" in _one_line(err)
+    assert not (tmp_path / "db.sqlite").exists()
