@@ -180,9 +180,10 @@ def plot_errors_per_axis(data: ReportData) -> bytes:
         ax.axhline(0.0, color="k", lw=0.6)
         ax.set_ylabel(f"{AXES[k]} error (mm)")
         ax.grid(True, alpha=0.3)
-    axes[0].legend(loc="upper right", fontsize=8)
     axes[-1].set_xlabel("pose")
     fig.suptitle("Position error per pose: predicted − plate hole")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside upper right", ncol=2, fontsize=8)  # off the data
     return _png(fig)
 
 
@@ -245,7 +246,7 @@ def plot_plate_map(data: ReportData, station: StationConfig) -> bytes:
         ax.set_title(f"plate at {h:g} mm" if h is not None else "poses")
         ax.set_xlabel("x (mm)")
         ax.set_aspect("equal")
-        ax.legend(fontsize=7, loc="upper right")
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2)  # off the holes
     axes[0].set_ylabel("y (mm)")
     if sc is not None:
         fig.colorbar(sc, ax=list(axes), label="|residual| with estimated parameters (mm)")
