@@ -68,9 +68,26 @@ def reading_dict(daemon: Any, r: Any) -> dict[str, Any]:
     return out
 
 
-def _taken(daemon: Any) -> list[capture.Tag]:
-    poses = daemon.store.poses(session_id=daemon.session_id)
+def _taken(daemon: Any, session_id: int | None = None) -> list[capture.Tag]:
+    poses = daemon.store.poses(session_id=daemon.session_id if session_id is None else session_id)
     return [(p.hole, p.height_mm, p.elbow) for p in poses if p.hole and p.elbow]
+
+
+def _session_of(daemon: Any, req: dict[str, Any]) -> int:
+    """The capture session a request names (``session_id``), else the daemon's current one.
+
+    A client that started its own session names it, so that another client
+    starting a session meanwhile (``armcal capture --operator``) does not
+    make its ``undo`` take back someone else's pose.
+    """
+    sid = req.get("session_id")
+    if sid is None:
+        return daemon.session_id
+    if isinstance(sid, bool) or not isinstance(sid, int):
+        raise InputError(f"session_id {sid!r} is not a session number")
+    if daemon.store.session(sid).source != "capture":
+        raise InputError(f"session {sid} is an import, not a capture session")
+    return sid
 
 
 def wait_stable(daemon: Any, timeout_s: float) -> capture.StableReading:
@@ -174,7 +191,7 @@ def cmd_capture(daemon: Any, req: dict[str, Any]) -> dict[str, Any]:
 def cmd_undo(daemon: Any, req: dict[str, Any]) -> dict[str, Any]:
     """Exclude the last pose of this session that is not already excluded (soft delete)."""
     with daemon.capture_lock:
-        poses = daemon.store.poses(session_id=daemon.session_id)
+        poses = daemon.store.poses(session_id=_session_of(daemon, req))
         if not poses:
             raise CaptureRefused("nothing to undo: no pose stored in this session", {"reason": "nothing_to_undo"})
         last = poses[-1]
@@ -185,14 +202,15 @@ def cmd_undo(daemon: Any, req: dict[str, Any]) -> dict[str, Any]:
 
 def cmd_list(daemon: Any, req: dict[str, Any]) -> dict[str, Any]:
     """The poses of this session (undone ones marked), counts and suggestions."""
-    poses = daemon.store.poses(include_excluded=True, session_id=daemon.session_id)
+    sid = _session_of(daemon, req)
+    poses = daemon.store.poses(include_excluded=True, session_id=sid)
     rows = [
         {"id": p.id, "hole": p.hole, "height_mm": p.height_mm, "elbow": p.elbow, "counts": list(p.counts),
          "forced": p.forced, "excluded": p.excluded, "created_utc": p.created_utc}
         for p in poses
     ]
     total = daemon.store.pose_count()
-    return {"session_id": daemon.session_id, "operator": daemon.session_operator, "poses": rows,
+    return {"session_id": sid, "operator": daemon.store.session(sid).operator, "poses": rows,
             "session_poses": sum(not p.excluded for p in poses), "pose_count": total,
             "calibration_possible": capture.calibration_possible(total)}
 
@@ -200,7 +218,7 @@ def cmd_list(daemon: Any, req: dict[str, Any]) -> dict[str, Any]:
 def cmd_next(daemon: Any, req: dict[str, Any]) -> dict[str, Any]:
     """Suggestions of the poses to take next."""
     n = int(req.get("n") or 5)
-    sugg = capture.suggest_next(daemon.station, _taken(daemon), n=max(1, min(n, 30)))
+    sugg = capture.suggest_next(daemon.station, _taken(daemon, _session_of(daemon, req)), n=max(1, min(n, 30)))
     return {"suggestions": [{"hole": s.hole, "height_mm": s.height_mm, "elbow": s.elbow, "why": s.why} for s in sugg]}
 
 

@@ -12,8 +12,8 @@ the reply) and a ``cmd``::
     {"id": 2, "cmd": "latest"}
     {"id": 3, "cmd": "capture", "hole": "C7", "height_mm": 40, "elbow": "up",
      "operator": "ana", "force": false, "note": null}
-    {"id": 4, "cmd": "undo"}
-    {"id": 5, "cmd": "list"}
+    {"id": 4, "cmd": "undo"}                     # optional "session_id": that session's last pose
+    {"id": 5, "cmd": "list"}                     # optional "session_id", also for "next"
     {"id": 6, "cmd": "subscribe", "rate_hz": 5}
 
 Every request gets exactly one reply::

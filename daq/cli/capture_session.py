@@ -85,6 +85,7 @@ class CaptureSession:
         self.tty = stdin.isatty()
         self.buffer = ""
         self.session_poses = 0
+        self.session_id: int | None = None
         self.lost = False
 
     # ------------------------------------------------------------- output
@@ -123,6 +124,7 @@ class CaptureSession:
         threading.Thread(target=self._follow, args=(self.stream,), name="armcal-live", daemon=True).start()
         self.lost = False
         self.session_poses = 0
+        self.session_id = r["session_id"]
         self.say(f"capture session {r['session_id']} (operator {r['operator'] or 'not given'}); "
                  f"rest the tip in a hole and type its tag, like 'C7 40'; 'help' for commands")
 
@@ -143,7 +145,7 @@ class CaptureSession:
             if self.lost:
                 self.connect()
             if cmd == "undo":
-                r = self.client.request("undo")
+                r = self.client.request("undo", session_id=self.session_id)
                 p = r["pose"]
                 self.session_poses = r["session_poses"]
                 self.say(f"undone pose {p['id']}: {p['hole']} at {p['height_mm']:g} mm, elbow {p['elbow']} "
@@ -151,12 +153,12 @@ class CaptureSession:
             elif cmd == "list":
                 self.show_list()
             elif cmd == "next":
-                r = self.client.request("next", n=5)
+                r = self.client.request("next", n=5, session_id=self.session_id)
                 self.say("take next:")
                 for s in r["suggestions"]:
                     self.say(f"  {s['hole']} {s['height_mm']:g} {s['elbow']:<5}  ({s['why']})")
             elif cmd in ("count", "status"):
-                r = self.client.request("list")
+                r = self.client.request("list", session_id=self.session_id)
                 self.session_poses = r["session_poses"]
                 self.say(self.count_text(r))
             else:
@@ -179,7 +181,7 @@ class CaptureSession:
         return f"{r['session_poses']} pose(s) in this session, {r['pose_count']} stored in all; {possible}"
 
     def show_list(self) -> None:
-        r = self.client.request("list")
+        r = self.client.request("list", session_id=self.session_id)
         self.session_poses = r["session_poses"]
         if not r["poses"]:
             self.say("no pose in this session yet")
@@ -193,7 +195,11 @@ class CaptureSession:
         hole, height, elbow = parse_tag(text)
         self.say(f"capturing {hole} at {height:g} mm: hold the tip still in the hole...")
         r = self.client.request("capture", timeout_s=self.settings.settle_timeout_s + 15.0, hole=hole,
-                                height_mm=height, elbow=elbow, force=force or None)
+                                height_mm=height, elbow=elbow, force=force or None, operator=self.operator)
+        if r["session_id"] != self.session_id:  # another client started a session meanwhile
+            self.say(f"another client started a session since; yours goes on as capture session "
+                     f"{r['session_id']} (operator {self.operator or 'not given'})")
+            self.session_id = r["session_id"]
         self.session_poses = r["session_poses"]
         self.say(describe_pose(r))
 

@@ -163,3 +163,37 @@ def test_the_session_reconnects_after_the_daemon_restarts(tmp_path):
                 second.close()
         finally:
             term.close()
+
+
+@pytest.mark.timeout(120)
+def test_another_clients_session_does_not_take_over_the_operators_undo(tmp_path):
+    with sim_board(tmp_path) as board:
+        settings = settings_for(tmp_path, board)
+        sock = str(settings.socket)
+        with running_daemon(settings) as _, DaemonClient(settings.socket) as client:
+            term = Terminal("--socket", sock, "--operator", "ana")
+            try:
+                term.expect(r"capture session 2 \(operator ana\)")
+                move_to(board, client, "B2", 80, "down")
+                term.type("B2 80")
+                term.expect(r"stored pose 1: B2 at 80 mm")
+                move_to(board, client, "C3", 0, "up")
+                other = subprocess.run([*ARMCAL, "capture", "--socket", sock, "--hole", "C3", "--height", "0",
+                                        "--operator", "bo"], capture_output=True, text=True, timeout=60)
+                assert other.returncode == 0 and other.stdout.startswith("stored pose 2: C3"), other.stderr
+                term.type("undo")
+                term.expect(r"undone pose 1: B2 at 80 mm")
+                move_to(board, client, "D4", 40, "up")
+                term.type("D4 40")
+                term.expect(r"yours goes on as capture session 4 \(operator ana\)")
+                term.expect(r"stored pose 3: D4 at 40 mm")
+                term.type("quit")
+                assert term.proc.wait(timeout=20) == 0
+            finally:
+                term.close()
+        with open_store(settings.db) as store:
+            poses = {p.id: p for p in store.poses(include_excluded=True)}
+            operators = {s.id: s.operator for s in store.sessions()}
+        assert poses[1].excluded and operators[poses[1].session_id] == "ana"
+        assert not poses[2].excluded and operators[poses[2].session_id] == "bo"
+        assert not poses[3].excluded and operators[poses[3].session_id] == "ana"
