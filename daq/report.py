@@ -297,7 +297,7 @@ def render_html(data: ReportData, images: Mapping[str, bytes]) -> str:
         else:
             note = "fixed"
         prow.append(
-            f"<tr><td>{name}</td><td>{unit}</td><td>{_fmt_param(data.nominal[i], unit)}</td>"
+            f"<tr><td>{name}</td><td>{'deg' if unit == 'deg' else 'mm'}</td><td>{_fmt_param(data.nominal[i], unit)}</td>"
             f"<td>{_fmt_param(data.estimated[i], unit)}</td><td>{_fmt_param(data.std[i], unit)}</td>"
             f"<td>{note}</td></tr>"
         )

@@ -92,6 +92,9 @@ def test_report_writes_html_and_plots(db, tmp_path, capsys):
     assert not re.search(r'(src|href)="https?:', html)
     for name in PARAM_NAMES:
         assert name in parsed.cells
+    # the unit column says what the values are shown in (lengths in mm, angles in degrees)
+    assert "<tr><td>a0</td><td>mm</td><td>-510.0000 mm</td>" in html
+    assert "<tr><td>alpha1</td><td>deg</td><td>-90.0000 °</td>" in html
     with open_store(path) as store:
         cal = store.calibration(ids["lm"])
     n_unidentified = sum(p["free"] and not p["identified"] for p in cal.report["parameters"].values())
