@@ -406,6 +406,19 @@ class EncoderWord:
 
     @classmethod
     def decode(cls, word: int) -> EncoderWord:
+        """Split a raw 16-bit word into its count (bits 15..6) and status bits.
+
+        Parameters
+        ----------
+        word : int
+            The word as the encoder clocks it out (``enc0..enc2`` of a SAMPLE).
+
+        Returns
+        -------
+        EncoderWord
+            ``count`` in 0..1023 counts, each flag, and ``parity_ok`` (even parity
+            over the whole word); :attr:`valid` applies the spec's rule.
+        """
         return cls(
             raw=word,
             count=(word >> 6) & 0x3FF,
@@ -434,6 +447,7 @@ class EncoderWord:
 
     @property
     def valid(self) -> bool:
+        """Parity holds, OCF = 1, COF = 0, LIN = 0 and not both MagINC and MagDEC."""
         return self.invalid_reason is None
 
     @property

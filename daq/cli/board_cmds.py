@@ -103,6 +103,16 @@ def _status_line(r: Reading | None, drv: BoardDriver) -> str:
 
 
 def run_monitor(args: argparse.Namespace) -> int:
+    """``armcal monitor``: stream until --count / --duration / a signal, send STOP, return 0.
+
+    Raises
+    ------
+    InputError
+        No port configured, or a rate the board does not promise.
+    TransportError, BoardTimeout, ProtocolError
+        The port cannot be opened, or the board does not answer IDENT / START,
+        or is not an ENC3 v1 board (the CLI prints one line and exits 6, 7, 5).
+    """
     settings = load_settings(args.config, port=args.port, baud=args.baud, rate_hz=args.rate)
     if not settings.port:
         raise InputError("no board port: give --port, set ARMCAL_PORT, or 'port' in the config")
