@@ -281,3 +281,20 @@ def test_an_older_database_is_upgraded_in_place(tmp_path):
         assert session.source == "capture" and session.source_sha256 is None
         sid, _ = s.import_poses([_pose(1)], source_file="p.csv", source_sha256="ab" * 32)
         assert [x.id for x in s.imports_of("ab" * 32)] == [sid]
+
+
+def test_the_database_lives_in_the_data_directory_unless_the_config_env_or_db_flag_say(tmp_path, monkeypatch):
+    from daq.settings import load_settings
+
+    for var in ("ARMCAL_DB", "ARMCAL_CONFIG", "XDG_DATA_HOME"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert load_settings().db == tmp_path / "home" / ".local" / "share" / "armcal" / "armcal.sqlite"
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "data"))
+    assert load_settings().db == tmp_path / "data" / "armcal" / "armcal.sqlite"
+    cfg = tmp_path / "armcal.toml"
+    cfg.write_text(f'[armcal]\ndb = "{tmp_path / "from-config.sqlite"}"\n')
+    assert load_settings(cfg).db == tmp_path / "from-config.sqlite"
+    monkeypatch.setenv("ARMCAL_DB", str(tmp_path / "from-env.sqlite"))
+    assert load_settings(cfg).db == tmp_path / "from-env.sqlite"
+    assert load_settings(cfg, db=str(tmp_path / "flag.sqlite")).db == tmp_path / "flag.sqlite"
