@@ -84,12 +84,33 @@ def test_clients_without_a_daemon_say_so_in_one_line(tmp_path):
             f"armcal {args[0]}: error: no daemon at {sock}: start it with armcal serve"]
 
 
+def inet_sockets_of(pid: int) -> list[str]:
+    """The IPv4/IPv6 sockets (TCP or UDP) among the open files of process ``pid``."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    found = []
+    for table in ("tcp", "tcp6", "udp", "udp6"):
+        try:
+            lines = open(f"/proc/{pid}/net/{table}").read().splitlines()[1:]
+        except OSError:
+            continue
+        found += [f"{table}: {line.strip()}" for line in lines if line.split()[9] in inodes]
+    return found
+
+
 @pytest.mark.timeout(60)
 def test_a_second_serve_refuses_with_a_clear_message(tmp_path):
     with sim_board(tmp_path) as board:
         settings = settings_for(tmp_path, board)
         with serve_process(settings) as proc:
             wait_for_socket(proc, settings.socket)
+            assert inet_sockets_of(proc.pid) == []  # the socket is a Unix one; nothing listens on the network
             second = armcal("serve", "--port", board.link, "--db", str(settings.db), "--socket", str(settings.socket))
             assert second.returncode != 0 and "another armcal daemon" in second.stderr
             third = armcal("serve", "--port", board.link, "--db", str(tmp_path / "x.sqlite"),
