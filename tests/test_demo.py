@@ -26,6 +26,10 @@ def test_demo_runs_the_whole_job_and_cleans_up(tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("ARMCAL_")}
     env["HOME"] = str(tmp_path / "home")  # nothing configured, and nothing written to the real home
     env["XDG_DATA_HOME"] = str(tmp_path / "home" / "data")
+    # a station configured for real work in the environment is not the demo's: it runs on the built-in one
+    station_cfg = tmp_path / "elsewhere.toml"
+    station_cfg.write_text("[station.plate]\norigin_x_m = -0.32\n")
+    env["ARMCAL_CONFIG"] = str(station_cfg)
     proc = subprocess.Popen(
         [sys.executable, "-m", "daq", "demo", "--quick", "--seed", "3", "--out", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path,

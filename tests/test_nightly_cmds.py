@@ -400,6 +400,14 @@ def test_demo_refuses_an_unwritable_report_dir_before_starting(tmp_path, capsys)
     assert code == 2 and "cannot write the report into" in err and out == ""
 
 
+def test_demo_refuses_a_config_file_it_would_not_use(tmp_path, capsys):
+    cfg = tmp_path / "station.toml"
+    cfg.write_text("[station.plate]\norigin_x_m = -0.32\n")
+    code, out, err = _run(["demo", "--config", cfg, "--out", tmp_path / "rep"], capsys)
+    assert code == 2 and "built-in station" in err and out == ""
+    assert not (tmp_path / "rep").exists()
+
+
 # ------------------------------------------------- armcal calibrate, the nightly job
 
 

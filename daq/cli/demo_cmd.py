@@ -164,7 +164,7 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
     from daq.cli.nightly_cmds import format_comparison as format_method_comparison
     from daq.ipc import DaemonClient
     from daq.nightly import calibrate_and_promote, pose_arrays
-    from daq.settings import load_settings
+    from daq.settings import Settings
     from daq.storage import open_store
     from calibrate.simulate import capture_plan
     from firmware_sim.board import SimulatedBoard
@@ -181,7 +181,8 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
         raise InputError(f"cannot write the report into {out}: {err.strerror or err}") from err
     tmp = Path(tempfile.mkdtemp(prefix="armcal-demo-"))
     db, sock, ctl = tmp / "armcal.sqlite", tmp / "armcal.sock", tmp / "sim.sock"
-    settings = load_settings(None, db=str(db), socket=str(sock))
+    # the built-in station, whatever $ARMCAL_CONFIG says: the daemon below runs without it too
+    settings = Settings(db=db, socket=sock)
     station = settings.station
     board = SimulatedBoard(station=station, seed=seed, link=tmp / "enc3", control=ctl)
     proc = None
@@ -231,6 +232,9 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """Run the whole job on a simulated board."""
+    if getattr(args, "config", None):
+        raise InputError("armcal demo runs on the built-in station with nothing configured; "
+                         "--config is not used (drop it)")
     return run_demo(args.out, args.seed, args.quick)
 
 
