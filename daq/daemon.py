@@ -273,10 +273,12 @@ class Daemon:
         StorageError, ConfigError
             The database cannot be used, or the settings are incomplete.
         """
+        if not self.settings.port:
+            raise ConfigError("no board port: give --port, ARMCAL_PORT or 'port' in the [armcal] table")
         try:
             self._take_lock()
+            self._open_driver()  # before the database: a wrong port creates no database file
             self.store = open_store(self.settings.db)
-            self._open_driver()
             self._bind()  # clients wait in the backlog until the session below exists
             self.new_session(self.operator)
         except BaseException:

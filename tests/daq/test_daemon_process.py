@@ -207,3 +207,13 @@ def test_serve_takes_its_settings_from_the_config_file(tmp_path):
             proc.send_signal(signal.SIGTERM)
             assert proc.wait(timeout=20) == 0
             proc.stderr.close()
+
+
+@pytest.mark.timeout(60)
+def test_a_serve_that_cannot_open_the_board_says_so_and_leaves_no_database(tmp_path):
+    db, sock = tmp_path / "station.sqlite", tmp_path / "d.sock"
+    proc = armcal("serve", "--port", str(tmp_path / "no-board"), "--db", str(db), "--socket", str(sock))
+    assert proc.returncode == 6
+    assert proc.stderr.strip().splitlines() == [
+        f"armcal serve: error: no such port {tmp_path / 'no-board'} (is the board plugged in? see ls /dev/serial/by-id/)"]
+    assert not db.exists() and not sock.exists()
