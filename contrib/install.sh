@@ -1,7 +1,7 @@
 #!/bin/sh
 # Install the armcal systemd units (daemon, nightly recalibration + timer).
 #
-#   contrib/install.sh [--user] [--run-as USER] [--destdir DIR] [--dry-run] [--no-enable]
+#   contrib/install.sh [--user] [--run-as USER] [--armcal CMD] [--destdir DIR] [--dry-run] [--no-enable]
 #
 # System-wide (default, run with sudo): units go to /etc/systemd/system, the
 # services run as --run-as USER (default: $SUDO_USER, else "armcal"; the user
@@ -14,6 +14,8 @@
 # you are logged out: loginctl enable-linger $USER.
 #
 # --destdir DIR  install under DIR (packaging, tests); implies --no-enable
+# --armcal CMD   how the units start armcal (default: "PYTHON -m daq" with the
+#                interpreter armcal is installed in; PYTHON defaults to python3)
 # --dry-run      print what would be done, change nothing
 # --no-enable    copy the units but do not run systemctl
 #
@@ -27,8 +29,9 @@ destdir=
 dry=0
 enable=1
 run_as=${SUDO_USER:-armcal}
+armcal=
 
-usage() { sed -n '2,22p' "$0" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,23p' "$0" | sed 's/^# \{0,1\}//'; }
 
 while [ $# -gt 0 ]; do
     case "$1" in
@@ -38,6 +41,8 @@ while [ $# -gt 0 ]; do
                   run_as=$2; shift ;;
         --destdir) [ $# -ge 2 ] || { echo "install.sh: --destdir needs a directory" >&2; exit 2; }
                    destdir=$2; enable=0; shift ;;
+        --armcal) [ $# -ge 2 ] || { echo "install.sh: --armcal needs a command" >&2; exit 2; }
+                  armcal=$2; shift ;;
         --dry-run) dry=1 ;;
         --no-enable) enable=0 ;;
         -h|--help) usage; exit 0 ;;
@@ -46,10 +51,17 @@ while [ $# -gt 0 ]; do
     shift
 done
 
-armcal=$(command -v armcal || true)
+# The units start armcal through the interpreter it is installed in
+# (python -m daq), not through whatever `armcal` on PATH is: a pyenv shim or
+# an activated venv's PATH is not there for a service.
 if [ -z "$armcal" ]; then
-    echo "install.sh: armcal is not on PATH; install it first (pip install .)" >&2
-    exit 1
+    py=${PYTHON:-python3}
+    exe=$("$py" -c 'import daq, sys; print(sys.executable)' 2>/dev/null || true)
+    if [ -z "$exe" ]; then
+        echo "install.sh: armcal is not installed for $py; install it first (pip install .), or give --armcal CMD" >&2
+        exit 1
+    fi
+    armcal="$exe -m daq"
 fi
 
 if [ "$mode" = user ]; then

@@ -1,6 +1,7 @@
 """The nightly recalibration on a database of simulated poses, and the history commands."""
 
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -315,12 +316,11 @@ def test_measure_without_a_daemon_is_a_clear_error(tmp_path, capsys):
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("mode", ["system", "user"])
 def test_install_script_into_a_destdir(tmp_path, mode):
-    import shutil
     import subprocess
     from pathlib import Path
 
     script = Path(__file__).resolve().parents[1] / "contrib" / "install.sh"
-    env = {"PATH": str(Path(shutil.which("armcal")).parent) + ":/usr/bin:/bin", "HOME": str(tmp_path / "home")}
+    env = {"PATH": "/usr/bin:/bin", "HOME": str(tmp_path / "home"), "PYTHON": sys.executable}
     args = ["sh", str(script), "--destdir", str(tmp_path / "root")]
     args += ["--user"] if mode == "user" else ["--run-as", "armcal"]
     run = subprocess.run(args, capture_output=True, text=True, env=env, timeout=30)
@@ -333,7 +333,9 @@ def test_install_script_into_a_destdir(tmp_path, mode):
         assert "@" not in text.replace("@ARMCAL", "")  # every placeholder filled in
     assert "Persistent=true" in units["armcal-nightly.timer"]
     assert "calibrate --promote auto" in units["armcal-nightly.service"]
-    assert " serve" in units["armcal.service"] and shutil.which("armcal") in units["armcal.service"]
+    # started through the interpreter armcal is installed in, not a PATH lookup a service lacks
+    assert f"ExecStart={sys.executable} -m daq serve" in units["armcal.service"]
+    assert f"ExecStart={sys.executable} -m daq calibrate" in units["armcal-nightly.service"]
     if mode == "system":
         assert "User=armcal" in units["armcal.service"] and "SupplementaryGroups=dialout" in units["armcal.service"]
         assert "ARMCAL_DB=/var/lib/armcal/armcal.sqlite" in units["armcal-nightly.service"]
@@ -348,8 +350,8 @@ def test_install_script_dry_run_changes_nothing(tmp_path):
 
     script = Path(__file__).resolve().parents[1] / "contrib" / "install.sh"
     run = subprocess.run(["sh", str(script), "--user", "--dry-run"], capture_output=True, text=True,
-                         env={"PATH": "/usr/local/bin:/usr/bin:/bin:" + str(Path(__import__("shutil").which("armcal")).parent),
-                              "HOME": str(tmp_path)}, timeout=30)
+                         env={"PATH": "/usr/bin:/bin", "PYTHON": sys.executable, "HOME": str(tmp_path)},
+                         timeout=30)
     assert run.returncode == 0, run.stderr
     assert "would run: systemctl --user enable --now armcal-nightly.timer" in run.stdout
     assert list(tmp_path.iterdir()) == []
