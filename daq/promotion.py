@@ -187,15 +187,14 @@ def decide_promotion(
     holdout = _get(new_report, "holdout_sum_rms_m")
     basis = "held-out"
     if holdout is None:
-        if active_eval.calibration_id is not None:
-            return False, (
-                f"not promoted: too few poses for a held-out error, so it cannot be shown "
-                f"better than {active_eval.label}; {active_eval.label} kept"
-            )
-        holdout = _get(new_report, "sum_rms_estimated_m")
-        basis = "in-sample (too few poses for held-out)"
-        if holdout is None:
-            return False, "not promoted: the report has no error figure to judge it by"
+        # in-sample error alone cannot show a fit better: with few poses it is
+        # smallest exactly when the fit is most over-fitted
+        n = _get(new_report, "n_poses")
+        many = f" ({n})" if n is not None else ""
+        return False, (
+            f"not promoted: too few poses{many} for a held-out error, so it cannot be shown better "
+            f"than {active_eval.label}; capture more poses, or --promote always; {active_eval.label} kept"
+        )
     new_err = float(holdout)
     base_err = float(active_eval.sum_rms_m)
     needed = max(policy.min_gain_m, policy.min_gain_rel * base_err)

@@ -86,13 +86,14 @@ def test_first_calibration_is_judged_against_nominal():
     assert not ok and "nominal" in reason
 
 
-def test_without_held_out_error():
-    # no active calibration: in-sample against nominal, and it says so
-    ok, reason = decide_promotion(_report(holdout=None, insample=1e-3), NOMINAL)
-    assert ok and "in-sample" in reason
-    # an active calibration is not replaced on in-sample evidence
-    ok, reason = decide_promotion(_report(holdout=None, insample=1e-4), ACTIVE)
-    assert not ok and "too few poses" in reason
+def test_without_held_out_error_nothing_is_promoted_on_in_sample_evidence():
+    # neither nominal nor an active calibration is replaced by a fit whose only
+    # figure is its in-sample error (smallest when most over-fitted)
+    for baseline in (NOMINAL, ACTIVE):
+        ok, reason = decide_promotion(_report(holdout=None, insample=1e-5), baseline)
+        assert not ok and "too few poses" in reason and baseline.label in reason
+    # the operator may still insist
+    assert decide_promotion(_report(holdout=None), NOMINAL, PromotionPolicy(mode="always"))[0]
 
 
 def test_outliers_block_auto_and_always():
