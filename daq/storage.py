@@ -55,6 +55,7 @@ import json
 import math
 import sqlite3
 import threading
+import time
 from collections.abc import Iterator, Sequence
 from contextlib import AbstractContextManager, contextmanager
 from datetime import datetime, timezone
@@ -100,6 +101,24 @@ def _json_safe(value: Any) -> Any:
 # -------------------------------------------------------------------- store
 
 
+def _enter_wal(conn: sqlite3.Connection) -> str:
+    """Put the database in WAL mode; return the journal mode it is in.
+
+    Switching a new file to WAL takes an exclusive lock, and SQLite answers
+    "database is locked" at once (the busy timeout is not applied) when
+    another process or thread is opening the same new file at that moment:
+    retry until the busy timeout has passed.
+    """
+    deadline = time.monotonic() + BUSY_TIMEOUT_S
+    while True:
+        try:
+            return str(conn.execute("PRAGMA journal_mode = WAL").fetchone()[0])
+        except sqlite3.OperationalError as err:
+            if "locked" not in str(err) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.01)
+
+
 def open_store(path: str | Path, create: bool = True) -> Store:
     """Open (creating if needed) the database at ``path`` and bring its schema up to date.
 
@@ -136,7 +155,7 @@ def open_store(path: str | Path, create: bool = True) -> Store:
             str(p), timeout=BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=False
         )
         conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
-        mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+        mode = _enter_wal(conn)
         if str(mode).lower() != "wal":
             raise StorageError(f"database {p} cannot be put in WAL mode (journal mode is {mode})")
         conn.execute("PRAGMA synchronous = FULL")
