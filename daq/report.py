@@ -18,8 +18,6 @@ from __future__ import annotations
 import base64
 import html
 import io
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +31,7 @@ from calibrate.errors import InputError
 from calibrate.kinematics import tip_from_counts_m
 from calibrate.params import PARAM_NAMES, PARAM_UNITS, nominal_vector
 from calibrate.station import StationConfig, all_holes
+from daq.files import write_atomic
 
 PLOT_FILES = ("errors_per_axis.png", "convergence.png", "plate_map.png")
 AXES = ("x", "y", "z")
@@ -378,20 +377,5 @@ def write_report(data: ReportData, station: StationConfig, out_dir: str | Path) 
     files["index.html"] = render_html(data, images).encode("utf-8")
     written: list[Path] = []
     for name in ("index.html", *images):
-        try:
-            fd, tmp = tempfile.mkstemp(prefix=f".{name}.", dir=out)
-        except OSError as err:
-            raise InputError(f"cannot write the report into {out}: {err.strerror or err}") from err
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                fh.write(files[name])
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, out / name)
-        except OSError as err:
-            Path(tmp).unlink(missing_ok=True)
-            raise InputError(f"cannot write {out / name}: {err.strerror or err}") from err
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        written.append(out / name)
+        written.append(write_atomic(out / name, files[name]))
     return written

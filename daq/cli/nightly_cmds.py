@@ -13,9 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -25,6 +23,7 @@ import numpy as np
 from calibrate.errors import CalibrationError, InputError
 from calibrate.params import PARAM_SETS
 from daq.export import FORMATS, export_calibration
+from daq.files import write_atomic
 from daq.settings import Settings, load_settings
 from daq.storage import Store, StoredCalibration, open_store
 
@@ -51,26 +50,6 @@ def _pick(store: Store, cid: int | None) -> StoredCalibration:
     if cal is None:
         raise InputError(f"no active calibration in {store.path}; give a calibration ID (see armcal calibrations)")
     return cal
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` whole or not at all (InputError when it cannot be written)."""
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    except OSError as err:
-        raise InputError(f"cannot write {path}: {err.strerror or err}") from err
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except OSError as err:
-        Path(tmp).unlink(missing_ok=True)
-        raise InputError(f"cannot write {path}: {err.strerror or err}") from err
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 # ------------------------------------------------------------ calibrations
@@ -128,7 +107,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         cal = _pick(store, args.id)
     text = export_calibration(cal, args.format)
     if args.out:
-        _write_atomic(Path(args.out), text)
+        write_atomic(Path(args.out), text)
         print(f"wrote calibration {cal.id} as {args.format} to {args.out}", file=sys.stderr)
     else:
         sys.stdout.write(text)
