@@ -17,7 +17,7 @@ from calibrate.kinematics import tip_from_counts_m
 from calibrate.metrics import (
     MIN_POSES, MIN_POSES_HOLDOUT, cv_folds, improvement_pct, max_error_m, rms_per_axis_m, sum_rms_m,
 )
-from calibrate.params import N_PARAMS, PARAM_NAMES, PARAM_SETS, free_mask, nominal_vector
+from calibrate.params import METHODS, N_PARAMS, PARAM_NAMES, PARAM_SETS, free_mask, nominal_vector
 from calibrate.problem import SCALE, Problem
 from calibrate.report import CalibrationReport
 from calibrate.solvers import solve
@@ -28,7 +28,6 @@ __all__ = [
     "predict_tip_m", "tip_uncertainty_m",
 ]
 
-METHODS = ("lm", "pso", "ga", "qpso", "sapso")
 LOSSES = ("linear", "soft_l1", "huber")
 
 

@@ -32,6 +32,13 @@ PARAM_SETS: dict[str, tuple[str, ...]] = {
     "full": PARAM_NAMES,
 }
 
+METHODS: tuple[str, ...] = ("lm", "pso", "ga", "qpso", "sapso")
+"""The identification methods a fit may be asked for (:func:`calibrate.fit.run_calibration`).
+
+Kept here, beside the parameter sets, so that the command line can check a
+method name without importing the solvers (and scipy).
+"""
+
 IS_ANGLE = np.array([u == "deg" for u in PARAM_UNITS])
 
 

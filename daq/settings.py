@@ -31,6 +31,13 @@ def default_runtime_dir() -> Path:
     return Path("/tmp") / f"armcal-{os.getuid()}"
 
 
+DB_HELP = (
+    "SQLite database (default: $ARMCAL_DB, then 'db' in the [armcal] table of the "
+    "config file, then armcal.sqlite in the user's data directory)"
+)
+"""Help text of every command's ``--db`` option: the order in which it is resolved."""
+
+
 class Settings(BaseModel):
     """The settings every command may use."""
 

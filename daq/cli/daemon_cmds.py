@@ -12,14 +12,14 @@ from typing import Any
 
 from calibrate.errors import InputError
 from daq.ipc import CaptureRefused, DaemonClient
-from daq.settings import load_settings
+from daq.settings import DB_HELP, load_settings
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("serve", parents=[common], help="run the acquisition daemon (owns the board)",
                        description="Open the board, stream, and serve capture clients on a local socket.")
     p.add_argument("--port", help="the board: device path, /dev/serial/by-id/... or a pyserial URL ($ARMCAL_PORT)")
-    p.add_argument("--db", help="the station database ($ARMCAL_DB)")
+    p.add_argument("--db", metavar="DB", help=DB_HELP)
     p.add_argument("--socket", metavar="PATH", help="the daemon's Unix socket ($ARMCAL_SOCKET)")
     p.add_argument("--rate", type=int, metavar="HZ", help="streaming rate ($ARMCAL_RATE_HZ, default 100)")
     p.add_argument("--operator", help="operator of the first capture session")

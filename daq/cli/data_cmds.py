@@ -21,16 +21,11 @@ import numpy as np
 
 from calibrate.errors import InputError
 from calibrate.kinematics import tip_from_counts_m
-from calibrate.params import PARAM_NAMES, PARAM_SETS, nominal_vector
+from calibrate.params import METHODS, PARAM_NAMES, PARAM_SETS, nominal_vector
 from daq.csvio import XYZ_COLUMNS, read_counts_csv, read_pose_csv, write_csv
-from daq.settings import Settings, load_settings
+from daq.settings import DB_HELP, Settings, load_settings
 from daq.storage import open_store
 
-METHODS = ("lm", "pso", "ga", "qpso", "sapso")
-DB_HELP = (
-    "SQLite database (default: $ARMCAL_DB, then 'db' in the [armcal] table of the "
-    "config file, then armcal.sqlite in the user's data directory)"
-)
 
 
 def _settings(args: argparse.Namespace) -> Settings:

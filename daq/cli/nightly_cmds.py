@@ -21,14 +21,12 @@ from typing import Any
 import numpy as np
 
 from calibrate.errors import CalibrationError, InputError
-from calibrate.params import PARAM_SETS
+from calibrate.params import METHODS, PARAM_SETS
 from daq.export import FORMATS, export_calibration
 from daq.files import write_atomic
-from daq.settings import Settings, load_settings
+from daq.settings import DB_HELP, Settings, load_settings
 from daq.storage import Store, StoredCalibration, open_store
 
-DB_HELP = "SQLite database (default: $ARMCAL_DB, the config file's [armcal] db, or the user's data directory)"
-METHODS = ("lm", "pso", "ga", "qpso", "sapso")
 MEASURE_WAIT_S = 5.0
 
 
