@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import typing
 from collections.abc import Sequence
 
 from calibrate.errors import ArmcalError
@@ -25,6 +26,13 @@ COMMAND_MODULES: tuple[str, ...] = (
 )
 
 
+class OneLineErrorParser(argparse.ArgumentParser):
+    """A usage error is one line on stderr (exit 2), pointing to ``--help``."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument(
@@ -32,11 +40,11 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="TOML configuration file (default: $ARMCAL_CONFIG; built-in station defaults)",
     )
-    parser = argparse.ArgumentParser(
+    parser = OneLineErrorParser(
         prog="armcal",
         description="Acquisition, capture and calibration for the three-joint measuring arm.",
     )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineErrorParser)
     sub.required = True
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub, common)

@@ -224,25 +224,14 @@ def cmd_predict(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- register
 
 
-def _one_line_errors(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Make a usage error one line on stderr (exit 2) instead of usage + error."""
-
-    def error(message: str) -> None:
-        parser.exit(2, f"{parser.prog}: error: {message} (see '{parser.prog} --help')\n")
-
-    parser.error = error  # type: ignore[method-assign]
-    return parser
-
-
-
 def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Add ``import``, ``calibrate`` and ``predict`` to the ``armcal`` parser."""
-    p = _one_line_errors(subparsers.add_parser(
+    p = subparsers.add_parser(
         "import", parents=[common], help="import tagged poses from a CSV file (all rows or none)",
         description="Import tagged poses from CSV. Columns: count1,count2,count3 and either "
         "hole,height_mm (a plate tag such as C7,40) or x_m,y_m,z_m; optional elbow (up/down) and "
         "note. A bad row is reported with its line number and nothing is imported.",
-    ))
+    )
     p.add_argument("file", metavar="FILE.csv", help="CSV file with a header row")
     p.add_argument("--db", metavar="DB", help=DB_HELP)
     p.add_argument("--operator", metavar="NAME", help="who took the poses (stored with the import)")
@@ -251,12 +240,12 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
                    help="import a file that was imported before (its poses are then stored twice)")
     p.set_defaults(func=cmd_import)
 
-    p = _one_line_errors(subparsers.add_parser(
+    p = subparsers.add_parser(
         "calibrate", parents=[common], help="fit the stored poses and store the calibration",
         description="Fit the arm's kinematic parameters to the stored, non-excluded poses, "
         "store the calibration and print a report: RMS per axis with nominal and estimated "
         "parameters, improvement, held-out error, and each parameter with its standard error.",
-    ))
+    )
     p.add_argument("--db", metavar="DB", help=DB_HELP)
     p.add_argument(
         "--method", default="lm", metavar="|".join(METHODS),
@@ -282,12 +271,12 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
                        help="exclude outlier poses (soft delete, with the reason) and refit without them")
     p.set_defaults(func=cmd_calibrate)
 
-    p = _one_line_errors(subparsers.add_parser(
+    p = subparsers.add_parser(
         "predict", parents=[common], help="tip positions from encoder counts in a CSV file",
         description="Read count1,count2,count3 rows from CSV and write them to stdout with the tip "
         "position x_m,y_m,z_m added (frame 0, metres), using the active calibration unless told "
         "otherwise. Input columns named x_m, y_m or z_m are kept as given_x_m, ...",
-    ))
+    )
     p.add_argument("--db", metavar="DB", help=DB_HELP)
     p.add_argument("--csv", required=True, metavar="FILE", help="CSV file with count1,count2,count3 columns")
     which = p.add_mutually_exclusive_group()

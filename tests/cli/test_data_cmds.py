@@ -410,6 +410,10 @@ def test_station_and_database_come_from_the_config_file(tmp_path, capsys, monkey
         (["import"], "required: FILE.csv"),
         (["calibrate", "--seed", "x"], "invalid int value"),
         (["predict", "--nominal", "--calibration", "3", "--csv", "c.csv"], "not allowed with"),
+        # the same for every command, nested ones and the top level included
+        (["activate", "abc"], "invalid int value"),
+        (["sim-ctl", "pose"], "required: hole"),
+        (["frob"], "invalid choice"),
     ],
 )
 def test_usage_errors_are_one_line(argv, fragment):
