@@ -33,14 +33,14 @@ from scipy.optimize import least_squares
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from calibrate.fit import METHODS, evaluate_params, run_calibration  # noqa: E402
-from calibrate.identify import analyse  # noqa: E402
-from calibrate.kinematics import forward_kinematics_m, counts_to_angles_deg  # noqa: E402
-from calibrate.params import N_PARAMS, free_mask, nominal_vector  # noqa: E402
-from calibrate.problem import Problem  # noqa: E402
-from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses  # noqa: E402
-from calibrate.solvers import solve  # noqa: E402
-from calibrate.station import StationConfig  # noqa: E402
+from calibrate.fit import METHODS, evaluate_params, run_calibration
+from calibrate.identify import analyse
+from calibrate.kinematics import counts_to_angles_deg, forward_kinematics_m
+from calibrate.params import N_PARAMS, free_mask, nominal_vector
+from calibrate.problem import Problem
+from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
+from calibrate.solvers import solve
+from calibrate.station import StationConfig
 
 PAPER_ITERATIONS = {"pso": 400, "ga": 800, "qpso": 400, "sapso": 108}
 

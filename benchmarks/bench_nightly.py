@@ -26,13 +26,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from calibrate import fit  # noqa: E402
-from calibrate.metrics import cv_folds  # noqa: E402
-from calibrate.params import free_mask  # noqa: E402
-from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses  # noqa: E402
-from calibrate.station import StationConfig  # noqa: E402
-from daq.nightly.run import calibrate_and_promote  # noqa: E402
-from daq.store.storage import PoseRecord, open_store  # noqa: E402
+from calibrate import fit
+from calibrate.metrics import cv_folds
+from calibrate.params import free_mask
+from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
+from calibrate.station import StationConfig
+from daq.nightly.run import calibrate_and_promote
+from daq.store.storage import PoseRecord, open_store
 
 
 def cold_baseline(counts, targets, station) -> None:

@@ -22,9 +22,9 @@ import argparse
 import random
 import time
 
-from daq.enc3.link_stats import LinkTracker
-from daq.enc3.codec import SOF, FrameParser, Sample, decode_frame, encode_word
 from calibrate.errors import ProtocolError
+from daq.enc3.codec import SOF, FrameParser, Sample, decode_frame, encode_word
+from daq.enc3.link_stats import LinkTracker
 
 BOARD_MAX_FRAMES_S = 5555  # 1 Mbaud / 180 bit times per SAMPLE frame
 TARGET_FRAMES_S = 100_000

@@ -32,14 +32,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from calibrate.arm import ArmModel  # noqa: E402
-from calibrate.fit import run_calibration  # noqa: E402
-from calibrate.metrics import rms_per_axis_m, sum_rms_m  # noqa: E402
-from calibrate.params import ZERO, nominal_vector  # noqa: E402
-from calibrate.plan import EXCHANGE_PASSES, candidate_poses, plan_poses  # noqa: E402
-from calibrate.simulate import perturbed_arm, simulate_poses  # noqa: E402
-from calibrate.station import StationConfig  # noqa: E402
-from daq.service.capture import suggest_next  # noqa: E402
+from calibrate.arm import ArmModel
+from calibrate.fit import run_calibration
+from calibrate.metrics import rms_per_axis_m, sum_rms_m
+from calibrate.params import ZERO, nominal_vector
+from calibrate.plan import EXCHANGE_PASSES, candidate_poses, plan_poses
+from calibrate.simulate import perturbed_arm, simulate_poses
+from calibrate.station import StationConfig
+from daq.service.capture import suggest_next
 
 SEATING_COUNTS = 0.0  # 1-sigma of the tip seating, counts of each joint (0: pure 10-bit quantisation)
 

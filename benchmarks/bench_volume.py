@@ -31,11 +31,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from calibrate.fit import predict_tip_m, run_calibration  # noqa: E402
-from calibrate.params import nominal_vector  # noqa: E402
-from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses  # noqa: E402
-from calibrate.station import StationConfig  # noqa: E402
-from calibrate.volume import working_volume  # noqa: E402
+from calibrate.fit import predict_tip_m, run_calibration
+from calibrate.params import nominal_vector
+from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
+from calibrate.station import StationConfig
+from calibrate.volume import working_volume
 
 
 def volume_error_m(params15, counts, targets, station) -> float:

@@ -21,8 +21,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from daq.board.driver import BoardDriver  # noqa: E402
-from firmware_sim.board import Fault, SimulatedBoard  # noqa: E402
+from daq.board.driver import BoardDriver
+from firmware_sim.board import Fault, SimulatedBoard
 
 DEFAULT_FAULTS = {
     "bit_flip": 0.002,

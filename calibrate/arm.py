@@ -54,13 +54,13 @@ class ArmModel:
         object.__setattr__(self, "signs", tuple(int(s) for s in self.signs))
 
     @classmethod
-    def of(cls, params15, station: StationConfig) -> "ArmModel":
+    def of(cls, params15, station: StationConfig) -> ArmModel:
         """The arm ``params15`` with the station's encoder signs and resolution."""
         enc = station.encoders
         return cls(np.asarray(params15, float), enc.signs, enc.counts_per_turn)
 
     @classmethod
-    def nominal(cls, station: StationConfig) -> "ArmModel":
+    def nominal(cls, station: StationConfig) -> ArmModel:
         """The station's nominal arm."""
         return cls.of(nominal_vector(station), station)
 

@@ -12,14 +12,27 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calibrate.arm import ArmModel, prior_covariance
 from calibrate.errors import CalibrationError, InputError
 from calibrate.identify import POOR_CONDITION, Identifiability, analyse
-from calibrate.arm import ArmModel, prior_covariance
 from calibrate.metrics import (
-    MIN_POSES, MIN_POSES_HOLDOUT, cv_folds, evaluate_params, improvement_pct, rms_per_axis_m, sum_rms_m,
+    MIN_POSES,
+    MIN_POSES_HOLDOUT,
+    cv_folds,
+    evaluate_params,
+    improvement_pct,
+    rms_per_axis_m,
+    sum_rms_m,
 )
 from calibrate.params import (
-    INDEX, METHODS, N_PARAMS, PARAM_NAMES, PARAM_SETS, free_mask, nominal_vector, tolerance_vector,
+    INDEX,
+    METHODS,
+    N_PARAMS,
+    PARAM_NAMES,
+    PARAM_SETS,
+    free_mask,
+    nominal_vector,
+    tolerance_vector,
 )
 from calibrate.problem import SCALE, Problem
 from calibrate.report import CalibrationReport, cost_unit
@@ -28,8 +41,14 @@ from calibrate.station import StationConfig
 from calibrate.volume import coverage, coverage_advice, volume_uncertainty_mm
 
 __all__ = [
-    "METHODS", "LOSSES", "CalibrationReport", "run_calibration", "evaluate_params",
-    "predict_tip_m", "tip_uncertainty_m", "prior_covariance",
+    "LOSSES",
+    "METHODS",
+    "CalibrationReport",
+    "evaluate_params",
+    "predict_tip_m",
+    "prior_covariance",
+    "run_calibration",
+    "tip_uncertainty_m",
 ]
 
 MAD_TO_SIGMA = 1.4826

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from calibrate.kinematics import COUNTS_PER_TURN, counts_to_angles_deg
-from calibrate.params import ALPHA, A, D, N_PARAMS, ZERO
+from calibrate.params import ALPHA, N_PARAMS, ZERO, A, D
 
 _DEG = np.pi / 180.0
 

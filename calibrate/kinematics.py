@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from calibrate.params import ALPHA, A, D, ZERO
+from calibrate.params import ALPHA, ZERO, A, D
 
 COUNTS_PER_TURN = 1024
 

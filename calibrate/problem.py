@@ -36,7 +36,7 @@ from functools import cached_property
 import numpy as np
 
 from calibrate.kinematics import encoder_angles_deg
-from calibrate.params import ALPHA, A, D, IS_ANGLE, N_PARAMS, ZERO
+from calibrate.params import ALPHA, IS_ANGLE, N_PARAMS, ZERO, A, D
 
 #: multiply a 15-vector in deg/m by this to get deg/mm
 SCALE = np.where(IS_ANGLE, 1.0, 1000.0)
@@ -139,7 +139,7 @@ class Problem:
         """Centre of the prior: the base parameters, scaled."""
         return self.x_of(self.base)
 
-    def subset(self, rows: np.ndarray) -> "Problem":
+    def subset(self, rows: np.ndarray) -> Problem:
         """The same problem on a subset of the poses (cross-validation folds)."""
         return Problem(self.counts[rows], self.targets_m[rows], self.base, self.free_idx, self.signs,
                        self.counts_per_turn, None if self.weights is None else self.weights[rows],
@@ -255,7 +255,7 @@ class Problem:
         """Quadratic form of the data cost in vec(K) (swarms, Gauss-Newton, covariance)."""
         return self._gram_of()
 
-    def without(self, rows: np.ndarray) -> "Problem":
+    def without(self, rows: np.ndarray) -> Problem:
         """The problem without the poses ``rows`` (a cross-validation training set).
 
         Its Gram form is this one's minus that of ``rows``: no pass over the

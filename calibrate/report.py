@@ -165,7 +165,7 @@ class CalibrationReport:
         }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "CalibrationReport":
+    def from_dict(cls, d: dict) -> CalibrationReport:
         """Re-create a report from :meth:`to_dict` output (e.g. loaded from the
         database).  Residuals and history are not stored there and come back
         empty; ``covariance`` comes back when present (else zeros)."""

@@ -13,7 +13,7 @@ import numpy as np
 from calibrate.errors import InputError
 from calibrate.ik import ELBOWS, elbow_of, inverse_kinematics_deg, refine_batch_deg
 from calibrate.kinematics import angles_to_counts
-from calibrate.params import A, ALPHA, D, ZERO, nominal_vector
+from calibrate.params import ALPHA, ZERO, A, D, nominal_vector
 from calibrate.station import StationConfig, all_holes, plate_hole
 from calibrate.volume import working_volume
 

@@ -14,14 +14,14 @@ bound check for all five.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Callable
 
 import numpy as np
 
 from calibrate.problem import Problem
 
-__all__ = ["Callback", "SolverResult", "CONVERGENCE_TOL", "SEARCH_SIGMAS", "optimality_gap", "finish_result"]
+__all__ = ["CONVERGENCE_TOL", "SEARCH_SIGMAS", "Callback", "SolverResult", "finish_result", "optimality_gap"]
 
 Callback = Callable[[int, float], object]
 
@@ -113,8 +113,8 @@ def _predicted_decrease(jtj: np.ndarray, g: np.ndarray) -> float:
     return max(float((g / n) @ step), 0.0)
 
 
-def finish_result(problem: Problem, result: "SolverResult", bounds, loss: str = "linear", f_scale: float = 1.0,
-            extra_bound: tuple[int, ...] = ()) -> "SolverResult":
+def finish_result(problem: Problem, result: SolverResult, bounds, loss: str = "linear", f_scale: float = 1.0,
+            extra_bound: tuple[int, ...] = ()) -> SolverResult:
     """Set ``optimality_gap``, ``converged`` and ``on_bound`` the same way for every method."""
     gap = optimality_gap(problem, result.x, loss, f_scale)
     on = set(extra_bound)

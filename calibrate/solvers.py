@@ -15,12 +15,26 @@ from scipy.optimize import least_squares
 
 from calibrate.problem import Problem
 from calibrate.solver_base import (
-    CONVERGENCE_TOL, SEARCH_SIGMAS, Callback, SolverResult, finish_result, optimality_gap,
+    CONVERGENCE_TOL,
+    SEARCH_SIGMAS,
+    Callback,
+    SolverResult,
+    finish_result,
+    optimality_gap,
 )
 from calibrate.swarm import SWARM_SOLVERS
 
-__all__ = ["Callback", "SolverResult", "CONVERGENCE_TOL", "SEARCH_SIGMAS", "default_bounds", "optimality_gap",
-           "solve", "solve_gauss_newton", "solve_lm"]
+__all__ = [
+    "CONVERGENCE_TOL",
+    "SEARCH_SIGMAS",
+    "Callback",
+    "SolverResult",
+    "default_bounds",
+    "optimality_gap",
+    "solve",
+    "solve_gauss_newton",
+    "solve_lm",
+]
 
 def default_bounds(problem: Problem, length_mm: float = 20.0, angle_deg: float = 4.0):
     """Search box around the base parameters (scaled units): :data:`SEARCH_SIGMAS`

@@ -107,7 +107,7 @@ def coverage(targets_m: np.ndarray, angles_deg: np.ndarray, station: StationConf
     heights = sorted(set(_nearest_height(np.asarray(targets_m, float)[:, 2] * 1e3,
                                          station.plate.heights_mm).tolist()))
     elbows = sorted(set(np.atleast_1d(elbow_of(np.asarray(angles_deg, float))).tolist()))
-    return {"heights_mm": heights, "elbows": elbows, "n_poses": int(len(targets_m))}
+    return {"heights_mm": heights, "elbows": elbows, "n_poses": len(targets_m)}
 
 
 def coverage_advice(cov: dict, station: StationConfig) -> str:

@@ -8,11 +8,11 @@ back (Python 3.11), as it reads the ``+00:00`` form that older rows of
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 __all__ = ["utc_now"]
 
 
 def utc_now() -> str:
     """The current UTC time in the stored format."""
-    return datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+    return datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")

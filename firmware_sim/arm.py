@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calibrate.ik import inverse_kinematics_deg
 from calibrate.arm import ArmModel
+from calibrate.ik import inverse_kinematics_deg
 from calibrate.kinematics import wrap_deg
 from calibrate.station import StationConfig, plate_hole
 

@@ -36,7 +36,7 @@ from firmware_sim.engine import (
 from firmware_sim.faults import RATE_FAULTS, Fault, fault_from_name, fault_params
 from firmware_sim.wire import PtyLink
 
-__all__ = ["SimulatedBoard", "Fault", "SentSample", "TX_BUFFER_BYTES"]
+__all__ = ["TX_BUFFER_BYTES", "Fault", "SentSample", "SimulatedBoard"]
 
 
 def _default_max_rate(baud: int) -> int:

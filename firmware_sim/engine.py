@@ -134,7 +134,7 @@ class BoardEngine:
     # ------------------------------------------------------------------ state
 
     def _reset_faults(self) -> None:
-        self._pending: dict[Fault, int] = {f: 0 for f in (Fault.BIT_FLIP, Fault.DROP_BYTES, Fault.GARBAGE, Fault.LOSE_ACK)}
+        self._pending: dict[Fault, int] = dict.fromkeys((Fault.BIT_FLIP, Fault.DROP_BYTES, Fault.GARBAGE, Fault.LOSE_ACK), 0)
         self._status_faults: list[list[Any]] = []  # [joint, flag, remaining]
         self._skip = 0
         self._jitter = 0

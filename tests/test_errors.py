@@ -19,8 +19,8 @@ from calibrate.errors import (
     StorageError,
     TransportError,
 )
-from daq.service.ipc import decode_message, error_from_payload, error_payload
 from daq.enc3.codec import decode_frame
+from daq.service.ipc import decode_message, error_from_payload, error_payload
 
 
 def test_every_error_of_the_project_lives_in_one_module():

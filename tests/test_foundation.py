@@ -185,7 +185,7 @@ def test_each_part_of_the_tree_imports_only_the_parts_below_it():
                 else:
                     continue
                 for target in targets:
-                    if target == "daq" or target.startswith("daq.") and ".".join(target.split(".")[:2]) in BASICS:
+                    if target == "daq" or (target.startswith("daq.") and ".".join(target.split(".")[:2]) in BASICS):
                         part = "basics"
                     else:
                         part = _part(target)

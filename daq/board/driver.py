@@ -37,8 +37,8 @@ import serial
 
 from calibrate.errors import BoardTimeout, InputError, ProtocolError, TransportError
 from daq.board.session import Command, Event, Output, Session
-from daq.enc3.link_stats import LinkStats, Reading
 from daq.enc3.codec import Info
+from daq.enc3.link_stats import LinkStats, Reading
 from daq.timestamps import utc_now
 
 __all__ = ["BoardDriver", "LinkStats", "Reading", "describe_open_error"]

@@ -31,11 +31,25 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 from calibrate.errors import BoardProtocolError, BoardTimeout
-from daq.enc3.link_stats import LinkStats, LinkTracker, Reading
 from daq.enc3.codec import (
-    ENCODER_BITS, FLAG_STREAMED, N_ENCODERS, PROTOCOL_VERSION, Ack, AckStatus, Boot,
-    BootReason, FrameParser, FrameType, Ident, Info, Read, Sample, Start, Stop,
+    ENCODER_BITS,
+    FLAG_STREAMED,
+    N_ENCODERS,
+    PROTOCOL_VERSION,
+    Ack,
+    AckStatus,
+    Boot,
+    BootReason,
+    FrameParser,
+    FrameType,
+    Ident,
+    Info,
+    Read,
+    Sample,
+    Start,
+    Stop,
 )
+from daq.enc3.link_stats import LinkStats, LinkTracker, Reading
 
 __all__ = ["QUIET_FLUSH_S", "Command", "Event", "Output", "Session"]
 
@@ -66,8 +80,19 @@ class Command:
     an :class:`Output`.
     """
 
-    __slots__ = ("name", "ftype", "frame", "matches", "deadline", "attempts", "internal",
-                 "then", "done", "result", "error")
+    __slots__ = (
+        "attempts",
+        "deadline",
+        "done",
+        "error",
+        "frame",
+        "ftype",
+        "internal",
+        "matches",
+        "name",
+        "result",
+        "then",
+    )
 
     def __init__(self, ftype: FrameType, frame: bytes, matches: Callable[[object], bool],
                  internal: bool = False, then: Callable[..., None] | None = None) -> None:

@@ -33,12 +33,11 @@ import threading
 import time
 from typing import Any, TextIO
 
-from calibrate.errors import ArmcalError, TransportError
+from calibrate.errors import ArmcalError, CaptureRefused, TransportError
 from calibrate.station import all_holes
-from daq.service.capture import parse_tag
 from daq.cli.daemon_cmds import describe_pose
 from daq.display import shown
-from calibrate.errors import CaptureRefused
+from daq.service.capture import parse_tag
 from daq.service.ipc import DaemonClient
 from daq.settings import Settings, default_operator
 

@@ -12,12 +12,11 @@ import os
 import sys
 from typing import Any
 
-from calibrate.errors import InputError
+from calibrate.errors import CaptureRefused, InputError
 from calibrate.readiness import calibration_readiness
 from daq.display import shown
-from calibrate.errors import CaptureRefused
-from daq.service.ipc import DaemonClient
 from daq.numbers import float_arg, int_arg
+from daq.service.ipc import DaemonClient
 from daq.settings import DB_HELP, load_settings
 
 

@@ -18,12 +18,12 @@ from typing import Any
 
 import numpy as np
 
-from calibrate.errors import InputError
 from calibrate.arm import ArmModel, prior_covariance
+from calibrate.errors import InputError
 from calibrate.params import METHODS, PARAM_NAMES, PARAM_SETS, nominal_vector
-from daq.store.csvio import STDIN, XYZ_COLUMNS, PoseCsv, read_counts_csv, source_name, write_csv
 from daq.numbers import id_arg, int_arg
 from daq.settings import DB_HELP, Settings, load_settings
+from daq.store.csvio import STDIN, XYZ_COLUMNS, PoseCsv, read_counts_csv, source_name, write_csv
 from daq.store.storage import open_store
 
 U_COLUMNS = ("ux_m", "uy_m", "uz_m")
@@ -120,10 +120,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.robust and args.exclude_outliers:
         raise InputError("choose one of --robust and --exclude-outliers")
     settings = _settings(args)
-    from daq.nightly.promotion import PromotionPolicy
-    from daq.nightly.run import Progress, calibrate_and_promote  # pulls in scipy; only this command needs it
-
     from calibrate.report import cost_unit
+    from daq.nightly.promotion import PromotionPolicy
+    from daq.nightly.run import (  # pulls in scipy; only this command needs it
+        Progress,
+        calibrate_and_promote,
+    )
 
     progress = Progress(f"{args.method} fit", enabled=False if args.json else None,
                         unit=cost_unit(args.weighting, args.prior))

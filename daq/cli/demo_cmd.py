@@ -204,16 +204,16 @@ def format_verification_table(nominal: dict, calibrated: dict) -> str:
 def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = False,
              stream: TextIO | None = None) -> int:
     """Run the demo; returns the exit code (that of the nightly calibration)."""
+    from calibrate.simulate import capture_plan
+    from daq.cli.nightly_cmds import format_comparison as format_method_comparison
     from daq.nightly.compare import compare_methods
     from daq.nightly.publish import build_report
-    from daq.cli.nightly_cmds import format_comparison as format_method_comparison
-    from daq.service.ipc import DaemonClient
     from daq.nightly.run import calibrate_and_promote, pose_arrays
+    from daq.nightly.verify import verify_calibration
+    from daq.service.capture import verification_plan
+    from daq.service.ipc import DaemonClient
     from daq.settings import Settings
     from daq.store.storage import open_store
-    from calibrate.simulate import capture_plan
-    from daq.service.capture import verification_plan
-    from daq.nightly.verify import verify_calibration
     from firmware_sim.board import SimulatedBoard
 
     stream = stream or sys.stdout

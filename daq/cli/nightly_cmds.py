@@ -22,14 +22,14 @@ import numpy as np
 
 from calibrate.errors import CalibrationError, InputError
 from calibrate.params import PARAM_SETS
-from daq.store.export import FORMATS, export_calibration
 from daq.cli.data_cmds import add_model_options
-from daq.store.files import write_atomic
-from daq.numbers import id_arg, int_arg
-from daq.settings import DB_HELP, Settings, load_settings
 from daq.nightly.compare import compare_methods
 from daq.nightly.measure import measurement
 from daq.nightly.publish import build_report
+from daq.numbers import id_arg, int_arg
+from daq.settings import DB_HELP, Settings, load_settings
+from daq.store.export import FORMATS, export_calibration
+from daq.store.files import write_atomic
 from daq.store.storage import Store, StoredCalibration, open_store
 
 MEASURE_WAIT_S = 5.0

@@ -306,8 +306,14 @@ class FrameParser:
     """
 
     __slots__ = (
-        "_buf", "_lenient", "crc_errors", "bad_length", "unknown_type", "truncated", "dropped_bytes",
+        "_buf",
+        "_lenient",
+        "bad_length",
+        "crc_errors",
+        "dropped_bytes",
         "frames",
+        "truncated",
+        "unknown_type",
     )
 
     def __init__(self, lenient: bool = False) -> None:

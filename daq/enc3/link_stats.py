@@ -18,7 +18,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
 
-from daq.enc3.codec import FLAG_OVERRUN, INVALID_REASONS, EncoderWord, FrameParser, Sample, SampleFlags
+from daq.enc3.codec import (
+    FLAG_OVERRUN,
+    INVALID_REASONS,
+    EncoderWord,
+    FrameParser,
+    Sample,
+    SampleFlags,
+)
 
 SEQ_MODULO = 1 << 16
 
@@ -91,7 +98,7 @@ class LinkStats:
     overruns: int = 0
     invalid_readings: int = 0
     invalid_by_reason: dict[str, int] = field(
-        default_factory=lambda: {r: 0 for r in INVALID_REASONS}
+        default_factory=lambda: dict.fromkeys(INVALID_REASONS, 0)
     )
     magnet_warnings: int = 0
     board_resets: int = 0

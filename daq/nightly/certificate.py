@@ -23,7 +23,12 @@ from calibrate.errors import InputError
 from calibrate.params import PARAM_NAMES, PARAM_UNITS
 from calibrate.report import cost_in_words
 from calibrate.station import StationConfig
-from calibrate.verification import PlateUncertainty, VerificationConfig, correlation_matrix, plate_uncertainty
+from calibrate.verification import (
+    PlateUncertainty,
+    VerificationConfig,
+    correlation_matrix,
+    plate_uncertainty,
+)
 from daq.nightly.verify import describe_point, verification_poses, verify_calibration
 
 CERTIFICATE_PLOTS = ("verification_length.png", "verification_articulation.png", "uncertainty_map.png",

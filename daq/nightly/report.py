@@ -34,8 +34,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from calibrate.errors import InputError
 from calibrate.arm import ArmModel
+from calibrate.errors import InputError
 from calibrate.metrics import rms_per_axis_m as rms_m  # Eq. 5 per axis
 from calibrate.params import PARAM_NAMES, PARAM_UNITS, nominal_vector
 from calibrate.report import cost_in_words, cost_unit_label

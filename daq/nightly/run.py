@@ -31,7 +31,6 @@ Outcome and exit code (for a scheduler)::
 from __future__ import annotations
 
 import dataclasses
-
 import sys
 import time
 from collections.abc import Callable
@@ -40,12 +39,12 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from calibrate.report import cost_unit_label
 from calibrate.errors import CalibrationError, InputError
 from calibrate.json_safe import json_safe
 from calibrate.metrics import evaluate_params
 from calibrate.params import nominal_vector
 from calibrate.readiness import MIN_POSES_TO_FIT
+from calibrate.report import cost_unit_label
 from calibrate.station import StationConfig, target_problem
 from daq.nightly.promotion import (
     ActiveEvaluation,

@@ -20,9 +20,9 @@ from typing import Any
 
 import numpy as np
 
+from calibrate.arm import ArmModel
 from calibrate.errors import InputError
 from calibrate.ik import ELBOWS
-from calibrate.arm import ArmModel
 from calibrate.readiness import calibration_readiness
 from calibrate.station import Plate, PlateHole, StationConfig, all_holes, plate_hole
 
@@ -414,7 +414,7 @@ def suggest_next(station: StationConfig, taken: Sequence[Tag], n: int = 5) -> li
     xy = np.array([(h.x_m, h.y_m) for h in holes])
     index = {h.label: i for i, h in enumerate(holes)}
     cells = [(float(h), e) for h in plate.heights_mm for e in ELBOWS]
-    count = {c: 0 for c in cells}
+    count = dict.fromkeys(cells, 0)
     used: dict[tuple[float, str], set[str]] = {c: set() for c in cells}
     points: list[int] = []
     for label, h, e in taken:
@@ -438,7 +438,7 @@ def suggest_next(station: StationConfig, taken: Sequence[Tag], n: int = 5) -> li
             f"{count[cell]} pose(s) so far at {cell[0]:g} mm with the elbow {cell[1]}; "
             f"{d[k] * 1e3:.0f} mm from the nearest hole taken"
             if points
-            else f"no pose yet; a corner of the plate"
+            else "no pose yet; a corner of the plate"
         )
         out.append(Suggestion(holes[k].label, cell[0], cell[1], why))
         count[cell] += 1

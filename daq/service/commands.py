@@ -43,8 +43,20 @@ from calibrate.readiness import calibration_readiness
 from daq.service import capture
 from daq.service.planning import plan_dict, plan_for_store
 from daq.service.requests import (
-    MAX_SUBSCRIBE_HZ, MIN_SUBSCRIBE_HZ, CancelRequest, CaptureRequest, EndRequest, LatestRequest, ListRequest,
-    NextRequest, PlanRequest, Request, SessionRequest, StatusRequest, SubscribeRequest, UndoRequest,
+    MAX_SUBSCRIBE_HZ,
+    MIN_SUBSCRIBE_HZ,
+    CancelRequest,
+    CaptureRequest,
+    EndRequest,
+    LatestRequest,
+    ListRequest,
+    NextRequest,
+    PlanRequest,
+    Request,
+    SessionRequest,
+    StatusRequest,
+    SubscribeRequest,
+    UndoRequest,
 )
 from daq.settings import Settings
 from daq.store.storage import PoseRecord, Store, open_store
@@ -178,7 +190,7 @@ class StationService:
         """Open the board and start its stream (readings go to the window)."""
         factory = self._driver_factory
         if factory is None:
-            from daq.board.driver import BoardDriver as factory  # noqa: N813
+            from daq.board.driver import BoardDriver as factory
         self.driver = factory(
             self.settings.port, baud=self.settings.baud,
             rate_hz=self.settings.rate_hz, on_sample=self.on_reading, on_event=self.on_board_event,

@@ -44,8 +44,9 @@ import stat
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any
 
 from calibrate.errors import ArmcalError, ConfigError, InputError, StorageError, TransportError
 from calibrate.json_safe import json_safe
@@ -551,7 +552,7 @@ class Daemon:
                 break
             try:
                 conn, _ = listener.accept()
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError:
                 break

@@ -144,7 +144,7 @@ class DaemonClient:
         except FileNotFoundError as err:
             sock.close()
             raise DaemonNotRunning(self.socket_path) from err
-        except (ConnectionRefusedError, socket.timeout) as err:
+        except (TimeoutError, ConnectionRefusedError) as err:
             sock.close()
             if self.socket_path.is_dir():
                 raise DaemonNotRunning(self.socket_path, "it is a folder, not a socket") from err
@@ -191,7 +191,7 @@ class DaemonClient:
         assert self._file is not None
         try:
             line = self._file.readline(MAX_LINE_BYTES)
-        except socket.timeout as err:
+        except TimeoutError as err:
             raise TransportError(f"the daemon at {self.socket_path} did not answer in time") from err
         except OSError as err:
             raise TransportError(f"lost the daemon at {self.socket_path}: {err}") from err

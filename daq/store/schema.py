@@ -12,7 +12,6 @@ from functools import cached_property
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
-
 from pydantic import BaseModel, ConfigDict, Field
 from sqlite_utils import Database
 from sqlite_utils.migrations import Migrations

@@ -71,8 +71,8 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import AbstractContextManager, contextmanager
-from pathlib import Path
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal
 
 from sqlite_utils import Database
@@ -81,7 +81,13 @@ from calibrate.errors import DatabaseGone, InputError, StorageError
 from calibrate.json_safe import json_safe
 from calibrate.params import PARAM_NAMES
 from daq.store.schema import (
-    POSE_COLUMNS, PoseRecord, StoredCalibration, StoredPose, StoredSession, StoredVerification, migrations,
+    POSE_COLUMNS,
+    PoseRecord,
+    StoredCalibration,
+    StoredPose,
+    StoredSession,
+    StoredVerification,
+    migrations,
 )
 from daq.timestamps import utc_now
 
@@ -504,7 +510,7 @@ class Store:
         sql = "SELECT * FROM poses" + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY id"
         return [StoredPose(**r) for r in self._query(sql, params)]
 
-    def pose_columns(self, include_excluded: bool = False, purpose: str | None = "calibration") -> "PoseColumns":
+    def pose_columns(self, include_excluded: bool = False, purpose: str | None = "calibration") -> PoseColumns:
         """The poses a fit needs, as columns (id order; the same selection as
         :meth:`poses`): far lighter than :meth:`poses` for a large database
         (100,000 poses: tens of MB, not hundreds)."""
@@ -709,9 +715,9 @@ class PoseColumns:
     elbows: tuple
 
     def __len__(self) -> int:
-        return int(len(self.ids))
+        return len(self.ids)
 
-    def without(self, pose_ids) -> "PoseColumns":
+    def without(self, pose_ids) -> PoseColumns:
         """The same columns less the poses ``pose_ids``."""
         import numpy as np
 

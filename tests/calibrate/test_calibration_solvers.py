@@ -13,7 +13,12 @@ import pytest
 
 from calibrate.errors import CalibrationError, InputError
 from calibrate.fit import (
-    METHODS, CalibrationReport, evaluate_params, predict_tip_m, run_calibration, tip_uncertainty_m,
+    METHODS,
+    CalibrationReport,
+    evaluate_params,
+    predict_tip_m,
+    run_calibration,
+    tip_uncertainty_m,
 )
 from calibrate.params import INDEX, ZERO, nominal_vector
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses

@@ -105,7 +105,8 @@ def test_jitter_moves_readings():
     assert np.max(np.abs(c0 - c1)) < 20
 
 
-from hypothesis import given, settings, strategies as st  # noqa: E402
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st
 
 
 @settings(max_examples=40, deadline=None)

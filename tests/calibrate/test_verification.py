@@ -10,7 +10,13 @@ from calibrate.params import nominal_vector
 from calibrate.simulate import perturbed_arm, simulate_poses
 from calibrate.station import StationConfig, plate_hole
 from calibrate.verification import (
-    Point, VerificationConfig, articulation_test, artefact_uncertainty_mm, length_test, verify, verify_model,
+    Point,
+    VerificationConfig,
+    artefact_uncertainty_mm,
+    articulation_test,
+    length_test,
+    verify,
+    verify_model,
     worse_beyond_uncertainty,
 )
 from daq.service.capture import plan_remaining, verification_plan

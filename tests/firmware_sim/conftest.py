@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import pytest
+from sim_client import Client
 
 from firmware_sim.board import SimulatedBoard
-from sim_client import Client
 
 
 @pytest.fixture

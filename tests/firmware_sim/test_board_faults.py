@@ -7,13 +7,24 @@ import time
 
 import pytest
 import serial
-
-from calibrate.errors import InputError
 from sim_client import Client
 from support import wait_for
+
+from calibrate.errors import InputError
 from daq.enc3.codec import (
-    Ack, AckStatus, Boot, BootReason, EncoderWord, FrameParser, FrameType, Ident, Info, Read,
-    Sample, Start, Stop,
+    Ack,
+    AckStatus,
+    Boot,
+    BootReason,
+    EncoderWord,
+    FrameParser,
+    FrameType,
+    Ident,
+    Info,
+    Read,
+    Sample,
+    Start,
+    Stop,
 )
 from firmware_sim import corrupt
 from firmware_sim.board import SimulatedBoard

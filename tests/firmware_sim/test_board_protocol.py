@@ -7,10 +7,20 @@ import struct
 import time
 
 import pytest
-
 from sim_client import Client
+
 from daq.enc3.codec import (
-    Ack, AckStatus, Boot, FrameType, Ident, Info, Read, Sample, Start, Stop, encode_frame,
+    Ack,
+    AckStatus,
+    Boot,
+    FrameType,
+    Ident,
+    Info,
+    Read,
+    Sample,
+    Start,
+    Stop,
+    encode_frame,
 )
 from firmware_sim.board import SimulatedBoard
 

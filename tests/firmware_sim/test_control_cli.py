@@ -11,9 +11,9 @@ import sys
 import threading
 
 import pytest
+from sim_client import Client
 
 from calibrate.errors import TransportError
-from sim_client import Client
 from daq.enc3.codec import EncoderWord, Ident, Info, Read, Sample
 from firmware_sim.board import SimulatedBoard
 from firmware_sim.control import send

@@ -13,11 +13,22 @@ import pytest
 
 from calibrate.errors import BoardTimeout, ProtocolError
 from daq.board.session import QUIET_FLUSH_S, Command, Event, Session
-from daq.enc3.link_stats import Reading
 from daq.enc3.codec import (
-    FLAG_STREAMED, Ack, AckStatus, Boot, BootReason, FrameType, Ident, Info, Read, Sample, Start,
-    Stop, encode_word,
+    FLAG_STREAMED,
+    Ack,
+    AckStatus,
+    Boot,
+    BootReason,
+    FrameType,
+    Ident,
+    Info,
+    Read,
+    Sample,
+    Start,
+    Stop,
+    encode_word,
 )
+from daq.enc3.link_stats import Reading
 
 INFO = Info(1, 1, 4, 3, 10, "FAKE0001", 500)
 ACK_S = 0.5

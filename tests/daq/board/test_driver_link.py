@@ -7,11 +7,10 @@ from hypothesis import strategies as st
 
 from calibrate.arm import ArmModel
 from calibrate.kinematics import counts_to_angles_deg
-from calibrate.station import StationConfig
+from calibrate.station import EncoderMounting, StationConfig
 from daq.cli.board_cmds import display_angles_deg
-from calibrate.station import EncoderMounting
-from daq.enc3.link_stats import LinkTracker
 from daq.enc3.codec import Sample, encode_word
+from daq.enc3.link_stats import LinkTracker
 
 
 def sample(seq, counts=(512, 512, 512), flags=1, **bad):

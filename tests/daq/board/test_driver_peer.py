@@ -12,18 +12,27 @@ from __future__ import annotations
 import os
 import socket
 import threading
-import tty
 import time
+import tty
 
 import pytest
 
 from calibrate.arm import ArmModel
-from calibrate.station import StationConfig
-from daq.cli.board_cmds import display_angles_deg
 from calibrate.errors import BoardTimeout, InputError, ProtocolError, TransportError
+from calibrate.station import StationConfig
 from daq.board.driver import BoardDriver
+from daq.cli.board_cmds import display_angles_deg
 from daq.enc3.codec import (
-    Ack, FrameParser, FrameType, Ident, Info, Read, Sample, Start, Stop, encode_word,
+    Ack,
+    FrameParser,
+    FrameType,
+    Ident,
+    Info,
+    Read,
+    Sample,
+    Start,
+    Stop,
+    encode_word,
 )
 
 
@@ -177,9 +186,8 @@ def test_wrong_board_is_a_protocol_error(pty_peer, info):
 @pytest.mark.timeout(20)
 def test_rate_above_board_max_is_refused_before_sending(pty_peer):
     path, peer = pty_peer()
-    with BoardDriver(path) as drv:
-        with pytest.raises(InputError, match="500"):
-            drv.start(2000)
+    with BoardDriver(path) as drv, pytest.raises(InputError, match="500"):
+        drv.start(2000)
     assert not any(isinstance(c, Start) for c in peer.commands)
 
 
@@ -226,9 +234,8 @@ def test_permission_message_mentions_dialout():
 @pytest.mark.timeout(20)
 def test_busy_port_is_reported(pty_peer):
     path, _ = pty_peer()
-    with BoardDriver(path):
-        with pytest.raises(TransportError, match="in use"):
-            BoardDriver(path).open()
+    with BoardDriver(path), pytest.raises(TransportError, match="in use"):
+        BoardDriver(path).open()
 
 
 @pytest.mark.timeout(20)

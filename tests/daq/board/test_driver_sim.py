@@ -15,9 +15,9 @@ import pytest
 from support import wait_for
 
 from calibrate.arm import ArmModel
-from daq.cli.board_cmds import display_angles_deg
 from calibrate.kinematics import counts_to_angles_deg
 from daq.board.driver import BoardDriver
+from daq.cli.board_cmds import display_angles_deg
 from daq.enc3.codec import BootReason
 
 board_mod = pytest.importorskip("firmware_sim.board")

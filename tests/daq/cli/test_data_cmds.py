@@ -359,7 +359,7 @@ def test_calibrate_json_stores_and_activates(imported_db, capsys):
     # stdout is the JSON object; stderr is the one summary line for the journal
     assert rc == 0 and _one_line(err).startswith("armcal calibrate: calibration ")
     result = json.loads(out)
-    assert CONTRACT_KEYS <= set(result)
+    assert set(result) >= CONTRACT_KEYS
     assert result["method"] == "lm" and result["params"] == "full" and result["n_poses"] == 29
     assert len(result["rms_nominal_m"]) == 3 and len(result["improvement_pct"]) == 3
     assert result["sum_rms_estimated_m"] < result["sum_rms_nominal_m"]
@@ -418,7 +418,7 @@ def test_calibrate_through_the_console_script(imported_db, tmp_path, sim):
     r = _armcal("calibrate", "--db", imported_db, "--json")
     assert r.returncode == 0, r.stderr
     result = json.loads(r.stdout)
-    assert CONTRACT_KEYS <= set(result)
+    assert set(result) >= CONTRACT_KEYS
     # the stored calibration is then the one predict uses
     _, _, counts, _ = sim
     path = _counts_csv(tmp_path / "c.csv", counts[:4])

@@ -7,7 +7,8 @@ import pwd
 import pytest
 
 from calibrate.errors import InputError
-from daq.cli import armcal_version as package_version, main
+from daq.cli import armcal_version as package_version
+from daq.cli import main
 from daq.cli.station_cmds import udev_line
 from daq.settings import default_operator, load_settings
 

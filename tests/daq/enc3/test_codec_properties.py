@@ -10,8 +10,21 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from daq.enc3.codec import (
-    MAX_PAYLOAD, SOF, Ack, Boot, EncoderWord, FrameParser, Ident, Info, Read, Sample, Start,
-    Stop, decode_frame, encode_frame, encode_word,
+    MAX_PAYLOAD,
+    SOF,
+    Ack,
+    Boot,
+    EncoderWord,
+    FrameParser,
+    Ident,
+    Info,
+    Read,
+    Sample,
+    Start,
+    Stop,
+    decode_frame,
+    encode_frame,
+    encode_word,
 )
 
 u8 = st.integers(0, 0xFF)

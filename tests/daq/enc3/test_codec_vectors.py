@@ -3,8 +3,19 @@
 import pytest
 
 from daq.enc3.codec import (
-    Ack, Boot, EncoderWord, FrameParser, Ident, Info, Read, Sample, Start, Stop, crc16,
-    decode_frame, encode_word,
+    Ack,
+    Boot,
+    EncoderWord,
+    FrameParser,
+    Ident,
+    Info,
+    Read,
+    Sample,
+    Start,
+    Stop,
+    crc16,
+    decode_frame,
+    encode_word,
 )
 
 VECTORS = [

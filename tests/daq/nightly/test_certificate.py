@@ -11,10 +11,10 @@ from matplotlib.image import imread
 
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig
-from daq.service.capture import verification_plan
-from daq.nightly.certificate import CERTIFICATE_PLOTS, _id_ranges
 from daq.cli import armcal_version, main
+from daq.nightly.certificate import CERTIFICATE_PLOTS, _id_ranges
 from daq.nightly.run import calibrate_and_promote
+from daq.service.capture import verification_plan
 from daq.store.storage import PoseRecord, open_store
 
 STATION = StationConfig()

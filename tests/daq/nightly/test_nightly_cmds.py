@@ -15,8 +15,8 @@ from calibrate.errors import CalibrationError
 from calibrate.params import INDEX, PARAM_NAMES
 from calibrate.station import StationConfig
 from daq.cli import main
-from daq.store.export import read_export
 from daq.nightly.run import calibrate_and_promote
+from daq.store.export import read_export
 from daq.store.storage import PoseRecord, open_store
 
 STATION = StationConfig()

@@ -5,9 +5,9 @@ import pytest
 
 from calibrate.params import PARAM_NAMES
 from daq.nightly.promotion import (
+    REMEDIES,
     ActiveEvaluation,
     Outlier,
-    REMEDIES,
     PromotionPolicy,
     decide_promotion,
     find_outliers,

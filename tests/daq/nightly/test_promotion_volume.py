@@ -17,8 +17,13 @@ from calibrate.params import nominal_vector
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig
 from calibrate.volume import working_volume
+from daq.nightly.promotion import (
+    ActiveEvaluation,
+    PromotionPolicy,
+    decide_promotion,
+    report_identified,
+)
 from daq.nightly.run import sum_rms_m
-from daq.nightly.promotion import ActiveEvaluation, PromotionPolicy, decide_promotion, report_identified
 
 STATION = StationConfig()
 NOMINAL = nominal_vector(STATION)

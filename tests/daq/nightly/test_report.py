@@ -12,8 +12,8 @@ from support import pose_db
 from calibrate.params import PARAM_NAMES
 from calibrate.station import StationConfig
 from daq.cli import main
-from daq.nightly.run import calibrate_and_promote
 from daq.nightly.report import PLOT_FILES
+from daq.nightly.run import calibrate_and_promote
 from daq.store.storage import open_store
 
 STATION = StationConfig()

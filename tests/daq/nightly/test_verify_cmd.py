@@ -10,10 +10,10 @@ from sqlite_utils import Database
 
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig
-from daq.service.capture import verification_plan
 from daq.cli import main
-from daq.nightly.run import calibrate_and_promote
 from daq.nightly.promotion import decide_promotion
+from daq.nightly.run import calibrate_and_promote
+from daq.service.capture import verification_plan
 from daq.store.schema import migrations
 from daq.store.storage import PoseRecord, open_store
 

@@ -11,8 +11,8 @@ from calibrate.errors import InputError
 from calibrate.params import nominal_vector
 from calibrate.simulate import perturbed_arm, simulate_poses
 from calibrate.station import StationConfig, all_holes, plate_hole
-from daq.service import capture
 from daq.enc3.codec import encode_word
+from daq.service import capture
 from daq.settings import Settings
 
 STATION = StationConfig()

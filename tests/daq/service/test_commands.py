@@ -22,7 +22,12 @@ from calibrate.errors import InputError
 from daq.enc3.link_stats import Reading
 from daq.service import commands, daemon
 from daq.service.commands import (
-    COMMANDS, CancelPending, CaptureJob, ClientFigures, StationService, Stream,
+    COMMANDS,
+    CancelPending,
+    CaptureJob,
+    ClientFigures,
+    StationService,
+    Stream,
 )
 from daq.service.requests import MAX_SUBSCRIBE_HZ, MIN_SUBSCRIBE_HZ, MODELS, parse_request
 from daq.settings import Settings

@@ -18,12 +18,11 @@ import pytest
 from daemon_support import ARMCAL, move_to, running_daemon, settings_for, sim_board
 from support import wait_for
 
-from calibrate.errors import TransportError
+from calibrate.errors import CaptureRefused, TransportError
 from calibrate.station import plate_hole
-from daq.service.daemon import Daemon
-from calibrate.errors import CaptureRefused
-from daq.service.ipc import DaemonClient
 from daq.enc3.codec import BootReason, EncoderWord
+from daq.service.daemon import Daemon
+from daq.service.ipc import DaemonClient
 from daq.store.storage import open_store
 from firmware_sim.board import Fault
 

@@ -17,12 +17,18 @@ import subprocess
 
 import pytest
 from daemon_support import (
-    ARMCAL, move_to, running_daemon, serve_process, settings_for, sim_board, wait_for, wait_for_socket,
+    ARMCAL,
+    move_to,
+    running_daemon,
+    serve_process,
+    settings_for,
+    sim_board,
+    wait_for,
+    wait_for_socket,
 )
 
-from calibrate.errors import InputError, TransportError
+from calibrate.errors import CaptureRefused, InputError, TransportError
 from daq.service.daemon import Daemon
-from calibrate.errors import CaptureRefused
 from daq.service.ipc import DaemonClient
 from daq.store.storage import open_store
 

@@ -9,14 +9,14 @@ import sys
 import textwrap
 import threading
 import time
+from datetime import UTC
 
 import numpy as np
 import pytest
+from sqlite_utils import Database
 
 from calibrate.errors import InputError, StorageError
 from calibrate.params import PARAM_NAMES
-from sqlite_utils import Database
-
 from daq.store.storage import PoseRecord, migrations, open_store
 
 
@@ -257,11 +257,10 @@ def test_non_finite_report_numbers_are_stored_as_null(store):
 
 def test_transaction_groups_calls_all_or_nothing(store):
     pid = store.add_pose(_pose(1))
-    with pytest.raises(RuntimeError):
-        with store.transaction():
-            store.exclude_pose(pid, "outlier")
-            _calibrate(store, True)
-            raise RuntimeError("the fit was refused after all")
+    with pytest.raises(RuntimeError), store.transaction():
+        store.exclude_pose(pid, "outlier")
+        _calibrate(store, True)
+        raise RuntimeError("the fit was refused after all")
     assert not store.pose(pid).excluded and store.calibrations() == []
     with store.transaction():
         store.exclude_pose(pid, "outlier")
@@ -303,7 +302,7 @@ def test_the_database_lives_in_the_data_directory_unless_the_config_env_or_db_fl
 
 
 def test_every_stored_time_has_one_format_and_older_rows_still_read(store):
-    from datetime import datetime, timezone
+    from datetime import datetime
 
     from daq.timestamps import utc_now
 
@@ -312,8 +311,8 @@ def test_every_stored_time_has_one_format_and_older_rows_still_read(store):
     old = store.add_pose(_pose(2, host_utc="2026-01-01T00:00:00.000001+00:00"))  # as older rows hold it
     pose = store.pose(new)
     for text in (pose.host_utc, pose.created_utc, pose.excluded_utc):
-        assert text.endswith("Z") and datetime.fromisoformat(text).tzinfo == timezone.utc
-    assert datetime.fromisoformat(store.pose(old).host_utc) == datetime(2026, 1, 1, 0, 0, 0, 1, timezone.utc)
+        assert text.endswith("Z") and datetime.fromisoformat(text).tzinfo == UTC
+    assert datetime.fromisoformat(store.pose(old).host_utc) == datetime(2026, 1, 1, 0, 0, 0, 1, UTC)
 
 
 def test_a_calibration_stored_in_the_old_shape_loads_typed(store):

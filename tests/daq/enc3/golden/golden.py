@@ -20,8 +20,8 @@ from pathlib import Path
 from calibrate.arm import ArmModel
 from calibrate.station import StationConfig
 from daq.cli.board_cmds import display_angles_deg
-from daq.enc3.link_stats import LinkTracker
 from daq.enc3.codec import Ack, Boot, FrameParser, Info, Sample
+from daq.enc3.link_stats import LinkTracker
 
 HERE = Path(__file__).parent
 

@@ -17,10 +17,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[4]))
 
-import serial  # noqa: E402
+import serial
+from golden import HERE, ranges, replay, write_log
 
-from daq.enc3.codec import Ack, BootReason, Ident, Sample, Start, Stop, encode_word  # noqa: E402
-from golden import HERE, ranges, replay, write_log  # noqa: E402
+from daq.enc3.codec import Ack, BootReason, Ident, Sample, Start, Stop, encode_word
 
 SPEC_VECTORS = [
     "a5 11 0f 01 01 04 03 0a 45 4e 43 33 2d 30 34 32 f4 01 b5 b1",
@@ -50,7 +50,7 @@ def hand_wrap_and_truncation() -> None:
     rng = random.Random(5)
     frames = []
     seqs = []
-    for i, seq in enumerate(list(range(65530, 65536)) + list(range(0, 6))):
+    for i, seq in enumerate(list(range(65530, 65536)) + list(range(6))):
         words = (encode_word(100 + i), encode_word(512), encode_word(1000))
         frames.append(Sample(seq, (0xFFFFFF00 + i * 5000) & 0xFFFFFFFF, 1, words).encode())
         seqs.append(seq)

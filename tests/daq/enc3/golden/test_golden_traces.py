@@ -9,7 +9,6 @@ was injected) must hold.  Regenerate with ``python3 tests/daq/enc3/golden/record
 import json
 
 import pytest
-
 from golden import read_log, replay, traces
 
 TRACES = traces()
