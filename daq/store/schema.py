@@ -98,6 +98,7 @@ class StoredSession(_Row):
     source: Literal["capture", "import"]
     source_file: str | None = None  # import: the file's name as given
     source_sha256: str | None = None  # import: SHA-256 of the file's bytes
+    temperature_c: float | None = None  # the room (or arm) temperature at capture, deg C, as entered
 
 
 class StoredVerification(_Row):
@@ -133,6 +134,10 @@ class StoredCalibration(_Row):
     promoted_reason: str | None
     activated_utc: str | None
     station_json: str | None
+    released_by: str | None = None  # the person who released it (promote = "release"), or None
+    released_utc: str | None = None
+    revoked_by: str | None = None  # the person who revoked that release, or None
+    revoked_utc: str | None = None
 
     @property
     def values_by_name(self) -> dict[str, float]:
@@ -234,6 +239,40 @@ class StoredCalibration(_Row):
     @property
     def identified_combinations(self) -> tuple[str, ...]:
         return tuple(self.report.get("identified_combinations") or ())
+
+
+class StoredAudit(_Row):
+    """One row of the audit trail: who did what to which calibration or pose, when and why.
+
+    ``action`` is a short word: ``activate`` (a calibration made the active one,
+    by a promotion, a rollback or a release), ``release`` (a person released a
+    calibration), ``revoke`` (a person withdrew a release), ``exclude`` and
+    ``include`` (a pose taken out of, or put back into, the fits).
+    ``calibration_from`` and ``calibration_to`` are the active calibration
+    before and after (None: none, or not a change of the active one);
+    ``detail`` holds whatever else the action records.
+    """
+
+    id: int
+    utc: str
+    actor: str | None
+    action: str
+    calibration_from: int | None = None
+    calibration_to: int | None = None
+    pose_id: int | None = None
+    reason: str | None = None
+    detail: dict[str, Any] = Field(default_factory=dict)
+
+
+class StoredCertificate(_Row):
+    """A certificate number: one of the station's sequence, issued for one calibration
+    (None: the nominal arm) and the verification it reports."""
+
+    number: int
+    issued_utc: str
+    calibration_id: int | None
+    verification_id: int | None
+    simulated: bool
 
 
 POSE_COLUMNS: tuple[str, ...] = tuple(PoseRecord.model_fields)  # what a writer supplies
@@ -353,3 +392,47 @@ def m003_verification(db: Database) -> None:
         )"""
     )
     db.execute("CREATE INDEX idx_verifications_calibration ON verifications(calibration_id)")
+
+
+@migrations()
+def m006_lab_records(db: Database) -> None:
+    """What a calibration lab keeps: the audit trail (activations, releases, revokes, pose
+    exclusions), who released a calibration, the temperature of a session and the
+    station's certificate numbers."""
+    db.execute(
+        """CREATE TABLE audit (
+            id INTEGER PRIMARY KEY,
+            utc TEXT NOT NULL,
+            actor TEXT,
+            action TEXT NOT NULL,
+            calibration_from INTEGER REFERENCES calibrations(id),
+            calibration_to INTEGER REFERENCES calibrations(id),
+            pose_id INTEGER REFERENCES poses(id),
+            reason TEXT,
+            detail_json TEXT NOT NULL DEFAULT '{}'
+        )"""
+    )
+    db.execute("CREATE INDEX idx_audit_calibration_to ON audit(calibration_to)")
+    db.execute("CREATE INDEX idx_audit_pose ON audit(pose_id)")
+    db.execute(
+        """CREATE TRIGGER audit_never_deleted BEFORE DELETE ON audit
+           BEGIN SELECT RAISE(ABORT, 'the audit trail is never deleted'); END"""
+    )
+    db.execute(
+        """CREATE TRIGGER audit_never_changed BEFORE UPDATE ON audit
+           BEGIN SELECT RAISE(ABORT, 'the audit trail is never changed'); END"""
+    )
+    db.execute("ALTER TABLE calibrations ADD COLUMN released_by TEXT")
+    db.execute("ALTER TABLE calibrations ADD COLUMN released_utc TEXT")
+    db.execute("ALTER TABLE calibrations ADD COLUMN revoked_by TEXT")
+    db.execute("ALTER TABLE calibrations ADD COLUMN revoked_utc TEXT")
+    db.execute("ALTER TABLE sessions ADD COLUMN temperature_c REAL")
+    db.execute(
+        """CREATE TABLE certificates (
+            number INTEGER PRIMARY KEY,
+            issued_utc TEXT NOT NULL,
+            calibration_id INTEGER REFERENCES calibrations(id),
+            verification_id INTEGER REFERENCES verifications(id),
+            simulated INTEGER NOT NULL CHECK (simulated IN (0, 1))
+        )"""
+    )

@@ -43,8 +43,13 @@ API (rows are frozen pydantic models)::
     store.calibrations() -> list[StoredCalibration]   # oldest first
     store.calibration(cid) -> StoredCalibration
     store.active_calibration() -> StoredCalibration | None
-    store.set_active(cid, reason="rollback")       # exactly one row is active
+    store.set_active(cid, reason="rollback", actor="ana")
+                                                   # exactly one row is active; an audit row
     store.activations() -> list[dict]              # history of set_active
+    aid = store.add_audit("exclude", actor="ana", pose_id=12, reason="probe slipped",
+                          calibration_from=None, calibration_to=None, detail={...})
+    store.audit(action=None, calibration_id=None, pose_id=None) -> list[StoredAudit]
+                                                   # oldest first; the trail is never changed
     vid = store.add_verification(result_dict, calibration_id=None, source="verify")
     store.verifications(calibration_id=...) -> list[StoredVerification]  # oldest first
     store.last_verifications() -> dict[calibration id or None, StoredVerification]
@@ -83,6 +88,7 @@ from calibrate.params import PARAM_NAMES
 from daq.store.schema import (
     POSE_COLUMNS,
     PoseRecord,
+    StoredAudit,
     StoredCalibration,
     StoredPose,
     StoredSession,
@@ -92,7 +98,7 @@ from daq.store.schema import (
 from daq.timestamps import utc_now
 
 __all__ = [
-    "BUSY_TIMEOUT_S", "PURPOSES", "PoseRecord", "Store", "StoredCalibration", "StoredPose", "StoredSession",
+    "BUSY_TIMEOUT_S", "PURPOSES", "PoseRecord", "Store", "StoredAudit", "StoredCalibration", "StoredPose", "StoredSession",
     "StoredVerification", "migrations", "open_store",
 ]
 
@@ -607,12 +613,17 @@ class Store:
                 self.set_active(cid, reason=reason)
             return cid
 
-    def set_active(self, calibration_id: int, reason: str | None = None) -> None:
-        """Make this calibration the only active one (promotion or rollback)."""
+    def set_active(self, calibration_id: int, reason: str | None = None, actor: str | None = None) -> None:
+        """Make this calibration the only active one (promotion, rollback or release),
+        and write the switch to the audit trail (``activate``, from the calibration
+        active before to this one, by ``actor``)."""
         with self._write() as conn:
             if not conn.execute("SELECT 1 FROM calibrations WHERE id = ?", (calibration_id,)).fetchone():
                 raise InputError(f"no calibration with id {calibration_id}")
+            before = conn.execute("SELECT id FROM calibrations WHERE active = 1").fetchone()
             now = utc_now()
+            self.add_audit("activate", actor=actor, calibration_from=None if before is None else int(before[0]),
+                           calibration_to=calibration_id, reason=reason, utc=now)
             conn.execute("UPDATE calibrations SET active = 0 WHERE active = 1")
             conn.execute(
                 "UPDATE calibrations SET active = 1, activated_utc = ? WHERE id = ?", (now, calibration_id)
@@ -633,6 +644,8 @@ class Store:
             sum_rms_estimated_m=r["sum_rms_estimated_m"], active=bool(r["active"]),
             promoted=bool(r["promoted"]), promoted_reason=r["promoted_reason"],
             activated_utc=r["activated_utc"], station_json=r["station_json"],
+            released_by=r["released_by"], released_utc=r["released_utc"],
+            revoked_by=r["revoked_by"], revoked_utc=r["revoked_utc"],
         )
 
     def calibrations(self) -> list[StoredCalibration]:
@@ -655,6 +668,81 @@ class Store:
         """The history of :meth:`set_active`, oldest first."""
         return self._query("SELECT * FROM activations ORDER BY id")
 
+
+    # -- the audit trail
+
+    def add_audit(
+        self,
+        action: str,
+        *,
+        actor: str | None = None,
+        calibration_from: int | None = None,
+        calibration_to: int | None = None,
+        pose_id: int | None = None,
+        reason: str | None = None,
+        detail: dict[str, Any] | None = None,
+        utc: str | None = None,
+    ) -> int:
+        """Append a row to the audit trail; returns its id.
+
+        Inside :meth:`transaction` it is part of the change it records (both
+        are stored, or neither).
+
+        Parameters
+        ----------
+        action : str
+            A short lowercase word: ``activate``, ``release``, ``revoke``,
+            ``exclude``, ``include``, ...
+        actor : str, optional
+            Who did it (a person's name, or the job that did it).
+        calibration_from, calibration_to : int, optional
+            The calibration active before and after (or the one concerned).
+        pose_id : int, optional
+            The pose concerned.
+        reason : str, optional
+            Why, in the actor's words.
+        detail : dict, optional
+            Anything else worth keeping (JSON; non-finite floats as null).
+        utc : str, optional
+            When (default: now).
+        """
+        if not action or not action.replace("_", "").isalpha() or not action.islower() or not action.isascii():
+            raise ValueError(f"audit action must be a short lowercase word, not {action!r}")
+        try:
+            detail_json = json.dumps(json_safe(detail or {}), allow_nan=False)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"audit detail is not JSON-able: {err}") from err
+        with self._write() as conn:
+            cur = conn.execute(
+                "INSERT INTO audit (utc, actor, action, calibration_from, calibration_to, pose_id, reason,"
+                " detail_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (utc or utc_now(), actor, action, calibration_from, calibration_to, pose_id, reason, detail_json),
+            )
+            return int(cur.lastrowid)
+
+    def audit(
+        self, action: str | None = None, calibration_id: int | None = None, pose_id: int | None = None
+    ) -> list[StoredAudit]:
+        """The audit trail, oldest first: all of it, or the rows of one action, of one
+        calibration (as ``calibration_from`` or ``calibration_to``) or of one pose."""
+        where: list[str] = []
+        params: list[Any] = []
+        if action is not None:
+            where.append("action = ?")
+            params.append(action)
+        if calibration_id is not None:
+            where.append("(calibration_from = ? OR calibration_to = ?)")
+            params += [calibration_id, calibration_id]
+        if pose_id is not None:
+            where.append("pose_id = ?")
+            params.append(pose_id)
+        sql = "SELECT * FROM audit" + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY id"
+        return [
+            StoredAudit(id=r["id"], utc=r["utc"], actor=r["actor"], action=r["action"],
+                        calibration_from=r["calibration_from"], calibration_to=r["calibration_to"],
+                        pose_id=r["pose_id"], reason=r["reason"], detail=json.loads(r["detail_json"] or "{}"))
+            for r in self._query(sql, params)
+        ]
 
     # -- verifications
 

@@ -347,3 +347,36 @@ def test_a_partial_calibration_record_has_no_typed_fit(store):
     cal = store.calibration(cid)
     assert cal.fit is None and cal.identified is None and cal.nominal is None and cal.covariance is None
     assert all(np.isnan(cal.std))
+
+
+def test_every_activation_is_an_audit_row_from_the_calibration_before(store):
+    c1 = _calibrate(store, True, 1.0, "first")
+    c2 = _calibrate(store, True, 2.0, "better")
+    store.set_active(c1, reason="rollback", actor="ana")
+    rows = store.audit(action="activate")
+    assert [(r.calibration_from, r.calibration_to, r.reason) for r in rows] == [
+        (None, c1, "first"), (c1, c2, "better"), (c2, c1, "rollback")]
+    assert rows[-1].actor == "ana" and rows[-1].utc.endswith("Z")
+    assert [r.id for r in store.audit(calibration_id=c2)] == [rows[1].id, rows[2].id]
+
+
+def test_the_audit_trail_is_general_typed_and_never_changed(store):
+    pid = store.add_pose(_pose(1))
+    with store.transaction():
+        store.exclude_pose(pid, "probe slipped")
+        aid = store.add_audit("exclude", actor="ana", pose_id=pid, reason="probe slipped",
+                              detail={"session_id": 3, "spread": float("nan")})
+    (row,) = store.audit(pose_id=pid)
+    assert (row.id, row.action, row.actor, row.pose_id, row.reason) == (aid, "exclude", "ana", pid, "probe slipped")
+    assert row.detail == {"session_id": 3, "spread": None}  # JSON has no NaN
+    assert store.audit(action="include") == []
+    for sql in ("DELETE FROM audit", "UPDATE audit SET actor = 'eve'"):
+        with pytest.raises(sqlite3.IntegrityError, match="never"):
+            store.db.conn.execute(sql)
+    with pytest.raises(ValueError, match="lowercase word"):
+        store.add_audit("Drop table")
+    with pytest.raises(RuntimeError), store.transaction():  # part of the change it records
+        store.include_pose(pid)
+        store.add_audit("include", actor="ana", pose_id=pid)
+        raise RuntimeError("refused")
+    assert store.audit(action="include") == [] and store.pose(pid).excluded
