@@ -266,12 +266,13 @@ class StoredAudit(_Row):
 
 class StoredCertificate(_Row):
     """A certificate number: one of the station's sequence, issued for one calibration
-    (None: the nominal arm) and the verification it reports."""
+    (None: the nominal arm) and the verification it reports (the SHA-256 of its
+    result; None: no verification)."""
 
     number: int
     issued_utc: str
     calibration_id: int | None
-    verification_id: int | None
+    verification_sha256: str | None
     simulated: bool
 
 
@@ -432,7 +433,8 @@ def m006_lab_records(db: Database) -> None:
             number INTEGER PRIMARY KEY,
             issued_utc TEXT NOT NULL,
             calibration_id INTEGER REFERENCES calibrations(id),
-            verification_id INTEGER REFERENCES verifications(id),
+            verification_sha256 TEXT,
             simulated INTEGER NOT NULL CHECK (simulated IN (0, 1))
         )"""
     )
+    db.execute("CREATE INDEX idx_certificates_calibration ON certificates(calibration_id)")

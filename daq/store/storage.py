@@ -20,7 +20,7 @@ API (rows are frozen pydantic models)::
 
     store = open_store(path, create=True)          # -> Store; StorageError if unusable
     sid = store.start_session(operator=None, board_serial=None, firmware=None,
-                              station_json=None, source="capture")
+                              station_json=None, source="capture", temperature_c=None)
     store.end_session(sid)
     store.session(sid) -> StoredSession;  store.sessions() -> list[StoredSession]
 
@@ -46,6 +46,12 @@ API (rows are frozen pydantic models)::
     store.set_active(cid, reason="rollback", actor="ana")
                                                    # exactly one row is active; an audit row
     store.activations() -> list[dict]              # history of set_active
+    store.release(cid, by="ana", reason="...")     # a person releases it: active, audit rows
+    store.revoke(by="ana", reason="...", calibration_id=None)
+                                                   # withdraw (default the active one); the one
+                                                   # active before it comes back; -> now active id
+    cert = store.certificate_number(cid, verification_sha256, simulated=False)
+                                                   # -> StoredCertificate: issued once, then reused
     aid = store.add_audit("exclude", actor="ana", pose_id=12, reason="probe slipped",
                           calibration_from=None, calibration_to=None, detail={...})
     store.audit(action=None, calibration_id=None, pose_id=None) -> list[StoredAudit]
@@ -90,6 +96,7 @@ from daq.store.schema import (
     PoseRecord,
     StoredAudit,
     StoredCalibration,
+    StoredCertificate,
     StoredPose,
     StoredSession,
     StoredVerification,
@@ -98,7 +105,7 @@ from daq.store.schema import (
 from daq.timestamps import utc_now
 
 __all__ = [
-    "BUSY_TIMEOUT_S", "PURPOSES", "PoseRecord", "Store", "StoredAudit", "StoredCalibration", "StoredPose", "StoredSession",
+    "BUSY_TIMEOUT_S", "PURPOSES", "PoseRecord", "Store", "StoredAudit", "StoredCalibration", "StoredCertificate", "StoredPose", "StoredSession",
     "StoredVerification", "migrations", "open_store",
 ]
 
@@ -352,15 +359,16 @@ class Store:
         station_json: str | None = None,
         source: Literal["capture", "import"] = "capture",
         started_utc: str | None = None,
+        temperature_c: float | None = None,
     ) -> int:
-        """Record the start of a session and return its id."""
+        """Record the start of a session and return its id (``temperature_c``: at capture, °C)."""
         if source not in ("capture", "import"):
             raise ValueError(f"source must be 'capture' or 'import', not {source!r}")
         with self._write() as conn:
             cur = conn.execute(
-                "INSERT INTO sessions (operator, started_utc, board_serial, firmware, station_json, source)"
-                " VALUES (?, ?, ?, ?, ?, ?)",
-                (operator, started_utc or utc_now(), board_serial, firmware, station_json, source),
+                "INSERT INTO sessions (operator, started_utc, board_serial, firmware, station_json, source,"
+                " temperature_c) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (operator, started_utc or utc_now(), board_serial, firmware, station_json, source, temperature_c),
             )
             return int(cur.lastrowid)
 
@@ -422,6 +430,7 @@ class Store:
         station_json: str | None = None,
         source_file: str | None = None,
         source_sha256: str | Callable[[], str] | None = None,
+        temperature_c: float | None = None,
     ) -> tuple[int, list[int]]:
         """Create an ``import`` session holding ``recs``, all in one transaction.
 
@@ -445,7 +454,8 @@ class Store:
         (session_id, pose_ids)
         """
         with self._write() as conn:
-            sid = self.start_session(operator=operator, station_json=station_json, source="import")
+            sid = self.start_session(operator=operator, station_json=station_json, source="import",
+                                     temperature_c=temperature_c)
             now = utc_now()
             ids = [self._insert_pose(conn, r, now, session_id=sid) for r in recs]
             digest = source_sha256() if callable(source_sha256) else source_sha256
@@ -668,6 +678,94 @@ class Store:
         """The history of :meth:`set_active`, oldest first."""
         return self._query("SELECT * FROM activations ORDER BY id")
 
+
+    def release(self, calibration_id: int, by: str, reason: str | None = None) -> None:
+        """A person releases this calibration: it is marked released (by whom, when) and
+        becomes the active one; the release and the activation are two audit rows."""
+        if not by or not by.strip():
+            raise ValueError("a release needs the name of the person who releases it")
+        with self._write() as conn:
+            cal = self.calibration(calibration_id)
+            before = self.active_calibration()
+            now = utc_now()
+            conn.execute(
+                "UPDATE calibrations SET released_by = ?, released_utc = ?, revoked_by = NULL, revoked_utc = NULL"
+                " WHERE id = ?", (by, now, cal.id),
+            )
+            self.add_audit("release", actor=by, calibration_from=None if before is None else before.id,
+                           calibration_to=cal.id, reason=reason, utc=now,
+                           detail={"promoted_reason": cal.promoted_reason})
+            self.set_active(cal.id, reason=f"released by {by}" + (f": {reason}" if reason else ""), actor=by)
+
+    def revoke(self, by: str, reason: str, calibration_id: int | None = None) -> int | None:
+        """A person withdraws a calibration from service (default: the active one).
+
+        It is marked revoked (by whom, when).  When it was the active one, the
+        calibration active before it (the latest one activated before it that is
+        not revoked) becomes active again, or none (the nominal arm) when there
+        is no such one.  The revoke, and the activation it causes, are audit rows.
+
+        Returns
+        -------
+        int or None
+            The calibration active now.
+        """
+        if not by or not by.strip():
+            raise ValueError("a revoke needs the name of the person who revokes")
+        with self._write() as conn:
+            if calibration_id is None:
+                active = self.active_calibration()
+                if active is None:
+                    raise InputError("no active calibration to revoke")
+                calibration_id = active.id
+            cal = self.calibration(calibration_id)
+            if cal.revoked_utc is not None:
+                raise InputError(f"calibration {cal.id} was already revoked by {cal.revoked_by} at {cal.revoked_utc}")
+            now = utc_now()
+            conn.execute("UPDATE calibrations SET revoked_by = ?, revoked_utc = ? WHERE id = ?", (by, now, cal.id))
+            back: int | None = None
+            if cal.active:
+                for row in conn.execute(
+                    "SELECT a.calibration_id FROM activations a JOIN calibrations c ON c.id = a.calibration_id"
+                    " WHERE a.calibration_id != ? AND c.revoked_utc IS NULL ORDER BY a.id DESC LIMIT 1",
+                    (cal.id,),
+                ):
+                    back = int(row[0])
+            else:
+                active = self.active_calibration()
+                back = None if active is None else active.id
+            self.add_audit("revoke", actor=by, calibration_from=cal.id, calibration_to=back, reason=reason, utc=now,
+                           detail={"was_active": cal.active})
+            if cal.active:
+                if back is None:
+                    conn.execute("UPDATE calibrations SET active = 0 WHERE id = ?", (cal.id,))
+                    self.add_audit("activate", actor=by, calibration_from=cal.id, calibration_to=None,
+                                   reason=f"calibration {cal.id} revoked: the nominal arm is in use", utc=now)
+                else:
+                    self.set_active(back, reason=f"calibration {cal.id} revoked by {by}: {reason}", actor=by)
+            return back
+
+    # -- certificates
+
+    def certificate_number(self, calibration_id: int | None, verification_sha256: str | None,
+                           simulated: bool) -> StoredCertificate:
+        """The certificate number of this calibration and verification: issued from the
+        station's sequence the first time, the same number every time after."""
+        with self._write() as conn:
+            row = conn.execute(
+                "SELECT * FROM certificates WHERE calibration_id IS ? AND verification_sha256 IS ?"
+                " AND simulated = ? ORDER BY number LIMIT 1",
+                (calibration_id, verification_sha256, int(bool(simulated))),
+            ).fetchone()
+            if row is None:
+                conn.execute(
+                    "INSERT INTO certificates (issued_utc, calibration_id, verification_sha256, simulated)"
+                    " VALUES (?, ?, ?, ?)", (utc_now(), calibration_id, verification_sha256, int(bool(simulated))),
+                )
+                row = conn.execute("SELECT * FROM certificates WHERE number = last_insert_rowid()").fetchone()
+            number, issued, cid, sha, sim = row
+            return StoredCertificate(number=number, issued_utc=issued, calibration_id=cid,
+                                     verification_sha256=sha, simulated=bool(sim))
 
     # -- the audit trail
 

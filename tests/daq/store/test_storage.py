@@ -380,3 +380,41 @@ def test_the_audit_trail_is_general_typed_and_never_changed(store):
         store.add_audit("include", actor="ana", pose_id=pid)
         raise RuntimeError("refused")
     assert store.audit(action="include") == [] and store.pose(pid).excluded
+
+
+def test_a_release_and_a_revoke_are_audited_and_the_calibration_before_comes_back(store):
+    c1 = _calibrate(store, True, 1.0, "first")
+    c2 = _calibrate(store, False, 2.0, "awaiting release")
+    store.release(c2, by="Ana Lima", reason="verification passed")
+    cal = store.calibration(c2)
+    assert cal.active and cal.released_by == "Ana Lima" and cal.released_utc.endswith("Z")
+    assert [(r.action, r.actor, r.calibration_from, r.calibration_to) for r in store.audit()][-2:] == [
+        ("release", "Ana Lima", c1, c2), ("activate", "Ana Lima", c1, c2)]
+    assert store.revoke(by="Bo Chen", reason="probe was loose") == c1
+    assert store.active_calibration().id == c1
+    cal = store.calibration(c2)
+    assert not cal.active and cal.revoked_by == "Bo Chen" and cal.released_by == "Ana Lima"
+    revoke = store.audit(action="revoke")[-1]
+    assert (revoke.actor, revoke.calibration_from, revoke.calibration_to, revoke.reason) == (
+        "Bo Chen", c2, c1, "probe was loose")
+    with pytest.raises(InputError, match="already revoked"):
+        store.revoke(by="Bo Chen", reason="again", calibration_id=c2)
+    assert store.revoke(by="Bo Chen", reason="plate moved") is None  # nothing left: the nominal arm
+    assert store.active_calibration() is None
+    assert store.audit(action="activate")[-1].calibration_to is None
+
+
+def test_a_certificate_number_is_issued_once_per_calibration_and_verification(store):
+    c1 = _calibrate(store, True, 1.0, "first")
+    a = store.certificate_number(c1, "ab" * 32, simulated=True)
+    assert store.certificate_number(c1, "ab" * 32, simulated=True) == a
+    b = store.certificate_number(c1, "cd" * 32, simulated=True)
+    n = store.certificate_number(None, None, simulated=False)
+    assert (a.number, b.number, n.number) == (1, 2, 3) and a.simulated and not n.simulated
+
+
+def test_a_session_keeps_its_temperature(store):
+    sid = store.start_session(operator="ana", temperature_c=20.5)
+    assert store.session(sid).temperature_c == 20.5
+    isid, _ = store.import_poses([_pose(1)], temperature_c=19.0)
+    assert store.session(isid).temperature_c == 19.0
