@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from calibrate.errors import ConfigError, InputError
 
@@ -38,6 +38,16 @@ WholeNumber = Annotated[int, Field(strict=True)]
 """An integer: never a bool, a float or a string."""
 
 Limits = tuple[Finite, Finite]
+
+
+def _printable(v: str) -> str:
+    if not v.strip() or any(not ch.isprintable() for ch in v):
+        raise ValueError("must be printable text, not empty (no control characters)")
+    return v.strip()
+
+
+Text = Annotated[str, Field(strict=True, min_length=1, max_length=200), AfterValidator(_printable)]
+"""A name or reference a certificate prints: printable text, 1 to 200 characters, never a number."""
 
 
 class ArmModel(_Model):
@@ -107,7 +117,12 @@ class EncoderMounting(_Model):
 
 
 class Plate(_Model):
-    """The CNC-graduated plate: hole grid in the x-y plane of frame 0."""
+    """The CNC-graduated plate: hole grid in the x-y plane of frame 0.
+
+    ``hole_tolerance_m`` is how far (±, taken as a uniform distribution) each
+    hole may be from where the grid puts it: the figure of the plate's own
+    calibration certificate (``id``, ``certificate``).
+    """
 
     columns: Annotated[str, Field(strict=True)] = "ABCDEFGHIJ"
     rows: WholeNumber = Field(15, gt=0)
@@ -116,6 +131,8 @@ class Plate(_Model):
     origin_y_m: Finite = -0.140
     heights_mm: tuple[Finite, ...] = (0.0, 40.0, 80.0)
     hole_tolerance_m: Finite = Field(10e-6, ge=0)
+    id: Text | None = None  # the plate's identity (its engraved number)
+    certificate: Text | None = None  # the reference of its calibration certificate
 
     @field_validator("columns")
     @classmethod
@@ -145,6 +162,69 @@ class Plate(_Model):
         y1 = y0 + (self.rows - 1) * m
         z0, z1 = min(self.heights_mm) / 1000.0, max(self.heights_mm) / 1000.0
         return ((x0 - m, x1 + m), (y0 - m, y1 + m), (z0 - m, z1 + m))
+
+
+class GaugeBlocks(_Model):
+    """The gauge blocks that raise the plate to its heights (``[station.gauge_blocks]``).
+
+    ``tolerance_m`` is how far (±, uniform) a block's length may be from its
+    nominal one, from the set's calibration certificate.
+    """
+
+    id: Text | None = None
+    certificate: Text | None = None
+    tolerance_m: Finite = Field(2e-6, ge=0)
+
+
+class StationIdentity(_Model):
+    """What a certificate names: the lab, the arm, how long a calibration holds
+    (``[station.identity]``)."""
+
+    lab: Text | None = None
+    arm_model: Text | None = None
+    arm_serial: Text | None = None
+    calibration_interval_days: WholeNumber = Field(365, gt=0, le=3660)
+
+
+class Environment(_Model):
+    """The room (``[station.environment]``): the temperature range the arm may be
+    calibrated and verified in, and the temperature a session takes when it is
+    given none (°C)."""
+
+    temperature_c: Finite | None = None
+    allowed_temperature_c: tuple[Finite, Finite] = (18.0, 22.0)
+
+    @field_validator("allowed_temperature_c")
+    @classmethod
+    def _range_is_ordered(cls, v: tuple[float, float]) -> tuple[float, float]:
+        lo, hi = v
+        if not -50.0 <= lo < hi <= 80.0:
+            raise ValueError(f"[{lo:g}, {hi:g}] °C must be [low, high] with -50 <= low < high <= 80")
+        return v
+
+    @field_validator("temperature_c")
+    @classmethod
+    def _temperature_is_plausible(cls, v: float | None) -> float | None:
+        if v is not None:
+            temperature_problem(v)
+        return v
+
+    def outside(self, temperature_c: float) -> str | None:
+        """Why this temperature is outside the allowed range, or None when inside."""
+        lo, hi = self.allowed_temperature_c
+        if lo <= temperature_c <= hi:
+            return None
+        return f"{temperature_c:g} °C is outside the station's allowed range {lo:g} to {hi:g} °C"
+
+
+def temperature_problem(temperature_c: float) -> float:
+    """``temperature_c`` when it can be a room's temperature (°C, -50 to 80), else a ValueError."""
+    if isinstance(temperature_c, bool) or not isinstance(temperature_c, int | float) or not math.isfinite(temperature_c):
+        raise ValueError(f"temperature {temperature_c!r} is not a finite number of °C")
+    if not -50.0 <= temperature_c <= 80.0:
+        raise ValueError(f"temperature {temperature_c:g} °C is not a room's temperature (-50 to 80 °C): "
+                         "is it in °C?")
+    return float(temperature_c)
 
 
 class Tolerances(_Model):
@@ -202,6 +282,9 @@ class StationConfig(_Model):
     encoders: EncoderMounting = EncoderMounting()
     plate: Plate = Plate()
     calibration: CalibrationSettings = CalibrationSettings()
+    identity: StationIdentity = StationIdentity()
+    gauge_blocks: GaugeBlocks = GaugeBlocks()
+    environment: Environment = Environment()
 
     @model_validator(mode="after")
     def _plate_within_reach(self) -> StationConfig:
@@ -334,7 +417,7 @@ def station_from_mapping(data: dict[str, Any], source: str = "configuration") ->
         raise ConfigError(_format_validation_error(err, source)) from err
 
 
-CONFIG_TABLES = ("armcal", "station", "verification")
+CONFIG_TABLES = ("armcal", "station", "verification", "nightly")
 """The top-level tables of a configuration file; any other is refused (a misspelling)."""
 
 

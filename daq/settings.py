@@ -17,7 +17,7 @@ from __future__ import annotations
 import os
 import pwd
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -25,6 +25,8 @@ from calibrate.errors import ConfigError
 from calibrate.station import Finite, StationConfig, WholeNumber, read_toml, station_from_mapping
 from calibrate.verification import VerificationConfig
 from daq.numbers import parse_int
+
+_T = TypeVar("_T", bound=BaseModel)
 
 
 def default_data_dir() -> Path:
@@ -83,6 +85,22 @@ DB_HELP = (
 """Help text of every command's ``--db`` option: the order in which it is resolved."""
 
 
+class NightlySettings(BaseModel):
+    """The ``[nightly]`` table: how the nightly job puts a new calibration into service.
+
+    ``promote``: ``auto`` makes a candidate active when the promotion rules
+    say it is better; ``release`` stores, verifies and certifies it and leaves
+    it for a person to release.  ``certificates_dir``: the folder under which
+    each run writes its verification and certificate, in a folder of its own
+    named by date (None: not written).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    promote: Literal["auto", "release"] = "auto"
+    certificates_dir: Path | None = None
+
+
 class Settings(BaseModel):
     """The settings every command may use."""
 
@@ -113,6 +131,7 @@ class Settings(BaseModel):
     tag_nearer_margin_mm: Finite = Field(3.0, ge=0)
     station: StationConfig = StationConfig()
     verification: VerificationConfig = VerificationConfig()  # the [verification] table: MPEs
+    nightly: NightlySettings = NightlySettings()  # the [nightly] table
 
     @model_validator(mode="after")
     def _timeouts_ordered(self) -> Settings:
@@ -139,6 +158,7 @@ def load_settings(config_path: str | Path | None = None, **flags: Any) -> Settin
     values: dict[str, Any] = {}
     station: StationConfig = StationConfig()
     verification = VerificationConfig()
+    nightly = NightlySettings()
     if config_path:
         data = read_toml(config_path)
         table = data.get("armcal", {})
@@ -146,7 +166,8 @@ def load_settings(config_path: str | Path | None = None, **flags: Any) -> Settin
             raise ConfigError(f"{config_path}: 'armcal' must be a table")
         values.update(table)
         station = station_from_mapping(data.get("station", {}), source=str(config_path))
-        verification = _verification_from(data.get("verification", {}), str(config_path))
+        verification = _table_from(VerificationConfig, "verification", data.get("verification", {}), str(config_path))
+        nightly = _table_from(NightlySettings, "nightly", data.get("nightly", {}), str(config_path))
     for key, var in _ENV.items():
         if os.environ.get(var):
             values[key] = os.environ[var]
@@ -157,7 +178,7 @@ def load_settings(config_path: str | Path | None = None, **flags: Any) -> Settin
                     raise ConfigError(f"invalid environment variable {var}: {err}") from None
     values.update({k: v for k, v in flags.items() if v is not None})
     try:
-        return Settings(**values, station=station, verification=verification)
+        return Settings(**values, station=station, verification=verification, nightly=nightly)
     except ValidationError as err:
         first = err.errors()[0]
         loc = ".".join(str(p) for p in first["loc"])
@@ -165,13 +186,13 @@ def load_settings(config_path: str | Path | None = None, **flags: Any) -> Settin
         raise ConfigError(f"invalid {where}: {first['msg']}") from err
 
 
-def _verification_from(table: Any, source: str) -> VerificationConfig:
-    """The ``[verification]`` table (MPEs), one message naming a bad field."""
+def _table_from(model: type[_T], name: str, table: Any, source: str) -> _T:
+    """A top-level table (``[verification]``, ``[nightly]``), one message naming a bad field."""
     if not isinstance(table, dict):
-        raise ConfigError(f"{source}: 'verification' must be a table")
+        raise ConfigError(f"{source}: '{name}' must be a table")
     try:
-        return VerificationConfig.model_validate(table)
+        return model.model_validate(table)
     except ValidationError as err:
         first = err.errors()[0]
-        loc = ".".join(["verification", *(str(p) for p in first["loc"])])
+        loc = ".".join([name, *(str(p) for p in first["loc"])])
         raise ConfigError(f"{source}: invalid field '{loc}': {first['msg']}") from err

@@ -136,3 +136,96 @@ def _predict_with(tmp_path, toml: str = "", config=None, env=None):
         ["armcal", "predict", "--nominal", "--config", str(config), "--csv", str(counts)],
         capture_output=True, text=True, timeout=60, env={**os.environ, **(env or {})},
     )
+
+
+# ------------------------------------------- the lab's identities and environment
+
+LAB_TOML = """
+[station.identity]
+lab = "Metrology lab, building 4"
+arm_model = "ENC3 arm mk II"
+arm_serial = "ARM-0042"
+calibration_interval_days = 180
+
+[station.plate]
+id = "PL-17"
+certificate = "DKD-K-12345 2026-03"
+hole_tolerance_m = 10e-6
+
+[station.gauge_blocks]
+id = "GB-3"
+certificate = "cal 2026-118"
+tolerance_m = 2e-6
+
+[station.environment]
+temperature_c = 20.5
+allowed_temperature_c = [19, 23]
+
+[verification]
+mpe_source = "manufacturer"
+mpe_reference = "ENC3 arm datasheet rev C, table 4"
+
+[nightly]
+promote = "release"
+certificates_dir = "/var/lib/armcal/certificates"
+"""
+
+
+def test_the_lab_identities_environment_and_nightly_mode_load(tmp_path):
+    path = tmp_path / "lab.toml"
+    path.write_text(LAB_TOML)
+    s = load_settings(path)
+    st = s.station
+    assert (st.identity.lab, st.identity.arm_model, st.identity.arm_serial) == (
+        "Metrology lab, building 4", "ENC3 arm mk II", "ARM-0042")
+    assert st.identity.calibration_interval_days == 180
+    assert (st.plate.id, st.plate.certificate, st.plate.hole_tolerance_m) == ("PL-17", "DKD-K-12345 2026-03", 10e-6)
+    assert (st.gauge_blocks.id, st.gauge_blocks.tolerance_m) == ("GB-3", 2e-6)
+    assert st.environment.temperature_c == 20.5 and st.environment.allowed_temperature_c == (19, 23)
+    assert st.environment.outside(20.5) is None and "outside" in st.environment.outside(24.0)
+    assert s.verification.mpe_source_words() == "the manufacturer's specification (ENC3 arm datasheet rev C, table 4)"
+    assert s.nightly.promote == "release" and str(s.nightly.certificates_dir) == "/var/lib/armcal/certificates"
+
+
+def test_the_defaults_say_the_mpes_are_user_stated_and_the_interval_a_year(tmp_path):
+    s = load_settings(_empty(tmp_path))
+    assert s.station.identity.calibration_interval_days == 365 and s.station.identity.lab is None
+    assert s.station.gauge_blocks.tolerance_m == 2e-6 and s.station.plate.hole_tolerance_m == 10e-6
+    assert s.verification.mpe_source_words().startswith("user stated")
+    assert s.nightly.promote == "auto"
+
+
+def _empty(tmp_path):
+    path = tmp_path / "empty.toml"
+    path.write_text("")
+    return path
+
+
+@pytest.mark.parametrize(
+    "toml,field,fragment",
+    [
+        ("[station.identity]\narm_serial = 42\n", "station.identity.arm_serial", "string"),
+        ("[station.identity]\nlab = \"\"\n", "station.identity.lab", "at least 1"),
+        ("[station.identity]\nlab = \"a\\u001b[2Jb\"\n", "station.identity.lab", "control characters"),
+        ("[station.identity]\ncalibration_interval_days = 0\n", "station.identity.calibration_interval_days", "greater"),
+        ("[station.identity]\ncalibration_interval_days = 30.5\n", "station.identity.calibration_interval_days",
+         "integer"),
+        ("[station.identity]\noperator = \"ana\"\n", "station.identity.operator", "Extra"),
+        ("[station.gauge_blocks]\ntolerance_m = -1e-6\n", "station.gauge_blocks.tolerance_m", "greater"),
+        ("[station.gauge_blocks]\ntolerance_m = nan\n", "station.gauge_blocks.tolerance_m", "finite"),
+        ("[station.environment]\nallowed_temperature_c = [25, 15]\n", "station.environment.allowed_temperature_c",
+         "low < high"),
+        ("[station.environment]\ntemperature_c = 293.15\n", "station.environment.temperature_c", "in °C"),
+        ("[station.environment]\ntemperature_c = \"20\"\n", "station.environment.temperature_c", "number"),
+        ("[verification]\nmpe_source = \"manufacturer\"\n", "verification", "mpe_reference"),
+        ("[verification]\nmpe_source = \"datasheet\"\n", "verification.mpe_source", "manufacturer"),
+        ("[nightly]\npromote = \"always\"\n", "nightly.promote", "release"),
+        ("[nightly]\nschedule = \"02:30\"\n", "nightly.schedule", "Extra"),
+    ],
+)
+def test_a_bad_identity_environment_mpe_source_or_nightly_field_is_one_line_naming_it(tmp_path, toml, field, fragment):
+    path = tmp_path / "bad.toml"
+    path.write_text(toml)
+    with pytest.raises(ConfigError, match=fragment) as info:
+        load_settings(path)
+    assert f"'{field}'" in str(info.value)
