@@ -33,7 +33,7 @@ from scipy.optimize import least_squares
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from calibrate.fit import METHODS, evaluate_params, run_calibration
+from calibrate.fit import METHODS, FitOptions, evaluate_params, run_calibration
 from calibrate.identify import analyse
 from calibrate.kinematics import counts_to_angles_deg, forward_kinematics_m
 from calibrate.params import N_PARAMS, free_mask, nominal_vector
@@ -106,7 +106,7 @@ def bench(n_poses: int, repeats: int, quick: bool) -> None:
     holdout = {}
     for method in METHODS:
         for pol in ((False,) if method == "lm" else (False, True)):
-            rep = run_calibration(counts, targets, station, method=method, seed=1, polish=pol)
+            rep = run_calibration(counts, targets, station, FitOptions(method=method, seed=1, polish=pol))
             holdout[(method, pol)] = rep.holdout_sum_rms_m
 
     def row(label, wall_s, cost, evals, hold):

@@ -33,7 +33,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from calibrate.arm import ArmModel
-from calibrate.fit import run_calibration
+from calibrate.fit import FitOptions, run_calibration
 from calibrate.metrics import rms_per_axis_m, sum_rms_m
 from calibrate.params import ZERO, nominal_vector
 from calibrate.plan import EXCHANGE_PASSES, candidate_poses, plan_poses
@@ -58,7 +58,7 @@ def model_error_mm(est, true_p, station, angles_deg, targets_m):
 def fit_errors_mm(true_p, station, tags, rng, volume):
     """(model error, reading error) over the volume, ΣRMS mm, of an lm fit to ``tags``."""
     counts, targets = simulate_poses(true_p, station, list(tags), rng, jitter_counts=SEATING_COUNTS)
-    est = run_calibration(counts, targets, station, method="lm", holdout=False).estimated
+    est = run_calibration(counts, targets, station, FitOptions(method="lm", holdout=False)).estimated
     angles_v, read_c, targets_v = volume
     e_model = model_error_mm(est, true_p, station, angles_v, targets_v)
     e_read = sum_rms_m(rms_per_axis_m(targets_v - ArmModel.of(est, station).tip_m(read_c))) * 1e3

@@ -31,7 +31,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from calibrate.fit import predict_tip_m, run_calibration
+from calibrate.fit import FitOptions, predict_tip_m, run_calibration
 from calibrate.params import nominal_vector
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig
@@ -74,7 +74,7 @@ def main(argv=None) -> int:
         base = volume_error_m(nominal, vc, vt, station)
         for name, plan in sessions(station, rng):
             counts, targets = simulate_poses(true, station, plan, rng)
-            rep = run_calibration(counts, targets, station, holdout=False)
+            rep = run_calibration(counts, targets, station, FitOptions(holdout=False))
             ratio = volume_error_m(rep.estimated, vc, vt, station) / base
             rows.setdefault(name, []).append((rep.volume_uncertainty_mm["max"], ratio))
     print(f"{args.seeds} simulated arms, {len(grid_plan)} volume locations, limit {limit:g} mm, "

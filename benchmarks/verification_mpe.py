@@ -18,7 +18,7 @@ import argparse
 
 import numpy as np
 
-from calibrate.fit import run_calibration
+from calibrate.fit import FitOptions, run_calibration
 from calibrate.params import nominal_vector
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig
@@ -45,7 +45,7 @@ def main() -> None:
         for jitter in (0.0, args.jitter):
             rng = np.random.default_rng([seed, 7])
             counts, targets = simulate_poses(true, station, capture_plan(station, args.poses, rng), rng, jitter)
-            rep = run_calibration(counts, targets, station, method="lm", seed=seed)
+            rep = run_calibration(counts, targets, station, FitOptions(method="lm", seed=seed))
             vrng = np.random.default_rng([seed, 11])
             vc, vt = simulate_poses(true, station, plan, vrng, jitter)
             kw = dict(holes=[p[0] for p in plan], heights_mm=[p[1] for p in plan], elbows=[p[2] for p in plan])

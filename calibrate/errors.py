@@ -20,6 +20,11 @@ second base, so ``except TimeoutError`` or ``except ValueError`` also work::
         ├── BoardTimeout (TimeoutError)   the board did not answer in time               exit 7
         └── DaemonNotRunning              no daemon answers at the socket                exit 6
 
+An error a person can act on may carry a :class:`Remedy`: a code, said in
+the library's words (:data:`REMEDY_WORDS`) by ``str(err)``, which a front end
+says in its own (:meth:`ArmcalError.worded`: the CLI names its flags), so
+that the library never names a command-line flag.
+
 Library errors are wrapped at the boundary with ``raise ... from err``;
 plain ``ValueError`` stays for bad arguments from code.  The CLI turns each of
 these into one line on stderr and the class's ``exit_code``; the daemon sends
@@ -28,14 +33,70 @@ the class name in a failed reply and the client raises the same class again.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
 
+class Remedy(StrEnum):
+    """What a person can do about an error, as a code a front end words in its own terms."""
+
+    FORCE = "force"
+    """Store the capture anyway (recorded as forced)."""
+    SOCKET = "socket"
+    """Use another socket path for the daemon."""
+    PORT = "port"
+    """Name the board's port."""
+    CONFIG = "config"
+    """Name another station configuration file."""
+    SETTLE_TOLERANCE = "settle_tolerance"
+    """Allow a larger spread of a still joint's counts."""
+    VERIFICATION_POSES = "verification_poses"
+    """Capture or import verification poses."""
+
+
+REMEDY_WORDS: dict[Remedy, str] = {
+    Remedy.FORCE: "a forced capture stores it anyway (recorded as forced)",
+    Remedy.SOCKET: "or choose another socket path (ARMCAL_SOCKET, or 'socket' in the [armcal] table)",
+    Remedy.PORT: "set ARMCAL_PORT or 'port' in the [armcal] table",
+    Remedy.CONFIG: "or name another station config (ARMCAL_CONFIG)",
+    Remedy.SETTLE_TOLERANCE: "if the arm was still and a reading flickers by more than the settle tolerance, "
+                             "raise settle_tolerance_counts in the [armcal] table of the station config",
+    Remedy.VERIFICATION_POSES: "capture or import verification poses first",
+}
+"""Each remedy in the library's own words."""
+
+
 class ArmcalError(Exception):
-    """Root of every error a user or the station can cause."""
+    """Root of every error a user or the station can cause.
+
+    Parameters
+    ----------
+    message : str
+        What went wrong.
+    remedy : Remedy, optional
+        What a person can do about it; ``str(err)`` adds it in the library's
+        words, :meth:`worded` in a front end's.
+    """
 
     exit_code = 1
+
+    def __init__(self, message: str = "", *args: object, remedy: Remedy | None = None):
+        super().__init__(message, *args)
+        self.fact = str(message)
+        self.remedy = remedy
+
+    def __str__(self) -> str:
+        return self.worded(REMEDY_WORDS)
+
+    def worded(self, words: Mapping[Remedy, str]) -> str:
+        """The message with its remedy in ``words`` (a front end's), or in the library's where
+        ``words`` has none."""
+        base = super().__str__()
+        if self.remedy is None:
+            return base
+        return f"{base}; {words.get(self.remedy) or REMEDY_WORDS[self.remedy]}"
 
 
 class ConfigError(ArmcalError, ValueError):
@@ -53,8 +114,8 @@ class InputError(ArmcalError, ValueError):
 class CaptureRefused(InputError):
     """The daemon refused a capture; ``detail`` holds its reasons (the hole it most likely is, ...)."""
 
-    def __init__(self, message: str, detail: dict[str, Any] | None = None):
-        super().__init__(message)
+    def __init__(self, message: str, detail: dict[str, Any] | None = None, *, remedy: Remedy | None = None):
+        super().__init__(message, remedy=remedy)
         self.detail = detail or {}
 
 

@@ -1,9 +1,10 @@
 """The calibration API used by the CLI, the nightly job and the report.
 
-``run_calibration`` checks the data, finds what it can identify
-(:mod:`calibrate.identify`), fits it with one of :data:`METHODS`, estimates
-standard errors, and measures the error before and after, in sample and
-cross-validated.
+``run_calibration`` reads as its four steps: it checks the poses, fits them
+(what it can identify, :mod:`calibrate.identify`, with one of :data:`METHODS`,
+and the standard errors), assesses the fit (notes, plausibility, the working
+volume) and reports it with the error before and after, in sample and
+cross-validated.  How to fit is one :class:`~calibrate.options.FitOptions`.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from calibrate.arm import ArmModel, prior_covariance
-from calibrate.errors import CalibrationError, InputError
+from calibrate.errors import CalibrationError
 from calibrate.identify import POOR_CONDITION, Identifiability, analyse
 from calibrate.metrics import (
     MIN_POSES,
@@ -24,18 +25,18 @@ from calibrate.metrics import (
     rms_per_axis_m,
     sum_rms_m,
 )
+from calibrate.options import LOSSES, FitOptions
 from calibrate.params import (
     INDEX,
     METHODS,
     N_PARAMS,
     PARAM_NAMES,
-    PARAM_SETS,
-    free_mask,
     nominal_vector,
     tolerance_vector,
 )
 from calibrate.problem import SCALE, Problem
-from calibrate.report import CalibrationReport, cost_unit
+from calibrate.report import CalibrationReport
+from calibrate.solver_base import SolverResult
 from calibrate.solvers import CONVERGENCE_TOL, SEARCH_SIGMAS, solve, solve_gauss_newton
 from calibrate.station import StationConfig
 from calibrate.volume import coverage, coverage_advice, volume_uncertainty_mm
@@ -44,6 +45,7 @@ __all__ = [
     "LOSSES",
     "METHODS",
     "CalibrationReport",
+    "FitOptions",
     "evaluate_params",
     "predict_tip_m",
     "prior_covariance",
@@ -52,13 +54,6 @@ __all__ = [
 ]
 
 MAD_TO_SIGMA = 1.4826
-LOSSES = ("linear", "soft_l1", "huber")
-WEIGHTINGS = ("joint", "none")
-"""``joint``: whitened residuals from the joints' quantisation (default);
-``none``: the paper's unweighted Eq. 3."""
-PRIORS = ("tolerances", "none")
-"""``tolerances``: Gaussian priors from the station's tolerances, maximum a
-posteriori (default); ``none``: least squares on the data alone."""
 #: a fitted parameter is *identified* (data-determined) when the data
 #: shrink its prior variance by at least this fraction
 IDENTIFIED_FRACTION = 0.9
@@ -96,26 +91,8 @@ def pose_weights(arm: ArmModel, counts: np.ndarray, tip_sigma_m: float) -> np.nd
     return np.linalg.inv(chol)
 
 
-def _check_inputs(counts, targets_m, method, param_set, loss, weighting="joint", prior="tolerances"):
-    if method not in METHODS:
-        raise InputError(f"unknown method {method!r} (choose one of {', '.join(METHODS)})")
-    if isinstance(param_set, str):
-        if param_set not in PARAM_SETS:
-            raise InputError(f"unknown parameter set {param_set!r} (choose one of {', '.join(PARAM_SETS)})")
-    else:
-        names = tuple(param_set)
-        unknown = [n for n in names if n not in PARAM_NAMES]
-        if unknown or not names:
-            raise InputError(f"free parameters must be some of {', '.join(PARAM_NAMES)}; got {list(names)}")
-    if loss not in LOSSES:
-        raise InputError(f"unknown loss {loss!r} (choose one of {', '.join(LOSSES)})")
-    if weighting not in WEIGHTINGS:
-        raise InputError(f"unknown weighting {weighting!r} (choose one of {', '.join(WEIGHTINGS)})")
-    if prior not in PRIORS:
-        raise InputError(f"unknown prior {prior!r} (choose one of {', '.join(PRIORS)})")
-    if prior != "none" and weighting == "none":
-        raise InputError("a prior needs the noise model to weigh the data against it: use weighting "
-                         "'joint' with the prior, or prior 'none' for the paper's unweighted Eq. 3")
+def _check_poses(counts, targets_m) -> tuple[np.ndarray, np.ndarray]:
+    """The poses as (N, 3) float arrays, or a CalibrationError saying what is wrong."""
     try:
         c = np.asarray(counts, dtype=float)
         t = np.asarray(targets_m, dtype=float)
@@ -143,8 +120,9 @@ class _Setup:
     bounds: tuple[np.ndarray, np.ndarray]
 
 
-def _setup(counts, targets, station, free, weighting, prior) -> _Setup:
+def _setup(counts, targets, station, options: FitOptions) -> _Setup:
     signs, cpt = _enc(station)
+    free = options.free
     nominal = nominal_vector(station)
     full = Problem(counts, targets, nominal, np.arange(N_PARAMS), signs, cpt)
     # the analysis needs only the column space: the 15 x 15 R of a QR of the
@@ -153,20 +131,21 @@ def _setup(counts, targets, station, free, weighting, prior) -> _Setup:
     ident = analyse(np.linalg.qr(jac, mode="r") if jac.shape[0] > N_PARAMS else jac, free, len(counts))
     idx = np.flatnonzero(ident.identified)
     weights = None
-    if weighting == "joint":
+    if options.weighting == "joint":
         weights = pose_weights(ArmModel.of(nominal, station), counts, station.calibration.tip_sigma_m)
     tol_x = tolerance_vector(station)[idx] * SCALE[idx]
     problem = Problem(counts, targets, nominal, idx, signs, cpt, weights,
-                      tol_x if prior == "tolerances" else None)
+                      tol_x if options.prior == "tolerances" else None)
     x0 = problem.x_of(nominal)
     return _Setup(problem, ident, (x0 - SEARCH_SIGMAS * tol_x, x0 + SEARCH_SIGMAS * tol_x))
 
 
-def _solve(setup: _Setup, problem: Problem, method, rng, polish, loss, callback, x0=None):
-    settings = {"loss": loss} if method == "lm" else {}
+def _solve(setup: _Setup, problem: Problem, options: FitOptions, rng, callback=None, x0=None):
+    settings: dict = {"loss": options.loss} if options.method == "lm" else {}
     if x0 is not None:
         settings["x0"] = x0
-    return solve(method, problem, rng, bounds=setup.bounds, callback=callback, polish=polish, **settings)
+    return solve(options.method, problem, rng, bounds=setup.bounds, callback=callback, polish=options.polish,
+                 **settings)
 
 
 def _covariance(problem: Problem, x: np.ndarray):
@@ -215,9 +194,10 @@ def _covariance(problem: Problem, x: np.ndarray):
     return cov15, cond, cov_x
 
 
-def _holdout(counts, targets, station, setup: _Setup, method, seed, polish, loss, x_full):
-    """Cross-validated ΣRMS: each fold refitted with the same method, parameter
-    subset, weights and prior, warm-started from the full fit."""
+def _holdout(counts, targets, station, setup: _Setup, options: FitOptions, x_full):
+    """Cross-validated ΣRMS: each fold refitted with the same options (method,
+    parameter subset, weights and prior), warm-started from the full fit."""
+    seed, method = options.seed, options.method
     folds = cv_folds(len(counts), np.random.default_rng([seed, 1]))
     if folds is None:
         return None, (f"too few poses for a held-out error ({len(counts)}; "
@@ -225,21 +205,46 @@ def _holdout(counts, targets, station, setup: _Setup, method, seed, polish, loss
     held = np.empty_like(targets)
     for i, test in enumerate(folds):
         sub = setup.problem.without(test)
-        if method == "lm" and loss == "linear":  # the same least-squares minimum, from the warm start
+        if method == "lm" and options.loss == "linear":  # the same least-squares minimum, from the warm start
             res = solve_gauss_newton(sub, x_full)
         else:
-            res = _solve(setup, sub, method, np.random.default_rng([seed, 2, i]), polish, loss, None, x0=x_full)
+            res = _solve(setup, sub, options, np.random.default_rng([seed, 2, i]), x0=x_full)
         est = sub.params_of(res.x)
         held[test] = targets[test] - predict_tip_m(est, counts[test], station)
     kind = "leave-one-out" if len(folds) == len(counts) else f"{len(folds)}-fold"
     return sum_rms_m(rms_per_axis_m(held)), f"{kind} cross-validation, refitting with {method}"
 
 
-def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm",
-                    param_set: str | tuple[str, ...] = "full", seed: int = 0, polish: bool = False,
-                    loss: str = "linear", callback=None, holdout: bool = True,
-                    weighting: str = "joint", prior: str = "tolerances") -> CalibrationReport:
-    """Fit the arm's parameters to measured poses.
+@dataclass(frozen=True)
+class _Fit:
+    """The solver's result and what the data determined of it."""
+
+    result: SolverResult
+    estimated: np.ndarray  # (15,) deg and m
+    covariance: np.ndarray  # (15, 15) deg and m
+    condition_number: float
+    fitted: np.ndarray  # (15,) bool: moved by the fit
+    identified: np.ndarray  # (15,) bool: determined by the data, not the prior
+    data_fraction: np.ndarray  # (15,)
+    std: np.ndarray  # (15,) deg and m; NaN where not fitted
+
+
+@dataclass(frozen=True)
+class _Assessment:
+    """What a person must know of a fit: notes, plausibility, the volume it covers."""
+
+    notes: tuple[str, ...]
+    implausible: tuple[str, ...]
+    on_bound: tuple[str, ...]
+    volume: dict
+    coverage: dict
+    coverage_advice: str
+    combinations: tuple[str, ...]  # the parameter combinations the poses determine
+
+
+def run_calibration(counts, targets_m, station: StationConfig, options: FitOptions | None = None,
+                    callback=None) -> CalibrationReport:
+    """Fit the arm's parameters to measured poses: check, fit, assess, report.
 
     Parameters
     ----------
@@ -249,29 +254,12 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
         Known tip positions (plate holes) in frame 0, metres.
     station : StationConfig
         Nominal model, encoder mounting, tolerances and noise model.
-    method : {"lm", "pso", "ga", "qpso", "sapso"}
-    param_set : {"full", "paper12"} or tuple of str
-        A named set, or the names of the parameters free to move (the
-        others are fixed at nominal; the report's ``param_set`` is then
-        the names joined by commas).
-    seed : int
-        Seeds the ``numpy.random.Generator`` of the swarms and of the folds.
-    polish : bool
-        Finish a swarm method with ``lm`` from its result.
-    loss : {"linear", "soft_l1", "huber"}
-        Robust loss, for ``lm`` only (the swarms minimise the plain sum of squares and say so).
+    options : FitOptions, optional
+        Method, parameter set, seed, polish, loss, weighting, prior and
+        whether to compute the held-out error (checked when it was made);
+        default ``FitOptions()``: lm, the full set, weighted, with priors.
     callback : callable(iteration, best_cost), optional
         Progress of the main fit.
-    holdout : bool
-        Also compute the cross-validated ΣRMS (refits once per fold).
-    weighting : {"joint", "none"}
-        ``joint`` (default) fits the residuals whitened by each pose's
-        covariance from the joints' quantisation; ``none`` is the paper's
-        unweighted Eq. 3 (mm^2).
-    prior : {"tolerances", "none"}
-        ``tolerances`` (default): the maximum a posteriori fit with Gaussian
-        priors of the station's tolerances around nominal; ``none``: the
-        data alone.  ``weighting="none", prior="none"`` reproduces the paper.
 
     Returns
     -------
@@ -279,58 +267,67 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
 
     Raises
     ------
-    InputError
-        Unknown method, parameter set, loss, weighting or prior, or a prior
-        without weighting.
     CalibrationError
         Fewer than 4 poses, mis-shaped or non-finite data.
     """
-    counts, targets = _check_inputs(counts, targets_m, method, param_set, loss, weighting, prior)
-    free = free_mask(param_set)
-    if not isinstance(param_set, str):
-        param_set = ",".join(n for n, f in zip(PARAM_NAMES, free) if f)
-    nominal = nominal_vector(station)
-    tol = tolerance_vector(station)
-    cal = station.calibration
-    rng = np.random.default_rng(seed)
-    setup = _setup(counts, targets, station, free, weighting, prior)
-    ident, problem = setup.ident, setup.problem
-    result = _solve(setup, problem, method, rng, polish, loss, callback)
-    estimated = problem.params_of(result.x)
+    options = FitOptions() if options is None else options
+    counts, targets = _check_poses(counts, targets_m)
+    setup = _setup(counts, targets, station, options)
+    fit = _fit(setup, station, options, callback)
+    assessment = _assess(fit, setup, counts, targets, station, options)
+    if options.holdout:
+        holdout = _holdout(counts, targets, station, setup, options, fit.result.x)
+    else:
+        holdout = (None, "held-out error not requested")
+    return _report(fit, assessment, holdout, counts, targets, station, options)
+
+
+def _fit(setup: _Setup, station: StationConfig, options: FitOptions, callback) -> _Fit:
+    """Solve, and find the covariance and which parameters the data determined."""
+    problem, ident = setup.problem, setup.ident
+    result = _solve(setup, problem, options, np.random.default_rng(options.seed), callback)
     cov15, cond, cov_x = _covariance(problem, result.x)
     fitted = ident.identified.copy()
     idx = problem.free_idx
     data_fraction = np.zeros(N_PARAMS)
-    if prior == "tolerances" and len(idx):
-        prior_var = (tol[idx] * SCALE[idx]) ** 2
+    if options.prior == "tolerances" and len(idx):
+        prior_var = (tolerance_vector(station)[idx] * SCALE[idx]) ** 2
         data_fraction[idx] = np.clip(1.0 - np.diag(cov_x) / prior_var, 0.0, 1.0)
         identified = fitted & (data_fraction >= IDENTIFIED_FRACTION)
     else:
         data_fraction[idx] = 1.0
         identified = fitted.copy()
-    notes = list(ident.notes)
-    weak = [PARAM_NAMES[j] for j in idx if not identified[j]]
+    std = np.where(fitted, np.sqrt(np.maximum(np.diag(cov15), 0.0)), np.nan)
+    if 3 * problem.n_poses - len(idx) <= 0 and options.prior == "none":
+        std = np.full(N_PARAMS, np.nan)  # no degrees of freedom left
+    return _Fit(result, problem.params_of(result.x), cov15, cond, fitted, identified, data_fraction, std)
+
+
+def _assess(fit: _Fit, setup: _Setup, counts, targets, station: StationConfig, options: FitOptions) -> _Assessment:
+    """The notes a person reads: weakly determined, held or bounded parameters,
+    convergence, plausibility and the working volume."""
+    cal = station.calibration
+    method, result, idx = options.method, fit.result, setup.problem.free_idx
+    notes = list(setup.ident.notes)
+    weak = [PARAM_NAMES[j] for j in idx if not fit.identified[j]]
     if weak:
         notes.append(
             f"{', '.join(weak)}: mostly determined by the prior, not the poses (data fraction "
-            + ", ".join(f"{data_fraction[INDEX[n]]:.2f}" for n in weak)
+            + ", ".join(f"{fit.data_fraction[INDEX[n]]:.2f}" for n in weak)
             + "); they stay near nominal"
         )
-    if not free[12:15].any():
+    if not options.free[12:15].any():
         notes.append("encoder zeros held at nominal (parameter set "
-                     f"{param_set!r}): their mounting error stays in the arm")
-    if method != "lm" and loss != "linear":
-        notes.append(f"loss {loss!r} applies to lm only; {method} minimised the plain sum of squares")
-    if cond > POOR_CONDITION:
+                     f"{options.param_set_name!r}): their mounting error stays in the arm")
+    if method != "lm" and options.loss != "linear":
+        notes.append(f"loss {options.loss!r} applies to lm only; {method} minimised the plain sum of squares")
+    if fit.condition_number > POOR_CONDITION:
         notes.append(
-            f"poorly separated parameters (condition number {cond:.3g}): their standard errors are "
-            "large; capture poses at every plate height with both elbows"
+            f"poorly separated parameters (condition number {fit.condition_number:.3g}): their standard "
+            "errors are large; capture poses at every plate height with both elbows"
         )
-    dof = 3 * len(counts) - len(idx)
-    std = np.where(fitted, np.sqrt(np.maximum(np.diag(cov15), 0.0)), np.nan)
-    if dof <= 0 and prior == "none":
+    if 3 * len(counts) - len(idx) <= 0 and options.prior == "none":
         notes.append("no degrees of freedom left: standard errors cannot be estimated")
-        std = np.full(N_PARAMS, np.nan)
     on_bound = tuple(PARAM_NAMES[idx[i]] for i in result.on_bound)
     if on_bound:
         notes.append(f"{method} stopped on the search bound of {', '.join(on_bound)} "
@@ -341,8 +338,9 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
             f"{result.optimality_gap * 100:.3g} % (tolerance {CONVERGENCE_TOL * 100:g} %)"
             + ("; finishing it with lm (a polish) makes it converge" if method != "lm" else "")
         )
-    deviation = np.abs(estimated - nominal) / tol
-    implausible = tuple(n for n, dev, f in zip(PARAM_NAMES, deviation, fitted)
+    tol = tolerance_vector(station)
+    deviation = np.abs(fit.estimated - nominal_vector(station)) / tol
+    implausible = tuple(n for n, dev, f in zip(PARAM_NAMES, deviation, fit.fitted)
                         if f and dev > cal.plausible_sigmas)
     if implausible:
         notes.append(
@@ -350,8 +348,8 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
                 f"{n} {deviation[INDEX[n]]:.1f} tolerances from nominal" for n in implausible)
             + f" (more than {cal.plausible_sigmas:g}): not an improvement, whatever the residuals say"
         )
-    volume = volume_uncertainty_mm(estimated, cov15, station)
-    cover = coverage(targets, ArmModel.of(estimated, station).angles_deg(counts), station)
+    volume = volume_uncertainty_mm(fit.estimated, fit.covariance, station)
+    cover = coverage(targets, ArmModel.of(fit.estimated, station).angles_deg(counts), station)
     advice = ""
     if not np.isfinite(volume["max"]) or volume["max"] > cal.max_volume_uncertainty_mm:
         advice = coverage_advice(cover, station)
@@ -359,30 +357,35 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
             f"the working volume is not covered: predicted tip uncertainty up to {volume['max']:.2f} mm "
             f"(at {volume['where']}; limit {cal.max_volume_uncertainty_mm:g} mm); {advice}"
         )
+    return _Assessment(tuple(notes), implausible, on_bound, volume, cover, advice, setup.ident.combinations)
+
+
+def _report(fit: _Fit, assessment: _Assessment, holdout: tuple[float | None, str], counts, targets,
+            station: StationConfig, options: FitOptions) -> CalibrationReport:
+    """The fit, its assessment and its errors before and after, as one report."""
+    nominal = nominal_vector(station)
     nom = evaluate_params(nominal, counts, targets, station)
-    est = evaluate_params(estimated, counts, targets, station)
-    if holdout:
-        hold, hold_note = _holdout(counts, targets, station, setup, method, seed, polish, loss, result.x)
-    else:
-        hold, hold_note = None, "held-out error not requested"
+    est = evaluate_params(fit.estimated, counts, targets, station)
+    result, volume = fit.result, assessment.volume
     return CalibrationReport(
-        method=method, param_set=param_set, n_poses=len(counts),
-        nominal=nominal, estimated=estimated, free=free, identified=identified, std=std,
-        covariance=cov15, condition_number=cond,
-        identified_combinations=ident.combinations, notes=tuple(notes),
+        method=options.method, param_set=options.param_set_name, n_poses=len(counts),
+        nominal=nominal, estimated=fit.estimated, free=options.free, identified=fit.identified, std=fit.std,
+        covariance=fit.covariance, condition_number=fit.condition_number,
+        identified_combinations=assessment.combinations, notes=assessment.notes,
         residuals_nominal_m=nom["residuals_m"], residuals_estimated_m=est["residuals_m"],
         rms_nominal_m=nom["rms_m"], rms_estimated_m=est["rms_m"],
         sum_rms_nominal_m=nom["sum_rms_m"], sum_rms_estimated_m=est["sum_rms_m"],
         improvement_pct=improvement_pct(nom["rms_m"], est["rms_m"]),
         sum_improvement_pct=float(improvement_pct(nom["sum_rms_m"], est["sum_rms_m"])),
         max_error_nominal_m=nom["max_error_m"], max_error_estimated_m=est["max_error_m"],
-        holdout_sum_rms_m=hold, holdout_note=hold_note,
+        holdout_sum_rms_m=holdout[0], holdout_note=holdout[1],
         iterations=result.iterations, evaluations=result.evaluations, elapsed_s=result.elapsed_s,
         final_cost=result.cost, history=result.history, converged=result.converged,
-        optimality_gap=result.optimality_gap, fitted=fitted, data_fraction=data_fraction,
-        tolerance=tol, volume_uncertainty_mm={"max": volume["max"], "mean": volume["mean"]},
-        volume_where=volume["where"], volume_limit_mm=cal.max_volume_uncertainty_mm,
-        coverage=cover, coverage_advice=advice, implausible=implausible, on_bound=on_bound,
-        weighting=weighting, prior=prior,
-        final_cost_unit=cost_unit(weighting, prior),
+        optimality_gap=result.optimality_gap, fitted=fit.fitted, data_fraction=fit.data_fraction,
+        tolerance=tolerance_vector(station), volume_uncertainty_mm={"max": volume["max"], "mean": volume["mean"]},
+        volume_where=volume["where"], volume_limit_mm=station.calibration.max_volume_uncertainty_mm,
+        coverage=assessment.coverage, coverage_advice=assessment.coverage_advice,
+        implausible=assessment.implausible, on_bound=assessment.on_bound,
+        weighting=options.weighting, prior=options.prior, loss=options.loss,
+        final_cost_unit=options.cost_unit,
     )

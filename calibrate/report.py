@@ -98,6 +98,7 @@ class CalibrationReport:
     weighting: str = "none"
     prior: str = "none"
     final_cost_unit: str = "mm^2"
+    loss: str = "linear"  # lm's robust loss (the swarms minimise the plain sum of squares)
 
     @property
     def covers_volume(self) -> bool:
@@ -133,6 +134,7 @@ class CalibrationReport:
             "optimality_gap": json_safe(float(self.optimality_gap)),
             "weighting": self.weighting,
             "prior": self.prior,
+            "loss": self.loss,
             "volume_uncertainty_mm": None if self.volume_uncertainty_mm is None else {
                 "max": json_safe(float(self.volume_uncertainty_mm["max"])), "mean": json_safe(float(self.volume_uncertainty_mm["mean"])),
             },
@@ -215,4 +217,5 @@ class CalibrationReport:
             coverage_advice=str(d.get("coverage_advice", "")), implausible=tuple(d.get("implausible", ())),
             on_bound=tuple(d.get("on_bound", ())), weighting=str(d.get("weighting", "none")),
             prior=str(d.get("prior", "none")), final_cost_unit=str(d.get("final_cost_unit", "mm^2")),
+            loss=str(d.get("loss") or "linear"),
         )

@@ -33,7 +33,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from calibrate.arm import ArmModel
-from calibrate.errors import InputError
+from calibrate.errors import InputError, Remedy
 from calibrate.station import Finite, StationConfig, Text
 
 COVERAGE_K = 2.0
@@ -372,8 +372,7 @@ def verify(
     """
     pts = tuple(points)
     if not pts:
-        raise InputError("no verification points: capture or import verification poses first "
-                         "(armcal capture --verify, armcal import --verify FILE.csv)")
+        raise InputError("no verification points", remedy=Remedy.VERIFICATION_POSES)
     lt = length_test(pts)
     if lt.n_pairs == 0:
         raise InputError(f"all {len(pts)} verification points are at one location: the length test needs "

@@ -21,7 +21,7 @@ from typing import Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from calibrate.errors import ConfigError
+from calibrate.errors import ConfigError, Remedy
 from calibrate.station import Finite, StationConfig, WholeNumber, read_toml, station_from_mapping
 from calibrate.verification import VerificationConfig
 from daq.numbers import parse_int
@@ -62,8 +62,8 @@ def config_path_in_use(config_path: str | Path | None = None) -> Path | None:
         return system if system.is_file() else None
     except PermissionError:
         raise ConfigError(
-            f"cannot read the station config {system}: permission denied (is this user in the armcal group? "
-            f"or give --config FILE)"
+            f"cannot read the station config {system}: permission denied (is this user in the armcal group?)",
+            remedy=Remedy.CONFIG,
         ) from None
 
 

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 
 from calibrate.errors import ArmcalError
 from daq import armcal_version
+from daq.cli.remedies import worded
 from daq.display import shown
 
 COMMAND_MODULES: tuple[str, ...] = (
@@ -64,7 +65,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except ArmcalError as err:
-        print(f"armcal {args.command}: error: {shown(err, 2000)}", file=sys.stderr)
+        print(f"armcal {args.command}: error: {shown(worded(err), 2000)}", file=sys.stderr)
         return err.exit_code
     except KeyboardInterrupt:
         print(f"armcal {args.command}: interrupted", file=sys.stderr)

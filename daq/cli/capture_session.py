@@ -31,14 +31,26 @@ from __future__ import annotations
 import sys
 import threading
 import time
-from typing import Any, TextIO
+from typing import TextIO
 
-from calibrate.errors import ArmcalError, CaptureRefused, TransportError
+from calibrate.errors import ArmcalError, CaptureRefused, Remedy, TransportError
 from calibrate.station import all_holes
 from daq.cli.daemon_cmds import describe_pose
+from daq.cli.remedies import CLI_REMEDIES
 from daq.display import shown
 from daq.service.capture import parse_tag
 from daq.service.ipc import DaemonClient
+from daq.service.replies import ListReply, PlanStep, Reading
+from daq.service.requests import (
+    CaptureRequest,
+    EndRequest,
+    ListRequest,
+    NextRequest,
+    PlanRequest,
+    SessionRequest,
+    UndoRequest,
+    checked,
+)
 from daq.settings import Settings, default_operator
 
 HELP = """\
@@ -60,24 +72,26 @@ STALE_S = 1.5  # a reading older than this: the board is not streaming
 RESUBSCRIBE_S = 3.0  # no event for this long: subscribe again
 
 
-def live_lines(reading: dict[str, Any] | None, now_s: float | None = None) -> tuple[str, str]:
-    """The live view: (arm line, board line) for the last reading event (or its absence)."""
+def live_lines(latest: tuple[Reading, float] | None, now_s: float | None = None) -> tuple[str, str]:
+    """The live view: (arm line, board line) for the last reading event and when it came
+    (host monotonic seconds), or its absence."""
     now = time.monotonic() if now_s is None else now_s
-    if reading is None:
+    if latest is None:
         return "angles -- waiting for readings", "board: waiting for readings"
-    age = now - float(reading.get("_received_s", now))
+    reading, received_s = latest
+    age = now - received_s
     if age > STALE_S:
         return "angles --", f"board: no reading for {age:.0f} s (unplugged or reset?)"
-    if reading.get("angles_deg") is None:
-        bad = [f"joint {j + 1} {r or 'invalid'}" for j, (v, r) in enumerate(zip(reading["valid"], reading["reasons"])) if not v]
+    if reading.angles_deg is None or reading.tip_m is None:
+        bad = [f"joint {j + 1} {r or 'invalid'}" for j, (v, r) in enumerate(zip(reading.valid, reading.reasons)) if not v]
         return "angles --", "board: " + ", ".join(bad)
-    a = reading["angles_deg"]
-    t = [v * 1000.0 for v in reading["tip_m"]]
-    u = reading.get("tip_u_mm")
+    a = reading.angles_deg
+    t = [v * 1000.0 for v in reading.tip_m]
+    u = reading.tip_u_mm
     unc = f" ±{u:.1f}" if u is not None else ""  # k = 1: calibration (or prior) and quantisation
-    warn = "  MAGNET MOVING" if any(reading.get("warnings") or ()) else ""
+    warn = "  MAGNET MOVING" if any(reading.warnings) else ""
     arm = (f"angles {a[0]:7.2f} {a[1]:7.2f} {a[2]:7.2f} deg  tip {t[0]:+7.1f} {t[1]:+7.1f} {t[2]:+6.1f} mm{unc}  "
-           f"{reading['elbow']}{warn}")
+           f"{reading.elbow}{warn}")
     return arm, "board ok"
 
 
@@ -110,7 +124,7 @@ class CaptureSession:
         self.stdin = stdin
         self.out = stdout
         self.client = DaemonClient(settings.socket)
-        self.latest: dict[str, Any] | None = None
+        self.latest: tuple[Reading, float] | None = None  # the last reading event, and when it came
         self.board_note = ""
         self.tty = stdin.isatty() and stdout.isatty()
         self.session_poses = 0
@@ -168,9 +182,7 @@ class CaptureSession:
                     if self.stop.is_set():
                         break
                     if event.get("event") == "reading":
-                        data = dict(event["data"])
-                        data["_received_s"] = time.monotonic()
-                        self.latest = data
+                        self.latest = (Reading.model_validate(event.get("data")), time.monotonic())
                         self.board_note = ""
                     elif event.get("event") == "board":
                         self.board_note = f"board {event.get('kind')}"
@@ -207,15 +219,15 @@ class CaptureSession:
         """Connect (again), start a capture session for the operator."""
         self.client.close()
         self.client.connect()
-        r = self.client.request("session", operator=self.operator)
+        r = self.client.send(checked(SessionRequest, operator=self.operator))
         self.lost = False
         self.session_poses = 0
-        self.session_id = r["session_id"]
+        self.session_id = r.session_id
         try:
-            self.total_poses = int(self.client.request("list", session_id=self.session_id)["pose_count"])
+            self.total_poses = self.client.send(ListRequest(session_id=self.session_id)).pose_count
         except ArmcalError:
             pass
-        self.say(f"capture session {r['session_id']} (operator {r['operator'] or 'not given'}); "
+        self.say(f"capture session {r.session_id} (operator {r.operator or 'not given'}); "
                  f"rest the tip in a hole and type its tag, like 'C7 40'; 'help' for commands")
 
     def same_daemon_again(self) -> bool:
@@ -234,7 +246,7 @@ class CaptureSession:
         if self.session_id is None or self.lost:
             return
         try:
-            self.client.request("end", session_id=self.session_id)
+            self.client.send(EndRequest(session_id=self.session_id))
         except ArmcalError:
             pass
 
@@ -264,30 +276,31 @@ class CaptureSession:
             if self.lost:
                 self.connect()
             if cmd == "undo":
-                r = self.client.request("undo", session_id=self.session_id)
-                p = r["pose"]
-                self.session_poses, self.total_poses = r["session_poses"], r["pose_count"]
-                self.say(f"undone pose {p['id']}: {p['hole']} at {p['height_mm']:g} mm, elbow {p['elbow']} "
-                         f"(kept in the database, excluded); {r['session_poses']} in this session")
+                undone = self.client.send(UndoRequest(session_id=self.session_id))
+                p = undone.pose
+                self.session_poses, self.total_poses = undone.session_poses, undone.pose_count
+                height = "-" if p.height_mm is None else f"{p.height_mm:g}"
+                self.say(f"undone pose {p.id}: {p.hole} at {height} mm, elbow {p.elbow} "
+                         f"(kept in the database, excluded); {undone.session_poses} in this session")
             elif cmd == "list":
                 self.show_list()
             elif cmd == "next":
                 self.show_next()
             elif cmd == "plan":
-                r = self.client.request("plan", session_id=self.session_id)
-                left, total = r["remaining"], len(r["plan"])
+                plan = self.client.send(PlanRequest(session_id=self.session_id))
+                left, total = plan.remaining, len(plan.plan)
                 self.say(f"verification plan: {total - len(left)} of {total} poses taken in this session"
                          + ("; type 'verify' first" if self.purpose != "verification" and left else ""))
-                by_location: dict[tuple[str, float], list[dict[str, Any]]] = {}
+                by_location: dict[tuple[str, float], list[PlanStep]] = {}
                 for s in left:  # one line a location: the plan fits on the screen
-                    by_location.setdefault((s["hole"], s["height_mm"]), []).append(s)
+                    by_location.setdefault((s.hole, s.height_mm), []).append(s)
                 for (hole, height), steps in by_location.items():
-                    elbows = " and ".join(s["elbow"] for s in steps)
-                    self.say(f"  {hole:<4}{height:>3g} mm  elbow {elbows:<11}  {steps[0]['why']}")
+                    elbows = " and ".join(s.elbow for s in steps)
+                    self.say(f"  {hole:<4}{height:>3g} mm  elbow {elbows:<11}  {steps[0].why}")
             elif cmd in ("count", "status"):
-                r = self.client.request("list", session_id=self.session_id)
-                self.session_poses, self.total_poses = r["session_poses"], r["pose_count"]
-                self.say(self.count_text(r))
+                listed = self.client.send(ListRequest(session_id=self.session_id))
+                self.session_poses, self.total_poses = listed.session_poses, listed.pose_count
+                self.say(self.count_text(listed))
             else:
                 force = cmd == "force"
                 self.capture(" ".join(words[1:]) if force else line, force)
@@ -296,7 +309,7 @@ class CaptureSession:
             if err.detail.get("reason") == "cancelled":
                 self.say(f"cancelled {tag}: nothing stored")
             else:
-                self.say("REFUSED: " + str(err).replace("give --force", f"type 'force {tag}'"))
+                self.say("REFUSED: " + err.worded({**CLI_REMEDIES, Remedy.FORCE: f"type 'force {tag}' to store it anyway"}))
         except TransportError as err:
             if not retried and not self.lost and self.same_daemon_again():
                 return self.handle(line, retried=True)  # an idle connection the daemon closed: the session goes on
@@ -307,51 +320,52 @@ class CaptureSession:
         return True
 
     @staticmethod
-    def count_text(r: dict[str, Any]) -> str:
-        possible = "a calibration is possible" if r["calibration_possible"] else r.get("calibration_reason", "")
-        return f"{r['session_poses']} pose(s) in this session, {r['pose_count']} stored in all; {possible}"
+    def count_text(r: ListReply) -> str:
+        possible = "a calibration is possible" if r.calibration_possible else r.calibration_reason
+        return f"{r.session_poses} pose(s) in this session, {r.pose_count} stored in all; {possible}"
 
     def show_list(self) -> None:
-        r = self.client.request("list", session_id=self.session_id)
-        self.session_poses, self.total_poses = r["session_poses"], r["pose_count"]
-        if not r["poses"]:
+        r = self.client.send(ListRequest(session_id=self.session_id))
+        self.session_poses, self.total_poses = r.session_poses, r.pose_count
+        if not r.poses:
             self.say("no pose in this session yet")
-        for p in r["poses"]:
-            mark = " (undone)" if p["excluded"] else (" (forced)" if p["forced"] else "")
-            if p.get("purpose") == "verification":
+        for p in r.poses:
+            mark = " (undone)" if p.excluded else (" (forced)" if p.forced else "")
+            if p.purpose == "verification":
                 mark += " verification"
-            self.say(f"  pose {p['id']:>5}  {p['hole']:<4} {p['height_mm']:>4g} mm  elbow {p['elbow']:<5} "
-                     f"counts {' '.join(map(str, p['counts']))}{mark}")
+            height = "-" if p.height_mm is None else f"{p.height_mm:g}"
+            self.say(f"  pose {p.id:>5}  {p.hole or '-':<4} {height:>4} mm  elbow {p.elbow or '-':<5} "
+                     f"counts {' '.join(map(str, p.counts))}{mark}")
         self.say(self.count_text(r))
 
     def show_next(self) -> None:
         self.doing = "planning..."
         try:
-            r = self.client.request("next", n=5, timeout_s=60.0)
+            r = self.client.send(NextRequest(n=5), timeout_s=60.0)
         finally:
             self.doing = ""
-        self.say(f"take next ({r['n_taken']} pose(s) at this station; worst tip uncertainty "
-                 f"{r['current_max_u_mm']:.2f} mm):")
-        for s in r["plan"]:
-            note = "" if s["pays"] else "  (pays little)"
-            self.say(f"  {s['hole']:<4} {s['height_mm']:>2g} {s['elbow']:<5} -> {s['predicted_max_u_mm']:.2f} mm{note}")
-        self.say(r["advice"])
+        worst = "-" if r.current_max_u_mm is None else f"{r.current_max_u_mm:.2f}"
+        self.say(f"take next ({r.n_taken} pose(s) at this station; worst tip uncertainty {worst} mm):")
+        for s in r.plan:
+            note = "" if s.pays else "  (pays little)"
+            self.say(f"  {s.hole:<4} {s.height_mm:>2g} {s.elbow:<5} -> {s.predicted_max_u_mm:.2f} mm{note}")
+        self.say(r.advice)
 
     def capture(self, text: str, force: bool) -> None:
         hole, height, elbow = parse_tag(text)
         self.say(f"capturing {hole} at {height:g} mm: hold the tip still in the hole...")
         self.doing = f"capturing {hole} {height:g}: hold still (^C cancels)"
         try:
-            r = self.client.request("capture", timeout_s=self.settings.settle_timeout_s + 15.0, hole=hole,
-                                    height_mm=height, elbow=elbow, force=force or None, operator=self.operator,
-                                    purpose=self.purpose if self.purpose != "calibration" else None)
+            req = checked(CaptureRequest, hole=hole, height_mm=height, elbow=elbow, force=force,
+                          operator=self.operator, purpose=self.purpose)
+            r = self.client.send(req, timeout_s=self.settings.settle_timeout_s + 15.0)
         finally:
             self.doing = ""
-        if r["session_id"] != self.session_id:  # another client started a session meanwhile
+        if r.session_id != self.session_id:  # another client started a session meanwhile
             self.say(f"another client started a session since; yours goes on as capture session "
-                     f"{r['session_id']} (operator {self.operator or 'not given'})")
-            self.session_id = r["session_id"]
-        self.session_poses, self.total_poses = r["session_poses"], r["pose_count"]
+                     f"{r.session_id} (operator {self.operator or 'not given'})")
+            self.session_id = r.session_id
+        self.session_poses, self.total_poses = r.session_poses, r.pose_count
         self.say(describe_pose(r))
 
     # ------------------------------------------------------------ the loops

@@ -10,13 +10,15 @@ import argparse
 import json
 import os
 import sys
-from typing import Any
 
 from calibrate.errors import CaptureRefused, InputError
 from calibrate.readiness import calibration_readiness
+from daq.cli.remedies import worded
 from daq.display import shown
 from daq.numbers import float_arg, int_arg
 from daq.service.ipc import DaemonClient
+from daq.service.replies import CaptureReply, StatusReply
+from daq.service.requests import CaptureRequest, StatusRequest, checked
 from daq.settings import DB_HELP, load_settings
 
 
@@ -103,22 +105,23 @@ def port_missing(port: str | None) -> str | None:
     return None
 
 
-def describe_pose(result: dict[str, Any]) -> str:
+def describe_pose(reply: CaptureReply) -> str:
     """One line for a stored pose."""
-    p = result["pose"]
-    counts = " ".join(str(p[f"count{i}"]) for i in (1, 2, 3))
-    forced = " FORCED" if p.get("forced") else ""
-    if p.get("purpose") == "verification":
+    p = reply.pose
+    counts = " ".join(str(c) for c in p.counts)
+    forced = " FORCED" if p.forced else ""
+    if p.purpose == "verification":
         forced += " (verification)"
-    possible = calibration_readiness(result["pose_count"]).summary()
-    stored = f"{result['pose_count']} stored, {possible}"
-    if p.get("purpose") == "verification":
-        stored = f"{result.get('verification_count')} verification poses stored ({result['pose_count']} for calibration)"
+    possible = calibration_readiness(reply.pose_count).summary()
+    stored = f"{reply.pose_count} stored, {possible}"
+    if p.purpose == "verification":
+        stored = f"{reply.verification_count} verification poses stored ({reply.pose_count} for calibration)"
+    height = "-" if p.height_mm is None else f"{p.height_mm:g}"
     return (
-        f"stored pose {p['id']}{forced}: {shown(p['hole'])} at {p['height_mm']:g} mm, elbow {p['elbow']} "
-        f"(counts {counts}; {p['window_n']} readings, spread {p['window_spread_counts']} count; "
-        f"tip {result['distance_mm']:.1f} mm from the hole, {result['model']} model); "
-        f"{result['session_poses']} in this session, {stored}"
+        f"stored pose {p.id}{forced}: {shown(p.hole)} at {height} mm, elbow {p.elbow} "
+        f"(counts {counts}; {p.window_n} readings, spread {p.window_spread_counts} count; "
+        f"tip {reply.distance_mm:.1f} mm from the hole, {reply.model} model); "
+        f"{reply.session_poses} in this session, {stored}"
     )
 
 
@@ -132,46 +135,48 @@ def cmd_capture(args: argparse.Namespace) -> int:
         return run_session(settings, operator=args.operator, verify=args.verify)
     if args.height is None:
         raise InputError("--hole needs --height (plate height in mm, like 40)")
+    req = checked(CaptureRequest, hole=args.hole, height_mm=args.height, elbow=args.elbow, operator=args.operator,
+                  force=args.force, note=args.note, purpose="verification" if args.verify else None)
     with DaemonClient(settings.socket) as client:
         try:
-            result = client.request(
-                "capture", timeout_s=settings.settle_timeout_s + 15.0, hole=args.hole,
-                height_mm=args.height, elbow=args.elbow, operator=args.operator,
-                force=args.force or None, note=args.note,
-                purpose="verification" if args.verify else None,
-            )
+            reply = client.send(req, timeout_s=settings.settle_timeout_s + 15.0)
         except CaptureRefused as err:
             if args.json:
-                print(json.dumps({"stored": False, "reason": str(err), **err.detail}))
+                print(json.dumps({"format": CAPTURE_FORMAT, "stored": False, "reason": worded(err),
+                                  "remedy": err.remedy, **err.detail}))
             raise
     if args.json:
-        print(json.dumps({"stored": True, **result}))
+        print(json.dumps({"format": CAPTURE_FORMAT, "stored": True, **reply.model_dump(mode="json")}))
     else:
-        print(describe_pose(result))
+        print(describe_pose(reply))
     return 0
 
 
-def format_status(st: dict[str, Any]) -> str:
+CAPTURE_FORMAT = 1
+"""The ``format`` of ``armcal capture --hole ... --json`` (docs/cli.md lists its keys)."""
+STATUS_FORMAT = 1
+"""The ``format`` of ``armcal status --json``."""
+
+
+def format_status(st: StatusReply) -> str:
     """The status as a few human lines (every name and label shown with control characters escaped)."""
-    d, b, p, c = st["daemon"], st["board"], st["poses"], st["calibration"]
-    d = {k: shown(v, 1000) if isinstance(v, str) else v for k, v in d.items()}
-    b = {**b, "port": shown(b.get("port"))}
-    info = {k: shown(v) for k, v in (b.get("info") or {}).items()}
-    stats = b.get("stats") or {}
-    counters = shown(", ".join(f"{k} {v}" for k, v in stats.items() if not isinstance(v, dict)), 2000)
+    d, b, p, c = st.daemon, st.board, st.poses, st.calibration
+    info = {k: shown(v) for k, v in b.info.items()}
+    counters = shown(", ".join(f"{k} {v}" for k, v in b.stats.items() if not isinstance(v, dict)), 2000)
     lines = [
-        f"daemon: pid {d['pid']}, up {d['uptime_s']:.0f} s, socket {d['socket']}, "
-        f"{d['clients']} client(s), {d['dropped_events']} stream event(s) dropped",
-        f"board: {'connected' if b['connected'] else 'NOT CONNECTED'} on {b['port']}, serial "
+        f"daemon: pid {d.pid}, up {d.uptime_s:.0f} s, socket {shown(d.socket, 1000)}, "
+        f"{d.clients} client(s), {d.dropped_events} stream event(s) dropped",
+        f"board: {'connected' if b.connected else 'NOT CONNECTED'} on {shown(b.port)}, serial "
         f"{info.get('serial')}, firmware {info.get('firmware')}"
-        + (f", last reading {b['last_reading_age_s']:.2f} s ago" if b.get("last_reading_age_s") is not None else ""),
+        + (f", last reading {b.last_reading_age_s:.2f} s ago" if b.last_reading_age_s is not None else ""),
         f"link: {counters or 'no counters'}",
-        f"poses: {p['stored']} stored ({p['session']} this session, operator {d['operator']}); "
-        + calibration_readiness(p["stored"]).summary(),
-        f"db: {d['db']}" + (f"; CAPTURING STOPPED: {d['capture_stopped']}" if d.get("capture_stopped") else ""),
+        f"poses: {p.stored} stored ({p.session} this session, operator "
+        f"{None if d.operator is None else shown(d.operator, 1000)}); " + calibration_readiness(p.stored).summary(),
+        f"db: {shown(d.db, 1000)}"
+        + (f"; CAPTURING STOPPED: {shown(d.capture_stopped, 1000)}" if d.capture_stopped else ""),
         "calibration: none active (nominal model)" if c is None else
-        f"calibration: {c['id']} active since {c['activated_utc']} ({c['method']}, {c['param_set']}, "
-        f"{c['n_poses']} poses)",
+        f"calibration: {c.id} active since {c.activated_utc} ({shown(c.method)}, {shown(c.param_set)}, "
+        f"{c.n_poses} poses)",
     ]
     return "\n".join(lines)
 
@@ -179,9 +184,9 @@ def format_status(st: dict[str, Any]) -> str:
 def cmd_status(args: argparse.Namespace) -> int:
     settings = load_settings(args.config, socket=args.socket)
     with DaemonClient(settings.socket) as client:
-        st = client.request("status")
+        st = client.send(StatusRequest())
     if args.json:
-        print(json.dumps(st, indent=2))
+        print(json.dumps({"format": STATUS_FORMAT, **st.model_dump(mode="json")}, indent=2))
     else:
         print(format_status(st))
     return 0

@@ -20,6 +20,7 @@ import numpy as np
 
 from calibrate.arm import ArmModel, prior_covariance
 from calibrate.errors import InputError
+from calibrate.options import FitOptions
 from calibrate.params import METHODS, PARAM_NAMES, PARAM_SETS, nominal_vector
 from daq.numbers import id_arg, int_arg
 from daq.settings import DB_HELP, Settings, load_settings
@@ -108,10 +109,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     exit code (0 promoted or kept on purpose, non-zero when a person should
     look).
     """
-    if args.method not in METHODS:
-        raise InputError(f"unknown method {args.method!r} (choose one of {', '.join(METHODS)})")
-    if args.params not in PARAM_SETS:
-        raise InputError(f"unknown parameter set {args.params!r} (choose one of {', '.join(PARAM_SETS)})")
     if args.robust and args.method != "lm":
         raise InputError(
             f"--robust needs --method lm (the robust loss is an lm option; {args.method} minimises the plain "
@@ -119,34 +116,49 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         )
     if args.robust and args.exclude_outliers:
         raise InputError("choose one of --robust and --exclude-outliers")
+    fit = FitOptions(method=args.method, param_set=args.params, seed=args.seed, polish=args.polish,
+                     loss="soft_l1" if args.robust else "linear", weighting=args.weighting, prior=args.prior)
     settings = _settings(args)
-    from calibrate.report import cost_unit
-    from daq.nightly.promotion import PromotionPolicy
+    from daq.nightly.promotion import OutlierGuard, PromotionPolicy
     from daq.nightly.run import (  # pulls in scipy; only this command needs it
         Progress,
         calibrate_and_promote,
     )
 
-    progress = Progress(f"{args.method} fit", enabled=False if args.json else None,
-                        unit=cost_unit(args.weighting, args.prior))
+    progress = Progress(f"{args.method} fit", enabled=False if args.json else None, unit=fit.cost_unit)
     with open_store(settings.db, create=False) as store:
         try:
             run = calibrate_and_promote(
-                store, settings.station, method=args.method, param_set=args.params, seed=args.seed,
-                polish=args.polish, promote=args.promote, robust=args.robust,
-                exclude_outliers=args.exclude_outliers, callback=progress,
-                weighting=args.weighting, prior=args.prior,
-                verification_mpe=settings.verification, policy=PromotionPolicy(remedies=FLAG_REMEDIES),
+                store, settings.station, fit, PromotionPolicy(mode=args.promote, remedies=FLAG_REMEDIES),
+                OutlierGuard(exclude=args.exclude_outliers), callback=progress,
+                verification_mpe=settings.verification,
             )
         finally:
             progress.done()
-    result = {k: v for k, v in run.result.items() if k != "history"}
+    result = calibration_document(run)
     if args.json:
         print(json.dumps(result, allow_nan=False))
     else:
         print(format_report(result))
     print(f"armcal calibrate: {run.log_line()}", file=sys.stderr)
     return run.exit_code
+
+
+CALIBRATE_FORMAT = 1
+"""The ``format`` of ``armcal calibrate --json`` (docs/cli.md lists its keys)."""
+
+
+def calibration_document(run: Any) -> dict[str, Any]:
+    """The ``armcal calibrate --json`` object of a nightly run: the fit's fields, the
+    nightly run's and the decision, flat (``history`` left out)."""
+    rec = run.record
+    doc: dict[str, Any] = {"format": CALIBRATE_FORMAT, "calibration_id": run.calibration_id,
+                           "promoted": run.promoted, "promotion_code": str(run.decision.code),
+                           "promotion_reason": run.decision.reason}
+    doc.update(rec.fit.model_dump(mode="json"))
+    doc.update(rec.model_dump(mode="json", include={"outliers", "excluded_outliers", "baseline", "verification",
+                                                    "verification_skipped"}))
+    return doc
 
 
 def _mm(v: float | None) -> str:
@@ -164,7 +176,8 @@ def format_report(r: dict[str, Any]) -> str:
     ----------
     r : dict
         ``CalibrationReport.to_dict()`` (JSON-safe), optionally with
-        ``calibration_id``, ``promoted`` and ``promoted_reason``.
+        ``calibration_id``, ``promoted`` and ``promotion_reason``
+        (:func:`calibration_document`).
     """
     lines = []
     head = f"calibration {r['calibration_id']}: " if "calibration_id" in r else ""
@@ -238,7 +251,7 @@ def format_report(r: dict[str, Any]) -> str:
     if "promoted" in r:
         lines.append("")
         state = "active" if r["promoted"] else "stored, not active"
-        lines.append(f"calibration {r.get('calibration_id')} {state}: {r.get('promoted_reason')}")
+        lines.append(f"calibration {r.get('calibration_id')} {state}: {r.get('promotion_reason')}")
     return "\n".join(lines)
 
 
@@ -266,7 +279,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
                         "or pass --nominal for the nominal arm"
                     )
         params = np.array(cal.values, dtype=float)
-        cov = cal.covariance
+        cov = cal.record.fit.covariance_matrix
     arm = ArmModel.of(params, station)
     tips = arm.tip_m(table.counts)
     extra = list(XYZ_COLUMNS) + (list(U_COLUMNS) if args.uncertainty else [])

@@ -33,7 +33,10 @@ from typing import TextIO
 import numpy as np
 
 from calibrate.errors import ArmcalError, InputError, TransportError
+from calibrate.options import FitOptions
 from daq.numbers import int_arg
+from daq.service.requests import CaptureRequest, StatusRequest
+from daq.store.record import FitRecord
 
 DEFAULT_OUT = "armcal-demo-report"
 POSES = 36
@@ -83,7 +86,7 @@ def _start_daemon(tmp: Path, link: str, db: Path, sock: Path, settle_s: float) -
             raise TransportError("the demo daemon exited at start: " + " | ".join(tail))
         try:
             with DaemonClient(sock, timeout_s=2.0) as client:
-                client.request("status")
+                client.send(StatusRequest())
             return proc, log_path
         except ArmcalError:
             if time.monotonic() > deadline:
@@ -116,19 +119,19 @@ def _capture_all(client, ctl: Path, plan, stream: TextIO, live: bool,
             refused.append(f"{hole} @ {height:g} mm {elbow}: simulator: {reply.get('error')}")
             continue
         try:
-            res = client.request("capture", timeout_s=30.0, hole=hole, height_mm=height, elbow=elbow,
-                                 operator="demo", purpose=purpose)
+            res = client.send(CaptureRequest(hole=hole, height_mm=float(height), elbow=elbow, operator="demo",
+                                             purpose=purpose or "calibration"), timeout_s=30.0)
         except CaptureRefused as err:
             refused.append(f"{hole} @ {height:g} mm {elbow}: {err}")
             if not live:
                 _say(stream, f"  pose {k:2}/{len(plan)} {hole:>3} @ {height:2g} mm, elbow {elbow:<4}: refused: {err}")
             continue
         stored += 1
-        pose = res["pose"]
+        pose = res.pose
         kind = "verification pose" if purpose == "verification" else "pose"
         text = (f"  {kind} {k:2}/{len(plan)} {hole:>3} @ {height:2g} mm, elbow {elbow:<4}: stored as pose "
-                f"{pose['id']}, counts {pose['count1']:4} {pose['count2']:4} {pose['count3']:4}, "
-                f"{res['distance_mm']:.1f} mm from the hole ({res['model']} model)")
+                f"{pose.id}, counts {pose.count1:4} {pose.count2:4} {pose.count3:4}, "
+                f"{res.distance_mm:.1f} mm from the hole ({res.model} model)")
         if live:
             stream.write("\r" + text + "\x1b[K")
             stream.flush()
@@ -154,9 +157,10 @@ def _validation(true_params, cal_values, station, seed: int) -> dict[str, np.nda
     return out
 
 
-def format_comparison(result: dict, validation: dict[str, np.ndarray] | None) -> str:
+def format_comparison(fit: FitRecord, validation: dict[str, np.ndarray] | None) -> str:
     """Nominal against calibrated error per axis, in mm, in-sample, held out and on fresh poses."""
-    rn, re_ = np.array(result["rms_nominal_m"]) * 1e3, np.array(result["rms_estimated_m"]) * 1e3
+    rn = np.array(fit.rms_nominal_m, dtype=float) * 1e3
+    re_ = np.array(fit.rms_estimated_m, dtype=float) * 1e3
     lines = [f"{'error (mm)':34}{'x':>8}{'y':>8}{'z':>8}{'ΣRMS':>9}"]
 
     def row(label, v):
@@ -164,19 +168,19 @@ def format_comparison(result: dict, validation: dict[str, np.ndarray] | None) ->
 
     row("nominal arm, captured poses", rn)
     row("calibrated, captured poses", re_)
-    ho = result.get("holdout_sum_rms_m")
+    ho = fit.holdout_sum_rms_m
     lines.append(f"{'calibrated, held out (cross-val.)':34}{'':24}"
                  + (f"{ho * 1e3:9.3f}" if ho is not None else "      n/a"))
     if validation is not None:
         row(f"nominal arm, {VALIDATION_POSES} fresh poses", validation["nominal"] * 1e3)
         row(f"calibrated, {VALIDATION_POSES} fresh poses", validation["calibrated"] * 1e3)
-    imp = result.get("sum_improvement_pct")
-    if imp is not None and not result.get("implausible"):
+    imp = fit.sum_improvement_pct
+    if imp is not None and not fit.implausible:
         lines.append(f"ΣRMS improvement on the captured poses: {imp:.1f} %")
-    vol = result.get("volume_uncertainty_mm")
-    if vol and vol.get("max") is not None:
+    vol = fit.volume_uncertainty_mm
+    if vol is not None and vol.max is not None and vol.mean is not None:
         lines.append(f"predicted tip uncertainty over the working volume (1 sigma, every hole, height and "
-                     f"elbow): max {vol['max']:.3f} mm, mean {vol['mean']:.3f} mm")
+                     f"elbow): max {vol.max:.3f} mm, mean {vol.mean:.3f} mm")
     return "\n".join(lines)
 
 
@@ -257,15 +261,13 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
                      + (f"; {len(vrefused)} refused: " + "; ".join(vrefused) if vrefused else ""))
         _say(stream, "nightly calibration (lm, full parameter set, promotion auto):")
         with open_store(db) as store:
-            res = calibrate_and_promote(store, station, method="lm", param_set="full", seed=seed, promote="auto",
-                                        verification_mpe=settings.verification)
+            res = calibrate_and_promote(store, station, FitOptions(seed=seed), verification_mpe=settings.verification)
             cal = store.calibration(res.calibration_id)
             validation = _validation(board.true_params, cal.values, station, seed)
             _say(stream, "  " + res.log_line())
             _say(stream)
-            _say(stream, format_comparison(res.result, validation))
-            notes = res.result.get("notes") or []
-            for note in notes:
+            _say(stream, format_comparison(res.record.fit, validation))
+            for note in res.record.fit.notes:
                 _say(stream, f"note: {note}")
             _say(stream)
             mpe = settings.verification
@@ -275,7 +277,7 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
             _say(stream)
             _say(stream, "the five methods on the same poses (armcal compare; the paper's Tables 2-9):")
             counts, targets = pose_arrays([store.pose(pid) for pid in cal.pose_ids])
-            rows = compare_methods(counts, targets, station, cal.param_set, seed, progress=live)
+            rows = compare_methods(counts, targets, station, FitOptions(param_set=cal.param_set, seed=seed), progress=live)
             _say(stream, format_method_comparison(rows))
             files = build_report(store, cal, settings, out, fitted={r["method"]: r["history"] for r in rows})
         _say(stream)

@@ -21,18 +21,27 @@ from typing import Any
 import numpy as np
 
 from calibrate.errors import CalibrationError, InputError
+from calibrate.options import FitOptions
 from calibrate.params import PARAM_SETS
 from daq.cli.data_cmds import add_model_options
 from daq.nightly.compare import compare_methods
 from daq.nightly.measure import measurement
 from daq.nightly.publish import build_report
 from daq.numbers import id_arg, int_arg
+from daq.service.replies import LatestReply
+from daq.service.requests import LatestRequest, StatusRequest
 from daq.settings import DB_HELP, Settings, load_settings
 from daq.store.export import FORMATS, export_calibration
 from daq.store.files import write_atomic
 from daq.store.storage import Store, StoredCalibration, open_store
 
 MEASURE_WAIT_S = 5.0
+CALIBRATIONS_FORMAT = 1
+"""The ``format`` of ``armcal calibrations --json`` (docs/cli.md lists the keys of each document)."""
+COMPARE_FORMAT = 1
+"""The ``format`` of ``armcal compare --json``."""
+MEASURE_FORMAT = 1
+"""The ``format`` of each line of ``armcal measure --json``."""
 
 
 def _settings(args: argparse.Namespace) -> Settings:
@@ -65,7 +74,8 @@ def calibration_summary(cal: StoredCalibration, last_verification: Any = None) -
         "id": cal.id, "created_utc": cal.created_utc, "method": cal.method, "params": cal.param_set,
         "n_poses": cal.n_poses, "sum_rms_estimated_m": cal.sum_rms_estimated_m,
         "holdout_sum_rms_m": cal.holdout_sum_rms_m, "active": cal.active, "promoted": cal.promoted,
-        "promotion_reason": cal.promoted_reason, "activated_utc": cal.activated_utc,
+        "promotion_code": None if cal.record.decision is None else str(cal.record.decision.code),
+        "promotion_reason": cal.reason, "activated_utc": cal.activated_utc,
         "last_verification": None if v is None else {
             "id": v.id, "created_utc": v.created_utc, "source": v.source, "n_points": v.n_points,
             "e_max_mm": v.e_max_mm, "l_max_mm": v.l_max_mm, "passed": v.passed,
@@ -88,7 +98,8 @@ def cmd_calibrations(args: argparse.Namespace) -> int:
         cals = store.calibrations()
         last = store.last_verifications()
     if args.json:
-        print(json.dumps([calibration_summary(c, last.get(c.id)) for c in cals], allow_nan=False))
+        print(json.dumps({"format": CALIBRATIONS_FORMAT,
+                          "calibrations": [calibration_summary(c, last.get(c.id)) for c in cals]}, allow_nan=False))
         return 0
     if not cals:
         print(f"no calibrations in {settings.db} (run armcal calibrate)")
@@ -98,7 +109,7 @@ def cmd_calibrations(args: argparse.Namespace) -> int:
     for c in cals:
         print(f"{'*' if c.active else ' ':2}{c.id:>4}  {c.created_utc[:19]:<20} {c.method:<6} {c.param_set:<8}"
               f"{c.n_poses:>6}{_mm(c.sum_rms_estimated_m, 9)}{_mm(c.holdout_sum_rms_m, 9)}  "
-              f"{_verification_cell(last.get(c.id)):<23} {c.promoted_reason or ''}")
+              f"{_verification_cell(last.get(c.id)):<23} {c.reason or ''}")
     print("* active" + (f"; nominal arm, last verification: {_verification_cell(last[None])}" if None in last else ""))
     return 0
 
@@ -196,10 +207,12 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if len(poses) < MIN_POSES:
         raise CalibrationError(f"{len(poses)} poses usable in {settings.db}; comparing methods needs at least {MIN_POSES}")
     counts, targets = pose_arrays(poses, settings.station)
-    rows = compare_methods(counts, targets, settings.station, args.params, args.seed, args.polish,
-                           progress=not args.json, weighting=args.weighting, prior=args.prior)
+    options = FitOptions(param_set=args.params, seed=args.seed, polish=args.polish, weighting=args.weighting,
+                         prior=args.prior)
+    rows = compare_methods(counts, targets, settings.station, options, progress=not args.json)
     if args.json:
-        print(json.dumps({"n_poses": len(poses), "params": args.params, "seed": args.seed, "methods": rows},
+        print(json.dumps({"format": COMPARE_FORMAT, "n_poses": len(poses), "params": args.params, "seed": args.seed,
+                          "methods": rows},
                          allow_nan=False))
     else:
         print(format_comparison(rows))
@@ -214,23 +227,19 @@ def _measure_model(args: argparse.Namespace, settings: Settings, client) -> tupl
 
     db = args.db
     if db is None:
-        status = client.request("status")
-        db = status.get("db") or (status.get("daemon") or {}).get("db") or str(settings.db)
+        db = client.send(StatusRequest()).daemon.db or str(settings.db)
     with open_store(db, create=False) as store:
         cal = store.active_calibration()
     if cal is None:
         return nominal_vector(settings.station), None, "nominal (no active calibration)"
 
-    return np.array(cal.values, dtype=float), cal.covariance, f"calibration {cal.id}"
+    return np.array(cal.values, dtype=float), cal.record.fit.covariance_matrix, f"calibration {cal.id}"
 
 
-def _reading_counts(reading: dict[str, Any]) -> list[int] | None:
-    data = reading.get("reading", reading)
-    counts = data.get("counts")
-    valid = data.get("valid")
-    if counts is None or (valid is not None and not all(valid)):
-        return None
-    return [int(c) for c in counts]
+def _reading_counts(reply: LatestReply) -> list[int] | None:
+    """The latest reading's counts, or None while an encoder's word is not valid."""
+    reading = reply.reading
+    return list(reading.counts) if all(reading.valid) else None
 
 
 def cmd_measure(args: argparse.Namespace) -> int:
@@ -257,7 +266,7 @@ def _measure(args: argparse.Namespace) -> int:
         waiting_since = time.monotonic()
         while True:
             try:
-                counts = _reading_counts(client.request("latest"))
+                counts = _reading_counts(client.send(LatestRequest()))
             except InputError:  # no reading from the board yet
                 counts = None
             if counts is None:
@@ -271,7 +280,7 @@ def _measure(args: argparse.Namespace) -> int:
             waiting_since = time.monotonic()
             m = measurement(counts, params, cov, settings.station, label)
             if args.json:
-                print(json.dumps(m, allow_nan=False), flush=True)
+                print(json.dumps({"format": MEASURE_FORMAT, **m}, allow_nan=False), flush=True)
             else:
                 t, s = np.array(m["tip_m"]) * 1e3, np.array(m["sigma_m"]) * 1e3
                 text = (f"x {t[0]:9.3f} ± {s[0]:.3f}  y {t[1]:9.3f} ± {s[1]:.3f}  z {t[2]:9.3f} ± {s[2]:.3f} mm"

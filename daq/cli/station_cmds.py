@@ -64,6 +64,12 @@ def format_plan(d: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+PLAN_FORMAT = 1
+"""The ``format`` of ``armcal plan --json`` (docs/cli.md lists the keys of each document)."""
+PORTS_FORMAT = 1
+"""The ``format`` of ``armcal ports --json``."""
+
+
 def cmd_plan(args: argparse.Namespace) -> int:
     from daq.service.planning import plan_dict, plan_for_store
     from daq.store.storage import open_store
@@ -77,7 +83,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
         with open_store(settings.db, create=False) as store:
             plan, model = plan_for_store(store, settings.station, n=args.n)
     d = plan_dict(plan, model)
-    print(json.dumps(d) if args.json else format_plan(d))
+    print(json.dumps({"format": PLAN_FORMAT, **d}) if args.json else format_plan(d))
     return 0
 
 
@@ -129,7 +135,7 @@ def cmd_ports(args: argparse.Namespace) -> int:
         print(udev_line(match[0]))
         return 0
     if args.json:
-        print(json.dumps(ports, indent=2))
+        print(json.dumps({"format": PORTS_FORMAT, "ports": ports}, indent=2))
         return 0
     if not ports:
         print("no serial port found (is the board plugged in? see 'dmesg | tail')")

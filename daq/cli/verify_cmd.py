@@ -31,10 +31,14 @@ def cmd_verify(args: argparse.Namespace) -> int:
         result = verify_calibration(store, settings.station, mpe, cal, source="verify")
     out = result.to_dict()
     if args.json:
-        print(json.dumps(out, allow_nan=False))
+        print(json.dumps({"format": VERIFY_FORMAT, **out}, allow_nan=False))
     else:
         print(format_verification(out))
     return 0 if result.passed else 1
+
+
+VERIFY_FORMAT = 1
+"""The ``format`` of ``armcal verify --json`` (docs/cli.md lists its keys)."""
 
 
 def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:

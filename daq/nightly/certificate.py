@@ -109,9 +109,9 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
         verification = verify_calibration(store, station, mpe, cal, poses=vpts, record=False).to_dict()
     except InputError as err:
         note = str(err)
-    cov = cal.covariance
+    cov = cal.record.fit.covariance_matrix
     uncertainty = tuple(plate_uncertainty(np.asarray(cal.values), cov, station)) if cov is not None else None
-    ident = np.array(cal.identified or (False,) * len(PARAM_NAMES), dtype=bool)
+    ident = np.array(cal.record.fit.identified or (False,) * len(PARAM_NAMES), dtype=bool)
     corr = correlation_matrix(cov, ident) if cov is not None and ident.any() else None
     replaced = _replaced(store, cal, station, mpe, vpts)
     return Certificate(
@@ -121,8 +121,9 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
         capture_last_utc=times[-1] if times else None, used_pose_ids=tuple(cal.pose_ids), excluded=excluded,
         verification=verification, verification_note=note, uncertainty=uncertainty, replaced=replaced,
         correlation=corr, correlation_names=tuple(n for n, i in zip(PARAM_NAMES, ident) if i),
-        identified_combinations=cal.identified_combinations,
-        converged=cal.converged, final_cost=cal.final_cost, final_cost_unit=cal.final_cost_unit,
+        identified_combinations=cal.record.fit.identified_combinations,
+        converged=cal.record.fit.converged, final_cost=cal.record.fit.final_cost,
+        final_cost_unit=cal.record.fit.final_cost_unit,
         extra={
             "values": list(cal.values),
             "holdout_txt": "—" if cal.holdout_sum_rms_m is None else f"{cal.holdout_sum_rms_m * 1e3:.3f} mm",
@@ -133,9 +134,9 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
 
 def _replaced(store: Any, cal: Any, station: StationConfig, mpe: VerificationConfig, vpts: list) -> dict[str, Any]:
     """The calibration ``cal`` was to replace: the one active when it was fitted (or the nominal arm)."""
-    recorded = cal.baseline is not None
-    base = cal.baseline or {}
-    prev_id = base.get("calibration_id")
+    base = cal.record.baseline
+    recorded = base is not None
+    prev_id = None if base is None else base.calibration_id
     prev = None
     if prev_id is not None:
         try:
@@ -148,7 +149,7 @@ def _replaced(store: Any, cal: Any, station: StationConfig, mpe: VerificationCon
                                                                       f"calibration {prev_id} (no longer stored)"),
         "recorded": recorded,
         "promoted": bool(cal.promoted),
-        "sum_rms_on_these_poses_m": base.get("sum_rms_m"),
+        "sum_rms_on_these_poses_m": None if base is None else base.sum_rms_m,
         "holdout_sum_rms_m": None if prev is None else prev.holdout_sum_rms_m,
         "values": None if prev is None else list(prev.values),
         "created_utc": None if prev is None else prev.created_utc,

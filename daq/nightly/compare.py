@@ -8,17 +8,19 @@ report's convergence plot (stored runs first, fitting the missing ones).
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from calibrate.json_safe import json_safe
+from calibrate.options import FitOptions
 from calibrate.params import METHODS
 from daq.nightly.run import MIN_POSES
 from daq.store.storage import Store, StoredCalibration
 
 
-def compare_methods(counts, targets_m, station, param_set="full", seed=0, polish=False, progress=True,
-                    weighting="joint", prior="tolerances"):
-    """Run every method on the same poses.
+def compare_methods(counts, targets_m, station, options: FitOptions | None = None, progress: bool = True):
+    """Run every method on the same poses, each with ``options`` but its method.
 
     Returns
     -------
@@ -27,14 +29,13 @@ def compare_methods(counts, targets_m, station, param_set="full", seed=0, polish
         with its ``history``: the best cost per iteration (in its ``final_cost_unit``).
     """
     from calibrate.fit import run_calibration
-    from calibrate.report import cost_unit
     from daq.nightly.run import Progress
 
+    options = FitOptions() if options is None else options
     rows = []
     for method in METHODS:
-        bar = Progress(f"{method}", enabled=None if progress else False, unit=cost_unit(weighting, prior))
-        rep = run_calibration(counts, targets_m, station, method=method, param_set=param_set, seed=seed,
-                              polish=polish, callback=bar, weighting=weighting, prior=prior)
+        bar = Progress(f"{method}", enabled=None if progress else False, unit=options.cost_unit)
+        rep = run_calibration(counts, targets_m, station, replace(options, method=method), callback=bar)
         bar.done()
         row = json_safe(rep.to_dict())
         row["history"] = json_safe(np.asarray(rep.history, dtype=float))
@@ -51,7 +52,7 @@ def other_histories(store: Store, cal: StoredCalibration) -> dict[str, list[floa
         label = f"{other.method} (calibration {other.id})"
         if any(k.startswith(other.method + " ") for k in out):
             continue
-        hist = other.history
+        hist = other.record.finite_history
         if hist:
             out[label] = [float(h) for h in hist]
     return out
@@ -96,7 +97,7 @@ def report_histories(store: Store, cal: StoredCalibration, poses: list, station,
 
         counts, targets = pose_arrays(poses)
         for method in missing:
-            rep = run_calibration(counts, targets, station, method=method, param_set=cal.param_set,
-                                  seed=cal.seed or 0, holdout=False)
+            rep = run_calibration(counts, targets, station,
+                                  FitOptions(method=method, param_set=cal.param_set, seed=cal.seed or 0, holdout=False))
             out[f"{method} (same poses, not stored)"] = [float(h) for h in rep.history]
     return out

@@ -29,7 +29,6 @@ def measurement(counts, params15, cov, station, label: str) -> dict[str, Any]:
     total = np.sqrt(cal_sigma**2 + q_sigma**2)
     return {
         "counts": [int(v) for v in c], "tip_m": tip.tolist(), "sigma_m": total.tolist(),
-        "ux_m": float(total[0]), "uy_m": float(total[1]), "uz_m": float(total[2]),
         "sigma_calibration_m": json_safe(cal_sigma), "sigma_quantisation_m": q_sigma.tolist(),
         "covariance_source": "prior (station tolerances)" if cov is None else "calibration",
         "calibration": label,

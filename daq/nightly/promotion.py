@@ -21,7 +21,9 @@ A new fit is promoted (``mode="auto"``) only when
   unless the active one is shown wrong on the new poses
   (:func:`volume_verdict`).
 
-Otherwise the active calibration is kept, and the reason says why.  A fit
+Otherwise the active calibration is kept.  Every outcome is a
+:class:`~daq.store.record.Decision`: a :class:`~daq.store.record.DecisionCode`
+a program branches on, and the reason a person reads.  A fit
 that did not converge, that still holds an outlier pose, or that does not
 cover the working volume is never promoted, not even with ``mode="always"``.
 
@@ -42,6 +44,13 @@ import numpy as np
 
 from calibrate.params import PARAM_NAMES
 from calibrate.readiness import calibration_readiness
+from daq.store.record import Decision, DecisionCode, OutlierRecord
+
+__all__ = [
+    "PROMOTE_MODES", "REMEDIES", "ActiveEvaluation", "Decision", "DecisionCode", "Outlier", "OutlierGuard",
+    "PromotionPolicy", "decide_promotion", "find_outliers", "plausibility_verdict", "verification_blocks",
+    "volume_verdict",
+]
 
 PromoteMode = Literal["auto", "never", "always"]
 PROMOTE_MODES: tuple[str, ...] = ("auto", "never", "always")
@@ -154,12 +163,16 @@ def _mm(value_m: float) -> str:
     return f"{value_m * 1e3:.3f} mm"
 
 
+def _kept(code: DecisionCode, why: str, active_eval: ActiveEvaluation) -> Decision:
+    return Decision(code=code, reason=f"not promoted: {why}; {active_eval.label} kept")
+
+
 def decide_promotion(
     new_report: Any,
     active_eval: ActiveEvaluation,
-    policy: PromotionPolicy = PromotionPolicy(),
+    policy: PromotionPolicy | None = None,
     outliers: Sequence[Outlier] = (),
-) -> tuple[bool, str]:
+) -> Decision:
     """Decide whether a new calibration becomes the active one.
 
     Parameters
@@ -170,82 +183,76 @@ def decide_promotion(
     active_eval : ActiveEvaluation
         The baseline on the same poses: the active calibration, or the
         nominal arm when none is active.
-    policy : PromotionPolicy
-        Mode and thresholds.
+    policy : PromotionPolicy, optional
+        Mode and thresholds (default ``PromotionPolicy()``).
     outliers : sequence of Outlier
         Poses the outlier guard flagged and that are still in the fit.  Any
         of them blocks an ``auto`` promotion.
 
     Returns
     -------
-    (promote, reason) : (bool, str)
+    Decision
+        Its ``code`` (a :class:`DecisionCode`) says what was decided; its
         ``reason`` is one sentence a person reads in the journal.
     """
+    policy = PromotionPolicy() if policy is None else policy
     mode = policy.mode
     if mode == "never":
-        return False, f"not promoted: {policy.remedies['promote_never']}"
+        return Decision(code=DecisionCode.NOT_REQUESTED, reason=f"not promoted: {policy.remedies['promote_never']}")
     if _get(new_report, "converged", True) is False:
         its = _get(new_report, "iterations")
         detail = f"its convergence test failed after {its} iterations" if its is not None else "its convergence test failed"
         method = _get(new_report, "method")
         hint = (f"; {policy.remedies['polish']}" if method not in (None, "lm") else "")
-        return False, f"not promoted: the fit did not converge ({detail}){hint}; {active_eval.label} kept"
+        return _kept(DecisionCode.NOT_CONVERGED, f"the fit did not converge ({detail}){hint}", active_eval)
     if outliers:
         names = ", ".join(o.describe() for o in outliers)
-        return False, (
-            f"not promoted: outlier pose(s) {names}; re-tag or exclude them, or run with "
-            f"{policy.remedies['outliers']}; {active_eval.label} kept"
-        )
+        return _kept(DecisionCode.OUTLIERS, f"outlier pose(s) {names}; re-tag or exclude them, or run with "
+                                            f"{policy.remedies['outliers']}", active_eval)
     covered, why_volume = volume_verdict(new_report, active_eval, policy, relative=False)
     plausible, why = plausibility_verdict(new_report)
     if mode == "always":
         if not covered:  # not even on purpose: the arm would measure the volume it does not cover
-            return False, f"not promoted: {why_volume}; {active_eval.label} kept"
-        return True, f"promoted: {policy.remedies['promote_always']}" + ("" if plausible else f" ({why}; not an improvement)")
+            return _kept(DecisionCode.VOLUME_NOT_COVERED, why_volume, active_eval)
+        return Decision(code=DecisionCode.PROMOTED_ON_REQUEST,
+                        reason=f"promoted: {policy.remedies['promote_always']}"
+                        + ("" if plausible else f" ({why}; not an improvement)"))
     cond = _get(new_report, "condition_number")
     if cond is not None and (not np.isfinite(cond) or cond > policy.max_condition):
-        return False, (
-            f"not promoted: parameters poorly determined (condition number {float(cond):.3g} "
-            f"> {policy.max_condition:.3g}); {active_eval.label} kept"
-        )
+        return _kept(DecisionCode.POORLY_DETERMINED, f"parameters poorly determined (condition number "
+                                                     f"{float(cond):.3g} > {policy.max_condition:.3g})", active_eval)
     new_ident = report_identified(new_report)
     if active_eval.identified is not None and new_ident is not None:
         lost = [n for n, was, now in zip(PARAM_NAMES, active_eval.identified, new_ident) if was and not now]
         if lost:
-            return False, (
-                f"not promoted: {', '.join(lost)} no longer identifiable from these poses "
-                f"({active_eval.label} identified them); {active_eval.label} kept"
-            )
+            return _kept(DecisionCode.LOST_IDENTIFIABILITY,
+                         f"{', '.join(lost)} no longer identifiable from these poses "
+                         f"({active_eval.label} identified them)", active_eval)
     if not covered:
-        return False, f"not promoted: {why_volume}; {active_eval.label} kept"
+        return _kept(DecisionCode.VOLUME_NOT_COVERED, why_volume, active_eval)
     if not plausible:
-        return False, f"not promoted: {why}, so not an improvement; {active_eval.label} kept"
+        return _kept(DecisionCode.IMPLAUSIBLE, f"{why}, so not an improvement", active_eval)
     covered, why = volume_verdict(new_report, active_eval, policy)
     if not covered:
-        return False, f"not promoted: {why}; {active_eval.label} kept"
+        return _kept(DecisionCode.VOLUME_LESS_CERTAIN, why, active_eval)
     holdout = _get(new_report, "holdout_sum_rms_m")
-    basis = "held-out"
     if holdout is None:
         # in-sample error alone cannot show a fit better: with few poses it is
         # smallest exactly when the fit is most over-fitted
         n = _get(new_report, "n_poses")
         why = calibration_readiness(n).reason if n is not None else "too few poses for a held-out error"
-        return False, (
-            f"not promoted: {why}; it cannot be shown better than {active_eval.label}; capture more "
-            f"poses, or {policy.remedies['promote_always']}; {active_eval.label} kept"
-        )
+        return _kept(DecisionCode.NO_HOLDOUT, f"{why}; it cannot be shown better than {active_eval.label}; "
+                                              f"capture more poses, or {policy.remedies['promote_always']}",
+                     active_eval)
     new_err = float(holdout)
     base_err = float(active_eval.sum_rms_m)
     needed = max(policy.min_gain_m, policy.min_gain_rel * base_err)
     if not np.isfinite(new_err) or new_err >= base_err - needed:
-        return False, (
-            f"not promoted: {basis} ΣRMS {_mm(new_err)} is not better than {active_eval.label}'s "
-            f"{_mm(base_err)} on the same poses; {active_eval.label} kept"
-        )
-    return True, (
-        f"promoted: {basis} ΣRMS {_mm(new_err)} beats {active_eval.label}'s "
-        f"{_mm(base_err)} on the same poses"
-    )
+        return _kept(DecisionCode.NOT_BETTER, f"held-out ΣRMS {_mm(new_err)} is not better than "
+                                              f"{active_eval.label}'s {_mm(base_err)} on the same poses", active_eval)
+    return Decision(code=DecisionCode.PROMOTED,
+                    reason=f"promoted: held-out ΣRMS {_mm(new_err)} beats {active_eval.label}'s "
+                           f"{_mm(base_err)} on the same poses")
 
 
 def volume_limit_mm(new_report: Any, policy: PromotionPolicy) -> float | None:
@@ -257,7 +264,7 @@ def volume_limit_mm(new_report: Any, policy: PromotionPolicy) -> float | None:
 
 
 def volume_verdict(new_report: Any, active_eval: ActiveEvaluation,
-                   policy: PromotionPolicy = PromotionPolicy(), relative: bool = True) -> tuple[bool, str]:
+                   policy: PromotionPolicy | None = None, relative: bool = True) -> tuple[bool, str]:
     """Whether a new fit covers the working volume well enough to be promoted.
 
     ``(True, "")`` when its largest predicted tip uncertainty over the
@@ -268,6 +275,7 @@ def volume_verdict(new_report: Any, active_eval: ActiveEvaluation,
     A report without the figure (made before it existed) passes.
     ``relative=False`` applies the absolute limit only.
     """
+    policy = PromotionPolicy() if policy is None else policy
     volume = _get(new_report, "volume_uncertainty_mm")
     if not volume or volume.get("max") is None:
         return True, ""
@@ -322,11 +330,29 @@ class Outlier:
         ident = f"pose {self.pose_id}" if self.pose_id is not None else "a pose"
         return f"{ident}{tag}: {self.residual_m * 1e3:.1f} mm"
 
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "pose_id": self.pose_id, "hole": self.hole, "height_mm": self.height_mm,
-            "elbow": self.elbow, "residual_m": self.residual_m, "robust_sigma_m": self.robust_sigma_m,
-        }
+    def record(self) -> OutlierRecord:
+        """The outlier as stored with the calibration."""
+        return OutlierRecord(pose_id=self.pose_id, hole=self.hole, height_mm=self.height_mm, elbow=self.elbow,
+                             residual_m=self.residual_m, robust_sigma_m=self.robust_sigma_m)
+
+
+@dataclass(frozen=True)
+class OutlierGuard:
+    """Which poses :func:`find_outliers` flags, and whether the nightly job excludes them.
+
+    Attributes
+    ----------
+    k_sigma : float
+        How many robust sigmas above the median a residual length must be.
+    min_residual_m : float
+        ... and how long it must be at least (m).
+    exclude : bool
+        Exclude the flagged poses (soft delete, with the reason) and refit without them.
+    """
+
+    k_sigma: float = 5.0
+    min_residual_m: float = 5e-3
+    exclude: bool = False
 
 
 def robust_sigma_m(lengths_m: np.ndarray) -> float:
@@ -388,7 +414,7 @@ def find_outliers(
 # ------------------------------------------------------------ verification
 
 
-def verification_blocks(candidate: Any, baseline: Any, baseline_label: str, k: float = 2.0) -> str | None:
+def verification_blocks(candidate: Any, baseline: Any, baseline_label: str, k: float = 2.0) -> Decision | None:
     """Why a candidate must not replace the baseline on the verification points, or None.
 
     Parameters
@@ -403,14 +429,15 @@ def verification_blocks(candidate: Any, baseline: Any, baseline_label: str, k: f
 
     Returns
     -------
-    str or None
-        The journal sentence when its E max or L max is worse beyond the
-        uncertainty; None when it is not.
+    Decision or None
+        ``worse_on_verification`` with the journal sentence when its E max or
+        L max is worse beyond the uncertainty; None when it is not.
     """
     from calibrate.verification import worse_beyond_uncertainty
 
     worse = worse_beyond_uncertainty(candidate, baseline, k=k)
     if not worse:
         return None
-    return (f"not promoted: worse than {baseline_label} on the verification points ({'; '.join(worse)}); "
-            f"{baseline_label} kept")
+    return Decision(code=DecisionCode.WORSE_ON_VERIFICATION,
+                    reason=f"not promoted: worse than {baseline_label} on the verification points "
+                           f"({'; '.join(worse)}); {baseline_label} kept")

@@ -89,7 +89,7 @@ def report_data(
     ----------
     calibration : daq.store.storage.StoredCalibration
         Reads ``values``, ``report`` (``CalibrationReport.to_dict()``), ``method``,
-        ``param_set``, ``id``, ``created_utc``, ``active``, ``promoted_reason``.
+        ``param_set``, ``id``, ``created_utc``, ``active``, ``reason``.
     poses : sequence of daq.store.storage.StoredPose
         The poses to show (normally those of ``calibration.pose_ids``).
     station : StationConfig
@@ -99,11 +99,11 @@ def report_data(
     certificate : daq.nightly.certificate.Certificate, optional
         Makes the page a calibration certificate.
     """
-    nominal = np.asarray(calibration.nominal or nominal_vector(station), dtype=float)
+    nominal = np.asarray(calibration.record.fit.nominal or nominal_vector(station), dtype=float)
     estimated = np.asarray(calibration.values, dtype=float)
-    std = np.asarray(calibration.std, dtype=float)
-    ident = calibration.identified or (False,) * len(PARAM_NAMES)
-    free_arr = calibration.free or ident
+    std = np.asarray(calibration.record.fit.std, dtype=float)
+    ident = calibration.record.fit.identified or (False,) * len(PARAM_NAMES)
+    free_arr = calibration.record.fit.free or ident
     counts = np.array([p.counts for p in poses], dtype=float).reshape(-1, 3)
     targets = np.array([p.position_m for p in poses], dtype=float).reshape(-1, 3)
     if len(poses):
@@ -111,10 +111,10 @@ def report_data(
         pred_est = ArmModel.of(estimated, station).tip_m(counts)
     else:
         pred_nom = pred_est = np.zeros((0, 3))
-    history = calibration.history
+    history = calibration.record.finite_history
     status = "active" if calibration.active else "not active"
-    if calibration.promoted_reason:
-        status += f" — {calibration.promoted_reason}"
+    if calibration.reason:
+        status += f" — {calibration.reason}"
     return ReportData(
         title=f"Calibration {calibration.id} ({calibration.method}, {calibration.param_set}), "
         f"{calibration.created_utc}",
@@ -147,14 +147,14 @@ def _finite(v: Any) -> Any:
 
 def _summary(calibration: Any) -> dict[str, Any]:
     """The summary facts of a stored calibration (None where its record does not hold one)."""
-    fit = calibration.fit
+    fit = calibration.record.fit.report()
     keys = ("iterations", "evaluations", "elapsed_s", "final_cost", "condition_number", "converged",
             "optimality_gap")
     volume = (fit.volume_uncertainty_mm if fit is not None else None) or {}
     return {
         **{k: None if fit is None else _finite(getattr(fit, k)) for k in keys},
-        "final_cost_unit": calibration.final_cost_unit,
-        "working-volume tip uncertainty max (mm)": calibration.volume_max_mm,
+        "final_cost_unit": calibration.record.fit.final_cost_unit,
+        "working-volume tip uncertainty max (mm)": calibration.record.fit.volume_max_mm,
         "working-volume tip uncertainty mean (mm)": volume.get("mean"),
         "coverage advice": (fit.coverage_advice if fit is not None else "") or None,
         "implausible estimates": (", ".join(fit.implausible) if fit is not None else "") or None,

@@ -17,20 +17,26 @@ the active calibration (or the nominal arm) are both verified on them
 active one's by more than twice their combined uncertainty is not promoted
 (:func:`daq.nightly.promotion.verification_blocks`), and both results are stored.
 
-Outcome and exit code (for a scheduler)::
+How to fit is one :class:`~calibrate.options.FitOptions`, how to promote one
+:class:`~daq.nightly.promotion.PromotionPolicy`, which poses are outliers one
+:class:`~daq.nightly.promotion.OutlierGuard`.  What is stored is one
+:class:`~daq.store.record.CalibrationRecord`, its decision a code with words.
 
-    promoted                          0
-    kept the active one on purpose    0   (not better, not identifiable, --promote never)
-    outlier pose(s) block promotion   3   (CalibrationError's code; calibration stored, not active)
-    fit did not converge              3   (stored, not active)
-    poses do not cover the volume     3   (stored, not active; the reason names the heights and elbows to take)
-    worse on the verification points  0   (stored, not active; kept on purpose)
-    too few poses, no database, ...   the error's code (nothing stored)
+Outcome (the decision's code) and exit code (for a scheduler)::
+
+    promoted, promoted_on_request      0
+    kept the active one on purpose     0   (not_better, poorly_determined, lost_identifiability,
+                                            implausible, volume_less_certain, no_holdout,
+                                            not_requested)
+    outliers                           3   (CalibrationError's code; calibration stored, not active)
+    not_converged                      3   (stored, not active; also when promotion was not requested)
+    volume_not_covered                 3   (stored, not active; the reason names the heights and elbows to take)
+    worse_on_verification              0   (stored, not active; kept on purpose)
+    too few poses, no database, ...    the error's code (nothing stored)
 """
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 import time
 from collections.abc import Callable
@@ -42,18 +48,27 @@ import numpy as np
 from calibrate.errors import CalibrationError, InputError
 from calibrate.json_safe import json_safe
 from calibrate.metrics import evaluate_params
+from calibrate.options import FitOptions
 from calibrate.params import nominal_vector
 from calibrate.readiness import MIN_POSES_TO_FIT
 from calibrate.report import cost_unit_label
 from calibrate.station import StationConfig, target_problem
 from daq.nightly.promotion import (
     ActiveEvaluation,
+    Decision,
     Outlier,
+    OutlierGuard,
     PromotionPolicy,
     decide_promotion,
     find_outliers,
     verification_blocks,
-    volume_verdict,
+)
+from daq.store.record import (
+    BaselineRecord,
+    CalibrationRecord,
+    FitRecord,
+    VerificationPair,
+    VerificationSummary,
 )
 from daq.store.storage import PoseColumns, Store, StoredPose
 
@@ -63,47 +78,56 @@ MAX_EXCLUSION_ROUNDS = 3
 
 @dataclass
 class NightlyResult:
-    """What a nightly run did."""
+    """What a nightly run did: the fit, its stored record and the decision."""
 
     report: Any  # CalibrationReport
-    result: dict[str, Any]  # JSON-safe: report.to_dict() plus the fields below
+    record: CalibrationRecord  # as stored
     calibration_id: int
-    promoted: bool
-    reason: str
+    decision: Decision
     outliers: list[Outlier] = field(default_factory=list)
     excluded: list[Outlier] = field(default_factory=list)
     baseline: ActiveEvaluation | None = None
     exit_code: int = 0
-    verification: dict[str, Any] | None = None  # {"candidate": {...}, "baseline": {...}} or {"skipped": why}
+
+    @property
+    def promoted(self) -> bool:
+        """The calibration became the active one."""
+        return self.decision.promoted
+
+    @property
+    def reason(self) -> str:
+        """The decision in words."""
+        return self.decision.reason
 
     def log_line(self) -> str:
         """One line for the journal summarising the run."""
-        r = self.result
-        held = r.get("holdout_sum_rms_m")
+        fit = self.record.fit
+        held = fit.holdout_sum_rms_m
         held_txt = f"held-out ΣRMS {held * 1e3:.3f} mm" if held is not None else "no held-out error"
+        in_sample = fit.sum_rms_estimated_m
+        in_txt = "-" if in_sample is None else f"{in_sample * 1e3:.3f}"
         parts = [
-            f"calibration {self.calibration_id} ({r.get('method')}, {r.get('params')}, "
-            f"{r.get('n_poses')} poses): ΣRMS {r['sum_rms_estimated_m'] * 1e3:.3f} mm in-sample, {held_txt}",
+            f"calibration {self.calibration_id} ({fit.method}, {fit.params}, "
+            f"{fit.n_poses} poses): ΣRMS {in_txt} mm in-sample, {held_txt}",
         ]
         if self.excluded:
             parts.append("excluded " + ", ".join(o.describe() for o in self.excluded))
         elif self.outliers and not self.exit_code:
             parts.append("outliers (robust fit) " + ", ".join(o.describe() for o in self.outliers))
-        v = self.verification
-        if v and "candidate" in v:
-            parts.append(f"verification: candidate {_figures(v['candidate'])}, "
-                         f"{v['baseline'].get('model')} {_figures(v['baseline'])}")
-        elif v and "skipped" in v:
-            parts.append(f"verification skipped: {v['skipped']}")
+        v = self.record.verification
+        if v is not None:
+            parts.append(f"verification: candidate {_figures(v.candidate)}, "
+                         f"{v.baseline.model} {_figures(v.baseline)}")
+        elif self.record.verification_skipped:
+            parts.append(f"verification skipped: {self.record.verification_skipped}")
         parts.append(self.reason)
         return "; ".join(parts)
 
 
-def _figures(r: dict[str, Any]) -> str:
-    ln, art = r["length"], r["articulation"]
-    lmax = art.get("l_max_mm")
-    return (f"E max {ln['e_max_mm']:.3f} mm, L max {'-' if lmax is None else f'{lmax:.3f} mm'} "
-            f"({'passed' if r['passed'] else 'failed'})")
+def _figures(v: VerificationSummary) -> str:
+    emax, lmax = v.e_max_mm, v.l_max_mm
+    return (f"E max {'-' if emax is None else f'{emax:.3f} mm'}, L max {'-' if lmax is None else f'{lmax:.3f} mm'} "
+            f"({'passed' if v.passed else 'failed'})")
 
 
 def pose_arrays(poses: list[StoredPose] | PoseColumns,
@@ -161,31 +185,23 @@ def baseline_on(store: Store, counts: np.ndarray, targets_m: np.ndarray, station
     return ActiveEvaluation(
         f"active calibration {active.id}",
         sum_rms_m(np.array(active.values), counts, targets_m, station),
-        identified=active.identified,
+        identified=active.record.fit.identified,
         calibration_id=active.id,
-        volume_max_mm=active.volume_max_mm,
+        volume_max_mm=active.record.fit.volume_max_mm,
     )
 
 
 def calibrate_and_promote(
     store: Store,
     station: StationConfig,
-    method: str = "lm",
-    param_set: str = "full",
-    seed: int = 0,
-    polish: bool = False,
-    promote: str = "auto",
-    robust: bool = False,
-    exclude_outliers: bool = False,
-    callback: Callable[[int, float], object] | None = None,
+    fit: FitOptions | None = None,
     policy: PromotionPolicy | None = None,
-    outlier_k_sigma: float = 5.0,
-    outlier_min_m: float = 5e-3,
-    weighting: str = "joint",
-    prior: str = "tolerances",
+    guard: OutlierGuard | None = None,
+    *,
+    callback: Callable[[int, float], object] | None = None,
     verification_mpe: Any = None,
 ) -> NightlyResult:
-    """Run one nightly recalibration on ``store``.
+    """Run one nightly recalibration on ``store``: check, fit, assess, decide, record.
 
     Parameters
     ----------
@@ -193,20 +209,17 @@ def calibrate_and_promote(
         The station database.
     station : StationConfig
         Nominal arm and encoder mounting.
-    method, param_set, seed, polish, weighting, prior
-        As for :func:`calibrate.fit.run_calibration`.
-    promote : {"auto", "never", "always"}
-        The promotion mode (see :mod:`daq.nightly.promotion`).
-    robust : bool
-        Fit with a robust loss (``soft_l1``): outlier poses are flagged but
-        weigh little, so they do not block promotion.
-    exclude_outliers : bool
-        Exclude flagged poses (soft delete with the reason) and refit without
-        them.
+    fit : FitOptions, optional
+        How to fit (default ``FitOptions()``).  A robust loss (``soft_l1``,
+        lm only): outlier poses are flagged but weigh little, so they do not
+        block promotion.
+    policy : PromotionPolicy, optional
+        The promotion mode and thresholds (default ``PromotionPolicy()``: auto).
+    guard : OutlierGuard, optional
+        Which poses are outliers, and whether to exclude them (soft delete
+        with the reason) and refit without them.
     callback : callable(iteration, best_cost), optional
         Progress of each fit.
-    policy : PromotionPolicy, optional
-        Thresholds; its mode is replaced by ``promote``.
     verification_mpe : calibrate.verification.VerificationConfig, optional
         The MPEs of the stored verification results (default: the built-in ones).
 
@@ -219,22 +232,65 @@ def calibrate_and_promote(
     CalibrationError
         Fewer than 4 usable poses (before or after excluding outliers).
     InputError
-        ``robust`` with a method other than ``lm``, or with ``exclude_outliers``.
+        A robust loss with a method other than ``lm``, or with excluding the outliers.
+    """
+    fit = FitOptions() if fit is None else fit
+    policy = PromotionPolicy() if policy is None else policy
+    guard = OutlierGuard() if guard is None else guard
+    _check_options(fit, guard)
+    report, poses, outliers, excluded = _fit_guarded(store, station, fit, guard, callback)
+    counts, targets = pose_arrays(poses)
+    blocking = [] if fit.robust else outliers
+    # The decision and the promotion are one write transaction: the baseline is
+    # the calibration active at the moment of promoting, not when the fit began
+    # (another run may have promoted one meanwhile; it waits for this one to end).
+    # The verification of both is inside it too, against that same baseline.
+    with store.transaction():  # the decision, exclusions and the calibration: all or nothing
+        baseline = baseline_on(store, counts, targets, station)
+        decision = decide_promotion(report, baseline, policy, outliers=blocking)
+        checked = _verify_both(store, station, report, verification_mpe)
+        if checked.candidate is not None and decision.promoted and policy.mode == "auto":
+            decision = verification_blocks(checked.candidate, checked.baseline, baseline.label) or decision
+        record = CalibrationRecord(
+            fit=FitRecord.model_validate(json_safe(report.to_dict())),
+            history=json_safe(np.asarray(getattr(report, "history", ()), dtype=float)),
+            outliers=tuple(o.record() for o in outliers), excluded_outliers=tuple(o.record() for o in excluded),
+            baseline=BaselineRecord(label=baseline.label, sum_rms_m=json_safe(baseline.sum_rms_m),
+                                    calibration_id=baseline.calibration_id),
+            verification=checked.summary(), verification_skipped=checked.skipped, decision=decision,
+        )
+        cid = _store(store, station, record, report, poses, fit, excluded, checked, baseline)
+    # the run failed, for a scheduler, when a person must act: re-tag or exclude poses, take
+    # more poses over the volume, or finish a search with lm (even when promotion was not asked)
+    failed = decision.needs_a_person or bool(blocking) or getattr(report, "converged", True) is False
+    return NightlyResult(
+        report=report, record=record, calibration_id=cid, decision=decision,
+        outliers=outliers, excluded=excluded, baseline=baseline,
+        exit_code=CalibrationError.exit_code if failed else 0,
+    )
+
+
+def _check_options(fit: FitOptions, guard: OutlierGuard) -> None:
+    if fit.robust and fit.method != "lm":
+        raise InputError(
+            f"the robust loss needs method lm (it is an lm option; {fit.method} minimises the plain "
+            "sum of squares); exclude the outliers instead with the search methods"
+        )
+    if fit.robust and guard.exclude:
+        raise InputError("a robust fit and excluding the outliers are two answers to the same poses: choose one")
+
+
+def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: OutlierGuard,
+                 callback) -> tuple[Any, PoseColumns, list[Outlier], list[Outlier]]:
+    """Fit the usable poses and flag outliers; with ``guard.exclude``, leave the
+    flagged ones out and refit, up to :data:`MAX_EXCLUSION_ROUNDS` times.
+
+    Returns (report, the poses of the last fit, its outliers, the poses excluded).
     """
     from calibrate.fit import run_calibration  # scipy: only when fitting
 
-    if robust and method != "lm":
-        raise InputError(
-            f"the robust loss needs method lm (it is an lm option; {method} minimises the plain "
-            "sum of squares); exclude the outliers instead with the search methods"
-        )
-    if robust and exclude_outliers:
-        raise InputError("a robust fit and excluding the outliers are two answers to the same poses: choose one")
-
-    policy = PromotionPolicy(mode=promote) if policy is None else dataclasses.replace(policy, mode=promote)
     poses = store.pose_columns()  # columns, not 100,000 pose objects
     excluded: list[Outlier] = []
-    loss = "soft_l1" if robust else "linear"
     for _round in range(MAX_EXCLUSION_ROUNDS + 1):
         if len(poses) < MIN_POSES:
             what = f" after excluding {len(excluded)} outlier pose(s)" if excluded else ""
@@ -243,86 +299,65 @@ def calibrate_and_promote(
                 f"at least {MIN_POSES} (import or capture more)"
             )
         counts, targets = pose_arrays(poses, station)
-        report = run_calibration(
-            counts, targets, station, method=method, param_set=param_set, seed=seed,
-            polish=polish, loss=loss, callback=callback, weighting=weighting, prior=prior,
-        )
+        report = run_calibration(counts, targets, station, fit, callback=callback)
         outliers = find_outliers(  # on the fit's own residuals
             report.residuals_estimated_m, poses.ids.tolist(), poses.holes, poses.heights_mm,
-            poses.elbows, k_sigma=outlier_k_sigma, min_residual_m=outlier_min_m,
+            poses.elbows, k_sigma=guard.k_sigma, min_residual_m=guard.min_residual_m,
         )
-        if not (outliers and exclude_outliers) or _round == MAX_EXCLUSION_ROUNDS:
+        if not (outliers and guard.exclude) or _round == MAX_EXCLUSION_ROUNDS:
             break
         excluded.extend(outliers)
         poses = poses.without(o.pose_id for o in outliers)
+    return report, poses, outliers, excluded
 
-    blocking = [] if robust else outliers
-    # a fit that does not cover the working volume needs a person too: more poses (this
-    # absolute limit needs no baseline; the comparison with the active one is in decide_promotion)
-    uncovered = not volume_verdict(report, ActiveEvaluation("the active calibration", float("nan")), policy,
-                                   relative=False)[0]
-    failed = bool(blocking) or getattr(report, "converged", True) is False
-    result = json_safe(report.to_dict())
-    result["history"] = json_safe(np.asarray(getattr(report, "history", ()), dtype=float))
-    result["outliers"] = [o.to_dict() for o in outliers]
-    result["excluded_outliers"] = [o.to_dict() for o in excluded]
-    result["loss"] = loss
-    # The decision and the promotion are one write transaction: the baseline is
-    # the calibration active at the moment of promoting, not when the fit began
-    # (another run may have promoted one meanwhile; it waits for this one to end).
-    # The verification of both is inside it too, against that same baseline.
-    verification = None
-    with store.transaction():  # the decision, exclusions and the calibration: all or nothing
-        baseline = baseline_on(store, counts, targets, station)
-        promoted, reason = decide_promotion(report, baseline, policy, outliers=blocking)
-        cand_v, base_v, skipped = _verify_both(store, station, report, verification_mpe)
-        if cand_v is not None and promoted and policy.mode == "auto":
-            blocked = verification_blocks(cand_v, base_v, baseline.label)
-            if blocked is not None:
-                promoted, reason = False, blocked
-        result["baseline"] = {"label": baseline.label, "sum_rms_m": baseline.sum_rms_m,
-                              "calibration_id": baseline.calibration_id}
-        if cand_v is not None:
-            verification = {"candidate": cand_v.to_dict(include_pairs=False),
-                            "baseline": base_v.to_dict(include_pairs=False)}
-            result["verification"] = {
-                "candidate": {k: verification["candidate"][k] for k in ("n_points", "length", "articulation", "passed")},
-                "baseline": {k: verification["baseline"][k]
-                             for k in ("model", "n_points", "length", "articulation", "passed")},
-            }
-        elif skipped:
-            verification = {"skipped": skipped}
-        for o in excluded:
-            store.exclude_pose(o.pose_id, f"outlier in nightly calibration: residual {o.residual_m * 1e3:.1f} mm "
-                                          f"(robust sigma {o.robust_sigma_m * 1e3:.2f} mm); mis-tagged?")
-        cid = store.add_calibration(
-            result, np.asarray(report.estimated, dtype=float), poses.ids.tolist(),
-            method=method, param_set=param_set, seed=seed, station_json=station.model_dump_json(),
-            activate=promoted and not failed, reason=reason,
-        )
-        if verification is not None and "candidate" in verification:
-            verification["candidate"]["calibration_id"] = cid
-            store.add_verification(verification["candidate"], cid, source="nightly")
-            store.add_verification(verification["baseline"], baseline.calibration_id, source="nightly")
-    promoted = promoted and not failed
-    # refused because the poses do not cover the working volume: a person must take more poses
-    failed = failed or (uncovered and not promoted and "do not cover the working volume" in reason)
-    result.update(calibration_id=cid, promoted=promoted, promoted_reason=reason, promotion_reason=reason)
-    return NightlyResult(
-        report=report, result=result, calibration_id=cid, promoted=promoted, reason=reason,
-        outliers=outliers, excluded=excluded, baseline=baseline,
-        exit_code=CalibrationError.exit_code if failed else 0, verification=verification,
+
+def _store(store: Store, station: StationConfig, record: CalibrationRecord, report: Any, poses: PoseColumns,
+           fit: FitOptions, excluded: list[Outlier], checked: _Verified, baseline: ActiveEvaluation) -> int:
+    """Exclude the outliers, store the calibration (active when promoted) and both verifications."""
+    for o in excluded:
+        store.exclude_pose(o.pose_id, f"outlier in nightly calibration: residual {o.residual_m * 1e3:.1f} mm "
+                                      f"(robust sigma {o.robust_sigma_m * 1e3:.2f} mm); mis-tagged?")
+    assert record.decision is not None
+    cid = store.add_calibration(
+        record, np.asarray(report.estimated, dtype=float), poses.ids.tolist(),
+        method=fit.method, param_set=fit.param_set_name, seed=fit.seed, station_json=station.model_dump_json(),
+        activate=record.decision.promoted,
     )
+    if checked.candidate is not None:
+        candidate = checked.candidate.to_dict(include_pairs=False)
+        candidate["calibration_id"] = cid
+        store.add_verification(candidate, cid, source="nightly")
+        store.add_verification(checked.baseline.to_dict(include_pairs=False), baseline.calibration_id,
+                               source="nightly")
+    return cid
 
 
-def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) -> tuple[Any, Any, str | None]:
-    """(candidate, baseline, None) verified on the verification points, or (None, None, why not)."""
+@dataclass(frozen=True)
+class _Verified:
+    """The candidate and the baseline on the verification points, or why they were not measured."""
+
+    candidate: Any = None  # calibrate.verification.VerificationResult
+    baseline: Any = None
+    skipped: str | None = None
+
+    def summary(self) -> VerificationPair | None:
+        if self.candidate is None:
+            return None
+        keys = ("model", "n_points", "length", "articulation", "passed")
+        cand = {k: v for k, v in json_safe(self.candidate.to_dict(include_pairs=False)).items() if k in keys}
+        base = {k: v for k, v in json_safe(self.baseline.to_dict(include_pairs=False)).items() if k in keys}
+        return VerificationPair(candidate=VerificationSummary.model_validate(cand),
+                                baseline=VerificationSummary.model_validate(base))
+
+
+def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) -> _Verified:
+    """The candidate and the baseline verified on the verification points (none: nothing to verify)."""
     from calibrate.verification import VerificationConfig, verify_model
     from daq.nightly.verify import verification_poses, verify_calibration
 
     pts = verification_poses(store)
     if not pts:
-        return None, None, None
+        return _Verified()
     mpe = mpe or VerificationConfig()
     counts = np.array([p.counts for p in pts], dtype=float)
     nominal = np.array([p.position_m for p in pts], dtype=float)
@@ -335,8 +370,8 @@ def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) ->
         )
         base = verify_calibration(store, station, mpe, store.active_calibration(), poses=pts, record=False)
     except InputError as err:
-        return None, None, str(err)
-    return cand, base, None
+        return _Verified(skipped=str(err))
+    return _Verified(cand, base)
 
 
 class Progress:

@@ -28,7 +28,7 @@ def model_of(calibration: StoredCalibration | None, station: StationConfig) -> t
     """(params15, covariance or None, label) of a stored calibration, or of the nominal arm."""
     if calibration is None:
         return nominal_vector(station), None, "nominal arm"
-    return (np.asarray(calibration.values, dtype=float), calibration.covariance,
+    return (np.asarray(calibration.values, dtype=float), calibration.record.fit.covariance_matrix,
             f"calibration {calibration.id}")
 
 

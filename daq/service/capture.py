@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from calibrate.arm import ArmModel
-from calibrate.errors import InputError
+from calibrate.errors import InputError, Remedy
 from calibrate.ik import ELBOWS
 from calibrate.readiness import calibration_readiness
 from calibrate.station import Plate, PlateHole, StationConfig, all_holes, plate_hole
@@ -59,6 +59,23 @@ def _circular_offsets(values: np.ndarray, counts_per_turn: int) -> np.ndarray:
     return (values - values[0] + half) % counts_per_turn - half
 
 
+class Unsettled(str):
+    """Why there is no stable reading: the sentence, with a ``code`` a program branches on.
+
+    ``no_readings``, ``stale`` (no reading lately), ``short`` (the window not
+    covered yet), ``interrupted``, ``few`` (too few readings), ``invalid`` (an
+    encoder's status), ``magnet`` (a magnet moving), ``moved`` (a joint's
+    counts spread past the tolerance).
+    """
+
+    code: str
+
+    def __new__(cls, code: str, text: str) -> Unsettled:
+        self = super().__new__(cls, text)
+        self.code = code
+        return self
+
+
 def stable_reading(
     readings: Sequence[Any],
     now_s: float,
@@ -69,7 +86,7 @@ def stable_reading(
     counts_per_turn: int = 1024,
     fresh_after_s: float | None = None,
     min_readings: int = MIN_WINDOW_READINGS,
-) -> tuple[StableReading | None, str | None]:
+) -> tuple[StableReading | None, Unsettled | None]:
     """The stable reading over the last ``settle_s`` seconds, or why there is none.
 
     The window is enforced in time and in count: fresh readings must cover
@@ -103,47 +120,45 @@ def stable_reading(
 
     Returns
     -------
-    (StableReading, None) or (None, str)
+    (StableReading, None) or (None, Unsettled)
         The median of the window when every reading in it has three valid
         words, no magnet-movement warning and counts within
-        ``tolerance_counts``; otherwise None and a one-line reason.
+        ``tolerance_counts``; otherwise None and a one-line reason with its code.
     """
     if not readings:
-        return None, "no readings from the board yet"
+        return None, Unsettled("no_readings", "no readings from the board yet")
     since = ""
     if fresh_after_s is not None:
         since = " since the link was restored"
         readings = [r for r in readings if r.host_monotonic_s > fresh_after_s]
         if not readings:
             quiet = now_s - fresh_after_s
-            return None, f"no reading from the board{since} ({quiet:.1f} s ago)"
+            return None, Unsettled("stale", f"no reading from the board{since} ({quiet:.1f} s ago)")
     last = readings[-1]
     if now_s - last.host_monotonic_s > max_gap_s:
-        return None, f"no reading from the board for {now_s - last.host_monotonic_s:.1f} s"
+        return None, Unsettled("stale", f"no reading from the board for {now_s - last.host_monotonic_s:.1f} s")
     start = now_s - settle_s
     if readings[0].host_monotonic_s > start:
         have = now_s - readings[0].host_monotonic_s
-        return None, f"only {have:.2f} s of readings{since} so far (settle window {settle_s:g} s)"
+        return None, Unsettled("short", f"only {have:.2f} s of readings{since} so far (settle window {settle_s:g} s)")
     # the reading the window starts from: the last one at or before its start
     first = max(i for i, r in enumerate(readings) if r.host_monotonic_s <= start)
     window = [r for r in readings[first:] if r.host_monotonic_s >= start]
     times = [r.host_monotonic_s for r in readings[first:]] + [now_s]
     gap = max(b - a for a, b in zip(times, times[1:]))
     if gap > max_gap_s:
-        return None, f"the stream was interrupted for {gap:.2f} s inside the settle window"
+        return None, Unsettled("interrupted", f"the stream was interrupted for {gap:.2f} s inside the settle window")
     need = max(MIN_WINDOW_READINGS, int(min_readings))
     if len(window) < need:
-        return None, f"only {len(window)} readings in the {settle_s:g} s settle window (need {need})"
+        return None, Unsettled("few", f"only {len(window)} readings in the {settle_s:g} s settle window (need {need})")
     for j in range(3):
         bad = [r.reasons[j] or "invalid" for r in window if not r.valid[j]]
         if bad:
-            return None, (
-                f"joint {j + 1} encoder reading invalid ({bad[-1]}) in {len(bad)} of "
-                f"{len(window)} readings"
-            )
+            return None, Unsettled("invalid", f"joint {j + 1} encoder reading invalid ({bad[-1]}) in {len(bad)} of "
+                                              f"{len(window)} readings")
     for j in range(3):
         if any(r.warnings[j] for r in window):
-            return None, f"joint {j + 1} encoder reports the magnet moving (MagINC/MagDEC)"
+            return None, Unsettled("magnet", f"joint {j + 1} encoder reports the magnet moving (MagINC/MagDEC)")
     counts = np.array([r.counts for r in window], dtype=int)
     medians: list[int] = []
     words: list[int] = []
@@ -153,7 +168,7 @@ def stable_reading(
         s = int(off.max() - off.min())
         if s > tolerance_counts:
             deg = s * 360.0 / counts_per_turn
-            return None, f"joint {j + 1} moved {s} counts ({deg:.2f} deg) within {settle_s:g} s"
+            return None, Unsettled("moved", f"joint {j + 1} moved {s} counts ({deg:.2f} deg) within {settle_s:g} s")
         spread = max(spread, s)
         k = int(np.argsort(off, kind="stable")[(len(off) - 1) // 2])  # low median, a real reading
         medians.append(int(counts[k, j]))
@@ -241,8 +256,8 @@ def check_not_taken(target: PlateHole, elbow: str, taken: Iterable[Tag]) -> None
         if label == target.label and abs(float(h) - target.height_mm) < 1e-9 and e == elbow:
             raise InputError(
                 f"{target.label} at {target.height_mm:g} mm with the elbow {elbow} is already captured "
-                f"at this station: take another hole, the other elbow or height, undo the earlier pose, "
-                f"or give --force to repeat it on purpose"
+                f"at this station: take another hole, the other elbow or height, or undo the earlier pose",
+                remedy=Remedy.FORCE,
             )
 
 

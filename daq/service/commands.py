@@ -35,13 +35,29 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from calibrate.arm import ArmModel, reading_uncertainty_m, tip_uncertainty_radius_mm
-from calibrate.errors import CaptureRefused, InputError, StorageError
+from calibrate.errors import CaptureRefused, InputError, Remedy, StorageError
 from calibrate.ik import elbow_of
 from calibrate.json_safe import json_safe
 from calibrate.params import nominal_vector
 from calibrate.readiness import calibration_readiness
 from daq.service import capture
 from daq.service.planning import plan_dict, plan_for_store
+from daq.service.replies import (
+    CaptureReply,
+    EndReply,
+    LatestReply,
+    LikelyHole,
+    ListReply,
+    NextReply,
+    PlanReply,
+    PlanStep,
+    PoseSummary,
+    Reply,
+    SessionReply,
+    StatusReply,
+    UndoReply,
+)
+from daq.service.replies import Reading as ReadingReply
 from daq.service.requests import (
     MAX_SUBSCRIBE_HZ,
     MIN_SUBSCRIBE_HZ,
@@ -96,10 +112,10 @@ class CaptureJob:
     returns the reply's result.
     """
 
-    run: Callable[[threading.Event], dict[str, Any]]
+    run: Callable[[threading.Event], Reply]
 
 
-Outcome = dict[str, Any] | Stream | CancelPending | CaptureJob
+Outcome = Reply | Stream | CancelPending | CaptureJob
 """What a command returns: the reply's result, or a marker the connection acts on."""
 
 
@@ -123,14 +139,13 @@ def readiness_fields(n_poses: int) -> dict[str, Any]:
 
 
 def settle_hint(settings: Settings, reason: str | None) -> str:
-    """What to do when a joint's counts keep spreading past the settle tolerance."""
-    if not reason or " moved " not in reason:
+    """What to do when a joint's counts keep spreading past the settle tolerance (the
+    remedy, :attr:`Remedy.SETTLE_TOLERANCE`, follows it)."""
+    if getattr(reason, "code", None) != "moved":
         return ""
     return (
         f" (settle tolerance {settings.settle_tolerance_counts} count(s) over {settings.settle_s:g} s): "
-        f"rest the tip firmly and let go of the links; if the arm is still and a reading flickers by "
-        f"more than that, raise settle_tolerance_counts in the [armcal] table of the station config "
-        f"(or armcal serve --settle-tolerance {settings.settle_tolerance_counts + 1})"
+        f"rest the tip firmly and let go of the links"
     )
 
 
@@ -283,7 +298,7 @@ class StationService:
         cal = self._db().active_calibration()
         s = self.settings
         # the parameter covariance the tip's ± carries (None: the prior, as armcal measure)
-        self._model_covariance = cal.covariance if cal is not None else None
+        self._model_covariance = cal.record.fit.covariance_matrix if cal is not None else None
         if cal is not None:
             model = (np.asarray(cal.values, float), f"calibration {cal.id}", s.tag_tolerance_mm / 1000.0)
         else:
@@ -434,13 +449,15 @@ class StationService:
             if stable is not None:
                 if stable.host_monotonic_s > fresh_after:
                     return stable
-                reason = "no reading from the board since the capture was asked"
+                reason = capture.Unsettled("stale", "no reading from the board since the capture was asked")
             if cancel is not None and cancel.is_set():
                 raise _cancelled()
             if time.monotonic() >= deadline or self.stopping.is_set():
+                hint = settle_hint(s, reason)
                 raise CaptureRefused(
-                    f"the arm did not settle within {timeout_s:g} s: {reason}{settle_hint(s, reason)}",
-                    {"reason": "not_settled", "why": reason},
+                    f"the arm did not settle within {timeout_s:g} s: {reason}{hint}",
+                    {"reason": "not_settled", "why": str(reason), "settle_tolerance_counts": s.settle_tolerance_counts},
+                    remedy=Remedy.SETTLE_TOLERANCE if hint else None,
                 )
             time.sleep(0.05)
 
@@ -448,7 +465,7 @@ class StationService:
         """A capture runs on a thread of its own (:meth:`capture_now`), cancellable meanwhile."""
         return CaptureJob(lambda cancel: self.capture_now(req, cancel))
 
-    def capture_now(self, req: CaptureRequest, cancel: threading.Event | None = None) -> dict[str, Any]:
+    def capture_now(self, req: CaptureRequest, cancel: threading.Event | None = None) -> CaptureReply:
         """Check the tag, wait for a stable reading, check it against the hole, store it.
 
         Duplicates are checked against the whole station (every session);
@@ -484,15 +501,14 @@ class StationService:
             if elbow is not None and elbow != seen_elbow:
                 msg = f"the arm is elbow {seen_elbow}, not elbow {elbow} as tagged"
                 if not force:
-                    raise CaptureRefused(msg + " (give --force to store it anyway)",
-                                         {"reason": "elbow", "elbow_seen": seen_elbow})
+                    raise CaptureRefused(msg, {"reason": "elbow", "elbow_seen": seen_elbow}, remedy=Remedy.FORCE)
                 forced.append(msg)
             elbow = elbow or seen_elbow
             try:
                 capture.check_not_taken(target, elbow, taken)
             except InputError as err:
                 if not force:
-                    raise CaptureRefused(str(err), {"reason": "duplicate"}) from None
+                    raise CaptureRefused(err.fact, {"reason": "duplicate"}, remedy=err.remedy) from None
                 forced.append(f"repeats {target.label} at {target.height_mm:g} mm, elbow {elbow}, on purpose")
             check = capture.check_position(self.station, params, stable.counts, target, tolerance_m, model,
                                            margin_m=s.tag_nearer_margin_mm / 1000.0)
@@ -501,8 +517,9 @@ class StationService:
             if not check.ok:
                 if not force:
                     raise CaptureRefused(
-                        check.message() + " (give --force to store it anyway)",
+                        check.message(),
                         {"reason": "position", "likely": likely, "distance_mm": round(check.distance_m * 1e3, 2)},
+                        remedy=Remedy.FORCE,
                     )
                 forced.append(check.message())
             if cancel is not None and cancel.is_set():  # the last moment a cancel can still win
@@ -528,13 +545,13 @@ class StationService:
         _log_capture(pose, check)
         n_session = len(self._taken(purpose=None))
         total = store.pose_count()
-        return {
-            "pose": pose.model_dump(), "predicted_tip_m": list(check.tip_m),
-            "distance_mm": round(check.distance_m * 1e3, 3), "model": model, "likely": likely,
-            "session_id": self.session_id, "session_poses": n_session, "pose_count": total,
-            **readiness_fields(total), "purpose": req.purpose,
-            "verification_count": store.pose_count(purpose="verification"),
-        }
+        return CaptureReply(
+            pose=pose, predicted_tip_m=tuple(float(v) for v in check.tip_m),
+            distance_mm=round(check.distance_m * 1e3, 3), model=model, likely=LikelyHole(**likely),
+            session_id=self.session_id, session_poses=n_session, pose_count=total,
+            **readiness_fields(total), purpose=req.purpose,
+            verification_count=store.pose_count(purpose="verification"),
+        )
 
     def cancel(self, req: CancelRequest) -> CancelPending:
         """Cancel this connection's pending capture: the connection holds it, so it acts."""
@@ -544,7 +561,7 @@ class StationService:
         """Follow the reading stream at the asked rate, brought within the daemon's bounds."""
         return Stream(min(max(req.rate_hz, MIN_SUBSCRIBE_HZ), MAX_SUBSCRIBE_HZ))
 
-    def undo(self, req: UndoRequest) -> dict[str, Any]:
+    def undo(self, req: UndoRequest) -> UndoReply:
         """Exclude the last pose of this session that is not already excluded (soft delete)."""
         with self.capture_lock:
             self._refuse_if_stopped()
@@ -556,43 +573,46 @@ class StationService:
             last = poses[-1]
             store.exclude_pose(last.id, req.reason or "undone by the operator")
             pose = store.pose(last.id)
-        return {"pose": pose.model_dump(), "session_poses": len(poses) - 1, "pose_count": store.pose_count()}
+        return UndoReply(pose=pose, session_poses=len(poses) - 1, pose_count=store.pose_count())
 
-    def list_poses(self, req: ListRequest) -> dict[str, Any]:
+    def list_poses(self, req: ListRequest) -> ListReply:
         """The poses of this session (undone ones marked), counts and suggestions."""
         store = self._db()
         sid = self._session_of(req)
         poses = store.poses(include_excluded=True, session_id=sid, purpose=None)
-        rows = [
-            {"id": p.id, "hole": p.hole, "height_mm": p.height_mm, "elbow": p.elbow, "counts": list(p.counts),
-             "forced": p.forced, "excluded": p.excluded, "created_utc": p.created_utc, "purpose": p.purpose}
+        rows = tuple(
+            PoseSummary(id=p.id, hole=p.hole, height_mm=p.height_mm, elbow=p.elbow, counts=p.counts,
+                        forced=p.forced, excluded=p.excluded, created_utc=p.created_utc, purpose=p.purpose)
             for p in poses
-        ]
+        )
         total = store.pose_count()
-        return {"session_id": sid, "operator": store.session(sid).operator, "poses": rows,
-                "session_poses": sum(not p.excluded for p in poses), "pose_count": total,
-                **readiness_fields(total)}
+        return ListReply(session_id=sid, operator=store.session(sid).operator, poses=rows,
+                         session_poses=sum(not p.excluded for p in poses), pose_count=total,
+                         **readiness_fields(total))
 
-    def next_poses(self, req: NextRequest) -> dict[str, Any]:
+    def next_poses(self, req: NextRequest) -> NextReply:
         """The poses to take next, planned from every pose of the station and its model."""
         plan, model = plan_for_store(self._db(), self.station, n=req.n)
-        return plan_dict(plan, model)
+        return NextReply.model_validate(json_safe(plan_dict(plan, model)))
 
-    def plan(self, req: PlanRequest) -> dict[str, Any]:
+    def plan(self, req: PlanRequest) -> PlanReply:
         """The verification plan, and which of its poses this session has not taken yet."""
         plan = capture.verification_plan(self.station)
         left = capture.plan_remaining(plan, self._taken(self._session_of(req), purpose="verification"))
-        row = lambda s: {"hole": s.hole, "height_mm": s.height_mm, "elbow": s.elbow, "why": s.why}  # noqa: E731
-        return {"plan": [row(s) for s in plan], "remaining": [row(s) for s in left]}
 
-    def session(self, req: SessionRequest) -> dict[str, Any]:
+        def step(s: capture.Suggestion) -> PlanStep:
+            return PlanStep(hole=s.hole, height_mm=s.height_mm, elbow=s.elbow, why=s.why)
+
+        return PlanReply(plan=tuple(step(s) for s in plan), remaining=tuple(step(s) for s in left))
+
+    def session(self, req: SessionRequest) -> SessionReply:
         """Start a new capture session (for an operator)."""
         with self.capture_lock:
             self._refuse_if_stopped()
             sid = self.new_session(req.operator)
-        return {"session_id": sid, "operator": self.session_operator}
+        return SessionReply(session_id=sid, operator=self.session_operator)
 
-    def end(self, req: EndRequest) -> dict[str, Any]:
+    def end(self, req: EndRequest) -> EndReply:
         """End a capture session (the operator quit); the next capture starts a new one."""
         with self.capture_lock:
             sid = self._session_of(req)
@@ -601,16 +621,16 @@ class StationService:
             if sid == self.session_id:
                 self.session_id = None
                 self.session_operator = None
-        return {"session_id": sid, "ended": True}
+        return EndReply(session_id=sid, ended=True)
 
-    def latest(self, req: LatestRequest) -> dict[str, Any]:
+    def latest(self, req: LatestRequest) -> LatestReply:
         """The last reading received from the board."""
         last = self.last_reading()
         if last is None:
             raise InputError("no reading from the board yet")
-        return {"reading": self.reading_dict(last)}
+        return LatestReply(reading=ReadingReply.model_validate(self.reading_dict(last)))
 
-    def status(self, req: StatusRequest) -> dict[str, Any]:
+    def status(self, req: StatusRequest) -> StatusReply:
         """Daemon, board and database health."""
         store = self._db()
         drv = self.driver
@@ -618,7 +638,7 @@ class StationService:
         cal = store.active_calibration()
         total = store.pose_count()
         figures = self._client_figures()
-        return json_safe({
+        return StatusReply.model_validate(json_safe({
             "daemon": {
                 "pid": os.getpid(), "socket": str(Path(self.settings.socket)), "db": str(self.settings.db),
                 "uptime_s": round(time.monotonic() - self.started_monotonic, 1), "clients": figures.clients,
@@ -639,7 +659,7 @@ class StationService:
                 "n_poses": cal.n_poses, "holdout_sum_rms_m": cal.holdout_sum_rms_m,
                 "activated_utc": cal.activated_utc,
             },
-        })
+        }))
 
 
 def _log_capture(pose: StoredPose, check: capture.PositionCheck) -> None:

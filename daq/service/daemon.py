@@ -48,12 +48,20 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from calibrate.errors import ArmcalError, ConfigError, InputError, StorageError, TransportError
+from calibrate.errors import (
+    ArmcalError,
+    ConfigError,
+    InputError,
+    Remedy,
+    StorageError,
+    TransportError,
+)
 from calibrate.json_safe import json_safe
 from daq import armcal_version
 from daq.display import shown
 from daq.service.commands import CancelPending, CaptureJob, ClientFigures, StationService, Stream
 from daq.service.ipc import PROTOCOL_VERSION, decode_message, encode_message, error_payload
+from daq.service.replies import CancelReply, Reply, SubscribeReply
 from daq.service.requests import MAX_SUBSCRIBE_HZ, Request, parse_request, request_id
 from daq.settings import Settings
 
@@ -216,17 +224,17 @@ class _Client:
             self.send({"id": reply.get("id"), "ok": False,
                        "error": {"type": "ArmcalError", "message": f"internal error: {err}"}})
 
-    def follow(self, rate_hz: float) -> dict[str, Any]:
+    def follow(self, rate_hz: float) -> SubscribeReply:
         """Follow the reading stream at ``rate_hz`` from now on (``subscribe``)."""
         self.period_s = 1.0 / rate_hz
         self.subscribed = True
-        return {"rate_hz": 1.0 / self.period_s}
+        return SubscribeReply(rate_hz=1.0 / self.period_s)
 
-    def cancel_pending(self) -> dict[str, Any]:
+    def cancel_pending(self) -> CancelReply:
         """Cancel this connection's pending capture (``cancel``); says whether one was pending."""
         pending = self.capture_busy
         self.cancel.set()
-        return {"pending": pending}
+        return CancelReply(pending=pending)
 
     def start_capture(self, rid: int | str | None, req: Request, job: CaptureJob) -> None:
         """Run a capture on its own thread, so this client's ``cancel`` (or its going away) is read meanwhile."""
@@ -327,12 +335,12 @@ class Daemon:
         if st.st_uid not in (os.geteuid(), 0):
             raise TransportError(
                 f"the socket folder {folder} belongs to uid {st.st_uid}, not to this user (uid {os.geteuid()}): "
-                "refused; remove it or give another --socket"
+                "refused; remove it", remedy=Remedy.SOCKET,
             )
         if mode & 0o022:
             raise TransportError(
                 f"the socket folder {folder} is writable by {'others' if mode & 0o002 else 'its group'} "
-                f"(mode {mode:04o}): refused; make it 0700 or 0750 (chmod 700 {folder}) or give another --socket"
+                f"(mode {mode:04o}): refused; make it 0700 or 0750 (chmod 700 {folder})", remedy=Remedy.SOCKET,
             )
         try:
             sst = os.lstat(self.socket_path)
@@ -344,8 +352,8 @@ class Daemon:
             kind = ("a folder" if stat.S_ISDIR(sst.st_mode) else "a symbolic link" if stat.S_ISLNK(sst.st_mode)
                     else "a regular file" if stat.S_ISREG(sst.st_mode) else "not a socket")
             raise TransportError(
-                f"{self.socket_path} is {kind}, not a socket: refused (nothing was changed); "
-                "remove it or give another --socket"
+                f"{self.socket_path} is {kind}, not a socket: refused (nothing was changed); remove it",
+                remedy=Remedy.SOCKET,
             )
 
     def _take_lock(self) -> None:
@@ -418,7 +426,7 @@ class Daemon:
             The database cannot be used, or the settings are incomplete.
         """
         if not self.settings.port:
-            raise ConfigError("no board port: give --port, ARMCAL_PORT or 'port' in the [armcal] table")
+            raise ConfigError("no board port", remedy=Remedy.PORT)
         try:
             self._take_lock()
             self.service.open_board()  # before the database: a wrong port creates no database file
@@ -651,13 +659,13 @@ class Daemon:
                 outcome = client.cancel_pending()
         except Exception as err:
             return self.failed(rid, req, client, err)
-        return {"id": rid, "ok": True, "result": outcome}
+        return {"id": rid, "ok": True, "result": outcome.model_dump(mode="json")}
 
     def answer(self, rid: int | str | None, req: Request | None, client: _Client,
-               run: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+               run: Callable[[], Reply]) -> dict[str, Any]:
         """The reply to one request: ``run()``'s result, or its error (never raises)."""
         try:
-            result = run()
+            result = run().model_dump(mode="json")
         except Exception as err:
             return self.failed(rid, req, client, err)
         return {"id": rid, "ok": True, "result": result}

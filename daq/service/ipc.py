@@ -41,7 +41,9 @@ import socket
 import threading
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, overload
+
+from pydantic import ValidationError
 
 from calibrate import errors
 from calibrate.errors import (
@@ -51,6 +53,34 @@ from calibrate.errors import (
     DaemonProtocolError,
     InputError,
     TransportError,
+)
+from daq.service.replies import (
+    REPLIES,
+    CaptureReply,
+    EndReply,
+    LatestReply,
+    ListReply,
+    NextReply,
+    PlanReply,
+    Reply,
+    SessionReply,
+    StatusReply,
+    UndoReply,
+)
+from daq.service.requests import (
+    MODELS,
+    CancelRequest,
+    CaptureRequest,
+    EndRequest,
+    LatestRequest,
+    ListRequest,
+    NextRequest,
+    PlanRequest,
+    Request,
+    SessionRequest,
+    StatusRequest,
+    SubscribeRequest,
+    UndoRequest,
 )
 
 PROTOCOL_VERSION = 1
@@ -82,6 +112,8 @@ def decode_message(line: bytes) -> dict[str, Any]:
 def error_payload(err: BaseException) -> dict[str, Any]:
     """The ``error`` member of a failed reply, from an exception."""
     out: dict[str, Any] = {"type": type(err).__name__, "message": str(err)}
+    if isinstance(err, ArmcalError) and err.remedy is not None:  # the client words the remedy its own way
+        out.update(fact=err.fact, remedy=str(err.remedy))
     if isinstance(err, CaptureRefused):
         out["type"] = "InputError"
         out["refused"] = True
@@ -99,13 +131,16 @@ def error_from_payload(payload: dict[str, Any]) -> ArmcalError:
     """The project error a failed reply stands for."""
     message = str(payload.get("message", "the daemon refused the request"))
     kind = payload.get("type", "ArmcalError")
+    remedy = None
+    if isinstance(payload.get("fact"), str) and payload.get("remedy") in set(errors.Remedy):
+        message, remedy = payload["fact"], errors.Remedy(payload["remedy"])
     if payload.get("refused"):
-        detail = {k: v for k, v in payload.items() if k not in ("type", "message", "refused")}
-        return CaptureRefused(message, detail)
+        detail = {k: v for k, v in payload.items() if k not in ("type", "message", "refused", "fact", "remedy")}
+        return CaptureRefused(message, detail, remedy=remedy)
     cls = getattr(errors, str(kind), None)
     if isinstance(cls, type) and issubclass(cls, ArmcalError):
-        return cls(message)
-    return ArmcalError(message)
+        return cls(message) if remedy is None else cls(message, remedy=remedy)
+    return ArmcalError(message, remedy=remedy)
 
 
 class DaemonClient:
@@ -259,6 +294,49 @@ class DaemonClient:
         if reply.get("ok"):
             return dict(reply.get("result") or {})
         raise error_from_payload(dict(reply.get("error") or {}))
+
+    @overload
+    def send(self, req: CaptureRequest, timeout_s: float | None = None) -> CaptureReply: ...
+    @overload
+    def send(self, req: UndoRequest, timeout_s: float | None = None) -> UndoReply: ...
+    @overload
+    def send(self, req: ListRequest, timeout_s: float | None = None) -> ListReply: ...
+    @overload
+    def send(self, req: NextRequest, timeout_s: float | None = None) -> NextReply: ...
+    @overload
+    def send(self, req: PlanRequest, timeout_s: float | None = None) -> PlanReply: ...
+    @overload
+    def send(self, req: SessionRequest, timeout_s: float | None = None) -> SessionReply: ...
+    @overload
+    def send(self, req: EndRequest, timeout_s: float | None = None) -> EndReply: ...
+    @overload
+    def send(self, req: LatestRequest, timeout_s: float | None = None) -> LatestReply: ...
+    @overload
+    def send(self, req: StatusRequest, timeout_s: float | None = None) -> StatusReply: ...
+    @overload
+    def send(self, req: Request, timeout_s: float | None = None) -> Reply: ...
+
+    def send(self, req: Request, timeout_s: float | None = None) -> Reply:
+        """Send one request model and return its reply model (:data:`daq.service.replies.REPLIES`).
+
+        ``client.send(CaptureRequest(hole="C7", height_mm=40.0))`` returns a
+        :class:`~daq.service.replies.CaptureReply`.  Raises as :meth:`request`
+        does, and :class:`DaemonProtocolError` when the reply lacks what its
+        model needs.  (``subscribe`` and ``cancel`` change the connection:
+        use :meth:`subscribe` and :meth:`send_cancel`.)
+        """
+        model = REPLIES.get(type(req))
+        if model is None or isinstance(req, (SubscribeRequest, CancelRequest)):
+            raise ValueError(f"send() answers the request models of {', '.join(sorted(MODELS))} but subscribe "
+                             f"and cancel, not {type(req).__name__}")
+        result = self.request(req.cmd, timeout_s=timeout_s, **req.model_dump(exclude={"id", "cmd"}, exclude_none=True))
+        try:
+            return model.model_validate(result)
+        except ValidationError as err:
+            first = err.errors()[0]
+            where = ".".join(str(p) for p in first["loc"]) or "result"
+            raise DaemonProtocolError(f"the daemon's {req.cmd} reply does not read as {model.__name__}: "
+                                      f"{where}: {first['msg']}") from None
 
     def send_cancel(self) -> bool:
         """Ask the daemon to cancel this connection's pending capture (from another thread).

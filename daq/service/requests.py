@@ -10,7 +10,7 @@ is started or ended, no pose stored).
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, ValidationError
 
@@ -35,7 +35,8 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 
 
 class Request(BaseModel):
-    """What every request carries: ``id`` (echoed in the reply) and ``cmd``."""
+    """What every request carries: ``id`` (echoed in the reply) and ``cmd`` (each model's
+    own, by default: ``CaptureRequest(hole="C7", height_mm=40.0)``)."""
 
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
 
@@ -44,7 +45,7 @@ class Request(BaseModel):
 
 
 class CaptureRequest(Request):
-    cmd: Literal["capture"]
+    cmd: Literal["capture"] = "capture"
     hole: Label
     height_mm: Finite
     elbow: Literal["up", "down"] | None = None
@@ -56,55 +57,55 @@ class CaptureRequest(Request):
 
 
 class UndoRequest(Request):
-    cmd: Literal["undo"]
+    cmd: Literal["undo"] = "undo"
     session_id: RowId | None = None
     reason: Note | None = None
 
 
 class ListRequest(Request):
-    cmd: Literal["list"]
+    cmd: Literal["list"] = "list"
     session_id: RowId | None = None
 
 
 class NextRequest(Request):
-    cmd: Literal["next"]
+    cmd: Literal["next"] = "next"
     session_id: RowId | None = None
     n: Annotated[int, Field(ge=1, le=30)] = 5
 
 
 class PlanRequest(Request):
-    cmd: Literal["plan"]
+    cmd: Literal["plan"] = "plan"
     session_id: RowId | None = None
 
 
 class SessionRequest(Request):
-    cmd: Literal["session"]
+    cmd: Literal["session"] = "session"
     operator: Name | None = None
 
 
 class CancelRequest(Request):
     """Cancel this connection's pending capture (nothing is stored)."""
 
-    cmd: Literal["cancel"]
+    cmd: Literal["cancel"] = "cancel"
 
 
 class EndRequest(Request):
     """End a capture session (the operator quit)."""
 
-    cmd: Literal["end"]
+    cmd: Literal["end"] = "end"
     session_id: RowId | None = None
 
 
 class LatestRequest(Request):
-    cmd: Literal["latest"]
+    cmd: Literal["latest"] = "latest"
 
 
 class StatusRequest(Request):
-    cmd: Literal["status"]
+    cmd: Literal["status"] = "status"
 
 
 class SubscribeRequest(Request):
-    cmd: Literal["subscribe"]
+    cmd: Literal["subscribe"] = "subscribe"
     rate_hz: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 5.0
 
 
@@ -136,6 +137,29 @@ def parse_request(raw: dict[str, Any]) -> Request:
     model = MODELS.get(cmd) if isinstance(cmd, str) else None
     if model is None:
         raise InputError(f"unknown command {shown(repr(cmd), 40)} (known: {', '.join(sorted(MODELS))})")
+    return _validated(model, raw)
+
+
+R = TypeVar("R", bound=Request)
+
+
+def checked(model: type[R], **fields: Any) -> R:
+    """``model(**fields)`` (fields that are None left out), refused as the daemon refuses it.
+
+    What a client builds from a person's input: a bad value is the same one
+    line :func:`parse_request` gives, not a validation traceback.
+
+    Raises
+    ------
+    InputError
+        A field of the wrong type, too long, out of range or not finite.
+    """
+    cmd = model.model_fields["cmd"].default
+    return _validated(model, {"cmd": cmd, **{k: v for k, v in fields.items() if v is not None}})
+
+
+def _validated(model: type[R], raw: dict[str, Any]) -> R:
+    cmd = raw.get("cmd")
     try:
         return model.model_validate(raw)
     except ValidationError as err:

@@ -32,8 +32,8 @@ CSV_COLUMNS = ("name", "unit", "value", "std", "nominal", "identified")
 
 def export_rows(calibration: Any) -> list[dict[str, Any]]:
     """One dict per parameter: name, unit, value, std, nominal, identified."""
-    std, nominal = calibration.std, calibration.nominal
-    identified = calibration.identified or (False,) * len(PARAM_NAMES)
+    std, nominal = calibration.record.fit.std, calibration.record.fit.nominal
+    identified = calibration.record.fit.identified or (False,) * len(PARAM_NAMES)
     rows = []
     for i, (name, unit, value) in enumerate(zip(PARAM_NAMES, PARAM_UNITS, calibration.values)):
         rows.append({

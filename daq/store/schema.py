@@ -8,18 +8,14 @@ pydantic row models are what :class:`daq.store.storage.Store` takes and returns.
 
 from __future__ import annotations
 
-from functools import cached_property
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from sqlite_utils import Database
 from sqlite_utils.migrations import Migrations
 
 from calibrate.params import PARAM_NAMES
-
-if TYPE_CHECKING:
-    from calibrate.report import CalibrationReport
+from daq.store.record import CalibrationRecord
 
 migrations = Migrations("armcal")
 
@@ -116,7 +112,13 @@ class StoredVerification(_Row):
 
 
 class StoredCalibration(_Row):
-    """A stored calibration: the fit's values and report, and its status."""
+    """A stored calibration: the fit's values, its record and its status.
+
+    ``record`` is the typed record (:class:`daq.store.record.CalibrationRecord`):
+    read ``cal.record.fit.covariance_matrix``, ``cal.record.decision``, ...,
+    never keys of its JSON.  A record from before decisions had codes carries
+    the row's reason with the code ``unrecorded``.
+    """
 
     id: int
     created_utc: str
@@ -124,14 +126,13 @@ class StoredCalibration(_Row):
     param_set: str
     seed: int | None
     values: tuple[float, ...]  # 15, PARAM_NAMES order, deg and m
-    report: dict[str, Any]  # the stored JSON record: CalibrationReport.to_dict() plus the nightly run's fields
+    record: CalibrationRecord
     pose_ids: tuple[int, ...]
     n_poses: int
     holdout_sum_rms_m: float | None
     sum_rms_estimated_m: float | None
     active: bool
     promoted: bool
-    promoted_reason: str | None
     activated_utc: str | None
     station_json: str | None
     released_by: str | None = None  # the person who released it (promote = "release"), or None
@@ -143,102 +144,10 @@ class StoredCalibration(_Row):
     def values_by_name(self) -> dict[str, float]:
         return dict(zip(PARAM_NAMES, self.values))
 
-    # -- the record, typed: read these, not keys of ``report``
-
-    @cached_property
-    def fit(self) -> CalibrationReport | None:
-        """The fit's :class:`~calibrate.report.CalibrationReport` (residuals and history
-        come back empty), or None for a record without its 15 parameters (an older
-        or partial one; the typed attributes below still read what it holds)."""
-        from calibrate.report import CalibrationReport
-
-        try:
-            return CalibrationReport.from_dict(self.report)
-        except (KeyError, TypeError, ValueError):
-            return None
-
-    def _param_column(self, key: str, default: Any) -> tuple[Any, ...] | None:
-        params = self.report.get("parameters")
-        if not isinstance(params, dict) or not all(isinstance(params.get(n), dict) for n in PARAM_NAMES):
-            return None
-        return tuple(default if params[n].get(key) is None else params[n][key] for n in PARAM_NAMES)
-
     @property
-    def nominal(self) -> tuple[float, ...] | None:
-        """The 15 nominal values the fit started from (deg and m), or None when not recorded."""
-        col = self._param_column("nominal", float("nan"))
-        return None if col is None else tuple(float(v) for v in col)
-
-    @property
-    def std(self) -> tuple[float, ...]:
-        """The 15 standard uncertainties (deg and m); NaN where not identified or not recorded."""
-        col = self._param_column("std", float("nan"))
-        return (float("nan"),) * len(PARAM_NAMES) if col is None else tuple(float(v) for v in col)
-
-    @property
-    def identified(self) -> tuple[bool, ...] | None:
-        """Which of the 15 parameters the fit identified, or None when not recorded."""
-        col = self._param_column("identified", False)
-        return None if col is None else tuple(bool(v) for v in col)
-
-    @property
-    def free(self) -> tuple[bool, ...] | None:
-        """Which of the 15 parameters were free in the fit (older records: the identified ones)."""
-        params = self.report.get("parameters")
-        ident = self.identified
-        if ident is None:
-            return None
-        return tuple(bool(params[n].get("free", i)) for n, i in zip(PARAM_NAMES, ident))
-
-    @property
-    def covariance(self) -> np.ndarray | None:
-        """The 15x15 parameter covariance (deg and m), or None when absent or not finite."""
-        cov = self.report.get("covariance")
-        if not cov:
-            return None
-        try:
-            arr = np.asarray([[np.nan if v is None else float(v) for v in row] for row in cov], dtype=float)
-        except (TypeError, ValueError):
-            return None
-        return arr if arr.shape == (len(PARAM_NAMES),) * 2 and np.all(np.isfinite(arr)) else None
-
-    @property
-    def volume_max_mm(self) -> float | None:
-        """The largest predicted tip uncertainty over the working volume (mm), or None."""
-        v = self.report.get("volume_uncertainty_mm") or {}
-        return None if v.get("max") is None else float(v["max"])
-
-    @property
-    def history(self) -> tuple[float, ...]:
-        """The fit's best cost per iteration (mm^2), empty when not kept."""
-        return tuple(float(v) for v in (self.report.get("history") or ()) if v is not None)
-
-    @property
-    def baseline(self) -> dict[str, Any] | None:
-        """What it was judged against (``label``, ``sum_rms_m``, ``calibration_id``), or None
-        for a record made before that was kept."""
-        b = self.report.get("baseline")
-        return dict(b) if isinstance(b, dict) else None
-
-    @property
-    def final_cost(self) -> float | None:
-        """The fit's final cost, in :attr:`final_cost_unit`."""
-        cost = self.report.get("final_cost")
-        return None if cost is None else float(cost)
-
-    @property
-    def final_cost_unit(self) -> str:
-        """``mm^2`` (the paper's Eq. 3, and every record made before the weighted fit) or ``chi^2``."""
-        return str(self.report.get("final_cost_unit", "mm^2"))
-
-    @property
-    def converged(self) -> bool | None:
-        c = self.report.get("converged")
-        return None if c is None else bool(c)
-
-    @property
-    def identified_combinations(self) -> tuple[str, ...]:
-        return tuple(self.report.get("identified_combinations") or ())
+    def reason(self) -> str | None:
+        """Why it was (or was not) promoted, in words."""
+        return None if self.record.decision is None else self.record.decision.reason
 
 
 class StoredAudit(_Row):

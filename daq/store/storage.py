@@ -37,9 +37,10 @@ API (rows are frozen pydantic models)::
                                                    # -> list[StoredPose]; purpose None: all
     store.pose_count(include_excluded=False, purpose="calibration") -> int
 
-    cid = store.add_calibration(report_dict, values15, pose_ids, method="lm",
+    cid = store.add_calibration(record, values15, pose_ids, method="lm",
                                 param_set="full", seed=0, station_json=None,
                                 activate=True, reason="...")
+                                                   # record: daq.store.record.CalibrationRecord
     store.calibrations() -> list[StoredCalibration]   # oldest first
     store.calibration(cid) -> StoredCalibration
     store.active_calibration() -> StoredCalibration | None
@@ -86,11 +87,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from pydantic import ValidationError
 from sqlite_utils import Database
 
 from calibrate.errors import DatabaseGone, InputError, StorageError
 from calibrate.json_safe import json_safe
 from calibrate.params import PARAM_NAMES
+from daq.store.record import CalibrationRecord, Decision, DecisionCode
 from daq.store.schema import (
     POSE_COLUMNS,
     PoseRecord,
@@ -152,7 +155,8 @@ def _enter_wal(conn: sqlite3.Connection) -> str:
         try:
             return str(conn.execute("PRAGMA journal_mode = WAL").fetchone()[0])
         except sqlite3.OperationalError as err:
-            if "locked" not in str(err) or time.monotonic() > deadline:
+            busy = (getattr(err, "sqlite_errorcode", 0) & 0xFF) in (sqlite3.SQLITE_BUSY, sqlite3.SQLITE_LOCKED)
+            if not busy or time.monotonic() > deadline:
                 raise
             time.sleep(0.01)
 
@@ -563,7 +567,7 @@ class Store:
 
     def add_calibration(
         self,
-        report: dict[str, Any],
+        record: CalibrationRecord,
         values: Sequence[float],
         pose_ids: Sequence[int],
         *,
@@ -578,9 +582,9 @@ class Store:
 
         Parameters
         ----------
-        report : dict
-            ``CalibrationReport.to_dict()`` (plus anything else worth
-            keeping, e.g. ``history``); its ``holdout_sum_rms_m`` and
+        record : CalibrationRecord
+            The fit, the nightly run's fields, the verification and the
+            decision; its fit's ``holdout_sum_rms_m`` and
             ``sum_rms_estimated_m`` are copied into their own columns.
             Non-finite floats are stored as null (JSON has no NaN).
         values : sequence of 15 floats
@@ -589,8 +593,8 @@ class Store:
             The poses the fit used.
         activate : bool
             Promote it: it becomes the only active calibration.
-        reason : str
-            Why it was (or was not) promoted.
+        reason : str, optional
+            Why it was (or was not) promoted (default: the record's decision's reason).
 
         Returns
         -------
@@ -600,12 +604,13 @@ class Store:
         vals = [float(v) for v in values]
         if len(vals) != len(PARAM_NAMES):
             raise ValueError(f"expected {len(PARAM_NAMES)} parameter values, got {len(vals)}")
-        safe = json_safe(report)
-        try:
-            report_json = json.dumps(safe, allow_nan=False)
-        except (TypeError, ValueError) as err:
-            raise ValueError(f"calibration report is not JSON-able: {err}") from err
+        if not isinstance(record, CalibrationRecord):
+            raise TypeError(f"a calibration is stored as a CalibrationRecord, not {type(record).__name__}")
+        if reason is None and record.decision is not None:
+            reason = record.decision.reason
+        record_json = record.model_dump_json()
         ids = [int(i) for i in pose_ids]
+        fit = record.fit
         now = utc_now()
         with self._write() as conn:
             cur = conn.execute(
@@ -613,9 +618,9 @@ class Store:
                 " pose_ids_json, n_poses, holdout_sum_rms_m, sum_rms_estimated_m, promoted,"
                 " promoted_reason, station_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
-                    now, method, param_set, seed, json.dumps(dict(zip(PARAM_NAMES, vals))), report_json,
-                    json.dumps(ids), len(ids), safe.get("holdout_sum_rms_m"),
-                    safe.get("sum_rms_estimated_m"), int(bool(activate)), reason, station_json,
+                    now, method, param_set, seed, json.dumps(dict(zip(PARAM_NAMES, vals))), record_json,
+                    json.dumps(ids), len(ids), json_safe(fit.holdout_sum_rms_m),
+                    json_safe(fit.sum_rms_estimated_m), int(bool(activate)), reason, station_json,
                 ),
             )
             cid = int(cur.lastrowid)
@@ -646,14 +651,20 @@ class Store:
     @staticmethod
     def _calibration_row(r: dict[str, Any]) -> StoredCalibration:
         by_name = json.loads(r["values_json"])
+        try:
+            record = CalibrationRecord.model_validate_json(r["report_json"])
+        except ValidationError as err:
+            raise StorageError(f"calibration {r['id']}: its stored record cannot be read: {err}") from err
+        if record.decision is None and r["promoted_reason"] is not None:  # written before decisions had codes
+            record = record.model_copy(update={
+                "decision": Decision(code=DecisionCode.UNRECORDED, reason=r["promoted_reason"])})
         return StoredCalibration(
             id=r["id"], created_utc=r["created_utc"], method=r["method"], param_set=r["param_set"],
             seed=r["seed"], values=tuple(float(by_name[n]) for n in PARAM_NAMES),
-            report=json.loads(r["report_json"]), pose_ids=tuple(json.loads(r["pose_ids_json"])),
+            record=record, pose_ids=tuple(json.loads(r["pose_ids_json"])),
             n_poses=r["n_poses"], holdout_sum_rms_m=r["holdout_sum_rms_m"],
             sum_rms_estimated_m=r["sum_rms_estimated_m"], active=bool(r["active"]),
-            promoted=bool(r["promoted"]), promoted_reason=r["promoted_reason"],
-            activated_utc=r["activated_utc"], station_json=r["station_json"],
+            promoted=bool(r["promoted"]), activated_utc=r["activated_utc"], station_json=r["station_json"],
             released_by=r["released_by"], released_utc=r["released_utc"],
             revoked_by=r["revoked_by"], revoked_utc=r["revoked_utc"],
         )
@@ -694,7 +705,7 @@ class Store:
             )
             self.add_audit("release", actor=by, calibration_from=None if before is None else before.id,
                            calibration_to=cal.id, reason=reason, utc=now,
-                           detail={"promoted_reason": cal.promoted_reason})
+                           detail={"promotion_reason": cal.reason})
             self.set_active(cal.id, reason=f"released by {by}" + (f": {reason}" if reason else ""), actor=by)
 
     def revoke(self, by: str, reason: str, calibration_id: int | None = None) -> int | None:

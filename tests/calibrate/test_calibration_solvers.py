@@ -15,6 +15,7 @@ from calibrate.errors import CalibrationError, InputError
 from calibrate.fit import (
     METHODS,
     CalibrationReport,
+    FitOptions,
     evaluate_params,
     predict_tip_m,
     run_calibration,
@@ -45,13 +46,13 @@ def arm60():
 @pytest.fixture(scope="module")
 def lm60(arm60):
     _, counts, targets, _ = arm60
-    return run_calibration(counts, targets, STATION, method="lm")
+    return run_calibration(counts, targets, STATION, FitOptions(method="lm"))
 
 
 @pytest.fixture(scope="module", params=METHODS)
 def fitted(request, arm60):
     _, counts, targets, _ = arm60
-    return run_calibration(counts, targets, STATION, method=request.param, seed=3)
+    return run_calibration(counts, targets, STATION, FitOptions(method=request.param, seed=3))
 
 
 def test_every_method_beats_nominal_on_held_out_poses(fitted):
@@ -97,7 +98,7 @@ def test_identifiability_at_the_nominal_arm(lm60):
 
 def test_paper12_holds_the_zeros(arm60):
     _, counts, targets, _ = arm60
-    rep = run_calibration(counts, targets, STATION, param_set="paper12", holdout=False)
+    rep = run_calibration(counts, targets, STATION, FitOptions(param_set="paper12", holdout=False))
     assert rep.fitted.sum() == 9
     # the zeros' mounting error stays in the arm: the residuals are far above the
     # noise model, the posterior is inflated by them, and alpha1 is left to the prior
@@ -128,9 +129,9 @@ def test_bad_inputs():
     counts = np.full((6, 3), 512)
     targets = np.zeros((6, 3))
     with pytest.raises(InputError, match="unknown method 'newton'"):
-        run_calibration(counts, targets, STATION, method="newton")
+        run_calibration(counts, targets, STATION, FitOptions(method="newton"))
     with pytest.raises(InputError, match="parameter set"):
-        run_calibration(counts, targets, STATION, param_set="all")
+        run_calibration(counts, targets, STATION, FitOptions(param_set="all"))
     bad = targets.copy()
     bad[2, 1] = np.nan
     with pytest.raises(CalibrationError, match="non-finite"):
@@ -172,17 +173,17 @@ def test_robust_loss_resists_an_outlier(arm60):
     true, counts, targets, _ = arm60
     spoiled = targets.copy()
     spoiled[5] += [0.0, 0.0, 0.015]  # tip seated on the wrong gauge block
-    plain = run_calibration(counts, spoiled, STATION, holdout=False)
-    robust = run_calibration(counts, spoiled, STATION, loss="huber", holdout=False)
+    plain = run_calibration(counts, spoiled, STATION, FitOptions(holdout=False))
+    robust = run_calibration(counts, spoiled, STATION, FitOptions(loss="huber", holdout=False))
     clean = np.delete(np.arange(60), 5)
-    reference = run_calibration(counts[clean], targets[clean], STATION, holdout=False)
+    reference = run_calibration(counts[clean], targets[clean], STATION, FitOptions(holdout=False))
     plain_err, robust_err, best = (
         evaluate_params(r.estimated, counts[clean], targets[clean], STATION)["sum_rms_m"]
         for r in (plain, robust, reference)
     )
     assert plain_err > 1.02 * best  # the outlier drags the plain fit (the whitened fit a little less than Eq. 3)
     assert robust_err < 1.02 * best  # huber all but ignores it
-    swarm = run_calibration(counts, spoiled, STATION, method="pso", loss="huber", holdout=False)
+    swarm = run_calibration(counts, spoiled, STATION, FitOptions(method="pso", loss="huber", holdout=False))
     assert any("lm only" in n for n in swarm.notes)
 
 
@@ -192,14 +193,14 @@ def test_one_plate_height_is_flagged_as_poorly_conditioned():
     plan = [(label, 0.0, elbow) for label, _, elbow in capture_plan(STATION, 40, rng)]
     counts, targets = simulate_poses(true, STATION, plan, rng)
     # the paper's unweighted fit without priors: alpha1 runs off, flagged by the condition number
-    rep = run_calibration(counts, targets, STATION, holdout=False, weighting="none", prior="none")
+    rep = run_calibration(counts, targets, STATION, FitOptions(holdout=False, weighting="none", prior="none"))
     assert rep.condition_number > 1e3
     assert any("poorly separated" in n and "every plate height" in n for n in rep.notes)
     assert rep.std[INDEX["alpha1"]] > 10 * rep.std[INDEX["alpha0"]]
     assert "alpha1" in rep.implausible
     # the default (priors): alpha1 stays near nominal, is said to come from the prior,
     # and the report says which heights to take
-    rep = run_calibration(counts, targets, STATION, holdout=False)
+    rep = run_calibration(counts, targets, STATION, FitOptions(holdout=False))
     assert not rep.identified[INDEX["alpha1"]] and rep.data_fraction[INDEX["alpha1"]] < 0.5
     assert abs(rep.estimated[INDEX["alpha1"]] - NOMINAL[INDEX["alpha1"]]) < 1.0 and not rep.implausible
     assert any("alpha1" in n and "prior" in n for n in rep.notes)
@@ -225,7 +226,7 @@ def test_standard_errors_use_3n_minus_k_degrees_of_freedom(arm60):
     from calibrate.problem import SCALE, Problem
 
     _, counts, targets, _ = arm60
-    lm60 = run_calibration(counts, targets, STATION, weighting="none", prior="none", holdout=False)
+    lm60 = run_calibration(counts, targets, STATION, FitOptions(weighting="none", prior="none", holdout=False))
     assert lm60.final_cost_unit == "mm^2"
     idx = np.flatnonzero(lm60.identified)
     problem = Problem(counts, targets, lm60.estimated, idx)
@@ -250,7 +251,7 @@ def test_elapsed_s_is_the_fit_alone_without_cross_validation(arm60, monkeypatch)
         return slow_holdout(*args, **kwargs)
 
     monkeypatch.setattr(fit, "_holdout", holdout_taking_a_second)
-    rep = run_calibration(counts, targets, STATION, method="lm")
+    rep = run_calibration(counts, targets, STATION, FitOptions(method="lm"))
     assert rep.holdout_sum_rms_m is not None
     assert 0 < rep.elapsed_s < 1.0  # an lm fit of 60 poses takes milliseconds
 
@@ -260,11 +261,11 @@ def test_any_parameter_can_be_fixed(arm60):
 
     _, counts, targets, _ = arm60
     free = tuple(n for n in PARAM_NAMES if n not in ("a0", "zero2"))
-    rep = run_calibration(counts, targets, STATION, param_set=free, holdout=False)
+    rep = run_calibration(counts, targets, STATION, FitOptions(param_set=free, holdout=False))
     for name in ("a0", "zero2"):
         assert not rep.free[INDEX[name]] and not rep.identified[INDEX[name]]
         assert rep.estimated[INDEX[name]] == NOMINAL[INDEX[name]] and np.isnan(rep.std[INDEX[name]])
     assert rep.identified.sum() == 10 and rep.param_set == ",".join(free)
     assert rep.sum_rms_estimated_m < rep.sum_rms_nominal_m
     with pytest.raises(InputError, match="free parameters must be some of"):
-        run_calibration(counts, targets, STATION, param_set=("a0", "a9"))
+        run_calibration(counts, targets, STATION, FitOptions(param_set=("a0", "a9")))

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from calibrate.arm import ArmModel
-from calibrate.fit import pose_weights, run_calibration
+from calibrate.fit import FitOptions, pose_weights, run_calibration
 from calibrate.params import N_PARAMS, nominal_vector, tolerance_vector
 from calibrate.problem import SCALE, Problem
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
@@ -70,7 +70,7 @@ def test_the_report_carries_the_gap_and_names_the_bound():
     rng = np.random.default_rng(4)
     true = perturbed_arm(STATION, rng)
     counts, targets = simulate_poses(true, STATION, capture_plan(STATION, 24, rng), rng)
-    rep = run_calibration(counts, targets, STATION, method="lm", holdout=False)
+    rep = run_calibration(counts, targets, STATION, FitOptions(method="lm", holdout=False))
     d = rep.to_dict()
     assert d["optimality_gap"] is not None and d["optimality_gap"] < CONVERGENCE_TOL and d["converged"]
     assert d["on_bound"] == [] and len(d["covariance"]) == N_PARAMS

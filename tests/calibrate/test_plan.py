@@ -59,7 +59,7 @@ def test_armcal_plan_json_on_an_empty_and_on_a_filled_station(tmp_path, capsys):
     empty = tmp_path / "new.sqlite"
     assert main(["plan", "--db", str(empty), "--n", "3", "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
-    assert len(d["plan"]) == 3 and d["n_taken"] == 0 and d["model"] == "nominal"
+    assert d["format"] == 1 and len(d["plan"]) == 3 and d["n_taken"] == 0 and d["model"] == "nominal"
     assert not empty.exists()  # planning writes nothing
     true = perturbed_arm(STATION, np.random.default_rng(11))
     taken = capture_plan(STATION, 10, np.random.default_rng(1))

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from calibrate.arm import ArmModel, prior_covariance
-from calibrate.fit import run_calibration
+from calibrate.fit import FitOptions, run_calibration
 from calibrate.params import INDEX, PARAM_NAMES, nominal_vector
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig
@@ -37,7 +37,7 @@ def many_fits():
         rng = np.random.default_rng([seed, 5])
         true = perturbed_arm(STATION, rng)
         counts, targets = simulate_poses(true, STATION, capture_plan(STATION, 24, rng), rng)
-        rep = run_calibration(counts, targets, STATION, holdout=False)
+        rep = run_calibration(counts, targets, STATION, FitOptions(holdout=False))
         fresh = simulate_poses(true, STATION, capture_plan(STATION, 30, rng), rng)
         out.append((true, rep, fresh))
     return out

@@ -14,6 +14,7 @@ from calibrate.params import PARAM_NAMES, nominal_vector
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig
 from daq.cli import main
+from daq.store.record import CalibrationRecord, FitRecord
 from daq.store.storage import PoseRecord, open_store
 
 STATION = StationConfig()
@@ -244,8 +245,8 @@ def test_predict_uncertainty_with_a_calibration_uses_its_covariance(imported_db,
 
 def _store_calibration(db, values, activate=True):
     with open_store(db) as s:
-        return s.add_calibration({"sum_rms_estimated_m": 0.001}, values, [], method="lm",
-                                 param_set="full", activate=activate, reason="test")
+        return s.add_calibration(CalibrationRecord(fit=FitRecord(sum_rms_estimated_m=0.001)), values, [],
+                                 method="lm", param_set="full", activate=activate, reason="test")
 
 
 def test_predict_uses_the_active_calibration_or_the_one_named(tmp_path, capsys, sim):
@@ -383,13 +384,14 @@ def test_calibrate_json_stores_and_activates(imported_db, capsys):
         assert cal.id == result["calibration_id"] and cal.method == "lm" and cal.param_set == "full"
         assert list(cal.pose_ids) == [i for i in ids if i != ids[5]]
         assert cal.values == pytest.approx([result["parameters"][n]["value"] for n in PARAM_NAMES])
-        assert cal.report["sum_rms_estimated_m"] == result["sum_rms_estimated_m"]
+        assert cal.record.fit.sum_rms_estimated_m == result["sum_rms_estimated_m"]
+        assert cal.reason == result["promotion_reason"] and str(cal.record.decision.code) == result["promotion_code"]
     # a second calibration (a swarm method) on the same poses is stored; its held-out
     # error cannot beat the active fit's error on its own poses, so it is kept aside
     rc, out, _ = _run(capsys, "calibrate", "--db", imported_db, "--json", "--method", "pso", "--seed", 3)
     second = json.loads(out)
     assert rc == 0 and second["method"] == "pso" and second["calibration_id"] != result["calibration_id"]
-    assert second["promoted"] is False and second["promoted_reason"].startswith("not promoted")
+    assert second["promoted"] is False and second["promotion_reason"].startswith("not promoted")
     with open_store(imported_db) as s:
         assert s.active_calibration().id == result["calibration_id"] and len(s.calibrations()) == 2
         assert s.calibration(second["calibration_id"]).seed == 3

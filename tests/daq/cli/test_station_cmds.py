@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import pwd
 
 import pytest
@@ -60,6 +61,10 @@ def test_version_and_ports(capsys):
     assert main(["ports"]) == 0
     out = capsys.readouterr().out
     assert out.strip()  # a list, or the sentence saying there is none
+    assert main(["ports", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["format"] == 1 and isinstance(doc["ports"], list)
+    assert all({"device", "by_id", "vid_pid", "serial_number", "description"} <= set(p) for p in doc["ports"])
     assert main(["ports", "--udev", "/dev/no-such-board"]) == 2
     assert "no serial port '/dev/no-such-board'" in capsys.readouterr().err
 

@@ -13,6 +13,7 @@ from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig
 from daq.cli import armcal_version, main
 from daq.nightly.certificate import CERTIFICATE_PLOTS, _id_ranges
+from daq.nightly.promotion import PromotionPolicy
 from daq.nightly.run import calibrate_and_promote
 from daq.service.capture import verification_plan
 from daq.store.storage import PoseRecord, open_store
@@ -45,8 +46,8 @@ def station_db(tmp_path_factory):
         store.exclude_pose(victim.id, "tip slipped out of the hole")
         sid2 = store.start_session(operator="lee", board_serial="SIM0042", firmware="1.4")
         store.add_poses(_records(true, capture_plan(STATION, 12, np.random.default_rng(9)), 9, session_id=sid2))
-        second = calibrate_and_promote(store, STATION, promote="always")
-        third = calibrate_and_promote(store, STATION, promote="never")
+        second = calibrate_and_promote(store, STATION, policy=PromotionPolicy(mode="always"))
+        third = calibrate_and_promote(store, STATION, policy=PromotionPolicy(mode="never"))
     return path, first.calibration_id, second.calibration_id, victim.id, third.calibration_id
 
 

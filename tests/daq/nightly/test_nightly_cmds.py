@@ -12,9 +12,11 @@ import pytest
 from support import REPO, simulated_records
 
 from calibrate.errors import CalibrationError
+from calibrate.options import FitOptions
 from calibrate.params import INDEX, PARAM_NAMES
 from calibrate.station import StationConfig
 from daq.cli import main
+from daq.nightly.promotion import DecisionCode, OutlierGuard, PromotionPolicy
 from daq.nightly.run import calibrate_and_promote
 from daq.store.export import read_export
 from daq.store.storage import PoseRecord, open_store
@@ -32,16 +34,16 @@ def _run(argv, capsys):
 def test_first_fit_is_promoted_against_nominal_and_a_rerun_keeps_it(db):
     with open_store(db) as store:
         first = calibrate_and_promote(store, STATION)
-        assert first.promoted and first.exit_code == 0
+        assert first.decision.code is DecisionCode.PROMOTED and first.promoted and first.exit_code == 0
         assert "beats nominal" in first.reason
         assert store.active_calibration().id == first.calibration_id
         again = calibrate_and_promote(store, STATION)
-        assert not again.promoted and again.exit_code == 0
+        assert again.decision.code is DecisionCode.NOT_BETTER and not again.promoted and again.exit_code == 0
         assert f"active calibration {first.calibration_id} kept" in again.reason
         assert store.active_calibration().id == first.calibration_id
         stored = store.calibration(again.calibration_id)
-        assert not stored.active and stored.promoted_reason == again.reason
-        assert stored.report["history"]  # kept for the report
+        assert not stored.active and stored.record.decision == again.decision
+        assert stored.record == again.record and stored.record.history  # kept for the report
     line = again.log_line()
     assert "\n" not in line and "held-out ΣRMS" in line and "kept" in line
 
@@ -81,12 +83,12 @@ def test_two_runs_at_once_are_judged_against_the_calibration_active_when_promoti
     a, b = runs["a"], runs["b"]
     assert not isinstance(a, BaseException), a
     assert b.promoted and "beats nominal" in b.reason
-    assert a.baseline.calibration_id == b.calibration_id and a.result["baseline"]["calibration_id"] == b.calibration_id
+    assert a.baseline.calibration_id == b.calibration_id and a.record.baseline.calibration_id == b.calibration_id
     assert not a.promoted and f"active calibration {b.calibration_id} kept" in a.reason, a.reason
     with open_store(db) as store:
         assert store.active_calibration().id == b.calibration_id
         assert [h["calibration_id"] for h in store.activations()] == [b.calibration_id]
-        assert store.calibration(a.calibration_id).promoted_reason == a.reason
+        assert store.calibration(a.calibration_id).reason == a.reason
 
 
 @pytest.mark.timeout(120)
@@ -102,15 +104,15 @@ def test_a_drifted_arm_gets_the_new_calibration(db, true_arm):
         assert new.promoted, new.reason
         assert f"active calibration {old.calibration_id}'s" in new.reason
         assert store.active_calibration().id == new.calibration_id
-        assert new.baseline.sum_rms_m > new.result["holdout_sum_rms_m"]
+        assert new.baseline.sum_rms_m > new.record.fit.holdout_sum_rms_m
 
 
 @pytest.mark.timeout(120)
 def test_refuses_a_fit_that_identifies_less_than_the_active_one(db):
     with open_store(db) as store:
-        full = calibrate_and_promote(store, STATION, param_set="full")
-        fewer = calibrate_and_promote(store, STATION, param_set="paper12")
-        assert not fewer.promoted and fewer.exit_code == 0
+        full = calibrate_and_promote(store, STATION, FitOptions(param_set="full"))
+        fewer = calibrate_and_promote(store, STATION, FitOptions(param_set="paper12"))
+        assert fewer.decision.code is DecisionCode.LOST_IDENTIFIABILITY and fewer.exit_code == 0
         assert "zero1" in fewer.reason and "no longer identifiable" in fewer.reason
         assert store.active_calibration().id == full.calibration_id
 
@@ -118,8 +120,8 @@ def test_refuses_a_fit_that_identifies_less_than_the_active_one(db):
 @pytest.mark.timeout(120)
 def test_never_stores_without_promoting(db):
     with open_store(db) as store:
-        res = calibrate_and_promote(store, STATION, promote="never")
-        assert not res.promoted and res.exit_code == 0
+        res = calibrate_and_promote(store, STATION, policy=PromotionPolicy(mode="never"))
+        assert res.decision.code is DecisionCode.NOT_REQUESTED and not res.promoted and res.exit_code == 0
         assert store.active_calibration() is None
         assert len(store.calibrations()) == 1
 
@@ -140,18 +142,18 @@ def test_an_outlier_blocks_promotion_and_is_named(db):
     with open_store(db) as store:
         res = calibrate_and_promote(store, STATION)
         assert [o.pose_id for o in res.outliers] == [bad]
-        assert not res.promoted and res.exit_code == CalibrationError.exit_code
+        assert res.decision.code is DecisionCode.OUTLIERS and res.exit_code == CalibrationError.exit_code
         assert f"pose {bad} (" in res.reason and "with the outliers excluded" in res.reason
         assert store.active_calibration() is None
         assert not store.pose(bad).excluded  # nothing done behind the operator's back
-        assert res.result["outliers"][0]["pose_id"] == bad
+        assert res.record.outliers[0].pose_id == bad
 
 
 @pytest.mark.timeout(120)
 def test_exclude_outliers_soft_excludes_and_refits(db):
     bad = _mis_tag(db)
     with open_store(db) as store:
-        res = calibrate_and_promote(store, STATION, exclude_outliers=True)
+        res = calibrate_and_promote(store, STATION, guard=OutlierGuard(exclude=True))
         assert [o.pose_id for o in res.excluded] == [bad]
         assert res.promoted and res.exit_code == 0
         pose = store.pose(bad)
@@ -165,8 +167,8 @@ def test_exclude_outliers_soft_excludes_and_refits(db):
 def test_robust_fit_flags_but_is_not_blocked(db):
     bad = _mis_tag(db)
     with open_store(db) as store:
-        res = calibrate_and_promote(store, STATION, robust=True)
-        assert res.result["loss"] == "soft_l1"
+        res = calibrate_and_promote(store, STATION, FitOptions(loss="soft_l1"))
+        assert res.record.fit.loss == "soft_l1"
         assert [o.pose_id for o in res.outliers] == [bad]
         assert res.exit_code == 0
         assert not store.pose(bad).excluded
@@ -187,11 +189,13 @@ def test_a_fit_that_did_not_converge_is_stored_not_promoted_and_exits_3(db, caps
     code, out, err = _run(["calibrate", "--db", db, "--method", "sapso", "--json", "--promote", "always"], capsys)
     res = json.loads(out)
     assert code == CalibrationError.exit_code and res["promoted"] is False and res["converged"] is False
+    assert res["promotion_code"] == "not_converged" and res["format"] == 1
     assert "did not converge" in res["promotion_reason"] and "--polish" in res["promotion_reason"]
     assert err.count("\n") == 1 and "did not converge" in err
     with open_store(db) as store:
         assert store.active_calibration() is None
-        assert store.calibration(res["calibration_id"]).promoted_reason == res["promotion_reason"]
+        stored = store.calibration(res["calibration_id"])
+        assert stored.reason == res["promotion_reason"] and stored.record.decision.code is DecisionCode.NOT_CONVERGED
 
 
 @pytest.mark.timeout(60)
@@ -212,12 +216,14 @@ def test_history_rollback_and_export_round_trip(db, capsys, tmp_path):
         a = calibrate_and_promote(store, STATION).calibration_id
         for p in store.poses()[:4]:
             store.exclude_pose(p.id, "test")
-        b = calibrate_and_promote(store, STATION, promote="always").calibration_id
+        b = calibrate_and_promote(store, STATION, policy=PromotionPolicy(mode="always")).calibration_id
     code, out, _ = _run(["calibrations", "--db", db, "--json"], capsys)
-    rows = json.loads(out)
-    assert code == 0 and [r["id"] for r in rows] == [a, b]
+    doc = json.loads(out)
+    rows = doc["calibrations"]
+    assert code == 0 and doc["format"] == 1 and [r["id"] for r in rows] == [a, b]
     assert [r["active"] for r in rows] == [False, True]
     assert rows[1]["promotion_reason"] == "promoted: promotion mode 'always'"  # made by the library: its words
+    assert [r["promotion_code"] for r in rows] == ["promoted", "promoted_on_request"]
     assert rows[0]["holdout_sum_rms_m"] > 0 and rows[0]["n_poses"] == 24
 
     code, out, _ = _run(["calibrations", "--db", db], capsys)
@@ -319,7 +325,7 @@ def test_compare_runs_every_method_on_the_same_poses(tmp_path, true_arm, capsys)
         store.import_poses(simulated_records(true_arm, 16, seed=3))
     code, out, _ = _run(["compare", "--db", path, "--json", "--seed", "2"], capsys)
     doc = json.loads(out)
-    assert code == 0 and doc["n_poses"] == 16
+    assert code == 0 and doc["n_poses"] == 16 and doc["format"] == 1
     methods = [m["method"] for m in doc["methods"]]
     assert methods == ["lm", "pso", "ga", "qpso", "sapso"]
     for m in doc["methods"]:
@@ -375,7 +381,7 @@ def test_measure_once_through_the_daemon(tmp_path):
         q_sigma = np.array(m["sigma_quantisation_m"])
         assert np.all(cal_sigma > 0) and np.all(q_sigma > 0)
         np.testing.assert_allclose(sigma, np.sqrt(cal_sigma**2 + q_sigma**2), rtol=1e-9)
-        assert [m["ux_m"], m["uy_m"], m["uz_m"]] == pytest.approx(sigma.tolist(), rel=1e-12)
+        assert m["format"] == 1 and not {"ux_m", "uy_m", "uz_m"} & set(m)  # one key per fact: sigma_m
         assert m["covariance_source"] == "calibration"
         # the calibrated arm measures the hole to within a few of its own sigmas (truncating
         # encoders: the worst case is about a count, ~2.5 mm at full reach)
@@ -461,9 +467,9 @@ def test_robust_needs_lm_and_excludes_exclusion(db, capsys):
 
     with open_store(db) as store:
         with pytest.raises(InputError, match="the robust loss needs method lm"):
-            calibrate_and_promote(store, STATION, method="pso", robust=True)
+            calibrate_and_promote(store, STATION, FitOptions(method="pso", loss="soft_l1"))
         with pytest.raises(InputError, match="a robust fit and excluding the outliers"):
-            calibrate_and_promote(store, STATION, robust=True, exclude_outliers=True)
+            calibrate_and_promote(store, STATION, FitOptions(loss="soft_l1"), guard=OutlierGuard(exclude=True))
         assert store.calibrations() == []
     # the command says it with its flags, before it touches the database
     capsys.readouterr()
@@ -519,7 +525,7 @@ def test_calibrate_command_exit_codes_json_and_journal_line(db, capsys):
     bad = _mis_tag(db)
     code, out, err = _run(["calibrate", "--db", db, "--json"], capsys)
     res = json.loads(out)
-    assert code == 3 and res["promoted"] is False
+    assert code == 3 and res["promoted"] is False and res["promotion_code"] == "outliers"
     assert [o["pose_id"] for o in res["outliers"]] == [bad]
     assert f"pose {bad}" in res["promotion_reason"]
     assert err.count("\n") == 1 and err.startswith("armcal calibrate: calibration ")  # one journal line
@@ -527,13 +533,14 @@ def test_calibrate_command_exit_codes_json_and_journal_line(db, capsys):
 
     code, out, err = _run(["calibrate", "--db", db, "--json", "--exclude-outliers"], capsys)
     res = json.loads(out)
-    assert code == 0 and res["promoted"] is True and res["n_poses"] == 23
+    assert code == 0 and res["promoted"] is True and res["promotion_code"] == "promoted" and res["n_poses"] == 23
     assert [o["pose_id"] for o in res["excluded_outliers"]] == [bad]
     assert "excluded pose" in err and "promoted" in err
 
     code, out, err = _run(["calibrate", "--db", db, "--json", "--promote", "never"], capsys)
     res = json.loads(out)
     assert code == 0 and res["promoted"] is False and res["promotion_reason"] == "not promoted: --promote never"
+    assert res["promotion_code"] == "not_requested"
     with open_store(db) as store:
         assert store.active_calibration().id == res["calibration_id"] - 1
 

@@ -7,6 +7,8 @@ from calibrate.params import PARAM_NAMES
 from daq.nightly.promotion import (
     REMEDIES,
     ActiveEvaluation,
+    Decision,
+    DecisionCode,
     Outlier,
     PromotionPolicy,
     decide_promotion,
@@ -30,84 +32,94 @@ NOMINAL = ActiveEvaluation("nominal", 6.0e-3)
 
 
 def test_promotes_a_better_fit_and_says_by_how_much():
-    ok, reason = decide_promotion(_report(holdout=1.0e-3), ACTIVE)
-    assert ok
-    assert "1.000 mm" in reason and "1.500 mm" in reason and "held-out" in reason
+    d = decide_promotion(_report(holdout=1.0e-3), ACTIVE)
+    assert d.code is DecisionCode.PROMOTED and d.promoted
+    assert "1.000 mm" in d.reason and "1.500 mm" in d.reason and "held-out" in d.reason
 
 
 def test_refuses_a_worse_fit_and_keeps_the_active_one():
-    ok, reason = decide_promotion(_report(holdout=1.6e-3), ACTIVE)
-    assert not ok
-    assert "not better" in reason and "active calibration 3 kept" in reason
+    d = decide_promotion(_report(holdout=1.6e-3), ACTIVE)
+    assert d.code is DecisionCode.NOT_BETTER and not d.promoted and not d.needs_a_person
+    assert "not better" in d.reason and "active calibration 3 kept" in d.reason
 
 
 def test_equal_error_is_not_better():
-    ok, _ = decide_promotion(_report(holdout=1.5e-3), ACTIVE)
-    assert not ok
+    assert decide_promotion(_report(holdout=1.5e-3), ACTIVE).code is DecisionCode.NOT_BETTER
 
 
 def test_margin_is_required_when_configured():
     policy = PromotionPolicy(min_gain_rel=0.5)
-    assert not decide_promotion(_report(holdout=1.0e-3), ACTIVE, policy)[0]  # 33 % better < 50 %
-    assert decide_promotion(_report(holdout=0.7e-3), ACTIVE, policy)[0]
+    assert decide_promotion(_report(holdout=1.0e-3), ACTIVE, policy).code is DecisionCode.NOT_BETTER  # 33 % < 50 %
+    assert decide_promotion(_report(holdout=0.7e-3), ACTIVE, policy).promoted
 
 
 def test_refuses_a_fit_that_loses_an_identified_parameter():
     lost = tuple(v and n != "zero2" for n, v in zip(PARAM_NAMES, IDENT12))
-    ok, reason = decide_promotion(_report(holdout=0.5e-3, identified=lost), ACTIVE)
-    assert not ok
-    assert "zero2" in reason and "identifiable" in reason
+    d = decide_promotion(_report(holdout=0.5e-3, identified=lost), ACTIVE)
+    assert d.code is DecisionCode.LOST_IDENTIFIABILITY and not d.promoted
+    assert "zero2" in d.reason and "identifiable" in d.reason
 
 
 def test_refuses_an_ill_conditioned_fit():
-    ok, reason = decide_promotion(_report(holdout=0.5e-3, cond=1e9), ACTIVE)
-    assert not ok
-    assert "condition number" in reason
+    d = decide_promotion(_report(holdout=0.5e-3, cond=1e9), ACTIVE)
+    assert d.code is DecisionCode.POORLY_DETERMINED and not d.promoted
+    assert "condition number" in d.reason
 
 
 def test_refuses_a_fit_that_did_not_converge_even_when_always():
     for mode in ("auto", "always"):
-        ok, reason = decide_promotion(_report(converged=False), ACTIVE, PromotionPolicy(mode=mode))
-        assert not ok
-        assert "did not converge" in reason
+        d = decide_promotion(_report(converged=False), ACTIVE, PromotionPolicy(mode=mode))
+        assert d.code is DecisionCode.NOT_CONVERGED and not d.promoted and d.needs_a_person
+        assert "did not converge" in d.reason
 
 
 def test_never_and_always():
     # the library says it in its own words; a front end passes its own (the CLI: its flags)
-    assert decide_promotion(_report(holdout=0.1e-3), ACTIVE, PromotionPolicy(mode="never")) == (
-        False, "not promoted: promotion mode 'never'")
+    assert decide_promotion(_report(holdout=0.1e-3), ACTIVE, PromotionPolicy(mode="never")) == Decision(
+        code=DecisionCode.NOT_REQUESTED, reason="not promoted: promotion mode 'never'")
     assert decide_promotion(_report(holdout=0.1e-3), ACTIVE, PromotionPolicy(
-        mode="never", remedies={**REMEDIES, "promote_never": "--promote never"})) == (
-        False, "not promoted: --promote never")
-    ok, reason = decide_promotion(_report(holdout=9e-3), ACTIVE, PromotionPolicy(mode="always"))
-    assert ok and "always" in reason
+        mode="never", remedies={**REMEDIES, "promote_never": "--promote never"})) == Decision(
+        code=DecisionCode.NOT_REQUESTED, reason="not promoted: --promote never")
+    d = decide_promotion(_report(holdout=9e-3), ACTIVE, PromotionPolicy(mode="always"))
+    assert d.code is DecisionCode.PROMOTED_ON_REQUEST and d.promoted and "always" in d.reason
     with pytest.raises(ValueError):
         PromotionPolicy(mode="sometimes")
 
 
 def test_first_calibration_is_judged_against_nominal():
-    assert decide_promotion(_report(holdout=1e-3), NOMINAL)[0]
-    ok, reason = decide_promotion(_report(holdout=7e-3), NOMINAL)
-    assert not ok and "nominal" in reason
+    assert decide_promotion(_report(holdout=1e-3), NOMINAL).promoted
+    d = decide_promotion(_report(holdout=7e-3), NOMINAL)
+    assert d.code is DecisionCode.NOT_BETTER and "nominal" in d.reason
 
 
 def test_without_held_out_error_nothing_is_promoted_on_in_sample_evidence():
     # neither nominal nor an active calibration is replaced by a fit whose only
     # figure is its in-sample error (smallest when most over-fitted)
     for baseline in (NOMINAL, ACTIVE):
-        ok, reason = decide_promotion(_report(holdout=None, insample=1e-5), baseline)
-        assert not ok and "too few poses" in reason and baseline.label in reason
+        d = decide_promotion(_report(holdout=None, insample=1e-5), baseline)
+        assert d.code is DecisionCode.NO_HOLDOUT and "too few poses" in d.reason and baseline.label in d.reason
     # the operator may still insist
-    assert decide_promotion(_report(holdout=None), NOMINAL, PromotionPolicy(mode="always"))[0]
+    assert decide_promotion(_report(holdout=None), NOMINAL, PromotionPolicy(mode="always")).promoted
 
 
 def test_outliers_block_auto_and_always():
     out = [Outlier(12, "C7", 40.0, "up", 0.0183, 0.0004)]
     for mode in ("auto", "always"):
-        ok, reason = decide_promotion(_report(holdout=0.5e-3), ACTIVE, PromotionPolicy(mode=mode), outliers=out)
-        assert not ok
-        assert "pose 12 (C7 @ 40 mm, up): 18.3 mm" in reason and "with the outliers excluded" in reason
-        assert "--" not in reason  # no command-line flag in the library's words
+        d = decide_promotion(_report(holdout=0.5e-3), ACTIVE, PromotionPolicy(mode=mode), outliers=out)
+        assert d.code is DecisionCode.OUTLIERS and not d.promoted and d.needs_a_person
+        assert "pose 12 (C7 @ 40 mm, up): 18.3 mm" in d.reason and "with the outliers excluded" in d.reason
+        assert "--" not in d.reason  # no command-line flag in the library's words
+
+
+def test_a_decision_is_its_code_not_its_words():
+    """Whatever a front end's remedies say, the code decides (promoted, a person needed)."""
+    odd = dict.fromkeys(REMEDIES, "«whatever»")
+    d = decide_promotion(_report(converged=False), ACTIVE, PromotionPolicy(remedies=odd))
+    assert d.code is DecisionCode.NOT_CONVERGED and d.needs_a_person
+    assert {c for c in DecisionCode if Decision(code=c, reason="").promoted} == {
+        DecisionCode.PROMOTED, DecisionCode.PROMOTED_ON_REQUEST}
+    assert {c for c in DecisionCode if Decision(code=c, reason="").needs_a_person} == {
+        DecisionCode.NOT_CONVERGED, DecisionCode.OUTLIERS, DecisionCode.VOLUME_NOT_COVERED}
 
 
 def test_report_identified_reads_dict_forms():

@@ -12,13 +12,14 @@ the nightly job sees.
 import numpy as np
 import pytest
 
-from calibrate.fit import predict_tip_m, run_calibration
+from calibrate.fit import FitOptions, predict_tip_m, run_calibration
 from calibrate.params import nominal_vector
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig
 from calibrate.volume import working_volume
 from daq.nightly.promotion import (
     ActiveEvaluation,
+    DecisionCode,
     PromotionPolicy,
     decide_promotion,
     report_identified,
@@ -58,7 +59,7 @@ def outcomes():
         true = perturbed_arm(STATION, rng)
         vol = simulate_poses(true, STATION, GRID_PLAN, rng)
         good_counts, good_targets = simulate_poses(true, STATION, capture_plan(STATION, 60, rng), rng)
-        good = run_calibration(good_counts, good_targets, STATION, holdout=False)
+        good = run_calibration(good_counts, good_targets, STATION, FitOptions(holdout=False))
         for name, plan in _sessions(rng).items():
             counts, targets = simulate_poses(true, STATION, plan, rng)
             rep = run_calibration(counts, targets, STATION)
@@ -70,8 +71,8 @@ def outcomes():
                     calibration_id=None if active_rep is None else 1,
                     volume_max_mm=None if active_rep is None else active_rep.volume_uncertainty_mm["max"],
                 )
-                promoted, reason = decide_promotion(rep, active, PromotionPolicy())
-                decisions.append((label, promoted, reason, _volume_error_m(params, vol)))
+                d = decide_promotion(rep, active, PromotionPolicy())
+                decisions.append((label, d.promoted, d, _volume_error_m(params, vol)))
             rows.append((seed, name, rep, _volume_error_m(rep.estimated, vol), decisions))
     return rows
 
@@ -79,23 +80,24 @@ def outcomes():
 def test_never_promotes_a_calibration_that_predicts_the_volume_worse(outcomes):
     promoted_count = 0
     for seed, name, rep, new_err, decisions in outcomes:
-        for label, promoted, reason, active_err in decisions:
+        for label, promoted, decision, active_err in decisions:
             if promoted:
                 promoted_count += 1
-                assert new_err < active_err, (seed, name, label, reason, new_err, active_err)
+                assert new_err < active_err, (seed, name, label, decision.reason, new_err, active_err)
     assert promoted_count > 0  # the rule is not simply "never"
 
 
 def test_uncovered_sessions_say_what_to_capture(outcomes):
     seen = set()
     for _, name, rep, _, decisions in outcomes:
-        for label, promoted, reason, _ in decisions:
-            if not promoted and "working volume" in reason:
+        for _label, promoted, d, _ in decisions:
+            if not promoted and d.code in (DecisionCode.VOLUME_NOT_COVERED, DecisionCode.VOLUME_LESS_CERTAIN):
                 seen.add(name)
+                assert "working volume" in d.reason
                 if name == "height 0":
-                    assert "height 0 mm only; take poses at 40 and 80 mm" in reason
+                    assert "height 0 mm only; take poses at 40 and 80 mm" in d.reason
                 if name == "elbow up":
-                    assert "elbow up only; take poses with the elbow down" in reason
+                    assert "elbow up only; take poses with the elbow down" in d.reason
     assert {"elbow up", "elbow down"} <= seen
 
 
@@ -106,6 +108,6 @@ def test_no_fit_claims_a_gain_it_did_not_make(outcomes):
         nominal_err = decisions[0][3]
         if rep.sum_improvement_pct > 0 and not rep.implausible:
             assert new_err < nominal_err, (seed, name, rep.sum_improvement_pct, new_err, nominal_err)
-        for label, promoted, reason, active_err in decisions:
-            if "beats" in reason:
-                assert new_err < active_err, (seed, name, label, reason)
+        for label, _promoted, d, active_err in decisions:
+            if d.code is DecisionCode.PROMOTED:
+                assert new_err < active_err, (seed, name, label, d.reason)

@@ -9,9 +9,11 @@ import pytest
 from matplotlib.image import imread
 from support import pose_db
 
+from calibrate.options import FitOptions
 from calibrate.params import PARAM_NAMES
 from calibrate.station import StationConfig
 from daq.cli import main
+from daq.nightly.promotion import PromotionPolicy
 from daq.nightly.report import PLOT_FILES
 from daq.nightly.run import calibrate_and_promote
 from daq.store.storage import open_store
@@ -24,7 +26,7 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 def calibrated_db(tmp_path_factory, true_arm):
     path = pose_db(tmp_path_factory.mktemp("report") / "armcal.sqlite", true_arm)
     with open_store(path) as store:
-        ids = {m: calibrate_and_promote(store, STATION, method=m, promote="never").calibration_id
+        ids = {m: calibrate_and_promote(store, STATION, FitOptions(method=m), PromotionPolicy(mode="never")).calibration_id
                for m in ("lm", "pso")}
         store.set_active(ids["lm"], reason="test")
     return path, ids
@@ -87,7 +89,7 @@ def test_report_writes_html_and_plots(calibrated_db, tmp_path, capsys):
     assert "<tr><td>alpha1</td><td>deg</td><td>-90.0000 °</td>" in html
     with open_store(path) as store:
         cal = store.calibration(ids["lm"])
-    n_unidentified = sum(p["free"] and not p["identified"] for p in cal.report["parameters"].values())
+    n_unidentified = sum(bool(p.free) and not p.identified for p in cal.record.fit.parameters.values())
     assert n_unidentified >= 1  # alpha3 (and a d) cannot be told apart at this arm
     assert html.count("not identifiable") == n_unidentified
     assert f"Calibration {ids['lm']} (lm" in html

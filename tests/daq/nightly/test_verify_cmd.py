@@ -11,7 +11,12 @@ from sqlite_utils import Database
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig
 from daq.cli import main
-from daq.nightly.promotion import decide_promotion
+from daq.nightly.promotion import (
+    DecisionCode,
+    OutlierGuard,
+    PromotionPolicy,
+    decide_promotion,
+)
 from daq.nightly.run import calibrate_and_promote
 from daq.service.capture import verification_plan
 from daq.store.schema import migrations
@@ -87,21 +92,21 @@ def test_a_verification_pose_never_reaches_a_fit(tmp_path, true_arm, capsys):
         vids = {p.id for p in b.poses(purpose="verification")}
         assert len(vids) == len(wrong)
         assert not vids & set(b.calibration(rb.calibration_id).pose_ids)
-        assert rb.result["n_poses"] == 24 and rb.outliers == [] and rb.excluded == []
+        assert rb.record.fit.n_poses == 24 and rb.outliers == [] and rb.excluded == []
         assert np.allclose(ra.report.estimated, rb.report.estimated)
-        assert ra.result["holdout_sum_rms_m"] == pytest.approx(rb.result["holdout_sum_rms_m"])
+        assert ra.record.fit.holdout_sum_rms_m == pytest.approx(rb.record.fit.holdout_sum_rms_m)
         # with --exclude-outliers nothing of the verification set is touched either
-        rc = calibrate_and_promote(b, STATION, exclude_outliers=True, promote="never")
+        rc = calibrate_and_promote(b, STATION, policy=PromotionPolicy(mode="never"), guard=OutlierGuard(exclude=True))
         assert rc.excluded == [] and not any(p.excluded for p in b.poses(purpose="verification"))
     code, out, _ = _run(["compare", "--db", dirty, "--json"], capsys)
-    assert code == 0 and json.loads(out)["n_poses"] == 24
+    assert code == 0 and json.loads(out)["n_poses"] == 24 and json.loads(out)["format"] == 1
 
 
 @pytest.mark.timeout(120)
 def test_verify_json_contract_and_exit_codes(db, capsys):
     code, out, err = _run(["verify", "--db", db, "--nominal", "--json"], capsys)
     nominal = json.loads(out)
-    assert code == 1 and not nominal["passed"] and nominal["calibration_id"] is None
+    assert code == 1 and not nominal["passed"] and nominal["calibration_id"] is None and nominal["format"] == 1
     assert nominal["n_points"] == len(_vplan())
     for key in ("n_pairs", "e_max_mm", "e_rms_mm", "worst"):
         assert key in nominal["length"]
@@ -181,12 +186,14 @@ def test_nightly_verifies_both_and_blocks_a_candidate_worse_on_verification(db, 
     with open_store(db) as store:
         first = calibrate_and_promote(store, STATION)
         assert first.promoted
-        v = first.verification
-        assert v["candidate"]["calibration_id"] == first.calibration_id and v["baseline"]["calibration_id"] is None
+        v = first.record.verification
+        assert v is not None and v.candidate.model == "candidate" and v.baseline.model == "nominal arm"
         line = first.log_line()
         assert "verification: candidate E max" in line and "nominal arm E max" in line
         stored = store.verifications()
         assert [(s.calibration_id, s.source) for s in stored] == [(first.calibration_id, "nightly"), (None, "nightly")]
+        assert stored[0].result["calibration_id"] == first.calibration_id and stored[1].result["calibration_id"] is None
+        assert stored[0].e_max_mm == v.candidate.e_max_mm
         # a candidate fitted on poses whose targets are 1 % too far from the base (a plate declared
         # with the wrong pitch and origin): it fits them better than calibration 1 does, held out,
         # but the plate's true lengths show it is worse
@@ -196,13 +203,14 @@ def test_nightly_verifies_both_and_blocks_a_candidate_worse_on_verification(db, 
             store.exclude_pose(p.id, "replaced")
         store.import_poses(off)
         second = calibrate_and_promote(store, STATION)
-        assert not second.promoted
+        assert second.decision.code is DecisionCode.WORSE_ON_VERIFICATION and not second.promoted
+        assert second.exit_code == 0  # kept on purpose
         # the held-out rule alone would have promoted it: the verification rule is what kept calibration 1
-        assert decide_promotion(second.report, second.baseline)[0] is True
+        assert decide_promotion(second.report, second.baseline).code is DecisionCode.PROMOTED
         assert "worse than active calibration 1 on the verification points" in second.reason, second.reason
         assert store.active_calibration().id == first.calibration_id
     code, out, _ = _run(["calibrations", "--db", db, "--json"], capsys)
-    rows = json.loads(out)
+    rows = json.loads(out)["calibrations"]
     assert rows[0]["last_verification"]["passed"] is True and rows[1]["last_verification"] is not None
     code, out, _ = _run(["calibrations", "--db", db], capsys)
     assert "last verification" in out and "E " in out and "nominal arm, last verification" in out

@@ -218,7 +218,7 @@ def test_one_rule_for_enough_poses_the_one_the_nightly_job_promotes_by():
 
 @pytest.mark.parametrize("seed", [0, 2])
 def test_following_the_suggestions_gives_a_well_determined_fit(seed):
-    from calibrate.fit import predict_tip_m, run_calibration
+    from calibrate.fit import FitOptions, predict_tip_m, run_calibration
     from calibrate.simulate import capture_plan
 
     arm = perturbed_arm(STATION, np.random.default_rng(seed))
@@ -227,7 +227,7 @@ def test_following_the_suggestions_gives_a_well_determined_fit(seed):
 
     def held_out_rms_m(plan):
         counts, targets = simulate_poses(arm, STATION, plan, np.random.default_rng(0))
-        report = run_calibration(counts, targets, STATION, holdout=False)
+        report = run_calibration(counts, targets, STATION, FitOptions(holdout=False))
         err = np.linalg.norm(predict_tip_m(report.estimated, held_counts, STATION) - held_targets, axis=1)
         return float(np.sqrt(np.mean(err**2))), report
 

@@ -29,7 +29,16 @@ from daq.service.commands import (
     StationService,
     Stream,
 )
-from daq.service.requests import MAX_SUBSCRIBE_HZ, MIN_SUBSCRIBE_HZ, MODELS, parse_request
+from daq.service.replies import REPLIES, EndReply, StatusReply
+from daq.service.requests import (
+    MAX_SUBSCRIBE_HZ,
+    MIN_SUBSCRIBE_HZ,
+    MODELS,
+    CancelRequest,
+    CaptureRequest,
+    SubscribeRequest,
+    parse_request,
+)
 from daq.settings import Settings
 from daq.store.storage import open_store
 
@@ -73,27 +82,37 @@ def test_the_connection_markers_come_from_the_table(service):
 def test_the_other_handlers_answer_through_one_lookup(service):
     sid = service.session_id
     status = ask(service, cmd="status")
-    assert status["daemon"]["clients"] == 3 and status["daemon"]["subscribers"] == 1
-    assert status["daemon"]["dropped_events"] == 7 and status["daemon"]["operator"] == "ana"
-    assert status["board"]["connected"] is False and status["poses"]["stored"] == 0
-    assert ask(service, cmd="list")["session_id"] == sid and ask(service, cmd="list")["poses"] == []
+    assert isinstance(status, StatusReply)
+    assert status.daemon.clients == 3 and status.daemon.subscribers == 1
+    assert status.daemon.dropped_events == 7 and status.daemon.operator == "ana"
+    assert status.board.connected is False and status.poses.stored == 0
+    assert ask(service, cmd="list").session_id == sid and ask(service, cmd="list").poses == ()
     with pytest.raises(InputError, match="no reading from the board yet"):
         ask(service, cmd="latest")
     service.on_reading(Reading(seq=9, t_us=90, flags=0, words=(0, 0, 0), counts=(512, 256, 700),
                                valid=(True, True, True), reasons=(None, None, None),
                                warnings=(False, False, False),
                                host_monotonic_s=0.0, host_utc="2026-01-01T00:00:00Z"))
-    reading = ask(service, cmd="latest")["reading"]
-    assert reading["seq"] == 9 and reading["counts"] == [512, 256, 700] and reading["model"] == "nominal"
-    assert len(reading["tip_m"]) == 3
-    assert ask(service, cmd="plan")["remaining"] == ask(service, cmd="plan")["plan"]
-    assert len(ask(service, cmd="next", n=2)["plan"]) == 2
+    reading = ask(service, cmd="latest").reading
+    assert reading.seq == 9 and reading.counts == (512, 256, 700) and reading.model == "nominal"
+    assert reading.tip_m is not None and len(reading.tip_m) == 3
+    assert ask(service, cmd="plan").remaining == ask(service, cmd="plan").plan
+    assert len(ask(service, cmd="next", n=2).plan) == 2
     new = ask(service, cmd="session", operator="bo")
-    assert new["operator"] == "bo" and new["session_id"] != sid
-    assert ask(service, cmd="end") == {"session_id": new["session_id"], "ended": True}
+    assert new.operator == "bo" and new.session_id != sid
+    assert ask(service, cmd="end") == EndReply(session_id=new.session_id, ended=True)
     assert service.session_id is None
     with open_store(service.settings.db) as store:
         assert all(s.ended_utc for s in store.sessions())
+
+
+def test_every_request_model_has_one_reply_model_and_its_handler_returns_it():
+    assert set(REPLIES) == set(MODELS.values())
+    for model, handler in COMMANDS.items():
+        returns = typing.get_type_hints(handler)["return"]
+        if model in (CaptureRequest, SubscribeRequest, CancelRequest):  # markers the connection acts on
+            continue
+        assert returns is REPLIES[model], handler.__name__
 
 
 def _private_reaches(path: Path) -> list[str]:

@@ -18,11 +18,13 @@ import pytest
 from daemon_support import ARMCAL, move_to, running_daemon, settings_for, sim_board
 from support import wait_for
 
-from calibrate.errors import CaptureRefused, TransportError
+from calibrate.errors import CaptureRefused, Remedy, TransportError
 from calibrate.station import plate_hole
+from daq.cli.remedies import worded
 from daq.enc3.codec import BootReason, EncoderWord
 from daq.service.daemon import Daemon
 from daq.service.ipc import DaemonClient
+from daq.store.record import CalibrationRecord
 from daq.store.storage import open_store
 from firmware_sim.board import Fault
 
@@ -81,7 +83,8 @@ def test_wrong_hole_and_missing_gauge_block_are_refused_and_force_is_recorded(tm
     with sim_board(tmp_path, seed=4) as board:
         settings = settings_for(tmp_path, board)
         with open_store(settings.db) as store:  # a calibration as good as the true arm
-            cal = store.add_calibration({}, board.true_params, [], method="lm", param_set="full", activate=True)
+            cal = store.add_calibration(CalibrationRecord(), board.true_params, [], method="lm", param_set="full",
+                                        activate=True)
         with running_daemon(settings) as _, DaemonClient(settings.socket) as client:
             move_to(board, client, "D9", 40, "up")
             with pytest.raises(CaptureRefused, match=r"most likely D9 at 40 mm") as wrong:
@@ -166,7 +169,10 @@ def test_an_arm_that_does_not_settle_is_refused_with_the_reason(tmp_path):
                 client.request("capture", timeout_s=30, hole="C7", height_mm=40, settle_timeout_s=1.0)
             assert moved.value.detail["reason"] == "not_settled"
             assert "settle tolerance 1 count(s) over 0.3 s" in str(moved.value)
-            assert "raise settle_tolerance_counts" in str(moved.value) and "--settle-tolerance 2" in str(moved.value)
+            # the library says the remedy in its words, the command line with its flag
+            assert moved.value.remedy is Remedy.SETTLE_TOLERANCE and "--" not in str(moved.value)
+            assert "raise settle_tolerance_counts" in str(moved.value)
+            assert "a larger --settle-tolerance" in worded(moved.value)
             assert client.request("list")["poses"] == []
 
 

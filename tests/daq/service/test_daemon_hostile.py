@@ -342,7 +342,7 @@ def test_a_folder_at_the_socket_path_is_one_line_for_serve_and_status(tmp_path):
         assert serve.returncode == 6 and "Traceback" not in serve.stderr
         assert serve.stderr.strip().splitlines() == [
             f"armcal serve: error: {settings.socket} is a folder, not a socket: refused (nothing was changed); "
-            "remove it or give another --socket"]
+            "remove it; or give another --socket"]
         status = armcal("status", "--socket", str(settings.socket))
         assert status.returncode == 6 and status.stderr.strip().splitlines() == [
             f"armcal status: error: no daemon at {settings.socket} (it is a folder, not a socket): "

@@ -60,7 +60,7 @@ def test_serve_notifies_systemd_serves_the_cli_and_stops_cleanly_on_sigterm(tmp_
             # duplicates are checked against the whole station, whoever captures: --force repeats on purpose
             other = armcal("capture", "--socket", sock, "--hole", "E5", "--height", "80", "--operator", "cy")
             assert other.returncode == 2 and "already captured at this station" in other.stderr
-            assert "give --force to repeat it on purpose" in other.stderr
+            assert "give --force to store it anyway" in other.stderr
             human = armcal("capture", "--socket", sock, "--hole", "E5", "--height", "80", "--elbow", "down",
                            "--operator", "cy", "--force")
             assert human.returncode == 0 and human.stdout.startswith("stored pose 2 FORCED: E5 at 80 mm, elbow down")
@@ -68,7 +68,7 @@ def test_serve_notifies_systemd_serves_the_cli_and_stops_cleanly_on_sigterm(tmp_
             st = armcal("status", "--socket", sock, "--json")
             assert st.returncode == 0
             status = json.loads(st.stdout)
-            assert status["board"]["connected"] and status["poses"]["stored"] == 2
+            assert status["format"] == 1 and status["board"]["connected"] and status["poses"]["stored"] == 2
             assert status["daemon"]["operator"] == "cy" and status["calibration"] is None
             text = armcal("status", "--socket", sock)
             assert "board: connected" in text.stdout and "poses: 2 stored" in text.stdout

@@ -11,6 +11,7 @@ from calibrate.station import StationConfig
 from daq.nightly.measure import measurement
 from daq.service.commands import StationService
 from daq.settings import Settings
+from daq.store.record import CalibrationRecord, FitRecord
 
 STATION = StationConfig()
 COUNTS = (500, 980, 330)
@@ -50,7 +51,7 @@ def test_before_any_calibration_the_toolbar_carries_the_prior_like_measure():
 def test_with_a_calibration_the_toolbar_carries_its_covariance_like_measure():
     values = nominal_vector(STATION)
     cov = prior_covariance(STATION) * 1e-4  # a well-determined calibration
-    cal = SimpleNamespace(id=7, values=values.tolist(), report={"covariance": cov.tolist()}, covariance=cov)
+    cal = SimpleNamespace(id=7, values=values.tolist(), record=CalibrationRecord(fit=FitRecord(covariance=cov.tolist())))
     live = reading_dict(_daemon(cal), _reading())
     m = measurement(COUNTS, values, cov, STATION, "calibration 7")
     assert live["model"] == "calibration 7"

@@ -10,6 +10,7 @@ import textwrap
 import threading
 import time
 from datetime import UTC
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +18,15 @@ from sqlite_utils import Database
 
 from calibrate.errors import InputError, StorageError
 from calibrate.params import PARAM_NAMES
+from daq.store.record import (
+    RECORD_VERSION,
+    BaselineRecord,
+    CalibrationRecord,
+    Decision,
+    DecisionCode,
+    FitRecord,
+    ParameterRecord,
+)
 from daq.store.storage import PoseRecord, migrations, open_store
 
 
@@ -102,9 +112,9 @@ def test_exclude_and_include_keep_the_row(store):
 
 
 def _calibrate(store, activate, value=0.0, reason="test"):
-    report = {"holdout_sum_rms_m": 0.001, "sum_rms_estimated_m": 0.0008, "method": "lm"}
+    record = CalibrationRecord(fit=FitRecord(holdout_sum_rms_m=0.001, sum_rms_estimated_m=0.0008, method="lm"))
     return store.add_calibration(
-        report, [value] * 15, [1, 2, 3], method="lm", param_set="full", seed=4,
+        record, [value] * 15, [1, 2, 3], method="lm", param_set="full", seed=4,
         station_json="{}", activate=activate, reason=reason,
     )
 
@@ -120,10 +130,10 @@ def test_only_one_calibration_is_active(store):
     assert active == [c1]
     assert [a["calibration_id"] for a in store.activations()] == [c1, c2, c1]
     cal = store.calibration(c3)
-    assert not cal.active and not cal.promoted and cal.promoted_reason == "worse"
+    assert not cal.active and not cal.promoted and cal.reason == "worse"
     assert cal.values == (3.0,) * 15 and list(cal.values_by_name) == list(PARAM_NAMES)
     assert cal.pose_ids == (1, 2, 3) and cal.n_poses == 3 and cal.seed == 4
-    assert cal.holdout_sum_rms_m == 0.001 and cal.report["method"] == "lm"
+    assert cal.holdout_sum_rms_m == 0.001 and cal.record.fit.method == "lm"
     with pytest.raises(sqlite3.IntegrityError):
         store.db.conn.execute("UPDATE calibrations SET active = 1")
     with pytest.raises(InputError):
@@ -246,13 +256,18 @@ def test_concurrent_first_opens_apply_the_schema_once(tmp_path):
 
 
 def test_non_finite_report_numbers_are_stored_as_null(store):
-    report = {"sum_rms_estimated_m": float("nan"), "parameters": {"alpha3": {"std": float("inf")}}}
-    cid = store.add_calibration(report, [0.0] * 15, [1], method="lm", param_set="full")
+    record = CalibrationRecord(fit=FitRecord(sum_rms_estimated_m=float("nan"),
+                                             parameters={"alpha3": ParameterRecord(std=float("inf"))}))
+    cid = store.add_calibration(record, [0.0] * 15, [1], method="lm", param_set="full")
     cal = store.calibration(cid)
-    assert cal.sum_rms_estimated_m is None and cal.report["parameters"]["alpha3"]["std"] is None
+    assert cal.sum_rms_estimated_m is None and cal.record.fit.parameters["alpha3"].std is None
+    stored = json.loads(store.db.conn.execute("SELECT report_json FROM calibrations").fetchone()[0])
+    assert stored["fit"]["parameters"]["alpha3"]["std"] is None  # JSON has no NaN or infinity
     assert not cal.active and store.active_calibration() is None
     with pytest.raises(ValueError, match="15 parameter values"):
-        store.add_calibration({}, [0.0] * 12, [], method="lm", param_set="full")
+        store.add_calibration(CalibrationRecord(), [0.0] * 12, [], method="lm", param_set="full")
+    with pytest.raises(TypeError, match="CalibrationRecord"):
+        store.add_calibration({"method": "lm"}, [0.0] * 15, [], method="lm", param_set="full")
 
 
 def test_transaction_groups_calls_all_or_nothing(store):
@@ -331,22 +346,87 @@ def test_a_calibration_stored_in_the_old_shape_loads_typed(store):
             " VALUES ('2025-01-01T00:00:00Z', 'lm', 'full', 0, ?, ?, '[1, 2, 3]', 3, 0.003, 0.002, 0, 'old', NULL)",
             (json.dumps({n: 1.0 + i for i, n in enumerate(NAMES)}), json.dumps(old)))
     (cal,) = store.calibrations()
-    assert cal.fit is not None and cal.fit.method == "lm" and cal.fit.holdout_sum_rms_m == 0.003
-    assert cal.fit.estimated.tolist() == [1.0 + i for i in range(15)]
-    assert cal.identified == tuple(i != 3 for i in range(15)) and cal.free == cal.identified
-    assert cal.nominal == tuple(float(i) for i in range(15)) and np.isnan(cal.std[3]) and cal.std[4] == 0.04
-    assert cal.covariance is None and cal.volume_max_mm is None and cal.baseline is None
-    assert cal.history == () and cal.converged is True and cal.final_cost == 4.5
-    assert cal.final_cost_unit == "mm^2"  # a record from before the weighted fit: Eq. 3's unit
+    fit = cal.record.fit
+    report = fit.report()
+    assert report is not None and report.method == "lm" and report.holdout_sum_rms_m == 0.003
+    assert report.estimated.tolist() == [1.0 + i for i in range(15)]
+    assert fit.identified == tuple(i != 3 for i in range(15)) and fit.free == fit.identified
+    assert fit.nominal == tuple(float(i) for i in range(15)) and np.isnan(fit.std[3]) and fit.std[4] == 0.04
+    assert fit.covariance_matrix is None and fit.volume_max_mm is None and cal.record.baseline is None
+    assert cal.record.finite_history == () and fit.converged is True and fit.final_cost == 4.5
+    assert fit.final_cost_unit == "mm^2"  # a record from before the weighted fit: Eq. 3's unit
+    assert cal.record.record_version == 1
+    assert cal.record.decision == Decision(code=DecisionCode.UNRECORDED, reason="old")
     rows = export_rows(cal)
     assert rows[3]["std"] is None and rows[3]["identified"] is False and rows[4]["nominal"] == 4.0
 
 
 def test_a_partial_calibration_record_has_no_typed_fit(store):
-    cid = store.add_calibration({"method": "lm"}, [0.0] * 15, [1], method="lm", param_set="full")
-    cal = store.calibration(cid)
-    assert cal.fit is None and cal.identified is None and cal.nominal is None and cal.covariance is None
-    assert all(np.isnan(cal.std))
+    cid = store.add_calibration(CalibrationRecord(fit=FitRecord(method="lm")), [0.0] * 15, [1], method="lm",
+                                param_set="full")
+    fit = store.calibration(cid).record.fit
+    assert fit.report() is None and fit.identified is None and fit.nominal is None and fit.covariance_matrix is None
+    assert all(np.isnan(fit.std))
+
+
+GOLDEN = Path(__file__).parent / "golden"
+
+
+def _insert_row(store, row):
+    columns = [c for c in row if c != "id"]
+    with store.transaction() as conn:
+        conn.execute(f"INSERT INTO calibrations ({', '.join(columns)}) VALUES ({', '.join('?' * len(columns))})",
+                     [row[c] for c in columns])
+
+
+def test_a_calibration_row_of_record_version_1_loads_typed(store):
+    """The row the nightly job wrote before the record was versioned (the fit's and the nightly
+    run's fields side by side, the decision only in promoted_reason), as it wrote it."""
+    row = json.loads((GOLDEN / "calibration_v1.json").read_text())
+    old = json.loads(row["report_json"])
+    _insert_row(store, row)
+    (cal,) = store.calibrations()
+    rec = cal.record
+    assert rec.record_version == 1 and rec.fit.method == "lm" and rec.fit.n_poses == old["n_poses"] == 29
+    assert rec.fit.holdout_sum_rms_m == old["holdout_sum_rms_m"] and rec.fit.loss == old["loss"] == "linear"
+    assert rec.fit.weighting == "joint" and rec.fit.final_cost_unit == "chi^2"
+    assert rec.fit.identified == tuple(old["parameters"][n]["identified"] for n in PARAM_NAMES)
+    assert rec.fit.covariance_matrix is not None and rec.fit.covariance_matrix.shape == (15, 15)
+    assert rec.fit.volume_max_mm == old["volume_uncertainty_mm"]["max"]
+    assert len(rec.history) == len(old["history"]) > 0
+    assert [o.pose_id for o in rec.excluded_outliers] == [o["pose_id"] for o in old["excluded_outliers"]] == [5]
+    assert rec.baseline == BaselineRecord(label="nominal", sum_rms_m=old["baseline"]["sum_rms_m"])
+    assert rec.verification is not None and rec.verification.baseline.model == "nominal arm"
+    assert rec.verification.candidate.e_max_mm == old["verification"]["candidate"]["length"]["e_max_mm"]
+    assert rec.decision is not None and rec.decision.code is DecisionCode.UNRECORDED
+    assert rec.decision.reason == row["promoted_reason"] and cal.reason.startswith("promoted: held-out")
+    report = rec.fit.report()
+    assert report is not None and report.estimated.tolist() == [old["parameters"][n]["value"] for n in PARAM_NAMES]
+
+
+def test_a_calibration_record_round_trips_through_its_json(store):
+    row = json.loads((GOLDEN / "calibration_v1.json").read_text())
+    _insert_row(store, row)
+    old = store.calibrations()[0].record
+    record = old.model_copy(update={"record_version": RECORD_VERSION,
+                                    "decision": Decision(code=DecisionCode.PROMOTED, reason="promoted: better")})
+    cid = store.add_calibration(record, [0.0] * 15, [1], method="lm", param_set="full", activate=True)
+    again = store.calibration(cid)
+    assert again.record == CalibrationRecord.model_validate_json(record.model_dump_json()) == record
+    assert again.reason == "promoted: better" and again.record.decision.promoted and again.active
+    stored = json.loads(store.db.conn.execute("SELECT report_json FROM calibrations WHERE id = ?", (cid,)).fetchone()[0])
+    assert stored["record_version"] == RECORD_VERSION == 2
+    assert set(stored) == {"record_version", "fit", "history", "outliers", "excluded_outliers", "baseline",
+                           "verification", "verification_skipped", "decision"}
+    assert stored["decision"] == {"code": "promoted", "reason": "promoted: better"}
+
+
+def test_an_unreadable_calibration_record_is_a_storage_error(store):
+    row = json.loads((GOLDEN / "calibration_v1.json").read_text())
+    row["report_json"] = json.dumps({"record_version": 2, "fit": {"n_poses": "many"}})
+    _insert_row(store, row)
+    with pytest.raises(StorageError, match="calibration 1: its stored record cannot be read"):
+        store.calibrations()
 
 
 def test_every_activation_is_an_audit_row_from_the_calibration_before(store):

@@ -1,0 +1,260 @@
+"""The daemon's replies, one pydantic model each, as the requests are typed.
+
+:data:`REPLIES` maps each request model (:mod:`daq.service.requests`) to the
+model of its reply's ``result``.  :class:`daq.service.commands.StationService`
+answers with these models, the daemon sends them as the JSON it always sent
+(``model_dump(mode="json")``: the wire format is unchanged), and
+:meth:`daq.service.ipc.DaemonClient.send` reads them back typed::
+
+    reply = client.send(CaptureRequest(cmd="capture", hole="C7", height_mm=40))  # -> CaptureReply
+    reply.pose.id, reply.session_poses, reply.calibration_possible
+
+A reply ignores a field it does not know (a newer daemon may say more);
+a field it needs and does not get is a :class:`~calibrate.errors.DaemonProtocolError`.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from daq.service.requests import (
+    CancelRequest,
+    CaptureRequest,
+    EndRequest,
+    LatestRequest,
+    ListRequest,
+    NextRequest,
+    PlanRequest,
+    Request,
+    SessionRequest,
+    StatusRequest,
+    SubscribeRequest,
+    UndoRequest,
+)
+from daq.store.schema import StoredPose
+
+__all__ = [
+    "REPLIES", "BoardStatus", "CalibrationStatus", "CancelReply", "CaptureReply", "DaemonStatus", "EndReply",
+    "LatestReply", "LikelyHole", "ListReply", "NextPose", "NextReply", "PlanReply", "PlanStep", "PoseStatus",
+    "PoseSummary", "Reading", "Reply", "SessionReply", "StatusReply", "SubscribeReply", "UndoReply",
+]
+
+Purpose = Literal["calibration", "verification"]
+Elbow = Literal["up", "down"]
+
+
+class Reply(BaseModel):
+    """What every reply's ``result`` is: a frozen record."""
+
+    model_config = ConfigDict(extra="ignore", frozen=True)
+
+
+class Readiness(Reply):
+    """The one "enough poses" rule's answer (:func:`calibrate.readiness.calibration_readiness`)."""
+
+    calibration_possible: bool
+    calibration_reason: str
+
+
+class LikelyHole(Reply):
+    """The plate hole the tip is nearest to."""
+
+    hole: str
+    height_mm: float
+    distance_mm: float
+
+
+class CaptureReply(Readiness):
+    """A pose stored (committed before this reply)."""
+
+    pose: StoredPose
+    predicted_tip_m: tuple[float, float, float]
+    distance_mm: float  # from the tagged hole
+    model: str  # "calibration 3" or "nominal"
+    likely: LikelyHole
+    session_id: int | None
+    session_poses: int
+    pose_count: int  # calibration poses stored at the station
+    purpose: Purpose
+    verification_count: int
+
+
+class UndoReply(Reply):
+    """The pose excluded by an undo (soft delete)."""
+
+    pose: StoredPose
+    session_poses: int
+    pose_count: int
+
+
+class PoseSummary(Reply):
+    """One pose of a session, as ``list`` shows it."""
+
+    id: int
+    hole: str | None
+    height_mm: float | None
+    elbow: Elbow | None
+    counts: tuple[int, int, int]
+    forced: bool
+    excluded: bool
+    created_utc: str
+    purpose: Purpose
+
+
+class ListReply(Readiness):
+    """A session's poses (undone ones marked) and the station's counts."""
+
+    session_id: int
+    operator: str | None
+    poses: tuple[PoseSummary, ...]
+    session_poses: int
+    pose_count: int
+
+
+class NextPose(Reply):
+    """One pose the plan suggests, with what it would bring."""
+
+    hole: str
+    height_mm: float
+    elbow: Elbow
+    predicted_max_u_mm: float
+    gain_pct: float
+    pays: bool
+
+
+class NextReply(Reply):
+    """The poses to take next (:class:`calibrate.plan.Plan`)."""
+
+    plan: tuple[NextPose, ...]
+    current_max_u_mm: float | None
+    n_taken: int
+    stops_paying_at: int | None
+    good_enough_at: int | None
+    advice: str
+    model: str
+
+
+class PlanStep(Reply):
+    """One pose of the verification plan, and why it is there."""
+
+    hole: str
+    height_mm: float
+    elbow: Elbow
+    why: str
+
+
+class PlanReply(Reply):
+    """The verification plan, and what this session has not taken of it yet."""
+
+    plan: tuple[PlanStep, ...]
+    remaining: tuple[PlanStep, ...]
+
+
+class SessionReply(Reply):
+    session_id: int
+    operator: str | None
+
+
+class EndReply(Reply):
+    session_id: int
+    ended: bool
+
+
+class Reading(Reply):
+    """A reading as the daemon sends it (``latest`` and the ``reading`` events), with angles
+    and tip from the daemon's model (None while an encoder's word is not valid)."""
+
+    seq: int
+    t_us: int
+    flags: int
+    words: tuple[int, int, int]
+    counts: tuple[int, int, int]
+    valid: tuple[bool, bool, bool]
+    reasons: tuple[str | None, str | None, str | None]
+    warnings: tuple[bool, bool, bool]
+    host_utc: str | None
+    host_monotonic_s: float
+    age_s: float
+    model: str
+    angles_deg: tuple[float, float, float] | None = None
+    tip_m: tuple[float, float, float] | None = None
+    elbow: Elbow | None = None
+    tip_u_mm: float | None = None
+
+
+class LatestReply(Reply):
+    reading: Reading
+
+
+class DaemonStatus(Reply):
+    pid: int
+    socket: str
+    db: str
+    uptime_s: float
+    clients: int
+    subscribers: int
+    dropped_events: int
+    session_id: int | None
+    operator: str | None
+    capture_stopped: str | None
+
+
+class BoardStatus(Reply):
+    port: str | None
+    connected: bool
+    info: dict[str, Any] = Field(default_factory=dict)  # the board's identity (serial, firmware, ...)
+    stats: dict[str, Any] = Field(default_factory=dict)  # the link's counters
+    events: dict[str, Any] = Field(default_factory=dict)  # board events by kind
+    last_reading_age_s: float | None
+
+
+class PoseStatus(Readiness):
+    stored: int
+    session: int
+
+
+class CalibrationStatus(Reply):
+    """The active calibration, as ``status`` names it."""
+
+    id: int
+    created_utc: str
+    method: str
+    param_set: str
+    n_poses: int
+    holdout_sum_rms_m: float | None
+    activated_utc: str | None
+
+
+class StatusReply(Reply):
+    """Daemon, board and database health."""
+
+    daemon: DaemonStatus
+    board: BoardStatus
+    poses: PoseStatus
+    calibration: CalibrationStatus | None
+
+
+class SubscribeReply(Reply):
+    rate_hz: float  # the rate granted, within the daemon's bounds
+
+
+class CancelReply(Reply):
+    pending: bool  # a capture was waiting and is cancelled
+
+
+REPLIES: dict[type[Request], type[Reply]] = {
+    CaptureRequest: CaptureReply,
+    CancelRequest: CancelReply,
+    UndoRequest: UndoReply,
+    ListRequest: ListReply,
+    NextRequest: NextReply,
+    PlanRequest: PlanReply,
+    SessionRequest: SessionReply,
+    EndRequest: EndReply,
+    LatestRequest: LatestReply,
+    StatusRequest: StatusReply,
+    SubscribeRequest: SubscribeReply,
+}
+"""The model of each request's reply."""
