@@ -28,7 +28,7 @@ from daq.nightly.measure import measurement
 from daq.nightly.publish import build_report
 from daq.numbers import id_arg, int_arg
 from daq.settings import DB_HELP, Settings, load_settings
-from daq.store.export import FORMATS, export_calibration
+from daq.store.export import FORMATS, calibration_summary, export_calibration
 from daq.store.files import write_atomic
 from daq.store.storage import Store, StoredCalibration, open_store
 
@@ -56,21 +56,6 @@ def _pick(store: Store, cid: int | None) -> StoredCalibration:
 
 
 # ------------------------------------------------------------ calibrations
-
-
-def calibration_summary(cal: StoredCalibration, last_verification: Any = None) -> dict[str, Any]:
-    """One history row as a JSON-able dict (with its last verification, if any)."""
-    v = last_verification
-    return {
-        "id": cal.id, "created_utc": cal.created_utc, "method": cal.method, "params": cal.param_set,
-        "n_poses": cal.n_poses, "sum_rms_estimated_m": cal.sum_rms_estimated_m,
-        "holdout_sum_rms_m": cal.holdout_sum_rms_m, "active": cal.active, "promoted": cal.promoted,
-        "promotion_reason": cal.promoted_reason, "activated_utc": cal.activated_utc,
-        "last_verification": None if v is None else {
-            "id": v.id, "created_utc": v.created_utc, "source": v.source, "n_points": v.n_points,
-            "e_max_mm": v.e_max_mm, "l_max_mm": v.l_max_mm, "passed": v.passed,
-        },
-    }
 
 
 def _verification_cell(v: Any) -> str:

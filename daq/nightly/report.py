@@ -409,6 +409,20 @@ figure {{ margin: 1.5em 0; }}
 """
 
 
+def report_images(data: ReportData, station: StationConfig) -> dict[str, bytes]:
+    """The report's plots (and the certificate's, when it has one), file name to PNG bytes."""
+    images = {
+        "errors_per_axis.png": plot_errors_per_axis(data),
+        "convergence.png": plot_convergence(data),
+        "plate_map.png": plot_plate_map(data, station),
+    }
+    if data.certificate is not None:
+        from daq.nightly.certificate import certificate_images
+
+        images.update(certificate_images(data.certificate, station, _png))
+    return images
+
+
 def write_report(data: ReportData, station: StationConfig, out_dir: str | Path,
                  protect: Iterable[str | Path] = ()) -> list[Path]:
     """Render the plots and the page into ``out_dir`` (created if needed).
@@ -432,15 +446,7 @@ def write_report(data: ReportData, station: StationConfig, out_dir: str | Path,
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise InputError(f"cannot create the report directory {out}: {err.strerror or err}") from err
-    images = {
-        "errors_per_axis.png": plot_errors_per_axis(data),
-        "convergence.png": plot_convergence(data),
-        "plate_map.png": plot_plate_map(data, station),
-    }
-    if data.certificate is not None:
-        from daq.nightly.certificate import certificate_images
-
-        images.update(certificate_images(data.certificate, station, _png))
+    images = report_images(data, station)
     files: dict[str, bytes] = dict(images)
     files["index.html"] = render_html(data, images).encode("utf-8")
     written: list[Path] = []

@@ -12,6 +12,9 @@ CSV: ``name,unit,value,std,nominal,identified``, one row per parameter in
 (``repr`` of the float), so a file read back gives the same parameters.
 Units are those of the parameter (``deg`` or ``m``); ``std`` is empty where
 no standard error is known (a parameter held fixed or not identifiable).
+
+:func:`calibration_summary` is one row of the calibration history as JSON
+(``armcal calibrations --json`` and the web console's ``/api/calibrations``).
 """
 
 from __future__ import annotations
@@ -100,3 +103,18 @@ def read_export(text: str) -> dict[str, float]:
     if missing:
         raise InputError(f"calibration export lacks parameters {', '.join(missing)}")
     return {n: values[n] for n in PARAM_NAMES}
+
+
+def calibration_summary(cal: Any, last_verification: Any = None) -> dict[str, Any]:
+    """One history row as a JSON-able dict (with its last verification, if any)."""
+    v = last_verification
+    return {
+        "id": cal.id, "created_utc": cal.created_utc, "method": cal.method, "params": cal.param_set,
+        "n_poses": cal.n_poses, "sum_rms_estimated_m": cal.sum_rms_estimated_m,
+        "holdout_sum_rms_m": cal.holdout_sum_rms_m, "active": cal.active, "promoted": cal.promoted,
+        "promotion_reason": cal.promoted_reason, "activated_utc": cal.activated_utc,
+        "last_verification": None if v is None else {
+            "id": v.id, "created_utc": v.created_utc, "source": v.source, "n_points": v.n_points,
+            "e_max_mm": v.e_max_mm, "l_max_mm": v.l_max_mm, "passed": v.passed,
+        },
+    }

@@ -1,0 +1,364 @@
+"""The console's JSON API: what the page asks, and what a script may ask the same way.
+
+Reads (``GET``) come from the daemon (``status``, ``next``) or from the
+station's database (poses, sessions, calibrations, verifications, the
+certificate); the two writes (``POST /api/capture``, ``POST /api/cancel``)
+go to the daemon, which stays the only writer of poses.  Every answer is
+JSON; an error is ``{"error": {"type": ..., "message": ...}}`` with the
+daemon's words and status 400 (bad input), 404, 409 (a refused capture: the
+error also carries ``reason`` and, when the daemon names it, ``likely``) or
+503 (daemon or database not reachable).  docs/web.md lists every route.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import uuid
+from collections.abc import Callable
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, ValidationError
+from starlette.concurrency import run_in_threadpool
+from starlette.requests import Request
+from starlette.responses import HTMLResponse, JSONResponse, Response, StreamingResponse
+
+from calibrate.errors import (
+    ArmcalError,
+    CaptureRefused,
+    DaemonNotRunning,
+    InputError,
+    StorageError,
+    TransportError,
+)
+from calibrate.json_safe import json_safe
+from calibrate.readiness import MIN_POSES_TO_CALIBRATE, calibration_readiness
+from calibrate.station import all_holes
+from daq.display import shown
+from daq.numbers import parse_int
+from daq.service.ipc import DaemonClient
+from daq.service.requests import MAX_NAME_CHARS, MAX_NOTE_CHARS
+from daq.settings import Settings
+from daq.store.export import calibration_summary
+from daq.store.storage import PURPOSES, Store, open_store
+from daq.web.live import LiveFeed
+
+WEB_NOTE = "source: web"
+"""Stored in the note of every pose captured from the page (the operator is the session's)."""
+CAPTURE_MARGIN_S = 10.0
+"""How much longer than the settle timeout a capture may take to answer."""
+MAX_PLAN = 30
+
+
+class CaptureBody(BaseModel):
+    """``POST /api/capture``: the tag, who and what for."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    hole: Annotated[str, StringConstraints(min_length=1, max_length=16)]
+    height_mm: Annotated[float, Field(allow_inf_nan=False)]
+    elbow: Literal["up", "down"] | None = None
+    purpose: Literal["calibration", "verification"] = "calibration"
+    operator: Annotated[str, StringConstraints(min_length=1, max_length=MAX_NAME_CHARS)] | None = None
+    force: bool = False
+    note: Annotated[str, StringConstraints(max_length=MAX_NOTE_CHARS - len(WEB_NOTE) - 2)] | None = None
+    capture_id: Annotated[str, StringConstraints(min_length=1, max_length=64)] | None = None
+
+
+class CancelBody(BaseModel):
+    """``POST /api/cancel``: one pending capture (its ``capture_id``), or every one of this console."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    capture_id: Annotated[str, StringConstraints(min_length=1, max_length=64)] | None = None
+
+
+def error_response(err: BaseException) -> JSONResponse:
+    """A project error as the API's error reply (the daemon's words, its refusal details)."""
+    body: dict[str, Any] = {"type": type(err).__name__, "message": shown(err, 2000)}
+    if isinstance(err, CaptureRefused):
+        body.update(json_safe(err.detail))
+        body["refused"] = True
+        status = 409
+    elif isinstance(err, InputError):
+        status = 404 if str(err).startswith("no ") else 400
+    elif isinstance(err, DaemonNotRunning | TransportError | StorageError):
+        status = 503
+    else:
+        status = 500
+    return JSONResponse({"error": body}, status_code=status)
+
+
+def _bad(message: str) -> JSONResponse:
+    return JSONResponse({"error": {"type": "InputError", "message": message}}, status_code=400)
+
+
+def _validation_message(err: ValidationError) -> str:
+    first = err.errors()[0]
+    field = ".".join(str(p) for p in first["loc"]) or "body"
+    return f"field '{shown(field, 40)}' refused: {first['msg']}"
+
+
+class Console:
+    """The console's state: settings, the live feed, the database, the pending captures.
+
+    Parameters
+    ----------
+    settings : Settings
+        The daemon's socket, the database, the station.
+    feed : LiveFeed
+        The live feed the event stream hands out.
+    """
+
+    def __init__(self, settings: Settings, feed: LiveFeed):
+        self.settings = settings
+        self.feed = feed
+        self._store: Store | None = None
+        self._store_lock = threading.Lock()
+        self._pending: dict[str, DaemonClient] = {}
+        self._pending_lock = threading.Lock()
+        self._certificates: dict[tuple[int, str | None], str] = {}
+        self._plans: dict[tuple[int, int, int, int | None], dict[str, Any]] = {}
+        self._plan_lock = threading.Lock()
+
+    # ------------------------------------------------------------ helpers
+
+    def store(self) -> Store:
+        """The station's database, opened on first use (the daemon creates it)."""
+        with self._store_lock:
+            if self._store is None:
+                self._store = open_store(self.settings.db, create=False)
+            return self._store
+
+    def close(self) -> None:
+        with self._store_lock:
+            if self._store is not None:
+                self._store.close()
+                self._store = None
+
+    def ask_daemon(self, cmd: str, **args: Any) -> dict[str, Any]:
+        """One request on a connection of its own."""
+        with DaemonClient(self.settings.socket, timeout_s=30.0) as client:
+            return client.request(cmd, **args)
+
+    async def _run(self, fn: Callable[..., Any], *args: Any, **kw: Any) -> Response:
+        try:
+            result = await run_in_threadpool(fn, *args, **kw)
+        except ArmcalError as err:
+            return error_response(err)
+        if isinstance(result, Response):
+            return result
+        return JSONResponse(json_safe(result))
+
+    # ------------------------------------------------------------ reads
+
+    async def station(self, request: Request) -> Response:
+        """``GET /api/station``: the plate (every hole), the heights, the settle rule."""
+        s = self.settings
+        plate = s.station.plate
+        holes = [{"hole": h.label, "x_mm": round(h.x_m * 1000, 3), "y_mm": round(h.y_m * 1000, 3)}
+                 for h in all_holes(plate, plate.heights_mm[0])]
+        return JSONResponse({
+            "columns": plate.columns, "rows": plate.rows, "pitch_mm": plate.pitch_m * 1000,
+            "heights_mm": list(plate.heights_mm), "holes": holes, "elbows": ["up", "down"],
+            "settle_s": s.settle_s, "settle_timeout_s": s.settle_timeout_s,
+            "min_poses_to_calibrate": MIN_POSES_TO_CALIBRATE, "purposes": list(PURPOSES),
+        })
+
+    async def status(self, request: Request) -> Response:
+        """``GET /api/status``: the daemon's status, and this console's pages."""
+        def get() -> dict[str, Any]:
+            st = self.ask_daemon("status")
+            st["web"] = {"pages": self.feed.pages, "events_sent": self.feed.events_sent}
+            return st
+        return await self._run(get)
+
+    async def events(self, request: Request) -> Response:
+        """``GET /api/events``: the live feed as Server-Sent Events (reading, board, board_event, status)."""
+        feed = self.feed
+        q = feed.open_page()
+
+        async def stream():
+            try:
+                while True:
+                    try:
+                        yield await asyncio.wait_for(q.get(), timeout=15.0)
+                    except TimeoutError:
+                        yield b": keep-alive\n\n"
+            finally:
+                feed.close_page(q)
+
+        return StreamingResponse(stream(), media_type="text/event-stream",
+                                 headers={"cache-control": "no-store", "x-accel-buffering": "no"})
+
+    async def poses(self, request: Request) -> Response:
+        """``GET /api/poses?session=N&purpose=calibration|verification&excluded=yes|no|only``."""
+        q = request.query_params
+        session_id = None
+        if q.get("session"):
+            try:
+                session_id = parse_int(q["session"])
+            except ValueError as err:
+                return _bad(f"session: {shown(err, 200)}")
+        purpose = q.get("purpose") or None
+        if purpose is not None and purpose not in PURPOSES:
+            return _bad(f"purpose must be one of {', '.join(PURPOSES)}")
+        excluded = q.get("excluded") or "yes"
+        if excluded not in ("yes", "no", "only"):
+            return _bad("excluded must be yes, no or only")
+
+        def get() -> dict[str, Any]:
+            store = self.store()
+            rows = store.poses(include_excluded=excluded != "no", session_id=session_id, purpose=purpose)
+            if excluded == "only":
+                rows = [p for p in rows if p.excluded]
+            sessions = {s.id: s for s in store.sessions()}
+            out = []
+            for p in rows:
+                s = sessions.get(p.session_id) if p.session_id is not None else None
+                out.append({
+                    "id": p.id, "session_id": p.session_id, "operator": s.operator if s else None,
+                    "source": s.source if s else None, "hole": p.hole, "height_mm": p.height_mm,
+                    "elbow": p.elbow, "purpose": p.purpose, "counts": list(p.counts), "forced": p.forced,
+                    "status": p.status, "note": p.note, "excluded": p.excluded,
+                    "excluded_reason": p.excluded_reason, "excluded_utc": p.excluded_utc,
+                    "created_utc": p.created_utc,
+                })
+            return {"poses": out, "count": len(out)}
+        return await self._run(get)
+
+    async def sessions(self, request: Request) -> Response:
+        """``GET /api/sessions``: every session, oldest first."""
+        def get() -> dict[str, Any]:
+            return {"sessions": [
+                {"id": s.id, "operator": s.operator, "source": s.source, "started_utc": s.started_utc,
+                 "ended_utc": s.ended_utc, "board_serial": s.board_serial, "source_file": s.source_file}
+                for s in self.store().sessions()]}
+        return await self._run(get)
+
+    async def plan(self, request: Request) -> Response:
+        """``GET /api/plan?n=8``: the planner's next poses (the daemon's ``next``) and the readiness rule."""
+        try:
+            n = parse_int(request.query_params.get("n") or "8")
+        except ValueError as err:
+            return _bad(f"n: {shown(err, 200)}")
+        if not 1 <= n <= MAX_PLAN:
+            return _bad(f"n must be 1..{MAX_PLAN}")
+
+        def get() -> dict[str, Any]:
+            store = self.store()
+            active = store.active_calibration()
+            # the plan changes only with the poses and the model: pages opened meanwhile share it
+            key = (n, store.pose_count(include_excluded=True, purpose=None), store.pose_count(),
+                   None if active is None else active.id)
+            with self._plan_lock:
+                cached = self._plans.get(key)
+            if cached is not None:
+                return cached
+            plan = self.ask_daemon("next", n=n)
+            total = store.pose_count()
+            r = calibration_readiness(total)
+            plan["readiness"] = {"n_poses": total, "needed": MIN_POSES_TO_CALIBRATE, "ok": r.ok,
+                                 "reason": r.reason}
+            with self._plan_lock:
+                self._plans = {key: plan}
+            return plan
+        return await self._run(get)
+
+    async def calibrations(self, request: Request) -> Response:
+        """``GET /api/calibrations``: every calibration, oldest first, with its last verification."""
+        def get() -> dict[str, Any]:
+            store = self.store()
+            last = store.last_verifications()
+            nominal = last.get(None)
+            return {
+                "calibrations": [calibration_summary(c, last.get(c.id)) for c in store.calibrations()],
+                "nominal_verification": None if nominal is None else {
+                    "id": nominal.id, "created_utc": nominal.created_utc, "e_max_mm": nominal.e_max_mm,
+                    "l_max_mm": nominal.l_max_mm, "passed": nominal.passed},
+            }
+        return await self._run(get)
+
+    async def trend(self, request: Request) -> Response:
+        """``GET /api/trend``: held-out ΣRMS of each calibration, E max and L max of each verification."""
+        def get() -> dict[str, Any]:
+            store = self.store()
+            cals = [{"id": c.id, "created_utc": c.created_utc, "active": c.active,
+                     "holdout_sum_rms_mm": None if c.holdout_sum_rms_m is None else c.holdout_sum_rms_m * 1000}
+                    for c in store.calibrations()]
+            ver = [{"id": v.id, "created_utc": v.created_utc, "calibration_id": v.calibration_id,
+                    "e_max_mm": v.e_max_mm, "l_max_mm": v.l_max_mm, "passed": v.passed}
+                   for v in store.verifications()]
+            return {"calibrations": cals, "verifications": ver}
+        return await self._run(get)
+
+    async def certificate(self, request: Request) -> Response:
+        """``GET /certificate/{id}``: the calibration's report and certificate, one printable page."""
+        try:
+            cid = parse_int(request.path_params["cid"])
+        except ValueError as err:
+            return _bad(f"calibration id: {shown(err, 200)}")
+
+        def get() -> Response:
+            store = self.store()
+            cal = store.calibration(cid)
+            key = (cal.id, cal.activated_utc)
+            page = self._certificates.get(key)
+            if page is None:
+                from daq.nightly.publish import report_page  # matplotlib: only when asked
+
+                page = report_page(store, cal, self.settings)
+                self._certificates[key] = page
+            return HTMLResponse(page, headers={
+                "content-security-policy": "default-src 'none'; style-src 'unsafe-inline'; img-src data:; "
+                                           "frame-ancestors 'none'"})
+        return await self._run(get)
+
+    # ------------------------------------------------------------ writes (to the daemon)
+
+    async def capture(self, request: Request) -> Response:
+        """``POST /api/capture``: the daemon's capture, answered when the arm settled (or not)."""
+        try:
+            body = CaptureBody.model_validate(await request.json())
+        except ValidationError as err:
+            return _bad(f"capture: {_validation_message(err)}")
+        except ValueError:
+            return _bad("capture: the body is not JSON")
+        capture_id = body.capture_id or uuid.uuid4().hex
+        note = WEB_NOTE if not body.note else f"{WEB_NOTE}; {body.note}"
+        timeout_s = self.settings.settle_timeout_s + CAPTURE_MARGIN_S
+
+        def run() -> dict[str, Any]:
+            client = DaemonClient(self.settings.socket, timeout_s=10.0)
+            client.connect()
+            with self._pending_lock:
+                if capture_id in self._pending:
+                    client.close()
+                    raise InputError(f"capture {capture_id} is already pending")
+                self._pending[capture_id] = client
+            try:
+                result = client.request(
+                    "capture", timeout_s=timeout_s, hole=body.hole, height_mm=body.height_mm, elbow=body.elbow,
+                    operator=body.operator, force=body.force, note=note, purpose=body.purpose)
+            finally:
+                with self._pending_lock:
+                    self._pending.pop(capture_id, None)
+                client.close()
+            result["capture_id"] = capture_id
+            return result
+        return await self._run(run)
+
+    async def cancel(self, request: Request) -> Response:
+        """``POST /api/cancel``: cancel a pending capture (nothing of it is stored)."""
+        try:
+            raw = await request.body()
+            body = CancelBody.model_validate_json(raw) if raw.strip() else CancelBody()
+        except ValidationError as err:
+            return _bad(f"cancel: {_validation_message(err)}")
+        with self._pending_lock:
+            if body.capture_id is not None:
+                clients = {k: c for k, c in self._pending.items() if k == body.capture_id}
+            else:
+                clients = dict(self._pending)
+        sent = [k for k, c in clients.items() if c.send_cancel()]
+        return JSONResponse({"cancelled": sent})

@@ -1,0 +1,294 @@
+"""The live feed: the daemon's reading stream followed on a thread, handed to every open page.
+
+One connection to the daemon follows the stream (``subscribe`` at
+:data:`STREAM_HZ`); another asks for ``status`` every :data:`STATUS_EVERY_S`.
+Each event is turned into what the page draws (the tip in millimetres, its
+± at k = 1, the nearest hole and height, how long the arm has been still) and
+encoded once as a Server-Sent Event; every open page has its own small queue,
+and a page that falls behind loses its oldest events, never holds up the
+others.
+
+The board's state the page shows is decided here, in one place
+(:func:`board_state`): gone when the daemon says the board is disconnected
+or its last reading is older than :data:`STALE_S`; back as soon as readings
+come again.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from calibrate.errors import ArmcalError
+from daq.display import shown
+from daq.service.capture import nearest_holes
+from daq.service.ipc import DaemonClient
+from daq.settings import Settings
+
+log = logging.getLogger("armcal.web")
+
+STREAM_HZ = 30.0
+"""Readings a second asked of the daemon (its most; it sends what its broadcast tick allows)."""
+STATUS_EVERY_S = 0.5
+"""How often the daemon's status (board health, pose counts) is asked."""
+STALE_S = 1.0
+"""A last reading older than this: the board is not streaming."""
+RECONNECT_S = 0.5
+"""Wait before connecting again to a daemon that is not there."""
+LINK_COUNTERS = ("samples", "crc_errors", "bad_frames", "lost_samples", "overruns", "invalid_readings",
+                 "disconnects", "reconnects", "board_resets", "stalls")
+"""The board's link counters the page shows (``status`` has them all)."""
+PAGE_QUEUE = 16
+"""Events kept for a page that is behind (the oldest go first)."""
+
+
+def sse(event: str, data: dict[str, Any]) -> bytes:
+    """One Server-Sent Event, its data one JSON line."""
+    return f"event: {event}\ndata: {json.dumps(data, allow_nan=False, separators=(',', ':'))}\n\n".encode()
+
+
+class Stillness:
+    """How long the counts have stayed within ``tolerance_counts`` of where they settled.
+
+    The daemon decides whether a capture's window is stable; this only shows
+    the operator how far the arm is on its way there.
+    """
+
+    def __init__(self, tolerance_counts: int, counts_per_turn: int):
+        self.tolerance = int(tolerance_counts)
+        self.turn = int(counts_per_turn)
+        self._anchor: tuple[int, ...] | None = None
+        self._since_s = 0.0
+
+    def update(self, counts: Sequence[int], t_s: float) -> float:
+        """Feed one reading's counts at time ``t_s``; returns seconds still."""
+        c = tuple(int(v) for v in counts)
+        half = self.turn // 2
+        if self._anchor is None or any(
+                abs((a - b + half) % self.turn - half) > self.tolerance for a, b in zip(c, self._anchor)):
+            self._anchor, self._since_s = c, t_s
+        return max(0.0, t_s - self._since_s)
+
+    def reset(self) -> None:
+        self._anchor = None
+
+
+def board_state(status: dict[str, Any] | None, last_event: str | None, reading_age_s: float | None,
+                daemon_error: str | None) -> dict[str, Any]:
+    """What the page's board indicator says: ``state`` (ok, gone, waiting, no-daemon) and ``text``.
+
+    Parameters
+    ----------
+    status : dict or None
+        The daemon's last ``status`` reply (``board`` member used).
+    last_event : str or None
+        The last board event on the stream since the last reading (``disconnected``, ...).
+    reading_age_s : float or None
+        Seconds since the last reading reached this process (None: none yet).
+    daemon_error : str or None
+        Why the daemon cannot be reached, when it cannot.
+    """
+    if daemon_error is not None:
+        return {"state": "no-daemon", "text": f"daemon not reachable: {daemon_error}"}
+    board = (status or {}).get("board") or {}
+    stats = board.get("stats") or {}
+    out: dict[str, Any] = {
+        "connected": board.get("connected"), "port": board.get("port"),
+        "last_reading_age_s": board.get("last_reading_age_s"),
+        "link": {k: stats.get(k) for k in LINK_COUNTERS if k in stats},
+    }
+    age = board.get("last_reading_age_s")
+    if reading_age_s is not None:
+        age = reading_age_s if age is None else min(float(age), reading_age_s)
+    if last_event in ("disconnected", "stall") or board.get("connected") is False:
+        out.update(state="gone", text="board gone: unplugged or not answering (it is reopened by itself)")
+    elif age is None:
+        out.update(state="waiting", text="waiting for the first reading")
+    elif float(age) > STALE_S:
+        out.update(state="gone", text=f"board gone: no reading for {float(age):.1f} s")
+    else:
+        out.update(state="ok", text="board ok")
+    return out
+
+
+class LiveFeed:
+    """Follows the daemon and hands each event to every open page.
+
+    Parameters
+    ----------
+    settings : Settings
+        The daemon's socket, the station (plate) and the settle rule.
+    stream_hz : float
+        Readings a second asked of the daemon.
+
+    Threads: :meth:`start` starts two (the stream, the status); they hand
+    events to the event loop given to :meth:`start`, where :meth:`open_page`
+    and :meth:`close_page` are called.
+    """
+
+    def __init__(self, settings: Settings, stream_hz: float = STREAM_HZ):
+        self.settings = settings
+        self.plate = settings.station.plate
+        self.stream_hz = stream_hz
+        self.stop_event = threading.Event()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._pages: set[asyncio.Queue[bytes]] = set()
+        self._threads: list[threading.Thread] = []
+        self._lock = threading.Lock()
+        self._still = Stillness(settings.settle_tolerance_counts, settings.station.encoders.counts_per_turn)
+        self._status: dict[str, Any] | None = None
+        self._stream_error: str | None = None
+        self._status_error: str | None = None
+        self._last_board_event: str | None = None
+        self._last_reading_s: float | None = None
+        self._last: dict[str, bytes] = {}  # the last event of each kind, for a page that opens
+        self.events_sent = 0
+
+    # ------------------------------------------------------------ lifecycle
+
+    def start(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Start following the daemon; events go to pages on ``loop``."""
+        self._loop = loop
+        for target, name in ((self._follow, "armcal-web-stream"), (self._poll, "armcal-web-status")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    def stop(self) -> None:
+        """Stop following (the threads end within a reconnect or read timeout)."""
+        self.stop_event.set()
+        for t in self._threads:
+            t.join(timeout=3.0)
+
+    # ------------------------------------------------------------ pages (event loop)
+
+    def open_page(self) -> asyncio.Queue[bytes]:
+        """A queue of events for one page, primed with the last event of each kind."""
+        q: asyncio.Queue[bytes] = asyncio.Queue(PAGE_QUEUE)
+        for data in list(self._last.values()):
+            q.put_nowait(data)
+        self._pages.add(q)
+        return q
+
+    def close_page(self, q: asyncio.Queue[bytes]) -> None:
+        self._pages.discard(q)
+
+    @property
+    def pages(self) -> int:
+        return len(self._pages)
+
+    def _deliver(self, data: bytes) -> None:
+        for q in self._pages:
+            if q.full():
+                try:
+                    q.get_nowait()  # the oldest goes: a page that is behind wants the newest
+                except asyncio.QueueEmpty:
+                    pass
+            q.put_nowait(data)
+        self.events_sent += 1
+
+    def _publish(self, kind: str, payload: dict[str, Any]) -> None:
+        data = sse(kind, payload)
+        self._last[kind] = data
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            try:
+                loop.call_soon_threadsafe(self._deliver, data)
+            except RuntimeError:  # the loop closed meanwhile: the server is stopping
+                pass
+
+    # ------------------------------------------------------------ the stream (thread)
+
+    def reading_payload(self, r: dict[str, Any], received_s: float) -> dict[str, Any]:
+        """A reading as the page draws it."""
+        out: dict[str, Any] = {
+            "seq": r.get("seq"), "host_monotonic_s": r.get("host_monotonic_s"), "model": r.get("model"),
+            "valid": r.get("valid"), "reasons": r.get("reasons"), "warnings": r.get("warnings"),
+            "angles_deg": r.get("angles_deg"), "elbow": r.get("elbow"), "u_mm": r.get("tip_u_mm"),
+            "tip_mm": None, "nearest": None, "still_s": 0.0, "settle_s": self.settings.settle_s,
+        }
+        tip = r.get("tip_m")
+        if tip is not None and all(math.isfinite(float(v)) for v in tip):
+            out["tip_mm"] = [round(float(v) * 1000.0, 3) for v in tip]
+            near = nearest_holes(self.plate, tip)[0]
+            out["nearest"] = {"hole": near.hole.label, "height_mm": near.hole.height_mm,
+                              "distance_mm": round(near.distance_m * 1000.0, 2)}
+            out["still_s"] = round(self._still.update(r.get("counts") or (), received_s), 3)
+        else:
+            self._still.reset()
+        return out
+
+    def _board_now(self) -> None:
+        age = None if self._last_reading_s is None else time.monotonic() - self._last_reading_s
+        error = self._stream_error if self._status is None or self._status_error else None
+        error = error or self._status_error
+        self._publish("board", board_state(self._status, self._last_board_event, age, error))
+
+    def _follow(self) -> None:
+        while not self.stop_event.is_set():
+            client = DaemonClient(self.settings.socket, timeout_s=STALE_S)
+            try:
+                for event in client.subscribe(rate_hz=self.stream_hz):
+                    if self.stop_event.is_set():
+                        break
+                    self._stream_error = None
+                    kind = event.get("event")
+                    if kind == "reading":
+                        now = time.monotonic()
+                        was_gone = self._last_board_event is not None or self._last_reading_s is None or (
+                            now - self._last_reading_s > STALE_S)
+                        self._last_reading_s = now
+                        self._last_board_event = None
+                        self._publish("reading", self.reading_payload(dict(event.get("data") or {}), now))
+                        if was_gone:
+                            self._board_now()
+                    elif kind == "board":
+                        k = str(event.get("kind"))
+                        self._last_board_event = k if k in ("disconnected", "stall") else None
+                        self._publish("board_event", {"kind": shown(k, 40), "detail": event.get("detail") or {}})
+                        self._board_now()
+                # the stream ended: no event for STALE_S (the board is gone) or the daemon closed it
+                if self._last_reading_s is not None:
+                    self._board_now()
+            except ArmcalError as err:
+                self._stream_error = shown(err, 300)
+                self._board_now()
+                self.stop_event.wait(RECONNECT_S)
+            finally:
+                client.close()
+
+    def _poll(self) -> None:
+        client = DaemonClient(self.settings.socket, timeout_s=5.0)
+        last_status: dict[str, Any] | None = None
+        try:
+            while not self.stop_event.is_set():
+                try:
+                    st = client.request("status")
+                    self._status, self._status_error = st, None
+                except ArmcalError as err:
+                    client.close()
+                    self._status, self._status_error = None, shown(err, 300)
+                self._board_now()
+                summary = self._summary()
+                if summary != last_status:
+                    last_status = summary
+                    self._publish("status", summary)
+                self.stop_event.wait(STATUS_EVERY_S)
+        finally:
+            client.close()
+
+    def _summary(self) -> dict[str, Any]:
+        """What the page keeps beside the board: pose counts, session, calibration."""
+        st = self._status or {}
+        d = st.get("daemon") or {}
+        return {
+            "reachable": self._status is not None, "poses": st.get("poses"),
+            "calibration": st.get("calibration"), "session_id": d.get("session_id"),
+            "operator": d.get("operator"), "capture_stopped": d.get("capture_stopped"),
+        }

@@ -1,0 +1,96 @@
+"""Serve the console: bind the address, print the URL (first line), run uvicorn.
+
+The console binds 127.0.0.1 unless another address is given, and then says
+so on stderr.  Port 0 takes a free port; the URL printed is the one bound,
+with the token (the only time the token is shown).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import socket
+import sys
+from typing import TextIO
+
+from calibrate.errors import InputError, TransportError
+from daq.settings import Settings
+from daq.web.security import new_token
+
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT = 8470
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` is this machine only (127.0.0.0/8, ::1, localhost)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def bind(host: str, port: int) -> socket.socket:
+    """A listening TCP socket on ``host``:``port`` (0: a free port).
+
+    Raises
+    ------
+    InputError
+        When ``host`` is not an address of this machine or the port is not 0..65535.
+    TransportError
+        When the port is taken or may not be bound.
+    """
+    if not 0 <= port <= 65535:
+        raise InputError(f"port {port} is not 0..65535")
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as err:
+        raise InputError(f"address {host!r} is not known here: {err.strerror}") from err
+    family, _, _, _, addr = infos[0]
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind(addr)
+        sock.listen(128)
+    except OSError as err:
+        sock.close()
+        raise TransportError(f"cannot listen on {host}:{port}: {err.strerror}") from err
+    sock.set_inheritable(True)
+    return sock
+
+
+def url_of(host: str, sock: socket.socket, token: str) -> str:
+    """The URL a browser on this machine (or, for a wildcard address, the network) opens."""
+    port = sock.getsockname()[1]
+    shown = socket.gethostname() if host in ("0.0.0.0", "::", "") else host
+    if ":" in shown:
+        shown = f"[{shown}]"
+    return f"http://{shown}:{port}/?token={token}"
+
+
+def serve(settings: Settings, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
+          out: TextIO | None = None, err: TextIO | None = None, token: str | None = None) -> int:
+    """Run the console until SIGINT or SIGTERM; returns the exit code.
+
+    The first line written to ``out`` is the URL with the token.
+    """
+    import uvicorn
+
+    from daq.web.app import make_app
+
+    out = out or sys.stdout
+    err = err or sys.stderr
+    token = token or new_token()
+    sock = bind(host, port)
+    try:
+        app = make_app(settings, token)
+        print(url_of(host, sock, token), file=out, flush=True)
+        if not is_loopback(host):
+            print(f"armcal web: listening on {host}, not only on this machine: anyone who can reach "
+                  f"port {sock.getsockname()[1]} and has the token can capture", file=err, flush=True)
+        config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="on",
+                                timeout_graceful_shutdown=1, server_header=False)
+        uvicorn.Server(config).run(sockets=[sock])
+    finally:
+        sock.close()
+    return 0

@@ -1,0 +1,552 @@
+// armcal station console. Written by hand, no build step; every text shown goes through
+// textContent (never innerHTML), so nothing the daemon or the database says can run.
+"use strict";
+
+const TOKEN = document.querySelector('meta[name="armcal-token"]').content;
+const SVGNS = "http://www.w3.org/2000/svg";
+const STALE_MS = 1500;          // no reading for this long: the tip is drawn stale, the board gone
+const WEDGE_IN = 4.2, WEDGE_OUT = 8.6, BORE = 3.2;  // mm, around each hole
+
+const S = {
+  station: null, reading: null, readingAt: 0, board: null, status: null,
+  poses: [], plan: null, pending: null, likely: null, heightChoice: "auto",
+  verify: false, operator: null, lastPoseCount: null, holes: new Map(),
+};
+
+// ------------------------------------------------------------------ helpers
+
+function $(id) { return document.getElementById(id); }
+
+function el(tag, attrs, ...children) {
+  const e = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs || {})) {
+    if (v === null || v === undefined || v === false) continue;
+    if (k === "class") e.className = v; else e.setAttribute(k, String(v));
+  }
+  for (const c of children) e.append(c instanceof Node ? c : document.createTextNode(String(c)));
+  return e;
+}
+
+function sv(tag, attrs) {
+  const e = document.createElementNS(SVGNS, tag);
+  for (const [k, v] of Object.entries(attrs || {})) e.setAttribute(k, String(v));
+  return e;
+}
+
+function fmt(v, digits) { return v === null || v === undefined ? "–" : Number(v).toFixed(digits); }
+
+function store(key, value) {
+  try { if (value === null) localStorage.removeItem(key); else localStorage.setItem(key, value); } catch (e) { /* private mode */ }
+}
+function stored(key) { try { return localStorage.getItem(key); } catch (e) { return null; } }
+
+async function api(path, body) {
+  const opts = { credentials: "same-origin", headers: {} };
+  if (body !== undefined) {
+    opts.method = "POST";
+    opts.headers = { "content-type": "application/json", "x-armcal-token": TOKEN };
+    opts.body = JSON.stringify(body);
+  }
+  let res;
+  try {
+    res = await fetch(path, opts);
+  } catch (err) {
+    return { ok: false, status: 0, body: { error: { message: "the console is not reachable" } } };
+  }
+  let data = null;
+  try { data = await res.json(); } catch (err) { data = null; }
+  return { ok: res.ok, status: res.status, body: data || {} };
+}
+
+function slotKey(hole, height, elbow) { return `${hole}|${Number(height)}|${elbow}`; }
+
+// ------------------------------------------------------------------ the plate
+
+function arcPath(r1, r2, a0deg, a1deg) {
+  const rad = (a) => (a * Math.PI) / 180;
+  const p = (r, a) => `${(r * Math.cos(rad(a))).toFixed(3)} ${(r * Math.sin(rad(a))).toFixed(3)}`;
+  const large = Math.abs(a1deg - a0deg) > 180 ? 1 : 0;
+  return `M ${p(r2, a0deg)} A ${r2} ${r2} 0 ${large} 1 ${p(r2, a1deg)} L ${p(r1, a1deg)} ` +
+         `A ${r1} ${r1} 0 ${large} 0 ${p(r1, a0deg)} Z`;
+}
+
+// wedge angles (degrees, SVG: clockwise from +x, y down): elbow up on top, down below,
+// heights left to right
+function wedgeAngles(hi, nh, elbow) {
+  const gap = 3, span = 180 / nh;
+  if (elbow === "up") return [180 + hi * span + gap / 2, 180 + (hi + 1) * span - gap / 2];
+  return [180 - hi * span - gap / 2, 180 - (hi + 1) * span + gap / 2].reverse();
+}
+
+function drawPlate() {
+  const st = S.station, svg = $("plate");
+  const xs = st.holes.map((h) => h.x_mm), ys = st.holes.map((h) => h.y_mm);
+  const pad = st.pitch_mm;
+  const x0 = Math.min(...xs) - pad, x1 = Math.max(...xs) + pad;
+  const y0 = -Math.max(...ys) - pad, y1 = -Math.min(...ys) + pad;
+  svg.setAttribute("viewBox", `${x0} ${y0} ${x1 - x0} ${y1 - y0}`);
+  svg.setAttribute("preserveAspectRatio", "xMidYMid meet");
+  svg.style.aspectRatio = `${x1 - x0} / ${y1 - y0}`;
+  svg.replaceChildren();
+  svg.append(sv("rect", { class: "plate-bg", x: x0 + 2, y: y0 + 2, width: x1 - x0 - 4, height: y1 - y0 - 4, rx: 3 }));
+  const cols = st.columns, rows = st.rows;
+  for (let ci = 0; ci < cols.length; ci++) {
+    const h = st.holes.find((q) => q.hole === `${cols[ci]}1`);
+    for (const y of [y0 + pad * 0.32, y1 - pad * 0.32]) {
+      const t = sv("text", { class: "axis-label", x: h.x_mm, y: y });
+      t.textContent = cols[ci];
+      svg.append(t);
+    }
+  }
+  for (let r = 1; r <= rows; r++) {
+    const h = st.holes.find((q) => q.hole === `${cols[0]}${r}`);
+    for (const x of [x0 + pad * 0.32, x1 - pad * 0.32]) {
+      const t = sv("text", { class: "axis-label", x: x, y: -h.y_mm });
+      t.textContent = String(r);
+      svg.append(t);
+    }
+  }
+  const nh = st.heights_mm.length;
+  for (const h of st.holes) {
+    const g = sv("g", { class: "hole", "data-hole": h.hole, transform: `translate(${h.x_mm} ${-h.y_mm})` });
+    const title = sv("title", {});
+    title.textContent = h.hole;
+    g.append(title);
+    g.append(sv("circle", { class: "hit", r: WEDGE_OUT + 1 }));
+    const slots = new Map();
+    st.heights_mm.forEach((height, hi) => {
+      for (const elbow of st.elbows) {
+        const [a0, a1] = wedgeAngles(hi, nh, elbow);
+        const w = sv("path", { class: "slot", d: arcPath(WEDGE_IN, WEDGE_OUT, a0, a1),
+                               "data-slot": `${height}-${elbow}`, "data-state": "" });
+        slots.set(slotKey(h.hole, height, elbow), w);
+        g.append(w);
+      }
+    });
+    g.append(sv("circle", { class: "bore", r: BORE }));
+    const num = sv("text", { class: "num", x: 0, y: 0.2 });
+    g.append(num);
+    g.addEventListener("click", () => captureAt(h.hole));
+    svg.append(g);
+    S.holes.set(h.hole, { g, slots, num, x: h.x_mm, y: -h.y_mm });
+  }
+  svg.append(sv("circle", { id: "nearest-ring", class: "ring", r: WEDGE_OUT + 1.6, visibility: "hidden" }));
+  svg.append(sv("circle", { id: "likely-ring", class: "ring", r: WEDGE_OUT + 2.8, visibility: "hidden" }));
+  const tip = sv("g", { id: "tip", "data-testid": "tip", visibility: "hidden" });
+  tip.append(sv("circle", { class: "u", r: 0.5 }));
+  tip.append(sv("path", { class: "cross", d: "M -6 0 H -1.5 M 1.5 0 H 6 M 0 -6 V -1.5 M 0 1.5 V 6" }));
+  tip.append(sv("circle", { class: "dot", r: 0.7 }));
+  svg.append(tip);
+}
+
+function paintSlots() {
+  const state = new Map();
+  for (const p of S.poses) {
+    if (!p.hole || !p.elbow) continue;
+    const k = slotKey(p.hole, p.height_mm, p.elbow);
+    const cur = state.get(k) || {};
+    if (p.excluded) cur.excluded = true;
+    else if (p.purpose === "verification") cur.verification = true;
+    else cur.calibration = true;
+    state.set(k, cur);
+  }
+  const planned = new Map();
+  const planPoses = (S.plan && S.plan.plan) || [];
+  planPoses.forEach((p, i) => { const k = slotKey(p.hole, p.height_mm, p.elbow); if (!planned.has(k)) planned.set(k, i + 1); });
+  for (const [hole, h] of S.holes) {
+    let first = null;
+    for (const [k, w] of h.slots) {
+      const s = state.get(k) || {};
+      const name = s.calibration ? "calibration" : s.verification ? "verification" : s.excluded ? "excluded" : "";
+      const n = planned.get(k);
+      w.setAttribute("class", `slot ${name}${n ? " planned" : ""}`);
+      w.setAttribute("data-state", name);
+      if (n && (first === null || n < first)) first = n;
+    }
+    h.num.textContent = first === null ? "" : String(first);
+    h.g.toggleAttribute("data-planned", first !== null);
+  }
+}
+
+function ring(id, hole) {
+  const r = $(id), h = hole && S.holes.get(hole);
+  if (!h) { r.setAttribute("visibility", "hidden"); return; }
+  r.setAttribute("cx", h.x); r.setAttribute("cy", h.y); r.setAttribute("visibility", "visible");
+}
+
+// ------------------------------------------------------------------ live
+
+function suggested() {
+  const r = S.reading;
+  if (!r || !r.nearest || Date.now() - S.readingAt > STALE_MS) return null;
+  const height = S.heightChoice === "auto" ? r.nearest.height_mm : Number(S.heightChoice);
+  return { hole: r.nearest.hole, height_mm: height, elbow: r.elbow };
+}
+
+function onReading(r) {
+  S.reading = r;
+  S.readingAt = Date.now();
+  const tip = $("tip");
+  if (r.tip_mm) {
+    const [x, y, z] = r.tip_mm;
+    tip.setAttribute("transform", `translate(${x} ${-y})`);
+    tip.querySelector(".u").setAttribute("r", Math.max(r.u_mm || 0, 0.05));
+    tip.setAttribute("visibility", "visible");
+    tip.classList.remove("stale");
+    tip.setAttribute("data-x-mm", x.toFixed(2));
+    tip.setAttribute("data-y-mm", y.toFixed(2));
+    $("tip-xyz").textContent = `x ${fmt(x, 1)}  y ${fmt(y, 1)}  z ${fmt(z, 1)} mm  ± ${fmt(r.u_mm, 2)} mm (k = 1)`;
+    const n = r.nearest;
+    $("tip-more").textContent = `nearest ${n.hole} at ${n.height_mm} mm (${fmt(n.distance_mm, 1)} mm away) · elbow ` +
+      `${r.elbow} · angles ${r.angles_deg.map((a) => fmt(a, 2)).join(" ")} deg · ${r.model} model` +
+      (r.warnings && r.warnings.some(Boolean) ? " · MAGNET MOVING" : "");
+    ring("nearest-ring", n.hole);
+  } else {
+    tip.classList.add("stale");
+    const bad = (r.valid || []).map((v, j) => (v ? null : `joint ${j + 1} ${r.reasons[j] || "invalid"}`)).filter(Boolean);
+    $("tip-xyz").textContent = "–";
+    $("tip-more").textContent = bad.length ? `no tip: ${bad.join(", ")}` : "no tip";
+  }
+  if (S.pending) showSettle(r); else $("settle").firstElementChild.style.width = "0";
+  refreshTag();
+}
+
+function showSettle(r) {
+  const frac = Math.max(0, Math.min(1, (r.still_s || 0) / (r.settle_s || 0.3)));
+  $("settle").firstElementChild.style.width = `${(frac * 100).toFixed(0)}%`;
+  $("settle-text").textContent = frac >= 1 ? "still: the daemon checks the window" :
+    `settling ${(r.still_s || 0).toFixed(2)} / ${r.settle_s} s still`;
+}
+
+function refreshTag() {
+  const s = suggested();
+  const busy = S.pending !== null;
+  $("tag").textContent = s ? `${s.hole} ${s.height_mm} ${s.elbow}` : "–";
+  $("tag").setAttribute("data-tag", s ? `${s.hole} ${s.height_mm} ${s.elbow}` : "");
+  $("capture").disabled = busy || !s;
+  $("capture").textContent = busy ? "Capturing…" : s ? `Capture ${s.hole} ${s.height_mm} ${s.elbow}` : "Capture";
+  $("cancel").disabled = !busy;
+}
+
+function onBoard(b) {
+  S.board = b;
+  const e = $("board");
+  e.className = `board ${b.state}`;
+  e.setAttribute("data-state", b.state);
+  e.textContent = b.text;
+  const link = b.link || {};
+  const parts = Object.entries(link).filter(([, v]) => v !== null && v !== undefined).map(([k, v]) => `${k.replace(/_/g, " ")} ${v}`);
+  const age = b.last_reading_age_s;
+  $("link").textContent = (b.port ? `${b.port} · ` : "") + parts.join(" · ") +
+    (age !== null && age !== undefined ? ` · last reading ${Number(age).toFixed(2)} s ago` : "");
+}
+
+function onStatus(st) {
+  S.status = st;
+  const stored = st.poses ? st.poses.stored : null;
+  if (stored !== S.lastPoseCount) {
+    S.lastPoseCount = stored;
+    refreshPoses();
+    refreshPlan();
+  }
+}
+
+function watchStale() {
+  const age = Date.now() - S.readingAt;
+  if (S.reading && age > STALE_MS) {
+    $("tip").classList.add("stale");
+    if (S.board && S.board.state === "ok") {
+      onBoard({ ...S.board, state: "gone", text: `board gone: no reading for ${(age / 1000).toFixed(1)} s` });
+    }
+    refreshTag();
+  }
+}
+
+function connectEvents() {
+  const es = new EventSource("/api/events");
+  es.addEventListener("reading", (ev) => onReading(JSON.parse(ev.data)));
+  es.addEventListener("board", (ev) => onBoard(JSON.parse(ev.data)));
+  es.addEventListener("status", (ev) => onStatus(JSON.parse(ev.data)));
+  es.addEventListener("board_event", () => {});
+  es.onerror = () => {
+    if (es.readyState === EventSource.CLOSED) setTimeout(connectEvents, 1000);
+    onBoard({ state: "no-daemon", text: "console not reachable: reconnecting" });
+  };
+}
+
+// ------------------------------------------------------------------ capture
+
+function message(kind, text) {
+  const m = $("message");
+  m.className = `message ${kind}`;
+  m.setAttribute("data-kind", kind);
+  m.textContent = text;
+}
+
+function askOperator() {
+  return new Promise((resolve) => {
+    const d = $("operator-dialog"), input = $("operator-name");
+    input.value = S.operator || "";
+    d.hidden = false;
+    input.focus();
+    const done = (name) => {
+      d.hidden = true;
+      $("operator-ok").onclick = $("operator-no").onclick = input.onkeydown = null;
+      resolve(name);
+    };
+    $("operator-ok").onclick = () => { const v = input.value.trim(); if (v) done(v); };
+    $("operator-no").onclick = () => done(null);
+    input.onkeydown = (ev) => {
+      if (ev.key === "Enter") { ev.preventDefault(); const v = input.value.trim(); if (v) done(v); }
+      if (ev.key === "Escape") { ev.preventDefault(); done(null); }
+      ev.stopPropagation();
+    };
+  });
+}
+
+function setOperator(name) {
+  S.operator = name;
+  store("armcal.operator", name);
+  $("operator").textContent = `operator: ${name || "–"}`;
+}
+
+async function captureAt(hole) {
+  const s = suggested();
+  const height = s ? s.height_mm : (S.heightChoice === "auto" ? null : Number(S.heightChoice));
+  if (height === null) { message("error", "no reading from the arm: the height cannot be read from the tip"); return; }
+  await capture({ hole, height_mm: height, elbow: s ? s.elbow : null });
+}
+
+async function captureSuggested() {
+  const s = suggested();
+  if (s) await capture(s);
+}
+
+async function capture(tag) {
+  if (S.pending) return;
+  if (!S.operator) {
+    const name = await askOperator();
+    if (!name) { message("", "no operator: nothing captured"); return; }
+    setOperator(name);
+  }
+  const id = `${Date.now().toString(36)}-${Math.random().toString(36).slice(2, 10)}`;
+  const purpose = S.verify ? "verification" : "calibration";
+  S.pending = { id, tag };
+  ring("likely-ring", null);
+  refreshTag();
+  message("busy", `settling: hold the tip still in ${tag.hole} at ${tag.height_mm} mm (${purpose})…`);
+  const body = { hole: tag.hole, height_mm: Number(tag.height_mm), purpose, operator: S.operator, capture_id: id };
+  if (tag.elbow) body.elbow = tag.elbow;
+  const res = await api("/api/capture", body);
+  S.pending = null;
+  $("settle").firstElementChild.style.width = "0";
+  $("settle-text").textContent = "";
+  refreshTag();
+  if (res.ok) {
+    const r = res.body, p = r.pose;
+    const counted = p.purpose === "verification"
+      ? `${r.verification_count} verification poses stored`
+      : `${r.pose_count} stored${r.calibration_possible ? ", a calibration is possible" : ""}`;
+    message("ok", `stored pose ${p.id}${p.forced ? " (forced)" : ""}: ${p.hole} at ${p.height_mm} mm, elbow ${p.elbow}` +
+      `${p.purpose === "verification" ? " (verification)" : ""} — tip ${fmt(r.distance_mm, 1)} mm from the hole, ` +
+      `${r.model} model; ${r.session_poses} in this session, ${counted}`);
+    await refreshPoses();
+    refreshPlan();
+    return;
+  }
+  const e = (res.body && res.body.error) || {};
+  if (e.reason === "cancelled") { message("cancelled", "cancelled: nothing stored"); return; }
+  message(e.refused ? "refused" : "error", `${e.refused ? "refused" : "error"}: ${e.message || `HTTP ${res.status}`}`);
+  if (e.likely && e.likely.hole) ring("likely-ring", e.likely.hole);
+}
+
+async function cancel() {
+  if (!S.pending) return;
+  await api("/api/cancel", { capture_id: S.pending.id });
+}
+
+// ------------------------------------------------------------------ plan and readiness
+
+async function refreshPlan() {
+  const res = await api("/api/plan?n=8");
+  if (!res.ok) { $("advice").textContent = (res.body.error || {}).message || "no plan"; return; }
+  S.plan = res.body;
+  const p = S.plan, rd = p.readiness;
+  const list = $("plan");
+  list.replaceChildren(...p.plan.map((q) => el("li", { "data-hole": q.hole },
+    `${q.hole} ${q.height_mm} ${q.elbow} → ${fmt(q.predicted_max_u_mm, 3)} mm`)));
+  $("poses-text").textContent = `${rd.n_poses} / ${rd.needed}`;
+  const pf = Math.min(1, rd.n_poses / rd.needed);
+  $("poses-bar").firstElementChild.style.width = `${(pf * 100).toFixed(0)}%`;
+  $("poses-bar").classList.toggle("full", rd.ok);
+  $("readiness-text").textContent = rd.reason;
+  let goal = null;
+  if (p.good_enough_at === 0) goal = p.current_max_u_mm;
+  else if (p.good_enough_at !== null && p.good_enough_at <= p.plan.length) goal = p.plan[p.good_enough_at - 1].predicted_max_u_mm;
+  else if (p.plan.length) goal = p.plan[p.plan.length - 1].predicted_max_u_mm;
+  const uf = goal === null ? 0 : Math.min(1, goal / p.current_max_u_mm);
+  $("u-bar").firstElementChild.style.width = `${(uf * 100).toFixed(0)}%`;
+  $("u-bar").classList.toggle("full", p.good_enough_at === 0);
+  $("u-text").textContent = `${fmt(p.current_max_u_mm, 3)} mm` + (goal !== null && p.good_enough_at !== 0 ? ` → ${fmt(goal, 3)} mm` : "");
+  $("advice").textContent = p.advice;
+  paintSlots();
+}
+
+async function refreshPoses() {
+  const res = await api("/api/poses?excluded=yes");
+  if (res.ok) { S.poses = res.body.poses; paintSlots(); }
+  if (!$("lab-view").hidden) refreshLab();
+}
+
+// ------------------------------------------------------------------ the lab
+
+async function refreshLab() {
+  const q = new URLSearchParams();
+  if ($("f-session").value) q.set("session", $("f-session").value);
+  if ($("f-purpose").value) q.set("purpose", $("f-purpose").value);
+  q.set("excluded", $("f-excluded").value);
+  const [poses, sessions, cals, trend] = await Promise.all([
+    api(`/api/poses?${q}`), api("/api/sessions"), api("/api/calibrations"), api("/api/trend")]);
+  if (sessions.ok) {
+    const sel = $("f-session"), keep = sel.value;
+    sel.replaceChildren(el("option", { value: "" }, "all"), ...sessions.body.sessions.slice().reverse().map((s) =>
+      el("option", { value: s.id }, `${s.id} · ${s.operator || "–"} · ${s.source} · ${(s.started_utc || "").slice(0, 16)}`)));
+    sel.value = keep;
+  }
+  if (poses.ok) {
+    const rows = poses.body.poses.slice().reverse().map((p) => el("tr", { class: p.excluded ? "excluded" : "", "data-pose": p.id },
+      el("td", {}, p.id), el("td", {}, (p.created_utc || "").slice(0, 19).replace("T", " ")), el("td", {}, p.session_id ?? "–"),
+      el("td", {}, p.operator || "–"), el("td", {}, p.hole || "–"), el("td", {}, p.height_mm ?? "–"), el("td", {}, p.elbow || "–"),
+      el("td", {}, p.purpose), el("td", {}, p.forced ? "forced" : p.status || ""),
+      el("td", {}, p.excluded ? `excluded: ${p.excluded_reason || ""}` : "")));
+    $("poses-table").tBodies[0].replaceChildren(...rows);
+    $("poses-count").textContent = `${poses.body.count} pose(s)`;
+  }
+  if (cals.ok) {
+    const rows = cals.body.calibrations.slice().reverse().map((c) => {
+      const v = c.last_verification;
+      const link = el("a", { href: `/certificate/${Number(c.id)}`, target: "_blank", rel: "noopener" }, "open");
+      return el("tr", { class: c.active ? "active" : "", "data-calibration": c.id },
+        el("td", {}, c.active ? "●" : ""), el("td", {}, c.id), el("td", {}, (c.created_utc || "").slice(0, 16).replace("T", " ")),
+        el("td", {}, `${c.method} ${c.params}`), el("td", {}, c.n_poses),
+        el("td", {}, c.holdout_sum_rms_m === null ? "–" : fmt(c.holdout_sum_rms_m * 1000, 3)),
+        el("td", {}, v ? fmt(v.e_max_mm, 2) : "–"), el("td", {}, v ? fmt(v.l_max_mm, 2) : "–"),
+        el("td", { class: v ? (v.passed ? "pass" : "fail") : "" }, v ? (v.passed ? "passed" : "failed") : "not verified"),
+        el("td", {}, link));
+    });
+    $("cals-table").tBodies[0].replaceChildren(...rows);
+  }
+  if (trend.ok) drawTrend(trend.body);
+}
+
+function drawTrend(t) {
+  const svg = $("trend");
+  const W = svg.clientWidth || 500, H = svg.clientHeight || 220, L = 44, R = 10, T = 12, B = 40;
+  svg.setAttribute("viewBox", `0 0 ${W} ${H}`);
+  svg.replaceChildren();
+  const series = [
+    { cls: "rms", name: "held-out ΣRMS", pts: t.calibrations.filter((c) => c.holdout_sum_rms_mm !== null).map((c) => [c.created_utc, c.holdout_sum_rms_mm]) },
+    { cls: "e", name: "E max", pts: t.verifications.filter((v) => v.calibration_id !== null && v.e_max_mm !== null).map((v) => [v.created_utc, v.e_max_mm]) },
+    { cls: "l", name: "L max", pts: t.verifications.filter((v) => v.calibration_id !== null && v.l_max_mm !== null).map((v) => [v.created_utc, v.l_max_mm]) },
+  ];
+  const all = series.flatMap((s) => s.pts);
+  if (!all.length) {
+    const tx = sv("text", { class: "axis", x: W / 2, y: H / 2, "text-anchor": "middle" });
+    tx.textContent = "no calibration yet";
+    svg.append(tx);
+    return;
+  }
+  const times = all.map((p) => Date.parse(p[0]));
+  let t0 = Math.min(...times), t1 = Math.max(...times);
+  if (t1 - t0 < 1000) { t0 -= 60000; t1 += 60000; }
+  const ymax = Math.max(...all.map((p) => p[1])) * 1.1 || 1;
+  const X = (tm) => L + ((Date.parse(tm) - t0) / (t1 - t0)) * (W - L - R);
+  const Y = (v) => T + (1 - v / ymax) * (H - T - B);
+  for (let i = 0; i <= 4; i++) {
+    const v = (ymax * i) / 4, y = Y(v);
+    svg.append(sv("line", { class: "grid", x1: L, x2: W - R, y1: y, y2: y }));
+    const tx = sv("text", { class: "axis", x: L - 4, y: y + 4, "text-anchor": "end" });
+    tx.textContent = v.toFixed(v < 10 ? 2 : 1);
+    svg.append(tx);
+  }
+  const mm = sv("text", { class: "axis", x: 4, y: T + 4 });
+  mm.textContent = "mm";
+  svg.append(mm);
+  for (const [tm, anchor] of [[t0, "start"], [t1, "end"]]) {
+    const tx = sv("text", { class: "axis", x: anchor === "start" ? L : W - R, y: H - B + 16, "text-anchor": anchor });
+    tx.textContent = new Date(tm).toISOString().slice(0, 16).replace("T", " ");
+    svg.append(tx);
+  }
+  let lx = L;
+  for (const s of series) {
+    const pts = s.pts.slice().sort((a, b) => Date.parse(a[0]) - Date.parse(b[0]));
+    if (pts.length > 1) svg.append(sv("polyline", { class: `s-${s.cls}`, points: pts.map((p) => `${X(p[0])},${Y(p[1])}`).join(" ") }));
+    for (const p of pts) svg.append(sv("circle", { class: `p-${s.cls}`, cx: X(p[0]), cy: Y(p[1]), r: 3.5 }));
+    svg.append(sv("rect", { class: `p-${s.cls}`, x: lx, y: H - 14, width: 10, height: 10 }));
+    const tx = sv("text", { class: "axis", x: lx + 14, y: H - 5 });
+    tx.textContent = s.name;
+    svg.append(tx);
+    lx += 120;
+  }
+}
+
+// ------------------------------------------------------------------ wiring
+
+function showView(name) {
+  for (const b of document.querySelectorAll(".tab")) b.classList.toggle("active", b.dataset.view === name);
+  $("station-view").hidden = name !== "station";
+  $("lab-view").hidden = name !== "lab";
+  if (name === "lab") refreshLab();
+  history.replaceState(null, "", name === "lab" ? "/lab" : "/");
+}
+
+function wire() {
+  for (const b of document.querySelectorAll(".tab")) b.addEventListener("click", () => showView(b.dataset.view));
+  $("capture").addEventListener("click", (ev) => { ev.preventDefault(); captureSuggested(); });
+  $("cancel").addEventListener("click", (ev) => { ev.preventDefault(); cancel(); });
+  $("verify").addEventListener("change", (ev) => {
+    S.verify = ev.target.checked;
+    document.body.classList.toggle("verify", S.verify);
+    ev.target.blur();
+  });
+  $("operator").addEventListener("click", async () => { const n = await askOperator(); if (n) setOperator(n); });
+  for (const id of ["f-session", "f-purpose", "f-excluded"]) $(id).addEventListener("change", refreshLab);
+  document.addEventListener("keydown", (ev) => {
+    if (!$("operator-dialog").hidden || $("station-view").hidden) return;
+    const t = ev.target;
+    if (t && (t.tagName === "INPUT" || t.tagName === "SELECT" || t.tagName === "TEXTAREA")) return;
+    if (ev.key === "Escape") { ev.preventDefault(); cancel(); return; }
+    if (ev.key === " " || ev.key === "Enter") { ev.preventDefault(); captureSuggested(); }
+  });
+}
+
+function heightButtons() {
+  const group = document.querySelector(".heights");
+  for (const h of S.station.heights_mm) group.append(el("button", { type: "button", class: "height", "data-height": h }, `${h}`));
+  for (const b of group.querySelectorAll("button")) {
+    b.addEventListener("click", () => {
+      S.heightChoice = b.dataset.height;
+      for (const o of group.querySelectorAll("button")) o.classList.toggle("active", o === b);
+      b.blur();
+      refreshTag();
+    });
+  }
+}
+
+async function main() {
+  wire();
+  setOperator(stored("armcal.operator"));
+  const res = await api("/api/station");
+  if (!res.ok) { message("error", "the console cannot read the station"); return; }
+  S.station = res.body;
+  heightButtons();
+  drawPlate();
+  message("", "rest the tip in a hole: the tag follows the tip; capture it, or click the hole it is in");
+  connectEvents();
+  setInterval(watchStale, 250);
+  await refreshPoses();
+  refreshPlan();
+  if (location.pathname === "/lab") showView("lab");
+}
+
+main();

@@ -1,0 +1,171 @@
+"""The console in a real browser (Debian's chromium through Playwright) on the simulated board.
+
+One board, daemon, console and browser for the whole file; each test opens
+its own page.  Waits are on the page's own state (selectors, attributes),
+never on sleeps.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from daq.store.storage import open_store
+from firmware_sim.faults import Fault
+
+WAIT_MS = 20_000
+
+
+@pytest.fixture
+def page(station, browser):
+    """A page of the console, opened through the printed URL; fails the test on any console error."""
+    context = browser.new_context(viewport={"width": 1280, "height": 800})
+    pg = context.new_page()
+    errors: list[str] = []
+    pg.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    pg.on("pageerror", lambda e: errors.append(str(e)))
+    pg.goto(station.url)
+    pg.wait_for_selector('[data-testid="tip"][visibility="visible"]', timeout=WAIT_MS)
+    pg.errors = errors
+    pg.refusals = 0  # captures a test expects refused: the browser logs each 409 answer as an error
+    yield pg
+    context.close()
+    refused = [e for e in errors if "status of 409" in e]
+    assert len(refused) == pg.refusals and [e for e in errors if e not in refused] == [], errors
+
+
+def poses(station) -> list:
+    with open_store(station.settings.db) as store:
+        return store.poses(include_excluded=True, purpose=None)
+
+
+def rest(station, hole: str, height_mm: float, elbow: str = "up") -> None:
+    station.board.set_motion(None)
+    station.board.set_pose(hole=hole, height_mm=height_mm, elbow=elbow)
+
+
+def as_operator(page, name: str) -> None:
+    """This browser has been asked who captures (the page asks once per browser)."""
+    page.evaluate(f"localStorage.setItem('armcal.operator', {name!r})")
+    page.reload()
+    page.wait_for_selector('[data-testid="tip"][visibility="visible"]', timeout=WAIT_MS)
+
+
+def tip_xy(page) -> tuple[float, float]:
+    tip = page.locator('[data-testid="tip"]')
+    return float(tip.get_attribute("data-x-mm")), float(tip.get_attribute("data-y-mm"))
+
+
+@pytest.mark.timeout(180)
+def test_the_page_loads_with_every_hole_and_the_tip_follows_the_arm(station, page):
+    assert page.locator('[data-testid="plate"] [data-hole]').count() == 150
+    assert page.locator('[data-hole="C7"]').count() == 1
+    page.wait_for_selector('[data-testid="board"][data-state="ok"]', timeout=WAIT_MS)
+    rest(station, "C7", 40)
+    page.wait_for_selector('[data-testid="tag"][data-tag="C7 40 up"]', timeout=WAIT_MS)
+    x0, y0 = tip_xy(page)
+    rest(station, "H12", 40)  # five columns and rows away: 100 mm in x and y
+    page.wait_for_selector('[data-testid="tag"][data-tag="H12 40 up"]', timeout=WAIT_MS)
+    x1, y1 = tip_xy(page)
+    assert math.isclose(x1 - x0, 100.0, abs_tol=15.0) and math.isclose(y1 - y0, 100.0, abs_tol=15.0)
+    assert page.locator('[data-hole="H12"]').count() == 1
+    ring = page.locator("#nearest-ring")
+    assert ring.get_attribute("visibility") == "visible"
+
+
+@pytest.mark.timeout(180)
+def test_a_capture_from_the_page_is_stored_and_drawn(station, page):
+    rest(station, "D9", 0)
+    page.wait_for_selector('[data-testid="tag"][data-tag="D9 0 up"]', timeout=WAIT_MS)
+    before = len(poses(station))
+    page.keyboard.press("Space")  # the first capture of this browser asks who is capturing
+    page.fill('[data-testid="operator-name"]', "ana <b>lab</b>")
+    page.click('[data-testid="operator-ok"]')
+    page.wait_for_selector('[data-testid="message"][data-kind="ok"]', timeout=WAIT_MS)
+    rows = poses(station)
+    assert len(rows) == before + 1
+    new = rows[-1]
+    assert (new.hole, new.height_mm, new.elbow, new.purpose) == ("D9", 0.0, "up", "calibration")
+    assert new.note == "source: web"
+    with open_store(station.settings.db) as store:
+        assert store.session(new.session_id).operator == "ana <b>lab</b>"
+    page.wait_for_selector('[data-hole="D9"] [data-slot="0-up"][data-state="calibration"]', timeout=WAIT_MS)
+    assert page.locator('[data-testid="operator"]').text_content() == "operator: ana <b>lab</b>"
+    assert page.locator("header b").count() == 0  # shown as text, never as markup
+    # the lab's view lists it, the name escaped
+    page.click('[data-testid="tab-lab"]')
+    row = page.locator(f'[data-testid="poses-table"] tr[data-pose="{new.id}"]')
+    row.wait_for(timeout=WAIT_MS)
+    assert "ana <b>lab</b>" in row.text_content() and row.locator("b").count() == 0
+
+
+@pytest.mark.timeout(180)
+def test_a_wrong_hole_is_refused_in_the_daemons_words_and_nothing_is_stored(station, page):
+    as_operator(page, "ben")
+    rest(station, "E4", 80)
+    page.wait_for_selector('[data-testid="tag"][data-tag="E4 80 up"]', timeout=WAIT_MS)
+    before = len(poses(station))
+    page.refusals = 1
+    page.click('[data-hole="J15"]')  # the tip rests in E4
+    page.wait_for_selector('[data-testid="message"][data-kind="refused"]', timeout=WAIT_MS)
+    text = page.locator('[data-testid="message"]').text_content()
+    assert "J15" in text and "E4" in text  # the daemon names the hole it sees
+    assert len(poses(station)) == before
+    likely = page.locator("#likely-ring")
+    e4 = page.evaluate("(() => { const g = document.querySelector('[data-hole=E4]'); "
+                       "return g.getAttribute('transform'); })()")
+    assert likely.get_attribute("visibility") == "visible"
+    assert f"translate({likely.get_attribute('cx')} {likely.get_attribute('cy')})" == e4
+
+
+@pytest.mark.timeout(180)
+def test_cancel_during_settling_stores_nothing(station, page):
+    as_operator(page, "ben")
+    rest(station, "F6", 40)
+    page.wait_for_selector('[data-testid="tag"][data-tag="F6 40 up"]', timeout=WAIT_MS)
+    base = np.array(station.board.angles_deg)
+    # a hand still on the arm: joint 3 swings by 2 counts, so the settle window never holds
+    step = 360.0 / 1024
+    station.board.set_motion(lambda t: (base[0], base[1], base[2] + 2 * step * ((t * 10) % 2 < 1)))
+    before = len(poses(station))
+    try:
+        page.click('[data-testid="capture"]')
+        page.wait_for_selector('[data-testid="message"][data-kind="busy"]', timeout=WAIT_MS)
+        assert page.locator('[data-testid="cancel"]').is_enabled()
+        page.refusals = 1  # a cancelled capture is answered as a refusal
+        page.click('[data-testid="cancel"]')
+        page.wait_for_selector('[data-testid="message"][data-kind="cancelled"]', timeout=WAIT_MS)
+        assert page.locator('[data-testid="message"]').text_content() == "cancelled: nothing stored"
+    finally:
+        station.board.set_motion(None)
+    assert len(poses(station)) == before
+    assert page.locator('[data-testid="cancel"]').is_disabled()
+
+
+@pytest.mark.timeout(180)
+def test_an_unplug_shows_and_clears_by_itself(station, page):
+    page.wait_for_selector('[data-testid="board"][data-state="ok"]', timeout=WAIT_MS)
+    station.board.inject(Fault.UNPLUG, seconds=2.0)
+    page.wait_for_selector('[data-testid="board"][data-state="gone"]', timeout=WAIT_MS)
+    assert "board gone" in page.locator('[data-testid="board"]').text_content()
+    page.wait_for_selector('[data-testid="board"][data-state="ok"]', timeout=WAIT_MS)
+
+
+@pytest.mark.timeout(60)
+def test_the_browser_without_the_token_gets_401(station, browser):
+    from playwright.sync_api import Error
+
+    context = browser.new_context()
+    try:
+        pg = context.new_page()
+        with pg.expect_response(station.base + "/") as answer:
+            try:
+                pg.goto(station.base + "/")
+            except Error:  # chromium shows its own error page for an empty 401
+                pass
+        assert answer.value.status == 401
+        assert pg.locator("[data-testid], [data-hole]").count() == 0  # nothing of the console
+    finally:
+        context.close()
