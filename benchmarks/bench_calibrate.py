@@ -120,8 +120,9 @@ def bench(n_poses: int, repeats: int, quick: bool) -> None:
 
     for method in METHODS[1:]:
         iters = PAPER_ITERATIONS[method]
-        t_plain, plain = timed(lambda: solve(method, problem, np.random.default_rng(1)), repeats)
-        t_pol, pol = timed(lambda: solve(method, problem, np.random.default_rng(1), polish=True), repeats)
+        t_plain, plain = timed(lambda method=method: solve(method, problem, np.random.default_rng(1)), repeats)
+        t_pol, pol = timed(lambda method=method: solve(method, problem, np.random.default_rng(1), polish=True),
+                             repeats)
         row(f"{method} ({iters})", t_plain, plain.cost, plain.evaluations, holdout[(method, False)])
         row(f"{method}+polish", t_pol, pol.cost, pol.evaluations, holdout[(method, True)])
         if quick and n_poses > 12:

@@ -79,8 +79,8 @@ def main(argv=None) -> int:
                 ])
             with open_store(db) as store:
                 job_s, job_mb = measure(lambda: calibrate_and_promote(store, station))
-            fit_s, _ = measure(lambda: fit.run_calibration(counts, targets, station))
-            base_s, base_mb = measure(lambda: cold_baseline(counts, targets, station))
+            fit_s, _ = measure(lambda c=counts, t=targets: fit.run_calibration(c, t, station))
+            base_s, base_mb = measure(lambda c=counts, t=targets: cold_baseline(c, t, station))
             print(f"{n:>8}{job_s:>10.2f}{job_mb:>15.0f}{fit_s:>15.2f}{base_s:>14.2f}{base_mb:>20.0f}"
                   f"{job_s / base_s:>16.2f}")
     return 0

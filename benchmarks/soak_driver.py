@@ -21,6 +21,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import itertools
+
 from daq.board.driver import BoardDriver
 from firmware_sim.board import Fault, SimulatedBoard
 
@@ -38,7 +40,7 @@ DEFAULT_FAULTS = {
 def expected_gaps(intact_seqs: list[int]) -> int:
     """Seq gaps between consecutive intact samples (backward jumps are resets)."""
     lost = 0
-    for a, b in zip(intact_seqs, intact_seqs[1:]):
+    for a, b in itertools.pairwise(intact_seqs):
         gap = (b - a - 1) % 65536
         if gap < 32768:
             lost += gap

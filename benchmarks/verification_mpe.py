@@ -48,7 +48,7 @@ def main() -> None:
             rep = run_calibration(counts, targets, station, method="lm", seed=seed)
             vrng = np.random.default_rng([seed, 11])
             vc, vt = simulate_poses(true, station, plan, vrng, jitter)
-            kw = dict(holes=[p[0] for p in plan], heights_mm=[p[1] for p in plan], elbows=[p[2] for p in plan])
+            kw = {"holes": [p[0] for p in plan], "heights_mm": [p[1] for p in plan], "elbows": [p[2] for p in plan]}
             for name, params, held in (("nominal", nominal_vector(station), None),
                                        ("calibrated", rep.estimated, rep.holdout_sum_rms_m)):
                 r = verify_model(params, vc, vt, station, mpe, **kw)

@@ -150,7 +150,11 @@ def _setup(counts, targets, station, free, weighting, prior) -> _Setup:
     # the analysis needs only the column space: the 15 x 15 R of a QR of the
     # (3N, 15) Jacobian has the same norms, angles and singular values
     jac = full.jacobian_mm(full.x_of(nominal))
-    ident = analyse(np.linalg.qr(jac, mode="r") if jac.shape[0] > N_PARAMS else jac, free, len(counts))
+    col_space = jac
+    if jac.shape[0] > N_PARAMS:
+        # numpy's stubs give every mode the QRResult type; mode="r" returns R alone
+        col_space = np.linalg.qr(jac, mode="r")  # type: ignore[assignment]
+    ident = analyse(col_space, free, len(counts))
     idx = np.flatnonzero(ident.identified)
     weights = None
     if weighting == "joint":

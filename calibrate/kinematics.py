@@ -9,11 +9,32 @@ angles ``(N, 3)``; the result is ``(N, 3)`` or ``(P, N, 3)`` metres.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+from typing import SupportsFloat, SupportsInt
+
 import numpy as np
 
 from calibrate.params import ALPHA, ZERO, A, D
 
 COUNTS_PER_TURN = 1024
+
+
+def float3(values: Iterable[SupportsFloat]) -> tuple[float, float, float]:
+    """Three numbers (a point in metres, three joint angles) as a tuple of floats.
+
+    Raises
+    ------
+    ValueError
+        Not exactly three values.
+    """
+    x, y, z = (float(v) for v in values)
+    return x, y, z
+
+
+def int3(values: Iterable[SupportsInt]) -> tuple[int, int, int]:
+    """Three counts as a tuple of ints (see :func:`float3`)."""
+    a, b, c = (int(v) for v in values)
+    return a, b, c
 
 
 def wrap_deg(angle_deg: np.ndarray | float) -> np.ndarray:

@@ -150,7 +150,7 @@ def simulate_poses(
         ok = (err < 1e-9) & np.all((a >= limits[:, 0]) & (a <= limits[:, 1]), axis=1)
         ok &= np.array([elbow_of(a[j]) == plan[k][2] for j, k in enumerate(fast)], dtype=bool)
         seeds[fast[~ok]] = np.nan
-    for k in np.flatnonzero(~np.all(np.isfinite(seeds), axis=1)):
+    for k in np.flatnonzero(~np.all(np.isfinite(seeds), axis=1)).tolist():
         label, height_mm, elbow = plan[k]
         try:
             angles[k] = inverse_kinematics_deg(p, targets[k], elbow, station)

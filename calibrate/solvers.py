@@ -115,7 +115,7 @@ def solve_gauss_newton(problem: Problem, x0: np.ndarray, max_iterations: int = 2
     x = np.asarray(x0, dtype=float).copy()
     jtj, g, cost = problem.normal_equations(x)  # the Gram form: no pass over the poses
     history, evaluations, it = [cost], 1, 0
-    for it in range(1, max_iterations + 1):
+    for it in range(1, max_iterations + 1):  # noqa: B007 - the count is reported after the loop
         n = np.sqrt(np.maximum(np.diag(jtj), 1e-300))
         step, *_ = np.linalg.lstsq(jtj / np.outer(n, n), -g / n, rcond=None)
         predicted = float(-(g / n) @ step)

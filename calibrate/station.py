@@ -302,7 +302,7 @@ def target_problem(station: StationConfig, xyz_m: tuple[float, float, float]) ->
         return None
     text = " and ".join(dict.fromkeys(why))
     if all(math.isfinite(v) for v in xyz_m):
-        as_m = tuple(v / 1000.0 for v in xyz_m)
+        as_m = (xyz_m[0] / 1000.0, xyz_m[1] / 1000.0, xyz_m[2] / 1000.0)
         if reach_problem(station, as_m) is None and _plate_problem(station, as_m) is None:
             text += (
                 "; these look like millimetres: x_m,y_m,z_m are metres "

@@ -20,6 +20,7 @@ Particle 0 starts at nominal, as in the paper.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -91,11 +92,14 @@ class _Tracker:
         return False
 
     def result(self, iterations: int, name: str) -> SolverResult:
+        best_u = self.best_u
+        if best_u is None:
+            raise RuntimeError("result() before any population was evaluated")
         hist = np.array(self.history)
-        x = self.space.to_x(self.best_u[None, :])[0]
+        x = self.space.to_x(best_u[None, :])[0]
         sp = self.space
         # the whitened box is not a parameter's bound, but stopping on it is still stopping on a bound
-        u_edge = np.abs(self.best_u) >= (1.0 - 1e-6) * np.maximum(np.abs(sp.hi), np.abs(sp.lo))
+        u_edge = np.abs(best_u) >= (1.0 - 1e-6) * np.maximum(np.abs(sp.hi), np.abs(sp.lo))
         on_u = bool(np.any(u_edge)) and not np.array_equal(sp.basis, np.eye(len(x)))
         out = SolverResult(
             x=x, cost=self.problem.cost(x), history=hist,
@@ -299,4 +303,6 @@ def solve_ga(problem: Problem, rng: np.random.Generator, bounds, callback: Callb
     return tr.result(k, "ga")
 
 
-SWARM_SOLVERS = {"pso": solve_pso, "ga": solve_ga, "qpso": solve_qpso, "sapso": solve_sapso}
+SWARM_SOLVERS: dict[str, Callable[..., SolverResult]] = {
+    "pso": solve_pso, "ga": solve_ga, "qpso": solve_qpso, "sapso": solve_sapso,
+}

@@ -34,6 +34,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from calibrate.arm import ArmModel
 from calibrate.errors import InputError
+from calibrate.kinematics import float3
 from calibrate.station import Finite, StationConfig
 
 COVERAGE_K = 2.0
@@ -127,7 +128,7 @@ def make_points(
     zs = list(heights_mm) if heights_mm is not None else [None] * n
     es = list(elbows) if elbows is not None else [None] * n
     return [
-        Point(ids[k], hs[k], zs[k], es[k], tuple(float(v) for v in nom[k]), tuple(float(v) for v in meas[k]))
+        Point(ids[k], hs[k], zs[k], es[k], float3(nom[k]), float3(meas[k]))
         for k in range(n)
     ]
 

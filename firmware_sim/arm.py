@@ -14,7 +14,7 @@ import numpy as np
 
 from calibrate.arm import ArmModel
 from calibrate.ik import inverse_kinematics_deg
-from calibrate.kinematics import wrap_deg
+from calibrate.kinematics import float3, int3, wrap_deg
 from calibrate.station import StationConfig, plate_hole
 
 DEFAULT_POSE = ("E8", 0.0, "up")
@@ -53,17 +53,14 @@ class SimulatedArm:
         self._arm = ArmModel.of(p, station)
         self.pose = self._pose_from_angles(np.zeros(3))
 
-    def _pose_from_angles(self, angles_deg: np.ndarray, **where: object) -> ArmPose:
+    def _pose_from_angles(self, angles_deg: np.ndarray, hole: str | None = None,
+                          height_mm: float | None = None, elbow: str | None = None) -> ArmPose:
         a = wrap_deg(np.asarray(angles_deg, dtype=float).reshape(3))
         # truncated as the chip does: the true angle lies inside the bin the count names
         counts = self._arm.counts_of(a)
         tip = self._arm.tip_from_angles_m(a)
-        return ArmPose(
-            angles_deg=tuple(float(x) for x in a),
-            counts=tuple(int(c) for c in counts),
-            tip_m=tuple(float(x) for x in tip),
-            **where,
-        )
+        return ArmPose(angles_deg=float3(a), counts=int3(counts), tip_m=float3(tip),
+                       hole=hole, height_mm=height_mm, elbow=elbow)
 
     def set_joint_angles_deg(self, angles_deg: tuple[float, float, float]) -> ArmPose:
         """Put the joints at ``angles_deg`` (degrees, any range; wrapped)."""

@@ -16,13 +16,14 @@ import os
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from calibrate.errors import InputError, TransportError
+from calibrate.kinematics import float3
 from calibrate.station import StationConfig
 from daq.enc3.codec import Boot, BootReason, Info
 from firmware_sim.arm import DEFAULT_POSE, SimulatedArm
@@ -35,6 +36,9 @@ from firmware_sim.engine import (
 )
 from firmware_sim.faults import RATE_FAULTS, Fault, fault_from_name, fault_params
 from firmware_sim.wire import PtyLink
+
+if TYPE_CHECKING:  # pragma: no cover
+    from firmware_sim.control import ControlServer
 
 __all__ = ["TX_BUFFER_BYTES", "Fault", "SentSample", "SimulatedBoard"]
 
@@ -117,7 +121,7 @@ class SimulatedBoard(BoardEngine):
         self._link_arg = Path(link) if link is not None else None
         self._tmpdir: str | None = None
         self._control_path = Path(control) if control is not None else None
-        self._control = None
+        self._control: ControlServer | None = None
         self._boot_at_start = boot
         if not 0 <= int(first_seq) <= 0xFFFF:
             raise InputError(f"first_seq must be 0..65535, not {first_seq}")
@@ -329,7 +333,7 @@ class SimulatedBoard(BoardEngine):
         """Put the true arm's joints at ``angles_deg``; returns the wrapped angles (deg)."""
         try:
             with self._lock:
-                return np.array(self._arm.set_joint_angles_deg(tuple(angles_deg)).angles_deg)
+                return np.array(self._arm.set_joint_angles_deg(float3(angles_deg)).angles_deg)
         except (ValueError, TypeError) as err:
             raise InputError(str(err)) from err
 
@@ -346,7 +350,8 @@ class SimulatedBoard(BoardEngine):
 
     # ---------------------------------------------------------------- faults
 
-    def set_fault_rates(self, rates: dict[Fault | str, float], jitter_counts: int | None = None) -> None:
+    def set_fault_rates(self, rates: Mapping[Fault, float] | Mapping[str, float],
+                        jitter_counts: int | None = None) -> None:
         """Draw per-frame faults at random with these probabilities, replacing any set before.
 
         Parameters
@@ -406,7 +411,7 @@ class SimulatedBoard(BoardEngine):
         def job(now: float) -> None:
             try:
                 fn(now)
-            except BaseException as err:  # handed back to the caller below
+            except BaseException as err:  # noqa: BLE001 - handed back to the caller below
                 box["err"] = err
             finally:
                 done.set()

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from calibrate.errors import ArmcalError, InputError, TransportError
+from calibrate.kinematics import float3
 from firmware_sim.faults import parse_fault_rates
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -54,7 +55,7 @@ def handle_request(board: SimulatedBoard, request: Any) -> dict[str, Any]:
             deg = req.get("deg")
             if not isinstance(deg, list) or len(deg) != 3:
                 raise InputError('angles needs "deg": three numbers (degrees)')
-            angles = board.set_joint_angles_deg(tuple(float(x) for x in deg))
+            angles = board.set_joint_angles_deg(float3(deg))
             return {"ok": True, "angles_deg": angles.tolist(), "counts": list(board.counts),
                     "true_tip_m": board.true_tip_m.tolist()}
         if cmd == "fault":
@@ -147,31 +148,35 @@ class ControlServer:
                 if key.data == "wake":
                     return
                 if key.data == "listen":
+                    if self._listener is None:
+                        continue
                     try:
-                        conn, _addr = self._listener.accept()  # type: ignore[union-attr]
+                        conn, _addr = self._listener.accept()
                     except OSError:
                         continue
                     conn.setblocking(False)
                     buffers[conn] = bytearray()
                     self._sel.register(conn, selectors.EVENT_READ, "client")
                     continue
-                conn = key.fileobj  # type: ignore[assignment]
+                client = key.fileobj
+                if not isinstance(client, socket.socket):
+                    continue
                 try:
-                    chunk = conn.recv(4096)
+                    chunk = client.recv(4096)
                 except BlockingIOError:
                     continue
                 except OSError:
                     chunk = b""
-                buf = buffers[conn]
+                buf = buffers[client]
                 buf += chunk
                 while b"\n" in buf:
                     line, _, rest = bytes(buf).partition(b"\n")
                     buf[:] = rest
-                    self._reply(conn, line)
+                    self._reply(client, line)
                 if not chunk or len(buf) > MAX_LINE_BYTES:
-                    self._sel.unregister(conn)
-                    conn.close()
-                    del buffers[conn]
+                    self._sel.unregister(client)
+                    client.close()
+                    del buffers[client]
 
     def _reply(self, conn: socket.socket, line: bytes) -> None:
         if not line.strip():

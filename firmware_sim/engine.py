@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from calibrate.errors import ArmcalError
+from calibrate.kinematics import float3
 from daq.enc3.codec import (
     FLAG_OVERRUN,
     FLAG_STREAMED,
@@ -224,7 +225,7 @@ class BoardEngine:
         self._reset(BootReason.POWER_ON, now)
 
     def _t_us(self, t: float) -> int:
-        return (self._clock_start_us + int(round((t - self._boot_mono) * 1e6))) & 0xFFFFFFFF
+        return (self._clock_start_us + round((t - self._boot_mono) * 1e6)) & 0xFFFFFFFF
 
     # Randomness.  Whether each per-frame fault hits a frame is decided by one
     # fixed-size draw per latched sample (from ``_rng``) or per answer (from
@@ -284,7 +285,7 @@ class BoardEngine:
     def _latch(self, t: float, streamed: bool) -> None:
         """Latch the encoders at time ``t`` and queue the SAMPLE."""
         if self._motion is not None:  # the arm where it is at t, however late this thread runs
-            self._arm.set_joint_angles_deg(tuple(self._motion(t)))
+            self._arm.set_joint_angles_deg(float3(self._motion(t)))
         index = self._latch_index
         self._latch_index += 1
         hit = self._draws(self._rng, _SAMPLE_FAULTS)
@@ -319,7 +320,9 @@ class BoardEngine:
         self._seq = (self._seq + 1) & 0xFFFF
         frame = sample.encode()
         meta = SentSample(sample.seq, words, True, t_us, flags)
-        if flip:
+        if detail is None:  # no fault drawn
+            pass
+        elif flip:
             frame, meta.intact, meta.fault = corrupt.flip_bit(frame, detail), False, "bit_flip"
         elif drop:
             frame, meta.intact, meta.fault = corrupt.drop_byte(frame, detail), False, "drop_bytes"
@@ -382,7 +385,7 @@ class BoardEngine:
         while not self._stopping:
             try:
                 self._step()
-            except Exception as err:  # keep the board alive; the error is reported in stats
+            except Exception as err:  # noqa: BLE001 - the board stays alive; stats report the error
                 self._count("errors")
                 self.last_error = f"{type(err).__name__}: {err}"
                 time.sleep(0.05)
@@ -396,9 +399,12 @@ class BoardEngine:
             self._tick(now)
             timeout = self._timeout(now)
             master = self._pty.master if self._pty is not None else None
-            active = master is not None and self._stall_until is None
-            rfds = [self._wake_r] + ([master] if active else [])
-            wfds = [master] if active and self._blocked else []
+            rfds = [self._wake_r]
+            wfds: list[int] = []
+            if master is not None and self._stall_until is None:
+                rfds.append(master)
+                if self._blocked:
+                    wfds.append(master)
         readable, writable, _ = select.select(rfds, wfds, [], timeout)
         if self._wake_r in readable:
             try:

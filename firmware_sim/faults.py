@@ -8,14 +8,14 @@ Both use the board's seeded generator, so a run is reproducible.
 
 from __future__ import annotations
 
-from enum import Enum
+from enum import StrEnum
 from typing import Any
 
 from calibrate.errors import InputError
 from daq.enc3.codec import BootReason
 
 
-class Fault(str, Enum):
+class Fault(StrEnum):
     """Every fault the board can inject (values are the control-protocol names)."""
 
     BIT_FLIP = "bit_flip"

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from support import wait_for
 
+from calibrate.errors import ArmcalError
 from daq.service.daemon import Daemon
 from daq.service.ipc import DaemonClient
 from daq.settings import Settings
@@ -30,8 +31,8 @@ def sim_board(tmp_path: Path, seed: int = 1, **kw):
 
 
 def settings_for(tmp_path: Path, board: SimulatedBoard, **kw) -> Settings:
-    values = dict(db=tmp_path / "armcal.sqlite", socket=tmp_path / "run" / "armcal.sock",
-                  port=board.link, rate_hz=100, settle_timeout_s=5.0)
+    values = {"db": tmp_path / "armcal.sqlite", "socket": tmp_path / "run" / "armcal.sock",
+                  "port": board.link, "rate_hz": 100, "settle_timeout_s": 5.0}
     values.update(kw)
     return Settings(**values)
 
@@ -48,9 +49,10 @@ def running_daemon(settings: Settings, operator: str | None = "tester"):
 
 def latest_counts(client: DaemonClient):
     try:
-        return tuple(client.request("latest")["reading"]["counts"])
-    except Exception:
+        reading = client.request("latest")["reading"]
+    except ArmcalError:  # the daemon is not serving yet
         return None
+    return None if reading is None else tuple(reading["counts"])
 
 
 def move_to(board: SimulatedBoard, client: DaemonClient, hole: str, height_mm: float, elbow: str) -> tuple:
@@ -83,7 +85,7 @@ def wait_for_socket(proc: subprocess.Popen, socket_path: Path, timeout_s: float 
         try:
             with DaemonClient(socket_path, timeout_s=2.0) as c:
                 return c.greeting
-        except Exception:
+        except ArmcalError:  # not listening yet
             return None
 
     return wait_for(up, timeout_s, 0.1, what=f"armcal serve at {socket_path}")

@@ -54,7 +54,7 @@ def test_config_file_overrides_and_names_bad_field(tmp_path):
     assert load_settings(good).station.arm.a0_m == -0.512
     bad = tmp_path / "bad.toml"
     bad.write_text("[station.arm]\na0_m = 'long'\n")
-    with pytest.raises(ConfigError, match="station.arm.a0_m"):
+    with pytest.raises(ConfigError, match=r"station\.arm\.a0_m"):
         load_settings(bad)
     with pytest.raises(ConfigError, match="does not exist"):
         load_settings(tmp_path / "missing.toml")
@@ -114,7 +114,7 @@ def _project_imports(module: str) -> set[str]:
         spec = importlib.util.find_spec(name)
         if spec is None or not spec.origin or not spec.origin.endswith(".py"):
             continue
-        tree = ast.parse(open(spec.origin, encoding="utf-8").read())
+        tree = ast.parse(Path(spec.origin).read_text(encoding="utf-8"))
         for node in ast.walk(tree):
             if isinstance(node, ast.Import):
                 found = [a.name for a in node.names]
@@ -192,3 +192,4 @@ def test_each_part_of_the_tree_imports_only_the_parts_below_it():
                     if part is not None and part != me and part not in MAY_IMPORT[me]:
                         wrong.append(f"{path.relative_to(root)}:{node.lineno} ({me}) imports {target} ({part})")
     assert not wrong, "imports against the layering:\n" + "\n".join(wrong)
+

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import collections
 import errno
+import functools
 import os
 import queue
 import stat
@@ -222,7 +223,7 @@ class BoardDriver:
         self._thread = threading.Thread(target=self._run, name=f"enc3:{self.url}", daemon=True)
         self._thread.start()
         try:
-            info = self._call("IDENT", self._session.ident)
+            info = self._call("IDENT", self._session.ident).answer(Info)
             with self._lock:
                 self._session.accept_info(info)
         except BaseException:
@@ -262,7 +263,7 @@ class BoardDriver:
 
     def read_one(self) -> Reading:
         """One READ: the board latches its encoders now and answers one SAMPLE."""
-        return self._call("READ", self._session.read)
+        return self._call("READ", self._session.read).answer(Reading)
 
     def get(self, timeout_s: float | None = None) -> Reading | None:
         """The next streamed reading, or ``None`` after ``timeout_s``."""
@@ -305,8 +306,9 @@ class BoardDriver:
 
     # ---------------------------------------------------------------- commands
 
-    def _call(self, name: str, submit: Callable[[float], tuple[Command, Output]]) -> object:
-        """Submit a command to the session and wait for its answer (or its failure)."""
+    def _call(self, name: str, submit: Callable[[float], tuple[Command, Output]]) -> Command:
+        """Submit a command to the session and wait for its answer (or its failure):
+        the finished command, whose :meth:`~Command.answer` is the answer."""
         if self._thread is None:
             raise TransportError(f"driver for {self.url} is not open")
         done = threading.Event()
@@ -322,7 +324,7 @@ class BoardDriver:
             raise BoardTimeout(f"board at {self.url} did not answer {name}")
         if cmd.error is not None:
             raise cmd.error
-        return cmd.result
+        return cmd
 
     def _step(self, call: Callable[[], Output]) -> None:
         """Run one session call under the lock, write what it asks, then deliver."""
@@ -344,12 +346,11 @@ class BoardDriver:
 
     def _dispatch(self, out: Output) -> None:
         for item in out.items:
-            kind = type(item)
-            if kind is Reading:
+            if type(item) is Reading:
                 self._deliver(item)
-            elif kind is Event:
+            elif type(item) is Event:
                 self._emit(item.kind, **item.detail)
-            elif kind is Command:
+            elif type(item) is Command:
                 with self._lock:
                     done = self._waiters.pop(item, None)
                 if done is not None:
@@ -359,7 +360,7 @@ class BoardDriver:
         if self.on_sample is not None:
             try:
                 self.on_sample(r)
-            except Exception as err:  # a caller's bug must not stop the reading thread
+            except Exception as err:  # noqa: BLE001 - a caller's bug must not stop the reading thread
                 self._record("callback_error", {"error": repr(err)})
             return
         try:
@@ -379,7 +380,7 @@ class BoardDriver:
         if self.on_event is not None:
             try:
                 self.on_event(kind, detail)
-            except Exception as err:  # a caller's bug must not stop the reading thread
+            except Exception as err:  # noqa: BLE001 - a caller's bug must not stop the reading thread
                 self._record("callback_error", {"error": repr(err)})
 
     # ------------------------------------------------------------------- port
@@ -466,5 +467,5 @@ class BoardDriver:
             now = time.monotonic()
             utc = utc_now()
             if data:
-                self._step(lambda: session.feed(data, now, utc))
-            self._step(lambda: session.tick(now, utc))
+                self._step(functools.partial(session.feed, data, now, utc))
+            self._step(functools.partial(session.tick, now, utc))

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
 
 from calibrate.errors import BoardProtocolError, BoardTimeout
 from daq.enc3.codec import (
@@ -56,7 +56,7 @@ __all__ = ["QUIET_FLUSH_S", "Command", "Event", "Output", "Session"]
 QUIET_FLUSH_S = 0.2
 """No byte for this long: a partial frame held by the parser will never complete."""
 
-BOOT_REASON_NAMES = {
+BOOT_REASON_NAMES: dict[int, str] = {
     BootReason.POWER_ON: "power-on",
     BootReason.WATCHDOG: "watchdog",
     BootReason.BROWN_OUT: "brown-out",
@@ -71,11 +71,18 @@ class Event(NamedTuple):
     detail: dict
 
 
+Answer = Info | Ack | Reading
+"""What answers a command: INFO (IDENT), the ACK naming it (START, STOP), a SAMPLE (READ)."""
+
+_A = TypeVar("_A", Info, Ack, Reading)
+
+
 class Command:
     """One command waiting for its answer.
 
     ``result`` (the answering frame or :class:`Reading`) or ``error`` is set
-    when it is ``done``.  ``internal`` commands are the session's own (the
+    when it is ``done``; :meth:`answer` gives the result as the type expected.
+    ``internal`` commands are the session's own (the
     re-START after a BOOT, the IDENT after a reopen); they never appear in
     an :class:`Output`.
     """
@@ -105,8 +112,15 @@ class Command:
         self.internal = internal
         self.then = then
         self.done = False
-        self.result: object = None
+        self.result: Answer | None = None
         self.error: Exception | None = None
+
+    def answer(self, kind: type[_A]) -> _A:
+        """The result, checked to be a ``kind`` (the frame this command's rule matches)."""
+        if not isinstance(self.result, kind):
+            raise BoardProtocolError(
+                f"{self.name} was answered by {type(self.result).__name__}, not {kind.__name__}")
+        return self.result
 
     def __repr__(self) -> str:
         state = "done" if self.done else f"attempt {self.attempts}"
@@ -263,7 +277,7 @@ class Session:
         cmd.deadline = now + self.ack_timeout_s
         out.write += cmd.frame
 
-    def _finish(self, cmd: Command, out: Output, now: float, result: object = None,
+    def _finish(self, cmd: Command, out: Output, now: float, result: Answer | None = None,
                 error: Exception | None = None, run_then: bool = True) -> None:
         if cmd in self.pending:
             self.pending.remove(cmd)
@@ -278,23 +292,23 @@ class Session:
         if run_then and cmd.then is not None:
             cmd.then(cmd, now, out)
 
-    def _answer(self, frame: object, now: float, out: Output) -> bool:
+    def _answer(self, frame: Answer, now: float, out: Output) -> bool:
         """Give ``frame`` to the oldest command waiting for it.
 
         An ACK whose status is not OK answers whichever command it names
         (READ and IDENT included): BUSY leaves the command to be retried at
         its deadline, any other status fails it with BoardProtocolError.
         """
-        refused = isinstance(frame, Ack) and frame.status != AckStatus.OK
-        if refused:
-            cmd = next((c for c in self.pending if c.ftype == frame.cmd), None)
-        else:
+        if not isinstance(frame, Ack) or frame.status == AckStatus.OK:
             cmd = next((c for c in self.pending if c.matches(frame)), None)
+            if cmd is None:
+                return False
+            self._finish(cmd, out, now, result=frame)
+            return True
+        cmd = next((c for c in self.pending if c.ftype == frame.cmd), None)
         if cmd is None:
             return False
-        if not refused:
-            self._finish(cmd, out, now, result=frame)
-        elif frame.status == AckStatus.BUSY:
+        if frame.status == AckStatus.BUSY:
             self.stats.busy_answers += 1
         else:
             self._finish(cmd, out, now, error=BoardProtocolError(
@@ -426,19 +440,20 @@ class Session:
                 self._lose("no answer to IDENT after reopening", out)
             return
         try:
-            self.check_info(cmd.result)
+            info = cmd.answer(Info)
+            self.check_info(info)
         except BoardProtocolError as err:
             self._lose(str(err), out)
             return
-        if self.info is not None and cmd.result.serial != self.info.serial:
+        if self.info is not None and info.serial != self.info.serial:
             # another board (or another program) at the path: never read it as this one
-            why = (f"a different board answered at {self.port}: serial {cmd.result.serial!r}, "
+            why = (f"a different board answered at {self.port}: serial {info.serial!r}, "
                    f"expected {self.info.serial!r}; not reading it")
-            out.items.append(Event("wrong_board", {"port": self.port, "serial": cmd.result.serial,
+            out.items.append(Event("wrong_board", {"port": self.port, "serial": info.serial,
                                                    "expected": self.info.serial}))
             self._lose(why, out)
             return
-        self.info = cmd.result
+        self.info = info
         if self.want_stream:
             self._submit(Command(FrameType.START, Start(self.rate_hz).encode(),
                                  _acks(FrameType.START), internal=True,

@@ -147,7 +147,7 @@ class CaptureSession:
 
         try:
             width = get_app().output.get_size().columns
-        except Exception:
+        except Exception:  # noqa: BLE001 - no terminal size (no app, a pipe): the toolbar still draws
             width = 80
         return "\n".join(self.toolbar_lines(width))
 
@@ -174,8 +174,8 @@ class CaptureSession:
                         self.board_note = ""
                     elif event.get("event") == "board":
                         self.board_note = f"board {event.get('kind')}"
-            except Exception:  # noqa: BLE001 - the live view ages and says so, then subscribes again
-                pass
+            except (ArmcalError, OSError) as err:  # daemon gone or restarting: subscribe again
+                self.board_note = f"live view lost ({err})"
             finally:
                 stream.close()
             if not self.stop.is_set():
@@ -378,6 +378,11 @@ class CaptureSession:
     def _busy(self) -> bool:
         return self._capture is not None and self._capture.is_alive()
 
+    def _wait_capture(self) -> None:
+        """Wait for the capture thread to end (the daemon's settle timeout and a margin at most)."""
+        if self._capture is not None:
+            self._capture.join(timeout=self.settings.settle_timeout_s + 20.0)
+
     def cancel(self) -> None:
         """Ctrl-C during a capture: ask the daemon to cancel it."""
         if self._busy():
@@ -403,7 +408,7 @@ class CaptureSession:
             else:
                 event.app.current_buffer.reset()
 
-        session = PromptSession(
+        session: PromptSession[str] = PromptSession(
             history=InMemoryHistory(), completer=WordCompleter(words, ignore_case=True, match_middle=False),
             complete_while_typing=False, key_bindings=keys, bottom_toolbar=self._toolbar,
             refresh_interval=0.25,
@@ -423,26 +428,26 @@ class CaptureSession:
                 if self._busy():
                     if line.split()[0].lower() in ("quit", "exit", "q"):
                         self.cancel()
-                        self._capture.join(timeout=self.settings.settle_timeout_s + 20.0)
+                        self._wait_capture()
                         break
                     self.say("a capture is in progress: wait for it, or Ctrl-C to cancel it")
                     continue
                 words = line.split()
                 if words[0].lower() in ("quit", "exit", "q"):
                     break
-                if words[0].lower() in COMMANDS or words[0].lower() in ("?", "h", "status", "exit"):
-                    if words[0].lower() != "force":
-                        try:
-                            self.handle(line)
-                        except KeyboardInterrupt:
-                            self.say("interrupted")
-                        continue
+                first = words[0].lower()
+                if (first in COMMANDS or first in ("?", "h", "status", "exit")) and first != "force":
+                    try:
+                        self.handle(line)
+                    except KeyboardInterrupt:
+                        self.say("interrupted")
+                    continue
                 # a capture runs on its own thread: the prompt and the toolbar stay live, Ctrl-C cancels it
                 self._capture = threading.Thread(target=self.handle, args=(line,), name="armcal-capture", daemon=True)
                 self._capture.start()
             if self._busy():
                 self.cancel()
-                self._capture.join(timeout=self.settings.settle_timeout_s + 20.0)
+                self._wait_capture()
         self.out = terminal
         self.say("session ended")
         return 0

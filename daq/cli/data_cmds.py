@@ -253,20 +253,21 @@ def cmd_predict(args: argparse.Namespace) -> int:
     table = read_counts_csv(args.csv, enc.counts_per_turn)
     if args.nominal:
         params = nominal_vector(station)
-        cov = prior_covariance(station)
+        cov: np.ndarray | None = prior_covariance(station)
     else:
         with open_store(settings.db, create=False) as store:
             if args.calibration is not None:
                 cal = store.calibration(args.calibration)
             else:
-                cal = store.active_calibration()
-                if cal is None:
+                active = store.active_calibration()
+                if active is None:
                     raise InputError(
                         f"no active calibration in {settings.db}; run 'armcal calibrate' first "
                         "or pass --nominal for the nominal arm"
                     )
+                cal = active
         params = np.array(cal.values, dtype=float)
-        cov = cal.covariance
+        cov = cal.covariance  # None (not stored): quantisation alone
     arm = ArmModel.of(params, station)
     tips = arm.tip_m(table.counts)
     extra = list(XYZ_COLUMNS) + (list(U_COLUMNS) if args.uncertainty else [])

@@ -263,7 +263,12 @@ def decode_payload(ftype: int, payload: bytes) -> Frame:
         return Boot(payload[0])
     if ftype == FrameType.START:
         return Start(struct.unpack("<H", payload)[0])
-    return {FrameType.IDENT: Ident, FrameType.STOP: Stop, FrameType.READ: Read}[ftype]()
+    empty: dict[int, type[Ident | Stop | Read]] = {
+        FrameType.IDENT: Ident,
+        FrameType.STOP: Stop,
+        FrameType.READ: Read,
+    }
+    return empty[ftype]()
 
 
 def decode_frame(frame: bytes) -> Frame:

@@ -174,7 +174,7 @@ class LinkTracker:
             if s.flags & FLAG_OVERRUN:
                 stats.overruns += 1
             reasons = (ws[0][1], ws[1][1], ws[2][1])
-            valid = tuple(r is None for r in reasons)
+            valid = (reasons[0] is None, reasons[1] is None, reasons[2] is None)
             for r in reasons:
                 if r is not None:
                     stats.invalid_readings += 1

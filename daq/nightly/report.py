@@ -223,7 +223,7 @@ def plot_convergence(data: ReportData) -> bytes:
 
 def plot_plate_map(data: ReportData, station: StationConfig) -> bytes:
     """Captured holes on the plate, coloured by residual, with x-y residual arrows, per height."""
-    heights = sorted({h for h in data.heights_mm if h is not None}) or [None]
+    heights: list[float | None] = [*sorted({h for h in data.heights_mm if h is not None})] or [None]
     fig = Figure(figsize=(4.2 * len(heights) + 1.2, 5.6), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(heights), sharey=True))
     res = np.linalg.norm(data.errors_estimated_m, axis=1) * 1e3

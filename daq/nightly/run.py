@@ -49,6 +49,7 @@ from calibrate.station import StationConfig, target_problem
 from daq.nightly.promotion import (
     ActiveEvaluation,
     Outlier,
+    PromoteMode,
     PromotionPolicy,
     decide_promotion,
     find_outliers,
@@ -174,7 +175,7 @@ def calibrate_and_promote(
     param_set: str = "full",
     seed: int = 0,
     polish: bool = False,
-    promote: str = "auto",
+    promote: PromoteMode = "auto",
     robust: bool = False,
     exclude_outliers: bool = False,
     callback: Callable[[int, float], object] | None = None,
@@ -293,6 +294,8 @@ def calibrate_and_promote(
         elif skipped:
             verification = {"skipped": skipped}
         for o in excluded:
+            if o.pose_id is None:  # every stored pose has an id: find_outliers was given them
+                continue
             store.exclude_pose(o.pose_id, f"outlier in nightly calibration: residual {o.residual_m * 1e3:.1f} mm "
                                           f"(robust sigma {o.robust_sigma_m * 1e3:.2f} mm); mis-tagged?")
         cid = store.add_calibration(

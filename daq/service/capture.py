@@ -12,6 +12,7 @@ that are used here: ``counts``, ``words``, ``valid``, ``reasons``,
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
 from collections.abc import Iterable, Sequence
@@ -128,7 +129,7 @@ def stable_reading(
     first = max(i for i, r in enumerate(readings) if r.host_monotonic_s <= start)
     window = [r for r in readings[first:] if r.host_monotonic_s >= start]
     times = [r.host_monotonic_s for r in readings[first:]] + [now_s]
-    gap = max(b - a for a, b in zip(times, times[1:]))
+    gap = max(b - a for a, b in itertools.pairwise(times))
     if gap > max_gap_s:
         return None, f"the stream was interrupted for {gap:.2f} s inside the settle window"
     need = max(MIN_WINDOW_READINGS, int(min_readings))

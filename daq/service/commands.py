@@ -30,12 +30,12 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
 from calibrate.arm import ArmModel, reading_uncertainty_m, tip_uncertainty_radius_mm
-from calibrate.errors import CaptureRefused, InputError, StorageError
+from calibrate.errors import CaptureRefused, ConfigError, InputError, StorageError
 from calibrate.ik import elbow_of
 from calibrate.json_safe import json_safe
 from calibrate.params import nominal_vector
@@ -190,9 +190,14 @@ class StationService:
         """Open the board and start its stream (readings go to the window)."""
         factory = self._driver_factory
         if factory is None:
-            from daq.board.driver import BoardDriver as factory
+            from daq.board.driver import BoardDriver
+
+            factory = BoardDriver
+        port = self.settings.port
+        if not port:
+            raise ConfigError("no board port is configured")
         self.driver = factory(
-            self.settings.port, baud=self.settings.baud,
+            port, baud=self.settings.baud,
             rate_hz=self.settings.rate_hz, on_sample=self.on_reading, on_event=self.on_board_event,
         )
         self.driver.open()
@@ -214,7 +219,7 @@ class StationService:
             for step in steps:
                 try:
                     getattr(self.driver, step)()
-                except Exception as err:  # the board may already be gone
+                except Exception as err:  # noqa: BLE001 - logged; the store must still close after it
                     log.warning("board %s failed while stopping: %s", step, err)
             self.driver = None
         if self.store is not None:
@@ -378,11 +383,13 @@ class StationService:
         if sid is None:  # no session open (the last one was ended)
             return []
         poses = self._db().poses(session_id=sid, purpose=purpose)
-        return [(p.hole, p.height_mm, p.elbow) for p in poses if p.hole and p.elbow]
+        return [(p.hole, p.height_mm, p.elbow) for p in poses
+                if p.hole and p.height_mm is not None and p.elbow]
 
     def _station_taken(self) -> list[capture.Tag]:
         """Tags of every non-excluded pose of the station, all sessions."""
-        return [(p.hole, p.height_mm, p.elbow) for p in self._db().poses() if p.hole and p.elbow]
+        return [(p.hole, p.height_mm, p.elbow) for p in self._db().poses()
+                if p.hole and p.height_mm is not None and p.elbow]
 
     def _session_of(self, req: UndoRequest | ListRequest | PlanRequest | EndRequest) -> int:
         """The capture session a request names (``session_id``), else the current one.
@@ -479,7 +486,7 @@ class StationService:
             stable = self.wait_stable(timeout_s, cancel)
             params, model, tolerance_m = self.current_model(refresh=True)
             angles_model = self._angles_deg(params, stable.counts)
-            seen_elbow = str(elbow_of(angles_model))
+            seen_elbow: Literal["up", "down"] = "up" if elbow_of(angles_model) == "up" else "down"
             forced: list[str] = []
             if elbow is not None and elbow != seen_elbow:
                 msg = f"the arm is elbow {seen_elbow}, not elbow {elbow} as tagged"

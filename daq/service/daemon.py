@@ -649,7 +649,7 @@ class Daemon:
                 outcome = client.follow(outcome.rate_hz)
             elif isinstance(outcome, CancelPending):
                 outcome = client.cancel_pending()
-        except Exception as err:
+        except Exception as err:  # noqa: BLE001 - every failure is a reply; failed() logs bugs as bugs
             return self.failed(rid, req, client, err)
         return {"id": rid, "ok": True, "result": outcome}
 
@@ -658,7 +658,7 @@ class Daemon:
         """The reply to one request: ``run()``'s result, or its error (never raises)."""
         try:
             result = run()
-        except Exception as err:
+        except Exception as err:  # noqa: BLE001 - every failure is a reply; failed() logs bugs as bugs
             return self.failed(rid, req, client, err)
         return {"id": rid, "ok": True, "result": result}
 

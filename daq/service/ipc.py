@@ -41,7 +41,7 @@ import socket
 import threading
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 from calibrate import errors
 from calibrate.errors import (
@@ -130,7 +130,7 @@ class DaemonClient:
         self.timeout_s = timeout_s
         self.greeting: dict[str, Any] = {}
         self._sock: socket.socket | None = None
-        self._file = None
+        self._file: BinaryIO | None = None
         self._next_id = 1
         self._send_lock = threading.Lock()
         self._ignore: set[int] = set()  # ids of cancels whose replies the pending request skips

@@ -22,7 +22,7 @@ import hashlib
 import io
 import re
 import sys
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, TextIO
@@ -31,6 +31,7 @@ import numpy as np
 
 from calibrate.arm import ArmModel
 from calibrate.errors import InputError
+from calibrate.kinematics import float3
 from calibrate.station import PlateHole, StationConfig, plate_hole, target_problem
 from daq.numbers import parse_float, parse_int
 from daq.store.storage import PoseRecord
@@ -73,7 +74,7 @@ class _HashingReader(io.RawIOBase):
     def readable(self) -> bool:
         return True
 
-    def readinto(self, buffer) -> int:  # type: ignore[override]
+    def readinto(self, buffer) -> int:
         data = self.raw.read(len(buffer))
         n = len(data)
         buffer[:n] = data
@@ -327,7 +328,8 @@ class PoseCsv:
         angles = ArmModel.nominal(self.station).angles_deg(counts)
         self.rows += len(poses)
         return [
-            PoseRecord(**p, angle1_deg=float(a[0]), angle2_deg=float(a[1]), angle3_deg=float(a[2]))
+            PoseRecord.model_validate(
+                {**p, "angle1_deg": float(a[0]), "angle2_deg": float(a[1]), "angle3_deg": float(a[2])})
             for p, a in zip(poses, angles.tolist())
         ]
 
@@ -370,7 +372,7 @@ def _pose_from_row(
                     f"{height:g} mm ({', '.join(f'{t:g}' for t in xyz)})"
                 )
     elif xyz_given:
-        xyz = tuple(_number(row, c) for c in XYZ_COLUMNS)
+        xyz = float3(_number(row, c) for c in XYZ_COLUMNS)
         if has_tag and row.get("height_mm"):
             raise _RowError("height_mm is given without a hole")
         why = target_problem(station, xyz)
@@ -382,11 +384,11 @@ def _pose_from_row(
     elbow_text = row.get("elbow", "").lower()
     if elbow_text not in ("", "up", "down"):
         raise _RowError(f"elbow {row['elbow']!r} is neither 'up' nor 'down'")
-    return dict(
-        hole=hole, height_mm=height, x_m=xyz[0], y_m=xyz[1], z_m=xyz[2],
-        elbow=elbow_text or None, count1=counts[0], count2=counts[1], count3=counts[2],
-        note=row.get("note") or None,
-    )
+    return {
+        "hole": hole, "height_mm": height, "x_m": xyz[0], "y_m": xyz[1], "z_m": xyz[2],
+        "elbow": elbow_text or None, "count1": counts[0], "count2": counts[1], "count3": counts[2],
+        "note": row.get("note") or None,
+    }
 
 
 def read_counts_csv(path: str | Path, counts_per_turn: int) -> CountsTable:
@@ -402,7 +404,7 @@ def read_counts_csv(path: str | Path, counts_per_turn: int) -> CountsTable:
         header = [h.strip() for h in _header(stream, records)]
         keys = [h.lower() for h in header]
         _require(stream, keys, COUNT_COLUMNS)
-        if len(set(k for k in keys if k)) != len([k for k in keys if k]):
+        if len({k for k in keys if k}) != len([k for k in keys if k]):
             raise InputError(f"{stream.name} line 1: a column name appears twice in the header")
         rows: list[dict[str, str]] = []
         counts: list[list[int]] = []
@@ -420,7 +422,7 @@ def read_counts_csv(path: str | Path, counts_per_turn: int) -> CountsTable:
     return CountsTable(tuple(header), tuple(rows), np.array(counts, dtype=int).reshape(-1, 3))
 
 
-def write_csv(stream: TextIO, fieldnames: Sequence[str], rows: Iterable[dict[str, object]]) -> None:
+def write_csv(stream: TextIO, fieldnames: Sequence[str], rows: Iterable[Mapping[str, object]]) -> None:
     """Write rows as CSV with a header (``\\n`` line ends)."""
     writer = csv.DictWriter(stream, fieldnames=list(fieldnames), lineterminator="\n")
     writer.writeheader()

@@ -179,10 +179,10 @@ class StoredCalibration(_Row):
     @property
     def free(self) -> tuple[bool, ...] | None:
         """Which of the 15 parameters were free in the fit (older records: the identified ones)."""
-        params = self.report.get("parameters")
         ident = self.identified
         if ident is None:
             return None
+        params = self.report["parameters"]  # a dict of every parameter: ident says so
         return tuple(bool(params[n].get("free", i)) for n, i in zip(PARAM_NAMES, ident))
 
     @property

@@ -216,6 +216,13 @@ def open_store(path: str | Path, create: bool = True) -> Store:
     return Store(p, db, opened)
 
 
+def _rowid(cur: sqlite3.Cursor) -> int:
+    """The id of the row an INSERT just added (sqlite3 types it as optional)."""
+    rowid = cur.lastrowid
+    if rowid is None:
+        raise StorageError("the database did not report the id of the row just stored")
+    return rowid
+
 class Store:
     """A connection to the station's database; see the module docstring."""
 
@@ -251,7 +258,8 @@ class Store:
             raise DatabaseGone(f"{self.gone}: nothing stored")
 
     def _check_path(self) -> None:
-        if self.gone is None:
+        opened = self._opened
+        if self.gone is None and opened is not None:
             try:
                 now = os.stat(self.path)
             except FileNotFoundError:
@@ -260,7 +268,7 @@ class Store:
                 raise StorageError(f"database {self.path} cannot be checked: {err.strerror or err}: "
                                    "nothing stored") from err
             else:
-                if (now.st_dev, now.st_ino) != (self._opened.st_dev, self._opened.st_ino):
+                if (now.st_dev, now.st_ino) != (opened.st_dev, opened.st_ino):
                     self.gone = f"database {self.path} was replaced by another file while in use"
 
     def _release_wal(self) -> None:
@@ -356,7 +364,7 @@ class Store:
                 " VALUES (?, ?, ?, ?, ?, ?)",
                 (operator, started_utc or utc_now(), board_serial, firmware, station_json, source),
             )
-            return int(cur.lastrowid)
+            return _rowid(cur)
 
     def end_session(self, session_id: int, ended_utc: str | None = None) -> None:
         """Record the end of a session."""
@@ -386,7 +394,7 @@ class Store:
         if session_id is not None:
             values[POSE_COLUMNS.index("session_id")] = session_id
         cur = conn.execute(_INSERT_POSE, [*values, created_utc])
-        return int(cur.lastrowid)
+        return _rowid(cur)
 
     def add_pose(self, rec: PoseRecord) -> int:
         """Store one pose in its own transaction; it is on disk when this returns.
@@ -548,7 +556,7 @@ class Store:
     def add_calibration(
         self,
         report: dict[str, Any],
-        values: Sequence[float],
+        values: Iterable[float],
         pose_ids: Sequence[int],
         *,
         method: str,
@@ -602,7 +610,7 @@ class Store:
                     safe.get("sum_rms_estimated_m"), int(bool(activate)), reason, station_json,
                 ),
             )
-            cid = int(cur.lastrowid)
+            cid = _rowid(cur)
             if activate:
                 self.set_active(cid, reason=reason)
             return cid
@@ -673,7 +681,7 @@ class Store:
                 (utc_now(), calibration_id, source, int(safe.get("n_points") or 0),
                  length.get("e_max_mm"), art.get("l_max_mm"), int(bool(safe.get("passed"))), result_json),
             )
-            return int(cur.lastrowid)
+            return _rowid(cur)
 
     @staticmethod
     def _verification_row(r: dict[str, Any]) -> StoredVerification:

@@ -169,7 +169,7 @@ def test_tip_uncertainty_is_small_and_consistent(lm60, arm60):
 
 
 def test_robust_loss_resists_an_outlier(arm60):
-    true, counts, targets, _ = arm60
+    _true, counts, targets, _ = arm60
     spoiled = targets.copy()
     spoiled[5] += [0.0, 0.0, 0.015]  # tip seated on the wrong gauge block
     plain = run_calibration(counts, spoiled, STATION, holdout=False)

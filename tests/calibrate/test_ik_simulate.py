@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from calibrate.errors import InputError
 from calibrate.ik import elbow_of, inverse_kinematics_deg
@@ -103,10 +105,6 @@ def test_jitter_moves_readings():
     c1, _ = simulate_poses(PERTURBED, STATION, plan, np.random.default_rng(5), jitter_counts=2.0)
     assert np.any(c0 != c1)
     assert np.max(np.abs(c0 - c1)) < 20
-
-
-from hypothesis import given, settings  # noqa: E402
-from hypothesis import strategies as st
 
 
 @settings(max_examples=40, deadline=None)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import numpy as np
@@ -24,7 +25,7 @@ def test_from_an_empty_station_the_plan_lowers_the_worst_uncertainty_pose_by_pos
     plan = plan_poses(STATION, NOMINAL, np.zeros((0, 3)), (), n=6, candidates=CAND)
     assert len(plan.poses) == 6 and np.isfinite(plan.current_max_u_mm) and plan.n_taken == 0
     u = [plan.current_max_u_mm] + [p.predicted_max_u_mm for p in plan.poses]
-    assert all(b < a for a, b in zip(u, u[1:]))  # every pose helps
+    assert all(b < a for a, b in itertools.pairwise(u))  # every pose helps
     tags = [(p.hole, p.height_mm, p.elbow) for p in plan.poses]
     assert len(set(tags)) == len(tags)
     assert {e for _, _, e in tags} == {"up", "down"} and len({h for _, h, _ in tags}) >= 2

@@ -99,7 +99,7 @@ def test_measured_positions_are_the_models_tips_and_the_nominal_arm_fails_on_a_p
     true = perturbed_arm(STATION, np.random.default_rng(3))
     plan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(STATION)]
     counts, targets = simulate_poses(true, STATION, plan, np.random.default_rng(0))
-    kw = dict(holes=[p[0] for p in plan], heights_mm=[p[1] for p in plan], elbows=[p[2] for p in plan])
+    kw = {"holes": [p[0] for p in plan], "heights_mm": [p[1] for p in plan], "elbows": [p[2] for p in plan]}
     default = VerificationConfig()
     # the true arm measures every hole to within the 10-bit quantisation: passes
     exact = verify_model(true, counts, targets, STATION, default, **kw)

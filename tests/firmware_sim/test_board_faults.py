@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import time
 
@@ -280,7 +281,7 @@ def test_a_host_that_stops_reading_makes_the_board_overrun(board, client):
     samples = client.samples()
     assert board.stats.get("internal_drops", 0) > 0
     assert delivered(client) == intact(board)
-    for a, s in zip(samples, samples[1:]):
+    for a, s in itertools.pairwise(samples):
         assert ((s.seq - a.seq) % 65536 != 1) == s.overrun
 
 
@@ -304,7 +305,7 @@ def test_random_overruns_always_carry_the_flag(board, client):
     samples = client.samples()
     assert board.stats.get("overrun_random", 0) > 0
     assert sum(s.overrun for s in samples) == board.stats["overrun_random"]
-    for a, s in zip(samples, samples[1:]):
+    for a, s in itertools.pairwise(samples):
         assert ((s.seq - a.seq) % 65536 != 1) == s.overrun
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import struct
 import time
@@ -67,7 +68,7 @@ def test_start_acks_then_streams_at_the_rate_asked(board, client):
     assert all(s.streamed and not s.overrun for s in samples)
     seqs = [s.seq for s in samples]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
-    gaps = {b.t_us - a.t_us for a, b in zip(samples, samples[1:])}
+    gaps = {b.t_us - a.t_us for a, b in itertools.pairwise(samples)}
     # the board latches on its own schedule: 5000 us apart, to the microsecond
     # (unless the host machine held the board's thread up past its re-base limit)
     if not board.stats.get("schedule_resyncs"):
@@ -139,9 +140,9 @@ def test_seq_wraps_and_the_clock_wraps():
             assert seqs == [65533, 65534, 65535, 0, 1, 2]
             t = [s.t_us for s in samples]
             assert t[0] > 2**32 - 20_000 - 1
-            assert any(b_ < a for a, b_ in zip(t, t[1:])), "the clock never wrapped"
+            assert any(b_ < a for a, b_ in itertools.pairwise(t)), "the clock never wrapped"
             if not b.stats.get("schedule_resyncs"):
-                assert all((b_ - a) % 2**32 in (1999, 2000, 2001) for a, b_ in zip(t, t[1:]))
+                assert all((b_ - a) % 2**32 in (1999, 2000, 2001) for a, b_ in itertools.pairwise(t))
         finally:
             c.close()
 
@@ -169,7 +170,7 @@ def test_more_than_the_link_carries_overruns():
             samples = c.samples()
             assert sum(s.overrun for s in samples) > 10
             # every seq gap is the board's own drop: the sample after it says OVERRUN
-            for a, s in zip(samples, samples[1:]):
+            for a, s in itertools.pairwise(samples):
                 assert ((s.seq - a.seq) % 65536 != 1) == s.overrun
             assert b.stats["internal_drops"] > 10
         finally:

@@ -136,7 +136,7 @@ def test_cli_sim_runs_until_sigterm_and_cleans_up(tmp_path):
         assert st["baud"] == 230400 and st["max_rate_hz"] == 1280 and st["rates"] == {"garbage": 0.1}
     finally:
         proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=20)
+        _out, err = proc.communicate(timeout=20)
     assert proc.returncode == 0, err
     assert not os.path.lexists(link) and not os.path.exists(ctl)
 

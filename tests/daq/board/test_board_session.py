@@ -45,7 +45,7 @@ def ack(ftype: FrameType, status: int = AckStatus.OK) -> bytes:
 
 
 def new_session(**kw) -> Session:
-    args = dict(rate_hz=200, ack_timeout_s=ACK_S, retries=RETRIES, stall_timeout_s=STALL_S)
+    args = {"rate_hz": 200, "ack_timeout_s": ACK_S, "retries": RETRIES, "stall_timeout_s": STALL_S}
     args.update(kw)
     return Session("/dev/fake", **args)
 

@@ -128,7 +128,7 @@ def pty_peer(request):
 
 @pytest.mark.timeout(20)
 def test_handshake_stream_read_and_stop(pty_peer):
-    path, peer = pty_peer()
+    path, _peer = pty_peer()
     with BoardDriver(path, rate_hz=200) as drv:
         assert drv.info.serial == "PEER0001" and drv.info.max_rate_hz == 500
         drv.start()
@@ -220,7 +220,7 @@ def test_silent_port_times_out_within_seconds():
 @pytest.mark.timeout(20)
 def test_missing_port_names_it(tmp_path):
     path = str(tmp_path / "ttyNOPE")
-    with pytest.raises(TransportError, match="no such port .*ttyNOPE"):
+    with pytest.raises(TransportError, match=r"no such port .*ttyNOPE"):
         BoardDriver(path).open()
 
 

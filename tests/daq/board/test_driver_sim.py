@@ -33,7 +33,7 @@ class Run:
         self.board = SimulatedBoard(seed=7, **(board_kw or {})).start()
         self.readings = []
         self.events = []
-        kw = dict(rate_hz=RATE_HZ, ack_timeout_s=0.3, retries=3, stall_timeout_s=1.0)
+        kw = {"rate_hz": RATE_HZ, "ack_timeout_s": 0.3, "retries": 3, "stall_timeout_s": 1.0}
         kw.update(drv_kw)
         self.drv = BoardDriver(
             self.board.link, baud=self.board.baud,

@@ -145,7 +145,7 @@ def test_a_bad_row_imports_nothing(tmp_path, capsys, body, line, fragment):
 def test_empty_file_is_refused(tmp_path, capsys, body, fragment):
     path = tmp_path / "empty.csv"
     path.write_text(body)
-    rc, out, err = _run(capsys, "import", "--db", tmp_path / "db.sqlite", path)
+    rc, _out, err = _run(capsys, "import", "--db", tmp_path / "db.sqlite", path)
     assert rc == 2 and fragment in _one_line(err)
     assert not (tmp_path / "db.sqlite").exists()
 
@@ -208,7 +208,7 @@ def test_predict_nominal_needs_no_database(tmp_path, capsys, sim):
 
 
 def test_predict_uncertainty_nominal_is_the_prior_and_covers_the_real_error(tmp_path, capsys, sim):
-    true, _, counts, targets = sim
+    _true, _, counts, targets = sim
     path = _counts_csv(tmp_path / "c.csv", counts, extra_xyz=targets)
     rc, out, err = _run(capsys, "predict", "--nominal", "--uncertainty", "--csv", path)
     assert rc == 0 and err == ""
@@ -558,7 +558,7 @@ def test_a_target_off_the_plate_or_out_of_reach_is_refused(tmp_path, capsys, xyz
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("bad", [(1e308, 0.0, 0.0), (float("inf"), 0.0, 0.0), (-300.0, -140.0, 40.0)])
 def test_calibrate_refuses_absurd_stored_targets_in_one_line(tmp_path, sim, bad):
-    _, plan, counts, targets = sim
+    _, _plan, counts, targets = sim
     db = tmp_path / "db.sqlite"
     with open_store(db) as s:  # a database written before targets were checked on import
         for c, t in zip(counts, targets):

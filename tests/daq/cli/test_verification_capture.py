@@ -40,7 +40,7 @@ def test_capture_verify_stores_verification_poses_and_may_repeat_a_location(tmp_
 def test_the_session_verify_mode_and_plan(tmp_path):
     with sim_board(tmp_path) as board:
         settings = settings_for(tmp_path, board)
-        with running_daemon(settings, operator=None) as daemon, DaemonClient(settings.socket) as client:
+        with running_daemon(settings, operator=None), DaemonClient(settings.socket) as client:
             move_to(board, client, "A1", 0, "up")
             term = Terminal("--socket", str(settings.socket), "--operator", "pat")
             try:

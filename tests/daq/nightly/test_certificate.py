@@ -58,7 +58,7 @@ def _report(path, cid, out, capsys):
 
 @pytest.mark.timeout(180)
 def test_the_certificate_has_every_section(station_db, tmp_path, capsys):
-    path, first, second, victim, _ = station_db
+    path, first, second, _victim, _ = station_db
     page = _report(path, second, tmp_path / "r", capsys)
     text = re.sub(r"<[^>]+>", " ", page)
     text = re.sub(r"\s+", " ", text)

@@ -78,7 +78,7 @@ def outcomes():
 
 def test_never_promotes_a_calibration_that_predicts_the_volume_worse(outcomes):
     promoted_count = 0
-    for seed, name, rep, new_err, decisions in outcomes:
+    for seed, name, _rep, new_err, decisions in outcomes:
         for label, promoted, reason, active_err in decisions:
             if promoted:
                 promoted_count += 1
@@ -88,8 +88,8 @@ def test_never_promotes_a_calibration_that_predicts_the_volume_worse(outcomes):
 
 def test_uncovered_sessions_say_what_to_capture(outcomes):
     seen = set()
-    for _, name, rep, _, decisions in outcomes:
-        for label, promoted, reason, _ in decisions:
+    for _, name, _rep, _, decisions in outcomes:
+        for _label, promoted, reason, _ in decisions:
             if not promoted and "working volume" in reason:
                 seen.add(name)
                 if name == "height 0":
@@ -106,6 +106,6 @@ def test_no_fit_claims_a_gain_it_did_not_make(outcomes):
         nominal_err = decisions[0][3]
         if rep.sum_improvement_pct > 0 and not rep.implausible:
             assert new_err < nominal_err, (seed, name, rep.sum_improvement_pct, new_err, nominal_err)
-        for label, promoted, reason, active_err in decisions:
+        for label, _promoted, reason, active_err in decisions:
             if "beats" in reason:
                 assert new_err < active_err, (seed, name, label, reason)

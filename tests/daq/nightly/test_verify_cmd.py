@@ -65,7 +65,7 @@ def test_migration_makes_every_earlier_pose_a_calibration_pose(tmp_path):
         (pose,) = store.poses(purpose=None)
         assert pose.purpose == "calibration"
         assert store.poses() == [pose] and store.poses(purpose="verification") == []
-        with pytest.raises(Exception):
+        with pytest.raises(sqlite3.IntegrityError):
             store.db.conn.execute("UPDATE poses SET purpose = 'other'")
 
 
@@ -145,6 +145,7 @@ def test_measured_positions_are_what_predict_gives(db, tmp_path, capsys):
         for p in points:
             w.writerow([p["pose_id"], *poses[p["pose_id"]].counts])
     code, out, _ = _run(["predict", "--db", db, "--csv", counts_csv], capsys)
+    assert code == 0
     rows = list(csv.DictReader(out.splitlines()))
     for p, row in zip(points, rows):
         assert int(row["pose_id"]) == p["pose_id"]
@@ -202,7 +203,9 @@ def test_nightly_verifies_both_and_blocks_a_candidate_worse_on_verification(db, 
         assert "worse than active calibration 1 on the verification points" in second.reason, second.reason
         assert store.active_calibration().id == first.calibration_id
     code, out, _ = _run(["calibrations", "--db", db, "--json"], capsys)
+    assert code == 0
     rows = json.loads(out)
     assert rows[0]["last_verification"]["passed"] is True and rows[1]["last_verification"] is not None
     code, out, _ = _run(["calibrations", "--db", db], capsys)
+    assert code == 0
     assert "last verification" in out and "E " in out and "nominal arm, last verification" in out

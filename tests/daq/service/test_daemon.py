@@ -464,7 +464,7 @@ def test_stopping_during_a_capture_stores_nothing_half_done(tmp_path):
                 try:
                     with DaemonClient(settings.socket) as client:
                         client.request("capture", timeout_s=30, hole="C7", height_mm=40, settle_timeout_s=20)
-                except Exception as err:
+                except Exception as err:  # noqa: BLE001 - the daemon closes under it: asserted below
                     outcome.append(err)
 
             worker = threading.Thread(target=capture)

@@ -232,9 +232,9 @@ def test_names_with_escapes_are_shown_escaped_in_status_and_the_journal(tmp_path
         settings = settings_for(tmp_path, board)
         with serve_process(settings, "--operator", ESCAPES) as proc:
             wait_for_socket(proc, settings.socket)
-            with DaemonClient(settings.socket) as client:
-                with pytest.raises(InputError, match="field 'operator'.* at most 64 characters"):
-                    client.request("session", operator="x" * 100_000)
+            with DaemonClient(settings.socket) as client, \
+                    pytest.raises(InputError, match=r"field 'operator'.* at most 64 characters"):
+                client.request("session", operator="x" * 100_000)
             status = armcal("status", "--socket", str(settings.socket))
             assert status.returncode == 0
             assert "\x1b" not in status.stdout and "\r" not in status.stdout

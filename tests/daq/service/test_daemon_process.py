@@ -11,12 +11,13 @@ import subprocess
 import threading
 import time
 from contextlib import contextmanager
+from pathlib import Path
 
 import pytest
 from daemon_support import ARMCAL, move_to, serve_process, settings_for, sim_board, wait_for_socket
 from support import REPO, wait_for
 
-from calibrate.errors import CaptureRefused
+from calibrate.errors import ArmcalError, CaptureRefused
 from daq.service.ipc import DaemonClient
 from daq.store.storage import open_store
 
@@ -110,7 +111,7 @@ def inet_sockets_of(pid: int) -> list[str]:
     found = []
     for table in ("tcp", "tcp6", "udp", "udp6"):
         try:
-            lines = open(f"/proc/{pid}/net/{table}").read().splitlines()[1:]
+            lines = Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]
         except OSError:
             continue
         found += [f"{table}: {line.strip()}" for line in lines if line.split()[9] in inodes]
@@ -158,7 +159,7 @@ def test_kill_9_mid_session_keeps_every_committed_pose_and_no_partial_one(tmp_pa
                         in_flight.clear()
             except (CaptureRefused, AssertionError) as err:
                 failures.append(err)
-            except Exception:
+            except (ArmcalError, OSError):
                 pass  # the daemon was killed under us: expected
 
         with serve_process(settings) as proc:

@@ -231,7 +231,7 @@ def test_concurrent_first_opens_apply_the_schema_once(tmp_path):
             s = open_store(path)
             results.append(s.pose_count())
             s.close()
-        except Exception as err:  # reported below
+        except Exception as err:  # noqa: BLE001 - reported below
             errors.append(err)
 
     threads = [threading.Thread(target=opener) for _ in range(4)]

@@ -102,7 +102,7 @@ def _record(name: str, title: str, script, baud: int = 230400, rate_hz: int = 50
             pump(0.3)
         finally:
             ser.close()
-        sent = [s for s in board.sent]
+        sent = list(board.sent)
         stats = board.stats
     intact = [s.seq for s in sent if s.intact]
     lost = sum(1 for s in sent if not s.intact)
