@@ -35,7 +35,7 @@ from typing import Any, TextIO
 
 from calibrate.errors import ArmcalError, CaptureRefused, TransportError
 from calibrate.station import all_holes
-from daq.cli.daemon_cmds import describe_pose
+from daq.cli.pose_text import describe_pose
 from daq.display import shown
 from daq.service.capture import parse_tag
 from daq.service.ipc import DaemonClient

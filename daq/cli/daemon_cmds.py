@@ -14,6 +14,7 @@ from typing import Any
 
 from calibrate.errors import CaptureRefused, InputError
 from calibrate.readiness import calibration_readiness
+from daq.cli.pose_text import describe_pose
 from daq.display import shown
 from daq.numbers import float_arg, int_arg
 from daq.service.ipc import DaemonClient
@@ -101,25 +102,6 @@ def port_missing(port: str | None) -> str | None:
         return (f"the board's port {port} does not exist: plug the board in (or fix 'port'; 'armcal ports' "
                 f"lists the boards), then start the daemon again")
     return None
-
-
-def describe_pose(result: dict[str, Any]) -> str:
-    """One line for a stored pose."""
-    p = result["pose"]
-    counts = " ".join(str(p[f"count{i}"]) for i in (1, 2, 3))
-    forced = " FORCED" if p.get("forced") else ""
-    if p.get("purpose") == "verification":
-        forced += " (verification)"
-    possible = calibration_readiness(result["pose_count"]).summary()
-    stored = f"{result['pose_count']} stored, {possible}"
-    if p.get("purpose") == "verification":
-        stored = f"{result.get('verification_count')} verification poses stored ({result['pose_count']} for calibration)"
-    return (
-        f"stored pose {p['id']}{forced}: {shown(p['hole'])} at {p['height_mm']:g} mm, elbow {p['elbow']} "
-        f"(counts {counts}; {p['window_n']} readings, spread {p['window_spread_counts']} count; "
-        f"tip {result['distance_mm']:.1f} mm from the hole, {result['model']} model); "
-        f"{result['session_poses']} in this session, {stored}"
-    )
 
 
 def cmd_capture(args: argparse.Namespace) -> int:
