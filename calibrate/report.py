@@ -51,7 +51,8 @@ class CalibrationReport:
     and columns of ``covariance`` are zero for parameters that were fixed or
     not identified.  ``elapsed_s`` is the wall time of the fit itself
     (without identifiability analysis or cross-validation).  ``final_cost``
-    is Eq. 3 in mm^2 over the fitted poses.
+    is the fit's cost over the fitted poses, in ``final_cost_unit``: ``mm^2``
+    for the paper's Eq. 3, ``chi^2`` (dimensionless) for the weighted fit.
     """
 
     method: str

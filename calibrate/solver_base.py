@@ -35,10 +35,11 @@ class SolverResult:
     x : ndarray (k,)
         Best point, scaled units (deg, mm).
     cost : float
-        Eq. 3 cost at ``x``, mm^2.
+        The problem's cost at ``x``: Eq. 3 in mm^2 for an unweighted problem,
+        chi^2 (dimensionless) for a weighted one (``Problem.weights``).
     history : ndarray
         Best cost so far after each iteration (for ``lm``: after each
-        residual evaluation), mm^2.
+        residual evaluation), in the unit of ``cost``.
     evaluations : int
         Cost evaluations (one per particle per iteration; for ``lm``
         residual plus Jacobian evaluations).

@@ -69,7 +69,7 @@ def report_histories(store: Store, cal: StoredCalibration, poses: list, station,
     poses : list of StoredPose
         ``cal``'s poses.
     station : StationConfig
-    fitted : dict of method -> history (mm²), optional
+    fitted : dict of method -> history (best cost per iteration, in the fit's cost unit), optional
         Runs just made on the same poses (``armcal demo``'s comparison).
     fit_missing : bool
         Fit each method that has neither a stored run on the same poses nor

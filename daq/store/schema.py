@@ -205,7 +205,7 @@ class StoredCalibration(_Row):
 
     @property
     def history(self) -> tuple[float, ...]:
-        """The fit's best cost per iteration (mm^2), empty when not kept."""
+        """The fit's best cost per iteration (in :attr:`final_cost_unit`), empty when not kept."""
         return tuple(float(v) for v in (self.report.get("history") or ()) if v is not None)
 
     @property
