@@ -1,13 +1,24 @@
 """Files written whole or not at all, and never over the station's database.
 
 :func:`write_atomic` is the one way armcal writes a file it produces (an
-export, the report's page and plots).  It refuses to write over a SQLite
-database (a file that starts with the SQLite header) or over any of the
-``protect`` files (the configured database, compared by device and inode, so
-a symlink or a hard link to it is caught too, and its ``-wal``, ``-shm`` and
-``-journal`` companions).  A file it replaces keeps its permission bits (a
-0600 file stays 0600); a symlink given as the path is written through, so
-the link stays and the file it points to is replaced.
+export, the report's page and plots).  It refuses to write
+
+- over a SQLite database or one of the files SQLite keeps beside one: a file
+  that starts with the SQLite or write-ahead-log header, or whose name ends in
+  ``-wal``, ``-shm`` or ``-journal`` beside a SQLite database;
+- over any of the ``protect`` files (the configured database, compared by
+  device and inode, so a symlink or a hard link to it is caught too, and its
+  ``-wal``, ``-shm`` and ``-journal`` companions);
+- over anything but a regular file (a device node such as ``/dev/full``, a
+  FIFO, a socket, a folder);
+- through a symbolic link in the last component of the path (a link planted
+  where the file will be would redirect the write to a file of the link
+  owner's choosing);
+- into a folder that users other than its owner may write to, unless the
+  folder has the sticky bit (``/tmp``): anyone there could swap the file
+  between the check and the rename.
+
+A file it replaces keeps its permission bits (a 0600 file stays 0600).
 """
 
 from __future__ import annotations
@@ -26,13 +37,25 @@ SQLITE_MAGIC = b"SQLite format 3\x00"
 COMPANIONS = ("", "-wal", "-shm", "-journal")
 """Suffixes of the files SQLite keeps next to a database."""
 
+WAL_MAGICS = (b"\x37\x7f\x06\x82", b"\x37\x7f\x06\x83")
+"""The first 4 bytes of a SQLite write-ahead log (either byte order of its checksums)."""
+
 
 def _same_file(a: os.stat_result, b: os.stat_result) -> bool:
     return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
 
 
+def _is_regular(path: str | Path) -> bool:
+    try:
+        return stat.S_ISREG(os.stat(path).st_mode)
+    except OSError:
+        return False
+
+
 def is_sqlite_file(path: str | Path) -> bool:
     """Whether ``path`` (followed through symlinks) is a file starting with the SQLite header."""
+    if not _is_regular(path):  # never open a FIFO or a device to look
+        return False
     try:
         with open(path, "rb") as fh:
             return fh.read(len(SQLITE_MAGIC)) == SQLITE_MAGIC
@@ -40,14 +63,56 @@ def is_sqlite_file(path: str | Path) -> bool:
         return False
 
 
+def sqlite_sidecar_of(path: str | Path) -> Path | None:
+    """The database ``path`` belongs to when it is a file SQLite keeps beside one, else None.
+
+    By content (a write-ahead log's header) or by name (``NAME-wal``,
+    ``NAME-shm`` or ``NAME-journal`` next to a SQLite database ``NAME``).
+    """
+    path = Path(path)
+    try:
+        if not _is_regular(path):
+            raise FileNotFoundError(path)
+        with open(path, "rb") as fh:
+            if fh.read(4) in WAL_MAGICS:
+                return path.with_name(path.name.rsplit("-", 1)[0]) if "-" in path.name else path
+    except OSError:
+        pass
+    for suffix in COMPANIONS[1:]:
+        if path.name.endswith(suffix) and len(path.name) > len(suffix):
+            base = path.with_name(path.name[: -len(suffix)])
+            if is_sqlite_file(base):
+                return base
+    return None
+
+
+def _folder_problem(folder: Path) -> str | None:
+    """Why writing into ``folder`` is unsafe, or None."""
+    try:
+        st = os.stat(folder)
+    except OSError:
+        return None  # it does not exist yet: it is made with the process's umask
+    if not stat.S_ISDIR(st.st_mode):
+        return None
+    writable_by_others = st.st_mode & (stat.S_IWGRP | stat.S_IWOTH)
+    if writable_by_others and not st.st_mode & stat.S_ISVTX and st.st_uid != os.getuid():
+        return (f"its folder {folder} may be written by other users (mode {stat.S_IMODE(st.st_mode):04o}, "
+                f"owner uid {st.st_uid}) and has no sticky bit, so the file could be swapped under the write")
+    if st.st_mode & stat.S_IWOTH and not st.st_mode & stat.S_ISVTX:
+        return (f"its folder {folder} may be written by every user (mode {stat.S_IMODE(st.st_mode):04o}) "
+                "and has no sticky bit, so the file could be swapped under the write")
+    return None
+
+
 def check_writable(path: str | Path, protect: Iterable[str | Path] = ()) -> None:
-    """Refuse a target that is a SQLite database or one of the ``protect`` files.
+    """Refuse a target :func:`write_atomic` must not write (see the module docstring).
 
     Raises
     ------
     InputError
-        ``path`` is (or links to) a SQLite file, a protected file, or one of
-        the files SQLite keeps next to a protected database.
+        ``path`` is (or links to) a SQLite file or one of its companions, a
+        protected file, not a regular file, a symbolic link, or in a folder
+        others may write to.
     """
     path = Path(path)
     try:
@@ -72,6 +137,25 @@ def check_writable(path: str | Path, protect: Iterable[str | Path] = ()) -> None
                 )
     if target is not None and stat.S_ISREG(target.st_mode) and is_sqlite_file(path):
         raise InputError(f"refusing to write over {path}: it is a SQLite database; choose another file")
+    try:
+        link = os.lstat(path)
+    except OSError:
+        link = None
+    if link is not None and stat.S_ISLNK(link.st_mode):
+        raise InputError(f"refusing to write through {path}: it is a symbolic link (to "
+                         f"{os.readlink(path)}); give the file itself")
+    if target is not None and not stat.S_ISREG(target.st_mode):
+        kind = ("a folder" if stat.S_ISDIR(target.st_mode) else "a device" if stat.S_ISCHR(target.st_mode)
+                or stat.S_ISBLK(target.st_mode) else "a FIFO" if stat.S_ISFIFO(target.st_mode)
+                else "a socket" if stat.S_ISSOCK(target.st_mode) else "not a regular file")
+        raise InputError(f"refusing to write over {path}: it is {kind}, not a regular file; choose a file")
+    owner = sqlite_sidecar_of(path)
+    if owner is not None:
+        raise InputError(f"refusing to write over {path}: it is a file SQLite keeps beside the database "
+                         f"{owner}; choose another file")
+    problem = _folder_problem(path.parent if str(path.parent) else Path("."))
+    if problem:
+        raise InputError(f"refusing to write {path}: {problem}; choose a folder only you may write to")
 
 
 def write_atomic(path: str | Path, data: bytes | str, mode: int = 0o644,
@@ -85,7 +169,7 @@ def write_atomic(path: str | Path, data: bytes | str, mode: int = 0o644,
     Parameters
     ----------
     path : str or Path
-        Where to write; a symlink is followed (the link is kept).
+        Where to write (a symbolic link there is refused).
     data : bytes or str
         The content (str is written as UTF-8).
     mode : int
@@ -107,7 +191,7 @@ def write_atomic(path: str | Path, data: bytes | str, mode: int = 0o644,
     path = Path(path)
     protect = list(protect)
     check_writable(path, protect)
-    real = Path(os.path.realpath(path)) if path.is_symlink() else path
+    real = path
     payload = data.encode("utf-8") if isinstance(data, str) else data
     try:
         real.parent.mkdir(parents=True, exist_ok=True)

@@ -297,10 +297,11 @@ def test_export_and_report_never_write_over_a_database_and_keep_a_replaced_file_
     code, _, err = _run(["export", "--db", db, "--out", kept], capsys)
     assert code == 0, err
     assert stat.S_IMODE(kept.stat().st_mode) == 0o600 and read_export(kept.read_text())
-    (tmp_path / "cal-link.json").symlink_to(kept)
+    (tmp_path / "cal-link.json").symlink_to(kept)  # a link planted where the file goes is never followed
+    before = kept.read_bytes()
     code, _, err = _run(["export", "--db", db, "--format", "csv", "--out", tmp_path / "cal-link.json"], capsys)
-    assert code == 0, err
-    assert (tmp_path / "cal-link.json").is_symlink() and kept.read_text().startswith("name,unit")
+    assert code == 2 and "it is a symbolic link" in err and len(err.strip().splitlines()) == 1, err
+    assert (tmp_path / "cal-link.json").is_symlink() and kept.read_bytes() == before
     assert stat.S_IMODE(kept.stat().st_mode) == 0o600
 
     report = tmp_path / "report"
