@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import sqlite3
 import sys
 import typing
 from collections.abc import Sequence
@@ -66,6 +67,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ArmcalError as err:
         print(f"armcal {args.command}: error: {shown(err, 2000)}", file=sys.stderr)
         return err.exit_code
+    except (sqlite3.DatabaseError, UnicodeDecodeError) as err:  # a damaged database read past the store's checks
+        why = shown(err, 300)
+        print(f"armcal {args.command}: error: the database could not be read ({why}): the file may be damaged; "
+              "restore it from a backup", file=sys.stderr)
+        return 4
     except KeyboardInterrupt:
         print(f"armcal {args.command}: interrupted", file=sys.stderr)
         return 130

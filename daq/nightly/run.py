@@ -232,6 +232,7 @@ def calibrate_and_promote(
         raise InputError("a robust fit and excluding the outliers are two answers to the same poses: choose one")
 
     policy = PromotionPolicy(mode=promote) if policy is None else dataclasses.replace(policy, mode=promote)
+    store.check_integrity()  # never fit from a damaged file
     poses = store.pose_columns()  # columns, not 100,000 pose objects
     excluded: list[Outlier] = []
     loss = "soft_l1" if robust else "linear"

@@ -80,6 +80,7 @@ from sqlite_utils import Database
 from calibrate.errors import DatabaseGone, InputError, StorageError
 from calibrate.json_safe import json_safe
 from calibrate.params import PARAM_NAMES
+from daq.store import identity
 from daq.store.schema import (
     POSE_COLUMNS,
     PoseRecord,
@@ -115,6 +116,15 @@ _WRITE_HINTS = {
 }
 
 
+def _damage_words(err: Exception) -> str:
+    if isinstance(err, UnicodeDecodeError):
+        return "a text field is not valid UTF-8: the file is damaged (restore it from a backup)"
+    name = getattr(err, "sqlite_errorname", None) or ""
+    if name.startswith(("SQLITE_CORRUPT", "SQLITE_NOTADB")):
+        return f"{err} (the file is damaged: restore it from a backup)"
+    return str(err)
+
+
 def describe_write_error(err: sqlite3.Error) -> str:
     """SQLite's message for a failed write, with what it most likely means for the station."""
     name = getattr(err, "sqlite_errorname", None) or ""
@@ -124,6 +134,38 @@ def describe_write_error(err: sqlite3.Error) -> str:
 
 
 # -------------------------------------------------------------------- store
+
+_SQLITE_DBCONFIG_NO_CKPT_ON_CLOSE = 1006
+
+
+def _keep_log_on_close(conn: sqlite3.Connection) -> None:
+    """Tell SQLite not to checkpoint this connection's log into the file when it closes.
+
+    Used once the database's path holds another database's bytes (overwritten
+    in place): a checkpoint at close would write this store's pages over them.
+    """
+    setconfig = getattr(conn, "setconfig", None)  # Python 3.12+
+    if setconfig is not None:
+        setconfig(_SQLITE_DBCONFIG_NO_CKPT_ON_CLOSE, True)
+        return
+    import ctypes
+
+    import _sqlite3
+
+    try:  # Python 3.11: the connection's sqlite3* follows the object header
+        lib = ctypes.CDLL(_sqlite3.__file__)
+        handle = ctypes.c_void_p.from_address(id(conn) + object.__basicsize__).value
+        lib.sqlite3_db_filename.restype = ctypes.c_char_p
+        lib.sqlite3_db_filename.argtypes = [ctypes.c_void_p, ctypes.c_char_p]
+        name = lib.sqlite3_db_filename(handle, b"main")
+        if name is None or os.path.realpath(name.decode()) != os.path.realpath(
+                conn.execute("PRAGMA database_list").fetchone()[2]):
+            return  # not the handle expected: leave SQLite's default
+        out = ctypes.c_int(0)
+        lib.sqlite3_db_config(ctypes.c_void_p(handle), _SQLITE_DBCONFIG_NO_CKPT_ON_CLOSE,
+                              ctypes.c_int(1), ctypes.byref(out))
+    except (OSError, AttributeError, ValueError):
+        pass
 
 
 def _enter_wal(conn: sqlite3.Connection) -> str:
@@ -186,6 +228,12 @@ def open_store(path: str | Path, create: bool = True) -> Store:
             str(p), timeout=BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=False
         )
         conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
+        kind, tables = identity.classify(conn)  # before anything is written to the file
+        if kind == "foreign":
+            shown_tables = ", ".join(tables[:6]) + (", ..." if len(tables) > 6 else "")
+            raise StorageError(
+                f"{p} is not an armcal database: it holds another program's tables ({shown_tables}); "
+                "nothing was changed in it (give a new file or armcal's own database)")
         mode = _enter_wal(conn)
         if str(mode).lower() != "wal":
             raise StorageError(f"database {p} cannot be put in WAL mode (journal mode is {mode})")
@@ -194,38 +242,43 @@ def open_store(path: str | Path, create: bool = True) -> Store:
         db = Database(conn)
         conn.execute("BEGIN IMMEDIATE")
         try:
+            claimed = kind == "empty" or int(conn.execute("PRAGMA user_version").fetchone()[0]) == 0
+            identity.claim(conn)
             migrations.apply(db)
             conn.execute("COMMIT")
         except BaseException:
             if conn.in_transaction:
                 conn.execute("ROLLBACK")
             raise
+        if claimed:  # put the header (application id, nonce) into the main file now
+            conn.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
     except StorageError:
         if conn is not None:
             conn.close()
         raise
-    except sqlite3.DatabaseError as err:
+    except (sqlite3.DatabaseError, UnicodeDecodeError) as err:  # a damaged file: text that is no text
         if conn is not None:
             conn.close()
-        raise StorageError(f"cannot open database {p}: {err}") from err
+        raise StorageError(f"cannot open database {p}: {_damage_words(err)}") from err
     try:
-        opened = os.stat(p)
-    except OSError as err:
+        opened = identity.FileIdentity.capture(p, conn)
+    except (OSError, sqlite3.Error) as err:
         conn.close()
-        raise StorageError(f"cannot open database {p}: {err.strerror or err}") from err
+        raise StorageError(f"cannot open database {p}: {getattr(err, 'strerror', None) or err}") from err
     return Store(p, db, opened)
 
 
 class Store:
     """A connection to the station's database; see the module docstring."""
 
-    def __init__(self, path: Path, db: Database, opened: os.stat_result | None = None):
+    def __init__(self, path: Path, db: Database, opened: identity.FileIdentity | None = None):
         self.path = path
         self.db = db
         self._lock = threading.RLock()
         self._opened = opened  # the file opened: every commit checks the path still names it
         self.gone: str | None = None  # why the file is no longer the database this store writes
         self._wal_released = False
+        self._overwritten = False  # the path's bytes are another database's now: never write them back
 
     def check_file(self) -> None:
         """Refuse to write when the database file was deleted, moved away or replaced.
@@ -251,17 +304,16 @@ class Store:
             raise DatabaseGone(f"{self.gone}: nothing stored")
 
     def _check_path(self) -> None:
-        if self.gone is None:
+        if self.gone is None and self._opened is not None:
             try:
-                now = os.stat(self.path)
-            except FileNotFoundError:
-                self.gone = f"database {self.path} was deleted (or moved away) while in use"
+                found = self._opened.problem()
             except OSError as err:  # not known to be gone: refuse this write only
                 raise StorageError(f"database {self.path} cannot be checked: {err.strerror or err}: "
                                    "nothing stored") from err
-            else:
-                if (now.st_dev, now.st_ino) != (self._opened.st_dev, self._opened.st_ino):
-                    self.gone = f"database {self.path} was replaced by another file while in use"
+            if found is not None:
+                self.gone, self._overwritten = found
+                if self._overwritten:
+                    _keep_log_on_close(self.db.conn)
 
     def _release_wal(self) -> None:
         """Move what the WAL holds into the file this store opened, and empty the WAL.
@@ -271,8 +323,8 @@ class Store:
         emptied, it holds nothing to replay; the rows are in the file opened (still
         readable where it was moved to, if it was moved).
         """
-        if self._wal_released:
-            return
+        if self._wal_released or self._overwritten:
+            return  # in place: the log's pages belong to the file opened, not to what is there now
         self._wal_released = True
         try:
             with self._lock:
@@ -283,9 +335,44 @@ class Store:
     # -- plumbing
 
     def close(self) -> None:
-        """Close the connection."""
+        """Close the connection.
+
+        When the file was overwritten in place by another database, the log
+        this store wrote is moved aside (``NAME-wal.orphaned-UTC``) after the
+        close, so that nothing replays it onto the other database's pages.
+        """
         with self._lock:
             self.db.close()
+            if self._overwritten and self._opened is not None and self._opened.wal is not None:
+                log = identity.wal_path(self.path)
+                try:
+                    if identity._same(os.stat(log), self._opened.wal):
+                        stamp = utc_now().replace(":", "")
+                        os.replace(log, log.with_name(f"{log.name}.orphaned-{stamp}"))
+                        self.path.with_name(self.path.name + "-shm").unlink(missing_ok=True)
+                except OSError:
+                    pass  # nothing of ours is there to move
+
+    def integrity_problem(self) -> str | None:
+        """What ``PRAGMA quick_check`` finds wrong with the file, or None when it is sound."""
+        with self._lock:
+            try:
+                rows = [r[0] for r in self.db.conn.execute("PRAGMA quick_check(5)").fetchall()]
+            except sqlite3.DatabaseError as err:
+                return str(err)
+        return None if rows == ["ok"] else "; ".join(str(r) for r in rows)
+
+    def check_integrity(self) -> None:
+        """Refuse a database that fails SQLite's quick check (a fit must never read a damaged file).
+
+        Raises
+        ------
+        StorageError
+        """
+        problem = self.integrity_problem()
+        if problem:
+            raise StorageError(f"database {self.path} fails SQLite's integrity check ({problem[:300]}): "
+                               "restore it from a backup; nothing was fitted")
 
     def __enter__(self) -> Store:
         return self
@@ -333,8 +420,8 @@ class Store:
                 cur = self.db.conn.execute(sql, params)
                 names = [d[0] for d in cur.description]
                 return [dict(zip(names, row)) for row in cur.fetchall()]
-            except sqlite3.Error as err:
-                raise StorageError(f"cannot read database {self.path}: {err}") from err
+            except (sqlite3.Error, UnicodeDecodeError) as err:
+                raise StorageError(f"cannot read database {self.path}: {_damage_words(err)}") from err
 
     # -- sessions
 
@@ -522,8 +609,8 @@ class Store:
         with self._lock:
             try:
                 rows = self.db.conn.execute(sql, params).fetchall()
-            except sqlite3.Error as err:
-                raise StorageError(f"cannot read database {self.path}: {err}") from err
+            except (sqlite3.Error, UnicodeDecodeError) as err:
+                raise StorageError(f"cannot read database {self.path}: {_damage_words(err)}") from err
         import numpy as np
 
         if not rows:

@@ -1,0 +1,129 @@
+"""armcal opens only its own databases and notices when the file under it stops being the one opened."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sqlite3
+
+import pytest
+
+from calibrate.errors import DatabaseGone, StorageError
+from daq.store.identity import ARMCAL_APPLICATION_ID
+from daq.store.schema import PoseRecord
+from daq.store.storage import open_store
+
+
+def _pose(i: int) -> PoseRecord:
+    return PoseRecord(hole="C7", height_mm=40.0, x_m=-0.3, y_m=0.1 + i * 1e-3, z_m=0.04,
+                      count1=100 + i, count2=200, count3=300)
+
+
+def _count(path) -> int:
+    conn = sqlite3.connect(path)
+    try:
+        return int(conn.execute("SELECT count(*) FROM poses").fetchone()[0])
+    finally:
+        conn.close()
+
+
+def test_a_foreign_database_is_refused_and_left_untouched(tmp_path):
+    other = tmp_path / "inventory.sqlite"
+    conn = sqlite3.connect(other)
+    conn.execute("CREATE TABLE parts (id INTEGER PRIMARY KEY, name TEXT)")
+    conn.execute("INSERT INTO parts (name) VALUES ('bolt')")
+    conn.commit()
+    conn.close()
+    before = other.read_bytes()
+    with pytest.raises(StorageError, match=r"is not an armcal database: it holds another program's tables \(parts\)"):
+        open_store(other)
+    assert other.read_bytes() == before
+    conn = sqlite3.connect(other)
+    assert [r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")] == ["parts"]
+    conn.close()
+
+
+def test_new_empty_and_older_armcal_files_open_and_are_claimed(tmp_path):
+    empty = tmp_path / "empty.sqlite"
+    empty.touch()
+    with open_store(empty) as store:
+        store.add_pose(_pose(0))
+    older = tmp_path / "older.sqlite"
+    with open_store(older) as store:
+        store.add_pose(_pose(0))
+        store.db.conn.execute("PRAGMA application_id = 0")  # as armcal wrote it before the id existed
+        store.db.conn.execute("PRAGMA user_version = 0")
+    for path in (empty, older):
+        with open_store(path) as store:
+            assert store.pose_count() == 1
+            app_id = store.db.conn.execute("PRAGMA application_id").fetchone()[0]
+            nonce = store.db.conn.execute("PRAGMA user_version").fetchone()[0]
+        assert app_id == ARMCAL_APPLICATION_ID and nonce != 0
+        assert path.read_bytes()[68:72] == ARMCAL_APPLICATION_ID.to_bytes(4, "big")  # in the file itself
+
+
+def test_a_deleted_write_ahead_log_stops_writes_and_keeps_what_was_confirmed(tmp_path):
+    db = tmp_path / "station.sqlite"
+    store = open_store(db)
+    confirmed = [store.add_pose(_pose(i)) for i in range(5)]
+    os.unlink(str(db) + "-wal")
+    with pytest.raises(DatabaseGone, match="write-ahead log .* was deleted while in use: nothing stored"):
+        store.add_pose(_pose(9))
+    assert "write-ahead log" in (store.gone or "")
+    with pytest.raises(DatabaseGone):  # and every write after it
+        store.add_pose(_pose(10))
+    # a crash now must not lose the five confirmed poses: they were moved into the file itself
+    assert _count(db) == len(confirmed)
+    store.close()
+    assert _count(db) == len(confirmed)
+
+
+def test_a_replaced_write_ahead_log_stops_writes(tmp_path):
+    db = tmp_path / "station.sqlite"
+    store = open_store(db)
+    store.add_pose(_pose(0))
+    wal = tmp_path / "station.sqlite-wal"
+    shutil.copy(wal, tmp_path / "copy")
+    os.replace(tmp_path / "copy", wal)
+    with pytest.raises(DatabaseGone, match="write-ahead log .* was replaced while in use"):
+        store.add_pose(_pose(1))
+    store.close()
+
+
+@pytest.mark.parametrize("backup_poses", [40, 0])
+def test_a_database_copied_over_in_place_is_noticed_and_the_copy_survives(tmp_path, backup_poses):
+    db = tmp_path / "station.sqlite"
+    backup = tmp_path / "backup.sqlite"
+    with open_store(backup) as b:
+        b.add_poses([_pose(i) for i in range(backup_poses)])
+    store = open_store(db)
+    store.add_poses([_pose(i) for i in range(60)])
+    with open(backup, "rb") as src, open(db, "r+b") as dst:  # cp backup.sqlite station.sqlite
+        dst.truncate(0)
+        shutil.copyfileobj(src, dst)
+    with pytest.raises(DatabaseGone, match="overwritten in place|shrank"):
+        store.add_pose(_pose(99))
+    store.close()
+    # the backup's poses are what the path holds now, whole
+    with open_store(db) as reopened:
+        assert reopened.pose_count() == backup_poses
+        assert reopened.integrity_problem() is None
+    assert list(tmp_path.glob("station.sqlite-wal.orphaned-*"))  # the old log, kept aside, never replayed
+
+
+def test_a_damaged_file_fails_the_quick_check(tmp_path):
+    db = tmp_path / "station.sqlite"
+    with open_store(db) as store:
+        store.add_poses([_pose(i) for i in range(300)])
+        store.db.conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        assert store.integrity_problem() is None
+    data = bytearray(db.read_bytes())
+    page = 4096
+    last = len(data) // page - 1  # a page of the poses table, far from the schema
+    for offset in range(last * page, last * page + 64):  # scribble over its b-tree page header
+        data[offset] = 0xA5
+    db.write_bytes(bytes(data))
+    with open_store(db) as store:
+        assert store.integrity_problem()
+        with pytest.raises(StorageError, match="fails SQLite's integrity check"):
+            store.check_integrity()
