@@ -161,9 +161,8 @@ def _keep_log_on_close(conn: sqlite3.Connection) -> None:
     if setconfig is not None:
         setconfig(_SQLITE_DBCONFIG_NO_CKPT_ON_CLOSE, True)
         return
-    import ctypes
-
     import _sqlite3
+    import ctypes
 
     try:  # Python 3.11: the connection's sqlite3* follows the object header
         lib = ctypes.CDLL(_sqlite3.__file__)

@@ -64,7 +64,7 @@ def test_two_runs_at_once_are_judged_against_the_calibration_active_when_promoti
     def run_a():
         try:
             runs["a"] = calibrate_and_promote(a_store, STATION)
-        except BaseException as err:  # reported by the main thread
+        except BaseException as err:  # noqa: BLE001 - reported by the main thread
             runs["a"] = err
 
     thread = threading.Thread(target=run_a, daemon=True)
@@ -198,7 +198,7 @@ def test_a_fit_that_did_not_converge_is_stored_not_promoted_and_exits_3(db, caps
 def test_too_few_poses(tmp_path, true_arm):
     with open_store(tmp_path / "few.sqlite") as store:
         store.import_poses(simulated_records(true_arm, 3, seed=1))
-        with pytest.raises(CalibrationError, match="3 poses usable.*at least 4"):
+        with pytest.raises(CalibrationError, match=r"3 poses usable.*at least 4"):
             calibrate_and_promote(store, STATION)
         assert store.calibrations() == []
 

@@ -67,7 +67,7 @@ def test_a_deleted_write_ahead_log_stops_writes_and_keeps_what_was_confirmed(tmp
     store = open_store(db)
     confirmed = [store.add_pose(_pose(i)) for i in range(5)]
     os.unlink(str(db) + "-wal")
-    with pytest.raises(DatabaseGone, match="write-ahead log .* was deleted while in use: nothing stored"):
+    with pytest.raises(DatabaseGone, match=r"write-ahead log .* was deleted while in use: nothing stored"):
         store.add_pose(_pose(9))
     assert "write-ahead log" in (store.gone or "")
     with pytest.raises(DatabaseGone):  # and every write after it
@@ -85,7 +85,7 @@ def test_a_replaced_write_ahead_log_stops_writes(tmp_path):
     wal = tmp_path / "station.sqlite-wal"
     shutil.copy(wal, tmp_path / "copy")
     os.replace(tmp_path / "copy", wal)
-    with pytest.raises(DatabaseGone, match="write-ahead log .* was replaced while in use"):
+    with pytest.raises(DatabaseGone, match=r"write-ahead log .* was replaced while in use"):
         store.add_pose(_pose(1))
     store.close()
 
@@ -101,7 +101,7 @@ def test_a_database_copied_over_in_place_is_noticed_and_the_copy_survives(tmp_pa
     with open(backup, "rb") as src, open(db, "r+b") as dst:  # cp backup.sqlite station.sqlite
         dst.truncate(0)
         shutil.copyfileobj(src, dst)
-    with pytest.raises(DatabaseGone, match="overwritten in place|shrank"):
+    with pytest.raises(DatabaseGone, match=r"overwritten in place|shrank"):
         store.add_pose(_pose(99))
     store.close()
     # the backup's poses are what the path holds now, whole
