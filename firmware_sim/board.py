@@ -18,7 +18,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -27,6 +27,7 @@ from calibrate.kinematics import float3
 from calibrate.station import StationConfig
 from daq.enc3.codec import Boot, BootReason, Info
 from firmware_sim.arm import DEFAULT_POSE, SimulatedArm
+from firmware_sim.control import ControlServer
 from firmware_sim.engine import (
     _CALL_TIMEOUT_S,
     SAMPLE_FRAME_BYTES,
@@ -36,9 +37,6 @@ from firmware_sim.engine import (
 )
 from firmware_sim.faults import RATE_FAULTS, Fault, fault_from_name, fault_params
 from firmware_sim.wire import PtyLink
-
-if TYPE_CHECKING:  # pragma: no cover
-    from firmware_sim.control import ControlServer
 
 __all__ = ["TX_BUFFER_BYTES", "Fault", "SentSample", "SimulatedBoard"]
 
@@ -158,8 +156,6 @@ class SimulatedBoard(BoardEngine):
         self._thread = threading.Thread(target=self._run, name="sim-board", daemon=True)
         self._thread.start()
         if self._control_path is not None:
-            from firmware_sim.control import ControlServer
-
             try:
                 self._control = ControlServer(self, self._control_path)
                 self._control.start()

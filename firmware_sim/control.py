@@ -21,20 +21,42 @@ import os
 import selectors
 import socket
 import threading
+from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
+
+import numpy as np
 
 from calibrate.errors import ArmcalError, InputError, TransportError
 from calibrate.kinematics import float3
-from firmware_sim.faults import parse_fault_rates
-
-if TYPE_CHECKING:  # pragma: no cover
-    from firmware_sim.board import SimulatedBoard
+from firmware_sim.engine import SentSample
+from firmware_sim.faults import Fault, parse_fault_rates
 
 MAX_LINE_BYTES = 65536
 
 
-def handle_request(board: SimulatedBoard, request: Any) -> dict[str, Any]:
+class ControlledBoard(Protocol):
+    """What the control protocol drives: :class:`firmware_sim.board.SimulatedBoard`, which
+    starts this server (so this module names the board's interface, not the board)."""
+
+    @property
+    def counts(self) -> tuple[int, int, int]: ...
+    @property
+    def true_tip_m(self) -> np.ndarray: ...
+    @property
+    def stats(self) -> dict[str, int]: ...
+    @property
+    def sent_count(self) -> int: ...
+    def status(self) -> dict[str, Any]: ...
+    def sent_since(self, index: int, limit: int | None = None) -> tuple[int, list[SentSample]]: ...
+    def set_pose(self, hole: str, height_mm: float, elbow: str) -> np.ndarray: ...
+    def set_joint_angles_deg(self, angles_deg: tuple[float, float, float]) -> np.ndarray: ...
+    def set_fault_rates(self, rates: Mapping[Fault, float] | Mapping[str, float],
+                        jitter_counts: int | None = None) -> None: ...
+    def inject(self, fault: Fault | str, **params: Any) -> None: ...
+
+
+def handle_request(board: ControlledBoard, request: Any) -> dict[str, Any]:
     """Carry out one control request on ``board``; the reply as a dict."""
     try:
         if not isinstance(request, dict) or "cmd" not in request:
@@ -84,7 +106,7 @@ def handle_request(board: SimulatedBoard, request: Any) -> dict[str, Any]:
 class ControlServer:
     """Serves :func:`handle_request` on a Unix socket, one thread for all clients."""
 
-    def __init__(self, board: SimulatedBoard, path: str | Path) -> None:
+    def __init__(self, board: ControlledBoard, path: str | Path) -> None:
         self.board = board
         self.path = Path(path)
         self._sel = selectors.DefaultSelector()
