@@ -10,6 +10,7 @@ from typing import Any
 from calibrate.errors import InputError
 from calibrate.plan import STOP_GAIN_PCT
 from calibrate.readiness import calibration_readiness
+from daq.board.ports import SerialPort, find_port, list_ports, port_names, udev_rule
 from daq.settings import DB_HELP, load_settings
 
 
@@ -84,59 +85,28 @@ def cmd_plan(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------------ ports
 
 
-def list_ports() -> list[dict[str, Any]]:
-    """The serial ports pyserial sees, with their /dev/serial/by-id/ links."""
-    from serial.tools import list_ports as lp
-
-    by_id: dict[str, str] = {}
-    base = Path("/dev/serial/by-id")
-    if base.is_dir():
-        for link in sorted(base.iterdir()):
-            try:
-                by_id[str(link.resolve())] = str(link)
-            except OSError:
-                continue
-    out = []
-    for info in sorted(lp.comports(), key=lambda i: i.device):
-        vidpid = f"{info.vid:04x}:{info.pid:04x}" if info.vid is not None and info.pid is not None else None
-        out.append({
-            "device": info.device, "by_id": by_id.get(str(Path(info.device).resolve())),
-            "vid_pid": vidpid, "serial_number": info.serial_number,
-            "description": info.description if info.description != "n/a" else None,
-        })
-    return out
-
-
-def udev_line(port: dict[str, Any]) -> str:
-    """The rule that names this board /dev/armcal-enc3 for the dialout group."""
-    if not port.get("vid_pid"):
-        raise InputError(f"{port['device']} is not a USB port (no VID:PID): it needs no udev rule; "
-                         f"use port = \"{port['device']}\"")
-    vid, pid = port["vid_pid"].split(":")
-    serial = f', ATTRS{{serial}}=="{port["serial_number"]}"' if port.get("serial_number") else ""
-    return (f'SUBSYSTEM=="tty", ATTRS{{idVendor}}=="{vid}", ATTRS{{idProduct}}=="{pid}"{serial}, '
-            f'SYMLINK+="armcal-enc3", GROUP="dialout", MODE="0660", TAG+="systemd"')
+def format_port(p: SerialPort) -> str:
+    """One line of ``armcal ports``."""
+    return (f"{p.device}  {p.by_id or '(no by-id link)'}  VID:PID {p.vid_pid or '-'}  "
+            f"serial {p.serial_number or '-'}  {p.description or ''}").rstrip()
 
 
 def cmd_ports(args: argparse.Namespace) -> int:
     ports = list_ports()
     if args.udev:
-        want = args.udev
-        match = [p for p in ports if want in (p["device"], p["by_id"], p["serial_number"])]
-        if not match:
-            known = ", ".join(p["by_id"] or p["device"] for p in ports) or "none"
-            raise InputError(f"no serial port {want!r} (ports: {known})")
-        print(udev_line(match[0]))
+        port = find_port(ports, args.udev)
+        if port is None:
+            raise InputError(f"no serial port {args.udev!r} (ports: {port_names(ports)})")
+        print(udev_rule(port))
         return 0
     if args.json:
-        print(json.dumps(ports, indent=2))
+        print(json.dumps([p.to_dict() for p in ports], indent=2))
         return 0
     if not ports:
         print("no serial port found (is the board plugged in? see 'dmesg | tail')")
         return 0
     for p in ports:
-        print(f"{p['device']}  {p['by_id'] or '(no by-id link)'}  VID:PID {p['vid_pid'] or '-'}  "
-              f"serial {p['serial_number'] or '-'}  {p['description'] or ''}".rstrip())
+        print(format_port(p))
     print("use the by-id path as the port ('port' in the [armcal] table); "
           "'armcal ports --udev PORT' prints a udev rule for it")
     return 0

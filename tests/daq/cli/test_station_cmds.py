@@ -7,9 +7,9 @@ import pwd
 import pytest
 
 from calibrate.errors import InputError
+from daq.board.ports import SerialPort, by_id_links, find_port, port_names, udev_rule
 from daq.cli import armcal_version as package_version
 from daq.cli import main
-from daq.cli.station_cmds import udev_line
 from daq.settings import default_operator, load_settings
 
 
@@ -65,9 +65,32 @@ def test_version_and_ports(capsys):
 
 
 def test_the_udev_line_names_the_board_by_vid_pid_and_serial():
-    line = udev_line({"device": "/dev/ttyACM0", "vid_pid": "2e8a:000a", "serial_number": "E66138935F4B2A28"})
+    line = udev_rule(SerialPort("/dev/ttyACM0", vid_pid="2e8a:000a", serial_number="E66138935F4B2A28"))
     assert line == ('SUBSYSTEM=="tty", ATTRS{idVendor}=="2e8a", ATTRS{idProduct}=="000a", '
                     'ATTRS{serial}=="E66138935F4B2A28", SYMLINK+="armcal-enc3", GROUP="dialout", MODE="0660", '
                     'TAG+="systemd"')
     with pytest.raises(InputError, match="not a USB port"):
-        udev_line({"device": "/dev/ttyS0", "vid_pid": None, "serial_number": None})
+        udev_rule(SerialPort("/dev/ttyS0"))
+
+
+def test_a_port_is_found_by_device_by_id_link_or_serial_number():
+    board = SerialPort("/dev/ttyACM0", by_id="/dev/serial/by-id/usb-armcal_ENC3_E661-if00",
+                       vid_pid="2e8a:000a", serial_number="E661")
+    other = SerialPort("/dev/ttyS0")
+    ports = [other, board]
+    for name in ("/dev/ttyACM0", "/dev/serial/by-id/usb-armcal_ENC3_E661-if00", "E661"):
+        assert find_port(ports, name) is board
+    assert find_port(ports, "/dev/ttyUSB7") is None
+    assert port_names(ports) == "/dev/ttyS0, /dev/serial/by-id/usb-armcal_ENC3_E661-if00"
+    assert port_names([]) == "none"
+    assert board.to_dict() == {"device": "/dev/ttyACM0", "by_id": "/dev/serial/by-id/usb-armcal_ENC3_E661-if00",
+                               "vid_pid": "2e8a:000a", "serial_number": "E661", "description": None}
+
+
+def test_by_id_links_name_the_device_each_link_resolves_to(tmp_path):
+    (tmp_path / "ttyACM0").touch()
+    (tmp_path / "by-id").mkdir()
+    (tmp_path / "by-id" / "usb-armcal_ENC3_E661-if00").symlink_to(tmp_path / "ttyACM0")
+    assert by_id_links(tmp_path / "by-id") == {
+        str(tmp_path / "ttyACM0"): str(tmp_path / "by-id" / "usb-armcal_ENC3_E661-if00")}
+    assert by_id_links(tmp_path / "missing") == {}
