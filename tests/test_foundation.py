@@ -193,3 +193,79 @@ def test_each_part_of_the_tree_imports_only_the_parts_below_it():
                         wrong.append(f"{path.relative_to(root)}:{node.lineno} ({me}) imports {target} ({part})")
     assert not wrong, "imports against the layering:\n" + "\n".join(wrong)
 
+
+def _import_graph() -> dict[str, set[str]]:
+    """Each project module and the project modules its import statements name: every
+    statement, in functions and under ``TYPE_CHECKING`` too (a deferred import is still a
+    dependency)."""
+    import ast
+
+    root = Path(__file__).resolve().parents[1]
+    modules: dict[str, Path] = {}
+    for package in ("calibrate", "daq", "firmware_sim"):
+        for path in sorted((root / package).rglob("*.py")):
+            modules[".".join(path.relative_to(root).with_suffix("").parts).removesuffix(".__init__")] = path
+    graph: dict[str, set[str]] = {}
+    for module, path in modules.items():
+        is_package = path.name == "__init__.py"
+        edges = graph.setdefault(module, set())
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                edges.update(a.name for a in node.names if a.name in modules)
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:  # relative: from the module's own package upwards
+                    parts = module.split(".")[: len(module.split(".")) - node.level + is_package]
+                    base = ".".join([*parts, *([base] if base else [])])
+                for a in node.names:  # "from pkg import submodule" depends on the submodule
+                    target = f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base
+                    if target in modules and target != module:
+                        edges.add(target)
+    return graph
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_the_cycle_finder_finds_a_cycle():
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert _cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_no_module_imports_itself_through_others():
+    graph = _import_graph()
+    assert graph.get("daq.cli.capture_session")  # the graph is read
+    cycles = _cycles(graph)
+    assert not cycles, "import cycles:\n" + "\n".join(" <-> ".join(c) for c in cycles)
