@@ -13,11 +13,12 @@ import sys
 
 from calibrate.errors import CaptureRefused, InputError
 from calibrate.readiness import calibration_readiness
+from daq.cli.pose_text import describe_pose
 from daq.cli.remedies import worded
 from daq.display import shown
 from daq.numbers import float_arg, int_arg
 from daq.service.ipc import DaemonClient
-from daq.service.replies import CaptureReply, StatusReply
+from daq.service.replies import StatusReply
 from daq.service.requests import CaptureRequest, StatusRequest, checked
 from daq.settings import DB_HELP, load_settings
 
@@ -103,26 +104,6 @@ def port_missing(port: str | None) -> str | None:
         return (f"the board's port {port} does not exist: plug the board in (or fix 'port'; 'armcal ports' "
                 f"lists the boards), then start the daemon again")
     return None
-
-
-def describe_pose(reply: CaptureReply) -> str:
-    """One line for a stored pose."""
-    p = reply.pose
-    counts = " ".join(str(c) for c in p.counts)
-    forced = " FORCED" if p.forced else ""
-    if p.purpose == "verification":
-        forced += " (verification)"
-    possible = calibration_readiness(reply.pose_count).summary()
-    stored = f"{reply.pose_count} stored, {possible}"
-    if p.purpose == "verification":
-        stored = f"{reply.verification_count} verification poses stored ({reply.pose_count} for calibration)"
-    height = "-" if p.height_mm is None else f"{p.height_mm:g}"
-    return (
-        f"stored pose {p.id}{forced}: {shown(p.hole)} at {height} mm, elbow {p.elbow} "
-        f"(counts {counts}; {p.window_n} readings, spread {p.window_spread_counts} count; "
-        f"tip {reply.distance_mm:.1f} mm from the hole, {reply.model} model); "
-        f"{reply.session_poses} in this session, {stored}"
-    )
 
 
 def cmd_capture(args: argparse.Namespace) -> int:

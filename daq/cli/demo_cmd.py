@@ -35,7 +35,7 @@ import numpy as np
 from calibrate.errors import ArmcalError, InputError, TransportError
 from calibrate.options import FitOptions
 from daq.numbers import int_arg
-from daq.service.requests import CaptureRequest, StatusRequest
+from daq.service.requests import CaptureRequest, StatusRequest, checked
 from daq.store.record import FitRecord
 
 DEFAULT_OUT = "armcal-demo-report"
@@ -119,8 +119,8 @@ def _capture_all(client, ctl: Path, plan, stream: TextIO, live: bool,
             refused.append(f"{hole} @ {height:g} mm {elbow}: simulator: {reply.get('error')}")
             continue
         try:
-            res = client.send(CaptureRequest(hole=hole, height_mm=float(height), elbow=elbow, operator="demo",
-                                             purpose=purpose or "calibration"), timeout_s=30.0)
+            res = client.send(checked(CaptureRequest, hole=hole, height_mm=float(height), elbow=elbow,
+                                      operator="demo", purpose=purpose), timeout_s=30.0)
         except CaptureRefused as err:
             refused.append(f"{hole} @ {height:g} mm {elbow}: {err}")
             if not live:
@@ -226,8 +226,8 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
     out = Path(out_dir)
     try:  # refuse an unwritable report directory before doing the work
         out.mkdir(parents=True, exist_ok=True)
-        probe = tempfile.NamedTemporaryFile(dir=out, prefix=".armcal-demo-")
-        probe.close()
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".armcal-demo-"):
+            pass
     except OSError as err:
         raise InputError(f"cannot write the report into {out}: {err.strerror or err}") from err
     tmp = Path(tempfile.mkdtemp(prefix="armcal-demo-"))
@@ -241,7 +241,7 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
         board.start()
         _say(stream, f"simulated ENC3 board on {board.device} (link {board.link}), an arm with unknown "
                      f"manufacturing errors (seed {seed})")
-        proc, log_path = _start_daemon(tmp, str(board.link), db, sock, settle_s=0.25 if quick else 0.3)
+        proc, _log_path = _start_daemon(tmp, str(board.link), db, sock, settle_s=0.25 if quick else 0.3)
         _say(stream, f"daemon (armcal serve, pid {proc.pid}) on {sock}, database {db}")
         n = QUICK_POSES if quick else POSES
         plan = capture_plan(station, n, np.random.default_rng([seed, 7]))

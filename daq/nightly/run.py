@@ -289,6 +289,7 @@ def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: O
     """
     from calibrate.fit import run_calibration  # scipy: only when fitting
 
+    store.check_integrity()  # never fit from a damaged file
     poses = store.pose_columns()  # columns, not 100,000 pose objects
     excluded: list[Outlier] = []
     for _round in range(MAX_EXCLUSION_ROUNDS + 1):
@@ -315,6 +316,8 @@ def _store(store: Store, station: StationConfig, record: CalibrationRecord, repo
            fit: FitOptions, excluded: list[Outlier], checked: _Verified, baseline: ActiveEvaluation) -> int:
     """Exclude the outliers, store the calibration (active when promoted) and both verifications."""
     for o in excluded:
+        if o.pose_id is None:  # every stored pose has an id: find_outliers was given them
+            continue
         store.exclude_pose(o.pose_id, f"outlier in nightly calibration: residual {o.residual_m * 1e3:.1f} mm "
                                       f"(robust sigma {o.robust_sigma_m * 1e3:.2f} mm); mis-tagged?")
     assert record.decision is not None

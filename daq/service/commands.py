@@ -30,14 +30,15 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
 from calibrate.arm import ArmModel, reading_uncertainty_m, tip_uncertainty_radius_mm
-from calibrate.errors import CaptureRefused, InputError, Remedy, StorageError
+from calibrate.errors import CaptureRefused, ConfigError, InputError, Remedy, StorageError
 from calibrate.ik import elbow_of
 from calibrate.json_safe import json_safe
+from calibrate.kinematics import float3
 from calibrate.params import nominal_vector
 from calibrate.readiness import calibration_readiness
 from daq.service import capture
@@ -205,9 +206,14 @@ class StationService:
         """Open the board and start its stream (readings go to the window)."""
         factory = self._driver_factory
         if factory is None:
-            from daq.board.driver import BoardDriver as factory
+            from daq.board.driver import BoardDriver
+
+            factory = BoardDriver
+        port = self.settings.port
+        if not port:
+            raise ConfigError("no board port is configured")
         self.driver = factory(
-            self.settings.port, baud=self.settings.baud,
+            port, baud=self.settings.baud,
             rate_hz=self.settings.rate_hz, on_sample=self.on_reading, on_event=self.on_board_event,
         )
         self.driver.open()
@@ -229,7 +235,7 @@ class StationService:
             for step in steps:
                 try:
                     getattr(self.driver, step)()
-                except Exception as err:  # the board may already be gone
+                except Exception as err:  # noqa: BLE001 - logged; the store must still close after it
                     log.warning("board %s failed while stopping: %s", step, err)
             self.driver = None
         if self.store is not None:
@@ -393,11 +399,13 @@ class StationService:
         if sid is None:  # no session open (the last one was ended)
             return []
         poses = self._db().poses(session_id=sid, purpose=purpose)
-        return [(p.hole, p.height_mm, p.elbow) for p in poses if p.hole and p.elbow]
+        return [(p.hole, p.height_mm, p.elbow) for p in poses
+                if p.hole and p.height_mm is not None and p.elbow]
 
     def _station_taken(self) -> list[capture.Tag]:
         """Tags of every non-excluded pose of the station, all sessions."""
-        return [(p.hole, p.height_mm, p.elbow) for p in self._db().poses() if p.hole and p.elbow]
+        return [(p.hole, p.height_mm, p.elbow) for p in self._db().poses()
+                if p.hole and p.height_mm is not None and p.elbow]
 
     def _session_of(self, req: UndoRequest | ListRequest | PlanRequest | EndRequest) -> int:
         """The capture session a request names (``session_id``), else the current one.
@@ -496,7 +504,7 @@ class StationService:
             stable = self.wait_stable(timeout_s, cancel)
             params, model, tolerance_m = self.current_model(refresh=True)
             angles_model = self._angles_deg(params, stable.counts)
-            seen_elbow = str(elbow_of(angles_model))
+            seen_elbow: Literal["up", "down"] = "up" if elbow_of(angles_model) == "up" else "down"
             forced: list[str] = []
             if elbow is not None and elbow != seen_elbow:
                 msg = f"the arm is elbow {seen_elbow}, not elbow {elbow} as tagged"
@@ -546,8 +554,8 @@ class StationService:
         n_session = len(self._taken(purpose=None))
         total = store.pose_count()
         return CaptureReply(
-            pose=pose, predicted_tip_m=tuple(float(v) for v in check.tip_m),
-            distance_mm=round(check.distance_m * 1e3, 3), model=model, likely=LikelyHole(**likely),
+            pose=pose, predicted_tip_m=float3(check.tip_m),
+            distance_mm=round(check.distance_m * 1e3, 3), model=model, likely=LikelyHole.model_validate(likely),
             session_id=self.session_id, session_poses=n_session, pose_count=total,
             **readiness_fields(total), purpose=req.purpose,
             verification_count=store.pose_count(purpose="verification"),
@@ -601,7 +609,7 @@ class StationService:
         left = capture.plan_remaining(plan, self._taken(self._session_of(req), purpose="verification"))
 
         def step(s: capture.Suggestion) -> PlanStep:
-            return PlanStep(hole=s.hole, height_mm=s.height_mm, elbow=s.elbow, why=s.why)
+            return PlanStep.model_validate({"hole": s.hole, "height_mm": s.height_mm, "elbow": s.elbow, "why": s.why})
 
         return PlanReply(plan=tuple(step(s) for s in plan), remaining=tuple(step(s) for s in left))
 

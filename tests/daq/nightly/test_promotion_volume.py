@@ -79,7 +79,7 @@ def outcomes():
 
 def test_never_promotes_a_calibration_that_predicts_the_volume_worse(outcomes):
     promoted_count = 0
-    for seed, name, rep, new_err, decisions in outcomes:
+    for seed, name, _rep, new_err, decisions in outcomes:
         for label, promoted, decision, active_err in decisions:
             if promoted:
                 promoted_count += 1
@@ -89,7 +89,7 @@ def test_never_promotes_a_calibration_that_predicts_the_volume_worse(outcomes):
 
 def test_uncovered_sessions_say_what_to_capture(outcomes):
     seen = set()
-    for _, name, rep, _, decisions in outcomes:
+    for _, name, _rep, _, decisions in outcomes:
         for _label, promoted, d, _ in decisions:
             if not promoted and d.code in (DecisionCode.VOLUME_NOT_COVERED, DecisionCode.VOLUME_LESS_CERTAIN):
                 seen.add(name)
