@@ -17,8 +17,8 @@ def measurement(counts, params15, cov, station, label: str) -> dict[str, Any]:
     covariance is the prior (the station's tolerances), so the ± covers the
     nominal arm's real error.  The quantisation share is a count's uniform
     error (the shaft anywhere in the bin, sigma = count/sqrt(12)) carried
-    through the joint Jacobian.  They add in quadrature; ``ux_m, uy_m, uz_m``
-    are the totals (as in ``armcal predict --uncertainty``).
+    through the joint Jacobian.  They add in quadrature; ``sigma_m`` is the total per axis
+    (what ``armcal predict --uncertainty`` writes as ``ux_m, uy_m, uz_m``).
     """
     from calibrate.arm import ArmModel, reading_uncertainty_m
 

@@ -34,7 +34,7 @@ def _reading():
 
 
 def _radius_mm(m):
-    return float(np.sqrt(m["ux_m"] ** 2 + m["uy_m"] ** 2 + m["uz_m"] ** 2) * 1e3)
+    return float(np.linalg.norm(m["sigma_m"]) * 1e3)
 
 
 def test_before_any_calibration_the_toolbar_carries_the_prior_like_measure():
