@@ -25,7 +25,7 @@ Pure: numpy in, frozen dataclasses out.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -236,11 +236,65 @@ def distance_uncertainty_mm(
     return float(math.sqrt(max(float(row @ cov @ row), 0.0)) * 1e3)
 
 
-def artefact_uncertainty_mm(hole_tolerance_m: float) -> float:
-    """Expanded uncertainty (k = 2, mm) of a length or a spread due to the artefact:
-    each of the two holes is where the plate says within ±tolerance (uniform)."""
-    u_hole = hole_tolerance_m * 1e3 / math.sqrt(3.0)
-    return COVERAGE_K * math.sqrt(2.0) * u_hole
+def probing_repeatability_mm(points: Sequence[Point], locations: Sequence[LocationSpread]) -> tuple[float | None, int]:
+    """(u, degrees of freedom): the standard uncertainty (k = 1, mm) of one probed point along
+    one direction, pooled from the articulation test, or (None, 0) without a location of two points.
+
+    Every location's points scatter about their mean: ``u² = Σ |p − mean|² / (3 Σ (n − 1))``
+    (three axes).  The scatter holds the seating of the tip and what the model
+    gets wrong between elbows, so it is an upper bound of the repeatability alone.
+    """
+    ss, dof = 0.0, 0
+    for loc in locations:
+        m = np.array([points[k].measured_m for k in loc.members], float) * 1e3
+        ss += float(np.sum((m - m.mean(axis=0)) ** 2))
+        dof += len(loc.members) - 1
+    if dof == 0:
+        return None, 0
+    return math.sqrt(ss / (3.0 * dof)), dof
+
+
+@dataclass(frozen=True)
+class UncertaintyBudget:
+    """The test uncertainty of E and L and its budget.
+
+    Standard uncertainties (k = 1, mm) of one point: ``u_hole_mm`` (where the
+    plate puts its hole: ±hole tolerance, uniform), ``u_gauge_mm`` (the plate's
+    height: ±gauge-block tolerance, uniform), ``u_probe_mm`` (probing
+    repeatability from the articulation test, None when not known).  A length
+    has two points, each with all three: ``U_E = k·√(2 u_hole² + 2 u_gauge² +
+    2 u_probe²)``.  A spread has two points in the same hole at the same height,
+    so the plate and the blocks cancel: ``U_L = k·√2·u_probe``.
+    """
+
+    u_hole_mm: float
+    u_gauge_mm: float
+    u_probe_mm: float | None
+    probe_dof: int
+    k: float = COVERAGE_K
+
+    @property
+    def U_e_mm(self) -> float:
+        """Expanded uncertainty (k) of a length error E, mm."""
+        return self.k * math.sqrt(2.0 * (self.u_hole_mm**2 + self.u_gauge_mm**2 + (self.u_probe_mm or 0.0) ** 2))
+
+    @property
+    def U_l_mm(self) -> float | None:
+        """Expanded uncertainty (k) of an articulation spread, mm (None: repeatability not known)."""
+        return None if self.u_probe_mm is None else self.k * math.sqrt(2.0) * self.u_probe_mm
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"k": self.k, "u_hole_mm": self.u_hole_mm, "u_gauge_mm": self.u_gauge_mm,
+                "u_probe_mm": self.u_probe_mm, "probe_dof": self.probe_dof,
+                "U_e_mm": self.U_e_mm, "U_l_mm": self.U_l_mm}
+
+
+def verification_uncertainty(points: Sequence[Point], locations: Sequence[LocationSpread], hole_tolerance_m: float,
+                     gauge_tolerance_m: float, k: float = COVERAGE_K) -> UncertaintyBudget:
+    """The :class:`UncertaintyBudget` of a verification on these points."""
+    u_probe, dof = probing_repeatability_mm(points, locations)
+    return UncertaintyBudget(hole_tolerance_m * 1e3 / math.sqrt(3.0), gauge_tolerance_m * 1e3 / math.sqrt(3.0),
+                                 u_probe, dof, k)
 
 
 # ----------------------------------------------------------------- verdict
@@ -261,6 +315,8 @@ class VerificationResult:
     label: str = ""
     u_e_max_mm: float | None = None  # 1-sigma of the worst pair's E, from the model covariance
     u_l_max_mm: float | None = None  # 1-sigma of the worst location's spread
+    test_uncertainty: UncertaintyBudget | None = None  # U (k = 2) of E and L: plate, blocks, probing
+    guard_band_l_mm: float | None = None  # the guard band of L when it is not guard_band_mm
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -322,6 +378,8 @@ class VerificationResult:
             "mpe": {"length_a_mm": self.mpe.length_a_mm, "length_k": self.mpe.length_k,
                     "articulation_mm": self.mpe.articulation_mm},
             "guard_band_mm": self.guard_band_mm,
+            "guard_band_l_mm": self.guard_band_mm if self.guard_band_l_mm is None else self.guard_band_l_mm,
+            "test_uncertainty": None if self.test_uncertainty is None else self.test_uncertainty.to_dict(),
             "passed": self.passed,
             "failures": list(self.failures),
             "points": [
@@ -342,11 +400,13 @@ def verify(
     points: Sequence[Point],
     mpe: VerificationConfig,
     *,
-    guard_band_mm: float = 0.0,
+    guard_band_mm: float | None = 0.0,
+    guard_band_l_mm: float | None = None,
     jacobian: np.ndarray | None = None,
     covariance: np.ndarray | None = None,
     calibration_id: int | None = None,
     label: str = "",
+    uncertainty: Callable[[Sequence[Point], Sequence[LocationSpread]], UncertaintyBudget] | None = None,
 ) -> VerificationResult:
     """Run the length and articulation tests and decide.
 
@@ -359,11 +419,17 @@ def verify(
     guard_band_mm : float
         Subtracted from every MPE before comparing (ISO 14253-1 conformance
         zone); 0 is simple acceptance.
+    guard_band_l_mm : float, optional
+        Subtracted from MPE_L instead (default: ``guard_band_mm``).
     jacobian, covariance : ndarray, optional
         ``(N, 3, 15)`` d measured tip / d parameters and the model's 15x15
         covariance: give the uncertainty of the worst E and of L.
     calibration_id, label
         Which model, for the result.
+    uncertainty : callable(points, locations) -> UncertaintyBudget, optional
+        The test uncertainty; with it, ``guard_band_mm`` and ``guard_band_l_mm``
+        may be given as None to take its U_E and U_L (a guard band by the
+        test uncertainty).
 
     Raises
     ------
@@ -379,6 +445,11 @@ def verify(
         raise InputError(f"all {len(pts)} verification points are at one location: the length test needs "
                          "points at two locations at least")
     spreads = tuple(articulation_test(pts))
+    budget = None if uncertainty is None else uncertainty(pts, spreads)
+    if guard_band_mm is None:
+        guard_band_mm = 0.0 if budget is None else budget.U_e_mm
+    if guard_band_l_mm is None:
+        guard_band_l_mm = guard_band_mm if budget is None or budget.U_l_mm is None else budget.U_l_mm
     failures = []
     limit = mpe.mpe_e_mm(lt.nominal_mm) - guard_band_mm
     over = np.flatnonzero(np.abs(lt.error_mm) > limit + EPS_MM)
@@ -387,7 +458,7 @@ def verify(
     if not spreads:
         failures.append("articulation test not done: no location has two points (take each in both elbows)")
     else:
-        bad = [s for s in spreads if s.spread_mm > mpe.articulation_mm - guard_band_mm + EPS_MM]
+        bad = [s for s in spreads if s.spread_mm > mpe.articulation_mm - guard_band_l_mm + EPS_MM]
         if bad:
             failures.append(f"{len(bad)} of {len(spreads)} locations spread more than MPE_L")
     u_e = u_l = None
@@ -402,7 +473,8 @@ def verify(
     return VerificationResult(
         points=pts, length=lt, locations=spreads, mpe=mpe, guard_band_mm=float(guard_band_mm),
         passed=not failures, failures=tuple(failures), calibration_id=calibration_id, label=label,
-        u_e_max_mm=u_e, u_l_max_mm=u_l,
+        u_e_max_mm=u_e, u_l_max_mm=u_l, test_uncertainty=budget,
+        guard_band_l_mm=None if guard_band_l_mm == guard_band_mm else float(guard_band_l_mm),
     )
 
 
@@ -421,15 +493,21 @@ def verify_model(
     heights_mm: Sequence[float | None] | None = None,
     elbows: Sequence[str | None] | None = None,
 ) -> VerificationResult:
-    """:func:`make_points` then :func:`verify` with the model ``params15``;
-    the guard band (when ``mpe.guard_band``) is the plate's test uncertainty."""
+    """:func:`make_points` then :func:`verify` with the model ``params15``, with the test
+    uncertainty of the station's plate and gauge blocks and the probing repeatability;
+    the guard band (when ``mpe.guard_band``) is that test uncertainty, U_E on every MPE_E
+    and U_L on MPE_L."""
     points = make_points(counts, nominal_m, params15, station, pose_ids, holes, heights_mm, elbows)
     jac = None
     if covariance is not None and len(points):
         jac = measured_tips_jacobian(params15, counts, station)
-    guard = artefact_uncertainty_mm(station.plate.hole_tolerance_m) if mpe.guard_band else 0.0
-    return verify(points, mpe, guard_band_mm=guard, jacobian=jac, covariance=covariance,
-                  calibration_id=calibration_id, label=label)
+
+    def budget(pts: Sequence[Point], locations: Sequence[LocationSpread]) -> UncertaintyBudget:
+        return verification_uncertainty(pts, locations, station.plate.hole_tolerance_m, station.gauge_blocks.tolerance_m)
+
+    guard = None if mpe.guard_band else 0.0
+    return verify(points, mpe, guard_band_mm=guard, guard_band_l_mm=guard, jacobian=jac, covariance=covariance,
+                  calibration_id=calibration_id, label=label, uncertainty=budget)
 
 
 def worse_beyond_uncertainty(candidate: VerificationResult, active: VerificationResult,

@@ -84,8 +84,17 @@ def format_verification(r: dict[str, Any]) -> str:
             f"articulation test: {art['n_locations']} locations, L max {art['l_max_mm']:.3f} mm "
             f"at {wl['hole']} @ {wl['height_mm']:g} mm ({wl['n_points']} points); MPE_L = {mpe['articulation_mm']:g} mm"
         )
+    tu = r.get("test_uncertainty")
+    if tu:
+        ul = "-" if tu.get("U_l_mm") is None else f"{tu['U_l_mm']:.3f} mm"
+        lines.append(f"test uncertainty U (k = {tu['k']:g}): E {tu['U_e_mm']:.3f} mm, L {ul} "
+                     "(plate, gauge blocks, probing repeatability)")
     if r.get("guard_band_mm"):
-        lines.append(f"guard band: every MPE less {r['guard_band_mm']:.3f} mm (test uncertainty, k = 2)")
+        gl = r.get("guard_band_l_mm", r["guard_band_mm"])
+        lines.append(f"guard band (ISO 14253-1 conformance zone): MPE_E less {r['guard_band_mm']:.3f} mm, "
+                     f"MPE_L less {gl:.3f} mm")
+    else:
+        lines.append("decision rule: simple acceptance (ISO 14253-1); the test uncertainty is not subtracted")
     verdict = "PASSED" if r["passed"] else "FAILED: " + "; ".join(r["failures"])
     lines.append(f"result: {verdict}")
     return "\n".join(lines)

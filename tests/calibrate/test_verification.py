@@ -12,9 +12,9 @@ from calibrate.station import StationConfig, plate_hole
 from calibrate.verification import (
     Point,
     VerificationConfig,
-    artefact_uncertainty_mm,
     articulation_test,
     length_test,
+    verification_uncertainty,
     verify,
     verify_model,
     worse_beyond_uncertainty,
@@ -119,7 +119,42 @@ def test_uncertainty_of_the_figures_and_the_worse_beyond_uncertainty_rule():
     fuzzy_a = verify(pts_a, MPE).__class__(**{**a.__dict__, "u_e_max_mm": 0.4})
     fuzzy_b = verify(pts_b, MPE).__class__(**{**b.__dict__, "u_e_max_mm": 0.4})
     assert worse_beyond_uncertainty(fuzzy_b, fuzzy_a) == []
-    assert artefact_uncertainty_mm(10e-6) == pytest.approx(2 * math.sqrt(2) * 0.01 / math.sqrt(3))
+
+
+def test_the_test_uncertainty_of_e_and_l_comes_from_the_plate_the_blocks_and_the_probing_scatter():
+    # A1 probed three times: 0.1 mm either side of the first along x and one on it -> scatter about the mean
+    pts = [_pt("A1", 0, "up"), _pt("A1", 0, "down", (0.1, 0, 0)), _pt("A1", 0, "up", (-0.1, 0, 0)),
+           _pt("J1", 0, "up"), _pt("J1", 0, "down", (0.0, 0.3, 0))]
+    spreads = articulation_test(pts)
+    b = verification_uncertainty(pts, spreads, hole_tolerance_m=10e-6, gauge_tolerance_m=2e-6)
+    # Σ|p - mean|²: A1 0.01 + 0.01 + 0 mm², J1 2 * 0.15² mm²; dof 2 + 1; three axes
+    u_probe = math.sqrt((0.02 + 2 * 0.15**2) / (3 * 3))
+    assert (b.u_probe_mm, b.probe_dof) == (pytest.approx(u_probe), 3)
+    assert b.u_hole_mm == pytest.approx(0.01 / math.sqrt(3)) and b.u_gauge_mm == pytest.approx(0.002 / math.sqrt(3))
+    assert b.U_e_mm == pytest.approx(2 * math.sqrt(2 * (0.01**2 / 3 + 0.002**2 / 3 + u_probe**2)))
+    assert b.U_l_mm == pytest.approx(2 * math.sqrt(2) * u_probe)  # same hole, same height: plate and blocks cancel
+    none = verification_uncertainty(pts[:1] + pts[3:4], [], 10e-6, 2e-6)
+    assert none.u_probe_mm is None and none.U_l_mm is None
+    assert none.U_e_mm == pytest.approx(2 * math.sqrt(2 * (0.01**2 + 0.002**2) / 3))
+
+
+def test_the_guard_band_is_the_test_uncertainty_u_e_on_mpe_e_and_u_l_on_mpe_l():
+    plan = [("A1", 0.0, "up"), ("A1", 0.0, "down"), ("J15", 80.0, "up"), ("J15", 80.0, "down")]
+    true = perturbed_arm(STATION, np.random.default_rng(3))
+    counts, targets = simulate_poses(true, STATION, plan, np.random.default_rng(0))
+    kw = dict(holes=[p[0] for p in plan], heights_mm=[p[1] for p in plan], elbows=[p[2] for p in plan])
+    simple = verify_model(true, counts, targets, STATION, MPE, **kw)
+    guarded = verify_model(true, counts, targets, STATION, MPE.model_copy(update={"guard_band": True}), **kw)
+    budget = guarded.test_uncertainty
+    assert simple.guard_band_mm == 0.0 and simple.test_uncertainty == budget  # stated either way
+    d = guarded.to_dict()
+    assert d["guard_band_mm"] == pytest.approx(budget.U_e_mm) and d["guard_band_l_mm"] == pytest.approx(budget.U_l_mm)
+    assert d["test_uncertainty"]["U_e_mm"] == pytest.approx(budget.U_e_mm) and d["test_uncertainty"]["k"] == 2.0
+    # an MPE_L just above L passes by simple acceptance and fails inside the conformance zone
+    lmax = simple.l_max_mm
+    tight = MPE.model_copy(update={"articulation_mm": lmax + budget.U_l_mm / 2, "length_a_mm": 50.0})
+    assert verify_model(true, counts, targets, STATION, tight, **kw).passed
+    assert not verify_model(true, counts, targets, STATION, tight.model_copy(update={"guard_band": True}), **kw).passed
 
 
 def test_uncertainty_from_the_covariance_is_the_propagated_distance_sigma():
