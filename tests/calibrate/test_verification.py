@@ -99,7 +99,7 @@ def test_measured_positions_are_the_models_tips_and_the_nominal_arm_fails_on_a_p
     true = perturbed_arm(STATION, np.random.default_rng(3))
     plan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(STATION)]
     counts, targets = simulate_poses(true, STATION, plan, np.random.default_rng(0))
-    kw = dict(holes=[p[0] for p in plan], heights_mm=[p[1] for p in plan], elbows=[p[2] for p in plan])
+    kw = {"holes": [p[0] for p in plan], "heights_mm": [p[1] for p in plan], "elbows": [p[2] for p in plan]}
     default = VerificationConfig()
     # the true arm measures every hole to within the 10-bit quantisation: passes
     exact = verify_model(true, counts, targets, STATION, default, **kw)
@@ -142,7 +142,7 @@ def test_the_guard_band_is_the_test_uncertainty_u_e_on_mpe_e_and_u_l_on_mpe_l():
     plan = [("A1", 0.0, "up"), ("A1", 0.0, "down"), ("J15", 80.0, "up"), ("J15", 80.0, "down")]
     true = perturbed_arm(STATION, np.random.default_rng(3))
     counts, targets = simulate_poses(true, STATION, plan, np.random.default_rng(0))
-    kw = dict(holes=[p[0] for p in plan], heights_mm=[p[1] for p in plan], elbows=[p[2] for p in plan])
+    kw = {"holes": [p[0] for p in plan], "heights_mm": [p[1] for p in plan], "elbows": [p[2] for p in plan]}
     simple = verify_model(true, counts, targets, STATION, MPE, **kw)
     guarded = verify_model(true, counts, targets, STATION, MPE.model_copy(update={"guard_band": True}), **kw)
     budget = guarded.test_uncertainty
