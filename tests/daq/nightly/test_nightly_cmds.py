@@ -64,7 +64,7 @@ def test_two_runs_at_once_are_judged_against_the_calibration_active_when_promoti
     def run_a():
         try:
             runs["a"] = calibrate_and_promote(a_store, STATION)
-        except BaseException as err:  # reported by the main thread
+        except BaseException as err:  # noqa: BLE001 - reported by the main thread
             runs["a"] = err
 
     thread = threading.Thread(target=run_a, daemon=True)
@@ -198,7 +198,7 @@ def test_a_fit_that_did_not_converge_is_stored_not_promoted_and_exits_3(db, caps
 def test_too_few_poses(tmp_path, true_arm):
     with open_store(tmp_path / "few.sqlite") as store:
         store.import_poses(simulated_records(true_arm, 3, seed=1))
-        with pytest.raises(CalibrationError, match="3 poses usable.*at least 4"):
+        with pytest.raises(CalibrationError, match=r"3 poses usable.*at least 4"):
             calibrate_and_promote(store, STATION)
         assert store.calibrations() == []
 
@@ -297,10 +297,11 @@ def test_export_and_report_never_write_over_a_database_and_keep_a_replaced_file_
     code, _, err = _run(["export", "--db", db, "--out", kept], capsys)
     assert code == 0, err
     assert stat.S_IMODE(kept.stat().st_mode) == 0o600 and read_export(kept.read_text())
-    (tmp_path / "cal-link.json").symlink_to(kept)
+    (tmp_path / "cal-link.json").symlink_to(kept)  # a link planted where the file goes is never followed
+    before = kept.read_bytes()
     code, _, err = _run(["export", "--db", db, "--format", "csv", "--out", tmp_path / "cal-link.json"], capsys)
-    assert code == 0, err
-    assert (tmp_path / "cal-link.json").is_symlink() and kept.read_text().startswith("name,unit")
+    assert code == 2 and "it is a symbolic link" in err and len(err.strip().splitlines()) == 1, err
+    assert (tmp_path / "cal-link.json").is_symlink() and kept.read_bytes() == before
     assert stat.S_IMODE(kept.stat().st_mode) == 0o600
 
     report = tmp_path / "report"
