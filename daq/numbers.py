@@ -56,6 +56,16 @@ def id_arg(text: str) -> int:
     return n
 
 
+def temperature_arg(text: str) -> float:
+    """``type=`` of a temperature option (°C): a decimal number a room can have (-50 to 80)."""
+    from calibrate.station import temperature_problem
+
+    try:
+        return temperature_problem(parse_float(text))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def float_arg(text: str) -> float:
     """``type=`` of a decimal command-line option."""
     try:

@@ -96,6 +96,9 @@ class CaptureSession:
         Socket path and the settle timeout.
     operator : str, optional
         Recorded with the capture session the daemon starts for it.
+    temperature_c : float, optional
+        The temperature at the arm (°C), recorded with the session (default:
+        the station's configured one).
     stdin, stdout : file
         The terminal (or pipe).
     mode : str
@@ -103,9 +106,10 @@ class CaptureSession:
     """
 
     def __init__(self, settings: Settings, operator: str | None, stdin: TextIO, stdout: TextIO,
-                 mode: str = "capture"):
+                 mode: str = "capture", temperature_c: float | None = None):
         self.settings = settings
         self.operator = operator
+        self.temperature_c = temperature_c
         self.mode = mode
         self.stdin = stdin
         self.out = stdout
@@ -207,7 +211,7 @@ class CaptureSession:
         """Connect (again), start a capture session for the operator."""
         self.client.close()
         self.client.connect()
-        r = self.client.request("session", operator=self.operator)
+        r = self.client.request("session", operator=self.operator, temperature_c=self.temperature_c)
         self.lost = False
         self.session_poses = 0
         self.session_id = r["session_id"]
@@ -215,8 +219,12 @@ class CaptureSession:
             self.total_poses = int(self.client.request("list", session_id=self.session_id)["pose_count"])
         except ArmcalError:
             pass
-        self.say(f"capture session {r['session_id']} (operator {r['operator'] or 'not given'}); "
+        temp = r.get("temperature_c")
+        self.say(f"capture session {r['session_id']} (operator {r['operator'] or 'not given'}, temperature "
+                 f"{'not given' if temp is None else f'{temp:g} °C'}); "
                  f"rest the tip in a hole and type its tag, like 'C7 40'; 'help' for commands")
+        if r.get("temperature_warning"):
+            self.say(f"warning: {r['temperature_warning']}: the certificate will say so")
 
     def same_daemon_again(self) -> bool:
         """Reconnect after the daemon closed this (idle) connection; True when the same daemon still
@@ -448,10 +456,11 @@ class CaptureSession:
         return 0
 
 
-def run_session(settings: Settings, operator: str | None = None, verify: bool = False) -> int:
+def run_session(settings: Settings, operator: str | None = None, verify: bool = False,
+                temperature_c: float | None = None) -> int:
     """Run the interactive session on this process's terminal (in verify mode with ``verify``)."""
     operator = operator or default_operator()
-    session = CaptureSession(settings, operator, sys.stdin, sys.stdout)
+    session = CaptureSession(settings, operator, sys.stdin, sys.stdout, temperature_c=temperature_c)
     if verify:
         session.purpose = "verification"
     return session.run()

@@ -15,7 +15,7 @@ from typing import Any
 from calibrate.errors import CaptureRefused, InputError
 from calibrate.readiness import calibration_readiness
 from daq.display import shown
-from daq.numbers import float_arg, int_arg
+from daq.numbers import float_arg, int_arg, temperature_arg
 from daq.service.ipc import DaemonClient
 from daq.settings import DB_HELP, load_settings
 
@@ -52,6 +52,10 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     c.add_argument("--verify", action="store_true",
                    help="store verification poses (checked by armcal verify, never used by a fit); "
                         "interactive: the session starts in verify mode")
+    c.add_argument("--temperature-c", type=temperature_arg, metavar="C", dest="temperature_c",
+                   help="the temperature at the arm, °C, stored with the session (default: temperature_c of "
+                        "[station.environment]); another than the session's starts a new session, and one "
+                        "outside allowed_temperature_c is stored with a warning (and on the certificate)")
     c.add_argument("--json", action="store_true", help="print the stored pose as JSON")
     c.set_defaults(func=cmd_capture)
 
@@ -129,7 +133,7 @@ def cmd_capture(args: argparse.Namespace) -> int:
             raise InputError("--height, --elbow and --force need --hole")
         from daq.cli.capture_session import run_session
 
-        return run_session(settings, operator=args.operator, verify=args.verify)
+        return run_session(settings, operator=args.operator, verify=args.verify, temperature_c=args.temperature_c)
     if args.height is None:
         raise InputError("--hole needs --height (plate height in mm, like 40)")
     with DaemonClient(settings.socket) as client:
@@ -138,7 +142,7 @@ def cmd_capture(args: argparse.Namespace) -> int:
                 "capture", timeout_s=settings.settle_timeout_s + 15.0, hole=args.hole,
                 height_mm=args.height, elbow=args.elbow, operator=args.operator,
                 force=args.force or None, note=args.note,
-                purpose="verification" if args.verify else None,
+                purpose="verification" if args.verify else None, temperature_c=args.temperature_c,
             )
         except CaptureRefused as err:
             if args.json:
@@ -148,6 +152,9 @@ def cmd_capture(args: argparse.Namespace) -> int:
         print(json.dumps({"stored": True, **result}))
     else:
         print(describe_pose(result))
+    if result.get("temperature_warning"):
+        print(f"armcal capture: warning: {result['temperature_warning']}: the certificate will say so",
+              file=sys.stderr)
     return 0
 
 

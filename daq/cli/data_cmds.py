@@ -21,7 +21,7 @@ import numpy as np
 from calibrate.arm import ArmModel, prior_covariance
 from calibrate.errors import InputError
 from calibrate.params import METHODS, PARAM_NAMES, PARAM_SETS, nominal_vector
-from daq.numbers import id_arg, int_arg
+from daq.numbers import id_arg, int_arg, temperature_arg
 from daq.settings import DB_HELP, Settings, load_settings
 from daq.store.csvio import STDIN, XYZ_COLUMNS, PoseCsv, read_counts_csv, source_name, write_csv
 from daq.store.storage import open_store
@@ -70,6 +70,8 @@ def cmd_import(args: argparse.Namespace) -> int:
                 records, operator=args.operator,
                 station_json=station.model_dump_json(), source_file=source_file,
                 source_sha256=lambda: poses.sha256,
+                temperature_c=args.temperature_c if args.temperature_c is not None
+                else station.environment.temperature_c,
             )
             earlier = [s for s in store.imports_of(poses.sha256) if s.id != session_id]
             if earlier and not args.again:
@@ -311,6 +313,9 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("file", metavar="FILE.csv", help="CSV file with a header row ('-': standard input)")
     p.add_argument("--db", metavar="DB", help=DB_HELP)
     p.add_argument("--operator", metavar="NAME", help="who took the poses (stored with the import)")
+    p.add_argument("--temperature-c", type=temperature_arg, metavar="C", dest="temperature_c",
+                   help="the temperature at the arm when the poses were taken, °C, stored with the import "
+                        "(default: temperature_c of [station.environment])")
     p.add_argument("--check", action="store_true", help="only check the file; import nothing")
     p.add_argument("--again", action="store_true",
                    help="import a file that was imported before (its poses are then stored twice)")

@@ -277,7 +277,8 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
             counts, targets = pose_arrays([store.pose(pid) for pid in cal.pose_ids])
             rows = compare_methods(counts, targets, station, cal.param_set, seed, progress=live)
             _say(stream, format_method_comparison(rows))
-            files = build_report(store, cal, settings, out, fitted={r["method"]: r["history"] for r in rows})
+            files = build_report(store, cal, settings, out, fitted={r["method"]: r["history"] for r in rows},
+                                 simulated=True)
         _say(stream)
         _say(stream, f"report: {files[0]}")
     finally:

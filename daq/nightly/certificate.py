@@ -1,11 +1,28 @@
-"""The report as a calibration certificate: traceability, verification, uncertainty, comparison.
+"""The report as a calibration certificate, in the order an auditor reads it.
 
 :func:`gather_certificate` reads what a certificate states from the store
-(the sessions and boards behind the poses, the excluded poses, the
-verification points, the calibration it replaced) and computes the
-verification and the predicted uncertainty over the plate;
-:func:`certificate_images` draws its plots and :func:`render_certificate`
-its HTML sections, which :mod:`daq.nightly.report` puts on the page.
+(its number from the station's sequence, the identities of the lab, the arm,
+the board, the plate and the gauge blocks, the temperature of every session,
+the sessions and boards behind the poses, the excluded poses, the
+verification points, the calibration it replaced, who released it) and
+computes the verification, its test uncertainty and the predicted
+uncertainty over the plate; :func:`certificate_images` draws its plots and
+:func:`render_certificate` its HTML sections, which :mod:`daq.nightly.report`
+puts on the page::
+
+    banner         SIMULATED (every page, in print too) when the data are simulated
+    summary        number, identities, environment, MPEs and their source, the result
+                   (verdict and verification table), the test uncertainty U (k = 2),
+                   the decision rule, the deviations from ISO 10360-12, the approval
+                   and the next due date
+    model_heading  then the calibration model and the fit's details
+    uncertainty, fit, comparison, traceability
+    css            the page's print rules: page numbers, the certificate number and
+                   the SIMULATED mark in the margins of every page
+
+A certificate is SIMULATED when any session behind its poses was taken from a
+board whose serial starts with :data:`SIMULATED_SERIAL_PREFIX` (the simulated
+board's), or when the caller says so (the demo).
 """
 
 from __future__ import annotations
@@ -14,12 +31,14 @@ import hashlib
 import html
 import json
 from dataclasses import dataclass, field
+from datetime import datetime, timedelta
 from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
 
-from calibrate.errors import InputError
+from calibrate.errors import ConfigError, InputError
+from calibrate.json_safe import json_safe
 from calibrate.params import PARAM_NAMES, PARAM_UNITS
 from calibrate.report import cost_in_words
 from calibrate.station import StationConfig
@@ -33,6 +52,42 @@ from daq.nightly.verify import describe_point, verification_poses, verify_calibr
 
 CERTIFICATE_PLOTS = ("verification_length.png", "verification_articulation.png", "uncertainty_map.png",
                      "correlation.png")
+
+SIMULATED_SERIAL_PREFIX = "SIM"
+"""A board serial starting with this is the simulated board's: its data are marked SIMULATED."""
+
+
+@dataclass(frozen=True)
+class Approval:
+    """Whether a person released the calibration, and until when it holds."""
+
+    state: str  # "released", "automatic" (activated by the promotion rules), "not released", "revoked"
+    released_by: str | None
+    released_utc: str | None
+    revoked_by: str | None
+    revoked_utc: str | None
+    activated_utc: str | None
+    active: bool
+    promoted_reason: str | None
+    interval_days: int
+    next_due: str | None  # YYYY-MM-DD, or None when not in service
+
+    @classmethod
+    def of(cls, cal: Any, interval_days: int) -> Approval:
+        if cal.revoked_utc:
+            state = "revoked"
+        elif cal.released_utc:
+            state = "released"
+        elif cal.active:
+            state = "automatic"
+        else:
+            state = "not released"
+        start = cal.released_utc if state == "released" else cal.activated_utc if state == "automatic" else None
+        due = None
+        if start:
+            due = (datetime.fromisoformat(start) + timedelta(days=interval_days)).date().isoformat()
+        return cls(state, cal.released_by, cal.released_utc, cal.revoked_by, cal.revoked_utc, cal.activated_utc,
+                   bool(cal.active), cal.promoted_reason, interval_days, due)
 
 
 @dataclass(frozen=True)
@@ -62,7 +117,18 @@ class Certificate:
     converged: bool | None
     final_cost: float | None
     final_cost_unit: str
+    number: int = 0  # the certificate number (the station's sequence)
+    issued_utc: str = ""  # when that number was issued
+    simulated: bool = False
+    fitted_station: StationConfig = field(default_factory=StationConfig)  # identities, as when fitted
+    temperatures: tuple[dict[str, Any], ...] = ()  # per session: id, purpose, temperature_c, warning
+    environment_warnings: tuple[str, ...] = ()
+    approval: Approval | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def number_text(self) -> str:
+        return f"{self.number:06d}"
 
 
 def used_poses(store: Any, cal: Any) -> list:
@@ -76,22 +142,60 @@ def used_poses(store: Any, cal: Any) -> list:
     return poses
 
 
-def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: VerificationConfig) -> Certificate:
-    """Everything the certificate of ``cal`` states, from the store."""
+def _fitted_station(station_json: str, station: StationConfig) -> StationConfig:
+    """The station configuration a calibration was fitted with (identities as they were), else ``station``."""
+    from calibrate.station import station_from_mapping
+
+    try:
+        return station_from_mapping(json.loads(station_json))
+    except (ConfigError, ValueError, TypeError):
+        return station
+
+
+def _temperatures(sessions: list[dict[str, Any]], station: StationConfig) -> tuple[tuple[dict[str, Any], ...],
+                                                                                  tuple[str, ...]]:
+    """Each session's temperature at capture and what is wrong with it (outside the range, not recorded)."""
+    env = station.environment
+    rows, warnings = [], []
+    for s in sessions:
+        t = s.get("temperature_c")
+        why = ("not recorded" if t is None else env.outside(float(t)))
+        rows.append({"session": s["id"], "purposes": s["purposes"], "temperature_c": t, "warning": why})
+        if why:
+            warnings.append(f"session {s['id']}: temperature {why}")
+    return tuple(rows), tuple(warnings)
+
+
+def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: VerificationConfig,
+                       simulated: bool = False) -> Certificate:
+    """Everything the certificate of ``cal`` states, from the store.
+
+    The certificate number is issued here (the station's sequence, once for each
+    calibration and verification result; the same number when the same report is
+    written again).  ``simulated`` marks it SIMULATED whatever the boards were (the demo).
+    """
     from daq import armcal_version
 
     station_json = cal.station_json or station.model_dump_json()
     pretty = json.dumps(json.loads(station_json), indent=2, sort_keys=True)
+    fitted = _fitted_station(station_json, station)
     poses = used_poses(store, cal)
+    vpts = verification_poses(store)
     sessions = []
-    for sid in sorted({p.session_id for p in poses if p.session_id is not None}):
+    for sid in sorted({p.session_id for p in [*poses, *vpts] if p.session_id is not None}):
         try:
             s = store.session(sid)
         except InputError:
             continue
         sessions.append({"id": s.id, "source": s.source, "operator": s.operator, "started_utc": s.started_utc,
                          "ended_utc": s.ended_utc, "board_serial": s.board_serial, "firmware": s.firmware,
-                         "source_file": s.source_file, "n_poses": sum(p.session_id == s.id for p in poses)})
+                         "source_file": s.source_file, "n_poses": sum(p.session_id == s.id for p in poses),
+                         "n_verification": sum(p.session_id == s.id for p in vpts),
+                         "temperature_c": s.temperature_c,
+                         "purposes": tuple(k for k, group in (("calibration", poses), ("verification", vpts))
+                                           if any(p.session_id == s.id for p in group))})
+    simulated = simulated or any((s["board_serial"] or "").startswith(SIMULATED_SERIAL_PREFIX) for s in sessions)
+    temperatures, env_warnings = _temperatures(sessions, fitted)
     boards = tuple(sorted({(s["board_serial"], s["firmware"]) for s in sessions if s["board_serial"] or s["firmware"]},
                           key=str))
     operators = tuple(sorted({s["operator"] for s in sessions if s["operator"]}))
@@ -104,7 +208,6 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
         if p.excluded and p.id not in used and p.created_utc <= cal.created_utc
     )
     verification, note = None, None
-    vpts = verification_poses(store)
     try:
         verification = verify_calibration(store, station, mpe, cal, poses=vpts, record=False).to_dict()
     except InputError as err:
@@ -114,6 +217,9 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
     ident = np.array(cal.identified or (False,) * len(PARAM_NAMES), dtype=bool)
     corr = correlation_matrix(cov, ident) if cov is not None and ident.any() else None
     replaced = _replaced(store, cal, station, mpe, vpts)
+    v_sha = None if verification is None else hashlib.sha256(
+        json.dumps(json_safe(verification), sort_keys=True, allow_nan=False).encode("utf-8")).hexdigest()
+    numbered = store.certificate_number(cal.id, v_sha, simulated)
     return Certificate(
         version=armcal_version(), calibration_id=cal.id, fit_utc=cal.created_utc, station_json=pretty,
         station_sha256=hashlib.sha256(station_json.encode("utf-8")).hexdigest(), mpe=mpe, boards=boards,
@@ -123,6 +229,9 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
         correlation=corr, correlation_names=tuple(n for n, i in zip(PARAM_NAMES, ident) if i),
         identified_combinations=cal.identified_combinations,
         converged=cal.converged, final_cost=cal.final_cost, final_cost_unit=cal.final_cost_unit,
+        number=numbered.number, issued_utc=numbered.issued_utc, simulated=simulated, fitted_station=fitted,
+        temperatures=temperatures, environment_warnings=env_warnings,
+        approval=Approval.of(cal, fitted.identity.calibration_interval_days),
         extra={
             "values": list(cal.values),
             "holdout_txt": "—" if cal.holdout_sum_rms_m is None else f"{cal.holdout_sum_rms_m * 1e3:.3f} mm",
@@ -288,12 +397,219 @@ def _fig(name: str, images: dict[str, bytes], caption: str, uri) -> str:
             f'(<a href="{_esc(name)}">{_esc(name)}</a>)</figcaption></figure>')
 
 
+def _css_string(text: str) -> str:
+    """``text`` as a CSS string literal (quotes, backslashes and ``<`` escaped: it sits in a <style>)."""
+    return '"' + "".join(f"\\{ord(ch):x} " if ch in '"\\<>' else ch for ch in text) + '"'
+
+
+def _certificate_css(cert: Certificate) -> str:
+    """Print rules of a certificate: the number, the lab, the page numbers and (when simulated)
+    the SIMULATED mark in the margins of every page."""
+    lab = cert.fitted_station.identity.lab or ""
+    sim = _css_string("SIMULATED: not a calibration of a real arm") if cert.simulated else '""'
+    return f"""
+@page {{
+  @top-left {{ content: {_css_string(f"Calibration certificate No. {cert.number_text}")}; font: 8pt sans-serif; color: #333; }}
+  @top-right {{ content: {sim}; font: bold 9pt sans-serif; color: #b00; }}
+  @bottom-left {{ content: {_css_string(lab)}; font: 8pt sans-serif; color: #333; }}
+  @bottom-right {{ content: "page " counter(page) " of " counter(pages); font: 8pt sans-serif; color: #333; }}
+}}
+.simulated {{ color: #b00; font-weight: bold; font-size: 1.2em; border: 3px solid #b00; padding: 0.4em 0.8em; }}
+.warning {{ color: #b00; font-weight: bold; }}
+.approval.not-released, .approval.revoked {{ color: #b00; font-weight: bold; }}
+"""
+
+
+def _or(v: Any, missing: str = "not stated") -> str:
+    return _esc(missing if v is None or v == "" else v)
+
+
+def _um(v_m: float) -> str:
+    return f"{v_m * 1e6:g} µm"
+
+
+def _identity_html(cert: Certificate) -> str:
+    st = cert.fitted_station
+    ident, plate, blocks = st.identity, st.plate, st.gauge_blocks
+    boards = ", ".join(f"serial {_esc(s or 'not recorded')}, firmware {_esc(f or 'not recorded')}"
+                       for s, f in cert.boards) or "not recorded (poses imported from files)"
+    return f"""
+<table class=facts id=identity>
+<tr><td>certificate number</td><td>{cert.number_text} (issued {_esc(cert.issued_utc)} UTC)</td></tr>
+<tr><td>laboratory</td><td>{_or(ident.lab)}</td></tr>
+<tr><td>instrument</td><td>articulated-arm CMM, model {_or(ident.arm_model)}, serial {_or(ident.arm_serial)}</td></tr>
+<tr><td>encoder board</td><td>{boards}</td></tr>
+<tr><td>calibration</td><td>{cert.calibration_id}, fitted {_esc(cert.fit_utc)} (UTC)</td></tr>
+<tr><td>reference plate</td><td>{_or(plate.id)}, certificate {_or(plate.certificate)}; hole positions
+ ±{_um(plate.hole_tolerance_m)} (taken as uniform)</td></tr>
+<tr><td>gauge blocks</td><td>{_or(blocks.id)}, certificate {_or(blocks.certificate)}; lengths
+ ±{_um(blocks.tolerance_m)} (taken as uniform)</td></tr>
+<tr><td>software</td><td>armcal {_esc(cert.version)}</td></tr>
+</table>"""
+
+
+def _environment_html(cert: Certificate) -> str:
+    lo, hi = cert.fitted_station.environment.allowed_temperature_c
+    rows = []
+    for t in cert.temperatures:
+        temp = "not recorded" if t["temperature_c"] is None else f"{t['temperature_c']:g} °C"
+        check = f"<span class=warning>{_esc(t['warning'])}</span>" if t["warning"] else "within range"
+        rows.append(f"<tr><td>{t['session']}</td><td>{_esc(', '.join(t['purposes']))}</td><td>{temp}</td>"
+                    f"<td>{check}</td></tr>")
+    warn = "".join(f"<p class=warning>Warning: {_esc(w)}.</p>" for w in cert.environment_warnings)
+    return f"""
+<h2>Environment</h2>
+<p>Temperature at capture, as entered for each session; allowed range of the station {lo:g} °C to {hi:g} °C.
+No temperature compensation is applied.</p>
+<table id=environment><tr><th>session</th><th>poses</th><th>temperature</th><th>check</th></tr>{"".join(rows)}</table>
+{warn}"""
+
+
+def _mpe_html(cert: Certificate) -> str:
+    mpe = cert.mpe
+    return f"""
+<h2>Maximum permissible errors</h2>
+<table class=facts id=mpe>
+<tr><td>length error</td><td>MPE_E = {mpe.length_a_mm:g} mm + L/{mpe.length_k:g} (L the nominal length in mm)</td></tr>
+<tr><td>articulated location error</td><td>MPE_L = {mpe.articulation_mm:g} mm</td></tr>
+<tr><td>source</td><td>{_esc(mpe.mpe_source_words())}</td></tr>
+</table>"""
+
+
+def _results_html(cert: Certificate, images: dict[str, bytes], uri) -> str:
+    v = cert.verification
+    if v is None:
+        return f"<h2>Results</h2><p>Verification not done: {_esc(cert.verification_note)}.</p>"
+    wp, wl = v["length"]["worst"], v["articulation"]["worst"]
+    wl_txt = ("no location has two points" if wl is None else
+              f"{_esc(wl['hole'])} at {wl['height_mm']:g} mm: {wl['spread_mm']:.3f} mm over {wl['n_points']} "
+              f"points (elbows {_esc(', '.join(e or '?' for e in wl['elbows']))}; MPE_L {wl['mpe_mm']:g} mm)")
+    return f"""
+<h2>Results: verification on the plate (ISO 10360-12 style)</h2>
+<table class=facts id=results>
+<tr><td>result</td><td>{'PASSED' if v['passed'] else 'FAILED: ' + _esc('; '.join(v['failures']))}</td></tr>
+<tr><td>verification points</td><td>{v['n_points']}</td></tr>
+<tr><td>length test</td><td>{v['length']['n_pairs']} lengths; E max {_mm3(v['length']['e_max_mm'])},
+ E RMS {_mm3(v['length']['e_rms_mm'])}</td></tr>
+<tr><td>worst pair</td><td>{_esc(_where(wp['a']))} — {_esc(_where(wp['b']))}: nominal {wp['nominal_length_mm']:.3f} mm,
+ measured {wp['measured_length_mm']:.3f} mm, E {wp['e_mm']:+.3f} mm (MPE_E {wp['mpe_mm']:.3f} mm)</td></tr>
+<tr><td>articulation test</td><td>{v['articulation']['n_locations']} locations; L max {_mm3(v['articulation']['l_max_mm'])}</td></tr>
+<tr><td>worst location</td><td>{wl_txt}</td></tr>
+</table>
+{_fig("verification_length.png", images, "Length error E against nominal length, with the ±MPE_E lines.", uri)}
+{_fig("verification_articulation.png", images, "Spread of each location's points (both elbows, repeats), against MPE_L.", uri)}
+"""
+
+
+def _test_uncertainty_html(cert: Certificate) -> str:
+    v = cert.verification
+    tu = None if v is None else v.get("test_uncertainty")
+    if not tu:
+        return "<h2>Test uncertainty</h2><p>Not available: no verification.</p>"
+    st = cert.fitted_station
+    u_p = tu["u_probe_mm"]
+    probe = ("not known: no location has two points" if u_p is None else
+             f"{u_p:.4f} mm (pooled scatter of the articulation test, {tu['probe_dof']} degrees of freedom)")
+    ul = "—" if tu["U_l_mm"] is None else f"{tu['U_l_mm']:.3f} mm"
+    model = ""
+    if v["length"].get("u_e_max_mm") is not None:
+        ule = v["articulation"].get("u_l_max_mm")
+        model = (f"<p>The calibration's own share, from its parameter covariance, is given with the model below: "
+                 f"σ (k = 1) of the worst E {v['length']['u_e_max_mm']:.3f} mm"
+                 + ("" if ule is None else f", of the worst spread {ule:.3f} mm") + ".</p>")
+    return f"""
+<h2>Test uncertainty</h2>
+<p>Expanded uncertainty U (k = {tu['k']:g}) of the test, from the reference plate, the gauge blocks and the probing
+repeatability; each figure is the standard uncertainty σ (k = 1) of one probed point.</p>
+<table id=test-uncertainty><tr><th>contribution</th><th>σ (k = 1), one point</th><th>in U_E</th><th>in U_L</th></tr>
+<tr><td>plate hole position (±{_um(st.plate.hole_tolerance_m)}, uniform)</td><td>{tu['u_hole_mm']:.4f} mm</td>
+<td>both points</td><td>cancels (one hole)</td></tr>
+<tr><td>gauge blocks (±{_um(st.gauge_blocks.tolerance_m)}, uniform)</td><td>{tu['u_gauge_mm']:.4f} mm</td>
+<td>both points</td><td>cancels (one height)</td></tr>
+<tr><td>probing repeatability</td><td>{_esc(probe)}</td><td>both points</td><td>both points</td></tr>
+<tr><th>expanded uncertainty U (k = {tu['k']:g})</th><th></th><th>U_E = {tu['U_e_mm']:.3f} mm</th><th>U_L = {ul}</th></tr>
+</table>
+{model}"""
+
+
+def _decision_html(cert: Certificate) -> str:
+    v = cert.verification
+    if v is None:
+        return ""
+    if cert.mpe.guard_band:
+        gl = v.get("guard_band_l_mm", v["guard_band_mm"])
+        text = (f"ISO 14253-1 conformance zone: the test uncertainty U is taken into account. A length passes when "
+                f"|E| ≤ MPE_E(L) − U_E ({v['guard_band_mm']:.3f} mm) and the articulation test when "
+                f"L ≤ MPE_L − U_L ({gl:.3f} mm).")
+    else:
+        text = ("ISO 14253-1 simple acceptance: the test uncertainty U is not taken into account. A length passes "
+                "when |E| ≤ MPE_E(L) and the articulation test when L ≤ MPE_L; U is stated above so a reader can "
+                "judge how close a result is to its limit.")
+    return f"<h2>Decision rule</h2><p id=decision-rule>{_esc(text)}</p>"
+
+
+def _deviations_html(cert: Certificate) -> str:
+    st = cert.fitted_station
+    v = cert.verification or {}
+    pairs = (v.get("length") or {}).get("pairs") or []
+    longest = max((p["nominal_length_mm"] for p in pairs), default=None)
+    locs = (v.get("articulation") or {}).get("locations") or []
+    most = max((loc["n_points"] for loc in locs), default=0)
+    heights = ", ".join(f"{h:g}" for h in st.plate.heights_mm)
+    items = [
+        "Test lengths are hole-to-hole distances of the reference plate (known to its hole tolerance), not "
+        "calibrated test lengths such as a ball bar"
+        + ("" if longest is None else f"; the longest is {longest:.1f} mm, not the arm's full reach") + ".",
+        f"Orientations are those the plate offers: any horizontal direction, rising by the plate heights "
+        f"({heights} mm) only.",
+        "Lengths are point-to-point between seated tip positions: no surface is probed, so the probing errors "
+        "P_Size and P_Form are not tested.",
+        "A point takes part in many lengths, so the lengths are not independent measurements.",
+        "The articulated location test uses the one articulation choice of a three-joint arm (elbow up or down, "
+        f"and repeats; at most {most} points a location), not five or more articulations; L is the largest "
+        "distance between two points of a location.",
+        "The temperature is recorded as entered, not measured by the software, and not compensated.",
+    ]
+    return ("<h2>Deviations from ISO 10360-12</h2><ul id=deviations>"
+            + "".join(f"<li>{_esc(i)}</li>" for i in items) + "</ul>")
+
+
+def _approval_html(cert: Certificate) -> str:
+    a = cert.approval
+    if a is None:
+        return ""
+    if a.state == "released":
+        state = f"released by {_esc(a.released_by)} on {_esc(a.released_utc)} (UTC)"
+    elif a.state == "revoked":
+        state = (f"REVOKED by {_esc(a.revoked_by)} on {_esc(a.revoked_utc)} (UTC)"
+                 + (f"; it had been released by {_esc(a.released_by)} on {_esc(a.released_utc)}" if a.released_by
+                    else ""))
+    elif a.state == "automatic":
+        state = (f"NOT RELEASED by a person: made active by the promotion rules on {_esc(a.activated_utc)} (UTC) "
+                 f"({_esc(a.promoted_reason or '')})")
+    else:
+        state = "NOT RELEASED: no person has released this calibration; it is not in service"
+    due = (f"{a.next_due} ({a.interval_days} days after it was put in service)" if a.next_due else
+           "none: not in service")
+    cls = "approval " + a.state.replace(" ", "-")
+    return f"""
+<h2>Approval</h2>
+<table class=facts id=approval>
+<tr><td>state</td><td class="{cls}">{state}</td></tr>
+<tr><td>next calibration due</td><td>{_esc(due)}</td></tr>
+</table>"""
+
+
 def render_certificate(cert: Certificate, images: dict[str, bytes], uri) -> dict[str, str]:
-    """The certificate's HTML sections by name: ``summary``, ``traceability``, ``verification``,
-    ``uncertainty``, ``comparison``, ``fit`` (``uri`` turns PNG bytes into an img src)."""
+    """The certificate's HTML sections by name (see the module docstring for their order on the
+    page): ``css``, ``banner``, ``summary``, ``model_heading``, ``uncertainty``, ``fit``,
+    ``comparison``, ``traceability`` (``uri`` turns PNG bytes into an img src)."""
     v = cert.verification
     mpe = cert.mpe
-    # --- summary (top of the page)
+    sections = {"css": _certificate_css(cert)}
+    sections["banner"] = ("<p class=simulated id=simulated>SIMULATED: these data come from a simulated board or the "
+                          "demo; this is not a calibration of a real arm.</p>" if cert.simulated else "")
+    # --- the verdict, first
     if v is None:
         verdict = f"<p class=verdict>Verification: not done — {_esc(cert.verification_note)}.</p>"
     else:
@@ -304,16 +620,20 @@ def render_certificate(cert: Certificate, images: dict[str, bytes], uri) -> dict
                    f"lengths (MPE_E = {mpe.length_a_mm:g} mm + L/{mpe.length_k:g}) and the largest articulation "
                    f"spread is {_mm3(v['articulation']['l_max_mm'])} over {v['articulation']['n_locations']} "
                    f"locations (MPE_L = {mpe.articulation_mm:g} mm), on {v['n_points']} verification points.</p>")
-    sections = {"summary": verdict}
+    sections["summary"] = "".join((
+        verdict, _identity_html(cert), _environment_html(cert), _mpe_html(cert), _results_html(cert, images, uri),
+        _test_uncertainty_html(cert), _decision_html(cert), _deviations_html(cert), _approval_html(cert),
+    ))
+    sections["model_heading"] = ("<h2>Calibration model and fit details</h2><p>How the calibration was made: the "
+                                 "fit's figures, the predicted uncertainty of a measured point, the errors on the "
+                                 "calibration poses, the parameters, and the records behind them.</p>")
 
     # --- traceability
-    boards = ", ".join(f"serial {_esc(s or 'not recorded')}, firmware {_esc(f or 'not recorded')}"
-                       for s, f in cert.boards) or "not recorded (poses imported from files)"
     srows = "".join(
         f"<tr><td>{s['id']}</td><td>{_esc(s['source'])}</td><td>{_esc(s['operator'] or '—')}</td>"
         f"<td>{_esc(s['started_utc'])}</td><td>{_esc(s['ended_utc'] or '—')}</td>"
         f"<td>{_esc(s['board_serial'] or '—')}</td><td>{_esc(s['firmware'] or '—')}</td>"
-        f"<td>{_esc(s['source_file'] or '')}</td><td>{s['n_poses']}</td></tr>"
+        f"<td>{_esc(s['source_file'] or '')}</td><td>{s['n_poses']}</td><td>{s['n_verification']}</td></tr>"
         for s in cert.sessions
     )
     exrows = "".join(
@@ -323,6 +643,8 @@ def render_certificate(cert: Certificate, images: dict[str, bytes], uri) -> dict
         for e in cert.excluded
     )
     ids = cert.used_pose_ids
+    boards = ", ".join(f"serial {_esc(s or 'not recorded')}, firmware {_esc(f or 'not recorded')}"
+                       for s, f in cert.boards) or "not recorded (poses imported from files)"
     sections["traceability"] = f"""
 <h2>Traceability</h2>
 <table class=facts>
@@ -336,38 +658,12 @@ def render_certificate(cert: Certificate, images: dict[str, bytes], uri) -> dict
 <tr><td>poses excluded</td><td>{len(cert.excluded)}</td></tr>
 </table>
 <h3>Sessions</h3>
-<table><tr><th>session</th><th>source</th><th>operator</th><th>started (UTC)</th><th>ended (UTC)</th>
-<th>board serial</th><th>firmware</th><th>file</th><th>poses used</th></tr>{srows}</table>
+<table class=sessions><tr><th>session</th><th>source</th><th>operator</th><th>started (UTC)</th><th>ended (UTC)</th>
+<th>board serial</th><th>firmware</th><th>file</th><th>poses used</th><th>verification poses</th></tr>{srows}</table>
 {"<h3>Excluded poses</h3><table><tr><th>pose</th><th>hole</th><th>height (mm)</th><th>elbow</th><th>reason</th></tr>"
  + exrows + "</table>" if exrows else "<p>No pose was excluded.</p>"}
 <h3>Station configuration (JSON, SHA-256 {cert.station_sha256[:16]}…)</h3>
 <pre class=station>{_esc(cert.station_json)}</pre>
-"""
-
-    # --- verification
-    if v is None:
-        sections["verification"] = f"<h2>Verification</h2><p>Not done: {_esc(cert.verification_note)}.</p>"
-    else:
-        wp, wl = v["length"]["worst"], v["articulation"]["worst"]
-        wl_txt = ("no location has two points" if wl is None else
-                  f"{_esc(wl['hole'])} at {wl['height_mm']:g} mm: {wl['spread_mm']:.3f} mm over {wl['n_points']} "
-                  f"points (elbows {_esc(', '.join(e or '?' for e in wl['elbows']))}; MPE_L {wl['mpe_mm']:g} mm)")
-        sections["verification"] = f"""
-<h2>Verification (ISO 10360-12 style, on the plate)</h2>
-<table class=facts>
-<tr><td>result</td><td>{'PASSED' if v['passed'] else 'FAILED: ' + _esc('; '.join(v['failures']))}</td></tr>
-<tr><td>verification points</td><td>{v['n_points']}</td></tr>
-<tr><td>length test</td><td>{v['length']['n_pairs']} lengths; E max {_mm3(v['length']['e_max_mm'])},
- E RMS {_mm3(v['length']['e_rms_mm'])}</td></tr>
-<tr><td>worst pair</td><td>{_esc(_where(wp['a']))} — {_esc(_where(wp['b']))}: nominal {wp['nominal_length_mm']:.3f} mm,
- measured {wp['measured_length_mm']:.3f} mm, E {wp['e_mm']:+.3f} mm (MPE_E {wp['mpe_mm']:.3f} mm)</td></tr>
-<tr><td>articulation test</td><td>{v['articulation']['n_locations']} locations; L max {_mm3(v['articulation']['l_max_mm'])}</td></tr>
-<tr><td>worst location</td><td>{wl_txt}</td></tr>
-<tr><td>decision rule</td><td>simple acceptance (ISO 14253-1){'' if not v.get('guard_band_mm') else
- f", guard band {v['guard_band_mm']:.3f} mm"}: every |E| ≤ MPE_E(L) and L ≤ MPE_L</td></tr>
-</table>
-{_fig("verification_length.png", images, "Length error E against nominal length, with the ±MPE_E lines.", uri)}
-{_fig("verification_articulation.png", images, "Spread of each location's points (both elbows, repeats), against MPE_L.", uri)}
 """
 
     # --- uncertainty
@@ -385,8 +681,8 @@ def render_certificate(cert: Certificate, images: dict[str, bytes], uri) -> dict
 carried to the tip at every hole and height (inverse kinematics of the calibrated arm, the worse of the two
 elbows): {best:.3f} mm to {worst:.3f} mm. The calibration's share only: the encoders' ±half-count
 quantisation comes on top.</p>
-<table><tr><th>plate height</th><th>smallest U</th><th>median U</th><th>largest U</th></tr>{rows}</table>
-{_fig("uncertainty_map.png", images, "Expanded uncertainty (k = 2) at every hole, per plate height.", uri)}
+<table><tr><th>plate height</th><th>smallest U (k = 2)</th><th>median U (k = 2)</th><th>largest U (k = 2)</th></tr>{rows}</table>
+{_fig("uncertainty_map.png", images, "Expanded uncertainty U (k = 2) at every hole, per plate height.", uri)}
 """
     else:
         sections["uncertainty"] = ("<h2>Predicted uncertainty over the plate</h2><p>Not available: the calibration "

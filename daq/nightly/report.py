@@ -154,8 +154,8 @@ def _summary(calibration: Any) -> dict[str, Any]:
     return {
         **{k: None if fit is None else _finite(getattr(fit, k)) for k in keys},
         "final_cost_unit": calibration.final_cost_unit,
-        "working-volume tip uncertainty max (mm)": calibration.volume_max_mm,
-        "working-volume tip uncertainty mean (mm)": volume.get("mean"),
+        "working-volume tip uncertainty σ (k = 1) max (mm)": calibration.volume_max_mm,
+        "working-volume tip uncertainty σ (k = 1) mean (mm)": volume.get("mean"),
         "coverage advice": (fit.coverage_advice if fit is not None else "") or None,
         "implausible estimates": (", ".join(fit.implausible) if fit is not None else "") or None,
     }
@@ -309,15 +309,18 @@ table.facts td { text-align: left; }
 table.facts td:first-child { font-weight: bold; white-space: nowrap; }
 pre { font-size: 0.8em; background: #f6f6f6; padding: 0.5em; overflow-x: auto; }
 pre.station { columns: 3; column-gap: 2em; }
+table.sessions td, table.sessions th { font-size: 0.85em; }
 @page { size: A4; margin: 14mm; }
 @media print {
   body { margin: 0; max-width: none; font-size: 10pt; }
   a { color: inherit; text-decoration: none; }
-  figure, table, .verdict, pre { break-inside: avoid; page-break-inside: avoid; }
+  figure, table, .verdict { break-inside: avoid; page-break-inside: avoid; }
+  pre { overflow: visible; white-space: pre-wrap; overflow-wrap: anywhere; }  /* no scrolling box on paper */
   h2, h3 { break-after: avoid; page-break-after: avoid; }
   h2 { break-before: auto; }
   img { max-width: 100%; max-height: 24cm; }
-  pre.station { background: none; border: 1px solid #bbb; break-inside: auto; }
+  pre.station { background: none; border: 1px solid #bbb; break-inside: auto; columns: 2; font-size: 7pt; }
+  td, th { overflow-wrap: anywhere; }
 }
 """
 
@@ -380,13 +383,14 @@ td:first-child, th:first-child {{ text-align: left; }}
 img {{ max-width: 100%; }}
 figure {{ margin: 1.5em 0; }}
 {PRINT_CSS}
+{sections.get("css", "")}
 </style></head>
 <body>
-<h1>{esc(("Calibration certificate — " if cert is not None else "") + data.title)}</h1>
+{sections.get("banner", "")}
+<h1>{esc((f"Calibration certificate No. {cert.number_text} — " if cert is not None else "") + data.title)}</h1>
 {sections.get("summary", "")}
+{sections.get("model_heading", "")}
 <ul>{''.join(facts)}</ul>
-{sections.get("traceability", "")}
-{sections.get("verification", "")}
 {sections.get("uncertainty", "")}
 <h2>Error (mm)</h2>
 <table><tr><th></th><th>nominal</th><th>estimated</th><th>improvement</th></tr>
@@ -395,11 +399,12 @@ figure {{ margin: 1.5em 0; }}
 <h2>Plots</h2>
 {''.join(figs)}
 <h2>Parameters ({esc(data.param_set)})</h2>
-<table><tr><th>parameter</th><th>unit</th><th>nominal</th><th>estimated</th><th>std error</th><th></th></tr>
+<table><tr><th>parameter</th><th>unit</th><th>nominal</th><th>estimated</th><th>std error σ (k = 1)</th><th></th></tr>
 {''.join(prow)}
 </table>
 {sections.get("fit", "")}
 {sections.get("comparison", "")}
+{sections.get("traceability", "")}
 <h2>Poses</h2>
 <table><tr><th>#</th><th>pose id</th><th>hole</th><th>height (mm)</th><th>elbow</th>
 <th>|error| nominal (mm)</th><th>|error| estimated (mm)</th></tr>

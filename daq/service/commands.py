@@ -170,6 +170,7 @@ class StationService:
         self.driver: BoardDriver | None = None
         self.session_id: int | None = None
         self.session_operator: str | None = None
+        self.session_temperature_c: float | None = None
         self.capture_stopped: str | None = None  # why captures are refused for good (the database is gone)
         self.board_events: collections.Counter[str] = collections.Counter()
         self.started_monotonic = time.monotonic()
@@ -323,19 +324,24 @@ class StationService:
             raise StorageError("the database is not open")
         return self.store
 
-    def new_session(self, operator: str | None) -> int:
+    def new_session(self, operator: str | None, temperature_c: float | None = None) -> int:
         """Start a capture session for ``operator``, then end the previous one (if any).
 
-        The new session is started first: if that fails, the current one goes on.
+        ``temperature_c`` (°C) is stored with it; None takes the station's
+        configured temperature (none when not configured).  The new session is
+        started first: if that fails, the current one goes on.
         """
         store = self._db()
         info = self.board_info()
+        if temperature_c is None:
+            temperature_c = self.station.environment.temperature_c
         new_id = store.start_session(
             operator=operator, board_serial=info.get("serial"), firmware=info.get("firmware"),
-            station_json=self.station.model_dump_json(),
+            station_json=self.station.model_dump_json(), temperature_c=temperature_c,
         )
         old_id, self.session_id, self.session_operator = self.session_id, new_id, operator
-        log.info("session %s started operator=%s", new_id, operator)
+        self.session_temperature_c = temperature_c
+        log.info("session %s started operator=%s temperature_c=%s", new_id, operator, temperature_c)
         if old_id is not None:
             store.end_session(old_id)
             log.info("session %s ended", old_id)
@@ -471,7 +477,8 @@ class StationService:
         with self.capture_lock:
             self._refuse_if_stopped()
             store = self._db()
-            switch = self.session_id is None or (operator is not None and operator != self.session_operator)
+            switch = (self.session_id is None or (operator is not None and operator != self.session_operator)
+                      or (req.temperature_c is not None and req.temperature_c != self.session_temperature_c))
             # duplicates are checked against the whole station; a verification may repeat a location
             # (repeats feed the articulation test)
             taken = self._station_taken() if req.purpose == "calibration" else []
@@ -508,7 +515,7 @@ class StationService:
             if cancel is not None and cancel.is_set():  # the last moment a cancel can still win
                 raise _cancelled()
             if switch:
-                self.new_session(operator)
+                self.new_session(operator if operator is not None else self.session_operator, req.temperature_c)
             nominal = nominal_vector(self.station)
             angles_nominal = self._angles_deg(nominal, stable.counts)
             rec = PoseRecord(
@@ -534,7 +541,14 @@ class StationService:
             "session_id": self.session_id, "session_poses": n_session, "pose_count": total,
             **readiness_fields(total), "purpose": req.purpose,
             "verification_count": store.pose_count(purpose="verification"),
+            **self._temperature_fields(),
         }
+
+    def _temperature_fields(self) -> dict[str, Any]:
+        """The session's temperature and, when it is outside the station's allowed range, why."""
+        t = self.session_temperature_c
+        return {"temperature_c": t,
+                "temperature_warning": None if t is None else self.station.environment.outside(t)}
 
     def cancel(self, req: CancelRequest) -> CancelPending:
         """Cancel this connection's pending capture: the connection holds it, so it acts."""
@@ -589,8 +603,8 @@ class StationService:
         """Start a new capture session (for an operator)."""
         with self.capture_lock:
             self._refuse_if_stopped()
-            sid = self.new_session(req.operator)
-        return {"session_id": sid, "operator": self.session_operator}
+            sid = self.new_session(req.operator, req.temperature_c)
+        return {"session_id": sid, "operator": self.session_operator, **self._temperature_fields()}
 
     def end(self, req: EndRequest) -> dict[str, Any]:
         """End a capture session (the operator quit); the next capture starts a new one."""
@@ -601,6 +615,7 @@ class StationService:
             if sid == self.session_id:
                 self.session_id = None
                 self.session_operator = None
+                self.session_temperature_c = None
         return {"session_id": sid, "ended": True}
 
     def latest(self, req: LatestRequest) -> dict[str, Any]:

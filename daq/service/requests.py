@@ -32,6 +32,8 @@ Label = Annotated[str, StringConstraints(min_length=1, max_length=MAX_LABEL_CHAR
 Note = Annotated[str, StringConstraints(max_length=MAX_NOTE_CHARS)]
 RowId = Annotated[int, Field(ge=1, le=SQLITE_MAX_ROWID)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+Temperature = Annotated[float, Field(ge=-50.0, le=80.0, allow_inf_nan=False)]
+"""The temperature at capture, °C (a room's: -50 to 80)."""
 
 
 class Request(BaseModel):
@@ -53,6 +55,7 @@ class CaptureRequest(Request):
     note: Note | None = None
     settle_timeout_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
     purpose: Literal["calibration", "verification"] = "calibration"
+    temperature_c: Temperature | None = None  # another than the session's starts a new session
 
 
 class UndoRequest(Request):
@@ -80,6 +83,7 @@ class PlanRequest(Request):
 class SessionRequest(Request):
     cmd: Literal["session"]
     operator: Name | None = None
+    temperature_c: Temperature | None = None  # at capture, °C (default: the station's configured one)
 
 
 class CancelRequest(Request):
