@@ -151,7 +151,7 @@ class CaptureSession:
 
         try:
             width = get_app().output.get_size().columns
-        except Exception:
+        except Exception:  # noqa: BLE001 - no application or output yet: the toolbar's default width
             width = 80
         return "\n".join(self.toolbar_lines(width))
 
@@ -178,7 +178,7 @@ class CaptureSession:
                         self.board_note = ""
                     elif event.get("event") == "board":
                         self.board_note = f"board {event.get('kind')}"
-            except Exception:  # noqa: BLE001 - the live view ages and says so, then subscribes again
+            except Exception:  # noqa: BLE001, S110 - the live view ages and says so, then subscribes again
                 pass
             finally:
                 stream.close()
@@ -438,13 +438,13 @@ class CaptureSession:
                 words = line.split()
                 if words[0].lower() in ("quit", "exit", "q"):
                     break
-                if words[0].lower() in COMMANDS or words[0].lower() in ("?", "h", "status", "exit"):
-                    if words[0].lower() != "force":
-                        try:
-                            self.handle(line)
-                        except KeyboardInterrupt:
-                            self.say("interrupted")
-                        continue
+                word = words[0].lower()
+                if (word in COMMANDS or word in ("?", "h", "status", "exit")) and word != "force":
+                    try:
+                        self.handle(line)
+                    except KeyboardInterrupt:
+                        self.say("interrupted")
+                    continue
                 # a capture runs on its own thread: the prompt and the toolbar stay live, Ctrl-C cancels it
                 self._capture = threading.Thread(target=self.handle, args=(line,), name="armcal-capture", daemon=True)
                 self._capture.start()

@@ -222,8 +222,8 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
     out = Path(out_dir)
     try:  # refuse an unwritable report directory before doing the work
         out.mkdir(parents=True, exist_ok=True)
-        probe = tempfile.NamedTemporaryFile(dir=out, prefix=".armcal-demo-")
-        probe.close()
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".armcal-demo-"):
+            pass
     except OSError as err:
         raise InputError(f"cannot write the report into {out}: {err.strerror or err}") from err
     tmp = Path(tempfile.mkdtemp(prefix="armcal-demo-"))
@@ -237,7 +237,7 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
         board.start()
         _say(stream, f"simulated ENC3 board on {board.device} (link {board.link}), an arm with unknown "
                      f"manufacturing errors (seed {seed})")
-        proc, log_path = _start_daemon(tmp, str(board.link), db, sock, settle_s=0.25 if quick else 0.3)
+        proc, _log_path = _start_daemon(tmp, str(board.link), db, sock, settle_s=0.25 if quick else 0.3)
         _say(stream, f"daemon (armcal serve, pid {proc.pid}) on {sock}, database {db}")
         n = QUICK_POSES if quick else POSES
         plan = capture_plan(station, n, np.random.default_rng([seed, 7]))

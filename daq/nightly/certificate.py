@@ -457,23 +457,23 @@ def _environment_html(cert: Certificate) -> str:
         rows.append(f"<tr><td>{t['session']}</td><td>{_esc(', '.join(t['purposes']))}</td><td>{temp}</td>"
                     f"<td>{check}</td></tr>")
     warn = "".join(f"<p class=warning>Warning: {_esc(w)}.</p>" for w in cert.environment_warnings)
-    return f"""
+    return f"""<section class=keep>
 <h2>Environment</h2>
 <p>Temperature at capture, as entered for each session; allowed range of the station {lo:g} °C to {hi:g} °C.
 No temperature compensation is applied.</p>
 <table id=environment><tr><th>session</th><th>poses</th><th>temperature</th><th>check</th></tr>{"".join(rows)}</table>
-{warn}"""
+{warn}</section>"""
 
 
 def _mpe_html(cert: Certificate) -> str:
     mpe = cert.mpe
-    return f"""
+    return f"""<section class=keep>
 <h2>Maximum permissible errors</h2>
 <table class=facts id=mpe>
 <tr><td>length error</td><td>MPE_E = {mpe.length_a_mm:g} mm + L/{mpe.length_k:g} (L the nominal length in mm)</td></tr>
 <tr><td>articulated location error</td><td>MPE_L = {mpe.articulation_mm:g} mm</td></tr>
 <tr><td>source</td><td>{_esc(mpe.mpe_source_words())}</td></tr>
-</table>"""
+</table></section>"""
 
 
 def _results_html(cert: Certificate, images: dict[str, bytes], uri) -> str:
@@ -517,10 +517,12 @@ def _test_uncertainty_html(cert: Certificate) -> str:
         model = (f"<p>The calibration's own share, from its parameter covariance, is given with the model below: "
                  f"σ (k = 1) of the worst E {v['length']['u_e_max_mm']:.3f} mm"
                  + ("" if ule is None else f", of the worst spread {ule:.3f} mm") + ".</p>")
-    return f"""
+    return f"""<section class=keep>
 <h2>Test uncertainty</h2>
 <p>Expanded uncertainty U (k = {tu['k']:g}) of the test, from the reference plate, the gauge blocks and the probing
-repeatability; each figure is the standard uncertainty σ (k = 1) of one probed point.</p>
+repeatability; each figure is the standard uncertainty σ (k = 1) of one probed point. The probing repeatability is
+the scatter of the articulation test, which holds what the model gets wrong between elbows as well as the seating
+of the tip: an upper bound.</p>
 <table id=test-uncertainty><tr><th>contribution</th><th>σ (k = 1), one point</th><th>in U_E</th><th>in U_L</th></tr>
 <tr><td>plate hole position (±{_um(st.plate.hole_tolerance_m)}, uniform)</td><td>{tu['u_hole_mm']:.4f} mm</td>
 <td>both points</td><td>cancels (one hole)</td></tr>
@@ -529,7 +531,7 @@ repeatability; each figure is the standard uncertainty σ (k = 1) of one probed 
 <tr><td>probing repeatability</td><td>{_esc(probe)}</td><td>both points</td><td>both points</td></tr>
 <tr><th>expanded uncertainty U (k = {tu['k']:g})</th><th></th><th>U_E = {tu['U_e_mm']:.3f} mm</th><th>U_L = {ul}</th></tr>
 </table>
-{model}"""
+{model}</section>"""
 
 
 def _decision_html(cert: Certificate) -> str:
@@ -545,7 +547,7 @@ def _decision_html(cert: Certificate) -> str:
         text = ("ISO 14253-1 simple acceptance: the test uncertainty U is not taken into account. A length passes "
                 "when |E| ≤ MPE_E(L) and the articulation test when L ≤ MPE_L; U is stated above so a reader can "
                 "judge how close a result is to its limit.")
-    return f"<h2>Decision rule</h2><p id=decision-rule>{_esc(text)}</p>"
+    return f"<section class=keep><h2>Decision rule</h2><p id=decision-rule>{_esc(text)}</p></section>"
 
 
 def _deviations_html(cert: Certificate) -> str:
@@ -570,8 +572,8 @@ def _deviations_html(cert: Certificate) -> str:
         "distance between two points of a location.",
         "The temperature is recorded as entered, not measured by the software, and not compensated.",
     ]
-    return ("<h2>Deviations from ISO 10360-12</h2><ul id=deviations>"
-            + "".join(f"<li>{_esc(i)}</li>" for i in items) + "</ul>")
+    return ("<section class=keep><h2>Deviations from ISO 10360-12</h2><ul id=deviations>"
+            + "".join(f"<li>{_esc(i)}</li>" for i in items) + "</ul></section>")
 
 
 def _approval_html(cert: Certificate) -> str:
@@ -592,12 +594,12 @@ def _approval_html(cert: Certificate) -> str:
     due = (f"{a.next_due} ({a.interval_days} days after it was put in service)" if a.next_due else
            "none: not in service")
     cls = "approval " + a.state.replace(" ", "-")
-    return f"""
+    return f"""<section class=keep>
 <h2>Approval</h2>
 <table class=facts id=approval>
 <tr><td>state</td><td class="{cls}">{state}</td></tr>
 <tr><td>next calibration due</td><td>{_esc(due)}</td></tr>
-</table>"""
+</table></section>"""
 
 
 def render_certificate(cert: Certificate, images: dict[str, bytes], uri) -> dict[str, str]:

@@ -320,7 +320,8 @@ table.sessions td, table.sessions th { font-size: 0.85em; }
   h2 { break-before: auto; }
   img { max-width: 100%; max-height: 24cm; }
   pre.station { background: none; border: 1px solid #bbb; break-inside: auto; columns: 2; font-size: 7pt; }
-  td, th { overflow-wrap: anywhere; }
+  td, th { overflow-wrap: break-word; }
+  section.keep { break-inside: avoid; page-break-inside: avoid; }
 }
 """
 

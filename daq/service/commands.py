@@ -215,7 +215,7 @@ class StationService:
             for step in steps:
                 try:
                     getattr(self.driver, step)()
-                except Exception as err:  # the board may already be gone
+                except Exception as err:  # noqa: BLE001 - the board may already be gone
                     log.warning("board %s failed while stopping: %s", step, err)
             self.driver = None
         if self.store is not None:

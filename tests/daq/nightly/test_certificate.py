@@ -4,6 +4,12 @@ import hashlib
 import html
 import json
 import re
+import shutil
+import subprocess
+import tempfile
+from datetime import datetime, timedelta
+from html.parser import HTMLParser
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -35,7 +41,7 @@ def station_db(tmp_path_factory):
     true = perturbed_arm(STATION, np.random.default_rng(4))
     with open_store(path) as store:
         sid = store.start_session(operator="kim", board_serial="SIM0042", firmware="1.4",
-                                  station_json=STATION.model_dump_json())
+                                  station_json=STATION.model_dump_json(), temperature_c=20.5)
         store.add_poses(_records(true, capture_plan(STATION, 30, np.random.default_rng(1)), 1, session_id=sid))
         vplan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(STATION)]
         store.add_poses(_records(true, vplan, 2, purpose="verification", session_id=sid))
@@ -43,7 +49,7 @@ def station_db(tmp_path_factory):
         first = calibrate_and_promote(store, STATION)
         victim = store.poses()[3]
         store.exclude_pose(victim.id, "tip slipped out of the hole")
-        sid2 = store.start_session(operator="lee", board_serial="SIM0042", firmware="1.4")
+        sid2 = store.start_session(operator="lee", board_serial="SIM0042", firmware="1.4", temperature_c=23.5)
         store.add_poses(_records(true, capture_plan(STATION, 12, np.random.default_rng(9)), 9, session_id=sid2))
         second = calibrate_and_promote(store, STATION, promote="always")
         third = calibrate_and_promote(store, STATION, promote="never")
@@ -58,7 +64,7 @@ def _report(path, cid, out, capsys):
 
 @pytest.mark.timeout(180)
 def test_the_certificate_has_every_section(station_db, tmp_path, capsys):
-    path, first, second, victim, _ = station_db
+    path, first, second, _victim, _ = station_db
     page = _report(path, second, tmp_path / "r", capsys)
     text = re.sub(r"<[^>]+>", " ", page)
     text = re.sub(r"\s+", " ", text)
@@ -137,3 +143,261 @@ def test_id_ranges():
     assert _id_ranges((1, 2, 3, 7, 9, 10)) == "1-3, 7, 9-10"
     assert _id_ranges(()) == "none"
     assert json.dumps(_id_ranges((5,))) == '"5"'
+
+
+
+# ------------------------------------------------ what an auditor reads, parsed
+
+
+class _Page(HTMLParser):
+    """The page's tables by id (rows of cell texts), the text of elements by id, the order of the h2s."""
+
+    def __init__(self):
+        super().__init__()
+        self.tables: dict[str, list[list[str]]] = {}
+        self.texts: dict[str, str] = {}
+        self.h2: list[str] = []
+        self._table = None
+        self._cell = None
+        self._ids: list[tuple[str, str, list[str]]] = []  # (tag, id, text parts)
+        self._in_h2 = None
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "table" and a.get("id"):
+            self._table = self.tables.setdefault(a["id"], [])
+        elif tag == "tr" and self._table is not None:
+            self._table.append([])
+        elif tag in ("td", "th") and self._table is not None:
+            self._cell = []
+        if tag == "h2":
+            self._in_h2 = []
+        if a.get("id"):
+            self._ids.append((tag, a["id"], []))
+
+    def handle_endtag(self, tag):
+        if tag in ("td", "th") and self._cell is not None and self._table is not None:
+            self._table[-1].append(re.sub(r"\s+", " ", "".join(self._cell)).strip())
+            self._cell = None
+        elif tag == "table":
+            self._table = None
+        if tag == "h2" and self._in_h2 is not None:
+            self.h2.append("".join(self._in_h2).strip())
+            self._in_h2 = None
+        if self._ids and self._ids[-1][0] == tag:
+            _, key, parts = self._ids.pop()
+            self.texts[key] = re.sub(r"\s+", " ", "".join(parts)).strip()
+
+    def handle_data(self, data):
+        if self._cell is not None:
+            self._cell.append(data)
+        if self._in_h2 is not None:
+            self._in_h2.append(data)
+        for _, _, parts in self._ids:
+            parts.append(data)
+
+
+def _parsed(page: str) -> _Page:
+    p = _Page()
+    p.feed(page)
+    return p
+
+
+@pytest.mark.timeout(180)
+def test_the_certificate_reads_as_an_auditor_reads_it(station_db, tmp_path, capsys):
+    path, _, second, _, _ = station_db
+    page = _report(path, second, tmp_path / "r", capsys)
+    doc = _parsed(page)
+    facts = {row[0]: row[1] for row in doc.tables["identity"]}
+    with open_store(path) as store:
+        (cert,) = [c for c in store.db.conn.execute("SELECT number, calibration_id, simulated FROM certificates")
+                   if c[1] == second]
+    number = f"{cert[0]:06d}"
+    assert facts["certificate number"].startswith(number) and cert[2] == 1
+    assert f"Calibration certificate No. {number}" in page  # in the heading and the margin of every page
+    assert facts["laboratory"] == "not stated"
+    assert facts["instrument"] == "articulated-arm CMM, model not stated, serial not stated"
+    assert facts["reference plate"].endswith("hole positions ±10 µm (taken as uniform)")
+    assert facts["gauge blocks"].endswith("lengths ±2 µm (taken as uniform)")
+    # the same report written again keeps its number; the sequence is the station's
+    again = _parsed(_report(path, second, tmp_path / "again", capsys))
+    assert {r[0]: r[1] for r in again.tables["identity"]}["certificate number"].startswith(number)
+    # SIMULATED: the board was the simulated one (serial SIM...): in the page and in the margin of every page
+    assert "SIMULATED" in doc.texts["simulated"] and '"SIMULATED: not a calibration of a real arm"' in page
+    # environment: each session's temperature, and a warning for the one outside the allowed range
+    env = {row[0]: row[2:] for row in doc.tables["environment"][1:]}
+    assert any(t == ["20.5 °C", "within range"] for t in env.values())
+    assert any(t[0] == "23.5 °C" and "outside the station's allowed range 18 to 22 °C" in t[1] for t in env.values())
+    assert "Warning: session" in page
+    # the MPEs and their source
+    mpe = {row[0]: row[1] for row in doc.tables["mpe"]}
+    assert mpe["length error"].startswith("MPE_E = 3.5 mm + L/500") and mpe["articulated location error"] == "MPE_L = 4 mm"
+    assert mpe["source"].startswith("user stated: armcal's defaults, chosen on simulated arms")
+    # results first, then the test uncertainty, the decision rule, the deviations, approval; the model after
+    order = [h.split(":")[0] for h in doc.h2]
+    expected = ["Environment", "Maximum permissible errors", "Results", "Test uncertainty", "Decision rule",
+                "Deviations from ISO 10360-12", "Approval", "Calibration model and fit details",
+                "Predicted uncertainty over the plate", "Error (mm)", "Plots", "Parameters (full)"]
+    assert order[:len(expected)] == expected
+    assert order.index("Traceability") > order.index("Calibration model and fit details")
+    assert page.index("optimality gap") > page.index("Approval") > page.index("worst location")
+    results = {row[0]: row[1] for row in doc.tables["results"]}
+    assert results["result"] in ("PASSED",) or results["result"].startswith("FAILED")
+    assert {"verification points", "length test", "worst pair", "articulation test", "worst location"} <= set(results)
+    # the test uncertainty U (k = 2) of E and L and its budget, every figure labelled
+    tu = doc.tables["test-uncertainty"]
+    assert tu[0][:2] == ["contribution", "σ (k = 1), one point"]
+    assert [r[0].split(" (")[0] for r in tu[1:4]] == ["plate hole position", "gauge blocks", "probing repeatability"]
+    assert tu[1][1] == f"{0.01 / 3**0.5:.4f} mm" and tu[2][1] == f"{0.002 / 3**0.5:.4f} mm"
+    assert tu[4][0] == "expanded uncertainty U (k = 2)" and tu[4][2].startswith("U_E = ") and tu[4][3].startswith("U_L = ")
+    assert "σ (k = 1) max" in page and "U (k = 2)" in page
+    assert "the test uncertainty U is not taken into account" in doc.texts["decision-rule"]
+    assert "ISO 14253-1 simple acceptance" in doc.texts["decision-rule"]
+    deviations = doc.texts["deviations"]
+    for words in ("ball bar", "P_Size and P_Form are not tested", "not independent", "elbow up or down",
+                  "not compensated"):
+        assert words in deviations
+    approval = {row[0]: row[1] for row in doc.tables["approval"]}
+    assert approval["state"].startswith("NOT RELEASED by a person: made active by the promotion rules")
+    with open_store(path) as store:
+        activated = store.calibration(second).activated_utc
+    due = (datetime.fromisoformat(activated) + timedelta(days=365)).date().isoformat()
+    assert approval["next calibration due"] == f"{due} (365 days after it was put in service)"
+    assert "counter(page)" in page and "counter(pages)" in page  # page numbers in print
+
+
+@pytest.mark.timeout(180)
+def test_the_lab_identities_and_a_manufacturers_mpe_are_on_the_certificate(tmp_path, capsys):
+    cfg = tmp_path / "lab.toml"
+    cfg.write_text(
+        '[station.identity]\nlab = "Metrology lab 4"\narm_model = "ENC3 arm"\narm_serial = "ARM-0042"\n'
+        "calibration_interval_days = 180\n"
+        '[station.plate]\nid = "PL-17"\ncertificate = "DKD-K-12345"\n'
+        '[station.gauge_blocks]\nid = "GB-3"\ncertificate = "cal-118"\n'
+        '[verification]\nmpe_source = "manufacturer"\nmpe_reference = "ENC3 arm datasheet rev C"\nguard_band = true\n'
+    )
+    from daq.settings import load_settings
+
+    settings = load_settings(cfg)
+    path = tmp_path / "armcal.sqlite"
+    true = perturbed_arm(STATION, np.random.default_rng(4))
+    with open_store(path) as store:
+        sid = store.start_session(operator="kim", board_serial="ENC3-0007", firmware="2.0")
+        store.add_poses(_records(true, capture_plan(STATION, 24, np.random.default_rng(1)), 1, session_id=sid))
+        vplan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(STATION)]
+        store.add_poses(_records(true, vplan, 2, purpose="verification", session_id=sid))
+        cid = calibrate_and_promote(store, settings.station, promote="never").calibration_id
+    assert main(["report", str(cid), "--db", str(path), "--out", str(tmp_path / "r"), "--no-compare",
+                 "--config", str(cfg)]) == 0
+    capsys.readouterr()
+    page = (tmp_path / "r" / "index.html").read_text(encoding="utf-8")
+    doc = _parsed(page)
+    facts = {row[0]: row[1] for row in doc.tables["identity"]}
+    assert facts["laboratory"] == "Metrology lab 4"
+    assert facts["instrument"] == "articulated-arm CMM, model ENC3 arm, serial ARM-0042"
+    assert facts["reference plate"].startswith("PL-17, certificate DKD-K-12345")
+    assert facts["gauge blocks"].startswith("GB-3, certificate cal-118")
+    assert {r[0]: r[1] for r in doc.tables["mpe"]}["source"] == "the manufacturer's specification (ENC3 arm datasheet rev C)"
+    assert "simulated" not in doc.texts and "SIMULATED" not in page  # a real board's serial
+    assert "U is taken into account" in doc.texts["decision-rule"] and "MPE_E(L) − U_E" in doc.texts["decision-rule"]
+    env = doc.tables["environment"][1:]
+    assert env and all(row[2] == "not recorded" and row[3] == "not recorded" for row in env)
+    approval = {row[0]: row[1] for row in doc.tables["approval"]}
+    assert approval["state"].startswith("NOT RELEASED: no person has released this calibration")
+    assert approval["next calibration due"] == "none: not in service"
+    assert '"Metrology lab 4"' in page  # in the margin of every printed page
+
+
+# ---------------------------------------------------------------- on paper
+
+PRINT_TOOLS = ("chromium", "pdftotext", "pdftoppm", "pdfinfo")
+
+
+def print_to_pdf(html_path: Path, pdf: Path) -> None:
+    """Print a page to PDF with headless Chromium, as a person would."""
+    with tempfile.TemporaryDirectory() as profile:
+        subprocess.run(
+            ["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+             "--disable-background-networking", "--disable-component-update", "--disable-sync",
+             f"--user-data-dir={profile}", f"--print-to-pdf={pdf}", html_path.resolve().as_uri()],
+            check=True, capture_output=True, timeout=180,
+        )
+
+
+def _squeeze(text: str) -> str:
+    return "".join(text.split())
+
+
+def check_printed(pdf: Path, page_html: str) -> list[str]:
+    """What is wrong with a printed certificate: text missing (clipped) or outside the paper,
+    words drawn over each other, ink in the side margins, a scrolling box in print."""
+    problems = []
+    n = int(re.search(r"Pages:\s+(\d+)", subprocess.run(["pdfinfo", str(pdf)], capture_output=True, text=True,
+                                                        check=True, timeout=60).stdout).group(1))
+    raw = subprocess.run(["pdftotext", "-raw", str(pdf), "-"], capture_output=True, text=True, check=True,
+                         timeout=60).stdout
+    pages = raw.split("\f")[:n]
+    doc = _parsed(page_html)
+    found = re.search(r"Calibration certificate No\. (\d+)", page_html)
+    number = found.group(1) if found else "(none on the page)"
+    for i, text in enumerate(pages, start=1):
+        if f"page {i} of {n}" not in text:
+            problems.append(f"page {i}: no page number 'page {i} of {n}'")
+        if f"Calibration certificate No. {number}" not in text:
+            problems.append(f"page {i}: no certificate number")
+        if "SIMULATED" in page_html and "SIMULATED: not a calibration of a real arm" not in text:
+            problems.append(f"page {i}: no SIMULATED mark")
+    # every line of the station configuration and every cell of the auditor's tables is printed whole
+    printed = _squeeze(raw)
+    station = html.unescape(re.search(r"<pre class=station>(.*?)</pre>", page_html, re.S).group(1))
+    expected = [line for line in station.splitlines() if line.strip()]
+    for key in ("identity", "environment", "mpe", "results", "test-uncertainty", "approval"):
+        expected += [cell for row in doc.tables.get(key, [["(no table " + key + ")"]]) for cell in row if cell]
+    expected += [doc.texts.get("decision-rule", "(no decision rule)"), doc.texts.get("deviations", "(no deviations)")]
+    problems += [f"not printed whole: {e!r}" for e in expected if _squeeze(e) not in printed]
+    # every word on the paper, none over another
+    bbox = subprocess.run(["pdftotext", "-bbox", str(pdf), "-"], capture_output=True, text=True, check=True,
+                          timeout=60).stdout
+    for i, (w, h, body) in enumerate(re.findall(r'<page width="([\d.]+)" height="([\d.]+)">(.*?)</page>', bbox, re.S),
+                                     start=1):
+        words = [(float(a), float(b), float(c), float(d), t) for a, b, c, d, t in
+                 re.findall(r'xMin="([\d.-]+)" yMin="([\d.-]+)" xMax="([\d.-]+)" yMax="([\d.-]+)">([^<]*)<', body)]
+        for x0, y0, x1, y1, t in words:
+            if x0 < 0 or y0 < 0 or x1 > float(w) or y1 > float(h):
+                problems.append(f"page {i}: {t!r} is off the paper")
+        words.sort()
+        for k, (x0, y0, x1, y1, t) in enumerate(words):
+            for x2, y2, x3, y3, u in words[k + 1:]:
+                if x2 >= x1:
+                    break
+                ix, iy = min(x1, x3) - max(x0, x2), min(y1, y3) - max(y0, y2)
+                if ix > 0 and iy > 0 and ix * iy > 0.2 * min((x1 - x0) * (y1 - y0), (x3 - x2) * (y3 - y2)):
+                    problems.append(f"page {i}: {t!r} is drawn over {u!r}")
+    # nothing runs into the side margins (a box wider than the paper, a scrollbar beside one)
+    with tempfile.TemporaryDirectory() as png_dir:
+        subprocess.run(["pdftoppm", "-r", "40", "-gray", "-png", str(pdf), f"{png_dir}/p"], check=True, timeout=120)
+        for i, png in enumerate(sorted(Path(png_dir).glob("p-*.png")), start=1):
+            img = imread(png)
+            ink = img.min(axis=0) < 0.9  # columns with anything drawn
+            margin = round(14 / 25.4 * 40) - 2  # the page's 14 mm margin, at 40 dpi, less a little
+            if ink[:margin].any() or ink[-margin:].any():
+                problems.append(f"page {i}: something is drawn in a side margin")
+    # no scrolling box in print: every overflow: auto/scroll rule is made visible for paper
+    style = re.search(r"<style>(.*?)</style>", page_html, re.S).group(1)
+    screen, _, paper = style.partition("@media print")
+    for selector in re.findall(r"([\w.#-]+)\s*\{[^}]*overflow(?:-[xy])?\s*:\s*(?:auto|scroll)", screen):
+        if not re.search(rf"(^|[\s,}}]){re.escape(selector)}\s*\{{[^}}]*overflow\s*:\s*visible", paper):
+            problems.append(f"{selector} scrolls in print")
+    return problems
+
+
+@pytest.mark.timeout(600)
+@pytest.mark.skipif(any(shutil.which(t) is None for t in PRINT_TOOLS),
+                    reason="Chromium and poppler-utils (pdftotext, pdftoppm) are not installed: "
+                           "apt-get install chromium poppler-utils")
+def test_the_certificate_prints_clean_on_every_page(station_db, tmp_path, capsys):
+    path, _, second, _, _ = station_db
+    page = _report(path, second, tmp_path / "r", capsys)
+    pdf = tmp_path / "certificate.pdf"
+    print_to_pdf(tmp_path / "r" / "index.html", pdf)
+    assert check_printed(pdf, page) == []
