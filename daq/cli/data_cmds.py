@@ -14,6 +14,7 @@ import io
 import itertools
 import json
 import sys
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -131,23 +132,40 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
     progress = Progress(f"{args.method} fit", enabled=False if args.json else None,
                         unit=cost_unit(args.weighting, args.prior))
+    promote = args.promote or settings.nightly.promote
+    certificates = Path(args.certificates) if args.certificates else settings.nightly.certificates_dir
+    published = None
     with open_store(settings.db, create=False) as store:
         try:
             run = calibrate_and_promote(
                 store, settings.station, method=args.method, param_set=args.params, seed=args.seed,
-                polish=args.polish, promote=args.promote, robust=args.robust,
+                polish=args.polish, promote=promote, robust=args.robust,
                 exclude_outliers=args.exclude_outliers, callback=progress,
                 weighting=args.weighting, prior=args.prior,
                 verification_mpe=settings.verification, policy=PromotionPolicy(remedies=FLAG_REMEDIES),
             )
         finally:
             progress.done()
+        if certificates is not None:
+            from daq.nightly.publish import publish_nightly
+
+            published = publish_nightly(store, store.calibration(run.calibration_id), settings, certificates,
+                                        run.verification)
     result = {k: v for k, v in run.result.items() if k != "history"}
+    if published is not None:
+        result["certificate"] = {"number": published.certificate_number, "folder": str(published.files[0].parent),
+                                 "files": [str(f) for f in published.files]}
     if args.json:
         print(json.dumps(result, allow_nan=False))
     else:
         print(format_report(result))
-    print(f"armcal calibrate: {run.log_line()}", file=sys.stderr)
+    line = run.log_line()
+    if published is not None:
+        line += (f"; verification and certificate No. {published.certificate_number:06d} written to "
+                 f"{published.files[0].parent}")
+    if promote == "release":
+        line += f"; to put it in service: armcal release {run.calibration_id} --by NAME"
+    print(f"armcal calibrate: {line}", file=sys.stderr)
     return run.exit_code
 
 
@@ -342,10 +360,18 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("--polish", action="store_true", help="finish a swarm or genetic fit with lm")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the text report")
     p.add_argument(
-        "--promote", default="auto", choices=("auto", "never", "always"),
-        help="auto (default): make the new calibration active only when its held-out error beats the "
-        "active one on the same poses and its parameters are identifiable; never: store only; "
-        "always: make it active anyway (not when it failed to converge or holds an outlier)",
+        "--promote", default=None, choices=("auto", "release", "never", "always"),
+        help="auto: make the new calibration active only when its held-out error beats the "
+        "active one on the same poses and its parameters are identifiable; release: judge it as auto does "
+        "but leave it for a person to release (armcal release ID --by NAME); never: store only; "
+        "always: make it active anyway (not when it failed to converge or holds an outlier). "
+        "Default: promote of the [nightly] table, else auto",
+    )
+    p.add_argument(
+        "--certificates", metavar="DIR",
+        help="write the new calibration's verification (verification.json) and certificate into a folder of "
+        "their own under DIR, named by date and calibration (default: certificates_dir of the [nightly] table; "
+        "none when not set)",
     )
     add_model_options(p)
     guard = p.add_mutually_exclusive_group()

@@ -277,10 +277,11 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
             counts, targets = pose_arrays([store.pose(pid) for pid in cal.pose_ids])
             rows = compare_methods(counts, targets, station, cal.param_set, seed, progress=live)
             _say(stream, format_method_comparison(rows))
-            files = build_report(store, cal, settings, out, fitted={r["method"]: r["history"] for r in rows},
-                                 simulated=True)
+            published = build_report(store, cal, settings, out, fitted={r["method"]: r["history"] for r in rows},
+                                     simulated=True)
         _say(stream)
-        _say(stream, f"report: {files[0]}")
+        _say(stream, f"report: {published.files[0]} (certificate No. {published.certificate_number:06d}, "
+                     "marked SIMULATED)")
     finally:
         code = _stop_daemon(proc) if proc is not None else None
         board.stop()

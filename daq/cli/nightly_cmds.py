@@ -1,8 +1,10 @@
-"""Calibration history and use: ``calibrations``, ``activate``, ``export``, ``report``,
-``compare`` and ``measure``.
+"""Calibration history and use: ``calibrations``, ``activate``, ``release``, ``export``,
+``report``, ``compare`` and ``measure``.
 
-``calibrations`` lists what the nightly job stored and why each was or was
-not promoted; ``activate`` rolls back or forward; ``export`` writes a
+``calibrations`` lists what the nightly job stored, why each was or was not
+promoted and who released it; ``activate`` rolls back or forward; ``release``
+is a person putting a calibration in service (or, ``--revoke``, withdrawing
+it); ``export`` writes a
 calibration's parameters for other tools; ``report`` renders the HTML page
 with its plots; ``compare`` runs the five methods on the same poses;
 ``measure`` shows the live tip position through the daemon with the active
@@ -23,16 +25,27 @@ import numpy as np
 from calibrate.errors import CalibrationError, InputError
 from calibrate.params import PARAM_SETS
 from daq.cli.data_cmds import add_model_options
+from daq.display import shown
 from daq.nightly.compare import compare_methods
 from daq.nightly.measure import measurement
 from daq.nightly.publish import build_report
 from daq.numbers import id_arg, int_arg
-from daq.settings import DB_HELP, Settings, load_settings
+from daq.settings import DB_HELP, Settings, default_operator, load_settings
 from daq.store.export import FORMATS, export_calibration
 from daq.store.files import write_atomic
 from daq.store.storage import Store, StoredCalibration, open_store
 
 MEASURE_WAIT_S = 5.0
+MAX_PERSON_CHARS = 64
+
+
+def _person(text: str) -> str:
+    """``type=`` of ``--by``: a person's name, printable, not empty."""
+    name = text.strip()
+    if not name or len(name) > MAX_PERSON_CHARS or not name.isprintable():
+        raise argparse.ArgumentTypeError(f"{text!r} is not a person's name (1 to {MAX_PERSON_CHARS} printable "
+                                         "characters)")
+    return name
 
 
 def _settings(args: argparse.Namespace) -> Settings:
@@ -66,6 +79,8 @@ def calibration_summary(cal: StoredCalibration, last_verification: Any = None) -
         "n_poses": cal.n_poses, "sum_rms_estimated_m": cal.sum_rms_estimated_m,
         "holdout_sum_rms_m": cal.holdout_sum_rms_m, "active": cal.active, "promoted": cal.promoted,
         "promotion_reason": cal.promoted_reason, "activated_utc": cal.activated_utc,
+        "released_by": cal.released_by, "released_utc": cal.released_utc,
+        "revoked_by": cal.revoked_by, "revoked_utc": cal.revoked_utc,
         "last_verification": None if v is None else {
             "id": v.id, "created_utc": v.created_utc, "source": v.source, "n_points": v.n_points,
             "e_max_mm": v.e_max_mm, "l_max_mm": v.l_max_mm, "passed": v.passed,
@@ -81,6 +96,14 @@ def _verification_cell(v: Any) -> str:
     return f"E {e} L {lm} {'pass' if v.passed else 'FAIL'}"
 
 
+def _release_cell(c: StoredCalibration) -> str:
+    if c.revoked_utc:
+        return f"revoked by {c.revoked_by} {c.revoked_utc[:10]}"
+    if c.released_utc:
+        return f"{c.released_by} {c.released_utc[:16]}"
+    return "-"
+
+
 def cmd_calibrations(args: argparse.Namespace) -> int:
     """List the stored calibrations, oldest first, the active one marked."""
     settings = _settings(args)
@@ -94,28 +117,91 @@ def cmd_calibrations(args: argparse.Namespace) -> int:
         print(f"no calibrations in {settings.db} (run armcal calibrate)")
         return 0
     print(f"{'':2}{'id':>4}  {'created (UTC)':<20} {'method':<6} {'params':<8}{'poses':>6}"
-          f"{'ΣRMS mm':>9}{'held-out':>9}  {'last verification (mm)':<23} reason")
+          f"{'ΣRMS mm':>9}{'held-out':>9}  {'last verification (mm)':<23} {'released (UTC)':<30} reason")
     for c in cals:
         print(f"{'*' if c.active else ' ':2}{c.id:>4}  {c.created_utc[:19]:<20} {c.method:<6} {c.param_set:<8}"
               f"{c.n_poses:>6}{_mm(c.sum_rms_estimated_m, 9)}{_mm(c.holdout_sum_rms_m, 9)}  "
-              f"{_verification_cell(last.get(c.id)):<23} {c.promoted_reason or ''}")
+              f"{_verification_cell(last.get(c.id)):<23} {shown(_release_cell(c), 30):<30} {c.promoted_reason or ''}")
     print("* active" + (f"; nominal arm, last verification: {_verification_cell(last[None])}" if None in last else ""))
     return 0
 
 
 def cmd_activate(args: argparse.Namespace) -> int:
-    """Make a stored calibration the active one (rollback or roll forward)."""
+    """Make a stored calibration the active one (rollback or roll forward).
+
+    With ``promote = "release"`` only a calibration a person released (and
+    nobody revoked) may be made active again: a new one goes through ``release``.
+    """
     settings = _settings(args)
     with open_store(settings.db, create=False) as store:
         before = store.active_calibration()
         cal = store.calibration(args.id)
+        if settings.nightly.promote == "release" and (cal.released_utc is None or cal.revoked_utc is not None):
+            state = (f"its release was revoked by {cal.revoked_by}" if cal.revoked_utc else "nobody released it")
+            raise InputError(f"calibration {cal.id} cannot be activated: {state}, and this station puts a "
+                             f"calibration in service only by a release ([nightly] promote = \"release\"): "
+                             f"armcal release {cal.id} --by NAME")
         reason = args.reason or (
             f"activated by hand (was {'calibration ' + str(before.id) if before else 'none'})"
         )
-        store.set_active(cal.id, reason=reason)
+        store.set_active(cal.id, reason=reason, actor=default_operator())
     print(f"calibration {cal.id} ({cal.method}, {cal.param_set}, {cal.created_utc[:19]}) is now active; "
           f"before: {'calibration ' + str(before.id) if before else 'none'}")
     return 0
+
+
+def cmd_release(args: argparse.Namespace) -> int:
+    """A person releases a calibration (it becomes the active one), or withdraws one (``--revoke``).
+
+    A release is refused for a calibration that did not converge, whose latest
+    verification failed, or that is already released and active; a revoke
+    needs a reason.  Both are audit rows (who, when, why, from which
+    calibration to which).
+    """
+    settings = _settings(args)
+    by = args.by.strip()
+    with open_store(settings.db, create=False) as store:
+        before = store.active_calibration()
+        if args.revoke:
+            if not args.reason:
+                raise InputError("a revoke needs --reason TEXT: why the calibration is withdrawn")
+            cal = store.calibration(args.id) if args.id is not None else before
+            if cal is None:
+                raise InputError(f"no active calibration in {store.path} to revoke; give a calibration ID")
+            now_active = store.revoke(by=by, reason=args.reason, calibration_id=cal.id)
+            cal = store.calibration(cal.id)
+            out = {"revoked": cal.id, "revoked_by": cal.revoked_by, "revoked_utc": cal.revoked_utc,
+                   "active": now_active, "reason": args.reason}
+            text = (f"calibration {cal.id} revoked by {shown(by)} at {cal.revoked_utc}; active now: "
+                    + (f"calibration {now_active}" if now_active is not None else "none (the nominal arm)"))
+        else:
+            if args.id is None:
+                raise InputError("give the calibration ID to release (see armcal calibrations)")
+            cal = store.calibration(args.id)
+            _check_releasable(store, cal)
+            store.release(cal.id, by=by, reason=args.reason)
+            cal = store.calibration(cal.id)
+            out = {"released": cal.id, "released_by": cal.released_by, "released_utc": cal.released_utc,
+                   "active": cal.id, "before": None if before is None else before.id, "reason": args.reason}
+            text = (f"calibration {cal.id} released by {shown(by)} at {cal.released_utc}; it is the active one "
+                    f"(before: {'calibration ' + str(before.id) if before else 'none'})")
+    print(json.dumps(out) if args.json else text)
+    return 0
+
+
+def _check_releasable(store: Store, cal: StoredCalibration) -> None:
+    """Refuse to release a calibration a person should not put in service."""
+    if cal.active and cal.released_utc and not cal.revoked_utc:
+        raise InputError(f"calibration {cal.id} is already released (by {cal.released_by}, {cal.released_utc}) "
+                         "and active")
+    if cal.converged is False:
+        raise CalibrationError(f"calibration {cal.id} did not converge: it cannot be released")
+    verifications = store.verifications(calibration_id=cal.id)
+    if verifications and not verifications[-1].passed:
+        v = verifications[-1]
+        raise CalibrationError(
+            f"calibration {cal.id} failed its latest verification ({v.created_utc}, E max {v.e_max_mm:.3f} mm"
+            + ("" if v.l_max_mm is None else f", L max {v.l_max_mm:.3f} mm") + "): it cannot be released")
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -141,8 +227,9 @@ def cmd_report(args: argparse.Namespace) -> int:
     settings = _settings(args)
     with open_store(settings.db, create=False) as store:
         cal = _pick(store, args.id)
-        files = build_report(store, cal, settings, Path(args.out), fit_missing=not args.no_compare)
-    print(f"report of calibration {cal.id} written to {files[0]}")
+        published = build_report(store, cal, settings, Path(args.out), fit_missing=not args.no_compare)
+    print(f"report of calibration {cal.id} (certificate No. {published.certificate_number:06d}) written to "
+          f"{published.files[0]}")
     return 0
 
 
@@ -302,6 +389,21 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("--db", metavar="DB", help=DB_HELP)
     p.add_argument("--reason", help="why (kept in the activation history)")
     p.set_defaults(func=cmd_activate)
+
+    p = subparsers.add_parser("release", parents=[common], help="a person puts a calibration in service (or revokes it)",
+                              description="Release a stored calibration: it becomes the active one, with who "
+                              "released it and when (armcal calibrations shows both; the certificate says so). "
+                              "With --revoke, withdraw a calibration (default: the active one): the one active "
+                              "before it comes back, or the nominal arm. Each is a row of the audit trail. A "
+                              "calibration that did not converge, or whose latest verification failed, is not "
+                              "released.")
+    p.add_argument("id", type=id_arg, nargs="?", metavar="ID", help="calibration id (see armcal calibrations)")
+    p.add_argument("--by", required=True, type=_person, metavar="NAME", help="who releases (or revokes)")
+    p.add_argument("--reason", metavar="TEXT", help="why (kept in the audit trail; needed with --revoke)")
+    p.add_argument("--revoke", action="store_true", help="withdraw the calibration instead of releasing it")
+    p.add_argument("--db", metavar="DB", help=DB_HELP)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_release)
 
     p = subparsers.add_parser("export", parents=[common], help="write a calibration's parameters (JSON or CSV)",
                               description="Write the parameters of a calibration (default: the active one) "

@@ -1,17 +1,35 @@
-"""The report of a stored calibration, written to a folder: the HTML certificate and its plots."""
+"""The report of a stored calibration, written to a folder: the HTML certificate and its plots.
+
+:func:`build_report` writes one calibration's report where it is asked;
+:func:`publish_nightly` writes what the nightly job leaves for a person: the
+candidate's verification (``verification.json``) and certificate, in a folder
+of their own named by date and calibration under the certificates folder.
+"""
 
 from __future__ import annotations
 
+import json
+from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any, NamedTuple
 
+from calibrate.json_safe import json_safe
 from daq.nightly.compare import report_histories
 from daq.settings import Settings
+from daq.store.files import write_atomic
 from daq.store.storage import Store, StoredCalibration
+
+
+class PublishedReport(NamedTuple):
+    """The files written (``index.html`` first) and the certificate's number."""
+
+    files: list[Path]
+    certificate_number: int
 
 
 def build_report(store: Store, cal: StoredCalibration, settings: Settings, out_dir: Path,
                  fitted: dict[str, list[float]] | None = None, fit_missing: bool = True,
-                 simulated: bool = False) -> list[Path]:
+                 simulated: bool = False) -> PublishedReport:
     """Write the report of ``cal`` (poses from the store) into ``out_dir``.
 
     ``fitted`` and ``fit_missing`` are those of :func:`report_histories`;
@@ -24,4 +42,22 @@ def build_report(store: Store, cal: StoredCalibration, settings: Settings, out_d
     histories = report_histories(store, cal, poses, settings.station, fitted, fit_missing)
     cert = gather_certificate(store, cal, settings.station, settings.verification, simulated=simulated)
     data = report_data(cal, poses, settings.station, histories, certificate=cert)
-    return write_report(data, settings.station, out_dir, protect=[settings.db])
+    return PublishedReport(write_report(data, settings.station, out_dir, protect=[settings.db]), cert.number)
+
+
+def nightly_folder(root: Path, calibration_id: int, now: datetime | None = None) -> Path:
+    """``ROOT/2026-12-21T023012Z-calibration-7``: one folder a run, sorted by date."""
+    now = (now or datetime.now(UTC)).astimezone(UTC)
+    return Path(root) / f"{now:%Y-%m-%dT%H%M%SZ}-calibration-{calibration_id}"
+
+
+def publish_nightly(store: Store, cal: StoredCalibration, settings: Settings, root: Path,
+                    verification: dict[str, Any] | None, now: datetime | None = None) -> PublishedReport:
+    """Write the nightly run's verification (``verification.json``: the candidate's and the
+    baseline's, or why it was skipped) and the candidate's certificate into a dated folder."""
+    out = nightly_folder(root, cal.id, now)
+    published = build_report(store, cal, settings, out, fit_missing=False)
+    body = json.dumps(json_safe({"calibration_id": cal.id, "verification": verification}), indent=2,
+                      allow_nan=False) + "\n"
+    path = write_atomic(out / "verification.json", body, protect=[settings.db])
+    return PublishedReport([*published.files, path], published.certificate_number)

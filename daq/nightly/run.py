@@ -58,6 +58,8 @@ from daq.nightly.promotion import (
 from daq.store.storage import PoseColumns, Store, StoredPose
 
 MIN_POSES = MIN_POSES_TO_FIT  # a fit at all; promotion follows calibration_readiness
+NIGHTLY_ACTOR = "nightly"
+"""Who the audit trail names for an activation by the promotion rules."""
 MAX_EXCLUSION_ROUNDS = 3
 
 
@@ -195,8 +197,11 @@ def calibrate_and_promote(
         Nominal arm and encoder mounting.
     method, param_set, seed, polish, weighting, prior
         As for :func:`calibrate.fit.run_calibration`.
-    promote : {"auto", "never", "always"}
-        The promotion mode (see :mod:`daq.nightly.promotion`).
+    promote : {"auto", "never", "always", "release"}
+        The promotion mode (see :mod:`daq.nightly.promotion`).  ``release``
+        judges the candidate as ``auto`` does but never makes it active: it is
+        stored, verified and left for a person to release; the reason says
+        whether the rules recommend it.
     robust : bool
         Fit with a robust loss (``soft_l1``): outlier poses are flagged but
         weigh little, so they do not block promotion.
@@ -231,7 +236,9 @@ def calibrate_and_promote(
     if robust and exclude_outliers:
         raise InputError("a robust fit and excluding the outliers are two answers to the same poses: choose one")
 
-    policy = PromotionPolicy(mode=promote) if policy is None else dataclasses.replace(policy, mode=promote)
+    release = promote == "release"  # judged as auto, put in service only by a person
+    mode = "auto" if release else promote
+    policy = PromotionPolicy(mode=mode) if policy is None else dataclasses.replace(policy, mode=mode)
     store.check_integrity()  # never fit from a damaged file
     poses = store.pose_columns()  # columns, not 100,000 pose objects
     excluded: list[Outlier] = []
@@ -293,13 +300,19 @@ def calibrate_and_promote(
             }
         elif skipped:
             verification = {"skipped": skipped}
+        if release:
+            recommended = promoted and not failed
+            reason = (f"awaiting release by a person; the promotion rules "
+                      f"{'recommend it' if recommended else 'do not recommend it'}: {reason}")
+            promoted = False
+            result["awaiting_release"], result["recommended"] = True, recommended
         for o in excluded:
             store.exclude_pose(o.pose_id, f"outlier in nightly calibration: residual {o.residual_m * 1e3:.1f} mm "
                                           f"(robust sigma {o.robust_sigma_m * 1e3:.2f} mm); mis-tagged?")
         cid = store.add_calibration(
             result, np.asarray(report.estimated, dtype=float), poses.ids.tolist(),
             method=method, param_set=param_set, seed=seed, station_json=station.model_dump_json(),
-            activate=promoted and not failed, reason=reason,
+            activate=promoted and not failed, reason=reason, actor=NIGHTLY_ACTOR,
         )
         if verification is not None and "candidate" in verification:
             verification["candidate"]["calibration_id"] = cid

@@ -659,8 +659,9 @@ class Store:
         station_json: str | None = None,
         activate: bool = False,
         reason: str | None = None,
+        actor: str | None = None,
     ) -> int:
-        """Store a calibration and, when ``activate``, make it the active one.
+        """Store a calibration and, when ``activate``, make it the active one (an audit row by ``actor``).
 
         Parameters
         ----------
@@ -706,7 +707,7 @@ class Store:
             )
             cid = int(cur.lastrowid)
             if activate:
-                self.set_active(cid, reason=reason)
+                self.set_active(cid, reason=reason, actor=actor)
             return cid
 
     def set_active(self, calibration_id: int, reason: str | None = None, actor: str | None = None) -> None:
