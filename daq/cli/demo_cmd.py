@@ -36,6 +36,8 @@ from calibrate.errors import ArmcalError, InputError, TransportError
 from daq.numbers import int_arg
 
 DEFAULT_OUT = "armcal-demo-report"
+DEMO_TEMPERATURE_C = 20.0
+"""The simulated room's temperature, stored with the demo's sessions."""
 POSES = 36
 QUICK_POSES = 24
 VALIDATION_POSES = 60
@@ -117,7 +119,7 @@ def _capture_all(client, ctl: Path, plan, stream: TextIO, live: bool,
             continue
         try:
             res = client.request("capture", timeout_s=30.0, hole=hole, height_mm=height, elbow=elbow,
-                                 operator="demo", purpose=purpose)
+                                 operator="demo", purpose=purpose, temperature_c=DEMO_TEMPERATURE_C)
         except CaptureRefused as err:
             refused.append(f"{hole} @ {height:g} mm {elbow}: {err}")
             if not live:
@@ -205,6 +207,7 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
              stream: TextIO | None = None) -> int:
     """Run the demo; returns the exit code (that of the nightly calibration)."""
     from calibrate.simulate import capture_plan
+    from calibrate.station import GaugeBlocks, StationIdentity
     from daq.cli.nightly_cmds import format_comparison as format_method_comparison
     from daq.nightly.compare import compare_methods
     from daq.nightly.publish import build_report
@@ -230,7 +233,13 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
     db, sock, ctl = tmp / "armcal.sqlite", tmp / "armcal.sock", tmp / "sim.sock"
     # the built-in station, whatever $ARMCAL_CONFIG says: the daemon below runs without it too
     settings = Settings(db=db, socket=sock)
-    station = settings.station
+    # what the certificate names: the demo's own, simulated station (the arm model is the built-in one)
+    station = settings.station.model_copy(update={
+        "identity": StationIdentity(lab="armcal demo (simulated station)", arm_model="simulated three-joint arm",
+                                    arm_serial=f"SIM-ARM-seed-{seed}"),
+        "plate": settings.station.plate.model_copy(update={"id": "simulated plate", "certificate": "none (simulated)"}),
+        "gauge_blocks": GaugeBlocks(id="simulated gauge blocks", certificate="none (simulated)"),
+    })
     board = SimulatedBoard(station=station, seed=seed, link=tmp / "enc3", control=ctl)
     proc = None
     try:

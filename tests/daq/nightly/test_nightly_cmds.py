@@ -414,7 +414,9 @@ def test_install_script_into_a_destdir(tmp_path, mode, monkeypatch):
     for text in units.values():
         assert "@" not in text.replace("@ARMCAL", "")  # every placeholder filled in
     assert "Persistent=true" in units["armcal-nightly.timer"]
-    assert "calibrate --promote auto" in units["armcal-nightly.service"]
+    # the promotion mode (auto or release) and the certificates folder come from the [nightly] table
+    (start,) = [ln for ln in units["armcal-nightly.service"].splitlines() if ln.startswith("ExecStart=")]
+    assert start.endswith(" calibrate --json") and "--promote" not in start
     # started through the interpreter armcal is installed in, not a PATH lookup a service lacks
     assert f"ExecStart={sys.executable} -m daq serve" in units["armcal.service"]
     assert f"ExecStart={sys.executable} -m daq calibrate" in units["armcal-nightly.service"]
