@@ -54,7 +54,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--max-rate", type=int_arg, metavar="HZ",
                    help="highest START rate the board accepts (default: what the baud rate carries)")
     p.add_argument("--serial", default="SIM00001", metavar="S",
-                   help="serial number in INFO, at most 8 ASCII characters (default SIM00001)")
+                   help="serial number in INFO, at most 8 ASCII characters starting with SIM, so that data "
+                        "captured from it are marked SIMULATED on every certificate (default SIM00001)")
     p.add_argument("--pose", nargs=3, metavar=("HOLE", "HEIGHT_MM", "ELBOW"),
                    help="initial pose, e.g. --pose C7 40 up (default E8 0 up)")
     p.add_argument("--boot", action="store_true", help="send a BOOT (power-on) frame at start")
@@ -116,6 +117,11 @@ def run_sim(args: argparse.Namespace) -> int:
             raise InputError(f"--pose height {height!r} is not a number (mm)") from err
     if args.sent_limit < 1:
         raise InputError(f"--sent-limit must be at least 1, not {args.sent_limit}")
+    from daq.nightly.certificate import SIMULATED_SERIAL_PREFIX
+
+    if not args.serial.startswith(SIMULATED_SERIAL_PREFIX):
+        raise InputError(f"--serial {args.serial!r} must start with {SIMULATED_SERIAL_PREFIX}: the simulated board "
+                         "never passes for a real one (its data are marked SIMULATED on every certificate)")
     tmpdir = None
     control = args.control or os.environ.get(CONTROL_ENV)
     if not control:

@@ -145,6 +145,7 @@ def test_cli_sim_runs_until_sigterm_and_cleans_up(tmp_path):
     ["sim", "--faults", "bogus=1"],
     ["sim", "--link", "/nonexistent-dir/enc3"],
     ["sim", "--baud", "0"],
+    ["sim", "--serial", "ENC3-042"],  # the simulated board never passes for a real one
     ["sim-ctl", "--control", "/nonexistent-dir/ctl", "status"],
 ])
 def test_cli_errors_are_one_line(argv):
