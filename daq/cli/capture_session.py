@@ -35,7 +35,7 @@ from typing import Any, TextIO
 
 from calibrate.errors import ArmcalError, CaptureRefused, TransportError
 from calibrate.station import all_holes
-from daq.cli.daemon_cmds import describe_pose
+from daq.cli.pose_text import describe_pose
 from daq.display import shown
 from daq.service.capture import parse_tag
 from daq.service.ipc import DaemonClient
@@ -151,7 +151,7 @@ class CaptureSession:
 
         try:
             width = get_app().output.get_size().columns
-        except Exception:  # noqa: BLE001 - no application or output yet: the toolbar's default width
+        except Exception:  # noqa: BLE001 - no terminal size (no app, a pipe): the toolbar still draws
             width = 80
         return "\n".join(self.toolbar_lines(width))
 
@@ -178,8 +178,8 @@ class CaptureSession:
                         self.board_note = ""
                     elif event.get("event") == "board":
                         self.board_note = f"board {event.get('kind')}"
-            except Exception:  # noqa: BLE001, S110 - the live view ages and says so, then subscribes again
-                pass
+            except (ArmcalError, OSError) as err:  # daemon gone or restarting: subscribe again
+                self.board_note = f"live view lost ({err})"
             finally:
                 stream.close()
             if not self.stop.is_set():
@@ -386,6 +386,11 @@ class CaptureSession:
     def _busy(self) -> bool:
         return self._capture is not None and self._capture.is_alive()
 
+    def _wait_capture(self) -> None:
+        """Wait for the capture thread to end (the daemon's settle timeout and a margin at most)."""
+        if self._capture is not None:
+            self._capture.join(timeout=self.settings.settle_timeout_s + 20.0)
+
     def cancel(self) -> None:
         """Ctrl-C during a capture: ask the daemon to cancel it."""
         if self._busy():
@@ -411,7 +416,7 @@ class CaptureSession:
             else:
                 event.app.current_buffer.reset()
 
-        session = PromptSession(
+        session: PromptSession[str] = PromptSession(
             history=InMemoryHistory(), completer=WordCompleter(words, ignore_case=True, match_middle=False),
             complete_while_typing=False, key_bindings=keys, bottom_toolbar=self._toolbar,
             refresh_interval=0.25,
@@ -431,15 +436,15 @@ class CaptureSession:
                 if self._busy():
                     if line.split()[0].lower() in ("quit", "exit", "q"):
                         self.cancel()
-                        self._capture.join(timeout=self.settings.settle_timeout_s + 20.0)
+                        self._wait_capture()
                         break
                     self.say("a capture is in progress: wait for it, or Ctrl-C to cancel it")
                     continue
                 words = line.split()
                 if words[0].lower() in ("quit", "exit", "q"):
                     break
-                word = words[0].lower()
-                if (word in COMMANDS or word in ("?", "h", "status", "exit")) and word != "force":
+                first = words[0].lower()
+                if (first in COMMANDS or first in ("?", "h", "status", "exit")) and first != "force":
                     try:
                         self.handle(line)
                     except KeyboardInterrupt:
@@ -450,7 +455,7 @@ class CaptureSession:
                 self._capture.start()
             if self._busy():
                 self.cancel()
-                self._capture.join(timeout=self.settings.settle_timeout_s + 20.0)
+                self._wait_capture()
         self.out = terminal
         self.say("session ended")
         return 0

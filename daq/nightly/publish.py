@@ -1,9 +1,11 @@
-"""The report of a stored calibration, written to a folder: the HTML certificate and its plots.
+"""The report of a stored calibration: written to a folder (the HTML certificate and its plots),
+or as one page.
 
 :func:`build_report` writes one calibration's report where it is asked;
-:func:`publish_nightly` writes what the nightly job leaves for a person: the
-candidate's verification (``verification.json``) and certificate, in a folder
-of their own named by date and calibration under the certificates folder.
+:func:`report_page` renders it as one page; :func:`publish_nightly` writes what
+the nightly job leaves for a person: the candidate's verification
+(``verification.json``) and certificate, in a folder of their own named by date
+and calibration under the certificates folder.
 """
 
 from __future__ import annotations
@@ -35,14 +37,33 @@ def build_report(store: Store, cal: StoredCalibration, settings: Settings, out_d
     ``fitted`` and ``fit_missing`` are those of :func:`report_histories`;
     ``simulated`` marks the certificate SIMULATED whatever the boards (the demo).
     """
+    from daq.nightly.report import write_report  # matplotlib: only here
+
+    data = _report_data(store, cal, settings, fitted, fit_missing, simulated)
+    return PublishedReport(write_report(data, settings.station, out_dir, protect=[settings.db]),
+                           data.certificate.number)
+
+
+def report_page(store: Store, cal: StoredCalibration, settings: Settings) -> str:
+    """The report of ``cal`` as one HTML page, its plots embedded (the web console's certificate).
+
+    The convergence plot shows the methods stored on the same poses; nothing is fitted.
+    """
+    from daq.nightly.report import render_html, report_images
+
+    data = _report_data(store, cal, settings, None, False)
+    return render_html(data, report_images(data, settings.station))
+
+
+def _report_data(store: Store, cal: StoredCalibration, settings: Settings,
+                 fitted: dict[str, list[float]] | None, fit_missing: bool, simulated: bool = False):
     from daq.nightly.certificate import gather_certificate, used_poses  # matplotlib: only here
-    from daq.nightly.report import report_data, write_report
+    from daq.nightly.report import report_data
 
     poses = used_poses(store, cal)
     histories = report_histories(store, cal, poses, settings.station, fitted, fit_missing)
     cert = gather_certificate(store, cal, settings.station, settings.verification, simulated=simulated)
-    data = report_data(cal, poses, settings.station, histories, certificate=cert)
-    return PublishedReport(write_report(data, settings.station, out_dir, protect=[settings.db]), cert.number)
+    return report_data(cal, poses, settings.station, histories, certificate=cert)
 
 
 def nightly_folder(root: Path, calibration_id: int, now: datetime | None = None) -> Path:

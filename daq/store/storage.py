@@ -280,6 +280,13 @@ def open_store(path: str | Path, create: bool = True) -> Store:
     return Store(p, db, opened)
 
 
+def _rowid(cur: sqlite3.Cursor) -> int:
+    """The id of the row an INSERT just added (sqlite3 types it as optional)."""
+    rowid = cur.lastrowid
+    if rowid is None:
+        raise StorageError("the database did not report the id of the row just stored")
+    return rowid
+
 class Store:
     """A connection to the station's database; see the module docstring."""
 
@@ -456,7 +463,7 @@ class Store:
                 " temperature_c) VALUES (?, ?, ?, ?, ?, ?, ?)",
                 (operator, started_utc or utc_now(), board_serial, firmware, station_json, source, temperature_c),
             )
-            return int(cur.lastrowid)
+            return _rowid(cur)
 
     def end_session(self, session_id: int, ended_utc: str | None = None) -> None:
         """Record the end of a session."""
@@ -486,7 +493,7 @@ class Store:
         if session_id is not None:
             values[POSE_COLUMNS.index("session_id")] = session_id
         cur = conn.execute(_INSERT_POSE, [*values, created_utc])
-        return int(cur.lastrowid)
+        return _rowid(cur)
 
     def add_pose(self, rec: PoseRecord) -> int:
         """Store one pose in its own transaction; it is on disk when this returns.
@@ -650,7 +657,7 @@ class Store:
     def add_calibration(
         self,
         report: dict[str, Any],
-        values: Sequence[float],
+        values: Iterable[float],
         pose_ids: Sequence[int],
         *,
         method: str,
@@ -705,7 +712,7 @@ class Store:
                     safe.get("sum_rms_estimated_m"), int(bool(activate)), reason, station_json,
                 ),
             )
-            cid = int(cur.lastrowid)
+            cid = _rowid(cur)
             if activate:
                 self.set_active(cid, reason=reason, actor=actor)
             return cid
@@ -903,7 +910,7 @@ class Store:
                 " detail_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                 (utc or utc_now(), actor, action, calibration_from, calibration_to, pose_id, reason, detail_json),
             )
-            return int(cur.lastrowid)
+            return _rowid(cur)
 
     def audit(
         self, action: str | None = None, calibration_id: int | None = None, pose_id: int | None = None
@@ -946,7 +953,7 @@ class Store:
                 (utc_now(), calibration_id, source, int(safe.get("n_points") or 0),
                  length.get("e_max_mm"), art.get("l_max_mm"), int(bool(safe.get("passed"))), result_json),
             )
-            return int(cur.lastrowid)
+            return _rowid(cur)
 
     @staticmethod
     def _verification_row(r: dict[str, Any]) -> StoredVerification:
