@@ -503,9 +503,9 @@ def _results_html(cert: Certificate, images: dict[str, bytes], uri) -> str:
 
 def _test_uncertainty_html(cert: Certificate) -> str:
     v = cert.verification
-    tu = None if v is None else v.get("test_uncertainty")
-    if not tu:
+    if v is None or not v.get("test_uncertainty"):
         return "<h2>Test uncertainty</h2><p>Not available: no verification.</p>"
+    tu = v["test_uncertainty"]
     st = cert.fitted_station
     u_p = tu["u_probe_mm"]
     probe = ("not known: no location has two points" if u_p is None else

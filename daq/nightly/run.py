@@ -35,7 +35,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, TextIO
+from typing import Any, Literal, TextIO
 
 import numpy as np
 
@@ -59,6 +59,8 @@ from daq.nightly.promotion import (
 from daq.store.storage import PoseColumns, Store, StoredPose
 
 MIN_POSES = MIN_POSES_TO_FIT  # a fit at all; promotion follows calibration_readiness
+NightlyPromote = Literal["auto", "never", "always", "release"]
+"""The promotion modes of a nightly run: the rules' (:data:`PromoteMode`) and ``release``."""
 NIGHTLY_ACTOR = "nightly"
 """Who the audit trail names for an activation by the promotion rules."""
 MAX_EXCLUSION_ROUNDS = 3
@@ -177,7 +179,7 @@ def calibrate_and_promote(
     param_set: str = "full",
     seed: int = 0,
     polish: bool = False,
-    promote: PromoteMode = "auto",
+    promote: NightlyPromote = "auto",
     robust: bool = False,
     exclude_outliers: bool = False,
     callback: Callable[[int, float], object] | None = None,
@@ -237,8 +239,11 @@ def calibrate_and_promote(
     if robust and exclude_outliers:
         raise InputError("a robust fit and excluding the outliers are two answers to the same poses: choose one")
 
-    release = promote == "release"  # judged as auto, put in service only by a person
-    mode = "auto" if release else promote
+    mode: PromoteMode
+    if promote == "release":  # judged as auto, put in service only by a person
+        release, mode = True, "auto"
+    else:
+        release, mode = False, promote
     policy = PromotionPolicy(mode=mode) if policy is None else dataclasses.replace(policy, mode=mode)
     store.check_integrity()  # never fit from a damaged file
     poses = store.pose_columns()  # columns, not 100,000 pose objects
