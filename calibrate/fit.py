@@ -8,13 +8,22 @@ cross-validated.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from calibrate.arm import ArmModel, prior_covariance
 from calibrate.errors import CalibrationError, InputError
+from calibrate.gof import (
+    PoseTags,
+    goodness_of_fit,
+    location_keys,
+    location_multiplicity,
+    session_shifts,
+)
 from calibrate.identify import POOR_CONDITION, Identifiability, analyse
+from calibrate.ik import elbow_of
 from calibrate.metrics import (
     MIN_POSES,
     MIN_POSES_HOLDOUT,
@@ -30,6 +39,7 @@ from calibrate.params import (
     N_PARAMS,
     PARAM_NAMES,
     PARAM_SETS,
+    ZERO,
     free_mask,
     nominal_vector,
     tolerance_vector,
@@ -39,6 +49,7 @@ from calibrate.report import CalibrationReport, cost_unit
 from calibrate.solvers import CONVERGENCE_TOL, SEARCH_SIGMAS, solve, solve_gauss_newton
 from calibrate.station import StationConfig
 from calibrate.volume import coverage, coverage_advice, volume_uncertainty_mm
+from calibrate.worst_case import worst_tip_error_bound_mm
 
 __all__ = [
     "LOSSES",
@@ -82,18 +93,33 @@ def tip_uncertainty_m(params15: np.ndarray, covariance15: np.ndarray, counts: np
     return arm.tip_uncertainty_m(np.asarray(counts, float).reshape(-1, 3), covariance15, quantisation)
 
 
-def pose_weights(arm: ArmModel, counts: np.ndarray, tip_sigma_m: float) -> np.ndarray:
+def pose_weights(arm: ArmModel, counts: np.ndarray, tip_sigma_m: float,
+                 joint_noise_counts: np.ndarray | None = None, multiplicity: np.ndarray | None = None) -> np.ndarray:
     """(N, 3, 3) whitening matrices (1/mm) of the noise model.
 
-    ``Sigma_k = J_theta Sigma_q J_theta^T + tip_sigma^2 I`` (m^2) at each
-    pose (joint quantisation, uniform in each count's bin, independent
-    across joints and poses, plus the plate and probe), and
-    ``W_k = L_k^-1`` with ``Sigma_k = L_k L_k^T`` in mm^2, so that
-    ``|W_k r_k|^2 = r_k^T Sigma_k^-1 r_k``.
+    ``Sigma_k = J_theta (Sigma_q + Sigma_n) J_theta^T + tip_sigma^2 I`` (m^2)
+    at each pose (joint quantisation, uniform in each count's bin,
+    independent across joints and poses; the joints' measured noise
+    ``joint_noise_counts`` (N, 3) or (3,), standard deviations in counts;
+    plus the plate and probe), and ``W_k = L_k^-1`` with ``Sigma_k = L_k
+    L_k^T`` in mm^2, so that ``|W_k r_k|^2 = r_k^T Sigma_k^-1 r_k``.  A pose
+    whose location was taken ``m`` times (``multiplicity``) is weighted by
+    ``1/sqrt(m)``: its copies together count as one location (the same
+    counts carry the same quantisation error, so copies are not independent).
     """
-    cov = arm.quantisation_covariance_m2(counts) + (tip_sigma_m**2) * np.eye(3)
+    jac = arm.jacobian(counts)
+    cov = arm.quantisation_covariance_m2(jac=jac)
+    if joint_noise_counts is not None:
+        step_deg = 360.0 / arm.counts_per_turn
+        var = (np.broadcast_to(np.asarray(joint_noise_counts, float), (len(jac), 3)) * step_deg) ** 2
+        jt = jac[:, :, ZERO]
+        cov = cov + np.einsum("nij,nj,nkj->nik", jt, var, jt)
+    cov = cov + (tip_sigma_m**2) * np.eye(3)
     chol = np.linalg.cholesky(cov * 1e6)
-    return np.linalg.inv(chol)
+    w = np.linalg.inv(chol)
+    if multiplicity is not None:
+        w = w / np.sqrt(np.asarray(multiplicity, float))[:, None, None]
+    return w
 
 
 def _check_inputs(counts, targets_m, method, param_set, loss, weighting="joint", prior="tolerances"):
@@ -143,7 +169,7 @@ class _Setup:
     bounds: tuple[np.ndarray, np.ndarray]
 
 
-def _setup(counts, targets, station, free, weighting, prior) -> _Setup:
+def _setup(counts, targets, station, free, weighting, prior, joint_noise=None, multiplicity=None) -> _Setup:
     signs, cpt = _enc(station)
     nominal = nominal_vector(station)
     full = Problem(counts, targets, nominal, np.arange(N_PARAMS), signs, cpt)
@@ -154,12 +180,18 @@ def _setup(counts, targets, station, free, weighting, prior) -> _Setup:
     idx = np.flatnonzero(ident.identified)
     weights = None
     if weighting == "joint":
-        weights = pose_weights(ArmModel.of(nominal, station), counts, station.calibration.tip_sigma_m)
+        weights = pose_weights(ArmModel.of(nominal, station), counts, station.calibration.tip_sigma_m,
+                               joint_noise, multiplicity)
     tol_x = tolerance_vector(station)[idx] * SCALE[idx]
     problem = Problem(counts, targets, nominal, idx, signs, cpt, weights,
                       tol_x if prior == "tolerances" else None)
     x0 = problem.x_of(nominal)
     return _Setup(problem, ident, (x0 - SEARCH_SIGMAS * tol_x, x0 + SEARCH_SIGMAS * tol_x))
+
+
+def _reweighted(setup: _Setup, problem: Problem) -> _Setup:
+    """The same setup with another problem (the same poses, other weights)."""
+    return _Setup(problem, setup.ident, setup.bounds)
 
 
 def _solve(setup: _Setup, problem: Problem, method, rng, polish, loss, callback, x0=None):
@@ -169,7 +201,7 @@ def _solve(setup: _Setup, problem: Problem, method, rng, polish, loss, callback,
     return solve(method, problem, rng, bounds=setup.bounds, callback=callback, polish=polish, **settings)
 
 
-def _covariance(problem: Problem, x: np.ndarray):
+def _covariance(problem: Problem, x: np.ndarray, multiplicity: np.ndarray | None = None):
     """Parameter covariance (deg and m, 15x15) of the fit, the scaled
     Jacobian's condition number and the covariance in x units (k x k).
 
@@ -182,7 +214,9 @@ def _covariance(problem: Problem, x: np.ndarray):
     """
     r_mm = problem.residuals_mm(x)
     k = len(problem.free_idx)
-    dof = r_mm.size - k
+    # each coordinate's share of a location (copies of one location count once)
+    share = np.ones(r_mm.size) if multiplicity is None else np.repeat(1.0 / np.asarray(multiplicity, float), 3)
+    dof = float(share.sum()) - k
     cov15 = np.zeros((N_PARAMS, N_PARAMS))
     data_jac = problem.jacobian_mm(x)  # separability of the tip directions, whatever the weights
     norms = np.linalg.norm(data_jac, axis=0)
@@ -202,10 +236,10 @@ def _covariance(problem: Problem, x: np.ndarray):
         # error); it only ever widens the covariance
         s2 = 1.0
         if dof > 0:
-            sigma = max(MAD_TO_SIGMA * float(np.median(np.abs(r))), 1.0)
-            inlier = np.abs(r) <= 5.0 * sigma
-            n_in = int(inlier.sum())
-            s2 = max(1.0, float(np.sum(r[inlier] ** 2)) / max(n_in * dof / r.size, 1.0))
+            rn = r / np.sqrt(share)  # each coordinate at full weight, for the robust scale
+            sigma = max(MAD_TO_SIGMA * float(np.median(np.abs(rn))), 1.0)
+            inlier = np.abs(rn) <= 5.0 * sigma
+            s2 = max(1.0, float(np.sum(r[inlier] ** 2)) / max(dof * float(share[inlier].sum()) / float(share.sum()), 1.0))
         if problem.prior_sigma is None and dof <= 0:
             return cov15, cond, np.full((k, k), np.nan)
     jtj, _, _ = problem.normal_equations(x)  # J^T J of the objective, prior rows included
@@ -215,13 +249,17 @@ def _covariance(problem: Problem, x: np.ndarray):
     return cov15, cond, cov_x
 
 
-def _holdout(counts, targets, station, setup: _Setup, method, seed, polish, loss, x_full):
+def _holdout(counts, targets, station, setup: _Setup, method, seed, polish, loss, x_full, groups=None):
     """Cross-validated ΣRMS: each fold refitted with the same method, parameter
-    subset, weights and prior, warm-started from the full fit."""
-    folds = cv_folds(len(counts), np.random.default_rng([seed, 1]))
+    subset, weights and prior, warm-started from the full fit.  Folds hold
+    whole locations (``groups``): no copy of a test pose is trained on."""
+    folds = cv_folds(len(counts), np.random.default_rng([seed, 1]), groups=groups)
     if folds is None:
-        return None, (f"too few poses for a held-out error ({len(counts)}; "
-                      f"at least {MIN_POSES_HOLDOUT} needed)")
+        n_loc = len(counts) if groups is None else len(np.unique(groups))
+        if n_loc == len(counts):
+            return None, f"too few poses for a held-out error ({len(counts)}; at least {MIN_POSES_HOLDOUT} needed)"
+        return None, (f"too few distinct locations for a held-out error ({n_loc} locations for {len(counts)} "
+                      f"poses; at least {MIN_POSES_HOLDOUT} needed)")
     held = np.empty_like(targets)
     for i, test in enumerate(folds):
         sub = setup.problem.without(test)
@@ -231,14 +269,128 @@ def _holdout(counts, targets, station, setup: _Setup, method, seed, polish, loss
             res = _solve(setup, sub, method, np.random.default_rng([seed, 2, i]), polish, loss, None, x0=x_full)
         est = sub.params_of(res.x)
         held[test] = targets[test] - predict_tip_m(est, counts[test], station)
-    kind = "leave-one-out" if len(folds) == len(counts) else f"{len(folds)}-fold"
-    return sum_rms_m(rms_per_axis_m(held)), f"{kind} cross-validation, refitting with {method}"
+    n_loc = len(counts) if groups is None else len(np.unique(groups))
+    kind = f"{len(folds)}-fold"
+    if len(folds) == n_loc:
+        kind = "leave-one-out" if n_loc == len(counts) else "leave-one-location-out"
+    grouped = "" if n_loc == len(counts) else f" (folds by location: {n_loc} locations for {len(counts)} poses)"
+    return sum_rms_m(rms_per_axis_m(held)), f"{kind} cross-validation{grouped}, refitting with {method}"
+
+
+@dataclass(frozen=True)
+class NoiseEstimate:
+    """The joints' noise beside their quantisation (standard deviations, counts) and where it came from."""
+
+    joint_counts: np.ndarray  # (3,) pooled over the poses
+    source: str  # "spreads" (measured while the arm settled) or "chi2" (what the residuals show)
+    quantisation_counts: float = 1.0 / np.sqrt(12.0)
+
+    @classmethod
+    def of(cls, noise_counts: np.ndarray, station: StationConfig, source: str) -> NoiseEstimate:
+        n = np.asarray(noise_counts, float).reshape(-1, 3)
+        return cls(np.sqrt(np.mean(n * n, axis=0)), source)
+
+    @property
+    def above_quantisation(self) -> bool:
+        """Noise that matters: more than half the quantisation's standard deviation on some joint."""
+        return bool(np.max(self.joint_counts) > 0.5 * self.quantisation_counts)
+
+    def describe(self) -> str:
+        how = ("measured from the poses' count spreads while the arm settled" if self.source == "spreads"
+               else "estimated from the residuals' χ² (no count spreads stored)")
+        joints = ", ".join(f"{v:.2f}" for v in self.joint_counts)
+        return (f"joint noise {joints} counts (joints 1-3, 1 sigma; {how}) beside the quantisation's "
+                f"{self.quantisation_counts:.2f}: the fit is weighted with it and its ± widened accordingly")
+
+    def to_dict(self) -> dict:
+        return {"joint_counts": [float(v) for v in self.joint_counts], "source": self.source,
+                "quantisation_counts": self.quantisation_counts, "above_quantisation": self.above_quantisation}
+
+
+def joint_noise_from_spreads(sd_counts: np.ndarray) -> np.ndarray | None:
+    """Per-pose joint noise (N, 3), counts, from the readings' standard deviations while each pose
+    settled; a pose without them takes the pooled value of the others.  None when no pose has them."""
+    sd = np.asarray(sd_counts, float).reshape(-1, 3)
+    have = np.all(np.isfinite(sd), axis=1)
+    if not have.any():
+        return None
+    pooled = np.sqrt(np.mean(sd[have] ** 2, axis=0))
+    return np.where(have[:, None], sd, pooled[None, :])
+
+
+#: a robust fit's χ² leaves out the poses beyond this many robust sigmas, as long as they are
+#: at most :data:`ROBUST_MAX_LEFT_OUT` of the poses (beyond that the loss cannot tell which are right)
+ROBUST_K_SIGMA = 5.0
+ROBUST_MAX_LEFT_OUT = 0.2
+
+
+def _fit_quality(problem: Problem, x: np.ndarray, mult: np.ndarray, tags: PoseTags, station: StationConfig,
+                 counts: np.ndarray, noise: NoiseEstimate | None, robust: bool = False, held: tuple[str, ...] = ()):
+    """χ² of the fit's whitened residuals, per group, with the session checks (:mod:`calibrate.gof`).
+
+    A robust fit is judged on the poses its loss keeps (within
+    :data:`ROBUST_K_SIGMA` robust sigmas), unless it leaves out more than
+    :data:`ROBUST_MAX_LEFT_OUT` of them."""
+    r = problem.residuals(x)
+    if robust:
+        norms = np.linalg.norm(r[: 3 * problem.n_poses].reshape(-1, 3) * np.sqrt(mult)[:, None], axis=1)
+        keep = norms <= ROBUST_K_SIGMA * max(MAD_TO_SIGMA * float(np.median(norms)), np.sqrt(3.0))
+        if 0 < (~keep).sum() <= ROBUST_MAX_LEFT_OUT * len(keep):
+            rows = np.flatnonzero(keep)
+            sub = PoseTags(**{f: None if getattr(tags, f) is None else [getattr(tags, f)[i] for i in rows]
+                              for f in ("sessions", "heights_mm", "elbows", "holes", "probes")})
+            return _fit_quality(problem.subset(keep), x, mult[keep], sub, station, counts[keep], noise, held=held)
+    r = problem.residuals(x)
+    jac = problem.jacobian(x)
+    n3 = 3 * problem.n_poses
+    jtj_total = jac.T @ jac
+    jtj_data = jac[:n3].T @ jac[:n3]
+    p_eff = float(np.trace(np.linalg.lstsq(jtj_total, jtj_data, rcond=None)[0])) if jac.shape[1] else 0.0
+    probe = ArmModel.of(problem.params_of(x), station).jacobian(counts)[:, :, INDEX["a3"]] * 1.0  # m/m = mm/mm
+    sessions = tags.column("sessions", len(counts))
+    shifts = session_shifts(jac, r, problem.weights, probe, sessions)
+    words = ("the joints' quantisation and their measured noise" if noise is not None
+             else "the joints' quantisation")
+    return goodness_of_fit(r[:n3], mult, p_eff, tags, shifts=shifts,
+                           plate_heights_mm=station.plate.heights_mm, joint_noise=words, held=held)
+
+
+def _noise_from_chi2(problem: Problem, x: np.ndarray, station: StationConfig, counts: np.ndarray,
+                     mult: np.ndarray, dof: float) -> float:
+    """The joint noise (counts, 1 sigma, every joint alike) at which the fit's χ² equals its dof."""
+    arm = ArmModel.of(problem.base, station)
+    r3 = problem.residuals_mm(x).reshape(-1, 3)
+
+    def chi2(sigma: float) -> float:
+        w = pose_weights(arm, counts, station.calibration.tip_sigma_m, np.full(3, sigma), mult)
+        rw = np.einsum("nij,nj->ni", w, r3)
+        return float(np.sum(rw * rw))
+
+    lo, hi = 0.0, 1.0
+    while chi2(hi) > dof and hi < 1e3:
+        lo, hi = hi, 2.0 * hi
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if chi2(mid) > dof else (lo, mid)
+    return hi
+
+
+def _refit(setup: _Setup, problem: Problem, method, seed, polish, loss, previous):
+    """The fit again from ``previous`` with new weights (the noise estimated from χ²)."""
+    if method == "lm" and loss == "linear":
+        res = solve_gauss_newton(problem, previous.x)
+        return dataclasses.replace(res, history=np.concatenate([previous.history, res.history]),
+                                   iterations=previous.iterations + res.iterations,
+                                   evaluations=previous.evaluations + res.evaluations,
+                                   elapsed_s=previous.elapsed_s + res.elapsed_s)
+    return _solve(setup, problem, method, np.random.default_rng([seed, 3]), polish, loss, None, x0=previous.x)
 
 
 def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm",
                     param_set: str | tuple[str, ...] = "full", seed: int = 0, polish: bool = False,
                     loss: str = "linear", callback=None, holdout: bool = True,
-                    weighting: str = "joint", prior: str = "tolerances") -> CalibrationReport:
+                    weighting: str = "joint", prior: str = "tolerances", tags: PoseTags | None = None,
+                    joint_noise_counts: np.ndarray | None = None) -> CalibrationReport:
     """Fit the arm's parameters to measured poses.
 
     Parameters
@@ -272,6 +424,15 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
         ``tolerances`` (default): the maximum a posteriori fit with Gaussian
         priors of the station's tolerances around nominal; ``none``: the
         data alone.  ``weighting="none", prior="none"`` reproduces the paper.
+    tags : calibrate.gof.PoseTags, optional
+        Session, height, elbow (and hole, probe) of each pose: the χ² per
+        group, the session checks and the locations (an untagged pose's
+        location is its target and the elbow its counts give).
+    joint_noise_counts : array_like, shape (N, 3) or (3,), optional
+        The joints' measured noise (standard deviations, counts) beside
+        their quantisation, e.g. from each pose's count spread while the arm
+        settled (:func:`joint_noise_from_spreads`); without it the noise is
+        estimated from χ² when the residuals show more than quantisation.
 
     Returns
     -------
@@ -293,11 +454,34 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
     tol = tolerance_vector(station)
     cal = station.calibration
     rng = np.random.default_rng(seed)
-    setup = _setup(counts, targets, station, free, weighting, prior)
+    tags = tags or PoseTags()
+    elbows = tags.column("elbows", len(counts))
+    if any(e is None for e in elbows):
+        guessed = np.atleast_1d(elbow_of(ArmModel.of(nominal, station).angles_deg(counts)))
+        elbows = [g if e is None else e for e, g in zip(elbows, guessed.tolist())]
+    groups, mult = location_multiplicity(location_keys(targets, elbows))
+    n_loc = int(groups.max()) + 1
+    measured_noise = None if joint_noise_counts is None else np.asarray(joint_noise_counts, float)
+    setup = _setup(counts, targets, station, free, weighting, prior, measured_noise, mult)
     ident, problem = setup.ident, setup.problem
     result = _solve(setup, problem, method, rng, polish, loss, callback)
+    noise = NoiseEstimate.of(measured_noise, station, "spreads") if measured_noise is not None else None
+    gof = None
+    if weighting == "joint":
+        held = tuple(n for n, f in zip(PARAM_NAMES, free) if not f and n not in ("alpha3", "d3", "de"))
+        gof = _fit_quality(problem, result.x, mult, tags, station, counts, noise, robust=loss != "linear",
+                           held=held)
+        if gof.improbable and gof.cause == "noise" and measured_noise is None:
+            # the noise the residuals show, weighted in and the ± widened; the fit stays improbable
+            # under the noise model it was judged by (the noise is not measured)
+            sigma_n = _noise_from_chi2(problem, result.x, station, counts, mult, gof.dof)
+            noise = NoiseEstimate.of(np.full(3, sigma_n), station, "chi2")
+            problem = dataclasses.replace(problem, weights=pose_weights(
+                ArmModel.of(nominal, station), counts, cal.tip_sigma_m, np.full(3, sigma_n), mult))
+            setup = _reweighted(setup, problem)
+            result = _refit(setup, problem, method, seed, polish, loss, result)
     estimated = problem.params_of(result.x)
-    cov15, cond, cov_x = _covariance(problem, result.x)
+    cov15, cond, cov_x = _covariance(problem, result.x, mult)
     fitted = ident.identified.copy()
     idx = problem.free_idx
     data_fraction = np.zeros(N_PARAMS)
@@ -309,6 +493,13 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
         data_fraction[idx] = 1.0
         identified = fitted.copy()
     notes = list(ident.notes)
+    if n_loc < len(counts):
+        notes.append(f"{len(counts)} poses at {n_loc} distinct locations ({len(counts) - n_loc} repeats): "
+                     "copies of a location count once in the fit, its uncertainty and its cross-validation")
+    if noise is not None and noise.above_quantisation:
+        notes.append(noise.describe())
+    if gof is not None and gof.improbable:
+        notes.append(gof.advice)
     weak = [PARAM_NAMES[j] for j in idx if not identified[j]]
     if weak:
         notes.append(
@@ -326,7 +517,7 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
             f"poorly separated parameters (condition number {cond:.3g}): their standard errors are "
             "large; capture poses at every plate height with both elbows"
         )
-    dof = 3 * len(counts) - len(idx)
+    dof = 3 * n_loc - len(idx)
     std = np.where(fitted, np.sqrt(np.maximum(np.diag(cov15), 0.0)), np.nan)
     if dof <= 0 and prior == "none":
         notes.append("no degrees of freedom left: standard errors cannot be estimated")
@@ -352,9 +543,11 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
         )
     volume = volume_uncertainty_mm(estimated, cov15, station)
     cover = coverage(targets, ArmModel.of(estimated, station).angles_deg(counts), station)
+    cover["n_locations"] = n_loc
     advice = ""
     if not np.isfinite(volume["max"]) or volume["max"] > cal.max_volume_uncertainty_mm:
-        advice = coverage_advice(cover, station)
+        advice = coverage_advice(cover, station, noise.describe() if noise is not None and noise.above_quantisation
+                                 else "")
         notes.append(
             f"the working volume is not covered: predicted tip uncertainty up to {volume['max']:.2f} mm "
             f"(at {volume['where']}; limit {cal.max_volume_uncertainty_mm:g} mm); {advice}"
@@ -362,7 +555,8 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
     nom = evaluate_params(nominal, counts, targets, station)
     est = evaluate_params(estimated, counts, targets, station)
     if holdout:
-        hold, hold_note = _holdout(counts, targets, station, setup, method, seed, polish, loss, result.x)
+        hold, hold_note = _holdout(counts, targets, station, setup, method, seed, polish, loss, result.x,
+                                   groups if n_loc < len(counts) else None)
     else:
         hold, hold_note = None, "held-out error not requested"
     return CalibrationReport(
@@ -380,9 +574,13 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
         iterations=result.iterations, evaluations=result.evaluations, elapsed_s=result.elapsed_s,
         final_cost=result.cost, history=result.history, converged=result.converged,
         optimality_gap=result.optimality_gap, fitted=fitted, data_fraction=data_fraction,
-        tolerance=tol, volume_uncertainty_mm={"max": volume["max"], "mean": volume["mean"]},
+        tolerance=tol, volume_uncertainty_mm={"max": volume["max"], "mean": volume["mean"],
+                                              "max_k2": worst_tip_error_bound_mm(estimated, cov15, station)},
         volume_where=volume["where"], volume_limit_mm=cal.max_volume_uncertainty_mm,
         coverage=cover, coverage_advice=advice, implausible=implausible, on_bound=on_bound,
         weighting=weighting, prior=prior,
         final_cost_unit=cost_unit(weighting, prior),
+        n_locations=n_loc,
+        goodness_of_fit=None if gof is None else gof.to_dict(),
+        noise=None if noise is None else noise.to_dict(),
     )

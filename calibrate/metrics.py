@@ -62,18 +62,26 @@ def evaluate_params(params15: np.ndarray, counts: np.ndarray, targets_m: np.ndar
 
 
 MIN_POSES = 4
-#: fewest poses for a held-out error: every training fold must keep 4 poses
-#: more than it needs to fit at all
+#: fewest distinct locations for a held-out error: every training fold must keep
+#: 4 locations more than it needs to fit at all
 MIN_POSES_HOLDOUT = 8
 
 
-def cv_folds(n_poses: int, rng: np.random.Generator, max_folds: int = 5) -> list[np.ndarray] | None:
-    """Held-out index sets: leave-one-out below 10 poses, else ``max_folds`` folds.
+def cv_folds(n_poses: int, rng: np.random.Generator, max_folds: int = 5,
+             groups: np.ndarray | None = None) -> list[np.ndarray] | None:
+    """Held-out index sets, grouped by location: leave-one-location-out below 10
+    locations, else ``max_folds`` folds.
 
-    Returns ``None`` when there are fewer than :data:`MIN_POSES_HOLDOUT` poses.
+    ``groups`` (N,) names each pose's location (:func:`calibrate.gof.location_multiplicity`);
+    every copy of a location is in the same fold, so no copy of a test pose is
+    ever trained on.  Without it every pose is its own location.
+
+    Returns ``None`` when there are fewer than :data:`MIN_POSES_HOLDOUT` distinct locations.
     """
-    if n_poses < MIN_POSES_HOLDOUT:
+    g = np.arange(n_poses) if groups is None else np.asarray(groups, dtype=int).reshape(n_poses)
+    labels = np.unique(g)
+    if len(labels) < MIN_POSES_HOLDOUT:
         return None
-    k = n_poses if n_poses < 10 else max_folds
-    order = rng.permutation(n_poses)
-    return [np.sort(f) for f in np.array_split(order, k)]
+    k = len(labels) if len(labels) < 10 else max_folds
+    order = labels[rng.permutation(len(labels))]
+    return [np.sort(np.flatnonzero(np.isin(g, f))) for f in np.array_split(order, k)]

@@ -43,12 +43,13 @@ IS_ANGLE = np.array([u == "deg" for u in PARAM_UNITS])
 
 
 def nominal_vector(station: StationConfig) -> np.ndarray:
-    """The station's nominal 15-vector (deg and m, :data:`PARAM_NAMES` order)."""
+    """The station's nominal 15-vector (deg and m, :data:`PARAM_NAMES` order); ``a3`` is the
+    probe's nominal length (the arm's ``a3_m`` unless the probe in use gives its own)."""
     arm, enc = station.arm, station.encoders
     return np.array(
         [
             arm.alpha0_deg, arm.alpha1_deg, arm.alpha2_deg, arm.alpha3_deg,
-            arm.a0_m, arm.a1_m, arm.a2_m, arm.a3_m,
+            arm.a0_m, arm.a1_m, arm.a2_m, station.probe.nominal_length_m(arm),
             arm.d1_m, arm.d2_m, arm.d3_m, arm.de_m,
             *enc.zeros_deg,
         ],

@@ -88,7 +88,7 @@ class CalibrationReport:
     fitted: np.ndarray | None = None  # bool (15,): moved by the fit (else held at nominal)
     data_fraction: np.ndarray | None = None  # (15,): 1 - posterior/prior variance
     tolerance: np.ndarray | None = None  # (15,) deg and m: the prior's sigma
-    volume_uncertainty_mm: dict | None = None  # {"max", "mean"}
+    volume_uncertainty_mm: dict | None = None  # {"max", "mean"} 1 sigma; "max_k2": 95 % bound of the worst error
     volume_where: str = ""
     volume_limit_mm: float | None = None
     coverage: dict | None = None  # {"heights_mm", "elbows", "n_poses"}
@@ -98,6 +98,14 @@ class CalibrationReport:
     weighting: str = "none"
     prior: str = "none"
     final_cost_unit: str = "mm^2"
+    n_locations: int | None = None  # distinct (location, elbow) of the poses; repeats count once
+    goodness_of_fit: dict | None = None  # calibrate.gof.GoodnessOfFit.to_dict()
+    noise: dict | None = None  # calibrate.fit.NoiseEstimate.to_dict(): joint noise beside quantisation
+
+    @property
+    def improbable(self) -> bool:
+        """The residuals are improbable under the noise model (χ² beyond :data:`calibrate.gof.P_IMPROBABLE`)."""
+        return bool(self.goodness_of_fit and self.goodness_of_fit.get("improbable"))
 
     @property
     def covers_volume(self) -> bool:
@@ -129,12 +137,16 @@ class CalibrationReport:
             "elapsed_s": float(self.elapsed_s),
             "final_cost": float(self.final_cost),
             "final_cost_unit": self.final_cost_unit,
+            "n_locations": None if self.n_locations is None else int(self.n_locations),
+            "goodness_of_fit": json_safe(self.goodness_of_fit),
+            "noise": json_safe(self.noise),
             "converged": bool(self.converged),
             "optimality_gap": json_safe(float(self.optimality_gap)),
             "weighting": self.weighting,
             "prior": self.prior,
             "volume_uncertainty_mm": None if self.volume_uncertainty_mm is None else {
                 "max": json_safe(float(self.volume_uncertainty_mm["max"])), "mean": json_safe(float(self.volume_uncertainty_mm["mean"])),
+                "max_k2": json_safe(self.volume_uncertainty_mm.get("max_k2")),
             },
             "volume_where": self.volume_where,
             "volume_limit_mm": None if self.volume_limit_mm is None else float(self.volume_limit_mm),
@@ -215,4 +227,5 @@ class CalibrationReport:
             coverage_advice=str(d.get("coverage_advice", "")), implausible=tuple(d.get("implausible", ())),
             on_bound=tuple(d.get("on_bound", ())), weighting=str(d.get("weighting", "none")),
             prior=str(d.get("prior", "none")), final_cost_unit=str(d.get("final_cost_unit", "mm^2")),
+            n_locations=d.get("n_locations"), goodness_of_fit=d.get("goodness_of_fit"), noise=d.get("noise"),
         )

@@ -195,6 +195,24 @@ class CalibrationSettings(_Model):
     plausible_sigmas: Finite = Field(4.0, gt=0)
 
 
+DEFAULT_PROBE_ID = "standard"
+
+
+class Probe(_Model):
+    """The probe in use: its id and nominal length along the last link.
+
+    Each capture session records it; a fit takes the poses of the probe in
+    use only, and the nightly job verifies with it.  ``length_m`` None: the
+    arm's ``a3_m`` (the probe the nominal arm was drawn with).
+    """
+
+    id: Annotated[str, Field(strict=True, min_length=1, max_length=64)] = DEFAULT_PROBE_ID
+    length_m: Finite | None = Field(None, gt=0)
+
+    def nominal_length_m(self, arm: ArmModel) -> float:
+        return float(arm.a3_m if self.length_m is None else self.length_m)
+
+
 class StationConfig(_Model):
     """Everything the software knows about the station."""
 
@@ -202,6 +220,7 @@ class StationConfig(_Model):
     encoders: EncoderMounting = EncoderMounting()
     plate: Plate = Plate()
     calibration: CalibrationSettings = CalibrationSettings()
+    probe: Probe = Probe()
 
     @model_validator(mode="after")
     def _plate_within_reach(self) -> StationConfig:

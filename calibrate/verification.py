@@ -17,13 +17,18 @@ Definitions (see docs/verification.md)::
     L         for every location with two or more points: the largest distance
               between two of its measured points (the spread); L = max spread
     passed    every |E| <= MPE_E(length) = A + length / K  and  L <= MPE_L
-              (simple acceptance, ISO 14253-1), less a guard band if asked
+              (simple acceptance, ISO 14253-1), less a guard band if asked;
+              with the model's covariance, also the predicted worst length
+              error over the whole volume, conditioned on the points (its
+              95 % bound, quantisation's k = 2 share included), within MPE_E
+              (:func:`with_volume`, :mod:`calibrate.worst_case`)
 
 Pure: numpy in, frozen dataclasses out.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -239,6 +244,7 @@ class VerificationResult:
     label: str = ""
     u_e_max_mm: float | None = None  # 1-sigma of the worst pair's E, from the model covariance
     u_l_max_mm: float | None = None  # 1-sigma of the worst location's spread
+    volume: dict[str, Any] | None = None  # calibrate.worst_case.VolumeLengthError.to_dict(): what the test cannot see
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -300,6 +306,7 @@ class VerificationResult:
             "mpe": {"length_a_mm": self.mpe.length_a_mm, "length_k": self.mpe.length_k,
                     "articulation_mm": self.mpe.articulation_mm},
             "guard_band_mm": self.guard_band_mm,
+            "volume": self.volume,
             "passed": self.passed,
             "failures": list(self.failures),
             "points": [
@@ -406,8 +413,28 @@ def verify_model(
     if covariance is not None and len(points):
         jac = measured_tips_jacobian(params15, counts, station)
     guard = artefact_uncertainty_mm(station.plate.hole_tolerance_m) if mpe.guard_band else 0.0
-    return verify(points, mpe, guard_band_mm=guard, jacobian=jac, covariance=covariance,
-                  calibration_id=calibration_id, label=label)
+    result = verify(points, mpe, guard_band_mm=guard, jacobian=jac, covariance=covariance,
+                    calibration_id=calibration_id, label=label)
+    if covariance is None or not np.all(np.isfinite(covariance)):
+        return result
+    return with_volume(result, params15, np.asarray(covariance, float), counts, nominal_m, station, mpe)
+
+
+def with_volume(result: VerificationResult, params15: np.ndarray, covariance15: np.ndarray, counts: np.ndarray,
+                nominal_m: np.ndarray, station: StationConfig, mpe: VerificationConfig) -> VerificationResult:
+    """The decision rule that sees the worst case: the result with the predicted worst length error
+    over the whole volume, conditioned on what the verification points measured
+    (:func:`calibrate.worst_case.predicted_length_error`), and failed when its 95 % bound exceeds
+    the MPE somewhere (``|E| + U_q > MPE_E``): the test passed where it looked, the model says it
+    would not everywhere."""
+    from calibrate.worst_case import observed_points, predicted_length_error
+
+    vol = predicted_length_error(params15, covariance15, station, mpe,
+                                 observed=observed_points(params15, counts, nominal_m, station))
+    failures = list(result.failures)
+    if vol.worst_ratio_k2 > 1.0 + EPS_MM:
+        failures.append(f"the volume the test did not measure: {vol.describe()}, beyond MPE_E")
+    return dataclasses.replace(result, volume=vol.to_dict(), failures=tuple(failures), passed=not failures)
 
 
 def worse_beyond_uncertainty(candidate: VerificationResult, active: VerificationResult,

@@ -110,9 +110,11 @@ def coverage(targets_m: np.ndarray, angles_deg: np.ndarray, station: StationConf
     return {"heights_mm": heights, "elbows": elbows, "n_poses": len(targets_m)}
 
 
-def coverage_advice(cov: dict, station: StationConfig) -> str:
+def coverage_advice(cov: dict, station: StationConfig, noise: str = "") -> str:
     """What the poses lack, in words: ``"these poses cover height 0 mm only;
-    take poses at 40 and 80 mm"``."""
+    take poses at 40 and 80 mm"``.  With ``noise`` (words for the joints'
+    noise above quantisation) and nothing missing, the noise is named, not
+    the coverage."""
     parts = []
     all_h = list(station.plate.heights_mm)
     missing_h = [h for h in all_h if h not in cov["heights_mm"]]
@@ -127,9 +129,16 @@ def coverage_advice(cov: dict, station: StationConfig) -> str:
         parts.append(f"{'they' if parts else 'these poses'} have the elbow {' and '.join(cov['elbows'])} only; "
                      "take poses with the elbow "
                      f"{' and '.join(missing_e)}")
-    if cov["n_poses"] < WELL_SPREAD_POSES:
-        parts.append(f"only {cov['n_poses']} poses; take {WELL_SPREAD_POSES} or more spread over the plate, "
+    n_loc = cov.get("n_locations", cov["n_poses"])
+    if n_loc < WELL_SPREAD_POSES:
+        what = (f"{cov['n_poses']} poses" if n_loc == cov["n_poses"]
+                else f"{n_loc} distinct locations ({cov['n_poses']} poses: copies of a pose count once)")
+        parts.append(f"only {what}; take {WELL_SPREAD_POSES} or more spread over the plate, "
                      "every height and both elbows")
+    if not parts and noise:
+        parts.append(f"the poses cover every height and both elbows, but the joints are noisy ({noise}); "
+                     "more poses narrow the uncertainty (about as one over the square root of their number), "
+                     "a quieter arm more")
     if not parts:
         parts.append("the poses leave parts of the plate poorly determined; take more poses spread over "
                      "the whole plate")

@@ -69,7 +69,8 @@ def cmd_import(args: argparse.Namespace) -> int:
             session_id, ids = store.import_poses(
                 records, operator=args.operator,
                 station_json=station.model_dump_json(), source_file=source_file,
-                source_sha256=lambda: poses.sha256,
+                source_sha256=lambda: poses.sha256, probe_id=station.probe.id,
+                probe_length_m=station.probe.nominal_length_m(station.arm),
             )
             earlier = [s for s in store.imports_of(poses.sha256) if s.id != session_id]
             if earlier and not args.again:

@@ -6,6 +6,9 @@ figures and stores the outcome.
 A new fit is promoted (``mode="auto"``) only when
 
 * it converged,
+* its poses fit the model: the χ² of its whitened residuals is probable under
+  the noise model (:func:`fit_verdict`, :mod:`calibrate.gof`); an improbable
+  fit is never promoted, not even with ``mode="always"``,
 * its parameters are identifiable: its scaled Jacobian's condition number is
   below :attr:`PromotionPolicy.max_condition` and it leaves no parameter
   unidentified that the active calibration had identified,
@@ -196,9 +199,12 @@ def decide_promotion(
             f"not promoted: outlier pose(s) {names}; re-tag or exclude them, or run with "
             f"{policy.remedies['outliers']}; {active_eval.label} kept"
         )
+    fits, why_fit = fit_verdict(new_report)
     covered, why_volume = volume_verdict(new_report, active_eval, policy, relative=False)
     plausible, why = plausibility_verdict(new_report)
     if mode == "always":
+        if not fits:  # not even on purpose: the poses contradict the model the arm would measure with
+            return False, f"not promoted: {why_fit}; {active_eval.label} kept"
         if not covered:  # not even on purpose: the arm would measure the volume it does not cover
             return False, f"not promoted: {why_volume}; {active_eval.label} kept"
         return True, f"promoted: {policy.remedies['promote_always']}" + ("" if plausible else f" ({why}; not an improvement)")
@@ -216,6 +222,8 @@ def decide_promotion(
                 f"not promoted: {', '.join(lost)} no longer identifiable from these poses "
                 f"({active_eval.label} identified them); {active_eval.label} kept"
             )
+    if not fits:
+        return False, f"not promoted: {why_fit}; {active_eval.label} kept"
     if not covered:
         return False, f"not promoted: {why_volume}; {active_eval.label} kept"
     if not plausible:
@@ -229,7 +237,8 @@ def decide_promotion(
         # in-sample error alone cannot show a fit better: with few poses it is
         # smallest exactly when the fit is most over-fitted
         n = _get(new_report, "n_poses")
-        why = calibration_readiness(n).reason if n is not None else "too few poses for a held-out error"
+        why = (calibration_readiness(n, _get(new_report, "n_locations")).reason if n is not None
+               else "too few poses for a held-out error")
         return False, (
             f"not promoted: {why}; it cannot be shown better than {active_eval.label}; capture more "
             f"poses, or {policy.remedies['promote_always']}; {active_eval.label} kept"
@@ -286,6 +295,17 @@ def volume_verdict(new_report: Any, active_eval: ActiveEvaluation,
         return False, (f"predicted tip uncertainty over the working volume up to {vmax:.2f} mm, more than "
                        f"{policy.max_volume_ratio:g}x {active_eval.label}'s {act:.2f} mm; {more}")
     return True, ""
+
+
+def fit_verdict(new_report: Any) -> tuple[bool, str]:
+    """``(False, advice)`` when the fit's χ² is improbable under its noise model
+    (:mod:`calibrate.gof`): the advice names the session, height or elbow that
+    carries the excess and what it likely is; ``(True, "")`` otherwise (and for
+    a report made before the figure existed)."""
+    gof = _get(new_report, "goodness_of_fit")
+    if not gof or not gof.get("improbable"):
+        return True, ""
+    return False, str(gof.get("advice") or "the poses do not fit the model (χ² improbable)")
 
 
 def plausibility_verdict(new_report: Any) -> tuple[bool, str]:

@@ -23,6 +23,7 @@ Outcome and exit code (for a scheduler)::
     kept the active one on purpose    0   (not better, not identifiable, --promote never)
     outlier pose(s) block promotion   3   (CalibrationError's code; calibration stored, not active)
     fit did not converge              3   (stored, not active)
+    χ² improbable (poses misfit)      3   (stored, not active; the reason names the session, height or elbow)
     poses do not cover the volume     3   (stored, not active; the reason names the heights and elbows to take)
     worse on the verification points  0   (stored, not active; kept on purpose)
     too few poses, no database, ...   the error's code (nothing stored)
@@ -158,9 +159,11 @@ def baseline_on(store: Store, counts: np.ndarray, targets_m: np.ndarray, station
     active = store.active_calibration()
     if active is None:
         return ActiveEvaluation("nominal", sum_rms_m(nominal_vector(station), counts, targets_m, station))
+    from daq.nightly.verify import calibration_values
+
     return ActiveEvaluation(
         f"active calibration {active.id}",
-        sum_rms_m(np.array(active.values), counts, targets_m, station),
+        sum_rms_m(calibration_values(active, station), counts, targets_m, station),
         identified=active.identified,
         calibration_id=active.id,
         volume_max_mm=active.volume_max_mm,
@@ -231,8 +234,17 @@ def calibrate_and_promote(
     if robust and exclude_outliers:
         raise InputError("a robust fit and excluding the outliers are two answers to the same poses: choose one")
 
+    from calibrate.fit import joint_noise_from_spreads
+    from calibrate.gof import PoseTags
+    from daq.nightly.verify import takes_probe
+
     policy = PromotionPolicy(mode=promote) if policy is None else dataclasses.replace(policy, mode=promote)
     poses = store.pose_columns()  # columns, not 100,000 pose objects
+    # a fit never mixes probes: the poses of the probe in use only
+    of_probe = np.array([takes_probe(p, station) for p in poses.probes], dtype=bool) if poses.probes else None
+    other_probes = 0 if of_probe is None else int((~of_probe).sum())
+    if other_probes:
+        poses = poses.subset(of_probe)
     excluded: list[Outlier] = []
     loss = "soft_l1" if robust else "linear"
     for _round in range(MAX_EXCLUSION_ROUNDS + 1):
@@ -243,9 +255,13 @@ def calibrate_and_promote(
                 f"at least {MIN_POSES} (import or capture more)"
             )
         counts, targets = pose_arrays(poses, station)
+        tags = PoseTags(sessions=poses.sessions or None, heights_mm=poses.heights_mm, elbows=poses.elbows,
+                        holes=poses.holes, probes=poses.probes or None)
+        noise = None if poses.sd_counts is None else joint_noise_from_spreads(poses.sd_counts)
         report = run_calibration(
             counts, targets, station, method=method, param_set=param_set, seed=seed,
             polish=polish, loss=loss, callback=callback, weighting=weighting, prior=prior,
+            tags=tags, joint_noise_counts=noise,
         )
         outliers = find_outliers(  # on the fit's own residuals
             report.residuals_estimated_m, poses.ids.tolist(), poses.holes, poses.heights_mm,
@@ -267,6 +283,8 @@ def calibrate_and_promote(
     result["outliers"] = [o.to_dict() for o in outliers]
     result["excluded_outliers"] = [o.to_dict() for o in excluded]
     result["loss"] = loss
+    result["probe"] = {"id": station.probe.id, "length_m": station.probe.nominal_length_m(station.arm),
+                       "other_probe_poses_left_out": other_probes}
     # The decision and the promotion are one write transaction: the baseline is
     # the calibration active at the moment of promoting, not when the fit began
     # (another run may have promoted one meanwhile; it waits for this one to end).
@@ -307,6 +325,9 @@ def calibrate_and_promote(
     promoted = promoted and not failed
     # refused because the poses do not cover the working volume: a person must take more poses
     failed = failed or (uncovered and not promoted and "do not cover the working volume" in reason)
+    # refused because the poses do not fit the model: a person must look at the sessions it names
+    gof_advice = (getattr(report, "goodness_of_fit", None) or {}).get("advice")
+    failed = failed or bool(report.improbable and not promoted and gof_advice and gof_advice in reason)
     result.update(calibration_id=cid, promoted=promoted, promoted_reason=reason, promotion_reason=reason)
     return NightlyResult(
         report=report, result=result, calibration_id=cid, promoted=promoted, reason=reason,
@@ -320,7 +341,7 @@ def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) ->
     from calibrate.verification import VerificationConfig, verify_model
     from daq.nightly.verify import verification_poses, verify_calibration
 
-    pts = verification_poses(store)
+    pts = verification_poses(store, station)  # those taken with the probe in use
     if not pts:
         return None, None, None
     mpe = mpe or VerificationConfig()

@@ -9,27 +9,54 @@ come through here).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-from calibrate.params import nominal_vector
-from calibrate.station import StationConfig
+from calibrate.params import INDEX, nominal_vector
+from calibrate.station import DEFAULT_PROBE_ID, StationConfig
 from calibrate.verification import VerificationConfig, VerificationResult, verify_model
 from daq.store.storage import Store, StoredCalibration, StoredPose
 
 
-def verification_poses(store: Store) -> list[StoredPose]:
-    """The verification points: non-excluded verification poses, in id order."""
-    return store.poses(purpose="verification")
+def verification_poses(store: Store, station: StationConfig | None = None) -> list[StoredPose]:
+    """The verification points: non-excluded verification poses, in id order; with ``station``
+    only those taken with its probe."""
+    pts = store.poses(purpose="verification")
+    if station is None:
+        return pts
+    probes = {s.id: s.probe_id for s in store.sessions()}
+    return probe_in_use(pts, [probes.get(p.session_id) for p in pts], station)
+
+
+def probe_in_use(poses: list[StoredPose], probes: Sequence[str | None], station: StationConfig) -> list[StoredPose]:
+    """The poses taken with the station's probe (``probes``: each pose's session probe id)."""
+    return [p for p, probe in zip(poses, probes) if takes_probe(probe, station)]
+
+
+def takes_probe(probe_id: str | None, station: StationConfig) -> bool:
+    """Whether a pose of a session with ``probe_id`` was taken with the probe in use.  A session
+    that recorded no probe (made before sessions recorded one) counts as the default probe's."""
+    return (probe_id if probe_id is not None else DEFAULT_PROBE_ID) == station.probe.id
+
+
+def calibration_values(calibration: StoredCalibration, station: StationConfig) -> np.ndarray:
+    """A stored calibration's 15 values for the probe in use: a calibration made with another
+    probe of known nominal length measures with its ``a3`` moved by the difference of lengths."""
+    values = np.asarray(calibration.values, dtype=float).copy()
+    probe = calibration.report.get("probe") if isinstance(calibration.report, dict) else None
+    if isinstance(probe, dict) and probe.get("id") != station.probe.id and probe.get("length_m") is not None:
+        values[INDEX["a3"]] += station.probe.nominal_length_m(station.arm) - float(probe["length_m"])
+    return values
 
 
 def model_of(calibration: StoredCalibration | None, station: StationConfig) -> tuple[np.ndarray, np.ndarray | None, str]:
-    """(params15, covariance or None, label) of a stored calibration, or of the nominal arm."""
+    """(params15, covariance or None, label) of a stored calibration (for the probe in use), or of
+    the nominal arm."""
     if calibration is None:
         return nominal_vector(station), None, "nominal arm"
-    return (np.asarray(calibration.values, dtype=float), calibration.covariance,
-            f"calibration {calibration.id}")
+    return calibration_values(calibration, station), calibration.covariance, f"calibration {calibration.id}"
 
 
 def verify_calibration(
@@ -48,7 +75,7 @@ def verify_calibration(
     InputError
         No verification point, or all of them at one location.
     """
-    pts = verification_poses(store) if poses is None else poses
+    pts = verification_poses(store, station) if poses is None else poses
     params, cov, label = model_of(calibration, station)
     counts = np.array([p.counts for p in pts], dtype=float).reshape(-1, 3)
     nominal = np.array([p.position_m for p in pts], dtype=float).reshape(-1, 3)
@@ -83,6 +110,13 @@ def format_verification(r: dict[str, Any]) -> str:
         lines.append(
             f"articulation test: {art['n_locations']} locations, L max {art['l_max_mm']:.3f} mm "
             f"at {wl['hole']} @ {wl['height_mm']:g} mm ({wl['n_points']} points); MPE_L = {mpe['articulation_mm']:g} mm"
+        )
+    vol = r.get("volume")
+    if vol:
+        lines.append(
+            f"the volume the test cannot see: predicted worst E {vol['worst_e_mm']:.3f} mm "
+            f"(95 % bound {vol['worst_e_k2_mm']:.3f} mm, {vol['worst_ratio_k2']:.2f} of the MPE, widest at "
+            f"{vol['where']}) beside the measured E max {ln['e_max_mm']:.3f} mm"
         )
     if r.get("guard_band_mm"):
         lines.append(f"guard band: every MPE less {r['guard_band_mm']:.3f} mm (test uncertainty, k = 2)")

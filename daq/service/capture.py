@@ -51,6 +51,8 @@ class StableReading:
     t_us: int
     host_utc: str
     host_monotonic_s: float
+    joint_spreads_counts: tuple[int, int, int] = (0, 0, 0)  # per joint: max - min in the window
+    joint_sd_counts: tuple[float, float, float] = (0.0, 0.0, 0.0)  # per joint: standard deviation in the window
 
 
 def _circular_offsets(values: np.ndarray, counts_per_turn: int) -> np.ndarray:
@@ -147,10 +149,14 @@ def stable_reading(
     counts = np.array([r.counts for r in window], dtype=int)
     medians: list[int] = []
     words: list[int] = []
+    spreads: list[int] = []
+    sds: list[float] = []
     spread = 0
     for j in range(3):
         off = _circular_offsets(counts[:, j], counts_per_turn)
         s = int(off.max() - off.min())
+        spreads.append(s)
+        sds.append(float(np.std(off, ddof=1)) if len(off) > 1 else 0.0)
         if s > tolerance_counts:
             deg = s * 360.0 / counts_per_turn
             return None, f"joint {j + 1} moved {s} counts ({deg:.2f} deg) within {settle_s:g} s"
@@ -167,6 +173,8 @@ def stable_reading(
             t_us=int(last.t_us),
             host_utc=str(last.host_utc),
             host_monotonic_s=float(last.host_monotonic_s),
+            joint_spreads_counts=(spreads[0], spreads[1], spreads[2]),
+            joint_sd_counts=(sds[0], sds[1], sds[2]),
         ),
         None,
     )
@@ -450,8 +458,10 @@ def suggest_next(station: StationConfig, taken: Sequence[Tag], n: int = 5) -> li
 # ------------------------------------------------------- verification plan
 
 
-def verification_plan(station: StationConfig) -> list[Suggestion]:
-    """The poses of a verification: locations spread over the plate and its heights, both elbows.
+def verification_plan(station: StationConfig, weak: Sequence[tuple[str, float]] = ()) -> list[Suggestion]:
+    """The poses of a verification: locations spread over the plate and its heights, both elbows,
+    and the locations ``weak`` (hole, height_mm) where the calibration predicts its length error
+    largest (:func:`calibrate.worst_case.weak_locations`: the model knows where it is weak).
 
     The four plate corners are each taken at the lowest and the highest plate
     height, so that opposite corners at opposite heights give the four long
@@ -483,6 +493,8 @@ def verification_plan(station: StationConfig) -> list[Suggestion]:
                (f"{centre_col}1", "middle of an edge"), (f"{centre_col}{plate.rows}", "middle of an edge")]
     for label, why in middles:
         locations.append((label, mid, why))
+    for label, h in weak:
+        locations.append((label, float(h), "the calibration predicts its lengths worst here"))
     seen: set[tuple[str, float]] = set()
     plan: list[Suggestion] = []
     for label, h, why in locations:

@@ -332,7 +332,8 @@ class StationService:
         info = self.board_info()
         new_id = store.start_session(
             operator=operator, board_serial=info.get("serial"), firmware=info.get("firmware"),
-            station_json=self.station.model_dump_json(),
+            station_json=self.station.model_dump_json(), probe_id=self.station.probe.id,
+            probe_length_m=self.station.probe.nominal_length_m(self.station.arm),
         )
         old_id, self.session_id, self.session_operator = self.session_id, new_id, operator
         log.info("session %s started operator=%s", new_id, operator)
@@ -521,6 +522,9 @@ class StationService:
                 status="forced: " + "; ".join(forced) if forced else "ok",
                 t_us=stable.t_us, host_utc=stable.host_utc, host_monotonic_s=stable.host_monotonic_s,
                 window_n=stable.window_n, window_spread_counts=stable.spread_counts,
+                spread1_counts=stable.joint_spreads_counts[0], spread2_counts=stable.joint_spreads_counts[1],
+                spread3_counts=stable.joint_spreads_counts[2], sd1_counts=stable.joint_sd_counts[0],
+                sd2_counts=stable.joint_sd_counts[1], sd3_counts=stable.joint_sd_counts[2],
                 forced=bool(forced), note=req.note, purpose=req.purpose,
             )
             pid = store.add_pose(rec)  # committed before the reply says stored
@@ -578,9 +582,19 @@ class StationService:
         plan, model = plan_for_store(self._db(), self.station, n=req.n)
         return plan_dict(plan, model)
 
+    def _weak_locations(self) -> list[tuple[str, float]]:
+        """Where the active calibration predicts its length error largest (none without one)."""
+        from calibrate.worst_case import weak_locations
+
+        cal = self._db().active_calibration()
+        cov = None if cal is None else cal.covariance
+        if cov is None:
+            return []
+        return weak_locations(np.asarray(cal.values, float), cov, self.station)
+
     def plan(self, req: PlanRequest) -> dict[str, Any]:
         """The verification plan, and which of its poses this session has not taken yet."""
-        plan = capture.verification_plan(self.station)
+        plan = capture.verification_plan(self.station, self._weak_locations())
         left = capture.plan_remaining(plan, self._taken(self._session_of(req), purpose="verification"))
         row = lambda s: {"hole": s.hole, "height_mm": s.height_mm, "elbow": s.elbow, "why": s.why}  # noqa: E731
         return {"plan": [row(s) for s in plan], "remaining": [row(s) for s in left]}

@@ -62,6 +62,12 @@ class PoseRecord(_Row):
     host_monotonic_s: float | None = None
     window_n: int | None = Field(None, ge=0)
     window_spread_counts: int | None = Field(None, ge=0)
+    spread1_counts: int | None = Field(None, ge=0)  # per joint: max - min of the counts while the arm settled
+    spread2_counts: int | None = Field(None, ge=0)
+    spread3_counts: int | None = Field(None, ge=0)
+    sd1_counts: float | None = Field(None, ge=0)  # per joint: standard deviation of those counts
+    sd2_counts: float | None = Field(None, ge=0)
+    sd3_counts: float | None = Field(None, ge=0)
     forced: bool = False
     note: str | None = None
     purpose: Literal["calibration", "verification"] = "calibration"
@@ -98,6 +104,8 @@ class StoredSession(_Row):
     source: Literal["capture", "import"]
     source_file: str | None = None  # import: the file's name as given
     source_sha256: str | None = None  # import: SHA-256 of the file's bytes
+    probe_id: str | None = None  # the probe the session's poses were taken with (None: not recorded)
+    probe_length_m: float | None = None  # its nominal length along the last link
 
 
 class StoredVerification(_Row):
@@ -353,3 +361,15 @@ def m003_verification(db: Database) -> None:
         )"""
     )
     db.execute("CREATE INDEX idx_verifications_calibration ON verifications(calibration_id)")
+
+
+@migrations()
+def m005_pose_noise(db: Database) -> None:
+    """Each pose's count spread and standard deviation per joint while the arm settled (the noise
+    the fit is weighted with), and the probe each session was taken with (a fit never mixes probes)."""
+    for j in (1, 2, 3):
+        db.execute(f"ALTER TABLE poses ADD COLUMN spread{j}_counts INTEGER CHECK (spread{j}_counts >= 0)")
+    for j in (1, 2, 3):
+        db.execute(f"ALTER TABLE poses ADD COLUMN sd{j}_counts REAL CHECK (sd{j}_counts >= 0)")
+    db.execute("ALTER TABLE sessions ADD COLUMN probe_id TEXT")
+    db.execute("ALTER TABLE sessions ADD COLUMN probe_length_m REAL")

@@ -346,15 +346,18 @@ class Store:
         station_json: str | None = None,
         source: Literal["capture", "import"] = "capture",
         started_utc: str | None = None,
+        probe_id: str | None = None,
+        probe_length_m: float | None = None,
     ) -> int:
-        """Record the start of a session and return its id."""
+        """Record the start of a session and return its id (with the probe its poses are taken with)."""
         if source not in ("capture", "import"):
             raise ValueError(f"source must be 'capture' or 'import', not {source!r}")
         with self._write() as conn:
             cur = conn.execute(
-                "INSERT INTO sessions (operator, started_utc, board_serial, firmware, station_json, source)"
-                " VALUES (?, ?, ?, ?, ?, ?)",
-                (operator, started_utc or utc_now(), board_serial, firmware, station_json, source),
+                "INSERT INTO sessions (operator, started_utc, board_serial, firmware, station_json, source,"
+                " probe_id, probe_length_m) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (operator, started_utc or utc_now(), board_serial, firmware, station_json, source,
+                 probe_id, probe_length_m),
             )
             return int(cur.lastrowid)
 
@@ -416,6 +419,8 @@ class Store:
         station_json: str | None = None,
         source_file: str | None = None,
         source_sha256: str | Callable[[], str] | None = None,
+        probe_id: str | None = None,
+        probe_length_m: float | None = None,
     ) -> tuple[int, list[int]]:
         """Create an ``import`` session holding ``recs``, all in one transaction.
 
@@ -427,6 +432,8 @@ class Store:
             exception it raises rolls the whole import back.
         operator, station_json : str, optional
             Stored with the session.
+        probe_id, probe_length_m : optional
+            The probe the poses were taken with, stored with the session.
         source_file : str, optional
             The imported file's name.
         source_sha256 : str or callable, optional
@@ -439,7 +446,8 @@ class Store:
         (session_id, pose_ids)
         """
         with self._write() as conn:
-            sid = self.start_session(operator=operator, station_json=station_json, source="import")
+            sid = self.start_session(operator=operator, station_json=station_json, source="import",
+                                     probe_id=probe_id, probe_length_m=probe_length_m)
             now = utc_now()
             ids = [self._insert_pose(conn, r, now, session_id=sid) for r in recs]
             digest = source_sha256() if callable(source_sha256) else source_sha256
@@ -517,8 +525,10 @@ class Store:
         where: list[str] = [] if include_excluded else ["excluded = 0"]
         params: list[Any] = []
         self._purpose_filter(purpose, where, params)
-        sql = ("SELECT id, count1, count2, count3, x_m, y_m, z_m, hole, height_mm, elbow FROM poses"
-               + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY id")
+        sql = ("SELECT poses.id, count1, count2, count3, x_m, y_m, z_m, hole, height_mm, elbow, session_id,"
+               " sd1_counts, sd2_counts, sd3_counts, sessions.probe_id"
+               " FROM poses LEFT JOIN sessions ON sessions.id = poses.session_id"
+               + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY poses.id")
         with self._lock:
             try:
                 rows = self.db.conn.execute(sql, params).fetchall()
@@ -528,11 +538,12 @@ class Store:
 
         if not rows:
             return PoseColumns(np.zeros(0, dtype=np.int64), np.zeros((0, 3), dtype=int), np.zeros((0, 3)), (), (), ())
-        ids, c1, c2, c3, x, y, z, holes, heights, elbows = zip(*rows)
+        ids, c1, c2, c3, x, y, z, holes, heights, elbows, sessions, s1, s2, s3, probes = zip(*rows)
         del rows
         return PoseColumns(
             np.array(ids, dtype=np.int64), np.array([c1, c2, c3], dtype=int).T.copy(),
-            np.array([x, y, z], dtype=float).T.copy(), holes, heights, elbows,
+            np.array([x, y, z], dtype=float).T.copy(), holes, heights, elbows, sessions,
+            np.array([s1, s2, s3], dtype=float).T.copy(), probes,
         )
 
     def pose_count(self, include_excluded: bool = False, purpose: str | None = "calibration") -> int:
@@ -704,7 +715,9 @@ class PoseColumns:
 
     ``ids`` (N,), ``counts`` (N, 3) raw encoder counts, ``targets_m`` (N, 3)
     known tip positions (m), and per pose ``holes``, ``heights_mm`` and
-    ``elbows`` (None where not tagged).
+    ``elbows`` (None where not tagged), ``sessions`` (session ids),
+    ``sd_counts`` (N, 3) the joints' count standard deviations while the arm
+    settled (NaN where not stored) and ``probes`` (the session's probe id).
     """
 
     ids: Any
@@ -713,6 +726,9 @@ class PoseColumns:
     holes: tuple
     heights_mm: tuple
     elbows: tuple
+    sessions: tuple = ()
+    sd_counts: Any = None
+    probes: tuple = ()
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -722,7 +738,18 @@ class PoseColumns:
         import numpy as np
 
         keep = ~np.isin(self.ids, np.asarray(list(pose_ids), dtype=np.int64))
+        return self.subset(keep)
+
+    def subset(self, keep) -> PoseColumns:
+        """The same columns for the poses where the boolean mask ``keep`` (N,) is true."""
+        import numpy as np
+
+        keep = np.asarray(keep, dtype=bool)
         idx = np.flatnonzero(keep)
-        return PoseColumns(self.ids[keep], self.counts[keep], self.targets_m[keep],
-                           tuple(self.holes[i] for i in idx), tuple(self.heights_mm[i] for i in idx),
-                           tuple(self.elbows[i] for i in idx))
+
+        def pick(col: tuple) -> tuple:
+            return tuple(col[i] for i in idx) if col else ()
+
+        return PoseColumns(self.ids[keep], self.counts[keep], self.targets_m[keep], pick(self.holes),
+                           pick(self.heights_mm), pick(self.elbows), pick(self.sessions),
+                           None if self.sd_counts is None else self.sd_counts[keep], pick(self.probes))

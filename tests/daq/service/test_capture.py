@@ -55,6 +55,18 @@ def test_still_arm_gives_the_low_median_of_the_window():
     assert stable.t_us == rs[-1].t_us and stable.host_monotonic_s == rs[-1].host_monotonic_s
 
 
+def test_the_window_keeps_each_joints_spread_and_standard_deviation():
+    counts = [(500 + (i % 2), 300, 700 - (i % 4 == 0)) for i in range(100)]
+    rs = stream(counts)
+    now = rs[-1].host_monotonic_s + 0.001
+    stable, _ = capture.stable_reading(rs, now, 0.3)
+    window = np.array([r.counts for r in rs if r.host_monotonic_s >= now - 0.3])
+    assert stable.joint_spreads_counts == (1, 0, 1)
+    np.testing.assert_allclose(stable.joint_sd_counts, np.std(window, axis=0, ddof=1))
+    wrapped, _ = capture.stable_reading(stream([(1023 if i % 2 else 0, 10, 10) for i in range(60)]), 0.59, 0.3)
+    assert wrapped.joint_spreads_counts[0] == 1 and 0.4 < wrapped.joint_sd_counts[0] < 0.6  # across the wrap
+
+
 def test_counts_across_the_wrap_are_still():
     rs = stream([(1023 if i % 2 else 0, 10, 10) for i in range(60)])
     stable, reason = capture.stable_reading(rs, rs[-1].host_monotonic_s, 0.3)

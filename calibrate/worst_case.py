@@ -1,0 +1,247 @@
+"""What a verification cannot see: the calibration's predicted errors over the whole working volume.
+
+A verification measures a few dozen lengths; the arm then measures
+everywhere.  From the calibration's parameter covariance ``C`` the model
+knows where it is weak.  This module samples the calibration's error
+``dp ~ N(0, C)`` (a fixed seed: the same figures for the same calibration)
+and carries each sample to the tip at every location of a grid over the
+working volume (:func:`volume_points`: holes spread over the plate, every
+height, both elbows; linear, ``e = J dp``), adding each measured point's
+own quantisation (its k = 2 share, ``2 sqrt(g (Q_a + Q_b) g)``) to each length error:
+
+* :func:`predicted_length_error`: the worst length error ``|E|`` between any
+  two points of the volume, and the worst ratio ``|E| / MPE_E(length)``, as
+  a median and a 95 % upper bound over the samples (the k = 2 figure), with
+  the probability that some length of the volume exceeds its MPE;
+* :func:`worst_tip_error_bound_mm`: the 95 % bound of the calibration's
+  worst tip error over the volume (a simultaneous bound: the largest of many
+  correlated errors, not ``2 max sigma``);
+* :func:`weak_locations`: the plate locations whose lengths the model
+  predicts worst (where a verification should look).
+
+Pure numpy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from calibrate.arm import quantisation_sigma_deg
+from calibrate.jacobian import joint_space_jacobian
+from calibrate.params import ZERO
+from calibrate.station import StationConfig
+from calibrate.volume import working_volume
+
+#: the coverage of the upper figures (k = 2 for a Gaussian; here a quantile of the samples)
+COVERAGE = 0.95
+N_SAMPLES = 400
+SEED = 20_261_221
+
+
+@dataclass(frozen=True)
+class VolumePoints:
+    """A grid of measured points over the working volume (a subset of :func:`working_volume`)."""
+
+    index: np.ndarray  # into working_volume(station)
+    labels: tuple[str, ...]
+    heights_mm: np.ndarray
+    elbows: tuple[str, ...]
+    nominal_m: np.ndarray  # (M, 3) the holes' centres
+
+
+def volume_points(station: StationConfig, column_step: int = 3, row_step: int = 4) -> VolumePoints:
+    """Every ``column_step``-th column and ``row_step``-th row of the plate (the last ones and
+    corners always), at every height, both elbows, where the nominal arm reaches."""
+    grid = working_volume(station)
+    plate = station.plate
+    cols = sorted(set(range(0, len(plate.columns), column_step)) | {len(plate.columns) - 1})
+    rows = sorted(set(range(0, plate.rows, row_step)) | {plate.rows - 1})
+    keep_holes = {f"{plate.columns[c]}{r + 1}" for c in cols for r in rows}
+    idx = np.array([i for i, lab in enumerate(grid.labels) if lab in keep_holes], dtype=int)
+    from calibrate.station import plate_hole
+
+    nominal = np.array([plate_hole(plate, grid.labels[i], grid.heights_mm[i]).position_m for i in idx])
+    return VolumePoints(idx, tuple(grid.labels[i] for i in idx), grid.heights_mm[idx],
+                        tuple(grid.elbows[i] for i in idx), nominal.reshape(-1, 3))
+
+
+def _pairs(pts: VolumePoints) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (i < j) of points at two different locations."""
+    i, j = np.triu_indices(len(pts.labels), k=1)
+    same = (np.array(pts.labels)[i] == np.array(pts.labels)[j]) & (pts.heights_mm[i] == pts.heights_mm[j])
+    return i[~same], j[~same]
+
+
+@dataclass(frozen=True)
+class VolumeLengthError:
+    """The predicted worst length error over the volume (mm) and its ratio to the MPE."""
+
+    worst_e_mm: float  # median over the samples of max |E|
+    worst_e_k2_mm: float  # the 95 % bound
+    worst_ratio: float  # median of max |E| / MPE_E
+    worst_ratio_k2: float  # its 95 % bound: above 1, some length of the volume likely exceeds its MPE
+    p_exceed: float  # fraction of the samples where some length exceeds its MPE
+    where: str  # the pair whose predicted error is widest
+    n_points: int
+    n_pairs: int
+
+    def to_dict(self) -> dict:
+        return {"worst_e_mm": self.worst_e_mm, "worst_e_k2_mm": self.worst_e_k2_mm,
+                "worst_ratio": self.worst_ratio, "worst_ratio_k2": self.worst_ratio_k2,
+                "p_exceed": self.p_exceed, "where": self.where, "n_points": self.n_points,
+                "n_pairs": self.n_pairs, "coverage": COVERAGE}
+
+    def describe(self) -> str:
+        return (f"predicted worst E over the volume {self.worst_e_mm:.2f} mm (95 % bound {self.worst_e_k2_mm:.2f} mm, "
+                f"{self.worst_ratio_k2:.2f} of the MPE; widest at {self.where})")
+
+
+def _point_jacobians(params15: np.ndarray, station: StationConfig, pts: VolumePoints) -> np.ndarray:
+    """(M, 3, 15) d tip / d params at the points' joint angles (m per deg or m)."""
+    angles = working_volume(station).angles_deg[pts.index]
+    return joint_space_jacobian(np.asarray(params15, float), angles)
+
+
+def _samples(covariance15: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(15, n) samples of N(0, C) (C positive semi-definite)."""
+    cov = np.asarray(covariance15, float)
+    w, v = np.linalg.eigh(0.5 * (cov + cov.T))
+    root = v * np.sqrt(np.clip(w, 0.0, None))
+    return root @ rng.standard_normal((cov.shape[0], n))
+
+
+def length_quantisation_k2_mm(jac: np.ndarray, g: np.ndarray, i: np.ndarray, j: np.ndarray,
+                              station: StationConfig) -> np.ndarray:
+    """Expanded (k = 2) uncertainty (mm) of each length ``(i, j)`` from the two points' own
+    quantisation: ``2 sqrt(g (Q_i + Q_j) g)``, ``Q = J_theta sigma_q^2 J_theta^T``."""
+    jt = jac[:, :, ZERO]  # (M, 3, 3) m per deg
+    sq = quantisation_sigma_deg(station.encoders.counts_per_turn)
+    gi = np.einsum("pk,pkj->pj", g, jt[i])
+    gj = np.einsum("pk,pkj->pj", g, jt[j])
+    return 2.0 * sq * np.sqrt(np.sum(gi * gi, axis=1) + np.sum(gj * gj, axis=1)) * 1e3
+
+
+@dataclass(frozen=True)
+class Observed:
+    """Verification points as observations of the calibration's error: ``measured - nominal
+    = J dp + noise`` at each point."""
+
+    jacobian: np.ndarray  # (N, 3, 15) d measured tip / d params (m per unit)
+    residual_m: np.ndarray  # (N, 3) measured - nominal (m)
+    noise_m2: np.ndarray  # (N, 3, 3) the points' own noise covariance (quantisation, the plate)
+
+
+def conditioned(covariance15: np.ndarray, observed: Observed | None) -> tuple[np.ndarray, np.ndarray]:
+    """(mean (15,), covariance (15, 15)) of the calibration's error ``dp = estimated - true`` given
+    the verification points (a Gaussian update); without them ``(0, C)``."""
+    cov = np.asarray(covariance15, float)
+    if observed is None or len(observed.residual_m) == 0:
+        return np.zeros(cov.shape[0]), cov
+    h = np.asarray(observed.jacobian, float).reshape(-1, cov.shape[0])
+    y = np.asarray(observed.residual_m, float).reshape(-1)
+    n = len(observed.residual_m)
+    r = np.zeros((3 * n, 3 * n))
+    for k in range(n):
+        r[3 * k:3 * k + 3, 3 * k:3 * k + 3] = observed.noise_m2[k]
+    s = h @ cov @ h.T + r
+    gain = np.linalg.solve(s, h @ cov).T  # C H^T S^-1
+    post = cov - gain @ h @ cov
+    return gain @ y, 0.5 * (post + post.T)
+
+
+def predicted_length_error(params15: np.ndarray, covariance15: np.ndarray, station: StationConfig, mpe,
+                           *, quantisation: bool = True, n_samples: int = N_SAMPLES,
+                           points: VolumePoints | None = None, observed: Observed | None = None) -> VolumeLengthError:
+    """The calibration's predicted worst length error over the volume.
+
+    Parameters
+    ----------
+    params15, covariance15 : ndarray
+        The calibration and its covariance (deg and m).
+    mpe : calibrate.verification.VerificationConfig
+        ``MPE_E(length)``.
+    quantisation : bool
+        Add each length's expanded (k = 2) quantisation uncertainty to its
+        calibration error: a length fails when ``|E_cal| + U_q > MPE_E``,
+        its reading noise aside (:func:`length_quantisation_k2_mm`).
+    observed : Observed, optional
+        Verification points: the error is first conditioned on what they
+        measured (:func:`conditioned`), so the figure is what the test and
+        the model together say of the lengths the test did not measure.
+    """
+    pts = volume_points(station) if points is None else points
+    rng = np.random.default_rng(SEED)
+    jac = _point_jacobians(params15, station, pts)
+    i, j = _pairs(pts)
+    d = pts.nominal_m[i] - pts.nominal_m[j]
+    length_mm = np.linalg.norm(d, axis=1) * 1e3
+    g = d / np.linalg.norm(d, axis=1)[:, None]
+    rows = np.einsum("pk,pkq->pq", g, jac[i] - jac[j])  # (P, 15) m per unit
+    mean, cov = conditioned(covariance15, observed)
+    e = np.abs(rows @ (mean[:, None] + _samples(cov, n_samples, rng))) * 1e3  # (P, S) mm
+    sigma = np.sqrt(np.maximum(np.einsum("pq,qr,pr->p", rows, cov, rows), 0.0)) * 1e3
+    if quantisation:
+        e = e + length_quantisation_k2_mm(jac, g, i, j, station)[:, None]
+    ratio = np.abs(e) / np.asarray(mpe.mpe_e_mm(length_mm), float)[:, None]
+    worst_e = np.max(np.abs(e), axis=0)
+    worst_ratio = np.max(ratio, axis=0)
+    w = int(np.argmax(sigma))
+    where = (f"{pts.labels[i[w]]} @ {pts.heights_mm[i[w]]:g} mm {pts.elbows[i[w]]} - "
+             f"{pts.labels[j[w]]} @ {pts.heights_mm[j[w]]:g} mm {pts.elbows[j[w]]}")
+    return VolumeLengthError(
+        float(np.median(worst_e)), float(np.quantile(worst_e, COVERAGE)), float(np.median(worst_ratio)),
+        float(np.quantile(worst_ratio, COVERAGE)), float(np.mean(worst_ratio > 1.0)), where,
+        len(pts.labels), len(i))
+
+
+def worst_tip_error_bound_mm(params15: np.ndarray, covariance15: np.ndarray, station: StationConfig,
+                             n_samples: int = N_SAMPLES) -> float:
+    """The 95 % bound (the k = 2 max) of the calibration's worst tip error over the whole working
+    volume (mm): the quantile of ``max_locations |J dp|`` over samples ``dp ~ N(0, C)``."""
+    grid = working_volume(station)
+    jac = joint_space_jacobian(np.asarray(params15, float), grid.angles_deg)  # (M, 3, 15)
+    dp = _samples(covariance15, n_samples, np.random.default_rng(SEED))
+    e = np.einsum("mkq,qS->mkS", jac, dp)
+    worst = np.max(np.linalg.norm(e, axis=1), axis=0) * 1e3
+    return float(np.quantile(worst, COVERAGE))
+
+
+def observed_points(params15: np.ndarray, counts: np.ndarray, nominal_m: np.ndarray,
+                    station: StationConfig) -> Observed:
+    """Verification points (counts and the holes' centres) as :class:`Observed` for the model ``params15``."""
+    from calibrate.arm import ArmModel
+
+    arm = ArmModel.of(params15, station)
+    c = np.asarray(counts, float).reshape(-1, 3)
+    jac = arm.jacobian(c)
+    noise = arm.quantisation_covariance_m2(jac=jac) + (station.plate.hole_tolerance_m ** 2 / 3.0
+                                                      + station.calibration.tip_sigma_m ** 2) * np.eye(3)
+    return Observed(jac, arm.tip_m(c) - np.asarray(nominal_m, float).reshape(-1, 3), noise)
+
+
+def weak_locations(params15: np.ndarray, covariance15: np.ndarray, station: StationConfig,
+                   n: int = 4) -> list[tuple[str, float]]:
+    """The ``n`` plate locations (hole, height_mm) whose lengths the calibration predicts worst.
+
+    Greedy over the pairs of :func:`volume_points`: the pair with the widest
+    predicted length error (1 sigma, from the covariance) gives its two
+    locations, then the next widest pair with a new location, until ``n``.
+    """
+    pts = volume_points(station)
+    jac = _point_jacobians(params15, station, pts)
+    i, j = _pairs(pts)
+    d = pts.nominal_m[i] - pts.nominal_m[j]
+    g = d / np.linalg.norm(d, axis=1)[:, None]
+    rows = np.einsum("pk,pkq->pq", g, jac[i] - jac[j])
+    sigma = np.sqrt(np.maximum(np.einsum("pq,qr,pr->p", rows, np.asarray(covariance15, float), rows), 0.0))
+    chosen: list[tuple[str, float]] = []
+    for p in np.argsort(-sigma, kind="stable"):
+        for k in (i[p], j[p]):
+            loc = (pts.labels[k], float(pts.heights_mm[k]))
+            if loc not in chosen and len(chosen) < n:
+                chosen.append(loc)
+        if len(chosen) >= n:
+            break
+    return chosen

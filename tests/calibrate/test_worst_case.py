@@ -1,0 +1,74 @@
+"""What a verification cannot see: the predicted worst case over the volume, on hand-made covariances."""
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from calibrate.gof import chi2_p_value
+from calibrate.params import INDEX, N_PARAMS, nominal_vector
+from calibrate.station import StationConfig
+from calibrate.verification import VerificationConfig
+from calibrate.worst_case import (
+    Observed,
+    conditioned,
+    predicted_length_error,
+    weak_locations,
+    worst_tip_error_bound_mm,
+)
+
+STATION = StationConfig()
+NOMINAL = nominal_vector(STATION)
+MPE = VerificationConfig()
+
+
+def one_parameter(name: str, sigma: float) -> np.ndarray:
+    cov = np.zeros((N_PARAMS, N_PARAMS))
+    cov[INDEX[name], INDEX[name]] = sigma**2
+    return cov
+
+
+def test_the_p_value_is_the_chi2_upper_tail():
+    for chi2, dof in ((80.0, 60.0), (5.0, 12.5), (1e4, 60.0)):
+        assert chi2_p_value(chi2, dof) == pytest.approx(stats.chi2.sf(chi2, dof), rel=1e-9, abs=1e-300)
+    assert chi2_p_value(3.0, 0.0) == 1.0
+
+
+def test_a_certain_calibration_is_bounded_by_quantisation_and_an_uncertain_one_is_not():
+    quiet = predicted_length_error(NOMINAL, np.zeros((N_PARAMS, N_PARAMS)), STATION, MPE)
+    assert quiet.worst_e_mm == pytest.approx(quiet.worst_e_k2_mm)  # no calibration error: quantisation only
+    assert quiet.worst_ratio_k2 < 1.0 and quiet.p_exceed == 0.0
+    loose = predicted_length_error(NOMINAL, one_parameter("a2", 3e-3), STATION, MPE)  # a2 known to 3 mm
+    assert loose.worst_ratio_k2 > 1.0 and loose.worst_e_k2_mm > loose.worst_e_mm > quiet.worst_e_mm
+    assert 0.0 < loose.p_exceed <= 1.0
+
+
+def test_verification_points_that_saw_the_error_narrow_the_prediction():
+    cov = one_parameter("a2", 3e-3)
+    from calibrate.worst_case import _point_jacobians, volume_points
+
+    pts = volume_points(STATION)
+    jac = _point_jacobians(NOMINAL, STATION, pts)[:12]
+    noise = np.broadcast_to(np.eye(3) * (0.2e-3) ** 2, (12, 3, 3))
+    seen = Observed(jac, np.zeros((12, 3)), noise)  # the points measured no error
+    mean, post = conditioned(cov, seen)
+    assert np.allclose(mean, 0.0) and post[INDEX["a2"], INDEX["a2"]] < 0.01 * cov[INDEX["a2"], INDEX["a2"]]
+    narrowed = predicted_length_error(NOMINAL, cov, STATION, MPE, observed=seen)
+    assert narrowed.worst_ratio_k2 < 1.0
+    off = Observed(jac, 2e-3 * jac[:, :, INDEX["a2"]], noise)  # the points saw a2 2 mm off
+    mean_off, _ = conditioned(cov, off)
+    assert mean_off[INDEX["a2"]] == pytest.approx(2e-3, rel=0.05)
+
+
+def test_the_k2_max_bounds_the_worst_tip_error_and_exceeds_twice_one_sigma_at_one_location():
+    cov = one_parameter("zero2", 0.05) + one_parameter("a1", 1e-3)
+    bound = worst_tip_error_bound_mm(NOMINAL, cov, STATION)
+    from calibrate.volume import volume_uncertainty_mm
+
+    one_sigma = volume_uncertainty_mm(NOMINAL, cov, STATION)["max"]
+    assert one_sigma < bound <= 2.5 * one_sigma
+
+
+def test_weak_locations_are_where_an_uncertain_twist_moves_lengths_most():
+    # a shoulder twist tilts the arm: the rising space diagonals between opposite corners change most
+    weak = weak_locations(NOMINAL, one_parameter("alpha1", 0.5), STATION, n=4)
+    assert set(weak) == {("A1", 0.0), ("J15", 80.0), ("A15", 0.0), ("J1", 80.0)}
