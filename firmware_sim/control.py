@@ -21,19 +21,42 @@ import os
 import selectors
 import socket
 import threading
+from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
+
+import numpy as np
 
 from calibrate.errors import ArmcalError, InputError, TransportError
-from firmware_sim.faults import parse_fault_rates
-
-if TYPE_CHECKING:  # pragma: no cover
-    from firmware_sim.board import SimulatedBoard
+from calibrate.kinematics import float3
+from firmware_sim.engine import SentSample
+from firmware_sim.faults import Fault, parse_fault_rates
 
 MAX_LINE_BYTES = 65536
 
 
-def handle_request(board: SimulatedBoard, request: Any) -> dict[str, Any]:
+class ControlledBoard(Protocol):
+    """What the control protocol drives: :class:`firmware_sim.board.SimulatedBoard`, which
+    starts this server (so this module names the board's interface, not the board)."""
+
+    @property
+    def counts(self) -> tuple[int, int, int]: ...
+    @property
+    def true_tip_m(self) -> np.ndarray: ...
+    @property
+    def stats(self) -> dict[str, int]: ...
+    @property
+    def sent_count(self) -> int: ...
+    def status(self) -> dict[str, Any]: ...
+    def sent_since(self, index: int, limit: int | None = None) -> tuple[int, list[SentSample]]: ...
+    def set_pose(self, hole: str, height_mm: float, elbow: str) -> np.ndarray: ...
+    def set_joint_angles_deg(self, angles_deg: tuple[float, float, float]) -> np.ndarray: ...
+    def set_fault_rates(self, rates: Mapping[Fault, float] | Mapping[str, float],
+                        jitter_counts: int | None = None) -> None: ...
+    def inject(self, fault: Fault | str, **params: Any) -> None: ...
+
+
+def handle_request(board: ControlledBoard, request: Any) -> dict[str, Any]:
     """Carry out one control request on ``board``; the reply as a dict."""
     try:
         if not isinstance(request, dict) or "cmd" not in request:
@@ -54,7 +77,7 @@ def handle_request(board: SimulatedBoard, request: Any) -> dict[str, Any]:
             deg = req.get("deg")
             if not isinstance(deg, list) or len(deg) != 3:
                 raise InputError('angles needs "deg": three numbers (degrees)')
-            angles = board.set_joint_angles_deg(tuple(float(x) for x in deg))
+            angles = board.set_joint_angles_deg(float3(deg))
             return {"ok": True, "angles_deg": angles.tolist(), "counts": list(board.counts),
                     "true_tip_m": board.true_tip_m.tolist()}
         if cmd == "fault":
@@ -83,7 +106,7 @@ def handle_request(board: SimulatedBoard, request: Any) -> dict[str, Any]:
 class ControlServer:
     """Serves :func:`handle_request` on a Unix socket, one thread for all clients."""
 
-    def __init__(self, board: SimulatedBoard, path: str | Path) -> None:
+    def __init__(self, board: ControlledBoard, path: str | Path) -> None:
         self.board = board
         self.path = Path(path)
         self._sel = selectors.DefaultSelector()
@@ -147,31 +170,35 @@ class ControlServer:
                 if key.data == "wake":
                     return
                 if key.data == "listen":
+                    if self._listener is None:
+                        continue
                     try:
-                        conn, _addr = self._listener.accept()  # type: ignore[union-attr]
+                        conn, _addr = self._listener.accept()
                     except OSError:
                         continue
                     conn.setblocking(False)
                     buffers[conn] = bytearray()
                     self._sel.register(conn, selectors.EVENT_READ, "client")
                     continue
-                conn = key.fileobj  # type: ignore[assignment]
+                client = key.fileobj
+                if not isinstance(client, socket.socket):
+                    continue
                 try:
-                    chunk = conn.recv(4096)
+                    chunk = client.recv(4096)
                 except BlockingIOError:
                     continue
                 except OSError:
                     chunk = b""
-                buf = buffers[conn]
+                buf = buffers[client]
                 buf += chunk
                 while b"\n" in buf:
                     line, _, rest = bytes(buf).partition(b"\n")
                     buf[:] = rest
-                    self._reply(conn, line)
+                    self._reply(client, line)
                 if not chunk or len(buf) > MAX_LINE_BYTES:
-                    self._sel.unregister(conn)
-                    conn.close()
-                    del buffers[conn]
+                    self._sel.unregister(client)
+                    client.close()
+                    del buffers[client]
 
     def _reply(self, conn: socket.socket, line: bytes) -> None:
         if not line.strip():
