@@ -352,7 +352,8 @@ def _fit_quality(problem: Problem, x: np.ndarray, mult: np.ndarray, tags: PoseTa
     p_eff = float(np.trace(np.linalg.lstsq(jtj_total, jtj_data, rcond=None)[0])) if jac.shape[1] else 0.0
     probe = ArmModel.of(problem.params_of(x), station).jacobian(counts)[:, :, INDEX["a3"]] * 1.0  # m/m = mm/mm
     sessions = tags.column("sessions", len(counts))
-    shifts = session_shifts(jac, r, problem.weights, probe, sessions)
+    weights = problem.weights if problem.weights is not None else np.broadcast_to(np.eye(3), (len(counts), 3, 3))
+    shifts = session_shifts(jac, r, weights, probe, sessions)
     words = ("the joints' quantisation and their measured noise" if noise is not None
              else "the joints' quantisation")
     return goodness_of_fit(r[:n3], mult, p_eff, tags, shifts=shifts,

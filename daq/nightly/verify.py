@@ -27,7 +27,7 @@ def verification_poses(store: Store, station: StationConfig | None = None) -> li
     if station is None:
         return pts
     probes = {s.id: s.probe_id for s in store.sessions()}
-    return probe_in_use(pts, [probes.get(p.session_id) for p in pts], station)
+    return probe_in_use(pts, [None if p.session_id is None else probes.get(p.session_id) for p in pts], station)
 
 
 def probe_in_use(poses: list[StoredPose], probes: Sequence[str | None], station: StationConfig) -> list[StoredPose]:

@@ -595,7 +595,7 @@ class StationService:
 
         cal = self._db().active_calibration()
         cov = None if cal is None else cal.covariance
-        if cov is None:
+        if cal is None or cov is None:
             return []
         return weak_locations(np.asarray(cal.values, float), cov, self.station)
 
