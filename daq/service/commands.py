@@ -116,9 +116,10 @@ BoardEventSink = Callable[[str, dict[str, Any]], None]
 """Called with each board event (kind, detail), after the service has counted and logged it."""
 
 
-def readiness_fields(n_poses: int) -> dict[str, Any]:
-    """``calibration_possible`` and ``calibration_reason``: the one rule's answer."""
-    r = calibration_readiness(n_poses)
+def readiness_fields(n_poses: int, n_locations: int | None = None) -> dict[str, Any]:
+    """``calibration_possible`` and ``calibration_reason``: the one rule's answer (copies of a
+    pose at one location count once)."""
+    r = calibration_readiness(n_poses, n_locations)
     return {"calibration_possible": r.ok, "calibration_reason": r.reason}
 
 
@@ -543,7 +544,7 @@ class StationService:
             "pose": pose.model_dump(), "predicted_tip_m": list(check.tip_m),
             "distance_mm": round(check.distance_m * 1e3, 3), "model": model, "likely": likely,
             "session_id": self.session_id, "session_poses": n_session, "pose_count": total,
-            **readiness_fields(total), "purpose": req.purpose,
+            **readiness_fields(total, store.location_count()), "purpose": req.purpose,
             "verification_count": store.pose_count(purpose="verification"),
         }
 
@@ -582,7 +583,7 @@ class StationService:
         total = store.pose_count()
         return {"session_id": sid, "operator": store.session(sid).operator, "poses": rows,
                 "session_poses": sum(not p.excluded for p in poses), "pose_count": total,
-                **readiness_fields(total)}
+                **readiness_fields(total, store.location_count())}
 
     def next_poses(self, req: NextRequest) -> dict[str, Any]:
         """The poses to take next, planned from every pose of the station and its model."""
@@ -654,7 +655,7 @@ class StationService:
                 "last_reading_age_s": round(time.monotonic() - last.host_monotonic_s, 3) if last else None,
             },
             "poses": {"stored": total, "session": len(self._taken()),
-                      **readiness_fields(total)},
+                      **readiness_fields(total, store.location_count())},
             "calibration": None if cal is None else {
                 "id": cal.id, "created_utc": cal.created_utc, "method": cal.method, "param_set": cal.param_set,
                 "n_poses": cal.n_poses, "holdout_sum_rms_m": cal.holdout_sum_rms_m,

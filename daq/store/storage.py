@@ -665,6 +665,17 @@ class Store:
         sql = "SELECT count(*) AS n FROM poses" + (" WHERE " + " AND ".join(where) if where else "")
         return int(self._query(sql, params)[0]["n"])
 
+    def location_count(self, purpose: str | None = "calibration") -> int:
+        """How many distinct locations (target and elbow) the non-excluded poses are at: copies of a
+        pose count once (an untagged elbow counts as one, so this never over-counts)."""
+        where: list[str] = ["excluded = 0"]
+        params: list[Any] = []
+        self._purpose_filter(purpose, where, params)
+        sql = ("SELECT count(DISTINCT CAST(round(x_m * 1e6) AS INTEGER) || ',' || CAST(round(y_m * 1e6) AS INTEGER)"
+               " || ',' || CAST(round(z_m * 1e6) AS INTEGER) || ',' || coalesce(elbow, '')) AS n FROM poses WHERE "
+               + " AND ".join(where))
+        return int(self._query(sql, params)[0]["n"])
+
     # -- calibrations
 
     def add_calibration(

@@ -418,3 +418,27 @@ def test_a_session_keeps_its_temperature(store):
     assert store.session(sid).temperature_c == 20.5
     isid, _ = store.import_poses([_pose(1)], temperature_c=19.0)
     assert store.session(isid).temperature_c == 19.0
+
+
+def test_copies_of_a_pose_count_once_as_locations(tmp_path):
+    rec = dict(hole="A1", height_mm=0.0, x_m=-0.3, y_m=-0.14, z_m=0.0, elbow="up", count1=1, count2=2, count3=3)
+    with open_store(tmp_path / "a.sqlite") as store:
+        ids = store.import_poses([PoseRecord(**rec), PoseRecord(**rec), PoseRecord(**{**rec, "elbow": "down"}),
+                                  PoseRecord(**{**rec, "hole": "B1", "x_m": -0.28})])[1]
+        assert store.pose_count() == 4 and store.location_count() == 3
+        store.exclude_pose(ids[3], "test")
+        assert store.location_count() == 2
+
+
+def test_sessions_record_their_probe_and_poses_their_spreads(tmp_path):
+    rec = dict(hole="A1", height_mm=0.0, x_m=-0.3, y_m=-0.14, z_m=0.0, elbow="up", count1=1, count2=2, count3=3)
+    with open_store(tmp_path / "a.sqlite") as store:
+        sid, _ = store.import_poses([PoseRecord(**rec, sd1_counts=0.5, sd2_counts=0.0, sd3_counts=1.5,
+                                                spread1_counts=1, spread2_counts=0, spread3_counts=4)],
+                                    probe_id="probe-B", probe_length_m=0.152)
+        store.import_poses([PoseRecord(**{**rec, "elbow": "down"})])
+        assert store.session(sid).probe_id == "probe-B" and store.session(sid).probe_length_m == 0.152
+        cols = store.pose_columns()
+        assert cols.probes == ("probe-B", None) and cols.sessions == (sid, sid + 1)
+        assert cols.sd_counts[0].tolist() == [0.5, 0.0, 1.5] and np.all(np.isnan(cols.sd_counts[1]))
+        assert store.poses()[0].spread3_counts == 4
