@@ -36,11 +36,15 @@ fits old and new together) and ``robust`` (fresh, with the robust loss).
 
     nice python3 benchmarks/bench_trust.py              # 20 arms (about 30 min on 2 shared cores)
     nice python3 benchmarks/bench_trust.py --arms 3     # a quick look
+    nice python3 benchmarks/bench_trust.py --arms 10 --save a.json &   # one run over two processes
+    nice python3 benchmarks/bench_trust.py --arms 10 --first 10 --save b.json
+    python3 benchmarks/bench_trust.py --load a.json b.json
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import tempfile
@@ -305,15 +309,21 @@ def main(argv=None) -> int:
     ap.add_argument("--arms", type=int, default=20)
     ap.add_argument("--sets", nargs="+", default=list(SETS), choices=SETS)
     ap.add_argument("--flows", nargs="+", default=list(FLOWS), choices=FLOWS)
+    ap.add_argument("--first", type=int, default=0, help="the first arm's number (split a run over processes)")
+    ap.add_argument("--save", type=Path, help="also write the runs to this JSON file")
+    ap.add_argument("--load", type=Path, nargs="+", help="summarise saved runs instead of running")
     ap.add_argument("--verbose", action="store_true", help="one line a run")
     args = ap.parse_args(argv)
+    if args.load:
+        summarise([r for f in args.load for r in json.loads(f.read_text())])
+        return 0
     station = StationConfig(probe=PROBE_A)
     mpe = VerificationConfig()
     print(f"load average {os.getloadavg()[0]:.1f}; {args.arms} arms x {len(args.sets)} sets x {len(args.flows)} flows")
     rows = []
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
-        for arm in range(args.arms):
+        for arm in range(args.first, args.first + args.arms):
             for name in args.sets:
                 for flow in args.flows:
                     r = run_one(1000 + arm, name, flow, station, mpe, tmp)
@@ -321,7 +331,9 @@ def main(argv=None) -> int:
                     if args.verbose:
                         print({k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()
                                if k not in ("reason",)}, flush=True)
-            print(f"arm {arm + 1}/{args.arms} done ({time.perf_counter() - t0:.0f} s)", flush=True)
+            print(f"arm {arm + 1 - args.first}/{args.arms} done ({time.perf_counter() - t0:.0f} s)", flush=True)
+            if args.save:
+                args.save.write_text(json.dumps(rows))
     summarise(rows)
     return 0
 
