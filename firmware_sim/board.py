@@ -1,9 +1,11 @@
 """The simulated ENC3 board: the spec's protocol on a real pty, with faults on demand.
 
-One thread runs the board (:mod:`firmware_sim.engine`): it answers the
-host's commands, latches SAMPLE frames on schedule and paces them to what
-the configured baud rate carries.  This module is the API: construction,
-lifecycle, pose, faults and what tests read back.
+The board's behaviour is a state machine (:mod:`firmware_sim.engine`), fed
+bytes and a clock; this module is the thin I/O loop around it: one thread
+reads the host's commands from the pty master, hands them to the engine with
+``time.monotonic()``, writes what the engine says is due, and sleeps in
+``select`` until the engine's next deadline.  The API (pose, faults, ground
+truth) is :class:`firmware_sim.api.BoardApi`'s.
 
 Ground truth for tests: :attr:`SimulatedBoard.sent` lists every SAMPLE the
 board put on the wire, in order, with whether it went out intact.
@@ -11,73 +13,44 @@ board put on the wire, in order, with whether it went out intact.
 
 from __future__ import annotations
 
-import itertools
 import os
+import select
 import tempfile
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from calibrate.errors import InputError, TransportError
+from calibrate.errors import ArmcalError, TransportError
 from calibrate.station import StationConfig
-from daq.enc3.codec import Boot, BootReason, Info
-from firmware_sim.arm import DEFAULT_POSE, SimulatedArm
-from firmware_sim.engine import (
-    _CALL_TIMEOUT_S,
-    SAMPLE_FRAME_BYTES,
-    TX_BUFFER_BYTES,
-    BoardEngine,
-    SentSample,
-)
-from firmware_sim.faults import RATE_FAULTS, Fault, fault_from_name, fault_params
+from firmware_sim.api import BoardApi
+from firmware_sim.arm import DEFAULT_POSE
+from firmware_sim.engine import TX_BUFFER_BYTES, SentSample
+from firmware_sim.faults import Fault
 from firmware_sim.wire import PtyLink
 
 __all__ = ["TX_BUFFER_BYTES", "Fault", "SentSample", "SimulatedBoard"]
 
+MIN_SLEEP_S = 0.002     # the thread sleeps at least this long between turns, to batch wake-ups
+PTY_WINDOW_BYTES = 4000  # most unread bytes let into the pty (what FIONREAD can see), see _room
+BLOCKED_POLL_S = 0.05   # a write the pty refused: look again this much later at the latest
+UNPLUG_SETTLE_S = 0.005  # let the pty move what was just written to where FIONREAD counts it
+_CALL_TIMEOUT_S = 10.0
 
-def _default_max_rate(baud: int) -> int:
-    return max(1, min(0xFFFF, baud // 10 // SAMPLE_FRAME_BYTES))
 
-
-class SimulatedBoard(BoardEngine):
+class SimulatedBoard(BoardApi):
     """A simulated ENC3 board on a pseudo-terminal (see ``docs/simulator.md``).
 
-    Parameters
-    ----------
-    station : StationConfig, optional
-        Plate, joint limits and encoder mounting; default ``StationConfig()``.
-    true_params : array_like, shape (15,), optional
-        The simulated true arm; default
-        ``perturbed_arm(station, numpy.random.default_rng(seed))``.
-    seed : int
-        Seeds the true arm (when not given) and every random fault.
+    Takes the parameters of :class:`~firmware_sim.api.BoardApi`, and
+
     link : str or Path, optional
         The stable symlink to publish; default a fresh temporary path.
-    baud : int
-        The baud rate the board paces itself to (``baud / 10`` bytes/s).
-    serial : str
-        Serial number reported in INFO (ASCII, at most 8 characters).
-    firmware : (int, int)
-        Firmware version reported in INFO.
-    max_rate_hz : int, optional
-        Highest START rate accepted; default what the baud rate carries.
     control : str or Path, optional
         Unix socket path for the JSON-lines control server.
-    boot : bool
-        Send a BOOT (power-on) frame as soon as the board starts.
-    first_seq : int
-        ``seq`` of the first sample after start (to test the 65535 -> 0 wrap).
-    clock_start_us : int
-        The board clock's value at power-on (near 2**32 to test its wrap).
-    pose : (str, float, str)
-        Initial pose: hole, height (mm), elbow.
-    sent_limit : int, optional
-        Keep only the newest ``sent_limit`` entries of :attr:`sent` (for long
-        runs); default keep all.
     """
 
     def __init__(
@@ -97,39 +70,19 @@ class SimulatedBoard(BoardEngine):
         pose: tuple[str, float, str] = DEFAULT_POSE,
         sent_limit: int | None = None,
     ) -> None:
-        from calibrate.simulate import perturbed_arm
-
-        if int(baud) <= 0:
-            raise InputError(f"baud rate must be positive, not {baud}")
-        if not serial.isascii() or len(serial) > 8:
-            raise InputError(f"serial {serial!r} must be at most 8 ASCII characters")
-        self.station = station or StationConfig()
-        self.seed = int(seed)
-        self.baud = int(baud)
-        self.max_rate_hz = int(max_rate_hz) if max_rate_hz is not None else _default_max_rate(self.baud)
-        if not 1 <= self.max_rate_hz <= 0xFFFF:
-            raise InputError(f"max_rate_hz must be 1..65535, not {max_rate_hz}")
-        self.info = Info(1, int(firmware[0]), int(firmware[1]), 3, 10, serial, self.max_rate_hz)
-        if true_params is None:
-            true_params = perturbed_arm(self.station, np.random.default_rng(self.seed))
-        self._arm = SimulatedArm(self.station, true_params)
-        self._arm.set_pose(*pose)
+        super().__init__(station, true_params, seed, baud, serial, firmware, max_rate_hz, boot,
+                         first_seq, clock_start_us, pose, sent_limit, now=time.monotonic())
         self._link_arg = Path(link) if link is not None else None
         self._tmpdir: str | None = None
         self._control_path = Path(control) if control is not None else None
-        self._control = None
-        self._boot_at_start = boot
-        if not 0 <= int(first_seq) <= 0xFFFF:
-            raise InputError(f"first_seq must be 0..65535, not {first_seq}")
-        if not 0 <= int(clock_start_us) <= 0xFFFFFFFF:
-            raise InputError(f"clock_start_us must be 0..2**32-1, not {clock_start_us}")
-        if sent_limit is not None and int(sent_limit) < 1:
-            raise InputError(f"sent_limit must be at least 1, not {sent_limit}")
-        self._first_seq = int(first_seq)
-        self._clock_start_us = int(clock_start_us)
-        self._byte_s = 10.0 / self.baud
-
-        self._init_engine(sent_limit)
+        self._control: Any = None
+        self._calls: deque[Callable[[float], None]] = deque()
+        self._wake_r, self._wake_w = -1, -1
+        self._thread: threading.Thread | None = None
+        self._stopping = False
+        self._pty: PtyLink | None = None
+        self._carry = b""       # bytes the engine handed out that the pty has not taken yet
+        self._blocked = False   # the pty refused a write: wait until it is writable
 
     # ------------------------------------------------------------- lifecycle
 
@@ -145,11 +98,8 @@ class SimulatedBoard(BoardEngine):
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
-        now = time.monotonic()
         with self._lock:
-            self._power_on_state(now, seq=self._first_seq)
-            if self._boot_at_start:
-                self._enqueue(Boot(BootReason.POWER_ON).encode(), now)
+            self._engine.power_on(time.monotonic(), boot=self._boot_at_start)
         self._stopping = False
         self._thread = threading.Thread(target=self._run, name="sim-board", daemon=True)
         self._thread.start()
@@ -218,180 +168,15 @@ class SimulatedBoard(BoardEngine):
         with self._lock:
             return self._pty is not None and self._pty.plugged
 
-    @property
-    def streaming(self) -> bool:
-        with self._lock:
-            return self._streaming
-
-    @property
-    def rate_hz(self) -> int:
-        with self._lock:
-            return self._rate_hz if self._streaming else 0
-
-    @property
-    def true_params(self) -> np.ndarray:
-        return self._arm.true_params.copy()
-
-    @property
-    def angles_deg(self) -> tuple[float, float, float]:
-        with self._lock:
-            return self._arm.pose.angles_deg
-
-    @property
-    def counts(self) -> tuple[int, int, int]:
-        """The encoder counts now (before jitter and status faults)."""
-        with self._lock:
-            return self._arm.pose.counts
-
-    @property
-    def true_tip_m(self) -> np.ndarray:
-        """The true tip position now, frame 0, metres."""
-        with self._lock:
-            return np.array(self._arm.pose.tip_m)
-
-    @property
-    def sent(self) -> list[SentSample]:
-        """Every SAMPLE put on the wire so far, in order (a new list; newest
-        ``sent_limit`` only, when one is set)."""
-        with self._lock:
-            return list(self._sent)
-
-    @property
-    def sent_count(self) -> int:
-        """How many SAMPLE frames the board has put on the wire in all."""
-        with self._lock:
-            return self._sent_total
-
-    def sent_since(self, index: int, limit: int | None = None) -> tuple[int, list[SentSample]]:
-        """Entries of the ground-truth log from absolute index ``index`` on.
-
-        Returns
-        -------
-        first : int
-            The absolute index of the first entry returned (later than
-            ``index`` when older entries were dropped by ``sent_limit``).
-        entries : list of SentSample
-        """
-        with self._lock:
-            base = self._sent_total - len(self._sent)
-            first = max(int(index), base)
-            stop = None if limit is None else first - base + max(0, int(limit))
-            entries = list(itertools.islice(self._sent, first - base, stop))
-            return first, entries
-
-    @property
-    def stats(self) -> dict[str, int]:
-        """Counters: faults injected (by kind) and what the board did."""
-        with self._lock:
-            return dict(self._stats)
-
-    def status(self) -> dict[str, Any]:
-        """A JSON-ready summary of the board's state."""
-        with self._lock:
-            pose = self._arm.pose
-            return {
-                "link": self.link if self._link_arg else None,
+    def _link_status(self) -> dict[str, Any]:
+        return {"link": self.link if self._link_arg else None,
                 "device": self._pty.device if self._pty else None,
-                "plugged": bool(self._pty and self._pty.plugged),
-                "stalled": self._stall_until is not None,
-                "streaming": self._streaming,
-                "rate_hz": self._rate_hz if self._streaming else 0,
-                "max_rate_hz": self.max_rate_hz,
-                "baud": self.baud,
-                "next_seq": self._seq,
-                "angles_deg": list(pose.angles_deg),
-                "counts": list(pose.counts),
-                "true_tip_m": list(pose.tip_m),
-                "pose": {"hole": pose.hole, "height_mm": pose.height_mm, "elbow": pose.elbow},
-                "jitter_counts": self._jitter,
-                "rates": {f.value: r for f, r in self._rates.items()},
-                "samples_sent": self._sent_total,
-                "stats": dict(self._stats),
-                "last_error": self.last_error,
-            }
+                "plugged": bool(self._pty and self._pty.plugged)}
 
-    # ------------------------------------------------------------------ pose
+    # ------------------------------------------------------------ the thread
 
-    def set_pose(self, hole: str, height_mm: float, elbow: str) -> np.ndarray:
-        """Rest the true arm's tip in ``hole`` at ``height_mm``; returns the joint angles (deg).
-
-        Raises
-        ------
-        InputError
-            Unknown hole or height, or a pose the true arm cannot reach.
-        """
-        if elbow not in ("up", "down"):
-            raise InputError(f"elbow must be 'up' or 'down', not {elbow!r}")
-        with self._lock:
-            return np.array(self._arm.set_pose(hole, height_mm, elbow).angles_deg)
-
-    def set_joint_angles_deg(self, angles_deg: tuple[float, float, float]) -> np.ndarray:
-        """Put the true arm's joints at ``angles_deg``; returns the wrapped angles (deg)."""
-        try:
-            with self._lock:
-                return np.array(self._arm.set_joint_angles_deg(tuple(angles_deg)).angles_deg)
-        except (ValueError, TypeError) as err:
-            raise InputError(str(err)) from err
-
-    def set_motion(self, angles_at: Callable[[float], tuple[float, float, float]] | None) -> None:
-        """Move the true arm as a function of time, or hold it still (``None``).
-
-        ``angles_at(t)`` gives the joint angles (deg) at ``t``, seconds of
-        ``time.monotonic()``.  Each SAMPLE is latched at the pose of its own
-        latch time, as a real board latches a moving arm, however late this
-        board's thread or the caller's threads run.
-        """
-        with self._lock:
-            self._motion = angles_at
-
-    # ---------------------------------------------------------------- faults
-
-    def set_fault_rates(self, rates: dict[Fault | str, float], jitter_counts: int | None = None) -> None:
-        """Draw per-frame faults at random with these probabilities, replacing any set before.
-
-        Parameters
-        ----------
-        rates : dict
-            Fault (or name) to probability per frame, for the faults in
-            :data:`firmware_sim.faults.RATE_FAULTS`; an empty dict turns them off.
-        jitter_counts : int, optional
-            Also set the constant count jitter (+-counts); None leaves it.
-        """
-        parsed: dict[Fault, float] = {}
-        for name, rate in rates.items():
-            fault = fault_from_name(name)
-            if fault not in RATE_FAULTS:
-                raise InputError(f"fault {fault.value!r} cannot be drawn per frame")
-            if not 0.0 <= float(rate) <= 1.0:
-                raise InputError(f"rate of {fault.value} must be in [0, 1], not {rate}")
-            parsed[fault] = float(rate)
-
-        def apply(now: float) -> None:
-            self._rates = {f: r for f, r in parsed.items() if r > 0}
-            if jitter_counts is not None:
-                self._jitter = int(jitter_counts)
-
-        self._in_board(apply)
-
-    def inject(self, fault: Fault | str, **params: Any) -> None:
-        """Inject a fault; it takes effect from the next frame after this returns.
-
-        Parameters by kind: ``count`` (BIT_FLIP, DROP_BYTES, GARBAGE, LOSE_ACK,
-        OVERRUN, ENCODER_STATUS; default 1), ``joint`` (0..2) and ``flag``
-        (one of :data:`firmware_sim.faults.ENCODER_FLAGS`) for ENCODER_STATUS,
-        ``reason`` (BootReason) for RESET, ``seconds`` for UNPLUG and STALL,
-        ``counts`` for JITTER.
-
-        Raises
-        ------
-        InputError
-            Unknown fault or a bad parameter.
-        """
-        kind = fault_from_name(fault)
-        checked = fault_params(kind, params)
-        if kind in (Fault.RESET, Fault.UNPLUG, Fault.STALL) and self._thread is None:
-            raise InputError(f"{kind.value}: the board is not running")
-        self._in_board(lambda now: self._arm_fault(kind, checked, now))
+    def _running(self) -> bool:
+        return self._thread is not None
 
     def _in_board(self, fn: Callable[[float], None]) -> None:
         """Run ``fn(now)`` on the board thread (or here when it is not running) and wait."""
@@ -399,6 +184,7 @@ class SimulatedBoard(BoardEngine):
         if thread is None or not thread.is_alive() or threading.current_thread() is thread:
             with self._lock:
                 fn(time.monotonic())
+                self._link_requests(time.monotonic())
             return
         done = threading.Event()
         box: dict[str, BaseException] = {}
@@ -406,7 +192,8 @@ class SimulatedBoard(BoardEngine):
         def job(now: float) -> None:
             try:
                 fn(now)
-            except BaseException as err:  # handed back to the caller below
+                self._link_requests(now)  # an UNPLUG is done when inject returns
+            except BaseException as err:  # noqa: BLE001  (handed back to the caller below)
                 box["err"] = err
             finally:
                 done.set()
@@ -418,3 +205,112 @@ class SimulatedBoard(BoardEngine):
             raise TransportError("the simulated board did not respond")
         if "err" in box:
             raise box["err"]
+
+    def _wake(self) -> None:
+        try:
+            os.write(self._wake_w, b"\0")
+        except (BlockingIOError, OSError):
+            pass
+
+    def _run(self) -> None:
+        while not self._stopping:
+            try:
+                self._step()
+            except Exception as err:  # noqa: BLE001  (keep the board alive; the error is in stats)
+                with self._lock:
+                    self._engine.count("errors")
+                    self._engine.last_error = f"{type(err).__name__}: {err}"
+                time.sleep(0.05)
+
+    def _link_requests(self, now: float) -> None:
+        """Unplug or plug the pty when the engine asks."""
+        engine, pty = self._engine, self._pty
+        if pty is None:
+            return
+        if engine.unplug_requested is not None:
+            if not pty.plugged:
+                engine.unplug_requested = None
+                return
+            time.sleep(UNPLUG_SETTLE_S)
+            unread = pty.unplug() + len(self._carry)
+            self._carry, self._blocked = b"", False
+            engine.unplugged(unread, now)
+        if engine.replug_due(now):
+            try:
+                pty.plug()
+            except ArmcalError as err:  # e.g. the link's directory vanished: try again soon
+                engine.replug_failed(str(err), now)
+                return
+            self._carry, self._blocked = b"", False
+            engine.replugged(now)
+
+    def _room(self) -> int:
+        """Bytes the pty may take now.
+
+        At most :data:`PTY_WINDOW_BYTES` unread bytes are let into the pty:
+        beyond the line discipline's buffer the kernel holds bytes where
+        FIONREAD cannot count them, and the ground truth at an unplug (which
+        unread frames die with the pty) must be exact.  A host that does not
+        read therefore back-pressures the board, as USB-CDC does.
+        """
+        pty = self._pty
+        if pty is None or pty.master is None or self._blocked:
+            return 0
+        return max(0, PTY_WINDOW_BYTES - pty.unread_bytes() - len(self._carry))
+
+    def _write(self) -> None:
+        pty = self._pty
+        if not self._carry or pty is None or pty.master is None:
+            return
+        try:
+            n = os.write(pty.master, self._carry)
+        except (BlockingIOError, OSError):
+            self._blocked = True
+            return
+        self._carry = self._carry[n:]
+        self._blocked = bool(self._carry)
+
+    def _turn(self, now: float) -> None:
+        """Due calls, link requests, then the engine's output written."""
+        while self._calls:
+            self._calls.popleft()(now)
+        self._link_requests(now)
+        self._carry += self._engine.tick(now, self._room())
+        self._write()
+
+    def _timeout(self, now: float) -> float | None:
+        if self._calls:
+            return 0.0
+        times = [t for t in (self._engine.next_deadline(now),) if t is not None]
+        if self._blocked:
+            times.append(now + BLOCKED_POLL_S)
+        if not times:
+            return None
+        wait = min(times) - now
+        return 0.0 if wait <= 0 else max(wait, MIN_SLEEP_S)
+
+    def _step(self) -> None:
+        """One turn of the board: due work, then wait for a command, a wake-up or a timer."""
+        with self._lock:
+            self._turn(time.monotonic())
+            timeout = self._timeout(time.monotonic())
+            master = self._pty.master if self._pty is not None else None
+            listening = master is not None and self._engine.listening
+            rfds = [self._wake_r] + ([master] if listening else [])
+            wfds = [master] if master is not None and self._blocked else []
+        readable, writable, _ = select.select(rfds, wfds, [], timeout)
+        if self._wake_r in readable:
+            try:
+                os.read(self._wake_r, 512)
+            except BlockingIOError:
+                pass
+        with self._lock:
+            if writable:
+                self._blocked = False
+                self._write()
+            if master is not None and master in readable and self._pty is not None and self._pty.master == master:
+                try:
+                    data = os.read(master, 4096)
+                except BlockingIOError:
+                    data = b""
+                self._engine.feed(data, time.monotonic())

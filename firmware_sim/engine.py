@@ -1,25 +1,32 @@
-"""The simulated board's behaviour on the wire, run by one thread.
+"""The simulated board's behaviour on the wire: a state machine fed bytes and a clock.
 
-The thread reads the host's commands from the pty master, latches SAMPLE
-frames on schedule, and writes frames out paced to what the configured baud
-rate carries (``baud / 10`` bytes a second; a pty itself ignores the baud
-rate).  Frames wait in a transmit buffer of :data:`TX_BUFFER_BYTES`; a
-streamed sample that does not fit is dropped by the board itself and the next
-one carries the OVERRUN flag, as the spec says.  The pty applies back-pressure
-like USB-CDC: a host that stops reading fills the buffer and the board
-overruns.
+Sans-I/O, like :mod:`daq.board.session` on the host's side: nothing here
+reads a clock, sleeps, locks or touches a descriptor.  The owner of the link
+(the pty thread of :class:`firmware_sim.board.SimulatedBoard`, or the fake
+clock of :class:`firmware_sim.virtual.VirtualBoard`) drives it::
 
-Everything that changes the board's state runs on this thread (other threads
-hand work to it with :meth:`BoardEngine._in_board`), so a fault injected
-"now" hits exactly the next frames.
+    feed(data, now)        bytes the host wrote: commands, answered at the next tick
+    tick(now, room)        time passed: latch the samples due, and return the bytes
+                           due on the wire by now (at most ``room``: what the
+                           host's side can take), which the owner then writes
+    next_deadline(now)     when the board next has something to do (None: nothing
+                           until it is fed or called)
+    listening              False while stalled or unplugged: leave the host's bytes unread
+    unplug_requested       an UNPLUG fault asks the owner to unplug the link, then
+                           call unplugged(unread, now); replug_due(now) says when to
+                           plug a new one in, then replugged(now) or replug_failed(...)
+
+Samples are latched on schedule and paced to what the configured baud rate
+carries (``baud / 10`` bytes a second; a pty itself ignores the baud rate).
+Frames wait in a transmit buffer of :data:`TX_BUFFER_BYTES`; a streamed
+sample that does not fit is dropped by the board itself and the next one
+carries the OVERRUN flag, as the spec says.  A host that stops reading leaves
+no room on its side, so the buffer fills and the board overruns (USB-CDC
+back-pressure).
 """
 
 from __future__ import annotations
 
-import os
-import select
-import threading
-import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -27,7 +34,6 @@ from typing import Any
 
 import numpy as np
 
-from calibrate.errors import ArmcalError
 from daq.enc3.codec import (
     FLAG_OVERRUN,
     FLAG_STREAMED,
@@ -50,18 +56,14 @@ from daq.enc3.codec import (
 from firmware_sim import corrupt
 from firmware_sim.arm import SimulatedArm
 from firmware_sim.faults import ENCODER_FLAGS, Fault
-from firmware_sim.wire import PtyLink
 
 TX_BUFFER_BYTES = 512
 SAMPLE_FRAME_BYTES = 18
 LOOKAHEAD_S = 0.004   # samples are latched up to this much early, to batch wake-ups
 WRITE_AHEAD_S = 0.008  # frames are written up to this much before their last bit leaves the wire
-MIN_SLEEP_S = 0.002
-RESYNC_S = 0.25       # a board thread delayed longer than this re-bases its schedule
+RESYNC_S = 0.25       # a board delayed longer than this re-bases its schedule
 COMMAND_TIMEOUT_S = 0.05  # inter-byte timeout: a partial command older than this is dropped
-PTY_WINDOW_BYTES = 4000   # most unread bytes let into the pty (what FIONREAD can see), see _flush
-THROTTLE_POLL_S = 0.005
-_CALL_TIMEOUT_S = 10.0
+THROTTLE_POLL_S = 0.005   # the host's side was full: look again this much later
 _COMMANDS = (FrameType.IDENT, FrameType.START, FrameType.STOP, FrameType.READ)
 _SAMPLE_FAULTS = (
     Fault.RESET, Fault.OVERRUN, Fault.ENCODER_STATUS, Fault.BIT_FLIP, Fault.DROP_BYTES, Fault.GARBAGE,
@@ -74,7 +76,8 @@ class SentSample:
 
     ``intact`` is False when a fault corrupted it (``fault`` says which) or
     when it was still unread in the pty when the board was unplugged
-    (``fault == "unplug"``).
+    (``fault == "unplug"``).  ``monotonic_s`` is when it went out, on the
+    clock the board is driven by.
     """
 
     seq: int
@@ -94,42 +97,54 @@ class _Out:
 
 
 class BoardEngine:
-    """The board's state machine and its thread; :class:`SimulatedBoard` is the API.
+    """The board's whole behaviour: commands in, frames out, faults, on any clock.
 
-    The subclass sets the configuration attributes annotated below, then
-    calls :meth:`_init_engine`.
+    Parameters
+    ----------
+    info : Info
+        What IDENT answers.
+    arm : SimulatedArm
+        The true arm behind the encoders (its pose is the board's counts).
+    seed : int
+        Seeds every random fault.
+    baud : int
+        The baud rate the board paces itself to (``baud / 10`` bytes/s).
+    now : float
+        The clock at power-on, seconds.
+    first_seq, clock_start_us : int
+        ``seq`` of the first sample and the board clock at power-on.
+    sent_limit : int, optional
+        Keep only the newest ``sent_limit`` entries of :attr:`sent`.
     """
 
-    info: Info
-    max_rate_hz: int
-    seed: int
-    _arm: SimulatedArm
-    _byte_s: float
-    _clock_start_us: int
-    _first_seq: int
-    last_error: str | None = None
-
-    def _init_engine(self, sent_limit: int | None) -> None:
+    def __init__(self, info: Info, arm: SimulatedArm, seed: int, baud: int, now: float,
+                 first_seq: int = 0, clock_start_us: int = 0, sent_limit: int | None = None) -> None:
+        self.info = info
+        self.max_rate_hz = info.max_rate_hz
+        self.seed = int(seed)
+        self.arm = arm
+        self._byte_s = 10.0 / int(baud)
+        self._clock_start_us = int(clock_start_us)
+        self._first_seq = int(first_seq)
         self._rng = np.random.default_rng([self.seed, 0x5EED])
         self._answer_rng = np.random.default_rng([self.seed, 0xACC])
         self._latch_index = 0
         self._answer_index = 0
-        self._motion: Callable[[float], tuple[float, float, float]] | None = None
-        self._lock = threading.RLock()
-        self._calls: deque[Callable[[float], None]] = deque()
-        self._wake_r, self._wake_w = -1, -1
-        self._thread: threading.Thread | None = None
-        self._stopping = False
-        self._pty: PtyLink | None = None
+        self.motion: Callable[[float], tuple[float, float, float]] | None = None
         self._scanner = FrameParser(lenient=True)  # the host's commands
         self._last_rx = 0.0
-        self._sent: deque[SentSample] = deque(maxlen=sent_limit)
-        self._sent_total = 0
+        self.sent: deque[SentSample] = deque(maxlen=sent_limit)
+        self.sent_total = 0
         self._recent: deque[tuple[int, SentSample]] = deque(maxlen=8192)
         self._bytes_written = 0
-        self._stats: dict[str, int] = {}
+        self.stats: dict[str, int] = {}
+        self.last_error: str | None = None
+        self._plugged = True
+        self.unplug_requested: float | None = None
+        self.rates: dict[Fault, float] = {}
+        self.jitter = 0
         self._reset_faults()
-        self._power_on_state(time.monotonic(), seq=self._first_seq)
+        self._power_on_state(now, seq=self._first_seq)
 
     # ------------------------------------------------------------------ state
 
@@ -137,40 +152,47 @@ class BoardEngine:
         self._pending: dict[Fault, int] = dict.fromkeys((Fault.BIT_FLIP, Fault.DROP_BYTES, Fault.GARBAGE, Fault.LOSE_ACK), 0)
         self._status_faults: list[list[Any]] = []  # [joint, flag, remaining]
         self._skip = 0
-        self._jitter = 0
-        self._rates: dict[Fault, float] = {}
         self._stall_until: float | None = None
         self._unplug_until: float | None = None
         self._throttled = False
 
     def _power_on_state(self, now: float, seq: int = 0) -> None:
-        self._seq = seq
+        self.seq = seq
         self._boot_mono = now
-        self._streaming = False
-        self._rate_hz = 0
+        self.streaming = False
+        self.rate_hz = 0
         self._period_s = 0.0
         self._next_latch = 0.0
         self._overrun_flag = False
         self._txq: deque[_Out] = deque()
         self._queued_bytes = 0
-        self._blocked = False
         self._wire_free = now
         self._scanner.reset()
 
-    def _count(self, key: str, n: int = 1) -> None:
-        self._stats[key] = self._stats.get(key, 0) + n
+    def power_on(self, now: float, boot: bool = False) -> None:
+        """Start afresh at ``now`` (``first_seq``, clock at ``clock_start_us``); BOOT first if ``boot``."""
+        self._power_on_state(now, seq=self._first_seq)
+        if boot:
+            self._enqueue(Boot(BootReason.POWER_ON).encode(), now)
 
-    def _wake(self) -> None:
-        try:
-            os.write(self._wake_w, b"\0")
-        except (BlockingIOError, OSError):
-            pass
+    def count(self, key: str, n: int = 1) -> None:
+        """Add ``n`` to the counter ``key`` of :attr:`stats`."""
+        self.stats[key] = self.stats.get(key, 0) + n
+
+    @property
+    def stalled(self) -> bool:
+        return self._stall_until is not None
+
+    @property
+    def listening(self) -> bool:
+        """Whether the board reads the host's bytes now (not while stalled or unplugged)."""
+        return self._stall_until is None and self._unplug_until is None
 
     # ------------------------------------------------------- board behaviour
 
-    def _arm_fault(self, kind: Fault, p: dict[str, Any], now: float) -> None:
+    def arm_fault(self, kind: Fault, p: dict[str, Any], now: float) -> None:
         """Arm an injected fault (parameters checked by :func:`fault_params`)."""
-        self._count(kind.value)
+        self.count(kind.value)
         if kind in self._pending:
             self._pending[kind] += p["count"]
         elif kind is Fault.OVERRUN:
@@ -178,11 +200,12 @@ class BoardEngine:
         elif kind is Fault.ENCODER_STATUS:
             self._status_faults.append([p["joint"], p["flag"], p["count"]])
         elif kind is Fault.JITTER:
-            self._jitter = p["counts"]
+            self.jitter = p["counts"]
         elif kind is Fault.RESET:
             self._reset(p["reason"], now)
         elif kind is Fault.UNPLUG:
-            self._unplug(p["seconds"], now)
+            if self._plugged:  # the owner unplugs the link, then calls unplugged()
+                self.unplug_requested = p["seconds"]
         elif kind is Fault.STALL:
             self._stall(p["seconds"], now)
 
@@ -193,38 +216,50 @@ class BoardEngine:
     def _stall(self, seconds: float, now: float) -> None:
         self._stall_until = now + seconds
 
-    def _unplug(self, seconds: float, now: float) -> None:
-        if self._pty is None or not self._pty.plugged:
-            return
-        time.sleep(0.005)  # let the pty move what was just written to where FIONREAD counts it
-        unread = self._pty.unplug()
-        threshold = self._bytes_written - unread
+    def unplugged(self, unread: int, now: float) -> None:
+        """The link was unplugged with ``unread`` bytes still unread by the host: they die with it.
+
+        Every intact SAMPLE among those last bytes is marked lost
+        (``fault == "unplug"``); the board is then powered off until the
+        requested time, when :attr:`replug_due` says to plug a new link in.
+        """
+        seconds, self.unplug_requested = self.unplug_requested or 0.0, None
+        self.lost_unread(unread, "unplug")
+        self._plugged = False
+        self._power_on_state(now)
+        self._stall_until = None
+        self._unplug_until = now + seconds
+
+    def lost_unread(self, unread: int, why: str) -> None:
+        """The last ``unread`` bytes written never reach the host: mark their SAMPLEs lost (``fault = why``)."""
+        threshold = self._bytes_written - max(0, int(unread))
         for end, sample in reversed(self._recent):
             if end <= threshold:
                 break
             if sample.intact:
                 sample.intact = False
-                sample.fault = "unplug"
-                self._count("lost_in_unplug")
-        self._power_on_state(now)
-        self._stall_until = None
-        self._unplug_until = now + seconds
+                sample.fault = why
+                self.count(f"lost_in_{why}")
 
-    def _replug(self, now: float) -> None:
-        assert self._pty is not None
-        try:
-            self._pty.plug()
-        except ArmcalError as err:  # e.g. the link's directory vanished: try again soon
-            self._count("replug_failures")
-            self.last_error = str(err)
-            self._unplug_until = now + 1.0
-            return
+    def replug_due(self, now: float) -> bool:
+        """Whether the owner should plug a new link in now (then :meth:`replugged`)."""
+        return self._unplug_until is not None and now >= self._unplug_until
+
+    def replugged(self, now: float) -> None:
+        """A new link is plugged in: the board powers on and says BOOT."""
         self._unplug_until = None
-        self._count("replugs")
+        self._plugged = True
+        self.count("replugs")
         self._reset(BootReason.POWER_ON, now)
 
+    def replug_failed(self, why: str, now: float) -> None:
+        """The new link could not be plugged in (its directory vanished, ...): try again in a second."""
+        self.count("replug_failures")
+        self.last_error = why
+        self._unplug_until = now + 1.0
+
     def _t_us(self, t: float) -> int:
-        return (self._clock_start_us + int(round((t - self._boot_mono) * 1e6))) & 0xFFFFFFFF
+        return (self._clock_start_us + round((t - self._boot_mono) * 1e6)) & 0xFFFFFFFF
 
     # Randomness.  Whether each per-frame fault hits a frame is decided by one
     # fixed-size draw per latched sample (from ``_rng``) or per answer (from
@@ -234,11 +269,11 @@ class BoardEngine:
     # sequence of latches and answers, not on when the host reads or sends.
 
     def _draws(self, rng: np.random.Generator, faults: tuple[Fault, ...]) -> dict[Fault, bool]:
-        active = [f for f in faults if self._rates.get(f)]
+        active = [f for f in faults if self.rates.get(f)]
         if not active:
             return {}
         u = rng.random(len(active))
-        return {f: bool(x < self._rates[f]) for f, x in zip(active, u)}
+        return {f: bool(x < self.rates[f]) for f, x in zip(active, u)}
 
     def _detail_rng(self, stream: int, index: int) -> np.random.Generator:
         return np.random.default_rng([self.seed, stream, index])
@@ -249,14 +284,14 @@ class BoardEngine:
             self._pending[fault] -= 1
             return True
         if hit.get(fault):
-            self._count(f"{fault.value}_random")
+            self.count(f"{fault.value}_random")
             return True
         return False
 
     def _words(
         self, offsets: np.ndarray | None, status_hit: bool, detail: np.random.Generator | None
     ) -> tuple[int, int, int]:
-        counts = list(self._arm.pose.counts)
+        counts = list(self.arm.pose.counts)
         if offsets is not None:
             counts = [(c + int(o)) % 1024 for c, o in zip(counts, offsets)]
         flags: list[set[str]] = [set(), set(), set()]
@@ -265,7 +300,7 @@ class BoardEngine:
             entry[2] -= 1
         self._status_faults = [e for e in self._status_faults if e[2] > 0]
         if status_hit and detail is not None:
-            self._count("encoder_status_random")
+            self.count("encoder_status_random")
             flags[int(detail.integers(0, 3))].add(ENCODER_FLAGS[int(detail.integers(0, len(ENCODER_FLAGS)))])
         words = []
         for c, f in zip(counts, flags):
@@ -283,27 +318,27 @@ class BoardEngine:
 
     def _latch(self, t: float, streamed: bool) -> None:
         """Latch the encoders at time ``t`` and queue the SAMPLE."""
-        if self._motion is not None:  # the arm where it is at t, however late this thread runs
-            self._arm.set_joint_angles_deg(tuple(self._motion(t)))
+        if self.motion is not None:  # the arm where it is at t, however late this thread runs
+            self.arm.set_joint_angles_deg(tuple(self.motion(t)))
         index = self._latch_index
         self._latch_index += 1
         hit = self._draws(self._rng, _SAMPLE_FAULTS)
-        offsets = self._rng.integers(-self._jitter, self._jitter + 1, 3) if self._jitter else None
+        offsets = self._rng.integers(-self.jitter, self.jitter + 1, 3) if self.jitter else None
         if streamed and hit.get(Fault.RESET):
-            self._count("reset_random")
+            self.count("reset_random")
             self._reset(BootReason.WATCHDOG, t)
             return
         if streamed and hit.get(Fault.OVERRUN):
-            self._count("overrun_random")
+            self.count("overrun_random")
             self._skip += 1
         if streamed and self._queued_bytes + SAMPLE_FRAME_BYTES > TX_BUFFER_BYTES:
-            self._seq = (self._seq + 1) & 0xFFFF
+            self.seq = (self.seq + 1) & 0xFFFF
             self._overrun_flag = True
-            self._count("internal_drops")
+            self.count("internal_drops")
             return
         if self._skip:
-            self._seq = (self._seq + self._skip) & 0xFFFF
-            self._count("skipped_samples", self._skip)
+            self.seq = (self.seq + self._skip) & 0xFFFF
+            self.count("skipped_samples", self._skip)
             self._skip = 0
             self._overrun_flag = True
         status_hit = bool(hit.get(Fault.ENCODER_STATUS))
@@ -315,8 +350,8 @@ class BoardEngine:
         self._overrun_flag = False
         words = self._words(offsets, status_hit, detail)
         t_us = self._t_us(t)
-        sample = Sample(self._seq, t_us, flags, words)
-        self._seq = (self._seq + 1) & 0xFFFF
+        sample = Sample(self.seq, t_us, flags, words)
+        self.seq = (self.seq + 1) & 0xFFFF
         frame = sample.encode()
         meta = SentSample(sample.seq, words, True, t_us, flags)
         if flip:
@@ -342,18 +377,18 @@ class BoardEngine:
         self._answer_index += 1
         hit = self._draws(self._answer_rng, (Fault.LOSE_ACK, Fault.GARBAGE))
         if losable and self._consume(Fault.LOSE_ACK, hit):
-            self._count("answers_lost")
+            self.count("answers_lost")
             return
         garbage = self._consume(Fault.GARBAGE, hit)
         self._enqueue(frame, now, None, self._detail_rng(2, index) if garbage else None)
 
     def _command(self, frame: Frame | RawFrame, now: float) -> None:
-        self._count("commands")
+        self.count("commands")
         if isinstance(frame, RawFrame):
             if frame.ftype in _COMMANDS:  # a command with a payload length it does not have
                 self._answer(Ack(frame.ftype, AckStatus.BAD_ARGUMENT).encode(), now)
             else:
-                self._count("unknown_commands")
+                self.count("unknown_commands")
                 self._answer(Ack(frame.ftype, AckStatus.UNKNOWN_COMMAND).encode(), now)
             return
         if isinstance(frame, Ident):
@@ -363,162 +398,107 @@ class BoardEngine:
                 self._answer(Ack(FrameType.START, AckStatus.BAD_ARGUMENT).encode(), now)
                 return
             self._answer(Ack(FrameType.START, AckStatus.OK).encode(), now)
-            if not self._streaming:
+            if not self.streaming:
                 self._next_latch = now
-            self._streaming, self._rate_hz, self._period_s = True, frame.rate_hz, 1.0 / frame.rate_hz
+            self.streaming, self.rate_hz, self._period_s = True, frame.rate_hz, 1.0 / frame.rate_hz
         elif isinstance(frame, Stop):
-            self._streaming = False
+            self.streaming = False
             self._answer(Ack(FrameType.STOP, AckStatus.OK).encode(), now)
         elif isinstance(frame, Read):
             self._latch(now, streamed=False)
         else:  # a board-to-host frame sent to the board: not a command it knows
-            self._count("unknown_commands")
+            self.count("unknown_commands")
             ftype = frame.encode()[1]
             self._answer(Ack(ftype, AckStatus.UNKNOWN_COMMAND).encode(), now)
 
-    # ------------------------------------------------------------ the thread
+    # ----------------------------------------------------------- the owner's calls
 
-    def _run(self) -> None:
-        while not self._stopping:
-            try:
-                self._step()
-            except Exception as err:  # keep the board alive; the error is reported in stats
-                self._count("errors")
-                self.last_error = f"{type(err).__name__}: {err}"
-                time.sleep(0.05)
+    def feed(self, data: bytes, now: float) -> None:
+        """Bytes the host wrote, received at ``now``: every complete command is carried out."""
+        if data:
+            self._last_rx = now
+        for frame in self._scanner.feed(data):
+            self._command(frame, now)
 
-    def _step(self) -> None:
-        """One turn of the board: due work, then wait for a command, a wake-up or a timer."""
-        with self._lock:
-            now = time.monotonic()
-            while self._calls:
-                self._calls.popleft()(now)
-            self._tick(now)
-            timeout = self._timeout(now)
-            master = self._pty.master if self._pty is not None else None
-            active = master is not None and self._stall_until is None
-            rfds = [self._wake_r] + ([master] if active else [])
-            wfds = [master] if active and self._blocked else []
-        readable, writable, _ = select.select(rfds, wfds, [], timeout)
-        if self._wake_r in readable:
-            try:
-                os.read(self._wake_r, 512)
-            except BlockingIOError:
-                pass
-        with self._lock:
-            if writable:
-                self._blocked = False
-            if master is not None and master in readable and self._pty is not None and self._pty.master == master:
-                try:
-                    data = os.read(master, 4096)
-                except BlockingIOError:
-                    data = b""
-                now = time.monotonic()
-                self._last_rx = now
-                for frame in self._scanner.feed(data):
-                    self._command(frame, now)
-            now = time.monotonic()
-            if self._scanner.pending and now - self._last_rx >= COMMAND_TIMEOUT_S:
-                for frame in self._scanner.flush():  # the host went quiet mid-frame
-                    self._command(frame, now)
+    def tick(self, now: float, room: int) -> bytes:
+        """Time has passed: do what is due by ``now``; return the bytes to write (at most ``room``).
 
-    def _tick(self, now: float) -> None:
+        The bytes returned count as on the wire from now: the owner writes
+        them all, and what is still unread on the host's side at an unplug
+        is said with :meth:`unplugged`.
+        """
+        out = bytearray()
+        if self._scanner.pending and now - self._last_rx >= COMMAND_TIMEOUT_S:
+            for frame in self._scanner.flush():  # the host went quiet mid-frame
+                self._command(frame, now)
         if self._unplug_until is not None:
-            if now < self._unplug_until:
-                return
-            self._replug(now)
+            return bytes(out)
         if self._stall_until is not None:
             if now < self._stall_until:
-                return
+                return bytes(out)
             self._stall_until = None
             self._wire_free = max(self._wire_free, now)
-            if self._streaming:
+            if self.streaming:
                 self._next_latch = now
-        if self._streaming:
+        room = max(0, int(room))
+        if self.streaming:
             if self._next_latch < now - RESYNC_S:
-                self._count("schedule_resyncs")
+                self.count("schedule_resyncs")
                 self._next_latch = now
             horizon = now + LOOKAHEAD_S
-            while self._streaming and self._next_latch <= horizon:
+            while self.streaming and self._next_latch <= horizon:
                 t = self._next_latch
                 self._next_latch += self._period_s
                 if self._queued_bytes + SAMPLE_FRAME_BYTES > TX_BUFFER_BYTES:
-                    # catching up after this thread was held up: what was due has
+                    # catching up after the board was held up: what was due has
                     # gone out on the wire by now; only a host that does not read
-                    # (pty full) leaves it queued and makes the board overrun
-                    self._flush(now)
+                    # (no room on its side) leaves it queued and makes the board overrun
+                    room -= self._flush(now, room, out)
                 self._latch(t, streamed=True)
-        self._flush(now)
+        self._flush(now, room, out)
+        return bytes(out)
 
-    def _flush(self, now: float) -> None:
-        """Write the frames that are due.
-
-        At most :data:`PTY_WINDOW_BYTES` unread bytes are let into the pty:
-        beyond the line discipline's buffer the kernel holds bytes where
-        FIONREAD cannot count them, and the ground truth at an unplug (which
-        unread frames die with the pty) must be exact.  A host that does not
-        read therefore back-pressures the board, as USB-CDC does.
-        """
-        pty = self._pty
+    def _flush(self, now: float, room: int, out: bytearray) -> int:
+        """Move the frames due by ``now`` (at most ``room`` bytes) to ``out``; return how many bytes."""
         self._throttled = False
-        if pty is None or pty.master is None or self._blocked or not self._txq:
-            return
         horizon = now + WRITE_AHEAD_S
-        room = None
+        moved = 0
         while self._txq and self._txq[0].due <= horizon:
-            if room is None:
-                room = PTY_WINDOW_BYTES - pty.unread_bytes()
-            if room <= 0:
+            if moved >= room:
                 self._throttled = True
-                return
+                break
             item = self._txq[0]
-            chunk = item.data[:room]
-            try:
-                n = os.write(pty.master, chunk)
-            except (BlockingIOError, OSError):
-                self._blocked = True
-                return
-            room -= n
+            chunk = item.data[: room - moved]
+            out += chunk
+            n = len(chunk)
+            moved += n
             self._bytes_written += n
             self._queued_bytes -= n
-            self._count("bytes_sent", n)
+            self.count("bytes_sent", n)
             if n < len(item.data):
                 item.data = item.data[n:]
-                if n < len(chunk):
-                    self._blocked = True
-                    return
                 continue
             self._txq.popleft()
-            self._count("frames_sent")
+            self.count("frames_sent")
             if item.sample is not None:
                 item.sample.monotonic_s = now
-                self._sent.append(item.sample)
-                self._sent_total += 1
+                self.sent.append(item.sample)
+                self.sent_total += 1
                 self._recent.append((self._bytes_written, item.sample))
+        return moved
 
-    def _timeout(self, now: float) -> float | None:
+    def next_deadline(self, now: float) -> float | None:
+        """When :meth:`tick` next has something to do (``None``: not until fed or called)."""
         times: list[float] = []
         if self._unplug_until is not None:
             times.append(self._unplug_until)
         elif self._stall_until is not None:
             times.append(self._stall_until)
         else:
-            if self._streaming:
+            if self.streaming:
                 times.append(self._next_latch - LOOKAHEAD_S)
-            if self._txq and not self._blocked:
-                times.append(self._txq[0].due - WRITE_AHEAD_S)
-            if self._blocked:
-                times.append(now + 0.05)
-            if self._throttled:
-                times.append(now + THROTTLE_POLL_S)
-            if self._scanner.pending:
-                times.append(self._last_rx + COMMAND_TIMEOUT_S)
-        if self._calls:
-            return 0.0
-        if not times:
-            return None
-        wait = min(times) - now
-        if wait <= 0:
-            return 0.0
-        return max(wait, MIN_SLEEP_S)
-
+            if self._txq:
+                times.append(now + THROTTLE_POLL_S if self._throttled else self._txq[0].due - WRITE_AHEAD_S)
+        if self._scanner.pending:
+            times.append(self._last_rx + COMMAND_TIMEOUT_S)
+        return min(times) if times else None

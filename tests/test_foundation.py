@@ -138,6 +138,19 @@ def test_pure_modules_name_no_io_module_even_when_numpy_loaded_it(module):
     assert not sorted(n for n in named if n.startswith(("daq.board.driver", "daq.service.daemon", "firmware_sim")))
 
 
+SIM_PURE = ("firmware_sim.engine", "firmware_sim.arm", "firmware_sim.corrupt", "firmware_sim.faults")
+"""The simulated board's behaviour: a state machine fed bytes and a clock, as the host's session is."""
+
+
+@pytest.mark.parametrize("module", SIM_PURE)
+def test_the_simulated_boards_engine_reads_no_clock_and_touches_no_descriptor(module):
+    named = _project_imports(module)
+    forbidden = (*IO_MODULES, "os", "select", "selectors", "time", "termios", "fcntl", "tty", "pty")
+    assert not sorted(n for n in named if n.split(".")[0] in forbidden)
+    assert not sorted(n for n in named if n in ("firmware_sim.board", "firmware_sim.wire", "firmware_sim.control",
+                                                "firmware_sim.virtual"))
+
+
 # What each part of the tree may import (besides the standard library and
 # third-party packages): the layering docs/architecture.md draws, kept true.
 BASICS = {"daq", "daq.settings", "daq.numbers", "daq.display", "daq.timestamps"}

@@ -1,4 +1,10 @@
-"""A plain pyserial client for the simulated board (deliberately not the driver)."""
+"""Plain clients of the simulated board (deliberately not the driver).
+
+:class:`Client` opens a pty board's link with pyserial; :class:`VirtualClient`
+talks to a :class:`~firmware_sim.virtual.VirtualBoard` on its fake clock.
+Both parse what arrives and have the same methods, so a test reads the same
+on either; timeouts and waits are in the board's seconds.
+"""
 
 from __future__ import annotations
 
@@ -9,24 +15,26 @@ import serial
 
 from daq.board.session import QUIET_FLUSH_S
 from daq.enc3.codec import FrameParser, Sample
+from firmware_sim.virtual import VirtualBoard
+
+POLL_S = 0.01
+"""How much board time a virtual client lets pass between two reads."""
 
 
-class Client:
-    """Opens the board's link with pyserial and parses what arrives."""
+class _Frames:
+    parser: FrameParser
+    frames: list
+    last_byte_t: float
 
-    def __init__(self, path: str, baud: int = 115200) -> None:
-        self.port = serial.Serial(path, baud, timeout=0.05)
-        self.parser = FrameParser()
-        self.frames: list = []
-        self.last_byte_t = time.monotonic()
+    def _now(self) -> float:
+        raise NotImplementedError
 
-    def send(self, *frames) -> None:
-        for f in frames:
-            self.port.write(f if isinstance(f, bytes) else f.encode())
+    def _read(self) -> bytes:
+        raise NotImplementedError
 
     def poll(self) -> list:
-        data = self.port.read(8192)
-        now = time.monotonic()
+        data = self._read()
+        now = self._now()
         new = self.parser.feed(data)
         if data:
             self.last_byte_t = now
@@ -37,16 +45,16 @@ class Client:
 
     def collect(self, until: Callable[[list], bool], timeout_s: float = 10.0) -> list:
         """Read until ``until(self.frames)`` holds or the timeout passes; return the frames."""
-        deadline = time.monotonic() + timeout_s
-        while not until(self.frames) and time.monotonic() < deadline:
+        deadline = self._now() + timeout_s
+        while not until(self.frames) and self._now() < deadline:
             self.poll()
         return self.frames
 
     def quiet(self, seconds: float) -> list:
         """Read for ``seconds`` and return what arrived in that time."""
         start = len(self.frames)
-        deadline = time.monotonic() + seconds
-        while time.monotonic() < deadline:
+        deadline = self._now() + seconds
+        while self._now() < deadline:
             self.poll()
         return self.frames[start:]
 
@@ -61,5 +69,53 @@ class Client:
     def samples(self) -> list[Sample]:
         return [f for f in self.frames if isinstance(f, Sample)]
 
+
+class Client(_Frames):
+    """Opens the board's link with pyserial and parses what arrives."""
+
+    def __init__(self, path: str, baud: int = 115200) -> None:
+        self.port = serial.Serial(path, baud, timeout=0.05)
+        self.parser = FrameParser()
+        self.frames: list = []
+        self.last_byte_t = time.monotonic()
+
+    def _now(self) -> float:
+        return time.monotonic()
+
+    def _read(self) -> bytes:
+        return self.port.read(8192)
+
+    def send(self, *frames) -> None:
+        for f in frames:
+            self.port.write(f if isinstance(f, bytes) else f.encode())
+
     def close(self) -> None:
         self.port.close()
+
+
+class VirtualClient(_Frames):
+    """A host of a :class:`VirtualBoard`: each read lets :data:`POLL_S` of board time pass."""
+
+    def __init__(self, board: VirtualBoard) -> None:
+        self.board = board
+        self.parser = FrameParser()
+        self.frames: list = []
+        self.last_byte_t = board.now
+
+    def _now(self) -> float:
+        return self.board.now
+
+    def _read(self) -> bytes:
+        self.board.advance(POLL_S)
+        return self.board.read()
+
+    def send(self, *frames) -> None:
+        for f in frames:
+            self.board.write(f if isinstance(f, bytes) else f.encode())
+
+    def away(self, seconds: float) -> None:
+        """Read nothing for ``seconds`` of board time (a host that stops reading)."""
+        self.board.advance(seconds)
+
+    def close(self) -> None:
+        pass

@@ -1,13 +1,18 @@
-"""Every fault is visible on the wire as specified, and the ground-truth log says so."""
+"""Every fault is visible on the wire as specified, and the ground-truth log says so.
+
+On the board's fake clock (the ``board`` and ``client`` fixtures), except what
+only a real pty shows: the link moving to a new pty at an unplug, a plain
+open reading the BOOT, and the frames still unread in a pty dying with it.
+"""
 
 from __future__ import annotations
 
+import itertools
 import os
-import time
 
 import pytest
 import serial
-from sim_client import Client
+from sim_client import Client, VirtualClient
 from support import wait_for
 
 from calibrate.errors import InputError
@@ -27,18 +32,18 @@ from daq.enc3.codec import (
     Stop,
 )
 from firmware_sim import corrupt
-from firmware_sim.board import SimulatedBoard
 from firmware_sim.faults import ENCODER_FLAGS, Fault, parse_fault_rates
+from firmware_sim.virtual import VirtualBoard
 
 pytestmark = pytest.mark.timeout(60)
 
 
-def stream(client: Client, rate_hz: int, n: int, timeout_s: float = 15.0) -> None:
+def stream(client: Client | VirtualClient, rate_hz: int, n: int, timeout_s: float = 15.0) -> None:
     client.send(Start(rate_hz))
     client.collect(lambda fr: sum(isinstance(f, Sample) for f in fr) >= n, timeout_s)
 
 
-def stop(client: Client, board: SimulatedBoard) -> None:
+def stop(client: Client | VirtualClient, board) -> None:
     client.send(Stop())
     client.collect(lambda fr: any(isinstance(f, Ack) and f.cmd == FrameType.STOP for f in fr), 15.0)
     assert any(isinstance(f, Ack) and f.cmd == FrameType.STOP for f in client.frames), "no ACK of STOP"
@@ -46,11 +51,11 @@ def stop(client: Client, board: SimulatedBoard) -> None:
     client.quiet(0.15)
 
 
-def delivered(client: Client) -> list[tuple[int, tuple[int, int, int]]]:
+def delivered(client: Client | VirtualClient) -> list[tuple[int, tuple[int, int, int]]]:
     return [(s.seq, s.words) for s in client.samples()]
 
 
-def intact(board: SimulatedBoard) -> list[tuple[int, tuple[int, int, int]]]:
+def intact(board) -> list[tuple[int, tuple[int, int, int]]]:
     return [(s.seq, s.words) for s in board.sent if s.intact]
 
 
@@ -180,7 +185,8 @@ def test_stall_stops_the_stream_without_closing_then_resumes(board, client):
     assert delivered(client) == intact(board)
 
 
-def test_unplug_moves_the_link_to_a_new_pty_that_comes_back_powered_on(board):
+def test_unplug_moves_the_link_to_a_new_pty_that_comes_back_powered_on(pty_board):
+    board = pty_board
     client = Client(board.link)
     try:
         stream(client, 300, 10)
@@ -210,7 +216,8 @@ def test_unplug_moves_the_link_to_a_new_pty_that_comes_back_powered_on(board):
     assert board.stats["replugs"] == 1
 
 
-def test_replug_sends_boot_power_on(board):
+def test_replug_sends_boot_power_on(pty_board):
+    board = pty_board
     fd = os.open(board.link, os.O_RDONLY | os.O_NOCTTY)
     os.close(fd)
     board.inject(Fault.UNPLUG, seconds=0.2)
@@ -225,25 +232,18 @@ def test_replug_sends_boot_power_on(board):
 def test_random_rates_are_seeded_and_lose_only_what_they_corrupt():
     runs = []
     for _ in range(2):
-        with SimulatedBoard(seed=4) as b:
+        with VirtualBoard(seed=4) as b:
             b.set_fault_rates({"bitflip": 0.1, "drop": 0.05, "garbage": 0.1, "status": 0.05})
-            c = Client(b.link)
-            try:
-                stream(c, 600, 150)
-                stop(c, b)
-                got, truth = delivered(c), intact(b)
-                assert got == truth, f"{len(got)} delivered, {len(truth)} intact; stats {b.stats}"
-                runs.append({s.seq: (s.fault, s.words) for s in b.sent[:150]})
-                assert b.stats.get("bit_flip_random", 0) > 0
-            finally:
-                c.close()
-    # the faults hit the same samples in the same way in both runs (a sample the
-    # board itself dropped on a loaded machine is simply absent from one run)
-    common = sorted(set(runs[0]) & set(runs[1]))
-    assert len(common) >= 100
-    differ = [q for q in common if runs[0][q] != runs[1][q]]
-    assert not differ, f"seq {differ[0]}: {runs[0][differ[0]]} vs {runs[1][differ[0]]}"
-    assert any(runs[0][q][0] for q in common)
+            c = VirtualClient(b)
+            stream(c, 600, 150)
+            stop(c, b)
+            got, truth = delivered(c), intact(b)
+            assert got == truth, f"{len(got)} delivered, {len(truth)} intact; stats {b.stats}"
+            runs.append({s.seq: (s.fault, s.words) for s in b.sent})
+            assert b.stats.get("bit_flip_random", 0) > 0
+    # the faults hit the same samples in the same way in both runs
+    assert len(runs[0]) >= 150 and runs[0] == runs[1]
+    assert any(fault for fault, _ in runs[0].values())
 
 
 def test_fault_spec_parsing():
@@ -274,26 +274,37 @@ def test_bad_fault_parameters_are_refused(board):
 def test_a_host_that_stops_reading_makes_the_board_overrun(board, client):
     client.send(Start(600))
     client.expect(Ack)
-    time.sleep(1.5)  # not reading: the pty fills, then the board's own buffer
+    client.away(1.5)  # not reading: the host's side fills, then the board's own buffer
     stream(client, 600, 1200, timeout_s=20)
     stop(client, board)
     samples = client.samples()
     assert board.stats.get("internal_drops", 0) > 0
     assert delivered(client) == intact(board)
-    for a, s in zip(samples, samples[1:]):
+    for a, s in itertools.pairwise(samples):
         assert ((s.seq - a.seq) % 65536 != 1) == s.overrun
 
 
-def test_unplug_marks_every_unread_frame_lost(board):
+def test_unplug_marks_every_unread_frame_lost(board, client):
+    client.send(Start(600))
+    client.away(0.6)  # the host reads nothing at all
+    board.inject(Fault.UNPLUG, seconds=0.3)
+    sent = board.sent
+    assert len(sent) > 100
+    assert [s.fault for s in sent] == ["unplug"] * len(sent)
+    assert board.stats["lost_in_unplug"] == len(sent)
+
+
+def test_unplug_of_a_real_pty_marks_every_frame_it_still_held_lost(pty_board):
+    """What FIONREAD counts is exact: the board never lets more into the pty than it can see."""
+    board = pty_board
     client = Client(board.link)
     try:
         client.send(Start(600))
-        time.sleep(0.6)  # the host reads nothing at all
+        wait_for(lambda: len(board.sent) > 100, 10, what="a hundred samples in the pty")  # read by nobody
         board.inject(Fault.UNPLUG, seconds=0.3)
     finally:
         client.close()
     sent = board.sent
-    assert len(sent) > 100
     assert [s.fault for s in sent] == ["unplug"] * len(sent)
 
 
@@ -304,24 +315,21 @@ def test_random_overruns_always_carry_the_flag(board, client):
     samples = client.samples()
     assert board.stats.get("overrun_random", 0) > 0
     assert sum(s.overrun for s in samples) == board.stats["overrun_random"]
-    for a, s in zip(samples, samples[1:]):
+    for a, s in itertools.pairwise(samples):
         assert ((s.seq - a.seq) % 65536 != 1) == s.overrun
 
 
 def test_random_faults_do_not_depend_on_when_the_host_reads():
     runs = []
     for pause_s in (0.0, 1.2):
-        with SimulatedBoard(seed=6) as b:
+        with VirtualBoard(seed=6) as b:
             b.set_fault_rates({"bitflip": 0.05, "garbage": 0.05, "status": 0.05}, jitter_counts=1)
-            c = Client(b.link)
-            try:
-                c.send(Start(600))
-                time.sleep(pause_s)  # a host that stops reading makes the board drop samples
-                stream(c, 600, 900, timeout_s=20)
-                stop(c, b)
-                runs.append(({s.seq: (s.fault, s.words) for s in b.sent}, b.stats.get("internal_drops", 0)))
-            finally:
-                c.close()
+            c = VirtualClient(b)
+            c.send(Start(600))
+            c.away(pause_s)  # a host that stops reading makes the board drop samples
+            stream(c, 600, 900, timeout_s=20)
+            stop(c, b)
+            runs.append(({s.seq: (s.fault, s.words) for s in b.sent}, b.stats.get("internal_drops", 0)))
     (first, _), (second, drops) = runs
     assert drops > 0
     common = sorted(set(first) & set(second))

@@ -92,15 +92,13 @@ def test_bad_pose_is_refused_and_the_pose_kept(hole, height, elbow):
 
 
 def test_a_moving_arm_is_latched_where_it_is_at_each_sample(board, client):
-    import time
-
     still, moved = (10.0, -20.0, 95.0), (10.0, -20.0, 95.0 + 5 * STEP_DEG)
-    switch = time.monotonic() + 0.3
+    switch = board.now + 0.3  # the board's clock
     board.set_motion(lambda t: still if t < switch else moved)
     zeros = board.true_params[ZERO]
     client.send(Read())
     before = client.expect(Sample)
-    time.sleep(max(0.0, switch - time.monotonic()) + 0.05)
+    client.away(switch - board.now + 0.05)
     client.send(Read())
     after = client.expect(Sample)
     board.set_motion(None)  # held where it was last latched

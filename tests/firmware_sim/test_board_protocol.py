@@ -1,13 +1,14 @@
-"""The spec's exchanges with the simulated board, over a real pty."""
+"""The spec's exchanges with the simulated board: on its fake clock, and over a real pty
+where only a pty shows it (the link, the bytes on the wire, a plain open)."""
 
 from __future__ import annotations
 
+import itertools
 import os
 import struct
-import time
 
 import pytest
-from sim_client import Client
+from sim_client import Client, VirtualClient
 
 from daq.enc3.codec import (
     Ack,
@@ -23,14 +24,17 @@ from daq.enc3.codec import (
     encode_frame,
 )
 from firmware_sim.board import SimulatedBoard
+from firmware_sim.virtual import VirtualBoard
 
 pytestmark = pytest.mark.timeout(60)
 
 
-def test_link_is_a_symlink_to_a_raw_pty(board):
-    assert os.path.islink(board.link)
-    assert os.path.realpath(board.link) == board.device
-    assert board.device.startswith("/dev/pts/")
+def test_link_is_a_symlink_to_a_raw_pty(pty_board, pty_client):
+    assert os.path.islink(pty_board.link)
+    assert os.path.realpath(pty_board.link) == pty_board.device
+    assert pty_board.device.startswith("/dev/pts/")
+    pty_client.send(Read())  # a command through termios, a frame back
+    assert pty_client.expect(Sample).seq == 0
 
 
 def test_ident_answers_info(board, client):
@@ -67,11 +71,9 @@ def test_start_acks_then_streams_at_the_rate_asked(board, client):
     assert all(s.streamed and not s.overrun for s in samples)
     seqs = [s.seq for s in samples]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
-    gaps = {b.t_us - a.t_us for a, b in zip(samples, samples[1:])}
+    gaps = {b.t_us - a.t_us for a, b in itertools.pairwise(samples)}
     # the board latches on its own schedule: 5000 us apart, to the microsecond
-    # (unless the host machine held the board's thread up past its re-base limit)
-    if not board.stats.get("schedule_resyncs"):
-        assert gaps <= {4999, 5000, 5001}
+    assert gaps <= {4999, 5000, 5001} and "schedule_resyncs" not in board.stats
     assert board.streaming and board.rate_hz == 200
 
 
@@ -129,21 +131,17 @@ def test_a_command_with_a_bad_crc_is_ignored(board, client):
 
 
 def test_seq_wraps_and_the_clock_wraps():
-    with SimulatedBoard(first_seq=65533, clock_start_us=2**32 - 20_000) as b:
-        c = Client(b.link)
-        try:
-            c.send(Start(500))
-            c.collect(lambda fr: len([f for f in fr if isinstance(f, Sample)]) >= 30)
-            samples = c.samples()
-            seqs = [s.seq for s in samples[:6]]
-            assert seqs == [65533, 65534, 65535, 0, 1, 2]
-            t = [s.t_us for s in samples]
-            assert t[0] > 2**32 - 20_000 - 1
-            assert any(b_ < a for a, b_ in zip(t, t[1:])), "the clock never wrapped"
-            if not b.stats.get("schedule_resyncs"):
-                assert all((b_ - a) % 2**32 in (1999, 2000, 2001) for a, b_ in zip(t, t[1:]))
-        finally:
-            c.close()
+    with VirtualBoard(first_seq=65533, clock_start_us=2**32 - 20_000) as b:
+        c = VirtualClient(b)
+        c.send(Start(500))
+        c.collect(lambda fr: len([f for f in fr if isinstance(f, Sample)]) >= 30)
+        samples = c.samples()
+        seqs = [s.seq for s in samples[:6]]
+        assert seqs == [65533, 65534, 65535, 0, 1, 2]
+        t = [s.t_us for s in samples]
+        assert t[0] > 2**32 - 20_000 - 1
+        assert any(b_ < a for a, b_ in itertools.pairwise(t)), "the clock never wrapped"
+        assert all((b_ - a) % 2**32 in (1999, 2000, 2001) for a, b_ in itertools.pairwise(t))
 
 
 def test_boot_at_start_when_asked():
@@ -159,26 +157,22 @@ def test_boot_at_start_when_asked():
 
 def test_more_than_the_link_carries_overruns():
     # the board is told it may stream 2000 Hz, but 115200 baud carries 640 SAMPLEs a second
-    with SimulatedBoard(max_rate_hz=2000) as b:
-        c = Client(b.link)
-        try:
-            c.send(Start(2000))
-            c.collect(lambda fr: len(fr) > 400, timeout_s=10)
-            c.send(Stop())
-            c.expect(Ack)
-            samples = c.samples()
-            assert sum(s.overrun for s in samples) > 10
-            # every seq gap is the board's own drop: the sample after it says OVERRUN
-            for a, s in zip(samples, samples[1:]):
-                assert ((s.seq - a.seq) % 65536 != 1) == s.overrun
-            assert b.stats["internal_drops"] > 10
-        finally:
-            c.close()
+    with VirtualBoard(max_rate_hz=2000) as b:
+        c = VirtualClient(b)
+        c.send(Start(2000))
+        c.collect(lambda fr: len(fr) > 400, timeout_s=10)
+        c.send(Stop())
+        c.expect(Ack)
+        samples = c.samples()
+        assert sum(s.overrun for s in samples) > 10
+        # every seq gap is the board's own drop: the sample after it says OVERRUN
+        for a, s in itertools.pairwise(samples):
+            assert ((s.seq - a.seq) % 65536 != 1) == s.overrun
+        assert b.stats["internal_drops"] > 10
 
 
 def test_rates_at_the_spec_maximum_are_accepted():
-    with SimulatedBoard(baud=1_000_000) as b:
-        assert b.info.max_rate_hz == 5555
+    assert SimulatedBoard(baud=1_000_000).info.max_rate_hz == 5555
     assert SimulatedBoard(baud=230400).max_rate_hz == 1280
     start = Start(640).encode()
     assert struct.unpack("<H", start[3:5])[0] == 640
@@ -187,26 +181,17 @@ def test_rates_at_the_spec_maximum_are_accepted():
 def test_the_board_paces_its_bytes_to_the_baud_rate():
     # 19200 baud carries 1920 bytes a second (8N1), about 106 SAMPLE frames; the
     # board is allowed 1000 Hz, so only pacing keeps a pty (which ignores the baud
-    # rate) from carrying ~18000 bytes a second.  A loaded machine can only slow
-    # the board down, so the upper bound is safe; the lower one is loose.
+    # rate) from carrying ~18000 bytes a second
     baud, byte_rate = 19200, 1920
-    with SimulatedBoard(baud=baud, max_rate_hz=1000) as b:
-        c = Client(b.link, baud)
-        try:
-            c.send(Start(1000))
-            c.expect(Ack)
-            first = b""
-            while not first:
-                first = c.port.read(4096)
-            t0 = time.monotonic()
-            received = 0
-            while (elapsed := time.monotonic() - t0) < 1.5:
-                received += len(c.port.read(4096))
-            c.send(Stop())
-        finally:
-            c.close()
+    with VirtualBoard(baud=baud, max_rate_hz=1000) as b:
+        c = VirtualClient(b)
+        c.send(Start(1000))
+        c.expect(Ack)
+        t0 = b.now
+        received = 0
+        while (elapsed := b.now - t0) < 1.5:
+            b.advance(0.01)
+            received += len(b.read())
         # up to 8 ms of write-ahead and one whole frame on top of the wire time
-        ceiling = byte_rate * (elapsed + 0.008) * 1.05 + 2 * 18
-        assert received <= ceiling, f"{received} bytes in {elapsed:.2f} s at {baud} baud"
-        assert received >= 0.3 * byte_rate * elapsed, f"only {received} bytes in {elapsed:.2f} s"
+        assert byte_rate * (elapsed - 0.01) - 18 <= received <= byte_rate * (elapsed + 0.008) + 18, received
         assert b.stats["internal_drops"] > 0  # 1000 Hz does not fit: the board drops, flags OVERRUN
