@@ -384,18 +384,22 @@ def test_calibrate_json_stores_and_activates(imported_db, capsys):
         assert list(cal.pose_ids) == [i for i in ids if i != ids[5]]
         assert cal.values == pytest.approx([result["parameters"][n]["value"] for n in PARAM_NAMES])
         assert cal.report["sum_rms_estimated_m"] == result["sum_rms_estimated_m"]
-    # a second calibration (a swarm method) on the same poses is stored; its held-out
-    # error cannot beat the active fit's error on its own poses, so it is kept aside
-    rc, out, _ = _run(capsys, "calibrate", "--db", imported_db, "--json", "--method", "pso", "--seed", 3)
+    # a second calibration (a swarm method, polished: converged whatever the swarm's luck
+    # at this seed) on the same poses is stored; its held-out error cannot beat the active
+    # fit's error on its own poses, so it is kept aside, and the reason says so
+    rc, out, _ = _run(capsys, "calibrate", "--db", imported_db, "--json", "--method", "pso", "--seed", 3,
+                      "--polish")
     second = json.loads(out)
     assert rc == 0 and second["method"] == "pso" and second["calibration_id"] != result["calibration_id"]
-    assert second["promoted"] is False and second["promoted_reason"].startswith("not promoted")
+    assert second["converged"] is True and second["promoted"] is False
+    assert second["promoted_reason"].startswith("not promoted: held-out ΣRMS")
+    assert f"is not better than active calibration {result['calibration_id']}'s" in second["promoted_reason"]
     with open_store(imported_db) as s:
         assert s.active_calibration().id == result["calibration_id"] and len(s.calibrations()) == 2
         assert s.calibration(second["calibration_id"]).seed == 3
     # the operator can insist
     rc, out, _ = _run(capsys, "calibrate", "--db", imported_db, "--json", "--method", "pso", "--seed", 3,
-                      "--promote", "always")
+                      "--polish", "--promote", "always")
     third = json.loads(out)
     assert rc == 0 and third["promoted"] is True
     with open_store(imported_db) as s:

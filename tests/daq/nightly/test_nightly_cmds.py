@@ -313,7 +313,7 @@ def test_export_and_report_never_write_over_a_database_and_keep_a_replaced_file_
 
 
 @pytest.mark.timeout(180)
-def test_compare_runs_every_method_on_the_same_poses(tmp_path, true_arm, capsys):
+def test_compare_runs_every_method_on_the_same_poses(tmp_path, true_arm, capsys, monkeypatch):
     path = tmp_path / "c.sqlite"
     with open_store(path) as store:
         store.import_poses(simulated_records(true_arm, 16, seed=3))
@@ -327,17 +327,32 @@ def test_compare_runs_every_method_on_the_same_poses(tmp_path, true_arm, capsys)
         assert len(m["history"]) == m["iterations"] and m["history"][-1] == pytest.approx(m["final_cost"], rel=1e-6)
         assert m["sum_rms_estimated_m"] < m["sum_rms_nominal_m"]
         assert m["iterations"] > 0 and m["elapsed_s"] > 0
+        assert m["final_cost_unit"] == "chi^2"  # the default fit: whitened residuals and priors
     with open_store(path) as store:
         assert store.calibrations() == []  # compare stores nothing
+
+    # the table and the flags that reach the fits, on the rows just fitted (no fit again)
+    import daq.cli.nightly_cmds as nightly_cmds
+    from calibrate.report import cost_unit
+
+    asked = []
+
+    def canned(counts, targets, station, param_set, seed, polish, progress=True, weighting="joint",
+               prior="tolerances"):
+        asked.append({"n": len(counts), "seed": seed, "weighting": weighting, "prior": prior})
+        return [{**m, "final_cost_unit": cost_unit(weighting, prior)} for m in doc["methods"]]
+
+    monkeypatch.setattr(nightly_cmds, "compare_methods", canned)
     code, out, _ = _run(["compare", "--db", path, "--seed", "2"], capsys)
-    assert code == 0
+    assert code == 0 and asked[-1] == {"n": 16, "seed": 2, "weighting": "joint", "prior": "tolerances"}
     for label in ("RMS x nominal (mm)", "ΣRMS improvement", "held-out ΣRMS (mm)", "iterations",
                   "converged", "optimality gap", "volume σ max (mm)", "final cost (χ²)", "time (ms)"):
         assert label in out
     assert out.splitlines()[0].split() == ["lm", "pso", "ga", "qpso", "sapso"]
     # the paper's unweighted Eq. 3, in mm²
     code, out, _ = _run(["compare", "--db", path, "--weighting", "none", "--prior", "none"], capsys)
-    assert code == 0 and "final cost (mm²)" in out
+    assert code == 0 and asked[-1]["weighting"] == "none" and asked[-1]["prior"] == "none"
+    assert "final cost (mm²)" in out and "final cost (χ²)" not in out
 
 
 # ----------------------------------------------------------------- measure

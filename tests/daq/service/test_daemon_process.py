@@ -1,8 +1,14 @@
-"""``armcal serve`` as a real process: systemd readiness, CLI clients, signals, kill -9."""
+"""``armcal serve`` as a real process: systemd readiness, CLI clients, signals, kill -9.
+
+The daemon runs as a process of its own; the client commands (``capture``,
+``status``) run in this process through ``main()`` (:func:`armcal_here`),
+except where a test is about the client as a process of its own.
+"""
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import socket
@@ -13,16 +19,29 @@ import time
 from contextlib import contextmanager
 
 import pytest
-from daemon_support import ARMCAL, move_to, serve_process, settings_for, sim_board, wait_for_socket
+from daemon_support import (
+    ARMCAL,
+    armcal_here,
+    move_to,
+    serve_process,
+    settings_for,
+    sim_board,
+    wait_for_socket,
+)
 from support import REPO, wait_for
 
 from calibrate.errors import CaptureRefused
+from daq.service.commands import MIN_WINDOW_FRACTION
 from daq.service.ipc import DaemonClient
 from daq.store.storage import open_store
 
 
-def armcal(*args, timeout_s=60):
+def armcal_process(*args, timeout_s=60):
+    """``armcal ARGS`` as a process of its own."""
     return subprocess.run([*ARMCAL, *args], capture_output=True, text=True, timeout=timeout_s)
+
+
+armcal = armcal_here
 
 
 def notify_socket(tmp_path):
@@ -91,7 +110,7 @@ def test_serve_notifies_systemd_serves_the_cli_and_stops_cleanly_on_sigterm(tmp_
 def test_clients_without_a_daemon_say_so_in_one_line(tmp_path):
     sock = str(tmp_path / "nobody.sock")
     for args in (("status", "--socket", sock), ("capture", "--socket", sock, "--hole", "C7", "--height", "0")):
-        proc = armcal(*args)
+        proc = armcal_process(*args)
         assert proc.returncode != 0
         assert proc.stderr.strip().splitlines() == [
             f"armcal {args[0]}: error: no daemon at {sock}: start it with armcal serve"]
@@ -124,9 +143,9 @@ def test_a_second_serve_refuses_with_a_clear_message(tmp_path):
         with serve_process(settings) as proc:
             wait_for_socket(proc, settings.socket)
             assert inet_sockets_of(proc.pid) == []  # the socket is a Unix one; nothing listens on the network
-            second = armcal("serve", "--port", board.link, "--db", str(settings.db), "--socket", str(settings.socket))
+            second = armcal_process("serve", "--port", board.link, "--db", str(settings.db), "--socket", str(settings.socket))
             assert second.returncode != 0 and "another armcal daemon" in second.stderr
-            third = armcal("serve", "--port", board.link, "--db", str(tmp_path / "x.sqlite"),
+            third = armcal_process("serve", "--port", board.link, "--db", str(tmp_path / "x.sqlite"),
                            "--socket", str(tmp_path / "x.sock"))
             assert third.returncode != 0 and "in use" in third.stderr
             assert not (tmp_path / "x.sock").exists()
@@ -215,7 +234,14 @@ def test_serve_takes_its_settings_from_the_config_file(tmp_path):
             with DaemonClient(sock) as client:
                 move_to(board, client, "J8", 40, "up")
                 pose = client.request("capture", timeout_s=30, hole="J8", height_mm=40)["pose"]
-            assert 8 <= pose["window_n"] <= 12  # 0.2 s at 50 Hz
+                assert board.rate_hz == 50  # the daemon asked the board for the configured rate
+                # a stable window of the configured 0.2 s holds at least half its 10 readings at 50 Hz
+                assert pose["window_n"] >= math.ceil(0.2 * 50 * MIN_WINDOW_FRACTION)
+                # an arm that never keeps still is refused in the words of the configured window
+                board.set_motion(lambda t: (10.0, -20.0, 95.0 + 3.0 * math.sin(25.0 * t)))
+                with pytest.raises(CaptureRefused, match=r"\b0\.2 s\b"):
+                    client.request("capture", timeout_s=30, hole="C7", height_mm=0, settle_timeout_s=1.0)
+                board.set_motion(None)
         finally:
             proc.send_signal(signal.SIGTERM)
             assert proc.wait(timeout=20) == 0
@@ -225,7 +251,7 @@ def test_serve_takes_its_settings_from_the_config_file(tmp_path):
 @pytest.mark.timeout(60)
 def test_a_serve_that_cannot_open_the_board_says_so_and_leaves_no_database(tmp_path):
     db, sock = tmp_path / "station.sqlite", tmp_path / "d.sock"
-    proc = armcal("serve", "--port", str(tmp_path / "no-board"), "--db", str(db), "--socket", str(sock))
+    proc = armcal_process("serve", "--port", str(tmp_path / "no-board"), "--db", str(db), "--socket", str(sock))
     # a distinct exit status the unit does not restart on (RestartPreventExitStatus=78), one line for the journal
     assert proc.returncode == 78
     assert proc.stderr.strip().splitlines() == [
