@@ -2,40 +2,23 @@
 
 from __future__ import annotations
 
-import io
 import os
 import signal
 import subprocess
 import sys
-from contextlib import contextmanager, redirect_stderr, redirect_stdout
+from contextlib import contextmanager
 from pathlib import Path
 
-from support import wait_for
+from support import armcal_here, wait_for
 
-from daq.cli import main
 from daq.service.daemon import Daemon
 from daq.service.ipc import DaemonClient
 from daq.settings import Settings
 from firmware_sim.board import SimulatedBoard
 
+__all__ = ["ARMCAL", "armcal_here"]
+
 ARMCAL = [sys.executable, "-c", "import sys; from daq.cli import main; sys.exit(main())"]
-
-
-def armcal_here(*args: object) -> subprocess.CompletedProcess:
-    """``armcal ARGS`` run in this process, as the console script runs it (``main()``).
-
-    Its exit status, stdout and stderr, as :func:`subprocess.run` would give
-    them: a client command talking to a daemon that runs as a process of its
-    own, without paying for an interpreter start each time.
-    """
-    argv = [str(a) for a in args]
-    out, err = io.StringIO(), io.StringIO()
-    with redirect_stdout(out), redirect_stderr(err):
-        try:
-            code = main(argv)
-        except SystemExit as exc:  # argparse
-            code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-    return subprocess.CompletedProcess(["armcal", *argv], code, out.getvalue(), err.getvalue())
 
 
 @contextmanager

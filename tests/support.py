@@ -1,9 +1,13 @@
-"""Helpers shared by the tests (not a test module): waiting, and stores of simulated poses."""
+"""Helpers shared by the tests (not a test module): waiting, the CLI in-process, stores of simulated poses."""
 
 from __future__ import annotations
 
+import io
+import os
+import subprocess
 import time
 from collections.abc import Callable
+from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -11,6 +15,7 @@ import numpy as np
 
 from calibrate.simulate import capture_plan, simulate_poses
 from calibrate.station import StationConfig
+from daq.cli import main
 from daq.store.storage import PoseRecord, open_store
 
 REPO = Path(__file__).resolve().parents[1]
@@ -30,6 +35,34 @@ def wait_for(pred: Callable[[], T], timeout_s: float = 15.0, interval_s: float =
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out waiting for {what}")
         time.sleep(interval_s)
+
+
+def armcal_here(*args: object, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    """``armcal ARGS`` run in this process, as the console script runs it (``main()``).
+
+    Its exit status, stdout and stderr, as :func:`subprocess.run` would give
+    them: a client command talking to a daemon that runs as a process of its
+    own, or a command whose words and exit status are what is tested, without
+    paying for an interpreter start each time.  ``env`` is added to the
+    environment for the call.
+    """
+    argv = [str(a) for a in args]
+    out, err = io.StringIO(), io.StringIO()
+    saved = {k: os.environ.get(k) for k in env or {}}
+    os.environ.update(env or {})
+    try:
+        with redirect_stdout(out), redirect_stderr(err):
+            try:
+                code = main(argv)
+            except SystemExit as exc:  # argparse
+                code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return subprocess.CompletedProcess(["armcal", *argv], code, out.getvalue(), err.getvalue())
 
 
 def simulated_records(true_params: np.ndarray, n: int, seed: int,

@@ -123,16 +123,12 @@ def _one_line(err: str) -> str:
 
 
 def _predict_with(tmp_path, toml: str = "", config=None, env=None):
-    """``armcal predict --nominal`` with this configuration file, as a user runs it."""
-    import os
-    import subprocess
+    """``armcal predict --nominal`` with this configuration file (``main()``, as the console script runs it)."""
+    from support import armcal_here
 
     if config is None:
         config = tmp_path / "station.toml"
         config.write_text(toml)
     counts = tmp_path / "c.csv"
     counts.write_text("count1,count2,count3\n512,600,700\n")
-    return subprocess.run(
-        ["armcal", "predict", "--nominal", "--config", str(config), "--csv", str(counts)],
-        capture_output=True, text=True, timeout=60, env={**os.environ, **(env or {})},
-    )
+    return armcal_here("predict", "--nominal", "--config", config, "--csv", counts, env=env)

@@ -12,6 +12,7 @@ import threading
 
 import pytest
 from sim_client import Client
+from support import armcal_here
 
 from calibrate.errors import TransportError
 from daq.enc3.codec import EncoderWord, Ident, Info, Read, Sample
@@ -104,9 +105,7 @@ def test_send_to_a_missing_socket_is_a_transport_error(tmp_path):
         send(tmp_path / "none.sock", {"cmd": "status"})
 
 
-def run_armcal(*args: str, env=None, timeout=30) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "daq", *args], capture_output=True, text=True,
-                          timeout=timeout, env=env)
+run_armcal = armcal_here  # the commands in this process, through main(); armcal sim below runs as its own
 
 
 def test_cli_sim_runs_until_sigterm_and_cleans_up(tmp_path):
@@ -147,16 +146,16 @@ def test_cli_sim_runs_until_sigterm_and_cleans_up(tmp_path):
     ["sim", "--baud", "0"],
     ["sim-ctl", "--control", "/nonexistent-dir/ctl", "status"],
 ])
-def test_cli_errors_are_one_line(argv):
-    env = {k: v for k, v in os.environ.items() if k != "ARMCAL_SIM_CONTROL"}
-    r = run_armcal(*argv, env=env)
+def test_cli_errors_are_one_line(argv, monkeypatch):
+    monkeypatch.delenv("ARMCAL_SIM_CONTROL", raising=False)
+    r = run_armcal(*argv)
     assert r.returncode != 0
     assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
 
 
-def test_sim_ctl_without_a_socket_says_so():
-    env = {k: v for k, v in os.environ.items() if k != "ARMCAL_SIM_CONTROL"}
-    r = run_armcal("sim-ctl", "status", env=env)
+def test_sim_ctl_without_a_socket_says_so(monkeypatch):
+    monkeypatch.delenv("ARMCAL_SIM_CONTROL", raising=False)
+    r = run_armcal("sim-ctl", "status")
     assert r.returncode == 2 and "--control" in r.stderr
 
 

@@ -18,6 +18,7 @@ import subprocess
 import pytest
 from daemon_support import (
     ARMCAL,
+    armcal_here,
     move_to,
     running_daemon,
     serve_process,
@@ -57,8 +58,12 @@ class RawClient:
         self.sock.close()
 
 
-def armcal(*args, timeout_s=60):
+def armcal_process(*args, timeout_s=60):
+    """``armcal ARGS`` as a process of its own (a ``serve`` that must not run in the tests' process)."""
     return subprocess.run([*ARMCAL, *args], capture_output=True, text=True, timeout=timeout_s)
+
+
+armcal = armcal_here  # a client command: in this process, through main()
 
 
 def sessions(settings):
@@ -338,7 +343,7 @@ def test_a_folder_at_the_socket_path_is_one_line_for_serve_and_status(tmp_path):
         settings = settings_for(tmp_path, board)
         folder_for(settings)
         settings.socket.mkdir()
-        serve = armcal("serve", "--port", board.link, "--db", str(settings.db), "--socket", str(settings.socket))
+        serve = armcal_process("serve", "--port", board.link, "--db", str(settings.db), "--socket", str(settings.socket))
         assert serve.returncode == 6 and "Traceback" not in serve.stderr
         assert serve.stderr.strip().splitlines() == [
             f"armcal serve: error: {settings.socket} is a folder, not a socket: refused (nothing was changed); "
