@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import itertools
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
 
 from calibrate.errors import InputError
+from calibrate.kinematics import float3
 from calibrate.station import StationConfig
 from daq.enc3.codec import Info
 from firmware_sim.arm import DEFAULT_POSE, SimulatedArm
@@ -241,7 +242,7 @@ class BoardApi:
         """Put the true arm's joints at ``angles_deg``; returns the wrapped angles (deg)."""
         try:
             with self._lock:
-                return np.array(self._engine.arm.set_joint_angles_deg(tuple(angles_deg)).angles_deg)
+                return np.array(self._engine.arm.set_joint_angles_deg(float3(angles_deg)).angles_deg)
         except (ValueError, TypeError) as err:
             raise InputError(str(err)) from err
 
@@ -258,7 +259,8 @@ class BoardApi:
 
     # ---------------------------------------------------------------- faults
 
-    def set_fault_rates(self, rates: dict[Fault | str, float], jitter_counts: int | None = None) -> None:
+    def set_fault_rates(self, rates: Mapping[Fault, float] | Mapping[str, float],
+                        jitter_counts: int | None = None) -> None:
         """Draw per-frame faults at random with these probabilities, replacing any set before.
 
         Parameters

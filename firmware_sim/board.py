@@ -29,6 +29,7 @@ from calibrate.errors import ArmcalError, TransportError
 from calibrate.station import StationConfig
 from firmware_sim.api import BoardApi
 from firmware_sim.arm import DEFAULT_POSE
+from firmware_sim.control import ControlServer
 from firmware_sim.engine import TX_BUFFER_BYTES, SentSample
 from firmware_sim.faults import Fault
 from firmware_sim.wire import PtyLink
@@ -75,7 +76,7 @@ class SimulatedBoard(BoardApi):
         self._link_arg = Path(link) if link is not None else None
         self._tmpdir: str | None = None
         self._control_path = Path(control) if control is not None else None
-        self._control: Any = None
+        self._control: ControlServer | None = None
         self._calls: deque[Callable[[float], None]] = deque()
         self._wake_r, self._wake_w = -1, -1
         self._thread: threading.Thread | None = None
@@ -104,8 +105,6 @@ class SimulatedBoard(BoardApi):
         self._thread = threading.Thread(target=self._run, name="sim-board", daemon=True)
         self._thread.start()
         if self._control_path is not None:
-            from firmware_sim.control import ControlServer
-
             try:
                 self._control = ControlServer(self, self._control_path)
                 self._control.start()

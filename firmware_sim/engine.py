@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from calibrate.kinematics import float3
 from daq.enc3.codec import (
     FLAG_OVERRUN,
     FLAG_STREAMED,
@@ -319,7 +320,7 @@ class BoardEngine:
     def _latch(self, t: float, streamed: bool) -> None:
         """Latch the encoders at time ``t`` and queue the SAMPLE."""
         if self.motion is not None:  # the arm where it is at t, however late this thread runs
-            self.arm.set_joint_angles_deg(tuple(self.motion(t)))
+            self.arm.set_joint_angles_deg(float3(self.motion(t)))
         index = self._latch_index
         self._latch_index += 1
         hit = self._draws(self._rng, _SAMPLE_FAULTS)

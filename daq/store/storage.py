@@ -20,7 +20,7 @@ API (rows are frozen pydantic models)::
 
     store = open_store(path, create=True)          # -> Store; StorageError if unusable
     sid = store.start_session(operator=None, board_serial=None, firmware=None,
-                              station_json=None, source="capture")
+                              station_json=None, source="capture", temperature_c=None)
     store.end_session(sid)
     store.session(sid) -> StoredSession;  store.sessions() -> list[StoredSession]
 
@@ -43,8 +43,19 @@ API (rows are frozen pydantic models)::
     store.calibrations() -> list[StoredCalibration]   # oldest first
     store.calibration(cid) -> StoredCalibration
     store.active_calibration() -> StoredCalibration | None
-    store.set_active(cid, reason="rollback")       # exactly one row is active
+    store.set_active(cid, reason="rollback", actor="ana")
+                                                   # exactly one row is active; an audit row
     store.activations() -> list[dict]              # history of set_active
+    store.release(cid, by="ana", reason="...")     # a person releases it: active, audit rows
+    store.revoke(by="ana", reason="...", calibration_id=None)
+                                                   # withdraw (default the active one); the one
+                                                   # active before it comes back; -> now active id
+    cert = store.certificate_number(cid, verification_sha256, simulated=False)
+                                                   # -> StoredCertificate: issued once, then reused
+    aid = store.add_audit("exclude", actor="ana", pose_id=12, reason="probe slipped",
+                          calibration_from=None, calibration_to=None, detail={...})
+    store.audit(action=None, calibration_id=None, pose_id=None) -> list[StoredAudit]
+                                                   # oldest first; the trail is never changed
     vid = store.add_verification(result_dict, calibration_id=None, source="verify")
     store.verifications(calibration_id=...) -> list[StoredVerification]  # oldest first
     store.last_verifications() -> dict[calibration id or None, StoredVerification]
@@ -80,10 +91,13 @@ from sqlite_utils import Database
 from calibrate.errors import DatabaseGone, InputError, StorageError
 from calibrate.json_safe import json_safe
 from calibrate.params import PARAM_NAMES
+from daq.store import identity
 from daq.store.schema import (
     POSE_COLUMNS,
     PoseRecord,
+    StoredAudit,
     StoredCalibration,
+    StoredCertificate,
     StoredPose,
     StoredSession,
     StoredVerification,
@@ -92,7 +106,7 @@ from daq.store.schema import (
 from daq.timestamps import utc_now
 
 __all__ = [
-    "BUSY_TIMEOUT_S", "PURPOSES", "PoseRecord", "Store", "StoredCalibration", "StoredPose", "StoredSession",
+    "BUSY_TIMEOUT_S", "PURPOSES", "PoseRecord", "Store", "StoredAudit", "StoredCalibration", "StoredCertificate", "StoredPose", "StoredSession",
     "StoredVerification", "migrations", "open_store",
 ]
 
@@ -115,6 +129,15 @@ _WRITE_HINTS = {
 }
 
 
+def _damage_words(err: Exception) -> str:
+    if isinstance(err, UnicodeDecodeError):
+        return "a text field is not valid UTF-8: the file is damaged (restore it from a backup)"
+    name = getattr(err, "sqlite_errorname", None) or ""
+    if name.startswith(("SQLITE_CORRUPT", "SQLITE_NOTADB")):
+        return f"{err} (the file is damaged: restore it from a backup)"
+    return str(err)
+
+
 def describe_write_error(err: sqlite3.Error) -> str:
     """SQLite's message for a failed write, with what it most likely means for the station."""
     name = getattr(err, "sqlite_errorname", None) or ""
@@ -124,6 +147,37 @@ def describe_write_error(err: sqlite3.Error) -> str:
 
 
 # -------------------------------------------------------------------- store
+
+_SQLITE_DBCONFIG_NO_CKPT_ON_CLOSE = 1006
+
+
+def _keep_log_on_close(conn: sqlite3.Connection) -> None:
+    """Tell SQLite not to checkpoint this connection's log into the file when it closes.
+
+    Used once the database's path holds another database's bytes (overwritten
+    in place): a checkpoint at close would write this store's pages over them.
+    """
+    setconfig = getattr(conn, "setconfig", None)  # Python 3.12+
+    if setconfig is not None:
+        setconfig(_SQLITE_DBCONFIG_NO_CKPT_ON_CLOSE, True)
+        return
+    import _sqlite3
+    import ctypes
+
+    try:  # Python 3.11: the connection's sqlite3* follows the object header
+        lib = ctypes.CDLL(_sqlite3.__file__)
+        handle = ctypes.c_void_p.from_address(id(conn) + object.__basicsize__).value
+        lib.sqlite3_db_filename.restype = ctypes.c_char_p
+        lib.sqlite3_db_filename.argtypes = [ctypes.c_void_p, ctypes.c_char_p]
+        name = lib.sqlite3_db_filename(handle, b"main")
+        if name is None or os.path.realpath(name.decode()) != os.path.realpath(
+                conn.execute("PRAGMA database_list").fetchone()[2]):
+            return  # not the handle expected: leave SQLite's default
+        out = ctypes.c_int(0)
+        lib.sqlite3_db_config(ctypes.c_void_p(handle), _SQLITE_DBCONFIG_NO_CKPT_ON_CLOSE,
+                              ctypes.c_int(1), ctypes.byref(out))
+    except (OSError, AttributeError, ValueError):
+        pass
 
 
 def _enter_wal(conn: sqlite3.Connection) -> str:
@@ -186,6 +240,12 @@ def open_store(path: str | Path, create: bool = True) -> Store:
             str(p), timeout=BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=False
         )
         conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
+        kind, tables = identity.classify(conn)  # before anything is written to the file
+        if kind == "foreign":
+            shown_tables = ", ".join(tables[:6]) + (", ..." if len(tables) > 6 else "")
+            raise StorageError(
+                f"{p} is not an armcal database: it holds another program's tables ({shown_tables}); "
+                "nothing was changed in it (give a new file or armcal's own database)")
         mode = _enter_wal(conn)
         if str(mode).lower() != "wal":
             raise StorageError(f"database {p} cannot be put in WAL mode (journal mode is {mode})")
@@ -194,38 +254,50 @@ def open_store(path: str | Path, create: bool = True) -> Store:
         db = Database(conn)
         conn.execute("BEGIN IMMEDIATE")
         try:
+            claimed = kind == "empty" or int(conn.execute("PRAGMA user_version").fetchone()[0]) == 0
+            identity.claim(conn)
             migrations.apply(db)
             conn.execute("COMMIT")
         except BaseException:
             if conn.in_transaction:
                 conn.execute("ROLLBACK")
             raise
+        if claimed:  # put the header (application id, nonce) into the main file now
+            conn.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
     except StorageError:
         if conn is not None:
             conn.close()
         raise
-    except sqlite3.DatabaseError as err:
+    except (sqlite3.DatabaseError, UnicodeDecodeError) as err:  # a damaged file: text that is no text
         if conn is not None:
             conn.close()
-        raise StorageError(f"cannot open database {p}: {err}") from err
+        raise StorageError(f"cannot open database {p}: {_damage_words(err)}") from err
     try:
-        opened = os.stat(p)
-    except OSError as err:
+        opened = identity.FileIdentity.capture(p, conn)
+    except (OSError, sqlite3.Error) as err:
         conn.close()
-        raise StorageError(f"cannot open database {p}: {err.strerror or err}") from err
+        raise StorageError(f"cannot open database {p}: {getattr(err, 'strerror', None) or err}") from err
     return Store(p, db, opened)
 
+
+def _rowid(cur: sqlite3.Cursor) -> int:
+    """The id of the row an INSERT just added (sqlite3 types it as optional)."""
+    rowid = cur.lastrowid
+    if rowid is None:
+        raise StorageError("the database did not report the id of the row just stored")
+    return rowid
 
 class Store:
     """A connection to the station's database; see the module docstring."""
 
-    def __init__(self, path: Path, db: Database, opened: os.stat_result | None = None):
+    def __init__(self, path: Path, db: Database, opened: identity.FileIdentity | None = None):
         self.path = path
         self.db = db
         self._lock = threading.RLock()
         self._opened = opened  # the file opened: every commit checks the path still names it
         self.gone: str | None = None  # why the file is no longer the database this store writes
         self._wal_released = False
+        self._overwritten = False  # the path's bytes are another database's now: never write them back
 
     def check_file(self) -> None:
         """Refuse to write when the database file was deleted, moved away or replaced.
@@ -251,17 +323,16 @@ class Store:
             raise DatabaseGone(f"{self.gone}: nothing stored")
 
     def _check_path(self) -> None:
-        if self.gone is None:
+        if self.gone is None and self._opened is not None:
             try:
-                now = os.stat(self.path)
-            except FileNotFoundError:
-                self.gone = f"database {self.path} was deleted (or moved away) while in use"
+                found = self._opened.problem()
             except OSError as err:  # not known to be gone: refuse this write only
                 raise StorageError(f"database {self.path} cannot be checked: {err.strerror or err}: "
                                    "nothing stored") from err
-            else:
-                if (now.st_dev, now.st_ino) != (self._opened.st_dev, self._opened.st_ino):
-                    self.gone = f"database {self.path} was replaced by another file while in use"
+            if found is not None:
+                self.gone, self._overwritten = found
+                if self._overwritten:
+                    _keep_log_on_close(self.db.conn)
 
     def _release_wal(self) -> None:
         """Move what the WAL holds into the file this store opened, and empty the WAL.
@@ -271,8 +342,8 @@ class Store:
         emptied, it holds nothing to replay; the rows are in the file opened (still
         readable where it was moved to, if it was moved).
         """
-        if self._wal_released:
-            return
+        if self._wal_released or self._overwritten:
+            return  # in place: the log's pages belong to the file opened, not to what is there now
         self._wal_released = True
         try:
             with self._lock:
@@ -283,9 +354,44 @@ class Store:
     # -- plumbing
 
     def close(self) -> None:
-        """Close the connection."""
+        """Close the connection.
+
+        When the file was overwritten in place by another database, the log
+        this store wrote is moved aside (``NAME-wal.orphaned-UTC``) after the
+        close, so that nothing replays it onto the other database's pages.
+        """
         with self._lock:
             self.db.close()
+            if self._overwritten and self._opened is not None and self._opened.wal is not None:
+                log = identity.wal_path(self.path)
+                try:
+                    if identity._same(os.stat(log), self._opened.wal):
+                        stamp = utc_now().replace(":", "")
+                        os.replace(log, log.with_name(f"{log.name}.orphaned-{stamp}"))
+                        self.path.with_name(self.path.name + "-shm").unlink(missing_ok=True)
+                except OSError:
+                    pass  # nothing of ours is there to move
+
+    def integrity_problem(self) -> str | None:
+        """What ``PRAGMA quick_check`` finds wrong with the file, or None when it is sound."""
+        with self._lock:
+            try:
+                rows = [r[0] for r in self.db.conn.execute("PRAGMA quick_check(5)").fetchall()]
+            except sqlite3.DatabaseError as err:
+                return str(err)
+        return None if rows == ["ok"] else "; ".join(str(r) for r in rows)
+
+    def check_integrity(self) -> None:
+        """Refuse a database that fails SQLite's quick check (a fit must never read a damaged file).
+
+        Raises
+        ------
+        StorageError
+        """
+        problem = self.integrity_problem()
+        if problem:
+            raise StorageError(f"database {self.path} fails SQLite's integrity check ({problem[:300]}): "
+                               "restore it from a backup; nothing was fitted")
 
     def __enter__(self) -> Store:
         return self
@@ -333,8 +439,8 @@ class Store:
                 cur = self.db.conn.execute(sql, params)
                 names = [d[0] for d in cur.description]
                 return [dict(zip(names, row)) for row in cur.fetchall()]
-            except sqlite3.Error as err:
-                raise StorageError(f"cannot read database {self.path}: {err}") from err
+            except (sqlite3.Error, UnicodeDecodeError) as err:
+                raise StorageError(f"cannot read database {self.path}: {_damage_words(err)}") from err
 
     # -- sessions
 
@@ -346,17 +452,18 @@ class Store:
         station_json: str | None = None,
         source: Literal["capture", "import"] = "capture",
         started_utc: str | None = None,
+        temperature_c: float | None = None,
     ) -> int:
-        """Record the start of a session and return its id."""
+        """Record the start of a session and return its id (``temperature_c``: at capture, °C)."""
         if source not in ("capture", "import"):
             raise ValueError(f"source must be 'capture' or 'import', not {source!r}")
         with self._write() as conn:
             cur = conn.execute(
-                "INSERT INTO sessions (operator, started_utc, board_serial, firmware, station_json, source)"
-                " VALUES (?, ?, ?, ?, ?, ?)",
-                (operator, started_utc or utc_now(), board_serial, firmware, station_json, source),
+                "INSERT INTO sessions (operator, started_utc, board_serial, firmware, station_json, source,"
+                " temperature_c) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (operator, started_utc or utc_now(), board_serial, firmware, station_json, source, temperature_c),
             )
-            return int(cur.lastrowid)
+            return _rowid(cur)
 
     def end_session(self, session_id: int, ended_utc: str | None = None) -> None:
         """Record the end of a session."""
@@ -386,7 +493,7 @@ class Store:
         if session_id is not None:
             values[POSE_COLUMNS.index("session_id")] = session_id
         cur = conn.execute(_INSERT_POSE, [*values, created_utc])
-        return int(cur.lastrowid)
+        return _rowid(cur)
 
     def add_pose(self, rec: PoseRecord) -> int:
         """Store one pose in its own transaction; it is on disk when this returns.
@@ -416,6 +523,7 @@ class Store:
         station_json: str | None = None,
         source_file: str | None = None,
         source_sha256: str | Callable[[], str] | None = None,
+        temperature_c: float | None = None,
     ) -> tuple[int, list[int]]:
         """Create an ``import`` session holding ``recs``, all in one transaction.
 
@@ -439,7 +547,8 @@ class Store:
         (session_id, pose_ids)
         """
         with self._write() as conn:
-            sid = self.start_session(operator=operator, station_json=station_json, source="import")
+            sid = self.start_session(operator=operator, station_json=station_json, source="import",
+                                     temperature_c=temperature_c)
             now = utc_now()
             ids = [self._insert_pose(conn, r, now, session_id=sid) for r in recs]
             digest = source_sha256() if callable(source_sha256) else source_sha256
@@ -522,8 +631,8 @@ class Store:
         with self._lock:
             try:
                 rows = self.db.conn.execute(sql, params).fetchall()
-            except sqlite3.Error as err:
-                raise StorageError(f"cannot read database {self.path}: {err}") from err
+            except (sqlite3.Error, UnicodeDecodeError) as err:
+                raise StorageError(f"cannot read database {self.path}: {_damage_words(err)}") from err
         import numpy as np
 
         if not rows:
@@ -548,7 +657,7 @@ class Store:
     def add_calibration(
         self,
         report: dict[str, Any],
-        values: Sequence[float],
+        values: Iterable[float],
         pose_ids: Sequence[int],
         *,
         method: str,
@@ -602,17 +711,22 @@ class Store:
                     safe.get("sum_rms_estimated_m"), int(bool(activate)), reason, station_json,
                 ),
             )
-            cid = int(cur.lastrowid)
+            cid = _rowid(cur)
             if activate:
                 self.set_active(cid, reason=reason)
             return cid
 
-    def set_active(self, calibration_id: int, reason: str | None = None) -> None:
-        """Make this calibration the only active one (promotion or rollback)."""
+    def set_active(self, calibration_id: int, reason: str | None = None, actor: str | None = None) -> None:
+        """Make this calibration the only active one (promotion, rollback or release),
+        and write the switch to the audit trail (``activate``, from the calibration
+        active before to this one, by ``actor``)."""
         with self._write() as conn:
             if not conn.execute("SELECT 1 FROM calibrations WHERE id = ?", (calibration_id,)).fetchone():
                 raise InputError(f"no calibration with id {calibration_id}")
+            before = conn.execute("SELECT id FROM calibrations WHERE active = 1").fetchone()
             now = utc_now()
+            self.add_audit("activate", actor=actor, calibration_from=None if before is None else int(before[0]),
+                           calibration_to=calibration_id, reason=reason, utc=now)
             conn.execute("UPDATE calibrations SET active = 0 WHERE active = 1")
             conn.execute(
                 "UPDATE calibrations SET active = 1, activated_utc = ? WHERE id = ?", (now, calibration_id)
@@ -633,6 +747,8 @@ class Store:
             sum_rms_estimated_m=r["sum_rms_estimated_m"], active=bool(r["active"]),
             promoted=bool(r["promoted"]), promoted_reason=r["promoted_reason"],
             activated_utc=r["activated_utc"], station_json=r["station_json"],
+            released_by=r["released_by"], released_utc=r["released_utc"],
+            revoked_by=r["revoked_by"], revoked_utc=r["revoked_utc"],
         )
 
     def calibrations(self) -> list[StoredCalibration]:
@@ -656,6 +772,169 @@ class Store:
         return self._query("SELECT * FROM activations ORDER BY id")
 
 
+    def release(self, calibration_id: int, by: str, reason: str | None = None) -> None:
+        """A person releases this calibration: it is marked released (by whom, when) and
+        becomes the active one; the release and the activation are two audit rows."""
+        if not by or not by.strip():
+            raise ValueError("a release needs the name of the person who releases it")
+        with self._write() as conn:
+            cal = self.calibration(calibration_id)
+            before = self.active_calibration()
+            now = utc_now()
+            conn.execute(
+                "UPDATE calibrations SET released_by = ?, released_utc = ?, revoked_by = NULL, revoked_utc = NULL"
+                " WHERE id = ?", (by, now, cal.id),
+            )
+            self.add_audit("release", actor=by, calibration_from=None if before is None else before.id,
+                           calibration_to=cal.id, reason=reason, utc=now,
+                           detail={"promoted_reason": cal.promoted_reason})
+            self.set_active(cal.id, reason=f"released by {by}" + (f": {reason}" if reason else ""), actor=by)
+
+    def revoke(self, by: str, reason: str, calibration_id: int | None = None) -> int | None:
+        """A person withdraws a calibration from service (default: the active one).
+
+        It is marked revoked (by whom, when).  When it was the active one, the
+        calibration active before it (the latest one activated before it that is
+        not revoked) becomes active again, or none (the nominal arm) when there
+        is no such one.  The revoke, and the activation it causes, are audit rows.
+
+        Returns
+        -------
+        int or None
+            The calibration active now.
+        """
+        if not by or not by.strip():
+            raise ValueError("a revoke needs the name of the person who revokes")
+        with self._write() as conn:
+            if calibration_id is None:
+                active = self.active_calibration()
+                if active is None:
+                    raise InputError("no active calibration to revoke")
+                calibration_id = active.id
+            cal = self.calibration(calibration_id)
+            if cal.revoked_utc is not None:
+                raise InputError(f"calibration {cal.id} was already revoked by {cal.revoked_by} at {cal.revoked_utc}")
+            now = utc_now()
+            conn.execute("UPDATE calibrations SET revoked_by = ?, revoked_utc = ? WHERE id = ?", (by, now, cal.id))
+            back: int | None = None
+            if cal.active:
+                for row in conn.execute(
+                    "SELECT a.calibration_id FROM activations a JOIN calibrations c ON c.id = a.calibration_id"
+                    " WHERE a.calibration_id != ? AND c.revoked_utc IS NULL ORDER BY a.id DESC LIMIT 1",
+                    (cal.id,),
+                ):
+                    back = int(row[0])
+            else:
+                active = self.active_calibration()
+                back = None if active is None else active.id
+            self.add_audit("revoke", actor=by, calibration_from=cal.id, calibration_to=back, reason=reason, utc=now,
+                           detail={"was_active": cal.active})
+            if cal.active:
+                if back is None:
+                    conn.execute("UPDATE calibrations SET active = 0 WHERE id = ?", (cal.id,))
+                    self.add_audit("activate", actor=by, calibration_from=cal.id, calibration_to=None,
+                                   reason=f"calibration {cal.id} revoked: the nominal arm is in use", utc=now)
+                else:
+                    self.set_active(back, reason=f"calibration {cal.id} revoked by {by}: {reason}", actor=by)
+            return back
+
+    # -- certificates
+
+    def certificate_number(self, calibration_id: int | None, verification_sha256: str | None,
+                           simulated: bool) -> StoredCertificate:
+        """The certificate number of this calibration and verification: issued from the
+        station's sequence the first time, the same number every time after."""
+        with self._write() as conn:
+            row = conn.execute(
+                "SELECT * FROM certificates WHERE calibration_id IS ? AND verification_sha256 IS ?"
+                " AND simulated = ? ORDER BY number LIMIT 1",
+                (calibration_id, verification_sha256, int(bool(simulated))),
+            ).fetchone()
+            if row is None:
+                conn.execute(
+                    "INSERT INTO certificates (issued_utc, calibration_id, verification_sha256, simulated)"
+                    " VALUES (?, ?, ?, ?)", (utc_now(), calibration_id, verification_sha256, int(bool(simulated))),
+                )
+                row = conn.execute("SELECT * FROM certificates WHERE number = last_insert_rowid()").fetchone()
+            number, issued, cid, sha, sim = row
+            return StoredCertificate(number=number, issued_utc=issued, calibration_id=cid,
+                                     verification_sha256=sha, simulated=bool(sim))
+
+    # -- the audit trail
+
+    def add_audit(
+        self,
+        action: str,
+        *,
+        actor: str | None = None,
+        calibration_from: int | None = None,
+        calibration_to: int | None = None,
+        pose_id: int | None = None,
+        reason: str | None = None,
+        detail: dict[str, Any] | None = None,
+        utc: str | None = None,
+    ) -> int:
+        """Append a row to the audit trail; returns its id.
+
+        Inside :meth:`transaction` it is part of the change it records (both
+        are stored, or neither).
+
+        Parameters
+        ----------
+        action : str
+            A short lowercase word: ``activate``, ``release``, ``revoke``,
+            ``exclude``, ``include``, ...
+        actor : str, optional
+            Who did it (a person's name, or the job that did it).
+        calibration_from, calibration_to : int, optional
+            The calibration active before and after (or the one concerned).
+        pose_id : int, optional
+            The pose concerned.
+        reason : str, optional
+            Why, in the actor's words.
+        detail : dict, optional
+            Anything else worth keeping (JSON; non-finite floats as null).
+        utc : str, optional
+            When (default: now).
+        """
+        if not action or not action.replace("_", "").isalpha() or not action.islower() or not action.isascii():
+            raise ValueError(f"audit action must be a short lowercase word, not {action!r}")
+        try:
+            detail_json = json.dumps(json_safe(detail or {}), allow_nan=False)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"audit detail is not JSON-able: {err}") from err
+        with self._write() as conn:
+            cur = conn.execute(
+                "INSERT INTO audit (utc, actor, action, calibration_from, calibration_to, pose_id, reason,"
+                " detail_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (utc or utc_now(), actor, action, calibration_from, calibration_to, pose_id, reason, detail_json),
+            )
+            return _rowid(cur)
+
+    def audit(
+        self, action: str | None = None, calibration_id: int | None = None, pose_id: int | None = None
+    ) -> list[StoredAudit]:
+        """The audit trail, oldest first: all of it, or the rows of one action, of one
+        calibration (as ``calibration_from`` or ``calibration_to``) or of one pose."""
+        where: list[str] = []
+        params: list[Any] = []
+        if action is not None:
+            where.append("action = ?")
+            params.append(action)
+        if calibration_id is not None:
+            where.append("(calibration_from = ? OR calibration_to = ?)")
+            params += [calibration_id, calibration_id]
+        if pose_id is not None:
+            where.append("pose_id = ?")
+            params.append(pose_id)
+        sql = "SELECT * FROM audit" + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY id"
+        return [
+            StoredAudit(id=r["id"], utc=r["utc"], actor=r["actor"], action=r["action"],
+                        calibration_from=r["calibration_from"], calibration_to=r["calibration_to"],
+                        pose_id=r["pose_id"], reason=r["reason"], detail=json.loads(r["detail_json"] or "{}"))
+            for r in self._query(sql, params)
+        ]
+
     # -- verifications
 
     def add_verification(self, result: dict[str, Any], calibration_id: int | None, source: str = "verify") -> int:
@@ -673,7 +952,7 @@ class Store:
                 (utc_now(), calibration_id, source, int(safe.get("n_points") or 0),
                  length.get("e_max_mm"), art.get("l_max_mm"), int(bool(safe.get("passed"))), result_json),
             )
-            return int(cur.lastrowid)
+            return _rowid(cur)
 
     @staticmethod
     def _verification_row(r: dict[str, Any]) -> StoredVerification:
