@@ -294,9 +294,13 @@ class SimulatedBoard(BoardApi):
             self._turn(time.monotonic())
             timeout = self._timeout(time.monotonic())
             master = self._pty.master if self._pty is not None else None
-            listening = master is not None and self._engine.listening
-            rfds = [self._wake_r] + ([master] if listening else [])
-            wfds = [master] if master is not None and self._blocked else []
+            rfds = [self._wake_r]
+            wfds: list[int] = []
+            if master is not None:
+                if self._engine.listening:
+                    rfds.append(master)
+                if self._blocked:
+                    wfds.append(master)
         readable, writable, _ = select.select(rfds, wfds, [], timeout)
         if self._wake_r in readable:
             try:

@@ -355,7 +355,9 @@ class BoardEngine:
         self.seq = (self.seq + 1) & 0xFFFF
         frame = sample.encode()
         meta = SentSample(sample.seq, words, True, t_us, flags)
-        if flip:
+        if detail is None:  # no fault drawn
+            pass
+        elif flip:
             frame, meta.intact, meta.fault = corrupt.flip_bit(frame, detail), False, "bit_flip"
         elif drop:
             frame, meta.intact, meta.fault = corrupt.drop_byte(frame, detail), False, "drop_bytes"

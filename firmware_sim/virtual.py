@@ -42,7 +42,8 @@ class VirtualBoard(BoardApi):
 
     def __init__(self, *args: Any, start_s: float = 0.0, window_bytes: int = PTY_WINDOW_BYTES,
                  **kw: Any) -> None:
-        super().__init__(*args, now=float(start_s), **kw)
+        kw["now"] = float(start_s)
+        super().__init__(*args, **kw)
         self.now = float(start_s)
         self._window = int(window_bytes)
         self._to_host = bytearray()   # on the host's side, unread
