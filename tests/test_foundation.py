@@ -162,8 +162,9 @@ MAY_IMPORT = {
     "daq.store": {"calibrate", "basics"},
     "daq.service": {"calibrate", "basics", "daq.board", "daq.enc3", "daq.store"},
     "daq.nightly": {"calibrate", "basics", "daq.store"},
+    "daq.web": {"calibrate", "basics", "daq.store", "daq.service", "daq.nightly"},
     "daq.cli": {"calibrate", "basics", "daq.enc3", "daq.board", "daq.store", "daq.service", "daq.nightly",
-                "firmware_sim"},
+                "daq.web", "firmware_sim"},
     "firmware_sim": {"calibrate", "daq.enc3"},
 }
 
@@ -282,3 +283,10 @@ def test_no_module_imports_itself_through_others():
     assert graph.get("daq.cli.capture_session")  # the graph is read
     cycles = _cycles(graph)
     assert not cycles, "import cycles:\n" + "\n".join(" <-> ".join(c) for c in cycles)
+
+
+def test_only_the_web_command_imports_the_web_console():
+    """daq/web/ is a client of the daemon at the top of the tree: one command module serves it."""
+    importers = {m for m, edges in _import_graph().items() if not (m == "daq.web" or m.startswith("daq.web."))
+                 and any(e == "daq.web" or e.startswith("daq.web.") for e in edges)}
+    assert importers == {"daq.cli.web_cmd"}
