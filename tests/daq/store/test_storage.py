@@ -421,7 +421,7 @@ def test_a_session_keeps_its_temperature(store):
 
 
 def test_copies_of_a_pose_count_once_as_locations(tmp_path):
-    rec = dict(hole="A1", height_mm=0.0, x_m=-0.3, y_m=-0.14, z_m=0.0, elbow="up", count1=1, count2=2, count3=3)
+    rec = {"hole": "A1", "height_mm": 0.0, "x_m": -0.3, "y_m": -0.14, "z_m": 0.0, "elbow": "up", "count1": 1, "count2": 2, "count3": 3}
     with open_store(tmp_path / "a.sqlite") as store:
         ids = store.import_poses([PoseRecord(**rec), PoseRecord(**rec), PoseRecord(**{**rec, "elbow": "down"}),
                                   PoseRecord(**{**rec, "hole": "B1", "x_m": -0.28})])[1]
@@ -431,7 +431,7 @@ def test_copies_of_a_pose_count_once_as_locations(tmp_path):
 
 
 def test_sessions_record_their_probe_and_poses_their_spreads(tmp_path):
-    rec = dict(hole="A1", height_mm=0.0, x_m=-0.3, y_m=-0.14, z_m=0.0, elbow="up", count1=1, count2=2, count3=3)
+    rec = {"hole": "A1", "height_mm": 0.0, "x_m": -0.3, "y_m": -0.14, "z_m": 0.0, "elbow": "up", "count1": 1, "count2": 2, "count3": 3}
     with open_store(tmp_path / "a.sqlite") as store:
         sid, _ = store.import_poses([PoseRecord(**rec, sd1_counts=0.5, sd2_counts=0.0, sd3_counts=1.5,
                                                 spread1_counts=1, spread2_counts=0, spread3_counts=4)],
