@@ -70,7 +70,8 @@ def cmd_import(args: argparse.Namespace) -> int:
             session_id, ids = store.import_poses(
                 records, operator=args.operator,
                 station_json=station.model_dump_json(), source_file=source_file,
-                source_sha256=lambda: poses.sha256,
+                source_sha256=lambda: poses.sha256, probe_id=station.probe.id,
+                probe_length_m=station.probe.nominal_length_m(station.arm),
                 temperature_c=args.temperature_c if args.temperature_c is not None
                 else station.environment.temperature_c,
             )
