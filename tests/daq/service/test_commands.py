@@ -142,3 +142,23 @@ def test_an_unknown_command_gets_the_one_line_error_it_always_got(tmp_path):
                              "error": {"type": "InputError", "message": UNKNOWN, "refused": True}}
             assert after["id"] == 6 and after["ok"] is True  # the connection goes on
             assert served.session_id == sid
+
+
+def test_a_session_takes_the_temperature_given_else_the_configured_one(tmp_path):
+    from calibrate.station import StationConfig
+
+    station = StationConfig.model_validate({"environment": {"temperature_c": 19.5}})
+    svc = StationService(Settings(db=tmp_path / "armcal.sqlite", socket=tmp_path / "run" / "armcal.sock",
+                                  port="/dev/null", station=station))
+    svc.open_database()
+    try:
+        default = ask(svc, cmd="session", operator="ana")
+        assert (default["temperature_c"], default["temperature_warning"]) == (19.5, None)
+        hot = ask(svc, cmd="session", operator="ana", temperature_c=30)
+        assert hot["temperature_warning"] == "30 °C is outside the station's allowed range 18 to 22 °C"
+        with pytest.raises(InputError, match="temperature_c"):
+            ask(svc, cmd="session", operator="ana", temperature_c=float("nan"))
+        with open_store(svc.settings.db) as store:
+            assert [s.temperature_c for s in store.sessions()] == [19.5, 30.0]
+    finally:
+        svc.close()

@@ -18,7 +18,7 @@ import pytest
 from daemon_support import ARMCAL, move_to, running_daemon, settings_for, sim_board
 from support import wait_for
 
-from calibrate.errors import CaptureRefused, TransportError
+from calibrate.errors import CaptureRefused, InputError, TransportError
 from calibrate.station import plate_hole
 from daq.enc3.codec import BootReason, EncoderWord
 from daq.service.daemon import Daemon
@@ -74,6 +74,27 @@ def test_captures_hole_to_hole_are_stored_exactly(tmp_path):
             assert session.firmware == "1.4" and session.ended_utc is not None
             assert json.loads(session.station_json)["plate"]["pitch_m"] == 0.02
     assert not settings.socket.exists()
+
+
+@pytest.mark.timeout(90)
+def test_the_temperature_at_capture_is_stored_with_its_session_and_checked_against_the_range(tmp_path):
+    with sim_board(tmp_path) as board:
+        settings = settings_for(tmp_path, board)
+        with running_daemon(settings, operator="ana"), DaemonClient(settings.socket) as client:
+            _, first = capture_at(board, client, *PLAN[0], temperature_c=20.5)
+            assert (first["temperature_c"], first["temperature_warning"]) == (20.5, None)
+            _, same = capture_at(board, client, *PLAN[1], temperature_c=20.5)
+            assert same["session_id"] == first["session_id"]  # the same room: the same session
+            _, warm = capture_at(board, client, *PLAN[2], temperature_c=23.5)
+            assert warm["session_id"] != first["session_id"]  # another temperature: a session of its own
+            assert warm["temperature_warning"] == "23.5 °C is outside the station's allowed range 18 to 22 °C"
+            with pytest.raises(InputError, match="temperature_c"):
+                client.request("capture", timeout_s=30, hole="B3", height_mm=0.0, temperature_c=293.15)
+        with open_store(settings.db) as store:
+            sessions = {s.id: s for s in store.sessions()}
+            assert sessions[first["session_id"]].temperature_c == 20.5
+            assert sessions[warm["session_id"]].temperature_c == 23.5 and sessions[warm["session_id"]].operator == "ana"
+            assert [p.session_id for p in store.poses()] == [first["session_id"]] * 2 + [warm["session_id"]]
 
 
 @pytest.mark.timeout(90)
