@@ -10,7 +10,7 @@ const WEDGE_IN = 4.2, WEDGE_OUT = 8.6, BORE = 3.2;  // mm, around each hole
 const S = {
   station: null, reading: null, readingAt: 0, board: null, status: null,
   poses: [], plan: null, pending: null, likely: null, heightChoice: "auto",
-  verify: false, operator: null, lastPoseCount: null, holes: new Map(),
+  verify: false, operator: null, lastPoseCount: null, holes: new Map(), drawn: null,
 };
 
 // ------------------------------------------------------------------ helpers
@@ -183,9 +183,19 @@ function suggested() {
   return { hole: r.nearest.hole, height_mm: height, elbow: r.elbow };
 }
 
+function drawnKey(r) {
+  return JSON.stringify([r.tip_mm, r.u_mm, r.nearest, r.elbow, r.valid, r.model, r.warnings, S.heightChoice]);
+}
+
 function onReading(r) {
+  const wasStale = !S.reading || Date.now() - S.readingAt > STALE_MS;
   S.reading = r;
   S.readingAt = Date.now();
+  if (S.pending) showSettle(r);
+  // an arm at rest sends the same reading again and again: draw only what changed
+  const key = drawnKey(r);
+  if (key === S.drawn && !wasStale) return;
+  S.drawn = key;
   const tip = $("tip");
   if (r.tip_mm) {
     const [x, y, z] = r.tip_mm;
@@ -207,7 +217,6 @@ function onReading(r) {
     $("tip-xyz").textContent = "–";
     $("tip-more").textContent = bad.length ? `no tip: ${bad.join(", ")}` : "no tip";
   }
-  if (S.pending) showSettle(r); else $("settle").firstElementChild.style.width = "0";
   refreshTag();
 }
 

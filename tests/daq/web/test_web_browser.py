@@ -1,8 +1,8 @@
 """The console in a real browser (Debian's chromium through Playwright) on the simulated board.
 
-One board, daemon, console and browser for the whole file; each test opens
-its own page.  Waits are on the page's own state (selectors, attributes),
-never on sleeps.
+One board, daemon, console, browser and page for the whole file (the tests
+follow one operator through a session, in order).  Waits are on the page's
+own state (selectors, attributes), never on sleeps.
 """
 
 from __future__ import annotations
@@ -18,9 +18,9 @@ from firmware_sim.faults import Fault
 WAIT_MS = 20_000
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def page(station, browser):
-    """A page of the console, opened through the printed URL; fails the test on any console error."""
+    """A page of the console, opened through the printed URL; fails on any console error."""
     context = browser.new_context(viewport={"width": 1280, "height": 800})
     pg = context.new_page()
     errors: list[str] = []
@@ -44,13 +44,6 @@ def poses(station) -> list:
 def rest(station, hole: str, height_mm: float, elbow: str = "up") -> None:
     station.board.set_motion(None)
     station.board.set_pose(hole=hole, height_mm=height_mm, elbow=elbow)
-
-
-def as_operator(page, name: str) -> None:
-    """This browser has been asked who captures (the page asks once per browser)."""
-    page.evaluate(f"localStorage.setItem('armcal.operator', {name!r})")
-    page.reload()
-    page.wait_for_selector('[data-testid="tip"][visibility="visible"]', timeout=WAIT_MS)
 
 
 def tip_xy(page) -> tuple[float, float]:
@@ -99,15 +92,15 @@ def test_a_capture_from_the_page_is_stored_and_drawn(station, page):
     row = page.locator(f'[data-testid="poses-table"] tr[data-pose="{new.id}"]')
     row.wait_for(timeout=WAIT_MS)
     assert "ana <b>lab</b>" in row.text_content() and row.locator("b").count() == 0
+    page.click('[data-testid="tab-station"]')
 
 
 @pytest.mark.timeout(180)
 def test_a_wrong_hole_is_refused_in_the_daemons_words_and_nothing_is_stored(station, page):
-    as_operator(page, "ben")
     rest(station, "E4", 80)
     page.wait_for_selector('[data-testid="tag"][data-tag="E4 80 up"]', timeout=WAIT_MS)
     before = len(poses(station))
-    page.refusals = 1
+    page.refusals += 1
     page.click('[data-hole="J15"]')  # the tip rests in E4
     page.wait_for_selector('[data-testid="message"][data-kind="refused"]', timeout=WAIT_MS)
     text = page.locator('[data-testid="message"]').text_content()
@@ -122,7 +115,6 @@ def test_a_wrong_hole_is_refused_in_the_daemons_words_and_nothing_is_stored(stat
 
 @pytest.mark.timeout(180)
 def test_cancel_during_settling_stores_nothing(station, page):
-    as_operator(page, "ben")
     rest(station, "F6", 40)
     page.wait_for_selector('[data-testid="tag"][data-tag="F6 40 up"]', timeout=WAIT_MS)
     base = np.array(station.board.angles_deg)
@@ -134,7 +126,7 @@ def test_cancel_during_settling_stores_nothing(station, page):
         page.click('[data-testid="capture"]')
         page.wait_for_selector('[data-testid="message"][data-kind="busy"]', timeout=WAIT_MS)
         assert page.locator('[data-testid="cancel"]').is_enabled()
-        page.refusals = 1  # a cancelled capture is answered as a refusal
+        page.refusals += 1  # a cancelled capture is answered as a refusal
         page.click('[data-testid="cancel"]')
         page.wait_for_selector('[data-testid="message"][data-kind="cancelled"]', timeout=WAIT_MS)
         assert page.locator('[data-testid="message"]').text_content() == "cancelled: nothing stored"
