@@ -1,11 +1,14 @@
 """``armcal demo`` end to end, as a user runs it: a subprocess with nothing configured."""
 
+import json
 import os
 import re
 import signal
 import subprocess
 import sys
 import time
+import urllib.error
+import urllib.request
 from pathlib import Path
 
 import pytest
@@ -104,12 +107,30 @@ def test_demo_runs_the_whole_job_and_cleans_up(tmp_path):
     station_cfg.write_text("[station.plate]\norigin_x_m = -0.32\n")
     env["ARMCAL_CONFIG"] = str(station_cfg)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "daq", "demo", "--quick", "--seed", "3", "--out", str(out)],
+        [sys.executable, "-m", "daq", "demo", "--quick", "--seed", "3", "--out", str(out), "--web"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path,
         start_new_session=True,
     )
     try:
-        stdout, stderr = proc.communicate(timeout=200)
+        # --web: once the report is written the station stays open behind the console, until Ctrl-C
+        before = []
+        for line in proc.stdout:
+            before.append(line)
+            if line.startswith("console: "):
+                break
+        url = before[-1].removeprefix("console: ").strip()
+        assert url.startswith("http://127.0.0.1:") and "/?token=" in url, "".join(before)
+        base = url.split("/?token=")[0]
+        with pytest.raises(urllib.error.HTTPError) as no_token:
+            urllib.request.urlopen(base + "/api/station", timeout=30)
+        assert no_token.value.code == 401
+        token = url.split("/?token=")[1]
+        req = urllib.request.Request(base + "/api/poses", headers={"x-armcal-token": token})
+        with urllib.request.urlopen(req, timeout=30) as resp:
+            assert json.loads(resp.read())["count"] == 24 + 26  # the demo's station, as it was left
+        os.killpg(proc.pid, signal.SIGINT)
+        rest, stderr = proc.communicate(timeout=60)
+        stdout = "".join(before) + rest
     finally:
         _stop_demo(proc)
     assert proc.returncode == 0, stderr + stdout

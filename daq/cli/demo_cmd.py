@@ -201,9 +201,40 @@ def format_verification_table(nominal: dict, calibrated: dict) -> str:
     return "\n".join(lines)
 
 
+def _open_console(tmp: Path, db: Path, sock: Path, ctl: Path, stream: TextIO) -> None:
+    """``armcal web`` on the demo's station until Ctrl-C (or SIGTERM); prints its URL."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ARMCAL_")}
+    env["PYTHONUNBUFFERED"] = "1"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _DIE_WITH_PARENT, str(os.getpid()), "-m", "daq", "web", "--config",
+         str(tmp / "armcal.toml"), "--socket", str(sock), "--db", str(db), "--port", "0"],
+        stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=None, env=env, text=True)
+    try:
+        assert proc.stdout is not None
+        url = proc.stdout.readline().strip()
+        if not url.startswith("http"):
+            raise TransportError(f"the web console did not start (exit {proc.wait(timeout=10)})")
+        _say(stream)
+        _say(stream, f"console: {url}")
+        _say(stream, f"  the station stays open: move the simulated arm with "
+                     f"'armcal sim-ctl --control {ctl} pose C7 40 up'; Ctrl-C stops everything")
+        try:
+            proc.wait()
+        except KeyboardInterrupt:
+            _say(stream)
+    finally:
+        _stop_daemon(proc)
+        if proc.stdout is not None:
+            proc.stdout.close()
+
+
 def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = False,
-             stream: TextIO | None = None) -> int:
-    """Run the demo; returns the exit code (that of the nightly calibration)."""
+             stream: TextIO | None = None, web: bool = False) -> int:
+    """Run the demo; returns the exit code (that of the nightly calibration).
+
+    ``web``: once the report is written, keep the station (board, daemon,
+    database) open with the web console in front of it until interrupted.
+    """
     from calibrate.simulate import capture_plan
     from daq.cli.nightly_cmds import format_comparison as format_method_comparison
     from daq.nightly.compare import compare_methods
@@ -280,6 +311,8 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
             files = build_report(store, cal, settings, out, fitted={r["method"]: r["history"] for r in rows})
         _say(stream)
         _say(stream, f"report: {files[0]}")
+        if web:
+            _open_console(tmp, db, sock, ctl, stream)
     finally:
         code = _stop_daemon(proc) if proc is not None else None
         board.stop()
@@ -302,7 +335,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     handled = (signal.SIGTERM, signal.SIGHUP) if in_main else ()
     previous = [signal.signal(sig, stop) for sig in handled]
     try:
-        return run_demo(args.out, args.seed, args.quick)
+        return run_demo(args.out, args.seed, args.quick, web=args.web)
     finally:
         for sig, handler in zip(handled, previous):
             signal.signal(sig, handler)
@@ -319,4 +352,7 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"report directory (default ./{DEFAULT_OUT})")
     p.add_argument("--seed", type=int_arg, default=0, metavar="N", help="seed of the simulated arm (default 0)")
     p.add_argument("--quick", action="store_true", help=f"{QUICK_POSES} poses instead of {POSES}")
+    p.add_argument("--web", action="store_true",
+                   help="afterwards keep the station open with the web console (armcal web) and print its "
+                        "URL; Ctrl-C stops everything")
     p.set_defaults(func=cmd_demo)
