@@ -1,7 +1,7 @@
 #!/bin/sh
 # Install the armcal systemd units (daemon, nightly recalibration + timer).
 #
-#   contrib/install.sh [--user] [--port PORT] [--run-as USER] [--armcal CMD] [--destdir DIR] [--dry-run] [--no-enable]
+#   contrib/install.sh [--user] [--port PORT] [--run-as USER] [--web] [--armcal CMD] [--destdir DIR] [--dry-run] [--no-enable]
 #
 # System-wide (default, run with sudo): units go to /etc/systemd/system, the
 # services run as --run-as USER (default: $SUDO_USER, else "armcal"; the user
@@ -14,6 +14,8 @@
 # Operators join the armcal group: sudo usermod -aG armcal NAME (then log in again).
 #
 # --port PORT    the board (best a /dev/serial/by-id/ path; `armcal ports` lists them)
+# --web          also the web console (armcal-web.service, 127.0.0.1:8470); its URL
+#                with the token is in /run/armcal-web/url ($XDG_RUNTIME_DIR/armcal-web/url)
 # Per user (--user, no root needed): units go to ~/.config/systemd/user
 # (or $XDG_CONFIG_HOME/systemd/user), the database and socket are armcal's
 # defaults in your home and runtime directory. For the timer to fire while
@@ -35,11 +37,12 @@ mode=system
 destdir=
 dry=0
 enable=1
+web=0
 run_as=${SUDO_USER:-armcal}
 armcal=
 
 port=
-usage() { sed -n '2,31p' "$0" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,32p' "$0" | sed 's/^# \{0,1\}//'; }
 
 while [ $# -gt 0 ]; do
     case "$1" in
@@ -54,6 +57,7 @@ while [ $# -gt 0 ]; do
         --armcal) [ $# -ge 2 ] || { echo "install.sh: --armcal needs a command" >&2; exit 2; }
                   armcal=$2; shift ;;
         --dry-run) dry=1 ;;
+        --web) web=1 ;;
         --no-enable) enable=0 ;;
         -h|--help) usage; exit 0 ;;
         *) echo "install.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
@@ -113,7 +117,9 @@ if [ "$dry" = 1 ]; then
 else
     mkdir -p "$target"
 fi
-for unit in armcal.service armcal-nightly.service armcal-nightly.timer; do
+units="armcal.service armcal-nightly.service armcal-nightly.timer"
+[ "$web" = 0 ] || units="$units armcal-web.service"
+for unit in $units; do
     if [ "$dry" = 1 ]; then
         echo "would write $target/$unit"
     else
@@ -198,6 +204,7 @@ if [ "$enable" = 1 ]; then
     run $systemctl daemon-reload
     run $systemctl enable --now armcal.service
     run $systemctl enable --now armcal-nightly.timer
+    [ "$web" = 0 ] || run $systemctl enable --now armcal-web.service
     if [ "$mode" = user ]; then journal="journalctl --user-unit"; else journal="journalctl -u"; fi
     echo "check with: $systemctl list-timers armcal-nightly.timer; $journal armcal-nightly"
 else

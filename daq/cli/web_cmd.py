@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from daq.numbers import int_arg
 from daq.settings import DB_HELP, load_settings
@@ -24,6 +25,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--listen", metavar="ADDRESS", default=DEFAULT_HOST,
                    help=f"address to listen on (default {DEFAULT_HOST}, this machine only); another address "
                         "opens the console to the network, and the command says so")
+    p.add_argument("--url-file", metavar="PATH", type=Path,
+                   help="also write the URL (with its token) to PATH, mode 0640, removed at exit (for a "
+                        "service: contrib/systemd/armcal-web.service)")
     p.set_defaults(func=cmd_web)
 
 
@@ -31,4 +35,4 @@ def cmd_web(args: argparse.Namespace) -> int:
     from daq.web.server import serve
 
     settings = load_settings(args.config, db=args.db, socket=args.socket)
-    return serve(settings, host=args.listen, port=args.port)
+    return serve(settings, host=args.listen, port=args.port, url_file=args.url_file)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import ipaddress
 import socket
 import sys
+from pathlib import Path
 from typing import TextIO
 
 from calibrate.errors import InputError, TransportError
@@ -68,11 +69,25 @@ def url_of(host: str, sock: socket.socket, token: str) -> str:
     return f"http://{shown}:{port}/?token={token}"
 
 
+def write_url(path: Path, url: str, settings: Settings) -> None:
+    """The URL with its token in ``path`` (mode 0640: the owner and its group), for a service."""
+    from daq.store.files import write_atomic
+
+    try:
+        path.parent.mkdir(mode=0o750, parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(f"cannot create the folder of {path}: {err.strerror}") from err
+    write_atomic(path, url + "\n", mode=0o640, protect=[settings.db])
+
+
 def serve(settings: Settings, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
-          out: TextIO | None = None, err: TextIO | None = None, token: str | None = None) -> int:
+          out: TextIO | None = None, err: TextIO | None = None, token: str | None = None,
+          url_file: Path | None = None) -> int:
     """Run the console until SIGINT or SIGTERM; returns the exit code.
 
-    The first line written to ``out`` is the URL with the token.
+    The first line written to ``out`` is the URL with the token; ``url_file``
+    also gets it (and is removed at the end), so a service's operators can
+    open the console without reading the journal.
     """
     import uvicorn
 
@@ -84,7 +99,10 @@ def serve(settings: Settings, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT
     sock = bind(host, port)
     try:
         app = make_app(settings, token)
-        print(url_of(host, sock, token), file=out, flush=True)
+        url = url_of(host, sock, token)
+        if url_file is not None:
+            write_url(url_file, url, settings)
+        print(url, file=out, flush=True)
         if not is_loopback(host):
             print(f"armcal web: listening on {host}, not only on this machine: anyone who can reach "
                   f"port {sock.getsockname()[1]} and has the token can capture", file=err, flush=True)
@@ -93,4 +111,6 @@ def serve(settings: Settings, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT
         uvicorn.Server(config).run(sockets=[sock])
     finally:
         sock.close()
+        if url_file is not None:
+            url_file.unlink(missing_ok=True)
     return 0
