@@ -424,7 +424,7 @@ async function refreshLab() {
   }
   if (poses.ok) {
     const rows = poses.body.poses.slice().reverse().map((p) => el("tr", { class: p.excluded ? "excluded" : "", "data-pose": p.id },
-      el("td", {}, p.id), el("td", {}, (p.created_utc || "").slice(0, 19).replace("T", " ")), el("td", {}, p.session_id ?? "–"),
+      el("td", {}, p.id), el("td", {}, (p.created_utc || "").slice(5, 19).replace("T", " ")), el("td", {}, p.session_id ?? "–"),
       el("td", {}, p.operator || "–"), el("td", {}, p.hole || "–"), el("td", {}, p.height_mm ?? "–"), el("td", {}, p.elbow || "–"),
       el("td", {}, p.purpose), el("td", {}, p.forced ? "forced" : p.status || ""),
       el("td", {}, p.excluded ? `excluded: ${p.excluded_reason || ""}` : "")));
@@ -441,16 +441,22 @@ async function refreshLab() {
         el("td", {}, c.holdout_sum_rms_m === null ? "–" : fmt(c.holdout_sum_rms_m * 1000, 3)),
         el("td", {}, v ? fmt(v.e_max_mm, 2) : "–"), el("td", {}, v ? fmt(v.l_max_mm, 2) : "–"),
         el("td", { class: v ? (v.passed ? "pass" : "fail") : "" }, v ? (v.passed ? "passed" : "failed") : "not verified"),
-        el("td", {}, link));
+        el("td", {}, link), el("td", { class: "small" }, c.promotion_reason || ""));
     });
     $("cals-table").tBodies[0].replaceChildren(...rows);
   }
   if (trend.ok) drawTrend(trend.body);
 }
 
+function niceStep(raw) {
+  const p = Math.pow(10, Math.floor(Math.log10(raw)));
+  for (const m of [1, 2, 2.5, 5, 10]) if (m * p >= raw) return m * p;
+  return 10 * p;
+}
+
 function drawTrend(t) {
   const svg = $("trend");
-  const W = svg.clientWidth || 500, H = svg.clientHeight || 220, L = 44, R = 10, T = 12, B = 40;
+  const W = svg.clientWidth || 500, H = svg.clientHeight || 220, L = 44, R = 10, T = 20, B = 40;
   svg.setAttribute("viewBox", `0 0 ${W} ${H}`);
   svg.replaceChildren();
   const series = [
@@ -468,17 +474,19 @@ function drawTrend(t) {
   const times = all.map((p) => Date.parse(p[0]));
   let t0 = Math.min(...times), t1 = Math.max(...times);
   if (t1 - t0 < 1000) { t0 -= 60000; t1 += 60000; }
-  const ymax = Math.max(...all.map((p) => p[1])) * 1.1 || 1;
+  const top = Math.max(...all.map((p) => p[1])) || 1;
+  const step = niceStep(top / 4);
+  const ymax = Math.ceil((top * 1.05) / step) * step;
   const X = (tm) => L + ((Date.parse(tm) - t0) / (t1 - t0)) * (W - L - R);
   const Y = (v) => T + (1 - v / ymax) * (H - T - B);
-  for (let i = 0; i <= 4; i++) {
-    const v = (ymax * i) / 4, y = Y(v);
+  for (let v = 0; v <= ymax + step / 2; v += step) {
+    const y = Y(v);
     svg.append(sv("line", { class: "grid", x1: L, x2: W - R, y1: y, y2: y }));
     const tx = sv("text", { class: "axis", x: L - 4, y: y + 4, "text-anchor": "end" });
-    tx.textContent = v.toFixed(v < 10 ? 2 : 1);
+    tx.textContent = step < 0.1 ? v.toFixed(2) : step < 1 ? v.toFixed(1) : v.toFixed(0);
     svg.append(tx);
   }
-  const mm = sv("text", { class: "axis", x: 4, y: T + 4 });
+  const mm = sv("text", { class: "axis", x: L - 4, y: 10, "text-anchor": "end" });
   mm.textContent = "mm";
   svg.append(mm);
   for (const [tm, anchor] of [[t0, "start"], [t1, "end"]]) {
@@ -495,7 +503,7 @@ function drawTrend(t) {
     const tx = sv("text", { class: "axis", x: lx + 14, y: H - 5 });
     tx.textContent = s.name;
     svg.append(tx);
-    lx += 120;
+    lx += 110;
   }
 }
 

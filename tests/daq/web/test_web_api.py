@@ -21,13 +21,14 @@ class NoRedirect(urllib.request.HTTPRedirectHandler):
 OPENER = urllib.request.build_opener(NoRedirect)
 
 
-def call(url: str, method: str = "GET", body: object = None, headers: dict | None = None) -> tuple[int, dict, bytes]:
+def call(url: str, method: str = "GET", body: object = None, headers: dict | None = None,
+         timeout_s: float = 30.0) -> tuple[int, dict, bytes]:
     data = None if body is None else json.dumps(body).encode()
     req = urllib.request.Request(url, data=data, method=method, headers=headers or {})
     if data is not None:
         req.add_header("content-type", "application/json")
     try:
-        resp: HTTPResponse = OPENER.open(req, timeout=30)
+        resp: HTTPResponse = OPENER.open(req, timeout=timeout_s)
     except urllib.error.HTTPError as err:
         return err.code, dict(err.headers), err.read()
     with resp:

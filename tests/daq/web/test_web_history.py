@@ -1,0 +1,128 @@
+"""The lab's view over HTTP: poses, calibrations, verifications, the trend, the certificate; no daemon needed."""
+
+from __future__ import annotations
+
+import http.client
+import json
+
+import numpy as np
+import pytest
+from test_web_api import call
+from web_support import first_line, start_web, stop
+
+from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
+from calibrate.station import StationConfig
+from daq.nightly.run import calibrate_and_promote
+from daq.service.capture import verification_plan
+from daq.settings import Settings
+from daq.store.storage import PoseRecord, open_store
+
+STATION = StationConfig()
+
+
+def _records(true, plan, seed, purpose="calibration"):
+    counts, targets = simulate_poses(true, STATION, plan, np.random.default_rng(seed))
+    return [PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2], count1=int(c[0]),
+                       count2=int(c[1]), count3=int(c[2]), purpose=purpose)
+            for (h, z, e), c, t in zip(plan, counts, targets)]
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    """A station database with poses, verification poses and one calibration; the console, no daemon."""
+    tmp = tmp_path_factory.mktemp("lab")
+    db = tmp / "armcal.sqlite"
+    true = perturbed_arm(STATION, np.random.default_rng(4))
+    with open_store(db) as store:
+        store.import_poses(_records(true, capture_plan(STATION, 24, np.random.default_rng(1)), 1),
+                           operator="kim <i>x</i>")
+        vplan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(STATION)]
+        store.import_poses(_records(true, vplan, 2, purpose="verification"), operator="kim")
+        cid = calibrate_and_promote(store, STATION).calibration_id
+        store.exclude_pose(store.poses()[0].id, "tip slipped")
+    settings = Settings(db=db, socket=tmp / "no-daemon.sock")
+    proc = start_web(settings, "--port", "0")
+    try:
+        url = first_line(proc, 60.0)
+        base, token = url.split("/?token=")
+        yield base, {"x-armcal-token": token}, cid, len(vplan)
+    finally:
+        stop(proc)
+
+
+def get(lab, path, timeout_s: float = 30.0):
+    base, headers, *_ = lab
+    status, hdrs, body = call(base + path, headers=headers, timeout_s=timeout_s)
+    return status, hdrs, body
+
+
+@pytest.mark.timeout(180)
+def test_poses_filtered_by_purpose_and_exclusion(lab):
+    _, _, _, n_verification = lab
+    everything = json.loads(get(lab, "/api/poses")[2])
+    assert everything["count"] == 24 + n_verification
+    ver = json.loads(get(lab, "/api/poses?purpose=verification")[2])
+    assert ver["count"] == n_verification and {p["purpose"] for p in ver["poses"]} == {"verification"}
+    only = json.loads(get(lab, "/api/poses?excluded=only")[2])["poses"]
+    assert [p["excluded_reason"] for p in only] == ["tip slipped"]
+    assert json.loads(get(lab, "/api/poses?excluded=no&purpose=calibration")[2])["count"] == 23
+    first = everything["poses"][0]
+    assert first["operator"] == "kim <i>x</i>" and first["source"] == "import"  # data, as stored
+    sessions = json.loads(get(lab, "/api/sessions")[2])["sessions"]
+    one = json.loads(get(lab, f"/api/poses?session={sessions[1]['id']}")[2])
+    assert one["count"] == n_verification
+    for bad in ("purpose=fit", "excluded=maybe", "session=%D9%A3"):
+        assert get(lab, f"/api/poses?{bad}")[0] == 400
+
+
+@pytest.mark.timeout(180)
+def test_calibrations_with_their_verification_and_the_trend(lab):
+    _, _, cid, _ = lab
+    cals = json.loads(get(lab, "/api/calibrations")[2])
+    (row,) = cals["calibrations"]
+    assert row["id"] == cid and row["active"] and row["holdout_sum_rms_m"] > 0
+    v = row["last_verification"]
+    assert v is not None and v["e_max_mm"] > 0 and v["l_max_mm"] > 0 and isinstance(v["passed"], bool)
+    trend = json.loads(get(lab, "/api/trend")[2])
+    assert [c["id"] for c in trend["calibrations"]] == [cid]
+    assert trend["calibrations"][0]["holdout_sum_rms_mm"] == pytest.approx(row["holdout_sum_rms_m"] * 1000)
+    assert any(t["calibration_id"] == cid and t["e_max_mm"] == v["e_max_mm"] for t in trend["verifications"])
+
+
+@pytest.mark.timeout(300)
+def test_the_certificate_of_a_calibration_is_one_printable_page(lab):
+    _, _, cid, _ = lab
+    status, headers, body = get(lab, f"/certificate/{cid}", timeout_s=240.0)  # made when first asked
+    page = body.decode()
+    assert status == 200 and headers["content-type"].startswith("text/html")
+    assert "default-src 'none'" in headers["content-security-policy"]  # no script runs on it
+    assert "<script" not in page and "@media print" in page and "data:image/png;base64," in page
+    assert "Verification" in page or "verification" in page
+    status, _, body = get(lab, "/certificate/999")
+    assert status == 404 and "no calibration" in json.loads(body)["error"]["message"]
+    assert get(lab, "/certificate/x")[0] == 400
+
+
+@pytest.mark.timeout(120)
+def test_without_the_daemon_the_console_says_so(lab):
+    status, _, body = get(lab, "/api/status")
+    err = json.loads(body)["error"]
+    assert status == 503 and err["type"] == "DaemonNotRunning" and "no-daemon.sock" in err["message"]
+    base, headers, *_ = lab
+    host, port = base.removeprefix("http://").rsplit(":", 1)
+    conn = http.client.HTTPConnection(host, int(port), timeout=30)
+    try:
+        conn.request("GET", "/api/events", headers=headers)
+        resp = conn.getresponse()
+        assert resp.status == 200 and resp.getheader("content-type").startswith("text/event-stream")
+        event = None
+        while True:
+            line = resp.fp.readline().decode().rstrip("\n")
+            if line.startswith("event: "):
+                event = line[7:]
+            elif line.startswith("data: ") and event == "board":
+                board = json.loads(line[6:])
+                break
+        assert board["state"] == "no-daemon" and "daemon not reachable" in board["text"]
+    finally:
+        conn.close()
