@@ -116,9 +116,10 @@ BoardEventSink = Callable[[str, dict[str, Any]], None]
 """Called with each board event (kind, detail), after the service has counted and logged it."""
 
 
-def readiness_fields(n_poses: int) -> dict[str, Any]:
-    """``calibration_possible`` and ``calibration_reason``: the one rule's answer."""
-    r = calibration_readiness(n_poses)
+def readiness_fields(n_poses: int, n_locations: int | None = None) -> dict[str, Any]:
+    """``calibration_possible`` and ``calibration_reason``: the one rule's answer (copies of a
+    pose at one location count once)."""
+    r = calibration_readiness(n_poses, n_locations)
     return {"calibration_possible": r.ok, "calibration_reason": r.reason}
 
 
@@ -337,7 +338,8 @@ class StationService:
         info = self.board_info()
         new_id = store.start_session(
             operator=operator, board_serial=info.get("serial"), firmware=info.get("firmware"),
-            station_json=self.station.model_dump_json(),
+            station_json=self.station.model_dump_json(), probe_id=self.station.probe.id,
+            probe_length_m=self.station.probe.nominal_length_m(self.station.arm),
         )
         old_id, self.session_id, self.session_operator = self.session_id, new_id, operator
         log.info("session %s started operator=%s", new_id, operator)
@@ -528,6 +530,9 @@ class StationService:
                 status="forced: " + "; ".join(forced) if forced else "ok",
                 t_us=stable.t_us, host_utc=stable.host_utc, host_monotonic_s=stable.host_monotonic_s,
                 window_n=stable.window_n, window_spread_counts=stable.spread_counts,
+                spread1_counts=stable.joint_spreads_counts[0], spread2_counts=stable.joint_spreads_counts[1],
+                spread3_counts=stable.joint_spreads_counts[2], sd1_counts=stable.joint_sd_counts[0],
+                sd2_counts=stable.joint_sd_counts[1], sd3_counts=stable.joint_sd_counts[2],
                 forced=bool(forced), note=req.note, purpose=req.purpose,
             )
             pid = store.add_pose(rec)  # committed before the reply says stored
@@ -539,7 +544,7 @@ class StationService:
             "pose": pose.model_dump(), "predicted_tip_m": list(check.tip_m),
             "distance_mm": round(check.distance_m * 1e3, 3), "model": model, "likely": likely,
             "session_id": self.session_id, "session_poses": n_session, "pose_count": total,
-            **readiness_fields(total), "purpose": req.purpose,
+            **readiness_fields(total, store.location_count()), "purpose": req.purpose,
             "verification_count": store.pose_count(purpose="verification"),
         }
 
@@ -578,16 +583,26 @@ class StationService:
         total = store.pose_count()
         return {"session_id": sid, "operator": store.session(sid).operator, "poses": rows,
                 "session_poses": sum(not p.excluded for p in poses), "pose_count": total,
-                **readiness_fields(total)}
+                **readiness_fields(total, store.location_count())}
 
     def next_poses(self, req: NextRequest) -> dict[str, Any]:
         """The poses to take next, planned from every pose of the station and its model."""
         plan, model = plan_for_store(self._db(), self.station, n=req.n)
         return plan_dict(plan, model)
 
+    def _weak_locations(self) -> list[tuple[str, float]]:
+        """Where the active calibration predicts its length error largest (none without one)."""
+        from calibrate.worst_case import weak_locations
+
+        cal = self._db().active_calibration()
+        cov = None if cal is None else cal.covariance
+        if cal is None or cov is None:
+            return []
+        return weak_locations(np.asarray(cal.values, float), cov, self.station)
+
     def plan(self, req: PlanRequest) -> dict[str, Any]:
         """The verification plan, and which of its poses this session has not taken yet."""
-        plan = capture.verification_plan(self.station)
+        plan = capture.verification_plan(self.station, self._weak_locations())
         left = capture.plan_remaining(plan, self._taken(self._session_of(req), purpose="verification"))
         row = lambda s: {"hole": s.hole, "height_mm": s.height_mm, "elbow": s.elbow, "why": s.why}  # noqa: E731
         return {"plan": [row(s) for s in plan], "remaining": [row(s) for s in left]}
@@ -640,7 +655,7 @@ class StationService:
                 "last_reading_age_s": round(time.monotonic() - last.host_monotonic_s, 3) if last else None,
             },
             "poses": {"stored": total, "session": len(self._taken()),
-                      **readiness_fields(total)},
+                      **readiness_fields(total, store.location_count())},
             "calibration": None if cal is None else {
                 "id": cal.id, "created_utc": cal.created_utc, "method": cal.method, "param_set": cal.param_set,
                 "n_poses": cal.n_poses, "holdout_sum_rms_m": cal.holdout_sum_rms_m,
