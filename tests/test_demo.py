@@ -182,6 +182,18 @@ def test_demo_runs_the_whole_job_and_cleans_up(tmp_path):
     assert (out / "index.html").read_text(encoding="utf-8").startswith("<!DOCTYPE html>")
     for name in PLOT_FILES:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # as a certificate of a simulated station: marked SIMULATED, the auditor's sections first
+    assert "(certificate No. 000001, marked SIMULATED)" in stdout
+    page = (out / "index.html").read_text(encoding="utf-8")
+    text = re.sub(r"\s+", " ", re.sub(r"<[^>]+>", " ", page))
+    assert "SIMULATED: these data come from a simulated board or the demo" in text
+    assert '"SIMULATED: not a calibration of a real arm"' in page  # in the margin of every printed page
+    heads = re.findall(r"<h2>([^<:]+)", page)
+    assert heads[:8] == ["Environment", "Maximum permissible errors", "Results", "Test uncertainty", "Decision rule",
+                         "Deviations from ISO 10360-12", "Approval", "Calibration model and fit details"]
+    assert "laboratory armcal demo (simulated station)" in text and "serial SIM-ARM-seed-3" in text
+    assert "20 °C within range" in text and "expanded uncertainty U (k = 2) U_E = " in text
+    assert "NOT RELEASED by a person: made active by the promotion rules" in text
 
     # and everything was shut down and removed
     daemon_pid = int(re.search(r"pid (\d+)\)", stdout).group(1))
