@@ -10,22 +10,59 @@ Search space
 ``x = x0 + V S^-1 u`` where ``J0 = U S V^T`` is the scaled Jacobian at the
 start (nominal): a unit step along any axis moves the residual by about
 1 mm, so the cost is close to isotropic and the swarms' fixed coefficients
-work on every parameter alike.  The box is ``|u_i| <= |r0|`` (the nominal
-residual norm, mm), which contains every point the linearised model rates
-better than nominal; a point outside ``bounds`` (deg, mm) is penalised
-(clipping it would leave flat plateaus that trap the swarm).  ``space="physical"`` searches directly in ``bounds``.
+work on every parameter alike.  The box is ``|u_i| <= 2 |r0|`` (``r0`` the
+nominal residuals), which contains every point the linearised model rates
+better than nominal: ``|r0 + U u| <= |r0|`` is the ball ``|u + c| <= |c|``,
+``c = U^T r0``, whose coordinates reach ``2 |c|``.  (A box of ``|r0|`` cut
+that ball: with the optimum near its face, a swarm could stall on the face,
+every particle's velocity zeroed there.)  A point outside ``bounds`` (deg,
+mm) is penalised (clipping it would leave flat plateaus that trap the
+swarm).  ``space="physical"`` searches directly in ``bounds``.
 Particle 0 starts at nominal, as in the paper.
+
+Stopping rule
+-------------
+Every method runs its schedule (the paper's iteration count and the
+coefficients that change over it) and checks, whenever its best point has
+improved and the evaluations since the last check are at least
+:data:`CHECK_RATIO` times a check's cost, the optimality gap of its best point
+(:func:`calibrate.solver_base.optimality_gap`, the convergence test's own
+figure): below :data:`STOP_GAP` it stops, early or not.  A run whose
+schedule ends above it goes on at the schedule's final coefficients, up to
+:data:`BUDGET_FACTOR` times its iterations.  The gap only decides when to
+stop: no step is taken along it (no polish).
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from calibrate.problem import Problem
-from calibrate.solver_base import Callback, SolverResult, finish_result
+from calibrate.solver_base import (
+    CONVERGENCE_TOL,
+    Callback,
+    SolverResult,
+    finish_result,
+    optimality_gap,
+)
+
+#: the stopping rule: a swarm stops once the optimality gap of its best point is
+#: below this, a tenth of the convergence test's tolerance (so a stopped run
+#: passes the test with a margin, not on its edge)
+STOP_GAP = CONVERGENCE_TOL / 10
+#: a run that has not met :data:`STOP_GAP` when its schedule ends goes on with
+#: the schedule's final coefficients, up to this many times its iterations
+BUDGET_FACTOR = 3
+#: a check of the gap (one Gauss-Newton model of the best point, about as dear as
+#: 2k + 1 particles) comes after at least this many times its cost in particles:
+#: the rule costs at most 1/20 of a run
+CHECK_RATIO = 20
+#: half-width of the whitened search box in units of the nominal residual norm
+#: (module docstring; 1.0 before the stopping rule, when 2 of 60 runs stalled on the box)
+WHITENED_BOX = 2.0
 
 
 @dataclass(frozen=True)
@@ -59,20 +96,64 @@ def _space(problem: Problem, bounds, space: str, start=None) -> _Space:
     _, s, vt = np.linalg.svd(jac, full_matrices=False)
     basis = vt.T / s
     r0 = float(np.linalg.norm(problem.residuals(x0)))
-    half = np.full(k, max(r0, 1e-3))
+    half = np.full(k, WHITENED_BOX * max(r0, 1e-3))
     return _Space(x0, basis, -half, half, x_lo, x_hi)
+
+
+@dataclass(frozen=True)
+class _StopRule:
+    """How long a swarm runs: its schedule of ``iterations``, stopped as soon as
+    the best point's optimality gap is below ``gap_tol`` (checked every
+    ``check_every`` iterations), else continued up to ``max_iterations``.
+    ``gap_tol=None`` runs exactly ``iterations`` (the paper's fixed count)."""
+
+    iterations: int
+    max_iterations: int
+    gap_tol: float | None
+    check_every: int = 1
+
+    def for_batch(self, n_params: int, batch: int) -> _StopRule:
+        """The rule for a method evaluating ``batch`` points of ``n_params`` parameters an iteration."""
+        return replace(self, check_every=gap_check_interval(n_params, batch))
+
+    def why(self, done: int, gap: float | None) -> str:
+        if gap is not None:
+            return f" (stopped: optimality gap {gap:.2e} below {self.gap_tol:g})"
+        if self.gap_tol is not None and done >= self.max_iterations:
+            return f" (budget of {self.max_iterations} spent, schedule {self.iterations})"
+        return ""
+
+
+def gap_check_interval(n_params: int, batch: int) -> int:
+    """Iterations between two checks of the gap: a check costs ``2 n_params + 1``
+    particles, and comes after at least :data:`CHECK_RATIO` times that."""
+    return max(1, -(-CHECK_RATIO * (2 * n_params + 1) // max(batch, 1)))
+
+
+def _stop_rule(iterations: int, max_iterations: int | None, gap_tol: float | None) -> _StopRule:
+    if iterations < 1:
+        raise ValueError(f"iterations must be >= 1, not {iterations}")
+    if max_iterations is None:
+        max_iterations = iterations if gap_tol is None else BUDGET_FACTOR * iterations
+    if max_iterations < iterations:
+        raise ValueError(f"max_iterations ({max_iterations}) must be >= iterations ({iterations})")
+    if gap_tol is not None and not gap_tol > 0:
+        raise ValueError(f"gap_tol must be > 0 or None, not {gap_tol}")
+    return _StopRule(iterations, max_iterations, gap_tol)
 
 
 class _Tracker:
     """Evaluations, best-ever point and history; calls the callback."""
 
-    def __init__(self, problem: Problem, space: _Space, callback: Callback | None):
-        self.problem, self.space, self.callback = problem, space, callback
+    def __init__(self, problem: Problem, space: _Space, callback: Callback | None, stop: _StopRule):
+        self.problem, self.space, self.callback, self.stop = problem, space, callback, stop
         self.evaluations = 0
         self.best_u: np.ndarray | None = None
         self.best_cost = np.inf
         self.history: list[float] = []
         self.start = time.perf_counter()
+        self.checked_cost = np.inf
+        self.stopped_gap: float | None = None
 
     def cost(self, u: np.ndarray) -> np.ndarray:
         x = self.space.to_x(u)
@@ -85,9 +166,20 @@ class _Tracker:
         return c
 
     def end_iteration(self, iteration: int) -> bool:
+        """Record the iteration; ``True`` when the callback or the stopping rule ends the run."""
         self.history.append(self.best_cost)
-        if self.callback is not None:
-            return bool(self.callback(iteration, self.best_cost))
+        if self.callback is not None and self.callback(iteration, self.best_cost):
+            return True
+        stop = self.stop
+        if stop.gap_tol is None or iteration % stop.check_every or self.best_cost >= self.checked_cost:
+            return False
+        # one Gauss-Newton model of the best point: counted as 2k + 1 particles
+        self.checked_cost = self.best_cost
+        self.evaluations += 2 * len(self.best_u) + 1
+        gap = optimality_gap(self.problem, self.space.to_x(self.best_u[None, :])[0])
+        if gap < stop.gap_tol:
+            self.stopped_gap = gap
+            return True
         return False
 
     def result(self, iterations: int, name: str) -> SolverResult:
@@ -101,7 +193,8 @@ class _Tracker:
             x=x, cost=self.problem.cost(x), history=hist,
             evaluations=self.evaluations, iterations=iterations,
             elapsed_s=time.perf_counter() - self.start, converged=False,
-            message=f"{name}: {iterations} iterations" + ("; best point on the whitened search box" if on_u else ""),
+            message=f"{name}: {iterations} iterations{self.stop.why(iterations, self.stopped_gap)}"
+                    + ("; best point on the whitened search box" if on_u else ""),
         )
         return finish_result(self.problem, out, (sp.x_lo, sp.x_hi))
 
@@ -112,16 +205,19 @@ def _init_swarm(rng, sp: _Space, n: int) -> np.ndarray:
     return u
 
 
-def _pso_loop(problem, rng, bounds, callback, iterations, swarm_size, space, name,
+def _pso_loop(problem, rng, bounds, callback, stop: _StopRule, swarm_size, space, name,
               inertia, accept=None, crossover=False, on_start=None, x0=None):
     """The PSO core shared by pso, qpso and sapso (Eq. 7-8).
 
     ``inertia(k)`` gives w per iteration; ``accept(k, worse_by)`` the
     Metropolis acceptance mask (SA-PSO); ``crossover`` the QPSO step;
     ``on_start(costs)`` sees the initial swarm's costs (without penalty).
+    Past ``stop.iterations`` they are called with the schedule's last iteration.
     """
     sp = _space(problem, bounds, space, x0)
-    tr = _Tracker(problem, sp, callback)
+    stop = stop.for_batch(len(sp.lo), swarm_size + int(crossover))
+    tr = _Tracker(problem, sp, callback, stop)
+    iterations = stop.max_iterations
     dim = len(sp.lo)
     vmax = 0.2 * (sp.hi - sp.lo)
     x = _init_swarm(rng, sp, swarm_size)
@@ -134,7 +230,8 @@ def _pso_loop(problem, rng, bounds, callback, iterations, swarm_size, space, nam
     gbest, gcost = pbest[g].copy(), pcost[g]
     k = 0
     for k in range(1, iterations + 1):
-        w = inertia(k)
+        k_schedule = min(k, stop.iterations)
+        w = inertia(k_schedule)
         if (k - 1) % 50 == 0:  # draw the random factors in blocks: fewer calls
             block = rng.random((min(50, iterations - k + 1), 2, swarm_size, dim))
         r1, r2 = block[(k - 1) % 50]
@@ -156,14 +253,14 @@ def _pso_loop(problem, rng, bounds, callback, iterations, swarm_size, space, nam
                 x[worst], f[worst], v[worst] = batch[-1], fb[-1], 0.0
         better = f < pcost
         if accept is not None:  # SA-PSO Step 3: accept a worse point with P = exp(-df/T)
-            better |= accept(k, f - pcost)
+            better |= accept(k_schedule, f - pcost)
         pbest[better], pcost[better] = x[better], f[better]
         g = int(np.argmin(pcost))
         if pcost[g] < gcost:
             gbest, gcost = pbest[g].copy(), pcost[g]
         elif accept is not None:  # SA-PSO Step 4: the global best may move to a worse p_i
             cand = int(rng.integers(swarm_size))
-            if accept(k, np.array([pcost[cand] - gcost]))[0]:
+            if accept(k_schedule, np.array([pcost[cand] - gcost]))[0]:
                 gbest, gcost = pbest[cand].copy(), pcost[cand]
         if tr.end_iteration(k):
             break
@@ -189,23 +286,37 @@ def _quadratic_child(rng, pbest, pcost, sp: _Space) -> np.ndarray:
 
 def solve_pso(problem: Problem, rng: np.random.Generator, bounds, callback: Callback | None = None,
               iterations: int = 400, swarm_size: int = 40, space: str = "whitened",
-              w_start: float = 1.0, w_end: float = 0.5, x0=None) -> SolverResult:
+              w_start: float = 1.0, w_end: float = 0.5, x0=None,
+              gap_tol: float | None = STOP_GAP, max_iterations: int | None = None) -> SolverResult:
     """Particle swarm optimisation, Eq. 7-9: c1 = c2 = 2, w falls linearly 1.0 -> 0.5.
 
     ``x0`` (scaled units) replaces nominal as particle 0 and the centre of the
-    whitened space (a warm start); the same for every swarm method."""
+    whitened space (a warm start); the same for every swarm method.
+
+    The stopping rule, the same for every swarm method: the run ends as soon
+    as the optimality gap of the best point is below ``gap_tol`` (checked
+    every :func:`gap_check_interval` iterations), else after ``iterations``
+    (the schedule) and as many more at the schedule's final coefficients as
+    it takes, up to ``max_iterations`` (default :data:`BUDGET_FACTOR` x
+    ``iterations``).  ``gap_tol=None`` runs exactly ``iterations``."""
+    stop = _stop_rule(iterations, max_iterations, gap_tol)
+
     def inertia(k):  # Eq. 9
         return (w_start - w_end) * (iterations - k) / iterations + w_end
-    return _pso_loop(problem, rng, bounds, callback, iterations, swarm_size, space, "pso", inertia, x0=x0)
+    return _pso_loop(problem, rng, bounds, callback, stop, swarm_size, space, "pso", inertia, x0=x0)
 
 
 def solve_qpso(problem: Problem, rng: np.random.Generator, bounds, callback: Callback | None = None,
                iterations: int = 400, swarm_size: int = 40, space: str = "whitened",
-               w_start: float = 1.0, w_end: float = 0.5, x0=None) -> SolverResult:
-    """PSO plus the quadratic crossover (Eq. 11): the offspring replaces the worst particle if better."""
+               w_start: float = 1.0, w_end: float = 0.5, x0=None,
+               gap_tol: float | None = STOP_GAP, max_iterations: int | None = None) -> SolverResult:
+    """PSO plus the quadratic crossover (Eq. 11): the offspring replaces the
+    worst particle if better.  Stopping rule as :func:`solve_pso`."""
+    stop = _stop_rule(iterations, max_iterations, gap_tol)
+
     def inertia(k):
         return (w_start - w_end) * (iterations - k) / iterations + w_end
-    return _pso_loop(problem, rng, bounds, callback, iterations, swarm_size, space, "qpso",
+    return _pso_loop(problem, rng, bounds, callback, stop, swarm_size, space, "qpso",
                      inertia, crossover=True, x0=x0)
 
 
@@ -229,14 +340,18 @@ def sapso_schedule(k, iterations: int, t0: float, cooling: float = 1e-6, anneal_
 def solve_sapso(problem: Problem, rng: np.random.Generator, bounds, callback: Callback | None = None,
                 iterations: int = 108, swarm_size: int = 100, space: str = "whitened",
                 w0: float = 1.0, beta: float = 2.0, anneal_n: float = 1.0,
-                cooling: float = 1e-6, x0=None) -> SolverResult:
+                cooling: float = 1e-6, x0=None,
+                gap_tol: float | None = STOP_GAP, max_iterations: int | None = None) -> SolverResult:
     """Simulated-annealing PSO, Eq. 12-14.
 
     ``T(k) = T0 * alpha ** (k ** (1/anneal_n))`` (Eq. 13) with ``alpha``
-    chosen so that T falls by ``cooling`` over the run (it really cools),
-    ``T0`` the spread (std) of the initial swarm's costs;
+    chosen so that T falls by ``cooling`` over the schedule of ``iterations``
+    (it really cools), ``T0`` the spread (std) of the initial swarm's costs;
     ``w = w0 * (1 - (T0 - T) / (beta * T0))`` (Eq. 14): 1.0 -> 0.5.
+    Stopping rule as :func:`solve_pso` (past the schedule, T and w stay at
+    their final values).
     """
+    stop = _stop_rule(iterations, max_iterations, gap_tol)
     state = {"t0": 1.0}
 
     def start(costs):
@@ -253,23 +368,28 @@ def solve_sapso(problem: Problem, rng: np.random.Generator, bounds, callback: Ca
         prob = np.exp(-np.maximum(worse_by, 0.0) / temperature(k))
         return (worse_by > 0) & (rng.random(worse_by.shape) < prob)
 
-    return _pso_loop(problem, rng, bounds, callback, iterations, swarm_size, space, "sapso",
+    return _pso_loop(problem, rng, bounds, callback, stop, swarm_size, space, "sapso",
                      inertia, accept, on_start=start, x0=x0)
 
 
 def solve_ga(problem: Problem, rng: np.random.Generator, bounds, callback: Callback | None = None,
              iterations: int = 800, population: int = 16, space: str = "whitened",
              elite: int = 2, crossover_rate: float = 0.9, mutation_rate: float = 0.1,
-             x0=None) -> SolverResult:
+             x0=None, gap_tol: float | None = STOP_GAP, max_iterations: int | None = None) -> SolverResult:
     """Real-coded genetic algorithm.
 
     Tournament selection (size 2), blend crossover (BLX-0.5) with
     probability ``crossover_rate``, Gaussian mutation of each gene with
     probability ``mutation_rate`` whose width shrinks from 10% of the box to
-    0.1% over the run, and ``elite`` best individuals kept unchanged.
+    0.1% over the schedule of ``iterations`` generations (and stays there
+    past it), and ``elite`` best individuals kept unchanged.  Stopping rule
+    as :func:`solve_pso`.
     """
+    stop = _stop_rule(iterations, max_iterations, gap_tol)
     sp = _space(problem, bounds, space, x0)
-    tr = _Tracker(problem, sp, callback)
+    stop = stop.for_batch(len(sp.lo), population - elite)
+    tr = _Tracker(problem, sp, callback, stop)
+    schedule, iterations = iterations, stop.max_iterations
     dim = len(sp.lo)
     width = sp.hi - sp.lo
     pop = _init_swarm(rng, sp, population)
@@ -289,7 +409,7 @@ def solve_ga(problem: Problem, rng: np.random.Generator, bounds, callback: Callb
         parents = np.where(fit[picks[..., 0]] < fit[picks[..., 1]], picks[..., 0], picks[..., 1])
         p1, p2 = pop[parents[0]], pop[parents[1]]
         child = np.where(mix_b[j][:, None], p1 + lam_b[j] * (p2 - p1), p1)
-        sigma = width * 0.1 * (0.001 / 0.1) ** (k / iterations)
+        sigma = width * 0.1 * (0.001 / 0.1) ** (min(k, schedule) / schedule)
         child = child + mut_b[j] * sigma
         child = np.clip(child, sp.lo, sp.hi)
         pop = np.vstack([pop[order[:elite]], child])

@@ -113,18 +113,25 @@ def test_quadratic_crossover_finds_a_parabolas_vertex_and_guards_zero_denominato
                                                   ("qpso", "swarm_size", 40), ("sapso", "swarm_size", 100)])
 def test_each_swarm_iteration_is_one_vectorised_cost_call(data, method, size_key, size):
     base = _problem(data)
-    batches = []
+    batches, gap_checks = [], []
 
     class Counting(Problem):
         def swarm_cost(self, xs):
             batches.append(len(np.atleast_2d(xs)))
             return super().swarm_cost(xs)
 
+        def normal_equations(self, x):
+            gap_checks.append(1)
+            return super().normal_equations(x)
+
     problem = Counting(base.counts, base.targets_m, base.base, base.free_idx)
     res = solve(method, problem, np.random.default_rng(4), iterations=30)
     assert len(batches) == res.iterations + 1  # the initial swarm, then one call per iteration
     assert batches[0] == size and max(batches) <= size + 1  # QPSO's offspring rides in the same call
-    assert res.evaluations == sum(batches)
+    # the stopping rule's checks of the best point count as 2k + 1 evaluations each;
+    # the result's own gap (the last call) is not part of the run
+    k = len(base.free_idx)
+    assert res.evaluations == sum(batches) + (len(gap_checks) - 1) * (2 * k + 1)
 
 
 def _dh_matrix(alpha_deg, a_m, theta_deg, d_m):

@@ -27,9 +27,9 @@ def problem():
 
 
 @pytest.mark.parametrize("method", ["pso", "ga", "qpso", "sapso"])
-@pytest.mark.parametrize("iterations", [15, 400])
-def test_the_flag_agrees_with_what_a_polish_gains(problem, method, iterations):
-    res = solve(method, problem, np.random.default_rng(1), iterations=iterations)
+@pytest.mark.parametrize("settings", [{"iterations": 15, "gap_tol": None}, {}])  # a short fixed run; the defaults
+def test_the_flag_agrees_with_what_a_polish_gains(problem, method, settings):
+    res = solve(method, problem, np.random.default_rng(1), **settings)
     fine = solve_lm(problem, x0=res.x)
     gain = (res.cost - fine.cost) / res.cost
     # the gap is the decrease a Gauss-Newton step predicts: for the arm's nearly
