@@ -75,7 +75,7 @@ def main(argv=None) -> int:
     station = StationConfig()
     print("load average (1, 5, 15 min): " + ", ".join(f"{v:.2f}" for v in os.getloadavg()))
     print(f"{args.seeds} seeds per pose count; convergence test: optimality gap < {CONVERGENCE_TOL:g}; "
-          f"stopping rule: gap < {swarm.STOP_GAP:g}, a check after {swarm.CHECK_RATIO}x its cost in evaluations, "
+          f"stopping rule: gap < {swarm.STOP_GAP:g}, checked {swarm.CHECKS_PER_SCHEDULE} times a schedule, "
           f"budget {swarm.BUDGET_FACTOR}x the schedule")
     print()
     print("| poses | method | pass now (before) | median gap now (before) | worst gap now (before) "

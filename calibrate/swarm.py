@@ -23,20 +23,19 @@ Particle 0 starts at nominal, as in the paper.
 Stopping rule
 -------------
 Every method runs its schedule (the paper's iteration count and the
-coefficients that change over it) and checks, whenever its best point has
-improved and the evaluations since the last check are at least
-:data:`CHECK_RATIO` times a check's cost, the optimality gap of its best point
-(:func:`calibrate.solver_base.optimality_gap`, the convergence test's own
-figure): below :data:`STOP_GAP` it stops, early or not.  A run whose
-schedule ends above it goes on at the schedule's final coefficients, up to
-:data:`BUDGET_FACTOR` times its iterations.  The gap only decides when to
+coefficients that change over it) and checks the optimality gap of its best
+point (:func:`calibrate.solver_base.optimality_gap`, the convergence test's
+own figure) :data:`CHECKS_PER_SCHEDULE` times over the schedule (when the
+best has improved since the last check): below :data:`STOP_GAP` it stops,
+early or not.  A run whose schedule ends above it goes on at the schedule's
+final coefficients, up to :data:`BUDGET_FACTOR` times its iterations.  The gap only decides when to
 stop: no step is taken along it (no polish).
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -56,12 +55,12 @@ STOP_GAP = CONVERGENCE_TOL / 10
 #: a run that has not met :data:`STOP_GAP` when its schedule ends goes on with
 #: the schedule's final coefficients, up to this many times its iterations
 BUDGET_FACTOR = 3
-#: a check of the gap (one Gauss-Newton model of the best point, about as dear as
-#: 2k + 1 particles) comes after at least this many times its cost in particles:
-#: the rule costs at most 1/20 of a run
-CHECK_RATIO = 20
+#: the gap of the best point is checked this many times over the schedule (a
+#: check, one Gauss-Newton model of one point, takes about as long as one or two
+#: iterations of a swarm, whatever its size: the call overhead dominates)
+CHECKS_PER_SCHEDULE = 10
 #: half-width of the whitened search box in units of the nominal residual norm
-#: (module docstring; 1.0 before the stopping rule, when 2 of 60 runs stalled on the box)
+#: (module docstring; 1.0 before: a box that cut that ball, on whose face PSO and SA-PSO could stall)
 WHITENED_BOX = 2.0
 
 
@@ -110,11 +109,10 @@ class _StopRule:
     iterations: int
     max_iterations: int
     gap_tol: float | None
-    check_every: int = 1
 
-    def for_batch(self, n_params: int, batch: int) -> _StopRule:
-        """The rule for a method evaluating ``batch`` points of ``n_params`` parameters an iteration."""
-        return replace(self, check_every=gap_check_interval(n_params, batch))
+    @property
+    def check_every(self) -> int:
+        return gap_check_interval(self.iterations)
 
     def why(self, done: int, gap: float | None) -> str:
         if gap is not None:
@@ -124,10 +122,10 @@ class _StopRule:
         return ""
 
 
-def gap_check_interval(n_params: int, batch: int) -> int:
-    """Iterations between two checks of the gap: a check costs ``2 n_params + 1``
-    particles, and comes after at least :data:`CHECK_RATIO` times that."""
-    return max(1, -(-CHECK_RATIO * (2 * n_params + 1) // max(batch, 1)))
+def gap_check_interval(iterations: int) -> int:
+    """Iterations between two checks of the gap for a schedule of ``iterations``:
+    :data:`CHECKS_PER_SCHEDULE` checks over it."""
+    return max(1, -(-iterations // CHECKS_PER_SCHEDULE))
 
 
 def _stop_rule(iterations: int, max_iterations: int | None, gap_tol: float | None) -> _StopRule:
@@ -152,7 +150,7 @@ class _Tracker:
         self.best_cost = np.inf
         self.history: list[float] = []
         self.start = time.perf_counter()
-        self.checked_cost = np.inf
+        self.checked_cost = np.inf  # best cost when the gap was last checked
         self.stopped_gap: float | None = None
 
     def cost(self, u: np.ndarray) -> np.ndarray:
@@ -215,7 +213,6 @@ def _pso_loop(problem, rng, bounds, callback, stop: _StopRule, swarm_size, space
     Past ``stop.iterations`` they are called with the schedule's last iteration.
     """
     sp = _space(problem, bounds, space, x0)
-    stop = stop.for_batch(len(sp.lo), swarm_size + int(crossover))
     tr = _Tracker(problem, sp, callback, stop)
     iterations = stop.max_iterations
     dim = len(sp.lo)
@@ -387,7 +384,6 @@ def solve_ga(problem: Problem, rng: np.random.Generator, bounds, callback: Callb
     """
     stop = _stop_rule(iterations, max_iterations, gap_tol)
     sp = _space(problem, bounds, space, x0)
-    stop = stop.for_batch(len(sp.lo), population - elite)
     tr = _Tracker(problem, sp, callback, stop)
     schedule, iterations = iterations, stop.max_iterations
     dim = len(sp.lo)

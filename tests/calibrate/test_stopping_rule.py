@@ -60,7 +60,7 @@ def _gap(cost):
 def _expected_stop(best, every, gap_tol, budget):
     """(iteration at which the rule stops, checks made, stopped by the gap) from
     the best cost after each iteration: a check every ``every`` iterations
-    when the best has improved since the last one."""
+    when the best has improved since the last check."""
     checked, checks = np.inf, 0
     for k, c in enumerate(best, start=1):
         if k % every == 0 and c < checked:
@@ -77,7 +77,7 @@ def test_a_swarm_stops_at_the_first_check_below_the_gap(method, gap_tol):
     res = SWARM_SOLVERS[method](LinearProblem(), np.random.default_rng(0), WIDE,
                                 callback=lambda k, c: best.append(c), iterations=60, gap_tol=gap_tol)
     budget = BUDGET_FACTOR * 60
-    stop, checks, by_gap = _expected_stop(best, gap_check_interval(3, BATCH[method]), gap_tol, budget)
+    stop, checks, by_gap = _expected_stop(best, gap_check_interval(60), gap_tol, budget)
     assert res.iterations == stop == len(best)
     assert res.evaluations == INITIAL[method] + BATCH[method] * stop + CHECK * checks
     assert res.optimality_gap == pytest.approx(_gap(res.cost), rel=1e-6, abs=1e-12)
@@ -106,10 +106,8 @@ def test_without_the_rule_a_swarm_runs_its_schedule_exactly(method):
     assert "stopped" not in res.message and "budget" not in res.message
 
 
-def test_the_check_costs_a_twentieth_of_a_run_and_the_rule_stops_inside_the_test():
-    assert gap_check_interval(12, 40) == 13  # 20 checks' worth of 25 particles over 40 a time
-    assert gap_check_interval(12, 14) == 36
-    assert gap_check_interval(1, 1000) == 1
+def test_ten_checks_over_a_schedule_and_the_rule_stops_inside_the_test():
+    assert [gap_check_interval(n) for n in (400, 800, 108, 60, 5)] == [40, 80, 11, 6, 1]
     assert STOP_GAP < CONVERGENCE_TOL  # a stopped run passes the convergence test with a margin
 
 
