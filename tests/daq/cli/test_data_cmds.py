@@ -145,7 +145,7 @@ def test_a_bad_row_imports_nothing(tmp_path, capsys, body, line, fragment):
 def test_empty_file_is_refused(tmp_path, capsys, body, fragment):
     path = tmp_path / "empty.csv"
     path.write_text(body)
-    rc, out, err = _run(capsys, "import", "--db", tmp_path / "db.sqlite", path)
+    rc, _out, err = _run(capsys, "import", "--db", tmp_path / "db.sqlite", path)
     assert rc == 2 and fragment in _one_line(err)
     assert not (tmp_path / "db.sqlite").exists()
 
@@ -208,7 +208,7 @@ def test_predict_nominal_needs_no_database(tmp_path, capsys, sim):
 
 
 def test_predict_uncertainty_nominal_is_the_prior_and_covers_the_real_error(tmp_path, capsys, sim):
-    true, _, counts, targets = sim
+    _true, _, counts, targets = sim
     path = _counts_csv(tmp_path / "c.csv", counts, extra_xyz=targets)
     rc, out, err = _run(capsys, "predict", "--nominal", "--uncertainty", "--csv", path)
     assert rc == 0 and err == ""
@@ -384,18 +384,22 @@ def test_calibrate_json_stores_and_activates(imported_db, capsys):
         assert list(cal.pose_ids) == [i for i in ids if i != ids[5]]
         assert cal.values == pytest.approx([result["parameters"][n]["value"] for n in PARAM_NAMES])
         assert cal.report["sum_rms_estimated_m"] == result["sum_rms_estimated_m"]
-    # a second calibration (a swarm method) on the same poses is stored; its held-out
-    # error cannot beat the active fit's error on its own poses, so it is kept aside
-    rc, out, _ = _run(capsys, "calibrate", "--db", imported_db, "--json", "--method", "pso", "--seed", 3)
+    # a second calibration (a swarm method, polished: converged whatever the swarm's luck
+    # at this seed) on the same poses is stored; its held-out error cannot beat the active
+    # fit's error on its own poses, so it is kept aside, and the reason says so
+    rc, out, _ = _run(capsys, "calibrate", "--db", imported_db, "--json", "--method", "pso", "--seed", 3,
+                      "--polish")
     second = json.loads(out)
     assert rc == 0 and second["method"] == "pso" and second["calibration_id"] != result["calibration_id"]
-    assert second["promoted"] is False and second["promoted_reason"].startswith("not promoted")
+    assert second["converged"] is True and second["promoted"] is False
+    assert second["promoted_reason"].startswith("not promoted: held-out ΣRMS")
+    assert f"is not better than active calibration {result['calibration_id']}'s" in second["promoted_reason"]
     with open_store(imported_db) as s:
         assert s.active_calibration().id == result["calibration_id"] and len(s.calibrations()) == 2
         assert s.calibration(second["calibration_id"]).seed == 3
     # the operator can insist
     rc, out, _ = _run(capsys, "calibrate", "--db", imported_db, "--json", "--method", "pso", "--seed", 3,
-                      "--promote", "always")
+                      "--polish", "--promote", "always")
     third = json.loads(out)
     assert rc == 0 and third["promoted"] is True
     with open_store(imported_db) as s:
@@ -558,7 +562,7 @@ def test_a_target_off_the_plate_or_out_of_reach_is_refused(tmp_path, capsys, xyz
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("bad", [(1e308, 0.0, 0.0), (float("inf"), 0.0, 0.0), (-300.0, -140.0, 40.0)])
 def test_calibrate_refuses_absurd_stored_targets_in_one_line(tmp_path, sim, bad):
-    _, plan, counts, targets = sim
+    _, _plan, counts, targets = sim
     db = tmp_path / "db.sqlite"
     with open_store(db) as s:  # a database written before targets were checked on import
         for c, t in zip(counts, targets):
