@@ -169,13 +169,14 @@ class _Tracker:
         self.history.append(self.best_cost)
         if self.callback is not None and self.callback(iteration, self.best_cost):
             return True
-        stop = self.stop
-        if stop.gap_tol is None or iteration % stop.check_every or self.best_cost >= self.checked_cost:
+        stop, best = self.stop, self.best_u
+        if (stop.gap_tol is None or best is None or iteration % stop.check_every
+                or self.best_cost >= self.checked_cost):
             return False
         # one Gauss-Newton model of the best point: counted as 2k + 1 particles
         self.checked_cost = self.best_cost
-        self.evaluations += 2 * len(self.best_u) + 1
-        gap = optimality_gap(self.problem, self.space.to_x(self.best_u[None, :])[0])
+        self.evaluations += 2 * len(best) + 1
+        gap = optimality_gap(self.problem, self.space.to_x(best[None, :])[0])
         if gap < stop.gap_tol:
             self.stopped_gap = gap
             return True
