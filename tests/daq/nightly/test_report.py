@@ -30,6 +30,32 @@ def calibrated_db(tmp_path_factory, true_arm):
     return path, ids
 
 
+@pytest.fixture(scope="module")
+def lm_report(calibrated_db, tmp_path_factory):
+    """``armcal report`` of the active (lm) calibration, compare on, written once for the module.
+
+    Returns the folder and the histories the convergence plot was drawn from
+    (the real :func:`report_histories`, its result kept).
+    """
+    import daq.nightly.publish as publish
+
+    path, _ = calibrated_db
+    real, plotted = publish.report_histories, []
+
+    def seen(*args, **kwargs):
+        plotted.append(real(*args, **kwargs))
+        return plotted[-1]
+
+    out = tmp_path_factory.mktemp("lm-report") / "rep"
+    publish.report_histories = seen
+    try:
+        assert main(["report", "--db", str(path), "--out", str(out)]) == 0
+    finally:
+        publish.report_histories = real
+    (hist,) = plotted
+    return out, hist
+
+
 class _Collect(HTMLParser):
     def __init__(self):
         super().__init__()
@@ -62,11 +88,9 @@ def _check_png(data: bytes):
 
 
 @pytest.mark.timeout(120)
-def test_report_writes_html_and_plots(calibrated_db, tmp_path, capsys):
+def test_report_writes_html_and_plots(calibrated_db, lm_report):
     path, ids = calibrated_db
-    out = tmp_path / "rep"
-    assert main(["report", "--db", str(path), "--out", str(out)]) == 0  # active: lm
-    assert "index.html" in capsys.readouterr().out
+    out, _ = lm_report  # active: lm
     for name in PLOT_FILES:
         _check_png((out / name).read_bytes())
     html = (out / "index.html").read_text(encoding="utf-8")
@@ -100,33 +124,34 @@ def test_report_writes_html_and_plots(calibrated_db, tmp_path, capsys):
 def test_report_of_a_swarm_shows_its_history_and_the_other_runs(calibrated_db, tmp_path, capsys):
     path, ids = calibrated_db
     out = tmp_path / "pso"
-    assert main(["report", str(ids["pso"]), "--db", str(path), "--out", str(out)]) == 0
-    _check_png((out / "convergence.png").read_bytes())
+    assert main(["report", str(ids["pso"]), "--db", str(path), "--out", str(out), "--no-compare"]) == 0
+    _check_png((out / "convergence.png").read_bytes())  # its history beside the stored lm run
     html = (out / "index.html").read_text(encoding="utf-8")
     assert "(pso" in html and "not active" in html
 
 
 @pytest.mark.timeout(120)
-def test_convergence_plot_has_every_method_on_the_same_poses(calibrated_db, tmp_path, capsys):
+def test_convergence_plot_has_every_method_on_the_same_poses(calibrated_db, lm_report):
     from daq.nightly.compare import report_histories
 
     path, ids = calibrated_db
+    out, hist = lm_report
+    _check_png((out / "convergence.png").read_bytes())
+    # the stored pso run is used; ga, qpso and sapso are fitted for the plot, and nothing is stored
+    assert sorted(hist) == ["ga (same poses, not stored)", f"pso (calibration {ids['pso']})",
+                            "qpso (same poses, not stored)", "sapso (same poses, not stored)"]
+    assert all(len(h) > 20 and h[-1] <= h[0] for h in hist.values())
     with open_store(path) as store:
+        assert len(store.calibrations()) == 2
         cal = store.calibration(ids["lm"])
         poses = [store.pose(i) for i in cal.pose_ids]
-        hist = report_histories(store, cal, poses, STATION)
-        # the stored pso run is used; ga, qpso and sapso are fitted for the plot, and nothing is stored
-        assert sorted(hist) == ["ga (same poses, not stored)", f"pso (calibration {ids['pso']})",
-                                "qpso (same poses, not stored)", "sapso (same poses, not stored)"]
-        assert all(len(h) > 20 and h[-1] <= h[0] for h in hist.values())
-        assert len(store.calibrations()) == 2
         # runs just made (the demo's comparison) are used instead of fitting again
         given = report_histories(store, cal, poses, STATION, fitted={"ga": [3.0, 2.0, 1.0]}, fit_missing=False)
         assert given == {f"pso (calibration {ids['pso']})": hist[f"pso (calibration {ids['pso']})"],
                          "ga (same poses, not stored)": [3.0, 2.0, 1.0]}
-    out = tmp_path / "stored-only"
-    assert main(["report", "--db", str(path), "--out", str(out), "--no-compare"]) == 0
-    _check_png((out / "convergence.png").read_bytes())
+        # --no-compare: the stored runs alone
+        assert report_histories(store, cal, poses, STATION, fit_missing=False) == {
+            f"pso (calibration {ids['pso']})": hist[f"pso (calibration {ids['pso']})"]}
 
 
 def test_report_without_active_calibration_is_a_clear_error(tmp_path, capsys):
@@ -142,6 +167,6 @@ def test_report_into_an_unwritable_place_is_one_line(calibrated_db, tmp_path, ca
     path, _ = calibrated_db
     blocker = tmp_path / "a-file"
     blocker.write_text("")
-    assert main(["report", "--db", str(path), "--out", str(blocker / "rep")]) == 2
+    assert main(["report", "--db", str(path), "--out", str(blocker / "rep"), "--no-compare"]) == 2
     err = capsys.readouterr().err
     assert "cannot create the report directory" in err and "Traceback" not in err

@@ -70,7 +70,7 @@ def test_migration_makes_every_earlier_pose_a_calibration_pose(tmp_path):
 
 
 @pytest.mark.timeout(120)
-def test_a_verification_pose_never_reaches_a_fit(tmp_path, true_arm, capsys):
+def test_a_verification_pose_never_reaches_a_fit(tmp_path, true_arm, capsys, monkeypatch):
     """Wildly wrong verification poses change nothing in calibrate, compare, the guard or the folds."""
     clean, dirty = tmp_path / "clean.sqlite", tmp_path / "dirty.sqlite"
     cal = _records(true_arm, capture_plan(STATION, 24, np.random.default_rng(1)), 1)
@@ -93,8 +93,14 @@ def test_a_verification_pose_never_reaches_a_fit(tmp_path, true_arm, capsys):
         # with --exclude-outliers nothing of the verification set is touched either
         rc = calibrate_and_promote(b, STATION, exclude_outliers=True, promote="never")
         assert rc.excluded == [] and not any(p.excluded for p in b.poses(purpose="verification"))
+    # compare fits the calibration poses alone (what it fits is checked, not the five fits again)
+    import daq.cli.nightly_cmds as nightly_cmds
+
+    given = []
+    monkeypatch.setattr(nightly_cmds, "compare_methods", lambda counts, *a, **kw: given.append(counts) or [])
     code, out, _ = _run(["compare", "--db", dirty, "--json"], capsys)
     assert code == 0 and json.loads(out)["n_poses"] == 24
+    assert np.array_equal(given[0], [r.counts for r in cal])
 
 
 @pytest.mark.timeout(120)
