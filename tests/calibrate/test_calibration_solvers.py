@@ -238,21 +238,29 @@ def test_standard_errors_use_3n_minus_k_degrees_of_freedom(arm60):
 
 
 def test_elapsed_s_is_the_fit_alone_without_cross_validation(arm60, monkeypatch):
-    import time
+    from types import SimpleNamespace
 
     import calibrate.fit as fit
+    import calibrate.solvers as solvers
 
     _, counts, targets, _ = arm60
-    slow_holdout = fit._holdout
+    clock = [0.0]  # the solvers' clock, faked: a millisecond a reading, and the folds take 1000 s
 
-    def holdout_taking_a_second(*args, **kwargs):
-        time.sleep(1.0)
-        return slow_holdout(*args, **kwargs)
+    def perf_counter() -> float:
+        clock[0] += 1e-3
+        return clock[0]
 
-    monkeypatch.setattr(fit, "_holdout", holdout_taking_a_second)
+    monkeypatch.setattr(solvers, "time", SimpleNamespace(perf_counter=perf_counter))
+    real_holdout = fit._holdout
+
+    def holdout_taking_1000_s(*args, **kwargs):
+        clock[0] += 1000.0
+        return real_holdout(*args, **kwargs)
+
+    monkeypatch.setattr(fit, "_holdout", holdout_taking_1000_s)
     rep = run_calibration(counts, targets, STATION, method="lm")
     assert rep.holdout_sum_rms_m is not None
-    assert 0 < rep.elapsed_s < 1.0  # an lm fit of 60 poses takes milliseconds
+    assert 0 < rep.elapsed_s < 1.0  # the fit's own readings of the clock, none of the 1000 s of folds
 
 
 def test_any_parameter_can_be_fixed(arm60):

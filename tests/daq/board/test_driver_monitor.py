@@ -6,9 +6,9 @@ import json
 import os
 import subprocess
 import sys
-import time
 
 import pytest
+from support import armcal_here, wait_for
 
 from daq.enc3.codec import BootReason
 
@@ -39,8 +39,7 @@ def test_jsonl_count_every_line_matches_the_board():
         board.inject(Fault.ENCODER_STATUS, joint=2, flag="lin", count=500)
         proc = run_monitor(["--port", board.link, "--rate", "200", "--count", "150", "--jsonl"])
         assert proc.returncode == 0, proc.stderr
-        time.sleep(0.2)
-        assert not board.streaming  # STOP was sent
+        wait_for(lambda: not board.streaming, 10, what="the board to stop streaming")  # STOP was sent
         sent = {s.seq: s for s in board.sent if s.intact}
     rows, summary = parse_jsonl(proc.stdout)
     assert len(rows) == 150 == summary["samples"]
@@ -68,22 +67,26 @@ def test_jsonl_keeps_going_across_reset_and_unplug():
         env = dict(os.environ)
         env.pop("ARMCAL_CONFIG", None)
         proc = subprocess.Popen(
-            MONITOR + ["--port", board.link, "--rate", "100", "--duration", "6", "--jsonl"],
+            MONITOR + ["--port", board.link, "--rate", "100", "--count", "400", "--jsonl"],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
             stdin=subprocess.DEVNULL,
         )
+
+        def after(n: int) -> None:  # until the board has streamed n more samples (not a clock)
+            target = board.sent_count + n
+            wait_for(lambda: board.sent_count >= target or proc.poll() is not None, 30,
+                     what=f"{n} more samples")
+            assert proc.poll() is None, proc.stderr.read()
+
         try:
-            deadline = time.monotonic() + 15
-            while not board.streaming:
-                assert time.monotonic() < deadline and proc.poll() is None
-                time.sleep(0.05)
-            time.sleep(0.8)
+            wait_for(lambda: board.streaming or proc.poll() is not None, 30, what="the monitor to start the stream")
+            after(80)
             board.inject(Fault.BIT_FLIP, count=2)
-            time.sleep(0.5)
+            after(50)
             board.inject(Fault.RESET, reason=BootReason.BROWN_OUT)
-            time.sleep(1.0)
-            board.inject(Fault.UNPLUG, seconds=1.0)
-            out, err = proc.communicate(timeout=30)
+            after(100)
+            board.inject(Fault.UNPLUG, seconds=1.0)  # the monitor reconnects and reads on to 400
+            out, err = proc.communicate(timeout=60)
         finally:
             if proc.poll() is None:
                 proc.kill()
@@ -91,8 +94,8 @@ def test_jsonl_keeps_going_across_reset_and_unplug():
         expected = [s.seq for s in board.sent if s.intact and s.flags & 1]
     assert proc.returncode == 0, err
     rows, summary = parse_jsonl(out)
-    assert [r["seq"] for r in rows] == expected
-    assert summary["samples"] == len(expected)
+    assert [r["seq"] for r in rows] == expected[:400]
+    assert summary["samples"] == 400
     assert summary["crc_errors"] == 2 and summary["lost_samples"] == 2
     assert summary["board_resets"] >= 1 and summary["reconnects"] == 1
     assert "board reset (brown-out)" in err and "board back on" in err
@@ -100,34 +103,31 @@ def test_jsonl_keeps_going_across_reset_and_unplug():
 
 @pytest.mark.timeout(30)
 def test_missing_port_is_one_line_and_nonzero(tmp_path):
-    t0 = time.monotonic()
-    proc = run_monitor(["--port", str(tmp_path / "ttyGONE"), "--jsonl"])
+    proc = armcal_here("monitor", "--port", tmp_path / "ttyGONE", "--jsonl")
     assert proc.returncode != 0 and proc.stdout == ""
     assert proc.stderr.count("\n") == 1 and "ttyGONE" in proc.stderr
     assert "Traceback" not in proc.stderr
-    assert time.monotonic() - t0 < 15
 
 
 @pytest.mark.timeout(30)
 def test_silent_port_is_one_line_and_nonzero():
     master, slave = os.openpty()
-    t0 = time.monotonic()
     try:
-        proc = run_monitor(["--port", os.ttyname(slave), "--count", "5"])
+        proc = armcal_here("monitor", "--port", os.ttyname(slave), "--count", "5")
     finally:
         os.close(master)
         os.close(slave)
     assert proc.returncode == 7, proc.stderr  # BoardTimeout
     assert proc.stderr.count("\n") == 1 and "did not answer IDENT" in proc.stderr
     assert proc.stdout == "" and "Traceback" not in proc.stderr
-    # IDENT gives up after 4 x 0.5 s; the rest is interpreter start-up on a loaded machine
-    assert time.monotonic() - t0 < 15
+    # it gives up rather than waits (the test's timeout); after how long is the session's rule,
+    # tested on a fake clock in test_board_session.py
 
 
 @pytest.mark.timeout(60)
 def test_human_view_prints_plain_lines_when_not_a_tty():
     with SimulatedBoard(seed=5) as board:
-        proc = run_monitor(["--port", board.link, "--rate", "100", "--count", "10"])
+        proc = armcal_here("monitor", "--port", board.link, "--rate", "100", "--count", "10")
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
     assert len(lines) == 11 and lines[-1].startswith("summary: ")

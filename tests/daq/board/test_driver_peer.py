@@ -20,7 +20,7 @@ import pytest
 from calibrate.arm import ArmModel
 from calibrate.errors import BoardTimeout, InputError, ProtocolError, TransportError
 from calibrate.station import StationConfig
-from daq.board.driver import BoardDriver
+from daq.board.driver import BACKOFF_S, BoardDriver
 from daq.cli.board_cmds import display_angles_deg
 from daq.enc3.codec import (
     Ack,
@@ -151,16 +151,6 @@ def test_handshake_stream_read_and_stop(pty_peer):
 
 
 @pytest.mark.timeout(20)
-def test_start_long_after_open_is_not_a_stall(pty_peer):
-    path, _ = pty_peer()
-    with BoardDriver(path, rate_hz=100, stall_timeout_s=0.5) as drv:
-        time.sleep(1.0)  # idle, not streaming: silence is expected
-        drv.start()
-        assert all(drv.get(timeout_s=5) is not None for _ in range(30))
-        assert drv.stats.stalls == 0 and drv.stats.disconnects == 0
-
-
-@pytest.mark.timeout(20)
 def test_lost_answer_is_retried(pty_peer):
     path, peer = pty_peer(ignore_first=2)
     with BoardDriver(path, ack_timeout_s=0.2, retries=3) as drv:
@@ -205,13 +195,13 @@ def test_refusals_fail_the_command_and_busy_is_retried(pty_peer):
 
 
 @pytest.mark.timeout(20)
-def test_silent_port_times_out_within_seconds():
+def test_silent_port_times_out():
     master, slave = os.openpty()
     try:
-        t0 = time.monotonic()
+        # it gives up (the test's timeout would say if it did not); when is the session's
+        # rule, tested on a fake clock in test_board_session.py
         with pytest.raises(BoardTimeout, match="IDENT"):
             BoardDriver(os.ttyname(slave), ack_timeout_s=0.3, retries=2).open()
-        assert time.monotonic() - t0 < 8
     finally:
         os.close(master)
         os.close(slave)
@@ -293,7 +283,7 @@ def test_a_pty_number_reused_by_another_terminal_is_never_reopened(tmp_path):
         os.close(slave)
         wait_for(lambda: any(kind == "disconnected" for _, kind, _ in drv.events), 10.0,
                  what="the driver to see the pty go")
-        time.sleep(0.3)  # the driver closes its end: the number is free
+        # the driver closed its end before it said so: the number is free now
         other = None
         for _ in range(20):
             m, s = os.openpty()
@@ -303,7 +293,9 @@ def test_a_pty_number_reused_by_another_terminal_is_never_reopened(tmp_path):
                 break
         if other is None:
             pytest.skip(f"{device} was taken by another program before this test could")
-        time.sleep(2.0)  # the reopen loop's backoff runs through every delay
+        # the reopen loop's backoff runs through every delay, refusing the path each time
+        wait_for(lambda: sum(kind == "port_refused" for _, kind, _ in drv.events) > len(BACKOFF_S), 15.0,
+                 what="the driver to refuse the reused pty at every delay")
         os.set_blocking(other, False)
         try:
             seen = os.read(other, 4096)

@@ -222,3 +222,13 @@ def test_every_fault_in_one_session(run):
     assert st.lost_samples == 3 + 2 + 4
     assert st.overruns == 1 and st.invalid_by_reason["cof"] == 3
     assert st.board_resets >= 1 and st.stalls == 1 and st.reconnects == 2
+
+
+def test_start_long_after_open_is_not_a_stall():
+    run = SimLink(stall_timeout_s=0.5)
+    run.run(5.0)  # idle, not streaming: silence is expected
+    run.start()
+    run.wait_sent(30)
+    run.finish()
+    assert_exact_delivery(run)
+    assert run.stats.stalls == 0 and run.stats.disconnects == 0
