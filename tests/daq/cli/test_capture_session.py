@@ -13,6 +13,7 @@ import time
 
 import pytest
 from daemon_support import ARMCAL, move_to, running_daemon, settings_for, sim_board
+from support import wait_for
 
 from daq.service.ipc import DaemonClient
 from daq.store.storage import open_store
@@ -216,7 +217,10 @@ def test_an_idle_connection_the_daemon_closed_does_not_end_the_operators_session
             term = Terminal("--socket", str(settings.socket), "--operator", "ana")
             try:
                 m = term.expect(r"capture session (\d+) \(operator ana\)")
-                time.sleep(2.5)  # the command connection is closed as idle meanwhile
+                # the command connections (the session's and this test's) are closed as idle;
+                # only the session's stream, which is never idle, stays
+                wait_for(lambda: all(c.subscribed for c in list(daemon.clients)), 30,
+                         what="the daemon to close the idle command connections")
                 move_to(board, client, "B2", 80, "down")
                 term.type("B2 80")
                 term.expect(r"stored pose 1: B2 at 80 mm")

@@ -370,7 +370,8 @@ def test_calibrate_json_stores_and_activates(imported_db, capsys):
         assert {"value", "nominal", "std", "unit", "identified"} <= set(p)
         assert 0.0 <= p["data_fraction"] <= 1.0
     assert result["optimality_gap"] < 1e-3 and result["converged"] is True
-    assert set(result["volume_uncertainty_mm"]) == {"max", "mean"}
+    assert set(result["volume_uncertainty_mm"]) == {"max", "mean", "max_k2"}  # 1 sigma, and the k = 2 bound
+    assert result["volume_uncertainty_mm"]["max_k2"] > 0
     assert 0 < result["volume_uncertainty_mm"]["mean"] <= result["volume_uncertainty_mm"]["max"]
     # covariance: rows and columns in the order of `parameters`, units of each value (deg, m)
     cov = np.array(result["covariance"])

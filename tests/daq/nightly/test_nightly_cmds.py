@@ -184,7 +184,7 @@ def test_a_fit_that_did_not_converge_is_stored_not_promoted_and_exits_3(db, caps
         return dataclasses.replace(real(*args, **kwargs), converged=False)
 
     monkeypatch.setattr(calibrate.fit, "run_calibration", stalled)
-    code, out, err = _run(["calibrate", "--db", db, "--method", "sapso", "--json", "--promote", "always"], capsys)
+    code, out, err = _run(["calibrate", "--db", db, "--method", "pso", "--json", "--promote", "always"], capsys)
     res = json.loads(out)
     assert code == CalibrationError.exit_code and res["promoted"] is False and res["converged"] is False
     assert "did not converge" in res["promotion_reason"] and "--polish" in res["promotion_reason"]
