@@ -14,6 +14,7 @@ import io
 import itertools
 import json
 import sys
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -22,7 +23,7 @@ from calibrate.arm import ArmModel, prior_covariance
 from calibrate.errors import InputError
 from calibrate.options import FitOptions
 from calibrate.params import METHODS, PARAM_NAMES, PARAM_SETS, nominal_vector
-from daq.numbers import id_arg, int_arg
+from daq.numbers import id_arg, int_arg, temperature_arg
 from daq.settings import DB_HELP, Settings, load_settings
 from daq.store.csvio import STDIN, XYZ_COLUMNS, PoseCsv, read_counts_csv, source_name, write_csv
 from daq.store.storage import open_store
@@ -70,7 +71,10 @@ def cmd_import(args: argparse.Namespace) -> int:
             session_id, ids = store.import_poses(
                 records, operator=args.operator,
                 station_json=station.model_dump_json(), source_file=source_file,
-                source_sha256=lambda: poses.sha256,
+                source_sha256=lambda: poses.sha256, probe_id=station.probe.id,
+                probe_length_m=station.probe.nominal_length_m(station.arm),
+                temperature_c=args.temperature_c if args.temperature_c is not None
+                else station.environment.temperature_c,
             )
             earlier = [s for s in store.imports_of(poses.sha256) if s.id != session_id]
             if earlier and not args.again:
@@ -126,21 +130,39 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     )
 
     progress = Progress(f"{args.method} fit", enabled=False if args.json else None, unit=fit.cost_unit)
+    promote = args.promote or settings.nightly.promote
+    certificates = Path(args.certificates) if args.certificates else settings.nightly.certificates_dir
+    published = None
     with open_store(settings.db, create=False) as store:
         try:
             run = calibrate_and_promote(
-                store, settings.station, fit, PromotionPolicy(mode=args.promote, remedies=FLAG_REMEDIES),
-                OutlierGuard(exclude=args.exclude_outliers), callback=progress,
+                store, settings.station, fit,
+                PromotionPolicy(mode="auto" if promote == "release" else promote, remedies=FLAG_REMEDIES),
+                OutlierGuard(exclude=args.exclude_outliers), release=promote == "release", callback=progress,
                 verification_mpe=settings.verification,
             )
         finally:
             progress.done()
+        if certificates is not None:
+            from daq.nightly.publish import publish_nightly
+
+            published = publish_nightly(store, store.calibration(run.calibration_id), settings, certificates,
+                                        run.verification)
     result = calibration_document(run)
+    if published is not None:
+        result["certificate"] = {"number": published.certificate_number, "folder": str(published.files[0].parent),
+                                 "files": [str(f) for f in published.files]}
     if args.json:
         print(json.dumps(result, allow_nan=False))
     else:
         print(format_report(result))
-    print(f"armcal calibrate: {run.log_line()}", file=sys.stderr)
+    line = run.log_line()
+    if published is not None:
+        line += (f"; verification and certificate No. {published.certificate_number:06d} written to "
+                 f"{published.files[0].parent}")
+    if promote == "release":
+        line += f"; to put it in service: armcal release {run.calibration_id} --by NAME"
+    print(f"armcal calibrate: {line}", file=sys.stderr)
     return run.exit_code
 
 
@@ -157,7 +179,7 @@ def calibration_document(run: Any) -> dict[str, Any]:
                            "promotion_reason": run.decision.reason}
     doc.update(rec.fit.model_dump(mode="json"))
     doc.update(rec.model_dump(mode="json", include={"outliers", "excluded_outliers", "baseline", "verification",
-                                                    "verification_skipped"}))
+                                                    "verification_skipped", "recommended", "probe"}))
     return doc
 
 
@@ -325,6 +347,9 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("file", metavar="FILE.csv", help="CSV file with a header row ('-': standard input)")
     p.add_argument("--db", metavar="DB", help=DB_HELP)
     p.add_argument("--operator", metavar="NAME", help="who took the poses (stored with the import)")
+    p.add_argument("--temperature-c", type=temperature_arg, metavar="C", dest="temperature_c",
+                   help="the temperature at the arm when the poses were taken, °C, stored with the import "
+                        "(default: temperature_c of [station.environment])")
     p.add_argument("--check", action="store_true", help="only check the file; import nothing")
     p.add_argument("--again", action="store_true",
                    help="import a file that was imported before (its poses are then stored twice)")
@@ -351,10 +376,18 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("--polish", action="store_true", help="finish a swarm or genetic fit with lm")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the text report")
     p.add_argument(
-        "--promote", default="auto", choices=("auto", "never", "always"),
-        help="auto (default): make the new calibration active only when its held-out error beats the "
-        "active one on the same poses and its parameters are identifiable; never: store only; "
-        "always: make it active anyway (not when it failed to converge or holds an outlier)",
+        "--promote", default=None, choices=("auto", "release", "never", "always"),
+        help="auto: make the new calibration active only when its held-out error beats the "
+        "active one on the same poses and its parameters are identifiable; release: judge it as auto does "
+        "but leave it for a person to release (armcal release ID --by NAME); never: store only; "
+        "always: make it active anyway (not when it failed to converge or holds an outlier). "
+        "Default: promote of the [nightly] table, else auto",
+    )
+    p.add_argument(
+        "--certificates", metavar="DIR",
+        help="write the new calibration's verification (verification.json) and certificate into a folder of "
+        "their own under DIR, named by date and calibration (default: certificates_dir of the [nightly] table; "
+        "none when not set)",
     )
     add_model_options(p)
     guard = p.add_mutually_exclusive_group()

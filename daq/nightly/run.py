@@ -25,12 +25,16 @@ How to fit is one :class:`~calibrate.options.FitOptions`, how to promote one
 Outcome (the decision's code) and exit code (for a scheduler)::
 
     promoted, promoted_on_request      0
+    awaiting_release                   0   (stored, verified, left for a person; 3 when the rules found a
+                                            failure a person must act on)
     kept the active one on purpose     0   (not_better, poorly_determined, lost_identifiability,
                                             implausible, volume_less_certain, no_holdout,
                                             not_requested)
     outliers                           3   (CalibrationError's code; calibration stored, not active)
     not_converged                      3   (stored, not active; also when promotion was not requested)
     volume_not_covered                 3   (stored, not active; the reason names the heights and elbows to take)
+    improbable_fit                     3   (χ² improbable: stored, not active; the reason names the session,
+                                            height or elbow)
     worse_on_verification              0   (stored, not active; kept on purpose)
     too few poses, no database, ...    the error's code (nothing stored)
 """
@@ -41,7 +45,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, TextIO
+from typing import Any, Literal, TextIO
 
 import numpy as np
 
@@ -56,6 +60,7 @@ from calibrate.station import StationConfig, target_problem
 from daq.nightly.promotion import (
     ActiveEvaluation,
     Decision,
+    DecisionCode,
     Outlier,
     OutlierGuard,
     PromotionPolicy,
@@ -67,12 +72,17 @@ from daq.store.record import (
     BaselineRecord,
     CalibrationRecord,
     FitRecord,
+    ProbeRecord,
     VerificationPair,
     VerificationSummary,
 )
 from daq.store.storage import PoseColumns, Store, StoredPose
 
 MIN_POSES = MIN_POSES_TO_FIT  # a fit at all; promotion follows calibration_readiness
+NightlyPromote = Literal["auto", "never", "always", "release"]
+"""The promotion modes of a nightly run: the rules' (:data:`PromoteMode`) and ``release``."""
+NIGHTLY_ACTOR = "nightly"
+"""Who the audit trail names for an activation by the promotion rules."""
 MAX_EXCLUSION_ROUNDS = 3
 
 
@@ -88,6 +98,7 @@ class NightlyResult:
     excluded: list[Outlier] = field(default_factory=list)
     baseline: ActiveEvaluation | None = None
     exit_code: int = 0
+    verification: dict[str, Any] | None = None  # both results as stored ({"candidate", "baseline"}) or {"skipped"}
 
     @property
     def promoted(self) -> bool:
@@ -198,6 +209,7 @@ def calibrate_and_promote(
     policy: PromotionPolicy | None = None,
     guard: OutlierGuard | None = None,
     *,
+    release: bool = False,
     callback: Callable[[int, float], object] | None = None,
     verification_mpe: Any = None,
 ) -> NightlyResult:
@@ -218,6 +230,10 @@ def calibrate_and_promote(
     guard : OutlierGuard, optional
         Which poses are outliers, and whether to exclude them (soft delete
         with the reason) and refit without them.
+    release : bool
+        Judge the candidate by the policy but never make it active: it is
+        stored, verified and left for a person to release (the ``release``
+        promotion mode); the record says whether the rules recommend it.
     callback : callable(iteration, best_cost), optional
         Progress of each fit.
     verification_mpe : calibrate.verification.VerificationConfig, optional
@@ -238,7 +254,7 @@ def calibrate_and_promote(
     policy = PromotionPolicy() if policy is None else policy
     guard = OutlierGuard() if guard is None else guard
     _check_options(fit, guard)
-    report, poses, outliers, excluded = _fit_guarded(store, station, fit, guard, callback)
+    report, poses, outliers, excluded, other_probes = _fit_guarded(store, station, fit, guard, callback)
     counts, targets = pose_arrays(poses)
     blocking = [] if fit.robust else outliers
     # The decision and the promotion are one write transaction: the baseline is
@@ -251,6 +267,11 @@ def calibrate_and_promote(
         checked = _verify_both(store, station, report, verification_mpe)
         if checked.candidate is not None and decision.promoted and policy.mode == "auto":
             decision = verification_blocks(checked.candidate, checked.baseline, baseline.label) or decision
+        rules = decision
+        if release:  # judged by the rules, put in service only by a person
+            decision = Decision(code=DecisionCode.AWAITING_RELEASE,
+                                reason=f"awaiting release by a person; the promotion rules "
+                                       f"{'recommend it' if rules.promoted else 'do not recommend it'}: {rules.reason}")
         record = CalibrationRecord(
             fit=FitRecord.model_validate(json_safe(report.to_dict())),
             history=json_safe(np.asarray(getattr(report, "history", ()), dtype=float)),
@@ -258,15 +279,18 @@ def calibrate_and_promote(
             baseline=BaselineRecord(label=baseline.label, sum_rms_m=json_safe(baseline.sum_rms_m),
                                     calibration_id=baseline.calibration_id),
             verification=checked.summary(), verification_skipped=checked.skipped, decision=decision,
+            recommended=rules.promoted if release else None,
+            probe=ProbeRecord(id=station.probe.id, length_m=station.probe.nominal_length_m(station.arm),
+                              other_probe_poses_left_out=other_probes),
         )
         cid = _store(store, station, record, report, poses, fit, excluded, checked, baseline)
     # the run failed, for a scheduler, when a person must act: re-tag or exclude poses, take
     # more poses over the volume, or finish a search with lm (even when promotion was not asked)
-    failed = decision.needs_a_person or bool(blocking) or getattr(report, "converged", True) is False
+    failed = rules.needs_a_person or bool(blocking) or getattr(report, "converged", True) is False
     return NightlyResult(
         report=report, record=record, calibration_id=cid, decision=decision,
         outliers=outliers, excluded=excluded, baseline=baseline,
-        exit_code=CalibrationError.exit_code if failed else 0,
+        exit_code=CalibrationError.exit_code if failed else 0, verification=checked.stored(cid),
     )
 
 
@@ -281,16 +305,25 @@ def _check_options(fit: FitOptions, guard: OutlierGuard) -> None:
 
 
 def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: OutlierGuard,
-                 callback) -> tuple[Any, PoseColumns, list[Outlier], list[Outlier]]:
-    """Fit the usable poses and flag outliers; with ``guard.exclude``, leave the
-    flagged ones out and refit, up to :data:`MAX_EXCLUSION_ROUNDS` times.
+                 callback) -> tuple[Any, PoseColumns, list[Outlier], list[Outlier], int]:
+    """Fit the usable poses of the probe in use and flag outliers; with
+    ``guard.exclude``, leave the flagged ones out and refit, up to
+    :data:`MAX_EXCLUSION_ROUNDS` times.
 
-    Returns (report, the poses of the last fit, its outliers, the poses excluded).
+    Returns (report, the poses of the last fit, its outliers, the poses
+    excluded, how many poses of other probes were left out).
     """
-    from calibrate.fit import run_calibration  # scipy: only when fitting
+    from calibrate.fit import joint_noise_from_spreads, run_calibration  # scipy: only when fitting
+    from calibrate.gof import PoseTags
+    from daq.nightly.verify import takes_probe
 
     store.check_integrity()  # never fit from a damaged file
     poses = store.pose_columns()  # columns, not 100,000 pose objects
+    # a fit never mixes probes: the poses of the probe in use only
+    of_probe = np.array([takes_probe(p, station) for p in poses.probes], dtype=bool) if poses.probes else None
+    other_probes = 0 if of_probe is None else int((~of_probe).sum())
+    if other_probes:
+        poses = poses.subset(of_probe)
     excluded: list[Outlier] = []
     for _round in range(MAX_EXCLUSION_ROUNDS + 1):
         if len(poses) < MIN_POSES:
@@ -300,7 +333,11 @@ def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: O
                 f"at least {MIN_POSES} (import or capture more)"
             )
         counts, targets = pose_arrays(poses, station)
-        report = run_calibration(counts, targets, station, fit, callback=callback)
+        tags = PoseTags(sessions=poses.sessions or None, heights_mm=poses.heights_mm, elbows=poses.elbows,
+                        holes=poses.holes, probes=poses.probes or None)
+        noise = None if poses.sd_counts is None else joint_noise_from_spreads(poses.sd_counts)
+        report = run_calibration(counts, targets, station, fit, callback=callback, tags=tags,
+                                 joint_noise_counts=noise)
         outliers = find_outliers(  # on the fit's own residuals
             report.residuals_estimated_m, poses.ids.tolist(), poses.holes, poses.heights_mm,
             poses.elbows, k_sigma=guard.k_sigma, min_residual_m=guard.min_residual_m,
@@ -309,7 +346,7 @@ def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: O
             break
         excluded.extend(outliers)
         poses = poses.without(o.pose_id for o in outliers)
-    return report, poses, outliers, excluded
+    return report, poses, outliers, excluded, other_probes
 
 
 def _store(store: Store, station: StationConfig, record: CalibrationRecord, report: Any, poses: PoseColumns,
@@ -324,14 +361,12 @@ def _store(store: Store, station: StationConfig, record: CalibrationRecord, repo
     cid = store.add_calibration(
         record, np.asarray(report.estimated, dtype=float), poses.ids.tolist(),
         method=fit.method, param_set=fit.param_set_name, seed=fit.seed, station_json=station.model_dump_json(),
-        activate=record.decision.promoted,
+        activate=record.decision.promoted, actor=NIGHTLY_ACTOR,
     )
-    if checked.candidate is not None:
-        candidate = checked.candidate.to_dict(include_pairs=False)
-        candidate["calibration_id"] = cid
-        store.add_verification(candidate, cid, source="nightly")
-        store.add_verification(checked.baseline.to_dict(include_pairs=False), baseline.calibration_id,
-                               source="nightly")
+    both = checked.stored(cid)
+    if both is not None and "candidate" in both:
+        store.add_verification(both["candidate"], cid, source="nightly")
+        store.add_verification(both["baseline"], baseline.calibration_id, source="nightly")
     return cid
 
 
@@ -342,6 +377,14 @@ class _Verified:
     candidate: Any = None  # calibrate.verification.VerificationResult
     baseline: Any = None
     skipped: str | None = None
+
+    def stored(self, calibration_id: int) -> dict[str, Any] | None:
+        """Both results as the verifications table holds them, or why they were not measured."""
+        if self.candidate is None:
+            return None if self.skipped is None else {"skipped": self.skipped}
+        candidate = self.candidate.to_dict(include_pairs=False)
+        candidate["calibration_id"] = calibration_id
+        return {"candidate": candidate, "baseline": self.baseline.to_dict(include_pairs=False)}
 
     def summary(self) -> VerificationPair | None:
         if self.candidate is None:
@@ -358,7 +401,7 @@ def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) ->
     from calibrate.verification import VerificationConfig, verify_model
     from daq.nightly.verify import verification_poses, verify_calibration
 
-    pts = verification_poses(store)
+    pts = verification_poses(store, station)  # those taken with the probe in use
     if not pts:
         return _Verified()
     mpe = mpe or VerificationConfig()

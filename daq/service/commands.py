@@ -133,9 +133,10 @@ BoardEventSink = Callable[[str, dict[str, Any]], None]
 """Called with each board event (kind, detail), after the service has counted and logged it."""
 
 
-def readiness_fields(n_poses: int) -> dict[str, Any]:
-    """``calibration_possible`` and ``calibration_reason``: the one rule's answer."""
-    r = calibration_readiness(n_poses)
+def readiness_fields(n_poses: int, n_locations: int | None = None) -> dict[str, Any]:
+    """``calibration_possible`` and ``calibration_reason``: the one rule's answer (copies of a
+    pose at one location count once)."""
+    r = calibration_readiness(n_poses, n_locations)
     return {"calibration_possible": r.ok, "calibration_reason": r.reason}
 
 
@@ -186,6 +187,7 @@ class StationService:
         self.driver: BoardDriver | None = None
         self.session_id: int | None = None
         self.session_operator: str | None = None
+        self.session_temperature_c: float | None = None
         self.capture_stopped: str | None = None  # why captures are refused for good (the database is gone)
         self.board_events: collections.Counter[str] = collections.Counter()
         self.started_monotonic = time.monotonic()
@@ -344,19 +346,25 @@ class StationService:
             raise StorageError("the database is not open")
         return self.store
 
-    def new_session(self, operator: str | None) -> int:
+    def new_session(self, operator: str | None, temperature_c: float | None = None) -> int:
         """Start a capture session for ``operator``, then end the previous one (if any).
 
-        The new session is started first: if that fails, the current one goes on.
+        ``temperature_c`` (°C) is stored with it; None takes the station's
+        configured temperature (none when not configured).  The new session is
+        started first: if that fails, the current one goes on.
         """
         store = self._db()
         info = self.board_info()
+        if temperature_c is None:
+            temperature_c = self.station.environment.temperature_c
         new_id = store.start_session(
             operator=operator, board_serial=info.get("serial"), firmware=info.get("firmware"),
-            station_json=self.station.model_dump_json(),
+            station_json=self.station.model_dump_json(), probe_id=self.station.probe.id,
+            probe_length_m=self.station.probe.nominal_length_m(self.station.arm), temperature_c=temperature_c,
         )
         old_id, self.session_id, self.session_operator = self.session_id, new_id, operator
-        log.info("session %s started operator=%s", new_id, operator)
+        self.session_temperature_c = temperature_c
+        log.info("session %s started operator=%s temperature_c=%s", new_id, operator, temperature_c)
         if old_id is not None:
             store.end_session(old_id)
             log.info("session %s ended", old_id)
@@ -496,7 +504,8 @@ class StationService:
         with self.capture_lock:
             self._refuse_if_stopped()
             store = self._db()
-            switch = self.session_id is None or (operator is not None and operator != self.session_operator)
+            switch = (self.session_id is None or (operator is not None and operator != self.session_operator)
+                      or (req.temperature_c is not None and req.temperature_c != self.session_temperature_c))
             # duplicates are checked against the whole station; a verification may repeat a location
             # (repeats feed the articulation test)
             taken = self._station_taken() if req.purpose == "calibration" else []
@@ -533,7 +542,7 @@ class StationService:
             if cancel is not None and cancel.is_set():  # the last moment a cancel can still win
                 raise _cancelled()
             if switch:
-                self.new_session(operator)
+                self.new_session(operator if operator is not None else self.session_operator, req.temperature_c)
             nominal = nominal_vector(self.station)
             angles_nominal = self._angles_deg(nominal, stable.counts)
             rec = PoseRecord(
@@ -546,6 +555,9 @@ class StationService:
                 status="forced: " + "; ".join(forced) if forced else "ok",
                 t_us=stable.t_us, host_utc=stable.host_utc, host_monotonic_s=stable.host_monotonic_s,
                 window_n=stable.window_n, window_spread_counts=stable.spread_counts,
+                spread1_counts=stable.joint_spreads_counts[0], spread2_counts=stable.joint_spreads_counts[1],
+                spread3_counts=stable.joint_spreads_counts[2], sd1_counts=stable.joint_sd_counts[0],
+                sd2_counts=stable.joint_sd_counts[1], sd3_counts=stable.joint_sd_counts[2],
                 forced=bool(forced), note=req.note, purpose=req.purpose,
             )
             pid = store.add_pose(rec)  # committed before the reply says stored
@@ -557,9 +569,16 @@ class StationService:
             pose=pose, predicted_tip_m=float3(check.tip_m),
             distance_mm=round(check.distance_m * 1e3, 3), model=model, likely=LikelyHole.model_validate(likely),
             session_id=self.session_id, session_poses=n_session, pose_count=total,
-            **readiness_fields(total), purpose=req.purpose,
+            **readiness_fields(total, store.location_count()), purpose=req.purpose,
             verification_count=store.pose_count(purpose="verification"),
+            **self._temperature_fields(),
         )
+
+    def _temperature_fields(self) -> dict[str, Any]:
+        """The session's temperature and, when it is outside the station's allowed range, why."""
+        t = self.session_temperature_c
+        return {"temperature_c": t,
+                "temperature_warning": None if t is None else self.station.environment.outside(t)}
 
     def cancel(self, req: CancelRequest) -> CancelPending:
         """Cancel this connection's pending capture: the connection holds it, so it acts."""
@@ -596,16 +615,26 @@ class StationService:
         total = store.pose_count()
         return ListReply(session_id=sid, operator=store.session(sid).operator, poses=rows,
                          session_poses=sum(not p.excluded for p in poses), pose_count=total,
-                         **readiness_fields(total))
+                         **readiness_fields(total, store.location_count()))
 
     def next_poses(self, req: NextRequest) -> NextReply:
         """The poses to take next, planned from every pose of the station and its model."""
         plan, model = plan_for_store(self._db(), self.station, n=req.n)
         return NextReply.model_validate(json_safe(plan_dict(plan, model)))
 
+    def _weak_locations(self) -> list[tuple[str, float]]:
+        """Where the active calibration predicts its length error largest (none without one)."""
+        from calibrate.worst_case import weak_locations
+
+        cal = self._db().active_calibration()
+        cov = None if cal is None else cal.record.fit.covariance_matrix
+        if cal is None or cov is None:
+            return []
+        return weak_locations(np.asarray(cal.values, float), cov, self.station)
+
     def plan(self, req: PlanRequest) -> PlanReply:
         """The verification plan, and which of its poses this session has not taken yet."""
-        plan = capture.verification_plan(self.station)
+        plan = capture.verification_plan(self.station, self._weak_locations())
         left = capture.plan_remaining(plan, self._taken(self._session_of(req), purpose="verification"))
 
         def step(s: capture.Suggestion) -> PlanStep:
@@ -617,8 +646,8 @@ class StationService:
         """Start a new capture session (for an operator)."""
         with self.capture_lock:
             self._refuse_if_stopped()
-            sid = self.new_session(req.operator)
-        return SessionReply(session_id=sid, operator=self.session_operator)
+            sid = self.new_session(req.operator, req.temperature_c)
+        return SessionReply(session_id=sid, operator=self.session_operator, **self._temperature_fields())
 
     def end(self, req: EndRequest) -> EndReply:
         """End a capture session (the operator quit); the next capture starts a new one."""
@@ -629,6 +658,7 @@ class StationService:
             if sid == self.session_id:
                 self.session_id = None
                 self.session_operator = None
+                self.session_temperature_c = None
         return EndReply(session_id=sid, ended=True)
 
     def latest(self, req: LatestRequest) -> LatestReply:
@@ -661,7 +691,7 @@ class StationService:
                 "last_reading_age_s": round(time.monotonic() - last.host_monotonic_s, 3) if last else None,
             },
             "poses": {"stored": total, "session": len(self._taken()),
-                      **readiness_fields(total)},
+                      **readiness_fields(total, store.location_count())},
             "calibration": None if cal is None else {
                 "id": cal.id, "created_utc": cal.created_utc, "method": cal.method, "param_set": cal.param_set,
                 "n_poses": cal.n_poses, "holdout_sum_rms_m": cal.holdout_sum_rms_m,

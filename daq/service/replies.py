@@ -79,6 +79,8 @@ class CaptureReply(Readiness):
     pose_count: int  # calibration poses stored at the station
     purpose: Purpose
     verification_count: int
+    temperature_c: float | None = None  # the session's, °C (None: not given)
+    temperature_warning: str | None = None  # why it is outside the station's allowed range, or None
 
 
 class UndoReply(Reply):
@@ -155,6 +157,8 @@ class PlanReply(Reply):
 class SessionReply(Reply):
     session_id: int
     operator: str | None
+    temperature_c: float | None = None  # °C (None: not given)
+    temperature_warning: str | None = None
 
 
 class EndReply(Reply):

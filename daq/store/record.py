@@ -71,12 +71,17 @@ class DecisionCode(StrEnum):
     """Its held-out error does not beat the baseline's."""
     WORSE_ON_VERIFICATION = "worse_on_verification"
     """Worse than the baseline on the verification points beyond their uncertainty."""
+    IMPROBABLE_FIT = "improbable_fit"
+    """The poses do not fit the model: the χ² of its whitened residuals is improbable."""
+    AWAITING_RELEASE = "awaiting_release"
+    """Promotion mode ``release``: stored and verified, in service only once a person releases it."""
     UNRECORDED = "unrecorded"
     """A record from before decisions had codes: only the reason is known."""
 
 
 PROMOTING = frozenset({DecisionCode.PROMOTED, DecisionCode.PROMOTED_ON_REQUEST})
-NEEDS_A_PERSON = frozenset({DecisionCode.NOT_CONVERGED, DecisionCode.OUTLIERS, DecisionCode.VOLUME_NOT_COVERED})
+NEEDS_A_PERSON = frozenset({DecisionCode.NOT_CONVERGED, DecisionCode.OUTLIERS, DecisionCode.VOLUME_NOT_COVERED,
+                            DecisionCode.IMPROBABLE_FIT})
 """Decisions a scheduler reports as failures (exit 3): someone must act (more or re-tagged poses, a polish)."""
 
 
@@ -121,6 +126,7 @@ class VolumeFigures(_Record):
 
     max: float | None = None
     mean: float | None = None
+    max_k2: float | None = None  # 95 % bound of the worst tip error over the volume (mm)
 
 
 class FitRecord(_Record):
@@ -161,6 +167,9 @@ class FitRecord(_Record):
     condition_number: float | None = None
     identified_combinations: tuple[str, ...] = ()
     notes: tuple[str, ...] = ()
+    n_locations: int | None = None  # distinct (location, elbow) of the poses; repeats count once
+    goodness_of_fit: dict[str, Any] | None = None  # calibrate.gof.GoodnessOfFit.to_dict()
+    noise: dict[str, Any] | None = None  # calibrate.fit.NoiseEstimate.to_dict()
     parameters: dict[str, ParameterRecord] = Field(default_factory=dict)
     covariance: tuple[tuple[float | None, ...], ...] | None = None
 
@@ -266,6 +275,14 @@ class VerificationSummary(_Record):
         return self.articulation.get("l_max_mm")
 
 
+class ProbeRecord(_Record):
+    """The probe the calibration was fitted with."""
+
+    id: str | None = None
+    length_m: float | None = None
+    other_probe_poses_left_out: int = 0
+
+
 class VerificationPair(_Record):
     """The candidate and the baseline on the same verification points."""
 
@@ -273,7 +290,8 @@ class VerificationPair(_Record):
     baseline: VerificationSummary
 
 
-_NIGHTLY_KEYS = ("history", "outliers", "excluded_outliers", "baseline", "verification")
+_NIGHTLY_KEYS = ("history", "outliers", "excluded_outliers", "baseline", "verification", "probe", "recommended",
+                 "awaiting_release")
 
 
 class CalibrationRecord(_Record):
@@ -298,6 +316,10 @@ class CalibrationRecord(_Record):
         Why the verification points could not be measured.
     decision : Decision or None
         The promotion decision (None only for a record stored outside the nightly job).
+    recommended : bool or None
+        With the ``release`` mode: whether the promotion rules recommend it (None otherwise).
+    probe : ProbeRecord or None
+        The probe in use, and how many poses of other probes the fit left out.
     """
 
     record_version: int = RECORD_VERSION
@@ -309,6 +331,8 @@ class CalibrationRecord(_Record):
     verification: VerificationPair | None = None
     verification_skipped: str | None = None
     decision: Decision | None = None
+    recommended: bool | None = None
+    probe: ProbeRecord | None = None
 
     @model_validator(mode="before")
     @classmethod
@@ -319,7 +343,7 @@ class CalibrationRecord(_Record):
         fit = {k: v for k, v in data.items() if k not in _NIGHTLY_KEYS}
         if "loss" in data and data["loss"] is not None:
             fit["loss"] = data["loss"]
-        out = {k: data[k] for k in _NIGHTLY_KEYS if data.get(k) is not None}
+        out = {k: data[k] for k in _NIGHTLY_KEYS if data.get(k) is not None and k != "awaiting_release"}
         if isinstance(out.get("verification"), dict) and "candidate" not in out["verification"]:
             out.pop("verification")
         return {"record_version": 1, "fit": fit, **out}

@@ -371,7 +371,8 @@ def test_calibrate_json_stores_and_activates(imported_db, capsys):
         assert {"value", "nominal", "std", "unit", "identified"} <= set(p)
         assert 0.0 <= p["data_fraction"] <= 1.0
     assert result["optimality_gap"] < 1e-3 and result["converged"] is True
-    assert set(result["volume_uncertainty_mm"]) == {"max", "mean"}
+    assert set(result["volume_uncertainty_mm"]) == {"max", "mean", "max_k2"}  # 1 sigma, and the k = 2 bound
+    assert result["volume_uncertainty_mm"]["max_k2"] > 0
     assert 0 < result["volume_uncertainty_mm"]["mean"] <= result["volume_uncertainty_mm"]["max"]
     # covariance: rows and columns in the order of `parameters`, units of each value (deg, m)
     cov = np.array(result["covariance"])
@@ -386,18 +387,22 @@ def test_calibrate_json_stores_and_activates(imported_db, capsys):
         assert cal.values == pytest.approx([result["parameters"][n]["value"] for n in PARAM_NAMES])
         assert cal.record.fit.sum_rms_estimated_m == result["sum_rms_estimated_m"]
         assert cal.reason == result["promotion_reason"] and str(cal.record.decision.code) == result["promotion_code"]
-    # a second calibration (a swarm method) on the same poses is stored; its held-out
-    # error cannot beat the active fit's error on its own poses, so it is kept aside
-    rc, out, _ = _run(capsys, "calibrate", "--db", imported_db, "--json", "--method", "pso", "--seed", 3)
+    # a second calibration (a swarm method, polished: converged whatever the swarm's luck
+    # at this seed) on the same poses is stored; its held-out error cannot beat the active
+    # fit's error on its own poses, so it is kept aside, and the decision says so
+    rc, out, _ = _run(capsys, "calibrate", "--db", imported_db, "--json", "--method", "pso", "--seed", 3,
+                      "--polish")
     second = json.loads(out)
     assert rc == 0 and second["method"] == "pso" and second["calibration_id"] != result["calibration_id"]
-    assert second["promoted"] is False and second["promotion_reason"].startswith("not promoted")
+    assert second["converged"] is True and second["promoted"] is False and second["promotion_code"] == "not_better"
+    assert second["promotion_reason"].startswith("not promoted: held-out ΣRMS")
+    assert f"is not better than active calibration {result['calibration_id']}'s" in second["promotion_reason"]
     with open_store(imported_db) as s:
         assert s.active_calibration().id == result["calibration_id"] and len(s.calibrations()) == 2
         assert s.calibration(second["calibration_id"]).seed == 3
     # the operator can insist
     rc, out, _ = _run(capsys, "calibrate", "--db", imported_db, "--json", "--method", "pso", "--seed", 3,
-                      "--promote", "always")
+                      "--polish", "--promote", "always")
     third = json.loads(out)
     assert rc == 0 and third["promoted"] is True
     with open_store(imported_db) as s:

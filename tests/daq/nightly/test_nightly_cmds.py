@@ -186,7 +186,7 @@ def test_a_fit_that_did_not_converge_is_stored_not_promoted_and_exits_3(db, caps
         return dataclasses.replace(real(*args, **kwargs), converged=False)
 
     monkeypatch.setattr(calibrate.fit, "run_calibration", stalled)
-    code, out, err = _run(["calibrate", "--db", db, "--method", "sapso", "--json", "--promote", "always"], capsys)
+    code, out, err = _run(["calibrate", "--db", db, "--method", "pso", "--json", "--promote", "always"], capsys)
     res = json.loads(out)
     assert code == CalibrationError.exit_code and res["promoted"] is False and res["converged"] is False
     assert res["promotion_code"] == "not_converged" and res["format"] == 1
@@ -320,7 +320,7 @@ def test_export_and_report_never_write_over_a_database_and_keep_a_replaced_file_
 
 
 @pytest.mark.timeout(180)
-def test_compare_runs_every_method_on_the_same_poses(tmp_path, true_arm, capsys):
+def test_compare_runs_every_method_on_the_same_poses(tmp_path, true_arm, capsys, monkeypatch):
     path = tmp_path / "c.sqlite"
     with open_store(path) as store:
         store.import_poses(simulated_records(true_arm, 16, seed=3))
@@ -334,17 +334,32 @@ def test_compare_runs_every_method_on_the_same_poses(tmp_path, true_arm, capsys)
         assert len(m["history"]) == m["iterations"] and m["history"][-1] == pytest.approx(m["final_cost"], rel=1e-6)
         assert m["sum_rms_estimated_m"] < m["sum_rms_nominal_m"]
         assert m["iterations"] > 0 and m["elapsed_s"] > 0
+        assert m["final_cost_unit"] == "chi^2"  # the default fit: whitened residuals and priors
     with open_store(path) as store:
         assert store.calibrations() == []  # compare stores nothing
+
+    # the table and the flags that reach the fits, on the rows just fitted (no fit again)
+    import daq.cli.nightly_cmds as nightly_cmds
+    from calibrate.report import cost_unit
+
+    asked = []
+
+    def canned(counts, targets, station, param_set, seed, polish, progress=True, weighting="joint",
+               prior="tolerances"):
+        asked.append({"n": len(counts), "seed": seed, "weighting": weighting, "prior": prior})
+        return [{**m, "final_cost_unit": cost_unit(weighting, prior)} for m in doc["methods"]]
+
+    monkeypatch.setattr(nightly_cmds, "compare_methods", canned)
     code, out, _ = _run(["compare", "--db", path, "--seed", "2"], capsys)
-    assert code == 0
+    assert code == 0 and asked[-1] == {"n": 16, "seed": 2, "weighting": "joint", "prior": "tolerances"}
     for label in ("RMS x nominal (mm)", "ΣRMS improvement", "held-out ΣRMS (mm)", "iterations",
                   "converged", "optimality gap", "volume σ max (mm)", "final cost (χ²)", "time (ms)"):
         assert label in out
     assert out.splitlines()[0].split() == ["lm", "pso", "ga", "qpso", "sapso"]
     # the paper's unweighted Eq. 3, in mm²
     code, out, _ = _run(["compare", "--db", path, "--weighting", "none", "--prior", "none"], capsys)
-    assert code == 0 and "final cost (mm²)" in out
+    assert code == 0 and asked[-1]["weighting"] == "none" and asked[-1]["prior"] == "none"
+    assert "final cost (mm²)" in out and "final cost (χ²)" not in out
 
 
 # ----------------------------------------------------------------- measure
@@ -420,7 +435,9 @@ def test_install_script_into_a_destdir(tmp_path, mode, monkeypatch):
     for text in units.values():
         assert "@" not in text.replace("@ARMCAL", "")  # every placeholder filled in
     assert "Persistent=true" in units["armcal-nightly.timer"]
-    assert "calibrate --promote auto" in units["armcal-nightly.service"]
+    # the promotion mode (auto or release) and the certificates folder come from the [nightly] table
+    (start,) = [ln for ln in units["armcal-nightly.service"].splitlines() if ln.startswith("ExecStart=")]
+    assert start.endswith(" calibrate --json") and "--promote" not in start
     # started through the interpreter armcal is installed in, not a PATH lookup a service lacks
     assert f"ExecStart={sys.executable} -m daq serve" in units["armcal.service"]
     assert f"ExecStart={sys.executable} -m daq calibrate" in units["armcal-nightly.service"]
