@@ -287,7 +287,7 @@ def test_the_lab_identities_and_a_manufacturers_mpe_are_on_the_certificate(tmp_p
         store.add_poses(_records(true, capture_plan(STATION, 24, np.random.default_rng(1)), 1, session_id=sid))
         vplan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(STATION)]
         store.add_poses(_records(true, vplan, 2, purpose="verification", session_id=sid))
-        cid = calibrate_and_promote(store, settings.station, promote="never").calibration_id
+        cid = calibrate_and_promote(store, settings.station, policy=PromotionPolicy(mode="never")).calibration_id
     assert main(["report", str(cid), "--db", str(path), "--out", str(tmp_path / "r"), "--no-compare",
                  "--config", str(cfg)]) == 0
     capsys.readouterr()
