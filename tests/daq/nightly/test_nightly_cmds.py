@@ -344,10 +344,9 @@ def test_compare_runs_every_method_on_the_same_poses(tmp_path, true_arm, capsys,
 
     asked = []
 
-    def canned(counts, targets, station, param_set, seed, polish, progress=True, weighting="joint",
-               prior="tolerances"):
-        asked.append({"n": len(counts), "seed": seed, "weighting": weighting, "prior": prior})
-        return [{**m, "final_cost_unit": cost_unit(weighting, prior)} for m in doc["methods"]]
+    def canned(counts, targets, station, options, progress=True):
+        asked.append({"n": len(counts), "seed": options.seed, "weighting": options.weighting, "prior": options.prior})
+        return [{**m, "final_cost_unit": cost_unit(options.weighting, options.prior)} for m in doc["methods"]]
 
     monkeypatch.setattr(nightly_cmds, "compare_methods", canned)
     code, out, _ = _run(["compare", "--db", path, "--seed", "2"], capsys)

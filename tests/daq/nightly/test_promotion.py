@@ -119,7 +119,8 @@ def test_a_decision_is_its_code_not_its_words():
     assert {c for c in DecisionCode if Decision(code=c, reason="").promoted} == {
         DecisionCode.PROMOTED, DecisionCode.PROMOTED_ON_REQUEST}
     assert {c for c in DecisionCode if Decision(code=c, reason="").needs_a_person} == {
-        DecisionCode.NOT_CONVERGED, DecisionCode.OUTLIERS, DecisionCode.VOLUME_NOT_COVERED}
+        DecisionCode.NOT_CONVERGED, DecisionCode.OUTLIERS, DecisionCode.VOLUME_NOT_COVERED,
+        DecisionCode.IMPROBABLE_FIT}
 
 
 def test_report_identified_reads_dict_forms():

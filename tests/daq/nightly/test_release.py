@@ -81,7 +81,7 @@ def test_a_calibration_goes_into_service_only_when_a_person_releases_it(station,
         assert rows == [("release", "Ana Lima", None, cid), ("activate", "Ana Lima", None, cid)]
         assert store.audit(action="release")[0].reason == "verification passed"
     code, out, _ = _run(["calibrations", "--config", cfg, "--json"], capsys)
-    (row,) = json.loads(out)
+    (row,) = json.loads(out)["calibrations"]
     assert row["released_by"] == "Ana Lima" and row["released_utc"] == cal.released_utc and row["active"]
     code, out, _ = _run(["calibrations", "--config", cfg], capsys)
     assert f"Ana Lima {cal.released_utc[:16]}" in out
@@ -115,7 +115,7 @@ def test_a_calibration_goes_into_service_only_when_a_person_releases_it(station,
         assert [(r.calibration_from, r.calibration_to) for r in store.audit(action="activate")] == [
             (None, cid), (cid, second), (second, cid)]
     code, out, _ = _run(["calibrations", "--config", cfg, "--json"], capsys)
-    rows = {r["id"]: r for r in json.loads(out)}
+    rows = {r["id"]: r for r in json.loads(out)["calibrations"]}
     assert rows[second]["revoked_by"] == "Bo Chen" and not rows[second]["active"] and rows[cid]["active"]
 
     # a calibration whose latest verification failed is not released

@@ -172,9 +172,9 @@ def test_a_session_takes_the_temperature_given_else_the_configured_one(tmp_path)
     svc.open_database()
     try:
         default = ask(svc, cmd="session", operator="ana")
-        assert (default["temperature_c"], default["temperature_warning"]) == (19.5, None)
+        assert (default.temperature_c, default.temperature_warning) == (19.5, None)
         hot = ask(svc, cmd="session", operator="ana", temperature_c=30)
-        assert hot["temperature_warning"] == "30 °C is outside the station's allowed range 18 to 22 °C"
+        assert hot.temperature_warning == "30 °C is outside the station's allowed range 18 to 22 °C"
         with pytest.raises(InputError, match="temperature_c"):
             ask(svc, cmd="session", operator="ana", temperature_c=float("nan"))
         with open_store(svc.settings.db) as store:
