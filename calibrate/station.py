@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import re
+import stat
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,6 +44,9 @@ Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 """A finite number: an int or a float, never a bool, a string, NaN or infinity."""
 
 WholeNumber = Annotated[int, Field(strict=True)]
+
+Angle = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-360, le=360)]
+"""An angle in degrees, within one turn either way."""
 """An integer: never a bool, a float or a string."""
 
 Limits = tuple[Finite, Finite]
@@ -61,18 +65,18 @@ Text = Annotated[str, Field(strict=True, min_length=1, max_length=200), AfterVal
 class ArmModel(_Model):
     """Nominal link parameters, Craig's modified DH (``station.md``)."""
 
-    alpha0_deg: Finite = 0.0
-    alpha1_deg: Finite = -90.0
-    alpha2_deg: Finite = 0.0
-    alpha3_deg: Finite = 0.0
-    a0_m: Finite = -0.51
-    a1_m: Finite = 0.0
-    a2_m: Finite = 0.31
-    a3_m: Finite = 0.15
-    d1_m: Finite = 0.10
-    d2_m: Finite = 0.02
-    d3_m: Finite = -0.02
-    de_m: Finite = 0.0
+    alpha0_deg: Finite = Field(0.0, ge=-360, le=360)
+    alpha1_deg: Finite = Field(-90.0, ge=-360, le=360)
+    alpha2_deg: Finite = Field(0.0, ge=-360, le=360)
+    alpha3_deg: Finite = Field(0.0, ge=-360, le=360)
+    a0_m: Finite = Field(-0.51, ge=-2, le=2)
+    a1_m: Finite = Field(0.0, ge=-2, le=2)
+    a2_m: Finite = Field(0.31, ge=-2, le=2)
+    a3_m: Finite = Field(0.15, ge=-2, le=2)
+    d1_m: Finite = Field(0.10, ge=-2, le=2)
+    d2_m: Finite = Field(0.02, ge=-2, le=2)
+    d3_m: Finite = Field(-0.02, ge=-2, le=2)
+    de_m: Finite = Field(0.0, ge=-2, le=2)
     joint_limits_deg: tuple[Limits, Limits, Limits] = (
         (-170.0, 170.0),
         (-120.0, 120.0),
@@ -112,8 +116,8 @@ class EncoderMounting(_Model):
     ``zeros_deg`` is the physical mounting of each encoder.
     """
 
-    counts_per_turn: WholeNumber = Field(1024, gt=0)
-    zeros_deg: tuple[Finite, Finite, Finite] = (-180.0, -180.0, -180.0)
+    counts_per_turn: WholeNumber = Field(1024, ge=1024, le=1024)  # the ENC3 board's encoders are 10-bit
+    zeros_deg: tuple[Angle, Angle, Angle] = (-180.0, -180.0, -180.0)
     signs: tuple[WholeNumber, WholeNumber, WholeNumber] = (1, 1, 1)
 
     @field_validator("signs")
@@ -133,12 +137,12 @@ class Plate(_Model):
     """
 
     columns: Annotated[str, Field(strict=True)] = "ABCDEFGHIJ"
-    rows: WholeNumber = Field(15, gt=0)
-    pitch_m: Finite = Field(0.020, gt=0)
+    rows: WholeNumber = Field(15, gt=0, le=99)
+    pitch_m: Finite = Field(0.020, gt=0, le=0.2)
     origin_x_m: Finite = -0.300  # hole A1
     origin_y_m: Finite = -0.140
     heights_mm: tuple[Finite, ...] = (0.0, 40.0, 80.0)
-    hole_tolerance_m: Finite = Field(10e-6, ge=0)
+    hole_tolerance_m: Finite = Field(10e-6, ge=0, le=1e-3)
     id: Text | None = None  # the plate's identity (its engraved number)
     certificate: Text | None = None  # the reference of its calibration certificate
 
@@ -247,21 +251,21 @@ class Tolerances(_Model):
     off.
     """
 
-    alpha0_deg: Finite = Field(1.0, gt=0)
-    alpha1_deg: Finite = Field(1.0, gt=0)
-    alpha2_deg: Finite = Field(1.0, gt=0)
-    alpha3_deg: Finite = Field(1.0, gt=0)
-    a0_m: Finite = Field(5e-3, gt=0)
-    a1_m: Finite = Field(5e-3, gt=0)
-    a2_m: Finite = Field(5e-3, gt=0)
-    a3_m: Finite = Field(5e-3, gt=0)
-    d1_m: Finite = Field(5e-3, gt=0)
-    d2_m: Finite = Field(5e-3, gt=0)
-    d3_m: Finite = Field(5e-3, gt=0)
-    de_m: Finite = Field(5e-3, gt=0)
-    zero1_deg: Finite = Field(5.0, gt=0)
-    zero2_deg: Finite = Field(5.0, gt=0)
-    zero3_deg: Finite = Field(5.0, gt=0)
+    alpha0_deg: Finite = Field(1.0, ge=1e-4, le=45)
+    alpha1_deg: Finite = Field(1.0, ge=1e-4, le=45)
+    alpha2_deg: Finite = Field(1.0, ge=1e-4, le=45)
+    alpha3_deg: Finite = Field(1.0, ge=1e-4, le=45)
+    a0_m: Finite = Field(5e-3, ge=1e-6, le=0.1)
+    a1_m: Finite = Field(5e-3, ge=1e-6, le=0.1)
+    a2_m: Finite = Field(5e-3, ge=1e-6, le=0.1)
+    a3_m: Finite = Field(5e-3, ge=1e-6, le=0.1)
+    d1_m: Finite = Field(5e-3, ge=1e-6, le=0.1)
+    d2_m: Finite = Field(5e-3, ge=1e-6, le=0.1)
+    d3_m: Finite = Field(5e-3, ge=1e-6, le=0.1)
+    de_m: Finite = Field(5e-3, ge=1e-6, le=0.1)
+    zero1_deg: Finite = Field(5.0, ge=1e-4, le=180)
+    zero2_deg: Finite = Field(5.0, ge=1e-4, le=180)
+    zero3_deg: Finite = Field(5.0, ge=1e-4, le=180)
 
 
 class CalibrationSettings(_Model):
@@ -278,9 +282,9 @@ class CalibrationSettings(_Model):
     """
 
     tolerances: Tolerances = Tolerances()
-    tip_sigma_m: Finite = Field(5e-6, ge=0)
-    max_volume_uncertainty_mm: Finite = Field(1.5, gt=0)
-    plausible_sigmas: Finite = Field(4.0, gt=0)
+    tip_sigma_m: Finite = Field(5e-6, ge=0, le=1e-3)
+    max_volume_uncertainty_mm: Finite = Field(1.5, gt=0, le=100)
+    plausible_sigmas: Finite = Field(4.0, gt=0, le=100)
 
 
 class StationConfig(_Model):
@@ -411,10 +415,58 @@ def all_holes(plate: Plate, height_mm: float) -> list[PlateHole]:
     ]
 
 
-def _format_validation_error(err: ValidationError, source: str) -> str:
+def allowed_range(model: type[BaseModel], loc: tuple[Any, ...] | list[Any]) -> str | None:
+    """The physical range of the field at ``loc`` in ``model``, in words (``0 < x <= 10``), or None.
+
+    Read from the field's own bounds (``gt``, ``ge``, ``lt``, ``le``), so the
+    message and the check cannot disagree.
+    """
+    import annotated_types as at
+
+    current: Any = model
+    info = None
+    for part in loc:
+        fields = getattr(current, "model_fields", None)
+        if not fields or part not in fields:
+            break
+        info = fields[part]
+        current = info.annotation
+    if info is None:
+        return None
+    low = high = None
+    for meta in info.metadata:
+        if isinstance(meta, at.Gt):
+            low = f"{meta.gt:g} <"
+        elif isinstance(meta, at.Ge):
+            low = f"{meta.ge:g} <="
+        elif isinstance(meta, at.Lt):
+            high = f"< {meta.lt:g}"
+        elif isinstance(meta, at.Le):
+            high = f"<= {meta.le:g}"
+    if low is None and high is None:
+        return None
+    name = str(loc[-1])
+    return " ".join(p for p in (low, name, high) if p)
+
+
+_RANGE_ERRORS = frozenset({"greater_than", "greater_than_equal", "less_than", "less_than_equal"})
+
+
+def validation_message(err: ValidationError, model: type[BaseModel], prefix: tuple[str, ...] = ()) -> tuple[str, str]:
+    """``(dotted field name, what is wrong)`` for the first error, with the allowed range when one is broken."""
     first = err.errors()[0]
-    loc = ".".join(["station", *(str(p) for p in first["loc"])])
-    return f"{source}: invalid field '{loc}': {first['msg']}"
+    loc = tuple(first["loc"])
+    msg = str(first["msg"])
+    if first.get("type") in _RANGE_ERRORS:
+        rng = allowed_range(model, loc)
+        if rng:
+            msg = f"{msg} (allowed: {rng})"
+    return ".".join([*prefix, *(str(p) for p in loc)]), msg
+
+
+def _format_validation_error(err: ValidationError, source: str) -> str:
+    loc, msg = validation_message(err, StationConfig, ("station",))
+    return f"{source}: invalid field '{loc}': {msg}"
 
 
 def station_from_mapping(data: dict[str, Any], source: str = "configuration") -> StationConfig:
@@ -425,6 +477,9 @@ def station_from_mapping(data: dict[str, Any], source: str = "configuration") ->
         raise ConfigError(_format_validation_error(err, source)) from err
 
 
+MAX_CONFIG_BYTES = 1 << 20
+"""The largest configuration file read (a station's is a few kB)."""
+
 CONFIG_TABLES = ("armcal", "station", "verification", "nightly")
 """The top-level tables of a configuration file; any other is refused (a misspelling)."""
 
@@ -433,8 +488,19 @@ def read_toml(path: str | Path) -> dict[str, Any]:
     """Read a TOML configuration file, as a clear error when it cannot be read."""
     p = Path(path)
     try:
+        st = p.stat()
+        if stat.S_ISREG(st.st_mode) and st.st_size > MAX_CONFIG_BYTES:
+            raise ConfigError(f"configuration file {p} has {st.st_size} bytes; a station's configuration "
+                              f"is at most {MAX_CONFIG_BYTES}")
+        if not stat.S_ISREG(st.st_mode) and not stat.S_ISDIR(st.st_mode):
+            raise ConfigError(f"configuration file {p} is not a regular file (a device or a pipe?)")
         with p.open("rb") as fh:
-            data = tomllib.load(fh)
+            raw = fh.read(MAX_CONFIG_BYTES + 1)
+        if len(raw) > MAX_CONFIG_BYTES:
+            raise ConfigError(f"configuration file {p} is more than {MAX_CONFIG_BYTES} bytes")
+        data = tomllib.loads(raw.decode("utf-8"))
+    except RecursionError as err:
+        raise ConfigError(f"configuration file {p} nests arrays or tables too deeply to be a configuration") from err
     except FileNotFoundError as err:
         raise ConfigError(f"configuration file {p} does not exist") from err
     except IsADirectoryError as err:

@@ -20,9 +20,20 @@ _INT_RE = re.compile(r"[+-]?[0-9]+", re.ASCII)
 _FLOAT_RE = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?", re.ASCII)
 
 
+MAX_DIGITS = 40
+"""The most characters a number may have (a 64-bit integer has 20): longer text is refused unread."""
+
+
+def _bounded(text: str) -> str:
+    s = str(text).strip()
+    if len(s) > MAX_DIGITS:
+        raise ValueError(f"{s[:12]!r}... is {len(s)} characters long: not a number this program takes")
+    return s
+
+
 def parse_int(text: str) -> int:
     """An integer written with ASCII digits (and an optional sign); ValueError otherwise."""
-    s = str(text).strip()
+    s = _bounded(text)
     if not _INT_RE.fullmatch(s):
         raise ValueError(f"{text!r} is not a whole number (ASCII digits 0-9 only)")
     return int(s)
@@ -30,7 +41,7 @@ def parse_int(text: str) -> int:
 
 def parse_float(text: str) -> float:
     """A finite decimal number written with ASCII digits; ValueError otherwise."""
-    s = str(text).strip()
+    s = _bounded(text)
     if not _FLOAT_RE.fullmatch(s):
         raise ValueError(f"{text!r} is not a number (ASCII digits 0-9, like 40 or 0.25)")
     value = float(s)
@@ -62,3 +73,15 @@ def float_arg(text: str) -> float:
         return parse_float(text)
     except ValueError as err:
         raise argparse.ArgumentTypeError(str(err)) from None
+
+
+SEED_MAX = 2**63 - 1
+"""The largest random seed taken (numpy takes any non-negative integer; a seed is stored as int64)."""
+
+
+def seed_arg(text: str) -> int:
+    """``type=`` of a random seed: ASCII digits, 0 .. :data:`SEED_MAX`."""
+    n = int_arg(text)
+    if not 0 <= n <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a seed (a whole number from 0 to {SEED_MAX})")
+    return n

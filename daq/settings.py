@@ -22,7 +22,14 @@ from typing import Any, Literal, TypeVar
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from calibrate.errors import ConfigError
-from calibrate.station import Finite, StationConfig, WholeNumber, read_toml, station_from_mapping
+from calibrate.station import (
+    Finite,
+    StationConfig,
+    WholeNumber,
+    read_toml,
+    station_from_mapping,
+    validation_message,
+)
 from calibrate.verification import VerificationConfig
 from daq.numbers import parse_int
 
@@ -109,26 +116,26 @@ class Settings(BaseModel):
     db: Path = Field(default_factory=lambda: default_data_dir() / "armcal.sqlite")
     socket: Path = Field(default_factory=lambda: default_runtime_dir() / "armcal.sock")
     port: str | None = None
-    baud: WholeNumber = Field(115200, gt=0)
-    rate_hz: WholeNumber = Field(100, gt=0)
-    settle_s: Finite = Field(0.3, gt=0)
-    settle_timeout_s: Finite = Field(10.0, gt=0)
+    baud: Literal[115200, 230400, 460800, 1000000] = 115200  # the ENC3 board's rates
+    rate_hz: WholeNumber = Field(100, ge=1, le=5555)  # 5555 frames/s: the most 1 Mbaud carries
+    settle_s: Finite = Field(0.3, gt=0, le=10)
+    settle_timeout_s: Finite = Field(10.0, gt=0, le=3600)
     # a joint whose counts spread over more than this inside the settle
     # window is still moving (1: a reading may flicker by one count)
-    settle_tolerance_counts: WholeNumber = Field(1, ge=0)
+    settle_tolerance_counts: WholeNumber = Field(1, ge=0, le=16)
     # the longest wait a client may ask for (settle_timeout_s of a capture): a longer one is
     # refused, so no client holds the capture lock for longer than this
-    max_request_timeout_s: Finite = Field(60.0, gt=0)
+    max_request_timeout_s: Finite = Field(60.0, gt=0, le=3600)
     # a client connection that sends nothing for this long (and does not follow the
     # reading stream) is closed by the daemon
-    client_idle_timeout_s: Finite = Field(600.0, gt=0)
+    client_idle_timeout_s: Finite = Field(600.0, gt=0, le=86400)
     # a capture tag is refused when the tip, predicted from the reading, is
     # farther than this from the named hole (active calibration / nominal model)
-    tag_tolerance_mm: Finite = Field(6.0, gt=0)
-    tag_tolerance_nominal_mm: Finite = Field(15.0, gt=0)
+    tag_tolerance_mm: Finite = Field(6.0, gt=0, le=100)
+    tag_tolerance_nominal_mm: Finite = Field(15.0, gt=0, le=200)
     # ... or when another hole is nearer the predicted tip than the named one
     # by more than this (catches a neighbouring hole inside the nominal tolerance)
-    tag_nearer_margin_mm: Finite = Field(3.0, ge=0)
+    tag_nearer_margin_mm: Finite = Field(3.0, ge=0, le=50)
     station: StationConfig = StationConfig()
     verification: VerificationConfig = VerificationConfig()  # the [verification] table: MPEs
     nightly: NightlySettings = NightlySettings()  # the [nightly] table
@@ -180,10 +187,9 @@ def load_settings(config_path: str | Path | None = None, **flags: Any) -> Settin
     try:
         return Settings(**values, station=station, verification=verification, nightly=nightly)
     except ValidationError as err:
-        first = err.errors()[0]
-        loc = ".".join(str(p) for p in first["loc"])
+        loc, msg = validation_message(err, Settings)
         where = f"setting '{loc}'" if loc else "settings"
-        raise ConfigError(f"invalid {where}: {first['msg']}") from err
+        raise ConfigError(f"invalid {where}: {msg}") from err
 
 
 def _table_from(model: type[_T], name: str, table: Any, source: str) -> _T:
@@ -193,6 +199,5 @@ def _table_from(model: type[_T], name: str, table: Any, source: str) -> _T:
     try:
         return model.model_validate(table)
     except ValidationError as err:
-        first = err.errors()[0]
-        loc = ".".join([name, *(str(p) for p in first["loc"])])
-        raise ConfigError(f"{source}: invalid field '{loc}': {first['msg']}") from err
+        loc, msg = validation_message(err, model, (name,))
+        raise ConfigError(f"{source}: invalid field '{loc}': {msg}") from err

@@ -28,12 +28,12 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--socket", metavar="PATH", help="the daemon's Unix socket ($ARMCAL_SOCKET)")
     p.add_argument("--rate", type=int_arg, metavar="HZ", help="streaming rate ($ARMCAL_RATE_HZ, default 100)")
     p.add_argument("--operator", help="operator of the first capture session")
-    p.add_argument("--settle-window", type=float, metavar="S", dest="settle_s",
+    p.add_argument("--settle-window", type=float_arg, metavar="S", dest="settle_s",
                    help="seconds the arm must be still for a capture ('settle_s', default 0.3)")
-    p.add_argument("--settle-tolerance", type=int, metavar="COUNTS", dest="settle_tolerance_counts",
+    p.add_argument("--settle-tolerance", type=int_arg, metavar="COUNTS", dest="settle_tolerance_counts",
                    help="largest spread of a joint's counts inside the settle window "
                         "('settle_tolerance_counts', default 1)")
-    p.add_argument("--settle-timeout", type=float, metavar="S", dest="settle_timeout_s",
+    p.add_argument("--settle-timeout", type=float_arg, metavar="S", dest="settle_timeout_s",
                    help="how long a capture waits for the arm to settle ('settle_timeout_s', default 10)")
     p.add_argument("--verbose", action="store_true", help="log debug lines too")
     p.set_defaults(func=cmd_serve)

@@ -21,7 +21,7 @@ import numpy as np
 from calibrate.arm import ArmModel, prior_covariance
 from calibrate.errors import InputError
 from calibrate.params import METHODS, PARAM_NAMES, PARAM_SETS, nominal_vector
-from daq.numbers import id_arg, int_arg
+from daq.numbers import id_arg, seed_arg
 from daq.settings import DB_HELP, Settings, load_settings
 from daq.store.csvio import STDIN, XYZ_COLUMNS, PoseCsv, read_counts_csv, source_name, write_csv
 from daq.store.storage import open_store
@@ -333,7 +333,7 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
         "--params", default="full", metavar="|".join(PARAM_SETS),
         help="parameter set: full (12 link parameters and 3 encoder zeros, default) or paper12",
     )
-    p.add_argument("--seed", type=int_arg, default=0, metavar="N", help="random seed of the swarm methods (default 0)")
+    p.add_argument("--seed", type=seed_arg, default=0, metavar="N", help="random seed of the swarm methods (default 0)")
     p.add_argument("--polish", action="store_true", help="finish a swarm or genetic fit with lm")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the text report")
     p.add_argument(

@@ -33,7 +33,7 @@ from typing import TextIO
 import numpy as np
 
 from calibrate.errors import ArmcalError, InputError, TransportError
-from daq.numbers import int_arg
+from daq.numbers import seed_arg
 
 DEFAULT_OUT = "armcal-demo-report"
 POSES = 36
@@ -222,8 +222,8 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
     out = Path(out_dir)
     try:  # refuse an unwritable report directory before doing the work
         out.mkdir(parents=True, exist_ok=True)
-        probe = tempfile.NamedTemporaryFile(dir=out, prefix=".armcal-demo-")
-        probe.close()
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".armcal-demo-"):
+            pass
     except OSError as err:
         raise InputError(f"cannot write the report into {out}: {err.strerror or err}") from err
     tmp = Path(tempfile.mkdtemp(prefix="armcal-demo-"))
@@ -237,7 +237,7 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
         board.start()
         _say(stream, f"simulated ENC3 board on {board.device} (link {board.link}), an arm with unknown "
                      f"manufacturing errors (seed {seed})")
-        proc, log_path = _start_daemon(tmp, str(board.link), db, sock, settle_s=0.25 if quick else 0.3)
+        proc, _log_path = _start_daemon(tmp, str(board.link), db, sock, settle_s=0.25 if quick else 0.3)
         _say(stream, f"daemon (armcal serve, pid {proc.pid}) on {sock}, database {db}")
         n = QUICK_POSES if quick else POSES
         plan = capture_plan(station, n, np.random.default_rng([seed, 7]))
@@ -317,6 +317,6 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
         "against calibrated error, verify both (E max, L max, passed) and print the five methods side by side, and write the HTML report. Everything is stopped and removed afterwards, except the report.",
     )
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"report directory (default ./{DEFAULT_OUT})")
-    p.add_argument("--seed", type=int_arg, default=0, metavar="N", help="seed of the simulated arm (default 0)")
+    p.add_argument("--seed", type=seed_arg, default=0, metavar="N", help="seed of the simulated arm (default 0)")
     p.add_argument("--quick", action="store_true", help=f"{QUICK_POSES} poses instead of {POSES}")
     p.set_defaults(func=cmd_demo)

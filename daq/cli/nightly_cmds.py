@@ -26,7 +26,7 @@ from daq.cli.data_cmds import add_model_options
 from daq.nightly.compare import compare_methods
 from daq.nightly.measure import measurement
 from daq.nightly.publish import build_report
-from daq.numbers import id_arg, int_arg
+from daq.numbers import id_arg, seed_arg
 from daq.settings import DB_HELP, Settings, load_settings
 from daq.store.export import FORMATS, export_calibration
 from daq.store.files import write_atomic
@@ -335,7 +335,7 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
                               "held-out error, iterations, final cost and time. Nothing is stored.")
     p.add_argument("--db", metavar="DB", help=DB_HELP)
     p.add_argument("--params", default="full", metavar="|".join(PARAM_SETS), help="parameter set (default full)")
-    p.add_argument("--seed", type=int_arg, default=0, metavar="N", help="random seed (default 0)")
+    p.add_argument("--seed", type=seed_arg, default=0, metavar="N", help="random seed (default 0)")
     p.add_argument("--polish", action="store_true", help="finish each swarm or genetic fit with lm")
     add_model_options(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from calibrate.errors import InputError
-from daq.numbers import float_arg, int_arg
+from daq.numbers import float_arg, int_arg, parse_float, seed_arg
 from daq.settings import load_settings
 from firmware_sim.faults import ENCODER_FLAGS, Fault, parse_fault_rates
 
@@ -42,7 +42,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     )
     p.add_argument("--link", metavar="PATH",
                    help="stable symlink to publish, like /dev/serial/by-id/... (default: a temporary path)")
-    p.add_argument("--seed", type=int_arg, default=0, metavar="N",
+    p.add_argument("--seed", type=seed_arg, default=0, metavar="N",
                    help="seeds the simulated true arm and every random fault (default 0)")
     p.add_argument("--baud", type=int_arg, metavar="B",
                    help="baud rate the board paces itself to (default: $ARMCAL_BAUD or 115200)")
@@ -111,9 +111,9 @@ def run_sim(args: argparse.Namespace) -> int:
     if args.pose:
         hole, height, elbow = args.pose
         try:
-            pose = (hole, float(height), elbow)
+            pose = (hole, parse_float(height), elbow)
         except ValueError as err:
-            raise InputError(f"--pose height {height!r} is not a number (mm)") from err
+            raise InputError(f"--pose height: {err}") from err
     if args.sent_limit < 1:
         raise InputError(f"--sent-limit must be at least 1, not {args.sent_limit}")
     tmpdir = None

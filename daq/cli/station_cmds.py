@@ -10,6 +10,7 @@ from typing import Any
 from calibrate.errors import InputError
 from calibrate.plan import STOP_GAIN_PCT
 from calibrate.readiness import calibration_readiness
+from daq.numbers import int_arg
 from daq.settings import DB_HELP, load_settings
 
 
@@ -21,7 +22,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                     "predicted tip uncertainty over the working volume. A new, empty database is a "
                     "valid start.")
     p.add_argument("--db", metavar="DB", help=DB_HELP)
-    p.add_argument("--n", type=int, default=8, metavar="N", help="how many poses to plan (default 8)")
+    p.add_argument("--n", type=int_arg, default=8, metavar="N", help="how many poses to plan (default 8)")
     p.add_argument("--json", action="store_true",
                    help='print {"plan": [{"hole", "height_mm", "elbow", "predicted_max_u_mm", ...}], '
                         '"current_max_u_mm": ...}')

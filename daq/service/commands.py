@@ -22,12 +22,13 @@ and stores the result.
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import math
 import os
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -200,7 +201,13 @@ class StationService:
 
     def open_database(self) -> None:
         """Open (or create) the station's database."""
-        self.store = open_store(self.settings.db)
+        store = open_store(self.settings.db)
+        try:
+            store.serve_exclusively()
+        except StorageError:
+            store.close()
+            raise
+        self.store = store
 
     def stop(self) -> None:
         """A capture waiting for the arm stops waiting (and is refused): the daemon is stopping."""
@@ -214,7 +221,7 @@ class StationService:
             for step in steps:
                 try:
                     getattr(self.driver, step)()
-                except Exception as err:  # the board may already be gone
+                except Exception as err:  # noqa: BLE001 - the board may already be gone, whatever it raises
                     log.warning("board %s failed while stopping: %s", step, err)
             self.driver = None
         if self.store is not None:
@@ -468,7 +475,14 @@ class StationService:
                 f"{s.max_request_timeout_s:g} s (max_request_timeout_s)"
             )
         height, elbow, force, operator = req.height_mm, req.elbow, req.force, req.operator
-        with self.capture_lock:
+        asked = time.monotonic()
+        # the capture waits for another one at most its own timeout, lock and settling together
+        if not self.capture_lock.acquire(timeout=timeout_s):
+            raise CaptureRefused(
+                f"another capture (or an undo or a session change) was still under way after {timeout_s:g} s: "
+                "nothing stored; try again", {"reason": "busy"})
+        with _held(self.capture_lock):
+            timeout_s = max(0.0, timeout_s - (time.monotonic() - asked))
             self._refuse_if_stopped()
             store = self._db()
             switch = self.session_id is None or (operator is not None and operator != self.session_operator)
@@ -640,6 +654,15 @@ class StationService:
                 "activated_utc": cal.activated_utc,
             },
         })
+
+
+@contextlib.contextmanager
+def _held(lock: threading.Lock) -> Iterator[None]:
+    """Release ``lock`` (already acquired) when the block ends."""
+    try:
+        yield
+    finally:
+        lock.release()
 
 
 def _log_capture(pose: StoredPose, check: capture.PositionCheck) -> None:

@@ -38,6 +38,7 @@ import fcntl
 import logging
 import os
 import queue
+import select
 import signal
 import socket
 import stat
@@ -53,7 +54,13 @@ from calibrate.json_safe import json_safe
 from daq import armcal_version
 from daq.display import shown
 from daq.service.commands import CancelPending, CaptureJob, ClientFigures, StationService, Stream
-from daq.service.ipc import PROTOCOL_VERSION, decode_message, encode_message, error_payload
+from daq.service.ipc import (
+    MAX_LINE_BYTES,
+    PROTOCOL_VERSION,
+    decode_message,
+    encode_message,
+    error_payload,
+)
 from daq.service.requests import MAX_SUBSCRIBE_HZ, Request, parse_request, request_id
 from daq.settings import Settings
 
@@ -67,6 +74,11 @@ SUBSCRIBER_QUEUE = 64
 SEND_TIMEOUT_S = 10.0  # a client that takes nothing for this long is dropped
 SEND_BUFFER_BYTES = 32768  # per client: a stalled subscriber fills it quickly, then loses events
 MAX_CLIENTS = 64
+"""Request clients (captures, status, ...) served at once; subscribers are counted apart."""
+MAX_SUBSCRIBERS = 64
+"""Clients following the reading stream at once."""
+SUBSCRIBER_STALL_S = 5.0
+"""A subscriber whose queue stays full this long (it reads nothing) is dropped."""
 JOURNAL_LINE_CHARS = 4000
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT)
 """Each ends the daemon the same way: session ended, socket removed, board and database closed."""
@@ -140,6 +152,8 @@ class _Client:
         self.cancel = threading.Event()  # set: this client's pending capture is cancelled
         self.capturing: threading.Thread | None = None
         self.capture_busy = False  # a capture of this client is pending (cleared before its reply is sent)
+        self.captured = False  # this connection has asked for a capture: an operator's, evicted last
+        self.full_since: float | None = None  # when its event queue became full (None: it is not)
 
     def idle_s(self, now: float) -> float | None:
         """Seconds this client has been idle, or None when it is not idle (busy or following the stream)."""
@@ -161,13 +175,23 @@ class _Client:
         with self.send_lock:
             self.sock.sendall(data)
 
-    def offer(self, data: bytes) -> None:
-        """Queue a stream event; drop it (and count) when the client is behind."""
+    def offer(self, data: bytes, now: float | None = None) -> None:
+        """Queue a stream event; drop it (and count) when the client is behind.
+
+        A subscriber whose queue stays full for :data:`SUBSCRIBER_STALL_S`
+        reads nothing: it is dropped, so it holds no place any longer.
+        """
         try:
             self.events.put_nowait(data)
+            self.full_since = None
         except queue.Full:
             self.dropped += 1
             self.daemon.dropped_events += 1
+            now = time.monotonic() if now is None else now
+            if self.full_since is None:
+                self.full_since = now
+            elif now - self.full_since >= SUBSCRIBER_STALL_S:
+                self.drop(f"read none of the stream for {SUBSCRIBER_STALL_S:g} s")
 
     def close(self) -> None:
         if self.closed.is_set():
@@ -188,8 +212,17 @@ class _Client:
             self.send(self.daemon.greeting())
             with self.sock.makefile("rb") as fh:
                 while not self.closed.is_set():
-                    line = fh.readline(1 << 20)
+                    line = fh.readline(MAX_LINE_BYTES + 1)
                     if not line:
+                        break
+                    if len(line) > MAX_LINE_BYTES:
+                        # refused whole: its tail must never be read as further requests
+                        log.warning("client %d sent a line over %d bytes: refused, connection closed",
+                                    self.number, MAX_LINE_BYTES)
+                        self.reply({"id": None, "ok": False, "error": {
+                            "type": "InputError", "refused": True, "reason": "line_too_long",
+                            "message": f"a request line is at most {MAX_LINE_BYTES} bytes: refused whole, "
+                                       "and the connection is closed"}})
                         break
                     if not line.strip():
                         continue
@@ -217,7 +250,13 @@ class _Client:
                        "error": {"type": "ArmcalError", "message": f"internal error: {err}"}})
 
     def follow(self, rate_hz: float) -> dict[str, Any]:
-        """Follow the reading stream at ``rate_hz`` from now on (``subscribe``)."""
+        """Follow the reading stream at ``rate_hz`` from now on (``subscribe``).
+
+        Subscribers have places of their own (:data:`MAX_SUBSCRIBERS`): at the
+        limit, a subscriber that is behind (its queue full) makes room, else the
+        subscription is refused.
+        """
+        self.daemon.make_room_for_subscriber(self)
         self.period_s = 1.0 / rate_hz
         self.subscribed = True
         return {"rate_hz": 1.0 / self.period_s}
@@ -234,6 +273,7 @@ class _Client:
             raise InputError("a capture is already in progress on this connection: wait for it or cancel it")
         self.cancel.clear()
         self.capture_busy = True
+        self.captured = True
 
         def work() -> None:
             try:
@@ -441,25 +481,47 @@ class Daemon:
         sd_notify(f"READY=1\nSTATUS=serving {self.socket_path}\nMAINPID={os.getpid()}")
 
     def run(self) -> int:
-        """Start, serve until SIGTERM, SIGINT, SIGHUP or SIGQUIT, stop cleanly; returns the exit code."""
-        def _stop(signum, _frame):
-            log.info("stopping on %s", signal.Signals(signum).name)
-            self.stop_event.set()
+        """Start, serve until SIGTERM, SIGINT, SIGHUP or SIGQUIT, stop cleanly; returns the exit code.
 
-        old = {s: signal.signal(s, _stop) for s in STOP_SIGNALS}
+        The signal handler only notes the signal (one attribute set: no lock,
+        no logging, no I/O, so it cannot deadlock against the code it
+        interrupts); ``signal.set_wakeup_fd`` wakes the loop, which does the
+        stopping.  A signal during start-up is acted on as soon as start-up ends.
+        """
+        signalled: list[int] = []
+
+        def _note(signum: int, _frame: object) -> None:
+            signalled.append(signum)
+
+        wake_r, wake_w = os.pipe2(os.O_NONBLOCK | os.O_CLOEXEC)
+        old_wakeup = signal.set_wakeup_fd(wake_w, warn_on_full_buffer=False)
+        old = {s: signal.signal(s, _note) for s in STOP_SIGNALS}
         try:
             self.start()
             interval = watchdog_interval_s()
             next_ping = time.monotonic()
-            while not self.stop_event.wait(0.5 if interval is None else min(0.5, interval)):
+            period = 0.5 if interval is None else min(0.5, interval)
+            while not signalled and not self.stop_event.is_set():
+                ready, _, _ = select.select([wake_r], [], [], period)
+                if ready:
+                    try:
+                        while os.read(wake_r, 512):
+                            pass
+                    except BlockingIOError:
+                        pass
                 if interval is not None and time.monotonic() >= next_ping:
                     if self.healthy():
                         sd_notify("WATCHDOG=1")
                     next_ping = time.monotonic() + interval
+            if signalled:
+                log.info("stopping on %s", signal.Signals(signalled[0]).name)
         finally:
             self.close()
             for s, h in old.items():
                 signal.signal(s, h)
+            signal.set_wakeup_fd(old_wakeup)
+            os.close(wake_r)
+            os.close(wake_w)
         return 0
 
     def healthy(self) -> bool:
@@ -560,7 +622,8 @@ class Daemon:
             conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, _timeval(SEND_TIMEOUT_S))
             conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
             with self._clients_lock:
-                full = len(self.clients) >= MAX_CLIENTS
+                requesters = [c for c in self.clients if not c.subscribed]
+                full = len(requesters) >= MAX_CLIENTS
                 evicted = self._oldest_idle() if full else None
                 if evicted is not None:
                     self.clients.discard(evicted)
@@ -583,11 +646,29 @@ class Daemon:
                 threading.Thread(target=target, name=f"armcal-client-{client.number}", daemon=True).start()
 
     def _oldest_idle(self) -> _Client | None:
-        """The client idle the longest (caller holds the clients lock), or None."""
+        """The client to make room (caller holds the clients lock), or None.
+
+        The longest idle of the clients that never asked for a capture (viewers,
+        scripts), and only when there is none of those, the longest idle
+        operator's connection: captures are served before viewers.
+        """
         now = time.monotonic()
-        idle = [(c.idle_s(now), c.number, c) for c in self.clients]
-        idle = [t for t in idle if t[0] is not None]
-        return max(idle, key=lambda t: (t[0], -t[1]))[2] if idle else None
+        idle = [(not c.captured, c.idle_s(now), c.number, c) for c in self.clients]
+        idle = [t for t in idle if t[1] is not None]
+        return max(idle, key=lambda t: (t[0], t[1], -t[2]))[3] if idle else None
+
+    def make_room_for_subscriber(self, newcomer: _Client) -> None:
+        """Room for one more subscriber: at the limit the most stalled one goes, else the newcomer is refused."""
+        with self._clients_lock:
+            subs = [c for c in self.clients if c.subscribed and c is not newcomer]
+            if len(subs) < MAX_SUBSCRIBERS:
+                return
+            behind = sorted((c for c in subs if c.full_since is not None), key=lambda c: c.full_since or 0.0)
+            victim = behind[0] if behind else None
+        if victim is None:
+            raise InputError(f"the daemon already streams to {MAX_SUBSCRIBERS} clients, all of them reading: "
+                             "try again later")
+        victim.drop(f"the daemon streams to {MAX_SUBSCRIBERS} clients and this one was the most behind")
 
     def _drop_idle_clients(self) -> None:
         now = time.monotonic()
@@ -624,7 +705,7 @@ class Daemon:
             data = encode_message({"event": "reading", "data": self.service.reading_dict(reading)})
             for c in due:
                 c.next_due = now + c.period_s
-                c.offer(data)
+                c.offer(data, now)
 
     def handle_line(self, line: bytes, client: _Client) -> dict[str, Any] | None:
         """Answer one request line (never raises); None when a capture thread will answer.
@@ -649,7 +730,7 @@ class Daemon:
                 outcome = client.follow(outcome.rate_hz)
             elif isinstance(outcome, CancelPending):
                 outcome = client.cancel_pending()
-        except Exception as err:
+        except Exception as err:  # noqa: BLE001 - every failure becomes a reply; a bug is logged as one
             return self.failed(rid, req, client, err)
         return {"id": rid, "ok": True, "result": outcome}
 
@@ -658,7 +739,7 @@ class Daemon:
         """The reply to one request: ``run()``'s result, or its error (never raises)."""
         try:
             result = run()
-        except Exception as err:
+        except Exception as err:  # noqa: BLE001 - every failure becomes a reply; a bug is logged as one
             return self.failed(rid, req, client, err)
         return {"id": rid, "ok": True, "result": result}
 

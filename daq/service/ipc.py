@@ -36,8 +36,10 @@ and counted by the daemon, never queued without bound.
 from __future__ import annotations
 
 import json
+import os
 import select
 import socket
+import struct
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -62,6 +64,40 @@ def encode_message(obj: dict[str, Any]) -> bytes:
     return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode() + b"\n"
 
 
+MAX_NESTING = 32
+"""How deep arrays and objects may nest in one message (the protocol uses 3)."""
+
+
+def _nesting_depth(line: bytes) -> int:
+    """The deepest nesting of ``[``/``{`` outside strings (a scan, before any parser recurses)."""
+    depth = deepest = 0
+    in_string = escaped = False
+    for b in line:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif b == 0x5C:  # backslash
+                escaped = True
+            elif b == 0x22:
+                in_string = False
+        elif b == 0x22:
+            in_string = True
+        elif b in (0x5B, 0x7B):
+            depth += 1
+            deepest = max(deepest, depth)
+            if deepest > MAX_NESTING:
+                return deepest
+        elif b in (0x5D, 0x7D):
+            depth -= 1
+    return deepest
+
+
+def shown_error(err: BaseException) -> str:
+    """An exception's message, bounded (a parser's message may quote the input)."""
+    text = str(err)
+    return text if len(text) <= 200 else text[:200] + "..."
+
+
 def decode_message(line: bytes) -> dict[str, Any]:
     """Parse one JSON line into an object.
 
@@ -70,10 +106,16 @@ def decode_message(line: bytes) -> dict[str, Any]:
     DaemonProtocolError
         When the line is not a JSON object.
     """
+    if len(line) > MAX_LINE_BYTES:
+        raise DaemonProtocolError(f"a message is at most {MAX_LINE_BYTES} bytes; this one has {len(line)}")
+    depth = _nesting_depth(line)
+    if depth > MAX_NESTING:
+        raise DaemonProtocolError(f"a message nests at most {MAX_NESTING} arrays or objects deep; this one "
+                                  f"nests {depth}")
     try:
         obj = json.loads(line)
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise DaemonProtocolError(f"not a JSON line: {err}") from err
+    except (UnicodeDecodeError, ValueError, RecursionError) as err:  # ValueError: JSON, or 4300+ digit numbers
+        raise DaemonProtocolError(f"not a JSON line: {shown_error(err)}") from err
     if not isinstance(obj, dict):
         raise DaemonProtocolError("a message must be a JSON object")
     return obj
@@ -108,6 +150,58 @@ def error_from_payload(payload: dict[str, Any]) -> ArmcalError:
     return ArmcalError(message)
 
 
+SERVICE_USER_ENV = "ARMCAL_SERVICE_USER"
+DEFAULT_SERVICE_USER = "armcal"
+
+
+def trusted_uids() -> set[int]:
+    """Who may serve the daemon's socket to this client: itself, root and the station's service user.
+
+    The service user is ``$ARMCAL_SERVICE_USER``, else ``armcal`` (the account
+    the station's install creates), when that account exists.
+    """
+    import pwd
+
+    uids = {os.geteuid(), 0}
+    name = os.environ.get(SERVICE_USER_ENV) or DEFAULT_SERVICE_USER
+    try:
+        uids.add(pwd.getpwnam(name).pw_uid)
+    except KeyError:
+        pass
+    return uids
+
+
+def peer_uid(sock: socket.socket) -> int:
+    """The user id of the process at the other end of a Unix socket (``SO_PEERCRED``)."""
+    creds = sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))
+    _pid, uid, _gid = struct.unpack("3i", creds)
+    return int(uid)
+
+
+def check_served_by_trusted_user(sock: socket.socket, socket_path: Path) -> int:
+    """Refuse a socket served by anyone but this user, root or the service user; returns the peer's uid.
+
+    Checked before anything is sent: a socket planted by another user (in a
+    shared temporary folder, say) never receives a capture or a name.
+    """
+    uid = peer_uid(sock)
+    if uid not in trusted_uids():
+        raise TransportError(
+            f"the socket {socket_path} is served by uid {uid} ({_user_name(uid)}), not by this user, root or "
+            f"the station's service user: refused, nothing was sent (set {SERVICE_USER_ENV} when the daemon "
+            "runs as another account)")
+    return uid
+
+
+def _user_name(uid: int) -> str:
+    import pwd
+
+    try:
+        return pwd.getpwuid(uid).pw_name
+    except KeyError:
+        return "no such user"
+
+
 class DaemonClient:
     """A connection to the daemon.
 
@@ -128,6 +222,7 @@ class DaemonClient:
     def __init__(self, socket_path: str | Path, timeout_s: float = 5.0):
         self.socket_path = Path(socket_path)
         self.timeout_s = timeout_s
+        self.peer_uid: int | None = None  # who serves the socket (SO_PEERCRED), once connected
         self.greeting: dict[str, Any] = {}
         self._sock: socket.socket | None = None
         self._file = None
@@ -152,6 +247,11 @@ class DaemonClient:
         except OSError as err:
             sock.close()
             raise DaemonNotRunning(self.socket_path, err.strerror or str(err)) from err
+        try:
+            self.peer_uid = check_served_by_trusted_user(sock, self.socket_path)
+        except BaseException:
+            sock.close()
+            raise
         self._sock = sock
         self._file = sock.makefile("rb")
         greeting = self._read()
@@ -197,6 +297,8 @@ class DaemonClient:
             raise TransportError(f"lost the daemon at {self.socket_path}: {err}") from err
         if not line:
             raise TransportError(f"the daemon at {self.socket_path} closed the connection")
+        if len(line) >= MAX_LINE_BYTES and not line.endswith(b"\n"):
+            raise DaemonProtocolError(f"the daemon at {self.socket_path} sent a line over {MAX_LINE_BYTES} bytes")
         return decode_message(line)
 
     def _closed_by_daemon(self) -> bool:
@@ -256,9 +358,14 @@ class DaemonClient:
                 raise DaemonProtocolError(f"reply to request {reply.get('id')!r}, expected {rid}")
             break
         self._sock.settimeout(self.timeout_s)
+        result, error = reply.get("result"), reply.get("error")
         if reply.get("ok"):
-            return dict(reply.get("result") or {})
-        raise error_from_payload(dict(reply.get("error") or {}))
+            if result is not None and not isinstance(result, dict):
+                raise DaemonProtocolError(f"the daemon's reply to {cmd} is malformed (its result is no object)")
+            return dict(result or {})
+        if error is not None and not isinstance(error, dict):
+            raise DaemonProtocolError(f"the daemon's reply to {cmd} is malformed (its error is no object)")
+        raise error_from_payload(dict(error or {}))
 
     def send_cancel(self) -> bool:
         """Ask the daemon to cancel this connection's pending capture (from another thread).

@@ -21,6 +21,7 @@ import csv
 import hashlib
 import io
 import re
+import stat
 import sys
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -109,6 +110,10 @@ def _first_unclosed_quote(lines: Sequence[str], first_line: int) -> int | None:
 _UNDECODED = re.compile("[\udc80-\udcff]")
 
 
+MAX_LINE_CHARS = 1 << 16
+"""The longest line read (a pose row has about 100 characters): a longer one is refused unread."""
+
+
 class _CsvStream:
     """A CSV file (or standard input) read line by line.
 
@@ -128,6 +133,12 @@ class _CsvStream:
             self._owned = None
         else:
             p = Path(path)
+            try:
+                kind = p.stat().st_mode
+            except OSError:
+                kind = 0
+            if stat.S_ISCHR(kind) or stat.S_ISBLK(kind) or stat.S_ISSOCK(kind):
+                raise InputError(f"{p} is a device, not a CSV file")
             try:
                 raw = self._owned = p.open("rb")
             except FileNotFoundError as err:
@@ -159,7 +170,15 @@ class _CsvStream:
 
     def _lines(self) -> Iterator[str]:
         pending = self._pending
-        for number, line in enumerate(self._text, start=1):
+        number = 0
+        while True:
+            line = self._text.readline(MAX_LINE_CHARS + 1)
+            if not line:
+                return
+            number += 1
+            if len(line) > MAX_LINE_CHARS:
+                raise InputError(f"{self.name} line {number}: longer than {MAX_LINE_CHARS} characters: not a "
+                                 f"pose row{self.suffix}")
             if not line.isascii() and _UNDECODED.search(line):
                 raise InputError(f"{self.name} line {number}: not UTF-8 text{self.suffix}")
             pending.append(line)

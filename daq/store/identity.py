@@ -31,6 +31,7 @@ import os
 import secrets
 import sqlite3
 import stat
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -100,14 +101,15 @@ def _same(a: os.stat_result, b: os.stat_result) -> bool:
     return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
 
 
-def read_header(path: Path) -> bytes | None:
-    """The first 100 bytes of the file at ``path`` as it is on disk (None if unreadable)."""
+def read_header(fd: int) -> bytes | None:
+    """The first 100 bytes of the open file ``fd`` as they are on disk (None if unreadable).
+
+    Read through a descriptor kept open for the store's life: opening and
+    closing the database file again in this process would release the POSIX
+    locks SQLite holds on it (closing any descriptor of a file drops them all).
+    """
     try:
-        st = os.stat(path)
-        if not stat.S_ISREG(st.st_mode):
-            return None
-        with open(path, "rb") as fh:
-            return fh.read(_HEADER_BYTES)
+        return os.pread(fd, _HEADER_BYTES, 0)
     except OSError:
         return None
 
@@ -129,18 +131,56 @@ class FileIdentity:
     nonce: int
     max_size: int
     header_seen: bool  # the nonce has been seen in the main file on disk (it may sit in the log at first)
+    fd: int  # the main file, open read-only until :meth:`release` (after SQLite closed it)
+    _flock_fd: int | None = None  # held by :meth:`lock_exclusive`
 
     @classmethod
     def capture(cls, path: Path, conn: sqlite3.Connection) -> FileIdentity:
         """Remember the file ``conn`` has open at ``path`` (call once it is open and claimed)."""
-        main = os.stat(path)
-        nonce = int(conn.execute("PRAGMA user_version").fetchone()[0])
-        ident = cls(path, main, _stat(wal_path(path)), nonce, main.st_size, False)
+        fd = _shared_fd(path)
+        try:
+            main = os.fstat(fd)
+            if not stat.S_ISREG(main.st_mode) or not _same(main, os.stat(path)):
+                raise OSError(f"{path} is not the regular file SQLite opened")
+            nonce = int(conn.execute("PRAGMA user_version").fetchone()[0])
+        except BaseException:
+            _release_fd(fd)
+            raise
+        ident = cls(path, main, _stat(wal_path(path)), nonce, main.st_size, False, fd)
         ident._look_at_header()
         return ident
 
+    def lock_exclusive(self) -> bool:
+        """Take an exclusive ``flock`` on the database file (one daemon a station); False if another holds it.
+
+        ``flock`` locks are separate from the POSIX locks SQLite uses, and are
+        held until :meth:`release`.
+        """
+        import fcntl
+
+        own = _own_fd(self.fd)  # flock belongs to an open file description: this store's own
+        try:
+            fcntl.flock(own, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            _close_later(self.fd, own)
+            return False
+        self._flock_fd = own
+        return True
+
+    def release(self) -> None:
+        """Let go of the descriptors (call after the SQLite connection is closed)."""
+        if self._flock_fd is not None:
+            import fcntl
+
+            fcntl.flock(self._flock_fd, fcntl.LOCK_UN)
+            _close_later(self.fd, self._flock_fd)
+            self._flock_fd = None
+        if self.fd >= 0:
+            _release_fd(self.fd)
+            self.fd = -1
+
     def _look_at_header(self) -> str | None:
-        fields = header_fields(read_header(self.path) or b"")
+        fields = header_fields(read_header(self.fd) or b"")
         if fields is None:
             return "its header is no longer a SQLite header" if self.header_seen else None
         app_id, nonce = fields
@@ -183,6 +223,57 @@ class FileIdentity:
         if why:
             return f"database {self.path}: {why}", True
         return None
+
+
+# One descriptor per database file and process, shared by every store of that file and
+# closed with the last of them: closing a descriptor of a file drops every POSIX lock the
+# process holds on it, SQLite's included (SQLite defers its own closes the same way).
+_FDS: dict[tuple[int, int], list] = {}  # (dev, ino) -> [fd, users, further fds to close with it]
+_FDS_LOCK = threading.Lock()
+
+
+def _shared_fd(path: Path) -> int:
+    with _FDS_LOCK:
+        try:
+            st = os.stat(path)
+        except OSError:
+            st = None
+        entry = _FDS.get((st.st_dev, st.st_ino)) if st is not None else None
+        if entry is not None:
+            entry[1] += 1
+            return int(entry[0])
+        fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC | os.O_NOFOLLOW)
+        st = os.fstat(fd)
+        _FDS[(st.st_dev, st.st_ino)] = [fd, 1, []]
+        return fd
+
+
+def _own_fd(shared: int) -> int:
+    """A descriptor of its own (its own open file description, for ``flock``) of the file ``shared`` is."""
+    return os.open(f"/proc/self/fd/{shared}", os.O_RDONLY | os.O_CLOEXEC)
+
+
+def _close_later(shared: int, fd: int) -> None:
+    """Close ``fd`` (of the same file as ``shared``) only with the last store of that file."""
+    with _FDS_LOCK:
+        for entry in _FDS.values():
+            if entry[0] == shared:
+                entry[2].append(fd)
+                return
+    os.close(fd)
+
+
+def _release_fd(fd: int) -> None:
+    with _FDS_LOCK:
+        for key, entry in list(_FDS.items()):
+            if entry[0] == fd:
+                entry[1] -= 1
+                if entry[1] == 0:
+                    del _FDS[key]
+                    for extra in entry[2]:
+                        os.close(extra)
+                    os.close(fd)
+                return
 
 
 def wal_path(path: Path) -> Path:

@@ -273,7 +273,7 @@ def open_store(path: str | Path, create: bool = True) -> Store:
             conn.close()
         raise StorageError(f"cannot open database {p}: {_damage_words(err)}") from err
     try:
-        opened = identity.FileIdentity.capture(p, conn)
+        opened = identity.FileIdentity.capture(p, conn)  # holds the file open until Store.close
     except (OSError, sqlite3.Error) as err:
         conn.close()
         raise StorageError(f"cannot open database {p}: {getattr(err, 'strerror', None) or err}") from err
@@ -355,6 +355,8 @@ class Store:
         """
         with self._lock:
             self.db.close()
+            if self._opened is not None:
+                self._opened.release()  # only now: closing it earlier would drop SQLite's locks
             if self._overwritten and self._opened is not None and self._opened.wal is not None:
                 log = identity.wal_path(self.path)
                 try:
@@ -364,6 +366,24 @@ class Store:
                         self.path.with_name(self.path.name + "-shm").unlink(missing_ok=True)
                 except OSError:
                     pass  # nothing of ours is there to move
+
+    def serve_exclusively(self) -> None:
+        """Hold the database for one daemon: a second one on the same file is refused.
+
+        One database belongs to one station (one arm, one board): two daemons
+        on one file would mix two arms' poses.  The hold is an exclusive
+        ``flock`` on the file, released when the store closes (or the process
+        dies).
+
+        Raises
+        ------
+        StorageError
+            Another process serves this database.
+        """
+        if self._opened is None or not self._opened.lock_exclusive():
+            raise StorageError(
+                f"another armcal daemon already serves database {self.path}: one database belongs to one "
+                "station; stop that daemon, or give this board its own database")
 
     def integrity_problem(self) -> str | None:
         """What ``PRAGMA quick_check`` finds wrong with the file, or None when it is sound."""

@@ -1,0 +1,274 @@
+"""Requests too big or too deep, signals at any moment, sockets served by strangers, two daemons on one file."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from daemon_support import running_daemon, serve_process, settings_for, sim_board, wait_for_socket
+
+from calibrate.errors import StorageError, TransportError
+from daq.service.ipc import MAX_LINE_BYTES, DaemonClient, decode_message
+from daq.store.storage import open_store
+
+
+def _raw(path):
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    sock.settimeout(20)
+    sock.connect(str(path))
+    fh = sock.makefile("rb")
+    json.loads(fh.readline())  # the greeting
+    return sock, fh
+
+
+def _replies(fh):
+    out = []
+    while True:
+        line = fh.readline()
+        if not line:
+            return out
+        msg = json.loads(line)
+        if "event" not in msg:
+            out.append(msg)
+
+
+@pytest.mark.timeout(120)
+def test_an_over_long_line_is_refused_whole_and_the_connection_closed(tmp_path):
+    with sim_board(tmp_path) as board, running_daemon(settings_for(tmp_path, board)) as daemon:
+        sock, fh = _raw(daemon.socket_path)
+        tail = b'\n{"id": 2, "cmd": "status"}\n{"id": 3, "cmd": "status"}\n'
+        big = b'{"id": 1, "cmd": "status", "note": "' + b"x" * (MAX_LINE_BYTES + 10) + b'"}' + tail
+        try:
+            sock.sendall(big)
+        except (BrokenPipeError, ConnectionResetError):
+            pass  # the daemon may close before it has read everything
+        replies = _replies(fh)
+        sock.close()
+        assert len(replies) == 1, replies  # one refusal; the tail never ran as requests
+        assert replies[0]["ok"] is False and replies[0]["error"]["reason"] == "line_too_long"
+        with DaemonClient(daemon.socket_path) as client:  # the daemon serves the others as before
+            assert client.request("status")["daemon"]["pid"] == os.getpid()
+
+
+@pytest.mark.parametrize("line, why", [
+    (b"[" * 5000 + b"]" * 5000, "nests at most"),
+    (b'{"id": 1, "cmd": "status", "n": ' + b"9" * 5000 + b"}", "not a JSON line"),
+    (b'{"id": 1, "cmd": "status", "a": ' + b'{"b": ' * 40 + b"1" + b"}" * 40 + b"}", "nests at most"),
+])
+def test_deep_and_huge_json_is_a_protocol_refusal_not_an_internal_error(line, why):
+    from calibrate.errors import DaemonProtocolError
+
+    with pytest.raises(DaemonProtocolError, match=why):
+        decode_message(line)
+
+
+@pytest.mark.timeout(120)
+def test_deep_arrays_and_huge_numbers_get_the_usual_one_line_refusal_from_the_daemon(tmp_path):
+    with sim_board(tmp_path) as board, running_daemon(settings_for(tmp_path, board)) as daemon:
+        sock, fh = _raw(daemon.socket_path)
+        for line in (b"[" * 5000 + b"]" * 5000, b'{"id": 1, "cmd": "status", "n": ' + b"9" * 5000 + b"}"):
+            sock.sendall(line + b"\n")
+            reply = json.loads(fh.readline())
+            assert reply["ok"] is False and "internal error" not in reply["error"]["message"], reply
+        sock.close()
+
+
+def _fake_daemon_as(uid: int, path, received_path):
+    """A process of user ``uid`` serving a socket that greets like armcal's and records what it gets."""
+    code = f"""
+import json, os, socket, sys
+os.setgid({uid}); os.setuid({uid})
+s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+s.bind({str(path)!r}); s.listen(1)
+print("ready", flush=True)
+c, _ = s.accept()
+c.settimeout(3)
+got = b""
+try:
+    c.sendall(json.dumps({{"armcal": "daemon", "protocol": 1}}).encode() + b"\\n")
+    while True:
+        d = c.recv(4096)
+        if not d:
+            break
+        got += d
+except OSError:
+    pass
+open({str(received_path)!r}, "wb").write(got)
+"""
+    return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.skipif(os.geteuid() != 0, reason="serving a socket as another user needs root")
+def test_a_socket_served_by_another_user_receives_nothing(tmp_path):
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    top = Path(tempfile.mkdtemp(prefix="armcal-peer-"))  # a folder the stranger can reach
+    request_cleanup = shutil.rmtree
+    os.chmod(top, 0o755)
+    folder = top / "armcal-1000"  # as a stranger would plant the fallback folder in /tmp
+    folder.mkdir()
+    os.chown(folder, 65534, 65534)
+    received = folder / "received"
+    proc = _fake_daemon_as(65534, folder / "armcal.sock", received)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        os.environ.pop("ARMCAL_SERVICE_USER", None)
+        client = DaemonClient(folder / "armcal.sock")
+        with pytest.raises(TransportError, match=r"served by uid 65534 .*refused, nothing was sent"):
+            client.connect()
+        proc.wait(timeout=20)
+        assert received.read_bytes() == b""
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        request_cleanup(top, ignore_errors=True)
+
+
+@pytest.mark.timeout(120)
+def test_a_second_daemon_on_the_same_database_is_refused(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    with sim_board(tmp_path / "a", seed=1) as board_a, sim_board(tmp_path / "b", seed=2) as board_b:
+        first = settings_for(tmp_path, board_a)
+        second = settings_for(tmp_path, board_b, socket=tmp_path / "run2" / "armcal.sock")
+        assert first.db == second.db
+        with running_daemon(first):
+            from daq.service.daemon import Daemon
+
+            other = Daemon(second, operator="two")
+            with pytest.raises(StorageError, match="another armcal daemon already serves database"):
+                other.start()
+            assert not second.socket.exists()
+        with running_daemon(second):  # once the first is gone, the file is free
+            pass
+
+
+@pytest.mark.timeout(300)
+def test_signals_at_random_moments_always_stop_the_daemon(tmp_path):
+    """SIGTERM (and its kin) at random moments of start-up and service: the daemon always ends, cleanly."""
+    rng = np.random.default_rng(1616)
+    with sim_board(tmp_path) as board:
+        settings = settings_for(tmp_path, board)
+        for attempt in range(8):
+            signum = [signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT][attempt % 4]
+            with serve_process(settings, "--operator", "sig") as proc:
+                if attempt % 2:
+                    wait_for_socket(proc, settings.socket)
+                    # signals while clients are asking: a burst, at random gaps
+                    with DaemonClient(settings.socket) as client:
+                        for _ in range(int(rng.integers(1, 6))):
+                            client.request("status")
+                        for _ in range(3):
+                            proc.send_signal(signum)
+                            time.sleep(float(rng.uniform(0, 0.01)))
+                else:
+                    time.sleep(float(rng.uniform(0.0, 1.0)))  # somewhere in start-up
+                    proc.send_signal(signum)
+                _, journal = proc.communicate(timeout=30)
+            assert proc.returncode in (0, -signum), (attempt, journal)
+            assert "Traceback" not in journal, journal
+            assert not settings.socket.exists() or proc.returncode != 0
+        with open_store(settings.db) as store:
+            assert all(s.ended_utc is not None for s in store.sessions())
+
+
+def test_a_subscriber_whose_queue_stays_full_is_dropped_on_the_fake_clock():
+    from daq.service import daemon as daemon_module
+
+    class Owner:
+        dropped_events = 0
+
+    a, b = socket.socketpair()
+    try:
+        client = daemon_module._Client(Owner(), a, 1)  # type: ignore[arg-type]
+        for _ in range(daemon_module.SUBSCRIBER_QUEUE):
+            client.offer(b"x\n", now=100.0)
+        assert client.full_since is None and not client.closed.is_set()
+        client.offer(b"x\n", now=100.0)  # full from t = 100 s
+        client.offer(b"x\n", now=100.0 + daemon_module.SUBSCRIBER_STALL_S - 0.1)
+        assert not client.closed.is_set() and client.dropped == 2
+        client.offer(b"x\n", now=100.0 + daemon_module.SUBSCRIBER_STALL_S)
+        assert client.closed.is_set()
+        assert b'"event":"closing"' in b.recv(4096)
+    finally:
+        b.close()
+
+
+@pytest.mark.timeout(180)
+def test_subscribers_that_never_read_hold_no_request_place_and_the_operator_is_served(tmp_path, monkeypatch):
+    from daq.service import daemon as daemon_module
+
+    monkeypatch.setattr(daemon_module, "MAX_CLIENTS", 8)
+    monkeypatch.setattr(daemon_module, "MAX_SUBSCRIBERS", 8)
+    with sim_board(tmp_path) as board, running_daemon(settings_for(tmp_path, board)) as daemon:
+        silent = []
+        for _ in range(8):  # every subscriber place taken by clients that never read
+            sock, fh = _raw(daemon.socket_path)
+            sock.sendall(b'{"id": 1, "cmd": "subscribe", "rate_hz": 0.1}\n')
+            assert json.loads(fh.readline())["ok"] is True
+            silent.append((sock, fh))
+        with DaemonClient(daemon.socket_path) as operator:  # a request client has its own places
+            assert operator.request("status")["daemon"]["subscribers"] == 8
+            with pytest.raises(Exception, match="already streams to 8 clients, all of them reading"):
+                DaemonClient(daemon.socket_path).subscribe(5.0).__next__()
+            for c in list(daemon.clients):
+                if c.subscribed:
+                    c.full_since = time.monotonic() - 1.0  # one of them is behind: it makes room
+                    break
+            stream = DaemonClient(daemon.socket_path).subscribe(5.0)
+            assert next(stream)  # the newcomer follows the stream
+            assert operator.request("status")["daemon"]["subscribers"] == 8
+        for sock, fh in silent:
+            fh.close()
+            sock.close()
+
+
+@pytest.mark.timeout(120)
+def test_a_capture_waits_for_another_at_most_its_own_timeout(tmp_path):
+    from calibrate.errors import CaptureRefused
+
+    with sim_board(tmp_path) as board, running_daemon(settings_for(tmp_path, board)) as daemon:
+        daemon.capture_lock.acquire()  # a capture that never ends
+        try:
+            with DaemonClient(daemon.socket_path) as client, pytest.raises(CaptureRefused) as refused:
+                client.request("capture", timeout_s=30, hole="C7", height_mm=40, settle_timeout_s=1)
+            assert refused.value.detail["reason"] == "busy"
+            assert "still under way after 1 s" in str(refused.value)
+        finally:
+            daemon.capture_lock.release()
+        assert daemon.store.pose_count(purpose=None) == 0
+
+
+def test_an_operators_connection_is_evicted_after_every_viewer(tmp_path):
+    from daq.service import daemon as daemon_module
+    from daq.settings import Settings
+
+    daemon = daemon_module.Daemon(Settings(db=tmp_path / "a.sqlite", socket=tmp_path / "run" / "s", port="/dev/null"))
+    pairs = [socket.socketpair() for _ in range(3)]
+    try:
+        operator, viewer, script = (daemon_module._Client(daemon, a, i) for i, (a, _) in enumerate(pairs))
+        now = time.monotonic()
+        operator.captured, operator.last_active = True, now - 500.0  # idle the longest, but captures
+        viewer.last_active = now - 10.0
+        script.last_active = now - 20.0
+        daemon.clients = {operator, viewer, script}
+        assert daemon._oldest_idle() is script
+        daemon.clients = {operator, viewer}
+        assert daemon._oldest_idle() is viewer
+        daemon.clients = {operator}
+        assert daemon._oldest_idle() is operator  # only when nobody else can make room
+    finally:
+        for a, b in pairs:
+            a.close()
+            b.close()
