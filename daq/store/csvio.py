@@ -401,11 +401,11 @@ def _pose_from_row(
     elbow_text = row.get("elbow", "").lower()
     if elbow_text not in ("", "up", "down"):
         raise _RowError(f"elbow {row['elbow']!r} is neither 'up' nor 'down'")
-    return dict(
-        hole=hole, height_mm=height, x_m=xyz[0], y_m=xyz[1], z_m=xyz[2],
-        elbow=elbow_text or None, count1=counts[0], count2=counts[1], count3=counts[2],
-        note=row.get("note") or None,
-    )
+    return {
+        "hole": hole, "height_mm": height, "x_m": xyz[0], "y_m": xyz[1], "z_m": xyz[2],
+        "elbow": elbow_text or None, "count1": counts[0], "count2": counts[1], "count3": counts[2],
+        "note": row.get("note") or None,
+    }
 
 
 def read_counts_csv(path: str | Path, counts_per_turn: int) -> CountsTable:
@@ -421,7 +421,7 @@ def read_counts_csv(path: str | Path, counts_per_turn: int) -> CountsTable:
         header = [h.strip() for h in _header(stream, records)]
         keys = [h.lower() for h in header]
         _require(stream, keys, COUNT_COLUMNS)
-        if len(set(k for k in keys if k)) != len([k for k in keys if k]):
+        if len({k for k in keys if k}) != len([k for k in keys if k]):
             raise InputError(f"{stream.name} line 1: a column name appears twice in the header")
         rows: list[dict[str, str]] = []
         counts: list[list[int]] = []
