@@ -312,14 +312,18 @@ def test_a_store_that_fails_on_a_full_file_is_logged_and_the_next_one_is_stored(
     with serving_one_pose(tmp_path) as (board, settings, proc, client):
         sock = str(settings.socket)
         # ulimit -f on the running daemon: its files may not grow past their size now
+        # the log emptied first (a checkpoint that truncates it), so the next commit must grow it
         wal = settings.db.with_name(settings.db.name + "-wal")
-        limit = max(wal.stat().st_size, settings.db.stat().st_size)
+        reader = sqlite3.connect(settings.db)
+        assert reader.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()[0] == 0
+        limit = wal.stat().st_size
         resource.prlimit(proc.pid, resource.RLIMIT_FSIZE, (limit, resource.RLIM_INFINITY))
         move_to(board, client, "B3", 0, "up")
         full = armcal("capture", "--socket", sock, "--hole", "B3", "--height", "0")
         assert full.returncode == 4 and "stored" not in full.stdout, full.stdout + full.stderr
         assert "ulimit -f" in full.stderr and len(full.stderr.strip().splitlines()) == 1
         resource.prlimit(proc.pid, resource.RLIMIT_FSIZE, (resource.RLIM_INFINITY, resource.RLIM_INFINITY))
+        reader.close()
         ok = armcal("capture", "--socket", sock, "--hole", "B3", "--height", "0")
         assert ok.returncode == 0 and ok.stdout.startswith("stored pose 2"), ok.stdout + ok.stderr
         assert client.request("status")["daemon"]["capture_stopped"] is None
