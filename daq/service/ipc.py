@@ -43,7 +43,7 @@ import struct
 import threading
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 from calibrate import errors
 from calibrate.errors import (
@@ -225,7 +225,7 @@ class DaemonClient:
         self.peer_uid: int | None = None  # who serves the socket (SO_PEERCRED), once connected
         self.greeting: dict[str, Any] = {}
         self._sock: socket.socket | None = None
-        self._file = None
+        self._file: BinaryIO | None = None
         self._next_id = 1
         self._send_lock = threading.Lock()
         self._ignore: set[int] = set()  # ids of cancels whose replies the pending request skips

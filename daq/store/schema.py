@@ -184,10 +184,10 @@ class StoredCalibration(_Row):
     @property
     def free(self) -> tuple[bool, ...] | None:
         """Which of the 15 parameters were free in the fit (older records: the identified ones)."""
-        params = self.report.get("parameters")
         ident = self.identified
         if ident is None:
             return None
+        params = self.report["parameters"]  # a dict of every parameter: ident says so
         return tuple(bool(params[n].get("free", i)) for n, i in zip(PARAM_NAMES, ident))
 
     @property
@@ -210,7 +210,7 @@ class StoredCalibration(_Row):
 
     @property
     def history(self) -> tuple[float, ...]:
-        """The fit's best cost per iteration (mm^2), empty when not kept."""
+        """The fit's best cost per iteration (in :attr:`final_cost_unit`), empty when not kept."""
         return tuple(float(v) for v in (self.report.get("history") or ()) if v is not None)
 
     @property
