@@ -41,6 +41,7 @@ from calibrate.ik import elbow_of
 from calibrate.json_safe import json_safe
 from calibrate.params import nominal_vector
 from calibrate.readiness import calibration_readiness
+from daq.display import shown
 from daq.service import capture
 from daq.service.planning import plan_dict, plan_for_store
 from daq.service.requests import (
@@ -113,6 +114,33 @@ class ClientFigures:
     dropped_events: int = 0
 
 
+@dataclass(frozen=True)
+class Caller:
+    """Who sent a request: the peer credentials of its socket (``SO_PEERCRED``).
+
+    ``privileged``: the daemon's own user or root, who may act on any
+    operator's session; anyone else acts on their own sessions only.
+    """
+
+    uid: int
+    login: str
+    privileged: bool = False
+
+    @classmethod
+    def of_uid(cls, uid: int) -> Caller:
+        import pwd
+
+        try:
+            login = pwd.getpwuid(uid).pw_name
+        except KeyError:
+            login = f"uid {uid}"
+        return cls(uid, login, uid in (0, os.geteuid()))
+
+
+SERVICE = Caller.of_uid(os.geteuid())
+"""The daemon itself (its first session, requests made in the same process)."""
+
+
 BoardEventSink = Callable[[str, dict[str, Any]], None]
 """Called with each board event (kind, detail), after the service has counted and logged it."""
 
@@ -171,6 +199,8 @@ class StationService:
         self.driver: BoardDriver | None = None
         self.session_id: int | None = None
         self.session_operator: str | None = None
+        self.session_login: str | None = None  # who started the current session (peer credentials)
+        self.wrong_board: dict[str, Any] | None = None  # a different board answers at the port (not read)
         self.capture_stopped: str | None = None  # why captures are refused for good (the database is gone)
         self.board_events: collections.Counter[str] = collections.Counter()
         self.started_monotonic = time.monotonic()
@@ -257,6 +287,10 @@ class StationService:
         """Count and log a board event, mark a break in the stream, pass it on."""
         if kind in LINK_BREAKS:
             self._link_break_s = time.monotonic()
+        if kind == "wrong_board":
+            self.wrong_board = dict(detail or {})
+        elif kind == "reconnected":
+            self.wrong_board = None
         self.board_events[kind] += 1
         detail = detail or {}
         level = logging.INFO if kind in ("reconnected",) else logging.WARNING
@@ -335,19 +369,24 @@ class StationService:
             raise StorageError("the database is not open")
         return self.store
 
-    def new_session(self, operator: str | None) -> int:
+    def new_session(self, operator: str | None, caller: Caller = SERVICE) -> int:
         """Start a capture session for ``operator``, then end the previous one (if any).
 
-        The new session is started first: if that fails, the current one goes on.
+        The session records the caller's login (its peer credentials); the
+        operator is the name given, shown beside it (the login when none is
+        given).  The new session is started first: if that fails, the current
+        one goes on.
         """
         store = self._db()
         info = self.board_info()
+        operator = operator or (None if caller is SERVICE else caller.login)
         new_id = store.start_session(
             operator=operator, board_serial=info.get("serial"), firmware=info.get("firmware"),
-            station_json=self.station.model_dump_json(),
+            station_json=self.station.model_dump_json(), login=caller.login,
         )
         old_id, self.session_id, self.session_operator = self.session_id, new_id, operator
-        log.info("session %s started operator=%s", new_id, operator)
+        self.session_login = caller.login
+        log.info("session %s started operator=%s login=%s", new_id, operator, caller.login)
         if old_id is not None:
             store.end_session(old_id)
             log.info("session %s ended", old_id)
@@ -398,6 +437,39 @@ class StationService:
         return [(p.hole, p.height_mm, p.elbow) for p in self._db().poses()
                 if p.hole and p.height_mm is not None and p.elbow]
 
+    def _check_board(self) -> None:
+        """Refuse a pose from a board that is not the station's (one database, one arm, one board).
+
+        The first board that serves the station is recorded; a capture from
+        another one (a board swapped in, a second arm on the same file) is
+        refused naming both.
+        """
+        wrong = self.wrong_board
+        if wrong is not None:
+            raise CaptureRefused(
+                f"a different board answers at {shown(wrong.get('port'))}: serial {shown(wrong.get('serial'))}, "
+                f"not {shown(wrong.get('expected'))}; its readings are not taken: nothing stored",
+                {"reason": "wrong_board", "board_serial": wrong.get("serial"), "station_board": wrong.get("expected")})
+        serial = self.board_info().get("serial")
+        if not serial:
+            return
+        station_serial, first_utc = self._db().claim_board(str(serial))
+        if station_serial != serial:
+            raise CaptureRefused(
+                f"the board answering is {shown(serial)}, not this station's board {shown(station_serial)} "
+                f"(its poses since {first_utc}): nothing stored; one database belongs to one arm and board",
+                {"reason": "wrong_board", "board_serial": serial, "station_board": station_serial})
+
+    def _check_own(self, sid: int, caller: Caller, what: str) -> None:
+        """Refuse ``what`` on another login's session, unless the caller is the daemon's user or root."""
+        if caller.privileged:
+            return
+        owner = self._db().session(sid).login
+        if owner is not None and owner != caller.login:
+            raise CaptureRefused(
+                f"session {sid} is {shown(owner)}'s: {caller.login} may {what} only in a session of their own",
+                {"reason": "not_your_session", "session_id": sid, "owner": owner})
+
     def _session_of(self, req: UndoRequest | ListRequest | PlanRequest | EndRequest) -> int:
         """The capture session a request names (``session_id``), else the current one.
 
@@ -416,9 +488,16 @@ class StationService:
 
     # ------------------------------------------------------------ the commands
 
-    def handle(self, req: Request) -> Outcome:
-        """Answer one validated request: the handler :data:`COMMANDS` names for its model."""
-        return COMMANDS[type(req)](self, req)
+    def handle(self, req: Request, caller: Caller = SERVICE) -> Outcome:
+        """Answer one validated request: the handler :data:`COMMANDS` names for its model.
+
+        ``caller`` is who sent it (the socket's peer credentials): captures
+        record it, undo and end act on the caller's own sessions only.
+        """
+        handler = COMMANDS[type(req)]
+        if type(req) in CALLER_COMMANDS:
+            return handler(self, req, caller)
+        return handler(self, req)
 
     def wait_stable(self, timeout_s: float, cancel: threading.Event | None = None) -> capture.StableReading:
         """Wait until the settle window is stable; refuse with the reason at the timeout.
@@ -458,11 +537,12 @@ class StationService:
                 )
             time.sleep(0.05)
 
-    def capture(self, req: CaptureRequest) -> CaptureJob:
+    def capture(self, req: CaptureRequest, caller: Caller = SERVICE) -> CaptureJob:
         """A capture runs on a thread of its own (:meth:`capture_now`), cancellable meanwhile."""
-        return CaptureJob(lambda cancel: self.capture_now(req, cancel))
+        return CaptureJob(lambda cancel: self.capture_now(req, cancel, caller))
 
-    def capture_now(self, req: CaptureRequest, cancel: threading.Event | None = None) -> dict[str, Any]:
+    def capture_now(self, req: CaptureRequest, cancel: threading.Event | None = None,
+                    caller: Caller = SERVICE) -> dict[str, Any]:
         """Check the tag, wait for a stable reading, check it against the hole, store it.
 
         Duplicates are checked against the whole station (every session);
@@ -492,7 +572,10 @@ class StationService:
             timeout_s = max(0.0, timeout_s - (time.monotonic() - asked))
             self._refuse_if_stopped()
             store = self._db()
-            switch = self.session_id is None or (operator is not None and operator != self.session_operator)
+            self._check_board()
+            # a capture by another login (or naming another operator) goes into a session of its own
+            switch = (self.session_id is None or (operator is not None and operator != self.session_operator)
+                      or (caller is not SERVICE and caller.login != self.session_login))
             # duplicates are checked against the whole station; a verification may repeat a location
             # (repeats feed the articulation test)
             taken = self._station_taken() if req.purpose == "calibration" else []
@@ -529,7 +612,7 @@ class StationService:
             if cancel is not None and cancel.is_set():  # the last moment a cancel can still win
                 raise _cancelled()
             if switch:
-                self.new_session(operator)
+                self.new_session(operator, caller)
             nominal = nominal_vector(self.station)
             angles_nominal = self._angles_deg(nominal, stable.counts)
             rec = PoseRecord(
@@ -565,18 +648,26 @@ class StationService:
         """Follow the reading stream at the asked rate, brought within the daemon's bounds."""
         return Stream(min(max(req.rate_hz, MIN_SUBSCRIBE_HZ), MAX_SUBSCRIBE_HZ))
 
-    def undo(self, req: UndoRequest) -> dict[str, Any]:
-        """Exclude the last pose of this session that is not already excluded (soft delete)."""
+    def undo(self, req: UndoRequest, caller: Caller = SERVICE) -> dict[str, Any]:
+        """Exclude the last pose of this session that is not already excluded (soft delete).
+
+        Only in the caller's own session (unless the caller is the daemon's
+        user or root); every undo is a line in the journal.
+        """
         with self.capture_lock:
             self._refuse_if_stopped()
             store = self._db()
-            poses = store.poses(session_id=self._session_of(req), purpose=None)
+            sid = self._session_of(req)
+            self._check_own(sid, caller, "undo")
+            poses = store.poses(session_id=sid, purpose=None)
             if not poses:
                 raise CaptureRefused("nothing to undo: no pose stored in this session",
                                      {"reason": "nothing_to_undo"})
             last = poses[-1]
             store.exclude_pose(last.id, req.reason or "undone by the operator")
             pose = store.pose(last.id)
+            log.info("pose %s undone session=%s by=%s reason=%s", last.id, sid, caller.login,
+                     req.reason or "undone by the operator")
         return {"pose": pose.model_dump(), "session_poses": len(poses) - 1, "pose_count": store.pose_count()}
 
     def list_poses(self, req: ListRequest) -> dict[str, Any]:
@@ -606,22 +697,24 @@ class StationService:
         row = lambda s: {"hole": s.hole, "height_mm": s.height_mm, "elbow": s.elbow, "why": s.why}  # noqa: E731
         return {"plan": [row(s) for s in plan], "remaining": [row(s) for s in left]}
 
-    def session(self, req: SessionRequest) -> dict[str, Any]:
-        """Start a new capture session (for an operator)."""
+    def session(self, req: SessionRequest, caller: Caller = SERVICE) -> dict[str, Any]:
+        """Start a new capture session (for an operator, as the caller's login)."""
         with self.capture_lock:
             self._refuse_if_stopped()
-            sid = self.new_session(req.operator)
+            sid = self.new_session(req.operator, caller)
         return {"session_id": sid, "operator": self.session_operator}
 
-    def end(self, req: EndRequest) -> dict[str, Any]:
+    def end(self, req: EndRequest, caller: Caller = SERVICE) -> dict[str, Any]:
         """End a capture session (the operator quit); the next capture starts a new one."""
         with self.capture_lock:
             sid = self._session_of(req)
+            self._check_own(sid, caller, "end a session")
             self._db().end_session(sid)
-            log.info("session %s ended by its client", sid)
+            log.info("session %s ended by %s", sid, caller.login)
             if sid == self.session_id:
                 self.session_id = None
                 self.session_operator = None
+                self.session_login = None
         return {"session_id": sid, "ended": True}
 
     def latest(self, req: LatestRequest) -> dict[str, Any]:
@@ -695,3 +788,6 @@ COMMANDS: dict[type[Request], Callable[..., Outcome]] = {
     SubscribeRequest: StationService.subscribe,
 }
 """Each request model and the one :class:`StationService` method that answers it."""
+
+CALLER_COMMANDS: frozenset[type[Request]] = frozenset({CaptureRequest, UndoRequest, SessionRequest, EndRequest})
+"""The requests whose handler also takes the :class:`Caller` (who records, who may undo or end)."""

@@ -53,13 +53,22 @@ from calibrate.errors import ArmcalError, ConfigError, InputError, StorageError,
 from calibrate.json_safe import json_safe
 from daq import armcal_version
 from daq.display import shown
-from daq.service.commands import CancelPending, CaptureJob, ClientFigures, StationService, Stream
+from daq.service.commands import (
+    SERVICE,
+    Caller,
+    CancelPending,
+    CaptureJob,
+    ClientFigures,
+    StationService,
+    Stream,
+)
 from daq.service.ipc import (
     MAX_LINE_BYTES,
     PROTOCOL_VERSION,
     decode_message,
     encode_message,
     error_payload,
+    peer_uid,
 )
 from daq.service.requests import MAX_SUBSCRIBE_HZ, Request, parse_request, request_id
 from daq.settings import Settings
@@ -153,6 +162,7 @@ class _Client:
         self.capturing: threading.Thread | None = None
         self.capture_busy = False  # a capture of this client is pending (cleared before its reply is sent)
         self.captured = False  # this connection has asked for a capture: an operator's, evicted last
+        self.caller = SERVICE  # who is at the other end (set from the peer credentials on accept)
         self.full_since: float | None = None  # when its event queue became full (None: it is not)
 
     def idle_s(self, now: float) -> float | None:
@@ -631,6 +641,7 @@ class Daemon:
                 if not full:
                     self._client_number += 1
                     client = _Client(self, conn, self._client_number)
+                    client.caller = Caller.of_uid(peer_uid(conn))
                     self.clients.add(client)
             if evicted is not None:
                 evicted.drop(f"the daemon serves {MAX_CLIENTS} clients and this one was the longest idle")
@@ -722,7 +733,7 @@ class Daemon:
             raw = decode_message(line)
             rid = request_id(raw)
             req = parse_request(raw)
-            outcome = self.service.handle(req)
+            outcome = self.service.handle(req, client.caller)
             if isinstance(outcome, CaptureJob):
                 client.start_capture(rid, req, outcome)
                 return None

@@ -99,6 +99,7 @@ class StoredSession(_Row):
     source_file: str | None = None  # import: the file's name as given
     source_sha256: str | None = None  # import: SHA-256 of the file's bytes
     temperature_c: float | None = None  # the room (or arm) temperature at capture, deg C, as entered
+    login: str | None = None  # the login that started it (the daemon's peer credentials); None: unknown
 
 
 class StoredVerification(_Row):
@@ -393,6 +394,23 @@ def m003_verification(db: Database) -> None:
         )"""
     )
     db.execute("CREATE INDEX idx_verifications_calibration ON verifications(calibration_id)")
+
+
+@migrations()
+def m004_station_owner(db: Database) -> None:
+    """Who is who at the station: the login that started each session (from the socket's peer
+    credentials), the board the station's poses come from, and the indexes that keep a
+    capture's checks independent of how many poses the station holds."""
+    db.execute("ALTER TABLE sessions ADD COLUMN login TEXT")
+    db.execute(
+        """CREATE TABLE station_board (
+            id INTEGER PRIMARY KEY CHECK (id = 1),
+            board_serial TEXT NOT NULL,
+            first_utc TEXT NOT NULL
+        )"""
+    )
+    db.execute("CREATE INDEX IF NOT EXISTS idx_poses_location ON poses(hole, height_mm, elbow)")
+    db.execute("CREATE INDEX IF NOT EXISTS idx_poses_purpose_excluded ON poses(purpose, excluded)")
 
 
 @migrations()

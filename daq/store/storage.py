@@ -473,17 +473,48 @@ class Store:
         source: Literal["capture", "import"] = "capture",
         started_utc: str | None = None,
         temperature_c: float | None = None,
+        login: str | None = None,
     ) -> int:
-        """Record the start of a session and return its id (``temperature_c``: at capture, °C)."""
+        """Record the start of a session and return its id.
+
+        ``temperature_c``: at capture, °C; ``login``: the account that started
+        it (``operator`` is the name it gave, shown beside it).
+        """
         if source not in ("capture", "import"):
             raise ValueError(f"source must be 'capture' or 'import', not {source!r}")
         with self._write() as conn:
             cur = conn.execute(
                 "INSERT INTO sessions (operator, started_utc, board_serial, firmware, station_json, source,"
-                " temperature_c) VALUES (?, ?, ?, ?, ?, ?, ?)",
-                (operator, started_utc or utc_now(), board_serial, firmware, station_json, source, temperature_c),
+                " temperature_c, login) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (operator, started_utc or utc_now(), board_serial, firmware, station_json, source, temperature_c,
+                 login),
             )
             return _rowid(cur)
+
+    def station_board(self) -> tuple[str, str] | None:
+        """``(board serial, first seen UTC)`` of the board this station's poses come from, or None yet."""
+        rows = self._query("SELECT board_serial, first_utc FROM station_board WHERE id = 1")
+        return (str(rows[0]["board_serial"]), str(rows[0]["first_utc"])) if rows else None
+
+    def claim_board(self, board_serial: str) -> tuple[str, str]:
+        """Record ``board_serial`` as the station's board if none is yet; returns the station's board."""
+        with self._write() as conn:
+            conn.execute("INSERT OR IGNORE INTO station_board (id, board_serial, first_utc) VALUES (1, ?, ?)",
+                         (board_serial, utc_now()))
+        found = self.station_board()
+        assert found is not None
+        return found
+
+    def tags_at(self, hole: str, height_mm: float, purpose: str = "calibration") -> list[tuple[str, float, str]]:
+        """``(hole, height_mm, elbow)`` of the non-excluded poses at one hole and height (indexed).
+
+        What a capture's duplicate check needs, at a cost that does not grow
+        with the number of poses the station holds.
+        """
+        rows = self._query(
+            "SELECT hole, height_mm, elbow FROM poses WHERE hole = ? AND height_mm = ? AND excluded = 0"
+            " AND purpose = ? AND elbow IS NOT NULL", (hole, float(height_mm), purpose))
+        return [(str(r["hole"]), float(r["height_mm"]), str(r["elbow"])) for r in rows]
 
     def end_session(self, session_id: int, ended_utc: str | None = None) -> None:
         """Record the end of a session."""

@@ -272,3 +272,106 @@ def test_an_operators_connection_is_evicted_after_every_viewer(tmp_path):
         for a, b in pairs:
             a.close()
             b.close()
+
+
+_AS_USER = """
+import json, os, pwd, sys
+sys.path.insert(0, {root!r})
+from daq.service.ipc import DaemonClient, trusted_uids
+from calibrate.errors import ArmcalError
+os.setgroups([0]); os.setgid({uid}); os.setuid({uid})  # after the imports: the code may live where only root reads
+args = json.loads(sys.argv[1])
+try:
+    with DaemonClient({sock!r}, timeout_s=30) as c:
+        print(json.dumps({{"ok": True, "result": c.request(args.pop("cmd"), timeout_s=30, **args)}}, default=str))
+except ArmcalError as err:
+    print(json.dumps({{"ok": False, "error": str(err), "detail": getattr(err, "detail", {{}})}}))
+"""
+
+
+def _as_user(uid: int, sock, **request):
+    from pathlib import Path
+
+    root = str(Path(__file__).resolve().parents[3])
+    code = _AS_USER.format(root=root, uid=uid, sock=str(sock))
+    out = subprocess.run([sys.executable, "-c", code, json.dumps(request)], capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.skipif(os.geteuid() != 0, reason="clients of other users need root to start")
+def test_the_operator_is_the_peers_login_and_undo_and_end_act_on_ones_own_session(tmp_path, caplog):
+    import logging
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from daemon_support import move_to
+
+    top = Path(tempfile.mkdtemp(prefix="armcal-peers-"))
+    try:
+        os.chmod(top, 0o755)
+        run = top / "run"
+        run.mkdir(mode=0o750)  # the station's group (here root's) may reach the socket
+        caplog.set_level(logging.INFO, logger="armcal")
+        with sim_board(tmp_path) as board, running_daemon(
+                settings_for(tmp_path, board, socket=run / "armcal.sock"), operator="svc") as daemon:
+            with DaemonClient(daemon.socket_path) as root_client:
+                move_to(board, root_client, "C7", 40, "up")
+            got = _as_user(65534, daemon.socket_path, cmd="capture", hole="C7", height_mm=40,
+                           operator="Ana at the arm", settle_timeout_s=10)
+            assert got["ok"], got
+            sid = got["result"]["session_id"]
+            session = daemon.store.session(sid)
+            assert (session.login, session.operator) == ("nobody", "Ana at the arm")
+            for cmd in ("undo", "end"):
+                other = _as_user(65533, daemon.socket_path, cmd=cmd, session_id=sid)
+                assert not other["ok"] and other["detail"]["reason"] == "not_your_session", other
+                assert "nobody's" in other["error"]
+            assert daemon.store.pose_count() == 1  # nothing undone by the stranger
+            mine = _as_user(65534, daemon.socket_path, cmd="undo", session_id=sid)
+            assert mine["ok"], mine
+            assert daemon.store.pose_count() == 0
+            with DaemonClient(daemon.socket_path) as root_client:  # the service's user or root may end it
+                assert root_client.request("end", session_id=sid)["ended"] is True
+        undos = [r.getMessage() for r in caplog.records if "undone" in r.getMessage()]
+        assert len(undos) == 1 and f"session={sid} by=nobody" in undos[0]
+    finally:
+        shutil.rmtree(top, ignore_errors=True)
+
+
+@pytest.mark.timeout(120)
+def test_a_pose_from_a_board_that_is_not_the_stations_is_refused(tmp_path):
+    from daemon_support import move_to
+
+    from calibrate.errors import CaptureRefused
+
+    with sim_board(tmp_path, seed=1) as board, running_daemon(settings_for(tmp_path, board)) as daemon:
+        serial = daemon.service.board_info()["serial"]
+        daemon.store.claim_board("ENC3-OTHER")  # the station's poses came from another board
+        with DaemonClient(daemon.socket_path) as client:
+            move_to(board, client, "C7", 40, "up")
+            with pytest.raises(CaptureRefused) as refused:
+                client.request("capture", timeout_s=30, hole="C7", height_mm=40, settle_timeout_s=5)
+        assert refused.value.detail["reason"] == "wrong_board"
+        assert serial in str(refused.value) and "ENC3-OTHER" in str(refused.value)
+        assert daemon.store.pose_count(purpose=None) == 0
+
+
+@pytest.mark.timeout(120)
+def test_a_swapped_board_is_named_in_the_refusal(tmp_path):
+    from calibrate.errors import CaptureRefused
+
+    with sim_board(tmp_path, seed=1) as board, running_daemon(settings_for(tmp_path, board)) as daemon:
+        serial = daemon.service.board_info()["serial"]
+        # what the board session says when another board answers after a reopen
+        daemon.service.on_board_event("wrong_board", {"port": str(board.link), "serial": "FAKE0002",
+                                                      "expected": serial})
+        with DaemonClient(daemon.socket_path) as client, pytest.raises(CaptureRefused) as refused:
+            client.request("capture", timeout_s=30, hole="C7", height_mm=40, settle_timeout_s=5)
+        assert refused.value.detail["reason"] == "wrong_board"
+        assert "FAKE0002" in str(refused.value) and serial in str(refused.value)
+        daemon.service.on_board_event("reconnected", {})
+        assert daemon.service.wrong_board is None
