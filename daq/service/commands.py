@@ -41,6 +41,7 @@ from calibrate.ik import elbow_of
 from calibrate.json_safe import json_safe
 from calibrate.params import nominal_vector
 from calibrate.readiness import calibration_readiness
+from calibrate.station import plate_hole
 from daq.display import shown
 from daq.service import capture
 from daq.service.planning import plan_dict, plan_for_store
@@ -432,10 +433,17 @@ class StationService:
         return [(p.hole, p.height_mm, p.elbow) for p in poses
                 if p.hole and p.height_mm is not None and p.elbow]
 
-    def _station_taken(self) -> list[capture.Tag]:
-        """Tags of every non-excluded pose of the station, all sessions."""
-        return [(p.hole, p.height_mm, p.elbow) for p in self._db().poses()
-                if p.hole and p.height_mm is not None and p.elbow]
+    def _station_taken(self, hole: str, height_mm: float) -> list[capture.Tag]:
+        """Tags of the station's non-excluded poses (all sessions) at this hole and height.
+
+        One indexed look-up: a capture's cost does not grow with the station's size.
+        A hole that is not on the plate has none (the tag check then says why).
+        """
+        try:
+            where = plate_hole(self.station.plate, hole, height_mm)
+        except InputError:
+            return []
+        return list(self._db().tags_at(where.label, where.height_mm))
 
     def _check_board(self) -> None:
         """Refuse a pose from a board that is not the station's (one database, one arm, one board).
@@ -499,7 +507,8 @@ class StationService:
             return handler(self, req, caller)
         return handler(self, req)
 
-    def wait_stable(self, timeout_s: float, cancel: threading.Event | None = None) -> capture.StableReading:
+    def wait_stable(self, timeout_s: float, cancel: threading.Event | None = None,
+                    asked_s: float | None = None) -> capture.StableReading:
         """Wait until the settle window is stable; refuse with the reason at the timeout.
 
         The window must end with a reading received at least
@@ -532,7 +541,8 @@ class StationService:
                 raise _cancelled()
             if time.monotonic() >= deadline or self.stopping.is_set():
                 raise CaptureRefused(
-                    f"the arm did not settle within {timeout_s:g} s: {reason}{settle_hint(s, reason)}",
+                    f"the arm did not settle within {timeout_s if asked_s is None else asked_s:g} s: "
+                    f"{reason}{settle_hint(s, reason)}",
                     {"reason": "not_settled", "why": reason},
                 )
             time.sleep(0.05)
@@ -562,7 +572,7 @@ class StationService:
                 f"{s.max_request_timeout_s:g} s (max_request_timeout_s)"
             )
         height, elbow, force, operator = req.height_mm, req.elbow, req.force, req.operator
-        asked = time.monotonic()
+        asked, asked_s = time.monotonic(), timeout_s
         # the capture waits for another one at most its own timeout, lock and settling together
         if not self.capture_lock.acquire(timeout=timeout_s):
             raise CaptureRefused(
@@ -578,9 +588,9 @@ class StationService:
                       or (caller is not SERVICE and caller.login != self.session_login))
             # duplicates are checked against the whole station; a verification may repeat a location
             # (repeats feed the articulation test)
-            taken = self._station_taken() if req.purpose == "calibration" else []
+            taken = self._station_taken(req.hole, height) if req.purpose == "calibration" else []
             target = capture.check_tag(self.station.plate, req.hole, height, elbow, [] if force else taken)
-            stable = self.wait_stable(timeout_s, cancel)
+            stable = self.wait_stable(timeout_s, cancel, asked_s)
             params, model, tolerance_m = self.current_model(refresh=True)
             angles_model = self._angles_deg(params, stable.counts)
             seen_elbow: Literal["up", "down"] = "up" if elbow_of(angles_model) == "up" else "down"

@@ -421,10 +421,16 @@ def test_at_the_client_limit_the_oldest_idle_client_makes_room_else_the_new_one_
             b.close()
             wait_for(lambda: streams[0].request("status")["daemon"]["clients"] == 1, what="b to go")
             try:
-                for s in streams:  # both follow the stream: none is idle
+                for s in streams:  # both follow the stream: subscribers hold no request place
                     next(s.subscribe(rate_hz=5))
-                with pytest.raises(TransportError, match="already serves 2 clients"):
-                    DaemonClient(settings.socket).connect()
+                with DaemonClient(settings.socket) as d, DaemonClient(settings.socket) as e:
+                    assert d.request("status")["daemon"]["subscribers"] == 2
+                    assert e.request("status")["daemon"]["clients"] == 4
+                    # both request places busy (none idle): the next one is told, and nothing else changes
+                    monkeypatch.setattr("daq.service.daemon._Client.idle_s", lambda self, now: None)
+                    with pytest.raises(TransportError, match="already serves 2 clients"):
+                        DaemonClient(settings.socket).connect()
+                    assert d.request("latest")["reading"]
             finally:
                 for s in streams:
                     s.close()
