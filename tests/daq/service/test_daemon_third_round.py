@@ -375,3 +375,23 @@ def test_a_swapped_board_is_named_in_the_refusal(tmp_path):
         assert "FAKE0002" in str(refused.value) and serial in str(refused.value)
         daemon.service.on_board_event("reconnected", {})
         assert daemon.service.wrong_board is None
+
+
+def test_a_database_folder_others_may_write_is_refused(tmp_path):
+    from daq.service.commands import check_database_folder
+
+    shared = tmp_path / "state"
+    shared.mkdir()
+    for mode, who in ((0o770, "its group"), (0o777, "every user")):
+        shared.chmod(mode)
+        with pytest.raises(StorageError, match=f"may be written by {who}"):
+            check_database_folder(shared / "armcal.sqlite")
+    shared.chmod(0o750)
+    check_database_folder(shared / "armcal.sqlite")
+    shared.chmod(0o1777)  # sticky, as /tmp: nobody else may move the file
+    check_database_folder(shared / "armcal.sqlite")
+    if os.geteuid() == 0:
+        shared.chmod(0o750)
+        os.chown(shared, 65534, 65534)
+        with pytest.raises(StorageError, match="belongs to uid 65534"):
+            check_database_folder(shared / "armcal.sqlite")
