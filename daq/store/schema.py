@@ -410,7 +410,32 @@ def m004_station_owner(db: Database) -> None:
         )"""
     )
     db.execute("CREATE INDEX IF NOT EXISTS idx_poses_location ON poses(hole, height_mm, elbow)")
-    db.execute("CREATE INDEX IF NOT EXISTS idx_poses_purpose_excluded ON poses(purpose, excluded)")
+    # how many poses of each purpose are (not) excluded, kept by triggers: a count costs the
+    # same at a million poses as at ten (poses are never deleted)
+    db.execute(
+        """CREATE TABLE pose_counts (
+            purpose TEXT NOT NULL,
+            excluded INTEGER NOT NULL,
+            n INTEGER NOT NULL,
+            PRIMARY KEY (purpose, excluded)
+        )"""
+    )
+    db.execute("INSERT INTO pose_counts (purpose, excluded, n) "
+               "SELECT purpose, excluded, count(*) FROM poses GROUP BY purpose, excluded")
+    db.execute(
+        """CREATE TRIGGER pose_counts_insert AFTER INSERT ON poses BEGIN
+             INSERT INTO pose_counts (purpose, excluded, n) VALUES (NEW.purpose, NEW.excluded, 1)
+               ON CONFLICT (purpose, excluded) DO UPDATE SET n = n + 1;
+           END"""
+    )
+    db.execute(
+        """CREATE TRIGGER pose_counts_update AFTER UPDATE OF purpose, excluded ON poses
+           WHEN OLD.purpose IS NOT NEW.purpose OR OLD.excluded IS NOT NEW.excluded BEGIN
+             UPDATE pose_counts SET n = n - 1 WHERE purpose = OLD.purpose AND excluded = OLD.excluded;
+             INSERT INTO pose_counts (purpose, excluded, n) VALUES (NEW.purpose, NEW.excluded, 1)
+               ON CONFLICT (purpose, excluded) DO UPDATE SET n = n + 1;
+           END"""
+    )
 
 
 @migrations()

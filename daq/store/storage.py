@@ -506,15 +506,19 @@ class Store:
         return found
 
     def tags_at(self, hole: str, height_mm: float, purpose: str = "calibration") -> list[tuple[str, float, str]]:
-        """``(hole, height_mm, elbow)`` of the non-excluded poses at one hole and height (indexed).
+        """``(hole, height_mm, elbow)`` for each elbow with a non-excluded pose at one hole and height.
 
-        What a capture's duplicate check needs, at a cost that does not grow
-        with the number of poses the station holds.
+        What a capture's duplicate check needs, in two indexed look-ups: the
+        cost does not grow with the number of poses the station holds.
         """
-        rows = self._query(
-            "SELECT hole, height_mm, elbow FROM poses WHERE hole = ? AND height_mm = ? AND excluded = 0"
-            " AND purpose = ? AND elbow IS NOT NULL", (hole, float(height_mm), purpose))
-        return [(str(r["hole"]), float(r["height_mm"]), str(r["elbow"])) for r in rows]
+        found = []
+        for elbow in ("up", "down"):
+            rows = self._query(
+                "SELECT 1 AS taken FROM poses WHERE hole = ? AND height_mm = ? AND elbow = ? AND excluded = 0"
+                " AND purpose = ? LIMIT 1", (hole, float(height_mm), elbow, purpose))
+            if rows:
+                found.append((hole, float(height_mm), elbow))
+        return found
 
     def end_session(self, session_id: int, ended_utc: str | None = None) -> None:
         """Record the end of a session."""
@@ -696,11 +700,14 @@ class Store:
         )
 
     def pose_count(self, include_excluded: bool = False, purpose: str | None = "calibration") -> int:
-        """How many poses are stored (by default calibration poses, not counting excluded ones)."""
+        """How many poses are stored (by default calibration poses, not counting excluded ones).
+
+        Read from ``pose_counts``, which triggers keep: the same cost at any size.
+        """
         where: list[str] = [] if include_excluded else ["excluded = 0"]
         params: list[Any] = []
         self._purpose_filter(purpose, where, params)
-        sql = "SELECT count(*) AS n FROM poses" + (" WHERE " + " AND ".join(where) if where else "")
+        sql = "SELECT coalesce(sum(n), 0) AS n FROM pose_counts" + (" WHERE " + " AND ".join(where) if where else "")
         return int(self._query(sql, params)[0]["n"])
 
     # -- calibrations

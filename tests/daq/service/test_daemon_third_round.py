@@ -395,3 +395,45 @@ def test_a_database_folder_others_may_write_is_refused(tmp_path):
         os.chown(shared, 65534, 65534)
         with pytest.raises(StorageError, match="belongs to uid 65534"):
             check_database_folder(shared / "armcal.sqlite")
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("reply", [
+    b'{"id": 1, "ok": true, "result": [1, 2]}',
+    b'{"id": 1, "ok": false, "error": "no"}',
+    b"[" * 3000 + b"]" * 3000,
+    b'{"id": 1, "ok": true, "result": {"n": ' + b"9" * 5000 + b"}}",
+    b"\xff\xfe not json",
+    b'{"id": 1, "ok": true, "result": {"x": "' + b"y" * (MAX_LINE_BYTES + 10) + b'"}}',
+])
+def test_a_malformed_reply_from_the_daemon_is_one_line_for_the_client(tmp_path, reply, capsys):
+    import threading
+
+    from daq.cli import main
+    from daq.service.ipc import PROTOCOL_VERSION
+
+    path = tmp_path / "armcal.sock"
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    server.bind(str(path))
+    server.listen(1)
+
+    def serve():
+        conn, _ = server.accept()
+        with conn:
+            conn.sendall(json.dumps({"armcal": "daemon", "protocol": PROTOCOL_VERSION}).encode() + b"\n")
+            conn.recv(65536)
+            try:
+                conn.sendall(reply + b"\n")
+            except OSError:
+                pass
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    try:
+        code = main(["status", "--socket", str(path)])
+    finally:
+        thread.join(timeout=10)
+        server.close()
+    err = capsys.readouterr().err
+    assert code != 0 and "Traceback" not in err, err
+    assert len(err.strip().splitlines()) == 1, err

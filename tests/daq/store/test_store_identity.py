@@ -127,3 +127,46 @@ def test_a_damaged_file_fails_the_quick_check(tmp_path):
         assert store.integrity_problem()
         with pytest.raises(StorageError, match="fails SQLite's integrity check"):
             store.check_integrity()
+
+
+def test_pose_counts_kept_by_triggers_agree_with_the_rows(tmp_path):
+    with open_store(tmp_path / "s.sqlite") as store:
+        ids = store.add_poses([_pose(i) for i in range(7)])
+        store.add_pose(_pose(20).model_copy(update={"purpose": "verification"}))
+        store.exclude_pose(ids[0], "wrong hole")
+        store.exclude_pose(ids[1], "wrong hole")
+        store.include_pose(ids[1])
+        store.import_poses([_pose(30), _pose(31)])
+
+        def truth(where):
+            return store.db.conn.execute(f"SELECT count(*) FROM poses WHERE {where}").fetchone()[0]
+
+        assert store.pose_count() == truth("excluded = 0 AND purpose = 'calibration'") == 8
+        assert store.pose_count(include_excluded=True) == truth("purpose = 'calibration'") == 9
+        assert store.pose_count(purpose="verification") == 1
+        assert store.pose_count(include_excluded=True, purpose=None) == truth("1") == 10
+        assert store.tags_at("C7", 40.0) == []  # no elbow known: not a location yet
+        upped = store.add_pose(_pose(40).model_copy(update={"elbow": "up"}))
+        assert store.tags_at("C7", 40.0) == [("C7", 40.0, "up")]
+        store.exclude_pose(upped, "undone")
+        assert store.tags_at("C7", 40.0) == [] and store.tags_at("C7", 0.0) == []
+
+
+def test_a_station_written_before_the_counts_existed_gets_them_right(tmp_path):
+    from sqlite_utils import Database
+
+    from daq.store.schema import migrations
+
+    path = tmp_path / "old.sqlite"
+    db = Database(path)
+    migrations.apply(db, stop_before="m004_station_owner")  # armcal's schema before the counts
+    for i in range(5):
+        db.execute("INSERT INTO poses (hole, height_mm, x_m, y_m, z_m, elbow, count1, count2, count3, created_utc,"
+                   " excluded) VALUES ('C7', 40, -0.3, 0.1, 0.04, 'up', ?, 200, 300, '2026-01-01T00:00:00Z', ?)",
+                   [100 + i, int(i == 0)])
+    db.conn.commit()
+    db.close()
+    with open_store(path) as store:
+        assert store.pose_count() == 4 and store.pose_count(include_excluded=True) == 5
+        store.add_pose(_pose(9))
+        assert store.pose_count() == 5
