@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import pwd
 import signal
 import socket
 import stat
@@ -34,6 +35,7 @@ from daq.service.ipc import DaemonClient
 from daq.store.storage import open_store
 
 ESCAPES = "ana\x1b]0;owned\x07\x1b[2J\r\nroot"
+LOGIN = pwd.getpwuid(os.geteuid()).pw_name  # the daemon's own session is its user's
 
 
 class RawClient:
@@ -252,7 +254,7 @@ def test_names_with_escapes_are_shown_escaped_in_status_and_the_journal(tmp_path
             _, journal = proc.communicate(timeout=30)
         assert "\x1b" not in journal and "\r" not in journal
         started = [line for line in journal.splitlines() if "session 1 started" in line]
-        assert started == ["<6>session 1 started operator=ana\\x1b]0;owned\\x07\\x1b[2J\\r\\nroot"]
+        assert started == [f"<6>session 1 started operator=ana\\x1b]0;owned\\x07\\x1b[2J\\r\\nroot login={LOGIN}"]
 
 
 @pytest.mark.timeout(90)
