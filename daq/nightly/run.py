@@ -23,6 +23,7 @@ Outcome and exit code (for a scheduler)::
     kept the active one on purpose    0   (not better, not identifiable, --promote never)
     outlier pose(s) block promotion   3   (CalibrationError's code; calibration stored, not active)
     fit did not converge              3   (stored, not active)
+    χ² improbable (poses misfit)      3   (stored, not active; the reason names the session, height or elbow)
     poses do not cover the volume     3   (stored, not active; the reason names the heights and elbows to take)
     worse on the verification points  0   (stored, not active; kept on purpose)
     too few poses, no database, ...   the error's code (nothing stored)
@@ -35,7 +36,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, TextIO
+from typing import Any, Literal, TextIO
 
 import numpy as np
 
@@ -59,6 +60,10 @@ from daq.nightly.promotion import (
 from daq.store.storage import PoseColumns, Store, StoredPose
 
 MIN_POSES = MIN_POSES_TO_FIT  # a fit at all; promotion follows calibration_readiness
+NightlyPromote = Literal["auto", "never", "always", "release"]
+"""The promotion modes of a nightly run: the rules' (:data:`PromoteMode`) and ``release``."""
+NIGHTLY_ACTOR = "nightly"
+"""Who the audit trail names for an activation by the promotion rules."""
 MAX_EXCLUSION_ROUNDS = 3
 
 
@@ -159,9 +164,11 @@ def baseline_on(store: Store, counts: np.ndarray, targets_m: np.ndarray, station
     active = store.active_calibration()
     if active is None:
         return ActiveEvaluation("nominal", sum_rms_m(nominal_vector(station), counts, targets_m, station))
+    from daq.nightly.verify import calibration_values
+
     return ActiveEvaluation(
         f"active calibration {active.id}",
-        sum_rms_m(np.array(active.values), counts, targets_m, station),
+        sum_rms_m(calibration_values(active, station), counts, targets_m, station),
         identified=active.identified,
         calibration_id=active.id,
         volume_max_mm=active.volume_max_mm,
@@ -175,7 +182,7 @@ def calibrate_and_promote(
     param_set: str = "full",
     seed: int = 0,
     polish: bool = False,
-    promote: PromoteMode = "auto",
+    promote: NightlyPromote = "auto",
     robust: bool = False,
     exclude_outliers: bool = False,
     callback: Callable[[int, float], object] | None = None,
@@ -196,8 +203,11 @@ def calibrate_and_promote(
         Nominal arm and encoder mounting.
     method, param_set, seed, polish, weighting, prior
         As for :func:`calibrate.fit.run_calibration`.
-    promote : {"auto", "never", "always"}
-        The promotion mode (see :mod:`daq.nightly.promotion`).
+    promote : {"auto", "never", "always", "release"}
+        The promotion mode (see :mod:`daq.nightly.promotion`).  ``release``
+        judges the candidate as ``auto`` does but never makes it active: it is
+        stored, verified and left for a person to release; the reason says
+        whether the rules recommend it.
     robust : bool
         Fit with a robust loss (``soft_l1``): outlier poses are flagged but
         weigh little, so they do not block promotion.
@@ -232,9 +242,23 @@ def calibrate_and_promote(
     if robust and exclude_outliers:
         raise InputError("a robust fit and excluding the outliers are two answers to the same poses: choose one")
 
-    policy = PromotionPolicy(mode=promote) if policy is None else dataclasses.replace(policy, mode=promote)
+    from calibrate.fit import joint_noise_from_spreads
+    from calibrate.gof import PoseTags
+    from daq.nightly.verify import takes_probe
+
+    mode: PromoteMode
+    if promote == "release":  # judged as auto, put in service only by a person
+        release, mode = True, "auto"
+    else:
+        release, mode = False, promote
+    policy = PromotionPolicy(mode=mode) if policy is None else dataclasses.replace(policy, mode=mode)
     store.check_integrity()  # never fit from a damaged file
     poses = store.pose_columns()  # columns, not 100,000 pose objects
+    # a fit never mixes probes: the poses of the probe in use only
+    of_probe = np.array([takes_probe(p, station) for p in poses.probes], dtype=bool) if poses.probes else None
+    other_probes = 0 if of_probe is None else int((~of_probe).sum())
+    if other_probes:
+        poses = poses.subset(of_probe)
     excluded: list[Outlier] = []
     loss = "soft_l1" if robust else "linear"
     for _round in range(MAX_EXCLUSION_ROUNDS + 1):
@@ -245,9 +269,13 @@ def calibrate_and_promote(
                 f"at least {MIN_POSES} (import or capture more)"
             )
         counts, targets = pose_arrays(poses, station)
+        tags = PoseTags(sessions=poses.sessions or None, heights_mm=poses.heights_mm, elbows=poses.elbows,
+                        holes=poses.holes, probes=poses.probes or None)
+        noise = None if poses.sd_counts is None else joint_noise_from_spreads(poses.sd_counts)
         report = run_calibration(
             counts, targets, station, method=method, param_set=param_set, seed=seed,
             polish=polish, loss=loss, callback=callback, weighting=weighting, prior=prior,
+            tags=tags, joint_noise_counts=noise,
         )
         outliers = find_outliers(  # on the fit's own residuals
             report.residuals_estimated_m, poses.ids.tolist(), poses.holes, poses.heights_mm,
@@ -269,6 +297,8 @@ def calibrate_and_promote(
     result["outliers"] = [o.to_dict() for o in outliers]
     result["excluded_outliers"] = [o.to_dict() for o in excluded]
     result["loss"] = loss
+    result["probe"] = {"id": station.probe.id, "length_m": station.probe.nominal_length_m(station.arm),
+                       "other_probe_poses_left_out": other_probes}
     # The decision and the promotion are one write transaction: the baseline is
     # the calibration active at the moment of promoting, not when the fit began
     # (another run may have promoted one meanwhile; it waits for this one to end).
@@ -294,6 +324,12 @@ def calibrate_and_promote(
             }
         elif skipped:
             verification = {"skipped": skipped}
+        if release:
+            recommended = promoted and not failed
+            reason = (f"awaiting release by a person; the promotion rules "
+                      f"{'recommend it' if recommended else 'do not recommend it'}: {reason}")
+            promoted = False
+            result["awaiting_release"], result["recommended"] = True, recommended
         for o in excluded:
             if o.pose_id is None:  # every stored pose has an id: find_outliers was given them
                 continue
@@ -302,7 +338,7 @@ def calibrate_and_promote(
         cid = store.add_calibration(
             result, np.asarray(report.estimated, dtype=float), poses.ids.tolist(),
             method=method, param_set=param_set, seed=seed, station_json=station.model_dump_json(),
-            activate=promoted and not failed, reason=reason,
+            activate=promoted and not failed, reason=reason, actor=NIGHTLY_ACTOR,
         )
         if verification is not None and "candidate" in verification:
             verification["candidate"]["calibration_id"] = cid
@@ -311,6 +347,9 @@ def calibrate_and_promote(
     promoted = promoted and not failed
     # refused because the poses do not cover the working volume: a person must take more poses
     failed = failed or (uncovered and not promoted and "do not cover the working volume" in reason)
+    # refused because the poses do not fit the model: a person must look at the sessions it names
+    gof_advice = (getattr(report, "goodness_of_fit", None) or {}).get("advice")
+    failed = failed or bool(report.improbable and not promoted and gof_advice and gof_advice in reason)
     result.update(calibration_id=cid, promoted=promoted, promoted_reason=reason, promotion_reason=reason)
     return NightlyResult(
         report=report, result=result, calibration_id=cid, promoted=promoted, reason=reason,
@@ -324,7 +363,7 @@ def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) ->
     from calibrate.verification import VerificationConfig, verify_model
     from daq.nightly.verify import verification_poses, verify_calibration
 
-    pts = verification_poses(store)
+    pts = verification_poses(store, station)  # those taken with the probe in use
     if not pts:
         return None, None, None
     mpe = mpe or VerificationConfig()

@@ -179,9 +179,10 @@ BoardEventSink = Callable[[str, dict[str, Any]], None]
 """Called with each board event (kind, detail), after the service has counted and logged it."""
 
 
-def readiness_fields(n_poses: int) -> dict[str, Any]:
-    """``calibration_possible`` and ``calibration_reason``: the one rule's answer."""
-    r = calibration_readiness(n_poses)
+def readiness_fields(n_poses: int, n_locations: int | None = None) -> dict[str, Any]:
+    """``calibration_possible`` and ``calibration_reason``: the one rule's answer (copies of a
+    pose at one location count once)."""
+    r = calibration_readiness(n_poses, n_locations)
     return {"calibration_possible": r.ok, "calibration_reason": r.reason}
 
 
@@ -235,6 +236,7 @@ class StationService:
         self.session_operator: str | None = None
         self.session_login: str | None = None  # who started the current session (peer credentials)
         self.wrong_board: dict[str, Any] | None = None  # a different board answers at the port (not read)
+        self.session_temperature_c: float | None = None
         self.capture_stopped: str | None = None  # why captures are refused for good (the database is gone)
         self.board_events: collections.Counter[str] = collections.Counter()
         self.started_monotonic = time.monotonic()
@@ -404,24 +406,32 @@ class StationService:
             raise StorageError("the database is not open")
         return self.store
 
-    def new_session(self, operator: str | None, caller: Caller = SERVICE) -> int:
+    def new_session(self, operator: str | None, temperature_c: float | None = None,
+                    caller: Caller = SERVICE) -> int:
         """Start a capture session for ``operator``, then end the previous one (if any).
 
-        The session records the caller's login (its peer credentials); the
-        operator is the name given, shown beside it (the login when none is
-        given).  The new session is started first: if that fails, the current
-        one goes on.
+        ``temperature_c`` (°C) is stored with it; None takes the station's
+        configured temperature (none when not configured).  The session records
+        the caller's login (its peer credentials); the operator is the name
+        given, shown beside it (the login when none is given).  The new session
+        is started first: if that fails, the current one goes on.
         """
         store = self._db()
         info = self.board_info()
+        if temperature_c is None:
+            temperature_c = self.station.environment.temperature_c
         operator = operator or (None if caller is SERVICE else caller.login)
         new_id = store.start_session(
             operator=operator, board_serial=info.get("serial"), firmware=info.get("firmware"),
-            station_json=self.station.model_dump_json(), login=caller.login,
+            station_json=self.station.model_dump_json(), probe_id=self.station.probe.id,
+            probe_length_m=self.station.probe.nominal_length_m(self.station.arm), temperature_c=temperature_c,
+            login=caller.login,
         )
         old_id, self.session_id, self.session_operator = self.session_id, new_id, operator
+        self.session_temperature_c = temperature_c
         self.session_login = caller.login
-        log.info("session %s started operator=%s login=%s", new_id, operator, caller.login)
+        log.info("session %s started operator=%s login=%s temperature_c=%s", new_id, operator, caller.login,
+                 temperature_c)
         if old_id is not None:
             store.end_session(old_id)
             log.info("session %s ended", old_id)
@@ -617,8 +627,10 @@ class StationService:
             self._refuse_if_stopped()
             store = self._db()
             self._check_board()
-            # a capture by another login (or naming another operator) goes into a session of its own
+            # a capture by another login, naming another operator or another temperature goes into a
+            # session of its own
             switch = (self.session_id is None or (operator is not None and operator != self.session_operator)
+                      or (req.temperature_c is not None and req.temperature_c != self.session_temperature_c)
                       or (caller is not SERVICE and caller.login != self.session_login))
             # duplicates are checked against the whole station; a verification may repeat a location
             # (repeats feed the articulation test)
@@ -656,7 +668,8 @@ class StationService:
             if cancel is not None and cancel.is_set():  # the last moment a cancel can still win
                 raise _cancelled()
             if switch:
-                self.new_session(operator, caller)
+                self.new_session(operator if operator is not None else self.session_operator, req.temperature_c,
+                                 caller)
             nominal = nominal_vector(self.station)
             angles_nominal = self._angles_deg(nominal, stable.counts)
             rec = PoseRecord(
@@ -669,6 +682,9 @@ class StationService:
                 status="forced: " + "; ".join(forced) if forced else "ok",
                 t_us=stable.t_us, host_utc=stable.host_utc, host_monotonic_s=stable.host_monotonic_s,
                 window_n=stable.window_n, window_spread_counts=stable.spread_counts,
+                spread1_counts=stable.joint_spreads_counts[0], spread2_counts=stable.joint_spreads_counts[1],
+                spread3_counts=stable.joint_spreads_counts[2], sd1_counts=stable.joint_sd_counts[0],
+                sd2_counts=stable.joint_sd_counts[1], sd3_counts=stable.joint_sd_counts[2],
                 forced=bool(forced), note=req.note, purpose=req.purpose,
             )
             pid = store.add_pose(rec)  # committed before the reply says stored
@@ -680,9 +696,16 @@ class StationService:
             "pose": pose.model_dump(), "predicted_tip_m": list(check.tip_m),
             "distance_mm": round(check.distance_m * 1e3, 3), "model": model, "likely": likely,
             "session_id": self.session_id, "session_poses": n_session, "pose_count": total,
-            **readiness_fields(total), "purpose": req.purpose,
+            **readiness_fields(total, store.location_count()), "purpose": req.purpose,
             "verification_count": store.pose_count(purpose="verification"),
+            **self._temperature_fields(),
         }
+
+    def _temperature_fields(self) -> dict[str, Any]:
+        """The session's temperature and, when it is outside the station's allowed range, why."""
+        t = self.session_temperature_c
+        return {"temperature_c": t,
+                "temperature_warning": None if t is None else self.station.environment.outside(t)}
 
     def cancel(self, req: CancelRequest) -> CancelPending:
         """Cancel this connection's pending capture: the connection holds it, so it acts."""
@@ -727,16 +750,26 @@ class StationService:
         total = store.pose_count()
         return {"session_id": sid, "operator": store.session(sid).operator, "poses": rows,
                 "session_poses": sum(not p.excluded for p in poses), "pose_count": total,
-                **readiness_fields(total)}
+                **readiness_fields(total, store.location_count())}
 
     def next_poses(self, req: NextRequest) -> dict[str, Any]:
         """The poses to take next, planned from every pose of the station and its model."""
         plan, model = plan_for_store(self._db(), self.station, n=req.n)
         return plan_dict(plan, model)
 
+    def _weak_locations(self) -> list[tuple[str, float]]:
+        """Where the active calibration predicts its length error largest (none without one)."""
+        from calibrate.worst_case import weak_locations
+
+        cal = self._db().active_calibration()
+        cov = None if cal is None else cal.covariance
+        if cal is None or cov is None:
+            return []
+        return weak_locations(np.asarray(cal.values, float), cov, self.station)
+
     def plan(self, req: PlanRequest) -> dict[str, Any]:
         """The verification plan, and which of its poses this session has not taken yet."""
-        plan = capture.verification_plan(self.station)
+        plan = capture.verification_plan(self.station, self._weak_locations())
         left = capture.plan_remaining(plan, self._taken(self._session_of(req), purpose="verification"))
         row = lambda s: {"hole": s.hole, "height_mm": s.height_mm, "elbow": s.elbow, "why": s.why}  # noqa: E731
         return {"plan": [row(s) for s in plan], "remaining": [row(s) for s in left]}
@@ -745,8 +778,8 @@ class StationService:
         """Start a new capture session (for an operator, as the caller's login)."""
         with self.capture_lock:
             self._refuse_if_stopped()
-            sid = self.new_session(req.operator, caller)
-        return {"session_id": sid, "operator": self.session_operator}
+            sid = self.new_session(req.operator, req.temperature_c, caller)
+        return {"session_id": sid, "operator": self.session_operator, **self._temperature_fields()}
 
     def end(self, req: EndRequest, caller: Caller = SERVICE) -> dict[str, Any]:
         """End a capture session (the operator quit); the next capture starts a new one."""
@@ -759,6 +792,7 @@ class StationService:
                 self.session_id = None
                 self.session_operator = None
                 self.session_login = None
+                self.session_temperature_c = None
         return {"session_id": sid, "ended": True}
 
     def latest(self, req: LatestRequest) -> dict[str, Any]:
@@ -791,7 +825,7 @@ class StationService:
                 "last_reading_age_s": round(time.monotonic() - last.host_monotonic_s, 3) if last else None,
             },
             "poses": {"stored": total, "session": len(self._taken()),
-                      **readiness_fields(total)},
+                      **readiness_fields(total, store.location_count())},
             "calibration": None if cal is None else {
                 "id": cal.id, "created_utc": cal.created_utc, "method": cal.method, "param_set": cal.param_set,
                 "n_poses": cal.n_poses, "holdout_sum_rms_m": cal.holdout_sum_rms_m,

@@ -184,7 +184,7 @@ def test_a_fit_that_did_not_converge_is_stored_not_promoted_and_exits_3(db, caps
         return dataclasses.replace(real(*args, **kwargs), converged=False)
 
     monkeypatch.setattr(calibrate.fit, "run_calibration", stalled)
-    code, out, err = _run(["calibrate", "--db", db, "--method", "sapso", "--json", "--promote", "always"], capsys)
+    code, out, err = _run(["calibrate", "--db", db, "--method", "pso", "--json", "--promote", "always"], capsys)
     res = json.loads(out)
     assert code == CalibrationError.exit_code and res["promoted"] is False and res["converged"] is False
     assert "did not converge" in res["promotion_reason"] and "--polish" in res["promotion_reason"]
@@ -429,7 +429,9 @@ def test_install_script_into_a_destdir(tmp_path, mode, monkeypatch):
     for text in units.values():
         assert "@" not in text.replace("@ARMCAL", "")  # every placeholder filled in
     assert "Persistent=true" in units["armcal-nightly.timer"]
-    assert "calibrate --promote auto" in units["armcal-nightly.service"]
+    # the promotion mode (auto or release) and the certificates folder come from the [nightly] table
+    (start,) = [ln for ln in units["armcal-nightly.service"].splitlines() if ln.startswith("ExecStart=")]
+    assert start.endswith(" calibrate --json") and "--promote" not in start
     # started through the interpreter armcal is installed in, not a PATH lookup a service lacks
     assert f"ExecStart={sys.executable} -m daq serve" in units["armcal.service"]
     assert f"ExecStart={sys.executable} -m daq calibrate" in units["armcal-nightly.service"]
