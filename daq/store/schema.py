@@ -444,6 +444,39 @@ def m004_station_owner(db: Database) -> None:
                ON CONFLICT (purpose, excluded) DO UPDATE SET n = n + 1;
            END"""
     )
+    # the distinct locations (target and elbow) of the non-excluded poses, likewise: how many
+    # poses stand at each, and how many locations each purpose has
+    key = ("CAST(round({p}.x_m * 1e6) AS INTEGER) || ',' || CAST(round({p}.y_m * 1e6) AS INTEGER) || ',' "
+           "|| CAST(round({p}.z_m * 1e6) AS INTEGER) || ',' || coalesce({p}.elbow, '')")
+    new, old = key.format(p="NEW"), key.format(p="OLD")
+    db.execute(
+        """CREATE TABLE pose_locations (
+            purpose TEXT NOT NULL,
+            location TEXT NOT NULL,
+            n INTEGER NOT NULL,
+            PRIMARY KEY (purpose, location)
+        )"""
+    )
+    db.execute("CREATE TABLE location_counts (purpose TEXT PRIMARY KEY, n INTEGER NOT NULL)")
+    db.execute(f"INSERT INTO pose_locations (purpose, location, n) SELECT purpose, {key.format(p='poses')}, "
+               "count(*) FROM poses WHERE excluded = 0 GROUP BY 1, 2")
+    db.execute("INSERT INTO location_counts (purpose, n) SELECT purpose, count(*) FROM pose_locations GROUP BY 1")
+    arrive = f"""
+             INSERT INTO pose_locations (purpose, location, n) SELECT NEW.purpose, {new}, 1 WHERE NEW.excluded = 0
+               ON CONFLICT (purpose, location) DO UPDATE SET n = n + 1;
+             INSERT INTO location_counts (purpose, n) SELECT NEW.purpose, 1 WHERE NEW.excluded = 0 AND
+               (SELECT n FROM pose_locations WHERE purpose = NEW.purpose AND location = {new}) = 1
+               ON CONFLICT (purpose) DO UPDATE SET n = n + 1;"""
+    leave = f"""
+             UPDATE pose_locations SET n = n - 1 WHERE OLD.excluded = 0 AND purpose = OLD.purpose
+               AND location = {old};
+             UPDATE location_counts SET n = n - 1 WHERE OLD.excluded = 0 AND purpose = OLD.purpose AND
+               (SELECT n FROM pose_locations WHERE purpose = OLD.purpose AND location = {old}) = 0;"""
+    db.execute(f"CREATE TRIGGER pose_locations_insert AFTER INSERT ON poses BEGIN {arrive} END")
+    db.execute(
+        f"""CREATE TRIGGER pose_locations_update AFTER UPDATE OF purpose, excluded, x_m, y_m, z_m, elbow ON poses
+           BEGIN {leave} {arrive} END"""
+    )
 
 
 @migrations()

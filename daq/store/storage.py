@@ -724,7 +724,15 @@ class Store:
 
     def location_count(self, purpose: str | None = "calibration") -> int:
         """How many distinct locations (target and elbow) the non-excluded poses are at: copies of a
-        pose count once (an untagged elbow counts as one, so this never over-counts)."""
+        pose count once (an untagged elbow counts as one, so this never over-counts).
+
+        For one purpose, read from ``location_counts``, which triggers keep (the same cost at any
+        size); over every purpose, counted.
+        """
+        if purpose is not None:
+            self._purpose_filter(purpose, [], [])
+            rows = self._query("SELECT n FROM location_counts WHERE purpose = ?", (purpose,))
+            return int(rows[0]["n"]) if rows else 0
         where: list[str] = ["excluded = 0"]
         params: list[Any] = []
         self._purpose_filter(purpose, where, params)

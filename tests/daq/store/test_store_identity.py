@@ -170,3 +170,29 @@ def test_a_station_written_before_the_counts_existed_gets_them_right(tmp_path):
         assert store.pose_count() == 4 and store.pose_count(include_excluded=True) == 5
         store.add_pose(_pose(9))
         assert store.pose_count() == 5
+
+
+def test_location_counts_kept_by_triggers_agree_with_the_rows(tmp_path):
+    import numpy as np
+
+    rng = np.random.default_rng(7)
+    with open_store(tmp_path / "s.sqlite") as store:
+        def distinct(purpose):
+            return store.db.conn.execute(
+                "SELECT count(DISTINCT CAST(round(x_m * 1e6) AS INTEGER) || ',' || CAST(round(y_m * 1e6) AS INTEGER)"
+                " || ',' || CAST(round(z_m * 1e6) AS INTEGER) || ',' || coalesce(elbow, '')) FROM poses"
+                " WHERE excluded = 0 AND purpose = ?", (purpose,)).fetchone()[0]
+
+        ids = []
+        for step in range(120):  # copies, other elbows, verification poses, exclusions and inclusions
+            i = int(rng.integers(6))
+            rec = _pose(i).model_copy(update={"elbow": ("up", "down", None)[int(rng.integers(3))],
+                                              "purpose": ("calibration", "verification")[int(rng.integers(2))]})
+            ids.append(store.add_pose(rec))
+            if step % 7 == 3:
+                store.exclude_pose(ids[int(rng.integers(len(ids)))], "undone")
+            if step % 11 == 5:
+                store.include_pose(ids[int(rng.integers(len(ids)))])
+            for purpose in ("calibration", "verification"):
+                assert store.location_count(purpose) == distinct(purpose), (step, purpose)
+        assert store.location_count("calibration") > 0
