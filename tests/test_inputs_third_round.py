@@ -23,16 +23,22 @@ def _actions(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()):
 
 
 def test_every_typed_option_of_every_command_refuses_unicode_digits():
-    typed = 0
+    numeric = 0
     for path, action in _actions(build_parser()):
         if action.type is None:
             continue
         assert action.type not in (int, float), (path, action.option_strings or action.dest)
+        try:
+            reads_numbers = isinstance(action.type("12"), int | float)
+        except (argparse.ArgumentTypeError, ValueError):
+            reads_numbers = True  # a number with bounds 12 is outside of (a seed, a temperature, ...)
+        if not reads_numbers:
+            continue  # a name or a path: any text is its own
         for text in UNICODE_NUMBERS:
             with pytest.raises((argparse.ArgumentTypeError, ValueError)):
                 action.type(text)
-        typed += 1
-    assert typed >= 20  # the walk reached the commands
+        numeric += 1
+    assert numeric >= 20  # the walk reached the commands
 
 
 @pytest.mark.parametrize("argv", [

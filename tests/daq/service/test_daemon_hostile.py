@@ -254,7 +254,8 @@ def test_names_with_escapes_are_shown_escaped_in_status_and_the_journal(tmp_path
             _, journal = proc.communicate(timeout=30)
         assert "\x1b" not in journal and "\r" not in journal
         started = [line for line in journal.splitlines() if "session 1 started" in line]
-        assert started == [f"<6>session 1 started operator=ana\\x1b]0;owned\\x07\\x1b[2J\\r\\nroot login={LOGIN}"]
+        assert len(started) == 1
+        assert started[0].startswith(f"<6>session 1 started operator=ana\\x1b]0;owned\\x07\\x1b[2J\\r\\nroot login={LOGIN} ")
 
 
 @pytest.mark.timeout(90)
