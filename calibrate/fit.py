@@ -35,6 +35,7 @@ from calibrate.params import (
     tolerance_vector,
 )
 from calibrate.problem import SCALE, Problem
+from calibrate.progress import ProgressCallback, report_step
 from calibrate.report import CalibrationReport, cost_unit
 from calibrate.solvers import CONVERGENCE_TOL, SEARCH_SIGMAS, solve, solve_gauss_newton
 from calibrate.station import StationConfig
@@ -215,9 +216,10 @@ def _covariance(problem: Problem, x: np.ndarray):
     return cov15, cond, cov_x
 
 
-def _holdout(counts, targets, station, setup: _Setup, method, seed, polish, loss, x_full):
+def _holdout(counts, targets, station, setup: _Setup, method, seed, polish, loss, x_full, progress=None):
     """Cross-validated ΣRMS: each fold refitted with the same method, parameter
-    subset, weights and prior, warm-started from the full fit."""
+    subset, weights and prior, warm-started from the full fit (``progress``
+    told each fold done)."""
     folds = cv_folds(len(counts), np.random.default_rng([seed, 1]))
     if folds is None:
         return None, (f"too few poses for a held-out error ({len(counts)}; "
@@ -231,6 +233,7 @@ def _holdout(counts, targets, station, setup: _Setup, method, seed, polish, loss
             res = _solve(setup, sub, method, np.random.default_rng([seed, 2, i]), polish, loss, None, x0=x_full)
         est = sub.params_of(res.x)
         held[test] = targets[test] - predict_tip_m(est, counts[test], station)
+        report_step(progress, "cross-validation", i + 1, len(folds), "folds")
     kind = "leave-one-out" if len(folds) == len(counts) else f"{len(folds)}-fold"
     return sum_rms_m(rms_per_axis_m(held)), f"{kind} cross-validation, refitting with {method}"
 
@@ -238,7 +241,8 @@ def _holdout(counts, targets, station, setup: _Setup, method, seed, polish, loss
 def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm",
                     param_set: str | tuple[str, ...] = "full", seed: int = 0, polish: bool = False,
                     loss: str = "linear", callback=None, holdout: bool = True,
-                    weighting: str = "joint", prior: str = "tolerances") -> CalibrationReport:
+                    weighting: str = "joint", prior: str = "tolerances",
+                    progress: ProgressCallback | None = None) -> CalibrationReport:
     """Fit the arm's parameters to measured poses.
 
     Parameters
@@ -272,6 +276,9 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
         ``tolerances`` (default): the maximum a posteriori fit with Gaussian
         priors of the station's tolerances around nominal; ``none``: the
         data alone.  ``weighting="none", prior="none"`` reproduces the paper.
+    progress : callable(Step), optional
+        Told each cross-validation fold done (stage ``cross-validation``,
+        fold k of K).
 
     Returns
     -------
@@ -362,7 +369,8 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
     nom = evaluate_params(nominal, counts, targets, station)
     est = evaluate_params(estimated, counts, targets, station)
     if holdout:
-        hold, hold_note = _holdout(counts, targets, station, setup, method, seed, polish, loss, result.x)
+        hold, hold_note = _holdout(counts, targets, station, setup, method, seed, polish, loss, result.x,
+                                   progress)
     else:
         hold, hold_note = None, "held-out error not requested"
     return CalibrationReport(

@@ -21,6 +21,7 @@ import numpy as np
 from calibrate.arm import ArmModel, prior_covariance
 from calibrate.errors import InputError
 from calibrate.params import METHODS, PARAM_NAMES, PARAM_SETS, nominal_vector
+from daq.cli.progress import terminal_progress
 from daq.numbers import id_arg, int_arg
 from daq.settings import DB_HELP, Settings, load_settings
 from daq.store.csvio import STDIN, XYZ_COLUMNS, PoseCsv, read_counts_csv, source_name, write_csv
@@ -65,11 +66,11 @@ def cmd_import(args: argparse.Namespace) -> int:
         records = (r for chunk in itertools.chain([first], chunks) for r in chunk)
         if args.verify:
             records = (r.model_copy(update={"purpose": "verification"}) for r in records)
-        with open_store(settings.db) as store, store.transaction():
+        with open_store(settings.db) as store, store.transaction(), terminal_progress() as bar:
             session_id, ids = store.import_poses(
                 records, operator=args.operator,
                 station_json=station.model_dump_json(), source_file=source_file,
-                source_sha256=lambda: poses.sha256,
+                source_sha256=lambda: poses.sha256, progress=bar,
             )
             earlier = [s for s in store.imports_of(poses.sha256) if s.id != session_id]
             if earlier and not args.again:
@@ -120,26 +121,17 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.robust and args.exclude_outliers:
         raise InputError("choose one of --robust and --exclude-outliers")
     settings = _settings(args)
-    from calibrate.report import cost_unit
     from daq.nightly.promotion import PromotionPolicy
-    from daq.nightly.run import (  # pulls in scipy; only this command needs it
-        Progress,
-        calibrate_and_promote,
-    )
+    from daq.nightly.run import calibrate_and_promote  # pulls in scipy; only this command needs it
 
-    progress = Progress(f"{args.method} fit", enabled=False if args.json else None,
-                        unit=cost_unit(args.weighting, args.prior))
-    with open_store(settings.db, create=False) as store:
-        try:
-            run = calibrate_and_promote(
-                store, settings.station, method=args.method, param_set=args.params, seed=args.seed,
-                polish=args.polish, promote=args.promote, robust=args.robust,
-                exclude_outliers=args.exclude_outliers, callback=progress,
-                weighting=args.weighting, prior=args.prior,
-                verification_mpe=settings.verification, policy=PromotionPolicy(remedies=FLAG_REMEDIES),
-            )
-        finally:
-            progress.done()
+    with open_store(settings.db, create=False) as store, terminal_progress(args.json) as bar:
+        run = calibrate_and_promote(
+            store, settings.station, method=args.method, param_set=args.params, seed=args.seed,
+            polish=args.polish, promote=args.promote, robust=args.robust,
+            exclude_outliers=args.exclude_outliers, progress=bar,
+            weighting=args.weighting, prior=args.prior,
+            verification_mpe=settings.verification, policy=PromotionPolicy(remedies=FLAG_REMEDIES),
+        )
     result = {k: v for k, v in run.result.items() if k != "history"}
     if args.json:
         print(json.dumps(result, allow_nan=False))

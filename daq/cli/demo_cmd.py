@@ -33,6 +33,7 @@ from typing import TextIO
 import numpy as np
 
 from calibrate.errors import ArmcalError, InputError, TransportError
+from daq.cli.progress import TerminalProgress
 from daq.numbers import int_arg
 
 DEFAULT_OUT = "armcal-demo-report"
@@ -275,7 +276,8 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
             _say(stream)
             _say(stream, "the five methods on the same poses (armcal compare; the paper's Tables 2-9):")
             counts, targets = pose_arrays([store.pose(pid) for pid in cal.pose_ids])
-            rows = compare_methods(counts, targets, station, cal.param_set, seed, progress=live)
+            with TerminalProgress(enabled=live) as bar:  # on stderr, while the demo speaks on a terminal
+                rows = compare_methods(counts, targets, station, cal.param_set, seed, progress=bar)
             _say(stream, format_method_comparison(rows))
             files = build_report(store, cal, settings, out, fitted={r["method"]: r["history"] for r in rows})
         _say(stream)

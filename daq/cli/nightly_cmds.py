@@ -23,6 +23,7 @@ import numpy as np
 from calibrate.errors import CalibrationError, InputError
 from calibrate.params import PARAM_SETS
 from daq.cli.data_cmds import add_model_options
+from daq.cli.progress import terminal_progress
 from daq.nightly.compare import compare_methods
 from daq.nightly.measure import measurement
 from daq.nightly.publish import build_report
@@ -141,7 +142,9 @@ def cmd_report(args: argparse.Namespace) -> int:
     settings = _settings(args)
     with open_store(settings.db, create=False) as store:
         cal = _pick(store, args.id)
-        files = build_report(store, cal, settings, Path(args.out), fit_missing=not args.no_compare)
+        with terminal_progress() as bar:
+            files = build_report(store, cal, settings, Path(args.out), fit_missing=not args.no_compare,
+                                 progress=bar)
     print(f"report of calibration {cal.id} written to {files[0]}")
     return 0
 
@@ -196,8 +199,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if len(poses) < MIN_POSES:
         raise CalibrationError(f"{len(poses)} poses usable in {settings.db}; comparing methods needs at least {MIN_POSES}")
     counts, targets = pose_arrays(poses, settings.station)
-    rows = compare_methods(counts, targets, settings.station, args.params, args.seed, args.polish,
-                           progress=not args.json, weighting=args.weighting, prior=args.prior)
+    with terminal_progress(args.json) as bar:
+        rows = compare_methods(counts, targets, settings.station, args.params, args.seed, args.polish,
+                               progress=bar, weighting=args.weighting, prior=args.prior)
     if args.json:
         print(json.dumps({"n_poses": len(poses), "params": args.params, "seed": args.seed, "methods": rows},
                          allow_nan=False))

@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import html
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -30,7 +31,10 @@ from calibrate.verification import (
     plate_uncertainty,
 )
 from daq.nightly.verify import describe_point, verification_poses, verify_calibration
+from daq.store.storage import PoseColumns
 
+EXCLUDED_ROWS = 200
+"""Excluded poses listed on a certificate; past it, how many more."""
 CERTIFICATE_PLOTS = ("verification_length.png", "verification_articulation.png", "uncertainty_map.png",
                      "correlation.png")
 
@@ -65,15 +69,9 @@ class Certificate:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def used_poses(store: Any, cal: Any) -> list:
-    """The stored poses a calibration used, in its order (any no longer stored left out)."""
-    poses = []
-    for pid in cal.pose_ids:
-        try:
-            poses.append(store.pose(pid))
-        except InputError:
-            continue
-    return poses
+def used_poses(store: Any, cal: Any) -> PoseColumns:
+    """The stored poses a calibration used, as columns in id order (any no longer stored left out)."""
+    return store.pose_columns(include_excluded=True, purpose=None, ids=cal.pose_ids)
 
 
 def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: VerificationConfig) -> Certificate:
@@ -82,26 +80,28 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
 
     station_json = cal.station_json or station.model_dump_json()
     pretty = json.dumps(json.loads(station_json), indent=2, sort_keys=True)
-    poses = used_poses(store, cal)
+    per_session = store.pose_sessions(cal.pose_ids)  # counted in the database, not pose by pose
     sessions = []
-    for sid in sorted({p.session_id for p in poses if p.session_id is not None}):
+    for row in per_session:
+        if row["session_id"] is None:
+            continue
         try:
-            s = store.session(sid)
+            s = store.session(row["session_id"])
         except InputError:
             continue
         sessions.append({"id": s.id, "source": s.source, "operator": s.operator, "started_utc": s.started_utc,
                          "ended_utc": s.ended_utc, "board_serial": s.board_serial, "firmware": s.firmware,
-                         "source_file": s.source_file, "n_poses": sum(p.session_id == s.id for p in poses)})
+                         "source_file": s.source_file, "n_poses": row["n_poses"]})
     boards = tuple(sorted({(s["board_serial"], s["firmware"]) for s in sessions if s["board_serial"] or s["firmware"]},
                           key=str))
     operators = tuple(sorted({s["operator"] for s in sessions if s["operator"]}))
-    times = sorted(p.host_utc or p.created_utc for p in poses)
+    times = sorted([r["first_utc"] for r in per_session] + [r["last_utc"] for r in per_session])
     used = set(cal.pose_ids)
     excluded = tuple(
         {"id": p.id, "hole": p.hole, "height_mm": p.height_mm, "elbow": p.elbow, "reason": p.excluded_reason,
          "excluded_utc": p.excluded_utc}
-        for p in store.poses(include_excluded=True)
-        if p.excluded and p.id not in used and p.created_utc <= cal.created_utc
+        for p in store.poses(purpose="calibration", only_excluded=True)
+        if p.id not in used and p.created_utc <= cal.created_utc
     )
     verification, note = None, None
     vpts = verification_poses(store)
@@ -252,18 +252,25 @@ def plot_correlation(corr: np.ndarray, names: tuple[str, ...]) -> Figure:
     return fig
 
 
+def certificate_plots(cert: Certificate, station: StationConfig, png) -> dict[str, Callable[[], bytes]]:
+    """The certificate's PNG plots, each a function drawing it (``png`` renders a Figure);
+    only those it has data for."""
+    out: dict[str, Callable[[], bytes]] = {}
+    v = cert.verification
+    if v is not None:
+        out["verification_length.png"] = lambda: png(plot_length_errors(v, cert.mpe))
+        if v["articulation"]["locations"]:
+            out["verification_articulation.png"] = lambda: png(plot_articulation(v, cert.mpe))
+    if cert.uncertainty:
+        out["uncertainty_map.png"] = lambda: png(plot_uncertainty_map(cert.uncertainty, station))
+    if cert.correlation is not None and cert.correlation.size:
+        out["correlation.png"] = lambda: png(plot_correlation(cert.correlation, cert.correlation_names))
+    return out
+
+
 def certificate_images(cert: Certificate, station: StationConfig, png) -> dict[str, bytes]:
     """The certificate's PNG plots (``png`` renders a Figure); only those it has data for."""
-    out: dict[str, bytes] = {}
-    if cert.verification is not None:
-        out["verification_length.png"] = png(plot_length_errors(cert.verification, cert.mpe))
-        if cert.verification["articulation"]["locations"]:
-            out["verification_articulation.png"] = png(plot_articulation(cert.verification, cert.mpe))
-    if cert.uncertainty:
-        out["uncertainty_map.png"] = png(plot_uncertainty_map(cert.uncertainty, station))
-    if cert.correlation is not None and cert.correlation.size:
-        out["correlation.png"] = png(plot_correlation(cert.correlation, cert.correlation_names))
-    return out
+    return {name: draw() for name, draw in certificate_plots(cert, station, png).items()}
 
 
 # -------------------------------------------------------------------- html
@@ -320,8 +327,11 @@ def render_certificate(cert: Certificate, images: dict[str, bytes], uri) -> dict
         f"<tr><td>{e['id']}</td><td>{_esc(e['hole'] or '')}</td>"
         f"<td>{_height(e['height_mm'])}</td><td>{_esc(e['elbow'] or '')}</td>"
         f"<td>{_esc(e['reason'])}</td></tr>"
-        for e in cert.excluded
+        for e in cert.excluded[:EXCLUDED_ROWS]
     )
+    if len(cert.excluded) > EXCLUDED_ROWS:
+        exrows += (f"<tr><td colspan=5>… and {len(cert.excluded) - EXCLUDED_ROWS:,} more excluded poses "
+                   f"(the first {EXCLUDED_ROWS} are listed)</td></tr>")
     ids = cert.used_pose_ids
     sections["traceability"] = f"""
 <h2>Traceability</h2>
@@ -451,8 +461,8 @@ def _height(h: float | None) -> str:
     return "" if h is None else f"{h:g}"
 
 
-def _id_ranges(ids: tuple[int, ...]) -> str:
-    """``1-24, 30, 32-35``."""
+def _id_ranges(ids: tuple[int, ...], most: int = 40) -> str:
+    """``1-24, 30, 32-35`` (past ``most`` ranges, the first ones and how many more)."""
     s = sorted(ids)
     if not s:
         return "none"
@@ -464,4 +474,6 @@ def _id_ranges(ids: tuple[int, ...]) -> str:
         out.append(f"{start}" if start == prev else f"{start}-{prev}")
         if i is not None:
             start = prev = i
+    if len(out) > most:
+        return ", ".join(out[:most]) + f", … ({len(out) - most:,} more ranges)"
     return ", ".join(out)

@@ -12,13 +12,17 @@ import numpy as np
 
 from calibrate.json_safe import json_safe
 from calibrate.params import METHODS
+from calibrate.progress import ProgressCallback, report_step
 from daq.nightly.run import MIN_POSES
 from daq.store.storage import Store, StoredCalibration
 
+PLOT_FIT_POSES = 10_000
+"""Most poses a method is fitted to only to draw its convergence (evenly spaced through them)."""
 
-def compare_methods(counts, targets_m, station, param_set="full", seed=0, polish=False, progress=True,
-                    weighting="joint", prior="tolerances"):
-    """Run every method on the same poses.
+
+def compare_methods(counts, targets_m, station, param_set="full", seed=0, polish=False,
+                    progress: ProgressCallback | None = None, weighting="joint", prior="tolerances"):
+    """Run every method on the same poses (``progress`` told each fit's iterations and folds).
 
     Returns
     -------
@@ -28,14 +32,13 @@ def compare_methods(counts, targets_m, station, param_set="full", seed=0, polish
     """
     from calibrate.fit import run_calibration
     from calibrate.report import cost_unit
-    from daq.nightly.run import Progress
+    from daq.nightly.run import fit_steps
 
     rows = []
     for method in METHODS:
-        bar = Progress(f"{method}", enabled=None if progress else False, unit=cost_unit(weighting, prior))
         rep = run_calibration(counts, targets_m, station, method=method, param_set=param_set, seed=seed,
-                              polish=polish, callback=bar, weighting=weighting, prior=prior)
-        bar.done()
+                              polish=polish, callback=fit_steps(f"{method} fit", None, progress, cost_unit(weighting, prior)),
+                              weighting=weighting, prior=prior, progress=progress)
         row = json_safe(rep.to_dict())
         row["history"] = json_safe(np.asarray(rep.history, dtype=float))
         rows.append(row)
@@ -57,16 +60,17 @@ def other_histories(store: Store, cal: StoredCalibration) -> dict[str, list[floa
     return out
 
 
-def report_histories(store: Store, cal: StoredCalibration, poses: list, station,
+def report_histories(store: Store, cal: StoredCalibration, poses, station,
                      fitted: dict[str, list[float]] | None = None,
-                     fit_missing: bool = True) -> dict[str, list[float]]:
+                     fit_missing: bool = True, progress: ProgressCallback | None = None,
+                     max_poses: int = PLOT_FIT_POSES) -> dict[str, list[float]]:
     """The other methods' best cost per iteration on ``cal``'s poses, for the convergence plot.
 
     Parameters
     ----------
     store, cal
         The database and the calibration reported.
-    poses : list of StoredPose
+    poses : list of StoredPose, or PoseColumns
         ``cal``'s poses.
     station : StationConfig
     fitted : dict of method -> history (mm²), optional
@@ -75,7 +79,10 @@ def report_histories(store: Store, cal: StoredCalibration, poses: list, station,
         Fit each method that has neither a stored run on the same poses nor
         an entry in ``fitted`` (seeded with ``cal``'s seed, no held-out
         refits, nothing stored), so the plot shows every method (the paper's
-        Figs. 8 and 11).
+        Figs. 8 and 11).  Past ``max_poses`` poses these fits take that many,
+        evenly spaced through them (the label says how many of how many).
+    progress : callable(Step), optional
+        Told each of those fits done (stage ``other methods``, k of K).
 
     Returns
     -------
@@ -95,8 +102,15 @@ def report_histories(store: Store, cal: StoredCalibration, poses: list, station,
         from daq.nightly.run import pose_arrays
 
         counts, targets = pose_arrays(poses)
-        for method in missing:
+        label = "same poses, not stored"
+        if len(counts) > max_poses:
+            pick = np.linspace(0, len(counts) - 1, max_poses).round().astype(int)
+            counts, targets = counts[pick], targets[pick]
+            label = f"{max_poses:,} of the {len(poses):,} poses, not stored"
+        for k, method in enumerate(missing):
+            report_step(progress, "other methods", k, len(missing), "fits", detail=method)
             rep = run_calibration(counts, targets, station, method=method, param_set=cal.param_set,
                                   seed=cal.seed or 0, holdout=False)
-            out[f"{method} (same poses, not stored)"] = [float(h) for h in rep.history]
+            out[f"{method} ({label})"] = [float(h) for h in rep.history]
+        report_step(progress, "other methods", len(missing), len(missing), "fits")
     return out

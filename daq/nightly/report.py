@@ -25,6 +25,7 @@ from __future__ import annotations
 import base64
 import html
 import io
+import itertools
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,15 +39,38 @@ from calibrate.arm import ArmModel
 from calibrate.errors import InputError
 from calibrate.metrics import rms_per_axis_m as rms_m  # Eq. 5 per axis
 from calibrate.params import PARAM_NAMES, PARAM_UNITS, nominal_vector
+from calibrate.progress import ProgressCallback, report_step
+from calibrate.repeats import distinct_readings
 from calibrate.report import cost_in_words, cost_unit_label
 from calibrate.station import StationConfig, all_holes
 from daq.nightly.certificate import CERTIFICATE_PLOTS
 from daq.store.files import check_writable, write_atomic
+from daq.store.storage import PoseColumns
 
 PLOT_FILES = ("errors_per_axis.png", "convergence.png", "plate_map.png")
-REPORT_FILES = ("index.html", *PLOT_FILES)
+POSES_CSV = "poses.csv"
+REPORT_FILES = ("index.html", *PLOT_FILES, POSES_CSV)
 CERTIFICATE_FILES = CERTIFICATE_PLOTS  # with a certificate, also these (each only when it has data)
 AXES = ("x", "y", "z")
+
+
+@dataclass(frozen=True)
+class ReportLimits:
+    """Where a report stops showing every pose (it always writes every pose to ``poses.csv``).
+
+    ``table_rows``: above it the page's pose table lists the worst poses only
+    (``worst_rows`` of them) beside figures of all; ``plot_poses``: above it
+    the error plot draws the poses' median and 5–95 % band per bin of
+    consecutive poses and the plate map the mean residual per location.
+    """
+
+    table_rows: int = 500
+    worst_rows: int = 50
+    plot_poses: int = 5_000
+    plot_bins: int = 400
+
+
+DEFAULT_LIMITS = ReportLimits()
 
 
 @dataclass(frozen=True)
@@ -74,11 +98,12 @@ class ReportData:
     summary: dict[str, Any] = field(default_factory=dict)
     status: str = ""
     certificate: Any = None  # daq.nightly.certificate.Certificate, or None for the plain report
+    n_distinct: int | None = None  # poses with a reading of their own (identical repeats counted once)
 
 
 def report_data(
     calibration: Any,
-    poses: Sequence[Any],
+    poses: Sequence[Any] | PoseColumns,
     station: StationConfig,
     other_histories: Mapping[str, Sequence[float]] | None = None,
     certificate: Any = None,
@@ -90,8 +115,9 @@ def report_data(
     calibration : daq.store.storage.StoredCalibration
         Reads ``values``, ``report`` (``CalibrationReport.to_dict()``), ``method``,
         ``param_set``, ``id``, ``created_utc``, ``active``, ``promoted_reason``.
-    poses : sequence of daq.store.storage.StoredPose
-        The poses to show (normally those of ``calibration.pose_ids``).
+    poses : sequence of daq.store.storage.StoredPose, or PoseColumns
+        The poses to show (normally those of ``calibration.pose_ids``; as
+        columns for a large calibration, :meth:`Store.pose_columns`).
     station : StationConfig
         Nominal arm and encoder mounting.
     other_histories : mapping of label to best-cost history, optional
@@ -104,8 +130,10 @@ def report_data(
     std = np.asarray(calibration.std, dtype=float)
     ident = calibration.identified or (False,) * len(PARAM_NAMES)
     free_arr = calibration.free or ident
-    counts = np.array([p.counts for p in poses], dtype=float).reshape(-1, 3)
-    targets = np.array([p.position_m for p in poses], dtype=float).reshape(-1, 3)
+    if not isinstance(poses, PoseColumns):
+        poses = PoseColumns.of(poses)
+    counts = np.asarray(poses.counts, dtype=float).reshape(-1, 3)
+    targets = np.asarray(poses.targets_m, dtype=float).reshape(-1, 3)
     if len(poses):
         pred_nom = ArmModel.of(nominal, station).tip_m(counts)
         pred_est = ArmModel.of(estimated, station).tip_m(counts)
@@ -125,10 +153,10 @@ def report_data(
         std=std,
         identified=np.asarray(ident, dtype=bool),
         free=np.asarray(free_arr, dtype=bool),
-        pose_ids=tuple(getattr(p, "id", None) for p in poses),
-        holes=tuple(p.hole for p in poses),
-        heights_mm=tuple(p.height_mm for p in poses),
-        elbows=tuple(p.elbow for p in poses),
+        pose_ids=tuple(int(i) for i in poses.ids),
+        holes=tuple(poses.holes),
+        heights_mm=tuple(poses.heights_mm),
+        elbows=tuple(poses.elbows),
         targets_m=targets,
         errors_nominal_m=pred_nom - targets,
         errors_estimated_m=pred_est - targets,
@@ -138,6 +166,7 @@ def report_data(
         summary=_summary(calibration),
         status=status,
         certificate=certificate,
+        n_distinct=distinct_readings(counts, targets)[0],
     )
 
 
@@ -171,21 +200,48 @@ def _png(fig: Figure) -> bytes:
     return buf.getvalue()
 
 
-def plot_errors_per_axis(data: ReportData) -> bytes:
-    """Per-pose position error (mm) per axis, nominal vs estimated (paper Figs. 4-5, 12-15)."""
+def _binned(errors_mm: np.ndarray, bins: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(centre pose number, median, 5th and 95th percentile) per bin of consecutive poses."""
+    edges = np.linspace(0, len(errors_mm), bins + 1).round().astype(int)
+    spans = [(a, b) for a, b in itertools.pairwise(edges) if b > a]
+    parts = [errors_mm[a:b] for a, b in spans]
+    centre = np.array([(a + b + 1) / 2.0 for a, b in spans])
+    q = np.array([np.percentile(part, (50, 5, 95)) for part in parts])
+    return centre, q[:, 0], q[:, 1], q[:, 2]
+
+
+def plot_errors_per_axis(data: ReportData, limits: ReportLimits = DEFAULT_LIMITS) -> bytes:
+    """Per-pose position error (mm) per axis, nominal vs estimated (paper Figs. 4-5, 12-15).
+
+    Above ``limits.plot_poses`` poses: per bin of consecutive poses, the
+    median and the 5–95 % band (every pose is in ``poses.csv``).
+    """
     fig = Figure(figsize=(9, 7), layout="constrained")
     axes = fig.subplots(3, 1, sharex=True)
     n = data.errors_nominal_m.shape[0]
+    binned = n > limits.plot_poses
     idx = np.arange(1, n + 1)
     for k, ax in enumerate(axes):
-        ax.plot(idx, data.errors_nominal_m[:, k] * 1e3, "o-", color="0.55", ms=4, lw=1, label="nominal")
-        ax.plot(idx, data.errors_estimated_m[:, k] * 1e3, "s-", color="tab:blue", ms=4, lw=1,
-                label=f"estimated ({data.method})")
+        if binned:
+            for errs, color, label in ((data.errors_nominal_m, "0.55", "nominal"),
+                                       (data.errors_estimated_m, "tab:blue", f"estimated ({data.method})")):
+                centre, med, lo, hi = _binned(errs[:, k] * 1e3, limits.plot_bins)
+                ax.fill_between(centre, lo, hi, color=color, alpha=0.3, lw=0)
+                ax.plot(centre, med, "-", color=color, lw=1, label=f"{label}: median, 5–95 %")
+        else:
+            ax.plot(idx, data.errors_nominal_m[:, k] * 1e3, "o-", color="0.55", ms=4, lw=1, label="nominal")
+            ax.plot(idx, data.errors_estimated_m[:, k] * 1e3, "s-", color="tab:blue", ms=4, lw=1,
+                    label=f"estimated ({data.method})")
         ax.axhline(0.0, color="k", lw=0.6)
         ax.set_ylabel(f"{AXES[k]} error (mm)")
         ax.grid(True, alpha=0.3)
     axes[-1].set_xlabel("pose")
-    fig.suptitle("Position error per pose: predicted − plate hole")
+    if binned:
+        per_bin = n / min(limits.plot_bins, n)
+        fig.suptitle(f"Position error per pose: predicted − plate hole; {n:,} poses in {min(limits.plot_bins, n)} "
+                     f"bins of about {per_bin:,.0f} consecutive poses")
+    else:
+        fig.suptitle("Position error per pose: predicted − plate hole")
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside upper right", ncol=2, fontsize=8)  # off the data
     return _png(fig)
@@ -221,12 +277,38 @@ def plot_convergence(data: ReportData) -> bytes:
     return _png(fig)
 
 
-def plot_plate_map(data: ReportData, station: StationConfig) -> bytes:
-    """Captured holes on the plate, coloured by residual, with x-y residual arrows, per height."""
-    heights = sorted({h for h in data.heights_mm if h is not None}) or [None]
+def _per_location(data: ReportData) -> tuple[np.ndarray, np.ndarray, list, list, np.ndarray]:
+    """(targets (M, 3) m, mean estimated error (M, 3) m, heights, elbows, poses per location)
+    of the poses grouped by target and elbow."""
+    elbow_code = {None: 0, "up": 1, "down": 2}
+    codes = np.array([elbow_code.get(e, 0) for e in data.elbows], dtype=np.int64)
+    key = np.hstack([np.round(data.targets_m * 1e7).astype(np.int64), codes[:, None]])
+    uniq, first, inverse, count = np.unique(key, axis=0, return_index=True, return_inverse=True,
+                                            return_counts=True)
+    inverse = inverse.reshape(-1)
+    mean = np.stack([np.bincount(inverse, weights=data.errors_estimated_m[:, k], minlength=len(uniq))
+                     for k in range(3)], axis=1) / count[:, None]
+    return (data.targets_m[first], mean, [data.heights_mm[i] for i in first], [data.elbows[i] for i in first],
+            count)
+
+
+def plot_plate_map(data: ReportData, station: StationConfig, limits: ReportLimits = DEFAULT_LIMITS) -> bytes:
+    """Captured holes on the plate, coloured by residual, with x-y residual arrows, per height.
+
+    Above ``limits.plot_poses`` poses: one marker a location (target and
+    elbow), at the mean residual of its poses.
+    """
+    n = len(data.pose_ids)
+    if n > limits.plot_poses:
+        targets, errors, heights_mm, elbows, _count = _per_location(data)
+        what = f"mean residual of {n:,} poses at {len(targets):,} locations"
+    else:
+        targets, errors, heights_mm, elbows = data.targets_m, data.errors_estimated_m, data.heights_mm, data.elbows
+        what = None
+    heights = sorted({h for h in heights_mm if h is not None}) or [None]
     fig = Figure(figsize=(4.2 * len(heights) + 1.2, 5.6), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(heights), sharey=True))
-    res = np.linalg.norm(data.errors_estimated_m, axis=1) * 1e3
+    res = np.linalg.norm(errors, axis=1) * 1e3
     vmax = float(res.max()) if res.size else 1.0
     grid = all_holes(station.plate, station.plate.heights_mm[0])
     gx = np.array([h.x_m for h in grid]) * 1e3
@@ -234,27 +316,29 @@ def plot_plate_map(data: ReportData, station: StationConfig) -> bytes:
     span = max(np.ptp(gx), np.ptp(gy), 1.0)
     scale = 0.08 * span / max(vmax, 1e-6)  # longest arrow ~8% of the plate
     sc = None
+    height_arr = np.array([np.nan if h is None else h for h in heights_mm], dtype=float)
+    elbow_arr = np.array([e or "" for e in elbows], dtype=object)
     for ax, h in zip(axes, heights):
         ax.scatter(gx, gy, s=6, color="0.85", zorder=1)
-        sel = np.array([hh == h for hh in data.heights_mm], dtype=bool)
+        sel = np.isnan(height_arr) if h is None else height_arr == h
         for elbow, marker in (("up", "o"), ("down", "^"), (None, "s")):
-            m = sel & np.array([e == elbow for e in data.elbows], dtype=bool)
+            m = sel & (elbow_arr == (elbow or ""))
             if not m.any():
                 continue
-            x, y = data.targets_m[m, 0] * 1e3, data.targets_m[m, 1] * 1e3
+            x, y = targets[m, 0] * 1e3, targets[m, 1] * 1e3
             sc = ax.scatter(x, y, c=res[m], cmap="viridis", vmin=0.0, vmax=vmax, marker=marker, s=60,
                             edgecolors="k", linewidths=0.5, zorder=3, label=f"elbow {elbow or '?'}")
-            ax.quiver(x, y, data.errors_estimated_m[m, 0] * 1e3 * scale,
-                      data.errors_estimated_m[m, 1] * 1e3 * scale, angles="xy", scale_units="xy",
-                      scale=1.0, width=0.004, color="tab:red", zorder=4)
+            ax.quiver(x, y, errors[m, 0] * 1e3 * scale, errors[m, 1] * 1e3 * scale, angles="xy",
+                      scale_units="xy", scale=1.0, width=0.004, color="tab:red", zorder=4)
         ax.set_title(f"plate at {h:g} mm" if h is not None else "poses")
         ax.set_xlabel("x (mm)")
         ax.set_aspect("equal")
         ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2)  # off the holes
     axes[0].set_ylabel("y (mm)")
     if sc is not None:
-        fig.colorbar(sc, ax=list(axes), label="|residual| with estimated parameters (mm)")
-    fig.suptitle(f"Captured holes; arrows: x-y residual (×{scale:.0f})")
+        fig.colorbar(sc, ax=list(axes), label=("|mean residual| of the location" if what else "|residual|")
+                     + " with estimated parameters (mm)")
+    fig.suptitle(f"Captured holes; arrows: x-y residual (×{scale:.0f})" + (f"; {what}" if what else ""))
     return _png(fig)
 
 
@@ -322,10 +406,79 @@ pre.station { columns: 3; column-gap: 2em; }
 """
 
 
-def render_html(data: ReportData, images: Mapping[str, bytes]) -> str:
-    """The report page; ``images`` maps file name to PNG bytes (embedded as data URIs)."""
+def _pose_table(data: ReportData, limits: ReportLimits) -> str:
+    """The page's poses: every one up to ``limits.table_rows``, else figures of all and the worst."""
     esc = html.escape
-    facts = [f"<li>status: {esc(data.status)}</li>", f"<li>poses: {len(data.pose_ids)}</li>"]
+    en = np.linalg.norm(data.errors_nominal_m, axis=1) * 1e3
+    ee = np.linalg.norm(data.errors_estimated_m, axis=1) * 1e3
+    n = len(data.pose_ids)
+    link = f'<a href="{POSES_CSV}">{POSES_CSV}</a>'
+    head = ("<table><tr><th>#</th><th>pose id</th><th>hole</th><th>height (mm)</th><th>elbow</th>"
+            "<th>|error| nominal (mm)</th><th>|error| estimated (mm)</th></tr>")
+    summary = ""
+    rows = range(n)
+    if n > limits.table_rows:
+        rows = np.argsort(-ee, kind="stable")[: limits.worst_rows]
+        q = np.percentile(ee, (50, 95)) if n else (np.nan, np.nan)
+        qn = np.percentile(en, (50, 95)) if n else (np.nan, np.nan)
+        summary = (f"<p class=poses-summary>{n:,} poses: every one, with its errors per axis, is in {link} "
+                   f"(CSV). |error| with the estimated parameters: median {q[0]:.3f} mm, 95th percentile "
+                   f"{q[1]:.3f} mm, largest {ee.max():.3f} mm (nominal: median {qn[0]:.3f} mm, 95th percentile "
+                   f"{qn[1]:.3f} mm, largest {en.max():.3f} mm). The {len(rows)} poses with the largest error "
+                   "are listed here.</p>")
+    else:
+        summary = f"<p>Every pose, with its errors per axis, is also in {link} (CSV).</p>"
+    out = []
+    for k in rows:
+        h = data.heights_mm[k]
+        pid = data.pose_ids[k]
+        out.append(
+            f"<tr><td>{k + 1}</td><td>{pid if pid is not None and pid >= 0 else ''}</td>"
+            f"<td>{esc(data.holes[k] or '')}</td><td>{'' if h is None else f'{h:g}'}</td>"
+            f"<td>{esc(data.elbows[k] or '')}</td><td>{en[k]:.3f}</td><td>{ee[k]:.3f}</td></tr>"
+        )
+    return summary + head + "\n" + "".join(out) + "\n</table>"
+
+
+def _repeats_warning(data: ReportData) -> str:
+    """A warning when some poses repeat an identical reading (they add no information)."""
+    n = len(data.pose_ids)
+    if data.n_distinct is None or data.n_distinct >= n:
+        return ""
+    return (f"<p class='verdict fail'>Warning: {n - data.n_distinct:,} of the {n:,} poses repeat an identical "
+            f"reading (the same encoder counts at the same target): only {data.n_distinct:,} distinct readings "
+            "hold information. Repeats make the in-sample and held-out figures and the uncertainties look "
+            "better than the poses warrant; exclude the repeated poses or take new ones.</p>")
+
+
+def poses_csv(data: ReportData) -> bytes:
+    """Every pose of the report with its errors (mm) per axis, nominal and estimated, as CSV."""
+    en = np.linalg.norm(data.errors_nominal_m, axis=1) * 1e3
+    ee = np.linalg.norm(data.errors_estimated_m, axis=1) * 1e3
+    nom, est, t = data.errors_nominal_m * 1e3, data.errors_estimated_m * 1e3, data.targets_m
+    lines = ["pose_id,hole,height_mm,elbow,x_m,y_m,z_m,error_nominal_mm,error_estimated_mm,"
+             "ex_nominal_mm,ey_nominal_mm,ez_nominal_mm,ex_estimated_mm,ey_estimated_mm,ez_estimated_mm"]
+    for k in range(len(data.pose_ids)):
+        h, hole, pid = data.heights_mm[k], data.holes[k], data.pose_ids[k]
+        hole_txt = "" if hole is None else (hole if hole.isalnum() else '"' + hole.replace('"', '""') + '"')
+        lines.append(
+            f"{'' if pid is None or pid < 0 else pid},{hole_txt},{'' if h is None else f'{h:g}'},"
+            f"{data.elbows[k] or ''},{t[k, 0]:.9f},{t[k, 1]:.9f},{t[k, 2]:.9f},{en[k]:.4f},{ee[k]:.4f},"
+            f"{nom[k, 0]:.4f},{nom[k, 1]:.4f},{nom[k, 2]:.4f},{est[k, 0]:.4f},{est[k, 1]:.4f},{est[k, 2]:.4f}")
+    return ("\n".join(lines) + "\n").encode("utf-8")
+
+
+def render_html(data: ReportData, images: Mapping[str, bytes], limits: ReportLimits = DEFAULT_LIMITS) -> str:
+    """The report page; ``images`` maps file name to PNG bytes (embedded as data URIs).
+
+    The pose table lists every pose up to ``limits.table_rows``; above, it
+    gives figures of all and the worst, and links to ``poses.csv``.
+    """
+    esc = html.escape
+    n_txt = f"{len(data.pose_ids)}"
+    if data.n_distinct is not None and data.n_distinct < len(data.pose_ids):
+        n_txt += f" ({data.n_distinct} distinct readings)"
+    facts = [f"<li>status: {esc(data.status)}</li>", f"<li>poses: {n_txt}</li>"]
     for key, val in data.summary.items():
         if val is not None and key != "final_cost_unit":
             facts.append(f"<li>{esc(_fact(key, val, data))}</li>")
@@ -343,16 +496,7 @@ def render_html(data: ReportData, images: Mapping[str, bytes]) -> str:
             f"<td>{_fmt_param(data.estimated[i], unit)}</td><td>{_fmt_param(data.std[i], unit)}</td>"
             f"<td>{note}</td></tr>"
         )
-    pose_rows = []
-    en = np.linalg.norm(data.errors_nominal_m, axis=1) * 1e3
-    ee = np.linalg.norm(data.errors_estimated_m, axis=1) * 1e3
-    for k in range(len(data.pose_ids)):
-        h = data.heights_mm[k]
-        pose_rows.append(
-            f"<tr><td>{k + 1}</td><td>{data.pose_ids[k] if data.pose_ids[k] is not None else ''}</td>"
-            f"<td>{esc(data.holes[k] or '')}</td><td>{'' if h is None else f'{h:g}'}</td>"
-            f"<td>{esc(data.elbows[k] or '')}</td><td>{en[k]:.3f}</td><td>{ee[k]:.3f}</td></tr>"
-        )
+    pose_table = _pose_table(data, limits)
     figs = []
     captions = {
         "errors_per_axis.png": "Position error of every pose per axis, nominal and estimated parameters.",
@@ -384,6 +528,7 @@ figure {{ margin: 1.5em 0; }}
 <body>
 <h1>{esc(("Calibration certificate — " if cert is not None else "") + data.title)}</h1>
 {sections.get("summary", "")}
+{_repeats_warning(data)}
 <ul>{''.join(facts)}</ul>
 {sections.get("traceability", "")}
 {sections.get("verification", "")}
@@ -401,27 +546,27 @@ figure {{ margin: 1.5em 0; }}
 {sections.get("fit", "")}
 {sections.get("comparison", "")}
 <h2>Poses</h2>
-<table><tr><th>#</th><th>pose id</th><th>hole</th><th>height (mm)</th><th>elbow</th>
-<th>|error| nominal (mm)</th><th>|error| estimated (mm)</th></tr>
-{''.join(pose_rows)}
-</table>
+{pose_table}
 </body></html>
 """
 
 
 def write_report(data: ReportData, station: StationConfig, out_dir: str | Path,
-                 protect: Iterable[str | Path] = ()) -> list[Path]:
-    """Render the plots and the page into ``out_dir`` (created if needed).
+                 protect: Iterable[str | Path] = (), limits: ReportLimits = DEFAULT_LIMITS,
+                 progress: ProgressCallback | None = None) -> list[Path]:
+    """Render the plots, the page and ``poses.csv`` into ``out_dir`` (created if needed).
 
     Every file is written to a temporary name and renamed into place, so a
     failure leaves the previous report (if any) whole.  When any of the
     files would land on a SQLite database or on a ``protect`` file (the
-    configured database), nothing is written.
+    configured database), nothing is written.  ``limits`` says where the
+    page stops showing every pose; ``progress`` is told each plot drawn
+    (stage ``plots``, k of K) and each file written.
 
     Returns
     -------
     list of Path
-        ``index.html`` first, then the PNG files.
+        ``index.html`` first, then the PNG files and ``poses.csv``.
     """
     out = Path(out_dir)
     protect = list(protect)
@@ -432,19 +577,27 @@ def write_report(data: ReportData, station: StationConfig, out_dir: str | Path,
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise InputError(f"cannot create the report directory {out}: {err.strerror or err}") from err
-    images = {
-        "errors_per_axis.png": plot_errors_per_axis(data),
-        "convergence.png": plot_convergence(data),
-        "plate_map.png": plot_plate_map(data, station),
+    plots = {
+        "errors_per_axis.png": lambda: plot_errors_per_axis(data, limits),
+        "convergence.png": lambda: plot_convergence(data),
+        "plate_map.png": lambda: plot_plate_map(data, station, limits),
     }
     if data.certificate is not None:
-        from daq.nightly.certificate import certificate_images
+        from daq.nightly.certificate import certificate_plots
 
-        images.update(certificate_images(data.certificate, station, _png))
+        plots.update(certificate_plots(data.certificate, station, _png))
+    images: dict[str, bytes] = {}
+    for k, (name, draw) in enumerate(plots.items()):
+        report_step(progress, "plots", k, len(plots), "plots", detail=name)
+        images[name] = draw()
+    report_step(progress, "plots", len(plots), len(plots), "plots")
     files: dict[str, bytes] = dict(images)
-    files["index.html"] = render_html(data, images).encode("utf-8")
+    files["index.html"] = render_html(data, images, limits).encode("utf-8")
+    files[POSES_CSV] = poses_csv(data)
     written: list[Path] = []
-    for name in names:
-        if name in files:
-            written.append(write_atomic(out / name, files[name], protect=protect))
+    todo = [name for name in names if name in files]
+    for k, name in enumerate(todo):
+        report_step(progress, "writing", k, len(todo), "files", detail=name)
+        written.append(write_atomic(out / name, files[name], protect=protect))
+    report_step(progress, "writing", len(todo), len(todo), "files")
     return written

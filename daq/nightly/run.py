@@ -31,11 +31,9 @@ Outcome and exit code (for a scheduler)::
 from __future__ import annotations
 
 import dataclasses
-import sys
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, TextIO
+from typing import Any
 
 import numpy as np
 
@@ -43,8 +41,9 @@ from calibrate.errors import CalibrationError, InputError
 from calibrate.json_safe import json_safe
 from calibrate.metrics import evaluate_params
 from calibrate.params import nominal_vector
+from calibrate.progress import ProgressCallback, report_step
 from calibrate.readiness import MIN_POSES_TO_FIT
-from calibrate.report import cost_unit_label
+from calibrate.report import cost_unit
 from calibrate.station import StationConfig, target_problem
 from daq.nightly.promotion import (
     ActiveEvaluation,
@@ -178,6 +177,7 @@ def calibrate_and_promote(
     robust: bool = False,
     exclude_outliers: bool = False,
     callback: Callable[[int, float], object] | None = None,
+    progress: ProgressCallback | None = None,
     policy: PromotionPolicy | None = None,
     outlier_k_sigma: float = 5.0,
     outlier_min_m: float = 5e-3,
@@ -204,7 +204,11 @@ def calibrate_and_promote(
         Exclude flagged poses (soft delete with the reason) and refit without
         them.
     callback : callable(iteration, best_cost), optional
-        Progress of each fit.
+        Told each iteration of each fit.
+    progress : callable(Step), optional
+        Told the steps of the run: each fit's iterations (stage ``lm fit``,
+        with its best cost), the cross-validation folds (fold k of K), the
+        verification and the storing.
     policy : PromotionPolicy, optional
         Thresholds; its mode is replaced by ``promote``.
     verification_mpe : calibrate.verification.VerificationConfig, optional
@@ -232,7 +236,9 @@ def calibrate_and_promote(
         raise InputError("a robust fit and excluding the outliers are two answers to the same poses: choose one")
 
     policy = PromotionPolicy(mode=promote) if policy is None else dataclasses.replace(policy, mode=promote)
+    report_step(progress, "reading poses", 0)
     poses = store.pose_columns()  # columns, not 100,000 pose objects
+    fit_callback = fit_steps(f"{method} fit", callback, progress, cost_unit(weighting, prior))
     excluded: list[Outlier] = []
     loss = "soft_l1" if robust else "linear"
     for _round in range(MAX_EXCLUSION_ROUNDS + 1):
@@ -245,7 +251,8 @@ def calibrate_and_promote(
         counts, targets = pose_arrays(poses, station)
         report = run_calibration(
             counts, targets, station, method=method, param_set=param_set, seed=seed,
-            polish=polish, loss=loss, callback=callback, weighting=weighting, prior=prior,
+            polish=polish, loss=loss, callback=fit_callback, weighting=weighting, prior=prior,
+            progress=progress,
         )
         outliers = find_outliers(  # on the fit's own residuals
             report.residuals_estimated_m, poses.ids.tolist(), poses.holes, poses.heights_mm,
@@ -272,6 +279,7 @@ def calibrate_and_promote(
     # (another run may have promoted one meanwhile; it waits for this one to end).
     # The verification of both is inside it too, against that same baseline.
     verification = None
+    report_step(progress, "verifying and storing", 0)
     with store.transaction():  # the decision, exclusions and the calibration: all or nothing
         baseline = baseline_on(store, counts, targets, station)
         promoted, reason = decide_promotion(report, baseline, policy, outliers=blocking)
@@ -315,6 +323,22 @@ def calibrate_and_promote(
     )
 
 
+def fit_steps(stage: str, callback: Callable[[int, float], object] | None, progress: ProgressCallback | None,
+              cost_unit: str) -> Callable[[int, float], object] | None:
+    """The solver's callback(iteration, best_cost): ``callback``, and the fit's steps for
+    ``progress`` (the best cost in ``cost_unit``, ``mm^2`` or ``chi^2``)."""
+    if progress is None:
+        return callback
+    unit = "mm²" if cost_unit == "mm^2" else "χ²"
+
+    def each_iteration(iteration: int, best_cost: float) -> None:
+        if callback is not None:
+            callback(iteration, best_cost)
+        report_step(progress, stage, iteration, unit="iterations", detail=f"best cost {best_cost:.6g} {unit}")
+
+    return each_iteration
+
+
 def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) -> tuple[Any, Any, str | None]:
     """(candidate, baseline, None) verified on the verification points, or (None, None, why not)."""
     from calibrate.verification import VerificationConfig, verify_model
@@ -337,42 +361,3 @@ def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) ->
     except InputError as err:
         return None, None, str(err)
     return cand, base, None
-
-
-class Progress:
-    """Iteration and best cost of a long fit on a terminal; silent otherwise.
-
-    By default it shows only when both ``stream`` (stderr) and stdout are
-    terminals.
-
-    Use as the ``callback`` of a fit; call :meth:`done` after it.
-    """
-
-    def __init__(self, label: str, stream: TextIO | None = None, enabled: bool | None = None,
-                 interval_s: float = 0.1, unit: str = "chi^2"):
-        self.stream = stream if stream is not None else sys.stderr
-        if enabled is None:  # a terminal on both: not under systemd, cron or a pipe
-            enabled = self.stream.isatty() and sys.stdout.isatty()
-        self.enabled = enabled
-        self.label = label
-        self.unit = cost_unit_label(unit)
-        self.interval_s = interval_s
-        self._last = 0.0
-        self._shown = False
-
-    def __call__(self, iteration: int, best_cost: float) -> None:
-        if not self.enabled:
-            return
-        now = time.monotonic()
-        if now - self._last < self.interval_s:
-            return
-        self._last = now
-        self.stream.write(f"\r{self.label}: iteration {iteration}, best cost {best_cost:.6g} {self.unit}\x1b[K")
-        self.stream.flush()
-        self._shown = True
-
-    def done(self) -> None:
-        if self._shown:
-            self.stream.write("\r\x1b[K")
-            self.stream.flush()
-            self._shown = False

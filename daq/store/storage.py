@@ -27,14 +27,17 @@ API (rows are frozen pydantic models)::
     pid = store.add_pose(PoseRecord(...))          # committed before it returns
     pids = store.add_poses([PoseRecord(...), ...]) # all or none, one transaction
     sid, pids = store.import_poses(records, operator=None, station_json=None,
-                                   source_file=None, source_sha256=None)
+                                   source_file=None, source_sha256=None, progress=None)
                                                    # session + poses, all or none
     store.imports_of(sha256) -> list[StoredSession]  # earlier imports of a file
     store.exclude_pose(pid, "wrong hole")          # soft delete, row kept
     store.include_pose(pid)                        # undo the exclusion
     store.pose(pid) -> StoredPose
-    store.poses(include_excluded=False, session_id=None, purpose="calibration")
+    store.poses(include_excluded=False, session_id=None, purpose="calibration", only_excluded=False)
                                                    # -> list[StoredPose]; purpose None: all
+    store.pose_columns(include_excluded=False, purpose="calibration", ids=None)
+                                                   # -> PoseColumns (arrays, for fits and reports)
+    store.pose_sessions(ids) -> list[dict]         # the sessions of these poses, with counts
     store.pose_count(include_excluded=False, purpose="calibration") -> int
 
     cid = store.add_calibration(report_dict, values15, pose_ids, method="lm",
@@ -80,6 +83,7 @@ from sqlite_utils import Database
 from calibrate.errors import DatabaseGone, InputError, StorageError
 from calibrate.json_safe import json_safe
 from calibrate.params import PARAM_NAMES
+from calibrate.progress import ProgressCallback, report_step
 from daq.store.schema import (
     POSE_COLUMNS,
     PoseRecord,
@@ -97,6 +101,8 @@ __all__ = [
 ]
 
 BUSY_TIMEOUT_S = 10.0
+PROGRESS_ROWS = 5_000
+"""Rows between two progress steps of an import."""
 PURPOSES = ("calibration", "verification")
 
 _POSE_INSERT_COLUMNS = (*POSE_COLUMNS, "created_utc")
@@ -416,6 +422,7 @@ class Store:
         station_json: str | None = None,
         source_file: str | None = None,
         source_sha256: str | Callable[[], str] | None = None,
+        progress: ProgressCallback | None = None,
     ) -> tuple[int, list[int]]:
         """Create an ``import`` session holding ``recs``, all in one transaction.
 
@@ -433,6 +440,9 @@ class Store:
             The SHA-256 of the file's bytes (see :meth:`imports_of`), or a
             function giving it, called once every pose is stored (the hash of
             a stream is known only once it is read).
+        progress : callable(Step), optional
+            Told the rows stored so far (stage ``import``, unit ``rows``)
+            every :data:`PROGRESS_ROWS` rows and at the end.
 
         Returns
         -------
@@ -441,7 +451,12 @@ class Store:
         with self._write() as conn:
             sid = self.start_session(operator=operator, station_json=station_json, source="import")
             now = utc_now()
-            ids = [self._insert_pose(conn, r, now, session_id=sid) for r in recs]
+            ids = []
+            for r in recs:
+                ids.append(self._insert_pose(conn, r, now, session_id=sid))
+                if progress is not None and len(ids) % PROGRESS_ROWS == 0:
+                    report_step(progress, "import", len(ids), unit="rows")
+            report_step(progress, "import", len(ids), unit="rows")
             digest = source_sha256() if callable(source_sha256) else source_sha256
             conn.execute(
                 "UPDATE sessions SET source_file = ?, source_sha256 = ? WHERE id = ?",
@@ -492,31 +507,41 @@ class Store:
         params.append(purpose)
 
     def poses(
-        self, include_excluded: bool = False, session_id: int | None = None, purpose: str | None = "calibration"
+        self, include_excluded: bool = False, session_id: int | None = None, purpose: str | None = "calibration",
+        only_excluded: bool = False,
     ) -> list[StoredPose]:
         """Stored poses in id order; by default only calibration poses that are not excluded.
 
         ``purpose`` is ``"calibration"`` (default: what a fit may use),
-        ``"verification"``, or None for every pose.
+        ``"verification"``, or None for every pose; ``only_excluded`` gives
+        the excluded poses alone.
         """
-        where: list[str] = []
-        params: list[Any] = []
-        if not include_excluded:
-            where.append("excluded = 0")
-        if session_id is not None:
-            where.append("session_id = ?")
-            params.append(session_id)
-        self._purpose_filter(purpose, where, params)
+        where, params = self._pose_filter(include_excluded or only_excluded, purpose, session_id=session_id)
+        if only_excluded:
+            where.append("excluded = 1")
         sql = "SELECT * FROM poses" + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY id"
         return [StoredPose(**r) for r in self._query(sql, params)]
 
-    def pose_columns(self, include_excluded: bool = False, purpose: str | None = "calibration") -> PoseColumns:
-        """The poses a fit needs, as columns (id order; the same selection as
-        :meth:`poses`): far lighter than :meth:`poses` for a large database
-        (100,000 poses: tens of MB, not hundreds)."""
+    def _pose_filter(self, include_excluded: bool, purpose: str | None, session_id: int | None = None,
+                     ids: Sequence[int] | None = None) -> tuple[list[str], list[Any]]:
+        """The WHERE terms and parameters of a selection of poses (``ids``: only these)."""
         where: list[str] = [] if include_excluded else ["excluded = 0"]
         params: list[Any] = []
+        if session_id is not None:
+            where.append("session_id = ?")
+            params.append(session_id)
+        if ids is not None:  # one parameter however many ids (SQLite limits the number of parameters)
+            where.append("id IN (SELECT value FROM json_each(?))")
+            params.append(json.dumps([int(i) for i in ids]))
         self._purpose_filter(purpose, where, params)
+        return where, params
+
+    def pose_columns(self, include_excluded: bool = False, purpose: str | None = "calibration",
+                     ids: Sequence[int] | None = None) -> PoseColumns:
+        """The poses a fit needs, as columns (id order; the same selection as
+        :meth:`poses`, or with ``ids`` only those of them): far lighter than
+        :meth:`poses` for a large database (100,000 poses: tens of MB, not hundreds)."""
+        where, params = self._pose_filter(include_excluded, purpose, ids=ids)
         sql = ("SELECT id, count1, count2, count3, x_m, y_m, z_m, hole, height_mm, elbow FROM poses"
                + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY id")
         with self._lock:
@@ -528,18 +553,25 @@ class Store:
 
         if not rows:
             return PoseColumns(np.zeros(0, dtype=np.int64), np.zeros((0, 3), dtype=int), np.zeros((0, 3)), (), (), ())
-        ids, c1, c2, c3, x, y, z, holes, heights, elbows = zip(*rows)
+        ids_, c1, c2, c3, x, y, z, holes, heights, elbows = zip(*rows)
         del rows
         return PoseColumns(
-            np.array(ids, dtype=np.int64), np.array([c1, c2, c3], dtype=int).T.copy(),
+            np.array(ids_, dtype=np.int64), np.array([c1, c2, c3], dtype=int).T.copy(),
             np.array([x, y, z], dtype=float).T.copy(), holes, heights, elbows,
         )
 
+    def pose_sessions(self, ids: Sequence[int]) -> list[dict[str, Any]]:
+        """The sessions the poses ``ids`` belong to: ``session_id``, ``n_poses`` (of
+        ``ids``), ``first_utc`` and ``last_utc`` (when taken), in session order."""
+        where, params = self._pose_filter(True, None, ids=ids)
+        return self._query(
+            "SELECT session_id, count(*) AS n_poses, min(coalesce(host_utc, created_utc)) AS first_utc,"
+            " max(coalesce(host_utc, created_utc)) AS last_utc FROM poses WHERE " + " AND ".join(where)
+            + " GROUP BY session_id ORDER BY session_id", params)
+
     def pose_count(self, include_excluded: bool = False, purpose: str | None = "calibration") -> int:
         """How many poses are stored (by default calibration poses, not counting excluded ones)."""
-        where: list[str] = [] if include_excluded else ["excluded = 0"]
-        params: list[Any] = []
-        self._purpose_filter(purpose, where, params)
+        where, params = self._pose_filter(include_excluded, purpose)
         sql = "SELECT count(*) AS n FROM poses" + (" WHERE " + " AND ".join(where) if where else "")
         return int(self._query(sql, params)[0]["n"])
 
@@ -716,6 +748,18 @@ class PoseColumns:
 
     def __len__(self) -> int:
         return len(self.ids)
+
+    @classmethod
+    def of(cls, poses: Sequence[Any]) -> PoseColumns:
+        """The columns of a list of :class:`StoredPose` (or records; a missing id is -1)."""
+        import numpy as np
+
+        return cls(
+            np.array([getattr(p, "id", -1) for p in poses], dtype=np.int64),
+            np.array([p.counts for p in poses], dtype=int).reshape(-1, 3),
+            np.array([p.position_m for p in poses], dtype=float).reshape(-1, 3),
+            tuple(p.hole for p in poses), tuple(p.height_mm for p in poses), tuple(p.elbow for p in poses),
+        )
 
     def without(self, pose_ids) -> PoseColumns:
         """The same columns less the poses ``pose_ids``."""
