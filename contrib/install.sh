@@ -1,45 +1,65 @@
 #!/bin/sh
-# Install the armcal systemd units (daemon, nightly recalibration + timer).
+# Install armcal as a station runs it: its own virtual environment, the systemd
+# units (daemon, nightly recalibration + timer) and the station config.
 #
-#   contrib/install.sh [--user] [--port PORT] [--run-as USER] [--armcal CMD] [--destdir DIR] [--dry-run] [--no-enable]
+#   contrib/install.sh [--user] [--prefix DIR] [--port PORT] [--run-as USER] [--create-user USER]
+#                      [--armcal CMD] [--destdir DIR] [--dry-run] [--no-enable]
 #
-# System-wide (default, run with sudo): units go to /etc/systemd/system, the
-# services run as --run-as USER (default: $SUDO_USER, else "armcal"; the user
-# must exist and be in the dialout group) and group armcal (created here),
-# the database is /var/lib/armcal/armcal.sqlite and the socket
-# /run/armcal/armcal.sock. Both, and the board's port, go into the station
-# config /etc/armcal/armcal.toml, which every armcal command reads, so
+# The software: a virtual environment of its own, PREFIX/VERSION (VERSION is
+# the checkout's version and commit, e.g. 0.1.0-9b03ea8), with armcal
+# installed into it from this checkout by `pip install .` (a copy, not an
+# editable install: a later `git pull` does not change what runs), and the
+# link PREFIX/venv pointing at it. The units run PREFIX/venv/bin/armcal. An
+# upgrade builds the next version beside the others and moves the link; a
+# rollback moves the link back (docs/operator-guide.md, "Upgrade and roll back").
+#
+# System-wide (default, run with sudo): PREFIX is /opt/armcal, the units go to
+# /etc/systemd/system, the services run as --run-as USER (default: $SUDO_USER,
+# else "armcal"; the user must exist and be in the dialout group) and group
+# armcal (created here), the database is /var/lib/armcal/armcal.sqlite and the
+# socket /run/armcal/armcal.sock. Both, and the board's port, go into the
+# station config /etc/armcal/armcal.toml, which every armcal command reads, so
 # `armcal status` finds the daemon. An existing config is kept (--port
 # replaces its port line). The docs go to /usr/share/doc/armcal.
 # Operators join the armcal group: sudo usermod -aG armcal NAME (then log in again).
 #
-# --port PORT    the board (best a /dev/serial/by-id/ path; `armcal ports` lists them)
+# --prefix DIR        where the versioned environments and the venv link go
+#                     (default /opt/armcal; --user: ~/.local/share/armcal)
+# --port PORT         the board (best a /dev/serial/by-id/ path; `armcal ports` lists them)
+# --create-user USER  create the service user USER (a system user, no login, in
+#                     the groups dialout and armcal; an existing one is added to
+#                     them) and run the services as USER
 # Per user (--user, no root needed): units go to ~/.config/systemd/user
 # (or $XDG_CONFIG_HOME/systemd/user), the database and socket are armcal's
 # defaults in your home and runtime directory. For the timer to fire while
 # you are logged out: loginctl enable-linger $USER.
 #
-# --destdir DIR  install under DIR (packaging, tests); implies --no-enable
-# --armcal CMD   how the units start armcal (default: "PYTHON -m daq" with the
-#                interpreter armcal is installed in; PYTHON defaults to python3)
+# --destdir DIR  install under DIR (packaging, tests); implies --no-enable; the
+#                environment is built there but names PREFIX, where it will run
+# --armcal CMD   run the units with CMD instead of building an environment (a
+#                development checkout; CMD is e.g. "/path/to/python -m daq")
 # --dry-run      print what would be done, change nothing
-# --no-enable    copy the units but do not run systemctl
+# --no-enable    install but do not run systemctl
 #
+# The interpreter of the environment is $PYTHON (default python3, 3.11 or newer).
 # The udev rule contrib/udev/99-armcal.rules is an example to edit first
 # (`armcal ports --udev PORT` prints the line for your board); it is not
 # installed by this script.
 set -eu
+umask 022
 
 here=$(cd "$(dirname "$0")" && pwd)
+src=$(cd "$here/.." && pwd)
 mode=system
 destdir=
 dry=0
 enable=1
 run_as=${SUDO_USER:-armcal}
+create_user=
 armcal=
-
+prefix=
 port=
-usage() { sed -n '2,31p' "$0" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,47p' "$0" | sed 's/^# \{0,1\}//'; }
 
 while [ $# -gt 0 ]; do
     case "$1" in
@@ -49,6 +69,10 @@ while [ $# -gt 0 ]; do
                 port=$2; shift ;;
         --run-as) [ $# -ge 2 ] || { echo "install.sh: --run-as needs a user name" >&2; exit 2; }
                   run_as=$2; shift ;;
+        --create-user) [ $# -ge 2 ] || { echo "install.sh: --create-user needs a user name" >&2; exit 2; }
+                       create_user=$2; run_as=$2; shift ;;
+        --prefix) [ $# -ge 2 ] || { echo "install.sh: --prefix needs a directory" >&2; exit 2; }
+                  prefix=$2; shift ;;
         --destdir) [ $# -ge 2 ] || { echo "install.sh: --destdir needs a directory" >&2; exit 2; }
                    destdir=$2; enable=0; shift ;;
         --armcal) [ $# -ge 2 ] || { echo "install.sh: --armcal needs a command" >&2; exit 2; }
@@ -61,23 +85,19 @@ while [ $# -gt 0 ]; do
     shift
 done
 
-# The units start armcal through the interpreter it is installed in
-# (python -m daq), not through whatever `armcal` on PATH is: a pyenv shim or
-# an activated venv's PATH is not there for a service.
-if [ -z "$armcal" ]; then
-    py=${PYTHON:-python3}
-    exe=$("$py" -c 'import daq, sys; print(sys.executable)' 2>/dev/null || true)
-    if [ -z "$exe" ]; then
-        echo "install.sh: armcal is not installed for $py; install it first (pip install .), or give --armcal CMD" >&2
-        exit 1
-    fi
-    armcal="$exe -m daq"
+case "$create_user" in
+    ''|[a-z_]*) ;;
+    *) echo "install.sh: --create-user $create_user: not a user name" >&2; exit 2 ;;
+esac
+if [ -n "$create_user" ] && [ "$mode" = user ]; then
+    echo "install.sh: --create-user is for a system install (a --user install runs as you)" >&2; exit 2
 fi
 
 if [ "$mode" = user ]; then
     unitdir=${XDG_CONFIG_HOME:-$HOME/.config}/systemd/user
     systemctl="systemctl --user"
     docdir=${XDG_DATA_HOME:-$HOME/.local/share}/doc/armcal
+    prefix=${prefix:-${XDG_DATA_HOME:-$HOME/.local/share}/armcal}
 else
     unitdir=/etc/systemd/system
     systemctl="systemctl"
@@ -85,9 +105,61 @@ else
     sock=/run/armcal/armcal.sock
     confdir=/etc/armcal
     docdir=/usr/share/doc/armcal
+    prefix=${prefix:-/opt/armcal}
 fi
+case "$prefix" in
+    /*) ;;
+    *) echo "install.sh: --prefix $prefix: give an absolute path" >&2; exit 2 ;;
+esac
 target="$destdir$unitdir"
 
+run() {
+    if [ "$dry" = 1 ]; then echo "would run: $*"; else "$@"; fi
+}
+
+# ------------------------------------------------------------- the software
+# PREFIX/VERSION is a virtual environment with armcal installed from this
+# checkout (not editable); PREFIX/venv is the link the units run through.
+if [ -z "$armcal" ]; then
+    py=${PYTHON:-python3}
+    if ! "$py" -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null; then
+        echo "install.sh: $py is not Python 3.11 or newer; give PYTHON=/path/to/python3.11" >&2
+        exit 1
+    fi
+    version=$("$py" -c 'import sys, tomllib; print(tomllib.load(open(sys.argv[1], "rb"))["project"]["version"])' \
+              "$src/pyproject.toml")
+    commit=$(git -C "$src" rev-parse --short HEAD 2>/dev/null || true)
+    name=$version${commit:+-$commit}
+    envdir="$prefix/$name"
+    armcal="$prefix/venv/bin/armcal"
+    if [ "$dry" = 1 ]; then
+        echo "would build the environment $destdir$envdir ($py -m venv; pip install $src) and point $destdir$prefix/venv at it"
+    else
+        mkdir -p "$destdir$prefix"
+        rm -rf "$destdir$envdir"  # the same version again: built anew
+        echo "building $destdir$envdir (pip install $src; this takes a minute or two)"
+        "$py" -m venv "$destdir$envdir"
+        "$destdir$envdir/bin/python" -m pip install --quiet --no-input "$src" || {
+            echo "install.sh: pip install $src into $destdir$envdir failed; the running version is unchanged" >&2
+            rm -rf "$destdir$envdir"
+            exit 1
+        }
+        if [ -n "$destdir" ]; then
+            # built under DESTDIR, run from PREFIX: its scripts and its config name PREFIX
+            for f in "$destdir$envdir"/bin/* "$destdir$envdir/pyvenv.cfg"; do
+                if [ -f "$f" ] && [ ! -L "$f" ] && grep -IqF "$destdir$envdir" "$f" 2>/dev/null; then
+                    sed "s|$destdir$envdir|$envdir|g" "$f" > "$f.tmp" && chmod --reference="$f" "$f.tmp" && mv "$f.tmp" "$f"
+                fi
+            done
+        fi
+        "$destdir$envdir/bin/python" -c 'import daq, calibrate' || {
+            echo "install.sh: the new environment $destdir$envdir does not import armcal" >&2; exit 1; }
+        ln -sfn "$name" "$destdir$prefix/venv.new" && mv -T "$destdir$prefix/venv.new" "$destdir$prefix/venv"
+        echo "installed armcal $name in $destdir$envdir; $destdir$prefix/venv -> $name"
+    fi
+fi
+
+# ---------------------------------------------------------------- the units
 # System units run as a service user with fixed paths; user units drop the
 # lines a user manager cannot honour (User=, groups, system paths).
 render() {
@@ -102,10 +174,6 @@ render() {
         sed -e "s|@ARMCAL@|$armcal|g" -e "s|@USER@|$run_as|g" \
             -e "s|@DB@|$db|g" -e "s|@SOCKET@|$sock|g" "$1"
     fi
-}
-
-run() {
-    if [ "$dry" = 1 ]; then echo "would run: $*"; else "$@"; fi
 }
 
 if [ "$dry" = 1 ]; then
@@ -134,8 +202,21 @@ if [ "$mode" = system ]; then
     else
         run groupadd --system armcal
     fi
-    if [ -z "$destdir" ] && id "$run_as" >/dev/null 2>&1; then
+    # the service user: created when asked, in dialout (the board) and armcal
+    if [ -n "$create_user" ]; then
+        if [ -n "$destdir" ]; then
+            echo "not creating the user $create_user under --destdir (on the station: useradd --system" \
+                 "--home-dir /var/lib/armcal --no-create-home --shell /usr/sbin/nologin --groups dialout,armcal $create_user)"
+        elif id "$create_user" >/dev/null 2>&1; then
+            run usermod -aG dialout,armcal "$create_user"
+        else
+            run useradd --system --home-dir /var/lib/armcal --no-create-home --shell /usr/sbin/nologin \
+                --groups dialout,armcal "$create_user"
+        fi
+    elif [ -z "$destdir" ] && id "$run_as" >/dev/null 2>&1; then
         run usermod -aG armcal "$run_as"
+    elif [ -z "$destdir" ]; then
+        echo "the user $run_as does not exist: create it with --create-user $run_as, or give --run-as USER" >&2
     fi
 
     # the station config every command reads
@@ -180,6 +261,18 @@ if [ "$mode" = system ]; then
     fi
     [ -n "$port" ] || echo "no --port given: set 'port' in $confdir/armcal.toml ('armcal ports' lists the boards); the daemon does not start without it"
 
+    # the command for the operators: the same environment as the units
+    case "$armcal" in
+        "$prefix"/*)
+            bin="$destdir/usr/local/bin/armcal"
+            if [ -e "$bin" ] && [ ! -L "$bin" ]; then
+                echo "kept $bin (not a link; the installed command is $armcal)"
+            elif [ "$dry" = 1 ]; then
+                echo "would link $bin -> $armcal"
+            else
+                mkdir -p "$destdir/usr/local/bin" && ln -sfn "$armcal" "$bin" && echo "linked $bin -> $armcal"
+            fi ;;
+    esac
     echo "operators: sudo usermod -aG armcal NAME, then they log in again; check with: armcal status"
 fi
 
@@ -188,7 +281,7 @@ if [ "$dry" = 1 ]; then
     echo "would copy the docs to $destdir$docdir"
 else
     mkdir -p "$destdir$docdir"
-    for doc in "$here"/../docs/*.md; do
+    for doc in "$src"/docs/*.md; do
         cp "$doc" "$destdir$docdir/" && chmod 0644 "$destdir$docdir/$(basename "$doc")"
     done
     echo "installed the docs in $destdir$docdir"
@@ -196,8 +289,10 @@ fi
 
 if [ "$enable" = 1 ]; then
     run $systemctl daemon-reload
-    run $systemctl enable --now armcal.service
-    run $systemctl enable --now armcal-nightly.timer
+    run $systemctl enable armcal.service armcal-nightly.timer
+    # a running daemon restarts into the version just installed; a stopped one starts
+    run $systemctl restart armcal.service
+    run $systemctl start armcal-nightly.timer
     if [ "$mode" = user ]; then journal="journalctl --user-unit"; else journal="journalctl -u"; fi
     echo "check with: $systemctl list-timers armcal-nightly.timer; $journal armcal-nightly"
 else

@@ -423,7 +423,7 @@ def test_install_script_builds_its_own_environment_into_a_destdir(tmp_path, monk
     assert os.readlink(link).startswith("0.1.0")  # the checkout's version (and commit)
     py = envdir / "bin/python"
     probe = subprocess.run([str(py), "-c", "import daq, sys; print(daq.__file__); print(sys.prefix)"],
-                           capture_output=True, text=True, timeout=60)
+                           capture_output=True, text=True, timeout=60, cwd=tmp_path)  # not beside the checkout
     assert probe.returncode == 0, probe.stderr
     where, prefix = probe.stdout.split()
     assert Path(prefix).resolve() == envdir.resolve()  # its own environment, not the one running the tests
@@ -468,7 +468,7 @@ def test_install_script_builds_its_own_environment_into_a_destdir(tmp_path, monk
     assert "not enabled" in run.stdout  # a destdir install never touches systemctl
     # the environment runs on its own: its armcal answers, from its own copy
     version = subprocess.run([str(envdir / "bin/python"), "-m", "daq", "--version"], capture_output=True,
-                             text=True, timeout=60)
+                             text=True, timeout=60, cwd=tmp_path)
     assert version.returncode == 0 and version.stdout.startswith("armcal 0.1.0"), version.stderr
 
 
