@@ -261,10 +261,11 @@ def certificate_plots(cert: Certificate, station: StationConfig, png) -> dict[st
         out["verification_length.png"] = lambda: png(plot_length_errors(v, cert.mpe))
         if v["articulation"]["locations"]:
             out["verification_articulation.png"] = lambda: png(plot_articulation(v, cert.mpe))
-    if cert.uncertainty:
-        out["uncertainty_map.png"] = lambda: png(plot_uncertainty_map(cert.uncertainty, station))
-    if cert.correlation is not None and cert.correlation.size:
-        out["correlation.png"] = lambda: png(plot_correlation(cert.correlation, cert.correlation_names))
+    maps, corr = cert.uncertainty, cert.correlation
+    if maps:
+        out["uncertainty_map.png"] = lambda: png(plot_uncertainty_map(maps, station))
+    if corr is not None and corr.size:
+        out["correlation.png"] = lambda: png(plot_correlation(corr, cert.correlation_names))
     return out
 
 

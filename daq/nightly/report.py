@@ -299,13 +299,15 @@ def plot_plate_map(data: ReportData, station: StationConfig, limits: ReportLimit
     elbow), at the mean residual of its poses.
     """
     n = len(data.pose_ids)
+    heights_mm: Sequence[float | None]
+    elbows: Sequence[str | None]
+    what: str | None = None
     if n > limits.plot_poses:
         targets, errors, heights_mm, elbows, _count = _per_location(data)
         what = f"mean residual of {n:,} poses at {len(targets):,} locations"
     else:
         targets, errors, heights_mm, elbows = data.targets_m, data.errors_estimated_m, data.heights_mm, data.elbows
-        what = None
-    heights = sorted({h for h in heights_mm if h is not None}) or [None]
+    heights: list[float | None] = [*sorted({h for h in heights_mm if h is not None})] or [None]
     fig = Figure(figsize=(4.2 * len(heights) + 1.2, 5.6), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(heights), sharey=True))
     res = np.linalg.norm(errors, axis=1) * 1e3
@@ -415,10 +417,9 @@ def _pose_table(data: ReportData, limits: ReportLimits) -> str:
     link = f'<a href="{POSES_CSV}">{POSES_CSV}</a>'
     head = ("<table><tr><th>#</th><th>pose id</th><th>hole</th><th>height (mm)</th><th>elbow</th>"
             "<th>|error| nominal (mm)</th><th>|error| estimated (mm)</th></tr>")
-    summary = ""
-    rows = range(n)
+    rows: Sequence[int] = range(n)
     if n > limits.table_rows:
-        rows = np.argsort(-ee, kind="stable")[: limits.worst_rows]
+        rows = np.argsort(-ee, kind="stable")[: limits.worst_rows].tolist()
         q = np.percentile(ee, (50, 95)) if n else (np.nan, np.nan)
         qn = np.percentile(en, (50, 95)) if n else (np.nan, np.nan)
         summary = (f"<p class=poses-summary>{n:,} poses: every one, with its errors per axis, is in {link} "

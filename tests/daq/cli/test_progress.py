@@ -69,12 +69,12 @@ def test_import_counts_its_rows_and_report_its_plots_on_a_terminal(tmp_path, tru
         for r in simulated_records(true_arm, 24, seed=3):
             w.writerow([*r.counts, *r.position_m, r.elbow])
     db = tmp_path / "armcal.sqlite"
-    code, out, err = _run(["import", "--db", db, path], monkeypatch, tty=True)
+    code, _, err = _run(["import", "--db", db, path], monkeypatch, tty=True)
     assert code == 0 and "import" in err and "24 rows" in err
-    code, out, err = _run(["import", "--db", db, "--again", path], monkeypatch, tty=False)
+    code, _, err = _run(["import", "--db", db, "--again", path], monkeypatch, tty=False)
     assert code == 0 and "rows" not in err
     assert _run(["calibrate", "--db", db, "--json"], monkeypatch, tty=False)[0] == 0
-    code, out, err = _run(["report", "--db", db, "--out", tmp_path / "rep", "--no-compare"], monkeypatch, tty=True)
+    code, _, err = _run(["report", "--db", db, "--out", tmp_path / "rep", "--no-compare"], monkeypatch, tty=True)
     assert code == 0 and "plots" in err and "writing" in err
     code, _, err = _run(["report", "--db", db, "--out", tmp_path / "rep2", "--no-compare"], monkeypatch,
                         tty=False)
