@@ -28,6 +28,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "daq.cli.sim_cmds",
     "daq.cli.board_cmds",
     "daq.cli.station_cmds",
+    "daq.cli.pose_cmds",
 )
 
 

@@ -35,7 +35,7 @@ from typing import Any, TextIO
 
 from calibrate.errors import ArmcalError, CaptureRefused, TransportError
 from calibrate.station import all_holes
-from daq.cli.pose_text import describe_pose
+from daq.cli.pose_text import describe_pose, duplicate_refusal
 from daq.display import shown
 from daq.service.capture import parse_tag
 from daq.service.ipc import DaemonClient
@@ -296,7 +296,8 @@ class CaptureSession:
             if err.detail.get("reason") == "cancelled":
                 self.say(f"cancelled {tag}: nothing stored")
             else:
-                self.say("REFUSED: " + str(err).replace("give --force", f"type 'force {tag}'"))
+                self.say("REFUSED: " + duplicate_refusal(err, f"type 'force {tag}'").replace(
+                    "give --force", f"type 'force {tag}'"))
         except TransportError as err:
             if not retried and not self.lost and self.same_daemon_again():
                 return self.handle(line, retried=True)  # an idle connection the daemon closed: the session goes on

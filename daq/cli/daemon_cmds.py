@@ -14,7 +14,7 @@ from typing import Any
 
 from calibrate.errors import CaptureRefused, InputError
 from calibrate.readiness import calibration_readiness
-from daq.cli.pose_text import describe_pose
+from daq.cli.pose_text import describe_pose, duplicate_refusal
 from daq.display import shown
 from daq.numbers import float_arg, int_arg
 from daq.service.ipc import DaemonClient
@@ -123,9 +123,10 @@ def cmd_capture(args: argparse.Namespace) -> int:
                 purpose="verification" if args.verify else None,
             )
         except CaptureRefused as err:
+            message = duplicate_refusal(err, "give --force")
             if args.json:
-                print(json.dumps({"stored": False, "reason": str(err), **err.detail}))
-            raise
+                print(json.dumps({"stored": False, "reason": message, **err.detail}))
+            raise CaptureRefused(message, err.detail) from None
     if args.json:
         print(json.dumps({"stored": True, **result}))
     else:

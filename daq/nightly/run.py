@@ -306,7 +306,8 @@ def calibrate_and_promote(
             if o.pose_id is None:  # every stored pose has an id: find_outliers was given them
                 continue
             store.exclude_pose(o.pose_id, f"outlier in nightly calibration: residual {o.residual_m * 1e3:.1f} mm "
-                                          f"(robust sigma {o.robust_sigma_m * 1e3:.2f} mm); mis-tagged?")
+                                          f"(robust sigma {o.robust_sigma_m * 1e3:.2f} mm); mis-tagged?",
+                               actor="nightly calibration")
         cid = store.add_calibration(
             result, np.asarray(report.estimated, dtype=float), poses.ids.tolist(),
             method=method, param_set=param_set, seed=seed, station_json=station.model_dump_json(),

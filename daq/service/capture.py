@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from calibrate.arm import ArmModel
-from calibrate.errors import InputError
+from calibrate.errors import CaptureRefused, InputError
 from calibrate.ik import ELBOWS
 from calibrate.readiness import calibration_readiness
 from calibrate.station import Plate, PlateHole, StationConfig, all_holes, plate_hole
@@ -30,6 +30,7 @@ from calibrate.station import Plate, PlateHole, StationConfig, all_holes, plate_
 MIN_WINDOW_READINGS = 3
 
 Tag = tuple[str, float, str]  # (hole label, height_mm, elbow)
+TakenTag = tuple[str, float, str, int]  # (hole label, height_mm, elbow, pose id)
 
 
 # ------------------------------------------------------------ stable reading
@@ -204,7 +205,8 @@ def parse_tag(text: str) -> tuple[str, float, str | None]:
     return parts[0].upper(), float(m.group(1)), elbow
 
 
-def check_tag(plate: Plate, hole: str, height_mm: float, elbow: str | None, taken: Iterable[Tag]) -> PlateHole:
+def check_tag(plate: Plate, hole: str, height_mm: float, elbow: str | None,
+              taken: Iterable[Tag | TakenTag]) -> PlateHole:
     """Check a tag before anything is measured or stored.
 
     Parameters
@@ -215,7 +217,7 @@ def check_tag(plate: Plate, hole: str, height_mm: float, elbow: str | None, take
         What the operator named.
     elbow : {"up", "down"} or None
         The elbow configuration if already known (None: checked later).
-    taken : iterable of (hole, height_mm, elbow)
+    taken : iterable of (hole, height_mm, elbow) or (hole, height_mm, elbow, pose id)
         The poses of the station that are not excluded (every session).
 
     Returns
@@ -236,14 +238,29 @@ def check_tag(plate: Plate, hole: str, height_mm: float, elbow: str | None, take
     return target
 
 
-def check_not_taken(target: PlateHole, elbow: str, taken: Iterable[Tag]) -> None:
-    """Refuse a hole already captured at this height and elbow at this station."""
-    for label, h, e in taken:
+def check_not_taken(target: PlateHole, elbow: str, taken: Iterable[Tag | TakenTag]) -> None:
+    """Refuse a hole already captured at this height and elbow at this station.
+
+    ``taken`` holds (hole, height_mm, elbow) tags, or (hole, height_mm, elbow,
+    pose id) when the poses are known.
+
+    Raises
+    ------
+    CaptureRefused
+        With ``detail`` ``{"reason": "duplicate", "pose_id": id or None,
+        "hole", "height_mm", "elbow"}``: the caller words the remedy (exclude
+        that pose, or repeat it on purpose) in its own terms.
+    """
+    for label, h, e, *rest in taken:
         if label == target.label and abs(float(h) - target.height_mm) < 1e-9 and e == elbow:
-            raise InputError(
+            pose_id = rest[0] if rest else None
+            which = f" as pose {pose_id}" if pose_id is not None else ""
+            raise CaptureRefused(
                 f"{target.label} at {target.height_mm:g} mm with the elbow {elbow} is already captured "
-                f"at this station: take another hole, the other elbow or height, undo the earlier pose, "
-                f"or give --force to repeat it on purpose"
+                f"at this station{which}: take another hole, the other elbow or height, exclude the earlier "
+                f"pose, or repeat it on purpose",
+                {"reason": "duplicate", "pose_id": pose_id, "hole": target.label,
+                 "height_mm": target.height_mm, "elbow": elbow},
             )
 
 

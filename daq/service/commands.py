@@ -386,9 +386,9 @@ class StationService:
         return [(p.hole, p.height_mm, p.elbow) for p in poses
                 if p.hole and p.height_mm is not None and p.elbow]
 
-    def _station_taken(self) -> list[capture.Tag]:
-        """Tags of every non-excluded pose of the station, all sessions."""
-        return [(p.hole, p.height_mm, p.elbow) for p in self._db().poses()
+    def _station_taken(self) -> list[capture.TakenTag]:
+        """Tags and ids of every non-excluded pose of the station, all sessions."""
+        return [(p.hole, p.height_mm, p.elbow, p.id) for p in self._db().poses()
                 if p.hole and p.height_mm is not None and p.elbow]
 
     def _session_of(self, req: UndoRequest | ListRequest | PlanRequest | EndRequest) -> int:
@@ -481,7 +481,7 @@ class StationService:
             switch = self.session_id is None or (operator is not None and operator != self.session_operator)
             # duplicates are checked against the whole station; a verification may repeat a location
             # (repeats feed the articulation test)
-            taken = self._station_taken() if req.purpose == "calibration" else []
+            taken: list[capture.TakenTag] = self._station_taken() if req.purpose == "calibration" else []
             target = capture.check_tag(self.station.plate, req.hole, height, elbow, [] if force else taken)
             stable = self.wait_stable(timeout_s, cancel)
             params, model, tolerance_m = self.current_model(refresh=True)
@@ -497,9 +497,9 @@ class StationService:
             elbow = elbow or seen_elbow
             try:
                 capture.check_not_taken(target, elbow, taken)
-            except InputError as err:
+            except CaptureRefused:
                 if not force:
-                    raise CaptureRefused(str(err), {"reason": "duplicate"}) from None
+                    raise
                 forced.append(f"repeats {target.label} at {target.height_mm:g} mm, elbow {elbow}, on purpose")
             check = capture.check_position(self.station, params, stable.counts, target, tolerance_m, model,
                                            margin_m=s.tag_nearer_margin_mm / 1000.0)
@@ -561,7 +561,8 @@ class StationService:
                 raise CaptureRefused("nothing to undo: no pose stored in this session",
                                      {"reason": "nothing_to_undo"})
             last = poses[-1]
-            store.exclude_pose(last.id, req.reason or "undone by the operator")
+            store.exclude_pose(last.id, req.reason or "undone by the operator",
+                               actor=self.session_operator or "capture session")
             pose = store.pose(last.id)
         return {"pose": pose.model_dump(), "session_poses": len(poses) - 1, "pose_count": store.pose_count()}
 

@@ -30,11 +30,12 @@ API (rows are frozen pydantic models)::
                                    source_file=None, source_sha256=None, progress=None)
                                                    # session + poses, all or none
     store.imports_of(sha256) -> list[StoredSession]  # earlier imports of a file
-    store.exclude_pose(pid, "wrong hole")          # soft delete, row kept
-    store.include_pose(pid)                        # undo the exclusion
+    store.exclude_pose(pid, "wrong hole", actor="ana")  # soft delete, row kept; an audit row
+    store.include_pose(pid, actor="ana")           # undo the exclusion; an audit row
     store.pose(pid) -> StoredPose
     store.poses(include_excluded=False, session_id=None, purpose="calibration", only_excluded=False)
                                                    # -> list[StoredPose]; purpose None: all
+    store.iter_poses(...)                          # the same, read a page at a time
     store.pose_columns(include_excluded=False, purpose="calibration", ids=None)
                                                    # -> PoseColumns (arrays, for fits and reports)
     store.pose_sessions(ids) -> list[dict]         # the sessions of these poses, with counts
@@ -579,25 +580,38 @@ class Store:
         rows = self._query("SELECT * FROM sessions WHERE source_sha256 = ? ORDER BY id", (source_sha256,))
         return [StoredSession(**r) for r in rows]
 
-    def exclude_pose(self, pose_id: int, reason: str) -> None:
-        """Exclude a pose from calibration (soft delete: the row stays)."""
+    def exclude_pose(self, pose_id: int, reason: str, actor: str | None = None) -> None:
+        """Exclude a pose from calibration (soft delete: the row stays), with its audit row.
+
+        ``actor`` is who excluded it (a person, or the job that did).  A pose
+        already excluded keeps its first reason and gets no second audit row.
+        """
         with self._write() as conn:
-            cur = conn.execute(
+            row = conn.execute("SELECT excluded FROM poses WHERE id = ?", (pose_id,)).fetchone()
+            if row is None:
+                raise InputError(f"no pose with id {pose_id}")
+            if row[0]:
+                return
+            conn.execute(
                 "UPDATE poses SET excluded = 1, excluded_reason = ?, excluded_utc = ? WHERE id = ?",
                 (reason, utc_now(), pose_id),
             )
-            if cur.rowcount == 0:
-                raise InputError(f"no pose with id {pose_id}")
+            self.add_audit("exclude", actor=actor, pose_id=pose_id, reason=reason)
 
-    def include_pose(self, pose_id: int) -> None:
-        """Undo :meth:`exclude_pose`."""
+    def include_pose(self, pose_id: int, actor: str | None = None, reason: str | None = None) -> None:
+        """Undo :meth:`exclude_pose` (with its audit row; a pose not excluded is left as it is)."""
         with self._write() as conn:
-            cur = conn.execute(
+            row = conn.execute("SELECT excluded, excluded_reason FROM poses WHERE id = ?", (pose_id,)).fetchone()
+            if row is None:
+                raise InputError(f"no pose with id {pose_id}")
+            if not row[0]:
+                return
+            conn.execute(
                 "UPDATE poses SET excluded = 0, excluded_reason = NULL, excluded_utc = NULL WHERE id = ?",
                 (pose_id,),
             )
-            if cur.rowcount == 0:
-                raise InputError(f"no pose with id {pose_id}")
+            self.add_audit("include", actor=actor, pose_id=pose_id, reason=reason,
+                           detail={"excluded_reason": row[1]})
 
     def pose(self, pose_id: int) -> StoredPose:
         """The pose with this id, excluded or not (InputError if there is none)."""
@@ -625,11 +639,24 @@ class Store:
         ``"verification"``, or None for every pose; ``only_excluded`` gives
         the excluded poses alone.
         """
+        return list(self.iter_poses(include_excluded, session_id, purpose, only_excluded))
+
+    def iter_poses(
+        self, include_excluded: bool = False, session_id: int | None = None, purpose: str | None = "calibration",
+        only_excluded: bool = False, page: int = 5_000,
+    ) -> Iterator[StoredPose]:
+        """The poses of :meth:`poses`, read ``page`` at a time (a million poses in bounded memory)."""
         where, params = self._pose_filter(include_excluded or only_excluded, purpose, session_id=session_id)
         if only_excluded:
             where.append("excluded = 1")
-        sql = "SELECT * FROM poses" + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY id"
-        return [StoredPose(**r) for r in self._query(sql, params)]
+        sql = "SELECT * FROM poses WHERE " + " AND ".join([*where, "id > ?"]) + f" ORDER BY id LIMIT {int(page)}"
+        last = -1
+        while True:
+            rows = self._query(sql, [*params, last])
+            yield from (StoredPose(**r) for r in rows)
+            if len(rows) < page:
+                return
+            last = rows[-1]["id"]
 
     def _pose_filter(self, include_excluded: bool, purpose: str | None, session_id: int | None = None,
                      ids: Sequence[int] | None = None) -> tuple[list[str], list[Any]]:

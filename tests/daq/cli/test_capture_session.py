@@ -87,7 +87,9 @@ def test_an_operator_session_at_the_terminal(tmp_path):
                 term.expect(r"stored pose 1: C7 at 40 mm, elbow up .* 1 in this session, 1 stored, "
                             r"a calibration needs at least 8 poses")
                 term.type("c7 40 up")
-                term.expect(r"REFUSED: C7 at 40 mm with the elbow up is already captured")
+                term.expect(r"REFUSED: C7 at 40 mm with the elbow up is already captured at this station as pose 1: "
+                            r".*exclude pose 1 \('armcal exclude 1 --reason TEXT'\), or type 'force c7 40 up' "
+                            r"to repeat it on purpose")
                 term.type("K7 0")
                 term.expect(r"REFUSED: hole 'K7' is not on the plate")
                 term.type("F12 0")

@@ -133,8 +133,11 @@ def test_bad_tags_duplicates_and_undo(tmp_path):
             with pytest.raises(CaptureRefused, match="nothing to undo"):
                 client.request("undo")
             _, first = capture_at(board, client, "C7", 40, "up")
-            with pytest.raises(CaptureRefused, match="already captured"):
+            with pytest.raises(CaptureRefused, match="already captured at this station as pose") as refused:
                 client.request("capture", timeout_s=30, hole="C7", height_mm=40)
+            # the refusal names the earlier pose; the remedy's command is the client's to word
+            assert refused.value.detail["pose_id"] == first["pose"]["id"]
+            assert refused.value.detail["reason"] == "duplicate" and "--" not in str(refused.value)
             undone = client.request("undo")
             assert undone["pose"]["id"] == first["pose"]["id"] and undone["pose"]["excluded"] is True
             again = client.request("capture", timeout_s=30, hole="C7", height_mm=40)

@@ -60,7 +60,8 @@ def test_serve_notifies_systemd_serves_the_cli_and_stops_cleanly_on_sigterm(tmp_
             assert wrong.returncode == 2 and "most likely E5 at 80 mm" in wrong.stderr
             # duplicates are checked against the whole station, whoever captures: --force repeats on purpose
             other = armcal("capture", "--socket", sock, "--hole", "E5", "--height", "80", "--operator", "cy")
-            assert other.returncode == 2 and "already captured at this station" in other.stderr
+            assert other.returncode == 2 and "already captured at this station as pose 1" in other.stderr
+            assert "exclude pose 1 ('armcal exclude 1 --reason TEXT')" in other.stderr
             assert "give --force to repeat it on purpose" in other.stderr
             human = armcal("capture", "--socket", sock, "--hole", "E5", "--height", "80", "--elbow", "down",
                            "--operator", "cy", "--force")

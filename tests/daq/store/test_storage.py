@@ -363,12 +363,16 @@ def test_every_activation_is_an_audit_row_from_the_calibration_before(store):
 def test_the_audit_trail_is_general_typed_and_never_changed(store):
     pid = store.add_pose(_pose(1))
     with store.transaction():
-        store.exclude_pose(pid, "probe slipped")
-        aid = store.add_audit("exclude", actor="ana", pose_id=pid, reason="probe slipped",
+        store.exclude_pose(pid, "probe slipped", actor="ana")  # writes its own audit row
+        aid = store.add_audit("note", actor="ana", pose_id=pid, reason="seen on the plate map",
                               detail={"session_id": 3, "spread": float("nan")})
-    (row,) = store.audit(pose_id=pid)
-    assert (row.id, row.action, row.actor, row.pose_id, row.reason) == (aid, "exclude", "ana", pid, "probe slipped")
+    excluded, row = store.audit(pose_id=pid)
+    assert (excluded.action, excluded.actor, excluded.pose_id, excluded.reason) == ("exclude", "ana", pid,
+                                                                                    "probe slipped")
+    assert (row.id, row.action, row.actor, row.pose_id) == (aid, "note", "ana", pid)
     assert row.detail == {"session_id": 3, "spread": None}  # JSON has no NaN
+    store.exclude_pose(pid, "again")  # already excluded: its first reason and row stay
+    assert store.pose(pid).excluded_reason == "probe slipped" and len(store.audit(action="exclude")) == 1
     assert store.audit(action="include") == []
     for sql in ("DELETE FROM audit", "UPDATE audit SET actor = 'eve'"):
         with pytest.raises(sqlite3.IntegrityError, match="never"):
@@ -376,10 +380,14 @@ def test_the_audit_trail_is_general_typed_and_never_changed(store):
     with pytest.raises(ValueError, match="lowercase word"):
         store.add_audit("Drop table")
     with pytest.raises(RuntimeError), store.transaction():  # part of the change it records
-        store.include_pose(pid)
-        store.add_audit("include", actor="ana", pose_id=pid)
+        store.include_pose(pid, actor="ana")
         raise RuntimeError("refused")
     assert store.audit(action="include") == [] and store.pose(pid).excluded
+    store.include_pose(pid, actor="ben", reason="the slip was in another pose")
+    (back,) = store.audit(action="include")
+    assert (back.actor, back.reason, back.detail) == ("ben", "the slip was in another pose",
+                                                      {"excluded_reason": "probe slipped"})
+    assert not store.pose(pid).excluded
 
 
 def test_a_release_and_a_revoke_are_audited_and_the_calibration_before_comes_back(store):

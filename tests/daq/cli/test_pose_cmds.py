@@ -1,0 +1,93 @@
+"""Pose records across sessions: armcal poses, exclude and include, end to end through the database."""
+
+import json
+
+import pytest
+from support import simulated_records
+
+from daq.cli import main
+from daq.store.storage import open_store
+
+
+def _run(argv, capsys):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture
+def two_sessions(tmp_path, true_arm):
+    """Two import sessions; the second holds a repeat of a pose of the first (the same reading)."""
+    path = tmp_path / "armcal.sqlite"
+    first = simulated_records(true_arm, 10, seed=1)
+    with open_store(path) as store:
+        s1, ids1 = store.import_poses(first, operator="ana")
+        s2, ids2 = store.import_poses([*simulated_records(true_arm, 4, seed=2), first[3]], operator="ben")
+    return path, (s1, ids1), (s2, ids2)
+
+
+def test_poses_lists_every_session_and_marks_repeats(two_sessions, capsys):
+    db, (s1, ids1), (s2, ids2) = two_sessions
+    code, out, _ = _run(["poses", "--db", db, "--json"], capsys)
+    assert code == 0
+    rows = json.loads(out)
+    assert [r["id"] for r in rows] == ids1 + ids2
+    assert {r["session_id"] for r in rows} == {s1, s2}
+    repeat = rows[-1]
+    assert repeat["repeat_of"] == ids1[3] and sum(r["repeat_of"] is not None for r in rows) == 1
+    assert set(rows[0]) >= {"hole", "height_mm", "elbow", "counts", "purpose", "excluded", "excluded_reason"}
+    code, out, _ = _run(["poses", "--db", db], capsys)
+    assert code == 0 and f"repeats pose {ids1[3]} (identical reading)" in out
+    assert "15 poses, 0 excluded; 14 distinct readings: 1 repeat an identical reading" in out
+    code, out, _ = _run(["poses", "--db", db, "--session", s2, "--json"], capsys)
+    assert [r["id"] for r in json.loads(out)] == ids2
+    code, _, err = _run(["poses", "--db", db, "--session", 99], capsys)
+    assert code == 2 and "no session with id 99" in err and "Traceback" not in err
+
+
+def test_exclude_and_include_across_sessions_with_audit_rows(two_sessions, capsys):
+    db, (s1, ids1), (_, ids2) = two_sessions
+    code, out, _ = _run(["exclude", ids1[0], ids2[-1], "--db", db, "--reason", "probe slipped", "--by", "cy"],
+                        capsys)
+    assert code == 0, out
+    assert f"excluded pose {ids1[0]} (" in out and f"session {s1}" in out and f"excluded pose {ids2[-1]}" in out
+    assert "13 calibration poses" in out and "done by cy" in out
+    with open_store(db) as store:
+        assert store.pose(ids1[0]).excluded and store.pose(ids1[0]).excluded_reason == "probe slipped"
+        rows = store.audit(action="exclude")
+        assert [(r.pose_id, r.actor, r.reason) for r in rows] == [(ids1[0], "cy", "probe slipped"),
+                                                                   (ids2[-1], "cy", "probe slipped")]
+    code, out, _ = _run(["poses", "--db", db, "--excluded", "--json"], capsys)
+    listed = json.loads(out)
+    assert [r["id"] for r in listed] == [ids1[0], ids2[-1]] and listed[0]["excluded_by"] == "cy"
+    code, out, _ = _run(["poses", "--db", db], capsys)
+    assert "repeats pose" not in out  # the repeat is excluded: what is fitted repeats nothing
+    # all or nothing: one unknown id changes none of them
+    code, _, err = _run(["include", ids1[0], 999, "--db", db, "--by", "dee"], capsys)
+    assert code == 2 and "no pose with id 999" in err
+    with open_store(db) as store:
+        assert store.pose(ids1[0]).excluded and store.audit(action="include") == []
+    code, out, _ = _run(["include", ids1[0], "--db", db, "--by", "dee", "--reason", "it was the other pose"],
+                        capsys)
+    assert code == 0 and f"included pose {ids1[0]}" in out and "it was excluded: probe slipped" in out
+    code, out, _ = _run(["include", ids1[0], "--db", db, "--by", "dee"], capsys)
+    assert code == 0 and "is not excluded: unchanged" in out
+    with open_store(db) as store:
+        assert not store.pose(ids1[0]).excluded
+        (row,) = store.audit(action="include")
+        assert (row.pose_id, row.actor, row.reason) == (ids1[0], "dee", "it was the other pose")
+        assert len(store.audit(action="exclude")) == 2  # nothing rewritten
+
+
+def test_exclude_needs_a_reason_and_known_ids(two_sessions, capsys):
+    db, _, _ = two_sessions
+    with pytest.raises(SystemExit) as stop:
+        main(["exclude", "1", "--db", str(db)])
+    assert stop.value.code == 2 and "--reason" in capsys.readouterr().err
+    code, _, err = _run(["exclude", "1", "--db", db, "--reason", "  "], capsys)
+    assert code == 2 and "--reason needs a few words" in err
+    with pytest.raises(SystemExit) as stop:
+        main(["exclude", "x1", "--db", str(db), "--reason", "r"])
+    assert stop.value.code == 2
+    with open_store(db) as store:
+        assert store.audit(action="exclude") == []
