@@ -139,7 +139,7 @@ if [ -z "$armcal" ]; then
         rm -rf "$destdir$envdir"  # the same version again: built anew
         echo "building $destdir$envdir (pip install $src; this takes a minute or two)"
         "$py" -m venv "$destdir$envdir"
-        "$destdir$envdir/bin/python" -m pip install --quiet --no-input "$src" || {
+        "$destdir$envdir/bin/python" -m pip install --quiet --no-input --disable-pip-version-check "$src" || {
             echo "install.sh: pip install $src into $destdir$envdir failed; the running version is unchanged" >&2
             rm -rf "$destdir$envdir"
             exit 1

@@ -145,3 +145,71 @@ def test_report_into_an_unwritable_place_is_one_line(calibrated_db, tmp_path, ca
     assert main(["report", "--db", str(path), "--out", str(blocker / "rep")]) == 2
     err = capsys.readouterr().err
     assert "cannot create the report directory" in err and "Traceback" not in err
+
+
+def _pose_table_rows(html: str) -> list[str]:
+    """The rows of the page's pose table (after its header)."""
+    table = html.split("<h2>Poses</h2>", 1)[1].split("</table>", 1)[0]
+    return re.findall(r"<tr><td>\d+</td><td>\d*</td>", table)
+
+
+@pytest.mark.timeout(120)
+def test_past_its_limits_the_report_summarises_and_links_every_pose_to_the_csv(calibrated_db, tmp_path):
+    """The same 24 poses with the limits set low: the page summarises, the CSV holds them all."""
+    import csv
+
+    from daq.nightly.publish import build_report
+    from daq.nightly.report import POSES_CSV, ReportLimits
+    from daq.settings import Settings
+
+    path, ids = calibrated_db
+    settings = Settings(db=path)
+    with open_store(path) as store:
+        cal = store.calibration(ids["lm"])
+        full = build_report(store, cal, settings, tmp_path / "full", fit_missing=False)
+        small = build_report(store, cal, settings, tmp_path / "small", fit_missing=False,
+                             limits=ReportLimits(table_rows=10, worst_rows=5, plot_poses=10, plot_bins=6))
+    assert {p.name for p in full} == {p.name for p in small} and POSES_CSV in {p.name for p in full}
+    page = (tmp_path / "full" / "index.html").read_text(encoding="utf-8")
+    assert len(_pose_table_rows(page)) == 24 and f'<a href="{POSES_CSV}">' in page  # every pose, and the CSV
+    page = (tmp_path / "small" / "index.html").read_text(encoding="utf-8")
+    assert len(_pose_table_rows(page)) == 5  # the worst five
+    summary = re.search(r"<p class=poses-summary>(.*?)</p>", page, re.S).group(1)
+    assert "24 poses" in summary and f'<a href="{POSES_CSV}">{POSES_CSV}</a>' in summary
+    assert "median" in summary and "95th percentile" in summary and "The 5 poses with the largest error" in summary
+    # the rows listed are the worst: none left out has a larger estimated error
+    with (tmp_path / "small" / POSES_CSV).open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 24 and [int(r["pose_id"]) for r in rows] == list(cal.pose_ids)
+    assert {"hole", "height_mm", "elbow", "error_estimated_mm", "ex_nominal_mm", "ez_estimated_mm"} <= set(rows[0])
+    errors = sorted((float(r["error_estimated_mm"]) for r in rows), reverse=True)
+    listed = [float(v) for v in re.findall(r"<td>([\d.]+)</td></tr>", page.split("<h2>Poses</h2>", 1)[1])]
+    assert listed == pytest.approx(errors[:5], abs=1e-3)
+    # each plot is drawn aggregated past the plot limit, and still a real plot
+    for name in ("errors_per_axis.png", "plate_map.png"):
+        _check_png((tmp_path / "small" / name).read_bytes())
+        assert (tmp_path / "small" / name).read_bytes() != (tmp_path / "full" / name).read_bytes()
+
+
+@pytest.mark.timeout(120)
+def test_the_report_warns_of_repeated_identical_readings(tmp_path, true_arm):
+    from support import simulated_records
+
+    from daq.nightly.publish import build_report
+    from daq.settings import Settings
+
+    path = tmp_path / "repeats.sqlite"
+    records = simulated_records(true_arm, 24, seed=1)
+    with open_store(path) as store:
+        store.import_poses(records + [records[0]] * 3)  # one reading stored four times
+        cal = store.calibration(calibrate_and_promote(store, STATION).calibration_id)
+        build_report(store, cal, Settings(db=path), tmp_path / "rep", fit_missing=False)
+    page = (tmp_path / "rep" / "index.html").read_text(encoding="utf-8")
+    assert "3 of the 27 poses repeat an identical reading" in page and "only 24 distinct readings" in page
+    assert "<li>poses: 27 (24 distinct readings)</li>" in page
+    clean = tmp_path / "clean.sqlite"
+    with open_store(clean) as store:
+        store.import_poses(records)
+        cal = store.calibration(calibrate_and_promote(store, STATION).calibration_id)
+        build_report(store, cal, Settings(db=clean), tmp_path / "clean", fit_missing=False)
+    assert "repeat an identical reading" not in (tmp_path / "clean" / "index.html").read_text(encoding="utf-8")
