@@ -552,6 +552,27 @@ figure {{ margin: 1.5em 0; }}
 """
 
 
+def report_images(data: ReportData, station: StationConfig, limits: ReportLimits = DEFAULT_LIMITS,
+                  progress: ProgressCallback | None = None) -> dict[str, bytes]:
+    """The report's plots (and the certificate's, when it has one), file name to PNG bytes
+    (``progress`` told each plot drawn: stage ``plots``, k of K)."""
+    plots = {
+        "errors_per_axis.png": lambda: plot_errors_per_axis(data, limits),
+        "convergence.png": lambda: plot_convergence(data),
+        "plate_map.png": lambda: plot_plate_map(data, station, limits),
+    }
+    if data.certificate is not None:
+        from daq.nightly.certificate import certificate_plots
+
+        plots.update(certificate_plots(data.certificate, station, _png))
+    images: dict[str, bytes] = {}
+    for k, (name, draw) in enumerate(plots.items()):
+        report_step(progress, "plots", k, len(plots), "plots", detail=name)
+        images[name] = draw()
+    report_step(progress, "plots", len(plots), len(plots), "plots")
+    return images
+
+
 def write_report(data: ReportData, station: StationConfig, out_dir: str | Path,
                  protect: Iterable[str | Path] = (), limits: ReportLimits = DEFAULT_LIMITS,
                  progress: ProgressCallback | None = None) -> list[Path]:
@@ -578,20 +599,7 @@ def write_report(data: ReportData, station: StationConfig, out_dir: str | Path,
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise InputError(f"cannot create the report directory {out}: {err.strerror or err}") from err
-    plots = {
-        "errors_per_axis.png": lambda: plot_errors_per_axis(data, limits),
-        "convergence.png": lambda: plot_convergence(data),
-        "plate_map.png": lambda: plot_plate_map(data, station, limits),
-    }
-    if data.certificate is not None:
-        from daq.nightly.certificate import certificate_plots
-
-        plots.update(certificate_plots(data.certificate, station, _png))
-    images: dict[str, bytes] = {}
-    for k, (name, draw) in enumerate(plots.items()):
-        report_step(progress, "plots", k, len(plots), "plots", detail=name)
-        images[name] = draw()
-    report_step(progress, "plots", len(plots), len(plots), "plots")
+    images = report_images(data, station, limits, progress)
     files: dict[str, bytes] = dict(images)
     files["index.html"] = render_html(data, images, limits).encode("utf-8")
     files[POSES_CSV] = poses_csv(data)

@@ -20,7 +20,8 @@ API (rows are frozen pydantic models)::
 
     store = open_store(path, create=True)          # -> Store; StorageError if unusable
     sid = store.start_session(operator=None, board_serial=None, firmware=None,
-                              station_json=None, source="capture", temperature_c=None)
+                              station_json=None, source="capture", temperature_c=None,
+                              probe_id=None, probe_length_m=None)
     store.end_session(sid)
     store.session(sid) -> StoredSession;  store.sessions() -> list[StoredSession]
 
@@ -460,15 +461,19 @@ class Store:
         source: Literal["capture", "import"] = "capture",
         started_utc: str | None = None,
         temperature_c: float | None = None,
+        probe_id: str | None = None,
+        probe_length_m: float | None = None,
     ) -> int:
-        """Record the start of a session and return its id (``temperature_c``: at capture, °C)."""
+        """Record the start of a session and return its id (``temperature_c``: at capture, °C; the
+        probe its poses are taken with)."""
         if source not in ("capture", "import"):
             raise ValueError(f"source must be 'capture' or 'import', not {source!r}")
         with self._write() as conn:
             cur = conn.execute(
                 "INSERT INTO sessions (operator, started_utc, board_serial, firmware, station_json, source,"
-                " temperature_c) VALUES (?, ?, ?, ?, ?, ?, ?)",
-                (operator, started_utc or utc_now(), board_serial, firmware, station_json, source, temperature_c),
+                " temperature_c, probe_id, probe_length_m) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (operator, started_utc or utc_now(), board_serial, firmware, station_json, source, temperature_c,
+                 probe_id, probe_length_m),
             )
             return _rowid(cur)
 
@@ -531,6 +536,8 @@ class Store:
         source_file: str | None = None,
         source_sha256: str | Callable[[], str] | None = None,
         temperature_c: float | None = None,
+        probe_id: str | None = None,
+        probe_length_m: float | None = None,
         progress: ProgressCallback | None = None,
     ) -> tuple[int, list[int]]:
         """Create an ``import`` session holding ``recs``, all in one transaction.
@@ -543,6 +550,8 @@ class Store:
             exception it raises rolls the whole import back.
         operator, station_json : str, optional
             Stored with the session.
+        probe_id, probe_length_m : optional
+            The probe the poses were taken with, stored with the session.
         source_file : str, optional
             The imported file's name.
         source_sha256 : str or callable, optional
@@ -559,7 +568,8 @@ class Store:
         """
         with self._write() as conn:
             sid = self.start_session(operator=operator, station_json=station_json, source="import",
-                                     temperature_c=temperature_c)
+                                     temperature_c=temperature_c, probe_id=probe_id,
+                                     probe_length_m=probe_length_m)
             now = utc_now()
             ids = []
             for r in recs:
@@ -626,7 +636,7 @@ class Store:
             return
         if purpose not in PURPOSES:
             raise ValueError(f"purpose must be one of {PURPOSES} or None, not {purpose!r}")
-        where.append("purpose = ?")
+        where.append("poses.purpose = ?")
         params.append(purpose)
 
     def poses(
@@ -648,8 +658,8 @@ class Store:
         """The poses of :meth:`poses`, read ``page`` at a time (a million poses in bounded memory)."""
         where, params = self._pose_filter(include_excluded or only_excluded, purpose, session_id=session_id)
         if only_excluded:
-            where.append("excluded = 1")
-        sql = "SELECT * FROM poses WHERE " + " AND ".join([*where, "id > ?"]) + f" ORDER BY id LIMIT {int(page)}"
+            where.append("poses.excluded = 1")
+        sql = "SELECT * FROM poses WHERE " + " AND ".join([*where, "poses.id > ?"]) + f" ORDER BY id LIMIT {int(page)}"
         last = -1
         while True:
             rows = self._query(sql, [*params, last])
@@ -661,13 +671,13 @@ class Store:
     def _pose_filter(self, include_excluded: bool, purpose: str | None, session_id: int | None = None,
                      ids: Sequence[int] | None = None) -> tuple[list[str], list[Any]]:
         """The WHERE terms and parameters of a selection of poses (``ids``: only these)."""
-        where: list[str] = [] if include_excluded else ["excluded = 0"]
+        where: list[str] = [] if include_excluded else ["poses.excluded = 0"]
         params: list[Any] = []
         if session_id is not None:
-            where.append("session_id = ?")
+            where.append("poses.session_id = ?")
             params.append(session_id)
         if ids is not None:  # one parameter however many ids (SQLite limits the number of parameters)
-            where.append("id IN (SELECT value FROM json_each(?))")
+            where.append("poses.id IN (SELECT value FROM json_each(?))")
             params.append(json.dumps([int(i) for i in ids]))
         self._purpose_filter(purpose, where, params)
         return where, params
@@ -678,8 +688,10 @@ class Store:
         :meth:`poses`, or with ``ids`` only those of them): far lighter than
         :meth:`poses` for a large database (100,000 poses: tens of MB, not hundreds)."""
         where, params = self._pose_filter(include_excluded, purpose, ids=ids)
-        sql = ("SELECT id, count1, count2, count3, x_m, y_m, z_m, hole, height_mm, elbow FROM poses"
-               + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY id")
+        sql = ("SELECT poses.id, count1, count2, count3, x_m, y_m, z_m, hole, height_mm, elbow, session_id,"
+               " sd1_counts, sd2_counts, sd3_counts, sessions.probe_id"
+               " FROM poses LEFT JOIN sessions ON sessions.id = poses.session_id"
+               + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY poses.id")
         with self._lock:
             try:
                 rows = self.db.conn.execute(sql, params).fetchall()
@@ -689,11 +701,12 @@ class Store:
 
         if not rows:
             return PoseColumns(np.zeros(0, dtype=np.int64), np.zeros((0, 3), dtype=int), np.zeros((0, 3)), (), (), ())
-        ids_, c1, c2, c3, x, y, z, holes, heights, elbows = zip(*rows)
+        ids_, c1, c2, c3, x, y, z, holes, heights, elbows, sessions, s1, s2, s3, probes = zip(*rows)
         del rows
         return PoseColumns(
             np.array(ids_, dtype=np.int64), np.array([c1, c2, c3], dtype=int).T.copy(),
-            np.array([x, y, z], dtype=float).T.copy(), holes, heights, elbows,
+            np.array([x, y, z], dtype=float).T.copy(), holes, heights, elbows, sessions,
+            np.array([s1, s2, s3], dtype=float).T.copy(), probes,
         )
 
     def pose_sessions(self, ids: Sequence[int]) -> list[dict[str, Any]]:
@@ -709,6 +722,17 @@ class Store:
         """How many poses are stored (by default calibration poses, not counting excluded ones)."""
         where, params = self._pose_filter(include_excluded, purpose)
         sql = "SELECT count(*) AS n FROM poses" + (" WHERE " + " AND ".join(where) if where else "")
+        return int(self._query(sql, params)[0]["n"])
+
+    def location_count(self, purpose: str | None = "calibration") -> int:
+        """How many distinct locations (target and elbow) the non-excluded poses are at: copies of a
+        pose count once (an untagged elbow counts as one, so this never over-counts)."""
+        where: list[str] = ["excluded = 0"]
+        params: list[Any] = []
+        self._purpose_filter(purpose, where, params)
+        sql = ("SELECT count(DISTINCT CAST(round(x_m * 1e6) AS INTEGER) || ',' || CAST(round(y_m * 1e6) AS INTEGER)"
+               " || ',' || CAST(round(z_m * 1e6) AS INTEGER) || ',' || coalesce(elbow, '')) AS n FROM poses WHERE "
+               + " AND ".join(where))
         return int(self._query(sql, params)[0]["n"])
 
     # -- calibrations
@@ -1042,7 +1066,9 @@ class PoseColumns:
 
     ``ids`` (N,), ``counts`` (N, 3) raw encoder counts, ``targets_m`` (N, 3)
     known tip positions (m), and per pose ``holes``, ``heights_mm`` and
-    ``elbows`` (None where not tagged).
+    ``elbows`` (None where not tagged), ``sessions`` (session ids),
+    ``sd_counts`` (N, 3) the joints' count standard deviations while the arm
+    settled (NaN where not stored) and ``probes`` (the session's probe id).
     """
 
     ids: Any
@@ -1051,6 +1077,9 @@ class PoseColumns:
     holes: tuple
     heights_mm: tuple
     elbows: tuple
+    sessions: tuple = ()
+    sd_counts: Any = None
+    probes: tuple = ()
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -1065,6 +1094,9 @@ class PoseColumns:
             np.array([p.counts for p in poses], dtype=int).reshape(-1, 3),
             np.array([p.position_m for p in poses], dtype=float).reshape(-1, 3),
             tuple(p.hole for p in poses), tuple(p.height_mm for p in poses), tuple(p.elbow for p in poses),
+            tuple(getattr(p, "session_id", None) for p in poses),
+            np.array([[np.nan if v is None else v for v in (getattr(p, f"sd{j}_counts", None) for j in (1, 2, 3))]
+                      for p in poses], dtype=float).reshape(-1, 3),
         )
 
     def without(self, pose_ids) -> PoseColumns:
@@ -1072,7 +1104,18 @@ class PoseColumns:
         import numpy as np
 
         keep = ~np.isin(self.ids, np.asarray(list(pose_ids), dtype=np.int64))
+        return self.subset(keep)
+
+    def subset(self, keep) -> PoseColumns:
+        """The same columns for the poses where the boolean mask ``keep`` (N,) is true."""
+        import numpy as np
+
+        keep = np.asarray(keep, dtype=bool)
         idx = np.flatnonzero(keep)
-        return PoseColumns(self.ids[keep], self.counts[keep], self.targets_m[keep],
-                           tuple(self.holes[i] for i in idx), tuple(self.heights_mm[i] for i in idx),
-                           tuple(self.elbows[i] for i in idx))
+
+        def pick(col: tuple) -> tuple:
+            return tuple(col[i] for i in idx) if col else ()
+
+        return PoseColumns(self.ids[keep], self.counts[keep], self.targets_m[keep], pick(self.holes),
+                           pick(self.heights_mm), pick(self.elbows), pick(self.sessions),
+                           None if self.sd_counts is None else self.sd_counts[keep], pick(self.probes))
