@@ -37,6 +37,7 @@ from matplotlib.figure import Figure
 
 from calibrate.arm import ArmModel
 from calibrate.errors import InputError
+from calibrate.gof import location_keys
 from calibrate.metrics import rms_per_axis_m as rms_m  # Eq. 5 per axis
 from calibrate.params import PARAM_NAMES, PARAM_UNITS, nominal_vector
 from calibrate.progress import ProgressCallback, report_step
@@ -99,6 +100,7 @@ class ReportData:
     status: str = ""
     certificate: Any = None  # daq.nightly.certificate.Certificate, or None for the plain report
     n_distinct: int | None = None  # poses with a reading of their own (identical repeats counted once)
+    n_locations: int | None = None  # distinct locations (target and elbow), as the fit counts them
 
 
 def report_data(
@@ -167,6 +169,7 @@ def report_data(
         status=status,
         certificate=certificate,
         n_distinct=distinct_readings(counts, targets)[0],
+        n_locations=len(set(location_keys(targets, poses.elbows))),
     )
 
 
@@ -479,6 +482,9 @@ def render_html(data: ReportData, images: Mapping[str, bytes], limits: ReportLim
     n_txt = f"{len(data.pose_ids)}"
     if data.n_distinct is not None and data.n_distinct < len(data.pose_ids):
         n_txt += f" ({data.n_distinct} distinct readings)"
+    if data.n_locations is not None and data.n_locations < len(data.pose_ids):
+        n_txt += (f" at {data.n_locations} locations (target and elbow; the fit and its uncertainty count "
+                  "each location once)")
     facts = [f"<li>status: {esc(data.status)}</li>", f"<li>poses: {n_txt}</li>"]
     for key, val in data.summary.items():
         if val is not None and key != "final_cost_unit":

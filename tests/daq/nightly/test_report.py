@@ -206,7 +206,7 @@ def test_the_report_warns_of_repeated_identical_readings(tmp_path, true_arm):
         build_report(store, cal, Settings(db=path), tmp_path / "rep", fit_missing=False)
     page = (tmp_path / "rep" / "index.html").read_text(encoding="utf-8")
     assert "3 of the 27 poses repeat an identical reading" in page and "only 24 distinct readings" in page
-    assert "<li>poses: 27 (24 distinct readings)</li>" in page
+    assert "<li>poses: 27 (24 distinct readings) at 24 locations" in page
     clean = tmp_path / "clean.sqlite"
     with open_store(clean) as store:
         store.import_poses(records)
