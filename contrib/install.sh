@@ -2,7 +2,7 @@
 # Install armcal as a station runs it: its own virtual environment, the systemd
 # units (daemon, nightly recalibration + timer) and the station config.
 #
-#   contrib/install.sh [--user] [--prefix DIR] [--port PORT] [--run-as USER] [--create-user USER]
+#   contrib/install.sh [--user] [--prefix DIR] [--port PORT] [--run-as USER] [--create-user USER] [--web]
 #                      [--armcal CMD] [--destdir DIR] [--dry-run] [--no-enable]
 #
 # The software: a virtual environment of its own, PREFIX/VERSION (VERSION is
@@ -29,6 +29,8 @@
 # --create-user USER  create the service user USER (a system user, no login, in
 #                     the groups dialout and armcal; an existing one is added to
 #                     them) and run the services as USER
+# --web               also the web console (armcal-web.service, 127.0.0.1:8470); its URL
+#                     with the token is in /run/armcal-web/url ($XDG_RUNTIME_DIR/armcal-web/url)
 # Per user (--user, no root needed): units go to ~/.config/systemd/user
 # (or $XDG_CONFIG_HOME/systemd/user), the database and socket are armcal's
 # defaults in your home and runtime directory. For the timer to fire while
@@ -54,12 +56,13 @@ mode=system
 destdir=
 dry=0
 enable=1
+web=0
 run_as=${SUDO_USER:-armcal}
 create_user=
 armcal=
 prefix=
 port=
-usage() { sed -n '2,47p' "$0" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,49p' "$0" | sed 's/^# \{0,1\}//'; }
 
 while [ $# -gt 0 ]; do
     case "$1" in
@@ -78,6 +81,7 @@ while [ $# -gt 0 ]; do
         --armcal) [ $# -ge 2 ] || { echo "install.sh: --armcal needs a command" >&2; exit 2; }
                   armcal=$2; shift ;;
         --dry-run) dry=1 ;;
+        --web) web=1 ;;
         --no-enable) enable=0 ;;
         -h|--help) usage; exit 0 ;;
         *) echo "install.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
@@ -181,7 +185,9 @@ if [ "$dry" = 1 ]; then
 else
     mkdir -p "$target"
 fi
-for unit in armcal.service armcal-nightly.service armcal-nightly.timer; do
+units="armcal.service armcal-nightly.service armcal-nightly.timer"
+[ "$web" = 0 ] || units="$units armcal-web.service"
+for unit in $units; do
     if [ "$dry" = 1 ]; then
         echo "would write $target/$unit"
     else
@@ -293,6 +299,7 @@ if [ "$enable" = 1 ]; then
     # a running daemon restarts into the version just installed; a stopped one starts
     run $systemctl restart armcal.service
     run $systemctl start armcal-nightly.timer
+    [ "$web" = 0 ] || { run $systemctl enable armcal-web.service; run $systemctl restart armcal-web.service; }
     if [ "$mode" = user ]; then journal="journalctl --user-unit"; else journal="journalctl -u"; fi
     echo "check with: $systemctl list-timers armcal-nightly.timer; $journal armcal-nightly"
 else

@@ -37,6 +37,8 @@ from daq.cli.progress import TerminalProgress
 from daq.numbers import int_arg
 
 DEFAULT_OUT = "armcal-demo-report"
+DEMO_TEMPERATURE_C = 20.0
+"""The simulated room's temperature, stored with the demo's sessions."""
 POSES = 36
 QUICK_POSES = 24
 VALIDATION_POSES = 60
@@ -118,7 +120,7 @@ def _capture_all(client, ctl: Path, plan, stream: TextIO, live: bool,
             continue
         try:
             res = client.request("capture", timeout_s=30.0, hole=hole, height_mm=height, elbow=elbow,
-                                 operator="demo", purpose=purpose)
+                                 operator="demo", purpose=purpose, temperature_c=DEMO_TEMPERATURE_C)
         except CaptureRefused as err:
             refused.append(f"{hole} @ {height:g} mm {elbow}: {err}")
             if not live:
@@ -202,10 +204,42 @@ def format_verification_table(nominal: dict, calibrated: dict) -> str:
     return "\n".join(lines)
 
 
+def _open_console(tmp: Path, db: Path, sock: Path, ctl: Path, stream: TextIO) -> None:
+    """``armcal web`` on the demo's station until Ctrl-C (or SIGTERM); prints its URL."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ARMCAL_")}
+    env["PYTHONUNBUFFERED"] = "1"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _DIE_WITH_PARENT, str(os.getpid()), "-m", "daq", "web", "--config",
+         str(tmp / "armcal.toml"), "--socket", str(sock), "--db", str(db), "--port", "0"],
+        stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=None, env=env, text=True)
+    try:
+        assert proc.stdout is not None
+        url = proc.stdout.readline().strip()
+        if not url.startswith("http"):
+            raise TransportError(f"the web console did not start (exit {proc.wait(timeout=10)})")
+        _say(stream)
+        _say(stream, f"console: {url}")
+        _say(stream, f"  the station stays open: move the simulated arm with "
+                     f"'armcal sim-ctl --control {ctl} pose C7 40 up'; Ctrl-C stops everything")
+        try:
+            proc.wait()
+        except KeyboardInterrupt:
+            _say(stream)
+    finally:
+        _stop_daemon(proc)
+        if proc.stdout is not None:
+            proc.stdout.close()
+
+
 def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = False,
-             stream: TextIO | None = None) -> int:
-    """Run the demo; returns the exit code (that of the nightly calibration)."""
+             stream: TextIO | None = None, web: bool = False) -> int:
+    """Run the demo; returns the exit code (that of the nightly calibration).
+
+    ``web``: once the report is written, keep the station (board, daemon,
+    database) open with the web console in front of it until interrupted.
+    """
     from calibrate.simulate import capture_plan
+    from calibrate.station import GaugeBlocks, StationIdentity
     from daq.cli.nightly_cmds import format_comparison as format_method_comparison
     from daq.nightly.compare import compare_methods
     from daq.nightly.publish import build_report
@@ -231,7 +265,13 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
     db, sock, ctl = tmp / "armcal.sqlite", tmp / "armcal.sock", tmp / "sim.sock"
     # the built-in station, whatever $ARMCAL_CONFIG says: the daemon below runs without it too
     settings = Settings(db=db, socket=sock)
-    station = settings.station
+    # what the certificate names: the demo's own, simulated station (the arm model is the built-in one)
+    station = settings.station.model_copy(update={
+        "identity": StationIdentity(lab="armcal demo (simulated station)", arm_model="simulated three-joint arm",
+                                    arm_serial=f"SIM-ARM-seed-{seed}"),
+        "plate": settings.station.plate.model_copy(update={"id": "simulated plate", "certificate": "none (simulated)"}),
+        "gauge_blocks": GaugeBlocks(id="simulated gauge blocks", certificate="none (simulated)"),
+    })
     board = SimulatedBoard(station=station, seed=seed, link=tmp / "enc3", control=ctl)
     proc = None
     try:
@@ -279,9 +319,13 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
             with TerminalProgress(enabled=live) as bar:  # on stderr, while the demo speaks on a terminal
                 rows = compare_methods(counts, targets, station, cal.param_set, seed, progress=bar)
             _say(stream, format_method_comparison(rows))
-            files = build_report(store, cal, settings, out, fitted={r["method"]: r["history"] for r in rows})
+            published = build_report(store, cal, settings, out, fitted={r["method"]: r["history"] for r in rows},
+                                     simulated=True)
         _say(stream)
-        _say(stream, f"report: {files[0]}")
+        _say(stream, f"report: {published.files[0]} (certificate No. {published.certificate_number:06d}, "
+                     "marked SIMULATED)")
+        if web:
+            _open_console(tmp, db, sock, ctl, stream)
     finally:
         code = _stop_daemon(proc) if proc is not None else None
         board.stop()
@@ -304,7 +348,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     handled = (signal.SIGTERM, signal.SIGHUP) if in_main else ()
     previous = [signal.signal(sig, stop) for sig in handled]
     try:
-        return run_demo(args.out, args.seed, args.quick)
+        return run_demo(args.out, args.seed, args.quick, web=args.web)
     finally:
         for sig, handler in zip(handled, previous):
             signal.signal(sig, handler)
@@ -321,4 +365,7 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"report directory (default ./{DEFAULT_OUT})")
     p.add_argument("--seed", type=int_arg, default=0, metavar="N", help="seed of the simulated arm (default 0)")
     p.add_argument("--quick", action="store_true", help=f"{QUICK_POSES} poses instead of {POSES}")
+    p.add_argument("--web", action="store_true",
+                   help="afterwards keep the station open with the web console (armcal web) and print its "
+                        "URL; Ctrl-C stops everything")
     p.set_defaults(func=cmd_demo)

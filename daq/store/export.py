@@ -113,6 +113,8 @@ def calibration_summary(cal: Any, last_verification: Any = None) -> dict[str, An
         "n_poses": cal.n_poses, "sum_rms_estimated_m": cal.sum_rms_estimated_m,
         "holdout_sum_rms_m": cal.holdout_sum_rms_m, "active": cal.active, "promoted": cal.promoted,
         "promotion_reason": cal.promoted_reason, "activated_utc": cal.activated_utc,
+        "released_by": cal.released_by, "released_utc": cal.released_utc,
+        "revoked_by": cal.revoked_by, "revoked_utc": cal.revoked_utc,
         "last_verification": None if v is None else {
             "id": v.id, "created_utc": v.created_utc, "source": v.source, "n_points": v.n_points,
             "e_max_mm": v.e_max_mm, "l_max_mm": v.l_max_mm, "passed": v.passed,

@@ -184,7 +184,7 @@ def test_a_fit_that_did_not_converge_is_stored_not_promoted_and_exits_3(db, caps
         return dataclasses.replace(real(*args, **kwargs), converged=False)
 
     monkeypatch.setattr(calibrate.fit, "run_calibration", stalled)
-    code, out, err = _run(["calibrate", "--db", db, "--method", "sapso", "--json", "--promote", "always"], capsys)
+    code, out, err = _run(["calibrate", "--db", db, "--method", "pso", "--json", "--promote", "always"], capsys)
     res = json.loads(out)
     assert code == CalibrationError.exit_code and res["promoted"] is False and res["converged"] is False
     assert "did not converge" in res["promotion_reason"] and "--polish" in res["promotion_reason"]
@@ -505,7 +505,9 @@ def test_install_script_user_units_with_a_given_command(tmp_path):
     for text in units.values():
         assert "@" not in text
     assert f"ExecStart={cmd} serve" in units["armcal.service"]
-    assert f"ExecStart={cmd} calibrate --promote auto" in units["armcal-nightly.service"]
+    # the promotion mode (auto or release) and the certificates folder come from the [nightly] table
+    (start,) = [ln for ln in units["armcal-nightly.service"].splitlines() if ln.startswith("ExecStart=")]
+    assert start == f"ExecStart={cmd} calibrate --json"
     assert "User=" not in units["armcal.service"] and "WantedBy=default.target" in units["armcal.service"]
     assert not (root / str(tmp_path / "home" / ".local/share/armcal").lstrip("/")).exists()  # nothing built
     assert "not enabled" in run.stdout
