@@ -191,9 +191,9 @@ def test_past_its_limits_the_report_summarises_and_links_every_pose_to_the_csv(c
     settings = Settings(db=path)
     with open_store(path) as store:
         cal = store.calibration(ids["lm"])
-        full = build_report(store, cal, settings, tmp_path / "full", fit_missing=False)
+        full = build_report(store, cal, settings, tmp_path / "full", fit_missing=False).files
         small = build_report(store, cal, settings, tmp_path / "small", fit_missing=False,
-                             limits=ReportLimits(table_rows=10, worst_rows=5, plot_poses=10, plot_bins=6))
+                             limits=ReportLimits(table_rows=10, worst_rows=5, plot_poses=10, plot_bins=6)).files
     assert {p.name for p in full} == {p.name for p in small} and POSES_CSV in {p.name for p in full}
     page = (tmp_path / "full" / "index.html").read_text(encoding="utf-8")
     assert len(_pose_table_rows(page)) == 24 and f'<a href="{POSES_CSV}">' in page  # every pose, and the CSV
