@@ -21,6 +21,7 @@ import numpy as np
 from calibrate.arm import ArmModel, prior_covariance
 from calibrate.errors import InputError
 from calibrate.params import METHODS, PARAM_NAMES, PARAM_SETS, nominal_vector
+from daq.display import shown
 from daq.numbers import id_arg, int_arg
 from daq.settings import DB_HELP, Settings, load_settings
 from daq.store.csvio import STDIN, XYZ_COLUMNS, PoseCsv, read_counts_csv, source_name, write_csv
@@ -48,7 +49,7 @@ def cmd_import(args: argparse.Namespace) -> int:
     """
     settings = _settings(args)
     station = settings.station
-    name = source_name(args.file)
+    name = shown(source_name(args.file), 1000)  # a file's name may hold escapes and bidi overrides
     kind = "verification pose" if args.verify else "pose"
     purpose = "verification" if args.verify else "calibration"
     if args.check:

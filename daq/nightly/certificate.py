@@ -91,7 +91,8 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
             continue
         sessions.append({"id": s.id, "source": s.source, "operator": s.operator, "started_utc": s.started_utc,
                          "ended_utc": s.ended_utc, "board_serial": s.board_serial, "firmware": s.firmware,
-                         "source_file": s.source_file, "n_poses": sum(p.session_id == s.id for p in poses)})
+                         "source_file": s.source_file, "n_poses": sum(p.session_id == s.id for p in poses),
+                         "duration_s": s.duration_s, "wall_clock_stepped_back": s.wall_clock_stepped_back})
     boards = tuple(sorted({(s["board_serial"], s["firmware"]) for s in sessions if s["board_serial"] or s["firmware"]},
                           key=str))
     operators = tuple(sorted({s["operator"] for s in sessions if s["operator"]}))
@@ -273,6 +274,14 @@ def _esc(v: Any) -> str:
     return html.escape("" if v is None else str(v))
 
 
+def _session_span(s: dict[str, Any]) -> str:
+    """A session's duration by the monotonic clock, and a note when its wall-clock end reads before its start."""
+    text = "—" if s.get("duration_s") is None else f"{s['duration_s']:.0f} s"
+    if s.get("wall_clock_stepped_back"):
+        text += " (wall clock stepped back during the session: its end reads before its start)"
+    return text
+
+
 def _mm3(v: float | None) -> str:
     return "—" if v is None else f"{v:.3f} mm"
 
@@ -311,7 +320,7 @@ def render_certificate(cert: Certificate, images: dict[str, bytes], uri) -> dict
                        for s, f in cert.boards) or "not recorded (poses imported from files)"
     srows = "".join(
         f"<tr><td>{s['id']}</td><td>{_esc(s['source'])}</td><td>{_esc(s['operator'] or '—')}</td>"
-        f"<td>{_esc(s['started_utc'])}</td><td>{_esc(s['ended_utc'] or '—')}</td>"
+        f"<td>{_esc(s['started_utc'])}</td><td>{_esc(s['ended_utc'] or '—')}</td><td>{_session_span(s)}</td>"
         f"<td>{_esc(s['board_serial'] or '—')}</td><td>{_esc(s['firmware'] or '—')}</td>"
         f"<td>{_esc(s['source_file'] or '')}</td><td>{s['n_poses']}</td></tr>"
         for s in cert.sessions
@@ -337,7 +346,7 @@ def render_certificate(cert: Certificate, images: dict[str, bytes], uri) -> dict
 </table>
 <h3>Sessions</h3>
 <table><tr><th>session</th><th>source</th><th>operator</th><th>started (UTC)</th><th>ended (UTC)</th>
-<th>board serial</th><th>firmware</th><th>file</th><th>poses used</th></tr>{srows}</table>
+<th>duration</th><th>board serial</th><th>firmware</th><th>file</th><th>poses used</th></tr>{srows}</table>
 {"<h3>Excluded poses</h3><table><tr><th>pose</th><th>hole</th><th>height (mm)</th><th>elbow</th><th>reason</th></tr>"
  + exrows + "</table>" if exrows else "<p>No pose was excluded.</p>"}
 <h3>Station configuration (JSON, SHA-256 {cert.station_sha256[:16]}…)</h3>

@@ -422,8 +422,29 @@ def read_counts_csv(path: str | Path, counts_per_turn: int) -> CountsTable:
     return CountsTable(tuple(header), tuple(rows), np.array(counts, dtype=int).reshape(-1, 3))
 
 
+FORMULA_LEADS = ("=", "+", "-", "@", "\t", "\r")
+"""A cell starting with one of these is read as a formula by a spreadsheet (OWASP: CSV injection)."""
+_PLAIN_NUMBER = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+
+
+def spreadsheet_safe(value: object) -> object:
+    """A CSV cell a spreadsheet shows as text: a leading ``'`` before a formula lead.
+
+    Text starting with ``=``, ``+``, ``-``, ``@``, a tab or a CR gets a ``'`` in
+    front (what spreadsheets take as "this is text"); a plain ASCII number
+    (``-0.512``, ``+3e-4``) is left as it is, since a spreadsheet reads it as
+    the number.  Anything but a string is returned unchanged.
+    """
+    if isinstance(value, str) and value.startswith(FORMULA_LEADS) and not _PLAIN_NUMBER.fullmatch(value):
+        return "'" + value
+    return value
+
+
 def write_csv(stream: TextIO, fieldnames: Sequence[str], rows: Iterable[Mapping[str, object]]) -> None:
-    """Write rows as CSV with a header (``\\n`` line ends)."""
-    writer = csv.DictWriter(stream, fieldnames=list(fieldnames), lineterminator="\n")
+    """Write rows as CSV with a header (``\\n`` line ends), every text cell :func:`spreadsheet_safe`."""
+    writer = csv.DictWriter(stream, fieldnames=[str(spreadsheet_safe(f)) for f in fieldnames],
+                            lineterminator="\n")
     writer.writeheader()
-    writer.writerows(rows)
+    names = list(fieldnames)
+    writer.writerows({str(spreadsheet_safe(k)): spreadsheet_safe(row.get(k)) for k in names if k in row}
+                     for row in rows)

@@ -27,6 +27,7 @@ from typing import Any
 from calibrate.errors import InputError
 from calibrate.json_safe import json_safe
 from calibrate.params import PARAM_NAMES, PARAM_UNITS
+from daq.store.csvio import spreadsheet_safe
 
 FORMATS = ("json", "csv")
 EXPORT_FORMAT = "armcal-calibration"
@@ -64,10 +65,10 @@ def export_calibration(calibration: Any, fmt: str = "json") -> str:
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(CSV_COLUMNS)
     for r in rows:
-        w.writerow([
+        w.writerow([spreadsheet_safe(cell) for cell in (
             r["name"], r["unit"], repr(r["value"]), "" if r["std"] is None else repr(r["std"]),
             "" if r["nominal"] is None else repr(r["nominal"]), "yes" if r["identified"] else "no",
-        ])
+        )])
     return buf.getvalue()
 
 

@@ -99,6 +99,14 @@ class StoredSession(_Row):
     source_file: str | None = None  # import: the file's name as given
     source_sha256: str | None = None  # import: SHA-256 of the file's bytes
     temperature_c: float | None = None  # the room (or arm) temperature at capture, deg C, as entered
+    # seconds from start to end by the monotonic clock of the process that started and ended it
+    # (None: still open, or ended by another process); wall-clock steps do not change it
+    duration_s: float | None = None
+
+    @property
+    def wall_clock_stepped_back(self) -> bool:
+        """Whether the recorded end reads before the start: the wall clock was set back meanwhile."""
+        return self.ended_utc is not None and self.ended_utc < self.started_utc
 
 
 class StoredVerification(_Row):
@@ -438,3 +446,10 @@ def m006_lab_records(db: Database) -> None:
         )"""
     )
     db.execute("CREATE INDEX idx_certificates_calibration ON certificates(calibration_id)")
+
+
+@migrations()
+def m007_session_duration(db: Database) -> None:
+    """A session's duration by the monotonic clock: its end and start in UTC are wall-clock
+    readings, and a clock set back during the session makes the end read before the start."""
+    db.execute("ALTER TABLE sessions ADD COLUMN duration_s REAL")

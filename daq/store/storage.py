@@ -298,6 +298,8 @@ class Store:
         self.gone: str | None = None  # why the file is no longer the database this store writes
         self._wal_released = False
         self._overwritten = False  # the path's bytes are another database's now: never write them back
+        self._session_clock: dict[int, float] = {}  # monotonic start of each session this store started
+        self.monotonic: Callable[[], float] = time.monotonic  # the clock of session durations (tests: a fake)
 
     def check_file(self) -> None:
         """Refuse to write when the database file was deleted, moved away or replaced.
@@ -463,13 +465,23 @@ class Store:
                 " temperature_c) VALUES (?, ?, ?, ?, ?, ?, ?)",
                 (operator, started_utc or utc_now(), board_serial, firmware, station_json, source, temperature_c),
             )
-            return _rowid(cur)
+            sid = _rowid(cur)
+        self._session_clock[sid] = self.monotonic()
+        return sid
 
     def end_session(self, session_id: int, ended_utc: str | None = None) -> None:
-        """Record the end of a session."""
+        """Record the end of a session, and its duration by the monotonic clock when this store started it.
+
+        The duration does not follow steps of the wall clock, which the UTC start and end do: a clock
+        set back during the session makes the end read before the start (see
+        :attr:`StoredSession.wall_clock_stepped_back`).
+        """
+        started = self._session_clock.pop(session_id, None)
+        duration_s = None if started is None else round(self.monotonic() - started, 3)
         with self._write() as conn:
             cur = conn.execute(
-                "UPDATE sessions SET ended_utc = ? WHERE id = ?", (ended_utc or utc_now(), session_id)
+                "UPDATE sessions SET ended_utc = ?, duration_s = ? WHERE id = ?",
+                (ended_utc or utc_now(), duration_s, session_id),
             )
             if cur.rowcount == 0:
                 raise InputError(f"no session with id {session_id}")

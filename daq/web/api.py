@@ -232,7 +232,9 @@ class Console:
         def get() -> dict[str, Any]:
             return {"sessions": [
                 {"id": s.id, "operator": s.operator, "source": s.source, "started_utc": s.started_utc,
-                 "ended_utc": s.ended_utc, "board_serial": s.board_serial, "source_file": s.source_file}
+                 "ended_utc": s.ended_utc, "duration_s": s.duration_s,
+                 "wall_clock_stepped_back": s.wall_clock_stepped_back,
+                 "board_serial": s.board_serial, "source_file": s.source_file}
                 for s in self.store().sessions()]}
         return await self._run(get)
 

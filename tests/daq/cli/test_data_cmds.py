@@ -727,3 +727,30 @@ def test_a_byte_that_is_not_utf8_is_reported_at_its_line(tmp_path, capsys):
     rc, _, err = _run(capsys, "import", "--db", db, path)
     assert rc == 2 and "line 4: not UTF-8 text" in _one_line(err)
     assert _store_is_empty(db)
+
+
+def test_import_shows_a_hostile_file_name_escaped(tmp_path, capsys, sim):
+    _, plan, counts, _ = sim
+    path = _tag_csv(tmp_path / "poses\x1b[2J\u202egnp.csv", plan, counts)
+    db = tmp_path / "db.sqlite"
+    for argv in (("--check",), ()):
+        rc, out, err = _run(capsys, "import", "--db", db, *argv, path)
+        assert rc == 0 and err == ""
+        assert "\x1b" not in out and "\u202e" not in out
+        assert "poses\\x1b[2J\\u202egnp.csv" in out
+
+
+def test_predict_cells_a_spreadsheet_would_run_are_written_as_text(tmp_path, capsys, sim):
+    _, _, counts, _ = sim
+    path = tmp_path / "c.csv"
+    notes = ["=HYPERLINK(\"http://x\",\"y\")", "+1+2", "-2+3", "@SUM(A1)", "\tx", "-0.25", "plain", "'=kept"]
+    lines = ["count1,count2,count3,note"] + [f"{c[0]},{c[1]},{c[2]},\"{n.replace(chr(34), chr(34) * 2)}\""
+                                             for n, c in zip(notes, counts)]
+    path.write_text("\n".join(lines) + "\n")
+    rc, out, err = _run(capsys, "predict", "--nominal", "--csv", path)
+    assert rc == 0 and err == ""
+    rows = list(csv.DictReader(io.StringIO(out)))
+    assert [r["note"] for r in rows] == [
+        "'=HYPERLINK(\"http://x\",\"y\")", "'+1+2", "'-2+3", "'@SUM(A1)", "'\tx", "-0.25", "plain", "'=kept"]
+    assert all(float(r["x_m"]) == float(r["x_m"]) for r in rows)  # coordinates (negative ones too) stay numbers
+    assert any(r[c].startswith("-") for r in rows for c in ("x_m", "y_m", "z_m"))

@@ -418,3 +418,23 @@ def test_a_session_keeps_its_temperature(store):
     assert store.session(sid).temperature_c == 20.5
     isid, _ = store.import_poses([_pose(1)], temperature_c=19.0)
     assert store.session(isid).temperature_c == 19.0
+
+
+def test_a_session_duration_follows_the_monotonic_clock_when_the_wall_clock_steps_back(store):
+    ticks = iter([100.0, 130.25, 140.0])
+    store.monotonic = lambda: next(ticks)
+    sid = store.start_session(operator="ana", started_utc="2026-12-21T12:00:10.000000Z")
+    store.end_session(sid, ended_utc="2026-12-21T12:00:05.000000Z")  # the clock was set back 35 s meanwhile
+    s = store.session(sid)
+    assert s.duration_s == 30.25 and s.wall_clock_stepped_back
+    other = store.start_session(operator="bo")
+    assert store.session(other).duration_s is None and not store.session(other).wall_clock_stepped_back
+
+
+def test_the_certificate_gives_a_session_its_monotonic_duration_and_says_the_clock_stepped_back():
+    from daq.nightly.certificate import _session_span
+
+    assert _session_span({"duration_s": 30.25, "wall_clock_stepped_back": False}) == "30 s"
+    stepped = _session_span({"duration_s": 30.25, "wall_clock_stepped_back": True})
+    assert stepped.startswith("30 s") and "wall clock stepped back" in stepped
+    assert _session_span({"duration_s": None, "wall_clock_stepped_back": False}) == "—"
