@@ -42,12 +42,14 @@ from daq.enc3.codec import Info
 from daq.enc3.link_stats import LinkStats, Reading
 from daq.timestamps import utc_now
 
-__all__ = ["BoardDriver", "LinkStats", "Reading", "describe_open_error"]
+__all__ = ["BoardDriver", "LinkStats", "Reading", "describe_open_error", "link_identity"]
 
 READ_TIMEOUT_S = 0.05
 """Longest a read blocks: how often the thread checks deadlines and stalls."""
 BACKOFF_S = (0.05, 0.1, 0.2, 0.5, 1.0)
 """Delays between attempts to reopen a vanished port (the last one repeats)."""
+REFUSALS = frozenset({"port_refused", "wrong_board"})
+"""Events that repeat at every reopen attempt while nothing changes: passed on once, then only recorded."""
 EVENT_HISTORY = 1000
 """Most recent events kept in ``BoardDriver.events``."""
 WAIT_MARGIN_S = 2.0
@@ -74,6 +76,30 @@ def pty_identity(path: str) -> tuple[int, int] | None:
     if not stat.S_ISCHR(st.st_mode) or os.major(st.st_rdev) not in _PTY_SLAVE_MAJORS:
         return None
     return st.st_rdev, st.st_ctime_ns
+
+
+def link_identity(path: str) -> tuple[tuple[int, int, int, str], ...] | None:
+    """The symbolic links ``path`` goes through, each as ``(device, inode, ctime in ns, target)``.
+
+    ``None`` for a URL or a path that is no link.  A link its owner removed and
+    made again (a bridge restarted, an emulator's board plugged back) is a new
+    inode with a newer change time, even when it points at the same name.
+    """
+    if "://" in path:
+        return None
+    chain = []
+    current = path
+    for _ in range(40):  # the kernel's own limit on links followed
+        try:
+            st = os.lstat(current)
+            if not stat.S_ISLNK(st.st_mode):
+                break
+            target = os.readlink(current)
+        except OSError:
+            break
+        chain.append((st.st_dev, st.st_ino, st.st_ctime_ns, target))
+        current = os.path.join(os.path.dirname(current), target)
+    return tuple(chain) or None
 
 
 def describe_open_error(url: str, err: BaseException) -> str:
@@ -114,7 +140,11 @@ class BoardDriver:
         instead of queueing it for :meth:`readings`.
     on_event : callable, optional
         ``on_event(kind, detail)`` on the reading thread for ``'boot'``,
-        ``'disconnected'``, ``'stall'`` and ``'reconnected'``.
+        ``'disconnected'``, ``'stall'``, ``'reconnected'``, ``'wrong_board'``
+        (a board with another serial answered after a reopen) and
+        ``'port_refused'`` (the port could not or may not be reopened; its
+        ``reason`` says why).  A refusal is passed on once, not at every
+        attempt, until the reason changes or the board is back.
     max_events : int
         :attr:`events` keeps the last ``max_events`` ``(monotonic_s, kind,
         detail)`` entries; older ones are dropped and counted in
@@ -159,6 +189,8 @@ class BoardDriver:
         self._closing = threading.Event()
         self._reopen_attempt = 0
         self._pty: tuple[int, int] | None = None  # the pty slave last opened (pty_identity)
+        self._link: tuple | None = None  # the links the path went through when it was last opened
+        self._said: tuple[str, str] | None = None  # the refusal last reported (said once, not per retry)
 
     # ------------------------------------------------------------------ public
 
@@ -376,7 +408,13 @@ class BoardDriver:
     def _emit(self, kind: str, **detail) -> None:
         if kind == "reconnected":  # the next loss starts the backoff again from its shortest delay
             self._reopen_attempt = 0
+            self._said = None  # the next refusal is news again
         self._record(kind, detail)
+        if kind in REFUSALS:  # said once, not once per retry: the same refusal is only recorded
+            key = (kind, str(detail.get("reason") or detail.get("serial")))
+            if key == self._said:
+                return
+            self._said = key
         if self.on_event is not None:
             try:
                 self.on_event(kind, detail)
@@ -386,17 +424,29 @@ class BoardDriver:
     # ------------------------------------------------------------------- port
 
     def _open_port(self):
+        link = link_identity(self.url)
         ser = self._open_url()
         self._pty = pty_identity(self.url) or self._pty
+        self._link = link
         return ser
 
     def _reused_pty(self) -> str | None:
-        """Why the path must not be reopened: its pty was closed and the number reused."""
+        """Why the path must not be reopened: its pty was closed and the number reused.
+
+        A link made again since the port was opened (another inode, a newer
+        change time) names a new port, whatever its number: its owner (a bridge,
+        an emulator) recreated it, and the board behind it is checked once open
+        (IDENT, the same serial).  Only a link left as it was, pointing at a
+        number another program's terminal took, is refused.
+        """
         pty = pty_identity(self.url)
         if pty is None or self._pty is None or pty[0] != self._pty[0] or pty[1] == self._pty[1]:
             return None
+        link = link_identity(self.url)
+        if link is not None and link != self._link:
+            return None
         return (f"{self.url} now names another program's terminal (pty {os.minor(pty[0])} "
-                "was closed and its number reused); not opening it")
+                "was closed and its number reused, and the link was not made again); not opening it")
 
     def _open_url(self):
         try:
@@ -434,11 +484,12 @@ class BoardDriver:
             return
         reused = self._reused_pty()
         if reused is not None:  # opening it would configure and write to that terminal
-            self._record("port_refused", {"port": self.url, "reason": reused})
+            self._emit("port_refused", port=self.url, reason=reused)
             return
         try:
             ser = self._open_port()
-        except TransportError:
+        except TransportError as err:  # missing, busy, no permission: say why (once), keep trying
+            self._emit("port_refused", port=self.url, reason=str(err))
             return
 
         def reopened() -> Output:

@@ -21,6 +21,7 @@ import time
 from calibrate.arm import ArmModel
 from calibrate.errors import ArmcalError, InputError
 from daq.board.driver import BoardDriver, Reading
+from daq.display import shown
 from daq.numbers import parse_float, parse_int
 from daq.settings import load_settings
 
@@ -144,7 +145,11 @@ def run_monitor(args: argparse.Namespace) -> int:
                             "waiting for it to come back",
             "stall": f"no frame for {detail.get('seconds')} s: reopening the port",
             "reconnected": f"board back on {detail.get('port')}: streaming again",
+            "port_refused": f"cannot reopen {detail.get('port')}: {detail.get('reason')} (still trying)",
+            "wrong_board": f"a different board answered at {detail.get('port')}: serial {detail.get('serial')}, "
+                           f"expected {detail.get('expected')}; not reading it (still trying)",
         }.get(kind, f"{kind}: {detail}")
+        text = shown(text, 1000)  # a port name or a board's serial may hold control characters
         lead = "\n" if live else ""
         print(f"{lead}armcal monitor: {text}", file=err, flush=True)
 

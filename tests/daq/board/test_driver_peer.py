@@ -284,7 +284,9 @@ def test_a_pty_number_reused_by_another_terminal_is_never_reopened(tmp_path):
     link = tmp_path / "enc3"
     os.symlink(device, link)
     peer = Peer(master)
-    drv = BoardDriver(str(link), ack_timeout_s=0.2, retries=1)
+    said: list[tuple[str, dict]] = []
+    drv = BoardDriver(str(link), ack_timeout_s=0.2, retries=1,
+                      on_event=lambda kind, detail: said.append((kind, detail)))
     held: list[int] = []
     try:
         drv.open()
@@ -312,8 +314,114 @@ def test_a_pty_number_reused_by_another_terminal_is_never_reopened(tmp_path):
         assert seen == b""
         refusals = [d for _, kind, d in drv.events if kind == "port_refused"]
         assert refusals and "another program's terminal" in refusals[-1]["reason"]
+        # recorded at each attempt, said once
+        reused = "another program's terminal"
+        assert sum(reused in d["reason"] for d in refusals) >= 2
+        assert sum(k == "port_refused" and reused in d["reason"] for k, d in said) == 1
         assert not drv.connected
     finally:
         drv.close()
         for fd in held:
             os.close(fd)
+
+
+def _pty_numbered(device: str, held: list[int]) -> tuple[int, int] | None:
+    """A new pty with the number ``device`` had (free again once every descriptor of it closed)."""
+    for _ in range(20):
+        m, s = os.openpty()
+        held += [m, s]
+        if os.ttyname(s) == device:
+            return m, s
+    return None
+
+
+def _unplug_behind_the_link(drv: BoardDriver, peer: Peer, master: int, slave: int) -> None:
+    from support import wait_for
+
+    peer.close()
+    os.close(master)
+    os.close(slave)
+    wait_for(lambda: any(kind == "disconnected" for _, kind, _ in drv.events), 10.0,
+             what="the driver to see the pty go")
+    time.sleep(0.3)  # the driver closes its end: the number is free
+
+
+@pytest.mark.timeout(40)
+def test_a_link_its_owner_recreates_on_a_new_pty_is_reopened_and_its_board_checked(tmp_path):
+    # An emulator (or a bridge) outside armcal restarts: its pty closes, the
+    # link goes, a new pty opens (the machine hands out the lowest free number,
+    # most often the same one) and the link is made again pointing at it.
+    from support import wait_for
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    device = os.ttyname(slave)
+    link = tmp_path / "enc3"
+    os.symlink(device, link)
+    peer = Peer(master)
+    said: list[tuple[str, dict]] = []
+    drv = BoardDriver(str(link), ack_timeout_s=0.2, retries=1,
+                      on_event=lambda kind, detail: said.append((kind, detail)))
+    held: list[int] = []
+    peers: list[Peer] = []
+    try:
+        drv.open()
+        drv.start(100)
+        assert drv.get(timeout_s=5) is not None
+        _unplug_behind_the_link(drv, peer, master, slave)
+        link.unlink()
+        time.sleep(0.5)  # the driver tries the missing link a few times meanwhile
+        new = _pty_numbered(device, held)
+        if new is None:
+            pytest.skip(f"{device} was taken by another program before this test could")
+        tty.setraw(new[1])
+        peers.append(Peer(new[0]))
+        os.symlink(device, link)  # the same name, a new link to a new pty
+        wait_for(lambda: drv.connected, 10.0, what="the driver to reopen the recreated link")
+        while drv.get(timeout_s=0.5) is not None and drv.stats.reconnects == 0:
+            pass
+        assert drv.get(timeout_s=5) is not None  # streaming again from the new pty
+        kinds = [k for k, _ in said]
+        assert kinds.count("reconnected") == 1 and "wrong_board" not in kinds
+        assert not any("another program's terminal" in d.get("reason", "") for k, d in said)
+        missing = [d for k, d in said if k == "port_refused"]
+        assert len(missing) == 1 and "no such port" in missing[0]["reason"]  # said once, not per retry
+    finally:
+        drv.close()
+        for p in peers:
+            p.close()
+        for fd in held:
+            os.close(fd)
+
+
+@pytest.mark.timeout(40)
+def test_a_recreated_link_to_another_board_is_refused_and_said_once(tmp_path):
+    from support import wait_for
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    link = tmp_path / "enc3"
+    os.symlink(os.ttyname(slave), link)
+    peer = Peer(master)
+    said: list[tuple[str, dict]] = []
+    drv = BoardDriver(str(link), ack_timeout_s=0.2, retries=1,
+                      on_event=lambda kind, detail: said.append((kind, detail)))
+    m2, s2 = os.openpty()
+    tty.setraw(s2)
+    other = Peer(m2, info=Info(1, 1, 4, 3, 10, "OTHER002", 500))
+    try:
+        drv.open()
+        _unplug_behind_the_link(drv, peer, master, slave)
+        link.unlink()
+        os.symlink(os.ttyname(s2), link)
+        wait_for(lambda: sum(isinstance(c, Ident) for c in other.commands) >= 3, 15.0,
+                 what="the driver to try the other board several times")
+        assert not drv.connected
+        wrong = [d for k, d in said if k == "wrong_board"]
+        assert len(wrong) == 1 and wrong[0]["serial"] == "OTHER002" and wrong[0]["expected"] == "PEER0001"
+        assert sum(kind == "wrong_board" for _, kind, _ in drv.events) >= 3  # every attempt is recorded
+    finally:
+        drv.close()
+        other.close()
+        os.close(m2)
+        os.close(s2)
