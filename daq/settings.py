@@ -132,6 +132,9 @@ class Settings(BaseModel):
     station: StationConfig = StationConfig()
     verification: VerificationConfig = VerificationConfig()  # the [verification] table: MPEs
     nightly: NightlySettings = NightlySettings()  # the [nightly] table
+    # a reading older than this is stale: shown as such (measure, status, the capture toolbar),
+    # never as the arm's position (the board streams rate_hz readings a second)
+    reading_fresh_s: Finite = Field(0.5, gt=0, le=60)
 
     @model_validator(mode="after")
     def _timeouts_ordered(self) -> Settings:

@@ -37,7 +37,7 @@ from calibrate.errors import ArmcalError, CaptureRefused, TransportError
 from calibrate.station import all_holes
 from daq.cli.pose_text import describe_pose
 from daq.display import shown
-from daq.service.capture import parse_tag
+from daq.service.capture import is_stale, parse_tag, stale_words
 from daq.service.ipc import DaemonClient
 from daq.settings import Settings, default_operator
 
@@ -56,21 +56,31 @@ HELP = """\
   quit           end the session (also Ctrl-D); Ctrl-C cancels a capture or clears the line"""
 
 COMMANDS = ("undo", "list", "next", "count", "force", "verify", "calibrate", "plan", "help", "quit")
-STALE_S = 1.5  # a reading older than this: the board is not streaming
 RESUBSCRIBE_S = 3.0  # no event for this long: subscribe again
 
 
-def live_lines(reading: dict[str, Any] | None, now_s: float | None = None) -> tuple[str, str]:
-    """The live view: (arm line, board line) for the last reading event (or its absence)."""
+def reading_age_s(reading: dict[str, Any], now_s: float) -> float:
+    """How old a streamed reading is now: its age when the daemon sent it plus the time since it came."""
+    return float(reading.get("age_s") or 0.0) + max(0.0, now_s - float(reading.get("_received_s", now_s)))
+
+
+def live_lines(reading: dict[str, Any] | None, now_s: float | None = None,
+               fresh_s: float = 0.5) -> tuple[str, str]:
+    """The live view: (arm line, board line) for the last reading event (or its absence).
+
+    A reading older than the station's freshness limit (the daemon's
+    ``fresh_limit_s``, else ``fresh_s``) is shown as STALE with its age, never
+    as the arm's angles and tip.
+    """
     now = time.monotonic() if now_s is None else now_s
     if reading is None:
         return "angles -- waiting for readings", "board: waiting for readings"
-    age = now - float(reading.get("_received_s", now))
-    if age > STALE_S:
-        return "angles --", f"board: no reading for {age:.0f} s (unplugged or reset?)"
+    age = reading_age_s(reading, now)
+    if reading.get("stale") or is_stale(age, float(reading.get("fresh_limit_s") or fresh_s)):
+        return f"angles -- {stale_words(age)}", f"board: no reading for {age:.0f} s (unplugged or reset?)"
     if reading.get("angles_deg") is None:
         bad = [f"joint {j + 1} {r or 'invalid'}" for j, (v, r) in enumerate(zip(reading["valid"], reading["reasons"])) if not v]
-        return "angles --", "board: " + ", ".join(bad)
+        return "angles --", "board: " + ", ".join(bad) + f", reading {age:.2f} s old"
     a = reading["angles_deg"]
     t = [v * 1000.0 for v in reading["tip_m"]]
     u = reading.get("tip_u_mm")
@@ -78,7 +88,7 @@ def live_lines(reading: dict[str, Any] | None, now_s: float | None = None) -> tu
     warn = "  MAGNET MOVING" if any(reading.get("warnings") or ()) else ""
     arm = (f"angles {a[0]:7.2f} {a[1]:7.2f} {a[2]:7.2f} deg  tip {t[0]:+7.1f} {t[1]:+7.1f} {t[2]:+6.1f} mm{unc}  "
            f"{reading['elbow']}{warn}")
-    return arm, "board ok"
+    return arm, f"board ok, reading {age:.2f} s old"
 
 
 def cut(text: str, width: int) -> str:
@@ -135,11 +145,11 @@ class CaptureSession:
             self.out.flush()
 
     def toolbar_lines(self, width: int) -> list[str]:
-        arm, board = live_lines(self.latest)
+        arm, board = live_lines(self.latest, fresh_s=self.settings.reading_fresh_s)
         if self.board_note and board.startswith("board: no reading"):
             board += f"; {self.board_note}"
-        counts = f"{self.session_poses} in session, {self.total_poses} stored"
-        second = f"{board} | {counts}" + (f" | {self.doing}" if self.doing else "")
+        # while a capture runs the counts cannot change: what it is doing takes their place
+        second = f"{board} | " + (self.doing or f"{self.session_poses} in session, {self.total_poses} stored")
         return [cut(shown(arm, 400), width), cut(shown(second, 400), width)]
 
     def _toolbar(self) -> str:
@@ -368,7 +378,7 @@ class CaptureSession:
 
     def _loop_lines(self) -> int:
         while True:
-            arm, board = live_lines(self.latest)
+            arm, board = live_lines(self.latest, fresh_s=self.settings.reading_fresh_s)
             self.say(f"[{arm} | {board}] {self.prompt()}")
             line = self.stdin.readline()
             if not line or not self.handle(line.strip()):

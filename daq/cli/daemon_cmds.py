@@ -17,6 +17,7 @@ from calibrate.readiness import calibration_readiness
 from daq.cli.pose_text import describe_pose
 from daq.display import shown
 from daq.numbers import float_arg, int_arg
+from daq.service.capture import stale_words
 from daq.service.ipc import DaemonClient
 from daq.settings import DB_HELP, load_settings
 
@@ -133,6 +134,16 @@ def cmd_capture(args: argparse.Namespace) -> int:
     return 0
 
 
+def _reading_age_text(board: dict[str, Any]) -> str:
+    """The last reading's age, and STALE when it is older than the station's freshness limit."""
+    age = board.get("last_reading_age_s")
+    if age is None:
+        return ", no reading yet"
+    if board.get("last_reading_stale"):
+        return f", last reading {stale_words(float(age))}"
+    return f", last reading {float(age):.2f} s ago"
+
+
 def format_status(st: dict[str, Any]) -> str:
     """The status as a few human lines (every name and label shown with control characters escaped)."""
     d, b, p, c = st["daemon"], st["board"], st["poses"], st["calibration"]
@@ -146,7 +157,7 @@ def format_status(st: dict[str, Any]) -> str:
         f"{d['clients']} client(s), {d['dropped_events']} stream event(s) dropped",
         f"board: {'connected' if b['connected'] else 'NOT CONNECTED'} on {b['port']}, serial "
         f"{info.get('serial')}, firmware {info.get('firmware')}"
-        + (f", last reading {b['last_reading_age_s']:.2f} s ago" if b.get("last_reading_age_s") is not None else ""),
+        + _reading_age_text(b),
         f"link: {counters or 'no counters'}",
         f"poses: {p['stored']} stored ({p['session']} this session, operator {d['operator']}); "
         + calibration_readiness(p["stored"]).summary(),

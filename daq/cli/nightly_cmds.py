@@ -20,13 +20,14 @@ from typing import Any
 
 import numpy as np
 
-from calibrate.errors import CalibrationError, InputError
+from calibrate.errors import CalibrationError, InputError, TransportError
 from calibrate.params import PARAM_SETS
 from daq.cli.data_cmds import add_model_options
 from daq.nightly.compare import compare_methods
 from daq.nightly.measure import measurement
 from daq.nightly.publish import build_report
 from daq.numbers import id_arg, int_arg
+from daq.service.capture import is_stale, stale_words
 from daq.settings import DB_HELP, Settings, load_settings
 from daq.store.export import FORMATS, calibration_summary, export_calibration
 from daq.store.files import write_atomic
@@ -209,13 +210,49 @@ def _measure_model(args: argparse.Namespace, settings: Settings, client) -> tupl
     return np.array(cal.values, dtype=float), cal.covariance, f"calibration {cal.id}"
 
 
-def _reading_counts(reading: dict[str, Any]) -> list[int] | None:
-    data = reading.get("reading", reading)
-    counts = data.get("counts")
-    valid = data.get("valid")
+def _reading_counts(reading: dict[str, Any] | None) -> list[int] | None:
+    """The reading's counts, or None when there is none or an encoder reports a bad status."""
+    if reading is None:
+        return None
+    counts = reading.get("counts")
+    valid = reading.get("valid")
     if counts is None or (valid is not None and not all(valid)):
         return None
     return [int(c) for c in counts]
+
+
+def _latest_reading(client: Any) -> dict[str, Any] | None:
+    """The daemon's last reading (with its ``age_s`` and ``stale``), or None before the first."""
+    try:
+        reply = client.request("latest")
+    except InputError:  # no reading from the board yet
+        return None
+    return reply.get("reading", reply)
+
+
+def _age(reading: dict[str, Any]) -> float | None:
+    age = reading.get("age_s")
+    return None if age is None else float(age)
+
+
+def stale_measurement(reading: dict[str, Any], label: str) -> dict[str, Any]:
+    """What ``measure --json`` prints for a stale reading: its age and counts, no position (``tip_m`` null)."""
+    return {
+        "stale": True, "age_s": _age(reading), "fresh_limit_s": reading.get("fresh_limit_s"),
+        "counts": [int(c) for c in reading.get("counts") or ()], "tip_m": None, "sigma_m": None,
+        "ux_m": None, "uy_m": None, "uz_m": None, "calibration": label,
+    }
+
+
+def measure_text(m: dict[str, Any], label: str) -> str:
+    """One line of ``armcal measure``: the tip and its ±, or STALE and the reading's age instead."""
+    c = m["counts"]
+    if m.get("stale"):
+        return (f"{stale_words(m.get('age_s'))} no position (last counts {' '.join(str(v) for v in c)}; "
+                f"{label})")
+    t, s = np.array(m["tip_m"]) * 1e3, np.array(m["sigma_m"]) * 1e3
+    return (f"x {t[0]:9.3f} ± {s[0]:.3f}  y {t[1]:9.3f} ± {s[1]:.3f}  z {t[2]:9.3f} ± {s[2]:.3f} mm"
+            f"  (counts {c[0]} {c[1]} {c[2]}; {label}; reading {m['age_s']:.2f} s old)")
 
 
 def cmd_measure(args: argparse.Namespace) -> int:
@@ -241,11 +278,9 @@ def _measure(args: argparse.Namespace) -> int:
         live = sys.stdout.isatty() and not args.once and not args.json
         waiting_since = time.monotonic()
         while True:
-            try:
-                counts = _reading_counts(client.request("latest"))
-            except InputError:  # no reading from the board yet
-                counts = None
-            if counts is None:
+            reading = _latest_reading(client)
+            counts = _reading_counts(reading)
+            if counts is None or reading is None:
                 if args.once and time.monotonic() - waiting_since > MEASURE_WAIT_S:
                     raise InputError(
                         f"the daemon has had no valid reading for {MEASURE_WAIT_S:g} s "
@@ -253,16 +288,27 @@ def _measure(args: argparse.Namespace) -> int:
                     )
                 time.sleep(0.1)
                 continue
-            waiting_since = time.monotonic()
-            m = measurement(counts, params, cov, settings.station, label)
+            age_s = _age(reading)
+            if reading.get("stale", is_stale(age_s, settings.reading_fresh_s)):
+                if args.once and time.monotonic() - waiting_since <= MEASURE_WAIT_S:
+                    time.sleep(0.1)  # a fresh reading may follow (a board reset): wait for it a while
+                    continue
+                m = stale_measurement(reading, label)
+            else:
+                waiting_since = time.monotonic()
+                m = {**measurement(counts, params, cov, settings.station, label), "age_s": age_s, "stale": False,
+                     "fresh_limit_s": reading.get("fresh_limit_s", settings.reading_fresh_s)}
             if args.json:
                 print(json.dumps(m, allow_nan=False), flush=True)
             else:
-                t, s = np.array(m["tip_m"]) * 1e3, np.array(m["sigma_m"]) * 1e3
-                text = (f"x {t[0]:9.3f} ± {s[0]:.3f}  y {t[1]:9.3f} ± {s[1]:.3f}  z {t[2]:9.3f} ± {s[2]:.3f} mm"
-                        f"  (counts {m['counts'][0]} {m['counts'][1]} {m['counts'][2]}; {label})")
+                text = measure_text(m, label)
                 print(("\r" + text + "\x1b[K") if live else text, end="" if live else "\n", flush=True)
             if args.once:
+                if m["stale"]:
+                    limit = m.get("fresh_limit_s") or settings.reading_fresh_s
+                    raise TransportError(
+                        f"no position measured: {stale_words(age_s)} (the daemon's last reading is older "
+                        f"than the freshness limit of {float(limit):g} s, reading_fresh_s; see armcal status)")
                 return 0
             time.sleep(0.2 if live else 1.0)
 

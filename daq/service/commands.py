@@ -300,18 +300,24 @@ class StationService:
         return ArmModel.of(params15, self.station).angles_deg(counts)
 
     def reading_dict(self, r: Reading) -> dict[str, Any]:
-        """A reading as the protocol sends it, with angles and tip from the current model."""
+        """A reading as the protocol sends it, with angles and tip from the current model.
+
+        ``age_s`` is how long ago it reached the host; one older than the station's
+        ``reading_fresh_s`` is ``stale`` and carries its counts but no angles, tip or elbow.
+        """
         params, model, _ = self.current_model()
+        age_s = round(time.monotonic() - float(r.host_monotonic_s), 3)
+        stale = capture.is_stale(age_s, self.settings.reading_fresh_s)
         out: dict[str, Any] = {
             "seq": int(r.seq), "t_us": int(r.t_us), "flags": int(r.flags),
             "words": [int(w) for w in r.words], "counts": [int(c) for c in r.counts],
             "valid": [bool(v) for v in r.valid], "reasons": list(r.reasons),
             "warnings": [bool(w) for w in r.warnings], "host_utc": r.host_utc,
             "host_monotonic_s": float(r.host_monotonic_s),
-            "age_s": round(time.monotonic() - float(r.host_monotonic_s), 3), "model": model,
+            "age_s": age_s, "stale": stale, "fresh_limit_s": self.settings.reading_fresh_s, "model": model,
             "angles_deg": None, "tip_m": None, "elbow": None, "tip_u_mm": None,
         }
-        if all(r.valid):
+        if all(r.valid) and not stale:  # a stale reading is not where the arm is: no angles, no tip
             ang = self._angles_deg(params, r.counts)
             out["angles_deg"] = [round(float(a), 4) for a in ang]
             out["tip_m"] = [round(float(v), 6) for v in ArmModel.of(params, self.station).tip_from_angles_m(ang)]
@@ -622,6 +628,7 @@ class StationService:
         store = self._db()
         drv = self.driver
         last = self.last_reading()
+        age_s = round(time.monotonic() - last.host_monotonic_s, 3) if last else None
         cal = store.active_calibration()
         total = store.pose_count()
         figures = self._client_figures()
@@ -637,7 +644,9 @@ class StationService:
                 "port": self.settings.port, "connected": bool(getattr(drv, "connected", False)),
                 "info": self.board_info(), "stats": json_safe(getattr(drv, "stats", None)) or {},
                 "events": dict(self.board_events),
-                "last_reading_age_s": round(time.monotonic() - last.host_monotonic_s, 3) if last else None,
+                "last_reading_age_s": age_s,
+                "last_reading_stale": capture.is_stale(age_s, self.settings.reading_fresh_s),
+                "reading_fresh_s": self.settings.reading_fresh_s,
             },
             "poses": {"stored": total, "session": len(self._taken()),
                       **readiness_fields(total)},

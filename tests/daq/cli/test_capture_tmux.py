@@ -77,11 +77,12 @@ def test_the_session_at_80_by_24_in_tmux(tmp_path):
                 screen = term.wait(live)
                 assert "capture session" in screen and "(operator pat)" in screen
                 assert all(len(line) <= 80 for line in screen.splitlines())
-                assert toolbar(screen)[1].strip() == "board ok | 0 in session, 0 stored"
+                assert re.fullmatch(r"board ok, reading \d\.\d\d s old \| 0 in session, 0 stored",
+                                    toolbar(screen)[1].strip())
 
                 term.type("C7 40")
                 screen = term.wait(r"stored pose 1: C7 at 40 mm, elbow up")
-                term.wait(r"board ok \| 1 in session, 1 stored")
+                term.wait(r"board ok, reading \d\.\d\d s old \| 1 in session, 1 stored")
                 term.type("F12 0")  # a refusal: the tip is not there
                 term.wait(r"REFUSED: the tip is [\d.]+ mm from F12 at 0 mm")
 
@@ -94,7 +95,7 @@ def test_the_session_at_80_by_24_in_tmux(tmp_path):
                 # Ctrl-C while the arm does not settle: cancelled, nothing stored
                 board.inject(Fault.JITTER, counts=3)
                 term.type("H3 0")
-                term.wait(r"board ok \| 1 in session, 1 stored \| capturing H3 0: hold still \(\^C cancels\)")
+                term.wait(r"board ok, reading \d\.\d\d s old \| capturing H3 0: hold still \(\^C cancels\)")
                 term.keys("C-c")
                 term.wait(r"cancelled H3 0: nothing stored")
                 board.inject(Fault.JITTER, counts=0)
@@ -104,6 +105,8 @@ def test_the_session_at_80_by_24_in_tmux(tmp_path):
                 # unplug for a few seconds: the toolbar says so, then is live again
                 board.inject(Fault.UNPLUG, seconds=5)
                 screen = term.wait(r"board: no reading for \d+ s", timeout_s=15)
+                assert re.search(r"angles -- STALE \(\d+\.\d s old\): board gone\?", screen)
+                assert not re.search(r"tip +[-+]\d", toolbar(screen)[0])  # never the last position as the arm's
                 seen_unplugged = toolbar(screen)
                 move_to(board, client, "B2", 80, "up")  # waits for the board to be back
                 screen = term.wait(r"board ok", timeout_s=20)

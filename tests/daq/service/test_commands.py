@@ -12,6 +12,7 @@ from __future__ import annotations
 import ast
 import json
 import socket
+import time
 import typing
 from pathlib import Path
 
@@ -49,7 +50,7 @@ def test_every_request_model_has_exactly_one_handler_and_every_handler_a_model()
 def service(tmp_path):
     figures = ClientFigures(clients=3, subscribers=1, dropped_events=7)
     svc = StationService(Settings(db=tmp_path / "armcal.sqlite", socket=tmp_path / "run" / "armcal.sock",
-                                  port="/dev/null"), client_figures=lambda: figures)
+                                  port="/dev/null", reading_fresh_s=60.0), client_figures=lambda: figures)
     svc.open_database()
     svc.new_session("ana")
     yield svc
@@ -79,13 +80,22 @@ def test_the_other_handlers_answer_through_one_lookup(service):
     assert ask(service, cmd="list")["session_id"] == sid and ask(service, cmd="list")["poses"] == []
     with pytest.raises(InputError, match="no reading from the board yet"):
         ask(service, cmd="latest")
-    service.on_reading(Reading(seq=9, t_us=90, flags=0, words=(0, 0, 0), counts=(512, 256, 700),
-                               valid=(True, True, True), reasons=(None, None, None),
-                               warnings=(False, False, False),
-                               host_monotonic_s=0.0, host_utc="2026-01-01T00:00:00Z"))
+    def received(seq: int, age_s: float) -> None:
+        service.on_reading(Reading(seq=seq, t_us=90, flags=0, words=(0, 0, 0), counts=(512, 256, 700),
+                                   valid=(True, True, True), reasons=(None, None, None),
+                                   warnings=(False, False, False),
+                                   host_monotonic_s=time.monotonic() - age_s, host_utc="2026-01-01T00:00:00Z"))
+
+    received(8, 120.0)  # two minutes old: past any freshness limit (at most 60 s)
     reading = ask(service, cmd="latest")["reading"]
+    assert reading["stale"] is True and reading["age_s"] >= 120.0 and reading["counts"] == [512, 256, 700]
+    assert reading["tip_m"] is None and reading["angles_deg"] is None and reading["elbow"] is None
+    assert ask(service, cmd="status")["board"]["last_reading_stale"] is True
+    received(9, 0.0)
+    reading = ask(service, cmd="latest")["reading"]  # fresh: this service's limit is 60 s
     assert reading["seq"] == 9 and reading["counts"] == [512, 256, 700] and reading["model"] == "nominal"
-    assert len(reading["tip_m"]) == 3
+    assert reading["stale"] is False and len(reading["tip_m"]) == 3
+    assert ask(service, cmd="status")["board"]["last_reading_stale"] is False
     assert ask(service, cmd="plan")["remaining"] == ask(service, cmd="plan")["plan"]
     assert len(ask(service, cmd="next", n=2)["plan"]) == 2
     new = ask(service, cmd="session", operator="bo")
