@@ -9,13 +9,15 @@ import sys
 from contextlib import contextmanager
 from pathlib import Path
 
-from support import wait_for
+from support import armcal_here, wait_for
 
 from calibrate.errors import ArmcalError
 from daq.service.daemon import Daemon
 from daq.service.ipc import DaemonClient
 from daq.settings import Settings
 from firmware_sim.board import SimulatedBoard
+
+__all__ = ["ARMCAL", "armcal_here"]
 
 ARMCAL = [sys.executable, "-c", "import sys; from daq.cli import main; sys.exit(main())"]
 
