@@ -70,6 +70,8 @@ log = logging.getLogger("armcal.daemon")
 
 WINDOW_S = 10.0  # seconds of readings kept
 MODEL_REFRESH_S = 2.0
+STATUS_DB_S = 1.0
+"""How long ``status`` reuses the figures it reads from the database (this daemon's own changes show at once)."""
 FRESH_AFTER_S = 0.05
 MIN_WINDOW_FRACTION = 0.5
 LINK_BREAKS = frozenset({"disconnected", "stall", "reconnected", "boot"})
@@ -183,6 +185,9 @@ class StationService:
         # host monotonic time of the last break in the stream: readings up to it never settle a capture
         self._link_break_s: float | None = None
         self._model_cache: tuple[float, tuple[np.ndarray, str, float]] | None = None
+        # status's database part: (monotonic time, changes counted when read, the part)
+        self._status_db: tuple[float, int, dict[str, Any]] | None = None
+        self._db_changes = 0  # this service's writes (captures, undos, sessions): each makes that part old
         self._model_covariance: np.ndarray | None = None  # the active calibration's (None: the prior)
 
     # ------------------------------------------------------------ lifecycle
@@ -348,6 +353,7 @@ class StationService:
             probe_length_m=self.station.probe.nominal_length_m(self.station.arm),
         )
         old_id, self.session_id, self.session_operator = self.session_id, new_id, operator
+        self._db_changes += 1
         log.info("session %s started operator=%s", new_id, operator)
         if old_id is not None:
             store.end_session(old_id)
@@ -542,6 +548,7 @@ class StationService:
                 forced=bool(forced), note=req.note, purpose=req.purpose,
             )
             pid = store.add_pose(rec)  # committed before the reply says stored
+            self._db_changes += 1
             pose = store.pose(pid)
         _log_capture(pose, check)
         n_session = len(self._taken(purpose=None))
@@ -573,6 +580,7 @@ class StationService:
                                      {"reason": "nothing_to_undo"})
             last = poses[-1]
             store.exclude_pose(last.id, req.reason or "undone by the operator")
+            self._db_changes += 1
             pose = store.pose(last.id)
         return {"pose": pose.model_dump(), "session_poses": len(poses) - 1, "pose_count": store.pose_count()}
 
@@ -625,6 +633,7 @@ class StationService:
         with self.capture_lock:
             sid = self._session_of(req)
             self._db().end_session(sid)
+            self._db_changes += 1
             log.info("session %s ended by its client", sid)
             if sid == self.session_id:
                 self.session_id = None
@@ -638,14 +647,40 @@ class StationService:
             raise InputError("no reading from the board yet")
         return {"reading": self.reading_dict(last)}
 
+    def _status_database(self) -> dict[str, Any]:
+        """What ``status`` reads from the database: at most :data:`STATUS_DB_S` old.
+
+        Many viewers poll ``status``; reading the poses and the calibration for
+        each of them made every answer wait on the database and on the capture's
+        commit.  A capture, undo or session change through this service drops
+        the copy, so its own changes show at once; another process's (an
+        import, the nightly job) within :data:`STATUS_DB_S`.
+        """
+        now, changes = time.monotonic(), self._db_changes
+        cached = self._status_db
+        if cached is not None and cached[1] == changes and now - cached[0] < STATUS_DB_S:
+            return cached[2]
+        store = self._db()
+        cal = store.active_calibration()
+        total = store.pose_count()
+        part = {
+            "poses": {"stored": total, "session": len(self._taken()),
+                      **readiness_fields(total, store.location_count())},
+            "calibration": None if cal is None else {
+                "id": cal.id, "created_utc": cal.created_utc, "method": cal.method, "param_set": cal.param_set,
+                "n_poses": cal.n_poses, "holdout_sum_rms_m": cal.holdout_sum_rms_m,
+                "activated_utc": cal.activated_utc,
+            },
+        }
+        self._status_db = (now, changes, part)  # a write meanwhile has counted on: never reused
+        return part
+
     def status(self, req: StatusRequest) -> dict[str, Any]:
         """Daemon, board and database health."""
-        store = self._db()
         drv = self.driver
         last = self.last_reading()
         age_s = round(time.monotonic() - last.host_monotonic_s, 3) if last else None
-        cal = store.active_calibration()
-        total = store.pose_count()
+        stored = self._status_database()
         figures = self._client_figures()
         return json_safe({
             "daemon": {
@@ -663,13 +698,7 @@ class StationService:
                 "last_reading_stale": capture.is_stale(age_s, self.settings.reading_fresh_s),
                 "reading_fresh_s": self.settings.reading_fresh_s,
             },
-            "poses": {"stored": total, "session": len(self._taken()),
-                      **readiness_fields(total, store.location_count())},
-            "calibration": None if cal is None else {
-                "id": cal.id, "created_utc": cal.created_utc, "method": cal.method, "param_set": cal.param_set,
-                "n_poses": cal.n_poses, "holdout_sum_rms_m": cal.holdout_sum_rms_m,
-                "activated_utc": cal.activated_utc,
-            },
+            **stored,
         })
 
 
