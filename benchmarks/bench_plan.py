@@ -36,7 +36,14 @@ from calibrate.arm import ArmModel
 from calibrate.fit import run_calibration
 from calibrate.metrics import rms_per_axis_m, sum_rms_m
 from calibrate.params import ZERO, nominal_vector
-from calibrate.plan import EXCHANGE_PASSES, candidate_poses, plan_poses
+from calibrate.plan import (
+    EXCHANGE_PASSES,
+    candidate_poses,
+    design_bound_mm,
+    design_terms,
+    plan_poses,
+    volume_rms_mm,
+)
 from calibrate.simulate import perturbed_arm, simulate_poses
 from calibrate.station import StationConfig
 from daq.service.capture import suggest_next
@@ -65,9 +72,15 @@ def fit_errors_mm(true_p, station, tags, rng, volume):
     return e_model, e_read
 
 
+def predicted(terms, idx_sets):
+    """Median predicted RMS tip uncertainty over the volume (mm) of designs (lists of candidate indices)."""
+    return float(np.median([volume_rms_mm(terms.prior + terms.pose_info[list(i)].sum(axis=0), terms.volume_q)
+                            for i in idx_sets]))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--arms", type=int, default=10)
+    ap.add_argument("--arms", type=int, default=20)
     ap.add_argument("--n", type=int, default=12)
     ap.add_argument("--draws", type=int, default=11)
     ap.add_argument("--seed", type=int, default=2026)
@@ -77,50 +90,90 @@ def main() -> int:
     args = ap.parse_args()
     station = StationConfig()
     nominal = nominal_vector(station)
-    print(f"load average {os.getloadavg()[0]:.2f}; {args.arms} arms, N = {args.n}, {args.draws} random draws of 2N")
+    n, half = args.n, args.n // 2
+    print(f"load average {os.getloadavg()[0]:.2f}; {args.arms} arms, N = {n}, {args.draws} random draws of 2N")
     t = time.perf_counter()
     cand_nominal = candidate_poses(station, nominal)
-    plan = plan_poses(station, nominal, np.zeros((0, 3)), (), n=args.n, candidates=cand_nominal,
+    plan = plan_poses(station, nominal, np.zeros((0, 3)), (), n=n, candidates=cand_nominal,
                       criterion=args.criterion, prior=args.prior, exchange_passes=args.passes)
     t_plan = time.perf_counter() - t
     planned = [(p.hole, p.height_mm, p.elbow) for p in plan.poses]
-    spaced = [(s.hole, s.height_mm, s.elbow) for s in suggest_next(station, [], n=args.n)]
-    print(f"plan of {args.n} from an empty station: {t_plan * 1e3:.0f} ms (900 candidates); "
+    spaced = [(s.hole, s.height_mm, s.elbow) for s in suggest_next(station, [], n=n)]
+    print(f"plan of {n} from an empty station: {t_plan * 1e3:.0f} ms ({len(cand_nominal.tags)} candidates); "
           f"predicted worst tip uncertainty {plan.current_max_u_mm:.2f} -> {plan.poses[-1].predicted_max_u_mm:.3f} mm")
     print(f"  {' '.join(p.tag().replace(' ', '/') for p in plan.poses)}")
+    # what the plan's own linear model predicts, at the nominal arm: the RMS tip
+    # uncertainty over the volume of the plan, of random sets, and the least any N poses can give
+    terms = design_terms(station, nominal, cand_nominal, args.prior)
+    index = {tag: i for i, tag in enumerate(cand_nominal.tags)}
+    pick_rng = np.random.default_rng([args.seed, 999])
+    k = len(cand_nominal.tags)
+    pred = {"planned N": predicted(terms, [[index[t] for t in planned]]),
+            "any N poses (bound)": design_bound_mm(terms.pose_info, terms.volume_q, terms.prior, n),
+            "random N": predicted(terms, [pick_rng.choice(k, n, replace=False) for _ in range(200)]),
+            "random 2N": predicted(terms, [pick_rng.choice(k, 2 * n, replace=False) for _ in range(200)])}
+    print("predicted RMS tip uncertainty over the volume (the plan's noise model, nominal arm, mm): "
+          + ", ".join(f"{name} {v:.3f}" for name, v in pred.items()))
     print()
-    print("| arm | planned N | random 2N median (min..max) | random N median | space-filling N | planned <= median 2N |")
-    print("|---|---|---|---|---|---|")
+    print("| arm | floor | planned N | random 2N median [min..max] | planned / random 2N | random N median "
+          f"| space-filling N | {half} random + {n - half} planned | + {n - half} random | + {2 * n - half} random |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     rows = []
     for a in range(args.arms):
         rng = np.random.default_rng([args.seed, a])
         true_p = perturbed_arm(station, rng)
         cand = candidate_poses(station, true_p)  # the volume the true arm reaches
         read_c, targets_v = simulate_poses(true_p, station, list(cand.tags), rng)
+        floor = sum_rms_m(rms_per_axis_m(targets_v - ArmModel.of(true_p, station).tip_m(read_c))) * 1e3
         volume = (cand.angles_deg, read_c, targets_v)
         reachable = set(cand.tags)
         e_plan = fit_errors_mm(true_p, station, [t for t in planned if t in reachable], rng, volume)
         e_space = fit_errors_mm(true_p, station, [t for t in spaced if t in reachable], rng, volume)
         e_rand2, e_rand1 = [], []
         for _ in range(args.draws):
-            pick = rng.choice(len(cand.tags), 2 * args.n, replace=False)
+            pick = rng.choice(len(cand.tags), 2 * n, replace=False)
             e_rand2.append(fit_errors_mm(true_p, station, [cand.tags[i] for i in pick], rng, volume))
-            e_rand1.append(fit_errors_mm(true_p, station, [cand.tags[i] for i in pick[:args.n]], rng, volume))
+            e_rand1.append(fit_errors_mm(true_p, station, [cand.tags[i] for i in pick[:n]], rng, volume))
+        # a session already under way: half the poses taken at random, the rest planned
+        # from them (the nominal model, as on a station with no active calibration)
+        first = [cand.tags[i] for i in rng.choice(len(cand.tags), half, replace=False)]
+        first_counts, _ = simulate_poses(true_p, station, first, rng)
+        rest = plan_poses(station, nominal, first_counts, first, n=n - half, candidates=cand_nominal,
+                          criterion=args.criterion, prior=args.prior, exchange_passes=args.passes)
+        e_part = fit_errors_mm(true_p, station, first + [t for t in
+                               ((p.hole, p.height_mm, p.elbow) for p in rest.poses) if t in reachable], rng, volume)
+        others = [i for i, t in enumerate(cand.tags) if t not in set(first)]
+        e_part1, e_part2 = [], []
+        for _ in range(args.draws):
+            pick = rng.choice(others, 2 * n - half, replace=False)
+            e_part2.append(fit_errors_mm(true_p, station, first + [cand.tags[i] for i in pick], rng, volume))
+            e_part1.append(fit_errors_mm(true_p, station, first + [cand.tags[i] for i in pick[:n - half]],
+                                         rng, volume))
         r2, r1 = np.array(e_rand2), np.array(e_rand1)
         med2, med1 = np.median(r2, axis=0), np.median(r1, axis=0)
-        rows.append((*e_plan, *med2, *med1, *e_space))
-        print(f"| {a} | {e_plan[0]:.3f} ({e_plan[1]:.3f}) | {med2[0]:.3f} ({med2[1]:.3f}) "
-              f"[{r2[:, 0].min():.3f}..{r2[:, 0].max():.3f}] | {med1[0]:.3f} ({med1[1]:.3f}) | "
-              f"{e_space[0]:.3f} ({e_space[1]:.3f}) | {'yes' if e_plan[0] <= med2[0] else 'no'} |")
+        p1, p2 = np.median(np.array(e_part1), axis=0), np.median(np.array(e_part2), axis=0)
+        rows.append((floor, *e_plan, *med2, *med1, *e_space, *e_part, *p1, *p2))
+        print(f"| {a} | {floor:.3f} | {e_plan[0]:.3f} ({e_plan[1]:.3f}) | {med2[0]:.3f} ({med2[1]:.3f}) "
+              f"[{r2[:, 0].min():.3f}..{r2[:, 0].max():.3f}] | {e_plan[0] / med2[0]:.2f} ({e_plan[1] / med2[1]:.3f}) "
+              f"| {med1[0]:.3f} ({med1[1]:.3f}) | {e_space[0]:.3f} ({e_space[1]:.3f}) "
+              f"| {e_part[0]:.3f} ({e_part[1]:.3f}) | {p1[0]:.3f} ({p1[1]:.3f}) | {p2[0]:.3f} ({p2[1]:.3f}) |",
+              flush=True)
     r = np.array(rows)
-    wins = int(np.sum(r[:, 0] <= r[:, 2]))
     med = np.median(r, axis=0)
     print()
-    print("model error over the working volume, ΣRMS mm (with the reading's own quantisation in brackets)")
-    print(f"median over arms: planned N {med[0]:.3f} ({med[1]:.3f}), random 2N {med[2]:.3f} ({med[3]:.3f}), "
-          f"ratio {med[0] / med[2]:.2f}; random N {med[4]:.3f} ({med[5]:.3f}); "
-          f"space-filling N {med[6]:.3f} ({med[7]:.3f})")
-    print(f"planned N <= median of random 2N on {wins} of {len(r)} arms")
+    print("model error over the working volume, ΣRMS mm (in brackets the held-out error with the reading's "
+          "own quantisation, whose floor is the true arm's)")
+    print(f"median over arms: floor {med[0]:.3f}; planned N {med[1]:.3f} ({med[2]:.3f}), random 2N {med[3]:.3f} "
+          f"({med[4]:.3f}); random N {med[5]:.3f} ({med[6]:.3f}); space-filling N {med[7]:.3f} ({med[8]:.3f})")
+    for label, j in (("model error", 0), ("held-out error", 1)):
+        ratio = r[:, 1 + j] / r[:, 3 + j]
+        part1 = r[:, 9 + j] / r[:, 11 + j]
+        part2 = r[:, 9 + j] / r[:, 13 + j]
+        print(f"{label}: planned N <= median of random 2N on {int(np.sum(ratio <= 1))} of {len(r)} arms, "
+              f"median ratio {np.median(ratio):.3f}, worst {ratio.max():.2f}; "
+              f"after {half} random poses, {n - half} planned <= {n - half} random on {int(np.sum(part1 <= 1))} "
+              f"(median ratio {np.median(part1):.3f}), <= {2 * n - half} random on {int(np.sum(part2 <= 1))} "
+              f"(median ratio {np.median(part2):.3f})")
     return 0
 
 

@@ -1,11 +1,16 @@
-"""Which poses to capture next: a greedy D-optimal plan on the scaled Jacobian.
+"""Which poses to capture next: an I-optimal plan over the working volume.
 
 Given the poses a station already holds and the model it would calibrate
 from (the active calibration, or the nominal arm), :func:`plan_poses`
-chooses, one at a time, the plate hole, height and elbow whose tip
-Jacobian adds the most information about the 15 parameters (the largest
-increase of ``log det`` of the information matrix), and predicts the worst
-1-sigma tip uncertainty over the working volume once it is taken.
+chooses the plate holes, heights and elbows that most lower the predicted
+tip variance summed over the whole working volume (every reachable hole,
+height and elbow: I-optimal; ``criterion="worst"`` lowers its largest,
+G-optimal, and ``"d"`` raises ``log det`` of the information matrix,
+D-optimal): greedily one at a time, then by exchange passes; and it
+predicts the worst 1-sigma tip uncertainty over the volume once each is
+taken.  :func:`design_bound_mm` is the least RMS uncertainty over the
+volume that any N poses can give (the approximate design), the yardstick
+of a plan.
 
 The information matrix is the generalised least-squares one,
 ``M = P0 + sum_k J_k^T W_k J_k``, in the fit's scaled units (deg and mm):
@@ -205,6 +210,60 @@ def information(params15: np.ndarray, angles_deg: np.ndarray, counts_per_turn: i
     return m
 
 
+@dataclass(frozen=True)
+class DesignTerms:
+    """What a design's predicted uncertainty over the volume is made of (scaled units)."""
+
+    pose_info: np.ndarray  # (K, 15, 15) J_k^T W_k J_k of each candidate
+    volume_q: np.ndarray  # (15, 15) mean J_e^T J_e over the volume (the candidates)
+    prior: np.ndarray  # (15, 15) the plan's prior information
+
+
+def design_terms(station: StationConfig, params15: np.ndarray, candidates: Candidates,
+                 prior: str = "weak") -> DesignTerms:
+    """:class:`DesignTerms` of the candidates at the arm ``params15``."""
+    jac, w = _pose_terms(np.asarray(params15, float), candidates.angles_deg, station.encoders.counts_per_turn)
+    info = np.einsum("kip,kij,kjq->kpq", jac, w, jac)
+    return DesignTerms(info, np.einsum("eip,eiq->pq", jac, jac) / len(jac), _prior(station, prior))
+
+
+def volume_rms_mm(info: np.ndarray, volume_q: np.ndarray) -> float:
+    """Predicted RMS tip uncertainty over the volume (mm) of information ``info``:
+    ``sqrt(tr(Q M^-1))`` with ``Q`` the volume's mean ``J_e^T J_e``."""
+    return float(np.sqrt(max(np.trace(volume_q @ np.linalg.inv(info)), 0.0)))
+
+
+def design_bound_mm(pose_info: np.ndarray, volume_q: np.ndarray, prior: np.ndarray, n: int,
+                    iterations: int = 2000) -> float:
+    """The least predicted RMS tip uncertainty over the volume that any ``n``
+    of the candidate poses can give: the approximate I-optimal design.
+
+    Each candidate ``k`` adds the information ``pose_info[k]`` (p x p); a
+    design of ``n`` poses has ``M = prior + n sum_k w_k pose_info[k]`` with
+    weights ``w`` on the simplex, and the bound minimises ``tr(Q M^-1)``
+    over them (the multiplicative algorithm with the square root that makes
+    it monotonic for this criterion, ``w_k <- w_k sqrt(tr(I_k M^-1 Q M^-1))
+    / sum``; without it the weights oscillate), allowing what no real plan
+    can do, splitting a pose
+    between candidates: a lower bound of every plan of ``n`` distinct
+    poses, reached within a few percent by a good one.
+
+    Returns
+    -------
+    float
+        ``sqrt(min tr(Q M^-1))``, mm.
+    """
+    if n < 1:
+        raise InputError(f"the bound needs at least 1 pose, not {n}")
+    k = len(pose_info)
+    w = np.full(k, 1.0 / k)
+    for _ in range(iterations):
+        mi = np.linalg.inv(prior + n * np.einsum("k,kpq->pq", w, pose_info))
+        d = np.sqrt(np.maximum(np.einsum("kpq,qp->k", pose_info, mi @ volume_q @ mi), 0.0))
+        w = w * d / (w @ d)
+    return volume_rms_mm(prior + n * np.einsum("k,kpq->pq", w, pose_info), volume_q)
+
+
 def plan_poses(
     station: StationConfig,
     params15: np.ndarray,
@@ -216,7 +275,7 @@ def plan_poses(
     exchange_passes: int = EXCHANGE_PASSES,
     prior: str = "weak",
 ) -> Plan:
-    """The next ``n`` poses, greedy D-optimal, and their predicted worst uncertainty.
+    """The next ``n`` poses (I-optimal by default) and their predicted worst uncertainty.
 
     Parameters
     ----------

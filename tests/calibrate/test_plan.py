@@ -10,7 +10,14 @@ import pytest
 
 from calibrate.errors import InputError
 from calibrate.params import nominal_vector
-from calibrate.plan import STOP_GAIN_PCT, candidate_poses, plan_poses
+from calibrate.plan import (
+    STOP_GAIN_PCT,
+    candidate_poses,
+    design_bound_mm,
+    design_terms,
+    plan_poses,
+    volume_rms_mm,
+)
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig
 from daq.cli import main
@@ -47,6 +54,43 @@ def test_the_plan_never_repeats_a_pose_of_the_station_and_says_when_poses_stop_p
     # few poses: promotion needs more, whatever the gain
     few = plan_poses(STATION, NOMINAL, counts[:3], taken[:3], n=4, candidates=CAND, exchange_passes=0)
     assert not few.good_enough_now and few.current_max_u_mm > plan.current_max_u_mm
+
+
+def test_the_design_bound_is_the_analytic_optimum_of_a_hand_made_problem():
+    """Two parameters, each seen by one candidate (unit information), weighed
+    4 : 1 over the volume: the best split of n poses puts w_i in proportion to
+    sqrt(q_i), and tr(Q M^-1) = (sum sqrt(q_i))^2 / n; a third candidate that
+    sees both at once is worth less and gets nothing."""
+    info = np.array([[[1.0, 0.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 1.0]], [[0.25, 0.25], [0.25, 0.25]]])
+    q = np.diag([4.0, 1.0])
+    for n in (3, 12):
+        bound = design_bound_mm(info, q, 1e-9 * np.eye(2), n)
+        assert bound == pytest.approx(3.0 / np.sqrt(n), rel=1e-6)
+    # no design of whole poses does better; 2 + 1 reaches it when n = 3
+    assert volume_rms_mm(1e-9 * np.eye(2) + 2 * info[0] + info[1], q) == pytest.approx(3.0 / np.sqrt(3), rel=1e-6)
+    with pytest.raises(InputError, match="at least 1 pose"):
+        design_bound_mm(info, q, np.eye(2), 0)
+
+
+def test_the_plan_of_an_empty_station_is_near_the_least_any_n_poses_can_give():
+    terms = design_terms(STATION, NOMINAL, CAND)
+    plan = plan_poses(STATION, NOMINAL, np.zeros((0, 3)), (), n=12, candidates=CAND)
+    index = {t: i for i, t in enumerate(CAND.tags)}
+    picked = [index[(p.hole, p.height_mm, p.elbow)] for p in plan.poses]
+    planned = volume_rms_mm(terms.prior + terms.pose_info[picked].sum(axis=0), terms.volume_q)
+    bound = design_bound_mm(terms.pose_info, terms.volume_q, terms.prior, 12)
+    assert bound <= planned <= 1.05 * bound
+
+
+def test_a_station_with_one_height_and_elbow_is_planned_at_the_others():
+    """Eight poses at 0 mm with the elbow up: the plan's first poses go where
+    those cannot see (other heights, the elbow down), not to more of the same."""
+    taken = [(f"{c}{r}", 0.0, "up") for c, r in zip("ABCDEFGH", (1, 3, 5, 7, 9, 11, 13, 15))]
+    counts, _ = simulate_poses(NOMINAL, STATION, taken, np.random.default_rng(0))
+    plan = plan_poses(STATION, NOMINAL, counts, taken, n=4, candidates=CAND)
+    tags = [(p.hole, p.height_mm, p.elbow) for p in plan.poses]
+    assert all(h != 0.0 or e != "up" for _, h, e in tags)
+    assert {e for _, _, e in tags} >= {"down"} and any(h != 0.0 for _, h, _ in tags)
 
 
 def test_a_plan_needs_a_pose_and_a_known_criterion():
