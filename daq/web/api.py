@@ -256,10 +256,10 @@ class Console:
             if cached is not None:
                 return cached
             plan = self.ask_daemon("next", n=n)
-            total = store.pose_count()
-            r = calibration_readiness(total)
-            plan["readiness"] = {"n_poses": total, "needed": MIN_POSES_TO_CALIBRATE, "ok": r.ok,
-                                 "reason": r.reason}
+            total, locations = store.pose_count(), store.location_count()
+            r = calibration_readiness(total, locations)  # copies of a pose at one location count once
+            plan["readiness"] = {"n_poses": total, "n_locations": locations, "needed": MIN_POSES_TO_CALIBRATE,
+                                 "ok": r.ok, "reason": r.reason}
             with self._plan_lock:
                 self._plans = {key: plan}
             return plan

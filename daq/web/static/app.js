@@ -384,8 +384,9 @@ async function refreshPlan() {
   const list = $("plan");
   list.replaceChildren(...p.plan.map((q) => el("li", { "data-hole": q.hole },
     `${q.hole} ${q.height_mm} ${q.elbow} → ${fmt(q.predicted_max_u_mm, 3)} mm`)));
-  $("poses-text").textContent = `${rd.n_poses} / ${rd.needed}`;
-  const pf = Math.min(1, rd.n_poses / rd.needed);
+  const counted = Math.min(rd.n_poses, rd.n_locations ?? rd.n_poses);
+  $("poses-text").textContent = `${counted} / ${rd.needed}` + (counted < rd.n_poses ? ` (${rd.n_poses} poses)` : "");
+  const pf = Math.min(1, counted / rd.needed);
   $("poses-bar").firstElementChild.style.width = `${(pf * 100).toFixed(0)}%`;
   $("poses-bar").classList.toggle("full", rd.ok);
   $("readiness-text").textContent = rd.reason;

@@ -10,6 +10,7 @@ from http.client import HTTPResponse
 import pytest
 from web_support import first_line, start_web, stop
 
+from calibrate.readiness import MIN_POSES_TO_CALIBRATE, calibration_readiness
 from daq.store.storage import open_store
 
 
@@ -122,7 +123,10 @@ def test_the_plan_and_the_readiness_rule(station):
     status, _, raw = call(station.base + "/api/plan?n=3", headers=cookie(station))
     plan = json.loads(raw)
     assert status == 200 and len(plan["plan"]) == 3 and plan["current_max_u_mm"] > 0
-    assert plan["readiness"]["needed"] >= 1 and "poses" in plan["readiness"]["reason"]
+    with open_store(station.settings.db) as store:
+        rule = calibration_readiness(store.pose_count(), store.location_count())  # the one rule
+    assert plan["readiness"]["reason"] == rule.reason and plan["readiness"]["ok"] == rule.ok
+    assert plan["readiness"]["needed"] == MIN_POSES_TO_CALIBRATE
     for bad in ("0", "31", "%D9%A3", "x", "1_0"):
         status, _, _ = call(station.base + f"/api/plan?n={bad}", headers=cookie(station))
         assert status == 400
