@@ -123,13 +123,17 @@ def test_cancel_during_settling_stores_nothing(station, page):
     station.board.set_motion(lambda t: (base[0], base[1], base[2] + 2 * step * ((t * 10) % 2 < 1)))
     before = len(poses(station))
     try:
-        page.click('[data-testid="capture"]')
-        page.wait_for_selector('[data-testid="message"][data-kind="busy"]', timeout=WAIT_MS)
-        assert page.locator('[data-testid="cancel"]').is_enabled()
-        page.refusals += 1  # a cancelled capture is answered as a refusal
-        page.click('[data-testid="cancel"]')
-        page.wait_for_selector('[data-testid="message"][data-kind="cancelled"]', timeout=WAIT_MS)
-        assert page.locator('[data-testid="message"]').text_content() == "cancelled: nothing stored"
+        for how in ("the button", "Esc"):
+            page.click('[data-testid="capture"]')
+            page.wait_for_selector('[data-testid="message"][data-kind="busy"]', timeout=WAIT_MS)
+            assert page.locator('[data-testid="cancel"]').is_enabled()
+            page.refusals += 1  # a cancelled capture is answered as a refusal
+            if how == "Esc":
+                page.keyboard.press("Escape")
+            else:
+                page.click('[data-testid="cancel"]')
+            page.wait_for_selector('[data-testid="message"][data-kind="cancelled"]', timeout=WAIT_MS)
+            assert page.locator('[data-testid="message"]').text_content() == "cancelled: nothing stored", how
     finally:
         station.board.set_motion(None)
     assert len(poses(station)) == before
