@@ -72,3 +72,27 @@ def test_weak_locations_are_where_an_uncertain_twist_moves_lengths_most():
     # a shoulder twist tilts the arm: the rising space diagonals between opposite corners change most
     weak = weak_locations(NOMINAL, one_parameter("alpha1", 0.5), STATION, n=4)
     assert set(weak) == {("A1", 0.0), ("J15", 80.0), ("A15", 0.0), ("J1", 80.0)}
+
+
+def test_the_decision_rule_fails_what_the_points_cannot_see():
+    """A calibration error the four points are blind to (the null space of their Jacobian) that
+    moves lengths elsewhere by millimetres: the measured test passes, the volume rule fails it."""
+    from calibrate.simulate import simulate_poses
+    from calibrate.verification import measured_tips_jacobian, verify_model
+    from calibrate.worst_case import _point_jacobians, volume_points
+
+    plan = [("E8", 40.0, "up"), ("E8", 40.0, "down"), ("F8", 40.0, "up"), ("F8", 40.0, "down")]
+    counts, nominal = simulate_poses(NOMINAL, STATION, plan, np.random.default_rng(0))
+    jac = measured_tips_jacobian(NOMINAL, counts, STATION).reshape(-1, N_PARAMS)
+    _, _, vt = np.linalg.svd(jac)
+    blind = vt[jac.shape[0]:]  # directions the points do not see
+    vol = _point_jacobians(NOMINAL, STATION, volume_points(STATION)).reshape(-1, N_PARAMS)
+    v = blind[np.argmax(np.linalg.norm(vol @ blind.T, axis=0))]
+    v = v * 3e-3 / np.max(np.abs(vol @ v))  # up to 3 mm at the tip somewhere in the volume
+    tags = {"holes": [p[0] for p in plan], "heights_mm": [p[1] for p in plan], "elbows": [p[2] for p in plan]}
+    seen = verify_model(NOMINAL, counts, nominal, STATION, MPE, covariance=np.zeros((N_PARAMS, N_PARAMS)), **tags)
+    assert seen.passed and seen.volume["worst_ratio_k2"] < 1.0
+    blind_cal = verify_model(NOMINAL, counts, nominal, STATION, MPE, covariance=np.outer(v, v), **tags)
+    assert not any("lengths exceed" in f for f in blind_cal.failures)  # every measured length is fine
+    assert not blind_cal.passed and blind_cal.volume["worst_ratio_k2"] > 1.0
+    assert any("the volume the test did not measure" in f for f in blind_cal.failures)

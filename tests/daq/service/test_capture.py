@@ -327,3 +327,11 @@ def test_a_tag_takes_ascii_digits_only(text):
     with pytest.raises(InputError, match=r"not a plate label|not a number of millimetres"):
         hole, height, elbow = capture.parse_tag(text)
         capture.check_tag(STATION.plate, hole, height, elbow, [])
+
+
+def test_the_verification_plan_adds_where_the_calibration_is_weak():
+    base = capture.verification_plan(STATION)
+    plan = capture.verification_plan(STATION, [("C3", 0.0), ("A1", 0.0)])  # A1 @ 0 is already a corner
+    added = [s for s in plan if (s.hole, s.height_mm) == ("C3", 0.0)]
+    assert len(plan) == len(base) + 2 and [s.elbow for s in added] == ["up", "down"]
+    assert all("predicts its lengths worst" in s.why for s in added)
