@@ -250,6 +250,35 @@ def run_one(arm_seed, name, flow, base_station, mpe, tmp):
     return out
 
 
+# ------------------------------------------------------- repeated poses, held out
+
+
+def repeated_cv(arms: int, station: StationConfig) -> None:
+    """Held-out ΣRMS of 8 poses taken 3 times: folds by location against the ungrouped folds
+    (every copy its own location), beside the truth (the fit's error on 90 fresh poses)."""
+    from calibrate import fit
+    from calibrate.gof import PoseTags
+
+    grouped, ungrouped, truth = [], [], []
+    for arm in range(arms):
+        true = perturbed_arm(station, np.random.default_rng(1000 + arm))
+        rng = np.random.default_rng([arm, 83])
+        plan = capture_plan(station, 8, rng) * 3
+        counts, targets = simulate_poses(true, station, plan, rng)
+        tags = PoseTags(elbows=[e for *_, e in plan])
+        rep = fit.run_calibration(counts, targets, station, tags=tags)
+        ec, et = simulate_poses(true, station, capture_plan(station, 90, rng), rng)
+        truth.append(fresh_error(rep.estimated, true, station, ec, et))
+        grouped.append(rep.holdout_sum_rms_m * 1e3)
+        setup = fit._setup(counts, targets, station, rep.free, "joint", "tolerances")
+        x = setup.problem.x_of(rep.estimated)
+        hold, _ = fit._holdout(counts, targets, station, setup, "lm", 0, False, "linear", x, None)
+        ungrouped.append(hold * 1e3)
+    t, g, u = np.median(truth), np.median(grouped), np.median(ungrouped)
+    print(f"repeated 8 x 3 over {arms} arms: held-out ΣRMS median {g:.3f} mm with folds by location, "
+          f"{u:.3f} mm with every copy its own fold (the old folds), true error on fresh poses {t:.3f} mm")
+
+
 # ------------------------------------------------------------------ report
 
 
@@ -313,7 +342,11 @@ def main(argv=None) -> int:
     ap.add_argument("--save", type=Path, help="also write the runs to this JSON file")
     ap.add_argument("--load", type=Path, nargs="+", help="summarise saved runs instead of running")
     ap.add_argument("--verbose", action="store_true", help="one line a run")
+    ap.add_argument("--repeated-cv", action="store_true", help="only the held-out error of repeated poses")
     args = ap.parse_args(argv)
+    if args.repeated_cv:
+        repeated_cv(args.arms, StationConfig())
+        return 0
     if args.load:
         summarise([r for f in args.load for r in json.loads(f.read_text())])
         return 0
@@ -335,6 +368,7 @@ def main(argv=None) -> int:
             if args.save:
                 args.save.write_text(json.dumps(rows))
     summarise(rows)
+    repeated_cv(args.arms, StationConfig())
     return 0
 
 
