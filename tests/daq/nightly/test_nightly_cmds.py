@@ -449,6 +449,9 @@ def test_install_script_into_a_destdir(tmp_path, mode, monkeypatch):
         got = load_settings()
         assert str(got.socket) == "/run/armcal/armcal.sock" and str(got.db) == "/var/lib/armcal/armcal.sqlite"
         assert got.port == "/dev/serial/by-id/usb-ENC3_1-if00"
+        # the nightly job leaves its certificates beside the database, where its unit may write
+        assert got.nightly.promote == "auto" and str(got.nightly.certificates_dir) == "/var/lib/armcal/certificates"
+        assert "ReadWritePaths=-/var/lib/armcal" in units["armcal-nightly.service"]
         assert "RuntimeDirectory=armcal" in units["armcal.service"]  # /run/armcal/, as the config says
         assert "operators: sudo usermod -aG armcal NAME" in run.stdout
         # Documentation= names files the install put there
