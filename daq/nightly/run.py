@@ -36,7 +36,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, TextIO
+from typing import Any, Literal, TextIO
 
 import numpy as np
 
@@ -60,6 +60,10 @@ from daq.nightly.promotion import (
 from daq.store.storage import PoseColumns, Store, StoredPose
 
 MIN_POSES = MIN_POSES_TO_FIT  # a fit at all; promotion follows calibration_readiness
+NightlyPromote = Literal["auto", "never", "always", "release"]
+"""The promotion modes of a nightly run: the rules' (:data:`PromoteMode`) and ``release``."""
+NIGHTLY_ACTOR = "nightly"
+"""Who the audit trail names for an activation by the promotion rules."""
 MAX_EXCLUSION_ROUNDS = 3
 
 
@@ -178,7 +182,7 @@ def calibrate_and_promote(
     param_set: str = "full",
     seed: int = 0,
     polish: bool = False,
-    promote: PromoteMode = "auto",
+    promote: NightlyPromote = "auto",
     robust: bool = False,
     exclude_outliers: bool = False,
     callback: Callable[[int, float], object] | None = None,
@@ -199,8 +203,11 @@ def calibrate_and_promote(
         Nominal arm and encoder mounting.
     method, param_set, seed, polish, weighting, prior
         As for :func:`calibrate.fit.run_calibration`.
-    promote : {"auto", "never", "always"}
-        The promotion mode (see :mod:`daq.nightly.promotion`).
+    promote : {"auto", "never", "always", "release"}
+        The promotion mode (see :mod:`daq.nightly.promotion`).  ``release``
+        judges the candidate as ``auto`` does but never makes it active: it is
+        stored, verified and left for a person to release; the reason says
+        whether the rules recommend it.
     robust : bool
         Fit with a robust loss (``soft_l1``): outlier poses are flagged but
         weigh little, so they do not block promotion.
@@ -239,7 +246,12 @@ def calibrate_and_promote(
     from calibrate.gof import PoseTags
     from daq.nightly.verify import takes_probe
 
-    policy = PromotionPolicy(mode=promote) if policy is None else dataclasses.replace(policy, mode=promote)
+    mode: PromoteMode
+    if promote == "release":  # judged as auto, put in service only by a person
+        release, mode = True, "auto"
+    else:
+        release, mode = False, promote
+    policy = PromotionPolicy(mode=mode) if policy is None else dataclasses.replace(policy, mode=mode)
     store.check_integrity()  # never fit from a damaged file
     poses = store.pose_columns()  # columns, not 100,000 pose objects
     # a fit never mixes probes: the poses of the probe in use only
@@ -312,6 +324,12 @@ def calibrate_and_promote(
             }
         elif skipped:
             verification = {"skipped": skipped}
+        if release:
+            recommended = promoted and not failed
+            reason = (f"awaiting release by a person; the promotion rules "
+                      f"{'recommend it' if recommended else 'do not recommend it'}: {reason}")
+            promoted = False
+            result["awaiting_release"], result["recommended"] = True, recommended
         for o in excluded:
             if o.pose_id is None:  # every stored pose has an id: find_outliers was given them
                 continue
@@ -320,7 +338,7 @@ def calibrate_and_promote(
         cid = store.add_calibration(
             result, np.asarray(report.estimated, dtype=float), poses.ids.tolist(),
             method=method, param_set=param_set, seed=seed, station_json=station.model_dump_json(),
-            activate=promoted and not failed, reason=reason,
+            activate=promoted and not failed, reason=reason, actor=NIGHTLY_ACTOR,
         )
         if verification is not None and "candidate" in verification:
             verification["candidate"]["calibration_id"] = cid

@@ -429,7 +429,9 @@ def test_install_script_into_a_destdir(tmp_path, mode, monkeypatch):
     for text in units.values():
         assert "@" not in text.replace("@ARMCAL", "")  # every placeholder filled in
     assert "Persistent=true" in units["armcal-nightly.timer"]
-    assert "calibrate --promote auto" in units["armcal-nightly.service"]
+    # the promotion mode (auto or release) and the certificates folder come from the [nightly] table
+    (start,) = [ln for ln in units["armcal-nightly.service"].splitlines() if ln.startswith("ExecStart=")]
+    assert start.endswith(" calibrate --json") and "--promote" not in start
     # started through the interpreter armcal is installed in, not a PATH lookup a service lacks
     assert f"ExecStart={sys.executable} -m daq serve" in units["armcal.service"]
     assert f"ExecStart={sys.executable} -m daq calibrate" in units["armcal-nightly.service"]
@@ -447,6 +449,9 @@ def test_install_script_into_a_destdir(tmp_path, mode, monkeypatch):
         got = load_settings()
         assert str(got.socket) == "/run/armcal/armcal.sock" and str(got.db) == "/var/lib/armcal/armcal.sqlite"
         assert got.port == "/dev/serial/by-id/usb-ENC3_1-if00"
+        # the nightly job leaves its certificates beside the database, where its unit may write
+        assert got.nightly.promote == "auto" and str(got.nightly.certificates_dir) == "/var/lib/armcal/certificates"
+        assert "ReadWritePaths=-/var/lib/armcal" in units["armcal-nightly.service"]
         assert "RuntimeDirectory=armcal" in units["armcal.service"]  # /run/armcal/, as the config says
         assert "operators: sudo usermod -aG armcal NAME" in run.stdout
         # Documentation= names files the install put there
