@@ -191,7 +191,8 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
         sessions.append({"id": s.id, "source": s.source, "operator": s.operator, "started_utc": s.started_utc,
                          "ended_utc": s.ended_utc, "board_serial": s.board_serial, "firmware": s.firmware,
                          "source_file": s.source_file, "n_poses": n_cal, "n_verification": n_ver,
-                         "temperature_c": s.temperature_c,
+                         "temperature_c": s.temperature_c, "duration_s": s.duration_s,
+                         "wall_clock_stepped_back": s.wall_clock_stepped_back,
                          "purposes": tuple(k for k, n in (("calibration", n_cal), ("verification", n_ver)) if n)})
     simulated = simulated or any((s["board_serial"] or "").startswith(SIMULATED_SERIAL_PREFIX) for s in sessions)
     temperatures, env_warnings = _temperatures(sessions, fitted)
@@ -387,6 +388,14 @@ def certificate_images(cert: Certificate, station: StationConfig, png) -> dict[s
 
 def _esc(v: Any) -> str:
     return html.escape("" if v is None else str(v))
+
+
+def _session_span(s: dict[str, Any]) -> str:
+    """A session's duration by the monotonic clock, and a note when its wall-clock end reads before its start."""
+    text = "—" if s.get("duration_s") is None else f"{s['duration_s']:.0f} s"
+    if s.get("wall_clock_stepped_back"):
+        text += " (wall clock stepped back during the session: its end reads before its start)"
+    return text
 
 
 def _mm3(v: float | None) -> str:
@@ -640,7 +649,7 @@ def render_certificate(cert: Certificate, images: dict[str, bytes], uri) -> dict
     # --- traceability
     srows = "".join(
         f"<tr><td>{s['id']}</td><td>{_esc(s['source'])}</td><td>{_esc(s['operator'] or '—')}</td>"
-        f"<td>{_esc(s['started_utc'])}</td><td>{_esc(s['ended_utc'] or '—')}</td>"
+        f"<td>{_esc(s['started_utc'])}</td><td>{_esc(s['ended_utc'] or '—')}</td><td>{_session_span(s)}</td>"
         f"<td>{_esc(s['board_serial'] or '—')}</td><td>{_esc(s['firmware'] or '—')}</td>"
         f"<td>{_esc(s['source_file'] or '')}</td><td>{s['n_poses']}</td><td>{s['n_verification']}</td></tr>"
         for s in cert.sessions
@@ -671,7 +680,7 @@ def render_certificate(cert: Certificate, images: dict[str, bytes], uri) -> dict
 </table>
 <h3>Sessions</h3>
 <table class=sessions><tr><th>session</th><th>source</th><th>operator</th><th>started (UTC)</th><th>ended (UTC)</th>
-<th>board serial</th><th>firmware</th><th>file</th><th>poses used</th><th>verification poses</th></tr>{srows}</table>
+<th>duration</th><th>board serial</th><th>firmware</th><th>file</th><th>poses used</th><th>verification poses</th></tr>{srows}</table>
 {"<h3>Excluded poses</h3><table><tr><th>pose</th><th>hole</th><th>height (mm)</th><th>elbow</th><th>reason</th></tr>"
  + exrows + "</table>" if exrows else "<p>No pose was excluded.</p>"}
 <h3>Station configuration (JSON, SHA-256 {cert.station_sha256[:16]}…)</h3>
