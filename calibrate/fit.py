@@ -45,6 +45,7 @@ from calibrate.params import (
     tolerance_vector,
 )
 from calibrate.problem import SCALE, Problem
+from calibrate.progress import ProgressCallback, report_step
 from calibrate.report import CalibrationReport, cost_unit
 from calibrate.solvers import CONVERGENCE_TOL, SEARCH_SIGMAS, solve, solve_gauss_newton
 from calibrate.station import StationConfig
@@ -253,10 +254,12 @@ def _covariance(problem: Problem, x: np.ndarray, multiplicity: np.ndarray | None
     return cov15, cond, cov_x
 
 
-def _holdout(counts, targets, station, setup: _Setup, method, seed, polish, loss, x_full, groups=None):
+def _holdout(counts, targets, station, setup: _Setup, method, seed, polish, loss, x_full, groups=None,
+             progress=None):
     """Cross-validated ΣRMS: each fold refitted with the same method, parameter
     subset, weights and prior, warm-started from the full fit.  Folds hold
-    whole locations (``groups``): no copy of a test pose is trained on."""
+    whole locations (``groups``): no copy of a test pose is trained on.
+    ``progress`` is told each fold done."""
     folds = cv_folds(len(counts), np.random.default_rng([seed, 1]), groups=groups)
     if folds is None:
         n_loc = len(counts) if groups is None else len(np.unique(groups))
@@ -273,6 +276,7 @@ def _holdout(counts, targets, station, setup: _Setup, method, seed, polish, loss
             res = _solve(setup, sub, method, np.random.default_rng([seed, 2, i]), polish, loss, None, x0=x_full)
         est = sub.params_of(res.x)
         held[test] = targets[test] - predict_tip_m(est, counts[test], station)
+        report_step(progress, "cross-validation", i + 1, len(folds), "folds")
     n_loc = len(counts) if groups is None else len(np.unique(groups))
     kind = f"{len(folds)}-fold"
     if len(folds) == n_loc:
@@ -395,7 +399,8 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
                     param_set: str | tuple[str, ...] = "full", seed: int = 0, polish: bool = False,
                     loss: str = "linear", callback=None, holdout: bool = True,
                     weighting: str = "joint", prior: str = "tolerances", tags: PoseTags | None = None,
-                    joint_noise_counts: np.ndarray | None = None) -> CalibrationReport:
+                    joint_noise_counts: np.ndarray | None = None,
+                    progress: ProgressCallback | None = None) -> CalibrationReport:
     """Fit the arm's parameters to measured poses.
 
     Parameters
@@ -438,6 +443,9 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
         their quantisation, e.g. from each pose's count spread while the arm
         settled (:func:`joint_noise_from_spreads`); without it the noise is
         estimated from χ² when the residuals show more than quantisation.
+    progress : callable(Step), optional
+        Told each cross-validation fold done (stage ``cross-validation``,
+        fold k of K).
 
     Returns
     -------
@@ -561,7 +569,7 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
     est = evaluate_params(estimated, counts, targets, station)
     if holdout:
         hold, hold_note = _holdout(counts, targets, station, setup, method, seed, polish, loss, result.x,
-                                   groups if n_loc < len(counts) else None)
+                                   groups if n_loc < len(counts) else None, progress)
     else:
         hold, hold_note = None, "held-out error not requested"
     return CalibrationReport(

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from calibrate.json_safe import json_safe
+from calibrate.progress import ProgressCallback, report_step
 from daq.nightly.compare import report_histories
 from daq.settings import Settings
 from daq.store.files import write_atomic
@@ -31,16 +32,21 @@ class PublishedReport(NamedTuple):
 
 def build_report(store: Store, cal: StoredCalibration, settings: Settings, out_dir: Path,
                  fitted: dict[str, list[float]] | None = None, fit_missing: bool = True,
-                 simulated: bool = False) -> PublishedReport:
+                 simulated: bool = False, limits: Any = None,
+                 progress: ProgressCallback | None = None) -> PublishedReport:
     """Write the report of ``cal`` (poses from the store) into ``out_dir``.
 
     ``fitted`` and ``fit_missing`` are those of :func:`report_histories`;
-    ``simulated`` marks the certificate SIMULATED whatever the boards (the demo).
+    ``simulated`` marks the certificate SIMULATED whatever the boards (the demo);
+    ``limits`` (:class:`daq.nightly.report.ReportLimits`) says where the page
+    stops showing every pose; ``progress`` is told each step (reading the
+    poses, the other methods' fits, the certificate, each plot, each file).
     """
-    from daq.nightly.report import write_report  # matplotlib: only here
+    from daq.nightly.report import DEFAULT_LIMITS, write_report  # matplotlib: only here
 
-    data = _report_data(store, cal, settings, fitted, fit_missing, simulated)
-    return PublishedReport(write_report(data, settings.station, out_dir, protect=[settings.db]),
+    data = _report_data(store, cal, settings, fitted, fit_missing, simulated, progress)
+    return PublishedReport(write_report(data, settings.station, out_dir, protect=[settings.db],
+                                        limits=limits or DEFAULT_LIMITS, progress=progress),
                            data.certificate.number)
 
 
@@ -56,13 +62,17 @@ def report_page(store: Store, cal: StoredCalibration, settings: Settings) -> str
 
 
 def _report_data(store: Store, cal: StoredCalibration, settings: Settings,
-                 fitted: dict[str, list[float]] | None, fit_missing: bool, simulated: bool = False):
+                 fitted: dict[str, list[float]] | None, fit_missing: bool, simulated: bool = False,
+                 progress: ProgressCallback | None = None):
     from daq.nightly.certificate import gather_certificate, used_poses  # matplotlib: only here
     from daq.nightly.report import report_data
 
+    report_step(progress, "reading poses", 0)
     poses = used_poses(store, cal)
-    histories = report_histories(store, cal, poses, settings.station, fitted, fit_missing)
+    histories = report_histories(store, cal, poses, settings.station, fitted, fit_missing, progress=progress)
+    report_step(progress, "certificate", 0)
     cert = gather_certificate(store, cal, settings.station, settings.verification, simulated=simulated)
+    report_step(progress, "errors per pose", 0)
     return report_data(cal, poses, settings.station, histories, certificate=cert)
 
 

@@ -28,14 +28,18 @@ API (rows are frozen pydantic models)::
     pid = store.add_pose(PoseRecord(...))          # committed before it returns
     pids = store.add_poses([PoseRecord(...), ...]) # all or none, one transaction
     sid, pids = store.import_poses(records, operator=None, station_json=None,
-                                   source_file=None, source_sha256=None)
+                                   source_file=None, source_sha256=None, progress=None)
                                                    # session + poses, all or none
     store.imports_of(sha256) -> list[StoredSession]  # earlier imports of a file
-    store.exclude_pose(pid, "wrong hole")          # soft delete, row kept
-    store.include_pose(pid)                        # undo the exclusion
+    store.exclude_pose(pid, "wrong hole", actor="ana")  # soft delete, row kept; an audit row
+    store.include_pose(pid, actor="ana")           # undo the exclusion; an audit row
     store.pose(pid) -> StoredPose
-    store.poses(include_excluded=False, session_id=None, purpose="calibration")
+    store.poses(include_excluded=False, session_id=None, purpose="calibration", only_excluded=False)
                                                    # -> list[StoredPose]; purpose None: all
+    store.iter_poses(...)                          # the same, read a page at a time
+    store.pose_columns(include_excluded=False, purpose="calibration", ids=None)
+                                                   # -> PoseColumns (arrays, for fits and reports)
+    store.pose_sessions(ids) -> list[dict]         # the sessions of these poses, with counts
     store.pose_count(include_excluded=False, purpose="calibration") -> int
 
     cid = store.add_calibration(report_dict, values15, pose_ids, method="lm",
@@ -92,6 +96,7 @@ from sqlite_utils import Database
 from calibrate.errors import DatabaseGone, InputError, StorageError
 from calibrate.json_safe import json_safe
 from calibrate.params import PARAM_NAMES
+from calibrate.progress import ProgressCallback, report_step
 from daq.store import identity
 from daq.store.schema import (
     POSE_COLUMNS,
@@ -112,6 +117,8 @@ __all__ = [
 ]
 
 BUSY_TIMEOUT_S = 10.0
+PROGRESS_ROWS = 5_000
+"""Rows between two progress steps of an import."""
 PURPOSES = ("calibration", "verification")
 
 _POSE_INSERT_COLUMNS = (*POSE_COLUMNS, "created_utc")
@@ -299,6 +306,8 @@ class Store:
         self.gone: str | None = None  # why the file is no longer the database this store writes
         self._wal_released = False
         self._overwritten = False  # the path's bytes are another database's now: never write them back
+        self._session_clock: dict[int, float] = {}  # monotonic start of each session this store started
+        self.monotonic: Callable[[], float] = time.monotonic  # the clock of session durations (tests: a fake)
 
     def check_file(self) -> None:
         """Refuse to write when the database file was deleted, moved away or replaced.
@@ -493,7 +502,9 @@ class Store:
                 (operator, started_utc or utc_now(), board_serial, firmware, station_json, source, temperature_c,
                  probe_id, probe_length_m, login),
             )
-            return _rowid(cur)
+            sid = _rowid(cur)
+        self._session_clock[sid] = self.monotonic()
+        return sid
 
     def station_board(self) -> tuple[str, str] | None:
         """``(board serial, first seen UTC)`` of the board this station's poses come from, or None yet."""
@@ -509,26 +520,36 @@ class Store:
         assert found is not None
         return found
 
-    def tags_at(self, hole: str, height_mm: float, purpose: str = "calibration") -> list[tuple[str, float, str]]:
-        """``(hole, height_mm, elbow)`` for each elbow with a non-excluded pose at one hole and height.
+    def tags_at(self, hole: str, height_mm: float,
+                purpose: str = "calibration") -> list[tuple[str, float, str, int]]:
+        """``(hole, height_mm, elbow, pose id)`` for each elbow with a non-excluded pose at one hole and height.
 
-        What a capture's duplicate check needs, in two indexed look-ups: the
-        cost does not grow with the number of poses the station holds.
+        What a capture's duplicate check needs (the id names the earlier pose), in
+        two indexed look-ups: the cost does not grow with the number of poses the
+        station holds.
         """
         found = []
         for elbow in ("up", "down"):
             rows = self._query(
-                "SELECT 1 AS taken FROM poses WHERE hole = ? AND height_mm = ? AND elbow = ? AND excluded = 0"
-                " AND purpose = ? LIMIT 1", (hole, float(height_mm), elbow, purpose))
+                "SELECT id FROM poses WHERE hole = ? AND height_mm = ? AND elbow = ? AND excluded = 0"
+                " AND purpose = ? ORDER BY id LIMIT 1", (hole, float(height_mm), elbow, purpose))
             if rows:
-                found.append((hole, float(height_mm), elbow))
+                found.append((hole, float(height_mm), elbow, int(rows[0]["id"])))
         return found
 
     def end_session(self, session_id: int, ended_utc: str | None = None) -> None:
-        """Record the end of a session."""
+        """Record the end of a session, and its duration by the monotonic clock when this store started it.
+
+        The duration does not follow steps of the wall clock, which the UTC start and end do: a clock
+        set back during the session makes the end read before the start (see
+        :attr:`StoredSession.wall_clock_stepped_back`).
+        """
+        started = self._session_clock.pop(session_id, None)
+        duration_s = None if started is None else round(self.monotonic() - started, 3)
         with self._write() as conn:
             cur = conn.execute(
-                "UPDATE sessions SET ended_utc = ? WHERE id = ?", (ended_utc or utc_now(), session_id)
+                "UPDATE sessions SET ended_utc = ?, duration_s = ? WHERE id = ?",
+                (ended_utc or utc_now(), duration_s, session_id),
             )
             if cur.rowcount == 0:
                 raise InputError(f"no session with id {session_id}")
@@ -585,6 +606,7 @@ class Store:
         temperature_c: float | None = None,
         probe_id: str | None = None,
         probe_length_m: float | None = None,
+        progress: ProgressCallback | None = None,
     ) -> tuple[int, list[int]]:
         """Create an ``import`` session holding ``recs``, all in one transaction.
 
@@ -604,6 +626,9 @@ class Store:
             The SHA-256 of the file's bytes (see :meth:`imports_of`), or a
             function giving it, called once every pose is stored (the hash of
             a stream is known only once it is read).
+        progress : callable(Step), optional
+            Told the rows stored so far (stage ``import``, unit ``rows``)
+            every :data:`PROGRESS_ROWS` rows and at the end.
 
         Returns
         -------
@@ -614,7 +639,12 @@ class Store:
                                      temperature_c=temperature_c, probe_id=probe_id,
                                      probe_length_m=probe_length_m)
             now = utc_now()
-            ids = [self._insert_pose(conn, r, now, session_id=sid) for r in recs]
+            ids = []
+            for r in recs:
+                ids.append(self._insert_pose(conn, r, now, session_id=sid))
+                if progress is not None and len(ids) % PROGRESS_ROWS == 0:
+                    report_step(progress, "import", len(ids), unit="rows")
+            report_step(progress, "import", len(ids), unit="rows")
             digest = source_sha256() if callable(source_sha256) else source_sha256
             conn.execute(
                 "UPDATE sessions SET source_file = ?, source_sha256 = ? WHERE id = ?",
@@ -628,25 +658,38 @@ class Store:
         rows = self._query("SELECT * FROM sessions WHERE source_sha256 = ? ORDER BY id", (source_sha256,))
         return [StoredSession(**r) for r in rows]
 
-    def exclude_pose(self, pose_id: int, reason: str) -> None:
-        """Exclude a pose from calibration (soft delete: the row stays)."""
+    def exclude_pose(self, pose_id: int, reason: str, actor: str | None = None) -> None:
+        """Exclude a pose from calibration (soft delete: the row stays), with its audit row.
+
+        ``actor`` is who excluded it (a person, or the job that did).  A pose
+        already excluded keeps its first reason and gets no second audit row.
+        """
         with self._write() as conn:
-            cur = conn.execute(
+            row = conn.execute("SELECT excluded FROM poses WHERE id = ?", (pose_id,)).fetchone()
+            if row is None:
+                raise InputError(f"no pose with id {pose_id}")
+            if row[0]:
+                return
+            conn.execute(
                 "UPDATE poses SET excluded = 1, excluded_reason = ?, excluded_utc = ? WHERE id = ?",
                 (reason, utc_now(), pose_id),
             )
-            if cur.rowcount == 0:
-                raise InputError(f"no pose with id {pose_id}")
+            self.add_audit("exclude", actor=actor, pose_id=pose_id, reason=reason)
 
-    def include_pose(self, pose_id: int) -> None:
-        """Undo :meth:`exclude_pose`."""
+    def include_pose(self, pose_id: int, actor: str | None = None, reason: str | None = None) -> None:
+        """Undo :meth:`exclude_pose` (with its audit row; a pose not excluded is left as it is)."""
         with self._write() as conn:
-            cur = conn.execute(
+            row = conn.execute("SELECT excluded, excluded_reason FROM poses WHERE id = ?", (pose_id,)).fetchone()
+            if row is None:
+                raise InputError(f"no pose with id {pose_id}")
+            if not row[0]:
+                return
+            conn.execute(
                 "UPDATE poses SET excluded = 0, excluded_reason = NULL, excluded_utc = NULL WHERE id = ?",
                 (pose_id,),
             )
-            if cur.rowcount == 0:
-                raise InputError(f"no pose with id {pose_id}")
+            self.add_audit("include", actor=actor, pose_id=pose_id, reason=reason,
+                           detail={"excluded_reason": row[1]})
 
     def pose(self, pose_id: int) -> StoredPose:
         """The pose with this id, excluded or not (InputError if there is none)."""
@@ -661,35 +704,58 @@ class Store:
             return
         if purpose not in PURPOSES:
             raise ValueError(f"purpose must be one of {PURPOSES} or None, not {purpose!r}")
-        where.append("purpose = ?")
+        where.append("poses.purpose = ?")
         params.append(purpose)
 
     def poses(
-        self, include_excluded: bool = False, session_id: int | None = None, purpose: str | None = "calibration"
+        self, include_excluded: bool = False, session_id: int | None = None, purpose: str | None = "calibration",
+        only_excluded: bool = False,
     ) -> list[StoredPose]:
         """Stored poses in id order; by default only calibration poses that are not excluded.
 
         ``purpose`` is ``"calibration"`` (default: what a fit may use),
-        ``"verification"``, or None for every pose.
+        ``"verification"``, or None for every pose; ``only_excluded`` gives
+        the excluded poses alone.
         """
-        where: list[str] = []
-        params: list[Any] = []
-        if not include_excluded:
-            where.append("excluded = 0")
-        if session_id is not None:
-            where.append("session_id = ?")
-            params.append(session_id)
-        self._purpose_filter(purpose, where, params)
-        sql = "SELECT * FROM poses" + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY id"
-        return [StoredPose(**r) for r in self._query(sql, params)]
+        return list(self.iter_poses(include_excluded, session_id, purpose, only_excluded))
 
-    def pose_columns(self, include_excluded: bool = False, purpose: str | None = "calibration") -> PoseColumns:
-        """The poses a fit needs, as columns (id order; the same selection as
-        :meth:`poses`): far lighter than :meth:`poses` for a large database
-        (100,000 poses: tens of MB, not hundreds)."""
-        where: list[str] = [] if include_excluded else ["excluded = 0"]
+    def iter_poses(
+        self, include_excluded: bool = False, session_id: int | None = None, purpose: str | None = "calibration",
+        only_excluded: bool = False, page: int = 5_000,
+    ) -> Iterator[StoredPose]:
+        """The poses of :meth:`poses`, read ``page`` at a time (a million poses in bounded memory)."""
+        where, params = self._pose_filter(include_excluded or only_excluded, purpose, session_id=session_id)
+        if only_excluded:
+            where.append("poses.excluded = 1")
+        sql = "SELECT * FROM poses WHERE " + " AND ".join([*where, "poses.id > ?"]) + f" ORDER BY id LIMIT {int(page)}"
+        last = -1
+        while True:
+            rows = self._query(sql, [*params, last])
+            yield from (StoredPose(**r) for r in rows)
+            if len(rows) < page:
+                return
+            last = rows[-1]["id"]
+
+    def _pose_filter(self, include_excluded: bool, purpose: str | None, session_id: int | None = None,
+                     ids: Sequence[int] | None = None) -> tuple[list[str], list[Any]]:
+        """The WHERE terms and parameters of a selection of poses (``ids``: only these)."""
+        where: list[str] = [] if include_excluded else ["poses.excluded = 0"]
         params: list[Any] = []
+        if session_id is not None:
+            where.append("poses.session_id = ?")
+            params.append(session_id)
+        if ids is not None:  # one parameter however many ids (SQLite limits the number of parameters)
+            where.append("poses.id IN (SELECT value FROM json_each(?))")
+            params.append(json.dumps([int(i) for i in ids]))
         self._purpose_filter(purpose, where, params)
+        return where, params
+
+    def pose_columns(self, include_excluded: bool = False, purpose: str | None = "calibration",
+                     ids: Sequence[int] | None = None) -> PoseColumns:
+        """The poses a fit needs, as columns (id order; the same selection as
+        :meth:`poses`, or with ``ids`` only those of them): far lighter than
+        :meth:`poses` for a large database (100,000 poses: tens of MB, not hundreds)."""
+        where, params = self._pose_filter(include_excluded, purpose, ids=ids)
         sql = ("SELECT poses.id, count1, count2, count3, x_m, y_m, z_m, hole, height_mm, elbow, session_id,"
                " sd1_counts, sd2_counts, sd3_counts, sessions.probe_id"
                " FROM poses LEFT JOIN sessions ON sessions.id = poses.session_id"
@@ -703,13 +769,22 @@ class Store:
 
         if not rows:
             return PoseColumns(np.zeros(0, dtype=np.int64), np.zeros((0, 3), dtype=int), np.zeros((0, 3)), (), (), ())
-        ids, c1, c2, c3, x, y, z, holes, heights, elbows, sessions, s1, s2, s3, probes = zip(*rows)
+        ids_, c1, c2, c3, x, y, z, holes, heights, elbows, sessions, s1, s2, s3, probes = zip(*rows)
         del rows
         return PoseColumns(
-            np.array(ids, dtype=np.int64), np.array([c1, c2, c3], dtype=int).T.copy(),
+            np.array(ids_, dtype=np.int64), np.array([c1, c2, c3], dtype=int).T.copy(),
             np.array([x, y, z], dtype=float).T.copy(), holes, heights, elbows, sessions,
             np.array([s1, s2, s3], dtype=float).T.copy(), probes,
         )
+
+    def pose_sessions(self, ids: Sequence[int]) -> list[dict[str, Any]]:
+        """The sessions the poses ``ids`` belong to: ``session_id``, ``n_poses`` (of
+        ``ids``), ``first_utc`` and ``last_utc`` (when taken), in session order."""
+        where, params = self._pose_filter(True, None, ids=ids)
+        return self._query(
+            "SELECT session_id, count(*) AS n_poses, min(coalesce(host_utc, created_utc)) AS first_utc,"
+            " max(coalesce(host_utc, created_utc)) AS last_utc FROM poses WHERE " + " AND ".join(where)
+            + " GROUP BY session_id ORDER BY session_id", params)
 
     def pose_count(self, include_excluded: bool = False, purpose: str | None = "calibration") -> int:
         """How many poses are stored (by default calibration poses, not counting excluded ones).
@@ -1090,6 +1165,21 @@ class PoseColumns:
 
     def __len__(self) -> int:
         return len(self.ids)
+
+    @classmethod
+    def of(cls, poses: Sequence[Any]) -> PoseColumns:
+        """The columns of a list of :class:`StoredPose` (or records; a missing id is -1)."""
+        import numpy as np
+
+        return cls(
+            np.array([getattr(p, "id", -1) for p in poses], dtype=np.int64),
+            np.array([p.counts for p in poses], dtype=int).reshape(-1, 3),
+            np.array([p.position_m for p in poses], dtype=float).reshape(-1, 3),
+            tuple(p.hole for p in poses), tuple(p.height_mm for p in poses), tuple(p.elbow for p in poses),
+            tuple(getattr(p, "session_id", None) for p in poses),
+            np.array([[np.nan if v is None else v for v in (getattr(p, f"sd{j}_counts", None) for j in (1, 2, 3))]
+                      for p in poses], dtype=float).reshape(-1, 3),
+        )
 
     def without(self, pose_ids) -> PoseColumns:
         """The same columns less the poses ``pose_ids``."""

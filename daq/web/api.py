@@ -232,7 +232,9 @@ class Console:
         def get() -> dict[str, Any]:
             return {"sessions": [
                 {"id": s.id, "operator": s.operator, "source": s.source, "started_utc": s.started_utc,
-                 "ended_utc": s.ended_utc, "board_serial": s.board_serial, "source_file": s.source_file}
+                 "ended_utc": s.ended_utc, "duration_s": s.duration_s,
+                 "wall_clock_stepped_back": s.wall_clock_stepped_back,
+                 "board_serial": s.board_serial, "source_file": s.source_file}
                 for s in self.store().sessions()]}
         return await self._run(get)
 
@@ -256,10 +258,10 @@ class Console:
             if cached is not None:
                 return cached
             plan = self.ask_daemon("next", n=n)
-            total = store.pose_count()
-            r = calibration_readiness(total)
-            plan["readiness"] = {"n_poses": total, "needed": MIN_POSES_TO_CALIBRATE, "ok": r.ok,
-                                 "reason": r.reason}
+            total, locations = store.pose_count(), store.location_count()
+            r = calibration_readiness(total, locations)  # copies of a pose at one location count once
+            plan["readiness"] = {"n_poses": total, "n_locations": locations, "needed": MIN_POSES_TO_CALIBRATE,
+                                 "ok": r.ok, "reason": r.reason}
             with self._plan_lock:
                 self._plans = {key: plan}
             return plan
