@@ -791,9 +791,12 @@ class Store:
 
         Read from ``pose_counts``, which triggers keep: the same cost at any size.
         """
+        self._purpose_filter(purpose, [], [])  # a purpose armcal knows, or None
         where: list[str] = [] if include_excluded else ["excluded = 0"]
         params: list[Any] = []
-        self._purpose_filter(purpose, where, params)
+        if purpose is not None:
+            where.append("purpose = ?")
+            params.append(purpose)
         sql = "SELECT coalesce(sum(n), 0) AS n FROM pose_counts" + (" WHERE " + " AND ".join(where) if where else "")
         return int(self._query(sql, params)[0]["n"])
 

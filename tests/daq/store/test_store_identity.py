@@ -147,7 +147,7 @@ def test_pose_counts_kept_by_triggers_agree_with_the_rows(tmp_path):
         assert store.pose_count(include_excluded=True, purpose=None) == truth("1") == 10
         assert store.tags_at("C7", 40.0) == []  # no elbow known: not a location yet
         upped = store.add_pose(_pose(40).model_copy(update={"elbow": "up"}))
-        assert store.tags_at("C7", 40.0) == [("C7", 40.0, "up")]
+        assert store.tags_at("C7", 40.0) == [("C7", 40.0, "up", upped)]
         store.exclude_pose(upped, "undone")
         assert store.tags_at("C7", 40.0) == [] and store.tags_at("C7", 0.0) == []
 
