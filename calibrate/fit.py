@@ -45,6 +45,7 @@ from calibrate.params import (
     tolerance_vector,
 )
 from calibrate.problem import SCALE, Problem
+from calibrate.progress import ProgressCallback, report_step
 from calibrate.report import CalibrationReport
 from calibrate.solver_base import SolverResult
 from calibrate.solvers import CONVERGENCE_TOL, SEARCH_SIGMAS, solve, solve_gauss_newton
@@ -232,10 +233,11 @@ def _covariance(problem: Problem, x: np.ndarray, multiplicity: np.ndarray | None
     return cov15, cond, cov_x
 
 
-def _holdout(counts, targets, station, setup: _Setup, options: FitOptions, x_full, groups=None):
+def _holdout(counts, targets, station, setup: _Setup, options: FitOptions, x_full, groups=None, progress=None):
     """Cross-validated ΣRMS: each fold refitted with the same options (method,
     parameter subset, weights and prior), warm-started from the full fit.  Folds
-    hold whole locations (``groups``): no copy of a test pose is trained on."""
+    hold whole locations (``groups``): no copy of a test pose is trained on.
+    ``progress`` is told each fold done."""
     seed, method = options.seed, options.method
     folds = cv_folds(len(counts), np.random.default_rng([seed, 1]), groups=groups)
     if folds is None:
@@ -253,6 +255,7 @@ def _holdout(counts, targets, station, setup: _Setup, options: FitOptions, x_ful
             res = _solve(setup, sub, options, np.random.default_rng([seed, 2, i]), x0=x_full)
         est = sub.params_of(res.x)
         held[test] = targets[test] - predict_tip_m(est, counts[test], station)
+        report_step(progress, "cross-validation", i + 1, len(folds), "folds")
     n_loc = len(counts) if groups is None else len(np.unique(groups))
     kind = f"{len(folds)}-fold"
     if len(folds) == n_loc:
@@ -415,7 +418,8 @@ class _Assessment:
 
 def run_calibration(counts, targets_m, station: StationConfig, options: FitOptions | None = None,
                     callback=None, tags: PoseTags | None = None,
-                    joint_noise_counts: np.ndarray | None = None) -> CalibrationReport:
+                    joint_noise_counts: np.ndarray | None = None,
+                    progress: ProgressCallback | None = None) -> CalibrationReport:
     """Fit the arm's parameters to measured poses: check, fit, assess, report.
 
     Parameters
@@ -441,6 +445,9 @@ def run_calibration(counts, targets_m, station: StationConfig, options: FitOptio
         their quantisation, e.g. from each pose's count spread while the arm
         settled (:func:`joint_noise_from_spreads`); without it the noise is
         estimated from χ² when the residuals show more than quantisation.
+    progress : callable(Step), optional
+        Told each cross-validation fold done (stage ``cross-validation``,
+        fold k of K).
 
     Returns
     -------
@@ -460,7 +467,7 @@ def run_calibration(counts, targets_m, station: StationConfig, options: FitOptio
     assessment = _assess(fit, counts, targets, station, options, where)
     if options.holdout:
         holdout = _holdout(counts, targets, station, fit.setup, options, fit.result.x,
-                           where.groups if where.n < len(counts) else None)
+                           where.groups if where.n < len(counts) else None, progress)
     else:
         holdout = (None, "held-out error not requested")
     return _report(fit, assessment, holdout, counts, targets, station, options, where)

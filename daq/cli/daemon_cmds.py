@@ -13,12 +13,13 @@ import sys
 
 from calibrate.errors import CaptureRefused, InputError
 from calibrate.readiness import calibration_readiness
-from daq.cli.pose_text import describe_pose
+from daq.cli.pose_text import describe_pose, duplicate_refusal
 from daq.cli.remedies import worded
 from daq.display import shown
 from daq.numbers import float_arg, int_arg, temperature_arg
+from daq.service.capture import stale_words
 from daq.service.ipc import DaemonClient
-from daq.service.replies import StatusReply
+from daq.service.replies import BoardStatus, StatusReply
 from daq.service.requests import CaptureRequest, StatusRequest, checked
 from daq.settings import DB_HELP, load_settings
 
@@ -31,12 +32,12 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--socket", metavar="PATH", help="the daemon's Unix socket ($ARMCAL_SOCKET)")
     p.add_argument("--rate", type=int_arg, metavar="HZ", help="streaming rate ($ARMCAL_RATE_HZ, default 100)")
     p.add_argument("--operator", help="operator of the first capture session")
-    p.add_argument("--settle-window", type=float, metavar="S", dest="settle_s",
+    p.add_argument("--settle-window", type=float_arg, metavar="S", dest="settle_s",
                    help="seconds the arm must be still for a capture ('settle_s', default 0.3)")
-    p.add_argument("--settle-tolerance", type=int, metavar="COUNTS", dest="settle_tolerance_counts",
+    p.add_argument("--settle-tolerance", type=int_arg, metavar="COUNTS", dest="settle_tolerance_counts",
                    help="largest spread of a joint's counts inside the settle window "
                         "('settle_tolerance_counts', default 1)")
-    p.add_argument("--settle-timeout", type=float, metavar="S", dest="settle_timeout_s",
+    p.add_argument("--settle-timeout", type=float_arg, metavar="S", dest="settle_timeout_s",
                    help="how long a capture waits for the arm to settle ('settle_timeout_s', default 10)")
     p.add_argument("--verbose", action="store_true", help="log debug lines too")
     p.set_defaults(func=cmd_serve)
@@ -127,9 +128,14 @@ def cmd_capture(args: argparse.Namespace) -> int:
         try:
             reply = client.send(req, timeout_s=settings.settle_timeout_s + 15.0)
         except CaptureRefused as err:
+            message = duplicate_refusal(err, "give --force")
             if args.json:
-                print(json.dumps({"format": CAPTURE_FORMAT, "stored": False, "reason": worded(err),
+                message = duplicate_refusal(err, "give --force") if err.detail.get("reason") == "duplicate" \
+                    else worded(err)
+                print(json.dumps({"format": CAPTURE_FORMAT, "stored": False, "reason": message,
                                   "remedy": err.remedy, **err.detail}))
+            if err.detail.get("reason") == "duplicate":
+                raise CaptureRefused(duplicate_refusal(err, "give --force"), err.detail) from None
             raise
     if args.json:
         print(json.dumps({"format": CAPTURE_FORMAT, "stored": True, **reply.model_dump(mode="json")}))
@@ -147,6 +153,16 @@ STATUS_FORMAT = 1
 """The ``format`` of ``armcal status --json``."""
 
 
+def _reading_age_text(board: BoardStatus) -> str:
+    """The last reading's age, and STALE when it is older than the station's freshness limit."""
+    age = board.last_reading_age_s
+    if age is None:
+        return ", no reading yet"
+    if board.last_reading_stale:
+        return f", last reading {stale_words(float(age))}"
+    return f", last reading {float(age):.2f} s ago"
+
+
 def format_status(st: StatusReply) -> str:
     """The status as a few human lines (every name and label shown with control characters escaped)."""
     d, b, p, c = st.daemon, st.board, st.poses, st.calibration
@@ -157,7 +173,7 @@ def format_status(st: StatusReply) -> str:
         f"{d.clients} client(s), {d.dropped_events} stream event(s) dropped",
         f"board: {'connected' if b.connected else 'NOT CONNECTED'} on {shown(b.port)}, serial "
         f"{info.get('serial')}, firmware {info.get('firmware')}"
-        + (f", last reading {b.last_reading_age_s:.2f} s ago" if b.last_reading_age_s is not None else ""),
+        + _reading_age_text(b),
         f"link: {counters or 'no counters'}",
         f"poses: {p.stored} stored ({p.session} this session, operator "
         f"{None if d.operator is None else shown(d.operator, 1000)}); " + calibration_readiness(p.stored).summary(),

@@ -23,7 +23,9 @@ from calibrate.arm import ArmModel, prior_covariance
 from calibrate.errors import InputError
 from calibrate.options import FitOptions
 from calibrate.params import METHODS, PARAM_NAMES, PARAM_SETS, nominal_vector
-from daq.numbers import id_arg, int_arg, temperature_arg
+from daq.cli.progress import terminal_progress
+from daq.display import shown
+from daq.numbers import id_arg, seed_arg, temperature_arg
 from daq.settings import DB_HELP, Settings, load_settings
 from daq.store.csvio import STDIN, XYZ_COLUMNS, PoseCsv, read_counts_csv, source_name, write_csv
 from daq.store.storage import open_store
@@ -50,7 +52,7 @@ def cmd_import(args: argparse.Namespace) -> int:
     """
     settings = _settings(args)
     station = settings.station
-    name = source_name(args.file)
+    name = shown(source_name(args.file), 1000)  # a file's name may hold escapes and bidi overrides
     kind = "verification pose" if args.verify else "pose"
     purpose = "verification" if args.verify else "calibration"
     if args.check:
@@ -67,11 +69,11 @@ def cmd_import(args: argparse.Namespace) -> int:
         records = (r for chunk in itertools.chain([first], chunks) for r in chunk)
         if args.verify:
             records = (r.model_copy(update={"purpose": "verification"}) for r in records)
-        with open_store(settings.db) as store, store.transaction():
+        with open_store(settings.db) as store, store.transaction(), terminal_progress() as bar:
             session_id, ids = store.import_poses(
                 records, operator=args.operator,
                 station_json=station.model_dump_json(), source_file=source_file,
-                source_sha256=lambda: poses.sha256, probe_id=station.probe.id,
+                source_sha256=lambda: poses.sha256, probe_id=station.probe.id, progress=bar,
                 probe_length_m=station.probe.nominal_length_m(station.arm),
                 temperature_c=args.temperature_c if args.temperature_c is not None
                 else station.environment.temperature_c,
@@ -124,25 +126,19 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                      loss="soft_l1" if args.robust else "linear", weighting=args.weighting, prior=args.prior)
     settings = _settings(args)
     from daq.nightly.promotion import OutlierGuard, PromotionPolicy
-    from daq.nightly.run import (  # pulls in scipy; only this command needs it
-        Progress,
-        calibrate_and_promote,
-    )
+    from daq.nightly.run import calibrate_and_promote  # pulls in scipy; only this command needs it
 
-    progress = Progress(f"{args.method} fit", enabled=False if args.json else None, unit=fit.cost_unit)
     promote = args.promote or settings.nightly.promote
     certificates = Path(args.certificates) if args.certificates else settings.nightly.certificates_dir
     published = None
     with open_store(settings.db, create=False) as store:
-        try:
+        with terminal_progress(args.json) as bar:
             run = calibrate_and_promote(
                 store, settings.station, fit,
                 PromotionPolicy(mode="auto" if promote == "release" else promote, remedies=FLAG_REMEDIES),
-                OutlierGuard(exclude=args.exclude_outliers), release=promote == "release", callback=progress,
+                OutlierGuard(exclude=args.exclude_outliers), release=promote == "release", progress=bar,
                 verification_mpe=settings.verification,
             )
-        finally:
-            progress.done()
         if certificates is not None:
             from daq.nightly.publish import publish_nightly
 
@@ -372,7 +368,7 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
         "--params", default="full", metavar="|".join(PARAM_SETS),
         help="parameter set: full (12 link parameters and 3 encoder zeros, default) or paper12",
     )
-    p.add_argument("--seed", type=int_arg, default=0, metavar="N", help="random seed of the swarm methods (default 0)")
+    p.add_argument("--seed", type=seed_arg, default=0, metavar="N", help="random seed of the swarm methods (default 0)")
     p.add_argument("--polish", action="store_true", help="finish a swarm or genetic fit with lm")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the text report")
     p.add_argument(

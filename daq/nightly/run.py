@@ -41,11 +41,9 @@ Outcome (the decision's code) and exit code (for a scheduler)::
 
 from __future__ import annotations
 
-import sys
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Literal, TextIO
+from typing import Any, Literal
 
 import numpy as np
 
@@ -54,8 +52,8 @@ from calibrate.json_safe import json_safe
 from calibrate.metrics import evaluate_params
 from calibrate.options import FitOptions
 from calibrate.params import nominal_vector
+from calibrate.progress import ProgressCallback, report_step
 from calibrate.readiness import MIN_POSES_TO_FIT
-from calibrate.report import cost_unit_label
 from calibrate.station import StationConfig, target_problem
 from daq.nightly.promotion import (
     ActiveEvaluation,
@@ -210,6 +208,7 @@ def calibrate_and_promote(
     guard: OutlierGuard | None = None,
     *,
     release: bool = False,
+    progress: ProgressCallback | None = None,
     callback: Callable[[int, float], object] | None = None,
     verification_mpe: Any = None,
 ) -> NightlyResult:
@@ -235,7 +234,11 @@ def calibrate_and_promote(
         stored, verified and left for a person to release (the ``release``
         promotion mode); the record says whether the rules recommend it.
     callback : callable(iteration, best_cost), optional
-        Progress of each fit.
+        Told each iteration of each fit.
+    progress : callable(Step), optional
+        Told the steps of the run: each fit's iterations (stage ``lm fit``,
+        with its best cost), the cross-validation folds (fold k of K), the
+        verification and the storing.
     verification_mpe : calibrate.verification.VerificationConfig, optional
         The MPEs of the stored verification results (default: the built-in ones).
 
@@ -254,13 +257,14 @@ def calibrate_and_promote(
     policy = PromotionPolicy() if policy is None else policy
     guard = OutlierGuard() if guard is None else guard
     _check_options(fit, guard)
-    report, poses, outliers, excluded, other_probes = _fit_guarded(store, station, fit, guard, callback)
+    report, poses, outliers, excluded, other_probes = _fit_guarded(store, station, fit, guard, callback, progress)
     counts, targets = pose_arrays(poses)
     blocking = [] if fit.robust else outliers
     # The decision and the promotion are one write transaction: the baseline is
     # the calibration active at the moment of promoting, not when the fit began
     # (another run may have promoted one meanwhile; it waits for this one to end).
     # The verification of both is inside it too, against that same baseline.
+    report_step(progress, "verifying and storing", 0)
     with store.transaction():  # the decision, exclusions and the calibration: all or nothing
         baseline = baseline_on(store, counts, targets, station)
         decision = decide_promotion(report, baseline, policy, outliers=blocking)
@@ -305,7 +309,7 @@ def _check_options(fit: FitOptions, guard: OutlierGuard) -> None:
 
 
 def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: OutlierGuard,
-                 callback) -> tuple[Any, PoseColumns, list[Outlier], list[Outlier], int]:
+                 callback, progress: ProgressCallback | None = None) -> tuple[Any, PoseColumns, list[Outlier], list[Outlier], int]:
     """Fit the usable poses of the probe in use and flag outliers; with
     ``guard.exclude``, leave the flagged ones out and refit, up to
     :data:`MAX_EXCLUSION_ROUNDS` times.
@@ -317,6 +321,7 @@ def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: O
     from calibrate.gof import PoseTags
     from daq.nightly.verify import takes_probe
 
+    report_step(progress, "reading poses", 0)
     store.check_integrity()  # never fit from a damaged file
     poses = store.pose_columns()  # columns, not 100,000 pose objects
     # a fit never mixes probes: the poses of the probe in use only
@@ -336,8 +341,9 @@ def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: O
         tags = PoseTags(sessions=poses.sessions or None, heights_mm=poses.heights_mm, elbows=poses.elbows,
                         holes=poses.holes, probes=poses.probes or None)
         noise = None if poses.sd_counts is None else joint_noise_from_spreads(poses.sd_counts)
-        report = run_calibration(counts, targets, station, fit, callback=callback, tags=tags,
-                                 joint_noise_counts=noise)
+        report = run_calibration(counts, targets, station, fit,
+                                 callback=fit_steps(f"{fit.method} fit", callback, progress, fit.cost_unit),
+                                 tags=tags, joint_noise_counts=noise, progress=progress)
         outliers = find_outliers(  # on the fit's own residuals
             report.residuals_estimated_m, poses.ids.tolist(), poses.holes, poses.heights_mm,
             poses.elbows, k_sigma=guard.k_sigma, min_residual_m=guard.min_residual_m,
@@ -356,7 +362,8 @@ def _store(store: Store, station: StationConfig, record: CalibrationRecord, repo
         if o.pose_id is None:  # every stored pose has an id: find_outliers was given them
             continue
         store.exclude_pose(o.pose_id, f"outlier in nightly calibration: residual {o.residual_m * 1e3:.1f} mm "
-                                      f"(robust sigma {o.robust_sigma_m * 1e3:.2f} mm); mis-tagged?")
+                                      f"(robust sigma {o.robust_sigma_m * 1e3:.2f} mm); mis-tagged?",
+                           actor="nightly calibration")
     assert record.decision is not None
     cid = store.add_calibration(
         record, np.asarray(report.estimated, dtype=float), poses.ids.tolist(),
@@ -368,6 +375,22 @@ def _store(store: Store, station: StationConfig, record: CalibrationRecord, repo
         store.add_verification(both["candidate"], cid, source="nightly")
         store.add_verification(both["baseline"], baseline.calibration_id, source="nightly")
     return cid
+
+
+def fit_steps(stage: str, callback: Callable[[int, float], object] | None, progress: ProgressCallback | None,
+              cost_unit: str) -> Callable[[int, float], object] | None:
+    """The solver's callback(iteration, best_cost): ``callback``, and the fit's steps for
+    ``progress`` (the best cost in ``cost_unit``, ``mm^2`` or ``chi^2``)."""
+    if progress is None:
+        return callback
+    unit = "mm²" if cost_unit == "mm^2" else "χ²"
+
+    def each_iteration(iteration: int, best_cost: float) -> None:
+        if callback is not None:
+            callback(iteration, best_cost)
+        report_step(progress, stage, iteration, unit="iterations", detail=f"best cost {best_cost:.6g} {unit}")
+
+    return each_iteration
 
 
 @dataclass(frozen=True)
@@ -419,41 +442,3 @@ def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) ->
         return _Verified(skipped=str(err))
     return _Verified(cand, base)
 
-
-class Progress:
-    """Iteration and best cost of a long fit on a terminal; silent otherwise.
-
-    By default it shows only when both ``stream`` (stderr) and stdout are
-    terminals.
-
-    Use as the ``callback`` of a fit; call :meth:`done` after it.
-    """
-
-    def __init__(self, label: str, stream: TextIO | None = None, enabled: bool | None = None,
-                 interval_s: float = 0.1, unit: str = "chi^2"):
-        self.stream = stream if stream is not None else sys.stderr
-        if enabled is None:  # a terminal on both: not under systemd, cron or a pipe
-            enabled = self.stream.isatty() and sys.stdout.isatty()
-        self.enabled = enabled
-        self.label = label
-        self.unit = cost_unit_label(unit)
-        self.interval_s = interval_s
-        self._last = 0.0
-        self._shown = False
-
-    def __call__(self, iteration: int, best_cost: float) -> None:
-        if not self.enabled:
-            return
-        now = time.monotonic()
-        if now - self._last < self.interval_s:
-            return
-        self._last = now
-        self.stream.write(f"\r{self.label}: iteration {iteration}, best cost {best_cost:.6g} {self.unit}\x1b[K")
-        self.stream.flush()
-        self._shown = True
-
-    def done(self) -> None:
-        if self._shown:
-            self.stream.write("\r\x1b[K")
-            self.stream.flush()
-            self._shown = False

@@ -186,6 +186,8 @@ class Reading(Reply):
     tip_m: tuple[float, float, float] | None = None
     elbow: Elbow | None = None
     tip_u_mm: float | None = None
+    stale: bool | None = None  # older than the station's freshness limit: no angles or tip shown
+    fresh_limit_s: float | None = None
 
 
 class LatestReply(Reply):
@@ -212,6 +214,7 @@ class BoardStatus(Reply):
     stats: dict[str, Any] = Field(default_factory=dict)  # the link's counters
     events: dict[str, Any] = Field(default_factory=dict)  # board events by kind
     last_reading_age_s: float | None
+    last_reading_stale: bool | None = None
 
 
 class PoseStatus(Readiness):

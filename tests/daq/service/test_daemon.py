@@ -157,8 +157,11 @@ def test_bad_tags_duplicates_and_undo(tmp_path):
             with pytest.raises(CaptureRefused, match="nothing to undo"):
                 client.request("undo")
             _, first = capture_at(board, client, "C7", 40, "up")
-            with pytest.raises(CaptureRefused, match="already captured"):
+            with pytest.raises(CaptureRefused, match="already captured at this station as pose") as refused:
                 client.request("capture", timeout_s=30, hole="C7", height_mm=40)
+            # the refusal names the earlier pose; the remedy's command is the client's to word
+            assert refused.value.detail["pose_id"] == first["pose"]["id"]
+            assert refused.value.detail["reason"] == "duplicate" and "--" not in str(refused.value)
             undone = client.request("undo")
             assert undone["pose"]["id"] == first["pose"]["id"] and undone["pose"]["excluded"] is True
             again = client.request("capture", timeout_s=30, hole="C7", height_mm=40)
@@ -448,10 +451,16 @@ def test_at_the_client_limit_the_oldest_idle_client_makes_room_else_the_new_one_
             b.close()
             wait_for(lambda: streams[0].request("status")["daemon"]["clients"] == 1, what="b to go")
             try:
-                for s in streams:  # both follow the stream: none is idle
+                for s in streams:  # both follow the stream: subscribers hold no request place
                     next(s.subscribe(rate_hz=5))
-                with pytest.raises(TransportError, match="already serves 2 clients"):
-                    DaemonClient(settings.socket).connect()
+                with DaemonClient(settings.socket) as d, DaemonClient(settings.socket) as e:
+                    assert d.request("status")["daemon"]["subscribers"] == 2
+                    assert e.request("status")["daemon"]["clients"] == 4
+                    # both request places busy (none idle): the next one is told, and nothing else changes
+                    monkeypatch.setattr("daq.service.daemon._Client.idle_s", lambda self, now: None)
+                    with pytest.raises(TransportError, match="already serves 2 clients"):
+                        DaemonClient(settings.socket).connect()
+                    assert d.request("latest")["reading"]
             finally:
                 for s in streams:
                     s.close()
