@@ -57,6 +57,9 @@ from daq.service.replies import (
     PlanStep,
     PoseSummary,
     Reply,
+    SessionReply,
+    StatusReply,
+    UndoReply,
 )
 from daq.service.replies import Reading as ReadingReply
 from daq.service.requests import (
@@ -746,7 +749,7 @@ class StationService:
         """Follow the reading stream at the asked rate, brought within the daemon's bounds."""
         return Stream(min(max(req.rate_hz, MIN_SUBSCRIBE_HZ), MAX_SUBSCRIBE_HZ))
 
-    def undo(self, req: UndoRequest, caller: Caller = SERVICE) -> dict[str, Any]:
+    def undo(self, req: UndoRequest, caller: Caller = SERVICE) -> UndoReply:
         """Exclude the last pose of this session that is not already excluded (soft delete).
 
         Only in the caller's own session (unless the caller is the daemon's
@@ -768,7 +771,7 @@ class StationService:
             pose = store.pose(last.id)
             log.info("pose %s undone session=%s by=%s reason=%s", last.id, sid, caller.login,
                      req.reason or "undone by the operator")
-        return {"pose": pose.model_dump(), "session_poses": len(poses) - 1, "pose_count": store.pose_count()}
+        return UndoReply(pose=pose, session_poses=len(poses) - 1, pose_count=store.pose_count())
 
     def list_poses(self, req: ListRequest) -> ListReply:
         """The poses of this session (undone ones marked), counts and suggestions."""
@@ -810,12 +813,12 @@ class StationService:
 
         return PlanReply(plan=tuple(step(s) for s in plan), remaining=tuple(step(s) for s in left))
 
-    def session(self, req: SessionRequest, caller: Caller = SERVICE) -> dict[str, Any]:
+    def session(self, req: SessionRequest, caller: Caller = SERVICE) -> SessionReply:
         """Start a new capture session (for an operator, as the caller's login)."""
         with self.capture_lock:
             self._refuse_if_stopped()
             sid = self.new_session(req.operator, req.temperature_c, caller)
-        return {"session_id": sid, "operator": self.session_operator, **self._temperature_fields()}
+        return SessionReply(session_id=sid, operator=self.session_operator, **self._temperature_fields())
 
     def end(self, req: EndRequest, caller: Caller = SERVICE) -> EndReply:
         """End a capture session (the operator quit); the next capture starts a new one."""
@@ -867,14 +870,14 @@ class StationService:
         self._status_db = (now, changes, part)  # a write meanwhile has counted on: never reused
         return part
 
-    def status(self, req: StatusRequest) -> dict[str, Any]:
+    def status(self, req: StatusRequest) -> StatusReply:
         """Daemon, board and database health."""
         drv = self.driver
         last = self.last_reading()
         age_s = round(time.monotonic() - last.host_monotonic_s, 3) if last else None
         stored = self._status_database()
         figures = self._client_figures()
-        return json_safe({
+        return StatusReply.model_validate(json_safe({
             "daemon": {
                 "pid": os.getpid(), "socket": str(Path(self.settings.socket)), "db": str(self.settings.db),
                 "uptime_s": round(time.monotonic() - self.started_monotonic, 1), "clients": figures.clients,
@@ -891,7 +894,7 @@ class StationService:
                 "reading_fresh_s": self.settings.reading_fresh_s,
             },
             **stored,
-        })
+        }))
 
 
 @contextlib.contextmanager

@@ -215,6 +215,7 @@ class BoardStatus(Reply):
     events: dict[str, Any] = Field(default_factory=dict)  # board events by kind
     last_reading_age_s: float | None
     last_reading_stale: bool | None = None
+    reading_fresh_s: float | None = None  # the freshness limit readings are judged by
 
 
 class PoseStatus(Readiness):

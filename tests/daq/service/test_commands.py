@@ -100,12 +100,12 @@ def test_the_other_handlers_answer_through_one_lookup(service):
     reading = ask(service, cmd="latest").reading
     assert reading.stale is True and reading.age_s >= 120.0 and reading.counts == (512, 256, 700)
     assert reading.tip_m is None and reading.angles_deg is None and reading.elbow is None
-    assert ask(service, cmd="status")["board"]["last_reading_stale"] is True
+    assert ask(service, cmd="status").board.last_reading_stale is True
     received(9, 0.0)
     reading = ask(service, cmd="latest").reading  # fresh: this service's limit is 60 s
     assert reading.seq == 9 and reading.counts == (512, 256, 700) and reading.model == "nominal"
     assert reading.stale is False and len(reading.tip_m or ()) == 3
-    assert ask(service, cmd="status")["board"]["last_reading_stale"] is False
+    assert ask(service, cmd="status").board.last_reading_stale is False
     assert ask(service, cmd="plan").remaining == ask(service, cmd="plan").plan
     assert len(ask(service, cmd="next", n=2).plan) == 2
     new = ask(service, cmd="session", operator="bo")
@@ -183,19 +183,19 @@ def test_status_reads_the_database_at_most_once_a_second_and_at_once_after_this_
     monkeypatch.setattr(service.store, "pose_count", lambda *a, **k: reads.append(1) or real(*a, **k))
     first = ask(service, cmd="status")
     for _ in range(5):  # many viewers within the second: one read
-        assert ask(service, cmd="status")["poses"] == first["poses"]
+        assert ask(service, cmd="status").poses == first.poses
     assert len(reads) == 1
     clock[0] += commands.STATUS_DB_S + 0.001
     ask(service, cmd="status")
     assert len(reads) == 2
     ask(service, cmd="session", operator="bo")  # this service wrote: the next status reads again
-    assert ask(service, cmd="status")["daemon"]["operator"] == "bo" and len(reads) == 3
-    before = ask(service, cmd="status")["poses"]["stored"]
+    assert ask(service, cmd="status").daemon.operator == "bo" and len(reads) == 3
+    before = ask(service, cmd="status").poses.stored
     service.store.import_poses([PoseRecord(hole="C7", height_mm=40.0, x_m=-0.26, y_m=-0.02, z_m=0.04, elbow="up",
                                            count1=1, count2=2, count3=3)])  # as another process would
-    assert ask(service, cmd="status")["poses"]["stored"] == before and len(reads) == 3
+    assert ask(service, cmd="status").poses.stored == before and len(reads) == 3
     clock[0] += commands.STATUS_DB_S + 0.001  # within the second, then seen
-    assert ask(service, cmd="status")["poses"]["stored"] == before + 1 and len(reads) == 4
+    assert ask(service, cmd="status").poses.stored == before + 1 and len(reads) == 4
 
 
 def test_a_session_takes_the_temperature_given_else_the_configured_one(tmp_path):
