@@ -1,0 +1,152 @@
+"""The calibration report (``armcal report``) at 100,000 and 1,000,000 poses: time and size.
+
+Run: ``python3 benchmarks/bench_report.py [--sizes 100000 1000000] [--baseline-sizes 100000] [--keep DIR]``.
+
+For each size a simulated arm's poses (plate holes, all heights, both
+elbows, 10-bit readings) are written straight into a fresh database and
+fitted once by the nightly job (setup, not timed); then the report of that
+calibration is written, as ``armcal report`` does (the other methods fitted
+for the convergence plot included), and timed, with the size of
+``index.html`` and of the whole folder.
+
+The baseline, run in the same process on the same calibration, is the
+report's old path: the poses read one by one (``Store.pose`` for each id),
+every stored pose read again as objects for the certificate's excluded
+list, every pose drawn in the error plot and the plate map, one table row
+a pose on the page, and the other methods fitted to every pose.  It is the
+same code with its limits lifted, so it runs by default only at the smaller
+size (at 1 M poses it took 4 min 34 s and wrote a 101 MB page).
+
+Targets: 100,000 poses in at most 10 s and 3 MB of HTML; 1,000,000 in at
+most 60 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
+from calibrate.station import StationConfig
+from daq.nightly.run import calibrate_and_promote
+from daq.settings import Settings
+from daq.store.storage import PoseColumns, open_store
+
+TARGETS = {100_000: (10.0, 3.0), 1_000_000: (60.0, None)}  # poses: (s, MB of index.html)
+UNLIMITED = 10**12
+
+
+def make_db(path: Path, n: int, station: StationConfig) -> None:
+    """``n`` simulated poses in a new database (straight SQL: setup, not what is measured), fitted once."""
+    rng = np.random.default_rng(2026)
+    true = perturbed_arm(station, rng)
+    plan = capture_plan(station, n, rng)
+    counts, targets = simulate_poses(true, station, plan, rng)
+    with open_store(path) as store, store.transaction() as conn:
+        sid = store.start_session(operator="bench", source="import")
+        conn.executemany(
+            "INSERT INTO poses (session_id, hole, height_mm, x_m, y_m, z_m, elbow, count1, count2, count3,"
+            " created_utc) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, '2026-01-01T00:00:00Z')",
+            ((sid, h, z, float(t[0]), float(t[1]), float(t[2]), e, int(c[0]), int(c[1]), int(c[2]))
+             for (h, z, e), c, t in zip(plan, counts, targets)),
+        )
+        store.end_session(sid)
+    with open_store(path) as store:
+        calibrate_and_promote(store, station)
+
+
+def new_report(store, cal, settings: Settings, out: Path) -> None:
+    from daq.nightly.publish import build_report
+
+    build_report(store, cal, settings, out)
+
+
+def old_report(store, cal, settings: Settings, out: Path) -> None:
+    """The report's old path: poses one by one, everything drawn and tabulated, fits on every pose."""
+    from daq.nightly.certificate import gather_certificate
+    from daq.nightly.compare import report_histories
+    from daq.nightly.report import ReportLimits, report_data, write_report
+
+    poses = PoseColumns.of([store.pose(pid) for pid in cal.pose_ids])
+    histories = report_histories(store, cal, poses, settings.station, max_poses=UNLIMITED)
+    store.poses(include_excluded=True)  # the certificate's excluded list read every pose as an object
+    cert = gather_certificate(store, cal, settings.station, settings.verification)
+    data = report_data(cal, poses, settings.station, histories, certificate=cert)
+    write_report(data, settings.station, out, protect=[settings.db],
+                 limits=ReportLimits(table_rows=UNLIMITED, plot_poses=UNLIMITED))
+
+
+def folder_mb(out: Path) -> tuple[float, float]:
+    """(index.html MB, whole folder MB)."""
+    return ((out / "index.html").stat().st_size / 1e6, sum(p.stat().st_size for p in out.iterdir()) / 1e6)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[100_000, 1_000_000])
+    ap.add_argument("--baseline-sizes", type=int, nargs="*", default=[100_000],
+                    help="sizes at which the old path runs too (default 100,000; it is slow)")
+    ap.add_argument("--keep", metavar="DIR", help="keep the databases and reports in DIR")
+    args = ap.parse_args(argv)
+    station = StationConfig()
+    tmp = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="armcal-bench-report-"))
+    tmp.mkdir(parents=True, exist_ok=True)
+    # imports (matplotlib, scipy) paid before anything is timed, so the first path timed is not charged them
+    for name in ("calibrate.fit", "daq.nightly.certificate", "daq.nightly.publish", "daq.nightly.report"):
+        importlib.import_module(name)
+
+    print(f"load average {os.getloadavg()[0]:.1f}")
+    print(f"{'poses':>10} {'path':<9}{'time (s)':>10}{'index.html (MB)':>17}{'folder (MB)':>13}  target")
+    ok = True
+    try:
+        for n in args.sizes:
+            db = tmp / f"poses{n}.sqlite"
+            if not db.exists():
+                t0 = time.perf_counter()
+                make_db(db, n, station)
+                print(f"{n:>10} setup: {time.perf_counter() - t0:.1f} s (poses stored and fitted once)")
+            settings = Settings(db=db)
+            results = {}
+            with open_store(db) as store:
+                cal = store.active_calibration()
+                assert cal is not None
+                runs = [("new", new_report)] + ([("old", old_report)] if n in args.baseline_sizes else [])
+                for label, fn in runs:
+                    out = tmp / f"report{n}-{label}"
+                    shutil.rmtree(out, ignore_errors=True)
+                    t0 = time.perf_counter()
+                    fn(store, cal, settings, out)
+                    wall = time.perf_counter() - t0
+                    html_mb, all_mb = folder_mb(out)
+                    results[label] = (wall, html_mb)
+                    target = ""
+                    if label == "new" and n in TARGETS:
+                        t_s, t_mb = TARGETS[n]
+                        met = wall <= t_s and (t_mb is None or html_mb <= t_mb)
+                        ok = ok and met
+                        target = (f"≤ {t_s:g} s" + (f", ≤ {t_mb:g} MB" if t_mb else "")
+                                  + (": met" if met else ": MISSED"))
+                    print(f"{n:>10} {label:<9}{wall:>10.1f}{html_mb:>17.2f}{all_mb:>13.1f}  {target}")
+            if "old" in results:
+                (nw, nh), (ow, oh) = results["new"], results["old"]
+                print(f"{n:>10} new / old: time {nw / ow:.2f}, index.html {nh / oh:.3f} "
+                      f"({ow / nw:.1f}x faster, {oh / nh:.0f}x smaller)")
+    finally:
+        if not args.keep:
+            shutil.rmtree(tmp, ignore_errors=True)
+    print("targets met" if ok else "TARGET MISSED")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
