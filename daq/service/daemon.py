@@ -67,6 +67,7 @@ SUBSCRIBER_QUEUE = 64
 SEND_TIMEOUT_S = 10.0  # a client that takes nothing for this long is dropped
 SEND_BUFFER_BYTES = 32768  # per client: a stalled subscriber fills it quickly, then loses events
 MAX_CLIENTS = 64
+LISTEN_BACKLOG = 256  # connections waiting to be accepted: a burst of clients queues, not refused
 JOURNAL_LINE_CHARS = 4000
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT)
 """Each ends the daemon the same way: session ended, socket removed, board and database closed."""
@@ -402,7 +403,7 @@ class Daemon:
         finally:
             os.umask(old)
         os.chmod(path, 0o660)
-        sock.listen(16)
+        sock.listen(LISTEN_BACKLOG)
         sock.settimeout(0.5)
         self._socket_inode = os.stat(path).st_ino
         self._listener = sock

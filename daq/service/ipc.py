@@ -39,6 +39,7 @@ import json
 import select
 import socket
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -137,21 +138,31 @@ class DaemonClient:
 
     def connect(self) -> dict[str, Any]:
         """Connect and read the greeting; returns it."""
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        sock.settimeout(self.timeout_s)
-        try:
-            sock.connect(str(self.socket_path))
-        except FileNotFoundError as err:
-            sock.close()
-            raise DaemonNotRunning(self.socket_path) from err
-        except (TimeoutError, ConnectionRefusedError) as err:
-            sock.close()
-            if self.socket_path.is_dir():
-                raise DaemonNotRunning(self.socket_path, "it is a folder, not a socket") from err
-            raise DaemonNotRunning(self.socket_path, "nothing answers") from err
-        except OSError as err:
-            sock.close()
-            raise DaemonNotRunning(self.socket_path, err.strerror or str(err)) from err
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            sock.settimeout(self.timeout_s)
+            try:
+                sock.connect(str(self.socket_path))
+                break
+            except BlockingIOError as err:  # the daemon's queue of new connections is full (a burst of clients)
+                sock.close()
+                if time.monotonic() >= deadline:
+                    raise TransportError(
+                        f"the daemon at {self.socket_path} is busy: its queue of new connections stayed full "
+                        f"for {self.timeout_s:g} s") from err
+                time.sleep(0.01)  # it accepts again in a moment: wait for room, within this client's timeout
+            except FileNotFoundError as err:
+                sock.close()
+                raise DaemonNotRunning(self.socket_path) from err
+            except (TimeoutError, ConnectionRefusedError) as err:
+                sock.close()
+                if self.socket_path.is_dir():
+                    raise DaemonNotRunning(self.socket_path, "it is a folder, not a socket") from err
+                raise DaemonNotRunning(self.socket_path, "nothing answers") from err
+            except OSError as err:
+                sock.close()
+                raise DaemonNotRunning(self.socket_path, err.strerror or str(err)) from err
         self._sock = sock
         self._file = sock.makefile("rb")
         greeting = self._read()

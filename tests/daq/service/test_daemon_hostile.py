@@ -14,6 +14,7 @@ import signal
 import socket
 import stat
 import subprocess
+import threading
 
 import pytest
 from daemon_support import (
@@ -386,3 +387,48 @@ def test_sighup_and_sigquit_stop_the_daemon_as_sigterm_does(tmp_path, signum):
         assert f"stopping on {signal.Signals(signum).name}" in journal
         assert not settings.socket.exists()
         assert [(op, ended) for _, op, ended in sessions(settings)] == [("bo", True)]
+
+
+@pytest.mark.timeout(30)
+def test_a_client_waits_for_room_in_a_full_accept_queue_instead_of_saying_no_daemon(tmp_path):
+    # A burst of clients fills the daemon's queue of connections not yet accepted; a
+    # connect then fails at once with EAGAIN, which read as "no daemon at ...".
+    from daq.service.ipc import PROTOCOL_VERSION
+
+    path = tmp_path / "full.sock"
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    server.bind(str(path))
+    server.listen(0)
+    waiting = []
+    try:
+        for _ in range(8):  # fill the queue: nothing is accepted
+            c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            c.setblocking(False)
+            try:
+                c.connect(str(path))
+            except BlockingIOError:
+                c.close()
+                break
+            waiting.append(c)
+        else:
+            pytest.skip("the accept queue never filled")
+        with pytest.raises(TransportError, match="busy: its queue of new connections stayed full"):
+            DaemonClient(path, timeout_s=0.3).connect()
+        greeting = (json.dumps({"armcal": "daemon", "protocol": PROTOCOL_VERSION}) + "\n").encode()
+
+        def serve():
+            for _ in range(len(waiting) + 1):
+                conn, _ = server.accept()
+                conn.sendall(greeting)
+                waiting.append(conn)
+
+        t = threading.Thread(target=serve, daemon=True)
+        client = DaemonClient(path, timeout_s=10.0)
+        threading.Timer(0.3, t.start).start()  # room comes while the client waits
+        assert client.connect()["armcal"] == "daemon"
+        client.close()
+        t.join(5)
+    finally:
+        for c in waiting:
+            c.close()
+        server.close()
