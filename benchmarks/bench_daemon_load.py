@@ -56,6 +56,7 @@ from daq.service.ipc import DaemonClient
 GOAL_P99_S = 0.250
 START_TIMEOUT_S = 30.0
 RECONNECT_S = 1.0
+WARMUP_S = 5.0  # the viewers' connections are made in the first seconds
 
 
 def percentile(values: list[float], q: float) -> float:
@@ -100,7 +101,8 @@ def run_viewers(sock: Path, clients: int, subscribers: int, poll_s: float, stop_
     """N status pollers and M subscribers until ``stop_file`` exists (or ``max_s``); their figures."""
     stop = threading.Event()
     lock = threading.Lock()
-    fig: dict = {"latencies_s": [], "status_errors": 0, "connect_refused": 0, "dropped": 0, "events": 0,
+    started = time.perf_counter()
+    fig: dict = {"latencies_s": [], "at_s": [], "status_errors": 0, "connect_refused": 0, "dropped": 0, "events": 0,
                  "why": {}}
 
     def count(key: str, n: int = 1) -> None:
@@ -117,6 +119,7 @@ def run_viewers(sock: Path, clients: int, subscribers: int, poll_s: float, stop_
                         client.request("status")
                         with lock:
                             fig["latencies_s"].append(time.perf_counter() - t0)
+                            fig["at_s"].append(t0 - started)
                         stop.wait(poll_s)
             except ArmcalError as err:
                 count("connect_refused" if "already serves" in str(err) else "status_errors")
@@ -283,7 +286,10 @@ def one_run(args: argparse.Namespace, clients: int) -> dict:
                     stop(p)
         db_check = check_database(db, caps["stored_replies"])
     lat = fig["latencies_s"]
+    # the steady state: once every viewer is connected (the first WARMUP_S are the burst of connections)
+    steady = [v for v, t in zip(lat, fig["at_s"]) if t >= WARMUP_S]
     return {
+        "steady_p99_s": percentile(steady, 99), "steady_p50_s": percentile(steady, 50),
         "clients": clients, "subscribers": args.subscribers, "status_requests": len(lat),
         "baseline_p50_s": percentile(base, 50), "baseline_p99_s": percentile(base, 99),
         "p50_s": percentile(lat, 50), "p95_s": percentile(lat, 95), "p99_s": percentile(lat, 99),
@@ -306,6 +312,8 @@ def report(r: dict) -> None:
     print(f"status: {r['status_requests']} answered, p50 {ms(r['p50_s'])} ms, p95 {ms(r['p95_s'])} ms, "
           f"p99 {ms(r['p99_s'])} ms, max {ms(r['max_s'])} ms; alone p50 {ms(r['baseline_p50_s'])} ms, "
           f"p99 {ms(r['baseline_p99_s'])} ms (p99 ratio {r['p99_s'] / r['baseline_p99_s']:.1f}x)")
+    print(f"  after the first {WARMUP_S:g} s (every viewer connected): p50 {ms(r['steady_p50_s'])} ms, "
+          f"p99 {ms(r['steady_p99_s'])} ms")
     print(f"viewers: {r['connect_refused']} connection(s) refused at the client limit, {r['viewer_drops']} dropped, "
           f"{r['status_errors']} other error(s); {r['stream_events']} stream events received")
     for why, n in r["viewer_errors"]:
