@@ -22,6 +22,7 @@ import numpy as np
 from calibrate.arm import ArmModel, prior_covariance
 from calibrate.errors import InputError
 from calibrate.params import METHODS, PARAM_NAMES, PARAM_SETS, nominal_vector
+from daq.cli.progress import terminal_progress
 from daq.display import shown
 from daq.numbers import id_arg, int_arg, temperature_arg
 from daq.settings import DB_HELP, Settings, load_settings
@@ -67,11 +68,11 @@ def cmd_import(args: argparse.Namespace) -> int:
         records = (r for chunk in itertools.chain([first], chunks) for r in chunk)
         if args.verify:
             records = (r.model_copy(update={"purpose": "verification"}) for r in records)
-        with open_store(settings.db) as store, store.transaction():
+        with open_store(settings.db) as store, store.transaction(), terminal_progress() as bar:
             session_id, ids = store.import_poses(
                 records, operator=args.operator,
                 station_json=station.model_dump_json(), source_file=source_file,
-                source_sha256=lambda: poses.sha256, probe_id=station.probe.id,
+                source_sha256=lambda: poses.sha256, probe_id=station.probe.id, progress=bar,
                 probe_length_m=station.probe.nominal_length_m(station.arm),
                 temperature_c=args.temperature_c if args.temperature_c is not None
                 else station.environment.temperature_c,
@@ -125,29 +126,21 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.robust and args.exclude_outliers:
         raise InputError("choose one of --robust and --exclude-outliers")
     settings = _settings(args)
-    from calibrate.report import cost_unit
     from daq.nightly.promotion import PromotionPolicy
-    from daq.nightly.run import (  # pulls in scipy; only this command needs it
-        Progress,
-        calibrate_and_promote,
-    )
+    from daq.nightly.run import calibrate_and_promote  # pulls in scipy; only this command needs it
 
-    progress = Progress(f"{args.method} fit", enabled=False if args.json else None,
-                        unit=cost_unit(args.weighting, args.prior))
     promote = args.promote or settings.nightly.promote
     certificates = Path(args.certificates) if args.certificates else settings.nightly.certificates_dir
     published = None
     with open_store(settings.db, create=False) as store:
-        try:
+        with terminal_progress(args.json) as bar:
             run = calibrate_and_promote(
                 store, settings.station, method=args.method, param_set=args.params, seed=args.seed,
                 polish=args.polish, promote=promote, robust=args.robust,
-                exclude_outliers=args.exclude_outliers, callback=progress,
+                exclude_outliers=args.exclude_outliers, progress=bar,
                 weighting=args.weighting, prior=args.prior,
                 verification_mpe=settings.verification, policy=PromotionPolicy(remedies=FLAG_REMEDIES),
             )
-        finally:
-            progress.done()
         if certificates is not None:
             from daq.nightly.publish import publish_nightly
 
