@@ -57,7 +57,7 @@ API (rows are frozen pydantic models)::
                                                    # active before it comes back; -> now active id
     cert = store.certificate_number(cid, verification_sha256, simulated=False)
                                                    # -> StoredCertificate: issued once, then reused
-    aid = store.add_audit("exclude", actor="ana", pose_id=12, reason="probe slipped",
+    aid = store.add_audit("note", actor="ana", pose_id=12, reason="seen on the plate map",
                           calibration_from=None, calibration_to=None, detail={...})
     store.audit(action=None, calibration_id=None, pose_id=None) -> list[StoredAudit]
                                                    # oldest first; the trail is never changed
