@@ -46,7 +46,7 @@ from daq.web.live import LiveFeed
 WEB_NOTE = "source: web"
 """Stored in the note of every pose captured from the page (the operator is the session's)."""
 CAPTURE_MARGIN_S = 10.0
-"""How much longer than the settle timeout a capture may take to answer."""
+"""How much longer than the daemon's longest settle wait a capture may take to answer."""
 MAX_PLAN = 30
 
 
@@ -326,7 +326,8 @@ class Console:
             return _bad("capture: the body is not JSON")
         capture_id = body.capture_id or uuid.uuid4().hex
         note = WEB_NOTE if not body.note else f"{WEB_NOTE}; {body.note}"
-        timeout_s = self.settings.settle_timeout_s + CAPTURE_MARGIN_S
+        # the daemon waits for the arm up to its own settle timeout, never longer than its request maximum
+        timeout_s = max(self.settings.settle_timeout_s, self.settings.max_request_timeout_s) + CAPTURE_MARGIN_S
 
         def run() -> dict[str, Any]:
             client = DaemonClient(self.settings.socket, timeout_s=10.0)

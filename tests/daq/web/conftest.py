@@ -16,7 +16,8 @@ def station(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("web")
     with sim_board(tmp, seed=2) as board:
         board.set_pose(hole="C7", height_mm=40, elbow="up")
-        settings = settings_for(tmp, board)
+        # a capture the test cancels waits for the arm until the cancel comes, however loaded the machine
+        settings = settings_for(tmp, board, settle_timeout_s=30.0)
         with running_daemon(settings, operator=None):
             proc = start_web(settings, "--port", "0")
             try:
