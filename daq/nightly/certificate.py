@@ -30,6 +30,7 @@ from __future__ import annotations
 import hashlib
 import html
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from typing import Any
@@ -49,7 +50,10 @@ from calibrate.verification import (
     plate_uncertainty,
 )
 from daq.nightly.verify import describe_point, verification_poses, verify_calibration
+from daq.store.storage import PoseColumns
 
+EXCLUDED_ROWS = 200
+"""Excluded poses listed on a certificate; past it, how many more."""
 CERTIFICATE_PLOTS = ("verification_length.png", "verification_articulation.png", "uncertainty_map.png",
                      "correlation.png")
 
@@ -131,15 +135,9 @@ class Certificate:
         return f"{self.number:06d}"
 
 
-def used_poses(store: Any, cal: Any) -> list:
-    """The stored poses a calibration used, in its order (any no longer stored left out)."""
-    poses = []
-    for pid in cal.pose_ids:
-        try:
-            poses.append(store.pose(pid))
-        except InputError:
-            continue
-    return poses
+def used_poses(store: Any, cal: Any) -> PoseColumns:
+    """The stored poses a calibration used, as columns in id order (any no longer stored left out)."""
+    return store.pose_columns(include_excluded=True, purpose=None, ids=cal.pose_ids)
 
 
 def _fitted_station(station_json: str, station: StationConfig) -> StationConfig:
@@ -179,33 +177,35 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
     station_json = cal.station_json or station.model_dump_json()
     pretty = json.dumps(json.loads(station_json), indent=2, sort_keys=True)
     fitted = _fitted_station(station_json, station)
-    poses = used_poses(store, cal)
+    per_session = {r["session_id"]: r for r in store.pose_sessions(cal.pose_ids)}  # counted in the database
     vpts = verification_poses(store)
     sessions = []
-    for sid in sorted({p.session_id for p in [*poses, *vpts] if p.session_id is not None}):
+    for sid in sorted({*(k for k in per_session if k is not None),
+                       *(p.session_id for p in vpts if p.session_id is not None)}):
         try:
             s = store.session(sid)
         except InputError:
             continue
+        n_cal = per_session[sid]["n_poses"] if sid in per_session else 0
+        n_ver = sum(p.session_id == s.id for p in vpts)
         sessions.append({"id": s.id, "source": s.source, "operator": s.operator, "started_utc": s.started_utc,
                          "ended_utc": s.ended_utc, "board_serial": s.board_serial, "firmware": s.firmware,
-                         "source_file": s.source_file, "n_poses": sum(p.session_id == s.id for p in poses),
-                         "n_verification": sum(p.session_id == s.id for p in vpts),
-                         "temperature_c": s.temperature_c,
-                         "purposes": tuple(k for k, group in (("calibration", poses), ("verification", vpts))
-                                           if any(p.session_id == s.id for p in group))})
+                         "source_file": s.source_file, "n_poses": n_cal, "n_verification": n_ver,
+                         "temperature_c": s.temperature_c, "duration_s": s.duration_s,
+                         "wall_clock_stepped_back": s.wall_clock_stepped_back,
+                         "purposes": tuple(k for k, n in (("calibration", n_cal), ("verification", n_ver)) if n)})
     simulated = simulated or any((s["board_serial"] or "").startswith(SIMULATED_SERIAL_PREFIX) for s in sessions)
     temperatures, env_warnings = _temperatures(sessions, fitted)
     boards = tuple(sorted({(s["board_serial"], s["firmware"]) for s in sessions if s["board_serial"] or s["firmware"]},
                           key=str))
     operators = tuple(sorted({s["operator"] for s in sessions if s["operator"]}))
-    times = sorted(p.host_utc or p.created_utc for p in poses)
+    times = sorted([r["first_utc"] for r in per_session.values()] + [r["last_utc"] for r in per_session.values()])
     used = set(cal.pose_ids)
     excluded = tuple(
         {"id": p.id, "hole": p.hole, "height_mm": p.height_mm, "elbow": p.elbow, "reason": p.excluded_reason,
          "excluded_utc": p.excluded_utc}
-        for p in store.poses(include_excluded=True)
-        if p.excluded and p.id not in used and p.created_utc <= cal.created_utc
+        for p in store.poses(purpose="calibration", only_excluded=True)
+        if p.id not in used and p.created_utc <= cal.created_utc
     )
     verification, note = None, None
     try:
@@ -361,18 +361,26 @@ def plot_correlation(corr: np.ndarray, names: tuple[str, ...]) -> Figure:
     return fig
 
 
+def certificate_plots(cert: Certificate, station: StationConfig, png) -> dict[str, Callable[[], bytes]]:
+    """The certificate's PNG plots, each a function drawing it (``png`` renders a Figure);
+    only those it has data for."""
+    out: dict[str, Callable[[], bytes]] = {}
+    v = cert.verification
+    if v is not None:
+        out["verification_length.png"] = lambda: png(plot_length_errors(v, cert.mpe))
+        if v["articulation"]["locations"]:
+            out["verification_articulation.png"] = lambda: png(plot_articulation(v, cert.mpe))
+    maps, corr = cert.uncertainty, cert.correlation
+    if maps:
+        out["uncertainty_map.png"] = lambda: png(plot_uncertainty_map(maps, station))
+    if corr is not None and corr.size:
+        out["correlation.png"] = lambda: png(plot_correlation(corr, cert.correlation_names))
+    return out
+
+
 def certificate_images(cert: Certificate, station: StationConfig, png) -> dict[str, bytes]:
     """The certificate's PNG plots (``png`` renders a Figure); only those it has data for."""
-    out: dict[str, bytes] = {}
-    if cert.verification is not None:
-        out["verification_length.png"] = png(plot_length_errors(cert.verification, cert.mpe))
-        if cert.verification["articulation"]["locations"]:
-            out["verification_articulation.png"] = png(plot_articulation(cert.verification, cert.mpe))
-    if cert.uncertainty:
-        out["uncertainty_map.png"] = png(plot_uncertainty_map(cert.uncertainty, station))
-    if cert.correlation is not None and cert.correlation.size:
-        out["correlation.png"] = png(plot_correlation(cert.correlation, cert.correlation_names))
-    return out
+    return {name: draw() for name, draw in certificate_plots(cert, station, png).items()}
 
 
 # -------------------------------------------------------------------- html
@@ -380,6 +388,14 @@ def certificate_images(cert: Certificate, station: StationConfig, png) -> dict[s
 
 def _esc(v: Any) -> str:
     return html.escape("" if v is None else str(v))
+
+
+def _session_span(s: dict[str, Any]) -> str:
+    """A session's duration by the monotonic clock, and a note when its wall-clock end reads before its start."""
+    text = "—" if s.get("duration_s") is None else f"{s['duration_s']:.0f} s"
+    if s.get("wall_clock_stepped_back"):
+        text += " (wall clock stepped back during the session: its end reads before its start)"
+    return text
 
 
 def _mm3(v: float | None) -> str:
@@ -633,7 +649,7 @@ def render_certificate(cert: Certificate, images: dict[str, bytes], uri) -> dict
     # --- traceability
     srows = "".join(
         f"<tr><td>{s['id']}</td><td>{_esc(s['source'])}</td><td>{_esc(s['operator'] or '—')}</td>"
-        f"<td>{_esc(s['started_utc'])}</td><td>{_esc(s['ended_utc'] or '—')}</td>"
+        f"<td>{_esc(s['started_utc'])}</td><td>{_esc(s['ended_utc'] or '—')}</td><td>{_session_span(s)}</td>"
         f"<td>{_esc(s['board_serial'] or '—')}</td><td>{_esc(s['firmware'] or '—')}</td>"
         f"<td>{_esc(s['source_file'] or '')}</td><td>{s['n_poses']}</td><td>{s['n_verification']}</td></tr>"
         for s in cert.sessions
@@ -642,8 +658,11 @@ def render_certificate(cert: Certificate, images: dict[str, bytes], uri) -> dict
         f"<tr><td>{e['id']}</td><td>{_esc(e['hole'] or '')}</td>"
         f"<td>{_height(e['height_mm'])}</td><td>{_esc(e['elbow'] or '')}</td>"
         f"<td>{_esc(e['reason'])}</td></tr>"
-        for e in cert.excluded
+        for e in cert.excluded[:EXCLUDED_ROWS]
     )
+    if len(cert.excluded) > EXCLUDED_ROWS:
+        exrows += (f"<tr><td colspan=5>… and {len(cert.excluded) - EXCLUDED_ROWS:,} more excluded poses "
+                   f"(the first {EXCLUDED_ROWS} are listed)</td></tr>")
     ids = cert.used_pose_ids
     boards = ", ".join(f"serial {_esc(s or 'not recorded')}, firmware {_esc(f or 'not recorded')}"
                        for s, f in cert.boards) or "not recorded (poses imported from files)"
@@ -661,7 +680,7 @@ def render_certificate(cert: Certificate, images: dict[str, bytes], uri) -> dict
 </table>
 <h3>Sessions</h3>
 <table class=sessions><tr><th>session</th><th>source</th><th>operator</th><th>started (UTC)</th><th>ended (UTC)</th>
-<th>board serial</th><th>firmware</th><th>file</th><th>poses used</th><th>verification poses</th></tr>{srows}</table>
+<th>duration</th><th>board serial</th><th>firmware</th><th>file</th><th>poses used</th><th>verification poses</th></tr>{srows}</table>
 {"<h3>Excluded poses</h3><table><tr><th>pose</th><th>hole</th><th>height (mm)</th><th>elbow</th><th>reason</th></tr>"
  + exrows + "</table>" if exrows else "<p>No pose was excluded.</p>"}
 <h3>Station configuration (JSON, SHA-256 {cert.station_sha256[:16]}…)</h3>
@@ -749,8 +768,8 @@ def _height(h: float | None) -> str:
     return "" if h is None else f"{h:g}"
 
 
-def _id_ranges(ids: tuple[int, ...]) -> str:
-    """``1-24, 30, 32-35``."""
+def _id_ranges(ids: tuple[int, ...], most: int = 40) -> str:
+    """``1-24, 30, 32-35`` (past ``most`` ranges, the first ones and how many more)."""
     s = sorted(ids)
     if not s:
         return "none"
@@ -762,4 +781,6 @@ def _id_ranges(ids: tuple[int, ...]) -> str:
         out.append(f"{start}" if start == prev else f"{start}-{prev}")
         if i is not None:
             start = prev = i
+    if len(out) > most:
+        return ", ".join(out[:most]) + f", … ({len(out) - most:,} more ranges)"
     return ", ".join(out)

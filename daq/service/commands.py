@@ -70,6 +70,8 @@ log = logging.getLogger("armcal.daemon")
 
 WINDOW_S = 10.0  # seconds of readings kept
 MODEL_REFRESH_S = 2.0
+STATUS_DB_S = 1.0
+"""How long ``status`` reuses the figures it reads from the database (this daemon's own changes show at once)."""
 FRESH_AFTER_S = 0.05
 MIN_WINDOW_FRACTION = 0.5
 LINK_BREAKS = frozenset({"disconnected", "stall", "reconnected", "boot"})
@@ -184,6 +186,9 @@ class StationService:
         # host monotonic time of the last break in the stream: readings up to it never settle a capture
         self._link_break_s: float | None = None
         self._model_cache: tuple[float, tuple[np.ndarray, str, float]] | None = None
+        # status's database part: (monotonic time, changes counted when read, the part)
+        self._status_db: tuple[float, int, dict[str, Any]] | None = None
+        self._db_changes = 0  # this service's writes (captures, undos, sessions): each makes that part old
         self._model_covariance: np.ndarray | None = None  # the active calibration's (None: the prior)
 
     # ------------------------------------------------------------ lifecycle
@@ -302,18 +307,24 @@ class StationService:
         return ArmModel.of(params15, self.station).angles_deg(counts)
 
     def reading_dict(self, r: Reading) -> dict[str, Any]:
-        """A reading as the protocol sends it, with angles and tip from the current model."""
+        """A reading as the protocol sends it, with angles and tip from the current model.
+
+        ``age_s`` is how long ago it reached the host; one older than the station's
+        ``reading_fresh_s`` is ``stale`` and carries its counts but no angles, tip or elbow.
+        """
         params, model, _ = self.current_model()
+        age_s = round(time.monotonic() - float(r.host_monotonic_s), 3)
+        stale = capture.is_stale(age_s, self.settings.reading_fresh_s)
         out: dict[str, Any] = {
             "seq": int(r.seq), "t_us": int(r.t_us), "flags": int(r.flags),
             "words": [int(w) for w in r.words], "counts": [int(c) for c in r.counts],
             "valid": [bool(v) for v in r.valid], "reasons": list(r.reasons),
             "warnings": [bool(w) for w in r.warnings], "host_utc": r.host_utc,
             "host_monotonic_s": float(r.host_monotonic_s),
-            "age_s": round(time.monotonic() - float(r.host_monotonic_s), 3), "model": model,
+            "age_s": age_s, "stale": stale, "fresh_limit_s": self.settings.reading_fresh_s, "model": model,
             "angles_deg": None, "tip_m": None, "elbow": None, "tip_u_mm": None,
         }
-        if all(r.valid):
+        if all(r.valid) and not stale:  # a stale reading is not where the arm is: no angles, no tip
             ang = self._angles_deg(params, r.counts)
             out["angles_deg"] = [round(float(a), 4) for a in ang]
             out["tip_m"] = [round(float(v), 6) for v in ArmModel.of(params, self.station).tip_from_angles_m(ang)]
@@ -347,6 +358,7 @@ class StationService:
             probe_length_m=self.station.probe.nominal_length_m(self.station.arm), temperature_c=temperature_c,
         )
         old_id, self.session_id, self.session_operator = self.session_id, new_id, operator
+        self._db_changes += 1
         self.session_temperature_c = temperature_c
         log.info("session %s started operator=%s temperature_c=%s", new_id, operator, temperature_c)
         if old_id is not None:
@@ -394,9 +406,9 @@ class StationService:
         return [(p.hole, p.height_mm, p.elbow) for p in poses
                 if p.hole and p.height_mm is not None and p.elbow]
 
-    def _station_taken(self) -> list[capture.Tag]:
-        """Tags of every non-excluded pose of the station, all sessions."""
-        return [(p.hole, p.height_mm, p.elbow) for p in self._db().poses()
+    def _station_taken(self) -> list[capture.TakenTag]:
+        """Tags and ids of every non-excluded pose of the station, all sessions."""
+        return [(p.hole, p.height_mm, p.elbow, p.id) for p in self._db().poses()
                 if p.hole and p.height_mm is not None and p.elbow]
 
     def _session_of(self, req: UndoRequest | ListRequest | PlanRequest | EndRequest) -> int:
@@ -490,7 +502,7 @@ class StationService:
                       or (req.temperature_c is not None and req.temperature_c != self.session_temperature_c))
             # duplicates are checked against the whole station; a verification may repeat a location
             # (repeats feed the articulation test)
-            taken = self._station_taken() if req.purpose == "calibration" else []
+            taken: list[capture.TakenTag] = self._station_taken() if req.purpose == "calibration" else []
             target = capture.check_tag(self.station.plate, req.hole, height, elbow, [] if force else taken)
             stable = self.wait_stable(timeout_s, cancel)
             params, model, tolerance_m = self.current_model(refresh=True)
@@ -506,9 +518,9 @@ class StationService:
             elbow = elbow or seen_elbow
             try:
                 capture.check_not_taken(target, elbow, taken)
-            except InputError as err:
+            except CaptureRefused:
                 if not force:
-                    raise CaptureRefused(str(err), {"reason": "duplicate"}) from None
+                    raise
                 forced.append(f"repeats {target.label} at {target.height_mm:g} mm, elbow {elbow}, on purpose")
             check = capture.check_position(self.station, params, stable.counts, target, tolerance_m, model,
                                            margin_m=s.tag_nearer_margin_mm / 1000.0)
@@ -543,6 +555,7 @@ class StationService:
                 forced=bool(forced), note=req.note, purpose=req.purpose,
             )
             pid = store.add_pose(rec)  # committed before the reply says stored
+            self._db_changes += 1
             pose = store.pose(pid)
         _log_capture(pose, check)
         n_session = len(self._taken(purpose=None))
@@ -580,7 +593,9 @@ class StationService:
                 raise CaptureRefused("nothing to undo: no pose stored in this session",
                                      {"reason": "nothing_to_undo"})
             last = poses[-1]
-            store.exclude_pose(last.id, req.reason or "undone by the operator")
+            store.exclude_pose(last.id, req.reason or "undone by the operator",
+                               actor=self.session_operator or "capture session")
+            self._db_changes += 1
             pose = store.pose(last.id)
         return {"pose": pose.model_dump(), "session_poses": len(poses) - 1, "pose_count": store.pose_count()}
 
@@ -633,6 +648,7 @@ class StationService:
         with self.capture_lock:
             sid = self._session_of(req)
             self._db().end_session(sid)
+            self._db_changes += 1
             log.info("session %s ended by its client", sid)
             if sid == self.session_id:
                 self.session_id = None
@@ -647,13 +663,40 @@ class StationService:
             raise InputError("no reading from the board yet")
         return {"reading": self.reading_dict(last)}
 
-    def status(self, req: StatusRequest) -> dict[str, Any]:
-        """Daemon, board and database health."""
+    def _status_database(self) -> dict[str, Any]:
+        """What ``status`` reads from the database: at most :data:`STATUS_DB_S` old.
+
+        Many viewers poll ``status``; reading the poses and the calibration for
+        each of them made every answer wait on the database and on the capture's
+        commit.  A capture, undo or session change through this service drops
+        the copy, so its own changes show at once; another process's (an
+        import, the nightly job) within :data:`STATUS_DB_S`.
+        """
+        now, changes = time.monotonic(), self._db_changes
+        cached = self._status_db
+        if cached is not None and cached[1] == changes and now - cached[0] < STATUS_DB_S:
+            return cached[2]
         store = self._db()
-        drv = self.driver
-        last = self.last_reading()
         cal = store.active_calibration()
         total = store.pose_count()
+        part = {
+            "poses": {"stored": total, "session": len(self._taken()),
+                      **readiness_fields(total, store.location_count())},
+            "calibration": None if cal is None else {
+                "id": cal.id, "created_utc": cal.created_utc, "method": cal.method, "param_set": cal.param_set,
+                "n_poses": cal.n_poses, "holdout_sum_rms_m": cal.holdout_sum_rms_m,
+                "activated_utc": cal.activated_utc,
+            },
+        }
+        self._status_db = (now, changes, part)  # a write meanwhile has counted on: never reused
+        return part
+
+    def status(self, req: StatusRequest) -> dict[str, Any]:
+        """Daemon, board and database health."""
+        drv = self.driver
+        last = self.last_reading()
+        age_s = round(time.monotonic() - last.host_monotonic_s, 3) if last else None
+        stored = self._status_database()
         figures = self._client_figures()
         return json_safe({
             "daemon": {
@@ -667,15 +710,11 @@ class StationService:
                 "port": self.settings.port, "connected": bool(getattr(drv, "connected", False)),
                 "info": self.board_info(), "stats": json_safe(getattr(drv, "stats", None)) or {},
                 "events": dict(self.board_events),
-                "last_reading_age_s": round(time.monotonic() - last.host_monotonic_s, 3) if last else None,
+                "last_reading_age_s": age_s,
+                "last_reading_stale": capture.is_stale(age_s, self.settings.reading_fresh_s),
+                "reading_fresh_s": self.settings.reading_fresh_s,
             },
-            "poses": {"stored": total, "session": len(self._taken()),
-                      **readiness_fields(total, store.location_count())},
-            "calibration": None if cal is None else {
-                "id": cal.id, "created_utc": cal.created_utc, "method": cal.method, "param_set": cal.param_set,
-                "n_poses": cal.n_poses, "holdout_sum_rms_m": cal.holdout_sum_rms_m,
-                "activated_utc": cal.activated_utc,
-            },
+            **stored,
         })
 
 
