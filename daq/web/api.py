@@ -2,8 +2,10 @@
 
 Reads (``GET``) come from the daemon (``status``, ``next``) or from the
 station's database (poses, sessions, calibrations, verifications, the
-certificate); the two writes (``POST /api/capture``, ``POST /api/cancel``)
-go to the daemon, which stays the only writer of poses.  Every answer is
+certificate); captures and cancels (``POST /api/capture``, ``POST
+/api/cancel``) go to the daemon, which stays the only writer of poses; an
+exclusion or inclusion of a pose (``POST /api/poses/{id}/exclude``) is the
+store's, with its audit row, as ``armcal exclude`` makes it.  Every answer is
 JSON; an error is ``{"error": {"type": ..., "message": ...}}`` with the
 daemon's words and status 400 (bad input), 404, 409 (a refused capture: the
 error also carries ``reason`` and, when the daemon names it, ``likely``) or
@@ -63,6 +65,15 @@ class CaptureBody(BaseModel):
     force: bool = False
     note: Annotated[str, StringConstraints(max_length=MAX_NOTE_CHARS - len(WEB_NOTE) - 2)] | None = None
     capture_id: Annotated[str, StringConstraints(min_length=1, max_length=64)] | None = None
+
+
+class ExcludeBody(BaseModel):
+    """``POST /api/poses/{id}/exclude`` (a reason is needed) or ``.../include`` (a reason is optional)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    reason: Annotated[str, StringConstraints(min_length=1, max_length=MAX_NOTE_CHARS)] | None = None
+    actor: Annotated[str, StringConstraints(min_length=1, max_length=MAX_NAME_CHARS)]
 
 
 class CancelBody(BaseModel):
@@ -350,6 +361,34 @@ class Console:
             result["capture_id"] = capture_id
             return result
         return await self._run(run)
+
+    async def exclude(self, request: Request) -> Response:
+        """``POST /api/poses/{id}/exclude`` and ``.../include``: the store's change and its audit row."""
+        action = request.path_params["action"]
+        if action not in ("exclude", "include"):
+            return JSONResponse({"error": {"type": "InputError", "message": f"no such change: {shown(action, 40)}"}},
+                                status_code=404)
+        try:
+            pid = parse_int(request.path_params["pid"])
+        except ValueError as err:
+            return _bad(f"pose id: {shown(err, 200)}")
+        try:
+            body = ExcludeBody.model_validate_json(await request.body())
+        except ValidationError as err:
+            return _bad(f"{action}: {_validation_message(err)}")
+        if action == "exclude" and not (body.reason or "").strip():
+            return _bad("exclude: a reason is needed (it is kept with the pose and in the audit trail)")
+
+        def change() -> dict[str, Any]:
+            store = self.store()
+            if action == "exclude":
+                store.exclude_pose(pid, str(body.reason), actor=body.actor)
+            else:
+                store.include_pose(pid, actor=body.actor, reason=body.reason)
+            p = store.pose(pid)
+            return {"id": p.id, "excluded": p.excluded, "excluded_reason": p.excluded_reason,
+                    "excluded_utc": p.excluded_utc}
+        return await self._run(change)
 
     async def cancel(self, request: Request) -> Response:
         """``POST /api/cancel``: cancel a pending capture (nothing of it is stored)."""

@@ -92,6 +92,7 @@ def make_app(settings: Settings, token: str, feed: LiveFeed | None = None) -> AS
         Route("/api/trend", console.trend),
         Route("/api/capture", console.capture, methods=["POST"]),
         Route("/api/cancel", console.cancel, methods=["POST"]),
+        Route("/api/poses/{pid}/{action:str}", console.exclude, methods=["POST"]),
         Route("/certificate/{cid}", console.certificate),
         Mount("/static", app=StaticFiles(directory=STATIC), name="static"),
     ]

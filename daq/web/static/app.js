@@ -292,25 +292,54 @@ function message(kind, text) {
   m.textContent = text;
 }
 
-function askOperator() {
+function askText(dialog, inputId, okId, noId, initial) {
   return new Promise((resolve) => {
-    const d = $("operator-dialog"), input = $("operator-name");
-    input.value = S.operator || "";
+    const d = $(dialog), input = $(inputId);
+    input.value = initial || "";
     d.hidden = false;
     input.focus();
-    const done = (name) => {
+    const done = (text) => {
       d.hidden = true;
-      $("operator-ok").onclick = $("operator-no").onclick = input.onkeydown = null;
-      resolve(name);
+      $(okId).onclick = $(noId).onclick = input.onkeydown = null;
+      resolve(text);
     };
-    $("operator-ok").onclick = () => { const v = input.value.trim(); if (v) done(v); };
-    $("operator-no").onclick = () => done(null);
+    $(okId).onclick = () => { const v = input.value.trim(); if (v) done(v); };
+    $(noId).onclick = () => done(null);
     input.onkeydown = (ev) => {
       if (ev.key === "Enter") { ev.preventDefault(); const v = input.value.trim(); if (v) done(v); }
       if (ev.key === "Escape") { ev.preventDefault(); done(null); }
       ev.stopPropagation();
     };
   });
+}
+
+async function whoIsIt() {
+  if (!S.operator) {
+    const name = await askOperator();
+    if (!name) return null;
+    setOperator(name);
+  }
+  return S.operator;
+}
+
+async function changePose(p) {
+  const actor = await whoIsIt();
+  if (!actor) return;
+  const excluding = !p.excluded;
+  $("reason-title").textContent = `${excluding ? "Exclude" : "Include"} pose ${p.id} (${p.hole || "–"} ${p.height_mm ?? ""} ${p.elbow || ""})`;
+  $("reason-help").textContent = excluding
+    ? "Why? Kept with the pose and in the audit trail, with your name; the fits leave it out from now on."
+    : `Why put it back? (excluded: ${p.excluded_reason || "no reason"}); kept in the audit trail.`;
+  const reason = await askText("reason-dialog", "reason-text", "reason-ok", "reason-no", "");
+  if (!reason) return;
+  const res = await api(`/api/poses/${Number(p.id)}/${excluding ? "exclude" : "include"}`, { reason, actor });
+  if (!res.ok) { $("poses-count").textContent = `not changed: ${(res.body.error || {}).message || res.status}`; return; }
+  await refreshPoses();
+  refreshPlan();
+}
+
+function askOperator() {
+  return askText("operator-dialog", "operator-name", "operator-ok", "operator-no", S.operator);
 }
 
 function setOperator(name) {
@@ -333,11 +362,7 @@ async function captureSuggested() {
 
 async function capture(tag) {
   if (S.pending) return;
-  if (!S.operator) {
-    const name = await askOperator();
-    if (!name) { message("", "no operator: nothing captured"); return; }
-    setOperator(name);
-  }
+  if (!(await whoIsIt())) { message("", "no operator: nothing captured"); return; }
   const id = `${Date.now().toString(36)}-${Math.random().toString(36).slice(2, 10)}`;
   const purpose = S.verify ? "verification" : "calibration";
   S.pending = { id, tag };
@@ -428,7 +453,8 @@ async function refreshLab() {
       el("td", {}, p.id), el("td", {}, (p.created_utc || "").slice(5, 19).replace("T", " ")), el("td", {}, p.session_id ?? "–"),
       el("td", {}, p.operator || "–"), el("td", {}, p.hole || "–"), el("td", {}, p.height_mm ?? "–"), el("td", {}, p.elbow || "–"),
       el("td", {}, p.purpose), el("td", {}, p.forced ? "forced" : p.status || ""),
-      el("td", {}, p.excluded ? `excluded: ${p.excluded_reason || ""}` : "")));
+      el("td", {}, p.excluded ? `excluded: ${p.excluded_reason || ""}` : ""),
+      el("td", {}, poseButton(p))));
     $("poses-table").tBodies[0].replaceChildren(...rows);
     $("poses-count").textContent = `${poses.body.count} pose(s)`;
   }
@@ -453,6 +479,13 @@ function niceStep(raw) {
   const p = Math.pow(10, Math.floor(Math.log10(raw)));
   for (const m of [1, 2, 2.5, 5, 10]) if (m * p >= raw) return m * p;
   return 10 * p;
+}
+
+function poseButton(p) {
+  const b = el("button", { type: "button", class: "small-button", "data-testid": p.excluded ? "include" : "exclude" },
+               p.excluded ? "include…" : "exclude…");
+  b.addEventListener("click", () => changePose(p));
+  return b;
 }
 
 function drawTrend(t) {
@@ -530,7 +563,7 @@ function wire() {
   $("operator").addEventListener("click", async () => { const n = await askOperator(); if (n) setOperator(n); });
   for (const id of ["f-session", "f-purpose", "f-excluded"]) $(id).addEventListener("change", refreshLab);
   document.addEventListener("keydown", (ev) => {
-    if (!$("operator-dialog").hidden || $("station-view").hidden) return;
+    if (!$("operator-dialog").hidden || !$("reason-dialog").hidden || $("station-view").hidden) return;
     const t = ev.target;
     if (t && (t.tagName === "INPUT" || t.tagName === "SELECT" || t.tagName === "TEXTAREA")) return;
     if (ev.key === "Escape") { ev.preventDefault(); cancel(); return; }

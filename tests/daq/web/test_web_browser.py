@@ -92,6 +92,21 @@ def test_a_capture_from_the_page_is_stored_and_drawn(station, page):
     row = page.locator(f'[data-testid="poses-table"] tr[data-pose="{new.id}"]')
     row.wait_for(timeout=WAIT_MS)
     assert "ana <b>lab</b>" in row.text_content() and row.locator("b").count() == 0
+    # exclude it with a reason, then put it back: the store's change and its audit row, by this operator
+    row.locator('[data-testid="exclude"]').click()
+    page.fill('[data-testid="reason"]', "probe slipped")
+    page.click('[data-testid="reason-ok"]')
+    page.locator(f'tr.excluded[data-pose="{new.id}"]').wait_for(timeout=WAIT_MS)
+    page.wait_for_selector('[data-hole="D9"] [data-slot="0-up"][data-state="excluded"]', state="attached",
+                           timeout=WAIT_MS)
+    page.locator(f'tr[data-pose="{new.id}"] [data-testid="include"]').click()
+    page.fill('[data-testid="reason"]', "it had not")
+    page.click('[data-testid="reason-ok"]')
+    page.locator(f'tr:not(.excluded)[data-pose="{new.id}"] [data-testid="exclude"]').wait_for(timeout=WAIT_MS)
+    with open_store(station.settings.db) as store:
+        trail = [(a.action, a.actor, a.reason) for a in store.audit(pose_id=new.id)]
+        assert not store.pose(new.id).excluded
+    assert trail == [("exclude", "ana <b>lab</b>", "probe slipped"), ("include", "ana <b>lab</b>", "it had not")]
     page.click('[data-testid="tab-station"]')
 
 

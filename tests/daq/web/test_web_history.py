@@ -45,7 +45,7 @@ def lab(tmp_path_factory):
     try:
         url = first_line(proc, 60.0)
         base, token = url.split("/?token=")
-        yield base, {"x-armcal-token": token}, cid, len(vplan)
+        yield base, {"x-armcal-token": token}, cid, len(vplan), db
     finally:
         stop(proc)
 
@@ -58,7 +58,7 @@ def get(lab, path, timeout_s: float = 30.0):
 
 @pytest.mark.timeout(180)
 def test_poses_filtered_by_purpose_and_exclusion(lab):
-    _, _, _, n_verification = lab
+    _, _, _, n_verification, _ = lab
     everything = json.loads(get(lab, "/api/poses")[2])
     assert everything["count"] == 24 + n_verification
     ver = json.loads(get(lab, "/api/poses?purpose=verification")[2])
@@ -77,7 +77,7 @@ def test_poses_filtered_by_purpose_and_exclusion(lab):
 
 @pytest.mark.timeout(180)
 def test_calibrations_with_their_verification_and_the_trend(lab):
-    _, _, cid, _ = lab
+    _, _, cid, _, _ = lab
     cals = json.loads(get(lab, "/api/calibrations")[2])
     (row,) = cals["calibrations"]
     assert row["id"] == cid and row["active"] and row["holdout_sum_rms_m"] > 0
@@ -91,7 +91,7 @@ def test_calibrations_with_their_verification_and_the_trend(lab):
 
 @pytest.mark.timeout(300)
 def test_the_certificate_of_a_calibration_is_one_printable_page(lab):
-    _, _, cid, _ = lab
+    _, _, cid, _, _ = lab
     status, headers, body = get(lab, f"/certificate/{cid}", timeout_s=240.0)  # made when first asked
     page = body.decode()
     assert status == 200 and headers["content-type"].startswith("text/html")
@@ -126,3 +126,28 @@ def test_without_the_daemon_the_console_says_so(lab):
         assert board["state"] == "no-daemon" and "daemon not reachable" in board["text"]
     finally:
         conn.close()
+
+
+@pytest.mark.timeout(120)
+def test_exclude_and_include_with_a_reason_and_an_audit_row(lab):
+    base, headers, _, _, db = lab
+    poses = json.loads(get(lab, "/api/poses?excluded=no&purpose=calibration")[2])["poses"]
+    pid = poses[-1]["id"]
+    url = f"{base}/api/poses/{pid}/exclude"
+    # a change needs the header, a reason and who makes it; a bad one changes nothing
+    assert call(url, "POST", {"reason": "probe slipped", "actor": "ana"})[0] == 401
+    for bad in ({"actor": "ana"}, {"reason": "  ", "actor": "ana"}, {"reason": "x"}, {"reason": "x", "actor": "ana",
+                                                                                        "when": "now"}):
+        status, _, body = call(url, "POST", bad, headers)
+        assert status == 400 and "\n" not in json.loads(body)["error"]["message"]
+    assert call(f"{base}/api/poses/99999/exclude", "POST", {"reason": "x", "actor": "ana"}, headers)[0] == 404
+    assert call(f"{base}/api/poses/{pid}/delete", "POST", {"reason": "x", "actor": "ana"}, headers)[0] == 404
+    status, _, body = call(url, "POST", {"reason": "probe slipped", "actor": "ana"}, headers)
+    assert status == 200 and json.loads(body)["excluded"] is True
+    status, _, body = call(f"{base}/api/poses/{pid}/include", "POST", {"reason": "it was fine", "actor": "ben"},
+                           headers)
+    assert status == 200 and json.loads(body)["excluded"] is False
+    with open_store(db) as store:
+        trail = [(a.action, a.actor, a.reason) for a in store.audit(pose_id=pid)]
+        assert not store.pose(pid).excluded
+    assert trail == [("exclude", "ana", "probe slipped"), ("include", "ben", "it was fine")]
