@@ -14,7 +14,9 @@ from support import REPO
 def test_install_web_puts_the_console_unit_beside_the_daemon(tmp_path, mode):
     env = {"PATH": "/usr/bin:/bin", "HOME": str(tmp_path / "home"), "PYTHON": sys.executable}
     how = ["--user"] if mode == "user" else ["--run-as", "armcal"]
-    script = ["sh", str(REPO / "contrib" / "install.sh"), *how]
+    # --armcal: the units run this checkout's interpreter (building the station's environment is
+    # the install test's, tests/daq/nightly/test_nightly_cmds.py)
+    script = ["sh", str(REPO / "contrib" / "install.sh"), *how, "--armcal", f"{sys.executable} -m daq"]
     run = subprocess.run([*script, "--destdir", str(tmp_path / "root"), "--web"], capture_output=True, text=True,
                          env=env, timeout=30)
     assert run.returncode == 0, run.stderr
