@@ -22,24 +22,30 @@ from firmware_sim.control import send
 pytestmark = pytest.mark.timeout(60)
 
 
-def sim_threads() -> list[str]:
-    return [t.name for t in threading.enumerate() if t.name.startswith("sim-")]
+def sim_threads(besides: frozenset = frozenset()) -> list[str]:
+    """The simulator's threads now, but those in ``besides`` (another test's board, still running)."""
+    return sorted(t.name for t in threading.enumerate() if t.name.startswith("sim-") and t not in besides)
+
+
+def running_threads() -> frozenset:
+    return frozenset(threading.enumerate())
 
 
 def test_stop_removes_the_link_and_leaves_no_threads(tmp_path):
     link = tmp_path / "ttyENC3"
     ctl = tmp_path / "ctl.sock"
+    before = running_threads()
     b = SimulatedBoard(link=link, control=ctl)
     b.start()
     assert link.is_symlink() and ctl.is_socket()
-    assert set(sim_threads()) == {"sim-board", "sim-control"}
+    assert sim_threads(before) == ["sim-board", "sim-control"]
     c = Client(str(link))
     c.send(Ident())
     c.expect(Info)
     b.stop()
     c.close()
     assert not os.path.lexists(link) and not os.path.exists(ctl)
-    assert sim_threads() == []
+    assert sim_threads(before) == []
     b.stop()  # idempotent
 
 
@@ -55,10 +61,11 @@ def test_a_regular_file_at_the_link_path_is_not_replaced(tmp_path):
 
     path = tmp_path / "precious"
     path.write_text("keep")
+    before = running_threads()
     with pytest.raises(InputError):
         SimulatedBoard(link=path).start()
     assert path.read_text() == "keep"
-    assert sim_threads() == []
+    assert sim_threads(before) == []
 
 
 def test_control_socket_requests(tmp_path):

@@ -56,7 +56,9 @@ def test_jsonl_count_every_line_matches_the_board():
         assert all(isinstance(c, int) for c in r["counts"])
     assert {"samples", "crc_errors", "lost_samples", "invalid_readings", "board_resets",
             "reconnects"} <= summary.keys()
-    assert summary["invalid_readings"] == 150
+    # every reading the link received had joint 3 flagged: the 150 printed, and any that arrived
+    # before the board answered STOP ("received" counts them; how many depends on the machine)
+    assert summary["invalid_readings"] == summary["received"] >= 150
     for key in ("crc_errors", "lost_samples", "board_resets", "reconnects"):
         assert summary[key] == 0
 

@@ -467,7 +467,9 @@ def test_station_and_database_come_from_the_config_file(tmp_path, capsys, monkey
     ],
 )
 def test_usage_errors_are_one_line(argv, fragment):
-    r = _armcal(*argv)
+    from support import armcal_here
+
+    r = armcal_here(*argv)  # main() as the console script runs it (the script itself: the tests above)
     assert r.returncode == 2 and r.stdout == ""
     line = _one_line(r.stderr)
     assert fragment in line and "--help" in line
