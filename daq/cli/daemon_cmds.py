@@ -14,9 +14,10 @@ from typing import Any
 
 from calibrate.errors import CaptureRefused, InputError
 from calibrate.readiness import calibration_readiness
-from daq.cli.pose_text import describe_pose
+from daq.cli.pose_text import describe_pose, duplicate_refusal
 from daq.display import shown
-from daq.numbers import float_arg, int_arg
+from daq.numbers import float_arg, int_arg, temperature_arg
+from daq.service.capture import stale_words
 from daq.service.ipc import DaemonClient
 from daq.settings import DB_HELP, load_settings
 
@@ -53,6 +54,10 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     c.add_argument("--verify", action="store_true",
                    help="store verification poses (checked by armcal verify, never used by a fit); "
                         "interactive: the session starts in verify mode")
+    c.add_argument("--temperature-c", type=temperature_arg, metavar="C", dest="temperature_c",
+                   help="the temperature at the arm, °C, stored with the session (default: temperature_c of "
+                        "[station.environment]); another than the session's starts a new session, and one "
+                        "outside allowed_temperature_c is stored with a warning (and on the certificate)")
     c.add_argument("--json", action="store_true", help="print the stored pose as JSON")
     c.set_defaults(func=cmd_capture)
 
@@ -111,7 +116,7 @@ def cmd_capture(args: argparse.Namespace) -> int:
             raise InputError("--height, --elbow and --force need --hole")
         from daq.cli.capture_session import run_session
 
-        return run_session(settings, operator=args.operator, verify=args.verify)
+        return run_session(settings, operator=args.operator, verify=args.verify, temperature_c=args.temperature_c)
     if args.height is None:
         raise InputError("--hole needs --height (plate height in mm, like 40)")
     with DaemonClient(settings.socket) as client:
@@ -120,17 +125,31 @@ def cmd_capture(args: argparse.Namespace) -> int:
                 "capture", timeout_s=settings.settle_timeout_s + 15.0, hole=args.hole,
                 height_mm=args.height, elbow=args.elbow, operator=args.operator,
                 force=args.force or None, note=args.note,
-                purpose="verification" if args.verify else None,
+                purpose="verification" if args.verify else None, temperature_c=args.temperature_c,
             )
         except CaptureRefused as err:
+            message = duplicate_refusal(err, "give --force")
             if args.json:
-                print(json.dumps({"stored": False, "reason": str(err), **err.detail}))
-            raise
+                print(json.dumps({"stored": False, "reason": message, **err.detail}))
+            raise CaptureRefused(message, err.detail) from None
     if args.json:
         print(json.dumps({"stored": True, **result}))
     else:
         print(describe_pose(result))
+    if result.get("temperature_warning"):
+        print(f"armcal capture: warning: {result['temperature_warning']}: the certificate will say so",
+              file=sys.stderr)
     return 0
+
+
+def _reading_age_text(board: dict[str, Any]) -> str:
+    """The last reading's age, and STALE when it is older than the station's freshness limit."""
+    age = board.get("last_reading_age_s")
+    if age is None:
+        return ", no reading yet"
+    if board.get("last_reading_stale"):
+        return f", last reading {stale_words(float(age))}"
+    return f", last reading {float(age):.2f} s ago"
 
 
 def format_status(st: dict[str, Any]) -> str:
@@ -146,7 +165,7 @@ def format_status(st: dict[str, Any]) -> str:
         f"{d['clients']} client(s), {d['dropped_events']} stream event(s) dropped",
         f"board: {'connected' if b['connected'] else 'NOT CONNECTED'} on {b['port']}, serial "
         f"{info.get('serial')}, firmware {info.get('firmware')}"
-        + (f", last reading {b['last_reading_age_s']:.2f} s ago" if b.get("last_reading_age_s") is not None else ""),
+        + _reading_age_text(b),
         f"link: {counters or 'no counters'}",
         f"poses: {p['stored']} stored ({p['session']} this session, operator {d['operator']}); "
         + calibration_readiness(p["stored"]).summary(),

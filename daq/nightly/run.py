@@ -32,11 +32,9 @@ Outcome and exit code (for a scheduler)::
 from __future__ import annotations
 
 import dataclasses
-import sys
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, TextIO
+from typing import Any, Literal
 
 import numpy as np
 
@@ -44,8 +42,9 @@ from calibrate.errors import CalibrationError, InputError
 from calibrate.json_safe import json_safe
 from calibrate.metrics import evaluate_params
 from calibrate.params import nominal_vector
+from calibrate.progress import ProgressCallback, report_step
 from calibrate.readiness import MIN_POSES_TO_FIT
-from calibrate.report import cost_unit_label
+from calibrate.report import cost_unit
 from calibrate.station import StationConfig, target_problem
 from daq.nightly.promotion import (
     ActiveEvaluation,
@@ -60,6 +59,10 @@ from daq.nightly.promotion import (
 from daq.store.storage import PoseColumns, Store, StoredPose
 
 MIN_POSES = MIN_POSES_TO_FIT  # a fit at all; promotion follows calibration_readiness
+NightlyPromote = Literal["auto", "never", "always", "release"]
+"""The promotion modes of a nightly run: the rules' (:data:`PromoteMode`) and ``release``."""
+NIGHTLY_ACTOR = "nightly"
+"""Who the audit trail names for an activation by the promotion rules."""
 MAX_EXCLUSION_ROUNDS = 3
 
 
@@ -178,10 +181,11 @@ def calibrate_and_promote(
     param_set: str = "full",
     seed: int = 0,
     polish: bool = False,
-    promote: PromoteMode = "auto",
+    promote: NightlyPromote = "auto",
     robust: bool = False,
     exclude_outliers: bool = False,
     callback: Callable[[int, float], object] | None = None,
+    progress: ProgressCallback | None = None,
     policy: PromotionPolicy | None = None,
     outlier_k_sigma: float = 5.0,
     outlier_min_m: float = 5e-3,
@@ -199,8 +203,11 @@ def calibrate_and_promote(
         Nominal arm and encoder mounting.
     method, param_set, seed, polish, weighting, prior
         As for :func:`calibrate.fit.run_calibration`.
-    promote : {"auto", "never", "always"}
-        The promotion mode (see :mod:`daq.nightly.promotion`).
+    promote : {"auto", "never", "always", "release"}
+        The promotion mode (see :mod:`daq.nightly.promotion`).  ``release``
+        judges the candidate as ``auto`` does but never makes it active: it is
+        stored, verified and left for a person to release; the reason says
+        whether the rules recommend it.
     robust : bool
         Fit with a robust loss (``soft_l1``): outlier poses are flagged but
         weigh little, so they do not block promotion.
@@ -208,7 +215,11 @@ def calibrate_and_promote(
         Exclude flagged poses (soft delete with the reason) and refit without
         them.
     callback : callable(iteration, best_cost), optional
-        Progress of each fit.
+        Told each iteration of each fit.
+    progress : callable(Step), optional
+        Told the steps of the run: each fit's iterations (stage ``lm fit``,
+        with its best cost), the cross-validation folds (fold k of K), the
+        verification and the storing.
     policy : PromotionPolicy, optional
         Thresholds; its mode is replaced by ``promote``.
     verification_mpe : calibrate.verification.VerificationConfig, optional
@@ -239,7 +250,13 @@ def calibrate_and_promote(
     from calibrate.gof import PoseTags
     from daq.nightly.verify import takes_probe
 
-    policy = PromotionPolicy(mode=promote) if policy is None else dataclasses.replace(policy, mode=promote)
+    mode: PromoteMode
+    if promote == "release":  # judged as auto, put in service only by a person
+        release, mode = True, "auto"
+    else:
+        release, mode = False, promote
+    policy = PromotionPolicy(mode=mode) if policy is None else dataclasses.replace(policy, mode=mode)
+    report_step(progress, "reading poses", 0)
     store.check_integrity()  # never fit from a damaged file
     poses = store.pose_columns()  # columns, not 100,000 pose objects
     # a fit never mixes probes: the poses of the probe in use only
@@ -247,6 +264,7 @@ def calibrate_and_promote(
     other_probes = 0 if of_probe is None else int((~of_probe).sum())
     if other_probes:
         poses = poses.subset(of_probe)
+    fit_callback = fit_steps(f"{method} fit", callback, progress, cost_unit(weighting, prior))
     excluded: list[Outlier] = []
     loss = "soft_l1" if robust else "linear"
     for _round in range(MAX_EXCLUSION_ROUNDS + 1):
@@ -262,8 +280,8 @@ def calibrate_and_promote(
         noise = None if poses.sd_counts is None else joint_noise_from_spreads(poses.sd_counts)
         report = run_calibration(
             counts, targets, station, method=method, param_set=param_set, seed=seed,
-            polish=polish, loss=loss, callback=callback, weighting=weighting, prior=prior,
-            tags=tags, joint_noise_counts=noise,
+            polish=polish, loss=loss, callback=fit_callback, weighting=weighting, prior=prior,
+            tags=tags, joint_noise_counts=noise, progress=progress,
         )
         outliers = find_outliers(  # on the fit's own residuals
             report.residuals_estimated_m, poses.ids.tolist(), poses.holes, poses.heights_mm,
@@ -292,6 +310,7 @@ def calibrate_and_promote(
     # (another run may have promoted one meanwhile; it waits for this one to end).
     # The verification of both is inside it too, against that same baseline.
     verification = None
+    report_step(progress, "verifying and storing", 0)
     with store.transaction():  # the decision, exclusions and the calibration: all or nothing
         baseline = baseline_on(store, counts, targets, station)
         promoted, reason = decide_promotion(report, baseline, policy, outliers=blocking)
@@ -312,15 +331,22 @@ def calibrate_and_promote(
             }
         elif skipped:
             verification = {"skipped": skipped}
+        if release:
+            recommended = promoted and not failed
+            reason = (f"awaiting release by a person; the promotion rules "
+                      f"{'recommend it' if recommended else 'do not recommend it'}: {reason}")
+            promoted = False
+            result["awaiting_release"], result["recommended"] = True, recommended
         for o in excluded:
             if o.pose_id is None:  # every stored pose has an id: find_outliers was given them
                 continue
             store.exclude_pose(o.pose_id, f"outlier in nightly calibration: residual {o.residual_m * 1e3:.1f} mm "
-                                          f"(robust sigma {o.robust_sigma_m * 1e3:.2f} mm); mis-tagged?")
+                                          f"(robust sigma {o.robust_sigma_m * 1e3:.2f} mm); mis-tagged?",
+                               actor="nightly calibration")
         cid = store.add_calibration(
             result, np.asarray(report.estimated, dtype=float), poses.ids.tolist(),
             method=method, param_set=param_set, seed=seed, station_json=station.model_dump_json(),
-            activate=promoted and not failed, reason=reason,
+            activate=promoted and not failed, reason=reason, actor=NIGHTLY_ACTOR,
         )
         if verification is not None and "candidate" in verification:
             verification["candidate"]["calibration_id"] = cid
@@ -338,6 +364,22 @@ def calibrate_and_promote(
         outliers=outliers, excluded=excluded, baseline=baseline,
         exit_code=CalibrationError.exit_code if failed else 0, verification=verification,
     )
+
+
+def fit_steps(stage: str, callback: Callable[[int, float], object] | None, progress: ProgressCallback | None,
+              cost_unit: str) -> Callable[[int, float], object] | None:
+    """The solver's callback(iteration, best_cost): ``callback``, and the fit's steps for
+    ``progress`` (the best cost in ``cost_unit``, ``mm^2`` or ``chi^2``)."""
+    if progress is None:
+        return callback
+    unit = "mm²" if cost_unit == "mm^2" else "χ²"
+
+    def each_iteration(iteration: int, best_cost: float) -> None:
+        if callback is not None:
+            callback(iteration, best_cost)
+        report_step(progress, stage, iteration, unit="iterations", detail=f"best cost {best_cost:.6g} {unit}")
+
+    return each_iteration
 
 
 def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) -> tuple[Any, Any, str | None]:
@@ -362,42 +404,3 @@ def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) ->
     except InputError as err:
         return None, None, str(err)
     return cand, base, None
-
-
-class Progress:
-    """Iteration and best cost of a long fit on a terminal; silent otherwise.
-
-    By default it shows only when both ``stream`` (stderr) and stdout are
-    terminals.
-
-    Use as the ``callback`` of a fit; call :meth:`done` after it.
-    """
-
-    def __init__(self, label: str, stream: TextIO | None = None, enabled: bool | None = None,
-                 interval_s: float = 0.1, unit: str = "chi^2"):
-        self.stream = stream if stream is not None else sys.stderr
-        if enabled is None:  # a terminal on both: not under systemd, cron or a pipe
-            enabled = self.stream.isatty() and sys.stdout.isatty()
-        self.enabled = enabled
-        self.label = label
-        self.unit = cost_unit_label(unit)
-        self.interval_s = interval_s
-        self._last = 0.0
-        self._shown = False
-
-    def __call__(self, iteration: int, best_cost: float) -> None:
-        if not self.enabled:
-            return
-        now = time.monotonic()
-        if now - self._last < self.interval_s:
-            return
-        self._last = now
-        self.stream.write(f"\r{self.label}: iteration {iteration}, best cost {best_cost:.6g} {self.unit}\x1b[K")
-        self.stream.flush()
-        self._shown = True
-
-    def done(self) -> None:
-        if self._shown:
-            self.stream.write("\r\x1b[K")
-            self.stream.flush()
-            self._shown = False
