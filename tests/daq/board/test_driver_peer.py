@@ -406,7 +406,9 @@ def test_a_recreated_link_to_another_board_is_refused_and_said_once(tmp_path):
         _unplug_behind_the_link(drv, peer, master, slave)
         link.unlink()
         os.symlink(os.ttyname(s2), link)
-        wait_for(lambda: sum(isinstance(c, Ident) for c in other.commands) >= 3, 15.0,
+        # three tries answered and judged (the IDENT seen by the other board comes before its verdict)
+        wait_for(lambda: sum(isinstance(c, Ident) for c in other.commands) >= 3
+                 and sum(kind == "wrong_board" for _, kind, _ in drv.events) >= 3, 15.0,
                  what="the driver to try the other board several times")
         assert not drv.connected
         wrong = [d for k, d in said if k == "wrong_board"]
