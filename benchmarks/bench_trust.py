@@ -272,7 +272,7 @@ def repeated_cv(arms: int, station: StationConfig) -> None:
         grouped.append(rep.holdout_sum_rms_m * 1e3)
         setup = fit._setup(counts, targets, station, rep.free, "joint", "tolerances")
         x = setup.problem.x_of(rep.estimated)
-        hold, _ = fit._holdout(counts, targets, station, setup, "lm", 0, False, "linear", x, None)
+        hold, _, _ = fit._holdout(counts, targets, station, setup, "lm", 0, False, "linear", x, None)
         ungrouped.append(hold * 1e3)
     t, g, u = np.median(truth), np.median(grouped), np.median(ungrouped)
     print(f"repeated 8 x 3 over {arms} arms: held-out ΣRMS median {g:.3f} mm with folds by location, "

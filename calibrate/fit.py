@@ -254,16 +254,16 @@ def _covariance(problem: Problem, x: np.ndarray, multiplicity: np.ndarray | None
 
 
 def _holdout(counts, targets, station, setup: _Setup, method, seed, polish, loss, x_full, groups=None):
-    """Cross-validated ΣRMS: each fold refitted with the same method, parameter
-    subset, weights and prior, warm-started from the full fit.  Folds hold
-    whole locations (``groups``): no copy of a test pose is trained on."""
+    """Cross-validated ΣRMS, its note and the held-out residuals (N, 3, m): each fold refitted
+    with the same method, parameter subset, weights and prior, warm-started from the full fit.
+    Folds hold whole locations (``groups``): no copy of a test pose is trained on."""
     folds = cv_folds(len(counts), np.random.default_rng([seed, 1]), groups=groups)
     if folds is None:
         n_loc = len(counts) if groups is None else len(np.unique(groups))
         if n_loc == len(counts):
-            return None, f"too few poses for a held-out error ({len(counts)}; at least {MIN_POSES_HOLDOUT} needed)"
+            return None, f"too few poses for a held-out error ({len(counts)}; at least {MIN_POSES_HOLDOUT} needed)", None
         return None, (f"too few distinct locations for a held-out error ({n_loc} locations for {len(counts)} "
-                      f"poses; at least {MIN_POSES_HOLDOUT} needed)")
+                      f"poses; at least {MIN_POSES_HOLDOUT} needed)"), None
     held = np.empty_like(targets)
     for i, test in enumerate(folds):
         sub = setup.problem.without(test)
@@ -278,7 +278,7 @@ def _holdout(counts, targets, station, setup: _Setup, method, seed, polish, loss
     if len(folds) == n_loc:
         kind = "leave-one-out" if n_loc == len(counts) else "leave-one-location-out"
     grouped = "" if n_loc == len(counts) else f" (folds by location: {n_loc} locations for {len(counts)} poses)"
-    return sum_rms_m(rms_per_axis_m(held)), f"{kind} cross-validation{grouped}, refitting with {method}"
+    return sum_rms_m(rms_per_axis_m(held)), f"{kind} cross-validation{grouped}, refitting with {method}", held
 
 
 @dataclass(frozen=True)
@@ -560,10 +560,10 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
     nom = evaluate_params(nominal, counts, targets, station)
     est = evaluate_params(estimated, counts, targets, station)
     if holdout:
-        hold, hold_note = _holdout(counts, targets, station, setup, method, seed, polish, loss, result.x,
+        hold, hold_note, held_out = _holdout(counts, targets, station, setup, method, seed, polish, loss, result.x,
                                    groups if n_loc < len(counts) else None)
     else:
-        hold, hold_note = None, "held-out error not requested"
+        hold, hold_note, held_out = None, "held-out error not requested", None
     return CalibrationReport(
         method=method, param_set=param_set, n_poses=len(counts),
         nominal=nominal, estimated=estimated, free=free, identified=identified, std=std,
@@ -575,7 +575,7 @@ def run_calibration(counts, targets_m, station: StationConfig, method: str = "lm
         improvement_pct=improvement_pct(nom["rms_m"], est["rms_m"]),
         sum_improvement_pct=float(improvement_pct(nom["sum_rms_m"], est["sum_rms_m"])),
         max_error_nominal_m=nom["max_error_m"], max_error_estimated_m=est["max_error_m"],
-        holdout_sum_rms_m=hold, holdout_note=hold_note,
+        holdout_sum_rms_m=hold, holdout_note=hold_note, holdout_residuals_m=held_out,
         iterations=result.iterations, evaluations=result.evaluations, elapsed_s=result.elapsed_s,
         final_cost=result.cost, history=result.history, converged=result.converged,
         optimality_gap=result.optimality_gap, fitted=fitted, data_fraction=data_fraction,

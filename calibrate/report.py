@@ -102,6 +102,7 @@ class CalibrationReport:
     n_locations: int | None = None  # distinct (location, elbow) of the poses; repeats count once
     goodness_of_fit: dict | None = None  # calibrate.gof.GoodnessOfFit.to_dict()
     noise: dict | None = None  # calibrate.fit.NoiseEstimate.to_dict(): joint noise beside quantisation
+    holdout_residuals_m: np.ndarray | None = None  # (N, 3) each pose's residual when its fold was held out
 
     @property
     def improbable(self) -> bool:

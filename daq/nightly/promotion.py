@@ -88,6 +88,11 @@ class PromotionPolicy:
     active_wrong_ratio : float
         ... unless the active calibration's error on the new poses exceeds
         the new fit's held-out error this many times (the arm changed).
+    significance_k : float
+        The held-out gain must exceed this many standard errors of the
+        paired comparison (each pose's squared held-out error against the
+        baseline's on it, :func:`comparison_margin_m`): two fits of equal
+        quality do not replace each other on the noise of the poses.
     remedies : mapping of str to str
         How the reasons name a remedy (keys of :data:`REMEDIES`).
     """
@@ -99,6 +104,7 @@ class PromotionPolicy:
     max_volume_uncertainty_mm: float | None = None
     max_volume_ratio: float = 1.5
     active_wrong_ratio: float = 1.5
+    significance_k: float = 2.0
     remedies: Mapping[str, str] = field(default_factory=lambda: dict(REMEDIES))
 
     def __post_init__(self) -> None:
@@ -131,6 +137,7 @@ class ActiveEvaluation:
     identified: tuple[bool, ...] | None = None
     calibration_id: int | None = None
     volume_max_mm: float | None = None
+    residuals_m: Any = None  # (N, 3) the baseline's residuals on the same poses, for the paired comparison
 
 
 def _get(report: Any, name: str, default: Any = None) -> Any:
@@ -245,16 +252,43 @@ def decide_promotion(
         )
     new_err = float(holdout)
     base_err = float(active_eval.sum_rms_m)
-    needed = max(policy.min_gain_m, policy.min_gain_rel * base_err)
+    margin = comparison_margin_m(new_report, active_eval, policy.significance_k)
+    needed = max(policy.min_gain_m, policy.min_gain_rel * base_err, margin)
     if not np.isfinite(new_err) or new_err >= base_err - needed:
+        within = (f" by more than the comparison's uncertainty ({policy.significance_k:g} standard errors: "
+                  f"{_mm(margin)})" if margin > 0 and new_err < base_err else "")
         return False, (
             f"not promoted: {basis} ΣRMS {_mm(new_err)} is not better than {active_eval.label}'s "
-            f"{_mm(base_err)} on the same poses; {active_eval.label} kept"
+            f"{_mm(base_err)} on the same poses{within}; {active_eval.label} kept"
         )
     return True, (
         f"promoted: {basis} ΣRMS {_mm(new_err)} beats {active_eval.label}'s "
         f"{_mm(base_err)} on the same poses"
     )
+
+
+def comparison_margin_m(new_report: Any, active_eval: ActiveEvaluation, k: float) -> float:
+    """How much (m of ΣRMS) a held-out error must beat the baseline's by to be shown better.
+
+    ΣRMS² is the mean squared error per pose, so the comparison is paired:
+    ``d_i = |held-out residual_i|² - |baseline residual_i|²`` on the same
+    poses, with standard error ``sd(d) / sqrt(L)`` (``L`` distinct locations:
+    copies are not independent).  The new fit is better when ``mean(d) + k se
+    < 0``, i.e. its ΣRMS below ``sqrt(base² - k se)``; the margin is the
+    difference.  0 when either side's residuals are not known.
+    """
+    held = _get(new_report, "holdout_residuals_m")
+    base = active_eval.residuals_m
+    if held is None or base is None:
+        return 0.0
+    h, b = np.asarray(held, float).reshape(-1, 3), np.asarray(base, float).reshape(-1, 3)
+    if h.shape != b.shape or len(h) < 2:
+        return 0.0
+    d = np.sum(h * h, axis=1) - np.sum(b * b, axis=1)
+    n = _get(new_report, "n_locations") or len(d)
+    se = float(np.std(d, ddof=1)) / np.sqrt(max(int(n), 1))
+    base2 = float(active_eval.sum_rms_m) ** 2
+    return float(np.sqrt(base2) - np.sqrt(max(base2 - k * se, 0.0)))
 
 
 def volume_limit_mm(new_report: Any, policy: PromotionPolicy) -> float | None:

@@ -160,18 +160,21 @@ def sum_rms_m(params15: np.ndarray, counts: np.ndarray, targets_m: np.ndarray, s
 
 
 def baseline_on(store: Store, counts: np.ndarray, targets_m: np.ndarray, station: StationConfig) -> ActiveEvaluation:
-    """The active calibration (or the nominal arm) evaluated on these poses."""
-    active = store.active_calibration()
-    if active is None:
-        return ActiveEvaluation("nominal", sum_rms_m(nominal_vector(station), counts, targets_m, station))
+    """The active calibration (or the nominal arm) evaluated on these poses (for the probe in use)."""
     from daq.nightly.verify import calibration_values
 
+    active = store.active_calibration()
+    if active is None:
+        nominal = evaluate_params(nominal_vector(station), counts, targets_m, station)
+        return ActiveEvaluation("nominal", nominal["sum_rms_m"], residuals_m=nominal["residuals_m"])
+    ev = evaluate_params(calibration_values(active, station), counts, targets_m, station)
     return ActiveEvaluation(
         f"active calibration {active.id}",
-        sum_rms_m(calibration_values(active, station), counts, targets_m, station),
+        ev["sum_rms_m"],
         identified=active.identified,
         calibration_id=active.id,
         volume_max_mm=active.volume_max_mm,
+        residuals_m=ev["residuals_m"],
     )
 
 

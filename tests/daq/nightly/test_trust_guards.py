@@ -97,3 +97,28 @@ def test_stored_spreads_weight_the_fit(tmp_path, true_arm):
         res = calibrate_and_promote(store, STATION)
         assert res.report.noise["source"] == "spreads" and not res.report.improbable
         assert res.promoted
+
+
+def test_a_held_out_gain_within_the_comparisons_noise_does_not_replace_the_active_one():
+    from calibrate.params import PARAM_NAMES
+    from daq.nightly.promotion import ActiveEvaluation, comparison_margin_m, decide_promotion
+
+    ident = tuple(n not in ("alpha3", "d3", "de") for n in PARAM_NAMES)
+    base = np.zeros((24, 3))
+    base[:, 0] = 1e-3  # the active calibration: 1 mm on every pose
+    active = ActiveEvaluation("active calibration 3", 1e-3, identified=ident, calibration_id=3, residuals_m=base)
+
+    def report(held):
+        return {"holdout_sum_rms_m": float(np.sqrt(np.mean(np.sum(held**2, axis=1)))), "identified": list(ident),
+                "converged": True, "condition_number": 50.0, "n_locations": 24, "holdout_residuals_m": held}
+
+    scattered = np.zeros((24, 3))
+    scattered[:, 0] = np.where(np.arange(24) % 2, 1.3e-3, 0.45e-3)  # ΣRMS 0.97 mm, pose by pose far apart
+    noisy = report(scattered)
+    assert noisy["holdout_sum_rms_m"] < 1e-3
+    assert comparison_margin_m(noisy, active, 2.0) > 1e-3 - noisy["holdout_sum_rms_m"]
+    ok, reason = decide_promotion(noisy, active)
+    assert not ok and "comparison's uncertainty (2 standard errors" in reason
+    clear = report(base * 0.97)  # every pose 3 % better: the same gain, no scatter
+    assert comparison_margin_m(clear, active, 2.0) == pytest.approx(0.0, abs=1e-12)
+    assert decide_promotion(clear, active)[0]
