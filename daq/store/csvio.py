@@ -21,6 +21,7 @@ import csv
 import hashlib
 import io
 import re
+import stat
 import sys
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -110,6 +111,10 @@ def _first_unclosed_quote(lines: Sequence[str], first_line: int) -> int | None:
 _UNDECODED = re.compile("[\udc80-\udcff]")
 
 
+MAX_LINE_CHARS = 1 << 16
+"""The longest line read (a pose row has about 100 characters): a longer one is refused unread."""
+
+
 class _CsvStream:
     """A CSV file (or standard input) read line by line.
 
@@ -129,6 +134,12 @@ class _CsvStream:
             self._owned = None
         else:
             p = Path(path)
+            try:
+                kind = p.stat().st_mode
+            except OSError:
+                kind = 0
+            if stat.S_ISCHR(kind) or stat.S_ISBLK(kind) or stat.S_ISSOCK(kind):
+                raise InputError(f"{p} is a device, not a CSV file")
             try:
                 raw = self._owned = p.open("rb")
             except FileNotFoundError as err:
@@ -160,7 +171,15 @@ class _CsvStream:
 
     def _lines(self) -> Iterator[str]:
         pending = self._pending
-        for number, line in enumerate(self._text, start=1):
+        number = 0
+        while True:
+            line = self._text.readline(MAX_LINE_CHARS + 1)
+            if not line:
+                return
+            number += 1
+            if len(line) > MAX_LINE_CHARS:
+                raise InputError(f"{self.name} line {number}: longer than {MAX_LINE_CHARS} characters: not a "
+                                 f"pose row{self.suffix}")
             if not line.isascii() and _UNDECODED.search(line):
                 raise InputError(f"{self.name} line {number}: not UTF-8 text{self.suffix}")
             pending.append(line)
@@ -422,8 +441,29 @@ def read_counts_csv(path: str | Path, counts_per_turn: int) -> CountsTable:
     return CountsTable(tuple(header), tuple(rows), np.array(counts, dtype=int).reshape(-1, 3))
 
 
+FORMULA_LEADS = ("=", "+", "-", "@", "\t", "\r")
+"""A cell starting with one of these is read as a formula by a spreadsheet (OWASP: CSV injection)."""
+_PLAIN_NUMBER = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+
+
+def spreadsheet_safe(value: object) -> object:
+    """A CSV cell a spreadsheet shows as text: a leading ``'`` before a formula lead.
+
+    Text starting with ``=``, ``+``, ``-``, ``@``, a tab or a CR gets a ``'`` in
+    front (what spreadsheets take as "this is text"); a plain ASCII number
+    (``-0.512``, ``+3e-4``) is left as it is, since a spreadsheet reads it as
+    the number.  Anything but a string is returned unchanged.
+    """
+    if isinstance(value, str) and value.startswith(FORMULA_LEADS) and not _PLAIN_NUMBER.fullmatch(value):
+        return "'" + value
+    return value
+
+
 def write_csv(stream: TextIO, fieldnames: Sequence[str], rows: Iterable[Mapping[str, object]]) -> None:
-    """Write rows as CSV with a header (``\\n`` line ends)."""
-    writer = csv.DictWriter(stream, fieldnames=list(fieldnames), lineterminator="\n")
+    """Write rows as CSV with a header (``\\n`` line ends), every text cell :func:`spreadsheet_safe`."""
+    writer = csv.DictWriter(stream, fieldnames=[str(spreadsheet_safe(f)) for f in fieldnames],
+                            lineterminator="\n")
     writer.writeheader()
-    writer.writerows(rows)
+    names = list(fieldnames)
+    writer.writerows({str(spreadsheet_safe(k)): spreadsheet_safe(row.get(k)) for k in names if k in row}
+                     for row in rows)

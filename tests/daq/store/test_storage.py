@@ -363,12 +363,16 @@ def test_every_activation_is_an_audit_row_from_the_calibration_before(store):
 def test_the_audit_trail_is_general_typed_and_never_changed(store):
     pid = store.add_pose(_pose(1))
     with store.transaction():
-        store.exclude_pose(pid, "probe slipped")
-        aid = store.add_audit("exclude", actor="ana", pose_id=pid, reason="probe slipped",
+        store.exclude_pose(pid, "probe slipped", actor="ana")  # writes its own audit row
+        aid = store.add_audit("note", actor="ana", pose_id=pid, reason="seen on the plate map",
                               detail={"session_id": 3, "spread": float("nan")})
-    (row,) = store.audit(pose_id=pid)
-    assert (row.id, row.action, row.actor, row.pose_id, row.reason) == (aid, "exclude", "ana", pid, "probe slipped")
+    excluded, row = store.audit(pose_id=pid)
+    assert (excluded.action, excluded.actor, excluded.pose_id, excluded.reason) == ("exclude", "ana", pid,
+                                                                                    "probe slipped")
+    assert (row.id, row.action, row.actor, row.pose_id) == (aid, "note", "ana", pid)
     assert row.detail == {"session_id": 3, "spread": None}  # JSON has no NaN
+    store.exclude_pose(pid, "again")  # already excluded: its first reason and row stay
+    assert store.pose(pid).excluded_reason == "probe slipped" and len(store.audit(action="exclude")) == 1
     assert store.audit(action="include") == []
     for sql in ("DELETE FROM audit", "UPDATE audit SET actor = 'eve'"):
         with pytest.raises(sqlite3.IntegrityError, match="never"):
@@ -376,10 +380,14 @@ def test_the_audit_trail_is_general_typed_and_never_changed(store):
     with pytest.raises(ValueError, match="lowercase word"):
         store.add_audit("Drop table")
     with pytest.raises(RuntimeError), store.transaction():  # part of the change it records
-        store.include_pose(pid)
-        store.add_audit("include", actor="ana", pose_id=pid)
+        store.include_pose(pid, actor="ana")
         raise RuntimeError("refused")
     assert store.audit(action="include") == [] and store.pose(pid).excluded
+    store.include_pose(pid, actor="ben", reason="the slip was in another pose")
+    (back,) = store.audit(action="include")
+    assert (back.actor, back.reason, back.detail) == ("ben", "the slip was in another pose",
+                                                      {"excluded_reason": "probe slipped"})
+    assert not store.pose(pid).excluded
 
 
 def test_a_release_and_a_revoke_are_audited_and_the_calibration_before_comes_back(store):
@@ -418,6 +426,26 @@ def test_a_session_keeps_its_temperature(store):
     assert store.session(sid).temperature_c == 20.5
     isid, _ = store.import_poses([_pose(1)], temperature_c=19.0)
     assert store.session(isid).temperature_c == 19.0
+
+
+def test_a_session_duration_follows_the_monotonic_clock_when_the_wall_clock_steps_back(store):
+    ticks = iter([100.0, 130.25, 140.0])
+    store.monotonic = lambda: next(ticks)
+    sid = store.start_session(operator="ana", started_utc="2026-12-21T12:00:10.000000Z")
+    store.end_session(sid, ended_utc="2026-12-21T12:00:05.000000Z")  # the clock was set back 35 s meanwhile
+    s = store.session(sid)
+    assert s.duration_s == 30.25 and s.wall_clock_stepped_back
+    other = store.start_session(operator="bo")
+    assert store.session(other).duration_s is None and not store.session(other).wall_clock_stepped_back
+
+
+def test_the_certificate_gives_a_session_its_monotonic_duration_and_says_the_clock_stepped_back():
+    from daq.nightly.certificate import _session_span
+
+    assert _session_span({"duration_s": 30.25, "wall_clock_stepped_back": False}) == "30 s"
+    stepped = _session_span({"duration_s": 30.25, "wall_clock_stepped_back": True})
+    assert stepped.startswith("30 s") and "wall clock stepped back" in stepped
+    assert _session_span({"duration_s": None, "wall_clock_stepped_back": False}) == "—"
 
 
 def test_copies_of_a_pose_count_once_as_locations(tmp_path):
