@@ -88,6 +88,7 @@ MAX_SUBSCRIBERS = 64
 """Clients following the reading stream at once."""
 SUBSCRIBER_STALL_S = 5.0
 """A subscriber whose queue stays full this long (it reads nothing) is dropped."""
+LISTEN_BACKLOG = 256  # connections waiting to be accepted: a burst of clients queues, not refused
 JOURNAL_LINE_CHARS = 4000
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT)
 """Each ends the daemon the same way: session ended, socket removed, board and database closed."""
@@ -452,7 +453,7 @@ class Daemon:
         finally:
             os.umask(old)
         os.chmod(path, 0o660)
-        sock.listen(16)
+        sock.listen(LISTEN_BACKLOG)
         sock.settimeout(0.5)
         self._socket_inode = os.stat(path).st_ino
         self._listener = sock
