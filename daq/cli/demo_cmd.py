@@ -34,7 +34,7 @@ import numpy as np
 
 from calibrate.errors import ArmcalError, InputError, TransportError
 from daq.cli.progress import TerminalProgress
-from daq.numbers import int_arg
+from daq.numbers import seed_arg
 
 DEFAULT_OUT = "armcal-demo-report"
 DEMO_TEMPERATURE_C = 20.0
@@ -363,7 +363,7 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
         "against calibrated error, verify both (E max, L max, passed) and print the five methods side by side, and write the HTML report. Everything is stopped and removed afterwards, except the report.",
     )
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"report directory (default ./{DEFAULT_OUT})")
-    p.add_argument("--seed", type=int_arg, default=0, metavar="N", help="seed of the simulated arm (default 0)")
+    p.add_argument("--seed", type=seed_arg, default=0, metavar="N", help="seed of the simulated arm (default 0)")
     p.add_argument("--quick", action="store_true", help=f"{QUICK_POSES} poses instead of {POSES}")
     p.add_argument("--web", action="store_true",
                    help="afterwards keep the station open with the web console (armcal web) and print its "

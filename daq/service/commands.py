@@ -22,12 +22,13 @@ and stores the result.
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import math
 import os
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -40,6 +41,8 @@ from calibrate.ik import elbow_of
 from calibrate.json_safe import json_safe
 from calibrate.params import nominal_vector
 from calibrate.readiness import calibration_readiness
+from calibrate.station import plate_hole
+from daq.display import shown
 from daq.service import capture
 from daq.service.planning import plan_dict, plan_for_store
 from daq.service.requests import (
@@ -114,6 +117,66 @@ class ClientFigures:
     dropped_events: int = 0
 
 
+def check_database_folder(db: Path) -> None:
+    """Refuse a database folder that anyone but the daemon's user may write.
+
+    Whoever may write the folder may move, replace or delete the database
+    under the daemon: the station's data would be one ``mv`` away from gone.
+    The folder must belong to the daemon's user (or root) and be writable by
+    its owner only; operators reach the data through the daemon, and
+    read-only commands through the group's read permission.
+
+    Raises
+    ------
+    StorageError
+    """
+    import stat as stat_
+
+    folder = db.expanduser().parent
+    try:
+        st = os.stat(folder)
+    except FileNotFoundError:
+        return  # created by the store, with this process's umask, owned by this user
+    except OSError as err:
+        raise StorageError(f"cannot use the database folder {folder}: {err.strerror}") from err
+    mode = stat_.S_IMODE(st.st_mode)
+    if st.st_uid not in (os.geteuid(), 0):
+        raise StorageError(f"the database folder {folder} belongs to uid {st.st_uid}, not to the daemon's user "
+                           f"(uid {os.geteuid()}): refused")
+    if mode & 0o022 and not st.st_mode & stat_.S_ISVTX:  # sticky (/tmp): only a file's owner may move it
+        who = "every user" if mode & 0o002 else "its group"
+        raise StorageError(f"the database folder {folder} may be written by {who} (mode {mode:04o}): refused, "
+                           "anyone who may write there may move or delete the station's database; make it "
+                           "writable by the daemon's user only (mode 0750 or 0700)")
+
+
+@dataclass(frozen=True)
+class Caller:
+    """Who sent a request: the peer credentials of its socket (``SO_PEERCRED``).
+
+    ``privileged``: the daemon's own user or root, who may act on any
+    operator's session; anyone else acts on their own sessions only.
+    """
+
+    uid: int
+    login: str
+    privileged: bool = False
+
+    @classmethod
+    def of_uid(cls, uid: int) -> Caller:
+        import pwd
+
+        try:
+            login = pwd.getpwuid(uid).pw_name
+        except KeyError:
+            login = f"uid {uid}"
+        return cls(uid, login, uid in (0, os.geteuid()))
+
+
+SERVICE = Caller.of_uid(os.geteuid())
+"""The daemon itself (its first session, requests made in the same process)."""
+
+
 BoardEventSink = Callable[[str, dict[str, Any]], None]
 """Called with each board event (kind, detail), after the service has counted and logged it."""
 
@@ -173,6 +236,8 @@ class StationService:
         self.driver: BoardDriver | None = None
         self.session_id: int | None = None
         self.session_operator: str | None = None
+        self.session_login: str | None = None  # who started the current session (peer credentials)
+        self.wrong_board: dict[str, Any] | None = None  # a different board answers at the port (not read)
         self.session_temperature_c: float | None = None
         self.capture_stopped: str | None = None  # why captures are refused for good (the database is gone)
         self.board_events: collections.Counter[str] = collections.Counter()
@@ -212,7 +277,14 @@ class StationService:
 
     def open_database(self) -> None:
         """Open (or create) the station's database."""
-        self.store = open_store(self.settings.db)
+        check_database_folder(Path(self.settings.db))
+        store = open_store(self.settings.db)
+        try:
+            store.serve_exclusively()
+        except StorageError:
+            store.close()
+            raise
+        self.store = store
 
     def stop(self) -> None:
         """A capture waiting for the arm stops waiting (and is refused): the daemon is stopping."""
@@ -257,6 +329,10 @@ class StationService:
         """Count and log a board event, mark a break in the stream, pass it on."""
         if kind in LINK_BREAKS:
             self._link_break_s = time.monotonic()
+        if kind == "wrong_board":
+            self.wrong_board = dict(detail or {})
+        elif kind == "reconnected":
+            self.wrong_board = None
         self.board_events[kind] += 1
         detail = detail or {}
         level = logging.INFO if kind in ("reconnected",) else logging.WARNING
@@ -341,26 +417,33 @@ class StationService:
             raise StorageError("the database is not open")
         return self.store
 
-    def new_session(self, operator: str | None, temperature_c: float | None = None) -> int:
+    def new_session(self, operator: str | None, temperature_c: float | None = None,
+                    caller: Caller = SERVICE) -> int:
         """Start a capture session for ``operator``, then end the previous one (if any).
 
         ``temperature_c`` (°C) is stored with it; None takes the station's
-        configured temperature (none when not configured).  The new session is
-        started first: if that fails, the current one goes on.
+        configured temperature (none when not configured).  The session records
+        the caller's login (its peer credentials); the operator is the name
+        given, shown beside it (the login when none is given).  The new session
+        is started first: if that fails, the current one goes on.
         """
         store = self._db()
         info = self.board_info()
         if temperature_c is None:
             temperature_c = self.station.environment.temperature_c
+        operator = operator or (None if caller is SERVICE else caller.login)
         new_id = store.start_session(
             operator=operator, board_serial=info.get("serial"), firmware=info.get("firmware"),
             station_json=self.station.model_dump_json(), probe_id=self.station.probe.id,
             probe_length_m=self.station.probe.nominal_length_m(self.station.arm), temperature_c=temperature_c,
+            login=caller.login,
         )
         old_id, self.session_id, self.session_operator = self.session_id, new_id, operator
         self._db_changes += 1
         self.session_temperature_c = temperature_c
-        log.info("session %s started operator=%s temperature_c=%s", new_id, operator, temperature_c)
+        self.session_login = caller.login
+        log.info("session %s started operator=%s login=%s temperature_c=%s", new_id, operator, caller.login,
+                 temperature_c)
         if old_id is not None:
             store.end_session(old_id)
             log.info("session %s ended", old_id)
@@ -406,10 +489,50 @@ class StationService:
         return [(p.hole, p.height_mm, p.elbow) for p in poses
                 if p.hole and p.height_mm is not None and p.elbow]
 
-    def _station_taken(self) -> list[capture.TakenTag]:
-        """Tags and ids of every non-excluded pose of the station, all sessions."""
-        return [(p.hole, p.height_mm, p.elbow, p.id) for p in self._db().poses()
-                if p.hole and p.height_mm is not None and p.elbow]
+    def _station_taken(self, hole: str, height_mm: float) -> list[capture.TakenTag]:
+        """Tags and ids of the station's non-excluded poses (all sessions) at this hole and height.
+
+        One indexed look-up: a capture's cost does not grow with the station's size.
+        A hole that is not on the plate has none (the tag check then says why).
+        """
+        try:
+            where = plate_hole(self.station.plate, hole, height_mm)
+        except InputError:
+            return []
+        return list(self._db().tags_at(where.label, where.height_mm))
+
+    def _check_board(self) -> None:
+        """Refuse a pose from a board that is not the station's (one database, one arm, one board).
+
+        The first board that serves the station is recorded; a capture from
+        another one (a board swapped in, a second arm on the same file) is
+        refused naming both.
+        """
+        wrong = self.wrong_board
+        if wrong is not None:
+            raise CaptureRefused(
+                f"a different board answers at {shown(wrong.get('port'))}: serial {shown(wrong.get('serial'))}, "
+                f"not {shown(wrong.get('expected'))}; its readings are not taken: nothing stored",
+                {"reason": "wrong_board", "board_serial": wrong.get("serial"), "station_board": wrong.get("expected")})
+        serial = self.board_info().get("serial")
+        if not serial:
+            return
+        station_serial, first_utc = self._db().claim_board(str(serial))
+        if station_serial != serial:
+            raise CaptureRefused(
+                f"the board answering is {shown(serial)}, not this station's board {shown(station_serial)} "
+                f"(its poses since {first_utc}): nothing stored; one database belongs to one arm and board",
+                {"reason": "wrong_board", "board_serial": serial, "station_board": station_serial})
+
+    def _check_own(self, sid: int, caller: Caller, what: str) -> None:
+        """Refuse ``what`` on another login's session, unless the caller is the daemon's user or root."""
+        if caller.privileged:
+            return
+        owner = self._db().session(sid).login
+        if owner is not None and owner != caller.login:
+            raise CaptureRefused(
+                f"session {sid} is {shown(owner)}'s: {caller.login} may {what} only in a session of their own",
+                {"reason": "not_your_session", "session_id": sid, "owner": owner})
 
     def _session_of(self, req: UndoRequest | ListRequest | PlanRequest | EndRequest) -> int:
         """The capture session a request names (``session_id``), else the current one.
@@ -429,11 +552,19 @@ class StationService:
 
     # ------------------------------------------------------------ the commands
 
-    def handle(self, req: Request) -> Outcome:
-        """Answer one validated request: the handler :data:`COMMANDS` names for its model."""
-        return COMMANDS[type(req)](self, req)
+    def handle(self, req: Request, caller: Caller = SERVICE) -> Outcome:
+        """Answer one validated request: the handler :data:`COMMANDS` names for its model.
 
-    def wait_stable(self, timeout_s: float, cancel: threading.Event | None = None) -> capture.StableReading:
+        ``caller`` is who sent it (the socket's peer credentials): captures
+        record it, undo and end act on the caller's own sessions only.
+        """
+        handler = COMMANDS[type(req)]
+        if type(req) in CALLER_COMMANDS:
+            return handler(self, req, caller)
+        return handler(self, req)
+
+    def wait_stable(self, timeout_s: float, cancel: threading.Event | None = None,
+                    asked_s: float | None = None) -> capture.StableReading:
         """Wait until the settle window is stable; refuse with the reason at the timeout.
 
         The window must end with a reading received at least
@@ -466,16 +597,18 @@ class StationService:
                 raise _cancelled()
             if time.monotonic() >= deadline or self.stopping.is_set():
                 raise CaptureRefused(
-                    f"the arm did not settle within {timeout_s:g} s: {reason}{settle_hint(s, reason)}",
+                    f"the arm did not settle within {timeout_s if asked_s is None else asked_s:g} s: "
+                    f"{reason}{settle_hint(s, reason)}",
                     {"reason": "not_settled", "why": reason},
                 )
             time.sleep(0.05)
 
-    def capture(self, req: CaptureRequest) -> CaptureJob:
+    def capture(self, req: CaptureRequest, caller: Caller = SERVICE) -> CaptureJob:
         """A capture runs on a thread of its own (:meth:`capture_now`), cancellable meanwhile."""
-        return CaptureJob(lambda cancel: self.capture_now(req, cancel))
+        return CaptureJob(lambda cancel: self.capture_now(req, cancel, caller))
 
-    def capture_now(self, req: CaptureRequest, cancel: threading.Event | None = None) -> dict[str, Any]:
+    def capture_now(self, req: CaptureRequest, cancel: threading.Event | None = None,
+                    caller: Caller = SERVICE) -> dict[str, Any]:
         """Check the tag, wait for a stable reading, check it against the hole, store it.
 
         Duplicates are checked against the whole station (every session);
@@ -495,16 +628,28 @@ class StationService:
                 f"{s.max_request_timeout_s:g} s (max_request_timeout_s)"
             )
         height, elbow, force, operator = req.height_mm, req.elbow, req.force, req.operator
-        with self.capture_lock:
+        asked, asked_s = time.monotonic(), timeout_s
+        # the capture waits for another one at most its own timeout, lock and settling together
+        if not self.capture_lock.acquire(timeout=timeout_s):
+            raise CaptureRefused(
+                f"another capture (or an undo or a session change) was still under way after {timeout_s:g} s: "
+                "nothing stored; try again", {"reason": "busy"})
+        with _held(self.capture_lock):
+            timeout_s = max(0.0, timeout_s - (time.monotonic() - asked))
             self._refuse_if_stopped()
             store = self._db()
+            self._check_board()
+            # a capture by another login, naming another operator or another temperature goes into a
+            # session of its own
             switch = (self.session_id is None or (operator is not None and operator != self.session_operator)
-                      or (req.temperature_c is not None and req.temperature_c != self.session_temperature_c))
+                      or (req.temperature_c is not None and req.temperature_c != self.session_temperature_c)
+                      or (caller is not SERVICE and caller.login != self.session_login))
             # duplicates are checked against the whole station; a verification may repeat a location
             # (repeats feed the articulation test)
-            taken: list[capture.TakenTag] = self._station_taken() if req.purpose == "calibration" else []
+            taken: list[capture.TakenTag] = (self._station_taken(req.hole, height)
+                                             if req.purpose == "calibration" else [])
             target = capture.check_tag(self.station.plate, req.hole, height, elbow, [] if force else taken)
-            stable = self.wait_stable(timeout_s, cancel)
+            stable = self.wait_stable(timeout_s, cancel, asked_s)
             params, model, tolerance_m = self.current_model(refresh=True)
             angles_model = self._angles_deg(params, stable.counts)
             seen_elbow: Literal["up", "down"] = "up" if elbow_of(angles_model) == "up" else "down"
@@ -536,7 +681,8 @@ class StationService:
             if cancel is not None and cancel.is_set():  # the last moment a cancel can still win
                 raise _cancelled()
             if switch:
-                self.new_session(operator if operator is not None else self.session_operator, req.temperature_c)
+                self.new_session(operator if operator is not None else self.session_operator, req.temperature_c,
+                                 caller)
             nominal = nominal_vector(self.station)
             angles_nominal = self._angles_deg(nominal, stable.counts)
             rec = PoseRecord(
@@ -583,12 +729,18 @@ class StationService:
         """Follow the reading stream at the asked rate, brought within the daemon's bounds."""
         return Stream(min(max(req.rate_hz, MIN_SUBSCRIBE_HZ), MAX_SUBSCRIBE_HZ))
 
-    def undo(self, req: UndoRequest) -> dict[str, Any]:
-        """Exclude the last pose of this session that is not already excluded (soft delete)."""
+    def undo(self, req: UndoRequest, caller: Caller = SERVICE) -> dict[str, Any]:
+        """Exclude the last pose of this session that is not already excluded (soft delete).
+
+        Only in the caller's own session (unless the caller is the daemon's
+        user or root); every undo is a line in the journal.
+        """
         with self.capture_lock:
             self._refuse_if_stopped()
             store = self._db()
-            poses = store.poses(session_id=self._session_of(req), purpose=None)
+            sid = self._session_of(req)
+            self._check_own(sid, caller, "undo")
+            poses = store.poses(session_id=sid, purpose=None)
             if not poses:
                 raise CaptureRefused("nothing to undo: no pose stored in this session",
                                      {"reason": "nothing_to_undo"})
@@ -597,6 +749,8 @@ class StationService:
                                actor=self.session_operator or "capture session")
             self._db_changes += 1
             pose = store.pose(last.id)
+            log.info("pose %s undone session=%s by=%s reason=%s", last.id, sid, caller.login,
+                     req.reason or "undone by the operator")
         return {"pose": pose.model_dump(), "session_poses": len(poses) - 1, "pose_count": store.pose_count()}
 
     def list_poses(self, req: ListRequest) -> dict[str, Any]:
@@ -636,23 +790,25 @@ class StationService:
         row = lambda s: {"hole": s.hole, "height_mm": s.height_mm, "elbow": s.elbow, "why": s.why}  # noqa: E731
         return {"plan": [row(s) for s in plan], "remaining": [row(s) for s in left]}
 
-    def session(self, req: SessionRequest) -> dict[str, Any]:
-        """Start a new capture session (for an operator)."""
+    def session(self, req: SessionRequest, caller: Caller = SERVICE) -> dict[str, Any]:
+        """Start a new capture session (for an operator, as the caller's login)."""
         with self.capture_lock:
             self._refuse_if_stopped()
-            sid = self.new_session(req.operator, req.temperature_c)
+            sid = self.new_session(req.operator, req.temperature_c, caller)
         return {"session_id": sid, "operator": self.session_operator, **self._temperature_fields()}
 
-    def end(self, req: EndRequest) -> dict[str, Any]:
+    def end(self, req: EndRequest, caller: Caller = SERVICE) -> dict[str, Any]:
         """End a capture session (the operator quit); the next capture starts a new one."""
         with self.capture_lock:
             sid = self._session_of(req)
+            self._check_own(sid, caller, "end a session")
             self._db().end_session(sid)
             self._db_changes += 1
-            log.info("session %s ended by its client", sid)
+            log.info("session %s ended by %s", sid, caller.login)
             if sid == self.session_id:
                 self.session_id = None
                 self.session_operator = None
+                self.session_login = None
                 self.session_temperature_c = None
         return {"session_id": sid, "ended": True}
 
@@ -718,6 +874,15 @@ class StationService:
         })
 
 
+@contextlib.contextmanager
+def _held(lock: threading.Lock) -> Iterator[None]:
+    """Release ``lock`` (already acquired) when the block ends."""
+    try:
+        yield
+    finally:
+        lock.release()
+
+
 def _log_capture(pose: StoredPose, check: capture.PositionCheck) -> None:
     log.info(
         "pose %s stored session=%s hole=%s height_mm=%g elbow=%s counts=%s window_n=%s "
@@ -741,3 +906,6 @@ COMMANDS: dict[type[Request], Callable[..., Outcome]] = {
     SubscribeRequest: StationService.subscribe,
 }
 """Each request model and the one :class:`StationService` method that answers it."""
+
+CALLER_COMMANDS: frozenset[type[Request]] = frozenset({CaptureRequest, UndoRequest, SessionRequest, EndRequest})
+"""The requests whose handler also takes the :class:`Caller` (who records, who may undo or end)."""

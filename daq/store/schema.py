@@ -107,6 +107,7 @@ class StoredSession(_Row):
     probe_id: str | None = None  # the probe the session's poses were taken with (None: not recorded)
     probe_length_m: float | None = None  # its nominal length along the last link
     temperature_c: float | None = None  # the room (or arm) temperature at capture, deg C, as entered
+    login: str | None = None  # the login that started it (the daemon's peer credentials); None: unknown
     # seconds from start to end by the monotonic clock of the process that started and ended it
     # (None: still open, or ended by another process); wall-clock steps do not change it
     duration_s: float | None = None
@@ -409,6 +410,81 @@ def m003_verification(db: Database) -> None:
         )"""
     )
     db.execute("CREATE INDEX idx_verifications_calibration ON verifications(calibration_id)")
+
+
+@migrations()
+def m004_station_owner(db: Database) -> None:
+    """Who is who at the station: the login that started each session (from the socket's peer
+    credentials), the board the station's poses come from, and the indexes that keep a
+    capture's checks independent of how many poses the station holds."""
+    db.execute("ALTER TABLE sessions ADD COLUMN login TEXT")
+    db.execute(
+        """CREATE TABLE station_board (
+            id INTEGER PRIMARY KEY CHECK (id = 1),
+            board_serial TEXT NOT NULL,
+            first_utc TEXT NOT NULL
+        )"""
+    )
+    db.execute("CREATE INDEX IF NOT EXISTS idx_poses_location ON poses(hole, height_mm, elbow)")
+    # how many poses of each purpose are (not) excluded, kept by triggers: a count costs the
+    # same at a million poses as at ten (poses are never deleted)
+    db.execute(
+        """CREATE TABLE pose_counts (
+            purpose TEXT NOT NULL,
+            excluded INTEGER NOT NULL,
+            n INTEGER NOT NULL,
+            PRIMARY KEY (purpose, excluded)
+        )"""
+    )
+    db.execute("INSERT INTO pose_counts (purpose, excluded, n) "
+               "SELECT purpose, excluded, count(*) FROM poses GROUP BY purpose, excluded")
+    db.execute(
+        """CREATE TRIGGER pose_counts_insert AFTER INSERT ON poses BEGIN
+             INSERT INTO pose_counts (purpose, excluded, n) VALUES (NEW.purpose, NEW.excluded, 1)
+               ON CONFLICT (purpose, excluded) DO UPDATE SET n = n + 1;
+           END"""
+    )
+    db.execute(
+        """CREATE TRIGGER pose_counts_update AFTER UPDATE OF purpose, excluded ON poses
+           WHEN OLD.purpose IS NOT NEW.purpose OR OLD.excluded IS NOT NEW.excluded BEGIN
+             UPDATE pose_counts SET n = n - 1 WHERE purpose = OLD.purpose AND excluded = OLD.excluded;
+             INSERT INTO pose_counts (purpose, excluded, n) VALUES (NEW.purpose, NEW.excluded, 1)
+               ON CONFLICT (purpose, excluded) DO UPDATE SET n = n + 1;
+           END"""
+    )
+    # the distinct locations (target and elbow) of the non-excluded poses, likewise: how many
+    # poses stand at each, and how many locations each purpose has
+    key = ("CAST(round({p}.x_m * 1e6) AS INTEGER) || ',' || CAST(round({p}.y_m * 1e6) AS INTEGER) || ',' "
+           "|| CAST(round({p}.z_m * 1e6) AS INTEGER) || ',' || coalesce({p}.elbow, '')")
+    new, old = key.format(p="NEW"), key.format(p="OLD")
+    db.execute(
+        """CREATE TABLE pose_locations (
+            purpose TEXT NOT NULL,
+            location TEXT NOT NULL,
+            n INTEGER NOT NULL,
+            PRIMARY KEY (purpose, location)
+        )"""
+    )
+    db.execute("CREATE TABLE location_counts (purpose TEXT PRIMARY KEY, n INTEGER NOT NULL)")
+    db.execute(f"INSERT INTO pose_locations (purpose, location, n) SELECT purpose, {key.format(p='poses')}, "
+               "count(*) FROM poses WHERE excluded = 0 GROUP BY 1, 2")
+    db.execute("INSERT INTO location_counts (purpose, n) SELECT purpose, count(*) FROM pose_locations GROUP BY 1")
+    arrive = f"""
+             INSERT INTO pose_locations (purpose, location, n) SELECT NEW.purpose, {new}, 1 WHERE NEW.excluded = 0
+               ON CONFLICT (purpose, location) DO UPDATE SET n = n + 1;
+             INSERT INTO location_counts (purpose, n) SELECT NEW.purpose, 1 WHERE NEW.excluded = 0 AND
+               (SELECT n FROM pose_locations WHERE purpose = NEW.purpose AND location = {new}) = 1
+               ON CONFLICT (purpose) DO UPDATE SET n = n + 1;"""
+    leave = f"""
+             UPDATE pose_locations SET n = n - 1 WHERE OLD.excluded = 0 AND purpose = OLD.purpose
+               AND location = {old};
+             UPDATE location_counts SET n = n - 1 WHERE OLD.excluded = 0 AND purpose = OLD.purpose AND
+               (SELECT n FROM pose_locations WHERE purpose = OLD.purpose AND location = {old}) = 0;"""
+    db.execute(f"CREATE TRIGGER pose_locations_insert AFTER INSERT ON poses BEGIN {arrive} END")
+    db.execute(
+        f"""CREATE TRIGGER pose_locations_update AFTER UPDATE OF purpose, excluded, x_m, y_m, z_m, elbow ON poses
+           BEGIN {leave} {arrive} END"""
+    )
 
 
 @migrations()

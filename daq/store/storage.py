@@ -281,7 +281,7 @@ def open_store(path: str | Path, create: bool = True) -> Store:
             conn.close()
         raise StorageError(f"cannot open database {p}: {_damage_words(err)}") from err
     try:
-        opened = identity.FileIdentity.capture(p, conn)
+        opened = identity.FileIdentity.capture(p, conn)  # holds the file open until Store.close
     except (OSError, sqlite3.Error) as err:
         conn.close()
         raise StorageError(f"cannot open database {p}: {getattr(err, 'strerror', None) or err}") from err
@@ -372,6 +372,8 @@ class Store:
         """
         with self._lock:
             self.db.close()
+            if self._opened is not None:
+                self._opened.release()  # only now: closing it earlier would drop SQLite's locks
             if self._overwritten and self._opened is not None and self._opened.wal is not None:
                 log = identity.wal_path(self.path)
                 try:
@@ -381,6 +383,24 @@ class Store:
                         self.path.with_name(self.path.name + "-shm").unlink(missing_ok=True)
                 except OSError:
                     pass  # nothing of ours is there to move
+
+    def serve_exclusively(self) -> None:
+        """Hold the database for one daemon: a second one on the same file is refused.
+
+        One database belongs to one station (one arm, one board): two daemons
+        on one file would mix two arms' poses.  The hold is an exclusive
+        ``flock`` on the file, released when the store closes (or the process
+        dies).
+
+        Raises
+        ------
+        StorageError
+            Another process serves this database.
+        """
+        if self._opened is None or not self._opened.lock_exclusive():
+            raise StorageError(
+                f"another armcal daemon already serves database {self.path}: one database belongs to one "
+                "station; stop that daemon, or give this board its own database")
 
     def integrity_problem(self) -> str | None:
         """What ``PRAGMA quick_check`` finds wrong with the file, or None when it is sound."""
@@ -465,21 +485,57 @@ class Store:
         temperature_c: float | None = None,
         probe_id: str | None = None,
         probe_length_m: float | None = None,
+        login: str | None = None,
     ) -> int:
-        """Record the start of a session and return its id (``temperature_c``: at capture, °C; the
-        probe its poses are taken with)."""
+        """Record the start of a session and return its id.
+
+        ``temperature_c``: at capture, °C; the probe its poses are taken with;
+        ``login``: the account that started it (``operator`` is the name it
+        gave, shown beside it).
+        """
         if source not in ("capture", "import"):
             raise ValueError(f"source must be 'capture' or 'import', not {source!r}")
         with self._write() as conn:
             cur = conn.execute(
                 "INSERT INTO sessions (operator, started_utc, board_serial, firmware, station_json, source,"
-                " temperature_c, probe_id, probe_length_m) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                " temperature_c, probe_id, probe_length_m, login) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (operator, started_utc or utc_now(), board_serial, firmware, station_json, source, temperature_c,
-                 probe_id, probe_length_m),
+                 probe_id, probe_length_m, login),
             )
             sid = _rowid(cur)
         self._session_clock[sid] = self.monotonic()
         return sid
+
+    def station_board(self) -> tuple[str, str] | None:
+        """``(board serial, first seen UTC)`` of the board this station's poses come from, or None yet."""
+        rows = self._query("SELECT board_serial, first_utc FROM station_board WHERE id = 1")
+        return (str(rows[0]["board_serial"]), str(rows[0]["first_utc"])) if rows else None
+
+    def claim_board(self, board_serial: str) -> tuple[str, str]:
+        """Record ``board_serial`` as the station's board if none is yet; returns the station's board."""
+        with self._write() as conn:
+            conn.execute("INSERT OR IGNORE INTO station_board (id, board_serial, first_utc) VALUES (1, ?, ?)",
+                         (board_serial, utc_now()))
+        found = self.station_board()
+        assert found is not None
+        return found
+
+    def tags_at(self, hole: str, height_mm: float,
+                purpose: str = "calibration") -> list[tuple[str, float, str, int]]:
+        """``(hole, height_mm, elbow, pose id)`` for each elbow with a non-excluded pose at one hole and height.
+
+        What a capture's duplicate check needs (the id names the earlier pose), in
+        two indexed look-ups: the cost does not grow with the number of poses the
+        station holds.
+        """
+        found = []
+        for elbow in ("up", "down"):
+            rows = self._query(
+                "SELECT id FROM poses WHERE hole = ? AND height_mm = ? AND elbow = ? AND excluded = 0"
+                " AND purpose = ? ORDER BY id LIMIT 1", (hole, float(height_mm), elbow, purpose))
+            if rows:
+                found.append((hole, float(height_mm), elbow, int(rows[0]["id"])))
+        return found
 
     def end_session(self, session_id: int, ended_utc: str | None = None) -> None:
         """Record the end of a session, and its duration by the monotonic clock when this store started it.
@@ -731,14 +787,30 @@ class Store:
             + " GROUP BY session_id ORDER BY session_id", params)
 
     def pose_count(self, include_excluded: bool = False, purpose: str | None = "calibration") -> int:
-        """How many poses are stored (by default calibration poses, not counting excluded ones)."""
-        where, params = self._pose_filter(include_excluded, purpose)
-        sql = "SELECT count(*) AS n FROM poses" + (" WHERE " + " AND ".join(where) if where else "")
+        """How many poses are stored (by default calibration poses, not counting excluded ones).
+
+        Read from ``pose_counts``, which triggers keep: the same cost at any size.
+        """
+        self._purpose_filter(purpose, [], [])  # a purpose armcal knows, or None
+        where: list[str] = [] if include_excluded else ["excluded = 0"]
+        params: list[Any] = []
+        if purpose is not None:
+            where.append("purpose = ?")
+            params.append(purpose)
+        sql = "SELECT coalesce(sum(n), 0) AS n FROM pose_counts" + (" WHERE " + " AND ".join(where) if where else "")
         return int(self._query(sql, params)[0]["n"])
 
     def location_count(self, purpose: str | None = "calibration") -> int:
         """How many distinct locations (target and elbow) the non-excluded poses are at: copies of a
-        pose count once (an untagged elbow counts as one, so this never over-counts)."""
+        pose count once (an untagged elbow counts as one, so this never over-counts).
+
+        For one purpose, read from ``location_counts``, which triggers keep (the same cost at any
+        size); over every purpose, counted.
+        """
+        if purpose is not None:
+            self._purpose_filter(purpose, [], [])
+            rows = self._query("SELECT n FROM location_counts WHERE purpose = ?", (purpose,))
+            return int(rows[0]["n"]) if rows else 0
         where: list[str] = ["excluded = 0"]
         params: list[Any] = []
         self._purpose_filter(purpose, where, params)
