@@ -234,18 +234,18 @@ def _covariance(problem: Problem, x: np.ndarray, multiplicity: np.ndarray | None
 
 
 def _holdout(counts, targets, station, setup: _Setup, options: FitOptions, x_full, groups=None, progress=None):
-    """Cross-validated ΣRMS: each fold refitted with the same options (method,
-    parameter subset, weights and prior), warm-started from the full fit.  Folds
-    hold whole locations (``groups``): no copy of a test pose is trained on.
+    """Cross-validated ΣRMS, its note and the held-out residuals (N, 3, m): each fold refitted
+    with the same options (method, parameter subset, weights and prior), warm-started from the
+    full fit.  Folds hold whole locations (``groups``): no copy of a test pose is trained on.
     ``progress`` is told each fold done."""
     seed, method = options.seed, options.method
     folds = cv_folds(len(counts), np.random.default_rng([seed, 1]), groups=groups)
     if folds is None:
         n_loc = len(counts) if groups is None else len(np.unique(groups))
         if n_loc == len(counts):
-            return None, f"too few poses for a held-out error ({len(counts)}; at least {MIN_POSES_HOLDOUT} needed)"
+            return None, f"too few poses for a held-out error ({len(counts)}; at least {MIN_POSES_HOLDOUT} needed)", None
         return None, (f"too few distinct locations for a held-out error ({n_loc} locations for {len(counts)} "
-                      f"poses; at least {MIN_POSES_HOLDOUT} needed)")
+                      f"poses; at least {MIN_POSES_HOLDOUT} needed)"), None
     held = np.empty_like(targets)
     for i, test in enumerate(folds):
         sub = setup.problem.without(test)
@@ -261,7 +261,7 @@ def _holdout(counts, targets, station, setup: _Setup, options: FitOptions, x_ful
     if len(folds) == n_loc:
         kind = "leave-one-out" if n_loc == len(counts) else "leave-one-location-out"
     grouped = "" if n_loc == len(counts) else f" (folds by location: {n_loc} locations for {len(counts)} poses)"
-    return sum_rms_m(rms_per_axis_m(held)), f"{kind} cross-validation{grouped}, refitting with {method}"
+    return sum_rms_m(rms_per_axis_m(held)), f"{kind} cross-validation{grouped}, refitting with {method}", held
 
 
 @dataclass(frozen=True)
@@ -469,7 +469,7 @@ def run_calibration(counts, targets_m, station: StationConfig, options: FitOptio
         holdout = _holdout(counts, targets, station, fit.setup, options, fit.result.x,
                            where.groups if where.n < len(counts) else None, progress)
     else:
-        holdout = (None, "held-out error not requested")
+        holdout = (None, "held-out error not requested", None)
     return _report(fit, assessment, holdout, counts, targets, station, options, where)
 
 
@@ -589,7 +589,8 @@ def _assess(fit: _Fit, counts, targets, station: StationConfig, options: FitOpti
     return _Assessment(tuple(notes), implausible, on_bound, volume, cover, advice)
 
 
-def _report(fit: _Fit, assessment: _Assessment, holdout: tuple[float | None, str], counts, targets,
+def _report(fit: _Fit, assessment: _Assessment, holdout: tuple[float | None, str, np.ndarray | None], counts,
+            targets,
             station: StationConfig, options: FitOptions, where: _Locations) -> CalibrationReport:
     """The fit, its assessment and its errors before and after, as one report."""
     nominal = nominal_vector(station)
@@ -607,7 +608,7 @@ def _report(fit: _Fit, assessment: _Assessment, holdout: tuple[float | None, str
         improvement_pct=improvement_pct(nom["rms_m"], est["rms_m"]),
         sum_improvement_pct=float(improvement_pct(nom["sum_rms_m"], est["sum_rms_m"])),
         max_error_nominal_m=nom["max_error_m"], max_error_estimated_m=est["max_error_m"],
-        holdout_sum_rms_m=holdout[0], holdout_note=holdout[1],
+        holdout_sum_rms_m=holdout[0], holdout_note=holdout[1], holdout_residuals_m=holdout[2],
         iterations=result.iterations, evaluations=result.evaluations, elapsed_s=result.elapsed_s,
         final_cost=result.cost, history=result.history, converged=result.converged,
         optimality_gap=result.optimality_gap, fitted=fit.fitted, data_fraction=fit.data_fraction,
