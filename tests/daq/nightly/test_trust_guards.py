@@ -119,8 +119,8 @@ def test_a_held_out_gain_within_the_comparisons_noise_does_not_replace_the_activ
     noisy = report(scattered)
     assert noisy["holdout_sum_rms_m"] < 1e-3
     assert comparison_margin_m(noisy, active, 2.0) > 1e-3 - noisy["holdout_sum_rms_m"]
-    ok, reason = decide_promotion(noisy, active)
-    assert not ok and "comparison's uncertainty (2 standard errors" in reason
+    d = decide_promotion(noisy, active)
+    assert d.code is DecisionCode.NOT_BETTER and "comparison's uncertainty (2 standard errors" in d.reason
     clear = report(base * 0.97)  # every pose 3 % better: the same gain, no scatter
     assert comparison_margin_m(clear, active, 2.0) == pytest.approx(0.0, abs=1e-12)
-    assert decide_promotion(clear, active)[0]
+    assert decide_promotion(clear, active).code is DecisionCode.PROMOTED
