@@ -77,7 +77,7 @@ def test_an_operator_session_at_the_terminal(tmp_path):
             move_to(board, client, "C7", 40, "up")
             term = Terminal("--socket", str(settings.socket), "--operator", "pat")
             try:
-                term.expect(r"capture session \d+ \(operator pat\)")
+                term.expect(r"capture session \d+ \(operator pat, temperature not given\)")
                 m = term.expect(r"angles +(-?\d+\.\d\d) +(-?\d+\.\d\d) +(-?\d+\.\d\d) deg +tip +([-+]\d+\.\d) "
                                 r"+([-+]\d+\.\d) +([-+]\d+\.\d) mm ±\d+\.\d +up")
                 assert abs(float(m.group(4)) - (-260)) < 20 and abs(float(m.group(6)) - 40) < 20
@@ -157,7 +157,7 @@ def test_the_session_reconnects_after_the_daemon_restarts(tmp_path):
         first.start()
         term = Terminal("--socket", str(settings.socket), "--operator", "pat")
         try:
-            term.expect(r"capture session 2 \(operator pat\)")
+            term.expect(r"capture session 2 \(operator pat, temperature not given\)")
             first.close()
             second = Daemon(settings)
             second.start()
@@ -167,7 +167,7 @@ def test_the_session_reconnects_after_the_daemon_restarts(tmp_path):
                 term.type("D4 0")
                 term.expect(r"error: .*the next command reconnects")
                 term.type("D4 0")
-                term.expect(r"capture session 4 \(operator pat\)")
+                term.expect(r"capture session 4 \(operator pat, temperature not given\)")
                 term.expect(r"stored pose 1: D4 at 0 mm, elbow up")
                 term.type("quit")
                 assert term.proc.wait(timeout=20) == 0
@@ -185,7 +185,7 @@ def test_another_clients_session_does_not_take_over_the_operators_undo(tmp_path)
         with running_daemon(settings) as _, DaemonClient(settings.socket) as client:
             term = Terminal("--socket", sock, "--operator", "ana")
             try:
-                term.expect(r"capture session 2 \(operator ana\)")
+                term.expect(r"capture session 2 \(operator ana, temperature not given\)")
                 move_to(board, client, "B2", 80, "down")
                 term.type("B2 80")
                 term.expect(r"stored pose 1: B2 at 80 mm")
@@ -218,7 +218,7 @@ def test_an_idle_connection_the_daemon_closed_does_not_end_the_operators_session
         with running_daemon(settings) as daemon, DaemonClient(settings.socket) as client:
             term = Terminal("--socket", str(settings.socket), "--operator", "ana")
             try:
-                m = term.expect(r"capture session (\d+) \(operator ana\)")
+                m = term.expect(r"capture session (\d+) \(operator ana, temperature not given\)")
                 # the command connections (the session's and this test's) are closed as idle;
                 # only the session's stream, which is never idle, stays
                 wait_for(lambda: all(c.subscribed for c in list(daemon.clients)), 30,
@@ -244,7 +244,7 @@ def test_keys_typed_before_the_session_is_ready_are_not_lost(tmp_path):
             term = Terminal("--socket", str(settings.socket), "--operator", "pat")
             try:
                 term.type("help")  # at once: the program has not even started
-                term.expect(r"capture session \d+ \(operator pat\)")
+                term.expect(r"capture session \d+ \(operator pat, temperature not given\)")
                 term.expect(r"quit +end the session")
                 term.type("quit")
                 term.expect(r"session ended")

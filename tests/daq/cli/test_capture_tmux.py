@@ -75,7 +75,7 @@ def test_the_session_at_80_by_24_in_tmux(tmp_path):
             try:
                 live = r"angles +-?\d+\.\d\d +-?\d+\.\d\d +-?\d+\.\d\d deg +tip +[-+]\d+\.\d +[-+]\d+\.\d +[-+]\d+\.\d mm ±\d+\.\d +up"
                 screen = term.wait(live)
-                assert "capture session" in screen and "(operator pat)" in screen
+                assert "capture session" in screen and "(operator pat, temperature not given)" in screen
                 assert all(len(line) <= 80 for line in screen.splitlines())
                 assert re.fullmatch(r"board ok, reading \d\.\d\d s old \| 0 in session, 0 stored",
                                     toolbar(screen)[1].strip())

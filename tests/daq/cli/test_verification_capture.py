@@ -44,7 +44,7 @@ def test_the_session_verify_mode_and_plan(tmp_path):
             move_to(board, client, "A1", 0, "up")
             term = Terminal("--socket", str(settings.socket), "--operator", "pat")
             try:
-                term.expect(r"capture session \d+ \(operator pat\)")
+                term.expect(r"capture session \d+ \(operator pat, temperature not given\)")
                 term.type("plan")
                 term.expect(r"verification plan: 0 of 26 poses taken in this session; type 'verify' first")
                 term.expect(r"A1 +0 mm  elbow up and down +corner; long diagonal to J15 at 80 mm")

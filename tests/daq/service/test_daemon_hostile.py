@@ -268,7 +268,7 @@ def test_the_interactive_session_shows_an_operator_with_escapes_escaped(tmp_path
                                   input="C7 40\x1b[5m\nquit\n", capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert "\x1b" not in proc.stdout and "\r" not in proc.stdout
-    assert "(operator ana\\x1b]0;owned\\x07\\x1b[2J\\r\\nroot)" in proc.stdout
+    assert "(operator ana\\x1b]0;owned\\x07\\x1b[2J\\r\\nroot, temperature not given)" in proc.stdout
     assert "\\x1b[5m" in proc.stdout  # the tag as typed, refused, shown escaped
 
 
