@@ -715,6 +715,11 @@ def test_a_database_under_an_unsearchable_folder_is_one_line(tmp_path, sim):
     as_user = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups"] if os.geteuid() == 0 else []
     armcal = os.path.join(os.path.dirname(__import__("sys").executable), "armcal")
     armcal = armcal if os.path.exists(armcal) else "armcal"
+    if as_user:
+        probe = subprocess.run([*as_user, armcal, "--version"], capture_output=True, text=True, timeout=60)
+        if probe.returncode != 0:
+            os.chmod(locked, 0o755)
+            pytest.skip("another user cannot run this checkout's armcal (a private clone): " + probe.stderr[-200:])
     try:
         for argv in (["import", "--db", f"{locked}/sub/db.sqlite", csv_path],
                      ["calibrate", "--db", f"{locked}/db.sqlite"]):

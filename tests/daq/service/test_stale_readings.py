@@ -21,6 +21,7 @@ from daq.cli.capture_session import live_lines
 from daq.cli.daemon_cmds import format_status
 from daq.service.capture import is_stale, stale_words
 from daq.service.ipc import DaemonClient
+from daq.service.replies import StatusReply
 from daq.settings import load_settings
 from firmware_sim.board import Fault
 
@@ -91,7 +92,7 @@ def test_after_an_unplug_every_view_says_stale_and_none_shows_the_old_position(t
 
             st = client.request("status")
             assert st["board"]["last_reading_stale"] is True and st["board"]["reading_fresh_s"] == 2.0
-            assert "last reading STALE (" in format_status(st)
+            assert "last reading STALE (" in format_status(StatusReply.model_validate(st))
 
             assert main(["measure", "--socket", sock, "--db", str(settings.db), "--once", "--json"]) == 6
             out, err = capsys.readouterr()
