@@ -159,8 +159,8 @@ def test_cancel_during_settling_stores_nothing(station, page):
 def test_an_unplug_shows_and_clears_by_itself(station, page):
     page.wait_for_selector('[data-testid="board"][data-state="ok"]', timeout=WAIT_MS)
     station.board.inject(Fault.UNPLUG, seconds=2.0)
-    page.wait_for_selector('[data-testid="board"][data-state="gone"]', timeout=WAIT_MS)
-    assert "board gone" in page.locator('[data-testid="board"]').text_content()
+    # the state and its words in one look: the page may clear it again soon after (the board is back)
+    page.wait_for_selector('[data-testid="board"][data-state="gone"]:has-text("board gone")', timeout=WAIT_MS)
     page.wait_for_selector('[data-testid="board"][data-state="ok"]', timeout=WAIT_MS)
 
 
