@@ -223,8 +223,9 @@ def test_subscribers_that_never_read_hold_no_request_place_and_the_operator_is_s
             with pytest.raises(Exception, match="already streams to 8 clients, all of them reading"):
                 DaemonClient(daemon.socket_path).subscribe(5.0).__next__()
             for c in list(daemon.clients):
-                if c.subscribed:
-                    c.full_since = time.monotonic() - 1.0  # one of them is behind: it makes room
+                if c.subscribed:  # one of them is behind (its queue full since a second ago): it makes room
+                    c.offer = lambda data, now=None: None  # type: ignore[method-assign]  # stays behind
+                    c.full_since = time.monotonic() - 1.0
                     break
             stream = DaemonClient(daemon.socket_path).subscribe(5.0)
             assert next(stream)  # the newcomer follows the stream
