@@ -189,3 +189,82 @@ def refine_batch_deg(params15: np.ndarray, tips_m: np.ndarray, seed_deg: np.ndar
         theta = theta + step
     err = np.linalg.norm(forward_kinematics_m(p, theta) - target, axis=1)
     return wrap_deg(theta), err
+
+
+def _seed_many_deg(params15: np.ndarray, tips_m: np.ndarray, elbow: str) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_seed_deg` for many points: (angles_deg (N, 3), in reach (N,) bool)."""
+    p = params15
+    a0, d1 = p[INDEX["a0"]], p[INDEX["d1"]]
+    a2, a3 = p[INDEX["a2"]], p[INDEX["a3"]]
+    q = tips_m - np.array([a0, 0.0, d1])
+    r = np.hypot(q[:, 0], q[:, 1])
+    h = q[:, 2]
+    c3 = (r * r + h * h - a2 * a2 - a3 * a3) / (2.0 * a2 * a3)
+    reach = np.abs(c3) < 1.0 + 1e-3
+    c3 = np.clip(c3, -1.0 + 1e-9, 1.0 - 1e-9)
+    t3 = np.arccos(c3) * (1.0 if elbow == "up" else -1.0)
+    t2 = np.arctan2(-h, r) - np.arctan2(a3 * np.sin(t3), a2 + a3 * np.cos(t3))
+    t1 = np.arctan2(q[:, 1], q[:, 0])
+    return np.rad2deg(np.stack([t1, t2, t3], axis=1)), reach
+
+
+def inverse_kinematics_many_deg(params15: np.ndarray, tips_m: np.ndarray, elbow: str,
+                                station: StationConfig) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`inverse_kinematics_deg` for many points in one vectorised pass.
+
+    The same seed, Newton steps (limited to 10 degrees per joint) and checks
+    (reach, tolerance, elbow, joint limits), applied to every point at once;
+    a point that :func:`inverse_kinematics_deg` would refuse is marked
+    instead of raising.
+
+    Parameters
+    ----------
+    params15 : ndarray, shape (15,)
+        The arm (deg and m).
+    tips_m : array_like, shape (N, 3)
+        Target tip positions in frame 0, metres.
+    elbow : {"up", "down"}
+    station : StationConfig
+        Supplies the joint limits.
+
+    Returns
+    -------
+    (angles_deg (N, 3), reached (N,) bool)
+        theta_1..theta_3 in degrees, wrapped to [-180, 180), where
+        ``reached``; NaN elsewhere.
+    """
+    if elbow not in ELBOWS:
+        raise ValueError(f"elbow must be 'up' or 'down', not {elbow!r}")
+    p = np.asarray(params15, dtype=float)
+    target = np.asarray(tips_m, dtype=float).reshape(-1, 3)
+    theta, ok = _seed_many_deg(p, target, elbow)
+    ok &= np.all(np.isfinite(target), axis=1)
+    todo = ok.copy()
+    for _ in range(_MAX_ITER):
+        idx = np.flatnonzero(todo)
+        if idx.size == 0:
+            break
+        res = forward_kinematics_m(p, theta[idx]) - target[idx]
+        moving = np.linalg.norm(res, axis=1) >= TOLERANCE_M
+        todo[idx[~moving]] = False
+        idx, res = idx[moving], res[moving]
+        if idx.size == 0:
+            break
+        probes = np.repeat(theta[idx][:, None, :], 6, axis=1)  # (M, 6, 3)
+        for j in range(3):
+            probes[:, 2 * j, j] += 1e-5
+            probes[:, 2 * j + 1, j] -= 1e-5
+        tips = forward_kinematics_m(p, probes.reshape(-1, 3)).reshape(-1, 6, 3)
+        jac = ((tips[:, 0::2] - tips[:, 1::2]) / 2e-5).transpose(0, 2, 1)  # (M, xyz, joint) m/deg
+        step = np.einsum("mij,mj->mi", np.linalg.pinv(jac), -res)
+        big = np.max(np.abs(step), axis=1, keepdims=True)
+        step = np.where(big > 10.0, step * 10.0 / np.maximum(big, 1e-300), step)
+        theta[idx] = theta[idx] + step
+    err = np.linalg.norm(forward_kinematics_m(p, theta) - target, axis=1)
+    ok &= err < 1e-9
+    theta = wrap_deg(theta)
+    ok &= (theta[:, 2] > 0) == (elbow == "up")
+    for i, (lo, hi) in enumerate(station.arm.joint_limits_deg):
+        ok &= (lo <= theta[:, i]) & (theta[:, i] <= hi)
+    theta[~ok] = np.nan
+    return theta, ok

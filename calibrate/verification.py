@@ -585,7 +585,7 @@ class PlateUncertainty:
 def plate_uncertainty(params15: np.ndarray, covariance15: np.ndarray, station: StationConfig,
                       k: float = COVERAGE_K) -> list[PlateUncertainty]:
     """:class:`PlateUncertainty` for every plate height."""
-    from calibrate.ik import ELBOWS, inverse_kinematics_deg
+    from calibrate.ik import ELBOWS, inverse_kinematics_many_deg
     from calibrate.jacobian import joint_space_jacobian
     from calibrate.station import plate_hole
 
@@ -594,18 +594,17 @@ def plate_uncertainty(params15: np.ndarray, covariance15: np.ndarray, station: S
     plate = station.plate
     out = []
     for h in plate.heights_mm:
-        u = np.full((plate.rows, len(plate.columns), len(ELBOWS)), np.nan)
-        for r in range(plate.rows):
-            for c, col in enumerate(plate.columns):
-                hole = plate_hole(plate, f"{col}{r + 1}", h)
-                for e, elbow in enumerate(ELBOWS):
-                    try:
-                        theta = inverse_kinematics_deg(p, np.array(hole.position_m), elbow, station)
-                    except InputError:
-                        continue
-                    jac = joint_space_jacobian(p, theta[None, :])[0]
-                    u[r, c, e] = k * math.sqrt(max(float(np.trace(jac @ cov @ jac.T)), 0.0)) * 1e3
-        out.append(PlateUncertainty(float(h), plate.columns, plate.rows, tuple(ELBOWS), u))
+        tips = np.array([plate_hole(plate, f"{col}{r + 1}", h).position_m
+                         for r in range(plate.rows) for col in plate.columns], dtype=float)
+        u = np.full((plate.rows * len(plate.columns), len(ELBOWS)), np.nan)
+        for e, elbow in enumerate(ELBOWS):  # every hole at once; a hole out of reach stays NaN
+            theta, reached = inverse_kinematics_many_deg(p, tips, elbow, station)
+            if reached.any():
+                jac = joint_space_jacobian(p, theta[reached])  # (M, 3, 15) m per unit
+                var = np.einsum("mij,jk,mik->m", jac, cov, jac)
+                u[reached, e] = k * np.sqrt(np.maximum(var, 0.0)) * 1e3
+        out.append(PlateUncertainty(float(h), plate.columns, plate.rows, tuple(ELBOWS),
+                                    u.reshape(plate.rows, len(plate.columns), len(ELBOWS))))
     return out
 
 

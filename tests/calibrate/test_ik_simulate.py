@@ -129,3 +129,27 @@ def test_unreachable_plan_entry_names_the_hole():
     far = STATION.model_copy(update={"plate": STATION.plate.model_copy(update={"origin_x_m": 0.2})})
     with pytest.raises(InputError, match=r"plan entry 1 \(A1 at 0 mm, elbow up\)"):
         simulate_poses(NOMINAL, far, [("A1", 0.0, "up")], np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("elbow", ["up", "down"])
+def test_many_points_at_once_agree_with_one_at_a_time(elbow):
+    """The vectorised solver gives the same angles, and refuses the same points, as the one-point solver:
+    inside and outside the reach, and past a joint limit."""
+    from calibrate.ik import inverse_kinematics_many_deg
+
+    limited = STATION.model_copy(
+        update={"arm": STATION.arm.model_copy(update={"joint_limits_deg": ((-170, -10), (-120, 120), (-170, 170))})}
+    )
+    grid = np.stack(np.meshgrid(np.linspace(-0.7, 0.7, 9), np.linspace(-0.7, 0.7, 9), np.linspace(-0.3, 0.5, 5)),
+                    axis=-1).reshape(-1, 3)
+    tips = np.vstack([grid, [h.position_m for h in all_holes(STATION.plate, 40.0)], [[np.nan, 0.0, 0.0]]])
+    for station in (STATION, limited):
+        angles, reached = inverse_kinematics_many_deg(PERTURBED, tips, elbow, station)
+        for tip, a, ok in zip(tips, angles, reached):
+            try:
+                one = inverse_kinematics_deg(PERTURBED, tip, elbow, station)
+            except InputError:
+                assert not ok and np.all(np.isnan(a)), tip
+                continue
+            assert ok and np.abs(a - one).max() < 1e-8, tip
+        assert 0 < reached.sum() < len(tips)  # both kinds of points are there

@@ -188,3 +188,29 @@ def test_the_verification_plan_spreads_over_the_plate_heights_and_both_elbows():
         simulate_poses(true, STATION, [(s.hole, s.height_mm, s.elbow) for s in plan], np.random.default_rng(0))
     left = plan_remaining(plan, [("A1", 0.0, "up"), ("E8", 40.0, "down")])
     assert len(left) == len(plan) - 2 and all(s.tag() not in ("A1 0 up", "E8 40 down") for s in left)
+
+
+def test_the_uncertainty_over_the_plate_is_the_covariance_carried_to_every_hole():
+    """Every hole and elbow at once gives, hole by hole, k·sqrt(trace(J C Jᵀ)) of the one-point inverse kinematics."""
+    from calibrate.ik import inverse_kinematics_deg
+    from calibrate.jacobian import joint_space_jacobian
+    from calibrate.verification import plate_uncertainty
+
+    arm = perturbed_arm(STATION, np.random.default_rng(5))
+    a = np.random.default_rng(6).normal(size=(15, 15)) * 1e-5
+    cov = a @ a.T
+    maps = plate_uncertainty(arm, cov, STATION)
+    assert [m.height_mm for m in maps] == list(STATION.plate.heights_mm)
+    for m in maps:
+        for r in range(STATION.plate.rows):
+            for c, col in enumerate(STATION.plate.columns):
+                hole = plate_hole(STATION.plate, f"{col}{r + 1}", m.height_mm)
+                for e, elbow in enumerate(m.elbows):
+                    try:
+                        theta = inverse_kinematics_deg(arm, np.array(hole.position_m), elbow, STATION)
+                    except InputError:
+                        assert math.isnan(m.u_mm[r, c, e])
+                        continue
+                    jac = joint_space_jacobian(arm, theta[None, :])[0]
+                    want = 2.0 * math.sqrt(float(np.trace(jac @ cov @ jac.T))) * 1e3
+                    assert m.u_mm[r, c, e] == pytest.approx(want, rel=1e-9)
