@@ -19,8 +19,7 @@ from calibrate.gof import (
     GoodnessOfFit,
     PoseTags,
     goodness_of_fit,
-    location_keys,
-    location_multiplicity,
+    location_groups,
     session_shifts,
 )
 from calibrate.identify import POOR_CONDITION, Identifiability, analyse
@@ -479,7 +478,8 @@ def _locations(counts, targets, station: StationConfig, tags: PoseTags) -> _Loca
     if any(e is None for e in elbows):
         guessed = np.atleast_1d(elbow_of(ArmModel.of(nominal_vector(station), station).angles_deg(counts)))
         elbows = [g if e is None else e for e, g in zip(elbows, guessed.tolist())]
-    groups, mult = location_multiplicity(location_keys(targets, elbows))
+    groups, n_locations = location_groups(targets, elbows)
+    mult = np.bincount(groups, minlength=n_locations)[groups]
     return _Locations(groups, mult, tags)
 
 

@@ -39,6 +39,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import chdtrc
 
+from calibrate.repeats import row_groups
+
 #: a fit whose χ² is less probable than this under the noise model is improbable: stored, never promoted
 P_IMPROBABLE = 1e-3
 #: a group carries the excess when it is improbable by itself and the poses without it are not
@@ -81,6 +83,15 @@ def location_keys(targets_m: np.ndarray, elbows: Sequence[str | None]) -> list[t
     """One key per pose naming its location: the target rounded to 1 µm and the elbow."""
     t = np.round(np.asarray(targets_m, float).reshape(-1, 3) * 1e6).astype(np.int64)
     return [(int(a), int(b), int(c), e) for (a, b, c), e in zip(t, elbows)]
+
+
+def location_groups(targets_m: np.ndarray, elbows: Sequence[str | None]) -> tuple[np.ndarray, int]:
+    """(group index (N,), number of locations): :func:`location_multiplicity`'s groups of
+    :func:`location_keys`, numbered in order of first appearance, in one sort (no key per pose)."""
+    t = np.round(np.asarray(targets_m, float).reshape(-1, 3) * 1e6).astype(np.int64)
+    codes: dict[str | None, int] = {}
+    e = np.fromiter((codes.setdefault(x, len(codes)) for x in elbows), dtype=np.int64, count=len(t))
+    return row_groups(np.column_stack([t, e]))
 
 
 def location_multiplicity(keys: Sequence[tuple]) -> tuple[np.ndarray, np.ndarray]:

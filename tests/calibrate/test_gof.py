@@ -57,6 +57,30 @@ def test_one_session_carrying_the_excess_is_named():
     assert gof.improbable and gof.cause == "group" and "session 0 (10 poses) carries it" in gof.advice
 
 
+def test_locations_grouped_in_one_sort_are_the_keys_groups():
+    from calibrate.gof import location_groups, location_keys
+
+    rng = np.random.default_rng(3)
+    targets = rng.integers(0, 4, (500, 3)) * 0.02 + rng.integers(0, 2, (500, 3)) * 2e-6  # µm apart: distinct
+    elbows = [("up", "down", None)[i] for i in rng.integers(0, 3, 500)]
+    groups, n = location_groups(targets, elbows)
+    assert groups.tolist() == location_multiplicity(location_keys(targets, elbows))[0].tolist()
+    assert n == len(set(location_keys(targets, elbows)))
+    assert location_groups(np.zeros((0, 3)), [])[1] == 0
+
+
+def test_equal_rows_are_grouped_exactly_even_when_their_hashes_collide(monkeypatch):
+    import calibrate.repeats as repeats
+
+    keys = np.array([[1, 2], [3, 4], [1, 2], [5, 6], [3, 4], [1, 2]])
+    expect = [0, 1, 0, 2, 1, 0]
+    assert repeats.row_groups(keys)[0].tolist() == expect
+    monkeypatch.setattr(repeats, "_row_hash", lambda k: np.zeros(len(k), dtype=np.uint64))  # every row collides
+    groups, n = repeats.row_groups(keys)
+    assert groups.tolist() == expect and n == 3
+    assert repeats.distinct_readings(np.array([[1, 2, 3], [1, 2, 3], [1, 2, 4]]), np.zeros((3, 3))) == (2, 1)
+
+
 def test_copies_of_a_location_count_once():
     keys = [(1, 2, 3, "up"), (1, 2, 3, "up"), (4, 5, 6, "up"), (1, 2, 3, "down")]
     groups, mult = location_multiplicity(keys)
