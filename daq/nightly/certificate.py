@@ -49,6 +49,7 @@ from calibrate.verification import (
     correlation_matrix,
     plate_uncertainty,
 )
+from daq.nightly.figures import colorbar_axes, fixed_figure
 from daq.nightly.verify import describe_point, verification_poses, verify_calibration
 from daq.store.storage import PoseColumns
 
@@ -121,7 +122,7 @@ class Certificate:
     converged: bool | None
     final_cost: float | None
     final_cost_unit: str
-    number: int = 0  # the certificate number (the station's sequence)
+    number: int | None = 0  # the certificate number (the station's sequence); None: not issued yet
     issued_utc: str = ""  # when that number was issued
     simulated: bool = False
     fitted_station: StationConfig = field(default_factory=StationConfig)  # identities, as when fitted
@@ -132,7 +133,14 @@ class Certificate:
 
     @property
     def number_text(self) -> str:
-        return f"{self.number:06d}"
+        return "not issued" if self.number is None else f"{self.number:06d}"
+
+    @property
+    def heading(self) -> str:
+        """``Calibration certificate No. 000012``, or that none was issued yet."""
+        if self.number is None:
+            return "Calibration certificate (no certificate issued yet)"
+        return f"Calibration certificate No. {self.number_text}"
 
 
 def used_poses(store: Any, cal: Any) -> PoseColumns:
@@ -165,12 +173,14 @@ def _temperatures(sessions: list[dict[str, Any]], station: StationConfig) -> tup
 
 
 def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: VerificationConfig,
-                       simulated: bool = False) -> Certificate:
+                       simulated: bool = False, issue: bool = True) -> Certificate:
     """Everything the certificate of ``cal`` states, from the store.
 
-    The certificate number is issued here (the station's sequence, once for each
-    calibration and verification result; the same number when the same report is
-    written again).  ``simulated`` marks it SIMULATED whatever the boards were (the demo).
+    With ``issue`` the certificate number is issued here (the station's sequence,
+    once for each calibration and verification result; the same number when the
+    same report is written again): the report's write path.  Without, nothing is
+    written: the number is the one already issued, or None (a page only shown).
+    ``simulated`` marks it SIMULATED whatever the boards were (the demo).
     """
     from daq import armcal_version
 
@@ -219,7 +229,8 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
     replaced = _replaced(store, cal, station, mpe, vpts)
     v_sha = None if verification is None else hashlib.sha256(
         json.dumps(json_safe(verification), sort_keys=True, allow_nan=False).encode("utf-8")).hexdigest()
-    numbered = store.certificate_number(cal.id, v_sha, simulated)
+    numbered = (store.certificate_number(cal.id, v_sha, simulated) if issue
+                else store.issued_certificate(cal.id, v_sha, simulated))
     return Certificate(
         version=armcal_version(), calibration_id=cal.id, fit_utc=cal.created_utc, station_json=pretty,
         station_sha256=hashlib.sha256(station_json.encode("utf-8")).hexdigest(), mpe=mpe, boards=boards,
@@ -230,7 +241,8 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
         identified_combinations=cal.record.fit.identified_combinations,
         converged=cal.record.fit.converged, final_cost=cal.record.fit.final_cost,
         final_cost_unit=cal.record.fit.final_cost_unit,
-        number=numbered.number, issued_utc=numbered.issued_utc, simulated=simulated, fitted_station=fitted,
+        number=None if numbered is None else numbered.number,
+        issued_utc="" if numbered is None else numbered.issued_utc, simulated=simulated, fitted_station=fitted,
         temperatures=temperatures, environment_warnings=env_warnings,
         approval=Approval.of(cal, fitted.identity.calibration_interval_days),
         extra={
@@ -278,7 +290,7 @@ def _replaced(store: Any, cal: Any, station: StationConfig, mpe: VerificationCon
 
 def plot_length_errors(v: dict[str, Any], mpe: VerificationConfig) -> Figure:
     """E against nominal length with the ±MPE_E lines (the standard's chart)."""
-    fig = Figure(figsize=(8, 4.5), layout="constrained")
+    fig = fixed_figure(8, 4.5, left_in=0.85, right_in=0.2, top_in=0.4, bottom_in=0.6)
     ax = fig.subplots()
     pairs = v["length"].get("pairs") or []
     ln = np.array([p["nominal_length_mm"] for p in pairs])
@@ -306,7 +318,7 @@ def plot_length_errors(v: dict[str, Any], mpe: VerificationConfig) -> Figure:
 def plot_articulation(v: dict[str, Any], mpe: VerificationConfig) -> Figure:
     """The spread of every location against MPE_L."""
     locs = v["articulation"].get("locations") or []
-    fig = Figure(figsize=(8, 4), layout="constrained")
+    fig = fixed_figure(8, 4, left_in=0.85, right_in=0.2, top_in=0.4, bottom_in=1.3)
     ax = fig.subplots()
     names = [f"{s['hole']}@{s['height_mm']:g}" for s in locs]
     spreads = [s["spread_mm"] for s in locs]
@@ -325,7 +337,8 @@ def plot_articulation(v: dict[str, Any], mpe: VerificationConfig) -> Figure:
 def plot_uncertainty_map(maps: tuple[PlateUncertainty, ...], station: StationConfig) -> Figure:
     """Predicted U (k = 2) at every hole, the worse elbow, one panel per plate height."""
     plate = station.plate
-    fig = Figure(figsize=(3.6 * len(maps) + 1.2, 5.2), layout="constrained")
+    fig = fixed_figure(3.6 * len(maps) + 1.2, 5.2, left_in=0.8, right_in=1.3, top_in=0.75, bottom_in=0.55,
+                       wspace=0.12)
     axes = np.atleast_1d(fig.subplots(1, len(maps), sharey=True))
     vmax = max(float(np.nanmax(m.worst_mm)) for m in maps)
     vmin = min(float(np.nanmin(m.worst_mm)) for m in maps)
@@ -338,14 +351,15 @@ def plot_uncertainty_map(maps: tuple[PlateUncertainty, ...], station: StationCon
         ax.set_xlabel("x (mm)")
     axes[0].set_ylabel("y (mm)")
     if im is not None:
-        fig.colorbar(im, ax=list(axes), label="expanded uncertainty U, k = 2 (mm)")
-    fig.suptitle("Predicted uncertainty of a measured point (calibration's covariance, worse elbow)")
+        fig.colorbar(im, cax=colorbar_axes(fig), label="expanded uncertainty U, k = 2 (mm)")
+    fig.suptitle("Predicted uncertainty of a measured point (calibration's covariance, worse elbow)",
+                 y=1.0 - 0.06 / 5.2, va="top")
     return fig
 
 
 def plot_correlation(corr: np.ndarray, names: tuple[str, ...]) -> Figure:
     """Correlation matrix of the identified parameters."""
-    fig = Figure(figsize=(6.5, 5.5), layout="constrained")
+    fig = fixed_figure(6.5, 5.5, left_in=1.2, right_in=1.45, top_in=0.4, bottom_in=1.2)
     ax = fig.subplots()
     im = ax.imshow(corr, cmap="RdBu_r", vmin=-1.0, vmax=1.0)
     ax.set_xticks(np.arange(len(names)), names, rotation=90, fontsize=8)
@@ -355,7 +369,7 @@ def plot_correlation(corr: np.ndarray, names: tuple[str, ...]) -> Figure:
             if np.isfinite(corr[i, j]) and abs(corr[i, j]) >= 0.5 and i != j:
                 ax.text(j, i, f"{corr[i, j]:.2f}", ha="center", va="center", fontsize=6,
                         color="white" if abs(corr[i, j]) > 0.7 else "black")
-    fig.colorbar(im, ax=ax, label="correlation coefficient (dimensionless)")
+    fig.colorbar(im, cax=colorbar_axes(fig), label="correlation coefficient (dimensionless)")
     ax.set_xlabel("identified parameter")
     ax.set_ylabel("identified parameter")
     ax.set_title("Correlation of the identified parameters")
@@ -426,7 +440,7 @@ def _certificate_css(cert: Certificate) -> str:
     sim = _css_string("SIMULATED: not a calibration of a real arm") if cert.simulated else '""'
     return f"""
 @page {{
-  @top-left {{ content: {_css_string(f"Calibration certificate No. {cert.number_text}")}; font: 8pt sans-serif; color: #333; }}
+  @top-left {{ content: {_css_string(cert.heading)}; font: 8pt sans-serif; color: #333; }}
   @top-right {{ content: {sim}; font: bold 9pt sans-serif; color: #b00; }}
   @bottom-left {{ content: {_css_string(lab)}; font: 8pt sans-serif; color: #333; }}
   @bottom-right {{ content: "page " counter(page) " of " counter(pages); font: 8pt sans-serif; color: #333; }}
@@ -445,6 +459,13 @@ def _um(v_m: float) -> str:
     return f"{v_m * 1e6:g} µm"
 
 
+def _number_html(cert: Certificate) -> str:
+    if cert.number is None:
+        return ("<span class=warning>no certificate issued yet</span>: this page only shows the calibration; "
+                "a number is issued when its report and certificate are written")
+    return f"{cert.number_text} (issued {_esc(cert.issued_utc)} UTC)"
+
+
 def _identity_html(cert: Certificate) -> str:
     st = cert.fitted_station
     ident, plate, blocks = st.identity, st.plate, st.gauge_blocks
@@ -452,7 +473,7 @@ def _identity_html(cert: Certificate) -> str:
                        for s, f in cert.boards) or "not recorded (poses imported from files)"
     return f"""
 <table class=facts id=identity>
-<tr><td>certificate number</td><td>{cert.number_text} (issued {_esc(cert.issued_utc)} UTC)</td></tr>
+<tr><td>certificate number</td><td>{_number_html(cert)}</td></tr>
 <tr><td>laboratory</td><td>{_or(ident.lab)}</td></tr>
 <tr><td>instrument</td><td>articulated-arm CMM, model {_or(ident.arm_model)}, serial {_or(ident.arm_serial)}</td></tr>
 <tr><td>encoder board</td><td>{boards}</td></tr>

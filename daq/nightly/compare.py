@@ -12,15 +12,39 @@ from dataclasses import replace
 
 import numpy as np
 
+from calibrate.gof import location_groups
 from calibrate.json_safe import json_safe
 from calibrate.options import FitOptions
 from calibrate.params import METHODS
 from calibrate.progress import ProgressCallback, report_step
 from daq.nightly.run import MIN_POSES
-from daq.store.storage import Store, StoredCalibration
+from daq.store.storage import PoseColumns, Store, StoredCalibration
 
-PLOT_FIT_POSES = 10_000
-"""Most poses a method is fitted to only to draw its convergence (evenly spaced through them)."""
+PLOT_FIT_POSES = 2_000
+"""Most poses a method is fitted to only to draw its convergence (every location kept: :func:`plot_fit_poses`)."""
+
+
+def plot_fit_poses(groups: np.ndarray, n_locations: int, max_poses: int) -> np.ndarray:
+    """Indices of at most ``max_poses`` poses that keep every location, in pose order.
+
+    The fit counts each location (target and elbow) once, so a few poses of
+    every location give the convergence of all of them: each location keeps
+    its first ``max_poses // n_locations`` poses (at least one).  With more
+    locations than ``max_poses``, the first pose of locations evenly spaced
+    through them.
+    """
+    n = len(groups)
+    if n <= max_poses:
+        return np.arange(n)
+    order = np.argsort(groups, kind="stable")  # by location, each in pose order
+    sorted_groups = groups[order]
+    starts = np.flatnonzero(np.r_[True, sorted_groups[1:] != sorted_groups[:-1]])
+    rank = np.arange(n) - np.repeat(starts, np.diff(np.r_[starts, n]))  # k-th pose of its location
+    if n_locations > max_poses:
+        keep = np.zeros(n_locations, dtype=bool)
+        keep[np.linspace(0, n_locations - 1, max_poses).round().astype(int)] = True
+        return np.sort(order[(rank == 0) & keep[sorted_groups]])
+    return np.sort(order[rank < max(1, max_poses // n_locations)])
 
 
 def compare_methods(counts, targets_m, station, options: FitOptions | None = None,
@@ -63,6 +87,10 @@ def other_histories(store: Store, cal: StoredCalibration) -> dict[str, list[floa
     return out
 
 
+def _elbows(poses) -> list:
+    return list(poses.elbows) if isinstance(poses, PoseColumns) else [p.elbow for p in poses]
+
+
 def report_histories(store: Store, cal: StoredCalibration, poses, station,
                      fitted: dict[str, list[float]] | None = None,
                      fit_missing: bool = True, progress: ProgressCallback | None = None,
@@ -82,8 +110,9 @@ def report_histories(store: Store, cal: StoredCalibration, poses, station,
         Fit each method that has neither a stored run on the same poses nor
         an entry in ``fitted`` (seeded with ``cal``'s seed, no held-out
         refits, nothing stored), so the plot shows every method (the paper's
-        Figs. 8 and 11).  Past ``max_poses`` poses these fits take that many,
-        evenly spaced through them (the label says how many of how many).
+        Figs. 8 and 11).  Past ``max_poses`` poses these fits take at most
+        that many, keeping every location (:func:`plot_fit_poses`; the label
+        says how many of how many).
     progress : callable(Step), optional
         Told each of those fits done (stage ``other methods``, k of K).
 
@@ -107,9 +136,10 @@ def report_histories(store: Store, cal: StoredCalibration, poses, station,
         counts, targets = pose_arrays(poses)
         label = "same poses, not stored"
         if len(counts) > max_poses:
-            pick = np.linspace(0, len(counts) - 1, max_poses).round().astype(int)
+            groups, n_locations = location_groups(targets, _elbows(poses))
+            pick = plot_fit_poses(groups, n_locations, max_poses)
             counts, targets = counts[pick], targets[pick]
-            label = f"{max_poses:,} of the {len(poses):,} poses, not stored"
+            label = f"{len(pick):,} of the {len(poses):,} poses, all {n_locations:,} locations, not stored"
         for k, method in enumerate(missing):
             report_step(progress, "other methods", k, len(missing), "fits", detail=method)
             rep = run_calibration(counts, targets, station,

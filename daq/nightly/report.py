@@ -17,14 +17,14 @@ predicted uncertainty over the plate (``uncertainty_map.png``), the
 comparison with the calibration it replaced and the correlation matrix
 (``correlation.png``); it prints cleanly (print CSS) for an auditor.
 
-Plots use matplotlib's Agg canvas directly (no global backend, no display).
+Plots use matplotlib's Agg canvas directly (no global backend, no display),
+each with a fixed layout (:mod:`daq.nightly.figures`).
 """
 
 from __future__ import annotations
 
 import base64
 import html
-import io
 import itertools
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -32,12 +32,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
 from calibrate.arm import ArmModel
 from calibrate.errors import InputError
-from calibrate.gof import location_keys
+from calibrate.gof import location_groups
 from calibrate.metrics import rms_per_axis_m as rms_m  # Eq. 5 per axis
 from calibrate.params import PARAM_NAMES, PARAM_UNITS, nominal_vector
 from calibrate.progress import ProgressCallback, report_step
@@ -45,6 +43,8 @@ from calibrate.repeats import distinct_readings
 from calibrate.report import cost_in_words, cost_unit_label
 from calibrate.station import StationConfig, all_holes
 from daq.nightly.certificate import CERTIFICATE_PLOTS
+from daq.nightly.figures import colorbar_axes, fixed_figure
+from daq.nightly.figures import png as _png
 from daq.store.files import check_writable, write_atomic
 from daq.store.storage import PoseColumns
 
@@ -169,7 +169,7 @@ def report_data(
         status=status,
         certificate=certificate,
         n_distinct=distinct_readings(counts, targets)[0],
-        n_locations=len(set(location_keys(targets, poses.elbows))),
+        n_locations=location_groups(targets, poses.elbows)[1],
     )
 
 
@@ -196,13 +196,6 @@ def _summary(calibration: Any) -> dict[str, Any]:
 # ------------------------------------------------------------------- plots
 
 
-def _png(fig: Figure) -> bytes:
-    FigureCanvasAgg(fig)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
-    return buf.getvalue()
-
-
 def _binned(errors_mm: np.ndarray, bins: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(centre pose number, median, 5th and 95th percentile) per bin of consecutive poses."""
     edges = np.linspace(0, len(errors_mm), bins + 1).round().astype(int)
@@ -219,10 +212,10 @@ def plot_errors_per_axis(data: ReportData, limits: ReportLimits = DEFAULT_LIMITS
     Above ``limits.plot_poses`` poses: per bin of consecutive poses, the
     median and the 5–95 % band (every pose is in ``poses.csv``).
     """
-    fig = Figure(figsize=(9, 7), layout="constrained")
-    axes = fig.subplots(3, 1, sharex=True)
     n = data.errors_nominal_m.shape[0]
     binned = n > limits.plot_poses
+    fig = fixed_figure(9, 7, left_in=0.8, right_in=0.2, top_in=1.0, bottom_in=0.55, hspace=0.12)
+    axes = fig.subplots(3, 1, sharex=True)
     idx = np.arange(1, n + 1)
     for k, ax in enumerate(axes):
         if binned:
@@ -239,20 +232,22 @@ def plot_errors_per_axis(data: ReportData, limits: ReportLimits = DEFAULT_LIMITS
         ax.set_ylabel(f"{AXES[k]} error (mm)")
         ax.grid(True, alpha=0.3)
     axes[-1].set_xlabel("pose")
+    title = "Position error per pose: predicted − plate hole"
     if binned:
-        per_bin = n / min(limits.plot_bins, n)
-        fig.suptitle(f"Position error per pose: predicted − plate hole; {n:,} poses in {min(limits.plot_bins, n)} "
-                     f"bins of about {per_bin:,.0f} consecutive poses")
-    else:
-        fig.suptitle("Position error per pose: predicted − plate hole")
+        bins = min(limits.plot_bins, n)
+        title += f"\naggregated: {n:,} poses in {bins} bins of about {n / bins:,.0f} consecutive poses"
+    fig.suptitle(title, y=1.0 - 0.08 / 7, va="top", fontsize=11)
     handles, labels = axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="outside upper right", ncol=2, fontsize=8)  # off the data
+    fig.legend(handles, labels, loc="lower right", bbox_to_anchor=(1.0 - 0.2 / 9, 1.0 - 0.98 / 7), ncol=2,
+               fontsize=8, frameon=False)  # between the title and the data
     return _png(fig)
 
 
 def plot_convergence(data: ReportData) -> bytes:
     """Best cost per iteration of this run, with other runs for comparison (Figs. 8, 11)."""
-    fig = Figure(figsize=(8, 4.5), layout="constrained")
+    n_runs = sum(1 for h in data.other_histories.values() if len(h)) + bool(data.history)
+    legend_in = 0.2 * ((n_runs + 1) // 2)  # two columns under the axes, off the curves
+    fig = fixed_figure(8, 4.5 + legend_in, left_in=0.9, right_in=0.2, top_in=0.4, bottom_in=0.6 + legend_in)
     ax = fig.subplots()
     drawn = False
     for label, hist in data.other_histories.items():
@@ -270,7 +265,7 @@ def plot_convergence(data: ReportData) -> bytes:
             ax.set_yscale("log")
         if max(map(len, runs)) > 20 * min(map(len, runs)):  # lm's few steps next to a swarm's hundreds
             ax.set_xscale("log")
-        ax.legend(fontsize=8)
+        fig.legend(loc="lower center", bbox_to_anchor=(0.5, 0.02), ncol=2, fontsize=7.5, frameon=False)
     else:
         ax.text(0.5, 0.5, "no iteration history stored", ha="center", va="center", transform=ax.transAxes)
     ax.set_xlabel("iteration")
@@ -282,15 +277,13 @@ def plot_convergence(data: ReportData) -> bytes:
 
 def _per_location(data: ReportData) -> tuple[np.ndarray, np.ndarray, list, list, np.ndarray]:
     """(targets (M, 3) m, mean estimated error (M, 3) m, heights, elbows, poses per location)
-    of the poses grouped by target and elbow."""
-    elbow_code = {None: 0, "up": 1, "down": 2}
-    codes = np.array([elbow_code.get(e, 0) for e in data.elbows], dtype=np.int64)
-    key = np.hstack([np.round(data.targets_m * 1e7).astype(np.int64), codes[:, None]])
-    uniq, first, inverse, count = np.unique(key, axis=0, return_index=True, return_inverse=True,
-                                            return_counts=True)
-    inverse = inverse.reshape(-1)
-    mean = np.stack([np.bincount(inverse, weights=data.errors_estimated_m[:, k], minlength=len(uniq))
+    of the poses grouped by location (target and elbow, as the fit groups them)."""
+    groups, m = location_groups(data.targets_m, data.elbows)
+    count = np.bincount(groups, minlength=m)
+    mean = np.stack([np.bincount(groups, weights=data.errors_estimated_m[:, k], minlength=m)
                      for k in range(3)], axis=1) / count[:, None]
+    top = np.maximum.accumulate(groups)  # numbered in order of first appearance: a new one tops the rest
+    first = np.flatnonzero(np.r_[True, top[1:] > top[:-1]])  # each location's first pose, in group order
     return (data.targets_m[first], mean, [data.heights_mm[i] for i in first], [data.elbows[i] for i in first],
             count)
 
@@ -307,11 +300,12 @@ def plot_plate_map(data: ReportData, station: StationConfig, limits: ReportLimit
     what: str | None = None
     if n > limits.plot_poses:
         targets, errors, heights_mm, elbows, _count = _per_location(data)
-        what = f"mean residual of {n:,} poses at {len(targets):,} locations"
+        what = f"aggregated: mean residual of {n:,} poses at {len(targets):,} locations"
     else:
         targets, errors, heights_mm, elbows = data.targets_m, data.errors_estimated_m, data.heights_mm, data.elbows
     heights: list[float | None] = [*sorted({h for h in heights_mm if h is not None})] or [None]
-    fig = Figure(figsize=(4.2 * len(heights) + 1.2, 5.6), layout="constrained")
+    fig = fixed_figure(4.2 * len(heights) + 1.2, 5.6, left_in=0.8, right_in=1.45,
+                       top_in=0.95 if what else 0.75, bottom_in=1.05, wspace=0.15)
     axes = np.atleast_1d(fig.subplots(1, len(heights), sharey=True))
     res = np.linalg.norm(errors, axis=1) * 1e3
     vmax = float(res.max()) if res.size else 1.0
@@ -341,9 +335,10 @@ def plot_plate_map(data: ReportData, station: StationConfig, limits: ReportLimit
         ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2)  # off the holes
     axes[0].set_ylabel("y (mm)")
     if sc is not None:
-        fig.colorbar(sc, ax=list(axes), label=("|mean residual| of the location" if what else "|residual|")
+        fig.colorbar(sc, cax=colorbar_axes(fig), label=("|mean residual| of the location" if what else "|residual|")
                      + " with estimated parameters (mm)")
-    fig.suptitle(f"Captured holes; arrows: x-y residual (×{scale:.0f})" + (f"; {what}" if what else ""))
+    fig.suptitle(f"Captured holes; arrows: x-y residual (×{scale:.0f})" + (f"\n{what}" if what else ""),
+                 y=1.0 - 0.06 / 5.6, va="top")
     return _png(fig)
 
 
@@ -459,21 +454,36 @@ def _repeats_warning(data: ReportData) -> str:
             "better than the poses warrant; exclude the repeated poses or take new ones.</p>")
 
 
+def _csv_text(hole: str | None) -> str:
+    return "" if hole is None else (hole if hole.isalnum() else '"' + hole.replace('"', '""') + '"')
+
+
 def poses_csv(data: ReportData) -> bytes:
-    """Every pose of the report with its errors (mm) per axis, nominal and estimated, as CSV."""
+    """Every pose of the report with its errors (mm) per axis, nominal and estimated, as CSV.
+
+    Built a column at a time (each number formatted once from a list, the
+    rows joined at the end): a million poses take seconds, not a minute.
+    """
     en = np.linalg.norm(data.errors_nominal_m, axis=1) * 1e3
     ee = np.linalg.norm(data.errors_estimated_m, axis=1) * 1e3
     nom, est, t = data.errors_nominal_m * 1e3, data.errors_estimated_m * 1e3, data.targets_m
-    lines = ["pose_id,hole,height_mm,elbow,x_m,y_m,z_m,error_nominal_mm,error_estimated_mm,"
-             "ex_nominal_mm,ey_nominal_mm,ez_nominal_mm,ex_estimated_mm,ey_estimated_mm,ez_estimated_mm"]
-    for k in range(len(data.pose_ids)):
-        h, hole, pid = data.heights_mm[k], data.holes[k], data.pose_ids[k]
-        hole_txt = "" if hole is None else (hole if hole.isalnum() else '"' + hole.replace('"', '""') + '"')
-        lines.append(
-            f"{'' if pid is None or pid < 0 else pid},{hole_txt},{'' if h is None else f'{h:g}'},"
-            f"{data.elbows[k] or ''},{t[k, 0]:.9f},{t[k, 1]:.9f},{t[k, 2]:.9f},{en[k]:.4f},{ee[k]:.4f},"
-            f"{nom[k, 0]:.4f},{nom[k, 1]:.4f},{nom[k, 2]:.4f},{est[k, 0]:.4f},{est[k, 1]:.4f},{est[k, 2]:.4f}")
-    return ("\n".join(lines) + "\n").encode("utf-8")
+
+    def fixed(values: np.ndarray, digits: int) -> list[str]:
+        return list(map(f"{{:.{digits}f}}".format, np.asarray(values, dtype=float).tolist()))
+
+    columns = [
+        ["" if pid is None or pid < 0 else str(pid) for pid in data.pose_ids],
+        list(map(_csv_text, data.holes)),
+        ["" if h is None else f"{h:g}" for h in data.heights_mm],
+        [e or "" for e in data.elbows],
+        *(fixed(t[:, k], 9) for k in range(3)),
+        fixed(en, 4), fixed(ee, 4),
+        *(fixed(nom[:, k], 4) for k in range(3)),
+        *(fixed(est[:, k], 4) for k in range(3)),
+    ]
+    header = ("pose_id,hole,height_mm,elbow,x_m,y_m,z_m,error_nominal_mm,error_estimated_mm,"
+              "ex_nominal_mm,ey_nominal_mm,ez_nominal_mm,ex_estimated_mm,ey_estimated_mm,ez_estimated_mm")
+    return "\n".join([header, *map(",".join, zip(*columns)), ""]).encode("utf-8")
 
 
 def render_html(data: ReportData, images: Mapping[str, bytes], limits: ReportLimits = DEFAULT_LIMITS) -> str:
@@ -514,6 +524,17 @@ def render_html(data: ReportData, images: Mapping[str, bytes], limits: ReportLim
         "convergence.png": "Best cost per iteration of this fit and of the other methods on the same poses.",
         "plate_map.png": "Plate map of captured holes, coloured by residual; arrows show the x-y residual.",
     }
+    n = len(data.pose_ids)
+    if n > limits.plot_poses:  # the plots aggregate: the page says how
+        bins = min(limits.plot_bins, n)
+        captions["errors_per_axis.png"] = (
+            f"Position error per axis, nominal and estimated parameters; aggregated: {n:,} poses in {bins} bins "
+            f"of about {n / bins:,.0f} consecutive poses, the median and the 5–95 % band of each (every pose is "
+            f"in {POSES_CSV}).")
+        where = "" if data.n_locations is None else f" at each of their {data.n_locations:,} locations"
+        captions["plate_map.png"] = (
+            f"Plate map of captured holes; aggregated: the mean residual of {n:,} poses{where} (target and "
+            "elbow), coloured by its size; arrows show its x-y part.")
     cert = data.certificate
     sections: dict[str, str] = {}
     if cert is not None:
@@ -539,7 +560,7 @@ figure {{ margin: 1.5em 0; }}
 </style></head>
 <body>
 {sections.get("banner", "")}
-<h1>{esc((f"Calibration certificate No. {cert.number_text} — " if cert is not None else "") + data.title)}</h1>
+<h1>{esc((f"{cert.heading} — " if cert is not None else "") + data.title)}</h1>
 {sections.get("summary", "")}
 {sections.get("model_heading", "")}
 {_repeats_warning(data)}

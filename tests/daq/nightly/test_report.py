@@ -212,10 +212,23 @@ def test_past_its_limits_the_report_summarises_and_links_every_pose_to_the_csv(c
     errors = sorted((float(r["error_estimated_mm"]) for r in rows), reverse=True)
     listed = [float(v) for v in re.findall(r"<td>([\d.]+)</td></tr>", page.split("<h2>Poses</h2>", 1)[1])]
     assert listed == pytest.approx(errors[:5], abs=1e-3)
-    # each plot is drawn aggregated past the plot limit, and still a real plot
+    # each plot is drawn aggregated past the plot limit, and still a real plot; the page says so
     for name in ("errors_per_axis.png", "plate_map.png"):
         _check_png((tmp_path / "small" / name).read_bytes())
         assert (tmp_path / "small" / name).read_bytes() != (tmp_path / "full" / name).read_bytes()
+    assert "aggregated: 24 poses in 6 bins of about 4 consecutive poses" in page
+    assert "aggregated: the mean residual of 24 poses at each of their 24 locations" in page
+    assert "aggregated" not in (tmp_path / "full" / "index.html").read_text(encoding="utf-8")
+
+
+def test_the_methods_fitted_for_the_plot_keep_every_location():
+    from daq.nightly.compare import plot_fit_poses
+
+    groups = np.array([0, 1, 0, 2, 1, 0, 0, 3, 3, 3])  # 4 locations, in order of first appearance
+    assert plot_fit_poses(groups, 4, 100).tolist() == list(range(10))  # under the limit: every pose
+    assert plot_fit_poses(groups, 4, 8).tolist() == [0, 1, 2, 3, 4, 7, 8]  # the first two of each location
+    assert plot_fit_poses(groups, 4, 4).tolist() == [0, 1, 3, 7]  # one of each
+    assert plot_fit_poses(groups, 4, 2).tolist() == [0, 7]  # fewer than the locations: spread over them
 
 
 @pytest.mark.timeout(120)
