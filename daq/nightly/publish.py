@@ -45,25 +45,28 @@ def build_report(store: Store, cal: StoredCalibration, settings: Settings, out_d
     from daq.nightly.report import DEFAULT_LIMITS, write_report  # matplotlib: only here
 
     data = _report_data(store, cal, settings, fitted, fit_missing, simulated, progress)
+    number = data.certificate.number
+    assert number is not None  # issued on this path
     return PublishedReport(write_report(data, settings.station, out_dir, protect=[settings.db],
-                                        limits=limits or DEFAULT_LIMITS, progress=progress),
-                           data.certificate.number)
+                                        limits=limits or DEFAULT_LIMITS, progress=progress), number)
 
 
 def report_page(store: Store, cal: StoredCalibration, settings: Settings) -> str:
     """The report of ``cal`` as one HTML page, its plots embedded (the web console's certificate).
 
-    The convergence plot shows the methods stored on the same poses; nothing is fitted.
+    Nothing is written: the page shows the certificate number already issued
+    for it (by :func:`build_report`), or says none was issued yet; the
+    convergence plot shows the methods stored on the same poses, nothing is fitted.
     """
     from daq.nightly.report import render_html, report_images
 
-    data = _report_data(store, cal, settings, None, False)
+    data = _report_data(store, cal, settings, None, False, issue=False)
     return render_html(data, report_images(data, settings.station))
 
 
 def _report_data(store: Store, cal: StoredCalibration, settings: Settings,
                  fitted: dict[str, list[float]] | None, fit_missing: bool, simulated: bool = False,
-                 progress: ProgressCallback | None = None):
+                 progress: ProgressCallback | None = None, issue: bool = True):
     from daq.nightly.certificate import gather_certificate, used_poses  # matplotlib: only here
     from daq.nightly.report import report_data
 
@@ -71,7 +74,7 @@ def _report_data(store: Store, cal: StoredCalibration, settings: Settings,
     poses = used_poses(store, cal)
     histories = report_histories(store, cal, poses, settings.station, fitted, fit_missing, progress=progress)
     report_step(progress, "certificate", 0)
-    cert = gather_certificate(store, cal, settings.station, settings.verification, simulated=simulated)
+    cert = gather_certificate(store, cal, settings.station, settings.verification, simulated=simulated, issue=issue)
     report_step(progress, "errors per pose", 0)
     return report_data(cal, poses, settings.station, histories, certificate=cert)
 

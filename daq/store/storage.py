@@ -58,6 +58,9 @@ API (rows are frozen pydantic models)::
                                                    # active before it comes back; -> now active id
     cert = store.certificate_number(cid, verification_sha256, simulated=False)
                                                    # -> StoredCertificate: issued once, then reused
+    store.issued_certificate(cid, verification_sha256, simulated=False)
+                                                   # -> StoredCertificate | None (a read, no write)
+    store.last_certificate_number() -> int         # 0 when none was issued
     aid = store.add_audit("note", actor="ana", pose_id=12, reason="seen on the plate map",
                           calibration_from=None, calibration_to=None, detail={...})
     store.audit(action=None, calibration_id=None, pose_id=None) -> list[StoredAudit]
@@ -1019,25 +1022,40 @@ class Store:
 
     # -- certificates
 
+    _CERTIFICATE_OF = ("SELECT * FROM certificates WHERE calibration_id IS ? AND verification_sha256 IS ?"
+                       " AND simulated = ? ORDER BY number LIMIT 1")
+
+    @staticmethod
+    def _certificate_row(row: Sequence[Any]) -> StoredCertificate:
+        number, issued, cid, sha, sim = row
+        return StoredCertificate(number=number, issued_utc=issued, calibration_id=cid,
+                                 verification_sha256=sha, simulated=bool(sim))
+
     def certificate_number(self, calibration_id: int | None, verification_sha256: str | None,
                            simulated: bool) -> StoredCertificate:
         """The certificate number of this calibration and verification: issued from the
         station's sequence the first time, the same number every time after."""
+        key = (calibration_id, verification_sha256, int(bool(simulated)))
         with self._write() as conn:
-            row = conn.execute(
-                "SELECT * FROM certificates WHERE calibration_id IS ? AND verification_sha256 IS ?"
-                " AND simulated = ? ORDER BY number LIMIT 1",
-                (calibration_id, verification_sha256, int(bool(simulated))),
-            ).fetchone()
+            row = conn.execute(self._CERTIFICATE_OF, key).fetchone()
             if row is None:
                 conn.execute(
                     "INSERT INTO certificates (issued_utc, calibration_id, verification_sha256, simulated)"
-                    " VALUES (?, ?, ?, ?)", (utc_now(), calibration_id, verification_sha256, int(bool(simulated))),
+                    " VALUES (?, ?, ?, ?)", (utc_now(), *key),
                 )
                 row = conn.execute("SELECT * FROM certificates WHERE number = last_insert_rowid()").fetchone()
-            number, issued, cid, sha, sim = row
-            return StoredCertificate(number=number, issued_utc=issued, calibration_id=cid,
-                                     verification_sha256=sha, simulated=bool(sim))
+            return self._certificate_row(row)
+
+    def issued_certificate(self, calibration_id: int | None, verification_sha256: str | None,
+                           simulated: bool) -> StoredCertificate | None:
+        """The number :meth:`certificate_number` issued for this calibration and verification,
+        or None when none was issued yet (a read: nothing is written)."""
+        rows = self._query(self._CERTIFICATE_OF, (calibration_id, verification_sha256, int(bool(simulated))))
+        return None if not rows else self._certificate_row(tuple(rows[0].values()))
+
+    def last_certificate_number(self) -> int:
+        """The station's last issued certificate number (0 when none was issued)."""
+        return int(self._query("SELECT coalesce(max(number), 0) AS n FROM certificates")[0]["n"])
 
     # -- the audit trail
 

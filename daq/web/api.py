@@ -128,7 +128,7 @@ class Console:
         self._store_lock = threading.Lock()
         self._pending: dict[str, DaemonClient] = {}
         self._pending_lock = threading.Lock()
-        self._certificates: dict[tuple[int, str | None], str] = {}
+        self._certificates: dict[tuple[int, str | None, int], str] = {}
         self._plans: dict[tuple[int, int, int, int | None], dict[str, Any]] = {}
         self._plan_lock = threading.Lock()
 
@@ -306,7 +306,11 @@ class Console:
         return await self._run(get)
 
     async def certificate(self, request: Request) -> Response:
-        """``GET /certificate/{id}``: the calibration's report and certificate, one printable page."""
+        """``GET /certificate/{id}``: the calibration's report and certificate, one printable page.
+
+        A read: the page shows the certificate number the report's writing issued,
+        or that none was issued yet; nothing is written to the database.
+        """
         try:
             cid = parse_int(request.path_params["cid"])
         except ValueError as err:
@@ -315,7 +319,7 @@ class Console:
         def get() -> Response:
             store = self.store()
             cal = store.calibration(cid)
-            key = (cal.id, cal.activated_utc)
+            key = (cal.id, cal.activated_utc, store.last_certificate_number())  # a number issued since: anew
             page = self._certificates.get(key)
             if page is None:
                 from daq.nightly.publish import report_page  # matplotlib: only when asked

@@ -103,6 +103,40 @@ def test_the_certificate_of_a_calibration_is_one_printable_page(lab):
     assert get(lab, "/certificate/x")[0] == 400
 
 
+def _content(db) -> tuple[str, int]:
+    """(SHA-256 of the database's SQL dump, certificates issued), read through a read-only connection."""
+    import hashlib
+    import sqlite3
+
+    conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    try:
+        dump = "\n".join(conn.iterdump())
+        (issued,) = conn.execute("SELECT count(*) FROM certificates").fetchone()
+    finally:
+        conn.close()
+    return hashlib.sha256(dump.encode("utf-8")).hexdigest(), issued
+
+
+@pytest.mark.timeout(300)
+def test_viewing_a_certificate_writes_nothing_and_shows_the_number_once_issued(lab, tmp_path):
+    from daq.nightly.publish import build_report
+
+    _, _, cid, _, db = lab
+    before = _content(db)
+    status, _, body = get(lab, f"/certificate/{cid}", timeout_s=240.0)
+    assert status == 200 and "no certificate issued yet" in body.decode()
+    assert _content(db) == before  # a GET leaves the database as it was: no number issued on view
+    assert before[1] == 0
+    # the report's writing issues the number; the page shows it from then on
+    with open_store(db) as store:
+        number = build_report(store, store.calibration(cid), Settings(db=db), tmp_path / "rep",
+                              fit_missing=False).certificate_number
+    status, _, body = get(lab, f"/certificate/{cid}", timeout_s=240.0)
+    page = body.decode()
+    assert status == 200 and f"Calibration certificate No. {number:06d}" in page
+    assert "no certificate issued yet" not in page and _content(db)[1] == 1
+
+
 @pytest.mark.timeout(120)
 def test_without_the_daemon_the_console_says_so(lab):
     status, _, body = get(lab, "/api/status")
