@@ -28,6 +28,10 @@ from daq.enc3.codec import (
 )
 
 SEQ_MODULO = 1 << 16
+T_US_MODULO = 1 << 32
+#: the furthest back a reading is dated from its batch's arrival by the board's clock; a
+#: larger difference is not a batch held up in transit but a clock that cannot be trusted
+MAX_BACKDATE_S = 2.0
 
 _WORDS: dict[int, tuple[int, str | None, bool]] = {}
 
@@ -48,7 +52,10 @@ class Reading(SampleFlags):
     ``valid[i]`` is false where the encoder word says the count cannot be
     trusted; ``reasons[i]`` then says why (``parity``, ``ocf``, ``cof``, ``lin``, ``magnet_range``).
     ``warnings[i]`` is true when MagINC or MagDEC alone is set (magnet moving).
-    ``host_monotonic_s`` and ``host_utc`` are when the host received it.
+    ``host_monotonic_s`` is when the board latched it, on the host's monotonic
+    clock: the arrival of the bytes that completed its batch, less the board-clock
+    time (``t_us``) from it to the batch's last frame (see
+    :meth:`LinkTracker.readings`); ``host_utc`` is when that batch arrived.
     """
 
     seq: int
@@ -129,6 +136,7 @@ class LinkTracker:
     def __init__(self) -> None:
         self.stats = LinkStats()
         self._last_seq: int | None = None
+        self._last_stamp_s = float("-inf")
 
     def restart_sequence(self) -> None:
         """The next SAMPLE starts a new sequence (after BOOT or a reconnect)."""
@@ -138,6 +146,22 @@ class LinkTracker:
         """The board reset: count it; its ``seq`` restarts at 0."""
         self.stats.board_resets += 1
         self.restart_sequence()
+
+    def _stamps(self, samples: list[Sample], arrived_s: float) -> list[float]:
+        """Each sample's latch time on the host clock (see :meth:`readings`)."""
+        t_last = samples[-1].t_us
+        floor = min(self._last_stamp_s, arrived_s)
+        stamps = []
+        for s in samples:
+            back_s = ((t_last - s.t_us) % T_US_MODULO) / 1e6
+            stamp = arrived_s - back_s if back_s <= MAX_BACKDATE_S else arrived_s
+            stamps.append(max(stamp, floor))
+        # dates only ever move forward within a batch too (a clock that ran backwards in it)
+        for i in range(1, len(stamps)):
+            if stamps[i] < stamps[i - 1]:
+                stamps[i] = stamps[i - 1]
+        self._last_stamp_s = stamps[-1]
+        return stamps
 
     def _track_seq(self, seq: int) -> None:
         last = self._last_seq
@@ -161,14 +185,25 @@ class LinkTracker:
             Intact SAMPLE frames in arrival order.
         host_monotonic_s, host_utc : float, str
             When the host received the bytes that completed them.
+
+        Frames that arrive together were latched over time: a host that read
+        late (a busy machine, a full buffer) gets many at once.  Each reading
+        is dated by the board's clock back from the batch's arrival, so that a
+        settle window measured on the host clock spans the time the arm
+        really held still, not the time the host took to read: the last frame
+        of the batch at ``host_monotonic_s``, an earlier one ``(t_last -
+        t_us) / 1e6`` s before it (modulo the 32-bit clock), never before the
+        previous reading's date, and not dated back at all when the board's
+        clock says more than :data:`MAX_BACKDATE_S` or runs backwards.
         """
         if not samples:
             return []
+        stamps = self._stamps(samples, host_monotonic_s)
         stats = self.stats
         summary = _WORDS.get
         decoded = [[summary(w) or word_summary(w) for w in s.words] for s in samples]
         out = []
-        for s, ws in zip(samples, decoded):
+        for s, ws, stamp in zip(samples, decoded, stamps):
             self._track_seq(s.seq)
             stats.samples += 1
             if s.flags & FLAG_OVERRUN:
@@ -191,7 +226,7 @@ class LinkTracker:
                     valid=valid,
                     reasons=reasons,
                     warnings=warnings,
-                    host_monotonic_s=host_monotonic_s,
+                    host_monotonic_s=stamp,
                     host_utc=host_utc,
                 )
             )

@@ -68,3 +68,32 @@ def test_validity_reasons_and_angles_follow_the_mounting():
     assert bad.warnings == (False, True, False) and bad.overrun
     assert t.stats.invalid_readings == 2 and t.stats.overruns == 1 and t.stats.magnet_warnings == 1
     assert t.stats.invalid_by_reason["lin"] == 1 and t.stats.invalid_by_reason["parity"] == 1
+
+
+def test_frames_read_together_are_dated_by_the_board_clock_back_from_their_arrival():
+    """A host that reads late gets many frames at once: each is dated when the board latched it."""
+    t = LinkTracker()
+    period_us = 10_000
+    (first,) = t.readings([Sample(0, 1_000_000, 0, (0, 0, 0))], 5.0, "")
+    late = [Sample(i, 1_000_000 + i * period_us, 0, (0, 0, 0)) for i in range(1, 31)]
+    got = t.readings(late, 5.5, "")  # 30 frames latched over 0.29 s, read in one go at 5.5 s
+    stamps = [r.host_monotonic_s for r in got]
+    assert first.host_monotonic_s == 5.0 and stamps[-1] == 5.5
+    assert stamps == pytest.approx([5.5 - (30 - i) * 0.01 for i in range(1, 31)])
+    # across the 32-bit clock's wrap, the same
+    t = LinkTracker()
+    wrap = [Sample(i, (2**32 - 20_000 + i * period_us) % 2**32, 0, (0, 0, 0)) for i in range(4)]
+    assert [r.host_monotonic_s for r in t.readings(wrap, 9.0, "")] == pytest.approx([8.97, 8.98, 8.99, 9.0])
+
+
+def test_a_board_clock_that_cannot_be_trusted_dates_nothing_before_the_previous_reading():
+    t = LinkTracker()
+    t.readings([Sample(0, 0, 0, (0, 0, 0))], 1.0, "")
+    # a clock far ahead of the frame before it: not a batch held up in transit, dated at arrival
+    jump = t.readings([Sample(1, 0, 0, (0, 0, 0)), Sample(2, 30_000_000, 0, (0, 0, 0))], 1.2, "")
+    assert [r.host_monotonic_s for r in jump] == [1.2, 1.2]
+    # never before the previous reading's date, and never backwards within a batch
+    back = t.readings([Sample(3, 30_000_000, 0, (0, 0, 0)), Sample(4, 30_500_000, 0, (0, 0, 0))], 1.3, "")
+    assert [r.host_monotonic_s for r in back] == [1.2, 1.3]
+    odd = t.readings([Sample(5, 31_000_000, 0, (0, 0, 0)), Sample(6, 30_990_000, 0, (0, 0, 0))], 1.4, "")
+    assert [r.host_monotonic_s for r in odd] == [1.4, 1.4]

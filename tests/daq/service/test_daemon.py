@@ -7,6 +7,7 @@ read back from SQLite through a second connection.
 from __future__ import annotations
 
 import json
+import math
 import os
 import socket
 import stat
@@ -22,6 +23,7 @@ from calibrate.errors import CaptureRefused, InputError, Remedy, TransportError
 from calibrate.station import plate_hole
 from daq.cli.remedies import worded
 from daq.enc3.codec import BootReason, EncoderWord
+from daq.service.commands import MIN_WINDOW_FRACTION
 from daq.service.daemon import Daemon
 from daq.service.ipc import DaemonClient
 from daq.store.record import CalibrationRecord
@@ -342,7 +344,11 @@ def test_right_after_a_reconnect_the_settle_window_is_whole_and_a_moving_arm_is_
             result = client.request("capture", timeout_s=30, hole="C7", height_mm=40, settle_timeout_s=10.0)
             pose = result["pose"]
             assert (pose["count1"], pose["count2"], pose["count3"]) == counts and not pose["forced"]
-            assert pose["window_n"] >= 25, f"a settle window of {pose['window_n']} readings after a {fault}"
+            # the daemon's own rule across the break: at least half the readings the rate promises, all
+            # fresh (how many of the other half arrive is the machine's load: a host that reads late
+            # makes the board overrun; which readings count after a break is tested in test_capture.py)
+            need = math.ceil(settings.settle_s * settings.rate_hz * MIN_WINDOW_FRACTION)
+            assert pose["window_n"] >= need, f"a settle window of {pose['window_n']} readings after a {fault}"
 
 
 @pytest.mark.timeout(120)
