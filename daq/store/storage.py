@@ -83,6 +83,7 @@ shared between threads; its calls are serialised by a lock.
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import sqlite3
@@ -92,6 +93,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass
+from operator import itemgetter
 from pathlib import Path
 from typing import Any, Literal
 
@@ -767,22 +769,29 @@ class Store:
                " sd1_counts, sd2_counts, sd3_counts, sessions.probe_id"
                " FROM poses LEFT JOIN sessions ON sessions.id = poses.session_id"
                + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY poses.id")
-        with self._lock:
+        with self._lock, _collector_paused():  # a million rows: tuples without cycles, not worth a collector pass
             try:
                 rows = self.db.conn.execute(sql, params).fetchall()
             except (sqlite3.Error, UnicodeDecodeError) as err:
                 raise StorageError(f"cannot read database {self.path}: {_damage_words(err)}") from err
-        import numpy as np
+            import numpy as np
 
-        if not rows:
-            return PoseColumns(np.zeros(0, dtype=np.int64), np.zeros((0, 3), dtype=int), np.zeros((0, 3)), (), (), ())
-        ids_, c1, c2, c3, x, y, z, holes, heights, elbows, sessions, s1, s2, s3, probes = zip(*rows)
-        del rows
-        return PoseColumns(
-            np.array(ids_, dtype=np.int64), np.array([c1, c2, c3], dtype=int).T.copy(),
-            np.array([x, y, z], dtype=float).T.copy(), holes, heights, elbows, sessions,
-            np.array([s1, s2, s3], dtype=float).T.copy(), probes,
-        )
+            if not rows:
+                return PoseColumns(np.zeros(0, dtype=np.int64), np.zeros((0, 3), dtype=int), np.zeros((0, 3)),
+                                   (), (), ())
+            n = len(rows)
+            ids_, c1, c2, c3, x, y, z, holes, heights, elbows, sessions, s1, s2, s3, probes = (
+                list(map(itemgetter(j), rows)) for j in range(15))  # a column at a time, not zip(*rows)
+            del rows
+
+            def column(values: list, dtype: Any) -> Any:
+                return np.fromiter(values, dtype=dtype, count=n)
+
+            return PoseColumns(
+                column(ids_, np.int64), np.column_stack([column(c, np.int64) for c in (c1, c2, c3)]),
+                np.column_stack([column(c, np.float64) for c in (x, y, z)]), tuple(holes), tuple(heights),
+                tuple(elbows), tuple(sessions), np.array([s1, s2, s3], dtype=float).T.copy(), tuple(probes),
+            )
 
     def pose_sessions(self, ids: Sequence[int]) -> list[dict[str, Any]]:
         """The sessions the poses ``ids`` belong to: ``session_id``, ``n_poses`` (of
@@ -1172,6 +1181,18 @@ class Store:
     def last_verifications(self) -> dict[int | None, StoredVerification]:
         """The latest verification of each calibration (key None: the nominal arm)."""
         return {v.calibration_id: v for v in self.verifications()}
+
+
+@contextmanager
+def _collector_paused() -> Iterator[None]:
+    """Python's cyclic garbage collector off for a bulk read (on again after, as it was)."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
 
 
 @dataclass(frozen=True)
