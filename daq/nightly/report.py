@@ -461,15 +461,22 @@ def _csv_text(hole: str | None) -> str:
 def poses_csv(data: ReportData) -> bytes:
     """Every pose of the report with its errors (mm) per axis, nominal and estimated, as CSV.
 
-    Built a column at a time (each number formatted once from a list, the
-    rows joined at the end): a million poses take seconds, not a minute.
+    Built a column at a time (each number formatted from a list, a repeated
+    value once, the rows joined at the end): a million poses take seconds,
+    not a minute.
     """
     en = np.linalg.norm(data.errors_nominal_m, axis=1) * 1e3
     ee = np.linalg.norm(data.errors_estimated_m, axis=1) * 1e3
     nom, est, t = data.errors_nominal_m * 1e3, data.errors_estimated_m * 1e3, data.targets_m
 
     def fixed(values: np.ndarray, digits: int) -> list[str]:
-        return list(map(f"{{:.{digits}f}}".format, np.asarray(values, dtype=float).tolist()))
+        """Each value as text; a value that repeats (a target, a height) formatted once."""
+        v = np.ascontiguousarray(values, dtype=float)
+        fmt = f"{{:.{digits}f}}".format
+        bits, where = np.unique(v.view(np.int64), return_inverse=True)  # by bit pattern: -0.0 stays -0.0
+        if 2 * len(bits) > len(v):
+            return list(map(fmt, v.tolist()))
+        return np.array(list(map(fmt, bits.view(np.float64).tolist())), dtype=object)[where.reshape(-1)].tolist()
 
     columns = [
         ["" if pid is None or pid < 0 else str(pid) for pid in data.pose_ids],
