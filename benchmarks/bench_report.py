@@ -18,7 +18,10 @@ same code with its limits lifted, so it runs by default only at the smaller
 size (at 1 M poses it took 4 min 34 s and wrote a 101 MB page).
 
 Targets: 100,000 poses in at most 10 s and 3 MB of HTML; 1,000,000 in at
-most 60 s.
+most 60 s.  Under each new path's line, where its time went, from the
+report's own progress steps (reading the poses, the other methods' fits,
+the certificate, the errors per pose, the plots and then the page and
+``poses.csv``, writing the files).
 """
 
 from __future__ import annotations
@@ -65,10 +68,33 @@ def make_db(path: Path, n: int, station: StationConfig) -> None:
         calibrate_and_promote(store, station)
 
 
-def new_report(store, cal, settings: Settings, out: Path) -> None:
+class StageClock:
+    """The report's progress steps as a clock: seconds spent in each stage (until the next one starts)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self._stage: str | None = None
+        self._since = time.perf_counter()
+
+    def __call__(self, step) -> None:
+        self._lap(step.stage)
+
+    def _lap(self, stage: str | None) -> None:
+        now = time.perf_counter()
+        if self._stage is not None:
+            self.seconds[self._stage] = self.seconds.get(self._stage, 0.0) + now - self._since
+        self._stage, self._since = stage, now
+
+    def done(self) -> str:
+        self._lap(None)
+        words = {"plots": "plots, then the page and poses.csv"}
+        return ", ".join(f"{words.get(k, k)} {v:.1f} s" for k, v in self.seconds.items() if v >= 0.05)
+
+
+def new_report(store, cal, settings: Settings, out: Path, progress=None) -> None:
     from daq.nightly.publish import build_report
 
-    build_report(store, cal, settings, out)
+    build_report(store, cal, settings, out, progress=progress)
 
 
 def old_report(store, cal, settings: Settings, out: Path) -> None:
@@ -121,11 +147,17 @@ def main(argv=None) -> int:
                 cal = store.active_calibration()
                 assert cal is not None
                 runs = [("new", new_report)] + ([("old", old_report)] if n in args.baseline_sizes else [])
+                stages = ""
                 for label, fn in runs:
                     out = tmp / f"report{n}-{label}"
                     shutil.rmtree(out, ignore_errors=True)
+                    clock = StageClock()
                     t0 = time.perf_counter()
-                    fn(store, cal, settings, out)
+                    if label == "new":
+                        fn(store, cal, settings, out, progress=clock)
+                        stages = clock.done()
+                    else:
+                        fn(store, cal, settings, out)
                     wall = time.perf_counter() - t0
                     html_mb, all_mb = folder_mb(out)
                     results[label] = (wall, html_mb)
@@ -137,6 +169,8 @@ def main(argv=None) -> int:
                         target = (f"≤ {t_s:g} s" + (f", ≤ {t_mb:g} MB" if t_mb else "")
                                   + (": met" if met else ": MISSED"))
                     print(f"{n:>10} {label:<9}{wall:>10.1f}{html_mb:>17.2f}{all_mb:>13.1f}  {target}")
+                    if label == "new":
+                        print(f"{'':>10}   where: {stages}")
             if "old" in results:
                 (nw, nh), (ow, oh) = results["new"], results["old"]
                 print(f"{n:>10} new / old: time {nw / ow:.2f}, index.html {nh / oh:.3f} "

@@ -318,7 +318,7 @@ def plot_length_errors(v: dict[str, Any], mpe: VerificationConfig) -> Figure:
 def plot_articulation(v: dict[str, Any], mpe: VerificationConfig) -> Figure:
     """The spread of every location against MPE_L."""
     locs = v["articulation"].get("locations") or []
-    fig = fixed_figure(8, 4, left_in=0.85, right_in=0.2, top_in=0.4, bottom_in=1.3)
+    fig = fixed_figure(8, 4, left_in=0.85, right_in=0.2, top_in=0.4, bottom_in=1.15)
     ax = fig.subplots()
     names = [f"{s['hole']}@{s['height_mm']:g}" for s in locs]
     spreads = [s["spread_mm"] for s in locs]
