@@ -37,6 +37,12 @@ from calibrate.volume import working_volume
 #: the coverage of the upper figures (k = 2 for a Gaussian; here a quantile of the samples)
 COVERAGE = 0.95
 N_SAMPLES = 400
+#: samples of the worst tip error (:func:`worst_tip_error_bound_mm`): the 95 % quantile of 400
+#: draws of a max has a relative standard error of about 3 %, and with a fixed seed that error
+#: has the same sign for every calibration (the seed's 400 draws put the bound 1.7 % low in the
+#: median over the fits of benchmarks/bench_coverage.py); 4000 draws bring the quantile's own
+#: error under 1 %
+TIP_SAMPLES = 4000
 SEED = 20_261_221
 
 
@@ -197,14 +203,21 @@ def predicted_length_error(params15: np.ndarray, covariance15: np.ndarray, stati
 
 
 def worst_tip_error_bound_mm(params15: np.ndarray, covariance15: np.ndarray, station: StationConfig,
-                             n_samples: int = N_SAMPLES) -> float:
+                             n_samples: int = TIP_SAMPLES) -> float:
     """The 95 % bound (the k = 2 max) of the calibration's worst tip error over the whole working
-    volume (mm): the quantile of ``max_locations |J dp|`` over samples ``dp ~ N(0, C)``."""
+    volume (mm): the quantile of ``max_locations |J dp|`` over samples ``dp ~ N(0, C)``.
+
+    :data:`TIP_SAMPLES` draws (a fixed seed: the same figure for the same
+    calibration), in blocks of 1000 so that memory stays a few megabytes."""
     grid = working_volume(station)
     jac = joint_space_jacobian(np.asarray(params15, float), grid.angles_deg)  # (M, 3, 15)
+    m = jac.shape[0]
+    flat = jac.reshape(3 * m, -1)
     dp = _samples(covariance15, n_samples, np.random.default_rng(SEED))
-    e = np.einsum("mkq,qS->mkS", jac, dp)
-    worst = np.max(np.linalg.norm(e, axis=1), axis=0) * 1e3
+    worst = np.empty(n_samples)
+    for start in range(0, n_samples, 1000):
+        e = (flat @ dp[:, start:start + 1000]).reshape(m, 3, -1)
+        worst[start:start + 1000] = np.sqrt(np.max(np.sum(e * e, axis=1), axis=0)) * 1e3
     return float(np.quantile(worst, COVERAGE))
 
 
