@@ -185,7 +185,8 @@ def _solve(setup: _Setup, problem: Problem, options: FitOptions, rng, callback=N
                  **settings)
 
 
-def _covariance(problem: Problem, x: np.ndarray, multiplicity: np.ndarray | None = None):
+def _covariance(problem: Problem, x: np.ndarray, multiplicity: np.ndarray | None = None,
+                loss: str = "linear", f_scale: float = 1.0):
     """Parameter covariance (deg and m, 15x15) of the fit, the scaled
     Jacobian's condition number and the covariance in x units (k x k).
 
@@ -194,7 +195,10 @@ def _covariance(problem: Problem, x: np.ndarray, multiplicity: np.ndarray | None
     * whitened residuals (and prior rows): ``(J^T J)^-1``, the posterior
       covariance, inflated by the residuals' variance per degree of freedom
       (coordinates beyond 5 robust sigmas left out) when they are larger
-      than the noise model says (never shrunk).
+      than the noise model says (never shrunk);
+    * a robust ``loss`` (``f_scale`` its soft threshold): Huber's sandwich
+      (:func:`_robust_sandwich`), since the loss does not weigh every row
+      as ``(J^T J)^-1`` assumes; for the linear loss it is the line above.
     """
     r_mm = problem.residuals_mm(x)
     k = len(problem.free_idx)
@@ -209,28 +213,70 @@ def _covariance(problem: Problem, x: np.ndarray, multiplicity: np.ndarray | None
     if k == 0:
         return cov15, cond, np.zeros((0, 0))
     r = problem.residuals(x)[: r_mm.size]
-    if problem.weights is None and problem.prior_sigma is None:
-        if dof <= 0:
-            return cov15, cond, np.full((k, k), np.nan)
-        s2 = float(r @ r) / dof
+    weighted = not (problem.weights is None and problem.prior_sigma is None)
+    if dof <= 0 and problem.prior_sigma is None:
+        return cov15, cond, np.full((k, k), np.nan)
+    if loss != "linear":
+        cov_x = _robust_sandwich(problem, x, loss, f_scale, dof, weighted)
     else:
-        # the noise model's scale, checked against the residuals: their
-        # variance per degree of freedom without the coordinates beyond 5
-        # robust sigmas (so that one outlier does not inflate every standard
-        # error); it only ever widens the covariance
-        s2 = 1.0
-        if dof > 0:
-            rn = r / np.sqrt(share)  # each coordinate at full weight, for the robust scale
-            sigma = max(MAD_TO_SIGMA * float(np.median(np.abs(rn))), 1.0)
-            inlier = np.abs(rn) <= 5.0 * sigma
-            s2 = max(1.0, float(np.sum(r[inlier] ** 2)) / max(dof * float(share[inlier].sum()) / float(share.sum()), 1.0))
-        if problem.prior_sigma is None and dof <= 0:
-            return cov15, cond, np.full((k, k), np.nan)
-    jtj, _, _ = problem.normal_equations(x)  # J^T J of the objective, prior rows included
-    cov_x = s2 * np.linalg.pinv(jtj)
+        if not weighted:
+            s2 = float(r @ r) / dof
+        else:
+            # the noise model's scale, checked against the residuals: their
+            # variance per degree of freedom without the coordinates beyond 5
+            # robust sigmas (so that one outlier does not inflate every standard
+            # error); it only ever widens the covariance
+            s2 = 1.0
+            if dof > 0:
+                rn = r / np.sqrt(share)  # each coordinate at full weight, for the robust scale
+                sigma = max(MAD_TO_SIGMA * float(np.median(np.abs(rn))), 1.0)
+                inlier = np.abs(rn) <= 5.0 * sigma
+                s2 = max(1.0, float(np.sum(r[inlier] ** 2))
+                         / max(dof * float(share[inlier].sum()) / float(share.sum()), 1.0))
+        jtj, _, _ = problem.normal_equations(x)  # J^T J of the objective, prior rows included
+        cov_x = s2 * np.linalg.pinv(jtj)
     idx = problem.free_idx
     cov15[np.ix_(idx, idx)] = cov_x / np.outer(SCALE[idx], SCALE[idx])
     return cov15, cond, cov_x
+
+
+#: Gauss-Hermite nodes and weights for expectations over the standard normal
+_HERMITE = np.polynomial.hermite_e.hermegauss(80)
+
+
+def _robust_sandwich(problem: Problem, x: np.ndarray, loss: str, f_scale: float, dof: float,
+                     weighted: bool) -> np.ndarray:
+    """Covariance (x units) of a robust fit: Huber's sandwich ``lambda H^-1 (J^T J) H^-1``.
+
+    A robust loss solves ``sum psi(r_i) J_i = 0``, not the normal
+    equations: a row's information is the slope ``psi'(r_i)`` of its
+    influence, and its noise enters as ``psi(r_i)``
+    (:func:`calibrate.solver_base.loss_derivatives`).  With ``H = J^T
+    diag(psi') J`` (prior rows included: the loss applies to them too) and
+    ``lambda = sum psi(r_i)^2 / dof`` over the data rows, the covariance is
+    ``lambda H^-1 (J^T J) H^-1`` (the third of Huber's estimates, Robust
+    Statistics, 1981; statsmodels' RLM ``H3``; without its factor ``1/K``,
+    ``K >= 1`` and ``1 + O(k/N)``: leaving it out never narrows).  A pose the loss sets aside (``psi' ~ 0``) then
+    carries no information, where ``(J^T J)^-1`` counted it in full.  For
+    the linear loss (``psi = r``, ``psi' = 1``) it is ``s^2 (J^T J)^-1``.
+    With whitened residuals ``lambda`` is never below what the noise model
+    expects, ``E[psi(e)^2]`` for ``e ~ N(0, 1)`` (the covariance is never
+    shrunk below the noise model's).
+    """
+    from calibrate.solver_base import loss_derivatives
+
+    n_data = 3 * problem.n_poses
+    rows = problem.residuals(x)
+    jac = problem.jacobian(x)
+    _, psi, dpsi = loss_derivatives(rows, loss, f_scale)
+    lam = float(np.sum(psi[:n_data] ** 2)) / dof if dof > 0 else 0.0
+    if weighted:
+        nodes, w = _HERMITE
+        expected = float(np.sum(w * loss_derivatives(nodes, loss, f_scale)[1] ** 2) / np.sum(w))
+        lam = max(lam, expected)
+    bread = np.linalg.pinv(jac.T @ (dpsi[:, None] * jac))
+    cov = lam * bread @ (jac.T @ jac) @ bread
+    return 0.5 * (cov + cov.T)
 
 
 def _holdout(counts, targets, station, setup: _Setup, options: FitOptions, x_full, groups=None, progress=None):
@@ -505,7 +551,8 @@ def _fit(setup: _Setup, counts, station: StationConfig, options: FitOptions, whe
                 np.full(3, sigma_n), mult))
             setup = _reweighted(setup, problem)
             result = _refit(setup, problem, options, result)
-    cov15, cond, cov_x = _covariance(problem, result.x, mult)
+    cov15, cond, cov_x = _covariance(problem, result.x, mult, options.loss if options.method == "lm" else "linear",
+                                     result.f_scale)
     fitted = ident.identified.copy()
     idx = problem.free_idx
     data_fraction = np.zeros(N_PARAMS)

@@ -57,6 +57,9 @@ class SolverResult:
     on_bound : tuple of int
         Indices (into ``x``) of the parameters that ended on (or outside)
         the search bounds; empty when none did.
+    f_scale : float
+        The soft threshold of a robust loss (in the residuals' unit; 1 for
+        the linear loss): the covariance's sandwich needs it.
     """
 
     x: np.ndarray
@@ -69,6 +72,7 @@ class SolverResult:
     message: str
     optimality_gap: float = float("nan")
     on_bound: tuple[int, ...] = ()
+    f_scale: float = 1.0
 
 
 #: a result is converged when a Gauss-Newton step from it would lower the
@@ -78,6 +82,32 @@ CONVERGENCE_TOL = 1e-3
 #: swarm search boxes span this many tolerances (1 sigma of the prior)
 #: either side of nominal
 SEARCH_SIGMAS = 4.0
+
+
+def loss_derivatives(r: np.ndarray, loss: str, f_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(rho'(z), psi(r), psi'(r))`` of scipy's robust ``loss`` at the residuals ``r``.
+
+    The objective is ``sum f^2 rho(z)`` with ``z = (r / f)^2``: ``rho'(z)``
+    is each residual's weight in the reweighted least squares, ``psi(r) =
+    rho'(z) r`` its influence (the estimating equations are ``sum psi(r_i)
+    dr_i/dx = 0``) and ``psi'(r) = rho'(z) + 2 z rho''(z)`` the slope of
+    that influence.  ``linear``: 1, ``r``, 1; ``soft_l1``: ``(1 + z)^-1/2``,
+    ``r (1 + z)^-1/2``, ``(1 + z)^-3/2``; ``huber``: 1, ``r``, 1 within
+    ``f`` and ``|r|^-1 f``, ``f sign(r)``, 0 beyond.
+    """
+    r = np.asarray(r, float)
+    if loss == "linear":
+        one = np.ones_like(r)
+        return one, r.copy(), one
+    z = (r / f_scale) ** 2
+    if loss == "soft_l1":
+        rho1 = 1.0 / np.sqrt(1.0 + z)
+        return rho1, rho1 * r, rho1 ** 3
+    if loss == "huber":
+        inside = z <= 1.0
+        rho1 = np.where(inside, 1.0, 1.0 / np.sqrt(np.maximum(z, 1e-300)))
+        return rho1, rho1 * r, np.where(inside, 1.0, 0.0)
+    raise ValueError(f"unknown loss {loss!r}")
 
 
 def optimality_gap(problem: Problem, x: np.ndarray, loss: str = "linear", f_scale: float = 1.0) -> float:
@@ -96,9 +126,7 @@ def optimality_gap(problem: Problem, x: np.ndarray, loss: str = "linear", f_scal
     else:
         r = problem.residuals(x)
         jac = problem.jacobian(x)
-        z = (r / f_scale) ** 2
-        drho = 1.0 / np.sqrt(1.0 + z) if loss == "soft_l1" else np.where(z <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z, 1e-300)))
-        w = np.sqrt(drho)
+        w = np.sqrt(loss_derivatives(r, loss, f_scale)[0])
         r, jac = r * w, jac * w[:, None]
         jtj, g, cost = jac.T @ jac, jac.T @ r, float(r @ r)
     if cost <= 0.0:
@@ -128,4 +156,5 @@ def finish_result(problem: Problem, result: SolverResult, bounds, loss: str = "l
     msg += f": tolerance {CONVERGENCE_TOL:g})"
     if on:
         msg += f"; stopped on the search bound of {len(on)} parameter(s)"
-    return replace(result, optimality_gap=gap, converged=converged, on_bound=tuple(sorted(on)), message=msg)
+    return replace(result, optimality_gap=gap, converged=converged, on_bound=tuple(sorted(on)), message=msg,
+                   f_scale=f_scale)
