@@ -16,9 +16,9 @@ reaches: the calibration's tip against the hole, computed as
 fraction of fits covered with its 95 % (Wilson) interval, and the median of
 true worst / max_k2.
 
-    nice python3 benchmarks/bench_coverage.py                       # 24 arms, 672 + 96 fits
-    nice python3 benchmarks/bench_coverage.py --arms 12 --save a.json &   # the same over two processes
-    nice python3 benchmarks/bench_coverage.py --arms 12 --first 12 --save b.json
+    nice python3 benchmarks/bench_coverage.py                       # 30 arms, 1650 fits (about 7 min)
+    nice python3 benchmarks/bench_coverage.py --arms 15 --save a.json &   # the same over two processes
+    nice python3 benchmarks/bench_coverage.py --arms 15 --first 15 --save b.json
     python3 benchmarks/bench_coverage.py --load a.json b.json
     python3 benchmarks/bench_coverage.py --load a.json b.json --before a0.json b0.json   # the same fits, two versions
 """
@@ -163,10 +163,10 @@ def compare(rows: list[dict], before: list[dict]) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--arms", type=int, default=24)
+    ap.add_argument("--arms", type=int, default=30)
     ap.add_argument("--first", type=int, default=0, help="the first arm's number (split a run over processes)")
-    ap.add_argument("--draws", type=int, default=7, help="pose sets an arm and pose count (default loss)")
-    ap.add_argument("--robust-draws", type=int, default=2, help="pose sets an arm and pose count (soft_l1)")
+    ap.add_argument("--draws", type=int, default=10, help="pose sets an arm and pose count (default loss)")
+    ap.add_argument("--robust-draws", type=int, default=5, help="pose sets an arm and pose count (soft_l1)")
     ap.add_argument("--sizes", type=int, nargs="+", default=list(SIZES), help="pose counts (default loss)")
     ap.add_argument("--save", type=Path, help="also write the fits to this JSON file")
     ap.add_argument("--load", type=Path, nargs="+", help="summarise saved fits instead of fitting")
