@@ -13,8 +13,9 @@ tip error over the working volume (every hole, height and elbow the true arm
 reaches: the calibration's tip against the hole, computed as
 ``benchmarks/bench_trust.py`` computes it) is compared with the report's
 ``volume_uncertainty_mm["max_k2"]``.  Printed per pose count and loss: the
-fraction of fits covered with its 95 % (Wilson) interval, and the median of
-true worst / max_k2.
+fraction of fits covered with its 95 % Wilson interval (fits as independent)
+and its 95 % interval resampling whole arms (a bootstrap: the fits of one arm
+share its errors), and the median of true worst / max_k2.
 
     nice python3 benchmarks/bench_coverage.py                       # 30 arms, 1650 fits (about 7 min)
     nice python3 benchmarks/bench_coverage.py --arms 15 --save a.json &   # the same over two processes
@@ -113,17 +114,32 @@ def _name(group: str, loss: str) -> str:
     return loss if group == "ordinary" else f"{loss}, {group}"
 
 
+def arm_bootstrap(covered_by_arm: list[list[bool]], n: int = 2000) -> tuple[float, float]:
+    """95 % interval of the coverage resampling whole arms (fits of one arm are not independent)."""
+    if len(covered_by_arm) < 2:
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(0)
+    k = np.array([sum(c) for c in covered_by_arm], float)
+    m = np.array([len(c) for c in covered_by_arm], float)
+    pick = rng.integers(0, len(k), (n, len(k)))
+    lo, hi = np.quantile(k[pick].sum(axis=1) / m[pick].sum(axis=1), [0.025, 0.975])
+    return float(lo), float(hi)
+
+
 def _line(label: str, sel: list[dict]) -> str:
     ok = [r for r in sel if r.get("max_k2") is not None and np.isfinite(r["max_k2"])]
     k = sum(r["worst_mm"] <= r["max_k2"] for r in ok)
     lo, hi = wilson(k, len(ok))
+    blo, bhi = arm_bootstrap([[r["worst_mm"] <= r["max_k2"] for r in ok if r["arm"] == a]
+                              for a in sorted({r["arm"] for r in ok})])
     ratio = np.median([r["worst_mm"] / r["max_k2"] for r in ok]) if ok else float("nan")
-    return (f"{label:<34}{len(ok):>6}{k / max(len(ok), 1):>10.3f}   [{lo:.3f}, {hi:.3f}]"
+    return (f"{label:<34}{len(ok):>6}{k / max(len(ok), 1):>10.3f}   [{lo:.3f}, {hi:.3f}]   [{blo:.3f}, {bhi:.3f}]"
             f"{ratio:>14.3f}{sum(r['improbable'] for r in sel):>12}")
 
 
 def summarise(rows: list[dict]) -> None:
-    print(f"\n{'fits (loss, set, poses)':<34}{'n':>6}{'coverage':>10}   95 % interval{'true/max_k2':>14}{'improbable':>12}")
+    print(f"\n{'fits (loss, set, poses)':<34}{'n':>6}{'coverage':>10}   Wilson 95 %      over arms 95 %"
+          f"{'true/max_k2':>14}{'improbable':>12}")
     for group, loss in GROUPS:
         sel = [r for r in rows if r["loss"] == loss and r.get("set", "ordinary") == group]
         if not sel:
