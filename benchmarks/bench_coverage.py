@@ -8,7 +8,10 @@ does not know) with 10-bit readings, and fitted with armcal's default fit
 path; the held-out error is left out, it does not touch the covariance), and
 on a subset with the robust loss (``soft_l1``); and, with the robust loss,
 36 poses of which 3 carry the tag of the next hole along the plate's x (a
-pitch, 20 mm, off: the outliers the robust loss is for).  For each fit the true worst
+pitch, 20 mm, off: the outliers the robust loss is for).  With
+``--other-draws`` also two sets of ``bench_trust.py`` that fit the model:
+8 locations taken 3 times, and 36 poses with 1 count of joint jitter whose
+spreads are stored (the default fit, weighted with them).  For each fit the true worst
 tip error over the working volume (every hole, height and elbow the true arm
 reaches: the calibration's tip against the hole, computed as
 ``benchmarks/bench_trust.py`` computes it) is compared with the report's
@@ -49,6 +52,9 @@ from calibrate.verification import VerificationConfig
 SIZES = (12, 24, 36, 60)
 ROBUST_SIZES = (24, 60)
 MISTAGGED = (36, 3)  # poses, of which this many tagged one hole off
+#: sets of bench_trust that fit the model, with the default fit (``--other-draws``): 8 locations
+#: taken 3 times; 36 poses with 1 count of joint jitter, its spreads stored
+OTHER_SETS = (("repeated-3", 8), ("jitter-spreads", 36))
 Z95 = 1.959964
 
 
@@ -63,27 +69,37 @@ def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
 
 
 def fit_one(true: np.ndarray, truth: Truth, station: StationConfig, n: int, rng: np.random.Generator,
-            loss: str, mistagged: int = 0) -> dict:
+            loss: str, kind: str = "ordinary") -> dict:
+    """One pose set of ``kind`` (``ordinary``, ``mistagged-K``, ``repeated-3`` or ``jitter-spreads``)
+    fitted with ``loss``, against the truth."""
     plan = capture_plan(station, n, rng)
-    counts, targets = simulate_poses(true, station, plan, rng)
-    if mistagged:  # the hole one pitch along x (the counts are of the right one)
-        wrong = rng.choice(n, mistagged, replace=False)
+    if kind == "repeated-3":  # every location taken three times (the same counts: no jitter)
+        plan = plan * 3
+    jitter = 1.0 if kind == "jitter-spreads" else 0.0
+    counts, targets = simulate_poses(true, station, plan, rng, jitter_counts=jitter)
+    noise = None
+    if jitter:  # the spreads the daemon stores: standard deviations of 20 readings that wander by the jitter
+        noise = np.std(rng.normal(0.0, jitter, (len(plan), 20, 3)), axis=1, ddof=1)
+    if kind.startswith("mistagged-"):  # the hole one pitch along x (the counts are of the right one)
+        wrong = rng.choice(n, int(kind.split("-")[1]), replace=False)
         targets[wrong, 0] += np.where(targets[wrong, 0] > np.median(targets[:, 0]), -1.0, 1.0) * station.plate.pitch_m
     heights = [h for _, h, _ in plan]
     tags = PoseTags(sessions=[station.plate.heights_mm.index(h) for h in heights], heights_mm=heights,
                     elbows=[e for *_, e in plan], holes=[lab for lab, *_ in plan])
-    rep = run_calibration(counts, targets, station, FitOptions(loss=loss, holdout=False), tags=tags)
+    rep = run_calibration(counts, targets, station, FitOptions(loss=loss, holdout=False), tags=tags,
+                          joint_noise_counts=noise)
     _, worst_mm = truth.volume(rep.estimated)
     vol = rep.volume_uncertainty_mm or {}
     gof = rep.goodness_of_fit or {}
-    return {"set": f"mistagged-{mistagged}" if mistagged else "ordinary", "n": n, "loss": loss, "worst_mm": worst_mm, "max_k2": vol.get("max_k2"), "max": vol.get("max"),
-            "improbable": bool(gof.get("improbable")), "chi2_per_dof": gof.get("chi2_per_dof"),
+    return {"set": kind, "n": n, "loss": loss, "worst_mm": worst_mm, "max_k2": vol.get("max_k2"),
+            "max": vol.get("max"), "improbable": bool(gof.get("improbable")),
+            "chi2_per_dof": gof.get("chi2_per_dof"),
             "estimated": [float(v) for v in rep.estimated], "true": [float(v) for v in true],
             "covariance": np.asarray(rep.covariance, float).ravel().tolist()}
 
 
 def run(arms: range, draws: int, robust_draws: int, station: StationConfig, verbose: bool, save: Path | None,
-        sizes: tuple[int, ...] = SIZES):
+        sizes: tuple[int, ...] = SIZES, other_draws: int = 0):
     """Fit every set of every arm; the rows, saved after each arm."""
     mpe = VerificationConfig()
     rows: list[dict] = []
@@ -91,11 +107,13 @@ def run(arms: range, draws: int, robust_draws: int, station: StationConfig, verb
     for arm in arms:
         true = perturbed_arm(station, np.random.default_rng(1000 + arm))
         truth = Truth(true, station, mpe)
-        jobs = [(n, d, "linear", 0) for n in sizes for d in range(draws)]
-        jobs += [(n, d, "soft_l1", 0) for n in ROBUST_SIZES for d in range(robust_draws)]
-        jobs += [(MISTAGGED[0], d, "soft_l1", MISTAGGED[1]) for d in range(robust_draws)]
-        for n, d, loss, bad in jobs:
-            r = fit_one(true, truth, station, n, np.random.default_rng([1000 + arm, n, d, 17 + bad]), loss, bad)
+        jobs = [(n, d, "linear", "ordinary") for n in sizes for d in range(draws)]
+        jobs += [(n, d, "soft_l1", "ordinary") for n in ROBUST_SIZES for d in range(robust_draws)]
+        jobs += [(MISTAGGED[0], d, "soft_l1", f"mistagged-{MISTAGGED[1]}") for d in range(robust_draws)]
+        jobs += [(n, d, "linear", kind) for kind, n in OTHER_SETS for d in range(other_draws)]
+        for n, d, loss, kind in jobs:
+            salt = {"ordinary": 17, f"mistagged-{MISTAGGED[1]}": 17 + MISTAGGED[1]}.get(kind, 40 + len(kind))
+            r = fit_one(true, truth, station, n, np.random.default_rng([1000 + arm, n, d, salt]), loss, kind)
             r.update(arm=arm, draw=d)
             rows.append(r)
             if verbose:
@@ -107,7 +125,8 @@ def run(arms: range, draws: int, robust_draws: int, station: StationConfig, verb
     return rows
 
 
-GROUPS = (("ordinary", "linear"), ("ordinary", "soft_l1"), (f"mistagged-{MISTAGGED[1]}", "soft_l1"))
+GROUPS = (("ordinary", "linear"), ("ordinary", "soft_l1"), (f"mistagged-{MISTAGGED[1]}", "soft_l1"),
+          ("repeated-3", "linear"), ("jitter-spreads", "linear"))
 
 
 def _name(group: str, loss: str) -> str:
@@ -150,7 +169,9 @@ def summarise(rows: list[dict]) -> None:
             print(_line(f"{_name(group, loss)}, all", sel))
         if any(r["improbable"] for r in sel):
             print(_line(f"{_name(group, loss)}, χ² probable", [r for r in sel if not r["improbable"]]))
-    print(_line("ordinary, all", [r for r in rows if r.get("set", "ordinary") == "ordinary"]))
+    ordinary = [r for r in rows if r.get("set", "ordinary") == "ordinary"]
+    if ordinary:
+        print(_line("ordinary, all", ordinary))
 
 
 def compare(rows: list[dict], before: list[dict]) -> None:
@@ -160,7 +181,7 @@ def compare(rows: list[dict], before: list[dict]) -> None:
     old = {key(r): r for r in before}
     pairs = [(old[key(r)], r) for r in rows if key(r) in old]
     print(f"\nthe same {len(pairs)} fits before and after")
-    print(f"{'fits':<26}{'before':>8}{'after':>8}{'lost':>6}{'gained':>8}{'after/before max_k2':>22}")
+    print(f"{'fits':<34}{'before':>8}{'after':>8}{'lost':>6}{'gained':>8}{'after/before max_k2':>22}")
     for group, loss in GROUPS:
         mine = [(a, b) for a, b in pairs if a["loss"] == loss and a.get("set", "ordinary") == group]
         sizes = sorted({a["n"] for a, _ in mine})
@@ -174,7 +195,7 @@ def compare(rows: list[dict], before: list[dict]) -> None:
             gained = sum(x and not w for w, x in zip(was, now))
             ratio = np.median([b["max_k2"] / a["max_k2"] for a, b in sel])
             label = f"{_name(group, loss)}, {n if n else 'all'}"
-            print(f"{label:<26}{np.mean(was):>8.3f}{np.mean(now):>8.3f}{lost:>6}{gained:>8}{ratio:>22.4f}")
+            print(f"{label:<34}{np.mean(was):>8.3f}{np.mean(now):>8.3f}{lost:>6}{gained:>8}{ratio:>22.4f}")
 
 
 def main(argv=None) -> int:
@@ -183,6 +204,8 @@ def main(argv=None) -> int:
     ap.add_argument("--first", type=int, default=0, help="the first arm's number (split a run over processes)")
     ap.add_argument("--draws", type=int, default=10, help="pose sets an arm and pose count (default loss)")
     ap.add_argument("--robust-draws", type=int, default=5, help="pose sets an arm and pose count (soft_l1)")
+    ap.add_argument("--other-draws", type=int, default=0,
+                    help="pose sets an arm of the repeated and the jittered sets (default fit)")
     ap.add_argument("--sizes", type=int, nargs="+", default=list(SIZES), help="pose counts (default loss)")
     ap.add_argument("--save", type=Path, help="also write the fits to this JSON file")
     ap.add_argument("--load", type=Path, nargs="+", help="summarise saved fits instead of fitting")
@@ -200,7 +223,7 @@ def main(argv=None) -> int:
           f"{', '.join(map(str, ROBUST_SIZES))} and of {MISTAGGED[0]} with {MISTAGGED[1]} mis-tagged")
     t0 = time.perf_counter()
     rows = run(range(args.first, args.first + args.arms), args.draws, args.robust_draws, StationConfig(),
-               args.verbose, args.save, tuple(args.sizes))
+               args.verbose, args.save, tuple(args.sizes), args.other_draws)
     summarise(rows)
     print(f"{len(rows)} fits in {time.perf_counter() - t0:.0f} s; load average {os.getloadavg()[0]:.1f}")
     return 0
