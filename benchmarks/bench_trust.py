@@ -60,6 +60,7 @@ from calibrate.ik import refine_batch_deg
 from calibrate.jacobian import joint_space_jacobian
 from calibrate.kinematics import forward_kinematics_m
 from calibrate.metrics import evaluate_params
+from calibrate.options import FitOptions
 from calibrate.params import INDEX, ZERO, nominal_vector
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import Probe, StationConfig, plate_hole
@@ -216,7 +217,7 @@ def run_one(arm_seed, name, flow, base_station, mpe, tmp):
         before = calibration_values(previous, station) if previous is not None else nominal_vector(station)
         t0 = time.perf_counter()
         try:
-            res = calibrate_and_promote(store, station, robust=flow == "robust")
+            res = calibrate_and_promote(store, station, FitOptions(loss="soft_l1") if flow == "robust" else None)
         except Exception as err:  # noqa: BLE001 - a benchmark reports what happened
             out.update(error=f"{type(err).__name__}: {err}")
             return out
@@ -234,7 +235,8 @@ def run_one(arm_seed, name, flow, base_station, mpe, tmp):
         active = store.active_calibration()
         if active is not None:
             params = calibration_values(active, station)
-            weak = weak_locations(params, active.covariance, station) if active.covariance is not None else []
+            cov = active.record.fit.covariance_matrix
+            weak = weak_locations(params, cov, station) if cov is not None else []
             vplan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(station, weak)]
             vrecs = [r.model_copy(update={"purpose": "verification"}) for r in records(station, true, vplan, rng)]
             add_session(store, station, vrecs)
@@ -270,9 +272,10 @@ def repeated_cv(arms: int, station: StationConfig) -> None:
         ec, et = simulate_poses(true, station, capture_plan(station, 90, rng), rng)
         truth.append(fresh_error(rep.estimated, true, station, ec, et))
         grouped.append(rep.holdout_sum_rms_m * 1e3)
-        setup = fit._setup(counts, targets, station, rep.free, "joint", "tolerances")
+        options = FitOptions()  # the default fit, as run_calibration made it
+        setup = fit._setup(counts, targets, station, options)
         x = setup.problem.x_of(rep.estimated)
-        hold, _, _ = fit._holdout(counts, targets, station, setup, "lm", 0, False, "linear", x, None)
+        hold, _, _ = fit._holdout(counts, targets, station, setup, options, x, groups=None)
         ungrouped.append(hold * 1e3)
     t, g, u = np.median(truth), np.median(grouped), np.median(ungrouped)
     print(f"repeated 8 x 3 over {arms} arms: held-out ΣRMS median {g:.3f} mm with folds by location, "
