@@ -14,6 +14,7 @@ from support import armcal_here, wait_for
 from calibrate.errors import ArmcalError
 from daq.service.daemon import Daemon
 from daq.service.ipc import DaemonClient
+from daq.service.replies import Greeting
 from daq.settings import Settings
 from firmware_sim.board import SimulatedBoard
 
@@ -80,7 +81,7 @@ def serve_process(settings: Settings, *extra: str, env: dict | None = None):
         proc.communicate(timeout=10)
 
 
-def wait_for_socket(proc: subprocess.Popen, socket_path: Path, timeout_s: float = 20.0) -> dict:
+def wait_for_socket(proc: subprocess.Popen, socket_path: Path, timeout_s: float = 20.0) -> Greeting:
     def up():
         if proc.poll() is not None:
             raise AssertionError(f"armcal serve exited {proc.returncode}: {proc.stderr.read()}")

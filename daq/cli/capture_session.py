@@ -31,7 +31,8 @@ from __future__ import annotations
 import sys
 import threading
 import time
-from typing import Any, TextIO
+from dataclasses import dataclass
+from typing import TextIO
 
 from calibrate.errors import ArmcalError, CaptureRefused, Remedy, TransportError
 from calibrate.station import all_holes
@@ -40,7 +41,7 @@ from daq.cli.remedies import CLI_REMEDIES
 from daq.display import shown
 from daq.service.capture import is_stale, parse_tag, stale_words
 from daq.service.ipc import DaemonClient
-from daq.service.replies import ListReply, PlanStep
+from daq.service.replies import BoardEvent, ListReply, PlanStep, Reading, ReadingEvent
 from daq.service.requests import (
     CaptureRequest,
     EndRequest,
@@ -71,35 +72,41 @@ COMMANDS = ("undo", "list", "next", "count", "force", "verify", "calibrate", "pl
 RESUBSCRIBE_S = 3.0  # no event for this long: subscribe again
 
 
-def reading_age_s(reading: dict[str, Any], now_s: float) -> float:
-    """How old a streamed reading is now: its age when the daemon sent it plus the time since it came."""
-    return float(reading.get("age_s") or 0.0) + max(0.0, now_s - float(reading.get("_received_s", now_s)))
+@dataclass(frozen=True)
+class Received:
+    """A streamed reading and when it reached this process (``time.monotonic()`` seconds)."""
+
+    reading: Reading
+    received_s: float
+
+    def age_s(self, now_s: float) -> float:
+        """How old the reading is now: its age when the daemon sent it plus the time since it came."""
+        return self.reading.age_s + max(0.0, now_s - self.received_s)
 
 
-def live_lines(reading: dict[str, Any] | None, now_s: float | None = None,
-               fresh_s: float = 0.5) -> tuple[str, str]:
-    """The live view: (arm line, board line) for the last reading event (or its absence).
+def live_lines(latest: Received | None, now_s: float | None = None, fresh_s: float = 0.5) -> tuple[str, str]:
+    """The live view: (arm line, board line) for the last reading received (or its absence).
 
     A reading older than the station's freshness limit (the daemon's
     ``fresh_limit_s``, else ``fresh_s``) is shown as STALE with its age, never
     as the arm's angles and tip.
     """
     now = time.monotonic() if now_s is None else now_s
-    if reading is None:
+    if latest is None:
         return "angles -- waiting for readings", "board: waiting for readings"
-    age = reading_age_s(reading, now)
-    if reading.get("stale") or is_stale(age, float(reading.get("fresh_limit_s") or fresh_s)):
+    reading, age = latest.reading, latest.age_s(now)
+    if reading.stale or is_stale(age, reading.fresh_limit_s or fresh_s):
         return f"angles -- {stale_words(age)}", f"board: no reading for {age:.0f} s (unplugged or reset?)"
-    if reading.get("angles_deg") is None:
-        bad = [f"joint {j + 1} {r or 'invalid'}" for j, (v, r) in enumerate(zip(reading["valid"], reading["reasons"])) if not v]
+    a, tip = reading.angles_deg, reading.tip_m
+    if a is None or tip is None:
+        bad = [f"joint {j + 1} {r or 'invalid'}" for j, (v, r) in enumerate(zip(reading.valid, reading.reasons)) if not v]
         return "angles --", "board: " + ", ".join(bad) + f", reading {age:.2f} s old"
-    a = reading["angles_deg"]
-    t = [v * 1000.0 for v in reading["tip_m"]]
-    u = reading.get("tip_u_mm")
+    t = [v * 1000.0 for v in tip]
+    u = reading.tip_u_mm
     unc = f" ±{u:.1f}" if u is not None else ""  # k = 1: calibration (or prior) and quantisation
-    warn = "  MAGNET MOVING" if any(reading.get("warnings") or ()) else ""
+    warn = "  MAGNET MOVING" if any(reading.warnings) else ""
     arm = (f"angles {a[0]:7.2f} {a[1]:7.2f} {a[2]:7.2f} deg  tip {t[0]:+7.1f} {t[1]:+7.1f} {t[2]:+6.1f} mm{unc}  "
-           f"{reading['elbow']}{warn}")
+           f"{reading.elbow}{warn}")
     return arm, f"board ok, reading {age:.2f} s old"
 
 
@@ -136,7 +143,7 @@ class CaptureSession:
         self.stdin = stdin
         self.out = stdout
         self.client = DaemonClient(settings.socket)
-        self.latest: dict[str, Any] | None = None
+        self.latest: Received | None = None
         self.board_note = ""
         self.tty = stdin.isatty() and stdout.isatty()
         self.session_poses = 0
@@ -193,13 +200,11 @@ class CaptureSession:
                 for event in stream.subscribe(rate_hz=5):
                     if self.stop.is_set():
                         break
-                    if event.get("event") == "reading":
-                        data = dict(event["data"])
-                        data["_received_s"] = time.monotonic()
-                        self.latest = data
+                    if isinstance(event, ReadingEvent):
+                        self.latest = Received(event.data, time.monotonic())
                         self.board_note = ""
-                    elif event.get("event") == "board":
-                        self.board_note = f"board {event.get('kind')}"
+                    elif isinstance(event, BoardEvent):
+                        self.board_note = f"board {event.kind}"
             except (ArmcalError, OSError) as err:  # daemon gone or restarting: subscribe again
                 self.board_note = f"live view lost ({err})"
             finally:
@@ -251,13 +256,13 @@ class CaptureSession:
     def same_daemon_again(self) -> bool:
         """Reconnect after the daemon closed this (idle) connection; True when the same daemon still
         holds this session, so the command can be sent again as it never arrived."""
-        before = dict(self.client.greeting)
+        before = self.client.greeting
         self.client.close()
         try:
             greeting = self.client.connect()
         except ArmcalError:
             return False
-        return greeting.get("pid") == before.get("pid") and greeting.get("session_id") == self.session_id
+        return before is not None and greeting.pid == before.pid and greeting.session_id == self.session_id
 
     def end(self) -> None:
         """Tell the daemon this session is over (it records the end)."""

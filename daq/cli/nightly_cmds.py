@@ -18,7 +18,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -33,11 +33,15 @@ from daq.nightly.measure import measurement
 from daq.nightly.publish import build_report
 from daq.numbers import id_arg, seed_arg
 from daq.service.capture import is_stale, stale_words
+from daq.service.replies import Reading
 from daq.service.requests import LatestRequest, StatusRequest
 from daq.settings import DB_HELP, Settings, default_operator, load_settings
 from daq.store.export import FORMATS, calibration_summary, export_calibration
 from daq.store.files import write_atomic
 from daq.store.storage import Store, StoredCalibration, open_store
+
+if TYPE_CHECKING:
+    from daq.service.ipc import DaemonClient
 
 MEASURE_WAIT_S = 5.0
 CALIBRATIONS_FORMAT = 1
@@ -309,36 +313,26 @@ def _measure_model(args: argparse.Namespace, settings: Settings, client) -> tupl
     return np.array(cal.values, dtype=float), cal.record.fit.covariance_matrix, f"calibration {cal.id}"
 
 
-def _reading_counts(reading: dict[str, Any] | None) -> list[int] | None:
+def _reading_counts(reading: Reading | None) -> list[int] | None:
     """The reading's counts, or None when there is none or an encoder reports a bad status."""
-    if reading is None:
+    if reading is None or not all(reading.valid):
         return None
-    counts = reading.get("counts")
-    valid = reading.get("valid")
-    if counts is None or (valid is not None and not all(valid)):
-        return None
-    return [int(c) for c in counts]
+    return list(reading.counts)
 
 
-def _latest_reading(client: Any) -> dict[str, Any] | None:
+def _latest_reading(client: DaemonClient) -> Reading | None:
     """The daemon's last reading (with its ``age_s`` and ``stale``), or None before the first."""
     try:
-        reply = client.send(LatestRequest())
+        return client.send(LatestRequest()).reading
     except InputError:  # no reading from the board yet
         return None
-    return reply.reading.model_dump(mode="json")
 
 
-def _age(reading: dict[str, Any]) -> float | None:
-    age = reading.get("age_s")
-    return None if age is None else float(age)
-
-
-def stale_measurement(reading: dict[str, Any], label: str) -> dict[str, Any]:
+def stale_measurement(reading: Reading, label: str) -> dict[str, Any]:
     """What ``measure --json`` prints for a stale reading: its age and counts, no position (``tip_m`` null)."""
     return {
-        "stale": True, "age_s": _age(reading), "fresh_limit_s": reading.get("fresh_limit_s"),
-        "counts": [int(c) for c in reading.get("counts") or ()], "tip_m": None, "sigma_m": None,
+        "stale": True, "age_s": reading.age_s, "fresh_limit_s": reading.fresh_limit_s,
+        "counts": list(reading.counts), "tip_m": None, "sigma_m": None,
         "ux_m": None, "uy_m": None, "uz_m": None, "calibration": label,
     }
 
@@ -387,8 +381,8 @@ def _measure(args: argparse.Namespace) -> int:
                     )
                 time.sleep(0.1)
                 continue
-            age_s = _age(reading)
-            if reading.get("stale", is_stale(age_s, settings.reading_fresh_s)):
+            age_s = reading.age_s
+            if reading.stale if reading.stale is not None else is_stale(age_s, settings.reading_fresh_s):
                 if args.once and time.monotonic() - waiting_since <= MEASURE_WAIT_S:
                     time.sleep(0.1)  # a fresh reading may follow (a board reset): wait for it a while
                     continue
@@ -396,7 +390,8 @@ def _measure(args: argparse.Namespace) -> int:
             else:
                 waiting_since = time.monotonic()
                 m = {**measurement(counts, params, cov, settings.station, label), "age_s": age_s, "stale": False,
-                     "fresh_limit_s": reading.get("fresh_limit_s", settings.reading_fresh_s)}
+                     "fresh_limit_s": settings.reading_fresh_s if reading.fresh_limit_s is None
+                     else reading.fresh_limit_s}
             if args.json:
                 print(json.dumps({"format": MEASURE_FORMAT, **m}, allow_nan=False), flush=True)
             else:

@@ -400,6 +400,10 @@ class StationService:
     def _angles_deg(self, params15: np.ndarray, counts: Sequence[int]) -> np.ndarray:
         return ArmModel.of(params15, self.station).angles_deg(counts)
 
+    def reading_reply(self, r: Reading) -> ReadingReply:
+        """A reading as ``latest`` and the ``reading`` events send it (:meth:`reading_dict`, typed)."""
+        return ReadingReply.model_validate(self.reading_dict(r))
+
     def reading_dict(self, r: Reading) -> dict[str, Any]:
         """A reading as the protocol sends it, with angles and tip from the current model.
 
@@ -840,7 +844,7 @@ class StationService:
         last = self.last_reading()
         if last is None:
             raise InputError("no reading from the board yet")
-        return LatestReply(reading=ReadingReply.model_validate(self.reading_dict(last)))
+        return LatestReply(reading=self.reading_reply(last))
 
     def _status_database(self) -> dict[str, Any]:
         """What ``status`` reads from the database: at most :data:`STATUS_DB_S` old.

@@ -73,11 +73,19 @@ from daq.service.ipc import (
     MAX_LINE_BYTES,
     PROTOCOL_VERSION,
     decode_message,
+    encode_event,
     encode_message,
     error_payload,
     peer_uid,
 )
-from daq.service.replies import CancelReply, Reply, SubscribeReply
+from daq.service.replies import (
+    BoardEvent,
+    CancelReply,
+    ClosingEvent,
+    ReadingEvent,
+    Reply,
+    SubscribeReply,
+)
 from daq.service.requests import MAX_SUBSCRIBE_HZ, Request, parse_request, request_id
 from daq.settings import Settings
 
@@ -184,7 +192,7 @@ class _Client:
         """Close the connection, telling the client why when its socket takes one more line."""
         log.info("client %d dropped: %s", self.number, why)
         try:
-            self.sock.send(encode_message({"event": "closing", "reason": why}), socket.MSG_DONTWAIT)
+            self.sock.send(encode_event(ClosingEvent(reason=why)), socket.MSG_DONTWAIT)
         except OSError:
             pass
         self.close()
@@ -603,7 +611,7 @@ class Daemon:
 
     def _to_subscribers(self, kind: str, detail: dict[str, Any]) -> None:
         """A board event, to every client following the stream."""
-        data = encode_message({"event": "board", "kind": kind, "detail": json_safe(detail)})
+        data = encode_event(BoardEvent(kind=kind, detail=json_safe(detail)))
         with self._clients_lock:
             subs = [c for c in self.clients if c.subscribed]
         for c in subs:
@@ -722,7 +730,7 @@ class Daemon:
             if not due or (reading.seq, reading.host_monotonic_s) == last_seq:
                 continue
             last_seq = (reading.seq, reading.host_monotonic_s)
-            data = encode_message({"event": "reading", "data": self.service.reading_dict(reading)})
+            data = encode_event(ReadingEvent(data=self.service.reading_reply(reading)))
             for c in due:
                 c.next_due = now + c.period_s
                 c.offer(data, now)

@@ -28,9 +28,13 @@ Every request gets exactly one reply::
     {"id": 3, "ok": false, "error": {"type": "InputError", "message": "...", "refused": true, ...}}
 
 After ``subscribe`` the connection carries ``{"event": "reading", "data":
-{...}}`` lines (and ``{"event": "board", ...}`` on resets, unplugs and
-reconnects) until it is closed; events a slow client cannot take are dropped
-and counted by the daemon, never queued without bound.
+{...}}`` lines (and ``{"event": "board", "kind": ..., "detail": {...}}`` on
+resets, unplugs and reconnects) until it is closed, the last one
+``{"event": "closing", "reason": ...}`` when the daemon closes it; events a
+slow client cannot take are dropped and counted by the daemon, never queued
+without bound.  Both sides speak models: :meth:`DaemonClient.send` takes a
+request model and returns its reply model, and :meth:`DaemonClient.subscribe`
+yields each event as its model (:mod:`daq.service.replies`).
 """
 
 from __future__ import annotations
@@ -42,9 +46,9 @@ import socket
 import struct
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, BinaryIO, overload
+from typing import Any, BinaryIO, TypeVar, overload
 
 from pydantic import ValidationError
 
@@ -61,6 +65,8 @@ from daq.service.replies import (
     REPLIES,
     CaptureReply,
     EndReply,
+    Event,
+    Greeting,
     LatestReply,
     ListReply,
     NextReply,
@@ -68,7 +74,10 @@ from daq.service.replies import (
     Reply,
     SessionReply,
     StatusReply,
+    StreamEvent,
+    SubscribeReply,
     UndoReply,
+    parse_event,
 )
 from daq.service.requests import (
     MODELS,
@@ -84,6 +93,7 @@ from daq.service.requests import (
     StatusRequest,
     SubscribeRequest,
     UndoRequest,
+    checked,
 )
 
 PROTOCOL_VERSION = 1
@@ -93,6 +103,11 @@ MAX_LINE_BYTES = 1 << 20
 def encode_message(obj: dict[str, Any]) -> bytes:
     """One JSON line (UTF-8, no NaN) for the socket."""
     return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode() + b"\n"
+
+
+def encode_event(event: Event) -> bytes:
+    """One stream event as its JSON line (``event`` first: :meth:`DaemonClient._closed_by_daemon` peeks at it)."""
+    return encode_message(event.model_dump(mode="json"))
 
 
 MAX_NESTING = 32
@@ -259,14 +274,14 @@ class DaemonClient:
         self.socket_path = Path(socket_path)
         self.timeout_s = timeout_s
         self.peer_uid: int | None = None  # who serves the socket (SO_PEERCRED), once connected
-        self.greeting: dict[str, Any] = {}
+        self.greeting: Greeting | None = None  # the daemon's, once connected
         self._sock: socket.socket | None = None
         self._file: BinaryIO | None = None
         self._next_id = 1
         self._send_lock = threading.Lock()
         self._ignore: set[int] = set()  # ids of cancels whose replies the pending request skips
 
-    def connect(self) -> dict[str, Any]:
+    def connect(self) -> Greeting:
         """Connect and read the greeting; returns it."""
         deadline = time.monotonic() + self.timeout_s
         while True:
@@ -313,8 +328,12 @@ class DaemonClient:
                 f"the daemon at {self.socket_path} speaks protocol {greeting.get('protocol')}, "
                 f"this client {PROTOCOL_VERSION}"
             )
-        self.greeting = greeting
-        return greeting
+        try:
+            self.greeting = _typed(Greeting.model_validate, greeting, "greeting (Greeting)")
+        except DaemonProtocolError:
+            self.close()
+            raise
+        return self.greeting
 
     def __enter__(self) -> DaemonClient:
         if self._sock is None:
@@ -448,13 +467,7 @@ class DaemonClient:
             raise ValueError(f"send() answers the request models of {', '.join(sorted(MODELS))} but subscribe "
                              f"and cancel, not {type(req).__name__}")
         result = self.request(req.cmd, timeout_s=timeout_s, **req.model_dump(exclude={"id", "cmd"}, exclude_none=True))
-        try:
-            return model.model_validate(result)
-        except ValidationError as err:
-            first = err.errors()[0]
-            where = ".".join(str(p) for p in first["loc"]) or "result"
-            raise DaemonProtocolError(f"the daemon's {req.cmd} reply does not read as {model.__name__}: "
-                                      f"{where}: {first['msg']}") from None
+        return _typed(model.model_validate, result, f"{req.cmd} reply ({model.__name__})")
 
     def send_cancel(self) -> bool:
         """Ask the daemon to cancel this connection's pending capture (from another thread).
@@ -475,16 +488,48 @@ class DaemonClient:
                 return False
         return True
 
-    def subscribe(self, rate_hz: float = 5.0) -> Iterator[dict[str, Any]]:
-        """Ask for the reading stream; yields every event until the connection closes.
+    def subscribe(self, rate_hz: float = 5.0) -> Iterator[StreamEvent]:
+        """Ask for the reading stream; yields every event, typed, until the connection closes.
 
-        The connection serves nothing else afterwards: use another client
-        for requests.
+        A :class:`~daq.service.replies.ReadingEvent` (its ``data`` a
+        :class:`~daq.service.replies.Reading`), a
+        :class:`~daq.service.replies.BoardEvent`, a
+        :class:`~daq.service.replies.ClosingEvent` before the daemon closes
+        the connection, or an :class:`~daq.service.replies.UnknownEvent` for
+        an event this client does not know.  The connection serves nothing
+        else afterwards: use another client for requests.
+
+        Raises
+        ------
+        DaemonProtocolError
+            When a known event lacks what its model needs.
         """
-        self.request("subscribe", rate_hz=rate_hz)
+        req = checked(SubscribeRequest, rate_hz=rate_hz)
+        granted = self.request(req.cmd, rate_hz=req.rate_hz)
+        _typed(SubscribeReply.model_validate, granted, "subscribe reply (SubscribeReply)")
         assert self._sock is not None
         while True:
             try:
-                yield self._read()
+                line = self._read()
             except TransportError:
                 return
+            yield _typed(parse_event, line, f"{line.get('event')} event")  # only known events can fail
+
+
+T = TypeVar("T")
+
+
+def _typed(parse: Callable[[dict[str, Any]], T], message: dict[str, Any], what: str) -> T:
+    """``parse(message)``: a message of the daemon read into its model (``what``: which, as what).
+
+    Raises
+    ------
+    DaemonProtocolError
+        When the message lacks what its model needs (naming the first field that does not read).
+    """
+    try:
+        return parse(message)
+    except ValidationError as err:
+        first = err.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "result"
+        raise DaemonProtocolError(f"the daemon's {what} does not read: {where}: {first['msg']}") from None

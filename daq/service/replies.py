@@ -11,6 +11,14 @@ answers with these models, the daemon sends them as the JSON it always sent
 
 A reply ignores a field it does not know (a newer daemon may say more);
 a field it needs and does not get is a :class:`~calibrate.errors.DaemonProtocolError`.
+
+After ``subscribe`` the connection carries events, typed the same way
+(:func:`parse_event`, which :meth:`daq.service.ipc.DaemonClient.subscribe`
+applies to each line): a :class:`ReadingEvent` (``.data`` is a
+:class:`Reading`), a :class:`BoardEvent` (a reset, an unplug, a reconnect),
+a :class:`ClosingEvent` (the daemon drops the connection, and says why), and
+an :class:`UnknownEvent` for an event this client does not know (a newer
+daemon's), which keeps its name and its other members.
 """
 
 from __future__ import annotations
@@ -36,9 +44,11 @@ from daq.service.requests import (
 from daq.store.schema import StoredPose
 
 __all__ = [
-    "REPLIES", "BoardStatus", "CalibrationStatus", "CancelReply", "CaptureReply", "DaemonStatus", "EndReply",
-    "LatestReply", "LikelyHole", "ListReply", "NextPose", "NextReply", "PlanReply", "PlanStep", "PoseStatus",
-    "PoseSummary", "Reading", "Reply", "SessionReply", "StatusReply", "SubscribeReply", "UndoReply",
+    "EVENTS", "REPLIES", "BoardEvent", "BoardStatus", "CalibrationStatus", "CancelReply", "CaptureReply",
+    "ClosingEvent", "DaemonStatus", "EndReply", "Event", "Greeting", "LatestReply", "LikelyHole", "ListReply",
+    "NextPose", "NextReply", "PlanReply", "PlanStep", "PoseStatus", "PoseSummary", "Reading", "ReadingEvent",
+    "Reply", "SessionReply", "StatusReply", "StreamEvent", "SubscribeReply", "UndoReply", "UnknownEvent",
+    "parse_event",
 ]
 
 Purpose = Literal["calibration", "verification"]
@@ -49,6 +59,20 @@ class Reply(BaseModel):
     """What every reply's ``result`` is: a frozen record."""
 
     model_config = ConfigDict(extra="ignore", frozen=True)
+
+
+class Greeting(Reply):
+    """The first line a client reads: who serves the socket (a greeting without ``armcal: "daemon"``,
+    or of another ``protocol``, is refused before it is read as this model)."""
+
+    armcal: str
+    protocol: int
+    pid: int | None = None
+    version: str | None = None
+    socket: str | None = None
+    port: str | None = None
+    board: dict[str, Any] = Field(default_factory=dict)  # the board's identity (serial, firmware, ...)
+    session_id: int | None = None  # the daemon's current capture session
 
 
 class Readiness(Reply):
@@ -266,3 +290,69 @@ REPLIES: dict[type[Request], type[Reply]] = {
     SubscribeRequest: SubscribeReply,
 }
 """The model of each request's reply."""
+
+
+# ---------------------------------------------------------------- the stream's events
+
+
+class Event(BaseModel):
+    """What every line of the stream is: a frozen record named by its ``event``."""
+
+    model_config = ConfigDict(extra="ignore", frozen=True)
+
+    event: str
+
+
+class ReadingEvent(Event):
+    """The board's last reading, at the subscriber's rate."""
+
+    event: Literal["reading"] = "reading"
+    data: Reading
+
+
+class BoardEvent(Event):
+    """Something the board's link did (``kind``: ``board_reset``, ``disconnected``, ``reconnected``,
+    ``stall``, ``wrong_board``, ...), with what the driver knows of it."""
+
+    event: Literal["board"] = "board"
+    kind: str
+    detail: dict[str, Any] = Field(default_factory=dict)
+
+
+class ClosingEvent(Event):
+    """The daemon closes this connection (idle, or the most behind of its subscribers), and why."""
+
+    event: Literal["closing"] = "closing"
+    reason: str
+
+
+class UnknownEvent(Event):
+    """An event this client does not know: its name, and every other member of its line in ``data``."""
+
+    data: dict[str, Any] = Field(default_factory=dict)
+
+
+StreamEvent = ReadingEvent | BoardEvent | ClosingEvent | UnknownEvent
+"""What :meth:`daq.service.ipc.DaemonClient.subscribe` yields."""
+
+EVENTS: dict[str, type[ReadingEvent | BoardEvent | ClosingEvent]] = {
+    "reading": ReadingEvent,
+    "board": BoardEvent,
+    "closing": ClosingEvent,
+}
+"""The model of each event the daemon sends."""
+
+
+def parse_event(line: dict[str, Any]) -> StreamEvent:
+    """One stream line as its event model; an event not in :data:`EVENTS` as an :class:`UnknownEvent`.
+
+    Raises
+    ------
+    pydantic.ValidationError
+        When a known event lacks what its model needs.
+    """
+    name = line.get("event")
+    model = EVENTS.get(name) if isinstance(name, str) else None
+    if model is not None:
+        return model.model_validate(line)
+    return UnknownEvent(event=str(name), data={k: v for k, v in line.items() if k != "event"})

@@ -18,7 +18,7 @@ import asyncio
 import threading
 import uuid
 from collections.abc import Callable
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, overload
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, ValidationError
 from starlette.concurrency import run_in_threadpool
@@ -39,7 +39,15 @@ from calibrate.station import all_holes
 from daq.display import shown
 from daq.numbers import parse_int
 from daq.service.ipc import DaemonClient
-from daq.service.requests import MAX_NAME_CHARS, MAX_NOTE_CHARS
+from daq.service.replies import NextReply, Reply, StatusReply
+from daq.service.requests import (
+    MAX_NAME_CHARS,
+    MAX_NOTE_CHARS,
+    CaptureRequest,
+    NextRequest,
+    StatusRequest,
+    checked,
+)
 from daq.settings import Settings
 from daq.store.export import calibration_summary
 from daq.store.storage import PURPOSES, Store, open_store
@@ -147,10 +155,15 @@ class Console:
                 self._store.close()
                 self._store = None
 
-    def ask_daemon(self, cmd: str, **args: Any) -> dict[str, Any]:
-        """One request on a connection of its own."""
+    @overload
+    def ask_daemon(self, req: StatusRequest) -> StatusReply: ...
+    @overload
+    def ask_daemon(self, req: NextRequest) -> NextReply: ...
+
+    def ask_daemon(self, req: StatusRequest | NextRequest) -> Reply:
+        """One request on a connection of its own; its reply model."""
         with DaemonClient(self.settings.socket, timeout_s=30.0) as client:
-            return client.request(cmd, **args)
+            return client.send(req)
 
     async def _run(self, fn: Callable[..., Any], *args: Any, **kw: Any) -> Response:
         try:
@@ -179,7 +192,7 @@ class Console:
     async def status(self, request: Request) -> Response:
         """``GET /api/status``: the daemon's status, and this console's pages."""
         def get() -> dict[str, Any]:
-            st = self.ask_daemon("status")
+            st = self.ask_daemon(StatusRequest()).model_dump(mode="json")
             st["web"] = {"pages": self.feed.pages, "events_sent": self.feed.events_sent}
             return st
         return await self._run(get)
@@ -268,7 +281,7 @@ class Console:
                 cached = self._plans.get(key)
             if cached is not None:
                 return cached
-            plan = self.ask_daemon("next", n=n)
+            plan = self.ask_daemon(NextRequest(n=n)).model_dump(mode="json")
             total, locations = store.pose_count(), store.location_count()
             r = calibration_readiness(total, locations)  # copies of a pose at one location count once
             plan["readiness"] = {"n_poses": total, "n_locations": locations, "needed": MIN_POSES_TO_CALIBRATE,
@@ -347,6 +360,8 @@ class Console:
         timeout_s = max(self.settings.settle_timeout_s, self.settings.max_request_timeout_s) + CAPTURE_MARGIN_S
 
         def run() -> dict[str, Any]:
+            req = checked(CaptureRequest, hole=body.hole, height_mm=body.height_mm, elbow=body.elbow,
+                          operator=body.operator, force=body.force, note=note, purpose=body.purpose)
             client = DaemonClient(self.settings.socket, timeout_s=10.0)
             client.connect()
             with self._pending_lock:
@@ -355,15 +370,12 @@ class Console:
                     raise InputError(f"capture {capture_id} is already pending")
                 self._pending[capture_id] = client
             try:
-                result = client.request(
-                    "capture", timeout_s=timeout_s, hole=body.hole, height_mm=body.height_mm, elbow=body.elbow,
-                    operator=body.operator, force=body.force, note=note, purpose=body.purpose)
+                reply = client.send(req, timeout_s=timeout_s)
             finally:
                 with self._pending_lock:
                     self._pending.pop(capture_id, None)
                 client.close()
-            result["capture_id"] = capture_id
-            return result
+            return {**reply.model_dump(mode="json"), "capture_id": capture_id}
         return await self._run(run)
 
     async def exclude(self, request: Request) -> Response:

@@ -29,6 +29,8 @@ from calibrate.errors import ArmcalError
 from daq.display import shown
 from daq.service.capture import nearest_holes
 from daq.service.ipc import DaemonClient
+from daq.service.replies import BoardEvent, Reading, ReadingEvent, StatusReply
+from daq.service.requests import StatusRequest
 from daq.settings import Settings
 
 log = logging.getLogger("armcal.web")
@@ -79,14 +81,14 @@ class Stillness:
         self._anchor = None
 
 
-def board_state(status: dict[str, Any] | None, last_event: str | None, reading_age_s: float | None,
+def board_state(status: StatusReply | None, last_event: str | None, reading_age_s: float | None,
                 daemon_error: str | None) -> dict[str, Any]:
     """What the page's board indicator says: ``state`` (ok, gone, waiting, no-daemon) and ``text``.
 
     Parameters
     ----------
-    status : dict or None
-        The daemon's last ``status`` reply (``board`` member used).
+    status : StatusReply or None
+        The daemon's last ``status`` reply (its ``board`` used).
     last_event : str or None
         The last board event on the stream since the last reading (``disconnected``, ...).
     reading_age_s : float or None
@@ -96,22 +98,21 @@ def board_state(status: dict[str, Any] | None, last_event: str | None, reading_a
     """
     if daemon_error is not None:
         return {"state": "no-daemon", "text": f"daemon not reachable: {daemon_error}"}
-    board = (status or {}).get("board") or {}
-    stats = board.get("stats") or {}
-    out: dict[str, Any] = {
-        "connected": board.get("connected"), "port": board.get("port"),
-        "last_reading_age_s": board.get("last_reading_age_s"),
-        "link": {k: stats.get(k) for k in LINK_COUNTERS if k in stats},
-    }
-    age = board.get("last_reading_age_s")
+    board = None if status is None else status.board
+    out: dict[str, Any] = {"connected": None, "port": None, "last_reading_age_s": None, "link": {}}
+    age = None
+    if board is not None:
+        age = board.last_reading_age_s
+        out.update(connected=board.connected, port=board.port, last_reading_age_s=age,
+                   link={k: board.stats[k] for k in LINK_COUNTERS if k in board.stats})
     if reading_age_s is not None:
-        age = reading_age_s if age is None else min(float(age), reading_age_s)
-    if last_event in ("disconnected", "stall") or board.get("connected") is False:
+        age = reading_age_s if age is None else min(age, reading_age_s)
+    if last_event in ("disconnected", "stall") or (board is not None and not board.connected):
         out.update(state="gone", text="board gone: unplugged or not answering (it is reopened by itself)")
     elif age is None:
         out.update(state="waiting", text="waiting for the first reading")
-    elif float(age) > STALE_S:
-        out.update(state="gone", text=f"board gone: no reading for {float(age):.1f} s")
+    elif age > STALE_S:
+        out.update(state="gone", text=f"board gone: no reading for {age:.1f} s")
     else:
         out.update(state="ok", text="board ok")
     return out
@@ -142,7 +143,7 @@ class LiveFeed:
         self._threads: list[threading.Thread] = []
         self._lock = threading.Lock()
         self._still = Stillness(settings.settle_tolerance_counts, settings.station.encoders.counts_per_turn)
-        self._status: dict[str, Any] | None = None
+        self._status: StatusReply | None = None
         self._stream_error: str | None = None
         self._status_error: str | None = None
         self._last_board_event: str | None = None
@@ -205,21 +206,20 @@ class LiveFeed:
 
     # ------------------------------------------------------------ the stream (thread)
 
-    def reading_payload(self, r: dict[str, Any], received_s: float) -> dict[str, Any]:
-        """A reading as the page draws it."""
+    def reading_payload(self, r: Reading, received_s: float) -> dict[str, Any]:
+        """A reading as the page draws it (``received_s``: when it reached this process)."""
         out: dict[str, Any] = {
-            "seq": r.get("seq"), "host_monotonic_s": r.get("host_monotonic_s"), "model": r.get("model"),
-            "valid": r.get("valid"), "reasons": r.get("reasons"), "warnings": r.get("warnings"),
-            "angles_deg": r.get("angles_deg"), "elbow": r.get("elbow"), "u_mm": r.get("tip_u_mm"),
-            "tip_mm": None, "nearest": None, "still_s": 0.0, "settle_s": self.settings.settle_s,
+            "seq": r.seq, "host_monotonic_s": r.host_monotonic_s, "model": r.model,
+            "valid": r.valid, "reasons": r.reasons, "warnings": r.warnings, "angles_deg": r.angles_deg, "elbow": r.elbow,
+            "u_mm": r.tip_u_mm, "tip_mm": None, "nearest": None, "still_s": 0.0, "settle_s": self.settings.settle_s,
         }
-        tip = r.get("tip_m")
-        if tip is not None and all(math.isfinite(float(v)) for v in tip):
-            out["tip_mm"] = [round(float(v) * 1000.0, 3) for v in tip]
+        tip = r.tip_m
+        if tip is not None and all(math.isfinite(v) for v in tip):
+            out["tip_mm"] = [round(v * 1000.0, 3) for v in tip]
             near = nearest_holes(self.plate, tip)[0]
             out["nearest"] = {"hole": near.hole.label, "height_mm": near.hole.height_mm,
                               "distance_mm": round(near.distance_m * 1000.0, 2)}
-            out["still_s"] = round(self._still.update(r.get("counts") or (), received_s), 3)
+            out["still_s"] = round(self._still.update(r.counts, received_s), 3)
         else:
             self._still.reset()
         return out
@@ -238,20 +238,19 @@ class LiveFeed:
                     if self.stop_event.is_set():
                         break
                     self._stream_error = None
-                    kind = event.get("event")
-                    if kind == "reading":
+                    if isinstance(event, ReadingEvent):
                         now = time.monotonic()
                         was_gone = self._last_board_event is not None or self._last_reading_s is None or (
                             now - self._last_reading_s > STALE_S)
                         self._last_reading_s = now
                         self._last_board_event = None
-                        self._publish("reading", self.reading_payload(dict(event.get("data") or {}), now))
+                        self._publish("reading", self.reading_payload(event.data, now))
                         if was_gone:
                             self._board_now()
-                    elif kind == "board":
-                        k = str(event.get("kind"))
+                    elif isinstance(event, BoardEvent):
+                        k = event.kind
                         self._last_board_event = k if k in ("disconnected", "stall") else None
-                        self._publish("board_event", {"kind": shown(k, 40), "detail": event.get("detail") or {}})
+                        self._publish("board_event", {"kind": shown(k, 40), "detail": event.detail})
                         self._board_now()
                 # the stream ended: no event for STALE_S (the board is gone) or the daemon closed it
                 if self._last_reading_s is not None:
@@ -269,8 +268,7 @@ class LiveFeed:
         try:
             while not self.stop_event.is_set():
                 try:
-                    st = client.request("status")
-                    self._status, self._status_error = st, None
+                    self._status, self._status_error = client.send(StatusRequest()), None
                 except ArmcalError as err:
                     client.close()
                     self._status, self._status_error = None, shown(err, 300)
@@ -285,10 +283,13 @@ class LiveFeed:
 
     def _summary(self) -> dict[str, Any]:
         """What the page keeps beside the board: pose counts, session, calibration."""
-        st = self._status or {}
-        d = st.get("daemon") or {}
+        st = self._status
+        if st is None:
+            return {"reachable": False, "poses": None, "calibration": None, "session_id": None, "operator": None,
+                    "capture_stopped": None}
         return {
-            "reachable": self._status is not None, "poses": st.get("poses"),
-            "calibration": st.get("calibration"), "session_id": d.get("session_id"),
-            "operator": d.get("operator"), "capture_stopped": d.get("capture_stopped"),
+            "reachable": True, "poses": st.poses.model_dump(mode="json"),
+            "calibration": None if st.calibration is None else st.calibration.model_dump(mode="json"),
+            "session_id": st.daemon.session_id, "operator": st.daemon.operator,
+            "capture_stopped": st.daemon.capture_stopped,
         }

@@ -26,6 +26,7 @@ from daq.enc3.codec import BootReason, EncoderWord
 from daq.service.commands import MIN_WINDOW_FRACTION
 from daq.service.daemon import Daemon
 from daq.service.ipc import DaemonClient
+from daq.service.replies import ReadingEvent
 from daq.store.record import CalibrationRecord
 from daq.store.storage import open_store
 from firmware_sim.board import Fault
@@ -55,8 +56,9 @@ def test_captures_hole_to_hole_are_stored_exactly(tmp_path):
     with sim_board(tmp_path) as board:
         settings = settings_for(tmp_path, board)
         with running_daemon(settings, operator="ana") as daemon, DaemonClient(settings.socket) as client:
-            assert client.greeting["armcal"] == "daemon" and client.greeting["protocol"] == 1
-            assert client.greeting["board"]["serial"] == "SIM00001"
+            greeting = client.greeting
+            assert greeting is not None and greeting.armcal == "daemon" and greeting.protocol == 1
+            assert greeting.board["serial"] == "SIM00001" and greeting.pid == os.getpid()
             assert stat.S_IMODE(os.stat(settings.socket).st_mode) == 0o660
             taken = []
             for hole, height, elbow in PLAN[:4]:
@@ -365,7 +367,7 @@ def test_a_stalled_subscriber_loses_events_not_acquisition(tmp_path, monkeypatch
                 with DaemonClient(settings.socket) as client:
                     live = DaemonClient(settings.socket)
                     events = live.subscribe(rate_hz=10)
-                    assert next(e for e in events if e.get("event") == "reading")["data"]["tip_m"] is not None
+                    assert next(e for e in events if isinstance(e, ReadingEvent)).data.tip_m is not None
                     wait_for(lambda: client.request("status")["daemon"]["dropped_events"] > 0, timeout_s=60,
                              interval_s=0.5, what="events to be dropped for the stalled client")
                     before = client.request("status")["board"]["stats"]["samples"]
@@ -373,7 +375,7 @@ def test_a_stalled_subscriber_loses_events_not_acquisition(tmp_path, monkeypatch
                     after = client.request("status")["board"]["stats"]["samples"]
                     assert after > before and client.request("status")["daemon"]["subscribers"] == 2
                     fresh = [e for _, e in zip(range(3), events)]
-                    assert all(e["event"] == "reading" and e["data"]["age_s"] < 1.0 for e in fresh)
+                    assert all(isinstance(e, ReadingEvent) and e.data.age_s < 1.0 for e in fresh)
                     live.close()
             finally:
                 stalled.close()

@@ -33,6 +33,7 @@ from daemon_support import (
 from calibrate.errors import CaptureRefused, InputError, TransportError
 from daq.service.daemon import Daemon
 from daq.service.ipc import DaemonClient
+from daq.service.replies import ReadingEvent
 from daq.store.storage import open_store
 
 ESCAPES = "ana\x1b]0;owned\x07\x1b[2J\r\nroot"
@@ -158,7 +159,7 @@ def test_a_client_that_never_sends_is_dropped_after_the_idle_timeout(tmp_path):
                 assert closing == {"event": "closing", "reason": "sent nothing for 1 s (client_idle_timeout_s)"}
                 assert silent.fh.readline() == b""  # then the daemon closed it
                 for _ in range(15):  # a client following the stream is not idle: 3 s more of readings
-                    assert next(stream)["event"] == "reading"
+                    assert isinstance(next(stream), ReadingEvent)
             finally:
                 silent.close()
                 follower.close()
@@ -428,7 +429,7 @@ def test_a_client_waits_for_room_in_a_full_accept_queue_instead_of_saying_no_dae
         t = threading.Thread(target=serve, daemon=True)
         client = DaemonClient(path, timeout_s=10.0)
         threading.Timer(0.3, t.start).start()  # room comes while the client waits
-        assert client.connect()["armcal"] == "daemon"
+        assert client.connect().armcal == "daemon"
         client.close()
         t.join(5)
     finally:

@@ -62,7 +62,7 @@ def test_serve_notifies_systemd_serves_the_cli_and_stops_cleanly_on_sigterm(tmp_
             ready = notify.recv(4096).decode()
             assert "READY=1" in ready.splitlines()
             greeting = wait_for_socket(proc, settings.socket)
-            assert greeting["pid"] == proc.pid
+            assert greeting.pid == proc.pid
 
             with DaemonClient(settings.socket) as client:
                 counts = move_to(board, client, "E5", 80, "down")
@@ -230,7 +230,7 @@ def test_serve_takes_its_settings_from_the_config_file(tmp_path):
         proc = subprocess.Popen([*ARMCAL, "serve", "--config", str(cfg)], stderr=subprocess.PIPE, text=True)
         try:
             greeting = wait_for_socket(proc, sock)
-            assert greeting["port"] == board.link
+            assert greeting.port == board.link
             st = json.loads(armcal("status", "--config", str(cfg), "--json").stdout)
             assert st["daemon"]["db"] == str(db) and st["board"]["connected"]
             with DaemonClient(sock) as client:

@@ -17,20 +17,23 @@ from support import wait_for
 
 from calibrate.errors import ConfigError
 from daq.cli import main, nightly_cmds
-from daq.cli.capture_session import live_lines
+from daq.cli.capture_session import Received, live_lines
 from daq.cli.daemon_cmds import format_status
 from daq.service.capture import is_stale, stale_words
 from daq.service.ipc import DaemonClient
-from daq.service.replies import StatusReply
+from daq.service.replies import Reading, StatusReply
 from daq.settings import load_settings
 from firmware_sim.board import Fault
 
 
-def _streamed(received_s: float, age_s: float = 0.01, **extra) -> dict:
-    return {"seq": 1, "counts": [512, 256, 700], "valid": [True] * 3, "reasons": [None] * 3,
-            "warnings": [False] * 3, "angles_deg": [10.0, -20.0, 90.0], "tip_m": [-0.3, 0.02, 0.04],
-            "elbow": "up", "tip_u_mm": 0.4, "age_s": age_s, "stale": False, "fresh_limit_s": 0.5,
-            "_received_s": received_s, **extra}
+def _streamed(received_s: float, age_s: float = 0.01, **extra) -> Received:
+    reading = Reading.model_validate({
+        "seq": 1, "t_us": 1000, "flags": 0, "words": [512, 256, 700], "counts": [512, 256, 700],
+        "valid": [True] * 3, "reasons": [None] * 3, "warnings": [False] * 3, "host_utc": None,
+        "host_monotonic_s": received_s - age_s, "model": "nominal", "angles_deg": [10.0, -20.0, 90.0],
+        "tip_m": [-0.3, 0.02, 0.04], "elbow": "up", "tip_u_mm": 0.4, "age_s": age_s, "stale": False,
+        "fresh_limit_s": 0.5, **extra})
+    return Received(reading, received_s)
 
 
 def test_the_freshness_rule():
@@ -54,7 +57,9 @@ def test_the_toolbar_shows_a_fresh_reading_with_its_age_and_an_old_one_as_stale_
 
 
 def test_measure_text_never_shows_a_stale_position():
-    stale = nightly_cmds.stale_measurement({"counts": [1, 2, 3], "age_s": 18.2, "fresh_limit_s": 0.5}, "nominal")
+    old = _streamed(received_s=100.0, age_s=18.2, counts=[1, 2, 3], stale=True, angles_deg=None, tip_m=None,
+                    elbow=None, tip_u_mm=None).reading
+    stale = nightly_cmds.stale_measurement(old, "nominal")
     assert stale["tip_m"] is None and stale["stale"] and stale["age_s"] == 18.2
     text = nightly_cmds.measure_text(stale, "nominal")
     assert text.startswith("STALE (18.2 s old): board gone?") and " mm" not in text
