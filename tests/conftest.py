@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import os
+
+# one BLAS thread a process: the suite runs four workers (and their daemons) on a
+# small machine, where BLAS's own threads only contend with them; set before numpy loads
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import numpy as np
 import pytest
 from support import pose_db
@@ -32,3 +38,10 @@ NO_SYSTEM_CONFIG = "/nonexistent-armcal-test/armcal.toml"
 def _no_system_config(monkeypatch):
     """Every test runs as on a machine without a station install: no /etc/armcal/armcal.toml is read."""
     monkeypatch.setenv("ARMCAL_SYSTEM_CONFIG", NO_SYSTEM_CONFIG)
+
+
+def pytest_collection_modifyitems(config, items):
+    """The files with a ``slow`` test first: the suite's workers take whole files in this order,
+    and a long file begun last would keep one worker busy after the others are done."""
+    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow_files)  # stable: each file keeps its order

@@ -43,6 +43,7 @@ def many_fits():
     return out
 
 
+@pytest.mark.slow
 def test_parameter_coverage_is_about_95_percent(many_fits):
     z = np.array([np.where(rep.identified, (rep.estimated - _expected(true)) / rep.std, np.nan)
                   for true, rep, _ in many_fits])

@@ -77,6 +77,7 @@ def outcomes():
     return rows
 
 
+@pytest.mark.slow
 def test_never_promotes_a_calibration_that_predicts_the_volume_worse(outcomes):
     promoted_count = 0
     for seed, name, _rep, new_err, decisions in outcomes:

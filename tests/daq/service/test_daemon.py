@@ -318,6 +318,7 @@ def _break_link(board, client, fault):
     return before
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("fault", ["stall", "unplug"])
 def test_right_after_a_reconnect_the_settle_window_is_whole_and_a_moving_arm_is_refused(tmp_path, fault):

@@ -154,6 +154,7 @@ def test_a_second_daemon_on_the_same_database_is_refused(tmp_path):
             pass
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_signals_at_random_moments_always_stop_the_daemon(tmp_path):
     """SIGTERM (and its kin) at random moments of start-up and service: the daemon always ends, cleanly."""
