@@ -144,8 +144,9 @@ class Certificate:
 
 
 def used_poses(store: Any, cal: Any) -> PoseColumns:
-    """The stored poses a calibration used, as columns in id order (any no longer stored left out)."""
-    return store.pose_columns(include_excluded=True, purpose=None, ids=cal.pose_ids)
+    """The stored poses a calibration used, as columns in id order (any no longer stored left out;
+    what a report shows: no sessions, settle spreads or probes)."""
+    return store.pose_columns(include_excluded=True, purpose=None, ids=cal.pose_ids, extras=False)
 
 
 def _fitted_station(station_json: str, station: StationConfig) -> StationConfig:

@@ -15,6 +15,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from threadpoolctl import threadpool_limits
+
 from calibrate.json_safe import json_safe
 from calibrate.progress import ProgressCallback, report_step
 from daq.nightly.compare import report_histories
@@ -28,6 +30,13 @@ class PublishedReport(NamedTuple):
 
     files: list[Path]
     certificate_number: int
+
+
+def one_blas_thread():
+    """The BLAS library on one thread while a report is made: its matrices are small (a swarm's
+    cost, a 3 x 15 Jacobian), and a second thread waiting on a shared, busy core made the
+    fits for the convergence plot several times slower."""
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def build_report(store: Store, cal: StoredCalibration, settings: Settings, out_dir: Path,
@@ -44,11 +53,12 @@ def build_report(store: Store, cal: StoredCalibration, settings: Settings, out_d
     """
     from daq.nightly.report import DEFAULT_LIMITS, write_report  # matplotlib: only here
 
-    data = _report_data(store, cal, settings, fitted, fit_missing, simulated, progress)
-    number = data.certificate.number
-    assert number is not None  # issued on this path
-    return PublishedReport(write_report(data, settings.station, out_dir, protect=[settings.db],
-                                        limits=limits or DEFAULT_LIMITS, progress=progress), number)
+    with one_blas_thread():
+        data = _report_data(store, cal, settings, fitted, fit_missing, simulated, progress)
+        number = data.certificate.number
+        assert number is not None  # issued on this path
+        return PublishedReport(write_report(data, settings.station, out_dir, protect=[settings.db],
+                                            limits=limits or DEFAULT_LIMITS, progress=progress), number)
 
 
 def report_page(store: Store, cal: StoredCalibration, settings: Settings) -> str:
@@ -60,8 +70,9 @@ def report_page(store: Store, cal: StoredCalibration, settings: Settings) -> str
     """
     from daq.nightly.report import render_html, report_images
 
-    data = _report_data(store, cal, settings, None, False, issue=False)
-    return render_html(data, report_images(data, settings.station))
+    with one_blas_thread():
+        data = _report_data(store, cal, settings, None, False, issue=False)
+        return render_html(data, report_images(data, settings.station))
 
 
 def _report_data(store: Store, cal: StoredCalibration, settings: Settings,

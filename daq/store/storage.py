@@ -37,7 +37,7 @@ API (rows are frozen pydantic models)::
     store.poses(include_excluded=False, session_id=None, purpose="calibration", only_excluded=False)
                                                    # -> list[StoredPose]; purpose None: all
     store.iter_poses(...)                          # the same, read a page at a time
-    store.pose_columns(include_excluded=False, purpose="calibration", ids=None)
+    store.pose_columns(include_excluded=False, purpose="calibration", ids=None, extras=True)
                                                    # -> PoseColumns (arrays, for fits and reports)
     store.pose_sessions(ids) -> list[dict]         # the sessions of these poses, with counts
     store.pose_count(include_excluded=False, purpose="calibration") -> int
@@ -760,14 +760,18 @@ class Store:
         return where, params
 
     def pose_columns(self, include_excluded: bool = False, purpose: str | None = "calibration",
-                     ids: Sequence[int] | None = None) -> PoseColumns:
+                     ids: Sequence[int] | None = None, extras: bool = True) -> PoseColumns:
         """The poses a fit needs, as columns (id order; the same selection as
         :meth:`poses`, or with ``ids`` only those of them): far lighter than
-        :meth:`poses` for a large database (100,000 poses: tens of MB, not hundreds)."""
+        :meth:`poses` for a large database (100,000 poses: tens of MB, not hundreds).
+        With ``extras=False`` the sessions, the settle spreads and the probes are
+        left out (a report needs none of them; a third less to read)."""
         where, params = self._pose_filter(include_excluded, purpose, ids=ids)
-        sql = ("SELECT poses.id, count1, count2, count3, x_m, y_m, z_m, hole, height_mm, elbow, session_id,"
-               " sd1_counts, sd2_counts, sd3_counts, sessions.probe_id"
-               " FROM poses LEFT JOIN sessions ON sessions.id = poses.session_id"
+        names = ["poses.id", "count1", "count2", "count3", "x_m", "y_m", "z_m", "hole", "height_mm", "elbow"]
+        if extras:
+            names += ["session_id", "sd1_counts", "sd2_counts", "sd3_counts", "sessions.probe_id"]
+        sql = (f"SELECT {', '.join(names)} FROM poses"
+               + (" LEFT JOIN sessions ON sessions.id = poses.session_id" if extras else "")
                + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY poses.id")
         with self._lock, _collector_paused():  # a million rows: tuples without cycles, not worth a collector pass
             try:
@@ -780,18 +784,20 @@ class Store:
                 return PoseColumns(np.zeros(0, dtype=np.int64), np.zeros((0, 3), dtype=int), np.zeros((0, 3)),
                                    (), (), ())
             n = len(rows)
-            ids_, c1, c2, c3, x, y, z, holes, heights, elbows, sessions, s1, s2, s3, probes = (
-                list(map(itemgetter(j), rows)) for j in range(15))  # a column at a time, not zip(*rows)
+            cols = [list(map(itemgetter(j), rows)) for j in range(len(names))]  # a column at a time, not zip(*rows)
             del rows
 
             def column(values: list, dtype: Any) -> Any:
                 return np.fromiter(values, dtype=dtype, count=n)
 
-            return PoseColumns(
-                column(ids_, np.int64), np.column_stack([column(c, np.int64) for c in (c1, c2, c3)]),
-                np.column_stack([column(c, np.float64) for c in (x, y, z)]), tuple(holes), tuple(heights),
-                tuple(elbows), tuple(sessions), np.array([s1, s2, s3], dtype=float).T.copy(), tuple(probes),
-            )
+            ids_, c1, c2, c3, x, y, z, holes, heights, elbows = cols[:10]
+            base = (column(ids_, np.int64), np.column_stack([column(c, np.int64) for c in (c1, c2, c3)]),
+                    np.column_stack([column(c, np.float64) for c in (x, y, z)]), tuple(holes), tuple(heights),
+                    tuple(elbows))
+            if not extras:
+                return PoseColumns(*base)
+            sessions, s1, s2, s3, probes = cols[10:]
+            return PoseColumns(*base, tuple(sessions), np.array([s1, s2, s3], dtype=float).T.copy(), tuple(probes))
 
     def pose_sessions(self, ids: Sequence[int]) -> list[dict[str, Any]]:
         """The sessions the poses ``ids`` belong to: ``session_id``, ``n_poses`` (of

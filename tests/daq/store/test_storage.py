@@ -549,4 +549,9 @@ def test_sessions_record_their_probe_and_poses_their_spreads(tmp_path):
         cols = store.pose_columns()
         assert cols.probes == ("probe-B", None) and cols.sessions == (sid, sid + 1)
         assert cols.sd_counts[0].tolist() == [0.5, 0.0, 1.5] and np.all(np.isnan(cols.sd_counts[1]))
+        light = store.pose_columns(extras=False)  # what a report reads: the same poses, without the extras
+        assert light.ids.tolist() == cols.ids.tolist() and np.array_equal(light.counts, cols.counts)
+        assert np.array_equal(light.targets_m, cols.targets_m) and light.elbows == cols.elbows
+        assert light.holes == cols.holes and light.heights_mm == cols.heights_mm
+        assert light.sessions == () and light.sd_counts is None and light.probes == ()
         assert store.poses()[0].spread3_counts == 4
