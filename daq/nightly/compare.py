@@ -94,7 +94,8 @@ def _elbows(poses) -> list:
 def report_histories(store: Store, cal: StoredCalibration, poses, station,
                      fitted: dict[str, list[float]] | None = None,
                      fit_missing: bool = True, progress: ProgressCallback | None = None,
-                     max_poses: int = PLOT_FIT_POSES) -> dict[str, list[float]]:
+                     max_poses: int = PLOT_FIT_POSES,
+                     locations: tuple[np.ndarray, int] | None = None) -> dict[str, list[float]]:
     """The other methods' best cost per iteration on ``cal``'s poses, for the convergence plot.
 
     Parameters
@@ -115,6 +116,8 @@ def report_histories(store: Store, cal: StoredCalibration, poses, station,
         says how many of how many).
     progress : callable(Step), optional
         Told each of those fits done (stage ``other methods``, k of K).
+    locations : (groups (N,), number of locations), optional
+        ``calibrate.gof.location_groups`` of ``poses``, when already known.
 
     Returns
     -------
@@ -136,7 +139,7 @@ def report_histories(store: Store, cal: StoredCalibration, poses, station,
         counts, targets = pose_arrays(poses)
         label = "same poses, not stored"
         if len(counts) > max_poses:
-            groups, n_locations = location_groups(targets, _elbows(poses))
+            groups, n_locations = locations or location_groups(targets, _elbows(poses))
             pick = plot_fit_poses(groups, n_locations, max_poses)
             counts, targets = counts[pick], targets[pick]
             label = f"{len(pick):,} of the {len(poses):,} poses, all {n_locations:,} locations, not stored"

@@ -17,6 +17,7 @@ from typing import Any, NamedTuple
 
 from threadpoolctl import threadpool_limits
 
+from calibrate.gof import location_groups
 from calibrate.json_safe import json_safe
 from calibrate.progress import ProgressCallback, report_step
 from daq.nightly.compare import report_histories
@@ -83,11 +84,13 @@ def _report_data(store: Store, cal: StoredCalibration, settings: Settings,
 
     report_step(progress, "reading poses", 0)
     poses = used_poses(store, cal)
-    histories = report_histories(store, cal, poses, settings.station, fitted, fit_missing, progress=progress)
+    locations = location_groups(poses.targets_m, poses.elbows)  # once, for the fits and the page
+    histories = report_histories(store, cal, poses, settings.station, fitted, fit_missing, progress=progress,
+                                 locations=locations)
     report_step(progress, "certificate", 0)
     cert = gather_certificate(store, cal, settings.station, settings.verification, simulated=simulated, issue=issue)
     report_step(progress, "errors per pose", 0)
-    return report_data(cal, poses, settings.station, histories, certificate=cert)
+    return report_data(cal, poses, settings.station, histories, certificate=cert, locations=locations)
 
 
 def nightly_folder(root: Path, calibration_id: int, now: datetime | None = None) -> Path:

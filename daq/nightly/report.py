@@ -101,6 +101,7 @@ class ReportData:
     certificate: Any = None  # daq.nightly.certificate.Certificate, or None for the plain report
     n_distinct: int | None = None  # poses with a reading of their own (identical repeats counted once)
     n_locations: int | None = None  # distinct locations (target and elbow), as the fit counts them
+    location_of: np.ndarray | None = None  # (N,) each pose's location, numbered in order of first appearance
 
 
 def report_data(
@@ -109,6 +110,7 @@ def report_data(
     station: StationConfig,
     other_histories: Mapping[str, Sequence[float]] | None = None,
     certificate: Any = None,
+    locations: tuple[np.ndarray, int] | None = None,
 ) -> ReportData:
     """Gather a report from a stored calibration and the poses it used.
 
@@ -126,6 +128,8 @@ def report_data(
         Other runs to draw in the convergence plot.
     certificate : daq.nightly.certificate.Certificate, optional
         Makes the page a calibration certificate.
+    locations : (groups (N,), number of locations), optional
+        :func:`calibrate.gof.location_groups` of the poses, when already known.
     """
     nominal = np.asarray(calibration.record.fit.nominal or nominal_vector(station), dtype=float)
     estimated = np.asarray(calibration.values, dtype=float)
@@ -141,6 +145,7 @@ def report_data(
         pred_est = ArmModel.of(estimated, station).tip_m(counts)
     else:
         pred_nom = pred_est = np.zeros((0, 3))
+    location_of, n_locations = locations or location_groups(targets, poses.elbows)
     history = calibration.record.finite_history
     status = "active" if calibration.active else "not active"
     if calibration.reason:
@@ -169,7 +174,8 @@ def report_data(
         status=status,
         certificate=certificate,
         n_distinct=distinct_readings(counts, targets)[0],
-        n_locations=location_groups(targets, poses.elbows)[1],
+        n_locations=n_locations,
+        location_of=location_of,
     )
 
 
@@ -278,7 +284,10 @@ def plot_convergence(data: ReportData) -> bytes:
 def _per_location(data: ReportData) -> tuple[np.ndarray, np.ndarray, list, list, np.ndarray]:
     """(targets (M, 3) m, mean estimated error (M, 3) m, heights, elbows, poses per location)
     of the poses grouped by location (target and elbow, as the fit groups them)."""
-    groups, m = location_groups(data.targets_m, data.elbows)
+    if data.location_of is not None and data.n_locations is not None:
+        groups, m = data.location_of, data.n_locations
+    else:
+        groups, m = location_groups(data.targets_m, data.elbows)
     count = np.bincount(groups, minlength=m)
     mean = np.stack([np.bincount(groups, weights=data.errors_estimated_m[:, k], minlength=m)
                      for k in range(3)], axis=1) / count[:, None]
