@@ -11,11 +11,10 @@ and calibration under the certificates folder.
 from __future__ import annotations
 
 import json
+from contextlib import AbstractContextManager, nullcontext
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, NamedTuple
-
-from threadpoolctl import threadpool_limits
 
 from calibrate.gof import location_groups
 from calibrate.json_safe import json_safe
@@ -33,10 +32,15 @@ class PublishedReport(NamedTuple):
     certificate_number: int
 
 
-def one_blas_thread():
+def one_blas_thread() -> AbstractContextManager[Any]:
     """The BLAS library on one thread while a report is made: its matrices are small (a swarm's
     cost, a 3 x 15 Jacobian), and a second thread waiting on a shared, busy core made the
-    fits for the convergence plot several times slower."""
+    fits for the convergence plot several times slower.  (An environment installed before
+    threadpoolctl was a dependency makes the same report, without the limit.)"""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return nullcontext()
     return threadpool_limits(limits=1, user_api="blas")
 
 
