@@ -11,10 +11,12 @@ and calibration under the certificates folder.
 from __future__ import annotations
 
 import json
+from contextlib import AbstractContextManager, nullcontext
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from calibrate.gof import location_groups
 from calibrate.json_safe import json_safe
 from calibrate.progress import ProgressCallback, report_step
 from daq.nightly.compare import report_histories
@@ -28,6 +30,18 @@ class PublishedReport(NamedTuple):
 
     files: list[Path]
     certificate_number: int
+
+
+def one_blas_thread() -> AbstractContextManager[Any]:
+    """The BLAS library on one thread while a report is made: its matrices are small (a swarm's
+    cost, a 3 x 15 Jacobian), and a second thread waiting on a shared, busy core made the
+    fits for the convergence plot several times slower.  (An environment installed before
+    threadpoolctl was a dependency makes the same report, without the limit.)"""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def build_report(store: Store, cal: StoredCalibration, settings: Settings, out_dir: Path,
@@ -44,11 +58,12 @@ def build_report(store: Store, cal: StoredCalibration, settings: Settings, out_d
     """
     from daq.nightly.report import DEFAULT_LIMITS, write_report  # matplotlib: only here
 
-    data = _report_data(store, cal, settings, fitted, fit_missing, simulated, progress)
-    number = data.certificate.number
-    assert number is not None  # issued on this path
-    return PublishedReport(write_report(data, settings.station, out_dir, protect=[settings.db],
-                                        limits=limits or DEFAULT_LIMITS, progress=progress), number)
+    with one_blas_thread():
+        data = _report_data(store, cal, settings, fitted, fit_missing, simulated, progress)
+        number = data.certificate.number
+        assert number is not None  # issued on this path
+        return PublishedReport(write_report(data, settings.station, out_dir, protect=[settings.db],
+                                            limits=limits or DEFAULT_LIMITS, progress=progress), number)
 
 
 def report_page(store: Store, cal: StoredCalibration, settings: Settings) -> str:
@@ -60,8 +75,9 @@ def report_page(store: Store, cal: StoredCalibration, settings: Settings) -> str
     """
     from daq.nightly.report import render_html, report_images
 
-    data = _report_data(store, cal, settings, None, False, issue=False)
-    return render_html(data, report_images(data, settings.station))
+    with one_blas_thread():
+        data = _report_data(store, cal, settings, None, False, issue=False)
+        return render_html(data, report_images(data, settings.station))
 
 
 def _report_data(store: Store, cal: StoredCalibration, settings: Settings,
@@ -72,11 +88,13 @@ def _report_data(store: Store, cal: StoredCalibration, settings: Settings,
 
     report_step(progress, "reading poses", 0)
     poses = used_poses(store, cal)
-    histories = report_histories(store, cal, poses, settings.station, fitted, fit_missing, progress=progress)
+    locations = location_groups(poses.targets_m, poses.elbows)  # once, for the fits and the page
+    histories = report_histories(store, cal, poses, settings.station, fitted, fit_missing, progress=progress,
+                                 locations=locations)
     report_step(progress, "certificate", 0)
     cert = gather_certificate(store, cal, settings.station, settings.verification, simulated=simulated, issue=issue)
     report_step(progress, "errors per pose", 0)
-    return report_data(cal, poses, settings.station, histories, certificate=cert)
+    return report_data(cal, poses, settings.station, histories, certificate=cert, locations=locations)
 
 
 def nightly_folder(root: Path, calibration_id: int, now: datetime | None = None) -> Path:
