@@ -299,7 +299,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 # ----------------------------------------------------------------- measure
 
 
-def _measure_model(args: argparse.Namespace, settings: Settings, client) -> tuple[np.ndarray, Any, str]:
+def _measure_model(args: argparse.Namespace, settings: Settings, client: DaemonClient) -> tuple[np.ndarray, Any, str]:
     from calibrate.params import nominal_vector
 
     db = args.db

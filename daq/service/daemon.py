@@ -82,6 +82,7 @@ from daq.service.replies import (
     BoardEvent,
     CancelReply,
     ClosingEvent,
+    Greeting,
     ReadingEvent,
     Reply,
     SubscribeReply,
@@ -627,12 +628,12 @@ class Daemon:
     # ------------------------------------------------------------ clients
 
     def greeting(self) -> dict[str, Any]:
-        """The first line every client reads."""
-        return {
-            "armcal": "daemon", "protocol": PROTOCOL_VERSION, "pid": os.getpid(),
-            "version": armcal_version(), "socket": str(self.socket_path), "port": self.settings.port,
-            "board": self.service.board_info(), "session_id": self.service.session_id,
-        }
+        """The first line every client reads (a :class:`~daq.service.replies.Greeting`)."""
+        return Greeting(
+            armcal="daemon", protocol=PROTOCOL_VERSION, pid=os.getpid(), version=armcal_version(),
+            socket=str(self.socket_path), port=self.settings.port, board=self.service.board_info(),
+            session_id=self.service.session_id,
+        ).model_dump(mode="json")
 
     def _accept_loop(self) -> None:
         while not self.stop_event.is_set():

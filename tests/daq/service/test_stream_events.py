@@ -1,4 +1,5 @@
-"""The reading stream comes to a client typed: one model an event, and an unknown event still comes through.
+"""The reading stream (and the greeting) come to a client typed: one model an event, and an unknown event
+still comes through.
 
 ``DaemonClient.subscribe`` reads each line of the stream into its model
 (:func:`daq.service.replies.parse_event`): a reading is a ``ReadingEvent``
@@ -86,6 +87,8 @@ def test_the_stream_yields_typed_events_and_an_unknown_one_comes_through(tmp_pat
         {"event": "closing", "reason": "sent nothing for 30 s"},
     ]
     with scripted_daemon(sock, lines) as requests, DaemonClient(sock, timeout_s=5.0) as client:
+        greeting = client.greeting  # read typed as well, a field a daemon leaves out as None
+        assert greeting is not None and greeting.pid == 1 and greeting.session_id is None and greeting.board == {}
         events = list(client.subscribe(rate_hz=5))
     assert requests == [{"id": 1, "cmd": "subscribe", "rate_hz": 5.0}]
     assert [type(e) for e in events] == [ReadingEvent, BoardEvent, UnknownEvent, ReadingEvent, ClosingEvent]
