@@ -22,14 +22,16 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from daemon_support import running_daemon, settings_for, sim_board
+from daemon_support import move_to, running_daemon, settings_for, sim_board
 
 from calibrate.errors import DaemonProtocolError
 from daq.service.ipc import PROTOCOL_VERSION, DaemonClient, encode_message
 from daq.service.replies import (
     BoardEvent,
+    CaptureReply,
     ClosingEvent,
     LatestReply,
+    NextReply,
     Reading,
     ReadingEvent,
     StatusReply,
@@ -128,9 +130,12 @@ def test_the_daemon_streams_readings_that_read_as_models_and_its_replies_dump_ba
             with DaemonClient(settings.socket) as stream:
                 event = next(e for e in stream.subscribe(rate_hz=10) if isinstance(e, ReadingEvent))
             # what the web console hands the page is the model dumped: it must be the daemon's JSON, whole
-            for cmd, model in (("status", StatusReply), ("latest", LatestReply)):
-                raw = client.request(cmd)
-                assert model.model_validate(raw).model_dump(mode="json") == raw, cmd
+            move_to(board, client, "C7", 40, "up")
+            answers = [(CaptureReply, client.request("capture", timeout_s=30, hole="C7", height_mm=40)),
+                       (StatusReply, client.request("status")), (LatestReply, client.request("latest")),
+                       (NextReply, client.request("next", timeout_s=60, n=3))]
+            for model, raw in answers:
+                assert model.model_validate(raw).model_dump(mode="json") == raw, model.__name__
     r = event.data
     assert isinstance(r, Reading) and all(r.valid) and r.stale is False
     assert r.tip_m is not None and len(r.tip_m) == 3 and r.angles_deg is not None and len(r.angles_deg) == 3
