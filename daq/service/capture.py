@@ -94,9 +94,12 @@ def stable_reading(
     """The stable reading over the last ``settle_s`` seconds, or why there is none.
 
     The window is enforced in time and in count: fresh readings must cover
-    the whole of ``[now_s - settle_s, now_s]`` (one at or before its start,
-    none further apart than ``max_gap_s``, the last within ``max_gap_s`` of
-    ``now_s``), and at least ``min_readings`` of them must fall inside it.
+    the whole ``settle_s`` before the last reading (one at or before its
+    start, none further apart than ``max_gap_s``), the last within
+    ``max_gap_s`` of ``now_s``, and at least ``min_readings`` of them must
+    fall inside it.  The window ends at the last reading, not at ``now_s``: a
+    host that is late with its readings still judges a whole ``settle_s`` of
+    them, never only the part of the window its readings have reached.
     Readings received at or before ``fresh_after_s`` (the moment the link
     was lost, restored or the board reset) never count.
 
@@ -105,7 +108,8 @@ def stable_reading(
     readings : sequence of Reading
         Recent readings in arrival order (host monotonic clock).
     now_s : float
-        The host monotonic time the window ends at, seconds.
+        The host monotonic time of the judgement, seconds (the last reading
+        must be within ``max_gap_s`` of it).
     settle_s : float
         Length of the settle window, seconds.
     tolerance_counts : int
@@ -141,7 +145,7 @@ def stable_reading(
     last = readings[-1]
     if now_s - last.host_monotonic_s > max_gap_s:
         return None, Unsettled("stale", f"no reading from the board for {now_s - last.host_monotonic_s:.1f} s")
-    start = now_s - settle_s
+    start = last.host_monotonic_s - settle_s
     if readings[0].host_monotonic_s > start:
         have = now_s - readings[0].host_monotonic_s
         return None, Unsettled("short", f"only {have:.2f} s of readings{since} so far (settle window {settle_s:g} s)")

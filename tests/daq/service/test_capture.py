@@ -45,7 +45,7 @@ def test_still_arm_gives_the_low_median_of_the_window():
     now = rs[-1].host_monotonic_s + 0.001
     stable, reason = capture.stable_reading(rs, now, 0.3)
     assert reason is None
-    window = [r for r in rs if r.host_monotonic_s >= now - 0.3]
+    window = [r for r in rs if r.host_monotonic_s >= rs[-1].host_monotonic_s - 0.3]  # ends at the last reading
     assert stable.window_n == len(window)
     for j in range(3):
         vals = sorted(r.counts[j] for r in window)
@@ -60,11 +60,24 @@ def test_the_window_keeps_each_joints_spread_and_standard_deviation():
     rs = stream(counts)
     now = rs[-1].host_monotonic_s + 0.001
     stable, _ = capture.stable_reading(rs, now, 0.3)
-    window = np.array([r.counts for r in rs if r.host_monotonic_s >= now - 0.3])
+    window = np.array([r.counts for r in rs if r.host_monotonic_s >= rs[-1].host_monotonic_s - 0.3])
     assert stable.joint_spreads_counts == (1, 0, 1)
     np.testing.assert_allclose(stable.joint_sd_counts, np.std(window, axis=0, ddof=1))
     wrapped, _ = capture.stable_reading(stream([(1023 if i % 2 else 0, 10, 10) for i in range(60)]), 0.59, 0.3)
     assert wrapped.joint_spreads_counts[0] == 1 and 0.4 < wrapped.joint_sd_counts[0] < 0.6  # across the wrap
+
+
+def test_a_host_late_with_its_readings_still_judges_a_whole_window():
+    """The window ends at the last reading: judged 0.12 s after it (a busy host), a drift of a
+    count every 0.1 s over the 0.3 s before it is movement, not the last 0.18 s of near stillness."""
+    counts = [(500, 300, 700 + i // 10) for i in range(60)]  # joint 3: a count every 0.1 s
+    rs = stream(counts)
+    late = rs[-1].host_monotonic_s + 0.12  # within the 0.25 s the stream may be quiet
+    stable, reason = capture.stable_reading(rs, late, 0.3, min_readings=15)
+    assert stable is None and reason.code == "moved" and "joint 3 moved" in reason, reason
+    still = stream([(500, 300, 700)] * 60)
+    stable, reason = capture.stable_reading(still, still[-1].host_monotonic_s + 0.2, 0.3, min_readings=15)
+    assert reason is None and stable.window_n == 31
 
 
 def test_counts_across_the_wrap_are_still():
