@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 
-# one BLAS thread a process: the suite runs four workers (and their daemons) on a
+# one BLAS thread a process: the suite runs five workers (and their daemons) on a
 # small machine, where BLAS's own threads only contend with them; set before numpy loads
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
