@@ -293,8 +293,9 @@ class SlowDrift:
     then really stand still for that long.
     """
 
-    def __init__(self, board, angles_deg):
+    def __init__(self, board, angles_deg, client=None):
         self.board, self.base = board, tuple(float(a) for a in angles_deg)
+        self.client = client
         self.t0 = 0.0
 
     def angles_at(self, t: float) -> tuple[float, float, float]:
@@ -304,6 +305,11 @@ class SlowDrift:
     def __enter__(self):
         self.t0 = time.monotonic()
         self.board.set_motion(self.angles_at)
+        if self.client is not None:
+            # until the daemon holds readings latched a whole settle window into the drift, a
+            # window may still be mostly the arm at rest before it (and rightly pass as settled)
+            wait_for(lambda: self.client.request("latest")["reading"]["host_monotonic_s"] >= self.t0 + 0.35,
+                     what="a settle window of the drift in the daemon's readings")
         return self
 
     def __exit__(self, *exc):
@@ -328,7 +334,7 @@ def test_right_after_a_reconnect_the_settle_window_is_whole_and_a_moving_arm_is_
         settings = settings_for(tmp_path, board)
         with running_daemon(settings) as _, DaemonClient(settings.socket) as client:
             move_to(board, client, "C7", 40, "up")
-            with SlowDrift(board, board.angles_deg):
+            with SlowDrift(board, board.angles_deg, client):
                 # in normal streaming the moving arm is refused ...
                 with pytest.raises(CaptureRefused, match=r"did not settle within 1.5 s: joint 3 moved"):
                     client.request("capture", timeout_s=30, hole="C7", height_mm=40, force=True,
