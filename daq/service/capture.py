@@ -147,7 +147,7 @@ def stable_reading(
         return None, Unsettled("stale", f"no reading from the board for {now_s - last.host_monotonic_s:.1f} s")
     start = last.host_monotonic_s - settle_s
     if readings[0].host_monotonic_s > start:
-        have = now_s - readings[0].host_monotonic_s
+        have = last.host_monotonic_s - readings[0].host_monotonic_s  # the span the window measures
         return None, Unsettled("short", f"only {have:.2f} s of readings{since} so far (settle window {settle_s:g} s)")
     # the reading the window starts from: the last one at or before its start
     first = max(i for i, r in enumerate(readings) if r.host_monotonic_s <= start)

@@ -307,7 +307,10 @@ def test_after_a_reconnect_the_window_waits_for_its_full_duration_of_fresh_readi
     stable, reason = capture.stable_reading(before + seven, now, 0.3)
     assert stable is None and "interrupted" in reason
     stable, reason = capture.stable_reading(before + seven, now, 0.3, fresh_after_s=restored_s - 0.001)
-    assert stable is None and reason.startswith("only 0.07 s of readings since the link was restored")
+    assert stable is None and reason.startswith("only 0.06 s of readings since the link was restored")
+    # judged late, the span said is still that of the readings, never more than the window
+    stable, reason = capture.stable_reading(before + seven, now + 0.2, 0.3, fresh_after_s=restored_s - 0.001)
+    assert stable is None and reason.startswith("only 0.06 s of readings"), reason
     stable, reason = capture.stable_reading(before, now, 0.3, fresh_after_s=restored_s)
     assert stable is None and reason.startswith("no reading from the board since the link was restored")
 
