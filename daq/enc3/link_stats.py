@@ -150,16 +150,12 @@ class LinkTracker:
     def _stamps(self, samples: list[Sample], arrived_s: float) -> list[float]:
         """Each sample's latch time on the host clock (see :meth:`readings`)."""
         t_last = samples[-1].t_us
-        floor = min(self._last_stamp_s, arrived_s)
+        stamp = min(self._last_stamp_s, arrived_s)  # dates only ever move forward
         stamps = []
         for s in samples:
             back_s = ((t_last - s.t_us) % T_US_MODULO) / 1e6
-            stamp = arrived_s - back_s if back_s <= MAX_BACKDATE_S else arrived_s
-            stamps.append(max(stamp, floor))
-        # dates only ever move forward within a batch too (a clock that ran backwards in it)
-        for i in range(1, len(stamps)):
-            if stamps[i] < stamps[i - 1]:
-                stamps[i] = stamps[i - 1]
+            stamp = max(stamp, arrived_s - back_s if back_s <= MAX_BACKDATE_S else arrived_s)
+            stamps.append(stamp)
         self._last_stamp_s = stamps[-1]
         return stamps
 
