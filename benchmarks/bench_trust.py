@@ -34,7 +34,7 @@ poses; those poses are excluded and the new set alone is fitted and judged
 against it), ``add`` (the same station, its old poses kept: the nightly job
 fits old and new together) and ``robust`` (fresh, with the robust loss).
 
-    nice python3 benchmarks/bench_trust.py              # 20 arms (about 30 min on 2 shared cores)
+    nice python3 benchmarks/bench_trust.py              # 20 arms (about 20 min; 10 min over two processes, below)
     nice python3 benchmarks/bench_trust.py --arms 3     # a quick look
     nice python3 benchmarks/bench_trust.py --arms 10 --save a.json &   # one run over two processes
     nice python3 benchmarks/bench_trust.py --arms 10 --first 10 --save b.json
