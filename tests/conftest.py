@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import sys
+from pathlib import Path
 
 # one BLAS thread a process: the suite runs five workers (and their daemons) on a
 # small machine, where BLAS's own threads only contend with them; set before numpy loads
@@ -14,6 +16,12 @@ from support import pose_db
 
 from calibrate.simulate import perturbed_arm
 from calibrate.station import StationConfig
+
+# Byte-code is written, whatever PYTHONDONTWRITEBYTECODE says: without it each of the five
+# workers rewrites the asserts of every test module as it collects, and every armcal process
+# a test starts compiles the packages again, on every run (__pycache__ is ignored by git)
+sys.dont_write_bytecode = False
+os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
 
 
 @pytest.fixture(scope="session")
@@ -38,6 +46,33 @@ NO_SYSTEM_CONFIG = "/nonexistent-armcal-test/armcal.toml"
 def _no_system_config(monkeypatch):
     """Every test runs as on a machine without a station install: no /etc/armcal/armcal.toml is read."""
     monkeypatch.setenv("ARMCAL_SYSTEM_CONFIG", NO_SYSTEM_CONFIG)
+
+
+def pytest_configure(config):
+    """Before the workers start, the controller rewrites the asserts of the test modules once
+    (into __pycache__), so that the workers, which each collect every module, read them."""
+    if hasattr(config, "workerinput") or not config.getoption("numprocesses", None):
+        return
+    try:
+        from _pytest.assertion.rewrite import (
+            PYC_TAIL,
+            _read_pyc,
+            _rewrite_test,
+            _write_pyc,
+            assertstate_key,
+            get_cache_dir,
+        )
+        state = config.stash[assertstate_key]
+    except (ImportError, KeyError):  # another pytest, or asserts not rewritten: the workers do it
+        return
+    for fn in sorted(Path(__file__).parent.rglob("test_*.py")):
+        cache_dir = get_cache_dir(fn)
+        pyc = cache_dir / (fn.name[:-3] + PYC_TAIL)
+        if _read_pyc(fn, pyc, state.trace) is not None:
+            continue
+        cache_dir.mkdir(exist_ok=True)
+        source_hash, co = _rewrite_test(fn, config)
+        _write_pyc(state, co, source_hash, pyc)
 
 
 def pytest_collection_modifyitems(config, items):

@@ -21,8 +21,10 @@ def _install_env(tmp_path) -> dict[str, str]:
     env.update({k: v for k, v in os.environ.items() if k.startswith("PIP_")})
     env.setdefault("PIP_CACHE_DIR", os.path.expanduser("~/.cache/pip"))  # wheels already fetched are reused
     # the environment's byte-code is compiled as the interpreter first imports each module; what
-    # is tested is where install.sh builds, links and points the units, not pip's compileall
-    env["PIP_NO_COMPILE"] = "1"
+    # is tested is where install.sh builds, links and points the units, not pip's compileall.
+    # pip reads PIP_NO_COMPILE as the value of its "compile" switch: "0" is --no-compile ("1"
+    # would compile every module installed, some 15 CPU-seconds here)
+    env["PIP_NO_COMPILE"] = "0"
     return env
 
 
