@@ -208,16 +208,28 @@ def worst_tip_error_bound_mm(params15: np.ndarray, covariance15: np.ndarray, sta
     volume (mm): the quantile of ``max_locations |J dp|`` over samples ``dp ~ N(0, C)``.
 
     :data:`TIP_SAMPLES` draws (a fixed seed: the same figure for the same
-    calibration), in blocks of 1000 so that memory stays a few megabytes."""
+    calibration), in blocks of 512 so that memory stays a few megabytes.  With
+    ``C = R R^T`` (``R`` from C's eigenvectors) and ``dp = R z``, each location's
+    ``J R`` is formed once, without the directions C leaves at zero (held
+    parameters), and each of the tip's three axes is a product of its own."""
     grid = working_volume(station)
     jac = joint_space_jacobian(np.asarray(params15, float), grid.angles_deg)  # (M, 3, 15)
     m = jac.shape[0]
-    flat = jac.reshape(3 * m, -1)
-    dp = _samples(covariance15, n_samples, np.random.default_rng(SEED))
+    cov = np.asarray(covariance15, float)
+    w, v = np.linalg.eigh(0.5 * (cov + cov.T))
+    root = v * np.sqrt(np.clip(w, 0.0, None))
+    z = np.random.default_rng(SEED).standard_normal((cov.shape[0], n_samples))  # the draws of _samples
+    keep = w > 0
+    axes = np.ascontiguousarray((jac.reshape(3 * m, -1) @ root[:, keep]).reshape(m, 3, -1).transpose(1, 0, 2))
+    z = z[keep]
     worst = np.empty(n_samples)
-    for start in range(0, n_samples, 1000):
-        e = (flat @ dp[:, start:start + 1000]).reshape(m, 3, -1)
-        worst[start:start + 1000] = np.sqrt(np.max(np.sum(e * e, axis=1), axis=0)) * 1e3
+    for start in range(0, n_samples, 512):
+        block = z[:, start:start + 512]
+        sq = np.zeros((m, block.shape[1]))
+        for axis in axes:  # (M, k) m per unit of z
+            e = axis @ block
+            sq += e * e
+        worst[start:start + 512] = np.sqrt(np.max(sq, axis=0)) * 1e3
     return float(np.quantile(worst, COVERAGE))
 
 
