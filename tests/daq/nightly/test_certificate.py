@@ -1,7 +1,9 @@
 """The report as a calibration certificate: its sections, from a database a station would hold."""
 
+import contextlib
 import hashlib
 import html
+import io
 import json
 import re
 import shutil
@@ -63,10 +65,21 @@ def _report(path, cid, out, capsys):
     return (out / "index.html").read_text(encoding="utf-8")
 
 
+@pytest.fixture(scope="module")
+def second_report(station_db, tmp_path_factory):
+    """The second calibration's certificate, written once for the tests that only read it:
+    (its folder, its page)."""
+    path, _, second, _, _ = station_db
+    out = tmp_path_factory.mktemp("second") / "r"
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main(["report", str(second), "--db", str(path), "--out", str(out), "--no-compare"]) == 0
+    return out, (out / "index.html").read_text(encoding="utf-8")
+
+
 @pytest.mark.timeout(180)
-def test_the_certificate_has_every_section(station_db, tmp_path, capsys):
+def test_the_certificate_has_every_section(station_db, second_report, capsys):
     path, first, second, _victim, _ = station_db
-    page = _report(path, second, tmp_path / "r", capsys)
+    folder, page = second_report
     text = re.sub(r"<[^>]+>", " ", page)
     text = re.sub(r"\s+", " ", text)
 
@@ -105,7 +118,7 @@ def test_the_certificate_has_every_section(station_db, tmp_path, capsys):
     # it prints cleanly
     assert "@media print" in page and "@page" in page
     for name in CERTIFICATE_PLOTS:
-        png = tmp_path / "r" / name
+        png = folder / name
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
         assert imread(png).shape[0] > 200
         assert f'alt="{name}"' in page
@@ -205,9 +218,9 @@ def _parsed(page: str) -> _Page:
 
 
 @pytest.mark.timeout(180)
-def test_the_certificate_reads_as_an_auditor_reads_it(station_db, tmp_path, capsys):
+def test_the_certificate_reads_as_an_auditor_reads_it(station_db, second_report, tmp_path, capsys):
     path, _, second, _, _ = station_db
-    page = _report(path, second, tmp_path / "r", capsys)
+    page = second_report[1]
     doc = _parsed(page)
     facts = {row[0]: row[1] for row in doc.tables["identity"]}
     with open_store(path) as store:
@@ -396,9 +409,8 @@ def check_printed(pdf: Path, page_html: str) -> list[str]:
 @pytest.mark.skipif(any(shutil.which(t) is None for t in PRINT_TOOLS),
                     reason="Chromium and poppler-utils (pdftotext, pdftoppm) are not installed: "
                            "apt-get install chromium poppler-utils")
-def test_the_certificate_prints_clean_on_every_page(station_db, tmp_path, capsys):
-    path, _, second, _, _ = station_db
-    page = _report(path, second, tmp_path / "r", capsys)
+def test_the_certificate_prints_clean_on_every_page(second_report, tmp_path):
+    folder, page = second_report
     pdf = tmp_path / "certificate.pdf"
-    print_to_pdf(tmp_path / "r" / "index.html", pdf)
+    print_to_pdf(folder / "index.html", pdf)
     assert check_printed(pdf, page) == []
