@@ -70,7 +70,10 @@ def pytest_configure(config):
         pyc = cache_dir / (fn.name[:-3] + PYC_TAIL)
         if _read_pyc(fn, pyc, state.trace) is not None:
             continue
-        cache_dir.mkdir(exist_ok=True)
+        try:
+            cache_dir.mkdir(exist_ok=True)
+        except OSError:  # a checkout that cannot be written: each worker rewrites for itself
+            return
         source_hash, co = _rewrite_test(fn, config)
         _write_pyc(state, co, source_hash, pyc)
 
