@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from calibrate.arm import ArmModel
+from calibrate.readiness import MIN_POSES_TO_CALIBRATE, MIN_POSES_TO_FIT
 from calibrate.station import StationConfig
 
 
@@ -61,10 +62,9 @@ def evaluate_params(params15: np.ndarray, counts: np.ndarray, targets_m: np.ndar
     return error_measures(np.asarray(targets_m, float).reshape(-1, 3) - predicted)
 
 
-MIN_POSES = 4
-#: fewest distinct locations for a held-out error: every training fold must keep
-#: 4 locations more than it needs to fit at all
-MIN_POSES_HOLDOUT = 8
+MIN_POSES = MIN_POSES_TO_FIT
+#: fewest distinct locations for a held-out error (:mod:`calibrate.readiness` keeps the rule)
+MIN_POSES_HOLDOUT = MIN_POSES_TO_CALIBRATE
 
 
 def cv_folds(n_poses: int, rng: np.random.Generator, max_folds: int = 5,

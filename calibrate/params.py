@@ -3,22 +3,27 @@
 A parameter vector always has all 15 entries, in :data:`PARAM_NAMES` order
 and in the units of :data:`PARAM_UNITS` (degrees for angles, metres for
 lengths).  A parameter *set* says which of them a fit may move; the others
-stay at nominal.
+stay at nominal.  The names themselves live in :mod:`calibrate.names`
+(without numpy, for the command line); this module adds the slices, the
+masks and the station's vectors.
 """
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from calibrate.station import StationConfig
+from calibrate.names import METHODS, PARAM_NAMES, PARAM_SETS, PARAM_UNITS
 
-PARAM_NAMES: tuple[str, ...] = (
-    "alpha0", "alpha1", "alpha2", "alpha3",
-    "a0", "a1", "a2", "a3",
-    "d1", "d2", "d3", "de",
-    "zero1", "zero2", "zero3",
-)
-PARAM_UNITS: tuple[str, ...] = ("deg",) * 4 + ("m",) * 8 + ("deg",) * 3
+if TYPE_CHECKING:
+    from calibrate.station import StationConfig
+
+__all__ = [
+    "ALPHA", "INDEX", "IS_ANGLE", "METHODS", "N_PARAMS", "PARAM_NAMES", "PARAM_SETS", "PARAM_UNITS", "ZERO", "A", "D",
+    "free_mask", "nominal_vector", "tolerance_vector",
+]
+
 N_PARAMS = len(PARAM_NAMES)
 INDEX = {name: i for i, name in enumerate(PARAM_NAMES)}
 
@@ -26,18 +31,6 @@ ALPHA = slice(0, 4)
 A = slice(4, 8)
 D = slice(8, 12)
 ZERO = slice(12, 15)
-
-PARAM_SETS: dict[str, tuple[str, ...]] = {
-    "paper12": PARAM_NAMES[:12],
-    "full": PARAM_NAMES,
-}
-
-METHODS: tuple[str, ...] = ("lm", "pso", "ga", "qpso", "sapso")
-"""The identification methods a fit may be asked for (:func:`calibrate.fit.run_calibration`).
-
-Kept here, beside the parameter sets, so that the command line can check a
-method name without importing the solvers (and scipy).
-"""
 
 IS_ANGLE = np.array([u == "deg" for u in PARAM_UNITS])
 

@@ -14,10 +14,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from calibrate.metrics import MIN_POSES, MIN_POSES_HOLDOUT
-
-MIN_POSES_TO_FIT = MIN_POSES
-MIN_POSES_TO_CALIBRATE = MIN_POSES_HOLDOUT
+MIN_POSES_TO_FIT = 4
+"""The fewest poses a least-squares fit is made from."""
+MIN_POSES_TO_CALIBRATE = 8
+"""The fewest distinct locations for a held-out error: every training fold must keep
+4 locations more than it needs to fit at all."""
 
 
 @dataclass(frozen=True)

@@ -85,13 +85,6 @@ def default_operator() -> str | None:
         return None
 
 
-DB_HELP = (
-    "SQLite database (default: $ARMCAL_DB, then 'db' in the [armcal] table of the "
-    "config file, then armcal.sqlite in the user's data directory)"
-)
-"""Help text of every command's ``--db`` option: the order in which it is resolved."""
-
-
 class NightlySettings(BaseModel):
     """The ``[nightly]`` table: how the nightly job puts a new calibration into service.
 

@@ -17,13 +17,15 @@ import signal
 import sys
 import threading
 import time
+from typing import TYPE_CHECKING
 
-from calibrate.arm import ArmModel
 from calibrate.errors import ArmcalError, InputError
-from daq.board.driver import BoardDriver, Reading
 from daq.display import shown
 from daq.numbers import parse_float, parse_int
-from daq.settings import load_settings
+
+if TYPE_CHECKING:
+    from calibrate.arm import ArmModel
+    from daq.board.driver import BoardDriver, Reading
 
 STATUS_PERIOD_S = 0.1
 SUMMARY_KEYS = (
@@ -131,6 +133,10 @@ def run_monitor(args: argparse.Namespace) -> int:
         The port cannot be opened, or the board does not answer IDENT / START,
         or is not an ENC3 v1 board (the CLI prints one line and exits 6, 7, 5).
     """
+    from calibrate.arm import ArmModel
+    from daq.board.driver import BoardDriver
+    from daq.settings import load_settings
+
     settings = load_settings(args.config, port=args.port, baud=args.baud, rate_hz=args.rate)
     if not settings.port:
         raise InputError("no board port: give --port, set ARMCAL_PORT, or 'port' in the config")

@@ -10,18 +10,17 @@ import argparse
 import json
 import os
 import sys
+from typing import TYPE_CHECKING
 
 from calibrate.errors import CaptureRefused, InputError
 from calibrate.readiness import calibration_readiness
-from daq.cli.pose_text import describe_pose, duplicate_refusal
+from daq.cli.options import DB_HELP
 from daq.cli.remedies import worded
 from daq.display import shown
 from daq.numbers import float_arg, int_arg, temperature_arg
-from daq.service.capture import stale_words
-from daq.service.ipc import DaemonClient
-from daq.service.replies import BoardStatus, StatusReply
-from daq.service.requests import CaptureRequest, StatusRequest, checked
-from daq.settings import DB_HELP, load_settings
+
+if TYPE_CHECKING:
+    from daq.service.replies import BoardStatus, StatusReply
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -73,6 +72,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     import logging
 
     from daq.service.daemon import Daemon, configure_logging
+    from daq.settings import load_settings
 
     settings = load_settings(args.config, db=args.db, socket=args.socket, port=args.port, rate_hz=args.rate,
                              settle_s=args.settle_s, settle_tolerance_counts=args.settle_tolerance_counts,
@@ -112,6 +112,11 @@ def port_missing(port: str | None) -> str | None:
 
 
 def cmd_capture(args: argparse.Namespace) -> int:
+    from daq.cli.pose_text import describe_pose, duplicate_refusal
+    from daq.service.ipc import DaemonClient
+    from daq.service.requests import CaptureRequest, checked
+    from daq.settings import load_settings
+
     settings = load_settings(args.config, socket=args.socket)
     if args.hole is None:
         if args.height is not None or args.elbow or args.force:
@@ -155,6 +160,8 @@ STATUS_FORMAT = 1
 
 def _reading_age_text(board: BoardStatus) -> str:
     """The last reading's age, and STALE when it is older than the station's freshness limit."""
+    from daq.service.capture import stale_words
+
     age = board.last_reading_age_s
     if age is None:
         return ", no reading yet"
@@ -187,6 +194,10 @@ def format_status(st: StatusReply) -> str:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
+    from daq.service.ipc import DaemonClient
+    from daq.service.requests import StatusRequest
+    from daq.settings import load_settings
+
     settings = load_settings(args.config, socket=args.socket)
     with DaemonClient(settings.socket) as client:
         st = client.send(StatusRequest())

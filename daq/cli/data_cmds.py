@@ -15,20 +15,16 @@ import itertools
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
-from calibrate.arm import ArmModel, prior_covariance
 from calibrate.errors import InputError
-from calibrate.options import FitOptions
-from calibrate.params import METHODS, PARAM_NAMES, PARAM_SETS, nominal_vector
-from daq.cli.progress import terminal_progress
+from calibrate.names import METHODS, PARAM_NAMES, PARAM_SETS
+from daq.cli.options import DB_HELP, add_model_options
 from daq.display import shown
 from daq.numbers import id_arg, seed_arg, temperature_arg
-from daq.settings import DB_HELP, Settings, load_settings
-from daq.store.csvio import STDIN, XYZ_COLUMNS, PoseCsv, read_counts_csv, source_name, write_csv
-from daq.store.storage import open_store
+
+if TYPE_CHECKING:
+    from daq.settings import Settings
 
 U_COLUMNS = ("ux_m", "uy_m", "uz_m")
 """Standard uncertainty (k = 1) of each predicted coordinate, metres."""
@@ -36,6 +32,8 @@ U_COLUMNS = ("ux_m", "uy_m", "uz_m")
 
 
 def _settings(args: argparse.Namespace) -> Settings:
+    from daq.settings import load_settings
+
     return load_settings(getattr(args, "config", None), db=getattr(args, "db", None))
 
 
@@ -50,6 +48,10 @@ def cmd_import(args: argparse.Namespace) -> int:
     file's SHA-256, known only once it is read, shows it was imported before).
     With ``--verify`` they are stored as verification poses.
     """
+    from daq.cli.progress import terminal_progress
+    from daq.store.csvio import STDIN, PoseCsv, source_name
+    from daq.store.storage import open_store
+
     settings = _settings(args)
     station = settings.station
     name = shown(source_name(args.file), 1000)  # a file's name may hold escapes and bidi overrides
@@ -115,6 +117,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     exit code (0 promoted or kept on purpose, non-zero when a person should
     look).
     """
+    from calibrate.options import FitOptions
+    from daq.cli.progress import terminal_progress
+    from daq.nightly.promotion import OutlierGuard, PromotionPolicy
+    from daq.nightly.run import calibrate_and_promote  # scipy: only this command fits
+    from daq.store.storage import open_store
+
     if args.robust and args.method != "lm":
         raise InputError(
             f"--robust needs --method lm (the robust loss is an lm option; {args.method} minimises the plain "
@@ -125,9 +133,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     fit = FitOptions(method=args.method, param_set=args.params, seed=args.seed, polish=args.polish,
                      loss="soft_l1" if args.robust else "linear", weighting=args.weighting, prior=args.prior)
     settings = _settings(args)
-    from daq.nightly.promotion import OutlierGuard, PromotionPolicy
-    from daq.nightly.run import calibrate_and_promote  # pulls in scipy; only this command needs it
-
     promote = args.promote or settings.nightly.promote
     certificates = Path(args.certificates) if args.certificates else settings.nightly.certificates_dir
     published = None
@@ -278,6 +283,13 @@ def format_report(r: dict[str, Any]) -> str:
 
 def cmd_predict(args: argparse.Namespace) -> int:
     """Write the CSV with the tip position of every row added."""
+    import numpy as np
+
+    from calibrate.arm import ArmModel, prior_covariance
+    from calibrate.params import nominal_vector
+    from daq.store.csvio import XYZ_COLUMNS, read_counts_csv, write_csv
+    from daq.store.storage import open_store
+
     settings = _settings(args)
     station = settings.station
     enc = station.encoders
@@ -320,16 +332,6 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------- register
-
-
-def add_model_options(p: argparse.ArgumentParser) -> None:
-    """--weighting and --prior, shared by calibrate and compare."""
-    p.add_argument("--weighting", default="joint", choices=("joint", "none"),
-                   help="joint (default): residuals weighted by each pose's covariance from the joints' "
-                   "quantisation; none: the paper's unweighted Eq. 3 (needs --prior none)")
-    p.add_argument("--prior", default="tolerances", choices=("tolerances", "none"),
-                   help="tolerances (default): Gaussian priors from the station's tolerances (maximum a "
-                   "posteriori); none: the data alone ('--weighting none --prior none' reproduces the paper)")
 
 
 def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:

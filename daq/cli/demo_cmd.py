@@ -28,16 +28,15 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import TextIO
-
-import numpy as np
+from typing import TYPE_CHECKING, TextIO
 
 from calibrate.errors import ArmcalError, InputError, TransportError
-from calibrate.options import FitOptions
-from daq.cli.progress import TerminalProgress
 from daq.numbers import seed_arg
-from daq.service.requests import CaptureRequest, StatusRequest, checked
-from daq.store.record import FitRecord
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from daq.store.record import FitRecord
 
 DEFAULT_OUT = "armcal-demo-report"
 DEMO_TEMPERATURE_C = 20.0
@@ -70,6 +69,7 @@ _DIE_WITH_PARENT = (
 def _start_daemon(tmp: Path, link: str, db: Path, sock: Path, settle_s: float) -> tuple[subprocess.Popen, Path]:
     """``armcal serve`` in a subprocess; returns it once its socket answers."""
     from daq.service.ipc import DaemonClient
+    from daq.service.requests import StatusRequest
 
     cfg = tmp / "armcal.toml"
     cfg.write_text(f"[armcal]\nsettle_s = {settle_s}\nsettle_timeout_s = 10.0\n")
@@ -113,6 +113,7 @@ def _capture_all(client, ctl: Path, plan, stream: TextIO, live: bool,
                  purpose: str | None = None) -> tuple[int, list[str]]:
     """Move the simulated arm to each planned hole and capture it; (stored, refusals)."""
     from calibrate.errors import CaptureRefused
+    from daq.service.requests import CaptureRequest, checked
     from firmware_sim.control import send
 
     stored, refused = 0, []
@@ -148,6 +149,8 @@ def _capture_all(client, ctl: Path, plan, stream: TextIO, live: bool,
 
 def _validation(true_params, cal_values, station, seed: int) -> dict[str, np.ndarray]:
     """Error on fresh simulated poses (never captured) with nominal and calibrated parameters."""
+    import numpy as np
+
     from calibrate.metrics import evaluate_params
     from calibrate.params import nominal_vector
     from calibrate.simulate import capture_plan, simulate_poses
@@ -163,6 +166,8 @@ def _validation(true_params, cal_values, station, seed: int) -> dict[str, np.nda
 
 def format_comparison(fit: FitRecord, validation: dict[str, np.ndarray] | None) -> str:
     """Nominal against calibrated error per axis, in mm, in-sample, held out and on fresh poses."""
+    import numpy as np
+
     rn = np.array(fit.rms_nominal_m, dtype=float) * 1e3
     re_ = np.array(fit.rms_estimated_m, dtype=float) * 1e3
     lines = [f"{'error (mm)':34}{'x':>8}{'y':>8}{'z':>8}{'ΣRMS':>9}"]
@@ -243,9 +248,13 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
     ``web``: once the report is written, keep the station (board, daemon,
     database) open with the web console in front of it until interrupted.
     """
+    import numpy as np
+
+    from calibrate.options import FitOptions
     from calibrate.simulate import capture_plan
     from calibrate.station import GaugeBlocks, StationIdentity
     from daq.cli.nightly_cmds import format_comparison as format_method_comparison
+    from daq.cli.progress import TerminalProgress
     from daq.nightly.compare import compare_methods
     from daq.nightly.publish import build_report
     from daq.nightly.run import calibrate_and_promote, pose_arrays

@@ -20,28 +20,20 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from calibrate.errors import CalibrationError, InputError, TransportError
-from calibrate.options import FitOptions
-from calibrate.params import PARAM_SETS
-from daq.cli.data_cmds import add_model_options
-from daq.cli.progress import terminal_progress
+from calibrate.names import PARAM_SETS
+from daq.cli.options import DB_HELP, add_model_options
 from daq.display import shown
-from daq.nightly.compare import compare_methods
-from daq.nightly.measure import measurement
-from daq.nightly.publish import build_report
 from daq.numbers import id_arg, seed_arg
-from daq.service.capture import is_stale, stale_words
-from daq.service.replies import Reading
-from daq.service.requests import LatestRequest, StatusRequest
-from daq.settings import DB_HELP, Settings, default_operator, load_settings
-from daq.store.export import FORMATS, calibration_summary, export_calibration
-from daq.store.files import write_atomic
-from daq.store.storage import Store, StoredCalibration, open_store
+from daq.store.names import EXPORT_FORMATS
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from daq.service.ipc import DaemonClient
+    from daq.service.replies import Reading
+    from daq.settings import Settings
+    from daq.store.storage import Store, StoredCalibration
 
 MEASURE_WAIT_S = 5.0
 CALIBRATIONS_FORMAT = 1
@@ -63,6 +55,8 @@ def _person(text: str) -> str:
 
 
 def _settings(args: argparse.Namespace) -> Settings:
+    from daq.settings import load_settings
+
     return load_settings(
         getattr(args, "config", None), db=getattr(args, "db", None), socket=getattr(args, "socket", None)
     )
@@ -103,6 +97,9 @@ def _release_cell(c: StoredCalibration) -> str:
 
 def cmd_calibrations(args: argparse.Namespace) -> int:
     """List the stored calibrations, oldest first, the active one marked."""
+    from daq.store.export import calibration_summary
+    from daq.store.storage import open_store
+
     settings = _settings(args)
     with open_store(settings.db, create=False) as store:
         cals = store.calibrations()
@@ -130,6 +127,9 @@ def cmd_activate(args: argparse.Namespace) -> int:
     With ``promote = "release"`` only a calibration a person released (and
     nobody revoked) may be made active again: a new one goes through ``release``.
     """
+    from daq.settings import default_operator
+    from daq.store.storage import open_store
+
     settings = _settings(args)
     with open_store(settings.db, create=False) as store:
         before = store.active_calibration()
@@ -156,6 +156,8 @@ def cmd_release(args: argparse.Namespace) -> int:
     needs a reason.  Both are audit rows (who, when, why, from which
     calibration to which).
     """
+    from daq.store.storage import open_store
+
     settings = _settings(args)
     by = args.by.strip()
     with open_store(settings.db, create=False) as store:
@@ -204,6 +206,10 @@ def _check_releasable(store: Store, cal: StoredCalibration) -> None:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """Write a calibration's parameters with units and standard errors."""
+    from daq.store.export import export_calibration
+    from daq.store.files import write_atomic
+    from daq.store.storage import open_store
+
     settings = _settings(args)
     with open_store(settings.db, create=False) as store:
         cal = _pick(store, args.id)
@@ -222,6 +228,10 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     """Write the HTML report with its PNG plots."""
+    from daq.cli.progress import terminal_progress
+    from daq.nightly.publish import build_report
+    from daq.store.storage import open_store
+
     settings = _settings(args)
     with open_store(settings.db, create=False) as store:
         cal = _pick(store, args.id)
@@ -275,7 +285,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
     """Run all five methods on the stored poses and print them side by side."""
     if args.params not in PARAM_SETS:
         raise InputError(f"unknown parameter set {args.params!r} (choose one of {', '.join(PARAM_SETS)})")
+    from calibrate.options import FitOptions
+    from daq.cli.progress import terminal_progress
+    from daq.nightly.compare import compare_methods
     from daq.nightly.run import MIN_POSES, pose_arrays
+    from daq.store.storage import open_store
 
     settings = _settings(args)
     with open_store(settings.db, create=False) as store:
@@ -300,7 +314,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def _measure_model(args: argparse.Namespace, settings: Settings, client: DaemonClient) -> tuple[np.ndarray, Any, str]:
+    import numpy as np
+
     from calibrate.params import nominal_vector
+    from daq.service.requests import StatusRequest
+    from daq.store.storage import open_store
 
     db = args.db
     if db is None:
@@ -322,6 +340,8 @@ def _reading_counts(reading: Reading | None) -> list[int] | None:
 
 def _latest_reading(client: DaemonClient) -> Reading | None:
     """The daemon's last reading (with its ``age_s`` and ``stale``), or None before the first."""
+    from daq.service.requests import LatestRequest
+
     try:
         return client.send(LatestRequest()).reading
     except InputError:  # no reading from the board yet
@@ -339,11 +359,13 @@ def stale_measurement(reading: Reading, label: str) -> dict[str, Any]:
 
 def measure_text(m: dict[str, Any], label: str) -> str:
     """One line of ``armcal measure``: the tip and its ±, or STALE and the reading's age instead."""
+    from daq.service.capture import stale_words
+
     c = m["counts"]
     if m.get("stale"):
         return (f"{stale_words(m.get('age_s'))} no position (last counts {' '.join(str(v) for v in c)}; "
                 f"{label})")
-    t, s = np.array(m["tip_m"]) * 1e3, np.array(m["sigma_m"]) * 1e3
+    t, s = [v * 1e3 for v in m["tip_m"]], [v * 1e3 for v in m["sigma_m"]]
     return (f"x {t[0]:9.3f} ± {s[0]:.3f}  y {t[1]:9.3f} ± {s[1]:.3f}  z {t[2]:9.3f} ± {s[2]:.3f} mm"
             f"  (counts {c[0]} {c[1]} {c[2]}; {label}; reading {m['age_s']:.2f} s old)")
 
@@ -363,6 +385,8 @@ def cmd_measure(args: argparse.Namespace) -> int:
 
 
 def _measure(args: argparse.Namespace) -> int:
+    from daq.nightly.measure import measurement
+    from daq.service.capture import is_stale, stale_words
     from daq.service.ipc import DaemonClient
 
     settings = _settings(args)
@@ -448,7 +472,7 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
                               "with their units, nominal values, standard errors and identifiability.")
     p.add_argument("id", type=id_arg, nargs="?", metavar="ID", help="calibration id (default: the active one)")
     p.add_argument("--db", metavar="DB", help=DB_HELP)
-    p.add_argument("--format", choices=FORMATS, default="json", help="json (default) or csv")
+    p.add_argument("--format", choices=EXPORT_FORMATS, default="json", help="json (default) or csv")
     p.add_argument("--out", metavar="FILE",
                    help="write to FILE instead of stdout (never over a database; a replaced file keeps its mode)")
     p.set_defaults(func=cmd_export)

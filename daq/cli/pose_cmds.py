@@ -17,17 +17,22 @@ from __future__ import annotations
 import argparse
 import json
 import os
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from calibrate.errors import InputError
+from daq.cli.options import DB_HELP
 from daq.display import shown
 from daq.numbers import id_arg
-from daq.settings import DB_HELP, default_operator, load_settings
-from daq.store.storage import PURPOSES, StoredPose, open_store
+from daq.store.names import PURPOSES
+
+if TYPE_CHECKING:
+    from daq.store.storage import StoredPose
 
 
 def _actor(args: argparse.Namespace) -> str:
     """Who makes the change: ``--by``, else the person behind sudo, else the operator's login name."""
+    from daq.settings import default_operator
+
     return str(args.by or os.environ.get("SUDO_USER") or default_operator() or f"uid {os.getuid()}")
 
 
@@ -53,6 +58,9 @@ def pose_row(p: StoredPose, repeat_of: int | None, excluded_by: str | None) -> d
 
 def cmd_poses(args: argparse.Namespace) -> int:
     """List the stored poses of every session, in id order."""
+    from daq.settings import load_settings
+    from daq.store.storage import open_store
+
     settings = load_settings(args.config, db=args.db)
     if args.purpose is not None and args.purpose not in PURPOSES:
         raise InputError(f"unknown purpose {args.purpose!r} (choose {' or '.join(PURPOSES)})")
@@ -128,6 +136,9 @@ def cmd_include(args: argparse.Namespace) -> int:
 
 
 def _change(args: argparse.Namespace, exclude: bool, reason: str | None) -> int:
+    from daq.settings import load_settings
+    from daq.store.storage import open_store
+
     settings = load_settings(args.config, db=args.db)
     actor = _actor(args)
     ids = list(dict.fromkeys(args.ids))  # each once, in the order given

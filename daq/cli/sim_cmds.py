@@ -23,7 +23,7 @@ from typing import Any
 
 from calibrate.errors import InputError
 from daq.numbers import float_arg, int_arg, parse_float, seed_arg
-from daq.settings import load_settings
+from daq.store.names import SIMULATED_SERIAL_PREFIX
 from firmware_sim.faults import ENCODER_FLAGS, Fault, parse_fault_rates
 
 CONTROL_ENV = "ARMCAL_SIM_CONTROL"
@@ -104,6 +104,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 def run_sim(args: argparse.Namespace) -> int:
     """``armcal sim``: run the board until SIGINT/SIGTERM, then clean up."""
+    from daq.settings import load_settings
     from firmware_sim.board import SimulatedBoard
 
     settings = load_settings(args.config, baud=args.baud)
@@ -117,8 +118,6 @@ def run_sim(args: argparse.Namespace) -> int:
             raise InputError(f"--pose height: {err}") from err
     if args.sent_limit < 1:
         raise InputError(f"--sent-limit must be at least 1, not {args.sent_limit}")
-    from daq.nightly.certificate import SIMULATED_SERIAL_PREFIX
-
     if not args.serial.startswith(SIMULATED_SERIAL_PREFIX):
         raise InputError(f"--serial {args.serial!r} must start with {SIMULATED_SERIAL_PREFIX}: the simulated board "
                          "never passes for a real one (its data are marked SIMULATED on every certificate)")

@@ -8,11 +8,10 @@ from pathlib import Path
 from typing import Any
 
 from calibrate.errors import InputError
-from calibrate.plan import STOP_GAIN_PCT
 from calibrate.readiness import calibration_readiness
 from daq.board.ports import SerialPort, find_port, list_ports, port_names, udev_rule
+from daq.cli.options import DB_HELP
 from daq.numbers import int_arg
-from daq.settings import DB_HELP, load_settings
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -53,6 +52,8 @@ class _EmptyStation:
 
 
 def format_plan(d: dict[str, Any]) -> str:
+    from calibrate.plan import STOP_GAIN_PCT
+
     lines = [f"{d['n_taken']} pose(s) at this station, {d['model']} model; worst predicted tip "
              f"uncertainty now {d['current_max_u_mm']:.3f} mm"]
     for i, s in enumerate(d["plan"], 1):
@@ -74,6 +75,7 @@ PORTS_FORMAT = 1
 
 def cmd_plan(args: argparse.Namespace) -> int:
     from daq.service.planning import plan_dict, plan_for_store
+    from daq.settings import load_settings
     from daq.store.storage import open_store
 
     if args.n < 1 or args.n > 100:

@@ -5,15 +5,16 @@ from __future__ import annotations
 import argparse
 import json
 
+from daq.cli.options import DB_HELP
 from daq.numbers import id_arg
-from daq.settings import DB_HELP, load_settings
-from daq.store.storage import open_store
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
     """Verify a calibration (default: the active one) or the nominal arm; exit 0 passed, 1 failed."""
     from calibrate.errors import InputError
     from daq.nightly.verify import format_verification, verify_calibration
+    from daq.settings import load_settings
+    from daq.store.storage import open_store
 
     settings = load_settings(args.config, db=args.db)
     mpe = settings.verification

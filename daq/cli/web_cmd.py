@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from daq.cli.options import DB_HELP
 from daq.numbers import int_arg
-from daq.settings import DB_HELP, load_settings
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -32,6 +32,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 
 def cmd_web(args: argparse.Namespace) -> int:
+    from daq.settings import load_settings
     from daq.web.server import serve
 
     settings = load_settings(args.config, db=args.db, socket=args.socket)

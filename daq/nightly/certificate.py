@@ -40,7 +40,7 @@ from matplotlib.figure import Figure
 
 from calibrate.errors import ConfigError, InputError
 from calibrate.json_safe import json_safe
-from calibrate.params import PARAM_NAMES, PARAM_UNITS
+from calibrate.names import PARAM_NAMES, PARAM_UNITS
 from calibrate.report import cost_in_words
 from calibrate.station import StationConfig
 from calibrate.verification import (
@@ -51,16 +51,13 @@ from calibrate.verification import (
 )
 from daq.nightly.figures import colorbar_axes, fixed_figure
 from daq.nightly.verify import describe_point, verification_poses, verify_calibration
+from daq.store.names import SIMULATED_SERIAL_PREFIX
 from daq.store.storage import PoseColumns
 
 EXCLUDED_ROWS = 200
 """Excluded poses listed on a certificate; past it, how many more."""
 CERTIFICATE_PLOTS = ("verification_length.png", "verification_articulation.png", "uncertainty_map.png",
                      "correlation.png")
-
-SIMULATED_SERIAL_PREFIX = "SIM"
-"""A board serial starting with this is the simulated board's: its data are marked SIMULATED."""
-
 
 @dataclass(frozen=True)
 class Approval:

@@ -14,8 +14,8 @@ import numpy as np
 
 from calibrate.gof import location_groups
 from calibrate.json_safe import json_safe
+from calibrate.names import METHODS
 from calibrate.options import FitOptions
-from calibrate.params import METHODS
 from calibrate.progress import ProgressCallback, report_step
 from daq.nightly.run import MIN_POSES
 from daq.store.storage import PoseColumns, Store, StoredCalibration

@@ -45,7 +45,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from calibrate.params import PARAM_NAMES
+from calibrate.names import PARAM_NAMES
 from calibrate.readiness import calibration_readiness
 from daq.store.record import Decision, DecisionCode, OutlierRecord
 

@@ -26,10 +26,10 @@ from typing import Any
 
 from calibrate.errors import InputError
 from calibrate.json_safe import json_safe
-from calibrate.params import PARAM_NAMES, PARAM_UNITS
+from calibrate.names import PARAM_NAMES, PARAM_UNITS
 from daq.store.csvio import spreadsheet_safe
+from daq.store.names import EXPORT_FORMATS
 
-FORMATS = ("json", "csv")
 EXPORT_FORMAT = "armcal-calibration"
 CSV_COLUMNS = ("name", "unit", "value", "std", "nominal", "identified")
 
@@ -49,7 +49,7 @@ def export_rows(calibration: Any) -> list[dict[str, Any]]:
 
 def export_calibration(calibration: Any, fmt: str = "json") -> str:
     """The text of an export of ``calibration`` (a StoredCalibration) in ``fmt``."""
-    if fmt not in FORMATS:
+    if fmt not in EXPORT_FORMATS:
         raise InputError(f"unknown export format {fmt!r} (choose json or csv)")
     rows = export_rows(calibration)
     if fmt == "json":

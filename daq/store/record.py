@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from calibrate.params import PARAM_NAMES
+from calibrate.names import PARAM_NAMES
 
 __all__ = [
     "RECORD_VERSION", "BaselineRecord", "CalibrationRecord", "Decision", "DecisionCode", "FitRecord",

@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from sqlite_utils import Database
 from sqlite_utils.migrations import Migrations
 
-from calibrate.params import PARAM_NAMES
+from calibrate.names import PARAM_NAMES
 from daq.store.record import CalibrationRecord
 
 migrations = Migrations("armcal")

@@ -102,9 +102,10 @@ from sqlite_utils import Database
 
 from calibrate.errors import DatabaseGone, InputError, StorageError
 from calibrate.json_safe import json_safe
-from calibrate.params import PARAM_NAMES
+from calibrate.names import PARAM_NAMES
 from calibrate.progress import ProgressCallback, report_step
 from daq.store import identity
+from daq.store.names import PURPOSES
 from daq.store.record import CalibrationRecord, Decision, DecisionCode
 from daq.store.schema import (
     POSE_COLUMNS,
@@ -127,7 +128,6 @@ __all__ = [
 BUSY_TIMEOUT_S = 10.0
 PROGRESS_ROWS = 5_000
 """Rows between two progress steps of an import."""
-PURPOSES = ("calibration", "verification")
 
 _POSE_INSERT_COLUMNS = (*POSE_COLUMNS, "created_utc")
 _INSERT_POSE = (

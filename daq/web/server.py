@@ -11,11 +11,13 @@ import ipaddress
 import socket
 import sys
 from pathlib import Path
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 from calibrate.errors import InputError, TransportError
-from daq.settings import Settings
 from daq.web.security import new_token
+
+if TYPE_CHECKING:
+    from daq.settings import Settings
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8470

@@ -1,0 +1,21 @@
+"""Options and help texts that several commands' parsers share (light: argparse only)."""
+
+from __future__ import annotations
+
+import argparse
+
+DB_HELP = (
+    "SQLite database (default: $ARMCAL_DB, then 'db' in the [armcal] table of the "
+    "config file, then armcal.sqlite in the user's data directory)"
+)
+"""Help text of every command's ``--db`` option: the order in which it is resolved."""
+
+
+def add_model_options(p: argparse.ArgumentParser) -> None:
+    """--weighting and --prior, shared by calibrate and compare."""
+    p.add_argument("--weighting", default="joint", choices=("joint", "none"),
+                   help="joint (default): residuals weighted by each pose's covariance from the joints' "
+                   "quantisation; none: the paper's unweighted Eq. 3 (needs --prior none)")
+    p.add_argument("--prior", default="tolerances", choices=("tolerances", "none"),
+                   help="tolerances (default): Gaussian priors from the station's tolerances (maximum a "
+                   "posteriori); none: the data alone ('--weighting none --prior none' reproduces the paper)")
