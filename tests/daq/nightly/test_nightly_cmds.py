@@ -339,7 +339,7 @@ def test_compare_runs_every_method_on_the_same_poses(tmp_path, true_arm, capsys,
         assert store.calibrations() == []  # compare stores nothing
 
     # the table and the flags that reach the fits, on the rows just fitted (no fit again)
-    import daq.cli.nightly_cmds as nightly_cmds
+    import daq.nightly.compare
     from calibrate.report import cost_unit
 
     asked = []
@@ -348,7 +348,7 @@ def test_compare_runs_every_method_on_the_same_poses(tmp_path, true_arm, capsys,
         asked.append({"n": len(counts), "seed": options.seed, "weighting": options.weighting, "prior": options.prior})
         return [{**m, "final_cost_unit": cost_unit(options.weighting, options.prior)} for m in doc["methods"]]
 
-    monkeypatch.setattr(nightly_cmds, "compare_methods", canned)
+    monkeypatch.setattr(daq.nightly.compare, "compare_methods", canned)  # the command imports it when it runs
     code, out, _ = _run(["compare", "--db", path, "--seed", "2"], capsys)
     assert code == 0 and asked[-1] == {"n": 16, "seed": 2, "weighting": "joint", "prior": "tolerances"}
     for label in ("RMS x nominal (mm)", "ΣRMS improvement", "held-out ΣRMS (mm)", "iterations",

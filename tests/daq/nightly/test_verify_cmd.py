@@ -99,10 +99,10 @@ def test_a_verification_pose_never_reaches_a_fit(tmp_path, true_arm, capsys, mon
         rc = calibrate_and_promote(b, STATION, policy=PromotionPolicy(mode="never"), guard=OutlierGuard(exclude=True))
         assert rc.excluded == [] and not any(p.excluded for p in b.poses(purpose="verification"))
     # compare fits the calibration poses alone (what it fits is checked, not the five fits again)
-    import daq.cli.nightly_cmds as nightly_cmds
+    import daq.nightly.compare
 
     given = []
-    monkeypatch.setattr(nightly_cmds, "compare_methods", lambda counts, *a, **kw: given.append(counts) or [])
+    monkeypatch.setattr(daq.nightly.compare, "compare_methods", lambda counts, *a, **kw: given.append(counts) or [])
     code, out, _ = _run(["compare", "--db", dirty, "--json"], capsys)
     assert code == 0 and json.loads(out)["n_poses"] == 24 and json.loads(out)["format"] == 1
     assert np.array_equal(given[0], [r.counts for r in cal])
