@@ -32,15 +32,15 @@ import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from calibrate.arm import ArmModel
 from calibrate.errors import InputError, Remedy
 from calibrate.kinematics import float3
-from calibrate.station import Finite, StationConfig, Text
+from calibrate.mpe import VerificationConfig
+from calibrate.station import StationConfig
 
 COVERAGE_K = 2.0
 #: figures equal to an MPE within this (mm) are at it, not over it (rounding of m -> mm)
@@ -61,52 +61,6 @@ def measured_tips_m(params15: np.ndarray, counts: np.ndarray, station: StationCo
 def measured_tips_jacobian(params15: np.ndarray, counts: np.ndarray, station: StationConfig) -> np.ndarray:
     """d measured tip / d parameters, (N, 3, 15) in m per deg or m per m."""
     return ArmModel.of(params15, station).jacobian(np.asarray(counts, float).reshape(-1, 3))
-
-
-# ------------------------------------------------------------------- config
-
-
-class VerificationConfig(BaseModel):
-    """The ``[verification]`` table of the configuration file: the MPEs.
-
-    ``MPE_E(length) = length_a_mm + length_mm / length_k`` (mm) and
-    ``MPE_L = articulation_mm``.  The defaults are chosen from simulated arms
-    of this station (docs/verification.md): a good calibration passes with
-    room, the nominal arm fails.
-    """
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    length_a_mm: Finite = Field(3.5, gt=0)
-    length_k: Finite = Field(500.0, gt=0)
-    articulation_mm: Finite = Field(4.0, gt=0)
-    guard_band: bool = Field(False, strict=True)  # subtract the test's expanded uncertainty from each MPE
-    # where the MPEs come from: the arm manufacturer's specification (named by
-    # mpe_reference), or stated by the user (armcal's defaults are: chosen on simulated arms)
-    mpe_source: Literal["manufacturer", "user"] = "user"
-    mpe_reference: Text | None = None
-
-    @model_validator(mode="after")
-    def _a_specification_is_named(self) -> VerificationConfig:
-        if self.mpe_source == "manufacturer" and self.mpe_reference is None:
-            raise ValueError("mpe_source 'manufacturer' needs mpe_reference: the specification the MPEs "
-                             "are taken from (document, revision)")
-        return self
-
-    def mpe_source_words(self) -> str:
-        """Where the MPEs come from, in a certificate's words."""
-        if self.mpe_source == "manufacturer":
-            return f"the manufacturer's specification ({self.mpe_reference})"
-        if self.mpe_reference is not None:
-            return f"user stated ({self.mpe_reference}); not a manufacturer's specification"
-        if (self.length_a_mm, self.length_k, self.articulation_mm) == (3.5, 500.0, 4.0):
-            return ("user stated: armcal's defaults, chosen on simulated arms of this station; "
-                    "not a manufacturer's specification")
-        return "user stated; not a manufacturer's specification"
-
-    def mpe_e_mm(self, length_mm: np.ndarray | float) -> np.ndarray:
-        """MPE of the length error (mm) at a nominal length (mm)."""
-        return self.length_a_mm + np.asarray(length_mm, float) / self.length_k
 
 
 # ------------------------------------------------------------------- points

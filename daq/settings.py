@@ -22,6 +22,7 @@ from typing import Any, Literal, TypeVar
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from calibrate.errors import ConfigError, Remedy
+from calibrate.mpe import VerificationConfig
 from calibrate.station import (
     Finite,
     StationConfig,
@@ -30,7 +31,6 @@ from calibrate.station import (
     station_from_mapping,
     validation_message,
 )
-from calibrate.verification import VerificationConfig
 from daq.numbers import parse_int
 
 _T = TypeVar("_T", bound=BaseModel)

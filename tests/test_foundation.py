@@ -1,5 +1,9 @@
 """The project's foundation: station defaults, configuration, the pure core."""
 
+import ast
+import functools
+import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -97,10 +101,15 @@ def test_pure_modules_import_no_io_modules(targets, also_forbidden):
     assert out.stdout.strip() == ""
 
 
+@functools.cache
+def _parsed(path: Path) -> ast.Module:
+    """A source file's syntax tree, parsed once for all the tests that read import statements."""
+    return ast.parse(path.read_text(encoding="utf-8"))
+
+
 def _project_imports(module: str) -> set[str]:
     """Every module named by an import statement of ``module`` and, transitively,
     of the calibrate and daq modules it imports."""
-    import ast
     import importlib.util
 
     seen: set[str] = set()
@@ -114,7 +123,7 @@ def _project_imports(module: str) -> set[str]:
         spec = importlib.util.find_spec(name)
         if spec is None or not spec.origin or not spec.origin.endswith(".py"):
             continue
-        tree = ast.parse(Path(spec.origin).read_text(encoding="utf-8"))
+        tree = _parsed(Path(spec.origin))
         for node in ast.walk(tree):
             if isinstance(node, ast.Import):
                 found = [a.name for a in node.names]
@@ -181,15 +190,13 @@ def _part(module: str) -> str | None:
 
 
 def test_each_part_of_the_tree_imports_only_the_parts_below_it():
-    import ast
-
     root = Path(__file__).resolve().parents[1]
     wrong = []
     for package in ("calibrate", "daq", "firmware_sim"):
         for path in sorted((root / package).rglob("*.py")):
             module = ".".join(path.relative_to(root).with_suffix("").parts).removesuffix(".__init__")
             me = _part(module)
-            for node in ast.walk(ast.parse(path.read_text())):
+            for node in ast.walk(_parsed(path)):
                 if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
                     targets = [node.module] if node.module != "daq" else [
                         f"daq.{a.name}" if (root / "daq" / a.name).exists() or (root / "daq" / f"{a.name}.py").exists()
@@ -208,12 +215,11 @@ def test_each_part_of_the_tree_imports_only_the_parts_below_it():
     assert not wrong, "imports against the layering:\n" + "\n".join(wrong)
 
 
+@functools.cache
 def _import_graph() -> dict[str, set[str]]:
     """Each project module and the project modules its import statements name: every
     statement, in functions and under ``TYPE_CHECKING`` too (a deferred import is still a
-    dependency)."""
-    import ast
-
+    dependency).  Built once; the tests that read it do not change it."""
     root = Path(__file__).resolve().parents[1]
     modules: dict[str, Path] = {}
     for package in ("calibrate", "daq", "firmware_sim"):
@@ -223,7 +229,7 @@ def _import_graph() -> dict[str, set[str]]:
     for module, path in modules.items():
         is_package = path.name == "__init__.py"
         edges = graph.setdefault(module, set())
-        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        for node in ast.walk(_parsed(path)):
             if isinstance(node, ast.Import):
                 edges.update(a.name for a in node.names if a.name in modules)
             elif isinstance(node, ast.ImportFrom):
@@ -290,3 +296,59 @@ def test_only_the_web_command_imports_the_web_console():
     importers = {m for m, edges in _import_graph().items() if not (m == "daq.web" or m.startswith("daq.web."))
                  and any(e == "daq.web" or e.startswith("daq.web.") for e in edges)}
     assert importers == {"daq.cli.web_cmd"}
+
+
+HEAVY = ("numpy", "scipy", "matplotlib", "sqlite_utils", "tqdm", "starlette", "uvicorn", "prompt_toolkit",
+         "pydantic", "serial")
+"""What a command imports only when it runs: the parser, ``--version`` and every ``--help`` take none."""
+FITTING = ("scipy", "matplotlib", "tqdm", "starlette", "uvicorn", "prompt_toolkit", "calibrate.fit",
+           "calibrate.gof", "calibrate.solvers", "daq.nightly", "firmware_sim.board")
+"""What neither the daemon nor ``status`` imports: the fits, the reports, the console, the simulated board."""
+
+_STARTUP = r"""
+import contextlib, io, json, sys
+from daq.cli import build_parser, main
+
+def loaded(names):
+    return sorted(m for m in sys.modules if any(m == n or m.startswith(n + ".") for n in names))
+
+names, seen = json.loads(sys.argv[1]), {}
+parser = build_parser()
+commands = sorted(parser._subparsers._group_actions[0].choices)
+with contextlib.redirect_stdout(io.StringIO()) as out:
+    for argv in (["--version"], ["--help"], *([c, "--help"] for c in commands)):
+        try:
+            main(argv)
+        except SystemExit as stop:
+            assert stop.code == 0, (argv, stop.code)
+assert out.getvalue().count("usage: armcal") == len(commands) + 1
+seen["parser"] = loaded(names)
+seen["commands"] = commands
+for name, argv in (("status", ["status", "--socket", sys.argv[2] + "/armcal.sock"]),
+                   ("serve", ["serve", "--port", sys.argv[2] + "/ttyACM0", "--socket", sys.argv[2] + "/armcal.sock",
+                              "--db", sys.argv[2] + "/armcal.sqlite"])):
+    seen[name + "_exit"] = main(argv)  # no daemon there, no board there: one line and an exit code
+    seen[name] = loaded(names)
+print(json.dumps(seen))
+"""
+
+
+def test_commands_import_what_they_run_when_they_run(tmp_path):
+    """``armcal --version`` and every ``--help`` load no numerics, no pydantic, no store; ``status`` and
+    ``serve`` load neither the fits nor the reports (one interpreter, the commands in turn)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ARMCAL_")}
+    env["ARMCAL_SYSTEM_CONFIG"] = str(tmp_path / "no-such.toml")
+    out = subprocess.run([sys.executable, "-c", _STARTUP, json.dumps(HEAVY + FITTING), str(tmp_path)],
+                         capture_output=True, text=True, timeout=60, env=env, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    seen = json.loads(out.stdout)
+    assert {"calibrate", "serve", "status", "web", "sim", "demo"} <= set(seen["commands"])
+    assert seen["status_exit"] != 0 and seen["serve_exit"] == 78  # no daemon, no board: refused before any work
+
+    def of(names: tuple[str, ...], modules: list[str]) -> list[str]:
+        return [m for m in modules if any(m == n or m.startswith(n + ".") for n in names)]
+
+    assert of(HEAVY, seen["parser"]) == []
+    assert of(FITTING, seen["status"]) == []
+    assert {m.split(".")[0] for m in of(HEAVY, seen["status"])} == {"pydantic"}  # its messages: no numpy, no store
+    assert of(FITTING, seen["serve"]) == []  # the daemon needs numpy, pydantic and the store: nothing more

@@ -21,19 +21,21 @@ nothing is rewritten on disk.
 Decisions are codes with words: :class:`DecisionCode` says what was decided
 (a program branches on it), :attr:`Decision.reason` says it to a person.
 
-Pure: pydantic and numpy only (the promotion rules, which are pure too, use
-the codes).
+Pure: pydantic only, numpy when a covariance is read as a matrix (the
+promotion rules, which are pure too, use the codes).
 """
 
 from __future__ import annotations
 
 from enum import StrEnum
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from calibrate.names import PARAM_NAMES
+
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = [
     "RECORD_VERSION", "BaselineRecord", "CalibrationRecord", "Decision", "DecisionCode", "FitRecord",
@@ -216,6 +218,8 @@ class FitRecord(_Record):
         """The 15x15 parameter covariance (deg and m), or None when absent or not finite."""
         if not self.covariance:
             return None
+        import numpy as np
+
         arr = np.asarray([[np.nan if v is None else v for v in row] for row in self.covariance], dtype=float)
         return arr if arr.shape == (len(PARAM_NAMES),) * 2 and np.all(np.isfinite(arr)) else None
 

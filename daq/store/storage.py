@@ -2,7 +2,7 @@
 
 One SQLite file, opened through :func:`open_store`.  The schema is created and
 upgraded by sqlite-utils :class:`~sqlite_utils.migrations.Migrations` (set
-``"armcal"`` in :mod:`daq.store.schema`; a new version of the schema is a new
+``"armcal"`` in :mod:`daq.store.migrations`; a new version of the schema is a new
 migration function there, never an edit of an applied one).  The file is in WAL mode,
 so a reader (the nightly calibration) reads while a writer (a capture session)
 writes; every connection waits up to :data:`BUSY_TIMEOUT_S` for a lock instead
@@ -105,6 +105,7 @@ from calibrate.json_safe import json_safe
 from calibrate.names import PARAM_NAMES
 from calibrate.progress import ProgressCallback, report_step
 from daq.store import identity
+from daq.store.migrations import migrations
 from daq.store.names import PURPOSES
 from daq.store.record import CalibrationRecord, Decision, DecisionCode
 from daq.store.schema import (
@@ -116,7 +117,6 @@ from daq.store.schema import (
     StoredPose,
     StoredSession,
     StoredVerification,
-    migrations,
 )
 from daq.timestamps import utc_now
 

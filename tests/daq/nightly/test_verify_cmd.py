@@ -19,7 +19,7 @@ from daq.nightly.promotion import (
 )
 from daq.nightly.run import calibrate_and_promote
 from daq.service.capture import verification_plan
-from daq.store.schema import migrations
+from daq.store.migrations import migrations
 from daq.store.storage import PoseRecord, open_store
 
 STATION = StationConfig()

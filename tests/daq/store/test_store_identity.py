@@ -155,7 +155,7 @@ def test_pose_counts_kept_by_triggers_agree_with_the_rows(tmp_path):
 def test_a_station_written_before_the_counts_existed_gets_them_right(tmp_path):
     from sqlite_utils import Database
 
-    from daq.store.schema import migrations
+    from daq.store.migrations import migrations
 
     path = tmp_path / "old.sqlite"
     db = Database(path)
