@@ -23,14 +23,15 @@ import socket
 import threading
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Protocol
-
-import numpy as np
+from typing import TYPE_CHECKING, Any, Protocol
 
 from calibrate.errors import ArmcalError, InputError, TransportError
-from calibrate.kinematics import float3
-from firmware_sim.engine import SentSample
 from firmware_sim.faults import Fault, parse_fault_rates
+
+if TYPE_CHECKING:  # the client's side (send, armcal sim-ctl) loads no numerics
+    import numpy as np
+
+    from firmware_sim.engine import SentSample
 
 MAX_LINE_BYTES = 65536
 
@@ -77,6 +78,8 @@ def handle_request(board: ControlledBoard, request: Any) -> dict[str, Any]:
             deg = req.get("deg")
             if not isinstance(deg, list) or len(deg) != 3:
                 raise InputError('angles needs "deg": three numbers (degrees)')
+            from calibrate.kinematics import float3
+
             angles = board.set_joint_angles_deg(float3(deg))
             return {"ok": True, "angles_deg": angles.tolist(), "counts": list(board.counts),
                     "true_tip_m": board.true_tip_m.tolist()}

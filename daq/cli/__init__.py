@@ -4,6 +4,17 @@ Each command group lives in its own module with a ``register(subparsers,
 common)`` function; :data:`COMMAND_MODULES` lists them.  :func:`main` turns
 every :class:`calibrate.errors.ArmcalError` into one line on stderr and the
 error's exit code: a user never sees a traceback for something they caused.
+
+Every ``armcal`` process builds the whole parser, so a command module imports
+at its top only what its parser needs: argparse, :mod:`daq.numbers` (the
+``type=`` parsers), :mod:`daq.cli.options` (shared options and help texts)
+and the light name modules its choices come from (:mod:`calibrate.names`,
+:mod:`daq.store.names`, :mod:`firmware_sim.faults`).  Its handler imports the
+rest (numpy, the settings' models, the store, the fits, the daemon's client)
+inside the function, when the command runs; types needed only in annotations
+are imported under ``TYPE_CHECKING``.  So ``armcal --version``, every
+``--help`` and a mistyped flag load no numerics, and each command pays for
+what it uses (tests/test_foundation.py holds the line).
 """
 
 from __future__ import annotations
@@ -41,6 +52,18 @@ class OneLineErrorParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
+class _Version(argparse.Action):
+    """``--version``: the package's metadata is read only when the version is asked for."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, **kwargs: typing.Any) -> None:
+        super().__init__(option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, nargs=0, **kwargs)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: typing.Any,
+                 option_string: str | None = None) -> None:
+        print(f"armcal {armcal_version()}")
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument(
@@ -53,8 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="armcal",
         description="Acquisition, capture and calibration for the three-joint measuring arm.",
     )
-    parser.add_argument("--version", action="version", version=f"armcal {armcal_version()}",
-                        help="print armcal's version and exit")
+    parser.add_argument("--version", action=_Version, help="print armcal's version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineErrorParser)
     sub.required = True
     for name in COMMAND_MODULES:
