@@ -328,6 +328,15 @@ for name, argv in (("status", ["status", "--socket", sys.argv[2] + "/armcal.sock
                    ("serve", ["serve", "--port", sys.argv[2] + "/ttyACM0", "--socket", sys.argv[2] + "/armcal.sock",
                               "--db", sys.argv[2] + "/armcal.sqlite"])):
     seen[name + "_exit"] = main(argv)  # no daemon there, no board there: one line and an exit code
+    if name == "status":  # and the text of a reply, as a daemon would send it, with a stale reading
+        from daq.cli.daemon_cmds import format_status
+        from daq.service.replies import StatusReply
+        seen["status_text"] = format_status(StatusReply.model_validate({
+            "daemon": {"pid": 1, "socket": "s", "db": "d", "uptime_s": 1.0, "clients": 0, "subscribers": 0,
+                       "dropped_events": 0, "session_id": None, "operator": None, "capture_stopped": None},
+            "board": {"port": "p", "connected": True, "last_reading_age_s": 20.0, "last_reading_stale": True},
+            "poses": {"stored": 3, "session": 0, "calibration_possible": False, "calibration_reason": "few"},
+            "calibration": None}))
     seen[name] = loaded(names)
 print(json.dumps(seen))
 """
@@ -344,6 +353,7 @@ def test_commands_import_what_they_run_when_they_run(tmp_path):
     seen = json.loads(out.stdout)
     assert {"calibrate", "serve", "status", "web", "sim", "demo"} <= set(seen["commands"])
     assert seen["status_exit"] != 0 and seen["serve_exit"] == 78  # no daemon, no board: refused before any work
+    assert "last reading STALE (20.0 s old)" in seen["status_text"]
 
     def of(names: tuple[str, ...], modules: list[str]) -> list[str]:
         return [m for m in modules if any(m == n or m.startswith(n + ".") for n in names)]

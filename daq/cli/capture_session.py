@@ -39,9 +39,17 @@ from calibrate.station import all_holes
 from daq.cli.pose_text import describe_pose, duplicate_refusal
 from daq.cli.remedies import CLI_REMEDIES
 from daq.display import shown
-from daq.service.capture import is_stale, parse_tag, stale_words
+from daq.service.capture import parse_tag
 from daq.service.ipc import DaemonClient
-from daq.service.replies import BoardEvent, ListReply, PlanStep, Reading, ReadingEvent
+from daq.service.replies import (
+    BoardEvent,
+    ListReply,
+    PlanStep,
+    Reading,
+    ReadingEvent,
+    is_stale,
+    stale_words,
+)
 from daq.service.requests import (
     CaptureRequest,
     EndRequest,

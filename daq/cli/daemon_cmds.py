@@ -160,7 +160,7 @@ STATUS_FORMAT = 1
 
 def _reading_age_text(board: BoardStatus) -> str:
     """The last reading's age, and STALE when it is older than the station's freshness limit."""
-    from daq.service.capture import stale_words
+    from daq.service.replies import stale_words
 
     age = board.last_reading_age_s
     if age is None:

@@ -359,7 +359,7 @@ def stale_measurement(reading: Reading, label: str) -> dict[str, Any]:
 
 def measure_text(m: dict[str, Any], label: str) -> str:
     """One line of ``armcal measure``: the tip and its ±, or STALE and the reading's age instead."""
-    from daq.service.capture import stale_words
+    from daq.service.replies import stale_words
 
     c = m["counts"]
     if m.get("stale"):
@@ -386,8 +386,8 @@ def cmd_measure(args: argparse.Namespace) -> int:
 
 def _measure(args: argparse.Namespace) -> int:
     from daq.nightly.measure import measurement
-    from daq.service.capture import is_stale, stale_words
     from daq.service.ipc import DaemonClient
+    from daq.service.replies import is_stale, stale_words
 
     settings = _settings(args)
     with DaemonClient(settings.socket) as client:

@@ -204,24 +204,6 @@ def stable_reading(
 # ------------------------------------------------------- a reading's age
 
 
-def is_stale(age_s: float | None, fresh_s: float) -> bool:
-    """Whether a reading ``age_s`` seconds old (None: no age known) is too old to show as the arm's position.
-
-    ``fresh_s`` is the station's freshness limit (``reading_fresh_s``): the
-    board streams many readings a second, so a last reading older than that
-    means the board stopped (unplugged, reset, a stalled link) and the arm may
-    have moved since.
-    """
-    return age_s is None or not math.isfinite(age_s) or age_s > fresh_s
-
-
-def stale_words(age_s: float | None) -> str:
-    """What a stale reading is shown as, instead of the position: ``STALE (18.2 s old): board gone?``."""
-    if age_s is None or not math.isfinite(age_s):
-        return "STALE (age unknown): board gone?"
-    return f"STALE ({age_s:.1f} s old): board gone?"
-
-
 # ---------------------------------------------------------------- the tag
 
 _HEIGHT_RE = re.compile(r"^([+-]?[0-9]+(?:\.[0-9]*)?)(?:mm)?$", re.IGNORECASE | re.ASCII)

@@ -60,6 +60,7 @@ from daq.service.replies import (
     SessionReply,
     StatusReply,
     UndoReply,
+    is_stale,
 )
 from daq.service.replies import Reading as ReadingReply
 from daq.service.requests import (
@@ -412,7 +413,7 @@ class StationService:
         """
         params, model, _ = self.current_model()
         age_s = round(time.monotonic() - float(r.host_monotonic_s), 3)
-        stale = capture.is_stale(age_s, self.settings.reading_fresh_s)
+        stale = is_stale(age_s, self.settings.reading_fresh_s)
         out: dict[str, Any] = {
             "seq": int(r.seq), "t_us": int(r.t_us), "flags": int(r.flags),
             "words": [int(w) for w in r.words], "counts": [int(c) for c in r.counts],
@@ -894,7 +895,7 @@ class StationService:
                 "info": self.board_info(), "stats": json_safe(getattr(drv, "stats", None)) or {},
                 "events": dict(self.board_events),
                 "last_reading_age_s": age_s,
-                "last_reading_stale": capture.is_stale(age_s, self.settings.reading_fresh_s),
+                "last_reading_stale": is_stale(age_s, self.settings.reading_fresh_s),
                 "reading_fresh_s": self.settings.reading_fresh_s,
             },
             **stored,

@@ -19,10 +19,15 @@ applies to each line): a :class:`ReadingEvent` (``.data`` is a
 a :class:`ClosingEvent` (the daemon drops the connection, and says why), and
 an :class:`UnknownEvent` for an event this client does not know (a newer
 daemon's), which keeps its name and its other members.
+
+Beside :class:`Reading`: the one rule for a stale reading (:func:`is_stale`,
+which the daemon applies and a client applies to an older daemon's reading)
+and the words it is shown in (:func:`stale_words`).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -212,6 +217,24 @@ class Reading(Reply):
     tip_u_mm: float | None = None
     stale: bool | None = None  # older than the station's freshness limit: no angles or tip shown
     fresh_limit_s: float | None = None
+
+
+def is_stale(age_s: float | None, fresh_s: float) -> bool:
+    """Whether a reading ``age_s`` seconds old (None: no age known) is too old to show as the arm's position.
+
+    ``fresh_s`` is the station's freshness limit (``reading_fresh_s``): the
+    board streams many readings a second, so a last reading older than that
+    means the board stopped (unplugged, reset, a stalled link) and the arm may
+    have moved since.
+    """
+    return age_s is None or not math.isfinite(age_s) or age_s > fresh_s
+
+
+def stale_words(age_s: float | None) -> str:
+    """What a stale reading is shown as, instead of the position: ``STALE (18.2 s old): board gone?``."""
+    if age_s is None or not math.isfinite(age_s):
+        return "STALE (age unknown): board gone?"
+    return f"STALE ({age_s:.1f} s old): board gone?"
 
 
 class LatestReply(Reply):

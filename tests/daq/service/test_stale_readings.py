@@ -19,9 +19,8 @@ from calibrate.errors import ConfigError
 from daq.cli import main, nightly_cmds
 from daq.cli.capture_session import Received, live_lines
 from daq.cli.daemon_cmds import format_status
-from daq.service.capture import is_stale, stale_words
 from daq.service.ipc import DaemonClient
-from daq.service.replies import Reading, StatusReply
+from daq.service.replies import Reading, StatusReply, is_stale, stale_words
 from daq.settings import load_settings
 from firmware_sim.board import Fault
 
