@@ -15,7 +15,9 @@ both alike.  ``python -c pass`` is the floor: the interpreter itself.
 
 The commands: ``--version``; ``status --socket /nonexistent/armcal.sock``
 (no daemon there: one line and exit 6, after the client's imports); ``serve
---help``.  Prints the median CPU of each, per tree, and the ratio.
+--help``; ``serve --port /nonexistent/ttyACM0 ...`` (no board there: one line
+and exit 78, after the daemon's imports).  Prints the median CPU of each, per
+tree, and the ratio.
 """
 
 from __future__ import annotations
@@ -35,6 +37,8 @@ COMMANDS: dict[str, list[str]] = {
     "--version": ["--version"],
     "status (no daemon)": ["status", "--socket", "/nonexistent/armcal.sock"],
     "serve --help": ["serve", "--help"],
+    "serve (no board)": ["serve", "--port", "/nonexistent/ttyACM0", "--socket", "/nonexistent/armcal.sock",
+                         "--db", "/nonexistent/armcal.sqlite"],
 }
 
 
