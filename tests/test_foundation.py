@@ -77,28 +77,33 @@ def _calibrate_modules() -> list[str]:
     return ["calibrate." + m.name for m in pkgutil.iter_modules(calibrate.__path__)]
 
 
-@pytest.mark.parametrize("targets,also_forbidden", [
-    ("calibrate", ("daq", "firmware_sim")),
-    (PURE_DAQ, ("firmware_sim", "daq.board.driver", "daq.service.daemon", "daq.store.storage", "daq.service.ipc")),
-], ids=["calibrate", "daq-pure"])
-def test_pure_modules_import_no_io_modules(targets, also_forbidden):
+PURE_PARTS = {
+    "calibrate": ("daq", "firmware_sim"),
+    "daq-pure": ("firmware_sim", "daq.board.driver", "daq.service.daemon", "daq.store.storage", "daq.service.ipc"),
+}
+"""Each pure part and what, besides the I/O modules, importing it must not load."""
+
+
+def test_pure_modules_import_no_io_modules():
     # numpy, scipy and pydantic are the core's allowed dependencies and may
     # import what they like; the pure modules themselves must add no I/O module.
-    names = _calibrate_modules() if targets == "calibrate" else list(targets)
-    bad_roots = IO_MODULES + also_forbidden
+    # One interpreter, the parts in turn (calibrate first: it adds none of what daq-pure may not add).
+    parts = {"calibrate": _calibrate_modules(), "daq-pure": list(PURE_DAQ)}
+    checks = {part: (parts[part], list(IO_MODULES + forbidden)) for part, forbidden in PURE_PARTS.items()}
     code = (
-        "import sys, numpy, scipy.optimize, scipy.linalg, pydantic, tomllib\n"
-        "before = set(sys.modules)\n"
-        "import importlib\n"
-        f"for name in {names!r}:\n"
-        "    importlib.import_module(name)\n"
-        "added = set(sys.modules) - before\n"
-        f"bad = sorted(m for m in added if any(m == b or m.startswith(b + '.') for b in {bad_roots!r}))\n"
-        "print(','.join(bad))\n"
+        "import importlib, json, sys, numpy, scipy.optimize, scipy.linalg, pydantic, tomllib\n"
+        "bad = {}\n"
+        f"for part, (names, roots) in {checks!r}.items():\n"
+        "    before = set(sys.modules)\n"
+        "    for name in names:\n"
+        "        importlib.import_module(name)\n"
+        "    added = set(sys.modules) - before\n"
+        "    bad[part] = sorted(m for m in added if any(m == b or m.startswith(b + '.') for b in roots))\n"
+        "print(json.dumps(bad))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == ""
+    assert json.loads(out.stdout) == {"calibrate": [], "daq-pure": []}
 
 
 @functools.cache
