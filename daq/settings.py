@@ -22,6 +22,7 @@ from typing import Any, Literal, TypeVar
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from calibrate.errors import ConfigError, Remedy
+from calibrate.mpe import VerificationConfig
 from calibrate.station import (
     Finite,
     StationConfig,
@@ -30,7 +31,6 @@ from calibrate.station import (
     station_from_mapping,
     validation_message,
 )
-from calibrate.verification import VerificationConfig
 from daq.numbers import parse_int
 
 _T = TypeVar("_T", bound=BaseModel)
@@ -83,13 +83,6 @@ def default_operator() -> str | None:
         return pwd.getpwuid(os.getuid()).pw_name
     except KeyError:
         return None
-
-
-DB_HELP = (
-    "SQLite database (default: $ARMCAL_DB, then 'db' in the [armcal] table of the "
-    "config file, then armcal.sqlite in the user's data directory)"
-)
-"""Help text of every command's ``--db`` option: the order in which it is resolved."""
 
 
 class NightlySettings(BaseModel):

@@ -2,7 +2,7 @@
 
 One SQLite file, opened through :func:`open_store`.  The schema is created and
 upgraded by sqlite-utils :class:`~sqlite_utils.migrations.Migrations` (set
-``"armcal"`` in :mod:`daq.store.schema`; a new version of the schema is a new
+``"armcal"`` in :mod:`daq.store.migrations`; a new version of the schema is a new
 migration function there, never an edit of an applied one).  The file is in WAL mode,
 so a reader (the nightly calibration) reads while a writer (a capture session)
 writes; every connection waits up to :data:`BUSY_TIMEOUT_S` for a lock instead
@@ -102,9 +102,11 @@ from sqlite_utils import Database
 
 from calibrate.errors import DatabaseGone, InputError, StorageError
 from calibrate.json_safe import json_safe
-from calibrate.params import PARAM_NAMES
+from calibrate.names import PARAM_NAMES
 from calibrate.progress import ProgressCallback, report_step
 from daq.store import identity
+from daq.store.migrations import migrations
+from daq.store.names import PURPOSES
 from daq.store.record import CalibrationRecord, Decision, DecisionCode
 from daq.store.schema import (
     POSE_COLUMNS,
@@ -115,7 +117,6 @@ from daq.store.schema import (
     StoredPose,
     StoredSession,
     StoredVerification,
-    migrations,
 )
 from daq.timestamps import utc_now
 
@@ -127,7 +128,6 @@ __all__ = [
 BUSY_TIMEOUT_S = 10.0
 PROGRESS_ROWS = 5_000
 """Rows between two progress steps of an import."""
-PURPOSES = ("calibration", "verification")
 
 _POSE_INSERT_COLUMNS = (*POSE_COLUMNS, "created_utc")
 _INSERT_POSE = (
