@@ -97,7 +97,9 @@ def stable_reading(
     the whole ``settle_s`` before the last reading (one at or before its
     start, none further apart than ``max_gap_s``), the last within
     ``max_gap_s`` of ``now_s``, and at least ``min_readings`` of them must
-    fall inside it.  The window ends at the last reading, not at ``now_s``: a
+    fall inside it.  The reading at or before the start is judged with them
+    (valid, within the spread): a gap the board dropped samples into never
+    shortens the span judged to less than ``settle_s``.  The window ends at the last reading, not at ``now_s``: a
     host that is late with its readings still judges a whole ``settle_s`` of
     them, never only the part of the window its readings have reached.
     Readings received at or before ``fresh_after_s`` (the moment the link
@@ -149,9 +151,12 @@ def stable_reading(
     if readings[0].host_monotonic_s > start:
         have = last.host_monotonic_s - readings[0].host_monotonic_s  # the span the window measures
         return None, Unsettled("short", f"only {have:.2f} s of readings{since} so far (settle window {settle_s:g} s)")
-    # the reading the window starts from: the last one at or before its start
+    # the reading the window starts from: the last one at or before its start; it is judged with
+    # the window (valid, no magnet warning, within the spread), so that a gap the board dropped
+    # samples into never shortens the span judged to less than settle_s
     first = max(i for i, r in enumerate(readings) if r.host_monotonic_s <= start)
-    window = [r for r in readings[first:] if r.host_monotonic_s >= start]
+    judged = readings[first:]
+    window = [r for r in judged if r.host_monotonic_s >= start]
     times = [r.host_monotonic_s for r in readings[first:]] + [now_s]
     gap = max(b - a for a, b in itertools.pairwise(times))
     if gap > max_gap_s:
@@ -160,14 +165,15 @@ def stable_reading(
     if len(window) < need:
         return None, Unsettled("few", f"only {len(window)} readings in the {settle_s:g} s settle window (need {need})")
     for j in range(3):
-        bad = [r.reasons[j] or "invalid" for r in window if not r.valid[j]]
+        bad = [r.reasons[j] or "invalid" for r in judged if not r.valid[j]]
         if bad:
             return None, Unsettled("invalid", f"joint {j + 1} encoder reading invalid ({bad[-1]}) in {len(bad)} of "
-                                              f"{len(window)} readings")
+                                              f"{len(judged)} readings")
     for j in range(3):
-        if any(r.warnings[j] for r in window):
+        if any(r.warnings[j] for r in judged):
             return None, Unsettled("magnet", f"joint {j + 1} encoder reports the magnet moving (MagINC/MagDEC)")
-    counts = np.array([r.counts for r in window], dtype=int)
+    before = len(judged) - len(window)  # 1 when the start's reading is before the window, else 0
+    counts = np.array([r.counts for r in judged], dtype=int)
     medians: list[int] = []
     words: list[int] = []
     spreads: list[int] = []
@@ -177,13 +183,14 @@ def stable_reading(
         off = _circular_offsets(counts[:, j], counts_per_turn)
         s = int(off.max() - off.min())
         spreads.append(s)
-        sds.append(float(np.std(off, ddof=1)) if len(off) > 1 else 0.0)
+        mine = off[before:]  # the window's own readings: their scatter and median
+        sds.append(float(np.std(mine, ddof=1)) if len(mine) > 1 else 0.0)
         if s > tolerance_counts:
             deg = s * 360.0 / counts_per_turn
             return None, Unsettled("moved", f"joint {j + 1} moved {s} counts ({deg:.2f} deg) within {settle_s:g} s")
         spread = max(spread, s)
-        k = int(np.argsort(off, kind="stable")[(len(off) - 1) // 2])  # low median, a real reading
-        medians.append(int(counts[k, j]))
+        k = int(np.argsort(mine, kind="stable")[(len(mine) - 1) // 2])  # low median, a real reading
+        medians.append(int(counts[before + k, j]))
         words.append(int(window[k].words[j]))
     return (
         StableReading(

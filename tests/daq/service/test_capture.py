@@ -80,6 +80,22 @@ def test_a_host_late_with_its_readings_still_judges_a_whole_window():
     assert reason is None and stable.window_n == 31
 
 
+def test_a_gap_the_board_overran_into_does_not_shorten_what_the_window_judges():
+    """A host that reads late makes the board drop samples: a gap (under the 0.25 s a stream may
+    be quiet) just after the window's start leaves only its last 0.15 s inside it.  The reading
+    the window starts from is judged with them: over the whole 0.3 s joint 3 crept 3 counts."""
+    creep = [(500, 300, 700 + i // 10) for i in range(100)]  # joint 3: a count every 0.1 s
+    rs = stream(creep)
+    last = rs[-1].host_monotonic_s
+    kept = [r for r in rs if not last - 0.305 < r.host_monotonic_s < last - 0.155]  # 0.15 s dropped
+    stable, reason = capture.stable_reading(kept, last, 0.3, min_readings=15)
+    assert stable is None and reason.code == "moved" and "joint 3 moved 3 counts" in reason, reason
+    # the same gap in a still arm's stream: settled, on the readings inside the window
+    still = [r for r in stream([(500, 300, 700)] * 100) if not last - 0.305 < r.host_monotonic_s < last - 0.155]
+    stable, reason = capture.stable_reading(still, last, 0.3, min_readings=15)
+    assert reason is None and stable.counts == (500, 300, 700) and stable.window_n == 16
+
+
 def test_counts_across_the_wrap_are_still():
     rs = stream([(1023 if i % 2 else 0, 10, 10) for i in range(60)])
     stable, reason = capture.stable_reading(rs, rs[-1].host_monotonic_s, 0.3)
