@@ -111,12 +111,34 @@ class InputError(ArmcalError, ValueError):
     exit_code = 2
 
 
+class Refusal(StrEnum):
+    """Why the daemon refused a capture: the code a front end decides by (``detail["reason"]``
+    on the wire), beside the message it shows."""
+
+    CANCELLED = "cancelled"  # the client cancelled it
+    WRONG_BOARD = "wrong_board"  # the link leads to another board than the station's
+    NOT_YOUR_SESSION = "not_your_session"  # another operator's session is open
+    NOT_SETTLED = "not_settled"  # the arm did not hold still within the settle timeout
+    BUSY = "busy"  # another capture is under way
+    ELBOW = "elbow"  # the readings show the other elbow than the tag's
+    POSITION = "position"  # the tip is not at the tagged hole (``likely``: the hole it is)
+    NOTHING_TO_UNDO = "nothing_to_undo"  # undo with no pose stored in the session
+    DUPLICATE = "duplicate"  # the location is already captured (``pose_id``)
+
+
 class CaptureRefused(InputError):
-    """The daemon refused a capture; ``detail`` holds its reasons (the hole it most likely is, ...)."""
+    """The daemon refused a capture; ``detail`` holds its reasons (``reason``: a :class:`Refusal`;
+    the hole it most likely is, ...)."""
 
     def __init__(self, message: str, detail: dict[str, Any] | None = None, *, remedy: Remedy | None = None):
         super().__init__(message, remedy=remedy)
         self.detail = detail or {}
+
+    @property
+    def refusal(self) -> Refusal | None:
+        """The refusal's code, or None when there is none this version knows."""
+        code = self.detail.get("reason")
+        return Refusal(code) if code in set(Refusal) else None
 
 
 class CalibrationError(ArmcalError):

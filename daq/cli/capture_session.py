@@ -34,7 +34,7 @@ import time
 from dataclasses import dataclass
 from typing import TextIO
 
-from calibrate.errors import ArmcalError, CaptureRefused, Remedy, TransportError
+from calibrate.errors import ArmcalError, CaptureRefused, Refusal, Remedy, TransportError
 from calibrate.station import all_holes
 from daq.cli.pose_text import describe_pose, duplicate_refusal
 from daq.cli.remedies import CLI_REMEDIES
@@ -337,11 +337,11 @@ class CaptureSession:
                 self.capture(" ".join(words[1:]) if force else line, force)
         except CaptureRefused as err:
             tag = " ".join(words[1:]) if cmd == "force" else line.strip()
-            if err.detail.get("reason") == "cancelled":
+            if err.refusal is Refusal.CANCELLED:
                 self.say(f"cancelled {tag}: nothing stored")
             else:
                 remedies = {**CLI_REMEDIES, Remedy.FORCE: f"type 'force {tag}' to store it anyway"}
-                text = (duplicate_refusal(err, f"type 'force {tag}'") if err.detail.get("reason") == "duplicate"
+                text = (duplicate_refusal(err, f"type 'force {tag}'") if err.refusal is Refusal.DUPLICATE
                         else err.worded(remedies))
                 self.say("REFUSED: " + text)
         except TransportError as err:

@@ -12,7 +12,7 @@ import os
 import sys
 from typing import TYPE_CHECKING
 
-from calibrate.errors import CaptureRefused, InputError
+from calibrate.errors import CaptureRefused, InputError, Refusal
 from calibrate.readiness import calibration_readiness
 from daq.cli.options import DB_HELP
 from daq.cli.remedies import worded
@@ -133,13 +133,14 @@ def cmd_capture(args: argparse.Namespace) -> int:
         try:
             reply = client.send(req, timeout_s=settings.settle_timeout_s + 15.0)
         except CaptureRefused as err:
-            message = duplicate_refusal(err, "give --force")
             if args.json:
-                message = duplicate_refusal(err, "give --force") if err.detail.get("reason") == "duplicate" \
+                message = duplicate_refusal(err, "give --force") if err.refusal is Refusal.DUPLICATE \
                     else worded(err)
-                print(json.dumps({"format": CAPTURE_FORMAT, "stored": False, "reason": message,
-                                  "remedy": err.remedy, **err.detail}))
-            if err.detail.get("reason") == "duplicate":
+                # one key a fact: the code a program decides by, and the sentence a person reads
+                facts = {k: v for k, v in err.detail.items() if k != "reason"}
+                print(json.dumps({"format": CAPTURE_FORMAT, "stored": False, "refusal": err.detail.get("reason"),
+                                  "reason": message, "remedy": err.remedy, **facts}))
+            if err.refusal is Refusal.DUPLICATE:
                 raise CaptureRefused(duplicate_refusal(err, "give --force"), err.detail) from None
             raise
     if args.json:
@@ -152,7 +153,7 @@ def cmd_capture(args: argparse.Namespace) -> int:
     return 0
 
 
-CAPTURE_FORMAT = 1
+CAPTURE_FORMAT = 2
 """The ``format`` of ``armcal capture --hole ... --json`` (docs/cli.md lists its keys)."""
 STATUS_FORMAT = 1
 """The ``format`` of ``armcal status --json``."""

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from calibrate.errors import CaptureRefused
+from calibrate.errors import CaptureRefused, Refusal
 from calibrate.readiness import calibration_readiness
 from daq.display import shown
 from daq.service.replies import CaptureReply
@@ -36,7 +36,7 @@ def duplicate_refusal(err: CaptureRefused, repeat_words: str) -> str:
     returned as the daemon said it.
     """
     d = err.detail
-    if d.get("reason") != "duplicate" or d.get("pose_id") is None:
+    if err.refusal is not Refusal.DUPLICATE or d.get("pose_id") is None:
         return str(err)
     pid = d["pose_id"]
     return (f"{d['hole']} at {float(d['height_mm']):g} mm with the elbow {d['elbow']} is already captured at this "

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from calibrate.arm import ArmModel
-from calibrate.errors import CaptureRefused, InputError
+from calibrate.errors import CaptureRefused, InputError, Refusal
 from calibrate.ik import ELBOWS
 from calibrate.readiness import calibration_readiness
 from calibrate.station import Plate, PlateHole, StationConfig, all_holes, plate_hole
@@ -284,7 +284,7 @@ def check_not_taken(target: PlateHole, elbow: str, taken: Iterable[Tag | TakenTa
     Raises
     ------
     CaptureRefused
-        With ``detail`` ``{"reason": "duplicate", "pose_id": id or None,
+        With ``detail`` ``{"reason": Refusal.DUPLICATE, "pose_id": id or None,
         "hole", "height_mm", "elbow"}``: the caller words the remedy (exclude
         that pose, or repeat it on purpose) in its own terms.
     """
@@ -296,7 +296,7 @@ def check_not_taken(target: PlateHole, elbow: str, taken: Iterable[Tag | TakenTa
                 f"{target.label} at {target.height_mm:g} mm with the elbow {elbow} is already captured "
                 f"at this station{which}: take another hole, the other elbow or height, exclude the earlier "
                 f"pose, or repeat it on purpose",
-                {"reason": "duplicate", "pose_id": pose_id, "hole": target.label,
+                {"reason": Refusal.DUPLICATE, "pose_id": pose_id, "hole": target.label,
                  "height_mm": target.height_mm, "elbow": elbow},
             )
 

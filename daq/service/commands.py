@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 from calibrate.arm import ArmModel, reading_uncertainty_m, tip_uncertainty_radius_mm
-from calibrate.errors import CaptureRefused, ConfigError, InputError, Remedy, StorageError
+from calibrate.errors import CaptureRefused, ConfigError, InputError, Refusal, Remedy, StorageError
 from calibrate.ik import elbow_of
 from calibrate.json_safe import json_safe
 from calibrate.kinematics import float3
@@ -220,7 +220,7 @@ def settle_hint(settings: Settings, reason: str | None) -> str:
 
 
 def _cancelled() -> CaptureRefused:
-    return CaptureRefused("capture cancelled: nothing stored", {"reason": "cancelled"})
+    return CaptureRefused("capture cancelled: nothing stored", {"reason": Refusal.CANCELLED})
 
 
 class StationService:
@@ -536,7 +536,7 @@ class StationService:
             raise CaptureRefused(
                 f"a different board answers at {shown(wrong.get('port'))}: serial {shown(wrong.get('serial'))}, "
                 f"not {shown(wrong.get('expected'))}; its readings are not taken: nothing stored",
-                {"reason": "wrong_board", "board_serial": wrong.get("serial"), "station_board": wrong.get("expected")})
+                {"reason": Refusal.WRONG_BOARD, "board_serial": wrong.get("serial"), "station_board": wrong.get("expected")})
         serial = self.board_info().get("serial")
         if not serial:
             return
@@ -545,7 +545,7 @@ class StationService:
             raise CaptureRefused(
                 f"the board answering is {shown(serial)}, not this station's board {shown(station_serial)} "
                 f"(its poses since {first_utc}): nothing stored; one database belongs to one arm and board",
-                {"reason": "wrong_board", "board_serial": serial, "station_board": station_serial})
+                {"reason": Refusal.WRONG_BOARD, "board_serial": serial, "station_board": station_serial})
 
     def _check_own(self, sid: int, caller: Caller, what: str) -> None:
         """Refuse ``what`` on another login's session, unless the caller is the daemon's user or root."""
@@ -555,7 +555,7 @@ class StationService:
         if owner is not None and owner != caller.login:
             raise CaptureRefused(
                 f"session {sid} is {shown(owner)}'s: {caller.login} may {what} only in a session of their own",
-                {"reason": "not_your_session", "session_id": sid, "owner": owner})
+                {"reason": Refusal.NOT_YOUR_SESSION, "session_id": sid, "owner": owner})
 
     def _session_of(self, req: UndoRequest | ListRequest | PlanRequest | EndRequest) -> int:
         """The capture session a request names (``session_id``), else the current one.
@@ -623,7 +623,7 @@ class StationService:
                 raise CaptureRefused(
                     f"the arm did not settle within {timeout_s if asked_s is None else asked_s:g} s: "
                     f"{reason}{hint}",
-                    {"reason": "not_settled", "why": str(reason), "settle_tolerance_counts": s.settle_tolerance_counts},
+                    {"reason": Refusal.NOT_SETTLED, "why": str(reason), "settle_tolerance_counts": s.settle_tolerance_counts},
                     remedy=Remedy.SETTLE_TOLERANCE if hint else None,
                 )
             time.sleep(0.05)
@@ -658,7 +658,7 @@ class StationService:
         if not self.capture_lock.acquire(timeout=timeout_s):
             raise CaptureRefused(
                 f"another capture (or an undo or a session change) was still under way after {timeout_s:g} s: "
-                "nothing stored; try again", {"reason": "busy"})
+                "nothing stored; try again", {"reason": Refusal.BUSY})
         with _held(self.capture_lock):
             timeout_s = max(0.0, timeout_s - (time.monotonic() - asked))
             self._refuse_if_stopped()
@@ -682,7 +682,7 @@ class StationService:
             if elbow is not None and elbow != seen_elbow:
                 msg = f"the arm is elbow {seen_elbow}, not elbow {elbow} as tagged"
                 if not force:
-                    raise CaptureRefused(msg, {"reason": "elbow", "elbow_seen": seen_elbow}, remedy=Remedy.FORCE)
+                    raise CaptureRefused(msg, {"reason": Refusal.ELBOW, "elbow_seen": seen_elbow}, remedy=Remedy.FORCE)
                 forced.append(msg)
             elbow = elbow or seen_elbow
             try:
@@ -699,7 +699,7 @@ class StationService:
                 if not force:
                     raise CaptureRefused(
                         check.message(),
-                        {"reason": "position", "likely": likely, "distance_mm": round(check.distance_m * 1e3, 2)},
+                        {"reason": Refusal.POSITION, "likely": likely, "distance_mm": round(check.distance_m * 1e3, 2)},
                         remedy=Remedy.FORCE,
                     )
                 forced.append(check.message())
@@ -768,7 +768,7 @@ class StationService:
             poses = store.poses(session_id=sid, purpose=None)
             if not poses:
                 raise CaptureRefused("nothing to undo: no pose stored in this session",
-                                     {"reason": "nothing_to_undo"})
+                                     {"reason": Refusal.NOTHING_TO_UNDO})
             last = poses[-1]
             store.exclude_pose(last.id, req.reason or "undone by the operator",
                                actor=self.session_operator or "capture session")

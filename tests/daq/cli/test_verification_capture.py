@@ -29,6 +29,11 @@ def test_capture_verify_stores_verification_poses_and_may_repeat_a_location(tmp_
             # a calibration pose may not repeat
             assert main(["capture", "--socket", str(settings.socket), "--hole", "C7", "--height", "40"]) == 2
             assert "already captured" in capsys.readouterr().err
+            code = main(["capture", "--socket", str(settings.socket), "--hole", "C7", "--height", "40", "--json"])
+            refused = json.loads(capsys.readouterr().out)
+            assert code == 2 and refused["format"] == 2 and refused["stored"] is False
+            assert refused["refusal"] == "duplicate" and "already captured" in refused["reason"]
+            assert "give --force" in refused["reason"] and refused["pose_id"] is not None
             plan = client.request("plan", session_id=daemon.session_id)
             assert len(plan["remaining"]) == len(plan["plan"])  # C7 @ 40 is not in the plan
         with open_store(settings.db) as store:
