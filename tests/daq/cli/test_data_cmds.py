@@ -711,15 +711,18 @@ def test_a_database_under_an_unsearchable_folder_is_one_line(tmp_path, sim):
     locked = os.path.join(base, "locked")
     os.makedirs(os.path.join(locked, "sub"))
     os.chmod(locked, 0o000)
-    # root may search any folder: run as nobody then
-    as_user = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups"] if os.geteuid() == 0 else []
+    # root may search any folder: root without the capabilities that override file modes then
+    # (it still runs this checkout's armcal, even from a private clone another user cannot enter)
+    no_override = "dac_override,-dac_read_search"
+    as_user = ["setpriv", f"--bounding-set=-{no_override}", f"--inh-caps=-{no_override}"] \
+        if os.geteuid() == 0 else []
     armcal = os.path.join(os.path.dirname(__import__("sys").executable), "armcal")
     armcal = armcal if os.path.exists(armcal) else "armcal"
     if as_user:
         probe = subprocess.run([*as_user, armcal, "--version"], capture_output=True, text=True, timeout=60)
         if probe.returncode != 0:
             os.chmod(locked, 0o755)
-            pytest.skip("another user cannot run this checkout's armcal (a private clone): " + probe.stderr[-200:])
+            pytest.skip("root cannot drop the capabilities that override file modes here: " + probe.stderr[-200:])
     try:
         for argv in (["import", "--db", f"{locked}/sub/db.sqlite", csv_path],
                      ["calibrate", "--db", f"{locked}/db.sqlite"]):
