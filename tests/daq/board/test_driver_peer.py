@@ -338,17 +338,16 @@ def _unplug_behind_the_link(drv: BoardDriver, peer: Peer, master: int, slave: in
     time.sleep(0.3)  # the driver closes its end: the number is free
 
 
-@pytest.mark.timeout(40)
-def test_a_link_its_owner_recreates_on_a_new_pty_is_reopened_and_its_board_checked(tmp_path):
-    # An emulator (or a bridge) outside armcal restarts: its pty closes, the
-    # link goes, a new pty opens (the machine hands out the lowest free number,
-    # most often the same one) and the link is made again pointing at it.
+def _recreated_on_the_same_number(where) -> bool:
+    """The link's owner restarts: the pty goes, a new one with the same number comes and the link
+    is made again; False when another program took the number first (nothing asserted then)."""
     from support import wait_for
 
     master, slave = os.openpty()
     tty.setraw(slave)
     device = os.ttyname(slave)
-    link = tmp_path / "enc3"
+    where.mkdir()
+    link = where / "enc3"
     os.symlink(device, link)
     peer = Peer(master)
     said: list[tuple[str, dict]] = []
@@ -365,7 +364,7 @@ def test_a_link_its_owner_recreates_on_a_new_pty_is_reopened_and_its_board_check
         time.sleep(0.5)  # the driver tries the missing link a few times meanwhile
         new = _pty_numbered(device, held)
         if new is None:
-            pytest.skip(f"{device} was taken by another program before this test could")
+            return False
         tty.setraw(new[1])
         peers.append(Peer(new[0]))
         os.symlink(device, link)  # the same name, a new link to a new pty
@@ -378,12 +377,26 @@ def test_a_link_its_owner_recreates_on_a_new_pty_is_reopened_and_its_board_check
         assert not any("another program's terminal" in d.get("reason", "") for k, d in said)
         missing = [d for k, d in said if k == "port_refused"]
         assert len(missing) == 1 and "no such port" in missing[0]["reason"]  # said once, not per retry
+        return True
     finally:
         drv.close()
         for p in peers:
             p.close()
         for fd in held:
             os.close(fd)
+
+
+@pytest.mark.timeout(60)
+def test_a_link_its_owner_recreates_on_a_new_pty_is_reopened_and_its_board_checked(tmp_path):
+    # An emulator (or a bridge) outside armcal restarts: its pty closes, the
+    # link goes, a new pty opens (the machine hands out the lowest free number,
+    # most often the same one) and the link is made again pointing at it. Other
+    # programs (the suite's other workers) open ptys too: the scenario is tried
+    # again when one of them took the number in the second it was free.
+    for attempt in range(3):
+        if _recreated_on_the_same_number(tmp_path / f"try{attempt}"):
+            return
+    pytest.skip("the pty's number was taken by another program before this test could, three times")
 
 
 @pytest.mark.timeout(40)
