@@ -10,10 +10,14 @@ answer.  The full fault matrix runs against the simulated board in
 from __future__ import annotations
 
 import os
+import shutil
 import socket
+import subprocess
+import sys
 import threading
 import time
 import tty
+from pathlib import Path
 
 import pytest
 
@@ -386,13 +390,33 @@ def _recreated_on_the_same_number(where) -> bool:
             os.close(fd)
 
 
+#: a child with ptys of its own: a new devpts instance in a mount namespace of its own, where no
+#: other program takes a number (exit 97 where that cannot be had)
+PRIVATE_PTYS = ["unshare", "--mount", "sh", "-c",
+                "mount -t devpts -o newinstance,ptmxmode=0666 devpts /dev/pts && "
+                'mount --bind /dev/pts/ptmx /dev/ptmx || exit 97; exec "$0" "$@"']
+_IN_PRIVATE = ("import pathlib, sys; from test_driver_peer import _recreated_on_the_same_number as scenario; "
+               "sys.exit(0 if scenario(pathlib.Path(sys.argv[1])) else 3)")
+
+
 @pytest.mark.timeout(60)
 def test_a_link_its_owner_recreates_on_a_new_pty_is_reopened_and_its_board_checked(tmp_path):
     # An emulator (or a bridge) outside armcal restarts: its pty closes, the
     # link goes, a new pty opens (the machine hands out the lowest free number,
     # most often the same one) and the link is made again pointing at it. Other
-    # programs (the suite's other workers) open ptys too: the scenario is tried
-    # again when one of them took the number in the second it was free.
+    # programs (the suite's other workers) open ptys too, so the scenario runs
+    # where its ptys are its own (as root: a mount namespace with its own
+    # devpts); elsewhere it is tried again when another program took the
+    # number in the second it was free.
+    if shutil.which("unshare") and subprocess.run(["unshare", "--mount", "true"], capture_output=True,
+                                                   timeout=10).returncode == 0:
+        here = Path(__file__).resolve()
+        path = os.pathsep.join(str(p) for p in (here.parent, here.parents[2], here.parents[3]))
+        run = subprocess.run([*PRIVATE_PTYS, sys.executable, "-c", _IN_PRIVATE, str(tmp_path / "private")],
+                             capture_output=True, text=True, timeout=50, env={**os.environ, "PYTHONPATH": path})
+        if run.returncode != 97:
+            assert run.returncode == 0, run.stderr[-3000:]
+            return
     for attempt in range(3):
         if _recreated_on_the_same_number(tmp_path / f"try{attempt}"):
             return
