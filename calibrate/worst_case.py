@@ -44,6 +44,7 @@ N_SAMPLES = 400
 #: error under 1 %
 TIP_SAMPLES = 4000
 SEED = 20_261_221
+_BLOCK = 512  # draws carried to the volume at a time: (M, 512) floats, a few megabytes
 
 
 @dataclass(frozen=True)
@@ -110,12 +111,18 @@ def _point_jacobians(params15: np.ndarray, station: StationConfig, pts: VolumePo
     return joint_space_jacobian(np.asarray(params15, float), angles)
 
 
-def _samples(covariance15: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """(15, n) samples of N(0, C) (C positive semi-definite)."""
+def _root(covariance15: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``R`` with ``C = R R^T`` (from C's eigenvectors; C positive semi-definite), and which of
+    its columns are not zero (the directions C does not hold at zero)."""
     cov = np.asarray(covariance15, float)
     w, v = np.linalg.eigh(0.5 * (cov + cov.T))
-    root = v * np.sqrt(np.clip(w, 0.0, None))
-    return root @ rng.standard_normal((cov.shape[0], n))
+    return v * np.sqrt(np.clip(w, 0.0, None)), w > 0
+
+
+def _samples(covariance15: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(15, n) samples of N(0, C) (C positive semi-definite)."""
+    root, _ = _root(covariance15)
+    return root @ rng.standard_normal((root.shape[0], n))
 
 
 def length_quantisation_k2_mm(jac: np.ndarray, g: np.ndarray, i: np.ndarray, j: np.ndarray,
@@ -208,28 +215,24 @@ def worst_tip_error_bound_mm(params15: np.ndarray, covariance15: np.ndarray, sta
     volume (mm): the quantile of ``max_locations |J dp|`` over samples ``dp ~ N(0, C)``.
 
     :data:`TIP_SAMPLES` draws (a fixed seed: the same figure for the same
-    calibration), in blocks of 512 so that memory stays a few megabytes.  With
+    calibration), in blocks of :data:`_BLOCK` so that memory stays a few megabytes.  With
     ``C = R R^T`` (``R`` from C's eigenvectors) and ``dp = R z``, each location's
     ``J R`` is formed once, without the directions C leaves at zero (held
     parameters), and each of the tip's three axes is a product of its own."""
     grid = working_volume(station)
     jac = joint_space_jacobian(np.asarray(params15, float), grid.angles_deg)  # (M, 3, 15)
     m = jac.shape[0]
-    cov = np.asarray(covariance15, float)
-    w, v = np.linalg.eigh(0.5 * (cov + cov.T))
-    root = v * np.sqrt(np.clip(w, 0.0, None))
-    z = np.random.default_rng(SEED).standard_normal((cov.shape[0], n_samples))  # the draws of _samples
-    keep = w > 0
+    root, keep = _root(covariance15)
+    z = np.random.default_rng(SEED).standard_normal((root.shape[0], n_samples))[keep]  # _samples' draws
     axes = np.ascontiguousarray((jac.reshape(3 * m, -1) @ root[:, keep]).reshape(m, 3, -1).transpose(1, 0, 2))
-    z = z[keep]
     worst = np.empty(n_samples)
-    for start in range(0, n_samples, 512):
-        block = z[:, start:start + 512]
+    for start in range(0, n_samples, _BLOCK):
+        block = z[:, start:start + _BLOCK]
         sq = np.zeros((m, block.shape[1]))
         for axis in axes:  # (M, k) m per unit of z
             e = axis @ block
             sq += e * e
-        worst[start:start + 512] = np.sqrt(np.max(sq, axis=0)) * 1e3
+        worst[start:start + _BLOCK] = np.sqrt(np.max(sq, axis=0)) * 1e3
     return float(np.quantile(worst, COVERAGE))
 
 
