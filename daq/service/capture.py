@@ -99,9 +99,10 @@ def stable_reading(
     ``max_gap_s`` of ``now_s``, and at least ``min_readings`` of them must
     fall inside it.  The reading at or before the start is judged with them
     (valid, within the spread): a gap the board dropped samples into never
-    shortens the span judged to less than ``settle_s``.  The window ends at the last reading, not at ``now_s``: a
-    host that is late with its readings still judges a whole ``settle_s`` of
-    them, never only the part of the window its readings have reached.
+    shortens the span judged to less than ``settle_s``.  The window ends at
+    the last reading, not at ``now_s``: a host that is late with its readings
+    still judges a whole ``settle_s`` of them, never only the part of the
+    window its readings have reached.
     Readings received at or before ``fresh_after_s`` (the moment the link
     was lost, restored or the board reset) never count.
 
@@ -157,7 +158,7 @@ def stable_reading(
     first = max(i for i, r in enumerate(readings) if r.host_monotonic_s <= start)
     judged = readings[first:]
     window = [r for r in judged if r.host_monotonic_s >= start]
-    times = [r.host_monotonic_s for r in readings[first:]] + [now_s]
+    times = [r.host_monotonic_s for r in judged] + [now_s]
     gap = max(b - a for a, b in itertools.pairwise(times))
     if gap > max_gap_s:
         return None, Unsettled("interrupted", f"the stream was interrupted for {gap:.2f} s inside the settle window")
