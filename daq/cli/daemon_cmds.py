@@ -133,15 +133,15 @@ def cmd_capture(args: argparse.Namespace) -> int:
         try:
             reply = client.send(req, timeout_s=settings.settle_timeout_s + 15.0)
         except CaptureRefused as err:
+            duplicate = err.refusal is Refusal.DUPLICATE
+            message = duplicate_refusal(err, "give --force") if duplicate else worded(err)
             if args.json:
-                message = duplicate_refusal(err, "give --force") if err.refusal is Refusal.DUPLICATE \
-                    else worded(err)
                 # one key a fact: the code a program decides by, and the sentence a person reads
                 facts = {k: v for k, v in err.detail.items() if k != "reason"}
                 print(json.dumps({"format": CAPTURE_FORMAT, "stored": False, "refusal": err.detail.get("reason"),
                                   "reason": message, "remedy": err.remedy, **facts}))
-            if err.refusal is Refusal.DUPLICATE:
-                raise CaptureRefused(duplicate_refusal(err, "give --force"), err.detail) from None
+            if duplicate:
+                raise CaptureRefused(message, err.detail) from None
             raise
     if args.json:
         print(json.dumps({"format": CAPTURE_FORMAT, "stored": True, **reply.model_dump(mode="json")}))
