@@ -499,8 +499,9 @@ def station_from_mapping(data: dict[str, Any], source: str = "configuration") ->
 MAX_CONFIG_BYTES = 1 << 20
 """The largest configuration file read (a station's is a few kB)."""
 
-CONFIG_TABLES = ("armcal", "station", "verification", "nightly")
-"""The top-level tables of a configuration file; any other is refused (a misspelling)."""
+CONFIG_TABLES = ("armcal", "station", "verification", "nightly", "sim")
+"""The top-level tables of a configuration file; any other is refused (a misspelling). ``[sim]``
+is the simulated board's (``armcal sim`` reads and checks it; other commands leave it alone)."""
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:

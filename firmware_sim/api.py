@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import itertools
 import threading
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -23,6 +23,7 @@ from calibrate.kinematics import float3
 from calibrate.station import StationConfig
 from daq.enc3.codec import Info
 from firmware_sim.arm import DEFAULT_POSE, SimulatedArm
+from firmware_sim.encoders import EncoderImperfections
 from firmware_sim.engine import SAMPLE_FRAME_BYTES, BoardEngine, SentSample
 from firmware_sim.faults import RATE_FAULTS, Fault, fault_from_name, fault_params
 
@@ -217,6 +218,7 @@ class BoardApi:
                 "true_tip_m": list(pose.tip_m),
                 "pose": {"hole": pose.hole, "height_mm": pose.height_mm, "elbow": pose.elbow},
                 "jitter_counts": engine.jitter,
+                "encoders": [e.model_dump(mode="json") for e in engine.arm.encoders],
                 "rates": {f.value: r for f, r in engine.rates.items()},
                 "samples_sent": engine.sent_total,
                 "stats": dict(engine.stats),
@@ -245,6 +247,28 @@ class BoardApi:
                 return np.array(self._engine.arm.set_joint_angles_deg(float3(angles_deg)).angles_deg)
         except (ValueError, TypeError) as err:
             raise InputError(str(err)) from err
+
+    def set_encoders(self, encoders: Sequence[EncoderImperfections]) -> None:
+        """Give the three encoders these imperfections (see :mod:`firmware_sim.encoders`).
+
+        The static errors change the counts read at once; flicker and the
+        status bits act from the next sample on.  ``PERFECT_ENCODERS`` turns
+        them all off.
+        """
+        chosen = tuple(encoders)
+        if len(chosen) != 3 or not all(isinstance(e, EncoderImperfections) for e in chosen):
+            raise InputError("give the imperfections of three encoders (EncoderImperfections)")
+
+        def apply(now: float) -> None:
+            self._engine.arm.set_encoders(chosen)
+
+        self._in_board(apply)
+
+    @property
+    def encoders(self) -> tuple[EncoderImperfections, ...]:
+        """The three encoders' imperfections now."""
+        with self._lock:
+            return self._engine.arm.encoders
 
     def set_motion(self, angles_at: Callable[[float], tuple[float, float, float]] | None) -> None:
         """Move the true arm as a function of time, or hold it still (``None``).

@@ -3,7 +3,9 @@
 The arm is a 15-vector of true parameters (link geometry and the true encoder
 mounting zeros).  Its pose is set by plate hole, height and elbow (inverse
 kinematics of the TRUE arm) or by joint angles; the encoders read the
-truncated 10-bit counts of the true joint angles.
+truncated 10-bit counts of the true joint angles, through each encoder's own
+static errors when it has any (:mod:`firmware_sim.encoders`: the INL's
+harmonics, an off-centre magnet).
 """
 
 from __future__ import annotations
@@ -16,13 +18,18 @@ from calibrate.arm import ArmModel
 from calibrate.ik import inverse_kinematics_deg
 from calibrate.kinematics import float3, int3, wrap_deg
 from calibrate.station import StationConfig, plate_hole
+from firmware_sim.encoders import PERFECT_ENCODERS, EncoderImperfections
 
 DEFAULT_POSE = ("E8", 0.0, "up")
 
 
 @dataclass(frozen=True)
 class ArmPose:
-    """One pose of the true arm: joint angles, the counts they read, the true tip."""
+    """One pose of the true arm: joint angles, the counts they read, the true tip.
+
+    ``positions_counts`` is the position each chip reads (counts, 0..1024,
+    its static errors included) that ``counts`` truncates.
+    """
 
     angles_deg: tuple[float, float, float]
     counts: tuple[int, int, int]
@@ -30,6 +37,7 @@ class ArmPose:
     hole: str | None = None
     height_mm: float | None = None
     elbow: str | None = None
+    positions_counts: tuple[float, float, float] | None = None
 
 
 class SimulatedArm:
@@ -51,16 +59,32 @@ class SimulatedArm:
         self.station = station
         self.true_params = p
         self._arm = ArmModel.of(p, station)
+        self.encoders: tuple[EncoderImperfections, ...] = PERFECT_ENCODERS
         self.pose = self._pose_from_angles(np.zeros(3))
 
     def _pose_from_angles(self, angles_deg: np.ndarray, hole: str | None = None,
                           height_mm: float | None = None, elbow: str | None = None) -> ArmPose:
         a = wrap_deg(np.asarray(angles_deg, dtype=float).reshape(3))
-        # truncated as the chip does: the true angle lies inside the bin the count names
-        counts = self._arm.counts_of(a)
-        tip = self._arm.tip_from_angles_m(a)
+        arm = self._arm
+        step_deg = 360.0 / arm.counts_per_turn
+        exact = np.mod((a - arm.zeros_deg) * np.asarray(arm.signs, dtype=float) / step_deg, arm.counts_per_turn)
+        read = np.array([enc.position_read(float(x)) if enc.has_static_error else float(x)
+                         for enc, x in zip(self.encoders, exact)])
+        # truncated as the chip does: the angle read lies inside the bin the count names
+        counts = np.where([enc.has_static_error for enc in self.encoders],
+                          np.floor(read + 1e-9).astype(int) % arm.counts_per_turn, arm.counts_of(a))
+        tip = arm.tip_from_angles_m(a)
         return ArmPose(angles_deg=float3(a), counts=int3(counts), tip_m=float3(tip),
-                       hole=hole, height_mm=height_mm, elbow=elbow)
+                       hole=hole, height_mm=height_mm, elbow=elbow, positions_counts=float3(read))
+
+    def set_encoders(self, encoders: tuple[EncoderImperfections, ...]) -> ArmPose:
+        """Give the three encoders these imperfections; the pose is read again through them."""
+        if len(encoders) != 3:
+            raise ValueError("give the imperfections of three encoders")
+        self.encoders = tuple(encoders)
+        pose = self.pose
+        self.pose = self._pose_from_angles(np.array(pose.angles_deg), pose.hole, pose.height_mm, pose.elbow)
+        return self.pose
 
     def set_joint_angles_deg(self, angles_deg: tuple[float, float, float]) -> ArmPose:
         """Put the joints at ``angles_deg`` (degrees, any range; wrapped)."""

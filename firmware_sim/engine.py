@@ -56,6 +56,7 @@ from daq.enc3.codec import (
 )
 from firmware_sim import corrupt
 from firmware_sim.arm import SimulatedArm
+from firmware_sim.encoders import N_DRAWS, PERFECT
 from firmware_sim.faults import ENCODER_FLAGS, Fault
 
 TX_BUFFER_BYTES = 512
@@ -289,13 +290,28 @@ class BoardEngine:
             return True
         return False
 
+    def _encoder_reads(self, index: int) -> tuple[list[int], list[set[str]]]:
+        """Each encoder's count and status faults of its own (:mod:`firmware_sim.encoders`) at latch ``index``."""
+        pose, encoders = self.arm.pose, self.arm.encoders
+        counts = list(pose.counts)
+        flags: list[set[str]] = [set(), set(), set()]
+        if all(enc == PERFECT for enc in encoders):
+            return counts, flags
+        # drawn from a generator of their own, keyed by the latch: the faults' draws stay as they were
+        draws = (self._detail_rng(3, index).random((3, N_DRAWS)) if any(e.draws_per_sample for e in encoders)
+                 else np.ones((3, N_DRAWS)))
+        positions = pose.positions_counts or (None, None, None)
+        for j, enc in enumerate(encoders):
+            counts[j], own = enc.sample(counts[j], positions[j], draws[j].tolist())
+            flags[j] |= own
+        return counts, flags
+
     def _words(
-        self, offsets: np.ndarray | None, status_hit: bool, detail: np.random.Generator | None
+        self, offsets: np.ndarray | None, status_hit: bool, detail: np.random.Generator | None, index: int = 0
     ) -> tuple[int, int, int]:
-        counts = list(self.arm.pose.counts)
+        counts, flags = self._encoder_reads(index)
         if offsets is not None:
             counts = [(c + int(o)) % 1024 for c, o in zip(counts, offsets)]
-        flags: list[set[str]] = [set(), set(), set()]
         for entry in self._status_faults:
             flags[entry[0]].add(entry[1])
             entry[2] -= 1
@@ -349,7 +365,7 @@ class BoardEngine:
         detail = self._detail_rng(1, index) if (status_hit or flip or drop or garbage) else None
         flags = (FLAG_STREAMED if streamed else 0) | (FLAG_OVERRUN if self._overrun_flag else 0)
         self._overrun_flag = False
-        words = self._words(offsets, status_hit, detail)
+        words = self._words(offsets, status_hit, detail, index)
         t_us = self._t_us(t)
         sample = Sample(self.seq, t_us, flags, words)
         self.seq = (self.seq + 1) & 0xFFFF

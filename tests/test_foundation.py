@@ -152,7 +152,8 @@ def test_pure_modules_name_no_io_module_even_when_numpy_loaded_it(module):
     assert not sorted(n for n in named if n.startswith(("daq.board.driver", "daq.service.daemon", "firmware_sim")))
 
 
-SIM_PURE = ("firmware_sim.engine", "firmware_sim.arm", "firmware_sim.corrupt", "firmware_sim.faults")
+SIM_PURE = ("firmware_sim.engine", "firmware_sim.arm", "firmware_sim.corrupt", "firmware_sim.faults",
+            "firmware_sim.encoders")
 """The simulated board's behaviour: a state machine fed bytes and a clock, as the host's session is."""
 
 

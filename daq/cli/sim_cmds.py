@@ -19,12 +19,16 @@ import sys
 import tempfile
 import threading
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from calibrate.errors import InputError
+from daq.cli.sim_encoders import ENCODER_HELP
 from daq.numbers import float_arg, int_arg, parse_float, seed_arg
 from daq.store.names import SIMULATED_SERIAL_PREFIX
 from firmware_sim.faults import ENCODER_FLAGS, Fault, parse_fault_rates
+
+if TYPE_CHECKING:
+    from firmware_sim.encoders import EncoderImperfections
 
 CONTROL_ENV = "ARMCAL_SIM_CONTROL"
 
@@ -66,6 +70,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                    help="seq of the first sample (e.g. 65500 to see the wrap soon; default 0)")
     p.add_argument("--clock-start-us", type=int_arg, default=0, metavar="US",
                    help="board clock at power-on, e.g. 4294000000 to see the 2^32 wrap soon (default 0)")
+    p.add_argument("--encoder", action="append", default=[], metavar="JOINT:KEY=VALUE,...", help=ENCODER_HELP)
     p.set_defaults(func=run_sim)
 
     c = sub.add_parser(
@@ -109,6 +114,7 @@ def run_sim(args: argparse.Namespace) -> int:
 
     settings = load_settings(args.config, baud=args.baud)
     rates, jitter = parse_fault_rates(args.faults)
+    encoders = sim_encoders(args.config, args.encoder)
     pose: tuple[str, float, str] = ("E8", 0.0, "up")
     if args.pose:
         hole, height, elbow = args.pose
@@ -136,6 +142,7 @@ def run_sim(args: argparse.Namespace) -> int:
     )
     try:
         board.set_fault_rates(rates, jitter_counts=jitter)
+        board.set_encoders(encoders)
         board.start()
         print(f"armcal sim: board {board.info.serial} at {board.baud} baud "
               f"(max {board.max_rate_hz} Hz), seed {args.seed}")
@@ -155,6 +162,28 @@ def run_sim(args: argparse.Namespace) -> int:
                 pass
     print("armcal sim: stopped", file=sys.stderr)
     return 0
+
+
+def sim_encoders(config: str | None, specs: list[str]) -> tuple[EncoderImperfections, ...]:
+    """The encoders' imperfections: the config's ``[sim.encoderN]`` tables, each ``--encoder`` over them.
+
+    Raises
+    ------
+    InputError, ConfigError
+        A bad flag, table or field (one message naming it).
+    """
+    from calibrate.station import read_toml
+    from daq.cli.sim_encoders import parse_encoder_spec
+    from daq.settings import config_path_in_use
+    from firmware_sim.encoders import encoder_set, encoders_from_config
+
+    path = config_path_in_use(config)
+    from_file = encoders_from_config(read_toml(path).get("sim", {}), str(path)) if path else {}
+    flags: dict[int, dict[str, object]] = {}
+    for spec in specs:
+        joint, fields = parse_encoder_spec(spec)
+        flags.setdefault(joint, {}).update(fields)
+    return encoder_set(from_file, flags)
 
 
 def _request_of(args: argparse.Namespace) -> dict[str, Any]:
