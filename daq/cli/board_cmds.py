@@ -20,6 +20,7 @@ import time
 from typing import TYPE_CHECKING
 
 from calibrate.errors import ArmcalError, InputError
+from daq.cli.options import positive_arg as _positive
 from daq.display import shown
 from daq.numbers import parse_float, parse_int
 
@@ -33,19 +34,6 @@ SUMMARY_KEYS = (
     "disconnects", "stalls", "overruns", "bad_frames", "dropped_bytes", "magnet_warnings",
     "retries", "seq_discontinuities", "invalid_by_reason",
 )
-
-
-def _positive(kind):
-    def parse(text: str):
-        try:
-            value = kind(text)
-        except ValueError as err:
-            raise argparse.ArgumentTypeError(str(err)) from None
-        if value <= 0:
-            raise argparse.ArgumentTypeError(f"must be positive, not {text}")
-        return value
-
-    return parse
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:

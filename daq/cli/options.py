@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
+from typing import Any
 
 DB_HELP = (
     "SQLite database (default: $ARMCAL_DB, then 'db' in the [armcal] table of the "
@@ -19,3 +21,18 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--prior", default="tolerances", choices=("tolerances", "none"),
                    help="tolerances (default): Gaussian priors from the station's tolerances (maximum a "
                    "posteriori); none: the data alone ('--weighting none --prior none' reproduces the paper)")
+
+
+def positive_arg(kind: Callable[[str], Any]) -> Callable[[str], Any]:
+    """An argparse ``type=``: ``kind(text)`` (``daq.numbers.parse_int``, ``parse_float``), refused unless above 0."""
+
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+        if value <= 0:
+            raise argparse.ArgumentTypeError(f"must be positive, not {text}")
+        return value
+
+    return parse
