@@ -295,12 +295,13 @@ def _encoder_findings(e: EncoderStats, rules: CheckRules) -> list[Finding]:
     pin = DO_PINS[e.encoder - 1]
     if e.samples and e.share(e.zero_words) >= STEADY_SHARE:
         return [Finding(e.encoder, Level.FAULT, Code.NOT_CONNECTED,
-                        f"nothing answers on its DO line ({pin}; {_percent(e.share(e.zero_words))} of the words "
-                        "all zeros): check the DO wire, the chip's 3.3 V and ground")]
+                        f"its DO line ({pin}) reads only zeros ({_percent(e.share(e.zero_words))} of the words): "
+                        "shorted to ground or not pulled up; check the DO wire, its pull-up and the chip's 3.3 V")]
     if e.samples and e.share(e.ones_words) >= STEADY_SHARE:
         return [Finding(e.encoder, Level.FAULT, Code.STUCK_HIGH,
-                        f"its DO line ({pin}) stays high ({_percent(e.share(e.ones_words))} of the words all "
-                        "ones): the chip does not drive it; check CSn (GP2), CLK (GP3) and its supply")]
+                        f"its DO line ({pin}) reads only ones ({_percent(e.share(e.ones_words))} of the words): "
+                        "nothing drives it but the pull-up; check the DO wire, CSn (GP2), CLK (GP3) and the "
+                        "chip's 3.3 V")]
     found = _status_findings(e, rules)
     noise = _noise_finding(e, rules)
     if noise is not None:
