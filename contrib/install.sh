@@ -10,8 +10,11 @@
 # installed into it from this checkout by `pip install .` (a copy, not an
 # editable install: a later `git pull` does not change what runs), and the
 # link PREFIX/venv pointing at it. The units run PREFIX/venv/bin/armcal. An
-# upgrade builds the next version beside the others and moves the link; a
-# rollback moves the link back (docs/operator-guide.md, "Upgrade and roll back").
+# upgrade builds the next version beside the others and moves the link in one
+# rename; the same version again is built beside the one in service, as
+# VERSION.2, VERSION.3, ...: the environment in service is never removed, and
+# a build that fails (pip cannot fetch, ...) leaves it running and in place.
+# A rollback moves the link back (docs/operator-guide.md, "Upgrade and roll back").
 #
 # System-wide (default, run with sudo): PREFIX is /opt/armcal, the units go to
 # /etc/systemd/system, the services run as --run-as USER (default: $SUDO_USER,
@@ -44,9 +47,12 @@
 # --no-enable    install but do not run systemctl
 #
 # The interpreter of the environment is $PYTHON (default python3, 3.11 or newer).
-# The udev rule contrib/udev/99-armcal.rules is an example to edit first
-# (`armcal ports --udev PORT` prints the line for your board); it is not
-# installed by this script.
+# A system install also installs the udev rule of the ENC3 board of
+# docs/hardware.md (a MicroPython RP2040, USB id 2E8A:0005: /dev/armcal-enc3
+# for the dialout group) as /etc/udev/rules.d/99-armcal-rp2040.rules; one
+# already there that differs (edited for a board's serial) is kept. For another
+# board, contrib/udev/99-armcal.rules is an example to edit
+# (`armcal ports --udev PORT` prints the line for your board).
 set -eu
 umask 022
 
@@ -62,7 +68,8 @@ create_user=
 armcal=
 prefix=
 port=
-usage() { sed -n '2,49p' "$0" | sed 's/^# \{0,1\}//'; }
+wrote_conf=0
+usage() { sed -n '2,55p' "$0" | sed 's/^# \{0,1\}//'; }
 
 while [ $# -gt 0 ]; do
     case "$1" in
@@ -134,20 +141,32 @@ if [ -z "$armcal" ]; then
               "$src/pyproject.toml")
     commit=$(git -C "$src" rev-parse --short HEAD 2>/dev/null || true)
     name=$version${commit:+-$commit}
-    envdir="$prefix/$name"
     armcal="$prefix/venv/bin/armcal"
+    # the environment in service (the one the link names), if any: never removed nor rebuilt in place
+    live=$(readlink "$destdir$prefix/venv" 2>/dev/null || true)
+    # the same version again is built beside it, as NAME.2, NAME.3, ... (a venv cannot be moved once built)
+    build=$name
+    n=1
+    while [ -e "$destdir$prefix/$build" ] || [ -L "$destdir$prefix/$build" ]; do
+        n=$((n + 1)); build=$name.$n
+    done
+    envdir="$prefix/$build"
+    if [ -n "$live" ]; then unchanged="the running version is unchanged: $destdir$prefix/venv -> $live"
+    else unchanged="nothing was installed before, and nothing is now"; fi
     if [ "$dry" = 1 ]; then
-        echo "would build the environment $destdir$envdir ($py -m venv; pip install $src) and point $destdir$prefix/venv at it"
+        echo "would build the environment $destdir$envdir ($py -m venv; pip install $src) beside the others" \
+             "and point $destdir$prefix/venv at it${live:+ (now -> $live, kept)}"
     else
         mkdir -p "$destdir$prefix"
-        rm -rf "$destdir$envdir"  # the same version again: built anew
         echo "building $destdir$envdir (pip install $src; this takes a minute or two)"
-        "$py" -m venv "$destdir$envdir"
-        "$destdir$envdir/bin/python" -m pip install --quiet --no-input --disable-pip-version-check "$src" || {
-            echo "install.sh: pip install $src into $destdir$envdir failed; the running version is unchanged" >&2
-            rm -rf "$destdir$envdir"
+        fail() {
+            echo "install.sh: $1; $unchanged" >&2
+            rm -rf "$destdir$envdir"  # only the one this run began
             exit 1
         }
+        "$py" -m venv "$destdir$envdir" || fail "$py -m venv $destdir$envdir failed"
+        "$destdir$envdir/bin/python" -m pip install --quiet --no-input --disable-pip-version-check "$src" ||
+            fail "pip install $src into $destdir$envdir failed (no network, or no index it can reach?)"
         if [ -n "$destdir" ]; then
             # built under DESTDIR, run from PREFIX: its scripts and its config name PREFIX
             for f in "$destdir$envdir"/bin/* "$destdir$envdir/pyvenv.cfg"; do
@@ -156,10 +175,11 @@ if [ -z "$armcal" ]; then
                 fi
             done
         fi
-        "$destdir$envdir/bin/python" -c 'import daq, calibrate' || {
-            echo "install.sh: the new environment $destdir$envdir does not import armcal" >&2; exit 1; }
-        ln -sfn "$name" "$destdir$prefix/venv.new" && mv -T "$destdir$prefix/venv.new" "$destdir$prefix/venv"
-        echo "installed armcal $name in $destdir$envdir; $destdir$prefix/venv -> $name"
+        "$destdir$envdir/bin/python" -c 'import daq, calibrate' ||
+            fail "the new environment $destdir$envdir does not import armcal"
+        # one rename: the link names the old environment or the new one, never nothing
+        ln -sfn "$build" "$destdir$prefix/venv.new" && mv -T "$destdir$prefix/venv.new" "$destdir$prefix/venv"
+        echo "installed armcal $name in $destdir$envdir; $destdir$prefix/venv -> $build${live:+ (was $live, kept)}"
     fi
 fi
 
@@ -248,11 +268,20 @@ if [ "$mode" = system ]; then
         {
             echo "# The armcal station: read by every armcal command when neither --config nor"
             echo "# \$ARMCAL_CONFIG is given. Written by contrib/install.sh; edit freely."
+            echo "#"
+            echo "# FILL IN before the first calibration is released (the certificate states them):"
+            [ -n "$port" ] || echo "#   port                    in [armcal] below: the board ('armcal ports'; /dev/armcal-enc3 with the udev rule)"
+            echo "#   [station.identity]      lab, arm_model, arm_serial"
+            echo "#   [station.plate]         id, certificate: the plate's calibration certificate"
+            echo "#   [station.gauge_blocks]  id, certificate, if you verify with gauge blocks"
+            echo "#   [station.environment]   temperature_c: the lab's temperature"
+            echo "#   [verification]          mpe_source, mpe_reference: where the MPEs come from"
+            echo "# (the commented tables below; docs/verification.md, 'The certificate')"
             echo "[armcal]"
             if [ -n "$port" ]; then
                 echo "port = \"$port\""
             else
-                echo "# port = \"/dev/serial/by-id/usb-...\"   # the board: see 'armcal ports'"
+                echo "# port = \"/dev/armcal-enc3\"   # FILL IN: the board; see 'armcal ports'"
             fi
             echo "socket = \"$sock\""
             echo "db = \"$db\""
@@ -268,14 +297,34 @@ if [ "$mode" = system ]; then
             echo "# [verification]          mpe_source = \"manufacturer\", mpe_reference = \"...\""
             echo ""
             echo "[nightly]"
-            echo "promote = \"auto\"    # \"release\": the nightly job leaves each calibration for a person (armcal release)"
+            echo "promote = \"release\"   # the nightly job fits, verifies and certifies; a person puts it in service"
+            echo "                        # (armcal release ID --by NAME); \"auto\": the promotion rules alone decide"
             echo "certificates_dir = \"$(dirname "$db")/certificates\"   # each run's verification and certificate"
         } > "$tmp"
         chmod 0644 "$tmp"
         mv "$tmp" "$conf"
+        wrote_conf=1
         echo "installed $conf"
     fi
     [ -n "$port" ] || echo "no --port given: set 'port' in $confdir/armcal.toml ('armcal ports' lists the boards); the daemon does not start without it"
+    [ "$wrote_conf" = 0 ] || echo "fill in what $confdir/armcal.toml marks FILL IN (the lab, the arm, the plate) before releasing a calibration"
+
+    # the udev rule of the ENC3 board (docs/hardware.md): kept when one there differs from ours
+    rule=99-armcal-rp2040.rules
+    rules="$destdir/etc/udev/rules.d"
+    if [ "$dry" = 1 ]; then
+        echo "would install $rules/$rule unless one that differs is there"
+    elif [ -f "$rules/$rule" ] && ! cmp -s "$here/udev/$rule" "$rules/$rule"; then
+        echo "kept $rules/$rule (it differs from $here/udev/$rule: edited for a board?)"
+    else
+        mkdir -p "$rules"
+        cp "$here/udev/$rule" "$rules/.$rule.tmp" && chmod 0644 "$rules/.$rule.tmp" && mv "$rules/.$rule.tmp" "$rules/$rule"
+        echo "installed $rules/$rule (the board as /dev/armcal-enc3)"
+        if [ -z "$destdir" ] && [ "$enable" = 1 ] && command -v udevadm >/dev/null 2>&1; then
+            run udevadm control --reload
+            run udevadm trigger --subsystem-match=tty
+        fi
+    fi
 
     # the command for the operators: the same environment as the units
     case "$armcal" in
@@ -290,6 +339,11 @@ if [ "$mode" = system ]; then
             fi ;;
     esac
     echo "operators: sudo usermod -aG armcal NAME, then they log in again; check with: armcal status"
+fi
+
+if [ "$mode" = user ]; then
+    echo "the board's udev rule needs root: sudo cp $here/udev/99-armcal-rp2040.rules /etc/udev/rules.d/" \
+         "&& sudo udevadm control --reload && sudo udevadm trigger (docs/hardware.md)"
 fi
 
 # the docs the units' Documentation= names

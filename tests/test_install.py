@@ -83,7 +83,7 @@ def test_install_script_builds_its_own_environment_into_a_destdir(tmp_path, monk
     assert str(got.socket) == "/run/armcal/armcal.sock" and str(got.db) == "/var/lib/armcal/armcal.sqlite"
     assert got.port == "/dev/serial/by-id/usb-ENC3_1-if00"
     # the nightly job leaves its certificates beside the database, where its unit may write
-    assert got.nightly.promote == "auto" and str(got.nightly.certificates_dir) == "/var/lib/armcal/certificates"
+    assert got.nightly.promote == "release" and str(got.nightly.certificates_dir) == "/var/lib/armcal/certificates"
     assert "ReadWritePaths=-/var/lib/armcal" in units["armcal-nightly.service"]
     assert "RuntimeDirectory=armcal" in units["armcal.service"]  # /run/armcal/, as the config says
     assert "operators: sudo usermod -aG armcal NAME" in run.stdout
@@ -166,3 +166,65 @@ def test_install_web_puts_the_console_unit_beside_the_daemon(tmp_path, mode):
                           env=env, timeout=30)
     assert bare.returncode == 0, bare.stderr
     assert not list((tmp_path / "bare").rglob("armcal-web.service"))
+
+
+_FAKE_PYTHON = """#!/bin/sh
+# An interpreter for install.sh that builds environments in no time: -c runs the real one;
+# -m venv DIR makes DIR/bin/python, whose pip fails as FAKE_PIP says and whose imports succeed.
+if [ "$1" = -m ] && [ "$2" = venv ]; then
+    mkdir -p "$3/bin" && printf '%s\\n' "#!/bin/sh" \\
+        "if [ \\"\\$2\\" = pip ]; then" \\
+        "  [ -z \\"\\$FAKE_PIP\\" ] || { echo 'ERROR: No matching distribution found' >&2; exit 1; }" \\
+        "  echo built > \\"$3/built\\"; fi" > "$3/bin/python" && chmod +x "$3/bin/python"
+    exit 0
+fi
+exec REAL "$@"
+"""
+
+
+@pytest.mark.timeout(60)
+def test_a_rerun_builds_beside_the_environment_in_service_and_a_failed_one_leaves_it_there(tmp_path, monkeypatch):
+    fake = tmp_path / "python3"
+    fake.write_text(_FAKE_PYTHON.replace("REAL", sys.executable))
+    fake.chmod(0o755)
+    env = {**_install_env(tmp_path), "PYTHON": str(fake)}
+    root, opt = tmp_path / "root", tmp_path / "root/opt/armcal"
+    args = ["sh", str(REPO / "contrib" / "install.sh"), "--destdir", str(root), "--run-as", "armcal"]
+
+    def install(**extra: str) -> subprocess.CompletedProcess:
+        return subprocess.run(args, capture_output=True, text=True, env={**env, **extra}, timeout=30)
+
+    first = install()
+    assert first.returncode == 0, first.stderr
+    name = os.readlink(opt / "venv")
+    assert (opt / name / "built").is_file()
+    # the udev rule of the board (MicroPython's RP2040), installed; one edited for a board is kept
+    rule = root / "etc/udev/rules.d/99-armcal-rp2040.rules"
+    assert rule.read_text() == (REPO / "contrib/udev/99-armcal-rp2040.rules").read_text()
+    assert 'ATTRS{idVendor}=="2e8a", ATTRS{idProduct}=="0005"' in rule.read_text()
+    rule.write_text(rule.read_text() + '# edited: ATTRS{serial}=="e6614c31"\n')
+    again = install()  # the same version: built beside, the link moved in one rename, the old one kept
+    assert again.returncode == 0, again.stderr
+    assert os.readlink(opt / "venv") == f"{name}.2" and (opt / name / "built").is_file()
+    assert f"(was {name}, kept)" in again.stdout
+    assert "kept " + str(rule) in again.stdout and "edited" in rule.read_text()
+    offline = install(FAKE_PIP="1")  # pip cannot fetch: the environment in service stays, and is said to
+    assert offline.returncode == 1
+    assert os.readlink(opt / "venv") == f"{name}.2" and (opt / f"{name}.2" / "built").is_file()
+    assert not (opt / f"{name}.3").exists()  # what the failed run began is gone, and only that
+    said = offline.stderr.strip().splitlines()[-1]  # after pip's own words, install.sh's one line
+    assert said.startswith("install.sh: pip install") and "no network" in said
+    assert said.endswith(f"the running version is unchanged: {opt}/venv -> {name}.2")
+    # the config: a person releases each calibration, and it says what to fill in
+    conf = root / "etc/armcal/armcal.toml"
+    text = conf.read_text()
+    assert "FILL IN" in text and "[station.identity]      lab, arm_model, arm_serial" in text
+    assert "# port = " in text and "FILL IN: the board" in text  # no --port given
+    assert "fill in what /etc/armcal/armcal.toml marks FILL IN" in first.stdout
+    assert "fill in what" not in again.stdout  # the config was kept, not written
+    from daq.settings import load_settings
+
+    monkeypatch.setenv("ARMCAL_SYSTEM_CONFIG", str(conf))
+    for var in ("ARMCAL_DB", "ARMCAL_SOCKET", "ARMCAL_PORT", "ARMCAL_CONFIG"):
+        monkeypatch.delenv(var, raising=False)
+    assert load_settings().nightly.promote == "release"
