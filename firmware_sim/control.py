@@ -9,6 +9,7 @@ One request a line, one reply a line, UTF-8 JSON objects::
     {"cmd": "fault", "kind": "encoder_status", "joint": 1, "flag": "lin", "count": 10}
     {"cmd": "rates", "spec": "bitflip=0.01,garbage=0.01"}
     {"cmd": "sent", "start": 0, "limit": 1000}
+    {"cmd": "encoder", "joint": 2, "fields": {"field": "weak", "flicker_fraction": 0.2}}
 
 Every reply has ``"ok"``; a failed request gets ``{"ok": false, "error": "..."}``.
 The server is a single thread multiplexing its clients with ``selectors``.
@@ -21,7 +22,7 @@ import os
 import selectors
 import socket
 import threading
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -31,6 +32,7 @@ from firmware_sim.faults import Fault, parse_fault_rates
 if TYPE_CHECKING:  # the client's side (send, armcal sim-ctl) loads no numerics
     import numpy as np
 
+    from firmware_sim.encoders import EncoderImperfections
     from firmware_sim.engine import SentSample
 
 MAX_LINE_BYTES = 65536
@@ -55,6 +57,9 @@ class ControlledBoard(Protocol):
     def set_fault_rates(self, rates: Mapping[Fault, float] | Mapping[str, float],
                         jitter_counts: int | None = None) -> None: ...
     def inject(self, fault: Fault | str, **params: Any) -> None: ...
+    @property
+    def encoders(self) -> tuple[EncoderImperfections, ...]: ...
+    def set_encoders(self, encoders: Sequence[EncoderImperfections]) -> None: ...
 
 
 def handle_request(board: ControlledBoard, request: Any) -> dict[str, Any]:
@@ -101,9 +106,25 @@ def handle_request(board: ControlledBoard, request: Any) -> dict[str, Any]:
                 for s in entries
             ]
             return {"ok": True, "total": board.sent_count, "start": first, "samples": rows}
-        raise InputError(f"unknown command {cmd!r} (status, pose, angles, fault, rates, sent)")
+        if cmd == "encoder":
+            return {"ok": True, "encoders": _set_encoder(board, req.get("joint"), req.get("fields"))}
+        raise InputError(f"unknown command {cmd!r} (status, pose, angles, fault, rates, sent, encoder)")
     except (ArmcalError, ValueError, TypeError) as err:
         return {"ok": False, "error": str(err)}
+
+
+def _set_encoder(board: ControlledBoard, joint: Any, fields: Any) -> list[dict[str, Any]]:
+    """One encoder's imperfections (``joint`` 1..3): ``fields`` over the ones it has; all three, as JSON."""
+    from firmware_sim.encoders import checked_encoder
+
+    if joint not in (1, 2, 3) or isinstance(joint, bool):
+        raise InputError('encoder needs "joint": 1, 2 or 3')
+    if not isinstance(fields, dict):
+        raise InputError('encoder needs "fields": an object of EncoderImperfections fields')
+    encoders = list(board.encoders)
+    encoders[joint - 1] = checked_encoder({**encoders[joint - 1].model_dump(), **fields}, f"encoder {joint}")
+    board.set_encoders(encoders)
+    return [e.model_dump(mode="json") for e in board.encoders]
 
 
 class ControlServer:

@@ -101,6 +101,10 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     flt.add_argument("--counts", type=int_arg, help="jitter: +-counts (0 turns it off)")
     rates = act.add_parser("rates", help="replace the random per-frame fault rates: rates bitflip=0.01")
     rates.add_argument("spec", help="as armcal sim --faults; '' turns them off")
+    enc = act.add_parser("encoder", help="give one encoder imperfections: encoder 2:field=weak",
+                         description="The spec's fields go over those the encoder has (2:field=ok clears "
+                                     "the field's bits again).")
+    enc.add_argument("spec", metavar="JOINT:KEY=VALUE,...", help=ENCODER_HELP.split("; e.g.")[0])
     sent = act.add_parser("sent", help="the ground-truth log of SAMPLE frames put on the wire")
     sent.add_argument("--start", type=int_arg, default=0, help="first entry (default 0)")
     sent.add_argument("--limit", type=int_arg, default=1000, help="most entries to return (default 1000)")
@@ -197,6 +201,11 @@ def _request_of(args: argparse.Namespace) -> dict[str, Any]:
         return {"cmd": "rates", "spec": args.spec}
     if args.action == "sent":
         return {"cmd": "sent", "start": args.start, "limit": args.limit}
+    if args.action == "encoder":
+        from daq.cli.sim_encoders import parse_encoder_spec
+
+        joint, fields = parse_encoder_spec(args.spec)
+        return {"cmd": "encoder", "joint": joint, "fields": fields}
     req: dict[str, Any] = {"cmd": "fault", "kind": args.kind}
     for key in ("count", "seconds", "joint", "flag", "reason", "counts"):
         value = getattr(args, key)

@@ -168,3 +168,20 @@ def test_armcal_sim_reads_the_config_tables_and_the_flags_over_them(tmp_path):
     config.write_text('[sim.encoder2]\nfield = "loud"\n')
     with pytest.raises(InputError, match=r"station.toml: \[sim.encoder2\]: field"):
         sim_encoders(str(config), [])
+
+
+def test_the_control_socket_sets_one_encoder_over_what_it_has():
+    from firmware_sim.control import handle_request
+
+    with VirtualBoard(seed=2) as board:
+        joint, fields = parse_encoder_spec("2:field=weak")  # armcal sim-ctl encoder 2:field=weak
+        reply = handle_request(board, {"cmd": "encoder", "joint": joint, "fields": fields})
+        assert reply["ok"] and reply["encoders"][1]["field"] == "weak"
+        reply = handle_request(board, {"cmd": "encoder", "joint": 2, "fields": {"flicker_fraction": 0.1}})
+        assert board.encoders[1] == EncoderImperfections(field=MagnetField.WEAK, flicker_fraction=0.1)
+        assert board.encoders[0] == board.encoders[2] == PERFECT
+        assert handle_request(board, {"cmd": "status"})["encoders"][1]["flicker_fraction"] == 0.1
+        bad = handle_request(board, {"cmd": "encoder", "joint": 4, "fields": {}})
+        assert not bad["ok"] and "joint" in bad["error"]
+        bad = handle_request(board, {"cmd": "encoder", "joint": 1, "fields": {"lin_fraction": 2}})
+        assert not bad["ok"] and "lin_fraction" in bad["error"]
