@@ -18,7 +18,7 @@ from calibrate.arm import ArmModel
 from calibrate.ik import inverse_kinematics_deg
 from calibrate.kinematics import float3, int3, wrap_deg
 from calibrate.station import StationConfig, plate_hole
-from firmware_sim.encoders import PERFECT_ENCODERS, EncoderImperfections
+from firmware_sim.encoders import PERFECT, PERFECT_ENCODERS, EncoderImperfections
 
 DEFAULT_POSE = ("E8", 0.0, "up")
 
@@ -60,6 +60,8 @@ class SimulatedArm:
         self.true_params = p
         self._arm = ArmModel.of(p, station)
         self.encoders: tuple[EncoderImperfections, ...] = PERFECT_ENCODERS
+        self.encoders_perfect = True
+        """Whether every encoder is perfect (the board then reads the pose's counts as they are)."""
         self.pose = self._pose_from_angles(np.zeros(3))
 
     def _pose_from_angles(self, angles_deg: np.ndarray, hole: str | None = None,
@@ -82,6 +84,7 @@ class SimulatedArm:
         if len(encoders) != 3:
             raise ValueError("give the imperfections of three encoders")
         self.encoders = tuple(encoders)
+        self.encoders_perfect = all(enc == PERFECT for enc in self.encoders)
         pose = self.pose
         self.pose = self._pose_from_angles(np.array(pose.angles_deg), pose.hole, pose.height_mm, pose.elbow)
         return self.pose

@@ -56,7 +56,7 @@ from daq.enc3.codec import (
 )
 from firmware_sim import corrupt
 from firmware_sim.arm import SimulatedArm
-from firmware_sim.encoders import N_DRAWS, PERFECT
+from firmware_sim.encoders import N_DRAWS
 from firmware_sim.faults import ENCODER_FLAGS, Fault
 
 TX_BUFFER_BYTES = 512
@@ -295,7 +295,7 @@ class BoardEngine:
         pose, encoders = self.arm.pose, self.arm.encoders
         counts = list(pose.counts)
         flags: list[set[str]] = [set(), set(), set()]
-        if all(enc == PERFECT for enc in encoders):
+        if self.arm.encoders_perfect:
             return counts, flags
         # drawn from a generator of their own, keyed by the latch: the faults' draws stay as they were
         draws = (self._detail_rng(3, index).random((3, N_DRAWS)) if any(e.draws_per_sample for e in encoders)
