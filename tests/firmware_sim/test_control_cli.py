@@ -119,7 +119,7 @@ def test_cli_sim_runs_until_sigterm_and_cleans_up(tmp_path):
     link, ctl = tmp_path / "enc3", tmp_path / "enc3.ctl"
     proc = subprocess.Popen(
         [sys.executable, "-m", "daq", "sim", "--link", str(link), "--control", str(ctl),
-         "--seed", "9", "--baud", "230400", "--faults", "garbage=0.1"],
+         "--seed", "9", "--baud", "230400", "--faults", "garbage=0.1", "--encoder", "2:field=weak"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     try:
@@ -134,6 +134,13 @@ def test_cli_sim_runs_until_sigterm_and_cleans_up(tmp_path):
         ok = run_armcal("sim-ctl", "--control", str(ctl), "pose", "C7", "40", "up")
         assert ok.returncode == 0, ok.stderr
         assert json.loads(ok.stdout)["ok"]
+        # a builder's board check sees the encoder the flag gave a magnet too far from its chip
+        check = run_armcal("board", "check", "--port", str(link), "--baud", "230400", "--seconds", "0.3", "--json",
+                           env={"ARMCAL_CONFIG": "", "ARMCAL_SYSTEM_CONFIG": str(tmp_path / "none.toml")})
+        assert check.returncode == 1, check.stderr
+        assert [f["code"] for f in json.loads(check.stdout)["encoders"][1]["findings"]] == ["too_far"]
+        fixed = run_armcal("sim-ctl", "--control", str(ctl), "encoder", "2:field=ok")
+        assert fixed.returncode == 0 and json.loads(fixed.stdout)["encoders"][1]["field"] == "ok"
         flt = run_armcal("sim-ctl", "--control", str(ctl), "fault", "jitter", "--counts", "1")
         assert flt.returncode == 0 and json.loads(flt.stdout)["stats"]["jitter"] == 1
         bad = run_armcal("sim-ctl", "--control", str(ctl), "pose", "Z1", "40")
