@@ -103,7 +103,12 @@ class CheckRules:
 
 @dataclass(frozen=True)
 class EncoderStats:
-    """One encoder's counted statistics over a check (``encoder`` 1..3, from the base)."""
+    """One encoder's counted statistics over a check (``encoder`` 1..3, from the base).
+
+    Each field but ``samples`` counts samples: the status bits among the words
+    whose parity holds (a corrupted word's bits say nothing of the chip), the
+    noise among the valid ones.
+    """
 
     encoder: int
     samples: int
@@ -216,9 +221,11 @@ def _encoder_stats(encoder: int, seen: Counter[int]) -> EncoderStats:
     counts: Counter[int] = Counter()
     for raw, n in seen.items():
         w = EncoderWord.decode(raw)
-        for name, on in (("parity_errors", not w.parity_ok), ("ocf_0", not w.ocf), ("cof", w.cof), ("lin", w.lin),
-                         ("mag_inc", w.mag_inc), ("mag_dec", w.mag_dec), ("magnet_range", w.mag_inc and w.mag_dec),
-                         ("valid", w.valid)):
+        if not w.parity_ok:  # a corrupted word's other bits say nothing of the chip
+            bits["parity_errors"] += n
+            continue
+        for name, on in (("ocf_0", not w.ocf), ("cof", w.cof), ("lin", w.lin), ("mag_inc", w.mag_inc),
+                         ("mag_dec", w.mag_dec), ("magnet_range", w.mag_inc and w.mag_dec), ("valid", w.valid)):
             bits[name] += n * on
         if w.valid:
             counts[w.count] += n

@@ -108,3 +108,10 @@ def test_the_link_no_samples_a_slow_board_resets_and_lost_frames():
     found = judge(_stats(lambda i: (GOOD,) * 3, link=link), RULES).about(None)
     assert [(f.code, f.level) for f in found] == [
         (Code.LOST_FRAMES, Level.WARN), (Code.RESETS, Level.FAULT), (Code.CRC_ERRORS, Level.WARN)]
+
+
+def test_a_corrupted_words_bits_are_not_taken_for_the_chips():
+    garbled = encode_word(300, cof=True, lin=True) ^ 0x0001  # parity wrong: its COF and LIN mean nothing
+    verdict = judge(_stats(lambda i: (GOOD, garbled if i % 2 else GOOD, GOOD)), RULES)
+    assert [f.code for f in verdict.about(2)] == [Code.PARITY]
+    assert "parity errors 50 %" in verdict.about(2)[0].words
