@@ -141,6 +141,31 @@ class EncoderImperfections(BaseModel):
         return count, frozenset(flags)
 
 
+def read_encoders(
+    encoders: Sequence[EncoderImperfections],
+    counts: Sequence[int],
+    positions_counts: Sequence[float | None] | None,
+    draws: Sequence[Sequence[float]] | None,
+) -> tuple[list[int], list[set[str]]]:
+    """One sample of the three encoders: each count and its status faults (``ENCODER_FLAGS`` names).
+
+    Parameters
+    ----------
+    encoders : three EncoderImperfections
+    counts, positions_counts : the pose's (``ArmPose.counts``, ``ArmPose.positions_counts``)
+    draws : (3, N_DRAWS) uniform numbers in [0, 1), or None when no encoder draws per sample
+    """
+    out_counts = list(counts)
+    flags: list[set[str]] = [set(), set(), set()]
+    positions = positions_counts or (None, None, None)
+    for j, enc in enumerate(encoders):
+        out_counts[j], own = enc.sample(out_counts[j], positions[j], draws[j] if draws is not None else _NO_DRAWS)
+        flags[j] |= own
+    return out_counts, flags
+
+
+_NO_DRAWS = (1.0,) * N_DRAWS  # never below a fraction: nothing drawn happens
+
 PERFECT = EncoderImperfections()
 PERFECT_ENCODERS: tuple[EncoderImperfections, EncoderImperfections, EncoderImperfections] = (PERFECT,) * 3
 

@@ -56,7 +56,7 @@ from daq.enc3.codec import (
 )
 from firmware_sim import corrupt
 from firmware_sim.arm import SimulatedArm
-from firmware_sim.encoders import N_DRAWS
+from firmware_sim.encoders import N_DRAWS, read_encoders
 from firmware_sim.faults import ENCODER_FLAGS, Fault
 
 TX_BUFFER_BYTES = 512
@@ -293,18 +293,12 @@ class BoardEngine:
     def _encoder_reads(self, index: int) -> tuple[list[int], list[set[str]]]:
         """Each encoder's count and status faults of its own (:mod:`firmware_sim.encoders`) at latch ``index``."""
         pose, encoders = self.arm.pose, self.arm.encoders
-        counts = list(pose.counts)
-        flags: list[set[str]] = [set(), set(), set()]
         if self.arm.encoders_perfect:
-            return counts, flags
+            return list(pose.counts), [set(), set(), set()]
         # drawn from a generator of their own, keyed by the latch: the faults' draws stay as they were
-        draws = (self._detail_rng(3, index).random((3, N_DRAWS)) if any(e.draws_per_sample for e in encoders)
-                 else np.ones((3, N_DRAWS)))
-        positions = pose.positions_counts or (None, None, None)
-        for j, enc in enumerate(encoders):
-            counts[j], own = enc.sample(counts[j], positions[j], draws[j].tolist())
-            flags[j] |= own
-        return counts, flags
+        draws = (self._detail_rng(3, index).random((3, N_DRAWS)).tolist()
+                 if any(e.draws_per_sample for e in encoders) else None)
+        return read_encoders(encoders, pose.counts, pose.positions_counts, draws)
 
     def _words(
         self, offsets: np.ndarray | None, status_hit: bool, detail: np.random.Generator | None, index: int = 0
