@@ -115,3 +115,19 @@ def test_a_corrupted_words_bits_are_not_taken_for_the_chips():
     verdict = judge(_stats(lambda i: (GOOD, garbled if i % 2 else GOOD, GOOD)), RULES)
     assert [f.code for f in verdict.about(2)] == [Code.PARITY]
     assert "parity errors 50 %" in verdict.about(2)[0].words
+
+
+def test_the_pins_the_check_names_are_the_wiring_hardware_md_draws():
+    import re
+
+    from support import REPO
+
+    from daq.board.check import DO_PINS
+
+    text = (REPO / "docs/hardware.md").read_text()
+    rows = {m[1].strip(): m[2] for m in re.finditer(r"^\| ([^|]+) \| \*\*(GP\d+)\*\*", text, re.M)}
+    assert rows == {"CSn (chip select, shared)": "GP2", "CLK (SSI clock, shared)": "GP3",
+                    "DO of joint 1": DO_PINS[0], "DO of joint 2": DO_PINS[1], "DO of joint 3": DO_PINS[2]}
+    assert DO_PINS == ("GP4", "GP5", "GP6")
+    rule = (REPO / "contrib/udev/99-armcal-rp2040.rules").read_text()
+    assert 'ATTRS{idVendor}=="2e8a", ATTRS{idProduct}=="0005"' in rule and "2E8A:0005" in text
