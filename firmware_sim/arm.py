@@ -70,11 +70,13 @@ class SimulatedArm:
         arm = self._arm
         step_deg = 360.0 / arm.counts_per_turn
         exact = np.mod((a - arm.zeros_deg) * np.asarray(arm.signs, dtype=float) / step_deg, arm.counts_per_turn)
-        read = np.array([enc.position_read(float(x)) if enc.has_static_error else float(x)
-                         for enc, x in zip(self.encoders, exact)])
         # truncated as the chip does: the angle read lies inside the bin the count names
-        counts = np.where([enc.has_static_error for enc in self.encoders],
-                          np.floor(read + 1e-9).astype(int) % arm.counts_per_turn, arm.counts_of(a))
+        counts, read = arm.counts_of(a), exact
+        if not self.encoders_perfect:
+            read = np.array([enc.position_read(float(x)) if enc.has_static_error else float(x)
+                             for enc, x in zip(self.encoders, exact)])
+            counts = np.where([enc.has_static_error for enc in self.encoders],
+                              np.floor(read + 1e-9).astype(int) % arm.counts_per_turn, counts)
         tip = arm.tip_from_angles_m(a)
         return ArmPose(angles_deg=float3(a), counts=int3(counts), tip_m=float3(tip),
                        hole=hole, height_mm=height_mm, elbow=elbow, positions_counts=float3(read))
