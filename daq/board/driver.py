@@ -114,7 +114,8 @@ def describe_open_error(url: str, err: BaseException) -> str:
             "(sudo usermod -aG dialout $USER) and log in again"
         )
     if code in (errno.EBUSY, errno.EAGAIN) or "exclusively lock" in text:
-        return f"port {url} is in use by another program"
+        return (f"port {url} is in use by another program (a running armcal serve holds its "
+                "board's port: stop it first, e.g. sudo systemctl stop armcal)")
     return f"cannot open {url}: {text}"
 
 

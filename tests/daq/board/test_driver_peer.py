@@ -225,6 +225,13 @@ def test_permission_message_mentions_dialout():
     assert "dialout" in describe_open_error("/dev/ttyACM0", err)
 
 
+def test_a_busy_port_names_the_daemon_that_usually_holds_it():
+    from daq.board.driver import describe_open_error
+
+    said = describe_open_error("/dev/ttyACM0", OSError(16, "Device or resource busy"))
+    assert "in use by another program" in said and "systemctl stop armcal" in said
+
+
 @pytest.mark.timeout(20)
 def test_busy_port_is_reported(pty_peer):
     path, _ = pty_peer()
