@@ -1,194 +1,33 @@
-"""The project's one exception tree, by cause.
+"""The project's exception tree, as :mod:`armcal.errors` defines it.
 
-It lives in the lowest layer (the pure core, which imports nothing of the I/O
-shell) so that every layer (codec, board session, storage, daemon, CLI) raises
-and catches the same classes without pulling in any I/O.  Each class says what
-went wrong, not where; where a standard exception means the same thing it is a
-second base, so ``except TimeoutError`` or ``except ValueError`` also work::
-
-    ArmcalError                           root: anything a user or the station can cause  exit 1
-    ├── ConfigError (ValueError)          a configuration file or field is invalid      exit 2
-    ├── InputError (ValueError)           bad user input: CSV row, hole tag, height, ... exit 2
-    │   └── CaptureRefused                the daemon refused a capture (``detail``)     exit 2
-    ├── CalibrationError                  too few poses, a fit that cannot be made       exit 3
-    ├── StorageError                      the database cannot be opened or written       exit 4
-    │   └── DatabaseGone (FileNotFoundError)  the file was deleted or replaced in use
-    ├── ProtocolError                     a peer sent what its protocol forbids          exit 5
-    │   ├── BoardProtocolError            ... the board, on the ENC3 serial link
-    │   └── DaemonProtocolError           ... the daemon or a client, on the Unix socket
-    └── TransportError                    a link is missing, busy or went away           exit 6
-        ├── BoardTimeout (TimeoutError)   the board did not answer in time               exit 7
-        └── DaemonNotRunning              no daemon answers at the socket                exit 6
-
-An error a person can act on may carry a :class:`Remedy`: a code, said in
-the library's words (:data:`REMEDY_WORDS`) by ``str(err)``, which a front end
-says in its own (:meth:`ArmcalError.worded`: the CLI names its flags), so
-that the library never names a command-line flag.
-
-Library errors are wrapped at the boundary with ``raise ... from err``;
-plain ``ValueError`` stays for bad arguments from code.  The CLI turns each of
-these into one line on stderr and the class's ``exit_code``; the daemon sends
-the class name in a failed reply and the client raises the same class again.
+The tree lives in the dependency-free package at the root (``armcal``), which
+every layer may import; this module names the same classes for the code that
+imports them from here.
 """
 
-from __future__ import annotations
+from armcal.errors import (
+    ERRORS_BY_CODE,
+    REMEDY_WORDS,
+    ArmcalError,
+    BoardProtocolError,
+    BoardTimeout,
+    CalibrationError,
+    CaptureRefused,
+    ConfigError,
+    DaemonNotRunning,
+    DaemonProtocolError,
+    DatabaseGone,
+    InputError,
+    NotFound,
+    ProtocolError,
+    Refusal,
+    Remedy,
+    StorageError,
+    TransportError,
+)
 
-from collections.abc import Mapping
-from enum import StrEnum
-from pathlib import Path
-from typing import Any
-
-
-class Remedy(StrEnum):
-    """What a person can do about an error, as a code a front end words in its own terms."""
-
-    FORCE = "force"
-    """Store the capture anyway (recorded as forced)."""
-    SOCKET = "socket"
-    """Use another socket path for the daemon."""
-    PORT = "port"
-    """Name the board's port."""
-    CONFIG = "config"
-    """Name another station configuration file."""
-    SETTLE_TOLERANCE = "settle_tolerance"
-    """Allow a larger spread of a still joint's counts."""
-    VERIFICATION_POSES = "verification_poses"
-    """Capture or import verification poses."""
-
-
-REMEDY_WORDS: dict[Remedy, str] = {
-    Remedy.FORCE: "a forced capture stores it anyway (recorded as forced)",
-    Remedy.SOCKET: "or choose another socket path (ARMCAL_SOCKET, or 'socket' in the [armcal] table)",
-    Remedy.PORT: "set ARMCAL_PORT or 'port' in the [armcal] table",
-    Remedy.CONFIG: "or name another station config (ARMCAL_CONFIG)",
-    Remedy.SETTLE_TOLERANCE: "if the arm was still and a reading flickers by more than the settle tolerance, "
-                             "raise settle_tolerance_counts in the [armcal] table of the station config",
-    Remedy.VERIFICATION_POSES: "capture or import verification poses first",
-}
-"""Each remedy in the library's own words."""
-
-
-class ArmcalError(Exception):
-    """Root of every error a user or the station can cause.
-
-    Parameters
-    ----------
-    message : str
-        What went wrong.
-    remedy : Remedy, optional
-        What a person can do about it; ``str(err)`` adds it in the library's
-        words, :meth:`worded` in a front end's.
-    """
-
-    exit_code = 1
-
-    def __init__(self, message: str = "", *args: object, remedy: Remedy | None = None):
-        super().__init__(message, *args)
-        self.fact = str(message)
-        self.remedy = remedy
-
-    def __str__(self) -> str:
-        return self.worded(REMEDY_WORDS)
-
-    def worded(self, words: Mapping[Remedy, str]) -> str:
-        """The message with its remedy in ``words`` (a front end's), or in the library's where
-        ``words`` has none."""
-        base = super().__str__()
-        if self.remedy is None:
-            return base
-        return f"{base}; {words.get(self.remedy) or REMEDY_WORDS[self.remedy]}"
-
-
-class ConfigError(ArmcalError, ValueError):
-    """A configuration file or field is invalid."""
-
-    exit_code = 2
-
-
-class InputError(ArmcalError, ValueError):
-    """Bad user input: a CSV row, a hole tag, a height, an argument value."""
-
-    exit_code = 2
-
-
-class Refusal(StrEnum):
-    """Why the daemon refused a capture: the code a front end decides by (``detail["reason"]``
-    on the wire), beside the message it shows."""
-
-    CANCELLED = "cancelled"  # the client cancelled it
-    WRONG_BOARD = "wrong_board"  # the link leads to another board than the station's
-    NOT_YOUR_SESSION = "not_your_session"  # another operator's session is open
-    NOT_SETTLED = "not_settled"  # the arm did not hold still within the settle timeout
-    BUSY = "busy"  # another capture is under way
-    ELBOW = "elbow"  # the readings show the other elbow than the tag's
-    POSITION = "position"  # the tip is not at the tagged hole (``likely``: the hole it is)
-    NOTHING_TO_UNDO = "nothing_to_undo"  # undo with no pose stored in the session
-    DUPLICATE = "duplicate"  # the location is already captured (``pose_id``)
-
-
-class CaptureRefused(InputError):
-    """The daemon refused a capture; ``detail`` holds its reasons (``reason``: a :class:`Refusal`;
-    the hole it most likely is, ...)."""
-
-    def __init__(self, message: str, detail: dict[str, Any] | None = None, *, remedy: Remedy | None = None):
-        super().__init__(message, remedy=remedy)
-        self.detail = detail or {}
-
-    @property
-    def refusal(self) -> Refusal | None:
-        """The refusal's code, or None when there is none this version knows."""
-        code = self.detail.get("reason")
-        return Refusal(code) if code in set(Refusal) else None
-
-
-class CalibrationError(ArmcalError):
-    """A calibration cannot be made from the data given."""
-
-    exit_code = 3
-
-
-class StorageError(ArmcalError):
-    """The database cannot be opened, upgraded or written."""
-
-    exit_code = 4
-
-
-class DatabaseGone(StorageError, FileNotFoundError):
-    """The database file was deleted, moved away or replaced while in use."""
-
-    exit_code = 4
-
-
-class ProtocolError(ArmcalError):
-    """A peer sent something its protocol does not allow."""
-
-    exit_code = 5
-
-
-class BoardProtocolError(ProtocolError):
-    """The board sent something the ENC3 protocol does not allow (or refused a command)."""
-
-
-class DaemonProtocolError(ProtocolError):
-    """A message on the daemon's socket is not what the socket protocol allows."""
-
-
-class TransportError(ArmcalError):
-    """A link (the serial port, the daemon's socket) is missing, busy, or went away."""
-
-    exit_code = 6
-
-
-class BoardTimeout(TransportError, TimeoutError):
-    """The board did not answer within the timeout."""
-
-    exit_code = 7
-
-
-class DaemonNotRunning(TransportError):
-    """No daemon answers at the socket."""
-
-    def __init__(self, socket_path: str | Path, detail: str = ""):
-        self.socket_path = str(socket_path)
-        extra = f" ({detail})" if detail else ""
-        super().__init__(f"no daemon at {socket_path}{extra}: start it with armcal serve")
+__all__ = [
+    "ERRORS_BY_CODE", "REMEDY_WORDS", "ArmcalError", "BoardProtocolError", "BoardTimeout", "CalibrationError",
+    "CaptureRefused", "ConfigError", "DaemonNotRunning", "DaemonProtocolError", "DatabaseGone", "InputError",
+    "NotFound", "ProtocolError", "Refusal", "Remedy", "StorageError", "TransportError",
+]

@@ -21,7 +21,7 @@ from typing import Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from calibrate.errors import ConfigError, Remedy
+from armcal.errors import ConfigError, Remedy
 from calibrate.mpe import VerificationConfig
 from calibrate.station import (
     Finite,

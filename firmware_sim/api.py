@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from calibrate.errors import InputError
+from armcal.errors import InputError
 from calibrate.kinematics import float3
 from calibrate.station import StationConfig
 from daq.enc3.codec import Info

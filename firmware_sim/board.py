@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from calibrate.errors import ArmcalError, TransportError
+from armcal.errors import ArmcalError, TransportError
 from calibrate.station import StationConfig
 from firmware_sim.api import BoardApi
 from firmware_sim.arm import DEFAULT_POSE

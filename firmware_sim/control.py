@@ -26,7 +26,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
-from calibrate.errors import ArmcalError, InputError, TransportError
+from armcal.errors import ArmcalError, InputError, TransportError
 from firmware_sim.faults import Fault, parse_fault_rates
 
 if TYPE_CHECKING:  # the client's side (send, armcal sim-ctl) loads no numerics

@@ -38,7 +38,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from calibrate.errors import InputError
+from armcal.errors import InputError
 from calibrate.station import Finite, validation_message
 
 COUNTS_PER_TURN = 1024

@@ -11,7 +11,7 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Any
 
-from calibrate.errors import InputError
+from armcal.errors import InputError
 from daq.enc3.codec import BootReason
 
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from calibrate.errors import TransportError
+from armcal.errors import TransportError
 from firmware_sim.api import BoardApi
 from firmware_sim.board import PTY_WINDOW_BYTES
 

@@ -15,7 +15,7 @@ import termios
 import tty
 from pathlib import Path
 
-from calibrate.errors import InputError, TransportError
+from armcal.errors import InputError, TransportError
 
 
 class PtyLink:

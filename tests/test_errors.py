@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from calibrate import errors
-from calibrate.errors import (
+from armcal import errors
+from armcal.errors import (
     ArmcalError,
     BoardProtocolError,
     BoardTimeout,
@@ -15,6 +15,7 @@ from calibrate.errors import (
     DaemonProtocolError,
     DatabaseGone,
     InputError,
+    NotFound,
     ProtocolError,
     StorageError,
     TransportError,
@@ -24,10 +25,33 @@ from daq.service.ipc import decode_message, error_from_payload, error_payload
 
 
 def test_every_error_of_the_project_lives_in_one_module():
+    import calibrate.errors
     import daq.service.ipc
 
     for name in ("CaptureRefused", "DaemonNotRunning"):
         assert getattr(daq.service.ipc, name).__module__ == errors.__name__
+    # the computation package names the same classes, for the code that imports them from there
+    assert all(getattr(calibrate.errors, name) is getattr(errors, name) for name in calibrate.errors.__all__)
+    assert set(calibrate.errors.__all__) >= {cls.__name__ for cls in errors.ERRORS_BY_CODE.values()}
+
+
+def test_the_tree_imports_nothing_but_the_standard_library():
+    """Every layer imports the tree, so the tree imports no layer and no third-party package."""
+    import ast
+    import sys
+    from pathlib import Path
+
+    tree = ast.parse(Path(errors.__file__).read_text(encoding="utf-8"))
+    named = {a.name for node in ast.walk(tree) if isinstance(node, ast.Import) for a in node.names}
+    named |= {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.module}
+    assert {n.split(".")[0] for n in named} <= set(sys.stdlib_module_names) | {"__future__"}
+
+
+def test_each_class_has_a_code_of_its_own():
+    classes = list(errors.ERRORS_BY_CODE.values())
+    assert len({cls.code for cls in classes}) == len(classes) == len(set(classes))
+    assert all(errors.ERRORS_BY_CODE[cls.code] is cls for cls in classes)
+    assert {CaptureRefused, NotFound, DaemonNotRunning, BoardTimeout} <= set(classes)
 
 
 @pytest.mark.parametrize(
@@ -54,11 +78,33 @@ def test_the_board_and_the_socket_have_their_own_protocol_errors():
     assert issubclass(BoardProtocolError, ProtocolError) and issubclass(DaemonProtocolError, ProtocolError)
 
 
-@pytest.mark.parametrize("err", [DatabaseGone("gone"), StorageError("full"), DaemonProtocolError("bad line"),
-                                 CaptureRefused("moving", {"reason": "unstable"})])
-def test_a_failed_reply_comes_back_as_the_class_it_was(err):
-    back = error_from_payload(error_payload(err))
+@pytest.mark.parametrize("err", [
+    DatabaseGone("gone"), StorageError("full"), DaemonProtocolError("bad line"),
+    CaptureRefused("moving", {"reason": "unstable"}), InputError("no reading from the board yet"),
+    NotFound("no pose with id 9"), DaemonNotRunning("/run/x.sock", "nothing answers"), BoardTimeout("late"),
+    CaptureRefused("moving", {"reason": "not_settled"}, remedy=errors.Remedy.SETTLE_TOLERANCE),
+    ConfigError("bad field", remedy=errors.Remedy.CONFIG)], ids=lambda err: type(err).__name__)
+def test_a_failed_reply_comes_back_as_the_class_it_was_with_the_same_words(err):
+    """A plain InputError stays an InputError (never a refusal); a refusal is sent as what it is;
+    a DaemonNotRunning is not worded twice ("no daemon at no daemon at ...")."""
+    sent = error_payload(err)
+    assert sent["code"] == err.code and sent["type"] == type(err).__name__
+    back = error_from_payload(sent)
     assert type(back) is type(err) and str(back) == str(err) and back.exit_code == err.exit_code
+    assert back.fact == err.fact and back.remedy is err.remedy and back.wire_detail() == err.wire_detail()
+    assert sent["refused"] is isinstance(err, InputError)  # refused as not valid, rather than failed
+
+
+def test_a_reply_of_an_older_daemon_or_a_newer_one_still_reads():
+    """Without a code (an older daemon): by its class name, a refusal as CaptureRefused; a code
+    this version does not know: the tree's root, with the daemon's words."""
+    old = error_from_payload({"type": "StorageError", "message": "full"})
+    assert type(old) is StorageError and str(old) == "full"
+    refused = error_from_payload({"type": "InputError", "refused": True, "reason": "busy", "message": "busy"})
+    assert type(refused) is CaptureRefused and refused.refusal is errors.Refusal.BUSY
+    new = error_from_payload({"code": "from_a_newer_daemon", "type": "Novel", "message": "m; words",
+                              "fact": "m", "remedy": "a_newer_remedy"})
+    assert type(new) is ArmcalError and str(new) == "m; words"
 
 
 @pytest.mark.parametrize("code", list(errors.Refusal))

@@ -140,7 +140,7 @@ def _project_imports(module: str) -> set[str]:
                 continue
             for f in found:
                 named.add(f)
-                if f.split(".")[0] in ("calibrate", "daq"):
+                if f.split(".")[0] in ("armcal", "calibrate", "daq"):
                     todo.append(f)
     return named
 
@@ -172,23 +172,24 @@ def test_the_simulated_boards_engine_reads_no_clock_and_touches_no_descriptor(mo
 # third-party packages): the layering docs/architecture.md draws, kept true.
 BASICS = {"daq", "daq.settings", "daq.numbers", "daq.display", "daq.timestamps"}
 MAY_IMPORT = {
-    "calibrate": set(),
-    "basics": {"calibrate", "basics"},
-    "daq.enc3": {"calibrate", "basics"},
-    "daq.board": {"calibrate", "basics", "daq.enc3"},
-    "daq.store": {"calibrate", "basics"},
-    "daq.service": {"calibrate", "basics", "daq.board", "daq.enc3", "daq.store"},
-    "daq.nightly": {"calibrate", "basics", "daq.store"},
-    "daq.web": {"calibrate", "basics", "daq.store", "daq.service", "daq.nightly"},
-    "daq.cli": {"calibrate", "basics", "daq.enc3", "daq.board", "daq.store", "daq.service", "daq.nightly",
+    "armcal": set(),
+    "calibrate": {"armcal"},
+    "basics": {"armcal", "calibrate", "basics"},
+    "daq.enc3": {"armcal", "calibrate", "basics"},
+    "daq.board": {"armcal", "calibrate", "basics", "daq.enc3"},
+    "daq.store": {"armcal", "calibrate", "basics"},
+    "daq.service": {"armcal", "calibrate", "basics", "daq.board", "daq.enc3", "daq.store"},
+    "daq.nightly": {"armcal", "calibrate", "basics", "daq.store"},
+    "daq.web": {"armcal", "calibrate", "basics", "daq.store", "daq.service", "daq.nightly"},
+    "daq.cli": {"armcal", "calibrate", "basics", "daq.enc3", "daq.board", "daq.store", "daq.service", "daq.nightly",
                 "daq.web", "firmware_sim"},
-    "firmware_sim": {"calibrate", "daq.enc3"},
+    "firmware_sim": {"armcal", "calibrate", "daq.enc3"},
 }
 
 
 def _part(module: str) -> str | None:
     top = module.split(".")
-    if top[0] in ("calibrate", "firmware_sim"):
+    if top[0] in ("armcal", "calibrate", "firmware_sim"):
         return top[0]
     if top[0] != "daq":
         return None
@@ -200,7 +201,7 @@ def _part(module: str) -> str | None:
 def test_each_part_of_the_tree_imports_only_the_parts_below_it():
     root = Path(__file__).resolve().parents[1]
     wrong = []
-    for package in ("calibrate", "daq", "firmware_sim"):
+    for package in ("armcal", "calibrate", "daq", "firmware_sim"):
         for path in sorted((root / package).rglob("*.py")):
             module = ".".join(path.relative_to(root).with_suffix("").parts).removesuffix(".__init__")
             me = _part(module)
@@ -230,7 +231,7 @@ def _import_graph() -> dict[str, set[str]]:
     dependency).  Built once; the tests that read it do not change it."""
     root = Path(__file__).resolve().parents[1]
     modules: dict[str, Path] = {}
-    for package in ("calibrate", "daq", "firmware_sim"):
+    for package in ("armcal", "calibrate", "daq", "firmware_sim"):
         for path in sorted((root / package).rglob("*.py")):
             modules[".".join(path.relative_to(root).with_suffix("").parts).removesuffix(".__init__")] = path
     graph: dict[str, set[str]] = {}

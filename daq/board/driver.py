@@ -36,7 +36,7 @@ from collections.abc import Callable, Iterator
 
 import serial
 
-from calibrate.errors import BoardTimeout, InputError, ProtocolError, TransportError
+from armcal.errors import BoardTimeout, InputError, ProtocolError, TransportError
 from daq.board.session import Command, Event, Output, Session
 from daq.enc3.codec import Info
 from daq.enc3.link_stats import LinkStats, Reading

@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from calibrate.errors import InputError
+from armcal.errors import InputError
 
 __all__ = ["SerialPort", "by_id_links", "find_port", "list_ports", "port_names", "udev_rule"]
 

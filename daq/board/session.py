@@ -30,7 +30,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import NamedTuple, TypeVar
 
-from calibrate.errors import BoardProtocolError, BoardTimeout
+from armcal.errors import BoardProtocolError, BoardTimeout
 from daq.enc3.codec import (
     ENCODER_BITS,
     FLAG_STREAMED,

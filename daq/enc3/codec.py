@@ -19,7 +19,7 @@ from binascii import crc_hqx
 from dataclasses import dataclass
 from enum import IntEnum
 
-from calibrate.errors import BoardProtocolError
+from armcal.errors import BoardProtocolError
 
 SOF = 0xA5
 MAX_PAYLOAD = 64

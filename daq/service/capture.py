@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from armcal.errors import CaptureRefused, InputError, Refusal
 from calibrate.arm import ArmModel
-from calibrate.errors import CaptureRefused, InputError, Refusal
 from calibrate.ik import ELBOWS
 from calibrate.readiness import calibration_readiness
 from calibrate.station import Plate, PlateHole, StationConfig, all_holes, plate_hole
@@ -264,14 +264,18 @@ def check_tag(plate: Plate, hole: str, height_mm: float, elbow: str | None,
 
     Raises
     ------
-    InputError
+    CaptureRefused
         The hole is not on the plate, the height is not one the plate can
-        have, or the same hole, height and elbow were already captured.
+        have, or the same hole, height and elbow were already captured: a
+        capture refused for its tag.
     """
-    target = plate_hole(plate, hole, height_mm)
+    try:
+        target = plate_hole(plate, hole, height_mm)
+    except InputError as err:
+        raise CaptureRefused(err.fact, remedy=err.remedy) from err
     if elbow is not None:
         if elbow not in ELBOWS:
-            raise InputError(f"elbow {elbow!r} is not 'up' or 'down'")
+            raise CaptureRefused(f"elbow {elbow!r} is not 'up' or 'down'")
         check_not_taken(target, elbow, taken)
     return target
 

@@ -7,7 +7,7 @@ to the one method that answers it, so the daemon's dispatch is one lookup on
 the request's type.  A method returns the reply's ``result``, or a marker the
 connection acts on (:class:`Stream`, :class:`CancelPending`,
 :class:`CaptureJob`), and raises a project error (a refused capture is a
-:class:`calibrate.errors.CaptureRefused`) that the daemon turns into a failed
+:class:`armcal.errors.CaptureRefused`) that the daemon turns into a failed
 reply.  The request is already validated by its model.
 
 The socket side (:mod:`daq.service.daemon`: listener, clients, queues, idle
@@ -35,8 +35,8 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
+from armcal.errors import CaptureRefused, ConfigError, InputError, Refusal, Remedy, StorageError
 from calibrate.arm import ArmModel, reading_uncertainty_m, tip_uncertainty_radius_mm
-from calibrate.errors import CaptureRefused, ConfigError, InputError, Refusal, Remedy, StorageError
 from calibrate.ik import elbow_of
 from calibrate.json_safe import json_safe
 from calibrate.kinematics import float3

@@ -49,7 +49,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from calibrate.errors import (
+from armcal.errors import (
     ArmcalError,
     ConfigError,
     InputError,
@@ -247,10 +247,9 @@ class _Client:
                         # refused whole: its tail must never be read as further requests
                         log.warning("client %d sent a line over %d bytes: refused, connection closed",
                                     self.number, MAX_LINE_BYTES)
-                        self.reply({"id": None, "ok": False, "error": {
-                            "type": "InputError", "refused": True, "reason": "line_too_long",
-                            "message": f"a request line is at most {MAX_LINE_BYTES} bytes: refused whole, "
-                                       "and the connection is closed"}})
+                        self.reply({"id": None, "ok": False, "error": {**error_payload(InputError(
+                            f"a request line is at most {MAX_LINE_BYTES} bytes: refused whole, "
+                            "and the connection is closed")), "reason": "line_too_long"}})
                         break
                     if not line.strip():
                         continue
@@ -275,7 +274,7 @@ class _Client:
         except (TypeError, ValueError) as err:  # a reply JSON cannot carry: a bug, said as such
             log.error("reply to client %d cannot be sent: %s", self.number, err)
             self.send({"id": reply.get("id"), "ok": False,
-                       "error": {"type": "ArmcalError", "message": f"internal error: {err}"}})
+                       "error": error_payload(ArmcalError(f"internal error: {err}"))})
 
     def follow(self, rate_hz: float) -> SubscribeReply:
         """Follow the reading stream at ``rate_hz`` from now on (``subscribe``).
@@ -783,7 +782,7 @@ class Daemon:
             return {"id": rid, "ok": False, "error": error_payload(err)}
         # a bug must not kill the client thread silently
         log.exception("request failed: %s", err)
-        return {"id": rid, "ok": False, "error": {"type": "ArmcalError", "message": f"internal error: {err}"}}
+        return {"id": rid, "ok": False, "error": error_payload(ArmcalError(f"internal error: {err}"))}
 
 
 def _result(outcome: Reply | dict[str, Any]) -> dict[str, Any]:

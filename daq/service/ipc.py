@@ -25,7 +25,12 @@ refusal with ``"reason": "cancelled"``.
 Every request gets exactly one reply::
 
     {"id": 3, "ok": true, "result": {...}}
-    {"id": 3, "ok": false, "error": {"type": "InputError", "message": "...", "refused": true, ...}}
+    {"id": 3, "ok": false, "error": {"code": "capture_refused", "type": "CaptureRefused",
+                                     "message": "...", "fact": "...", "refused": true, "reason": ...}}
+
+A failed reply's ``code`` names its class in the one exception tree
+(:data:`armcal.errors.ERRORS_BY_CODE`); the client raises that class again
+with the same words.
 
 After ``subscribe`` the connection carries ``{"event": "reading", "data":
 {...}}`` lines (and ``{"event": "board", "kind": ..., "detail": {...}}`` on
@@ -52,8 +57,8 @@ from typing import Any, BinaryIO, TypeVar, overload
 
 from pydantic import ValidationError
 
-from calibrate import errors
-from calibrate.errors import (
+from armcal import errors
+from armcal.errors import (
     ArmcalError,
     CaptureRefused,
     DaemonNotRunning,
@@ -167,38 +172,47 @@ def decode_message(line: bytes) -> dict[str, Any]:
     return obj
 
 
+_ERROR_KEYS = frozenset({"type", "code", "message", "fact", "remedy", "refused"})
+"""A failed reply's own members; the rest is its error's :meth:`~ArmcalError.wire_detail`."""
+
+
 def error_payload(err: BaseException) -> dict[str, Any]:
-    """The ``error`` member of a failed reply, from an exception."""
-    out: dict[str, Any] = {"type": type(err).__name__, "message": str(err)}
-    if isinstance(err, ArmcalError) and err.remedy is not None:  # the client words the remedy its own way
-        out.update(fact=err.fact, remedy=str(err.remedy))
-    if isinstance(err, CaptureRefused):
-        out["type"] = "InputError"
-        out["refused"] = True
-        out.update(err.detail)
-    elif isinstance(err, ArmcalError):
-        out["refused"] = isinstance(err, InputError)
-        for base in type(err).__mro__:
-            if base.__module__ == errors.__name__:
-                out["type"] = base.__name__
-                break
+    """The ``error`` member of a failed reply, from an exception: its class's ``code`` and name, the
+    message, the fact and remedy it is rebuilt from, and its detail (a refusal's ``reason``, ...)."""
+    if not isinstance(err, ArmcalError):
+        return {"type": type(err).__name__, "code": ArmcalError.code, "message": str(err), "fact": str(err),
+                "refused": False}
+    cls = errors.ERRORS_BY_CODE[err.code]
+    out: dict[str, Any] = {key: value for key, value in err.wire_detail().items() if key not in _ERROR_KEYS}
+    # refused: the request was refused as not valid (an InputError), rather than failed
+    out.update(type=cls.__name__, code=err.code, message=str(err), fact=err.fact,
+               refused=isinstance(err, InputError))
+    if err.remedy is not None:  # the client words the remedy its own way
+        out["remedy"] = str(err.remedy)
     return out
 
 
 def error_from_payload(payload: dict[str, Any]) -> ArmcalError:
-    """The project error a failed reply stands for."""
+    """The project error a failed reply stands for: the class its ``code`` names, with the same words.
+
+    A reply without a code (an older daemon) is read by its class name, a refusal as
+    :class:`CaptureRefused`; a code this version does not know is an :class:`ArmcalError`.
+    """
     message = str(payload.get("message", "the daemon refused the request"))
-    kind = payload.get("type", "ArmcalError")
-    remedy = None
-    if isinstance(payload.get("fact"), str) and payload.get("remedy") in set(errors.Remedy):
-        message, remedy = payload["fact"], errors.Remedy(payload["remedy"])
-    if payload.get("refused"):
-        detail = {k: v for k, v in payload.items() if k not in ("type", "message", "refused", "fact", "remedy")}
-        return CaptureRefused(message, detail, remedy=remedy)
-    cls = getattr(errors, str(kind), None)
-    if isinstance(cls, type) and issubclass(cls, ArmcalError):
-        return cls(message) if remedy is None else cls(message, remedy=remedy)
-    return ArmcalError(message, remedy=remedy)
+    fact = payload["fact"] if isinstance(payload.get("fact"), str) else message
+    remedy = errors.Remedy(payload["remedy"]) if payload.get("remedy") in set(errors.Remedy) else None
+    if remedy is None and "fact" in payload and fact != message:
+        fact = message  # a remedy this version does not know: the words the daemon said
+    detail = {k: v for k, v in payload.items() if k not in _ERROR_KEYS}
+    code = payload.get("code")
+    if isinstance(code, str):
+        cls = errors.ERRORS_BY_CODE.get(code, ArmcalError)
+    elif payload.get("refused"):
+        cls = CaptureRefused
+    else:
+        named = getattr(errors, str(payload.get("type", "ArmcalError")), None)
+        cls = named if isinstance(named, type) and issubclass(named, ArmcalError) else ArmcalError
+    return cls.rebuilt(fact, remedy, detail)
 
 
 SERVICE_USER_ENV = "ARMCAL_SERVICE_USER"

@@ -10,7 +10,7 @@ answers with these models, the daemon sends them as the JSON it always sent
     reply.pose.id, reply.session_poses, reply.calibration_possible
 
 A reply ignores a field it does not know (a newer daemon may say more);
-a field it needs and does not get is a :class:`~calibrate.errors.DaemonProtocolError`.
+a field it needs and does not get is a :class:`~armcal.errors.DaemonProtocolError`.
 
 After ``subscribe`` the connection carries events, typed the same way
 (:func:`parse_event`, which :meth:`daq.service.ipc.DaemonClient.subscribe`

@@ -14,7 +14,7 @@ from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, ValidationError
 
-from calibrate.errors import InputError
+from armcal.errors import InputError
 from daq.display import shown
 from daq.numbers import SQLITE_MAX_ROWID
 

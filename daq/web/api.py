@@ -18,18 +18,18 @@ import asyncio
 import threading
 import uuid
 from collections.abc import Callable
-from typing import Annotated, Any, Literal, overload
+from typing import Annotated, Any, Literal, TypeVar, overload
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
 from starlette.responses import HTMLResponse, JSONResponse, Response, StreamingResponse
 
-from calibrate.errors import (
+from armcal.errors import (
     ArmcalError,
     CaptureRefused,
-    DaemonNotRunning,
     InputError,
+    NotFound,
     StorageError,
     TransportError,
 )
@@ -52,6 +52,8 @@ from daq.settings import Settings
 from daq.store.export import calibration_summary
 from daq.store.storage import PURPOSES, Store, open_store
 from daq.web.live import LiveFeed
+
+T = TypeVar("T")
 
 WEB_NOTE = "source: web"
 """Stored in the note of every pose captured from the page (the operator is the session's)."""
@@ -92,20 +94,35 @@ class CancelBody(BaseModel):
     capture_id: Annotated[str, StringConstraints(min_length=1, max_length=64)] | None = None
 
 
-def error_response(err: BaseException) -> JSONResponse:
-    """A project error as the API's error reply (the daemon's words, its refusal details)."""
-    body: dict[str, Any] = {"type": type(err).__name__, "message": shown(err, 2000)}
-    if isinstance(err, CaptureRefused):
-        body.update(json_safe(err.detail))
-        body["refused"] = True
-        status = 409
-    elif isinstance(err, InputError):
-        status = 404 if str(err).startswith("no ") else 400
-    elif isinstance(err, DaemonNotRunning | TransportError | StorageError):
-        status = 503
-    else:
-        status = 500
-    return JSONResponse({"error": body}, status_code=status)
+ERROR_STATUS: dict[type[ArmcalError], int] = {
+    CaptureRefused: 409, NotFound: 404, InputError: 400, TransportError: 503, StorageError: 503, ArmcalError: 500}
+"""The HTTP status of each class of the exception tree (a subclass answers with its nearest class's)."""
+
+
+def _answer_with(status: int) -> Callable[[Request, Exception], Response]:
+    def answer(request: Request, err: Exception) -> Response:
+        """A project error as the API's error reply (the daemon's words, its refusal details)."""
+        body: dict[str, Any] = {"type": type(err).__name__, "message": shown(err, 2000)}
+        if isinstance(err, CaptureRefused):
+            body.update(json_safe(err.detail))
+            body["refused"] = True
+        return JSONResponse({"error": body}, status_code=status)
+    return answer
+
+
+EXCEPTION_HANDLERS = {cls: _answer_with(status) for cls, status in ERROR_STATUS.items()}
+"""Starlette's ``exception_handlers``: it answers an error with the handler of its nearest class."""
+
+
+def _by_id(lookup: Callable[[], T]) -> T:
+    """A store's change or lookup of one row by its id: its InputError (the id names no row, the
+    only input such a call refuses) as NotFound."""
+    try:
+        return lookup()
+    except NotFound:
+        raise
+    except InputError as err:
+        raise NotFound(err.fact, remedy=err.remedy) from err
 
 
 def _bad(message: str) -> JSONResponse:
@@ -166,10 +183,7 @@ class Console:
             return client.send(req)
 
     async def _run(self, fn: Callable[..., Any], *args: Any, **kw: Any) -> Response:
-        try:
-            result = await run_in_threadpool(fn, *args, **kw)
-        except ArmcalError as err:
-            return error_response(err)
+        result = await run_in_threadpool(fn, *args, **kw)  # an ArmcalError: EXCEPTION_HANDLERS answer it
         if isinstance(result, Response):
             return result
         return JSONResponse(json_safe(result))
@@ -331,7 +345,7 @@ class Console:
 
         def get() -> Response:
             store = self.store()
-            cal = store.calibration(cid)
+            cal = _by_id(lambda: store.calibration(cid))
             key = (cal.id, cal.activated_utc, store.last_certificate_number())  # a number issued since: anew
             page = self._certificates.get(key)
             if page is None:
@@ -398,9 +412,9 @@ class Console:
         def change() -> dict[str, Any]:
             store = self.store()
             if action == "exclude":
-                store.exclude_pose(pid, str(body.reason), actor=body.actor)
+                _by_id(lambda: store.exclude_pose(pid, str(body.reason), actor=body.actor))
             else:
-                store.include_pose(pid, actor=body.actor, reason=body.reason)
+                _by_id(lambda: store.include_pose(pid, actor=body.actor, reason=body.reason))
             p = store.pose(pid)
             return {"id": p.id, "excluded": p.excluded, "excluded_reason": p.excluded_reason,
                     "excluded_utc": p.excluded_utc}

@@ -24,7 +24,7 @@ from starlette.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from daq.settings import Settings
-from daq.web.api import Console
+from daq.web.api import EXCEPTION_HANDLERS, Console
 from daq.web.live import LiveFeed
 from daq.web.security import TokenGate
 
@@ -96,6 +96,6 @@ def make_app(settings: Settings, token: str, feed: LiveFeed | None = None) -> AS
         Route("/certificate/{cid}", console.certificate),
         Mount("/static", app=StaticFiles(directory=STATIC), name="static"),
     ]
-    app = Starlette(routes=routes, lifespan=lifespan)
+    app = Starlette(routes=routes, lifespan=lifespan, exception_handlers=EXCEPTION_HANDLERS)
     app.state.console = console
     return SafeHeaders(TokenGate(app, token))

@@ -168,7 +168,8 @@ def test_an_unknown_command_gets_the_one_line_error_it_always_got(tmp_path):
                 after = json.loads(fh.readline())
                 fh.close()
             assert reply == {"id": 5, "ok": False,
-                             "error": {"type": "InputError", "message": UNKNOWN, "refused": True}}
+                             "error": {"type": "InputError", "code": "input", "message": UNKNOWN, "fact": UNKNOWN,
+                                       "refused": True}}
             assert after["id"] == 6 and after["ok"] is True  # the connection goes on
             assert served.session_id == sid
 
