@@ -62,7 +62,7 @@ def main() -> int:
         drv = BoardDriver(board.link, baud=args.baud, rate_hz=args.rate,
                           stall_timeout_s=1.0,
                           on_sample=lambda r: delivered.append((r.seq, r.words)),
-                          on_event=lambda kind, detail: events.append(kind))
+                          on_event=lambda ev: events.append(ev.kind))
         drv.open()
         board.set_fault_rates(DEFAULT_FAULTS, jitter_counts=1)
         t0 = time.monotonic()

@@ -15,7 +15,8 @@ from typing import Any
 
 from calibrate.errors import TransportError
 from daq.board.driver import BACKOFF_S
-from daq.board.session import Command, Event, Output, Session
+from daq.board.events import LinkEvent, Reconnected
+from daq.board.session import Command, Output, Session
 from daq.enc3.link_stats import LinkStats, Reading
 from firmware_sim.virtual import VirtualBoard
 
@@ -69,8 +70,8 @@ class SimLink:
         for item in out.items:
             if type(item) is Reading:
                 self.readings.append(item)
-            elif type(item) is Event:
-                if item.kind == "reconnected":
+            elif isinstance(item, LinkEvent):
+                if isinstance(item, Reconnected):
                     self._reopen_attempt = 0
                 self.events.append(item.kind)
 

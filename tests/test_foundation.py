@@ -65,7 +65,7 @@ def test_config_file_overrides_and_names_bad_field(tmp_path):
 
 
 IO_MODULES = ("serial", "sqlite3", "_sqlite3", "sqlite_utils", "socket", "threading", "_thread")
-PURE_DAQ = ("daq.enc3.codec", "daq.enc3.link_stats", "daq.board.session", "daq.nightly.promotion",
+PURE_DAQ = ("daq.enc3.codec", "daq.enc3.link_stats", "daq.board.session", "daq.board.events", "daq.nightly.promotion",
             "daq.board.check")
 """The pure parts of daq: the codec, the link bookkeeping, the board session, the promotion rules and
 the board check's verdict."""

@@ -37,7 +37,8 @@ from collections.abc import Callable, Iterator
 import serial
 
 from armcal.errors import BoardTimeout, InputError, ProtocolError, TransportError
-from daq.board.session import Command, Event, Output, Session
+from daq.board.events import LinkEvent, PortRefused, Reconnected, WrongBoard
+from daq.board.session import Command, Output, Session
 from daq.enc3.codec import Info
 from daq.enc3.link_stats import LinkStats, Reading
 from daq.timestamps import utc_now
@@ -48,7 +49,7 @@ READ_TIMEOUT_S = 0.05
 """Longest a read blocks: how often the thread checks deadlines and stalls."""
 BACKOFF_S = (0.05, 0.1, 0.2, 0.5, 1.0)
 """Delays between attempts to reopen a vanished port (the last one repeats)."""
-REFUSALS = frozenset({"port_refused", "wrong_board"})
+REFUSALS = frozenset({PortRefused.kind, WrongBoard.kind})
 """Events that repeat at every reopen attempt while nothing changes: passed on once, then only recorded."""
 EVENT_HISTORY = 1000
 """Most recent events kept in ``BoardDriver.events``."""
@@ -139,11 +140,11 @@ class BoardDriver:
         Called on the reading thread with each streamed :class:`Reading`
         instead of queueing it for :meth:`readings`.
     on_event : callable, optional
-        ``on_event(kind, detail)`` on the reading thread for ``'boot'``,
-        ``'disconnected'``, ``'stall'``, ``'reconnected'``, ``'wrong_board'``
-        (a board with another serial answered after a reopen) and
-        ``'port_refused'`` (the port could not or may not be reopened; its
-        ``reason`` says why).  A refusal is passed on once, not at every
+        ``on_event(event)`` on the reading thread with each board event's record
+        (:mod:`daq.board.events`): :class:`BoardBooted`, :class:`Disconnected`,
+        :class:`Stalled`, :class:`Reconnected`, :class:`WrongBoard` (a board
+        with another serial answered after a reopen) and :class:`PortRefused`
+        (the port could not or may not be reopened; its ``reason`` says why).  A refusal is passed on once, not at every
         attempt, until the reason changes or the board is back.
     max_events : int
         :attr:`events` keeps the last ``max_events`` ``(monotonic_s, kind,
@@ -160,7 +161,7 @@ class BoardDriver:
         retries: int = 3,
         stall_timeout_s: float = 2.0,
         on_sample: Callable[[Reading], None] | None = None,
-        on_event: Callable[[str, dict], None] | None = None,
+        on_event: Callable[[LinkEvent], None] | None = None,
         max_queue: int = 1_000_000,
         max_events: int = EVENT_HISTORY,
     ) -> None:
@@ -380,8 +381,8 @@ class BoardDriver:
         for item in out.items:
             if type(item) is Reading:
                 self._deliver(item)
-            elif type(item) is Event:
-                self._emit(item.kind, **item.detail)
+            elif isinstance(item, LinkEvent):
+                self._emit(item)
             elif type(item) is Command:
                 with self._lock:
                     done = self._waiters.pop(item, None)
@@ -405,10 +406,11 @@ class BoardDriver:
             self.events_dropped += 1
         self.events.append((time.monotonic(), kind, detail))
 
-    def _emit(self, kind: str, **detail) -> None:
-        if kind == "reconnected":  # the next loss starts the backoff again from its shortest delay
+    def _emit(self, event: LinkEvent) -> None:
+        if isinstance(event, Reconnected):  # the next loss starts the backoff again from its shortest delay
             self._reopen_attempt = 0
             self._said = None  # the next refusal is news again
+        kind, detail = event.kind, event.detail()
         self._record(kind, detail)
         if kind in REFUSALS:  # said once, not once per retry: the same refusal is only recorded
             key = (kind, str(detail.get("reason") or detail.get("serial")))
@@ -417,7 +419,7 @@ class BoardDriver:
             self._said = key
         if self.on_event is not None:
             try:
-                self.on_event(kind, detail)
+                self.on_event(event)
             except Exception as err:  # noqa: BLE001 - a caller's bug must not stop the reading thread
                 self._record("callback_error", {"error": repr(err)})
 
@@ -484,12 +486,12 @@ class BoardDriver:
             return
         reused = self._reused_pty()
         if reused is not None:  # opening it would configure and write to that terminal
-            self._emit("port_refused", port=self.url, reason=reused)
+            self._emit(PortRefused(port=self.url, reason=reused))
             return
         try:
             ser = self._open_port()
         except TransportError as err:  # missing, busy, no permission: say why (once), keep trying
-            self._emit("port_refused", port=self.url, reason=str(err))
+            self._emit(PortRefused(port=self.url, reason=str(err)))
             return
 
         def reopened() -> Output:

@@ -6,7 +6,7 @@ when time passes, and submits commands (:meth:`Session.ident`,
 :meth:`Session.start`, :meth:`Session.stop`, :meth:`Session.read`).  Each
 call takes the time ``now`` (seconds, any monotonic clock) and returns an
 :class:`Output`: the bytes to write to the port, what happened in order
-(streamed :class:`~daq.enc3.link_stats.Reading` objects, :class:`Event` records,
+(streamed :class:`~daq.enc3.link_stats.Reading` objects, :class:`~daq.board.events.LinkEvent` records,
 finished :class:`Command` objects), and whether the port must be closed and
 reopened.  Nothing here reads a clock, sleeps, locks or touches a port, so
 every rule is tested on a fake clock (``tests/daq/board/test_board_session.py``).
@@ -28,9 +28,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import NamedTuple, TypeVar
+from typing import TypeVar
 
 from armcal.errors import BoardProtocolError, BoardTimeout
+from daq.board.events import BoardBooted, Disconnected, LinkEvent, Reconnected, Stalled, WrongBoard
 from daq.enc3.codec import (
     ENCODER_BITS,
     FLAG_STREAMED,
@@ -51,7 +52,7 @@ from daq.enc3.codec import (
 )
 from daq.enc3.link_stats import LinkStats, LinkTracker, Reading
 
-__all__ = ["QUIET_FLUSH_S", "Command", "Event", "Output", "Session"]
+__all__ = ["QUIET_FLUSH_S", "Command", "Output", "Session"]
 
 QUIET_FLUSH_S = 0.2
 """No byte for this long: a partial frame held by the parser will never complete."""
@@ -61,14 +62,6 @@ BOOT_REASON_NAMES: dict[int, str] = {
     BootReason.WATCHDOG: "watchdog",
     BootReason.BROWN_OUT: "brown-out",
 }
-
-
-class Event(NamedTuple):
-    """Something the owner of the session should know: ``boot``, ``disconnected``,
-    ``stall`` or ``reconnected``, with a JSON-ready ``detail``."""
-
-    kind: str
-    detail: dict
 
 
 Answer = Info | Ack | Reading
@@ -139,7 +132,7 @@ class Output:
     """
 
     write: bytearray = field(default_factory=bytearray)
-    items: list[Reading | Event | Command] = field(default_factory=list)
+    items: list[Reading | LinkEvent | Command] = field(default_factory=list)
     close: str | None = None
 
     @property
@@ -147,8 +140,8 @@ class Output:
         return [i for i in self.items if type(i) is Reading]
 
     @property
-    def events(self) -> list[Event]:
-        return [i for i in self.items if type(i) is Event]
+    def events(self) -> list[LinkEvent]:
+        return [i for i in self.items if isinstance(i, LinkEvent)]
 
     @property
     def finished(self) -> list[Command]:
@@ -339,8 +332,7 @@ class Session:
         self._check_pending(now, out)
         if self.want_stream and self.connected and now - self.last_frame_t > self.stall_timeout_s:
             self.stats.stalls += 1
-            out.items.append(Event("stall", {"port": self.port,
-                                             "seconds": round(now - self.last_frame_t, 3)}))
+            out.items.append(Stalled(port=self.port, seconds=round(now - self.last_frame_t, 3)))
             self._lose("no frame while streaming", out)
         return out
 
@@ -386,7 +378,7 @@ class Session:
     def _on_boot(self, boot: Boot, now: float, out: Output) -> None:
         self.tracker.on_boot()
         reason = BOOT_REASON_NAMES.get(boot.reason, f"reason {boot.reason}")
-        out.items.append(Event("boot", {"port": self.port, "reason": reason}))
+        out.items.append(BoardBooted(port=self.port, reason=reason))
         if not (self.want_stream and self.connected):
             return
         again = next((c for c in self.pending if c.internal and c.ftype == FrameType.START), None)
@@ -417,7 +409,7 @@ class Session:
             out.close = why
         if was:
             self.stats.disconnects += 1
-            out.items.append(Event("disconnected", {"port": self.port, "reason": why}))
+            out.items.append(Disconnected(port=self.port, reason=why))
 
     def port_opened(self, now: float) -> Output:
         """The port is open again: check the board (IDENT), then START if streaming."""
@@ -449,8 +441,7 @@ class Session:
             # another board (or another program) at the path: never read it as this one
             why = (f"a different board answered at {self.port}: serial {info.serial!r}, "
                    f"expected {self.info.serial!r}; not reading it")
-            out.items.append(Event("wrong_board", {"port": self.port, "serial": info.serial,
-                                                   "expected": self.info.serial}))
+            out.items.append(WrongBoard(port=self.port, serial=info.serial, expected=self.info.serial))
             self._lose(why, out)
             return
         self.info = info
@@ -471,5 +462,4 @@ class Session:
         self.connected = True
         self.stats.reconnects += 1
         self.last_frame_t = now
-        out.items.append(Event("reconnected", {
-            "port": self.port, "serial": self.info.serial if self.info else None}))
+        out.items.append(Reconnected(port=self.port, serial=self.info.serial if self.info else None))

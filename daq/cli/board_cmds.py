@@ -123,6 +123,7 @@ def run_monitor(args: argparse.Namespace) -> int:
     """
     from calibrate.arm import ArmModel
     from daq.board.driver import BoardDriver
+    from daq.board.events import LinkEvent
     from daq.settings import load_settings
 
     settings = load_settings(args.config, port=args.port, baud=args.baud, rate_hz=args.rate)
@@ -132,7 +133,8 @@ def run_monitor(args: argparse.Namespace) -> int:
     out = sys.stdout
     live = not args.jsonl and out.isatty()
 
-    def on_event(kind: str, detail: dict) -> None:
+    def on_event(event: LinkEvent) -> None:
+        kind, detail = event.kind, event.detail()
         text = {
             "boot": f"board reset ({detail.get('reason')}): restarting the stream",
             "disconnected": f"board gone from {detail.get('port')} ({detail.get('reason')}): "

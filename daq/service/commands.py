@@ -43,6 +43,7 @@ from calibrate.kinematics import float3
 from calibrate.params import nominal_vector
 from calibrate.readiness import calibration_readiness
 from calibrate.station import plate_hole
+from daq.board.events import LINK_BREAKS, LinkEvent, Reconnected, WrongBoard
 from daq.display import shown
 from daq.service import capture
 from daq.service.planning import plan_dict, plan_for_store
@@ -95,7 +96,6 @@ STATUS_DB_S = 1.0
 """How long ``status`` reuses the figures it reads from the database (this daemon's own changes show at once)."""
 FRESH_AFTER_S = 0.05
 MIN_WINDOW_FRACTION = 0.5
-LINK_BREAKS = frozenset({"disconnected", "stall", "reconnected", "boot"})
 """Board events after which the readings received before them no longer count for a capture."""
 
 
@@ -197,8 +197,8 @@ SERVICE = Caller.of_uid(os.geteuid())
 """The daemon itself (its first session, requests made in the same process)."""
 
 
-BoardEventSink = Callable[[str, dict[str, Any]], None]
-"""Called with each board event (kind, detail), after the service has counted and logged it."""
+BoardEventSink = Callable[[LinkEvent], None]
+"""Called with each board event's record, after the service has counted and logged it."""
 
 
 def readiness_fields(n_poses: int, n_locations: int | None = None) -> dict[str, Any]:
@@ -234,7 +234,7 @@ class StationService:
         ``driver_factory(port, baud=, rate_hz=, on_sample=, on_event=)``
         returning a :class:`daq.board.driver.BoardDriver`-like object (tests).
     on_board_event : callable, optional
-        ``on_board_event(kind, detail)`` for each board event (the daemon passes
+        ``on_board_event(event)`` for each board event's record (the daemon passes
         it on to the clients that follow the stream).
     client_figures : callable, optional
         ``client_figures()`` -> :class:`ClientFigures` for ``status``.
@@ -344,20 +344,19 @@ class StationService:
         with self._readings_lock:
             self._readings.append(reading)
 
-    def on_board_event(self, kind: str, detail: dict[str, Any] | None = None) -> None:
+    def on_board_event(self, event: LinkEvent) -> None:
         """Count and log a board event, mark a break in the stream, pass it on."""
-        if kind in LINK_BREAKS:
+        if type(event) in LINK_BREAKS:
             self._link_break_s = time.monotonic()
-        if kind == "wrong_board":
-            self.wrong_board = dict(detail or {})
-        elif kind == "reconnected":
+        if isinstance(event, WrongBoard):
+            self.wrong_board = event.detail()
+        elif isinstance(event, Reconnected):
             self.wrong_board = None
-        self.board_events[kind] += 1
-        detail = detail or {}
-        level = logging.INFO if kind in ("reconnected",) else logging.WARNING
-        log.log(level, "board %s %s", kind, " ".join(f"{k}={v}" for k, v in detail.items()))
+        self.board_events[event.kind] += 1
+        level = logging.INFO if isinstance(event, Reconnected) else logging.WARNING
+        log.log(level, "board %s %s", event.kind, " ".join(f"{k}={v}" for k, v in event.detail().items()))
         if self._board_event_sink is not None:
-            self._board_event_sink(kind, detail)
+            self._board_event_sink(event)
 
     def snapshot(self, n: int) -> list[Reading]:
         """The last ``n`` readings, oldest first."""

@@ -57,8 +57,8 @@ from armcal.errors import (
     StorageError,
     TransportError,
 )
-from calibrate.json_safe import json_safe
 from daq import armcal_version
+from daq.board.events import LinkEvent
 from daq.display import shown
 from daq.service.commands import (
     SERVICE,
@@ -609,9 +609,9 @@ class Daemon:
         """Held while a capture, an undo or a session change is under way."""
         return self.service.capture_lock
 
-    def _to_subscribers(self, kind: str, detail: dict[str, Any]) -> None:
+    def _to_subscribers(self, event: LinkEvent) -> None:
         """A board event, to every client following the stream."""
-        data = encode_event(BoardEvent(kind=kind, detail=json_safe(detail)))
+        data = encode_event(BoardEvent.of(event))
         with self._clients_lock:
             subs = [c for c in self.clients if c.subscribed]
         for c in subs:

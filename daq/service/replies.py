@@ -32,6 +32,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from daq.board.events import LinkEvent, link_event
 from daq.service.requests import (
     CancelRequest,
     CaptureRequest,
@@ -334,12 +335,22 @@ class ReadingEvent(Event):
 
 
 class BoardEvent(Event):
-    """Something the board's link did (``kind``: ``board_reset``, ``disconnected``, ``reconnected``,
-    ``stall``, ``wrong_board``, ...), with what the driver knows of it."""
+    """Something the board's link did: a :mod:`daq.board.events` record on the wire, its ``kind``
+    (``boot``, ``disconnected``, ``reconnected``, ``stall``, ``wrong_board``, ``port_refused``: a
+    kind of :data:`~daq.board.events.LINK_EVENTS`) and its fields in ``detail``."""
 
     event: Literal["board"] = "board"
     kind: str
     detail: dict[str, Any] = Field(default_factory=dict)
+
+    @classmethod
+    def of(cls, record: LinkEvent) -> BoardEvent:
+        """The stream's event for a board event's record."""
+        return cls(kind=record.kind, detail=record.detail())
+
+    def link_event(self) -> LinkEvent | None:
+        """The record this event stands for; None for a kind this version does not know."""
+        return link_event(self.kind, self.detail)
 
 
 class ClosingEvent(Event):

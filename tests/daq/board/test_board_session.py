@@ -12,7 +12,8 @@ from __future__ import annotations
 import pytest
 
 from calibrate.errors import BoardTimeout, ProtocolError
-from daq.board.session import QUIET_FLUSH_S, Command, Event, Session
+from daq.board.events import BoardBooted, Reconnected, WrongBoard
+from daq.board.session import QUIET_FLUSH_S, Command, Session
 from daq.enc3.codec import (
     FLAG_STREAMED,
     Ack,
@@ -187,7 +188,7 @@ def test_boot_while_streaming_sends_start_again_and_restarts_seq():
     s = streaming()
     s.feed(sample(100) + sample(101), 1.0)
     out = s.feed(Boot(BootReason.BROWN_OUT).encode(), 1.1)
-    assert out.events == [Event("boot", {"port": "/dev/fake", "reason": "brown-out"})]
+    assert out.events == [BoardBooted(port="/dev/fake", reason="brown-out")]
     assert bytes(out.write) == Start(200).encode()
     assert s.stats.board_resets == 1
     out = s.feed(ack(FrameType.START) + sample(0) + sample(1), 1.2)
@@ -201,7 +202,7 @@ def test_boot_while_stopped_sends_nothing():
     s = connected()
     out = s.feed(Boot(BootReason.WATCHDOG).encode(), 1.0)
     assert kinds(out) == ["boot"] and out.write == b"" and s.pending == []
-    assert s.feed(Boot(7).encode(), 1.1).events[0].detail["reason"] == "reason 7"
+    assert s.feed(Boot(7).encode(), 1.1).events[0].detail()["reason"] == "reason 7"
 
 
 def test_a_burst_of_boots_keeps_one_restart_pending():
@@ -237,7 +238,7 @@ def test_silence_while_streaming_is_a_stall_after_exactly_the_timeout():
     assert s.tick(5.0 + STALL_S).items == []  # not more than the timeout yet
     out = s.tick(5.0 + STALL_S + 0.01)
     assert kinds(out) == ["stall", "disconnected"]
-    assert out.events[0].detail == {"port": "/dev/fake", "seconds": 2.01}
+    assert out.events[0].detail() == {"port": "/dev/fake", "seconds": 2.01}
     assert out.close == "no frame while streaming"
     assert s.stats.stalls == 1 and s.stats.disconnects == 1 and not s.connected
     assert s.tick(100.0).items == []  # one stall, not one per tick
@@ -261,13 +262,13 @@ def test_reopened_port_idents_restarts_and_reports_reconnected():
     s.feed(sample(40), 1.0)
     lost = s.port_lost("read failed: EOF")
     assert lost.close is None and kinds(lost) == ["disconnected"]
-    assert lost.events[0].detail["reason"] == "read failed: EOF"
+    assert lost.events[0].detail()["reason"] == "read failed: EOF"
     out = s.port_opened(3.0)
     assert bytes(out.write) == Ident().encode()
     out = s.feed(INFO.encode(), 3.1)
     assert bytes(out.write) == Start(200).encode() and out.events == []
     out = s.feed(ack(FrameType.START), 3.2)
-    assert out.events == [Event("reconnected", {"port": "/dev/fake", "serial": "FAKE0001"})]
+    assert out.events == [Reconnected(port="/dev/fake", serial="FAKE0001")]
     assert s.connected and s.stats.reconnects == 1
     s.feed(sample(900), 3.3)  # the seq baseline restarted: no loss counted
     assert s.stats.lost_samples == 0
@@ -301,8 +302,7 @@ def test_reopened_port_with_another_board_of_the_same_kind_is_refused_and_closed
     other = Info(1, 1, 4, 3, 10, "FAKE0002", 500)
     out = s.feed(other.encode(), 10.1)
     assert out.close is not None and "serial 'FAKE0002', expected 'FAKE0001'" in out.close
-    assert out.events == [Event("wrong_board", {"port": "/dev/fake", "serial": "FAKE0002",
-                                                "expected": "FAKE0001"})]
+    assert out.events == [WrongBoard(port="/dev/fake", serial="FAKE0002", expected="FAKE0001")]
     assert bytes(out.write) == b""  # no START to a board that is not this one
     assert not s.connected and s.info == INFO and s.stats.reconnects == 0
     s.port_opened(11.0)  # the right board back at the path: taken again

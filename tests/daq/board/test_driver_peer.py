@@ -280,7 +280,7 @@ def test_a_pty_number_reused_by_another_terminal_is_never_reopened(tmp_path):
     peer = Peer(master)
     said: list[tuple[str, dict]] = []
     drv = BoardDriver(str(link), ack_timeout_s=0.2, retries=1,
-                      on_event=lambda kind, detail: said.append((kind, detail)))
+                      on_event=lambda ev: said.append((ev.kind, ev.detail())))
     held: list[int] = []
     try:
         drv.open()
@@ -356,7 +356,7 @@ def _recreated_on_the_same_number(where) -> bool:
     peer = Peer(master)
     said: list[tuple[str, dict]] = []
     drv = BoardDriver(str(link), ack_timeout_s=0.2, retries=1,
-                      on_event=lambda kind, detail: said.append((kind, detail)))
+                      on_event=lambda ev: said.append((ev.kind, ev.detail())))
     held: list[int] = []
     peers: list[Peer] = []
     try:
@@ -434,7 +434,7 @@ def test_a_recreated_link_to_another_board_is_refused_and_said_once(tmp_path):
     peer = Peer(master)
     said: list[tuple[str, dict]] = []
     drv = BoardDriver(str(link), ack_timeout_s=0.2, retries=1,
-                      on_event=lambda kind, detail: said.append((kind, detail)))
+                      on_event=lambda ev: said.append((ev.kind, ev.detail())))
     m2, s2 = os.openpty()
     tty.setraw(s2)
     other = Peer(m2, info=Info(1, 1, 4, 3, 10, "OTHER002", 500))

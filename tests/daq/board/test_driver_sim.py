@@ -41,7 +41,7 @@ class Run:
         self.drv = BoardDriver(
             self.board.link, baud=self.board.baud,
             on_sample=self.readings.append,
-            on_event=lambda kind, detail: self.events.append(kind), **kw,
+            on_event=lambda ev: self.events.append(ev.kind), **kw,
         )
 
     def __enter__(self):

@@ -365,17 +365,17 @@ def test_a_pose_from_a_board_that_is_not_the_stations_is_refused(tmp_path):
 @pytest.mark.timeout(120)
 def test_a_swapped_board_is_named_in_the_refusal(tmp_path):
     from calibrate.errors import CaptureRefused
+    from daq.board.events import Reconnected, WrongBoard
 
     with sim_board(tmp_path, seed=1) as board, running_daemon(settings_for(tmp_path, board)) as daemon:
         serial = daemon.service.board_info()["serial"]
         # what the board session says when another board answers after a reopen
-        daemon.service.on_board_event("wrong_board", {"port": str(board.link), "serial": "FAKE0002",
-                                                      "expected": serial})
+        daemon.service.on_board_event(WrongBoard(port=str(board.link), serial="FAKE0002", expected=serial))
         with DaemonClient(daemon.socket_path) as client, pytest.raises(CaptureRefused) as refused:
             client.request("capture", timeout_s=30, hole="C7", height_mm=40, settle_timeout_s=5)
         assert refused.value.detail["reason"] == "wrong_board"
         assert "FAKE0002" in str(refused.value) and serial in str(refused.value)
-        daemon.service.on_board_event("reconnected", {})
+        daemon.service.on_board_event(Reconnected(port=str(board.link), serial=serial))
         assert daemon.service.wrong_board is None
 
 
