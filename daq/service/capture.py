@@ -2,8 +2,10 @@
 
 Nothing here touches a port, a socket or a database: the daemon hands in the
 readings it holds and the poses already taken, and gets back a stable reading
-(or why there is none), a checked plate hole (or an :class:`InputError` that
-says what is wrong with the tag), and suggestions for the next poses.
+(or why there is none, :class:`Unsettled` with its code), a checked plate hole
+(or a :class:`CaptureRefused` that says what is wrong with the tag), the
+capture's decision (:func:`decide_capture`: one :class:`CaptureDecision` with
+its code), and suggestions for the next poses.
 
 A reading is anything with the attributes of :class:`daq.enc3.link_stats.Reading`
 that are used here: ``counts``, ``words``, ``valid``, ``reasons``,
@@ -16,14 +18,16 @@ import itertools
 import math
 import re
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Literal, Protocol
 
 import numpy as np
 
-from armcal.errors import CaptureRefused, InputError, Refusal
+from armcal.errors import CaptureRefused, InputError, Refusal, Remedy
 from calibrate.arm import ArmModel
 from calibrate.ik import ELBOWS
+from calibrate.kinematics import float3, int3
 from calibrate.readiness import calibration_readiness
 from calibrate.station import Plate, PlateHole, StationConfig, all_holes, plate_hole
 
@@ -63,25 +67,65 @@ def _circular_offsets(values: np.ndarray, counts_per_turn: int) -> np.ndarray:
     return (values - values[0] + half) % counts_per_turn - half
 
 
-class Unsettled(str):
-    """Why there is no stable reading: the sentence, with a ``code`` a program branches on.
+class WindowReading(Protocol):
+    """What :func:`stable_reading` reads of a reading (a :class:`daq.enc3.link_stats.Reading` has it)."""
 
-    ``no_readings``, ``stale`` (no reading lately), ``short`` (the window not
-    covered yet), ``interrupted``, ``few`` (too few readings), ``invalid`` (an
-    encoder's status), ``magnet`` (a magnet moving), ``moved`` (a joint's
-    counts spread past the tolerance).
-    """
+    @property
+    def counts(self) -> tuple[int, int, int]: ...
+    @property
+    def words(self) -> tuple[int, int, int]: ...
+    @property
+    def valid(self) -> tuple[bool, bool, bool]: ...
+    @property
+    def reasons(self) -> tuple[str | None, str | None, str | None]: ...
+    @property
+    def warnings(self) -> tuple[bool, bool, bool]: ...
+    @property
+    def t_us(self) -> int: ...
+    @property
+    def host_utc(self) -> str: ...
+    @property
+    def host_monotonic_s(self) -> float: ...
 
-    code: str
 
-    def __new__(cls, code: str, text: str) -> Unsettled:
-        self = super().__new__(cls, text)
-        self.code = code
-        return self
+class UnsettledCode(StrEnum):
+    """Why there is no stable reading, as a code a program branches on."""
+
+    NO_READINGS = "no_readings"  # nothing from the board yet
+    STALE = "stale"  # no reading lately (or none since the link was restored)
+    SHORT = "short"  # the readings do not cover the settle window yet
+    INTERRUPTED = "interrupted"  # a gap in the stream inside the window
+    FEW = "few"  # too few readings in the window
+    INVALID = "invalid"  # an encoder's status said a reading is invalid
+    MAGNET = "magnet"  # an encoder reports its magnet moving
+    MOVED = "moved"  # a joint's counts spread past the tolerance
+
+
+@dataclass(frozen=True)
+class Unsettled:
+    """Why there is no stable reading: its ``code`` and the sentence a person reads (``str()``)."""
+
+    code: UnsettledCode
+    message: str
+
+    def __str__(self) -> str:
+        return self.message
+
+
+@dataclass(frozen=True)
+class SettleRule:
+    """How :func:`stable_reading` judges a window (see its parameters)."""
+
+    settle_s: float
+    tolerance_counts: int = 1
+    max_gap_s: float = 0.25
+    counts_per_turn: int = 1024
+    fresh_after_s: float | None = None
+    min_readings: int = MIN_WINDOW_READINGS
 
 
 def stable_reading(
-    readings: Sequence[Any],
+    readings: Sequence[WindowReading],
     now_s: float,
     settle_s: float,
     *,
@@ -90,7 +134,7 @@ def stable_reading(
     counts_per_turn: int = 1024,
     fresh_after_s: float | None = None,
     min_readings: int = MIN_WINDOW_READINGS,
-) -> tuple[StableReading | None, Unsettled | None]:
+) -> StableReading | Unsettled:
     """The stable reading over the last ``settle_s`` seconds, or why there is none.
 
     The window is enforced in time and in count: fresh readings must cover
@@ -108,7 +152,7 @@ def stable_reading(
 
     Parameters
     ----------
-    readings : sequence of Reading
+    readings : sequence of WindowReading
         Recent readings in arrival order (host monotonic clock).
     now_s : float
         The host monotonic time of the judgement, seconds (the last reading
@@ -131,81 +175,101 @@ def stable_reading(
 
     Returns
     -------
-    (StableReading, None) or (None, Unsettled)
+    StableReading or Unsettled
         The median of the window when every reading in it has three valid
         words, no magnet-movement warning and counts within
-        ``tolerance_counts``; otherwise None and a one-line reason with its code.
+        ``tolerance_counts``; otherwise why not, with its code.
     """
+    rule = SettleRule(settle_s, tolerance_counts, max_gap_s, counts_per_turn, fresh_after_s, min_readings)
+    found = _settle_window(readings, now_s, rule)
+    if isinstance(found, Unsettled):
+        return found
+    judged, window = found
+    return _judge_encoders(judged) or _median_of(judged, window, rule)
+
+
+def _settle_window(readings: Sequence[WindowReading], now_s: float,
+                   rule: SettleRule) -> tuple[list[WindowReading], list[WindowReading]] | Unsettled:
+    """The readings judged (the window's, and the one at or before its start) and the window's own;
+    or why the stream does not cover the window."""
+    settle_s, max_gap_s = rule.settle_s, rule.max_gap_s
     if not readings:
-        return None, Unsettled("no_readings", "no readings from the board yet")
+        return Unsettled(UnsettledCode.NO_READINGS, "no readings from the board yet")
     since = ""
-    if fresh_after_s is not None:
+    if rule.fresh_after_s is not None:
         since = " since the link was restored"
+        fresh_after_s = rule.fresh_after_s
         readings = [r for r in readings if r.host_monotonic_s > fresh_after_s]
         if not readings:
             quiet = now_s - fresh_after_s
-            return None, Unsettled("stale", f"no reading from the board{since} ({quiet:.1f} s ago)")
+            return Unsettled(UnsettledCode.STALE, f"no reading from the board{since} ({quiet:.1f} s ago)")
     last = readings[-1]
     if now_s - last.host_monotonic_s > max_gap_s:
-        return None, Unsettled("stale", f"no reading from the board for {now_s - last.host_monotonic_s:.1f} s")
+        return Unsettled(UnsettledCode.STALE, f"no reading from the board for {now_s - last.host_monotonic_s:.1f} s")
     start = last.host_monotonic_s - settle_s
     if readings[0].host_monotonic_s > start:
         have = last.host_monotonic_s - readings[0].host_monotonic_s  # the span the window measures
-        return None, Unsettled("short", f"only {have:.2f} s of readings{since} so far (settle window {settle_s:g} s)")
+        return Unsettled(UnsettledCode.SHORT,
+                         f"only {have:.2f} s of readings{since} so far (settle window {settle_s:g} s)")
     # the reading the window starts from: the last one at or before its start; it is judged with
     # the window (valid, no magnet warning, within the spread), so that a gap the board dropped
     # samples into never shortens the span judged to less than settle_s
     first = max(i for i, r in enumerate(readings) if r.host_monotonic_s <= start)
-    judged = readings[first:]
+    judged = list(readings[first:])
     window = [r for r in judged if r.host_monotonic_s >= start]
     times = [r.host_monotonic_s for r in judged] + [now_s]
     gap = max(b - a for a, b in itertools.pairwise(times))
     if gap > max_gap_s:
-        return None, Unsettled("interrupted", f"the stream was interrupted for {gap:.2f} s inside the settle window")
-    need = max(MIN_WINDOW_READINGS, int(min_readings))
+        return Unsettled(UnsettledCode.INTERRUPTED,
+                         f"the stream was interrupted for {gap:.2f} s inside the settle window")
+    need = max(MIN_WINDOW_READINGS, int(rule.min_readings))
     if len(window) < need:
-        return None, Unsettled("few", f"only {len(window)} readings in the {settle_s:g} s settle window (need {need})")
+        return Unsettled(UnsettledCode.FEW,
+                         f"only {len(window)} readings in the {settle_s:g} s settle window (need {need})")
+    return judged, window
+
+
+def _judge_encoders(judged: Sequence[WindowReading]) -> Unsettled | None:
+    """Why the encoders' own status refuses the window (an invalid word, a magnet moving), or None."""
     for j in range(3):
         bad = [r.reasons[j] or "invalid" for r in judged if not r.valid[j]]
         if bad:
-            return None, Unsettled("invalid", f"joint {j + 1} encoder reading invalid ({bad[-1]}) in {len(bad)} of "
-                                              f"{len(judged)} readings")
+            return Unsettled(UnsettledCode.INVALID, f"joint {j + 1} encoder reading invalid ({bad[-1]}) in "
+                                                    f"{len(bad)} of {len(judged)} readings")
     for j in range(3):
         if any(r.warnings[j] for r in judged):
-            return None, Unsettled("magnet", f"joint {j + 1} encoder reports the magnet moving (MagINC/MagDEC)")
+            return Unsettled(UnsettledCode.MAGNET,
+                             f"joint {j + 1} encoder reports the magnet moving (MagINC/MagDEC)")
+    return None
+
+
+def _median_of(judged: Sequence[WindowReading], window: Sequence[WindowReading],
+               rule: SettleRule) -> StableReading | Unsettled:
+    """The window's median reading, or the joint that moved past the tolerance."""
     before = len(judged) - len(window)  # 1 when the start's reading is before the window, else 0
     counts = np.array([r.counts for r in judged], dtype=int)
     medians: list[int] = []
     words: list[int] = []
     spreads: list[int] = []
     sds: list[float] = []
-    spread = 0
     for j in range(3):
-        off = _circular_offsets(counts[:, j], counts_per_turn)
+        off = _circular_offsets(counts[:, j], rule.counts_per_turn)
         s = int(off.max() - off.min())
         spreads.append(s)
         mine = off[before:]  # the window's own readings: their scatter and median
         sds.append(float(np.std(mine, ddof=1)) if len(mine) > 1 else 0.0)
-        if s > tolerance_counts:
-            deg = s * 360.0 / counts_per_turn
-            return None, Unsettled("moved", f"joint {j + 1} moved {s} counts ({deg:.2f} deg) within {settle_s:g} s")
-        spread = max(spread, s)
+        if s > rule.tolerance_counts:
+            deg = s * 360.0 / rule.counts_per_turn
+            return Unsettled(UnsettledCode.MOVED,
+                             f"joint {j + 1} moved {s} counts ({deg:.2f} deg) within {rule.settle_s:g} s")
         k = int(np.argsort(mine, kind="stable")[(len(mine) - 1) // 2])  # low median, a real reading
         medians.append(int(counts[before + k, j]))
         words.append(int(window[k].words[j]))
-    return (
-        StableReading(
-            counts=(medians[0], medians[1], medians[2]),
-            words=(words[0], words[1], words[2]),
-            window_n=len(window),
-            spread_counts=spread,
-            t_us=int(last.t_us),
-            host_utc=str(last.host_utc),
-            host_monotonic_s=float(last.host_monotonic_s),
-            joint_spreads_counts=(spreads[0], spreads[1], spreads[2]),
-            joint_sd_counts=(sds[0], sds[1], sds[2]),
-        ),
-        None,
+    last = judged[-1]
+    return StableReading(
+        counts=int3(medians), words=int3(words), window_n=len(window), spread_counts=max(spreads),
+        t_us=int(last.t_us), host_utc=str(last.host_utc), host_monotonic_s=float(last.host_monotonic_s),
+        joint_spreads_counts=int3(spreads), joint_sd_counts=float3(sds),
     )
 
 
@@ -428,6 +492,92 @@ def check_position(
 
 
 # ------------------------------------------------------------ capture plan
+
+
+class CaptureCode(StrEnum):
+    """What :func:`decide_capture` decided: store it, store it as forced, or refuse it and why."""
+
+    ACCEPTED = "accepted"  # every check passed
+    FORCED = "forced"  # a check failed and the capture was forced: stored, with what failed
+    ELBOW = Refusal.ELBOW.value  # the readings show the other elbow than the tag's
+    DUPLICATE = Refusal.DUPLICATE.value  # the location is already captured at this station
+    POSITION = Refusal.POSITION.value  # the tip is not at the tagged hole
+
+
+@dataclass(frozen=True)
+class CaptureFacts:
+    """What a capture is decided from, all of it measured or looked up before the decision."""
+
+    target: PlateHole  # the tagged hole (checked by check_tag)
+    elbow_tagged: str | None  # the elbow the tag names, or None
+    elbow_seen: Literal["up", "down"]  # the elbow the stable reading shows
+    force: bool  # store it even when a check fails (recorded as forced)
+    taken: Sequence[Tag | TakenTag]  # the station's poses this one must not repeat
+    position: PositionCheck  # the predicted tip against the tagged hole
+
+
+@dataclass(frozen=True)
+class CaptureDecision:
+    """One capture's decision: its ``code``, the elbow it is stored with, what failed and was
+    forced, and for a refusal its words, detail and remedy (:meth:`refused`)."""
+
+    code: CaptureCode
+    elbow: Literal["up", "down"]
+    forced: tuple[str, ...] = ()
+    message: str = ""
+    detail: dict[str, object] = field(default_factory=dict)
+    remedy: Remedy | None = None
+
+    @property
+    def stored(self) -> bool:
+        return self.code in (CaptureCode.ACCEPTED, CaptureCode.FORCED)
+
+    def refused(self) -> CaptureRefused:
+        """The refusal the daemon answers with (only for a decision that does not store)."""
+        if self.stored:
+            raise ValueError(f"a capture decided {self.code} is not refused")
+        return CaptureRefused(self.message, dict(self.detail), remedy=self.remedy)
+
+
+def likely_hole(check: PositionCheck) -> dict[str, object]:
+    """The hole the tip most likely is at, as a refusal's and a reply's ``likely``."""
+    return {"hole": check.likely.hole.label, "height_mm": check.likely.hole.height_mm,
+            "distance_mm": round(check.likely.distance_m * 1e3, 2)}
+
+
+def decide_capture(facts: CaptureFacts) -> CaptureDecision:
+    """Store or refuse a capture, from its facts: the elbow, then a repeat, then the position.
+
+    A failed check refuses the capture, unless it is forced: then the capture is
+    stored and the decision lists every check that failed.  Pure: the daemon
+    measures, looks up and stores; this only decides.
+    """
+    forced: list[str] = []
+    seen, tagged = facts.elbow_seen, facts.elbow_tagged
+    if tagged is not None and tagged != seen:
+        msg = f"the arm is elbow {seen}, not elbow {tagged} as tagged"
+        if not facts.force:
+            return CaptureDecision(CaptureCode.ELBOW, seen, message=msg,
+                                   detail={"reason": Refusal.ELBOW, "elbow_seen": seen}, remedy=Remedy.FORCE)
+        forced.append(msg)
+    elbow: Literal["up", "down"] = "up" if (tagged or seen) == "up" else "down"
+    target = facts.target
+    try:
+        check_not_taken(target, elbow, facts.taken)
+    except CaptureRefused as dup:
+        if not facts.force:
+            return CaptureDecision(CaptureCode.DUPLICATE, elbow, message=dup.fact, detail=dup.detail,
+                                   remedy=dup.remedy)
+        forced.append(f"repeats {target.label} at {target.height_mm:g} mm, elbow {elbow}, on purpose")
+    check = facts.position
+    if not check.ok:
+        if not facts.force:
+            return CaptureDecision(
+                CaptureCode.POSITION, elbow, message=check.message(), remedy=Remedy.FORCE,
+                detail={"reason": Refusal.POSITION, "likely": likely_hole(check),
+                        "distance_mm": round(check.distance_m * 1e3, 2)})
+        forced.append(check.message())
+    return CaptureDecision(CaptureCode.FORCED if forced else CaptureCode.ACCEPTED, elbow, tuple(forced))
 
 
 def calibration_possible(n_poses: int) -> bool:

@@ -208,10 +208,10 @@ def readiness_fields(n_poses: int, n_locations: int | None = None) -> dict[str, 
     return {"calibration_possible": r.ok, "calibration_reason": r.reason}
 
 
-def settle_hint(settings: Settings, reason: str | None) -> str:
+def settle_hint(settings: Settings, reason: capture.Unsettled | None) -> str:
     """What to do when a joint's counts keep spreading past the settle tolerance (the
     remedy, :attr:`Remedy.SETTLE_TOLERANCE`, follows it)."""
-    if getattr(reason, "code", None) != "moved":
+    if reason is None or reason.code is not capture.UnsettledCode.MOVED:
         return ""
     return (
         f" (settle tolerance {settings.settle_tolerance_counts} count(s) over {settings.settle_s:g} s): "
@@ -606,15 +606,18 @@ class StationService:
         min_readings = math.ceil(s.settle_s * s.rate_hz * MIN_WINDOW_FRACTION)
         while True:
             snapshot = self.snapshot(keep)
-            stable, reason = capture.stable_reading(
+            judged = capture.stable_reading(
                 snapshot, time.monotonic(), s.settle_s, max_gap_s=max_gap_s,
                 fresh_after_s=self._link_break_s, min_readings=min_readings,
                 tolerance_counts=s.settle_tolerance_counts,
             )
-            if stable is not None:
-                if stable.host_monotonic_s > fresh_after:
-                    return stable
-                reason = capture.Unsettled("stale", "no reading from the board since the capture was asked")
+            if isinstance(judged, capture.StableReading):
+                if judged.host_monotonic_s > fresh_after:
+                    return judged
+                reason = capture.Unsettled(capture.UnsettledCode.STALE,
+                                           "no reading from the board since the capture was asked")
+            else:
+                reason = judged
             if cancel is not None and cancel.is_set():
                 raise _cancelled()
             if time.monotonic() >= deadline or self.stopping.is_set():
@@ -677,31 +680,14 @@ class StationService:
             params, model, tolerance_m = self.current_model(refresh=True)
             angles_model = self._angles_deg(params, stable.counts)
             seen_elbow: Literal["up", "down"] = "up" if elbow_of(angles_model) == "up" else "down"
-            forced: list[str] = []
-            if elbow is not None and elbow != seen_elbow:
-                msg = f"the arm is elbow {seen_elbow}, not elbow {elbow} as tagged"
-                if not force:
-                    raise CaptureRefused(msg, {"reason": Refusal.ELBOW, "elbow_seen": seen_elbow}, remedy=Remedy.FORCE)
-                forced.append(msg)
-            elbow = elbow or seen_elbow
-            try:
-                capture.check_not_taken(target, elbow, taken)
-            except CaptureRefused:
-                if not force:
-                    raise
-                forced.append(f"repeats {target.label} at {target.height_mm:g} mm, elbow {elbow}, on purpose")
             check = capture.check_position(self.station, params, stable.counts, target, tolerance_m, model,
                                            margin_m=s.tag_nearer_margin_mm / 1000.0)
-            likely = {"hole": check.likely.hole.label, "height_mm": check.likely.hole.height_mm,
-                      "distance_mm": round(check.likely.distance_m * 1e3, 2)}
-            if not check.ok:
-                if not force:
-                    raise CaptureRefused(
-                        check.message(),
-                        {"reason": Refusal.POSITION, "likely": likely, "distance_mm": round(check.distance_m * 1e3, 2)},
-                        remedy=Remedy.FORCE,
-                    )
-                forced.append(check.message())
+            decision = capture.decide_capture(capture.CaptureFacts(
+                target=target, elbow_tagged=elbow, elbow_seen=seen_elbow, force=force, taken=taken, position=check))
+            if not decision.stored:
+                raise decision.refused()
+            elbow, forced = decision.elbow, decision.forced
+            likely = capture.likely_hole(check)
             if cancel is not None and cancel.is_set():  # the last moment a cancel can still win
                 raise _cancelled()
             if switch:

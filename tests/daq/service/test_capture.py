@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from calibrate.errors import InputError
+from calibrate.errors import CaptureRefused, InputError, Remedy
 from calibrate.params import nominal_vector
 from calibrate.simulate import perturbed_arm, simulate_poses
 from calibrate.station import StationConfig, all_holes, plate_hole
@@ -35,6 +35,12 @@ class R:
         return tuple(encode_word(c) for c in self.counts)
 
 
+def judged(readings, now_s, settle_s, **kw):
+    """stable_reading's one result, split for the asserts: (the stable reading, None) or (None, why)."""
+    out = capture.stable_reading(readings, now_s, settle_s, **kw)
+    return (out, None) if isinstance(out, capture.StableReading) else (None, out)
+
+
 def stream(counts_list, start_s=0.0, period_s=0.01, **kw):
     return [R(tuple(c), start_s + i * period_s, t_us=i * 10_000, **kw) for i, c in enumerate(counts_list)]
 
@@ -43,7 +49,7 @@ def test_still_arm_gives_the_low_median_of_the_window():
     counts = [(500 + (i % 2), 300, 700 - (i % 3 == 0)) for i in range(100)]
     rs = stream(counts)
     now = rs[-1].host_monotonic_s + 0.001
-    stable, reason = capture.stable_reading(rs, now, 0.3)
+    stable, reason = judged(rs, now, 0.3)
     assert reason is None
     window = [r for r in rs if r.host_monotonic_s >= rs[-1].host_monotonic_s - 0.3]  # ends at the last reading
     assert stable.window_n == len(window)
@@ -59,11 +65,11 @@ def test_the_window_keeps_each_joints_spread_and_standard_deviation():
     counts = [(500 + (i % 2), 300, 700 - (i % 4 == 0)) for i in range(100)]
     rs = stream(counts)
     now = rs[-1].host_monotonic_s + 0.001
-    stable, _ = capture.stable_reading(rs, now, 0.3)
+    stable, _ = judged(rs, now, 0.3)
     window = np.array([r.counts for r in rs if r.host_monotonic_s >= rs[-1].host_monotonic_s - 0.3])
     assert stable.joint_spreads_counts == (1, 0, 1)
     np.testing.assert_allclose(stable.joint_sd_counts, np.std(window, axis=0, ddof=1))
-    wrapped, _ = capture.stable_reading(stream([(1023 if i % 2 else 0, 10, 10) for i in range(60)]), 0.59, 0.3)
+    wrapped, _ = judged(stream([(1023 if i % 2 else 0, 10, 10) for i in range(60)]), 0.59, 0.3)
     assert wrapped.joint_spreads_counts[0] == 1 and 0.4 < wrapped.joint_sd_counts[0] < 0.6  # across the wrap
 
 
@@ -73,10 +79,10 @@ def test_a_host_late_with_its_readings_still_judges_a_whole_window():
     counts = [(500, 300, 700 + i // 10) for i in range(60)]  # joint 3: a count every 0.1 s
     rs = stream(counts)
     late = rs[-1].host_monotonic_s + 0.12  # within the 0.25 s the stream may be quiet
-    stable, reason = capture.stable_reading(rs, late, 0.3, min_readings=15)
-    assert stable is None and reason.code == "moved" and "joint 3 moved" in reason, reason
+    stable, reason = judged(rs, late, 0.3, min_readings=15)
+    assert stable is None and reason.code == "moved" and "joint 3 moved" in reason.message, reason
     still = stream([(500, 300, 700)] * 60)
-    stable, reason = capture.stable_reading(still, still[-1].host_monotonic_s + 0.2, 0.3, min_readings=15)
+    stable, reason = judged(still, still[-1].host_monotonic_s + 0.2, 0.3, min_readings=15)
     assert reason is None and stable.window_n == 31
 
 
@@ -88,29 +94,29 @@ def test_a_gap_the_board_overran_into_does_not_shorten_what_the_window_judges():
     rs = stream(creep)
     last = rs[-1].host_monotonic_s
     kept = [r for r in rs if not last - 0.305 < r.host_monotonic_s < last - 0.155]  # 0.15 s dropped
-    stable, reason = capture.stable_reading(kept, last, 0.3, min_readings=15)
-    assert stable is None and reason.code == "moved" and "joint 3 moved 3 counts" in reason, reason
+    stable, reason = judged(kept, last, 0.3, min_readings=15)
+    assert stable is None and reason.code == "moved" and "joint 3 moved 3 counts" in reason.message, reason
     # the same gap in a still arm's stream: settled, on the readings inside the window
     still = [r for r in stream([(500, 300, 700)] * 100) if not last - 0.305 < r.host_monotonic_s < last - 0.155]
-    stable, reason = capture.stable_reading(still, last, 0.3, min_readings=15)
+    stable, reason = judged(still, last, 0.3, min_readings=15)
     assert reason is None and stable.counts == (500, 300, 700) and stable.window_n == 16
 
 
 def test_counts_across_the_wrap_are_still():
     rs = stream([(1023 if i % 2 else 0, 10, 10) for i in range(60)])
-    stable, reason = capture.stable_reading(rs, rs[-1].host_monotonic_s, 0.3)
+    stable, reason = judged(rs, rs[-1].host_monotonic_s, 0.3)
     assert reason is None and stable.counts[0] in (0, 1023) and stable.spread_counts == 1
 
 
 def test_a_moving_joint_is_named():
     rs = stream([(500, 300 + i // 10, 700) for i in range(100)])
-    stable, reason = capture.stable_reading(rs, rs[-1].host_monotonic_s, 0.3)
-    assert stable is None and reason.startswith("joint 2 moved 3 counts")
+    stable, reason = judged(rs, rs[-1].host_monotonic_s, 0.3)
+    assert stable is None and reason.message.startswith("joint 2 moved 3 counts")
 
 
 def test_movement_before_the_window_does_not_matter():
     rs = stream([(500, 300 if i > 40 else i, 700) for i in range(100)])
-    stable, reason = capture.stable_reading(rs, rs[-1].host_monotonic_s, 0.3)
+    stable, reason = judged(rs, rs[-1].host_monotonic_s, 0.3)
     assert reason is None and stable.counts == (500, 300, 700)
 
 
@@ -119,21 +125,22 @@ def test_invalid_word_and_magnet_warning_are_named():
     bad = good[:-5] + [
         R(r.counts, r.host_monotonic_s, valid=(True, True, False), reasons=(None, None, "ocf")) for r in good[-5:]
     ]
-    stable, reason = capture.stable_reading(bad, bad[-1].host_monotonic_s, 0.3)
-    assert stable is None and reason.startswith("joint 3 encoder reading invalid (ocf)")
+    stable, reason = judged(bad, bad[-1].host_monotonic_s, 0.3)
+    assert stable is None and reason.message.startswith("joint 3 encoder reading invalid (ocf)")
     warn = good[:-1] + [R(good[-1].counts, good[-1].host_monotonic_s, warnings=(True, False, False))]
-    stable, reason = capture.stable_reading(warn, warn[-1].host_monotonic_s, 0.3)
-    assert stable is None and "joint 1" in reason and "magnet" in reason
+    stable, reason = judged(warn, warn[-1].host_monotonic_s, 0.3)
+    assert stable is None and "joint 1" in reason.message and "magnet" in reason.message
 
 
 def test_too_little_history_stale_stream_and_gaps_are_refused():
     rs = stream([(500, 300, 700)] * 10)  # 0.09 s of readings
-    assert capture.stable_reading(rs, rs[-1].host_monotonic_s, 0.3)[1].startswith("only 0.09 s")
+    assert judged(rs, rs[-1].host_monotonic_s, 0.3)[1].message.startswith("only 0.09 s")
     rs = stream([(500, 300, 700)] * 100)
-    assert "no reading from the board for 1.0 s" in capture.stable_reading(rs, rs[-1].host_monotonic_s + 1.0, 0.3)[1]
+    assert "no reading from the board for 1.0 s" in judged(rs, rs[-1].host_monotonic_s + 1.0, 0.3)[1].message
     gappy = [r for r in rs if not 0.70 < r.host_monotonic_s < 0.97]
-    assert "interrupted" in capture.stable_reading(gappy, gappy[-1].host_monotonic_s, 0.3)[1]
-    assert capture.stable_reading([], 0.0, 0.3) == (None, "no readings from the board yet")
+    assert "interrupted" in judged(gappy, gappy[-1].host_monotonic_s, 0.3)[1].message
+    assert judged([], 0.0, 0.3) == (None, capture.Unsettled(capture.UnsettledCode.NO_READINGS,
+                                                            "no readings from the board yet"))
 
 
 def test_parse_tag():
@@ -307,10 +314,10 @@ def test_after_a_reconnect_the_window_waits_for_its_full_duration_of_fresh_readi
     for i in range(60):  # 0.6 s of fresh readings, the tip still in its hole
         fresh.append(R((500, 300, 700), restored_s + 0.001 + i * 0.01, t_us=(1000 + i) * 10_000))
         now = clock.advance(0.01) if i else clock.advance(0.001)
-        stable, reason = capture.stable_reading(before + fresh, now, 0.3, fresh_after_s=restored_s,
+        stable, reason = judged(before + fresh, now, 0.3, fresh_after_s=restored_s,
                                                 min_readings=15)
         if stable is None:
-            assert "since the link was restored" in reason or "readings" in reason, reason
+            assert "since the link was restored" in reason.message or "readings" in reason.message, reason
         elif first_stable is None:
             first_stable = (now, stable)
     assert first_stable is not None
@@ -320,15 +327,15 @@ def test_after_a_reconnect_the_window_waits_for_its_full_duration_of_fresh_readi
     # the readings of before the break never count, even with no break time given: the gap shows it
     seven = [R((500, 300, 700), broke_s + 2.5 + i * 0.01) for i in range(7)]
     now = seven[-1].host_monotonic_s + 0.01
-    stable, reason = capture.stable_reading(before + seven, now, 0.3)
-    assert stable is None and "interrupted" in reason
-    stable, reason = capture.stable_reading(before + seven, now, 0.3, fresh_after_s=restored_s - 0.001)
-    assert stable is None and reason.startswith("only 0.06 s of readings since the link was restored")
+    stable, reason = judged(before + seven, now, 0.3)
+    assert stable is None and "interrupted" in reason.message
+    stable, reason = judged(before + seven, now, 0.3, fresh_after_s=restored_s - 0.001)
+    assert stable is None and reason.message.startswith("only 0.06 s of readings since the link was restored")
     # judged late, the span said is still that of the readings, never more than the window
-    stable, reason = capture.stable_reading(before + seven, now + 0.2, 0.3, fresh_after_s=restored_s - 0.001)
-    assert stable is None and reason.startswith("only 0.06 s of readings"), reason
-    stable, reason = capture.stable_reading(before, now, 0.3, fresh_after_s=restored_s)
-    assert stable is None and reason.startswith("no reading from the board since the link was restored")
+    stable, reason = judged(before + seven, now + 0.2, 0.3, fresh_after_s=restored_s - 0.001)
+    assert stable is None and reason.message.startswith("only 0.06 s of readings"), reason
+    stable, reason = judged(before, now, 0.3, fresh_after_s=restored_s)
+    assert stable is None and reason.message.startswith("no reading from the board since the link was restored")
 
 
 def test_a_slowly_moving_arm_is_refused_right_after_a_reconnect():
@@ -338,20 +345,20 @@ def test_a_slowly_moving_arm_is_refused_right_after_a_reconnect():
     fresh = [R((500, 300, 700 + i // 10), restored_s + 0.001 + i * 0.01) for i in range(40)]  # 1 count / 100 ms
     for k in range(7, len(fresh)):
         now = fresh[k - 1].host_monotonic_s + 0.005
-        stable, reason = capture.stable_reading(before + fresh[:k], now, 0.3)  # the gap alone refuses it
+        stable, reason = judged(before + fresh[:k], now, 0.3)  # the gap alone refuses it
         assert stable is None, f"a moving arm settled {now - restored_s:.2f} s after the reconnect"
-        stable, reason = capture.stable_reading(before + fresh[:k], now, 0.3, fresh_after_s=restored_s,
+        stable, reason = judged(before + fresh[:k], now, 0.3, fresh_after_s=restored_s,
                                                 min_readings=15)
         assert stable is None, f"a moving arm settled {now - restored_s:.2f} s after the reconnect"
-    assert reason.startswith("joint 3 moved 3 counts")
+    assert reason.message.startswith("joint 3 moved 3 counts")
 
 
 def test_the_window_holds_the_readings_its_rate_promises():
     rs = stream([(500, 300, 700)] * 20, period_s=0.05)  # 20 Hz where 100 Hz is expected
     now = rs[-1].host_monotonic_s + 0.01
-    assert capture.stable_reading(rs, now, 0.3)[1] is None
-    stable, reason = capture.stable_reading(rs, now, 0.3, min_readings=15)
-    assert stable is None and reason == "only 6 readings in the 0.3 s settle window (need 15)"
+    assert judged(rs, now, 0.3)[1] is None
+    stable, reason = judged(rs, now, 0.3, min_readings=15)
+    assert stable is None and reason.message == "only 6 readings in the 0.3 s settle window (need 15)"
 
 
 @pytest.mark.parametrize("text", ["C٧ 40", "C７ 40", "C7 ٤٠", "C7 ４０", "C7 4_0"])
@@ -367,3 +374,60 @@ def test_the_verification_plan_adds_where_the_calibration_is_weak():
     added = [s for s in plan if (s.hole, s.height_mm) == ("C3", 0.0)]
     assert len(plan) == len(base) + 2 and [s.elbow for s in added] == ["up", "down"]
     assert all("predicts its lengths worst" in s.why for s in added)
+
+
+# ------------------------------------------------------------ the decision
+
+
+C7 = plate_hole(STATION.plate, "C7", 40)
+C8 = plate_hole(STATION.plate, "C8", 40)
+
+
+def _at(hole, distance_m: float, nearest=None, tolerance_m: float = 6e-3) -> capture.PositionCheck:
+    """A position check of a tip ``distance_m`` from ``hole`` (the hole nearest the tip: ``nearest``)."""
+    likely = capture.HoleMatch(nearest or hole, 0.0 if nearest else distance_m)
+    return capture.PositionCheck(tip_m=hole.position_m, named=hole, distance_m=distance_m, tolerance_m=tolerance_m,
+                                 nearest=(likely,), model="nominal")
+
+
+def _facts(**kw) -> capture.CaptureFacts:
+    base = {"target": C7, "elbow_tagged": None, "elbow_seen": "up", "force": False, "taken": (),
+            "position": _at(C7, 1e-3)}
+    return capture.CaptureFacts(**{**base, **kw})
+
+
+def test_a_capture_whose_checks_pass_is_accepted_with_the_elbow_it_shows():
+    decision = capture.decide_capture(_facts(elbow_seen="down"))
+    assert decision.code is capture.CaptureCode.ACCEPTED and decision.stored
+    assert decision.elbow == "down" and decision.forced == ()
+    with pytest.raises(ValueError):
+        decision.refused()
+
+
+@pytest.mark.parametrize("facts, code, detail", [
+    (_facts(elbow_tagged="down"), capture.CaptureCode.ELBOW, {"reason": "elbow", "elbow_seen": "up"}),
+    (_facts(taken=[("C7", 40.0, "up", 12)]), capture.CaptureCode.DUPLICATE,
+     {"reason": "duplicate", "pose_id": 12, "hole": "C7", "height_mm": 40.0, "elbow": "up"}),
+    (_facts(position=_at(C7, 9e-3, nearest=C8)), capture.CaptureCode.POSITION,
+     {"reason": "position", "likely": {"hole": "C8", "height_mm": 40.0, "distance_mm": 0.0}, "distance_mm": 9.0}),
+], ids=lambda v: v.value if isinstance(v, capture.CaptureCode) else None)
+def test_the_first_check_that_fails_refuses_it_with_its_code(facts, code, detail):
+    decision = capture.decide_capture(facts)
+    assert decision.code is code and not decision.stored and decision.detail == detail
+    refused = decision.refused()
+    assert isinstance(refused, CaptureRefused) and refused.refusal == code.value and str(refused)
+    assert (refused.remedy is Remedy.FORCE) is (code is not capture.CaptureCode.DUPLICATE)
+
+
+def test_a_forced_capture_is_stored_with_every_check_that_failed():
+    facts = _facts(elbow_tagged="down", taken=[("C7", 40.0, "down", 3)], position=_at(C7, 9e-3, nearest=C8),
+                   force=True)
+    decision = capture.decide_capture(facts)
+    assert decision.code is capture.CaptureCode.FORCED and decision.stored and decision.elbow == "down"
+    assert len(decision.forced) == 3 and "not elbow down" in decision.forced[0]
+    assert "on purpose" in decision.forced[1] and "most likely C8" in decision.forced[2]
+
+
+def test_a_tag_that_names_no_hole_is_a_refused_capture():
+    with pytest.raises(CaptureRefused, match="not on the plate"):
+        capture.check_tag(STATION.plate, "Z99", 40, None, [])
