@@ -16,14 +16,33 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from enum import IntEnum
 
 import numpy as np
 
 from calibrate.problem import Problem
 
-__all__ = ["CONVERGENCE_TOL", "SEARCH_SIGMAS", "Callback", "SolverResult", "finish_result", "optimality_gap"]
+__all__ = ["CONVERGENCE_TOL", "SEARCH_SIGMAS", "STATUS_MESSAGES", "Callback", "SolverResult", "SolverStatus",
+           "finish_result", "optimality_gap"]
 
 Callback = Callable[[int, float], object]
+
+
+class SolverStatus(IntEnum):
+    """The outcome of the one convergence test (:func:`finish_result`), as scipy's ``status``:
+    a code a program branches on, said in words by :data:`STATUS_MESSAGES`."""
+
+    NOT_CHECKED = -1  # the method's result before finish_result
+    NOT_CONVERGED = 0  # a Gauss-Newton step would still gain CONVERGENCE_TOL of the cost, or more
+    CONVERGED = 1  # the optimality gap is below CONVERGENCE_TOL
+
+
+STATUS_MESSAGES: dict[SolverStatus, str] = {
+    SolverStatus.NOT_CHECKED: "not checked for convergence",
+    SolverStatus.NOT_CONVERGED: "optimality gap {gap:.2e} (not converged: tolerance {tol:g})",
+    SolverStatus.CONVERGED: "optimality gap {gap:.2e} (converged: tolerance {tol:g})",
+}
+"""Each status in words (formatted with the result's ``gap`` and the tolerance ``tol``)."""
 
 
 @dataclass(frozen=True)
@@ -50,7 +69,15 @@ class SolverResult:
         The same test for every method: a Gauss-Newton step from ``x``
         would lower the cost by less than :data:`CONVERGENCE_TOL` of it
         (``optimality_gap < CONVERGENCE_TOL``).
+    stop_message : str
+        The method's own words of why it stopped (scipy's message, the
+        iterations a swarm ran and its stopping rule, a polish).
     message : str
+        ``stop_message`` and the convergence test's words (:data:`STATUS_MESSAGES`),
+        composed by :func:`finish_result`; never parsed.
+    status : SolverStatus
+        The convergence test's outcome as a code (``converged`` is
+        ``status is SolverStatus.CONVERGED``).
     optimality_gap : float
         The cost decrease a Gauss-Newton step from ``x`` predicts, relative
         to the cost (0 at a minimum; about what a polish would gain).
@@ -69,7 +96,9 @@ class SolverResult:
     iterations: int
     elapsed_s: float
     converged: bool
-    message: str
+    stop_message: str = ""
+    message: str = ""
+    status: SolverStatus = SolverStatus.NOT_CHECKED
     optimality_gap: float = float("nan")
     on_bound: tuple[int, ...] = ()
     f_scale: float = 1.0
@@ -151,10 +180,9 @@ def finish_result(problem: Problem, result: SolverResult, bounds, loss: str = "l
         lo, hi = (np.asarray(b, float) for b in bounds)
         margin = 1e-6 * np.maximum(hi - lo, 1e-12)
         on |= set(np.flatnonzero((result.x <= lo + margin) | (result.x >= hi - margin)).tolist())
-    converged = bool(gap < CONVERGENCE_TOL)
-    msg = result.message + f"; optimality gap {gap:.2e} ({'converged' if converged else 'not converged'}"
-    msg += f": tolerance {CONVERGENCE_TOL:g})"
+    status = SolverStatus.CONVERGED if gap < CONVERGENCE_TOL else SolverStatus.NOT_CONVERGED
+    msg = result.stop_message + "; " + STATUS_MESSAGES[status].format(gap=gap, tol=CONVERGENCE_TOL)
     if on:
         msg += f"; stopped on the search bound of {len(on)} parameter(s)"
-    return replace(result, optimality_gap=gap, converged=converged, on_bound=tuple(sorted(on)), message=msg,
-                   f_scale=f_scale)
+    return replace(result, optimality_gap=gap, converged=status is SolverStatus.CONVERGED, status=status,
+                   on_bound=tuple(sorted(on)), message=msg, f_scale=f_scale)

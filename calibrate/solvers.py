@@ -96,7 +96,7 @@ def solve_lm(
     result = SolverResult(
         x=res.x, cost=cost, history=np.array(history), evaluations=int(res.nfev) + njev,
         iterations=int(res.nfev), elapsed_s=time.perf_counter() - start,
-        converged=bool(res.status > 0), message=str(res.message),
+        converged=bool(res.status > 0), stop_message=str(res.message),
     )
     return finish_result(problem, result, use_bounds, loss, f_scale)
 
@@ -135,7 +135,7 @@ def solve_gauss_newton(problem: Problem, x0: np.ndarray, max_iterations: int = 2
         history.append(cost)
     result = SolverResult(x=x, cost=cost, history=np.array(history), evaluations=evaluations,
                           iterations=it, elapsed_s=time.perf_counter() - start, converged=False,
-                          message=f"Gauss-Newton from a warm start: {it} iterations")
+                          stop_message=f"Gauss-Newton from a warm start: {it} iterations")
     return finish_result(problem, result, None)
 
 
@@ -177,6 +177,6 @@ def solve(
             np.minimum(fine.history, result.cost))]),
         evaluations=result.evaluations + fine.evaluations,
         elapsed_s=result.elapsed_s + fine.elapsed_s,
-        message=result.message.split("; optimality gap")[0] + f"; polished by lm ({fine.evaluations} evaluations)",
+        stop_message=result.stop_message + f"; polished by lm ({fine.evaluations} evaluations)",
     )
     return finish_result(problem, polished, bounds)

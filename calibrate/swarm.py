@@ -196,7 +196,7 @@ class _Tracker:
             x=x, cost=self.problem.cost(x), history=hist,
             evaluations=self.evaluations, iterations=iterations,
             elapsed_s=time.perf_counter() - self.start, converged=False,
-            message=f"{name}: {iterations} iterations{self.stop.why(iterations, self.stopped_gap)}"
+            stop_message=f"{name}: {iterations} iterations{self.stop.why(iterations, self.stopped_gap)}"
                     + ("; best point on the whitened search box" if on_u else ""),
         )
         return finish_result(self.problem, out, (sp.x_lo, sp.x_hi))
@@ -208,16 +208,33 @@ def _init_swarm(rng, sp: _Space, n: int) -> np.ndarray:
     return u
 
 
-def _pso_loop(problem, rng, bounds, callback, stop: _StopRule, swarm_size, space, name,
-              inertia, accept=None, crossover=False, on_start=None, x0=None):
-    """The PSO core shared by pso, qpso and sapso (Eq. 7-8).
+@dataclass(frozen=True)
+class _PsoVariant:
+    """What makes pso, qpso and sapso different runs of one loop (:func:`_pso_loop`).
 
     ``inertia(k)`` gives w per iteration; ``accept(k, worse_by)`` the
     Metropolis acceptance mask (SA-PSO); ``crossover`` the QPSO step;
     ``on_start(costs)`` sees the initial swarm's costs (without penalty).
     Past ``stop.iterations`` they are called with the schedule's last iteration.
     """
-    sp = _space(problem, bounds, space, x0)
+
+    name: str
+    stop: _StopRule
+    swarm_size: int
+    space: str
+    inertia: Callable[[int], float]
+    accept: Callable[[int, np.ndarray], np.ndarray] | None = None
+    crossover: bool = False
+    on_start: Callable[[np.ndarray], None] | None = None
+    x0: np.ndarray | None = None
+
+
+def _pso_loop(problem: Problem, rng: np.random.Generator, bounds, callback: Callback | None,
+              variant: _PsoVariant) -> SolverResult:
+    """The PSO core shared by pso, qpso and sapso (Eq. 7-8), run as ``variant`` says."""
+    stop, swarm_size, inertia, accept = variant.stop, variant.swarm_size, variant.inertia, variant.accept
+    crossover, name = variant.crossover, variant.name
+    sp = _space(problem, bounds, variant.space, variant.x0)
     tr = _Tracker(problem, sp, callback, stop)
     iterations = stop.max_iterations
     dim = len(sp.lo)
@@ -225,8 +242,8 @@ def _pso_loop(problem, rng, bounds, callback, stop: _StopRule, swarm_size, space
     x = _init_swarm(rng, sp, swarm_size)
     v = rng.uniform(-vmax, vmax, x.shape) * 0.1
     f = tr.cost(x)
-    if on_start is not None:
-        on_start(tr.last_plain)
+    if variant.on_start is not None:
+        variant.on_start(tr.last_plain)
     pbest, pcost = x.copy(), f.copy()
     g = int(np.argmin(pcost))
     gbest, gcost = pbest[g].copy(), pcost[g]
@@ -305,7 +322,7 @@ def solve_pso(problem: Problem, rng: np.random.Generator, bounds, callback: Call
 
     def inertia(k):  # Eq. 9
         return (w_start - w_end) * (iterations - k) / iterations + w_end
-    return _pso_loop(problem, rng, bounds, callback, stop, swarm_size, space, "pso", inertia, x0=x0)
+    return _pso_loop(problem, rng, bounds, callback, _PsoVariant("pso", stop, swarm_size, space, inertia, x0=x0))
 
 
 def solve_qpso(problem: Problem, rng: np.random.Generator, bounds, callback: Callback | None = None,
@@ -318,8 +335,8 @@ def solve_qpso(problem: Problem, rng: np.random.Generator, bounds, callback: Cal
 
     def inertia(k):
         return (w_start - w_end) * (iterations - k) / iterations + w_end
-    return _pso_loop(problem, rng, bounds, callback, stop, swarm_size, space, "qpso",
-                     inertia, crossover=True, x0=x0)
+    return _pso_loop(problem, rng, bounds, callback,
+                     _PsoVariant("qpso", stop, swarm_size, space, inertia, crossover=True, x0=x0))
 
 
 def sapso_schedule(k, iterations: int, t0: float, cooling: float = 1e-6, anneal_n: float = 1.0,
@@ -370,8 +387,8 @@ def solve_sapso(problem: Problem, rng: np.random.Generator, bounds, callback: Ca
         prob = np.exp(-np.maximum(worse_by, 0.0) / temperature(k))
         return (worse_by > 0) & (rng.random(worse_by.shape) < prob)
 
-    return _pso_loop(problem, rng, bounds, callback, stop, swarm_size, space, "sapso",
-                     inertia, accept, on_start=start, x0=x0)
+    return _pso_loop(problem, rng, bounds, callback,
+                     _PsoVariant("sapso", stop, swarm_size, space, inertia, accept, on_start=start, x0=x0))
 
 
 def solve_ga(problem: Problem, rng: np.random.Generator, bounds, callback: Callback | None = None,

@@ -116,3 +116,24 @@ def test_ten_checks_over_a_schedule_and_the_rule_stops_inside_the_test():
 def test_bad_settings_are_refused(bad):
     with pytest.raises(ValueError):
         SWARM_SOLVERS["pso"](LinearProblem(), np.random.default_rng(0), WIDE, **bad)
+
+
+def test_the_outcome_is_a_status_code_and_its_words_come_from_the_table():
+    """scipy's pattern: a program reads ``status``; ``message`` is the method's own words and the
+    status's words from STATUS_MESSAGES, composed once and never parsed back (a polish replaces
+    the gap's words, it does not add a second)."""
+    from calibrate.solver_base import STATUS_MESSAGES, SolverStatus, finish_result
+    from calibrate.solvers import solve
+
+    at_min = finish_result(LinearProblem(), solve("pso", LinearProblem(), np.random.default_rng(1), WIDE,
+                                                  iterations=30, gap_tol=1e-2), WIDE)
+    assert at_min.status in (SolverStatus.CONVERGED, SolverStatus.NOT_CONVERGED)
+    assert at_min.converged is (at_min.status is SolverStatus.CONVERGED)
+    words = STATUS_MESSAGES[at_min.status].format(gap=at_min.optimality_gap, tol=CONVERGENCE_TOL)
+    assert at_min.message == f"{at_min.stop_message}; {words}"
+    polished = solve("pso", LinearProblem(), np.random.default_rng(1), WIDE, iterations=30, gap_tol=1e-2,
+                     polish=True)
+    assert polished.status is SolverStatus.CONVERGED and polished.message.count("; optimality gap") == 1
+    assert polished.stop_message.startswith("pso: ") and "; polished by lm (" in polished.stop_message
+    assert polished.message.endswith(STATUS_MESSAGES[SolverStatus.CONVERGED].format(
+        gap=polished.optimality_gap, tol=CONVERGENCE_TOL))
