@@ -42,6 +42,8 @@ COMPARE_FORMAT = 1
 """The ``format`` of ``armcal compare --json``."""
 MEASURE_FORMAT = 1
 """The ``format`` of each line of ``armcal measure --json``."""
+RELEASE_FORMAT = 1
+"""The ``format`` of ``armcal release --json`` (a release or a revoke)."""
 MAX_PERSON_CHARS = 64
 
 
@@ -170,7 +172,7 @@ def cmd_release(args: argparse.Namespace) -> int:
                 raise InputError(f"no active calibration in {store.path} to revoke; give a calibration ID")
             now_active = store.revoke(by=by, reason=args.reason, calibration_id=cal.id)
             cal = store.calibration(cal.id)
-            out = {"revoked": cal.id, "revoked_by": cal.revoked_by, "revoked_utc": cal.revoked_utc,
+            out = {"format": RELEASE_FORMAT, "revoked": cal.id, "revoked_by": cal.revoked_by, "revoked_utc": cal.revoked_utc,
                    "active": now_active, "reason": args.reason}
             text = (f"calibration {cal.id} revoked by {shown(by)} at {cal.revoked_utc}; active now: "
                     + (f"calibration {now_active}" if now_active is not None else "none (the nominal arm)"))
@@ -181,7 +183,7 @@ def cmd_release(args: argparse.Namespace) -> int:
             _check_releasable(store, cal)
             store.release(cal.id, by=by, reason=args.reason)
             cal = store.calibration(cal.id)
-            out = {"released": cal.id, "released_by": cal.released_by, "released_utc": cal.released_utc,
+            out = {"format": RELEASE_FORMAT, "released": cal.id, "released_by": cal.released_by, "released_utc": cal.released_utc,
                    "active": cal.id, "before": None if before is None else before.id, "reason": args.reason}
             text = (f"calibration {cal.id} released by {shown(by)} at {cal.released_utc}; it is the active one "
                     f"(before: {'calibration ' + str(before.id) if before else 'none'})")
