@@ -30,10 +30,17 @@ def test_the_layering_table_on_the_page_is_the_one_the_imports_are_checked_again
     assert table == expected
 
 
+def _outer_functions(tree: ast.Module) -> list[ast.FunctionDef]:
+    """The module's functions and methods (the functions nested in them are inside them)."""
+    outer = [n for n in tree.body if isinstance(n, ast.FunctionDef)]
+    return outer + [f for c in tree.body if isinstance(c, ast.ClassDef) for f in c.body
+                    if isinstance(f, ast.FunctionDef)]
+
+
 def _functions_returning_a_format(tree: ast.Module) -> set[str]:
     """The module's functions whose body builds a dict with a ``"format"`` key."""
-    return {node.name for node in ast.walk(tree) if isinstance(node, ast.FunctionDef)
-            and any(isinstance(d, ast.Dict) and _has_format(d) for d in ast.walk(node))}
+    return {fn.name for fn in _outer_functions(tree)
+            if any(isinstance(d, ast.Dict) and _has_format(d) for d in ast.walk(fn))}
 
 
 def _has_format(node: ast.Dict) -> bool:
@@ -46,7 +53,7 @@ def _printed_documents() -> list[tuple[str, str, bool]]:
     makers = set().union(*(_functions_returning_a_format(t) for t in trees.values()))
     found = []
     for name, tree in trees.items():
-        for fn in (n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)):
+        for fn in _outer_functions(tree):  # a function and the functions nested in it, walked once
             assigned: dict[str, list[ast.expr]] = {}
             for node in ast.walk(fn):
                 if isinstance(node, ast.Assign | ast.AnnAssign) and node.value is not None:

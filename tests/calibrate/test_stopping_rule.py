@@ -10,7 +10,8 @@ exactly there, whatever the swarm's random draws did.
 import numpy as np
 import pytest
 
-from calibrate.solver_base import CONVERGENCE_TOL
+from calibrate.solver_base import CONVERGENCE_TOL, STATUS_MESSAGES, SolverStatus, finish_result
+from calibrate.solvers import solve
 from calibrate.swarm import BUDGET_FACTOR, STOP_GAP, SWARM_SOLVERS, gap_check_interval
 
 A = np.array([[2.0, 0.3, 0.0], [0.0, 1.0, -0.4], [0.5, 0.0, 3.0], [1.0, 1.0, 1.0], [0.0, -2.0, 0.5]])
@@ -122,9 +123,6 @@ def test_the_outcome_is_a_status_code_and_its_words_come_from_the_table():
     """scipy's pattern: a program reads ``status``; ``message`` is the method's own words and the
     status's words from STATUS_MESSAGES, composed once and never parsed back (a polish replaces
     the gap's words, it does not add a second)."""
-    from calibrate.solver_base import STATUS_MESSAGES, SolverStatus, finish_result
-    from calibrate.solvers import solve
-
     at_min = finish_result(LinearProblem(), solve("pso", LinearProblem(), np.random.default_rng(1), WIDE,
                                                   iterations=30, gap_tol=1e-2), WIDE)
     assert at_min.status in (SolverStatus.CONVERGED, SolverStatus.NOT_CONVERGED)
