@@ -7,7 +7,7 @@ to the one method that answers it, so the daemon's dispatch is one lookup on
 the request's type.  A method returns the reply's ``result``, or a marker the
 connection acts on (:class:`Stream`, :class:`CancelPending`,
 :class:`CaptureJob`), and raises a project error (a refused capture is a
-:class:`calibrate.errors.CaptureRefused`) that the daemon turns into a failed
+:class:`armcal.errors.CaptureRefused`) that the daemon turns into a failed
 reply.  The request is already validated by its model.
 
 The socket side (:mod:`daq.service.daemon`: listener, clients, queues, idle
@@ -35,14 +35,15 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
+from armcal.errors import CaptureRefused, ConfigError, InputError, Refusal, Remedy, StorageError
 from calibrate.arm import ArmModel, reading_uncertainty_m, tip_uncertainty_radius_mm
-from calibrate.errors import CaptureRefused, ConfigError, InputError, Refusal, Remedy, StorageError
 from calibrate.ik import elbow_of
 from calibrate.json_safe import json_safe
 from calibrate.kinematics import float3
 from calibrate.params import nominal_vector
 from calibrate.readiness import calibration_readiness
 from calibrate.station import plate_hole
+from daq.board.events import LINK_BREAKS, LinkEvent, Reconnected, WrongBoard
 from daq.display import shown
 from daq.service import capture
 from daq.service.planning import plan_dict, plan_for_store
@@ -95,7 +96,6 @@ STATUS_DB_S = 1.0
 """How long ``status`` reuses the figures it reads from the database (this daemon's own changes show at once)."""
 FRESH_AFTER_S = 0.05
 MIN_WINDOW_FRACTION = 0.5
-LINK_BREAKS = frozenset({"disconnected", "stall", "reconnected", "boot"})
 """Board events after which the readings received before them no longer count for a capture."""
 
 
@@ -197,8 +197,8 @@ SERVICE = Caller.of_uid(os.geteuid())
 """The daemon itself (its first session, requests made in the same process)."""
 
 
-BoardEventSink = Callable[[str, dict[str, Any]], None]
-"""Called with each board event (kind, detail), after the service has counted and logged it."""
+BoardEventSink = Callable[[LinkEvent], None]
+"""Called with each board event's record, after the service has counted and logged it."""
 
 
 def readiness_fields(n_poses: int, n_locations: int | None = None) -> dict[str, Any]:
@@ -208,10 +208,10 @@ def readiness_fields(n_poses: int, n_locations: int | None = None) -> dict[str, 
     return {"calibration_possible": r.ok, "calibration_reason": r.reason}
 
 
-def settle_hint(settings: Settings, reason: str | None) -> str:
+def settle_hint(settings: Settings, reason: capture.Unsettled | None) -> str:
     """What to do when a joint's counts keep spreading past the settle tolerance (the
     remedy, :attr:`Remedy.SETTLE_TOLERANCE`, follows it)."""
-    if getattr(reason, "code", None) != "moved":
+    if reason is None or reason.code is not capture.UnsettledCode.MOVED:
         return ""
     return (
         f" (settle tolerance {settings.settle_tolerance_counts} count(s) over {settings.settle_s:g} s): "
@@ -234,7 +234,7 @@ class StationService:
         ``driver_factory(port, baud=, rate_hz=, on_sample=, on_event=)``
         returning a :class:`daq.board.driver.BoardDriver`-like object (tests).
     on_board_event : callable, optional
-        ``on_board_event(kind, detail)`` for each board event (the daemon passes
+        ``on_board_event(event)`` for each board event's record (the daemon passes
         it on to the clients that follow the stream).
     client_figures : callable, optional
         ``client_figures()`` -> :class:`ClientFigures` for ``status``.
@@ -344,20 +344,19 @@ class StationService:
         with self._readings_lock:
             self._readings.append(reading)
 
-    def on_board_event(self, kind: str, detail: dict[str, Any] | None = None) -> None:
+    def on_board_event(self, event: LinkEvent) -> None:
         """Count and log a board event, mark a break in the stream, pass it on."""
-        if kind in LINK_BREAKS:
+        if type(event) in LINK_BREAKS:
             self._link_break_s = time.monotonic()
-        if kind == "wrong_board":
-            self.wrong_board = dict(detail or {})
-        elif kind == "reconnected":
+        if isinstance(event, WrongBoard):
+            self.wrong_board = event.detail()
+        elif isinstance(event, Reconnected):
             self.wrong_board = None
-        self.board_events[kind] += 1
-        detail = detail or {}
-        level = logging.INFO if kind in ("reconnected",) else logging.WARNING
-        log.log(level, "board %s %s", kind, " ".join(f"{k}={v}" for k, v in detail.items()))
+        self.board_events[event.kind] += 1
+        level = logging.INFO if isinstance(event, Reconnected) else logging.WARNING
+        log.log(level, "board %s %s", event.kind, " ".join(f"{k}={v}" for k, v in event.detail().items()))
         if self._board_event_sink is not None:
-            self._board_event_sink(kind, detail)
+            self._board_event_sink(event)
 
     def snapshot(self, n: int) -> list[Reading]:
         """The last ``n`` readings, oldest first."""
@@ -607,15 +606,18 @@ class StationService:
         min_readings = math.ceil(s.settle_s * s.rate_hz * MIN_WINDOW_FRACTION)
         while True:
             snapshot = self.snapshot(keep)
-            stable, reason = capture.stable_reading(
+            judged = capture.stable_reading(
                 snapshot, time.monotonic(), s.settle_s, max_gap_s=max_gap_s,
                 fresh_after_s=self._link_break_s, min_readings=min_readings,
                 tolerance_counts=s.settle_tolerance_counts,
             )
-            if stable is not None:
-                if stable.host_monotonic_s > fresh_after:
-                    return stable
-                reason = capture.Unsettled("stale", "no reading from the board since the capture was asked")
+            if isinstance(judged, capture.StableReading):
+                if judged.host_monotonic_s > fresh_after:
+                    return judged
+                reason = capture.Unsettled(capture.UnsettledCode.STALE,
+                                           "no reading from the board since the capture was asked")
+            else:
+                reason = judged
             if cancel is not None and cancel.is_set():
                 raise _cancelled()
             if time.monotonic() >= deadline or self.stopping.is_set():
@@ -678,31 +680,14 @@ class StationService:
             params, model, tolerance_m = self.current_model(refresh=True)
             angles_model = self._angles_deg(params, stable.counts)
             seen_elbow: Literal["up", "down"] = "up" if elbow_of(angles_model) == "up" else "down"
-            forced: list[str] = []
-            if elbow is not None and elbow != seen_elbow:
-                msg = f"the arm is elbow {seen_elbow}, not elbow {elbow} as tagged"
-                if not force:
-                    raise CaptureRefused(msg, {"reason": Refusal.ELBOW, "elbow_seen": seen_elbow}, remedy=Remedy.FORCE)
-                forced.append(msg)
-            elbow = elbow or seen_elbow
-            try:
-                capture.check_not_taken(target, elbow, taken)
-            except CaptureRefused:
-                if not force:
-                    raise
-                forced.append(f"repeats {target.label} at {target.height_mm:g} mm, elbow {elbow}, on purpose")
             check = capture.check_position(self.station, params, stable.counts, target, tolerance_m, model,
                                            margin_m=s.tag_nearer_margin_mm / 1000.0)
-            likely = {"hole": check.likely.hole.label, "height_mm": check.likely.hole.height_mm,
-                      "distance_mm": round(check.likely.distance_m * 1e3, 2)}
-            if not check.ok:
-                if not force:
-                    raise CaptureRefused(
-                        check.message(),
-                        {"reason": Refusal.POSITION, "likely": likely, "distance_mm": round(check.distance_m * 1e3, 2)},
-                        remedy=Remedy.FORCE,
-                    )
-                forced.append(check.message())
+            decision = capture.decide_capture(capture.CaptureFacts(
+                target=target, elbow_tagged=elbow, elbow_seen=seen_elbow, force=force, taken=taken, position=check))
+            if not decision.stored:
+                raise decision.refused()
+            elbow, forced = decision.elbow, decision.forced
+            likely = capture.likely_hole(check)
             if cancel is not None and cancel.is_set():  # the last moment a cancel can still win
                 raise _cancelled()
             if switch:

@@ -10,7 +10,7 @@ answers with these models, the daemon sends them as the JSON it always sent
     reply.pose.id, reply.session_poses, reply.calibration_possible
 
 A reply ignores a field it does not know (a newer daemon may say more);
-a field it needs and does not get is a :class:`~calibrate.errors.DaemonProtocolError`.
+a field it needs and does not get is a :class:`~armcal.errors.DaemonProtocolError`.
 
 After ``subscribe`` the connection carries events, typed the same way
 (:func:`parse_event`, which :meth:`daq.service.ipc.DaemonClient.subscribe`
@@ -32,6 +32,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from daq.board.events import LinkEvent, link_event
 from daq.service.requests import (
     CancelRequest,
     CaptureRequest,
@@ -334,12 +335,22 @@ class ReadingEvent(Event):
 
 
 class BoardEvent(Event):
-    """Something the board's link did (``kind``: ``board_reset``, ``disconnected``, ``reconnected``,
-    ``stall``, ``wrong_board``, ...), with what the driver knows of it."""
+    """Something the board's link did: a :mod:`daq.board.events` record on the wire, its ``kind``
+    (``boot``, ``disconnected``, ``reconnected``, ``stall``, ``wrong_board``, ``port_refused``: a
+    kind of :data:`~daq.board.events.LINK_EVENTS`) and its fields in ``detail``."""
 
     event: Literal["board"] = "board"
     kind: str
     detail: dict[str, Any] = Field(default_factory=dict)
+
+    @classmethod
+    def of(cls, record: LinkEvent) -> BoardEvent:
+        """The stream's event for a board event's record."""
+        return cls(kind=record.kind, detail=record.detail())
+
+    def link_event(self) -> LinkEvent | None:
+        """The record this event stands for; None for a kind this version does not know."""
+        return link_event(self.kind, self.detail)
 
 
 class ClosingEvent(Event):
