@@ -10,7 +10,11 @@ and height (one indexed look-up), the commit of the pose, reading it back,
 the poses of the operator's session and the station's two pose counts.
 Printed: milliseconds per capture (median and worst), and the same for the
 way the duplicate check worked before (every pose of the station read to
-find the taken locations), as a ratio in the same process.
+find the taken locations), as a ratio in the same process; then the cost of
+the checkpoint after each commit (a confirmed pose is in the database file
+itself, not only in its log), as the median with it over the median without
+it, interleaved on the same store; and what opening the store costs with its
+quick check (every command pays it once).
 
 Target: at most 50 ms of store work per capture at 1 M poses.
 """
@@ -84,13 +88,22 @@ def main() -> None:
         for n in args.poses:
             path = Path(tmp) / f"s{n}.sqlite"
             fill(path, n, station)
+            t0 = time.perf_counter()
             with open_store(path) as store:
+                opened_ms = (time.perf_counter() - t0) * 1e3
                 sid = store.start_session(operator="operator")
-                new = [one_capture(store, sid, i, old_way=False) for i in range(args.captures)]
+                new, log_only = [], []
+                for i in range(args.captures):  # interleaved: the load changes both alike
+                    store.checkpoint_each_commit = bool(i % 2 == 0)
+                    (new if store.checkpoint_each_commit else log_only).append(
+                        one_capture(store, sid, i, old_way=False))
+                store.checkpoint_each_commit = True
                 old = [one_capture(store, sid, i, old_way=True) for i in range(args.old_captures)]
             p50, p50_old = statistics.median(new), statistics.median(old)
             verdict = "ok" if p50 <= TARGET_MS and max(new) <= 4 * TARGET_MS else "OVER"
             print(f"{n:>9} {p50:>15.2f} {max(new):>8.2f} {p50_old:>12.1f} {p50_old / p50:>8.0f}  {verdict}")
+            print(f"{'':>9} checkpoint each commit / log only: {p50:.2f} / {statistics.median(log_only):.2f} ms"
+                  f" = {p50 / statistics.median(log_only):.2f}; open with its quick check {opened_ms:.0f} ms")
 
 
 if __name__ == "__main__":

@@ -138,36 +138,19 @@ class ClientFigures:
 
 
 def check_database_folder(db: Path) -> None:
-    """Refuse a database folder that anyone but the daemon's user may write.
-
-    Whoever may write the folder may move, replace or delete the database
-    under the daemon: the station's data would be one ``mv`` away from gone.
-    The folder must belong to the daemon's user (or root) and be writable by
-    its owner only; operators reach the data through the daemon, and
-    read-only commands through the group's read permission.
+    """Refuse a database folder that anyone but the daemon's user may write
+    (:func:`daq.store.guard.folder_problem`: whoever may write the folder may
+    move, replace or delete the database under the daemon).
 
     Raises
     ------
     StorageError
     """
-    import stat as stat_
+    from daq.store.guard import folder_problem
 
-    folder = db.expanduser().parent
-    try:
-        st = os.stat(folder)
-    except FileNotFoundError:
-        return  # created by the store, with this process's umask, owned by this user
-    except OSError as err:
-        raise StorageError(f"cannot use the database folder {folder}: {err.strerror}") from err
-    mode = stat_.S_IMODE(st.st_mode)
-    if st.st_uid not in (os.geteuid(), 0):
-        raise StorageError(f"the database folder {folder} belongs to uid {st.st_uid}, not to the daemon's user "
-                           f"(uid {os.geteuid()}): refused")
-    if mode & 0o022 and not st.st_mode & stat_.S_ISVTX:  # sticky (/tmp): only a file's owner may move it
-        who = "every user" if mode & 0o002 else "its group"
-        raise StorageError(f"the database folder {folder} may be written by {who} (mode {mode:04o}): refused, "
-                           "anyone who may write there may move or delete the station's database; make it "
-                           "writable by the daemon's user only (mode 0750 or 0700)")
+    problem = folder_problem(db.expanduser().parent, serving=True)
+    if problem:
+        raise StorageError(problem)
 
 
 @dataclass(frozen=True)
@@ -297,7 +280,7 @@ class StationService:
     def open_database(self) -> None:
         """Open (or create) the station's database."""
         check_database_folder(Path(self.settings.db))
-        store = open_store(self.settings.db)
+        store = open_store(self.settings.db, serving=True)
         try:
             store.serve_exclusively()
         except StorageError:

@@ -85,6 +85,7 @@ from __future__ import annotations
 
 import gc
 import json
+import logging
 import os
 import sqlite3
 import stat
@@ -104,7 +105,7 @@ from calibrate.errors import DatabaseGone, InputError, StorageError
 from calibrate.json_safe import json_safe
 from calibrate.names import PARAM_NAMES
 from calibrate.progress import ProgressCallback, report_step
-from daq.store import identity
+from daq.store import guard, identity
 from daq.store.migrations import migrations
 from daq.store.names import PURPOSES
 from daq.store.record import CalibrationRecord, Decision, DecisionCode
@@ -126,6 +127,7 @@ __all__ = [
 ]
 
 BUSY_TIMEOUT_S = 10.0
+log = logging.getLogger("armcal.store")
 PROGRESS_ROWS = 5_000
 """Rows between two progress steps of an import."""
 
@@ -215,7 +217,7 @@ def _enter_wal(conn: sqlite3.Connection) -> str:
             time.sleep(0.01)
 
 
-def open_store(path: str | Path, create: bool = True) -> Store:
+def open_store(path: str | Path, create: bool = True, serving: bool = False) -> Store:
     """Open (creating if needed) the database at ``path`` and bring its schema up to date.
 
     Parameters
@@ -225,6 +227,9 @@ def open_store(path: str | Path, create: bool = True) -> Store:
     create : bool
         When False, a missing file is a :class:`StorageError` instead of
         a new, empty database (for commands that only read).
+    serving : bool
+        The daemon opens it: the file must be its own user's (see
+        :mod:`daq.store.guard`).
 
     Returns
     -------
@@ -233,8 +238,9 @@ def open_store(path: str | Path, create: bool = True) -> Store:
     Raises
     ------
     StorageError
-        When the path is a directory, not a database, unreadable, or the
-        schema cannot be applied.
+        When the path is a directory, not a database, unreadable, fails
+        SQLite's quick check, is placed where others may change it (see
+        :mod:`daq.store.guard`), or the schema cannot be applied.
     """
     p = Path(path).expanduser()
     try:
@@ -247,6 +253,7 @@ def open_store(path: str | Path, create: bool = True) -> Store:
         raise StorageError(f"database path {p} is a directory, not a file")
     if not create and st is None:
         raise StorageError(f"database {p} does not exist (import or capture poses first)")
+    guard.check_placement(p, serving)
     try:
         p.parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -257,7 +264,9 @@ def open_store(path: str | Path, create: bool = True) -> Store:
             str(p), timeout=BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=False
         )
         conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
-        kind, tables = identity.classify(conn)  # before anything is written to the file
+        if st is not None and _starts_as_sqlite(p):
+            _refuse_damaged(p, conn)  # before anything is read from it or written to it
+        kind, tables = identity.classify(conn)
         if kind == "foreign":
             shown_tables = ", ".join(tables[:6]) + (", ..." if len(tables) > 6 else "")
             raise StorageError(
@@ -290,11 +299,41 @@ def open_store(path: str | Path, create: bool = True) -> Store:
             conn.close()
         raise StorageError(f"cannot open database {p}: {_damage_words(err)}") from err
     try:
-        opened = identity.FileIdentity.capture(p, conn)  # holds the file open until Store.close
+        opened = guard.FileGuard.capture(p, conn, serving)  # holds the files open until Store.close
+    except StorageError:
+        conn.close()
+        raise
     except (OSError, sqlite3.Error) as err:
         conn.close()
         raise StorageError(f"cannot open database {p}: {getattr(err, 'strerror', None) or err}") from err
     return Store(p, db, opened)
+
+
+QUICK_CHECK_EXIT = StorageError.exit_code
+"""The exit code of every command given a file that fails SQLite's quick check."""
+
+
+def _quick_check(conn: sqlite3.Connection) -> str | None:
+    """What ``PRAGMA quick_check`` finds wrong, or None when the file is sound."""
+    try:
+        rows = [r[0] for r in conn.execute("PRAGMA quick_check(5)").fetchall()]
+    except (sqlite3.DatabaseError, UnicodeDecodeError) as err:
+        return str(err)
+    return None if rows == ["ok"] else "; ".join(str(r) for r in rows)
+
+
+def _starts_as_sqlite(path: Path) -> bool:
+    from daq.store.files import is_sqlite_file
+
+    return is_sqlite_file(path)
+
+
+def _refuse_damaged(path: Path, conn: sqlite3.Connection) -> None:
+    """Refuse, before anything is read or written, a file failing SQLite's quick check."""
+    problem = _quick_check(conn)
+    if problem:
+        raise StorageError(f"database {path} fails SQLite's integrity check ({problem[:300]}): restore it "
+                           "from a backup; nothing was read or changed")
 
 
 def _rowid(cur: sqlite3.Cursor) -> int:
@@ -307,32 +346,37 @@ def _rowid(cur: sqlite3.Cursor) -> int:
 class Store:
     """A connection to the station's database; see the module docstring."""
 
-    def __init__(self, path: Path, db: Database, opened: identity.FileIdentity | None = None):
+    def __init__(self, path: Path, db: Database, opened: guard.FileGuard | None = None):
         self.path = path
         self.db = db
         self._lock = threading.RLock()
-        self._opened = opened  # the file opened: every commit checks the path still names it
+        self._guard = opened  # the files opened: every write checks them (daq.store.guard)
         self.gone: str | None = None  # why the file is no longer the database this store writes
         self._wal_released = False
         self._overwritten = False  # the path's bytes are another database's now: never write them back
+        self._keep_log = False  # the log is not to be checkpointed through this connection's index
+        self._unsettled: list[int] = []  # poses committed since the last complete checkpoint
+        self.checkpoint_each_commit = True  # see _settle (benchmarks turn it off to measure its cost)
         self._session_clock: dict[int, float] = {}  # monotonic start of each session this store started
         self.monotonic: Callable[[], float] = time.monotonic  # the clock of session durations (tests: a fake)
 
     def check_file(self) -> None:
-        """Refuse to write when the database file was deleted, moved away or replaced.
+        """Refuse to write when the database file, its log or its index is no longer the one opened.
 
         SQLite keeps writing to the file it opened even after its name is
         removed, so a commit would "succeed" into a file nobody can open again.
         The path must still name the file opened (same device and inode, so
         linked: while the connection holds the file open its inode cannot be
-        reused).
+        reused), with one name, and its ``-wal`` and ``-shm`` must be the ones
+        in use (:meth:`daq.store.guard.FileGuard.problem`).
 
         Raises
         ------
         StorageError
-            The file is gone or another one is in its place; :attr:`gone` says why.
+            The file is gone or another one is in its place (:class:`DatabaseGone`;
+            :attr:`gone` says why), or it has a second name (this write only).
         """
-        if self._opened is None:
+        if self._guard is None:
             return
         if self.gone is None:
             self._check_path()
@@ -342,16 +386,79 @@ class Store:
             raise DatabaseGone(f"{self.gone}: nothing stored")
 
     def _check_path(self) -> None:
-        if self.gone is None and self._opened is not None:
+        if self.gone is None and self._guard is not None:
             try:
-                found = self._opened.problem()
+                found = self._guard.problem()
             except OSError as err:  # not known to be gone: refuse this write only
                 raise StorageError(f"database {self.path} cannot be checked: {err.strerror or err}: "
                                    "nothing stored") from err
             if found is not None:
-                self.gone, self._overwritten = found
-                if self._overwritten:
-                    _keep_log_on_close(self.db.conn)
+                self._refuse(found)
+
+    def _refuse(self, found: guard.Problem) -> None:
+        """Stop writing for ``found``'s reason (a second name refuses this write only)."""
+        if found.kind == "links":
+            raise StorageError(f"{found.why}: nothing stored")
+        self.gone = found.why
+        if found.kind == "cut" and found.lost:
+            lost = ", ".join(str(i) for i in self._unsettled)
+            self.gone += (": what was committed since the last checkpoint is lost"
+                          + (f" (poses {lost})" if lost else ""))
+        self._overwritten = found.kind == "overwritten"
+        if found.kind in ("overwritten", "index", "cut"):  # never checkpoint through a stale index or a cut log
+            self._keep_log = True
+            _keep_log_on_close(self.db.conn)
+        log.error("database %s: %s", self.path, self.gone)
+
+    def _check_log(self, conn: sqlite3.Connection) -> None:
+        """Inside a fresh ``BEGIN IMMEDIATE``: the log holds what its index lists, or it is dealt with.
+
+        A log cut short whose every frame was already checkpointed into the
+        file has lost nothing: it is reset (the transaction begins again on an
+        empty log) and the fact is logged.  One that lost frames refuses every
+        write from now on, naming the poses that were in them.
+        """
+        if self._guard is None:
+            return
+        self.check_file()
+        found = self._guard.log_problem()
+        if found is None:
+            return
+        if found.lost:
+            self._refuse(found)
+            self.check_file()
+        conn.execute("ROLLBACK")
+        reset = conn.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
+        conn.execute("BEGIN IMMEDIATE")
+        if reset is None or reset[0] != 0 or self._guard.log_problem() is not None:
+            self._refuse(guard.Problem(f"{found.why}; it could not be reset", "cut", lost=False))
+            self.check_file()
+        log.warning("database %s: %s; every change was already in the database file: nothing lost, the log was "
+                    "reset", self.path, found.why)
+
+    def _settle(self, conn: sqlite3.Connection) -> None:
+        """Checkpoint what was just committed into the database file (no wait for readers).
+
+        A pose is confirmed once its commit is in the log (``synchronous=FULL``);
+        copied into the file at once it no longer depends on the log at all, so a
+        log cut or lost under the store takes nothing confirmed with it.  A
+        reader still at an older snapshot keeps the newest frames in the log
+        until the next commit's checkpoint; the poses not yet in the file are
+        remembered, and named if their log is lost.
+        """
+        if self._guard is None or self.gone is not None or not self.checkpoint_each_commit:
+            return
+        try:
+            busy, frames, done = conn.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchone()
+        except sqlite3.Error:
+            return
+        if busy == 0 and frames >= 0 and done == frames:
+            self._unsettled.clear()
+
+    def _note_unsettled(self, pose_ids: Sequence[int]) -> None:
+        state = None if self._guard is None else self._guard.log_state()
+        if state is not None and state.backfilled < state.frames:
+            self._unsettled.extend(pose_ids)
 
     def _release_wal(self) -> None:
         """Move what the WAL holds into the file this store opened, and empty the WAL.
@@ -361,7 +468,7 @@ class Store:
         emptied, it holds nothing to replay; the rows are in the file opened (still
         readable where it was moved to, if it was moved).
         """
-        if self._wal_released or self._overwritten:
+        if self._wal_released or self._overwritten or self._keep_log:
             return  # in place: the log's pages belong to the file opened, not to what is there now
         self._wal_released = True
         try:
@@ -381,15 +488,15 @@ class Store:
         """
         with self._lock:
             self.db.close()
-            if self._opened is not None:
-                self._opened.release()  # only now: closing it earlier would drop SQLite's locks
-            if self._overwritten and self._opened is not None and self._opened.wal is not None:
-                log = identity.wal_path(self.path)
+            if self._guard is not None:
+                self._guard.release()  # only now: closing it earlier would drop SQLite's locks
+            if self._overwritten and self._guard is not None and self._guard.wal is not None:
+                wal = identity.wal_path(self.path)
                 try:
-                    if identity._same(os.stat(log), self._opened.wal):
+                    if guard.same_file(os.stat(wal), self._guard.wal):
                         stamp = utc_now().replace(":", "")
-                        os.replace(log, log.with_name(f"{log.name}.orphaned-{stamp}"))
-                        self.path.with_name(self.path.name + "-shm").unlink(missing_ok=True)
+                        os.replace(wal, wal.with_name(f"{wal.name}.orphaned-{stamp}"))
+                        identity.shm_path(self.path).unlink(missing_ok=True)
                 except OSError:
                     pass  # nothing of ours is there to move
 
@@ -406,7 +513,7 @@ class Store:
         StorageError
             Another process serves this database.
         """
-        if self._opened is None or not self._opened.lock_exclusive():
+        if self._guard is None or not self._guard.lock_exclusive():
             raise StorageError(
                 f"another armcal daemon already serves database {self.path}: one database belongs to one "
                 "station; stop that daemon, or give this board its own database")
@@ -449,6 +556,7 @@ class Store:
             try:
                 conn.execute("BEGIN IMMEDIATE")
                 try:
+                    self._check_log(conn)  # the files are the ones opened, the log holds what its index lists
                     yield conn
                     self.check_file()  # never commit into a file that is no longer the database
                     conn.execute("COMMIT")
@@ -458,6 +566,7 @@ class Store:
                     if self.gone is not None:
                         self._release_wal()
                     raise
+                self._settle(conn)
             except sqlite3.Error as err:
                 raise StorageError(f"cannot write to database {self.path}: {describe_write_error(err)}") from err
 
@@ -593,7 +702,9 @@ class Store:
             The new pose's id.
         """
         with self._write() as conn:
-            return self._insert_pose(conn, rec, utc_now())
+            pid = self._insert_pose(conn, rec, utc_now())
+        self._note_unsettled([pid])
+        return pid
 
     def add_poses(self, recs: Iterable[PoseRecord]) -> list[int]:
         """Store several poses in one transaction: all of them, or none.
@@ -603,7 +714,9 @@ class Store:
         """
         now = utc_now()
         with self._write() as conn:
-            return [self._insert_pose(conn, r, now) for r in recs]
+            ids = [self._insert_pose(conn, r, now) for r in recs]
+        self._note_unsettled(ids)
+        return ids
 
     def import_poses(
         self,

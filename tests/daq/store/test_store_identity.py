@@ -123,10 +123,9 @@ def test_a_damaged_file_fails_the_quick_check(tmp_path):
     for offset in range(last * page, last * page + 64):  # scribble over its b-tree page header
         data[offset] = 0xA5
     db.write_bytes(bytes(data))
-    with open_store(db) as store:
-        assert store.integrity_problem()
-        with pytest.raises(StorageError, match="fails SQLite's integrity check"):
-            store.check_integrity()
+    with pytest.raises(StorageError, match=r"fails SQLite's integrity check .*nothing was read or changed"):
+        open_store(db)
+    assert db.read_bytes() == bytes(data)
 
 
 def test_pose_counts_kept_by_triggers_agree_with_the_rows(tmp_path):
