@@ -54,6 +54,10 @@ class Remedy(StrEnum):
     """Allow a larger spread of a still joint's counts."""
     VERIFICATION_POSES = "verification_poses"
     """Capture or import verification poses."""
+    RELEASE_REASON = "release_reason"
+    """State why a calibration is released all the same."""
+    OVERRIDE_REVOCATION = "override_revocation"
+    """Release a revoked calibration again by an explicit override."""
 
 
 REMEDY_WORDS: dict[Remedy, str] = {
@@ -64,6 +68,9 @@ REMEDY_WORDS: dict[Remedy, str] = {
     Remedy.SETTLE_TOLERANCE: "if the arm was still and a reading flickers by more than the settle tolerance, "
                              "raise settle_tolerance_counts in the [armcal] table of the station config",
     Remedy.VERIFICATION_POSES: "capture or import verification poses first",
+    Remedy.RELEASE_REASON: "or release it with a stated reason (kept in the audit trail)",
+    Remedy.OVERRIDE_REVOCATION: "or override its revocation explicitly, with a stated reason (kept in the audit "
+                                "trail)",
 }
 """Each remedy in the library's own words."""
 

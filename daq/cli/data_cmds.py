@@ -151,7 +151,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                                         run.verification)
     result = calibration_document(run)
     if published is not None:
-        result["certificate"] = {"number": published.certificate_number, "folder": str(published.files[0].parent),
+        result["certificate"] = {"number": published.certificate_number, "draft": published.certificate_number is None,
+                                 "folder": str(published.files[0].parent),
                                  "files": [str(f) for f in published.files]}
     if args.json:
         print(json.dumps(result, allow_nan=False))
@@ -159,8 +160,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         print(format_report(result))
     line = run.log_line()
     if published is not None:
-        line += (f"; verification and certificate No. {published.certificate_number:06d} written to "
-                 f"{published.files[0].parent}")
+        line += f"; verification and {published.certificate_words} written to {published.files[0].parent}"
     if promote == "release":
         line += f"; to put it in service: armcal release {run.calibration_id} --by NAME"
     print(f"armcal calibrate: {line}", file=sys.stderr)

@@ -88,8 +88,8 @@ def _verification_cell(v: Any) -> str:
 
 
 def _release_cell(c: StoredCalibration) -> str:
-    if c.revoked_utc:
-        return f"revoked by {c.revoked_by} {c.revoked_utc[:10]}"
+    if c.revoked:
+        return f"revoked by {c.revoked_by} {c.revoked_utc[:10] if c.revoked_utc else ''}"
     if c.released_utc:
         return f"{c.released_by} {c.released_utc[:16]}"
     return "-"
@@ -104,9 +104,11 @@ def cmd_calibrations(args: argparse.Namespace) -> int:
     with open_store(settings.db, create=False) as store:
         cals = store.calibrations()
         last = store.last_verifications()
+        trail = store.audit() if args.json else []
     if args.json:
         print(json.dumps({"format": CALIBRATIONS_FORMAT,
-                          "calibrations": [calibration_summary(c, last.get(c.id)) for c in cals]}, allow_nan=False))
+                          "calibrations": [calibration_summary(c, last.get(c.id), trail) for c in cals]},
+                         allow_nan=False))
         return 0
     if not cals:
         print(f"no calibrations in {settings.db} (run armcal calibrate)")
@@ -134,8 +136,8 @@ def cmd_activate(args: argparse.Namespace) -> int:
     with open_store(settings.db, create=False) as store:
         before = store.active_calibration()
         cal = store.calibration(args.id)
-        if settings.nightly.promote == "release" and (cal.released_utc is None or cal.revoked_utc is not None):
-            state = (f"its release was revoked by {cal.revoked_by}" if cal.revoked_utc else "nobody released it")
+        if settings.nightly.promote == "release" and not cal.released:
+            state = (f"its release was revoked by {cal.revoked_by}" if cal.revoked else "nobody released it")
             raise InputError(f"calibration {cal.id} cannot be activated: {state}, and this station puts a "
                              f"calibration in service only by a release ([nightly] promote = \"release\"): "
                              f"armcal release {cal.id} --by NAME")
@@ -179,7 +181,7 @@ def cmd_release(args: argparse.Namespace) -> int:
                 raise InputError("give the calibration ID to release (see armcal calibrations)")
             cal = store.calibration(args.id)
             _check_releasable(store, cal)
-            store.release(cal.id, by=by, reason=args.reason)
+            store.release(cal.id, by=by, reason=args.reason, override_revocation=args.override_revocation)
             cal = store.calibration(cal.id)
             out = {"released": cal.id, "released_by": cal.released_by, "released_utc": cal.released_utc,
                    "active": cal.id, "before": None if before is None else before.id, "reason": args.reason}
@@ -191,7 +193,7 @@ def cmd_release(args: argparse.Namespace) -> int:
 
 def _check_releasable(store: Store, cal: StoredCalibration) -> None:
     """Refuse to release a calibration a person should not put in service."""
-    if cal.active and cal.released_utc and not cal.revoked_utc:
+    if cal.active and cal.released:
         raise InputError(f"calibration {cal.id} is already released (by {cal.released_by}, {cal.released_utc}) "
                          "and active")
     if cal.record.fit.converged is False:
@@ -238,7 +240,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         with terminal_progress() as bar:
             published = build_report(store, cal, settings, Path(args.out), fit_missing=not args.no_compare,
                                      progress=bar)
-    print(f"report of calibration {cal.id} (certificate No. {published.certificate_number:06d}) written to "
+    print(f"report of calibration {cal.id} ({published.certificate_words}) written to "
           f"{published.files[0]}")
     return 0
 
@@ -458,11 +460,15 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
                               "With --revoke, withdraw a calibration (default: the active one): the one active "
                               "before it comes back, or the nominal arm. Each is a row of the audit trail. A "
                               "calibration that did not converge, or whose latest verification failed, is not "
-                              "released.")
+                              "released; one fitted with poses excluded since needs --reason; a revoked one goes "
+                              "back into service by a new fit, or by --override-revocation with --reason.")
     p.add_argument("id", type=id_arg, nargs="?", metavar="ID", help="calibration id (see armcal calibrations)")
     p.add_argument("--by", required=True, type=_person, metavar="NAME", help="who releases (or revokes)")
     p.add_argument("--reason", metavar="TEXT", help="why (kept in the audit trail; needed with --revoke)")
     p.add_argument("--revoke", action="store_true", help="withdraw the calibration instead of releasing it")
+    p.add_argument("--override-revocation", action="store_true",
+                   help="release a revoked calibration again (needs --reason; audited with the revocation it "
+                        "overrides): otherwise a revoked calibration goes back into service by a new fit")
     p.add_argument("--db", metavar="DB", help=DB_HELP)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_release)

@@ -18,6 +18,9 @@ CLI_REMEDIES: dict[Remedy, str] = {
                              "(or start armcal serve with a larger --settle-tolerance)",
     Remedy.VERIFICATION_POSES: "capture or import verification poses first "
                                "(armcal capture --verify, armcal import --verify FILE.csv)",
+    Remedy.RELEASE_REASON: "or give --reason TEXT to release it all the same (kept in the audit trail)",
+    Remedy.OVERRIDE_REVOCATION: "or give --override-revocation and --reason TEXT to release it again (kept in the "
+                                "audit trail)",
 }
 
 

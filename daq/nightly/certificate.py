@@ -54,6 +54,8 @@ from daq.nightly.verify import describe_point, verification_poses, verify_calibr
 from daq.store.names import SIMULATED_SERIAL_PREFIX
 from daq.store.storage import PoseColumns
 
+DRAFT_HEADING = "DRAFT calibration certificate: not released, no number"
+"""The heading (and the margin of every printed page) of a certificate of a calibration nobody released."""
 EXCLUDED_ROWS = 200
 """Excluded poses listed on a certificate; past it, how many more."""
 CERTIFICATE_PLOTS = ("verification_length.png", "verification_articulation.png", "uncertainty_map.png",
@@ -76,9 +78,9 @@ class Approval:
 
     @classmethod
     def of(cls, cal: Any, interval_days: int) -> Approval:
-        if cal.revoked_utc:
+        if cal.revoked:
             state = "revoked"
-        elif cal.released_utc:
+        elif cal.released:
             state = "released"
         elif cal.active:
             state = "automatic"
@@ -134,9 +136,10 @@ class Certificate:
 
     @property
     def heading(self) -> str:
-        """``Calibration certificate No. 000012``, or that none was issued yet."""
+        """``Calibration certificate No. 000012``, or that this is a draft (a number exists only for
+        a released calibration)."""
         if self.number is None:
-            return "Calibration certificate (no certificate issued yet)"
+            return DRAFT_HEADING
         return f"Calibration certificate No. {self.number_text}"
 
 
@@ -459,8 +462,8 @@ def _um(v_m: float) -> str:
 
 def _number_html(cert: Certificate) -> str:
     if cert.number is None:
-        return ("<span class=warning>no certificate issued yet</span>: this page only shows the calibration; "
-                "a number is issued when its report and certificate are written")
+        return ("<span class=warning>DRAFT: no certificate issued yet</span>: a certificate number exists only "
+                "for a calibration a person released; it is issued when the report is written after the release")
     return f"{cert.number_text} (issued {_esc(cert.issued_utc)} UTC)"
 
 

@@ -26,10 +26,18 @@ from daq.store.storage import Store, StoredCalibration
 
 
 class PublishedReport(NamedTuple):
-    """The files written (``index.html`` first) and the certificate's number."""
+    """The files written (``index.html`` first) and the certificate's number (None: a draft, the
+    calibration is not released)."""
 
     files: list[Path]
-    certificate_number: int
+    certificate_number: int | None
+
+    @property
+    def certificate_words(self) -> str:
+        """``certificate No. 000012``, or that it is a draft."""
+        if self.certificate_number is None:
+            return "a DRAFT certificate: not released, no number"
+        return f"certificate No. {self.certificate_number:06d}"
 
 
 def one_blas_thread() -> AbstractContextManager[Any]:
@@ -60,10 +68,9 @@ def build_report(store: Store, cal: StoredCalibration, settings: Settings, out_d
 
     with one_blas_thread():
         data = _report_data(store, cal, settings, fitted, fit_missing, simulated, progress)
-        number = data.certificate.number
-        assert number is not None  # issued on this path
         return PublishedReport(write_report(data, settings.station, out_dir, protect=[settings.db],
-                                            limits=limits or DEFAULT_LIMITS, progress=progress), number)
+                                            limits=limits or DEFAULT_LIMITS, progress=progress),
+                               data.certificate.number)
 
 
 def report_page(store: Store, cal: StoredCalibration, settings: Settings) -> str:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+from collections.abc import Iterable
 from typing import Any
 
 from calibrate.errors import InputError
@@ -106,9 +107,23 @@ def read_export(text: str) -> dict[str, float]:
     return {n: values[n] for n in PARAM_NAMES}
 
 
-def calibration_summary(cal: Any, last_verification: Any = None) -> dict[str, Any]:
-    """One history row as a JSON-able dict (with its last verification, if any)."""
+HISTORY_ACTIONS = ("activate", "release", "revoke")
+"""The audit rows that make a calibration's history in ``armcal calibrations --json``."""
+
+
+def calibration_summary(cal: Any, last_verification: Any = None, trail: Iterable[Any] = ()) -> dict[str, Any]:
+    """One history row as a JSON-able dict (with its last verification, if any).
+
+    ``trail``: the audit trail (or part of it); its activations, releases and
+    revokes of ``cal`` are its ``history``, oldest first, so a release a revoke
+    was overridden by still shows the revoke.
+    """
     v = last_verification
+    history = [{"action": a.action, "utc": a.utc, "by": a.actor, "reason": a.reason,
+                "calibration_from": a.calibration_from, "calibration_to": a.calibration_to,
+                "overrides_revocation": a.detail.get("overrides_revocation"),
+                "excluded_after_fit": a.detail.get("excluded_after_fit")}
+               for a in trail if a.action in HISTORY_ACTIONS and cal.id in (a.calibration_from, a.calibration_to)]
     return {
         "id": cal.id, "created_utc": cal.created_utc, "method": cal.method, "params": cal.param_set,
         "n_poses": cal.n_poses, "sum_rms_estimated_m": cal.sum_rms_estimated_m,
@@ -117,6 +132,8 @@ def calibration_summary(cal: Any, last_verification: Any = None) -> dict[str, An
         "promotion_reason": cal.reason, "activated_utc": cal.activated_utc,
         "released_by": cal.released_by, "released_utc": cal.released_utc,
         "revoked_by": cal.revoked_by, "revoked_utc": cal.revoked_utc,
+        "state": "revoked" if cal.revoked else "released" if cal.released else "active" if cal.active else "stored",
+        "history": history,
         "last_verification": None if v is None else {
             "id": v.id, "created_utc": v.created_utc, "source": v.source, "n_points": v.n_points,
             "e_max_mm": v.e_max_mm, "l_max_mm": v.l_max_mm, "passed": v.passed,

@@ -156,9 +156,28 @@ class StoredCalibration(_Row):
         return dict(zip(PARAM_NAMES, self.values))
 
     @property
+    def revoked(self) -> bool:
+        """Withdrawn from service: revoked, and not released again since (by an audited override)."""
+        return self.revoked_utc is not None and (self.released_utc is None or self.released_utc <= self.revoked_utc)
+
+    @property
+    def released(self) -> bool:
+        """A person released it and that release stands (nobody revoked it since)."""
+        return self.released_utc is not None and not self.revoked
+
+    @property
     def reason(self) -> str | None:
-        """Why it was (or was not) promoted, in words."""
-        return None if self.record.decision is None else self.record.decision.reason
+        """Why it is in the state it is in, in words: the promotion's decision until a person
+        released or revoked it, then that (with the decision's words after it)."""
+        decided = None if self.record.decision is None else self.record.decision.reason
+        if self.revoked:
+            return f"revoked by {self.revoked_by} at {self.revoked_utc}" + (f"; {decided}" if decided else "")
+        if self.released:
+            prefix = "awaiting release by a person; "
+            if decided and decided.startswith(prefix):
+                decided = decided[len(prefix):]
+            return f"released by {self.released_by} at {self.released_utc}" + (f"; {decided}" if decided else "")
+        return decided
 
 
 class StoredAudit(_Row):

@@ -101,7 +101,7 @@ from typing import Any, Literal
 from pydantic import ValidationError
 from sqlite_utils import Database
 
-from calibrate.errors import DatabaseGone, InputError, StorageError
+from calibrate.errors import DatabaseGone, InputError, Remedy, StorageError
 from calibrate.json_safe import json_safe
 from calibrate.names import PARAM_NAMES
 from calibrate.progress import ProgressCallback, report_step
@@ -334,6 +334,17 @@ def _refuse_damaged(path: Path, conn: sqlite3.Connection) -> None:
     if problem:
         raise StorageError(f"database {path} fails SQLite's integrity check ({problem[:300]}): restore it "
                            "from a backup; nothing was read or changed")
+
+
+def _strictly_after(now: str, earlier: str | None) -> str:
+    """``now``, or a microsecond after ``earlier`` when the clock reads ``earlier`` or before (stepped back):
+    a release and a revoke are ordered by their times."""
+    if earlier is None or now > earlier:
+        return now
+    from datetime import datetime, timedelta
+
+    later = datetime.fromisoformat(earlier.replace("Z", "+00:00")) + timedelta(microseconds=1)
+    return later.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
 def _rowid(cur: sqlite3.Cursor) -> int:
@@ -1082,22 +1093,51 @@ class Store:
         return self._query("SELECT * FROM activations ORDER BY id")
 
 
-    def release(self, calibration_id: int, by: str, reason: str | None = None) -> None:
+    def excluded_since_fit(self, cal: StoredCalibration) -> list[tuple[int, str | None]]:
+        """``(pose id, reason)`` of each pose ``cal`` was fitted with that is excluded now."""
+        rows = self._query("SELECT id, excluded_reason FROM poses WHERE excluded = 1 AND id IN"
+                           " (SELECT value FROM json_each(?)) ORDER BY id", (json.dumps(list(cal.pose_ids)),))
+        return [(int(r["id"]), r["excluded_reason"]) for r in rows]
+
+    def release(self, calibration_id: int, by: str, reason: str | None = None,
+                override_revocation: bool = False) -> None:
         """A person releases this calibration: it is marked released (by whom, when) and
-        becomes the active one; the release and the activation are two audit rows."""
+        becomes the active one; the release and the activation are two audit rows.
+
+        Refused (:class:`InputError`) for a calibration fitted with poses that
+        were excluded after its fit, unless ``reason`` says why it is released
+        all the same (the poses and the reason are in the release's audit row),
+        and for a revoked one, unless ``override_revocation`` with a ``reason``
+        (audited with the revocation it overrides; its revocation stays on
+        record): a revoked calibration goes back into service by a new fit.
+        """
         if not by or not by.strip():
             raise ValueError("a release needs the name of the person who releases it")
+        stated = (reason or "").strip()
         with self._write() as conn:
             cal = self.calibration(calibration_id)
+            detail: dict[str, Any] = {"promotion_reason": None if cal.record.decision is None
+                                      else cal.record.decision.reason}
+            if cal.revoked:
+                if not (override_revocation and stated):
+                    raise InputError(
+                        f"calibration {cal.id} was revoked by {cal.revoked_by} at {cal.revoked_utc}: a revoked "
+                        "calibration goes back into service by a new fit", remedy=Remedy.OVERRIDE_REVOCATION)
+                detail["overrides_revocation"] = {"by": cal.revoked_by, "utc": cal.revoked_utc}
+            excluded = self.excluded_since_fit(cal)
+            if excluded and not stated:
+                listed = "; ".join(f"{pid} ({why or 'no reason given'})" for pid, why in excluded[:10])
+                more = f" and {len(excluded) - 10} more" if len(excluded) > 10 else ""
+                raise InputError(
+                    f"calibration {cal.id} was fitted with {len(excluded)} pose(s) excluded after its fit: "
+                    f"{listed}{more}; fit again without them", remedy=Remedy.RELEASE_REASON)
+            if excluded:
+                detail["excluded_after_fit"] = [pid for pid, _ in excluded]
             before = self.active_calibration()
-            now = utc_now()
-            conn.execute(
-                "UPDATE calibrations SET released_by = ?, released_utc = ?, revoked_by = NULL, revoked_utc = NULL"
-                " WHERE id = ?", (by, now, cal.id),
-            )
+            now = _strictly_after(utc_now(), cal.revoked_utc)
+            conn.execute("UPDATE calibrations SET released_by = ?, released_utc = ? WHERE id = ?", (by, now, cal.id))
             self.add_audit("release", actor=by, calibration_from=None if before is None else before.id,
-                           calibration_to=cal.id, reason=reason, utc=now,
-                           detail={"promotion_reason": cal.reason})
+                           calibration_to=cal.id, reason=reason, utc=now, detail=detail)
             self.set_active(cal.id, reason=f"released by {by}" + (f": {reason}" if reason else ""), actor=by)
 
     def revoke(self, by: str, reason: str, calibration_id: int | None = None) -> int | None:
@@ -1122,15 +1162,16 @@ class Store:
                     raise InputError("no active calibration to revoke")
                 calibration_id = active.id
             cal = self.calibration(calibration_id)
-            if cal.revoked_utc is not None:
+            if cal.revoked:
                 raise InputError(f"calibration {cal.id} was already revoked by {cal.revoked_by} at {cal.revoked_utc}")
-            now = utc_now()
+            now = _strictly_after(utc_now(), cal.released_utc)
             conn.execute("UPDATE calibrations SET revoked_by = ?, revoked_utc = ? WHERE id = ?", (by, now, cal.id))
             back: int | None = None
             if cal.active:
                 for row in conn.execute(
                     "SELECT a.calibration_id FROM activations a JOIN calibrations c ON c.id = a.calibration_id"
-                    " WHERE a.calibration_id != ? AND c.revoked_utc IS NULL ORDER BY a.id DESC LIMIT 1",
+                    " WHERE a.calibration_id != ? AND (c.revoked_utc IS NULL OR c.released_utc > c.revoked_utc)"
+                    " ORDER BY a.id DESC LIMIT 1",
                     (cal.id,),
                 ):
                     back = int(row[0])
@@ -1160,19 +1201,27 @@ class Store:
                                  verification_sha256=sha, simulated=bool(sim))
 
     def certificate_number(self, calibration_id: int | None, verification_sha256: str | None,
-                           simulated: bool) -> StoredCertificate:
+                           simulated: bool) -> StoredCertificate | None:
         """The certificate number of this calibration and verification: issued from the
-        station's sequence the first time, the same number every time after."""
+        station's sequence the first time, the same number every time after.
+
+        A number exists only for a released calibration: for one nobody released
+        (or whose release was revoked) none is issued and this returns the one
+        issued before, if any, else None (its certificate is a draft).  A number
+        is never issued before the release it certifies: its time is the release's
+        or later, whatever the clock says.
+        """
         key = (calibration_id, verification_sha256, int(bool(simulated)))
         with self._write() as conn:
             row = conn.execute(self._CERTIFICATE_OF, key).fetchone()
-            if row is None:
+            cal = None if calibration_id is None else self.calibration(calibration_id)
+            if row is None and cal is not None and cal.released:
                 conn.execute(
                     "INSERT INTO certificates (issued_utc, calibration_id, verification_sha256, simulated)"
-                    " VALUES (?, ?, ?, ?)", (utc_now(), *key),
+                    " VALUES (?, ?, ?, ?)", (max(utc_now(), cal.released_utc or ""), *key),
                 )
                 row = conn.execute("SELECT * FROM certificates WHERE number = last_insert_rowid()").fetchone()
-            return self._certificate_row(row)
+            return None if row is None else self._certificate_row(row)
 
     def issued_certificate(self, calibration_id: int | None, verification_sha256: str | None,
                            simulated: bool) -> StoredCertificate | None:

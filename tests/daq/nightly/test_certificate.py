@@ -20,7 +20,7 @@ from matplotlib.image import imread
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig
 from daq.cli import armcal_version, main
-from daq.nightly.certificate import CERTIFICATE_PLOTS, _id_ranges
+from daq.nightly.certificate import CERTIFICATE_PLOTS, DRAFT_HEADING, _id_ranges
 from daq.nightly.promotion import PromotionPolicy
 from daq.nightly.run import calibrate_and_promote
 from daq.service.capture import verification_plan
@@ -223,18 +223,30 @@ def test_the_certificate_reads_as_an_auditor_reads_it(station_db, second_report,
     page = second_report[1]
     doc = _parsed(page)
     facts = {row[0]: row[1] for row in doc.tables["identity"]}
+    # made active by the promotion rules, released by nobody: a draft, with no number
+    assert facts["certificate number"].startswith("DRAFT: no certificate issued yet")
+    assert DRAFT_HEADING in page and "Calibration certificate No." not in page  # heading, margin of every page
     with open_store(path) as store:
-        (cert,) = [c for c in store.db.conn.execute("SELECT number, calibration_id, simulated FROM certificates")
-                   if c[1] == second]
+        assert [c for c in store.db.conn.execute("SELECT calibration_id FROM certificates") if c[0] == second] == []
+    released = tmp_path / "released.sqlite"  # a person releases it (on a copy: the other tests read it unreleased)
+    shutil.copy(path, released)
+    with open_store(released) as store:
+        store.release(second, by="Ana Lima")
+        released_utc = store.calibration(second).released_utc
+    page = _report(released, second, tmp_path / "numbered", capsys)
+    facts = {row[0]: row[1] for row in _parsed(page).tables["identity"]}
+    with open_store(released) as store:
+        (cert,) = [c for c in store.db.conn.execute(
+            "SELECT number, calibration_id, simulated, issued_utc FROM certificates") if c[1] == second]
     number = f"{cert[0]:06d}"
-    assert facts["certificate number"].startswith(number) and cert[2] == 1
-    assert f"Calibration certificate No. {number}" in page  # in the heading and the margin of every page
+    assert facts["certificate number"].startswith(number) and cert[2] == 1 and cert[3] >= released_utc
+    assert f"Calibration certificate No. {number}" in page and DRAFT_HEADING not in page
     assert facts["laboratory"] == "not stated"
     assert facts["instrument"] == "articulated-arm CMM, model not stated, serial not stated"
     assert facts["reference plate"].endswith("hole positions ±10 µm (taken as uniform)")
     assert facts["gauge blocks"].endswith("lengths ±2 µm (taken as uniform)")
     # the same report written again keeps its number; the sequence is the station's
-    again = _parsed(_report(path, second, tmp_path / "again", capsys))
+    again = _parsed(_report(released, second, tmp_path / "again", capsys))
     assert {r[0]: r[1] for r in again.tables["identity"]}["certificate number"].startswith(number)
     # SIMULATED: the board was the simulated one (serial SIM...): in the page and in the margin of every page
     assert "SIMULATED" in doc.texts["simulated"] and '"SIMULATED: not a calibration of a real arm"' in page
@@ -353,12 +365,12 @@ def check_printed(pdf: Path, page_html: str) -> list[str]:
     pages = raw.split("\f")[:n]
     doc = _parsed(page_html)
     found = re.search(r"Calibration certificate No\. (\d+)", page_html)
-    number = found.group(1) if found else "(none on the page)"
+    heading = f"Calibration certificate No. {found.group(1)}" if found else DRAFT_HEADING
     for i, text in enumerate(pages, start=1):
         if f"page {i} of {n}" not in text:
             problems.append(f"page {i}: no page number 'page {i} of {n}'")
-        if f"Calibration certificate No. {number}" not in text:
-            problems.append(f"page {i}: no certificate number")
+        if _squeeze(heading) not in _squeeze(text):
+            problems.append(f"page {i}: no certificate number (or draft mark)")
         if "SIMULATED" in page_html and "SIMULATED: not a calibration of a real arm" not in text:
             problems.append(f"page {i}: no SIMULATED mark")
     # every line of the station configuration and every cell of the auditor's tables is printed whole

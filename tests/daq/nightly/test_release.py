@@ -62,6 +62,8 @@ def test_a_calibration_goes_into_service_only_when_a_person_releases_it(station,
     assert verification["calibration_id"] == cid and verification["verification"]["candidate"]["passed"]
     assert f"written to {folder}" in err and f"armcal release {cid} --by NAME" in err  # the journal line
     assert "NOT RELEASED: no person has released this calibration" in _page_text(folder / "index.html")
+    assert first["certificate"]["number"] is None and first["certificate"]["draft"]  # no number before release
+    assert "DRAFT calibration certificate: not released, no number" in _page_text(folder / "index.html")
     with open_store(db) as store:
         assert store.active_calibration() is None and store.audit() == []
     # it cannot be slipped into service by activate either
@@ -83,6 +85,7 @@ def test_a_calibration_goes_into_service_only_when_a_person_releases_it(station,
     code, out, _ = _run(["calibrations", "--config", cfg, "--json"], capsys)
     (row,) = json.loads(out)["calibrations"]
     assert row["released_by"] == "Ana Lima" and row["released_utc"] == cal.released_utc and row["active"]
+    assert row["promotion_reason"].startswith("released by Ana Lima") and "awaiting release" not in row["promotion_reason"]
     code, out, _ = _run(["calibrations", "--config", cfg], capsys)
     assert f"Ana Lima {cal.released_utc[:16]}" in out
     code, _, err = _run(["release", cid, "--by", "Ana Lima", "--config", cfg], capsys)

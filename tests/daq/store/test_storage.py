@@ -494,10 +494,13 @@ def test_a_release_and_a_revoke_are_audited_and_the_calibration_before_comes_bac
 
 def test_a_certificate_number_is_issued_once_per_calibration_and_verification(store):
     c1 = _calibrate(store, True, 1.0, "first")
+    c2 = _calibrate(store, False, 2.0, "second")
+    store.release(c1, by="Ana Lima")
+    store.release(c2, by="Ana Lima")
     a = store.certificate_number(c1, "ab" * 32, simulated=True)
     assert store.certificate_number(c1, "ab" * 32, simulated=True) == a
     b = store.certificate_number(c1, "cd" * 32, simulated=True)
-    n = store.certificate_number(None, None, simulated=False)
+    n = store.certificate_number(c2, None, simulated=False)
     assert (a.number, b.number, n.number) == (1, 2, 3) and a.simulated and not n.simulated
 
 

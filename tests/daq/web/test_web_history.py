@@ -127,8 +127,9 @@ def test_viewing_a_certificate_writes_nothing_and_shows_the_number_once_issued(l
     assert status == 200 and "no certificate issued yet" in body.decode()
     assert _content(db) == before  # a GET leaves the database as it was: no number issued on view
     assert before[1] == 0
-    # the report's writing issues the number; the page shows it from then on
+    # once a person released it, the report's writing issues the number; the page shows it from then on
     with open_store(db) as store:
+        store.release(cid, by="Ana Lima", reason="the pose excluded after the fit slipped; the fit holds")
         number = build_report(store, store.calibration(cid), Settings(db=db), tmp_path / "rep",
                               fit_missing=False).certificate_number
     status, _, body = get(lab, f"/certificate/{cid}", timeout_s=240.0)
