@@ -131,6 +131,7 @@ class Refusal(StrEnum):
     POSITION = "position"  # the tip is not at the tagged hole (``likely``: the hole it is)
     NOTHING_TO_UNDO = "nothing_to_undo"  # undo with no pose stored in the session
     DUPLICATE = "duplicate"  # the location is already captured (``pose_id``)
+    UNIDENTIFIED_BOARD = "unidentified_board"  # the board's serial is empty or not printable: no board it names
 
 
 class CaptureRefused(InputError):

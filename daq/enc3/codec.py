@@ -166,7 +166,7 @@ class Info:
         return f"{self.fw_major}.{self.fw_minor}"
 
     def encode(self) -> bytes:
-        serial = self.serial.encode("ascii")[:8].ljust(8, b"\0")
+        serial = serial_bytes(self.serial)[:8].ljust(8, b"\0")
         return encode_frame(
             FrameType.INFO,
             _INFO.pack(
@@ -231,10 +231,50 @@ PAYLOAD_LENGTH: dict[int, int] = {
 }
 
 
+def serial_text(raw: bytes) -> str:
+    """A serial's bytes (its NUL padding removed) as text, one text for each byte string.
+
+    Printable ASCII reads as it is, a backslash as ``\\\\`` and any other byte as
+    ``\\xNN``: two serials are the same text only when they are the same bytes (a
+    decoding with replacement would read ``b"\\xff"`` and ``b"\\xfe"`` as one board).
+    """
+    return "".join("\\\\" if b == 0x5C else chr(b) if 0x20 <= b <= 0x7E else f"\\x{b:02x}" for b in raw)
+
+
+def serial_bytes(text: str) -> bytes:
+    """The bytes :func:`serial_text` made ``text`` of (printable ASCII as it is)."""
+    out, i = bytearray(), 0
+    while i < len(text):
+        if text[i] == "\\" and text[i + 1:i + 2] == "\\":
+            out.append(0x5C)
+            i += 2
+        elif text[i] == "\\" and text[i + 1:i + 2] == "x":
+            out.append(int(text[i + 2:i + 4], 16))
+            i += 4
+        else:
+            out += text[i].encode("ascii")
+            i += 1
+    return bytes(out)
+
+
+def serial_problem(serial: str) -> str | None:
+    """Why a board with this serial (as :func:`serial_text` gives it) cannot be told from another, or None.
+
+    The spec's boards send printable ASCII padded with NUL bytes; an empty
+    (all NUL, or blank) serial, or one with a byte that is not printable
+    ASCII, names no board.
+    """
+    raw = serial_bytes(serial)
+    if not raw.strip(b" "):
+        return "empty (all NUL or blank)"
+    if any(not 0x20 <= b <= 0x7E for b in raw):
+        return "not printable ASCII"
+    return None
+
+
 def _decode_info(payload: bytes) -> Info:
     proto, fw_major, fw_minor, n_enc, bits, serial, max_rate = _INFO.unpack(payload)
-    text = serial.rstrip(b"\0").decode("ascii", errors="replace")
-    return Info(proto, fw_major, fw_minor, n_enc, bits, text, max_rate)
+    return Info(proto, fw_major, fw_minor, n_enc, bits, serial_text(serial.rstrip(b"\0")), max_rate)
 
 
 def decode_payload(ftype: int, payload: bytes) -> Frame:

@@ -44,6 +44,7 @@ from calibrate.params import nominal_vector
 from calibrate.readiness import calibration_readiness
 from calibrate.station import plate_hole
 from daq.display import shown
+from daq.enc3.codec import serial_problem
 from daq.service import capture
 from daq.service.planning import plan_dict, plan_for_store
 from daq.service.replies import (
@@ -520,9 +521,16 @@ class StationService:
                 f"a different board answers at {shown(wrong.get('port'))}: serial {shown(wrong.get('serial'))}, "
                 f"not {shown(wrong.get('expected'))}; its readings are not taken: nothing stored",
                 {"reason": Refusal.WRONG_BOARD, "board_serial": wrong.get("serial"), "station_board": wrong.get("expected")})
-        serial = self.board_info().get("serial")
-        if not serial:
+        info = getattr(self.driver, "info", None)
+        if info is None:
             return
+        serial = str(info.serial)
+        problem = serial_problem(serial)
+        if problem:
+            raise CaptureRefused(
+                f"the board answering cannot be identified: its serial {shown(serial)} is {problem}: nothing "
+                "stored; one database belongs to one arm and board, told by the board's serial",
+                {"reason": Refusal.UNIDENTIFIED_BOARD, "board_serial": serial})
         station_serial, first_utc = self._db().claim_board(str(serial))
         if station_serial != serial:
             raise CaptureRefused(
