@@ -183,7 +183,8 @@ def test_demo_runs_the_whole_job_and_cleans_up(tmp_path):
     for name in PLOT_FILES:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # as a certificate of a simulated station: marked SIMULATED, the auditor's sections first
-    assert "(certificate No. 000001, marked SIMULATED)" in stdout
+    # promoted by the rules, released by nobody: a draft, no number (a number exists only once a person releases it)
+    assert "(a DRAFT certificate: not released, no number, marked SIMULATED)" in stdout
     page = (out / "index.html").read_text(encoding="utf-8")
     text = re.sub(r"\s+", " ", re.sub(r"<[^>]+>", " ", page))
     assert "SIMULATED: these data come from a simulated board or the demo" in text

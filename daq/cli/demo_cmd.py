@@ -332,9 +332,6 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
                 rows = compare_methods(counts, targets, station, FitOptions(param_set=cal.param_set, seed=seed),
                                        progress=bar)
             _say(stream, format_method_comparison(rows))
-            if cal.active:  # in service by the rules: the demo's person releases it, so its certificate has a number
-                store.release(cal.id, by="armcal demo", reason="the simulated station's calibration")
-                cal = store.calibration(cal.id)
             published = build_report(store, cal, settings, out, fitted={r["method"]: r["history"] for r in rows},
                                      simulated=True)
         _say(stream)

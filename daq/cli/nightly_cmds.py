@@ -208,7 +208,7 @@ def _check_releasable(store: Store, cal: StoredCalibration) -> None:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """Write a calibration's parameters with units and standard errors."""
-    from daq.store.export import export_calibration
+    from daq.store.export import EXPORT_OUTPUTS, export_calibration
     from daq.store.files import write_atomic
     from daq.store.storage import open_store
 
@@ -217,7 +217,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         cal = _pick(store, args.id)
     text = export_calibration(cal, args.format)
     if args.out:
-        write_atomic(Path(args.out), text, protect=[settings.db])
+        write_atomic(Path(args.out), text, protect=[settings.db], output=EXPORT_OUTPUTS[args.format])
         print(f"wrote calibration {cal.id} as {args.format} to {args.out}", file=sys.stderr)
     else:
         sys.stdout.write(text)

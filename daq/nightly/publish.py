@@ -21,8 +21,11 @@ from calibrate.json_safe import json_safe
 from calibrate.progress import ProgressCallback, report_step
 from daq.nightly.compare import report_histories
 from daq.settings import Settings
-from daq.store.files import write_atomic
+from daq.store.files import Output, write_atomic
 from daq.store.storage import Store, StoredCalibration
+
+NIGHTLY_VERIFICATION = Output("a nightly run's verification", rb'\{\s*"calibration_id"')
+"""How the nightly job tells its own ``verification.json`` (the only file there it replaces)."""
 
 
 class PublishedReport(NamedTuple):
@@ -118,5 +121,5 @@ def publish_nightly(store: Store, cal: StoredCalibration, settings: Settings, ro
     published = build_report(store, cal, settings, out, fit_missing=False)
     body = json.dumps(json_safe({"calibration_id": cal.id, "verification": verification}), indent=2,
                       allow_nan=False) + "\n"
-    path = write_atomic(out / "verification.json", body, protect=[settings.db])
+    path = write_atomic(out / "verification.json", body, protect=[settings.db], output=NIGHTLY_VERIFICATION)
     return PublishedReport([*published.files, path], published.certificate_number)

@@ -45,13 +45,21 @@ from calibrate.station import StationConfig, all_holes
 from daq.nightly.certificate import CERTIFICATE_PLOTS
 from daq.nightly.figures import colorbar_axes, fixed_figure
 from daq.nightly.figures import png as _png
-from daq.store.files import check_writable, write_atomic
+from daq.store.files import Output, check_writable, write_atomic
 from daq.store.storage import PoseColumns
 
 PLOT_FILES = ("errors_per_axis.png", "convergence.png", "plate_map.png")
 POSES_CSV = "poses.csv"
 REPORT_FILES = ("index.html", *PLOT_FILES, POSES_CSV)
 CERTIFICATE_FILES = CERTIFICATE_PLOTS  # with a certificate, also these (each only when it has data)
+REPORT_PAGE = Output("a report page", rb'<!DOCTYPE html>\s*<html lang="en"><head><meta charset="utf-8"><title>')
+REPORT_PLOT = Output("a report plot", rb"\x89PNG\r\n\x1a\n.{0,64}tEXtSoftware\x00Matplotlib")
+REPORT_POSES = Output("a report's table of poses", rb"pose_id,hole,height_mm,")
+
+
+def report_output(name: str) -> Output:
+    """What the report writes under ``name``: the only file there it replaces is its own earlier one."""
+    return REPORT_PAGE if name == "index.html" else REPORT_POSES if name == POSES_CSV else REPORT_PLOT
 AXES = ("x", "y", "z")
 
 
@@ -643,7 +651,7 @@ def write_report(data: ReportData, station: StationConfig, out_dir: str | Path,
     protect = list(protect)
     names = REPORT_FILES + (CERTIFICATE_FILES if data.certificate is not None else ())
     for name in names:
-        check_writable(out / name, protect)
+        check_writable(out / name, protect, report_output(name))
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -656,6 +664,6 @@ def write_report(data: ReportData, station: StationConfig, out_dir: str | Path,
     todo = [name for name in names if name in files]
     for k, name in enumerate(todo):
         report_step(progress, "writing", k, len(todo), "files", detail=name)
-        written.append(write_atomic(out / name, files[name], protect=protect))
+        written.append(write_atomic(out / name, files[name], protect=protect, output=report_output(name)))
     report_step(progress, "writing", len(todo), len(todo), "files")
     return written

@@ -22,6 +22,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import re
 from collections.abc import Iterable
 from typing import Any
 
@@ -29,10 +30,16 @@ from calibrate.errors import InputError
 from calibrate.json_safe import json_safe
 from calibrate.names import PARAM_NAMES, PARAM_UNITS
 from daq.store.csvio import spreadsheet_safe
+from daq.store.files import Output
 from daq.store.names import EXPORT_FORMATS
 
 EXPORT_FORMAT = "armcal-calibration"
 CSV_COLUMNS = ("name", "unit", "value", "std", "nominal", "identified")
+EXPORT_OUTPUTS = {
+    "json": Output("a calibration export (JSON)", rb'\{\s*"format": "' + EXPORT_FORMAT.encode() + b'"'),
+    "csv": Output("a calibration export (CSV)", re.escape(",".join(CSV_COLUMNS).encode()) + rb"\r?\n"),
+}
+"""How ``export --out`` tells an earlier export of its format (the only file it replaces)."""
 
 
 def export_rows(calibration: Any) -> list[dict[str, Any]]:

@@ -16,20 +16,31 @@ export, the report's page and plots).  It refuses to write
   owner's choosing);
 - into a folder that users other than its owner may write to, unless the
   folder has the sticky bit (``/tmp``): anyone there could swap the file
-  between the check and the rename.
+  between the check and the rename; or into a folder that belongs to a user
+  other than this one, root or the station's service user;
+- over a file armcal did not write for that purpose: given the
+  :class:`Output` it writes (an export, a report's page or plot, the web
+  console's URL file), an existing file is replaced only when its first bytes
+  are that output's (never the station's configuration, a lock file, another
+  command's output, a file of another program).
 
 A file it replaces keeps its permission bits (a 0600 file stays 0600).
+:func:`remove_written` removes a file only while it still is the output
+written there.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import stat
 import tempfile
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 
 from calibrate.errors import InputError
+from daq.store.guard import trusted_uids
 
 SQLITE_MAGIC = b"SQLite format 3\x00"
 """The first 16 bytes of every SQLite database file."""
@@ -39,6 +50,34 @@ COMPANIONS = ("", "-wal", "-shm", "-journal")
 
 WAL_MAGICS = (b"\x37\x7f\x06\x82", b"\x37\x7f\x06\x83")
 """The first 4 bytes of a SQLite write-ahead log (either byte order of its checksums)."""
+
+
+_HEAD_BYTES = 4096
+
+
+@dataclass(frozen=True)
+class Output:
+    """What a writer makes, and how a file it made before is told: its first bytes.
+
+    ``what`` names it in a refusal (``a calibration export``); ``pattern``
+    is a regular expression over a file's first 4 KiB (bytes) that every file
+    of this output matches and a file of another purpose does not.
+    """
+
+    what: str
+    pattern: bytes
+
+    def made(self, head: bytes) -> bool:
+        """Whether a file starting with ``head`` is one of these outputs."""
+        return re.match(self.pattern, head, re.DOTALL) is not None
+
+
+def _head(path: Path) -> bytes:
+    try:
+        with open(path, "rb") as fh:
+            return fh.read(_HEAD_BYTES)
+    except OSError:
+        return b""
 
 
 def _same_file(a: os.stat_result, b: os.stat_result) -> bool:
@@ -101,18 +140,21 @@ def _folder_problem(folder: Path) -> str | None:
     if st.st_mode & stat.S_IWOTH and not st.st_mode & stat.S_ISVTX:
         return (f"its folder {folder} may be written by every user (mode {stat.S_IMODE(st.st_mode):04o}) "
                 "and has no sticky bit, so the file could be swapped under the write")
+    if st.st_uid not in trusted_uids():
+        return (f"its folder {folder} belongs to uid {st.st_uid}, not to this user, root or the station's "
+                "service user, who may replace or remove the file at any time")
     return None
 
 
-def check_writable(path: str | Path, protect: Iterable[str | Path] = ()) -> None:
+def check_writable(path: str | Path, protect: Iterable[str | Path] = (), output: Output | None = None) -> None:
     """Refuse a target :func:`write_atomic` must not write (see the module docstring).
 
     Raises
     ------
     InputError
         ``path`` is (or links to) a SQLite file or one of its companions, a
-        protected file, not a regular file, a symbolic link, or in a folder
-        others may write to.
+        protected file, not a regular file, a symbolic link, a file that is
+        not an earlier ``output``, or in a folder others may write to or own.
     """
     path = Path(path)
     try:
@@ -153,13 +195,17 @@ def check_writable(path: str | Path, protect: Iterable[str | Path] = ()) -> None
     if owner is not None:
         raise InputError(f"refusing to write over {path}: it is a file SQLite keeps beside the database "
                          f"{owner}; choose another file")
+    if output is not None and target is not None and not output.made(_head(path)):
+        raise InputError(f"refusing to replace {path}: armcal did not write it as {output.what} (it may be the "
+                         "station's configuration, a lock, another command's output or another program's file); "
+                         "choose another file, or remove it first")
     problem = _folder_problem(path.parent if str(path.parent) else Path("."))
     if problem:
         raise InputError(f"refusing to write {path}: {problem}; choose a folder only you may write to")
 
 
 def write_atomic(path: str | Path, data: bytes | str, mode: int = 0o644,
-                 protect: Iterable[str | Path] = ()) -> Path:
+                 protect: Iterable[str | Path] = (), output: Output | None = None) -> Path:
     """Write ``data`` to ``path`` through a temporary file and a rename.
 
     A crash or an error leaves the previous file (if any) whole and no
@@ -176,6 +222,9 @@ def write_atomic(path: str | Path, data: bytes | str, mode: int = 0o644,
         Permission bits of a new file.
     protect : iterable of path
         Files never to be written over (the configured database).
+    output : Output, optional
+        What is written: an existing file is replaced only when it is one
+        (see the module docstring).  None: only the other checks.
 
     Returns
     -------
@@ -190,7 +239,7 @@ def write_atomic(path: str | Path, data: bytes | str, mode: int = 0o644,
     """
     path = Path(path)
     protect = list(protect)
-    check_writable(path, protect)
+    check_writable(path, protect, output)
     real = path
     payload = data.encode("utf-8") if isinstance(data, str) else data
     try:
@@ -216,7 +265,7 @@ def write_atomic(path: str | Path, data: bytes | str, mode: int = 0o644,
                     pass  # only root may give a file away; the mode is kept all the same
         else:
             os.chmod(tmp, mode)
-        check_writable(path, protect)  # nothing was swapped in meanwhile
+        check_writable(path, protect, output)  # nothing was swapped in meanwhile
         os.replace(tmp, real)
     except OSError as err:
         Path(tmp).unlink(missing_ok=True)
@@ -225,3 +274,23 @@ def write_atomic(path: str | Path, data: bytes | str, mode: int = 0o644,
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def remove_written(path: str | Path, output: Output) -> bool:
+    """Remove ``path`` only while it is still ``output`` (a regular file, no link); True if removed.
+
+    A file put in its place since (the configuration moved there, another
+    program's) is left as it is.
+    """
+    path = Path(path)
+    try:
+        st = os.lstat(path)
+    except OSError:
+        return False
+    if not stat.S_ISREG(st.st_mode) or not output.made(_head(path)):
+        return False
+    try:
+        path.unlink()
+    except OSError:
+        return False
+    return True

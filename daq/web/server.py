@@ -18,6 +18,7 @@ from daq.web.security import new_token
 
 if TYPE_CHECKING:
     from daq.settings import Settings
+    from daq.store.files import Output
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8470
@@ -71,6 +72,13 @@ def url_of(host: str, sock: socket.socket, token: str) -> str:
     return f"http://{shown}:{port}/?token={token}"
 
 
+def _url_file_output() -> Output:
+    """How the console tells its own URL file (the only file it replaces, or removes at the end)."""
+    from daq.store.files import Output
+
+    return Output("the web console's URL file", rb"https?://\S+/\?token=\S+\n\Z")
+
+
 def write_url(path: Path, url: str, settings: Settings) -> None:
     """The URL with its token in ``path`` (mode 0640: the owner and its group), for a service."""
     from daq.store.files import write_atomic
@@ -79,7 +87,14 @@ def write_url(path: Path, url: str, settings: Settings) -> None:
         path.parent.mkdir(mode=0o750, parents=True, exist_ok=True)
     except OSError as err:
         raise InputError(f"cannot create the folder of {path}: {err.strerror}") from err
-    write_atomic(path, url + "\n", mode=0o640, protect=[settings.db])
+    write_atomic(path, url + "\n", mode=0o640, protect=[settings.db], output=_url_file_output())
+
+
+def remove_url(path: Path) -> None:
+    """Remove the URL file at the end, only while it still is one (never a file put in its place)."""
+    from daq.store.files import remove_written
+
+    remove_written(path, _url_file_output())
 
 
 def serve(settings: Settings, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
@@ -114,5 +129,5 @@ def serve(settings: Settings, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT
     finally:
         sock.close()
         if url_file is not None:
-            url_file.unlink(missing_ok=True)
+            remove_url(url_file)
     return 0

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from support import simulated_records
 
-from calibrate.errors import CalibrationError
+from calibrate.errors import CalibrationError, InputError
 from calibrate.options import FitOptions
 from calibrate.params import INDEX, PARAM_NAMES
 from calibrate.station import StationConfig
@@ -19,6 +19,7 @@ from daq.cli import main
 from daq.nightly.promotion import DecisionCode, OutlierGuard, PromotionPolicy
 from daq.nightly.run import calibrate_and_promote
 from daq.store.export import read_export
+from daq.store.files import check_writable
 from daq.store.storage import PoseRecord, open_store
 
 STATION = StationConfig()
@@ -276,13 +277,11 @@ def test_export_and_report_never_write_over_a_database_and_keep_a_replaced_file_
         calibrate_and_promote(store, STATION)
         n = store.pose_count()
     (tmp_path / "link.sqlite").symlink_to(db)
-    os.link(db, tmp_path / "hard.sqlite")
     with open_store(tmp_path / "other.sqlite"):
         pass
     refusals = {
         db: "it is the configured database",
         tmp_path / "link.sqlite": "it is the configured database",
-        tmp_path / "hard.sqlite": "it is the configured database",
         Path(str(db) + "-wal"): "it is the configured database's wal file",
         tmp_path / "other.sqlite": "it is a SQLite database",
     }
@@ -296,9 +295,16 @@ def test_export_and_report_never_write_over_a_database_and_keep_a_replaced_file_
     _db_is_whole(db, n)
     assert (tmp_path / "link.sqlite").is_symlink()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary left
+    hard = tmp_path / "hard.sqlite"  # a second name of the database: no command opens it then
+    os.link(db, hard)
+    code, _, err = _run(["export", "--db", db, "--format", "csv", "--out", hard], capsys)
+    assert code == 4 and "has 2 names (a hard link to it exists): refused" in err, err
+    with pytest.raises(InputError, match="it is the configured database"):  # and the writer knows it by its inode
+        check_writable(hard, protect=[db])
+    hard.unlink()
 
     kept = tmp_path / "cal.json"
-    kept.write_text("old\n")
+    assert _run(["export", "--db", db, "--out", kept], capsys)[0] == 0  # an earlier export, kept private
     kept.chmod(0o600)
     code, _, err = _run(["export", "--db", db, "--out", kept], capsys)
     assert code == 0, err
