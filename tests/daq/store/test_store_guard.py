@@ -134,3 +134,22 @@ def test_a_database_another_user_may_change_is_refused(tmp_path, serving):
     os.chown(folder, OTHER_UID, OTHER_UID)  # they may mv, rm or replace it
     with pytest.raises(StorageError, match=rf"the database folder .* belongs to uid {OTHER_UID}"):
         open_store(folder / "station.sqlite", serving=serving)
+
+
+@pytest.mark.timeout(120)
+def test_a_log_cut_under_a_running_daemon_loses_no_confirmed_pose(tmp_path, caplog):
+    from daemon_support import move_to, running_daemon, settings_for, sim_board
+
+    from daq.service.ipc import DaemonClient
+
+    with sim_board(tmp_path, seed=1) as board, running_daemon(settings_for(tmp_path, board)) as daemon, \
+            DaemonClient(daemon.socket_path) as client:
+        confirmed = []
+        for hole, elbow in (("C7", "up"), ("D8", "down"), ("E5", "up")):
+            move_to(board, client, hole, 40, elbow)
+            reply = client.request("capture", timeout_s=30, hole=hole, height_mm=40, settle_timeout_s=5)
+            confirmed.append(reply["pose"]["id"])
+            if hole == "D8":
+                os.truncate(str(settings_for(tmp_path, board).db) + "-wal", 0)  # truncate -s 0 DB-wal
+        assert "was cut short or rewritten while in use" in caplog.text  # said, in the daemon's log
+        assert _in_the_file_alone(settings_for(tmp_path, board).db, tmp_path) == len(confirmed) == 3
