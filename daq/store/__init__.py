@@ -6,5 +6,6 @@ versions), :mod:`daq.store.names` (pose purposes, export formats: no sqlite),
 verifications), :mod:`daq.store.csvio` (CSV
 import, streamed and all-or-nothing), :mod:`daq.store.export` (a calibration
 as CSV or JSON), :mod:`daq.store.files` (the one atomic file writer, which
-never writes over a database).
+never writes over a database), :mod:`daq.store.guard` (the files the store
+trusts: checked where it opens the database and around every write).
 """
