@@ -10,11 +10,14 @@ of failing at once, and runs with ``synchronous=FULL`` so that a commit is on
 disk before the call that made it returns.
 
 Every write is one ``BEGIN IMMEDIATE`` transaction: it either happens whole or
-not at all, and a kill -9 at any moment leaves no half-written row.  Before
-each commit the path must still name the file opened (:meth:`Store.check_file`):
-a database deleted, moved away or replaced under a running process refuses
-every write from then on (``store.gone`` says why) instead of committing into
-a file nobody can open again.
+not at all, and a kill -9 at any moment leaves no half-written row.  Around
+each commit the files must still be the ones opened (:meth:`Store.check_file`,
+:mod:`daq.store.guard`): a database deleted, moved away or replaced, or whose
+``-wal`` or ``-shm`` was deleted, replaced or cut short under a running
+process, refuses every write from then on (``store.gone`` says why) instead of
+committing into a file nobody can open again.  Each commit is checkpointed
+into the database file at once, so a confirmed pose does not depend on the log.
+Opening runs SQLite's quick check and refuses a damaged file.
 
 API (rows are frozen pydantic models)::
 
@@ -52,12 +55,17 @@ API (rows are frozen pydantic models)::
     store.set_active(cid, reason="rollback", actor="ana")
                                                    # exactly one row is active; an audit row
     store.activations() -> list[dict]              # history of set_active
-    store.release(cid, by="ana", reason="...")     # a person releases it: active, audit rows
+    store.release(cid, by="ana", reason="...", override_revocation=False)
+                                                   # a person releases it: active, audit rows; a reason
+                                                   # needed for poses excluded since its fit, an override
+                                                   # (with a reason) for a revoked one
+    store.excluded_since_fit(cal) -> list[(pose id, reason)]   # its poses excluded now
     store.revoke(by="ana", reason="...", calibration_id=None)
                                                    # withdraw (default the active one); the one
                                                    # active before it comes back; -> now active id
     cert = store.certificate_number(cid, verification_sha256, simulated=False)
-                                                   # -> StoredCertificate: issued once, then reused
+                                                   # -> StoredCertificate: issued once, then reused;
+                                                   # None for a calibration nobody released (a draft)
     store.issued_certificate(cid, verification_sha256, simulated=False)
                                                    # -> StoredCertificate | None (a read, no write)
     store.last_certificate_number() -> int         # 0 when none was issued
