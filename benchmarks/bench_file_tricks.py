@@ -1,0 +1,140 @@
+"""File tricks under a running writer: what a station loses, with the store's guard and without it.
+
+Run: ``python3 benchmarks/bench_file_tricks.py [--rounds 5] [--poses 20]``.
+
+Each round starts a *daemon* process (a store opened as the daemon opens it)
+that confirms ``--poses`` poses, then one trick is played on its files from
+outside, the daemon confirms ``--poses`` more (or is refused), and it is
+killed with SIGKILL (a crash, a power cut: nothing is closed).  The database
+is then read with plain ``sqlite3`` and every pose the daemon confirmed, and
+every exclusion another command confirmed, is looked for:
+
+* ``truncate``: ``truncate -s 0 DB-wal`` after the first poses;
+* ``rm-shm``: ``rm DB-shm``, then a second writer (``armcal exclude``) excludes
+  a confirmed pose and reports success, then the daemon goes on.
+
+Each trick runs twice in the same process: as the store was before its guard
+(no checkpoint after each commit, no check of the log against its index, no
+check of the index's identity: the daemon's old behaviour), and as it is now.
+Printed per trick and mode: poses confirmed, confirmed poses lost,
+exclusions confirmed and lost, writes refused, and whether the file left
+passes SQLite's quick check.  Goal: 0 lost now.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import signal
+import sqlite3
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from calibrate.errors import StorageError
+from daq.store import guard
+from daq.store.schema import PoseRecord
+from daq.store.storage import open_store
+
+
+def _pose(i: int) -> PoseRecord:
+    return PoseRecord(hole="C7", height_mm=40.0, x_m=-0.3, y_m=0.1 + i * 1e-4, z_m=0.04, count1=i % 1024,
+                      count2=200, count3=300, elbow="up")
+
+
+def _unguarded() -> None:
+    """The store as it was before its guard: the log and the index taken on trust."""
+    guard.FileGuard.log_problem = lambda self: None  # type: ignore[method-assign]
+    original = guard.FileGuard._companion_problem
+
+    def wal_only(self, name, held, now, what):  # type: ignore[no-untyped-def]
+        return original(self, name, held, now, what) if name == "wal" else None
+
+    guard.FileGuard._companion_problem = wal_only  # type: ignore[method-assign]
+
+
+def _daemon(db: str, pipe, old: bool, n: int) -> None:
+    if old:
+        _unguarded()
+    store = open_store(db, serving=True)
+    store.checkpoint_each_commit = not old
+    ids = [store.add_pose(_pose(i)) for i in range(n)]
+    pipe.send(ids)
+    pipe.recv()  # the trick was played
+    refused = 0
+    for i in range(n):
+        try:
+            ids.append(store.add_pose(_pose(n + i)))
+        except StorageError:
+            refused += 1
+    pipe.send((ids, refused))
+    signal.pause()  # killed here: nothing is closed
+
+
+def _trick(name: str, db: Path, confirmed: list[int]) -> list[int]:
+    """Play the trick; the exclusions another command confirmed."""
+    if name == "truncate":
+        os.truncate(str(db) + "-wal", 0)
+        return []
+    os.unlink(str(db) + "-shm")
+    with open_store(db) as second:
+        second.exclude_pose(confirmed[1], "wrong hole", actor="ana")
+    return [confirmed[1]]
+
+
+def _read(db: Path) -> tuple[set[int], set[int], bool]:
+    conn = sqlite3.connect(db)
+    try:
+        sound = conn.execute("PRAGMA quick_check").fetchall() == [("ok",)]
+        ids = {r[0] for r in conn.execute("SELECT id FROM poses")}
+        excluded = {r[0] for r in conn.execute("SELECT id FROM poses WHERE excluded = 1")}
+        return ids, excluded, sound
+    except sqlite3.DatabaseError:
+        return set(), set(), False
+    finally:
+        conn.close()
+
+
+def one_round(name: str, old: bool, n: int, folder: Path) -> dict[str, int]:
+    db = folder / f"{name}-{'old' if old else 'now'}.sqlite"
+    ctx = mp.get_context("fork")
+    ours, theirs = ctx.Pipe()
+    proc = ctx.Process(target=_daemon, args=(str(db), theirs, old, n))
+    proc.start()
+    try:
+        first = ours.recv()
+        excluded = _trick(name, db, first)
+        ours.send("go")
+        confirmed, refused = ours.recv()
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.join()
+    ids, now_excluded, sound = _read(db)
+    return {"confirmed": len(confirmed), "lost": len(set(confirmed) - ids), "excluded": len(excluded),
+            "exclusions_lost": len(set(excluded) - now_excluded), "refused": refused, "unsound": int(not sound)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--poses", type=int, default=20, help="poses confirmed before the trick, and tried after")
+    args = ap.parse_args()
+    print(f"{'trick':<9} {'store':<7} {'confirmed':>9} {'lost':>5} {'excl.':>6} {'excl. lost':>10} "
+          f"{'refused':>8} {'unsound':>8}")
+    for name in ("truncate", "rm-shm"):
+        for old in (True, False):
+            total = dict.fromkeys(("confirmed", "lost", "excluded", "exclusions_lost", "refused", "unsound"), 0)
+            for _ in range(args.rounds):
+                with tempfile.TemporaryDirectory() as tmp:
+                    for key, value in one_round(name, old, args.poses, Path(tmp)).items():
+                        total[key] += value
+            print(f"{name:<9} {'before' if old else 'now':<7} {total['confirmed']:>9} {total['lost']:>5} "
+                  f"{total['excluded']:>6} {total['exclusions_lost']:>10} {total['refused']:>8} "
+                  f"{total['unsound']:>8}")
+
+
+if __name__ == "__main__":
+    main()
