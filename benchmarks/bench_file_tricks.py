@@ -11,14 +11,19 @@ every exclusion another command confirmed, is looked for:
 
 * ``truncate``: ``truncate -s 0 DB-wal`` after the first poses;
 * ``rm-shm``: ``rm DB-shm``, then a second writer (``armcal exclude``) excludes
-  a confirmed pose and reports success, then the daemon goes on.
+  a confirmed pose and reports success, then the daemon goes on;
+* ``hard-link``: ``ln DB OTHER``, then a second writer excludes a confirmed
+  pose through ``OTHER`` (and reports success, or is refused), then the daemon
+  goes on.
 
 Each trick runs twice in the same process: as the store was before its guard
 (no checkpoint after each commit, no check of the log against its index, no
 check of the index's identity: the daemon's old behaviour), and as it is now.
 Printed per trick and mode: poses confirmed, confirmed poses lost,
-exclusions confirmed and lost, writes refused, and whether the file left
-passes SQLite's quick check.  Goal: 0 lost now.
+exclusions confirmed and lost, the daemon's writes refused, files left that
+fail SQLite's quick check, and rounds whose second writer did not find the
+pose the daemon had confirmed (``split``: it saw another station).  Goal:
+0 lost and 0 split now.
 """
 
 from __future__ import annotations
@@ -34,7 +39,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from calibrate.errors import StorageError
+from calibrate.errors import InputError, StorageError
 from daq.store import guard
 from daq.store.schema import PoseRecord
 from daq.store.storage import open_store
@@ -46,14 +51,20 @@ def _pose(i: int) -> PoseRecord:
 
 
 def _unguarded() -> None:
-    """The store as it was before its guard: the log and the index taken on trust."""
+    """The store as it was before its guard: the log, the index and the file's names taken on trust."""
     guard.FileGuard.log_problem = lambda self: None  # type: ignore[method-assign]
-    original = guard.FileGuard._companion_problem
+    guard.check_placement = lambda path, serving=False: None  # type: ignore[assignment]
+    companion, problem = guard.FileGuard._companion_problem, guard.FileGuard.problem
 
     def wal_only(self, name, held, now, what):  # type: ignore[no-untyped-def]
-        return original(self, name, held, now, what) if name == "wal" else None
+        return companion(self, name, held, now, what) if name == "wal" else None
+
+    def any_names(self):  # type: ignore[no-untyped-def]
+        found = problem(self)
+        return None if found is not None and found.kind == "links" else found
 
     guard.FileGuard._companion_problem = wal_only  # type: ignore[method-assign]
+    guard.FileGuard.problem = any_names  # type: ignore[method-assign]
 
 
 def _daemon(db: str, pipe, old: bool, n: int) -> None:
@@ -74,15 +85,42 @@ def _daemon(db: str, pipe, old: bool, n: int) -> None:
     signal.pause()  # killed here: nothing is closed
 
 
-def _trick(name: str, db: Path, confirmed: list[int]) -> list[int]:
+def _exclude(db: Path, path: Path, pose_id: int, old: bool) -> list[int] | None:
+    """A second writer (a process of its own) excludes ``pose_id`` through ``path``; the exclusions it
+    confirmed (None: it did not find the pose, it sees another station)."""
+    ctx = mp.get_context("fork")
+    ours, theirs = ctx.Pipe()
+
+    def second() -> None:
+        if old:
+            _unguarded()
+        try:
+            with open_store(path) as store:
+                store.exclude_pose(pose_id, "wrong hole", actor="ana")
+            theirs.send([pose_id])
+        except StorageError:  # refused: the file is not to be trusted
+            theirs.send([])
+        except InputError:  # the pose the daemon confirmed is not in the file it sees: the station split in two
+            theirs.send(None)
+
+    proc = ctx.Process(target=second)
+    proc.start()
+    done = ours.recv()
+    proc.join()
+    return done
+
+
+def _trick(name: str, db: Path, confirmed: list[int], old: bool) -> list[int] | None:
     """Play the trick; the exclusions another command confirmed."""
     if name == "truncate":
         os.truncate(str(db) + "-wal", 0)
         return []
+    if name == "hard-link":
+        other = db.with_name("other.sqlite")
+        os.link(db, other)
+        return _exclude(db, other, confirmed[1], old)
     os.unlink(str(db) + "-shm")
-    with open_store(db) as second:
-        second.exclude_pose(confirmed[1], "wrong hole", actor="ana")
-    return [confirmed[1]]
+    return _exclude(db, db, confirmed[1], old)
 
 
 def _read(db: Path) -> tuple[set[int], set[int], bool]:
@@ -106,15 +144,18 @@ def one_round(name: str, old: bool, n: int, folder: Path) -> dict[str, int]:
     proc.start()
     try:
         first = ours.recv()
-        excluded = _trick(name, db, first)
+        excluded = _trick(name, db, first, old)
         ours.send("go")
         confirmed, refused = ours.recv()
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.join()
     ids, now_excluded, sound = _read(db)
+    split = excluded is None
+    excluded = excluded or []
     return {"confirmed": len(confirmed), "lost": len(set(confirmed) - ids), "excluded": len(excluded),
-            "exclusions_lost": len(set(excluded) - now_excluded), "refused": refused, "unsound": int(not sound)}
+            "exclusions_lost": len(set(excluded) - now_excluded), "refused": refused, "unsound": int(not sound),
+            "split": int(split)}
 
 
 def main() -> None:
@@ -123,17 +164,18 @@ def main() -> None:
     ap.add_argument("--poses", type=int, default=20, help="poses confirmed before the trick, and tried after")
     args = ap.parse_args()
     print(f"{'trick':<9} {'store':<7} {'confirmed':>9} {'lost':>5} {'excl.':>6} {'excl. lost':>10} "
-          f"{'refused':>8} {'unsound':>8}")
-    for name in ("truncate", "rm-shm"):
+          f"{'refused':>8} {'unsound':>8} {'split':>6}")
+    for name in ("truncate", "rm-shm", "hard-link"):
         for old in (True, False):
-            total = dict.fromkeys(("confirmed", "lost", "excluded", "exclusions_lost", "refused", "unsound"), 0)
+            total = dict.fromkeys(("confirmed", "lost", "excluded", "exclusions_lost", "refused", "unsound",
+                                   "split"), 0)
             for _ in range(args.rounds):
                 with tempfile.TemporaryDirectory() as tmp:
                     for key, value in one_round(name, old, args.poses, Path(tmp)).items():
                         total[key] += value
             print(f"{name:<9} {'before' if old else 'now':<7} {total['confirmed']:>9} {total['lost']:>5} "
                   f"{total['excluded']:>6} {total['exclusions_lost']:>10} {total['refused']:>8} "
-                  f"{total['unsound']:>8}")
+                  f"{total['unsound']:>8} {total['split']:>6}")
 
 
 if __name__ == "__main__":
