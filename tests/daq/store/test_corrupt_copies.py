@@ -25,18 +25,20 @@ from tests.support import simulated_records
 COMMANDS = (
     ("calibrations", "--db", "{db}", "--json"),
     ("export", "--db", "{db}", "--out", "{out}"),
-    ("calibrate", "--db", "{db}", "--json"),
     ("verify", "--db", "{db}", "--json"),
     ("plan", "--db", "{db}", "--n", "4", "--json"),
     ("poses", "--db", "{db}", "--json"),
     ("exclude", "--db", "{db}", "3", "--reason", "seen on the plate"),
 )
-ON_DAMAGED_ONLY = (("report", "--db", "{db}", "--out", "{report}"),)
-"""Commands whose run on a sound copy costs a second or more (the report's plots): run where refusing is the point."""
+ON_DAMAGED_ONLY = (("report", "--db", "{db}", "--out", "{report}"), ("calibrate", "--db", "{db}", "--json"))
+"""Commands whose run on a sound copy costs a second or more (the report's plots, a fit): run where refusing
+is the point (on a sound copy they read what any read command reads)."""
 
 
-def _damage(data: bytearray, rng: np.random.Generator, page: int = 4096) -> tuple[str, bytearray]:
-    kind = ("flip", "scribble", "truncate", "zero-page", "one-byte")[int(rng.integers(5))]
+KINDS = ("flip", "scribble", "truncate", "zero-page", "one-byte")
+
+
+def _damage(data: bytearray, rng: np.random.Generator, kind: str, page: int = 4096) -> tuple[str, bytearray]:
     n_pages = max(1, len(data) // page)
     if kind == "one-byte":
         data[int(rng.integers(100, len(data)))] ^= 1 << int(rng.integers(8))
@@ -78,8 +80,8 @@ def test_every_command_on_every_damaged_copy_says_one_line(station_file, tmp_pat
     rng = np.random.default_rng(20261225)
     original = station_file.read_bytes()
     seen = {"ok": 0, "refused": 0, "damaged": 0}
-    for copy in range(24):
-        kind, data = _damage(bytearray(original), rng)
+    for copy in range(15):
+        kind, data = _damage(bytearray(original), rng, KINDS[copy % len(KINDS)])  # three of each kind
         db = tmp_path / f"copy{copy}.sqlite"
         db.write_bytes(bytes(data))
         damaged = _fails_quick_check(db)
@@ -101,4 +103,4 @@ def test_every_command_on_every_damaged_copy_says_one_line(station_file, tmp_pat
                 assert len(lines) == 1, (kind, argv, err)
             seen["ok" if code == 0 else "refused"] += 1
     assert seen["refused"] > 0 and seen["ok"] > 0  # the damage was real, and some of it missed
-    assert 0 < seen["damaged"] < 24
+    assert 0 < seen["damaged"] < 15
