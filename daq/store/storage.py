@@ -420,9 +420,10 @@ class Store:
             raise StorageError(f"{found.why}: nothing stored")
         self.gone = found.why
         if found.kind == "cut" and found.lost:
-            lost = ", ".join(str(i) for i in self._unsettled)
+            lost = ", ".join(str(i) for i in self._unsettled[:20])
+            more = f" and {len(self._unsettled) - 20} more" if len(self._unsettled) > 20 else ""
             self.gone += (": what was committed since the last checkpoint is lost"
-                          + (f" (poses {lost})" if lost else ""))
+                          + (f" (poses {lost}{more})" if lost else ""))
         self._overwritten = found.kind == "overwritten"
         if found.kind in ("overwritten", "index", "cut"):  # never checkpoint through a stale index or a cut log
             self._keep_log = True
