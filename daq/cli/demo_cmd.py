@@ -335,8 +335,7 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
             published = build_report(store, cal, settings, out, fitted={r["method"]: r["history"] for r in rows},
                                      simulated=True)
         _say(stream)
-        _say(stream, f"report: {published.files[0]} (certificate No. {published.certificate_number:06d}, "
-                     "marked SIMULATED)")
+        _say(stream, f"report: {published.files[0]} ({published.certificate_words}, marked SIMULATED)")
         if web:
             _open_console(tmp, db, sock, ctl, stream)
     finally:

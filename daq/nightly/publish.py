@@ -21,15 +21,26 @@ from calibrate.json_safe import json_safe
 from calibrate.progress import ProgressCallback, report_step
 from daq.nightly.compare import report_histories
 from daq.settings import Settings
-from daq.store.files import write_atomic
+from daq.store.files import Output, write_atomic
 from daq.store.storage import Store, StoredCalibration
+
+NIGHTLY_VERIFICATION = Output("a nightly run's verification", rb'\{\s*"calibration_id"')
+"""How the nightly job tells its own ``verification.json`` (the only file there it replaces)."""
 
 
 class PublishedReport(NamedTuple):
-    """The files written (``index.html`` first) and the certificate's number."""
+    """The files written (``index.html`` first) and the certificate's number (None: a draft, the
+    calibration is not released)."""
 
     files: list[Path]
-    certificate_number: int
+    certificate_number: int | None
+
+    @property
+    def certificate_words(self) -> str:
+        """``certificate No. 000012``, or that it is a draft."""
+        if self.certificate_number is None:
+            return "a DRAFT certificate: not released, no number"
+        return f"certificate No. {self.certificate_number:06d}"
 
 
 def one_blas_thread() -> AbstractContextManager[Any]:
@@ -60,10 +71,9 @@ def build_report(store: Store, cal: StoredCalibration, settings: Settings, out_d
 
     with one_blas_thread():
         data = _report_data(store, cal, settings, fitted, fit_missing, simulated, progress)
-        number = data.certificate.number
-        assert number is not None  # issued on this path
         return PublishedReport(write_report(data, settings.station, out_dir, protect=[settings.db],
-                                            limits=limits or DEFAULT_LIMITS, progress=progress), number)
+                                            limits=limits or DEFAULT_LIMITS, progress=progress),
+                               data.certificate.number)
 
 
 def report_page(store: Store, cal: StoredCalibration, settings: Settings) -> str:
@@ -111,5 +121,5 @@ def publish_nightly(store: Store, cal: StoredCalibration, settings: Settings, ro
     published = build_report(store, cal, settings, out, fit_missing=False)
     body = json.dumps(json_safe({"calibration_id": cal.id, "verification": verification}), indent=2,
                       allow_nan=False) + "\n"
-    path = write_atomic(out / "verification.json", body, protect=[settings.db])
+    path = write_atomic(out / "verification.json", body, protect=[settings.db], output=NIGHTLY_VERIFICATION)
     return PublishedReport([*published.files, path], published.certificate_number)

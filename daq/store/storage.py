@@ -10,11 +10,14 @@ of failing at once, and runs with ``synchronous=FULL`` so that a commit is on
 disk before the call that made it returns.
 
 Every write is one ``BEGIN IMMEDIATE`` transaction: it either happens whole or
-not at all, and a kill -9 at any moment leaves no half-written row.  Before
-each commit the path must still name the file opened (:meth:`Store.check_file`):
-a database deleted, moved away or replaced under a running process refuses
-every write from then on (``store.gone`` says why) instead of committing into
-a file nobody can open again.
+not at all, and a kill -9 at any moment leaves no half-written row.  Around
+each commit the files must still be the ones opened (:meth:`Store.check_file`,
+:mod:`daq.store.guard`): a database deleted, moved away or replaced, or whose
+``-wal`` or ``-shm`` was deleted, replaced or cut short under a running
+process, refuses every write from then on (``store.gone`` says why) instead of
+committing into a file nobody can open again.  Each commit is checkpointed
+into the database file at once, so a confirmed pose does not depend on the log.
+Opening runs SQLite's quick check and refuses a damaged file.
 
 API (rows are frozen pydantic models)::
 
@@ -52,12 +55,17 @@ API (rows are frozen pydantic models)::
     store.set_active(cid, reason="rollback", actor="ana")
                                                    # exactly one row is active; an audit row
     store.activations() -> list[dict]              # history of set_active
-    store.release(cid, by="ana", reason="...")     # a person releases it: active, audit rows
+    store.release(cid, by="ana", reason="...", override_revocation=False)
+                                                   # a person releases it: active, audit rows; a reason
+                                                   # needed for poses excluded since its fit, an override
+                                                   # (with a reason) for a revoked one
+    store.excluded_since_fit(cal) -> list[(pose id, reason)]   # its poses excluded now
     store.revoke(by="ana", reason="...", calibration_id=None)
                                                    # withdraw (default the active one); the one
                                                    # active before it comes back; -> now active id
     cert = store.certificate_number(cid, verification_sha256, simulated=False)
-                                                   # -> StoredCertificate: issued once, then reused
+                                                   # -> StoredCertificate: issued once, then reused;
+                                                   # None for a calibration nobody released (a draft)
     store.issued_certificate(cid, verification_sha256, simulated=False)
                                                    # -> StoredCertificate | None (a read, no write)
     store.last_certificate_number() -> int         # 0 when none was issued
@@ -85,6 +93,7 @@ from __future__ import annotations
 
 import gc
 import json
+import logging
 import os
 import sqlite3
 import stat
@@ -100,11 +109,11 @@ from typing import Any, Literal
 from pydantic import ValidationError
 from sqlite_utils import Database
 
-from calibrate.errors import DatabaseGone, InputError, StorageError
+from calibrate.errors import DatabaseGone, InputError, Remedy, StorageError
 from calibrate.json_safe import json_safe
 from calibrate.names import PARAM_NAMES
 from calibrate.progress import ProgressCallback, report_step
-from daq.store import identity
+from daq.store import guard, identity
 from daq.store.migrations import migrations
 from daq.store.names import PURPOSES
 from daq.store.record import CalibrationRecord, Decision, DecisionCode
@@ -126,6 +135,7 @@ __all__ = [
 ]
 
 BUSY_TIMEOUT_S = 10.0
+log = logging.getLogger("armcal.store")
 PROGRESS_ROWS = 5_000
 """Rows between two progress steps of an import."""
 
@@ -215,7 +225,7 @@ def _enter_wal(conn: sqlite3.Connection) -> str:
             time.sleep(0.01)
 
 
-def open_store(path: str | Path, create: bool = True) -> Store:
+def open_store(path: str | Path, create: bool = True, serving: bool = False) -> Store:
     """Open (creating if needed) the database at ``path`` and bring its schema up to date.
 
     Parameters
@@ -225,6 +235,9 @@ def open_store(path: str | Path, create: bool = True) -> Store:
     create : bool
         When False, a missing file is a :class:`StorageError` instead of
         a new, empty database (for commands that only read).
+    serving : bool
+        The daemon opens it: the file must be its own user's (see
+        :mod:`daq.store.guard`).
 
     Returns
     -------
@@ -233,8 +246,9 @@ def open_store(path: str | Path, create: bool = True) -> Store:
     Raises
     ------
     StorageError
-        When the path is a directory, not a database, unreadable, or the
-        schema cannot be applied.
+        When the path is a directory, not a database, unreadable, fails
+        SQLite's quick check, is placed where others may change it (see
+        :mod:`daq.store.guard`), or the schema cannot be applied.
     """
     p = Path(path).expanduser()
     try:
@@ -247,6 +261,7 @@ def open_store(path: str | Path, create: bool = True) -> Store:
         raise StorageError(f"database path {p} is a directory, not a file")
     if not create and st is None:
         raise StorageError(f"database {p} does not exist (import or capture poses first)")
+    guard.check_placement(p, serving)
     try:
         p.parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -257,7 +272,9 @@ def open_store(path: str | Path, create: bool = True) -> Store:
             str(p), timeout=BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=False
         )
         conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
-        kind, tables = identity.classify(conn)  # before anything is written to the file
+        if st is not None and _starts_as_sqlite(p):
+            _refuse_damaged(p, conn)  # before anything is read from it or written to it
+        kind, tables = identity.classify(conn)
         if kind == "foreign":
             shown_tables = ", ".join(tables[:6]) + (", ..." if len(tables) > 6 else "")
             raise StorageError(
@@ -290,11 +307,52 @@ def open_store(path: str | Path, create: bool = True) -> Store:
             conn.close()
         raise StorageError(f"cannot open database {p}: {_damage_words(err)}") from err
     try:
-        opened = identity.FileIdentity.capture(p, conn)  # holds the file open until Store.close
+        opened = guard.FileGuard.capture(p, conn, serving)  # holds the files open until Store.close
+    except StorageError:
+        conn.close()
+        raise
     except (OSError, sqlite3.Error) as err:
         conn.close()
         raise StorageError(f"cannot open database {p}: {getattr(err, 'strerror', None) or err}") from err
     return Store(p, db, opened)
+
+
+QUICK_CHECK_EXIT = StorageError.exit_code
+"""The exit code of every command given a file that fails SQLite's quick check."""
+
+
+def _quick_check(conn: sqlite3.Connection) -> str | None:
+    """What ``PRAGMA quick_check`` finds wrong, or None when the file is sound."""
+    try:
+        rows = [r[0] for r in conn.execute("PRAGMA quick_check(5)").fetchall()]
+    except (sqlite3.DatabaseError, UnicodeDecodeError) as err:
+        return str(err)
+    return None if rows == ["ok"] else "; ".join(str(r) for r in rows)
+
+
+def _starts_as_sqlite(path: Path) -> bool:
+    from daq.store.files import is_sqlite_file
+
+    return is_sqlite_file(path)
+
+
+def _refuse_damaged(path: Path, conn: sqlite3.Connection) -> None:
+    """Refuse, before anything is read or written, a file failing SQLite's quick check."""
+    problem = _quick_check(conn)
+    if problem:
+        raise StorageError(f"database {path} fails SQLite's integrity check ({problem[:300]}): restore it "
+                           "from a backup; nothing was read or changed")
+
+
+def _strictly_after(now: str, earlier: str | None) -> str:
+    """``now``, or a microsecond after ``earlier`` when the clock reads ``earlier`` or before (stepped back):
+    a release and a revoke are ordered by their times."""
+    if earlier is None or now > earlier:
+        return now
+    from datetime import datetime, timedelta
+
+    later = datetime.fromisoformat(earlier.replace("Z", "+00:00")) + timedelta(microseconds=1)
+    return later.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
 def _rowid(cur: sqlite3.Cursor) -> int:
@@ -307,32 +365,37 @@ def _rowid(cur: sqlite3.Cursor) -> int:
 class Store:
     """A connection to the station's database; see the module docstring."""
 
-    def __init__(self, path: Path, db: Database, opened: identity.FileIdentity | None = None):
+    def __init__(self, path: Path, db: Database, opened: guard.FileGuard | None = None):
         self.path = path
         self.db = db
         self._lock = threading.RLock()
-        self._opened = opened  # the file opened: every commit checks the path still names it
+        self._guard = opened  # the files opened: every write checks them (daq.store.guard)
         self.gone: str | None = None  # why the file is no longer the database this store writes
         self._wal_released = False
         self._overwritten = False  # the path's bytes are another database's now: never write them back
+        self._keep_log = False  # the log is not to be checkpointed through this connection's index
+        self._unsettled: list[int] = []  # poses committed since the last complete checkpoint
+        self.checkpoint_each_commit = True  # see _settle (benchmarks turn it off to measure its cost)
         self._session_clock: dict[int, float] = {}  # monotonic start of each session this store started
         self.monotonic: Callable[[], float] = time.monotonic  # the clock of session durations (tests: a fake)
 
     def check_file(self) -> None:
-        """Refuse to write when the database file was deleted, moved away or replaced.
+        """Refuse to write when the database file, its log or its index is no longer the one opened.
 
         SQLite keeps writing to the file it opened even after its name is
         removed, so a commit would "succeed" into a file nobody can open again.
         The path must still name the file opened (same device and inode, so
         linked: while the connection holds the file open its inode cannot be
-        reused).
+        reused), with one name, and its ``-wal`` and ``-shm`` must be the ones
+        in use (:meth:`daq.store.guard.FileGuard.problem`).
 
         Raises
         ------
         StorageError
-            The file is gone or another one is in its place; :attr:`gone` says why.
+            The file is gone or another one is in its place (:class:`DatabaseGone`;
+            :attr:`gone` says why), or it has a second name (this write only).
         """
-        if self._opened is None:
+        if self._guard is None:
             return
         if self.gone is None:
             self._check_path()
@@ -342,16 +405,80 @@ class Store:
             raise DatabaseGone(f"{self.gone}: nothing stored")
 
     def _check_path(self) -> None:
-        if self.gone is None and self._opened is not None:
+        if self.gone is None and self._guard is not None:
             try:
-                found = self._opened.problem()
+                found = self._guard.problem()
             except OSError as err:  # not known to be gone: refuse this write only
                 raise StorageError(f"database {self.path} cannot be checked: {err.strerror or err}: "
                                    "nothing stored") from err
             if found is not None:
-                self.gone, self._overwritten = found
-                if self._overwritten:
-                    _keep_log_on_close(self.db.conn)
+                self._refuse(found)
+
+    def _refuse(self, found: guard.Problem) -> None:
+        """Stop writing for ``found``'s reason (a second name refuses this write only)."""
+        if found.kind == "links":
+            raise StorageError(f"{found.why}: nothing stored")
+        self.gone = found.why
+        if found.kind == "cut" and found.lost:
+            lost = ", ".join(str(i) for i in self._unsettled[:20])
+            more = f" and {len(self._unsettled) - 20} more" if len(self._unsettled) > 20 else ""
+            self.gone += (": what was committed since the last checkpoint is lost"
+                          + (f" (poses {lost}{more})" if lost else ""))
+        self._overwritten = found.kind == "overwritten"
+        if found.kind in ("overwritten", "index", "cut"):  # never checkpoint through a stale index or a cut log
+            self._keep_log = True
+            _keep_log_on_close(self.db.conn)
+        log.error("database %s: %s", self.path, self.gone)
+
+    def _check_log(self, conn: sqlite3.Connection) -> None:
+        """Inside a fresh ``BEGIN IMMEDIATE``: the log holds what its index lists, or it is dealt with.
+
+        A log cut short whose every frame was already checkpointed into the
+        file has lost nothing: it is reset (the transaction begins again on an
+        empty log) and the fact is logged.  One that lost frames refuses every
+        write from now on, naming the poses that were in them.
+        """
+        if self._guard is None:
+            return
+        self.check_file()
+        found = self._guard.log_problem()
+        if found is None:
+            return
+        if found.lost:
+            self._refuse(found)
+            self.check_file()
+        conn.execute("ROLLBACK")
+        reset = conn.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
+        conn.execute("BEGIN IMMEDIATE")
+        if reset is None or reset[0] != 0 or self._guard.log_problem() is not None:
+            self._refuse(guard.Problem(f"{found.why}; it could not be reset", "cut", lost=False))
+            self.check_file()
+        log.warning("database %s: %s; every change was already in the database file: nothing lost, the log was "
+                    "reset", self.path, found.why)
+
+    def _settle(self, conn: sqlite3.Connection) -> None:
+        """Checkpoint what was just committed into the database file (no wait for readers).
+
+        A pose is confirmed once its commit is in the log (``synchronous=FULL``);
+        copied into the file at once it no longer depends on the log at all, so a
+        log cut or lost under the store takes nothing confirmed with it.  A
+        reader still at an older snapshot keeps the newest frames in the log
+        until the next commit's checkpoint; the poses not yet in the file are
+        remembered, and named if their log is lost.
+        """
+        if self._guard is None or self.gone is not None or not self.checkpoint_each_commit:
+            return
+        try:
+            busy, frames, done = conn.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchone()
+        except sqlite3.Error:
+            return
+        if busy == 0 and frames >= 0 and done == frames:
+            self._unsettled.clear()
+
+    def _note_unsettled(self, pose_ids: Sequence[int]) -> None:
+        state = None if self._guard is None else self._guard.log_state()
+        if state is not None and state.backfilled < state.frames:
+            self._unsettled.extend(pose_ids)
 
     def _release_wal(self) -> None:
         """Move what the WAL holds into the file this store opened, and empty the WAL.
@@ -361,7 +488,7 @@ class Store:
         emptied, it holds nothing to replay; the rows are in the file opened (still
         readable where it was moved to, if it was moved).
         """
-        if self._wal_released or self._overwritten:
+        if self._wal_released or self._overwritten or self._keep_log:
             return  # in place: the log's pages belong to the file opened, not to what is there now
         self._wal_released = True
         try:
@@ -381,15 +508,15 @@ class Store:
         """
         with self._lock:
             self.db.close()
-            if self._opened is not None:
-                self._opened.release()  # only now: closing it earlier would drop SQLite's locks
-            if self._overwritten and self._opened is not None and self._opened.wal is not None:
-                log = identity.wal_path(self.path)
+            if self._guard is not None:
+                self._guard.release()  # only now: closing it earlier would drop SQLite's locks
+            if self._overwritten and self._guard is not None and self._guard.wal is not None:
+                wal = identity.wal_path(self.path)
                 try:
-                    if identity._same(os.stat(log), self._opened.wal):
+                    if guard.same_file(os.stat(wal), self._guard.wal):
                         stamp = utc_now().replace(":", "")
-                        os.replace(log, log.with_name(f"{log.name}.orphaned-{stamp}"))
-                        self.path.with_name(self.path.name + "-shm").unlink(missing_ok=True)
+                        os.replace(wal, wal.with_name(f"{wal.name}.orphaned-{stamp}"))
+                        identity.shm_path(self.path).unlink(missing_ok=True)
                 except OSError:
                     pass  # nothing of ours is there to move
 
@@ -406,7 +533,7 @@ class Store:
         StorageError
             Another process serves this database.
         """
-        if self._opened is None or not self._opened.lock_exclusive():
+        if self._guard is None or not self._guard.lock_exclusive():
             raise StorageError(
                 f"another armcal daemon already serves database {self.path}: one database belongs to one "
                 "station; stop that daemon, or give this board its own database")
@@ -449,6 +576,7 @@ class Store:
             try:
                 conn.execute("BEGIN IMMEDIATE")
                 try:
+                    self._check_log(conn)  # the files are the ones opened, the log holds what its index lists
                     yield conn
                     self.check_file()  # never commit into a file that is no longer the database
                     conn.execute("COMMIT")
@@ -458,6 +586,7 @@ class Store:
                     if self.gone is not None:
                         self._release_wal()
                     raise
+                self._settle(conn)
             except sqlite3.Error as err:
                 raise StorageError(f"cannot write to database {self.path}: {describe_write_error(err)}") from err
 
@@ -593,7 +722,9 @@ class Store:
             The new pose's id.
         """
         with self._write() as conn:
-            return self._insert_pose(conn, rec, utc_now())
+            pid = self._insert_pose(conn, rec, utc_now())
+        self._note_unsettled([pid])
+        return pid
 
     def add_poses(self, recs: Iterable[PoseRecord]) -> list[int]:
         """Store several poses in one transaction: all of them, or none.
@@ -603,7 +734,9 @@ class Store:
         """
         now = utc_now()
         with self._write() as conn:
-            return [self._insert_pose(conn, r, now) for r in recs]
+            ids = [self._insert_pose(conn, r, now) for r in recs]
+        self._note_unsettled(ids)
+        return ids
 
     def import_poses(
         self,
@@ -969,22 +1102,51 @@ class Store:
         return self._query("SELECT * FROM activations ORDER BY id")
 
 
-    def release(self, calibration_id: int, by: str, reason: str | None = None) -> None:
+    def excluded_since_fit(self, cal: StoredCalibration) -> list[tuple[int, str | None]]:
+        """``(pose id, reason)`` of each pose ``cal`` was fitted with that is excluded now."""
+        rows = self._query("SELECT id, excluded_reason FROM poses WHERE excluded = 1 AND id IN"
+                           " (SELECT value FROM json_each(?)) ORDER BY id", (json.dumps(list(cal.pose_ids)),))
+        return [(int(r["id"]), r["excluded_reason"]) for r in rows]
+
+    def release(self, calibration_id: int, by: str, reason: str | None = None,
+                override_revocation: bool = False) -> None:
         """A person releases this calibration: it is marked released (by whom, when) and
-        becomes the active one; the release and the activation are two audit rows."""
+        becomes the active one; the release and the activation are two audit rows.
+
+        Refused (:class:`InputError`) for a calibration fitted with poses that
+        were excluded after its fit, unless ``reason`` says why it is released
+        all the same (the poses and the reason are in the release's audit row),
+        and for a revoked one, unless ``override_revocation`` with a ``reason``
+        (audited with the revocation it overrides; its revocation stays on
+        record): a revoked calibration goes back into service by a new fit.
+        """
         if not by or not by.strip():
             raise ValueError("a release needs the name of the person who releases it")
+        stated = (reason or "").strip()
         with self._write() as conn:
             cal = self.calibration(calibration_id)
+            detail: dict[str, Any] = {"promotion_reason": None if cal.record.decision is None
+                                      else cal.record.decision.reason}
+            if cal.revoked:
+                if not (override_revocation and stated):
+                    raise InputError(
+                        f"calibration {cal.id} was revoked by {cal.revoked_by} at {cal.revoked_utc}: a revoked "
+                        "calibration goes back into service by a new fit", remedy=Remedy.OVERRIDE_REVOCATION)
+                detail["overrides_revocation"] = {"by": cal.revoked_by, "utc": cal.revoked_utc}
+            excluded = self.excluded_since_fit(cal)
+            if excluded and not stated:
+                listed = "; ".join(f"{pid} ({why or 'no reason given'})" for pid, why in excluded[:10])
+                more = f" and {len(excluded) - 10} more" if len(excluded) > 10 else ""
+                raise InputError(
+                    f"calibration {cal.id} was fitted with {len(excluded)} pose(s) excluded after its fit: "
+                    f"{listed}{more}; fit again without them", remedy=Remedy.RELEASE_REASON)
+            if excluded:
+                detail["excluded_after_fit"] = [pid for pid, _ in excluded]
             before = self.active_calibration()
-            now = utc_now()
-            conn.execute(
-                "UPDATE calibrations SET released_by = ?, released_utc = ?, revoked_by = NULL, revoked_utc = NULL"
-                " WHERE id = ?", (by, now, cal.id),
-            )
+            now = _strictly_after(utc_now(), cal.revoked_utc)
+            conn.execute("UPDATE calibrations SET released_by = ?, released_utc = ? WHERE id = ?", (by, now, cal.id))
             self.add_audit("release", actor=by, calibration_from=None if before is None else before.id,
-                           calibration_to=cal.id, reason=reason, utc=now,
-                           detail={"promotion_reason": cal.reason})
+                           calibration_to=cal.id, reason=reason, utc=now, detail=detail)
             self.set_active(cal.id, reason=f"released by {by}" + (f": {reason}" if reason else ""), actor=by)
 
     def revoke(self, by: str, reason: str, calibration_id: int | None = None) -> int | None:
@@ -1009,15 +1171,16 @@ class Store:
                     raise InputError("no active calibration to revoke")
                 calibration_id = active.id
             cal = self.calibration(calibration_id)
-            if cal.revoked_utc is not None:
+            if cal.revoked:
                 raise InputError(f"calibration {cal.id} was already revoked by {cal.revoked_by} at {cal.revoked_utc}")
-            now = utc_now()
+            now = _strictly_after(utc_now(), cal.released_utc)
             conn.execute("UPDATE calibrations SET revoked_by = ?, revoked_utc = ? WHERE id = ?", (by, now, cal.id))
             back: int | None = None
             if cal.active:
                 for row in conn.execute(
                     "SELECT a.calibration_id FROM activations a JOIN calibrations c ON c.id = a.calibration_id"
-                    " WHERE a.calibration_id != ? AND c.revoked_utc IS NULL ORDER BY a.id DESC LIMIT 1",
+                    " WHERE a.calibration_id != ? AND (c.revoked_utc IS NULL OR c.released_utc > c.revoked_utc)"
+                    " ORDER BY a.id DESC LIMIT 1",
                     (cal.id,),
                 ):
                     back = int(row[0])
@@ -1047,19 +1210,27 @@ class Store:
                                  verification_sha256=sha, simulated=bool(sim))
 
     def certificate_number(self, calibration_id: int | None, verification_sha256: str | None,
-                           simulated: bool) -> StoredCertificate:
+                           simulated: bool) -> StoredCertificate | None:
         """The certificate number of this calibration and verification: issued from the
-        station's sequence the first time, the same number every time after."""
+        station's sequence the first time, the same number every time after.
+
+        A number exists only for a released calibration: for one nobody released
+        (or whose release was revoked) none is issued and this returns the one
+        issued before, if any, else None (its certificate is a draft).  A number
+        is never issued before the release it certifies: its time is the release's
+        or later, whatever the clock says.
+        """
         key = (calibration_id, verification_sha256, int(bool(simulated)))
         with self._write() as conn:
             row = conn.execute(self._CERTIFICATE_OF, key).fetchone()
-            if row is None:
+            cal = None if calibration_id is None else self.calibration(calibration_id)
+            if row is None and cal is not None and cal.released:
                 conn.execute(
                     "INSERT INTO certificates (issued_utc, calibration_id, verification_sha256, simulated)"
-                    " VALUES (?, ?, ?, ?)", (utc_now(), *key),
+                    " VALUES (?, ?, ?, ?)", (max(utc_now(), cal.released_utc or ""), *key),
                 )
                 row = conn.execute("SELECT * FROM certificates WHERE number = last_insert_rowid()").fetchone()
-            return self._certificate_row(row)
+            return None if row is None else self._certificate_row(row)
 
     def issued_certificate(self, calibration_id: int | None, verification_sha256: str | None,
                            simulated: bool) -> StoredCertificate | None:
