@@ -12,19 +12,24 @@ script can move the arm and inject faults::
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import signal
 import sys
 import tempfile
 import threading
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from calibrate.errors import InputError
 from daq.numbers import float_arg, int_arg, parse_float, seed_arg
 from daq.store.names import SIMULATED_SERIAL_PREFIX
 from firmware_sim.faults import ENCODER_FLAGS, Fault, parse_fault_rates
+
+if TYPE_CHECKING:
+    from firmware_sim.board import SimulatedBoard
 
 CONTROL_ENV = "ARMCAL_SIM_CONTROL"
 
@@ -66,6 +71,13 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                    help="seq of the first sample (e.g. 65500 to see the wrap soon; default 0)")
     p.add_argument("--clock-start-us", type=int_arg, default=0, metavar="US",
                    help="board clock at power-on, e.g. 4294000000 to see the 2^32 wrap soon (default 0)")
+    p.add_argument("--firmware", action="store_true",
+                   help="serve the ENC3 firmware's own core (firmware/enc3core.py) as the board, the "
+                        "simulated arm supplying its encoder bits (docs/firmware.md); it claims its own "
+                        "max rate and always sends BOOT after a reset")
+    p.add_argument("--micropython", action="store_true",
+                   help="with --firmware: run that core in real MicroPython (its WebAssembly port under "
+                        "Node.js; npm ci in firmware/wasm first)")
     p.set_defaults(func=run_sim)
 
     c = sub.add_parser(
@@ -105,7 +117,6 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 def run_sim(args: argparse.Namespace) -> int:
     """``armcal sim``: run the board until SIGINT/SIGTERM, then clean up."""
     from daq.settings import load_settings
-    from firmware_sim.board import SimulatedBoard
 
     settings = load_settings(args.config, baud=args.baud)
     rates, jitter = parse_fault_rates(args.faults)
@@ -128,12 +139,7 @@ def run_sim(args: argparse.Namespace) -> int:
         control = str(Path(tmpdir) / "control.sock")
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    board = SimulatedBoard(
-        station=settings.station, seed=args.seed, link=args.link, baud=settings.baud,
-        serial=args.serial, max_rate_hz=args.max_rate, control=control, boot=args.boot,
-        first_seq=args.first_seq, clock_start_us=args.clock_start_us, pose=pose,
-        sent_limit=args.sent_limit,
-    )
+    board = _board_of(args, settings, control, pose)
     try:
         board.set_fault_rates(rates, jitter_counts=jitter)
         board.start()
@@ -155,6 +161,28 @@ def run_sim(args: argparse.Namespace) -> int:
                 pass
     print("armcal sim: stopped", file=sys.stderr)
     return 0
+
+
+def _board_of(args: argparse.Namespace, settings: Any, control: str,
+              pose: tuple[str, float, str]) -> SimulatedBoard:
+    """The board ``armcal sim`` serves: the simulator's engine, or the firmware's core (--firmware)."""
+    if args.micropython and not args.firmware:
+        raise InputError("--micropython runs the firmware's core: give --firmware too")
+    if args.firmware and args.max_rate is not None:
+        raise InputError("--max-rate: the firmware claims its own max_rate_hz (docs/firmware.md)")
+    from firmware_sim.board import SimulatedBoard
+
+    make: Callable[..., SimulatedBoard] = SimulatedBoard
+    if args.firmware:
+        from firmware_sim.firmware_engine import FirmwareBoard
+
+        make = functools.partial(FirmwareBoard, micropython=args.micropython)
+    return make(
+        station=settings.station, seed=args.seed, link=args.link, baud=settings.baud,
+        serial=args.serial, max_rate_hz=args.max_rate, control=control, boot=args.boot,
+        first_seq=args.first_seq, clock_start_us=args.clock_start_us, pose=pose,
+        sent_limit=args.sent_limit,
+    )
 
 
 def _request_of(args: argparse.Namespace) -> dict[str, Any]:
