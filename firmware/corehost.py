@@ -13,7 +13,9 @@ line, one answer a line::
     I room ticks raw0 raw1 -      the host went quiet mid-frame
     N room ticks raw0 raw1 -      nothing but the bytes due
 
-    answer: rate_hz pending HEX   (HEX: up to ``room`` bytes for the host, '-' for none)
+    answer: rate_hz pending dropped HEX
+                                  (HEX: up to ``room`` bytes for the host, '-' for none;
+                                  dropped: streamed samples the core dropped since reset)
 
 ``ticks`` is the board's microsecond counter, wrapping at 2**30 as
 MicroPython's ``time.ticks_us()`` does; ``raw0, raw1`` are the two 24-bit
@@ -63,4 +65,4 @@ def handle(line):
         room = len(_out)
     n = core.take(memoryview(_out)[:room])
     text = bytes(_out[:n]).hex() if n else "-"
-    return f"{core.rate_hz} {core.pending()} {text}"
+    return f"{core.rate_hz} {core.pending()} {core.dropped} {text}"

@@ -97,6 +97,7 @@ class FirmwareEngine(BoardEngine):
         self._core = core
         self._wire = FrameParser()
         self._core_pending = 0
+        self._dropped = 0  # streamed samples the core says it dropped since its reset
         super().__init__(info, arm, seed, baud, now, first_seq=first_seq,
                          clock_start_us=clock_start_us, sent_limit=sent_limit)
 
@@ -120,7 +121,10 @@ class FirmwareEngine(BoardEngine):
         answer = self._core.call(f"{op} {max(0, room)} {self._ticks(t)} {raw[0]} {raw[1]} {arg}")
         if answer.startswith("E "):
             raise TransportError(f"the firmware's core failed: {answer[2:]}")
-        rate, pending, text = answer.split()
+        rate, pending, dropped, text = answer.split()
+        if op != "P" and int(dropped) > self._dropped:
+            self.count("internal_drops", int(dropped) - self._dropped)
+        self._dropped = int(dropped)
         self.rate_hz = int(rate)
         self.streaming = self.rate_hz > 0
         self._core_pending = int(pending)
@@ -129,6 +133,7 @@ class FirmwareEngine(BoardEngine):
     def _power_on_state(self, now: float, seq: int = 0) -> None:
         super()._power_on_state(now, seq)
         self._pending_out = bytearray()
+        self._dropped = 0
 
     def power_on(self, now: float, boot: bool = False) -> None:
         """Reset: the firmware always says BOOT (power-on) after one."""
