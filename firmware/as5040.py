@@ -17,6 +17,8 @@ two into the three 16-bit words, which are the protocol's encoder words::
     bit 0       PAR      even parity over the whole word
 """
 
+from array import array
+
 OCF = 0x20
 COF = 0x10
 LIN = 0x08
@@ -77,38 +79,54 @@ def magnet_warning(word):
     return bool(word & MAG_INC) != bool(word & MAG_DEC)
 
 
+def _split_table():
+    """For each 12-bit run of four triples: the four bits of each encoder, as three nibbles."""
+    table = array("H", bytes(2 * 4096))
+    for v in range(4096):
+        n0 = 0
+        n1 = 0
+        n2 = 0
+        for k in range(4):
+            t = (v >> (9 - 3 * k)) & 7
+            n0 = (n0 << 1) | (t & 1)
+            n1 = (n1 << 1) | ((t >> 1) & 1)
+            n2 = (n2 << 1) | (t >> 2)
+        table[v] = n0 | (n1 << 4) | (n2 << 8)
+    return table
+
+
+_SPLIT = _split_table()
+
+
 def split_words(first, second, words):
     """Three encoder words from the two 24-bit FIFO words of one read.
+
+    Four look-ups of 12 bits each (8 KB of table): no loop, no allocation.
 
     Parameters
     ----------
     first, second : int
         The FIFO words in the order pushed (bits 15..8 of every encoder, then 7..0).
-    words : array of 3 unsigned ints
-        Filled in place with joint 1's, 2's and 3's word (no allocation).
+    words : list of 3 ints
+        Filled in place with joint 1's, 2's and 3's word.
     """
-    words[0] = 0
-    words[1] = 0
-    words[2] = 0
-    _shift_in(first, words)
-    _shift_in(second, words)
-
-
-def _shift_in(push, words):
-    """Shift one FIFO word's eight bit-triples into the three words (MSB first)."""
-    w0 = words[0]
-    w1 = words[1]
-    w2 = words[2]
-    shift = 21
-    while shift >= 0:
-        t = push >> shift
-        w0 = (w0 << 1) | (t & 1)
-        w1 = (w1 << 1) | ((t >> 1) & 1)
-        w2 = (w2 << 1) | ((t >> 2) & 1)
-        shift -= 3
-    words[0] = w0
-    words[1] = w1
-    words[2] = w2
+    table = _SPLIT
+    e = table[first >> 12]
+    w0 = e & 15
+    w1 = (e >> 4) & 15
+    w2 = e >> 8
+    e = table[first & 0xFFF]
+    w0 = (w0 << 4) | (e & 15)
+    w1 = (w1 << 4) | ((e >> 4) & 15)
+    w2 = (w2 << 4) | (e >> 8)
+    e = table[second >> 12]
+    w0 = (w0 << 4) | (e & 15)
+    w1 = (w1 << 4) | ((e >> 4) & 15)
+    w2 = (w2 << 4) | (e >> 8)
+    e = table[second & 0xFFF]
+    words[0] = (w0 << 4) | (e & 15)
+    words[1] = (w1 << 4) | ((e >> 4) & 15)
+    words[2] = (w2 << 4) | (e >> 8)
 
 
 def interleave(w0, w1, w2):

@@ -9,9 +9,9 @@ module only moves bytes and time to it:
   main loop latches one SAMPLE per count (:meth:`Enc3Core.tick`);
 - the encoders through ``ssi.PioReader`` (or ``ssi.BitBangReader`` when
   the PIO state machine cannot be had), with ``time.ticks_us()`` at the latch;
-- the transmit ring to USB CDC in chunks of at most :data:`USB_CHUNK` bytes,
-  only while the USB endpoint can take more (a host that stops reading
-  fills the ring and the core overruns, never the loop blocking);
+- the transmit queue to USB CDC a frame at a time, each written straight
+  from its slot, only while the USB endpoint can take more (a host that
+  stops reading fills the queue and the core overruns, never the loop blocking);
 - a watchdog fed once a turn (:data:`WDT_TIMEOUT_MS`); BOOT's reason comes
   from ``machine.reset_cause()``;
 - the LED on GP25 toggles every 64 samples while streaming.
@@ -36,7 +36,6 @@ import ssi
 LED_PIN = 25
 WDT_TIMEOUT_MS = 2000
 RX_IDLE_MS = 50
-USB_CHUNK = 64
 MAX_RX_PER_TURN = 16
 
 
@@ -70,9 +69,6 @@ class Board:
         self._rate = 0
         self._timer = machine.Timer(-1)
         self._on_timer_cb = self._on_timer
-        self._out = bytearray(USB_CHUNK)
-        view = memoryview(self._out)
-        self._views = [view[:n] for n in range(USB_CHUNK + 1)]
         self._byte = bytearray(1)
         self._rx_poll = select.poll()
         self._rx_poll.register(sys.stdin, select.POLLIN)
@@ -133,8 +129,8 @@ class Board:
     def _send(self):
         core = self.core
         while core.pending() and self._tx_poll.poll(0):
-            n = core.take(self._out)
-            sys.stdout.buffer.write(self._views[n])
+            n = sys.stdout.buffer.write(core.head())
+            core.pop(-1 if n is None else n)
 
     def run(self):
         """The main loop, until the host asks for the REPL."""

@@ -8,9 +8,10 @@ Runs unchanged on CPython and on MicroPython (no dataclasses, no typing, no
     feed(data)          bytes the host wrote; every complete command is carried out
     rx_idle()           the host went quiet in the middle of a frame (50 ms): drop it
     tick()              the pacing timer fired: latch the encoders and queue a SAMPLE
-    pending(), take(out)
-                        how many bytes wait for the host, and up to len(out)
-                        of them moved into the owner's buffer
+    pending()           how many bytes wait for the host
+    head()              the oldest waiting frame, a memoryview into its slot
+                        (made once: writing it allocates nothing); pop() when sent
+    take(out)           or: up to len(out) waiting bytes copied into out
 
 and gives it one callable at construction, ``latch(raw)``, which reads the
 three encoders into ``raw`` (the two 24-bit FIFO words of ``as5040``'s bit
@@ -18,11 +19,11 @@ triples) and returns the board's microsecond ticks at the latch (any clock
 that wraps at ``ticks_period``; the core extends it to the protocol's 2**32
 wrap).  ``rate_hz`` says at what rate the owner's timer should fire (0: off).
 
-Frames are built in place in a preallocated transmit ring; a streamed
-sample allocates nothing.  When the ring has no room for a streamed sample
-(the host does not read) the board drops it, counts ``seq`` on and sets
-OVERRUN on the next sample it sends.  Answers (INFO, ACK, BOOT) keep a
-reserve of :data:`ANSWER_RESERVE` bytes that samples never take.
+Frames are built in place in a queue of :data:`N_SLOTS` preallocated
+slots, one frame a slot; a streamed sample allocates nothing.  When no slot
+is free for a streamed sample (the host does not read) the board drops it,
+counts ``seq`` on and sets OVERRUN on the next sample it sends.  Answers
+(INFO, ACK, BOOT) keep :data:`ANSWER_SLOTS` slots that samples never take.
 """
 
 import as5040
@@ -59,9 +60,13 @@ FLAG_STREAMED = 0x01
 FLAG_OVERRUN = 0x02
 
 SAMPLE_FRAME_BYTES = 18
-TX_BUFFER_BYTES = 512
-ANSWER_RESERVE = 40
-"""Bytes of the ring that samples never take: room for an ACK and an INFO."""
+SLOT_BYTES = 20
+"""The longest frame the board sends (INFO)."""
+N_SLOTS = 28
+"""The transmit queue: 28 frames, 504 bytes of samples (the simulated board's 512-byte buffer)."""
+ANSWER_SLOTS = 2
+"""Slots that samples never take: room for an ACK and an INFO."""
+_FRAME_LENGTHS = (6, 7, SAMPLE_FRAME_BYTES, SLOT_BYTES)  # BOOT, ACK, SAMPLE, INFO
 TICKS_PERIOD = 1 << 30
 """MicroPython's ``time.ticks_us()`` wraps here."""
 
@@ -81,17 +86,22 @@ def _crc_table():
 CRC_TABLE = _crc_table()
 
 
-def crc16(data, start=0, end=-1):
-    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection) of ``data[start:end]``."""
+def crc16(data, start=0, end=-1, crc=0xFFFF):
+    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection) of ``data[start:end]``.
+
+    ``crc`` continues a CRC already run over the bytes before ``start``.
+    """
     if end < 0:
         end = len(data)
     table = CRC_TABLE
-    crc = 0xFFFF
     i = start
     while i < end:
         crc = ((crc << 8) & 0xFFFF) ^ table[((crc >> 8) ^ data[i]) & 0xFF]
         i += 1
     return crc
+
+
+_SAMPLE_CRC_PREFIX = crc16(bytes((SAMPLE, 13)))  # every SAMPLE's TYPE and LEN, run once
 
 
 def serial_from_uid(uid):
@@ -146,11 +156,13 @@ class Enc3Core:
         self.rate_hz = 0
         self.overrun = False
         self.dropped = 0
-        self.invalid = [0, 0, 0]
-        self._tx = bytearray(TX_BUFFER_BYTES)
-        self._head = 0
-        self._count = 0
-        self._frame = bytearray(3 + MAX_PAYLOAD + 2)  # one frame built here, then copied to the ring
+        self._slots = [bytearray(SLOT_BYTES) for _ in range(N_SLOTS)]
+        self._lens = bytearray(N_SLOTS)
+        self._views = [{n: memoryview(slot)[:n] for n in _FRAME_LENGTHS} for slot in self._slots]
+        self._first = 0    # the oldest waiting slot
+        self._used = 0     # slots waiting
+        self._bytes = 0    # bytes waiting
+        self._offset = 0   # bytes of the oldest frame already taken
         self._rx = bytearray(3 + MAX_PAYLOAD + 2)
         self._rx_len = 0
         self._answer(BOOT, (boot_reason,))
@@ -166,79 +178,96 @@ class Enc3Core:
         self._clock_lo = lo & 0xFFFF
         self._clock_hi = hi & 0xFFFF
 
-    # ------------------------------------------------------------ transmit ring
+    # ------------------------------------------------------------ transmit queue
 
     def pending(self):
         """Bytes waiting for the host."""
-        return self._count
+        return self._bytes
 
-    def room(self):
-        """Bytes the ring can still take."""
-        return TX_BUFFER_BYTES - self._count
+    def head(self):
+        """The oldest waiting frame as a memoryview made once (writing it allocates nothing), or None.
+
+        Call :meth:`pop` with what the link took.
+        """
+        if not self._used:
+            return None
+        i = self._first
+        if self._offset:  # the link took part of it before: a new view (rare)
+            return memoryview(self._slots[i])[self._offset:self._lens[i]]
+        return self._views[i][self._lens[i]]
+
+    def pop(self, n=-1):
+        """The link took ``n`` bytes of the oldest frame (all of it when ``n`` < 0)."""
+        i = self._first
+        left = self._lens[i] - self._offset
+        if n < 0 or n >= left:
+            self._bytes -= left
+            self._offset = 0
+            self._first = (i + 1) % N_SLOTS
+            self._used -= 1
+        else:
+            self._bytes -= n
+            self._offset += n
 
     def take(self, out):
-        """Move up to ``len(out)`` waiting bytes into ``out`` (oldest first); return how many."""
-        n = len(out)
-        if n > self._count:
-            n = self._count
-        tx = self._tx
-        head = self._head
-        for i in range(n):
-            out[i] = tx[head]
-            head += 1
-            if head == TX_BUFFER_BYTES:
-                head = 0
-        self._head = head
-        self._count -= n
+        """Copy up to ``len(out)`` waiting bytes into ``out`` (oldest first); return how many."""
+        n = 0
+        room = len(out)
+        while self._used and n < room:
+            slot = self._slots[self._first]
+            end = self._lens[self._first]
+            k = self._offset
+            while k < end and n < room:
+                out[n] = slot[k]
+                n += 1
+                k += 1
+            self.pop(k - self._offset)
         return n
 
-    def _put(self, n):
-        """Copy the frame of ``n`` bytes built in ``_frame`` into the ring (byte by byte: no slice objects)."""
-        tx = self._tx
-        f = self._frame
-        tail = (self._head + self._count) % TX_BUFFER_BYTES
-        for i in range(n):
-            tx[tail] = f[i]
-            tail += 1
-            if tail == TX_BUFFER_BYTES:
-                tail = 0
-        self._count += n
+    def _slot(self):
+        """The next free slot's index (the caller has checked that one is free)."""
+        return (self._first + self._used) % N_SLOTS
 
-    def _seal(self, ftype, length):
-        """Write SOF, TYPE, LEN and the CRC around the payload already in ``_frame``."""
-        f = self._frame
-        f[0] = SOF
-        f[1] = ftype
-        f[2] = length
-        crc = crc16(f, 1, 3 + length)
-        f[3 + length] = crc & 0xFF
-        f[4 + length] = crc >> 8
-        return length + 5
+    def _push(self, i, length):
+        self._lens[i] = length
+        self._used += 1
+        self._bytes += length
 
     def _answer(self, ftype, payload):
-        """Queue an answer frame (INFO, ACK, BOOT); dropped only when even the reserve is full."""
+        """Queue an answer frame (INFO, ACK, BOOT); dropped only when every slot is taken."""
+        if self._used >= N_SLOTS:
+            return
+        i = self._slot()
+        f = self._slots[i]
         n = len(payload)
-        f = self._frame
-        for i in range(n):
-            f[3 + i] = payload[i]
-        size = self._seal(ftype, n)
-        if size <= self.room():
-            self._put(size)
+        f[0] = SOF
+        f[1] = ftype
+        f[2] = n
+        for k in range(n):
+            f[3 + k] = payload[k]
+        crc = crc16(f, 1, 3 + n)
+        f[3 + n] = crc & 0xFF
+        f[4 + n] = crc >> 8
+        self._push(i, n + 5)
 
     # ------------------------------------------------------------ samples
 
     def _sample(self, streamed):
         """Latch the encoders and queue a SAMPLE (a streamed one may be dropped)."""
         self._advance_clock(self._latch(self.raw))
-        if streamed and self.room() < SAMPLE_FRAME_BYTES + ANSWER_RESERVE:
+        if streamed and self._used >= N_SLOTS - ANSWER_SLOTS:
             self.seq = (self.seq + 1) & 0xFFFF
             self.overrun = True
             self.dropped += 1
             return
         words = self.words
         as5040.split_words(self.raw[0], self.raw[1], words)
-        f = self._frame
+        i = self._slot()
+        f = self._slots[i]
         seq = self.seq
+        f[0] = SOF
+        f[1] = SAMPLE
+        f[2] = 13
         f[3] = seq & 0xFF
         f[4] = seq >> 8
         lo = self._clock_lo
@@ -252,13 +281,19 @@ class Enc3Core:
             flags |= FLAG_OVERRUN
             self.overrun = False
         f[9] = flags
-        for j in range(N_ENC):
-            w = words[j]
-            f[10 + 2 * j] = w & 0xFF
-            f[11 + 2 * j] = w >> 8
-            if as5040.fault_of(w):
-                self.invalid[j] += 1
-        self._put(self._seal(SAMPLE, 13))
+        w = words[0]
+        f[10] = w & 0xFF
+        f[11] = w >> 8
+        w = words[1]
+        f[12] = w & 0xFF
+        f[13] = w >> 8
+        w = words[2]
+        f[14] = w & 0xFF
+        f[15] = w >> 8
+        crc = crc16(f, 3, 16, _SAMPLE_CRC_PREFIX)
+        f[16] = crc & 0xFF
+        f[17] = crc >> 8
+        self._push(i, SAMPLE_FRAME_BYTES)
         self.seq = (seq + 1) & 0xFFFF
 
     def tick(self):

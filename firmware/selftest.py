@@ -106,7 +106,7 @@ def status_words():
         enc.ticks += 1000
         core.feed(READ)
         show("read_" + label, core)
-    print("invalid", core.invalid[0], core.invalid[1], core.invalid[2])
+        print("fault_" + label, as5040.fault_of(w), int(as5040.magnet_warning(w)))
 
 
 def moving_magnet():

@@ -94,7 +94,12 @@ def test_each_encoder_word_decodes_to_its_count_and_status(cpython_lines):
         assert words[0].invalid_reason == expected[label], label
         assert words[0].magnet_warning == (label in ("mag_inc", "mag_dec")), label
         assert bad_parity == (label == "bad_parity")
-    assert cpython_lines["invalid"] == "5 0 0"   # the board counts the five invalid words itself
+    as5040 = firmware_core.load("as5040")
+    board_says = {"good": as5040.VALID, "bad_parity": as5040.BAD_PARITY, "ocf_0": as5040.NOT_READY,
+                  "cof_1": as5040.CORDIC_OVERFLOW, "lin": as5040.LINEARITY, "mag_inc_dec": as5040.FIELD_RANGE,
+                  "mag_inc": as5040.VALID, "mag_dec": as5040.VALID}
+    for label, code in board_says.items():  # the firmware's own decoder agrees with the host's
+        assert cpython_lines["fault_" + label] == f"{code} {int(label in ('mag_inc', 'mag_dec'))}", label
 
 
 def test_a_moving_magnet_streams_paced_samples_through_both_wraps(cpython_lines):
@@ -131,7 +136,7 @@ def test_the_receiver_rules(cpython_lines):
 
 def test_a_host_that_stops_reading_gets_overrun_then_recovery(cpython_lines):
     pending, dropped = cpython_lines["pending"].split()[0], cpython_lines["pending"].split()[2]
-    assert int(pending) <= 512 - 40 and int(dropped) > 0
+    assert int(pending) == (28 - 2) * 18 and int(dropped) > 0   # every slot but the answers' reserve
     assert int(cpython_lines["room_for_info"]) > int(pending)  # INFO fits in the reserve
     backlog = frames(cpython_lines["backlog"])
     assert isinstance(backlog[-1], Info)
