@@ -21,6 +21,8 @@ request, longer than any SSI monoflop time, so a read never starts on an
 encoder that has not refreshed its output register.
 """
 
+import time
+
 import machine
 import rp2
 
@@ -73,9 +75,7 @@ class PioReader:
         self._sm.active(1)
 
     def read(self, raw):
-        """Start one read and wait for its two FIFO words (about 70 us); False on a timeout."""
-        import time
-
+        """Start one read and wait for its two FIFO words (34 us); False on a timeout."""
         sm = self._sm
         sm.put(0)
         start = time.ticks_us()

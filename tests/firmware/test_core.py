@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -32,6 +31,7 @@ from daq.enc3.codec import (
     Sample,
 )
 from firmware_sim import firmware_core
+from tests.firmware.node import require_micropython
 
 SPEC_VECTORS = {  # enc3-serial-protocol.md, "Test vectors"
     "sample_seq7": "a5 10 0d 07 00 40 e2 01 00 01 20 80 21 00 e1 ff 81 aa",
@@ -149,16 +149,8 @@ def test_a_host_that_stops_reading_gets_overrun_then_recovery(cpython_lines):
 # ------------------------------------------------------------------ real MicroPython
 
 
-def _node_or_skip() -> None:
-    why = firmware_core.node_ready()
-    if why is not None:
-        if os.environ.get("CI"):
-            pytest.fail(f"CI must run the firmware in MicroPython: {why}")
-        pytest.skip(why)
-
-
 def test_micropython_under_node_gives_cpythons_bytes(cpython_lines):
-    _node_or_skip()
+    require_micropython()
     text = _run_on_cpython()
     proc = subprocess.run(
         ["node", str(firmware_core.node_runner()), "script", str(firmware_core.firmware_dir() / "selftest.py")],

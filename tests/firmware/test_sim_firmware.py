@@ -16,19 +16,20 @@ on).  Short settle windows at 500 Hz keep it brief.
 from __future__ import annotations
 
 import itertools
-import os
+import signal
+import subprocess
 import threading
 
 import pytest
-from daemon_support import move_to, running_daemon, settings_for
-from support import wait_for
+from daemon_support import ARMCAL, move_to, running_daemon, settings_for
+from support import armcal_here, wait_for
 
 from daq.enc3.codec import EncoderWord
 from daq.service.ipc import DaemonClient
 from daq.store.storage import open_store
-from firmware_sim import firmware_core
 from firmware_sim.faults import Fault
 from firmware_sim.firmware_engine import FirmwareBoard
+from tests.firmware.node import require_micropython
 from tests.firmware.spec_client import SpecClient, sample
 
 IDENT, START, STOP, READ, SAMPLE, INFO, ACK, BOOT = 0x01, 0x02, 0x03, 0x04, 0x10, 0x11, 0x12, 0x13
@@ -40,10 +41,8 @@ pytestmark = pytest.mark.timeout(120)
 
 @pytest.fixture(scope="module", params=["cpython", "micropython"])
 def board(request, tmp_path_factory):
-    if request.param == "micropython" and (why := firmware_core.node_ready()) is not None:
-        if os.environ.get("CI"):
-            pytest.fail(f"CI must run the firmware in MicroPython: {why}")
-        pytest.skip(why)
+    if request.param == "micropython":
+        require_micropython()
     link = tmp_path_factory.mktemp(request.param) / "enc3"
     fw = FirmwareBoard(seed=3, link=link, micropython=request.param == "micropython").start()
     yield fw
@@ -136,6 +135,7 @@ class _PausableSerial:
         return self._ser.read(n)
 
 
+@pytest.mark.slow
 def test_a_whole_calibration_through_the_firmware_with_a_watchdog_reset_and_a_host_that_stops_reading(
         board, tmp_path):
     reading = threading.Event()
@@ -179,3 +179,43 @@ def test_a_whole_calibration_through_the_firmware_with_a_watchdog_reset_and_a_ho
             assert (row.hole, row.elbow) == (hole, elbow) and row.counts == counts
             assert [EncoderWord.decode(w).count for w in (row.word1, row.word2, row.word3)] == list(counts)
         assert store.session(sid).firmware == "1.0"
+
+
+def test_the_sim_command_refuses_flags_the_firmware_does_not_take():
+    r = armcal_here("sim", "--micropython")
+    assert r.returncode == 2 and "give --firmware too" in r.stderr
+    r = armcal_here("sim", "--firmware", "--max-rate", "100")
+    assert r.returncode == 2 and "claims its own max_rate_hz" in r.stderr
+
+
+def test_armcal_sim_firmware_micropython_serves_the_core_until_sigterm(tmp_path):
+    """The command a new user runs: its lines, a board that answers IDENT, a clean stop."""
+    require_micropython()
+    link = tmp_path / "enc3"
+    proc = subprocess.Popen([*ARMCAL, "sim", "--firmware", "--micropython", "--link", str(link),
+                             "--control", str(tmp_path / "ctl.sock")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        first = proc.stdout.readline()
+        assert first.startswith("armcal sim: board SIM00001") and "(max 500 Hz)" in first
+        lines = [proc.stdout.readline() for _ in range(3)]
+        assert lines[1] == f"link: {link}\n"
+        spec = SpecClient(str(link))
+        try:
+            spec.send(IDENT)
+            frames = spec.until(INFO)
+        finally:
+            spec.close()
+        assert set(frames[:-1]) <= {(BOOT, bytes((0,)))}  # a BOOT sent before the port opened may be lost
+        assert frames[-1][1][:5] == bytes((1, 1, 0, 3, 10))
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for stream in (proc.stdout, proc.stderr):
+            if stream is not None:
+                stream.close()
+    assert not link.exists()
