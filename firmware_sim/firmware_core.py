@@ -21,7 +21,7 @@ FIRMWARE_ENV = "ARMCAL_FIRMWARE_DIR"
 BOARD_FILES = ("as5040.py", "enc3core.py", "ssi.py", "board.py", "main.py")
 """What a board runs: copied by ``armcal firmware install``, main.py last."""
 _DEPENDENCIES = {"enc3core": ("as5040",), "corehost": ("as5040", "enc3core"),
-                 "selftest": ("as5040", "enc3core")}
+                 "selftest": ("as5040", "enc3core"), "board": ("as5040", "enc3core", "ssi")}
 
 
 def firmware_dir() -> Path:
@@ -41,7 +41,11 @@ def firmware_dir() -> Path:
 
 
 def load(name: str) -> ModuleType:
-    """The firmware module ``name`` (``enc3core``, ``as5040``, ``corehost``), loaded once."""
+    """The firmware module ``name`` (``enc3core``, ``as5040``, ``corehost``, ...), loaded once.
+
+    ``ssi`` and ``board`` import MicroPython's ``machine`` and ``rp2``: only a
+    test that has put stand-ins for them in ``sys.modules`` loads those.
+    """
     loaded = sys.modules.get(name)
     if loaded is not None and getattr(loaded, "__armcal_firmware__", False):
         return loaded
