@@ -10,6 +10,9 @@ line, one answer a line::
                                   reset: a new core, which queues BOOT(reason)
     F room ticks raw0 raw1 HEX    bytes from the host (a READ latches raw0, raw1 at ticks)
     T room ticks raw0 raw1 -      the pacing timer fired: the encoders read raw0, raw1 at ticks
+    T room ticks raw0 raw1 T1,T2,...
+                                  it fired again at ticks T1, T2, ... (a board catching up on
+                                  what its timer counted while its loop was held up)
     I room ticks raw0 raw1 -      the host went quiet mid-frame
     N room ticks raw0 raw1 -      nothing but the bytes due
 
@@ -58,6 +61,10 @@ def handle(line):
         core.feed(bytes.fromhex(arg))
     elif op == "T":
         core.tick()
+        if arg != "-":
+            for later in arg.split(","):
+                _now[0] = int(later)
+                core.tick()
     elif op == "I":
         core.rx_idle()
     room = int(room)

@@ -25,7 +25,7 @@ from daq.enc3.codec import BootReason, FrameParser, Info, Sample
 from firmware_sim import firmware_core
 from firmware_sim.arm import SimulatedArm
 from firmware_sim.board import SimulatedBoard
-from firmware_sim.engine import COMMAND_TIMEOUT_S, LOOKAHEAD_S, RESYNC_S, BoardEngine, SentSample
+from firmware_sim.engine import COMMAND_TIMEOUT_S, LOOKAHEAD_S, BoardEngine, SentSample
 
 TICKS_PERIOD = 1 << 30  # MicroPython's ticks_us wraps here
 MAX_ANSWER_BYTES = 4096
@@ -178,13 +178,17 @@ class FirmwareEngine(BoardEngine):
             self._pending_out += self._call("I", now, room=MAX_ANSWER_BYTES)
             self._last_rx = 0.0
         if self.streaming:
-            if self._next_latch < now - RESYNC_S:
-                self.count("schedule_resyncs")
-                self._next_latch = now
-            while self.streaming and self._next_latch <= now + LOOKAHEAD_S:
-                t = self._next_latch
+            # every timer period latches, however late this thread runs: a board whose loop was
+            # held up latches what its timer counted meanwhile (board.py's due count) before it
+            # sends, and overruns if that is more than its queue holds; one request for them all,
+            # so that a core in another process catches up in one round trip (the arm as at the first)
+            due: list[float] = []
+            while self._next_latch <= now + LOOKAHEAD_S:
+                due.append(self._next_latch)
                 self._next_latch += self._period()
-                self._pending_out += self._call("T", t, room=self._take_room(room))
+            if due:
+                later = ",".join(str(self._ticks(t)) for t in due[1:]) or "-"
+                self._pending_out += self._call("T", due[0], later, room=self._take_room(room))
         if len(self._pending_out) < room and self._core_pending:
             self._pending_out += self._call("N", now, room=room - len(self._pending_out))
         out = bytes(self._pending_out[:max(0, room)])

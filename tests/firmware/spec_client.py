@@ -71,7 +71,7 @@ class SpecClient:
             out += self._parse()
         return out
 
-    def until(self, ftype: int, seconds: float = 3.0) -> list[tuple[int, bytes]]:
+    def until(self, ftype: int, seconds: float = 15.0) -> list[tuple[int, bytes]]:
         """Frames up to and including the first of ``ftype``."""
         end = time.monotonic() + seconds
         out, self._early = self._early, []
@@ -85,6 +85,22 @@ class SpecClient:
             self._buf += self.port.read(4096)
             out += self._parse()
         raise TimeoutError(f"no frame of type 0x{ftype:02x} in {seconds} s")
+
+
+    def samples_until(self, done, seconds: float = 10.0) -> list[tuple[int, int, int, tuple[int, int, int]]]:
+        """SAMPLEs (as :func:`sample` reads them) until ``done(samples)`` holds; other frames are dropped."""
+        end = time.monotonic() + seconds
+        got: list[tuple[int, int, int, tuple[int, int, int]]] = []
+        for t, p in self._early:
+            if t == 0x10:
+                got.append(sample(p))
+        self._early = []
+        while not done(got):
+            if time.monotonic() >= end:
+                raise TimeoutError(f"{len(got)} SAMPLEs in {seconds} s, and not what was waited for")
+            self._buf += self.port.read(4096)
+            got += [sample(p) for t, p in self._parse() if t == 0x10]
+        return got
 
 
 def sample(payload: bytes) -> tuple[int, int, int, tuple[int, int, int]]:

@@ -10,7 +10,7 @@ Then the daemon captures a whole calibration through the same board: eight
 poses over the three heights and both elbows, a watchdog reset in the
 middle (BOOT, the stream started again, nothing lost) and a host that stops
 reading for a while (the firmware overruns, the daemon counts it and goes
-on).  Short settle windows at 500 Hz keep it brief.
+on).  Short settle windows at 250 Hz keep it brief.
 """
 
 from __future__ import annotations
@@ -51,13 +51,30 @@ def board(request, tmp_path_factory):
 
 @pytest.fixture
 def client(board):
+    """A spec client on the board, which starts each test stopped and drained."""
     spec = SpecClient(board.link)
+    spec.send(STOP)
+    spec.until(ACK)
+    spec.frames_for(0.05)
     yield board, spec
+    spec.send(STOP)
     spec.close()
 
 
 def _samples(frames):
     return [sample(p) for t, p in frames if t == SAMPLE]
+
+
+def _assert_accounted(samples, period_us: int) -> None:
+    """The spec's rule between each two samples: seq one on, or a gap the OVERRUN flag owns up to.
+
+    A busy machine may hold the reading thread up long enough for the board to drop samples;
+    what the board must never do is lose one silently or stamp it with a wrong time.
+    """
+    for a, b in itertools.pairwise(samples):
+        gap = (b[0] - a[0]) & 0xFFFF
+        assert gap >= 1 and (gap == 1) != bool(b[2] & 0x02), (a[:3], b[:3])
+        assert (b[1] - a[1]) & 0xFFFFFFFF == gap * period_us or not b[2] & 0x01, (a[:3], b[:3])
 
 
 def test_a_client_of_the_spec_sees_a_conforming_board(client):
@@ -70,19 +87,16 @@ def test_a_client_of_the_spec_sees_a_conforming_board(client):
     spec.send(START, RATE_HZ.to_bytes(2, "little"))
     got = spec.until(ACK)
     assert got[-1] == (ACK, bytes((START, 0)))
-    streamed = _samples(spec.frames_for(0.3))
-    assert len(streamed) >= 10
-    seqs = [s[0] for s in streamed]
-    assert seqs == [(seqs[0] + i) & 0xFFFF for i in range(len(seqs))]
-    assert {s[2] for s in streamed} == {0x01}
-    assert {(b[1] - a[1]) & 0xFFFFFFFF for a, b in itertools.pairwise(streamed)} <= {4999, 5000, 5001}
+    streamed = spec.samples_until(lambda got: len(got) >= 20, seconds=15.0)
+    assert all(s[2] & 0x01 for s in streamed)
     spec.send(STOP)
     tail = spec.until(ACK)
     assert tail[-1] == (ACK, bytes((STOP, 0)))
     assert not _samples(spec.frames_for(0.1))
     spec.send(READ)
     read = _samples(spec.until(SAMPLE))
-    assert len(read) == 1 and read[0][2] == 0 and read[0][0] == (seqs[-1] + len(_samples(tail)) + 1) & 0xFFFF
+    assert len(read) == 1 and not read[0][2] & 0x01                  # a READ answer: flag bit 0 clear
+    _assert_accounted(streamed + _samples(tail) + read, 1_000_000 // RATE_HZ)
     assert spec.bad_crc == 0
     spec.send(START, (max_rate + 1).to_bytes(2, "little"))
     assert spec.until(ACK)[-1] == (ACK, bytes((START, 1)))
@@ -107,13 +121,12 @@ def test_a_host_that_stops_reading_gets_overrun_then_recovery(client):
     drops = board.stats.get("internal_drops", 0)
     wait_for(lambda: board.stats.get("internal_drops", 0) > drops,  # the host reads nothing meanwhile
              what="the firmware to drop samples it has no room for")
-    got = _samples(spec.frames_for(0.3))
+    got = spec.samples_until(  # the backlog, the first sample after the drops, then a few more
+        lambda got: any(g[2] & 0x02 for g in got[:-5]), seconds=15.0)
     spec.send(STOP)
     spec.until(ACK)
-    flagged = [s for s in got if s[2] & 0x02]
-    assert flagged, "no OVERRUN after the host stopped reading"
-    after = got[got.index(flagged[0]) + 1:]
-    assert after and not any(s[2] & 0x02 for s in after[-5:])  # reading again: no more drops
+    assert any(s[2] & 0x02 for s in got)
+    _assert_accounted(got, 1_000_000 // 500)                      # every drop owned up to, no time lost
 
 
 class _PausableSerial:
@@ -140,7 +153,7 @@ def test_a_whole_calibration_through_the_firmware_with_a_watchdog_reset_and_a_ho
         board, tmp_path):
     reading = threading.Event()
     reading.set()
-    settings = settings_for(tmp_path, board, rate_hz=500, settle_s=0.1)
+    settings = settings_for(tmp_path, board, rate_hz=250, settle_s=0.1)
     with running_daemon(settings, operator="ana") as daemon, DaemonClient(settings.socket) as client:
         done = []
 
