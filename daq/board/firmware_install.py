@@ -13,13 +13,14 @@ a builder needs: how to put MicroPython on the board first.
 from __future__ import annotations
 
 import contextlib
+import importlib
 import io
 import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from calibrate.errors import BoardProtocolError, InputError, TransportError
 from daq.enc3.codec import FrameParser, Ident, Info
@@ -51,50 +52,56 @@ class InstallOptions:
     answer_timeout_s: float = 3.0
 
 
-def _transport_class() -> Callable[..., Any]:
+def _mpremote(name: str) -> Any:
+    """A module of mpremote (the firmware extra), which ships no type information."""
     try:
-        from mpremote.transport_serial import SerialTransport
+        return importlib.import_module(f"mpremote.{name}")
     except ImportError as err:
         raise InputError("mpremote is not installed: pip install 'armcal[firmware]'") from err
-    return SerialTransport
+
+
+def _transport_class() -> Callable[..., Any]:
+    return cast(Callable[..., Any], _mpremote("transport_serial").SerialTransport)
+
+
+def _mp_error() -> type[Exception]:
+    """mpremote's own TransportError (not armcal's)."""
+    return cast(type[Exception], _mpremote("transport").TransportError)
 
 
 def _open_repl(port: str, options: InstallOptions) -> Any:
     """The board's raw REPL through mpremote, or the error that says what to do."""
-    from mpremote.transport import TransportError as MpTransportError
-
+    mp_error = _mp_error()
     if not os.path.exists(port):
         raise TransportError(f"no port at {port}: is the board plugged in? (armcal ports lists them)")
     try:
         transport = _transport_class()(port, baudrate=115200)
-    except (MpTransportError, OSError) as err:
+    except (mp_error, OSError) as err:
         raise TransportError(f"cannot open {port}: {err}") from err
     try:
         with contextlib.redirect_stdout(io.StringIO()):  # mpremote prints what it read instead
             transport.enter_raw_repl(soft_reset=False, timeout_overall=options.repl_timeout_s)
-    except MpTransportError as err:
+    except mp_error as err:
         transport.close()
         raise BoardProtocolError(NO_MICROPYTHON.format(port=port)) from err
     return transport
 
 
 def _copy(transport: Any, folder: Path, files: tuple[str, ...]) -> None:
-    from mpremote.transport import TransportError as MpTransportError
-
+    mp_error = _mp_error()
     for name in files:
         try:
             transport.fs_writefile(name, (folder / name).read_bytes())
-        except (MpTransportError, OSError) as err:
+        except (mp_error, OSError) as err:
             raise TransportError(f"copying {name} onto the board failed: {err}") from err
 
 
 def _reset(transport: Any) -> None:
     """Reset the board; its USB link goes away under our feet, so a failing write or close is expected."""
-    from mpremote.transport import TransportError as MpTransportError
-
-    with contextlib.suppress(MpTransportError, OSError):
+    mp_error = _mp_error()
+    with contextlib.suppress(mp_error, OSError):
         transport.exec_raw_no_follow("import machine\nmachine.reset()")
-    with contextlib.suppress(MpTransportError, OSError):
+    with contextlib.suppress(mp_error, OSError):
         transport.close()
 
 

@@ -41,7 +41,7 @@ def test_bad_timeouts_are_refused():
 
 
 def test_without_mpremote_the_extra_is_named(tmp_path, monkeypatch):
-    monkeypatch.setitem(sys.modules, "mpremote.transport_serial", None)
+    monkeypatch.setitem(sys.modules, "mpremote.transport", None)
     port = tmp_path / "tty"
     port.touch()
     with pytest.raises(InputError, match=r"armcal\[firmware\]"):
