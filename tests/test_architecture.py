@@ -101,7 +101,7 @@ def test_the_tests_are_laid_out_as_the_page_says():
     daq_tests = {p.name for p in (ROOT / "tests/daq").iterdir() if p.is_dir() and p.name != "__pycache__"}
     assert set(listed.group(1).split(",")) == daq_tests
     top = {p.name for p in (ROOT / "tests").iterdir() if p.is_dir() and p.name != "__pycache__"}
-    assert top == {"calibrate", "daq", "firmware_sim"}
+    assert top == {"calibrate", "daq", "firmware_sim", "firmware"}
     for package in daq_tests:  # each folder of tests is a part of the code
         assert (ROOT / "daq" / package).is_dir(), package
 

@@ -43,6 +43,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "daq.cli.pose_cmds",
     "daq.cli.web_cmd",
     "daq.cli.board_check_cmd",
+    "daq.cli.firmware_cmd",
 )
 
 
