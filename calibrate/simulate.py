@@ -8,16 +8,79 @@ read with the tip in each hole.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from calibrate.errors import InputError
 from calibrate.ik import ELBOWS, elbow_of, inverse_kinematics_deg, refine_batch_deg
 from calibrate.kinematics import angles_to_counts
 from calibrate.params import ALPHA, ZERO, A, D, nominal_vector
-from calibrate.station import StationConfig, all_holes, plate_hole
+from calibrate.station import StationConfig, all_holes, plate_centre_xy_m, plate_hole
 from calibrate.volume import working_volume
 
 PlanEntry = tuple[str, float, str]  # (hole label, height_mm, elbow)
+
+
+@dataclass(frozen=True)
+class EncoderHarmonics:
+    """An encoder's systematic angle error (its integral non-linearity) as harmonics of its own angle.
+
+    Joint ``i``'s encoder reads its shaft at ``phi`` (deg, from the encoder's
+    own zero) as ``phi + sum_k amplitude_deg[i][k] * sin((k + 1) * phi +
+    phase_deg[i][k])``: ``k = 0`` the first harmonic (an eccentric magnet or
+    code disc), ``k = 1`` the second (a tilted one).  The AS5040's datasheet
+    allows up to 0.5 deg of such error.  The same parametrisation (amplitude
+    and phase per harmonic per joint) as the simulated board's.
+    """
+
+    amplitude_deg: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] = (
+        (0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
+    phase_deg: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] = (
+        (0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
+
+    def error_deg(self, phi_deg: np.ndarray) -> np.ndarray:
+        """The reading's error (deg) at encoder angles ``phi_deg`` (N, 3)."""
+        phi = np.deg2rad(np.asarray(phi_deg, float))
+        amp, phase = np.asarray(self.amplitude_deg, float), np.deg2rad(np.asarray(self.phase_deg, float))
+        k = np.arange(1, amp.shape[1] + 1)
+        return np.sum(amp * np.sin(k * phi[..., None] + phase), axis=-1)
+
+    @classmethod
+    def one_joint(cls, joint: int, amplitude_deg: float, phase_deg: float, harmonic: int = 1) -> EncoderHarmonics:
+        """One harmonic on one joint (1..3), the others exact."""
+        amp = [[0.0, 0.0] for _ in range(3)]
+        ph = [[0.0, 0.0] for _ in range(3)]
+        amp[joint - 1][harmonic - 1], ph[joint - 1][harmonic - 1] = amplitude_deg, phase_deg
+        return cls(_pairs(amp), _pairs(ph))
+
+
+def _pairs(rows: list[list[float]]) -> tuple[tuple[float, float], tuple[float, float], tuple[float, float]]:
+    a, b, c = ((float(r[0]), float(r[1])) for r in rows)
+    return a, b, c
+
+
+@dataclass(frozen=True)
+class PlateSetup:
+    """Where the plate really is against where its tags say: a re-clamped plate.
+
+    A hole tagged at ``p`` (frame 0) is really at ``Rz(rotation_deg) (p -
+    c) + c + (dx_mm, dy_mm, dz_mm)``, ``c`` the plate's centre at the hole's
+    height: the plate turned about its normal and shifted.
+    """
+
+    dx_mm: float = 0.0
+    dy_mm: float = 0.0
+    dz_mm: float = 0.0
+    rotation_deg: float = 0.0
+
+    def moved_m(self, targets_m: np.ndarray, centre_xy_m: tuple[float, float]) -> np.ndarray:
+        """The real positions (N, 3) m of holes tagged at ``targets_m``."""
+        t = np.asarray(targets_m, float).reshape(-1, 3)
+        c, s = np.cos(np.deg2rad(self.rotation_deg)), np.sin(np.deg2rad(self.rotation_deg))
+        x, y = t[:, 0] - centre_xy_m[0], t[:, 1] - centre_xy_m[1]
+        out = np.column_stack([c * x - s * y + centre_xy_m[0], s * x + c * y + centre_xy_m[1], t[:, 2]])
+        return out + np.array([self.dx_mm, self.dy_mm, self.dz_mm]) * 1e-3
 
 
 def _uniform_magnitude(rng: np.random.Generator, n: int, lo: float, hi: float) -> np.ndarray:
@@ -101,6 +164,8 @@ def simulate_poses(
     plan: list[PlanEntry],
     rng: np.random.Generator,
     jitter_counts: float = 0.0,
+    encoder_error: EncoderHarmonics | None = None,
+    plate_setup: PlateSetup | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The encoder counts the true arm reads with its tip in each planned hole.
 
@@ -140,6 +205,9 @@ def simulate_poses(
         i = index.get((hole.label, float(height_mm), elbow))
         if i is not None:
             seeds[k] = grid.angles_deg[i]
+    tagged = targets.copy()
+    if plate_setup is not None:
+        targets = plate_setup.moved_m(targets, plate_centre_xy_m(station.plate))
     # plan entries on the nominal arm's working volume: Newton from the nominal
     # solution, all at once; anything else (or anything that fails) one by one
     fast = np.flatnonzero(np.all(np.isfinite(seeds), axis=1))
@@ -159,5 +227,9 @@ def simulate_poses(
             raise InputError(f"plan entry {k + 1} ({hole.label} at {height_mm:g} mm, elbow {elbow}): {err}") from err
     if jitter_counts > 0:
         angles = angles + rng.normal(0.0, jitter_counts * step_deg, angles.shape)
+    if encoder_error is not None:  # each encoder reads its own angle with its error
+        signs = np.asarray(enc.signs, float)
+        phi = (angles - p[ZERO]) * signs
+        angles = angles + signs * encoder_error.error_deg(phi)
     counts = angles_to_counts(angles, p[ZERO], enc.signs, enc.counts_per_turn)
-    return counts.reshape(-1, 3), targets
+    return counts.reshape(-1, 3), tagged

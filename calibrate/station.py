@@ -434,6 +434,12 @@ def all_holes(plate: Plate, height_mm: float) -> list[PlateHole]:
     ]
 
 
+def plate_centre_xy_m(plate: Plate) -> tuple[float, float]:
+    """The centre (x, y) of the plate's holes in frame 0, metres: what a re-clamped plate turns about."""
+    holes = all_holes(plate, plate.heights_mm[0])
+    return (sum(h.x_m for h in holes) / len(holes), sum(h.y_m for h in holes) / len(holes))
+
+
 def allowed_range(model: type[BaseModel], loc: tuple[Any, ...] | list[Any]) -> str | None:
     """The physical range of the field at ``loc`` in ``model``, in words (``0 < x <= 10``), or None.
 
