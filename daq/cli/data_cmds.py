@@ -80,12 +80,15 @@ def cmd_import(args: argparse.Namespace) -> int:
                 temperature_c=args.temperature_c if args.temperature_c is not None
                 else station.environment.temperature_c,
             )
-            earlier = [s for s in store.imports_of(poses.sha256) if s.id != session_id]
+            earlier = store.repeated_imports(session_id)
             if earlier and not args.again:
+                before = earlier[0]
+                what = (f"{name} was already imported" if before.source_sha256 == poses.sha256 else
+                        f"the poses of {name} were already imported from {shown(before.source_file or '?', 1000)} "
+                        "(the same rows, another file name, line ending or order)")
                 raise InputError(
-                    f"{name} was already imported into {settings.db} (session {earlier[0].id}, "
-                    f"{earlier[0].started_utc}); give --again to import its poses a second time; "
-                    "nothing was imported"
+                    f"{what} into {settings.db} (session {before.id}, {before.started_utc}); give --again to "
+                    "import its poses a second time; nothing was imported"
                 )
             total = store.pose_count(include_excluded=True, purpose=purpose)
             kept = store.pose_count(purpose=purpose)
@@ -350,7 +353,8 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
                         "(default: temperature_c of [station.environment])")
     p.add_argument("--check", action="store_true", help="only check the file; import nothing")
     p.add_argument("--again", action="store_true",
-                   help="import a file that was imported before (its poses are then stored twice)")
+                   help="import poses that were imported before: the same file, or the same rows under another "
+                        "name, line ending or order (its poses are then stored twice)")
     p.add_argument("--verify", action="store_true",
                    help="import the rows as verification poses (checked by armcal verify, never used by a fit)")
     p.set_defaults(func=cmd_import)

@@ -267,3 +267,11 @@ def m007_session_duration(db: Database) -> None:
     """A session's duration by the monotonic clock: its end and start in UTC are wall-clock
     readings, and a clock set back during the session makes the end read before the start."""
     db.execute("ALTER TABLE sessions ADD COLUMN duration_s REAL")
+
+
+@migrations()
+def m008_import_rows_hash(db: Database) -> None:
+    """An import's rows by their content (:class:`daq.store.storage.RowsDigest`): the same poses under
+    another file name, line ending or spacing are known as a repeat, which the bytes' hash misses."""
+    db.execute("ALTER TABLE sessions ADD COLUMN rows_sha256 TEXT")
+    db.execute("CREATE INDEX idx_sessions_rows_sha256 ON sessions(rows_sha256)")

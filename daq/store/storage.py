@@ -84,6 +84,7 @@ shared between threads; its calls are serialised by a lock.
 from __future__ import annotations
 
 import gc
+import hashlib
 import json
 import os
 import sqlite3
@@ -143,6 +144,34 @@ _WRITE_HINTS = {
     "SQLITE_READONLY_DBMOVED": "the database file was moved or deleted while in use",
     "SQLITE_CANTOPEN": "a file beside the database (-wal, -shm) cannot be created: is its folder writable?",
 }
+
+
+class RowsDigest:
+    """A hash of a set of poses by their content, whatever file they came in.
+
+    Each pose is reduced to what it says (its hole tag, height, elbow, target to the nanometre
+    and its three counts) and hashed; the digest is the sum of those hashes modulo 2**256, so
+    the same poses in another order, under another file name, with other line endings or
+    spacing give the same digest, and any changed reading another one.
+    """
+
+    def __init__(self) -> None:
+        self._sum = 0
+        self.rows = 0
+
+    @staticmethod
+    def key(rec: PoseRecord) -> bytes:
+        hole = "" if rec.hole is None else rec.hole.strip().upper()
+        height = "" if rec.height_mm is None else f"{rec.height_mm:.6f}"
+        xyz = ",".join(str(round(v * 1e9)) for v in (rec.x_m, rec.y_m, rec.z_m))
+        return f"{hole}|{height}|{rec.elbow or ''}|{xyz}|{rec.count1},{rec.count2},{rec.count3}".encode()
+
+    def add(self, rec: PoseRecord) -> None:
+        self._sum = (self._sum + int.from_bytes(hashlib.sha256(self.key(rec)).digest(), "big")) % (1 << 256)
+        self.rows += 1
+
+    def hexdigest(self) -> str:
+        return f"{self._sum:064x}"
 
 
 def _damage_words(err: Exception) -> str:
@@ -649,18 +678,31 @@ class Store:
                                      probe_length_m=probe_length_m)
             now = utc_now()
             ids = []
+            content = RowsDigest()
             for r in recs:
                 ids.append(self._insert_pose(conn, r, now, session_id=sid))
+                content.add(r)
                 if progress is not None and len(ids) % PROGRESS_ROWS == 0:
                     report_step(progress, "import", len(ids), unit="rows")
             report_step(progress, "import", len(ids), unit="rows")
             digest = source_sha256() if callable(source_sha256) else source_sha256
             conn.execute(
-                "UPDATE sessions SET source_file = ?, source_sha256 = ? WHERE id = ?",
-                (source_file, digest, sid),
+                "UPDATE sessions SET source_file = ?, source_sha256 = ?, rows_sha256 = ? WHERE id = ?",
+                (source_file, digest, content.hexdigest(), sid),
             )
             self.end_session(sid)
         return sid, ids
+
+    def repeated_imports(self, session_id: int) -> list[StoredSession]:
+        """The earlier import sessions that hold what import session ``session_id`` holds: the same
+        file's bytes, or the same poses (:class:`RowsDigest`) under another name, line ending,
+        spacing or row order; oldest first."""
+        this = self.session(session_id)
+        rows = self._query(
+            "SELECT * FROM sessions WHERE id != ? AND source = 'import' AND "
+            "((source_sha256 IS NOT NULL AND source_sha256 = ?) OR (rows_sha256 IS NOT NULL AND rows_sha256 = ?)) "
+            "ORDER BY id", (session_id, this.source_sha256, this.rows_sha256))
+        return [StoredSession(**r) for r in rows]
 
     def imports_of(self, source_sha256: str) -> list[StoredSession]:
         """The import sessions of a file with this SHA-256, oldest first."""

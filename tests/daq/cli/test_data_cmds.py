@@ -492,6 +492,29 @@ def test_the_same_file_is_not_imported_twice_by_mistake(tmp_path, capsys, sim):
         assert [x.source_file for x in s.sessions()] == [str(path)] * 2
 
 
+def test_the_same_rows_under_another_name_line_ending_or_order_are_refused(tmp_path, capsys, sim):
+    _, plan, counts, _ = sim
+    db = tmp_path / "db.sqlite"
+    path = _tag_csv(tmp_path / "p.csv", plan, counts)
+    assert _run(capsys, "import", "--db", db, path)[0] == 0
+    header, *rows = path.read_text().splitlines()
+    crlf = tmp_path / "renamed.csv"
+    crlf.write_bytes(("\r\n".join([header, *reversed(rows)]) + "\r\n").encode())
+    rc, out, err = _run(capsys, "import", "--db", db, crlf)
+    line = _one_line(err)
+    assert rc == 2 and out == "" and "already imported from" in line and str(path) in line and "--again" in line
+    with open_store(db) as s:
+        assert s.pose_count() == 24 and len(s.sessions()) == 1
+    changed = tmp_path / "changed.csv"  # one reading differs: new poses, imported
+    first = rows[0].split(",")
+    count_col = header.split(",").index("count1")
+    first[count_col] = str(int(first[count_col]) + 1)
+    changed.write_text("\n".join([header, ",".join(first), *rows[1:]]) + "\n")
+    assert _run(capsys, "import", "--db", db, changed)[0] == 0
+    rc, out, _ = _run(capsys, "import", "--db", db, crlf, "--again")
+    assert rc == 0 and "72 poses stored" in out
+
+
 def test_check_reads_the_file_and_writes_nothing(tmp_path, capsys, sim):
     _, plan, counts, _ = sim
     db = tmp_path / "db.sqlite"
