@@ -24,6 +24,7 @@ from calibrate.gof import (
 )
 from calibrate.identify import POOR_CONDITION, Identifiability, analyse
 from calibrate.ik import elbow_of
+from calibrate.kinematics import encoder_angles_deg
 from calibrate.metrics import (
     MIN_POSES,
     MIN_POSES_HOLDOUT,
@@ -48,7 +49,10 @@ from calibrate.progress import ProgressCallback, report_step
 from calibrate.report import CalibrationReport
 from calibrate.solver_base import SolverResult
 from calibrate.solvers import CONVERGENCE_TOL, SEARCH_SIGMAS, solve, solve_gauss_newton
-from calibrate.station import StationConfig
+from calibrate.station import StationConfig, plate_centre_xy_m
+from calibrate.systematic import Residuals, systematic_findings
+from calibrate.thermal import describe as describe_thermal
+from calibrate.thermal import reference_targets_m
 from calibrate.volume import coverage, coverage_advice, volume_uncertainty_mm
 from calibrate.worst_case import worst_tip_error_bound_mm
 
@@ -368,9 +372,7 @@ def _fit_quality(problem: Problem, x: np.ndarray, mult: np.ndarray, tags: PoseTa
         norms = np.linalg.norm(r[: 3 * problem.n_poses].reshape(-1, 3) * np.sqrt(mult)[:, None], axis=1)
         keep = norms <= ROBUST_K_SIGMA * max(MAD_TO_SIGMA * float(np.median(norms)), np.sqrt(3.0))
         if 0 < (~keep).sum() <= ROBUST_MAX_LEFT_OUT * len(keep):
-            rows = np.flatnonzero(keep)
-            sub = PoseTags(**{f: None if getattr(tags, f) is None else [getattr(tags, f)[i] for i in rows]
-                              for f in ("sessions", "heights_mm", "elbows", "holes", "probes")})
+            sub = tags.subset(np.flatnonzero(keep).tolist())
             return _fit_quality(problem.subset(keep), x, mult[keep], sub, station, counts[keep], noise, held=held)
     r = problem.residuals(x)
     jac = problem.jacobian(x)
@@ -378,14 +380,24 @@ def _fit_quality(problem: Problem, x: np.ndarray, mult: np.ndarray, tags: PoseTa
     jtj_total = jac.T @ jac
     jtj_data = jac[:n3].T @ jac[:n3]
     p_eff = float(np.trace(np.linalg.lstsq(jtj_total, jtj_data, rcond=None)[0])) if jac.shape[1] else 0.0
-    probe = ArmModel.of(problem.params_of(x), station).jacobian(counts)[:, :, INDEX["a3"]] * 1.0  # m/m = mm/mm
+    arm_jac = ArmModel.of(problem.params_of(x), station).jacobian(counts)
+    probe = arm_jac[:, :, INDEX["a3"]] * 1.0  # m/m = mm/mm
     sessions = tags.column("sessions", len(counts))
     weights = problem.weights if problem.weights is not None else np.broadcast_to(np.eye(3), (len(counts), 3, 3))
     shifts = session_shifts(jac, r, weights, probe, sessions)
+    signs, cpt = _enc(station)
+    cx, cy = plate_centre_xy_m(station.plate)
+    residuals = Residuals(
+        q=np.linalg.qr(jac)[0], r=r, weights=weights, joint_dir_mm=arm_jac[:, :, ZERO] * 1e3,
+        encoder_deg=encoder_angles_deg(counts, signs, cpt), signs=signs, probe_dir=probe,
+        targets_mm=problem.targets_m * 1e3, plate_centre_mm=(cx * 1e3, cy * 1e3), sessions=sessions,
+        pose_ids=tags.column("pose_ids", len(counts)))
     words = ("the joints' quantisation and their measured noise" if noise is not None
              else "the joints' quantisation")
     return goodness_of_fit(r[:n3], mult, p_eff, tags, shifts=shifts,
-                           plate_heights_mm=station.plate.heights_mm, joint_noise=words, held=held)
+                           plate_heights_mm=station.plate.heights_mm, joint_noise=words, held=held,
+                           findings=systematic_findings(residuals, encoder=bool(np.all(np.isin(np.arange(12, 15),
+                                                                                               problem.free_idx)))))
 
 
 def _noise_from_chi2(problem: Problem, x: np.ndarray, station: StationConfig, counts: np.ndarray,
@@ -505,7 +517,10 @@ def run_calibration(counts, targets_m, station: StationConfig, options: FitOptio
     """
     options = FitOptions() if options is None else options
     counts, targets = _check_poses(counts, targets_m)
-    where = _locations(counts, targets, station, tags or PoseTags())
+    tags = tags or PoseTags()
+    # the lengths at the reference temperature: each pose's target as the reference arm would read it
+    targets = reference_targets_m(counts, targets, tags.column("temperatures_c", len(counts)), station)
+    where = _locations(counts, targets, station, tags)
     measured_noise = None if joint_noise_counts is None else np.asarray(joint_noise_counts, float)
     setup = _setup(counts, targets, station, options, measured_noise, where.multiplicity)
     fit = _fit(setup, counts, station, options, where, measured_noise, callback)
@@ -582,7 +597,10 @@ def _assess(fit: _Fit, counts, targets, station: StationConfig, options: FitOpti
                      "copies of a location count once in the fit, its uncertainty and its cross-validation")
     if noise is not None and noise.above_quantisation:
         notes.append(noise.describe())
-    if fit.gof is not None and fit.gof.improbable:
+    heat = describe_thermal(where.tags.column("temperatures_c", len(counts)), station)
+    if heat:
+        notes.append(heat)
+    if fit.gof is not None and fit.gof.fails:
         notes.append(fit.gof.advice)
     weak = [PARAM_NAMES[j] for j in idx if not fit.identified[j]]
     if weak:

@@ -33,6 +33,7 @@ what refitting with that one error free would gain.  Pure numpy and scipy.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -40,6 +41,7 @@ import numpy as np
 from scipy.special import chdtrc
 
 from calibrate.repeats import row_groups
+from calibrate.systematic import SYSTEMATIC_CAUSES, Finding
 
 #: a fit whose χ² is less probable than this under the noise model is improbable: stored, never promoted
 P_IMPROBABLE = 1e-3
@@ -51,7 +53,10 @@ STEP_MATCH = 0.25
 #: fewest poses of a session for the session checks
 MIN_SESSION_POSES = 3
 
-CAUSES = ("", "noise", "session_height", "mixed_probes", "group", "model")
+CAUSES = ("", "noise", "session_height", "mixed_probes", "group", "model", *SYSTEMATIC_CAUSES)
+#: causes that name a whole session, a setup or the whole set: they are the decision before any pose
+#: outlier (a session that is off shows as many outliers, never as one pose)
+WHOLE_SET_CAUSES = frozenset({"session_height", "mixed_probes", *SYSTEMATIC_CAUSES})
 
 
 @dataclass(frozen=True)
@@ -60,7 +65,9 @@ class PoseTags:
 
     ``sessions`` are session ids, ``heights_mm`` the tagged plate heights,
     ``elbows`` ``"up"``/``"down"``, ``holes`` the hole labels, ``probes``
-    the probe id each pose was taken with.
+    the probe id each pose was taken with, ``pose_ids`` the stored poses' ids
+    (for the words), ``temperatures_c`` the temperature of each pose's session
+    (:mod:`calibrate.thermal`).
     """
 
     sessions: Sequence[int | None] | None = None
@@ -68,6 +75,13 @@ class PoseTags:
     elbows: Sequence[str | None] | None = None
     holes: Sequence[str | None] | None = None
     probes: Sequence[str | None] | None = None
+    pose_ids: Sequence[int | None] | None = None
+    temperatures_c: Sequence[float | None] | None = None  # each pose's session temperature (°C)
+
+    def subset(self, rows: Sequence[int]) -> PoseTags:
+        """The tags of the poses ``rows``."""
+        return PoseTags(**{f.name: None if getattr(self, f.name) is None else [getattr(self, f.name)[i] for i in rows]
+                           for f in dataclasses.fields(self)})
 
     def column(self, name: str, n: int) -> list:
         values = getattr(self, name)
@@ -152,6 +166,7 @@ class GoodnessOfFit:
     advice: str = ""
     noise_factor: float = 1.0  # sqrt(chi2/dof): how much larger than the noise model the residuals are
     shifts: tuple[SessionShift, ...] = ()
+    findings: tuple[Finding, ...] = ()  # the targeted tests (calibrate.systematic), significant or not
 
     @property
     def chi2_per_dof(self) -> float:
@@ -161,13 +176,26 @@ class GoodnessOfFit:
     def improbable(self) -> bool:
         return bool(self.dof > 0 and self.p_value < P_IMPROBABLE)
 
+    @property
+    def systematic(self) -> bool:
+        """A targeted test found an error the model lacks (an encoder's harmonic, a moved plate, a changed
+        probe), whether or not the χ² as a whole is improbable."""
+        return any(f.significant for f in self.findings)
+
+    @property
+    def fails(self) -> bool:
+        """Not to be trusted: the χ² is improbable or a targeted test found an error the model lacks."""
+        return self.improbable or self.systematic
+
     def to_dict(self) -> dict:
         return {
             "chi2": self.chi2, "dof": self.dof, "chi2_per_dof": self.chi2_per_dof, "p_value": self.p_value,
-            "improbable": self.improbable, "p_limit": P_IMPROBABLE, "cause": self.cause, "advice": self.advice,
+            "improbable": self.improbable, "systematic": self.systematic, "fails": self.fails,
+            "p_limit": P_IMPROBABLE, "cause": self.cause, "advice": self.advice,
             "noise_factor": self.noise_factor, "groups": [g.to_dict() for g in self.groups],
             "shifts": [{"session": s.session, "kind": s.kind, "value_mm": s.value_mm, "chi2_gain": s.chi2_gain,
                         "n_poses": s.n_poses} for s in self.shifts],
+            "findings": [f.to_dict() for f in self.findings],
         }
 
 
@@ -274,6 +302,7 @@ def goodness_of_fit(
     plate_heights_mm: Sequence[float] = (),
     joint_noise: str = "",
     held: Sequence[str] = (),
+    findings: Sequence[Finding] = (),
 ) -> GoodnessOfFit:
     """χ² of whitened residuals, its probability, per group, and the likely cause of an excess.
 
@@ -297,6 +326,9 @@ def goodness_of_fit(
         spreads"``), for the advice.
     held : sequence of str
         Parameters the fit held at nominal (its parameter set): an even excess may be them.
+    findings : sequence of Finding
+        The targeted tests of :mod:`calibrate.systematic`: a significant one names its cause even
+        when the χ² as a whole is probable.
     """
     r3 = np.asarray(r_data, float).reshape(-1, 3)
     n = len(r3)
@@ -310,11 +342,35 @@ def goodness_of_fit(
     dof_per_pose = (3.0 / mult) * (dof / (3.0 * n_loc)) if n_loc > 0 else np.zeros(n)
     groups = tuple(_group_fits(per_pose, dof_per_pose, tags or PoseTags()))
     factor = float(np.sqrt(max(chi2 / dof, 1.0))) if dof > 0 else 1.0
-    gof = GoodnessOfFit(chi2, dof, p, groups, noise_factor=factor, shifts=tuple(shifts))
-    if not gof.improbable:
+    gof = GoodnessOfFit(chi2, dof, p, groups, noise_factor=factor, shifts=tuple(shifts), findings=tuple(findings))
+    if gof.improbable:
+        cause, advice = _diagnose(gof, chi2, dof, list(shifts), plate_heights_mm, joint_noise, tuple(held))
+    elif gof.systematic:
+        cause, advice = _systematic_advice(gof, max(gof.findings, key=_gain_if_significant))
+    else:
         return gof
-    cause, advice = _diagnose(gof, chi2, dof, list(shifts), plate_heights_mm, joint_noise, tuple(held))
-    return GoodnessOfFit(chi2, dof, p, groups, cause, advice, factor, tuple(shifts))
+    return dataclasses.replace(gof, cause=cause, advice=advice)
+
+
+def _gain_if_significant(f: Finding) -> float:
+    return f.chi2_gain if f.significant else -1.0
+
+
+ADVICE = {
+    "encoder_error": "the encoder's error is not in the model: have the encoder checked or replaced (its datasheet "
+                     "allows up to 0.5° of such error), or exclude the joint's worst range",
+    "plate_moved": "record a new plate setup at every re-clamp, or capture the sessions again on one setup",
+    "probe_changed": "record every probe change (set the probe in use in the configuration before capturing), "
+                     "then fit the poses of one probe only, or exclude those taken before the change",
+}
+
+
+def _systematic_advice(gof: GoodnessOfFit, f: Finding, head: str = "") -> tuple[str, str]:
+    """The cause and advice of a significant finding (``head``: the χ² in words when it is improbable)."""
+    what = head or (f"the poses fit the noise model as a whole (χ²/dof {gof.chi2_per_dof:.3g}, probability "
+                    f"{gof.p_value:.2g}), but a targeted test finds an error the model lacks")
+    return f.cause, (f"{what}; {f.words} (χ² gain {f.chi2_gain:.1f} for {f.terms} term{'s' if f.terms > 1 else ''}, "
+                     f"probability {f.p_value:.2g} over {f.tests} alternatives); {ADVICE[f.cause]}; not promoted")
 
 
 def _diagnose(gof: GoodnessOfFit, chi2: float, dof: float, shifts: list[SessionShift],
@@ -333,7 +389,14 @@ def _diagnose(gof: GoodnessOfFit, chi2: float, dof: float, shifts: list[SessionS
                 f"{s.value_mm:+.1f} mm, one gauge-block step ({abs(step):g} mm), so it was most likely tagged at the "
                 f"wrong height ({abs(step):g} mm too {where}): check its gauge block and re-tag or exclude the "
                 "session")
-    # 2. a session taken with another probe: its residuals lie along the probe's axis
+    # 2. the plate moved, the probe changed from a pose on, an encoder's harmonic: a targeted test
+    #    explains the excess (the best of them, when it is at least as large as a session's probe check)
+    probe_gain = max((s.chi2_gain for s in shifts if s.kind == "probe_mm"), default=0.0)
+    for f in sorted(gof.findings, key=lambda f: -f.chi2_gain):
+        if f.significant and f.chi2_gain >= GROUP_SHARE * excess and (f.cause != "probe_changed"
+                                                                      or f.chi2_gain >= probe_gain):
+            return _systematic_advice(gof, f, head)
+    # 3. a session taken with another probe: its residuals lie along the probe's axis
     for s in sorted((s for s in shifts if s.kind in ("probe_mm", "probe_from_mm")), key=lambda s: -s.chi2_gain):
         if s.chi2_gain >= GROUP_SHARE * excess and abs(s.value_mm) >= 0.2:
             longer = "longer" if s.value_mm > 0 else "shorter"
@@ -345,7 +408,7 @@ def _diagnose(gof: GoodnessOfFit, chi2: float, dof: float, shifts: list[SessionS
             return "mixed_probes", (
                 f"{head}; {who}; the poses mix probes: fit the poses of one probe only (set the probe in "
                 "use in the configuration: each session records it) or exclude the sessions of the old one")
-    # 3. one group that does not fit with the others
+    # 4. one group that does not fit with the others
     bad = [g for g in gof.groups if g.p_value < P_IMPROBABLE]
     for g in sorted(bad, key=lambda g: -(g.chi2 - g.dof)):
         rest_chi2, rest_dof = chi2 - g.chi2, dof - g.dof
@@ -354,7 +417,7 @@ def _diagnose(gof: GoodnessOfFit, chi2: float, dof: float, shifts: list[SessionS
                 f"{head}; {g.name()} ({g.n_poses} poses) carries it: χ²/dof {g.chi2_per_dof:.3g} against "
                 f"{rest_chi2 / rest_dof:.3g} for the others; check those poses' tags (hole, height, elbow) and "
                 "the probe they were taken with")
-    # 4. spread evenly: noise above what the noise model allows
+    # 5. spread evenly: noise above what the noise model allows
     noise = joint_noise or "the joints' quantisation"
     if held:
         return "model", (

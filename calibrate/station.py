@@ -287,6 +287,41 @@ class CalibrationSettings(_Model):
     plausible_sigmas: Finite = Field(4.0, gt=0, le=100)
 
 
+class LinkExpansion(_Model):
+    """Each link length's thermal expansion coefficient, ppm/K (``[station.thermal.expansion_ppm_per_k]``).
+
+    0 (the default) leaves the length as fitted at any temperature.  Typical
+    values: steel 11.5, aluminium 23.1, carbon fibre tube 0 to 2 (along its
+    fibres), invar 1.2.
+    """
+
+    a0: Finite = Field(0.0, ge=-50, le=100)
+    a1: Finite = Field(0.0, ge=-50, le=100)
+    a2: Finite = Field(0.0, ge=-50, le=100)
+    a3: Finite = Field(0.0, ge=-50, le=100)
+    d1: Finite = Field(0.0, ge=-50, le=100)
+    d2: Finite = Field(0.0, ge=-50, le=100)
+    d3: Finite = Field(0.0, ge=-50, le=100)
+    de: Finite = Field(0.0, ge=-50, le=100)
+
+    def vector(self) -> tuple[float, ...]:
+        """The coefficients (ppm/K) in the order a0..a3, d1..d3, de (the lengths of PARAM_NAMES)."""
+        return (self.a0, self.a1, self.a2, self.a3, self.d1, self.d2, self.d3, self.de)
+
+
+class Thermal(_Model):
+    """How the arm's links grow with temperature (``[station.thermal]``).
+
+    Every length is referred to ``reference_c``: a pose taken in a session at
+    ``T`` °C saw each length ``l`` as ``l (1 + c (T - reference_c))``, and the
+    fit takes that out (:func:`calibrate.thermal.reference_targets_m`).  A
+    session without a temperature is taken at the reference.
+    """
+
+    reference_c: Finite = Field(20.0, ge=-50, le=80)
+    expansion_ppm_per_k: LinkExpansion = LinkExpansion()
+
+
 DEFAULT_PROBE_ID = "standard"
 
 
@@ -316,6 +351,7 @@ class StationConfig(_Model):
     identity: StationIdentity = StationIdentity()
     gauge_blocks: GaugeBlocks = GaugeBlocks()
     environment: Environment = Environment()
+    thermal: Thermal = Thermal()
 
     @model_validator(mode="after")
     def _plate_within_reach(self) -> StationConfig:

@@ -208,6 +208,10 @@ def decide_promotion(
     policy = PromotionPolicy() if policy is None else policy
     mode = policy.mode
     if mode == "never":
+        fits, why_fit = fit_verdict(new_report)
+        if not fits:  # not asked to promote, but the poses contradict the model: a person must know why
+            return Decision(code=DecisionCode.IMPROBABLE_FIT,
+                            reason=f"not promoted ({policy.remedies['promote_never']}); {why_fit}")
         return Decision(code=DecisionCode.NOT_REQUESTED, reason=f"not promoted: {policy.remedies['promote_never']}")
     if _get(new_report, "converged", True) is False:
         its = _get(new_report, "iterations")
@@ -215,16 +219,21 @@ def decide_promotion(
         method = _get(new_report, "method")
         hint = (f"; {policy.remedies['polish']}" if method not in (None, "lm") else "")
         return _kept(DecisionCode.NOT_CONVERGED, f"the fit did not converge ({detail}){hint}", active_eval)
+    # χ² and the session checks come first: a session, setup or probe change that is off shows as
+    # many outlier poses, and it is named as what it is, never as one pose
+    fits, why_fit = fit_verdict(new_report)
+    if not fits and whole_set_cause(new_report):
+        return _kept(DecisionCode.IMPROBABLE_FIT, why_fit, active_eval)
     if outliers:
         names = ", ".join(o.describe() for o in outliers)
+        also = f" (and {why_fit})" if not fits else ""
         return _kept(DecisionCode.OUTLIERS, f"outlier pose(s) {names}; re-tag or exclude them, or run with "
-                                            f"{policy.remedies['outliers']}", active_eval)
-    fits, why_fit = fit_verdict(new_report)
+                                            f"{policy.remedies['outliers']}{also}", active_eval)
+    if not fits:  # before identifiability: a widened covariance would mask the cause
+        return _kept(DecisionCode.IMPROBABLE_FIT, why_fit, active_eval)
     covered, why_volume = volume_verdict(new_report, active_eval, policy, relative=False)
     plausible, why = plausibility_verdict(new_report)
     if mode == "always":
-        if not fits:  # not even on purpose: the poses contradict the model the arm would measure with
-            return _kept(DecisionCode.IMPROBABLE_FIT, why_fit, active_eval)
         if not covered:  # not even on purpose: the arm would measure the volume it does not cover
             return _kept(DecisionCode.VOLUME_NOT_COVERED, why_volume, active_eval)
         return Decision(code=DecisionCode.PROMOTED_ON_REQUEST,
@@ -241,8 +250,6 @@ def decide_promotion(
             return _kept(DecisionCode.LOST_IDENTIFIABILITY,
                          f"{', '.join(lost)} no longer identifiable from these poses "
                          f"({active_eval.label} identified them)", active_eval)
-    if not fits:
-        return _kept(DecisionCode.IMPROBABLE_FIT, why_fit, active_eval)
     if not covered:
         return _kept(DecisionCode.VOLUME_NOT_COVERED, why_volume, active_eval)
     if not plausible:
@@ -341,14 +348,25 @@ def volume_verdict(new_report: Any, active_eval: ActiveEvaluation,
 
 
 def fit_verdict(new_report: Any) -> tuple[bool, str]:
-    """``(False, advice)`` when the fit's χ² is improbable under its noise model
-    (:mod:`calibrate.gof`): the advice names the session, height or elbow that
-    carries the excess and what it likely is; ``(True, "")`` otherwise (and for
-    a report made before the figure existed)."""
+    """``(False, advice)`` when the fit's χ² is improbable under its noise model, or a targeted
+    test finds an error the model lacks (:mod:`calibrate.gof`, :mod:`calibrate.systematic`): the
+    advice names the session, height, elbow, setup, probe change or encoder that carries it and
+    what it likely is; ``(True, "")`` otherwise (and for a report made before the figure existed)."""
     gof = _get(new_report, "goodness_of_fit")
-    if not gof or not gof.get("improbable"):
+    if not gof or not (gof.get("improbable") or gof.get("systematic")):
         return True, ""
-    return False, str(gof.get("advice") or "the poses do not fit the model (χ² improbable)")
+    cause = gof.get("cause") or "unknown"
+    advice = str(gof.get("advice") or "the poses do not fit the model (χ² improbable)")
+    return False, f"cause {cause}: {advice}"
+
+
+def whole_set_cause(new_report: Any) -> bool:
+    """The fit fails for a cause that names a session, a setup or the whole set
+    (:data:`calibrate.gof.WHOLE_SET_CAUSES`): that is the decision, before any pose outlier."""
+    from calibrate.gof import WHOLE_SET_CAUSES
+
+    gof = _get(new_report, "goodness_of_fit")
+    return bool(gof and (gof.get("improbable") or gof.get("systematic")) and gof.get("cause") in WHOLE_SET_CAUSES)
 
 
 def plausibility_verdict(new_report: Any) -> tuple[bool, str]:

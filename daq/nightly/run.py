@@ -55,6 +55,7 @@ from calibrate.params import nominal_vector
 from calibrate.progress import ProgressCallback, report_step
 from calibrate.readiness import MIN_POSES_TO_FIT
 from calibrate.station import StationConfig, target_problem
+from calibrate.thermal import reference_targets_m
 from daq.nightly.promotion import (
     ActiveEvaluation,
     Decision,
@@ -181,6 +182,12 @@ def pose_arrays(poses: list[StoredPose] | PoseColumns,
     return counts, targets
 
 
+def session_temperatures_c(store: Store, poses: PoseColumns) -> list[float | None]:
+    """Each pose's session temperature (°C, None: not recorded), for :mod:`calibrate.thermal`."""
+    known = {s.id: s.temperature_c for s in store.sessions()}
+    return [known.get(sid) for sid in poses.sessions] if poses.sessions else [None] * len(poses)
+
+
 def sum_rms_m(params15: np.ndarray, counts: np.ndarray, targets_m: np.ndarray, station: StationConfig) -> float:
     """ΣRMS (m): length of the per-axis RMS vector of a parameter vector's errors on the poses."""
     return evaluate_params(params15, counts, targets_m, station)["sum_rms_m"]
@@ -264,6 +271,8 @@ def calibrate_and_promote(
     _check_options(fit, guard)
     report, poses, outliers, excluded, other_probes = _fit_guarded(store, station, fit, guard, callback, progress)
     counts, targets = pose_arrays(poses)
+    # the baseline is judged on the same poses as the fit: at the reference temperature
+    targets = reference_targets_m(counts, targets, session_temperatures_c(store, poses), station)
     blocking = [] if fit.robust else outliers
     # The decision and the promotion are one write transaction: the baseline is
     # the calibration active at the moment of promoting, not when the fit began
@@ -344,7 +353,8 @@ def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: O
             )
         counts, targets = pose_arrays(poses, station)
         tags = PoseTags(sessions=poses.sessions or None, heights_mm=poses.heights_mm, elbows=poses.elbows,
-                        holes=poses.holes, probes=poses.probes or None)
+                        holes=poses.holes, probes=poses.probes or None, pose_ids=poses.ids.tolist(),
+                        temperatures_c=session_temperatures_c(store, poses))
         noise = None if poses.sd_counts is None else joint_noise_from_spreads(poses.sd_counts)
         report = run_calibration(counts, targets, station, fit,
                                  callback=fit_steps(f"{fit.method} fit", callback, progress, fit.cost_unit),

@@ -411,7 +411,9 @@ def test_calibrate_json_stores_and_activates(imported_db, capsys):
 
 def test_calibrate_text_report_reads_like_the_paper(imported_db, capsys):
     rc, out, err = _run(capsys, "calibrate", "--db", imported_db, "--params", "paper12", "--promote", "never")
-    assert rc == 0 and _one_line(err).startswith("armcal calibrate: calibration ")
+    # paper12 holds the encoder zeros at nominal: the poses do not fit that model, and an improbable
+    # χ² exits 3 and names its cause even when promotion was not asked for
+    assert rc == 3 and _one_line(err).startswith("armcal calibrate: calibration ") and "cause model" in err
     for fragment in ("RMS x (mm)", "RMS y (mm)", "RMS z (mm)", "ΣRMS (mm)", "held-out ΣRMS", "iterations",
                      "final cost", "std error", "identified", "paper12", "working volume", "optimality gap",
                      "from data"):

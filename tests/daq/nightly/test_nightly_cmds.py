@@ -108,12 +108,17 @@ def test_a_drifted_arm_gets_the_new_calibration(db, true_arm):
 
 
 @pytest.mark.timeout(120)
-def test_refuses_a_fit_that_identifies_less_than_the_active_one(db):
+def test_a_fit_that_identifies_less_and_does_not_fit_is_refused_for_its_chi2_first(db):
+    """paper12 holds the encoder zeros, so it identifies less than the active full fit, and the
+    poses do not fit it: the χ² is judged before identifiability, so the decision names its cause
+    (the held parameters) and exits 3, instead of an identifiability verdict that exits 0 and
+    hides it (the identifiability rule alone: test_promotion.py)."""
     with open_store(db) as store:
         full = calibrate_and_promote(store, STATION, FitOptions(param_set="full"))
         fewer = calibrate_and_promote(store, STATION, FitOptions(param_set="paper12"))
-        assert fewer.decision.code is DecisionCode.LOST_IDENTIFIABILITY and fewer.exit_code == 0
-        assert "zero1" in fewer.reason and "no longer identifiable" in fewer.reason
+        assert fewer.decision.code is DecisionCode.IMPROBABLE_FIT and fewer.exit_code == 3
+        assert "cause model" in fewer.reason and "no longer identifiable" not in fewer.reason
+        assert "cause model" in fewer.log_line()
         assert store.active_calibration().id == full.calibration_id
 
 

@@ -179,3 +179,47 @@ def test_robust_sigma_is_the_scaled_mad():
     x = np.abs(rng.normal(0.0, 1.0, 20000)) + 5.0
     assert robust_sigma_m(np.concatenate([x, [1e6] * 50])) == pytest.approx(
         1.4826 * np.median(np.abs(x - np.median(x))), rel=0.02)
+
+
+# ------------------------------------------------------------ the order of the checks
+
+
+def _failing(cause, improbable=True, systematic=False, **report):
+    gof = {"improbable": improbable, "systematic": systematic, "cause": cause,
+           "advice": f"the poses do not fit the model: {cause} words"}
+    return _report(**report) | {"goodness_of_fit": gof}
+
+
+OUTLIER = Outlier(pose_id=12, hole="C7", height_mm=40.0, elbow="up", residual_m=0.018, robust_sigma_m=0.0004)
+
+
+def test_an_improbable_fit_is_named_before_identifiability_and_exits_as_a_failure():
+    lost = tuple(v and n != "zero2" for n, v in zip(PARAM_NAMES, IDENT12))
+    d = decide_promotion(_failing("session_height", identified=lost, cond=5e6), ACTIVE)
+    assert d.code is DecisionCode.IMPROBABLE_FIT and d.needs_a_person
+    assert "cause session_height" in d.reason and "identifiable" not in d.reason
+
+
+@pytest.mark.parametrize("cause", ["session_height", "plate_moved", "probe_changed", "mixed_probes",
+                                   "encoder_error"])
+def test_a_whole_session_or_setup_that_is_off_is_named_as_such_never_as_one_pose(cause):
+    d = decide_promotion(_failing(cause), ACTIVE, outliers=[OUTLIER])
+    assert d.code is DecisionCode.IMPROBABLE_FIT and f"cause {cause}" in d.reason and "pose 12" not in d.reason
+
+
+def test_outlier_poses_come_before_a_cause_that_is_not_a_session_and_the_cause_is_still_said():
+    d = decide_promotion(_failing("noise"), ACTIVE, outliers=[OUTLIER])
+    assert d.code is DecisionCode.OUTLIERS and d.needs_a_person
+    assert "pose 12" in d.reason and "cause noise" in d.reason
+
+
+def test_an_error_a_targeted_test_finds_blocks_promotion_though_the_chi2_passes():
+    d = decide_promotion(_failing("probe_changed", improbable=False, systematic=True, holdout=0.5e-3), ACTIVE)
+    assert d.code is DecisionCode.IMPROBABLE_FIT and "cause probe_changed" in d.reason
+
+
+@pytest.mark.parametrize("mode", ["never", "always"])
+def test_an_improbable_fit_is_a_failure_whatever_the_mode(mode):
+    d = decide_promotion(_failing("noise"), ACTIVE, PromotionPolicy(mode=mode))
+    assert d.code is DecisionCode.IMPROBABLE_FIT and d.needs_a_person and "cause noise" in d.reason
+    assert decide_promotion(_report(), ACTIVE, PromotionPolicy(mode="never")).code is DecisionCode.NOT_REQUESTED

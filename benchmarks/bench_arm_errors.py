@@ -1,0 +1,275 @@
+"""The errors a real arm has, through the nightly flow, over random arms the fit was never tuned to.
+
+For each random arm (new seeds: 5000 and up; ``bench_trust.py`` draws 1000
+and up) and each family, a temporary station database is filled the way the
+station fills it (a session a plate height, with its probe), the nightly job
+runs (:func:`daq.nightly.run.calibrate_and_promote`) and the result is
+judged against the truth, which only the benchmark knows:
+
+* ``ordinary-12``, ``ordinary-60``: the arm as the model has it;
+* ``encoder``: 60 poses, one joint's encoder with a first-harmonic error of
+  0.3-0.5 deg at a random phase (:class:`calibrate.simulate.EncoderHarmonics`);
+* ``reclamp``: 60 poses, the plate re-clamped by 1 mm (random direction in
+  the plate's plane) and 0.2 deg about its normal after the first session;
+* ``probe-mid``: 60 poses, the probe 0.7 mm longer or shorter from the middle
+  of the second session on, not recorded;
+* ``heat``: 60 poses at 30 deg C, every link 11.5 ppm/K longer (steel, as
+  the station's ``[station.thermal]`` says), the arm then used at 20 deg C;
+* ``wrong-height``: 60 poses, the 40 mm session tagged 80 mm.
+
+Flows: ``fresh`` (an empty station, the baseline the nominal arm) and
+``replace`` (a good calibration in service from 24 ordinary poses, which are
+then excluded; the new set alone is fitted and judged against it).
+
+Per family and flow it prints the promotions, those worse than what they
+replaced (ΣRMS on 90 fresh poses of the true arm over the volume), the
+decisions and their exit codes, the causes named, and the coverage of the
+k = 2 volume bound (the true worst tip error over all 900 locations at most
+``max_k2``), over all fits and over those whose χ² is probable.
+
+    nice python3 benchmarks/bench_arm_errors.py            # 20 arms (several minutes)
+    nice python3 benchmarks/bench_arm_errors.py --smoke    # one arm, a few families: seconds
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from calibrate.ik import refine_batch_deg
+from calibrate.kinematics import forward_kinematics_m
+from calibrate.metrics import evaluate_params
+from calibrate.params import INDEX, ZERO, A, D, nominal_vector
+from calibrate.simulate import (
+    EncoderHarmonics,
+    PlateSetup,
+    capture_plan,
+    perturbed_arm,
+    simulate_poses,
+)
+from calibrate.station import LinkExpansion, Probe, StationConfig, Thermal, plate_hole
+from calibrate.volume import working_volume
+from daq.nightly.run import calibrate_and_promote, pose_arrays
+from daq.nightly.verify import calibration_values
+from daq.store.storage import PoseRecord, open_store
+
+FAMILIES = ("ordinary-12", "ordinary-60", "encoder", "reclamp", "probe-mid", "heat", "wrong-height")
+FLOWS = ("fresh", "replace")
+SMOKE_FAMILIES = ("ordinary-12", "encoder", "probe-mid")
+FIRST_ARM_SEED = 5000
+STEEL_PPM_PER_K = 11.5
+
+
+class Truth:
+    """The true arm over the working volume: where the tip is and what the encoders read there."""
+
+    def __init__(self, true: np.ndarray, station: StationConfig, encoder: EncoderHarmonics | None):
+        grid = working_volume(station)
+        self.targets = np.array([plate_hole(station.plate, lab, h).position_m
+                                 for lab, h in zip(grid.labels, grid.heights_mm)])
+        ang, err = refine_batch_deg(true, self.targets, grid.angles_deg)
+        self.ok = err < 1e-9
+        signs = np.asarray(station.encoders.signs, float)
+        self.phi = (ang - true[ZERO]) * signs  # each encoder's own angle
+        if encoder is not None:
+            self.phi = self.phi + encoder.error_deg(self.phi)
+        self.signs = signs
+
+    def worst_tip_error_mm(self, est: np.ndarray) -> float:
+        tip = forward_kinematics_m(est, est[ZERO] + self.signs * self.phi)
+        return float(np.max(np.linalg.norm(tip[self.ok] - self.targets[self.ok], axis=1)) * 1e3)
+
+
+def records(station, true, plan, rng, **simulated):
+    counts, _ = simulate_poses(true, station, plan, rng, **simulated)
+    out = []
+    for (hole, z, elbow), c in zip(plan, counts):
+        t = plate_hole(station.plate, hole, z)
+        out.append(PoseRecord(hole=t.label, height_mm=z, elbow=elbow, x_m=t.x_m, y_m=t.y_m, z_m=t.z_m,
+                              count1=int(c[0]), count2=int(c[1]), count3=int(c[2])))
+    return out
+
+
+def by_height(plan):
+    heights = sorted({p[1] for p in plan})
+    return [[p for p in plan if p[1] == h] for h in heights]
+
+
+def add_session(store, station, recs, temperature_c=None):
+    store.import_poses(recs, probe_id=station.probe.id, probe_length_m=station.probe.nominal_length_m(station.arm),
+                       temperature_c=temperature_c)
+
+
+def fill(store, family, station, true, rng):
+    """Store the family's poses; returns (the true arm in use afterwards, its encoder error)."""
+    if family.startswith("ordinary-"):
+        for part in by_height(capture_plan(station, int(family.split("-")[1]), rng)):
+            add_session(store, station, records(station, true, part, rng))
+        return true, None
+    plan = capture_plan(station, 60, rng)
+    parts = by_height(plan)
+    if family == "encoder":
+        enc = EncoderHarmonics.one_joint(int(rng.integers(1, 4)), float(rng.uniform(0.3, 0.5)),
+                                         float(rng.uniform(0.0, 360.0)))
+        for part in parts:
+            add_session(store, station, records(station, true, part, rng, encoder_error=enc))
+        return true, enc
+    if family == "reclamp":
+        direction = rng.uniform(0.0, 2 * np.pi)
+        setup = PlateSetup(np.cos(direction), np.sin(direction), 0.0, float(rng.choice([-0.2, 0.2])))
+        for k, part in enumerate(parts):
+            add_session(store, station, records(station, true, part, rng, plate_setup=setup if k else None))
+        return true, None
+    if family == "probe-mid":
+        changed = true.copy()
+        changed[INDEX["a3"]] += float(rng.choice([-0.7e-3, 0.7e-3]))
+        for k, part in enumerate(parts):
+            cut = len(part) // 2 if k == 1 else (len(part) if k == 0 else 0)
+            recs = records(station, true, part[:cut], rng) if cut else []
+            recs += records(station, changed, part[cut:], rng) if cut < len(part) else []
+            add_session(store, station, recs)
+        return changed, None
+    if family == "heat":
+        warm = true.copy()
+        scale = 1.0 + STEEL_PPM_PER_K * 1e-6 * 10.0
+        warm[A] *= scale
+        warm[D] *= scale
+        for part in parts:
+            add_session(store, station, records(station, warm, part, rng), temperature_c=30.0)
+        return true, None
+    if family == "wrong-height":
+        for part in parts:
+            recs = records(station, true, part, rng)
+            if part[0][1] == 40.0:
+                recs = [r.model_copy(update={"height_mm": 80.0, "z_m": plate_hole(station.plate, r.hole, 80.0).z_m})
+                        for r in recs]
+            add_session(store, station, recs)
+        return true, None
+    raise ValueError(family)
+
+
+def fresh_error_mm(est, counts, targets, station) -> float:
+    return evaluate_params(est, counts, targets, station)["sum_rms_m"] * 1e3
+
+
+def run_one(arm_seed: int, family: str, flow: str, station: StationConfig, tmp: str) -> dict:
+    rng = np.random.default_rng([arm_seed, FAMILIES.index(family), FLOWS.index(flow)])
+    true = perturbed_arm(station, np.random.default_rng(arm_seed))
+    out: dict = {"family": family, "flow": flow, "arm": arm_seed}
+    db = Path(tmp) / f"{arm_seed}-{family}-{flow}.sqlite"
+    with open_store(db) as store:
+        before = nominal_vector(station)
+        if flow == "replace":
+            for part in by_height(capture_plan(station, 24, rng)):
+                add_session(store, station, records(station, true, part, rng))
+            first = calibrate_and_promote(store, station)
+            active = store.active_calibration()
+            if first.promoted and active is not None:
+                before = calibration_values(active, station)
+            for pid in store.pose_columns().ids.tolist():
+                store.exclude_pose(int(pid), "the station starts over")
+        in_use, enc = fill(store, family, station, true, rng)
+        eval_plan = capture_plan(station, 90, np.random.default_rng([arm_seed, 99]))
+        ec, et = simulate_poses(in_use, station, eval_plan, np.random.default_rng([arm_seed, 98]), encoder_error=enc)
+        t0 = time.perf_counter()
+        res = calibrate_and_promote(store, station)
+        out["nightly_s"] = time.perf_counter() - t0
+        rep = res.report
+        gof = rep.goodness_of_fit or {}
+        true_counts, _ = simulate_poses(in_use, station, eval_plan, np.random.default_rng([arm_seed, 98]))
+        floor = fresh_error_mm(in_use, true_counts, et, station)
+        vol = rep.volume_uncertainty_mm or {}
+        worst = Truth(in_use, station, enc).worst_tip_error_mm(np.asarray(rep.estimated, float))
+        if family == "heat":  # the same poses fitted as if the links did not grow
+            from calibrate.fit import run_calibration
+
+            counts, targets = pose_arrays(store.pose_columns())
+            raw = run_calibration(counts, targets, station.model_copy(update={"thermal": Thermal()}))
+            out["err_uncompensated"] = fresh_error_mm(raw.estimated, ec, et, station)
+        out.update(promoted=res.promoted, code=str(res.decision.code), exit=res.exit_code,
+                   improbable=bool(gof.get("improbable")), fails=bool(gof.get("fails", gof.get("improbable"))),
+                   cause=gof.get("cause", ""),
+                   err_before=fresh_error_mm(before, ec, et, station),
+                   err_candidate=fresh_error_mm(rep.estimated, ec, et, station), floor=floor,
+                   k2_covers=None if vol.get("max_k2") is None else bool(worst <= vol["max_k2"]))
+    os.unlink(db)
+    return out
+
+
+def coverage(sel) -> str:
+    c = [r["k2_covers"] for r in sel if r["k2_covers"] is not None]
+    return f"{np.mean(c):.3f} ({len(c)})" if c else "-"
+
+
+def summarise(rows) -> None:
+    print("\n| family | flow | runs | promoted | worse | fresh error / floor (median) | χ² improbable | "
+          "k = 2 covers: all | χ² probable | trusted | exit 3 | decisions | causes |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    worse_total = 0
+    for family in FAMILIES:
+        for flow in FLOWS:
+            sel = [r for r in rows if r["family"] == family and r["flow"] == flow]
+            if not sel:
+                continue
+            prom = [r for r in sel if r["promoted"]]
+            worse = [r for r in prom if r["err_candidate"] > r["err_before"]]
+            worse_total += len(worse)
+            ratio = np.median([r["err_candidate"] / r["floor"] for r in sel])
+            codes = Counter(r["code"] for r in sel)
+            causes = Counter(r["cause"] for r in sel if r["cause"])
+            print(f"| {family} | {flow} | {len(sel)} | {len(prom)} | {len(worse)} | {ratio:.3f} | "
+                  f"{sum(r['improbable'] for r in sel)} | {coverage(sel)} | "
+                  f"{coverage([r for r in sel if not r['improbable']])} | "
+                  f"{coverage([r for r in sel if not r['fails']])} | {sum(r['exit'] == 3 for r in sel)} | "
+                  f"{dict(codes)} | {dict(causes) if causes else '-'} |")
+    heat = [r for r in rows if "err_uncompensated" in r]
+    if heat:
+        gain = [r["err_uncompensated"] / r["err_candidate"] for r in heat]
+        print(f"\nheat: fresh error at 20 °C of the fit at 30 °C, without / with the links referred to 20 °C: "
+              f"median {np.median(gain):.4f}, range {min(gain):.4f}-{max(gain):.4f} ({len(heat)} fits); "
+              f"with it / floor median {np.median([r['err_candidate'] / r['floor'] for r in heat]):.4f}, "
+              f"without {np.median([r['err_uncompensated'] / r['floor'] for r in heat]):.4f}")
+    improbable = [r for r in rows if r["fails"]]
+    print(f"\npromotions worse than the calibration they replaced: {worse_total} (goal 0)")
+    print(f"fits that fail (χ² improbable or an error found) that did not exit 3: {sum(r['exit'] != 3 for r in improbable)} of {len(improbable)} "
+          f"(goal 0)")
+    print(f"nightly job: median {np.median([r['nightly_s'] for r in rows]):.2f} s a run")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--arms", type=int, default=20, help="random arms (default 20)")
+    ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=FAMILIES)
+    ap.add_argument("--flows", nargs="+", default=list(FLOWS), choices=FLOWS)
+    ap.add_argument("--smoke", action="store_true",
+                    help=f"one arm, the fresh flow, {', '.join(SMOKE_FAMILIES)}: runs in seconds")
+    args = ap.parse_args(argv)
+    if args.smoke:
+        args.arms, args.families, args.flows = 1, list(SMOKE_FAMILIES), ["fresh"]
+    steel = LinkExpansion(**dict.fromkeys(("a0", "a1", "a2", "a3", "d1", "d2", "d3", "de"), STEEL_PPM_PER_K))
+    station = StationConfig(probe=Probe(id="probe-A"), thermal=Thermal(expansion_ppm_per_k=steel))
+    print(f"load average {os.getloadavg()[0]:.1f}; {args.arms} arms (seeds {FIRST_ARM_SEED}..) x "
+          f"{len(args.families)} families x {len(args.flows)} flows")
+    rows = []
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        for arm in range(args.arms):
+            for family in args.families:
+                for flow in args.flows:
+                    rows.append(run_one(FIRST_ARM_SEED + arm, family, flow, station, tmp))
+            print(f"arm {arm + 1}/{args.arms} done ({time.perf_counter() - t0:.0f} s)", flush=True)
+    summarise(rows)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
