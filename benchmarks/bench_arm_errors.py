@@ -110,11 +110,12 @@ def add_session(store, station, recs, temperature_c=None):
 
 
 def fill(store, family, station, true, rng):
-    """Store the family's poses; returns (the true arm in use afterwards, its encoder error)."""
+    """Store the family's poses; returns (the true arm in use afterwards, its encoder error, the index of
+    the first pose after a probe change)."""
     if family.startswith("ordinary-"):
         for part in by_height(capture_plan(station, int(family.split("-")[1]), rng)):
             add_session(store, station, records(station, true, part, rng))
-        return true, None
+        return true, None, None
     plan = capture_plan(station, 60, rng)
     parts = by_height(plan)
     if family == "encoder":
@@ -122,13 +123,13 @@ def fill(store, family, station, true, rng):
                                          float(rng.uniform(0.0, 360.0)))
         for part in parts:
             add_session(store, station, records(station, true, part, rng, encoder_error=enc))
-        return true, enc
+        return true, enc, None
     if family == "reclamp":
         direction = rng.uniform(0.0, 2 * np.pi)
         setup = PlateSetup(np.cos(direction), np.sin(direction), 0.0, float(rng.choice([-0.2, 0.2])))
         for k, part in enumerate(parts):
             add_session(store, station, records(station, true, part, rng, plate_setup=setup if k else None))
-        return true, None
+        return true, None, None
     if family == "probe-mid":
         changed = true.copy()
         changed[INDEX["a3"]] += float(rng.choice([-0.7e-3, 0.7e-3]))
@@ -137,7 +138,7 @@ def fill(store, family, station, true, rng):
             recs = records(station, true, part[:cut], rng) if cut else []
             recs += records(station, changed, part[cut:], rng) if cut < len(part) else []
             add_session(store, station, recs)
-        return changed, None
+        return changed, None, len(parts[0]) + len(parts[1]) // 2
     if family == "heat":
         warm = true.copy()
         scale = 1.0 + STEEL_PPM_PER_K * 1e-6 * 10.0
@@ -145,7 +146,7 @@ def fill(store, family, station, true, rng):
         warm[D] *= scale
         for part in parts:
             add_session(store, station, records(station, warm, part, rng), temperature_c=30.0)
-        return true, None
+        return true, None, None
     if family == "wrong-height":
         for part in parts:
             recs = records(station, true, part, rng)
@@ -153,7 +154,7 @@ def fill(store, family, station, true, rng):
                 recs = [r.model_copy(update={"height_mm": 80.0, "z_m": plate_hole(station.plate, r.hole, 80.0).z_m})
                         for r in recs]
             add_session(store, station, recs)
-        return true, None
+        return true, None, None
     raise ValueError(family)
 
 
@@ -177,7 +178,7 @@ def run_one(arm_seed: int, family: str, flow: str, station: StationConfig, tmp: 
                 before = calibration_values(active, station)
             for pid in store.pose_columns().ids.tolist():
                 store.exclude_pose(int(pid), "the station starts over")
-        in_use, enc = fill(store, family, station, true, rng)
+        in_use, enc, cut = fill(store, family, station, true, rng)
         eval_plan = capture_plan(station, 90, np.random.default_rng([arm_seed, 99]))
         ec, et = simulate_poses(in_use, station, eval_plan, np.random.default_rng([arm_seed, 98]), encoder_error=enc)
         t0 = time.perf_counter()
@@ -195,6 +196,16 @@ def run_one(arm_seed: int, family: str, flow: str, station: StationConfig, tmp: 
             counts, targets = pose_arrays(store.pose_columns())
             raw = run_calibration(counts, targets, station.model_copy(update={"thermal": Thermal()}))
             out["err_uncompensated"] = fresh_error_mm(raw.estimated, ec, et, station)
+        if enc is not None:  # what was built, and what the encoder test says of it
+            amp = np.asarray(enc.amplitude_deg)
+            joint = int(np.argmax(amp[:, 0]))
+            found = next((f for f in gof.get("findings", ()) if f["cause"] == "encoder_error"), None)
+            out.update(enc_joint=joint + 1, enc_amp=float(amp[joint, 0]), enc_phase=float(enc.phase_deg[joint][0]),
+                       enc_where=None if found is None else found["where"],
+                       enc_estimate=None if found is None else found["estimate"])
+        if cut is not None:
+            found = next((f for f in gof.get("findings", ()) if f["cause"] == "probe_changed"), None)
+            out.update(probe_cut=cut, probe_found=None if found is None else found["first_pose"])
         out.update(promoted=res.promoted, code=str(res.decision.code), exit=res.exit_code,
                    improbable=bool(gof.get("improbable")), fails=bool(gof.get("fails", gof.get("improbable"))),
                    cause=gof.get("cause", ""),
@@ -231,6 +242,23 @@ def summarise(rows) -> None:
                   f"{coverage([r for r in sel if not r['improbable']])} | "
                   f"{coverage([r for r in sel if not r['fails']])} | {sum(r['exit'] == 3 for r in sel)} | "
                   f"{dict(codes)} | {dict(causes) if causes else '-'} |")
+    enc = [r for r in rows if r.get("enc_where") and r["cause"] == "encoder_error"]
+    if enc:
+        right = [r for r in enc if r["enc_where"] == f"joint {r['enc_joint']}, first harmonic"]
+        d_amp = [abs(r["enc_estimate"][0] - r["enc_amp"]) for r in right]
+        d_phase = [abs((r["enc_estimate"][1] - r["enc_phase"] + 180) % 360 - 180) for r in right]
+        named = Counter(r["enc_joint"] for r in enc)
+        built = Counter(r["enc_joint"] for r in rows if "enc_joint" in r)
+        print(f"\nencoder: named on joint 1, 2, 3 in {named[1]}/{built[1]}, {named[2]}/{built[2]}, "
+              f"{named[3]}/{built[3]} runs; the joint and harmonic right in {len(right)} of {len(enc)}, "
+              f"amplitude within {max(d_amp, default=0):.3f}° (median {np.median(d_amp) if d_amp else 0:.3f}), "
+              f"phase within {max(d_phase, default=0):.1f}°")
+    probe = [r for r in rows if r["family"] == "probe-mid"]
+    if probe:
+        named = [r for r in probe if r["cause"] == "probe_changed"]
+        off = [abs(r["probe_found"] - r["probe_cut"]) for r in named]
+        print(f"probe: named in {len(named)} of {len(probe)} runs; the first pose after the change found within "
+              f"{max(off, default=0)} poses (median {np.median(off) if off else 0:.0f})")
     heat = [r for r in rows if "err_uncompensated" in r]
     if heat:
         gain = [r["err_uncompensated"] / r["err_candidate"] for r in heat]

@@ -153,3 +153,40 @@ def test_many_points_at_once_agree_with_one_at_a_time(elbow):
                 continue
             assert ok and np.abs(a - one).max() < 1e-8, tip
         assert 0 < reached.sum() < len(tips)  # both kinds of points are there
+
+
+@pytest.mark.parametrize("signs", [(1, 1, 1), (1, -1, 1)])
+def test_an_encoders_harmonic_error_is_in_its_readings_and_nowhere_else(signs):
+    from calibrate.simulate import EncoderHarmonics
+
+    station = STATION.model_copy(update={"encoders": STATION.encoders.model_copy(update={"signs": signs})})
+    plan = capture_plan(station, 30, np.random.default_rng(4))
+    enc = EncoderHarmonics.one_joint(2, 0.4, 30.0)
+    counts, targets = simulate_poses(PERTURBED, station, plan, np.random.default_rng(5), encoder_error=enc)
+    exact, same_targets = simulate_poses(PERTURBED, station, plan, np.random.default_rng(5))
+    assert np.array_equal(targets, same_targets) and np.array_equal(counts[:, [0, 2]], exact[:, [0, 2]])
+    true_angles = np.array([inverse_kinematics_deg(PERTURBED, t, e, station) for t, (_, _, e) in zip(targets, plan)])
+    phi = (true_angles[:, 1] - PERTURBED[ZERO][1]) * signs[1]  # the encoder's own angle
+    read = (counts_to_angles_deg(counts, PERTURBED[ZERO], signs)[:, 1] - PERTURBED[ZERO][1]) * signs[1]
+    error = (read - phi + 180) % 360 - 180
+    expected = 0.4 * np.sin(np.deg2rad(phi) + np.deg2rad(30.0))
+    assert np.all(np.abs(error - expected) <= 0.5 * 360 / 1024 + 1e-9)  # the harmonic, within half a count
+    assert np.array_equal(enc.error_deg(np.zeros((1, 3))), [[0.0, 0.4 * np.sin(np.deg2rad(30.0)), 0.0]])
+
+
+def test_a_re_clamped_plate_moves_where_the_tip_rests_not_the_tags():
+    from calibrate.simulate import PlateSetup
+    from calibrate.station import plate_centre_xy_m
+
+    plan = capture_plan(STATION, 20, np.random.default_rng(6))
+    setup = PlateSetup(dx_mm=1.0, dy_mm=-0.5, dz_mm=0.2, rotation_deg=0.2)
+    counts, targets = simulate_poses(PERTURBED, STATION, plan, np.random.default_rng(7), plate_setup=setup)
+    _, tagged = simulate_poses(PERTURBED, STATION, plan, np.random.default_rng(7))
+    assert np.array_equal(targets, tagged)
+    moved = setup.moved_m(targets, plate_centre_xy_m(STATION.plate))
+    tips = tip_from_counts_m(PERTURBED, counts, STATION.encoders.signs)
+    step = 360.0 / 1024
+    assert np.max(np.linalg.norm(tips - moved, axis=1)) < 0.46 * np.deg2rad(3 * step)  # at the moved holes
+    centre = np.array([*plate_centre_xy_m(STATION.plate), 0.0])
+    assert np.allclose(setup.moved_m(centre[None, :], plate_centre_xy_m(STATION.plate))[0] - centre,
+                       [1e-3, -0.5e-3, 0.2e-3])  # the centre only shifts
