@@ -18,6 +18,7 @@ from calibrate.errors import CalibrationError
 from calibrate.gof import (
     GoodnessOfFit,
     PoseTags,
+    SessionChecks,
     goodness_of_fit,
     location_groups,
     session_shifts,
@@ -394,10 +395,10 @@ def _fit_quality(problem: Problem, x: np.ndarray, mult: np.ndarray, tags: PoseTa
         pose_ids=tags.column("pose_ids", len(counts)))
     words = ("the joints' quantisation and their measured noise" if noise is not None
              else "the joints' quantisation")
-    return goodness_of_fit(r[:n3], mult, p_eff, tags, shifts=shifts,
-                           plate_heights_mm=station.plate.heights_mm, joint_noise=words, held=held,
-                           findings=systematic_findings(residuals, encoder=bool(np.all(np.isin(np.arange(12, 15),
-                                                                                               problem.free_idx)))))
+    zeros_free = bool(np.all(np.isin(np.arange(N_PARAMS)[ZERO], problem.free_idx)))
+    checks = SessionChecks(tuple(shifts), systematic_findings(residuals, encoder=zeros_free))
+    return goodness_of_fit(r[:n3], mult, p_eff, tags, checks=checks,
+                           plate_heights_mm=station.plate.heights_mm, joint_noise=words, held=held)
 
 
 def _noise_from_chi2(problem: Problem, x: np.ndarray, station: StationConfig, counts: np.ndarray,

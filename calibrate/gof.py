@@ -199,6 +199,14 @@ class GoodnessOfFit:
         }
 
 
+@dataclass(frozen=True)
+class SessionChecks:
+    """What the linear checks of one fit found: the session shifts and the targeted tests."""
+
+    shifts: tuple[SessionShift, ...] = ()
+    findings: tuple[Finding, ...] = ()
+
+
 def chi2_p_value(chi2: float, dof: float) -> float:
     """Upper-tail probability of ``chi2`` for ``dof`` degrees of freedom (1.0 when dof <= 0)."""
     if dof <= 0 or not np.isfinite(chi2):
@@ -298,11 +306,10 @@ def goodness_of_fit(
     p_effective: float,
     tags: PoseTags | None = None,
     *,
-    shifts: Sequence[SessionShift] = (),
+    checks: SessionChecks | None = None,
     plate_heights_mm: Sequence[float] = (),
     joint_noise: str = "",
     held: Sequence[str] = (),
-    findings: Sequence[Finding] = (),
 ) -> GoodnessOfFit:
     """χ² of whitened residuals, its probability, per group, and the likely cause of an excess.
 
@@ -317,8 +324,10 @@ def goodness_of_fit(
         Effective number of parameters the data determine.
     tags : PoseTags, optional
         Sessions, heights and elbows for the per-group figures.
-    shifts : sequence of SessionShift
-        The linear session checks (:func:`session_shifts`).
+    checks : SessionChecks, optional
+        The linear session checks (:func:`session_shifts`) and the targeted tests of
+        :mod:`calibrate.systematic` (a significant one names its cause even when the χ² as a
+        whole is probable).
     plate_heights_mm : sequence of float
         The gauge-block heights (their differences are the steps a session may be mis-tagged by).
     joint_noise : str
@@ -326,10 +335,9 @@ def goodness_of_fit(
         spreads"``), for the advice.
     held : sequence of str
         Parameters the fit held at nominal (its parameter set): an even excess may be them.
-    findings : sequence of Finding
-        The targeted tests of :mod:`calibrate.systematic`: a significant one names its cause even
-        when the χ² as a whole is probable.
     """
+    checks = SessionChecks() if checks is None else checks
+    shifts, findings = checks.shifts, checks.findings
     r3 = np.asarray(r_data, float).reshape(-1, 3)
     n = len(r3)
     mult = np.asarray(multiplicity, float).reshape(n)

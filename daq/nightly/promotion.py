@@ -207,30 +207,11 @@ def decide_promotion(
     """
     policy = PromotionPolicy() if policy is None else policy
     mode = policy.mode
+    failed = _data_verdict(new_report, active_eval, policy, outliers)
+    if failed is not None:
+        return failed
     if mode == "never":
-        fits, why_fit = fit_verdict(new_report)
-        if not fits:  # not asked to promote, but the poses contradict the model: a person must know why
-            return Decision(code=DecisionCode.IMPROBABLE_FIT,
-                            reason=f"not promoted ({policy.remedies['promote_never']}); {why_fit}")
         return Decision(code=DecisionCode.NOT_REQUESTED, reason=f"not promoted: {policy.remedies['promote_never']}")
-    if _get(new_report, "converged", True) is False:
-        its = _get(new_report, "iterations")
-        detail = f"its convergence test failed after {its} iterations" if its is not None else "its convergence test failed"
-        method = _get(new_report, "method")
-        hint = (f"; {policy.remedies['polish']}" if method not in (None, "lm") else "")
-        return _kept(DecisionCode.NOT_CONVERGED, f"the fit did not converge ({detail}){hint}", active_eval)
-    # χ² and the session checks come first: a session, setup or probe change that is off shows as
-    # many outlier poses, and it is named as what it is, never as one pose
-    fits, why_fit = fit_verdict(new_report)
-    if not fits and whole_set_cause(new_report):
-        return _kept(DecisionCode.IMPROBABLE_FIT, why_fit, active_eval)
-    if outliers:
-        names = ", ".join(o.describe() for o in outliers)
-        also = f" (and {why_fit})" if not fits else ""
-        return _kept(DecisionCode.OUTLIERS, f"outlier pose(s) {names}; re-tag or exclude them, or run with "
-                                            f"{policy.remedies['outliers']}{also}", active_eval)
-    if not fits:  # before identifiability: a widened covariance would mask the cause
-        return _kept(DecisionCode.IMPROBABLE_FIT, why_fit, active_eval)
     covered, why_volume = volume_verdict(new_report, active_eval, policy, relative=False)
     plausible, why = plausibility_verdict(new_report)
     if mode == "always":
@@ -280,6 +261,36 @@ def decide_promotion(
     return Decision(code=DecisionCode.PROMOTED,
                     reason=f"promoted: held-out ΣRMS {_mm(new_err)} beats {active_eval.label}'s "
                            f"{_mm(base_err)} on the same poses")
+
+
+def _data_verdict(new_report: Any, active_eval: ActiveEvaluation, policy: PromotionPolicy,
+                  outliers: Sequence[Outlier]) -> Decision | None:
+    """The checks of the data, in their order, whatever the mode: convergence, then the χ² and
+    the session checks, then the outlier poses (a session, setup or probe change that is off
+    shows as many outlier poses: it is named as what it is, never as one pose), then the χ²'s
+    other causes (before identifiability: the covariance an excess widens would mask them).
+    ``mode="never"`` only reports what fails; None when nothing does."""
+    never = policy.mode == "never"
+    fits, why_fit = fit_verdict(new_report)
+    if never:  # not asked to promote, but a person must know when the poses contradict the model
+        return None if fits else Decision(code=DecisionCode.IMPROBABLE_FIT,
+                                          reason=f"not promoted ({policy.remedies['promote_never']}); {why_fit}")
+    if _get(new_report, "converged", True) is False:
+        its = _get(new_report, "iterations")
+        detail = f"its convergence test failed after {its} iterations" if its is not None else "its convergence test failed"
+        method = _get(new_report, "method")
+        hint = (f"; {policy.remedies['polish']}" if method not in (None, "lm") else "")
+        return _kept(DecisionCode.NOT_CONVERGED, f"the fit did not converge ({detail}){hint}", active_eval)
+    if not fits and whole_set_cause(new_report):
+        return _kept(DecisionCode.IMPROBABLE_FIT, why_fit, active_eval)
+    if outliers:
+        names = ", ".join(o.describe() for o in outliers)
+        also = f" (and {why_fit})" if not fits else ""
+        return _kept(DecisionCode.OUTLIERS, f"outlier pose(s) {names}; re-tag or exclude them, or run with "
+                                            f"{policy.remedies['outliers']}{also}", active_eval)
+    if not fits:
+        return _kept(DecisionCode.IMPROBABLE_FIT, why_fit, active_eval)
+    return None
 
 
 def comparison_margin_m(new_report: Any, active_eval: ActiveEvaluation, k: float) -> float:
