@@ -49,6 +49,25 @@ def test_a_session_tagged_at_the_wrong_height_is_stored_never_promoted_and_named
 
 
 @pytest.mark.timeout(120)
+def test_a_session_that_is_off_is_named_as_that_session_against_a_calibration_in_service(tmp_path, true_arm):
+    """The χ² comes before identifiability and the outlier poses: the session is the decision, exit 3,
+    its cause in the journal line (not a lost parameter, exit 0, nor one of its poses)."""
+    plan = capture_plan(STATION, 45, np.random.default_rng(2))
+    with open_store(tmp_path / "s.sqlite") as store:
+        for k, z in enumerate((0.0, 40.0, 80.0)):
+            store.import_poses(records(true_arm, heights(plan, z), 10 + k))
+        assert calibrate_and_promote(store, STATION).promoted
+        for pid in store.pose_columns().ids.tolist():
+            store.exclude_pose(int(pid), "the station starts over")
+        for k, z in enumerate((0.0, 40.0, 80.0)):
+            store.import_poses(records(true_arm, heights(plan, z), 20 + k, tag_height=80.0 if z == 40.0 else None))
+        res = calibrate_and_promote(store, STATION)
+        assert res.decision.code is DecisionCode.IMPROBABLE_FIT and res.exit_code == CalibrationError.exit_code
+        line = res.log_line()
+        assert "cause session_height" in line and "session 5 (15 poses)" in line and "outlier" not in line
+
+
+@pytest.mark.timeout(120)
 def test_a_fit_never_mixes_probes(tmp_path, true_arm):
     plan = capture_plan(STATION, 48, np.random.default_rng(2))
     longer = true_arm.copy()
