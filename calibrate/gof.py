@@ -17,6 +17,10 @@ likely is:
 
 * a whole session whose residuals share a z offset matching a gauge-block
   step: the session was tagged at the wrong height (``session_height``);
+* a moved plate, a probe changed from one pose on, an encoder's harmonic:
+  one of the targeted tests of :mod:`calibrate.systematic` explains the
+  excess (``plate_moved``, ``probe_changed``, ``encoder_error``; a
+  significant one fails the fit even when the χ² as a whole is probable);
 * a session whose residuals lie along the probe's axis: a different probe
   (``mixed_probes``);
 * one session, height or elbow that does not fit with the others
@@ -367,7 +371,8 @@ def _gain_if_significant(f: Finding) -> float:
 ADVICE = {
     "encoder_error": "the encoder's error is not in the model: have the encoder checked or replaced (its datasheet "
                      "allows up to 0.5° of such error), or exclude the joint's worst range",
-    "plate_moved": "record a new plate setup at every re-clamp, or capture the sessions again on one setup",
+    "plate_moved": "check the plate's clamping, then capture the sessions again on one clamping or exclude "
+                   "those taken on the other",
     "probe_changed": "record every probe change (set the probe in use in the configuration before capturing), "
                      "then fit the poses of one probe only, or exclude those taken before the change",
 }

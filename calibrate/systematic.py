@@ -191,9 +191,11 @@ def plate_finding(res: Residuals) -> Finding | None:
         return None
     gain, where, (dx, dy, dz, rot) = best
     shift = float(np.hypot(dx, dy))
-    words = (f"the plate moved before {where} (re-clamped?): its holes fit a plate shifted {shift:.2f} mm in its "
-             f"plane (x {dx:+.2f} mm, y {dy:+.2f} mm), {dz:+.2f} mm in height and turned {rot:+.3f}° about its "
-             "normal")
+    session = where.removesuffix(" on")
+    whose = (f"the plate moved before {session} (re-clamped?): the holes of it and every later session"
+             if where.endswith(" on") else f"the plate sat elsewhere for {session} alone (re-clamped?): its holes")
+    words = (f"{whose} fit a plate shifted {shift:.2f} mm in its plane (x {dx:+.2f} mm, y {dy:+.2f} mm), "
+             f"{dz:+.2f} mm in height and turned {rot:+.3f}° about its normal")
     large = max(shift, abs(dz)) >= MIN_PLATE_SHIFT_MM or abs(rot) >= MIN_PLATE_ROTATION_DEG
     return Finding("plate_moved", where, (float(dx), float(dy), float(dz), float(rot)), gain, 4, tests,
                    _bonferroni(gain, 4, tests), bool(large), words)
