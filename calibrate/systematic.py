@@ -163,8 +163,43 @@ def _session_order(sessions: Sequence[int | None]) -> tuple[list, np.ndarray]:
     return keys, index
 
 
+@dataclass(frozen=True)
+class _Gram:
+    """The pieces of a regressor block's projected fit, summed over poses: ``B^T B``, ``Q^T B``
+    and ``B^T r`` (``B`` the whitened columns on those poses' rows, ``Q`` the fit's basis)."""
+
+    btb: np.ndarray
+    qtb: np.ndarray
+    btr: np.ndarray
+
+    def __add__(self, other: _Gram) -> _Gram:
+        return _Gram(self.btb + other.btb, self.qtb + other.qtb, self.btr + other.btr)
+
+    def solve(self, qtr: np.ndarray) -> tuple[np.ndarray, float, int]:
+        """(coefficients, χ² gain, rank) of the block projected out of the fit's columns."""
+        m = self.btb - self.qtb.T @ self.qtb
+        b = self.btr - self.qtb.T @ qtr
+        vals, vecs = np.linalg.eigh(0.5 * (m + m.T))
+        keep = vals > 1e-10 * max(float(np.max(np.diag(self.btb))), 1e-300)
+        if not keep.any():
+            return np.zeros(len(b)), 0.0, 0
+        proj = vecs[:, keep].T @ b
+        coef = vecs[:, keep] @ (proj / vals[keep])
+        return coef, float(proj @ (proj / vals[keep])), int(keep.sum())
+
+
+def _block_gram(res: Residuals, rows: np.ndarray, d: np.ndarray) -> _Gram:
+    """The :class:`_Gram` of displacements ``d`` (n, 3, m) of the poses ``rows`` (indices)."""
+    b = -np.einsum("nij,njm->nim", res.weights[rows], d).reshape(3 * len(rows), -1)
+    data_rows = (3 * rows[:, None] + np.arange(3)).ravel()
+    return _Gram(b.T @ b, res.q[data_rows].T @ b, b.T @ res.r[data_rows])
+
+
 def plate_finding(res: Residuals) -> Finding | None:
-    """The session (alone, or with every later one) whose holes best fit a moved plate."""
+    """The session (alone, or with every later one) whose holes best fit a moved plate.
+
+    Each session's pieces are summed once, and "from session k on" from the last session back, so
+    the test costs one pass over the poses however many sessions there are."""
     keys, index = _session_order(res.sessions)
     if len(keys) < 2:
         return None
@@ -173,15 +208,23 @@ def plate_finding(res: Residuals) -> Finding | None:
     eye = np.broadcast_to(np.eye(3), (res.n, 3, 3))
     turn = np.column_stack([-(t[:, 1] - cy), t[:, 0] - cx, np.zeros(res.n)]) * np.deg2rad(1.0)  # mm per deg
     d_all = np.concatenate([eye, turn[:, :, None]], axis=2)  # (N, 3, 4): x, y, z mm and rotation deg
+    qtr = res.q.T @ res.r
+    rows_of = [np.flatnonzero(index == k) for k in range(len(keys))]
+    alone = [_block_gram(res, rows, d_all[rows]) for rows in rows_of]
+    sizes = [len(rows) for rows in rows_of]
     best: tuple[float, str, np.ndarray] | None = None
     tests = 0
-    for k, key in enumerate(keys):
-        for rows, where in ((index == k, f"session {key}"), (index >= k, f"session {key} on")):
-            if (k == 0 and where.endswith(" on")) or rows.sum() < MIN_SEGMENT_POSES or rows.all():
+    later, later_n = None, 0
+    for k in range(len(keys) - 1, -1, -1):
+        later = alone[k] if later is None else later + alone[k]
+        later_n += sizes[k]
+        candidates = [(alone[k], sizes[k], f"session {keys[k]}")]
+        if 0 < k < len(keys) - 1:  # from the first session on is every pose; the last on is it alone
+            candidates.append((later, later_n, f"session {keys[k]} on"))
+        for gram, n_rows, where in candidates:
+            if n_rows < MIN_SEGMENT_POSES or n_rows == res.n:
                 continue
-            if where.endswith(" on") and k == len(keys) - 1:
-                continue  # the last session on is the last session alone
-            coef, gain, rank = _fit_columns(res, res.whitened(np.where(rows[:, None, None], d_all, 0.0)))
+            coef, gain, rank = gram.solve(qtr)
             if rank == 0:
                 continue
             tests += 1
