@@ -225,3 +225,19 @@ def test_a_bad_identity_environment_mpe_source_or_nightly_field_is_one_line_nami
     with pytest.raises(ConfigError, match=fragment) as info:
         load_settings(path)
     assert f"'{field}'" in str(info.value)
+
+
+def test_the_links_expansion_loads_and_a_bad_one_names_its_field(tmp_path):
+    path = tmp_path / "thermal.toml"
+    path.write_text("[station.thermal]\nreference_c = 20\n[station.thermal.expansion_ppm_per_k]\na0 = 11.5\na2 = 23.1\n")
+    thermal = load_settings(path).station.thermal
+    assert thermal.reference_c == 20 and thermal.expansion_ppm_per_k.vector() == (11.5, 0, 23.1, 0, 0, 0, 0, 0)
+    assert load_settings(_empty(tmp_path)).station.thermal.expansion_ppm_per_k.vector() == (0.0,) * 8
+    for toml, field in (("[station.thermal.expansion_ppm_per_k]\na1 = 500\n", "station.thermal.expansion_ppm_per_k.a1"),
+                        ("[station.thermal.expansion_ppm_per_k]\nalpha1 = 1\n",
+                         "station.thermal.expansion_ppm_per_k.alpha1"),
+                        ("[station.thermal]\nreference_c = nan\n", "station.thermal.reference_c")):
+        path.write_text(toml)
+        with pytest.raises(ConfigError) as info:
+            load_settings(path)
+        assert f"'{field}'" in str(info.value) and "\n" not in str(info.value).strip()
