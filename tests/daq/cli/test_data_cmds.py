@@ -507,6 +507,8 @@ def test_the_same_rows_under_another_name_line_ending_or_order_are_refused(tmp_p
     assert rc == 2 and out == "" and "already imported from" in line and str(path) in line and "--again" in line
     with open_store(db) as s:
         assert s.pose_count() == 24 and len(s.sessions()) == 1
+    rc, _, err = _run(capsys, "import", "--db", db, "--verify", crlf)  # as verification poses: the same readings
+    assert rc == 2 and "already imported from" in _one_line(err)
     changed = tmp_path / "changed.csv"  # one reading differs: new poses, imported
     first = rows[0].split(",")
     count_col = header.split(",").index("count1")
