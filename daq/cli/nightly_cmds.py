@@ -286,17 +286,21 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if args.params not in PARAM_SETS:
         raise InputError(f"unknown parameter set {args.params!r} (choose one of {', '.join(PARAM_SETS)})")
     from calibrate.options import FitOptions
+    from calibrate.thermal import reference_targets_m
     from daq.cli.progress import terminal_progress
     from daq.nightly.compare import compare_methods
-    from daq.nightly.run import MIN_POSES, pose_arrays
+    from daq.nightly.run import MIN_POSES, pose_arrays, session_temperatures_c
     from daq.store.storage import open_store
 
     settings = _settings(args)
     with open_store(settings.db, create=False) as store:
         poses = store.poses()
+        temperatures = session_temperatures_c(store, poses)
     if len(poses) < MIN_POSES:
         raise CalibrationError(f"{len(poses)} poses usable in {settings.db}; comparing methods needs at least {MIN_POSES}")
     counts, targets = pose_arrays(poses, settings.station)
+    # the lengths at the reference temperature, as the nightly fit has them
+    targets = reference_targets_m(counts, targets, temperatures, settings.station)
     options = FitOptions(param_set=args.params, seed=args.seed, polish=args.polish, weighting=args.weighting,
                          prior=args.prior)
     with terminal_progress(args.json) as bar:

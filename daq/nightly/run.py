@@ -182,10 +182,12 @@ def pose_arrays(poses: list[StoredPose] | PoseColumns,
     return counts, targets
 
 
-def session_temperatures_c(store: Store, poses: PoseColumns) -> list[float | None]:
+def session_temperatures_c(store: Store, poses: PoseColumns | list[StoredPose]) -> list[float | None]:
     """Each pose's session temperature (°C, None: not recorded), for :mod:`calibrate.thermal`."""
     known = {s.id: s.temperature_c for s in store.sessions()}
-    return [known.get(sid) for sid in poses.sessions] if poses.sessions else [None] * len(poses)
+    if isinstance(poses, PoseColumns):
+        return [known.get(sid) for sid in poses.sessions] if poses.sessions else [None] * len(poses)
+    return [None if p.session_id is None else known.get(p.session_id) for p in poses]
 
 
 def sum_rms_m(params15: np.ndarray, counts: np.ndarray, targets_m: np.ndarray, station: StationConfig) -> float:
