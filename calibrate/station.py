@@ -145,6 +145,7 @@ class Plate(_Model):
     hole_tolerance_m: Finite = Field(10e-6, ge=0, le=1e-3)
     id: Text | None = None  # the plate's identity (its engraved number)
     certificate: Text | None = None  # the reference of its calibration certificate
+    setup: WholeNumber = Field(1, ge=1, le=1_000_000)  # its clamping: raise it by one at every re-clamp
 
     @field_validator("columns")
     @classmethod

@@ -275,3 +275,10 @@ def m008_import_rows_hash(db: Database) -> None:
     another file name, line ending or spacing are known as a repeat, which the bytes' hash misses."""
     db.execute("ALTER TABLE sessions ADD COLUMN rows_sha256 TEXT")
     db.execute("CREATE INDEX idx_sessions_rows_sha256 ON sessions(rows_sha256)")
+
+
+@migrations()
+def m009_plate_setup(db: Database) -> None:
+    """The plate setup each session was captured on (``[station.plate] setup``: a re-clamp starts a
+    new one), from the station configuration the session records; empty for older sessions."""
+    db.execute("ALTER TABLE sessions ADD COLUMN plate_setup INTEGER CHECK (plate_setup >= 1)")

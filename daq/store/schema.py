@@ -98,6 +98,7 @@ class StoredSession(_Row):
     probe_id: str | None = None  # the probe the session's poses were taken with (None: not recorded)
     probe_length_m: float | None = None  # its nominal length along the last link
     temperature_c: float | None = None  # the room (or arm) temperature at capture, deg C, as entered
+    plate_setup: int | None = None  # the plate's clamping it was captured on ([station.plate] setup); None: not recorded
     login: str | None = None  # the login that started it (the daemon's peer credentials); None: unknown
     # seconds from start to end by the monotonic clock of the process that started and ended it
     # (None: still open, or ended by another process); wall-clock steps do not change it

@@ -146,6 +146,18 @@ _WRITE_HINTS = {
 }
 
 
+def plate_setup_of(station_json: str | None) -> int | None:
+    """The plate setup a session's station configuration names (``plate.setup``), or None when the
+    session records no configuration (or one from before the setting: it counts as unrecorded)."""
+    if not station_json:
+        return None
+    try:
+        setup = json.loads(station_json).get("plate", {}).get("setup")
+    except (ValueError, AttributeError):
+        return None
+    return setup if isinstance(setup, int) and not isinstance(setup, bool) and setup >= 1 else None
+
+
 class RowsDigest:
     """A hash of a set of poses by their content, whatever file they came in.
 
@@ -527,7 +539,8 @@ class Store:
     ) -> int:
         """Record the start of a session and return its id.
 
-        ``temperature_c``: at capture, °C; the probe its poses are taken with;
+        ``temperature_c``: at capture, °C; the probe its poses are taken with; the plate setup
+        is the one ``station_json`` names (:func:`plate_setup_of`);
         ``login``: the account that started it (``operator`` is the name it
         gave, shown beside it).
         """
@@ -536,9 +549,10 @@ class Store:
         with self._write() as conn:
             cur = conn.execute(
                 "INSERT INTO sessions (operator, started_utc, board_serial, firmware, station_json, source,"
-                " temperature_c, probe_id, probe_length_m, login) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                " temperature_c, probe_id, probe_length_m, login, plate_setup)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (operator, started_utc or utc_now(), board_serial, firmware, station_json, source, temperature_c,
-                 probe_id, probe_length_m, login),
+                 probe_id, probe_length_m, login, plate_setup_of(station_json)),
             )
             sid = _rowid(cur)
         self._session_clock[sid] = self.monotonic()

@@ -508,6 +508,18 @@ def test_a_session_keeps_its_temperature(store):
     assert store.session(isid).temperature_c == 19.0
 
 
+def test_a_session_records_the_plate_setup_its_station_names(store):
+    from calibrate.station import StationConfig
+
+    first = StationConfig()
+    reclamped = first.model_copy(update={"plate": first.plate.model_copy(update={"setup": 2})})
+    sid = store.start_session(operator="ana", station_json=reclamped.model_dump_json())
+    isid, _ = store.import_poses([_pose(1)], station_json=first.model_dump_json())
+    bare = store.start_session(operator="ana")
+    older = store.start_session(station_json=json.dumps({"plate": {"rows": 15}}))  # before the setting
+    assert [store.session(i).plate_setup for i in (sid, isid, bare, older)] == [2, 1, None, None]
+
+
 def test_a_session_duration_follows_the_monotonic_clock_when_the_wall_clock_steps_back(store):
     ticks = iter([100.0, 130.25, 140.0])
     store.monotonic = lambda: next(ticks)
