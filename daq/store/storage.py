@@ -92,6 +92,7 @@ shared between threads; its calls are serialised by a lock.
 from __future__ import annotations
 
 import gc
+import hashlib
 import json
 import logging
 import os
@@ -153,6 +154,46 @@ _WRITE_HINTS = {
     "SQLITE_READONLY_DBMOVED": "the database file was moved or deleted while in use",
     "SQLITE_CANTOPEN": "a file beside the database (-wal, -shm) cannot be created: is its folder writable?",
 }
+
+
+def plate_setup_of(station_json: str | None) -> int | None:
+    """The plate setup a session's station configuration names (``plate.setup``), or None when the
+    session records no configuration (or one from before the setting: it counts as unrecorded)."""
+    if not station_json:
+        return None
+    try:
+        setup = json.loads(station_json).get("plate", {}).get("setup")
+    except (ValueError, AttributeError):
+        return None
+    return setup if isinstance(setup, int) and not isinstance(setup, bool) and setup >= 1 else None
+
+
+class RowsDigest:
+    """A hash of a set of poses by their content, whatever file they came in.
+
+    Each pose is reduced to what it says (its hole tag, height, elbow, target to the nanometre
+    and its three counts) and hashed; the digest is the sum of those hashes modulo 2**256, so
+    the same poses in another order, under another file name, with other line endings or
+    spacing give the same digest, and any changed reading another one.
+    """
+
+    def __init__(self) -> None:
+        self._sum = 0
+        self.rows = 0
+
+    @staticmethod
+    def key(rec: PoseRecord) -> bytes:
+        hole = "" if rec.hole is None else rec.hole.strip().upper()
+        height = "" if rec.height_mm is None else f"{rec.height_mm:.6f}"
+        xyz = ",".join(str(round(v * 1e9)) for v in (rec.x_m, rec.y_m, rec.z_m))
+        return f"{hole}|{height}|{rec.elbow or ''}|{xyz}|{rec.count1},{rec.count2},{rec.count3}".encode()
+
+    def add(self, rec: PoseRecord) -> None:
+        self._sum = (self._sum + int.from_bytes(hashlib.sha256(self.key(rec)).digest(), "big")) % (1 << 256)
+        self.rows += 1
+
+    def hexdigest(self) -> str:
+        return f"{self._sum:064x}"
 
 
 def _damage_words(err: Exception) -> str:
@@ -627,7 +668,8 @@ class Store:
     ) -> int:
         """Record the start of a session and return its id.
 
-        ``temperature_c``: at capture, °C; the probe its poses are taken with;
+        ``temperature_c``: at capture, °C; the probe its poses are taken with; the plate setup
+        is the one ``station_json`` names (:func:`plate_setup_of`);
         ``login``: the account that started it (``operator`` is the name it
         gave, shown beside it).
         """
@@ -636,9 +678,10 @@ class Store:
         with self._write() as conn:
             cur = conn.execute(
                 "INSERT INTO sessions (operator, started_utc, board_serial, firmware, station_json, source,"
-                " temperature_c, probe_id, probe_length_m, login) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                " temperature_c, probe_id, probe_length_m, login, plate_setup)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (operator, started_utc or utc_now(), board_serial, firmware, station_json, source, temperature_c,
-                 probe_id, probe_length_m, login),
+                 probe_id, probe_length_m, login, plate_setup_of(station_json)),
             )
             sid = _rowid(cur)
         self._session_clock[sid] = self.monotonic()
@@ -782,18 +825,31 @@ class Store:
                                      probe_length_m=probe_length_m)
             now = utc_now()
             ids = []
+            content = RowsDigest()
             for r in recs:
                 ids.append(self._insert_pose(conn, r, now, session_id=sid))
+                content.add(r)
                 if progress is not None and len(ids) % PROGRESS_ROWS == 0:
                     report_step(progress, "import", len(ids), unit="rows")
             report_step(progress, "import", len(ids), unit="rows")
             digest = source_sha256() if callable(source_sha256) else source_sha256
             conn.execute(
-                "UPDATE sessions SET source_file = ?, source_sha256 = ? WHERE id = ?",
-                (source_file, digest, sid),
+                "UPDATE sessions SET source_file = ?, source_sha256 = ?, rows_sha256 = ? WHERE id = ?",
+                (source_file, digest, content.hexdigest(), sid),
             )
             self.end_session(sid)
         return sid, ids
+
+    def repeated_imports(self, session_id: int) -> list[StoredSession]:
+        """The earlier import sessions that hold what import session ``session_id`` holds: the same
+        file's bytes, or the same poses (:class:`RowsDigest`) under another name, line ending,
+        spacing or row order; oldest first."""
+        this = self.session(session_id)
+        rows = self._query(
+            "SELECT * FROM sessions WHERE id != ? AND source = 'import' AND "
+            "((source_sha256 IS NOT NULL AND source_sha256 = ?) OR (rows_sha256 IS NOT NULL AND rows_sha256 = ?)) "
+            "ORDER BY id", (session_id, this.source_sha256, this.rows_sha256))
+        return [StoredSession(**r) for r in rows]
 
     def imports_of(self, source_sha256: str) -> list[StoredSession]:
         """The import sessions of a file with this SHA-256, oldest first."""
