@@ -26,7 +26,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                    help=f"address to listen on (default {DEFAULT_HOST}, this machine only); another address "
                         "opens the console to the network, and the command says so")
     p.add_argument("--url-file", metavar="PATH", type=Path,
-                   help="also write the URL (with its token) to PATH, mode 0640, removed at exit (for a "
+                   help="also write the URL (with its token) to PATH, mode 0600, removed at exit (for a "
                         "service: contrib/systemd/armcal-web.service)")
     p.set_defaults(func=cmd_web)
 

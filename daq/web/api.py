@@ -58,6 +58,8 @@ WEB_NOTE = "source: web"
 CAPTURE_MARGIN_S = 10.0
 """How much longer than the daemon's longest settle wait a capture may take to answer."""
 MAX_PLAN = 30
+MAX_ID = 2**63 - 1
+"""The largest row id SQLite stores: an id past it names nothing (404), never an overflow."""
 
 
 class CaptureBody(BaseModel):
@@ -110,6 +112,23 @@ def error_response(err: BaseException) -> JSONResponse:
 
 def _bad(message: str) -> JSONResponse:
     return JSONResponse({"error": {"type": "InputError", "message": message}}, status_code=400)
+
+
+def row_id(text: str, what: str) -> int:
+    """A row id from a path or query: ASCII digits (ValueError otherwise), 1..2^63-1 (InputError: "no ...")."""
+    n = parse_int(text)
+    if not 1 <= n <= MAX_ID:
+        raise InputError(f"no {what} with id {shown(text, 30)}")
+    return n
+
+
+def _id_or_error(text: str, what: str) -> int | JSONResponse:
+    try:
+        return row_id(text, what)
+    except InputError as err:
+        return error_response(err)
+    except ValueError as err:
+        return _bad(f"{what} id: {shown(err, 200)}")
 
 
 def _validation_message(err: ValidationError) -> str:
@@ -220,10 +239,10 @@ class Console:
         q = request.query_params
         session_id = None
         if q.get("session"):
-            try:
-                session_id = parse_int(q["session"])
-            except ValueError as err:
-                return _bad(f"session: {shown(err, 200)}")
+            checked_id = _id_or_error(q["session"], "session")
+            if isinstance(checked_id, JSONResponse):
+                return checked_id
+            session_id = checked_id
         purpose = q.get("purpose") or None
         if purpose is not None and purpose not in PURPOSES:
             return _bad(f"purpose must be one of {', '.join(PURPOSES)}")
@@ -324,10 +343,9 @@ class Console:
         A read: the page shows the certificate number the report's writing issued,
         or that none was issued yet; nothing is written to the database.
         """
-        try:
-            cid = parse_int(request.path_params["cid"])
-        except ValueError as err:
-            return _bad(f"calibration id: {shown(err, 200)}")
+        cid = _id_or_error(request.path_params["cid"], "calibration")
+        if isinstance(cid, JSONResponse):
+            return cid
 
         def get() -> Response:
             store = self.store()
@@ -348,12 +366,10 @@ class Console:
 
     async def capture(self, request: Request) -> Response:
         """``POST /api/capture``: the daemon's capture, answered when the arm settled (or not)."""
-        try:
-            body = CaptureBody.model_validate(await request.json())
+        try:  # pydantic's own JSON parser: bounded nesting, so a deeply nested body is a 400, never a crash
+            body = CaptureBody.model_validate_json(await request.body())
         except ValidationError as err:
             return _bad(f"capture: {_validation_message(err)}")
-        except ValueError:
-            return _bad("capture: the body is not JSON")
         capture_id = body.capture_id or uuid.uuid4().hex
         note = WEB_NOTE if not body.note else f"{WEB_NOTE}; {body.note}"
         # the daemon waits for the arm up to its own settle timeout, never longer than its request maximum
@@ -384,10 +400,9 @@ class Console:
         if action not in ("exclude", "include"):
             return JSONResponse({"error": {"type": "InputError", "message": f"no such change: {shown(action, 40)}"}},
                                 status_code=404)
-        try:
-            pid = parse_int(request.path_params["pid"])
-        except ValueError as err:
-            return _bad(f"pose id: {shown(err, 200)}")
+        pid = _id_or_error(request.path_params["pid"], "pose")
+        if isinstance(pid, JSONResponse):
+            return pid
         try:
             body = ExcludeBody.model_validate_json(await request.body())
         except ValidationError as err:

@@ -17,14 +17,16 @@ from importlib import resources
 from pathlib import Path
 
 from starlette.applications import Starlette
+from starlette.exceptions import HTTPException
 from starlette.requests import Request
-from starlette.responses import HTMLResponse, Response
+from starlette.responses import HTMLResponse, JSONResponse, Response
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from daq.settings import Settings
 from daq.web.api import Console
+from daq.web.guard import Bounded, HostCheck, Limits, loop_errors_one_line
 from daq.web.live import LiveFeed
 from daq.web.security import TokenGate
 
@@ -61,8 +63,26 @@ def page_html(token: str) -> str:
     return text.replace("{{TOKEN}}", html.escape(token, quote=True))
 
 
-def make_app(settings: Settings, token: str, feed: LiveFeed | None = None) -> ASGIApp:
-    """The console as an ASGI app: the token gate in front of everything."""
+async def _http_error(request: Request, exc: Exception) -> Response:
+    """A route's 404 or 405 (no such page, no such method) as the API's JSON error."""
+    status = exc.status_code if isinstance(exc, HTTPException) else 500
+    words = {404: "no such page", 405: "this method is not allowed here"}.get(status, "request refused")
+    return JSONResponse({"error": {"type": "InputError", "message": words}}, status_code=status)
+
+
+async def _internal_error(request: Request, exc: Exception) -> Response:
+    """Anything a request raised: a JSON 500 (:class:`daq.web.guard.Bounded` logs it, one line)."""
+    return JSONResponse({"error": {"type": "InternalError", "message": "the console failed on this request"}},
+                        status_code=500)
+
+
+def make_app(settings: Settings, token: str, feed: LiveFeed | None = None, limits: Limits | None = None,
+             hosts: tuple[frozenset[str], int] | None = None) -> ASGIApp:
+    """The console as an ASGI app: bounds, the Host check and the token gate in front of everything.
+
+    ``hosts`` is the names a request's Host header may give and the port
+    (None: not checked, for an app driven without a socket).
+    """
     feed = feed or LiveFeed(settings)
     console = Console(settings, feed)
     page = page_html(token)
@@ -72,7 +92,9 @@ def make_app(settings: Settings, token: str, feed: LiveFeed | None = None) -> AS
 
     @asynccontextmanager
     async def lifespan(app: Starlette) -> AsyncIterator[None]:
-        feed.start(asyncio.get_running_loop())
+        loop = asyncio.get_running_loop()
+        loop.set_exception_handler(loop_errors_one_line)
+        feed.start(loop)
         try:
             yield
         finally:
@@ -96,6 +118,10 @@ def make_app(settings: Settings, token: str, feed: LiveFeed | None = None) -> AS
         Route("/certificate/{cid}", console.certificate),
         Mount("/static", app=StaticFiles(directory=STATIC), name="static"),
     ]
-    app = Starlette(routes=routes, lifespan=lifespan)
+    app = Starlette(routes=routes, lifespan=lifespan,
+                    exception_handlers={HTTPException: _http_error, Exception: _internal_error})
     app.state.console = console
-    return SafeHeaders(TokenGate(app, token))
+    gated: ASGIApp = TokenGate(app, token)
+    if hosts is not None:
+        gated = HostCheck(gated, *hosts)
+    return SafeHeaders(Bounded(gated, limits or Limits()))

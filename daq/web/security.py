@@ -21,7 +21,7 @@ import secrets
 from collections.abc import Awaitable, Callable, MutableMapping
 from http.cookies import CookieError, SimpleCookie
 from typing import Any
-from urllib.parse import parse_qsl, urlencode
+from urllib.parse import parse_qsl, quote, urlencode
 
 COOKIE = "armcal_token"
 HEADER = "x-armcal-token"
@@ -69,6 +69,12 @@ def cookie_header(token: str) -> bytes:
     return f"{COOKIE}={token}; HttpOnly; SameSite=Strict; Path=/".encode()
 
 
+def same_site_path(path: str) -> str:
+    """``path`` as a redirect that stays on this site: one leading slash (``//evil.example/x`` is a
+    path here, never another host), every other character percent-encoded but the path's own."""
+    return "/" + quote(path.lstrip("/\\"), safe="/-._~!$&'()*+,;=:@")
+
+
 class TokenGate:
     """ASGI middleware: the token on every request, the header on every change.
 
@@ -97,7 +103,7 @@ class TokenGate:
         if method in SAFE_METHODS and _same(in_query, self.token):
             # the printed URL: keep the token in the cookie, then show the page without it in the URL
             rest = urlencode([(k, v) for k, v in query if k != QUERY])
-            location = scope.get("path", "/") + (f"?{rest}" if rest else "")
+            location = same_site_path(str(scope.get("path", "/"))) + (f"?{rest}" if rest else "")
             await send({"type": "http.response.start", "status": 303, "headers": [
                 (b"location", location.encode("latin-1")), (b"set-cookie", cookie_header(self.token)),
                 (b"cache-control", b"no-store"), (b"content-length", b"0")]})

@@ -2,14 +2,20 @@
 
 The console binds 127.0.0.1 unless another address is given, and then says
 so on stderr.  Port 0 takes a free port; the URL printed is the one bound,
-with the token (the only time the token is shown).
+with the token (the only time the token is shown).  SIGINT, SIGTERM and
+SIGHUP stop it the same clean way (exit 0, the URL file removed); the
+server's bounds are :mod:`daq.web.guard`'s.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ipaddress
+import signal
 import socket
 import sys
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
@@ -17,10 +23,16 @@ from calibrate.errors import InputError, TransportError
 from daq.web.security import new_token
 
 if TYPE_CHECKING:
+    import uvicorn
+
     from daq.settings import Settings
+    from daq.web.guard import Limits
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8470
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+"""Each stops the console cleanly (a hang-up of its terminal too: nothing is left behind)."""
+LOOPBACK_NAMES = frozenset({"localhost", "127.0.0.1", "[::1]"})
 
 
 def is_loopback(host: str) -> bool:
@@ -54,12 +66,50 @@ def bind(host: str, port: int) -> socket.socket:
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         sock.bind(addr)
-        sock.listen(128)
+        sock.listen(1024)  # a burst of connections waits in the kernel, the guard sorts them out
     except OSError as err:
         sock.close()
         raise TransportError(f"cannot listen on {host}:{port}: {err.strerror}") from err
     sock.set_inheritable(True)
     return sock
+
+
+def host_names(host: str, sock: socket.socket) -> frozenset[str]:
+    """The names a request's Host header may give: the address bound and, for a wildcard, this machine's."""
+    names = {host.lower(), f"[{host.lower()}]"}
+    if is_loopback(host):
+        names |= LOOPBACK_NAMES
+    if host in ("0.0.0.0", "::", ""):
+        names |= LOOPBACK_NAMES | {socket.gethostname().lower(), socket.getfqdn().lower()}
+        with contextlib.suppress(OSError):
+            names |= {str(a[4][0]).lower() for a in socket.getaddrinfo(socket.gethostname(), None)}
+    names.add(str(sock.getsockname()[0]).lower())
+    return frozenset(names)
+
+
+def console_server(config: uvicorn.Config) -> uvicorn.Server:
+    """A uvicorn server that stops on each of :data:`STOP_SIGNALS` and never re-raises the signal.
+
+    uvicorn sends a caught SIGTERM to itself again once it has stopped, which
+    ends the process before the caller's clean-up (the URL file stayed);
+    SIGHUP it does not catch at all.
+    """
+    import uvicorn
+
+    class ConsoleServer(uvicorn.Server):
+        @contextlib.contextmanager
+        def capture_signals(self) -> Iterator[None]:
+            if threading.current_thread() is not threading.main_thread():
+                yield
+                return
+            before = {sig: signal.signal(sig, self.handle_exit) for sig in STOP_SIGNALS}
+            try:
+                yield
+            finally:
+                for sig, handler in before.items():
+                    signal.signal(sig, handler)
+
+    return ConsoleServer(config)
 
 
 def url_of(host: str, sock: socket.socket, token: str) -> str:
@@ -72,19 +122,26 @@ def url_of(host: str, sock: socket.socket, token: str) -> str:
 
 
 def write_url(path: Path, url: str, settings: Settings) -> None:
-    """The URL with its token in ``path`` (mode 0640: the owner and its group), for a service."""
+    """The URL with its token in ``path`` (mode 0600: the service's own user only), for a service.
+
+    Everyone else opens the console with a token of their own (``armcal web grant``).
+    """
     from daq.store.files import write_atomic
 
     try:
         path.parent.mkdir(mode=0o750, parents=True, exist_ok=True)
     except OSError as err:
         raise InputError(f"cannot create the folder of {path}: {err.strerror}") from err
-    write_atomic(path, url + "\n", mode=0o640, protect=[settings.db])
+    write_atomic(path, url + "\n", mode=0o600, protect=[settings.db])
+    try:
+        path.chmod(0o600)  # a file written before keeps its bits: never the group's again
+    except OSError as err:
+        raise InputError(f"cannot make {path} private: {err.strerror}") from err
 
 
 def serve(settings: Settings, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
           out: TextIO | None = None, err: TextIO | None = None, token: str | None = None,
-          url_file: Path | None = None) -> int:
+          url_file: Path | None = None, limits: Limits | None = None) -> int:
     """Run the console until SIGINT or SIGTERM; returns the exit code.
 
     The first line written to ``out`` is the URL with the token; ``url_file``
@@ -94,13 +151,16 @@ def serve(settings: Settings, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT
     import uvicorn
 
     from daq.web.app import make_app
+    from daq.web.guard import Limits, guarded_protocol
+
+    limits = limits or Limits()
 
     out = out or sys.stdout
     err = err or sys.stderr
     token = token or new_token()
     sock = bind(host, port)
     try:
-        app = make_app(settings, token)
+        app = make_app(settings, token, limits=limits, hosts=(host_names(host, sock), sock.getsockname()[1]))
         url = url_of(host, sock, token)
         if url_file is not None:
             write_url(url_file, url, settings)
@@ -109,8 +169,9 @@ def serve(settings: Settings, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT
             print(f"armcal web: listening on {host}, not only on this machine: anyone who can reach "
                   f"port {sock.getsockname()[1]} and has the token can capture", file=err, flush=True)
         config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="on",
-                                timeout_graceful_shutdown=1, server_header=False)
-        uvicorn.Server(config).run(sockets=[sock])
+                                timeout_graceful_shutdown=1, server_header=False, http=guarded_protocol(limits),
+                                timeout_keep_alive=limits.keep_alive_s)
+        console_server(config).run(sockets=[sock])
     finally:
         sock.close()
         if url_file is not None:
