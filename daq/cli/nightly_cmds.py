@@ -156,6 +156,7 @@ def cmd_release(args: argparse.Namespace) -> int:
     needs a reason.  Both are audit rows (who, when, why, from which
     calibration to which).
     """
+    from daq.nightly.releasing import check_releasable
     from daq.store.storage import open_store
 
     settings = _settings(args)
@@ -178,7 +179,7 @@ def cmd_release(args: argparse.Namespace) -> int:
             if args.id is None:
                 raise InputError("give the calibration ID to release (see armcal calibrations)")
             cal = store.calibration(args.id)
-            _check_releasable(store, cal)
+            check_releasable(store, cal)
             store.release(cal.id, by=by, reason=args.reason)
             cal = store.calibration(cal.id)
             out = {"released": cal.id, "released_by": cal.released_by, "released_utc": cal.released_utc,
@@ -187,21 +188,6 @@ def cmd_release(args: argparse.Namespace) -> int:
                     f"(before: {'calibration ' + str(before.id) if before else 'none'})")
     print(json.dumps(out) if args.json else text)
     return 0
-
-
-def _check_releasable(store: Store, cal: StoredCalibration) -> None:
-    """Refuse to release a calibration a person should not put in service."""
-    if cal.active and cal.released_utc and not cal.revoked_utc:
-        raise InputError(f"calibration {cal.id} is already released (by {cal.released_by}, {cal.released_utc}) "
-                         "and active")
-    if cal.record.fit.converged is False:
-        raise CalibrationError(f"calibration {cal.id} did not converge: it cannot be released")
-    verifications = store.verifications(calibration_id=cal.id)
-    if verifications and not verifications[-1].passed:
-        v = verifications[-1]
-        raise CalibrationError(
-            f"calibration {cal.id} failed its latest verification ({v.created_utc}, E max {v.e_max_mm:.3f} mm"
-            + ("" if v.l_max_mm is None else f", L max {v.l_max_mm:.3f} mm") + "): it cannot be released")
 
 
 def cmd_export(args: argparse.Namespace) -> int:

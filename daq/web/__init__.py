@@ -6,8 +6,11 @@ the board and the only writer of poses) and reads the station's database for
 history.  Every page action is a JSON request of the documented API
 (docs/web.md).
 
-    security.py  the token: made at start, required on every request (cookie,
-                 header for anything that changes state); 401 and nothing else
+    security.py  the token gate: a token on every request (cookie, header for
+                 anything that changes state); 401 and nothing else
+    grants.py    each person's token (armcal web grant), kept hashed; the login
+                 every web action records
+    guard.py     the server's bounds: connections, time-outs, body, Host, errors
     live.py      the daemon's reading stream followed on a thread, each event
                  encoded once and handed to every open page (Server-Sent Events)
     api.py       the JSON API: station, status, poses, plan, calibrations, trend,

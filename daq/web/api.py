@@ -27,6 +27,7 @@ from starlette.responses import HTMLResponse, JSONResponse, Response, StreamingR
 
 from calibrate.errors import (
     ArmcalError,
+    CalibrationError,
     CaptureRefused,
     DaemonNotRunning,
     InputError,
@@ -51,10 +52,12 @@ from daq.service.requests import (
 from daq.settings import Settings
 from daq.store.export import calibration_summary
 from daq.store.storage import PURPOSES, Store, open_store
+from daq.web.grants import Identity
 from daq.web.live import LiveFeed
+from daq.web.security import IDENTITY
 
 WEB_NOTE = "source: web"
-"""Stored in the note of every pose captured from the page (the operator is the session's)."""
+"""Stored in the note of every pose captured from the page (the operator is the session's: the login)."""
 CAPTURE_MARGIN_S = 10.0
 """How much longer than the daemon's longest settle wait a capture may take to answer."""
 MAX_PLAN = 30
@@ -72,26 +75,55 @@ class CaptureBody(BaseModel):
     elbow: Literal["up", "down"] | None = None
     purpose: Literal["calibration", "verification"] = "calibration"
     operator: Annotated[str, StringConstraints(min_length=1, max_length=MAX_NAME_CHARS)] | None = None
+    """A display name only: the session's operator is the token's login; a different name goes in the note."""
     force: bool = False
-    note: Annotated[str, StringConstraints(max_length=MAX_NOTE_CHARS - len(WEB_NOTE) - 2)] | None = None
+    note: Annotated[str, StringConstraints(max_length=MAX_NOTE_CHARS - len(WEB_NOTE) - MAX_NAME_CHARS - 20)] | None = None
     capture_id: Annotated[str, StringConstraints(min_length=1, max_length=64)] | None = None
 
 
 class ExcludeBody(BaseModel):
-    """``POST /api/poses/{id}/exclude`` (a reason is needed) or ``.../include`` (a reason is optional)."""
+    """``POST /api/poses/{id}/exclude`` (a reason is needed) or ``.../include`` (a reason is optional).
+
+    No actor: the audit row names the token's login.
+    """
 
     model_config = ConfigDict(extra="forbid", strict=True)
 
     reason: Annotated[str, StringConstraints(min_length=1, max_length=MAX_NOTE_CHARS)] | None = None
-    actor: Annotated[str, StringConstraints(min_length=1, max_length=MAX_NAME_CHARS)]
+
+
+class ReleaseBody(BaseModel):
+    """``POST /api/calibrations/{id}/release``: why (optional); the release is by the token's login."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    reason: Annotated[str, StringConstraints(min_length=1, max_length=MAX_NOTE_CHARS)] | None = None
 
 
 class CancelBody(BaseModel):
-    """``POST /api/cancel``: one pending capture (its ``capture_id``), or every one of this console."""
+    """``POST /api/cancel``: one pending capture (its ``capture_id``), or every one of the caller's login."""
 
     model_config = ConfigDict(extra="forbid", strict=True)
 
     capture_id: Annotated[str, StringConstraints(min_length=1, max_length=64)] | None = None
+
+
+def identity(request: Request) -> Identity:
+    """Who sent ``request`` (the token gate put it in the scope; the API is never reached without one)."""
+    who = request.scope.get(IDENTITY)
+    if not isinstance(who, Identity):
+        raise TypeError("a request reached the API without an identity")
+    return who
+
+
+def capture_note(who: Identity, display_name: str | None, note: str | None) -> str:
+    """The note of a pose captured from the page: the source, the name shown if it is not the login, the note."""
+    parts = [WEB_NOTE]
+    if display_name and display_name.strip() and display_name.strip() != who.login:
+        parts.append(f"shown as {display_name.strip()}")
+    if note:
+        parts.append(note)
+    return "; ".join(parts)
 
 
 def error_response(err: BaseException) -> JSONResponse:
@@ -105,6 +137,8 @@ def error_response(err: BaseException) -> JSONResponse:
         status = 404 if str(err).startswith("no ") else 400
     elif isinstance(err, DaemonNotRunning | TransportError | StorageError):
         status = 503
+    elif isinstance(err, CalibrationError):
+        status = 409  # a release refused: the calibration is not fit for service
     else:
         status = 500
     return JSONResponse({"error": body}, status_code=status)
@@ -153,7 +187,7 @@ class Console:
         self.feed = feed
         self._store: Store | None = None
         self._store_lock = threading.Lock()
-        self._pending: dict[str, DaemonClient] = {}
+        self._pending: dict[str, tuple[str, DaemonClient]] = {}  # capture id: (login, connection)
         self._pending_lock = threading.Lock()
         self._certificates: dict[tuple[int, str | None, int], str] = {}
         self._plans: dict[tuple[int, int, int, int | None], dict[str, Any]] = {}
@@ -370,21 +404,22 @@ class Console:
             body = CaptureBody.model_validate_json(await request.body())
         except ValidationError as err:
             return _bad(f"capture: {_validation_message(err)}")
+        who = identity(request)
         capture_id = body.capture_id or uuid.uuid4().hex
-        note = WEB_NOTE if not body.note else f"{WEB_NOTE}; {body.note}"
+        note = capture_note(who, body.operator, body.note)
         # the daemon waits for the arm up to its own settle timeout, never longer than its request maximum
         timeout_s = max(self.settings.settle_timeout_s, self.settings.max_request_timeout_s) + CAPTURE_MARGIN_S
 
         def run() -> dict[str, Any]:
             req = checked(CaptureRequest, hole=body.hole, height_mm=body.height_mm, elbow=body.elbow,
-                          operator=body.operator, force=body.force, note=note, purpose=body.purpose)
+                          operator=who.login, force=body.force, note=note, purpose=body.purpose)
             client = DaemonClient(self.settings.socket, timeout_s=10.0)
             client.connect()
             with self._pending_lock:
                 if capture_id in self._pending:
                     client.close()
                     raise InputError(f"capture {capture_id} is already pending")
-                self._pending[capture_id] = client
+                self._pending[capture_id] = (who.login, client)
             try:
                 reply = client.send(req, timeout_s=timeout_s)
             finally:
@@ -410,12 +445,14 @@ class Console:
         if action == "exclude" and not (body.reason or "").strip():
             return _bad("exclude: a reason is needed (it is kept with the pose and in the audit trail)")
 
+        who = identity(request)
+
         def change() -> dict[str, Any]:
             store = self.store()
             if action == "exclude":
-                store.exclude_pose(pid, str(body.reason), actor=body.actor)
+                store.exclude_pose(pid, str(body.reason), actor=who.login)
             else:
-                store.include_pose(pid, actor=body.actor, reason=body.reason)
+                store.include_pose(pid, actor=who.login, reason=body.reason)
             p = store.pose(pid)
             return {"id": p.id, "excluded": p.excluded, "excluded_reason": p.excluded_reason,
                     "excluded_utc": p.excluded_utc}
@@ -428,10 +465,44 @@ class Console:
             body = CancelBody.model_validate_json(raw) if raw.strip() else CancelBody()
         except ValidationError as err:
             return _bad(f"cancel: {_validation_message(err)}")
-        with self._pending_lock:
-            if body.capture_id is not None:
-                clients = {k: c for k, c in self._pending.items() if k == body.capture_id}
-            else:
-                clients = dict(self._pending)
+        login = identity(request).login
+        with self._pending_lock:  # only the caller's own captures: never another person's
+            clients = {k: c for k, (owner, c) in self._pending.items()
+                       if owner == login and body.capture_id in (None, k)}
         sent = [k for k, c in clients.items() if c.send_cancel()]
         return JSONResponse({"cancelled": sent})
+
+    async def me(self, request: Request) -> Response:
+        """``GET /api/me``: the login of this token, whether it may release, its pending captures."""
+        who = identity(request)
+        with self._pending_lock:
+            pending = [k for k, (owner, _) in self._pending.items() if owner == who.login]
+        return JSONResponse({"login": who.login, "may_release": who.may_release, "pending": pending})
+
+    async def release(self, request: Request) -> Response:
+        """``POST /api/calibrations/{id}/release``: the token's login releases it (as ``armcal release``)."""
+        who = identity(request)
+        if not who.may_release:
+            return JSONResponse({"error": {"type": "InputError", "message": (
+                f"{who.login} may not release a calibration (armcal web grant {who.login} --release)")}},
+                status_code=403)
+        cid = _id_or_error(request.path_params["cid"], "calibration")
+        if isinstance(cid, JSONResponse):
+            return cid
+        try:
+            body = ReleaseBody.model_validate_json((await request.body()) or b"{}")
+        except ValidationError as err:
+            return _bad(f"release: {_validation_message(err)}")
+
+        def run() -> dict[str, Any]:
+            from daq.nightly.releasing import check_releasable
+
+            store = self.store()
+            before = store.active_calibration()
+            cal = store.calibration(cid)
+            check_releasable(store, cal)
+            store.release(cal.id, by=who.login, reason=body.reason)
+            cal = store.calibration(cal.id)
+            return {"released": cal.id, "released_by": cal.released_by, "released_utc": cal.released_utc,
+                    "active": cal.id, "before": None if before is None else before.id, "reason": body.reason}
+        return await self._run(run)

@@ -26,9 +26,10 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from daq.settings import Settings
 from daq.web.api import Console
+from daq.web.grants import GrantBook
 from daq.web.guard import Bounded, HostCheck, Limits, loop_errors_one_line
 from daq.web.live import LiveFeed
-from daq.web.security import TokenGate
+from daq.web.security import TOKEN_IN_SCOPE, TokenGate
 
 PAGE_CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self'; connect-src 'self'; "
             "frame-ancestors 'none'; base-uri 'none'; form-action 'none'")
@@ -57,9 +58,9 @@ class SafeHeaders:
         await self.app(scope, receive, send_with)
 
 
-def page_html(token: str) -> str:
-    """The page, with the token its scripts send in the header of every change."""
-    text = (STATIC / "index.html").read_text(encoding="utf-8")
+def page_html(token: str, template: str | None = None) -> str:
+    """The page, with the token its scripts send in the header of every change (the reader's own)."""
+    text = template if template is not None else (STATIC / "index.html").read_text(encoding="utf-8")
     return text.replace("{{TOKEN}}", html.escape(token, quote=True))
 
 
@@ -76,7 +77,7 @@ async def _internal_error(request: Request, exc: Exception) -> Response:
                         status_code=500)
 
 
-def make_app(settings: Settings, token: str, feed: LiveFeed | None = None, limits: Limits | None = None,
+def make_app(settings: Settings, book: GrantBook, feed: LiveFeed | None = None, limits: Limits | None = None,
              hosts: tuple[frozenset[str], int] | None = None) -> ASGIApp:
     """The console as an ASGI app: bounds, the Host check and the token gate in front of everything.
 
@@ -85,9 +86,10 @@ def make_app(settings: Settings, token: str, feed: LiveFeed | None = None, limit
     """
     feed = feed or LiveFeed(settings)
     console = Console(settings, feed)
-    page = page_html(token)
+    template = (STATIC / "index.html").read_text(encoding="utf-8")
 
     async def index(request: Request) -> Response:
+        page = page_html(str(request.scope.get(TOKEN_IN_SCOPE) or ""), template)
         return HTMLResponse(page, headers={"content-security-policy": PAGE_CSP, "cache-control": "no-store"})
 
     @asynccontextmanager
@@ -114,6 +116,8 @@ def make_app(settings: Settings, token: str, feed: LiveFeed | None = None, limit
         Route("/api/trend", console.trend),
         Route("/api/capture", console.capture, methods=["POST"]),
         Route("/api/cancel", console.cancel, methods=["POST"]),
+        Route("/api/me", console.me),
+        Route("/api/calibrations/{cid}/release", console.release, methods=["POST"]),
         Route("/api/poses/{pid}/{action:str}", console.exclude, methods=["POST"]),
         Route("/certificate/{cid}", console.certificate),
         Mount("/static", app=StaticFiles(directory=STATIC), name="static"),
@@ -121,7 +125,7 @@ def make_app(settings: Settings, token: str, feed: LiveFeed | None = None, limit
     app = Starlette(routes=routes, lifespan=lifespan,
                     exception_handlers={HTTPException: _http_error, Exception: _internal_error})
     app.state.console = console
-    gated: ASGIApp = TokenGate(app, token)
+    gated: ASGIApp = TokenGate(app, book)
     if hosts is not None:
         gated = HostCheck(gated, *hosts)
     return SafeHeaders(Bounded(gated, limits or Limits()))

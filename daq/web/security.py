@@ -1,4 +1,8 @@
-"""The console's token: made at start, asked of every request.
+"""The console's tokens: one made at start, one of each person's own; asked of every request.
+
+Each token stands for a login (:mod:`daq.web.grants`): the gate leaves the
+request's :class:`~daq.web.grants.Identity` in the ASGI scope, and every
+action the API takes records that login, never a name the browser sends.
 
 The URL printed at start carries the token once (``/?token=...``, as
 Jupyter's does); the first request with it gets the token in a cookie marked
@@ -16,12 +20,13 @@ station is shown to it.
 
 from __future__ import annotations
 
-import hmac
-import secrets
 from collections.abc import Awaitable, Callable, MutableMapping
 from http.cookies import CookieError, SimpleCookie
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from urllib.parse import parse_qsl, quote, urlencode
+
+if TYPE_CHECKING:
+    from daq.web.grants import GrantBook
 
 COOKIE = "armcal_token"
 HEADER = "x-armcal-token"
@@ -33,15 +38,6 @@ Message = MutableMapping[str, Any]
 Receive = Callable[[], Awaitable[Message]]
 Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
-
-
-def new_token() -> str:
-    """A fresh token: 32 random bytes, URL-safe (43 characters)."""
-    return secrets.token_urlsafe(32)
-
-
-def _same(given: str | None, token: str) -> bool:
-    return given is not None and hmac.compare_digest(given.encode(), token.encode())
 
 
 def _headers(scope: Scope) -> dict[str, str]:
@@ -75,20 +71,26 @@ def same_site_path(path: str) -> str:
     return "/" + quote(path.lstrip("/\\"), safe="/-._~!$&'()*+,;=:@")
 
 
+IDENTITY = "armcal.identity"
+"""Where the gate leaves the request's :class:`daq.web.grants.Identity` in the ASGI scope."""
+TOKEN_IN_SCOPE = "armcal.token"
+"""... and the token it came with (the page puts it in its own HTML, for the header of its changes)."""
+
+
 class TokenGate:
-    """ASGI middleware: the token on every request, the header on every change.
+    """ASGI middleware: a known token on every request, in the header as well on every change.
 
     Parameters
     ----------
     app : ASGI app
-        What a request with the token reaches.
-    token : str
-        The token made at start.
+        What a request with a token reaches (with its identity in the scope).
+    book : GrantBook
+        Whose each token is (the start token and ``armcal web grant``'s).
     """
 
-    def __init__(self, app: ASGIApp, token: str):
+    def __init__(self, app: ASGIApp, book: GrantBook):
         self.app = app
-        self.token = token
+        self.book = book
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -98,19 +100,21 @@ class TokenGate:
         method = str(scope.get("method", "GET")).upper()
         query = parse_qsl(scope.get("query_string", b"").decode("latin-1"), keep_blank_values=True)
         in_query = next((v for k, v in query if k == QUERY), None)
-        in_header = headers.get(HEADER)
-        in_cookie = _cookie(headers)
-        if method in SAFE_METHODS and _same(in_query, self.token):
+        in_header, in_cookie = headers.get(HEADER), _cookie(headers)
+        if method in SAFE_METHODS and in_query is not None and self.book.lookup(in_query) is not None:
             # the printed URL: keep the token in the cookie, then show the page without it in the URL
             rest = urlencode([(k, v) for k, v in query if k != QUERY])
             location = same_site_path(str(scope.get("path", "/"))) + (f"?{rest}" if rest else "")
             await send({"type": "http.response.start", "status": 303, "headers": [
-                (b"location", location.encode("latin-1")), (b"set-cookie", cookie_header(self.token)),
+                (b"location", location.encode("latin-1")), (b"set-cookie", cookie_header(in_query)),
                 (b"cache-control", b"no-store"), (b"content-length", b"0")]})
             await send({"type": "http.response.body", "body": b""})
             return
-        has_token = _same(in_cookie, self.token) or _same(in_header, self.token)
-        if has_token and (method in SAFE_METHODS or _same(in_header, self.token)):
+        by_header = self.book.lookup(in_header)
+        who = by_header if method not in SAFE_METHODS else by_header or self.book.lookup(in_cookie)
+        if who is not None:
+            scope[IDENTITY] = who
+            scope[TOKEN_IN_SCOPE] = in_header if by_header is not None else in_cookie
             await self.app(scope, receive, send)
             return
         await send({"type": "http.response.start", "status": 401,

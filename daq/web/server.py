@@ -16,11 +16,12 @@ import socket
 import sys
 import threading
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
 from calibrate.errors import InputError, TransportError
-from daq.web.security import new_token
+from daq.web.grants import new_token
 
 if TYPE_CHECKING:
     import uvicorn
@@ -139,28 +140,44 @@ def write_url(path: Path, url: str, settings: Settings) -> None:
         raise InputError(f"cannot make {path} private: {err.strerror}") from err
 
 
-def serve(settings: Settings, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
-          out: TextIO | None = None, err: TextIO | None = None, token: str | None = None,
-          url_file: Path | None = None, limits: Limits | None = None) -> int:
+@dataclass(frozen=True)
+class ConsoleOptions:
+    """How ``armcal web`` serves: where, which start token, the URL file, the tokens file, the bounds."""
+
+    host: str = DEFAULT_HOST
+    port: int = DEFAULT_PORT
+    token: str | None = None  # None: a new one
+    url_file: Path | None = None
+    tokens_file: Path | None = None  # None: web-tokens.json beside the database
+    limits: Limits | None = None  # None: daq.web.guard's defaults
+
+
+def serve(settings: Settings, options: ConsoleOptions | None = None, out: TextIO | None = None,
+          err: TextIO | None = None) -> int:
     """Run the console until SIGINT or SIGTERM; returns the exit code.
 
     The first line written to ``out`` is the URL with the token; ``url_file``
-    also gets it (and is removed at the end), so a service's operators can
-    open the console without reading the journal.
+    also gets it (mode 0600, removed at the end), for the service's own user;
+    the start token is that user's login (:mod:`daq.web.grants`).
     """
     import uvicorn
 
+    from daq.settings import default_operator
     from daq.web.app import make_app
+    from daq.web.grants import GrantBook, Identity, tokens_path
     from daq.web.guard import Limits, guarded_protocol
 
-    limits = limits or Limits()
-
+    options = options or ConsoleOptions()
+    host, url_file = options.host, options.url_file
+    limits = options.limits or Limits()
     out = out or sys.stdout
     err = err or sys.stderr
-    token = token or new_token()
-    sock = bind(host, port)
+    token = options.token or new_token()
+    book = GrantBook(tokens_path(settings.db, options.tokens_file), Identity(default_operator() or "console"), token)
+    book.lookup(token)  # a tokens file others may read is refused now, not at the first request
+    sock = bind(host, options.port)
     try:
-        app = make_app(settings, token, limits=limits, hosts=(host_names(host, sock), sock.getsockname()[1]))
+        app = make_app(settings, book, limits=limits, hosts=(host_names(host, sock), sock.getsockname()[1]))
         url = url_of(host, sock, token)
         if url_file is not None:
             write_url(url_file, url, settings)

@@ -10,7 +10,7 @@ const WEDGE_IN = 4.2, WEDGE_OUT = 8.6, BORE = 3.2;  // mm, around each hole
 const S = {
   station: null, reading: null, readingAt: 0, board: null, status: null,
   poses: [], plan: null, pending: null, likely: null, heightChoice: "auto",
-  verify: false, operator: null, lastPoseCount: null, holes: new Map(), drawn: null,
+  verify: false, operator: null, lastPoseCount: null, holes: new Map(), drawn: null, me: null,
 };
 
 // ------------------------------------------------------------------ helpers
@@ -323,16 +323,14 @@ async function whoIsIt() {
 }
 
 async function changePose(p) {
-  const actor = await whoIsIt();
-  if (!actor) return;
   const excluding = !p.excluded;
   $("reason-title").textContent = `${excluding ? "Exclude" : "Include"} pose ${p.id} (${p.hole || "–"} ${p.height_mm ?? ""} ${p.elbow || ""})`;
   $("reason-help").textContent = excluding
-    ? "Why? Kept with the pose and in the audit trail, with your name; the fits leave it out from now on."
+    ? `Why? Kept with the pose and in the audit trail, with your login (${S.me ? S.me.login : "–"}); the fits leave it out from now on.`
     : `Why put it back? (excluded: ${p.excluded_reason || "no reason"}); kept in the audit trail.`;
   const reason = await askText("reason-dialog", "reason-text", "reason-ok", "reason-no", "");
   if (!reason) return;
-  const res = await api(`/api/poses/${Number(p.id)}/${excluding ? "exclude" : "include"}`, { reason, actor });
+  const res = await api(`/api/poses/${Number(p.id)}/${excluding ? "exclude" : "include"}`, { reason });
   if (!res.ok) { $("poses-count").textContent = `not changed: ${(res.body.error || {}).message || res.status}`; return; }
   await refreshPoses();
   refreshPlan();
@@ -345,7 +343,9 @@ function askOperator() {
 function setOperator(name) {
   S.operator = name;
   store("armcal.operator", name);
-  $("operator").textContent = `operator: ${name || "–"}`;
+  const login = S.me ? S.me.login : "–";
+  $("operator").textContent = name && name !== login ? `${login} (${name})` : login;
+  $("operator").setAttribute("data-login", login);
 }
 
 async function captureAt(hole) {
@@ -468,7 +468,7 @@ async function refreshLab() {
         el("td", {}, c.holdout_sum_rms_m === null ? "–" : fmt(c.holdout_sum_rms_m * 1000, 3)),
         el("td", {}, v ? fmt(v.e_max_mm, 2) : "–"), el("td", {}, v ? fmt(v.l_max_mm, 2) : "–"),
         el("td", { class: v ? (v.passed ? "pass" : "fail") : "" }, v ? (v.passed ? "passed" : "failed") : "not verified"),
-        el("td", {}, link), el("td", { class: "small" }, c.promotion_reason || ""));
+        el("td", {}, link), el("td", {}, releaseCell(c)), el("td", { class: "small reason" }, c.promotion_reason || ""));
     });
     $("cals-table").tBodies[0].replaceChildren(...rows);
   }
@@ -479,6 +479,25 @@ function niceStep(raw) {
   const p = Math.pow(10, Math.floor(Math.log10(raw)));
   for (const m of [1, 2, 2.5, 5, 10]) if (m * p >= raw) return m * p;
   return 10 * p;
+}
+
+function releaseCell(c) {
+  if (c.released_utc && !c.revoked_utc) return `${c.released_by} ${(c.released_utc || "").slice(0, 10)}`;
+  if (!S.me || !S.me.may_release) return c.revoked_utc ? `revoked by ${c.revoked_by}` : "–";
+  const b = el("button", { type: "button", class: "small-button", "data-testid": "release" }, "release…");
+  b.addEventListener("click", () => releaseCalibration(c));
+  return b;
+}
+
+async function releaseCalibration(c) {
+  $("reason-title").textContent = `Release calibration ${c.id} (${c.method} ${c.params})`;
+  $("reason-help").textContent = `Put it in service as ${S.me.login}: it becomes the active calibration. Why?`;
+  const reason = await askText("reason-dialog", "reason-text", "reason-ok", "reason-no", "");
+  if (!reason) return;
+  const res = await api(`/api/calibrations/${Number(c.id)}/release`, { reason });
+  $("cals-note").textContent = res.ok ? `calibration ${c.id} released by ${res.body.released_by}`
+    : `not released: ${(res.body.error || {}).message || res.status}`;
+  refreshLab();
 }
 
 function poseButton(p) {
@@ -586,6 +605,8 @@ function heightButtons() {
 
 async function main() {
   wire();
+  const me = await api("/api/me");
+  if (me.ok) S.me = me.body;
   setOperator(stored("armcal.operator"));
   const res = await api("/api/station");
   if (!res.ok) { message("error", "the console cannot read the station"); return; }

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
+import threading
 import urllib.error
 import urllib.request
 from http.client import HTTPResponse
 
+import numpy as np
 import pytest
 from web_support import first_line, start_web, stop
 
@@ -152,3 +154,36 @@ def test_a_taken_port_is_one_line_and_a_nonzero_exit(station):
     assert proc.returncode != 0 and out == b""
     lines = err.decode().strip().splitlines()
     assert len(lines) == 1 and "cannot listen" in lines[0] and "Traceback" not in lines[0]
+
+
+@pytest.mark.timeout(120)
+def test_cancel_acts_only_on_ones_own_capture(station):
+    """A bare cancel, or one naming another login's capture, cancels nothing of it."""
+    from daq.web.grants import grant
+
+    ben, _ = grant(station.settings.db.parent / "web-tokens.json", "ben", False, "2026-12-24T10:00:00Z")
+    as_ben = {"x-armcal-token": ben}
+    base = np.array(station.board.angles_deg)
+    step = 360.0 / 1024  # a hand still on the arm: the settle window never holds
+    station.board.set_motion(lambda t: (base[0], base[1], base[2] + 2 * step * ((t * 10) % 2 < 1)))
+    answer: dict = {}
+    capture = threading.Thread(target=lambda: answer.update(r=call(
+        station.base + "/api/capture", "POST", {"hole": "C7", "height_mm": 40.0, "capture_id": "mine"},
+        both(station), timeout_s=90)))
+    capture.start()
+    try:
+        for _ in range(2000):
+            if json.loads(call(station.base + "/api/me", headers=cookie(station))[2])["pending"] == ["mine"]:
+                break
+            threading.Event().wait(0.01)
+        for body in ({}, {"capture_id": "mine"}):
+            status, _, raw = call(station.base + "/api/cancel", "POST", body, as_ben)
+            assert (status, json.loads(raw)) == (200, {"cancelled": []})
+        assert json.loads(call(station.base + "/api/me", headers=cookie(station))[2])["pending"] == ["mine"]
+        status, _, raw = call(station.base + "/api/cancel", "POST", {}, both(station))
+        assert json.loads(raw) == {"cancelled": ["mine"]}
+    finally:
+        capture.join(timeout=90)
+        station.board.set_motion(None)
+    status, _, raw = answer["r"]
+    assert status == 409 and json.loads(raw)["error"]["reason"] == "cancelled"

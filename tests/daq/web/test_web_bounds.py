@@ -22,9 +22,10 @@ import pytest
 
 from daq.settings import Settings
 from daq.web.app import make_app
+from daq.web.grants import GrantBook, Identity
 from daq.web.guard import Bounded, ConnectionTable, HostCheck, Limits, connection_cap, host_of
 from daq.web.security import same_site_path
-from daq.web.server import serve
+from daq.web.server import ConsoleOptions, serve
 
 TOKEN = "t" * 43
 HOSTS = (frozenset({"127.0.0.1", "localhost", "[::1]"}), 8470)
@@ -63,7 +64,8 @@ def request(app, method: str = "GET", path: str = "/", headers: dict | None = No
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("bounds")
-    return make_app(Settings(db=tmp / "none.sqlite", socket=tmp / "none.sock"), TOKEN,
+    book = GrantBook(tmp / "web-tokens.json", Identity("ana"), TOKEN)
+    return make_app(Settings(db=tmp / "none.sqlite", socket=tmp / "none.sock"), book,
                     limits=Limits(body_timeout_s=0.05), hosts=HOSTS)
 
 
@@ -258,8 +260,8 @@ def test_each_stop_signal_ends_it_cleanly_and_a_crowd_never_locks_a_request_out(
     helper.start()
     try:
         with caplog.at_level(logging.WARNING):
-            code = serve(settings, port=port, out=out, err=io.StringIO(), token=TOKEN, url_file=url_file,
-                         limits=Limits(max_connections=64))
+            code = serve(settings, ConsoleOptions(port=port, token=TOKEN, url_file=url_file,
+                                                  limits=Limits(max_connections=64)), out, io.StringIO())
     finally:
         resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
     helper.join(timeout=30)
@@ -287,8 +289,8 @@ def test_the_head_timer_closes_a_silent_socket(tmp_path):
 
     t = threading.Thread(target=go, daemon=True)
     t.start()
-    assert serve(settings, port=0, out=out, err=io.StringIO(), token=TOKEN,
-                 limits=Limits(header_timeout_s=0.2)) == 0
+    assert serve(settings, ConsoleOptions(port=0, token=TOKEN, limits=Limits(header_timeout_s=0.2)),
+                 out, io.StringIO()) == 0
     t.join(timeout=10)
     assert closed == {"eof": True}
 

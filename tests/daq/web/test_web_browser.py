@@ -81,17 +81,18 @@ def test_a_capture_from_the_page_is_stored_and_drawn(station, page):
     assert len(rows) == before + 1
     new = rows[-1]
     assert (new.hole, new.height_mm, new.elbow, new.purpose) == ("D9", 0.0, "up", "calibration")
-    assert new.note == "source: web"
+    login = page.locator('[data-testid="operator"]').get_attribute("data-login")
+    assert new.note == "source: web; shown as ana <b>lab</b>"  # the name typed is only shown
     with open_store(station.settings.db) as store:
-        assert store.session(new.session_id).operator == "ana <b>lab</b>"
+        assert store.session(new.session_id).operator == login  # the token's login is the operator
     page.wait_for_selector('[data-hole="D9"] [data-slot="0-up"][data-state="calibration"]', timeout=WAIT_MS)
-    assert page.locator('[data-testid="operator"]').text_content() == "operator: ana <b>lab</b>"
+    assert page.locator('[data-testid="operator"]').text_content() == f"{login} (ana <b>lab</b>)"
     assert page.locator("header b").count() == 0  # shown as text, never as markup
     # the lab's view lists it, the name escaped
     page.click('[data-testid="tab-lab"]')
     row = page.locator(f'[data-testid="poses-table"] tr[data-pose="{new.id}"]')
     row.wait_for(timeout=WAIT_MS)
-    assert "ana <b>lab</b>" in row.text_content() and row.locator("b").count() == 0
+    assert login in row.text_content() and row.locator("b").count() == 0
     # exclude it with a reason, then put it back: the store's change and its audit row, by this operator
     row.locator('[data-testid="exclude"]').click()
     page.fill('[data-testid="reason"]', "probe slipped")
@@ -106,7 +107,7 @@ def test_a_capture_from_the_page_is_stored_and_drawn(station, page):
     with open_store(station.settings.db) as store:
         trail = [(a.action, a.actor, a.reason) for a in store.audit(pose_id=new.id)]
         assert not store.pose(new.id).excluded
-    assert trail == [("exclude", "ana <b>lab</b>", "probe slipped"), ("include", "ana <b>lab</b>", "it had not")]
+    assert trail == [("exclude", login, "probe slipped"), ("include", login, "it had not")]
     page.click('[data-testid="tab-station"]')
 
 

@@ -16,6 +16,7 @@ from daq.nightly.run import calibrate_and_promote
 from daq.service.capture import verification_plan
 from daq.settings import Settings
 from daq.store.storage import PoseRecord, open_store
+from daq.web.grants import grant
 
 STATION = StationConfig()
 
@@ -163,25 +164,39 @@ def test_without_the_daemon_the_console_says_so(lab):
 
 
 @pytest.mark.timeout(120)
-def test_exclude_and_include_with_a_reason_and_an_audit_row(lab):
+def test_exclude_and_include_with_a_reason_and_an_audit_row_naming_the_login(lab):
     base, headers, _, _, db = lab
     poses = json.loads(get(lab, "/api/poses?excluded=no&purpose=calibration")[2])["poses"]
     pid = poses[-1]["id"]
+    login = json.loads(get(lab, "/api/me")[2])["login"]
     url = f"{base}/api/poses/{pid}/exclude"
-    # a change needs the header, a reason and who makes it; a bad one changes nothing
-    assert call(url, "POST", {"reason": "probe slipped", "actor": "ana"})[0] == 401
-    for bad in ({"actor": "ana"}, {"reason": "  ", "actor": "ana"}, {"reason": "x"}, {"reason": "x", "actor": "ana",
-                                                                                        "when": "now"}):
+    # a change needs the header and a reason; who makes it is the token's login, never a field
+    assert call(url, "POST", {"reason": "probe slipped"})[0] == 401
+    for bad in ({}, {"reason": "  "}, {"reason": "x", "actor": "ana"}, {"reason": "x", "when": "now"}):
         status, _, body = call(url, "POST", bad, headers)
         assert status == 400 and "\n" not in json.loads(body)["error"]["message"]
-    assert call(f"{base}/api/poses/99999/exclude", "POST", {"reason": "x", "actor": "ana"}, headers)[0] == 404
-    assert call(f"{base}/api/poses/{pid}/delete", "POST", {"reason": "x", "actor": "ana"}, headers)[0] == 404
-    status, _, body = call(url, "POST", {"reason": "probe slipped", "actor": "ana"}, headers)
+    assert call(f"{base}/api/poses/99999/exclude", "POST", {"reason": "x"}, headers)[0] == 404
+    assert call(f"{base}/api/poses/{pid}/delete", "POST", {"reason": "x"}, headers)[0] == 404
+    status, _, body = call(url, "POST", {"reason": "probe slipped"}, headers)
     assert status == 200 and json.loads(body)["excluded"] is True
-    status, _, body = call(f"{base}/api/poses/{pid}/include", "POST", {"reason": "it was fine", "actor": "ben"},
-                           headers)
+    status, _, body = call(f"{base}/api/poses/{pid}/include", "POST", {"reason": "it was fine"}, headers)
     assert status == 200 and json.loads(body)["excluded"] is False
     with open_store(db) as store:
         trail = [(a.action, a.actor, a.reason) for a in store.audit(pose_id=pid)]
         assert not store.pose(pid).excluded
-    assert trail == [("exclude", "ana", "probe slipped"), ("include", "ben", "it was fine")]
+    assert trail == [("exclude", login, "probe slipped"), ("include", login, "it was fine")]
+
+
+@pytest.mark.timeout(120)
+def test_a_login_allowed_to_release_releases_from_the_page(lab):
+    base, headers, cid, _, db = lab
+    kim, _ = grant(db.parent / "web-tokens.json", "kim", True, "2026-12-24T10:00:00Z")
+    assert call(f"{base}/api/calibrations/{cid}/release", "POST", {"reason": "x"}, headers)[0] == 403
+    status, _, body = call(f"{base}/api/calibrations/{cid}/release", "POST", {"reason": "verification passed"},
+                           {"x-armcal-token": kim})
+    assert status == 200 and json.loads(body)["released_by"] == "kim"
+    with open_store(db) as store:
+        cal = store.calibration(cid)
+        assert (cal.released_by, cal.active) == ("kim", True)
+    status, _, body = call(f"{base}/api/calibrations/{cid}/release", "POST", {}, {"x-armcal-token": kim})
+    assert status == 400 and "already released" in json.loads(body)["error"]["message"]
