@@ -10,8 +10,12 @@ others.
 
 The board's state the page shows is decided here, in one place
 (:func:`board_state`): gone when the daemon says the board is disconnected
-or its last reading is older than :data:`STALE_S`; back as soon as readings
-come again.
+or its last reading is older than the daemon's freshness limit
+(``reading_fresh_s``, as the daemon reports it; the console's own settings
+only until it does); back as soon as readings come again.  Each reading
+event carries its age (``age_s``, counted from when the daemon read it), the
+limit (``fresh_s``) and the verdict (``stale``); a page that opens is sent
+the last reading with its age then, never as if it were current.
 """
 
 from __future__ import annotations
@@ -22,14 +26,14 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from calibrate.errors import ArmcalError
 from daq.display import shown
 from daq.service.capture import nearest_holes
 from daq.service.ipc import DaemonClient
-from daq.service.replies import BoardEvent, Reading, ReadingEvent, StatusReply
+from daq.service.replies import BoardEvent, Reading, ReadingEvent, StatusReply, is_stale
 from daq.service.requests import StatusRequest
 from daq.settings import Settings
 
@@ -39,8 +43,8 @@ STREAM_HZ = 30.0
 """Readings a second asked of the daemon (its most; it sends what its broadcast tick allows)."""
 STATUS_EVERY_S = 0.5
 """How often the daemon's status (board health, pose counts) is asked."""
-STALE_S = 1.0
-"""A last reading older than this: the board is not streaming."""
+STREAM_TIMEOUT_S = 1.0
+"""No event on the stream for this long: the subscription is made again (the board's state is the age's)."""
 RECONNECT_S = 0.5
 """Wait before connecting again to a daemon that is not there."""
 LINK_COUNTERS = ("samples", "crc_errors", "bad_frames", "lost_samples", "overruns", "invalid_readings",
@@ -82,7 +86,7 @@ class Stillness:
 
 
 def board_state(status: StatusReply | None, last_event: str | None, reading_age_s: float | None,
-                daemon_error: str | None) -> dict[str, Any]:
+                daemon_error: str | None, fresh_s: float) -> dict[str, Any]:
     """What the page's board indicator says: ``state`` (ok, gone, waiting, no-daemon) and ``text``.
 
     Parameters
@@ -95,6 +99,8 @@ def board_state(status: StatusReply | None, last_event: str | None, reading_age_
         Seconds since the last reading reached this process (None: none yet).
     daemon_error : str or None
         Why the daemon cannot be reached, when it cannot.
+    fresh_s : float
+        The freshness limit: a last reading older than this, the board is gone.
     """
     if daemon_error is not None:
         return {"state": "no-daemon", "text": f"daemon not reachable: {daemon_error}"}
@@ -111,7 +117,7 @@ def board_state(status: StatusReply | None, last_event: str | None, reading_age_
         out.update(state="gone", text="board gone: unplugged or not answering (it is reopened by itself)")
     elif age is None:
         out.update(state="waiting", text="waiting for the first reading")
-    elif age > STALE_S:
+    elif is_stale(age, fresh_s):
         out.update(state="gone", text=f"board gone: no reading for {age:.1f} s")
     else:
         out.update(state="ok", text="board ok")
@@ -133,8 +139,10 @@ class LiveFeed:
     and :meth:`close_page` are called.
     """
 
-    def __init__(self, settings: Settings, stream_hz: float = STREAM_HZ):
+    def __init__(self, settings: Settings, stream_hz: float = STREAM_HZ,
+                 clock: Callable[[], float] = time.monotonic):
         self.settings = settings
+        self.clock = clock
         self.plate = settings.station.plate
         self.stream_hz = stream_hz
         self.stop_event = threading.Event()
@@ -149,6 +157,8 @@ class LiveFeed:
         self._last_board_event: str | None = None
         self._last_reading_s: float | None = None
         self._last: dict[str, bytes] = {}  # the last event of each kind, for a page that opens
+        self._last_reading: tuple[dict[str, Any], float, float] | None = None  # payload, age then, when
+        self._fresh_from_reading: float | None = None
         self.events_sent = 0
 
     # ------------------------------------------------------------ lifecycle
@@ -169,11 +179,27 @@ class LiveFeed:
 
     # ------------------------------------------------------------ pages (event loop)
 
+    def fresh_s(self) -> float:
+        """The freshness limit: the daemon's (on its readings, in its status), else the console's settings."""
+        if self._fresh_from_reading is not None:
+            return self._fresh_from_reading
+        st = self._status
+        if st is not None and st.board is not None and st.board.reading_fresh_s is not None:
+            return st.board.reading_fresh_s
+        return self.settings.reading_fresh_s
+
+    def aged(self, payload: dict[str, Any], age_then_s: float, then_s: float) -> dict[str, Any]:
+        """A reading's payload with its age now (``age_then_s`` old at ``then_s``) and the verdict."""
+        age = round(max(0.0, age_then_s + self.clock() - then_s), 3)
+        fresh = self.fresh_s()
+        return {**payload, "age_s": age, "fresh_s": fresh, "stale": is_stale(age, fresh)}
+
     def open_page(self) -> asyncio.Queue[bytes]:
-        """A queue of events for one page, primed with the last event of each kind."""
+        """A queue of events for one page, primed with the last event of each kind (the reading aged)."""
         q: asyncio.Queue[bytes] = asyncio.Queue(PAGE_QUEUE)
-        for data in list(self._last.values()):
-            q.put_nowait(data)
+        for kind, data in list(self._last.items()):
+            last = self._last_reading
+            q.put_nowait(sse("reading", self.aged(*last)) if kind == "reading" and last is not None else data)
         self._pages.add(q)
         return q
 
@@ -213,6 +239,8 @@ class LiveFeed:
             "valid": r.valid, "reasons": r.reasons, "warnings": r.warnings, "angles_deg": r.angles_deg, "elbow": r.elbow,
             "u_mm": r.tip_u_mm, "tip_mm": None, "nearest": None, "still_s": 0.0, "settle_s": self.settings.settle_s,
         }
+        if r.fresh_limit_s is not None:
+            self._fresh_from_reading = r.fresh_limit_s
         tip = r.tip_m
         if tip is not None and all(math.isfinite(v) for v in tip):
             out["tip_mm"] = [round(v * 1000.0, 3) for v in tip]
@@ -224,27 +252,33 @@ class LiveFeed:
             self._still.reset()
         return out
 
+    def publish_reading(self, r: Reading, received_s: float) -> None:
+        """One reading to every page, with its age (the daemon's when it sent it) and the verdict."""
+        payload = self.reading_payload(r, received_s)
+        self._last_reading = (payload, max(0.0, r.age_s), received_s)
+        self._publish("reading", self.aged(payload, max(0.0, r.age_s), received_s))
+
     def _board_now(self) -> None:
-        age = None if self._last_reading_s is None else time.monotonic() - self._last_reading_s
+        age = None if self._last_reading_s is None else self.clock() - self._last_reading_s
         error = self._stream_error if self._status is None or self._status_error else None
         error = error or self._status_error
-        self._publish("board", board_state(self._status, self._last_board_event, age, error))
+        self._publish("board", board_state(self._status, self._last_board_event, age, error, self.fresh_s()))
 
     def _follow(self) -> None:
         while not self.stop_event.is_set():
-            client = DaemonClient(self.settings.socket, timeout_s=STALE_S)
+            client = DaemonClient(self.settings.socket, timeout_s=STREAM_TIMEOUT_S)
             try:
                 for event in client.subscribe(rate_hz=self.stream_hz):
                     if self.stop_event.is_set():
                         break
                     self._stream_error = None
                     if isinstance(event, ReadingEvent):
-                        now = time.monotonic()
+                        now = self.clock()
                         was_gone = self._last_board_event is not None or self._last_reading_s is None or (
-                            now - self._last_reading_s > STALE_S)
+                            is_stale(now - self._last_reading_s, self.fresh_s()))
                         self._last_reading_s = now
                         self._last_board_event = None
-                        self._publish("reading", self.reading_payload(event.data, now))
+                        self.publish_reading(event.data, now)
                         if was_gone:
                             self._board_now()
                     elif isinstance(event, BoardEvent):
@@ -252,7 +286,7 @@ class LiveFeed:
                         self._last_board_event = k if k in ("disconnected", "stall") else None
                         self._publish("board_event", {"kind": shown(k, 40), "detail": event.detail})
                         self._board_now()
-                # the stream ended: no event for STALE_S (the board is gone) or the daemon closed it
+                # the stream ended: no event for STREAM_TIMEOUT_S (the board is gone) or the daemon closed it
                 if self._last_reading_s is not None:
                     self._board_now()
             except ArmcalError as err:

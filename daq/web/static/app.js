@@ -4,11 +4,10 @@
 
 const TOKEN = document.querySelector('meta[name="armcal-token"]').content;
 const SVGNS = "http://www.w3.org/2000/svg";
-const STALE_MS = 1500;          // no reading for this long: the tip is drawn stale, the board gone
 const WEDGE_IN = 4.2, WEDGE_OUT = 8.6, BORE = 3.2;  // mm, around each hole
 
 const S = {
-  station: null, reading: null, readingAt: 0, board: null, status: null,
+  station: null, reading: null, readingAt: 0, freshMs: 500, board: null, status: null,
   poses: [], plan: null, pending: null, likely: null, heightChoice: "auto",
   verify: false, operator: null, lastPoseCount: null, holes: new Map(), drawn: null, me: null,
 };
@@ -176,9 +175,17 @@ function ring(id, hole) {
 
 // ------------------------------------------------------------------ live
 
+// a reading is stale past the daemon's own freshness limit (reading_fresh_s, sent with each reading
+// as fresh_s), its age counted from when the daemon read it (age_s), never a limit of the page's own
+function readingStale() {
+  return !S.reading || Date.now() - S.readingAt > S.freshMs;
+}
+
+function boardOk() { return S.board !== null && S.board.state === "ok"; }
+
 function suggested() {
   const r = S.reading;
-  if (!r || !r.nearest || Date.now() - S.readingAt > STALE_MS) return null;
+  if (!r || !r.nearest || readingStale()) return null;
   const height = S.heightChoice === "auto" ? r.nearest.height_mm : Number(S.heightChoice);
   return { hole: r.nearest.hole, height_mm: height, elbow: r.elbow };
 }
@@ -188,9 +195,10 @@ function drawnKey(r) {
 }
 
 function onReading(r) {
-  const wasStale = !S.reading || Date.now() - S.readingAt > STALE_MS;
+  const wasStale = readingStale();
   S.reading = r;
-  S.readingAt = Date.now();
+  S.freshMs = Number(r.fresh_s || 0.5) * 1000;
+  S.readingAt = Date.now() - Number(r.age_s || 0) * 1000 - (r.stale ? S.freshMs : 0);
   if (S.pending) showSettle(r);
   // an arm at rest sends the same reading again and again: draw only what changed
   const key = drawnKey(r);
@@ -202,7 +210,7 @@ function onReading(r) {
     tip.setAttribute("transform", `translate(${x} ${-y})`);
     tip.querySelector(".u").setAttribute("r", Math.max(r.u_mm || 0, 0.05));
     tip.setAttribute("visibility", "visible");
-    tip.classList.remove("stale");
+    tip.classList.toggle("stale", readingStale());
     tip.setAttribute("data-x-mm", x.toFixed(2));
     tip.setAttribute("data-y-mm", y.toFixed(2));
     $("tip-xyz").textContent = `x ${fmt(x, 1)}  y ${fmt(y, 1)}  z ${fmt(z, 1)} mm  ± ${fmt(r.u_mm, 2)} mm (k = 1)`;
@@ -227,14 +235,28 @@ function showSettle(r) {
     `settling ${(r.still_s || 0).toFixed(2)} / ${r.settle_s} s still`;
 }
 
+// why Capture cannot be pressed now ("" when it can)
+function captureBlocked(s) {
+  if (S.pending !== null) return "busy";
+  if (S.board && S.board.state !== "ok") return "gone";
+  if (readingStale()) return "stale";
+  if (!s) return "no-tip";
+  return "";
+}
+
 function refreshTag() {
   const s = suggested();
-  const busy = S.pending !== null;
+  const why = captureBlocked(s);
+  const what = S.verify ? "verification " : "";
   $("tag").textContent = s ? `${s.hole} ${s.height_mm} ${s.elbow}` : "–";
   $("tag").setAttribute("data-tag", s ? `${s.hole} ${s.height_mm} ${s.elbow}` : "");
-  $("capture").disabled = busy || !s;
-  $("capture").textContent = busy ? "Capturing…" : s ? `Capture ${s.hole} ${s.height_mm} ${s.elbow}` : "Capture";
-  $("cancel").disabled = !busy;
+  const c = $("capture");
+  c.disabled = why !== "";
+  c.setAttribute("data-why", why);
+  c.textContent = why === "busy" ? "Capturing…" : why === "gone" ? "Capture: board gone" :
+    why === "stale" ? "Capture: no fresh reading" : s ? `Capture ${what}${s.hole} ${s.height_mm} ${s.elbow}` : "Capture";
+  $("cancel").disabled = S.pending === null;
+  refreshSlotWarning(s);
 }
 
 function onBoard(b) {
@@ -243,6 +265,8 @@ function onBoard(b) {
   e.className = `board ${b.state}`;
   e.setAttribute("data-state", b.state);
   e.textContent = b.text;
+  e.title = b.text;
+  refreshTag();
   const link = b.link || {};
   const parts = Object.entries(link).filter(([, v]) => v !== null && v !== undefined).map(([k, v]) => `${k.replace(/_/g, " ")} ${v}`);
   const age = b.last_reading_age_s;
@@ -262,7 +286,7 @@ function onStatus(st) {
 
 function watchStale() {
   const age = Date.now() - S.readingAt;
-  if (S.reading && age > STALE_MS) {
+  if (S.reading && readingStale()) {
     $("tip").classList.add("stale");
     if (S.board && S.board.state === "ok") {
       onBoard({ ...S.board, state: "gone", text: `board gone: no reading for ${(age / 1000).toFixed(1)} s` });
@@ -429,7 +453,7 @@ async function refreshPlan() {
 
 async function refreshPoses() {
   const res = await api("/api/poses?excluded=yes");
-  if (res.ok) { S.poses = res.body.poses; paintSlots(); }
+  if (res.ok) { S.poses = res.body.poses; paintSlots(); refreshTag(); }
   if (!$("lab-view").hidden) refreshLab();
 }
 
@@ -574,11 +598,10 @@ function wire() {
   for (const b of document.querySelectorAll(".tab")) b.addEventListener("click", () => showView(b.dataset.view));
   $("capture").addEventListener("click", (ev) => { ev.preventDefault(); captureSuggested(); });
   $("cancel").addEventListener("click", (ev) => { ev.preventDefault(); cancel(); });
-  $("verify").addEventListener("change", (ev) => {
-    S.verify = ev.target.checked;
-    document.body.classList.toggle("verify", S.verify);
-    ev.target.blur();
-  });
+  for (const b of document.querySelectorAll(".mode-btn")) {
+    b.addEventListener("click", () => { setMode(b.dataset.mode); b.blur(); });
+  }
+  $("large").addEventListener("click", () => { setLarge(!document.body.classList.contains("large")); $("large").blur(); });
   $("operator").addEventListener("click", async () => { const n = await askOperator(); if (n) setOperator(n); });
   for (const id of ["f-session", "f-purpose", "f-excluded"]) $(id).addEventListener("change", refreshLab);
   document.addEventListener("keydown", (ev) => {
@@ -588,6 +611,45 @@ function wire() {
     if (ev.key === "Escape") { ev.preventDefault(); cancel(); return; }
     if (ev.key === " " || ev.key === "Enter") { ev.preventDefault(); captureSuggested(); }
   });
+}
+
+// verification mode: the whole panel says so (a banner, the button's words, its colour), not a checkbox
+function setMode(mode) {
+  S.verify = mode === "verification";
+  document.body.classList.toggle("verify", S.verify);
+  document.body.setAttribute("data-mode", mode);
+  for (const b of document.querySelectorAll(".mode-btn")) {
+    b.classList.toggle("active", b.dataset.mode === mode);
+    b.setAttribute("aria-pressed", String(b.dataset.mode === mode));
+  }
+  $("mode-banner").hidden = !S.verify;
+  refreshTag();
+}
+
+function setLarge(on) {
+  document.body.classList.toggle("large", on);
+  $("large").setAttribute("aria-pressed", String(on));
+  store("armcal.large", on ? "1" : null);
+}
+
+// what the station holds at one slot (hole, height, elbow): {calibration, verification, excluded}
+function slotHolds(hole, height, elbow) {
+  const out = { calibration: 0, verification: 0 };
+  for (const p of S.poses) {
+    if (p.excluded || p.hole !== hole || Number(p.height_mm) !== Number(height) || p.elbow !== elbow) continue;
+    out[p.purpose === "verification" ? "verification" : "calibration"] += 1;
+  }
+  return out;
+}
+
+// a verification pose on a slot a calibration pose holds tests the fit where it was fitted: say so
+function refreshSlotWarning(s) {
+  const w = $("slot-warning");
+  const held = S.verify && s ? slotHolds(s.hole, s.height_mm, s.elbow).calibration : 0;
+  w.hidden = held === 0;
+  w.textContent = held ? `${s.hole} ${s.height_mm} ${s.elbow} holds ${held} calibration pose${held > 1 ? "s" : ""}: ` +
+    "a verification pose here judges the fit where it was fitted; choose a slot of its own" : "";
+  w.setAttribute("data-slot", held ? `${s.hole} ${s.height_mm} ${s.elbow}` : "");
 }
 
 function heightButtons() {
@@ -608,6 +670,7 @@ async function main() {
   const me = await api("/api/me");
   if (me.ok) S.me = me.body;
   setOperator(stored("armcal.operator"));
+  setLarge(stored("armcal.large") === "1");
   const res = await api("/api/station");
   if (!res.ok) { message("error", "the console cannot read the station"); return; }
   S.station = res.body;

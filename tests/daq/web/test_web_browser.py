@@ -8,6 +8,8 @@ own state (selectors, attributes), never on sleeps.
 from __future__ import annotations
 
 import math
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -181,3 +183,103 @@ def test_the_browser_without_the_token_gets_401(station, browser):
         assert pg.locator("[data-testid], [data-hole]").count() == 0  # nothing of the console
     finally:
         context.close()
+
+
+@pytest.mark.timeout(180)
+def test_a_stalled_board_disables_capture_and_draws_the_tip_stale(station, page):
+    """Past the daemon's freshness limit the tip is stale and Capture cannot be pressed, until readings return."""
+    rest(station, "C7", 40)
+    page.wait_for_selector('[data-testid="capture"][data-why=""]', timeout=WAIT_MS)
+    station.board.inject(Fault.STALL, seconds=3.0)
+    page.wait_for_function("""() => {
+        const c = document.querySelector('[data-testid="capture"]');
+        return c.disabled && ['stale', 'gone'].includes(c.dataset.why) &&
+               document.querySelector('#tip').classList.contains('stale');
+    }""", timeout=WAIT_MS)
+    page.wait_for_selector('[data-testid="capture"][data-why=""]', timeout=WAIT_MS)
+    assert not page.locator("#tip").evaluate("t => t.classList.contains('stale')")
+
+
+@pytest.mark.timeout(180)
+def test_verification_mode_is_unmistakable_and_warns_on_a_calibration_slot(station, page):
+    rest(station, "D9", 0)  # the capture test stored a calibration pose there
+    page.wait_for_selector('[data-testid="tag"][data-tag="D9 0 up"]', timeout=WAIT_MS)
+    assert page.locator('[data-testid="slot-warning"]').is_hidden()
+    page.click('[data-testid="verify"]')
+    page.wait_for_selector('[data-testid="slot-warning"][data-slot="D9 0 up"]', timeout=WAIT_MS)
+    assert "holds 1 calibration pose" in page.locator('[data-testid="slot-warning"]').text_content()
+    assert page.locator('[data-testid="mode-banner"]').is_visible()
+    assert page.locator("body").get_attribute("data-mode") == "verification"
+    assert page.locator('[data-testid="verify"]').get_attribute("aria-pressed") == "true"
+    assert page.locator('[data-testid="capture"]').text_content().startswith("Capture verification D9")
+    rest(station, "F3", 80)  # nothing stored there: no warning
+    page.wait_for_selector('[data-testid="tag"][data-tag="F3 80 up"]', timeout=WAIT_MS)
+    assert page.locator('[data-testid="slot-warning"]').is_hidden()
+    page.click('[data-testid="mode-calibration"]')
+    assert page.locator('[data-testid="mode-banner"]').is_hidden()
+    assert page.locator("body").get_attribute("data-mode") == "calibration"
+
+
+SCREENS = ((1280, 800), (1024, 768), (768, 1024))
+CLIPPED_JS = """() => {
+  const out = [];
+  const name = (e) => e.id ? '#' + e.id : (e.dataset.testid ? `[${e.dataset.testid}]` :
+      e.tagName.toLowerCase() + (e.className && typeof e.className === 'string' ? '.' + e.className.split(' ')[0] : ''));
+  const scrolls = (e) => { const s = getComputedStyle(e); return /(auto|scroll)/.test(s.overflowX + s.overflowY); };
+  for (const e of document.querySelectorAll('body *')) {
+    if (e.closest('svg') && e.tagName.toLowerCase() !== 'svg') continue;  // inside the map: drawn to scale
+    if (e.closest('[hidden]') || !e.getClientRects().length) continue;
+    const s = getComputedStyle(e);
+    if (s.visibility === 'hidden') continue;
+    const r = e.getBoundingClientRect();
+    let box = null;  // the nearest scrolling ancestor: it may scroll up and down, never sideways
+    for (let p = e.parentElement; p && p !== document.body; p = p.parentElement) if (scrolls(p)) { box = p; break; }
+    const b = box ? box.getBoundingClientRect() : {left: 0, right: innerWidth, top: 0, bottom: innerHeight};
+    if (r.left < b.left - 1 || r.right > b.right + 1) out.push(name(e) + ' sticks out sideways');
+    if (!box && (r.top < -1 || r.bottom > innerHeight + 1)) out.push(name(e) + ' below the window');
+    const cuts = /(hidden|clip)/.test(s.overflowX) || s.textOverflow === 'ellipsis';
+    if (cuts && e.scrollWidth > e.clientWidth + 1) out.push(name(e) + ' text cut');
+    if (scrolls(e) && e.scrollWidth > e.clientWidth + 1) out.push(name(e) + ' scrolls sideways');
+    if (!scrolls(e) && e.clientHeight > 0 && e.scrollHeight > e.clientHeight + 2) out.push(name(e) + ' spills out');
+  }
+  for (const id of ['board', 'operator', 'large', 'tip-xyz', 'tag', 'capture', 'message', 'verify']) {
+    const e = document.querySelector(`[data-testid="${id}"]`);
+    if (!e || document.querySelector('#station-view').hidden) continue;
+    const r = e.getBoundingClientRect();
+    if (r.top < 0 || r.bottom > innerHeight || r.left < 0 || r.right > innerWidth) out.push(id + ' not in view');
+  }
+  return out;
+}"""
+LARGE_PX = 38.0  # docs/web.md: 16 minutes of arc at 1.5 m, capitals 0.73 of the font size, 96 px an inch
+
+
+@pytest.mark.timeout(180)
+def test_nothing_is_clipped_on_three_screens_and_large_text_reads_from_the_arm(station, page, tmp_path_factory):
+    shots = Path(os.environ.get("ARMCAL_SCREENSHOTS") or tmp_path_factory.mktemp("screens"))
+    shots.mkdir(parents=True, exist_ok=True)
+    page.locator('[data-testid="message"]').evaluate(  # the longest words the panel shows: a refusal
+        "m => { m.className = 'message refused'; m.textContent = 'refused: the tip is in E4 (5.1 mm away), not in "
+        "J15 (134.2 mm); rest it in J15 or tag the pose E4 80 up'; }")
+    clipped = {}
+    for w, h in SCREENS:
+        page.set_viewport_size({"width": w, "height": h})
+        for large in (False, True):
+            if (page.locator('[data-testid="large"]').get_attribute("aria-pressed") == "true") != large:
+                page.click('[data-testid="large"]')
+            page.evaluate("() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
+            tag = f"station-{w}x{h}-{'large' if large else 'normal'}"
+            page.screenshot(path=str(shots / f"{tag}.png"))
+            clipped[tag] = page.evaluate(CLIPPED_JS)
+            if large:
+                sizes = page.evaluate("""() => ['tip-xyz', 'tag', 'message', 'capture'].map((id) =>
+                    parseFloat(getComputedStyle(document.querySelector(`[data-testid="${id}"]`)).fontSize))""")
+                assert min(sizes) >= LARGE_PX, (tag, sizes)
+        page.click('[data-testid="tab-lab"]')
+        page.locator('[data-testid="poses-table"] tbody tr').first.wait_for(timeout=WAIT_MS)
+        page.screenshot(path=str(shots / f"lab-{w}x{h}.png"))
+        clipped[f"lab-{w}x{h}"] = page.evaluate(CLIPPED_JS)
+        page.click('[data-testid="tab-station"]')
+    page.click('[data-testid="large"]')
+    page.set_viewport_size({"width": 1280, "height": 800})
+    print(f"screenshots in {shots}")
+    assert {k: v for k, v in clipped.items() if v} == {}
