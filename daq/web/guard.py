@@ -30,8 +30,10 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import math
 import resource
 import time
+from collections import OrderedDict
 from collections.abc import Hashable
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -75,50 +77,71 @@ def connection_cap(wanted: int, nofile_soft: int | None = None, reserve: int = F
     return max(1, min(wanted, nofile_soft - reserve))
 
 
+def accept_batch(limits: Limits) -> int:
+    """The listen backlog, which is also how many connections the event loop accepts at one go.
+
+    Closing a connection for room takes effect on the loop's next turn, so a
+    batch as large as uvicorn's default (2,048) would open that many
+    descriptors first: half the table's cap keeps a full batch plus the table
+    below the descriptor limit.  Connections beyond it wait in the kernel.
+    """
+    return max(1, connection_cap(limits.max_connections) // 2)
+
+
 class ConnectionTable:
     """Which connections are open, which are idle and since when; whom to close when full.
 
-    Pure: the caller says when (``now_s``) and closes what it is told to.
-    A connection is *busy* from its request head to its response's end, and
-    *idle* otherwise (just opened, or between keep-alive requests).
+    Pure: the caller says when (``now_s``, never going back) and closes what
+    it is told to.  A connection is *busy* from its request head to its
+    response's end, and *idle* otherwise (just opened, or between keep-alive
+    requests).  Idle connections are kept in the order they became idle, so
+    the longest idle is the first: each step is O(1), however large the crowd.
     """
 
     def __init__(self, cap: int):
         self.cap = cap
-        self._idle_since: dict[Hashable, float | None] = {}  # None: busy
+        self._idle: OrderedDict[Hashable, float] = OrderedDict()  # oldest first
+        self._busy: set[Hashable] = set()
 
     def __len__(self) -> int:
-        return len(self._idle_since)
+        return len(self._idle) + len(self._busy)
 
     def opened(self, conn: Hashable, now_s: float) -> list[Hashable]:
-        """A new connection, idle; returns those to close (the longest idle, or ``conn`` itself)."""
-        self._idle_since[conn] = now_s
+        """A new connection, idle; returns those to close (the longest idle, or ``conn`` itself).
+
+        What is returned has left the table already: it is never chosen or counted again.
+        """
+        self._idle[conn] = now_s
         victims: list[Hashable] = []
-        while len(self._idle_since) - len(victims) > self.cap:
-            idle = [(t, i, c) for i, (c, t) in enumerate(self._idle_since.items())
-                    if t is not None and c is not conn and all(c is not v for v in victims)]
-            if not idle:
+        while len(self) > self.cap:
+            oldest = next(iter(self._idle))
+            if oldest is conn:  # nothing idle but the newcomer: it goes
+                del self._idle[conn]
                 victims.append(conn)
                 break
-            victims.append(min(idle, key=lambda e: (e[0], e[1]))[2])
-        for victim in victims:  # closing from now on: never chosen again, never counted
-            self._idle_since.pop(victim, None)
+            del self._idle[oldest]
+            victims.append(oldest)
         return victims
 
     def busy(self, conn: Hashable) -> None:
-        if conn in self._idle_since:
-            self._idle_since[conn] = None
+        if self._idle.pop(conn, None) is not None:
+            self._busy.add(conn)
 
     def idle(self, conn: Hashable, now_s: float) -> None:
-        if conn in self._idle_since:
-            self._idle_since[conn] = now_s
+        if conn in self._busy:
+            self._busy.discard(conn)
+            self._idle[conn] = now_s
+        elif conn in self._idle:
+            self._idle[conn] = now_s
+            self._idle.move_to_end(conn)
 
     def closed(self, conn: Hashable) -> None:
-        self._idle_since.pop(conn, None)
+        self._idle.pop(conn, None)
+        self._busy.discard(conn)
 
     def overdue(self, conn: Hashable, now_s: float, timeout_s: float) -> bool:
         """Whether ``conn`` has been idle (waiting for a request head) longer than ``timeout_s``."""
-        t = self._idle_since.get(conn)
+        t = self._idle.get(conn)
         return t is not None and now_s - t >= timeout_s
 
 
@@ -319,8 +342,20 @@ class HostCheck:
         await self.app(scope, receive, send)
 
 
+LOOP_ERROR_EVERY_S = 10.0
+"""The same event-loop error is logged at most once in this long (with how many were not)."""
+_loop_errors: dict[str, tuple[float, int]] = {}
+
+
 def loop_errors_one_line(loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:
-    """The event loop's handler of errors no request owns: one line, never a traceback."""
+    """The event loop's handler of errors no request owns: one line, never a traceback, never a flood."""
     err = context.get("exception")
-    words = context.get("message", "event loop error")
-    log.error("armcal web: %s%s", shown(words, 200), f": {type(err).__name__}: {shown(err, 200)}" if err else "")
+    words = shown(context.get("message", "event loop error"), 200)
+    line = words + (f": {type(err).__name__}: {shown(err, 200)}" if err else "")
+    now = loop.time()
+    last, unsaid = _loop_errors.get(words, (-math.inf, 0))
+    if now - last < LOOP_ERROR_EVERY_S:
+        _loop_errors[words] = (last, unsaid + 1)
+        return
+    _loop_errors[words] = (now, 0)
+    log.error("armcal web: %s%s", line, f" ({unsaid} more like it not logged)" if unsaid else "")

@@ -33,6 +33,8 @@ DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8470
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 """Each stops the console cleanly (a hang-up of its terminal too: nothing is left behind)."""
+KERNEL_BACKLOG = 4096
+"""Connections the kernel holds for the console while it accepts (up to net.core.somaxconn)."""
 LOOPBACK_NAMES = frozenset({"localhost", "127.0.0.1", "[::1]"})
 
 
@@ -67,7 +69,7 @@ def bind(host: str, port: int) -> socket.socket:
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         sock.bind(addr)
-        sock.listen(1024)  # a burst of connections waits in the kernel, the guard sorts them out
+        sock.listen(KERNEL_BACKLOG)  # a burst of connections waits in the kernel, the guard sorts them out
     except OSError as err:
         sock.close()
         raise TransportError(f"cannot listen on {host}:{port}: {err.strerror}") from err
@@ -93,7 +95,9 @@ def console_server(config: uvicorn.Config) -> uvicorn.Server:
 
     uvicorn sends a caught SIGTERM to itself again once it has stopped, which
     ends the process before the caller's clean-up (the URL file stayed);
-    SIGHUP it does not catch at all.
+    SIGHUP it does not catch at all.  Its listen backlog is also the event
+    loop's accept batch (:func:`daq.web.guard.accept_batch`, kept small);
+    once serving, the kernel's queue is made long again.
     """
     import uvicorn
 
@@ -109,6 +113,11 @@ def console_server(config: uvicorn.Config) -> uvicorn.Server:
             finally:
                 for sig, handler in before.items():
                     signal.signal(sig, handler)
+
+        async def startup(self, sockets: list[socket.socket] | None = None) -> None:
+            await super().startup(sockets=sockets)
+            for sock in sockets or ():  # the event loop accepts a small batch; the kernel holds the rest
+                sock.listen(KERNEL_BACKLOG)
 
     return ConsoleServer(config)
 
@@ -165,7 +174,7 @@ def serve(settings: Settings, options: ConsoleOptions | None = None, out: TextIO
     from daq.settings import default_operator
     from daq.web.app import make_app
     from daq.web.grants import GrantBook, Identity, tokens_path
-    from daq.web.guard import Limits, guarded_protocol
+    from daq.web.guard import Limits, accept_batch, guarded_protocol
 
     options = options or ConsoleOptions()
     host, url_file = options.host, options.url_file
@@ -187,7 +196,7 @@ def serve(settings: Settings, options: ConsoleOptions | None = None, out: TextIO
                   f"port {sock.getsockname()[1]} and has the token can capture", file=err, flush=True)
         config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="on",
                                 timeout_graceful_shutdown=1, server_header=False, http=guarded_protocol(limits),
-                                timeout_keep_alive=limits.keep_alive_s)
+                                timeout_keep_alive=limits.keep_alive_s, backlog=accept_batch(limits))
         console_server(config).run(sockets=[sock])
     finally:
         sock.close()
