@@ -31,6 +31,8 @@
 #                     them) and run the services as USER
 # --web               also the web console (armcal-web.service, 127.0.0.1:8470); its URL
 #                     with the token is in /run/armcal-web/url ($XDG_RUNTIME_DIR/armcal-web/url)
+#                     (mode 0600, the service user's); each operator gets a token of their
+#                     own: sudo -u USER armcal web grant LOGIN [--release]
 # Per user (--user, no root needed): units go to ~/.config/systemd/user
 # (or $XDG_CONFIG_HOME/systemd/user), the database and socket are armcal's
 # defaults in your home and runtime directory. For the timer to fire while

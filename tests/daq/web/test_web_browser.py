@@ -190,7 +190,7 @@ def test_a_stalled_board_disables_capture_and_draws_the_tip_stale(station, page)
     """Past the daemon's freshness limit the tip is stale and Capture cannot be pressed, until readings return."""
     rest(station, "C7", 40)
     page.wait_for_selector('[data-testid="capture"][data-why=""]', timeout=WAIT_MS)
-    station.board.inject(Fault.STALL, seconds=3.0)
+    station.board.inject(Fault.STALL, seconds=1.5)  # three times the daemon's 0.5 s freshness limit
     page.wait_for_function("""() => {
         const c = document.querySelector('[data-testid="capture"]');
         return c.disabled && ['stale', 'gone'].includes(c.dataset.why) &&
@@ -242,9 +242,10 @@ CLIPPED_JS = """() => {
     if (scrolls(e) && e.scrollWidth > e.clientWidth + 1) out.push(name(e) + ' scrolls sideways');
     if (!scrolls(e) && e.clientHeight > 0 && e.scrollHeight > e.clientHeight + 2) out.push(name(e) + ' spills out');
   }
-  for (const id of ['board', 'operator', 'large', 'tip-xyz', 'tag', 'capture', 'message', 'verify']) {
+  for (const id of ['board', 'link', 'operator', 'large', 'tip-xyz', 'tag', 'capture', 'message', 'verify']) {
     const e = document.querySelector(`[data-testid="${id}"]`);
-    if (!e || document.querySelector('#station-view').hidden) continue;
+    if (document.querySelector('#station-view').hidden) continue;
+    if (!e || !e.getClientRects().length) { out.push(id + ' not shown'); continue; }
     const r = e.getBoundingClientRect();
     if (r.top < 0 || r.bottom > innerHeight || r.left < 0 || r.right > innerWidth) out.push(id + ' not in view');
   }
@@ -268,7 +269,8 @@ def test_nothing_is_clipped_on_three_screens_and_large_text_reads_from_the_arm(s
                 page.click('[data-testid="large"]')
             page.evaluate("() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
             tag = f"station-{w}x{h}-{'large' if large else 'normal'}"
-            page.screenshot(path=str(shots / f"{tag}.png"))
+            if large:  # the normal size is checked the same way; one picture a screen is enough to look at
+                page.screenshot(path=str(shots / f"{tag}.jpeg"), type="jpeg", quality=60)
             clipped[tag] = page.evaluate(CLIPPED_JS)
             if large:
                 sizes = page.evaluate("""() => ['tip-xyz', 'tag', 'message', 'capture'].map((id) =>
@@ -276,7 +278,7 @@ def test_nothing_is_clipped_on_three_screens_and_large_text_reads_from_the_arm(s
                 assert min(sizes) >= LARGE_PX, (tag, sizes)
         page.click('[data-testid="tab-lab"]')
         page.locator('[data-testid="poses-table"] tbody tr').first.wait_for(timeout=WAIT_MS)
-        page.screenshot(path=str(shots / f"lab-{w}x{h}.png"))
+        page.screenshot(path=str(shots / f"lab-{w}x{h}.jpeg"), type="jpeg", quality=60)
         clipped[f"lab-{w}x{h}"] = page.evaluate(CLIPPED_JS)
         page.click('[data-testid="tab-station"]')
     page.click('[data-testid="large"]')
