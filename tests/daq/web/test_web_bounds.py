@@ -55,10 +55,23 @@ def request(app, method: str = "GET", path: str = "/", headers: dict | None = No
     async def run():
         await app(scope, receive or default_receive, send)
 
-    asyncio.run(run())
+    # a thread of its own: Playwright's sync API (the browser tests, in this process too) keeps a loop running here
+    failed: list[BaseException] = []
+    worker = threading.Thread(target=lambda: _run_catching(run, failed))
+    worker.start()
+    worker.join(timeout=60)
+    if failed:
+        raise failed[0]
     start = next(m for m in out if m["type"] == "http.response.start")
     body = b"".join(m.get("body", b"") for m in out if m["type"] == "http.response.body")
     return start["status"], {k.decode(): v.decode() for k, v in start.get("headers", [])}, body
+
+
+def _run_catching(coro_fn, failed: list[BaseException]) -> None:
+    try:
+        asyncio.run(coro_fn())
+    except BaseException as err:  # noqa: BLE001 - handed back to the test's thread
+        failed.append(err)
 
 
 @pytest.fixture(scope="module")
