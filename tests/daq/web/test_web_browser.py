@@ -261,7 +261,7 @@ def test_nothing_is_clipped_on_three_screens_and_large_text_reads_from_the_arm(s
     page.locator('[data-testid="message"]').evaluate(  # the longest words the panel shows: a refusal
         "m => { m.className = 'message refused'; m.textContent = 'refused: the tip is in E4 (5.1 mm away), not in "
         "J15 (134.2 mm); rest it in J15 or tag the pose E4 80 up'; }")
-    clipped = {}
+    clipped, small = {}, {}
     for w, h in SCREENS:
         page.set_viewport_size({"width": w, "height": h})
         for large in (False, True):
@@ -275,7 +275,7 @@ def test_nothing_is_clipped_on_three_screens_and_large_text_reads_from_the_arm(s
             if large:
                 sizes = page.evaluate("""() => ['tip-xyz', 'tag', 'message', 'capture'].map((id) =>
                     parseFloat(getComputedStyle(document.querySelector(`[data-testid="${id}"]`)).fontSize))""")
-                assert min(sizes) >= LARGE_PX, (tag, sizes)
+                small[tag] = [px for px in sizes if px < LARGE_PX]
         page.click('[data-testid="tab-lab"]')
         page.locator('[data-testid="poses-table"] tbody tr').first.wait_for(timeout=WAIT_MS)
         page.screenshot(path=str(shots / f"lab-{w}x{h}.jpeg"), type="jpeg", quality=60)
@@ -285,3 +285,4 @@ def test_nothing_is_clipped_on_three_screens_and_large_text_reads_from_the_arm(s
     page.set_viewport_size({"width": 1280, "height": 800})
     print(f"screenshots in {shots}")
     assert {k: v for k, v in clipped.items() if v} == {}
+    assert {k: v for k, v in small.items() if v} == {}  # the text to read from the arm, in px
