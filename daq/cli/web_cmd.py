@@ -37,7 +37,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--tokens", metavar="FILE", type=Path,
                    help="the tokens file of armcal web grant (default: web-tokens.json beside the database)")
     p.set_defaults(func=cmd_web)
-    actions = p.add_subparsers(dest="web_action", metavar="ACTION", parser_class=type(p),
+    actions = p.add_subparsers(dest="web_action", metavar="[ACTION]", parser_class=type(p),
                                help="grant, revoke or list the people's tokens (none: serve the console)")
     g = actions.add_parser("grant", parents=[common], help="give LOGIN a token of their own (shown once)",
                            description="Make a token for LOGIN and print it once; the tokens file keeps only "
