@@ -110,7 +110,7 @@ from typing import Any, Literal
 from pydantic import ValidationError
 from sqlite_utils import Database
 
-from calibrate.errors import DatabaseGone, InputError, Remedy, StorageError
+from calibrate.errors import DatabaseGone, InputError, NotFound, Remedy, StorageError
 from calibrate.json_safe import json_safe
 from calibrate.names import PARAM_NAMES
 from calibrate.progress import ProgressCallback, report_step
@@ -733,13 +733,13 @@ class Store:
                 (ended_utc or utc_now(), duration_s, session_id),
             )
             if cur.rowcount == 0:
-                raise InputError(f"no session with id {session_id}")
+                raise NotFound(f"no session with id {session_id}")
 
     def session(self, session_id: int) -> StoredSession:
         """The session with this id (InputError if there is none)."""
         rows = self._query("SELECT * FROM sessions WHERE id = ?", (session_id,))
         if not rows:
-            raise InputError(f"no session with id {session_id}")
+            raise NotFound(f"no session with id {session_id}")
         return StoredSession(**rows[0])
 
     def sessions(self) -> list[StoredSession]:
@@ -865,7 +865,7 @@ class Store:
         with self._write() as conn:
             row = conn.execute("SELECT excluded FROM poses WHERE id = ?", (pose_id,)).fetchone()
             if row is None:
-                raise InputError(f"no pose with id {pose_id}")
+                raise NotFound(f"no pose with id {pose_id}")
             if row[0]:
                 return
             conn.execute(
@@ -879,7 +879,7 @@ class Store:
         with self._write() as conn:
             row = conn.execute("SELECT excluded, excluded_reason FROM poses WHERE id = ?", (pose_id,)).fetchone()
             if row is None:
-                raise InputError(f"no pose with id {pose_id}")
+                raise NotFound(f"no pose with id {pose_id}")
             if not row[0]:
                 return
             conn.execute(
@@ -893,7 +893,7 @@ class Store:
         """The pose with this id, excluded or not (InputError if there is none)."""
         rows = self._query("SELECT * FROM poses WHERE id = ?", (pose_id,))
         if not rows:
-            raise InputError(f"no pose with id {pose_id}")
+            raise NotFound(f"no pose with id {pose_id}")
         return StoredPose(**rows[0])
 
     @staticmethod
@@ -1102,7 +1102,7 @@ class Store:
         active before to this one, by ``actor``)."""
         with self._write() as conn:
             if not conn.execute("SELECT 1 FROM calibrations WHERE id = ?", (calibration_id,)).fetchone():
-                raise InputError(f"no calibration with id {calibration_id}")
+                raise NotFound(f"no calibration with id {calibration_id}")
             before = conn.execute("SELECT id FROM calibrations WHERE active = 1").fetchone()
             now = utc_now()
             self.add_audit("activate", actor=actor, calibration_from=None if before is None else int(before[0]),
@@ -1145,7 +1145,7 @@ class Store:
         """The calibration with this id (InputError if there is none)."""
         rows = self._query("SELECT * FROM calibrations WHERE id = ?", (calibration_id,))
         if not rows:
-            raise InputError(f"no calibration with id {calibration_id}")
+            raise NotFound(f"no calibration with id {calibration_id}")
         return self._calibration_row(rows[0])
 
     def active_calibration(self) -> StoredCalibration | None:

@@ -27,6 +27,7 @@ from starlette.responses import HTMLResponse, JSONResponse, Response, StreamingR
 
 from armcal.errors import (
     ArmcalError,
+    CalibrationError,
     CaptureRefused,
     InputError,
     NotFound,
@@ -51,15 +52,19 @@ from daq.service.requests import (
 from daq.settings import Settings
 from daq.store.export import calibration_summary
 from daq.store.storage import PURPOSES, Store, open_store
+from daq.web.grants import Identity
 from daq.web.live import LiveFeed
+from daq.web.security import IDENTITY
 
 T = TypeVar("T")
 
 WEB_NOTE = "source: web"
-"""Stored in the note of every pose captured from the page (the operator is the session's)."""
+"""Stored in the note of every pose captured from the page (the operator is the session's: the login)."""
 CAPTURE_MARGIN_S = 10.0
 """How much longer than the daemon's longest settle wait a capture may take to answer."""
 MAX_PLAN = 30
+MAX_ID = 2**63 - 1
+"""The largest row id SQLite stores: an id past it names nothing (404), never an overflow."""
 
 
 class CaptureBody(BaseModel):
@@ -72,22 +77,33 @@ class CaptureBody(BaseModel):
     elbow: Literal["up", "down"] | None = None
     purpose: Literal["calibration", "verification"] = "calibration"
     operator: Annotated[str, StringConstraints(min_length=1, max_length=MAX_NAME_CHARS)] | None = None
+    """A display name only: the session's operator is the token's login; a different name goes in the note."""
     force: bool = False
-    note: Annotated[str, StringConstraints(max_length=MAX_NOTE_CHARS - len(WEB_NOTE) - 2)] | None = None
+    note: Annotated[str, StringConstraints(max_length=MAX_NOTE_CHARS - len(WEB_NOTE) - MAX_NAME_CHARS - 20)] | None = None
     capture_id: Annotated[str, StringConstraints(min_length=1, max_length=64)] | None = None
 
 
 class ExcludeBody(BaseModel):
-    """``POST /api/poses/{id}/exclude`` (a reason is needed) or ``.../include`` (a reason is optional)."""
+    """``POST /api/poses/{id}/exclude`` (a reason is needed) or ``.../include`` (a reason is optional).
+
+    No actor: the audit row names the token's login.
+    """
 
     model_config = ConfigDict(extra="forbid", strict=True)
 
     reason: Annotated[str, StringConstraints(min_length=1, max_length=MAX_NOTE_CHARS)] | None = None
-    actor: Annotated[str, StringConstraints(min_length=1, max_length=MAX_NAME_CHARS)]
+
+
+class ReleaseBody(BaseModel):
+    """``POST /api/calibrations/{id}/release``: why (optional); the release is by the token's login."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    reason: Annotated[str, StringConstraints(min_length=1, max_length=MAX_NOTE_CHARS)] | None = None
 
 
 class CancelBody(BaseModel):
-    """``POST /api/cancel``: one pending capture (its ``capture_id``), or every one of this console."""
+    """``POST /api/cancel``: one pending capture (its ``capture_id``), or every one of the caller's login."""
 
     model_config = ConfigDict(extra="forbid", strict=True)
 
@@ -95,18 +111,24 @@ class CancelBody(BaseModel):
 
 
 ERROR_STATUS: dict[type[ArmcalError], int] = {
-    CaptureRefused: 409, NotFound: 404, InputError: 400, TransportError: 503, StorageError: 503, ArmcalError: 500}
-"""The HTTP status of each class of the exception tree (a subclass answers with its nearest class's)."""
+    CaptureRefused: 409, NotFound: 404, InputError: 400, TransportError: 503, StorageError: 503,
+    CalibrationError: 409, ArmcalError: 500}
+"""The HTTP status of each class of the exception tree (a subclass answers with its nearest class's;
+a calibration error is a release refused: the calibration is not fit for service)."""
+
+
+def _reply(err: BaseException, status: int) -> JSONResponse:
+    """A project error as the API's error reply (the daemon's words, its refusal details)."""
+    body: dict[str, Any] = {"type": type(err).__name__, "message": shown(err, 2000)}
+    if isinstance(err, CaptureRefused):
+        body.update(json_safe(err.detail))
+        body["refused"] = True
+    return JSONResponse({"error": body}, status_code=status)
 
 
 def _answer_with(status: int) -> Callable[[Request, Exception], Response]:
     def answer(request: Request, err: Exception) -> Response:
-        """A project error as the API's error reply (the daemon's words, its refusal details)."""
-        body: dict[str, Any] = {"type": type(err).__name__, "message": shown(err, 2000)}
-        if isinstance(err, CaptureRefused):
-            body.update(json_safe(err.detail))
-            body["refused"] = True
-        return JSONResponse({"error": body}, status_code=status)
+        return _reply(err, status)
     return answer
 
 
@@ -125,8 +147,50 @@ def _by_id(lookup: Callable[[], T]) -> T:
         raise NotFound(err.fact, remedy=err.remedy) from err
 
 
+def identity(request: Request) -> Identity:
+    """Who sent ``request`` (the token gate put it in the scope; the API is never reached without one)."""
+    who = request.scope.get(IDENTITY)
+    if not isinstance(who, Identity):
+        raise TypeError("a request reached the API without an identity")
+    return who
+
+
+def capture_note(who: Identity, display_name: str | None, note: str | None) -> str:
+    """The note of a pose captured from the page: the source, the name shown if it is not the login, the note."""
+    parts = [WEB_NOTE]
+    if display_name and display_name.strip() and display_name.strip() != who.login:
+        parts.append(f"shown as {display_name.strip()}")
+    if note:
+        parts.append(note)
+    return "; ".join(parts)
+
+
+def error_response(err: BaseException) -> JSONResponse:
+    """A project error as the API's error reply (the daemon's words, its refusal details), its status
+    by class (:data:`ERROR_STATUS`, the nearest class's); anything else is a 500."""
+    status = next((ERROR_STATUS[c] for c in type(err).__mro__ if c in ERROR_STATUS), 500)
+    return _reply(err, status)
+
+
 def _bad(message: str) -> JSONResponse:
     return JSONResponse({"error": {"type": "InputError", "message": message}}, status_code=400)
+
+
+def row_id(text: str, what: str) -> int:
+    """A row id from a path or query: ASCII digits (ValueError otherwise), 1..2^63-1 (NotFound otherwise)."""
+    n = parse_int(text)
+    if not 1 <= n <= MAX_ID:
+        raise NotFound(f"no {what} with id {shown(text, 30)}")
+    return n
+
+
+def _id_or_error(text: str, what: str) -> int | JSONResponse:
+    try:
+        return row_id(text, what)
+    except InputError as err:
+        return error_response(err)
+    except ValueError as err:
+        return _bad(f"{what} id: {shown(err, 200)}")
 
 
 def _validation_message(err: ValidationError) -> str:
@@ -151,7 +215,7 @@ class Console:
         self.feed = feed
         self._store: Store | None = None
         self._store_lock = threading.Lock()
-        self._pending: dict[str, DaemonClient] = {}
+        self._pending: dict[str, tuple[str, DaemonClient]] = {}  # capture id: (login, connection)
         self._pending_lock = threading.Lock()
         self._certificates: dict[tuple[int, str | None, int], str] = {}
         self._plans: dict[tuple[int, int, int, int | None], dict[str, Any]] = {}
@@ -234,10 +298,10 @@ class Console:
         q = request.query_params
         session_id = None
         if q.get("session"):
-            try:
-                session_id = parse_int(q["session"])
-            except ValueError as err:
-                return _bad(f"session: {shown(err, 200)}")
+            checked_id = _id_or_error(q["session"], "session")
+            if isinstance(checked_id, JSONResponse):
+                return checked_id
+            session_id = checked_id
         purpose = q.get("purpose") or None
         if purpose is not None and purpose not in PURPOSES:
             return _bad(f"purpose must be one of {', '.join(PURPOSES)}")
@@ -338,10 +402,9 @@ class Console:
         A read: the page shows the certificate number the report's writing issued,
         or that none was issued yet; nothing is written to the database.
         """
-        try:
-            cid = parse_int(request.path_params["cid"])
-        except ValueError as err:
-            return _bad(f"calibration id: {shown(err, 200)}")
+        cid = _id_or_error(request.path_params["cid"], "calibration")
+        if isinstance(cid, JSONResponse):
+            return cid
 
         def get() -> Response:
             store = self.store()
@@ -362,27 +425,26 @@ class Console:
 
     async def capture(self, request: Request) -> Response:
         """``POST /api/capture``: the daemon's capture, answered when the arm settled (or not)."""
-        try:
-            body = CaptureBody.model_validate(await request.json())
+        try:  # pydantic's own JSON parser: bounded nesting, so a deeply nested body is a 400, never a crash
+            body = CaptureBody.model_validate_json(await request.body())
         except ValidationError as err:
             return _bad(f"capture: {_validation_message(err)}")
-        except ValueError:
-            return _bad("capture: the body is not JSON")
+        who = identity(request)
         capture_id = body.capture_id or uuid.uuid4().hex
-        note = WEB_NOTE if not body.note else f"{WEB_NOTE}; {body.note}"
+        note = capture_note(who, body.operator, body.note)
         # the daemon waits for the arm up to its own settle timeout, never longer than its request maximum
         timeout_s = max(self.settings.settle_timeout_s, self.settings.max_request_timeout_s) + CAPTURE_MARGIN_S
 
         def run() -> dict[str, Any]:
             req = checked(CaptureRequest, hole=body.hole, height_mm=body.height_mm, elbow=body.elbow,
-                          operator=body.operator, force=body.force, note=note, purpose=body.purpose)
+                          operator=who.login, force=body.force, note=note, purpose=body.purpose)
             client = DaemonClient(self.settings.socket, timeout_s=10.0)
             client.connect()
             with self._pending_lock:
                 if capture_id in self._pending:
                     client.close()
                     raise InputError(f"capture {capture_id} is already pending")
-                self._pending[capture_id] = client
+                self._pending[capture_id] = (who.login, client)
             try:
                 reply = client.send(req, timeout_s=timeout_s)
             finally:
@@ -398,10 +460,9 @@ class Console:
         if action not in ("exclude", "include"):
             return JSONResponse({"error": {"type": "InputError", "message": f"no such change: {shown(action, 40)}"}},
                                 status_code=404)
-        try:
-            pid = parse_int(request.path_params["pid"])
-        except ValueError as err:
-            return _bad(f"pose id: {shown(err, 200)}")
+        pid = _id_or_error(request.path_params["pid"], "pose")
+        if isinstance(pid, JSONResponse):
+            return pid
         try:
             body = ExcludeBody.model_validate_json(await request.body())
         except ValidationError as err:
@@ -409,12 +470,14 @@ class Console:
         if action == "exclude" and not (body.reason or "").strip():
             return _bad("exclude: a reason is needed (it is kept with the pose and in the audit trail)")
 
+        who = identity(request)
+
         def change() -> dict[str, Any]:
             store = self.store()
             if action == "exclude":
-                _by_id(lambda: store.exclude_pose(pid, str(body.reason), actor=body.actor))
+                _by_id(lambda: store.exclude_pose(pid, str(body.reason), actor=who.login))
             else:
-                _by_id(lambda: store.include_pose(pid, actor=body.actor, reason=body.reason))
+                _by_id(lambda: store.include_pose(pid, actor=who.login, reason=body.reason))
             p = store.pose(pid)
             return {"id": p.id, "excluded": p.excluded, "excluded_reason": p.excluded_reason,
                     "excluded_utc": p.excluded_utc}
@@ -427,10 +490,44 @@ class Console:
             body = CancelBody.model_validate_json(raw) if raw.strip() else CancelBody()
         except ValidationError as err:
             return _bad(f"cancel: {_validation_message(err)}")
-        with self._pending_lock:
-            if body.capture_id is not None:
-                clients = {k: c for k, c in self._pending.items() if k == body.capture_id}
-            else:
-                clients = dict(self._pending)
+        login = identity(request).login
+        with self._pending_lock:  # only the caller's own captures: never another person's
+            clients = {k: c for k, (owner, c) in self._pending.items()
+                       if owner == login and body.capture_id in (None, k)}
         sent = [k for k, c in clients.items() if c.send_cancel()]
         return JSONResponse({"cancelled": sent})
+
+    async def me(self, request: Request) -> Response:
+        """``GET /api/me``: the login of this token, whether it may release, its pending captures."""
+        who = identity(request)
+        with self._pending_lock:
+            pending = [k for k, (owner, _) in self._pending.items() if owner == who.login]
+        return JSONResponse({"login": who.login, "may_release": who.may_release, "pending": pending})
+
+    async def release(self, request: Request) -> Response:
+        """``POST /api/calibrations/{id}/release``: the token's login releases it (as ``armcal release``)."""
+        who = identity(request)
+        if not who.may_release:
+            return JSONResponse({"error": {"type": "InputError", "message": (
+                f"{who.login} may not release a calibration (armcal web grant {who.login} --release)")}},
+                status_code=403)
+        cid = _id_or_error(request.path_params["cid"], "calibration")
+        if isinstance(cid, JSONResponse):
+            return cid
+        try:
+            body = ReleaseBody.model_validate_json((await request.body()) or b"{}")
+        except ValidationError as err:
+            return _bad(f"release: {_validation_message(err)}")
+
+        def run() -> dict[str, Any]:
+            from daq.nightly.releasing import check_releasable
+
+            store = self.store()
+            before = store.active_calibration()
+            cal = store.calibration(cid)
+            check_releasable(store, cal)
+            store.release(cal.id, by=who.login, reason=body.reason)
+            cal = store.calibration(cal.id)
+            return {"released": cal.id, "released_by": cal.released_by, "released_utc": cal.released_utc,
+                    "active": cal.id, "before": None if before is None else before.id, "reason": body.reason}
+        return await self._run(run)
