@@ -214,9 +214,11 @@ def test_a_capture_asking_to_wait_longer_than_the_daemon_allows_is_refused_at_on
     with sim_board(tmp_path) as board:
         settings = settings_for(tmp_path, board)
         with running_daemon(settings) as daemon, DaemonClient(settings.socket) as client:
-            with pytest.raises(CaptureRefused, match=r"settle_timeout_s 1e\+09 is more than this daemon's "
-                                                     r"maximum of 60 s"):
+            # a request the daemon never accepts: bad input (its class kept on the socket), not a capture refused
+            with pytest.raises(InputError, match=r"settle_timeout_s 1e\+09 is more than this daemon's "
+                                                 r"maximum of 60 s") as refused:
                 client.request("capture", timeout_s=5, hole="C7", height_mm=40, settle_timeout_s=1e9)
+            assert refused.type is InputError
             assert not daemon.capture_lock.locked()
             move_to(board, client, "C7", 40, "up")
             assert client.request("capture", timeout_s=30, hole="C7", height_mm=40, settle_timeout_s=60)["pose"]
