@@ -232,7 +232,7 @@ def test_the_methods_fitted_for_the_plot_keep_every_location():
 
 
 @pytest.mark.timeout(120)
-def test_the_report_warns_of_repeated_identical_readings(tmp_path, true_arm):
+def test_the_report_warns_of_repeated_identical_readings(tmp_path, true_arm, lm_report):
     from support import simulated_records
 
     from daq.nightly.publish import build_report
@@ -247,9 +247,6 @@ def test_the_report_warns_of_repeated_identical_readings(tmp_path, true_arm):
     page = (tmp_path / "rep" / "index.html").read_text(encoding="utf-8")
     assert "3 of the 27 poses repeat an identical reading" in page and "only 24 distinct readings" in page
     assert "<li>poses: 27 (24 distinct readings) at 24 locations" in page
-    clean = tmp_path / "clean.sqlite"
-    with open_store(clean) as store:
-        store.import_poses(records)
-        cal = store.calibration(calibrate_and_promote(store, STATION).calibration_id)
-        build_report(store, cal, Settings(db=clean), tmp_path / "clean", fit_missing=False)
-    assert "repeat an identical reading" not in (tmp_path / "clean" / "index.html").read_text(encoding="utf-8")
+    # the same 24 poses without the repeats (the module's station, whose report is written once): no warning
+    clean, _ = lm_report
+    assert "repeat an identical reading" not in (clean / "index.html").read_text(encoding="utf-8")
