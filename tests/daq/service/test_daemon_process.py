@@ -112,7 +112,7 @@ def test_serve_notifies_systemd_serves_the_cli_and_stops_cleanly_on_sigterm(tmp_
 def test_clients_without_a_daemon_say_so_in_one_line(tmp_path):
     sock = str(tmp_path / "nobody.sock")
     for args in (("status", "--socket", sock), ("capture", "--socket", sock, "--hole", "C7", "--height", "0")):
-        proc = armcal_process(*args)
+        proc = armcal(*args)  # the client's words and exit status, not its process: in this one
         assert proc.returncode != 0
         assert proc.stderr.strip().splitlines() == [
             f"armcal {args[0]}: error: no daemon at {sock}: start it with armcal serve"]
