@@ -13,7 +13,7 @@ import time
 
 import pytest
 from daemon_support import ARMCAL, move_to, running_daemon, settings_for, sim_board
-from support import wait_for
+from support import armcal_here, wait_for
 
 from daq.service.ipc import DaemonClient
 from daq.store.storage import open_store
@@ -190,8 +190,7 @@ def test_another_clients_session_does_not_take_over_the_operators_undo(tmp_path)
                 term.type("B2 80")
                 term.expect(r"stored pose 1: B2 at 80 mm")
                 move_to(board, client, "C3", 0, "up")
-                other = subprocess.run([*ARMCAL, "capture", "--socket", sock, "--hole", "C3", "--height", "0",
-                                        "--operator", "bo"], capture_output=True, text=True, timeout=60)
+                other = armcal_here("capture", "--socket", sock, "--hole", "C3", "--height", "0", "--operator", "bo")
                 assert other.returncode == 0 and other.stdout.startswith("stored pose 2: C3"), other.stderr
                 term.type("undo")
                 term.expect(r"undone pose 1: B2 at 80 mm")

@@ -8,6 +8,7 @@ import subprocess
 
 import numpy as np
 import pytest
+from support import armcal_here
 
 from calibrate.kinematics import tip_from_counts_m
 from calibrate.params import PARAM_NAMES, nominal_vector
@@ -573,7 +574,7 @@ def test_calibrate_refuses_absurd_stored_targets_in_one_line(tmp_path, sim, bad)
         for c, t in zip(counts, targets):
             s.add_pose(PoseRecord(x_m=t[0], y_m=t[1], z_m=t[2], count1=c[0], count2=c[1], count3=c[2]))
         pid = s.add_pose(PoseRecord(x_m=bad[0], y_m=bad[1], z_m=bad[2], count1=1, count2=2, count3=3))
-    r = _armcal("calibrate", "--db", db)
+    r = armcal_here("calibrate", "--db", db)  # the refusal's words and exit status: main(), in this process
     msg = _one_line(r.stderr)
     assert r.returncode == 3 and r.stdout == ""
     assert f"stored pose {pid}" in msg and "no calibration can be fitted" in msg
@@ -654,7 +655,7 @@ def test_import_from_a_fifo_hashes_what_was_read(tmp_path, sim):
     for text in texts:
         writer = threading.Thread(target=fifo.write_text, args=(text,), daemon=True)
         writer.start()
-        r = _armcal("import", "--db", db, fifo, timeout=30)
+        r = armcal_here("import", "--db", db, fifo)  # main() reads the fifo in this process
         writer.join(timeout=10)
         assert r.returncode == 0 and "imported 12 poses" in r.stdout, r.stderr
     with open_store(db) as s:

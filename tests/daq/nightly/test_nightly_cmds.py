@@ -3,13 +3,12 @@
 import json
 import os
 import stat
-import sys
 import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
-from support import simulated_records
+from support import armcal_here, simulated_records
 
 from calibrate.errors import CalibrationError, InputError
 from calibrate.options import FitOptions
@@ -373,8 +372,6 @@ def test_compare_runs_every_method_on_the_same_poses(tmp_path, true_arm, capsys,
 @pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_measure_once_through_the_daemon(tmp_path):
-    import subprocess
-
     from daq.cli.demo_cmd import _start_daemon, _stop_daemon
     from firmware_sim.board import SimulatedBoard
 
@@ -388,10 +385,8 @@ def test_measure_once_through_the_daemon(tmp_path):
         board.start()
         proc, _log = _start_daemon(tmp_path, str(board.link), db, sock, settle_s=0.3)
         board.set_pose("C7", 40.0, "down")
-        run = subprocess.run(
-            [sys.executable, "-m", "daq", "measure", "--socket", str(sock), "--once", "--json"],
-            capture_output=True, text=True, timeout=60,
-        )
+        # the client in this process (main()), the daemon a process of its own
+        run = armcal_here("measure", "--socket", sock, "--once", "--json")
         assert run.returncode == 0, run.stderr
         m = json.loads(run.stdout)
         assert m["calibration"] == f"calibration {cal_id}"
