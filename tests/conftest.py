@@ -80,6 +80,15 @@ def pytest_configure(config):
 
 def pytest_collection_modifyitems(config, items):
     """The files with a ``slow`` test first: the suite's workers take whole files in this order,
-    and a long file begun last would keep one worker busy after the others are done."""
-    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
-    items.sort(key=lambda item: item.path not in slow_files)  # stable: each file keeps its order
+    and a long file begun last would keep one worker busy after the others are done.
+
+    Among them, the longest first: a ``slow(cpu_s=N)`` mark says what its file costs (CPU
+    seconds, ``pytest -n0 FILE``), and xdist hands each worker two files at the start, so a
+    long file listed sixth or later would wait behind another before it began."""
+    weight: dict = {}
+    for item in items:
+        mark = item.get_closest_marker("slow")
+        if mark is not None:
+            weight[item.path] = max(weight.get(item.path, 0.0), float(mark.kwargs.get("cpu_s", 0.0)))
+    # stable: each file keeps its order, and files of the same weight their collection order
+    items.sort(key=lambda item: -weight.get(item.path, -1.0))

@@ -95,7 +95,7 @@ def test_a_demo_killed_midway_takes_its_daemon_with_it(tmp_path, sig):
             os.kill(daemon_pid, signal.SIGKILL)
 
 
-@pytest.mark.slow
+@pytest.mark.slow(cpu_s=15)  # this file
 @pytest.mark.timeout(240)
 def test_demo_runs_the_whole_job_and_cleans_up(tmp_path):
     out = tmp_path / "report"

@@ -28,7 +28,7 @@ def _install_env(tmp_path) -> dict[str, str]:
     return env
 
 
-@pytest.mark.slow
+@pytest.mark.slow(cpu_s=22)  # this file: the suite's longest, started first
 @pytest.mark.timeout(900)
 def test_install_script_builds_its_own_environment_into_a_destdir(tmp_path, monkeypatch):
     """A system install under DESTDIR: a versioned venv with armcal copied in (not editable),
