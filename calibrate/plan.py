@@ -204,10 +204,60 @@ def information(params15: np.ndarray, angles_deg: np.ndarray, counts_per_turn: i
                 prior0: np.ndarray | None = None) -> np.ndarray:
     """``P0 + sum J^T W J`` of poses at ``angles_deg`` (N, 3)."""
     m = _prior() if prior0 is None else prior0.copy()
-    if len(angles_deg):
-        jac, w = _pose_terms(params15, np.asarray(angles_deg, float).reshape(-1, 3), counts_per_turn)
-        m = m + np.einsum("kip,kij,kjq->pq", jac, w, jac)
-    return m
+    return m + pose_information(params15, angles_deg, counts_per_turn)
+
+
+#: poses whose Jacobians are held at once by :func:`pose_information` (about 4 MB of them)
+INFORMATION_CHUNK = 10_000
+
+
+def pose_information(params15: np.ndarray, angles_deg: np.ndarray, counts_per_turn: int,
+                     weights: np.ndarray | None = None) -> np.ndarray:
+    """``sum_k w_k J_k^T W_k J_k`` of poses at ``angles_deg`` (N, 3), without a prior (15 x 15).
+
+    ``weights`` (N,) counts how many poses read each row (default 1 each): a
+    station's poses grouped by identical counts give the same sum as one row a
+    pose.  The Jacobians are made :data:`INFORMATION_CHUNK` poses at a time, so
+    a million readings need a few MB, not gigabytes.
+    """
+    angles = np.asarray(angles_deg, float).reshape(-1, 3)
+    w_all = np.ones(len(angles)) if weights is None else np.asarray(weights, float).reshape(-1)
+    if len(w_all) != len(angles):
+        raise InputError(f"{len(w_all)} weights for {len(angles)} poses")
+    total = np.zeros((len(_SCALE), len(_SCALE)))
+    for start in range(0, len(angles), INFORMATION_CHUNK):
+        jac, w = _pose_terms(params15, angles[start:start + INFORMATION_CHUNK], counts_per_turn)
+        total += np.einsum("k,kip,kij,kjq->pq", w_all[start:start + INFORMATION_CHUNK], jac, w, jac)
+    return total
+
+
+@dataclass(frozen=True)
+class TakenPoses:
+    """What the poses a station holds give a plan: their summed information, how many, where.
+
+    ``information`` is ``sum J^T W J`` of the poses (scaled units, no prior;
+    :func:`pose_information`), ``n`` how many poses it sums and ``tags`` the
+    (hole, height_mm, elbow) they were taken at (a planned pose never repeats one).
+    """
+
+    information: np.ndarray
+    n: int
+    tags: frozenset[Tag]
+
+    @classmethod
+    def of(cls, station: StationConfig, params15: np.ndarray, counts: np.ndarray,
+           tags: Sequence[Tag] = (), weights: np.ndarray | None = None) -> TakenPoses:
+        """The poses ``counts`` (N, 3), read ``weights`` times each (default once), at ``tags``."""
+        p = np.asarray(params15, float)
+        enc = station.encoders
+        counts = np.asarray(counts, float).reshape(-1, 3)
+        angles = counts_to_angles_deg(counts, p[ZERO], enc.signs, enc.counts_per_turn)
+        n = len(counts) if weights is None else int(np.sum(weights))
+        return cls(pose_information(p, angles, enc.counts_per_turn, weights), n, _tag_set(tags))
+
+
+def _tag_set(tags: Sequence[Tag]) -> frozenset[Tag]:
+    return frozenset((t[0], round(float(t[1]), 6), t[2]) for t in tags)
 
 
 @dataclass(frozen=True)
@@ -308,22 +358,42 @@ def plan_poses(
     -------
     Plan
     """
+    taken = TakenPoses.of(station, params15, taken_counts, taken_tags)
+    return plan_from_taken(station, params15, taken, PlanChoice(n, candidates, criterion, exchange_passes, prior))
+
+
+@dataclass(frozen=True)
+class PlanChoice:
+    """How a plan is chosen: how many poses, among which candidates, by which criterion
+    (the arguments of :func:`plan_poses` after the poses taken)."""
+
+    n: int = 5
+    candidates: Candidates | None = None
+    criterion: str = "average"
+    exchange_passes: int = EXCHANGE_PASSES
+    prior: str = "weak"
+
+
+def plan_from_taken(station: StationConfig, params15: np.ndarray, taken: TakenPoses,
+                    choice: PlanChoice | None = None) -> Plan:
+    """:func:`plan_poses` from what the poses taken give (:class:`TakenPoses`), not the poses:
+    a station of a million poses plans from one 15 x 15 matrix and its tags."""
+    choice = choice or PlanChoice()
+    n, criterion, exchange_passes = choice.n, choice.criterion, choice.exchange_passes
     if n < 1:
         raise InputError(f"the plan needs at least 1 pose, not {n}")
     if criterion not in CRITERIA:
         raise InputError(f"unknown plan criterion {criterion!r} (choose one of {', '.join(CRITERIA)})")
     p = np.asarray(params15, float)
     enc = station.encoders
-    cand = candidates or candidate_poses(station, p)
-    taken_counts = np.asarray(taken_counts, float).reshape(-1, 3)
-    taken_angles = counts_to_angles_deg(taken_counts, p[ZERO], enc.signs, enc.counts_per_turn)
-    if prior not in PRIORS:
-        raise InputError(f"unknown plan prior {prior!r} (choose one of {', '.join(PRIORS)})")
-    m = information(p, taken_angles, enc.counts_per_turn, _prior(station, prior))
+    cand = choice.candidates or candidate_poses(station, p)
+    if choice.prior not in PRIORS:
+        raise InputError(f"unknown plan prior {choice.prior!r} (choose one of {', '.join(PRIORS)})")
+    m = _prior(station, choice.prior) + taken.information
     cjac, cw = _pose_terms(p, cand.angles_deg, enc.counts_per_turn)
     cw_half = np.linalg.cholesky(cw)  # W = L L^T
     a = np.einsum("kji,kjp->kip", cw_half, cjac)  # L^T J, (K, 3, 15): information J^T W J = A^T A
-    used = {(t[0], round(float(t[1]), 6), t[2]) for t in taken_tags}
+    used = taken.tags
     free = np.array([(t[0], round(t[1], 6), t[2]) not in used for t in cand.tags])
     cov = np.linalg.inv(m)
     current = _max_u_mm(cov, cjac)
@@ -374,7 +444,7 @@ def plan_poses(
         per_pose = (before - min(window)) / before * 100.0 / len(window) if before > 0 else 0.0
         label, h, e = cand.tags[k]
         out.append(PlannedPose(label, h, e, u, per_pose))
-    n_taken = len(taken_counts)
+    n_taken = taken.n
     stops = next((i for i, q in enumerate(out) if not q.pays), None)
     good = None
     if stops is not None:

@@ -41,16 +41,6 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 # ------------------------------------------------------------------ plan
 
 
-class _EmptyStation:
-    """A database that does not exist yet: no pose, no calibration."""
-
-    def poses(self) -> list:
-        return []
-
-    def active_calibration(self) -> None:
-        return None
-
-
 def format_plan(d: dict[str, Any]) -> str:
     from calibrate.plan import STOP_GAIN_PCT
 
@@ -82,7 +72,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
         raise InputError(f"--n {args.n}: plan between 1 and 100 poses")
     settings = load_settings(args.config, db=args.db)
     if not Path(settings.db).exists():
-        plan, model = plan_for_store(_EmptyStation(), settings.station, n=args.n)
+        plan, model = plan_for_store(None, settings.station, n=args.n)
     else:
         with open_store(settings.db, create=False) as store:
             plan, model = plan_for_store(store, settings.station, n=args.n)

@@ -41,11 +41,12 @@ from calibrate.ik import elbow_of
 from calibrate.json_safe import json_safe
 from calibrate.kinematics import float3
 from calibrate.params import nominal_vector
+from calibrate.plan import PlanChoice, plan_from_taken
 from calibrate.readiness import calibration_readiness
 from calibrate.station import plate_hole
 from daq.display import shown
 from daq.service import capture
-from daq.service.planning import plan_dict, plan_for_store
+from daq.service.planning import TakenState, model_of, plan_dict, taken_state
 from daq.service.replies import (
     CaptureReply,
     EndReply,
@@ -80,6 +81,7 @@ from daq.service.requests import (
     UndoRequest,
 )
 from daq.settings import Settings
+from daq.store.queries import active_head, session_pose_count
 from daq.store.storage import PoseRecord, Store, open_store
 
 if TYPE_CHECKING:
@@ -274,6 +276,10 @@ class StationService:
         self._status_db: tuple[float, int, dict[str, Any]] | None = None
         self._db_changes = 0  # this service's writes (captures, undos, sessions): each makes that part old
         self._model_covariance: np.ndarray | None = None  # the active calibration's (None: the prior)
+        # the plan: what the station's poses give it, brought up to date at each ``next``, and the last plan
+        self._plan_lock = threading.Lock()
+        self._taken_state: TakenState | None = None
+        self._last_plan: tuple[tuple[Any, ...], NextReply] | None = None
 
     # ------------------------------------------------------------ lifecycle
 
@@ -387,7 +393,7 @@ class StationService:
         now = time.monotonic()
         if cached and not refresh and now - cached[0] < MODEL_REFRESH_S:
             return cached[1]
-        cal = self._db().active_calibration()
+        cal = active_head(self._db())  # without the ids of the poses it was fitted to
         s = self.settings
         # the parameter covariance the tip's ± carries (None: the prior, as armcal measure)
         self._model_covariance = cal.record.fit.covariance_matrix if cal is not None else None
@@ -729,7 +735,7 @@ class StationService:
             self._db_changes += 1
             pose = store.pose(pid)
         _log_capture(pose, check)
-        n_session = len(self._taken(purpose=None))
+        n_session = session_pose_count(store, self.session_id, purpose=None)
         total = store.pose_count()
         return CaptureReply(
             pose=pose, predicted_tip_m=float3(check.tip_m),
@@ -795,14 +801,24 @@ class StationService:
 
     def next_poses(self, req: NextRequest) -> NextReply:
         """The poses to take next, planned from every pose of the station and its model."""
-        plan, model = plan_for_store(self._db(), self.station, n=req.n)
-        return NextReply.model_validate(json_safe(plan_dict(plan, model)))
+        store = self._db()
+        with self._plan_lock:
+            params, model = model_of(store, self.station)
+            state = taken_state(store, self.station, params, self._taken_state)
+            self._taken_state = state
+            key = (state.marks, state.params15, req.n)
+            if self._last_plan is not None and self._last_plan[0] == key:
+                return self._last_plan[1]
+            plan = plan_from_taken(self.station, params, state.taken, PlanChoice(req.n))
+            reply = NextReply.model_validate(json_safe(plan_dict(plan, model)))
+            self._last_plan = (key, reply)
+            return reply
 
     def _weak_locations(self) -> list[tuple[str, float]]:
         """Where the active calibration predicts its length error largest (none without one)."""
         from calibrate.worst_case import weak_locations
 
-        cal = self._db().active_calibration()
+        cal = active_head(self._db())
         cov = None if cal is None else cal.record.fit.covariance_matrix
         if cal is None or cov is None:
             return []
@@ -861,10 +877,10 @@ class StationService:
         if cached is not None and cached[1] == changes and now - cached[0] < STATUS_DB_S:
             return cached[2]
         store = self._db()
-        cal = store.active_calibration()
+        cal = active_head(store)
         total = store.pose_count()
         part = {
-            "poses": {"stored": total, "session": len(self._taken()),
+            "poses": {"stored": total, "session": session_pose_count(store, self.session_id),
                       **readiness_fields(total, store.location_count())},
             "calibration": None if cal is None else {
                 "id": cal.id, "created_utc": cal.created_utc, "method": cal.method, "param_set": cal.param_set,

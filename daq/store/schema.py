@@ -7,6 +7,7 @@ without loading the store.
 
 from __future__ import annotations
 
+import json
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -122,8 +123,10 @@ class StoredVerification(_Row):
     result: dict[str, Any]  # calibrate.verification.VerificationResult.to_dict(include_pairs=False)
 
 
-class StoredCalibration(_Row):
-    """A stored calibration: the fit's values, its record and its status.
+class CalibrationHead(_Row):
+    """A stored calibration less the ids of the poses it was fitted to (``n_poses`` says how
+    many) and the station it was fitted for: what a list or a status needs
+    (:func:`daq.store.queries.calibration_heads`), without reading a nightly fit's million ids.
 
     ``record`` is the typed record (:class:`daq.store.record.CalibrationRecord`):
     read ``cal.record.fit.covariance_matrix``, ``cal.record.decision``, ...,
@@ -138,14 +141,12 @@ class StoredCalibration(_Row):
     seed: int | None
     values: tuple[float, ...]  # 15, PARAM_NAMES order, deg and m
     record: CalibrationRecord
-    pose_ids: tuple[int, ...]
     n_poses: int
     holdout_sum_rms_m: float | None
     sum_rms_estimated_m: float | None
     active: bool
     promoted: bool
     activated_utc: str | None
-    station_json: str | None
     released_by: str | None = None  # the person who released it (promote = "release"), or None
     released_utc: str | None = None
     revoked_by: str | None = None  # the person who revoked that release, or None
@@ -159,6 +160,32 @@ class StoredCalibration(_Row):
     def reason(self) -> str | None:
         """Why it was (or was not) promoted, in words."""
         return None if self.record.decision is None else self.record.decision.reason
+
+    @classmethod
+    def fields_of(cls, r: dict[str, Any]) -> dict[str, Any]:
+        """The head's fields from a ``calibrations`` row (its record read and typed)."""
+        from pydantic import ValidationError
+
+        from calibrate.errors import StorageError
+        from daq.store.record import Decision, DecisionCode
+
+        by_name = json.loads(r["values_json"])
+        try:
+            record = CalibrationRecord.model_validate_json(r["report_json"])
+        except ValidationError as err:
+            raise StorageError(f"calibration {r['id']}: its stored record cannot be read: {err}") from err
+        if record.decision is None and r["promoted_reason"] is not None:  # written before decisions had codes
+            record = record.model_copy(update={
+                "decision": Decision(code=DecisionCode.UNRECORDED, reason=r["promoted_reason"])})
+        return {**{k: r[k] for k in CalibrationHead.model_fields if k not in ("values", "record")},
+                "values": tuple(float(by_name[n]) for n in PARAM_NAMES), "record": record}
+
+
+class StoredCalibration(CalibrationHead):
+    """A stored calibration: the fit's values, its record, its status, and the poses it was fitted to."""
+
+    pose_ids: tuple[int, ...]
+    station_json: str | None
 
 
 class StoredAudit(_Row):

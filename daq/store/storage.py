@@ -97,7 +97,6 @@ from operator import itemgetter
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import ValidationError
 from sqlite_utils import Database
 
 from calibrate.errors import DatabaseGone, InputError, StorageError
@@ -107,7 +106,7 @@ from calibrate.progress import ProgressCallback, report_step
 from daq.store import identity
 from daq.store.migrations import migrations
 from daq.store.names import PURPOSES
-from daq.store.record import CalibrationRecord, Decision, DecisionCode
+from daq.store.record import CalibrationRecord
 from daq.store.schema import (
     POSE_COLUMNS,
     PoseRecord,
@@ -471,6 +470,25 @@ class Store:
                 store.add_calibration(...)
         """
         return self._write()
+
+    @contextmanager
+    def snapshot(self) -> Iterator[sqlite3.Connection]:
+        """Several reads that see one state of the file (one read transaction; this store's
+        other calls wait meanwhile).  Inside a write transaction, part of it."""
+        with self._lock:
+            conn = self.db.conn
+            if conn.in_transaction:
+                yield conn
+                return
+            try:
+                conn.execute("BEGIN")
+            except sqlite3.Error as err:
+                raise StorageError(f"cannot read database {self.path}: {_damage_words(err)}") from err
+            try:
+                yield conn
+            finally:
+                if conn.in_transaction:
+                    conn.execute("COMMIT")
 
     def _query(self, sql: str, params: Sequence[Any] = ()) -> list[dict[str, Any]]:
         with self._lock:
@@ -929,24 +947,8 @@ class Store:
 
     @staticmethod
     def _calibration_row(r: dict[str, Any]) -> StoredCalibration:
-        by_name = json.loads(r["values_json"])
-        try:
-            record = CalibrationRecord.model_validate_json(r["report_json"])
-        except ValidationError as err:
-            raise StorageError(f"calibration {r['id']}: its stored record cannot be read: {err}") from err
-        if record.decision is None and r["promoted_reason"] is not None:  # written before decisions had codes
-            record = record.model_copy(update={
-                "decision": Decision(code=DecisionCode.UNRECORDED, reason=r["promoted_reason"])})
-        return StoredCalibration(
-            id=r["id"], created_utc=r["created_utc"], method=r["method"], param_set=r["param_set"],
-            seed=r["seed"], values=tuple(float(by_name[n]) for n in PARAM_NAMES),
-            record=record, pose_ids=tuple(json.loads(r["pose_ids_json"])),
-            n_poses=r["n_poses"], holdout_sum_rms_m=r["holdout_sum_rms_m"],
-            sum_rms_estimated_m=r["sum_rms_estimated_m"], active=bool(r["active"]),
-            promoted=bool(r["promoted"]), activated_utc=r["activated_utc"], station_json=r["station_json"],
-            released_by=r["released_by"], released_utc=r["released_utc"],
-            revoked_by=r["revoked_by"], revoked_utc=r["revoked_utc"],
-        )
+        return StoredCalibration(**StoredCalibration.fields_of(r), pose_ids=tuple(json.loads(r["pose_ids_json"])),
+                                 station_json=r["station_json"])
 
     def calibrations(self) -> list[StoredCalibration]:
         """Every stored calibration, oldest first."""

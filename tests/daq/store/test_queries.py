@@ -1,0 +1,188 @@
+"""Reads that cost the same at any size: the paging contract, the slots, the plan from aggregates."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from support import simulated_records
+
+from calibrate.errors import InputError
+from calibrate.plan import plan_poses
+from calibrate.station import StationConfig
+from daq.service.planning import model_of, plan_for_store, taken_state
+from daq.store import queries
+from daq.store.queries import PoseFilter, pose_page, pose_total, session_page, slot_states
+from daq.store.record import CalibrationRecord, FitRecord
+from daq.store.storage import open_store
+
+STATION = StationConfig()
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory, true_arm):
+    """Two import sessions of simulated poses, verification poses, an untagged pose, two exclusions."""
+    path = tmp_path_factory.mktemp("queries") / "armcal.sqlite"
+    with open_store(path) as s:
+        recs = simulated_records(true_arm, 30, seed=11)
+        s.import_poses(recs[:18], operator="ana")
+        s.import_poses([r.model_copy(update={"purpose": "verification"}) for r in recs[18:24]], operator="ben")
+        untagged = recs[24].model_copy(update={"hole": None, "height_mm": None, "elbow": None})
+        s.import_poses([*recs[25:], untagged, recs[0]], operator="ana")  # recs[0] again: a repeated reading
+        ids = [p.id for p in s.iter_poses(purpose=None)]
+        s.exclude_pose(ids[3], "tip slipped", actor="ana")
+        s.exclude_pose(ids[20], "wrong block", actor="ana")
+        yield s
+
+
+def _walk(store, which, limit, newest_first, between=None):
+    """Every page of ``which`` in turn; ``between(i)`` runs after page ``i`` (a capture meanwhile)."""
+    seen, cursor, i = [], None, 0
+    while True:
+        page = pose_page(store, which, cursor, limit, newest_first)
+        seen += [p.id for p in page.rows]
+        assert len(page.rows) <= limit
+        if between is not None:
+            between(i)
+        if page.next_cursor is None:
+            return seen
+        cursor, i = page.next_cursor, i + 1
+
+
+def test_pages_give_every_pose_once_in_id_order_whatever_the_filter(store):
+    for which in (PoseFilter(), PoseFilter(purpose="verification"), PoseFilter(excluded="only"),
+                  PoseFilter(excluded="no", purpose="calibration"), PoseFilter(session_id=1)):
+        everything = [p.id for p in store.iter_poses(include_excluded=which.excluded != "no",
+                                                     session_id=which.session_id, purpose=which.purpose,
+                                                     only_excluded=which.excluded == "only")]
+        for limit in (1, 4, 1000):
+            assert _walk(store, which, limit, newest_first=False) == everything
+            assert _walk(store, which, limit, newest_first=True) == everything[::-1]
+        assert pose_total(store, which) == len(everything)
+
+
+def test_poses_stored_between_pages_never_shift_a_page(tmp_path, true_arm):
+    with open_store(tmp_path / "armcal.sqlite") as s:
+        recs = simulated_records(true_arm, 12, seed=5)
+        s.import_poses(recs)
+        before = [p.id for p in s.iter_poses(purpose=None)]
+        capture = lambda i: s.add_pose(recs[i])  # noqa: E731 - one pose stored after each page
+        # newest first: what is stored meanwhile lands before the first page, never in the walk
+        assert _walk(s, PoseFilter(), 5, newest_first=True, between=capture) == before[::-1]
+        now = [p.id for p in s.iter_poses(purpose=None)]
+        # oldest first: it lands after the last page read so far, each pose once
+        walked = _walk(s, PoseFilter(), 5, newest_first=False, between=capture)
+        assert walked == sorted(set(walked)) and walked[:len(now)] == now
+
+
+@pytest.mark.parametrize(("cursor", "limit"), [(None, 0), (None, queries.MAX_PAGE + 1), (-1, 10), (2**63, 10)])
+def test_a_page_out_of_bounds_is_refused_naming_it(store, cursor, limit):
+    with pytest.raises(InputError, match=r"cursor|limit"):
+        pose_page(store, PoseFilter(), cursor, limit)
+    with pytest.raises(InputError, match=r"cursor|limit"):
+        session_page(store, cursor, limit)
+
+
+def test_a_filter_out_of_range_is_refused():
+    for bad in ({"session_id": 2**63}, {"purpose": "fit"}, {"excluded": "maybe"}):
+        with pytest.raises(InputError):
+            PoseFilter(**bad)  # type: ignore[arg-type]
+
+
+def test_sessions_page_by_the_same_rules(store):
+    ids = [s.id for s in store.sessions()]
+    page = session_page(store, None, 2, newest_first=True)
+    assert [s.id for s in page.rows] == ids[::-1][:2] and page.next_cursor == ids[-2]
+    assert [s.id for s in session_page(store, page.next_cursor, 2, newest_first=True).rows] == ids[::-1][2:4]
+
+
+def test_slots_say_what_each_location_holds_as_the_poses_do(store):
+    want: dict[tuple, list[int]] = {}
+    for p in store.iter_poses(include_excluded=True, purpose=None):
+        if p.hole and p.elbow and p.height_mm is not None:
+            n = want.setdefault((p.hole, p.height_mm, p.elbow), [0, 0, 0])
+            n[2 if p.excluded else 0 if p.purpose == "calibration" else 1] += 1
+    got = {(s.hole, s.height_mm, s.elbow): [s.calibration, s.verification, s.excluded] for s in slot_states(store)}
+    assert got == want
+
+
+def _old_plan(store, n):
+    """The plan as it was made before: every pose of the station read as an object."""
+    poses = [p for p in store.poses() if p.hole and p.elbow]
+    params, _ = model_of(store, STATION)
+    return plan_poses(STATION, params, np.array([p.counts for p in poses], float).reshape(-1, 3),
+                      [(p.hole, float(p.height_mm), p.elbow) for p in poses], n=n, exchange_passes=1)
+
+
+def _same_plan(new, old):
+    assert [q.tag() for q in new.poses] == [q.tag() for q in old.poses]
+    assert (new.n_taken, new.stops_paying_at, new.good_enough_at) == (old.n_taken, old.stops_paying_at,
+                                                                      old.good_enough_at)
+    assert new.current_max_u_mm == pytest.approx(old.current_max_u_mm, rel=1e-9)
+    assert [q.predicted_max_u_mm for q in new.poses] == pytest.approx([q.predicted_max_u_mm for q in old.poses],
+                                                                      rel=1e-9)
+
+
+def test_the_plan_from_aggregates_is_the_plan_from_every_pose(store):
+    new, model = plan_for_store(store, STATION, n=4, exchange_passes=1)
+    assert model == "nominal" and new.n_taken == 23  # 24 tagged calibration poses (one a repeat), one excluded
+    _same_plan(new, _old_plan(store, 4))
+
+
+def _same_information(a, b):
+    """Equal to rounding: sums in another order differ by ~1e-16 of the largest entry."""
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.abs(b).max())
+
+
+def test_a_plan_kept_up_to_date_equals_one_summed_again(tmp_path, true_arm):
+    with open_store(tmp_path / "armcal.sqlite") as s:
+        recs = simulated_records(true_arm, 20, seed=8)
+        s.import_poses(recs[:10])
+        params, _ = model_of(s, STATION)
+        state = taken_state(s, STATION, params)
+        ids = [p.id for p in s.iter_poses()]
+        s.add_poses(recs[10:16])
+        s.exclude_pose(ids[2], "slipped", actor="ana")
+        s.exclude_pose(ids[5], "slipped", actor="ana")
+        s.include_pose(ids[5], actor="ana")
+        kept = taken_state(s, STATION, params, state)
+        again = taken_state(s, STATION, params)
+        assert kept.marks == again.marks and kept.n_all == again.n_all == 15
+        assert dict(kept.slots) == dict(again.slots) and kept.taken.n == again.taken.n == 15
+        assert kept.taken.tags == again.taken.tags
+        _same_information(kept.taken.information, again.taken.information)
+        # a change the audit trail does not show (an edit by hand) is seen by the count and summed again
+        s.db.conn.execute("UPDATE poses SET excluded = 1 WHERE id = ?", (ids[7],))
+        edited = taken_state(s, STATION, params, kept)
+        assert edited.n_all == edited.taken.n == 14
+        _same_information(edited.taken.information, taken_state(s, STATION, params).taken.information)
+
+
+def test_calibration_heads_are_the_calibrations_less_their_pose_ids(tmp_path):
+    with open_store(tmp_path / "armcal.sqlite") as s:
+        for i in range(3):
+            record = CalibrationRecord(fit=FitRecord(holdout_sum_rms_m=0.001 * (i + 1), method="lm"))
+            s.add_calibration(record, [0.01 * i] * 15, list(range(1, 5001)), method="lm", param_set="full",
+                              activate=i == 1, reason=f"night {i}")
+        full = s.calibrations()
+        heads = queries.calibration_heads(s, None, 2, newest_first=True)
+        assert [h.id for h in heads.rows] == [full[2].id, full[1].id] and heads.next_cursor == full[1].id
+        for head, cal in zip(queries.iter_heads(s), full, strict=True):
+            assert (head.id, head.values, head.n_poses, head.active, head.reason, head.record) == (
+                cal.id, cal.values, cal.n_poses, cal.active, cal.reason, cal.record)
+        active = queries.active_head(s)
+        assert active is not None and active.id == full[1].id and active.n_poses == 5000
+        s.add_verification({"n_points": 4, "passed": True, "length": {"e_max_mm": 1.0}}, calibration_id=full[1].id)
+        s.add_verification({"n_points": 4, "passed": False, "length": {"e_max_mm": 2.0}}, calibration_id=full[1].id)
+        s.add_verification({"n_points": 4, "passed": False}, calibration_id=None)
+        last = queries.last_verifications_of(s, [full[0].id, full[1].id], nominal=True)
+        assert set(last) == {full[1].id, None} and last[full[1].id].e_max_mm == 2.0
+        assert last == {k: v for k, v in s.last_verifications().items() if k in last}
+        t = queries.trend(s, 2)
+        assert [c.id for c in t.calibrations] == [full[1].id, full[2].id] and not t.complete
+        assert queries.trend(s, 10).complete
+
+
+def test_untagged_poses_count_in_the_check_not_in_the_plan(store):
+    params, _ = model_of(store, STATION)
+    state = taken_state(store, STATION, params)
+    assert state.n_all == store.pose_count() == state.taken.n + 1  # the untagged pose
