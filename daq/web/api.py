@@ -18,6 +18,7 @@ import asyncio
 import threading
 import uuid
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Annotated, Any, Literal, overload
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, ValidationError
@@ -49,6 +50,7 @@ from daq.service.requests import (
     checked,
 )
 from daq.settings import Settings
+from daq.store import queries
 from daq.store.export import calibration_summary
 from daq.store.storage import PURPOSES, Store, open_store
 from daq.web.live import LiveFeed
@@ -58,6 +60,7 @@ WEB_NOTE = "source: web"
 CAPTURE_MARGIN_S = 10.0
 """How much longer than the daemon's longest settle wait a capture may take to answer."""
 MAX_PLAN = 30
+_EXCLUDED: dict[str, queries.Excluded] = {"yes": "yes", "no": "no", "only": "only"}
 
 
 class CaptureBody(BaseModel):
@@ -112,6 +115,40 @@ def _bad(message: str) -> JSONResponse:
     return JSONResponse({"error": {"type": "InputError", "message": message}}, status_code=400)
 
 
+@dataclass(frozen=True)
+class Paging:
+    """A list request's page: after ``cursor`` (None: the first), ``limit`` rows, in ``order``."""
+
+    cursor: int | None
+    limit: int
+    order: Literal["oldest", "newest"]
+
+    @property
+    def newest_first(self) -> bool:
+        return self.order == "newest"
+
+
+def _paging(request: Request, default_limit: int = queries.DEFAULT_PAGE) -> Paging | Response:
+    """``limit``, ``cursor`` and ``order`` of a list request, or the 400 that names the one refused."""
+    q = request.query_params
+    try:
+        limit = parse_int(q["limit"]) if q.get("limit") else default_limit
+    except ValueError as err:
+        return _bad(f"limit: {shown(err, 200)}")
+    try:
+        cursor = parse_int(q["cursor"]) if q.get("cursor") else None
+    except ValueError as err:
+        return _bad(f"cursor: {shown(err, 200)}")
+    order = q.get("order") or "oldest"
+    if order not in ("oldest", "newest"):
+        return _bad("order must be oldest or newest")
+    try:
+        queries.check_page(cursor, limit)
+    except InputError as err:
+        return _bad(str(err))
+    return Paging(cursor, limit, "newest" if order == "newest" else "oldest")
+
+
 def _validation_message(err: ValidationError) -> str:
     first = err.errors()[0]
     field = ".".join(str(p) for p in first["loc"]) or "body"
@@ -137,7 +174,8 @@ class Console:
         self._pending: dict[str, DaemonClient] = {}
         self._pending_lock = threading.Lock()
         self._certificates: dict[tuple[int, str | None, int], str] = {}
-        self._plans: dict[tuple[int, int, int, int | None], dict[str, Any]] = {}
+        self._plans: dict[tuple[Any, ...], dict[str, Any]] = {}
+        self._slot_cache: tuple[queries.Marks, list[queries.SlotState]] | None = None
         self._plan_lock = threading.Lock()
 
     # ------------------------------------------------------------ helpers
@@ -216,29 +254,33 @@ class Console:
                                  headers={"cache-control": "no-store", "x-accel-buffering": "no"})
 
     async def poses(self, request: Request) -> Response:
-        """``GET /api/poses?session=N&purpose=calibration|verification&excluded=yes|no|only``."""
+        """``GET /api/poses?session=N&purpose=...&excluded=yes|no|only&limit=N&cursor=ID&order=oldest|newest``:
+        one page of poses (docs/web.md, paging)."""
         q = request.query_params
-        session_id = None
-        if q.get("session"):
-            try:
-                session_id = parse_int(q["session"])
-            except ValueError as err:
-                return _bad(f"session: {shown(err, 200)}")
+        try:
+            session_id = parse_int(q["session"]) if q.get("session") else None
+        except ValueError as err:
+            return _bad(f"session: {shown(err, 200)}")
         purpose = q.get("purpose") or None
         if purpose is not None and purpose not in PURPOSES:
             return _bad(f"purpose must be one of {', '.join(PURPOSES)}")
-        excluded = q.get("excluded") or "yes"
-        if excluded not in ("yes", "no", "only"):
+        excluded = _EXCLUDED.get(q.get("excluded") or "yes")
+        if excluded is None:
             return _bad("excluded must be yes, no or only")
+        paging = _paging(request)
+        if isinstance(paging, Response):
+            return paging
+        try:
+            which = queries.PoseFilter(session_id=session_id, purpose=purpose, excluded=excluded)
+        except InputError as err:
+            return _bad(str(err))
 
         def get() -> dict[str, Any]:
             store = self.store()
-            rows = store.poses(include_excluded=excluded != "no", session_id=session_id, purpose=purpose)
-            if excluded == "only":
-                rows = [p for p in rows if p.excluded]
-            sessions = {s.id: s for s in store.sessions()}
+            page = queries.pose_page(store, which, paging.cursor, paging.limit, paging.newest_first)
+            sessions = queries.sessions_by_id(store, {p.session_id for p in page.rows if p.session_id is not None})
             out = []
-            for p in rows:
+            for p in page.rows:
                 s = sessions.get(p.session_id) if p.session_id is not None else None
                 out.append({
                     "id": p.id, "session_id": p.session_id, "operator": s.operator if s else None,
@@ -248,18 +290,44 @@ class Console:
                     "excluded_reason": p.excluded_reason, "excluded_utc": p.excluded_utc,
                     "created_utc": p.created_utc,
                 })
-            return {"poses": out, "count": len(out)}
+            return {"poses": out, "count": len(out), "total": queries.pose_total(store, which),
+                    "next_cursor": page.next_cursor, "order": paging.order}
         return await self._run(get)
 
-    async def sessions(self, request: Request) -> Response:
-        """``GET /api/sessions``: every session, oldest first."""
+    async def slots(self, request: Request) -> Response:
+        """``GET /api/slots``: what each (hole, height, elbow) holds, one row a slot (the plate map)."""
         def get() -> dict[str, Any]:
+            return {"slots": [{"hole": s.hole, "height_mm": s.height_mm, "elbow": s.elbow,
+                               "calibration": s.calibration, "verification": s.verification, "excluded": s.excluded}
+                              for s in self._slots()]}
+        return await self._run(get)
+
+    def _slots(self) -> list[queries.SlotState]:
+        """The slots, counted again only when a pose was stored or excluded since (one look-up to know)."""
+        store = self.store()
+        mark = queries.marks(store)
+        with self._plan_lock:
+            if self._slot_cache is not None and self._slot_cache[0] == mark:
+                return self._slot_cache[1]
+        found = queries.slot_states(store)
+        with self._plan_lock:
+            self._slot_cache = (mark, found)
+        return found
+
+    async def sessions(self, request: Request) -> Response:
+        """``GET /api/sessions?limit=N&cursor=ID&order=oldest|newest``: one page of sessions."""
+        paging = _paging(request)
+        if isinstance(paging, Response):
+            return paging
+
+        def get() -> dict[str, Any]:
+            page = queries.session_page(self.store(), paging.cursor, paging.limit, paging.newest_first)
             return {"sessions": [
                 {"id": s.id, "operator": s.operator, "source": s.source, "started_utc": s.started_utc,
                  "ended_utc": s.ended_utc, "duration_s": s.duration_s,
                  "wall_clock_stepped_back": s.wall_clock_stepped_back,
                  "board_serial": s.board_serial, "source_file": s.source_file}
-                for s in self.store().sessions()]}
+                for s in page.rows], "next_cursor": page.next_cursor, "order": paging.order}
         return await self._run(get)
 
     async def plan(self, request: Request) -> Response:
@@ -273,10 +341,9 @@ class Console:
 
         def get() -> dict[str, Any]:
             store = self.store()
-            active = store.active_calibration()
+            active = queries.active_head(store)
             # the plan changes only with the poses and the model: pages opened meanwhile share it
-            key = (n, store.pose_count(include_excluded=True, purpose=None), store.pose_count(),
-                   None if active is None else active.id)
+            key = (n, queries.marks(store), None if active is None else (active.id, active.values))
             with self._plan_lock:
                 cached = self._plans.get(key)
             if cached is not None:
@@ -292,30 +359,44 @@ class Console:
         return await self._run(get)
 
     async def calibrations(self, request: Request) -> Response:
-        """``GET /api/calibrations``: every calibration, oldest first, with its last verification."""
+        """``GET /api/calibrations?limit=N&cursor=ID&order=oldest|newest``: one page of calibrations,
+        each with its last verification."""
+        paging = _paging(request)
+        if isinstance(paging, Response):
+            return paging
+
         def get() -> dict[str, Any]:
             store = self.store()
-            last = store.last_verifications()
+            page = queries.calibration_heads(store, paging.cursor, paging.limit, paging.newest_first)
+            last = queries.last_verifications_of(store, [c.id for c in page.rows], nominal=True)
             nominal = last.get(None)
             return {
-                "calibrations": [calibration_summary(c, last.get(c.id)) for c in store.calibrations()],
+                "calibrations": [calibration_summary(c, last.get(c.id)) for c in page.rows],
                 "nominal_verification": None if nominal is None else {
                     "id": nominal.id, "created_utc": nominal.created_utc, "e_max_mm": nominal.e_max_mm,
                     "l_max_mm": nominal.l_max_mm, "passed": nominal.passed},
+                "next_cursor": page.next_cursor, "order": paging.order,
             }
         return await self._run(get)
 
     async def trend(self, request: Request) -> Response:
-        """``GET /api/trend``: held-out ΣRMS of each calibration, E max and L max of each verification."""
+        """``GET /api/trend?limit=N``: held-out ΣRMS of the newest ``N`` calibrations, E max and L max of
+        the newest ``N`` verifications, oldest first."""
+        paging = _paging(request, default_limit=queries.DEFAULT_TREND)
+        if isinstance(paging, Response):
+            return paging
+
         def get() -> dict[str, Any]:
-            store = self.store()
-            cals = [{"id": c.id, "created_utc": c.created_utc, "active": c.active,
-                     "holdout_sum_rms_mm": None if c.holdout_sum_rms_m is None else c.holdout_sum_rms_m * 1000}
-                    for c in store.calibrations()]
-            ver = [{"id": v.id, "created_utc": v.created_utc, "calibration_id": v.calibration_id,
-                    "e_max_mm": v.e_max_mm, "l_max_mm": v.l_max_mm, "passed": v.passed}
-                   for v in store.verifications()]
-            return {"calibrations": cals, "verifications": ver}
+            t = queries.trend(self.store(), paging.limit)
+            return {"calibrations": [
+                        {"id": c.id, "created_utc": c.created_utc, "active": c.active,
+                         "holdout_sum_rms_mm": None if c.holdout_sum_rms_m is None else c.holdout_sum_rms_m * 1000}
+                        for c in t.calibrations],
+                    "verifications": [
+                        {"id": v.id, "created_utc": v.created_utc, "calibration_id": v.calibration_id,
+                         "e_max_mm": v.e_max_mm, "l_max_mm": v.l_max_mm, "passed": v.passed}
+                        for v in t.verifications],
+                    "complete": t.complete}
         return await self._run(get)
 
     async def certificate(self, request: Request) -> Response:

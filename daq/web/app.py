@@ -86,6 +86,7 @@ def make_app(settings: Settings, token: str, feed: LiveFeed | None = None) -> AS
         Route("/api/status", console.status),
         Route("/api/events", console.events),
         Route("/api/poses", console.poses),
+        Route("/api/slots", console.slots),
         Route("/api/sessions", console.sessions),
         Route("/api/plan", console.plan),
         Route("/api/calibrations", console.calibrations),

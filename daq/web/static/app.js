@@ -9,7 +9,7 @@ const WEDGE_IN = 4.2, WEDGE_OUT = 8.6, BORE = 3.2;  // mm, around each hole
 
 const S = {
   station: null, reading: null, readingAt: 0, board: null, status: null,
-  poses: [], plan: null, pending: null, likely: null, heightChoice: "auto",
+  slots: [], posesNext: null, plan: null, pending: null, likely: null, heightChoice: "auto",
   verify: false, operator: null, lastPoseCount: null, holes: new Map(), drawn: null,
 };
 
@@ -140,15 +140,10 @@ function drawPlate() {
 }
 
 function paintSlots() {
-  const state = new Map();
-  for (const p of S.poses) {
-    if (!p.hole || !p.elbow) continue;
-    const k = slotKey(p.hole, p.height_mm, p.elbow);
-    const cur = state.get(k) || {};
-    if (p.excluded) cur.excluded = true;
-    else if (p.purpose === "verification") cur.verification = true;
-    else cur.calibration = true;
-    state.set(k, cur);
+  const state = new Map();  // one row a slot from /api/slots: counted by the server, never every pose
+  for (const s of S.slots) {
+    state.set(slotKey(s.hole, s.height_mm, s.elbow),
+              { calibration: s.calibration > 0, verification: s.verification > 0, excluded: s.excluded > 0 });
   }
   const planned = new Map();
   const planPoses = (S.plan && S.plan.plan) || [];
@@ -428,38 +423,63 @@ async function refreshPlan() {
 }
 
 async function refreshPoses() {
-  const res = await api("/api/poses?excluded=yes");
-  if (res.ok) { S.poses = res.body.poses; paintSlots(); }
+  const res = await api("/api/slots");
+  if (res.ok) { S.slots = res.body.slots; paintSlots(); }
   if (!$("lab-view").hidden) refreshLab();
 }
 
 // ------------------------------------------------------------------ the lab
 
-async function refreshLab() {
-  const q = new URLSearchParams();
+function posesQuery(cursor) {
+  // newest first, a page at a time: the lab shows the first page and fetches the next when asked
+  const q = new URLSearchParams({ order: "newest", limit: "200" });
   if ($("f-session").value) q.set("session", $("f-session").value);
   if ($("f-purpose").value) q.set("purpose", $("f-purpose").value);
   q.set("excluded", $("f-excluded").value);
-  const [poses, sessions, cals, trend] = await Promise.all([
-    api(`/api/poses?${q}`), api("/api/sessions"), api("/api/calibrations"), api("/api/trend")]);
-  if (sessions.ok) {
-    const sel = $("f-session"), keep = sel.value;
-    sel.replaceChildren(el("option", { value: "" }, "all"), ...sessions.body.sessions.slice().reverse().map((s) =>
-      el("option", { value: s.id }, `${s.id} · ${s.operator || "–"} · ${s.source} · ${(s.started_utc || "").slice(0, 16)}`)));
-    sel.value = keep;
-  }
-  if (poses.ok) {
-    const rows = poses.body.poses.slice().reverse().map((p) => el("tr", { class: p.excluded ? "excluded" : "", "data-pose": p.id },
+  if (cursor !== null && cursor !== undefined) q.set("cursor", cursor);
+  return `/api/poses?${q}`;
+}
+
+function poseRows(poses) {
+  return poses.map((p) => el("tr", { class: p.excluded ? "excluded" : "", "data-pose": p.id },
       el("td", {}, p.id), el("td", {}, (p.created_utc || "").slice(5, 19).replace("T", " ")), el("td", {}, p.session_id ?? "–"),
       el("td", {}, p.operator || "–"), el("td", {}, p.hole || "–"), el("td", {}, p.height_mm ?? "–"), el("td", {}, p.elbow || "–"),
       el("td", {}, p.purpose), el("td", {}, p.forced ? "forced" : p.status || ""),
       el("td", {}, p.excluded ? `excluded: ${p.excluded_reason || ""}` : ""),
       el("td", {}, poseButton(p))));
-    $("poses-table").tBodies[0].replaceChildren(...rows);
-    $("poses-count").textContent = `${poses.body.count} pose(s)`;
+}
+
+function showPosesCount(shown, total) {
+  $("poses-count").textContent = shown < total ? `${shown} of ${total} pose(s)` : `${total} pose(s)`;
+  $("poses-more").hidden = S.posesNext === null;
+}
+
+async function morePoses() {
+  if (S.posesNext === null) return;
+  const res = await api(posesQuery(S.posesNext));
+  if (!res.ok) return;
+  S.posesNext = res.body.next_cursor;
+  $("poses-table").tBodies[0].append(...poseRows(res.body.poses));
+  showPosesCount($("poses-table").tBodies[0].rows.length, res.body.total);
+}
+
+async function refreshLab() {
+  const [poses, sessions, cals, trend] = await Promise.all([
+    api(posesQuery(null)), api("/api/sessions?order=newest&limit=200"), api("/api/calibrations?order=newest&limit=200"),
+    api("/api/trend")]);
+  if (sessions.ok) {
+    const sel = $("f-session"), keep = sel.value;
+    sel.replaceChildren(el("option", { value: "" }, "all"), ...sessions.body.sessions.map((s) =>
+      el("option", { value: s.id }, `${s.id} · ${s.operator || "–"} · ${s.source} · ${(s.started_utc || "").slice(0, 16)}`)));
+    sel.value = keep;
+  }
+  if (poses.ok) {
+    S.posesNext = poses.body.next_cursor;
+    $("poses-table").tBodies[0].replaceChildren(...poseRows(poses.body.poses));
+    showPosesCount(poses.body.count, poses.body.total);
   }
   if (cals.ok) {
-    const rows = cals.body.calibrations.slice().reverse().map((c) => {
+    const rows = cals.body.calibrations.map((c) => {
       const v = c.last_verification;
       const link = el("a", { href: `/certificate/${Number(c.id)}`, target: "_blank", rel: "noopener" }, "open");
       return el("tr", { class: c.active ? "active" : "", "data-calibration": c.id },
@@ -562,6 +582,7 @@ function wire() {
   });
   $("operator").addEventListener("click", async () => { const n = await askOperator(); if (n) setOperator(n); });
   for (const id of ["f-session", "f-purpose", "f-excluded"]) $(id).addEventListener("change", refreshLab);
+  $("poses-more").addEventListener("click", morePoses);
   document.addEventListener("keydown", (ev) => {
     if (!$("operator-dialog").hidden || !$("reason-dialog").hidden || $("station-view").hidden) return;
     const t = ev.target;

@@ -76,6 +76,35 @@ def test_poses_filtered_by_purpose_and_exclusion(lab):
 
 
 @pytest.mark.timeout(180)
+def test_the_lists_come_a_page_at_a_time_by_a_cursor(lab):
+    everything = [p["id"] for p in json.loads(get(lab, "/api/poses")[2])["poses"]]
+    seen, cursor = [], ""
+    while True:
+        page = json.loads(get(lab, f"/api/poses?order=newest&limit=7{cursor}")[2])
+        assert page["count"] == len(page["poses"]) <= 7 and page["total"] == len(everything)
+        seen += [p["id"] for p in page["poses"]]
+        if page["next_cursor"] is None:
+            break
+        cursor = f"&cursor={page['next_cursor']}"
+    assert seen == everything[::-1]
+    sessions = json.loads(get(lab, "/api/sessions?order=newest&limit=1")[2])
+    assert len(sessions["sessions"]) == 1 and sessions["next_cursor"] == sessions["sessions"][0]["id"]
+    for bad in ("limit=0", "limit=1001", "cursor=-1", f"cursor={2**63}", "order=random", "session=99999999999999999999"):
+        status, _, body = get(lab, f"/api/poses?{bad}")
+        assert status == 400 and json.loads(body)["error"]["type"] == "InputError", bad
+    assert get(lab, "/api/calibrations?limit=5000")[0] == 400 and get(lab, "/api/trend?limit=0")[0] == 400
+
+
+@pytest.mark.timeout(180)
+def test_the_plate_map_reads_one_row_a_slot(lab):
+    _, _, _, n_verification, _ = lab
+    slots = json.loads(get(lab, "/api/slots")[2])["slots"]
+    assert sum(s["calibration"] for s in slots) == 23 and sum(s["excluded"] for s in slots) == 1
+    assert sum(s["verification"] for s in slots) == n_verification
+    assert len({(s["hole"], s["height_mm"], s["elbow"]) for s in slots}) == len(slots)
+
+
+@pytest.mark.timeout(180)
 def test_calibrations_with_their_verification_and_the_trend(lab):
     _, _, cid, _, _ = lab
     cals = json.loads(get(lab, "/api/calibrations")[2])
