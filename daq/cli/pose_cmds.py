@@ -17,7 +17,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-from typing import TYPE_CHECKING, Any
+import sys
+from collections.abc import Iterable, Iterator
+from typing import TYPE_CHECKING, Any, TextIO
 
 from calibrate.errors import InputError
 from daq.cli.options import DB_HELP
@@ -26,7 +28,8 @@ from daq.numbers import id_arg
 from daq.store.names import PURPOSES
 
 if TYPE_CHECKING:
-    from daq.store.storage import StoredPose
+    from daq.store.queries import PoseFilter
+    from daq.store.storage import Store, StoredPose
 
 
 def _actor(args: argparse.Namespace) -> str:
@@ -37,11 +40,6 @@ def _actor(args: argparse.Namespace) -> str:
 
 
 # ------------------------------------------------------------------- poses
-
-
-def _reading(p: StoredPose) -> tuple[int, int, int, int, int, int]:
-    """What makes two poses the same reading: their counts and their target (to the nanometre)."""
-    return (*p.counts, *(round(v * 1e9) for v in p.position_m))  # type: ignore[return-value]
 
 
 def pose_row(p: StoredPose, repeat_of: int | None, excluded_by: str | None) -> dict[str, Any]:
@@ -56,60 +54,90 @@ def pose_row(p: StoredPose, repeat_of: int | None, excluded_by: str | None) -> d
     }
 
 
+def pose_rows(store: Store, which: PoseFilter, page_size: int = 1000) -> Iterator[dict[str, Any]]:
+    """Every pose of ``which`` as :func:`pose_row`, oldest first, read a page at a time as it is asked
+    for (a million poses: one page of them in memory, and the first printed before the last is read)."""
+    from daq.store.queries import RepeatFinder, excluded_by, iter_pose_pages
+
+    with RepeatFinder() as repeats:
+        for page in iter_pose_pages(store, which, page_size):
+            firsts = repeats.page(page)
+            by = excluded_by(store, [p.id for p in page if p.excluded])
+            for p, first in zip(page, firsts):
+                yield pose_row(p, first, by.get(p.id))
+
+
+def write_json_array(rows: Iterable[dict[str, Any]], out: TextIO) -> int:
+    """Write ``rows`` as one JSON array, one object a line, each as soon as it comes; how many."""
+    n = 0
+    for row in rows:
+        out.write(("[" if n == 0 else ",\n") + json.dumps(row, allow_nan=False))
+        n += 1
+    out.write("]\n" if n else "[]\n")
+    return n
+
+
+def _status_text(r: dict[str, Any]) -> str:
+    status = []
+    if r["excluded"]:
+        by = f" by {shown(r['excluded_by'], 64)}" if r["excluded_by"] else ""
+        status.append(f"excluded{by}: {shown(r['excluded_reason'] or '', 200)}")
+    if r["repeat_of"] is not None:
+        status.append(f"repeats pose {r['repeat_of']} (identical reading)")
+    if r["forced"]:
+        status.append("forced")
+    return "; ".join(status) or "used"
+
+
+def _line(r: dict[str, Any]) -> str:
+    height = "" if r["height_mm"] is None else f"{r['height_mm']:g}"
+    counts = " ".join(str(c) for c in r["counts"])
+    return (f"{r['id']:>7} {'' if r['session_id'] is None else r['session_id']:>7} {r['purpose']:<12} "
+            f"{shown(r['hole'] or '', 5):<5}{height:>7} {r['elbow'] or '':<6}{counts:<16} "
+            f"{str(r['taken_utc'])[:19]:<20} {_status_text(r)}")
+
+
+def _print_table(rows: Iterator[dict[str, Any]], args: argparse.Namespace, db: object) -> None:
+    """The table, a line a pose as it is read, then the line that counts them."""
+    where = (f" in session {args.session}" if args.session is not None else "") + (
+        f" ({args.purpose})" if args.purpose else "")
+    n = n_excluded = repeats = 0
+    for r in rows:
+        if n == 0:
+            print(f"{'id':>7} {'session':>7} {'purpose':<12} {'hole':<5}{'height':>7} {'elbow':<6}"
+                  f"{'counts':<16} {'taken (UTC)':<20} status")
+        print(_line(r))
+        n, n_excluded, repeats = n + 1, n_excluded + r["excluded"], repeats + (r["repeat_of"] is not None)
+    if not n:
+        print(f"no {'excluded ' if args.excluded else ''}poses{where} in {db}")
+        return
+    summary = f"{n} pose{'s' if n != 1 else ''}{where}"
+    if not args.excluded:
+        summary += f", {n_excluded} excluded"
+    if repeats:
+        summary += (f"; {n - repeats} distinct readings: {repeats} repeat an identical reading of an "
+                    "earlier pose and add no information (exclude them: armcal exclude ID... --reason TEXT)")
+    print(summary)
+
+
 def cmd_poses(args: argparse.Namespace) -> int:
-    """List the stored poses of every session, in id order."""
+    """List the stored poses of every session, in id order, each as it is read."""
     from daq.settings import load_settings
+    from daq.store.queries import PoseFilter
     from daq.store.storage import open_store
 
     settings = load_settings(args.config, db=args.db)
     if args.purpose is not None and args.purpose not in PURPOSES:
         raise InputError(f"unknown purpose {args.purpose!r} (choose {' or '.join(PURPOSES)})")
-    first_of: dict[tuple[int, ...], int] = {}
-    rows: list[dict[str, Any]] = []
     with open_store(settings.db, create=False) as store:
         if args.session is not None:
             store.session(args.session)  # a clear error for a session that does not exist
-        excluded_by = {a.pose_id: a.actor for a in store.audit(action="exclude")}  # the latest exclusion
-        for p in store.iter_poses(include_excluded=True, session_id=args.session, purpose=args.purpose,
-                                  only_excluded=args.excluded):
-            repeat_of = None
-            if not p.excluded:  # what the fits use: an excluded pose repeats nothing
-                first = first_of.setdefault((*_reading(p), PURPOSES.index(p.purpose)), p.id)
-                repeat_of = None if first == p.id else first
-            rows.append(pose_row(p, repeat_of, excluded_by.get(p.id)))
-    if args.json:
-        print(json.dumps(rows, allow_nan=False))
-        return 0
-    where = (f" in session {args.session}" if args.session is not None else "") + (
-        f" ({args.purpose})" if args.purpose else "")
-    if not rows:
-        print(f"no {'excluded ' if args.excluded else ''}poses{where} in {settings.db}")
-        return 0
-    print(f"{'id':>7} {'session':>7} {'purpose':<12} {'hole':<5}{'height':>7} {'elbow':<6}"
-          f"{'counts':<16} {'taken (UTC)':<20} status")
-    for r in rows:
-        status = []
-        if r["excluded"]:
-            by = f" by {shown(r['excluded_by'], 64)}" if r["excluded_by"] else ""
-            status.append(f"excluded{by}: {shown(r['excluded_reason'] or '', 200)}")
-        if r["repeat_of"] is not None:
-            status.append(f"repeats pose {r['repeat_of']} (identical reading)")
-        if r["forced"]:
-            status.append("forced")
-        height = "" if r["height_mm"] is None else f"{r['height_mm']:g}"
-        counts = " ".join(str(c) for c in r["counts"])
-        print(f"{r['id']:>7} {'' if r['session_id'] is None else r['session_id']:>7} {r['purpose']:<12} "
-              f"{shown(r['hole'] or '', 5):<5}{height:>7} {r['elbow'] or '':<6}{counts:<16} "
-              f"{str(r['taken_utc'])[:19]:<20} {'; '.join(status) or 'used'}")
-    n_excluded = sum(r["excluded"] for r in rows)
-    repeats = sum(r["repeat_of"] is not None for r in rows)
-    summary = f"{len(rows)} pose{'s' if len(rows) != 1 else ''}{where}"
-    if not args.excluded:
-        summary += f", {n_excluded} excluded"
-    if repeats:
-        summary += (f"; {len(rows) - repeats} distinct readings: {repeats} repeat an identical reading of an "
-                    "earlier pose and add no information (exclude them: armcal exclude ID... --reason TEXT)")
-    print(summary)
+        which = PoseFilter(session_id=args.session, purpose=args.purpose, excluded="only" if args.excluded else "yes")
+        rows = pose_rows(store, which)
+        if args.json:
+            write_json_array(rows, sys.stdout)
+        else:
+            _print_table(rows, args, settings.db)
     return 0
 
 

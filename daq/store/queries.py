@@ -370,3 +370,78 @@ def trend(store: Store, limit: int = DEFAULT_TREND) -> Trend:
                          e_max_mm=r["e_max_mm"], l_max_mm=r["l_max_mm"], passed=bool(r["passed"]))
               for r in reversed(vers[:limit])),
         complete)
+
+
+# -------------------------------------------------------------- poses streamed
+
+
+def excluded_by(store: Store, pose_ids: Sequence[int]) -> dict[int, str | None]:
+    """Who made the latest exclusion of each of these poses (from the audit trail, on its pose index)."""
+    if not pose_ids:
+        return {}
+    rows = store._query(
+        "SELECT pose_id, actor FROM audit WHERE id IN (SELECT max(id) FROM audit WHERE action = 'exclude'"
+        " AND pose_id IN (SELECT value FROM json_each(?)) GROUP BY pose_id)", (json.dumps([int(i) for i in pose_ids]),))
+    return {int(r["pose_id"]): r["actor"] for r in rows}
+
+
+class RepeatFinder:
+    """Which earlier pose each pose repeats: the same counts at the same target (to the
+    nanometre) for the same purpose, the earlier one not excluded.
+
+    Poses are given a page at a time in id order (:meth:`page`); what was seen
+    is kept in a private temporary database on disk (SQLite's cache of it is
+    a few MB), not in memory, so a million distinct readings cost the same
+    memory as a thousand.  Close it (or use it as a context manager) to remove
+    the file.
+    """
+
+    def __init__(self) -> None:
+        self._seen = sqlite3.connect("")  # "": a temporary file SQLite deletes when it is closed
+        self._seen.execute("CREATE TABLE seen (reading TEXT PRIMARY KEY, first_id INTEGER NOT NULL) WITHOUT ROWID")
+
+    @staticmethod
+    def _reading(p: StoredPose) -> str:
+        target = (round(v * 1e9) for v in p.position_m)
+        return ",".join(map(str, (*p.counts, *target, PURPOSES.index(p.purpose))))
+
+    def page(self, poses: Sequence[StoredPose]) -> list[int | None]:
+        """For each pose (in id order, after the pages before): the id it repeats, or None."""
+        keys = [None if p.excluded else self._reading(p) for p in poses]  # an excluded pose repeats nothing
+        wanted = json.dumps(sorted({k for k in keys if k is not None}))
+        first = dict(self._seen.execute(
+            "SELECT reading, first_id FROM seen WHERE reading IN (SELECT value FROM json_each(?))", (wanted,)))
+        out: list[int | None] = []
+        new: list[tuple[str, int]] = []
+        for p, key in zip(poses, keys):
+            if key is None:
+                out.append(None)
+                continue
+            earlier = first.setdefault(key, p.id)
+            if earlier == p.id:
+                new.append((key, p.id))
+            out.append(None if earlier == p.id else earlier)
+        with self._seen:
+            self._seen.executemany("INSERT INTO seen (reading, first_id) VALUES (?, ?)", new)
+        return out
+
+    def close(self) -> None:
+        self._seen.close()
+
+    def __enter__(self) -> RepeatFinder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def iter_pose_pages(store: Store, which: PoseFilter, size: int = MAX_PAGE) -> Iterator[tuple[StoredPose, ...]]:
+    """Every pose of ``which`` oldest first, one page of ``size`` at a time (one query a page)."""
+    cursor: int | None = None
+    while True:
+        page = pose_page(store, which, cursor, size)
+        if page.rows:
+            yield page.rows
+        if page.next_cursor is None:
+            return
+        cursor = page.next_cursor

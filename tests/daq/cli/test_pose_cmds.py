@@ -91,3 +91,52 @@ def test_exclude_needs_a_reason_and_known_ids(two_sessions, capsys):
     assert stop.value.code == 2
     with open_store(db) as store:
         assert store.audit(action="exclude") == []
+
+
+def _old_rows(store):
+    """``repeat_of`` and ``excluded_by`` as the command found them before: a dict of every reading."""
+    from daq.store.names import PURPOSES
+
+    by = {a.pose_id: a.actor for a in store.audit(action="exclude")}
+    first_of, out = {}, []
+    for p in store.iter_poses(include_excluded=True, purpose=None):
+        key = (*p.counts, *(round(v * 1e9) for v in p.position_m), PURPOSES.index(p.purpose))
+        first = None if p.excluded else first_of.setdefault(key, p.id)
+        out.append((p.id, None if first in (None, p.id) else first, by.get(p.id) if p.excluded else None))
+    return out
+
+
+def test_poses_are_read_a_page_at_a_time_as_they_are_printed(two_sessions, monkeypatch):
+    from daq.cli.pose_cmds import pose_rows
+    from daq.store import queries
+
+    db, (_, ids1), (_, ids2) = two_sessions
+    with open_store(db) as store:
+        store.exclude_pose(ids1[3], "slipped", actor="ana")  # the repeat's first: the repeat is then the first
+        store.exclude_pose(ids2[0], "slipped", actor="ben")
+        pages = []
+        real = queries.pose_page
+        monkeypatch.setattr(queries, "pose_page", lambda *a, **k: pages.append(1) or real(*a, **k))
+        rows = pose_rows(store, queries.PoseFilter(), page_size=4)
+        first = next(rows)
+        assert first["id"] == ids1[0] and len(pages) == 1  # one page read for the first row, not all of them
+        got = [first, *rows]
+        assert len(pages) == 4  # 15 poses, 4 a page
+        assert [(r["id"], r["repeat_of"], r["excluded_by"]) for r in got] == _old_rows(store)
+
+
+def test_poses_json_writes_each_row_before_the_next_is_read():
+    import io
+
+    from daq.cli.pose_cmds import write_json_array
+
+    out = io.StringIO()
+
+    def rows():
+        yield {"id": 1}
+        assert out.getvalue() == '[{"id": 1}'  # on its way out before the second is read
+        yield {"id": 2}
+
+    assert write_json_array(rows(), out) == 2 and json.loads(out.getvalue()) == [{"id": 1}, {"id": 2}]
+    empty = io.StringIO()
+    assert write_json_array(iter(()), empty) == 0 and json.loads(empty.getvalue()) == []
