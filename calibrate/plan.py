@@ -227,7 +227,8 @@ def pose_information(params15: np.ndarray, angles_deg: np.ndarray, counts_per_tu
     total = np.zeros((len(_SCALE), len(_SCALE)))
     for start in range(0, len(angles), INFORMATION_CHUNK):
         jac, w = _pose_terms(params15, angles[start:start + INFORMATION_CHUNK], counts_per_turn)
-        total += np.einsum("k,kip,kij,kjq->pq", w_all[start:start + INFORMATION_CHUNK], jac, w, jac)
+        wj = np.matmul(w, jac) * w_all[start:start + INFORMATION_CHUNK, None, None]  # (k, 3, 15)
+        total += jac.reshape(-1, total.shape[0]).T @ wj.reshape(-1, total.shape[0])  # one product, not a k-loop
     return total
 
 

@@ -41,7 +41,7 @@ from calibrate.ik import elbow_of
 from calibrate.json_safe import json_safe
 from calibrate.kinematics import float3
 from calibrate.params import nominal_vector
-from calibrate.plan import PlanChoice, plan_from_taken
+from calibrate.plan import Candidates, PlanChoice, candidate_poses, plan_from_taken
 from calibrate.readiness import calibration_readiness
 from calibrate.station import plate_hole
 from daq.display import shown
@@ -280,6 +280,7 @@ class StationService:
         self._plan_lock = threading.Lock()
         self._taken_state: TakenState | None = None
         self._last_plan: tuple[tuple[Any, ...], NextReply] | None = None
+        self._candidates: tuple[tuple[float, ...], Candidates] | None = None
 
     # ------------------------------------------------------------ lifecycle
 
@@ -809,7 +810,9 @@ class StationService:
             key = (state.marks, state.params15, req.n)
             if self._last_plan is not None and self._last_plan[0] == key:
                 return self._last_plan[1]
-            plan = plan_from_taken(self.station, params, state.taken, PlanChoice(req.n))
+            if self._candidates is None or self._candidates[0] != state.params15:  # the plate as this arm reaches it
+                self._candidates = (state.params15, candidate_poses(self.station, params))
+            plan = plan_from_taken(self.station, params, state.taken, PlanChoice(req.n, self._candidates[1]))
             reply = NextReply.model_validate(json_safe(plan_dict(plan, model)))
             self._last_plan = (key, reply)
             return reply

@@ -9,13 +9,14 @@ nominal arm when none is active.  The computation is
 The poses are never read one by one: what a plan needs of them is one
 15 x 15 information matrix and the set of slots taken
 (:class:`calibrate.plan.TakenPoses`), summed in the database by identical
-counts and tag (:func:`daq.store.queries.reading_groups`).  A
+counts and slot (:func:`daq.store.queries.planned_readings`).  A
 :class:`TakenState` remembers where the store stood (its last pose and last
 audit row); the daemon brings it up to date with the poses stored and the
 exclusions made since (:func:`taken_state`), so a plan after a capture reads
 one pose, not a million.  When the count kept by the store's triggers
 disagrees with the state's (a hand edit), or the model changes, it is summed
-again from all of them.
+again from the store's ``reading_counts`` (a row a distinct reading, kept by
+triggers).
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ from daq.store.queries import (
     active_head,
     exclusion_changes,
     marks,
-    reading_groups,
+    planned_readings,
+    readings_added,
 )
 
 if TYPE_CHECKING:
@@ -57,26 +59,23 @@ def model_of(store: Store, station: StationConfig) -> tuple[np.ndarray, str]:
 class TakenState:
     """What the station's calibration poses give a plan, as of ``marks``, for the arm ``params15``.
 
-    ``slots`` counts the tagged poses at each (hole, height_mm rounded to the
-    µm, elbow); ``n_all`` every non-excluded calibration pose, tagged or not
-    (checked against the store's own count).
+    ``slots`` counts the poses at each (hole, height_mm rounded to the µm,
+    elbow); ``taken.n`` how many poses it sums (checked against the store's
+    own count, :attr:`Marks.planned_poses`).
     """
 
     params15: tuple[float, ...]
     marks: Marks
     taken: TakenPoses
     slots: Mapping[Tag, int]
-    n_all: int
 
     def plus(self, station: StationConfig, groups: ReadingGroups, now: Marks) -> TakenState:
         """This state with ``groups`` added (their ``n`` may be negative: poses taken away)."""
         if not len(groups):
-            return TakenState(self.params15, now, self.taken, self.slots, self.n_all)
-        tagged = np.array([t is not None for t in groups.tags], dtype=bool)
-        tags = [t for t in groups.tags if t is not None]
-        add = TakenPoses.of(station, np.asarray(self.params15), groups.counts[tagged], tags, groups.n[tagged])
+            return TakenState(self.params15, now, self.taken, self.slots)
+        add = TakenPoses.of(station, np.asarray(self.params15), groups.counts, groups.tags, groups.n)
         slots = dict(self.slots)
-        for t, k in zip(tags, groups.n[tagged].tolist()):
+        for t, k in zip(groups.tags, groups.n.tolist()):
             key = (t[0], round(t[1], 6), t[2])
             left = slots.get(key, 0) + int(k)
             if left > 0:
@@ -84,12 +83,12 @@ class TakenState:
             else:
                 slots.pop(key, None)
         taken = TakenPoses(self.taken.information + add.information, self.taken.n + add.n, frozenset(slots))
-        return TakenState(self.params15, now, taken, MappingProxyType(slots), self.n_all + int(groups.n.sum()))
+        return TakenState(self.params15, now, taken, MappingProxyType(slots))
 
 
 def _empty(params15: np.ndarray) -> TakenState:
     none = TakenPoses(np.zeros((len(params15), len(params15))), 0, frozenset())
-    return TakenState(tuple(float(v) for v in params15), Marks(0, 0, 0), none, MappingProxyType({}), 0)
+    return TakenState(tuple(float(v) for v in params15), Marks(0, 0, 0), none, MappingProxyType({}))
 
 
 def taken_state(store: Store, station: StationConfig, params15: np.ndarray,
@@ -106,13 +105,12 @@ def taken_state(store: Store, station: StationConfig, params15: np.ndarray,
                   and now.last_pose_id >= before.marks.last_pose_id and now.last_audit_id >= before.marks.last_audit_id)
         if before is not None and usable:
             then = before.marks
-            state = before.plus(station, reading_groups(store, after_id=then.last_pose_id, through_id=now.last_pose_id),
-                                now)
+            state = before.plus(station, readings_added(store, then.last_pose_id, now.last_pose_id), now)
             state = state.plus(station, exclusion_changes(store, then.last_audit_id, now.last_audit_id,
                                                           then.last_pose_id), now)
-            if state.n_all == now.calibration_poses:
+            if state.taken.n == now.planned_poses:
                 return state
-        return fresh.plus(station, reading_groups(store, through_id=now.last_pose_id), now)
+        return fresh.plus(station, planned_readings(store), now)
 
 
 def plan_for_store(store: Store | None, station: StationConfig, n: int = 5,

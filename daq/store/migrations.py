@@ -8,6 +8,8 @@ it stores are the models of :mod:`daq.store.schema`.
 
 from __future__ import annotations
 
+from typing import Any
+
 from sqlite_utils import Database
 from sqlite_utils.migrations import Migrations
 
@@ -267,3 +269,111 @@ def m007_session_duration(db: Database) -> None:
     """A session's duration by the monotonic clock: its end and start in UTC are wall-clock
     readings, and a clock set back during the session makes the end read before the start."""
     db.execute("ALTER TABLE sessions ADD COLUMN duration_s REAL")
+
+
+def _tagged(p: str) -> str:
+    return f"{p}.hole IS NOT NULL AND {p}.hole != '' AND {p}.height_mm IS NOT NULL AND {p}.elbow IS NOT NULL"
+
+
+LOCATION_KEY = ("CAST(round({p}.x_m * 1e6) AS INTEGER) || ',' || CAST(round({p}.y_m * 1e6) AS INTEGER) || ',' "
+                "|| CAST(round({p}.z_m * 1e6) AS INTEGER) || ',' || coalesce({p}.elbow, '')")
+"""A pose's location (target to the µm, and elbow), as ``pose_locations`` keys it."""
+_PLANNED = "{p}.excluded = 0 AND {p}.purpose = 'calibration' AND " + _tagged("{p}")
+_NOT_BULK = "NOT EXISTS (SELECT 1 FROM bulk_rows)"
+
+# what an inserted pose adds to each trigger-kept table: the trigger's statement for one row
+# (NEW), and the same counted over a range of ids at once (count_rows)
+_ADD_ROW = {
+    "pose_counts": """INSERT INTO pose_counts (purpose, excluded, n) SELECT {p}.purpose, {p}.excluded, {n}
+        FROM {src} WHERE {where} {group} ON CONFLICT (purpose, excluded) DO UPDATE SET n = n + excluded.n""",
+    "pose_locations": """INSERT INTO pose_locations (purpose, location, n) SELECT {p}.purpose, """ + LOCATION_KEY + """,
+        {n} FROM {src} WHERE {p}.excluded = 0 AND {where} {group}
+        ON CONFLICT (purpose, location) DO UPDATE SET n = n + excluded.n""",
+    "slot_counts": """INSERT INTO slot_counts (hole, height_mm, elbow, purpose, excluded, n) SELECT {p}.hole,
+        {p}.height_mm, {p}.elbow, {p}.purpose, {p}.excluded, {n} FROM {src} WHERE """ + _tagged("{p}") + """
+        AND {where} {group} ON CONFLICT (hole, height_mm, elbow, purpose, excluded) DO UPDATE SET n = n + excluded.n""",
+    "reading_counts": """INSERT INTO reading_counts (count1, count2, count3, hole, height_mm, elbow, n) SELECT
+        {p}.count1, {p}.count2, {p}.count3, {p}.hole, {p}.height_mm, {p}.elbow, {n} FROM {src} WHERE """
+        + _PLANNED + """ AND {where} {group}
+        ON CONFLICT (count1, count2, count3, hole, height_mm, elbow) DO UPDATE SET n = n + excluded.n""",
+}
+_GROUPS = {"pose_counts": "1, 2", "pose_locations": "1, 2", "slot_counts": "1, 2, 3, 4, 5",
+           "reading_counts": "1, 2, 3, 4, 5, 6"}
+
+
+def _add_new_row(table: str) -> str:
+    """The statement an insert trigger runs for the row ``NEW``."""
+    return _ADD_ROW[table].format(p="NEW", n="1", src="(SELECT 1)", where="true", group="")
+
+
+def count_rows(conn: Any, after_id: int, through_id: int) -> None:
+    """Count the poses ``after_id < id <= through_id`` into every trigger-kept table at once.
+
+    A bulk insert (:meth:`daq.store.storage.Store.import_poses`) marks itself in
+    ``bulk_rows``; the insert triggers then leave its rows alone and it calls this
+    for each chunk it stored, in the same transaction: a few grouped statements
+    a chunk instead of four trigger programs a row (an import of a million rows
+    spent most of its time in them).
+    """
+    where = "poses.id > ? AND poses.id <= ?"
+    for table, sql in _ADD_ROW.items():
+        # NOT INDEXED: the rowid range, never an index walked whole to group by its order
+        conn.execute(sql.format(p="poses", n="count(*)", src="poses NOT INDEXED", where=where,
+                                group=f"GROUP BY {_GROUPS[table]}"), (after_id, through_id))
+
+
+def recount_locations(conn: Any) -> None:
+    """``location_counts`` from ``pose_locations`` (once a bulk insert has counted its rows there)."""
+    conn.execute("INSERT INTO location_counts (purpose, n) SELECT purpose, count(*) FROM pose_locations WHERE n > 0"
+                 " GROUP BY purpose ON CONFLICT (purpose) DO UPDATE SET n = excluded.n")
+
+
+@migrations()
+def m008_slot_and_reading_counts(db: Database) -> None:
+    """What the plate map and the plan read, kept by triggers as ``pose_counts`` is: the poses at
+    each slot (hole, height, elbow) by purpose and exclusion, and the non-excluded tagged
+    calibration poses by identical counts and slot.  Grouping a million poses at each page or
+    plan took seconds (a sort of every row); these tables hold at most a row a slot and a row
+    a distinct reading.  A bulk insert counts its rows a chunk at a time instead of a trigger a
+    row (``bulk_rows``, :func:`count_rows`)."""
+    db.execute("CREATE TABLE bulk_rows (id INTEGER PRIMARY KEY CHECK (id = 1))")
+    db.execute(
+        """CREATE TABLE slot_counts (
+            hole TEXT NOT NULL, height_mm REAL NOT NULL, elbow TEXT NOT NULL,
+            purpose TEXT NOT NULL, excluded INTEGER NOT NULL, n INTEGER NOT NULL,
+            PRIMARY KEY (hole, height_mm, elbow, purpose, excluded)
+        ) WITHOUT ROWID"""
+    )
+    db.execute(
+        """CREATE TABLE reading_counts (
+            count1 INTEGER NOT NULL, count2 INTEGER NOT NULL, count3 INTEGER NOT NULL,
+            hole TEXT NOT NULL, height_mm REAL NOT NULL, elbow TEXT NOT NULL, n INTEGER NOT NULL,
+            PRIMARY KEY (count1, count2, count3, hole, height_mm, elbow)
+        ) WITHOUT ROWID"""
+    )
+    last = db.execute("SELECT coalesce(max(id), 0) FROM poses").fetchone()[0]
+    db.execute("DELETE FROM pose_counts")
+    db.execute("DELETE FROM pose_locations")
+    count_rows(db.conn, 0, last)  # every table from the poses themselves
+    recount_locations(db.conn)
+    # the insert triggers of pose_counts and pose_locations again, leaving a bulk insert's rows alone
+    db.execute("DROP TRIGGER pose_counts_insert")
+    db.execute("DROP TRIGGER pose_locations_insert")
+    new = LOCATION_KEY.format(p="NEW")
+    locations = f"""{_add_new_row("pose_locations")};
+             INSERT INTO location_counts (purpose, n) SELECT NEW.purpose, 1 WHERE NEW.excluded = 0 AND
+               (SELECT n FROM pose_locations WHERE purpose = NEW.purpose AND location = {new}) = 1
+               ON CONFLICT (purpose) DO UPDATE SET n = n + 1"""
+    # one trigger for the four tables: a bulk insert's rows then cost one trigger call each, not four
+    body = "; ".join((_add_new_row("pose_counts"), locations, _add_new_row("slot_counts"),
+                      _add_new_row("reading_counts")))
+    db.execute(f"CREATE TRIGGER poses_counted_insert AFTER INSERT ON poses WHEN {_NOT_BULK} BEGIN {body}; END")
+    slot_old = ("UPDATE slot_counts SET n = n - 1 WHERE " + _tagged("OLD") + " AND hole = OLD.hole AND"
+                " height_mm = OLD.height_mm AND elbow = OLD.elbow AND purpose = OLD.purpose AND excluded = OLD.excluded")
+    db.execute("CREATE TRIGGER slot_counts_update AFTER UPDATE OF hole, height_mm, elbow, purpose, excluded ON poses"
+               f" BEGIN {slot_old}; {_add_new_row('slot_counts')}; END")
+    reading_old = ("UPDATE reading_counts SET n = n - 1 WHERE " + _PLANNED.format(p="OLD") + " AND count1 = OLD.count1"
+                   " AND count2 = OLD.count2 AND count3 = OLD.count3 AND hole = OLD.hole AND height_mm = OLD.height_mm"
+                   " AND elbow = OLD.elbow")
+    db.execute("CREATE TRIGGER reading_counts_update AFTER UPDATE OF count1, count2, count3, hole, height_mm, elbow,"
+               f" purpose, excluded ON poses BEGIN {reading_old}; {_add_new_row('reading_counts')}; END")

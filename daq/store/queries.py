@@ -12,11 +12,12 @@ capture asks goes through these instead:
 * :func:`pose_total`: how many poses a filter selects, from the trigger-kept
   ``pose_counts`` where it can;
 * :func:`slot_states`: what each (hole, height, elbow) of the plate holds, one
-  row a slot (at most 900), grouped in SQLite;
-* :func:`reading_groups` / :func:`exclusion_changes`: the poses a plan sums,
-  grouped by identical counts and tag, as compact arrays read a chunk at a
-  time, and the exclusions since a mark (a plan kept up to date by the rows
-  added and changed since, not read again);
+  row a slot (at most 900), from the trigger-kept ``slot_counts``;
+* :func:`planned_readings`: the poses a plan sums, grouped by identical
+  counts and slot (the trigger-kept ``reading_counts``), as compact arrays
+  read a chunk at a time; :func:`readings_added` and
+  :func:`exclusion_changes`: what changed since a mark (a plan kept up to
+  date by the rows added and changed since, not read again);
 * :func:`calibration_heads` / :func:`active_head`: calibrations without the
   list of every pose id they were fitted to (a million ids for a nightly fit at
   that size);
@@ -46,7 +47,7 @@ MAX_PAGE = 1000
 """The most rows one page holds (a page of 1,000 poses is about 0.5 MB of JSON)."""
 DEFAULT_PAGE = 200
 GROUP_CHUNK = 50_000
-"""Rows fetched at a time by :func:`reading_groups`."""
+"""Rows fetched at a time by :func:`planned_readings` and the like."""
 MAX_CURSOR = 2**63 - 1
 DEFAULT_TREND = 500
 """Points of each series the trend gives by default (the newest)."""
@@ -183,12 +184,13 @@ class SlotState:
 
 
 def slot_states(store: Store) -> list[SlotState]:
-    """Every tagged slot that holds a pose, with its counts (one aggregate query)."""
+    """Every tagged slot that holds a pose, with its counts (from ``slot_counts``, kept by triggers:
+    at most a few rows a slot, however many poses)."""
     rows = store._query(
-        "SELECT hole, height_mm, elbow, sum(excluded = 0 AND purpose = 'calibration') AS cal,"
-        " sum(excluded = 0 AND purpose = 'verification') AS ver, sum(excluded) AS exc FROM poses"
-        " WHERE hole IS NOT NULL AND hole != '' AND height_mm IS NOT NULL AND elbow IS NOT NULL"
-        " GROUP BY hole, height_mm, elbow ORDER BY hole, height_mm, elbow")
+        "SELECT hole, height_mm, elbow, sum(CASE WHEN excluded = 0 AND purpose = 'calibration' THEN n ELSE 0 END)"
+        " AS cal, sum(CASE WHEN excluded = 0 AND purpose = 'verification' THEN n ELSE 0 END) AS ver,"
+        " sum(CASE WHEN excluded = 1 THEN n ELSE 0 END) AS exc FROM slot_counts GROUP BY hole, height_mm, elbow"
+        " HAVING sum(n) > 0 ORDER BY hole, height_mm, elbow")
     return [SlotState(str(r["hole"]), float(r["height_mm"]), str(r["elbow"]), int(r["cal"]), int(r["ver"]),
                       int(r["exc"])) for r in rows]
 
@@ -196,24 +198,23 @@ def slot_states(store: Store) -> list[SlotState]:
 # -------------------------------------------------------------- what a plan sums
 
 
+PLANNED = ("{p}excluded = 0 AND {p}purpose = 'calibration' AND {p}hole IS NOT NULL AND {p}hole != ''"
+           " AND {p}height_mm IS NOT NULL AND {p}elbow IS NOT NULL")
+"""The poses a plan sums: non-excluded calibration poses tagged with a hole, a height and an elbow
+(``{p}``: the table's prefix); the rows of ``reading_counts``."""
+
+
 @dataclass(frozen=True)
 class ReadingGroups:
     """Poses grouped by identical counts and tag: ``counts`` (G, 3), ``n`` (G,) how many poses
-    each group holds (negative: that many taken away), ``tags`` (G,) their (hole, height_mm,
-    elbow), None for a group not tagged with all three (a plan does not count it)."""
+    each group holds (negative: that many taken away), ``tags`` (G,) their (hole, height_mm, elbow)."""
 
     counts: np.ndarray
     n: np.ndarray
-    tags: tuple[tuple[str, float, str] | None, ...]
+    tags: tuple[tuple[str, float, str], ...]
 
     def __len__(self) -> int:
         return len(self.n)
-
-
-def _tag(hole: Any, height_mm: Any, elbow: Any) -> tuple[str, float, str] | None:
-    if not hole or height_mm is None or not elbow:
-        return None
-    return (str(hole), float(height_mm), str(elbow))
 
 
 def _groups(store: Store, sql: str, params: Sequence[Any]) -> ReadingGroups:
@@ -222,14 +223,14 @@ def _groups(store: Store, sql: str, params: Sequence[Any]) -> ReadingGroups:
 
     counts: list[np.ndarray] = []
     ns: list[np.ndarray] = []
-    tags: list[tuple[str, float, str] | None] = []
+    tags: list[tuple[str, float, str]] = []
     with store._lock:
         try:
             cur = store.db.conn.execute(sql, params)
             while chunk := cur.fetchmany(GROUP_CHUNK):
                 counts.append(np.array([r[:3] for r in chunk], dtype=np.int32).reshape(-1, 3))
                 ns.append(np.fromiter((r[6] for r in chunk), dtype=np.int64, count=len(chunk)))
-                tags.extend(_tag(r[3], r[4], r[5]) for r in chunk)
+                tags.extend((str(r[3]), float(r[4]), str(r[5])) for r in chunk)
         except (sqlite3.Error, UnicodeDecodeError) as err:
             raise StorageError(f"cannot read database {store.path}: {err}") from err
     if not ns:
@@ -240,42 +241,49 @@ def _groups(store: Store, sql: str, params: Sequence[Any]) -> ReadingGroups:
 _GROUP_COLUMNS = "count1, count2, count3, hole, height_mm, elbow"
 
 
-def reading_groups(store: Store, purpose: str = "calibration", after_id: int = 0,
-                   through_id: int = MAX_CURSOR) -> ReadingGroups:
-    """The non-excluded poses of ``purpose`` with ``after_id < id <= through_id``, grouped."""
+def planned_readings(store: Store) -> ReadingGroups:
+    """Every pose a plan sums, grouped by identical counts and slot (``reading_counts``, kept by
+    triggers: a row a distinct reading, read without grouping a million poses)."""
+    return _groups(store, f"SELECT {_GROUP_COLUMNS}, n FROM reading_counts WHERE n > 0", ())
+
+
+def readings_added(store: Store, after_id: int, through_id: int) -> ReadingGroups:
+    """The poses a plan sums with ``after_id < id <= through_id``, grouped (a range of the poses' ids)."""
     return _groups(
         store,
-        f"SELECT {_GROUP_COLUMNS}, count(*) FROM poses WHERE excluded = 0 AND purpose = ?"
-        f" AND id > ? AND id <= ? GROUP BY {_GROUP_COLUMNS}", (purpose, after_id, through_id))
+        f"SELECT {_GROUP_COLUMNS}, count(*) FROM poses WHERE {PLANNED.format(p='')}"
+        f" AND id > ? AND id <= ? GROUP BY {_GROUP_COLUMNS}", (after_id, through_id))
 
 
-def exclusion_changes(store: Store, after_audit_id: int, through_audit_id: int, through_pose_id: int,
-                      purpose: str = "calibration") -> ReadingGroups:
-    """The poses with ``id <= through_pose_id`` excluded (n = -1) or included again (n = +1)
-    by the audit rows ``after_audit_id < id <= through_audit_id``, one group an audit row, in order."""
+def exclusion_changes(store: Store, after_audit_id: int, through_audit_id: int,
+                      through_pose_id: int) -> ReadingGroups:
+    """The tagged calibration poses with ``id <= through_pose_id`` excluded (n = -1) or included
+    again (n = +1) by the audit rows ``after_audit_id < id <= through_audit_id``, one group an
+    audit row, in order (read from the audit rows' id range: CROSS JOIN keeps it the outer loop)."""
+    tagged = PLANNED.format(p="p.").replace("p.excluded = 0 AND ", "")
     return _groups(
         store,
         f"SELECT {', '.join('p.' + c for c in _GROUP_COLUMNS.split(', '))},"
-        " CASE a.action WHEN 'exclude' THEN -1 ELSE 1 END FROM audit a JOIN poses p ON p.id = a.pose_id"
-        " WHERE a.id > ? AND a.id <= ? AND a.action IN ('exclude', 'include') AND p.id <= ? AND p.purpose = ?"
-        " ORDER BY a.id", (after_audit_id, through_audit_id, through_pose_id, purpose))
+        " CASE a.action WHEN 'exclude' THEN -1 ELSE 1 END FROM audit a CROSS JOIN poses p ON p.id = a.pose_id"
+        f" WHERE a.id > ? AND a.id <= ? AND a.action IN ('exclude', 'include') AND p.id <= ? AND {tagged}"
+        " ORDER BY a.id", (after_audit_id, through_audit_id, through_pose_id))
 
 
 @dataclass(frozen=True)
 class Marks:
-    """Where the store stands: its last pose id, its last audit row, and the non-excluded
-    calibration poses (from ``pose_counts``)."""
+    """Where the store stands: its last pose id, its last audit row, and how many poses a plan
+    sums (from ``reading_counts``)."""
 
     last_pose_id: int
     last_audit_id: int
-    calibration_poses: int
+    planned_poses: int
 
 
 def marks(store: Store) -> Marks:
-    """The store's :class:`Marks` (three look-ups on indexes)."""
+    """The store's :class:`Marks`."""
     row = store._query(
         "SELECT (SELECT coalesce(max(id), 0) FROM poses) AS p, (SELECT coalesce(max(id), 0) FROM audit) AS a,"
-        " (SELECT coalesce(sum(n), 0) FROM pose_counts WHERE purpose = 'calibration' AND excluded = 0) AS n")[0]
+        " (SELECT coalesce(sum(n), 0) FROM reading_counts) AS n")[0]
     return Marks(int(row["p"]), int(row["a"]), int(row["n"]))
 
 

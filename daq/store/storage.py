@@ -104,7 +104,7 @@ from calibrate.json_safe import json_safe
 from calibrate.names import PARAM_NAMES
 from calibrate.progress import ProgressCallback, report_step
 from daq.store import identity
-from daq.store.migrations import migrations
+from daq.store.migrations import count_rows, migrations, recount_locations
 from daq.store.names import PURPOSES
 from daq.store.record import CalibrationRecord
 from daq.store.schema import (
@@ -594,13 +594,29 @@ class Store:
 
     # -- poses
 
-    def _insert_pose(self, conn: sqlite3.Connection, rec: PoseRecord, created_utc: str,
-                     session_id: int | None = None) -> int:
+    @staticmethod
+    def _pose_values(rec: PoseRecord, created_utc: str, session_id: int | None = None) -> list[Any]:
         values = [getattr(rec, c) for c in POSE_COLUMNS]  # plain values: no model_dump per row
         if session_id is not None:
             values[POSE_COLUMNS.index("session_id")] = session_id
-        cur = conn.execute(_INSERT_POSE, [*values, created_utc])
+        values.append(created_utc)
+        return values
+
+    def _insert_pose(self, conn: sqlite3.Connection, rec: PoseRecord, created_utc: str,
+                     session_id: int | None = None) -> int:
+        cur = conn.execute(_INSERT_POSE, self._pose_values(rec, created_utc, session_id))
         return _rowid(cur)
+
+    @staticmethod
+    def _insert_many(conn: sqlite3.Connection, rows: list[list[Any]]) -> range:
+        """Insert ``rows`` with one ``executemany``; their ids (the write lock is held, so nobody else
+        inserts meanwhile and the ids follow the last one: checked)."""
+        before = int(conn.execute("SELECT coalesce(max(id), 0) FROM poses").fetchone()[0])
+        conn.executemany(_INSERT_POSE, rows)
+        after = int(conn.execute("SELECT coalesce(max(id), 0) FROM poses").fetchone()[0])
+        if after - before != len(rows):
+            raise StorageError(f"{len(rows)} poses stored, but the ids went from {before} to {after}")
+        return range(before + 1, after + 1)
 
     def add_pose(self, rec: PoseRecord) -> int:
         """Store one pose in its own transaction; it is on disk when this returns.
@@ -666,11 +682,20 @@ class Store:
                                      temperature_c=temperature_c, probe_id=probe_id,
                                      probe_length_m=probe_length_m)
             now = utc_now()
-            ids = []
-            for r in recs:
-                ids.append(self._insert_pose(conn, r, now, session_id=sid))
-                if progress is not None and len(ids) % PROGRESS_ROWS == 0:
-                    report_step(progress, "import", len(ids), unit="rows")
+            ids: list[int] = []
+            chunk: list[list[Any]] = []
+            with self.counting_in_bulk() as counted:
+                for r in recs:  # a chunk of rows a statement, counted a chunk at a time
+                    chunk.append(self._pose_values(r, now, session_id=sid))
+                    if len(chunk) == PROGRESS_ROWS:
+                        ids.extend(self._insert_many(conn, chunk))
+                        chunk.clear()
+                        counted(ids[-1])
+                        if progress is not None:
+                            report_step(progress, "import", len(ids), unit="rows")
+                if chunk:
+                    ids.extend(self._insert_many(conn, chunk))
+                counted(ids[-1] if ids else None)
             report_step(progress, "import", len(ids), unit="rows")
             digest = source_sha256() if callable(source_sha256) else source_sha256
             conn.execute(
@@ -679,6 +704,29 @@ class Store:
             )
             self.end_session(sid)
         return sid, ids
+
+    @contextmanager
+    def counting_in_bulk(self) -> Iterator[Callable[[int | None], None]]:
+        """Inside a write: poses inserted meanwhile are counted into the trigger-kept tables
+        (``pose_counts``, ``slot_counts``, ...) a chunk at a time, not by a trigger a row.
+
+        Call the function it gives with the id of the last pose stored (None: none
+        since) every few thousand rows and once at the end; the rows since the last
+        call are counted then (:func:`daq.store.migrations.count_rows`).
+        """
+        with self._write() as conn:
+            last = int(conn.execute("SELECT coalesce(max(id), 0) FROM poses").fetchone()[0])
+            conn.execute("INSERT INTO bulk_rows (id) VALUES (1)")
+            done = [last]
+
+            def counted(through_id: int | None) -> None:
+                if through_id is not None and through_id > done[0]:
+                    count_rows(conn, done[0], through_id)
+                    done[0] = through_id
+
+            yield counted
+            recount_locations(conn)
+            conn.execute("DELETE FROM bulk_rows")
 
     def imports_of(self, source_sha256: str) -> list[StoredSession]:
         """The import sessions of a file with this SHA-256, oldest first."""

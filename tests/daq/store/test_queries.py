@@ -11,6 +11,7 @@ from calibrate.plan import plan_poses
 from calibrate.station import StationConfig
 from daq.service.planning import model_of, plan_for_store, taken_state
 from daq.store import queries
+from daq.store.migrations import LOCATION_KEY
 from daq.store.queries import PoseFilter, pose_page, pose_total, session_page, slot_states
 from daq.store.record import CalibrationRecord, FitRecord
 from daq.store.storage import open_store
@@ -146,14 +147,14 @@ def test_a_plan_kept_up_to_date_equals_one_summed_again(tmp_path, true_arm):
         s.include_pose(ids[5], actor="ana")
         kept = taken_state(s, STATION, params, state)
         again = taken_state(s, STATION, params)
-        assert kept.marks == again.marks and kept.n_all == again.n_all == 15
+        assert kept.marks == again.marks and kept.marks.planned_poses == 15
         assert dict(kept.slots) == dict(again.slots) and kept.taken.n == again.taken.n == 15
         assert kept.taken.tags == again.taken.tags
         _same_information(kept.taken.information, again.taken.information)
         # a change the audit trail does not show (an edit by hand) is seen by the count and summed again
         s.db.conn.execute("UPDATE poses SET excluded = 1 WHERE id = ?", (ids[7],))
         edited = taken_state(s, STATION, params, kept)
-        assert edited.n_all == edited.taken.n == 14
+        assert edited.marks.planned_poses == edited.taken.n == 14
         _same_information(edited.taken.information, taken_state(s, STATION, params).taken.information)
 
 
@@ -182,7 +183,64 @@ def test_calibration_heads_are_the_calibrations_less_their_pose_ids(tmp_path):
         assert queries.trend(s, 10).complete
 
 
-def test_untagged_poses_count_in_the_check_not_in_the_plan(store):
+def test_untagged_poses_are_not_planned(store):
     params, _ = model_of(store, STATION)
     state = taken_state(store, STATION, params)
-    assert state.n_all == store.pose_count() == state.taken.n + 1  # the untagged pose
+    assert state.marks.planned_poses == state.taken.n == store.pose_count() - 1  # the untagged pose
+
+
+def _grouped(store):
+    """``slot_counts`` and ``reading_counts`` as they should be: the poses grouped."""
+    conn = store.db.conn
+    tagged = "hole IS NOT NULL AND hole != '' AND height_mm IS NOT NULL AND elbow IS NOT NULL"
+    slots = conn.execute(f"SELECT hole, height_mm, elbow, purpose, excluded, count(*) FROM poses WHERE {tagged}"
+                         " GROUP BY 1, 2, 3, 4, 5 ORDER BY 1, 2, 3, 4, 5").fetchall()
+    readings = conn.execute("SELECT count1, count2, count3, hole, height_mm, elbow, count(*) FROM poses WHERE"
+                            f" excluded = 0 AND purpose = 'calibration' AND {tagged} GROUP BY 1, 2, 3, 4, 5, 6"
+                            " ORDER BY 1, 2, 3, 4, 5, 6").fetchall()
+    counts = conn.execute("SELECT purpose, excluded, count(*) FROM poses GROUP BY 1, 2 ORDER BY 1, 2").fetchall()
+    key = LOCATION_KEY.format(p="poses")
+    locations = conn.execute(f"SELECT purpose, count(DISTINCT {key}) FROM poses WHERE excluded = 0 GROUP BY 1"
+                             " ORDER BY 1").fetchall()
+    return slots, readings, counts, locations
+
+
+OLD_COUNT = "UPDATE pose_counts SET n = n WHERE 0"  # the two insert triggers of before, as m008 finds them
+
+
+def _kept(store):
+    conn = store.db.conn
+    return (conn.execute("SELECT * FROM slot_counts WHERE n > 0 ORDER BY 1, 2, 3, 4, 5").fetchall(),
+            conn.execute("SELECT * FROM reading_counts WHERE n > 0 ORDER BY 1, 2, 3, 4, 5, 6").fetchall(),
+            conn.execute("SELECT * FROM pose_counts WHERE n > 0 ORDER BY 1, 2").fetchall(),
+            conn.execute("SELECT * FROM location_counts WHERE n > 0 ORDER BY 1").fetchall())
+
+
+def test_the_trigger_kept_counts_follow_every_change_and_an_upgrade_fills_them(tmp_path, true_arm):
+    path = tmp_path / "armcal.sqlite"
+    recs = simulated_records(true_arm, 16, seed=9)
+    with open_store(path) as s:
+        s.import_poses([*recs[:8], recs[0], recs[1].model_copy(update={"purpose": "verification"})])
+        ids = [p.id for p in s.iter_poses(purpose=None)]
+        s.exclude_pose(ids[2], "slipped", actor="ana")
+        s.exclude_pose(ids[3], "slipped", actor="ana")
+        s.include_pose(ids[3], actor="ana")
+        with s.transaction() as conn:  # by hand: a tag, a count and a purpose changed
+            conn.execute("UPDATE poses SET hole = 'A1', count1 = count1 + 1 WHERE id = ?", (ids[4],))
+            conn.execute("UPDATE poses SET purpose = 'verification' WHERE id = ?", (ids[5],))
+            conn.execute("UPDATE poses SET hole = NULL WHERE id = ?", (ids[6],))
+        assert _kept(s) == _grouped(s)
+        s.add_poses(recs[8:12])
+        s.import_poses(recs[12:])  # counted a chunk at a time, not by the triggers
+        assert _kept(s) == _grouped(s)
+        with s.transaction() as conn:  # a database from before the tables: the upgrade fills them
+            for name in ("poses_counted_insert", "slot_counts_update", "reading_counts_update"):
+                conn.execute(f"DROP TRIGGER {name}")
+            for name in ("slot_counts", "reading_counts", "bulk_rows"):
+                conn.execute(f"DROP TABLE {name}")
+            conn.execute(f"CREATE TRIGGER pose_counts_insert AFTER INSERT ON poses BEGIN {OLD_COUNT}; END")
+            conn.execute(f"CREATE TRIGGER pose_locations_insert AFTER INSERT ON poses BEGIN {OLD_COUNT}; END")
+            conn.execute("UPDATE pose_counts SET n = 0")  # and counts it all again
+            conn.execute("DELETE FROM _sqlite_migrations WHERE name = 'm008_slot_and_reading_counts'")
+    with open_store(path) as s:
+        assert _kept(s) == _grouped(s) and len(_kept(s)[1]) > 8
