@@ -81,7 +81,7 @@ from daq.service.requests import (
     UndoRequest,
 )
 from daq.settings import Settings
-from daq.store.queries import active_head, session_pose_count
+from daq.store.queries import active_head, marks, session_pose_count
 from daq.store.storage import PoseRecord, Store, open_store
 
 if TYPE_CHECKING:
@@ -94,6 +94,12 @@ log = logging.getLogger("armcal.daemon")
 WINDOW_S = 10.0  # seconds of readings kept
 MODEL_REFRESH_S = 2.0
 STATUS_DB_S = 1.0
+WARM_PLAN_POSES = 50_000
+"""From how many planned poses the daemon plans at start: below it the first plan takes well under a
+second whatever the size (0.2-0.8 s at 1,000 poses), at 1,000,000 about 2 s (benchmarks/bench_scale.py)."""
+WARM_PLAN_N = 8
+"""The plan made at start: as many poses as the web page asks for (the capture session's ``next``
+asks 5; the candidate poses and the sum of the stored poses it reuses are the slow part)."""
 """How long ``status`` reuses the figures it reads from the database (this daemon's own changes show at once)."""
 FRESH_AFTER_S = 0.05
 MIN_WINDOW_FRACTION = 0.5
@@ -816,6 +822,16 @@ class StationService:
             reply = NextReply.model_validate(json_safe(plan_dict(plan, model)))
             self._last_plan = (key, reply)
             return reply
+
+    def warm_plan(self) -> None:
+        """Plan once at start (a thread of its own) on a station of :data:`WARM_PLAN_POSES` or more,
+        so that the first page to ask has it at once: the sum of every stored pose is the slow part."""
+        try:
+            if marks(self._db()).planned_poses < WARM_PLAN_POSES:
+                return
+            self.next_poses(NextRequest(n=WARM_PLAN_N))
+        except Exception as err:  # noqa: BLE001 - a plan that fails here is made (or refused) when asked
+            log.info("no plan made at start: %s", err)
 
     def _weak_locations(self) -> list[tuple[str, float]]:
         """Where the active calibration predicts its length error largest (none without one)."""

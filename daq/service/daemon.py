@@ -496,7 +496,8 @@ class Daemon:
         except BaseException:
             self.close()
             raise
-        for target, name in ((self._accept_loop, "accept"), (self._broadcast_loop, "broadcast")):
+        for target, name in ((self._accept_loop, "accept"), (self._broadcast_loop, "broadcast"),
+                             (self.service.warm_plan, "plan")):
             t = threading.Thread(target=target, name=f"armcal-{name}", daemon=True)
             t.start()
             self._threads.append(t)
