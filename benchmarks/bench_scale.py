@@ -299,7 +299,7 @@ LAUNCH = (
     "if pid == 0:\n"
     "    os.execv(sys.argv[1], sys.argv[1:])\n"
     "_, status, usage = os.wait4(pid, 0)\n"
-    "sys.stderr.write(f'peak_kb {usage.ru_maxrss}\\n')\n"
+    "sys.stderr.write(f'peak_kb {usage.ru_maxrss} cpu_s {usage.ru_utime + usage.ru_stime}\\n')\n"
     "sys.exit(os.waitstatus_to_exitcode(status))\n"
 )
 
@@ -310,12 +310,14 @@ def launched(argv: list[str]) -> subprocess.Popen:
                             stderr=subprocess.PIPE, text=True)
 
 
-def peak_of(proc: subprocess.Popen) -> float:
+def peak_of(proc: subprocess.Popen) -> tuple[float, float]:
+    """(peak RSS MB, CPU s: user and system) of a :func:`launched` process, once it ends."""
     assert proc.stderr is not None
     err = proc.stderr.read()
     if proc.wait() != 0:
         raise SystemExit(f"failed: {err[-500:]}")
-    return int(err.strip().splitlines()[-1].split()[1]) / 1024.0
+    words = err.strip().splitlines()[-1].split()
+    return int(words[1]) / 1024.0, float(words[3])
 
 
 def poses_json(py: list[str], db: Path) -> dict:
@@ -326,7 +328,8 @@ def poses_json(py: list[str], db: Path) -> dict:
     proc.stdout.readline()
     first = time.perf_counter() - t0
     lines = 1 + sum(1 for _ in proc.stdout)
-    return {"poses_first_line_s": first, "poses_mb": peak_of(proc), "poses_s": time.perf_counter() - t0,
+    mb, cpu = peak_of(proc)
+    return {"poses_first_line_s": first, "poses_mb": mb, "poses_s": time.perf_counter() - t0, "poses_cpu_s": cpu,
             "poses_lines": lines}
 
 
@@ -338,10 +341,10 @@ def import_csv(run: Path, n: int) -> dict:
     proc = launched([sys.executable, "-m", "daq", "import", "--db", str(run / "imported.sqlite"), str(csv_path)])
     assert proc.stdout is not None
     proc.stdout.read()
-    mb = peak_of(proc)
+    mb, cpu = peak_of(proc)
     wall = time.perf_counter() - t0
     csv_path.unlink()
-    return {"import_s": wall, "import_mb": mb}
+    return {"import_s": wall, "import_mb": mb, "import_cpu_s": cpu}
 
 
 # ---------------------------------------------------------------- report
@@ -373,8 +376,11 @@ def report(small: dict, big: dict) -> list[str]:
         ("poses --json first line, s", small["poses_first_line_s"], big["poses_first_line_s"], "<= 2",
          lambda v: v <= TARGETS["first_line_s"]),
         ("poses --json whole, s", small["poses_s"], big["poses_s"], "", None),
+        ("poses --json CPU (user + system), s", small["poses_cpu_s"], big["poses_cpu_s"], "", None),
         ("poses --json peak RSS, MB", small["poses_mb"], big["poses_mb"], "<= 150", lambda v: v <= TARGETS["poses_mb"]),
         ("import, s", small["import_s"], big["import_s"], "<= 60", lambda v: v <= TARGETS["import_s"]),
+        ("import CPU (user + system), s", small["import_cpu_s"], big["import_cpu_s"], "<= 60",
+         lambda v: v <= TARGETS["import_s"]),
         ("import peak RSS, MB", small["import_mb"], big["import_mb"], "", None),
     ]
     lines = [f"{'figure':<44} {small['n']:>12,} {big['n']:>12,} {'ratio':>8}  target at {big['n']:,}"]

@@ -596,7 +596,8 @@ class Store:
 
     @staticmethod
     def _pose_values(rec: PoseRecord, created_utc: str, session_id: int | None = None) -> list[Any]:
-        values = [getattr(rec, c) for c in POSE_COLUMNS]  # plain values: no model_dump per row
+        fields = rec.__dict__  # a pydantic model's field values: no model_dump, no getattr, per row
+        values = [fields[c] for c in POSE_COLUMNS]
         if session_id is not None:
             values[POSE_COLUMNS.index("session_id")] = session_id
         values.append(created_utc)
