@@ -95,8 +95,9 @@ WINDOW_S = 10.0  # seconds of readings kept
 MODEL_REFRESH_S = 2.0
 STATUS_DB_S = 1.0
 WARM_PLAN_POSES = 50_000
-"""From how many planned poses the daemon plans at start: below it the first plan takes well under a
-second whatever the size (0.2-0.8 s at 1,000 poses), at 1,000,000 about 2 s (benchmarks/bench_scale.py)."""
+"""From how many planned poses the daemon plans at start: the sum of the stored poses grows with their
+distinct readings, 0.05 s at 1,000 poses, 0.7 s at 50,000 (21,000 distinct) on the shared machine at
+load 18 (benchmarks/README.md, bench_scale); a smaller station plans when first asked."""
 WARM_PLAN_N = 8
 """The plan made at start: as many poses as the web page asks for (the capture session's ``next``
 asks 5; the candidate poses and the sum of the stored poses it reuses are the slow part)."""
