@@ -7,9 +7,9 @@ import pytest
 from support import simulated_records
 
 from calibrate.errors import InputError
-from calibrate.plan import plan_poses
+from calibrate.plan import PlanChoice, candidate_poses, plan_from_taken, plan_poses
 from calibrate.station import StationConfig
-from daq.service.planning import model_of, plan_for_store, taken_state
+from daq.service.planning import model_of, taken_state
 from daq.store import queries
 from daq.store.migrations import LOCATION_KEY
 from daq.store.queries import PoseFilter, pose_page, pose_total, session_page, slot_states
@@ -106,12 +106,13 @@ def test_slots_say_what_each_location_holds_as_the_poses_do(store):
     assert got == want
 
 
-def _old_plan(store, n):
+def _old_plan(store, n, candidates):
     """The plan as it was made before: every pose of the station read as an object."""
     poses = [p for p in store.poses() if p.hole and p.elbow]
     params, _ = model_of(store, STATION)
     return plan_poses(STATION, params, np.array([p.counts for p in poses], float).reshape(-1, 3),
-                      [(p.hole, float(p.height_mm), p.elbow) for p in poses], n=n, exchange_passes=1)
+                      [(p.hole, float(p.height_mm), p.elbow) for p in poses], n=n, candidates=candidates,
+                      exchange_passes=0)
 
 
 def _same_plan(new, old):
@@ -124,9 +125,12 @@ def _same_plan(new, old):
 
 
 def test_the_plan_from_aggregates_is_the_plan_from_every_pose(store):
-    new, model = plan_for_store(store, STATION, n=4, exchange_passes=1)
+    params, model = model_of(store, STATION)
+    candidates = candidate_poses(STATION, params)  # once for both: the plate as the arm reaches it
+    state = taken_state(store, STATION, params)
+    new = plan_from_taken(STATION, params, state.taken, PlanChoice(3, candidates, exchange_passes=0))
     assert model == "nominal" and new.n_taken == 23  # 24 tagged calibration poses (one a repeat), one excluded
-    _same_plan(new, _old_plan(store, 4))
+    _same_plan(new, _old_plan(store, 3, candidates))
 
 
 def _same_information(a, b):
