@@ -712,8 +712,10 @@ class Store:
         (``pose_counts``, ``slot_counts``, ...) a chunk at a time, not by a trigger a row.
 
         Call the function it gives with the id of the last pose stored (None: none
-        since) every few thousand rows and once at the end; the rows since the last
-        call are counted then (:func:`daq.store.migrations.count_rows`).
+        since) every few thousand rows; the rows since the last call are counted then
+        (:func:`daq.store.migrations.count_rows`), and those left when the block ends,
+        however it ends (an exception caught inside a transaction that then commits
+        leaves no row uncounted and no trigger switched off).
         """
         with self._write() as conn:
             last = int(conn.execute("SELECT coalesce(max(id), 0) FROM poses").fetchone()[0])
@@ -725,9 +727,12 @@ class Store:
                     count_rows(conn, done[0], through_id)
                     done[0] = through_id
 
-            yield counted
-            recount_locations(conn)
-            conn.execute("DELETE FROM bulk_rows")
+            try:
+                yield counted
+            finally:  # whatever happened, the rows stored are counted and the triggers count again
+                counted(int(conn.execute("SELECT coalesce(max(id), 0) FROM poses").fetchone()[0]))
+                recount_locations(conn)
+                conn.execute("DELETE FROM bulk_rows")
 
     def imports_of(self, source_sha256: str) -> list[StoredSession]:
         """The import sessions of a file with this SHA-256, oldest first."""

@@ -248,3 +248,18 @@ def test_the_trigger_kept_counts_follow_every_change_and_an_upgrade_fills_them(t
             conn.execute("DELETE FROM _sqlite_migrations WHERE name = 'm008_slot_and_reading_counts'")
     with open_store(path) as s:
         assert _kept(s) == _grouped(s) and len(_kept(s)[1]) > 8
+
+
+def test_a_bulk_insert_that_fails_midway_leaves_the_counts_right_and_the_triggers_on(tmp_path, true_arm):
+    recs = simulated_records(true_arm, 6, seed=4)
+    with open_store(tmp_path / "armcal.sqlite") as s:
+        with s.transaction():
+            try:
+                with s.counting_in_bulk():
+                    s.add_poses(recs[:3])
+                    raise RuntimeError("a bad row")
+            except RuntimeError:
+                pass  # the caller goes on: what it stored is kept
+        s.add_pose(recs[3])  # counted by the triggers again
+        assert _kept(s) == _grouped(s) and s.pose_count() == 4
+        assert s.db.conn.execute("SELECT count(*) FROM bulk_rows").fetchone()[0] == 0
