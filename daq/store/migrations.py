@@ -329,7 +329,7 @@ def recount_locations(conn: Any) -> None:
 
 
 @migrations()
-def m008_slot_and_reading_counts(db: Database) -> None:
+def m010_slot_and_reading_counts(db: Database) -> None:
     """What the plate map and the plan read, kept by triggers as ``pose_counts`` is: the poses at
     each slot (hole, height, elbow) by purpose and exclusion, and the non-excluded tagged
     calibration poses by identical counts and slot.  Grouping a million poses at each page or

@@ -209,7 +209,7 @@ def _grouped(store):
     return slots, readings, counts, locations
 
 
-OLD_COUNT = "UPDATE pose_counts SET n = n WHERE 0"  # the two insert triggers of before, as m008 finds them
+OLD_COUNT = "UPDATE pose_counts SET n = n WHERE 0"  # the two insert triggers of before, as m010 finds them
 
 
 def _kept(store):
@@ -245,7 +245,7 @@ def test_the_trigger_kept_counts_follow_every_change_and_an_upgrade_fills_them(t
             conn.execute(f"CREATE TRIGGER pose_counts_insert AFTER INSERT ON poses BEGIN {OLD_COUNT}; END")
             conn.execute(f"CREATE TRIGGER pose_locations_insert AFTER INSERT ON poses BEGIN {OLD_COUNT}; END")
             conn.execute("UPDATE pose_counts SET n = 0")  # and counts it all again
-            conn.execute("DELETE FROM _sqlite_migrations WHERE name = 'm008_slot_and_reading_counts'")
+            conn.execute("DELETE FROM _sqlite_migrations WHERE name = 'm010_slot_and_reading_counts'")
     with open_store(path) as s:
         assert _kept(s) == _grouped(s) and len(_kept(s)[1]) > 8
 
