@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PAGE = (ROOT / "docs/architecture.md").read_text(encoding="utf-8")
 
 NO_FORMAT = {
-    ("pose_cmds.py", "rows"): "armcal poses --json: an array of rows (the page names it)",
+    ("pose_cmds.py", "row"): "armcal poses --json: an array of rows, written a row at a time (the page names it)",
     ("sim_cmds.py", "reply"): "armcal sim-ctl: the simulator's own reply, passed through",
     ("board_cmds.py", "monitor_record"): "armcal monitor --jsonl: a stream of records, not a --json document",
     ("board_cmds.py", "summary"): "armcal monitor --jsonl: the stream's last record",

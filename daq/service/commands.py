@@ -41,13 +41,14 @@ from calibrate.ik import elbow_of
 from calibrate.json_safe import json_safe
 from calibrate.kinematics import float3
 from calibrate.params import nominal_vector
+from calibrate.plan import Candidates, PlanChoice, candidate_poses, plan_from_taken
 from calibrate.readiness import calibration_readiness
 from calibrate.station import plate_hole
 from daq.board.events import LINK_BREAKS, LinkEvent, Reconnected, WrongBoard
 from daq.display import shown
 from daq.enc3.codec import serial_problem
 from daq.service import capture
-from daq.service.planning import plan_dict, plan_for_store
+from daq.service.planning import TakenState, model_of, plan_dict, taken_state
 from daq.service.replies import (
     CaptureReply,
     EndReply,
@@ -82,6 +83,7 @@ from daq.service.requests import (
     UndoRequest,
 )
 from daq.settings import Settings
+from daq.store.queries import active_head, marks, session_pose_count
 from daq.store.storage import PoseRecord, Store, open_store
 
 if TYPE_CHECKING:
@@ -94,6 +96,13 @@ log = logging.getLogger("armcal.daemon")
 WINDOW_S = 10.0  # seconds of readings kept
 MODEL_REFRESH_S = 2.0
 STATUS_DB_S = 1.0
+WARM_PLAN_POSES = 50_000
+"""From how many planned poses the daemon plans at start: the sum of the stored poses grows with their
+distinct readings, 0.05 s at 1,000 poses, 0.7 s at 50,000 (21,000 distinct) on the shared machine at
+load 18 (benchmarks/README.md, bench_scale); a smaller station plans when first asked."""
+WARM_PLAN_N = 8
+"""The plan made at start: as many poses as the web page asks for (the capture session's ``next``
+asks 5; the candidate poses and the sum of the stored poses it reuses are the slow part)."""
 """How long ``status`` reuses the figures it reads from the database (this daemon's own changes show at once)."""
 FRESH_AFTER_S = 0.05
 MIN_WINDOW_FRACTION = 0.5
@@ -258,6 +267,11 @@ class StationService:
         self._status_db: tuple[float, int, dict[str, Any]] | None = None
         self._db_changes = 0  # this service's writes (captures, undos, sessions): each makes that part old
         self._model_covariance: np.ndarray | None = None  # the active calibration's (None: the prior)
+        # the plan: what the station's poses give it, brought up to date at each ``next``, and the last plan
+        self._plan_lock = threading.Lock()
+        self._taken_state: TakenState | None = None
+        self._last_plan: tuple[tuple[Any, ...], NextReply] | None = None
+        self._candidates: tuple[tuple[float, ...], Candidates] | None = None
 
     # ------------------------------------------------------------ lifecycle
 
@@ -370,7 +384,7 @@ class StationService:
         now = time.monotonic()
         if cached and not refresh and now - cached[0] < MODEL_REFRESH_S:
             return cached[1]
-        cal = self._db().active_calibration()
+        cal = active_head(self._db())  # without the ids of the poses it was fitted to
         s = self.settings
         # the parameter covariance the tip's ± carries (None: the prior, as armcal measure)
         self._model_covariance = cal.record.fit.covariance_matrix if cal is not None else None
@@ -705,7 +719,7 @@ class StationService:
             self._db_changes += 1
             pose = store.pose(pid)
         _log_capture(pose, check)
-        n_session = len(self._taken(purpose=None))
+        n_session = session_pose_count(store, self.session_id, purpose=None)
         total = store.pose_count()
         return CaptureReply(
             pose=pose, predicted_tip_m=float3(check.tip_m),
@@ -771,14 +785,36 @@ class StationService:
 
     def next_poses(self, req: NextRequest) -> NextReply:
         """The poses to take next, planned from every pose of the station and its model."""
-        plan, model = plan_for_store(self._db(), self.station, n=req.n)
-        return NextReply.model_validate(json_safe(plan_dict(plan, model)))
+        store = self._db()
+        with self._plan_lock:
+            params, model = model_of(store, self.station)
+            state = taken_state(store, self.station, params, self._taken_state)
+            self._taken_state = state
+            key = (state.marks, state.params15, req.n)
+            if self._last_plan is not None and self._last_plan[0] == key:
+                return self._last_plan[1]
+            if self._candidates is None or self._candidates[0] != state.params15:  # the plate as this arm reaches it
+                self._candidates = (state.params15, candidate_poses(self.station, params))
+            plan = plan_from_taken(self.station, params, state.taken, PlanChoice(req.n, self._candidates[1]))
+            reply = NextReply.model_validate(json_safe(plan_dict(plan, model)))
+            self._last_plan = (key, reply)
+            return reply
+
+    def warm_plan(self) -> None:
+        """Plan once at start (a thread of its own) on a station of :data:`WARM_PLAN_POSES` or more,
+        so that the first page to ask has it at once: the sum of every stored pose is the slow part."""
+        try:
+            if marks(self._db()).planned_poses < WARM_PLAN_POSES:
+                return
+            self.next_poses(NextRequest(n=WARM_PLAN_N))
+        except Exception as err:  # noqa: BLE001 - a plan that fails here is made (or refused) when asked
+            log.info("no plan made at start: %s", err)
 
     def _weak_locations(self) -> list[tuple[str, float]]:
         """Where the active calibration predicts its length error largest (none without one)."""
         from calibrate.worst_case import weak_locations
 
-        cal = self._db().active_calibration()
+        cal = active_head(self._db())
         cov = None if cal is None else cal.record.fit.covariance_matrix
         if cal is None or cov is None:
             return []
@@ -837,10 +873,10 @@ class StationService:
         if cached is not None and cached[1] == changes and now - cached[0] < STATUS_DB_S:
             return cached[2]
         store = self._db()
-        cal = store.active_calibration()
+        cal = active_head(store)
         total = store.pose_count()
         part = {
-            "poses": {"stored": total, "session": len(self._taken()),
+            "poses": {"stored": total, "session": session_pose_count(store, self.session_id),
                       **readiness_fields(total, store.location_count())},
             "calibration": None if cal is None else {
                 "id": cal.id, "created_utc": cal.created_utc, "method": cal.method, "param_set": cal.param_set,

@@ -107,7 +107,6 @@ from operator import itemgetter
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import ValidationError
 from sqlite_utils import Database
 
 from calibrate.errors import DatabaseGone, InputError, NotFound, Remedy, StorageError
@@ -115,9 +114,9 @@ from calibrate.json_safe import json_safe
 from calibrate.names import PARAM_NAMES
 from calibrate.progress import ProgressCallback, report_step
 from daq.store import guard, identity
-from daq.store.migrations import migrations
+from daq.store.migrations import count_rows, migrations, recount_locations
 from daq.store.names import PURPOSES
-from daq.store.record import CalibrationRecord, Decision, DecisionCode
+from daq.store.record import CalibrationRecord
 from daq.store.schema import (
     POSE_COLUMNS,
     PoseRecord,
@@ -642,6 +641,25 @@ class Store:
         """
         return self._write()
 
+    @contextmanager
+    def snapshot(self) -> Iterator[sqlite3.Connection]:
+        """Several reads that see one state of the file (one read transaction; this store's
+        other calls wait meanwhile).  Inside a write transaction, part of it."""
+        with self._lock:
+            conn = self.db.conn
+            if conn.in_transaction:
+                yield conn
+                return
+            try:
+                conn.execute("BEGIN")
+            except sqlite3.Error as err:
+                raise StorageError(f"cannot read database {self.path}: {_damage_words(err)}") from err
+            try:
+                yield conn
+            finally:
+                if conn.in_transaction:
+                    conn.execute("COMMIT")
+
     def _query(self, sql: str, params: Sequence[Any] = ()) -> list[dict[str, Any]]:
         with self._lock:
             try:
@@ -748,13 +766,30 @@ class Store:
 
     # -- poses
 
-    def _insert_pose(self, conn: sqlite3.Connection, rec: PoseRecord, created_utc: str,
-                     session_id: int | None = None) -> int:
-        values = [getattr(rec, c) for c in POSE_COLUMNS]  # plain values: no model_dump per row
+    @staticmethod
+    def _pose_values(rec: PoseRecord, created_utc: str, session_id: int | None = None) -> list[Any]:
+        fields = rec.__dict__  # a pydantic model's field values: no model_dump, no getattr, per row
+        values = [fields[c] for c in POSE_COLUMNS]
         if session_id is not None:
             values[POSE_COLUMNS.index("session_id")] = session_id
-        cur = conn.execute(_INSERT_POSE, [*values, created_utc])
+        values.append(created_utc)
+        return values
+
+    def _insert_pose(self, conn: sqlite3.Connection, rec: PoseRecord, created_utc: str,
+                     session_id: int | None = None) -> int:
+        cur = conn.execute(_INSERT_POSE, self._pose_values(rec, created_utc, session_id))
         return _rowid(cur)
+
+    @staticmethod
+    def _insert_many(conn: sqlite3.Connection, rows: list[list[Any]]) -> range:
+        """Insert ``rows`` with one ``executemany``; their ids (the write lock is held, so nobody else
+        inserts meanwhile and the ids follow the last one: checked)."""
+        before = int(conn.execute("SELECT coalesce(max(id), 0) FROM poses").fetchone()[0])
+        conn.executemany(_INSERT_POSE, rows)
+        after = int(conn.execute("SELECT coalesce(max(id), 0) FROM poses").fetchone()[0])
+        if after - before != len(rows):
+            raise StorageError(f"{len(rows)} poses stored, but the ids went from {before} to {after}")
+        return range(before + 1, after + 1)
 
     def add_pose(self, rec: PoseRecord) -> int:
         """Store one pose in its own transaction; it is on disk when this returns.
@@ -824,13 +859,22 @@ class Store:
                                      temperature_c=temperature_c, probe_id=probe_id,
                                      probe_length_m=probe_length_m)
             now = utc_now()
-            ids = []
+            ids: list[int] = []
             content = RowsDigest()
-            for r in recs:
-                ids.append(self._insert_pose(conn, r, now, session_id=sid))
-                content.add(r)
-                if progress is not None and len(ids) % PROGRESS_ROWS == 0:
-                    report_step(progress, "import", len(ids), unit="rows")
+            chunk: list[list[Any]] = []
+            with self.counting_in_bulk() as counted:
+                for r in recs:  # a chunk of rows a statement, counted a chunk at a time
+                    chunk.append(self._pose_values(r, now, session_id=sid))
+                    content.add(r)
+                    if len(chunk) == PROGRESS_ROWS:
+                        ids.extend(self._insert_many(conn, chunk))
+                        chunk.clear()
+                        counted(ids[-1])
+                        if progress is not None:
+                            report_step(progress, "import", len(ids), unit="rows")
+                if chunk:
+                    ids.extend(self._insert_many(conn, chunk))
+                counted(ids[-1] if ids else None)
             report_step(progress, "import", len(ids), unit="rows")
             digest = source_sha256() if callable(source_sha256) else source_sha256
             conn.execute(
@@ -850,6 +894,34 @@ class Store:
             "((source_sha256 IS NOT NULL AND source_sha256 = ?) OR (rows_sha256 IS NOT NULL AND rows_sha256 = ?)) "
             "ORDER BY id", (session_id, this.source_sha256, this.rows_sha256))
         return [StoredSession(**r) for r in rows]
+
+    @contextmanager
+    def counting_in_bulk(self) -> Iterator[Callable[[int | None], None]]:
+        """Inside a write: poses inserted meanwhile are counted into the trigger-kept tables
+        (``pose_counts``, ``slot_counts``, ...) a chunk at a time, not by a trigger a row.
+
+        Call the function it gives with the id of the last pose stored (None: none
+        since) every few thousand rows; the rows since the last call are counted then
+        (:func:`daq.store.migrations.count_rows`), and those left when the block ends,
+        however it ends (an exception caught inside a transaction that then commits
+        leaves no row uncounted and no trigger switched off).
+        """
+        with self._write() as conn:
+            last = int(conn.execute("SELECT coalesce(max(id), 0) FROM poses").fetchone()[0])
+            conn.execute("INSERT INTO bulk_rows (id) VALUES (1)")
+            done = [last]
+
+            def counted(through_id: int | None) -> None:
+                if through_id is not None and through_id > done[0]:
+                    count_rows(conn, done[0], through_id)
+                    done[0] = through_id
+
+            try:
+                yield counted
+            finally:  # whatever happened, the rows stored are counted and the triggers count again
+                counted(int(conn.execute("SELECT coalesce(max(id), 0) FROM poses").fetchone()[0]))
+                recount_locations(conn)
+                conn.execute("DELETE FROM bulk_rows")
 
     def imports_of(self, source_sha256: str) -> list[StoredSession]:
         """The import sessions of a file with this SHA-256, oldest first."""
@@ -1118,24 +1190,8 @@ class Store:
 
     @staticmethod
     def _calibration_row(r: dict[str, Any]) -> StoredCalibration:
-        by_name = json.loads(r["values_json"])
-        try:
-            record = CalibrationRecord.model_validate_json(r["report_json"])
-        except ValidationError as err:
-            raise StorageError(f"calibration {r['id']}: its stored record cannot be read: {err}") from err
-        if record.decision is None and r["promoted_reason"] is not None:  # written before decisions had codes
-            record = record.model_copy(update={
-                "decision": Decision(code=DecisionCode.UNRECORDED, reason=r["promoted_reason"])})
-        return StoredCalibration(
-            id=r["id"], created_utc=r["created_utc"], method=r["method"], param_set=r["param_set"],
-            seed=r["seed"], values=tuple(float(by_name[n]) for n in PARAM_NAMES),
-            record=record, pose_ids=tuple(json.loads(r["pose_ids_json"])),
-            n_poses=r["n_poses"], holdout_sum_rms_m=r["holdout_sum_rms_m"],
-            sum_rms_estimated_m=r["sum_rms_estimated_m"], active=bool(r["active"]),
-            promoted=bool(r["promoted"]), activated_utc=r["activated_utc"], station_json=r["station_json"],
-            released_by=r["released_by"], released_utc=r["released_utc"],
-            revoked_by=r["revoked_by"], revoked_utc=r["revoked_utc"],
-        )
+        return StoredCalibration(**StoredCalibration.fields_of(r), pose_ids=tuple(json.loads(r["pose_ids_json"])),
+                                 station_json=r["station_json"])
 
     def calibrations(self) -> list[StoredCalibration]:
         """Every stored calibration, oldest first."""
