@@ -161,3 +161,40 @@ def simulate_poses(
         angles = angles + rng.normal(0.0, jitter_counts * step_deg, angles.shape)
     counts = angles_to_counts(angles, p[ZERO], enc.signs, enc.counts_per_turn)
     return counts.reshape(-1, 3), targets
+
+
+def simulate_bar_seatings(
+    true_params: np.ndarray,
+    station: StationConfig,
+    length_mm: float,
+    seatings: list[tuple[str, str, str]],
+    rng: np.random.Generator,
+    jitter_counts: float = 0.0,
+) -> np.ndarray:
+    """The counts the true arm reads with its tip in the ends of a bar placed in the volume.
+
+    Parameters
+    ----------
+    length_mm : float
+        The bar's true length (mm) at the test's temperature.
+    seatings : list of (position, end, elbow)
+        Each seating: a position of :data:`calibrate.artefact.POSITIONS` (``"P4"``), ``"A"`` or
+        ``"B"`` and the elbow; a repeated entry is a repeated seating.
+    jitter_counts : float
+        As in :func:`simulate_poses`: each seating's own scatter before truncation.
+
+    Returns
+    -------
+    ndarray of int, shape (N, 3)
+    """
+    from calibrate.artefact import ENDS, end_points_m, position
+
+    p = np.asarray(true_params, dtype=float)
+    enc = station.encoders
+    angles = np.empty((len(seatings), 3))
+    for k, (name, end, elbow) in enumerate(seatings):
+        ends = end_points_m(station, position(name), length_mm)
+        angles[k] = inverse_kinematics_deg(p, np.array(ends[ENDS.index(end)]), elbow, station)
+    if jitter_counts > 0:
+        angles = angles + rng.normal(0.0, jitter_counts * 360.0 / enc.counts_per_turn, angles.shape)
+    return angles_to_counts(angles, p[ZERO], enc.signs, enc.counts_per_turn).reshape(-1, 3)

@@ -499,7 +499,7 @@ def station_from_mapping(data: dict[str, Any], source: str = "configuration") ->
 MAX_CONFIG_BYTES = 1 << 20
 """The largest configuration file read (a station's is a few kB)."""
 
-CONFIG_TABLES = ("armcal", "station", "verification", "nightly")
+CONFIG_TABLES = ("armcal", "station", "verification", "nightly", "artefacts")
 """The top-level tables of a configuration file; any other is refused (a misspelling)."""
 
 

@@ -37,6 +37,13 @@ from typing import Any
 import numpy as np
 
 from calibrate.arm import ArmModel
+from calibrate.conformity import (
+    ConformityDecision,
+    Repeatability,
+    ValueGroup,
+    decide,
+    pooled_repeatability,
+)
 from calibrate.errors import InputError, Remedy
 from calibrate.kinematics import float3
 from calibrate.mpe import VerificationConfig
@@ -87,6 +94,11 @@ class Point:
 
     def describe(self) -> dict[str, Any]:
         return {"pose_id": self.pose_id, "hole": self.hole, "height_mm": self.height_mm, "elbow": self.elbow}
+
+    def describe_short(self) -> str:
+        """``J15 @ 80 mm up`` (or the location of a pose given by coordinates)."""
+        hole, height = self.location
+        return f"{hole} @ {height:g} mm" + (f" {self.elbow}" if self.elbow else "")
 
 
 def make_points(
@@ -279,6 +291,9 @@ class VerificationResult:
     guard_band_l_mm: float | None = None  # the guard band of L when it is not guard_band_mm
     volume: dict[str, Any] | None = None  # calibrate.worst_case.VolumeLengthError.to_dict(): what the test cannot see
     extra: dict[str, Any] = field(default_factory=dict)
+    conformity: ConformityDecision | None = None  # the ISO 14253-1 decision with three outcomes (with_conformity)
+    repeatability: Repeatability | None = None  # what the decision's U took for the arm's repeatability
+    bar: Any = None  # calibrate.bar_test.BarTest: the independent artefact's length test, when probed
 
     @property
     def e_max_mm(self) -> float:
@@ -344,6 +359,13 @@ class VerificationResult:
             "volume": self.volume,
             "passed": self.passed,
             "failures": list(self.failures),
+            "decision": None if self.conformity is None else self.conformity.outcome.value,
+            "U_mm": None if self.conformity is None else self.conformity.U_mm,
+            "conformity": None if self.conformity is None else self.conformity.to_dict(),
+            "repeatability": None if self.repeatability is None else {
+                "u_mm": self.repeatability.u_mm, "dof": self.repeatability.dof,
+                "source": self.repeatability.source},
+            "bar": None if self.bar is None else self.bar.to_dict(),
             "points": [
                 {**p.describe(), "nominal_m": list(p.nominal_m), "measured_m": list(p.measured_m)}
                 for p in self.points
@@ -469,9 +491,9 @@ def verify_model(
     guard = None if mpe.guard_band else 0.0
     result = verify(points, mpe, guard_band_mm=guard, guard_band_l_mm=guard, jacobian=jac, covariance=covariance,
                     calibration_id=calibration_id, label=label, uncertainty=budget)
-    if covariance is None or not np.all(np.isfinite(covariance)):
-        return result
-    return with_volume(result, params15, np.asarray(covariance, float), counts, nominal_m, station, mpe)
+    if covariance is not None and np.all(np.isfinite(covariance)):
+        result = with_volume(result, params15, np.asarray(covariance, float), counts, nominal_m, station, mpe)
+    return with_conformity(result, station)
 
 
 def with_volume(result: VerificationResult, params15: np.ndarray, covariance15: np.ndarray, counts: np.ndarray,
@@ -489,6 +511,87 @@ def with_volume(result: VerificationResult, params15: np.ndarray, covariance15: 
     if vol.worst_ratio_k2 > 1.0 + EPS_MM:
         failures.append(f"the volume the test did not measure: {vol.describe()}, beyond MPE_E")
     return dataclasses.replace(result, volume=vol.to_dict(), failures=tuple(failures), passed=not failures)
+
+
+def plate_repeatability(points: Sequence[Point]) -> Repeatability | None:
+    """The arm's repeatability from repeated seatings on the plate: points at one location in one
+    elbow, taken more than once (None: no such repeat)."""
+    groups: dict[tuple[tuple[str, float], str | None], list[tuple[float, float, float]]] = {}
+    for p in points:
+        groups.setdefault((p.location, p.elbow), []).append(p.measured_m)
+    return pooled_repeatability([np.array(g) * 1e3 for g in groups.values()], "repeated seatings on the plate")
+
+
+def combined_repeatability(parts: Sequence[Repeatability | None]) -> Repeatability | None:
+    """Several repeatability estimates pooled by their degrees of freedom."""
+    known = [r for r in parts if r is not None]
+    if not known:
+        return None
+    dof = sum(r.dof for r in known)
+    u = math.sqrt(sum(r.u_mm**2 * r.dof for r in known) / dof)
+    return Repeatability(u, dof, " and ".join(r.source for r in known))
+
+
+@dataclass(frozen=True)
+class BarInput:
+    """The independent artefact's seatings of a verification, and the test's temperature."""
+
+    artefact: Any  # calibrate.artefact.ArtefactConfig
+    seatings: tuple[Any, ...]  # calibrate.bar_test.BarSeating
+    temperature: Any  # calibrate.conformity.Temperature
+
+
+def with_conformity(result: VerificationResult, station: StationConfig, bar: BarInput | None = None
+                    ) -> VerificationResult:
+    """The result with its ISO 14253-1 decision (conforms, does_not_conform, not_proven) over
+    every test value: each plate length's |E| against MPE_E(L), each spread against MPE_L and, with
+    ``bar`` (its seatings), each bar position's |E| (:func:`calibrate.bar_test.bar_test`).
+
+    Each value's U (k = 2) is the test's: the plate's holes and gauge blocks (or the bar's
+    certificate and temperature) and the arm's repeatability from repeated seatings (at one
+    location in one elbow, on the plate or the bar's ends).  Without a repeated seating the
+    articulation test's scatter stands in for it (an upper bound: it holds the model's
+    elbow-to-elbow error).  The volume the test did not measure keeps a result from
+    ``conforms`` when its 95 % bound exceeds MPE_E (``worst_ratio_k2 > 1``), never makes it
+    ``does_not_conform``: only a measured value beyond MPE + U does.
+    """
+    from calibrate.bar_test import bar_repeatability, bar_test
+
+    pts = result.points
+    repeat = combined_repeatability([plate_repeatability(pts), None if bar is None else bar_repeatability(bar.seatings)])
+    if repeat is None and result.test_uncertainty is not None and result.test_uncertainty.u_probe_mm is not None:
+        tu = result.test_uncertainty
+        repeat = Repeatability(float(tu.u_probe_mm or 0.0), tu.probe_dof,
+                               "the articulation test's scatter (no repeated seating: an upper bound)")
+    u_rep = 0.0 if repeat is None else repeat.u_mm
+    u_hole = station.plate.hole_tolerance_m * 1e3 / math.sqrt(3.0)
+    u_gauge = station.gauge_blocks.tolerance_m * 1e3 / math.sqrt(3.0)
+    lt = result.length
+    U_e = COVERAGE_K * math.sqrt(2.0 * (u_hole**2 + u_gauge**2 + u_rep**2))
+    U_l = COVERAGE_K * math.sqrt(2.0) * u_rep
+    mpe = result.mpe
+    groups = [ValueGroup("plate length", np.abs(lt.error_mm), np.asarray(mpe.mpe_e_mm(lt.nominal_mm), float),
+                         np.full(lt.n_pairs, U_e),
+                         tuple(f"{pts[int(a)].describe_short()} - {pts[int(b)].describe_short()}"
+                               for a, b in zip(lt.i, lt.j)))]
+    if result.locations:
+        groups.append(ValueGroup("articulation", np.array([s.spread_mm for s in result.locations]),
+                                 np.full(len(result.locations), mpe.articulation_mm),
+                                 np.full(len(result.locations), U_l),
+                                 tuple(f"{s.hole} @ {s.height_mm:g} mm" for s in result.locations)))
+    tested = None
+    if bar is not None:
+        tested = bar_test(bar.artefact, bar.seatings, mpe, bar.temperature, repeat)
+        groups.append(tested.test_values())
+    unproven = []
+    if not result.locations:
+        unproven.append("articulation test not done: no location has two points")
+    vol = result.volume
+    if vol is not None and vol["worst_ratio_k2"] > 1.0 + EPS_MM:
+        unproven.append(f"the volume the test did not measure: predicted worst E {vol['worst_e_mm']:.2f} mm, "
+                        f"95 % bound {vol['worst_ratio_k2']:.2f} of MPE_E")
+    decision = decide(groups, unproven=unproven)
+    return dataclasses.replace(result, conformity=decision, repeatability=repeat, bar=tested)
 
 
 def worse_beyond_uncertainty(candidate: VerificationResult, active: VerificationResult,

@@ -21,6 +21,7 @@ from typing import Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from calibrate.artefact import ArtefactConfig
 from calibrate.errors import ConfigError, Remedy
 from calibrate.mpe import VerificationConfig
 from calibrate.station import (
@@ -132,6 +133,7 @@ class Settings(BaseModel):
     station: StationConfig = StationConfig()
     verification: VerificationConfig = VerificationConfig()  # the [verification] table: MPEs
     nightly: NightlySettings = NightlySettings()  # the [nightly] table
+    artefacts: tuple[ArtefactConfig, ...] = ()  # the [[artefacts]] tables: calibrated lengths (docs/verification.md)
     # a reading older than this is stale: shown as such (measure, status, the capture toolbar),
     # never as the arm's position (the board streams rate_hz readings a second)
     reading_fresh_s: Finite = Field(0.5, gt=0, le=60)
@@ -171,6 +173,7 @@ def load_settings(config_path: str | Path | None = None, **flags: Any) -> Settin
         station = station_from_mapping(data.get("station", {}), source=str(config_path))
         verification = _table_from(VerificationConfig, "verification", data.get("verification", {}), str(config_path))
         nightly = _table_from(NightlySettings, "nightly", data.get("nightly", {}), str(config_path))
+        values["artefacts"] = _artefacts_from(data.get("artefacts", []), str(config_path))
     for key, var in _ENV.items():
         if os.environ.get(var):
             values[key] = os.environ[var]
@@ -186,6 +189,27 @@ def load_settings(config_path: str | Path | None = None, **flags: Any) -> Settin
         loc, msg = validation_message(err, Settings)
         where = f"setting '{loc}'" if loc else "settings"
         raise ConfigError(f"invalid {where}: {msg}") from err
+
+
+def _artefacts_from(tables: Any, source: str) -> tuple[ArtefactConfig, ...]:
+    """The ``[[artefacts]]`` tables, one message naming a bad field or a repeated name."""
+    if not isinstance(tables, list):
+        raise ConfigError(f"{source}: 'artefacts' must be an array of tables ([[artefacts]])")
+    out = tuple(_table_from(ArtefactConfig, f"artefacts[{k}]", t, source) for k, t in enumerate(tables))
+    names = [a.name for a in out]
+    for name in names:
+        if names.count(name) > 1:
+            raise ConfigError(f"{source}: two [[artefacts]] are named {name!r}")
+    return out
+
+
+def artefact_named(settings: Settings, name: str) -> ArtefactConfig:
+    """The configured artefact called ``name``; ConfigError naming those configured."""
+    for a in settings.artefacts:
+        if a.name == name:
+            return a
+    known = ", ".join(a.name for a in settings.artefacts) or "none is configured ([[artefacts]])"
+    raise ConfigError(f"no artefact {name!r}: {known}")
 
 
 def _table_from(model: type[_T], name: str, table: Any, source: str) -> _T:
