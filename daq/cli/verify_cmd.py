@@ -10,7 +10,9 @@ from daq.numbers import id_arg
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
-    """Verify a calibration (default: the active one) or the nominal arm; exit 0 passed, 1 failed."""
+    """Verify a calibration (default: the active one) or the nominal arm; the exit status is the
+    ISO 14253-1 decision's: 0 conforms, 1 does not conform, 8 not proven."""
+    from calibrate.conformity import EXIT_CODES, Conformity
     from calibrate.errors import InputError
     from daq.nightly.verify import format_verification, verify_calibration
     from daq.settings import load_settings
@@ -35,7 +37,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
         print(json.dumps({"format": VERIFY_FORMAT, **out}, allow_nan=False))
     else:
         print(format_verification(out))
-    return 0 if result.passed else 1
+    return EXIT_CODES[result.conformity.outcome if result.conformity is not None else Conformity.NOT_PROVEN]
 
 
 VERIFY_FORMAT = 1
@@ -45,12 +47,16 @@ VERIFY_FORMAT = 1
 def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Add ``verify`` to the ``armcal`` parser."""
     p = subparsers.add_parser(
-        "verify", parents=[common], help="check a calibration against the plate's lengths (exit 0 passed, 1 failed)",
+        "verify", parents=[common], help="check a calibration against the plate's lengths (exit 0 conforms, 1 does not conform, "
+        "8 not proven)",
         description="Measure the verification poses with a calibration (default: the active one) or the "
         "nominal arm. Length test: every pair of points at two different locations, E = measured minus "
         "plate distance. Articulation test: the spread of the points of each location (both elbows, "
         "repeats). Passed when every |E| <= MPE_E(length) = A + length/K and L <= MPE_L (the "
-        "[verification] table of the config). The result is stored. Exit 0 passed, 1 failed.",
+        "[verification] table of the config). The decision (ISO 14253-1, three outcomes): conforms when "
+        "every test value is within MPE - U, does not conform when one is beyond MPE + U, not proven "
+        "otherwise; U (k = 2) from the plate's tolerances and the arm's repeatability from repeated "
+        "seatings. The result is stored. Exit 0 conforms, 1 does not conform, 8 not proven.",
     )
     p.add_argument("--db", metavar="DB", help=DB_HELP)
     which = p.add_mutually_exclusive_group()

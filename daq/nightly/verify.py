@@ -132,7 +132,24 @@ def format_verification(r: dict[str, Any]) -> str:
         lines.append("decision rule: simple acceptance (ISO 14253-1); the test uncertainty is not subtracted")
     verdict = "PASSED" if r["passed"] else "FAILED: " + "; ".join(r["failures"])
     lines.append(f"result: {verdict}")
+    conf = r.get("conformity")
+    if conf:
+        lines.append(decision_line(conf, r.get("repeatability")))
     return "\n".join(lines)
+
+
+def decision_line(conf: dict[str, Any], repeat: dict[str, Any] | None) -> str:
+    """The ISO 14253-1 decision (``to_dict()["conformity"]``) in one line."""
+    from calibrate.conformity import Conformity
+
+    words = Conformity(conf["decision"]).words()
+    g = conf.get("governing")
+    if g is None:
+        return f"decision (ISO 14253-1): {words}"
+    rep = "" if repeat is None else f"; repeatability {repeat['u_mm']:.3f} mm (k = 1) from {repeat['source']}"
+    why = "".join(f"; {x}" for x in conf.get("reasons", []))
+    return (f"decision (ISO 14253-1): {words}: governed by the {g['kind']} {g['what']}, {g['value_mm']:.3f} mm "
+            f"against MPE {g['mpe_mm']:.3f} mm, U = {g['U_mm']:.3f} mm (k = 2){rep}{why}")
 
 
 def describe_point(p: dict[str, Any], words: bool = False) -> str:

@@ -49,7 +49,11 @@ def db(tmp_path, true_arm):
     with open_store(path) as store:
         store.import_poses(_records(true_arm, capture_plan(STATION, 30, np.random.default_rng(1)), 1))
         store.import_poses(_records(true_arm, _vplan(), 2, purpose="verification"))
+        store.import_poses(_records(true_arm, REPEATS, 3, purpose="verification"))  # the repeatability
     return path
+
+
+REPEATS = _vplan()[:6:2]  # three locations seated again in the same elbow
 
 
 def _run(argv, capsys):
@@ -113,30 +117,34 @@ def test_verify_json_contract_and_exit_codes(db, capsys):
     code, out, err = _run(["verify", "--db", db, "--nominal", "--json"], capsys)
     nominal = json.loads(out)
     assert code == 1 and not nominal["passed"] and nominal["calibration_id"] is None and nominal["format"] == 1
-    assert nominal["n_points"] == len(_vplan())
+    assert nominal["decision"] == "does_not_conform" and nominal["U_mm"] > 0
+    assert nominal["repeatability"]["dof"] == len(REPEATS) and "repeated seatings" in nominal["repeatability"]["source"]
+    assert nominal["n_points"] == len(_vplan()) + len(REPEATS)
     for key in ("n_pairs", "e_max_mm", "e_rms_mm", "worst"):
         assert key in nominal["length"]
     assert set(nominal["articulation"]) >= {"n_locations", "l_max_mm", "worst"}
     assert set(nominal["mpe"]) == {"length_a_mm", "length_k", "articulation_mm"}
     n = nominal["n_points"]
-    locs = len({(p["hole"], p["height_mm"]) for p in nominal["points"]})
-    assert nominal["length"]["n_pairs"] == n * (n - 1) // 2 - locs  # two points per location
+    at = [(p["hole"], p["height_mm"]) for p in nominal["points"]]
+    locs = len(set(at))
+    assert nominal["length"]["n_pairs"] == n * (n - 1) // 2 - sum(at.count(a) * (at.count(a) - 1) // 2 for a in set(at))
     assert nominal["articulation"]["n_locations"] == locs
 
     assert _run(["calibrate", "--db", db], capsys)[0] == 0
     code, out, _ = _run(["verify", "--db", db, "--json"], capsys)
     active = json.loads(out)
-    assert code == 0 and active["passed"] and active["calibration_id"] == 1
+    assert code == 0 and active["passed"] and active["calibration_id"] == 1 and active["decision"] == "conforms"
+    assert active["conformity"]["governing"]["value_mm"] <= active["conformity"]["governing"]["mpe_mm"] - active["U_mm"]
     assert active["length"]["e_max_mm"] < nominal["length"]["e_max_mm"]
     assert active["articulation"]["l_max_mm"] < nominal["articulation"]["l_max_mm"]
     code, text, _ = _run(["verify", "--db", db, "--calibration", 1], capsys)
-    assert code == 0 and "result: PASSED" in text and "worst pair" in text
+    assert code == 0 and "result: PASSED" in text and "worst pair" in text and "decision (ISO 14253-1): conforms" in text
 
     # the MPEs come from [verification] of the config file
     cfg = db.parent / "tight.toml"
     cfg.write_text("[verification]\nlength_a_mm = 0.1\nlength_k = 10000\narticulation_mm = 0.1\n")
     code, out, _ = _run(["verify", "--db", db, "--config", cfg, "--json"], capsys)
-    assert code == 1 and json.loads(out)["mpe"] == {"length_a_mm": 0.1, "length_k": 10000.0, "articulation_mm": 0.1}
+    assert code == 1 and json.loads(out)["decision"] == "does_not_conform" and json.loads(out)["mpe"] == {"length_a_mm": 0.1, "length_k": 10000.0, "articulation_mm": 0.1}
     cfg.write_text("[verification]\nlength_k = -1\n")
     code, _, err = _run(["verify", "--db", db, "--config", cfg], capsys)
     assert code == 2 and "verification.length_k" in err and len(err.strip().splitlines()) == 1
