@@ -120,5 +120,6 @@ def calibration_summary(cal: Any, last_verification: Any = None) -> dict[str, An
         "last_verification": None if v is None else {
             "id": v.id, "created_utc": v.created_utc, "source": v.source, "n_points": v.n_points,
             "e_max_mm": v.e_max_mm, "l_max_mm": v.l_max_mm, "passed": v.passed,
+            "decision": v.decision, "U_mm": v.U_mm,
         },
     }

@@ -121,6 +121,19 @@ class StoredVerification(_Row):
     passed: bool
     result: dict[str, Any]  # calibrate.verification.VerificationResult.to_dict(include_pairs=False)
 
+    @property
+    def decision(self) -> str | None:
+        """The ISO 14253-1 decision (``conforms``, ``does_not_conform``, ``not_proven``); None for a
+        result stored before verifications decided with three outcomes."""
+        d = self.result.get("decision")
+        return d if isinstance(d, str) else None
+
+    @property
+    def U_mm(self) -> float | None:
+        """The expanded uncertainty (k = 2) of the test value that governs the decision."""
+        u = self.result.get("U_mm")
+        return float(u) if isinstance(u, int | float) else None
+
 
 class StoredCalibration(_Row):
     """A stored calibration: the fit's values, its record and its status.

@@ -228,6 +228,8 @@ def test_nightly_verifies_both_and_blocks_a_candidate_worse_on_verification(db, 
     assert code == 0
     rows = json.loads(out)["calibrations"]
     assert rows[0]["last_verification"]["passed"] is True and rows[1]["last_verification"] is not None
+    last = rows[0]["last_verification"]
+    assert last["decision"] in ("conforms", "does_not_conform", "not_proven") and last["U_mm"] >= 0
     code, out, _ = _run(["calibrations", "--db", db], capsys)
     assert code == 0
     assert "last verification" in out and "E " in out and "nominal arm, last verification" in out
