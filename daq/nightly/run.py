@@ -41,6 +41,7 @@ Outcome (the decision's code) and exit code (for a scheduler)::
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -97,6 +98,7 @@ class NightlyResult:
     baseline: ActiveEvaluation | None = None
     exit_code: int = 0
     verification: dict[str, Any] | None = None  # both results as stored ({"candidate", "baseline"}) or {"skipped"}
+    drift: Any = None  # daq.nightly.drift.DriftFinding: tonight against the calibration in service
 
     @property
     def promoted(self) -> bool:
@@ -216,6 +218,7 @@ def calibrate_and_promote(
     progress: ProgressCallback | None = None,
     callback: Callable[[int, float], object] | None = None,
     verification_mpe: Any = None,
+    track_drift: bool = True,
 ) -> NightlyResult:
     """Run one nightly recalibration on ``store``: check, fit, assess, decide, record.
 
@@ -246,6 +249,13 @@ def calibrate_and_promote(
         verification and the storing.
     verification_mpe : calibrate.verification.VerificationConfig, optional
         The MPEs of the stored verification results (default: the built-in ones).
+    track_drift : bool
+        Track each night since the calibration in service against it
+        (:func:`daq.nightly.drift.track_drift`); a drift named tonight makes the
+        candidate a fit of the poses since the drift began (when there are
+        :data:`calibrate.volume.WELL_SPREAD_POSES` of them) and takes the
+        significance margin off the comparison, so that the margin never keeps
+        a calibration the drift has made worse; the reason names the drift.
 
     Returns
     -------
@@ -262,7 +272,12 @@ def calibrate_and_promote(
     policy = PromotionPolicy() if policy is None else policy
     guard = OutlierGuard() if guard is None else guard
     _check_options(fit, guard)
-    report, poses, outliers, excluded, other_probes = _fit_guarded(store, station, fit, guard, callback, progress)
+    finding = _drift(store, station) if track_drift else None
+    only = None if finding is None or not finding.named else _since_drift(finding)
+    report, poses, outliers, excluded, other_probes = _fit_guarded(store, station, fit, guard, callback, progress,
+                                                                   only)
+    if finding is not None and finding.named:
+        policy = dataclasses.replace(policy, significance_k=0.0)
     counts, targets = pose_arrays(poses)
     blocking = [] if fit.robust else outliers
     # The decision and the promotion are one write transaction: the baseline is
@@ -273,6 +288,8 @@ def calibrate_and_promote(
     with store.transaction():  # the decision, exclusions and the calibration: all or nothing
         baseline = baseline_on(store, counts, targets, station)
         decision = decide_promotion(report, baseline, policy, outliers=blocking)
+        if finding is not None and finding.named:
+            decision = decision.model_copy(update={"reason": f"{finding.words()}; {decision.reason}"})
         checked = _verify_both(store, station, report, verification_mpe)
         if checked.candidate is not None and decision.promoted and policy.mode == "auto":
             decision = verification_blocks(checked.candidate, checked.baseline, baseline.label) or decision
@@ -299,8 +316,23 @@ def calibrate_and_promote(
     return NightlyResult(
         report=report, record=record, calibration_id=cid, decision=decision,
         outliers=outliers, excluded=excluded, baseline=baseline,
-        exit_code=CalibrationError.exit_code if failed else 0, verification=checked.stored(cid),
+        exit_code=CalibrationError.exit_code if failed else 0, verification=checked.stored(cid), drift=finding,
     )
+
+
+def _drift(store: Store, station: StationConfig) -> Any:
+    from daq.nightly.drift import track_drift
+
+    return track_drift(store, station)
+
+
+def _since_drift(finding: Any) -> set[int] | None:
+    """The poses a refit uses after a drift: those since it began, when they are enough for a
+    well-spread calibration (else every pose)."""
+    from calibrate.volume import WELL_SPREAD_POSES
+
+    ids = set(finding.poses_since)
+    return ids if len(ids) >= WELL_SPREAD_POSES else None
 
 
 def _check_options(fit: FitOptions, guard: OutlierGuard) -> None:
@@ -314,7 +346,8 @@ def _check_options(fit: FitOptions, guard: OutlierGuard) -> None:
 
 
 def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: OutlierGuard,
-                 callback, progress: ProgressCallback | None = None) -> tuple[Any, PoseColumns, list[Outlier], list[Outlier], int]:
+                 callback, progress: ProgressCallback | None = None, only: set[int] | None = None,
+                 ) -> tuple[Any, PoseColumns, list[Outlier], list[Outlier], int]:
     """Fit the usable poses of the probe in use and flag outliers; with
     ``guard.exclude``, leave the flagged ones out and refit, up to
     :data:`MAX_EXCLUSION_ROUNDS` times.
@@ -334,6 +367,8 @@ def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: O
     other_probes = 0 if of_probe is None else int((~of_probe).sum())
     if other_probes:
         poses = poses.subset(of_probe)
+    if only is not None:  # after a drift: the poses since it began
+        poses = poses.subset(np.isin(poses.ids, np.fromiter(only, dtype=np.int64)))
     excluded: list[Outlier] = []
     for _round in range(MAX_EXCLUSION_ROUNDS + 1):
         if len(poses) < MIN_POSES:

@@ -1,0 +1,155 @@
+"""An encoder zero drifting between calibrations: the nightly job over a week, over random arms.
+
+For each random arm (new seeds, 7000 + n) a station database is filled the
+way a station fills it: day 0, 36 poses of the demo's capture plan and a
+first nightly run (the calibration in service); then every night n = 1..7,
+24 new poses (a new capture plan, captured that day: ``host_utc``) of the
+true arm whose joint-2 zero has moved ``rate × n`` degrees, and the nightly
+job (:func:`daq.nightly.run.calibrate_and_promote`, ``promote = "auto"``).
+After each night the calibration in service is judged on 90 fresh poses of
+that night's true arm: its ΣRMS over the *floor* (the true arm itself on the
+same truncated readings).
+
+Printed, for the drift-aware job and for the job without drift tracking
+(``track_drift=False``, as before) at the same data:
+
+* the in-service ΣRMS over the floor, night by night (median and worst over
+  the arms), and the share of arms that stay <= 1.3x the floor all week;
+* the night the drift is first named (joint, rate, start), and how often the
+  named joint and rate are right;
+* night 1: how often a candidate that is truly better than the calibration in
+  service was kept as "not better";
+* a control run without drift: nights with a drift named (false alarms).
+
+    nice python3 benchmarks/bench_drift.py                  # 20 arms, 0.06 deg/day (about 10 minutes)
+    nice python3 benchmarks/bench_drift.py --rate 0.15
+    python3 benchmarks/bench_drift.py --smoke               # 2 arms, 3 nights: a few seconds
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from calibrate.metrics import evaluate_params
+from calibrate.params import ZERO
+from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
+from calibrate.station import StationConfig, plate_hole
+from daq.nightly.promotion import DecisionCode
+from daq.nightly.run import calibrate_and_promote
+from daq.nightly.verify import calibration_values
+from daq.store.storage import PoseRecord, open_store
+
+DAY0 = dt.date(2026, 12, 17)
+JOINT = 2
+FIRST_POSES, NIGHT_POSES = 36, 24
+
+
+def records(true: np.ndarray, station: StationConfig, plan: list, rng: np.random.Generator,
+            night: dt.date) -> list[PoseRecord]:
+    counts, _ = simulate_poses(true, station, plan, rng)
+    out = []
+    for (hole, z, elbow), c in zip(plan, counts):
+        t = plate_hole(station.plate, hole, z)
+        out.append(PoseRecord(hole=t.label, height_mm=z, elbow=elbow, x_m=t.x_m, y_m=t.y_m, z_m=t.z_m,
+                              count1=int(c[0]), count2=int(c[1]), count3=int(c[2]),
+                              host_utc=f"{night.isoformat()}T14:00:00Z"))
+    return out
+
+
+def sum_rms_mm(params: np.ndarray, counts: np.ndarray, targets: np.ndarray, station: StationConfig) -> float:
+    return evaluate_params(params, counts, targets, station)["sum_rms_m"] * 1e3
+
+
+def week(seed: int, station: StationConfig, rate: float, nights: int, tracking: bool, tmp: str) -> dict:
+    """One arm's week: the in-service ratio to the floor each night, the first named drift, night 1's decision."""
+    base = perturbed_arm(station, np.random.default_rng(seed))
+    out: dict = {"ratios": [], "named": None, "night1_kept_better": False}
+    db = Path(tmp) / f"{seed}-{rate}-{tracking}.sqlite"
+    with open_store(db) as store:
+        rng = np.random.default_rng([seed, 1])
+        store.import_poses(records(base, station, capture_plan(station, FIRST_POSES, rng), rng, DAY0),
+                           probe_id=station.probe.id)
+        calibrate_and_promote(store, station, track_drift=tracking)
+        for n in range(1, nights + 1):
+            true = base.copy()
+            true[ZERO.start + JOINT - 1] += rate * n  # the joint-2 encoder zero
+            night = DAY0 + dt.timedelta(days=n)
+            store.import_poses(records(true, station, capture_plan(station, NIGHT_POSES, rng), rng, night),
+                               probe_id=station.probe.id)
+            before = calibration_values(store.active_calibration(), station)
+            res = calibrate_and_promote(store, station, track_drift=tracking)
+            erng = np.random.default_rng([seed, 99, n])
+            ec, et = simulate_poses(true, station, capture_plan(station, 90, erng), erng)
+            floor = sum_rms_mm(true, ec, et, station)
+            active = calibration_values(store.active_calibration(), station)
+            out["ratios"].append(sum_rms_mm(active, ec, et, station) / floor)
+            if n == 1:
+                truly_better = sum_rms_mm(res.report.estimated, ec, et, station) < sum_rms_mm(before, ec, et, station)
+                out["night1_kept_better"] = truly_better and res.decision.code is DecisionCode.NOT_BETTER
+            if res.drift is not None and res.drift.named and out["named"] is None:
+                d = res.drift.drifts[0]
+                out["named"] = {"night": n, "joint": d.joint, "rate": d.rate_deg_per_day, "since": d.since,
+                                "words": d.words()}
+                out["false_nights"] = 0
+            if res.drift is not None and res.drift.named:
+                out.setdefault("alarms", 0)
+                out["alarms"] = out.get("alarms", 0) + 1
+    db.unlink()
+    return out
+
+
+def summarise(label: str, runs: list[dict], rate: float, nights: int) -> None:
+    ratios = np.array([r["ratios"] for r in runs])
+    print(f"\n{label}: {len(runs)} arms, joint {JOINT} zero drifting {rate:g}°/day")
+    print("  in-service ΣRMS / floor by night, median (worst): "
+          + ", ".join(f"{n + 1}: {np.median(ratios[:, n]):.2f} ({ratios[:, n].max():.2f})" for n in range(nights)))
+    within = int(np.sum(np.all(ratios <= 1.3, axis=1)))
+    named = [r["named"] for r in runs if r["named"] is not None]
+    by2 = sum(1 for x in named if x["night"] <= 2)
+    right = sum(1 for x in named if x["joint"] == JOINT and abs(x["rate"] - rate) <= 0.5 * rate)
+    ok = sum(1 for r in runs if np.all(np.array(r["ratios"]) <= 1.3) or (r["named"] and r["named"]["night"] <= 2))
+    print(f"  <= 1.3x the floor all week: {within} of {len(runs)}; drift named by night 2: {by2} of {len(runs)} "
+          f"(named at all {len(named)}; joint and rate within 50 % right {right}); the goal (<= 1.3x all week "
+          f"or named by night 2) met by {ok} of {len(runs)}")
+    if named:
+        print(f"  e.g. {named[0]['words']}")
+    kept = sum(r["night1_kept_better"] for r in runs)
+    print(f"  night 1: a truly better candidate kept as 'not better' in {kept} of {len(runs)}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--arms", type=int, default=20)
+    ap.add_argument("--nights", type=int, default=7)
+    ap.add_argument("--rate", type=float, default=0.06, help="deg/day of joint 2's zero")
+    ap.add_argument("--smoke", action="store_true", help="2 arms, 3 nights: a few seconds")
+    args = ap.parse_args(argv)
+    arms, nights = (2, 3) if args.smoke else (args.arms, args.nights)
+    station = StationConfig()
+    t0 = time.perf_counter()
+    runs: dict[str, list[dict]] = {"drift tracking": [], "without drift tracking (before)": [], "control": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for a in range(arms):
+            seed = 7000 + a
+            runs["drift tracking"].append(week(seed, station, args.rate, nights, True, tmp))
+            runs["without drift tracking (before)"].append(week(seed, station, args.rate, nights, False, tmp))
+            runs["control"].append(week(seed, station, 0.0, nights, True, tmp))
+            print(f"arm {a + 1}/{arms} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    for label in ("drift tracking", "without drift tracking (before)"):
+        summarise(label, runs[label], args.rate, nights)
+    alarms = sum(r.get("alarms", 0) for r in runs["control"])
+    print(f"\ncontrol (no drift): a drift named on {alarms} of {arms * nights} nights (false alarms)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,61 @@
+"""The drift of the zeros against the calibration in service: each night's offsets and the detector."""
+
+import datetime as dt
+
+import numpy as np
+import pytest
+
+from calibrate.drift import NightOffsets, detect_drift, night_offsets
+from calibrate.params import ZERO
+from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
+from calibrate.station import StationConfig
+
+STATION = StationConfig()
+DAY0 = dt.date(2026, 12, 17)
+
+
+def _night(n, offset2, se=0.02):
+    return NightOffsets(DAY0 + dt.timedelta(days=n), 24, (0.0, offset2, 0.0), (se, se, se), (0, 0, 0), (1, 1, 1))
+
+
+def test_a_steady_drift_is_named_with_its_joint_rate_and_start():
+    nights = [_night(1, 0.01), _night(2, 0.002), _night(3, 0.065), _night(4, 0.125)]  # moving from night 3
+    (d,) = detect_drift(nights, DAY0)
+    assert d.joint == 2 and d.rule == "Shewhart" and d.since == DAY0 + dt.timedelta(days=3)
+    assert d.rate_deg_per_day == pytest.approx(0.06, abs=0.01)
+    assert d.words().startswith("joint 2 zero moving about +0.06°/day since 2026-12-20")
+
+
+def test_a_slow_drift_is_named_by_the_cusum_before_any_night_is_beyond_three_sigma():
+    nights = [_night(n, 0.03 * n, se=0.06) for n in range(1, 6)]  # s = 0.5, 1, 1.5, 2, 2.5: none beyond 3
+    assert detect_drift(nights[:4], DAY0) == []  # the CUSUM at 0, 0.5, 1.5, 3.0: under h = 4
+    (d,) = detect_drift(nights, DAY0)  # 5.0 > 4
+    assert d.rule == "CUSUM" and d.joint == 2 and d.since == DAY0 + dt.timedelta(days=2)
+    assert d.rate_deg_per_day == pytest.approx(0.03)
+
+
+def test_noise_alone_is_not_a_drift_and_an_alarm_of_the_past_is_not_tonight():
+    quiet = [_night(n, 0.02 * (-1) ** n) for n in range(1, 15)]  # one standard error either way, night by night
+    assert detect_drift(quiet, DAY0) == []
+    spike_then_back = [_night(1, 0.2), _night(2, 0.0), _night(3, -0.01)]
+    assert [d.rule for d in detect_drift(spike_then_back[:1], DAY0)] == ["Shewhart"]
+    assert detect_drift(spike_then_back, DAY0) == []
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return perturbed_arm(STATION, np.random.default_rng(21))
+
+
+def test_night_offsets_recover_a_zero_moved_since_the_calibration(arm):
+    rng = np.random.default_rng(5)
+    moved = arm.copy()
+    moved[ZERO.start + 1] += 0.3
+    counts, targets = simulate_poses(moved, STATION, capture_plan(STATION, 24, rng), rng)
+    n = night_offsets(DAY0, arm, None, counts, targets, STATION)
+    assert n.n_poses == 24 and n.zero_offset_deg[1] == pytest.approx(0.3, abs=4 * n.zero_se_deg[1])
+    assert abs(n.zero_offset_deg[0]) < 4 * n.zero_se_deg[0] and abs(n.zero_offset_deg[2]) < 4 * n.zero_se_deg[2]
+    assert n.to_dict()["night"] == "2026-12-17"
+    # the calibration's own uncertainty widens the standard errors
+    wider = night_offsets(DAY0, arm, np.eye(15) * 1e-4, counts, targets, STATION)
+    assert all(w > s for w, s in zip(wider.zero_se_deg, n.zero_se_deg))
