@@ -1,6 +1,7 @@
 """Control limits of the interim checks, from the station's own history: Shewhart and EWMA.
 
-Each interim check gives one value (its largest length error, mm).  The
+Each interim check gives one value (mm: in ``armcal check``, the RMS distance of its points from
+their holes).  The
 first :data:`MIN_HISTORY` checks with the calibration in service set the
 limits (phase I: fewer, no limits yet, said so); every later check is judged
 against them (phase II):

@@ -42,6 +42,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "daq.cli.station_cmds",
     "daq.cli.pose_cmds",
     "daq.cli.web_cmd",
+    "daq.cli.check_cmd",
 )
 
 

@@ -267,3 +267,22 @@ def m007_session_duration(db: Database) -> None:
     """A session's duration by the monotonic clock: its end and start in UTC are wall-clock
     readings, and a clock set back during the session makes the end read before the start."""
     db.execute("ALTER TABLE sessions ADD COLUMN duration_s REAL")
+
+
+@migrations()
+def m008_interim_checks(db: Database) -> None:
+    """The interim checks between calibrations: one value each, judged against control limits
+    from the station's own history (``armcal check``, docs/verification.md)."""
+    db.execute(
+        """CREATE TABLE checks (
+            id INTEGER PRIMARY KEY,
+            created_utc TEXT NOT NULL,
+            calibration_id INTEGER REFERENCES calibrations(id),
+            session_id INTEGER REFERENCES sessions(id),
+            kind TEXT NOT NULL CHECK (kind IN ('plate', 'bar')),
+            value_mm REAL NOT NULL,
+            in_control INTEGER NOT NULL CHECK (in_control IN (0, 1)),
+            result_json TEXT NOT NULL
+        )"""
+    )
+    db.execute("CREATE INDEX idx_checks_calibration ON checks(calibration_id)")

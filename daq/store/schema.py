@@ -135,6 +135,19 @@ class StoredVerification(_Row):
         return float(u) if isinstance(u, int | float) else None
 
 
+class StoredCheck(_Row):
+    """An interim check (``armcal check``): its value and its verdict against the control limits."""
+
+    id: int
+    created_utc: str
+    calibration_id: int | None
+    session_id: int | None
+    kind: Literal["plate", "bar"]
+    value_mm: float
+    in_control: bool
+    result: dict[str, Any]  # the check and its calibrate.control.ControlVerdict, as armcal check --json has them
+
+
 class StoredCalibration(_Row):
     """A stored calibration: the fit's values, its record and its status.
 

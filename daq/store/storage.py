@@ -114,6 +114,7 @@ from daq.store.schema import (
     StoredAudit,
     StoredCalibration,
     StoredCertificate,
+    StoredCheck,
     StoredPose,
     StoredSession,
     StoredVerification,
@@ -121,7 +122,7 @@ from daq.store.schema import (
 from daq.timestamps import utc_now
 
 __all__ = [
-    "BUSY_TIMEOUT_S", "PURPOSES", "PoseRecord", "Store", "StoredAudit", "StoredCalibration", "StoredCertificate", "StoredPose", "StoredSession",
+    "BUSY_TIMEOUT_S", "PURPOSES", "PoseRecord", "Store", "StoredAudit", "StoredCalibration", "StoredCertificate", "StoredCheck", "StoredPose", "StoredSession",
     "StoredVerification", "migrations", "open_store",
 ]
 
@@ -1187,6 +1188,30 @@ class Store:
     def last_verifications(self) -> dict[int | None, StoredVerification]:
         """The latest verification of each calibration (key None: the nominal arm)."""
         return {v.calibration_id: v for v in self.verifications()}
+
+    # -- interim checks
+
+    def add_check(self, result: dict[str, Any], calibration_id: int | None, session_id: int | None, kind: str,
+                  value_mm: float, in_control: bool) -> int:
+        """Store an interim check (``armcal check``); returns its id."""
+        result_json = json.dumps(json_safe(result), allow_nan=False)
+        with self._write() as conn:
+            cur = conn.execute(
+                "INSERT INTO checks (created_utc, calibration_id, session_id, kind, value_mm, in_control,"
+                " result_json) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (utc_now(), calibration_id, session_id, kind, float(value_mm), int(bool(in_control)), result_json),
+            )
+            return _rowid(cur)
+
+    def checks(self, calibration_id: int | None = None) -> list[StoredCheck]:
+        """Stored interim checks, oldest first: all, or those made with one calibration."""
+        if calibration_id is None:
+            rows = self._query("SELECT * FROM checks ORDER BY id")
+        else:
+            rows = self._query("SELECT * FROM checks WHERE calibration_id = ? ORDER BY id", (calibration_id,))
+        return [StoredCheck(id=r["id"], created_utc=r["created_utc"], calibration_id=r["calibration_id"],
+                            session_id=r["session_id"], kind=r["kind"], value_mm=r["value_mm"],
+                            in_control=bool(r["in_control"]), result=json.loads(r["result_json"])) for r in rows]
 
 
 @contextmanager
