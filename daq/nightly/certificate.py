@@ -49,6 +49,13 @@ from calibrate.verification import (
     correlation_matrix,
     plate_uncertainty,
 )
+from daq.nightly.conformity_pages import (
+    CHECKS_PLOT,
+    checks_html,
+    conformity_html,
+    decision_sentence,
+    plot_checks,
+)
 from daq.nightly.figures import colorbar_axes, fixed_figure
 from daq.nightly.verify import describe_point, verification_poses, verify_calibration
 from daq.store.names import SIMULATED_SERIAL_PREFIX
@@ -57,7 +64,7 @@ from daq.store.storage import PoseColumns
 EXCLUDED_ROWS = 200
 """Excluded poses listed on a certificate; past it, how many more."""
 CERTIFICATE_PLOTS = ("verification_length.png", "verification_articulation.png", "uncertainty_map.png",
-                     "correlation.png")
+                     "correlation.png", CHECKS_PLOT)
 
 @dataclass(frozen=True)
 class Approval:
@@ -127,6 +134,7 @@ class Certificate:
     environment_warnings: tuple[str, ...] = ()
     approval: Approval | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    checks: tuple[tuple[str, Any], ...] = ()  # (date, calibrate.control.ControlVerdict): the interim checks
 
     @property
     def number_text(self) -> str:
@@ -181,6 +189,7 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
     ``simulated`` marks it SIMULATED whatever the boards were (the demo).
     """
     from daq import armcal_version
+    from daq.nightly.check import chart_of
 
     station_json = cal.station_json or station.model_dump_json()
     pretty = json.dumps(json.loads(station_json), indent=2, sort_keys=True)
@@ -243,6 +252,7 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
         issued_utc="" if numbered is None else numbered.issued_utc, simulated=simulated, fitted_station=fitted,
         temperatures=temperatures, environment_warnings=env_warnings,
         approval=Approval.of(cal, fitted.identity.calibration_interval_days),
+        checks=tuple(chart_of(store, cal.id)),
         extra={
             "values": list(cal.values),
             "holdout_txt": "—" if cal.holdout_sum_rms_m is None else f"{cal.holdout_sum_rms_m * 1e3:.3f} mm",
@@ -388,6 +398,8 @@ def certificate_plots(cert: Certificate, station: StationConfig, png) -> dict[st
         out["uncertainty_map.png"] = lambda: png(plot_uncertainty_map(maps, station))
     if corr is not None and corr.size:
         out["correlation.png"] = lambda: png(plot_correlation(corr, cert.correlation_names))
+    if cert.checks:
+        out[CHECKS_PLOT] = lambda: png(plot_checks(cert.checks))
     return out
 
 
@@ -657,10 +669,14 @@ def render_certificate(cert: Certificate, images: dict[str, bytes], uri) -> dict
                    f"the largest length error is {_mm3(v['length']['e_max_mm'])} over {v['length']['n_pairs']} "
                    f"lengths (MPE_E = {mpe.length_a_mm:g} mm + L/{mpe.length_k:g}) and the largest articulation "
                    f"spread is {_mm3(v['articulation']['l_max_mm'])} over {v['articulation']['n_locations']} "
-                   f"locations (MPE_L = {mpe.articulation_mm:g} mm), on {v['n_points']} verification points.</p>")
+                   f"locations (MPE_L = {mpe.articulation_mm:g} mm), on {v['n_points']} verification points. "
+                   f"{_esc(decision_sentence(v))}</p>")
     sections["summary"] = "".join((
         verdict, _identity_html(cert), _environment_html(cert), _mpe_html(cert), _results_html(cert, images, uri),
-        _test_uncertainty_html(cert), _decision_html(cert), _deviations_html(cert), _approval_html(cert),
+        _test_uncertainty_html(cert), _decision_html(cert), conformity_html(v),
+        checks_html(cert.checks, _fig(CHECKS_PLOT, images, "The interim checks against their control limits.", uri)
+                    if cert.checks else ""),
+        _deviations_html(cert), _approval_html(cert),
     ))
     sections["model_heading"] = ("<h2>Calibration model and fit details</h2><p>How the calibration was made: the "
                                  "fit's figures, the predicted uncertainty of a measured point, the errors on the "

@@ -21,6 +21,7 @@ from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig
 from daq.cli import armcal_version, main
 from daq.nightly.certificate import CERTIFICATE_PLOTS, _id_ranges
+from daq.nightly.conformity_pages import CHECKS_PLOT
 from daq.nightly.promotion import PromotionPolicy
 from daq.nightly.run import calibrate_and_promote
 from daq.service.capture import verification_plan
@@ -117,7 +118,7 @@ def test_the_certificate_has_every_section(station_db, second_report, capsys):
     assert "Identified combinations" in text and "d2 + d3 + de" in text
     # it prints cleanly
     assert "@media print" in page and "@page" in page
-    for name in CERTIFICATE_PLOTS:
+    for name in (n for n in CERTIFICATE_PLOTS if n != CHECKS_PLOT):  # no interim check in this station
         png = folder / name
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
         assert imread(png).shape[0] > 200
@@ -250,13 +251,17 @@ def test_the_certificate_reads_as_an_auditor_reads_it(station_db, second_report,
     # results first, then the test uncertainty, the decision rule, the deviations, approval; the model after
     order = [h.split(":")[0] for h in doc.h2]
     expected = ["Environment", "Maximum permissible errors", "Results", "Test uncertainty", "Decision rule",
-                "Deviations from ISO 10360-12", "Approval", "Calibration model and fit details",
+                "Decision with three outcomes", "Interim checks", "Deviations from ISO 10360-12", "Approval", "Calibration model and fit details",
                 "Predicted uncertainty over the plate", "Error (mm)", "Plots", "Parameters (full)"]
     assert order[:len(expected)] == expected
     assert order.index("Traceability") > order.index("Calibration model and fit details")
     assert page.index("optimality gap") > page.index("Approval") > page.index("worst location")
     results = {row[0]: row[1] for row in doc.tables["results"]}
     assert results["result"] in ("PASSED",) or results["result"].startswith("FAILED")
+    # the decision with three outcomes and its U, and the interim checks (none here)
+    assert re.search(r"Decision \(ISO 14253-1\): (conforms|does not conform|not proven).* U = [\d.]+ mm \(k = 2\)",
+                     doc.texts["conformity"])
+    assert "No interim check was made with this calibration" in doc.texts["interim-checks"]
     assert {"verification points", "length test", "worst pair", "articulation test", "worst location"} <= set(results)
     # the test uncertainty U (k = 2) of E and L and its budget, every figure labelled
     tu = doc.tables["test-uncertainty"]

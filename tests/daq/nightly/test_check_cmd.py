@@ -78,3 +78,18 @@ def test_five_checks_set_the_limits_and_a_moved_zero_is_out_of_control(station, 
     code, out, _ = _check(path, capsys, "--session", "3")
     assert out["session_id"] == 3 and out["value_mm"] == pytest.approx(values[1])
     assert code == 9 and out["verdict"]["rule"] == "EWMA: a sustained shift"
+
+
+def test_the_chart_the_note_and_the_banner_of_checks_out_of_control():
+    from calibrate.control import chart_series
+    from daq.nightly.conformity_pages import banner_html, checks_html, plot_checks
+    from daq.nightly.figures import png
+
+    values = [1.0, 1.2, 1.1, 0.9, 1.0, 1.05, 3.0]
+    checks = [(f"2026-12-{10 + k:02d}T09:00:00Z", v) for k, v in enumerate(chart_series(values))]
+    page = checks_html(checks, "<img>")
+    assert "NOTE: 1 of 7 interim checks were out of control: 2026-12-16: check value 3.000 mm, OUT OF CONTROL" in page
+    assert checks_html([], "") .count("No interim check") == 1
+    assert checks_html(checks[:6], "").count("every one in control") == 1
+    assert png(plot_checks(checks))[:8] == b"\x89PNG\r\n\x1a\n"
+    assert banner_html([]) == "" and "OUT OF CONTROL: check 7" in banner_html(["check 7 on 2026-12-16: ..."])
