@@ -25,6 +25,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from daq.settings import Settings
 from daq.web.api import Console
+from daq.web.checks_api import check_routes
 from daq.web.live import LiveFeed
 from daq.web.security import TokenGate
 
@@ -94,6 +95,7 @@ def make_app(settings: Settings, token: str, feed: LiveFeed | None = None) -> AS
         Route("/api/cancel", console.cancel, methods=["POST"]),
         Route("/api/poses/{pid}/{action:str}", console.exclude, methods=["POST"]),
         Route("/certificate/{cid}", console.certificate),
+        *check_routes(console),
         Mount("/static", app=StaticFiles(directory=STATIC), name="static"),
     ]
     app = Starlette(routes=routes, lifespan=lifespan)

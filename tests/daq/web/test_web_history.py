@@ -185,3 +185,24 @@ def test_exclude_and_include_with_a_reason_and_an_audit_row(lab):
         trail = [(a.action, a.actor, a.reason) for a in store.audit(pose_id=pid)]
         assert not store.pose(pid).excluded
     assert trail == [("exclude", "ana", "probe slipped"), ("include", "ben", "it was fine")]
+
+
+@pytest.mark.timeout(120)
+def test_the_interim_check_from_the_page_and_its_chart(lab):
+    base, headers, cid, _, _ = lab
+    status, _, body = get(lab, "/api/checks")
+    checks = json.loads(body)
+    assert status == 200 and checks["calibration_id"] == cid and checks["checks"] == [] and checks["banner"] == ""
+    assert len(checks["locations"]) == 5 and checks["locations"][0] == {"hole": "A1", "height_mm": 0.0}
+    status, _, _ = call(base + "/api/check", method="POST", body={})  # a change needs the token in a header
+    assert status == 401
+    status, _, body = call(base + "/api/check", method="POST", body={"session_id": 0}, headers=headers)
+    assert status == 400 and "check:" in json.loads(body)["error"]["message"]
+    status, _, body = call(base + "/api/check", method="POST", body={}, headers=headers)
+    result = json.loads(body)
+    assert status == 200 and result["session_id"] == 2 and result["n_points"] >= 5  # the verification session
+    assert not result["verdict"]["limits"] and "no control limits yet (0 of 5" in result["verdict"]["words"]
+    status, _, body = get(lab, "/api/checks")
+    assert [c["verdict"]["value_mm"] for c in json.loads(body)["checks"]] == [result["value_mm"]]
+    status, _, page = get(lab, "/lab")
+    assert b'id="check-banner"' in page and b'id="checks-chart"' in page and b"/static/checks.js" in page
