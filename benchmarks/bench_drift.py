@@ -1,6 +1,6 @@
 """An encoder zero drifting between calibrations: the nightly job over a week, over random arms.
 
-For each random arm (new seeds, 7000 + n) a station database is filled the
+For each random arm (seeds 7200 + n by default) a station database is filled the
 way a station fills it: day 0, 36 poses of the demo's capture plan and a
 first nightly run (the calibration in service); then every night n = 1..7,
 24 new poses (a new capture plan, captured that day: ``host_utc``) of the
@@ -131,6 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--arms", type=int, default=20)
     ap.add_argument("--nights", type=int, default=7)
     ap.add_argument("--rate", type=float, default=0.06, help="deg/day of joint 2's zero")
+    ap.add_argument("--first-seed", type=int, default=7200, help="the first arm's seed")
     ap.add_argument("--smoke", action="store_true", help="2 arms, 3 nights: a few seconds")
     args = ap.parse_args(argv)
     arms, nights = (2, 3) if args.smoke else (args.arms, args.nights)
@@ -139,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     runs: dict[str, list[dict]] = {"drift tracking": [], "without drift tracking (before)": [], "control": []}
     with tempfile.TemporaryDirectory() as tmp:
         for a in range(arms):
-            seed = 7000 + a
+            seed = args.first_seed + a
             runs["drift tracking"].append(week(seed, station, args.rate, nights, True, tmp))
             runs["without drift tracking (before)"].append(week(seed, station, args.rate, nights, False, tmp))
             runs["control"].append(week(seed, station, 0.0, nights, True, tmp))

@@ -13,14 +13,19 @@ measured with the calibration in service.  Two figures a night:
 * the **residual means** (x, y, z, mm) of tonight's poses, with their
   standard errors.
 
-The detector (:func:`detect_drift`), per joint on the standardised offsets
-``s = offset / se``: **Shewhart** (one night beyond ``|s| > 3``) or a
-two-sided **CUSUM** (``C⁺ = max(0, C⁺ + s − k)``, ``C⁻`` alike, ``k = 0.5``,
-alarm at ``h = 4``; ``s`` clipped to ±3 in the sums, so that one wild night
-is Shewhart's alarm of that night and not a CUSUM alarm for a week after).  A drift is named with its start (the first night of the
-run that set the alarm off: the night after the CUSUM was last at zero) and
-its rate (the least-squares slope of the offsets over the nights since the
-calibration, degrees a day).
+The detector (:func:`detect_drift`), per joint, tonight: **Shewhart** on
+the standardised offset ``s = offset / se`` (``|s| > 3``), or a two-sided
+**CUSUM** on the change since the first tracked night (the first within
+Shewhart's limit), standardised by the
+two nights' own errors (``c``; ``C⁺ = max(0, C⁺ + c − k)``, ``C⁻`` alike,
+``k = 0.5``, alarm at ``h = 4``): the calibration's own error is the same
+every night and cancels in the change, so the sums are of independent
+nights; ``c`` is clipped to ±3 in the sums, so that one wild night is
+Shewhart's alarm of that night and not a CUSUM alarm for a week after.  A
+drift is named with its start (back from tonight over the nights whose
+offset is beyond one standard error on tonight's side) and its rate (the
+least-squares slope of the offsets from the night before the start on,
+degrees a day).
 
 Pure: numpy in, frozen dataclasses out.
 """
@@ -54,10 +59,12 @@ class NightOffsets:
     zero_se_deg: tuple[float, float, float]
     residual_mean_mm: tuple[float, float, float]
     residual_se_mm: tuple[float, float, float]
+    zero_night_se_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the night's own share of zero_se_deg
 
     def to_dict(self) -> dict[str, object]:
         return {"night": self.night.isoformat(), "n_poses": self.n_poses,
                 "zero_offset_deg": list(self.zero_offset_deg), "zero_se_deg": list(self.zero_se_deg),
+                "zero_night_se_deg": list(self.zero_night_se_deg),
                 "residual_mean_mm": list(self.residual_mean_mm), "residual_se_mm": list(self.residual_se_mm)}
 
 
@@ -74,6 +81,7 @@ def night_offsets(night: dt.date, params15: np.ndarray, covariance15: np.ndarray
     dof = max(len(r) - 3, 1)
     s2 = float(np.sum((r - jz @ dz) ** 2)) / dof
     cov = s2 * np.linalg.pinv(jz.T @ jz)
+    night_se = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     if covariance15 is not None:  # the calibration's own error, as tonight's poses see it in the zeros
         g = pz @ jac
         cov = cov + g @ np.asarray(covariance15, float) @ g.T
@@ -81,7 +89,7 @@ def night_offsets(night: dt.date, params15: np.ndarray, covariance15: np.ndarray
     res = r.reshape(-1, 3) * 1e3
     n = len(res)
     rse = res.std(axis=0, ddof=1) / math.sqrt(n) if n > 1 else np.full(3, np.inf)
-    return NightOffsets(night, n, float3(dz), float3(se), float3(res.mean(axis=0)), float3(rse))
+    return NightOffsets(night, n, float3(dz), float3(se), float3(res.mean(axis=0)), float3(rse), float3(night_se))
 
 
 @dataclass(frozen=True)
@@ -118,6 +126,28 @@ def _rate(nights: Sequence[NightOffsets], joint: int, start: int, calibrated_on:
     return float(np.polyfit(np.array(days), np.array(z), 1)[0])
 
 
+def _alarm_tonight(ordered: Sequence[NightOffsets], j: int, s: Sequence[float], shewhart: float, k: float,
+                   h: float) -> str | None:
+    """Which rule has joint ``j`` in alarm on the latest night (None: neither)."""
+    if not ordered:
+        return None
+    if abs(s[-1]) > shewhart:
+        return "Shewhart"
+    calm = [i for i, v in enumerate(s) if abs(v) <= shewhart]  # a wild night is no reference
+    if not calm:
+        return None
+    first = ordered[calm[0]]
+    hi = lo = 0.0
+    for n in ordered[calm[0] + 1:]:
+        # the CUSUM sums the change since the first night: the calibration's own error, the same
+        # every night, cancels, so that it sums independent nights
+        sd = math.hypot(n.zero_night_se_deg[j], first.zero_night_se_deg[j])
+        c = (n.zero_offset_deg[j] - first.zero_offset_deg[j]) / sd if sd > 0 else 0.0
+        c = min(max(c, -shewhart), shewhart)  # one wild night is Shewhart's, not a lasting CUSUM alarm
+        hi, lo = max(0.0, hi + c - k), max(0.0, lo - c - k)
+    return "CUSUM" if hi > h or lo > h else None
+
+
 def detect_drift(nights: Sequence[NightOffsets], calibrated_on: dt.date | None = None, *,
                  shewhart: float = SHEWHART_LIMIT, k: float = CUSUM_K, h: float = CUSUM_H) -> list[Drift]:
     """The joints whose zero drifts tonight (the latest night in alarm; see the module's rule), an
@@ -126,19 +156,13 @@ def detect_drift(nights: Sequence[NightOffsets], calibrated_on: dt.date | None =
     ordered = sorted(nights, key=lambda n: n.night)
     out = []
     for j in range(3):
-        hi = lo = 0.0
-        start = 0
-        alarm = None
-        for i, n in enumerate(ordered):
-            se = n.zero_se_deg[j]
-            s = n.zero_offset_deg[j] / se if se > 0 else 0.0
-            if hi == 0.0 and lo == 0.0:
-                start = i
-            c = min(max(s, -shewhart), shewhart)  # one wild night is Shewhart's, not a lasting CUSUM alarm
-            hi, lo = max(0.0, hi + c - k), max(0.0, lo - c - k)
-            if abs(s) > shewhart or hi > h or lo > h:
-                alarm = (i, "Shewhart" if abs(s) > shewhart else "CUSUM", start)
-        if alarm is not None and alarm[0] == len(ordered) - 1:  # in alarm tonight
-            out.append(Drift(j + 1, _rate(ordered, j, alarm[2], calibrated_on), ordered[alarm[2]].night,
-                             ordered[-1].zero_offset_deg[j], alarm[1]))
+        s = [n.zero_offset_deg[j] / n.zero_se_deg[j] if n.zero_se_deg[j] > 0 else 0.0 for n in ordered]
+        rule = _alarm_tonight(ordered, j, s, shewhart, k, h)
+        if rule is None:
+            continue
+        start = len(ordered) - 1  # back over the nights beyond one standard error on tonight's side
+        while start > 0 and s[start - 1] * s[-1] > 0 and abs(s[start - 1]) > 1.0:
+            start -= 1
+        out.append(Drift(j + 1, _rate(ordered, j, start, calibrated_on), ordered[start].night,
+                         ordered[-1].zero_offset_deg[j], rule))
     return out

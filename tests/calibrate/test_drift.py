@@ -14,8 +14,11 @@ STATION = StationConfig()
 DAY0 = dt.date(2026, 12, 17)
 
 
-def _night(n, offset2, se=0.02):
-    return NightOffsets(DAY0 + dt.timedelta(days=n), 24, (0.0, offset2, 0.0), (se, se, se), (0, 0, 0), (1, 1, 1))
+def _night(n, offset2, se=0.02, night_se=None):
+    """Night ``n``: joint 2's zero offset (deg); ``se`` with the calibration's share, ``night_se`` without."""
+    ns = se if night_se is None else night_se
+    return NightOffsets(DAY0 + dt.timedelta(days=n), 24, (0.0, offset2, 0.0), (se, se, se), (0, 0, 0), (1, 1, 1),
+                        (ns, ns, ns))
 
 
 def test_a_steady_drift_is_named_with_its_joint_rate_and_start():
@@ -27,11 +30,19 @@ def test_a_steady_drift_is_named_with_its_joint_rate_and_start():
 
 
 def test_a_slow_drift_is_named_by_the_cusum_before_any_night_is_beyond_three_sigma():
-    nights = [_night(n, 0.03 * n, se=0.06) for n in range(1, 6)]  # s = 0.5, 1, 1.5, 2, 2.5: none beyond 3
-    assert detect_drift(nights[:4], DAY0) == []  # the CUSUM at 0, 0.5, 1.5, 3.0: under h = 4
-    (d,) = detect_drift(nights, DAY0)  # 5.0 > 4
-    assert d.rule == "CUSUM" and d.joint == 2 and d.since == DAY0 + dt.timedelta(days=2)
+    # the calibration's own error dominates se (0.1°), so no night is beyond 3 se; the change from night
+    # to night is measured to 0.03°: the CUSUM of the changes since night 1 is 0.21, 1.12, 2.74, 5.07
+    nights = [_night(n, 0.03 * n, se=0.1, night_se=0.03) for n in range(1, 6)]
+    assert detect_drift(nights[:4], DAY0) == []
+    (d,) = detect_drift(nights, DAY0)
+    assert d.rule == "CUSUM" and d.joint == 2 and d.since == DAY0 + dt.timedelta(days=4)  # s 1.2 and 1.5 > 1
     assert d.rate_deg_per_day == pytest.approx(0.03)
+
+
+def test_the_calibrations_own_error_is_not_a_drift():
+    # the same offset every night (the calibration's error as these poses see it): no change to sum
+    nights = [_night(n, 0.25, se=0.1, night_se=0.03) for n in range(1, 15)]
+    assert detect_drift(nights, DAY0) == []
 
 
 def test_noise_alone_is_not_a_drift_and_an_alarm_of_the_past_is_not_tonight():
