@@ -31,6 +31,8 @@ COVERAGE_K = 2.0
 EPS_MM = 1e-9
 #: the reference temperature of a calibrated length (ISO 1)
 REFERENCE_TEMPERATURE_C = 20.0
+#: the standard uncertainty of a temperature entered for a session (K): a room thermometer read to 0.5 K
+ENTERED_TEMPERATURE_U_K = 0.5
 
 
 class Conformity(StrEnum):

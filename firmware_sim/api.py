@@ -238,6 +238,13 @@ class BoardApi:
         with self._lock:
             return np.array(self._engine.arm.set_pose(hole, height_mm, elbow).angles_deg)
 
+    def set_seat(self, position: str, end: str, elbow: str, length_mm: float) -> np.ndarray:
+        """Rest the true arm's tip in one end of a bar placed in a position; returns the joint angles (deg)."""
+        if elbow not in ("up", "down"):
+            raise InputError(f"elbow must be 'up' or 'down', not {elbow!r}")
+        with self._lock:
+            return np.array(self._engine.arm.set_seat(position, end, elbow, length_mm).angles_deg)
+
     def set_joint_angles_deg(self, angles_deg: tuple[float, float, float]) -> np.ndarray:
         """Put the true arm's joints at ``angles_deg``; returns the wrapped angles (deg)."""
         try:

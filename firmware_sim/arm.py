@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from calibrate.arm import ArmModel
+from calibrate.errors import InputError
 from calibrate.ik import inverse_kinematics_deg
 from calibrate.kinematics import float3, int3, wrap_deg
 from calibrate.station import StationConfig, plate_hole
@@ -68,6 +69,28 @@ class SimulatedArm:
         if a.shape != (3,) or not np.all(np.isfinite(a)):
             raise ValueError("joint angles must be three finite numbers (degrees)")
         self.pose = self._pose_from_angles(a)
+        return self.pose
+
+    def set_seat(self, position: str, end: str, elbow: str, length_mm: float) -> ArmPose:
+        """Rest the tip in end ``end`` ("A" or "B") of a bar of true length ``length_mm`` placed in
+        ``position`` (:data:`calibrate.artefact.POSITIONS`).
+
+        Raises
+        ------
+        InputError
+            Unknown position or end, a bar that does not fit it, or an end out of reach.
+        """
+        from calibrate.artefact import ENDS, end_points_m
+        from calibrate.artefact import position as named_position
+
+        if end not in ENDS:
+            raise InputError(f"end must be 'A' or 'B', not {end!r}")
+        try:
+            ends = end_points_m(self.station, named_position(position), float(length_mm))
+        except ValueError as err:
+            raise InputError(str(err)) from None
+        angles = inverse_kinematics_deg(self.true_params, np.array(ends[ENDS.index(end)]), elbow, self.station)
+        self.pose = self._pose_from_angles(angles, elbow=elbow)
         return self.pose
 
     def set_pose(self, hole: str, height_mm: float, elbow: str) -> ArmPose:

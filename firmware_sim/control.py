@@ -52,6 +52,7 @@ class ControlledBoard(Protocol):
     def sent_since(self, index: int, limit: int | None = None) -> tuple[int, list[SentSample]]: ...
     def set_pose(self, hole: str, height_mm: float, elbow: str) -> np.ndarray: ...
     def set_joint_angles_deg(self, angles_deg: tuple[float, float, float]) -> np.ndarray: ...
+    def set_seat(self, position: str, end: str, elbow: str, length_mm: float) -> np.ndarray: ...
     def set_fault_rates(self, rates: Mapping[Fault, float] | Mapping[str, float],
                         jitter_counts: int | None = None) -> None: ...
     def inject(self, fault: Fault | str, **params: Any) -> None: ...
@@ -72,6 +73,14 @@ def handle_request(board: ControlledBoard, request: Any) -> dict[str, Any]:
             except KeyError as err:
                 raise InputError(f"pose needs {err.args[0]!r}") from err
             angles = board.set_pose(str(hole), float(height), str(elbow))
+            return {"ok": True, "angles_deg": angles.tolist(), "counts": list(board.counts),
+                    "true_tip_m": board.true_tip_m.tolist()}
+        if cmd == "seat":
+            try:
+                position, end, length = req["position"], req["end"], req["length_mm"]
+            except KeyError as err:
+                raise InputError(f"seat needs {err.args[0]!r}") from err
+            angles = board.set_seat(str(position), str(end), str(req.get("elbow", "up")), float(length))
             return {"ok": True, "angles_deg": angles.tolist(), "counts": list(board.counts),
                     "true_tip_m": board.true_tip_m.tolist()}
         if cmd == "angles":
@@ -101,7 +110,7 @@ def handle_request(board: ControlledBoard, request: Any) -> dict[str, Any]:
                 for s in entries
             ]
             return {"ok": True, "total": board.sent_count, "start": first, "samples": rows}
-        raise InputError(f"unknown command {cmd!r} (status, pose, angles, fault, rates, sent)")
+        raise InputError(f"unknown command {cmd!r} (status, pose, seat, angles, fault, rates, sent)")
     except (ArmcalError, ValueError, TypeError) as err:
         return {"ok": False, "error": str(err)}
 

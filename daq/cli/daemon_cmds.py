@@ -21,6 +21,8 @@ from daq.numbers import float_arg, int_arg, temperature_arg
 
 if TYPE_CHECKING:
     from daq.service.replies import BoardStatus, StatusReply
+    from daq.service.requests import CaptureRequest, SeatRequest
+    from daq.settings import Settings
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -59,6 +61,11 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                    help="the temperature at the arm, °C, stored with the session (default: temperature_c of "
                         "[station.environment]); another than the session's starts a new session, and one "
                         "outside allowed_temperature_c is stored with a warning (and on the certificate)")
+    c.add_argument("--artefact", metavar="NAME",
+                   help="with --verify: a seating in one end of this bar of [[artefacts]] (with --position and "
+                        "--end; instead of --hole): the bar's length test (docs/verification.md)")
+    c.add_argument("--position", metavar="P", help="the bar's position, P1 .. P7 (with --artefact)")
+    c.add_argument("--end", choices=("A", "B"), help="which end of the bar the tip is in (with --artefact)")
     c.add_argument("--json", action="store_true", help="print the stored pose as JSON")
     c.set_defaults(func=cmd_capture)
 
@@ -112,12 +119,12 @@ def port_missing(port: str | None) -> str | None:
 
 
 def cmd_capture(args: argparse.Namespace) -> int:
-    from daq.cli.pose_text import describe_pose, duplicate_refusal
-    from daq.service.ipc import DaemonClient
     from daq.service.requests import CaptureRequest, checked
     from daq.settings import load_settings
 
     settings = load_settings(args.config, socket=args.socket)
+    if args.artefact is not None or args.position is not None or args.end is not None:
+        return _send_capture(args, settings, _seat_request(args, settings))
     if args.hole is None:
         if args.height is not None or args.elbow or args.force:
             raise InputError("--height, --elbow and --force need --hole")
@@ -129,6 +136,33 @@ def cmd_capture(args: argparse.Namespace) -> int:
     req = checked(CaptureRequest, hole=args.hole, height_mm=args.height, elbow=args.elbow, operator=args.operator,
                   force=args.force, note=args.note, purpose="verification" if args.verify else None,
                   temperature_c=args.temperature_c)
+    return _send_capture(args, settings, req)
+
+
+def _seat_request(args: argparse.Namespace, settings: Settings) -> SeatRequest:
+    """The daemon's ``seat`` request of ``--artefact NAME --position P --end A|B`` (checked here first:
+    the artefact configured, the position one the bar fits)."""
+    from daq.service.capture import seat_target
+    from daq.service.requests import SeatRequest, checked
+    from daq.settings import artefact_named
+
+    if args.artefact is None or args.position is None or args.end is None:
+        raise InputError("a bar seating needs --artefact NAME, --position P and --end A|B")
+    if not args.verify:
+        raise InputError("a bar seating is a verification pose: give --verify with --artefact")
+    if args.hole is not None or args.height is not None:
+        raise InputError("--artefact takes the place of --hole and --height: give one or the other")
+    seat_target(settings.station, artefact_named(settings, args.artefact), args.position, args.end)
+    return checked(SeatRequest, artefact=args.artefact, position=args.position.strip().upper(), end=args.end,
+                   elbow=args.elbow, operator=args.operator, force=args.force, note=args.note,
+                   temperature_c=args.temperature_c)
+
+
+def _send_capture(args: argparse.Namespace, settings: Settings, req: CaptureRequest | SeatRequest) -> int:
+    """Send one capture (a hole's or a bar's seating) and print what was stored."""
+    from daq.cli.pose_text import describe_pose, duplicate_refusal
+    from daq.service.ipc import DaemonClient
+
     with DaemonClient(settings.socket) as client:
         try:
             reply = client.send(req, timeout_s=settings.settle_timeout_s + 15.0)

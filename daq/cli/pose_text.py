@@ -20,10 +20,14 @@ def describe_pose(reply: CaptureReply) -> str:
     if p.purpose == "verification":
         stored = f"{reply.verification_count} verification poses stored ({reply.pose_count} for calibration)"
     height = "-" if p.height_mm is None else f"{p.height_mm:g}"
+    where = f"{shown(p.hole)} at {height} mm"
+    if p.artefact is not None:
+        where = f"{shown(p.artefact)} in {shown(p.artefact_position)}, end {p.artefact_end}"
     return (
-        f"stored pose {p.id}{forced}: {shown(p.hole)} at {height} mm, elbow {p.elbow} "
+        f"stored pose {p.id}{forced}: {where}, elbow {p.elbow} "
         f"(counts {counts}; {p.window_n} readings, spread {p.window_spread_counts} count; "
-        f"tip {reply.distance_mm:.1f} mm from the hole, {reply.model} model); "
+        f"tip {reply.distance_mm:.1f} mm from the {'hole' if p.artefact is None else 'drawn end'}, "
+        f"{reply.model} model); "
         f"{reply.session_poses} in this session, {stored}"
     )
 

@@ -83,6 +83,14 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     pose.add_argument("hole", help="plate hole label, e.g. C7")
     pose.add_argument("height_mm", type=float_arg, help="plate height in mm (0, 40 or 80)")
     pose.add_argument("elbow", nargs="?", default="up", choices=("up", "down"), help="elbow (default up)")
+    seat = act.add_parser("seat", help="rest the tip in one end of a bar placed in a position: seat P4 A up",
+                          description="The simulated bar lies where the position puts it (docs/verification.md: "
+                          "P1 to P7), of the true length given.")
+    seat.add_argument("position", help="bar position, P1 .. P7")
+    seat.add_argument("end", choices=("A", "B"), help="which end")
+    seat.add_argument("elbow", nargs="?", default="up", choices=("up", "down"), help="elbow (default up)")
+    seat.add_argument("--length-mm", type=float_arg, default=200.0, metavar="MM",
+                      help="the bar's true length in mm (default 200)")
     ang = act.add_parser("angles", help="set the joint angles in degrees: angles 10 -20 90")
     ang.add_argument("deg", type=float_arg, nargs=3, metavar="DEG", help="theta1 theta2 theta3 (degrees)")
     flt = act.add_parser("fault", help="inject a fault: fault unplug --seconds 2",
@@ -164,6 +172,9 @@ def _request_of(args: argparse.Namespace) -> dict[str, Any]:
         return {"cmd": "pose", "hole": args.hole, "height_mm": args.height_mm, "elbow": args.elbow}
     if args.action == "angles":
         return {"cmd": "angles", "deg": list(args.deg)}
+    if args.action == "seat":
+        return {"cmd": "seat", "position": args.position, "end": args.end, "elbow": args.elbow,
+                "length_mm": args.length_mm}
     if args.action == "rates":
         return {"cmd": "rates", "spec": args.spec}
     if args.action == "sent":

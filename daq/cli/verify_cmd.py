@@ -31,7 +31,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
             cal = store.active_calibration()
             if cal is None:
                 raise InputError(f"no active calibration in {settings.db}; give --calibration ID or --nominal")
-        result = verify_calibration(store, settings.station, mpe, cal, source="verify")
+        result = verify_calibration(store, settings.station, mpe, cal, source="verify", artefacts=settings.artefacts)
     out = result.to_dict()
     if args.json:
         print(json.dumps({"format": VERIFY_FORMAT, **out}, allow_nan=False))

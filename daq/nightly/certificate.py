@@ -179,14 +179,15 @@ def _temperatures(sessions: list[dict[str, Any]], station: StationConfig) -> tup
 
 
 def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: VerificationConfig,
-                       simulated: bool = False, issue: bool = True) -> Certificate:
+                       simulated: bool = False, issue: bool = True, artefacts: tuple[Any, ...] = ()) -> Certificate:
     """Everything the certificate of ``cal`` states, from the store.
 
     With ``issue`` the certificate number is issued here (the station's sequence,
     once for each calibration and verification result; the same number when the
     same report is written again): the report's write path.  Without, nothing is
     written: the number is the one already issued, or None (a page only shown).
-    ``simulated`` marks it SIMULATED whatever the boards were (the demo).
+    ``simulated`` marks it SIMULATED whatever the boards were (the demo).  ``artefacts``: the
+    configured bars, whose seatings join the verification.
     """
     from daq import armcal_version
     from daq.nightly.check import chart_of
@@ -226,7 +227,8 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
     )
     verification, note = None, None
     try:
-        verification = verify_calibration(store, station, mpe, cal, poses=vpts, record=False).to_dict()
+        verification = verify_calibration(store, station, mpe, cal, poses=vpts, record=False,
+                                          artefacts=artefacts).to_dict()
     except InputError as err:
         note = str(err)
     cov = cal.record.fit.covariance_matrix

@@ -92,7 +92,8 @@ def _report_data(store: Store, cal: StoredCalibration, settings: Settings,
     histories = report_histories(store, cal, poses, settings.station, fitted, fit_missing, progress=progress,
                                  locations=locations)
     report_step(progress, "certificate", 0)
-    cert = gather_certificate(store, cal, settings.station, settings.verification, simulated=simulated, issue=issue)
+    cert = gather_certificate(store, cal, settings.station, settings.verification, simulated=simulated, issue=issue,
+                              artefacts=settings.artefacts)
     report_step(progress, "errors per pose", 0)
     return report_data(cal, poses, settings.station, histories, certificate=cert, locations=locations)
 

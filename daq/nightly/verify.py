@@ -14,16 +14,25 @@ from typing import Any
 
 import numpy as np
 
+from calibrate.artefact import ArtefactConfig
+from calibrate.kinematics import float3
 from calibrate.params import INDEX, nominal_vector
 from calibrate.station import DEFAULT_PROBE_ID, StationConfig
-from calibrate.verification import VerificationConfig, VerificationResult, verify_model
+from calibrate.verification import (
+    BarInput,
+    VerificationConfig,
+    VerificationResult,
+    measured_tips_m,
+    verify_model,
+    with_conformity,
+)
 from daq.store.storage import Store, StoredCalibration, StoredPose
 
 
-def verification_poses(store: Store, station: StationConfig | None = None) -> list[StoredPose]:
-    """The verification points: non-excluded verification poses, in id order; with ``station``
-    only those taken with its probe."""
-    pts = store.poses(purpose="verification")
+def verification_poses(store: Store, station: StationConfig | None = None, seatings: bool = False) -> list[StoredPose]:
+    """The verification points: non-excluded verification poses on the plate, in id order; with
+    ``station`` only those taken with its probe; with ``seatings`` the bar's seatings instead."""
+    pts = [p for p in store.poses(purpose="verification") if (p.artefact is not None) == seatings]
     if station is None:
         return pts
     probes = {s.id: s.probe_id for s in store.sessions()}
@@ -68,8 +77,10 @@ def verify_calibration(
     poses: list[StoredPose] | None = None,
     source: str = "verify",
     record: bool = True,
+    artefacts: Sequence[ArtefactConfig] = (),
 ) -> VerificationResult:
-    """Verify ``calibration`` (None: the nominal arm) on the store's verification points.
+    """Verify ``calibration`` (None: the nominal arm) on the store's verification points, and on
+    the seatings of a configured bar (of ``artefacts``) when there are some.
 
     Raises
     ------
@@ -86,9 +97,36 @@ def verify_calibration(
         pose_ids=[p.id for p in pts], holes=[p.hole for p in pts], heights_mm=[p.height_mm for p in pts],
         elbows=[p.elbow for p in pts],
     )
+    bar = bar_input(store, station, params, artefacts) if artefacts else None
+    if bar is not None:
+        result = with_conformity(result, station, bar)
     if record:
         store.add_verification(result.to_dict(include_pairs=False), result.calibration_id, source=source)
     return result
+
+
+def bar_input(store: Store, station: StationConfig, params15: np.ndarray,
+              artefacts: Sequence[ArtefactConfig]) -> BarInput | None:
+    """The seatings of the bar last probed (one of ``artefacts``) measured with ``params15``, and the
+    test's temperature (its sessions', else the station's; none: the allowed range); None without
+    seatings of a configured bar."""
+    from calibrate.bar_test import BarSeating
+    from calibrate.conformity import ENTERED_TEMPERATURE_U_K, Temperature
+
+    known = {a.name: a for a in artefacts}
+    seats = [p for p in verification_poses(store, station, seatings=True) if p.artefact in known]
+    if not seats:
+        return None
+    name = seats[-1].artefact
+    seats = [p for p in seats if p.artefact == name]
+    tips = measured_tips_m(params15, np.array([p.counts for p in seats], float), station)
+    temps = {s.id: s.temperature_c for s in store.sessions()}
+    entered = [t for p in seats if p.session_id is not None and (t := temps.get(p.session_id)) is not None]
+    t_c = (sum(entered) / len(entered)) if entered else station.environment.temperature_c
+    temperature = Temperature.of(t_c, station.environment.allowed_temperature_c, ENTERED_TEMPERATURE_U_K)
+    return BarInput(known[str(name)], tuple(BarSeating(str(p.artefact_position), str(p.artefact_end), p.elbow,
+                                                       float3(tip), p.id) for p, tip in zip(seats, tips)),
+                    temperature)
 
 
 def format_verification(r: dict[str, Any]) -> str:

@@ -17,7 +17,7 @@ import math
 import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -558,3 +558,47 @@ def plan_remaining(plan: Sequence[Suggestion], taken: Iterable[Tag]) -> list[Sug
     """The steps of ``plan`` not yet taken (hole, height and elbow all matching)."""
     done = {(label, round(float(h), 6), e) for label, h, e in taken}
     return [s for s in plan if (s.hole, round(s.height_mm, 6), s.elbow) not in done]
+
+
+# ------------------------------------------------------------ a bar's seatings
+
+#: how far (mm) the tip may be from where a bar position puts the end it names: the bar stands where
+#: the operator put it, by hand, within this of the drawn position (docs/verification.md); its two ends
+#: are 200 mm or more apart, so a seating in the other end, or another position, is refused
+SEAT_TOLERANCE_MM = 25.0
+
+
+@dataclass(frozen=True)
+class SeatTarget:
+    """Where a seating should be: one end of a configured bar in one of its positions."""
+
+    artefact: str
+    position: str
+    end: Literal["A", "B"]
+    end_m: tuple[float, float, float]
+
+
+def seat_target(station: StationConfig, artefact: Any, position_name: str, end: Literal["A", "B"]) -> SeatTarget:
+    """The end ``end`` of ``artefact`` (an :class:`calibrate.artefact.ArtefactConfig`) in the named
+    position; InputError naming the positions or why the bar does not fit."""
+    from calibrate.artefact import ENDS, end_points_m, position
+
+    try:
+        pos = position(position_name)
+        ends = end_points_m(station, pos, artefact.length_mm)
+    except ValueError as err:
+        raise InputError(str(err)) from None
+    return SeatTarget(artefact.name, pos.name, end, ends[ENDS.index(end)])
+
+
+def seat_problem(station: StationConfig, params15: np.ndarray, counts: Sequence[int], target: SeatTarget,
+                 tolerance_m: float) -> tuple[tuple[float, float, float], float, str | None]:
+    """(predicted tip, its distance from the target's end, why it is refused or None)."""
+    tip = ArmModel.of(params15, station).tip_m(np.asarray(counts, float).reshape(3))
+    tip_t = (float(tip[0]), float(tip[1]), float(tip[2]))
+    d = math.dist(tip_t, target.end_m)
+    if d <= tolerance_m:
+        return tip_t, d, None
+    return tip_t, d, (f"the tip is {d * 1e3:.1f} mm from where position {target.position} puts end {target.end} of "
+                      f"{target.artefact} (tolerance {tolerance_m * 1e3:g} mm): another end, another position, "
+                      "or the bar not where the position draws it")

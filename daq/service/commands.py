@@ -74,6 +74,7 @@ from daq.service.requests import (
     NextRequest,
     PlanRequest,
     Request,
+    SeatRequest,
     SessionRequest,
     StatusRequest,
     SubscribeRequest,
@@ -740,6 +741,67 @@ class StationService:
             **self._temperature_fields(),
         )
 
+    def seat(self, req: SeatRequest, caller: Caller = SERVICE) -> CaptureJob:
+        """A seating in a bar's end runs on a thread of its own, as a capture does (:meth:`seat_now`)."""
+        return CaptureJob(lambda cancel: self.seat_now(req, cancel, caller))
+
+    def seat_now(self, req: SeatRequest, cancel: threading.Event | None = None,
+                 caller: Caller = SERVICE) -> CaptureReply:
+        """Wait for a stable reading with the tip in the named end of a configured bar, check it is
+        near where the position puts that end (:data:`capture.SEAT_TOLERANCE_MM`), store it as a
+        verification pose (a repeat is a repeated seating: the repeatability)."""
+        from daq.settings import artefact_named
+
+        target = capture.seat_target(self.station, artefact_named(self.settings, req.artefact), req.position, req.end)
+        s = self.settings
+        timeout_s = s.settle_timeout_s if req.settle_timeout_s is None else req.settle_timeout_s
+        if timeout_s > s.max_request_timeout_s:
+            raise InputError(f"settle_timeout_s {timeout_s:g} is more than this daemon's maximum of "
+                             f"{s.max_request_timeout_s:g} s (max_request_timeout_s)")
+        if not self.capture_lock.acquire(timeout=timeout_s):
+            raise CaptureRefused(f"another capture was still under way after {timeout_s:g} s: nothing stored; "
+                                 "try again", {"reason": Refusal.BUSY})
+        with _held(self.capture_lock):
+            self._refuse_if_stopped()
+            store = self._db()
+            self._check_board()
+            stable = self.wait_stable(timeout_s, cancel, timeout_s)
+            params, model, _ = self.current_model(refresh=True)
+            seen: Literal["up", "down"] = "up" if elbow_of(self._angles_deg(params, stable.counts)) == "up" else "down"
+            tip, dist, why = capture.seat_problem(self.station, params, stable.counts, target,
+                                                  capture.SEAT_TOLERANCE_MM / 1000.0)
+            if req.elbow is not None and req.elbow != seen:
+                why = why or f"the arm is elbow {seen}, not elbow {req.elbow} as tagged"
+            if why and not req.force:
+                raise CaptureRefused(why, {"reason": Refusal.POSITION, "distance_mm": round(dist * 1e3, 2)},
+                                     remedy=Remedy.FORCE)
+            if cancel is not None and cancel.is_set():
+                raise _cancelled()
+            if (self.session_id is None or (req.operator is not None and req.operator != self.session_operator)
+                    or (req.temperature_c is not None and req.temperature_c != self.session_temperature_c)):
+                self.new_session(req.operator or self.session_operator, req.temperature_c, caller)
+            x, y, z = target.end_m
+            rec = PoseRecord(session_id=self.session_id, x_m=x, y_m=y, z_m=z, elbow=req.elbow or seen,
+                             count1=stable.counts[0], count2=stable.counts[1], count3=stable.counts[2],
+                             word1=stable.words[0], word2=stable.words[1], word3=stable.words[2],
+                             status=f"forced: {why}" if why else "ok", t_us=stable.t_us, host_utc=stable.host_utc,
+                             host_monotonic_s=stable.host_monotonic_s, window_n=stable.window_n,
+                             window_spread_counts=stable.spread_counts, forced=bool(why), note=req.note,
+                             purpose="verification", artefact=target.artefact, artefact_position=target.position,
+                             artefact_end=target.end)
+            pose = store.pose(store.add_pose(rec))
+            self._db_changes += 1
+        near = capture.nearest_holes(self.station.plate, tip)[0]
+        total = store.pose_count()
+        return CaptureReply(
+            pose=pose, predicted_tip_m=tip, distance_mm=round(dist * 1e3, 3), model=model,
+            likely=LikelyHole(hole=near.hole.label, height_mm=near.hole.height_mm,
+                              distance_mm=round(near.distance_m * 1e3, 2)),
+            session_id=self.session_id, session_poses=len(self._taken(purpose=None)), pose_count=total,
+            **readiness_fields(total, store.location_count()), purpose="verification",
+            verification_count=store.pose_count(purpose="verification"), **self._temperature_fields(),
+        )
+
     def _temperature_fields(self) -> dict[str, Any]:
         """The session's temperature and, when it is outside the station's allowed range, why."""
         t = self.session_temperature_c
@@ -922,6 +984,7 @@ def _log_capture(pose: StoredPose, check: capture.PositionCheck) -> None:
 
 COMMANDS: dict[type[Request], Callable[..., Outcome]] = {
     CaptureRequest: StationService.capture,
+    SeatRequest: StationService.seat,
     CancelRequest: StationService.cancel,
     UndoRequest: StationService.undo,
     ListRequest: StationService.list_poses,
@@ -935,5 +998,6 @@ COMMANDS: dict[type[Request], Callable[..., Outcome]] = {
 }
 """Each request model and the one :class:`StationService` method that answers it."""
 
-CALLER_COMMANDS: frozenset[type[Request]] = frozenset({CaptureRequest, UndoRequest, SessionRequest, EndRequest})
+CALLER_COMMANDS: frozenset[type[Request]] = frozenset({CaptureRequest, SeatRequest, UndoRequest, SessionRequest,
+                                                       EndRequest})
 """The requests whose handler also takes the :class:`Caller` (who records, who may undo or end)."""

@@ -89,6 +89,7 @@ from daq.service.requests import (
     NextRequest,
     PlanRequest,
     Request,
+    SeatRequest,
     SessionRequest,
     StatusRequest,
     SubscribeRequest,
@@ -434,6 +435,8 @@ class DaemonClient:
 
     @overload
     def send(self, req: CaptureRequest, timeout_s: float | None = None) -> CaptureReply: ...
+    @overload
+    def send(self, req: CaptureRequest | SeatRequest, timeout_s: float | None = None) -> CaptureReply: ...
     @overload
     def send(self, req: UndoRequest, timeout_s: float | None = None) -> UndoReply: ...
     @overload

@@ -41,6 +41,7 @@ from daq.service.requests import (
     NextRequest,
     PlanRequest,
     Request,
+    SeatRequest,
     SessionRequest,
     StatusRequest,
     SubscribeRequest,
@@ -301,6 +302,7 @@ class CancelReply(Reply):
 
 REPLIES: dict[type[Request], type[Reply]] = {
     CaptureRequest: CaptureReply,
+    SeatRequest: CaptureReply,
     CancelRequest: CancelReply,
     UndoRequest: UndoReply,
     ListRequest: ListReply,

@@ -59,6 +59,22 @@ class CaptureRequest(Request):
     temperature_c: Temperature | None = None  # another than the session's starts a new session
 
 
+class SeatRequest(Request):
+    """A seating of the tip in one end of a calibrated bar (``[[artefacts]]``) in one of its
+    positions: a verification pose whose x, y, z are where the position puts that end."""
+
+    cmd: Literal["seat"] = "seat"
+    artefact: Name
+    position: Label
+    end: Literal["A", "B"]
+    elbow: Literal["up", "down"] | None = None
+    operator: Name | None = None
+    force: bool = False
+    note: Note | None = None
+    settle_timeout_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    temperature_c: Temperature | None = None
+
+
 class UndoRequest(Request):
     cmd: Literal["undo"] = "undo"
     session_id: RowId | None = None
@@ -115,7 +131,7 @@ class SubscribeRequest(Request):
 
 MODELS: dict[str, type[Request]] = {
     m.model_fields["cmd"].annotation.__args__[0]: m  # type: ignore[union-attr]
-    for m in (CaptureRequest, UndoRequest, ListRequest, NextRequest, PlanRequest, SessionRequest, LatestRequest,
+    for m in (CaptureRequest, SeatRequest, UndoRequest, ListRequest, NextRequest, PlanRequest, SessionRequest, LatestRequest,
               StatusRequest, SubscribeRequest, CancelRequest, EndRequest)
 }
 

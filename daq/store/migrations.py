@@ -286,3 +286,12 @@ def m008_interim_checks(db: Database) -> None:
         )"""
     )
     db.execute("CREATE INDEX idx_checks_calibration ON checks(calibration_id)")
+
+
+@migrations()
+def m009_artefact_seatings(db: Database) -> None:
+    """A verification pose may be a seating of the tip in one end of a calibrated bar: which bar,
+    in which position, which end (its x, y, z are where the position puts that end)."""
+    db.execute("ALTER TABLE poses ADD COLUMN artefact TEXT")
+    db.execute("ALTER TABLE poses ADD COLUMN artefact_position TEXT")
+    db.execute("ALTER TABLE poses ADD COLUMN artefact_end TEXT CHECK (artefact_end IS NULL OR artefact_end IN ('A', 'B'))")

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from calibrate.names import PARAM_NAMES
 from daq.store.record import CalibrationRecord
@@ -61,6 +61,20 @@ class PoseRecord(_Row):
     forced: bool = False
     note: str | None = None
     purpose: Literal["calibration", "verification"] = "calibration"
+    # a seating in one end of a calibrated bar (a verification pose; x, y, z: where its position puts that end)
+    artefact: str | None = None
+    artefact_position: str | None = None
+    artefact_end: Literal["A", "B"] | None = None
+
+    @model_validator(mode="after")
+    def _a_seating_is_whole(self) -> PoseRecord:
+        given = (self.artefact, self.artefact_position, self.artefact_end)
+        if any(v is not None for v in given):
+            if any(v is None for v in given):
+                raise ValueError("a bar seating needs its artefact, position and end")
+            if self.purpose != "verification":
+                raise ValueError("a bar seating is a verification pose")
+        return self
 
     @property
     def counts(self) -> tuple[int, int, int]:

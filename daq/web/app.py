@@ -25,9 +25,9 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from daq.settings import Settings
 from daq.web.api import Console
-from daq.web.checks_api import check_routes
 from daq.web.live import LiveFeed
 from daq.web.security import TokenGate
+from daq.web.verification_api import verification_routes
 
 PAGE_CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self'; connect-src 'self'; "
             "frame-ancestors 'none'; base-uri 'none'; form-action 'none'")
@@ -95,7 +95,7 @@ def make_app(settings: Settings, token: str, feed: LiveFeed | None = None) -> AS
         Route("/api/cancel", console.cancel, methods=["POST"]),
         Route("/api/poses/{pid}/{action:str}", console.exclude, methods=["POST"]),
         Route("/certificate/{cid}", console.certificate),
-        *check_routes(console),
+        *verification_routes(console),
         Mount("/static", app=StaticFiles(directory=STATIC), name="static"),
     ]
     app = Starlette(routes=routes, lifespan=lifespan)

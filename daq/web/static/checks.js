@@ -1,6 +1,7 @@
 "use strict";
-// The interim checks on the console: the banner when one is out of control, the check's button
-// and the control chart on the lab page (GET /api/checks, POST /api/check). Apart from app.js.
+// Verification on the console, apart from app.js: the banner when an interim check is out of
+// control, the check's button and the control chart on the lab page (GET /api/checks, POST
+// /api/check), and the seating of the tip in a calibrated bar's end (POST /api/seat).
 
 (() => {
   const TOKEN = document.querySelector('meta[name="armcal-token"]').content;
@@ -63,10 +64,38 @@
     svg.append(mm);
   }
 
+  function showBars(bars) {
+    $("seat-row").hidden = !bars.length;
+    const sel = $("seat-artefact");
+    if (!bars.length || sel.options.length) return;
+    for (const b of bars) sel.append(new Option(`${b.name} (${b.length_mm} mm)`, b.name));
+    const positions = () => {
+      const bar = bars.find((b) => b.name === sel.value) || bars[0];
+      $("seat-position").replaceChildren(...bar.positions.map((p) => new Option(p, p)));
+    };
+    sel.addEventListener("change", positions);
+    positions();
+  }
+
+  async function seat() {
+    const out = $("seat-result");
+    let operator = null;
+    try { operator = localStorage.getItem("armcal.operator"); } catch (e) { operator = null; }
+    out.textContent = "seating: hold the tip still in the end…";
+    const body = { artefact: $("seat-artefact").value, position: $("seat-position").value, end: $("seat-end").value };
+    if (operator) body.operator = operator;
+    const res = await call("/api/seat", body);
+    out.textContent = res.ok ? `stored pose ${res.body.pose.id}: ${body.artefact} in ${body.position}, end ${body.end} `
+      + `(${res.body.distance_mm.toFixed(1)} mm from the drawn end)`
+      : (res.body && res.body.error ? res.body.error.message : "the seating was not stored");
+    out.className = res.ok ? "small pass" : "small fail";
+  }
+
   async function refresh() {
     const res = await call("/api/checks");
     if (!res.ok || !res.body) return;
     showBanner(res.body.out_of_control);
+    showBars(res.body.artefacts || []);
     const where = res.body.locations.map((l) => `${l.hole} @ ${l.height_mm} mm`).join(", ");
     $("check-where").textContent = `check locations: ${where} (take them as verification poses, then run the check)`;
     drawChart(res.body.checks);
@@ -88,6 +117,7 @@
 
   document.addEventListener("DOMContentLoaded", () => {
     $("run-check").addEventListener("click", runCheck);
+    $("seat").addEventListener("click", seat);
     refresh();
     setInterval(refresh, 30000);
   });

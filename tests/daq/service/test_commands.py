@@ -37,13 +37,14 @@ from daq.service.requests import (
     MODELS,
     CancelRequest,
     CaptureRequest,
+    SeatRequest,
     SubscribeRequest,
     parse_request,
 )
 from daq.settings import Settings
 from daq.store.storage import PoseRecord, open_store
 
-UNKNOWN = ("unknown command 'bogus' (known: cancel, capture, end, latest, list, next, plan, session, "
+UNKNOWN = ("unknown command 'bogus' (known: cancel, capture, end, latest, list, next, plan, seat, session, "
            "status, subscribe, undo)")
 
 
@@ -120,7 +121,7 @@ def test_every_request_model_has_one_reply_model_and_its_handler_returns_it():
     assert set(REPLIES) == set(MODELS.values())
     for model, handler in COMMANDS.items():
         returns = typing.get_type_hints(handler)["return"]
-        if model in (CaptureRequest, SubscribeRequest, CancelRequest):  # markers the connection acts on
+        if model in (CaptureRequest, SeatRequest, SubscribeRequest, CancelRequest):  # markers the connection acts on
             continue
         assert returns is REPLIES[model], handler.__name__
 

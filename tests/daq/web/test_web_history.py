@@ -206,3 +206,11 @@ def test_the_interim_check_from_the_page_and_its_chart(lab):
     assert [c["verdict"]["value_mm"] for c in json.loads(body)["checks"]] == [result["value_mm"]]
     status, _, page = get(lab, "/lab")
     assert b'id="check-banner"' in page and b'id="checks-chart"' in page and b"/static/checks.js" in page
+    # a bar's seating goes to the daemon (not running here); a bad body is refused before
+    assert checks["artefacts"] == [] and b'id="seat-row"' in page
+    status, _, body = call(base + "/api/seat", method="POST", body={"artefact": "bar", "position": "P1", "end": "C"},
+                           headers=headers)
+    assert status == 400 and "seat: field 'end' refused" in json.loads(body)["error"]["message"]
+    status, _, body = call(base + "/api/seat", method="POST", body={"artefact": "bar", "position": "P1", "end": "A"},
+                           headers=headers)
+    assert status == 503 and json.loads(body)["error"]["type"] == "DaemonNotRunning"
