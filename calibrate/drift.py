@@ -17,7 +17,8 @@ The detector (:func:`detect_drift`), per joint, tonight: **Shewhart** on
 the standardised offset ``s = offset / se`` (``|s| > 3``), or a two-sided
 **CUSUM** on the change since the first tracked night (the first within
 Shewhart's limit), standardised by the
-two nights' own errors (``c``; ``C⁺ = max(0, C⁺ + c − k)``, ``C⁻`` alike,
+two nights' own errors and the calibration's error as the two pose sets see
+it differently (``c``; ``C⁺ = max(0, C⁺ + c − k)``, ``C⁻`` alike,
 ``k = 0.5``, alarm at ``h = 4``): the calibration's own error is the same
 every night and cancels in the change, so the sums are of independent
 nights; ``c`` is clipped to ±3 in the sums, so that one wild night is
@@ -60,6 +61,8 @@ class NightOffsets:
     residual_mean_mm: tuple[float, float, float]
     residual_se_mm: tuple[float, float, float]
     zero_night_se_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the night's own share of zero_se_deg
+    # G = J_z⁺ J (3 x 15): how the calibration's error shows in tonight's zero offsets (empty: not known)
+    gain: tuple[tuple[float, ...], ...] = ()
 
     def to_dict(self) -> dict[str, object]:
         return {"night": self.night.isoformat(), "n_poses": self.n_poses,
@@ -82,14 +85,15 @@ def night_offsets(night: dt.date, params15: np.ndarray, covariance15: np.ndarray
     s2 = float(np.sum((r - jz @ dz) ** 2)) / dof
     cov = s2 * np.linalg.pinv(jz.T @ jz)
     night_se = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    g = pz @ jac
     if covariance15 is not None:  # the calibration's own error, as tonight's poses see it in the zeros
-        g = pz @ jac
         cov = cov + g @ np.asarray(covariance15, float) @ g.T
     se = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     res = r.reshape(-1, 3) * 1e3
     n = len(res)
     rse = res.std(axis=0, ddof=1) / math.sqrt(n) if n > 1 else np.full(3, np.inf)
-    return NightOffsets(night, n, float3(dz), float3(se), float3(res.mean(axis=0)), float3(rse), float3(night_se))
+    return NightOffsets(night, n, float3(dz), float3(se), float3(res.mean(axis=0)), float3(rse), float3(night_se),
+                        tuple(tuple(float(v) for v in row) for row in g))
 
 
 @dataclass(frozen=True)
@@ -126,8 +130,18 @@ def _rate(nights: Sequence[NightOffsets], joint: int, start: int, calibrated_on:
     return float(np.polyfit(np.array(days), np.array(z), 1)[0])
 
 
+def _change_sd(n: NightOffsets, first: NightOffsets, j: int, covariance15: np.ndarray | None) -> float:
+    """Standard error of joint ``j``'s change of offset from ``first`` to ``n``: the two nights' own,
+    and the calibration's error as the two pose sets see it differently (``(G_n − G_1) C (G_n − G_1)ᵀ``)."""
+    var = n.zero_night_se_deg[j] ** 2 + first.zero_night_se_deg[j] ** 2
+    if covariance15 is not None and n.gain and first.gain:
+        dg = np.asarray(n.gain[j]) - np.asarray(first.gain[j])
+        var += float(dg @ np.asarray(covariance15, float) @ dg)
+    return math.sqrt(max(var, 0.0))
+
+
 def _alarm_tonight(ordered: Sequence[NightOffsets], j: int, s: Sequence[float], shewhart: float, k: float,
-                   h: float) -> str | None:
+                   h: float, covariance15: np.ndarray | None) -> str | None:
     """Which rule has joint ``j`` in alarm on the latest night (None: neither)."""
     if not ordered:
         return None
@@ -141,23 +155,25 @@ def _alarm_tonight(ordered: Sequence[NightOffsets], j: int, s: Sequence[float], 
     for n in ordered[calm[0] + 1:]:
         # the CUSUM sums the change since the first night: the calibration's own error, the same
         # every night, cancels, so that it sums independent nights
-        sd = math.hypot(n.zero_night_se_deg[j], first.zero_night_se_deg[j])
+        sd = _change_sd(n, first, j, covariance15)
         c = (n.zero_offset_deg[j] - first.zero_offset_deg[j]) / sd if sd > 0 else 0.0
         c = min(max(c, -shewhart), shewhart)  # one wild night is Shewhart's, not a lasting CUSUM alarm
         hi, lo = max(0.0, hi + c - k), max(0.0, lo - c - k)
     return "CUSUM" if hi > h or lo > h else None
 
 
-def detect_drift(nights: Sequence[NightOffsets], calibrated_on: dt.date | None = None, *,
-                 shewhart: float = SHEWHART_LIMIT, k: float = CUSUM_K, h: float = CUSUM_H) -> list[Drift]:
+def detect_drift(nights: Sequence[NightOffsets], calibrated_on: dt.date | None = None,
+                 covariance15: np.ndarray | None = None, *, shewhart: float = SHEWHART_LIMIT, k: float = CUSUM_K,
+                 h: float = CUSUM_H) -> list[Drift]:
     """The joints whose zero drifts tonight (the latest night in alarm; see the module's rule), an
     empty list when none does.  ``calibrated_on``: the date of the calibration the offsets are
-    measured against (anchors the rate of a drift that began with the first night)."""
+    measured against (anchors the rate of a drift that began with the first night);
+    ``covariance15`` its covariance (the change between two nights' pose sets carries its error too)."""
     ordered = sorted(nights, key=lambda n: n.night)
     out = []
     for j in range(3):
         s = [n.zero_offset_deg[j] / n.zero_se_deg[j] if n.zero_se_deg[j] > 0 else 0.0 for n in ordered]
-        rule = _alarm_tonight(ordered, j, s, shewhart, k, h)
+        rule = _alarm_tonight(ordered, j, s, shewhart, k, h, covariance15)
         if rule is None:
             continue
         start = len(ordered) - 1  # back over the nights beyond one standard error on tonight's side

@@ -76,7 +76,7 @@ def track_drift(store: Store, station: StationConfig) -> DriftFinding:
         counts = np.array([p.counts for p in group], float)
         targets = np.array([p.position_m for p in group], float)
         nights.append(night_offsets(night, params, cov, counts, targets, station))
-    drifts = tuple(detect_drift(nights, calibrated_on))
+    drifts = tuple(detect_drift(nights, calibrated_on, cov))
     since = min((d.since for d in drifts), default=None)
     ids = () if since is None else tuple(p.id for p in poses if night_of(p) >= since)
     return DriftFinding(active.id, tuple(nights), drifts, ids)
