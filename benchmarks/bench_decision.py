@@ -121,7 +121,8 @@ def one_arm(n: int, station: StationConfig, mpes: dict[str, VerificationConfig],
             rows.append({"mpe": name, "arm": seed, "poses": n_poses, "decision": r.conformity.outcome,
                          "U_mm": r.conformity.U_max_mm, "u_rep": r.repeatability.u_mm if r.repeatability else None,
                          "true_fails": ratio > 1.0, "inside": ratio_u <= 1.0, "simple": measured_only and bar_ok,
-                         "guard": guard.passed, "bar_e_max": r.bar.e_max_mm if r.bar else None})
+                         "guard": guard.passed, "bar_e_max": r.bar.e_max_mm if r.bar else None,
+                         "true_ratio": ratio, "predicted_ratio_k2": (r.volume or {}).get("worst_ratio_k2")})
     return rows
 
 
@@ -144,6 +145,11 @@ def summarise(rows: list[dict], mpes: dict[str, VerificationConfig]) -> None:
               f"goal <= 2 %); truly inside MPE - U that conform {inside_conf} of {len(inside)} "
               f"({100 * inside_conf / max(len(inside), 1):.1f} %, goal >= 95 %); false does_not_conform "
               f"{false_dnc} of {len(dnc)}")
+        missed = [r for r in inside if r["decision"] is not Conformity.CONFORMS]
+        if missed:
+            print("  truly inside MPE - U, not conforming: true worst ratio "
+                  + ", ".join(f"{r['true_ratio']:.3f} (predicted 95 % bound {r['predicted_ratio_k2']:.3f}, "
+                              f"{r['decision'].value})" for r in missed))
         for rule in ("simple", "guard"):
             passes = [r for r in sel if r[rule]]
             fa = sum(r["true_fails"] for r in passes)
