@@ -150,6 +150,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             published = publish_nightly(store, store.calibration(run.calibration_id), settings, certificates,
                                         run.verification)
     result = calibration_document(run)
+    result["drift"] = None if run.drift is None else run.drift.to_dict()  # docs/nightly.md: drift
     if published is not None:
         result["certificate"] = {"number": published.certificate_number, "folder": str(published.files[0].parent),
                                  "files": [str(f) for f in published.files]}

@@ -1,6 +1,7 @@
 """A drift named by the nightly job: the refit of the poses since, the margin off, or a person asked."""
 
 import datetime as dt
+import json
 import shutil
 
 import numpy as np
@@ -10,6 +11,7 @@ from support import simulated_records
 from calibrate.params import ZERO
 from calibrate.simulate import perturbed_arm
 from calibrate.station import StationConfig
+from daq.cli import main
 from daq.nightly.promotion import DecisionCode
 from daq.nightly.run import calibrate_and_promote
 from daq.store.storage import open_store
@@ -54,12 +56,20 @@ def test_a_named_drift_refits_the_poses_since_and_replaces_the_stale_calibration
 
 
 @pytest.mark.timeout(60)
-def test_with_release_a_named_drift_asks_a_person(station_db, tmp_path):
+def test_with_release_a_named_drift_asks_a_person(station_db, tmp_path, capsys):
     path = tmp_path / "release.sqlite"
     shutil.copy(station_db, path)
     with open_store(path) as store:
         active = store.active_calibration().id
-        res = calibrate_and_promote(store, STATION, release=True)
+    code = main(["calibrate", "--db", str(path), "--promote", "release", "--json"])
+    out, err = capsys.readouterr()
+    doc = json.loads(out)
+    with open_store(path) as store:
         assert store.active_calibration().id == active  # nothing in service changed
-    assert res.decision.code is DecisionCode.AWAITING_RELEASE and res.drift.named
-    assert "drift: joint 2 zero moving" in res.reason and "recommend it" in res.reason
+    assert code == 0 and doc["promotion_code"] == "awaiting_release"
+    assert doc["promotion_reason"].startswith("awaiting release by a person; the promotion rules recommend it: "
+                                              "drift: joint 2 zero moving about +0.")
+    (d,) = doc["drift"]["drifts"]
+    assert d["joint"] == 2 and d["since"] == "2026-12-18" and doc["drift"]["calibration_id"] == active
+    assert [n["night"] for n in doc["drift"]["nights"]] == ["2026-12-18"]
+    assert "drift: joint 2" in err and "armcal release" in err
