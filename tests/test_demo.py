@@ -189,8 +189,9 @@ def test_demo_runs_the_whole_job_and_cleans_up(tmp_path):
     assert "SIMULATED: these data come from a simulated board or the demo" in text
     assert '"SIMULATED: not a calibration of a real arm"' in page  # in the margin of every printed page
     heads = re.findall(r"<h2>([^<:]+)", page)
-    assert heads[:8] == ["Environment", "Maximum permissible errors", "Results", "Test uncertainty", "Decision rule",
-                         "Deviations from ISO 10360-12", "Approval", "Calibration model and fit details"]
+    assert heads[:10] == ["Environment", "Maximum permissible errors", "Results", "Test uncertainty", "Decision rule",
+                          "Decision with three outcomes", "Interim checks", "Deviations from ISO 10360-12", "Approval",
+                          "Calibration model and fit details"]
     assert "laboratory armcal demo (simulated station)" in text and "serial SIM-ARM-seed-3" in text
     assert "20 °C within range" in text and "expanded uncertainty U (k = 2) U_E = " in text
     assert "NOT RELEASED by a person: made active by the promotion rules" in text
