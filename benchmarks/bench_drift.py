@@ -148,7 +148,10 @@ def main(argv: list[str] | None = None) -> int:
     for label in ("drift tracking", "without drift tracking (before)"):
         summarise(label, runs[label], args.rate, nights)
     alarms = sum(r.get("alarms", 0) for r in runs["control"])
-    print(f"\ncontrol (no drift): a drift named on {alarms} of {arms * nights} nights (false alarms)")
+    ctrl = np.array([r["ratios"] for r in runs["control"]])
+    print(f"\ncontrol (no drift): a drift named on {alarms} of {arms * nights} nights (false alarms); in service / "
+          f"floor median {np.median(ctrl):.2f}, worst {ctrl.max():.2f}; <= 1.3x all week "
+          f"{int(np.sum(np.all(ctrl <= 1.3, axis=1)))} of {arms}")
     return 0
 
 
