@@ -135,6 +135,7 @@ class Certificate:
     approval: Approval | None = None
     extra: dict[str, Any] = field(default_factory=dict)
     checks: tuple[tuple[str, Any], ...] = ()  # (date, calibrate.control.ControlVerdict): the interim checks
+    replaced_out_of_control: tuple[str, ...] = ()  # the checks of the calibration it replaced that were out of control
 
     @property
     def number_text(self) -> str:
@@ -190,7 +191,7 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
     configured bars, whose seatings join the verification.
     """
     from daq import armcal_version
-    from daq.nightly.check import chart_of
+    from daq.nightly.check import chart_of, out_of_control_since
 
     station_json = cal.station_json or station.model_dump_json()
     pretty = json.dumps(json.loads(station_json), indent=2, sort_keys=True)
@@ -255,6 +256,7 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
         temperatures=temperatures, environment_warnings=env_warnings,
         approval=Approval.of(cal, fitted.identity.calibration_interval_days),
         checks=tuple(chart_of(store, cal.id)),
+        replaced_out_of_control=() if replaced["id"] is None else tuple(out_of_control_since(store, replaced["id"])),
         extra={
             "values": list(cal.values),
             "holdout_txt": "—" if cal.holdout_sum_rms_m is None else f"{cal.holdout_sum_rms_m * 1e3:.3f} mm",
@@ -677,7 +679,8 @@ def render_certificate(cert: Certificate, images: dict[str, bytes], uri) -> dict
         verdict, _identity_html(cert), _environment_html(cert), _mpe_html(cert), _results_html(cert, images, uri),
         _test_uncertainty_html(cert), _decision_html(cert), conformity_html(v),
         checks_html(cert.checks, _fig(CHECKS_PLOT, images, "The interim checks against their control limits.", uri)
-                    if cert.checks else ""),
+                    if cert.checks else "", cert.replaced_out_of_control, cert.replaced.get("label") if cert.replaced
+                    else None),
         _deviations_html(cert), _approval_html(cert),
     ))
     sections["model_heading"] = ("<h2>Calibration model and fit details</h2><p>How the calibration was made: the "

@@ -62,17 +62,23 @@ def conformity_html(v: dict[str, Any] | None) -> str:
             f"{rep_txt}.</p>{bar_txt}</section>")
 
 
-def checks_html(checks: Sequence[tuple[str, ControlVerdict]], figure_html: str) -> str:
+def checks_html(checks: Sequence[tuple[str, ControlVerdict]], figure_html: str, replaced_out: Sequence[str] = (),
+                replaced_label: str | None = None) -> str:
     """The interim checks since the calibration came into service: a note for each out of control,
-    and the chart."""
+    and the chart; and a note of the checks of the calibration it replaced that were out of control
+    (the first certificate after them)."""
+    before = ("" if not replaced_out else
+              f"<p class='verdict fail' id=replaced-out-of-control>NOTE: interim checks of the calibration this one "
+              f"replaced ({_esc(replaced_label or 'the previous one')}) were out of control: "
+              + "; ".join(_esc(x) for x in replaced_out) + "</p>")
     if not checks:
-        return ("<section class=keep><h2>Interim checks</h2><p id=interim-checks>No interim check was made with "
-                "this calibration (armcal check).</p></section>")
+        return ("<section class=keep><h2>Interim checks</h2>" + before + "<p id=interim-checks>No interim check was "
+                "made with this calibration (armcal check).</p></section>")
     out = [(when, v) for when, v in checks if not v.in_control]
     note = (f"<p class='verdict fail' id=checks-out-of-control>NOTE: {len(out)} of {len(checks)} interim checks "
             "were out of control: " + "; ".join(f"{_esc(when[:10])}: {_esc(v.words())}" for when, v in out)
             + "</p>") if out else f"<p id=interim-checks>{len(checks)} interim checks, every one in control.</p>"
-    return f"<section class=keep><h2>Interim checks</h2>{note}{figure_html}</section>"
+    return f"<section class=keep><h2>Interim checks</h2>{before}{note}{figure_html}</section>"
 
 
 def banner_html(lines: Sequence[str]) -> str:

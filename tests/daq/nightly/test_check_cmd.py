@@ -92,4 +92,7 @@ def test_the_chart_the_note_and_the_banner_of_checks_out_of_control():
     assert checks_html([], "") .count("No interim check") == 1
     assert checks_html(checks[:6], "").count("every one in control") == 1
     assert png(plot_checks(checks))[:8] == b"\x89PNG\r\n\x1a\n"
+    # the next calibration's certificate notes the checks of the one it replaced that were out of control
+    after = checks_html([], "", ["check 7 on 2026-12-16: ..."], "calibration 1")
+    assert "NOTE: interim checks of the calibration this one replaced (calibration 1) were out of control" in after
     assert banner_html([]) == "" and "OUT OF CONTROL: check 7" in banner_html(["check 7 on 2026-12-16: ..."])
