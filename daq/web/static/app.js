@@ -467,12 +467,25 @@ async function refreshLab() {
         el("td", {}, `${c.method} ${c.params}`), el("td", {}, c.n_poses),
         el("td", {}, c.holdout_sum_rms_m === null ? "–" : fmt(c.holdout_sum_rms_m * 1000, 3)),
         el("td", {}, v ? fmt(v.e_max_mm, 2) : "–"), el("td", {}, v ? fmt(v.l_max_mm, 2) : "–"),
-        el("td", { class: v ? (v.passed ? "pass" : "fail") : "" }, v ? (v.passed ? "passed" : "failed") : "not verified"),
+        el("td", { class: verificationClass(v) }, verificationWords(v)),
         el("td", {}, link), el("td", { class: "small" }, c.promotion_reason || ""));
     });
     $("cals-table").tBodies[0].replaceChildren(...rows);
   }
   if (trend.ok) drawTrend(trend.body);
+}
+
+// a verification's result in words: its ISO 14253-1 decision and U when it has one (checks.js: the rest of it)
+function verificationWords(v) {
+  if (!v) return "not verified";
+  if (!v.decision) return v.passed ? "passed" : "failed";
+  return `${v.decision.replace(/_/g, " ")} (U ${fmt(v.U_mm, 3)} mm, k = 2)`;
+}
+
+function verificationClass(v) {
+  if (!v) return "";
+  if (!v.decision) return v.passed ? "pass" : "fail";
+  return { conforms: "pass", does_not_conform: "fail" }[v.decision] || "";
 }
 
 function niceStep(raw) {
