@@ -187,11 +187,9 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
     once for each calibration and verification result; the same number when the
     same report is written again): the report's write path.  Without, nothing is
     written: the number is the one already issued, or None (a page only shown).
-    ``simulated`` marks it SIMULATED whatever the boards were (the demo).  ``artefacts``: the
-    configured bars, whose seatings join the verification.
+    ``simulated`` marks it SIMULATED whatever the boards were (the demo); ``artefacts``: the bars.
     """
     from daq import armcal_version
-    from daq.nightly.check import chart_of, out_of_control_since
 
     station_json = cal.station_json or station.model_dump_json()
     pretty = json.dumps(json.loads(station_json), indent=2, sort_keys=True)
@@ -228,8 +226,7 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
     )
     verification, note = None, None
     try:
-        verification = verify_calibration(store, station, mpe, cal, poses=vpts, record=False,
-                                          artefacts=artefacts).to_dict()
+        verification = verify_calibration(store, station, mpe, cal, vpts, record=False, artefacts=artefacts).to_dict()
     except InputError as err:
         note = str(err)
     cov = cal.record.fit.covariance_matrix
@@ -237,6 +234,7 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
     ident = np.array(cal.record.fit.identified or (False,) * len(PARAM_NAMES), dtype=bool)
     corr = correlation_matrix(cov, ident) if cov is not None and ident.any() else None
     replaced = _replaced(store, cal, station, mpe, vpts)
+    checks, replaced_out = _interim_checks(store, cal.id, replaced["id"])
     v_sha = None if verification is None else hashlib.sha256(
         json.dumps(json_safe(verification), sort_keys=True, allow_nan=False).encode("utf-8")).hexdigest()
     numbered = (store.certificate_number(cal.id, v_sha, simulated) if issue
@@ -253,16 +251,23 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
         final_cost_unit=cal.record.fit.final_cost_unit,
         number=None if numbered is None else numbered.number,
         issued_utc="" if numbered is None else numbered.issued_utc, simulated=simulated, fitted_station=fitted,
-        temperatures=temperatures, environment_warnings=env_warnings,
+        temperatures=temperatures, environment_warnings=env_warnings, checks=checks, replaced_out_of_control=replaced_out,
         approval=Approval.of(cal, fitted.identity.calibration_interval_days),
-        checks=tuple(chart_of(store, cal.id)),
-        replaced_out_of_control=() if replaced["id"] is None else tuple(out_of_control_since(store, replaced["id"])),
         extra={
             "values": list(cal.values),
             "holdout_txt": "—" if cal.holdout_sum_rms_m is None else f"{cal.holdout_sum_rms_m * 1e3:.3f} mm",
             "sum_rms_txt": "—" if cal.sum_rms_estimated_m is None else f"{cal.sum_rms_estimated_m * 1e3:.3f} mm",
         },
     )
+
+
+def _interim_checks(store: Any, calibration_id: int, replaced_id: int | None
+                    ) -> tuple[tuple[tuple[str, Any], ...], tuple[str, ...]]:
+    """The chart of a calibration's interim checks, and the checks out of control of the one it replaced."""
+    from daq.nightly.check import chart_of, out_of_control_since
+
+    out = () if replaced_id is None else tuple(out_of_control_since(store, replaced_id))
+    return tuple(chart_of(store, calibration_id)), out
 
 
 def _replaced(store: Any, cal: Any, station: StationConfig, mpe: VerificationConfig, vpts: list) -> dict[str, Any]:

@@ -250,12 +250,7 @@ def calibrate_and_promote(
     verification_mpe : calibrate.verification.VerificationConfig, optional
         The MPEs of the stored verification results (default: the built-in ones).
     track_drift : bool
-        Track each night since the calibration in service against it
-        (:func:`daq.nightly.drift.track_drift`); a drift named tonight makes the
-        candidate a fit of the poses since the drift began (when there are
-        :data:`calibrate.volume.WELL_SPREAD_POSES` of them) and takes the
-        significance margin off the comparison, so that the margin never keeps
-        a calibration the drift has made worse; the reason names the drift.
+        Track the nights since the calibration in service against it (:func:`_after_drift`).
 
     Returns
     -------
@@ -272,12 +267,9 @@ def calibrate_and_promote(
     policy = PromotionPolicy() if policy is None else policy
     guard = OutlierGuard() if guard is None else guard
     _check_options(fit, guard)
-    finding = _drift(store, station) if track_drift else None
-    only = None if finding is None or not finding.named else _since_drift(finding)
+    finding, only, policy = _after_drift(store, station, policy) if track_drift else (None, None, policy)
     report, poses, outliers, excluded, other_probes = _fit_guarded(store, station, fit, guard, callback, progress,
                                                                    only)
-    if finding is not None and finding.named:
-        policy = dataclasses.replace(policy, significance_k=0.0)
     counts, targets = pose_arrays(poses)
     blocking = [] if fit.robust else outliers
     # The decision and the promotion are one write transaction: the baseline is
@@ -287,9 +279,7 @@ def calibrate_and_promote(
     report_step(progress, "verifying and storing", 0)
     with store.transaction():  # the decision, exclusions and the calibration: all or nothing
         baseline = baseline_on(store, counts, targets, station)
-        decision = decide_promotion(report, baseline, policy, outliers=blocking)
-        if finding is not None and finding.named:
-            decision = decision.model_copy(update={"reason": f"{finding.words()}; {decision.reason}"})
+        decision = _drift_named(finding, decide_promotion(report, baseline, policy, outliers=blocking))
         checked = _verify_both(store, station, report, verification_mpe)
         if checked.candidate is not None and decision.promoted and policy.mode == "auto":
             decision = verification_blocks(checked.candidate, checked.baseline, baseline.label) or decision
@@ -320,19 +310,28 @@ def calibrate_and_promote(
     )
 
 
-def _drift(store: Store, station: StationConfig) -> Any:
+def _after_drift(store: Store, station: StationConfig, policy: PromotionPolicy
+                 ) -> tuple[Any, set[int] | None, PromotionPolicy]:
+    """(the drift finding, the poses to fit, the policy) of tonight: each night since the calibration
+    in service tracked against it (:func:`daq.nightly.drift.track_drift`); a drift named tonight makes
+    the candidate a fit of the poses since the drift began (when there are
+    :data:`calibrate.volume.WELL_SPREAD_POSES` of them; else every pose) and takes the significance
+    margin off the comparison, so that the margin never keeps a calibration the drift has made worse."""
+    from calibrate.volume import WELL_SPREAD_POSES
     from daq.nightly.drift import track_drift
 
-    return track_drift(store, station)
-
-
-def _since_drift(finding: Any) -> set[int] | None:
-    """The poses a refit uses after a drift: those since it began, when they are enough for a
-    well-spread calibration (else every pose)."""
-    from calibrate.volume import WELL_SPREAD_POSES
-
+    finding = track_drift(store, station)
+    if not finding.named:
+        return finding, None, policy
     ids = set(finding.poses_since)
-    return ids if len(ids) >= WELL_SPREAD_POSES else None
+    return finding, ids if len(ids) >= WELL_SPREAD_POSES else None, dataclasses.replace(policy, significance_k=0.0)
+
+
+def _drift_named(finding: Any, decision: Decision) -> Decision:
+    """The decision's words with the drift named tonight first (the journal, the record)."""
+    if finding is None or not finding.named:
+        return decision
+    return decision.model_copy(update={"reason": f"{finding.words()}; {decision.reason}"})
 
 
 def _check_options(fit: FitOptions, guard: OutlierGuard) -> None:
