@@ -72,7 +72,7 @@ def sum_rms_mm(params: np.ndarray, counts: np.ndarray, targets: np.ndarray, stat
 def week(seed: int, station: StationConfig, rate: float, nights: int, tracking: bool, tmp: str) -> dict:
     """One arm's week: the in-service ratio to the floor each night, the first named drift, night 1's decision."""
     base = perturbed_arm(station, np.random.default_rng(seed))
-    out: dict = {"ratios": [], "named": None, "night1_kept_better": False}
+    out: dict = {"ratios": [], "named": None, "night1_kept_better": False, "seed": seed, "reasons": []}
     db = Path(tmp) / f"{seed}-{rate}-{tracking}.sqlite"
     with open_store(db) as store:
         rng = np.random.default_rng([seed, 1])
@@ -92,6 +92,7 @@ def week(seed: int, station: StationConfig, rate: float, nights: int, tracking: 
             floor = sum_rms_mm(true, ec, et, station)
             active = calibration_values(store.active_calibration(), station)
             out["ratios"].append(sum_rms_mm(active, ec, et, station) / floor)
+            out["reasons"].append(res.reason)
             if n == 1:
                 truly_better = sum_rms_mm(res.report.estimated, ec, et, station) < sum_rms_mm(before, ec, et, station)
                 out["night1_kept_better"] = truly_better and res.decision.code is DecisionCode.NOT_BETTER
@@ -122,6 +123,10 @@ def summarise(label: str, runs: list[dict], rate: float, nights: int) -> None:
           f"or named by night 2) met by {ok} of {len(runs)}")
     if named:
         print(f"  e.g. {named[0]['words']}")
+    worst = max(runs, key=lambda r: max(r["ratios"]))
+    print(f"  the worst arm (seed {worst['seed']}, {max(worst['ratios']):.2f}x): night by night")
+    for n, (ratio, why) in enumerate(zip(worst["ratios"], worst["reasons"]), start=1):
+        print(f"    {n}: {ratio:.2f}x  {why[:220]}")
     kept = sum(r["night1_kept_better"] for r in runs)
     print(f"  night 1: a truly better candidate kept as 'not better' in {kept} of {len(runs)}")
 
