@@ -30,7 +30,7 @@ class DriftFinding:
     calibration_id: int | None
     nights: tuple[NightOffsets, ...]
     drifts: tuple[Drift, ...]
-    poses_since: tuple[int, ...]  # the poses from the earliest drift's start on (what a refit should use)
+    poses_since: tuple[int, ...]  # the latest nights' poses since the drift began (what a refit should use)
 
     @property
     def named(self) -> bool:
@@ -78,5 +78,17 @@ def track_drift(store: Store, station: StationConfig) -> DriftFinding:
         nights.append(night_offsets(night, params, cov, counts, targets, station))
     drifts = tuple(detect_drift(nights, calibrated_on, cov))
     since = min((d.since for d in drifts), default=None)
-    ids = () if since is None else tuple(p.id for p in poses if night_of(p) >= since)
-    return DriftFinding(active.id, tuple(nights), drifts, ids)
+    return DriftFinding(active.id, tuple(nights), drifts, () if since is None else _latest_since(by_night, since))
+
+
+def _latest_since(by_night: dict[dt.date, list[StoredPose]], since: dt.date) -> tuple[int, ...]:
+    """The poses of the latest nights since ``since``: tonight's, or as many nights back as give a
+    well-spread calibration's poses (a zero still moving makes older nights the arm as it was)."""
+    from calibrate.volume import WELL_SPREAD_POSES
+
+    ids: list[int] = []
+    for night in sorted((n for n in by_night if n >= since), reverse=True):
+        ids += [p.id for p in by_night[night]]
+        if len(ids) >= WELL_SPREAD_POSES:
+            break
+    return tuple(sorted(ids))

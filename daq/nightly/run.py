@@ -314,7 +314,7 @@ def _after_drift(store: Store, station: StationConfig, policy: PromotionPolicy
                  ) -> tuple[Any, set[int] | None, PromotionPolicy]:
     """(the drift finding, the poses to fit, the policy) of tonight: each night since the calibration
     in service tracked against it (:func:`daq.nightly.drift.track_drift`); a drift named tonight makes
-    the candidate a fit of the poses since the drift began (when there are
+    the candidate a fit of the latest poses since the drift began (when there are
     :data:`calibrate.volume.WELL_SPREAD_POSES` of them; else every pose) and takes the significance
     margin off the comparison, so that the margin never keeps a calibration the drift has made worse."""
     from calibrate.volume import WELL_SPREAD_POSES
@@ -366,7 +366,7 @@ def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: O
     other_probes = 0 if of_probe is None else int((~of_probe).sum())
     if other_probes:
         poses = poses.subset(of_probe)
-    if only is not None:  # after a drift: the poses since it began
+    if only is not None:  # after a drift: the latest poses since it began
         poses = poses.subset(np.isin(poses.ids, np.fromiter(only, dtype=np.int64)))
     excluded: list[Outlier] = []
     for _round in range(MAX_EXCLUSION_ROUNDS + 1):
