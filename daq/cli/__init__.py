@@ -44,6 +44,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "daq.cli.web_cmd",
     "daq.cli.board_check_cmd",
     "daq.cli.firmware_cmd",
+    "daq.cli.check_cmd",
 )
 
 

@@ -49,6 +49,13 @@ from calibrate.verification import (
     correlation_matrix,
     plate_uncertainty,
 )
+from daq.nightly.conformity_pages import (
+    CHECKS_PLOT,
+    checks_html,
+    conformity_html,
+    decision_sentence,
+    plot_checks,
+)
 from daq.nightly.figures import colorbar_axes, fixed_figure
 from daq.nightly.verify import describe_point, verification_poses, verify_calibration
 from daq.store.names import SIMULATED_SERIAL_PREFIX
@@ -59,7 +66,7 @@ DRAFT_HEADING = "DRAFT calibration certificate: not released, no number"
 EXCLUDED_ROWS = 200
 """Excluded poses listed on a certificate; past it, how many more."""
 CERTIFICATE_PLOTS = ("verification_length.png", "verification_articulation.png", "uncertainty_map.png",
-                     "correlation.png")
+                     "correlation.png", CHECKS_PLOT)
 
 @dataclass(frozen=True)
 class Approval:
@@ -129,6 +136,8 @@ class Certificate:
     environment_warnings: tuple[str, ...] = ()
     approval: Approval | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    checks: tuple[tuple[str, Any], ...] = ()  # (date, calibrate.control.ControlVerdict): the interim checks
+    replaced_out_of_control: tuple[str, ...] = ()  # the checks of the calibration it replaced that were out of control
 
     @property
     def number_text(self) -> str:
@@ -174,14 +183,14 @@ def _temperatures(sessions: list[dict[str, Any]], station: StationConfig) -> tup
 
 
 def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: VerificationConfig,
-                       simulated: bool = False, issue: bool = True) -> Certificate:
+                       simulated: bool = False, issue: bool = True, artefacts: tuple[Any, ...] = ()) -> Certificate:
     """Everything the certificate of ``cal`` states, from the store.
 
     With ``issue`` the certificate number is issued here (the station's sequence,
     once for each calibration and verification result; the same number when the
     same report is written again): the report's write path.  Without, nothing is
     written: the number is the one already issued, or None (a page only shown).
-    ``simulated`` marks it SIMULATED whatever the boards were (the demo).
+    ``simulated`` marks it SIMULATED whatever the boards were (the demo); ``artefacts``: the bars.
     """
     from daq import armcal_version
 
@@ -220,7 +229,7 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
     )
     verification, note = None, None
     try:
-        verification = verify_calibration(store, station, mpe, cal, poses=vpts, record=False).to_dict()
+        verification = verify_calibration(store, station, mpe, cal, vpts, record=False, artefacts=artefacts).to_dict()
     except InputError as err:
         note = str(err)
     cov = cal.record.fit.covariance_matrix
@@ -228,6 +237,7 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
     ident = np.array(cal.record.fit.identified or (False,) * len(PARAM_NAMES), dtype=bool)
     corr = correlation_matrix(cov, ident) if cov is not None and ident.any() else None
     replaced = _replaced(store, cal, station, mpe, vpts)
+    checks, replaced_out = _interim_checks(store, cal.id, replaced["id"])
     v_sha = None if verification is None else hashlib.sha256(
         json.dumps(json_safe(verification), sort_keys=True, allow_nan=False).encode("utf-8")).hexdigest()
     numbered = (store.certificate_number(cal.id, v_sha, simulated) if issue
@@ -244,7 +254,7 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
         final_cost_unit=cal.record.fit.final_cost_unit,
         number=None if numbered is None else numbered.number,
         issued_utc="" if numbered is None else numbered.issued_utc, simulated=simulated, fitted_station=fitted,
-        temperatures=temperatures, environment_warnings=env_warnings,
+        temperatures=temperatures, environment_warnings=env_warnings, checks=checks, replaced_out_of_control=replaced_out,
         approval=Approval.of(cal, fitted.identity.calibration_interval_days),
         extra={
             "values": list(cal.values),
@@ -252,6 +262,15 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
             "sum_rms_txt": "—" if cal.sum_rms_estimated_m is None else f"{cal.sum_rms_estimated_m * 1e3:.3f} mm",
         },
     )
+
+
+def _interim_checks(store: Any, calibration_id: int, replaced_id: int | None
+                    ) -> tuple[tuple[tuple[str, Any], ...], tuple[str, ...]]:
+    """The chart of a calibration's interim checks, and the checks out of control of the one it replaced."""
+    from daq.nightly.check import chart_of, out_of_control_since
+
+    out = () if replaced_id is None else tuple(out_of_control_since(store, replaced_id))
+    return tuple(chart_of(store, calibration_id)), out
 
 
 def _replaced(store: Any, cal: Any, station: StationConfig, mpe: VerificationConfig, vpts: list) -> dict[str, Any]:
@@ -391,6 +410,8 @@ def certificate_plots(cert: Certificate, station: StationConfig, png) -> dict[st
         out["uncertainty_map.png"] = lambda: png(plot_uncertainty_map(maps, station))
     if corr is not None and corr.size:
         out["correlation.png"] = lambda: png(plot_correlation(corr, cert.correlation_names))
+    if cert.checks:
+        out[CHECKS_PLOT] = lambda: png(plot_checks(cert.checks))
     return out
 
 
@@ -660,10 +681,15 @@ def render_certificate(cert: Certificate, images: dict[str, bytes], uri) -> dict
                    f"the largest length error is {_mm3(v['length']['e_max_mm'])} over {v['length']['n_pairs']} "
                    f"lengths (MPE_E = {mpe.length_a_mm:g} mm + L/{mpe.length_k:g}) and the largest articulation "
                    f"spread is {_mm3(v['articulation']['l_max_mm'])} over {v['articulation']['n_locations']} "
-                   f"locations (MPE_L = {mpe.articulation_mm:g} mm), on {v['n_points']} verification points.</p>")
+                   f"locations (MPE_L = {mpe.articulation_mm:g} mm), on {v['n_points']} verification points. "
+                   f"{_esc(decision_sentence(v))}</p>")
     sections["summary"] = "".join((
         verdict, _identity_html(cert), _environment_html(cert), _mpe_html(cert), _results_html(cert, images, uri),
-        _test_uncertainty_html(cert), _decision_html(cert), _deviations_html(cert), _approval_html(cert),
+        _test_uncertainty_html(cert), _decision_html(cert), conformity_html(v),
+        checks_html(cert.checks, _fig(CHECKS_PLOT, images, "The interim checks against their control limits.", uri)
+                    if cert.checks else "", cert.replaced_out_of_control, cert.replaced.get("label") if cert.replaced
+                    else None),
+        _deviations_html(cert), _approval_html(cert),
     ))
     sections["model_heading"] = ("<h2>Calibration model and fit details</h2><p>How the calibration was made: the "
                                  "fit's figures, the predicted uncertainty of a measured point, the errors on the "

@@ -392,3 +392,31 @@ def m010_slot_and_reading_counts(db: Database) -> None:
                    " AND elbow = OLD.elbow")
     db.execute("CREATE TRIGGER reading_counts_update AFTER UPDATE OF count1, count2, count3, hole, height_mm, elbow,"
                f" purpose, excluded ON poses BEGIN {reading_old}; {_add_new_row('reading_counts')}; END")
+
+
+@migrations()
+def m011_interim_checks(db: Database) -> None:
+    """The interim checks between calibrations: one value each, judged against control limits
+    from the station's own history (``armcal check``, docs/verification.md)."""
+    db.execute(
+        """CREATE TABLE checks (
+            id INTEGER PRIMARY KEY,
+            created_utc TEXT NOT NULL,
+            calibration_id INTEGER REFERENCES calibrations(id),
+            session_id INTEGER REFERENCES sessions(id),
+            kind TEXT NOT NULL CHECK (kind IN ('plate', 'bar')),
+            value_mm REAL NOT NULL,
+            in_control INTEGER NOT NULL CHECK (in_control IN (0, 1)),
+            result_json TEXT NOT NULL
+        )"""
+    )
+    db.execute("CREATE INDEX idx_checks_calibration ON checks(calibration_id)")
+
+
+@migrations()
+def m012_artefact_seatings(db: Database) -> None:
+    """A verification pose may be a seating of the tip in one end of a calibrated bar: which bar,
+    in which position, which end (its x, y, z are where the position puts that end)."""
+    db.execute("ALTER TABLE poses ADD COLUMN artefact TEXT")
+    db.execute("ALTER TABLE poses ADD COLUMN artefact_position TEXT")
+    db.execute("ALTER TABLE poses ADD COLUMN artefact_end TEXT CHECK (artefact_end IS NULL OR artefact_end IN ('A', 'B'))")

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from calibrate.names import PARAM_NAMES
 from daq.store.record import CalibrationRecord
@@ -62,6 +62,20 @@ class PoseRecord(_Row):
     forced: bool = False
     note: str | None = None
     purpose: Literal["calibration", "verification"] = "calibration"
+    # a seating in one end of a calibrated bar (a verification pose; x, y, z: where its position puts that end)
+    artefact: str | None = None
+    artefact_position: str | None = None
+    artefact_end: Literal["A", "B"] | None = None
+
+    @model_validator(mode="after")
+    def _a_seating_is_whole(self) -> PoseRecord:
+        given = (self.artefact, self.artefact_position, self.artefact_end)
+        if any(v is not None for v in given):
+            if any(v is None for v in given):
+                raise ValueError("a bar seating needs its artefact, position and end")
+            if self.purpose != "verification":
+                raise ValueError("a bar seating is a verification pose")
+        return self
 
     @property
     def counts(self) -> tuple[int, int, int]:
@@ -123,6 +137,32 @@ class StoredVerification(_Row):
     l_max_mm: float | None
     passed: bool
     result: dict[str, Any]  # calibrate.verification.VerificationResult.to_dict(include_pairs=False)
+
+    @property
+    def decision(self) -> str | None:
+        """The ISO 14253-1 decision (``conforms``, ``does_not_conform``, ``not_proven``); None for a
+        result stored before verifications decided with three outcomes."""
+        d = self.result.get("decision")
+        return d if isinstance(d, str) else None
+
+    @property
+    def U_mm(self) -> float | None:
+        """The expanded uncertainty (k = 2) of the test value that governs the decision."""
+        u = self.result.get("U_mm")
+        return float(u) if isinstance(u, int | float) else None
+
+
+class StoredCheck(_Row):
+    """An interim check (``armcal check``): its value and its verdict against the control limits."""
+
+    id: int
+    created_utc: str
+    calibration_id: int | None
+    session_id: int | None
+    kind: Literal["plate", "bar"]
+    value_mm: float
+    in_control: bool
+    result: dict[str, Any]  # the check and its calibrate.control.ControlVerdict, as armcal check --json has them
 
 
 class CalibrationHead(_Row):

@@ -30,6 +30,7 @@ from daq.web.grants import GrantBook
 from daq.web.guard import Bounded, HostCheck, Limits, loop_errors_one_line
 from daq.web.live import LiveFeed
 from daq.web.security import TOKEN_IN_SCOPE, TokenGate
+from daq.web.verification_api import verification_routes
 
 PAGE_CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self'; connect-src 'self'; "
             "frame-ancestors 'none'; base-uri 'none'; form-action 'none'")
@@ -121,6 +122,7 @@ def make_app(settings: Settings, book: GrantBook, feed: LiveFeed | None = None, 
         Route("/api/calibrations/{cid}/release", console.release, methods=["POST"]),
         Route("/api/poses/{pid}/{action:str}", console.exclude, methods=["POST"]),
         Route("/certificate/{cid}", console.certificate),
+        *verification_routes(console),
         Mount("/static", app=StaticFiles(directory=STATIC), name="static"),
     ]
     app = Starlette(routes=routes, lifespan=lifespan,
