@@ -180,7 +180,8 @@ def calibration_document(run: Any) -> dict[str, Any]:
                            "promotion_reason": run.decision.reason}
     doc.update(rec.fit.model_dump(mode="json"))
     doc.update(rec.model_dump(mode="json", include={"outliers", "excluded_outliers", "baseline", "verification",
-                                                    "verification_skipped", "recommended", "probe"}))
+                                                    "verification_skipped", "recommended", "probe",
+                                                    "outlier_shift_sigma"}))
     return doc
 
 

@@ -31,20 +31,11 @@ def plot_fit_poses(groups: np.ndarray, n_locations: int, max_poses: int) -> np.n
     every location give the convergence of all of them: each location keeps
     its first ``max_poses // n_locations`` poses (at least one).  With more
     locations than ``max_poses``, the first pose of locations evenly spaced
-    through them.
+    through them (:func:`calibrate.sample.stratified_rows`).
     """
-    n = len(groups)
-    if n <= max_poses:
-        return np.arange(n)
-    order = np.argsort(groups, kind="stable")  # by location, each in pose order
-    sorted_groups = groups[order]
-    starts = np.flatnonzero(np.r_[True, sorted_groups[1:] != sorted_groups[:-1]])
-    rank = np.arange(n) - np.repeat(starts, np.diff(np.r_[starts, n]))  # k-th pose of its location
-    if n_locations > max_poses:
-        keep = np.zeros(n_locations, dtype=bool)
-        keep[np.linspace(0, n_locations - 1, max_poses).round().astype(int)] = True
-        return np.sort(order[(rank == 0) & keep[sorted_groups]])
-    return np.sort(order[rank < max(1, max_poses // n_locations)])
+    from calibrate.sample import stratified_rows
+
+    return stratified_rows(groups, n_locations, max_poses)
 
 
 def compare_methods(counts, targets_m, station, options: FitOptions | None = None,

@@ -403,11 +403,18 @@ class OutlierGuard:
         ... and how long it must be at least (m).
     exclude : bool
         Exclude the flagged poses (soft delete, with the reason) and refit without them.
+    blocking_shift_sigma : float
+        Flagged poses block promotion only when leaving them out moves the fitted
+        parameters by more than this many standard uncertainties (the shift's
+        Mahalanobis length in the fit's covariance, :func:`parameter_shift_sigma`):
+        one bad pose among 24 moves them by tens, one among a million by
+        thousandths (``benchmarks/README.md``, ``bench_nightly.py``).
     """
 
     k_sigma: float = 5.0
     min_residual_m: float = 5e-3
     exclude: bool = False
+    blocking_shift_sigma: float = 0.1
 
 
 def robust_sigma_m(lengths_m: np.ndarray) -> float:
@@ -464,6 +471,26 @@ def find_outliers(
         if lengths[k] > limit
     ]
     return found
+
+
+def parameter_shift_sigma(with_m: np.ndarray, without_m: np.ndarray, covariance: np.ndarray,
+                          fitted: np.ndarray) -> float:
+    """How far two fits' parameters are apart, in the first one's standard uncertainties.
+
+    ``sqrt(d^T C^+ d)`` over the fitted parameters, with ``d`` the difference of the
+    15 values (deg and m) and ``C`` the covariance (15 x 15, deg and m) of the fit
+    ``with_m``: the Mahalanobis length of the shift (Cook's distance without its
+    ``1/k``).  A shift of 0.1 moves every prediction by at most a tenth of its
+    standard uncertainty.
+    """
+    idx = np.flatnonzero(np.asarray(fitted, dtype=bool))
+    if not len(idx):
+        return 0.0
+    d = (np.asarray(with_m, float) - np.asarray(without_m, float))[idx]
+    c = np.asarray(covariance, float)[np.ix_(idx, idx)]
+    scale = np.sqrt(np.clip(np.diag(c), 1e-300, None))  # in units of each standard error, then correlated
+    z = d / scale
+    return float(np.sqrt(max(z @ np.linalg.pinv(c / np.outer(scale, scale)) @ z, 0.0)))
 
 
 # ------------------------------------------------------------ verification

@@ -64,6 +64,7 @@ from daq.nightly.promotion import (
     PromotionPolicy,
     decide_promotion,
     find_outliers,
+    parameter_shift_sigma,
     verification_blocks,
 )
 from daq.store.record import (
@@ -104,6 +105,11 @@ class NightlyResult:
         return self.decision.promoted
 
     @property
+    def outlier_shift_sigma(self) -> float:
+        """How far the flagged poses moved the fit, in its standard uncertainties (0: none)."""
+        return self.record.outlier_shift_sigma or 0.0
+
+    @property
     def reason(self) -> str:
         """The decision in words."""
         return self.decision.reason
@@ -122,7 +128,10 @@ class NightlyResult:
         if self.excluded:
             parts.append("excluded " + ", ".join(o.describe() for o in self.excluded))
         elif self.outliers and not self.exit_code:
-            parts.append("outliers (robust fit) " + ", ".join(o.describe() for o in self.outliers))
+            why = ("robust fit" if self.record.fit.loss != "linear"
+                   else f"too few to move the fit: {self.outlier_shift_sigma:.2g} standard uncertainties")
+            parts.append(f"outliers ({why}) " + ", ".join(o.describe() for o in self.outliers[:10])
+                         + (f" and {len(self.outliers) - 10} more" if len(self.outliers) > 10 else ""))
         v = self.record.verification
         if v is not None:
             parts.append(f"verification: candidate {_figures(v.candidate)}, "
@@ -262,9 +271,11 @@ def calibrate_and_promote(
     policy = PromotionPolicy() if policy is None else policy
     guard = OutlierGuard() if guard is None else guard
     _check_options(fit, guard)
-    report, poses, outliers, excluded, other_probes = _fit_guarded(store, station, fit, guard, callback, progress)
+    guarded = _fit_guarded(store, station, fit, guard, callback, progress)
+    report, poses, outliers, excluded = guarded.report, guarded.fitted, guarded.outliers, guarded.excluded
     counts, targets = pose_arrays(poses)
-    blocking = [] if fit.robust else outliers
+    # flagged poses block only when they moved the fit (one in a million does not)
+    blocking = [] if fit.robust or guarded.shift_sigma <= guard.blocking_shift_sigma else outliers
     # The decision and the promotion are one write transaction: the baseline is
     # the calibration active at the moment of promoting, not when the fit began
     # (another run may have promoted one meanwhile; it waits for this one to end).
@@ -290,7 +301,8 @@ def calibrate_and_promote(
             verification=checked.summary(), verification_skipped=checked.skipped, decision=decision,
             recommended=rules.promoted if release else None,
             probe=ProbeRecord(id=station.probe.id, length_m=station.probe.nominal_length_m(station.arm),
-                              other_probe_poses_left_out=other_probes),
+                              other_probe_poses_left_out=guarded.other_probes),
+            outlier_shift_sigma=guarded.shift_sigma if outliers and not fit.robust else None,
         )
         cid = _store(store, station, record, report, poses, fit, excluded, checked, baseline)
     # the run failed, for a scheduler, when a person must act: re-tag or exclude poses, take
@@ -314,23 +326,22 @@ def _check_options(fit: FitOptions, guard: OutlierGuard) -> None:
 
 
 def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: OutlierGuard,
-                 callback, progress: ProgressCallback | None = None) -> tuple[Any, PoseColumns, list[Outlier], list[Outlier], int]:
-    """Fit the usable poses of the probe in use and flag outliers; with
-    ``guard.exclude``, leave the flagged ones out and refit, up to
+                 callback, progress: ProgressCallback | None = None) -> _Guarded:
+    """Fit the usable poses of the probe in use (a stratified sample of them on a very
+    large station, :func:`calibrate.sample.fit_sample`) and flag outliers among all of
+    them; with ``guard.exclude``, leave the flagged ones out and refit, up to
     :data:`MAX_EXCLUSION_ROUNDS` times.
-
-    Returns (report, the poses of the last fit, its outliers, the poses
-    excluded, how many poses of other probes were left out).
     """
-    from calibrate.fit import joint_noise_from_spreads, run_calibration  # scipy: only when fitting
-    from calibrate.gof import PoseTags
     from daq.nightly.verify import takes_probe
 
     report_step(progress, "reading poses", 0)
     store.check_integrity()  # never fit from a damaged file
     poses = store.pose_columns()  # columns, not 100,000 pose objects
     # a fit never mixes probes: the poses of the probe in use only
-    of_probe = np.array([takes_probe(p, station) for p in poses.probes], dtype=bool) if poses.probes else None
+    of_probe = None
+    if poses.probes:
+        probe_ok = {p: takes_probe(p, station) for p in set(poses.probes)}  # a few probes, a million poses
+        of_probe = np.fromiter((probe_ok[p] for p in poses.probes), dtype=bool, count=len(poses))
     other_probes = 0 if of_probe is None else int((~of_probe).sum())
     if other_probes:
         poses = poses.subset(of_probe)
@@ -342,22 +353,82 @@ def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: O
                 f"{len(poses)} pose{'s' if len(poses) != 1 else ''} usable{what}; calibration needs "
                 f"at least {MIN_POSES} (import or capture more)"
             )
-        counts, targets = pose_arrays(poses, station)
-        tags = PoseTags(sessions=poses.sessions or None, heights_mm=poses.heights_mm, elbows=poses.elbows,
-                        holes=poses.holes, probes=poses.probes or None)
-        noise = None if poses.sd_counts is None else joint_noise_from_spreads(poses.sd_counts)
-        report = run_calibration(counts, targets, station, fit,
-                                 callback=fit_steps(f"{fit.method} fit", callback, progress, fit.cost_unit),
-                                 tags=tags, joint_noise_counts=noise, progress=progress)
-        outliers = find_outliers(  # on the fit's own residuals
-            report.residuals_estimated_m, poses.ids.tolist(), poses.holes, poses.heights_mm,
-            poses.elbows, k_sigma=guard.k_sigma, min_residual_m=guard.min_residual_m,
-        )
-        if not (outliers and guard.exclude) or _round == MAX_EXCLUSION_ROUNDS:
+        one = _fit_once(poses, station, fit, guard, fit_steps(f"{fit.method} fit", callback, progress, fit.cost_unit),
+                        progress)
+        if not (one.outliers and guard.exclude) or _round == MAX_EXCLUSION_ROUNDS:
             break
-        excluded.extend(outliers)
-        poses = poses.without(o.pose_id for o in outliers)
-    return report, poses, outliers, excluded, other_probes
+        excluded.extend(one.outliers)
+        poses = poses.without(o.pose_id for o in one.outliers)
+    return _Guarded(one.report, one.fitted, one.outliers, excluded, other_probes, one.shift_sigma)
+
+
+@dataclass(frozen=True)
+class _Guarded:
+    """One guarded fit: the report, the poses it fitted, its outliers (among all the
+    poses), the poses excluded, the poses of other probes left out, and how far the
+    outliers moved the fit (:func:`daq.nightly.promotion.parameter_shift_sigma`; 0 without)."""
+
+    report: Any  # CalibrationReport
+    fitted: PoseColumns
+    outliers: list[Outlier]
+    excluded: list[Outlier]
+    other_probes: int
+    shift_sigma: float = 0.0
+
+
+def _fit_once(poses: PoseColumns, station: StationConfig, fit: FitOptions, guard: OutlierGuard, steps,
+              progress: ProgressCallback | None) -> _Guarded:
+    """Fit ``poses`` (or their stratified sample), flag outliers among all of them and
+    measure how far they moved the fit."""
+    import dataclasses
+
+    from calibrate.sample import fit_sample
+
+    counts_all, targets_all = pose_arrays(poses, station)
+    sample = fit_sample(targets_all, poses.elbows, fit.seed)
+    fitted = poses if sample.everything else poses.rows(sample.rows)
+    report = _run_fit(fitted, station, fit, steps, progress)
+    if sample.everything:
+        residuals = report.residuals_estimated_m
+    else:  # every pose judged, the fitted ones and the rest
+        report = dataclasses.replace(report, notes=(*report.notes, sample.describe()))
+        residuals = guard_residuals_m(report.estimated, counts_all, targets_all, station)
+    outliers = find_outliers(  # on the fit's own residuals
+        residuals, poses.ids.tolist(), poses.holes, poses.heights_mm,
+        poses.elbows, k_sigma=guard.k_sigma, min_residual_m=guard.min_residual_m,
+    )
+    shift = 0.0
+    in_fit = set(fitted.ids.tolist()) & {o.pose_id for o in outliers}
+    if in_fit and not fit.robust:  # how far they moved it: the same fit without them
+        without = _run_fit(fitted.without(in_fit), station, dataclasses.replace(fit, holdout=False), None, None)
+        shift = parameter_shift_sigma(report.estimated, without.estimated, report.covariance, report.fitted)
+    return _Guarded(report, fitted, outliers, [], 0, shift)
+
+
+def _run_fit(poses: PoseColumns, station: StationConfig, fit: FitOptions, steps, progress: ProgressCallback | None):
+    """:func:`calibrate.fit.run_calibration` on stored poses, with their tags and measured noise."""
+    from calibrate.fit import joint_noise_from_spreads, run_calibration  # scipy: only when fitting
+    from calibrate.gof import PoseTags
+
+    counts, targets = pose_arrays(poses)
+    tags = PoseTags(sessions=poses.sessions or None, heights_mm=poses.heights_mm, elbows=poses.elbows,
+                    holes=poses.holes, probes=poses.probes or None)
+    noise = None if poses.sd_counts is None else joint_noise_from_spreads(poses.sd_counts)
+    return run_calibration(counts, targets, station, fit, callback=steps, tags=tags, joint_noise_counts=noise,
+                           progress=progress)
+
+
+def guard_residuals_m(params15: np.ndarray, counts: np.ndarray, targets_m: np.ndarray, station: StationConfig,
+                      chunk: int = 100_000) -> np.ndarray:
+    """Residuals (N, 3, m: target - predicted) of a parameter vector on every pose, a chunk at a
+    time (a million poses in bounded memory)."""
+    from calibrate.fit import predict_tip_m
+
+    out = np.empty((len(counts), 3))
+    for start in range(0, len(counts), chunk):
+        part = slice(start, start + chunk)
+        out[part] = targets_m[part] - predict_tip_m(params15, counts[part], station)
+    return out
 
 
 def _store(store: Store, station: StationConfig, record: CalibrationRecord, report: Any, poses: PoseColumns,

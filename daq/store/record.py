@@ -324,6 +324,11 @@ class CalibrationRecord(_Record):
         With the ``release`` mode: whether the promotion rules recommend it (None otherwise).
     probe : ProbeRecord or None
         The probe in use, and how many poses of other probes the fit left out.
+    outlier_shift_sigma : float or None
+        How far the flagged poses moved the fit: the parameters' shift when they
+        are left out, in the fit's standard uncertainties (0 when none of them was
+        fitted; None when none was flagged, or the fit was robust).  They block
+        promotion only above the guard's limit.
     """
 
     record_version: int = RECORD_VERSION
@@ -337,6 +342,7 @@ class CalibrationRecord(_Record):
     decision: Decision | None = None
     recommended: bool | None = None
     probe: ProbeRecord | None = None
+    outlier_shift_sigma: float | None = None
 
     @model_validator(mode="before")
     @classmethod

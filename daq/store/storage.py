@@ -93,7 +93,6 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass
-from operator import itemgetter
 from pathlib import Path
 from typing import Any, Literal
 
@@ -775,29 +774,9 @@ class Store:
                + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY poses.id")
         with self._lock, _collector_paused():  # a million rows: tuples without cycles, not worth a collector pass
             try:
-                rows = self.db.conn.execute(sql, params).fetchall()
+                return _read_columns(self.db.conn.execute(sql, params), len(names), extras)
             except (sqlite3.Error, UnicodeDecodeError) as err:
                 raise StorageError(f"cannot read database {self.path}: {_damage_words(err)}") from err
-            import numpy as np
-
-            if not rows:
-                return PoseColumns(np.zeros(0, dtype=np.int64), np.zeros((0, 3), dtype=int), np.zeros((0, 3)),
-                                   (), (), ())
-            n = len(rows)
-            cols = [list(map(itemgetter(j), rows)) for j in range(len(names))]  # a column at a time, not zip(*rows)
-            del rows
-
-            def column(values: list, dtype: Any) -> Any:
-                return np.fromiter(values, dtype=dtype, count=n)
-
-            ids_, c1, c2, c3, x, y, z, holes, heights, elbows = cols[:10]
-            base = (column(ids_, np.int64), np.column_stack([column(c, np.int64) for c in (c1, c2, c3)]),
-                    np.column_stack([column(c, np.float64) for c in (x, y, z)]), tuple(holes), tuple(heights),
-                    tuple(elbows))
-            if not extras:
-                return PoseColumns(*base)
-            sessions, s1, s2, s3, probes = cols[10:]
-            return PoseColumns(*base, tuple(sessions), np.array([s1, s2, s3], dtype=float).T.copy(), tuple(probes))
 
     def pose_sessions(self, ids: Sequence[int]) -> list[dict[str, Any]]:
         """The sessions the poses ``ids`` belong to: ``session_id``, ``n_poses`` (of
@@ -1201,6 +1180,38 @@ def _collector_paused() -> Iterator[None]:
             gc.enable()
 
 
+_COLUMN_CHUNK = 50_000  # rows fetched at a time into the columns
+
+
+def _read_columns(cursor: sqlite3.Cursor, n_names: int, extras: bool) -> PoseColumns:
+    """The rows of :meth:`Store.pose_columns`'s query as columns, ``_COLUMN_CHUNK`` rows at a
+    time: numbers straight into float and integer arrays, tags as shared objects (a million
+    poses hold a few hundred distinct holes, heights, elbows, sessions and probes), so that no
+    row object outlives its chunk."""
+    import numpy as np
+
+    numeric = [0, 1, 2, 3, 4, 5, 6] + ([11, 12, 13] if extras else [])
+    tagged = [7, 8, 9] + ([10, 14] if extras else [])
+    blocks: list[np.ndarray] = []
+    tags: dict[int, list] = {j: [] for j in tagged}
+    shared: dict[object, object] = {}
+    while rows := cursor.fetchmany(_COLUMN_CHUNK):
+        block = np.array([[r[j] for j in numeric] for r in rows], dtype=np.float64)  # None -> NaN below
+        blocks.append(block)
+        for j in tagged:
+            tags[j].extend(shared.setdefault(r[j], r[j]) for r in rows)
+        del rows
+    if not blocks:
+        return PoseColumns(np.zeros(0, dtype=np.int64), np.zeros((0, 3), dtype=int), np.zeros((0, 3)), (), (), ())
+    data = np.concatenate(blocks) if len(blocks) > 1 else blocks[0]
+    del blocks
+    base = (data[:, 0].astype(np.int64), data[:, 1:4].astype(np.int64), np.ascontiguousarray(data[:, 4:7]),
+            tuple(tags[7]), tuple(tags[8]), tuple(tags[9]))
+    if not extras:
+        return PoseColumns(*base)
+    return PoseColumns(*base, tuple(tags[10]), np.ascontiguousarray(data[:, 7:10]), tuple(tags[14]))
+
+
 @dataclass(frozen=True)
 class PoseColumns:
     """Stored poses as columns, for fitting (:meth:`Store.pose_columns`).
@@ -1245,6 +1256,14 @@ class PoseColumns:
         import numpy as np
 
         keep = ~np.isin(self.ids, np.asarray(list(pose_ids), dtype=np.int64))
+        return self.subset(keep)
+
+    def rows(self, index) -> PoseColumns:
+        """The same columns for the poses at the increasing row indices ``index``."""
+        import numpy as np
+
+        keep = np.zeros(len(self), dtype=bool)
+        keep[np.asarray(index, dtype=np.int64)] = True
         return self.subset(keep)
 
     def subset(self, keep) -> PoseColumns:

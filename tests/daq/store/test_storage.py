@@ -417,7 +417,8 @@ def test_a_calibration_record_round_trips_through_its_json(store):
     stored = json.loads(store.db.conn.execute("SELECT report_json FROM calibrations WHERE id = ?", (cid,)).fetchone()[0])
     assert stored["record_version"] == RECORD_VERSION == 2
     assert set(stored) == {"record_version", "fit", "history", "outliers", "excluded_outliers", "baseline",
-                           "verification", "verification_skipped", "decision", "recommended", "probe"}
+                           "verification", "verification_skipped", "decision", "recommended", "probe",
+                           "outlier_shift_sigma"}
     assert stored["decision"] == {"code": "promoted", "reason": "promoted: better"}
 
 
