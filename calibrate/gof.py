@@ -89,8 +89,8 @@ def location_groups(targets_m: np.ndarray, elbows: Sequence[str | None]) -> tupl
     """(group index (N,), number of locations): :func:`location_multiplicity`'s groups of
     :func:`location_keys`, numbered in order of first appearance, in one sort (no key per pose)."""
     t = np.round(np.asarray(targets_m, float).reshape(-1, 3) * 1e6).astype(np.int64)
-    codes: dict[str | None, int] = {}
-    e = np.fromiter((codes.setdefault(x, len(codes)) for x in elbows), dtype=np.int64, count=len(t))
+    codes = {x: i for i, x in enumerate(dict.fromkeys(elbows))}  # in order of first appearance
+    e = np.fromiter(map(codes.__getitem__, elbows), dtype=np.int64, count=len(t))
     return row_groups(np.column_stack([t, e]))
 
 

@@ -461,16 +461,11 @@ def find_outliers(
     med = float(np.median(lengths))
     sigma = robust_sigma_m(lengths)
     limit = max(med + k_sigma * sigma, min_residual_m)
-    ids = list(pose_ids) if pose_ids is not None else [None] * n
-    hs = list(holes) if holes is not None else [None] * n
-    zs = list(heights_mm) if heights_mm is not None else [None] * n
-    es = list(elbows) if elbows is not None else [None] * n
-    found = [
-        Outlier(ids[k], hs[k], zs[k], es[k], float(lengths[k]), sigma)
-        for k in np.argsort(-lengths)
-        if lengths[k] > limit
-    ]
-    return found
+    none = [None] * n
+    ids, hs, zs, es = (none if col is None else col for col in (pose_ids, holes, heights_mm, elbows))
+    flagged = np.flatnonzero(lengths > limit)
+    return [Outlier(ids[k], hs[k], zs[k], es[k], float(lengths[k]), sigma)
+            for k in flagged[np.argsort(-lengths[flagged], kind="stable")].tolist()]
 
 
 def parameter_shift_sigma(with_m: np.ndarray, without_m: np.ndarray, covariance: np.ndarray,

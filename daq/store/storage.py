@@ -93,6 +93,8 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass
+from itertools import chain
+from operator import itemgetter
 from pathlib import Path
 from typing import Any, Literal
 
@@ -766,17 +768,22 @@ class Store:
         With ``extras=False`` the sessions, the settle spreads and the probes are
         left out (a report needs none of them; a third less to read)."""
         where, params = self._pose_filter(include_excluded, purpose, ids=ids)
-        names = ["poses.id", "count1", "count2", "count3", "x_m", "y_m", "z_m", "hole", "height_mm", "elbow"]
-        if extras:
-            names += ["session_id", "sd1_counts", "sd2_counts", "sd3_counts", "sessions.probe_id"]
-        sql = (f"SELECT {', '.join(names)} FROM poses"
+        numbers = ["poses.id", "count1", "count2", "count3", "x_m", "y_m", "z_m"]
+        tags = ["hole", "height_mm", "elbow"]
+        if extras:  # a spread not stored reads as -1 (a spread is never negative), NaN in the columns
+            numbers += [f"ifnull(sd{j}_counts, -1.0)" for j in (1, 2, 3)]
+            tags += ["session_id", "sessions.probe_id"]
+        sql = (f"SELECT {', '.join(numbers + tags)} FROM poses"
                + (" LEFT JOIN sessions ON sessions.id = poses.session_id" if extras else "")
                + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY poses.id")
         with self._lock, _collector_paused():  # a million rows: tuples without cycles, not worth a collector pass
             try:
-                return _read_columns(self.db.conn.execute(sql, params), len(names), extras)
+                return _read_columns(self.db.conn.execute(sql, params), len(numbers), len(tags))
             except (sqlite3.Error, UnicodeDecodeError) as err:
                 raise StorageError(f"cannot read database {self.path}: {_damage_words(err)}") from err
+            except (TypeError, ValueError) as err:  # text where a count or coordinate belongs
+                raise StorageError(f"cannot read database {self.path}: a pose holds a value that is not a "
+                                   f"number ({err}); the file may be damaged: restore it from a backup") from err
 
     def pose_sessions(self, ids: Sequence[int]) -> list[dict[str, Any]]:
         """The sessions the poses ``ids`` belong to: ``session_id``, ``n_poses`` (of
@@ -1183,33 +1190,35 @@ def _collector_paused() -> Iterator[None]:
 _COLUMN_CHUNK = 50_000  # rows fetched at a time into the columns
 
 
-def _read_columns(cursor: sqlite3.Cursor, n_names: int, extras: bool) -> PoseColumns:
-    """The rows of :meth:`Store.pose_columns`'s query as columns, ``_COLUMN_CHUNK`` rows at a
-    time: numbers straight into float and integer arrays, tags as shared objects (a million
-    poses hold a few hundred distinct holes, heights, elbows, sessions and probes), so that no
-    row object outlives its chunk."""
+def _read_columns(cursor: sqlite3.Cursor, n_numbers: int, n_tags: int) -> PoseColumns:
+    """The rows of :meth:`Store.pose_columns`'s query (its numbers first, then its tags) as
+    columns, ``_COLUMN_CHUNK`` rows at a time: the numbers straight into one float array, the
+    tags as shared objects (a million poses hold a few hundred distinct holes, heights,
+    elbows, sessions and probes), so that no row outlives its chunk."""
     import numpy as np
 
-    numeric = [0, 1, 2, 3, 4, 5, 6] + ([11, 12, 13] if extras else [])
-    tagged = [7, 8, 9] + ([10, 14] if extras else [])
+    numbers = itemgetter(slice(0, n_numbers))
     blocks: list[np.ndarray] = []
-    tags: dict[int, list] = {j: [] for j in tagged}
+    tags: list[list] = [[] for _ in range(n_tags)]
     shared: dict[object, object] = {}
     while rows := cursor.fetchmany(_COLUMN_CHUNK):
-        block = np.array([[r[j] for j in numeric] for r in rows], dtype=np.float64)  # None -> NaN below
-        blocks.append(block)
-        for j in tagged:
-            tags[j].extend(shared.setdefault(r[j], r[j]) for r in rows)
+        flat = np.fromiter(chain.from_iterable(map(numbers, rows)), dtype=np.float64, count=len(rows) * n_numbers)
+        blocks.append(flat.reshape(len(rows), n_numbers))
+        for j, column in enumerate(tags):
+            values = list(map(itemgetter(n_numbers + j), rows))
+            column.extend(map(shared.setdefault, values, values))
         del rows
     if not blocks:
         return PoseColumns(np.zeros(0, dtype=np.int64), np.zeros((0, 3), dtype=int), np.zeros((0, 3)), (), (), ())
     data = np.concatenate(blocks) if len(blocks) > 1 else blocks[0]
     del blocks
     base = (data[:, 0].astype(np.int64), data[:, 1:4].astype(np.int64), np.ascontiguousarray(data[:, 4:7]),
-            tuple(tags[7]), tuple(tags[8]), tuple(tags[9]))
-    if not extras:
+            tuple(tags[0]), tuple(tags[1]), tuple(tags[2]))
+    if n_tags == 3:
         return PoseColumns(*base)
-    return PoseColumns(*base, tuple(tags[10]), np.ascontiguousarray(data[:, 7:10]), tuple(tags[14]))
+    spreads = np.ascontiguousarray(data[:, 7:10])
+    spreads[spreads < 0] = np.nan
+    return PoseColumns(*base, tuple(tags[3]), spreads, tuple(tags[4]))
 
 
 @dataclass(frozen=True)
