@@ -23,7 +23,6 @@ machine inflates every figure.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
@@ -32,6 +31,8 @@ import numpy as np
 from scipy.optimize import least_squares
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _bench import add_smoke, print_machine, print_table
 
 from calibrate.fit import METHODS, FitOptions, evaluate_params, run_calibration
 from calibrate.identify import analyse
@@ -79,7 +80,7 @@ def timed(fn, repeats):
     return min(r.elapsed_s for r in runs), runs[0]
 
 
-def bench(n_poses: int, repeats: int, quick: bool) -> None:
+def bench(n_poses: int, repeats: int, quick: bool, methods: tuple[str, ...] = METHODS) -> None:
     station = StationConfig()
     rng = np.random.default_rng(2011)
     true = perturbed_arm(station, rng)
@@ -97,28 +98,27 @@ def bench(n_poses: int, repeats: int, quick: bool) -> None:
     print(f"\n== {n_poses} poses, {len(idx)} identified parameters; nominal cost "
           f"{problem.cost(problem.x_of(nominal)):.1f} mm^2, nominal ΣRMS {nominal_sum * 1e3:.3f} mm, "
           f"quantisation floor ΣRMS {floor * 1e3:.3f} mm ==")
-    head = f"{'method':<14}{'wall ms':>10}{'cost mm^2':>14}{'vs lm':>10}{'evals':>9}{'held-out ΣRMS mm':>19}"
-    print(head)
-    print("-" * len(head))
-
     solve("lm", problem, np.random.default_rng(0))  # warm-up
     lm_t, lm = timed(lambda: solve("lm", problem, np.random.default_rng(0)), max(repeats, 5))
     holdout = {}
-    for method in METHODS:
+    for method in methods:
         for pol in ((False,) if method == "lm" else (False, True)):
             rep = run_calibration(counts, targets, station, FitOptions(method=method, seed=1, polish=pol))
             holdout[(method, pol)] = rep.holdout_sum_rms_m
 
+    rows: list[list[object]] = []
+    notes: list[str] = []
+
     def row(label, wall_s, cost, evals, hold):
         hold_txt = "-" if hold is None else f"{hold * 1e3:.4f}"
-        print(f"{label:<14}{wall_s * 1e3:>10.2f}{cost:>14.4f}{cost / lm.cost:>10.5f}{evals:>9d}{hold_txt:>19}")
+        rows.append([n_poses, label, f"{wall_s * 1e3:.2f}", f"{cost:.4f}", f"{cost / lm.cost:.5f}", evals, hold_txt])
 
     row("lm", lm_t, lm.cost, lm.evaluations, holdout[("lm", False)])
     base_t, base_cost, base_nfev = baseline_lm(problem)
     row("  baseline", base_t, base_cost, base_nfev, None)
-    print(f"  -> lm is {base_t / lm_t:.1f}x faster than least_squares + numeric Jacobian + per-pose loop")
+    notes.append(f"lm is {base_t / lm_t:.1f}x faster than least_squares + numeric Jacobian + per-pose loop")
 
-    for method in METHODS[1:]:
+    for method in methods[1:]:
         iters = PAPER_ITERATIONS[method]
         t_plain, plain = timed(lambda method=method: solve(method, problem, np.random.default_rng(1)), repeats)
         t_pol, pol = timed(lambda method=method: solve(method, problem, np.random.default_rng(1), polish=True),
@@ -131,15 +131,22 @@ def bench(n_poses: int, repeats: int, quick: bool) -> None:
         loop = solve(method, loop_problem, np.random.default_rng(1))
         t_loop = time.perf_counter() - start
         row("  baseline", t_loop, loop.cost, loop.evaluations, None)
-        print(f"  -> vectorised {method} is {t_loop / t_plain:.1f}x faster than a per-particle loop")
+        notes.append(f"vectorised {method} is {t_loop / t_plain:.1f}x faster than a per-particle loop")
+    print_table(["poses", "method", "wall ms", "cost mm^2", "vs lm", "evals", "held-out ΣRMS mm"], rows)
+    for note in notes:
+        print(f"  -> {note}")
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="one repeat, swarm baselines at 12 poses only")
+    add_smoke(ap)
     args = ap.parse_args(argv)
-    repeats = 1 if args.quick else 3
-    print("load average (1, 5, 15 min): " + ", ".join(f"{v:.2f}" for v in os.getloadavg()))
+    repeats = 1 if args.quick or args.smoke else 3
+    print_machine()
+    if args.smoke:  # lm and the cheapest swarm, 12 poses
+        bench(12, repeats, True, ("lm", "sapso"))
+        return 0
     for n in (12, 200):
         bench(n, repeats, args.quick)
     return 0

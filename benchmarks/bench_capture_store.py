@@ -26,6 +26,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _bench import add_smoke, print_machine, print_table
+
 from calibrate.station import StationConfig, all_holes
 from daq.store.schema import PoseRecord
 from daq.store.storage import open_store
@@ -72,14 +74,18 @@ def one_capture(store, session_id: int, i: int, old_way: bool) -> float:
     return (time.perf_counter() - t0) * 1e3
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--poses", type=int, nargs="+", default=[1000, 100_000, 1_000_000])
     ap.add_argument("--captures", type=int, default=50)
     ap.add_argument("--old-captures", type=int, default=3, help="captures timed the old way (slow at 1 M)")
-    args = ap.parse_args()
+    add_smoke(ap)
+    args = ap.parse_args(argv)
+    if args.smoke:
+        args.poses, args.captures, args.old_captures = [1000], 3, 1
+    print_machine()
     station = StationConfig()
-    print(f"{'poses':>9} {'ms/capture p50':>15} {'max':>8} {'old way p50':>12} {'old/new':>8}  target <= {TARGET_MS:g} ms")
+    rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.poses:
             path = Path(tmp) / f"s{n}.sqlite"
@@ -90,8 +96,10 @@ def main() -> None:
                 old = [one_capture(store, sid, i, old_way=True) for i in range(args.old_captures)]
             p50, p50_old = statistics.median(new), statistics.median(old)
             verdict = "ok" if p50 <= TARGET_MS and max(new) <= 4 * TARGET_MS else "OVER"
-            print(f"{n:>9} {p50:>15.2f} {max(new):>8.2f} {p50_old:>12.1f} {p50_old / p50:>8.0f}  {verdict}")
+            rows.append([f"{n:,}", f"{p50:.2f}", f"{max(new):.2f}", f"{p50_old:.1f}", f"{p50_old / p50:.0f}", verdict])
+    print_table(["poses", "ms/capture p50", "max", "old way p50", "old/new", f"target <= {TARGET_MS:g} ms"], rows)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import functools
-import os
 import sys
 from pathlib import Path
 from unittest import mock
@@ -38,8 +37,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _bench import add_smoke, print_machine
+
 from calibrate import swarm
-from calibrate.fit import run_calibration
+from calibrate.fit import FitOptions, run_calibration
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.solver_base import CONVERGENCE_TOL
 from calibrate.station import StationConfig
@@ -62,7 +63,7 @@ def session(station: StationConfig, n_poses: int, seed: int):
 
 
 def run(counts, targets, station, method, seed):
-    rep = run_calibration(counts, targets, station, method=method, seed=seed, holdout=False)
+    rep = run_calibration(counts, targets, station, FitOptions(method=method, seed=seed, holdout=False))
     return rep.optimality_gap, rep.evaluations, rep.iterations, rep.elapsed_s
 
 
@@ -71,9 +72,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=30)
     ap.add_argument("--poses", type=int, nargs="+", default=[12, 29, 60])
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    add_smoke(ap)
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.seeds, args.poses, args.methods = 1, [12], ["sapso"]
     station = StationConfig()
-    print("load average (1, 5, 15 min): " + ", ".join(f"{v:.2f}" for v in os.getloadavg()))
+    print_machine()
     print(f"{args.seeds} seeds per pose count; convergence test: optimality gap < {CONVERGENCE_TOL:g}; "
           f"stopping rule: gap < {swarm.STOP_GAP:g}, checked {swarm.CHECKS_PER_SCHEDULE} times a schedule, "
           f"budget {swarm.BUDGET_FACTOR}x the schedule")

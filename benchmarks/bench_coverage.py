@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -41,6 +40,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from _bench import add_smoke, print_machine, print_table
 from bench_trust import Truth
 
 from calibrate.fit import FitOptions, run_calibration
@@ -145,33 +145,35 @@ def arm_bootstrap(covered_by_arm: list[list[bool]], n: int = 2000) -> tuple[floa
     return float(lo), float(hi)
 
 
-def _line(label: str, sel: list[dict]) -> str:
+def _line(label: str, sel: list[dict]) -> list[object]:
     ok = [r for r in sel if r.get("max_k2") is not None and np.isfinite(r["max_k2"])]
     k = sum(r["worst_mm"] <= r["max_k2"] for r in ok)
     lo, hi = wilson(k, len(ok))
     blo, bhi = arm_bootstrap([[r["worst_mm"] <= r["max_k2"] for r in ok if r["arm"] == a]
                               for a in sorted({r["arm"] for r in ok})])
     ratio = np.median([r["worst_mm"] / r["max_k2"] for r in ok]) if ok else float("nan")
-    return (f"{label:<34}{len(ok):>6}{k / max(len(ok), 1):>10.3f}   [{lo:.3f}, {hi:.3f}]   [{blo:.3f}, {bhi:.3f}]"
-            f"{ratio:>14.3f}{sum(r['improbable'] for r in sel):>12}")
+    return [label, len(ok), f"{k / max(len(ok), 1):.3f}", f"[{lo:.3f}, {hi:.3f}]", f"[{blo:.3f}, {bhi:.3f}]",
+            f"{ratio:.3f}", sum(r["improbable"] for r in sel)]
 
 
 def summarise(rows: list[dict]) -> None:
-    print(f"\n{'fits (loss, set, poses)':<34}{'n':>6}{'coverage':>10}   Wilson 95 %      over arms 95 %"
-          f"{'true/max_k2':>14}{'improbable':>12}")
+    lines = []
     for group, loss in GROUPS:
         sel = [r for r in rows if r["loss"] == loss and r.get("set", "ordinary") == group]
         if not sel:
             continue
         for n in sorted({r["n"] for r in sel}):
-            print(_line(f"{_name(group, loss)}, {n}", [r for r in sel if r["n"] == n]))
+            lines.append(_line(f"{_name(group, loss)}, {n}", [r for r in sel if r["n"] == n]))
         if len({r["n"] for r in sel}) > 1:
-            print(_line(f"{_name(group, loss)}, all", sel))
+            lines.append(_line(f"{_name(group, loss)}, all", sel))
         if any(r["improbable"] for r in sel):
-            print(_line(f"{_name(group, loss)}, χ² probable", [r for r in sel if not r["improbable"]]))
+            lines.append(_line(f"{_name(group, loss)}, χ² probable", [r for r in sel if not r["improbable"]]))
     ordinary = [r for r in rows if r.get("set", "ordinary") == "ordinary"]
     if ordinary:
-        print(_line("ordinary, all", ordinary))
+        lines.append(_line("ordinary, all", ordinary))
+    print()
+    print_table(["fits (loss, set, poses)", "n", "coverage", "Wilson 95 %", "over arms 95 %", "true/max_k2",
+                 "improbable"], lines)
 
 
 def compare(rows: list[dict], before: list[dict]) -> None:
@@ -211,21 +213,25 @@ def main(argv=None) -> int:
     ap.add_argument("--load", type=Path, nargs="+", help="summarise saved fits instead of fitting")
     ap.add_argument("--before", type=Path, nargs="+", help="with --load: saved fits of another version to compare")
     ap.add_argument("--verbose", action="store_true", help="one line a fit")
+    add_smoke(ap)
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.arms, args.draws, args.robust_draws, args.other_draws, args.sizes = 1, 1, 0, 0, [12]
     if args.load:
         rows = [r for f in args.load for r in json.loads(f.read_text())]
         summarise(rows)
         if args.before:
             compare(rows, [r for f in args.before for r in json.loads(f.read_text())])
         return 0
-    print(f"load average {os.getloadavg()[0]:.1f}; arms {args.first}..{args.first + args.arms - 1}, "
+    print_machine()
+    print(f"arms {args.first}..{args.first + args.arms - 1}, "
           f"{args.draws} draws of {', '.join(map(str, args.sizes))} poses, {args.robust_draws} robust of "
           f"{', '.join(map(str, ROBUST_SIZES))} and of {MISTAGGED[0]} with {MISTAGGED[1]} mis-tagged")
     t0 = time.perf_counter()
     rows = run(range(args.first, args.first + args.arms), args.draws, args.robust_draws, StationConfig(),
                args.verbose, args.save, tuple(args.sizes), args.other_draws)
     summarise(rows)
-    print(f"{len(rows)} fits in {time.perf_counter() - t0:.0f} s; load average {os.getloadavg()[0]:.1f}")
+    print(f"{len(rows)} fits in {time.perf_counter() - t0:.0f} s")
     return 0
 
 

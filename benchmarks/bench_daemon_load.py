@@ -47,6 +47,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np
+from _bench import add_smoke, print_machine, print_table
 
 from calibrate.errors import ArmcalError, CaptureRefused
 from calibrate.simulate import capture_plan
@@ -325,9 +326,21 @@ def report(r: dict) -> None:
         print(f"  refused: {why}")
 
 
-def main() -> int:
-    if len(sys.argv) > 1 and sys.argv[1] == "--worker":
-        sock, clients, subs, poll_s, stop_file, result_file, max_s = sys.argv[2:9]
+SUMMARY = ["status clients", "status p50 ms", "p99 ms", "alone p99 ms", "p99 ratio", "captures stored",
+           "lost", "duplicated", "starved"]
+
+
+def summary_row(r: dict) -> list[object]:
+    """One run as a row of the summary table."""
+    return [r["clients"], f"{r['p50_s'] * 1e3:.1f}", f"{r['p99_s'] * 1e3:.1f}", f"{r['baseline_p99_s'] * 1e3:.1f}",
+            f"{r['p99_s'] / r['baseline_p99_s']:.1f}", f"{r['captures_stored']}/{r['captures_asked']}",
+            r["captures_lost"], r["captures_duplicated"], r["captures_starved"]]
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "--worker":
+        sock, clients, subs, poll_s, stop_file, result_file, max_s = argv[1:8]
         fig = run_viewers(Path(sock), int(clients), int(subs), float(poll_s), Path(stop_file), float(max_s))
         Path(result_file).write_text(json.dumps(fig))
         return 0
@@ -339,16 +352,23 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=90.0, help="longest capture loop a run (default 90 s)")
     ap.add_argument("--baseline", type=int, default=200, help="status requests of the lone client (default 200)")
     ap.add_argument("--json", action="store_true", help="also print each run as one JSON line")
-    args = ap.parse_args()
+    add_smoke(ap)
+    args = ap.parse_args(argv)
+    if args.smoke:
+        args.clients, args.subscribers, args.captures, args.seconds, args.baseline = [2], 1, 1, 20.0, 5
+    print_machine()
     ok = True
+    summary = []
     for n in args.clients:
         r = one_run(args, n)
         report(r)
+        summary.append(summary_row(r))
         if args.json:
             print(json.dumps(r))
         if n <= 50:
             ok &= (r["p99_s"] <= GOAL_P99_S and r["captures_lost"] == 0 and r["captures_duplicated"] == 0
                    and r["captures_starved"] == 0)
+    print_table(SUMMARY, summary)
     print("goal (50 clients: status p99 <= 250 ms, 0 captures lost, duplicated or starved): "
           + ("met" if ok else "NOT met"))
     return 0 if ok else 1

@@ -21,13 +21,12 @@ and under a minute.
 from __future__ import annotations
 
 import argparse
-import os
 import random
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
+
+from _bench import add_smoke, armcal_command, print_machine, print_table, run_child
 
 TARGET_MB = 400.0
 TARGET_S = 60.0
@@ -75,44 +74,41 @@ def write_csv(path: Path, rows: int, seed: int = 1) -> None:
 
 def run(argv: list[str]) -> tuple[float, float, str]:
     """(wall s, peak RSS MB, stdout) of one subprocess, its own peak (``wait4``)."""
-    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
-        t0 = time.perf_counter()
-        proc = subprocess.Popen(argv, stdout=out, stderr=err, text=True)
-        _, status, usage = os.wait4(proc.pid, 0)
-        wall = time.perf_counter() - t0
-        proc.returncode = os.waitstatus_to_exitcode(status)
-        out.seek(0)
-        err.seek(0)
-        if proc.returncode != 0:
-            raise SystemExit(f"{' '.join(argv[:3])} failed: {err.read().strip()}")
-        return wall, usage.ru_maxrss / 1024.0, out.read().strip()
+    wall, rss_mb, _, out = run_child(argv)
+    return wall, rss_mb, out
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rows", type=int, default=1_000_000, help="rows of the streamed import (default 1,000,000)")
     ap.add_argument("--baseline-rows", type=int, default=250_000,
                     help="rows of the read-all baseline (default 250,000: it needs several GB for 1 M)")
-    args = ap.parse_args()
-    armcal = str(Path(sys.executable).with_name("armcal"))
+    add_smoke(ap)
+    args = ap.parse_args(argv)
+    if args.smoke:
+        args.rows, args.baseline_rows = 200, 100
+    print_machine()
+    armcal = armcal_command()
     with tempfile.TemporaryDirectory(prefix="armcal-bench-") as tmp:
         big, small = Path(tmp) / "big.csv", Path(tmp) / "small.csv"
         write_csv(big, args.rows)
         write_csv(small, args.baseline_rows, seed=2)
-        print(f"load average {os.getloadavg()[0]:.1f}; {args.rows:,} rows ({big.stat().st_size / 1e6:.1f} MB), "
+        print(f"{args.rows:,} rows ({big.stat().st_size / 1e6:.1f} MB), "
               f"baseline {args.baseline_rows:,} rows ({small.stat().st_size / 1e6:.1f} MB)")
         results = {}
+        rows: list[list[object]] = []
         for label, argv, n in (
             ("csv only", [sys.executable, "-c", CSV_ONLY, str(big)], args.rows),
-            ("armcal import", [armcal, "import", "--db", f"{tmp}/stream.sqlite", str(big)], args.rows),
-            ("armcal import (baseline rows)", [armcal, "import", "--db", f"{tmp}/stream_small.sqlite", str(small)],
+            ("armcal import", [*armcal, "import", "--db", f"{tmp}/stream.sqlite", str(big)], args.rows),
+            ("armcal import (baseline rows)", [*armcal, "import", "--db", f"{tmp}/stream_small.sqlite", str(small)],
              args.baseline_rows),
             ("read-all baseline", [sys.executable, "-c", READ_ALL, str(small), f"{tmp}/readall.sqlite"],
              args.baseline_rows),
         ):
             wall, mb, out = run(argv)
             results[label] = (n, wall, mb)
-            print(f"{label:<30} {n:>10,} rows {wall:8.1f} s {n / wall:>10,.0f} rows/s {mb:8.1f} MB peak   {out[:60]}")
+            rows.append([label, f"{n:,}", f"{wall:.1f}", f"{n / wall:,.0f}", f"{mb:.1f}", out[:60].replace("|", "/")])
+        print_table(["run", "rows", "s", "rows/s", "MB peak", "its output"], rows)
     n, wall, mb = results["armcal import"]
     _, csv_wall, _ = results["csv only"]
     sn, s_wall, s_mb = results["armcal import (baseline rows)"]

@@ -1,88 +1,146 @@
-"""The nightly job's cost at 1,000, 10,000 and 100,000 poses.
+"""The nightly job's cost from 1,000 to 1,000,000 poses, one of them mis-tagged.
 
-For each size a simulated arm's poses are stored in a fresh database and
-``armcal calibrate``'s job (:func:`daq.nightly.run.calibrate_and_promote`: read
-the poses, fit, identifiability, covariance, 5-fold cross-validation,
-working-volume uncertainty, outlier guard, store) is timed, with its peak
-Python memory (tracemalloc, numpy included).  The baseline, run in the same
-process on the same poses, does the fit's work the way it used to be done:
-the identifiability analysis redone for every fold and every fold's lm fit
-started cold from nominal.  Figures are printed as ratios to that baseline.
+For each size a simulated arm's poses (every plate location in turn, 0.3
+counts of seating jitter, 10-bit readings) are imported into a fresh
+database with one pose mis-tagged (the next pose's hole and height), and ``armcal
+calibrate``'s job (:func:`daq.nightly.run.calibrate_and_promote`: read the
+poses, fit, identifiability, covariance, 5-fold cross-validation, working
+volume, outlier guard, store) runs:
 
-    python3 benchmarks/bench_nightly.py            # 1k, 10k, 100k (a few minutes)
+* **job**: ``armcal calibrate --json`` itself, a child process of this one:
+  its wall time, CPU time (user + system: what the machine's load moves
+  least) and peak RSS (the station's targets: 100 k <= 5 s and 250 MB, 1 M <=
+  60 s and 1.5 GB), its decision and how many poses it fitted;
+* **baseline** (the sizes of ``--baseline-sizes``): the same command the way it
+  ran before the fit's sample (:mod:`calibrate.sample` with its limit lifted:
+  every pose fitted), on a copy of the same database, right after the job in
+  the same run; the ratio of their CPU times; and how far the sample's fit is
+  from the fit of every pose, in the latter's standard uncertainties (the
+  Mahalanobis length of the parameters' difference: what justifies
+  :data:`calibrate.sample.FIT_MAX_POSES`).
+
+    python3 benchmarks/bench_nightly.py        # 1k, 10k, 100k, 1M (baseline up to 100k; about 10 minutes)
     python3 benchmarks/bench_nightly.py --sizes 1000 10000
+    python3 benchmarks/bench_nightly.py --smoke     # 40 poses
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import shutil
 import sys
 import tempfile
-import time
-import tracemalloc
+from collections.abc import Iterator
 from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as armcal sets it (daq.cli.BLAS_THREADS), before numpy
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from calibrate import fit
-from calibrate.metrics import cv_folds
-from calibrate.params import free_mask
+from _bench import Child, add_smoke, armcal_command, child, print_machine, print_table
+
+import calibrate.sample
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig
-from daq.nightly.run import calibrate_and_promote
+from daq.nightly.promotion import OutlierGuard, parameter_shift_sigma
 from daq.store.storage import PoseRecord, open_store
 
-
-def cold_baseline(counts, targets, station) -> None:
-    """The fit's work done the old way: identifiability in every fit, folds from nominal."""
-    free = free_mask("full")
-    setup = fit._setup(counts, targets, station, free, "joint", "tolerances")
-    fit._solve(setup, setup.problem, "lm", np.random.default_rng(0), False, "linear", None)
-    for test in cv_folds(len(counts), np.random.default_rng([0, 1])):
-        train = np.setdiff1d(np.arange(len(counts)), test)
-        s = fit._setup(counts[train], targets[train], station, free, "joint", "tolerances")
-        fit._solve(s, s.problem, "lm", np.random.default_rng(0), False, "linear", None)
+SIZES = (1000, 10_000, 100_000, 1_000_000)
+BASELINE_SIZES = (1000, 10_000, 100_000)
+CHUNK = 50_000
+JITTER_COUNTS = 0.3  # the seating jitter, stored as each pose's spread while it settled (as the daemon does)
+SPREADS = {f"sd{j}_counts": JITTER_COUNTS for j in (1, 2, 3)}
 
 
-def measure(fn) -> tuple[float, float]:
-    """(wall time s, peak traced memory MB) of one call."""
-    tracemalloc.start()
-    t0 = time.perf_counter()
-    fn()
-    elapsed = time.perf_counter() - t0
-    peak = tracemalloc.get_traced_memory()[1] / 1e6
-    tracemalloc.stop()
-    return elapsed, peak
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000, 100000])
-    args = ap.parse_args(argv)
-    station = StationConfig()
-    rng = np.random.default_rng(2026)
+def poses(station: StationConfig, n: int, seed: int) -> Iterator[PoseRecord]:
+    """``n`` simulated poses, simulated a chunk at a time; the first one mis-tagged (the
+    second one's hole and height: a real location of the plate, where the arm was not)."""
+    rng = np.random.default_rng(seed)
     true = perturbed_arm(station, rng)
-    print(f"{'poses':>8}{'job (s)':>10}{'job peak (MB)':>15}{'fit alone (s)':>15}"
-          f"{'baseline (s)':>14}{'baseline peak (MB)':>20}{'job / baseline':>16}")
-    with tempfile.TemporaryDirectory() as tmp:
+    for start in range(0, n, CHUNK):
+        plan = capture_plan(station, min(CHUNK, n - start), rng)
+        counts, targets = simulate_poses(true, station, plan, rng, jitter_counts=JITTER_COUNTS)
+        if start == 0:
+            plan[0], targets[0] = plan[1], targets[1]
+        for (h, z, e), c, t in zip(plan, counts.tolist(), targets.tolist()):
+            yield PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2],
+                             count1=c[0], count2=c[1], count3=c[2], **SPREADS)
+
+
+#: ``armcal calibrate`` the way it ran before the fit's sample: every pose fitted
+EVERY_POSE = ("import sys, calibrate.sample; calibrate.sample.FIT_MAX_POSES = 10**12; "
+              "from daq.cli import main; sys.exit(main(sys.argv[1:]))")
+
+
+def calibrate_child(db: Path, tmp: Path, every_pose: bool) -> Child:
+    """``armcal calibrate --json`` on ``db`` as a child process (now, or with every pose fitted)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ARMCAL_")} | {
+        "ARMCAL_SYSTEM_CONFIG": str(tmp / "none.toml")}
+    argv = [sys.executable, "-c", EVERY_POSE] if every_pose else armcal_command()
+    run = child([*argv, "calibrate", "--db", str(db), "--json"], env, check=False)
+    if run.exit_code not in (0, 3):
+        raise SystemExit(f"armcal calibrate failed ({run.exit_code}) on {db.name}")
+    return run
+
+
+def _shift(value: float | None) -> str:
+    return "not flagged" if value is None else f"{value:.2g}"
+
+
+def one_size(n: int, tmp: Path, station: StationConfig, with_baseline: bool, seed: int) -> list[object]:
+    """Store ``n`` poses, run the job (and the baseline) on copies of them: the table's row."""
+    db = tmp / f"poses{n}.sqlite"
+    with open_store(db) as store:
+        store.import_poses(poses(station, n, seed))
+    copies = {label: tmp / f"poses{n}-{label}.sqlite" for label in ("job", "baseline")}
+    runs = {}
+    for label in ("job", "baseline") if with_baseline else ("job",):  # one at a time, on the same poses
+        shutil.copyfile(db, copies[label])
+        runs[label] = calibrate_child(copies[label], tmp, every_pose=label == "baseline")
+    job = runs["job"]
+    outcome = json.loads(job.stdout)
+    with open_store(copies["job"]) as store:
+        cal = store.calibration(outcome["calibration_id"])
+    row: list[object] = [f"{n:,}", f"{job.wall_s:.2f}", f"{job.cpu_s:.2f}", f"{job.rss_mb:.0f}",
+                         outcome["promotion_code"], _shift(outcome.get("outlier_shift_sigma")), cal.n_poses]
+    if not with_baseline:
+        return [*row, "-", "-", "-", "-", "-"]
+    base = runs["baseline"]
+    with open_store(copies["baseline"]) as store:
+        every = store.calibration(json.loads(base.stdout)["calibration_id"])
+    cov = every.record.fit.covariance_matrix
+    assert cov is not None
+    shift = parameter_shift_sigma(np.asarray(every.values), np.asarray(cal.values), cov, np.diag(cov) > 0)
+    return [*row, f"{base.wall_s:.2f}", f"{base.cpu_s:.2f}", f"{base.rss_mb:.0f}",
+            f"{job.cpu_s / base.cpu_s:.2f}", f"{shift:.2g}"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=list(SIZES), help="pose counts (default 1k to 1M)")
+    ap.add_argument("--baseline-sizes", type=int, nargs="*", default=list(BASELINE_SIZES),
+                    help="the sizes the baseline runs at too (default up to 100k: at 1M it needs minutes and GB)")
+    ap.add_argument("--seed", type=int, default=2026, help="the simulated arm's and poses' seed")
+    add_smoke(ap)
+    args = ap.parse_args(argv)
+    if args.smoke:
+        args.sizes = args.baseline_sizes = [40]  # still the command twice: the job and the baseline
+    print_machine()
+    station = StationConfig()
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="armcal-bench-nightly-") as tmp:
         for n in args.sizes:
-            plan = capture_plan(station, n, rng)
-            counts, targets = simulate_poses(true, station, plan, rng)
-            db = Path(tmp) / f"poses{n}.sqlite"
-            with open_store(db) as store:
-                store.import_poses([
-                    PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2],
-                               count1=int(c[0]), count2=int(c[1]), count3=int(c[2]))
-                    for (h, z, e), c, t in zip(plan, counts, targets)
-                ])
-            with open_store(db) as store:
-                job_s, job_mb = measure(lambda: calibrate_and_promote(store, station))
-            fit_s, _ = measure(lambda c=counts, t=targets: fit.run_calibration(c, t, station))
-            base_s, base_mb = measure(lambda c=counts, t=targets: cold_baseline(c, t, station))
-            print(f"{n:>8}{job_s:>10.2f}{job_mb:>15.0f}{fit_s:>15.2f}{base_s:>14.2f}{base_mb:>20.0f}"
-                  f"{job_s / base_s:>16.2f}")
+            rows.append(one_size(n, Path(tmp), station, n in args.baseline_sizes, args.seed))
+    print_table(["poses", "armcal calibrate s", "CPU s", "peak RSS MB", "decision", "mis-tag shift σ", "poses fitted",
+                 "baseline s", "baseline CPU s", "baseline peak RSS MB", "CPU job / baseline", "sample vs all σ"],
+                rows)
+    print(f"targets: armcal calibrate at 100,000 poses <= 5 s and 250 MB, at 1,000,000 <= 60 s and 1.5 GB; "
+          f"a fit reads at most {calibrate.sample.FIT_MAX_POSES:,} poses; one mis-tagged pose blocks "
+          f"promotion only when it moves the fit by more than {OutlierGuard().blocking_shift_sigma:g} σ")
     return 0
 
 

@@ -20,7 +20,10 @@ from __future__ import annotations
 
 import argparse
 import random
+import sys
 import time
+
+from _bench import add_smoke, print_machine, print_table
 
 from calibrate.errors import ProtocolError
 from daq.enc3.codec import SOF, FrameParser, Sample, decode_frame, encode_word
@@ -98,12 +101,16 @@ def time_feed(feed, stream: bytes, chunk: int, repeat: int) -> tuple[float, int]
     return best, frames
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=200_000, help="SAMPLE frames in the stream")
     ap.add_argument("--chunk", type=int, default=512, help="bytes per feed() call (a read)")
     ap.add_argument("--repeat", type=int, default=3, help="best of this many runs")
-    args = ap.parse_args()
+    add_smoke(ap)
+    args = ap.parse_args(argv)
+    if args.smoke:
+        args.frames, args.repeat = 2000, 1
+    print_machine()
 
     stream, intact = make_stream(args.frames)
     print(f"stream: {args.frames} SAMPLE frames ({intact} intact), {len(stream)} bytes, "
@@ -123,15 +130,16 @@ def main() -> None:
     assert n_fast == intact == n_naive == n_full, (n_fast, n_naive, n_full, intact)
 
     fast, naive, full = n_fast / t_fast, n_naive / t_naive, n_full / t_full
-    print(f"FrameParser          {fast:12,.0f} frames/s  = {fast / BOARD_MAX_FRAMES_S:6.1f}x the "
-          f"board's fastest ({BOARD_MAX_FRAMES_S}/s), {fast / naive:5.1f}x the naive baseline")
-    print(f"naive baseline       {naive:12,.0f} frames/s  = {naive / BOARD_MAX_FRAMES_S:6.1f}x the "
-          "board's fastest")
-    print(f"parser + readings    {full:12,.0f} frames/s  = {full / BOARD_MAX_FRAMES_S:6.1f}x the "
-          "board's fastest (the driver's whole per-sample path)")
+    print_table(["path", "frames/s", f"x the board's fastest ({BOARD_MAX_FRAMES_S}/s)", "x the naive baseline"], [
+        ["FrameParser", f"{fast:,.0f}", f"{fast / BOARD_MAX_FRAMES_S:.1f}", f"{fast / naive:.1f}"],
+        ["naive baseline", f"{naive:,.0f}", f"{naive / BOARD_MAX_FRAMES_S:.1f}", "1.0"],
+        ["parser + readings (the driver's whole per-sample path)", f"{full:,.0f}",
+         f"{full / BOARD_MAX_FRAMES_S:.1f}", f"{full / naive:.1f}"],
+    ])
     verdict = "meets" if fast >= TARGET_FRAMES_S else "MISSES"
     print(f"target {TARGET_FRAMES_S:,} frames/s: {verdict} it ({fast / TARGET_FRAMES_S:.2f}x)")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

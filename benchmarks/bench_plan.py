@@ -23,7 +23,6 @@ median of the random 2N on most arms, and on the median arm.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
@@ -31,6 +30,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _bench import add_smoke, print_machine
 
 from calibrate.arm import ArmModel
 from calibrate.fit import FitOptions, run_calibration
@@ -78,7 +79,7 @@ def predicted(terms, idx_sets):
                             for i in idx_sets]))
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arms", type=int, default=20)
     ap.add_argument("--n", type=int, default=12)
@@ -87,11 +88,15 @@ def main() -> int:
     ap.add_argument("--criterion", default="average", help="average, worst or d")
     ap.add_argument("--prior", default="weak", help="the plan's prior: weak or tolerances")
     ap.add_argument("--passes", type=int, default=EXCHANGE_PASSES, help="exchange passes after the greedy choice")
-    args = ap.parse_args()
+    add_smoke(ap)
+    args = ap.parse_args(argv)
+    if args.smoke:
+        args.arms, args.draws, args.passes, args.n = 1, 1, 0, 8
+    print_machine()
     station = StationConfig()
     nominal = nominal_vector(station)
     n, half = args.n, args.n // 2
-    print(f"load average {os.getloadavg()[0]:.2f}; {args.arms} arms, N = {n}, {args.draws} random draws of 2N")
+    print(f"{args.arms} arms, N = {n}, {args.draws} random draws of 2N")
     t = time.perf_counter()
     cand_nominal = candidate_poses(station, nominal)
     plan = plan_poses(station, nominal, np.zeros((0, 3)), (), n=n, candidates=cand_nominal,

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import shutil
 import sys
 import tempfile
@@ -38,6 +37,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _bench import add_smoke, print_machine, print_table
 
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig
@@ -123,7 +124,10 @@ def main(argv=None) -> int:
     ap.add_argument("--baseline-sizes", type=int, nargs="*", default=[100_000],
                     help="sizes at which the old path runs too (default 100,000; it is slow)")
     ap.add_argument("--keep", metavar="DIR", help="keep the databases and reports in DIR")
+    add_smoke(ap)
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.sizes = args.baseline_sizes = [24]
     station = StationConfig()
     tmp = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="armcal-bench-report-"))
     tmp.mkdir(parents=True, exist_ok=True)
@@ -131,8 +135,9 @@ def main(argv=None) -> int:
     for name in ("calibrate.fit", "daq.nightly.certificate", "daq.nightly.publish", "daq.nightly.report"):
         importlib.import_module(name)
 
-    print(f"load average {os.getloadavg()[0]:.1f}")
-    print(f"{'poses':>10} {'path':<9}{'time (s)':>10}{'index.html (MB)':>17}{'folder (MB)':>13}  target")
+    print_machine()
+    rows: list[list[object]] = []
+    notes: list[str] = []
     ok = True
     try:
         for n in args.sizes:
@@ -140,7 +145,7 @@ def main(argv=None) -> int:
             if not db.exists():
                 t0 = time.perf_counter()
                 make_db(db, n, station)
-                print(f"{n:>10} setup: {time.perf_counter() - t0:.1f} s (poses stored and fitted once)")
+                notes.append(f"{n:,} poses: setup {time.perf_counter() - t0:.1f} s (poses stored and fitted once)")
             settings = Settings(db=db)
             results = {}
             with open_store(db) as store:
@@ -168,16 +173,19 @@ def main(argv=None) -> int:
                         ok = ok and met
                         target = (f"≤ {t_s:g} s" + (f", ≤ {t_mb:g} MB" if t_mb else "")
                                   + (": met" if met else ": MISSED"))
-                    print(f"{n:>10} {label:<9}{wall:>10.1f}{html_mb:>17.2f}{all_mb:>13.1f}  {target}")
+                    rows.append([f"{n:,}", label, f"{wall:.1f}", f"{html_mb:.2f}", f"{all_mb:.1f}", target or "-"])
                     if label == "new":
-                        print(f"{'':>10}   where: {stages}")
+                        notes.append(f"{n:,} poses, new path: where: {stages}")
             if "old" in results:
                 (nw, nh), (ow, oh) = results["new"], results["old"]
-                print(f"{n:>10} new / old: time {nw / ow:.2f}, index.html {nh / oh:.3f} "
-                      f"({ow / nw:.1f}x faster, {oh / nh:.0f}x smaller)")
+                notes.append(f"{n:,} poses, new / old: time {nw / ow:.2f}, index.html {nh / oh:.3f} "
+                             f"({ow / nw:.1f}x faster, {oh / nh:.0f}x smaller)")
     finally:
         if not args.keep:
             shutil.rmtree(tmp, ignore_errors=True)
+    print_table(["poses", "path", "time s", "index.html MB", "folder MB", "target"], rows)
+    for note in notes:
+        print(note)
     print("targets met" if ok else "TARGET MISSED")
     return 0 if ok else 1
 

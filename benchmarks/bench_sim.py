@@ -29,9 +29,11 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 
 import serial
+from _bench import add_smoke, print_machine, print_table
 
 from calibrate.errors import BoardTimeout
 from daq.board.driver import BoardDriver
@@ -98,23 +100,28 @@ def fake_clock_speed(board_seconds: float) -> float:
     return board_seconds / (time.perf_counter() - t0)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=2.0, help="length of each pacing run (default 2)")
-    args = ap.parse_args()
-    print(f"load average {os.getloadavg()[0]:.2f} (1 min), {os.cpu_count()} cores")
+    add_smoke(ap)
+    args = ap.parse_args(argv)
+    ack_s, board_s = (0.3, 10.0) if not args.smoke else (0.05, 0.5)
+    if args.smoke:
+        args.seconds = 0.2
+    print_machine()
     exact = pacing_virtual(args.seconds)
     got, elapsed = pacing_pty(args.seconds)
-    print(f"pacing at {BAUD} baud: pty {got / elapsed:.0f} bytes/s, fake clock {exact / args.seconds:.0f} "
-          f"bytes/s (baud/10 = {BAUD // 10}); pty / fake clock = {got / elapsed / (exact / args.seconds):.3f}")
-    rule = 3 * 0.3
-    took = give_up_s()
-    print(f"driver gives up on a silent port after {took:.2f} s; the rule says {rule:.2f} s; "
-          f"ratio {took / rule:.2f}")
-    speed = fake_clock_speed(10.0)
-    print(f"fake clock: {speed:.0f} board seconds per wall second streaming 600 Hz "
-          f"(pty board: 1); {speed:.0f}x")
+    rule = 3 * ack_s
+    took = give_up_s(ack_s)
+    speed = fake_clock_speed(board_s)
+    print_table(["figure", "measured", "reference", "ratio"], [
+        [f"pacing at {BAUD} baud, bytes/s", f"pty {got / elapsed:.0f}",
+         f"fake clock {exact / args.seconds:.0f} (baud/10 = {BAUD // 10})", f"{got / elapsed / (exact / args.seconds):.3f}"],
+        ["driver's give-up on a silent port, s", f"{took:.2f}", f"the rule: {rule:.2f}", f"{took / rule:.2f}"],
+        ["board seconds per wall second streaming 600 Hz", f"fake clock {speed:.0f}", "pty board 1", f"{speed:.0f}"],
+    ])
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -32,7 +32,8 @@ import tarfile
 import tempfile
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from _bench import ROOT, add_smoke, print_machine, print_table
+
 COMMANDS: dict[str, list[str]] = {
     "--version": ["--version"],
     "status (no daemon)": ["status", "--socket", "/nonexistent/armcal.sock"],
@@ -74,32 +75,39 @@ def child_cpu_s(argv: list[str], tree: Path, env: dict[str, str]) -> float:
     return (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=7, help="runs of each command on each tree (default 7)")
     ap.add_argument("--baseline", metavar="REV", help="the commit to compare with (default: see the docstring)")
-    args = ap.parse_args()
+    add_smoke(ap)
+    args = ap.parse_args(argv)
+    commands = {"--version": COMMANDS["--version"]} if args.smoke else COMMANDS  # smoke: one run of the lightest
+    if args.smoke:
+        args.repeats = 1
     rev = args.baseline or default_baseline()
+    print_machine()
     env = {k: v for k, v in os.environ.items() if not k.startswith("ARMCAL_") and k != "PYTHONDONTWRITEBYTECODE"}
     env["ARMCAL_SYSTEM_CONFIG"] = "/nonexistent/armcal.toml"
-    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; baseline {rev[:10]}; "
-          f"{args.repeats} runs each; median CPU (user + system) of the child")
+    print(f"baseline {rev[:10]}; {args.repeats} runs each; median CPU (user + system) of the child")
     with tempfile.TemporaryDirectory(prefix="armcal-bench-startup-") as tmp:
         trees = {"now": ROOT, "baseline": unpack(rev, Path(tmp))}
-        runs = {"python -c pass": [sys.executable, "-c", "pass"]} | {
-            name: [sys.executable, "-m", "daq", *argv] for name, argv in COMMANDS.items()}
+        floor = {} if args.smoke else {"python -c pass": [sys.executable, "-c", "pass"]}
+        runs = floor | {
+            name: [sys.executable, "-m", "daq", *argv] for name, argv in commands.items()}
         for argv in runs.values():  # byte-code written, caches warm
             for tree in trees.values():
-                child_cpu_s(argv, tree, env)
+                if not args.smoke:
+                    child_cpu_s(argv, tree, env)
         cpu: dict[tuple[str, str], list[float]] = {}
         for _ in range(args.repeats):
             for name, argv in runs.items():
                 for label, tree in trees.items():
                     cpu.setdefault((name, label), []).append(child_cpu_s(argv, tree, env))
-    print(f"{'command':<22}{'now s':>9}{'baseline s':>12}{'baseline / now':>16}")
+    rows = []
     for name in runs:
         now, base = statistics.median(cpu[name, "now"]), statistics.median(cpu[name, "baseline"])
-        print(f"{name:<22}{now:>9.3f}{base:>12.3f}{base / now if now else float('nan'):>15.1f}×")
+        rows.append([name, f"{now:.3f}", f"{base:.3f}", f"{base / now if now else float('nan'):.1f}×"])
+    print_table(["command", "now s", "baseline s", "baseline / now"], rows)
     return 0
 
 

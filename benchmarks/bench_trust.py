@@ -55,6 +55,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _bench import add_smoke, print_machine, print_table
 
 from calibrate.ik import refine_batch_deg
 from calibrate.jacobian import joint_space_jacobian
@@ -291,8 +294,7 @@ def summarise(rows) -> None:
     print(f"\nruns {len(rows)} (+{len(errors)} refused with an error)")
     for r in errors[:5]:
         print(f"  error: {r['set']} {r['flow']} arm {r['arm']}: {r['error'][:160]}")
-    print(f"\n{'set':<22}{'flow':<9}{'n':>3}{'promoted':>9}{'worse':>7}{'worst×':>8}{'improbable':>11}"
-          f"{'  causes'}")
+    table_rows = []
     worse_total = promoted_total = 0
     for name in SETS:
         for flow in FLOWS:
@@ -305,8 +307,10 @@ def summarise(rows) -> None:
             causes = Counter(r["cause"] for r in sel if r["improbable"])
             worse_total += len(worse)
             promoted_total += len(prom)
-            print(f"{name:<22}{flow:<9}{len(sel):>3}{len(prom):>9}{len(worse):>7}{worst:>8.2f}"
-                  f"{sum(r['improbable'] for r in sel):>11}  {dict(causes) if causes else ''}")
+            table_rows.append([name, flow, len(sel), len(prom), len(worse), f"{worst:.2f}",
+                               sum(r["improbable"] for r in sel), dict(causes) if causes else ""])
+    print()
+    print_table(["set", "flow", "n", "promoted", "worse", "worst×", "improbable", "causes"], table_rows)
     print(f"\npromotions worse than the calibration they replaced: {worse_total} of {promoted_total} (goal 0)")
     ver = [r for r in rows if r.get("verified")]
     for rule, key in (("decision rule (measured and the volume)", "passed"),
@@ -346,7 +350,11 @@ def main(argv=None) -> int:
     ap.add_argument("--load", type=Path, nargs="+", help="summarise saved runs instead of running")
     ap.add_argument("--verbose", action="store_true", help="one line a run")
     ap.add_argument("--repeated-cv", action="store_true", help="only the held-out error of repeated poses")
+    add_smoke(ap)
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.arms, args.sets, args.flows = 1, ["ordinary-12"], ["fresh"]
+    print_machine()
     if args.repeated_cv:
         repeated_cv(args.arms, StationConfig())
         return 0
@@ -355,7 +363,7 @@ def main(argv=None) -> int:
         return 0
     station = StationConfig(probe=PROBE_A)
     mpe = VerificationConfig()
-    print(f"load average {os.getloadavg()[0]:.1f}; {args.arms} arms x {len(args.sets)} sets x {len(args.flows)} flows")
+    print(f"{args.arms} arms x {len(args.sets)} sets x {len(args.flows)} flows")
     rows = []
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:

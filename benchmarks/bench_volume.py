@@ -31,6 +31,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _bench import add_smoke, print_machine, print_table
+
 from calibrate.fit import FitOptions, predict_tip_m, run_calibration
 from calibrate.params import nominal_vector
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
@@ -59,7 +61,11 @@ def sessions(station, rng):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=40, help="number of simulated arms (default 40)")
+    add_smoke(ap)
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.seeds = 1
+    print_machine()
     station = StationConfig()
     limit = station.calibration.max_volume_uncertainty_mm
     grid = working_volume(station)
@@ -79,15 +85,16 @@ def main(argv=None) -> int:
             rows.setdefault(name, []).append((rep.volume_uncertainty_mm["max"], ratio))
     print(f"{args.seeds} simulated arms, {len(grid_plan)} volume locations, limit {limit:g} mm, "
           f"{time.perf_counter() - start:.1f} s")
-    print(f"{'session':<28}{'volume max σ (mm): min':>24}{'median':>8}{'max':>8}"
-          f"{'volume error / nominal: median':>32}{'max':>7}{'pass':>7}{'worse & pass':>14}")
+    out = []
     for name, vals in rows.items():
         sig = np.array([v[0] for v in vals])
         ratio = np.array([v[1] for v in vals])
         passed = sig <= limit
         bad = int(np.sum(passed & (ratio >= 1.0)))
-        print(f"{name:<28}{sig.min():>24.3f}{np.median(sig):>8.3f}{sig.max():>8.3f}"
-              f"{np.median(ratio):>32.3f}{ratio.max():>7.3f}{int(passed.sum()):>4}/{len(sig):<3}{bad:>12}")
+        out.append([name, f"{sig.min():.3f}", f"{np.median(sig):.3f}", f"{sig.max():.3f}",
+                    f"{np.median(ratio):.3f}", f"{ratio.max():.3f}", f"{int(passed.sum())}/{len(sig)}", bad])
+    print_table(["session", "volume max σ mm: min", "median", "max", "volume error / nominal: median", "max",
+                 "pass", "worse & pass"], out)
     return 0
 
 

@@ -41,6 +41,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from _bench import add_smoke, print_machine, table  # noqa: E402
+
 from daq.service.daemon import Daemon  # noqa: E402
 from daq.settings import Settings  # noqa: E402
 from firmware_sim.board import SimulatedBoard  # noqa: E402
@@ -102,6 +104,9 @@ def percentile(values: list[float], q: float) -> float:
     return v[min(len(v) - 1, round(q / 100 * (len(v) - 1)))]
 
 
+COLUMNS = ["phase", "pages", "cpu %", "Hz min", "Hz median", "p50 ms", "p95 ms"]
+
+
 def phase(name: str, pid: int, pages: list[Page], seconds: float) -> dict:
     for p in pages:
         p.arrivals.clear()
@@ -118,8 +123,8 @@ def phase(name: str, pid: int, pages: list[Page], seconds: float) -> dict:
     row = {"phase": name, "cpu_pct": 100 * (c1 - c0) / wall, "pages": len(pages),
            "rate_min": rates[0] if rates else math.nan, "rate_median": percentile(rates, 50),
            "p50_ms": 1000 * percentile(lat, 50), "p95_ms": 1000 * percentile(lat, 95)}
-    print(f"{name:<12}{row['pages']:>6}{row['cpu_pct']:>10.1f}{row['rate_min']:>11.1f}{row['rate_median']:>11.1f}"
-          f"{row['p50_ms']:>10.1f}{row['p95_ms']:>10.1f}", flush=True)
+    row["cells"] = [name, row["pages"], f"{row['cpu_pct']:.1f}", f"{row['rate_min']:.1f}",
+                    f"{row['rate_median']:.1f}", f"{row['p50_ms']:.1f}", f"{row['p95_ms']:.1f}"]
     return row
 
 
@@ -136,12 +141,16 @@ def first_line(proc: subprocess.Popen) -> str:
     return line
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=10.0, help="length of each phase (default 10)")
     ap.add_argument("--pages", type=int, default=20, help="pages of the crowded phase (default 20)")
-    args = ap.parse_args()
-    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", flush=True)
+    add_smoke(ap)
+    args = ap.parse_args(argv)
+    follow_s, unplug_s = (2.0, 3.0) if not args.smoke else (0.5, 1.0)
+    if args.smoke:
+        args.seconds, args.pages = 0.5, 2
+    print_machine()
     tmp = Path(tempfile.mkdtemp(prefix="armcal-bench-web-"))
     board = SimulatedBoard(seed=1, link=str(tmp / "enc3"))
     board.start()
@@ -159,8 +168,7 @@ def main() -> int:
         base, token = url.split("/?token=")
         host, port = base.removeprefix("http://").rsplit(":", 1)
         board.set_motion(swing)
-        time.sleep(2.0)  # the console follows the stream
-        print(f"{'phase':<12}{'pages':>6}{'cpu %':>10}{'Hz min':>11}{'Hz median':>11}{'p50 ms':>10}{'p95 ms':>10}")
+        time.sleep(follow_s)  # the console follows the stream
         baseline = phase("no page", proc.pid, [], args.seconds)
         one = [Page(host, int(port), token, stop)]
         one[0].start()
@@ -172,16 +180,17 @@ def main() -> int:
         for p in crowd:
             p.ready.wait(10)
         many = phase(f"{args.pages} pages", proc.pid, crowd, args.seconds)
+        print(table(COLUMNS, [r["cells"] for r in (baseline, single, many)]), flush=True)
         print(f"one page costs {single['cpu_pct'] - baseline['cpu_pct']:.1f} % of a core over the idle console; "
               f"{args.pages} pages cost {many['cpu_pct'] / max(single['cpu_pct'], 1e-9):.1f}x one page")
         # an unplug, as the first page sees it
         watcher = one[0]
         board.set_motion(None)
-        time.sleep(1.0)
+        time.sleep(follow_s / 2)
         t_unplug = time.monotonic()
-        board.inject(Fault.UNPLUG, seconds=3.0)
+        board.inject(Fault.UNPLUG, seconds=unplug_s)
         gone = next_state(watcher, "gone", t_unplug, 10.0)
-        t_back = t_unplug + 3.0
+        t_back = t_unplug + unplug_s
         ok = next_state(watcher, "ok", t_back, 15.0)
         print(f"unplug -> 'board gone' on the page: {gone:.2f} s; replug -> 'board ok': {ok:.2f} s")
         targets = [single["cpu_pct"] <= 5.0, many["rate_min"] >= 10.0, gone <= 2.0]

@@ -25,6 +25,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _bench import add_smoke, print_machine, print_table
+
 from calibrate.fit import FitOptions, run_calibration
 from calibrate.jacobian import joint_space_jacobian
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
@@ -62,7 +64,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arms", type=int, default=20, help="simulated arms (default 20)")
     ap.add_argument("--repeats", type=int, default=5, help="passes over the arms (default 5)")
+    add_smoke(ap)
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.arms, args.repeats = 2, 1
+    print_machine()
     station = StationConfig()
     cases = []
     for seed in range(args.arms):
@@ -75,8 +81,9 @@ def main(argv=None) -> int:
     new_s, new = _cpu_per_call(worst_tip_error_bound_mm, cases, station, args.repeats)
     diff = max(abs(a - b) / b for a, b in zip(new, base))
     print(f"{len(cases)} calibrations x {args.repeats}, {TIP_SAMPLES} draws each")
-    print(f"baseline (previous path): {base_s * 1e3:7.1f} ms CPU a bound")
-    print(f"current:                  {new_s * 1e3:7.1f} ms CPU a bound   ratio {base_s / new_s:.2f}x faster")
+    print_table(["path", "ms CPU a bound", "baseline / path"],
+                [["baseline (previous path)", f"{base_s * 1e3:.1f}", "1.00"],
+                 ["current", f"{new_s * 1e3:.1f}", f"{base_s / new_s:.2f}"]])
     print(f"largest relative difference of the bounds: {diff:.1e}")
     return 0
 

@@ -23,6 +23,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import itertools
 
+from _bench import add_smoke, print_machine, print_table
+
 from daq.board.driver import BoardDriver
 from firmware_sim.board import Fault, SimulatedBoard
 
@@ -47,14 +49,18 @@ def expected_gaps(intact_seqs: list[int]) -> int:
     return lost
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="how long to stream (default 60)")
     ap.add_argument("--rate", type=int, default=1000, help="stream rate in Hz (default 1000)")
     ap.add_argument("--baud", type=int, default=230400, help="link baud rate (default 230400)")
     ap.add_argument("--seed", type=int, default=1, help="seeds the board's faults")
     ap.add_argument("--no-unplug", action="store_true", help="skip the scheduled unplug and stall")
-    args = ap.parse_args()
+    add_smoke(ap)
+    args = ap.parse_args(argv)
+    if args.smoke:  # one second of faults, no unplug or stall (they need seconds to recover)
+        args.seconds, args.rate, args.no_unplug = 1.0, 200, True
+    print_machine()
 
     delivered: list[tuple[int, tuple[int, int, int]]] = []
     events: list[str] = []
@@ -112,8 +118,8 @@ def main() -> int:
           f"{bstats.get('skipped_samples', 0)} skipped by injected overruns, "
           f"{bstats.get('answers_lost', 0)} answers lost, resets {bstats.get('reset_random', 0)} "
           f"random + {bstats.get('replugs', 0)} replug")
-    print(f"driver delivered {len(delivered)}: missing {missing}, not sent intact {extra}, "
-          f"exact order and content: {exact}")
+    print_table(["seconds", "rate Hz", "sent", "intact", "delivered", "missing", "not sent intact", "exact"],
+                [[f"{elapsed:.1f}", args.rate, len(streamed), len(intact), len(delivered), missing, extra, exact]])
     print(f"driver counters: crc_errors {st.crc_errors} (bit flips {by_fault.get('bit_flip', 0)}), "
           f"lost_samples {st.lost_samples} (gaps in ground truth {expected_gaps([s for s, _ in intact])}), "
           f"overruns {st.overruns}, invalid {st.invalid_readings} {st.invalid_by_reason}, "

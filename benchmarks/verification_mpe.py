@@ -15,8 +15,10 @@ calibration reaches and what the nominal arm shows::
 from __future__ import annotations
 
 import argparse
+import sys
 
 import numpy as np
+from _bench import add_smoke, print_machine, print_table
 
 from calibrate.fit import FitOptions, run_calibration
 from calibrate.params import nominal_vector
@@ -26,20 +28,23 @@ from calibrate.verification import VerificationConfig, verify_model
 from daq.service.capture import verification_plan
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--poses", type=int, default=36)
     ap.add_argument("--jitter", type=float, default=0.3, help="seating jitter (counts, 1 sigma) of a second run")
-    args = ap.parse_args()
+    add_smoke(ap)
+    args = ap.parse_args(argv)
+    if args.smoke:
+        args.seeds, args.poses = 1, 12
+    print_machine()
     station = StationConfig()
     mpe = VerificationConfig()
     plan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(station)]
     rows = []
     print(f"MPE_E = {mpe.length_a_mm:g} mm + L/{mpe.length_k:g}, MPE_L = {mpe.articulation_mm:g} mm; "
           f"{len(plan)} verification poses, {args.poses} calibration poses")
-    print(f"{'seed':>4} {'jitter':>6} {'model':<10} {'ΣRMS held-out mm':>16} {'E max mm':>9} {'E/MPE':>6} "
-          f"{'L max mm':>9} {'L/MPE':>6} passed")
+    table_rows = []
     for seed in range(args.seeds):
         true = perturbed_arm(station, np.random.default_rng(seed))
         for jitter in (0.0, args.jitter):
@@ -54,9 +59,11 @@ def main() -> None:
                 r = verify_model(params, vc, vt, station, mpe, **kw)
                 ratio_e = float(np.max(np.abs(r.length.error_mm) / mpe.mpe_e_mm(r.length.nominal_mm)))
                 rows.append((name, jitter, r.e_max_mm, ratio_e, r.l_max_mm, r.passed))
-                held_txt = f"{held * 1e3:16.3f}" if held is not None else f"{'':16}"
-                print(f"{seed:>4} {jitter:>6.2f} {name:<10} {held_txt} {r.e_max_mm:9.3f} {ratio_e:6.2f} "
-                      f"{r.l_max_mm:9.3f} {r.l_max_mm / mpe.articulation_mm:6.2f} {r.passed}")
+                held_txt = f"{held * 1e3:.3f}" if held is not None else "-"
+                table_rows.append([seed, f"{jitter:.2f}", name, held_txt, f"{r.e_max_mm:.3f}", f"{ratio_e:.2f}",
+                                   f"{r.l_max_mm:.3f}", f"{r.l_max_mm / mpe.articulation_mm:.2f}", r.passed])
+    print_table(["seed", "jitter", "model", "ΣRMS held-out mm", "E max mm", "E/MPE", "L max mm", "L/MPE", "passed"],
+                table_rows)
     for jitter in (0.0, args.jitter):
         for name in ("nominal", "calibrated"):
             sel = [r for r in rows if r[0] == name and r[1] == jitter]
@@ -65,7 +72,8 @@ def main() -> None:
             print(f"{name:<10} jitter {jitter:.2f} counts: E max {min(e):.3f}..{max(e):.3f} mm (|E|/MPE_E up to "
                   f"{max(r[3] for r in sel):.2f}, at least {min(r[3] for r in sel):.2f}), L max "
                   f"{min(l_):.3f}..{max(l_):.3f} mm; passed {sum(r[5] for r in sel)} of {len(sel)}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
