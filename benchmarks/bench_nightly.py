@@ -35,8 +35,6 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as armcal sets it (daq.cli.BLAS_THREADS), before numpy
-
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import sqlite3
 import sys
 import typing
@@ -86,15 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-#: numpy's BLAS threads: the products armcal makes are small (N x 27 by 27, 81 x 81), so one
-#: thread is as fast on a quiet machine and several times faster on a busy one, where waiting
-#: threads spin (benchmarks/README.md, bench_nightly.py); the environment may still say otherwise
-BLAS_THREADS = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    for name, value in BLAS_THREADS.items():  # before any command imports numpy
-        os.environ.setdefault(name, value)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -11,7 +11,6 @@ and calibration under the certificates folder.
 from __future__ import annotations
 
 import json
-from contextlib import AbstractContextManager, nullcontext
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -20,6 +19,7 @@ from calibrate.gof import location_groups
 from calibrate.json_safe import json_safe
 from calibrate.progress import ProgressCallback, report_step
 from daq.nightly.compare import report_histories
+from daq.nightly.run import one_blas_thread
 from daq.settings import Settings
 from daq.store.files import write_atomic
 from daq.store.storage import Store, StoredCalibration
@@ -30,18 +30,6 @@ class PublishedReport(NamedTuple):
 
     files: list[Path]
     certificate_number: int
-
-
-def one_blas_thread() -> AbstractContextManager[Any]:
-    """The BLAS library on one thread while a report is made: its matrices are small (a swarm's
-    cost, a 3 x 15 Jacobian), and a second thread waiting on a shared, busy core made the
-    fits for the convergence plot several times slower.  (An environment installed before
-    threadpoolctl was a dependency makes the same report, without the limit.)"""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:
-        return nullcontext()
-    return threadpool_limits(limits=1, user_api="blas")
 
 
 def build_report(store: Store, cal: StoredCalibration, settings: Settings, out_dir: Path,

@@ -42,6 +42,7 @@ Outcome (the decision's code) and exit code (for a scheduler)::
 from __future__ import annotations
 
 from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -214,6 +215,19 @@ def baseline_on(store: Store, counts: np.ndarray, targets_m: np.ndarray, station
     )
 
 
+def one_blas_thread() -> AbstractContextManager[Any]:
+    """The BLAS library on one thread while a calibration or a report is made: their matrices
+    are small (a swarm's cost, N x 27 by 27, 81 x 81), and a second thread waiting on a shared,
+    busy core made them several times slower (a 20,000-pose nightly job 12.5 s with two threads,
+    2.2 s with one, load average 15).  (An environment installed before threadpoolctl was a
+    dependency runs the same code, without the limit.)"""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def calibrate_and_promote(
     store: Store,
     station: StationConfig,
@@ -271,7 +285,8 @@ def calibrate_and_promote(
     policy = PromotionPolicy() if policy is None else policy
     guard = OutlierGuard() if guard is None else guard
     _check_options(fit, guard)
-    guarded = _fit_guarded(store, station, fit, guard, callback, progress)
+    with one_blas_thread():
+        guarded = _fit_guarded(store, station, fit, guard, callback, progress)
     report, poses, outliers, excluded = guarded.report, guarded.fitted, guarded.outliers, guarded.excluded
     counts, targets = pose_arrays(poses)
     # flagged poses block only when they moved the fit (one in a million does not)
