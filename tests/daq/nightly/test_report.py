@@ -181,8 +181,9 @@ def _pose_table_rows(html: str) -> list[str]:
 
 
 @pytest.mark.timeout(120)
-def test_past_its_limits_the_report_summarises_and_links_every_pose_to_the_csv(calibrated_db, tmp_path):
-    """The same 24 poses with the limits set low: the page summarises, the CSV holds them all."""
+def test_past_its_limits_the_report_summarises_and_links_every_pose_to_the_csv(calibrated_db, lm_report, tmp_path):
+    """The same 24 poses with the limits set low: the page summarises, the CSV holds them all
+    (beside the module's report of the same calibration within its limits)."""
     import csv
 
     from daq.nightly.publish import build_report
@@ -190,14 +191,15 @@ def test_past_its_limits_the_report_summarises_and_links_every_pose_to_the_csv(c
     from daq.settings import Settings
 
     path, ids = calibrated_db
+    full_dir, _ = lm_report  # the active calibration: lm
     settings = Settings(db=path)
     with open_store(path) as store:
         cal = store.calibration(ids["lm"])
-        full = build_report(store, cal, settings, tmp_path / "full", fit_missing=False).files
         small = build_report(store, cal, settings, tmp_path / "small", fit_missing=False,
                              limits=ReportLimits(table_rows=10, worst_rows=5, plot_poses=10, plot_bins=6)).files
-    assert {p.name for p in full} == {p.name for p in small} and POSES_CSV in {p.name for p in full}
-    page = (tmp_path / "full" / "index.html").read_text(encoding="utf-8")
+    full = {p.name for p in full_dir.iterdir()}
+    assert full == {p.name for p in small} and POSES_CSV in full
+    page = (full_dir / "index.html").read_text(encoding="utf-8")
     assert len(_pose_table_rows(page)) == 24 and f'<a href="{POSES_CSV}">' in page  # every pose, and the CSV
     page = (tmp_path / "small" / "index.html").read_text(encoding="utf-8")
     assert len(_pose_table_rows(page)) == 5  # the worst five
@@ -215,10 +217,10 @@ def test_past_its_limits_the_report_summarises_and_links_every_pose_to_the_csv(c
     # each plot is drawn aggregated past the plot limit, and still a real plot; the page says so
     for name in ("errors_per_axis.png", "plate_map.png"):
         _check_png((tmp_path / "small" / name).read_bytes())
-        assert (tmp_path / "small" / name).read_bytes() != (tmp_path / "full" / name).read_bytes()
+        assert (tmp_path / "small" / name).read_bytes() != (full_dir / name).read_bytes()
     assert "aggregated: 24 poses in 6 bins of about 4 consecutive poses" in page
     assert "aggregated: the mean residual of 24 poses at each of their 24 locations" in page
-    assert "aggregated" not in (tmp_path / "full" / "index.html").read_text(encoding="utf-8")
+    assert "aggregated" not in (full_dir / "index.html").read_text(encoding="utf-8")
 
 
 def test_the_methods_fitted_for_the_plot_keep_every_location():
@@ -232,7 +234,7 @@ def test_the_methods_fitted_for_the_plot_keep_every_location():
 
 
 @pytest.mark.timeout(120)
-def test_the_report_warns_of_repeated_identical_readings(tmp_path, true_arm):
+def test_the_report_warns_of_repeated_identical_readings(tmp_path, true_arm, lm_report):
     from support import simulated_records
 
     from daq.nightly.publish import build_report
@@ -247,9 +249,5 @@ def test_the_report_warns_of_repeated_identical_readings(tmp_path, true_arm):
     page = (tmp_path / "rep" / "index.html").read_text(encoding="utf-8")
     assert "3 of the 27 poses repeat an identical reading" in page and "only 24 distinct readings" in page
     assert "<li>poses: 27 (24 distinct readings) at 24 locations" in page
-    clean = tmp_path / "clean.sqlite"
-    with open_store(clean) as store:
-        store.import_poses(records)
-        cal = store.calibration(calibrate_and_promote(store, STATION).calibration_id)
-        build_report(store, cal, Settings(db=clean), tmp_path / "clean", fit_missing=False)
-    assert "repeat an identical reading" not in (tmp_path / "clean" / "index.html").read_text(encoding="utf-8")
+    clean, _ = lm_report  # the module's report: the same 24 poses (pose_db's), none repeated
+    assert "repeat an identical reading" not in (clean / "index.html").read_text(encoding="utf-8")
