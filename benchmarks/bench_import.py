@@ -86,25 +86,32 @@ def main(argv: list[str] | None = None) -> int:
     add_smoke(ap)
     args = ap.parse_args(argv)
     if args.smoke:
-        args.rows, args.baseline_rows = 200, 100
+        args.rows = args.baseline_rows = 100  # one streamed import serves as both
     print_machine()
     armcal = armcal_command()
     with tempfile.TemporaryDirectory(prefix="armcal-bench-") as tmp:
         big, small = Path(tmp) / "big.csv", Path(tmp) / "small.csv"
         write_csv(big, args.rows)
-        write_csv(small, args.baseline_rows, seed=2)
+        if args.baseline_rows == args.rows:
+            small = big
+        else:
+            write_csv(small, args.baseline_rows, seed=2)
         print(f"{args.rows:,} rows ({big.stat().st_size / 1e6:.1f} MB), "
               f"baseline {args.baseline_rows:,} rows ({small.stat().st_size / 1e6:.1f} MB)")
         results = {}
         rows: list[list[object]] = []
-        for label, argv, n in (
+        runs = [
             ("csv only", [sys.executable, "-c", CSV_ONLY, str(big)], args.rows),
             ("armcal import", [*armcal, "import", "--db", f"{tmp}/stream.sqlite", str(big)], args.rows),
             ("armcal import (baseline rows)", [*armcal, "import", "--db", f"{tmp}/stream_small.sqlite", str(small)],
              args.baseline_rows),
             ("read-all baseline", [sys.executable, "-c", READ_ALL, str(small), f"{tmp}/readall.sqlite"],
              args.baseline_rows),
-        ):
+        ]
+        for label, argv, n in runs:
+            if small == big and label == "armcal import (baseline rows)":  # the same file: the same run
+                results[label] = results["armcal import"]
+                continue
             wall, mb, out = run(argv)
             results[label] = (n, wall, mb)
             rows.append([label, f"{n:,}", f"{wall:.1f}", f"{n / wall:,.0f}", f"{mb:.1f}", out[:60].replace("|", "/")])

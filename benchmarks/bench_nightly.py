@@ -10,7 +10,9 @@ volume, outlier guard, store) runs:
 * **job**: ``armcal calibrate --json`` itself, a child process of this one:
   its wall time, CPU time (user + system: what the machine's load moves
   least) and peak RSS (the station's targets: 100 k <= 5 s and 250 MB, 1 M <=
-  60 s and 1.5 GB), its decision and how many poses it fitted;
+  60 s and 1.5 GB), its decision, how far the mis-tagged pose had moved the
+  fit before it was left out (``outlier_shift_sigma``) and how many poses it
+  fitted;
 * **baseline** (the sizes of ``--baseline-sizes``): the same command the way it
   ran before the fit's sample (:mod:`calibrate.sample` with its limit lifted:
   every pose fitted), on a copy of the same database, right after the job in
@@ -21,17 +23,20 @@ volume, outlier guard, store) runs:
 
     python3 benchmarks/bench_nightly.py        # 1k, 10k, 100k, 1M (baseline up to 100k; about 10 minutes)
     python3 benchmarks/bench_nightly.py --sizes 1000 10000
-    python3 benchmarks/bench_nightly.py --smoke     # 40 poses
+    python3 benchmarks/bench_nightly.py --smoke     # 40 poses, both commands run in this process
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import os
 import shutil
 import sys
 import tempfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -74,8 +79,12 @@ EVERY_POSE = ("import sys, calibrate.sample; calibrate.sample.FIT_MAX_POSES = 10
               "from daq.cli import main; sys.exit(main(sys.argv[1:]))")
 
 
-def calibrate_child(db: Path, tmp: Path, every_pose: bool) -> Child:
-    """``armcal calibrate --json`` on ``db`` as a child process (now, or with every pose fitted)."""
+def calibrate_child(db: Path, tmp: Path, every_pose: bool, in_process: bool = False) -> Child:
+    """``armcal calibrate --json`` on ``db`` as a child process (now, or with every pose fitted);
+    ``in_process``: the same command in this process (the smoke size: no interpreter started,
+    so no figure but the decision means anything)."""
+    if in_process:
+        return calibrate_here(db, every_pose)
     env = {k: v for k, v in os.environ.items() if not k.startswith("ARMCAL_")} | {
         "ARMCAL_SYSTEM_CONFIG": str(tmp / "none.toml")}
     argv = [sys.executable, "-c", EVERY_POSE] if every_pose else armcal_command()
@@ -86,10 +95,27 @@ def calibrate_child(db: Path, tmp: Path, every_pose: bool) -> Child:
 
 
 def _shift(value: float | None) -> str:
-    return "not flagged" if value is None else f"{value:.2g}"
+    return "not left out" if value is None else f"{value:.2g}"
 
 
-def one_size(n: int, tmp: Path, station: StationConfig, with_baseline: bool, seed: int) -> list[object]:
+def calibrate_here(db: Path, every_pose: bool) -> Child:
+    """``armcal calibrate --json`` on ``db`` in this process (``every_pose``: the sample's limit lifted)."""
+    from daq.cli import main as armcal
+
+    limit = calibrate.sample.FIT_MAX_POSES
+    calibrate.sample.FIT_MAX_POSES = 10**12 if every_pose else limit
+    out = io.StringIO()
+    t0, c0 = time.perf_counter(), time.process_time()
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(io.StringIO()):
+            code = armcal(["calibrate", "--db", str(db), "--json"])
+    finally:
+        calibrate.sample.FIT_MAX_POSES = limit
+    return Child(time.perf_counter() - t0, time.process_time() - c0, float("nan"), code, out.getvalue())
+
+
+def one_size(n: int, tmp: Path, station: StationConfig, with_baseline: bool, seed: int,
+             in_process: bool = False) -> list[object]:
     """Store ``n`` poses, run the job (and the baseline) on copies of them: the table's row."""
     db = tmp / f"poses{n}.sqlite"
     with open_store(db) as store:
@@ -98,7 +124,7 @@ def one_size(n: int, tmp: Path, station: StationConfig, with_baseline: bool, see
     runs = {}
     for label in ("job", "baseline") if with_baseline else ("job",):  # one at a time, on the same poses
         shutil.copyfile(db, copies[label])
-        runs[label] = calibrate_child(copies[label], tmp, every_pose=label == "baseline")
+        runs[label] = calibrate_child(copies[label], tmp, every_pose=label == "baseline", in_process=in_process)
     job = runs["job"]
     outcome = json.loads(job.stdout)
     with open_store(copies["job"]) as store:
@@ -126,19 +152,20 @@ def main(argv: list[str] | None = None) -> int:
     add_smoke(ap)
     args = ap.parse_args(argv)
     if args.smoke:
-        args.sizes = args.baseline_sizes = [40]  # still the command twice: the job and the baseline
+        args.sizes = args.baseline_sizes = [40]  # the job and the baseline, in this process
     print_machine()
     station = StationConfig()
     rows = []
     with tempfile.TemporaryDirectory(prefix="armcal-bench-nightly-") as tmp:
         for n in args.sizes:
-            rows.append(one_size(n, Path(tmp), station, n in args.baseline_sizes, args.seed))
+            rows.append(one_size(n, Path(tmp), station, n in args.baseline_sizes, args.seed, in_process=args.smoke))
     print_table(["poses", "armcal calibrate s", "CPU s", "peak RSS MB", "decision", "mis-tag shift σ", "poses fitted",
                  "baseline s", "baseline CPU s", "baseline peak RSS MB", "CPU job / baseline", "sample vs all σ"],
                 rows)
     print(f"targets: armcal calibrate at 100,000 poses <= 5 s and 250 MB, at 1,000,000 <= 60 s and 1.5 GB; "
-          f"a fit reads at most {calibrate.sample.FIT_MAX_POSES:,} poses; one mis-tagged pose blocks "
-          f"promotion only when it moves the fit by more than {OutlierGuard().blocking_shift_sigma:g} σ")
+          f"a fit reads at most {calibrate.sample.FIT_MAX_POSES:,} poses; flagged poses up to "
+          f"{OutlierGuard().leave_out_share:.1%} of them are left out of the fit, more block promotion; "
+          "'mis-tag shift σ': how far the mis-tagged pose had moved the fit before it was left out")
     return 0
 
 

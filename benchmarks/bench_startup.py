@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--baseline", metavar="REV", help="the commit to compare with (default: see the docstring)")
     add_smoke(ap)
     args = ap.parse_args(argv)
-    commands = {"--version": COMMANDS["--version"]} if args.smoke else COMMANDS  # smoke: one run of the lightest
+    commands = {} if args.smoke else COMMANDS  # smoke: the floor alone, once (the trees' code never compiled)
     if args.smoke:
         args.repeats = 1
     rev = args.baseline or default_baseline()
@@ -91,8 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"baseline {rev[:10]}; {args.repeats} runs each; median CPU (user + system) of the child")
     with tempfile.TemporaryDirectory(prefix="armcal-bench-startup-") as tmp:
         trees = {"now": ROOT, "baseline": unpack(rev, Path(tmp))}
-        floor = {} if args.smoke else {"python -c pass": [sys.executable, "-c", "pass"]}
-        runs = floor | {
+        runs = {"python -c pass": [sys.executable, "-c", "pass"]} | {
             name: [sys.executable, "-m", "daq", *argv] for name, argv in commands.items()}
         for argv in runs.values():  # byte-code written, caches warm
             for tree in trees.values():

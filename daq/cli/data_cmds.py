@@ -181,7 +181,7 @@ def calibration_document(run: Any) -> dict[str, Any]:
     doc.update(rec.fit.model_dump(mode="json"))
     doc.update(rec.model_dump(mode="json", include={"outliers", "excluded_outliers", "baseline", "verification",
                                                     "verification_skipped", "recommended", "probe",
-                                                    "outlier_shift_sigma"}))
+                                                    "left_out_outliers", "outlier_shift_sigma"}))
     return doc
 
 

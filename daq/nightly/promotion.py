@@ -403,18 +403,24 @@ class OutlierGuard:
         ... and how long it must be at least (m).
     exclude : bool
         Exclude the flagged poses (soft delete, with the reason) and refit without them.
-    blocking_shift_sigma : float
-        Flagged poses block promotion only when leaving them out moves the fitted
-        parameters by more than this many standard uncertainties (the shift's
-        Mahalanobis length in the fit's covariance, :func:`parameter_shift_sigma`):
-        one bad pose among 24 moves them by tens, one among a million by
-        thousandths (``benchmarks/README.md``, ``bench_nightly.py``).
+    leave_out_share : float
+        Without ``exclude``, flagged poses that are at most this share of the poses
+        are left out of the fit (not excluded: the database is untouched, the
+        journal names them) and do not block promotion; more block it.  One bad
+        pose moves a fit by several standard uncertainties at any size (17 at
+        1,000 poses, 2 at 100,000: ``benchmarks/README.md``, ``bench_nightly.py``),
+        so it is never left in; 1 in 1,000 is an operator's slip, a share above it
+        a pattern (a mis-tagged session is a third of its poses) a person must see.
     """
 
     k_sigma: float = 5.0
     min_residual_m: float = 5e-3
     exclude: bool = False
-    blocking_shift_sigma: float = 0.1
+    leave_out_share: float = 1e-3
+
+    def leaves_out(self, n_flagged: int, n_poses: int) -> bool:
+        """Whether ``n_flagged`` flagged poses among ``n_poses`` are few enough to leave out of the fit."""
+        return 0 < n_flagged <= self.leave_out_share * n_poses
 
 
 def robust_sigma_m(lengths_m: np.ndarray) -> float:
@@ -476,7 +482,8 @@ def parameter_shift_sigma(with_m: np.ndarray, without_m: np.ndarray, covariance:
     15 values (deg and m) and ``C`` the covariance (15 x 15, deg and m) of the fit
     ``with_m``: the Mahalanobis length of the shift (Cook's distance without its
     ``1/k``).  A shift of 0.1 moves every prediction by at most a tenth of its
-    standard uncertainty.
+    standard uncertainty.  How far flagged poses had moved a fit, and how far a
+    sample's fit is from the fit of every pose.
     """
     idx = np.flatnonzero(np.asarray(fitted, dtype=bool))
     if not len(idx):

@@ -96,6 +96,7 @@ class NightlyResult:
     decision: Decision
     outliers: list[Outlier] = field(default_factory=list)
     excluded: list[Outlier] = field(default_factory=list)
+    left_out: list[Outlier] = field(default_factory=list)  # flagged, left out of the fit, not excluded
     baseline: ActiveEvaluation | None = None
     exit_code: int = 0
     verification: dict[str, Any] | None = None  # both results as stored ({"candidate", "baseline"}) or {"skipped"}
@@ -105,10 +106,6 @@ class NightlyResult:
         """The calibration became the active one."""
         return self.decision.promoted
 
-    @property
-    def outlier_shift_sigma(self) -> float:
-        """How far the flagged poses moved the fit, in its standard uncertainties (0: none)."""
-        return self.record.outlier_shift_sigma or 0.0
 
     @property
     def reason(self) -> str:
@@ -128,11 +125,12 @@ class NightlyResult:
         ]
         if self.excluded:
             parts.append("excluded " + ", ".join(o.describe() for o in self.excluded))
+        if self.left_out:
+            shift = self.record.outlier_shift_sigma
+            parts.append(f"left out of the fit, not excluded (too few to block; they had moved it by "
+                         f"{0.0 if shift is None else shift:.2g} standard uncertainties): " + _named(self.left_out))
         elif self.outliers and not self.exit_code:
-            why = ("robust fit" if self.record.fit.loss != "linear"
-                   else f"too few to move the fit: {self.outlier_shift_sigma:.2g} standard uncertainties")
-            parts.append(f"outliers ({why}) " + ", ".join(o.describe() for o in self.outliers[:10])
-                         + (f" and {len(self.outliers) - 10} more" if len(self.outliers) > 10 else ""))
+            parts.append("outliers (robust fit) " + _named(self.outliers))
         v = self.record.verification
         if v is not None:
             parts.append(f"verification: candidate {_figures(v.candidate)}, "
@@ -141,6 +139,11 @@ class NightlyResult:
             parts.append(f"verification skipped: {self.record.verification_skipped}")
         parts.append(self.reason)
         return "; ".join(parts)
+
+
+def _named(outliers: list[Outlier], most: int = 10) -> str:
+    more = f" and {len(outliers) - most} more" if len(outliers) > most else ""
+    return ", ".join(o.describe() for o in outliers[:most]) + more
 
 
 def _figures(v: VerificationSummary) -> str:
@@ -289,8 +292,7 @@ def calibrate_and_promote(
         guarded = _fit_guarded(store, station, fit, guard, callback, progress)
     report, poses, outliers, excluded = guarded.report, guarded.fitted, guarded.outliers, guarded.excluded
     counts, targets = pose_arrays(poses)
-    # flagged poses block only when they moved the fit (one in a million does not)
-    blocking = [] if fit.robust or guarded.shift_sigma <= guard.blocking_shift_sigma else outliers
+    blocking = [] if fit.robust else outliers
     # The decision and the promotion are one write transaction: the baseline is
     # the calibration active at the moment of promoting, not when the fit began
     # (another run may have promoted one meanwhile; it waits for this one to end).
@@ -317,7 +319,7 @@ def calibrate_and_promote(
             recommended=rules.promoted if release else None,
             probe=ProbeRecord(id=station.probe.id, length_m=station.probe.nominal_length_m(station.arm),
                               other_probe_poses_left_out=guarded.other_probes),
-            outlier_shift_sigma=guarded.shift_sigma if outliers and not fit.robust else None,
+            left_out_outliers=tuple(o.record() for o in guarded.left_out), outlier_shift_sigma=guarded.shift_sigma,
         )
         cid = _store(store, station, record, report, poses, fit, excluded, checked, baseline)
     # the run failed, for a scheduler, when a person must act: re-tag or exclude poses, take
@@ -325,7 +327,7 @@ def calibrate_and_promote(
     failed = rules.needs_a_person or bool(blocking) or getattr(report, "converged", True) is False
     return NightlyResult(
         report=report, record=record, calibration_id=cid, decision=decision,
-        outliers=outliers, excluded=excluded, baseline=baseline,
+        outliers=outliers, excluded=excluded, left_out=guarded.left_out, baseline=baseline,
         exit_code=CalibrationError.exit_code if failed else 0, verification=checked.stored(cid),
     )
 
@@ -344,23 +346,16 @@ def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: O
                  callback, progress: ProgressCallback | None = None) -> _Guarded:
     """Fit the usable poses of the probe in use (a stratified sample of them on a very
     large station, :func:`calibrate.sample.fit_sample`) and flag outliers among all of
-    them; with ``guard.exclude``, leave the flagged ones out and refit, up to
+    them; with ``guard.exclude``, or when they are few enough to leave out
+    (:meth:`OutlierGuard.leaves_out`), fit again without the flagged ones, up to
     :data:`MAX_EXCLUSION_ROUNDS` times.
     """
-    from daq.nightly.verify import takes_probe
-
     report_step(progress, "reading poses", 0)
     store.check_integrity()  # never fit from a damaged file
-    poses = store.pose_columns()  # columns, not 100,000 pose objects
-    # a fit never mixes probes: the poses of the probe in use only
-    of_probe = None
-    if poses.probes:
-        probe_ok = {p: takes_probe(p, station) for p in set(poses.probes)}  # a few probes, a million poses
-        of_probe = np.fromiter((probe_ok[p] for p in poses.probes), dtype=bool, count=len(poses))
-    other_probes = 0 if of_probe is None else int((~of_probe).sum())
-    if other_probes:
-        poses = poses.subset(of_probe)
+    poses, other_probes = _poses_of_probe(store, station)
     excluded: list[Outlier] = []
+    left_out: list[Outlier] = []
+    first: _Guarded | None = None
     for _round in range(MAX_EXCLUSION_ROUNDS + 1):
         if len(poses) < MIN_POSES:
             what = f" after excluding {len(excluded)} outlier pose(s)" if excluded else ""
@@ -370,31 +365,58 @@ def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: O
             )
         one = _fit_once(poses, station, fit, guard, fit_steps(f"{fit.method} fit", callback, progress, fit.cost_unit),
                         progress)
-        if not (one.outliers and guard.exclude) or _round == MAX_EXCLUSION_ROUNDS:
+        first = first or one
+        if not one.outliers or fit.robust or _round == MAX_EXCLUSION_ROUNDS:
             break
-        excluded.extend(one.outliers)
+        if guard.exclude:
+            excluded.extend(one.outliers)
+        elif guard.leaves_out(len(left_out) + len(one.outliers), len(poses) + len(left_out)):
+            left_out.extend(one.outliers)
+        else:
+            break
         poses = poses.without(o.pose_id for o in one.outliers)
-    return _Guarded(one.report, one.fitted, one.outliers, excluded, other_probes, one.shift_sigma)
+    shift = None
+    if left_out and first is not None:  # how far they had moved the fit (0: none of them was in its sample)
+        fitted_ids = set(first.fitted.ids.tolist())
+        moved = any(o.pose_id in fitted_ids for o in left_out)
+        shift = parameter_shift_sigma(first.report.estimated, one.report.estimated, first.report.covariance,
+                                      first.report.fitted) if moved else 0.0
+    return _Guarded(one.report, one.fitted, one.outliers, excluded, other_probes, left_out, shift)
+
+
+def _poses_of_probe(store: Store, station: StationConfig) -> tuple[PoseColumns, int]:
+    """The stored calibration poses taken with the probe in use (a fit never mixes probes),
+    and how many of other probes were left out."""
+    from daq.nightly.verify import takes_probe
+
+    poses = store.pose_columns()  # columns, not 100,000 pose objects
+    if not poses.probes:
+        return poses, 0
+    probe_ok = {p: takes_probe(p, station) for p in set(poses.probes)}  # a few probes, a million poses
+    of_probe = np.fromiter((probe_ok[p] for p in poses.probes), dtype=bool, count=len(poses))
+    other = int((~of_probe).sum())
+    return (poses.subset(of_probe) if other else poses), other
 
 
 @dataclass(frozen=True)
 class _Guarded:
-    """One guarded fit: the report, the poses it fitted, its outliers (among all the
-    poses), the poses excluded, the poses of other probes left out, and how far the
-    outliers moved the fit (:func:`daq.nightly.promotion.parameter_shift_sigma`; 0 without)."""
+    """A guarded fit: the report, the poses it fitted, its outliers (among all the poses),
+    the poses excluded, how many poses of other probes were left out, the flagged poses the
+    fit left out (too few to block) and how far they had moved it
+    (:func:`daq.nightly.promotion.parameter_shift_sigma`; None when none was left out)."""
 
     report: Any  # CalibrationReport
     fitted: PoseColumns
     outliers: list[Outlier]
-    excluded: list[Outlier]
-    other_probes: int
-    shift_sigma: float = 0.0
+    excluded: list[Outlier] = field(default_factory=list)
+    other_probes: int = 0
+    left_out: list[Outlier] = field(default_factory=list)
+    shift_sigma: float | None = None
 
 
 def _fit_once(poses: PoseColumns, station: StationConfig, fit: FitOptions, guard: OutlierGuard, steps,
               progress: ProgressCallback | None) -> _Guarded:
-    """Fit ``poses`` (or their stratified sample), flag outliers among all of them and
-    measure how far they moved the fit."""
+    """Fit ``poses`` (or their stratified sample) and flag outliers among all of them."""
     import dataclasses
 
     from calibrate.sample import fit_sample
@@ -412,12 +434,7 @@ def _fit_once(poses: PoseColumns, station: StationConfig, fit: FitOptions, guard
         residuals, poses.ids.tolist(), poses.holes, poses.heights_mm,
         poses.elbows, k_sigma=guard.k_sigma, min_residual_m=guard.min_residual_m,
     )
-    shift = 0.0
-    in_fit = set(fitted.ids.tolist()) & {o.pose_id for o in outliers}
-    if in_fit and not fit.robust:  # how far they moved it: the same fit without them
-        without = _run_fit(fitted.without(in_fit), station, dataclasses.replace(fit, holdout=False), None, None)
-        shift = parameter_shift_sigma(report.estimated, without.estimated, report.covariance, report.fitted)
-    return _Guarded(report, fitted, outliers, [], 0, shift)
+    return _Guarded(report, fitted, outliers)
 
 
 def _run_fit(poses: PoseColumns, station: StationConfig, fit: FitOptions, steps, progress: ProgressCallback | None):

@@ -324,11 +324,13 @@ class CalibrationRecord(_Record):
         With the ``release`` mode: whether the promotion rules recommend it (None otherwise).
     probe : ProbeRecord or None
         The probe in use, and how many poses of other probes the fit left out.
+    left_out_outliers : tuple of OutlierRecord
+        Poses the guard flagged and the fit left out, too few to block promotion
+        (at most 1 in 1,000 of the poses); not excluded in the database.
     outlier_shift_sigma : float or None
-        How far the flagged poses moved the fit: the parameters' shift when they
-        are left out, in the fit's standard uncertainties (0 when none of them was
-        fitted; None when none was flagged, or the fit was robust).  They block
-        promotion only above the guard's limit.
+        How far the poses left out had moved the fit: the parameters' shift, in the
+        fit's standard uncertainties (0 when none of them was in its sample; None
+        when none was left out).
     """
 
     record_version: int = RECORD_VERSION
@@ -342,6 +344,7 @@ class CalibrationRecord(_Record):
     decision: Decision | None = None
     recommended: bool | None = None
     probe: ProbeRecord | None = None
+    left_out_outliers: tuple[OutlierRecord, ...] = ()
     outlier_shift_sigma: float | None = None
 
     @model_validator(mode="before")

@@ -418,7 +418,7 @@ def test_a_calibration_record_round_trips_through_its_json(store):
     assert stored["record_version"] == RECORD_VERSION == 2
     assert set(stored) == {"record_version", "fit", "history", "outliers", "excluded_outliers", "baseline",
                            "verification", "verification_skipped", "decision", "recommended", "probe",
-                           "outlier_shift_sigma"}
+                           "left_out_outliers", "outlier_shift_sigma"}
     assert stored["decision"] == {"code": "promoted", "reason": "promoted: better"}
 
 
