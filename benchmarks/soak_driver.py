@@ -49,6 +49,26 @@ def expected_gaps(intact_seqs: list[int]) -> int:
     return lost
 
 
+def print_board(streamed: list, intact: list, by_fault: dict[str, int], bstats: dict) -> None:
+    """What the board sent and what its faults did."""
+    print(f"board sent {len(streamed)} streamed SAMPLE frames, {len(intact)} intact; "
+          f"damaged by fault: {by_fault}")
+    print(f"board: {bstats.get('internal_drops', 0)} dropped for a full transmit buffer, "
+          f"{bstats.get('skipped_samples', 0)} skipped by injected overruns, "
+          f"{bstats.get('answers_lost', 0)} answers lost, resets {bstats.get('reset_random', 0)} "
+          f"random + {bstats.get('replugs', 0)} replug")
+
+
+def print_driver(st, by_fault: dict[str, int], intact: list) -> None:
+    """The driver's counters beside the ground truth."""
+    print(f"driver counters: crc_errors {st.crc_errors} (bit flips {by_fault.get('bit_flip', 0)}), "
+          f"lost_samples {st.lost_samples} (gaps in ground truth {expected_gaps([s for s, _ in intact])}), "
+          f"overruns {st.overruns}, invalid {st.invalid_readings} {st.invalid_by_reason}, "
+          f"board_resets {st.board_resets}, disconnects {st.disconnects}, reconnects {st.reconnects}, "
+          f"stalls {st.stalls}, retries {st.retries}, bad_frames {st.bad_frames}, "
+          f"dropped_bytes {st.dropped_bytes}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="how long to stream (default 60)")
@@ -109,23 +129,12 @@ def main(argv: list[str] | None = None) -> int:
     exact = delivered == intact
     missing = len(set(intact) - set(delivered))
     extra = len(set(delivered) - set(intact))
-    st = drv.stats
 
     print(f"soak: {elapsed:.1f} s at {args.rate} Hz, {args.baud} baud, seed {args.seed}")
-    print(f"board sent {len(streamed)} streamed SAMPLE frames, {len(intact)} intact; "
-          f"damaged by fault: {by_fault}")
-    print(f"board: {bstats.get('internal_drops', 0)} dropped for a full transmit buffer, "
-          f"{bstats.get('skipped_samples', 0)} skipped by injected overruns, "
-          f"{bstats.get('answers_lost', 0)} answers lost, resets {bstats.get('reset_random', 0)} "
-          f"random + {bstats.get('replugs', 0)} replug")
+    print_board(streamed, intact, by_fault, bstats)
     print_table(["seconds", "rate Hz", "sent", "intact", "delivered", "missing", "not sent intact", "exact"],
                 [[f"{elapsed:.1f}", args.rate, len(streamed), len(intact), len(delivered), missing, extra, exact]])
-    print(f"driver counters: crc_errors {st.crc_errors} (bit flips {by_fault.get('bit_flip', 0)}), "
-          f"lost_samples {st.lost_samples} (gaps in ground truth {expected_gaps([s for s, _ in intact])}), "
-          f"overruns {st.overruns}, invalid {st.invalid_readings} {st.invalid_by_reason}, "
-          f"board_resets {st.board_resets}, disconnects {st.disconnects}, reconnects {st.reconnects}, "
-          f"stalls {st.stalls}, retries {st.retries}, bad_frames {st.bad_frames}, "
-          f"dropped_bytes {st.dropped_bytes}")
+    print_driver(drv.stats, by_fault, intact)
     print(f"events: {', '.join(events) or 'none'}")
     if drop_times:
         print("transmit-buffer drops (s, n): " + ", ".join(f"{t}:{n}" for t, n in drop_times))
