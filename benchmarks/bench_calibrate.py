@@ -80,7 +80,7 @@ def timed(fn, repeats):
     return min(r.elapsed_s for r in runs), runs[0]
 
 
-def bench(n_poses: int, repeats: int, quick: bool, methods: tuple[str, ...] = METHODS) -> None:
+def bench(n_poses: int, repeats: int, quick: bool, methods: tuple[str, ...] = METHODS, swarm_holdout: bool = True) -> None:
     station = StationConfig()
     rng = np.random.default_rng(2011)
     true = perturbed_arm(station, rng)
@@ -103,7 +103,8 @@ def bench(n_poses: int, repeats: int, quick: bool, methods: tuple[str, ...] = ME
     holdout = {}
     for method in methods:
         for pol in ((False,) if method == "lm" else (False, True)):
-            rep = run_calibration(counts, targets, station, FitOptions(method=method, seed=1, polish=pol))
+            held = swarm_holdout or method == "lm"  # --smoke: no swarm's five refits
+            rep = run_calibration(counts, targets, station, FitOptions(method=method, seed=1, polish=pol, holdout=held))
             holdout[(method, pol)] = rep.holdout_sum_rms_m
 
     rows: list[list[object]] = []
@@ -145,7 +146,7 @@ def main(argv=None) -> int:
     repeats = 1 if args.quick or args.smoke else 3
     print_machine()
     if args.smoke:  # lm and the cheapest swarm, 12 poses
-        bench(12, repeats, True, ("lm", "sapso"))
+        bench(12, repeats, True, ("lm", "sapso"), swarm_holdout=False)
         return 0
     for n in (12, 200):
         bench(n, repeats, args.quick)

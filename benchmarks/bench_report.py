@@ -92,20 +92,20 @@ class StageClock:
         return ", ".join(f"{words.get(k, k)} {v:.1f} s" for k, v in self.seconds.items() if v >= 0.05)
 
 
-def new_report(store, cal, settings: Settings, out: Path, progress=None) -> None:
+def new_report(store, cal, settings: Settings, out: Path, progress=None, fit_missing: bool = True) -> None:
     from daq.nightly.publish import build_report
 
-    build_report(store, cal, settings, out, progress=progress)
+    build_report(store, cal, settings, out, progress=progress, fit_missing=fit_missing)
 
 
-def old_report(store, cal, settings: Settings, out: Path) -> None:
+def old_report(store, cal, settings: Settings, out: Path, fit_missing: bool = True) -> None:
     """The report's old path: poses one by one, everything drawn and tabulated, fits on every pose."""
     from daq.nightly.certificate import gather_certificate
     from daq.nightly.compare import report_histories
     from daq.nightly.report import ReportLimits, report_data, write_report
 
     poses = PoseColumns.of([store.pose(pid) for pid in cal.pose_ids])
-    histories = report_histories(store, cal, poses, settings.station, max_poses=UNLIMITED)
+    histories = report_histories(store, cal, poses, settings.station, max_poses=UNLIMITED, fit_missing=fit_missing)
     store.poses(include_excluded=True)  # the certificate's excluded list read every pose as an object
     cert = gather_certificate(store, cal, settings.station, settings.verification)
     data = report_data(cal, poses, settings.station, histories, certificate=cert)
@@ -127,7 +127,7 @@ def main(argv=None) -> int:
     add_smoke(ap)
     args = ap.parse_args(argv)
     if args.smoke:
-        args.sizes = args.baseline_sizes = [24]
+        args.sizes = args.baseline_sizes = [24]  # and no other method fitted for the convergence plot
     station = StationConfig()
     tmp = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="armcal-bench-report-"))
     tmp.mkdir(parents=True, exist_ok=True)
@@ -159,10 +159,10 @@ def main(argv=None) -> int:
                     clock = StageClock()
                     t0 = time.perf_counter()
                     if label == "new":
-                        fn(store, cal, settings, out, progress=clock)
+                        fn(store, cal, settings, out, progress=clock, fit_missing=not args.smoke)
                         stages = clock.done()
                     else:
-                        fn(store, cal, settings, out)
+                        fn(store, cal, settings, out, fit_missing=not args.smoke)
                     wall = time.perf_counter() - t0
                     html_mb, all_mb = folder_mb(out)
                     results[label] = (wall, html_mb)
