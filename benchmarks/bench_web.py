@@ -30,6 +30,7 @@ import http.client
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -204,6 +205,7 @@ def main(argv: list[str] | None = None) -> int:
             proc.wait(timeout=15)
         daemon.close()
         board.stop()
+        shutil.rmtree(tmp, ignore_errors=True)  # the database, socket and pty link: nothing left behind
 
 
 def next_state(page: Page, state: str, since: float, timeout_s: float) -> float:
