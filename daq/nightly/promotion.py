@@ -432,11 +432,24 @@ class OutlierGuard:
         ... and how long it must be at least (m).
     exclude : bool
         Exclude the flagged poses (soft delete, with the reason) and refit without them.
+    leave_out_share : float
+        Without ``exclude``, flagged poses that are at most this share of the poses
+        are left out of the fit (not excluded: the database is untouched, the
+        journal names them) and do not block promotion; more block it.  One bad
+        pose moves a fit by several standard uncertainties at any size (17 at
+        1,000 poses, 2 at 100,000: ``benchmarks/README.md``, ``bench_nightly.py``),
+        so it is never left in; 1 in 1,000 is an operator's slip, a share above it
+        a pattern (a mis-tagged session is a third of its poses) a person must see.
     """
 
     k_sigma: float = 5.0
     min_residual_m: float = 5e-3
     exclude: bool = False
+    leave_out_share: float = 1e-3
+
+    def leaves_out(self, n_flagged: int, n_poses: int) -> bool:
+        """Whether ``n_flagged`` flagged poses among ``n_poses`` are few enough to leave out of the fit."""
+        return 0 < n_flagged <= self.leave_out_share * n_poses
 
 
 def robust_sigma_m(lengths_m: np.ndarray) -> float:
@@ -483,16 +496,32 @@ def find_outliers(
     med = float(np.median(lengths))
     sigma = robust_sigma_m(lengths)
     limit = max(med + k_sigma * sigma, min_residual_m)
-    ids = list(pose_ids) if pose_ids is not None else [None] * n
-    hs = list(holes) if holes is not None else [None] * n
-    zs = list(heights_mm) if heights_mm is not None else [None] * n
-    es = list(elbows) if elbows is not None else [None] * n
-    found = [
-        Outlier(ids[k], hs[k], zs[k], es[k], float(lengths[k]), sigma)
-        for k in np.argsort(-lengths)
-        if lengths[k] > limit
-    ]
-    return found
+    none = [None] * n
+    ids, hs, zs, es = (none if col is None else col for col in (pose_ids, holes, heights_mm, elbows))
+    flagged = np.flatnonzero(lengths > limit)
+    return [Outlier(ids[k], hs[k], zs[k], es[k], float(lengths[k]), sigma)
+            for k in flagged[np.argsort(-lengths[flagged], kind="stable")].tolist()]
+
+
+def parameter_shift_sigma(with_m: np.ndarray, without_m: np.ndarray, covariance: np.ndarray,
+                          fitted: np.ndarray) -> float:
+    """How far two fits' parameters are apart, in the first one's standard uncertainties.
+
+    ``sqrt(d^T C^+ d)`` over the fitted parameters, with ``d`` the difference of the
+    15 values (deg and m) and ``C`` the covariance (15 x 15, deg and m) of the fit
+    ``with_m``: the Mahalanobis length of the shift (Cook's distance without its
+    ``1/k``).  A shift of 0.1 moves every prediction by at most a tenth of its
+    standard uncertainty.  How far flagged poses had moved a fit, and how far a
+    sample's fit is from the fit of every pose.
+    """
+    idx = np.flatnonzero(np.asarray(fitted, dtype=bool))
+    if not len(idx):
+        return 0.0
+    d = (np.asarray(with_m, float) - np.asarray(without_m, float))[idx]
+    c = np.asarray(covariance, float)[np.ix_(idx, idx)]
+    scale = np.sqrt(np.clip(np.diag(c), 1e-300, None))  # in units of each standard error, then correlated
+    z = d / scale
+    return float(np.sqrt(max(z @ np.linalg.pinv(c / np.outer(scale, scale)) @ z, 0.0)))
 
 
 # ------------------------------------------------------------ verification

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -66,6 +67,7 @@ from daq.nightly.promotion import (
     PromotionPolicy,
     decide_promotion,
     find_outliers,
+    parameter_shift_sigma,
     verification_blocks,
 )
 from daq.store.record import (
@@ -96,6 +98,7 @@ class NightlyResult:
     decision: Decision
     outliers: list[Outlier] = field(default_factory=list)
     excluded: list[Outlier] = field(default_factory=list)
+    left_out: list[Outlier] = field(default_factory=list)  # flagged, left out of the fit, not excluded
     baseline: ActiveEvaluation | None = None
     exit_code: int = 0
     verification: dict[str, Any] | None = None  # both results as stored ({"candidate", "baseline"}) or {"skipped"}
@@ -105,6 +108,7 @@ class NightlyResult:
     def promoted(self) -> bool:
         """The calibration became the active one."""
         return self.decision.promoted
+
 
     @property
     def reason(self) -> str:
@@ -124,8 +128,12 @@ class NightlyResult:
         ]
         if self.excluded:
             parts.append("excluded " + ", ".join(o.describe() for o in self.excluded))
+        if self.left_out:
+            shift = self.record.outlier_shift_sigma
+            parts.append(f"left out of the fit, not excluded (too few to block; they had moved it by "
+                         f"{0.0 if shift is None else shift:.2g} standard uncertainties): " + _named(self.left_out))
         elif self.outliers and not self.exit_code:
-            parts.append("outliers (robust fit) " + ", ".join(o.describe() for o in self.outliers))
+            parts.append("outliers (robust fit) " + _named(self.outliers))
         v = self.record.verification
         if v is not None:
             parts.append(f"verification: candidate {_figures(v.candidate)}, "
@@ -134,6 +142,11 @@ class NightlyResult:
             parts.append(f"verification skipped: {self.record.verification_skipped}")
         parts.append(self.reason)
         return "; ".join(parts)
+
+
+def _named(outliers: list[Outlier], most: int = 10) -> str:
+    more = f" and {len(outliers) - most} more" if len(outliers) > most else ""
+    return ", ".join(o.describe() for o in outliers[:most]) + more
 
 
 def _figures(v: VerificationSummary) -> str:
@@ -188,8 +201,13 @@ def session_temperatures_c(store: Store, poses: PoseColumns | list[StoredPose]) 
     """Each pose's session temperature (°C, None: not recorded), for :mod:`calibrate.thermal`."""
     known = {s.id: s.temperature_c for s in store.sessions()}
     if isinstance(poses, PoseColumns):
-        return [known.get(sid) for sid in poses.sessions] if poses.sessions else [None] * len(poses)
+        return _temperatures_of(poses, known)
     return [None if p.session_id is None else known.get(p.session_id) for p in poses]
+
+
+def _temperatures_of(poses: PoseColumns, known: dict[int, float | None]) -> list[float | None]:
+    """Each pose's session temperature (°C, None: not recorded) from the sessions' ``known``."""
+    return [known.get(sid) for sid in poses.sessions] if poses.sessions else [None] * len(poses)
 
 
 def sum_rms_m(params15: np.ndarray, counts: np.ndarray, targets_m: np.ndarray, station: StationConfig) -> float:
@@ -214,6 +232,19 @@ def baseline_on(store: Store, counts: np.ndarray, targets_m: np.ndarray, station
         volume_max_mm=active.record.fit.volume_max_mm,
         residuals_m=ev["residuals_m"],
     )
+
+
+def one_blas_thread() -> AbstractContextManager[Any]:
+    """The BLAS library on one thread while a calibration or a report is made: their matrices
+    are small (a swarm's cost, N x 27 by 27, 81 x 81), and a second thread waiting on a shared,
+    busy core made them several times slower (a 20,000-pose nightly job 12.5 s with two threads,
+    2.2 s with one, load average 15).  (An environment installed before threadpoolctl was a
+    dependency runs the same code, without the limit.)"""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def calibrate_and_promote(
@@ -277,8 +308,9 @@ def calibrate_and_promote(
     guard = OutlierGuard() if guard is None else guard
     _check_options(fit, guard)
     finding, only, policy = _after_drift(store, station, policy) if track_drift else (None, None, policy)
-    report, poses, outliers, excluded, other_probes = _fit_guarded(store, station, fit, guard, callback, progress,
-                                                                   only)
+    with one_blas_thread():
+        guarded = _fit_guarded(store, station, fit, guard, callback, progress, only)
+    report, poses, outliers, excluded = guarded.report, guarded.fitted, guarded.outliers, guarded.excluded
     counts, targets = pose_arrays(poses)
     # the baseline is judged on the same poses as the fit: at the reference temperature
     targets = reference_targets_m(counts, targets, session_temperatures_c(store, poses), station)
@@ -308,7 +340,8 @@ def calibrate_and_promote(
             verification=checked.summary(), verification_skipped=checked.skipped, decision=decision,
             recommended=rules.promoted if release else None,
             probe=ProbeRecord(id=station.probe.id, length_m=station.probe.nominal_length_m(station.arm),
-                              other_probe_poses_left_out=other_probes),
+                              other_probe_poses_left_out=guarded.other_probes),
+            left_out_outliers=tuple(o.record() for o in guarded.left_out), outlier_shift_sigma=guarded.shift_sigma,
         )
         cid = _store(store, station, record, report, poses, fit, excluded, checked, baseline)
     # the run failed, for a scheduler, when a person must act: re-tag or exclude poses, take
@@ -316,7 +349,7 @@ def calibrate_and_promote(
     failed = rules.needs_a_person or bool(blocking) or getattr(report, "converged", True) is False
     return NightlyResult(
         report=report, record=record, calibration_id=cid, decision=decision,
-        outliers=outliers, excluded=excluded, baseline=baseline,
+        outliers=outliers, excluded=excluded, left_out=guarded.left_out, baseline=baseline,
         exit_code=CalibrationError.exit_code if failed else 0, verification=checked.stored(cid), drift=finding,
     )
 
@@ -356,30 +389,22 @@ def _check_options(fit: FitOptions, guard: OutlierGuard) -> None:
 
 
 def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: OutlierGuard,
-                 callback, progress: ProgressCallback | None = None, only: set[int] | None = None,
-                 ) -> tuple[Any, PoseColumns, list[Outlier], list[Outlier], int]:
-    """Fit the usable poses of the probe in use and flag outliers; with
-    ``guard.exclude``, leave the flagged ones out and refit, up to
+                 callback, progress: ProgressCallback | None = None, only: set[int] | None = None) -> _Guarded:
+    """Fit the usable poses of the probe in use (after a drift, ``only`` those since it began;
+    a stratified sample of them on a very large station, :func:`calibrate.sample.fit_sample`)
+    and flag outliers among all of them; with ``guard.exclude``, or when they are few enough
+    to leave out (:meth:`OutlierGuard.leaves_out`), fit again without the flagged ones, up to
     :data:`MAX_EXCLUSION_ROUNDS` times.
-
-    Returns (report, the poses of the last fit, its outliers, the poses
-    excluded, how many poses of other probes were left out).
     """
-    from calibrate.fit import joint_noise_from_spreads, run_calibration  # scipy: only when fitting
-    from calibrate.gof import PoseTags
-    from daq.nightly.verify import takes_probe
-
     report_step(progress, "reading poses", 0)
     store.check_integrity()  # never fit from a damaged file
-    poses = store.pose_columns()  # columns, not 100,000 pose objects
-    # a fit never mixes probes: the poses of the probe in use only
-    of_probe = np.array([takes_probe(p, station) for p in poses.probes], dtype=bool) if poses.probes else None
-    other_probes = 0 if of_probe is None else int((~of_probe).sum())
-    if other_probes:
-        poses = poses.subset(of_probe)
+    poses, other_probes = _poses_of_probe(store, station)
     if only is not None:  # after a drift: the latest poses since it began
         poses = poses.subset(np.isin(poses.ids, np.fromiter(only, dtype=np.int64)))
+    temperatures_c = {sess.id: sess.temperature_c for sess in store.sessions()}
     excluded: list[Outlier] = []
+    left_out: list[Outlier] = []
+    first: _Guarded | None = None
     for _round in range(MAX_EXCLUSION_ROUNDS + 1):
         if len(poses) < MIN_POSES:
             what = f" after excluding {len(excluded)} outlier pose(s)" if excluded else ""
@@ -387,23 +412,108 @@ def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: O
                 f"{len(poses)} pose{'s' if len(poses) != 1 else ''} usable{what}; calibration needs "
                 f"at least {MIN_POSES} (import or capture more)"
             )
-        counts, targets = pose_arrays(poses, station)
-        tags = PoseTags(sessions=poses.sessions or None, heights_mm=poses.heights_mm, elbows=poses.elbows,
-                        holes=poses.holes, probes=poses.probes or None, pose_ids=poses.ids.tolist(),
-                        temperatures_c=session_temperatures_c(store, poses))
-        noise = None if poses.sd_counts is None else joint_noise_from_spreads(poses.sd_counts)
-        report = run_calibration(counts, targets, station, fit,
-                                 callback=fit_steps(f"{fit.method} fit", callback, progress, fit.cost_unit),
-                                 tags=tags, joint_noise_counts=noise, progress=progress)
-        outliers = find_outliers(  # on the fit's own residuals
-            report.residuals_estimated_m, poses.ids.tolist(), poses.holes, poses.heights_mm,
-            poses.elbows, k_sigma=guard.k_sigma, min_residual_m=guard.min_residual_m,
-        )
-        if not (outliers and guard.exclude) or _round == MAX_EXCLUSION_ROUNDS:
+        one = _fit_once(poses, station, fit, guard, fit_steps(f"{fit.method} fit", callback, progress, fit.cost_unit),
+                        progress, temperatures_c)
+        first = first or one
+        if not one.outliers or fit.robust or _round == MAX_EXCLUSION_ROUNDS:
             break
-        excluded.extend(outliers)
-        poses = poses.without(o.pose_id for o in outliers)
-    return report, poses, outliers, excluded, other_probes
+        if guard.exclude:
+            excluded.extend(one.outliers)
+        elif guard.leaves_out(len(left_out) + len(one.outliers), len(poses) + len(left_out)):
+            left_out.extend(one.outliers)
+        else:
+            break
+        poses = poses.without(o.pose_id for o in one.outliers)
+    shift = None
+    if left_out and first is not None:  # how far they had moved the fit (0: none of them was in its sample)
+        fitted_ids = set(first.fitted.ids.tolist())
+        moved = any(o.pose_id in fitted_ids for o in left_out)
+        shift = parameter_shift_sigma(first.report.estimated, one.report.estimated, first.report.covariance,
+                                      first.report.fitted) if moved else 0.0
+    return _Guarded(one.report, one.fitted, one.outliers, excluded, other_probes, left_out, shift)
+
+
+def _poses_of_probe(store: Store, station: StationConfig) -> tuple[PoseColumns, int]:
+    """The stored calibration poses taken with the probe in use (a fit never mixes probes),
+    and how many of other probes were left out."""
+    from daq.nightly.verify import takes_probe
+
+    poses = store.pose_columns()  # columns, not 100,000 pose objects
+    if not poses.probes:
+        return poses, 0
+    probe_ok = {p: takes_probe(p, station) for p in set(poses.probes)}  # a few probes, a million poses
+    of_probe = np.fromiter((probe_ok[p] for p in poses.probes), dtype=bool, count=len(poses))
+    other = int((~of_probe).sum())
+    return (poses.subset(of_probe) if other else poses), other
+
+
+@dataclass(frozen=True)
+class _Guarded:
+    """A guarded fit: the report, the poses it fitted, its outliers (among all the poses),
+    the poses excluded, how many poses of other probes were left out, the flagged poses the
+    fit left out (too few to block) and how far they had moved it
+    (:func:`daq.nightly.promotion.parameter_shift_sigma`; None when none was left out)."""
+
+    report: Any  # CalibrationReport
+    fitted: PoseColumns
+    outliers: list[Outlier]
+    excluded: list[Outlier] = field(default_factory=list)
+    other_probes: int = 0
+    left_out: list[Outlier] = field(default_factory=list)
+    shift_sigma: float | None = None
+
+
+def _fit_once(poses: PoseColumns, station: StationConfig, fit: FitOptions, guard: OutlierGuard, steps,
+              progress: ProgressCallback | None, temperatures_c: dict[int, float | None]) -> _Guarded:
+    """Fit ``poses`` (or their stratified sample) and flag outliers among all of them
+    (``temperatures_c``: each session's temperature, °C, for :mod:`calibrate.thermal`)."""
+    import dataclasses
+
+    from calibrate.sample import fit_sample
+
+    counts_all, targets_all = pose_arrays(poses, station)
+    sample = fit_sample(targets_all, poses.elbows, fit.seed)
+    fitted = poses if sample.everything else poses.rows(sample.rows)
+    report = _run_fit(fitted, station, fit, steps, progress, temperatures_c)
+    if sample.everything:
+        residuals = report.residuals_estimated_m
+    else:  # every pose judged, the fitted ones and the rest
+        report = dataclasses.replace(report, notes=(*report.notes, sample.describe()))
+        residuals = guard_residuals_m(report.estimated, counts_all, targets_all, station)
+    outliers = find_outliers(  # on the fit's own residuals
+        residuals, poses.ids.tolist(), poses.holes, poses.heights_mm,
+        poses.elbows, k_sigma=guard.k_sigma, min_residual_m=guard.min_residual_m,
+    )
+    return _Guarded(report, fitted, outliers)
+
+
+def _run_fit(poses: PoseColumns, station: StationConfig, fit: FitOptions, steps, progress: ProgressCallback | None,
+             temperatures_c: dict[int, float | None]):
+    """:func:`calibrate.fit.run_calibration` on stored poses, with their tags, their sessions'
+    temperatures and measured noise."""
+    from calibrate.fit import joint_noise_from_spreads, run_calibration  # scipy: only when fitting
+    from calibrate.gof import PoseTags
+
+    counts, targets = pose_arrays(poses, station)
+    tags = PoseTags(sessions=poses.sessions or None, heights_mm=poses.heights_mm, elbows=poses.elbows,
+                    holes=poses.holes, probes=poses.probes or None, pose_ids=poses.ids.tolist(),
+                    temperatures_c=_temperatures_of(poses, temperatures_c))
+    noise = None if poses.sd_counts is None else joint_noise_from_spreads(poses.sd_counts)
+    return run_calibration(counts, targets, station, fit, callback=steps, tags=tags, joint_noise_counts=noise,
+                           progress=progress)
+
+
+def guard_residuals_m(params15: np.ndarray, counts: np.ndarray, targets_m: np.ndarray, station: StationConfig,
+                      chunk: int = 100_000) -> np.ndarray:
+    """Residuals (N, 3, m: target - predicted) of a parameter vector on every pose, a chunk at a
+    time (a million poses in bounded memory)."""
+    from calibrate.fit import predict_tip_m
+
+    out = np.empty((len(counts), 3))
+    for start in range(0, len(counts), chunk):
+        part = slice(start, start + chunk)
+        out[part] = targets_m[part] - predict_tip_m(params15, counts[part], station)
+    return out
 
 
 def _store(store: Store, station: StationConfig, record: CalibrationRecord, report: Any, poses: PoseColumns,
