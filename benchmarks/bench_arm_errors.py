@@ -10,7 +10,8 @@ judged against the truth, which only the benchmark knows:
 * ``encoder``: 60 poses, one joint's encoder with a first-harmonic error of
   0.3-0.5 deg at a random phase (:class:`calibrate.simulate.EncoderHarmonics`);
 * ``reclamp``: 60 poses, the plate re-clamped by 1 mm (random direction in
-  the plate's plane) and 0.2 deg about its normal after the first session;
+  the plate's plane) and 0.2 deg about its normal after the first session,
+  recorded (the later sessions' ``plate_setup`` 2);
 * ``probe-mid``: 60 poses, the probe 0.7 mm longer or shorter from the middle
   of the second session on, not recorded;
 * ``heat``: 60 poses at 30 deg C, every link 11.5 ppm/K longer (steel, as
@@ -104,9 +105,12 @@ def by_height(plan):
     return [[p for p in plan if p[1] == h] for h in heights]
 
 
-def add_session(store, station, recs, temperature_c=None):
+def add_session(store, station, recs, temperature_c=None, plate_setup=None):
+    """A session of ``recs``; ``plate_setup`` the setup its station configuration records (None: none)."""
+    station_json = None if plate_setup is None else station.model_copy(
+        update={"plate": station.plate.model_copy(update={"setup": plate_setup})}).model_dump_json()
     store.import_poses(recs, probe_id=station.probe.id, probe_length_m=station.probe.nominal_length_m(station.arm),
-                       temperature_c=temperature_c)
+                       temperature_c=temperature_c, station_json=station_json)
 
 
 def fill(store, family, station, true, rng):
@@ -128,7 +132,8 @@ def fill(store, family, station, true, rng):
         direction = rng.uniform(0.0, 2 * np.pi)
         setup = PlateSetup(np.cos(direction), np.sin(direction), 0.0, float(rng.choice([-0.2, 0.2])))
         for k, part in enumerate(parts):
-            add_session(store, station, records(station, true, part, rng, plate_setup=setup if k else None))
+            add_session(store, station, records(station, true, part, rng, plate_setup=setup if k else None),
+                        plate_setup=2 if k else 1)  # the re-clamp recorded: a new setup
         return true, None, None
     if family == "probe-mid":
         changed = true.copy()

@@ -59,6 +59,8 @@ PromoteMode = Literal["auto", "never", "always"]
 PROMOTE_MODES: tuple[str, ...] = ("auto", "never", "always")
 
 MAD_TO_SIGMA = 1.4826
+#: fewest poses of a plate setup on which a fit of several setups is compared with its baseline
+MIN_SETUP_POSES = 10
 
 REMEDIES: dict[str, str] = {
     "promote_never": "promotion mode 'never'",
@@ -147,6 +149,7 @@ class ActiveEvaluation:
     calibration_id: int | None = None
     volume_max_mm: float | None = None
     residuals_m: Any = None  # (N, 3) the baseline's residuals on the same poses, for the paired comparison
+    plate_setups: tuple[int | None, ...] | None = None  # each pose's plate setup (None: not recorded)
 
 
 def _get(report: Any, name: str, default: Any = None) -> Any:
@@ -248,7 +251,13 @@ def decide_promotion(
         return _kept(DecisionCode.NO_HOLDOUT, f"{why}; it cannot be shown better than {active_eval.label}; "
                                               f"capture more poses, or {policy.remedies['promote_always']}",
                      active_eval)
-    new_err = float(holdout)
+    return _held_out_decision(new_report, float(holdout), active_eval, policy)
+
+
+def _held_out_decision(new_report: Any, new_err: float, active_eval: ActiveEvaluation,
+                       policy: PromotionPolicy) -> Decision:
+    """Promoted when the held-out ΣRMS beats the baseline's on the same poses by the margin, and on
+    the poses of every plate setup (:func:`setup_verdict`); kept otherwise."""
     base_err = float(active_eval.sum_rms_m)
     margin = comparison_margin_m(new_report, active_eval, policy.significance_k)
     needed = max(policy.min_gain_m, policy.min_gain_rel * base_err, margin)
@@ -258,9 +267,43 @@ def decide_promotion(
         return _kept(DecisionCode.NOT_BETTER, f"held-out ΣRMS {_mm(new_err)} is not better than "
                                               f"{active_eval.label}'s {_mm(base_err)} on the same poses{within}",
                      active_eval)
+    worse_setup = setup_verdict(new_report, active_eval)
+    if worse_setup is not None:
+        return _kept(DecisionCode.NOT_BETTER, worse_setup, active_eval)
     return Decision(code=DecisionCode.PROMOTED,
                     reason=f"promoted: held-out ΣRMS {_mm(new_err)} beats {active_eval.label}'s "
                            f"{_mm(base_err)} on the same poses")
+
+
+def setup_verdict(new_report: Any, active_eval: ActiveEvaluation) -> str | None:
+    """Why a fit of poses from more than one plate setup is not better on one setup's, or None.
+
+    The fit does not carry a setup's placement: when the plate was re-clamped, the arm's base
+    parameters absorb part of the move and the fit is a compromise between the setups, better on
+    the set as a whole than a calibration fitted on the old setup and worse on that setup's poses
+    (where the old plate, and the arm, still are).  So when the poses come from two or more
+    recorded setups, the held-out ΣRMS must also beat the baseline's on the poses of each setup
+    that has at least :data:`MIN_SETUP_POSES` of them (docs/calibration.md, "the errors a real
+    arm has", has the figure).
+    """
+    setups, held, base = active_eval.plate_setups, _get(new_report, "holdout_residuals_m"), active_eval.residuals_m
+    if setups is None or held is None or base is None:
+        return None
+    h, b = np.asarray(held, float).reshape(-1, 3), np.asarray(base, float).reshape(-1, 3)
+    keys = np.array([-1 if s is None else int(s) for s in setups])
+    recorded = sorted({int(k) for k in keys if k >= 1})
+    if h.shape != b.shape or len(keys) != len(h) or len(recorded) < 2:
+        return None
+    for setup in recorded:
+        rows = keys == setup
+        if rows.sum() < MIN_SETUP_POSES:
+            continue
+        new_s, base_s = (float(np.sqrt(np.mean(np.sum(x[rows] ** 2, axis=1)))) for x in (h, b))
+        if new_s >= base_s:
+            return (f"its poses come from {len(recorded)} plate setups and on the {int(rows.sum())} of plate "
+                    f"setup {setup} its held-out ΣRMS {_mm(new_s)} is not better than {active_eval.label}'s "
+                    f"{_mm(base_s)} (the fit does not carry a setup's placement: a re-clamp it absorbed)")
+    return None
 
 
 def _data_verdict(new_report: Any, active_eval: ActiveEvaluation, policy: PromotionPolicy,

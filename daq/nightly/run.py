@@ -41,7 +41,7 @@ Outcome (the decision's code) and exit code (for a scheduler)::
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -182,12 +182,21 @@ def pose_arrays(poses: list[StoredPose] | PoseColumns,
     return counts, targets
 
 
-def session_temperatures_c(store: Store, poses: PoseColumns | list[StoredPose]) -> list[float | None]:
-    """Each pose's session temperature (°C, None: not recorded), for :mod:`calibrate.thermal`."""
-    known = {s.id: s.temperature_c for s in store.sessions()}
+def _per_pose(known: dict[int, Any], poses: PoseColumns | list[StoredPose]) -> list[Any]:
+    """Each pose's value of its session in ``known`` (None: no session, or not recorded)."""
     if isinstance(poses, PoseColumns):
         return [known.get(sid) for sid in poses.sessions] if poses.sessions else [None] * len(poses)
     return [None if p.session_id is None else known.get(p.session_id) for p in poses]
+
+
+def session_temperatures_c(store: Store, poses: PoseColumns | list[StoredPose]) -> list[float | None]:
+    """Each pose's session temperature (°C, None: not recorded), for :mod:`calibrate.thermal`."""
+    return _per_pose({s.id: s.temperature_c for s in store.sessions()}, poses)
+
+
+def session_plate_setups(store: Store, poses: PoseColumns | list[StoredPose]) -> list[int | None]:
+    """Each pose's plate setup (its session's ``plate_setup``; None: not recorded)."""
+    return _per_pose({s.id: s.plate_setup for s in store.sessions()}, poses)
 
 
 def sum_rms_m(params15: np.ndarray, counts: np.ndarray, targets_m: np.ndarray, station: StationConfig) -> float:
@@ -195,14 +204,18 @@ def sum_rms_m(params15: np.ndarray, counts: np.ndarray, targets_m: np.ndarray, s
     return evaluate_params(params15, counts, targets_m, station)["sum_rms_m"]
 
 
-def baseline_on(store: Store, counts: np.ndarray, targets_m: np.ndarray, station: StationConfig) -> ActiveEvaluation:
-    """The active calibration (or the nominal arm) evaluated on these poses (for the probe in use)."""
+def baseline_on(store: Store, counts: np.ndarray, targets_m: np.ndarray, station: StationConfig,
+                plate_setups: Sequence[int | None] | None = None) -> ActiveEvaluation:
+    """The active calibration (or the nominal arm) evaluated on these poses (for the probe in use);
+    ``plate_setups`` each pose's plate setup, for the comparison setup by setup."""
     from daq.nightly.verify import calibration_values
 
+    setups = None if plate_setups is None else tuple(plate_setups)
     active = store.active_calibration()
     if active is None:
         nominal = evaluate_params(nominal_vector(station), counts, targets_m, station)
-        return ActiveEvaluation("nominal", nominal["sum_rms_m"], residuals_m=nominal["residuals_m"])
+        return ActiveEvaluation("nominal", nominal["sum_rms_m"], residuals_m=nominal["residuals_m"],
+                                plate_setups=setups)
     ev = evaluate_params(calibration_values(active, station), counts, targets_m, station)
     return ActiveEvaluation(
         f"active calibration {active.id}",
@@ -211,6 +224,7 @@ def baseline_on(store: Store, counts: np.ndarray, targets_m: np.ndarray, station
         calibration_id=active.id,
         volume_max_mm=active.record.fit.volume_max_mm,
         residuals_m=ev["residuals_m"],
+        plate_setups=setups,
     )
 
 
@@ -282,7 +296,7 @@ def calibrate_and_promote(
     # The verification of both is inside it too, against that same baseline.
     report_step(progress, "verifying and storing", 0)
     with store.transaction():  # the decision, exclusions and the calibration: all or nothing
-        baseline = baseline_on(store, counts, targets, station)
+        baseline = baseline_on(store, counts, targets, station, session_plate_setups(store, poses))
         decision = decide_promotion(report, baseline, policy, outliers=blocking)
         checked = _verify_both(store, station, report, verification_mpe)
         if checked.candidate is not None and decision.promoted and policy.mode == "auto":

@@ -223,3 +223,40 @@ def test_an_improbable_fit_is_a_failure_whatever_the_mode(mode):
     d = decide_promotion(_failing("noise"), ACTIVE, PromotionPolicy(mode=mode))
     assert d.code is DecisionCode.IMPROBABLE_FIT and d.needs_a_person and "cause noise" in d.reason
     assert decide_promotion(_report(), ACTIVE, PromotionPolicy(mode="never")).code is DecisionCode.NOT_REQUESTED
+
+
+def _two_setups(first_setup_poses=20):
+    """A baseline fitted on setup 1 (0.5 mm there, 2 mm on the re-clamped setup 2) and a candidate
+    of both setups at 0.8 mm everywhere: better on the whole set, worse on setup 1's poses."""
+    n2 = 40
+    base = np.zeros((first_setup_poses + n2, 3))
+    base[:first_setup_poses, 0], base[first_setup_poses:, 0] = 0.5e-3, 2.0e-3
+    held = np.zeros_like(base)
+    held[:, 0] = 0.8e-3
+    setups = (1,) * first_setup_poses + (2,) * n2
+    report = {**_report(holdout=0.8e-3), "holdout_residuals_m": held}
+    base_rms = float(np.sqrt(np.mean(np.sum(base**2, axis=1))))
+    return report, base, setups, base_rms
+
+
+def test_a_fit_of_two_plate_setups_must_beat_the_baseline_on_each():
+    report, base, setups, base_rms = _two_setups()
+    active = ActiveEvaluation("active calibration 3", base_rms, identified=IDENT12, calibration_id=3,
+                              residuals_m=base, plate_setups=setups)
+    d = decide_promotion(report, active)
+    assert d.code is DecisionCode.NOT_BETTER and not d.promoted
+    assert "plate setup 1" in d.reason and "0.800 mm" in d.reason and "0.500 mm" in d.reason
+    # the same figures with the setups unrecorded, or one setup: the whole set decides
+    for unknown in ((None,) * len(setups), (1,) * len(setups), None):
+        same = ActiveEvaluation("active calibration 3", base_rms, identified=IDENT12, calibration_id=3,
+                                residuals_m=base, plate_setups=unknown)
+        assert decide_promotion(report, same).code is DecisionCode.PROMOTED
+
+
+def test_a_plate_setup_with_too_few_poses_is_not_compared_on_its_own():
+    from daq.nightly.promotion import MIN_SETUP_POSES
+
+    report, base, setups, base_rms = _two_setups(MIN_SETUP_POSES - 1)
+    active = ActiveEvaluation("active calibration 3", base_rms, identified=IDENT12, calibration_id=3,
+                              residuals_m=base, plate_setups=setups)
+    assert decide_promotion(report, active).code is DecisionCode.PROMOTED

@@ -143,3 +143,17 @@ def test_a_held_out_gain_within_the_comparisons_noise_does_not_replace_the_activ
     clear = report(base * 0.97)  # every pose 3 % better: the same gain, no scatter
     assert comparison_margin_m(clear, active, 2.0) == pytest.approx(0.0, abs=1e-12)
     assert decide_promotion(clear, active).code is DecisionCode.PROMOTED
+
+
+def test_each_pose_carries_its_sessions_plate_setup_to_the_comparison(tmp_path, true_arm):
+    from daq.nightly.run import session_plate_setups
+
+    plan = capture_plan(STATION, 12, np.random.default_rng(3))
+    reclamped = STATION.model_copy(update={"plate": STATION.plate.model_copy(update={"setup": 2})})
+    with open_store(tmp_path / "s.sqlite") as store:
+        store.import_poses(records(true_arm, plan[:4], 1), station_json=STATION.model_dump_json())
+        store.import_poses(records(true_arm, plan[4:9], 2), station_json=reclamped.model_dump_json())
+        store.import_poses(records(true_arm, plan[9:], 3))  # no configuration recorded
+        poses = store.pose_columns()
+        assert session_plate_setups(store, poses) == [1] * 4 + [2] * 5 + [None] * 3
+        assert session_plate_setups(store, store.poses()) == [1] * 4 + [2] * 5 + [None] * 3
