@@ -216,6 +216,7 @@ def run_one(arm_seed: int, family: str, flow: str, station: StationConfig, tmp: 
                    cause=gof.get("cause", ""),
                    err_before=fresh_error_mm(before, ec, et, station),
                    err_candidate=fresh_error_mm(rep.estimated, ec, et, station), floor=floor,
+                   worst_mm=worst, max_k2=vol.get("max_k2"),
                    k2_covers=None if vol.get("max_k2") is None else bool(worst <= vol["max_k2"]))
     os.unlink(db)
     return out
@@ -281,6 +282,8 @@ def summarise(rows) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arms", type=int, default=20, help="random arms (default 20)")
+    ap.add_argument("--first-seed", type=int, default=FIRST_ARM_SEED,
+                    help=f"the first arm's seed (default {FIRST_ARM_SEED}; another draws arms no rule was chosen on)")
     ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=FAMILIES)
     ap.add_argument("--flows", nargs="+", default=list(FLOWS), choices=FLOWS)
     ap.add_argument("--smoke", action="store_true",
@@ -290,7 +293,7 @@ def main(argv=None) -> int:
         args.arms, args.families, args.flows = 1, list(SMOKE_FAMILIES), ["fresh"]
     steel = LinkExpansion(**dict.fromkeys(("a0", "a1", "a2", "a3", "d1", "d2", "d3", "de"), STEEL_PPM_PER_K))
     station = StationConfig(probe=Probe(id="probe-A"), thermal=Thermal(expansion_ppm_per_k=steel))
-    print(f"load average {os.getloadavg()[0]:.1f}; {args.arms} arms (seeds {FIRST_ARM_SEED}..) x "
+    print(f"load average {os.getloadavg()[0]:.1f}; {args.arms} arms (seeds {args.first_seed}..) x "
           f"{len(args.families)} families x {len(args.flows)} flows")
     rows = []
     t0 = time.perf_counter()
@@ -298,7 +301,7 @@ def main(argv=None) -> int:
         for arm in range(args.arms):
             for family in args.families:
                 for flow in args.flows:
-                    rows.append(run_one(FIRST_ARM_SEED + arm, family, flow, station, tmp))
+                    rows.append(run_one(args.first_seed + arm, family, flow, station, tmp))
             print(f"arm {arm + 1}/{args.arms} done ({time.perf_counter() - t0:.0f} s)", flush=True)
     summarise(rows)
     return 0

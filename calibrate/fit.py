@@ -55,7 +55,7 @@ from calibrate.systematic import Residuals, systematic_findings
 from calibrate.thermal import describe as describe_thermal
 from calibrate.thermal import reference_targets_m
 from calibrate.volume import coverage, coverage_advice, volume_uncertainty_mm
-from calibrate.worst_case import worst_tip_error_bound_mm
+from calibrate.worst_case import model_error_mm, worst_tip_error_bound_mm
 
 __all__ = [
     "LOSSES",
@@ -680,7 +680,8 @@ def _report(fit: _Fit, assessment: _Assessment, holdout: tuple[float | None, str
         optimality_gap=result.optimality_gap, fitted=fit.fitted, data_fraction=fit.data_fraction,
         tolerance=tolerance_vector(station),
         volume_uncertainty_mm={"max": volume["max"], "mean": volume["mean"],
-                               "max_k2": worst_tip_error_bound_mm(fit.estimated, fit.covariance, station)},
+                               "max_k2": worst_tip_error_bound_mm(fit.estimated, fit.covariance, station)
+                               + model_error_mm(() if fit.gof is None else fit.gof.findings, station)},
         volume_where=volume["where"], volume_limit_mm=station.calibration.max_volume_uncertainty_mm,
         coverage=assessment.coverage, coverage_advice=assessment.coverage_advice,
         implausible=assessment.implausible, on_bound=assessment.on_bound,

@@ -24,6 +24,7 @@ Pure numpy.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,7 +32,8 @@ import numpy as np
 from calibrate.arm import quantisation_sigma_deg
 from calibrate.jacobian import joint_space_jacobian
 from calibrate.params import ZERO
-from calibrate.station import StationConfig
+from calibrate.station import StationConfig, plate_centre_xy_m, plate_hole
+from calibrate.systematic import Finding
 from calibrate.volume import working_volume
 
 #: the coverage of the upper figures (k = 2 for a Gaussian; here a quantile of the samples)
@@ -273,3 +275,40 @@ def weak_locations(params15: np.ndarray, covariance15: np.ndarray, station: Stat
         if len(chosen) >= n:
             break
     return chosen
+
+
+#: a targeted test's finding widens the volume's k = 2 bound by the tip error it leaves
+#: unmodelled when its Bonferroni probability under the model is below this: ten times the
+#: alarm's (docs/calibration.md, "the errors a real arm has", has the figures)
+P_MODEL_ERROR = 0.01
+
+
+def model_error_mm(findings: Sequence[Finding], station: StationConfig, p_limit: float = P_MODEL_ERROR) -> float:
+    """The largest tip error over the working volume (mm) that the targeted tests' findings leave
+    out of the model, summed over the tests whose probability is below ``p_limit``.
+
+    A finding whose probability under the model is small is an error the fit carries unmodelled,
+    of its estimate's size, whether or not it reaches its alarm (a significant one fails the fit,
+    but its bound still says how far off it is): a probe change moves the tip by its length, a
+    moved plate by its shift plus its turn times the volume's largest distance from the plate's
+    centre.  An encoder harmonic is left out: the fit absorbs most of it into the zeros and the
+    lengths, and its amplitude times the joint's largest lever over the volume over-states what
+    is left by up to ten times on ordinary sets."""
+    total = 0.0
+    for f in findings:
+        if f.p_value >= p_limit:
+            continue
+        if f.cause == "probe_changed":
+            total += abs(f.estimate[0])
+        elif f.cause == "plate_moved":
+            dx, dy, dz, rot = f.estimate
+            total += float(np.sqrt(dx * dx + dy * dy + dz * dz)) + abs(np.deg2rad(rot)) * _plate_radius_mm(station)
+    return total
+
+
+def _plate_radius_mm(station: StationConfig) -> float:
+    """The largest distance (mm) of a hole the volume reaches from the plate's centre."""
+    grid = working_volume(station)
+    cx, cy = plate_centre_xy_m(station.plate)
+    xy = np.array([plate_hole(station.plate, label, 0.0).position_m[:2] for label in set(grid.labels)])
+    return float(np.max(np.hypot(xy[:, 0] - cx, xy[:, 1] - cy))) * 1e3

@@ -96,3 +96,29 @@ def test_the_decision_rule_fails_what_the_points_cannot_see():
     assert not any("lengths exceed" in f for f in blind_cal.failures)  # every measured length is fine
     assert not blind_cal.passed and blind_cal.volume["worst_ratio_k2"] > 1.0
     assert any("the volume the test did not measure" in f for f in blind_cal.failures)
+
+
+
+def _finding(cause, estimate, p_value, large_enough=False):
+    from calibrate.systematic import Finding
+
+    return Finding(cause, "-", estimate, 0.0, 1, 1, p_value, large_enough, "-")
+
+
+def test_a_probable_error_of_the_probe_or_the_plate_widens_the_bound_by_its_size_over_the_volume():
+    from calibrate.worst_case import P_MODEL_ERROR, model_error_mm
+
+    probe = _finding("probe_changed", (-0.25,), 0.001)  # below its alarm (p < 0.001 and large enough)
+    assert model_error_mm([probe], STATION) == pytest.approx(0.25)
+    # an estimate the model explains (p at the limit or above) adds nothing; an alarm (the fit fails) adds its size
+    likely = _finding("probe_changed", (0.2,), P_MODEL_ERROR)
+    assert model_error_mm([likely], STATION) == 0.0
+    alarm = _finding("probe_changed", (0.9,), 1e-5, large_enough=True)
+    assert model_error_mm([alarm, likely], STATION) == pytest.approx(0.9)
+    # a plate moved by (0.3, 0.4, 0) mm and not turned: its shift; the terms of several tests add
+    plate = _finding("plate_moved", (0.3, 0.4, 0.0, 0.0), 0.005)
+    assert model_error_mm([plate, probe], STATION) == pytest.approx(0.5 + 0.25)
+    turned = model_error_mm([_finding("plate_moved", (0.0, 0.0, 0.0, 0.1), 0.005)], STATION)
+    assert 0.1 * np.pi / 180 * 100 < turned < 0.1 * np.pi / 180 * 1000  # the turn times a radius of 0.1-1 m
+    # an encoder harmonic is not carried to the bound (its size over the volume is not known)
+    assert model_error_mm([_finding("encoder_error", (0.4, 10.0), 1e-6, True)], STATION) == 0.0
