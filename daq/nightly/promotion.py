@@ -14,8 +14,9 @@ A new fit is promoted (``mode="auto"``) only when
   unidentified that the active calibration had identified,
 * its held-out (cross-validated) ΣRMS beats the active calibration's ΣRMS on
   the same poses by :attr:`PromotionPolicy.min_gain_m` (and by
-  :attr:`PromotionPolicy.min_gain_rel` of it).  With no active calibration
-  the baseline is the nominal arm,
+  :attr:`PromotionPolicy.min_gain_rel` of it), and on the poses of each
+  recorded plate setup when they come from two or more (:func:`setup_verdict`).
+  With no active calibration the baseline is the nominal arm,
 * every estimate is plausible: within the station's ``plausible_sigmas``
   tolerances of nominal (:func:`plausibility_verdict`),
 * it covers the working volume: its largest predicted tip uncertainty over
