@@ -66,6 +66,7 @@ class Finding:
     large_enough: bool
     words: str
     first_pose: int | None = None  # probe: index of the first pose after the change
+    left_mm: float | None = None  # encoder: the largest tip error at the poses the fit cannot absorb (mm)
 
     @property
     def significant(self) -> bool:
@@ -132,7 +133,7 @@ def _bonferroni(gain: float, terms: int, tests: int) -> float:
 
 def encoder_finding(res: Residuals) -> Finding | None:
     """The joint and harmonic whose error best explains the residuals (amplitude and phase)."""
-    best: tuple[float, int, int, np.ndarray] | None = None
+    best: tuple[float, int, int, np.ndarray, np.ndarray] | None = None
     tests = 0
     for j in range(3):
         phi = np.deg2rad(res.encoder_deg[:, j])
@@ -145,16 +146,25 @@ def encoder_finding(res: Residuals) -> Finding | None:
                 continue
             tests += 1
             if best is None or gain > best[0]:
-                best = (gain, j, h, coef)
+                best = (gain, j, h, coef, d)
     if best is None:
         return None
-    gain, j, h, (a, b) = best
+    gain, j, h, (a, b), d = best
+    left_mm = _left_by_the_fit_mm(res, res.whitened(d) @ np.array([a, b]))
     amp, phase = float(np.hypot(a, b)), float(np.rad2deg(np.arctan2(b, a)) % 360.0)
     name = "first" if h == 1 else "second"
     words = (f"joint {j + 1}'s encoder reads with a {name}-harmonic error of {amp:.2f}° "
              f"(phase {phase:.0f}°): {amp / (360 / 1024):.1f} counts")
     return Finding("encoder_error", f"joint {j + 1}, {name} harmonic", (amp, phase), gain, 2, tests,
-                   _bonferroni(gain, 2, tests), amp >= MIN_ENCODER_AMPLITUDE_DEG, words)
+                   _bonferroni(gain, 2, tests), amp >= MIN_ENCODER_AMPLITUDE_DEG, words, left_mm=left_mm)
+
+
+def _left_by_the_fit_mm(res: Residuals, col: np.ndarray) -> float:
+    """The largest tip error (mm) at the poses of a whitened displacement ``col`` (R,) once the
+    fit has absorbed what its parameters can (its part in the fit's basis taken out)."""
+    perp = (col - res.q @ (res.q.T @ col))[: 3 * res.n].reshape(res.n, 3)
+    tip = np.linalg.solve(res.weights, perp[:, :, None])[:, :, 0]
+    return float(np.max(np.linalg.norm(tip, axis=1)))
 
 
 def _session_order(sessions: Sequence[int | None]) -> tuple[list, np.ndarray]:

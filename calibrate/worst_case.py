@@ -291,14 +291,16 @@ def model_error_mm(findings: Sequence[Finding], station: StationConfig, p_limit:
     of its estimate's size, whether or not it reaches its alarm (a significant one fails the fit,
     but its bound still says how far off it is): a probe change moves the tip by its length, a
     moved plate by its shift plus its turn times the volume's largest distance from the plate's
-    centre.  An encoder harmonic is left out: the fit absorbs most of it into the zeros and the
-    lengths, and its amplitude times the joint's largest lever over the volume over-states what
-    is left by up to ten times on ordinary sets."""
+    centre, an encoder harmonic by the largest tip error it leaves at the poses once the fit has
+    absorbed what the zeros and lengths can (``Finding.left_mm``; its amplitude times the joint's
+    largest lever over the volume over-states that by up to ten times on ordinary sets)."""
     total = 0.0
     for f in findings:
         if f.p_value >= p_limit:
             continue
-        if f.cause == "probe_changed":
+        if f.cause == "encoder_error" and f.left_mm is not None:
+            total += f.left_mm
+        elif f.cause == "probe_changed":
             total += abs(f.estimate[0])
         elif f.cause == "plate_moved":
             dx, dy, dz, rot = f.estimate

@@ -155,3 +155,23 @@ def test_links_that_grew_with_heat_are_referred_back_to_the_reference_temperatur
     assert any("referred to 20 °C" in n and "30 °C" in n for n in referred.notes)
     untagged = run_calibration(counts, targets, station, FitOptions(holdout=False), tags=PoseTags())
     assert np.array_equal(untagged.estimated, as_read.estimated)  # no temperature: taken at the reference
+
+
+def test_an_encoder_finding_says_how_much_of_its_error_the_fit_leaves_at_the_poses():
+    from calibrate.systematic import encoder_finding
+
+    rng = np.random.default_rng(7)
+    res, q = _linear_case(rng)
+    n = res.n
+    joint_dir = np.zeros((n, 3, 3))
+    joint_dir[:, :, 2] = rng.normal(size=(n, 3))  # mm per deg of joint 3
+    phi = rng.uniform(0.0, 360.0, size=(n, 3))
+    res = Residuals(**{**res.__dict__, "joint_dir_mm": joint_dir, "encoder_deg": phi})
+    along = joint_dir[:, :, 2]
+    d = along * (0.3 * np.sin(np.deg2rad(phi[:, 2])))[:, None]  # a first harmonic of 0.3 deg at phase 0
+    col = res.whitened(d[:, :, None])[:, 0]
+    left = col - q @ (q.T @ col)  # what the fit cannot absorb, in residual rows
+    f = encoder_finding(Residuals(**{**res.__dict__, "r": left}))
+    assert f is not None and f.where == "joint 3, first harmonic" and f.estimate[0] == pytest.approx(0.3)
+    assert f.left_mm == pytest.approx(float(np.max(np.linalg.norm(left[: 3 * n].reshape(n, 3), axis=1))))
+    assert 0.0 < f.left_mm < float(np.max(np.linalg.norm(d, axis=1)))  # part of it is absorbed

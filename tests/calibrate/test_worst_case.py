@@ -105,7 +105,8 @@ def _finding(cause, estimate, p_value, large_enough=False):
     return Finding(cause, "-", estimate, 0.0, 1, 1, p_value, large_enough, "-")
 
 
-def test_a_probable_error_of_the_probe_or_the_plate_widens_the_bound_by_its_size_over_the_volume():
+def test_a_probable_error_of_the_probe_the_plate_or_an_encoder_widens_the_bound_by_its_size():
+    from calibrate.systematic import Finding
     from calibrate.worst_case import P_MODEL_ERROR, model_error_mm
 
     probe = _finding("probe_changed", (-0.25,), 0.001)  # below its alarm (p < 0.001 and large enough)
@@ -120,5 +121,6 @@ def test_a_probable_error_of_the_probe_or_the_plate_widens_the_bound_by_its_size
     assert model_error_mm([plate, probe], STATION) == pytest.approx(0.5 + 0.25)
     turned = model_error_mm([_finding("plate_moved", (0.0, 0.0, 0.0, 0.1), 0.005)], STATION)
     assert 0.1 * np.pi / 180 * 100 < turned < 0.1 * np.pi / 180 * 1000  # the turn times a radius of 0.1-1 m
-    # an encoder harmonic is not carried to the bound (its size over the volume is not known)
-    assert model_error_mm([_finding("encoder_error", (0.4, 10.0), 1e-6, True)], STATION) == 0.0
+    # an encoder harmonic: what the fit leaves of it at the poses
+    encoder = Finding("encoder_error", "-", (0.4, 10.0), 0.0, 2, 6, 0.004, True, "-", left_mm=0.35)
+    assert model_error_mm([encoder, probe], STATION) == pytest.approx(0.35 + 0.25)
