@@ -10,7 +10,8 @@ judged against the truth, which only the benchmark knows:
 * ``encoder``: 60 poses, one joint's encoder with a first-harmonic error of
   0.3-0.5 deg at a random phase (:class:`calibrate.simulate.EncoderHarmonics`);
 * ``reclamp``: 60 poses, the plate re-clamped by 1 mm (random direction in
-  the plate's plane) and 0.2 deg about its normal after the first session;
+  the plate's plane) and 0.2 deg about its normal after the first session,
+  recorded (the later sessions' ``plate_setup`` 2);
 * ``probe-mid``: 60 poses, the probe 0.7 mm longer or shorter from the middle
   of the second session on, not recorded;
 * ``heat``: 60 poses at 30 deg C, every link 11.5 ppm/K longer (steel, as
@@ -104,9 +105,12 @@ def by_height(plan):
     return [[p for p in plan if p[1] == h] for h in heights]
 
 
-def add_session(store, station, recs, temperature_c=None):
+def add_session(store, station, recs, temperature_c=None, plate_setup=None):
+    """A session of ``recs``; ``plate_setup`` the setup its station configuration records (None: none)."""
+    station_json = None if plate_setup is None else station.model_copy(
+        update={"plate": station.plate.model_copy(update={"setup": plate_setup})}).model_dump_json()
     store.import_poses(recs, probe_id=station.probe.id, probe_length_m=station.probe.nominal_length_m(station.arm),
-                       temperature_c=temperature_c)
+                       temperature_c=temperature_c, station_json=station_json)
 
 
 def fill(store, family, station, true, rng):
@@ -128,7 +132,8 @@ def fill(store, family, station, true, rng):
         direction = rng.uniform(0.0, 2 * np.pi)
         setup = PlateSetup(np.cos(direction), np.sin(direction), 0.0, float(rng.choice([-0.2, 0.2])))
         for k, part in enumerate(parts):
-            add_session(store, station, records(station, true, part, rng, plate_setup=setup if k else None))
+            add_session(store, station, records(station, true, part, rng, plate_setup=setup if k else None),
+                        plate_setup=2 if k else 1)  # the re-clamp recorded: a new setup
         return true, None, None
     if family == "probe-mid":
         changed = true.copy()
@@ -211,6 +216,7 @@ def run_one(arm_seed: int, family: str, flow: str, station: StationConfig, tmp: 
                    cause=gof.get("cause", ""),
                    err_before=fresh_error_mm(before, ec, et, station),
                    err_candidate=fresh_error_mm(rep.estimated, ec, et, station), floor=floor,
+                   worst_mm=worst, max_k2=vol.get("max_k2"),
                    k2_covers=None if vol.get("max_k2") is None else bool(worst <= vol["max_k2"]))
     os.unlink(db)
     return out
@@ -276,6 +282,8 @@ def summarise(rows) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arms", type=int, default=20, help="random arms (default 20)")
+    ap.add_argument("--first-seed", type=int, default=FIRST_ARM_SEED,
+                    help=f"the first arm's seed (default {FIRST_ARM_SEED}; another draws arms no rule was chosen on)")
     ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=FAMILIES)
     ap.add_argument("--flows", nargs="+", default=list(FLOWS), choices=FLOWS)
     ap.add_argument("--smoke", action="store_true",
@@ -285,7 +293,7 @@ def main(argv=None) -> int:
         args.arms, args.families, args.flows = 1, list(SMOKE_FAMILIES), ["fresh"]
     steel = LinkExpansion(**dict.fromkeys(("a0", "a1", "a2", "a3", "d1", "d2", "d3", "de"), STEEL_PPM_PER_K))
     station = StationConfig(probe=Probe(id="probe-A"), thermal=Thermal(expansion_ppm_per_k=steel))
-    print(f"load average {os.getloadavg()[0]:.1f}; {args.arms} arms (seeds {FIRST_ARM_SEED}..) x "
+    print(f"load average {os.getloadavg()[0]:.1f}; {args.arms} arms (seeds {args.first_seed}..) x "
           f"{len(args.families)} families x {len(args.flows)} flows")
     rows = []
     t0 = time.perf_counter()
@@ -293,7 +301,7 @@ def main(argv=None) -> int:
         for arm in range(args.arms):
             for family in args.families:
                 for flow in args.flows:
-                    rows.append(run_one(FIRST_ARM_SEED + arm, family, flow, station, tmp))
+                    rows.append(run_one(args.first_seed + arm, family, flow, station, tmp))
             print(f"arm {arm + 1}/{args.arms} done ({time.perf_counter() - t0:.0f} s)", flush=True)
     summarise(rows)
     return 0
