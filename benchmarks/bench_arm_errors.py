@@ -44,6 +44,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _bench import print_machine
 
 from calibrate.ik import refine_batch_deg
 from calibrate.kinematics import forward_kinematics_m
@@ -283,9 +286,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.smoke:
         args.arms, args.families, args.flows = 1, list(SMOKE_FAMILIES), ["fresh"]
+    print_machine()
     steel = LinkExpansion(**dict.fromkeys(("a0", "a1", "a2", "a3", "d1", "d2", "d3", "de"), STEEL_PPM_PER_K))
     station = StationConfig(probe=Probe(id="probe-A"), thermal=Thermal(expansion_ppm_per_k=steel))
-    print(f"load average {os.getloadavg()[0]:.1f}; {args.arms} arms (seeds {FIRST_ARM_SEED}..) x "
+    print(f"{args.arms} arms (seeds {FIRST_ARM_SEED}..) x "
           f"{len(args.families)} families x {len(args.flows)} flows")
     rows = []
     t0 = time.perf_counter()

@@ -42,6 +42,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from _bench import print_machine, print_table
 from bench_trust import Truth
 
 from calibrate.artefact import POSITION_NAMES, ArtefactConfig
@@ -127,6 +128,7 @@ def one_arm(n: int, station: StationConfig, mpes: dict[str, VerificationConfig],
 
 
 def summarise(rows: list[dict], mpes: dict[str, VerificationConfig]) -> None:
+    table_rows = []
     for name, mpe in mpes.items():
         sel = [r for r in rows if r["mpe"] == name]
         conf = [r for r in sel if r["decision"] is Conformity.CONFORMS]
@@ -157,10 +159,18 @@ def summarise(rows: list[dict], mpes: dict[str, VerificationConfig]) -> None:
             print(f"  old rule {'simple acceptance' if rule == 'simple' else 'guard band of the scatter'}: "
                   f"{len(passes)} passes, {fa} false ({100 * fa / max(len(passes), 1):.1f} %); truly good "
                   f"passed {sum(r[rule] for r in good)} of {len(good)}")
+        simple = [r for r in sel if r["simple"]]
+        table_rows.append([name, len(conf), false_conf,
+                           f"{inside_conf} of {len(inside)} ({100 * inside_conf / max(len(inside), 1):.1f} %)",
+                           f"{len(dnc)} ({false_dnc})", len(npv),
+                           f"{len(simple)} ({sum(r['true_fails'] for r in simple)})"])
         us = [r["U_mm"] for r in sel]
         reps = [r["u_rep"] for r in sel if r["u_rep"] is not None]
         print(f"  U (k = 2) of the test values: {min(us):.3f} .. {max(us):.3f} mm; repeatability u "
               f"{min(reps):.3f} .. {max(reps):.3f} mm")
+    print()
+    print_table(["MPE", "conforms", "false conforms", "truly inside MPE − U that conform", "does_not_conform (false)",
+                 "not_proven", "simple acceptance: passes (false)"], table_rows)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -169,6 +179,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jitter", type=float, default=0.2, help="seating jitter of every reading (counts, 1 sigma)")
     ap.add_argument("--smoke", action="store_true", help="2 arms, 24 poses only: a few seconds")
     args = ap.parse_args(argv)
+    print_machine()
     station = StationConfig()
     mpes = {"default": VerificationConfig(), "tight": TIGHT}
     arms, pose_counts = (2, (24,)) if args.smoke else (args.arms, (12, 24, 36))

@@ -38,6 +38,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _bench import print_machine, print_table
 
 from calibrate.metrics import evaluate_params
 from calibrate.params import ZERO
@@ -108,11 +111,13 @@ def week(seed: int, station: StationConfig, rate: float, nights: int, tracking: 
     return out
 
 
-def summarise(label: str, runs: list[dict], rate: float, nights: int) -> None:
+def summarise(label: str, runs: list[dict], rate: float, nights: int) -> list[str]:
+    """Print one job's week; return its row of the table (median (worst) by night, the goal's counts)."""
     ratios = np.array([r["ratios"] for r in runs])
+    by_night = [f"{np.median(ratios[:, n]):.2f} ({ratios[:, n].max():.2f})" for n in range(nights)]
     print(f"\n{label}: {len(runs)} arms, joint {JOINT} zero drifting {rate:g}°/day")
     print("  in-service ΣRMS / floor by night, median (worst): "
-          + ", ".join(f"{n + 1}: {np.median(ratios[:, n]):.2f} ({ratios[:, n].max():.2f})" for n in range(nights)))
+          + ", ".join(f"{n + 1}: {cell}" for n, cell in enumerate(by_night)))
     within = int(np.sum(np.all(ratios <= 1.3, axis=1)))
     named = [r["named"] for r in runs if r["named"] is not None]
     by2 = sum(1 for x in named if x["night"] <= 2)
@@ -129,6 +134,8 @@ def summarise(label: str, runs: list[dict], rate: float, nights: int) -> None:
         print(f"    {n}: {ratio:.2f}x  {why[:220]}")
     kept = sum(r["night1_kept_better"] for r in runs)
     print(f"  night 1: a truly better candidate kept as 'not better' in {kept} of {len(runs)}")
+    return [f"{label}, median (worst)", *by_night, f"{by2} of {len(runs)}", f"{within} of {len(runs)}",
+            f"{ok} of {len(runs)}"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -139,6 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--first-seed", type=int, default=7200, help="the first arm's seed")
     ap.add_argument("--smoke", action="store_true", help="2 arms, 3 nights: a few seconds")
     args = ap.parse_args(argv)
+    print_machine()
     arms, nights = (2, 3) if args.smoke else (args.arms, args.nights)
     station = StationConfig()
     t0 = time.perf_counter()
@@ -150,8 +158,11 @@ def main(argv: list[str] | None = None) -> int:
             runs["without drift tracking (before)"].append(week(seed, station, args.rate, nights, False, tmp))
             runs["control"].append(week(seed, station, 0.0, nights, True, tmp))
             print(f"arm {a + 1}/{arms} ({time.perf_counter() - t0:.0f} s)", flush=True)
-    for label in ("drift tracking", "without drift tracking (before)"):
-        summarise(label, runs[label], args.rate, nights)
+    rows = [summarise(label, runs[label], args.rate, nights)
+            for label in ("drift tracking", "without drift tracking (before)")]
+    print()
+    print_table(["", *(f"night {n}" for n in range(1, nights + 1)), "drift named by night 2", "≤ 1.3× all week",
+                 "goal met"], rows)
     alarms = sum(r.get("alarms", 0) for r in runs["control"])
     ctrl = np.array([r["ratios"] for r in runs["control"]])
     print(f"\ncontrol (no drift): a drift named on {alarms} of {arms * nights} nights (false alarms); in service / "
