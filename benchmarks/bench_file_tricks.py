@@ -1,6 +1,7 @@
 """File tricks under a running writer: what a station loses, with the store's guard and without it.
 
-Run: ``python3 benchmarks/bench_file_tricks.py [--rounds 5] [--poses 20]``.
+Run: ``python3 benchmarks/bench_file_tricks.py [--rounds 5] [--poses 20] [--smoke]`` (``--smoke``: one
+round of 5 poses each).
 
 Each round starts a *daemon* process (a store opened as the daemon opens it)
 that confirms ``--poses`` poses, then one trick is played on its files from
@@ -23,7 +24,7 @@ Printed per trick and mode: poses confirmed, confirmed poses lost,
 exclusions confirmed and lost, the daemon's writes refused, files left that
 fail SQLite's quick check, and rounds whose second writer did not find the
 pose the daemon had confirmed (``split``: it saw another station).  Goal:
-0 lost and 0 split now.
+0 lost (poses and exclusions) and 0 split now (exit 1 when missed).
 """
 
 from __future__ import annotations
@@ -38,6 +39,9 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _bench import add_smoke, print_machine, print_table
 
 from calibrate.errors import InputError, StorageError
 from daq.store import guard
@@ -158,25 +162,34 @@ def one_round(name: str, old: bool, n: int, folder: Path) -> dict[str, int]:
             "split": int(split)}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--poses", type=int, default=20, help="poses confirmed before the trick, and tried after")
-    args = ap.parse_args()
-    print(f"{'trick':<9} {'store':<7} {'confirmed':>9} {'lost':>5} {'excl.':>6} {'excl. lost':>10} "
-          f"{'refused':>8} {'unsound':>8} {'split':>6}")
+    add_smoke(ap)
+    args = ap.parse_args(argv)
+    rounds, poses = (1, 5) if args.smoke else (args.rounds, args.poses)
+    if poses < 2:
+        print("bench_file_tricks: --poses must be at least 2 (a trick's second writer excludes the second pose)",
+              file=sys.stderr)
+        return 2
+    print_machine()
+    rows, missed = [], 0
     for name in ("truncate", "rm-shm", "hard-link"):
         for old in (True, False):
             total = dict.fromkeys(("confirmed", "lost", "excluded", "exclusions_lost", "refused", "unsound",
                                    "split"), 0)
-            for _ in range(args.rounds):
+            for _ in range(rounds):
                 with tempfile.TemporaryDirectory() as tmp:
-                    for key, value in one_round(name, old, args.poses, Path(tmp)).items():
+                    for key, value in one_round(name, old, poses, Path(tmp)).items():
                         total[key] += value
-            print(f"{name:<9} {'before' if old else 'now':<7} {total['confirmed']:>9} {total['lost']:>5} "
-                  f"{total['excluded']:>6} {total['exclusions_lost']:>10} {total['refused']:>8} "
-                  f"{total['unsound']:>8} {total['split']:>6}")
-
+            if not old:
+                missed += total["lost"] + total["exclusions_lost"] + total["split"]
+            rows.append([name, "before" if old else "now", total["confirmed"], total["lost"], total["excluded"],
+                         total["exclusions_lost"], total["refused"], total["unsound"], total["split"]])
+    print_table(["trick", "store", "confirmed", "lost", "excl.", "excl. lost", "refused", "unsound", "split"], rows)
+    print(f"goal (now: 0 lost, 0 exclusions lost, 0 split): {'met' if missed == 0 else 'missed'}")
+    return 0 if missed == 0 else 1
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
