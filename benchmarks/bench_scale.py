@@ -29,7 +29,8 @@ Targets at 1 M (docs/web.md, benchmarks/README.md): daemon <= 300 MB and its
 capture median within 1.5x of the 1,000-pose one with nothing lost by the
 board; web <= 300 MB; every page <= 1 s; the station and lab views <= 3 s;
 ``poses --json`` <= 150 MB, first line <= 2 s; ``import`` <= 60 s.  Each figure
-at 1 M is printed with its ratio to the same figure at the smaller size.
+at 1 M is printed with its ratio to the same figure at the smaller size, as a
+markdown table; the exit status is 1 when a target is missed.
 """
 
 from __future__ import annotations
@@ -37,7 +38,6 @@ from __future__ import annotations
 import argparse
 import http.client
 import json
-import os
 import statistics
 import subprocess
 import sys
@@ -55,6 +55,7 @@ sys.path.insert(0, str(HERE))
 
 import bench_daemon_load as load  # noqa: E402 - the sim, serve and control helpers
 import bench_import  # noqa: E402 - the CSV writer and the wait4 runner
+from _bench import print_machine, print_table  # noqa: E402
 
 from calibrate.simulate import perturbed_arm, simulate_poses  # noqa: E402
 from calibrate.station import StationConfig, all_holes  # noqa: E402
@@ -350,8 +351,9 @@ def import_csv(run: Path, n: int) -> dict:
 # ---------------------------------------------------------------- report
 
 
-def report(small: dict, big: dict) -> list[str]:
-    """One line a figure: the smaller size, the larger, their ratio, the target at the larger."""
+def report(small: dict, big: dict) -> tuple[list[str], list[list[str]], bool]:
+    """The table's header and one row a figure (the smaller size, the larger, their ratio, the target at
+    the larger and whether it is met), and whether every target is met."""
     med = statistics.median
     rows: list[tuple[str, float, float, str, Callable[[float], bool] | None]] = [
         ("build the store (setup), s", small["build_s"], big["build_s"], "", None),
@@ -383,13 +385,16 @@ def report(small: dict, big: dict) -> list[str]:
          lambda v: v <= TARGETS["import_s"]),
         ("import peak RSS, MB", small["import_mb"], big["import_mb"], "", None),
     ]
-    lines = [f"{'figure':<44} {small['n']:>12,} {big['n']:>12,} {'ratio':>8}  target at {big['n']:,}"]
+    header = ["figure", f"{small['n']:,}", f"{big['n']:,}", "ratio", f"target at {big['n']:,}"]
     capture_ok = med(big["capture_s"]) <= TARGETS["capture_ratio"] * med(small["capture_s"])
+    lines, all_met = [], True
     for name, a, b, target, ok in rows:
         ratio = b / a if a else float("nan")
-        met = "" if not target else (" met" if (ok(b) if ok else capture_ok) else " MISSED")
-        lines.append(f"{name:<44} {a:>12.3f} {b:>12.3f} {ratio:>7.2f}x  {target}{met}")
-    return lines
+        met = bool(ok(b) if ok else capture_ok)
+        all_met = all_met and (met or not target)
+        lines.append([name, f"{a:.3f}", f"{b:.3f}", f"{ratio:.2f}x",
+                      "" if not target else f"{target} {'met' if met else 'MISSED'}"])
+    return header, lines, all_met
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -401,13 +406,15 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.smoke:
         args.sizes, args.captures = [200, 2000], 2
-    print(f"bench_scale: sizes {args.sizes[0]:,} and {args.sizes[1]:,} poses, {args.captures} captures each; "
-          f"load average {os.getloadavg()[0]:.2f}, {os.cpu_count()} CPUs", flush=True)
+    print_machine()
+    print(f"bench_scale: sizes {args.sizes[0]:,} and {args.sizes[1]:,} poses, {args.captures} captures each",
+          flush=True)
     with tempfile.TemporaryDirectory(prefix="armcal-scale-") as tmp:
         record_row = fitted_record(Path(tmp), StationConfig(), 60 if args.smoke else 300)
         results = [one_size(n, args, Path(tmp), record_row) for n in args.sizes]
-    print("\n".join(report(*results)))
-    return 0
+    header, lines, all_met = report(*results)
+    print_table(header, lines)
+    return 0 if all_met else 1
 
 
 if __name__ == "__main__":

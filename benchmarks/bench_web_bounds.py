@@ -2,6 +2,7 @@
 
 Run:  python3 benchmarks/bench_web_bounds.py [--crowd 1100] [--nofile 1024]
       python3 benchmarks/bench_web_bounds.py --tree /work/main   # another tree's console, to compare
+      python3 benchmarks/bench_web_bounds.py --smoke             # a crowd of 50: a few seconds
 
 ``armcal web --port 0`` runs as a subprocess with no daemon behind it (the
 bounds hold before the daemon is asked), its descriptor limit set to
@@ -16,7 +17,11 @@ and time, it measures:
   console read before answering, its resident memory after;
 * SIGTERM: the exit status and whether the URL file is gone.
 
-It stops by itself: every socket is closed and the process stopped.
+It stops by itself: every socket is closed and the process stopped.  The
+figures are printed as a markdown table.  Targets (docs/web.md, "Bounds"; exit
+1 when one is missed): the valid request answered 200 with the crowd open, no
+traceback and no EMFILE in the log, the body answered 413, and SIGTERM exits 0
+with the URL file removed.
 """
 
 from __future__ import annotations
@@ -33,6 +38,11 @@ import time
 import urllib.request
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _bench import add_smoke, print_machine, print_table
+
+SMOKE_CROWD = 50
 CHILD = ("import sys\n"
          "tree = sys.argv.pop(1)\n"
          "if tree:  # that tree's packages, not the installed (editable) ones\n"
@@ -101,14 +111,17 @@ def huge_body(port: int, token: str) -> tuple[str, int]:
     return answer.split(b"\r\n", 1)[0].decode(errors="replace"), sent
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--crowd", type=int, default=1100, help="idle sockets (default 1100)")
     ap.add_argument("--nofile", type=int, default=1024, help="the console's descriptor limit (default 1024)")
     ap.add_argument("--tree", default="", help="run the console of this source tree (default: the installed one)")
-    args = ap.parse_args()
+    add_smoke(ap)
+    args = ap.parse_args(argv)
+    crowd_n = SMOKE_CROWD if args.smoke else args.crowd
+    print_machine()
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-    resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, max(soft, args.crowd + 256)), hard))
+    resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, max(soft, crowd_n + 256)), hard))
     with tempfile.TemporaryDirectory() as d, (Path(d) / "web.log").open("wb") as log_file:
         tmp = Path(d)
         proc, base, token, url_file = start(tmp, args.nofile, log_file, args.tree)
@@ -116,7 +129,7 @@ def main() -> int:
         try:
             baseline = min(timed_get(base, token)[1] for _ in range(5))  # the same run's, no crowd
             crowd = []
-            for _ in range(args.crowd):
+            for _ in range(crowd_n):
                 c = socket.socket()
                 c.setblocking(False)
                 c.connect_ex(("127.0.0.1", port))
@@ -130,15 +143,21 @@ def main() -> int:
             proc.send_signal(signal.SIGTERM)
             code = proc.wait(timeout=30)
         log = (tmp / "web.log").read_text(errors="replace")
-        print(f"valid request, no crowd (best of 5): {baseline * 1000:.1f} ms")
-        print(f"valid request, {args.crowd} idle sockets open (nofile {args.nofile}): status {status}, "
-              f"{crowded * 1000:.1f} ms ({crowded / baseline:.1f} x the baseline)")
-        print(f"log after the crowd: {len(log.splitlines())} lines, {log.count('Traceback')} tracebacks, "
-              f"{log.count('Too many open files')} EMFILE")
-        print(f"a 300 MB body: '{line}' after {sent / 1e6:.1f} MB sent; the console's RSS {rss:.0f} MB")
-        print(f"SIGTERM: exit {code}, URL file {'left behind' if url_file.exists() else 'removed'}")
-    return 0
-
+        url_left = url_file.exists()
+    tracebacks, emfile = log.count("Traceback"), log.count("Too many open files")
+    print_table(["figure", "value"], [
+        ["valid request, no crowd (best of 5)", f"{baseline * 1000:.1f} ms"],
+        [f"valid request, {crowd_n} idle sockets open (nofile {args.nofile})",
+         f"status {status}, {crowded * 1000:.1f} ms ({crowded / baseline:.1f} x the baseline)"],
+        ["log after the crowd", f"{len(log.splitlines())} lines, {tracebacks} tracebacks, {emfile} EMFILE"],
+        ["a 300 MB body", f"'{line}' after {sent / 1e6:.1f} MB sent"],
+        ["the console's RSS after the body", f"{rss:.0f} MB"],
+        ["SIGTERM", f"exit {code}, URL file {'left behind' if url_left else 'removed'}"],
+    ])
+    met = status == 200 and tracebacks == 0 and emfile == 0 and " 413 " in f"{line} " and code == 0 and not url_left
+    print(f"targets (200 with the crowd, no traceback or EMFILE, 413 to the body, SIGTERM exit 0 and the URL file "
+          f"removed): {'met' if met else 'missed'}")
+    return 0 if met else 1
 
 if __name__ == "__main__":
     sys.exit(main())
