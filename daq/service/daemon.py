@@ -363,7 +363,8 @@ class Daemon:
         self._lock_fd: int | None = None
         self._listener: socket.socket | None = None
         self._socket_inode: int | None = None
-        self._threads: list[threading.Thread] = []
+        self._threads: list[threading.Thread] = []  # they run as long as the daemon serves
+        self._warm: threading.Thread | None = None
 
     # ------------------------------------------------------------ lifecycle
 
@@ -495,11 +496,14 @@ class Daemon:
         except BaseException:
             self.close()
             raise
-        for target, name in ((self._accept_loop, "accept"), (self._broadcast_loop, "broadcast"),
-                             (self.service.warm_plan, "plan")):
+        for target, name in ((self._accept_loop, "accept"), (self._broadcast_loop, "broadcast")):
             t = threading.Thread(target=target, name=f"armcal-{name}", daemon=True)
             t.start()
             self._threads.append(t)
+        # the first plan of a large station: a thread that ends when done, so never among the
+        # threads whose life the watchdog's health check requires
+        self._warm = threading.Thread(target=self.service.warm_plan, name="armcal-plan", daemon=True)
+        self._warm.start()
         info = self.service.board_info()
         log.info(
             "serving socket=%s db=%s port=%s board=%s firmware=%s rate_hz=%s session=%s",
@@ -576,6 +580,9 @@ class Daemon:
         for t in self._threads:
             t.join(timeout=2.0)
         self._threads.clear()
+        if self._warm is not None:
+            self._warm.join(timeout=2.0)
+            self._warm = None
         self.service.close()
         if self._lock_fd is not None:
             os.close(self._lock_fd)

@@ -9,6 +9,7 @@ from calibrate.arm import prior_covariance
 from calibrate.params import nominal_vector
 from calibrate.station import StationConfig
 from daq.nightly.measure import measurement
+from daq.service import commands
 from daq.service.commands import StationService
 from daq.settings import Settings
 from daq.store.record import CalibrationRecord, FitRecord
@@ -17,9 +18,11 @@ STATION = StationConfig()
 COUNTS = (500, 980, 330)
 
 
-def _daemon(cal):
+def _daemon(cal, monkeypatch):
+    """A service whose store's calibration in service is ``cal`` (read as the daemon reads it: its head)."""
     service = StationService(Settings(tag_tolerance_mm=1.0, tag_tolerance_nominal_mm=8.0, station=STATION))
-    service.store = SimpleNamespace(active_calibration=lambda: cal)
+    service.store = SimpleNamespace()
+    monkeypatch.setattr(commands, "active_head", lambda store: cal if store is service.store else None)
     return service
 
 
@@ -37,9 +40,9 @@ def _radius_mm(m):
     return float(np.linalg.norm(m["sigma_m"]) * 1e3)
 
 
-def test_before_any_calibration_the_toolbar_carries_the_prior_like_measure():
+def test_before_any_calibration_the_toolbar_carries_the_prior_like_measure(monkeypatch):
     nominal = nominal_vector(STATION)
-    live = reading_dict(_daemon(None), _reading())
+    live = reading_dict(_daemon(None, monkeypatch), _reading())
     m = measurement(COUNTS, nominal, None, STATION, "nominal")
     assert m["covariance_source"].startswith("prior")
     assert live["tip_u_mm"] == round(_radius_mm(m), 3)
@@ -48,13 +51,13 @@ def test_before_any_calibration_the_toolbar_carries_the_prior_like_measure():
     assert live["tip_u_mm"] > 10 * q_mm
 
 
-def test_with_a_calibration_the_toolbar_carries_its_covariance_like_measure():
+def test_with_a_calibration_the_toolbar_carries_its_covariance_like_measure(monkeypatch):
     values = nominal_vector(STATION)
     cov = prior_covariance(STATION) * 1e-4  # a well-determined calibration
     cal = SimpleNamespace(id=7, values=values.tolist(), record=CalibrationRecord(fit=FitRecord(covariance=cov.tolist())))
-    live = reading_dict(_daemon(cal), _reading())
+    live = reading_dict(_daemon(cal, monkeypatch), _reading())
     m = measurement(COUNTS, values, cov, STATION, "calibration 7")
     assert live["model"] == "calibration 7"
     assert live["tip_u_mm"] == round(_radius_mm(m), 3)
-    nominal_live = reading_dict(_daemon(None), _reading())
+    nominal_live = reading_dict(_daemon(None, monkeypatch), _reading())
     assert live["tip_u_mm"] < nominal_live["tip_u_mm"] / 10
