@@ -21,7 +21,7 @@ from dataclasses import replace
 from typing import Any, Protocol
 
 from calibrate.errors import TransportError
-from daq.enc3.codec import BootReason, FrameParser, Info, Sample
+from daq.enc3.codec import SOF, BootReason, FrameParser, Info, Sample
 from firmware_sim import firmware_core
 from firmware_sim.arm import SimulatedArm
 from firmware_sim.board import SimulatedBoard
@@ -29,6 +29,27 @@ from firmware_sim.engine import COMMAND_TIMEOUT_S, LOOKAHEAD_S, BoardEngine, Sen
 
 TICKS_PERIOD = 1 << 30  # MicroPython's ticks_us wraps here
 MAX_ANSWER_BYTES = 4096
+
+
+def whole_frames(buf: bytes | bytearray, room: int) -> int:
+    """How many leading bytes of ``buf`` (frames, the first starting at its first byte) are whole
+    frames that fit in ``room``.
+
+    The pty is handed whole frames only: the core may hand out part of a frame
+    (as much as its link takes), and the rest waits here; a reset drops it
+    with the frames behind it, so the host never holds half a frame in front
+    of the BOOT (a receiver that waits for the rest of it would wait for the
+    BOOT too, on a board that sends nothing more until asked).
+    """
+    n = 0
+    while n + 3 <= len(buf) and buf[n] == SOF:
+        end = n + buf[n + 2] + 5  # SOF, TYPE, LEN, payload, CRC
+        if end > min(room, len(buf)):
+            break
+        n = end
+    if n == 0 and buf[:1] != bytes((SOF,)):  # not a frame's start (never from the core): as it is
+        return max(0, min(room, len(buf)))
+    return n
 
 
 class CoreLink(Protocol):
@@ -193,7 +214,7 @@ class FirmwareEngine(BoardEngine):
                 self._pending_out += self._call("T", due[0], later, room=self._take_room(room))
         if len(self._pending_out) < room and self._core_pending:
             self._pending_out += self._call("N", now, room=room - len(self._pending_out))
-        out = bytes(self._pending_out[:max(0, room)])
+        out = bytes(self._pending_out[:whole_frames(self._pending_out, room)])
         del self._pending_out[:len(out)]
         self._record(out, now)
         return out
