@@ -66,11 +66,16 @@ def board_fixture(kind: str):
 
 @pytest.fixture
 def client(board):
-    """A spec client on the board, which starts each test stopped and drained."""
+    """A spec client on the board, which starts each test stopped and drained.
+
+    Drained up to the INFO of an IDENT sent after the STOP: the board answers in order, so every
+    answer left from the test before (its last STOP's ACK may still be on its way) comes first,
+    and a test's next ACK is its own however late a loaded machine delivers the old ones.
+    """
     spec = SpecClient(board.link)
     spec.send(STOP)
-    spec.until(ACK)
-    spec.frames_for(0.05)
+    spec.send(IDENT)
+    spec.until(INFO)
     yield board, spec
     spec.send(STOP)
     spec.close()
@@ -120,7 +125,7 @@ def test_a_client_of_the_spec_sees_a_conforming_board(client):
 def test_a_watchdog_reset_says_boot_and_restarts_seq(client):
     board, spec = client
     spec.send(START, RATE_HZ.to_bytes(2, "little"))
-    spec.until(ACK)
+    assert spec.until(ACK)[-1] == (ACK, bytes((START, 0)))   # streaming when the reset comes
     board.inject(Fault.RESET, reason="watchdog")
     frames = spec.until(BOOT)
     assert frames[-1] == (BOOT, bytes((1,)))
@@ -132,7 +137,7 @@ def test_a_watchdog_reset_says_boot_and_restarts_seq(client):
 def test_a_host_that_stops_reading_gets_overrun_then_recovery(client):
     board, spec = client
     spec.send(START, (500).to_bytes(2, "little"))
-    spec.until(ACK)
+    assert spec.until(ACK)[-1] == (ACK, bytes((START, 0)))
     drops = board.stats.get("internal_drops", 0)
     wait_for(lambda: board.stats.get("internal_drops", 0) > drops,  # the host reads nothing meanwhile
              what="the firmware to drop samples it has no room for")
