@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -171,3 +172,12 @@ def test_mpy_cross_compiles_every_firmware_file(tmp_path: Path):
         _, err = proc.communicate(timeout=30)
         assert proc.returncode == 0, (src.name, err.decode(errors="replace"))
         assert (tmp_path / (src.stem + ".mpy")).stat().st_size > 0
+
+
+def test_the_hardware_layer_type_checks_against_micropythons_rp2_stubs(tmp_path: Path):
+    """firmware/typecheck.py (mypy over the firmware with the rp2 port's and MicroPython's stdlib stubs)."""
+    script = firmware_core.firmware_dir() / "typecheck.py"
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "MYPY_CACHE_DIR": str(tmp_path / "mypy-cache")})
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "no issues found in" in proc.stdout and "source files" in proc.stdout
