@@ -118,11 +118,11 @@ def add_session(store, station, recs, temperature_c=None, plate_setup=None):
 
 def fill(store, family, station, true, rng):
     """Store the family's poses; returns (the true arm in use afterwards, its encoder error, the index of
-    the first pose after a probe change)."""
+    the first pose after a probe change, the re-clamped plate's placement)."""
     if family.startswith("ordinary-"):
         for part in by_height(capture_plan(station, int(family.split("-")[1]), rng)):
             add_session(store, station, records(station, true, part, rng))
-        return true, None, None
+        return true, None, None, None
     plan = capture_plan(station, 60, rng)
     parts = by_height(plan)
     if family == "encoder":
@@ -130,14 +130,14 @@ def fill(store, family, station, true, rng):
                                          float(rng.uniform(0.0, 360.0)))
         for part in parts:
             add_session(store, station, records(station, true, part, rng, encoder_error=enc))
-        return true, enc, None
+        return true, enc, None, None
     if family == "reclamp":
         direction = rng.uniform(0.0, 2 * np.pi)
         setup = PlateSetup(np.cos(direction), np.sin(direction), 0.0, float(rng.choice([-0.2, 0.2])))
         for k, part in enumerate(parts):
             add_session(store, station, records(station, true, part, rng, plate_setup=setup if k else None),
                         plate_setup=2 if k else 1)  # the re-clamp recorded: a new setup
-        return true, None, None
+        return true, None, None, setup
     if family == "probe-mid":
         changed = true.copy()
         changed[INDEX["a3"]] += float(rng.choice([-0.7e-3, 0.7e-3]))
@@ -146,7 +146,7 @@ def fill(store, family, station, true, rng):
             recs = records(station, true, part[:cut], rng) if cut else []
             recs += records(station, changed, part[cut:], rng) if cut < len(part) else []
             add_session(store, station, recs)
-        return changed, None, len(parts[0]) + len(parts[1]) // 2
+        return changed, None, len(parts[0]) + len(parts[1]) // 2, None
     if family == "heat":
         warm = true.copy()
         scale = 1.0 + STEEL_PPM_PER_K * 1e-6 * 10.0
@@ -154,7 +154,7 @@ def fill(store, family, station, true, rng):
         warm[D] *= scale
         for part in parts:
             add_session(store, station, records(station, warm, part, rng), temperature_c=30.0)
-        return true, None, None
+        return true, None, None, None
     if family == "wrong-height":
         for part in parts:
             recs = records(station, true, part, rng)
@@ -162,7 +162,7 @@ def fill(store, family, station, true, rng):
                 recs = [r.model_copy(update={"height_mm": 80.0, "z_m": plate_hole(station.plate, r.hole, 80.0).z_m})
                         for r in recs]
             add_session(store, station, recs)
-        return true, None, None
+        return true, None, None, None
     raise ValueError(family)
 
 
@@ -186,7 +186,7 @@ def run_one(arm_seed: int, family: str, flow: str, station: StationConfig, tmp: 
                 before = calibration_values(active, station)
             for pid in store.pose_columns().ids.tolist():
                 store.exclude_pose(int(pid), "the station starts over")
-        in_use, enc, cut = fill(store, family, station, true, rng)
+        in_use, enc, cut, plate = fill(store, family, station, true, rng)
         eval_plan = capture_plan(station, 90, np.random.default_rng([arm_seed, 99]))
         ec, et = simulate_poses(in_use, station, eval_plan, np.random.default_rng([arm_seed, 98]), encoder_error=enc)
         t0 = time.perf_counter()
@@ -211,6 +211,11 @@ def run_one(arm_seed: int, family: str, flow: str, station: StationConfig, tmp: 
             out.update(enc_joint=joint + 1, enc_amp=float(amp[joint, 0]), enc_phase=float(enc.phase_deg[joint][0]),
                        enc_where=None if found is None else found["where"],
                        enc_estimate=None if found is None else found["estimate"])
+        if plate is not None:  # what the fit carried of the re-clamp, or what the plate test says of it
+            built = np.array([plate.dx_mm, plate.dy_mm, plate.dz_mm, plate.rotation_deg])
+            placed = [np.array(p.terms) - built for p in rep.placements]
+            out.update(plate_carried=bool(placed), plate_error=placed[0] if placed else None,
+                       plate_std=np.array(rep.placements[0].std) if placed else None)
         if cut is not None:
             found = next((f for f in gof.get("findings", ()) if f["cause"] == "probe_changed"), None)
             out.update(probe_cut=cut, probe_found=None if found is None else found["first_pose"])
@@ -268,6 +273,17 @@ def summarise(rows) -> None:
         off = [abs(r["probe_found"] - r["probe_cut"]) for r in named]
         print(f"probe: named in {len(named)} of {len(probe)} runs; the first pose after the change found within "
               f"{max(off, default=0)} poses (median {np.median(off) if off else 0:.0f})")
+    plate = [r for r in rows if "plate_carried" in r]
+    if plate:
+        carried = [r for r in plate if r["plate_carried"]]
+        named = [r for r in plate if not r["plate_carried"] and r["cause"] == "plate_moved"]
+        z = np.array([r["plate_error"] / r["plate_std"] for r in carried]).reshape(-1, 4)
+        err = np.array([r["plate_error"] for r in carried]).reshape(-1, 4)
+        print(f"re-clamp: placement carried in {len(carried)}, named plate_moved in {len(named)}, neither in "
+              f"{len(plate) - len(carried) - len(named)} of {len(plate)} runs"
+              + (f"; carried: error in x, y, z, turn RMS {', '.join(f'{v:.3f}' for v in np.sqrt(np.mean(err**2, 0)))}"
+                 f" (mm, mm, mm, deg), within 2 standard errors in {np.mean(np.abs(z) <= 2):.3f} of the terms"
+                 if carried else ""))
     heat = [r for r in rows if "err_uncompensated" in r]
     if heat:
         gain = [r["err_uncompensated"] / r["err_candidate"] for r in heat]

@@ -48,6 +48,14 @@ from calibrate.params import (
 from calibrate.problem import SCALE, Problem
 from calibrate.progress import ProgressCallback, report_step
 from calibrate.report import CalibrationReport
+from calibrate.setups import (
+    Placement,
+    SetupFacts,
+    SetupPlan,
+    fitted_placements,
+    placed_targets_m,
+    plan_setups,
+)
 from calibrate.solver_base import SolverResult
 from calibrate.solvers import CONVERGENCE_TOL, SEARCH_SIGMAS, solve, solve_gauss_newton
 from calibrate.station import StationConfig, plate_centre_xy_m
@@ -149,9 +157,11 @@ class _Setup:
     problem: Problem
     ident: Identifiability
     bounds: tuple[np.ndarray, np.ndarray]
+    plate_setups: tuple[SetupPlan, ...] = ()  # each extra plate setup: carried or not, and why
 
 
-def _setup(counts, targets, station, options: FitOptions, joint_noise=None, multiplicity=None) -> _Setup:
+def _setup(counts, targets, station, options: FitOptions, joint_noise=None, multiplicity=None,
+           tags: PoseTags | None = None) -> _Setup:
     signs, cpt = _enc(station)
     free = options.free
     nominal = nominal_vector(station)
@@ -173,12 +183,23 @@ def _setup(counts, targets, station, options: FitOptions, joint_noise=None, mult
     problem = Problem(counts, targets, nominal, idx, signs, cpt, weights,
                       tol_x if options.prior == "tolerances" else None)
     x0 = problem.x_of(nominal)
-    return _Setup(problem, ident, (x0 - SEARCH_SIGMAS * tol_x, x0 + SEARCH_SIGMAS * tol_x))
+    problem, plans = _with_plate_setups(problem, station, tags or PoseTags())
+    return _Setup(problem, ident, (x0 - SEARCH_SIGMAS * tol_x, x0 + SEARCH_SIGMAS * tol_x), plans)
+
+
+def _with_plate_setups(problem: Problem, station: StationConfig, tags: PoseTags) -> tuple[Problem, tuple]:
+    """The problem with the extra plate setups' placements it can identify (:mod:`calibrate.setups`)."""
+    n = problem.n_poses
+    cx, cy = plate_centre_xy_m(station.plate)
+    facts = SetupFacts(tags.column("plate_setups", n), tags.column("holes", n), problem.targets_m * 1e3,
+                       (cx * 1e3, cy * 1e3), problem.weights)
+    terms, plans = plan_setups(facts, problem.jacobian_mm(problem.x_of(problem.base)), problem.prior_sigma)
+    return (problem if terms is None else dataclasses.replace(problem, setups=terms)), plans
 
 
 def _reweighted(setup: _Setup, problem: Problem) -> _Setup:
     """The same setup with another problem (the same poses, other weights)."""
-    return _Setup(problem, setup.ident, setup.bounds)
+    return _Setup(problem, setup.ident, setup.bounds, setup.plate_setups)
 
 
 def _solve(setup: _Setup, problem: Problem, options: FitOptions, rng, callback=None, x0=None):
@@ -208,7 +229,7 @@ def _covariance(problem: Problem, x: np.ndarray, multiplicity: np.ndarray | None
     k = len(problem.free_idx)
     # each coordinate's share of a location (copies of one location count once)
     share = np.ones(r_mm.size) if multiplicity is None else np.repeat(1.0 / np.asarray(multiplicity, float), 3)
-    dof = float(share.sum()) - k
+    dof = float(share.sum()) - k - (0 if problem.setups is None else problem.setups.n_terms)
     cov15 = np.zeros((N_PARAMS, N_PARAMS))
     data_jac = problem.jacobian_mm(x)  # separability of the tip directions, whatever the weights
     norms = np.linalg.norm(data_jac, axis=0)
@@ -304,7 +325,7 @@ def _holdout(counts, targets, station, setup: _Setup, options: FitOptions, x_ful
         else:
             res = _solve(setup, sub, options, np.random.default_rng([seed, 2, i]), x0=x_full)
         est = sub.params_of(res.x)
-        held[test] = targets[test] - predict_tip_m(est, counts[test], station)
+        held[test] = _placed_for(setup.problem, sub, res.x, test) - predict_tip_m(est, counts[test], station)
         report_step(progress, "cross-validation", i + 1, len(folds), "folds")
     n_loc = len(counts) if groups is None else len(np.unique(groups))
     kind = f"{len(folds)}-fold"
@@ -312,6 +333,15 @@ def _holdout(counts, targets, station, setup: _Setup, options: FitOptions, x_ful
         kind = "leave-one-out" if n_loc == len(counts) else "leave-one-location-out"
     grouped = "" if n_loc == len(counts) else f" (folds by location: {n_loc} locations for {len(counts)} poses)"
     return sum_rms_m(rms_per_axis_m(held)), f"{kind} cross-validation{grouped}, refitting with {method}", held
+
+
+def _placed_for(problem: Problem, fold: Problem, x: np.ndarray, test: np.ndarray) -> np.ndarray:
+    """(n, 3) m the held-out poses' holes where the fold's fit ``x`` puts their plate setups."""
+    if problem.setups is None or fold.setups is None:
+        return problem.targets_m[test]
+    plain = dataclasses.replace(fold, setups=None)
+    values = fold.setups.placement(plain.residuals_mm(x).reshape(-1, 3), fold.weights)
+    return problem.targets_m[test] + problem.setups.subset(test).displacement_mm(values) * 1e-3
 
 
 @dataclass(frozen=True)
@@ -381,6 +411,10 @@ def _fit_quality(problem: Problem, x: np.ndarray, mult: np.ndarray, tags: PoseTa
     jtj_total = jac.T @ jac
     jtj_data = jac[:n3].T @ jac[:n3]
     p_eff = float(np.trace(np.linalg.lstsq(jtj_total, jtj_data, rcond=None)[0])) if jac.shape[1] else 0.0
+    if problem.setups is not None:  # the placements: fitted too, each term fully determined
+        cols = problem.setups.whitened(problem.weights)
+        jac = np.hstack([jac, np.vstack([cols, np.zeros((len(r) - n3, cols.shape[1]))])])
+        p_eff += problem.setups.n_terms
     arm_jac = ArmModel.of(problem.params_of(x), station).jacobian(counts)
     probe = arm_jac[:, :, INDEX["a3"]] * 1.0  # m/m = mm/mm
     sessions = tags.column("sessions", len(counts))
@@ -460,6 +494,7 @@ class _Fit:
     std: np.ndarray  # (15,) deg and m; NaN where not fitted
     noise: NoiseEstimate | None
     gof: GoodnessOfFit | None
+    placements: tuple[Placement, ...] = ()  # the extra plate setups' placements it carried
 
 
 @dataclass(frozen=True)
@@ -523,7 +558,7 @@ def run_calibration(counts, targets_m, station: StationConfig, options: FitOptio
     targets = reference_targets_m(counts, targets, tags.column("temperatures_c", len(counts)), station)
     where = _locations(counts, targets, station, tags)
     measured_noise = None if joint_noise_counts is None else np.asarray(joint_noise_counts, float)
-    setup = _setup(counts, targets, station, options, measured_noise, where.multiplicity)
+    setup = _setup(counts, targets, station, options, measured_noise, where.multiplicity, tags)
     fit = _fit(setup, counts, station, options, where, measured_noise, callback)
     assessment = _assess(fit, counts, targets, station, options, where)
     if options.holdout:
@@ -582,8 +617,9 @@ def _fit(setup: _Setup, counts, station: StationConfig, options: FitOptions, whe
     std = np.where(fitted, np.sqrt(np.maximum(np.diag(cov15), 0.0)), np.nan)
     if 3 * where.n - len(idx) <= 0 and options.prior == "none":
         std = np.full(N_PARAMS, np.nan)  # no degrees of freedom left
+    placed = fitted_placements(problem, result.x, cov_x, where.tags.column("plate_setups", problem.n_poses))
     return _Fit(setup, result, problem.params_of(result.x), cov15, cond, fitted, identified, data_fraction, std,
-                noise, gof)
+                noise, gof, placed)
 
 
 def _assess(fit: _Fit, counts, targets, station: StationConfig, options: FitOptions,
@@ -593,6 +629,7 @@ def _assess(fit: _Fit, counts, targets, station: StationConfig, options: FitOpti
     cal = station.calibration
     method, result, idx, noise = options.method, fit.result, fit.setup.problem.free_idx, fit.noise
     notes = list(fit.setup.ident.notes)
+    notes += [p.why for p in fit.setup.plate_setups] + [p.words() for p in fit.placements]
     if where.n < len(counts):
         notes.append(f"{len(counts)} poses at {where.n} distinct locations ({len(counts) - where.n} repeats): "
                      "copies of a location count once in the fit, its uncertainty and its cross-validation")
@@ -661,7 +698,8 @@ def _report(fit: _Fit, assessment: _Assessment, holdout: tuple[float | None, str
     """The fit, its assessment and its errors before and after, as one report."""
     nominal = nominal_vector(station)
     nom = evaluate_params(nominal, counts, targets, station)
-    est = evaluate_params(fit.estimated, counts, targets, station)
+    # the fit's own residuals: against the holes where its plate setups' placements put them
+    est = evaluate_params(fit.estimated, counts, placed_targets_m(fit.setup.problem, fit.result.x), station)
     result, volume = fit.result, assessment.volume
     return CalibrationReport(
         method=options.method, param_set=options.param_set_name, n_poses=len(counts),
@@ -690,4 +728,5 @@ def _report(fit: _Fit, assessment: _Assessment, holdout: tuple[float | None, str
         n_locations=where.n,
         goodness_of_fit=None if fit.gof is None else fit.gof.to_dict(),
         noise=None if fit.noise is None else fit.noise.to_dict(),
+        placements=fit.placements,
     )

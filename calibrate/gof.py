@@ -71,7 +71,8 @@ class PoseTags:
     ``elbows`` ``"up"``/``"down"``, ``holes`` the hole labels, ``probes``
     the probe id each pose was taken with, ``pose_ids`` the stored poses' ids
     (for the words), ``temperatures_c`` the temperature of each pose's session
-    (:mod:`calibrate.thermal`).
+    (:mod:`calibrate.thermal`), ``plate_setups`` the plate setup of each pose's session
+    (:mod:`calibrate.setups`).
     """
 
     sessions: Sequence[int | None] | None = None
@@ -81,6 +82,7 @@ class PoseTags:
     probes: Sequence[str | None] | None = None
     pose_ids: Sequence[int | None] | None = None
     temperatures_c: Sequence[float | None] | None = None  # each pose's session temperature (°C)
+    plate_setups: Sequence[int | None] | None = None  # each pose's session's plate setup (calibrate.setups)
 
     def subset(self, rows: Sequence[int]) -> PoseTags:
         """The tags of the poses ``rows``."""

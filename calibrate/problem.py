@@ -37,6 +37,7 @@ import numpy as np
 
 from calibrate.kinematics import encoder_angles_deg
 from calibrate.params import ALPHA, IS_ANGLE, N_PARAMS, ZERO, A, D
+from calibrate.setups import SetupTerms
 
 #: multiply a 15-vector in deg/m by this to get deg/mm
 SCALE = np.where(IS_ANGLE, 1.0, 1000.0)
@@ -114,7 +115,10 @@ class Problem:
       dimensionless, and the cost is a chi-squared;
     * ``prior_sigma`` (k,) (deg, mm): the rows ``(x - x_prior) / prior_sigma``
       are appended (a Gaussian prior centred on ``base``), making the
-      minimum the maximum a posteriori estimate.
+      minimum the maximum a posteriori estimate;
+    * ``setups`` (:mod:`calibrate.setups`): the extra plate setups' placements, projected out
+      of the data residuals (their best value at every ``x``): the residuals are the tip's
+      against the holes where the placements put them.
     """
 
     counts: np.ndarray
@@ -125,6 +129,7 @@ class Problem:
     counts_per_turn: int = 1024
     weights: np.ndarray | None = None
     prior_sigma: np.ndarray | None = None
+    setups: SetupTerms | None = None  # the plate setups' placements (calibrate.setups): the one hook
 
     @property
     def n_poses(self) -> int:
@@ -163,7 +168,10 @@ class Problem:
         (27, 3) product, the same as chaining the DH transforms.
         """
         tip = self._basis @ tip_coefficients(self.params_of(x))[0]
-        return ((self.targets_m - tip) * 1000.0).ravel()
+        r = (self.targets_m - tip) * 1000.0
+        if self.setups is not None:  # against the holes where the placements put them
+            r = self.setups.remove(r[:, :, None], self.weights)[:, :, 0]
+        return r.ravel()
 
     def jacobian_mm(self, x: np.ndarray) -> np.ndarray:
         """(3N, k) d residuals_mm / d x.
@@ -184,6 +192,8 @@ class Problem:
         coef = tip_coefficients(self.params_of(probes))  # (2k, 27, 3) m
         dk = (coef[:k] - coef[k:]) / (2.0 * steps[:, None, None]) * 1000.0  # mm per unit of x
         jac = self._basis @ dk.transpose(1, 2, 0).reshape(27, 3 * k)  # (N, 3k)
+        if self.setups is not None:  # the placements' best values move with x: projected out
+            return -self.setups.remove(jac.reshape(-1, 3, k), self.weights).reshape(-1, k)
         return -jac.reshape(-1, k)
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
@@ -248,7 +258,12 @@ class Problem:
                     gram[:, j, :, i] = g.T
             gram = gram.reshape(81, 81)
             mr0 = np.einsum("nij,nj->ni", m, r0)
-        return gram, (basis.T @ mr0).reshape(81), float(np.sum(r0 * mr0)), k0
+        out = gram, (basis.T @ mr0).reshape(81), float(np.sum(r0 * mr0)), k0
+        if self.setups is not None:
+            w = None if self.weights is None else self.weights if rows is None else self.weights[rows]
+            terms = self.setups if rows is None else self.setups.subset(rows)
+            return terms.downdate(out, basis, w, r0)
+        return out
 
     @cached_property
     def _gram(self) -> tuple:
@@ -264,6 +279,8 @@ class Problem:
         keep = np.ones(self.n_poses, dtype=bool)
         keep[np.asarray(rows)] = False
         sub = self.subset(keep)
+        if self.setups is not None:  # the placements couple the poses: not a difference of two forms
+            return sub
         gram, btr, r0sq, k0 = self._gram
         g_t, b_t, r_t, _ = self._gram_of(np.asarray(rows))
         sub.__dict__["_gram"] = (gram - g_t, btr - b_t, r0sq - r_t, k0)

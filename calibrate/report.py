@@ -8,6 +8,7 @@ import numpy as np
 
 from calibrate.json_safe import json_safe
 from calibrate.params import N_PARAMS, PARAM_NAMES, PARAM_UNITS
+from calibrate.setups import Placement
 
 
 def _floats(a) -> list[float]:
@@ -104,6 +105,7 @@ class CalibrationReport:
     goodness_of_fit: dict | None = None  # calibrate.gof.GoodnessOfFit.to_dict()
     noise: dict | None = None  # calibrate.fit.NoiseEstimate.to_dict(): joint noise beside quantisation
     holdout_residuals_m: np.ndarray | None = None  # (N, 3) each pose's residual when its fold was held out
+    placements: tuple[Placement, ...] = ()  # the extra plate setups' placements the fit carried (calibrate.setups)
 
     @property
     def improbable(self) -> bool:
@@ -143,6 +145,7 @@ class CalibrationReport:
             "n_locations": None if self.n_locations is None else int(self.n_locations),
             "goodness_of_fit": json_safe(self.goodness_of_fit),
             "noise": json_safe(self.noise),
+            "plate_setups": [json_safe(p.to_dict()) for p in self.placements],
             "converged": bool(self.converged),
             "optimality_gap": json_safe(float(self.optimality_gap)),
             "weighting": self.weighting,
@@ -233,4 +236,5 @@ class CalibrationReport:
             prior=str(d.get("prior", "none")), final_cost_unit=str(d.get("final_cost_unit", "mm^2")),
             loss=str(d.get("loss") or "linear"),
             n_locations=d.get("n_locations"), goodness_of_fit=d.get("goodness_of_fit"), noise=d.get("noise"),
+            placements=tuple(Placement.of_dict(p) for p in d.get("plate_setups", ())),
         )

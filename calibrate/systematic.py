@@ -35,6 +35,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import chdtrc
 
+from calibrate.setups import placement_columns_mm
+
 #: a finding is significant when its Bonferroni probability under the model is below this
 P_FINDING = 1e-3
 #: ... and its estimate is at least this large: an encoder harmonic of a third of a count
@@ -213,11 +215,7 @@ def plate_finding(res: Residuals) -> Finding | None:
     keys, index = _session_order(res.sessions)
     if len(keys) < 2:
         return None
-    cx, cy = res.plate_centre_mm
-    t = res.targets_mm
-    eye = np.broadcast_to(np.eye(3), (res.n, 3, 3))
-    turn = np.column_stack([-(t[:, 1] - cy), t[:, 0] - cx, np.zeros(res.n)]) * np.deg2rad(1.0)  # mm per deg
-    d_all = np.concatenate([eye, turn[:, :, None]], axis=2)  # (N, 3, 4): x, y, z mm and rotation deg
+    d_all = placement_columns_mm(res.targets_mm, res.plate_centre_mm)  # (N, 3, 4): x, y, z mm, turn deg
     qtr = res.q.T @ res.r
     rows_of = [np.flatnonzero(index == k) for k in range(len(keys))]
     alone = [_block_gram(res, rows, d_all[rows]) for rows in rows_of]
@@ -245,13 +243,23 @@ def plate_finding(res: Residuals) -> Finding | None:
     gain, where, (dx, dy, dz, rot) = best
     shift = float(np.hypot(dx, dy))
     session = where.removesuffix(" on")
-    whose = (f"the plate moved before {session} (re-clamped?): the holes of it and every later session"
-             if where.endswith(" on") else f"the plate sat elsewhere for {session} alone (re-clamped?): its holes")
+    turn = f"{abs(rot):.1f}" if abs(rot) >= 0.1 else f"{abs(rot):.2f}"
+    moved = f"about {shift:.1f} mm in {_plane_axes(dx, dy)} and {turn}° about its normal"
+    whose = (f"the plate moved {moved} since {session} (re-clamped?): the holes of it and every later session"
+             if where.endswith(" on") else f"the plate sat {moved} elsewhere for {session} alone (re-clamped?): "
+                                           "its holes")
     words = (f"{whose} fit a plate shifted {shift:.2f} mm in its plane (x {dx:+.2f} mm, y {dy:+.2f} mm), "
              f"{dz:+.2f} mm in height and turned {rot:+.3f}° about its normal")
     large = max(shift, abs(dz)) >= MIN_PLATE_SHIFT_MM or abs(rot) >= MIN_PLATE_ROTATION_DEG
     return Finding("plate_moved", where, (float(dx), float(dy), float(dz), float(rot)), gain, 4, tests,
                    _bonferroni(gain, 4, tests), bool(large), words)
+
+
+def _plane_axes(dx_mm: float, dy_mm: float) -> str:
+    """The plate's axis a shift is mostly along (``"x"``, ``"y"``), or ``"x and y"``."""
+    if abs(dx_mm) >= 2.0 * abs(dy_mm):
+        return "x"
+    return "y" if abs(dy_mm) >= 2.0 * abs(dx_mm) else "x and y"
 
 
 def probe_finding(res: Residuals) -> Finding | None:

@@ -276,11 +276,18 @@ def _held_out_decision(new_report: Any, new_err: float, active_eval: ActiveEvalu
                            f"{_mm(base_err)} on the same poses")
 
 
+def carried_setups(report: Any) -> set[int]:
+    """The plate setups whose placement the fit carried (:mod:`calibrate.setups`)."""
+    if isinstance(report, Mapping):
+        return {int(p["setup"]) for p in report.get("plate_setups") or ()}
+    return {int(p.setup) for p in getattr(report, "placements", ())}
+
+
 def setup_verdict(new_report: Any, active_eval: ActiveEvaluation) -> str | None:
     """Why a fit of poses from more than one plate setup is not better on one setup's, or None.
 
-    The fit does not carry a setup's placement: when the plate was re-clamped, the arm's base
-    parameters absorb part of the move and the fit is a compromise between the setups, better on
+    A setup whose placement the fit does not carry (:mod:`calibrate.setups`): when the plate was
+    re-clamped, the arm's base parameters absorb part of the move and the fit is a compromise between the setups, better on
     the set as a whole than a calibration fitted on the old setup and worse on that setup's poses
     (where the old plate, and the arm, still are).  So when the poses come from two or more
     recorded setups, the held-out ΣRMS must also beat the baseline's on the poses of each setup
@@ -301,9 +308,12 @@ def setup_verdict(new_report: Any, active_eval: ActiveEvaluation) -> str | None:
             continue
         new_s, base_s = (float(np.sqrt(np.mean(np.sum(x[rows] ** 2, axis=1)))) for x in (h, b))
         if new_s >= base_s:
+            carried = carried_setups(new_report)
+            why = ("each against the holes where its own placement of that setup puts them" if setup in carried
+                   else "the fit does not carry that setup's placement: a re-clamp it absorbed")
             return (f"its poses come from {len(recorded)} plate setups and on the {int(rows.sum())} of plate "
                     f"setup {setup} its held-out ΣRMS {_mm(new_s)} is not better than {active_eval.label}'s "
-                    f"{_mm(base_s)} (the fit does not carry a setup's placement: a re-clamp it absorbed)")
+                    f"{_mm(base_s)} ({why})")
     return None
 
 

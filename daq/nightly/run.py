@@ -226,18 +226,19 @@ def sum_rms_m(params15: np.ndarray, counts: np.ndarray, targets_m: np.ndarray, s
 
 
 def baseline_on(store: Store, counts: np.ndarray, targets_m: np.ndarray, station: StationConfig,
-                plate_setups: Sequence[int | None] | None = None) -> ActiveEvaluation:
+                plate_setups: Sequence[int | None] | None = None, carried: Sequence[int] = ()) -> ActiveEvaluation:
     """The active calibration (or the nominal arm) evaluated on these poses (for the probe in use);
-    ``plate_setups`` each pose's plate setup, for the comparison setup by setup."""
+    ``plate_setups`` each pose's plate setup, for the comparison setup by setup; ``carried`` the
+    setups whose placement the new fit carries: on their poses the baseline is judged against the
+    holes where its own best placement puts them (:func:`calibrate.setups.with_own_placements_m`)."""
     from daq.nightly.verify import calibration_values
 
     setups = None if plate_setups is None else tuple(plate_setups)
     active = store.active_calibration()
+    params = nominal_vector(station) if active is None else calibration_values(active, station)
+    ev = _evaluated_on_setups(params, counts, targets_m, station, setups, carried)
     if active is None:
-        nominal = evaluate_params(nominal_vector(station), counts, targets_m, station)
-        return ActiveEvaluation("nominal", nominal["sum_rms_m"], residuals_m=nominal["residuals_m"],
-                                plate_setups=setups)
-    ev = evaluate_params(calibration_values(active, station), counts, targets_m, station)
+        return ActiveEvaluation("nominal", ev["sum_rms_m"], residuals_m=ev["residuals_m"], plate_setups=setups)
     return ActiveEvaluation(
         f"active calibration {active.id}",
         ev["sum_rms_m"],
@@ -247,6 +248,20 @@ def baseline_on(store: Store, counts: np.ndarray, targets_m: np.ndarray, station
         residuals_m=ev["residuals_m"],
         plate_setups=setups,
     )
+
+
+def _evaluated_on_setups(params: np.ndarray, counts: np.ndarray, targets_m: np.ndarray, station: StationConfig,
+                         setups: Sequence[int | None] | None, carried: Sequence[int]) -> dict:
+    """:func:`evaluate_params`, with each carried setup's own best placement taken out of the residuals."""
+    ev = evaluate_params(params, counts, targets_m, station)
+    if not carried or setups is None:
+        return ev
+    from calibrate.metrics import error_measures
+    from calibrate.setups import with_own_placements_m
+    from calibrate.station import plate_centre_xy_m
+
+    return error_measures(with_own_placements_m(ev["residuals_m"], targets_m, setups, carried,
+                                                plate_centre_xy_m(station.plate)))
 
 
 def one_blas_thread() -> AbstractContextManager[Any]:
@@ -336,7 +351,8 @@ def calibrate_and_promote(
     # The verification of both is inside it too, against that same baseline.
     report_step(progress, "verifying and storing", 0)
     with store.transaction():  # the decision, exclusions and the calibration: all or nothing
-        baseline = baseline_on(store, counts, targets, station, session_plate_setups(store, poses))
+        baseline = baseline_on(store, counts, targets, station, session_plate_setups(store, poses),
+                               [p.setup for p in report.placements])
         decision = _drift_named(finding, decide_promotion(report, baseline, policy, outliers=blocking))
         checked = _verify_both(store, station, report, verification_mpe)
         if checked.candidate is not None and decision.promoted and policy.mode == "auto":
@@ -416,7 +432,8 @@ def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: O
     poses, other_probes = _poses_of_probe(store, station)
     if only is not None:  # after a drift: the latest poses since it began
         poses = poses.subset(np.isin(poses.ids, np.fromiter(only, dtype=np.int64)))
-    temperatures_c = {sess.id: sess.temperature_c for sess in store.sessions()}
+    known = _SessionValues({sess.id: sess.temperature_c for sess in store.sessions()},
+                           {sess.id: sess.plate_setup for sess in store.sessions()})
     excluded: list[Outlier] = []
     left_out: list[Outlier] = []
     first: _Guarded | None = None
@@ -428,7 +445,7 @@ def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: O
                 f"at least {MIN_POSES} (import or capture more)"
             )
         one = _fit_once(poses, station, fit, guard, fit_steps(f"{fit.method} fit", callback, progress, fit.cost_unit),
-                        progress, temperatures_c)
+                        progress, known)
         first = first or one
         if not one.outliers or fit.robust or _round == MAX_EXCLUSION_ROUNDS:
             break
@@ -478,10 +495,19 @@ class _Guarded:
     shift_sigma: float | None = None
 
 
+@dataclass(frozen=True)
+class _SessionValues:
+    """What the fit reads of each session: its temperature (°C, :mod:`calibrate.thermal`) and its
+    plate setup (:mod:`calibrate.setups`), by session id."""
+
+    temperatures_c: dict[int, float | None]
+    plate_setups: dict[int, int | None]
+
+
 def _fit_once(poses: PoseColumns, station: StationConfig, fit: FitOptions, guard: OutlierGuard, steps,
-              progress: ProgressCallback | None, temperatures_c: dict[int, float | None]) -> _Guarded:
+              progress: ProgressCallback | None, known: _SessionValues) -> _Guarded:
     """Fit ``poses`` (or their stratified sample) and flag outliers among all of them
-    (``temperatures_c``: each session's temperature, °C, for :mod:`calibrate.thermal`)."""
+    (``known``: each session's temperature and plate setup)."""
     import dataclasses
 
     from calibrate.sample import fit_sample
@@ -489,7 +515,7 @@ def _fit_once(poses: PoseColumns, station: StationConfig, fit: FitOptions, guard
     counts_all, targets_all = pose_arrays(poses, station)
     sample = fit_sample(targets_all, poses.elbows, fit.seed)
     fitted = poses if sample.everything else poses.rows(sample.rows)
-    report = _run_fit(fitted, station, fit, steps, progress, temperatures_c)
+    report = _run_fit(fitted, station, fit, steps, progress, known)
     if sample.everything:
         residuals = report.residuals_estimated_m
     else:  # every pose judged, the fitted ones and the rest
@@ -503,16 +529,17 @@ def _fit_once(poses: PoseColumns, station: StationConfig, fit: FitOptions, guard
 
 
 def _run_fit(poses: PoseColumns, station: StationConfig, fit: FitOptions, steps, progress: ProgressCallback | None,
-             temperatures_c: dict[int, float | None]):
+             known: _SessionValues):
     """:func:`calibrate.fit.run_calibration` on stored poses, with their tags, their sessions'
-    temperatures and measured noise."""
+    temperatures and plate setups, and measured noise."""
     from calibrate.fit import joint_noise_from_spreads, run_calibration  # scipy: only when fitting
     from calibrate.gof import PoseTags
 
     counts, targets = pose_arrays(poses, station)
     tags = PoseTags(sessions=poses.sessions or None, heights_mm=poses.heights_mm, elbows=poses.elbows,
                     holes=poses.holes, probes=poses.probes or None, pose_ids=poses.ids.tolist(),
-                    temperatures_c=_temperatures_of(poses, temperatures_c))
+                    temperatures_c=_temperatures_of(poses, known.temperatures_c),
+                    plate_setups=_temperatures_of(poses, known.plate_setups))
     noise = None if poses.sd_counts is None else joint_noise_from_spreads(poses.sd_counts)
     return run_calibration(counts, targets, station, fit, callback=steps, tags=tags, joint_noise_counts=noise,
                            progress=progress)

@@ -131,6 +131,23 @@ class VolumeFigures(_Record):
     max_k2: float | None = None  # 95 % bound of the worst tip error over the volume (mm)
 
 
+class PlacementRecord(_Record):
+    """A plate setup's placement the fit carried (:class:`calibrate.setups.Placement`): mm and deg
+    against the reference setup, with their standard errors."""
+
+    setup: int
+    reference: int
+    n_poses: int = 0
+    x_mm: float | None = None
+    y_mm: float | None = None
+    z_mm: float | None = None
+    rotation_deg: float | None = None
+    x_mm_std: float | None = None
+    y_mm_std: float | None = None
+    z_mm_std: float | None = None
+    rotation_deg_std: float | None = None
+
+
 class FitRecord(_Record):
     """The fit: :meth:`calibrate.report.CalibrationReport.to_dict`, typed."""
 
@@ -172,6 +189,7 @@ class FitRecord(_Record):
     n_locations: int | None = None  # distinct (location, elbow) of the poses; repeats count once
     goodness_of_fit: dict[str, Any] | None = None  # calibrate.gof.GoodnessOfFit.to_dict()
     noise: dict[str, Any] | None = None  # calibrate.fit.NoiseEstimate.to_dict()
+    plate_setups: tuple[PlacementRecord, ...] = ()  # the extra plate setups' placements, fitted beside the arm
     parameters: dict[str, ParameterRecord] = Field(default_factory=dict)
     covariance: tuple[tuple[float | None, ...], ...] | None = None
 

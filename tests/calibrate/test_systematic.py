@@ -86,7 +86,8 @@ def test_a_re_clamped_plate_is_named_with_its_shift_and_turn(reclamped):
     dx, dy, _dz, rot = f["estimate"]
     assert dx == pytest.approx(0.8, abs=0.25) and dy == pytest.approx(-0.6, abs=0.25)
     assert rot == pytest.approx(0.2, abs=0.06)
-    assert "the plate moved before session 2 (re-clamped?): the holes of it and every later" in reclamped["advice"]
+    assert ("the plate moved about 1.0 mm in x and y and 0.2° about its normal since session 2 (re-clamped?): "
+            "the holes of it and every later" in reclamped["advice"])
 
 
 def test_a_probe_changed_mid_session_is_named_with_the_change_and_the_first_pose_after_it(fits):
