@@ -1,0 +1,161 @@
+"""The plate's setups as nuisance parameters: the projected problem, the rule that carries a
+placement, and a re-clamped plate modelled through the fit, the report and the baseline."""
+
+import numpy as np
+import pytest
+
+from calibrate.arm import ArmModel
+from calibrate.fit import pose_weights, predict_tip_m, run_calibration
+from calibrate.gof import PoseTags
+from calibrate.metrics import evaluate_params
+from calibrate.options import FitOptions
+from calibrate.params import N_PARAMS, nominal_vector, tolerance_vector
+from calibrate.problem import SCALE, Problem
+from calibrate.report import CalibrationReport
+from calibrate.setups import (
+    MAX_ROTATION_SIGMA_DEG,
+    MAX_SHIFT_SIGMA_MM,
+    MIN_SETUP_POSES,
+    SetupFacts,
+    SetupTerms,
+    placement_columns_mm,
+    plan_setups,
+    with_own_placements_m,
+)
+from calibrate.simulate import PlateSetup, capture_plan, perturbed_arm, simulate_poses
+from calibrate.station import StationConfig, plate_centre_xy_m
+from calibrate.systematic import MIN_PLATE_ROTATION_DEG, MIN_PLATE_SHIFT_MM
+from daq.nightly.promotion import carried_setups
+from daq.store.record import FitRecord
+
+STATION = StationConfig()
+TRUE = perturbed_arm(STATION, np.random.default_rng(71))
+PLAN = sorted(capture_plan(STATION, 60, np.random.default_rng(72)), key=lambda p: p[1])  # a session a height
+FIRST = 20  # the first session on setup 1, the other two on setup 2
+MOVE = PlateSetup(dx_mm=-0.6, dy_mm=0.8, rotation_deg=-0.2)
+CENTRE_MM = tuple(v * 1e3 for v in plate_centre_xy_m(STATION.plate))
+NOMINAL = nominal_vector(STATION)
+
+
+def _tags(setups):
+    return PoseTags(sessions=[1 + int(z // 40) for _, z, _ in PLAN], heights_mm=[z for _, z, _ in PLAN],
+                    elbows=[e for *_, e in PLAN], holes=[h for h, _, _ in PLAN], plate_setups=setups)
+
+
+@pytest.fixture(scope="module")
+def poses():
+    c1, t1 = simulate_poses(TRUE, STATION, PLAN[:FIRST], np.random.default_rng(73))
+    c2, t2 = simulate_poses(TRUE, STATION, PLAN[FIRST:], np.random.default_rng(74), plate_setup=MOVE)
+    return np.vstack([c1, c2]), np.vstack([t1, t2])
+
+
+@pytest.fixture(scope="module")
+def carried(poses):
+    return run_calibration(*poses, STATION, FitOptions(holdout=False),
+                           tags=_tags([1] * FIRST + [2] * (len(PLAN) - FIRST)))
+
+
+def _problem(poses, setups=None):
+    counts, targets = poses
+    return Problem(counts.astype(float), targets, NOMINAL, np.arange(N_PARAMS), STATION.encoders.signs,
+                   STATION.encoders.counts_per_turn, None, tolerance_vector(STATION) * SCALE, setups)
+
+
+def _terms(targets_m, first=FIRST):
+    rows = np.arange(len(targets_m)) >= first
+    d = placement_columns_mm(targets_m * 1e3, CENTRE_MM)
+    return SetupTerms(np.where(rows[:, None, None], d, 0.0), (2,))
+
+
+def test_the_projected_problem_is_one_problem_in_every_form(poses):
+    """Residuals, Jacobian, the Gram form's normal equations and the swarm's cost agree with a
+    placement projected out, and the placement is the least-squares one."""
+    problem = _problem(poses, _terms(poses[1]))
+    x = problem.x_of(NOMINAL) + 0.01
+    r, jac = problem.residuals(x), problem.jacobian(x)
+    jtj, jtr, cost = problem.normal_equations(x)
+    assert cost == pytest.approx(float(r @ r), rel=1e-9)
+    assert np.allclose(jtj, jac.T @ jac, rtol=1e-9, atol=1e-9 * np.abs(jtj).max())
+    assert np.allclose(jtr, jac.T @ r, rtol=1e-9, atol=1e-9 * np.abs(jtr).max())
+    assert problem.swarm_cost(x[None, :])[0] == pytest.approx(cost, rel=1e-9)
+    step = np.zeros_like(x)
+    step[3] = 1e-5
+    numeric = (problem.residuals(x + step) - problem.residuals(x - step)) / 2e-5
+    assert np.abs(numeric - jac[:, 3]).max() < 1e-6
+    d = problem.setups.whitened(None)
+    assert np.abs(d.T @ r[: d.shape[0]]).max() < 1e-9  # nothing of a placement is left in the residuals
+
+
+def test_a_setup_is_carried_only_when_its_poses_determine_its_placement(poses):
+    counts, targets = poses
+    problem = _problem(poses)
+    jac = problem.jacobian_mm(problem.x_of(NOMINAL))
+    holes = [h for h, _, _ in PLAN]
+    weights = pose_weights(ArmModel.of(NOMINAL, STATION), counts, STATION.calibration.tip_sigma_m)
+
+    def plans(setups):
+        facts = SetupFacts(setups, holes, targets * 1e3, CENTRE_MM, weights)
+        return plan_setups(facts, jac, problem.prior_sigma)
+
+    terms, (plan,) = plans([1] * FIRST + [2] * 40)
+    assert terms is not None and terms.setups == (2,) and plan.carried and plan.n_poses == 40
+    assert max(plan.sigma[:3]) <= MAX_SHIFT_SIGMA_MM and plan.sigma[3] <= MAX_ROTATION_SIGMA_DEG
+    few = [1] * (len(PLAN) - MIN_SETUP_POSES + 1) + [2] * (MIN_SETUP_POSES - 1)
+    terms, (plan,) = plans(few)
+    assert terms is None and not plan.carried and "fewer than the 10 poses" in plan.why
+    assert plans([1] * len(PLAN)) == (None, ())  # one setup: nothing to carry
+    assert plans([None] * len(PLAN)) == (None, ())  # none recorded
+
+
+def test_a_carried_placement_is_a_third_of_a_hand_re_clamp_and_the_plate_test_sizes_agree():
+    assert pytest.approx(1.0 / 3) == MAX_SHIFT_SIGMA_MM and pytest.approx(0.2 / 3) == MAX_ROTATION_SIGMA_DEG
+    assert (MIN_PLATE_SHIFT_MM, MIN_PLATE_ROTATION_DEG) == (0.3, 0.05)
+
+
+def test_a_re_clamped_plate_is_modelled_not_refused(poses, carried):
+    """The placement is recovered within three standard errors, the fit passes, the arm is
+    as good as the true arm's floor allows, and the report says where the plate was."""
+    gof = carried.goodness_of_fit
+    assert not gof["fails"] and gof["cause"] == ""
+    (placed,) = carried.placements
+    built = (MOVE.dx_mm, MOVE.dy_mm, MOVE.dz_mm, MOVE.rotation_deg)
+    assert placed.setup == 2 and placed.reference == 1 and placed.n_poses == 40
+    assert all(abs(v - b) <= 3 * s for v, b, s in zip(placed.terms, built, placed.std))
+    fresh_c, fresh_t = simulate_poses(TRUE, STATION, capture_plan(STATION, 90, np.random.default_rng(75)),
+                                      np.random.default_rng(76))
+    floor = evaluate_params(TRUE, fresh_c, fresh_t, STATION)["sum_rms_m"]
+    assert evaluate_params(carried.estimated, fresh_c, fresh_t, STATION)["sum_rms_m"] < 1.3 * floor
+    assert any(n.startswith("setup 2 (40 poses): the plate") for n in carried.notes)
+    # the fit's residuals are against the holes where the placement puts them
+    counts, targets = poses
+    moved = PlateSetup(*placed.terms).moved_m(targets[FIRST:], plate_centre_xy_m(STATION.plate))
+    expected = np.vstack([targets[:FIRST], moved]) - predict_tip_m(carried.estimated, counts, STATION)
+    assert np.abs(carried.residuals_estimated_m - expected).max() < 1e-5  # the turn's second order
+
+
+def test_the_placements_are_stored_with_the_calibration(carried):
+    d = carried.to_dict()
+    assert carried_setups(d) == carried_setups(carried) == {2}
+    record = FitRecord.model_validate(d)
+    assert record.plate_setups[0].setup == 2 and record.plate_setups[0].x_mm == pytest.approx(
+        carried.placements[0].terms[0])
+    back = CalibrationReport.from_dict(d)
+    assert back.placements == carried.placements
+
+
+def test_an_untagged_or_single_setup_fit_is_the_fit_it_was(poses):
+    one = run_calibration(*poses, STATION, FitOptions(holdout=False), tags=_tags([1] * len(PLAN)))
+    plain = run_calibration(*poses, STATION, FitOptions(holdout=False),
+                            tags=_tags(None))
+    assert one.placements == () and np.array_equal(one.estimated, plain.estimated)
+
+
+def test_the_calibration_in_service_is_judged_against_its_own_placement(poses):
+    _, targets = poses
+    residuals = np.zeros_like(targets)  # a perfect arm on the moved plate but for the move itself
+    setups = [1] * FIRST + [2] * 40
+    move = MOVE.moved_m(targets[FIRST:], plate_centre_xy_m(STATION.plate)) - targets[FIRST:]
+    residuals[FIRST:] = -move
+    out = with_own_placements_m(residuals, targets, setups, [2], plate_centre_xy_m(STATION.plate))
+    assert np.abs(out).max() < 5e-6  # the 0.2° turn's second order only
+    assert np.array_equal(with_own_placements_m(residuals, targets, setups, [], (0.0, 0.0)), residuals)
