@@ -39,6 +39,7 @@ from calibrate.metrics import rms_per_axis_m, sum_rms_m
 from calibrate.params import ZERO, nominal_vector
 from calibrate.plan import (
     EXCHANGE_PASSES,
+    PlanChoice,
     candidate_poses,
     design_bound_mm,
     design_terms,
@@ -99,8 +100,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.arms} arms, N = {n}, {args.draws} random draws of 2N")
     t = time.perf_counter()
     cand_nominal = candidate_poses(station, nominal)
-    plan = plan_poses(station, nominal, np.zeros((0, 3)), (), n=n, candidates=cand_nominal,
-                      criterion=args.criterion, prior=args.prior, exchange_passes=args.passes)
+    plan = plan_poses(station, nominal, np.zeros((0, 3)), (), PlanChoice(n=n, candidates=cand_nominal,
+                      criterion=args.criterion, prior=args.prior, exchange_passes=args.passes))
     t_plan = time.perf_counter() - t
     planned = [(p.hole, p.height_mm, p.elbow) for p in plan.poses]
     spaced = [(s.hole, s.height_mm, s.elbow) for s in suggest_next(station, [], n=n)]
@@ -143,8 +144,9 @@ def main(argv: list[str] | None = None) -> int:
         # from them (the nominal model, as on a station with no active calibration)
         first = [cand.tags[i] for i in rng.choice(len(cand.tags), half, replace=False)]
         first_counts, _ = simulate_poses(true_p, station, first, rng)
-        rest = plan_poses(station, nominal, first_counts, first, n=n - half, candidates=cand_nominal,
-                          criterion=args.criterion, prior=args.prior, exchange_passes=args.passes)
+        rest = plan_poses(station, nominal, first_counts, first, PlanChoice(
+            n=n - half, candidates=cand_nominal, criterion=args.criterion, prior=args.prior,
+            exchange_passes=args.passes))
         e_part = fit_errors_mm(true_p, station, first + [t for t in
                                ((p.hole, p.height_mm, p.elbow) for p in rest.poses) if t in reachable], rng, volume)
         others = [i for i, t in enumerate(cand.tags) if t not in set(first)]

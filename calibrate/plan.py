@@ -320,13 +320,9 @@ def plan_poses(
     params15: np.ndarray,
     taken_counts: np.ndarray,
     taken_tags: Sequence[Tag] = (),
-    n: int = 5,
-    candidates: Candidates | None = None,
-    criterion: str = "average",
-    exchange_passes: int = EXCHANGE_PASSES,
-    prior: str = "weak",
+    choice: PlanChoice | None = None,
 ) -> Plan:
-    """The next ``n`` poses (I-optimal by default) and their predicted worst uncertainty.
+    """The next poses (I-optimal by default) and their predicted worst uncertainty.
 
     Parameters
     ----------
@@ -338,6 +334,25 @@ def plan_poses(
         Encoder counts of every non-excluded pose of the station (N may be 0).
     taken_tags : sequence of (hole, height_mm, elbow)
         Their tags: a planned pose never repeats one.
+    choice : PlanChoice, optional
+        How many poses, among which candidates, by which criterion, with how many exchange passes
+        and which prior (:class:`PlanChoice`; default ``PlanChoice()``: 5 I-optimal poses).
+
+    Returns
+    -------
+    Plan
+    """
+    taken = TakenPoses.of(station, params15, taken_counts, taken_tags)
+    return plan_from_taken(station, params15, taken, choice)
+
+
+@dataclass(frozen=True)
+class PlanChoice:
+    """How a plan is chosen: how many poses, among which candidates, by which criterion
+    (:func:`plan_poses` after the poses taken).
+
+    Attributes
+    ----------
     n : int
         How many suggestions (at least 1).
     candidates : Candidates, optional
@@ -354,19 +369,7 @@ def plan_poses(
         :data:`PRIOR_LENGTH_MM` / :data:`PRIOR_ANGLE_DEG` (the default), or the
         station's tolerances, which the MAP fit uses (in the benchmark they
         steer the choice towards poses the prior already pins, and plan worse).
-
-    Returns
-    -------
-    Plan
     """
-    taken = TakenPoses.of(station, params15, taken_counts, taken_tags)
-    return plan_from_taken(station, params15, taken, PlanChoice(n, candidates, criterion, exchange_passes, prior))
-
-
-@dataclass(frozen=True)
-class PlanChoice:
-    """How a plan is chosen: how many poses, among which candidates, by which criterion
-    (the arguments of :func:`plan_poses` after the poses taken)."""
 
     n: int = 5
     candidates: Candidates | None = None

@@ -12,6 +12,7 @@ from calibrate.errors import InputError
 from calibrate.params import nominal_vector
 from calibrate.plan import (
     STOP_GAIN_PCT,
+    PlanChoice,
     candidate_poses,
     design_bound_mm,
     design_terms,
@@ -29,7 +30,7 @@ CAND = candidate_poses(STATION, NOMINAL)
 
 
 def test_from_an_empty_station_the_plan_lowers_the_worst_uncertainty_pose_by_pose():
-    plan = plan_poses(STATION, NOMINAL, np.zeros((0, 3)), (), n=6, candidates=CAND)
+    plan = plan_poses(STATION, NOMINAL, np.zeros((0, 3)), (), PlanChoice(n=6, candidates=CAND))
     assert len(plan.poses) == 6 and np.isfinite(plan.current_max_u_mm) and plan.n_taken == 0
     u = [plan.current_max_u_mm] + [p.predicted_max_u_mm for p in plan.poses]
     assert all(b < a for a, b in itertools.pairwise(u))  # every pose helps
@@ -45,14 +46,14 @@ def test_the_plan_never_repeats_a_pose_of_the_station_and_says_when_poses_stop_p
     true = perturbed_arm(STATION, np.random.default_rng(3))
     taken = capture_plan(STATION, 60, np.random.default_rng(4))
     counts, _ = simulate_poses(true, STATION, taken, np.random.default_rng(5))
-    plan = plan_poses(STATION, NOMINAL, counts, taken, n=4, candidates=CAND, exchange_passes=0)
+    plan = plan_poses(STATION, NOMINAL, counts, taken, PlanChoice(n=4, candidates=CAND, exchange_passes=0))
     assert not {(p.hole, p.height_mm, p.elbow) for p in plan.poses} & set(taken)
     # with 60 well-spread poses the worst case is near its floor: more poses stop paying
     assert plan.current_max_u_mm < 0.5
     assert plan.stops_paying_at == 0 and not plan.poses[0].pays and plan.poses[0].gain_pct < STOP_GAIN_PCT
     assert plan.good_enough_now and "good enough to promote" in plan.advice()
     # few poses: promotion needs more, whatever the gain
-    few = plan_poses(STATION, NOMINAL, counts[:3], taken[:3], n=4, candidates=CAND, exchange_passes=0)
+    few = plan_poses(STATION, NOMINAL, counts[:3], taken[:3], PlanChoice(n=4, candidates=CAND, exchange_passes=0))
     assert not few.good_enough_now and few.current_max_u_mm > plan.current_max_u_mm
 
 
@@ -74,7 +75,7 @@ def test_the_design_bound_is_the_analytic_optimum_of_a_hand_made_problem():
 
 def test_the_plan_of_an_empty_station_is_near_the_least_any_n_poses_can_give():
     terms = design_terms(STATION, NOMINAL, CAND)
-    plan = plan_poses(STATION, NOMINAL, np.zeros((0, 3)), (), n=12, candidates=CAND)
+    plan = plan_poses(STATION, NOMINAL, np.zeros((0, 3)), (), PlanChoice(n=12, candidates=CAND))
     index = {t: i for i, t in enumerate(CAND.tags)}
     picked = [index[(p.hole, p.height_mm, p.elbow)] for p in plan.poses]
     planned = volume_rms_mm(terms.prior + terms.pose_info[picked].sum(axis=0), terms.volume_q)
@@ -87,7 +88,7 @@ def test_a_station_with_one_height_and_elbow_is_planned_at_the_others():
     those cannot see (other heights, the elbow down), not to more of the same."""
     taken = [(f"{c}{r}", 0.0, "up") for c, r in zip("ABCDEFGH", (1, 3, 5, 7, 9, 11, 13, 15))]
     counts, _ = simulate_poses(NOMINAL, STATION, taken, np.random.default_rng(0))
-    plan = plan_poses(STATION, NOMINAL, counts, taken, n=4, candidates=CAND)
+    plan = plan_poses(STATION, NOMINAL, counts, taken, PlanChoice(n=4, candidates=CAND))
     tags = [(p.hole, p.height_mm, p.elbow) for p in plan.poses]
     assert all(h != 0.0 or e != "up" for _, h, e in tags)
     assert {e for _, _, e in tags} >= {"down"} and any(h != 0.0 for _, h, _ in tags)
@@ -95,9 +96,9 @@ def test_a_station_with_one_height_and_elbow_is_planned_at_the_others():
 
 def test_a_plan_needs_a_pose_and_a_known_criterion():
     with pytest.raises(InputError, match="at least 1 pose"):
-        plan_poses(STATION, NOMINAL, np.zeros((0, 3)), (), n=0, candidates=CAND)
+        plan_poses(STATION, NOMINAL, np.zeros((0, 3)), (), PlanChoice(n=0, candidates=CAND))
     with pytest.raises(InputError, match="unknown plan criterion"):
-        plan_poses(STATION, NOMINAL, np.zeros((0, 3)), (), n=1, candidates=CAND, criterion="best")
+        plan_poses(STATION, NOMINAL, np.zeros((0, 3)), (), PlanChoice(n=1, candidates=CAND, criterion="best"))
 
 
 def test_armcal_plan_json_on_an_empty_and_on_a_filled_station(tmp_path, capsys):

@@ -111,8 +111,8 @@ def _old_plan(store, n, candidates):
     poses = [p for p in store.poses() if p.hole and p.elbow]
     params, _ = model_of(store, STATION)
     return plan_poses(STATION, params, np.array([p.counts for p in poses], float).reshape(-1, 3),
-                      [(p.hole, float(p.height_mm), p.elbow) for p in poses], n=n, candidates=candidates,
-                      exchange_passes=0)
+                      [(p.hole, float(p.height_mm), p.elbow) for p in poses],
+                      PlanChoice(n=n, candidates=candidates, exchange_passes=0))
 
 
 def _same_plan(new, old):
