@@ -59,6 +59,7 @@ from daq.nightly.conformity_pages import (
 from daq.nightly.figures import colorbar_axes, fixed_figure
 from daq.nightly.verify import describe_point, verification_poses, verify_calibration
 from daq.store.names import SIMULATED_SERIAL_PREFIX
+from daq.store.record import PlacementRecord
 from daq.store.storage import PoseColumns
 
 DRAFT_HEADING = "DRAFT calibration certificate: not released, no number"
@@ -138,6 +139,7 @@ class Certificate:
     extra: dict[str, Any] = field(default_factory=dict)
     checks: tuple[tuple[str, Any], ...] = ()  # (date, calibrate.control.ControlVerdict): the interim checks
     replaced_out_of_control: tuple[str, ...] = ()  # the checks of the calibration it replaced that were out of control
+    plate_setups: tuple[PlacementRecord, ...] = ()  # the extra plate setups' placements the fit carried
 
     @property
     def number_text(self) -> str:
@@ -255,6 +257,7 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
         number=None if numbered is None else numbered.number,
         issued_utc="" if numbered is None else numbered.issued_utc, simulated=simulated, fitted_station=fitted,
         temperatures=temperatures, environment_warnings=env_warnings, checks=checks, replaced_out_of_control=replaced_out,
+        plate_setups=cal.record.fit.plate_setups,
         approval=Approval.of(cal, fitted.identity.calibration_interval_days),
         extra={
             "values": list(cal.values),
@@ -502,10 +505,28 @@ def _identity_html(cert: Certificate) -> str:
 <tr><td>calibration</td><td>{cert.calibration_id}, fitted {_esc(cert.fit_utc)} (UTC)</td></tr>
 <tr><td>reference plate</td><td>{_or(plate.id)}, certificate {_or(plate.certificate)}; hole positions
  ±{_um(plate.hole_tolerance_m)} (taken as uniform)</td></tr>
-<tr><td>gauge blocks</td><td>{_or(blocks.id)}, certificate {_or(blocks.certificate)}; lengths
+{_setups_html(cert)}<tr><td>gauge blocks</td><td>{_or(blocks.id)}, certificate {_or(blocks.certificate)}; lengths
  ±{_um(blocks.tolerance_m)} (taken as uniform)</td></tr>
 <tr><td>software</td><td>armcal {_esc(cert.version)}</td></tr>
 </table>"""
+
+
+def _setups_html(cert: Certificate) -> str:
+    """The identity table's row of the plate's setups whose placement the fit carried (none: no row)."""
+    if not cert.plate_setups:
+        return ""
+    items = "; ".join(
+        f"setup {p.setup} ({p.n_poses} poses) against setup {p.reference}: x {_pm(p.x_mm, p.x_mm_std)} mm, "
+        f"y {_pm(p.y_mm, p.y_mm_std)} mm, height {_pm(p.z_mm, p.z_mm_std)} mm, turned "
+        f"{_pm(p.rotation_deg, p.rotation_deg_std, 3)}° about its normal" for p in cert.plate_setups)
+    return (f"<tr><td>plate setups</td><td id=plate-setups>re-clamped between sessions; each placement fitted beside "
+            f"the arm (1 σ), never used to measure: {_esc(items)}</td></tr>\n")
+
+
+def _pm(value: float | None, std: float | None, digits: int = 2) -> str:
+    if value is None:
+        return "not recorded"
+    return f"{value:+.{digits}f}" + ("" if std is None else f" ± {std:.{digits}f}")
 
 
 def _environment_html(cert: Certificate) -> str:

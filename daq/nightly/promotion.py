@@ -310,6 +310,8 @@ def setup_verdict(new_report: Any, active_eval: ActiveEvaluation) -> str | None:
         if new_s >= base_s:
             carried = carried_setups(new_report)
             why = ("each against the holes where its own placement of that setup puts them" if setup in carried
+                   else f"setup {setup} is the reference the fit's placements of the others are measured from"
+                   if carried and setup == recorded[0]
                    else "the fit does not carry that setup's placement: a re-clamp it absorbed")
             return (f"its poses come from {len(recorded)} plate setups and on the {int(rows.sum())} of plate "
                     f"setup {setup} its held-out ΣRMS {_mm(new_s)} is not better than {active_eval.label}'s "

@@ -1,6 +1,8 @@
 """The plate's setups as nuisance parameters: the projected problem, the rule that carries a
 placement, and a re-clamped plate modelled through the fit, the report and the baseline."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -25,6 +27,7 @@ from calibrate.setups import (
 from calibrate.simulate import PlateSetup, capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig, plate_centre_xy_m
 from calibrate.systematic import MIN_PLATE_ROTATION_DEG, MIN_PLATE_SHIFT_MM
+from daq.nightly.certificate import _setups_html
 from daq.nightly.promotion import carried_setups
 from daq.store.record import FitRecord
 
@@ -159,3 +162,12 @@ def test_the_calibration_in_service_is_judged_against_its_own_placement(poses):
     out = with_own_placements_m(residuals, targets, setups, [2], plate_centre_xy_m(STATION.plate))
     assert np.abs(out).max() < 5e-6  # the 0.2° turn's second order only
     assert np.array_equal(with_own_placements_m(residuals, targets, setups, [], (0.0, 0.0)), residuals)
+
+
+def test_the_certificate_shows_the_placements_beside_the_reference_plate(carried):
+    record = FitRecord.model_validate(carried.to_dict())
+    row = _setups_html(SimpleNamespace(plate_setups=record.plate_setups))
+    (placed,) = carried.placements
+    assert "<td>plate setups</td>" in row and "setup 2 (40 poses) against setup 1" in row
+    assert f"x {placed.terms[0]:+.2f} ± {placed.std[0]:.2f} mm" in row and "never used to measure" in row
+    assert _setups_html(SimpleNamespace(plate_setups=())) == ""

@@ -253,6 +253,17 @@ def test_a_fit_of_two_plate_setups_must_beat_the_baseline_on_each():
         assert decide_promotion(report, same).code is DecisionCode.PROMOTED
 
 
+def test_on_a_carried_setup_and_its_reference_the_words_say_what_the_fit_did():
+    report, base, setups, base_rms = _two_setups()
+    carried = {**report, "plate_setups": [{"setup": 2, "reference": 1, "n_poses": 40}]}
+    active = ActiveEvaluation("active calibration 3", base_rms, identified=IDENT12, calibration_id=3,
+                              residuals_m=base, plate_setups=setups)
+    d = decide_promotion(carried, active)
+    assert d.code is DecisionCode.NOT_BETTER and "plate setup 1" in d.reason
+    assert "setup 1 is the reference the fit's placements of the others are measured from" in d.reason
+    assert "a re-clamp it absorbed" in decide_promotion(report, active).reason
+
+
 def test_a_plate_setup_with_too_few_poses_is_not_compared_on_its_own():
     from daq.nightly.promotion import MIN_SETUP_POSES
 
