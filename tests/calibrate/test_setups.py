@@ -28,8 +28,11 @@ from calibrate.simulate import PlateSetup, capture_plan, perturbed_arm, simulate
 from calibrate.station import StationConfig, plate_centre_xy_m
 from calibrate.systematic import MIN_PLATE_ROTATION_DEG, MIN_PLATE_SHIFT_MM
 from daq.nightly.certificate import _setups_html
+from daq.nightly.drift import track_drift
 from daq.nightly.promotion import carried_setups
+from daq.nightly.run import calibrate_and_promote
 from daq.store.record import FitRecord
+from daq.store.storage import PoseRecord, open_store
 
 STATION = StationConfig()
 TRUE = perturbed_arm(STATION, np.random.default_rng(71))
@@ -171,3 +174,32 @@ def test_the_certificate_shows_the_placements_beside_the_reference_plate(carried
     assert "<td>plate setups</td>" in row and "setup 2 (40 poses) against setup 1" in row
     assert f"x {placed.terms[0]:+.2f} ± {placed.std[0]:.2f} mm" in row and "never used to measure" in row
     assert _setups_html(SimpleNamespace(plate_setups=())) == ""
+
+
+def _night_records(true, n, seed, night, plate_setup=None):
+    """``n`` poses captured on ``night`` with the plate where ``plate_setup`` puts it."""
+    rng = np.random.default_rng(seed)
+    plan = capture_plan(STATION, n, rng)
+    counts, targets = simulate_poses(true, STATION, plan, rng, plate_setup=plate_setup)
+    return [PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2], count1=int(c[0]),
+                       count2=int(c[1]), count3=int(c[2]), host_utc=f"{night}T14:00:00Z")
+            for (h, z, e), c, t in zip(plan, counts, targets)]
+
+
+def _on_setup(setup):
+    return STATION.model_copy(update={"plate": STATION.plate.model_copy(update={"setup": setup})}).model_dump_json()
+
+
+def test_a_recorded_re_clamp_is_not_read_as_a_drift_of_joint_1(tmp_path):
+    """A night on a setup the calibration in service was not fitted on is not tracked (a shift across
+    the arm is joint 1's zero to the drift check); the same night with the setup unrecorded is named
+    a drift of joint 1."""
+    with open_store(tmp_path / "station.sqlite") as store:
+        store.import_poses(_night_records(TRUE, 36, 81, "2026-12-17"), station_json=_on_setup(1))
+        assert calibrate_and_promote(store, STATION).promoted
+        night = _night_records(TRUE, 24, 83, "2026-12-18", PlateSetup(dy_mm=1.0, rotation_deg=0.2))
+        store.import_poses(night, station_json=_on_setup(2))
+        assert track_drift(store, STATION).nights == ()
+        store.import_poses(night, station_json=None)  # the same night, its re-clamp not recorded
+        (drift,) = track_drift(store, STATION).drifts
+        assert drift.joint == 1
