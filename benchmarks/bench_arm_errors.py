@@ -11,7 +11,8 @@ judged against the truth, which only the benchmark knows:
   0.3-0.5 deg at a random phase (:class:`calibrate.simulate.EncoderHarmonics`);
 * ``reclamp``: 60 poses, the plate re-clamped by 1 mm (random direction in
   the plate's plane) and 0.2 deg about its normal after the first session,
-  recorded (the later sessions' ``plate_setup`` 2);
+  recorded (the later sessions' ``plate_setup`` 2): what the fit carried of
+  it (:mod:`calibrate.setups`) or what the plate test said;
 * ``probe-mid``: 60 poses, the probe 0.7 mm longer or shorter from the middle
   of the second session on, not recorded;
 * ``heat``: 60 poses at 30 deg C, every link 11.5 ppm/K longer (steel, as
@@ -284,6 +285,17 @@ def summarise(rows) -> None:
               + (f"; carried: error in x, y, z, turn RMS {', '.join(f'{v:.3f}' for v in np.sqrt(np.mean(err**2, 0)))}"
                  f" (mm, mm, mm, deg), within 2 standard errors in {np.mean(np.abs(z) <= 2):.3f} of the terms"
                  if carried else ""))
+        if carried:
+            std = np.array([r["plate_std"] for r in carried]).reshape(-1, 4)
+            print(f"re-clamp: the carried placements' standard errors in x, y, z, turn: median "
+                  f"{', '.join(f'{v:.3f}' for v in np.median(std, 0))}, largest "
+                  f"{', '.join(f'{v:.3f}' for v in np.max(std, 0))} (mm, mm, mm, deg)")
+        missed = [r for r in plate if r["k2_covers"] is False]
+        for r in missed:
+            print(f"re-clamp: arm {r['arm']} {r['flow']}: worst tip error {r['worst_mm']:.3f} mm over the k = 2 bound "
+                  f"{r['max_k2']:.3f} mm" + ("" if r["plate_error"] is None else ", placement off by "
+                  + ", ".join(f"{e / s:+.1f}" for e, s in zip(r["plate_error"], r["plate_std"]))
+                  + " standard errors in x, y, z, turn"))
     heat = [r for r in rows if "err_uncompensated" in r]
     if heat:
         gain = [r["err_uncompensated"] / r["err_candidate"] for r in heat]
