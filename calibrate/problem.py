@@ -338,6 +338,8 @@ class Problem:
         p = coef.shape[0]
         tips = self._basis @ coef.transpose(1, 0, 2).reshape(27, 3 * p)  # (N, 3P)
         res = (tips.reshape(-1, p, 3) - self.targets_m[:, None, :]) * 1000.0
+        if self.setups is not None:  # each particle's best placement projected out
+            res = -self.setups.remove(-res.transpose(0, 2, 1), self.weights).transpose(0, 2, 1)
         if self.weights is not None:
             res = np.einsum("nij,npj->npi", self.weights, res)
         return np.einsum("npj,npj->p", res, res) + self.prior_cost(xs)

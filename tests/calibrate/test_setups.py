@@ -83,6 +83,8 @@ def test_the_projected_problem_is_one_problem_in_every_form(poses):
     assert cost == pytest.approx(float(r @ r), rel=1e-9)
     assert np.allclose(jtj, jac.T @ jac, rtol=1e-9, atol=1e-9 * np.abs(jtj).max())
     assert np.allclose(jtr, jac.T @ r, rtol=1e-9, atol=1e-9 * np.abs(jtr).max())
+    swarm = np.vstack([x, x + 0.002])
+    assert problem.swarm_cost(swarm) == pytest.approx(problem.swarm_cost_direct(swarm), rel=1e-9)
     assert problem.swarm_cost(x[None, :])[0] == pytest.approx(cost, rel=1e-9)
     step = np.zeros_like(x)
     step[3] = 1e-5
@@ -137,6 +139,27 @@ def test_a_re_clamped_plate_is_modelled_not_refused(poses, carried):
     moved = PlateSetup(*placed.terms).moved_m(targets[FIRST:], plate_centre_xy_m(STATION.plate))
     expected = np.vstack([targets[:FIRST], moved]) - predict_tip_m(carried.estimated, counts, STATION)
     assert np.abs(carried.residuals_estimated_m - expected).max() < 1e-5  # the turn's second order
+
+
+def test_a_moved_setup_too_small_to_carry_is_named_plate_moved(poses):
+    """The last 9 poses on a setup of their own (one fewer than a placement needs), the plate moved
+    for them: not carried, and the plate test names the move in words."""
+    counts, targets = poses
+    n = len(PLAN)
+    c2, _ = simulate_poses(TRUE, STATION, PLAN[n - 9:], np.random.default_rng(77),
+                           plate_setup=PlateSetup(dx_mm=1.5, rotation_deg=0.3))
+    counts = np.vstack([simulate_poses(TRUE, STATION, PLAN[: n - 9], np.random.default_rng(78))[0], c2])
+    tags = PoseTags(sessions=[1] * (n - 9) + [2] * 9, elbows=[e for *_, e in PLAN], holes=[h for h, _, _ in PLAN],
+                    plate_setups=[1] * (n - 9) + [2] * 9)
+    rep = run_calibration(counts, targets, STATION, FitOptions(holdout=False), tags=tags)
+    assert rep.placements == () and any("9 poses at 9 holes, fewer than the 10" in note for note in rep.notes)
+    gof = rep.goodness_of_fit
+    assert gof["fails"] and gof["cause"] == "plate_moved"
+    (found,) = (f for f in gof["findings"] if f["cause"] == "plate_moved")
+    dx, _dy, _dz, rot = found["estimate"]
+    assert found["where"] == "session 2" and dx == pytest.approx(1.5, abs=0.3) and rot == pytest.approx(0.3, abs=0.1)
+    assert f"the plate sat about {np.hypot(*found['estimate'][:2]):.1f} mm in x and " in gof["advice"]
+    assert "about its normal elsewhere for session 2 alone" in gof["advice"]
 
 
 def test_the_placements_are_stored_with_the_calibration(carried):
