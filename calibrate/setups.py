@@ -37,12 +37,9 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import ClassVar, Protocol
 
 import numpy as np
-
-if TYPE_CHECKING:
-    from calibrate.problem import Problem
 
 #: the four terms of a placement, in column order
 PLACEMENT_TERMS = ("x_mm", "y_mm", "z_mm", "rotation_deg")
@@ -296,7 +293,27 @@ def placements(terms: SetupTerms, values: np.ndarray, covariance: np.ndarray,
     return tuple(out)
 
 
-def fitted_placements(problem: Problem, x: np.ndarray, cov_x: np.ndarray,
+class FittedProblem(Protocol):
+    """What the placements need of :class:`calibrate.problem.Problem` (a dataclass: the problem
+    without its placements is ``dataclasses.replace(problem, setups=None)``)."""
+
+    __dataclass_fields__: ClassVar[dict]
+
+    @property
+    def setups(self) -> SetupTerms | None: ...
+
+    @property
+    def weights(self) -> np.ndarray | None: ...
+
+    @property
+    def targets_m(self) -> np.ndarray: ...
+
+    def residuals_mm(self, x: np.ndarray) -> np.ndarray: ...
+
+    def jacobian_mm(self, x: np.ndarray) -> np.ndarray: ...
+
+
+def fitted_placements(problem: FittedProblem, x: np.ndarray, cov_x: np.ndarray,
                       setups: Sequence[int | None]) -> tuple[Placement, ...]:
     """The placements the fit ``x`` of ``problem`` carries, with their standard errors: the
     noise's share ``(D^T W^T W D)^-1`` and the arm's, ``G cov_x G^T`` with ``G`` d placement /
@@ -316,7 +333,7 @@ def fitted_placements(problem: Problem, x: np.ndarray, cov_x: np.ndarray,
     return placements(terms, values, cov, setups)
 
 
-def placed_targets_m(problem: Problem, x: np.ndarray) -> np.ndarray:
+def placed_targets_m(problem: FittedProblem, x: np.ndarray) -> np.ndarray:
     """(N, 3) m the holes where the fit's placements put them (the tags for a problem without)."""
     if problem.setups is None:
         return problem.targets_m
