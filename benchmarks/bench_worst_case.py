@@ -11,7 +11,8 @@ in the same process: each draw formed in all 15 parameters (``dp = R z``)
 and multiplied by the stacked (2700, 15) Jacobian in blocks of 1000, the
 squared tip errors summed over a middle axis.  Printed: CPU seconds per
 bound for each, their ratio, and the largest relative difference between
-the two bounds (the same draws: only the rounding differs).
+the two bounds (the same draws: only the rounding differs; the current path
+multiplies in single precision, about 1e-7 of the bound).
 """
 
 from __future__ import annotations

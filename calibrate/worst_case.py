@@ -24,6 +24,7 @@ Pure numpy.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -217,25 +218,37 @@ def worst_tip_error_bound_mm(params15: np.ndarray, covariance15: np.ndarray, sta
     volume (mm): the quantile of ``max_locations |J dp|`` over samples ``dp ~ N(0, C)``.
 
     :data:`TIP_SAMPLES` draws (a fixed seed: the same figure for the same
-    calibration), in blocks of :data:`_BLOCK` so that memory stays a few megabytes.  With
-    ``C = R R^T`` (``R`` from C's eigenvectors) and ``dp = R z``, each location's
-    ``J R`` is formed once, without the directions C leaves at zero (held
-    parameters), and each of the tip's three axes is a product of its own."""
+    calibration; the draws are made once a process, :func:`_tip_draws`), in blocks of
+    :data:`_BLOCK` so that memory stays a few megabytes.  With ``C = R R^T`` (``R`` from C's
+    eigenvectors) and ``dp = R z``, each location's ``J R`` is formed once, in mm, without the
+    directions C leaves at zero (held parameters), and each of the tip's three axes is a product
+    of its own, in single precision: the products are sums of at most 15 terms, so their
+    rounding (about 1e-7 of the bound) is far below the quantile's own sampling error (about
+    1 %); benchmarks/bench_worst_case.py prints both paths' bounds and their difference."""
     grid = working_volume(station)
     jac = joint_space_jacobian(np.asarray(params15, float), grid.angles_deg)  # (M, 3, 15)
     m = jac.shape[0]
     root, keep = _root(covariance15)
-    z = np.random.default_rng(SEED).standard_normal((root.shape[0], n_samples))[keep]  # _samples' draws
-    axes = np.ascontiguousarray((jac.reshape(3 * m, -1) @ root[:, keep]).reshape(m, 3, -1).transpose(1, 0, 2))
+    z = _tip_draws(root.shape[0], n_samples)[keep]  # _samples' draws
+    axes = np.ascontiguousarray(((jac.reshape(3 * m, -1) @ root[:, keep]) * 1e3).reshape(m, 3, -1)
+                                .transpose(1, 0, 2), dtype=np.float32)  # (3, M, k) mm per unit of z
     worst = np.empty(n_samples)
     for start in range(0, n_samples, _BLOCK):
         block = z[:, start:start + _BLOCK]
-        sq = np.zeros((m, block.shape[1]))
-        for axis in axes:  # (M, k) m per unit of z
+        sq = np.zeros((m, block.shape[1]), dtype=np.float32)
+        for axis in axes:
             e = axis @ block
             sq += e * e
-        worst[start:start + _BLOCK] = np.sqrt(np.max(sq, axis=0)) * 1e3
+        worst[start:start + _BLOCK] = np.sqrt(np.max(sq, axis=0))
     return float(np.quantile(worst, COVERAGE))
+
+
+@functools.lru_cache(maxsize=4)
+def _tip_draws(n_params: int, n_samples: int) -> np.ndarray:
+    """The fixed-seed draws ``z`` of :func:`worst_tip_error_bound_mm` (read-only, single precision)."""
+    z = np.random.default_rng(SEED).standard_normal((n_params, n_samples)).astype(np.float32)
+    z.flags.writeable = False
+    return z
 
 
 def observed_points(params15: np.ndarray, counts: np.ndarray, nominal_m: np.ndarray,
