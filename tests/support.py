@@ -84,3 +84,40 @@ def pose_db(path: Path, true_params: np.ndarray, n: int = 24, seed: int = 1, **k
     with open_store(path) as store:
         store.import_poses(simulated_records(true_params, n, seed, **kw))
     return path
+
+
+def damaging_flip(path: Path) -> int:
+    """The offset of a byte of database ``path`` whose flip (xor 0xFF) SQLite's own quick check refuses:
+    the page-type byte of the last b-tree page that does, found on a scratch copy."""
+    import shutil
+    import sqlite3
+    import tempfile
+
+    data = path.read_bytes()
+    page = int.from_bytes(data[16:18], "big") or 65536
+    with tempfile.TemporaryDirectory() as tmp:
+        scratch = Path(tmp) / "scratch.sqlite"
+        for start in range(len(data) - page, page - 1, -page):
+            shutil.copyfile(path, scratch)
+            flip_in_place(scratch, start)
+            conn = sqlite3.connect(scratch)
+            try:
+                damaged = conn.execute("PRAGMA quick_check").fetchall() != [("ok",)]
+            except sqlite3.DatabaseError:
+                damaged = True
+            finally:
+                conn.close()
+            if damaged:
+                return start
+    raise AssertionError(f"no page of {path} fails the quick check with its type byte flipped")
+
+
+def flip_in_place(path: Path, offset: int) -> None:
+    """Flip one byte of ``path`` in place and put its times back as they were (``touch -r``)."""
+    before = os.stat(path)
+    with open(path, "r+b") as fh:
+        fh.seek(offset)
+        byte = fh.read(1)
+        fh.seek(offset)
+        fh.write(bytes([byte[0] ^ 0xFF]))
+    os.utime(path, ns=(before.st_atime_ns, before.st_mtime_ns))

@@ -35,6 +35,21 @@ file were in what was cut.
 An older copy of the *same* database of the same size, copied over it in
 place, carries the same header and is not told apart: the check is one of
 identity, not of content.
+
+**The quick check's verdict** (:func:`quick_check_verdict`, at open, by every
+command).  SQLite's ``PRAGMA quick_check`` reads the whole file (3.7 s at a
+million poses); its verdict depends on nothing but the bytes it reads and the
+SQLite that reads them.  So a pass is remembered by content: the SHA-256 of
+the database file and of its ``-wal`` (a missing log as an empty one), with
+SQLite's version, in ``NAME-verdict`` beside the database (the last
+:data:`VERDICTS_KEPT`).  A command whose files hash to a remembered pass does
+not run the check again (the hash reads the file at disk speed: 0.2 s at a
+million poses); any other bytes (a flipped byte, whatever its times say; a
+copy; a log written since) are checked in full.  A pass is remembered only
+when the bytes hashed before the check are still the bytes after it, and a
+verdict file is believed only when it could be the database's own: a regular
+file with one name, of a trusted owner, that no group or other user may
+write (not a link); else it is neither believed nor replaced.
 """
 
 from __future__ import annotations
@@ -44,6 +59,8 @@ import sqlite3
 import stat
 import sys
 import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -437,3 +454,239 @@ def _release_fd(fd: int) -> None:
                         os.close(extra)
                     os.close(fd)
                 return
+
+
+# ------------------------------------------------------- the quick check's verdict
+
+VERDICT_SUFFIX = "-verdict"
+VERDICT_FORMAT = "armcal quick_check verdicts 1"
+VERDICTS_KEPT = 4
+"""Passed contents remembered a database (the newest first): the file with and without a log."""
+_VERDICT_MAX_BYTES = 64 * 1024
+
+Verdict = Literal["remembered", "passed", "failed"]
+
+
+@dataclass(frozen=True)
+class ContentDigest:
+    """The bytes SQLite's quick check reads: the database file's and its write-ahead log's (SHA-256).
+
+    A missing log counts as an empty one (SQLite reads both alike).  The
+    ``-shm`` index is not part of it: SQLite rebuilds it from the log when no
+    process has the file open, and while one has, the guard holds it by identity.
+    """
+
+    db_bytes: int
+    db_sha256: str
+    wal_bytes: int
+    wal_sha256: str
+
+    @classmethod
+    def of(cls, path: Path, held: HeldFiles) -> ContentDigest:
+        """The digest of the database at ``path`` and of its log as they are now, read through ``held``."""
+        db_bytes, db = _sha256(held.fd(path))
+        wal_fd = held.fd_if_any(wal_path(path))
+        wal_bytes, wal = (0, _EMPTY_SHA256) if wal_fd is None else _sha256(wal_fd)
+        return cls(db_bytes, db, wal_bytes, wal)
+
+    def to_json(self, checked_utc: str) -> dict[str, object]:
+        return {"db_bytes": self.db_bytes, "db_sha256": self.db_sha256, "wal_bytes": self.wal_bytes,
+                "wal_sha256": self.wal_sha256, "checked_utc": checked_utc}
+
+
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+_EMPTY_SHA256 = "e3b0c44298fc1c149afbf4c8996fb92427ae41e4649b934ca495991b7852b855"
+_READ_BYTES = 1 << 20
+
+
+def _sha256(fd: int) -> tuple[int, str]:
+    """(bytes, SHA-256) of the whole file open at ``fd``, read with ``pread`` (the shared offset untouched)."""
+    import hashlib
+
+    digest, offset = hashlib.sha256(), 0
+    while chunk := os.pread(fd, _READ_BYTES, offset):
+        digest.update(chunk)
+        offset += len(chunk)
+    return offset, digest.hexdigest()
+
+
+@dataclass
+class HeldFiles:
+    """Descriptors of a database's files that the checks before an open read through (see :func:`holding`).
+
+    Each comes from the process's one shared descriptor of that file (the
+    table below), so reading never opens and closes a file SQLite holds POSIX
+    locks on: closing any descriptor of a file drops every lock the process
+    holds on it, and another process would then take the database as unused
+    (and delete its log under a running daemon).
+    """
+
+    fds: dict[Path, int]
+
+    def fd(self, path: Path) -> int:
+        """The held descriptor of ``path`` (taken now if not yet).
+
+        Raises
+        ------
+        OSError
+            FileNotFoundError when it is missing.
+        """
+        if path not in self.fds:
+            real = Path(os.path.realpath(path))  # a link to the database is followed, as SQLite follows it
+            if not stat.S_ISREG(os.stat(real).st_mode):  # never open a FIFO or a device to read it
+                raise OSError(f"{path} is not a regular file")
+            self.fds[path] = _shared_fd(real)
+        return self.fds[path]
+
+    def fd_if_any(self, path: Path) -> int | None:
+        """:meth:`fd`, or None when ``path`` is missing."""
+        try:
+            return self.fd(path)
+        except FileNotFoundError:
+            return None
+
+    def starts_as_sqlite(self, path: Path) -> bool:
+        """Whether ``path`` is a regular file that starts with the SQLite header."""
+        try:
+            return os.pread(self.fd(path), 16, 0) == _SQLITE_MAGIC
+        except OSError:
+            return False
+
+    def release(self) -> None:
+        for fd in self.fds.values():
+            _release_fd(fd)
+        self.fds.clear()
+
+
+@contextmanager
+def holding() -> Iterator[HeldFiles]:
+    """Held descriptors for the checks of one open, let go at the end of the block: once the store holds
+    its own (:meth:`FileGuard.capture`), or once its SQLite connection is closed after a refusal."""
+    held = HeldFiles({})
+    try:
+        yield held
+    finally:
+        held.release()
+
+
+def verdict_path(path: Path) -> Path:
+    """Where the passed verdicts of database ``path`` are kept: ``NAME-verdict`` beside it."""
+    return path.with_name(path.name + VERDICT_SUFFIX)
+
+
+def _sqlite_version() -> str:
+    return sqlite3.sqlite_version
+
+
+def _parse_verdicts(text: bytes) -> list[tuple[ContentDigest, str]] | None:
+    """The passed contents a verdict file lists with when each passed, or None when it is not a verdict
+    file (none when another SQLite judged them: its verdict is not this one's)."""
+    import json
+
+    try:
+        doc = json.loads(text)
+        if not isinstance(doc, dict) or doc.get("format") != VERDICT_FORMAT:
+            return None
+        if doc.get("sqlite") != _sqlite_version():
+            return []
+        return [(ContentDigest(int(e["db_bytes"]), str(e["db_sha256"]), int(e["wal_bytes"]), str(e["wal_sha256"])),
+                 str(e["checked_utc"])) for e in doc["passed"]][:VERDICTS_KEPT]
+    except (ValueError, TypeError, KeyError):
+        return None
+
+
+def _read_trusted(path: Path, serving: bool) -> bytes | None:
+    """``path``'s bytes when it is a regular file with one name, of a trusted owner, that no group or
+    other user may write; else None (a missing file too)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError:
+        return None
+    try:
+        st = os.fstat(fd)
+        if (not stat.S_ISREG(st.st_mode) or st.st_nlink != 1 or st.st_uid not in trusted_uids(serving)
+                or st.st_mode & 0o022):
+            return None
+        return os.read(fd, _VERDICT_MAX_BYTES)
+    except OSError:
+        return None
+    finally:
+        os.close(fd)
+
+
+def remembered_verdicts(path: Path, serving: bool = False) -> list[ContentDigest]:
+    """The contents of ``path`` that passed the quick check before (none from a file others may write)."""
+    text = _read_trusted(verdict_path(path), serving)
+    return [digest for digest, _ in (_parse_verdicts(text) or [])] if text is not None else []
+
+
+def remember_passed(path: Path, digest: ContentDigest, serving: bool = False) -> bool:
+    """Record that the content ``digest`` of ``path`` passed the quick check; False when it cannot be.
+
+    Written through a temporary file and a rename, never over a file that is
+    not a verdict file (nor through a link); a folder this user may not write
+    in, or a verdict file of another owner, leaves it unrecorded (the next
+    command checks in full, as without a verdict).
+    """
+    import json
+    import tempfile
+
+    from daq.timestamps import utc_now
+
+    target = verdict_path(path)
+    try:
+        os.lstat(target)
+        exists = True
+    except FileNotFoundError:
+        exists = False
+    except OSError:
+        return False
+    text = _read_trusted(target, serving) if exists else None
+    earlier = _parse_verdicts(text) if text is not None else []
+    if earlier is None or (exists and text is None):
+        return False  # another file, or one others may write: leave it as it is
+    kept = [(digest, utc_now()), *((d, when) for d, when in earlier if d != digest)][:VERDICTS_KEPT]
+    doc = {"format": VERDICT_FORMAT, "sqlite": _sqlite_version(), "passed": [d.to_json(when) for d, when in kept]}
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", dir=target.parent)
+    except OSError:
+        return False
+    try:
+        with os.fdopen(fd, "w", encoding="ascii") as fh:
+            json.dump(doc, fh)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, target)
+    except OSError:
+        Path(tmp).unlink(missing_ok=True)
+        return False
+    return True
+
+
+def quick_check_verdict(path: Path, quick_check: Callable[[], str | None], held: HeldFiles,
+                        serving: bool = False) -> tuple[Verdict, str | None]:
+    """Run ``quick_check`` on ``path`` unless these very bytes passed it before; (verdict, problem).
+
+    ``remembered``: the database and its log hold bytes (by SHA-256) that
+    passed before, under this SQLite: nothing is run.  Otherwise the check runs;
+    ``passed`` is remembered when the bytes read before it are still the bytes
+    after it (a writer meanwhile leaves it unremembered), ``failed`` carries
+    what the check found.
+    """
+    before = _digest(path, held)
+    if before is not None and before in remembered_verdicts(path, serving):
+        return "remembered", None
+    problem = quick_check()
+    if problem is not None:
+        return "failed", problem
+    if before is not None and _digest(path, held) == before:
+        remember_passed(path, before, serving)
+    return "passed", None
+
+
+def _digest(path: Path, held: HeldFiles) -> ContentDigest | None:
+    """:meth:`ContentDigest.of`, or None when the files cannot be read whole (the check then runs, and
+    SQLite says what is wrong)."""
+    try:
+        return ContentDigest.of(path, held)
+    except OSError:
+        return None

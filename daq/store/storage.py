@@ -268,6 +268,11 @@ def _enter_wal(conn: sqlite3.Connection) -> str:
 
 
 def open_store(path: str | Path, create: bool = True, serving: bool = False) -> Store:
+    with guard.holding() as held:  # the checks read the files through descriptors the store then shares
+        return _open_store(path, create, serving, held)
+
+
+def _open_store(path: str | Path, create: bool, serving: bool, held: guard.HeldFiles) -> Store:
     """Open (creating if needed) the database at ``path`` and bring its schema up to date.
 
     Parameters
@@ -314,8 +319,8 @@ def open_store(path: str | Path, create: bool = True, serving: bool = False) -> 
             str(p), timeout=BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=False
         )
         conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
-        if st is not None and _starts_as_sqlite(p):
-            _refuse_damaged(p, conn)  # before anything is read from it or written to it
+        if st is not None and held.starts_as_sqlite(p):
+            _refuse_damaged(p, conn, held, serving)  # before anything is read from it or written to it
         kind, tables = identity.classify(conn)
         if kind == "foreign":
             shown_tables = ", ".join(tables[:6]) + (", ..." if len(tables) > 6 else "")
@@ -372,15 +377,10 @@ def _quick_check(conn: sqlite3.Connection) -> str | None:
     return None if rows == ["ok"] else "; ".join(str(r) for r in rows)
 
 
-def _starts_as_sqlite(path: Path) -> bool:
-    from daq.store.files import is_sqlite_file
-
-    return is_sqlite_file(path)
-
-
-def _refuse_damaged(path: Path, conn: sqlite3.Connection) -> None:
-    """Refuse, before anything is read or written, a file failing SQLite's quick check."""
-    problem = _quick_check(conn)
+def _refuse_damaged(path: Path, conn: sqlite3.Connection, held: guard.HeldFiles, serving: bool = False) -> None:
+    """Refuse, before anything is read or written, a file failing SQLite's quick check (skipped for bytes
+    that passed it before: :func:`daq.store.guard.quick_check_verdict`)."""
+    _, problem = guard.quick_check_verdict(path, lambda: _quick_check(conn), held, serving)
     if problem:
         raise StorageError(f"database {path} fails SQLite's integrity check ({problem[:300]}): restore it "
                            "from a backup; nothing was read or changed")
