@@ -242,6 +242,12 @@ CLIPPED_JS = """() => {
     if (scrolls(e) && e.scrollWidth > e.clientWidth + 1) out.push(name(e) + ' scrolls sideways');
     if (!scrolls(e) && e.clientHeight > 0 && e.scrollHeight > e.clientHeight + 2) out.push(name(e) + ' spills out');
   }
+  const sections = [...document.querySelectorAll('main:not([hidden]) > section')].filter((e) => e.getClientRects().length);
+  for (const [i, a] of sections.entries()) for (const b of sections.slice(i + 1)) {  // a table spilling over the next
+    const p = a.getBoundingClientRect(), q = b.getBoundingClientRect();
+    if (p.left < q.right - 1 && q.left < p.right - 1 && p.top < q.bottom - 1 && q.top < p.bottom - 1)
+      out.push(name(a) + ' overlaps ' + name(b));
+  }
   for (const id of ['board', 'link', 'operator', 'large', 'tip-xyz', 'tag', 'capture', 'message', 'verify']) {
     const e = document.querySelector(`[data-testid="${id}"]`);
     if (document.querySelector('#station-view').hidden) continue;
@@ -252,6 +258,40 @@ CLIPPED_JS = """() => {
   return out;
 }"""
 LARGE_PX = 38.0  # docs/web.md: 16 minutes of arc at 1.5 m, capitals 0.73 of the font size, 96 px an inch
+LONG_REASON = ("the probe was loose in its holder after the night shift: the plate's E4 and J15 read 0.4 mm apart "
+               "on two elbows; see /var/lib/armcal/notes/2026-12-24-probe-holder-inspection-report-ana-lima.pdf")
+
+
+def add_calibrations(station) -> int:
+    """Calibrations in each state the lab's table shows, with long reasons: released (in service, conforms),
+    revoked (does not conform), a draft awaiting release (not proven), one the rules refused; how many."""
+    from calibrate.params import nominal_vector
+    from daq.store.record import CalibrationRecord, Decision, DecisionCode, FitRecord
+
+    values = [float(v) for v in nominal_vector(station.settings.station)]
+    verdicts = {"conforms": True, "does_not_conform": False, "not_proven": False}
+
+    def add(code: DecisionCode, reason: str, decision: str | None) -> int:
+        record = CalibrationRecord(fit=FitRecord(holdout_sum_rms_m=0.00091, sum_rms_estimated_m=0.0008, method="lm"),
+                                   decision=Decision(code=code, reason=reason))
+        cid = store.add_calibration(record, values, [p.id for p in store.poses()], method="sapso",
+                                    param_set="full", reason=reason, activate=False)
+        if decision is not None:
+            store.add_verification({"n_points": 26, "length": {"e_max_mm": 2.512}, "articulation": {"l_max_mm": 1.874},
+                                    "passed": verdicts[decision], "decision": decision, "U_mm": 0.412}, cid)
+        return cid
+
+    awaiting = "awaiting release by a person; the promotion rules recommend it: held-out ΣRMS 0.91 mm beats 7.74 mm"
+    with open_store(station.settings.db) as store:
+        released = add(DecisionCode.AWAITING_RELEASE, awaiting, "conforms")
+        store.release(released, by="Ana Lima", reason="checked against the plate's E4 and J15 at three heights")
+        revoked = add(DecisionCode.AWAITING_RELEASE, awaiting, "does_not_conform")
+        store.release(revoked, by="Ana Lima", reason="the night's fit, as the rules recommend")
+        store.revoke(by="Bo Chen", reason=LONG_REASON, calibration_id=revoked)
+        add(DecisionCode.AWAITING_RELEASE, awaiting + "; " + LONG_REASON, "not_proven")
+        add(DecisionCode.VOLUME_NOT_COVERED, "its predicted tip uncertainty over the working volume is 0.93 mm at "
+            "J15 80 mm elbow down, over the 0.50 mm limit: take more poses at the plate's far corner (J13–J15)", None)
+        return len(store.calibrations())
 
 
 @pytest.mark.timeout(180)
@@ -261,6 +301,7 @@ def test_nothing_is_clipped_on_three_screens_and_large_text_reads_from_the_arm(s
     page.locator('[data-testid="message"]').evaluate(  # the longest words the panel shows: a refusal
         "m => { m.className = 'message refused'; m.textContent = 'refused: the tip is in E4 (5.1 mm away), not in "
         "J15 (134.2 mm); rest it in J15 or tag the pose E4 80 up'; }")
+    n_calibrations = add_calibrations(station)
     clipped, small = {}, {}
     for w, h in SCREENS:
         page.set_viewport_size({"width": w, "height": h})
@@ -278,6 +319,8 @@ def test_nothing_is_clipped_on_three_screens_and_large_text_reads_from_the_arm(s
                 small[tag] = [px for px in sizes if px < LARGE_PX]
         page.click('[data-testid="tab-lab"]')
         page.locator('[data-testid="poses-table"] tbody tr').first.wait_for(timeout=WAIT_MS)
+        page.wait_for_function(f"() => document.querySelectorAll('[data-testid=\"cals-table\"] tbody tr').length"
+                               f" === {n_calibrations}", timeout=WAIT_MS)
         page.screenshot(path=str(shots / f"lab-{w}x{h}.jpeg"), type="jpeg", quality=60)
         clipped[f"lab-{w}x{h}"] = page.evaluate(CLIPPED_JS)
         page.click('[data-testid="tab-station"]')
