@@ -91,13 +91,14 @@ def test_a_file_unchanged_since_its_check_is_not_checked_again(checked, checks):
     assert stat.S_IMODE(guard.verdict_path(checked).stat().st_mode) == 0o644
 
 
-def test_a_byte_flipped_in_place_with_its_times_restored_is_refused(checked, sound, tmp_path, checks):
+def test_a_byte_flipped_in_place_with_its_times_restored_is_refused_by_every_command(checked, sound, tmp_path, checks):
     before = os.stat(checked)
     flip_in_place(checked, sound[1])
     after = os.stat(checked)
     assert (after.st_ino, after.st_size, after.st_mtime_ns) == (before.st_ino, before.st_size, before.st_mtime_ns)
-    _refused(checked, tmp_path)
-    assert len(checks) == 2
+    for command in REFUSING:  # every command that opens the database, each checking the file in full
+        _refused(checked, tmp_path, command)
+    assert len(checks) == 1 + len(REFUSING)
 
 
 def test_a_flipped_copy_with_the_verdict_copied_beside_it_is_refused(checked, sound, tmp_path, checks):
@@ -163,12 +164,6 @@ def test_another_sqlite_s_verdict_is_not_this_one_s(checked, checks):
     verdict.write_text(json.dumps({**doc, "sqlite": "3.0.0"}))
     open_store(checked, create=False).close()
     assert len(checks) == 2 and json.loads(verdict.read_text())["sqlite"] == sqlite3.sqlite_version
-
-
-def test_every_command_refuses_the_flipped_file_despite_its_verdict(checked, sound, tmp_path):
-    flip_in_place(checked, sound[1])
-    for command in REFUSING:
-        _refused(checked, tmp_path, command)
 
 
 def test_checks_in_a_second_store_leave_the_first_one_s_locks_and_its_log_alone(checked):
