@@ -85,8 +85,9 @@ def capture_slots(station: StationConfig, n: int) -> list[Slot]:
     return [slots[i] for i in rng.choice(len(slots), size=n, replace=False)]
 
 
-def build_store(path: Path, n: int, free: list[Slot], station: StationConfig, record_row: tuple) -> float:
-    """``n`` poses (see the module docstring) straight into a new database; returns the seconds it took."""
+def build_store(path: Path, n: int, free: list[Slot], station: StationConfig, record_row: tuple | None) -> float:
+    """``n`` poses (see the module docstring) straight into a new database, with the calibrations when
+    ``record_row`` is given; returns the seconds it took."""
     from daq.store.storage import open_store
 
     t0 = time.perf_counter()
@@ -118,6 +119,8 @@ def build_store(path: Path, n: int, free: list[Slot], station: StationConfig, re
         with store.transaction():
             for pid in out:
                 store.exclude_pose(pid, "tip slipped", actor="bench")
+        if record_row is None:  # no calibrations (a smoke run of a benchmark that reads only poses)
+            return time.perf_counter() - t0
         gone = set(out)
         kept = json.dumps([i for i in ids if i not in gone])
         with store.transaction():
