@@ -321,6 +321,9 @@ def test_nothing_is_clipped_on_three_screens_and_large_text_reads_from_the_arm(s
         page.locator('[data-testid="poses-table"] tbody tr').first.wait_for(timeout=WAIT_MS)
         page.wait_for_function(f"() => document.querySelectorAll('[data-testid=\"cals-table\"] tbody tr').length"
                                f" === {n_calibrations}", timeout=WAIT_MS)
+        released = page.eval_on_selector_all('[data-testid="cals-table"] tbody tr',
+                                             "rows => rows.map((r) => r.cells[10].textContent)")
+        assert released[:3] == ["–", "–", "revoked by Bo Chen"] and released[3].startswith("Ana Lima "), released
         page.screenshot(path=str(shots / f"lab-{w}x{h}.jpeg"), type="jpeg", quality=60)
         clipped[f"lab-{w}x{h}"] = page.evaluate(CLIPPED_JS)
         page.click('[data-testid="tab-station"]')
