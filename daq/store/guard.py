@@ -38,13 +38,13 @@ identity, not of content.
 
 **The quick check's verdict** (:func:`quick_check_verdict`, at open, by every
 command).  SQLite's ``PRAGMA quick_check`` reads the whole file (3.7 s at a
-million poses); its verdict depends on nothing but the bytes it reads and the
+million poses at load 8, 0.7 s of CPU); its verdict depends on nothing but the bytes it reads and the
 SQLite that reads them.  So a pass is remembered by content: the SHA-256 of
 the database file and of its ``-wal`` (a missing log as an empty one), with
 SQLite's version, in ``NAME-verdict`` beside the database (the last
 :data:`VERDICTS_KEPT`).  A command whose files hash to a remembered pass does
-not run the check again (the hash reads the file at disk speed: 0.2 s at a
-million poses); any other bytes (a flipped byte, whatever its times say; a
+not run the check again (the hash costs 0.17 s of CPU at a million poses,
+``benchmarks/bench_verdict.py``); any other bytes (a flipped byte, whatever its times say; a
 copy; a log written since) are checked in full.  A pass is remembered only
 when the bytes hashed before the check are still the bytes after it, and a
 verdict file is believed only when it could be the database's own: a regular
