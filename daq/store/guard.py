@@ -623,7 +623,7 @@ def remembered_verdicts(path: Path, serving: bool = False) -> list[ContentDigest
 def remember_passed(path: Path, digest: ContentDigest, serving: bool = False) -> bool:
     """Record that the content ``digest`` of ``path`` passed the quick check; False when it cannot be.
 
-    Written through a temporary file and a rename, never over a file that is
+    Written through a temporary file (synced) and a rename, never over a file that is
     not a verdict file (nor through a link); a folder this user may not write
     in, or a verdict file of another owner, leaves it unrecorded (the next
     command checks in full, as without a verdict).
@@ -654,6 +654,8 @@ def remember_passed(path: Path, digest: ContentDigest, serving: bool = False) ->
     try:
         with os.fdopen(fd, "w", encoding="ascii") as fh:
             json.dump(doc, fh)
+            fh.flush()
+            os.fsync(fh.fileno())  # a crash leaves the old verdict file or the new one, never a torn one
         os.chmod(tmp, 0o644)
         os.replace(tmp, target)
     except OSError:
