@@ -1,4 +1,5 @@
-"""Helpers shared by the tests (not a test module): waiting, the CLI in-process, stores of simulated poses."""
+"""Helpers shared by the tests (not a test module): waiting, the fake clock, the CLI in-process, stores of
+simulated poses."""
 
 from __future__ import annotations
 
@@ -35,6 +36,39 @@ def wait_for(pred: Callable[[], T], timeout_s: float = 15.0, interval_s: float =
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out waiting for {what}")
         time.sleep(interval_s)
+
+
+class FakeClock:
+    """The tests' one fake clock: a monotonic time, in seconds, that moves only when the test moves it.
+
+    Calling it reads the time, so it stands in for ``time.monotonic`` or ``time.perf_counter``
+    wherever code takes a clock (``LiveFeed(clock=...)``, ``store.monotonic``, a module's ``time``
+    as ``SimpleNamespace(monotonic=clock)``); ``advance(dt_s)`` moves it on and returns the new
+    time; ``tick_s`` moves it on by that much after each reading (a clock that every look finds
+    later); ``us`` is the same time in whole microseconds (MicroPython's ``time.ticks_us``). It
+    keeps whole nanoseconds, so a time advanced in steps is exactly the sum of its steps.
+    """
+
+    def __init__(self, t0_s: float = 0.0, *, tick_s: float = 0.0) -> None:
+        self._ns = round(t0_s * 1e9)
+        self._tick_ns = round(tick_s * 1e9)
+
+    @property
+    def now_s(self) -> float:
+        return self._ns / 1e9
+
+    @property
+    def us(self) -> int:
+        return self._ns // 1000
+
+    def __call__(self) -> float:
+        now_s = self.now_s
+        self._ns += self._tick_ns
+        return now_s
+
+    def advance(self, dt_s: float) -> float:
+        self._ns += round(dt_s * 1e9)
+        return self.now_s
 
 
 def armcal_here(*args: object, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:

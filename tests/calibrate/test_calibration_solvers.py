@@ -10,6 +10,7 @@ import json
 
 import numpy as np
 import pytest
+from support import FakeClock
 
 from calibrate.errors import CalibrationError, InputError
 from calibrate.fit import (
@@ -245,17 +246,12 @@ def test_elapsed_s_is_the_fit_alone_without_cross_validation(arm60, monkeypatch)
     import calibrate.solvers as solvers
 
     _, counts, targets, _ = arm60
-    clock = [0.0]  # the solvers' clock, faked: a millisecond a reading, and the folds take 1000 s
-
-    def perf_counter() -> float:
-        clock[0] += 1e-3
-        return clock[0]
-
-    monkeypatch.setattr(solvers, "time", SimpleNamespace(perf_counter=perf_counter))
+    clock = FakeClock(tick_s=1e-3)  # the solvers' clock, faked: a millisecond a reading, and the folds take 1000 s
+    monkeypatch.setattr(solvers, "time", SimpleNamespace(perf_counter=clock))
     real_holdout = fit._holdout
 
     def holdout_taking_1000_s(*args, **kwargs):
-        clock[0] += 1000.0
+        clock.advance(1000.0)
         return real_holdout(*args, **kwargs)
 
     monkeypatch.setattr(fit, "_holdout", holdout_taking_1000_s)

@@ -22,6 +22,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import pytest
+from support import FakeClock
 
 from daq.enc3.codec import Ack, AckStatus, Boot, BootReason, FrameParser, FrameType, Info, Sample
 from firmware_sim import firmware_core
@@ -31,15 +32,10 @@ WORDS = (0x8020, 0x0021, 0xFFE1)
 
 
 @dataclass
-class Clock:
-    us: int = 0
-
-
-@dataclass
 class Host:
     """The host's side of USB CDC: bytes it sends at given times, and whether it reads."""
 
-    clock: Clock
+    clock: FakeClock
     to_board: deque[tuple[int, int]] = field(default_factory=deque)  # (at_us, byte)
     from_board: bytearray = field(default_factory=bytearray)
     reading: bool = True
@@ -93,7 +89,7 @@ class Machine(types.ModuleType):
     WDT_RESET = 3
     PWRON_RESET = 1
 
-    def __init__(self, clock: Clock, bus: Bus | None = None) -> None:
+    def __init__(self, clock: FakeClock, bus: Bus | None = None) -> None:
         super().__init__("machine")
         self.clock, self.bus = clock, bus
         self.timers: list[Timer] = []
@@ -158,7 +154,7 @@ class Machine(types.ModuleType):
 
     def idle(self) -> None:
         """A millisecond passes; the timers due fire."""
-        self.clock.us += 1000
+        self.clock.advance(1e-3)
         for t in self.timers:
             while t.callback is not None and t.next_us <= self.clock.us:
                 t.next_us += t.period_us
@@ -211,7 +207,7 @@ def _frame(ftype: int, payload: bytes = b"") -> bytes:
 @pytest.fixture
 def layer(monkeypatch):
     """board.py and ssi.py loaded over the stand-ins, with a clock, a host and a bus of their own."""
-    clock = Clock(us=TICKS - 30_000)  # the tick counter wraps during the run
+    clock = FakeClock((TICKS - 30_000) / 1e6)  # the tick counter wraps during the run
     host = Host(clock)
     bus = Bus(WORDS)
     machine = Machine(clock, bus)

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from support import FakeClock
 
 from calibrate.errors import CaptureRefused, InputError, Remedy
 from calibrate.params import nominal_vector
@@ -291,17 +292,6 @@ def test_following_the_suggestions_gives_a_well_determined_fit(seed):
     assert rep_suggested.covers_volume and not rep_flat.covers_volume
     assert rep_flat.volume_uncertainty_mm["max"] > 2 * rep_suggested.volume_uncertainty_mm["max"]
     assert "height 0 mm only" in rep_flat.coverage_advice and "elbow down" in rep_flat.coverage_advice
-
-
-class FakeClock:
-    """A host monotonic clock the test moves by hand."""
-
-    def __init__(self, t0_s: float = 0.0):
-        self.now_s = t0_s
-
-    def advance(self, dt_s: float) -> float:
-        self.now_s += dt_s
-        return self.now_s
 
 
 def test_after_a_reconnect_the_window_waits_for_its_full_duration_of_fresh_readings():

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 from daemon_support import running_daemon, settings_for, sim_board
+from support import FakeClock
 
 from calibrate.errors import InputError
 from daq.enc3.link_stats import Reading
@@ -178,8 +179,8 @@ def test_an_unknown_command_gets_the_one_line_error_it_always_got(tmp_path):
 def test_status_reads_the_database_at_most_once_a_second_and_at_once_after_this_service_wrote(service, monkeypatch):
     import types
 
-    clock = [1000.0]
-    monkeypatch.setattr(commands, "time", types.SimpleNamespace(monotonic=lambda: clock[0], sleep=time.sleep))
+    clock = FakeClock(1000.0)
+    monkeypatch.setattr(commands, "time", types.SimpleNamespace(monotonic=clock, sleep=time.sleep))
     reads = []
     real = service.store.pose_count
     monkeypatch.setattr(service.store, "pose_count", lambda *a, **k: reads.append(1) or real(*a, **k))
@@ -187,7 +188,7 @@ def test_status_reads_the_database_at_most_once_a_second_and_at_once_after_this_
     for _ in range(5):  # many viewers within the second: one read
         assert ask(service, cmd="status").poses == first.poses
     assert len(reads) == 1
-    clock[0] += commands.STATUS_DB_S + 0.001
+    clock.advance(commands.STATUS_DB_S + 0.001)
     ask(service, cmd="status")
     assert len(reads) == 2
     ask(service, cmd="session", operator="bo")  # this service wrote: the next status reads again
@@ -196,7 +197,7 @@ def test_status_reads_the_database_at_most_once_a_second_and_at_once_after_this_
     service.store.import_poses([PoseRecord(hole="C7", height_mm=40.0, x_m=-0.26, y_m=-0.02, z_m=0.04, elbow="up",
                                            count1=1, count2=2, count3=3)])  # as another process would
     assert ask(service, cmd="status").poses.stored == before and len(reads) == 3
-    clock[0] += commands.STATUS_DB_S + 0.001  # within the second, then seen
+    clock.advance(commands.STATUS_DB_S + 0.001)  # within the second, then seen
     assert ask(service, cmd="status").poses.stored == before + 1 and len(reads) == 4
 
 

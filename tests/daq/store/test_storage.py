@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from sqlite_utils import Database
+from support import FakeClock
 
 from calibrate.errors import InputError, StorageError
 from calibrate.params import PARAM_NAMES
@@ -525,9 +526,10 @@ def test_a_session_records_the_plate_setup_its_station_names(store):
 
 
 def test_a_session_duration_follows_the_monotonic_clock_when_the_wall_clock_steps_back(store):
-    ticks = iter([100.0, 130.25, 140.0])
-    store.monotonic = lambda: next(ticks)
+    clock = FakeClock(100.0)
+    store.monotonic = clock
     sid = store.start_session(operator="ana", started_utc="2026-12-21T12:00:10.000000Z")
+    clock.advance(30.25)
     store.end_session(sid, ended_utc="2026-12-21T12:00:05.000000Z")  # the clock was set back 35 s meanwhile
     s = store.session(sid)
     assert s.duration_s == 30.25 and s.wall_clock_stepped_back

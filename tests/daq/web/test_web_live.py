@@ -5,18 +5,11 @@ from __future__ import annotations
 import json
 
 import pytest
+from support import FakeClock
 
 from daq.service.replies import BoardStatus, Reading
 from daq.settings import Settings
 from daq.web.live import LiveFeed, board_state
-
-
-class FakeClock:
-    def __init__(self, t_s: float = 100.0):
-        self.t_s = t_s
-
-    def __call__(self) -> float:
-        return self.t_s
 
 
 def reading(age_s: float = 0.02, fresh_limit_s: float | None = None) -> Reading:
@@ -37,7 +30,7 @@ def replayed(feed: LiveFeed) -> dict:
 
 @pytest.fixture()
 def feed(tmp_path):
-    clock = FakeClock()
+    clock = FakeClock(100.0)
     return LiveFeed(Settings(db=tmp_path / "x.sqlite", socket=tmp_path / "x.sock", reading_fresh_s=0.5),
                     clock=clock), clock
 
@@ -47,7 +40,7 @@ def test_a_page_that_opens_late_gets_the_last_reading_with_its_age_then(feed):
     live.publish_reading(reading(age_s=0.02), received_s=clock())
     first = replayed(live)
     assert (first["age_s"], first["stale"], first["fresh_s"]) == (0.02, False, 0.5)
-    clock.t_s += 5.0  # five seconds into a stall: the replay says so, never "current"
+    clock.advance(5.0)  # five seconds into a stall: the replay says so, never "current"
     late = replayed(live)
     assert late["age_s"] == pytest.approx(5.02) and late["stale"] is True
     assert late["tip_mm"] == first["tip_mm"]  # the last position is still told, marked stale
@@ -56,9 +49,9 @@ def test_a_page_that_opens_late_gets_the_last_reading_with_its_age_then(feed):
 def test_the_daemons_limit_wins_over_the_consoles(feed):
     live, clock = feed
     live.publish_reading(reading(age_s=0.0, fresh_limit_s=2.0), received_s=clock())
-    clock.t_s += 1.5
+    clock.advance(1.5)
     assert live.fresh_s() == 2.0 and replayed(live)["stale"] is False  # the page's old 1.5 s rule is gone
-    clock.t_s += 0.6
+    clock.advance(0.6)
     assert replayed(live)["stale"] is True
 
 
