@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import functools
 import sys
 from pathlib import Path
@@ -51,9 +52,15 @@ METHODS = ("pso", "ga", "qpso", "sapso")
 @contextlib.contextmanager
 def before_the_rule():
     """The swarms as they were: a fixed iteration count and the box of one nominal residual norm."""
-    fixed = {name: functools.partial(fn, gap_tol=None) for name, fn in swarm.SWARM_SOLVERS.items()}
+    fixed = {name: functools.partial(_without_the_rule, fn, swarm.SWARM_OPTIONS[name])
+             for name, fn in swarm.SWARM_SOLVERS.items()}
     with mock.patch.dict(swarm.SWARM_SOLVERS, fixed), mock.patch.object(swarm, "WHITENED_BOX", 1.0):
         yield
+
+
+def _without_the_rule(fn, options_type, problem, rng, bounds, callback=None, options=None):
+    """A swarm method run for exactly its schedule (its options with no gap rule)."""
+    return fn(problem, rng, bounds, callback, dataclasses.replace(options or options_type(), gap_tol=None))
 
 
 def session(station: StationConfig, n_poses: int, seed: int):

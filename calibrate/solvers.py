@@ -22,7 +22,7 @@ from calibrate.solver_base import (
     finish_result,
     optimality_gap,
 )
-from calibrate.swarm import SWARM_SOLVERS
+from calibrate.swarm import SWARM_SOLVERS, swarm_options
 
 __all__ = [
     "CONVERGENCE_TOL",
@@ -164,7 +164,7 @@ def solve(
         return solve_lm(problem, rng, bounds, callback, **settings)
     if method not in SWARM_SOLVERS:
         raise ValueError(f"unknown method {method!r}")
-    result = SWARM_SOLVERS[method](problem, rng, bounds, callback, **settings)
+    result = SWARM_SOLVERS[method](problem, rng, bounds, callback, swarm_options(method, **settings))
     if not polish:
         return result
     fine = solve_lm(problem, rng, None, None, x0=result.x)

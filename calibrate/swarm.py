@@ -303,10 +303,55 @@ def _quadratic_child(rng, pbest, pcost, sp: _Space) -> np.ndarray:
     return np.clip(child, sp.lo, sp.hi)
 
 
+@dataclass(frozen=True, eq=False)
+class SwarmOptions:
+    """What every swarm method is told: its schedule, search space, warm start and stopping rule.
+
+    ``iterations`` is the schedule; ``space`` "whitened" or "physical"; ``x0``
+    (scaled units) a warm start; ``gap_tol`` and ``max_iterations`` the
+    stopping rule (:func:`solve_pso`)."""
+
+    iterations: int = 400
+    space: str = "whitened"
+    x0: np.ndarray | None = None
+    gap_tol: float | None = STOP_GAP
+    max_iterations: int | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class PsoOptions(SwarmOptions):
+    """PSO and QPSO: the swarm's size and the inertia's linear fall ``w_start`` -> ``w_end`` (Eq. 9)."""
+
+    swarm_size: int = 40
+    w_start: float = 1.0
+    w_end: float = 0.5
+
+
+@dataclass(frozen=True, eq=False)
+class SapsoOptions(SwarmOptions):
+    """SA-PSO: the swarm's size and the annealing schedule (Eq. 13-14, :func:`sapso_schedule`)."""
+
+    iterations: int = 108
+    swarm_size: int = 100
+    w0: float = 1.0
+    beta: float = 2.0
+    anneal_n: float = 1.0
+    cooling: float = 1e-6
+
+
+@dataclass(frozen=True, eq=False)
+class GaOptions(SwarmOptions):
+    """The genetic algorithm: population, elite kept, crossover and mutation probabilities."""
+
+    iterations: int = 800
+    population: int = 16
+    elite: int = 2
+    crossover_rate: float = 0.9
+    mutation_rate: float = 0.1
+
+
 def solve_pso(problem: Problem, rng: np.random.Generator, bounds, callback: Callback | None = None,
-              iterations: int = 400, swarm_size: int = 40, space: str = "whitened",
-              w_start: float = 1.0, w_end: float = 0.5, x0=None,
-              gap_tol: float | None = STOP_GAP, max_iterations: int | None = None) -> SolverResult:
+              options: PsoOptions | None = None) -> SolverResult:
     """Particle swarm optimisation, Eq. 7-9: c1 = c2 = 2, w falls linearly 1.0 -> 0.5.
 
     ``x0`` (scaled units) replaces nominal as particle 0 and the centre of the
@@ -318,25 +363,29 @@ def solve_pso(problem: Problem, rng: np.random.Generator, bounds, callback: Call
     (the schedule) and as many more at the schedule's final coefficients as
     it takes, up to ``max_iterations`` (default :data:`BUDGET_FACTOR` x
     ``iterations``).  ``gap_tol=None`` runs exactly ``iterations``."""
-    stop = _stop_rule(iterations, max_iterations, gap_tol)
-
-    def inertia(k):  # Eq. 9
-        return (w_start - w_end) * (iterations - k) / iterations + w_end
-    return _pso_loop(problem, rng, bounds, callback, _PsoVariant("pso", stop, swarm_size, space, inertia, x0=x0))
+    o = options or PsoOptions()
+    return _pso_loop(problem, rng, bounds, callback,
+                     _PsoVariant("pso", _stop_of(o), o.swarm_size, o.space, _linear_inertia(o), x0=o.x0))
 
 
 def solve_qpso(problem: Problem, rng: np.random.Generator, bounds, callback: Callback | None = None,
-               iterations: int = 400, swarm_size: int = 40, space: str = "whitened",
-               w_start: float = 1.0, w_end: float = 0.5, x0=None,
-               gap_tol: float | None = STOP_GAP, max_iterations: int | None = None) -> SolverResult:
+               options: PsoOptions | None = None) -> SolverResult:
     """PSO plus the quadratic crossover (Eq. 11): the offspring replaces the
     worst particle if better.  Stopping rule as :func:`solve_pso`."""
-    stop = _stop_rule(iterations, max_iterations, gap_tol)
-
-    def inertia(k):
-        return (w_start - w_end) * (iterations - k) / iterations + w_end
+    o = options or PsoOptions()
     return _pso_loop(problem, rng, bounds, callback,
-                     _PsoVariant("qpso", stop, swarm_size, space, inertia, crossover=True, x0=x0))
+                     _PsoVariant("qpso", _stop_of(o), o.swarm_size, o.space, _linear_inertia(o), crossover=True,
+                                 x0=o.x0))
+
+
+def _stop_of(o: SwarmOptions) -> _StopRule:
+    return _stop_rule(o.iterations, o.max_iterations, o.gap_tol)
+
+
+def _linear_inertia(o: PsoOptions) -> Callable[[int], float]:
+    def inertia(k):  # Eq. 9
+        return (o.w_start - o.w_end) * (o.iterations - k) / o.iterations + o.w_end
+    return inertia
 
 
 def sapso_schedule(k, iterations: int, t0: float, cooling: float = 1e-6, anneal_n: float = 1.0,
@@ -357,10 +406,7 @@ def sapso_schedule(k, iterations: int, t0: float, cooling: float = 1e-6, anneal_
 
 
 def solve_sapso(problem: Problem, rng: np.random.Generator, bounds, callback: Callback | None = None,
-                iterations: int = 108, swarm_size: int = 100, space: str = "whitened",
-                w0: float = 1.0, beta: float = 2.0, anneal_n: float = 1.0,
-                cooling: float = 1e-6, x0=None,
-                gap_tol: float | None = STOP_GAP, max_iterations: int | None = None) -> SolverResult:
+                options: SapsoOptions | None = None) -> SolverResult:
     """Simulated-annealing PSO, Eq. 12-14.
 
     ``T(k) = T0 * alpha ** (k ** (1/anneal_n))`` (Eq. 13) with ``alpha``
@@ -370,7 +416,8 @@ def solve_sapso(problem: Problem, rng: np.random.Generator, bounds, callback: Ca
     Stopping rule as :func:`solve_pso` (past the schedule, T and w stay at
     their final values).
     """
-    stop = _stop_rule(iterations, max_iterations, gap_tol)
+    o = options or SapsoOptions()
+    stop = _stop_of(o)
     state = {"t0": 1.0}
 
     def start(costs):
@@ -378,23 +425,21 @@ def solve_sapso(problem: Problem, rng: np.random.Generator, bounds, callback: Ca
         state["t0"] = float(np.std(finite)) if finite.size and np.std(finite) > 0 else 1.0
 
     def temperature(k):  # Eq. 13
-        return sapso_schedule(k, iterations, state["t0"], cooling, anneal_n, w0, beta)[0]
+        return sapso_schedule(k, o.iterations, state["t0"], o.cooling, o.anneal_n, o.w0, o.beta)[0]
 
     def inertia(k):  # Eq. 14
-        return sapso_schedule(k, iterations, state["t0"], cooling, anneal_n, w0, beta)[1]
+        return sapso_schedule(k, o.iterations, state["t0"], o.cooling, o.anneal_n, o.w0, o.beta)[1]
 
     def accept(k, worse_by):  # Eq. 12
         prob = np.exp(-np.maximum(worse_by, 0.0) / temperature(k))
         return (worse_by > 0) & (rng.random(worse_by.shape) < prob)
 
     return _pso_loop(problem, rng, bounds, callback,
-                     _PsoVariant("sapso", stop, swarm_size, space, inertia, accept, on_start=start, x0=x0))
+                     _PsoVariant("sapso", stop, o.swarm_size, o.space, inertia, accept, on_start=start, x0=o.x0))
 
 
 def solve_ga(problem: Problem, rng: np.random.Generator, bounds, callback: Callback | None = None,
-             iterations: int = 800, population: int = 16, space: str = "whitened",
-             elite: int = 2, crossover_rate: float = 0.9, mutation_rate: float = 0.1,
-             x0=None, gap_tol: float | None = STOP_GAP, max_iterations: int | None = None) -> SolverResult:
+             options: GaOptions | None = None) -> SolverResult:
     """Real-coded genetic algorithm.
 
     Tournament selection (size 2), blend crossover (BLX-0.5) with
@@ -404,10 +449,12 @@ def solve_ga(problem: Problem, rng: np.random.Generator, bounds, callback: Callb
     past it), and ``elite`` best individuals kept unchanged.  Stopping rule
     as :func:`solve_pso`.
     """
-    stop = _stop_rule(iterations, max_iterations, gap_tol)
-    sp = _space(problem, bounds, space, x0)
+    o = options or GaOptions()
+    population, elite, crossover_rate, mutation_rate = o.population, o.elite, o.crossover_rate, o.mutation_rate
+    stop = _stop_of(o)
+    sp = _space(problem, bounds, o.space, o.x0)
     tr = _Tracker(problem, sp, callback, stop)
-    schedule, iterations = iterations, stop.max_iterations
+    schedule, iterations = o.iterations, stop.max_iterations
     dim = len(sp.lo)
     width = sp.hi - sp.lo
     pop = _init_swarm(rng, sp, population)
@@ -440,3 +487,13 @@ def solve_ga(problem: Problem, rng: np.random.Generator, bounds, callback: Callb
 SWARM_SOLVERS: dict[str, Callable[..., SolverResult]] = {
     "pso": solve_pso, "ga": solve_ga, "qpso": solve_qpso, "sapso": solve_sapso,
 }
+"""Each swarm method by name: ``SWARM_SOLVERS[m](problem, rng, bounds, callback, swarm_options(m, ...))``."""
+
+SWARM_OPTIONS: dict[str, type[SwarmOptions]] = {
+    "pso": PsoOptions, "ga": GaOptions, "qpso": PsoOptions, "sapso": SapsoOptions,
+}
+
+
+def swarm_options(method: str, **settings) -> SwarmOptions:
+    """The options record of swarm ``method`` from its settings by name (an unknown name is a TypeError)."""
+    return SWARM_OPTIONS[method](**settings)

@@ -12,7 +12,13 @@ import pytest
 
 from calibrate.solver_base import CONVERGENCE_TOL, STATUS_MESSAGES, SolverStatus, finish_result
 from calibrate.solvers import solve
-from calibrate.swarm import BUDGET_FACTOR, STOP_GAP, SWARM_SOLVERS, gap_check_interval
+from calibrate.swarm import (
+    BUDGET_FACTOR,
+    STOP_GAP,
+    SWARM_SOLVERS,
+    gap_check_interval,
+    swarm_options,
+)
 
 A = np.array([[2.0, 0.3, 0.0], [0.0, 1.0, -0.4], [0.5, 0.0, 3.0], [1.0, 1.0, 1.0], [0.0, -2.0, 0.5]])
 B = np.array([4.0, -1.0, 2.5, 3.0, 1.0])  # not in the range of A: the minimum cost is > 0
@@ -76,7 +82,7 @@ def _expected_stop(best, every, gap_tol, budget):
 def test_a_swarm_stops_at_the_first_check_below_the_gap(method, gap_tol):
     best = []
     res = SWARM_SOLVERS[method](LinearProblem(), np.random.default_rng(0), WIDE,
-                                callback=lambda k, c: best.append(c), iterations=60, gap_tol=gap_tol)
+                                lambda k, c: best.append(c), swarm_options(method, iterations=60, gap_tol=gap_tol))
     budget = BUDGET_FACTOR * 60
     stop, checks, by_gap = _expected_stop(best, gap_check_interval(60), gap_tol, budget)
     assert res.iterations == stop == len(best)
@@ -93,8 +99,8 @@ def test_an_optimum_outside_the_bounds_spends_the_whole_budget(method):
     """With the minimum outside the box every point's gap stays large: the run
     goes past its schedule to the budget, and says so."""
     narrow = (X_MIN - 3.0, X_MIN - 2.0)
-    res = SWARM_SOLVERS[method](LinearProblem(), np.random.default_rng(1), narrow, iterations=20,
-                                max_iterations=70, space="physical")
+    res = SWARM_SOLVERS[method](LinearProblem(), np.random.default_rng(1), narrow, None,
+                                swarm_options(method, iterations=20, max_iterations=70, space="physical"))
     assert res.iterations == 70 and len(res.history) == 70
     assert not res.converged and res.optimality_gap > 0.5
     assert "budget of 70 spent, schedule 20" in res.message
@@ -102,7 +108,8 @@ def test_an_optimum_outside_the_bounds_spends_the_whole_budget(method):
 
 @pytest.mark.parametrize("method", sorted(SWARM_SOLVERS))
 def test_without_the_rule_a_swarm_runs_its_schedule_exactly(method):
-    res = SWARM_SOLVERS[method](LinearProblem(), np.random.default_rng(2), WIDE, iterations=25, gap_tol=None)
+    res = SWARM_SOLVERS[method](LinearProblem(), np.random.default_rng(2), WIDE, None,
+                                swarm_options(method, iterations=25, gap_tol=None))
     assert res.iterations == 25 and res.evaluations == INITIAL[method] + BATCH[method] * 25
     assert "stopped" not in res.message and "budget" not in res.message
 
@@ -116,7 +123,7 @@ def test_ten_checks_over_a_schedule_and_the_rule_stops_inside_the_test():
                                  {"iterations": 10, "gap_tol": 0.0}])
 def test_bad_settings_are_refused(bad):
     with pytest.raises(ValueError):
-        SWARM_SOLVERS["pso"](LinearProblem(), np.random.default_rng(0), WIDE, **bad)
+        SWARM_SOLVERS["pso"](LinearProblem(), np.random.default_rng(0), WIDE, None, swarm_options("pso", **bad))
 
 
 def test_the_outcome_is_a_status_code_and_its_words_come_from_the_table():
