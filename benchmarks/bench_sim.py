@@ -36,8 +36,9 @@ import serial
 from _bench import add_smoke, print_machine, print_table
 
 from calibrate.errors import BoardTimeout
-from daq.board.driver import BoardDriver
+from daq.board.driver import BoardDriver, LinkSettings
 from daq.enc3.codec import Ack, FrameParser, Start, Stop
+from firmware_sim.api import BoardSpec
 from firmware_sim.board import SimulatedBoard
 from firmware_sim.virtual import VirtualBoard
 
@@ -45,7 +46,7 @@ BAUD, MAX_RATE_HZ = 19200, 1000
 
 
 def pacing_pty(seconds: float) -> tuple[int, float]:
-    with SimulatedBoard(baud=BAUD, max_rate_hz=MAX_RATE_HZ) as board:
+    with SimulatedBoard(BoardSpec(baud=BAUD, max_rate_hz=MAX_RATE_HZ)) as board:
         port = serial.Serial(board.link, BAUD, timeout=0.05)
         try:
             port.write(Start(MAX_RATE_HZ).encode())
@@ -63,7 +64,7 @@ def pacing_pty(seconds: float) -> tuple[int, float]:
 
 
 def pacing_virtual(seconds: float) -> int:
-    board = VirtualBoard(baud=BAUD, max_rate_hz=MAX_RATE_HZ).start()
+    board = VirtualBoard(BoardSpec(baud=BAUD, max_rate_hz=MAX_RATE_HZ)).start()
     board.write(Start(MAX_RATE_HZ).encode())
     parser = FrameParser()
     while not any(isinstance(f, Ack) for f in parser.feed(board.read())):
@@ -80,7 +81,7 @@ def give_up_s(ack_s: float = 0.3, retries: int = 2) -> float:
     try:
         t0 = time.monotonic()
         try:
-            BoardDriver(os.ttyname(slave), ack_timeout_s=ack_s, retries=retries).open()
+            BoardDriver(os.ttyname(slave), link=LinkSettings(ack_timeout_s=ack_s, retries=retries)).open()
         except BoardTimeout:
             pass
         return time.monotonic() - t0
@@ -90,7 +91,7 @@ def give_up_s(ack_s: float = 0.3, retries: int = 2) -> float:
 
 
 def fake_clock_speed(board_seconds: float) -> float:
-    board = VirtualBoard(seed=1).start()
+    board = VirtualBoard(BoardSpec(seed=1)).start()
     board.write(Start(600).encode())
     t0 = time.perf_counter()
     end = board.now + board_seconds

@@ -46,6 +46,7 @@ from _bench import add_smoke, print_machine, table  # noqa: E402
 
 from daq.service.daemon import Daemon  # noqa: E402
 from daq.settings import Settings  # noqa: E402
+from firmware_sim.api import BoardSpec  # noqa: E402
 from firmware_sim.board import SimulatedBoard  # noqa: E402
 from firmware_sim.faults import Fault  # noqa: E402
 
@@ -153,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         args.seconds, args.pages = 0.5, 2
     print_machine()
     tmp = Path(tempfile.mkdtemp(prefix="armcal-bench-web-"))
-    board = SimulatedBoard(seed=1, link=str(tmp / "enc3"))
+    board = SimulatedBoard(BoardSpec(seed=1), link=str(tmp / "enc3"))
     board.start()
     settings = Settings(db=tmp / "armcal.sqlite", socket=tmp / "run" / "armcal.sock", port=board.link, rate_hz=100)
     daemon = Daemon(settings, operator="bench")

@@ -25,7 +25,8 @@ import itertools
 
 from _bench import add_smoke, print_machine, print_table
 
-from daq.board.driver import BoardDriver
+from daq.board.driver import BoardDriver, LinkSettings
+from firmware_sim.api import BoardSpec
 from firmware_sim.board import Fault, SimulatedBoard
 
 DEFAULT_FAULTS = {
@@ -84,11 +85,8 @@ def main(argv: list[str] | None = None) -> int:
 
     delivered: list[tuple[int, tuple[int, int, int]]] = []
     events: list[str] = []
-    with SimulatedBoard(seed=args.seed, baud=args.baud) as board:
-        drv = BoardDriver(board.link, baud=args.baud, rate_hz=args.rate,
-                          stall_timeout_s=1.0,
-                          on_sample=lambda r: delivered.append((r.seq, r.words)),
-                          on_event=lambda ev: events.append(ev.kind))
+    with SimulatedBoard(BoardSpec(seed=args.seed, baud=args.baud)) as board:
+        drv = BoardDriver(board.link, link=LinkSettings(rate_hz=args.rate, stall_timeout_s=1.0), baud=args.baud, on_sample=lambda r: delivered.append((r.seq, r.words)), on_event=lambda ev: events.append(ev.kind))
         drv.open()
         board.set_fault_rates(DEFAULT_FAULTS, jitter_counts=1)
         t0 = time.monotonic()

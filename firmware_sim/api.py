@@ -14,6 +14,7 @@ from __future__ import annotations
 import itertools
 import threading
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -32,11 +33,12 @@ def _default_max_rate(baud: int) -> int:
     return max(1, min(0xFFFF, baud // 10 // SAMPLE_FRAME_BYTES))
 
 
-class BoardApi:
-    """A simulated ENC3 board's configuration, engine and API (see ``docs/simulator.md``).
+@dataclass(frozen=True, eq=False)
+class BoardSpec:
+    """Which simulated board: its arm, identity, link speed and state at power-on.
 
-    Parameters
-    ----------
+    Fields
+    ------
     station : StationConfig, optional
         Plate, joint limits and encoder mounting; default ``StationConfig()``.
     true_params : array_like, shape (15,), optional
@@ -65,49 +67,62 @@ class BoardApi:
         runs); default keep all.
     """
 
-    def __init__(
-        self,
-        station: StationConfig | None = None,
-        true_params: np.ndarray | None = None,
-        seed: int = 0,
-        baud: int = 115200,
-        serial: str = "SIM00001",
-        firmware: tuple[int, int] = (1, 4),
-        max_rate_hz: int | None = None,
-        boot: bool = False,
-        first_seq: int = 0,
-        clock_start_us: int = 0,
-        pose: tuple[str, float, str] = DEFAULT_POSE,
-        sent_limit: int | None = None,
-        now: float = 0.0,
-    ) -> None:
+    station: StationConfig | None = None
+    true_params: np.ndarray | None = None
+    seed: int = 0
+    baud: int = 115200
+    serial: str = "SIM00001"
+    firmware: tuple[int, int] = (1, 4)
+    max_rate_hz: int | None = None
+    boot: bool = False
+    first_seq: int = 0
+    clock_start_us: int = 0
+    pose: tuple[str, float, str] = DEFAULT_POSE
+    sent_limit: int | None = None
+
+    def checked(self) -> None:
+        """Refuse a spec no board could have, with one line naming the field."""
+        if int(self.baud) <= 0:
+            raise InputError(f"baud rate must be positive, not {self.baud}")
+        if not self.serial.isascii() or len(self.serial) > 8:
+            raise InputError(f"serial {self.serial!r} must be at most 8 ASCII characters")
+        if not 0 <= int(self.first_seq) <= 0xFFFF:
+            raise InputError(f"first_seq must be 0..65535, not {self.first_seq}")
+        if not 0 <= int(self.clock_start_us) <= 0xFFFFFFFF:
+            raise InputError(f"clock_start_us must be 0..2**32-1, not {self.clock_start_us}")
+        if self.sent_limit is not None and int(self.sent_limit) < 1:
+            raise InputError(f"sent_limit must be at least 1, not {self.sent_limit}")
+
+
+class BoardApi:
+    """A simulated ENC3 board's configuration, engine and API (see ``docs/simulator.md``).
+
+    ``spec`` (a :class:`BoardSpec`, default ``BoardSpec()``) says which board; ``now`` is
+    the time of its construction on the clock that drives it.
+    """
+
+    def __init__(self, spec: BoardSpec | None = None, now: float = 0.0) -> None:
         from calibrate.simulate import perturbed_arm
 
-        if int(baud) <= 0:
-            raise InputError(f"baud rate must be positive, not {baud}")
-        if not serial.isascii() or len(serial) > 8:
-            raise InputError(f"serial {serial!r} must be at most 8 ASCII characters")
-        self.station = station or StationConfig()
-        self.seed = int(seed)
-        self.baud = int(baud)
-        self.max_rate_hz = int(max_rate_hz) if max_rate_hz is not None else _default_max_rate(self.baud)
+        spec = spec or BoardSpec()
+        spec.checked()
+        self.spec = spec
+        self.station = spec.station or StationConfig()
+        self.seed = int(spec.seed)
+        self.baud = int(spec.baud)
+        self.max_rate_hz = int(spec.max_rate_hz) if spec.max_rate_hz is not None else _default_max_rate(self.baud)
         if not 1 <= self.max_rate_hz <= 0xFFFF:
-            raise InputError(f"max_rate_hz must be 1..65535, not {max_rate_hz}")
-        self.info = Info(1, int(firmware[0]), int(firmware[1]), 3, 10, serial, self.max_rate_hz)
+            raise InputError(f"max_rate_hz must be 1..65535, not {spec.max_rate_hz}")
+        self.info = Info(1, int(spec.firmware[0]), int(spec.firmware[1]), 3, 10, spec.serial, self.max_rate_hz)
+        true_params = spec.true_params
         if true_params is None:
             true_params = perturbed_arm(self.station, np.random.default_rng(self.seed))
         arm = SimulatedArm(self.station, true_params)
-        arm.set_pose(*pose)
-        self._boot_at_start = boot
-        if not 0 <= int(first_seq) <= 0xFFFF:
-            raise InputError(f"first_seq must be 0..65535, not {first_seq}")
-        if not 0 <= int(clock_start_us) <= 0xFFFFFFFF:
-            raise InputError(f"clock_start_us must be 0..2**32-1, not {clock_start_us}")
-        if sent_limit is not None and int(sent_limit) < 1:
-            raise InputError(f"sent_limit must be at least 1, not {sent_limit}")
+        arm.set_pose(*spec.pose)
+        self._boot_at_start = spec.boot
         self._lock = threading.RLock()
-        self._engine = BoardEngine(self.info, arm, self.seed, self.baud, now, first_seq=int(first_seq),
-                                   clock_start_us=int(clock_start_us), sent_limit=sent_limit)
+        self._engine = BoardEngine(self.info, arm, self.seed, self.baud, now, first_seq=int(spec.first_seq),
+                                   clock_start_us=int(spec.clock_start_us), sent_limit=spec.sent_limit)
 
     # ----------------------------------------------- how work reaches the engine
 

@@ -23,12 +23,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from armcal.errors import ArmcalError, TransportError
-from calibrate.station import StationConfig
-from firmware_sim.api import BoardApi
-from firmware_sim.arm import DEFAULT_POSE
+from firmware_sim.api import BoardApi, BoardSpec
 from firmware_sim.control import ControlServer
 from firmware_sim.engine import TX_BUFFER_BYTES, SentSample
 from firmware_sim.faults import Fault
@@ -46,7 +42,7 @@ _CALL_TIMEOUT_S = 10.0
 class SimulatedBoard(BoardApi):
     """A simulated ENC3 board on a pseudo-terminal (see ``docs/simulator.md``).
 
-    Takes the parameters of :class:`~firmware_sim.api.BoardApi`, and
+    ``spec`` says which board (:class:`~firmware_sim.api.BoardSpec`), and
 
     link : str or Path, optional
         The stable symlink to publish; default a fresh temporary path.
@@ -54,25 +50,9 @@ class SimulatedBoard(BoardApi):
         Unix socket path for the JSON-lines control server.
     """
 
-    def __init__(
-        self,
-        station: StationConfig | None = None,
-        true_params: np.ndarray | None = None,
-        seed: int = 0,
-        link: str | Path | None = None,
-        baud: int = 115200,
-        serial: str = "SIM00001",
-        firmware: tuple[int, int] = (1, 4),
-        max_rate_hz: int | None = None,
-        control: str | Path | None = None,
-        boot: bool = False,
-        first_seq: int = 0,
-        clock_start_us: int = 0,
-        pose: tuple[str, float, str] = DEFAULT_POSE,
-        sent_limit: int | None = None,
-    ) -> None:
-        super().__init__(station, true_params, seed, baud, serial, firmware, max_rate_hz, boot,
-                         first_seq, clock_start_us, pose, sent_limit, now=time.monotonic())
+    def __init__(self, spec: BoardSpec | None = None, link: str | Path | None = None,
+                 control: str | Path | None = None) -> None:
+        super().__init__(spec, now=time.monotonic())
         self._link_arg = Path(link) if link is not None else None
         self._tmpdir: str | None = None
         self._control_path = Path(control) if control is not None else None

@@ -124,6 +124,7 @@ class BoardEngine:
         self.info = info
         self.max_rate_hz = info.max_rate_hz
         self.seed = int(seed)
+        self.baud = int(baud)
         self.arm = arm
         self._byte_s = 10.0 / int(baud)
         self._clock_start_us = int(clock_start_us)

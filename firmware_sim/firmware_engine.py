@@ -18,12 +18,13 @@ from __future__ import annotations
 
 import subprocess
 from dataclasses import replace
-from typing import Any, Protocol
+from pathlib import Path
+from typing import Protocol
 
 from calibrate.errors import TransportError
 from daq.enc3.codec import SOF, BootReason, FrameParser, Info, Sample
 from firmware_sim import firmware_core
-from firmware_sim.arm import SimulatedArm
+from firmware_sim.api import BoardSpec
 from firmware_sim.board import SimulatedBoard
 from firmware_sim.engine import COMMAND_TIMEOUT_S, LOOKAHEAD_S, BoardEngine, SentSample
 
@@ -112,15 +113,15 @@ class NodeCore:
 class FirmwareEngine(BoardEngine):
     """A :class:`BoardEngine` whose protocol is the firmware core's (see the module docstring)."""
 
-    def __init__(self, info: Info, arm: SimulatedArm, seed: int, baud: int, now: float,
-                 core: CoreLink, first_seq: int = 0, clock_start_us: int = 0,
-                 sent_limit: int | None = None) -> None:
+    def __init__(self, info: Info, core: CoreLink, like: BoardEngine, now: float) -> None:
+        """The engine of ``like`` (its arm, seed, baud, first seq, clock start, sent limit) with ``info``
+        and the firmware's ``core`` inside."""
         self._core = core
         self._wire = FrameParser()
         self._core_pending = 0
         self._dropped = 0  # streamed samples the core says it dropped since its reset
-        super().__init__(info, arm, seed, baud, now, first_seq=first_seq,
-                         clock_start_us=clock_start_us, sent_limit=sent_limit)
+        super().__init__(info, like.arm, like.seed, like.baud, now, first_seq=like._first_seq,
+                         clock_start_us=like._clock_start_us, sent_limit=like.sent.maxlen)
 
     # ------------------------------------------------------------ the core's side
 
@@ -261,18 +262,16 @@ class FirmwareBoard(SimulatedBoard):
     Node rather than in this process.
     """
 
-    def __init__(self, *args: Any, micropython: bool = False, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
+    def __init__(self, spec: BoardSpec | None = None, link: str | Path | None = None,
+                 control: str | Path | None = None, micropython: bool = False) -> None:
+        super().__init__(spec, link, control)
         enc3core = firmware_core.load("enc3core")
         self.max_rate_hz = int(enc3core.MAX_RATE_HZ)
         self.info = replace(self.info, fw_major=int(enc3core.FW_MAJOR), fw_minor=int(enc3core.FW_MINOR),
                             max_rate_hz=self.max_rate_hz)
         old = self._engine
         core: CoreLink = NodeCore() if micropython else InProcessCore()
-        self._engine = FirmwareEngine(
-            self.info, old.arm, self.seed, self.baud, 0.0, core,
-            first_seq=old._first_seq, clock_start_us=old._clock_start_us, sent_limit=old.sent.maxlen,
-        )
+        self._engine = FirmwareEngine(self.info, core, old, 0.0)
 
     def stop(self) -> None:
         super().stop()

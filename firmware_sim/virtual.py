@@ -20,10 +20,9 @@ overrun, as a host that stops reading a pty does.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
 
 from armcal.errors import TransportError
-from firmware_sim.api import BoardApi
+from firmware_sim.api import BoardApi, BoardSpec
 from firmware_sim.board import PTY_WINDOW_BYTES
 
 _STEP_S = 1e-6  # the clock always moves on by at least this much between two turns
@@ -32,7 +31,7 @@ _STEP_S = 1e-6  # the clock always moves on by at least this much between two tu
 class VirtualBoard(BoardApi):
     """A simulated ENC3 board driven by a fake clock (see ``docs/simulator.md``).
 
-    Takes the parameters of :class:`~firmware_sim.api.BoardApi`, and
+    ``spec`` says which board (:class:`~firmware_sim.api.BoardSpec`), and
 
     start_s : float
         The clock's value at construction, seconds.
@@ -40,10 +39,9 @@ class VirtualBoard(BoardApi):
         Most unread bytes the host's side holds (the pty board's window).
     """
 
-    def __init__(self, *args: Any, start_s: float = 0.0, window_bytes: int = PTY_WINDOW_BYTES,
-                 **kw: Any) -> None:
-        kw["now"] = float(start_s)
-        super().__init__(*args, **kw)
+    def __init__(self, spec: BoardSpec | None = None, start_s: float = 0.0,
+                 window_bytes: int = PTY_WINDOW_BYTES) -> None:
+        super().__init__(spec, now=float(start_s))
         self.now = float(start_s)
         self._window = int(window_bytes)
         self._to_host = bytearray()   # on the host's side, unread

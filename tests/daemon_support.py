@@ -16,6 +16,7 @@ from daq.service.daemon import Daemon
 from daq.service.ipc import DaemonClient
 from daq.service.replies import Greeting
 from daq.settings import Settings
+from firmware_sim.api import BoardSpec
 from firmware_sim.board import SimulatedBoard
 
 __all__ = ["ARMCAL", "armcal_here"]
@@ -25,7 +26,7 @@ ARMCAL = [sys.executable, "-c", "import sys; from daq.cli import main; sys.exit(
 
 @contextmanager
 def sim_board(tmp_path: Path, seed: int = 1, **kw):
-    board = SimulatedBoard(seed=seed, link=str(tmp_path / "enc3"), **kw)
+    board = SimulatedBoard(BoardSpec(seed=seed, **kw), link=str(tmp_path / "enc3"))
     board.start()
     try:
         yield board

@@ -18,6 +18,7 @@ from daq.board.driver import BACKOFF_S
 from daq.board.events import LinkEvent, Reconnected
 from daq.board.session import Command, Output, Session
 from daq.enc3.link_stats import LinkStats, Reading
+from firmware_sim.api import BoardSpec
 from firmware_sim.virtual import VirtualBoard
 
 READ_EVERY_S = 0.01
@@ -30,14 +31,14 @@ class SimLink:
     Parameters
     ----------
     board_kw : dict, optional
-        Keyword arguments of the :class:`VirtualBoard` (default seed 7).
+        Fields of the board's :class:`BoardSpec` (default seed 7).
     **session_kw
         Keyword arguments of the :class:`Session` (defaults: 200 Hz, 0.3 s
         ACK timeout, 3 retries, 1 s stall timeout).
     """
 
     def __init__(self, board_kw: dict[str, Any] | None = None, **session_kw: Any) -> None:
-        self.board = VirtualBoard(**{"seed": 7, **(board_kw or {})}).start()
+        self.board = VirtualBoard(BoardSpec(**{"seed": 7, **(board_kw or {})})).start()
         kw: dict[str, Any] = {"rate_hz": 200, "ack_timeout_s": 0.3, "retries": 3, "stall_timeout_s": 1.0}
         kw.update(session_kw)
         self.session = Session("sim", now=self.board.now, **kw)

@@ -33,6 +33,7 @@ import stat
 import threading
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 
 import serial
 
@@ -120,6 +121,21 @@ def describe_open_error(url: str, err: BaseException) -> str:
     return f"cannot open {url}: {text}"
 
 
+@dataclass(frozen=True)
+class LinkSettings:
+    """What the driver asks of the link: the stream's rate and the session's timing rules.
+
+    ``rate_hz`` is the rate :meth:`BoardDriver.start` asks for; each command is sent up to
+    ``1 + retries`` times, waiting ``ack_timeout_s`` for its answer each time; while
+    streaming, no frame for ``stall_timeout_s`` is treated as a lost port.
+    """
+
+    rate_hz: int = 100
+    ack_timeout_s: float = 0.5
+    retries: int = 3
+    stall_timeout_s: float = 2.0
+
+
 class BoardDriver:
     """Driver of one ENC3 board.
 
@@ -130,13 +146,9 @@ class BoardDriver:
         URL (``socket://host:port``, ``rfc2217://...``, ``loop://``).
     baud : int
         Link baud rate (the board runs 115200, 230400, 460800, 1000000).
-    rate_hz : int
-        Stream rate asked by :meth:`start`.
-    ack_timeout_s, retries : float, int
-        Each command is sent up to ``1 + retries`` times, waiting
-        ``ack_timeout_s`` for its answer each time.
-    stall_timeout_s : float
-        While streaming, no frame for this long is treated as a lost port.
+    link : LinkSettings
+        The stream's rate and the timing rules (default ``LinkSettings()``: 100 Hz,
+        0.5 s ACK timeout, 3 retries, 2 s stall timeout).
     on_sample : callable, optional
         Called on the reading thread with each streamed :class:`Reading`
         instead of queueing it for :meth:`readings`.
@@ -157,22 +169,20 @@ class BoardDriver:
         self,
         url_or_path: str,
         baud: int = 115200,
-        rate_hz: int = 100,
-        ack_timeout_s: float = 0.5,
-        retries: int = 3,
-        stall_timeout_s: float = 2.0,
+        link: LinkSettings | None = None,
         on_sample: Callable[[Reading], None] | None = None,
         on_event: Callable[[LinkEvent], None] | None = None,
         max_queue: int = 1_000_000,
         max_events: int = EVENT_HISTORY,
     ) -> None:
-        if rate_hz < 1 or rate_hz > 0xFFFF:
-            raise InputError(f"rate {rate_hz} Hz is outside 1..65535")
+        link = link or LinkSettings()
+        if link.rate_hz < 1 or link.rate_hz > 0xFFFF:
+            raise InputError(f"rate {link.rate_hz} Hz is outside 1..65535")
         self.url = str(url_or_path)
         self.baud = baud
-        self.ack_timeout_s = ack_timeout_s
-        self.retries = retries
-        self.stall_timeout_s = stall_timeout_s
+        self.ack_timeout_s = link.ack_timeout_s
+        self.retries = link.retries
+        self.stall_timeout_s = link.stall_timeout_s
         self.on_sample = on_sample
         self.on_event = on_event
         self.events: collections.deque[tuple[float, str, dict]] = collections.deque(
@@ -181,8 +191,8 @@ class BoardDriver:
         self.queue_overflows = 0
         self._queue: queue.Queue[Reading] = queue.Queue(maxsize=max_queue)
         self._session = Session(
-            self.url, rate_hz=rate_hz, ack_timeout_s=ack_timeout_s, retries=retries,
-            stall_timeout_s=stall_timeout_s, now=time.monotonic(),
+            self.url, rate_hz=link.rate_hz, ack_timeout_s=link.ack_timeout_s, retries=link.retries,
+            stall_timeout_s=link.stall_timeout_s, now=time.monotonic(),
         )
         self._lock = threading.RLock()  # the session and the port's write side
         self._waiters: dict[Command, threading.Event] = {}

@@ -88,7 +88,7 @@ def run_board_check(args: argparse.Namespace) -> int:
     """
     from calibrate.errors import ArmcalError
     from daq.board.check import CheckRules, CheckTally, LinkCounters, judge
-    from daq.board.driver import BoardDriver
+    from daq.board.driver import BoardDriver, LinkSettings
     from daq.settings import load_settings
 
     if args.seconds > MAX_CHECK_S:
@@ -97,7 +97,7 @@ def run_board_check(args: argparse.Namespace) -> int:
     if not settings.port:
         raise InputError("no board port: give --port, set ARMCAL_PORT, or 'port' in the config "
                          "('armcal ports' lists the boards)")
-    drv = BoardDriver(settings.port, baud=settings.baud, rate_hz=settings.rate_hz)
+    drv = BoardDriver(settings.port, link=LinkSettings(rate_hz=settings.rate_hz), baud=settings.baud)
     info = drv.open()
     try:
         readings = _read(drv, args.seconds)

@@ -122,7 +122,7 @@ def run_monitor(args: argparse.Namespace) -> int:
         or is not an ENC3 v1 board (the CLI prints one line and exits 6, 7, 5).
     """
     from calibrate.arm import ArmModel
-    from daq.board.driver import BoardDriver
+    from daq.board.driver import BoardDriver, LinkSettings
     from daq.board.events import LinkEvent
     from daq.settings import load_settings
 
@@ -149,8 +149,7 @@ def run_monitor(args: argparse.Namespace) -> int:
         lead = "\n" if live else ""
         print(f"{lead}armcal monitor: {text}", file=err, flush=True)
 
-    drv = BoardDriver(settings.port, baud=settings.baud,
-                      rate_hz=settings.rate_hz, on_event=on_event)
+    drv = BoardDriver(settings.port, link=LinkSettings(rate_hz=settings.rate_hz), baud=settings.baud, on_event=on_event)
     printer = _Printer(args, out, live, drv, ArmModel.nominal(settings.station))
     stop_now = threading.Event()
     old_term = signal.signal(signal.SIGTERM, lambda *_: stop_now.set())

@@ -263,6 +263,7 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
     from daq.service.ipc import DaemonClient
     from daq.settings import Settings
     from daq.store.storage import open_store
+    from firmware_sim.api import BoardSpec
     from firmware_sim.board import SimulatedBoard
 
     stream = stream or sys.stdout
@@ -286,7 +287,7 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
         "plate": settings.station.plate.model_copy(update={"id": "simulated plate", "certificate": "none (simulated)"}),
         "gauge_blocks": GaugeBlocks(id="simulated gauge blocks", certificate="none (simulated)"),
     })
-    board = SimulatedBoard(station=station, seed=seed, link=tmp / "enc3", control=ctl)
+    board = SimulatedBoard(BoardSpec(station=station, seed=seed), link=tmp / "enc3", control=ctl)
     proc = None
     try:
         board.start()

@@ -209,6 +209,7 @@ def _board_of(args: argparse.Namespace, settings: Any, control: str,
         raise InputError("--micropython runs the firmware's core: give --firmware too")
     if args.firmware and args.max_rate is not None:
         raise InputError("--max-rate: the firmware claims its own max_rate_hz (docs/firmware.md)")
+    from firmware_sim.api import BoardSpec
     from firmware_sim.board import SimulatedBoard
 
     make: Callable[..., SimulatedBoard] = SimulatedBoard
@@ -216,12 +217,10 @@ def _board_of(args: argparse.Namespace, settings: Any, control: str,
         from firmware_sim.firmware_engine import FirmwareBoard
 
         make = functools.partial(FirmwareBoard, micropython=args.micropython)
-    return make(
-        station=settings.station, seed=args.seed, link=args.link, baud=settings.baud,
-        serial=args.serial, max_rate_hz=args.max_rate, control=control, boot=args.boot,
-        first_seq=args.first_seq, clock_start_us=args.clock_start_us, pose=pose,
-        sent_limit=args.sent_limit,
-    )
+    spec = BoardSpec(station=settings.station, seed=args.seed, baud=settings.baud, serial=args.serial,
+                     max_rate_hz=args.max_rate, boot=args.boot, first_seq=args.first_seq,
+                     clock_start_us=args.clock_start_us, pose=pose, sent_limit=args.sent_limit)
+    return make(spec, link=args.link, control=control)
 
 
 def _request_of(args: argparse.Namespace) -> dict[str, Any]:

@@ -225,7 +225,7 @@ class StationService:
     settings : Settings
         Port, baud, rate, database, settle and tag tolerances, station.
     driver_factory : callable, optional
-        ``driver_factory(port, baud=, rate_hz=, on_sample=, on_event=)``
+        ``driver_factory(port, baud=, link=, on_sample=, on_event=)``
         returning a :class:`daq.board.driver.BoardDriver`-like object (tests).
     on_board_event : callable, optional
         ``on_board_event(event)`` for each board event's record (the daemon passes
@@ -278,17 +278,15 @@ class StationService:
 
     def open_board(self) -> None:
         """Open the board and start its stream (readings go to the window)."""
-        factory = self._driver_factory
-        if factory is None:
-            from daq.board.driver import BoardDriver
+        from daq.board.driver import BoardDriver, LinkSettings
 
-            factory = BoardDriver
+        factory = self._driver_factory or BoardDriver
         port = self.settings.port
         if not port:
             raise ConfigError("no board port is configured")
         self.driver = factory(
-            port, baud=self.settings.baud,
-            rate_hz=self.settings.rate_hz, on_sample=self.on_reading, on_event=self.on_board_event,
+            port, baud=self.settings.baud, link=LinkSettings(rate_hz=self.settings.rate_hz),
+            on_sample=self.on_reading, on_event=self.on_board_event,
         )
         self.driver.open()
         self.driver.start()

@@ -341,7 +341,7 @@ class Daemon:
     operator : str, optional
         Operator of the first capture session.
     driver_factory : callable, optional
-        ``driver_factory(port, baud=, rate_hz=, on_sample=, on_event=)``
+        ``driver_factory(port, baud=, link=, on_sample=, on_event=)``
         returning a :class:`daq.board.driver.BoardDriver`-like object (tests).
     """
 

@@ -29,6 +29,7 @@ from support import wait_for
 from daq.enc3.codec import EncoderWord
 from daq.service.ipc import DaemonClient
 from daq.store.storage import open_store
+from firmware_sim.api import BoardSpec
 from firmware_sim.faults import Fault
 from firmware_sim.firmware_engine import FirmwareBoard
 from tests.firmware.node import require_micropython
@@ -57,7 +58,7 @@ def board_fixture(kind: str):
         if kind == "micropython":
             require_micropython()
         link = tmp_path_factory.mktemp(kind) / "enc3"
-        fw = FirmwareBoard(seed=3, link=link, micropython=kind == "micropython").start()
+        fw = FirmwareBoard(BoardSpec(seed=3), link=link, micropython=kind == "micropython").start()
         yield fw
         fw.stop()
 

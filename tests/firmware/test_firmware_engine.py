@@ -12,6 +12,7 @@ import struct
 from binascii import crc_hqx
 
 from daq.enc3.codec import BootReason
+from firmware_sim.api import BoardSpec
 from firmware_sim.faults import Fault
 from firmware_sim.firmware_engine import FirmwareBoard, whole_frames
 
@@ -40,7 +41,7 @@ def _command(ftype: int, payload: bytes) -> bytes:
 
 
 def test_a_reset_never_leaves_half_a_frame_in_front_of_its_boot():
-    engine = FirmwareBoard(seed=3)._engine
+    engine = FirmwareBoard(BoardSpec(seed=3))._engine
     t = 100.0
     engine.power_on(t)
     wire = bytearray(engine.tick(t, 4000))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 from sim_client import Client, VirtualClient
 
+from firmware_sim.api import BoardSpec
 from firmware_sim.board import SimulatedBoard
 from firmware_sim.virtual import VirtualBoard
 
@@ -12,7 +13,7 @@ from firmware_sim.virtual import VirtualBoard
 @pytest.fixture
 def board():
     """The board on a fake clock (:class:`VirtualBoard`): what it does, in board time."""
-    b = VirtualBoard(seed=11)
+    b = VirtualBoard(BoardSpec(seed=11))
     b.start()
     yield b
     b.stop()
@@ -26,7 +27,7 @@ def client(board):
 @pytest.fixture
 def pty_board():
     """The board on a real pty, for what only a pty shows (the link, termios, reopening)."""
-    b = SimulatedBoard(seed=11)
+    b = SimulatedBoard(BoardSpec(seed=11))
     b.start()
     yield b
     b.stop()

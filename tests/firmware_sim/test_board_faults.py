@@ -32,6 +32,7 @@ from daq.enc3.codec import (
     Stop,
 )
 from firmware_sim import corrupt
+from firmware_sim.api import BoardSpec
 from firmware_sim.faults import ENCODER_FLAGS, Fault, parse_fault_rates
 from firmware_sim.virtual import VirtualBoard
 
@@ -232,7 +233,7 @@ def test_replug_sends_boot_power_on(pty_board):
 def test_random_rates_are_seeded_and_lose_only_what_they_corrupt():
     runs = []
     for _ in range(2):
-        with VirtualBoard(seed=4) as b:
+        with VirtualBoard(BoardSpec(seed=4)) as b:
             b.set_fault_rates({"bitflip": 0.1, "drop": 0.05, "garbage": 0.1, "status": 0.05})
             c = VirtualClient(b)
             stream(c, 600, 150)
@@ -322,7 +323,7 @@ def test_random_overruns_always_carry_the_flag(board, client):
 def test_random_faults_do_not_depend_on_when_the_host_reads():
     runs = []
     for pause_s in (0.0, 1.2):
-        with VirtualBoard(seed=6) as b:
+        with VirtualBoard(BoardSpec(seed=6)) as b:
             b.set_fault_rates({"bitflip": 0.05, "garbage": 0.05, "status": 0.05}, jitter_counts=1)
             c = VirtualClient(b)
             c.send(Start(600))

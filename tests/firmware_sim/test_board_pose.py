@@ -11,6 +11,7 @@ from calibrate.params import ZERO, nominal_vector
 from calibrate.simulate import perturbed_arm
 from calibrate.station import StationConfig, plate_hole
 from daq.enc3.codec import EncoderWord, Read, Sample
+from firmware_sim.api import BoardSpec
 from firmware_sim.board import SimulatedBoard
 
 pytestmark = pytest.mark.timeout(60)
@@ -31,7 +32,7 @@ def one_count_bound_m(params: np.ndarray, angles_deg: np.ndarray) -> float:
 
 
 def test_default_true_arm_is_the_seeded_perturbed_arm():
-    b = SimulatedBoard(seed=5)
+    b = SimulatedBoard(BoardSpec(seed=5))
     expected = perturbed_arm(STATION, np.random.default_rng(5))
     assert np.array_equal(b.true_params, expected)
     assert not np.allclose(b.true_params, nominal_vector(STATION))
@@ -42,7 +43,7 @@ def test_default_true_arm_is_the_seeded_perturbed_arm():
     [("C7", 40, "up"), ("C7", 40, "down"), ("A1", 0, "up"), ("J15", 80, "down"), ("E8", 80, "up")],
 )
 def test_pose_by_hole_reads_counts_of_the_true_arm(hole, height_mm, elbow):
-    b = SimulatedBoard(seed=3)
+    b = SimulatedBoard(BoardSpec(seed=3))
     angles = b.set_pose(hole, height_mm, elbow)
     target = np.array(plate_hole(STATION.plate, hole, height_mm).position_m)
     assert np.linalg.norm(b.true_tip_m - target) < 1e-9
@@ -68,7 +69,7 @@ def test_pose_by_hole_goes_out_in_the_sample_words(board, client):
 
 
 def test_joint_angles_read_their_counts():
-    b = SimulatedBoard(seed=2)
+    b = SimulatedBoard(BoardSpec(seed=2))
     b.set_joint_angles_deg((10.0, -20.0, 95.0))
     expected = angles_to_counts(np.array([[10.0, -20.0, 95.0]]), b.true_params[ZERO])[0]
     assert list(b.counts) == expected.tolist()
@@ -77,7 +78,7 @@ def test_joint_angles_read_their_counts():
 
 def test_explicit_true_params_are_used():
     p = nominal_vector(STATION)
-    b = SimulatedBoard(true_params=p)
+    b = SimulatedBoard(BoardSpec(true_params=p))
     b.set_pose("C7", 0, "up")
     assert np.array_equal(b.true_params, p)
 

@@ -23,6 +23,7 @@ from daq.enc3.codec import (
     Stop,
     encode_frame,
 )
+from firmware_sim.api import BoardSpec
 from firmware_sim.board import SimulatedBoard
 from firmware_sim.virtual import VirtualBoard
 
@@ -44,7 +45,7 @@ def test_ident_answers_info(board, client):
 
 
 def test_info_matches_the_spec_vector_on_the_wire():
-    with SimulatedBoard(serial="ENC3-042", max_rate_hz=500) as b:
+    with SimulatedBoard(BoardSpec(serial="ENC3-042", max_rate_hz=500)) as b:
         c = Client(b.link)
         try:
             c.send(Ident())
@@ -131,7 +132,7 @@ def test_a_command_with_a_bad_crc_is_ignored(board, client):
 
 
 def test_seq_wraps_and_the_clock_wraps():
-    with VirtualBoard(first_seq=65533, clock_start_us=2**32 - 20_000) as b:
+    with VirtualBoard(BoardSpec(first_seq=65533, clock_start_us=2**32 - 20_000)) as b:
         c = VirtualClient(b)
         c.send(Start(500))
         c.collect(lambda fr: len([f for f in fr if isinstance(f, Sample)]) >= 30)
@@ -145,7 +146,7 @@ def test_seq_wraps_and_the_clock_wraps():
 
 
 def test_boot_at_start_when_asked():
-    b = SimulatedBoard(boot=True)
+    b = SimulatedBoard(BoardSpec(boot=True))
     b.start()
     try:
         with open(b.link, "rb", buffering=0) as tty:  # no flush on open, unlike pyserial
@@ -157,7 +158,7 @@ def test_boot_at_start_when_asked():
 
 def test_more_than_the_link_carries_overruns():
     # the board is told it may stream 2000 Hz, but 115200 baud carries 640 SAMPLEs a second
-    with VirtualBoard(max_rate_hz=2000) as b:
+    with VirtualBoard(BoardSpec(max_rate_hz=2000)) as b:
         c = VirtualClient(b)
         c.send(Start(2000))
         c.collect(lambda fr: len(fr) > 400, timeout_s=10)
@@ -172,8 +173,8 @@ def test_more_than_the_link_carries_overruns():
 
 
 def test_rates_at_the_spec_maximum_are_accepted():
-    assert SimulatedBoard(baud=1_000_000).info.max_rate_hz == 5555
-    assert SimulatedBoard(baud=230400).max_rate_hz == 1280
+    assert SimulatedBoard(BoardSpec(baud=1_000_000)).info.max_rate_hz == 5555
+    assert SimulatedBoard(BoardSpec(baud=230400)).max_rate_hz == 1280
     start = Start(640).encode()
     assert struct.unpack("<H", start[3:5])[0] == 640
 
@@ -183,7 +184,7 @@ def test_the_board_paces_its_bytes_to_the_baud_rate():
     # board is allowed 1000 Hz, so only pacing keeps a pty (which ignores the baud
     # rate) from carrying ~18000 bytes a second
     baud, byte_rate = 19200, 1920
-    with VirtualBoard(baud=baud, max_rate_hz=1000) as b:
+    with VirtualBoard(BoardSpec(baud=baud, max_rate_hz=1000)) as b:
         c = VirtualClient(b)
         c.send(Start(1000))
         c.expect(Ack)

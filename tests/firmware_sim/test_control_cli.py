@@ -16,6 +16,7 @@ from support import armcal_here
 
 from calibrate.errors import TransportError
 from daq.enc3.codec import EncoderWord, Ident, Info, Read, Sample
+from firmware_sim.api import BoardSpec
 from firmware_sim.board import SimulatedBoard
 from firmware_sim.control import send
 
@@ -70,7 +71,7 @@ def test_a_regular_file_at_the_link_path_is_not_replaced(tmp_path):
 
 def test_control_socket_requests(tmp_path):
     ctl = tmp_path / "ctl.sock"
-    with SimulatedBoard(control=ctl, seed=8) as b:
+    with SimulatedBoard(BoardSpec(seed=8), control=ctl) as b:
         st = send(ctl, {"cmd": "status"})
         assert st["ok"] and st["link"] == b.link and st["device"] == b.device
         r = send(ctl, {"cmd": "pose", "hole": "C7", "height_mm": 40, "elbow": "down"})
@@ -176,7 +177,7 @@ def test_sim_ctl_without_a_socket_says_so(monkeypatch):
 
 def test_sent_limit_keeps_the_newest_and_indexes_stay_absolute(tmp_path):
     ctl = tmp_path / "ctl.sock"
-    with SimulatedBoard(sent_limit=5, control=ctl) as b:
+    with SimulatedBoard(BoardSpec(sent_limit=5), control=ctl) as b:
         c = Client(b.link)
         try:
             for _ in range(8):

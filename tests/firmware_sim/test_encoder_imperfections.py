@@ -12,6 +12,7 @@ from sim_client import VirtualClient
 from calibrate.errors import InputError
 from daq.cli.sim_encoders import parse_encoder_spec
 from daq.enc3.codec import EncoderWord, Start, Stop
+from firmware_sim.api import BoardSpec
 from firmware_sim.arm import SimulatedArm
 from firmware_sim.encoders import (
     ECCENTRICITY_DEG_PER_MM,
@@ -29,7 +30,7 @@ RATE_HZ = 200
 
 def _stream(encoders: tuple[EncoderImperfections, ...], seconds: float = 1.0, seed: int = 23) -> list[list[EncoderWord]]:
     """The decoded words of every SAMPLE streamed for ``seconds`` of board time, arm at rest."""
-    with VirtualBoard(seed=seed) as board:
+    with VirtualBoard(BoardSpec(seed=seed)) as board:
         board.set_encoders(encoders)
         client = VirtualClient(board)
         client.send(Start(RATE_HZ))
@@ -40,7 +41,7 @@ def _stream(encoders: tuple[EncoderImperfections, ...], seconds: float = 1.0, se
 
 def _sweep(encoder: EncoderImperfections, joint: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """(exact positions, counts read) over a dense sweep of one joint, in counts."""
-    board = VirtualBoard(seed=5)
+    board = VirtualBoard(BoardSpec(seed=5))
     arm = SimulatedArm(board.station, board.true_params)
     arm.set_encoders(tuple(encoder if j == joint else PERFECT for j in range(3)))
     perfect = SimulatedArm(board.station, board.true_params)
@@ -114,7 +115,7 @@ def test_cof_and_lin_on_a_fraction_of_the_samples():
 
 def test_a_perfect_encoder_set_changes_nothing_on_the_wire():
     plain = _stream((PERFECT, PERFECT, PERFECT), seconds=0.2, seed=3)
-    with VirtualBoard(seed=3) as board:
+    with VirtualBoard(BoardSpec(seed=3)) as board:
         client = VirtualClient(board)
         client.send(Start(RATE_HZ))
         client.quiet(0.2)
@@ -173,7 +174,7 @@ def test_armcal_sim_reads_the_config_tables_and_the_flags_over_them(tmp_path):
 def test_the_control_socket_sets_one_encoder_over_what_it_has():
     from firmware_sim.control import handle_request
 
-    with VirtualBoard(seed=2) as board:
+    with VirtualBoard(BoardSpec(seed=2)) as board:
         joint, fields = parse_encoder_spec("2:field=weak")  # armcal sim-ctl encoder 2:field=weak
         reply = handle_request(board, {"cmd": "encoder", "joint": joint, "fields": fields})
         assert reply["ok"] and reply["encoders"][1]["field"] == "weak"

@@ -13,7 +13,7 @@ from support import armcal_here, wait_for
 from daq.enc3.codec import BootReason
 
 board_mod = pytest.importorskip("firmware_sim.board")
-SimulatedBoard, Fault = board_mod.SimulatedBoard, board_mod.Fault
+SimulatedBoard, BoardSpec, Fault = board_mod.SimulatedBoard, board_mod.BoardSpec, board_mod.Fault
 
 MONITOR = [sys.executable, "-m", "daq", "monitor"]
 
@@ -35,7 +35,7 @@ def parse_jsonl(stdout):
 
 @pytest.mark.timeout(60)
 def test_jsonl_count_every_line_matches_the_board():
-    with SimulatedBoard(seed=3) as board:
+    with SimulatedBoard(BoardSpec(seed=3)) as board:
         board.inject(Fault.ENCODER_STATUS, joint=2, flag="lin", count=500)
         proc = run_monitor(["--port", board.link, "--rate", "200", "--count", "150", "--jsonl"])
         assert proc.returncode == 0, proc.stderr
@@ -65,7 +65,7 @@ def test_jsonl_count_every_line_matches_the_board():
 
 @pytest.mark.timeout(60)
 def test_jsonl_keeps_going_across_reset_and_unplug():
-    with SimulatedBoard(seed=4) as board:
+    with SimulatedBoard(BoardSpec(seed=4)) as board:
         env = dict(os.environ)
         env.pop("ARMCAL_CONFIG", None)
         proc = subprocess.Popen(
@@ -128,7 +128,7 @@ def test_silent_port_is_one_line_and_nonzero():
 
 @pytest.mark.timeout(60)
 def test_human_view_prints_plain_lines_when_not_a_tty():
-    with SimulatedBoard(seed=5) as board:
+    with SimulatedBoard(BoardSpec(seed=5)) as board:
         proc = armcal_here("monitor", "--port", board.link, "--rate", "100", "--count", "10")
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
@@ -141,7 +141,7 @@ def test_human_view_prints_plain_lines_when_not_a_tty():
 def test_live_view_on_a_terminal_refreshes_one_status_line():
     master, slave = os.openpty()
     try:
-        with SimulatedBoard(seed=6) as board:
+        with SimulatedBoard(BoardSpec(seed=6)) as board:
             proc = subprocess.run(MONITOR + ["--port", board.link, "--rate", "100", "--duration", "1.5"],
                                   stdout=slave, stderr=subprocess.PIPE, text=True, timeout=40,
                                   stdin=subprocess.DEVNULL)

@@ -24,7 +24,7 @@ import pytest
 from calibrate.arm import ArmModel
 from calibrate.errors import BoardTimeout, InputError, ProtocolError, TransportError
 from calibrate.station import StationConfig
-from daq.board.driver import BACKOFF_S, BoardDriver
+from daq.board.driver import BACKOFF_S, BoardDriver, LinkSettings
 from daq.cli.board_cmds import display_angles_deg
 from daq.enc3.codec import (
     Ack,
@@ -133,7 +133,7 @@ def pty_peer(request):
 @pytest.mark.timeout(20)
 def test_handshake_stream_read_and_stop(pty_peer):
     path, _peer = pty_peer()
-    with BoardDriver(path, rate_hz=200) as drv:
+    with BoardDriver(path, link=LinkSettings(rate_hz=200)) as drv:
         assert drv.info.serial == "PEER0001" and drv.info.max_rate_hz == 500
         drv.start()
         got = [drv.get(timeout_s=5) for _ in range(20)]
@@ -157,7 +157,7 @@ def test_handshake_stream_read_and_stop(pty_peer):
 @pytest.mark.timeout(20)
 def test_lost_answer_is_retried(pty_peer):
     path, peer = pty_peer(ignore_first=2)
-    with BoardDriver(path, ack_timeout_s=0.2, retries=3) as drv:
+    with BoardDriver(path, link=LinkSettings(ack_timeout_s=0.2, retries=3)) as drv:
         assert drv.info.serial == "PEER0001"
         assert drv.stats.retries == 2
     assert sum(isinstance(c, Ident) for c in peer.commands) == 3
@@ -188,7 +188,7 @@ def test_rate_above_board_max_is_refused_before_sending(pty_peer):
 @pytest.mark.timeout(20)
 def test_refusals_fail_the_command_and_busy_is_retried(pty_peer):
     path, peer = pty_peer(refuse={FrameType.START: [1], FrameType.READ: [3, 3]})
-    with BoardDriver(path, ack_timeout_s=0.2) as drv:
+    with BoardDriver(path, link=LinkSettings(ack_timeout_s=0.2)) as drv:
         with pytest.raises(ProtocolError, match="refused START: bad argument"):
             drv.start(100)
         assert not drv.streaming
@@ -205,7 +205,7 @@ def test_silent_port_times_out():
         # it gives up (the test's timeout would say if it did not); when is the session's
         # rule, tested on a fake clock in test_board_session.py
         with pytest.raises(BoardTimeout, match="IDENT"):
-            BoardDriver(os.ttyname(slave), ack_timeout_s=0.3, retries=2).open()
+            BoardDriver(os.ttyname(slave), link=LinkSettings(ack_timeout_s=0.3, retries=2)).open()
     finally:
         os.close(master)
         os.close(slave)
@@ -255,7 +255,7 @@ def test_socket_url_shares_the_code_path():
     t = threading.Thread(target=accept, daemon=True)
     t.start()
     try:
-        with BoardDriver(f"socket://127.0.0.1:{port}", rate_hz=100) as drv:
+        with BoardDriver(f"socket://127.0.0.1:{port}", link=LinkSettings(rate_hz=100)) as drv:
             drv.start()
             assert drv.get(timeout_s=5) is not None
     finally:
@@ -269,7 +269,7 @@ def test_socket_url_shares_the_code_path():
 @pytest.mark.timeout(20)
 def test_loop_url_opens_but_an_echo_is_not_a_board():
     with pytest.raises(BoardTimeout):
-        BoardDriver("loop://", ack_timeout_s=0.2, retries=1).open()
+        BoardDriver("loop://", link=LinkSettings(ack_timeout_s=0.2, retries=1)).open()
 
 
 @pytest.mark.timeout(30)
@@ -286,8 +286,7 @@ def test_a_pty_number_reused_by_another_terminal_is_never_reopened(tmp_path):
     os.symlink(device, link)
     peer = Peer(master)
     said: list[tuple[str, dict]] = []
-    drv = BoardDriver(str(link), ack_timeout_s=0.2, retries=1,
-                      on_event=lambda ev: said.append((ev.kind, ev.detail())))
+    drv = BoardDriver(str(link), link=LinkSettings(ack_timeout_s=0.2, retries=1), on_event=lambda ev: said.append((ev.kind, ev.detail())))
     held: list[int] = []
     try:
         drv.open()
@@ -362,8 +361,7 @@ def _recreated_on_the_same_number(where) -> bool:
     os.symlink(device, link)
     peer = Peer(master)
     said: list[tuple[str, dict]] = []
-    drv = BoardDriver(str(link), ack_timeout_s=0.2, retries=1,
-                      on_event=lambda ev: said.append((ev.kind, ev.detail())))
+    drv = BoardDriver(str(link), link=LinkSettings(ack_timeout_s=0.2, retries=1), on_event=lambda ev: said.append((ev.kind, ev.detail())))
     held: list[int] = []
     peers: list[Peer] = []
     try:
@@ -440,8 +438,7 @@ def test_a_recreated_link_to_another_board_is_refused_and_said_once(tmp_path):
     os.symlink(os.ttyname(slave), link)
     peer = Peer(master)
     said: list[tuple[str, dict]] = []
-    drv = BoardDriver(str(link), ack_timeout_s=0.2, retries=1,
-                      on_event=lambda ev: said.append((ev.kind, ev.detail())))
+    drv = BoardDriver(str(link), link=LinkSettings(ack_timeout_s=0.2, retries=1), on_event=lambda ev: said.append((ev.kind, ev.detail())))
     m2, s2 = os.openpty()
     tty.setraw(s2)
     other = Peer(m2, info=Info(1, 1, 4, 3, 10, "OTHER002", 500))

@@ -19,12 +19,12 @@ from support import wait_for
 
 from calibrate.arm import ArmModel
 from calibrate.kinematics import counts_to_angles_deg
-from daq.board.driver import BoardDriver
+from daq.board.driver import BoardDriver, LinkSettings
 from daq.cli.board_cmds import display_angles_deg
 from daq.enc3.codec import BootReason
 
 board_mod = pytest.importorskip("firmware_sim.board")
-SimulatedBoard, Fault = board_mod.SimulatedBoard, board_mod.Fault
+SimulatedBoard, BoardSpec, Fault = board_mod.SimulatedBoard, board_mod.BoardSpec, board_mod.Fault
 
 RATE_HZ = 200
 
@@ -33,15 +33,14 @@ class Run:
     """A board and a driver streaming from it; collects every reading."""
 
     def __init__(self, board_kw=None, **drv_kw):
-        self.board = SimulatedBoard(seed=7, **(board_kw or {})).start()
+        self.board = SimulatedBoard(BoardSpec(seed=7, **(board_kw or {}))).start()
         self.readings = []
         self.events = []
-        kw = {"rate_hz": RATE_HZ, "ack_timeout_s": 0.3, "retries": 3, "stall_timeout_s": 1.0}
-        kw.update(drv_kw)
         self.drv = BoardDriver(
             self.board.link, baud=self.board.baud,
+            link=LinkSettings(rate_hz=RATE_HZ, ack_timeout_s=0.3, retries=3, stall_timeout_s=1.0),
             on_sample=self.readings.append,
-            on_event=lambda ev: self.events.append(ev.kind), **kw,
+            on_event=lambda ev: self.events.append(ev.kind), **drv_kw,
         )
 
     def __enter__(self):

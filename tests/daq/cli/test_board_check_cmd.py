@@ -8,13 +8,14 @@ import pytest
 from support import armcal_here
 
 from daq.cli.sim_cmds import sim_encoders
+from firmware_sim.api import BoardSpec
 from firmware_sim.board import SimulatedBoard
 from firmware_sim.encoders import PERFECT_ENCODERS
 
 
 @pytest.fixture(scope="module")
 def board():
-    b = SimulatedBoard(seed=4)
+    b = SimulatedBoard(BoardSpec(seed=4))
     b.start()
     yield b
     b.stop()

@@ -378,9 +378,10 @@ def test_compare_runs_every_method_on_the_same_poses(tmp_path, true_arm, capsys,
 @pytest.mark.timeout(120)
 def test_measure_once_through_the_daemon(tmp_path):
     from daq.cli.demo_cmd import _start_daemon, _stop_daemon
+    from firmware_sim.api import BoardSpec
     from firmware_sim.board import SimulatedBoard
 
-    board = SimulatedBoard(station=STATION, seed=4, link=tmp_path / "enc3")
+    board = SimulatedBoard(BoardSpec(station=STATION, seed=4), link=tmp_path / "enc3")
     db, sock = tmp_path / "armcal.sqlite", tmp_path / "armcal.sock"
     with open_store(db) as store:
         store.import_poses(simulated_records(board.true_params, 30, seed=6))

@@ -80,10 +80,11 @@ def hand_wrap_and_truncation() -> None:
 
 def _record(name: str, title: str, script, baud: int = 230400, rate_hz: int = 500,
             seed: int = 11, extra_expect: str = "") -> None:
+    from firmware_sim.api import BoardSpec
     from firmware_sim.board import SimulatedBoard
 
     chunks: list[bytes] = []
-    with SimulatedBoard(seed=seed, baud=baud) as board:
+    with SimulatedBoard(BoardSpec(seed=seed, baud=baud)) as board:
         ser = serial.serial_for_url(board.link, baudrate=baud, timeout=0.02)
         try:
             def pump(seconds: float) -> None:
