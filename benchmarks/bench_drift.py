@@ -47,7 +47,7 @@ from calibrate.params import ZERO
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig, plate_hole
 from daq.nightly.promotion import DecisionCode
-from daq.nightly.run import calibrate_and_promote
+from daq.nightly.run import NightlyOptions, calibrate_and_promote
 from daq.nightly.verify import calibration_values
 from daq.store.storage import PoseRecord, open_store
 
@@ -81,7 +81,7 @@ def week(seed: int, station: StationConfig, rate: float, nights: int, tracking: 
         rng = np.random.default_rng([seed, 1])
         store.import_poses(records(base, station, capture_plan(station, FIRST_POSES, rng), rng, DAY0),
                            probe_id=station.probe.id)
-        calibrate_and_promote(store, station, track_drift=tracking)
+        calibrate_and_promote(store, station, options=NightlyOptions(track_drift=tracking))
         for n in range(1, nights + 1):
             true = base.copy()
             true[ZERO.start + JOINT - 1] += rate * n  # the joint-2 encoder zero
@@ -89,7 +89,7 @@ def week(seed: int, station: StationConfig, rate: float, nights: int, tracking: 
             store.import_poses(records(true, station, capture_plan(station, NIGHT_POSES, rng), rng, night),
                                probe_id=station.probe.id)
             before = calibration_values(store.active_calibration(), station)
-            res = calibrate_and_promote(store, station, track_drift=tracking)
+            res = calibrate_and_promote(store, station, options=NightlyOptions(track_drift=tracking))
             erng = np.random.default_rng([seed, 99, n])
             ec, et = simulate_poses(true, station, capture_plan(station, 90, erng), erng)
             floor = sum_rms_mm(true, ec, et, station)

@@ -25,7 +25,9 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -79,6 +81,19 @@ def predicted(terms, idx_sets):
                             for i in idx_sets]))
 
 
+@dataclass(frozen=True, eq=False)
+class _Plans:
+    """What every simulated arm is measured against: the plan of N from an empty station
+    (the nominal model), the space-filling N, the candidates and the run's settings."""
+
+    args: argparse.Namespace
+    station: StationConfig
+    nominal: np.ndarray
+    candidates: Any  # calibrate.plan.Candidates at the nominal arm
+    planned: list[tuple[str, float, str]]
+    spaced: list[tuple[str, float, str]]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arms", type=int, default=20)
@@ -93,9 +108,21 @@ def main(argv: list[str] | None = None) -> int:
     if args.smoke:
         args.arms, args.draws, args.passes, args.n = 1, 1, 0, 8
     print_machine()
+    plans = _plans(args)
+    n, half = args.n, args.n // 2
+    print()
+    print("| arm | floor | planned N | random 2N median [min..max] | planned / random 2N | random N median "
+          f"| space-filling N | {half} random + {n - half} planned | + {n - half} random | + {2 * n - half} random |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    _summary(np.array([_arm_row(plans, a) for a in range(args.arms)]), n, half)
+    return 0
+
+
+def _plans(args: argparse.Namespace) -> _Plans:
+    """The plan from an empty station and what the plan's own linear model predicts of it."""
     station = StationConfig()
     nominal = nominal_vector(station)
-    n, half = args.n, args.n // 2
+    n = args.n
     print(f"{args.arms} arms, N = {n}, {args.draws} random draws of 2N")
     t = time.perf_counter()
     cand_nominal = candidate_poses(station, nominal)
@@ -119,51 +146,55 @@ def main(argv: list[str] | None = None) -> int:
             "random 2N": predicted(terms, [pick_rng.choice(k, 2 * n, replace=False) for _ in range(200)])}
     print("predicted RMS tip uncertainty over the volume (the plan's noise model, nominal arm, mm): "
           + ", ".join(f"{name} {v:.3f}" for name, v in pred.items()))
-    print()
-    print("| arm | floor | planned N | random 2N median [min..max] | planned / random 2N | random N median "
-          f"| space-filling N | {half} random + {n - half} planned | + {n - half} random | + {2 * n - half} random |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    rows = []
-    for a in range(args.arms):
-        rng = np.random.default_rng([args.seed, a])
-        true_p = perturbed_arm(station, rng)
-        cand = candidate_poses(station, true_p)  # the volume the true arm reaches
-        read_c, targets_v = simulate_poses(true_p, station, list(cand.tags), rng)
-        floor = sum_rms_m(rms_per_axis_m(targets_v - ArmModel.of(true_p, station).tip_m(read_c))) * 1e3
-        volume = (cand.angles_deg, read_c, targets_v)
-        reachable = set(cand.tags)
-        e_plan = fit_errors_mm(true_p, station, [t for t in planned if t in reachable], rng, volume)
-        e_space = fit_errors_mm(true_p, station, [t for t in spaced if t in reachable], rng, volume)
-        e_rand2, e_rand1 = [], []
-        for _ in range(args.draws):
-            pick = rng.choice(len(cand.tags), 2 * n, replace=False)
-            e_rand2.append(fit_errors_mm(true_p, station, [cand.tags[i] for i in pick], rng, volume))
-            e_rand1.append(fit_errors_mm(true_p, station, [cand.tags[i] for i in pick[:n]], rng, volume))
-        # a session already under way: half the poses taken at random, the rest planned
-        # from them (the nominal model, as on a station with no active calibration)
-        first = [cand.tags[i] for i in rng.choice(len(cand.tags), half, replace=False)]
-        first_counts, _ = simulate_poses(true_p, station, first, rng)
-        rest = plan_poses(station, nominal, first_counts, first, n=n - half, candidates=cand_nominal,
-                          criterion=args.criterion, prior=args.prior, exchange_passes=args.passes)
-        e_part = fit_errors_mm(true_p, station, first + [t for t in
-                               ((p.hole, p.height_mm, p.elbow) for p in rest.poses) if t in reachable], rng, volume)
-        others = [i for i, t in enumerate(cand.tags) if t not in set(first)]
-        e_part1, e_part2 = [], []
-        for _ in range(args.draws):
-            pick = rng.choice(others, 2 * n - half, replace=False)
-            e_part2.append(fit_errors_mm(true_p, station, first + [cand.tags[i] for i in pick], rng, volume))
-            e_part1.append(fit_errors_mm(true_p, station, first + [cand.tags[i] for i in pick[:n - half]],
-                                         rng, volume))
-        r2, r1 = np.array(e_rand2), np.array(e_rand1)
-        med2, med1 = np.median(r2, axis=0), np.median(r1, axis=0)
-        p1, p2 = np.median(np.array(e_part1), axis=0), np.median(np.array(e_part2), axis=0)
-        rows.append((floor, *e_plan, *med2, *med1, *e_space, *e_part, *p1, *p2))
-        print(f"| {a} | {floor:.3f} | {e_plan[0]:.3f} ({e_plan[1]:.3f}) | {med2[0]:.3f} ({med2[1]:.3f}) "
-              f"[{r2[:, 0].min():.3f}..{r2[:, 0].max():.3f}] | {e_plan[0] / med2[0]:.2f} ({e_plan[1] / med2[1]:.3f}) "
-              f"| {med1[0]:.3f} ({med1[1]:.3f}) | {e_space[0]:.3f} ({e_space[1]:.3f}) "
-              f"| {e_part[0]:.3f} ({e_part[1]:.3f}) | {p1[0]:.3f} ({p1[1]:.3f}) | {p2[0]:.3f} ({p2[1]:.3f}) |",
-              flush=True)
-    r = np.array(rows)
+    return _Plans(args, station, nominal, cand_nominal, planned, spaced)
+
+
+def _arm_row(plans: _Plans, a: int) -> tuple[float, ...]:
+    """One simulated arm: the model and held-out errors of every design, printed as a table row."""
+    args, station = plans.args, plans.station
+    n, half = args.n, args.n // 2
+    rng = np.random.default_rng([args.seed, a])
+    true_p = perturbed_arm(station, rng)
+    cand = candidate_poses(station, true_p)  # the volume the true arm reaches
+    read_c, targets_v = simulate_poses(true_p, station, list(cand.tags), rng)
+    floor = sum_rms_m(rms_per_axis_m(targets_v - ArmModel.of(true_p, station).tip_m(read_c))) * 1e3
+    volume = (cand.angles_deg, read_c, targets_v)
+    reachable = set(cand.tags)
+    e_plan = fit_errors_mm(true_p, station, [t for t in plans.planned if t in reachable], rng, volume)
+    e_space = fit_errors_mm(true_p, station, [t for t in plans.spaced if t in reachable], rng, volume)
+    e_rand2, e_rand1 = [], []
+    for _ in range(args.draws):
+        pick = rng.choice(len(cand.tags), 2 * n, replace=False)
+        e_rand2.append(fit_errors_mm(true_p, station, [cand.tags[i] for i in pick], rng, volume))
+        e_rand1.append(fit_errors_mm(true_p, station, [cand.tags[i] for i in pick[:n]], rng, volume))
+    # a session already under way: half the poses taken at random, the rest planned
+    # from them (the nominal model, as on a station with no active calibration)
+    first = [cand.tags[i] for i in rng.choice(len(cand.tags), half, replace=False)]
+    first_counts, _ = simulate_poses(true_p, station, first, rng)
+    rest = plan_poses(station, plans.nominal, first_counts, first, n=n - half, candidates=plans.candidates,
+                      criterion=args.criterion, prior=args.prior, exchange_passes=args.passes)
+    e_part = fit_errors_mm(true_p, station, first + [t for t in
+                           ((p.hole, p.height_mm, p.elbow) for p in rest.poses) if t in reachable], rng, volume)
+    others = [i for i, t in enumerate(cand.tags) if t not in set(first)]
+    e_part1, e_part2 = [], []
+    for _ in range(args.draws):
+        pick = rng.choice(others, 2 * n - half, replace=False)
+        e_part2.append(fit_errors_mm(true_p, station, first + [cand.tags[i] for i in pick], rng, volume))
+        e_part1.append(fit_errors_mm(true_p, station, first + [cand.tags[i] for i in pick[:n - half]],
+                                     rng, volume))
+    r2, r1 = np.array(e_rand2), np.array(e_rand1)
+    med2, med1 = np.median(r2, axis=0), np.median(r1, axis=0)
+    p1, p2 = np.median(np.array(e_part1), axis=0), np.median(np.array(e_part2), axis=0)
+    print(f"| {a} | {floor:.3f} | {e_plan[0]:.3f} ({e_plan[1]:.3f}) | {med2[0]:.3f} ({med2[1]:.3f}) "
+          f"[{r2[:, 0].min():.3f}..{r2[:, 0].max():.3f}] | {e_plan[0] / med2[0]:.2f} ({e_plan[1] / med2[1]:.3f}) "
+          f"| {med1[0]:.3f} ({med1[1]:.3f}) | {e_space[0]:.3f} ({e_space[1]:.3f}) "
+          f"| {e_part[0]:.3f} ({e_part[1]:.3f}) | {p1[0]:.3f} ({p1[1]:.3f}) | {p2[0]:.3f} ({p2[1]:.3f}) |",
+          flush=True)
+    return (floor, *e_plan, *med2, *med1, *e_space, *e_part, *p1, *p2)
+
+
+def _summary(r: np.ndarray, n: int, half: int) -> None:
+    """The medians over the arms, and how often the plan beats random designs."""
     med = np.median(r, axis=0)
     print()
     print("model error over the working volume, ΣRMS mm (in brackets the held-out error with the reading's "
@@ -179,7 +210,6 @@ def main(argv: list[str] | None = None) -> int:
               f"after {half} random poses, {n - half} planned <= {n - half} random on {int(np.sum(part1 <= 1))} "
               f"(median ratio {np.median(part1):.3f}), <= {2 * n - half} random on {int(np.sum(part2 <= 1))} "
               f"(median ratio {np.median(part2):.3f})")
-    return 0
 
 
 if __name__ == "__main__":

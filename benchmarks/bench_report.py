@@ -93,19 +93,21 @@ class StageClock:
 
 
 def new_report(store, cal, settings: Settings, out: Path, progress=None, fit_missing: bool = True) -> None:
+    from daq.nightly.compare import OtherMethods
     from daq.nightly.publish import build_report
 
-    build_report(store, cal, settings, out, progress=progress, fit_missing=fit_missing)
+    build_report(store, cal, settings, out, OtherMethods(fit_missing=fit_missing), progress=progress)
 
 
 def old_report(store, cal, settings: Settings, out: Path, fit_missing: bool = True) -> None:
     """The report's old path: poses one by one, everything drawn and tabulated, fits on every pose."""
     from daq.nightly.certificate import gather_certificate
-    from daq.nightly.compare import report_histories
+    from daq.nightly.compare import OtherMethods, report_histories
     from daq.nightly.report import ReportLimits, report_data, write_report
 
     poses = PoseColumns.of([store.pose(pid) for pid in cal.pose_ids])
-    histories = report_histories(store, cal, poses, settings.station, max_poses=UNLIMITED, fit_missing=fit_missing)
+    histories = report_histories(store, cal, poses, settings.station,
+                                 OtherMethods(fit_missing=fit_missing, max_poses=UNLIMITED))
     store.poses(include_excluded=True)  # the certificate's excluded list read every pose as an object
     cert = gather_certificate(store, cal, settings.station, settings.verification)
     data = report_data(cal, poses, settings.station, histories, certificate=cert)

@@ -123,7 +123,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from calibrate.options import FitOptions
     from daq.cli.progress import terminal_progress
     from daq.nightly.promotion import OutlierGuard, PromotionPolicy
-    from daq.nightly.run import calibrate_and_promote  # scipy: only this command fits
+    from daq.nightly.run import NightlyOptions, calibrate_and_promote  # scipy: only this fits
     from daq.store.storage import open_store
 
     if args.robust and args.method != "lm":
@@ -144,8 +144,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             run = calibrate_and_promote(
                 store, settings.station, fit,
                 PromotionPolicy(mode="auto" if promote == "release" else promote, remedies=FLAG_REMEDIES),
-                OutlierGuard(exclude=args.exclude_outliers), release=promote == "release", progress=bar,
-                verification_mpe=settings.verification,
+                OutlierGuard(exclude=args.exclude_outliers),
+                NightlyOptions(release=promote == "release", verification_mpe=settings.verification), progress=bar,
             )
         if certificates is not None:
             from daq.nightly.publish import publish_nightly
@@ -234,7 +234,20 @@ def format_report(r: dict[str, Any]) -> str:
         lines.append(f"held-out ΣRMS: not available: {r.get('holdout_note') or 'too few poses'}")
     else:
         lines.append(f"held-out ΣRMS (mm): {_mm(holdout)}  ({how})")
-    lines.append("")
+    lines += ["", *_run_lines(r), "", *_parameter_lines(r)]
+    notes = r.get("notes") or r.get("warnings") or []
+    for note in notes if isinstance(notes, list) else [notes]:
+        lines.append(f"note: {note}")
+    if "promoted" in r:
+        lines.append("")
+        state = "active" if r["promoted"] else "stored, not active"
+        lines.append(f"calibration {r.get('calibration_id')} {state}: {r.get('promotion_reason')}")
+    return "\n".join(lines)
+
+
+def _run_lines(r: dict[str, Any]) -> list[str]:
+    """The run (iterations, cost, time, gap), the volume's tip σ and the warnings, for :func:`format_report`."""
+    lines: list[str] = []
     cost = r.get("final_cost")
     unit = r.get("final_cost_unit", "")
     lines.append(
@@ -255,9 +268,14 @@ def format_report(r: dict[str, Any]) -> str:
             lines.append(f"coverage: {r['coverage_advice']}")
     if r.get("converged") is False:
         lines.append("warning: the fit did not converge")
-    if not plausible:
+    if r.get("implausible"):
         lines.append(f"warning: implausible estimates ({', '.join(r['implausible'])}): not an improvement")
-    lines.append("")
+    return lines
+
+
+def _parameter_lines(r: dict[str, Any]) -> list[str]:
+    """The parameter table of :func:`format_report`: nominal, estimated, standard error, share from data."""
+    lines: list[str] = []
     lines.append(f"{'parameter':<10}{'unit':<6}{'nominal':>14}{'estimated':>14}{'std error':>12}"
                  f"{'from data':>11}  identified")
     params = r.get("parameters", {})
@@ -273,14 +291,7 @@ def format_report(r: dict[str, Any]) -> str:
             f"{'-' if std is None else f'{std * scale:.5f}':>12}{'-' if frac is None else f'{frac:.3f}':>11}"
             f"  {'yes' if p.get('identified') else 'no'}"
         )
-    notes = r.get("notes") or r.get("warnings") or []
-    for note in notes if isinstance(notes, list) else [notes]:
-        lines.append(f"note: {note}")
-    if "promoted" in r:
-        lines.append("")
-        state = "active" if r["promoted"] else "stored, not active"
-        lines.append(f"calibration {r.get('calibration_id')} {state}: {r.get('promotion_reason')}")
-    return "\n".join(lines)
+    return lines
 
 
 # ----------------------------------------------------------------- predict

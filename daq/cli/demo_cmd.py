@@ -27,6 +27,7 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
@@ -36,6 +37,9 @@ from daq.numbers import seed_arg
 if TYPE_CHECKING:
     import numpy as np
 
+    from calibrate.station import StationConfig
+    from daq.nightly.run import NightlyResult
+    from daq.settings import Settings
     from daq.store.record import FitRecord
 
 DEFAULT_OUT = "armcal-demo-report"
@@ -241,6 +245,19 @@ def _open_console(tmp: Path, db: Path, sock: Path, ctl: Path, stream: TextIO) ->
             proc.stdout.close()
 
 
+@dataclass(frozen=True)
+class _DemoRun:
+    """What every step of the demo shares: where it speaks, its seed and size, its station."""
+
+    stream: TextIO
+    live: bool  # the stream is a terminal: progress is drawn
+    seed: int
+    quick: bool
+    station: StationConfig
+    settings: Settings
+    control: Path  # the simulated board's control socket
+
+
 def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = False,
              stream: TextIO | None = None, web: bool = False) -> int:
     """Run the demo; returns the exit code (that of the nightly calibration).
@@ -248,26 +265,11 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
     ``web``: once the report is written, keep the station (board, daemon,
     database) open with the web console in front of it until interrupted.
     """
-    import numpy as np
-
-    from calibrate.options import FitOptions
-    from calibrate.simulate import capture_plan
-    from calibrate.station import GaugeBlocks, StationIdentity
-    from daq.cli.nightly_cmds import format_comparison as format_method_comparison
-    from daq.cli.progress import TerminalProgress
-    from daq.nightly.compare import compare_methods
-    from daq.nightly.publish import build_report
-    from daq.nightly.run import calibrate_and_promote, pose_arrays
-    from daq.nightly.verify import verify_calibration
-    from daq.service.capture import verification_plan
-    from daq.service.ipc import DaemonClient
     from daq.settings import Settings
-    from daq.store.storage import open_store
     from firmware_sim.api import BoardSpec
     from firmware_sim.board import SimulatedBoard
 
     stream = stream or sys.stdout
-    live = stream.isatty()
     t0 = time.monotonic()
     out = Path(out_dir)
     try:  # refuse an unwritable report directory before doing the work
@@ -280,14 +282,8 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
     db, sock, ctl = tmp / "armcal.sqlite", tmp / "armcal.sock", tmp / "sim.sock"
     # the built-in station, whatever $ARMCAL_CONFIG says: the daemon below runs without it too
     settings = Settings(db=db, socket=sock)
-    # what the certificate names: the demo's own, simulated station (the arm model is the built-in one)
-    station = settings.station.model_copy(update={
-        "identity": StationIdentity(lab="armcal demo (simulated station)", arm_model="simulated three-joint arm",
-                                    arm_serial=f"SIM-ARM-seed-{seed}"),
-        "plate": settings.station.plate.model_copy(update={"id": "simulated plate", "certificate": "none (simulated)"}),
-        "gauge_blocks": GaugeBlocks(id="simulated gauge blocks", certificate="none (simulated)"),
-    })
-    board = SimulatedBoard(BoardSpec(station=station, seed=seed), link=tmp / "enc3", control=ctl)
+    run = _DemoRun(stream, stream.isatty(), seed, quick, _demo_station(settings, seed), settings, ctl)
+    board = SimulatedBoard(BoardSpec(station=run.station, seed=seed), link=tmp / "enc3", control=ctl)
     proc = None
     try:
         board.start()
@@ -295,48 +291,8 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
                      f"manufacturing errors (seed {seed})")
         proc, _log_path = _start_daemon(tmp, str(board.link), db, sock, settle_s=0.25 if quick else 0.3)
         _say(stream, f"daemon (armcal serve, pid {proc.pid}) on {sock}, database {db}")
-        n = QUICK_POSES if quick else POSES
-        plan = capture_plan(station, n, np.random.default_rng([seed, 7]))
-        _say(stream, f"capturing {n} poses: both elbows, plate heights "
-                     f"{', '.join(f'{h:g}' for h in station.plate.heights_mm)} mm")
-        t_cap = time.monotonic()
-        vplan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(station)]
-        with DaemonClient(sock, timeout_s=10.0) as client:
-            stored, refused = _capture_all(client, ctl, plan, stream, live)
-            _say(stream, f"captured {stored} poses in {time.monotonic() - t_cap:.1f} s"
-                         + (f"; {len(refused)} refused: " + "; ".join(refused) if refused else ""))
-            _say(stream, f"capturing the verification plan: {len(vplan)} verification poses (corners at the "
-                         "lowest and highest plate, long diagonals, centre and edges; both elbows)")
-            t_cap = time.monotonic()
-            vstored, vrefused = _capture_all(client, ctl, vplan, stream, live, purpose="verification")
-        _say(stream, f"captured {vstored} verification poses in {time.monotonic() - t_cap:.1f} s"
-                     + (f"; {len(vrefused)} refused: " + "; ".join(vrefused) if vrefused else ""))
-        _say(stream, "nightly calibration (lm, full parameter set, promotion auto):")
-        with open_store(db) as store:
-            res = calibrate_and_promote(store, station, FitOptions(seed=seed), verification_mpe=settings.verification)
-            cal = store.calibration(res.calibration_id)
-            validation = _validation(board.true_params, cal.values, station, seed)
-            _say(stream, "  " + res.log_line())
-            _say(stream)
-            _say(stream, format_comparison(res.record.fit, validation))
-            for note in res.record.fit.notes:
-                _say(stream, f"note: {note}")
-            _say(stream)
-            mpe = settings.verification
-            v_nom = verify_calibration(store, station, mpe, None).to_dict(include_pairs=False)
-            v_cal = verify_calibration(store, station, mpe, cal).to_dict(include_pairs=False)
-            _say(stream, format_verification_table(v_nom, v_cal))
-            _say(stream)
-            _say(stream, "the five methods on the same poses (armcal compare; the paper's Tables 2-9):")
-            counts, targets = pose_arrays([store.pose(pid) for pid in cal.pose_ids])
-            with TerminalProgress(enabled=live) as bar:  # on stderr, while the demo speaks on a terminal
-                rows = compare_methods(counts, targets, station, FitOptions(param_set=cal.param_set, seed=seed),
-                                       progress=bar)
-            _say(stream, format_method_comparison(rows))
-            published = build_report(store, cal, settings, out, fitted={r["method"]: r["history"] for r in rows},
-                                     simulated=True)
-        _say(stream)
-        _say(stream, f"report: {published.files[0]} ({published.certificate_words}, marked SIMULATED)")
+        _capture_demo(run, sock)
+        res = _calibrate_and_report(run, board.true_params, out)
         if web:
             _open_console(tmp, db, sock, ctl, stream)
     finally:
@@ -347,6 +303,86 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
         _say(stream, f"warning: the daemon exited with code {code}")
     _say(stream, f"done in {time.monotonic() - t0:.1f} s; board and daemon stopped, temporary files removed")
     return res.exit_code
+
+
+def _demo_station(settings: Settings, seed: int) -> StationConfig:
+    """What the certificate names: the demo's own, simulated station (the arm model is the built-in one)."""
+    from calibrate.station import GaugeBlocks, StationIdentity
+
+    return settings.station.model_copy(update={
+        "identity": StationIdentity(lab="armcal demo (simulated station)", arm_model="simulated three-joint arm",
+                                    arm_serial=f"SIM-ARM-seed-{seed}"),
+        "plate": settings.station.plate.model_copy(update={"id": "simulated plate", "certificate": "none (simulated)"}),
+        "gauge_blocks": GaugeBlocks(id="simulated gauge blocks", certificate="none (simulated)"),
+    })
+
+
+def _capture_demo(run: _DemoRun, sock: Path) -> None:
+    """Capture the calibration poses, then the verification plan, through the daemon."""
+    import numpy as np
+
+    from calibrate.simulate import capture_plan
+    from daq.service.capture import verification_plan
+    from daq.service.ipc import DaemonClient
+
+    stream, station = run.stream, run.station
+    n = QUICK_POSES if run.quick else POSES
+    plan = capture_plan(station, n, np.random.default_rng([run.seed, 7]))
+    _say(stream, f"capturing {n} poses: both elbows, plate heights "
+                 f"{', '.join(f'{h:g}' for h in station.plate.heights_mm)} mm")
+    t_cap = time.monotonic()
+    vplan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(station)]
+    with DaemonClient(sock, timeout_s=10.0) as client:
+        stored, refused = _capture_all(client, run.control, plan, stream, run.live)
+        _say(stream, f"captured {stored} poses in {time.monotonic() - t_cap:.1f} s"
+                     + (f"; {len(refused)} refused: " + "; ".join(refused) if refused else ""))
+        _say(stream, f"capturing the verification plan: {len(vplan)} verification poses (corners at the "
+                     "lowest and highest plate, long diagonals, centre and edges; both elbows)")
+        t_cap = time.monotonic()
+        vstored, vrefused = _capture_all(client, run.control, vplan, stream, run.live, purpose="verification")
+    _say(stream, f"captured {vstored} verification poses in {time.monotonic() - t_cap:.1f} s"
+                 + (f"; {len(vrefused)} refused: " + "; ".join(vrefused) if vrefused else ""))
+
+
+def _calibrate_and_report(run: _DemoRun, true_params: np.ndarray, out: Path) -> NightlyResult:
+    """The nightly calibration, the verification of both arms, the five methods and the certificate."""
+    from calibrate.options import FitOptions
+    from daq.cli.nightly_cmds import format_comparison as format_method_comparison
+    from daq.cli.progress import TerminalProgress
+    from daq.nightly.compare import OtherMethods, compare_methods
+    from daq.nightly.publish import build_report
+    from daq.nightly.run import NightlyOptions, calibrate_and_promote, pose_arrays
+    from daq.nightly.verify import verify_calibration
+    from daq.store.storage import open_store
+
+    stream, station, settings, seed = run.stream, run.station, run.settings, run.seed
+    _say(stream, "nightly calibration (lm, full parameter set, promotion auto):")
+    with open_store(settings.db) as store:
+        res = calibrate_and_promote(store, station, FitOptions(seed=seed),
+                                    options=NightlyOptions(verification_mpe=settings.verification))
+        cal = store.calibration(res.calibration_id)
+        _say(stream, "  " + res.log_line())
+        _say(stream)
+        _say(stream, format_comparison(res.record.fit, _validation(true_params, cal.values, station, seed)))
+        for note in res.record.fit.notes:
+            _say(stream, f"note: {note}")
+        _say(stream)
+        mpe = settings.verification
+        v_nom = verify_calibration(store, station, mpe, None).to_dict(include_pairs=False)
+        v_cal = verify_calibration(store, station, mpe, cal).to_dict(include_pairs=False)
+        _say(stream, format_verification_table(v_nom, v_cal))
+        _say(stream)
+        _say(stream, "the five methods on the same poses (armcal compare; the paper's Tables 2-9):")
+        counts, targets = pose_arrays([store.pose(pid) for pid in cal.pose_ids])
+        with TerminalProgress(enabled=run.live) as bar:  # on stderr, while the demo speaks on a terminal
+            rows = compare_methods(counts, targets, station, FitOptions(param_set=cal.param_set, seed=seed),
+                                   progress=bar)
+        _say(stream, format_method_comparison(rows))
+        published = build_report(store, cal, settings, out,
+                                 OtherMethods(fitted={r["method"]: r["history"] for r in rows}), simulated=True)
+    _say(stream)
+    _say(stream, f"report: {published.files[0]} ({published.certificate_words}, marked SIMULATED)")
+    return res
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

@@ -219,6 +219,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     """Write the HTML report with its PNG plots."""
     from daq.cli.progress import terminal_progress
+    from daq.nightly.compare import OtherMethods
     from daq.nightly.publish import build_report
     from daq.store.storage import open_store
 
@@ -226,7 +227,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     with open_store(settings.db, create=False) as store:
         cal = _pick(store, args.id)
         with terminal_progress() as bar:
-            published = build_report(store, cal, settings, Path(args.out), fit_missing=not args.no_compare,
+            published = build_report(store, cal, settings, Path(args.out), OtherMethods(fit_missing=not args.no_compare),
                                      progress=bar)
     print(f"report of calibration {cal.id} ({published.certificate_words}) written to "
           f"{published.files[0]}")
@@ -430,6 +431,12 @@ def _measure(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Add the history, export, report, compare and measure commands."""
+    _register_history(subparsers, common)
+    _register_outputs(subparsers, common)
+
+
+def _register_history(subparsers: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    """calibrations, activate, release: which calibration is in service, and who put it there."""
     p = subparsers.add_parser("calibrations", parents=[common], help="list the stored calibrations",
                               description="List every stored calibration, oldest first: when, method, "
                               "parameter set, poses, in-sample and held-out ΣRMS, which is active and why "
@@ -465,6 +472,9 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_release)
 
+
+def _register_outputs(subparsers: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    """export, report, compare, measure: what a calibration gives."""
     p = subparsers.add_parser("export", parents=[common], help="write a calibration's parameters (JSON or CSV)",
                               description="Write the parameters of a calibration (default: the active one) "
                               "with their units, nominal values, standard errors and identifiability.")

@@ -37,6 +37,12 @@ CONTROL_ENV = "ARMCAL_SIM_CONTROL"
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    _register_sim(sub, common)
+    _register_sim_ctl(sub, common)
+
+
+def _register_sim(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    """``armcal sim``: the board, its identity, its state at power-on, its faults."""
     p = sub.add_parser(
         "sim",
         parents=[common],
@@ -83,6 +89,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                         "Node.js; npm ci in firmware/wasm first)")
     p.set_defaults(func=run_sim)
 
+
+def _register_sim_ctl(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    """``armcal sim-ctl ACTION``: one request to a running ``armcal sim``."""
     c = sub.add_parser(
         "sim-ctl",
         parents=[common],
@@ -108,6 +117,15 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                       help="the bar's true length in mm (default 200)")
     ang = act.add_parser("angles", help="set the joint angles in degrees: angles 10 -20 90")
     ang.add_argument("deg", type=float_arg, nargs=3, metavar="DEG", help="theta1 theta2 theta3 (degrees)")
+    _register_sim_ctl_faults(act)
+    sent = act.add_parser("sent", help="the ground-truth log of SAMPLE frames put on the wire")
+    sent.add_argument("--start", type=int_arg, default=0, help="first entry (default 0)")
+    sent.add_argument("--limit", type=int_arg, default=1000, help="most entries to return (default 1000)")
+    c.set_defaults(func=run_sim_ctl)
+
+
+def _register_sim_ctl_faults(act: argparse._SubParsersAction) -> None:
+    """The actions of ``armcal sim-ctl`` that break the board: fault, rates, encoder."""
     flt = act.add_parser("fault", help="inject a fault: fault unplug --seconds 2",
                          description="Kinds: " + ", ".join(f.value for f in Fault))
     flt.add_argument("kind", help="fault kind: " + ", ".join(f.value for f in Fault))
@@ -123,10 +141,6 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                          description="The spec's fields go over those the encoder has (2:field=ok clears "
                                      "the field's bits again).")
     enc.add_argument("spec", metavar="JOINT:KEY=VALUE,...", help=ENCODER_HELP.split("; e.g.")[0])
-    sent = act.add_parser("sent", help="the ground-truth log of SAMPLE frames put on the wire")
-    sent.add_argument("--start", type=int_arg, default=0, help="first entry (default 0)")
-    sent.add_argument("--limit", type=int_arg, default=1000, help="most entries to return (default 1000)")
-    c.set_defaults(func=run_sim_ctl)
 
 
 def run_sim(args: argparse.Namespace) -> int:

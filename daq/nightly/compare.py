@@ -8,7 +8,8 @@ report's convergence plot (stored runs first, fitting the missing ones).
 
 from __future__ import annotations
 
-from dataclasses import replace
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -82,10 +83,26 @@ def _elbows(poses) -> list:
     return list(poses.elbows) if isinstance(poses, PoseColumns) else [p.elbow for p in poses]
 
 
-def report_histories(store: Store, cal: StoredCalibration, poses, station,
-                     fitted: dict[str, list[float]] | None = None,
-                     fit_missing: bool = True, progress: ProgressCallback | None = None,
-                     max_poses: int = PLOT_FIT_POSES,
+@dataclass(frozen=True)
+class OtherMethods:
+    """Which other methods the convergence plot shows, and how the missing ones are fitted.
+
+    ``fitted``: method -> history (best cost per iteration, in the fit's cost unit) of runs
+    just made on the same poses (``armcal demo``'s comparison). ``fit_missing``: fit each
+    method that has neither a stored run on the same poses nor an entry in ``fitted``
+    (seeded with the calibration's seed, no held-out refits, nothing stored), so the plot
+    shows every method (the paper's Figs. 8 and 11). Past ``max_poses`` poses these fits
+    take at most that many, keeping every location (:func:`plot_fit_poses`; the label says
+    how many of how many).
+    """
+
+    fitted: Mapping[str, Sequence[float]] | None = None
+    fit_missing: bool = True
+    max_poses: int = PLOT_FIT_POSES
+
+
+def report_histories(store: Store, cal: StoredCalibration, poses, station, others: OtherMethods | None = None,
+                     progress: ProgressCallback | None = None,
                      locations: tuple[np.ndarray, int] | None = None) -> dict[str, list[float]]:
     """The other methods' best cost per iteration on ``cal``'s poses, for the convergence plot.
 
@@ -96,15 +113,8 @@ def report_histories(store: Store, cal: StoredCalibration, poses, station,
     poses : list of StoredPose, or PoseColumns
         ``cal``'s poses.
     station : StationConfig
-    fitted : dict of method -> history (best cost per iteration, in the fit's cost unit), optional
-        Runs just made on the same poses (``armcal demo``'s comparison).
-    fit_missing : bool
-        Fit each method that has neither a stored run on the same poses nor
-        an entry in ``fitted`` (seeded with ``cal``'s seed, no held-out
-        refits, nothing stored), so the plot shows every method (the paper's
-        Figs. 8 and 11).  Past ``max_poses`` poses these fits take at most
-        that many, keeping every location (:func:`plot_fit_poses`; the label
-        says how many of how many).
+    others : OtherMethods, optional
+        Runs just made, and whether to fit the missing methods (default ``OtherMethods()``).
     progress : callable(Step), optional
         Told each of those fits done (stage ``other methods``, k of K).
     locations : (groups (N,), number of locations), optional
@@ -116,9 +126,11 @@ def report_histories(store: Store, cal: StoredCalibration, poses, station,
         Stored runs are labelled ``"pso (calibration 4)"``, the others
         ``"pso (same poses, not stored)"``.
     """
+    others = others or OtherMethods()
+    fit_missing, max_poses = others.fit_missing, others.max_poses
     out = other_histories(store, cal)
     have = {label.split(" ", 1)[0] for label in out} | {cal.method}
-    for method, hist in (fitted or {}).items():
+    for method, hist in (others.fitted or {}).items():
         if method not in have and len(hist):
             out[f"{method} (same poses, not stored)"] = [float(h) for h in hist]
             have.add(method)

@@ -18,7 +18,7 @@ from typing import Any, NamedTuple
 from calibrate.gof import location_groups
 from calibrate.json_safe import json_safe
 from calibrate.progress import ProgressCallback, report_step
-from daq.nightly.compare import report_histories
+from daq.nightly.compare import OtherMethods, report_histories
 from daq.nightly.run import one_blas_thread
 from daq.settings import Settings
 from daq.store.files import Output, write_atomic
@@ -44,12 +44,11 @@ class PublishedReport(NamedTuple):
 
 
 def build_report(store: Store, cal: StoredCalibration, settings: Settings, out_dir: Path,
-                 fitted: dict[str, list[float]] | None = None, fit_missing: bool = True,
-                 simulated: bool = False, limits: Any = None,
+                 others: OtherMethods | None = None, simulated: bool = False, limits: Any = None,
                  progress: ProgressCallback | None = None) -> PublishedReport:
     """Write the report of ``cal`` (poses from the store) into ``out_dir``.
 
-    ``fitted`` and ``fit_missing`` are those of :func:`report_histories`;
+    ``others`` says which other methods the convergence plot shows (:class:`OtherMethods`);
     ``simulated`` marks the certificate SIMULATED whatever the boards (the demo);
     ``limits`` (:class:`daq.nightly.report.ReportLimits`) says where the page
     stops showing every pose; ``progress`` is told each step (reading the
@@ -58,7 +57,7 @@ def build_report(store: Store, cal: StoredCalibration, settings: Settings, out_d
     from daq.nightly.report import DEFAULT_LIMITS, write_report  # matplotlib: only here
 
     with one_blas_thread():
-        data = _report_data(store, cal, settings, fitted, fit_missing, simulated, progress)
+        data = _report_data(store, cal, settings, others or OtherMethods(), simulated, progress)
         return PublishedReport(write_report(data, settings.station, out_dir, protect=[settings.db],
                                             limits=limits or DEFAULT_LIMITS, progress=progress),
                                data.certificate.number)
@@ -74,20 +73,19 @@ def report_page(store: Store, cal: StoredCalibration, settings: Settings) -> str
     from daq.nightly.report import render_html, report_images
 
     with one_blas_thread():
-        data = _report_data(store, cal, settings, None, False, issue=False)
+        data = _report_data(store, cal, settings, OtherMethods(fit_missing=False), issue=False)
         return render_html(data, report_images(data, settings.station))
 
 
-def _report_data(store: Store, cal: StoredCalibration, settings: Settings,
-                 fitted: dict[str, list[float]] | None, fit_missing: bool, simulated: bool = False,
-                 progress: ProgressCallback | None = None, issue: bool = True):
+def _report_data(store: Store, cal: StoredCalibration, settings: Settings, others: OtherMethods,
+                 simulated: bool = False, progress: ProgressCallback | None = None, issue: bool = True):
     from daq.nightly.certificate import gather_certificate, used_poses  # matplotlib: only here
     from daq.nightly.report import report_data
 
     report_step(progress, "reading poses", 0)
     poses = used_poses(store, cal)
     locations = location_groups(poses.targets_m, poses.elbows)  # once, for the fits and the page
-    histories = report_histories(store, cal, poses, settings.station, fitted, fit_missing, progress=progress,
+    histories = report_histories(store, cal, poses, settings.station, others, progress=progress,
                                  locations=locations)
     report_step(progress, "certificate", 0)
     cert = gather_certificate(store, cal, settings.station, settings.verification, simulated=simulated, issue=issue,
@@ -107,7 +105,7 @@ def publish_nightly(store: Store, cal: StoredCalibration, settings: Settings, ro
     """Write the nightly run's verification (``verification.json``: the candidate's and the
     baseline's, or why it was skipped) and the candidate's certificate into a dated folder."""
     out = nightly_folder(root, cal.id, now)
-    published = build_report(store, cal, settings, out, fit_missing=False)
+    published = build_report(store, cal, settings, out, OtherMethods(fit_missing=False))
     body = json.dumps(json_safe({"calibration_id": cal.id, "verification": verification}), indent=2,
                       allow_nan=False) + "\n"
     path = write_atomic(out / "verification.json", body, protect=[settings.db], output=NIGHTLY_VERIFICATION)

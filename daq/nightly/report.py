@@ -517,48 +517,9 @@ def render_html(data: ReportData, images: Mapping[str, bytes], limits: ReportLim
     gives figures of all and the worst, and links to ``poses.csv``.
     """
     esc = html.escape
-    n_txt = f"{len(data.pose_ids)}"
-    if data.n_distinct is not None and data.n_distinct < len(data.pose_ids):
-        n_txt += f" ({data.n_distinct} distinct readings)"
-    if data.n_locations is not None and data.n_locations < len(data.pose_ids):
-        n_txt += (f" at {data.n_locations} locations (target and elbow; the fit and its uncertainty count "
-                  "each location once)")
-    facts = [f"<li>status: {esc(data.status)}</li>", f"<li>poses: {n_txt}</li>"]
-    for key, val in data.summary.items():
-        if val is not None and key != "final_cost_unit":
-            facts.append(f"<li>{esc(_fact(key, val, data))}</li>")
-    prow = []
-    for i, name in enumerate(PARAM_NAMES):
-        unit = PARAM_UNITS[i]
-        if data.identified[i]:
-            note = "identified"
-        elif data.free[i]:
-            note = "<b>not identifiable</b> (held at nominal or lumped)"
-        else:
-            note = "fixed"
-        prow.append(
-            f"<tr><td>{name}</td><td>{'deg' if unit == 'deg' else 'mm'}</td><td>{_fmt_param(data.nominal[i], unit)}</td>"
-            f"<td>{_fmt_param(data.estimated[i], unit)}</td><td>{_fmt_param(data.std[i], unit)}</td>"
-            f"<td>{note}</td></tr>"
-        )
+    facts = _facts(data)
+    prow = _parameter_rows(data)
     pose_table = _pose_table(data, limits)
-    figs = []
-    captions = {
-        "errors_per_axis.png": "Position error of every pose per axis, nominal and estimated parameters.",
-        "convergence.png": "Best cost per iteration of this fit and of the other methods on the same poses.",
-        "plate_map.png": "Plate map of captured holes, coloured by residual; arrows show the x-y residual.",
-    }
-    n = len(data.pose_ids)
-    if n > limits.plot_poses:  # the plots aggregate: the page says how
-        bins = min(limits.plot_bins, n)
-        captions["errors_per_axis.png"] = (
-            f"Position error per axis, nominal and estimated parameters; aggregated: {n:,} poses in {bins} bins "
-            f"of about {n / bins:,.0f} consecutive poses, the median and the 5–95 % band of each (every pose is "
-            f"in {POSES_CSV}).")
-        where = "" if data.n_locations is None else f" at each of their {data.n_locations:,} locations"
-        captions["plate_map.png"] = (
-            f"Plate map of captured holes; aggregated: the mean residual of {n:,} poses{where} (target and "
-            "elbow), coloured by its size; arrows show its x-y part.")
     cert = data.certificate
     sections: dict[str, str] = {}
     if cert is not None:
@@ -566,10 +527,7 @@ def render_html(data: ReportData, images: Mapping[str, bytes], limits: ReportLim
 
         sections = render_certificate(cert, {k: v for k, v in images.items() if k in CERTIFICATE_PLOTS}, _data_uri)
         images = {k: v for k, v in images.items() if k not in CERTIFICATE_PLOTS}
-    for name, png in images.items():
-        uri = _data_uri(png)
-        figs.append(f'<figure><img src="{uri}" alt="{esc(name)}"><figcaption>{esc(captions.get(name, name))}'
-                    f' (<a href="{esc(name)}">{esc(name)}</a>)</figcaption></figure>')
+    figs = _figures(data, images, limits)
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>{esc(data.title)}</title>
 <style>
@@ -607,6 +565,68 @@ figure {{ margin: 1.5em 0; }}
 {pose_table}
 </body></html>
 """
+
+
+def _facts(data: ReportData) -> list[str]:
+    """The page's list of facts: status, poses (distinct readings, locations), the fit's summary."""
+    esc = html.escape
+    n_txt = f"{len(data.pose_ids)}"
+    if data.n_distinct is not None and data.n_distinct < len(data.pose_ids):
+        n_txt += f" ({data.n_distinct} distinct readings)"
+    if data.n_locations is not None and data.n_locations < len(data.pose_ids):
+        n_txt += (f" at {data.n_locations} locations (target and elbow; the fit and its uncertainty count "
+                  "each location once)")
+    facts = [f"<li>status: {esc(data.status)}</li>", f"<li>poses: {n_txt}</li>"]
+    for key, val in data.summary.items():
+        if val is not None and key != "final_cost_unit":
+            facts.append(f"<li>{esc(_fact(key, val, data))}</li>")
+    return facts
+
+
+def _parameter_rows(data: ReportData) -> list[str]:
+    """The parameter table's rows: nominal, estimated, σ, and whether the data identified each."""
+    prow = []
+    for i, name in enumerate(PARAM_NAMES):
+        unit = PARAM_UNITS[i]
+        if data.identified[i]:
+            note = "identified"
+        elif data.free[i]:
+            note = "<b>not identifiable</b> (held at nominal or lumped)"
+        else:
+            note = "fixed"
+        prow.append(
+            f"<tr><td>{name}</td><td>{'deg' if unit == 'deg' else 'mm'}</td><td>{_fmt_param(data.nominal[i], unit)}</td>"
+            f"<td>{_fmt_param(data.estimated[i], unit)}</td><td>{_fmt_param(data.std[i], unit)}</td>"
+            f"<td>{note}</td></tr>"
+        )
+    return prow
+
+
+def _figures(data: ReportData, images: Mapping[str, bytes], limits: ReportLimits) -> list[str]:
+    """The report's own plots embedded, each with its caption (saying how a large one aggregates)."""
+    esc = html.escape
+    captions = {
+        "errors_per_axis.png": "Position error of every pose per axis, nominal and estimated parameters.",
+        "convergence.png": "Best cost per iteration of this fit and of the other methods on the same poses.",
+        "plate_map.png": "Plate map of captured holes, coloured by residual; arrows show the x-y residual.",
+    }
+    n = len(data.pose_ids)
+    if n > limits.plot_poses:  # the plots aggregate: the page says how
+        bins = min(limits.plot_bins, n)
+        captions["errors_per_axis.png"] = (
+            f"Position error per axis, nominal and estimated parameters; aggregated: {n:,} poses in {bins} bins "
+            f"of about {n / bins:,.0f} consecutive poses, the median and the 5–95 % band of each (every pose is "
+            f"in {POSES_CSV}).")
+        where = "" if data.n_locations is None else f" at each of their {data.n_locations:,} locations"
+        captions["plate_map.png"] = (
+            f"Plate map of captured holes; aggregated: the mean residual of {n:,} poses{where} (target and "
+            "elbow), coloured by its size; arrows show its x-y part.")
+    figs = []
+    for name, png in images.items():
+        uri = _data_uri(png)
+        figs.append(f'<figure><img src="{uri}" alt="{esc(name)}"><figcaption>{esc(captions.get(name, name))}'
+                    f' (<a href="{esc(name)}">{esc(name)}</a>)</figcaption></figure>')
+    return figs
 
 
 def report_images(data: ReportData, station: StationConfig, limits: ReportLimits = DEFAULT_LIMITS,

@@ -262,18 +262,33 @@ def one_blas_thread() -> AbstractContextManager[Any]:
     return threadpool_limits(limits=1, user_api="blas")
 
 
+@dataclass(frozen=True)
+class NightlyOptions:
+    """How a nightly run treats its candidate, besides the fit, the policy and the guard.
+
+    ``release``: judge the candidate by the policy but never make it active: it is stored,
+    verified and left for a person to release (the ``release`` promotion mode); the record
+    says whether the rules recommend it. ``verification_mpe``: the MPEs of the stored
+    verification results (a :class:`calibrate.verification.VerificationConfig`; default the
+    built-in ones). ``track_drift``: track the nights since the calibration in service
+    against it (:func:`_after_drift`).
+    """
+
+    release: bool = False
+    verification_mpe: Any = None
+    track_drift: bool = True
+
+
 def calibrate_and_promote(
     store: Store,
     station: StationConfig,
     fit: FitOptions | None = None,
     policy: PromotionPolicy | None = None,
     guard: OutlierGuard | None = None,
+    options: NightlyOptions | None = None,
     *,
-    release: bool = False,
     progress: ProgressCallback | None = None,
     callback: Callable[[int, float], object] | None = None,
-    verification_mpe: Any = None,
-    track_drift: bool = True,
 ) -> NightlyResult:
     """Run one nightly recalibration on ``store``: check, fit, assess, decide, record.
 
@@ -292,20 +307,14 @@ def calibrate_and_promote(
     guard : OutlierGuard, optional
         Which poses are outliers, and whether to exclude them (soft delete
         with the reason) and refit without them.
-    release : bool
-        Judge the candidate by the policy but never make it active: it is
-        stored, verified and left for a person to release (the ``release``
-        promotion mode); the record says whether the rules recommend it.
+    options : NightlyOptions, optional
+        Release only, the verification's MPEs, drift tracking (default ``NightlyOptions()``).
     callback : callable(iteration, best_cost), optional
         Told each iteration of each fit.
     progress : callable(Step), optional
         Told the steps of the run: each fit's iterations (stage ``lm fit``,
         with its best cost), the cross-validation folds (fold k of K), the
         verification and the storing.
-    verification_mpe : calibrate.verification.VerificationConfig, optional
-        The MPEs of the stored verification results (default: the built-in ones).
-    track_drift : bool
-        Track the nights since the calibration in service against it (:func:`_after_drift`).
 
     Returns
     -------
@@ -321,51 +330,75 @@ def calibrate_and_promote(
     fit = FitOptions() if fit is None else fit
     policy = PromotionPolicy() if policy is None else policy
     guard = OutlierGuard() if guard is None else guard
+    options = NightlyOptions() if options is None else options
     _check_options(fit, guard)
-    finding, only, policy = _after_drift(store, station, policy) if track_drift else (None, None, policy)
+    finding, only, policy = _after_drift(store, station, policy) if options.track_drift else (None, None, policy)
     with one_blas_thread():
         guarded = _fit_guarded(store, station, fit, guard, callback, progress, only)
-    report, poses, outliers, excluded = guarded.report, guarded.fitted, guarded.outliers, guarded.excluded
-    counts, targets = pose_arrays(poses)
-    # the baseline is judged on the same poses as the fit: at the reference temperature
-    targets = reference_targets_m(counts, targets, session_temperatures_c(store, poses), station)
+    report, poses, outliers = guarded.report, guarded.fitted, guarded.outliers
+    counts, targets = _at_reference_temperature(store, station, poses)
     blocking = [] if fit.robust else outliers
-    # The decision and the promotion are one write transaction: the baseline is
-    # the calibration active at the moment of promoting, not when the fit began
-    # (another run may have promoted one meanwhile; it waits for this one to end).
-    # The verification of both is inside it too, against that same baseline.
+    # The decision and the promotion are one write transaction: the baseline is the calibration
+    # active at the moment of promoting, not when the fit began (another run may have promoted
+    # one meanwhile; it waits for this one to end), and both are verified against it in there.
     report_step(progress, "verifying and storing", 0)
     with store.transaction():  # the decision, exclusions and the calibration: all or nothing
         baseline = baseline_on(store, counts, targets, station, session_plate_setups(store, poses))
         decision = _drift_named(finding, decide_promotion(report, baseline, policy, outliers=blocking))
-        checked = _verify_both(store, station, report, verification_mpe)
+        checked = _verify_both(store, station, report, options.verification_mpe)
         if checked.candidate is not None and decision.promoted and policy.mode == "auto":
             decision = verification_blocks(checked.candidate, checked.baseline, baseline.label) or decision
         rules = decision
-        if release:  # judged by the rules, put in service only by a person
-            decision = Decision(code=DecisionCode.AWAITING_RELEASE,
-                                reason=f"awaiting release by a person; the promotion rules "
-                                       f"{'recommend it' if rules.promoted else 'do not recommend it'}: {rules.reason}")
-        record = CalibrationRecord(
-            fit=FitRecord.model_validate(json_safe(report.to_dict())),
-            history=json_safe(np.asarray(getattr(report, "history", ()), dtype=float)),
-            outliers=tuple(o.record() for o in outliers), excluded_outliers=tuple(o.record() for o in excluded),
-            baseline=BaselineRecord(label=baseline.label, sum_rms_m=json_safe(baseline.sum_rms_m),
-                                    calibration_id=baseline.calibration_id),
-            verification=checked.summary(), verification_skipped=checked.skipped, decision=decision,
-            recommended=rules.promoted if release else None,
-            probe=ProbeRecord(id=station.probe.id, length_m=station.probe.nominal_length_m(station.arm),
-                              other_probe_poses_left_out=guarded.other_probes),
-            left_out_outliers=tuple(o.record() for o in guarded.left_out), outlier_shift_sigma=guarded.shift_sigma,
-        )
-        cid = _store(store, station, record, report, poses, fit, excluded, checked, baseline)
-    # the run failed, for a scheduler, when a person must act: re-tag or exclude poses, take
-    # more poses over the volume, or finish a search with lm (even when promotion was not asked)
-    failed = rules.needs_a_person or bool(blocking) or getattr(report, "converged", True) is False
+        if options.release:  # judged by the rules, put in service only by a person
+            decision = _awaiting_release(rules)
+        record = _calibration_record(station, guarded, baseline, checked, decision,
+                                     rules.promoted if options.release else None)
+        cid = _store(store, station, record, guarded, fit, checked, baseline)
     return NightlyResult(
         report=report, record=record, calibration_id=cid, decision=decision,
-        outliers=outliers, excluded=excluded, left_out=guarded.left_out, baseline=baseline,
-        exit_code=CalibrationError.exit_code if failed else 0, verification=checked.stored(cid), drift=finding,
+        outliers=outliers, excluded=guarded.excluded, left_out=guarded.left_out, baseline=baseline,
+        exit_code=_exit_code(rules, blocking, report), verification=checked.stored(cid), drift=finding,
+    )
+
+
+def _at_reference_temperature(store: Store, station: StationConfig, poses: PoseColumns
+                              ) -> tuple[np.ndarray, np.ndarray]:
+    """The fitted poses' counts and targets (m) at the reference temperature: the baseline is
+    judged on the same poses as the fit."""
+    counts, targets = pose_arrays(poses)
+    return counts, reference_targets_m(counts, targets, session_temperatures_c(store, poses), station)
+
+
+def _exit_code(rules: Decision, blocking: list[Outlier], report: Any) -> int:
+    """The run failed, for a scheduler, when a person must act: re-tag or exclude poses, take
+    more poses over the volume, or finish a search with lm (even when promotion was not asked)."""
+    failed = rules.needs_a_person or bool(blocking) or getattr(report, "converged", True) is False
+    return CalibrationError.exit_code if failed else 0
+
+
+def _awaiting_release(rules: Decision) -> Decision:
+    """The decision of a run in the ``release`` mode: stored, awaiting a person, with the rules' verdict."""
+    verdict = "recommend it" if rules.promoted else "do not recommend it"
+    return Decision(code=DecisionCode.AWAITING_RELEASE,
+                    reason=f"awaiting release by a person; the promotion rules {verdict}: {rules.reason}")
+
+
+def _calibration_record(station: StationConfig, guarded: _Guarded, baseline: ActiveEvaluation,
+                        checked: _Verified, decision: Decision, recommended: bool | None) -> CalibrationRecord:
+    """The calibration's record as stored: the fit, its outliers, the baseline, the verification, the decision."""
+    report = guarded.report
+    return CalibrationRecord(
+        fit=FitRecord.model_validate(json_safe(report.to_dict())),
+        history=json_safe(np.asarray(getattr(report, "history", ()), dtype=float)),
+        outliers=tuple(o.record() for o in guarded.outliers),
+        excluded_outliers=tuple(o.record() for o in guarded.excluded),
+        baseline=BaselineRecord(label=baseline.label, sum_rms_m=json_safe(baseline.sum_rms_m),
+                                calibration_id=baseline.calibration_id),
+        verification=checked.summary(), verification_skipped=checked.skipped, decision=decision,
+        recommended=recommended,
+        probe=ProbeRecord(id=station.probe.id, length_m=station.probe.nominal_length_m(station.arm),
+                          other_probe_poses_left_out=guarded.other_probes),
+        left_out_outliers=tuple(o.record() for o in guarded.left_out), outlier_shift_sigma=guarded.shift_sigma,
     )
 
 
@@ -531,10 +564,11 @@ def guard_residuals_m(params15: np.ndarray, counts: np.ndarray, targets_m: np.nd
     return out
 
 
-def _store(store: Store, station: StationConfig, record: CalibrationRecord, report: Any, poses: PoseColumns,
-           fit: FitOptions, excluded: list[Outlier], checked: _Verified, baseline: ActiveEvaluation) -> int:
+def _store(store: Store, station: StationConfig, record: CalibrationRecord, guarded: _Guarded,
+           fit: FitOptions, checked: _Verified, baseline: ActiveEvaluation) -> int:
     """Exclude the outliers, store the calibration (active when promoted) and both verifications."""
-    for o in excluded:
+    report, poses = guarded.report, guarded.fitted
+    for o in guarded.excluded:
         if o.pose_id is None:  # every stored pose has an id: find_outliers was given them
             continue
         store.exclude_pose(o.pose_id, f"outlier in nightly calibration: residual {o.residual_m * 1e3:.1f} mm "

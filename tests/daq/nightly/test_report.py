@@ -134,7 +134,7 @@ def test_report_of_a_swarm_shows_its_history_and_the_other_runs(calibrated_db, t
 
 @pytest.mark.timeout(120)
 def test_convergence_plot_has_every_method_on_the_same_poses(calibrated_db, lm_report):
-    from daq.nightly.compare import report_histories
+    from daq.nightly.compare import OtherMethods, report_histories
 
     path, ids = calibrated_db
     out, hist = lm_report
@@ -148,11 +148,11 @@ def test_convergence_plot_has_every_method_on_the_same_poses(calibrated_db, lm_r
         cal = store.calibration(ids["lm"])
         poses = [store.pose(i) for i in cal.pose_ids]
         # runs just made (the demo's comparison) are used instead of fitting again
-        given = report_histories(store, cal, poses, STATION, fitted={"ga": [3.0, 2.0, 1.0]}, fit_missing=False)
+        given = report_histories(store, cal, poses, STATION, OtherMethods(fitted={"ga": [3.0, 2.0, 1.0]}, fit_missing=False))
         assert given == {f"pso (calibration {ids['pso']})": hist[f"pso (calibration {ids['pso']})"],
                          "ga (same poses, not stored)": [3.0, 2.0, 1.0]}
         # --no-compare: the stored runs alone
-        assert report_histories(store, cal, poses, STATION, fit_missing=False) == {
+        assert report_histories(store, cal, poses, STATION, OtherMethods(fit_missing=False)) == {
             f"pso (calibration {ids['pso']})": hist[f"pso (calibration {ids['pso']})"]}
 
 
@@ -186,6 +186,7 @@ def test_past_its_limits_the_report_summarises_and_links_every_pose_to_the_csv(c
     (beside the module's report of the same calibration within its limits)."""
     import csv
 
+    from daq.nightly.compare import OtherMethods
     from daq.nightly.publish import build_report
     from daq.nightly.report import POSES_CSV, ReportLimits
     from daq.settings import Settings
@@ -195,7 +196,7 @@ def test_past_its_limits_the_report_summarises_and_links_every_pose_to_the_csv(c
     settings = Settings(db=path)
     with open_store(path) as store:
         cal = store.calibration(ids["lm"])
-        small = build_report(store, cal, settings, tmp_path / "small", fit_missing=False,
+        small = build_report(store, cal, settings, tmp_path / "small", OtherMethods(fit_missing=False),
                              limits=ReportLimits(table_rows=10, worst_rows=5, plot_poses=10, plot_bins=6)).files
     full = {p.name for p in full_dir.iterdir()}
     assert full == {p.name for p in small} and POSES_CSV in full
@@ -237,6 +238,7 @@ def test_the_methods_fitted_for_the_plot_keep_every_location():
 def test_the_report_warns_of_repeated_identical_readings(tmp_path, true_arm, lm_report):
     from support import simulated_records
 
+    from daq.nightly.compare import OtherMethods
     from daq.nightly.publish import build_report
     from daq.settings import Settings
 
@@ -245,7 +247,7 @@ def test_the_report_warns_of_repeated_identical_readings(tmp_path, true_arm, lm_
     with open_store(path) as store:
         store.import_poses(records + [records[0]] * 3)  # one reading stored four times
         cal = store.calibration(calibrate_and_promote(store, STATION).calibration_id)
-        build_report(store, cal, Settings(db=path), tmp_path / "rep", fit_missing=False)
+        build_report(store, cal, Settings(db=path), tmp_path / "rep", OtherMethods(fit_missing=False))
     page = (tmp_path / "rep" / "index.html").read_text(encoding="utf-8")
     assert "3 of the 27 poses repeat an identical reading" in page and "only 24 distinct readings" in page
     assert "<li>poses: 27 (24 distinct readings) at 24 locations" in page

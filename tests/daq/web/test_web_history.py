@@ -12,7 +12,7 @@ from web_support import first_line, start_web, stop
 
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig
-from daq.nightly.run import calibrate_and_promote
+from daq.nightly.run import NightlyOptions, calibrate_and_promote
 from daq.service.capture import verification_plan
 from daq.settings import Settings
 from daq.store.storage import PoseRecord, open_store
@@ -151,6 +151,7 @@ def _content(db) -> tuple[str, int]:
 
 @pytest.mark.timeout(300)
 def test_viewing_a_certificate_writes_nothing_and_shows_the_number_once_issued(lab, tmp_path):
+    from daq.nightly.compare import OtherMethods
     from daq.nightly.publish import build_report
 
     _, _, cid, _, db = lab
@@ -163,7 +164,7 @@ def test_viewing_a_certificate_writes_nothing_and_shows_the_number_once_issued(l
     with open_store(db) as store:
         store.release(cid, by="Ana Lima", reason="the pose excluded after the fit slipped; the fit holds")
         number = build_report(store, store.calibration(cid), Settings(db=db), tmp_path / "rep",
-                              fit_missing=False).certificate_number
+                              OtherMethods(fit_missing=False)).certificate_number
     status, _, body = get(lab, f"/certificate/{cid}", timeout_s=240.0)
     page = body.decode()
     assert status == 200 and f"Calibration certificate No. {number:06d}" in page
@@ -252,7 +253,7 @@ def test_the_interim_check_from_the_page_and_its_chart(lab):
 def test_a_login_allowed_to_release_releases_from_the_page(lab):
     base, headers, _, _, db = lab
     with open_store(db) as store:  # a calibration of its own, awaiting release (the lab's is released above)
-        cid = calibrate_and_promote(store, STATION, release=True).calibration_id
+        cid = calibrate_and_promote(store, STATION, options=NightlyOptions(release=True)).calibration_id
         assert not store.calibration(cid).released
     kim, _ = grant(db.parent / "web-tokens.json", "kim", True, "2026-12-24T10:00:00Z")
     assert call(f"{base}/api/calibrations/{cid}/release", "POST", {"reason": "x"}, headers)[0] == 403
