@@ -59,7 +59,7 @@ from daq.nightly.conformity_pages import (
 from daq.nightly.figures import colorbar_axes, fixed_figure
 from daq.nightly.verify import describe_point, verification_poses, verify_calibration
 from daq.store.names import SIMULATED_SERIAL_PREFIX
-from daq.store.storage import PoseColumns
+from daq.store.storage import PoseColumns, Store, StoredCalibration
 
 DRAFT_HEADING = "DRAFT calibration certificate: not released, no number"
 """The heading (and the margin of every printed page) of a certificate of a calibration nobody released."""
@@ -84,7 +84,7 @@ class Approval:
     next_due: str | None  # YYYY-MM-DD, or None when not in service
 
     @classmethod
-    def of(cls, cal: Any, interval_days: int) -> Approval:
+    def of(cls, cal: StoredCalibration, interval_days: int) -> Approval:
         if cal.revoked:
             state = "revoked"
         elif cal.released:
@@ -102,6 +102,73 @@ class Approval:
 
 
 @dataclass(frozen=True)
+class CertificateSession:
+    """A session behind the certificate's poses, as its traceability table lists it."""
+
+    id: int
+    source: str
+    operator: str | None
+    started_utc: str
+    ended_utc: str | None
+    board_serial: str | None
+    firmware: str | None
+    source_file: str | None
+    n_poses: int  # calibration poses of the session the calibration used
+    n_verification: int  # verification poses of the session
+    temperature_c: float | None
+    duration_s: float | None  # by the monotonic clock, when the store that started it ended it
+    wall_clock_stepped_back: bool
+    purposes: tuple[str, ...]  # "calibration", "verification": what its poses were used for
+
+
+@dataclass(frozen=True)
+class SessionTemperature:
+    """A session's temperature at capture, and what is wrong with it ("" or None: nothing)."""
+
+    session: int
+    purposes: tuple[str, ...]
+    temperature_c: float | None
+    warning: str | None
+
+
+@dataclass(frozen=True)
+class ExcludedPose:
+    """A calibration pose excluded before the fit, with the reason given."""
+
+    id: int
+    hole: str | None
+    height_mm: float | None
+    elbow: str | None
+    reason: str | None
+    excluded_utc: str | None
+
+
+@dataclass(frozen=True)
+class Replaced:
+    """The calibration a certificate's calibration was to replace: the one active when it was
+    fitted, or the nominal arm (``id`` None)."""
+
+    id: int | None
+    label: str  # "calibration 4", "nominal arm", "calibration 4 (no longer stored)"
+    recorded: bool  # the fit kept a baseline record
+    promoted: bool  # the certificate's calibration was promoted over it
+    sum_rms_on_these_poses_m: float | None
+    holdout_sum_rms_m: float | None
+    values: tuple[float, ...] | None
+    created_utc: str | None
+    verification: dict[str, Any] | None = None  # its verification's stored form, on the same points
+
+
+@dataclass(frozen=True)
+class FitFigures:
+    """The certificate's calibration's own figures, as the comparison table shows them."""
+
+    values: tuple[float, ...]
+    holdout_txt: str = "—"
+    sum_rms_txt: str = "—"
+
+
+@dataclass(frozen=True)
 class Certificate:
     """What the certificate states beyond the calibration report."""
 
@@ -113,15 +180,15 @@ class Certificate:
     mpe: VerificationConfig
     boards: tuple[tuple[str | None, str | None], ...]
     operators: tuple[str, ...]
-    sessions: tuple[dict[str, Any], ...]
+    sessions: tuple[CertificateSession, ...]
     capture_first_utc: str | None
     capture_last_utc: str | None
     used_pose_ids: tuple[int, ...]
-    excluded: tuple[dict[str, Any], ...]
-    verification: dict[str, Any] | None
+    excluded: tuple[ExcludedPose, ...]
+    verification: dict[str, Any] | None  # the verification's stored form (VerificationResult.to_dict()), hashed
     verification_note: str | None
     uncertainty: tuple[PlateUncertainty, ...] | None
-    replaced: dict[str, Any] | None
+    replaced: Replaced | None
     correlation: np.ndarray | None
     correlation_names: tuple[str, ...]
     identified_combinations: tuple[str, ...]
@@ -132,10 +199,10 @@ class Certificate:
     issued_utc: str = ""  # when that number was issued
     simulated: bool = False
     fitted_station: StationConfig = field(default_factory=StationConfig)  # identities, as when fitted
-    temperatures: tuple[dict[str, Any], ...] = ()  # per session: id, purpose, temperature_c, warning
+    temperatures: tuple[SessionTemperature, ...] = ()
     environment_warnings: tuple[str, ...] = ()
     approval: Approval | None = None
-    extra: dict[str, Any] = field(default_factory=dict)
+    figures: FitFigures = field(default_factory=lambda: FitFigures(()))
     checks: tuple[tuple[str, Any], ...] = ()  # (date, calibrate.control.ControlVerdict): the interim checks
     replaced_out_of_control: tuple[str, ...] = ()  # the checks of the calibration it replaced that were out of control
 
@@ -152,7 +219,7 @@ class Certificate:
         return f"Calibration certificate No. {self.number_text}"
 
 
-def used_poses(store: Any, cal: Any) -> PoseColumns:
+def used_poses(store: Store, cal: StoredCalibration) -> PoseColumns:
     """The stored poses a calibration used, as columns in id order (any no longer stored left out;
     what a report shows: no sessions, settle spreads or probes)."""
     return store.pose_columns(include_excluded=True, purpose=None, ids=cal.pose_ids, extras=False)
@@ -168,21 +235,21 @@ def _fitted_station(station_json: str, station: StationConfig) -> StationConfig:
         return station
 
 
-def _temperatures(sessions: list[dict[str, Any]], station: StationConfig) -> tuple[tuple[dict[str, Any], ...],
-                                                                                  tuple[str, ...]]:
+def _temperatures(sessions: list[CertificateSession], station: StationConfig
+                  ) -> tuple[tuple[SessionTemperature, ...], tuple[str, ...]]:
     """Each session's temperature at capture and what is wrong with it (outside the range, not recorded)."""
     env = station.environment
     rows, warnings = [], []
     for s in sessions:
-        t = s.get("temperature_c")
+        t = s.temperature_c
         why = ("not recorded" if t is None else env.outside(float(t)))
-        rows.append({"session": s["id"], "purposes": s["purposes"], "temperature_c": t, "warning": why})
+        rows.append(SessionTemperature(s.id, s.purposes, t, why))
         if why:
-            warnings.append(f"session {s['id']}: temperature {why}")
+            warnings.append(f"session {s.id}: temperature {why}")
     return tuple(rows), tuple(warnings)
 
 
-def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: VerificationConfig,
+def gather_certificate(store: Store, cal: StoredCalibration, station: StationConfig, mpe: VerificationConfig,
                        simulated: bool = False, issue: bool = True, artefacts: tuple[Any, ...] = ()) -> Certificate:
     """Everything the certificate of ``cal`` states, from the store.
 
@@ -208,22 +275,20 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
             continue
         n_cal = per_session[sid]["n_poses"] if sid in per_session else 0
         n_ver = sum(p.session_id == s.id for p in vpts)
-        sessions.append({"id": s.id, "source": s.source, "operator": s.operator, "started_utc": s.started_utc,
-                         "ended_utc": s.ended_utc, "board_serial": s.board_serial, "firmware": s.firmware,
-                         "source_file": s.source_file, "n_poses": n_cal, "n_verification": n_ver,
-                         "temperature_c": s.temperature_c, "duration_s": s.duration_s,
-                         "wall_clock_stepped_back": s.wall_clock_stepped_back,
-                         "purposes": tuple(k for k, n in (("calibration", n_cal), ("verification", n_ver)) if n)})
-    simulated = simulated or any((s["board_serial"] or "").startswith(SIMULATED_SERIAL_PREFIX) for s in sessions)
+        sessions.append(CertificateSession(
+            id=s.id, source=s.source, operator=s.operator, started_utc=s.started_utc, ended_utc=s.ended_utc,
+            board_serial=s.board_serial, firmware=s.firmware, source_file=s.source_file, n_poses=n_cal,
+            n_verification=n_ver, temperature_c=s.temperature_c, duration_s=s.duration_s,
+            wall_clock_stepped_back=s.wall_clock_stepped_back,
+            purposes=tuple(k for k, n in (("calibration", n_cal), ("verification", n_ver)) if n)))
+    simulated = simulated or any((s.board_serial or "").startswith(SIMULATED_SERIAL_PREFIX) for s in sessions)
     temperatures, env_warnings = _temperatures(sessions, fitted)
-    boards = tuple(sorted({(s["board_serial"], s["firmware"]) for s in sessions if s["board_serial"] or s["firmware"]},
-                          key=str))
-    operators = tuple(sorted({s["operator"] for s in sessions if s["operator"]}))
+    boards = tuple(sorted({(s.board_serial, s.firmware) for s in sessions if s.board_serial or s.firmware}, key=str))
+    operators = tuple(sorted({s.operator for s in sessions if s.operator}))
     times = sorted([r["first_utc"] for r in per_session.values()] + [r["last_utc"] for r in per_session.values()])
     used = set(cal.pose_ids)
     excluded = tuple(
-        {"id": p.id, "hole": p.hole, "height_mm": p.height_mm, "elbow": p.elbow, "reason": p.excluded_reason,
-         "excluded_utc": p.excluded_utc}
+        ExcludedPose(p.id, p.hole, p.height_mm, p.elbow, p.excluded_reason, p.excluded_utc)
         for p in store.poses(purpose="calibration", only_excluded=True)
         if p.id not in used and p.created_utc <= cal.created_utc
     )
@@ -237,7 +302,7 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
     ident = np.array(cal.record.fit.identified or (False,) * len(PARAM_NAMES), dtype=bool)
     corr = correlation_matrix(cov, ident) if cov is not None and ident.any() else None
     replaced = _replaced(store, cal, station, mpe, vpts)
-    checks, replaced_out = _interim_checks(store, cal.id, replaced["id"])
+    checks, replaced_out = _interim_checks(store, cal.id, replaced.id)
     v_sha = None if verification is None else hashlib.sha256(
         json.dumps(json_safe(verification), sort_keys=True, allow_nan=False).encode("utf-8")).hexdigest()
     numbered = (store.certificate_number(cal.id, v_sha, simulated) if issue
@@ -256,15 +321,15 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
         issued_utc="" if numbered is None else numbered.issued_utc, simulated=simulated, fitted_station=fitted,
         temperatures=temperatures, environment_warnings=env_warnings, checks=checks, replaced_out_of_control=replaced_out,
         approval=Approval.of(cal, fitted.identity.calibration_interval_days),
-        extra={
-            "values": list(cal.values),
-            "holdout_txt": "—" if cal.holdout_sum_rms_m is None else f"{cal.holdout_sum_rms_m * 1e3:.3f} mm",
-            "sum_rms_txt": "—" if cal.sum_rms_estimated_m is None else f"{cal.sum_rms_estimated_m * 1e3:.3f} mm",
-        },
+        figures=FitFigures(
+            values=tuple(cal.values),
+            holdout_txt="—" if cal.holdout_sum_rms_m is None else f"{cal.holdout_sum_rms_m * 1e3:.3f} mm",
+            sum_rms_txt="—" if cal.sum_rms_estimated_m is None else f"{cal.sum_rms_estimated_m * 1e3:.3f} mm",
+        ),
     )
 
 
-def _interim_checks(store: Any, calibration_id: int, replaced_id: int | None
+def _interim_checks(store: Store, calibration_id: int, replaced_id: int | None
                     ) -> tuple[tuple[tuple[str, Any], ...], tuple[str, ...]]:
     """The chart of a calibration's interim checks, and the checks out of control of the one it replaced."""
     from daq.nightly.check import chart_of, out_of_control_since
@@ -273,7 +338,8 @@ def _interim_checks(store: Any, calibration_id: int, replaced_id: int | None
     return tuple(chart_of(store, calibration_id)), out
 
 
-def _replaced(store: Any, cal: Any, station: StationConfig, mpe: VerificationConfig, vpts: list) -> dict[str, Any]:
+def _replaced(store: Store, cal: StoredCalibration, station: StationConfig, mpe: VerificationConfig,
+              vpts: list) -> Replaced:
     """The calibration ``cal`` was to replace: the one active when it was fitted (or the nominal arm)."""
     base = cal.record.baseline
     recorded = base is not None
@@ -284,25 +350,22 @@ def _replaced(store: Any, cal: Any, station: StationConfig, mpe: VerificationCon
             prev = store.calibration(int(prev_id))
         except InputError:
             prev = None
-    out: dict[str, Any] = {
-        "id": None if prev is None else prev.id,
-        "label": f"calibration {prev.id}" if prev is not None else ("nominal arm" if prev_id is None else
-                                                                      f"calibration {prev_id} (no longer stored)"),
-        "recorded": recorded,
-        "promoted": bool(cal.promoted),
-        "sum_rms_on_these_poses_m": None if base is None else base.sum_rms_m,
-        "holdout_sum_rms_m": None if prev is None else prev.holdout_sum_rms_m,
-        "values": None if prev is None else list(prev.values),
-        "created_utc": None if prev is None else prev.created_utc,
-        "verification": None,
-    }
+    verification = None
     if vpts and (prev is not None or prev_id is None):
         try:
-            out["verification"] = verify_calibration(store, station, mpe, prev, poses=vpts,
-                                                     record=False).to_dict(include_pairs=False)
+            verification = verify_calibration(store, station, mpe, prev, poses=vpts,
+                                              record=False).to_dict(include_pairs=False)
         except InputError:
             pass
-    return out
+    return Replaced(
+        id=None if prev is None else prev.id,
+        label=f"calibration {prev.id}" if prev is not None else ("nominal arm" if prev_id is None else
+                                                                   f"calibration {prev_id} (no longer stored)"),
+        recorded=recorded, promoted=bool(cal.promoted),
+        sum_rms_on_these_poses_m=None if base is None else base.sum_rms_m,
+        holdout_sum_rms_m=None if prev is None else prev.holdout_sum_rms_m,
+        values=None if prev is None else tuple(prev.values), created_utc=None if prev is None else prev.created_utc,
+        verification=verification)
 
 
 # ------------------------------------------------------------------- plots
@@ -427,10 +490,10 @@ def _esc(v: Any) -> str:
     return html.escape("" if v is None else str(v))
 
 
-def _session_span(s: dict[str, Any]) -> str:
+def _session_span(s: CertificateSession) -> str:
     """A session's duration by the monotonic clock, and a note when its wall-clock end reads before its start."""
-    text = "—" if s.get("duration_s") is None else f"{s['duration_s']:.0f} s"
-    if s.get("wall_clock_stepped_back"):
+    text = "—" if s.duration_s is None else f"{s.duration_s:.0f} s"
+    if s.wall_clock_stepped_back:
         text += " (wall clock stepped back during the session: its end reads before its start)"
     return text
 
@@ -512,9 +575,9 @@ def _environment_html(cert: Certificate) -> str:
     lo, hi = cert.fitted_station.environment.allowed_temperature_c
     rows = []
     for t in cert.temperatures:
-        temp = "not recorded" if t["temperature_c"] is None else f"{t['temperature_c']:g} °C"
-        check = f"<span class=warning>{_esc(t['warning'])}</span>" if t["warning"] else "within range"
-        rows.append(f"<tr><td>{t['session']}</td><td>{_esc(', '.join(t['purposes']))}</td><td>{temp}</td>"
+        temp = "not recorded" if t.temperature_c is None else f"{t.temperature_c:g} °C"
+        check = f"<span class=warning>{_esc(t.warning)}</span>" if t.warning else "within range"
+        rows.append(f"<tr><td>{t.session}</td><td>{_esc(', '.join(t.purposes))}</td><td>{temp}</td>"
                     f"<td>{check}</td></tr>")
     warn = "".join(f"<p class=warning>Warning: {_esc(w)}.</p>" for w in cert.environment_warnings)
     return f"""<section class=keep>
@@ -667,46 +730,56 @@ def render_certificate(cert: Certificate, images: dict[str, bytes], uri) -> dict
     page): ``css``, ``banner``, ``summary``, ``model_heading``, ``uncertainty``, ``fit``,
     ``comparison``, ``traceability`` (``uri`` turns PNG bytes into an img src)."""
     v = cert.verification
-    mpe = cert.mpe
     sections = {"css": _certificate_css(cert)}
     sections["banner"] = ("<p class=simulated id=simulated>SIMULATED: these data come from a simulated board or the "
                           "demo; this is not a calibration of a real arm.</p>" if cert.simulated else "")
-    # --- the verdict, first
-    if v is None:
-        verdict = f"<p class=verdict>Verification: not done — {_esc(cert.verification_note)}.</p>"
-    else:
-        word = "PASSED" if v["passed"] else "FAILED"
-        why = "" if v["passed"] else " (" + _esc("; ".join(v["failures"])) + ")"
-        verdict = (f"<p class='verdict {'pass' if v['passed'] else 'fail'}'>Verification {word}{why}: "
-                   f"the largest length error is {_mm3(v['length']['e_max_mm'])} over {v['length']['n_pairs']} "
-                   f"lengths (MPE_E = {mpe.length_a_mm:g} mm + L/{mpe.length_k:g}) and the largest articulation "
-                   f"spread is {_mm3(v['articulation']['l_max_mm'])} over {v['articulation']['n_locations']} "
-                   f"locations (MPE_L = {mpe.articulation_mm:g} mm), on {v['n_points']} verification points. "
-                   f"{_esc(decision_sentence(v))}</p>")
+    checks_fig = (_fig(CHECKS_PLOT, images, "The interim checks against their control limits.", uri)
+                  if cert.checks else "")
     sections["summary"] = "".join((
-        verdict, _identity_html(cert), _environment_html(cert), _mpe_html(cert), _results_html(cert, images, uri),
-        _test_uncertainty_html(cert), _decision_html(cert), conformity_html(v),
-        checks_html(cert.checks, _fig(CHECKS_PLOT, images, "The interim checks against their control limits.", uri)
-                    if cert.checks else "", cert.replaced_out_of_control, cert.replaced.get("label") if cert.replaced
-                    else None),
+        _verdict_html(cert), _identity_html(cert), _environment_html(cert), _mpe_html(cert),
+        _results_html(cert, images, uri), _test_uncertainty_html(cert), _decision_html(cert), conformity_html(v),
+        checks_html(cert.checks, checks_fig, cert.replaced_out_of_control,
+                    cert.replaced.label if cert.replaced else None),
         _deviations_html(cert), _approval_html(cert),
     ))
     sections["model_heading"] = ("<h2>Calibration model and fit details</h2><p>How the calibration was made: the "
                                  "fit's figures, the predicted uncertainty of a measured point, the errors on the "
                                  "calibration poses, the parameters, and the records behind them.</p>")
+    sections["traceability"] = _traceability_html(cert)
+    sections["uncertainty"] = _plate_uncertainty_html(cert, images, uri)
+    sections["comparison"] = _comparison_html(cert)
+    sections["fit"] = _fit_html(cert, images, uri)
+    return sections
 
-    # --- traceability
+
+def _verdict_html(cert: Certificate) -> str:
+    """The verdict, first: passed or failed, the largest E and L against their MPEs, the decision."""
+    v, mpe = cert.verification, cert.mpe
+    if v is None:
+        return f"<p class=verdict>Verification: not done — {_esc(cert.verification_note)}.</p>"
+    word = "PASSED" if v["passed"] else "FAILED"
+    why = "" if v["passed"] else " (" + _esc("; ".join(v["failures"])) + ")"
+    return (f"<p class='verdict {'pass' if v['passed'] else 'fail'}'>Verification {word}{why}: "
+            f"the largest length error is {_mm3(v['length']['e_max_mm'])} over {v['length']['n_pairs']} "
+            f"lengths (MPE_E = {mpe.length_a_mm:g} mm + L/{mpe.length_k:g}) and the largest articulation "
+            f"spread is {_mm3(v['articulation']['l_max_mm'])} over {v['articulation']['n_locations']} "
+            f"locations (MPE_L = {mpe.articulation_mm:g} mm), on {v['n_points']} verification points. "
+            f"{_esc(decision_sentence(v))}</p>")
+
+
+def _traceability_html(cert: Certificate) -> str:
+    """Software, calibration, station configuration, boards, operators, sessions, excluded poses."""
     srows = "".join(
-        f"<tr><td>{s['id']}</td><td>{_esc(s['source'])}</td><td>{_esc(s['operator'] or '—')}</td>"
-        f"<td>{_esc(s['started_utc'])}</td><td>{_esc(s['ended_utc'] or '—')}</td><td>{_session_span(s)}</td>"
-        f"<td>{_esc(s['board_serial'] or '—')}</td><td>{_esc(s['firmware'] or '—')}</td>"
-        f"<td>{_esc(s['source_file'] or '')}</td><td>{s['n_poses']}</td><td>{s['n_verification']}</td></tr>"
+        f"<tr><td>{s.id}</td><td>{_esc(s.source)}</td><td>{_esc(s.operator or '—')}</td>"
+        f"<td>{_esc(s.started_utc)}</td><td>{_esc(s.ended_utc or '—')}</td><td>{_session_span(s)}</td>"
+        f"<td>{_esc(s.board_serial or '—')}</td><td>{_esc(s.firmware or '—')}</td>"
+        f"<td>{_esc(s.source_file or '')}</td><td>{s.n_poses}</td><td>{s.n_verification}</td></tr>"
         for s in cert.sessions
     )
     exrows = "".join(
-        f"<tr><td>{e['id']}</td><td>{_esc(e['hole'] or '')}</td>"
-        f"<td>{_height(e['height_mm'])}</td><td>{_esc(e['elbow'] or '')}</td>"
-        f"<td>{_esc(e['reason'])}</td></tr>"
+        f"<tr><td>{e.id}</td><td>{_esc(e.hole or '')}</td>"
+        f"<td>{_height(e.height_mm)}</td><td>{_esc(e.elbow or '')}</td>"
+        f"<td>{_esc(e.reason)}</td></tr>"
         for e in cert.excluded[:EXCLUDED_ROWS]
     )
     if len(cert.excluded) > EXCLUDED_ROWS:
@@ -715,7 +788,7 @@ def render_certificate(cert: Certificate, images: dict[str, bytes], uri) -> dict
     ids = cert.used_pose_ids
     boards = ", ".join(f"serial {_esc(s or 'not recorded')}, firmware {_esc(f or 'not recorded')}"
                        for s, f in cert.boards) or "not recorded (poses imported from files)"
-    sections["traceability"] = f"""
+    return f"""
 <h2>Traceability</h2>
 <table class=facts>
 <tr><td>software</td><td>armcal {_esc(cert.version)}</td></tr>
@@ -736,16 +809,20 @@ def render_certificate(cert: Certificate, images: dict[str, bytes], uri) -> dict
 <pre class=station>{_esc(cert.station_json)}</pre>
 """
 
-    # --- uncertainty
-    if cert.uncertainty:
-        worst = max(float(np.nanmax(m.worst_mm)) for m in cert.uncertainty)
-        best = min(float(np.nanmin(m.worst_mm)) for m in cert.uncertainty)
-        rows = "".join(
-            f"<tr><td>{m.height_mm:g} mm</td><td>{float(np.nanmin(m.worst_mm)):.3f} mm</td>"
-            f"<td>{float(np.nanmedian(m.worst_mm)):.3f} mm</td><td>{float(np.nanmax(m.worst_mm)):.3f} mm</td></tr>"
-            for m in cert.uncertainty
-        )
-        sections["uncertainty"] = f"""
+
+def _plate_uncertainty_html(cert: Certificate, images: dict[str, bytes], uri) -> str:
+    """The predicted U (k = 2) of a measured point over the plate, per height, with its map."""
+    if not cert.uncertainty:
+        return ("<h2>Predicted uncertainty over the plate</h2><p>Not available: the calibration "
+                "stores no covariance.</p>")
+    worst = max(float(np.nanmax(m.worst_mm)) for m in cert.uncertainty)
+    best = min(float(np.nanmin(m.worst_mm)) for m in cert.uncertainty)
+    rows = "".join(
+        f"<tr><td>{m.height_mm:g} mm</td><td>{float(np.nanmin(m.worst_mm)):.3f} mm</td>"
+        f"<td>{float(np.nanmedian(m.worst_mm)):.3f} mm</td><td>{float(np.nanmax(m.worst_mm)):.3f} mm</td></tr>"
+        for m in cert.uncertainty
+    )
+    return f"""
 <h2>Predicted uncertainty over the plate</h2>
 <p>Expanded uncertainty U (k = 2) of a point measured with this calibration, from the parameter covariance
 carried to the tip at every hole and height (inverse kinematics of the calibrated arm, the worse of the two
@@ -754,44 +831,39 @@ quantisation comes on top.</p>
 <table><tr><th>plate height</th><th>smallest U (k = 2)</th><th>median U (k = 2)</th><th>largest U (k = 2)</th></tr>{rows}</table>
 {_fig("uncertainty_map.png", images, "Expanded uncertainty U (k = 2) at every hole, per plate height.", uri)}
 """
-    else:
-        sections["uncertainty"] = ("<h2>Predicted uncertainty over the plate</h2><p>Not available: the calibration "
-                                   "stores no covariance.</p>")
 
-    # --- comparison with the calibration it replaced
-    sections["comparison"] = _comparison_html(cert)
 
-    # --- the fit in words
+def _fit_html(cert: Certificate, images: dict[str, bytes], uri) -> str:
+    """The fit in words: converged or not, its final cost, the identified combinations, the correlations."""
     conv = cert.converged
     conv_txt = ("The fit converged" if conv else "The fit did NOT converge" if conv is False else
                 "Convergence was not recorded")
     cost_txt = ("" if cert.final_cost is None else
-                f"; its final cost is {cost_in_words(cert.final_cost, cert.final_cost_unit, len(ids))}")
+                f"; its final cost is {cost_in_words(cert.final_cost, cert.final_cost_unit, len(cert.used_pose_ids))}")
     combos = "".join(f"<li><code>{_esc(c)}</code></li>" for c in cert.identified_combinations)
-    sections["fit"] = (f"<p class=fit>{conv_txt}{cost_txt}.</p>"
-                       + (f"<p>Identified combinations (a held parameter's effect lumped into a fitted one):</p>"
-                          f"<ul>{combos}</ul>" if combos else "<p>Every fitted parameter is identified on its own.</p>")
-                       + _fig("correlation.png", images, "Correlation matrix of the identified parameters.", uri))
-    return sections
+    return (f"<p class=fit>{conv_txt}{cost_txt}.</p>"
+            + (f"<p>Identified combinations (a held parameter's effect lumped into a fitted one):</p>"
+               f"<ul>{combos}</ul>" if combos else "<p>Every fitted parameter is identified on its own.</p>")
+            + _fig("correlation.png", images, "Correlation matrix of the identified parameters.", uri))
 
 
 def _comparison_html(cert: Certificate) -> str:
     r = cert.replaced
     if r is None:
         return ""
-    what = "it replaced" if r.get("promoted") else "it was judged against (it was not promoted)"
-    head = f"<h2>Comparison with the calibration {what} ({_esc(r['label'])})</h2>"
-    if not r["recorded"]:
+    what = "it replaced" if r.promoted else "it was judged against (it was not promoted)"
+    head = f"<h2>Comparison with the calibration {what} ({_esc(r.label)})</h2>"
+    if not r.recorded:
         return head + "<p>Not recorded: this calibration was stored before the replaced one was kept with it.</p>"
-    lines = ["<table><tr><th></th><th>this calibration</th><th>" + _esc(r["label"]) + "</th></tr>"]
-    ho = r.get("holdout_sum_rms_m")
+    lines = ["<table><tr><th></th><th>this calibration</th><th>" + _esc(r.label) + "</th></tr>"]
+    ho = r.holdout_sum_rms_m
     this_v = cert.verification
-    lines.append(f"<tr><td>held-out ΣRMS (own poses)</td><td>{cert.extra.get('holdout_txt', '—')}</td>"
+    lines.append(f"<tr><td>held-out ΣRMS (own poses)</td><td>{cert.figures.holdout_txt}</td>"
                  f"<td>{'—' if ho is None else f'{ho * 1e3:.3f} mm'}</td></tr>")
-    base = r.get("sum_rms_on_these_poses_m")
-    lines.append(f"<tr><td>ΣRMS on this calibration's poses</td><td>{cert.extra.get('sum_rms_txt', '—')}</td>"
+    base = r.sum_rms_on_these_poses_m
+    lines.append(f"<tr><td>ΣRMS on this calibration's poses</td><td>{cert.figures.sum_rms_txt}</td>"
                  f"<td>{'—' if base is None else f'{base * 1e3:.3f} mm'}</td></tr>")
-    rv = r.get("verification")
+    rv = r.verification
     for label, part, key in (("E max", "length", "e_max_mm"), ("L max", "articulation", "l_max_mm")):
         a = None if this_v is None else this_v[part][key]
         b = None if rv is None else rv[part][key]
@@ -799,12 +871,12 @@ def _comparison_html(cert: Certificate) -> str:
     pa = "—" if this_v is None else ("passed" if this_v["passed"] else "failed")
     pb = "—" if rv is None else ("passed" if rv["passed"] else "failed")
     lines.append(f"<tr><td>verification</td><td>{pa}</td><td>{pb}</td></tr></table>")
-    if r.get("values") is not None:
-        lines.append("<table><tr><th>parameter</th><th>this calibration</th><th>" + _esc(r["label"])
+    if r.values is not None:
+        lines.append("<table><tr><th>parameter</th><th>this calibration</th><th>" + _esc(r.label)
                      + "</th><th>difference</th></tr>")
         for i, name in enumerate(PARAM_NAMES):
             unit = PARAM_UNITS[i]
-            a, b = cert.extra["values"][i], r["values"][i]
+            a, b = cert.figures.values[i], r.values[i]
             f = (lambda x: f"{x:.4f} °") if unit == "deg" else (lambda x: f"{x * 1e3:.4f} mm")
             lines.append(f"<tr><td>{name}</td><td>{f(a)}</td><td>{f(b)}</td><td>{f(a - b)}</td></tr>")
         lines.append("</table>")

@@ -538,12 +538,18 @@ def test_a_session_duration_follows_the_monotonic_clock_when_the_wall_clock_step
 
 
 def test_the_certificate_gives_a_session_its_monotonic_duration_and_says_the_clock_stepped_back():
-    from daq.nightly.certificate import _session_span
+    from daq.nightly.certificate import CertificateSession, _session_span
 
-    assert _session_span({"duration_s": 30.25, "wall_clock_stepped_back": False}) == "30 s"
-    stepped = _session_span({"duration_s": 30.25, "wall_clock_stepped_back": True})
+    def session(duration_s, stepped_back):
+        return CertificateSession(id=1, source="capture", operator="ana", started_utc="", ended_utc=None,
+                                  board_serial=None, firmware=None, source_file=None, n_poses=0, n_verification=0,
+                                  temperature_c=None, duration_s=duration_s, wall_clock_stepped_back=stepped_back,
+                                  purposes=())
+
+    assert _session_span(session(30.25, False)) == "30 s"
+    stepped = _session_span(session(30.25, True))
     assert stepped.startswith("30 s") and "wall clock stepped back" in stepped
-    assert _session_span({"duration_s": None, "wall_clock_stepped_back": False}) == "—"
+    assert _session_span(session(None, False)) == "—"
 
 
 def test_copies_of_a_pose_count_once_as_locations(tmp_path):
