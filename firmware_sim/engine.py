@@ -57,7 +57,7 @@ from daq.enc3.codec import (
 from firmware_sim import corrupt
 from firmware_sim.arm import SimulatedArm
 from firmware_sim.encoders import N_DRAWS, read_encoders
-from firmware_sim.faults import ENCODER_FLAGS, Fault
+from firmware_sim.faults import ENCODER_FLAGS, Fault, FaultParams
 
 TX_BUFFER_BYTES = 512
 SAMPLE_FRAME_BYTES = 18
@@ -193,24 +193,24 @@ class BoardEngine:
 
     # ------------------------------------------------------- board behaviour
 
-    def arm_fault(self, kind: Fault, p: dict[str, Any], now: float) -> None:
+    def arm_fault(self, kind: Fault, p: FaultParams, now: float) -> None:
         """Arm an injected fault (parameters checked by :func:`fault_params`)."""
         self.count(kind.value)
         if kind in self._pending:
-            self._pending[kind] += p["count"]
+            self._pending[kind] += p.count
         elif kind is Fault.OVERRUN:
-            self._skip += p["count"]
+            self._skip += p.count
         elif kind is Fault.ENCODER_STATUS:
-            self._status_faults.append([p["joint"], p["flag"], p["count"]])
+            self._status_faults.append([p.joint, p.flag, p.count])
         elif kind is Fault.JITTER:
-            self.jitter = p["counts"]
+            self.jitter = p.counts
         elif kind is Fault.RESET:
-            self._reset(p["reason"], now)
+            self._reset(p.reason, now)
         elif kind is Fault.UNPLUG:
             if self._plugged:  # the owner unplugs the link, then calls unplugged()
-                self.unplug_requested = p["seconds"]
+                self.unplug_requested = p.seconds
         elif kind is Fault.STALL:
-            self._stall(p["seconds"], now)
+            self._stall(p.seconds, now)
 
     def _reset(self, reason: BootReason, now: float) -> None:
         self._power_on_state(now)

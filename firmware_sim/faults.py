@@ -8,6 +8,7 @@ Both use the board's seeded generator, so a run is reproducible.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
 
@@ -133,6 +134,19 @@ def parse_fault_rates(spec: str) -> tuple[dict[Fault, float], int | None]:
     return rates, jitter
 
 
+@dataclass(frozen=True)
+class FaultParams:
+    """An injected fault's parameters, checked (:func:`fault_params`); those a kind does not use
+    keep their defaults."""
+
+    count: int = 1  # frames, answers or samples it affects
+    joint: int = 0  # encoder_status: which encoder
+    flag: str = "ocf"  # encoder_status: which status fault
+    counts: int = 1  # jitter: ±counts
+    reason: BootReason = BootReason.WATCHDOG  # reset: what BOOT says
+    seconds: float = 0.0  # unplug, stall: how long
+
+
 def _number(fault: Fault, params: dict[str, Any], key: str, default: float,
             lo: float, hi: float, whole: bool) -> Any:
     value = params.pop(key, default)
@@ -146,7 +160,7 @@ def _number(fault: Fault, params: dict[str, Any], key: str, default: float,
     return int(num) if whole else num
 
 
-def fault_params(fault: Fault, params: dict[str, Any]) -> dict[str, Any]:
+def fault_params(fault: Fault, params: dict[str, Any]) -> FaultParams:
     """Check and complete the parameters of a fault to inject.
 
     Parameters
@@ -162,7 +176,7 @@ def fault_params(fault: Fault, params: dict[str, Any]) -> dict[str, Any]:
 
     Returns
     -------
-    dict
+    FaultParams
         Every parameter of that fault, with its default where not given.
 
     Raises
@@ -171,27 +185,27 @@ def fault_params(fault: Fault, params: dict[str, Any]) -> dict[str, Any]:
         A parameter out of range, of the wrong type, or unknown for that fault.
     """
     args = dict(params)
-    out: dict[str, Any] = {}
     if fault in (Fault.BIT_FLIP, Fault.DROP_BYTES, Fault.GARBAGE, Fault.LOSE_ACK, Fault.OVERRUN):
-        out["count"] = _number(fault, args, "count", 1, 1, 65535 if fault is Fault.OVERRUN else 1e6, True)
+        out = FaultParams(count=_number(fault, args, "count", 1, 1, 65535 if fault is Fault.OVERRUN else 1e6, True))
     elif fault is Fault.ENCODER_STATUS:
-        out["joint"] = _number(fault, args, "joint", 0, 0, 2, True)
-        out["count"] = _number(fault, args, "count", 1, 1, 1e6, True)
+        joint = _number(fault, args, "joint", 0, 0, 2, True)
+        count = _number(fault, args, "count", 1, 1, 1e6, True)
         flag = str(args.pop("flag", "ocf")).lower()
         if flag not in ENCODER_FLAGS:
             raise InputError(f"encoder_status: flag must be one of {', '.join(ENCODER_FLAGS)}, not {flag!r}")
-        out["flag"] = flag
+        out = FaultParams(joint=joint, count=count, flag=flag)
     elif fault is Fault.JITTER:
-        out["counts"] = _number(fault, args, "counts", 1, 0, 512, True)
+        out = FaultParams(counts=_number(fault, args, "counts", 1, 0, 512, True))
     elif fault is Fault.RESET:
         value = args.pop("reason", BootReason.WATCHDOG)
         try:
-            out["reason"] = BootReason[value.upper()] if isinstance(value, str) else BootReason(int(value))
+            out = FaultParams(reason=BootReason[value.upper()] if isinstance(value, str) else BootReason(int(value)))
         except (KeyError, ValueError, TypeError) as err:
             names = ", ".join(r.name.lower() for r in BootReason)
             raise InputError(f"reset: reason must be one of {names} (or 0..2), not {value!r}") from err
     else:  # UNPLUG, STALL
-        out["seconds"] = _number(fault, args, "seconds", 2.0 if fault is Fault.UNPLUG else 3.0, 0.0, 3600.0, False)
+        out = FaultParams(seconds=_number(fault, args, "seconds", 2.0 if fault is Fault.UNPLUG else 3.0, 0.0, 3600.0,
+                                          False))
     if args:
         raise InputError(f"{fault.value}: unknown parameter(s) {', '.join(sorted(args))}")
     return out

@@ -63,6 +63,10 @@ def report_output(name: str) -> Output:
 AXES = ("x", "y", "z")
 
 
+SummaryValue = float | int | bool | str | None
+"""A summary fact's value on the report page: a figure, a yes or no, words, or not known."""
+
+
 @dataclass(frozen=True)
 class ReportLimits:
     """Where a report stops showing every pose (it always writes every pose to ``poses.csv``).
@@ -104,7 +108,7 @@ class ReportData:
     history: tuple[float, ...] = ()
     other_histories: dict[str, tuple[float, ...]] = field(default_factory=dict)
     holdout_sum_rms_m: float | None = None
-    summary: dict[str, Any] = field(default_factory=dict)
+    summary: dict[str, SummaryValue] = field(default_factory=dict)
     status: str = ""
     certificate: Any = None  # daq.nightly.certificate.Certificate, or None for the plain report
     n_distinct: int | None = None  # poses with a reading of their own (identical repeats counted once)
@@ -191,7 +195,12 @@ def _finite(v: Any) -> Any:
     return None if v is None or (isinstance(v, float) and not np.isfinite(v)) else v
 
 
-def _summary(calibration: Any) -> dict[str, Any]:
+def _cost_unit(data: ReportData) -> str:
+    """The fit's cost unit (``mm^2`` or ``chi^2``; a stored record always has one, ``mm^2`` by default)."""
+    return str(data.summary.get("final_cost_unit", "mm^2"))
+
+
+def _summary(calibration: Any) -> dict[str, SummaryValue]:
     """The summary facts of a stored calibration (None where its record does not hold one)."""
     fit = calibration.record.fit.report()
     keys = ("iterations", "evaluations", "elapsed_s", "final_cost", "condition_number", "converged",
@@ -283,7 +292,7 @@ def plot_convergence(data: ReportData) -> bytes:
     else:
         ax.text(0.5, 0.5, "no iteration history stored", ha="center", va="center", transform=ax.transAxes)
     ax.set_xlabel("iteration")
-    ax.set_ylabel(f"best cost, {cost_unit_label(data.summary.get('final_cost_unit', 'mm^2'))}")
+    ax.set_ylabel(f"best cost, {cost_unit_label(_cost_unit(data))}")
     ax.grid(True, alpha=0.3)
     ax.set_title("Best cost per iteration")
     return _png(fig)
@@ -389,7 +398,7 @@ def _fact(key: str, val: Any, data: ReportData) -> str:
     if key == "converged":
         return "converged: yes (the fit's convergence test passed)" if val else "converged: NO (its convergence test failed)"
     if key == "final_cost":
-        return f"final cost: {cost_in_words(float(val), data.summary.get('final_cost_unit', 'mm^2'), len(data.pose_ids))}"
+        return f"final cost: {cost_in_words(float(val), _cost_unit(data), len(data.pose_ids))}"
     if key == "elapsed_s":
         return f"fit time: {float(val) * 1e3:.1f} ms"
     if key == "condition_number":

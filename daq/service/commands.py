@@ -31,7 +31,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, TypedDict
 
 import numpy as np
 
@@ -43,11 +43,12 @@ from calibrate.kinematics import float3
 from calibrate.params import nominal_vector
 from calibrate.plan import Candidates, PlanChoice, candidate_poses, plan_from_taken
 from calibrate.readiness import calibration_readiness
-from calibrate.station import plate_hole
+from calibrate.station import PlateHole, plate_hole
 from daq.board.events import LINK_BREAKS, LinkEvent, Reconnected, WrongBoard
 from daq.display import shown
 from daq.enc3.codec import serial_problem
 from daq.service import capture
+from daq.service.capture import StableReading
 from daq.service.planning import TakenState, model_of, plan_dict, taken_state
 from daq.service.replies import (
     CaptureReply,
@@ -195,7 +196,21 @@ BoardEventSink = Callable[[LinkEvent], None]
 """Called with each board event's record, after the service has counted and logged it."""
 
 
-def readiness_fields(n_poses: int, n_locations: int | None = None) -> dict[str, Any]:
+class ReadinessFields(TypedDict):
+    """Whether a calibration can be made of the poses stored, and why not: fields of several replies."""
+
+    calibration_possible: bool
+    calibration_reason: str
+
+
+class TemperatureFields(TypedDict):
+    """The session's temperature and what is wrong with it: fields of several replies."""
+
+    temperature_c: float | None
+    temperature_warning: str | None
+
+
+def readiness_fields(n_poses: int, n_locations: int | None = None) -> ReadinessFields:
     """``calibration_possible`` and ``calibration_reason``: the one rule's answer (copies of a
     pose at one location count once)."""
     r = calibration_readiness(n_poses, n_locations)
@@ -697,23 +712,7 @@ class StationService:
             if switch:
                 self.new_session(operator if operator is not None else self.session_operator, req.temperature_c,
                                  caller)
-            nominal = nominal_vector(self.station)
-            angles_nominal = self._angles_deg(nominal, stable.counts)
-            rec = PoseRecord(
-                session_id=self.session_id, hole=target.label, height_mm=target.height_mm,
-                x_m=target.x_m, y_m=target.y_m, z_m=target.z_m, elbow=elbow,
-                count1=stable.counts[0], count2=stable.counts[1], count3=stable.counts[2],
-                word1=stable.words[0], word2=stable.words[1], word3=stable.words[2],
-                angle1_deg=float(angles_nominal[0]), angle2_deg=float(angles_nominal[1]),
-                angle3_deg=float(angles_nominal[2]),
-                status="forced: " + "; ".join(forced) if forced else "ok",
-                t_us=stable.t_us, host_utc=stable.host_utc, host_monotonic_s=stable.host_monotonic_s,
-                window_n=stable.window_n, window_spread_counts=stable.spread_counts,
-                spread1_counts=stable.joint_spreads_counts[0], spread2_counts=stable.joint_spreads_counts[1],
-                spread3_counts=stable.joint_spreads_counts[2], sd1_counts=stable.joint_sd_counts[0],
-                sd2_counts=stable.joint_sd_counts[1], sd3_counts=stable.joint_sd_counts[2],
-                forced=bool(forced), note=req.note, purpose=req.purpose,
-            )
+            rec = self._pose_record(req, target, elbow, stable, forced)
             pid = store.add_pose(rec)  # committed before the reply says stored
             self._db_changes += 1
             pose = store.pose(pid)
@@ -727,6 +726,28 @@ class StationService:
             **readiness_fields(total, store.location_count()), purpose=req.purpose,
             verification_count=store.pose_count(purpose="verification"),
             **self._temperature_fields(),
+        )
+
+    def _pose_record(self, req: CaptureRequest, target: PlateHole, elbow: Literal["up", "down"],
+                     stable: StableReading, forced: Sequence[str]) -> PoseRecord:
+        """The pose as stored: the hole's target, the stable reading (counts, words, nominal angles,
+        its window's spreads), whether it was forced and why, in the current session."""
+        nominal = nominal_vector(self.station)
+        angles_nominal = self._angles_deg(nominal, stable.counts)
+        return PoseRecord(
+            session_id=self.session_id, hole=target.label, height_mm=target.height_mm,
+            x_m=target.x_m, y_m=target.y_m, z_m=target.z_m, elbow=elbow,
+            count1=stable.counts[0], count2=stable.counts[1], count3=stable.counts[2],
+            word1=stable.words[0], word2=stable.words[1], word3=stable.words[2],
+            angle1_deg=float(angles_nominal[0]), angle2_deg=float(angles_nominal[1]),
+            angle3_deg=float(angles_nominal[2]),
+            status="forced: " + "; ".join(forced) if forced else "ok",
+            t_us=stable.t_us, host_utc=stable.host_utc, host_monotonic_s=stable.host_monotonic_s,
+            window_n=stable.window_n, window_spread_counts=stable.spread_counts,
+            spread1_counts=stable.joint_spreads_counts[0], spread2_counts=stable.joint_spreads_counts[1],
+            spread3_counts=stable.joint_spreads_counts[2], sd1_counts=stable.joint_sd_counts[0],
+            sd2_counts=stable.joint_sd_counts[1], sd3_counts=stable.joint_sd_counts[2],
+            forced=bool(forced), note=req.note, purpose=req.purpose,
         )
 
     def seat(self, req: SeatRequest, caller: Caller = SERVICE) -> CaptureJob:
@@ -790,7 +811,7 @@ class StationService:
             verification_count=store.pose_count(purpose="verification"), **self._temperature_fields(),
         )
 
-    def _temperature_fields(self) -> dict[str, Any]:
+    def _temperature_fields(self) -> TemperatureFields:
         """The session's temperature and, when it is outside the station's allowed range, why."""
         t = self.session_temperature_c
         return {"temperature_c": t,

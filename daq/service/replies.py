@@ -261,7 +261,7 @@ class BoardStatus(Reply):
     connected: bool
     info: dict[str, Any] = Field(default_factory=dict)  # the board's identity (serial, firmware, ...)
     stats: dict[str, Any] = Field(default_factory=dict)  # the link's counters
-    events: dict[str, Any] = Field(default_factory=dict)  # board events by kind
+    events: dict[str, int] = Field(default_factory=dict)  # how many board events of each kind
     last_reading_age_s: float | None
     last_reading_stale: bool | None = None
     reading_fresh_s: float | None = None  # the freshness limit readings are judged by
