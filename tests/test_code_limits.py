@@ -48,6 +48,10 @@ EDGE_FUNCTIONS = {
     "daq/cli/data_cmds.py": ("calibration_document",),
     "daq/cli/pose_cmds.py": ("pose_row", "pose_rows", "write_json_array"),
     "daq/cli/sim_cmds.py": ("_request_of",),
+    "daq/service/planning.py": ("plan_dict",),
+    "firmware_sim/api.py": ("BoardApi.status", "BoardApi._link_status"),
+    "firmware_sim/board.py": ("SimulatedBoard._link_status",),
+    "firmware_sim/faults.py": ("_number", "fault_params"),
 }
 """Functions (``Class.method`` or a module's function) that turn one message to or from JSON
 (or a TOML file into a mapping): a socket's message, a ``--json`` document, a configuration file."""
@@ -84,9 +88,12 @@ def _functions(tree: ast.Module) -> list[tuple[str, Function]]:
     return [(name, fn) for name, fn, _ in _walk(tree)[0]]
 
 
-def _walk(tree: ast.Module) -> tuple[list[tuple[str, Function, str]], list[tuple[ast.Subscript, str]]]:
-    """In one pass: each function (qualified name, node, the outermost function holding it) and
-    each ``dict[str, Any]`` with the outermost function holding it ("" at module level)."""
+def _walk(tree: ast.Module, dicts_too: bool = True
+          ) -> tuple[list[tuple[str, Function, str]], list[tuple[ast.Subscript, str]]]:
+    """In one pass: each function (qualified name, node, the outermost function holding it) and,
+    with ``dicts_too``, each ``dict[str, Any]`` with the outermost function holding it (else the
+    class whose field it types; "" at module level). Without, expressions are not entered (a
+    function is a statement): the same functions at a fraction of the cost."""
     functions: list[tuple[str, Function, str]] = []
     dicts: list[tuple[ast.Subscript, str]] = []
     stack: list[tuple[ast.AST, str, str]] = [(tree, "", "")]
@@ -99,9 +106,9 @@ def _walk(tree: ast.Module) -> tuple[list[tuple[str, Function, str]], list[tuple
                 stack.append((child, name + ".", outer or name))
             elif isinstance(child, ast.ClassDef):
                 stack.append((child, f"{prefix}{child.name}.", outer))
-            else:
+            elif dicts_too or not isinstance(child, ast.expr):
                 if isinstance(child, ast.Subscript) and is_loose_dict(child):
-                    dicts.append((child, outer))
+                    dicts.append((child, outer or prefix.removesuffix(".")))  # a class's field: the class
                 stack.append((child, prefix, outer))
     return functions, dicts
 
@@ -136,6 +143,10 @@ def _is_edge(path: str, where: str) -> bool:
     return any(where == f or where.startswith(f + ".") for f in EDGE_FUNCTIONS.get(path, ()))
 
 
+MAYBE_LOOSE = re.compile(r"Dict\[|dict\[\s*str")
+"""A file without this has no ``dict[str, Any]``: its expressions need not be walked."""
+
+
 def _sources() -> list[Path]:
     return sorted(p for tree in TREES for p in (ROOT / tree).rglob("*.py")
                   if ".venv" not in p.parts and "node_modules" not in p.parts)
@@ -146,7 +157,8 @@ def scan() -> Scan:
     long_functions, many_parameters, loose, edge = [], [], [], []
     for source in _sources():
         path = source.relative_to(ROOT).as_posix()
-        functions, dicts = _walk(ast.parse(source.read_text(encoding="utf-8"), path))
+        text = source.read_text(encoding="utf-8")
+        functions, dicts = _walk(ast.parse(text, path), dicts_too=MAYBE_LOOSE.search(text) is not None)
         for name, fn, _ in functions:
             lines = (fn.end_lineno or fn.lineno) - fn.lineno + 1
             if lines > MAX_FUNCTION_LINES:
@@ -220,9 +232,16 @@ def _test_sources() -> list[Path]:
     return sorted(p for p in TESTS.rglob("*.py") if "node_modules" not in p.parts)
 
 
+MAYBE_CLOCK = re.compile(r"Clock\b|setattr|\b(?:clock|monotonic|perf_counter|time|time_ns|now)\s*=")
+"""A test file without this makes no fake clock of its own: it need not be parsed."""
+
+
 def _clock_styles(path: Path) -> list[str]:
     """The fake clocks a test file makes for itself, other than ``support.FakeClock``."""
-    tree = ast.parse(path.read_text(encoding="utf-8"))
+    text = path.read_text(encoding="utf-8")
+    if not MAYBE_CLOCK.search(text):
+        return []
+    tree = ast.parse(text)
     local_functions = {n.name for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)}
     rel = path.relative_to(ROOT).as_posix()
     found = []
