@@ -19,6 +19,7 @@ import json
 import os
 import sys
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, TextIO
 
 from calibrate.errors import InputError
@@ -42,6 +43,20 @@ def _actor(args: argparse.Namespace) -> str:
 # ------------------------------------------------------------------- poses
 
 
+@dataclass(frozen=True)
+class PoseRow:
+    """One pose as ``armcal poses`` lists it: the stored pose, the earlier pose it repeats the reading
+    of (None: none), and who excluded it (None: not excluded, or not recorded)."""
+
+    pose: StoredPose
+    repeat_of: int | None
+    excluded_by: str | None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The row as ``armcal poses --json`` prints it."""
+        return pose_row(self.pose, self.repeat_of, self.excluded_by)
+
+
 def pose_row(p: StoredPose, repeat_of: int | None, excluded_by: str | None) -> dict[str, Any]:
     """One pose as ``armcal poses --json`` prints it."""
     return {
@@ -54,8 +69,8 @@ def pose_row(p: StoredPose, repeat_of: int | None, excluded_by: str | None) -> d
     }
 
 
-def pose_rows(store: Store, which: PoseFilter, page_size: int = 1000) -> Iterator[dict[str, Any]]:
-    """Every pose of ``which`` as :func:`pose_row`, oldest first, read a page at a time as it is asked
+def pose_rows(store: Store, which: PoseFilter, page_size: int = 1000) -> Iterator[PoseRow]:
+    """Every pose of ``which`` as a :class:`PoseRow`, oldest first, read a page at a time as it is asked
     for (a million poses: one page of them in memory, and the first printed before the last is read)."""
     from daq.store.queries import RepeatFinder, excluded_by, iter_pose_pages
 
@@ -64,7 +79,7 @@ def pose_rows(store: Store, which: PoseFilter, page_size: int = 1000) -> Iterato
             firsts = repeats.page(page)
             by = excluded_by(store, [p.id for p in page if p.excluded])
             for p, first in zip(page, firsts):
-                yield pose_row(p, first, by.get(p.id))
+                yield PoseRow(p, first, by.get(p.id) if p.excluded else None)
 
 
 def write_json_array(rows: Iterable[dict[str, Any]], out: TextIO) -> int:
@@ -77,27 +92,28 @@ def write_json_array(rows: Iterable[dict[str, Any]], out: TextIO) -> int:
     return n
 
 
-def _status_text(r: dict[str, Any]) -> str:
-    status = []
-    if r["excluded"]:
-        by = f" by {shown(r['excluded_by'], 64)}" if r["excluded_by"] else ""
-        status.append(f"excluded{by}: {shown(r['excluded_reason'] or '', 200)}")
-    if r["repeat_of"] is not None:
-        status.append(f"repeats pose {r['repeat_of']} (identical reading)")
-    if r["forced"]:
+def _status_text(r: PoseRow) -> str:
+    p, status = r.pose, []
+    if p.excluded:
+        by = f" by {shown(r.excluded_by, 64)}" if r.excluded_by else ""
+        status.append(f"excluded{by}: {shown(p.excluded_reason or '', 200)}")
+    if r.repeat_of is not None:
+        status.append(f"repeats pose {r.repeat_of} (identical reading)")
+    if p.forced:
         status.append("forced")
     return "; ".join(status) or "used"
 
 
-def _line(r: dict[str, Any]) -> str:
-    height = "" if r["height_mm"] is None else f"{r['height_mm']:g}"
-    counts = " ".join(str(c) for c in r["counts"])
-    return (f"{r['id']:>7} {'' if r['session_id'] is None else r['session_id']:>7} {r['purpose']:<12} "
-            f"{shown(r['hole'] or '', 5):<5}{height:>7} {r['elbow'] or '':<6}{counts:<16} "
-            f"{str(r['taken_utc'])[:19]:<20} {_status_text(r)}")
+def _line(r: PoseRow) -> str:
+    p = r.pose
+    height = "" if p.height_mm is None else f"{p.height_mm:g}"
+    counts = " ".join(str(c) for c in p.counts)
+    return (f"{p.id:>7} {'' if p.session_id is None else p.session_id:>7} {p.purpose:<12} "
+            f"{shown(p.hole or '', 5):<5}{height:>7} {p.elbow or '':<6}{counts:<16} "
+            f"{str(p.host_utc or p.created_utc)[:19]:<20} {_status_text(r)}")
 
 
-def _print_table(rows: Iterator[dict[str, Any]], args: argparse.Namespace, db: object) -> None:
+def _print_table(rows: Iterator[PoseRow], args: argparse.Namespace, db: object) -> None:
     """The table, a line a pose as it is read, then the line that counts them."""
     where = (f" in session {args.session}" if args.session is not None else "") + (
         f" ({args.purpose})" if args.purpose else "")
@@ -107,7 +123,7 @@ def _print_table(rows: Iterator[dict[str, Any]], args: argparse.Namespace, db: o
             print(f"{'id':>7} {'session':>7} {'purpose':<12} {'hole':<5}{'height':>7} {'elbow':<6}"
                   f"{'counts':<16} {'taken (UTC)':<20} status")
         print(_line(r))
-        n, n_excluded, repeats = n + 1, n_excluded + r["excluded"], repeats + (r["repeat_of"] is not None)
+        n, n_excluded, repeats = n + 1, n_excluded + r.pose.excluded, repeats + (r.repeat_of is not None)
     if not n:
         print(f"no {'excluded ' if args.excluded else ''}poses{where} in {db}")
         return
@@ -135,7 +151,7 @@ def cmd_poses(args: argparse.Namespace) -> int:
         which = PoseFilter(session_id=args.session, purpose=args.purpose, excluded="only" if args.excluded else "yes")
         rows = pose_rows(store, which)
         if args.json:
-            write_json_array(rows, sys.stdout)
+            write_json_array((row.to_dict() for row in rows), sys.stdout)
         else:
             _print_table(rows, args, settings.db)
     return 0

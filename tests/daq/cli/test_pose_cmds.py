@@ -119,8 +119,8 @@ def test_poses_are_read_a_page_at_a_time_as_they_are_printed(two_sessions, monke
         monkeypatch.setattr(queries, "pose_page", lambda *a, **k: pages.append(1) or real(*a, **k))
         rows = pose_rows(store, queries.PoseFilter(), page_size=4)
         first = next(rows)
-        assert first["id"] == ids1[0] and len(pages) == 1  # one page read for the first row, not all of them
-        got = [first, *rows]
+        assert first.pose.id == ids1[0] and len(pages) == 1  # one page read for the first row, not all of them
+        got = [first.to_dict(), *(r.to_dict() for r in rows)]
         assert len(pages) == 4  # 15 poses, 4 a page
         assert [(r["id"], r["repeat_of"], r["excluded_by"]) for r in got] == _old_rows(store)
 
