@@ -5,13 +5,16 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from calibrate.errors import InputError
 from calibrate.readiness import calibration_readiness
 from daq.board.ports import SerialPort, find_port, list_ports, port_names, udev_rule
 from daq.cli.options import DB_HELP
 from daq.numbers import int_arg
+
+if TYPE_CHECKING:
+    from calibrate.plan import Plan
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -41,17 +44,19 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 # ------------------------------------------------------------------ plan
 
 
-def format_plan(d: dict[str, Any]) -> str:
+def format_plan(plan: Plan, model: str) -> str:
+    """``armcal plan``'s words: the poses to take next, each's predicted worst tip uncertainty
+    (rounded as the JSON document has it), the advice."""
     from calibrate.plan import STOP_GAIN_PCT
 
-    lines = [f"{d['n_taken']} pose(s) at this station, {d['model']} model; worst predicted tip "
-             f"uncertainty now {d['current_max_u_mm']:.3f} mm"]
-    for i, s in enumerate(d["plan"], 1):
-        mark = "" if s["pays"] else f"  (under {STOP_GAIN_PCT:g} % gain)"
-        lines.append(f"  {i:>2}. {s['hole']:<4} {s['height_mm']:>3g} mm  elbow {s['elbow']:<5} "
-                     f"-> {s['predicted_max_u_mm']:.3f} mm{mark}")
-    lines.append(d["advice"])
-    r = calibration_readiness(d["n_taken"])
+    lines = [f"{plan.n_taken} pose(s) at this station, {model} model; worst predicted tip "
+             f"uncertainty now {round(plan.current_max_u_mm, 4):.3f} mm"]
+    for i, p in enumerate(plan.poses, 1):
+        mark = "" if p.pays else f"  (under {STOP_GAIN_PCT:g} % gain)"
+        lines.append(f"  {i:>2}. {p.hole:<4} {p.height_mm:>3g} mm  elbow {p.elbow:<5} "
+                     f"-> {round(p.predicted_max_u_mm, 4):.3f} mm{mark}")
+    lines.append(plan.advice())
+    r = calibration_readiness(plan.n_taken)
     if not r.ok:
         lines.append(r.reason)
     return "\n".join(lines)
@@ -77,7 +82,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
         with open_store(settings.db, create=False) as store:
             plan, model = plan_for_store(store, settings.station, n=args.n)
     d = plan_dict(plan, model)
-    print(json.dumps({"format": PLAN_FORMAT, **d}) if args.json else format_plan(d))
+    print(json.dumps({"format": PLAN_FORMAT, **d}) if args.json else format_plan(plan, model))
     return 0
 
 

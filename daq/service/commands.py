@@ -131,12 +131,11 @@ class CaptureJob:
     returns the reply's result.
     """
 
-    run: Callable[[threading.Event], Reply | dict[str, Any]]
+    run: Callable[[threading.Event], Reply]
 
 
-Outcome = Reply | dict[str, Any] | Stream | CancelPending | CaptureJob
-"""A reply (a model of :mod:`daq.service.replies`, or the same fields as a dict; the client reads
-either as the model), or a marker the connection acts on."""
+Outcome = Reply | Stream | CancelPending | CaptureJob
+"""A reply (a model of :mod:`daq.service.replies`), or a marker the connection acts on."""
 """What a command returns: the reply's result, or a marker the connection acts on."""
 
 
@@ -265,7 +264,7 @@ class StationService:
         self.session_id: int | None = None
         self.session_operator: str | None = None
         self.session_login: str | None = None  # who started the current session (peer credentials)
-        self.wrong_board: dict[str, Any] | None = None  # a different board answers at the port (not read)
+        self.wrong_board: WrongBoard | None = None  # a different board answers at the port (not read)
         self.session_temperature_c: float | None = None
         self.capture_stopped: str | None = None  # why captures are refused for good (the database is gone)
         self.board_events: collections.Counter[str] = collections.Counter()
@@ -361,7 +360,7 @@ class StationService:
         if type(event) in LINK_BREAKS:
             self._link_break_s = time.monotonic()
         if isinstance(event, WrongBoard):
-            self.wrong_board = event.detail()
+            self.wrong_board = event
         elif isinstance(event, Reconnected):
             self.wrong_board = None
         self.board_events[event.kind] += 1
@@ -545,9 +544,9 @@ class StationService:
         wrong = self.wrong_board
         if wrong is not None:
             raise CaptureRefused(
-                f"a different board answers at {shown(wrong.get('port'))}: serial {shown(wrong.get('serial'))}, "
-                f"not {shown(wrong.get('expected'))}; its readings are not taken: nothing stored",
-                {"reason": Refusal.WRONG_BOARD, "board_serial": wrong.get("serial"), "station_board": wrong.get("expected")})
+                f"a different board answers at {shown(wrong.port)}: serial {shown(wrong.serial)}, "
+                f"not {shown(wrong.expected)}; its readings are not taken: nothing stored",
+                {"reason": Refusal.WRONG_BOARD, "board_serial": wrong.serial, "station_board": wrong.expected})
         info = getattr(self.driver, "info", None)
         if info is None:
             return
