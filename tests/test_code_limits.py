@@ -46,7 +46,7 @@ EDGE_FUNCTIONS = {
     "daq/board/ports.py": ("SerialPort.to_dict",),
     "daq/cli/board_check_cmd.py": ("_encoder_record", "check_document"),
     "daq/cli/data_cmds.py": ("calibration_document",),
-    "daq/cli/pose_cmds.py": ("pose_row", "pose_rows", "write_json_array"),
+    "daq/cli/pose_cmds.py": ("PoseRow.to_dict", "pose_row", "write_json_array"),
     "daq/cli/sim_cmds.py": ("_request_of",),
     "daq/service/planning.py": ("plan_dict",),
     "daq/service/commands.py": ("StationService.reading_dict",),
