@@ -13,7 +13,7 @@ from binascii import crc_hqx
 
 from daq.enc3.codec import BootReason
 from firmware_sim.api import BoardSpec
-from firmware_sim.faults import Fault
+from firmware_sim.faults import Fault, FaultParams
 from firmware_sim.firmware_engine import FirmwareBoard, whole_frames
 
 START, SAMPLE, ACK, BOOT = 0x02, 0x10, 0x12, 0x13
@@ -49,7 +49,7 @@ def test_a_reset_never_leaves_half_a_frame_in_front_of_its_boot():
     wire += engine.tick(t, 4000)
     t += 0.2                                           # 40 samples due, room for a frame and a half
     wire += engine.tick(t, 27)
-    engine.arm_fault(Fault.RESET, {"reason": BootReason.WATCHDOG}, t)
+    engine.arm_fault(Fault.RESET, FaultParams(reason=BootReason.WATCHDOG), t)
     wire += engine.tick(t, 4000)
     frames = _frames(bytes(wire))
     assert [f for f in frames if f[0] != SAMPLE] == [(BOOT, b"\0"), (ACK, bytes((START, 0))), (BOOT, b"\1")]
