@@ -206,7 +206,7 @@ def test_the_edges_named_are_in_the_code_and_on_the_architecture_page():
         assert f"`{path}`" in page, f"{path} is an edge the page does not name"
     for path, names in EDGE_FUNCTIONS.items():
         tree = ast.parse((ROOT / path).read_text(encoding="utf-8"))
-        defined = {name for name, _ in _functions(tree)}
+        defined = {name for name, _, _ in _walk(tree, dicts_too=False)[0]}
         for name in names:
             assert name in defined, f"{path}: no function {name}"
             assert f"`{name}`" in page, f"{path} {name} is an edge the page does not name"
@@ -233,18 +233,23 @@ def _test_sources() -> list[Path]:
     return sorted(p for p in TESTS.rglob("*.py") if "node_modules" not in p.parts)
 
 
-MAYBE_CLOCK = re.compile(r"Clock\b|setattr|\b(?:clock|monotonic|perf_counter|time|time_ns|now)\s*=")
-"""A test file without this makes no fake clock of its own: it need not be parsed."""
+MAYBE_CLOCK = re.compile(r"Clock\b|setattr\([^)]{0,200}?[\"'](?:clock|monotonic|perf_counter|time|time_ns|now)[\"']"
+                         r"|\b(?:clock|monotonic|perf_counter|time|time_ns|now)\s*=")
+"""A test file without this makes no fake clock of its own (no class named ``...Clock``, no such name
+given a value, no ``setattr`` of one): it need not be parsed."""
 
 
 def _clock_styles(path: Path) -> list[str]:
     """The fake clocks a test file makes for itself, other than ``support.FakeClock``."""
-    text = path.read_text(encoding="utf-8")
+    return clock_styles_in(path.read_text(encoding="utf-8"), path.relative_to(ROOT).as_posix())
+
+
+def clock_styles_in(text: str, rel: str) -> list[str]:
+    """The fake clocks the test source ``text`` (at ``rel``) makes for itself."""
     if not MAYBE_CLOCK.search(text):
         return []
     tree = ast.parse(text)
     local_functions = {n.name for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)}
-    rel = path.relative_to(ROOT).as_posix()
     found = []
 
     def homemade(value: ast.expr) -> bool:
@@ -265,12 +270,35 @@ def _clock_styles(path: Path) -> list[str]:
     return found
 
 
+def test_the_clock_rule_finds_each_homemade_clock_and_passes_the_shared_one():
+    homemade = {
+        "class StepClock:\n    pass\n": "class StepClock",
+        "f(clock=lambda: 1.0)\n": "clock= a function of its own",
+        "def tick():\n    return 1.0\nmonkeypatch.setattr(mod, 'perf_counter', tick)\n": "'perf_counter'",
+        "store.monotonic = lambda: next(ticks)\n": "store.monotonic",
+        "SimpleNamespace(\n    monotonic=lambda: t[0])\n": "monotonic= a function of its own",
+    }
+    for text, said in homemade.items():
+        found = clock_styles_in(text, "tests/x.py")
+        assert len(found) == 1 and said in found[0], (text, found)
+    shared = "clock = FakeClock(5.0)\nSimpleNamespace(monotonic=clock)\nstore.monotonic = clock\nf(now=clock())\n"
+    assert clock_styles_in(shared, "tests/x.py") == []
+
+
 def test_the_tests_have_one_fake_clock():
     found = [style for path in _test_sources() for style in _clock_styles(path)]
     assert not found, "fake clocks other than support.FakeClock:\n" + "\n".join(found)
 
 
-ROUND_WORDS = re.compile(r"(^|_)(first|second|third|fourth|fifth|sixth|round\d*|review\w*|r\d+|v\d+)(_|$)")
+ROUND_WORDS = re.compile(r"(^|_)((first|second|third|fourth|fifth|sixth|seventh|eighth|ninth|tenth|\d+(st|nd|rd|th))"
+                         r"_(round|review|pass)|round_?\d+|reviews?|review_\w+)(_|$)")
+"""A round of work in a test file's name: ``third_round``, ``round2``, ``review_fixes``, ``2nd_pass``."""
+
+
+def test_a_round_of_work_is_told_from_a_subject():
+    rounds = ("inputs_third_round", "daemon_round2", "review_fixes", "store_2nd_pass", "fourth_review")
+    subjects = ("codec_round_trips", "daemon_refusals", "input_bounds", "round_robin_plan", "reviewed_release")
+    assert all(ROUND_WORDS.search(n) for n in rounds) and not any(ROUND_WORDS.search(n) for n in subjects)
 
 
 def test_test_files_are_named_by_their_subject_not_by_a_round_of_work():
