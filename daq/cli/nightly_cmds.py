@@ -17,6 +17,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -30,6 +31,7 @@ from daq.store.names import EXPORT_FORMATS
 if TYPE_CHECKING:
     import numpy as np
 
+    from daq.nightly.measure import Measurement
     from daq.service.ipc import DaemonClient
     from daq.service.replies import Reading
     from daq.settings import Settings
@@ -343,26 +345,25 @@ def _latest_reading(client: DaemonClient) -> Reading | None:
         return None
 
 
-def stale_measurement(reading: Reading, label: str) -> dict[str, Any]:
-    """What ``measure --json`` prints for a stale reading: its age and counts, no position (``tip_m`` null)."""
-    return {
-        "stale": True, "age_s": reading.age_s, "fresh_limit_s": reading.fresh_limit_s,
-        "counts": list(reading.counts), "tip_m": None, "sigma_m": None,
-        "ux_m": None, "uy_m": None, "uz_m": None, "calibration": label,
-    }
+def stale_measurement(reading: Reading, label: str) -> Measurement:
+    """What ``measure`` says of a stale reading: its age and counts, no position (``tip_m`` null)."""
+    from daq.nightly.measure import Measurement
+
+    return Measurement(counts=tuple(reading.counts), calibration=label, age_s=reading.age_s, stale=True,
+                       fresh_limit_s=reading.fresh_limit_s)
 
 
-def measure_text(m: dict[str, Any], label: str) -> str:
+def measure_text(m: Measurement, label: str) -> str:
     """One line of ``armcal measure``: the tip and its ±, or STALE and the reading's age instead."""
     from daq.service.replies import stale_words
 
-    c = m["counts"]
-    if m.get("stale"):
-        return (f"{stale_words(m.get('age_s'))} no position (last counts {' '.join(str(v) for v in c)}; "
+    c = m.counts
+    if m.stale or m.tip_m is None or m.sigma_m is None:
+        return (f"{stale_words(m.age_s)} no position (last counts {' '.join(str(v) for v in c)}; "
                 f"{label})")
-    t, s = [v * 1e3 for v in m["tip_m"]], [v * 1e3 for v in m["sigma_m"]]
+    t, s = [v * 1e3 for v in m.tip_m], [v * 1e3 for v in m.sigma_m]
     return (f"x {t[0]:9.3f} ± {s[0]:.3f}  y {t[1]:9.3f} ± {s[1]:.3f}  z {t[2]:9.3f} ± {s[2]:.3f} mm"
-            f"  (counts {c[0]} {c[1]} {c[2]}; {label}; reading {m['age_s']:.2f} s old)")
+            f"  (counts {c[0]} {c[1]} {c[2]}; {label}; reading {m.age_s:.2f} s old)")
 
 
 def cmd_measure(args: argparse.Namespace) -> int:
@@ -408,17 +409,17 @@ def _measure(args: argparse.Namespace) -> int:
                 m = stale_measurement(reading, label)
             else:
                 waiting_since = time.monotonic()
-                m = {**measurement(counts, params, cov, settings.station, label), "age_s": age_s, "stale": False,
-                     "fresh_limit_s": settings.reading_fresh_s if reading.fresh_limit_s is None
-                     else reading.fresh_limit_s}
+                m = replace(measurement(counts, params, cov, settings.station, label), age_s=age_s, stale=False,
+                            fresh_limit_s=settings.reading_fresh_s if reading.fresh_limit_s is None
+                            else reading.fresh_limit_s)
             if args.json:
-                print(json.dumps({"format": MEASURE_FORMAT, **m}, allow_nan=False), flush=True)
+                print(json.dumps({"format": MEASURE_FORMAT, **m.to_dict()}, allow_nan=False), flush=True)
             else:
                 text = measure_text(m, label)
                 print(("\r" + text + "\x1b[K") if live else text, end="" if live else "\n", flush=True)
             if args.once:
-                if m["stale"]:
-                    limit = m.get("fresh_limit_s") or settings.reading_fresh_s
+                if m.stale:
+                    limit = m.fresh_limit_s or settings.reading_fresh_s
                     raise TransportError(
                         f"no position measured: {stale_words(age_s)} (the daemon's last reading is older "
                         f"than the freshness limit of {float(limit):g} s, reading_fresh_s; see armcal status)")

@@ -37,17 +37,17 @@ def _reading():
 
 
 def _radius_mm(m):
-    return float(np.linalg.norm(m["sigma_m"]) * 1e3)
+    return float(np.linalg.norm(m.sigma_m) * 1e3)
 
 
 def test_before_any_calibration_the_toolbar_carries_the_prior_like_measure(monkeypatch):
     nominal = nominal_vector(STATION)
     live = reading_dict(_daemon(None, monkeypatch), _reading())
     m = measurement(COUNTS, nominal, None, STATION, "nominal")
-    assert m["covariance_source"].startswith("prior")
+    assert m.covariance_source.startswith("prior")
     assert live["tip_u_mm"] == round(_radius_mm(m), 3)
     # the prior dominates: far more than the quantisation alone
-    q_mm = float(np.linalg.norm(m["sigma_quantisation_m"]) * 1e3)
+    q_mm = float(np.linalg.norm(m.sigma_quantisation_m) * 1e3)
     assert live["tip_u_mm"] > 10 * q_mm
 
 

@@ -59,7 +59,7 @@ def test_measure_text_never_shows_a_stale_position():
     old = _streamed(received_s=100.0, age_s=18.2, counts=[1, 2, 3], stale=True, angles_deg=None, tip_m=None,
                     elbow=None, tip_u_mm=None).reading
     stale = nightly_cmds.stale_measurement(old, "nominal")
-    assert stale["tip_m"] is None and stale["stale"] and stale["age_s"] == 18.2
+    assert stale.tip_m is None and stale.stale and stale.age_s == 18.2 and stale.to_dict()["tip_m"] is None
     text = nightly_cmds.measure_text(stale, "nominal")
     assert text.startswith("STALE (18.2 s old): board gone?") and " mm" not in text
 
