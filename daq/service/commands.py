@@ -51,6 +51,7 @@ from daq.service import capture
 from daq.service.capture import StableReading
 from daq.service.planning import TakenState, model_of, plan_dict, taken_state
 from daq.service.replies import (
+    BoardIdentity,
     CaptureReply,
     EndReply,
     LatestReply,
@@ -380,7 +381,7 @@ class StationService:
         last = self.snapshot(1)
         return last[-1] if last else None
 
-    def board_info(self) -> dict[str, Any]:
+    def board_info(self) -> BoardIdentity:
         """The board's identity (serial, firmware, ...), or ``{}`` before it answered."""
         info = getattr(self.driver, "info", None)
         if info is None:
@@ -461,12 +462,13 @@ class StationService:
         is started first: if that fails, the current one goes on.
         """
         store = self._db()
-        info = self.board_info()
+        info = getattr(self.driver, "info", None)  # the board's INFO, None before it answered
         if temperature_c is None:
             temperature_c = self.station.environment.temperature_c
         operator = operator or (None if caller is SERVICE else caller.login)
         new_id = store.start_session(
-            operator=operator, board_serial=info.get("serial"), firmware=info.get("firmware"),
+            operator=operator, board_serial=None if info is None else str(info.serial),
+            firmware=None if info is None else info.firmware,
             station_json=self.station.model_dump_json(), probe_id=self.station.probe.id,
             probe_length_m=self.station.probe.nominal_length_m(self.station.arm), temperature_c=temperature_c,
             login=caller.login,

@@ -68,6 +68,11 @@ class Reply(BaseModel):
     model_config = ConfigDict(extra="ignore", frozen=True)
 
 
+BoardIdentity = dict[str, int | str | None]
+"""The board's identity as the socket carries it: the INFO frame's fields (``serial``, ``fw_major``,
+``max_rate_hz``, ...) and ``firmware`` ("1.4"); empty before the board answered."""
+
+
 class Greeting(Reply):
     """The first line a client reads: who serves the socket (a greeting without ``armcal: "daemon"``,
     or of another ``protocol``, is refused before it is read as this model)."""
@@ -78,7 +83,7 @@ class Greeting(Reply):
     version: str | None = None
     socket: str | None = None
     port: str | None = None
-    board: dict[str, Any] = Field(default_factory=dict)  # the board's identity (serial, firmware, ...)
+    board: BoardIdentity = Field(default_factory=dict)  # the board's identity (serial, firmware, ...)
     session_id: int | None = None  # the daemon's current capture session
 
 
@@ -259,8 +264,8 @@ class DaemonStatus(Reply):
 class BoardStatus(Reply):
     port: str | None
     connected: bool
-    info: dict[str, Any] = Field(default_factory=dict)  # the board's identity (serial, firmware, ...)
-    stats: dict[str, Any] = Field(default_factory=dict)  # the link's counters
+    info: BoardIdentity = Field(default_factory=dict)  # the board's identity (serial, firmware, ...)
+    stats: dict[str, int | dict[str, int]] = Field(default_factory=dict)  # the link's counters (LinkStats)
     events: dict[str, int] = Field(default_factory=dict)  # how many board events of each kind
     last_reading_age_s: float | None
     last_reading_stale: bool | None = None
