@@ -210,6 +210,32 @@ class TemperatureFields(TypedDict):
     temperature_warning: str | None
 
 
+class PoseCounts(ReadinessFields):
+    """The poses stored, in the current session, and whether they can be calibrated (``status``)."""
+
+    stored: int
+    session: int
+
+
+class ActiveCalibration(TypedDict):
+    """The calibration in service, as ``status`` names it."""
+
+    id: int
+    created_utc: str
+    method: str
+    param_set: str
+    n_poses: int
+    holdout_sum_rms_m: float | None
+    activated_utc: str | None
+
+
+class StatusFromDatabase(TypedDict):
+    """What ``status`` reads from the database (:meth:`StationService._status_database`)."""
+
+    poses: PoseCounts
+    calibration: ActiveCalibration | None
+
+
 def readiness_fields(n_poses: int, n_locations: int | None = None) -> ReadinessFields:
     """``calibration_possible`` and ``calibration_reason``: the one rule's answer (copies of a
     pose at one location count once)."""
@@ -280,7 +306,7 @@ class StationService:
         self._link_break_s: float | None = None
         self._model_cache: tuple[float, tuple[np.ndarray, str, float]] | None = None
         # status's database part: (monotonic time, changes counted when read, the part)
-        self._status_db: tuple[float, int, dict[str, Any]] | None = None
+        self._status_db: tuple[float, int, StatusFromDatabase] | None = None
         self._db_changes = 0  # this service's writes (captures, undos, sessions): each makes that part old
         self._model_covariance: np.ndarray | None = None  # the active calibration's (None: the prior)
         # the plan: what the station's poses give it, brought up to date at each ``next``, and the last plan
@@ -941,7 +967,7 @@ class StationService:
             raise InputError("no reading from the board yet")
         return LatestReply(reading=self.reading_reply(last))
 
-    def _status_database(self) -> dict[str, Any]:
+    def _status_database(self) -> StatusFromDatabase:
         """What ``status`` reads from the database: at most :data:`STATUS_DB_S` old.
 
         Many viewers poll ``status``; reading the poses and the calibration for
@@ -957,7 +983,7 @@ class StationService:
         store = self._db()
         cal = active_head(store)
         total = store.pose_count()
-        part = {
+        part: StatusFromDatabase = {
             "poses": {"stored": total, "session": session_pose_count(store, self.session_id),
                       **readiness_fields(total, store.location_count())},
             "calibration": None if cal is None else {
