@@ -52,6 +52,7 @@ from daq.service.capture import StableReading
 from daq.service.planning import TakenState, model_of, plan_dict, taken_state
 from daq.service.replies import (
     BoardIdentity,
+    CalibrationStatus,
     CaptureReply,
     EndReply,
     LatestReply,
@@ -60,6 +61,7 @@ from daq.service.replies import (
     NextReply,
     PlanReply,
     PlanStep,
+    PoseStatus,
     PoseSummary,
     Reply,
     SessionReply,
@@ -210,30 +212,13 @@ class TemperatureFields(TypedDict):
     temperature_warning: str | None
 
 
-class PoseCounts(ReadinessFields):
-    """The poses stored, in the current session, and whether they can be calibrated (``status``)."""
+@dataclass(frozen=True)
+class StatusFromDatabase:
+    """What ``status`` reads from the database (:meth:`StationService._status_database`): the
+    poses and the calibration in service, as the reply has them."""
 
-    stored: int
-    session: int
-
-
-class ActiveCalibration(TypedDict):
-    """The calibration in service, as ``status`` names it."""
-
-    id: int
-    created_utc: str
-    method: str
-    param_set: str
-    n_poses: int
-    holdout_sum_rms_m: float | None
-    activated_utc: str | None
-
-
-class StatusFromDatabase(TypedDict):
-    """What ``status`` reads from the database (:meth:`StationService._status_database`)."""
-
-    poses: PoseCounts
-    calibration: ActiveCalibration | None
+    poses: PoseStatus
+    calibration: CalibrationStatus | None
 
 
 def readiness_fields(n_poses: int, n_locations: int | None = None) -> ReadinessFields:
@@ -983,15 +968,14 @@ class StationService:
         store = self._db()
         cal = active_head(store)
         total = store.pose_count()
-        part: StatusFromDatabase = {
-            "poses": {"stored": total, "session": session_pose_count(store, self.session_id),
-                      **readiness_fields(total, store.location_count())},
-            "calibration": None if cal is None else {
-                "id": cal.id, "created_utc": cal.created_utc, "method": cal.method, "param_set": cal.param_set,
-                "n_poses": cal.n_poses, "holdout_sum_rms_m": cal.holdout_sum_rms_m,
-                "activated_utc": cal.activated_utc,
-            },
-        }
+        part = StatusFromDatabase(
+            poses=PoseStatus(stored=total, session=session_pose_count(store, self.session_id),
+                             **readiness_fields(total, store.location_count())),
+            calibration=None if cal is None else CalibrationStatus(
+                id=cal.id, created_utc=cal.created_utc, method=cal.method, param_set=cal.param_set,
+                n_poses=cal.n_poses, holdout_sum_rms_m=cal.holdout_sum_rms_m, activated_utc=cal.activated_utc,
+            ),
+        )
         self._status_db = (now, changes, part)  # a write meanwhile has counted on: never reused
         return part
 
@@ -1018,7 +1002,8 @@ class StationService:
                 "last_reading_stale": is_stale(age_s, self.settings.reading_fresh_s),
                 "reading_fresh_s": self.settings.reading_fresh_s,
             },
-            **stored,
+            "poses": stored.poses,
+            "calibration": stored.calibration,
         }))
 
 
