@@ -63,6 +63,10 @@ def report_output(name: str) -> Output:
 AXES = ("x", "y", "z")
 
 
+SummaryValue = float | int | bool | str | None
+"""A summary fact's value on the report page: a figure, a yes or no, words, or not known."""
+
+
 @dataclass(frozen=True)
 class ReportLimits:
     """Where a report stops showing every pose (it always writes every pose to ``poses.csv``).
@@ -104,7 +108,7 @@ class ReportData:
     history: tuple[float, ...] = ()
     other_histories: dict[str, tuple[float, ...]] = field(default_factory=dict)
     holdout_sum_rms_m: float | None = None
-    summary: dict[str, Any] = field(default_factory=dict)
+    summary: dict[str, SummaryValue] = field(default_factory=dict)
     status: str = ""
     certificate: Any = None  # daq.nightly.certificate.Certificate, or None for the plain report
     n_distinct: int | None = None  # poses with a reading of their own (identical repeats counted once)
@@ -191,7 +195,12 @@ def _finite(v: Any) -> Any:
     return None if v is None or (isinstance(v, float) and not np.isfinite(v)) else v
 
 
-def _summary(calibration: Any) -> dict[str, Any]:
+def _cost_unit(data: ReportData) -> str:
+    """The fit's cost unit (``mm^2`` or ``chi^2``; a stored record always has one, ``mm^2`` by default)."""
+    return str(data.summary.get("final_cost_unit", "mm^2"))
+
+
+def _summary(calibration: Any) -> dict[str, SummaryValue]:
     """The summary facts of a stored calibration (None where its record does not hold one)."""
     fit = calibration.record.fit.report()
     keys = ("iterations", "evaluations", "elapsed_s", "final_cost", "condition_number", "converged",
@@ -283,7 +292,7 @@ def plot_convergence(data: ReportData) -> bytes:
     else:
         ax.text(0.5, 0.5, "no iteration history stored", ha="center", va="center", transform=ax.transAxes)
     ax.set_xlabel("iteration")
-    ax.set_ylabel(f"best cost, {cost_unit_label(data.summary.get('final_cost_unit', 'mm^2'))}")
+    ax.set_ylabel(f"best cost, {cost_unit_label(_cost_unit(data))}")
     ax.grid(True, alpha=0.3)
     ax.set_title("Best cost per iteration")
     return _png(fig)
@@ -389,7 +398,7 @@ def _fact(key: str, val: Any, data: ReportData) -> str:
     if key == "converged":
         return "converged: yes (the fit's convergence test passed)" if val else "converged: NO (its convergence test failed)"
     if key == "final_cost":
-        return f"final cost: {cost_in_words(float(val), data.summary.get('final_cost_unit', 'mm^2'), len(data.pose_ids))}"
+        return f"final cost: {cost_in_words(float(val), _cost_unit(data), len(data.pose_ids))}"
     if key == "elapsed_s":
         return f"fit time: {float(val) * 1e3:.1f} ms"
     if key == "condition_number":
@@ -517,48 +526,9 @@ def render_html(data: ReportData, images: Mapping[str, bytes], limits: ReportLim
     gives figures of all and the worst, and links to ``poses.csv``.
     """
     esc = html.escape
-    n_txt = f"{len(data.pose_ids)}"
-    if data.n_distinct is not None and data.n_distinct < len(data.pose_ids):
-        n_txt += f" ({data.n_distinct} distinct readings)"
-    if data.n_locations is not None and data.n_locations < len(data.pose_ids):
-        n_txt += (f" at {data.n_locations} locations (target and elbow; the fit and its uncertainty count "
-                  "each location once)")
-    facts = [f"<li>status: {esc(data.status)}</li>", f"<li>poses: {n_txt}</li>"]
-    for key, val in data.summary.items():
-        if val is not None and key != "final_cost_unit":
-            facts.append(f"<li>{esc(_fact(key, val, data))}</li>")
-    prow = []
-    for i, name in enumerate(PARAM_NAMES):
-        unit = PARAM_UNITS[i]
-        if data.identified[i]:
-            note = "identified"
-        elif data.free[i]:
-            note = "<b>not identifiable</b> (held at nominal or lumped)"
-        else:
-            note = "fixed"
-        prow.append(
-            f"<tr><td>{name}</td><td>{'deg' if unit == 'deg' else 'mm'}</td><td>{_fmt_param(data.nominal[i], unit)}</td>"
-            f"<td>{_fmt_param(data.estimated[i], unit)}</td><td>{_fmt_param(data.std[i], unit)}</td>"
-            f"<td>{note}</td></tr>"
-        )
+    facts = _facts(data)
+    prow = _parameter_rows(data)
     pose_table = _pose_table(data, limits)
-    figs = []
-    captions = {
-        "errors_per_axis.png": "Position error of every pose per axis, nominal and estimated parameters.",
-        "convergence.png": "Best cost per iteration of this fit and of the other methods on the same poses.",
-        "plate_map.png": "Plate map of captured holes, coloured by residual; arrows show the x-y residual.",
-    }
-    n = len(data.pose_ids)
-    if n > limits.plot_poses:  # the plots aggregate: the page says how
-        bins = min(limits.plot_bins, n)
-        captions["errors_per_axis.png"] = (
-            f"Position error per axis, nominal and estimated parameters; aggregated: {n:,} poses in {bins} bins "
-            f"of about {n / bins:,.0f} consecutive poses, the median and the 5–95 % band of each (every pose is "
-            f"in {POSES_CSV}).")
-        where = "" if data.n_locations is None else f" at each of their {data.n_locations:,} locations"
-        captions["plate_map.png"] = (
-            f"Plate map of captured holes; aggregated: the mean residual of {n:,} poses{where} (target and "
-            "elbow), coloured by its size; arrows show its x-y part.")
     cert = data.certificate
     sections: dict[str, str] = {}
     if cert is not None:
@@ -566,10 +536,7 @@ def render_html(data: ReportData, images: Mapping[str, bytes], limits: ReportLim
 
         sections = render_certificate(cert, {k: v for k, v in images.items() if k in CERTIFICATE_PLOTS}, _data_uri)
         images = {k: v for k, v in images.items() if k not in CERTIFICATE_PLOTS}
-    for name, png in images.items():
-        uri = _data_uri(png)
-        figs.append(f'<figure><img src="{uri}" alt="{esc(name)}"><figcaption>{esc(captions.get(name, name))}'
-                    f' (<a href="{esc(name)}">{esc(name)}</a>)</figcaption></figure>')
+    figs = _figures(data, images, limits)
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>{esc(data.title)}</title>
 <style>
@@ -607,6 +574,68 @@ figure {{ margin: 1.5em 0; }}
 {pose_table}
 </body></html>
 """
+
+
+def _facts(data: ReportData) -> list[str]:
+    """The page's list of facts: status, poses (distinct readings, locations), the fit's summary."""
+    esc = html.escape
+    n_txt = f"{len(data.pose_ids)}"
+    if data.n_distinct is not None and data.n_distinct < len(data.pose_ids):
+        n_txt += f" ({data.n_distinct} distinct readings)"
+    if data.n_locations is not None and data.n_locations < len(data.pose_ids):
+        n_txt += (f" at {data.n_locations} locations (target and elbow; the fit and its uncertainty count "
+                  "each location once)")
+    facts = [f"<li>status: {esc(data.status)}</li>", f"<li>poses: {n_txt}</li>"]
+    for key, val in data.summary.items():
+        if val is not None and key != "final_cost_unit":
+            facts.append(f"<li>{esc(_fact(key, val, data))}</li>")
+    return facts
+
+
+def _parameter_rows(data: ReportData) -> list[str]:
+    """The parameter table's rows: nominal, estimated, σ, and whether the data identified each."""
+    prow = []
+    for i, name in enumerate(PARAM_NAMES):
+        unit = PARAM_UNITS[i]
+        if data.identified[i]:
+            note = "identified"
+        elif data.free[i]:
+            note = "<b>not identifiable</b> (held at nominal or lumped)"
+        else:
+            note = "fixed"
+        prow.append(
+            f"<tr><td>{name}</td><td>{'deg' if unit == 'deg' else 'mm'}</td><td>{_fmt_param(data.nominal[i], unit)}</td>"
+            f"<td>{_fmt_param(data.estimated[i], unit)}</td><td>{_fmt_param(data.std[i], unit)}</td>"
+            f"<td>{note}</td></tr>"
+        )
+    return prow
+
+
+def _figures(data: ReportData, images: Mapping[str, bytes], limits: ReportLimits) -> list[str]:
+    """The report's own plots embedded, each with its caption (saying how a large one aggregates)."""
+    esc = html.escape
+    captions = {
+        "errors_per_axis.png": "Position error of every pose per axis, nominal and estimated parameters.",
+        "convergence.png": "Best cost per iteration of this fit and of the other methods on the same poses.",
+        "plate_map.png": "Plate map of captured holes, coloured by residual; arrows show the x-y residual.",
+    }
+    n = len(data.pose_ids)
+    if n > limits.plot_poses:  # the plots aggregate: the page says how
+        bins = min(limits.plot_bins, n)
+        captions["errors_per_axis.png"] = (
+            f"Position error per axis, nominal and estimated parameters; aggregated: {n:,} poses in {bins} bins "
+            f"of about {n / bins:,.0f} consecutive poses, the median and the 5–95 % band of each (every pose is "
+            f"in {POSES_CSV}).")
+        where = "" if data.n_locations is None else f" at each of their {data.n_locations:,} locations"
+        captions["plate_map.png"] = (
+            f"Plate map of captured holes; aggregated: the mean residual of {n:,} poses{where} (target and "
+            "elbow), coloured by its size; arrows show its x-y part.")
+    figs = []
+    for name, png in images.items():
+        uri = _data_uri(png)
+        figs.append(f'<figure><img src="{uri}" alt="{esc(name)}"><figcaption>{esc(captions.get(name, name))}'
+                    f' (<a href="{esc(name)}">{esc(name)}</a>)</figcaption></figure>')
+    return figs
 
 
 def report_images(data: ReportData, station: StationConfig, limits: ReportLimits = DEFAULT_LIMITS,

@@ -31,7 +31,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, TypedDict
 
 import numpy as np
 
@@ -43,13 +43,16 @@ from calibrate.kinematics import float3
 from calibrate.params import nominal_vector
 from calibrate.plan import Candidates, PlanChoice, candidate_poses, plan_from_taken
 from calibrate.readiness import calibration_readiness
-from calibrate.station import plate_hole
+from calibrate.station import PlateHole, plate_hole
 from daq.board.events import LINK_BREAKS, LinkEvent, Reconnected, WrongBoard
 from daq.display import shown
 from daq.enc3.codec import serial_problem
 from daq.service import capture
+from daq.service.capture import StableReading
 from daq.service.planning import TakenState, model_of, plan_dict, taken_state
 from daq.service.replies import (
+    BoardIdentity,
+    CalibrationStatus,
     CaptureReply,
     EndReply,
     LatestReply,
@@ -58,6 +61,7 @@ from daq.service.replies import (
     NextReply,
     PlanReply,
     PlanStep,
+    PoseStatus,
     PoseSummary,
     Reply,
     SessionReply,
@@ -130,12 +134,11 @@ class CaptureJob:
     returns the reply's result.
     """
 
-    run: Callable[[threading.Event], Reply | dict[str, Any]]
+    run: Callable[[threading.Event], Reply]
 
 
-Outcome = Reply | dict[str, Any] | Stream | CancelPending | CaptureJob
-"""A reply (a model of :mod:`daq.service.replies`, or the same fields as a dict; the client reads
-either as the model), or a marker the connection acts on."""
+Outcome = Reply | Stream | CancelPending | CaptureJob
+"""A reply (a model of :mod:`daq.service.replies`), or a marker the connection acts on."""
 """What a command returns: the reply's result, or a marker the connection acts on."""
 
 
@@ -195,7 +198,30 @@ BoardEventSink = Callable[[LinkEvent], None]
 """Called with each board event's record, after the service has counted and logged it."""
 
 
-def readiness_fields(n_poses: int, n_locations: int | None = None) -> dict[str, Any]:
+class ReadinessFields(TypedDict):
+    """Whether a calibration can be made of the poses stored, and why not: fields of several replies."""
+
+    calibration_possible: bool
+    calibration_reason: str
+
+
+class TemperatureFields(TypedDict):
+    """The session's temperature and what is wrong with it: fields of several replies."""
+
+    temperature_c: float | None
+    temperature_warning: str | None
+
+
+@dataclass(frozen=True)
+class StatusFromDatabase:
+    """What ``status`` reads from the database (:meth:`StationService._status_database`): the
+    poses and the calibration in service, as the reply has them."""
+
+    poses: PoseStatus
+    calibration: CalibrationStatus | None
+
+
+def readiness_fields(n_poses: int, n_locations: int | None = None) -> ReadinessFields:
     """``calibration_possible`` and ``calibration_reason``: the one rule's answer (copies of a
     pose at one location count once)."""
     r = calibration_readiness(n_poses, n_locations)
@@ -225,7 +251,7 @@ class StationService:
     settings : Settings
         Port, baud, rate, database, settle and tag tolerances, station.
     driver_factory : callable, optional
-        ``driver_factory(port, baud=, rate_hz=, on_sample=, on_event=)``
+        ``driver_factory(port, baud=, link=, on_sample=, on_event=)``
         returning a :class:`daq.board.driver.BoardDriver`-like object (tests).
     on_board_event : callable, optional
         ``on_board_event(event)`` for each board event's record (the daemon passes
@@ -250,7 +276,7 @@ class StationService:
         self.session_id: int | None = None
         self.session_operator: str | None = None
         self.session_login: str | None = None  # who started the current session (peer credentials)
-        self.wrong_board: dict[str, Any] | None = None  # a different board answers at the port (not read)
+        self.wrong_board: WrongBoard | None = None  # a different board answers at the port (not read)
         self.session_temperature_c: float | None = None
         self.capture_stopped: str | None = None  # why captures are refused for good (the database is gone)
         self.board_events: collections.Counter[str] = collections.Counter()
@@ -265,7 +291,7 @@ class StationService:
         self._link_break_s: float | None = None
         self._model_cache: tuple[float, tuple[np.ndarray, str, float]] | None = None
         # status's database part: (monotonic time, changes counted when read, the part)
-        self._status_db: tuple[float, int, dict[str, Any]] | None = None
+        self._status_db: tuple[float, int, StatusFromDatabase] | None = None
         self._db_changes = 0  # this service's writes (captures, undos, sessions): each makes that part old
         self._model_covariance: np.ndarray | None = None  # the active calibration's (None: the prior)
         # the plan: what the station's poses give it, brought up to date at each ``next``, and the last plan
@@ -278,17 +304,15 @@ class StationService:
 
     def open_board(self) -> None:
         """Open the board and start its stream (readings go to the window)."""
-        factory = self._driver_factory
-        if factory is None:
-            from daq.board.driver import BoardDriver
+        from daq.board.driver import BoardDriver, LinkSettings
 
-            factory = BoardDriver
+        factory = self._driver_factory or BoardDriver
         port = self.settings.port
         if not port:
             raise ConfigError("no board port is configured")
         self.driver = factory(
-            port, baud=self.settings.baud,
-            rate_hz=self.settings.rate_hz, on_sample=self.on_reading, on_event=self.on_board_event,
+            port, baud=self.settings.baud, link=LinkSettings(rate_hz=self.settings.rate_hz),
+            on_sample=self.on_reading, on_event=self.on_board_event,
         )
         self.driver.open()
         self.driver.start()
@@ -348,7 +372,7 @@ class StationService:
         if type(event) in LINK_BREAKS:
             self._link_break_s = time.monotonic()
         if isinstance(event, WrongBoard):
-            self.wrong_board = event.detail()
+            self.wrong_board = event
         elif isinstance(event, Reconnected):
             self.wrong_board = None
         self.board_events[event.kind] += 1
@@ -368,7 +392,7 @@ class StationService:
         last = self.snapshot(1)
         return last[-1] if last else None
 
-    def board_info(self) -> dict[str, Any]:
+    def board_info(self) -> BoardIdentity:
         """The board's identity (serial, firmware, ...), or ``{}`` before it answered."""
         info = getattr(self.driver, "info", None)
         if info is None:
@@ -449,12 +473,13 @@ class StationService:
         is started first: if that fails, the current one goes on.
         """
         store = self._db()
-        info = self.board_info()
+        info = getattr(self.driver, "info", None)  # the board's INFO, None before it answered
         if temperature_c is None:
             temperature_c = self.station.environment.temperature_c
         operator = operator or (None if caller is SERVICE else caller.login)
         new_id = store.start_session(
-            operator=operator, board_serial=info.get("serial"), firmware=info.get("firmware"),
+            operator=operator, board_serial=None if info is None else str(info.serial),
+            firmware=None if info is None else info.firmware,
             station_json=self.station.model_dump_json(), probe_id=self.station.probe.id,
             probe_length_m=self.station.probe.nominal_length_m(self.station.arm), temperature_c=temperature_c,
             login=caller.login,
@@ -532,9 +557,9 @@ class StationService:
         wrong = self.wrong_board
         if wrong is not None:
             raise CaptureRefused(
-                f"a different board answers at {shown(wrong.get('port'))}: serial {shown(wrong.get('serial'))}, "
-                f"not {shown(wrong.get('expected'))}; its readings are not taken: nothing stored",
-                {"reason": Refusal.WRONG_BOARD, "board_serial": wrong.get("serial"), "station_board": wrong.get("expected")})
+                f"a different board answers at {shown(wrong.port)}: serial {shown(wrong.serial)}, "
+                f"not {shown(wrong.expected)}; its readings are not taken: nothing stored",
+                {"reason": Refusal.WRONG_BOARD, "board_serial": wrong.serial, "station_board": wrong.expected})
         info = getattr(self.driver, "info", None)
         if info is None:
             return
@@ -699,23 +724,7 @@ class StationService:
             if switch:
                 self.new_session(operator if operator is not None else self.session_operator, req.temperature_c,
                                  caller)
-            nominal = nominal_vector(self.station)
-            angles_nominal = self._angles_deg(nominal, stable.counts)
-            rec = PoseRecord(
-                session_id=self.session_id, hole=target.label, height_mm=target.height_mm,
-                x_m=target.x_m, y_m=target.y_m, z_m=target.z_m, elbow=elbow,
-                count1=stable.counts[0], count2=stable.counts[1], count3=stable.counts[2],
-                word1=stable.words[0], word2=stable.words[1], word3=stable.words[2],
-                angle1_deg=float(angles_nominal[0]), angle2_deg=float(angles_nominal[1]),
-                angle3_deg=float(angles_nominal[2]),
-                status="forced: " + "; ".join(forced) if forced else "ok",
-                t_us=stable.t_us, host_utc=stable.host_utc, host_monotonic_s=stable.host_monotonic_s,
-                window_n=stable.window_n, window_spread_counts=stable.spread_counts,
-                spread1_counts=stable.joint_spreads_counts[0], spread2_counts=stable.joint_spreads_counts[1],
-                spread3_counts=stable.joint_spreads_counts[2], sd1_counts=stable.joint_sd_counts[0],
-                sd2_counts=stable.joint_sd_counts[1], sd3_counts=stable.joint_sd_counts[2],
-                forced=bool(forced), note=req.note, purpose=req.purpose,
-            )
+            rec = self._pose_record(req, target, elbow, stable, forced)
             pid = store.add_pose(rec)  # committed before the reply says stored
             self._db_changes += 1
             pose = store.pose(pid)
@@ -729,6 +738,28 @@ class StationService:
             **readiness_fields(total, store.location_count()), purpose=req.purpose,
             verification_count=store.pose_count(purpose="verification"),
             **self._temperature_fields(),
+        )
+
+    def _pose_record(self, req: CaptureRequest, target: PlateHole, elbow: Literal["up", "down"],
+                     stable: StableReading, forced: Sequence[str]) -> PoseRecord:
+        """The pose as stored: the hole's target, the stable reading (counts, words, nominal angles,
+        its window's spreads), whether it was forced and why, in the current session."""
+        nominal = nominal_vector(self.station)
+        angles_nominal = self._angles_deg(nominal, stable.counts)
+        return PoseRecord(
+            session_id=self.session_id, hole=target.label, height_mm=target.height_mm,
+            x_m=target.x_m, y_m=target.y_m, z_m=target.z_m, elbow=elbow,
+            count1=stable.counts[0], count2=stable.counts[1], count3=stable.counts[2],
+            word1=stable.words[0], word2=stable.words[1], word3=stable.words[2],
+            angle1_deg=float(angles_nominal[0]), angle2_deg=float(angles_nominal[1]),
+            angle3_deg=float(angles_nominal[2]),
+            status="forced: " + "; ".join(forced) if forced else "ok",
+            t_us=stable.t_us, host_utc=stable.host_utc, host_monotonic_s=stable.host_monotonic_s,
+            window_n=stable.window_n, window_spread_counts=stable.spread_counts,
+            spread1_counts=stable.joint_spreads_counts[0], spread2_counts=stable.joint_spreads_counts[1],
+            spread3_counts=stable.joint_spreads_counts[2], sd1_counts=stable.joint_sd_counts[0],
+            sd2_counts=stable.joint_sd_counts[1], sd3_counts=stable.joint_sd_counts[2],
+            forced=bool(forced), note=req.note, purpose=req.purpose,
         )
 
     def seat(self, req: SeatRequest, caller: Caller = SERVICE) -> CaptureJob:
@@ -792,7 +823,7 @@ class StationService:
             verification_count=store.pose_count(purpose="verification"), **self._temperature_fields(),
         )
 
-    def _temperature_fields(self) -> dict[str, Any]:
+    def _temperature_fields(self) -> TemperatureFields:
         """The session's temperature and, when it is outside the station's allowed range, why."""
         t = self.session_temperature_c
         return {"temperature_c": t,
@@ -921,7 +952,7 @@ class StationService:
             raise InputError("no reading from the board yet")
         return LatestReply(reading=self.reading_reply(last))
 
-    def _status_database(self) -> dict[str, Any]:
+    def _status_database(self) -> StatusFromDatabase:
         """What ``status`` reads from the database: at most :data:`STATUS_DB_S` old.
 
         Many viewers poll ``status``; reading the poses and the calibration for
@@ -937,15 +968,14 @@ class StationService:
         store = self._db()
         cal = active_head(store)
         total = store.pose_count()
-        part = {
-            "poses": {"stored": total, "session": session_pose_count(store, self.session_id),
-                      **readiness_fields(total, store.location_count())},
-            "calibration": None if cal is None else {
-                "id": cal.id, "created_utc": cal.created_utc, "method": cal.method, "param_set": cal.param_set,
-                "n_poses": cal.n_poses, "holdout_sum_rms_m": cal.holdout_sum_rms_m,
-                "activated_utc": cal.activated_utc,
-            },
-        }
+        part = StatusFromDatabase(
+            poses=PoseStatus(stored=total, session=session_pose_count(store, self.session_id),
+                             **readiness_fields(total, store.location_count())),
+            calibration=None if cal is None else CalibrationStatus(
+                id=cal.id, created_utc=cal.created_utc, method=cal.method, param_set=cal.param_set,
+                n_poses=cal.n_poses, holdout_sum_rms_m=cal.holdout_sum_rms_m, activated_utc=cal.activated_utc,
+            ),
+        )
         self._status_db = (now, changes, part)  # a write meanwhile has counted on: never reused
         return part
 
@@ -972,7 +1002,8 @@ class StationService:
                 "last_reading_stale": is_stale(age_s, self.settings.reading_fresh_s),
                 "reading_fresh_s": self.settings.reading_fresh_s,
             },
-            **stored,
+            "poses": stored.poses,
+            "calibration": stored.calibration,
         }))
 
 

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from sqlite_utils import Database
+from support import FakeClock
 
 from calibrate.errors import InputError, StorageError
 from calibrate.params import PARAM_NAMES
@@ -525,9 +526,10 @@ def test_a_session_records_the_plate_setup_its_station_names(store):
 
 
 def test_a_session_duration_follows_the_monotonic_clock_when_the_wall_clock_steps_back(store):
-    ticks = iter([100.0, 130.25, 140.0])
-    store.monotonic = lambda: next(ticks)
+    clock = FakeClock(100.0)
+    store.monotonic = clock
     sid = store.start_session(operator="ana", started_utc="2026-12-21T12:00:10.000000Z")
+    clock.advance(30.25)
     store.end_session(sid, ended_utc="2026-12-21T12:00:05.000000Z")  # the clock was set back 35 s meanwhile
     s = store.session(sid)
     assert s.duration_s == 30.25 and s.wall_clock_stepped_back
@@ -536,12 +538,18 @@ def test_a_session_duration_follows_the_monotonic_clock_when_the_wall_clock_step
 
 
 def test_the_certificate_gives_a_session_its_monotonic_duration_and_says_the_clock_stepped_back():
-    from daq.nightly.certificate import _session_span
+    from daq.nightly.certificate import CertificateSession, _session_span
 
-    assert _session_span({"duration_s": 30.25, "wall_clock_stepped_back": False}) == "30 s"
-    stepped = _session_span({"duration_s": 30.25, "wall_clock_stepped_back": True})
+    def session(duration_s, stepped_back):
+        return CertificateSession(id=1, source="capture", operator="ana", started_utc="", ended_utc=None,
+                                  board_serial=None, firmware=None, source_file=None, n_poses=0, n_verification=0,
+                                  temperature_c=None, duration_s=duration_s, wall_clock_stepped_back=stepped_back,
+                                  purposes=())
+
+    assert _session_span(session(30.25, False)) == "30 s"
+    stepped = _session_span(session(30.25, True))
     assert stepped.startswith("30 s") and "wall clock stepped back" in stepped
-    assert _session_span({"duration_s": None, "wall_clock_stepped_back": False}) == "—"
+    assert _session_span(session(None, False)) == "—"
 
 
 def test_copies_of_a_pose_count_once_as_locations(tmp_path):
