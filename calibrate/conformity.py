@@ -61,6 +61,9 @@ class ValueGroup:
     mpe_mm: np.ndarray
     U_mm: np.ndarray
     labels: tuple[str, ...] = ()  # what each value is, for the governing one's words
+    #: a measured value beyond MPE + U proves non-conformance; a prediction (False) can only keep
+    #: a result from ``conforms``: what is not measured proves nothing beyond the limit
+    rejects: bool = True
 
     def __post_init__(self) -> None:
         n = np.asarray(self.value_mm).shape
@@ -78,11 +81,13 @@ class ConformityDecision:
     value_mm: float | None
     mpe_mm: float | None
     U_mm: float | None  # the governing value's U (k = 2)
-    U_max_mm: float  # the largest U of any test value
-    reasons: tuple[str, ...] = ()  # what else decided (the volume the test cannot see)
+    U_max_mm: float  # the largest U of any measured test value
+    reasons: tuple[str, ...] = ()  # what else decided
+    U_by_kind: tuple[tuple[str, float], ...] = ()  # (kind, the largest U of its values), every kind decided on
 
     def to_dict(self) -> dict[str, object]:
         return {"decision": self.outcome.value, "U_mm": self.U_mm, "U_max_mm": self.U_max_mm, "k": COVERAGE_K,
+                "U_by_kind_mm": dict(self.U_by_kind),
                 "governing": None if self.kind is None else {
                     "kind": self.kind, "what": self.label, "value_mm": self.value_mm, "mpe_mm": self.mpe_mm,
                     "U_mm": self.U_mm},
@@ -92,13 +97,14 @@ class ConformityDecision:
 def decide(groups: Sequence[ValueGroup], *, beyond: Sequence[str] = (), unproven: Sequence[str] = ()) -> ConformityDecision:
     """The ISO 14253-1 decision over every test value of ``groups``.
 
-    ``beyond`` and ``unproven`` are findings outside the test values (the
-    volume the test did not measure): any of ``beyond`` makes the outcome
-    ``does_not_conform``; any of ``unproven`` keeps it from ``conforms``.
-    The governing value is the one with the largest ``value - (MPE + U)`` when
-    the outcome is ``does_not_conform``, else the largest ``value - (MPE - U)``.
+    ``beyond`` and ``unproven`` are findings outside the test values: any of
+    ``beyond`` makes the outcome ``does_not_conform``; any of ``unproven``
+    keeps it from ``conforms``.  A group that does not reject (a prediction)
+    takes part in ``conforms`` only.  The governing value is the one with the
+    largest ``value - (MPE + U)`` when the outcome is ``does_not_conform``,
+    else the largest ``value - (MPE - U)``.
     """
-    kinds, labels, v, m, u = [], [], [], [], []
+    kinds, labels, v, m, u, rej = [], [], [], [], [], []
     for g in groups:
         n = int(np.asarray(g.value_mm).size)
         kinds += [g.kind] * n
@@ -106,13 +112,13 @@ def decide(groups: Sequence[ValueGroup], *, beyond: Sequence[str] = (), unproven
         v.append(np.abs(np.asarray(g.value_mm, float).reshape(-1)))
         m.append(np.asarray(g.mpe_mm, float).reshape(-1))
         u.append(np.asarray(g.U_mm, float).reshape(-1))
-    value = np.concatenate(v) if v else np.zeros(0)
-    mpe = np.concatenate(m) if m else np.zeros(0)
-    unc = np.concatenate(u) if u else np.zeros(0)
+        rej.append(np.full(n, g.rejects))
+    value, mpe, unc = (np.concatenate(x) if x else np.zeros(0) for x in (v, m, u))
+    rejects = np.concatenate(rej) if rej else np.zeros(0, dtype=bool)
     if value.size == 0:
         return ConformityDecision(Conformity.NOT_PROVEN, None, None, None, None, None, 0.0,
                                   ("no test value",) + tuple(unproven) + tuple(beyond))
-    over = value - (mpe + unc)
+    over = np.where(rejects, value - (mpe + unc), -np.inf)
     if np.any(over > EPS_MM) or beyond:
         outcome = Conformity.DOES_NOT_CONFORM
         w = int(np.argmax(over))
@@ -121,8 +127,12 @@ def decide(groups: Sequence[ValueGroup], *, beyond: Sequence[str] = (), unproven
         w = int(np.argmax(within))
         outcome = Conformity.CONFORMS if within[w] <= EPS_MM and not unproven else Conformity.NOT_PROVEN
     reasons = tuple(beyond) if outcome is Conformity.DOES_NOT_CONFORM else tuple(unproven)
+    by_kind: dict[str, float] = {}
+    for kind, x in zip(kinds, unc):
+        by_kind[kind] = max(by_kind.get(kind, 0.0), float(x))
+    measured = unc[rejects]
     return ConformityDecision(outcome, kinds[w], labels[w], float(value[w]), float(mpe[w]), float(unc[w]),
-                              float(np.max(unc)), reasons)
+                              float(np.max(measured)) if measured.size else 0.0, reasons, tuple(by_kind.items()))
 
 
 # ------------------------------------------------------------ the test value's U

@@ -32,7 +32,7 @@ import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -48,6 +48,9 @@ from calibrate.errors import InputError, Remedy
 from calibrate.kinematics import float3
 from calibrate.mpe import VerificationConfig
 from calibrate.station import StationConfig
+
+if TYPE_CHECKING:
+    from calibrate.worst_case import LengthObserved
 
 COVERAGE_K = 2.0
 #: figures equal to an MPE within this (mm) are at it, not over it (rounding of m -> mm)
@@ -124,6 +127,34 @@ def make_points(
         Point(ids[k], hs[k], zs[k], es[k], float3(nom[k]), float3(meas[k]))
         for k in range(n)
     ]
+
+
+@dataclass(frozen=True)
+class VerificationPoses:
+    """The verification poses of a test: their counts (N, 3), the holes' centres (N, 3, m) and
+    what each is (its pose id, hole, height and elbow; None where not known)."""
+
+    counts: np.ndarray
+    nominal_m: np.ndarray
+    pose_ids: tuple[int | None, ...] | None = None
+    holes: tuple[str | None, ...] | None = None
+    heights_mm: tuple[float | None, ...] | None = None
+    elbows: tuple[str | None, ...] | None = None
+
+    @staticmethod
+    def of(counts: np.ndarray, nominal_m: np.ndarray, pose_ids: Sequence[int | None] | None = None,
+           holes: Sequence[str | None] | None = None, heights_mm: Sequence[float | None] | None = None,
+           elbows: Sequence[str | None] | None = None) -> VerificationPoses:
+        def tags(x: Sequence[Any] | None) -> tuple[Any, ...] | None:
+            return None if x is None else tuple(x)
+
+        return VerificationPoses(np.asarray(counts, float).reshape(-1, 3), np.asarray(nominal_m, float).reshape(-1, 3),
+                                 tags(pose_ids), tags(holes), tags(heights_mm), tags(elbows))
+
+    def points(self, params15: np.ndarray, station: StationConfig) -> list[Point]:
+        """:func:`make_points` of these poses with the model ``params15``."""
+        return make_points(self.counts, self.nominal_m, params15, station, self.pose_ids, self.holes,
+                           self.heights_mm, self.elbows)
 
 
 # -------------------------------------------------------------------- tests
@@ -380,14 +411,22 @@ class VerificationResult:
         return out
 
 
+@dataclass(frozen=True)
+class Sensitivity:
+    """What the model's own uncertainty does to the points: ``jacobian`` (N, 3, 15) d measured tip /
+    d parameters and the model's 15x15 ``covariance`` (deg and m)."""
+
+    jacobian: np.ndarray
+    covariance: np.ndarray
+
+
 def verify(
     points: Sequence[Point],
     mpe: VerificationConfig,
     *,
     guard_band_mm: float | None = 0.0,
     guard_band_l_mm: float | None = None,
-    jacobian: np.ndarray | None = None,
-    covariance: np.ndarray | None = None,
+    sensitivity: Sensitivity | None = None,
     calibration_id: int | None = None,
     label: str = "",
     uncertainty: Callable[[Sequence[Point], Sequence[LocationSpread]], UncertaintyBudget] | None = None,
@@ -405,7 +444,7 @@ def verify(
         zone); 0 is simple acceptance.
     guard_band_l_mm : float, optional
         Subtracted from MPE_L instead (default: ``guard_band_mm``).
-    jacobian, covariance : ndarray, optional
+    sensitivity : Sensitivity, optional
         ``(N, 3, 15)`` d measured tip / d parameters and the model's 15x15
         covariance: give the uncertainty of the worst E and of L.
     calibration_id, label
@@ -445,9 +484,9 @@ def verify(
         if bad:
             failures.append(f"{len(bad)} of {len(spreads)} locations spread more than MPE_L")
     u_e = u_l = None
-    if jacobian is not None and covariance is not None:
-        jac = np.asarray(jacobian, float)
-        cov = np.asarray(covariance, float)
+    if sensitivity is not None:
+        jac = np.asarray(sensitivity.jacobian, float)
+        cov = np.asarray(sensitivity.covariance, float)
         w = lt.worst
         u_e = distance_uncertainty_mm(pts, int(lt.i[w]), int(lt.j[w]), jac, cov)
         if spreads:
@@ -463,50 +502,52 @@ def verify(
 
 def verify_model(
     params15: np.ndarray,
-    counts: np.ndarray,
-    nominal_m: np.ndarray,
+    poses: VerificationPoses,
     station: StationConfig,
     mpe: VerificationConfig,
     *,
     covariance: np.ndarray | None = None,
     calibration_id: int | None = None,
     label: str = "",
-    pose_ids: Sequence[int | None] | None = None,
-    holes: Sequence[str | None] | None = None,
-    heights_mm: Sequence[float | None] | None = None,
-    elbows: Sequence[str | None] | None = None,
+    bar: BarInput | None = None,
 ) -> VerificationResult:
-    """:func:`make_points` then :func:`verify` with the model ``params15``, with the test
+    """:func:`verify` of ``poses`` measured with the model ``params15``, with the test
     uncertainty of the station's plate and gauge blocks and the probing repeatability;
     the guard band (when ``mpe.guard_band``) is that test uncertainty, U_E on every MPE_E
-    and U_L on MPE_L."""
-    points = make_points(counts, nominal_m, params15, station, pose_ids, holes, heights_mm, elbows)
-    jac = None
+    and U_L on MPE_L.  With ``covariance``, the prediction over the volume
+    (:func:`with_volume`, conditioned on the points and on ``bar``'s lengths too); then the
+    ISO 14253-1 decision (:func:`with_conformity`, over ``bar``'s positions too)."""
+    points = poses.points(params15, station)
+    sens = None
     if covariance is not None and len(points):
-        jac = measured_tips_jacobian(params15, counts, station)
+        sens = Sensitivity(measured_tips_jacobian(params15, poses.counts, station), np.asarray(covariance, float))
 
     def budget(pts: Sequence[Point], locations: Sequence[LocationSpread]) -> UncertaintyBudget:
         return verification_uncertainty(pts, locations, station.plate.hole_tolerance_m, station.gauge_blocks.tolerance_m)
 
     guard = None if mpe.guard_band else 0.0
-    result = verify(points, mpe, guard_band_mm=guard, guard_band_l_mm=guard, jacobian=jac, covariance=covariance,
+    result = verify(points, mpe, guard_band_mm=guard, guard_band_l_mm=guard, sensitivity=sens,
                     calibration_id=calibration_id, label=label, uncertainty=budget)
     if covariance is not None and np.all(np.isfinite(covariance)):
-        result = with_volume(result, params15, np.asarray(covariance, float), counts, nominal_m, station, mpe)
-    return with_conformity(result, station)
+        from calibrate.bar_test import length_observations
+
+        lengths = None if bar is None else length_observations(bar, params15, station)
+        result = with_volume(result, params15, np.asarray(covariance, float), poses, station, lengths)
+    return with_conformity(result, station, bar)
 
 
-def with_volume(result: VerificationResult, params15: np.ndarray, covariance15: np.ndarray, counts: np.ndarray,
-                nominal_m: np.ndarray, station: StationConfig, mpe: VerificationConfig) -> VerificationResult:
-    """The decision rule that sees the worst case: the result with the predicted worst length error
-    over the whole volume, conditioned on what the verification points measured
+def with_volume(result: VerificationResult, params15: np.ndarray, covariance15: np.ndarray, poses: VerificationPoses,
+                station: StationConfig, lengths: LengthObserved | None = None) -> VerificationResult:
+    """The result with the predicted worst length error over the whole volume, conditioned on what
+    the verification points (and a bar's ``lengths``) measured
     (:func:`calibrate.worst_case.predicted_length_error`), and failed when its 95 % bound exceeds
     the MPE somewhere (``|E| + U_q > MPE_E``): the test passed where it looked, the model says it
     would not everywhere."""
     from calibrate.worst_case import observed_points, predicted_length_error
 
-    vol = predicted_length_error(params15, covariance15, station, mpe,
-                                 observed=observed_points(params15, counts, nominal_m, station))
+    vol = predicted_length_error(params15, covariance15, station, result.mpe,
+                                 observed=observed_points(params15, poses.counts, poses.nominal_m, station),
+                                 lengths=lengths)
     failures = list(result.failures)
     if vol.worst_ratio_k2 > 1.0 + EPS_MM:
         failures.append(f"the volume the test did not measure: {vol.describe()}, beyond MPE_E")
@@ -551,9 +592,10 @@ def with_conformity(result: VerificationResult, station: StationConfig, bar: Bar
     certificate and temperature) and the arm's repeatability from repeated seatings (at one
     location in one elbow, on the plate or the bar's ends).  Without a repeated seating the
     articulation test's scatter stands in for it (an upper bound: it holds the model's
-    elbow-to-elbow error).  The volume the test did not measure keeps a result from
-    ``conforms`` when its 95 % bound exceeds MPE_E (``worst_ratio_k2 > 1``), never makes it
-    ``does_not_conform``: only a measured value beyond MPE + U does.
+    elbow-to-elbow error).  The prediction over the volume the test did not measure is a value
+    of its own with its own U (:func:`volume_value`): it keeps a result from ``conforms`` when
+    its 95 % bound exceeds MPE_E (``worst_ratio_k2 > 1``), never makes it ``does_not_conform``:
+    only a measured value beyond MPE + U does.
     """
     from calibrate.bar_test import bar_repeatability, bar_test
 
@@ -583,15 +625,25 @@ def with_conformity(result: VerificationResult, station: StationConfig, bar: Bar
     if bar is not None:
         tested = bar_test(bar.artefact, bar.seatings, mpe, bar.temperature, repeat)
         groups.append(tested.test_values())
+    if result.volume is not None:
+        groups.append(volume_value(result.volume, mpe))
     unproven = []
     if not result.locations:
         unproven.append("articulation test not done: no location has two points")
-    vol = result.volume
-    if vol is not None and vol["worst_ratio_k2"] > 1.0 + EPS_MM:
-        unproven.append(f"the volume the test did not measure: predicted worst E {vol['worst_e_mm']:.2f} mm, "
-                        f"95 % bound {vol['worst_ratio_k2']:.2f} of MPE_E")
     decision = decide(groups, unproven=unproven)
     return dataclasses.replace(result, conformity=decision, repeatability=repeat, bar=tested)
+
+
+def volume_value(volume: dict[str, Any], mpe: VerificationConfig) -> ValueGroup:
+    """The prediction over the volume as a test value that cannot reject: the median over the
+    calibration's error samples of the worst ``(|E| + U_q) / MPE_E`` (``worst_ratio``), its U the
+    distance to their 95 % bound (``worst_ratio_k2 - worst_ratio``), both in mm at the MPE of the
+    length that is most often the worst.  It conforms when ``worst_ratio_k2 <= 1``."""
+    length = float(volume.get("worst_length_mm", float("nan")))
+    m = float(mpe.mpe_e_mm(length)) if math.isfinite(length) else float(mpe.length_a_mm)
+    ratio, bound = float(volume["worst_ratio"]), float(volume["worst_ratio_k2"])
+    return ValueGroup("volume prediction", np.array([ratio * m]), np.array([m]), np.array([max(bound - ratio, 0.0) * m]),
+                      (f"worst length over the volume (about {length:.0f} mm)",), rejects=False)
 
 
 def worse_beyond_uncertainty(candidate: VerificationResult, active: VerificationResult,

@@ -95,12 +95,20 @@ class VolumeLengthError:
     where: str  # the pair whose predicted error is widest
     n_points: int
     n_pairs: int
+    worst_length_mm: float = float("nan")  # the length that is most often the worst ratio over the samples
+    n_lengths_observed: int = 0  # measured lengths (a bar's positions) the prediction is conditioned on
+
+    @property
+    def U_ratio(self) -> float:
+        """The prediction's expanded uncertainty, as a fraction of the MPE: its 95 % bound less its median."""
+        return max(self.worst_ratio_k2 - self.worst_ratio, 0.0)
 
     def to_dict(self) -> dict:
         return {"worst_e_mm": self.worst_e_mm, "worst_e_k2_mm": self.worst_e_k2_mm,
                 "worst_ratio": self.worst_ratio, "worst_ratio_k2": self.worst_ratio_k2,
                 "p_exceed": self.p_exceed, "where": self.where, "n_points": self.n_points,
-                "n_pairs": self.n_pairs, "coverage": COVERAGE}
+                "n_pairs": self.n_pairs, "coverage": COVERAGE, "worst_length_mm": self.worst_length_mm,
+                "U_ratio": self.U_ratio, "n_lengths_observed": self.n_lengths_observed}
 
     def describe(self) -> str:
         return (f"predicted worst E over the volume {self.worst_e_mm:.2f} mm (95 % bound {self.worst_e_k2_mm:.2f} mm, "
@@ -148,18 +156,51 @@ class Observed:
     noise_m2: np.ndarray  # (N, 3, 3) the points' own noise covariance (quantisation, the plate)
 
 
-def conditioned(covariance15: np.ndarray, observed: Observed | None) -> tuple[np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class LengthObserved:
+    """Measured lengths (a calibrated bar's positions) as observations of the calibration's error:
+    ``measured - calibrated = rows dp + noise``, one scalar each."""
+
+    rows: np.ndarray  # (P, 15) d measured length / d params (m per unit)
+    error_m: np.ndarray  # (P,) measured - calibrated length (m)
+    noise_m2: np.ndarray  # (P,) each length's own noise variance (quantisation, seating, the bar's U)
+
+
+def _observation_rows(observed: Observed | None, lengths: LengthObserved | None,
+                      n_params: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(H, y, R) of every observation: three a point, one a measured length."""
+    hs, ys, rs = [], [], []
+    if observed is not None and len(observed.residual_m):
+        n = len(observed.residual_m)
+        hs.append(np.asarray(observed.jacobian, float).reshape(-1, n_params))
+        ys.append(np.asarray(observed.residual_m, float).reshape(-1))
+        r = np.zeros((3 * n, 3 * n))
+        for k in range(n):
+            r[3 * k:3 * k + 3, 3 * k:3 * k + 3] = observed.noise_m2[k]
+        rs.append(r)
+    if lengths is not None and len(lengths.error_m):
+        hs.append(np.asarray(lengths.rows, float).reshape(-1, n_params))
+        ys.append(np.asarray(lengths.error_m, float).reshape(-1))
+        rs.append(np.diag(np.asarray(lengths.noise_m2, float).reshape(-1)))
+    if not hs:
+        return np.zeros((0, n_params)), np.zeros(0), np.zeros((0, 0))
+    size = sum(len(y) for y in ys)
+    r_all = np.zeros((size, size))
+    at = 0
+    for r in rs:
+        r_all[at:at + len(r), at:at + len(r)] = r
+        at += len(r)
+    return np.vstack(hs), np.concatenate(ys), r_all
+
+
+def conditioned(covariance15: np.ndarray, observed: Observed | None,
+                lengths: LengthObserved | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(mean (15,), covariance (15, 15)) of the calibration's error ``dp = estimated - true`` given
-    the verification points (a Gaussian update); without them ``(0, C)``."""
+    the verification points and the measured lengths (a Gaussian update); without them ``(0, C)``."""
     cov = np.asarray(covariance15, float)
-    if observed is None or len(observed.residual_m) == 0:
+    h, y, r = _observation_rows(observed, lengths, cov.shape[0])
+    if len(y) == 0:
         return np.zeros(cov.shape[0]), cov
-    h = np.asarray(observed.jacobian, float).reshape(-1, cov.shape[0])
-    y = np.asarray(observed.residual_m, float).reshape(-1)
-    n = len(observed.residual_m)
-    r = np.zeros((3 * n, 3 * n))
-    for k in range(n):
-        r[3 * k:3 * k + 3, 3 * k:3 * k + 3] = observed.noise_m2[k]
     s = h @ cov @ h.T + r
     gain = np.linalg.solve(s, h @ cov).T  # C H^T S^-1
     post = cov - gain @ h @ cov
@@ -168,7 +209,8 @@ def conditioned(covariance15: np.ndarray, observed: Observed | None) -> tuple[np
 
 def predicted_length_error(params15: np.ndarray, covariance15: np.ndarray, station: StationConfig, mpe,
                            *, quantisation: bool = True, n_samples: int = N_SAMPLES,
-                           points: VolumePoints | None = None, observed: Observed | None = None) -> VolumeLengthError:
+                           points: VolumePoints | None = None, observed: Observed | None = None,
+                           lengths: LengthObserved | None = None) -> VolumeLengthError:
     """The calibration's predicted worst length error over the volume.
 
     Parameters
@@ -185,6 +227,8 @@ def predicted_length_error(params15: np.ndarray, covariance15: np.ndarray, stati
         Verification points: the error is first conditioned on what they
         measured (:func:`conditioned`), so the figure is what the test and
         the model together say of the lengths the test did not measure.
+    lengths : LengthObserved, optional
+        Measured lengths of a calibrated bar, conditioned on with the points.
     """
     pts = volume_points(station) if points is None else points
     rng = np.random.default_rng(SEED)
@@ -194,7 +238,7 @@ def predicted_length_error(params15: np.ndarray, covariance15: np.ndarray, stati
     length_mm = np.linalg.norm(d, axis=1) * 1e3
     g = d / np.linalg.norm(d, axis=1)[:, None]
     rows = np.einsum("pk,pkq->pq", g, jac[i] - jac[j])  # (P, 15) m per unit
-    mean, cov = conditioned(covariance15, observed)
+    mean, cov = conditioned(covariance15, observed, lengths)
     e = np.abs(rows @ (mean[:, None] + _samples(cov, n_samples, rng))) * 1e3  # (P, S) mm
     sigma = np.sqrt(np.maximum(np.einsum("pq,qr,pr->p", rows, cov, rows), 0.0)) * 1e3
     if quantisation:
@@ -205,10 +249,12 @@ def predicted_length_error(params15: np.ndarray, covariance15: np.ndarray, stati
     w = int(np.argmax(sigma))
     where = (f"{pts.labels[i[w]]} @ {pts.heights_mm[i[w]]:g} mm {pts.elbows[i[w]]} - "
              f"{pts.labels[j[w]]} @ {pts.heights_mm[j[w]]:g} mm {pts.elbows[j[w]]}")
+    worst_pair = int(np.argmax(np.bincount(np.argmax(ratio, axis=0), minlength=len(i))))
     return VolumeLengthError(
         float(np.median(worst_e)), float(np.quantile(worst_e, COVERAGE)), float(np.median(worst_ratio)),
         float(np.quantile(worst_ratio, COVERAGE)), float(np.mean(worst_ratio > 1.0)), where,
-        len(pts.labels), len(i))
+        len(pts.labels), len(i), float(length_mm[worst_pair]),
+        0 if lengths is None else len(lengths.error_m))
 
 
 def worst_tip_error_bound_mm(params15: np.ndarray, covariance15: np.ndarray, station: StationConfig,

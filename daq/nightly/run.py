@@ -598,21 +598,15 @@ class _Verified:
 def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) -> _Verified:
     """The candidate and the baseline verified on the verification points (none: nothing to verify)."""
     from calibrate.verification import VerificationConfig, verify_model
-    from daq.nightly.verify import verification_poses, verify_calibration
+    from daq.nightly.verify import poses_of, verification_poses, verify_calibration
 
     pts = verification_poses(store, station)  # those taken with the probe in use
     if not pts:
         return _Verified()
     mpe = mpe or VerificationConfig()
-    counts = np.array([p.counts for p in pts], dtype=float)
-    nominal = np.array([p.position_m for p in pts], dtype=float)
     try:
-        cand = verify_model(
-            np.asarray(report.estimated, float), counts, nominal, station, mpe,
-            covariance=np.asarray(report.covariance, float), label="candidate",
-            pose_ids=[p.id for p in pts], holes=[p.hole for p in pts], heights_mm=[p.height_mm for p in pts],
-            elbows=[p.elbow for p in pts],
-        )
+        cand = verify_model(np.asarray(report.estimated, float), poses_of(pts), station, mpe,
+                            covariance=np.asarray(report.covariance, float), label="candidate")
         base = verify_calibration(store, station, mpe, store.active_calibration(), poses=pts, record=False)
     except InputError as err:
         return _Verified(skipped=str(err))

@@ -21,10 +21,10 @@ from calibrate.station import DEFAULT_PROBE_ID, StationConfig
 from calibrate.verification import (
     BarInput,
     VerificationConfig,
+    VerificationPoses,
     VerificationResult,
     measured_tips_m,
     verify_model,
-    with_conformity,
 )
 from daq.store.storage import Store, StoredCalibration, StoredPose
 
@@ -89,20 +89,20 @@ def verify_calibration(
     """
     pts = verification_poses(store, station) if poses is None else poses
     params, cov, label = model_of(calibration, station)
-    counts = np.array([p.counts for p in pts], dtype=float).reshape(-1, 3)
-    nominal = np.array([p.position_m for p in pts], dtype=float).reshape(-1, 3)
-    result = verify_model(
-        params, counts, nominal, station, mpe, covariance=cov,
-        calibration_id=None if calibration is None else calibration.id, label=label,
-        pose_ids=[p.id for p in pts], holes=[p.hole for p in pts], heights_mm=[p.height_mm for p in pts],
-        elbows=[p.elbow for p in pts],
-    )
     bar = bar_input(store, station, params, artefacts) if artefacts else None
-    if bar is not None:
-        result = with_conformity(result, station, bar)
+    result = verify_model(params, poses_of(pts), station, mpe, covariance=cov,
+                          calibration_id=None if calibration is None else calibration.id, label=label, bar=bar)
     if record:
         store.add_verification(result.to_dict(include_pairs=False), result.calibration_id, source=source)
     return result
+
+
+def poses_of(pts: Sequence[StoredPose]) -> VerificationPoses:
+    """Stored verification poses as the :class:`VerificationPoses` of a test."""
+    return VerificationPoses.of(np.array([p.counts for p in pts], dtype=float),
+                                np.array([p.position_m for p in pts], dtype=float),
+                                [p.id for p in pts], [p.hole for p in pts], [p.height_mm for p in pts],
+                                [p.elbow for p in pts])
 
 
 def bar_input(store: Store, station: StationConfig, params15: np.ndarray,
@@ -125,7 +125,8 @@ def bar_input(store: Store, station: StationConfig, params15: np.ndarray,
     t_c = (sum(entered) / len(entered)) if entered else station.environment.temperature_c
     temperature = Temperature.of(t_c, station.environment.allowed_temperature_c, ENTERED_TEMPERATURE_U_K)
     return BarInput(known[str(name)], tuple(BarSeating(str(p.artefact_position), str(p.artefact_end), p.elbow,
-                                                       float3(tip), p.id) for p, tip in zip(seats, tips)),
+                                                       float3(tip), p.id, float3(p.counts))
+                                            for p, tip in zip(seats, tips)),
                     temperature)
 
 

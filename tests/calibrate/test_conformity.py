@@ -58,6 +58,19 @@ def test_the_governing_value_and_the_findings_outside_the_test_values():
     assert EXIT_CODES == {Conformity.CONFORMS: 0, Conformity.DOES_NOT_CONFORM: 1, Conformity.NOT_PROVEN: 8}
 
 
+def test_a_prediction_keeps_a_result_from_conforming_and_never_rejects_it():
+    measured = _values([1.0])
+    pred = ValueGroup("volume prediction", np.array([2.9]), np.array([3.0]), np.array([0.2]), rejects=False)
+    d = decide([measured, pred])  # 2.9 + 0.2 > 3.0: inside the prediction's uncertainty zone
+    assert d.outcome is Conformity.NOT_PROVEN and d.kind == "volume prediction" and d.U_mm == 0.2
+    assert d.U_max_mm == 0.5 and dict(d.U_by_kind) == {"plate length": 0.5, "volume prediction": 0.2}
+    far = ValueGroup("volume prediction", np.array([9.0]), np.array([3.0]), np.array([0.2]), rejects=False)
+    assert decide([measured, far]).outcome is Conformity.NOT_PROVEN  # beyond MPE + U, yet not measured
+    low = ValueGroup("volume prediction", np.array([2.7]), np.array([3.0]), np.array([0.2]), rejects=False)
+    assert decide([measured, low]).outcome is Conformity.CONFORMS
+    assert decide([measured, low]).to_dict()["U_by_kind_mm"] == {"plate length": 0.5, "volume prediction": 0.2}
+
+
 def test_the_bar_length_uncertainty_budget():
     known = Temperature.of(21.0, (18.0, 22.0), 0.3)
     U, u_cal, u_th, u_rep = bar_length_u_mm(200.0, 0.002, 11.5e-6, 1e-6, known, Repeatability(0.1, 5, "x"))
@@ -102,7 +115,8 @@ def bar_seatings():
     plan = [(pos.name, e, "up") for pos in POSITIONS for e in "AB"] + [("P1", "A", "up"), ("P1", "B", "up")]
     counts = simulate_bar_seatings(p, STATION, 200.0, plan, np.random.default_rng(3), jitter_counts=0.3)
     tips = measured_tips_m(p, counts, STATION)
-    return p, tuple(BarSeating(n, e, el, tuple(t)) for (n, e, el), t in zip(plan, tips))
+    return p, tuple(BarSeating(n, e, el, tuple(t), None, tuple(float(x) for x in c))
+                    for (n, e, el), t, c in zip(plan, tips, counts))
 
 
 def test_the_bar_test_measures_every_position_with_both_ends(bar_seatings):
@@ -142,3 +156,25 @@ def test_the_verification_decides_over_plate_and_bar(bar_seatings):
     bad = with_conformity(base, STATION, BarInput(BAR, long, bar.temperature))
     assert bad.conformity is not None and bad.conformity.outcome is Conformity.DOES_NOT_CONFORM
     assert bad.conformity.kind == "bar length" and bad.conformity.label == "bar-200 in P1"
+
+
+def test_the_bar_s_lengths_condition_the_prediction_over_the_volume(bar_seatings):
+    """``verify_model`` with a bar: the volume's prediction takes the bar's seven lengths, and the
+    decision states the prediction as a value of its own with its U."""
+    from calibrate.simulate import simulate_poses
+    from calibrate.verification import VerificationPoses, verify_model
+
+    p, seat = bar_seatings
+    plan = [("A1", 0.0, "up"), ("A1", 0.0, "down"), ("J15", 80.0, "up"), ("J15", 80.0, "down")]
+    counts, targets = simulate_poses(p, STATION, plan, np.random.default_rng(0))
+    poses = VerificationPoses.of(counts, targets, holes=[x[0] for x in plan], heights_mm=[x[1] for x in plan],
+                                 elbows=[x[2] for x in plan])
+    cov = np.diag(np.full(15, 1e-8))
+    bar = BarInput(BAR, seat, Temperature.of(20.0, (18.0, 22.0), 0.3))
+    plate = verify_model(p, poses, STATION, MPE, covariance=cov)
+    both = verify_model(p, poses, STATION, MPE, covariance=cov, bar=bar)
+    assert plate.volume is not None and both.volume is not None and both.conformity is not None
+    assert plate.volume["n_lengths_observed"] == 0 and both.volume["n_lengths_observed"] == len(POSITIONS)
+    assert both.volume["U_ratio"] < plate.volume["U_ratio"]
+    kinds = dict(both.conformity.U_by_kind)
+    assert kinds["volume prediction"] > 0.0 and "bar length" in kinds and both.bar is not None

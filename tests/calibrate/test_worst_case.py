@@ -9,6 +9,7 @@ from calibrate.params import INDEX, N_PARAMS, nominal_vector
 from calibrate.station import StationConfig
 from calibrate.verification import VerificationConfig
 from calibrate.worst_case import (
+    LengthObserved,
     Observed,
     conditioned,
     predicted_length_error,
@@ -59,6 +60,23 @@ def test_verification_points_that_saw_the_error_narrow_the_prediction():
     assert mean_off[INDEX["a2"]] == pytest.approx(2e-3, rel=0.05)
 
 
+def test_a_measured_length_conditions_the_prediction_like_the_points_do():
+    """A bar's length along the direction a2 moves: a length that read 1 mm long puts a2's error at
+    the lever's share of it; a length that read true narrows a2 and the volume's U with it."""
+    cov = one_parameter("a2", 3e-3)
+    rows = np.zeros((1, N_PARAMS))
+    rows[0, INDEX["a2"]] = 0.5  # the length moves by half of a2's error
+    long = LengthObserved(rows, np.array([1e-3]), np.array([(0.05e-3) ** 2]))
+    mean, post = conditioned(cov, None, long)
+    assert mean[INDEX["a2"]] == pytest.approx(2e-3, rel=0.01)
+    assert post[INDEX["a2"], INDEX["a2"]] < 0.01 * cov[INDEX["a2"], INDEX["a2"]]
+    free = predicted_length_error(NOMINAL, cov, STATION, MPE)
+    true = predicted_length_error(NOMINAL, cov, STATION, MPE, lengths=LengthObserved(rows, np.zeros(1), long.noise_m2))
+    assert true.U_ratio < 0.1 * free.U_ratio and true.n_lengths_observed == 1 and free.n_lengths_observed == 0
+    assert free.to_dict()["U_ratio"] == pytest.approx(free.worst_ratio_k2 - free.worst_ratio)
+    assert free.worst_length_mm > 0.0  # a length of the volume (here a short one: the MPE is tightest there)
+
+
 def test_the_k2_max_bounds_the_worst_tip_error_and_exceeds_twice_one_sigma_at_one_location():
     cov = one_parameter("zero2", 0.05) + one_parameter("a1", 1e-3)
     bound = worst_tip_error_bound_mm(NOMINAL, cov, STATION)
@@ -78,7 +96,7 @@ def test_the_decision_rule_fails_what_the_points_cannot_see():
     """A calibration error the four points are blind to (the null space of their Jacobian) that
     moves lengths elsewhere by millimetres: the measured test passes, the volume rule fails it."""
     from calibrate.simulate import simulate_poses
-    from calibrate.verification import measured_tips_jacobian, verify_model
+    from calibrate.verification import VerificationPoses, measured_tips_jacobian, verify_model
     from calibrate.worst_case import _point_jacobians, volume_points
 
     plan = [("E8", 40.0, "up"), ("E8", 40.0, "down"), ("F8", 40.0, "up"), ("F8", 40.0, "down")]
@@ -90,9 +108,10 @@ def test_the_decision_rule_fails_what_the_points_cannot_see():
     v = blind[np.argmax(np.linalg.norm(vol @ blind.T, axis=0))]
     v = v * 3e-3 / np.max(np.abs(vol @ v))  # up to 3 mm at the tip somewhere in the volume
     tags = {"holes": [p[0] for p in plan], "heights_mm": [p[1] for p in plan], "elbows": [p[2] for p in plan]}
-    seen = verify_model(NOMINAL, counts, nominal, STATION, MPE, covariance=np.zeros((N_PARAMS, N_PARAMS)), **tags)
+    seen = verify_model(NOMINAL, VerificationPoses.of(counts, nominal, **tags), STATION, MPE,
+                        covariance=np.zeros((N_PARAMS, N_PARAMS)))
     assert seen.passed and seen.volume["worst_ratio_k2"] < 1.0
-    blind_cal = verify_model(NOMINAL, counts, nominal, STATION, MPE, covariance=np.outer(v, v), **tags)
+    blind_cal = verify_model(NOMINAL, VerificationPoses.of(counts, nominal, **tags), STATION, MPE, covariance=np.outer(v, v))
     assert not any("lengths exceed" in f for f in blind_cal.failures)  # every measured length is fine
     assert not blind_cal.passed and blind_cal.volume["worst_ratio_k2"] > 1.0
     assert any("the volume the test did not measure" in f for f in blind_cal.failures)
