@@ -23,6 +23,7 @@ Printed, for the drift-aware job and for the job without drift tracking
 
     nice python3 benchmarks/bench_drift.py                  # 20 arms, 0.06 deg/day (about 10 minutes)
     nice python3 benchmarks/bench_drift.py --rate 0.15
+    nice python3 benchmarks/bench_drift.py --cause plate-x --rate 0.1 --no-control   # what the residual means add
     python3 benchmarks/bench_drift.py --smoke               # 2 arms, 3 nights: a few seconds
 """
 
@@ -42,8 +43,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _bench import print_machine, print_table
 
+from calibrate.drift import Drift
 from calibrate.metrics import evaluate_params
-from calibrate.params import ZERO
+from calibrate.params import INDEX, ZERO
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig, plate_hole
 from daq.nightly.promotion import DecisionCode
@@ -53,6 +55,10 @@ from daq.store.storage import PoseRecord, open_store
 
 DAY0 = dt.date(2026, 12, 17)
 JOINT = 2
+#: what drifts (``--cause``): the parameter of the true arm, and its unit a day (the rate's) in its own units
+CAUSES = {"zero": (ZERO.start + JOINT - 1, 1.0, "°/day of joint 2's zero"),
+          "plate-x": (INDEX["a0"], 1e-3, "mm/day of the plate along x (the arm's base, as the poses see it)"),
+          "link": (INDEX["a2"], 1e-3, "mm/day of link a2's length")}
 FIRST_POSES, NIGHT_POSES = 36, 24
 
 
@@ -72,7 +78,8 @@ def sum_rms_mm(params: np.ndarray, counts: np.ndarray, targets: np.ndarray, stat
     return evaluate_params(params, counts, targets, station)["sum_rms_m"] * 1e3
 
 
-def week(seed: int, station: StationConfig, rate: float, nights: int, tracking: bool, tmp: str) -> dict:
+def week(seed: int, station: StationConfig, rate: float, nights: int, tracking: bool, tmp: str,
+         cause: str = "zero") -> dict:
     """One arm's week: the in-service ratio to the floor each night, the first named drift, night 1's decision."""
     base = perturbed_arm(station, np.random.default_rng(seed))
     out: dict = {"ratios": [], "named": None, "night1_kept_better": False, "seed": seed, "reasons": []}
@@ -84,7 +91,8 @@ def week(seed: int, station: StationConfig, rate: float, nights: int, tracking: 
         calibrate_and_promote(store, station, track_drift=tracking)
         for n in range(1, nights + 1):
             true = base.copy()
-            true[ZERO.start + JOINT - 1] += rate * n  # the joint-2 encoder zero
+            param, unit, _ = CAUSES[cause]
+            true[param] += rate * unit * n
             night = DAY0 + dt.timedelta(days=n)
             store.import_poses(records(true, station, capture_plan(station, NIGHT_POSES, rng), rng, night),
                                probe_id=station.probe.id)
@@ -101,9 +109,13 @@ def week(seed: int, station: StationConfig, rate: float, nights: int, tracking: 
                 out["night1_kept_better"] = truly_better and res.decision.code is DecisionCode.NOT_BETTER
             if res.drift is not None and res.drift.named and out["named"] is None:
                 d = res.drift.drifts[0]
-                out["named"] = {"night": n, "joint": d.joint, "rate": d.rate_deg_per_day, "since": d.since,
-                                "words": d.words()}
+                zero = isinstance(d, Drift)
+                out["named"] = {"night": n, "joint": d.joint if zero else None, "since": d.since, "words": d.words(),
+                                "rate": d.rate_deg_per_day if zero else d.rate_mm_per_day, "mean": not zero}
                 out["false_nights"] = 0
+            if res.drift is not None and out.get("zeros_named") is None and any(
+                    isinstance(d, Drift) for d in res.drift.drifts):
+                out["zeros_named"] = n  # the first night the zeros alone would have named it
             if res.drift is not None and res.drift.named:
                 out.setdefault("alarms", 0)
                 out["alarms"] = out.get("alarms", 0) + 1
@@ -111,23 +123,27 @@ def week(seed: int, station: StationConfig, rate: float, nights: int, tracking: 
     return out
 
 
-def summarise(label: str, runs: list[dict], rate: float, nights: int) -> list[str]:
+def summarise(label: str, runs: list[dict], rate: float, nights: int, cause: str = "zero") -> list[str]:
     """Print one job's week; return its row of the table (median (worst) by night, the goal's counts)."""
     ratios = np.array([r["ratios"] for r in runs])
     by_night = [f"{np.median(ratios[:, n]):.2f} ({ratios[:, n].max():.2f})" for n in range(nights)]
-    print(f"\n{label}: {len(runs)} arms, joint {JOINT} zero drifting {rate:g}°/day")
+    print(f"\n{label}: {len(runs)} arms, {rate:g} {CAUSES[cause][2]}")
     print("  in-service ΣRMS / floor by night, median (worst): "
           + ", ".join(f"{n + 1}: {cell}" for n, cell in enumerate(by_night)))
     within = int(np.sum(np.all(ratios <= 1.3, axis=1)))
     named = [r["named"] for r in runs if r["named"] is not None]
     by2 = sum(1 for x in named if x["night"] <= 2)
-    right = sum(1 for x in named if x["joint"] == JOINT and abs(x["rate"] - rate) <= 0.5 * rate)
+    right = sum(1 for x in named if (x["joint"] == JOINT if cause == "zero" else x["mean"])
+                and abs(x["rate"] - rate) <= 0.5 * rate)
     ok = sum(1 for r in runs if np.all(np.array(r["ratios"]) <= 1.3) or (r["named"] and r["named"]["night"] <= 2))
     print(f"  <= 1.3x the floor all week: {within} of {len(runs)}; drift named by night 2: {by2} of {len(runs)} "
           f"(named at all {len(named)}; joint and rate within 50 % right {right}); the goal (<= 1.3x all week "
           f"or named by night 2) met by {ok} of {len(runs)}")
     if named:
         print(f"  e.g. {named[0]['words']}")
+    zeros = [r.get("zeros_named") for r in runs]
+    print(f"  the zeros alone named it by night 2 on {sum(1 for z in zeros if z is not None and z <= 2)} of "
+          f"{len(runs)} (at all {sum(z is not None for z in zeros)})")
     worst = max(runs, key=lambda r: max(r["ratios"]))
     print(f"  the worst arm (seed {worst['seed']}, {max(worst['ratios']):.2f}x): night by night")
     for n, (ratio, why) in enumerate(zip(worst["ratios"], worst["reasons"]), start=1):
@@ -142,7 +158,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arms", type=int, default=20)
     ap.add_argument("--nights", type=int, default=7)
-    ap.add_argument("--rate", type=float, default=0.06, help="deg/day of joint 2's zero")
+    ap.add_argument("--rate", type=float, default=0.06, help="the drift a day: deg of joint 2's zero, or mm")
+    ap.add_argument("--cause", choices=sorted(CAUSES), default="zero",
+                    help="what drifts: joint 2's zero, the plate along x, or link a2's length")
+    ap.add_argument("--no-control", action="store_true", help="skip the control run without drift")
     ap.add_argument("--first-seed", type=int, default=7200, help="the first arm's seed")
     ap.add_argument("--smoke", action="store_true", help="2 arms, 3 nights: a few seconds")
     args = ap.parse_args(argv)
@@ -154,15 +173,19 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for a in range(arms):
             seed = args.first_seed + a
-            runs["drift tracking"].append(week(seed, station, args.rate, nights, True, tmp))
-            runs["without drift tracking (before)"].append(week(seed, station, args.rate, nights, False, tmp))
-            runs["control"].append(week(seed, station, 0.0, nights, True, tmp))
+            runs["drift tracking"].append(week(seed, station, args.rate, nights, True, tmp, args.cause))
+            runs["without drift tracking (before)"].append(week(seed, station, args.rate, nights, False, tmp,
+                                                                 args.cause))
+            if not args.no_control:
+                runs["control"].append(week(seed, station, 0.0, nights, True, tmp))
             print(f"arm {a + 1}/{arms} ({time.perf_counter() - t0:.0f} s)", flush=True)
-    rows = [summarise(label, runs[label], args.rate, nights)
+    rows = [summarise(label, runs[label], args.rate, nights, args.cause)
             for label in ("drift tracking", "without drift tracking (before)")]
     print()
     print_table(["", *(f"night {n}" for n in range(1, nights + 1)), "drift named by night 2", "≤ 1.3× all week",
                  "goal met"], rows)
+    if args.no_control:
+        return 0
     alarms = sum(r.get("alarms", 0) for r in runs["control"])
     ctrl = np.array([r["ratios"] for r in runs["control"]])
     print(f"\ncontrol (no drift): a drift named on {alarms} of {arms * nights} nights (false alarms); in service / "

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calibrate.drift import Drift, NightOffsets, detect_drift, night_offsets
+from calibrate.drift import Drift, MeanDrift, NightOffsets, detect_drift, night_offsets
 from calibrate.station import StationConfig
 from daq.store.storage import Store, StoredPose
 
@@ -29,7 +29,7 @@ class DriftFinding:
 
     calibration_id: int | None
     nights: tuple[NightOffsets, ...]
-    drifts: tuple[Drift, ...]
+    drifts: tuple[Drift | MeanDrift, ...]  # the zeros' first, then the residual means'
     poses_since: tuple[int, ...]  # the latest nights' poses since the drift began (what a refit should use)
 
     @property

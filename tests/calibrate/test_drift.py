@@ -5,8 +5,8 @@ import datetime as dt
 import numpy as np
 import pytest
 
-from calibrate.drift import NightOffsets, detect_drift, night_offsets
-from calibrate.params import ZERO
+from calibrate.drift import MeanDrift, NightOffsets, detect_drift, night_offsets
+from calibrate.params import INDEX, ZERO
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig
 
@@ -45,6 +45,23 @@ def test_the_calibrations_own_error_is_not_a_drift():
     assert detect_drift(nights, DAY0) == []
 
 
+def _mean_night(n, mean_x, se=0.02):
+    """Night ``n``: zeros still, the residual mean x the zeros leave at ``mean_x`` mm."""
+    z = (0.0, 0.0, 0.0)
+    return NightOffsets(DAY0 + dt.timedelta(days=n), 24, z, (0.02,) * 3, z, (1, 1, 1), (0.02,) * 3,
+                        left_mean_mm=(mean_x, 0.0, 0.0), left_se_mm=(se,) * 3, left_night_se_mm=(se,) * 3)
+
+
+def test_a_residual_mean_the_zeros_leave_is_named_as_a_drift_of_its_axis():
+    nights = [_mean_night(1, 0.01), _mean_night(2, -0.01), _mean_night(3, 0.05), _mean_night(4, 0.1)]
+    (d,) = detect_drift(nights, DAY0)
+    assert isinstance(d, MeanDrift) and d.axis == "x" and d.rule == "Shewhart"
+    assert d.since == DAY0 + dt.timedelta(days=3) and d.rate_mm_per_day == pytest.approx(0.05, abs=0.01)
+    assert d.words().startswith("residual mean x moving about +0.05")
+    assert detect_drift(nights, DAY0, means=False) == []  # the zeros alone do not see it
+    assert detect_drift([_mean_night(n, 0.02 * (-1) ** n) for n in range(1, 15)], DAY0) == []
+
+
 def test_noise_alone_is_not_a_drift_and_an_alarm_of_the_past_is_not_tonight():
     quiet = [_night(n, 0.02 * (-1) ** n) for n in range(1, 15)]  # one standard error either way, night by night
     assert detect_drift(quiet, DAY0) == []
@@ -70,3 +87,21 @@ def test_night_offsets_recover_a_zero_moved_since_the_calibration(arm):
     # the calibration's own uncertainty widens the standard errors
     wider = night_offsets(DAY0, arm, np.eye(15) * 1e-4, counts, targets, STATION)
     assert all(w > s for w, s in zip(wider.zero_se_deg, n.zero_se_deg))
+
+
+def test_the_residual_means_the_zeros_leave_see_a_moved_plate_the_zeros_cannot_explain(arm):
+    """The plate 0.5 mm along x (the arm's base a0, as the poses see it): no zero moves beyond 3 se,
+    the residual mean x is beyond 4; a zero moved 0.3° leaves no residual mean beyond 3."""
+    def night(param, delta):
+        rng = np.random.default_rng(5)
+        moved = arm.copy()
+        moved[param] += delta
+        counts, targets = simulate_poses(moved, STATION, capture_plan(STATION, 24, rng), rng)
+        return night_offsets(DAY0, arm, np.eye(15) * 1e-10, counts, targets, STATION)
+
+    plate = night(INDEX["a0"], 0.5e-3)
+    assert all(abs(z) < 3 * se for z, se in zip(plate.zero_offset_deg, plate.zero_se_deg))
+    assert plate.left_mean_mm[0] > 4 * plate.left_se_mm[0] and plate.to_dict()["left_mean_mm"][0] > 0.3
+    zero = night(ZERO.start + 1, 0.3)
+    assert zero.zero_offset_deg[1] > 4 * zero.zero_se_deg[1]
+    assert all(abs(m) < 3 * se for m, se in zip(zero.left_mean_mm, zero.left_se_mm))
