@@ -24,7 +24,9 @@ MPE_E``, its U the distance from there to its 95 % bound.
 Only the benchmark knows the truth, over the whole volume (the 900 plate
 locations of :class:`bench_trust.Truth`): a calibration *truly fails* when
 some length has ``|E_cal| + U_q > MPE_E`` (its calibration error plus its
-quantisation's k = 2 share), and is *truly inside MPE − U* when every length
+quantisation's k = 2 share), or when a length the test read is truly beyond
+its MPE (a reading's own quantisation can exceed its k = 2 share: that
+reading is the arm's error there), and is *truly inside MPE − U* when every length
 has ``|E_cal| + U_q <= MPE_E − U`` for the U of every value the decision
 took: the measured test values' largest U, and the prediction's own U (as a
 fraction of each length's MPE).  It prints, for each MPE and rule:
@@ -99,7 +101,8 @@ class Row:
     U_mm: float  # the measured test values' largest U (k = 2)
     U_ratio: float  # the prediction's U, a fraction of MPE_E
     u_rep: float | None
-    true_fails: bool
+    true_fails: bool  # somewhere in the volume, or at a reading the test made (reading_over)
+    reading_over: bool  # a length the test read is truly beyond its MPE: the arm's own error at that reading
     inside: bool  # truly inside MPE - U for every U the decision took
     true_ratio: float
     predicted_ratio_k2: float | None
@@ -109,8 +112,8 @@ class Row:
 
 
 def bar_input(true: np.ndarray, est: np.ndarray, station: StationConfig, rng: np.random.Generator,
-              jitter: float) -> BarInput:
-    """The bar in every position, ends up, two positions' ends seated twice more."""
+              jitter: float) -> tuple[BarInput, float]:
+    """The bar in every position, ends up, two positions' ends seated twice more; and its true length (mm)."""
     t_true = float(rng.uniform(*ROOM_C))
     cte = BAR.cte_per_k + float(rng.normal(0.0, BAR.cte_u_per_k))
     length = (BAR.length_mm + float(rng.normal(0.0, BAR.U_mm / 2))) * (1 + cte * (t_true - 20.0))
@@ -120,7 +123,7 @@ def bar_input(true: np.ndarray, est: np.ndarray, station: StationConfig, rng: np
     tips = measured_tips_m(est, counts, station)
     seat = tuple(BarSeating(p, e, el, float3(tip), None, float3(c)) for (p, e, el), tip, c in zip(plan, tips, counts))
     entered = t_true + float(rng.normal(0.0, ENTERED_U_K))
-    return BarInput(BAR, seat, Temperature.of(entered, ROOM_C, ENTERED_U_K))
+    return BarInput(BAR, seat, Temperature.of(entered, ROOM_C, ENTERED_U_K)), length
 
 
 def truth_ratios(truth: Truth, est: np.ndarray, mpe: VerificationConfig, U_mm: float,
@@ -144,6 +147,7 @@ class Verified:
     cov: np.ndarray
     poses: VerificationPoses
     bar: BarInput
+    bar_true_mm: float
 
 
 def verified(true: np.ndarray, seed: int, n_poses: int, station: StationConfig, jitter: float) -> Verified:
@@ -157,7 +161,7 @@ def verified(true: np.ndarray, seed: int, n_poses: int, station: StationConfig, 
     vc, vt = simulate_poses(true, station, vplan, rng, jitter)
     poses = VerificationPoses.of(vc, vt, holes=[p[0] for p in vplan], heights_mm=[p[1] for p in vplan],
                                  elbows=[p[2] for p in vplan])
-    return Verified(est, cov, poses, bar_input(true, est, station, rng, jitter))
+    return Verified(est, cov, poses, *bar_input(true, est, station, rng, jitter))
 
 
 def decided(v: Verified, station: StationConfig, mpe: VerificationConfig, rule: str) -> VerificationResult:
@@ -167,6 +171,16 @@ def decided(v: Verified, station: StationConfig, mpe: VerificationConfig, rule: 
         return verify_model(v.est, v.poses, station, mpe, covariance=v.cov, bar=v.bar)
     plate = verify_model(v.est, v.poses, station, mpe)
     return with_conformity(with_volume(plate, v.est, v.cov, v.poses, station), station, v.bar)
+
+
+def reading_over(r: VerificationResult, bar_true_mm: float, mpe: VerificationConfig) -> bool:
+    """Whether a length the test read is truly beyond its MPE: a plate length (the simulated holes are
+    where the plate says) or a bar position against the bar's true length.  The volume's truth takes
+    quantisation by its k = 2 share; a reading has its own, which can be larger."""
+    lt = r.length
+    plate = bool(np.any(np.abs(lt.error_mm) > np.asarray(mpe.mpe_e_mm(lt.nominal_mm), float)))
+    bar = r.bar is not None and any(abs(x.measured_mm - bar_true_mm) > x.mpe_mm for x in r.bar.lengths)
+    return plate or bar
 
 
 def one_arm(seed: int, station: StationConfig, mpes: dict[str, VerificationConfig], pose_counts: tuple[int, ...],
@@ -187,8 +201,10 @@ def one_arm(seed: int, station: StationConfig, mpes: dict[str, VerificationConfi
                 measured_only = not any("lengths exceed" in f or "spread more" in f or "not done" in f
                                         for f in r.failures)
                 bar_ok = r.bar is not None and all(abs(x.e_mm) <= x.mpe_mm for x in r.bar.lengths)
+                over = reading_over(r, v.bar_true_mm, mpe)
                 rows.append(Row(name, rule, seed, n_poses, r.conformity.outcome, r.conformity.U_max_mm, u_ratio,
-                                r.repeatability.u_mm if r.repeatability else None, ratio > 1.0, ratio_u <= 1.0,
+                                r.repeatability.u_mm if r.repeatability else None, ratio > 1.0 or over, over,
+                                ratio_u <= 1.0 and not over,
                                 ratio, r.volume.get("worst_ratio_k2"), measured_only and bar_ok, guard.passed,
                                 floors[name]))
     return rows
@@ -209,8 +225,9 @@ def summarise_one(sel: list[Row], label: str) -> list[object]:
     good = [r for r in sel if not r.true_fails]
     good_conf = sum(r.decision is Conformity.CONFORMS for r in good)
     false_dnc = sum(not r.true_fails for r in dnc)
-    print(f"\n{label}: {len(sel)} verifications, {len(sel) - len(good)} truly fail somewhere in the volume, "
-          f"{len(inside)} truly inside MPE - U")
+    read = sum(r.reading_over and r.true_ratio <= 1.0 for r in sel)
+    print(f"\n{label}: {len(sel)} verifications, {len(sel) - len(good)} truly fail ({read} of them at a reading "
+          f"of the test only, the volume's truth within MPE), {len(inside)} truly inside MPE - U")
     print(f"  three outcomes: conforms {len(conf)}, does_not_conform {len(dnc)}, not_proven {len(npv)}")
     print(f"  false conforms {pct(false_conf, len(conf))}, goal <= 2 %; truly inside MPE - U that conform "
           f"{pct(inside_conf, len(inside))}, goal >= 95 %; truly good that conform {pct(good_conf, len(good))}; "
