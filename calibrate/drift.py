@@ -11,9 +11,13 @@ measured with the calibration in service.  Two figures a night:
   error as tonight's poses see it in the zeros (``G C Gᵀ``, ``G = J_z⁺ J``,
   ``C`` the calibration's covariance);
 * the **residual means** (x, y, z, mm) of tonight's poses, with their
-  standard errors.
+  standard errors, and the residual means tonight's zero offsets leave
+  (``(I − J_z J_z⁺) r``: what moving zeros cannot explain, a moved plate or
+  probe, a link that grows), with theirs (the night's scatter, and the
+  calibration's error as tonight's poses see it in them).
 
-The detector (:func:`detect_drift`), per joint, tonight: **Shewhart** on
+The detector (:func:`detect_drift`), per joint and per axis of the residual
+means the zeros leave, tonight: **Shewhart** on
 the standardised offset ``s = offset / se`` (``|s| > 3``), or a two-sided
 **CUSUM** on the change since the first tracked night (the first within
 Shewhart's limit), standardised by the
