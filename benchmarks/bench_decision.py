@@ -25,8 +25,8 @@ Only the benchmark knows the truth, over the whole volume (the 900 plate
 locations of :class:`bench_trust.Truth`): a calibration *truly fails* when
 some length has ``|E_cal| + U_q > MPE_E`` (its calibration error plus its
 quantisation's k = 2 share), or when a length the test read is truly beyond
-its MPE (a reading's own quantisation can exceed its k = 2 share: that
-reading is the arm's error there), and is *truly inside MPE − U* when every length
+its MPE, or a spread beyond MPE_L (a reading's own quantisation can exceed
+its k = 2 share: that reading is the arm's error there), and is *truly inside MPE − U* when every length
 has ``|E_cal| + U_q <= MPE_E − U`` for the U of every value the decision
 took: the measured test values' largest U, and the prediction's own U (as a
 fraction of each length's MPE).  It prints, for each MPE and rule:
@@ -42,7 +42,7 @@ fraction of each length's MPE).  It prints, for each MPE and rule:
 
     nice python3 benchmarks/bench_decision.py --jitter 0 --first-seed 5000   # 20 arms, the earlier figures' seeds
     nice python3 benchmarks/bench_decision.py --jitter 0 --first-seed 5200 --tight-arms 40   # 36, 72, 144 poses
-    python3 benchmarks/bench_decision.py --smoke                             # 2 arms, a few seconds
+    python3 benchmarks/bench_decision.py --smoke                             # 1 arm, a few seconds
 """
 
 from __future__ import annotations
@@ -174,13 +174,14 @@ def decided(v: Verified, station: StationConfig, mpe: VerificationConfig, rule: 
 
 
 def reading_over(r: VerificationResult, bar_true_mm: float, mpe: VerificationConfig) -> bool:
-    """Whether a length the test read is truly beyond its MPE: a plate length (the simulated holes are
-    where the plate says) or a bar position against the bar's true length.  The volume's truth takes
-    quantisation by its k = 2 share; a reading has its own, which can be larger."""
+    """Whether a value the test read is truly beyond its MPE: a plate length (the simulated holes are
+    where the plate says), a spread, or a bar position against the bar's true length.  The volume's
+    truth takes quantisation by its k = 2 share; a reading has its own, which can be larger."""
     lt = r.length
     plate = bool(np.any(np.abs(lt.error_mm) > np.asarray(mpe.mpe_e_mm(lt.nominal_mm), float)))
+    spread = any(x.spread_mm > mpe.articulation_mm for x in r.locations)
     bar = r.bar is not None and any(abs(x.measured_mm - bar_true_mm) > x.mpe_mm for x in r.bar.lengths)
-    return plate or bar
+    return plate or spread or bar
 
 
 def one_arm(seed: int, station: StationConfig, mpes: dict[str, VerificationConfig], pose_counts: tuple[int, ...],
@@ -282,12 +283,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="calibration poses of the arms verified at the tight MPE only")
     ap.add_argument("--first-seed", type=int, default=5000, help="the first arm's seed (the next ones follow)")
     ap.add_argument("--jitter", type=float, default=0.2, help="seating jitter of every reading (counts, 1 sigma)")
-    ap.add_argument("--smoke", action="store_true", help="2 arms, 24 poses only: a few seconds")
+    ap.add_argument("--smoke", action="store_true", help="1 arm, 24 poses only: a few seconds")
     args = ap.parse_args(argv)
     print_machine()
     station = StationConfig()
     both = {"default": VerificationConfig(), "tight": TIGHT}
-    arms, extra, pose_counts = (2, 0, (24,)) if args.smoke else (args.arms, args.tight_arms, (12, 24, 36))
+    arms, extra, pose_counts = (1, 0, (24,)) if args.smoke else (args.arms, args.tight_arms, (12, 24, 36))
     t0 = time.perf_counter()
     rows: list[Row] = []
     for n in range(arms + extra):

@@ -17,13 +17,17 @@ OUT_OF_CONTROL_EXIT = 9
 
 def cmd_check(args: argparse.Namespace) -> int:
     """Run the interim check; exit 0 in control (or no limits yet), 9 out of control."""
-    from daq.nightly.check import run_check
-    from daq.settings import load_settings
+    from daq.nightly.check import run_bar_check, run_check
+    from daq.settings import artefact_named, load_settings
     from daq.store.storage import open_store
 
     settings = load_settings(args.config, db=args.db)
+    bar = None if args.bar is None else artefact_named(settings, args.bar)
     with open_store(settings.db, create=False) as store:
-        result = run_check(store, settings.station, args.session)
+        if bar is None:
+            result = run_check(store, settings.station, args.session)
+        else:
+            result = run_bar_check(store, settings.station, bar, args.session)
     if args.json:
         print(json.dumps({"format": CHECK_FORMAT, **result.to_dict()}, allow_nan=False))
     else:
@@ -37,18 +41,22 @@ def cmd_check(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Add ``check`` to the ``armcal`` parser."""
     p = subparsers.add_parser(
-        "check", parents=[common], help="the interim check: five plate holes against the station's control limits "
-        "(exit 0 in control, 9 out of control)",
+        "check", parents=[common], help="the interim check: five plate holes, or a bar in three positions, against "
+        "the station's control limits (exit 0 in control, 9 out of control)",
         description="Measure the five check locations (the plate's four corners, two at the lowest and two at "
         "the highest height, and the centre at the middle height, taken as verification poses in one session: "
         "armcal capture --verify) with the calibration in service. The check's value is the RMS of the "
         "points' distances from their holes' centres. The first five checks of a calibration set its control limits "
         "(Shewhart individuals chart from the moving range, and an EWMA with lambda 0.2); every later "
         "check is judged against them and stored. Exit 0 in control (or no limits yet), 9 out of control "
-        "(and a line on stderr for the journal).",
+        "(and a line on stderr for the journal). With --bar NAME, the check is the bar's two ends probed in "
+        "three positions (P1, P2, P4: armcal capture --verify --artefact NAME --position P --end A|B) instead; "
+        "its value is the RMS of the positions' length errors, and its checks are a chart of their own.",
     )
     p.add_argument("--db", metavar="DB", help=DB_HELP)
     p.add_argument("--session", type=id_arg, metavar="ID",
                    help="the session holding the check poses (default: the latest one that holds them)")
+    p.add_argument("--bar", metavar="NAME",
+                   help="check with the configured bar NAME ([[artefacts]]) in three positions instead of the plate")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_check)

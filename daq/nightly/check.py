@@ -1,5 +1,6 @@
-"""The interim check between calibrations (``armcal check``): five named plate holes, judged
-against control limits from the station's own history (:mod:`calibrate.control`).
+"""The interim check between calibrations (``armcal check``): five named plate holes, or a
+calibrated bar in three positions, judged against control limits from the station's own history
+(:mod:`calibrate.control`).
 
 The operator takes the five check locations (:func:`check_locations`: the
 four corners, two at the lowest and two at the highest height, and the
@@ -13,22 +14,38 @@ service are its chart: the first five set the limits, every later one is
 judged (Shewhart and EWMA).  Each check is stored (table ``checks``) with its
 verdict; one out of control is a line for the journal, a banner on the web
 console and a note on the next certificate.
+
+The bar check (:func:`run_bar_check`): a configured bar's two ends probed in
+three positions of :data:`calibrate.artefact.POSITIONS` (:data:`BAR_CHECK_POSITIONS`:
+along x, along y, and a space diagonal) in one session, ``armcal capture
+--verify --artefact NAME --position P --end A|B``; its value is the RMS of the
+positions' length errors E (mm).  Its checks are a chart of their own (kind
+``bar``), under the same rules.
 """
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
+from calibrate.artefact import ArtefactConfig
 from calibrate.control import ControlVerdict, chart_series
 from calibrate.errors import InputError, Remedy
+from calibrate.mpe import VerificationConfig
 from calibrate.station import StationConfig
 from calibrate.verification import make_points
 from daq.store.storage import Store, StoredPose
 
 #: a check needs this many of its five locations (three give three lengths in two directions)
 MIN_LOCATIONS = 3
+#: the bar check's positions: three directions, x, y and rising through the volume
+BAR_CHECK_POSITIONS = ("P1", "P2", "P4")
+#: a bar check needs this many positions with both ends probed
+MIN_BAR_POSITIONS = 3
 
 
 def check_locations(station: StationConfig) -> list[tuple[str, float]]:
@@ -55,15 +72,17 @@ class CheckResult:
     value_mm: float  # the RMS of the check points' distances from their holes' centres
     worst: str  # the point farthest from its hole
     verdict: ControlVerdict
+    kind: Literal["plate", "bar"] = "plate"  # five plate holes, or a bar in three positions (value: RMS of E)
 
     def to_dict(self) -> dict[str, object]:
         return {"check_id": self.check_id, "calibration_id": self.calibration_id, "session_id": self.session_id,
-                "kind": "plate", "n_points": self.n_points, "locations": list(self.locations),
+                "kind": self.kind, "n_points": self.n_points, "locations": list(self.locations),
                 "value_mm": self.value_mm, "worst": self.worst, "verdict": self.verdict.to_dict()}
 
     def journal_line(self) -> str:
-        return (f"interim check {self.check_id} of calibration {self.calibration_id} (session {self.session_id}): "
-                f"{self.verdict.words()}; worst {self.worst}")
+        what = "" if self.kind == "plate" else " (the bar)"
+        return (f"interim check {self.check_id}{what} of calibration {self.calibration_id} (session "
+                f"{self.session_id}): {self.verdict.words()}; worst {self.worst}")
 
 
 def _check_poses(store: Store, station: StationConfig, session_id: int | None) -> tuple[int, list[StoredPose]]:
@@ -109,7 +128,7 @@ def run_check(store: Store, station: StationConfig, session_id: int | None = Non
     value = float(np.sqrt(np.mean(dev**2)))
     k = int(np.argmax(dev))
     worst = f"{pts[k].describe_short()} {dev[k]:.3f} mm from its hole"
-    history = [c.value_mm for c in store.checks(calibration_id=active.id)]
+    history = [c.value_mm for c in store.checks(calibration_id=active.id) if c.kind == "plate"]
     verdict = chart_series([*history, value])[-1]
     locations = tuple(sorted({p.describe_short() for p in pts}))
     result = CheckResult(0, active.id, sid, len(pts), locations, value, worst, verdict)
@@ -117,9 +136,10 @@ def run_check(store: Store, station: StationConfig, session_id: int | None = Non
     return CheckResult(cid, active.id, sid, len(pts), locations, value, worst, verdict)
 
 
-def chart_of(store: Store, calibration_id: int) -> list[tuple[str, ControlVerdict]]:
-    """(date, verdict) of every check made with a calibration: what the report and the web page draw."""
-    checks = store.checks(calibration_id=calibration_id)
+def chart_of(store: Store, calibration_id: int, kind: str = "plate") -> list[tuple[str, ControlVerdict]]:
+    """(date, verdict) of every check of one kind made with a calibration: what the report and the web
+    page draw."""
+    checks = [c for c in store.checks(calibration_id=calibration_id) if c.kind == kind]
     verdicts = chart_series([c.value_mm for c in checks])
     return [(c.created_utc, v) for c, v in zip(checks, verdicts)]
 
@@ -129,3 +149,67 @@ def out_of_control_since(store: Store, calibration_id: int) -> list[str]:
     certificate's note)."""
     return [f"check {c.id} on {c.created_utc[:10]}: {c.result.get('verdict', {}).get('words', '')}"
             for c in store.checks(calibration_id=calibration_id) if not c.in_control]
+
+
+def _bar_check_poses(store: Store, station: StationConfig, artefact: ArtefactConfig,
+                     session_id: int | None) -> tuple[int, list[StoredPose]]:
+    """(session, its seatings of ``artefact``): the given session, or the latest one whose seatings
+    hold :data:`MIN_BAR_POSITIONS` positions with both ends."""
+    from daq.nightly.verify import verification_poses
+
+    by_session: dict[int, list[StoredPose]] = {}
+    for p in verification_poses(store, station, seatings=True):
+        if p.artefact == artefact.name and p.session_id is not None:
+            by_session.setdefault(p.session_id, []).append(p)
+
+    def complete(poses: Sequence[StoredPose]) -> int:
+        ends: dict[str, set[str]] = {}
+        for p in poses:
+            ends.setdefault(str(p.artefact_position), set()).add(str(p.artefact_end))
+        return sum(1 for e in ends.values() if e == {"A", "B"})
+
+    where = ", ".join(BAR_CHECK_POSITIONS)
+    if session_id is None:
+        usable = [s for s, ps in by_session.items() if complete(ps) >= MIN_BAR_POSITIONS]
+        if not usable:
+            raise InputError(f"no session holds both ends of {artefact.name} in {MIN_BAR_POSITIONS} positions "
+                             f"(the check's are {where})", remedy=Remedy.VERIFICATION_POSES)
+        session_id = max(usable)
+    poses = by_session.get(session_id, [])
+    if complete(poses) < MIN_BAR_POSITIONS:
+        raise InputError(f"session {session_id} holds both ends of {artefact.name} in {complete(poses)} positions; "
+                         f"a bar check needs {MIN_BAR_POSITIONS} (the check's are {where})")
+    return session_id, poses
+
+
+def run_bar_check(store: Store, station: StationConfig, artefact: ArtefactConfig,
+                  session_id: int | None = None) -> CheckResult:
+    """The bar check: ``artefact``'s seatings of a session (default: the latest one holding three
+    positions) measured with the calibration in service; its value the RMS of the positions' length
+    errors, judged against the chart of the calibration's earlier bar checks, stored.
+
+    Raises
+    ------
+    InputError
+        No calibration in service, or no session with the bar in enough positions.
+    """
+    from calibrate.bar_test import bar_repeatability, bar_test
+    from daq.nightly.verify import bar_of, calibration_values
+
+    active = store.active_calibration()
+    if active is None:
+        raise InputError("no calibration in service: an interim check watches the calibration in service")
+    sid, poses = _bar_check_poses(store, station, artefact, session_id)
+    bar = bar_of(store, station, calibration_values(active, station), artefact, poses)
+    # the check's value is E itself: the MPE the bar test states beside it does not enter it
+    tested = bar_test(artefact, bar.seatings, VerificationConfig(), bar.temperature, bar_repeatability(bar.seatings))
+    e = np.array([x.e_mm for x in tested.lengths])
+    value = float(np.sqrt(np.mean(e**2)))
+    w = tested.lengths[int(np.argmax(np.abs(e)))]
+    worst = f"{artefact.name} in {w.position}, E {w.e_mm:+.3f} mm"
+    history = [c.value_mm for c in store.checks(calibration_id=active.id) if c.kind == "bar"]
+    verdict = chart_series([*history, value])[-1]
+    where = tuple(f"{artefact.name} in {x.position}" for x in tested.lengths)
+    result = CheckResult(0, active.id, sid, len(poses), where, value, worst, verdict, "bar")
+    cid = store.add_check(result.to_dict(), active.id, sid, "bar", value, verdict.in_control)
+    return dataclasses.replace(result, check_id=cid)

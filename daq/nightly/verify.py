@@ -110,23 +110,28 @@ def bar_input(store: Store, station: StationConfig, params15: np.ndarray,
     """The seatings of the bar last probed (one of ``artefacts``) measured with ``params15``, and the
     test's temperature (its sessions', else the station's; none: the allowed range); None without
     seatings of a configured bar."""
-    from calibrate.bar_test import BarSeating
-    from calibrate.conformity import ENTERED_TEMPERATURE_U_K, Temperature
-
     known = {a.name: a for a in artefacts}
     seats = [p for p in verification_poses(store, station, seatings=True) if p.artefact in known]
     if not seats:
         return None
     name = seats[-1].artefact
-    seats = [p for p in seats if p.artefact == name]
+    return bar_of(store, station, params15, known[str(name)], [p for p in seats if p.artefact == name])
+
+
+def bar_of(store: Store, station: StationConfig, params15: np.ndarray, artefact: ArtefactConfig,
+           seats: Sequence[StoredPose]) -> BarInput:
+    """The bar ``seats`` (stored seatings of ``artefact``) measured with ``params15``, and the test's
+    temperature (their sessions', else the station's; none: the allowed range)."""
+    from calibrate.bar_test import BarSeating
+    from calibrate.conformity import ENTERED_TEMPERATURE_U_K, Temperature
+
     tips = measured_tips_m(params15, np.array([p.counts for p in seats], float), station)
     temps = {s.id: s.temperature_c for s in store.sessions()}
     entered = [t for p in seats if p.session_id is not None and (t := temps.get(p.session_id)) is not None]
     t_c = (sum(entered) / len(entered)) if entered else station.environment.temperature_c
     temperature = Temperature.of(t_c, station.environment.allowed_temperature_c, ENTERED_TEMPERATURE_U_K)
-    return BarInput(known[str(name)], tuple(BarSeating(str(p.artefact_position), str(p.artefact_end), p.elbow,
-                                                       float3(tip), p.id, float3(p.counts))
-                                            for p, tip in zip(seats, tips)),
+    return BarInput(artefact, tuple(BarSeating(str(p.artefact_position), str(p.artefact_end), p.elbow,
+                                               float3(tip), p.id, float3(p.counts)) for p, tip in zip(seats, tips)),
                     temperature)
 
 

@@ -96,3 +96,61 @@ def test_the_chart_the_note_and_the_banner_of_checks_out_of_control():
     after = checks_html([], "", ["check 7 on 2026-12-16: ..."], "calibration 1")
     assert "NOTE: interim checks of the calibration this one replaced (calibration 1) were out of control" in after
     assert banner_html([]) == "" and "OUT OF CONTROL: check 7" in banner_html(["check 7 on 2026-12-16: ..."])
+
+
+BAR_CONFIG = '[[artefacts]]\nname = "bar-200"\nlength_mm = 200.0\nU_mm = 0.002\n'
+
+
+def _bar_session(store, true, seed, positions=("P1", "P2", "P4"), jitter=0.2):
+    """The bar's two ends in each of ``positions``, one session."""
+    from calibrate.artefact import end_points_m, position
+    from calibrate.simulate import simulate_bar_seatings
+
+    plan = [(p, e, "up") for p in positions for e in "AB"]
+    counts = simulate_bar_seatings(true, STATION, 200.0, plan, np.random.default_rng(seed), jitter)
+    ends = {p: end_points_m(STATION, position(p), 200.0) for p in positions}
+    store.import_poses([PoseRecord(hole=None, height_mm=None, elbow=el, x_m=ends[p]["AB".index(e)][0],
+                                   y_m=ends[p]["AB".index(e)][1], z_m=ends[p]["AB".index(e)][2],
+                                   count1=int(c[0]), count2=int(c[1]), count3=int(c[2]), purpose="verification",
+                                   artefact="bar-200", artefact_position=p, artefact_end=e)
+                        for (p, e, el), c in zip(plan, counts)])
+
+
+@pytest.mark.timeout(60)
+def test_the_bar_in_three_positions_is_a_check_of_its_own_under_the_same_limits(station, capsys, tmp_path):
+    import shutil
+
+    path, true = station
+    db = tmp_path / "bar.sqlite"
+    shutil.copy(path, db)
+    config = tmp_path / "armcal.toml"
+    config.write_text(BAR_CONFIG)
+    bar = ["--config", str(config), "--bar", "bar-200"]
+    code, _, err = _check(db, capsys, "--config", str(config), "--bar", "bar-9")
+    assert code == 2 and "no artefact 'bar-9': bar-200" in err
+    with open_store(db) as store:
+        _bar_session(store, true, 300, positions=("P1", "P2"))
+    code, _, err = _check(db, capsys, *bar)
+    assert code == 2 and "no session holds both ends of bar-200 in 3 positions (the check's are P1, P2, P4)" in err
+    for k in range(6):
+        with open_store(db) as store:
+            _bar_session(store, true, 310 + k)
+        code, out, err = _check(db, capsys, *bar)
+        assert code == 0 and out["kind"] == "bar" and out["n_points"] == 6 and err == ""
+        assert out["locations"] == ["bar-200 in P1", "bar-200 in P2", "bar-200 in P4"]
+        assert out["verdict"]["limits"] is (k >= 5)
+    moved = true.copy()
+    moved[ZERO.start + 1] += 1.5  # an encoder knocked: the bar's lengths change with joint 2
+    with open_store(db) as store:
+        _bar_session(store, moved, 400)
+    code, out, err = _check(db, capsys, *bar)
+    assert code == 9 and not out["verdict"]["in_control"]
+    assert err.startswith("armcal check: OUT OF CONTROL: interim check ") and "(the bar)" in err
+    with open_store(db) as store:
+        from daq.nightly.check import chart_of, out_of_control_since
+
+        active = store.active_calibration()
+        plate = [c for c in store.checks() if c.kind == "plate"]  # the plate's own chart is untouched
+        assert len(chart_of(store, active.id, "bar")) == 7 and len(chart_of(store, active.id)) == len(plate)
+        # the banner's and the next certificate's lines: the bar's check with the plate's
+        assert len(out_of_control_since(store, active.id)) == 1 + sum(not c.in_control for c in plate)
