@@ -25,7 +25,7 @@ from starlette.requests import Request
 from starlette.responses import JSONResponse, Response
 from starlette.routing import Route
 
-from calibrate.errors import ArmcalError
+from calibrate.errors import ArmcalError, ConfigError, InputError
 from calibrate.json_safe import json_safe
 from daq.web.api import capture_note, identity
 
@@ -34,11 +34,13 @@ if TYPE_CHECKING:
 
 
 class CheckBody(BaseModel):
-    """``POST /api/check``: which session holds the check poses (default: the latest)."""
+    """``POST /api/check``: which session holds the check poses (default: the latest), and with
+    ``artefact`` the bar check with that configured bar instead of the plate's."""
 
     model_config = ConfigDict(extra="forbid", strict=True)
 
     session_id: Annotated[int, Field(ge=1)] | None = None
+    artefact: Annotated[str, Field(min_length=1, max_length=64)] | None = None
 
 
 async def _answer(fn: Callable[[], dict[str, Any]]) -> Response:
@@ -87,11 +89,13 @@ def verification_routes(console: Console) -> list[Route]:
                      "positions": [p.name for p in fitting_positions(console.settings.station, a.length_mm)]}
                     for a in console.settings.artefacts]
             if active is None:
-                return {"calibration_id": None, "locations": locations, "checks": [], "out_of_control": [],
-                        "banner": "", "artefacts": bars}
+                return {"calibration_id": None, "locations": locations, "checks": [], "bar_checks": [],
+                        "out_of_control": [], "banner": "", "artefacts": bars}
             lines = out_of_control_since(store, active.id)
             return {"calibration_id": active.id, "locations": locations, "artefacts": bars,
                     "checks": [{"created_utc": when, "verdict": v.to_dict()} for when, v in chart_of(store, active.id)],
+                    "bar_checks": [{"created_utc": when, "verdict": v.to_dict()}
+                                   for when, v in chart_of(store, active.id, "bar")],
                     "out_of_control": lines, "banner": banner_html(lines)}
         return await _answer(get)
 
@@ -103,9 +107,17 @@ def verification_routes(console: Console) -> list[Route]:
             return _bad("check", err)
 
         def check() -> dict[str, Any]:
-            from daq.nightly.check import run_check
+            from daq.nightly.check import run_bar_check, run_check
+            from daq.settings import artefact_named
 
-            return run_check(console.store(), console.settings.station, body.session_id).to_dict()
+            station = console.settings.station
+            if body.artefact is None:
+                return run_check(console.store(), station, body.session_id).to_dict()
+            try:
+                bar = artefact_named(console.settings, body.artefact)
+            except ConfigError as err:  # a name the request gives: the request's error, not the config's
+                raise InputError(f"check: {err}") from err
+            return run_bar_check(console.store(), station, bar, body.session_id).to_dict()
         return await _answer(check)
 
     async def seat(request: Request) -> Response:

@@ -30,8 +30,8 @@
       ? `Interim check OUT OF CONTROL: ${lines.join("; ")}. A person decides on recalibration.` : "";
   }
 
-  function drawChart(checks) {
-    const svg = $("checks-chart");
+  function drawChart(checks, svgId = "checks-chart") {
+    const svg = $(svgId);
     const W = svg.clientWidth || 500, H = svg.clientHeight || 200, L = 44, R = 10, T = 14, B = 24;
     svg.setAttribute("viewBox", `0 0 ${W} ${H}`);
     svg.replaceChildren();
@@ -66,6 +66,7 @@
 
   function showBars(bars) {
     $("seat-row").hidden = !bars.length;
+    $("bar-check-row").hidden = !bars.length;
     const sel = $("seat-artefact");
     if (!bars.length || sel.options.length) return;
     for (const b of bars) sel.append(new Option(`${b.name} (${b.length_mm} mm)`, b.name));
@@ -99,12 +100,13 @@
     const where = res.body.locations.map((l) => `${l.hole} @ ${l.height_mm} mm`).join(", ");
     $("check-where").textContent = `check locations: ${where} (take them as verification poses, then run the check)`;
     drawChart(res.body.checks);
+    if ((res.body.artefacts || []).length) drawChart(res.body.bar_checks || [], "bar-checks-chart");
   }
 
-  async function runCheck() {
+  async function runCheck(body) {
     const out = $("check-result");
     out.textContent = "checking…";
-    const res = await call("/api/check", {});
+    const res = await call("/api/check", body);
     if (!res.ok) {
       out.textContent = res.body && res.body.error ? res.body.error.message : "the check could not run";
       out.className = "small fail";
@@ -116,7 +118,8 @@
   }
 
   document.addEventListener("DOMContentLoaded", () => {
-    $("run-check").addEventListener("click", runCheck);
+    $("run-check").addEventListener("click", () => runCheck({}));
+    $("run-bar-check").addEventListener("click", () => runCheck({ artefact: $("seat-artefact").value }));
     $("seat").addEventListener("click", seat);
     refresh();
     setInterval(refresh, 30000);

@@ -238,6 +238,10 @@ def test_the_interim_check_from_the_page_and_its_chart(lab):
     assert [c["verdict"]["value_mm"] for c in json.loads(body)["checks"]] == [result["value_mm"]]
     status, _, page = get(lab, "/lab")
     assert b'id="check-banner"' in page and b'id="checks-chart"' in page and b"/static/checks.js" in page
+    # the bar check names a configured bar: none is configured here
+    assert checks["bar_checks"] == [] and b'id="run-bar-check"' in page and b'id="bar-checks-chart"' in page
+    status, _, body = call(base + "/api/check", method="POST", body={"artefact": "bar-9"}, headers=headers)
+    assert status == 400 and "no artefact 'bar-9': none is configured" in json.loads(body)["error"]["message"]
     # a bar's seating goes to the daemon (not running here); a bad body is refused before
     assert checks["artefacts"] == [] and b'id="seat-row"' in page
     status, _, body = call(base + "/api/seat", method="POST", body={"artefact": "bar", "position": "P1", "end": "C"},
