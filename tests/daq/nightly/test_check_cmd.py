@@ -132,25 +132,25 @@ def test_the_bar_in_three_positions_is_a_check_of_its_own_under_the_same_limits(
         _bar_session(store, true, 300, positions=("P1", "P2"))
     code, _, err = _check(db, capsys, *bar)
     assert code == 2 and "no session holds both ends of bar-200 in 3 positions (the check's are P1, P2, P4)" in err
-    for k in range(6):
+    for k in range(5):  # the first five set the bar's limits (the plate's checks do not take part)
         with open_store(db) as store:
             _bar_session(store, true, 310 + k)
         code, out, err = _check(db, capsys, *bar)
         assert code == 0 and out["kind"] == "bar" and out["n_points"] == 6 and err == ""
         assert out["locations"] == ["bar-200 in P1", "bar-200 in P2", "bar-200 in P4"]
-        assert out["verdict"]["limits"] is (k >= 5)
+        assert not out["verdict"]["limits"] and out["verdict"]["n_history"] == k
     moved = true.copy()
     moved[ZERO.start + 1] += 1.5  # an encoder knocked: the bar's lengths change with joint 2
     with open_store(db) as store:
         _bar_session(store, moved, 400)
     code, out, err = _check(db, capsys, *bar)
-    assert code == 9 and not out["verdict"]["in_control"]
+    assert code == 9 and out["verdict"]["limits"] and not out["verdict"]["in_control"]
     assert err.startswith("armcal check: OUT OF CONTROL: interim check ") and "(the bar)" in err
     with open_store(db) as store:
         from daq.nightly.check import chart_of, out_of_control_since
 
         active = store.active_calibration()
         plate = [c for c in store.checks() if c.kind == "plate"]  # the plate's own chart is untouched
-        assert len(chart_of(store, active.id, "bar")) == 7 and len(chart_of(store, active.id)) == len(plate)
+        assert len(chart_of(store, active.id, "bar")) == 6 and len(chart_of(store, active.id)) == len(plate)
         # the banner's and the next certificate's lines: the bar's check with the plate's
         assert len(out_of_control_since(store, active.id)) == 1 + sum(not c.in_control for c in plate)
