@@ -529,9 +529,7 @@ def verify_model(
     result = verify(points, mpe, guard_band_mm=guard, guard_band_l_mm=guard, sensitivity=sens,
                     calibration_id=calibration_id, label=label, uncertainty=budget)
     if covariance is not None and np.all(np.isfinite(covariance)):
-        from calibrate.bar_test import length_observations
-
-        lengths = None if bar is None else length_observations(bar, params15, station)
+        lengths = None if bar is None else bar_length_observations(bar, params15, station)
         result = with_volume(result, params15, np.asarray(covariance, float), poses, station, lengths)
     return with_conformity(result, station, bar)
 
@@ -580,6 +578,40 @@ class BarInput:
     artefact: Any  # calibrate.artefact.ArtefactConfig
     seatings: tuple[Any, ...]  # calibrate.bar_test.BarSeating
     temperature: Any  # calibrate.conformity.Temperature
+
+
+def bar_length_observations(bar: BarInput, params15: np.ndarray, station: StationConfig) -> LengthObserved | None:
+    """The bar's positions as observations of the calibration's error (for the prediction over the
+    volume, :func:`calibrate.worst_case.conditioned`): each position whose two ends have seatings with
+    counts gives ``measured - L(T) = g (J_B - J_A) dp + noise``, ``g`` the bar's direction and ``J``
+    the mean of its end's seatings' Jacobians; the noise is the two ends' quantisation and seating
+    (the plate points' ``tip_sigma``) and the bar's own U (certificate and temperature, k = 1).
+    None without such a position."""
+    from calibrate.conformity import bar_length_u_mm, corrected_length_mm
+    from calibrate.worst_case import LengthObserved
+
+    art = bar.artefact
+    nominal_mm = corrected_length_mm(art.length_mm, art.cte_per_k, bar.temperature.t_c)
+    _, u_cal, u_th, _ = bar_length_u_mm(nominal_mm, art.U_mm, art.cte_per_k, art.cte_u_per_k, bar.temperature, None)
+    arm = ArmModel.of(params15, station)
+    ends: dict[str, dict[str, list[tuple[float, float, float]]]] = {}
+    for s in bar.seatings:
+        if s.counts is not None:
+            ends.setdefault(s.position, {"A": [], "B": []})[s.end].append(s.counts)
+    rows, err, var = [], [], []
+    for sides in ends.values():
+        if not sides["A"] or not sides["B"]:
+            continue
+        ja, jb = arm.jacobian(np.array(sides["A"], float)), arm.jacobian(np.array(sides["B"], float))
+        a, b = arm.tip_m(np.array(sides["A"], float)).mean(axis=0), arm.tip_m(np.array(sides["B"], float)).mean(axis=0)
+        g = (b - a) / np.linalg.norm(b - a)
+        q = arm.quantisation_covariance_m2(jac=ja).mean(axis=0) + arm.quantisation_covariance_m2(jac=jb).mean(axis=0)
+        rows.append(g @ (jb.mean(axis=0) - ja.mean(axis=0)))
+        err.append(float(np.linalg.norm(b - a)) - nominal_mm * 1e-3)
+        var.append(float(g @ q @ g) + 2.0 * station.calibration.tip_sigma_m**2 + ((u_cal**2 + u_th**2) * 1e-6))
+    if not rows:
+        return None
+    return LengthObserved(np.array(rows), np.array(err), np.array(var))
 
 
 def with_conformity(result: VerificationResult, station: StationConfig, bar: BarInput | None = None
