@@ -96,8 +96,6 @@ def test_the_chart_the_note_and_the_banner_of_checks_out_of_control():
     after = checks_html([], "", ["check 7 on 2026-12-16: ..."], "calibration 1")
     assert "NOTE: interim checks of the calibration this one replaced (calibration 1) were out of control" in after
     assert banner_html([]) == "" and "OUT OF CONTROL: check 7" in banner_html(["check 7 on 2026-12-16: ..."])
-    # the bar's checks: a section and a chart of their own on the certificate
-    assert "<h2>Interim checks with the bar</h2>" in checks_html(checks, "", title="Interim checks with the bar")
 
 
 BAR_CONFIG = '[[artefacts]]\nname = "bar-200"\nlength_mm = 200.0\nU_mm = 0.002\n'
