@@ -543,9 +543,8 @@ def with_volume(result: VerificationResult, params15: np.ndarray, covariance15: 
     would not everywhere."""
     from calibrate.worst_case import observed_points, predicted_length_error
 
-    vol = predicted_length_error(params15, covariance15, station, result.mpe,
-                                 observed=observed_points(params15, poses.counts, poses.nominal_m, station),
-                                 lengths=lengths)
+    seen = dataclasses.replace(observed_points(params15, poses.counts, poses.nominal_m, station), lengths=lengths)
+    vol = predicted_length_error(params15, covariance15, station, result.mpe, observed=seen)
     failures = list(result.failures)
     if vol.worst_ratio_k2 > 1.0 + EPS_MM:
         failures.append(f"the volume the test did not measure: {vol.describe()}, beyond MPE_E")
@@ -657,8 +656,10 @@ def with_conformity(result: VerificationResult, station: StationConfig, bar: Bar
     if bar is not None:
         tested = bar_test(bar.artefact, bar.seatings, mpe, bar.temperature, repeat)
         groups.append(tested.test_values())
-    if result.volume is not None:
-        groups.append(volume_value(result.volume, mpe))
+    vol = result.volume
+    if vol is not None:
+        groups.append(volume_value(float(vol["worst_ratio"]), float(vol["worst_ratio_k2"]),
+                                   float(vol.get("worst_length_mm", float("nan"))), mpe))
     unproven = []
     if not result.locations:
         unproven.append("articulation test not done: no location has two points")
@@ -666,14 +667,14 @@ def with_conformity(result: VerificationResult, station: StationConfig, bar: Bar
     return dataclasses.replace(result, conformity=decision, repeatability=repeat, bar=tested)
 
 
-def volume_value(volume: dict[str, Any], mpe: VerificationConfig) -> ValueGroup:
+def volume_value(ratio: float, bound: float, length_mm: float, mpe: VerificationConfig) -> ValueGroup:
     """The prediction over the volume as a test value that cannot reject: the median over the
-    calibration's error samples of the worst ``(|E| + U_q) / MPE_E`` (``worst_ratio``), its U the
-    distance to their 95 % bound (``worst_ratio_k2 - worst_ratio``), both in mm at the MPE of the
-    length that is most often the worst.  It conforms when ``worst_ratio_k2 <= 1``."""
-    length = float(volume.get("worst_length_mm", float("nan")))
+    calibration's error samples of the worst ``(|E| + U_q) / MPE_E`` (``ratio``: ``worst_ratio``), its
+    U the distance to their 95 % bound (``bound - ratio``: ``worst_ratio_k2 - worst_ratio``), both in mm
+    at the MPE of ``length_mm``, the length that is most often the worst.  It conforms when
+    ``bound <= 1``."""
+    length = float(length_mm)
     m = float(mpe.mpe_e_mm(length)) if math.isfinite(length) else float(mpe.length_a_mm)
-    ratio, bound = float(volume["worst_ratio"]), float(volume["worst_ratio_k2"])
     return ValueGroup("volume prediction", np.array([ratio * m]), np.array([m]), np.array([max(bound - ratio, 0.0) * m]),
                       (f"worst length over the volume (about {length:.0f} mm)",), rejects=False)
 

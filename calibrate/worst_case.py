@@ -147,16 +147,6 @@ def length_quantisation_k2_mm(jac: np.ndarray, g: np.ndarray, i: np.ndarray, j: 
 
 
 @dataclass(frozen=True)
-class Observed:
-    """Verification points as observations of the calibration's error: ``measured - nominal
-    = J dp + noise`` at each point."""
-
-    jacobian: np.ndarray  # (N, 3, 15) d measured tip / d params (m per unit)
-    residual_m: np.ndarray  # (N, 3) measured - nominal (m)
-    noise_m2: np.ndarray  # (N, 3, 3) the points' own noise covariance (quantisation, the plate)
-
-
-@dataclass(frozen=True)
 class LengthObserved:
     """Measured lengths (a calibrated bar's positions) as observations of the calibration's error:
     ``measured - calibrated = rows dp + noise``, one scalar each."""
@@ -166,10 +156,21 @@ class LengthObserved:
     noise_m2: np.ndarray  # (P,) each length's own noise variance (quantisation, seating, the bar's U)
 
 
-def _observation_rows(observed: Observed | None, lengths: LengthObserved | None,
-                      n_params: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class Observed:
+    """Verification points as observations of the calibration's error: ``measured - nominal
+    = J dp + noise`` at each point."""
+
+    jacobian: np.ndarray  # (N, 3, 15) d measured tip / d params (m per unit)
+    residual_m: np.ndarray  # (N, 3) measured - nominal (m)
+    noise_m2: np.ndarray  # (N, 3, 3) the points' own noise covariance (quantisation, the plate)
+    lengths: LengthObserved | None = None  # measured lengths of a calibrated bar, beside the points
+
+
+def _observation_rows(observed: Observed | None, n_params: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(H, y, R) of every observation: three a point, one a measured length."""
     hs, ys, rs = [], [], []
+    lengths = None if observed is None else observed.lengths
     if observed is not None and len(observed.residual_m):
         n = len(observed.residual_m)
         hs.append(np.asarray(observed.jacobian, float).reshape(-1, n_params))
@@ -193,12 +194,11 @@ def _observation_rows(observed: Observed | None, lengths: LengthObserved | None,
     return np.vstack(hs), np.concatenate(ys), r_all
 
 
-def conditioned(covariance15: np.ndarray, observed: Observed | None,
-                lengths: LengthObserved | None = None) -> tuple[np.ndarray, np.ndarray]:
+def conditioned(covariance15: np.ndarray, observed: Observed | None) -> tuple[np.ndarray, np.ndarray]:
     """(mean (15,), covariance (15, 15)) of the calibration's error ``dp = estimated - true`` given
-    the verification points and the measured lengths (a Gaussian update); without them ``(0, C)``."""
+    the verification points and measured lengths (a Gaussian update); without them ``(0, C)``."""
     cov = np.asarray(covariance15, float)
-    h, y, r = _observation_rows(observed, lengths, cov.shape[0])
+    h, y, r = _observation_rows(observed, cov.shape[0])
     if len(y) == 0:
         return np.zeros(cov.shape[0]), cov
     s = h @ cov @ h.T + r
@@ -209,8 +209,7 @@ def conditioned(covariance15: np.ndarray, observed: Observed | None,
 
 def predicted_length_error(params15: np.ndarray, covariance15: np.ndarray, station: StationConfig, mpe,
                            *, quantisation: bool = True, n_samples: int = N_SAMPLES,
-                           points: VolumePoints | None = None, observed: Observed | None = None,
-                           lengths: LengthObserved | None = None) -> VolumeLengthError:
+                           points: VolumePoints | None = None, observed: Observed | None = None) -> VolumeLengthError:
     """The calibration's predicted worst length error over the volume.
 
     Parameters
@@ -226,9 +225,8 @@ def predicted_length_error(params15: np.ndarray, covariance15: np.ndarray, stati
     observed : Observed, optional
         Verification points: the error is first conditioned on what they
         measured (:func:`conditioned`), so the figure is what the test and
-        the model together say of the lengths the test did not measure.
-    lengths : LengthObserved, optional
-        Measured lengths of a calibrated bar, conditioned on with the points.
+        the model together say of the lengths the test did not measure (a bar's
+        measured lengths too, ``observed.lengths``).
     """
     pts = volume_points(station) if points is None else points
     rng = np.random.default_rng(SEED)
@@ -238,7 +236,8 @@ def predicted_length_error(params15: np.ndarray, covariance15: np.ndarray, stati
     length_mm = np.linalg.norm(d, axis=1) * 1e3
     g = d / np.linalg.norm(d, axis=1)[:, None]
     rows = np.einsum("pk,pkq->pq", g, jac[i] - jac[j])  # (P, 15) m per unit
-    mean, cov = conditioned(covariance15, observed, lengths)
+    mean, cov = conditioned(covariance15, observed)
+    lengths = None if observed is None else observed.lengths
     e = np.abs(rows @ (mean[:, None] + _samples(cov, n_samples, rng))) * 1e3  # (P, S) mm
     sigma = np.sqrt(np.maximum(np.einsum("pq,qr,pr->p", rows, cov, rows), 0.0)) * 1e3
     if quantisation:

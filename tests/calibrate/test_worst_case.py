@@ -67,11 +67,13 @@ def test_a_measured_length_conditions_the_prediction_like_the_points_do():
     rows = np.zeros((1, N_PARAMS))
     rows[0, INDEX["a2"]] = 0.5  # the length moves by half of a2's error
     long = LengthObserved(rows, np.array([1e-3]), np.array([(0.05e-3) ** 2]))
-    mean, post = conditioned(cov, None, long)
+    none = (np.zeros((0, 3, N_PARAMS)), np.zeros((0, 3)), np.zeros((0, 3, 3)))  # no point, the length alone
+    mean, post = conditioned(cov, Observed(*none, lengths=long))
     assert mean[INDEX["a2"]] == pytest.approx(2e-3, rel=0.01)
     assert post[INDEX["a2"], INDEX["a2"]] < 0.01 * cov[INDEX["a2"], INDEX["a2"]]
     free = predicted_length_error(NOMINAL, cov, STATION, MPE)
-    true = predicted_length_error(NOMINAL, cov, STATION, MPE, lengths=LengthObserved(rows, np.zeros(1), long.noise_m2))
+    read_true = Observed(*none, lengths=LengthObserved(rows, np.zeros(1), long.noise_m2))
+    true = predicted_length_error(NOMINAL, cov, STATION, MPE, observed=read_true)
     assert true.U_ratio < 0.1 * free.U_ratio and true.n_lengths_observed == 1 and free.n_lengths_observed == 0
     assert free.to_dict()["U_ratio"] == pytest.approx(free.worst_ratio_k2 - free.worst_ratio)
     assert free.worst_length_mm > 0.0  # a length of the volume (here a short one: the MPE is tightest there)
