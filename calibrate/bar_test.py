@@ -38,6 +38,7 @@ class BarSeating:
     elbow: str | None
     measured_m: tuple[float, float, float]
     pose_id: int | None = None
+    counts: tuple[float, float, float] | None = None  # the seating's encoder counts, when known
 
 
 @dataclass(frozen=True)
@@ -121,3 +122,4 @@ def bar_test(artefact: ArtefactConfig, seatings: Sequence[BarSeating], mpe: Veri
     if not lengths:
         raise InputError(f"artefact {artefact.name}: no position has both ends probed (probe end A and end B)")
     return BarTest(artefact, temperature, tuple(lengths), tuple(incomplete), u_cal, u_th, u_rep)
+
