@@ -21,8 +21,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calibrate.encoder_model import EncoderTerms, terms_jacobian
 from calibrate.jacobian import joint_space_jacobian
-from calibrate.kinematics import angles_to_counts, counts_to_angles_deg, forward_kinematics_m
+from calibrate.kinematics import (
+    angles_to_counts,
+    counts_to_angles_deg,
+    encoder_angles_deg,
+    forward_kinematics_m,
+    wrap_deg,
+)
 from calibrate.params import N_PARAMS, ZERO, nominal_vector, tolerance_vector
 from calibrate.station import StationConfig
 
@@ -40,12 +47,15 @@ def quantisation_sigma_deg(counts_per_turn: int) -> float:
 class ArmModel:
     """A parameter vector (deg and m, ``PARAM_NAMES`` order) with its encoders.
 
-    The encoder zeros are ``params[12:15]``.
+    The encoder zeros are ``params[12:15]``; ``encoder`` the encoders' own angle error
+    (:class:`calibrate.encoder_model.EncoderTerms`) a calibration found, added to each joint
+    angle read (None: the encoders read exactly).
     """
 
     params: np.ndarray
     signs: tuple[int, int, int] = (1, 1, 1)
     counts_per_turn: int = 1024
+    encoder: EncoderTerms | None = None
 
     def __post_init__(self) -> None:
         p = np.array(self.params, dtype=float).reshape(N_PARAMS)
@@ -54,10 +64,12 @@ class ArmModel:
         object.__setattr__(self, "signs", tuple(int(s) for s in self.signs))
 
     @classmethod
-    def of(cls, params15, station: StationConfig) -> ArmModel:
-        """The arm ``params15`` with the station's encoder signs and resolution."""
+    def of(cls, params15, station: StationConfig, encoder: EncoderTerms | None = None) -> ArmModel:
+        """The arm ``params15`` with the station's encoder signs and resolution (and the
+        encoder terms of its calibration, if any)."""
         enc = station.encoders
-        return cls(np.asarray(params15, float), enc.signs, enc.counts_per_turn)
+        terms = encoder if encoder is not None and encoder.terms else None
+        return cls(np.asarray(params15, float), enc.signs, enc.counts_per_turn, terms)
 
     @classmethod
     def nominal(cls, station: StationConfig) -> ArmModel:
@@ -82,12 +94,20 @@ class ArmModel:
         """Joint angles (deg, wrapped) of counts (3,) or (N, 3)."""
         c, single = self._counts(counts)
         a = counts_to_angles_deg(c, self.zeros_deg, self.signs, self.counts_per_turn)
+        if self.encoder is not None:
+            a = wrap_deg(a + self.encoder.correction_deg(encoder_angles_deg(c, self.signs, self.counts_per_turn)))
         return a[0] if single else a
 
     def counts_of(self, angles_deg) -> np.ndarray:
         """The counts (int) the encoders read at joint angles, truncated as the chip does."""
         a = np.asarray(angles_deg, dtype=float)
-        c = angles_to_counts(a.reshape(-1, 3), self.zeros_deg, self.signs, self.counts_per_turn)
+        target = a.reshape(-1, 3)
+        if self.encoder is not None:  # the encoder angle whose corrected reading is the angle
+            enc = wrap_deg(target - self.zeros_deg)
+            for _ in range(4):  # a contraction: the terms' slope is below 0.02 (1 deg at most)
+                enc = wrap_deg(target - self.zeros_deg - self.encoder.correction_deg(enc))
+            target = self.zeros_deg + enc
+        c = angles_to_counts(target, self.zeros_deg, self.signs, self.counts_per_turn)
         return c[0] if a.ndim == 1 else c
 
     def tip_m(self, counts) -> np.ndarray:
@@ -110,6 +130,16 @@ class ArmModel:
         c, _ = self._counts(counts)
         return joint_space_jacobian(self.params, self.angles_deg(c))
 
+    def terms_jacobian(self, counts, jac: np.ndarray | None = None) -> np.ndarray:
+        """(N, 3, 2m) d tip / d encoder-term coefficient (m per deg) at each reading (m = 0
+        without terms)."""
+        c, _ = self._counts(counts)
+        if self.encoder is None:
+            return np.zeros((len(c), 3, 0))
+        enc = encoder_angles_deg(c, self.signs, self.counts_per_turn)
+        return terms_jacobian(self.params, self.angles_deg(c), enc, self.encoder.terms,
+                              self.jacobian(c) if jac is None else jac)
+
     def jacobian_at_angles(self, angles_deg) -> np.ndarray:
         """As :meth:`jacobian`, at joint angles (deg, (N, 3))."""
         return joint_space_jacobian(self.params, np.asarray(angles_deg, float).reshape(-1, 3))
@@ -130,7 +160,11 @@ class ArmModel:
         out = np.zeros((jac.shape[0], 3, 3))
         if covariance15 is not None:
             cov = np.asarray(covariance15, dtype=float)
-            out += np.einsum("nip,pq,nkq->nik", jac, cov, jac)
+            full = jac
+            if self.encoder is not None and counts is not None:  # the terms' share, with their correlations
+                full = np.concatenate([jac, self.terms_jacobian(counts, jac)], axis=2)
+                cov = self.encoder.joint_covariance(cov)
+            out += np.einsum("nip,pq,nkq->nik", full, cov, full)
         if quantisation:
             out += self.quantisation_covariance_m2(jac=jac)
         return out

@@ -14,6 +14,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from calibrate.arm import ArmModel, prior_covariance
+from calibrate.encoder_model import EncoderProblem, EncoderTerms
+from calibrate.encoder_select import (
+    BoundModel,
+    Selection,
+    bound_model,
+    extended_bounds,
+    select_terms,
+    unheld_terms,
+)
 from calibrate.errors import CalibrationError
 from calibrate.gof import (
     GoodnessOfFit,
@@ -205,15 +214,16 @@ def _covariance(problem: Problem, x: np.ndarray, multiplicity: np.ndarray | None
       as ``(J^T J)^-1`` assumes; for the linear loss it is the line above.
     """
     r_mm = problem.residuals_mm(x)
-    k = len(problem.free_idx)
+    k = len(x)  # the 15 parameters' free ones, then any encoder terms' coefficients
     # each coordinate's share of a location (copies of one location count once)
     share = np.ones(r_mm.size) if multiplicity is None else np.repeat(1.0 / np.asarray(multiplicity, float), 3)
     dof = float(share.sum()) - k
     cov15 = np.zeros((N_PARAMS, N_PARAMS))
-    data_jac = problem.jacobian_mm(x)  # separability of the tip directions, whatever the weights
+    # separability of the 15 parameters' tip directions, whatever the weights (and the encoder terms)
+    data_jac = problem.jacobian_mm(x)[:, : len(problem.free_idx)]
     norms = np.linalg.norm(data_jac, axis=0)
     sv = np.linalg.svd(data_jac / np.where(norms > 0, norms, 1.0), compute_uv=False)
-    cond = float(sv[0] / sv[-1]) if k and sv[-1] > 0 else float("inf")
+    cond = float(sv[0] / sv[-1]) if len(sv) and sv[-1] > 0 else float("inf")
     if k == 0:
         return cov15, cond, np.zeros((0, 0))
     r = problem.residuals(x)[: r_mm.size]
@@ -240,7 +250,7 @@ def _covariance(problem: Problem, x: np.ndarray, multiplicity: np.ndarray | None
         jtj, _, _ = problem.normal_equations(x)  # J^T J of the objective, prior rows included
         cov_x = s2 * np.linalg.pinv(jtj)
     idx = problem.free_idx
-    cov15[np.ix_(idx, idx)] = cov_x / np.outer(SCALE[idx], SCALE[idx])
+    cov15[np.ix_(idx, idx)] = cov_x[: len(idx), : len(idx)] / np.outer(SCALE[idx], SCALE[idx])
     return cov15, cond, cov_x
 
 
@@ -303,8 +313,10 @@ def _holdout(counts, targets, station, setup: _Setup, options: FitOptions, x_ful
             res = solve_gauss_newton(sub, x_full)
         else:
             res = _solve(setup, sub, options, np.random.default_rng([seed, 2, i]), x0=x_full)
-        est = sub.params_of(res.x)
-        held[test] = targets[test] - predict_tip_m(est, counts[test], station)
+        if isinstance(sub, EncoderProblem) and sub.terms:  # the fold's terms too
+            held[test] = setup.problem.subset(test).residuals_mm(res.x).reshape(-1, 3) * 1e-3
+        else:
+            held[test] = targets[test] - predict_tip_m(sub.params_of(res.x), counts[test], station)
         report_step(progress, "cross-validation", i + 1, len(folds), "folds")
     n_loc = len(counts) if groups is None else len(np.unique(groups))
     kind = f"{len(folds)}-fold"
@@ -460,6 +472,9 @@ class _Fit:
     std: np.ndarray  # (15,) deg and m; NaN where not fitted
     noise: NoiseEstimate | None
     gof: GoodnessOfFit | None
+    encoder: EncoderTerms | None = None  # the encoder terms carried (None: none)
+    selection: Selection | None = None  # why those (calibrate.encoder_select)
+    bound: BoundModel | None = None  # the k = 2 bound's model: the unheld terms allowed for (None: none)
 
 
 @dataclass(frozen=True)
@@ -549,8 +564,10 @@ def _fit(setup: _Setup, counts, station: StationConfig, options: FitOptions, whe
          measured_noise: np.ndarray | None, callback) -> _Fit:
     """Solve; judge the fit's χ² (refitting with the noise the residuals show when it is
     the noise and none was measured); find the covariance and what the data determined."""
-    problem, ident, mult = setup.problem, setup.ident, where.multiplicity
-    result = _solve(setup, problem, options, np.random.default_rng(options.seed), callback)
+    mult = where.multiplicity
+    result = _solve(setup, setup.problem, options, np.random.default_rng(options.seed), callback)
+    setup, result, selection = _with_encoder_terms(setup, result, options, where)
+    problem, ident = setup.problem, setup.ident
     noise = NoiseEstimate.of(measured_noise, station, "spreads") if measured_noise is not None else None
     gof = None
     if options.weighting == "joint":
@@ -571,19 +588,41 @@ def _fit(setup: _Setup, counts, station: StationConfig, options: FitOptions, whe
                                      result.f_scale)
     fitted = ident.identified.copy()
     idx = problem.free_idx
-    data_fraction = np.zeros(N_PARAMS)
-    if options.prior == "tolerances" and len(idx):
-        prior_var = (tolerance_vector(station)[idx] * SCALE[idx]) ** 2
-        data_fraction[idx] = np.clip(1.0 - np.diag(cov_x) / prior_var, 0.0, 1.0)
-        identified = fitted & (data_fraction >= IDENTIFIED_FRACTION)
-    else:
-        data_fraction[idx] = 1.0
-        identified = fitted.copy()
+    data_fraction = _data_fraction(cov_x[: len(idx), : len(idx)], idx, station, options)
+    identified = fitted & (data_fraction >= IDENTIFIED_FRACTION) if options.prior == "tolerances" else fitted.copy()
     std = np.where(fitted, np.sqrt(np.maximum(np.diag(cov15), 0.0)), np.nan)
     if 3 * where.n - len(idx) <= 0 and options.prior == "none":
         std = np.full(N_PARAMS, np.nan)  # no degrees of freedom left
+    encoder, bound = None, None
+    if isinstance(problem, EncoderProblem):
+        encoder = problem.encoder_terms(result.x, cov_x) if problem.terms else None
+        bound = bound_model(problem, result.x, cov_x, unheld_terms(selection))
     return _Fit(setup, result, problem.params_of(result.x), cov15, cond, fitted, identified, data_fraction, std,
-                noise, gof)
+                noise, gof, encoder, selection, bound)
+
+
+def _data_fraction(cov_x: np.ndarray, idx: np.ndarray, station: StationConfig, options: FitOptions) -> np.ndarray:
+    """(15,) each fitted parameter's ``1 - posterior / prior variance`` (1 without a prior)."""
+    out = np.zeros(N_PARAMS)
+    if options.prior == "tolerances" and len(idx):
+        prior_var = (tolerance_vector(station)[idx] * SCALE[idx]) ** 2
+        out[idx] = np.clip(1.0 - np.diag(cov_x) / prior_var, 0.0, 1.0)
+    else:
+        out[idx] = 1.0
+    return out
+
+
+def _with_encoder_terms(setup: _Setup, result: SolverResult, options: FitOptions,
+                        where: _Locations) -> tuple[_Setup, SolverResult, Selection]:
+    """The setup and fit with the encoder terms the poses hold (:mod:`calibrate.encoder_select`)."""
+
+    def refit(problem: EncoderProblem, x0: np.ndarray) -> SolverResult:
+        bigger = _Setup(problem, setup.ident, extended_bounds(setup.bounds, problem.n_coefficients))
+        return _solve(bigger, problem, options, np.random.default_rng(options.seed), x0=x0)
+
+    problem, result, selection = select_terms(setup.problem, result, where.n, options.method, refit,
+                                              options.weighting, options.encoder_terms)
+    return _Setup(problem, setup.ident, extended_bounds(setup.bounds, problem.n_coefficients)), result, selection
 
 
 def _assess(fit: _Fit, counts, targets, station: StationConfig, options: FitOptions,
@@ -598,6 +637,8 @@ def _assess(fit: _Fit, counts, targets, station: StationConfig, options: FitOpti
                      "copies of a location count once in the fit, its uncertainty and its cross-validation")
     if noise is not None and noise.above_quantisation:
         notes.append(noise.describe())
+    if fit.encoder is not None:
+        notes.append(fit.encoder.describe())
     heat = describe_thermal(where.tags.column("temperatures_c", len(counts)), station)
     if heat:
         notes.append(heat)
@@ -622,7 +663,7 @@ def _assess(fit: _Fit, counts, targets, station: StationConfig, options: FitOpti
         )
     if 3 * where.n - len(idx) <= 0 and options.prior == "none":
         notes.append("no degrees of freedom left: standard errors cannot be estimated")
-    on_bound = tuple(PARAM_NAMES[idx[i]] for i in result.on_bound)
+    on_bound = tuple(PARAM_NAMES[idx[i]] for i in result.on_bound if i < len(idx))
     if on_bound:
         notes.append(f"{method} stopped on the search bound of {', '.join(on_bound)} "
                      f"({SEARCH_SIGMAS:g} tolerances from nominal)")
@@ -661,7 +702,7 @@ def _report(fit: _Fit, assessment: _Assessment, holdout: tuple[float | None, str
     """The fit, its assessment and its errors before and after, as one report."""
     nominal = nominal_vector(station)
     nom = evaluate_params(nominal, counts, targets, station)
-    est = evaluate_params(fit.estimated, counts, targets, station)
+    est = evaluate_params(fit.estimated, counts, targets, station, fit.encoder)
     result, volume = fit.result, assessment.volume
     return CalibrationReport(
         method=options.method, param_set=options.param_set_name, n_poses=len(counts),
@@ -680,8 +721,7 @@ def _report(fit: _Fit, assessment: _Assessment, holdout: tuple[float | None, str
         optimality_gap=result.optimality_gap, fitted=fit.fitted, data_fraction=fit.data_fraction,
         tolerance=tolerance_vector(station),
         volume_uncertainty_mm={"max": volume["max"], "mean": volume["mean"],
-                               "max_k2": worst_tip_error_bound_mm(fit.estimated, fit.covariance, station)
-                               + model_error_mm(() if fit.gof is None else fit.gof.findings, station)},
+                               "max_k2": _k2_bound_mm(fit, station)},
         volume_where=volume["where"], volume_limit_mm=station.calibration.max_volume_uncertainty_mm,
         coverage=assessment.coverage, coverage_advice=assessment.coverage_advice,
         implausible=assessment.implausible, on_bound=assessment.on_bound,
@@ -690,4 +730,14 @@ def _report(fit: _Fit, assessment: _Assessment, holdout: tuple[float | None, str
         n_locations=where.n,
         goodness_of_fit=None if fit.gof is None else fit.gof.to_dict(),
         noise=None if fit.noise is None else fit.noise.to_dict(),
+        encoder_terms=None if fit.encoder is None else fit.encoder.to_dict(),
+        encoder_selection=None if fit.selection is None else fit.selection.to_dict(),
     )
+
+
+def _k2_bound_mm(fit: _Fit, station: StationConfig) -> float:
+    """The k = 2 bound of the worst tip error over the volume: the fit's covariance and encoder
+    terms (with the unheld terms allowed for), plus what the targeted tests leave unmodelled."""
+    cov, encoder = (fit.covariance, fit.encoder) if fit.bound is None else (fit.bound.covariance15, fit.bound.encoder)
+    return (worst_tip_error_bound_mm(fit.estimated, cov, station, encoder=encoder)
+            + model_error_mm(() if fit.gof is None else fit.gof.findings, station))

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from calibrate.arm import ArmModel
+from calibrate.encoder_model import EncoderTerms
 from calibrate.readiness import MIN_POSES_TO_CALIBRATE, MIN_POSES_TO_FIT
 from calibrate.station import StationConfig
 
@@ -49,8 +50,10 @@ def error_measures(residuals_m: np.ndarray) -> dict:
 
 
 def evaluate_params(params15: np.ndarray, counts: np.ndarray, targets_m: np.ndarray,
-                    station: StationConfig) -> dict:
+                    station: StationConfig, encoder: EncoderTerms | None = None) -> dict:
     """Error measures of one parameter vector on poses.
+
+    ``encoder`` the calibration's encoder terms (None: none).
 
     Returns
     -------
@@ -58,7 +61,7 @@ def evaluate_params(params15: np.ndarray, counts: np.ndarray, targets_m: np.ndar
         ``rms_m`` (3,), ``sum_rms_m``, ``max_error_m`` and ``residuals_m``
         (N, 3) = target - predicted, all metres.
     """
-    predicted = ArmModel.of(params15, station).tip_m(np.asarray(counts, float).reshape(-1, 3))
+    predicted = ArmModel.of(params15, station, encoder).tip_m(np.asarray(counts, float).reshape(-1, 3))
     return error_measures(np.asarray(targets_m, float).reshape(-1, 3) - predicted)
 
 

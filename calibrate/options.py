@@ -50,6 +50,10 @@ class FitOptions:
         data alone.  ``weighting="none", prior="none"`` reproduces the paper.
     holdout : bool
         Also compute the cross-validated ΣRMS (refits once per fold).
+    encoder_terms : bool
+        Let the fit carry the encoders' harmonic terms the poses hold
+        (:mod:`calibrate.encoder_select`; default); False fits the 15
+        parameters only.
 
     Raises
     ------
@@ -66,6 +70,7 @@ class FitOptions:
     weighting: str = "joint"
     prior: str = "tolerances"
     holdout: bool = True
+    encoder_terms: bool = True
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:

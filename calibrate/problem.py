@@ -44,7 +44,12 @@ SCALE = np.where(IS_ANGLE, 1.0, 1000.0)
 
 def pose_basis(counts: np.ndarray, signs, counts_per_turn: int) -> np.ndarray:
     """The (N, 27) basis of products of (1, cos phi_i, sin phi_i), joint 1 slowest."""
-    phi = np.deg2rad(encoder_angles_deg(counts, signs, counts_per_turn))
+    return pose_basis_of_angles(encoder_angles_deg(counts, signs, counts_per_turn))
+
+
+def pose_basis_of_angles(encoder_deg: np.ndarray) -> np.ndarray:
+    """:func:`pose_basis` of the encoders' own angles (deg, (N, 3), zeros not applied)."""
+    phi = np.deg2rad(np.asarray(encoder_deg, float))
     trig = np.stack([np.ones_like(phi), np.cos(phi), np.sin(phi)], axis=-1)  # (N,3,3)
     b = trig[:, 0, :, None, None] * trig[:, 1, None, :, None] * trig[:, 2, None, None, :]
     return b.reshape(len(phi), 27)

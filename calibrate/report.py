@@ -104,11 +104,21 @@ class CalibrationReport:
     goodness_of_fit: dict | None = None  # calibrate.gof.GoodnessOfFit.to_dict()
     noise: dict | None = None  # calibrate.fit.NoiseEstimate.to_dict(): joint noise beside quantisation
     holdout_residuals_m: np.ndarray | None = None  # (N, 3) each pose's residual when its fold was held out
+    encoder_terms: dict | None = None  # calibrate.encoder_model.EncoderTerms.to_dict(): None, none carried
+    encoder_selection: dict | None = None  # calibrate.encoder_select.Selection.to_dict(): why those terms
 
     @property
     def improbable(self) -> bool:
         """The residuals are improbable under the noise model (χ² beyond :data:`calibrate.gof.P_IMPROBABLE`)."""
         return bool(self.goodness_of_fit and self.goodness_of_fit.get("improbable"))
+
+    @property
+    def encoder(self):
+        """The encoder terms the calibration carries (:class:`calibrate.encoder_model.EncoderTerms`),
+        or None."""
+        from calibrate.encoder_model import EncoderTerms
+
+        return None if not self.encoder_terms else EncoderTerms.from_dict(self.encoder_terms)
 
     @property
     def covers_volume(self) -> bool:
@@ -178,6 +188,8 @@ class CalibrationReport:
                 for i, name in enumerate(PARAM_NAMES)
             },
             "covariance": [_floats(row) for row in self.covariance],
+            "encoder_terms": self.encoder_terms,
+            "encoder_selection": self.encoder_selection,
         }
 
     @classmethod
@@ -233,4 +245,5 @@ class CalibrationReport:
             prior=str(d.get("prior", "none")), final_cost_unit=str(d.get("final_cost_unit", "mm^2")),
             loss=str(d.get("loss") or "linear"),
             n_locations=d.get("n_locations"), goodness_of_fit=d.get("goodness_of_fit"), noise=d.get("noise"),
+            encoder_terms=d.get("encoder_terms"), encoder_selection=d.get("encoder_selection"),
         )

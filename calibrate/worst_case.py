@@ -30,7 +30,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from calibrate.arm import quantisation_sigma_deg
+from calibrate.encoder_model import EncoderTerms, terms_jacobian
 from calibrate.jacobian import joint_space_jacobian
+from calibrate.kinematics import wrap_deg
 from calibrate.params import ZERO
 from calibrate.station import StationConfig, plate_centre_xy_m, plate_hole
 from calibrate.systematic import Finding
@@ -212,7 +214,7 @@ def predicted_length_error(params15: np.ndarray, covariance15: np.ndarray, stati
 
 
 def worst_tip_error_bound_mm(params15: np.ndarray, covariance15: np.ndarray, station: StationConfig,
-                             n_samples: int = TIP_SAMPLES) -> float:
+                             n_samples: int = TIP_SAMPLES, encoder: EncoderTerms | None = None) -> float:
     """The 95 % bound (the k = 2 max) of the calibration's worst tip error over the whole working
     volume (mm): the quantile of ``max_locations |J dp|`` over samples ``dp ~ N(0, C)``.
 
@@ -220,9 +222,14 @@ def worst_tip_error_bound_mm(params15: np.ndarray, covariance15: np.ndarray, sta
     calibration), in blocks of :data:`_BLOCK` so that memory stays a few megabytes.  With
     ``C = R R^T`` (``R`` from C's eigenvectors) and ``dp = R z``, each location's
     ``J R`` is formed once, without the directions C leaves at zero (held
-    parameters), and each of the tip's three axes is a product of its own."""
+    parameters), and each of the tip's three axes is a product of its own.  ``encoder``'s terms
+    (:class:`calibrate.encoder_model.EncoderTerms`) add their coefficients' columns and covariance."""
     grid = working_volume(station)
     jac = joint_space_jacobian(np.asarray(params15, float), grid.angles_deg)  # (M, 3, 15)
+    if encoder is not None and encoder.terms:
+        enc = wrap_deg(grid.angles_deg - np.asarray(params15, float)[ZERO])  # each encoder's own angle
+        jac = np.concatenate([jac, terms_jacobian(params15, grid.angles_deg, enc, encoder.terms, jac)], axis=2)
+        covariance15 = encoder.joint_covariance(covariance15)
     m = jac.shape[0]
     root, keep = _root(covariance15)
     z = np.random.default_rng(SEED).standard_normal((root.shape[0], n_samples))[keep]  # _samples' draws

@@ -30,6 +30,7 @@ from daq.store.names import EXPORT_FORMATS
 if TYPE_CHECKING:
     import numpy as np
 
+    from calibrate.encoder_model import EncoderTerms
     from daq.service.ipc import DaemonClient
     from daq.service.replies import Reading
     from daq.settings import Settings
@@ -307,7 +308,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
 # ----------------------------------------------------------------- measure
 
 
-def _measure_model(args: argparse.Namespace, settings: Settings, client: DaemonClient) -> tuple[np.ndarray, Any, str]:
+def _measure_model(args: argparse.Namespace, settings: Settings,
+                   client: DaemonClient) -> tuple[np.ndarray, Any, str, EncoderTerms | None]:
+    """The active calibration (its parameters, covariance, name and encoder terms), or the nominal arm."""
     import numpy as np
 
     from calibrate.params import nominal_vector
@@ -320,9 +323,10 @@ def _measure_model(args: argparse.Namespace, settings: Settings, client: DaemonC
     with open_store(db, create=False) as store:
         cal = store.active_calibration()
     if cal is None:
-        return nominal_vector(settings.station), None, "nominal (no active calibration)"
+        return nominal_vector(settings.station), None, "nominal (no active calibration)", None
 
-    return np.array(cal.values, dtype=float), cal.record.fit.covariance_matrix, f"calibration {cal.id}"
+    return (np.array(cal.values, dtype=float), cal.record.fit.covariance_matrix, f"calibration {cal.id}",
+            cal.record.fit.encoder)
 
 
 def _reading_counts(reading: Reading | None) -> list[int] | None:
@@ -385,7 +389,7 @@ def _measure(args: argparse.Namespace) -> int:
 
     settings = _settings(args)
     with DaemonClient(settings.socket) as client:
-        params, cov, label = _measure_model(args, settings, client)
+        params, cov, label, encoder = _measure_model(args, settings, client)
         live = sys.stdout.isatty() and not args.once and not args.json
         waiting_since = time.monotonic()
         while True:
@@ -407,7 +411,7 @@ def _measure(args: argparse.Namespace) -> int:
                 m = stale_measurement(reading, label)
             else:
                 waiting_since = time.monotonic()
-                m = {**measurement(counts, params, cov, settings.station, label), "age_s": age_s, "stale": False,
+                m = {**measurement(counts, params, cov, settings.station, label, encoder), "age_s": age_s, "stale": False,
                      "fresh_limit_s": settings.reading_fresh_s if reading.fresh_limit_s is None
                      else reading.fresh_limit_s}
             if args.json:

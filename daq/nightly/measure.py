@@ -9,7 +9,7 @@ import numpy as np
 from calibrate.json_safe import json_safe
 
 
-def measurement(counts, params15, cov, station, label: str) -> dict[str, Any]:
+def measurement(counts, params15, cov, station, label: str, encoder=None) -> dict[str, Any]:
     """Tip position and its 1-sigma (k = 1) uncertainty per axis for one reading's counts.
 
     The calibration's share is the parameter covariance ``cov`` (deg and m,
@@ -17,12 +17,14 @@ def measurement(counts, params15, cov, station, label: str) -> dict[str, Any]:
     covariance is the prior (the station's tolerances), so the ± covers the
     nominal arm's real error.  The quantisation share is a count's uniform
     error (the shaft anywhere in the bin, sigma = count/sqrt(12)) carried
-    through the joint Jacobian.  They add in quadrature; ``sigma_m`` is the total per axis
+    through the joint Jacobian.  ``encoder`` the calibration's encoder terms
+    (:class:`calibrate.encoder_model.EncoderTerms`, None: none): each joint angle read is
+    corrected by them, and their uncertainty is in the calibration's share.  They add in quadrature; ``sigma_m`` is the total per axis
     (what ``armcal predict --uncertainty`` writes as ``ux_m, uy_m, uz_m``).
     """
     from calibrate.arm import ArmModel, reading_uncertainty_m
 
-    arm = ArmModel.of(params15, station)
+    arm = ArmModel.of(params15, station, encoder)
     c = np.asarray(counts, dtype=float).reshape(3)
     tip = arm.tip_m(c)
     cal_sigma, q_sigma = reading_uncertainty_m(arm, c, cov, station)

@@ -237,7 +237,7 @@ def baseline_on(store: Store, counts: np.ndarray, targets_m: np.ndarray, station
         nominal = evaluate_params(nominal_vector(station), counts, targets_m, station)
         return ActiveEvaluation("nominal", nominal["sum_rms_m"], residuals_m=nominal["residuals_m"],
                                 plate_setups=setups)
-    ev = evaluate_params(calibration_values(active, station), counts, targets_m, station)
+    ev = evaluate_params(calibration_values(active, station), counts, targets_m, station, active.record.fit.encoder)
     return ActiveEvaluation(
         f"active calibration {active.id}",
         ev["sum_rms_m"],

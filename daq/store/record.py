@@ -37,6 +37,8 @@ from calibrate.names import PARAM_NAMES
 if TYPE_CHECKING:
     import numpy as np
 
+    from calibrate.encoder_model import EncoderTerms
+
 __all__ = [
     "RECORD_VERSION", "BaselineRecord", "CalibrationRecord", "Decision", "DecisionCode", "FitRecord",
     "OutlierRecord", "ParameterRecord", "VerificationPair", "VerificationSummary",
@@ -131,6 +133,17 @@ class VolumeFigures(_Record):
     max_k2: float | None = None  # 95 % bound of the worst tip error over the volume (mm)
 
 
+class EncoderTermsRecord(_Record):
+    """The encoder terms a fit carried (:class:`calibrate.encoder_model.EncoderTerms`, as stored)."""
+
+    terms: tuple[tuple[int, int], ...] = ()
+    coefficients_deg: tuple[float, ...] = ()
+    covariance_deg2: tuple[tuple[float, ...], ...] = ()
+    cross_covariance: tuple[tuple[float, ...], ...] = ()
+    signs: tuple[int, int, int] = (1, 1, 1)
+    amplitude_phase_deg: tuple[tuple[float, float], ...] = ()
+
+
 class FitRecord(_Record):
     """The fit: :meth:`calibrate.report.CalibrationReport.to_dict`, typed."""
 
@@ -174,6 +187,17 @@ class FitRecord(_Record):
     noise: dict[str, Any] | None = None  # calibrate.fit.NoiseEstimate.to_dict()
     parameters: dict[str, ParameterRecord] = Field(default_factory=dict)
     covariance: tuple[tuple[float | None, ...], ...] | None = None
+    encoder_terms: EncoderTermsRecord | None = None  # None: the encoders read exactly (no term carried)
+    encoder_selection: dict[str, Any] | None = None  # calibrate.encoder_select.Selection.to_dict()
+
+    @property
+    def encoder(self) -> EncoderTerms | None:
+        """The encoder terms to measure with (:class:`calibrate.encoder_model.EncoderTerms`), or None."""
+        if self.encoder_terms is None or not self.encoder_terms.terms:
+            return None
+        from calibrate.encoder_model import EncoderTerms
+
+        return EncoderTerms.from_dict(self.encoder_terms.model_dump())
 
     # -- the 15 parameters as columns (PARAM_NAMES order)
 

@@ -26,9 +26,12 @@ TAGS = PoseTags(sessions=SESSIONS, heights_mm=[z for _, z, _ in PLAN], elbows=[e
 CUT = 30  # the probe changes from the 31st pose on, in the middle of session 2
 
 
-def _fit(true=TRUE, plan=PLAN, **simulated):
+NO_HOLDOUT = FitOptions(holdout=False)
+
+
+def _fit(true=TRUE, plan=PLAN, options=NO_HOLDOUT, **simulated):
     counts, targets = simulate_poses(true, STATION, plan, np.random.default_rng(63), **simulated)
-    return run_calibration(counts, targets, STATION, FitOptions(holdout=False), tags=TAGS).goodness_of_fit
+    return run_calibration(counts, targets, STATION, options, tags=TAGS)
 
 
 def _fit_probe_change(change_m):
@@ -42,9 +45,12 @@ def _fit_probe_change(change_m):
 
 @pytest.fixture(scope="module")
 def fits():
+    harmonic = EncoderHarmonics.one_joint(3, 0.4, 70.0)
     return {
-        "ordinary": _fit(),
-        "encoder": _fit(encoder_error=EncoderHarmonics.one_joint(3, 0.4, 70.0)),
+        "ordinary": _fit().goodness_of_fit,
+        # the targeted test is what names a harmonic the fit does not carry
+        "encoder": _fit(options=FitOptions(holdout=False, encoder_terms=False), encoder_error=harmonic).goodness_of_fit,
+        "encoder_modelled": _fit(encoder_error=harmonic),
         "probe": _fit_probe_change(0.7e-3),
     }
 
@@ -78,6 +84,15 @@ def test_an_encoders_first_harmonic_is_named_with_its_joint_amplitude_and_phase(
     amplitude, phase = f["estimate"]
     assert amplitude == pytest.approx(0.4, abs=0.1) and abs((phase - 70.0 + 180) % 360 - 180) < 25
     assert "joint 3's encoder" in gof["advice"]
+
+
+def test_by_default_the_fit_carries_that_harmonic_and_then_fits_the_poses(fits):
+    report = fits["encoder_modelled"]
+    assert not report.goodness_of_fit["fails"] and report.goodness_of_fit["cause"] == ""
+    assert report.encoder.terms == ((3, 1),)
+    (amplitude, phase), = report.encoder.amplitude_phase_deg()
+    assert amplitude == pytest.approx(0.4, abs=0.1) and abs((phase - 70.0 + 180) % 360 - 180) < 25
+    assert any(n.startswith("encoder error modelled: joint 3, first harmonic") for n in report.notes)
 
 
 def test_a_re_clamped_plate_is_named_with_its_shift_and_turn(reclamped):
