@@ -373,20 +373,39 @@ ROBUST_K_SIGMA = 5.0
 ROBUST_MAX_LEFT_OUT = 0.2
 
 
-def _fit_quality(problem: Problem, x: np.ndarray, mult: np.ndarray, tags: PoseTags, station: StationConfig,
-                 counts: np.ndarray, noise: NoiseEstimate | None, robust: bool = False, held: tuple[str, ...] = ()):
+@dataclass(frozen=True)
+class _Judged:
+    """What a fit's residuals are judged with: each pose's multiplicity, tags and counts, the
+    station, the joints' noise (None: quantisation only) and the parameters held that the fit
+    would otherwise move."""
+
+    mult: np.ndarray
+    tags: PoseTags
+    station: StationConfig
+    counts: np.ndarray
+    noise: NoiseEstimate | None
+    held: tuple[str, ...] = ()
+
+    def subset(self, keep: np.ndarray) -> _Judged:
+        """The same for the poses ``keep`` (bool, (N,))."""
+        return _Judged(self.mult[keep], self.tags.subset(np.flatnonzero(keep).tolist()), self.station,
+                       self.counts[keep], self.noise, self.held)
+
+
+def _fit_quality(problem: Problem, x: np.ndarray, judged: _Judged, robust: bool = False):
     """χ² of the fit's whitened residuals, per group, with the session checks (:mod:`calibrate.gof`).
 
     A robust fit is judged on the poses its loss keeps (within
     :data:`ROBUST_K_SIGMA` robust sigmas), unless it leaves out more than
     :data:`ROBUST_MAX_LEFT_OUT` of them."""
+    mult, tags, station, counts, noise, held = (judged.mult, judged.tags, judged.station, judged.counts,
+                                                judged.noise, judged.held)
     r = problem.residuals(x)
     if robust:
         norms = np.linalg.norm(r[: 3 * problem.n_poses].reshape(-1, 3) * np.sqrt(mult)[:, None], axis=1)
         keep = norms <= ROBUST_K_SIGMA * max(MAD_TO_SIGMA * float(np.median(norms)), np.sqrt(3.0))
         if 0 < (~keep).sum() <= ROBUST_MAX_LEFT_OUT * len(keep):
-            sub = tags.subset(np.flatnonzero(keep).tolist())
-            return _fit_quality(problem.subset(keep), x, mult[keep], sub, station, counts[keep], noise, held=held)
+            return _fit_quality(problem.subset(keep), x, judged.subset(keep))
     r = problem.residuals(x)
     jac = problem.jacobian(x)
     n3 = 3 * problem.n_poses
@@ -572,8 +591,8 @@ def _fit(setup: _Setup, counts, station: StationConfig, options: FitOptions, whe
     gof = None
     if options.weighting == "joint":
         held = tuple(n for n, f in zip(PARAM_NAMES, options.free) if not f and n not in ("alpha3", "d3", "de"))
-        gof = _fit_quality(problem, result.x, mult, where.tags, station, counts, noise, robust=options.robust,
-                           held=held)
+        gof = _fit_quality(problem, result.x, _Judged(mult, where.tags, station, counts, noise, held),
+                           robust=options.robust)
         if gof.improbable and gof.cause == "noise" and measured_noise is None:
             # the noise the residuals show, weighted in and the ± widened; the fit stays improbable
             # under the noise model it was judged by (the noise is not measured)

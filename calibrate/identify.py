@@ -80,13 +80,32 @@ def analyse(jac_scaled: np.ndarray, free: np.ndarray, n_poses: int) -> Identifia
     Identifiability
     """
     norms = np.linalg.norm(jac_scaled, axis=0)
-    biggest = norms[free].max() if free.any() else 1.0
     unit_cols = jac_scaled / np.where(norms > 0, norms, 1.0)
-    max_rank = max(0, 3 * n_poses - 1)
+    kept, no_effect, dependent, no_room = _greedy_columns(unit_cols, norms, free, max(0, 3 * n_poses - 1))
+    _drop_near_dependences(unit_cols, kept, dependent)
+    identified = np.zeros(len(PARAM_NAMES), dtype=bool)
+    identified[kept] = True
+    combinations = _combinations(jac_scaled, kept, dependent)
+    notes = _notes(no_effect, dependent, no_room, combinations, n_poses, len(kept), int(free.sum()))
+    if kept:
+        sv = np.linalg.svd(unit_cols[:, kept], compute_uv=False)
+        cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+    else:
+        sv, cond = np.zeros(0), float("nan")
+    return Identifiability(identified, combinations, tuple(notes), cond, sv)
+
+
+def _greedy_columns(unit_cols: np.ndarray, norms: np.ndarray, free: np.ndarray,
+                    max_rank: int) -> tuple[list[int], list[str], list[str], list[str]]:
+    """The free parameters kept in :data:`PREFERENCE` order, each if its column has an effect,
+    is not nearly dependent on those kept before it and leaves room for a residual variance;
+    with the names set aside for each of those reasons."""
+    biggest = norms[free].max() if free.any() else 1.0
     kept: list[int] = []
-    basis = np.zeros((jac_scaled.shape[0], 0))
-    notes: list[str] = []
-    no_effect, dependent, no_room = [], [], []
+    basis = np.zeros((unit_cols.shape[0], 0))
+    no_effect: list[str] = []
+    dependent: list[str] = []
+    no_room: list[str] = []
     for name in PREFERENCE:
         j = INDEX[name]
         if not free[j]:
@@ -104,9 +123,13 @@ def analyse(jac_scaled: np.ndarray, free: np.ndarray, n_poses: int) -> Identifia
             continue
         kept.append(j)
         basis = np.linalg.qr(unit_cols[:, kept])[0]
-    # a near-dependence among several kept columns (none nearly dependent on
-    # the ones before it) shows as a small singular value: drop the parameter
-    # that dominates its direction, latest in preference first on ties
+    return kept, no_effect, dependent, no_room
+
+
+def _drop_near_dependences(unit_cols: np.ndarray, kept: list[int], dependent: list[str]) -> None:
+    """A near-dependence among several kept columns (none nearly dependent on the ones before
+    it) shows as a small singular value: drop the parameter that dominates its direction,
+    latest in preference first on ties (``kept`` and ``dependent`` are updated in place)."""
     while len(kept) > 1:
         _, sv, vt = np.linalg.svd(unit_cols[:, kept], full_matrices=False)
         if sv[-1] >= DEPENDENCE_TOL:
@@ -114,10 +137,10 @@ def analyse(jac_scaled: np.ndarray, free: np.ndarray, n_poses: int) -> Identifia
         weight = np.abs(vt[-1])
         drop = max(range(len(kept)), key=lambda i: (round(float(weight[i]), 6), i))
         dependent.append(PARAM_NAMES[kept.pop(drop)])
-    identified = np.zeros(len(PARAM_NAMES), dtype=bool)
-    identified[kept] = True
 
-    # what each kept parameter stands for: a held column expressed in the kept ones
+
+def _combinations(jac_scaled: np.ndarray, kept: list[int], dependent: list[str]) -> tuple[str, ...]:
+    """What each kept parameter stands for: a held column expressed in the kept ones."""
     combos: dict[int, list[str]] = {j: [] for j in kept}
     if kept and dependent:
         sub = jac_scaled[:, kept]
@@ -126,9 +149,13 @@ def analyse(jac_scaled: np.ndarray, free: np.ndarray, n_poses: int) -> Identifia
             for c, j in zip(coef, kept):
                 if abs(c) > 1e-3:
                     combos[j].append(_format_term(name, float(c), PARAM_UNITS[j]))
-    combinations = tuple(
-        " ".join([PARAM_NAMES[j]] + combos[j]) for j in sorted(kept) if combos[j]
-    )
+    return tuple(" ".join([PARAM_NAMES[j]] + combos[j]) for j in sorted(kept) if combos[j])
+
+
+def _notes(no_effect: list[str], dependent: list[str], no_room: list[str], combinations: tuple[str, ...],
+           n_poses: int, n_kept: int, n_free: int) -> list[str]:
+    """The analysis in words: what was held at nominal, and why."""
+    notes: list[str] = []
     if no_effect:
         notes.append(
             f"{', '.join(no_effect)}: no effect on the tip position with these data; held at nominal"
@@ -140,13 +167,8 @@ def analyse(jac_scaled: np.ndarray, free: np.ndarray, n_poses: int) -> Identifia
         )
     if no_room:
         notes.append(
-            f"only {n_poses} poses ({3 * n_poses} coordinates): {len(kept)} of "
-            f"{int(free.sum())} free parameters fitted; {', '.join(no_room)} held at nominal "
+            f"only {n_poses} poses ({3 * n_poses} coordinates): {n_kept} of "
+            f"{n_free} free parameters fitted; {', '.join(no_room)} held at nominal "
             "(capture more poses to fit them)"
         )
-    if kept:
-        sv = np.linalg.svd(unit_cols[:, kept], compute_uv=False)
-        cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
-    else:
-        sv, cond = np.zeros(0), float("nan")
-    return Identifiability(identified, combinations, tuple(notes), cond, sv)
+    return notes
