@@ -9,6 +9,8 @@ judged against the truth, which only the benchmark knows:
 * ``ordinary-12``, ``ordinary-60``: the arm as the model has it;
 * ``encoder``: 60 poses, one joint's encoder with a first-harmonic error of
   0.3-0.5 deg at a random phase (:class:`calibrate.simulate.EncoderHarmonics`);
+  the fresh error and the true worst error are those of the calibrated model
+  with the encoder terms it carries (:mod:`calibrate.encoder_select`);
 * ``reclamp``: 60 poses, the plate re-clamped by 1 mm (random direction in
   the plate's plane) and 0.2 deg about its normal after the first session,
   recorded (the later sessions' ``plate_setup`` 2);
@@ -49,6 +51,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _bench import print_machine
 
+from calibrate.encoder_model import EncoderTerms
 from calibrate.ik import refine_batch_deg
 from calibrate.kinematics import forward_kinematics_m
 from calibrate.metrics import evaluate_params
@@ -88,8 +91,11 @@ class Truth:
             self.phi = self.phi + encoder.error_deg(self.phi)
         self.signs = signs
 
-    def worst_tip_error_mm(self, est: np.ndarray) -> float:
-        tip = forward_kinematics_m(est, est[ZERO] + self.signs * self.phi)
+    def worst_tip_error_mm(self, est: np.ndarray, terms: EncoderTerms | None = None) -> float:
+        """The largest tip error (mm) over the volume of the calibration ``est`` (and its encoder terms)."""
+        enc = self.signs * self.phi
+        angles = est[ZERO] + enc + (0.0 if terms is None else terms.correction_deg(enc))
+        tip = forward_kinematics_m(est, angles)
         return float(np.max(np.linalg.norm(tip[self.ok] - self.targets[self.ok], axis=1)) * 1e3)
 
 
@@ -166,8 +172,8 @@ def fill(store, family, station, true, rng):
     raise ValueError(family)
 
 
-def fresh_error_mm(est, counts, targets, station) -> float:
-    return evaluate_params(est, counts, targets, station)["sum_rms_m"] * 1e3
+def fresh_error_mm(est, counts, targets, station, terms: EncoderTerms | None = None) -> float:
+    return evaluate_params(est, counts, targets, station, terms)["sum_rms_m"] * 1e3
 
 
 def run_one(arm_seed: int, family: str, flow: str, station: StationConfig, tmp: str) -> dict:
@@ -176,14 +182,14 @@ def run_one(arm_seed: int, family: str, flow: str, station: StationConfig, tmp: 
     out: dict = {"family": family, "flow": flow, "arm": arm_seed}
     db = Path(tmp) / f"{arm_seed}-{family}-{flow}.sqlite"
     with open_store(db) as store:
-        before = nominal_vector(station)
+        before, before_terms = nominal_vector(station), None
         if flow == "replace":
             for part in by_height(capture_plan(station, 24, rng)):
                 add_session(store, station, records(station, true, part, rng))
             first = calibrate_and_promote(store, station)
             active = store.active_calibration()
             if first.promoted and active is not None:
-                before = calibration_values(active, station)
+                before, before_terms = calibration_values(active, station), active.record.fit.encoder
             for pid in store.pose_columns().ids.tolist():
                 store.exclude_pose(int(pid), "the station starts over")
         in_use, enc, cut = fill(store, family, station, true, rng)
@@ -197,7 +203,8 @@ def run_one(arm_seed: int, family: str, flow: str, station: StationConfig, tmp: 
         true_counts, _ = simulate_poses(in_use, station, eval_plan, np.random.default_rng([arm_seed, 98]))
         floor = fresh_error_mm(in_use, true_counts, et, station)
         vol = rep.volume_uncertainty_mm or {}
-        worst = Truth(in_use, station, enc).worst_tip_error_mm(np.asarray(rep.estimated, float))
+        terms = rep.encoder
+        worst = Truth(in_use, station, enc).worst_tip_error_mm(np.asarray(rep.estimated, float), terms)
         if family == "heat":  # the same poses fitted as if the links did not grow
             from calibrate.fit import run_calibration
 
@@ -209,6 +216,8 @@ def run_one(arm_seed: int, family: str, flow: str, station: StationConfig, tmp: 
             joint = int(np.argmax(amp[:, 0]))
             found = next((f for f in gof.get("findings", ()) if f["cause"] == "encoder_error"), None)
             out.update(enc_joint=joint + 1, enc_amp=float(amp[joint, 0]), enc_phase=float(enc.phase_deg[joint][0]),
+                       enc_modelled=terms is not None and (joint + 1, 1) in terms.terms,
+                       enc_allowed=f"joint {joint + 1}, first harmonic (data fraction" in " ".join(rep.notes),
                        enc_where=None if found is None else found["where"],
                        enc_estimate=None if found is None else found["estimate"])
         if cut is not None:
@@ -217,8 +226,9 @@ def run_one(arm_seed: int, family: str, flow: str, station: StationConfig, tmp: 
         out.update(promoted=res.promoted, code=str(res.decision.code), exit=res.exit_code,
                    improbable=bool(gof.get("improbable")), fails=bool(gof.get("fails", gof.get("improbable"))),
                    cause=gof.get("cause", ""),
-                   err_before=fresh_error_mm(before, ec, et, station),
-                   err_candidate=fresh_error_mm(rep.estimated, ec, et, station), floor=floor,
+                   err_before=fresh_error_mm(before, ec, et, station, before_terms),
+                   err_candidate=fresh_error_mm(rep.estimated, ec, et, station, terms), floor=floor,
+                   terms=[] if terms is None else [list(t) for t in terms.terms],
                    worst_mm=worst, max_k2=vol.get("max_k2"),
                    k2_covers=None if vol.get("max_k2") is None else bool(worst <= vol["max_k2"]))
     os.unlink(db)
@@ -251,6 +261,21 @@ def summarise(rows) -> None:
                   f"{coverage([r for r in sel if not r['improbable']])} | "
                   f"{coverage([r for r in sel if not r['fails']])} | {sum(r['exit'] == 3 for r in sel)} | "
                   f"{dict(codes)} | {dict(causes) if causes else '-'} |")
+    built_rows = [r for r in rows if "enc_joint" in r]
+    if built_rows:
+        named_or = [r for r in built_rows if r["enc_modelled"] or r["cause"] == "encoder_error"]
+        wrong = [r for r in built_rows if r["terms"] and not r["enc_modelled"]]
+        allowed = [r for r in built_rows if r not in named_or and r["enc_allowed"]]
+        print(f"\nencoder: the harmonic modelled (the right joint's first harmonic carried) in "
+              f"{sum(r['enc_modelled'] for r in built_rows)} of {len(built_rows)} runs, named or modelled in "
+              f"{len(named_or)}, otherwise allowed for in the bound (the poses cannot hold it) in {len(allowed)}; "
+              f"a term carried but not the right one in {len(wrong)}")
+    carried = [r for r in rows if r["family"].startswith("ordinary") and r.get("terms")]
+    print(f"encoder terms carried on ordinary arms: {len(carried)} of "
+          f"{sum(r['family'].startswith('ordinary') for r in rows)} fits")
+    print("k = 2 bound / true worst tip error, median per family: " + ", ".join(
+        f"{family} {np.median([r['max_k2'] / r['worst_mm'] for r in rows if r['family'] == family]):.2f}"
+        for family in FAMILIES if any(r["family"] == family and r["max_k2"] for r in rows)))
     enc = [r for r in rows if r.get("enc_where") and r["cause"] == "encoder_error"]
     if enc:
         right = [r for r in enc if r["enc_where"] == f"joint {r['enc_joint']}, first harmonic"]

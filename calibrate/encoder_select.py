@@ -191,6 +191,17 @@ def unheld_terms(selection: Selection) -> tuple[Term, ...]:
     return tuple(t for t, trial in last.items() if t not in selection.terms and trial.data_fraction < MIN_DATA_FRACTION)
 
 
+def describe_unheld(selection: Selection) -> str:
+    """The terms the poses cannot hold, in words ("" when there are none)."""
+    last: dict[Term, TermTrial] = {t.term: t for t in selection.trials}
+    unheld = unheld_terms(selection)
+    if not unheld:
+        return ""
+    parts = ", ".join(f"{term_name(t)} (data fraction {last[t].data_fraction:.2f})" for t in unheld)
+    return (f"encoder terms the poses cannot separate from the zeros and lengths: {parts}; not fitted, "
+            f"the k = 2 bound allows for a harmonic of {PRIOR_SIGMA_DEG:g}° a coefficient on each")
+
+
 @dataclass(frozen=True)
 class BoundModel:
     """What the k = 2 bound samples: the 15 parameters' covariance and the encoder terms' (carried

@@ -19,6 +19,7 @@ from calibrate.encoder_select import (
     BoundModel,
     Selection,
     bound_model,
+    describe_unheld,
     extended_bounds,
     select_terms,
     unheld_terms,
@@ -658,6 +659,8 @@ def _assess(fit: _Fit, counts, targets, station: StationConfig, options: FitOpti
         notes.append(noise.describe())
     if fit.encoder is not None:
         notes.append(fit.encoder.describe())
+    if fit.selection is not None and describe_unheld(fit.selection):
+        notes.append(describe_unheld(fit.selection))
     heat = describe_thermal(where.tags.column("temperatures_c", len(counts)), station)
     if heat:
         notes.append(heat)
