@@ -188,6 +188,18 @@ def terms_jacobian(params15: np.ndarray, angles_deg: np.ndarray, encoder_deg: np
     return jac[:, :, ZERO][:, :, joints] * basis[:, None, :]
 
 
+def with_terms(params15: np.ndarray, angles_deg: np.ndarray, jac15: np.ndarray, covariance15: np.ndarray,
+               encoder: EncoderTerms | None) -> tuple[np.ndarray, np.ndarray]:
+    """``(J, C)`` at joint angles (N, 3) of the model's own readings: the 15 parameters' Jacobian
+    ``jac15`` and covariance, with the encoder terms' columns and covariance appended (as they
+    are without terms)."""
+    if encoder is None or not encoder.terms:
+        return jac15, np.asarray(covariance15, float)
+    enc = wrap_deg(np.asarray(angles_deg, float) - np.asarray(params15, float)[ZERO])  # each encoder's own angle
+    jac = np.concatenate([jac15, terms_jacobian(params15, angles_deg, enc, encoder.terms, jac15)], axis=2)
+    return jac, encoder.joint_covariance(covariance15)
+
+
 @dataclass(frozen=True)
 class EncoderProblem(Problem):
     """A :class:`calibrate.problem.Problem` whose ``x`` ends with the coefficients of ``terms``

@@ -704,7 +704,7 @@ def _assess(fit: _Fit, counts, targets, station: StationConfig, options: FitOpti
                 f"{n} {deviation[INDEX[n]]:.1f} tolerances from nominal" for n in implausible)
             + f" (more than {cal.plausible_sigmas:g}): not an improvement, whatever the residuals say"
         )
-    volume = volume_uncertainty_mm(fit.estimated, fit.covariance, station)
+    volume = volume_uncertainty_mm(fit.estimated, fit.covariance, station, fit.encoder)
     cover = coverage(targets, ArmModel.of(fit.estimated, station).angles_deg(counts), station)
     cover["n_locations"] = where.n
     advice = ""

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calibrate.encoder_model import EncoderTerms, with_terms
 from calibrate.errors import InputError
 from calibrate.ik import ELBOWS, elbow_of, inverse_kinematics_deg
 from calibrate.jacobian import joint_space_jacobian
@@ -71,12 +72,14 @@ def working_volume(station: StationConfig) -> VolumeGrid:
     return grid
 
 
-def volume_uncertainty_mm(params15: np.ndarray, covariance15: np.ndarray, station: StationConfig) -> dict:
+def volume_uncertainty_mm(params15: np.ndarray, covariance15: np.ndarray, station: StationConfig,
+                          encoder: EncoderTerms | None = None) -> dict:
     """Predicted standard uncertainty of the tip (mm) over the working volume.
 
     At each location ``sqrt(trace(J C J^T))`` (the length of the per-axis
     1-sigma vector) from the parameter covariance ``C`` (deg and m, 15x15)
-    alone: the reading's own quantisation is the same for every
+    alone (with the encoder terms' covariance when ``encoder`` carries
+    terms): the reading's own quantisation is the same for every
     calibration and is left out.
 
     Returns
@@ -86,8 +89,8 @@ def volume_uncertainty_mm(params15: np.ndarray, covariance15: np.ndarray, statio
         ``"C7 @ 40 mm, elbow up"``).
     """
     grid = working_volume(station)
-    jac = joint_space_jacobian(np.asarray(params15, float), grid.angles_deg)
-    cov = np.asarray(covariance15, float)
+    jac15 = joint_space_jacobian(np.asarray(params15, float), grid.angles_deg)
+    jac, cov = with_terms(params15, grid.angles_deg, jac15, covariance15, encoder)
     var = np.einsum("nip,pq,niq->n", jac, cov, jac)
     sigma = np.sqrt(np.maximum(var, 0.0)) * 1e3
     i = int(np.argmax(sigma))

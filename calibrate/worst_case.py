@@ -30,9 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from calibrate.arm import quantisation_sigma_deg
-from calibrate.encoder_model import EncoderTerms, terms_jacobian
+from calibrate.encoder_model import EncoderTerms, with_terms
 from calibrate.jacobian import joint_space_jacobian
-from calibrate.kinematics import wrap_deg
 from calibrate.params import ZERO
 from calibrate.station import StationConfig, plate_centre_xy_m, plate_hole
 from calibrate.systematic import Finding
@@ -226,10 +225,7 @@ def worst_tip_error_bound_mm(params15: np.ndarray, covariance15: np.ndarray, sta
     (:class:`calibrate.encoder_model.EncoderTerms`) add their coefficients' columns and covariance."""
     grid = working_volume(station)
     jac = joint_space_jacobian(np.asarray(params15, float), grid.angles_deg)  # (M, 3, 15)
-    if encoder is not None and encoder.terms:
-        enc = wrap_deg(grid.angles_deg - np.asarray(params15, float)[ZERO])  # each encoder's own angle
-        jac = np.concatenate([jac, terms_jacobian(params15, grid.angles_deg, enc, encoder.terms, jac)], axis=2)
-        covariance15 = encoder.joint_covariance(covariance15)
+    jac, covariance15 = with_terms(params15, grid.angles_deg, jac, covariance15, encoder)
     m = jac.shape[0]
     root, keep = _root(covariance15)
     z = np.random.default_rng(SEED).standard_normal((root.shape[0], n_samples))[keep]  # _samples' draws
