@@ -107,6 +107,17 @@ def test_the_rule_never_adds_a_term_at_twelve_poses_however_large_the_harmonic()
     assert report.encoder_selection["trials"] == []
 
 
+def test_the_bound_allows_for_the_harmonics_the_poses_cannot_hold():
+    plan = capture_plan(STATION, 40, np.random.default_rng(86))
+    counts, targets = simulate_poses(TRUE, STATION, plan, np.random.default_rng(87))
+    report = run_calibration(counts, targets, STATION, FitOptions(holdout=False))
+    assert report.encoder is None  # an ordinary arm carries no term
+    assert any(n.startswith("encoder terms the poses cannot separate from the zeros and lengths: joint 1, "
+                            "first harmonic") for n in report.notes)
+    assert (report.volume_uncertainty_mm["max_k2"]
+            > worst_tip_error_bound_mm(report.estimated, report.covariance, STATION))
+
+
 def test_the_rules_price_and_when_it_does_not_apply(poses):
     assert term_price() == pytest.approx(2 * np.log(6 / 1e-3))
     problem = _problem(poses)

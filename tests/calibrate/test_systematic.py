@@ -93,6 +93,11 @@ def test_by_default_the_fit_carries_that_harmonic_and_then_fits_the_poses(fits):
     (amplitude, phase), = report.encoder.amplitude_phase_deg()
     assert amplitude == pytest.approx(0.4, abs=0.1) and abs((phase - 70.0 + 180) % 360 - 180) < 25
     assert any(n.startswith("encoder error modelled: joint 3, first harmonic") for n in report.notes)
+    # joints 1 and 2's first harmonics are not held by these poses: tried, never entered
+    trials = {tuple(t["term"]): t for t in report.encoder_selection["trials"]}
+    for term in ((1, 1), (2, 1)):
+        assert trials[term]["data_fraction"] < 0.9 and not trials[term]["entered"]
+    assert trials[(3, 1)]["entered"] and trials[(3, 1)]["drop"] > report.encoder_selection["price"]
 
 
 def test_a_re_clamped_plate_is_named_with_its_shift_and_turn(reclamped):
