@@ -94,19 +94,37 @@ class Selection:
                             "data_fraction": t.data_fraction} for t in self.trials]}
 
 
-def skip_reason(problem: Problem, n_locations: int, method: str, weighting: str = "joint",
-                enabled: bool = True) -> str:
+#: what a fit without terms may be called and still be given them: a cause the targeted tests
+#: name otherwise (a probe change, a moved plate, a session's height) is that cause, not a harmonic
+TERM_CAUSES = ("", "noise", "encoder_error")
+
+
+@dataclass(frozen=True)
+class Gate:
+    """What decides whether the rule applies at all: the locations, the fit's method and noise
+    model, its options, and the cause the goodness of fit names without terms."""
+
+    n_locations: int
+    method: str = "lm"
+    weighting: str = "joint"
+    enabled: bool = True
+    named: str = ""
+
+
+def skip_reason(problem: Problem, gate: Gate) -> str:
     """Why a fit carries no term whatever its residuals ("" when the rule applies)."""
-    if not enabled:
+    if not gate.enabled:
         return "turned off in the fit's options"
-    if weighting != "joint":
+    if gate.weighting != "joint":
         return "the unweighted fit has no χ² to judge them by"
-    if method != "lm":
-        return f"method {method} fits the 15 parameters only"
+    if gate.method != "lm":
+        return f"method {gate.method} fits the 15 parameters only"
     if not np.all(np.isin(np.arange(N_PARAMS)[ZERO], problem.free_idx)):
         return "the encoder zeros are not fitted"
-    if n_locations < MIN_LOCATIONS:
-        return f"{n_locations} locations (at least {MIN_LOCATIONS} needed)"
+    if gate.n_locations < MIN_LOCATIONS:
+        return f"{gate.n_locations} locations (at least {MIN_LOCATIONS} needed)"
+    if gate.named not in TERM_CAUSES:
+        return f"the fit without them is {gate.named}"
     return ""
 
 
@@ -155,9 +173,8 @@ def _step(current: EncoderProblem, result: SolverResult, n_locations: int, price
     return trials, ((bigger, res) if entered.entered else None)
 
 
-def select_terms(problem: Problem, result: SolverResult, n_locations: int, method: str,
-                 refit: Refit, weighting: str = "joint",
-                 enabled: bool = True) -> tuple[EncoderProblem, SolverResult, Selection]:
+def select_terms(problem: Problem, result: SolverResult, gate: Gate,
+                 refit: Refit) -> tuple[EncoderProblem, SolverResult, Selection]:
     """The problem with the terms the rule chooses, its fit, and the selection in words.
 
     ``result`` is the fit of ``problem`` (the 15 parameters); ``refit(problem, x0)`` fits a
@@ -165,7 +182,8 @@ def select_terms(problem: Problem, result: SolverResult, n_locations: int, metho
     current = EncoderProblem(problem.counts, problem.targets_m, problem.base, problem.free_idx, problem.signs,
                              problem.counts_per_turn, problem.weights, problem.prior_sigma)
     price = term_price()
-    skipped = skip_reason(problem, n_locations, method, weighting, enabled)
+    skipped = skip_reason(problem, gate)
+    n_locations = gate.n_locations
     if skipped:
         return current, result, Selection((), (), price, skipped)
     trials: list[TermTrial] = []

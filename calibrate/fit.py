@@ -17,6 +17,7 @@ from calibrate.arm import ArmModel, prior_covariance
 from calibrate.encoder_model import EncoderProblem, EncoderTerms
 from calibrate.encoder_select import (
     BoundModel,
+    Gate,
     Selection,
     bound_model,
     describe_unheld,
@@ -586,14 +587,18 @@ def _fit(setup: _Setup, counts, station: StationConfig, options: FitOptions, whe
     the noise and none was measured); find the covariance and what the data determined."""
     mult = where.multiplicity
     result = _solve(setup, setup.problem, options, np.random.default_rng(options.seed), callback)
-    setup, result, selection = _with_encoder_terms(setup, result, options, where)
-    problem, ident = setup.problem, setup.ident
     noise = NoiseEstimate.of(measured_noise, station, "spreads") if measured_noise is not None else None
+    held = tuple(n for n, f in zip(PARAM_NAMES, options.free) if not f and n not in ("alpha3", "d3", "de"))
+    judged = _Judged(mult, where.tags, station, counts, noise, held)
     gof = None
     if options.weighting == "joint":
-        held = tuple(n for n, f in zip(PARAM_NAMES, options.free) if not f and n not in ("alpha3", "d3", "de"))
-        gof = _fit_quality(problem, result.x, _Judged(mult, where.tags, station, counts, noise, held),
-                           robust=options.robust)
+        gof = _fit_quality(setup.problem, result.x, judged, robust=options.robust)
+    setup, result, selection = _with_encoder_terms(setup, result, options, where,
+                                                   gof.cause if gof is not None and gof.fails else "")
+    problem, ident = setup.problem, setup.ident
+    if gof is not None:
+        if isinstance(problem, EncoderProblem) and problem.terms:  # judged again, with the terms
+            gof = _fit_quality(problem, result.x, judged, robust=options.robust)
         if gof.improbable and gof.cause == "noise" and measured_noise is None:
             # the noise the residuals show, weighted in and the ± widened; the fit stays improbable
             # under the noise model it was judged by (the noise is not measured)
@@ -632,16 +637,17 @@ def _data_fraction(cov_x: np.ndarray, idx: np.ndarray, station: StationConfig, o
     return out
 
 
-def _with_encoder_terms(setup: _Setup, result: SolverResult, options: FitOptions,
-                        where: _Locations) -> tuple[_Setup, SolverResult, Selection]:
-    """The setup and fit with the encoder terms the poses hold (:mod:`calibrate.encoder_select`)."""
+def _with_encoder_terms(setup: _Setup, result: SolverResult, options: FitOptions, where: _Locations,
+                        named: str) -> tuple[_Setup, SolverResult, Selection]:
+    """The setup and fit with the encoder terms the poses hold (:mod:`calibrate.encoder_select`);
+    ``named`` the cause the goodness of fit names without them ("" none)."""
 
     def refit(problem: EncoderProblem, x0: np.ndarray) -> SolverResult:
         bigger = _Setup(problem, setup.ident, extended_bounds(setup.bounds, problem.n_coefficients))
         return _solve(bigger, problem, options, np.random.default_rng(options.seed), x0=x0)
 
-    problem, result, selection = select_terms(setup.problem, result, where.n, options.method, refit,
-                                              options.weighting, options.encoder_terms)
+    gate = Gate(where.n, options.method, options.weighting, options.encoder_terms, named)
+    problem, result, selection = select_terms(setup.problem, result, gate, refit)
     return _Setup(problem, setup.ident, extended_bounds(setup.bounds, problem.n_coefficients)), result, selection
 
 

@@ -5,7 +5,7 @@ import pytest
 
 from calibrate.arm import ArmModel
 from calibrate.encoder_model import EncoderProblem, EncoderTerms
-from calibrate.encoder_select import MIN_LOCATIONS, skip_reason, term_price
+from calibrate.encoder_select import MIN_LOCATIONS, Gate, skip_reason, term_price
 from calibrate.errors import InputError
 from calibrate.fit import run_calibration
 from calibrate.options import FitOptions
@@ -121,9 +121,11 @@ def test_the_bound_allows_for_the_harmonics_the_poses_cannot_hold():
 def test_the_rules_price_and_when_it_does_not_apply(poses):
     assert term_price() == pytest.approx(2 * np.log(6 / 1e-3))
     problem = _problem(poses)
-    assert skip_reason(problem, 60, "lm") == ""
-    assert skip_reason(problem, 60, "pso") == "method pso fits the 15 parameters only"
-    assert skip_reason(problem, 60, "lm", "none") == "the unweighted fit has no χ² to judge them by"
-    assert skip_reason(problem, 60, "lm", enabled=False) == "turned off in the fit's options"
+    assert skip_reason(problem, Gate(60)) == ""
+    assert skip_reason(problem, Gate(60, "pso")) == "method pso fits the 15 parameters only"
+    assert skip_reason(problem, Gate(60, weighting="none")) == "the unweighted fit has no χ² to judge them by"
+    assert skip_reason(problem, Gate(60, enabled=False)) == "turned off in the fit's options"
+    assert skip_reason(problem, Gate(60, named="noise")) == ""
+    assert skip_reason(problem, Gate(60, named="probe_changed")) == "the fit without them is probe_changed"
     held_zeros = EncoderProblem(problem.counts, problem.targets_m, problem.base, np.arange(12))
-    assert skip_reason(held_zeros, 60, "lm") == "the encoder zeros are not fitted"
+    assert skip_reason(held_zeros, Gate(60)) == "the encoder zeros are not fitted"
