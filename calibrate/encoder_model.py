@@ -26,8 +26,9 @@ Pure numpy.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -223,14 +224,16 @@ class EncoderProblem(Problem):
             return None
         return np.concatenate([self.prior_sigma, np.full(self.n_coefficients, PRIOR_SIGMA_DEG)])
 
+    @classmethod
+    def of(cls, problem: Problem, terms: Sequence[Term] = ()) -> EncoderProblem:
+        """``problem`` (every field of it, whatever hooks it carries) with ``terms``."""
+        return cls(**{f.name: getattr(problem, f.name) for f in fields(Problem)}, terms=tuple(terms))
+
     def with_terms(self, terms: Sequence[Term]) -> EncoderProblem:
-        return EncoderProblem(self.counts, self.targets_m, self.base, self.free_idx, self.signs,
-                              self.counts_per_turn, self.weights, self.prior_sigma, tuple(terms))
+        return dataclasses.replace(self, terms=tuple(terms))
 
     def subset(self, rows: np.ndarray) -> EncoderProblem:
-        return EncoderProblem(self.counts[rows], self.targets_m[rows], self.base, self.free_idx, self.signs,
-                              self.counts_per_turn, None if self.weights is None else self.weights[rows],
-                              self.prior_sigma, self.terms)
+        return EncoderProblem.of(super().subset(rows), self.terms)
 
     def without(self, rows: np.ndarray) -> Problem:
         if not self.terms:
@@ -266,7 +269,7 @@ class EncoderProblem(Problem):
         if not self.terms:
             return super().residuals_mm(x)
         tip = self._corrected_basis(x) @ tip_coefficients(self.params_of(x))[0]
-        return ((self.targets_m - tip) * 1000.0).ravel()
+        return self._hooked((self.targets_m - tip)[:, :, None] * 1000.0)[:, :, 0].ravel()
 
     def jacobian_mm(self, x: np.ndarray) -> np.ndarray:
         if not self.terms:
@@ -279,7 +282,13 @@ class EncoderProblem(Problem):
         params = self.params_of(x)
         enc = self.encoder_deg()
         terms = terms_jacobian(params, self.angles_deg(x), enc, self.terms) * 1000.0  # mm per deg
-        return -np.concatenate([kin, terms], axis=2).reshape(-1, k + self.n_coefficients)
+        return -self._hooked(np.concatenate([kin, terms], axis=2)).reshape(-1, k + self.n_coefficients)
+
+    def _hooked(self, r3: np.ndarray) -> np.ndarray:
+        """(N, 3, m) data residuals or Jacobian columns with what the base problem's other hooks
+        take out of them (a plate setups' hook, ``setups.remove``, where the problem has one)."""
+        setups = getattr(self, "setups", None)
+        return r3 if setups is None else setups.remove(r3, self.weights)
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
         if not self.terms:

@@ -179,8 +179,7 @@ def select_terms(problem: Problem, result: SolverResult, gate: Gate,
 
     ``result`` is the fit of ``problem`` (the 15 parameters); ``refit(problem, x0)`` fits a
     problem from ``x0`` (the fit's own method and loss)."""
-    current = EncoderProblem(problem.counts, problem.targets_m, problem.base, problem.free_idx, problem.signs,
-                             problem.counts_per_turn, problem.weights, problem.prior_sigma)
+    current = EncoderProblem.of(problem)
     price = term_price()
     skipped = skip_reason(problem, gate)
     n_locations = gate.n_locations

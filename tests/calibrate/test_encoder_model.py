@@ -33,7 +33,7 @@ def _problem(poses, terms=()):
     counts, targets = poses
     enc = STATION.encoders
     return EncoderProblem(counts.astype(float), targets, nominal_vector(STATION), np.arange(N_PARAMS), enc.signs,
-                          enc.counts_per_turn, None, np.ones(N_PARAMS), terms)
+                          enc.counts_per_turn, None, np.ones(N_PARAMS), terms=terms)
 
 
 def test_without_terms_it_is_the_base_problem_exactly(poses):
