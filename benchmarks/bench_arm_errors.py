@@ -240,7 +240,7 @@ def coverage(sel) -> str:
     return f"{np.mean(c):.3f} ({len(c)})" if c else "-"
 
 
-def summarise(rows) -> None:
+def summarise(rows) -> bool:
     print("\n| family | flow | runs | promoted | worse | fresh error / floor (median) | χ² improbable | "
           "k = 2 covers: all | χ² probable | trusted | exit 3 | decisions | causes |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
@@ -262,6 +262,7 @@ def summarise(rows) -> None:
                   f"{coverage([r for r in sel if not r['fails']])} | {sum(r['exit'] == 3 for r in sel)} | "
                   f"{dict(codes)} | {dict(causes) if causes else '-'} |")
     built_rows = [r for r in rows if "enc_joint" in r]
+    missed = _missed_targets(rows)
     if built_rows:
         named_or = [r for r in built_rows if r["enc_modelled"] or r["cause"] == "encoder_error"]
         wrong = [r for r in built_rows if r["terms"] and not r["enc_modelled"]]
@@ -305,6 +306,33 @@ def summarise(rows) -> None:
     print(f"fits that fail (χ² improbable or an error found) that did not exit 3: {sum(r['exit'] != 3 for r in improbable)} of {len(improbable)} "
           f"(goal 0)")
     print(f"nightly job: median {np.median([r['nightly_s'] for r in rows]):.2f} s a run")
+    print("targets: " + ("all met" if not missed else "missed: " + "; ".join(missed)))
+    return not missed
+
+
+#: the issue's goals for the encoder family and the ordinary sets (docs/calibration.md)
+ENCODER_FRESH_MAX, ENCODER_COVERAGE_MIN, ENCODER_NAMED_MIN, ORDINARY_COVERAGE_MIN = 1.05, 0.93, 0.9, 0.95
+
+
+def _missed_targets(rows) -> list[str]:
+    """The goals these rows miss: the encoder family's fresh error, bound coverage and cause named or
+    modelled; the ordinary sets' coverage; no promotion worse than what it replaced."""
+    missed = []
+    for flow in FLOWS:
+        enc = [r for r in rows if r["family"] == "encoder" and r["flow"] == flow]
+        if enc:
+            ratio = float(np.median([r["err_candidate"] / r["floor"] for r in enc]))
+            cover = float(np.mean([bool(r["k2_covers"]) for r in enc]))
+            named = float(np.mean([r["enc_modelled"] or r["cause"] == "encoder_error" for r in enc]))
+            missed += [f"encoder {flow} fresh/floor {ratio:.3f} > {ENCODER_FRESH_MAX}"] * (ratio > ENCODER_FRESH_MAX)
+            missed += [f"encoder {flow} coverage {cover:.3f} < {ENCODER_COVERAGE_MIN}"] * (cover < ENCODER_COVERAGE_MIN)
+            missed += [f"encoder {flow} named or modelled {named:.3f} < {ENCODER_NAMED_MIN}"] * (named < ENCODER_NAMED_MIN)
+        for family in ("ordinary-12", "ordinary-60"):
+            sel = [bool(r["k2_covers"]) for r in rows if r["family"] == family and r["flow"] == flow]
+            if sel and np.mean(sel) < ORDINARY_COVERAGE_MIN:
+                missed.append(f"{family} {flow} coverage {np.mean(sel):.3f} < {ORDINARY_COVERAGE_MIN}")
+    worse = sum(r["promoted"] and r["err_candidate"] > r["err_before"] for r in rows)
+    return missed + [f"{worse} promotions worse than what they replaced"] * (worse > 0)
 
 
 def main(argv=None) -> int:
@@ -332,8 +360,7 @@ def main(argv=None) -> int:
                 for flow in args.flows:
                     rows.append(run_one(args.first_seed + arm, family, flow, station, tmp))
             print(f"arm {arm + 1}/{args.arms} done ({time.perf_counter() - t0:.0f} s)", flush=True)
-    summarise(rows)
-    return 0
+    return 0 if summarise(rows) else 1
 
 
 if __name__ == "__main__":

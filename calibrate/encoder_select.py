@@ -1,25 +1,30 @@
-"""Which encoder terms a fit carries: forward selection by an information criterion.
+"""Which encoder terms a fit carries: forward selection by a penalised χ², where the poses hold them.
 
 A term (one joint's first or second harmonic, :mod:`calibrate.encoder_model`)
-adds two coefficients.  The rule (docs/calibration.md, "Encoder harmonics",
-has the figures that chose it):
+adds two coefficients.  The rule (docs/calibration.md, "Encoder harmonics in
+the model", has the figures that chose it):
 
-1. no term at all below :data:`MIN_LOCATIONS` distinct locations (never at
-   the 12 poses of a quick calibration): the 15 parameters and two more per
-   term would leave too few degrees of freedom to tell a harmonic from noise;
-2. otherwise, from the fit of the 15 parameters, each term not yet carried is
-   tried (the fit refitted with it, from where it stands); the one that lowers
-   χ² most enters when its drop, divided by the larger model's χ² per degree
-   of freedom when that is above 1 (noise the model does not have must not
-   pass for a harmonic), exceeds the Bayesian information criterion's price
-   of its two coefficients, ``2 ln(3 L)`` for ``L`` locations (10.4 at 60
-   poses: a term the data do not hold passes it by chance 0.6 % of the
-   time, the best of the six about 3 %);
-3. repeat until no term passes.
+1. no term below :data:`MIN_LOCATIONS` distinct locations (never at the 12
+   poses of a quick calibration), and only in ``lm`` fits with the noise
+   model, the encoder zeros free and the option on (:func:`skip_reason`);
+2. a term is a candidate only where the poses hold it: its coefficients'
+   data fraction (``1 - posterior / prior variance``) at least
+   :data:`MIN_DATA_FRACTION`;
+3. from the fit of the 15 parameters every candidate is scored by the χ²
+   drop a Gauss-Newton step with it would bring, divided by the larger
+   model's χ² per degree of freedom when that is above 1 (noise the model
+   does not have must not pass for a harmonic); the best enters, refitted,
+   when its drop exceeds :func:`term_price` (17.4: the drop a term the arm
+   does not have reaches with probability 0.001 over the six tried), and
+   the step repeats until none passes;
+4. no term where the fit without terms fails with a cause other than noise
+   or an encoder harmonic (:data:`TERM_CAUSES`): a probe change, a moved
+   plate or a session's height is that cause.
 
 Only ``lm`` fits carry terms: the swarms search the 15 parameters' box, and
 their cost's Gram form (:mod:`calibrate.problem`) assumes the pose basis does
-not move with the parameters.
+not move with the parameters.  The terms the poses cannot hold are allowed
+for in the k = 2 bound (:func:`bound_model`).
 """
 
 from __future__ import annotations
