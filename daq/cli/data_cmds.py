@@ -299,6 +299,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
     station = settings.station
     enc = station.encoders
     table = read_counts_csv(args.csv, enc.counts_per_turn)
+    encoder = None
     if args.nominal:
         params = nominal_vector(station)
         cov: np.ndarray | None = prior_covariance(station)
@@ -316,7 +317,8 @@ def cmd_predict(args: argparse.Namespace) -> int:
                 cal = active
         params = np.array(cal.values, dtype=float)
         cov = cal.record.fit.covariance_matrix
-    arm = ArmModel.of(params, station)
+        encoder = cal.record.fit.encoder  # the calibration's encoder terms, if it carries any
+    arm = ArmModel.of(params, station, encoder)
     tips = arm.tip_m(table.counts)
     extra = list(XYZ_COLUMNS) + (list(U_COLUMNS) if args.uncertainty else [])
     renames = {h: f"given_{h}" for h in table.fieldnames if h.lower() in extra}
