@@ -340,6 +340,10 @@ class EncoderProblem(Problem):
             return super().swarm_cost(xs)
         return np.array([self.cost(x) for x in np.atleast_2d(xs)])
 
+    def terms_at(self, x: np.ndarray) -> EncoderTerms | None:
+        """The terms' coefficients at ``x`` as the arm applies them (no covariance), or None without terms."""
+        return EncoderTerms(self.terms, self.coefficients_of(x), signs=self.signs) if self.terms else None
+
     def encoder_terms(self, x: np.ndarray, cov_x: np.ndarray) -> EncoderTerms:
         """The fitted terms at ``x`` with their covariance from ``cov_x`` (x units, (k + 2m)^2)."""
         k, idx = self.n_kinematic, self.free_idx

@@ -315,10 +315,9 @@ def _holdout(counts, targets, station, setup: _Setup, options: FitOptions, x_ful
             res = solve_gauss_newton(sub, x_full)
         else:
             res = _solve(setup, sub, options, np.random.default_rng([seed, 2, i]), x0=x_full)
-        if isinstance(sub, EncoderProblem) and sub.terms:  # the fold's terms too
-            held[test] = setup.problem.subset(test).residuals_mm(res.x).reshape(-1, 3) * 1e-3
-        else:
-            held[test] = targets[test] - predict_tip_m(sub.params_of(res.x), counts[test], station)
+        est = sub.params_of(res.x)
+        terms = sub.terms_at(res.x) if isinstance(sub, EncoderProblem) else None  # the fold's encoder terms
+        held[test] = targets[test] - ArmModel.of(est, station, terms).tip_m(counts[test])
         report_step(progress, "cross-validation", i + 1, len(folds), "folds")
     n_loc = len(counts) if groups is None else len(np.unique(groups))
     kind = f"{len(folds)}-fold"
