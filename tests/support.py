@@ -66,12 +66,13 @@ def armcal_here(*args: object, env: dict[str, str] | None = None) -> subprocess.
 
 
 def simulated_records(true_params: np.ndarray, n: int, seed: int,
-                      station: StationConfig | None = None) -> list[PoseRecord]:
-    """``n`` poses of a capture plan read by the arm ``true_params``, as the store takes them."""
+                      station: StationConfig | None = None, **simulated: Any) -> list[PoseRecord]:
+    """``n`` poses of a capture plan read by the arm ``true_params``, as the store takes them
+    (``simulated``: :func:`calibrate.simulate.simulate_poses`' options, an encoder error...)."""
     station = station or StationConfig()
     rng = np.random.default_rng(seed)
     plan = capture_plan(station, n, rng)
-    counts, targets = simulate_poses(true_params, station, plan, rng)
+    counts, targets = simulate_poses(true_params, station, plan, rng, **simulated)
     return [
         PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2],
                    count1=int(c[0]), count2=int(c[1]), count3=int(c[2]))

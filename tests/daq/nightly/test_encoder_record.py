@@ -2,34 +2,24 @@
 
 import numpy as np
 import pytest
+from support import simulated_records
 
 from calibrate.arm import ArmModel
 from calibrate.simulate import EncoderHarmonics, capture_plan, perturbed_arm, simulate_poses
-from calibrate.station import StationConfig, plate_hole
+from calibrate.station import StationConfig
 from daq.nightly.run import calibrate_and_promote
-from daq.store.storage import PoseRecord, open_store
+from daq.store.storage import open_store
 
 STATION = StationConfig()
 TRUE = perturbed_arm(STATION, np.random.default_rng(91))
 HARMONIC = EncoderHarmonics.one_joint(3, 0.45, 40.0)
 
 
-def _records(plan, counts):
-    out = []
-    for (hole, z, elbow), c in zip(plan, counts):
-        t = plate_hole(STATION.plate, hole, z)
-        out.append(PoseRecord(hole=t.label, height_mm=z, elbow=elbow, x_m=t.x_m, y_m=t.y_m, z_m=t.z_m,
-                              count1=int(c[0]), count2=int(c[1]), count3=int(c[2])))
-    return out
-
-
 @pytest.fixture(scope="module")
 def stored(tmp_path_factory):
-    plan = capture_plan(STATION, 60, np.random.default_rng(92))
-    counts, _ = simulate_poses(TRUE, STATION, plan, np.random.default_rng(93), encoder_error=HARMONIC)
     db = tmp_path_factory.mktemp("enc") / "station.sqlite"
     with open_store(db) as store:
-        store.import_poses(_records(plan, counts))
+        store.import_poses(simulated_records(TRUE, 60, 92, STATION, encoder_error=HARMONIC))
         result = calibrate_and_promote(store, STATION)
     with open_store(db, create=False) as store:  # reopened: what a later command reads
         return result, store.active_calibration()
