@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from calibrate.arm import quantisation_sigma_deg
+from calibrate.encoder_model import EncoderTerms, with_terms
 from calibrate.jacobian import joint_space_jacobian
 from calibrate.params import ZERO
 from calibrate.station import StationConfig, plate_centre_xy_m, plate_hole
@@ -258,7 +259,7 @@ def predicted_length_error(params15: np.ndarray, covariance15: np.ndarray, stati
 
 
 def worst_tip_error_bound_mm(params15: np.ndarray, covariance15: np.ndarray, station: StationConfig,
-                             n_samples: int = TIP_SAMPLES) -> float:
+                             n_samples: int = TIP_SAMPLES, encoder: EncoderTerms | None = None) -> float:
     """The 95 % bound (the k = 2 max) of the calibration's worst tip error over the whole working
     volume (mm): the quantile of ``max_locations |J dp|`` over samples ``dp ~ N(0, C)``.
 
@@ -267,11 +268,14 @@ def worst_tip_error_bound_mm(params15: np.ndarray, covariance15: np.ndarray, sta
     :data:`_BLOCK` so that memory stays a few megabytes.  With ``C = R R^T`` (``R`` from C's
     eigenvectors) and ``dp = R z``, each location's ``J R`` is formed once, in mm, without the
     directions C leaves at zero (held parameters), and each of the tip's three axes is a product
-    of its own, in single precision: the products are sums of at most 15 terms, so their
+    of its own, in single precision: the products are sums of a few dozen terms at most, so their
     rounding (about 1e-7 of the bound) is far below the quantile's own sampling error (about
-    1 %); benchmarks/bench_worst_case.py prints both paths' bounds and their difference."""
+    1 %); benchmarks/bench_worst_case.py prints both paths' bounds and their difference.
+    ``encoder``'s terms (:class:`calibrate.encoder_model.EncoderTerms`) add their coefficients'
+    columns and covariance."""
     grid = working_volume(station)
     jac = joint_space_jacobian(np.asarray(params15, float), grid.angles_deg)  # (M, 3, 15)
+    jac, covariance15 = with_terms(params15, grid.angles_deg, jac, covariance15, encoder)
     m = jac.shape[0]
     root, keep = _root(covariance15)
     z = _tip_draws(root.shape[0], n_samples)[keep]  # _samples' draws

@@ -45,7 +45,7 @@ import dataclasses
 from collections.abc import Callable, Sequence
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -79,6 +79,9 @@ from daq.store.record import (
     VerificationSummary,
 )
 from daq.store.storage import PoseColumns, Store, StoredPose
+
+if TYPE_CHECKING:
+    from calibrate.encoder_model import EncoderTerms
 
 MIN_POSES = MIN_POSES_TO_FIT  # a fit at all; promotion follows calibration_readiness
 NightlyPromote = Literal["auto", "never", "always", "release"]
@@ -236,7 +239,8 @@ def baseline_on(store: Store, counts: np.ndarray, targets_m: np.ndarray, station
     setups = None if plate_setups is None else tuple(plate_setups)
     active = store.active_calibration()
     params = nominal_vector(station) if active is None else calibration_values(active, station)
-    ev = _evaluated_on_setups(params, counts, targets_m, station, setups, carried)
+    encoder = None if active is None else active.record.fit.encoder
+    ev = _evaluated_on_setups(params, counts, targets_m, station, setups, carried, encoder)
     if active is None:
         return ActiveEvaluation("nominal", ev["sum_rms_m"], residuals_m=ev["residuals_m"], plate_setups=setups)
     return ActiveEvaluation(
@@ -251,9 +255,11 @@ def baseline_on(store: Store, counts: np.ndarray, targets_m: np.ndarray, station
 
 
 def _evaluated_on_setups(params: np.ndarray, counts: np.ndarray, targets_m: np.ndarray, station: StationConfig,
-                         setups: Sequence[int | None] | None, carried: Sequence[int]) -> dict:
-    """:func:`evaluate_params`, with each carried setup's own best placement taken out of the residuals."""
-    ev = evaluate_params(params, counts, targets_m, station)
+                         setups: Sequence[int | None] | None, carried: Sequence[int],
+                         encoder: EncoderTerms | None = None) -> dict:
+    """:func:`evaluate_params` (with the calibration's ``encoder`` terms), with each carried setup's own best
+    placement taken out of the residuals."""
+    ev = evaluate_params(params, counts, targets_m, station, encoder)
     if not carried or setups is None:
         return ev
     from calibrate.metrics import error_measures
