@@ -226,3 +226,26 @@ def test_a_recorded_re_clamp_is_not_read_as_a_drift_of_joint_1(tmp_path):
         store.import_poses(night, station_json=None)  # the same night, its re-clamp not recorded
         (drift,) = track_drift(store, STATION).drifts
         assert drift.joint == 1
+
+
+def test_a_re_clamp_and_an_encoder_harmonic_together_are_both_carried():
+    """A joint-3 first harmonic of 0.4° on every pose and the plate re-clamped (1 mm, 0.2°) for
+    the second half: the fit carries the placement and the harmonic at once, and the poses fit."""
+    from calibrate.simulate import EncoderHarmonics
+
+    rng = np.random.default_rng([7, 4242])
+    true = perturbed_arm(STATION, rng)
+    plan = capture_plan(STATION, 90, rng)
+    harmonic = EncoderHarmonics(amplitude_deg=((0.0, 0.0), (0.0, 0.0), (0.4, 0.0)),
+                                phase_deg=((0.0, 0.0), (0.0, 0.0), (35.0, 0.0)))
+    c1, t1 = simulate_poses(true, STATION, plan[:45], rng, encoder_error=harmonic)
+    c2, t2 = simulate_poses(true, STATION, plan[45:], rng, encoder_error=harmonic,
+                            plate_setup=PlateSetup(dx_mm=1.0, rotation_deg=0.2))
+    tags = PoseTags(sessions=[1] * 45 + [2] * 45, elbows=[e for *_, e in plan], holes=[h for h, _, _ in plan],
+                    plate_setups=[1] * 45 + [2] * 45)
+    rep = run_calibration(np.vstack([c1, c2]), np.vstack([t1, t2]), STATION, FitOptions(holdout=False), tags=tags)
+    (placed,) = rep.placements
+    dx, dy, _dz, rot = placed.terms
+    assert dx == pytest.approx(1.0, abs=0.2) and abs(dy) < 0.3 and rot == pytest.approx(0.2, abs=0.08)
+    assert rep.encoder_terms is not None and [3, 1] in [list(t) for t in rep.encoder_terms["terms"]]
+    assert not rep.goodness_of_fit["fails"]
