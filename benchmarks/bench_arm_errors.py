@@ -247,6 +247,25 @@ def coverage(sel) -> str:
 
 
 def summarise(rows) -> bool:
+    """Print the table a family and flow, then each family's figures in words; whether every
+    target (:func:`_missed_targets`) is met."""
+    worse_total = _family_table(rows)
+    missed = _missed_targets(rows)
+    _encoder_lines(rows)
+    _probe_lines(rows)
+    _plate_lines(rows)
+    _heat_lines(rows)
+    improbable = [r for r in rows if r["fails"]]
+    print(f"\npromotions worse than the calibration they replaced: {worse_total} (goal 0)")
+    print(f"fits that fail (χ² improbable or an error found) that did not exit 3: {sum(r['exit'] != 3 for r in improbable)} of {len(improbable)} "
+          f"(goal 0)")
+    print(f"nightly job: median {np.median([r['nightly_s'] for r in rows]):.2f} s a run")
+    print("targets: " + ("all met" if not missed else "missed: " + "; ".join(missed)))
+    return not missed
+
+
+def _family_table(rows) -> int:
+    """The table, one row a family and flow; the promotions worse than what they replaced."""
     print("\n| family | flow | runs | promoted | worse | fresh error / floor (median) | χ² improbable | "
           "k = 2 covers: all | χ² probable | trusted | exit 3 | decisions | causes |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
@@ -267,8 +286,12 @@ def summarise(rows) -> bool:
                   f"{coverage([r for r in sel if not r['improbable']])} | "
                   f"{coverage([r for r in sel if not r['fails']])} | {sum(r['exit'] == 3 for r in sel)} | "
                   f"{dict(codes)} | {dict(causes) if causes else '-'} |")
+    return worse_total
+
+
+def _encoder_lines(rows) -> None:
+    """The encoder family's terms modelled, named or allowed for, and the bound's width."""
     built_rows = [r for r in rows if "enc_joint" in r]
-    missed = _missed_targets(rows)
     if built_rows:
         named_or = [r for r in built_rows if r["enc_modelled"] or r["cause"] == "encoder_error"]
         wrong = [r for r in built_rows if r["terms"] and not r["enc_modelled"]]
@@ -294,34 +317,44 @@ def summarise(rows) -> bool:
               f"{named[3]}/{built[3]} runs; the joint and harmonic right in {len(right)} of {len(enc)}, "
               f"amplitude within {max(d_amp, default=0):.3f}° (median {np.median(d_amp) if d_amp else 0:.3f}), "
               f"phase within {max(d_phase, default=0):.1f}°")
+
+
+def _probe_lines(rows) -> None:
     probe = [r for r in rows if r["family"] == "probe-mid"]
     if probe:
         named = [r for r in probe if r["cause"] == "probe_changed"]
         off = [abs(r["probe_found"] - r["probe_cut"]) for r in named]
         print(f"probe: named in {len(named)} of {len(probe)} runs; the first pose after the change found within "
               f"{max(off, default=0)} poses (median {np.median(off) if off else 0:.0f})")
+
+
+def _plate_lines(rows) -> None:
+    """The re-clamp family: the placements carried or named, their errors, and each fit the bound misses."""
     plate = [r for r in rows if "plate_carried" in r]
-    if plate:
-        carried = [r for r in plate if r["plate_carried"]]
-        named = [r for r in plate if not r["plate_carried"] and r["cause"] == "plate_moved"]
-        z = np.array([r["plate_error"] / r["plate_std"] for r in carried]).reshape(-1, 4)
-        err = np.array([r["plate_error"] for r in carried]).reshape(-1, 4)
-        print(f"re-clamp: placement carried in {len(carried)}, named plate_moved in {len(named)}, neither in "
-              f"{len(plate) - len(carried) - len(named)} of {len(plate)} runs"
-              + (f"; carried: error in x, y, z, turn RMS {', '.join(f'{v:.3f}' for v in np.sqrt(np.mean(err**2, 0)))}"
-                 f" (mm, mm, mm, deg), within 2 standard errors in {np.mean(np.abs(z) <= 2):.3f} of the terms"
-                 if carried else ""))
-        if carried:
-            std = np.array([r["plate_std"] for r in carried]).reshape(-1, 4)
-            print(f"re-clamp: the carried placements' standard errors in x, y, z, turn: median "
-                  f"{', '.join(f'{v:.3f}' for v in np.median(std, 0))}, largest "
-                  f"{', '.join(f'{v:.3f}' for v in np.max(std, 0))} (mm, mm, mm, deg)")
-        missed = [r for r in plate if r["k2_covers"] is False]
-        for r in missed:
-            print(f"re-clamp: arm {r['arm']} {r['flow']}: worst tip error {r['worst_mm']:.3f} mm over the k = 2 bound "
-                  f"{r['max_k2']:.3f} mm" + ("" if r["plate_error"] is None else ", placement off by "
-                  + ", ".join(f"{e / s:+.1f}" for e, s in zip(r["plate_error"], r["plate_std"]))
-                  + " standard errors in x, y, z, turn"))
+    if not plate:
+        return
+    carried = [r for r in plate if r["plate_carried"]]
+    named = [r for r in plate if not r["plate_carried"] and r["cause"] == "plate_moved"]
+    z = np.array([r["plate_error"] / r["plate_std"] for r in carried]).reshape(-1, 4)
+    err = np.array([r["plate_error"] for r in carried]).reshape(-1, 4)
+    print(f"re-clamp: placement carried in {len(carried)}, named plate_moved in {len(named)}, neither in "
+          f"{len(plate) - len(carried) - len(named)} of {len(plate)} runs"
+          + (f"; carried: error in x, y, z, turn RMS {', '.join(f'{v:.3f}' for v in np.sqrt(np.mean(err**2, 0)))}"
+             f" (mm, mm, mm, deg), within 2 standard errors in {np.mean(np.abs(z) <= 2):.3f} of the terms"
+             if carried else ""))
+    if carried:
+        std = np.array([r["plate_std"] for r in carried]).reshape(-1, 4)
+        print(f"re-clamp: the carried placements' standard errors in x, y, z, turn: median "
+              f"{', '.join(f'{v:.3f}' for v in np.median(std, 0))}, largest "
+              f"{', '.join(f'{v:.3f}' for v in np.max(std, 0))} (mm, mm, mm, deg)")
+    for r in (r for r in plate if r["k2_covers"] is False):
+        print(f"re-clamp: arm {r['arm']} {r['flow']}: worst tip error {r['worst_mm']:.3f} mm over the k = 2 bound "
+              f"{r['max_k2']:.3f} mm" + ("" if r["plate_error"] is None else ", placement off by "
+              + ", ".join(f"{e / s:+.1f}" for e, s in zip(r["plate_error"], r["plate_std"]))
+              + " standard errors in x, y, z, turn"))
+
+
+def _heat_lines(rows) -> None:
     heat = [r for r in rows if "err_uncompensated" in r]
     if heat:
         gain = [r["err_uncompensated"] / r["err_candidate"] for r in heat]
@@ -329,13 +362,6 @@ def summarise(rows) -> bool:
               f"median {np.median(gain):.4f}, range {min(gain):.4f}-{max(gain):.4f} ({len(heat)} fits); "
               f"with it / floor median {np.median([r['err_candidate'] / r['floor'] for r in heat]):.4f}, "
               f"without {np.median([r['err_uncompensated'] / r['floor'] for r in heat]):.4f}")
-    improbable = [r for r in rows if r["fails"]]
-    print(f"\npromotions worse than the calibration they replaced: {worse_total} (goal 0)")
-    print(f"fits that fail (χ² improbable or an error found) that did not exit 3: {sum(r['exit'] != 3 for r in improbable)} of {len(improbable)} "
-          f"(goal 0)")
-    print(f"nightly job: median {np.median([r['nightly_s'] for r in rows]):.2f} s a run")
-    print("targets: " + ("all met" if not missed else "missed: " + "; ".join(missed)))
-    return not missed
 
 
 #: the issue's goals for the encoder family and the ordinary sets (docs/calibration.md)
