@@ -57,6 +57,7 @@ from daq.nightly.conformity_pages import (
     plot_checks,
 )
 from daq.nightly.figures import colorbar_axes, fixed_figure
+from daq.nightly.verification_model import PointRef, VerificationRecord
 from daq.nightly.verify import describe_point, verification_poses, verify_calibration
 from daq.store.names import SIMULATED_SERIAL_PREFIX
 from daq.store.record import PlacementRecord
@@ -157,7 +158,7 @@ class Replaced:
     holdout_sum_rms_m: float | None
     values: tuple[float, ...] | None
     created_utc: str | None
-    verification: dict[str, Any] | None = None  # its verification's stored form, on the same points
+    verification: VerificationRecord | None = None  # its verification, on the same points
 
 
 @dataclass(frozen=True)
@@ -186,7 +187,7 @@ class Certificate:
     capture_last_utc: str | None
     used_pose_ids: tuple[int, ...]
     excluded: tuple[ExcludedPose, ...]
-    verification: dict[str, Any] | None  # the verification's stored form (VerificationResult.to_dict()), hashed
+    verification: VerificationRecord | None  # the verification (its JSON form is what the number's hash covers)
     verification_note: str | None
     uncertainty: tuple[PlateUncertainty, ...] | None
     replaced: Replaced | None
@@ -294,19 +295,20 @@ def gather_certificate(store: Store, cal: StoredCalibration, station: StationCon
         for p in store.poses(purpose="calibration", only_excluded=True)
         if p.id not in used and p.created_utc <= cal.created_utc
     )
-    verification, note = None, None
+    document, note = None, None
     try:
-        verification = verify_calibration(store, station, mpe, cal, vpts, record=False, artefacts=artefacts).to_dict()
+        document = verify_calibration(store, station, mpe, cal, vpts, record=False, artefacts=artefacts).to_dict()
     except InputError as err:
         note = str(err)
+    verification = None if document is None else VerificationRecord.parse(document)
     cov = cal.record.fit.covariance_matrix
     uncertainty = tuple(plate_uncertainty(np.asarray(cal.values), cov, station)) if cov is not None else None
     ident = np.array(cal.record.fit.identified or (False,) * len(PARAM_NAMES), dtype=bool)
     corr = correlation_matrix(cov, ident) if cov is not None and ident.any() else None
     replaced = _replaced(store, cal, station, mpe, vpts)
     checks, replaced_out = _interim_checks(store, cal.id, replaced.id)
-    v_sha = None if verification is None else hashlib.sha256(
-        json.dumps(json_safe(verification), sort_keys=True, allow_nan=False).encode("utf-8")).hexdigest()
+    v_sha = None if document is None else hashlib.sha256(
+        json.dumps(json_safe(document), sort_keys=True, allow_nan=False).encode("utf-8")).hexdigest()
     numbered = (store.certificate_number(cal.id, v_sha, simulated) if issue
                 else store.issued_certificate(cal.id, v_sha, simulated))
     return Certificate(
@@ -356,8 +358,8 @@ def _replaced(store: Store, cal: StoredCalibration, station: StationConfig, mpe:
     verification = None
     if vpts and (prev is not None or prev_id is None):
         try:
-            verification = verify_calibration(store, station, mpe, prev, poses=vpts,
-                                              record=False).to_dict(include_pairs=False)
+            verification = VerificationRecord.parse(verify_calibration(
+                store, station, mpe, prev, poses=vpts, record=False).to_dict(include_pairs=False))
         except InputError:
             pass
     return Replaced(
@@ -374,13 +376,13 @@ def _replaced(store: Store, cal: StoredCalibration, station: StationConfig, mpe:
 # ------------------------------------------------------------------- plots
 
 
-def plot_length_errors(v: dict[str, Any], mpe: VerificationConfig) -> Figure:
+def plot_length_errors(v: VerificationRecord, mpe: VerificationConfig) -> Figure:
     """E against nominal length with the ±MPE_E lines (the standard's chart)."""
     fig = fixed_figure(8, 4.5, left_in=0.85, right_in=0.2, top_in=0.4, bottom_in=0.6)
     ax = fig.subplots()
-    pairs = v["length"].get("pairs") or []
-    ln = np.array([p["nominal_length_mm"] for p in pairs])
-    e = np.array([p["e_mm"] for p in pairs])
+    pairs = v.length.pairs or ()
+    ln = np.array([p.nominal_length_mm for p in pairs])
+    e = np.array([p.e_mm for p in pairs])
     limit = mpe.mpe_e_mm(ln) if ln.size else np.zeros(0)
     ok = np.abs(e) <= limit + 1e-9
     ax.scatter(ln[ok], e[ok], s=10, color="tab:blue", label="within MPE_E")
@@ -397,17 +399,17 @@ def plot_length_errors(v: dict[str, Any], mpe: VerificationConfig) -> Figure:
     ax.set_xlim(0.0, top)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8, loc="lower left")
-    ax.set_title(f"Length test: {v['length']['n_pairs']} lengths between verification points")
+    ax.set_title(f"Length test: {v.length.n_pairs} lengths between verification points")
     return fig
 
 
-def plot_articulation(v: dict[str, Any], mpe: VerificationConfig) -> Figure:
+def plot_articulation(v: VerificationRecord, mpe: VerificationConfig) -> Figure:
     """The spread of every location against MPE_L."""
-    locs = v["articulation"].get("locations") or []
+    locs = v.articulation.locations
     fig = fixed_figure(8, 4, left_in=0.85, right_in=0.2, top_in=0.4, bottom_in=1.15)
     ax = fig.subplots()
-    names = [f"{s['hole']}@{s['height_mm']:g}" for s in locs]
-    spreads = [s["spread_mm"] for s in locs]
+    names = [f"{s.hole}@{s.height_mm:g}" for s in locs]
+    spreads = [s.spread_mm for s in locs]
     colors = ["tab:red" if s > mpe.articulation_mm + 1e-9 else "tab:blue" for s in spreads]
     ax.bar(np.arange(len(locs)), spreads, color=colors)
     ax.axhline(mpe.articulation_mm, color="k", ls="--", lw=1, label=f"MPE_L = {mpe.articulation_mm:g} mm")
@@ -469,7 +471,7 @@ def certificate_plots(cert: Certificate, station: StationConfig, png) -> dict[st
     v = cert.verification
     if v is not None:
         out["verification_length.png"] = lambda: png(plot_length_errors(v, cert.mpe))
-        if v["articulation"]["locations"]:
+        if v.articulation.locations:
             out["verification_articulation.png"] = lambda: png(plot_articulation(v, cert.mpe))
     maps, corr = cert.uncertainty, cert.correlation
     if maps:
@@ -505,8 +507,8 @@ def _mm3(v: float | None) -> str:
     return "—" if v is None else f"{v:.3f} mm"
 
 
-def _where(p: dict[str, Any]) -> str:
-    return describe_point(p, words=True)
+def _where(p: PointRef) -> str:
+    return describe_point(p.model_dump(), words=True)
 
 
 def _fig(name: str, images: dict[str, bytes], caption: str, uri) -> str:
@@ -624,20 +626,22 @@ def _results_html(cert: Certificate, images: dict[str, bytes], uri) -> str:
     v = cert.verification
     if v is None:
         return f"<h2>Results</h2><p>Verification not done: {_esc(cert.verification_note)}.</p>"
-    wp, wl = v["length"]["worst"], v["articulation"]["worst"]
+    wp, wl = v.length.worst, v.articulation.worst
     wl_txt = ("no location has two points" if wl is None else
-              f"{_esc(wl['hole'])} at {wl['height_mm']:g} mm: {wl['spread_mm']:.3f} mm over {wl['n_points']} "
-              f"points (elbows {_esc(', '.join(e or '?' for e in wl['elbows']))}; MPE_L {wl['mpe_mm']:g} mm)")
+              f"{_esc(wl.hole)} at {wl.height_mm:g} mm: {wl.spread_mm:.3f} mm over {wl.n_points} "
+              f"points (elbows {_esc(', '.join(e or '?' for e in wl.elbows))}; MPE_L {wl.mpe_mm:g} mm)")
+    wp_txt = ("no pair of locations" if wp is None else
+              f"{_esc(_where(wp.a))} — {_esc(_where(wp.b))}: nominal {wp.nominal_length_mm:.3f} mm,\n"
+              f" measured {wp.measured_length_mm:.3f} mm, E {wp.e_mm:+.3f} mm (MPE_E {wp.mpe_mm:.3f} mm)")
     return f"""
 <h2>Results: verification on the plate (ISO 10360-12 style)</h2>
 <table class=facts id=results>
-<tr><td>result</td><td>{'PASSED' if v['passed'] else 'FAILED: ' + _esc('; '.join(v['failures']))}</td></tr>
-<tr><td>verification points</td><td>{v['n_points']}</td></tr>
-<tr><td>length test</td><td>{v['length']['n_pairs']} lengths; E max {_mm3(v['length']['e_max_mm'])},
- E RMS {_mm3(v['length']['e_rms_mm'])}</td></tr>
-<tr><td>worst pair</td><td>{_esc(_where(wp['a']))} — {_esc(_where(wp['b']))}: nominal {wp['nominal_length_mm']:.3f} mm,
- measured {wp['measured_length_mm']:.3f} mm, E {wp['e_mm']:+.3f} mm (MPE_E {wp['mpe_mm']:.3f} mm)</td></tr>
-<tr><td>articulation test</td><td>{v['articulation']['n_locations']} locations; L max {_mm3(v['articulation']['l_max_mm'])}</td></tr>
+<tr><td>result</td><td>{'PASSED' if v.passed else 'FAILED: ' + _esc('; '.join(v.failures))}</td></tr>
+<tr><td>verification points</td><td>{v.n_points}</td></tr>
+<tr><td>length test</td><td>{v.length.n_pairs} lengths; E max {_mm3(v.length.e_max_mm)},
+ E RMS {_mm3(v.length.e_rms_mm)}</td></tr>
+<tr><td>worst pair</td><td>{wp_txt}</td></tr>
+<tr><td>articulation test</td><td>{v.articulation.n_locations} locations; L max {_mm3(v.articulation.l_max_mm)}</td></tr>
 <tr><td>worst location</td><td>{wl_txt}</td></tr>
 </table>
 {_fig("verification_length.png", images, "Length error E against nominal length, with the ±MPE_E lines.", uri)}
@@ -647,33 +651,33 @@ def _results_html(cert: Certificate, images: dict[str, bytes], uri) -> str:
 
 def _test_uncertainty_html(cert: Certificate) -> str:
     v = cert.verification
-    if v is None or not v.get("test_uncertainty"):
+    if v is None or v.test_uncertainty is None:
         return "<h2>Test uncertainty</h2><p>Not available: no verification.</p>"
-    tu = v["test_uncertainty"]
+    tu = v.test_uncertainty
     st = cert.fitted_station
-    u_p = tu["u_probe_mm"]
+    u_p = tu.u_probe_mm
     probe = ("not known: no location has two points" if u_p is None else
-             f"{u_p:.4f} mm (pooled scatter of the articulation test, {tu['probe_dof']} degrees of freedom)")
-    ul = "—" if tu["U_l_mm"] is None else f"{tu['U_l_mm']:.3f} mm"
+             f"{u_p:.4f} mm (pooled scatter of the articulation test, {tu.probe_dof} degrees of freedom)")
+    ul = "—" if tu.U_l_mm is None else f"{tu.U_l_mm:.3f} mm"
     model = ""
-    if v["length"].get("u_e_max_mm") is not None:
-        ule = v["articulation"].get("u_l_max_mm")
+    if v.length.u_e_max_mm is not None:
+        ule = v.articulation.u_l_max_mm
         model = (f"<p>The calibration's own share, from its parameter covariance, is given with the model below: "
-                 f"σ (k = 1) of the worst E {v['length']['u_e_max_mm']:.3f} mm"
+                 f"σ (k = 1) of the worst E {v.length.u_e_max_mm:.3f} mm"
                  + ("" if ule is None else f", of the worst spread {ule:.3f} mm") + ".</p>")
     return f"""<section class=keep>
 <h2>Test uncertainty</h2>
-<p>Expanded uncertainty U (k = {tu['k']:g}) of the test, from the reference plate, the gauge blocks and the probing
+<p>Expanded uncertainty U (k = {tu.k:g}) of the test, from the reference plate, the gauge blocks and the probing
 repeatability; each figure is the standard uncertainty σ (k = 1) of one probed point. The probing repeatability is
 the scatter of the articulation test, which holds what the model gets wrong between elbows as well as the seating
 of the tip: an upper bound.</p>
 <table id=test-uncertainty><tr><th>contribution</th><th>σ (k = 1), one point</th><th>in U_E</th><th>in U_L</th></tr>
-<tr><td>plate hole position (±{_um(st.plate.hole_tolerance_m)}, uniform)</td><td>{tu['u_hole_mm']:.4f} mm</td>
+<tr><td>plate hole position (±{_um(st.plate.hole_tolerance_m)}, uniform)</td><td>{tu.u_hole_mm:.4f} mm</td>
 <td>both points</td><td>cancels (one hole)</td></tr>
-<tr><td>gauge blocks (±{_um(st.gauge_blocks.tolerance_m)}, uniform)</td><td>{tu['u_gauge_mm']:.4f} mm</td>
+<tr><td>gauge blocks (±{_um(st.gauge_blocks.tolerance_m)}, uniform)</td><td>{tu.u_gauge_mm:.4f} mm</td>
 <td>both points</td><td>cancels (one height)</td></tr>
 <tr><td>probing repeatability</td><td>{_esc(probe)}</td><td>both points</td><td>both points</td></tr>
-<tr><th>expanded uncertainty U (k = {tu['k']:g})</th><th></th><th>U_E = {tu['U_e_mm']:.3f} mm</th><th>U_L = {ul}</th></tr>
+<tr><th>expanded uncertainty U (k = {tu.k:g})</th><th></th><th>U_E = {tu.U_e_mm:.3f} mm</th><th>U_L = {ul}</th></tr>
 </table>
 {model}</section>"""
 
@@ -683,9 +687,9 @@ def _decision_html(cert: Certificate) -> str:
     if v is None:
         return ""
     if cert.mpe.guard_band:
-        gl = v.get("guard_band_l_mm", v["guard_band_mm"])
+        gl = v.guard_band_of_l_mm
         text = (f"ISO 14253-1 conformance zone: the test uncertainty U is taken into account. A length passes when "
-                f"|E| ≤ MPE_E(L) − U_E ({v['guard_band_mm']:.3f} mm) and the articulation test when "
+                f"|E| ≤ MPE_E(L) − U_E ({v.guard_band_mm:.3f} mm) and the articulation test when "
                 f"L ≤ MPE_L − U_L ({gl:.3f} mm).")
     else:
         text = ("ISO 14253-1 simple acceptance: the test uncertainty U is not taken into account. A length passes "
@@ -696,11 +700,11 @@ def _decision_html(cert: Certificate) -> str:
 
 def _deviations_html(cert: Certificate) -> str:
     st = cert.fitted_station
-    v = cert.verification or {}
-    pairs = (v.get("length") or {}).get("pairs") or []
-    longest = max((p["nominal_length_mm"] for p in pairs), default=None)
-    locs = (v.get("articulation") or {}).get("locations") or []
-    most = max((loc["n_points"] for loc in locs), default=0)
+    v = cert.verification
+    pairs = () if v is None else v.length.pairs or ()
+    longest = max((p.nominal_length_mm for p in pairs), default=None)
+    locs = () if v is None else v.articulation.locations
+    most = max((loc.n_points for loc in locs), default=0)
     heights = ", ".join(f"{h:g}" for h in st.plate.heights_mm)
     items = [
         "Test lengths are hole-to-hole distances of the reference plate (known to its hole tolerance), not "
@@ -778,13 +782,13 @@ def _verdict_html(cert: Certificate) -> str:
     v, mpe = cert.verification, cert.mpe
     if v is None:
         return f"<p class=verdict>Verification: not done — {_esc(cert.verification_note)}.</p>"
-    word = "PASSED" if v["passed"] else "FAILED"
-    why = "" if v["passed"] else " (" + _esc("; ".join(v["failures"])) + ")"
-    return (f"<p class='verdict {'pass' if v['passed'] else 'fail'}'>Verification {word}{why}: "
-            f"the largest length error is {_mm3(v['length']['e_max_mm'])} over {v['length']['n_pairs']} "
+    word = "PASSED" if v.passed else "FAILED"
+    why = "" if v.passed else " (" + _esc("; ".join(v.failures)) + ")"
+    return (f"<p class='verdict {'pass' if v.passed else 'fail'}'>Verification {word}{why}: "
+            f"the largest length error is {_mm3(v.length.e_max_mm)} over {v.length.n_pairs} "
             f"lengths (MPE_E = {mpe.length_a_mm:g} mm + L/{mpe.length_k:g}) and the largest articulation "
-            f"spread is {_mm3(v['articulation']['l_max_mm'])} over {v['articulation']['n_locations']} "
-            f"locations (MPE_L = {mpe.articulation_mm:g} mm), on {v['n_points']} verification points. "
+            f"spread is {_mm3(v.articulation.l_max_mm)} over {v.articulation.n_locations} "
+            f"locations (MPE_L = {mpe.articulation_mm:g} mm), on {v.n_points} verification points. "
             f"{_esc(decision_sentence(v))}</p>")
 
 
@@ -885,12 +889,12 @@ def _comparison_html(cert: Certificate) -> str:
     lines.append(f"<tr><td>ΣRMS on this calibration's poses</td><td>{cert.figures.sum_rms_txt}</td>"
                  f"<td>{'—' if base is None else f'{base * 1e3:.3f} mm'}</td></tr>")
     rv = r.verification
-    for label, part, key in (("E max", "length", "e_max_mm"), ("L max", "articulation", "l_max_mm")):
-        a = None if this_v is None else this_v[part][key]
-        b = None if rv is None else rv[part][key]
+    for label, figure in (("E max", lambda r: r.length.e_max_mm), ("L max", lambda r: r.articulation.l_max_mm)):
+        a = None if this_v is None else figure(this_v)
+        b = None if rv is None else figure(rv)
         lines.append(f"<tr><td>{label} (verification points)</td><td>{_mm3(a)}</td><td>{_mm3(b)}</td></tr>")
-    pa = "—" if this_v is None else ("passed" if this_v["passed"] else "failed")
-    pb = "—" if rv is None else ("passed" if rv["passed"] else "failed")
+    pa = "—" if this_v is None else ("passed" if this_v.passed else "failed")
+    pb = "—" if rv is None else ("passed" if rv.passed else "failed")
     lines.append(f"<tr><td>verification</td><td>{pa}</td><td>{pb}</td></tr></table>")
     if r.values is not None:
         lines.append("<table><tr><th>parameter</th><th>this calibration</th><th>" + _esc(r.label)

@@ -13,6 +13,7 @@ from matplotlib.figure import Figure
 from calibrate.conformity import Conformity
 from calibrate.control import ControlVerdict
 from daq.nightly.figures import fixed_figure
+from daq.nightly.verification_model import VerificationRecord
 
 CHECKS_PLOT = "interim_checks.png"
 
@@ -21,38 +22,38 @@ def _esc(v: Any) -> str:
     return html.escape(str(v), quote=True)
 
 
-def decision_sentence(v: dict[str, Any]) -> str:
-    """The ISO 14253-1 decision of a verification (``to_dict()``) in one sentence, or "" for a result
+def decision_sentence(v: VerificationRecord) -> str:
+    """The ISO 14253-1 decision of a verification in one sentence, or "" for a result
     stored before verifications decided with three outcomes."""
-    conf = v.get("conformity")
-    if not conf:
+    conf = v.conformity
+    if conf is None:
         return ""
-    words = Conformity(conf["decision"]).words()
-    g = conf.get("governing")
-    gov = "" if g is None else (f", governed by the {g['kind']} {g['what']}: {g['value_mm']:.3f} mm against "
-                                f"MPE {g['mpe_mm']:.3f} mm with U = {g['U_mm']:.3f} mm (k = 2)")
-    why = "".join(f"; {r}" for r in conf.get("reasons") or ())
+    words = Conformity(conf.decision).words()
+    g = conf.governing
+    gov = "" if g is None else (f", governed by the {g.kind} {g.what}: {g.value_mm:.3f} mm against "
+                                f"MPE {g.mpe_mm:.3f} mm with U = {g.U_mm:.3f} mm (k = 2)")
+    why = "".join(f"; {r}" for r in conf.reasons)
     return f"Decision (ISO 14253-1): {words}{gov}{why}."
 
 
-def conformity_html(v: dict[str, Any] | None) -> str:
+def conformity_html(v: VerificationRecord | None) -> str:
     """The certificate's statement of the decision with three outcomes, its U and the repeatability."""
-    if v is None or not v.get("conformity"):
+    if v is None or v.conformity is None:
         return ""
-    rep = v.get("repeatability")
+    rep = v.repeatability
     rep_txt = ("not known (no repeated seating and no articulation test)" if rep is None else
-               f"σ = {rep['u_mm']:.4f} mm (k = 1) from {_esc(rep['source'])}, {rep['dof']} degrees of freedom")
-    bar = v.get("bar")
+               f"σ = {rep.u_mm:.4f} mm (k = 1) from {_esc(rep.source)}, {rep.dof} degrees of freedom")
+    bar = v.bar
     bar_txt = ""
-    if bar:
-        when = "entered" if bar["temperature_entered"] else "not entered: the middle of the allowed range"
-        rows = "".join(f"<tr><td>{_esc(p['position'])}</td><td>{p['n_a']} / {p['n_b']}</td>"
-                       f"<td>{p['measured_mm']:.4f}</td><td>{p['e_mm']:+.4f}</td><td>{p['mpe_mm']:.3f}</td>"
-                       f"<td>{p['U_mm']:.4f}</td></tr>" for p in bar["positions"])
-        bar_txt = (f"<p>Independent artefact: {_esc(bar['kind'].replace('_', ' '))} {_esc(bar['artefact'])}, "
-                   f"{bar['calibrated_length_mm']:.4f} mm at 20 °C (certificate {_esc(bar['certificate'] or 'not named')}), "
-                   f"at {bar['temperature_c']:.1f} °C ({when}); σ (k = 1): calibration {bar['u_cal_mm']:.4f} mm, temperature "
-                   f"{bar['u_thermal_mm']:.4f} mm, repeatability {bar['u_repeat_mm']:.4f} mm.</p>"
+    if bar is not None:
+        when = "entered" if bar.temperature_entered else "not entered: the middle of the allowed range"
+        rows = "".join(f"<tr><td>{_esc(p.position)}</td><td>{p.n_a} / {p.n_b}</td>"
+                       f"<td>{p.measured_mm:.4f}</td><td>{p.e_mm:+.4f}</td><td>{p.mpe_mm:.3f}</td>"
+                       f"<td>{p.U_mm:.4f}</td></tr>" for p in bar.positions)
+        bar_txt = (f"<p>Independent artefact: {_esc(bar.kind.replace('_', ' '))} {_esc(bar.artefact)}, "
+                   f"{bar.calibrated_length_mm:.4f} mm at 20 °C (certificate {_esc(bar.certificate or 'not named')}), "
+                   f"at {bar.temperature_c:.1f} °C ({when}); σ (k = 1): calibration {bar.u_cal_mm:.4f} mm, temperature "
+                   f"{bar.u_thermal_mm:.4f} mm, repeatability {bar.u_repeat_mm:.4f} mm.</p>"
                    "<table id=bar-test><tr><th>position</th><th>seatings A / B</th><th>measured (mm)</th>"
                    f"<th>E (mm)</th><th>MPE_E (mm)</th><th>U (k = 2, mm)</th></tr>{rows}</table>")
     return (f"<section class=keep><h2>Decision with three outcomes</h2><p id=conformity>"
