@@ -50,6 +50,7 @@ EDGE_FUNCTIONS = {
     "daq/cli/sim_cmds.py": ("_request_of",),
     "daq/service/planning.py": ("plan_dict",),
     "daq/nightly/measure.py": ("Measurement.to_dict",),
+    "daq/nightly/run.py": ("NightlyVerification.candidate_document", "NightlyVerification.document"),
     "daq/service/commands.py": ("StationService.reading_dict",),
     "firmware_sim/api.py": ("BoardApi.status", "BoardApi._link_status"),
     "firmware_sim/board.py": ("SimulatedBoard._link_status",),

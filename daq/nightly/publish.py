@@ -19,7 +19,7 @@ from calibrate.gof import location_groups
 from calibrate.json_safe import json_safe
 from calibrate.progress import ProgressCallback, report_step
 from daq.nightly.compare import OtherMethods, report_histories
-from daq.nightly.run import one_blas_thread
+from daq.nightly.run import NightlyVerification, one_blas_thread
 from daq.settings import Settings
 from daq.store.files import Output, write_atomic
 from daq.store.storage import Store, StoredCalibration
@@ -101,12 +101,13 @@ def nightly_folder(root: Path, calibration_id: int, now: datetime | None = None)
 
 
 def publish_nightly(store: Store, cal: StoredCalibration, settings: Settings, root: Path,
-                    verification: dict[str, Any] | None, now: datetime | None = None) -> PublishedReport:
+                    verification: NightlyVerification | None, now: datetime | None = None) -> PublishedReport:
     """Write the nightly run's verification (``verification.json``: the candidate's and the
     baseline's, or why it was skipped) and the candidate's certificate into a dated folder."""
     out = nightly_folder(root, cal.id, now)
     published = build_report(store, cal, settings, out, OtherMethods(fit_missing=False))
-    body = json.dumps(json_safe({"calibration_id": cal.id, "verification": verification}), indent=2,
+    body = json.dumps(json_safe({"calibration_id": cal.id,
+                                "verification": None if verification is None else verification.document(cal.id)}), indent=2,
                       allow_nan=False) + "\n"
     path = write_atomic(out / "verification.json", body, protect=[settings.db], output=NIGHTLY_VERIFICATION)
     return PublishedReport([*published.files, path], published.certificate_number)

@@ -82,6 +82,7 @@ from daq.store.storage import PoseColumns, Store, StoredPose
 
 if TYPE_CHECKING:
     from calibrate.encoder_model import EncoderTerms
+    from calibrate.verification import VerificationResult
 
 MIN_POSES = MIN_POSES_TO_FIT  # a fit at all; promotion follows calibration_readiness
 NightlyPromote = Literal["auto", "never", "always", "release"]
@@ -104,7 +105,7 @@ class NightlyResult:
     left_out: list[Outlier] = field(default_factory=list)  # flagged, left out of the fit, not excluded
     baseline: ActiveEvaluation | None = None
     exit_code: int = 0
-    verification: dict[str, Any] | None = None  # both results as stored ({"candidate", "baseline"}) or {"skipped"}
+    verification: NightlyVerification | None = None  # both results on the verification points, or why not
     drift: Any = None  # daq.nightly.drift.DriftFinding: tonight against the calibration in service
 
     @property
@@ -368,8 +369,7 @@ def calibrate_and_promote(
                                [p.setup for p in report.placements])
         decision = _drift_named(finding, decide_promotion(report, baseline, policy, outliers=blocking))
         checked = _verify_both(store, station, report, options.verification_mpe)
-        if checked.candidate is not None and decision.promoted and policy.mode == "auto":
-            decision = verification_blocks(checked.candidate, checked.baseline, baseline.label) or decision
+        decision = _verified_decision(decision, checked, policy, baseline)
         rules = decision
         if options.release:  # judged by the rules, put in service only by a person
             decision = _awaiting_release(rules)
@@ -379,8 +379,17 @@ def calibrate_and_promote(
     return NightlyResult(
         report=report, record=record, calibration_id=cid, decision=decision,
         outliers=outliers, excluded=guarded.excluded, left_out=guarded.left_out, baseline=baseline,
-        exit_code=_exit_code(rules, blocking, report), verification=checked.stored(cid), drift=finding,
+        exit_code=_exit_code(rules, blocking, report), verification=checked, drift=finding,
     )
+
+
+def _verified_decision(decision: Decision, checked: NightlyVerification, policy: PromotionPolicy,
+                       baseline: ActiveEvaluation) -> Decision:
+    """The rules' decision once the verification is known: in the ``auto`` mode a promotion the
+    verification blocks (:func:`daq.nightly.promotion.verification_blocks`) is not made."""
+    if checked.candidate is not None and decision.promoted and policy.mode == "auto":
+        return verification_blocks(checked.candidate, checked.baseline, baseline.label) or decision
+    return decision
 
 
 def _at_reference_temperature(store: Store, station: StationConfig, poses: PoseColumns
@@ -406,7 +415,7 @@ def _awaiting_release(rules: Decision) -> Decision:
 
 
 def _calibration_record(station: StationConfig, guarded: _Guarded, baseline: ActiveEvaluation,
-                        checked: _Verified, decision: Decision, recommended: bool | None) -> CalibrationRecord:
+                        checked: NightlyVerification, decision: Decision, recommended: bool | None) -> CalibrationRecord:
     """The calibration's record as stored: the fit, its outliers, the baseline, the verification, the decision."""
     report = guarded.report
     return CalibrationRecord(
@@ -598,7 +607,7 @@ def guard_residuals_m(params15: np.ndarray, counts: np.ndarray, targets_m: np.nd
 
 
 def _store(store: Store, station: StationConfig, record: CalibrationRecord, guarded: _Guarded,
-           fit: FitOptions, checked: _Verified, baseline: ActiveEvaluation) -> int:
+           fit: FitOptions, checked: NightlyVerification, baseline: ActiveEvaluation) -> int:
     """Exclude the outliers, store the calibration (active when promoted) and both verifications."""
     report, poses = guarded.report, guarded.fitted
     for o in guarded.excluded:
@@ -613,10 +622,10 @@ def _store(store: Store, station: StationConfig, record: CalibrationRecord, guar
         method=fit.method, param_set=fit.param_set_name, seed=fit.seed, station_json=station.model_dump_json(),
         activate=record.decision.promoted, actor=NIGHTLY_ACTOR,
     )
-    both = checked.stored(cid)
-    if both is not None and "candidate" in both:
-        store.add_verification(both["candidate"], cid, source="nightly")
-        store.add_verification(both["baseline"], baseline.calibration_id, source="nightly")
+    if checked.candidate is not None and checked.baseline is not None:
+        store.add_verification(checked.candidate_document(cid), cid, source="nightly")
+        store.add_verification(checked.baseline.to_dict(include_pairs=False), baseline.calibration_id,
+                               source="nightly")
     return cid
 
 
@@ -637,23 +646,29 @@ def fit_steps(stage: str, callback: Callable[[int, float], object] | None, progr
 
 
 @dataclass(frozen=True)
-class _Verified:
-    """The candidate and the baseline on the verification points, or why they were not measured."""
+class NightlyVerification:
+    """The candidate and the baseline on the verification points, or why they were not measured
+    (neither, and no reason: there were no verification points)."""
 
-    candidate: Any = None  # calibrate.verification.VerificationResult
-    baseline: Any = None
+    candidate: VerificationResult | None = None
+    baseline: VerificationResult | None = None
     skipped: str | None = None
 
-    def stored(self, calibration_id: int) -> dict[str, Any] | None:
-        """Both results as the verifications table holds them, or why they were not measured."""
-        if self.candidate is None:
+    def candidate_document(self, calibration_id: int) -> dict[str, Any]:
+        """The candidate's result as the verifications table holds it, named by its calibration."""
+        assert self.candidate is not None
+        return {**self.candidate.to_dict(include_pairs=False), "calibration_id": calibration_id}
+
+    def document(self, calibration_id: int) -> dict[str, Any] | None:
+        """Both results as the verifications table holds them (``{"candidate", "baseline"}``), or why
+        they were not measured (``{"skipped"}``); None: no verification points."""
+        if self.candidate is None or self.baseline is None:
             return None if self.skipped is None else {"skipped": self.skipped}
-        candidate = self.candidate.to_dict(include_pairs=False)
-        candidate["calibration_id"] = calibration_id
-        return {"candidate": candidate, "baseline": self.baseline.to_dict(include_pairs=False)}
+        return {"candidate": self.candidate_document(calibration_id),
+                "baseline": self.baseline.to_dict(include_pairs=False)}
 
     def summary(self) -> VerificationPair | None:
-        if self.candidate is None:
+        if self.candidate is None or self.baseline is None:
             return None
         keys = ("model", "n_points", "length", "articulation", "passed")
         cand = {k: v for k, v in json_safe(self.candidate.to_dict(include_pairs=False)).items() if k in keys}
@@ -662,20 +677,20 @@ class _Verified:
                                 baseline=VerificationSummary.model_validate(base))
 
 
-def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) -> _Verified:
+def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) -> NightlyVerification:
     """The candidate and the baseline verified on the verification points (none: nothing to verify)."""
     from calibrate.verification import VerificationConfig, verify_model
     from daq.nightly.verify import poses_of, verification_poses, verify_calibration
 
     pts = verification_poses(store, station)  # those taken with the probe in use
     if not pts:
-        return _Verified()
+        return NightlyVerification()
     mpe = mpe or VerificationConfig()
     try:
         cand = verify_model(np.asarray(report.estimated, float), poses_of(pts), station, mpe,
                             covariance=np.asarray(report.covariance, float), label="candidate")
         base = verify_calibration(store, station, mpe, store.active_calibration(), poses=pts, record=False)
     except InputError as err:
-        return _Verified(skipped=str(err))
-    return _Verified(cand, base)
+        return NightlyVerification(skipped=str(err))
+    return NightlyVerification(cand, base)
 
