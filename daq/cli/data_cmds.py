@@ -14,6 +14,7 @@ import io
 import itertools
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -25,6 +26,7 @@ from daq.numbers import id_arg, seed_arg, temperature_arg
 
 if TYPE_CHECKING:
     from daq.settings import Settings
+    from daq.store.record import FitRecord
 
 U_COLUMNS = ("ux_m", "uy_m", "uz_m")
 """Standard uncertainty (k = 1) of each predicted coordinate, metres."""
@@ -161,7 +163,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result, allow_nan=False))
     else:
-        print(format_report(result))
+        print(format_report(run.record.fit, RunHeadline(run.calibration_id, run.promoted, run.decision.reason)))
     line = run.log_line()
     if published is not None:
         line += f"; verification and {published.certificate_words} written to {published.files[0].parent}"
@@ -197,99 +199,94 @@ def _pct(v: float | None) -> str:
     return "-" if v is None else f"{v:.1f} %"
 
 
-def format_report(r: dict[str, Any]) -> str:
-    """A calibration report as text, laid out like the source paper's tables.
+@dataclass(frozen=True)
+class RunHeadline:
+    """What the text report states of a nightly run beyond its fit: which calibration, and the decision."""
 
-    Parameters
-    ----------
-    r : dict
-        ``CalibrationReport.to_dict()`` (JSON-safe), optionally with
-        ``calibration_id``, ``promoted`` and ``promotion_reason``
-        (:func:`calibration_document`).
-    """
-    lines = []
-    head = f"calibration {r['calibration_id']}: " if "calibration_id" in r else ""
-    lines.append(
-        f"{head}method {r['method']}, parameter set {r['params']}, {r['n_poses']} poses"
-        + (f", seed {r['seed']}" if r.get("seed") is not None else "")
-    )
-    lines.append("")
-    plausible = not r.get("implausible")
-    gain_head = "improvement" if plausible else "change"
+    calibration_id: int
+    promoted: bool
+    promotion_reason: str
+
+
+def format_report(fit: FitRecord, run: RunHeadline) -> str:
+    """A calibration report as text, laid out like the source paper's tables: the fit's figures
+    (``fit``, as the calibration record holds them) and the run's decision."""
+    lines = [f"calibration {run.calibration_id}: method {fit.method}, parameter set {fit.params}, {fit.n_poses} poses",
+             ""]
+    gain_head = "improvement" if not fit.implausible else "change"
     lines.append(f"{'':16}{'nominal':>12}{'estimated':>12}{gain_head:>14}")
-    nom, est, imp = r["rms_nominal_m"], r["rms_estimated_m"], r["improvement_pct"]
+    nom, est, imp = fit.rms_nominal_m, fit.rms_estimated_m, fit.improvement_pct
     for i, axis in enumerate("xyz"):
         lines.append(f"RMS {axis} (mm)".ljust(16) + f"{_mm(nom[i]):>12}{_mm(est[i]):>12}{_pct(imp[i]):>14}")
     lines.append(
         "ΣRMS (mm)".ljust(16)
-        + f"{_mm(r['sum_rms_nominal_m']):>12}{_mm(r['sum_rms_estimated_m']):>12}{_pct(r['sum_improvement_pct']):>14}"
+        + f"{_mm(fit.sum_rms_nominal_m):>12}{_mm(fit.sum_rms_estimated_m):>12}{_pct(fit.sum_improvement_pct):>14}"
     )
-    if r.get("max_error_nominal_m") is not None and r.get("max_error_estimated_m") is not None:
+    if fit.max_error_nominal_m is not None and fit.max_error_estimated_m is not None:
         lines.append(
-            "max error (mm)".ljust(16) + f"{_mm(r['max_error_nominal_m']):>12}{_mm(r['max_error_estimated_m']):>12}"
+            "max error (mm)".ljust(16) + f"{_mm(fit.max_error_nominal_m):>12}{_mm(fit.max_error_estimated_m):>12}"
         )
-    holdout = r.get("holdout_sum_rms_m")
-    how = r.get("holdout_note") or "cross-validated: each pose predicted by a fit without it"
-    if holdout is None:
-        lines.append(f"held-out ΣRMS: not available: {r.get('holdout_note') or 'too few poses'}")
+    how = fit.holdout_note or "cross-validated: each pose predicted by a fit without it"
+    if fit.holdout_sum_rms_m is None:
+        lines.append(f"held-out ΣRMS: not available: {fit.holdout_note or 'too few poses'}")
     else:
-        lines.append(f"held-out ΣRMS (mm): {_mm(holdout)}  ({how})")
-    lines += ["", *_run_lines(r), "", *_parameter_lines(r)]
-    notes = r.get("notes") or r.get("warnings") or []
-    for note in notes if isinstance(notes, list) else [notes]:
-        lines.append(f"note: {note}")
-    if "promoted" in r:
-        lines.append("")
-        state = "active" if r["promoted"] else "stored, not active"
-        lines.append(f"calibration {r.get('calibration_id')} {state}: {r.get('promotion_reason')}")
+        lines.append(f"held-out ΣRMS (mm): {_mm(fit.holdout_sum_rms_m)}  ({how})")
+    lines += ["", *_run_lines(fit), "", *_parameter_lines(fit)]
+    lines += [f"note: {note}" for note in fit.notes]
+    state = "active" if run.promoted else "stored, not active"
+    lines += ["", f"calibration {run.calibration_id} {state}: {run.promotion_reason}"]
     return "\n".join(lines)
 
 
-def _run_lines(r: dict[str, Any]) -> list[str]:
+def _run_lines(fit: FitRecord) -> list[str]:
     """The run (iterations, cost, time, gap), the volume's tip σ and the warnings, for :func:`format_report`."""
     lines: list[str] = []
-    cost = r.get("final_cost")
-    unit = r.get("final_cost_unit", "")
+    cost, unit = fit.final_cost, fit.final_cost_unit
     lines.append(
-        f"iterations {r['iterations']}, evaluations {r['evaluations']}, final cost "
+        f"iterations {fit.iterations}, evaluations {fit.evaluations}, final cost "
         f"{'-' if cost is None else f'{cost:.6g}'}{' ' + unit if unit else ''}, "
-        f"time {r['elapsed_s'] * 1000.0:.1f} ms"
-        + (f", condition number {r['condition_number']:.3g}" if r.get("condition_number") is not None else "")
+        f"time {'-' if fit.elapsed_s is None else f'{fit.elapsed_s * 1000.0:.1f}'} ms"
+        + (f", condition number {fit.condition_number:.3g}" if fit.condition_number is not None else "")
     )
-    if r.get("optimality_gap") is not None:
-        lines.append(f"optimality gap {r['optimality_gap']:.2e} "
-                     f"({'converged: below' if r.get('converged') else 'not converged: above'} 1e-3)")
-    vol = r.get("volume_uncertainty_mm")
-    if vol and vol.get("max") is not None:
-        limit = r.get("volume_limit_mm")
-        lines.append(f"working volume tip σ: max {vol['max']:.3f} mm, mean {vol['mean']:.3f} mm"
+    if fit.optimality_gap is not None:
+        lines.append(f"optimality gap {fit.optimality_gap:.2e} "
+                     f"({'converged: below' if fit.converged else 'not converged: above'} 1e-3)")
+    vol = fit.volume_uncertainty_mm
+    if vol is not None and vol.max is not None:
+        limit = fit.volume_limit_mm
+        lines.append(f"working volume tip σ: max {vol.max:.3f} mm, mean {_figure(vol.mean, '.3f')} mm"
                      + (f" (limit {limit:g} mm)" if limit is not None else ""))
-        if r.get("coverage_advice"):
-            lines.append(f"coverage: {r['coverage_advice']}")
-    if r.get("converged") is False:
+        if fit.coverage_advice:
+            lines.append(f"coverage: {fit.coverage_advice}")
+    if fit.converged is False:
         lines.append("warning: the fit did not converge")
-    if r.get("implausible"):
-        lines.append(f"warning: implausible estimates ({', '.join(r['implausible'])}): not an improvement")
+    if fit.implausible:
+        lines.append(f"warning: implausible estimates ({', '.join(fit.implausible)}): not an improvement")
     return lines
 
 
-def _parameter_lines(r: dict[str, Any]) -> list[str]:
+def _figure(v: float | None, spec: str) -> str:
+    """``v`` formatted by ``spec``, or ``-`` when not recorded."""
+    return "-" if v is None else format(v, spec)
+
+
+def _parameter_lines(fit: FitRecord) -> list[str]:
     """The parameter table of :func:`format_report`: nominal, estimated, standard error, share from data."""
     lines: list[str] = []
     lines.append(f"{'parameter':<10}{'unit':<6}{'nominal':>14}{'estimated':>14}{'std error':>12}"
                  f"{'from data':>11}  identified")
-    params = r.get("parameters", {})
     for name in PARAM_NAMES:
-        p = params.get(name)
+        p = fit.parameters.get(name)
         if p is None:
             continue
-        scale, unit = (1000.0, "mm") if p.get("unit") == "m" else (1.0, p.get("unit", ""))
-        std = p.get("std")
-        frac = p.get("data_fraction")
+        scale, unit = (1000.0, "mm") if p.unit == "m" else (1.0, p.unit or "")
+        std, frac = p.std, p.data_fraction
+        nominal = "-" if p.nominal is None else f"{p.nominal * scale:.5f}"
+        value = "-" if p.value is None else f"{p.value * scale:.5f}"
         lines.append(
-            f"{name:<10}{unit:<6}{p['nominal'] * scale:>14.5f}{p['value'] * scale:>14.5f}"
+            f"{name:<10}{unit:<6}{nominal:>14}{value:>14}"
             f"{'-' if std is None else f'{std * scale:.5f}':>12}{'-' if frac is None else f'{frac:.3f}':>11}"
-            f"  {'yes' if p.get('identified') else 'no'}"
+            f"  {'yes' if p.identified else 'no'}"
         )
     return lines
 

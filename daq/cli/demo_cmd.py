@@ -353,6 +353,7 @@ def _calibrate_and_report(run: _DemoRun, true_params: np.ndarray, out: Path) -> 
     from daq.nightly.publish import build_report
     from daq.nightly.run import NightlyOptions, calibrate_and_promote, pose_arrays
     from daq.nightly.verify import verify_calibration
+    from daq.store.record import FitRecord
     from daq.store.storage import open_store
 
     stream, station, settings, seed = run.stream, run.station, run.settings, run.seed
@@ -377,7 +378,7 @@ def _calibrate_and_report(run: _DemoRun, true_params: np.ndarray, out: Path) -> 
         with TerminalProgress(enabled=run.live) as bar:  # on stderr, while the demo speaks on a terminal
             rows = compare_methods(counts, targets, station, FitOptions(param_set=cal.param_set, seed=seed),
                                    progress=bar)
-        _say(stream, format_method_comparison(rows))
+        _say(stream, format_method_comparison([FitRecord.model_validate(r) for r in rows]))
         published = build_report(store, cal, settings, out,
                                  OtherMethods(fitted={r["method"]: r["history"] for r in rows}), simulated=True)
     _say(stream)

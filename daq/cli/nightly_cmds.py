@@ -17,6 +17,7 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -36,6 +37,7 @@ if TYPE_CHECKING:
     from daq.service.ipc import DaemonClient
     from daq.service.replies import Reading
     from daq.settings import Settings
+    from daq.store.record import FitRecord
     from daq.store.storage import Store, StoredCalibration
 
 MEASURE_WAIT_S = 5.0
@@ -240,37 +242,45 @@ def cmd_report(args: argparse.Namespace) -> int:
 # ----------------------------------------------------------------- compare
 
 
-def format_comparison(rows: list[dict[str, Any]]) -> str:
-    """The paper's comparison (Tables 2-9 shape) of method reports side by side."""
-    names = [r["method"] for r in rows]
+def _percent(values: Iterable[float | None]) -> list[str]:
+    return ["-" if v is None else f"{v:.1f} %" for v in values]
+
+
+def format_comparison(rows: Sequence[FitRecord]) -> str:
+    """The paper's comparison (Tables 2-9 shape) of method reports side by side (each report
+    ``CalibrationReport.to_dict()`` as a :class:`daq.store.record.FitRecord`)."""
+    names = [r.method for r in rows]
     w = 11
     out = [f"{'':22}" + "".join(n.rjust(w) for n in names)]
 
     def line(label: str, vals: list[str]) -> None:
         out.append(label.ljust(22) + "".join(v.rjust(w) for v in vals))
 
+    def each(spec: str, value: Callable[[FitRecord], float | int | None]) -> list[str]:
+        return ["-" if (v := value(r)) is None else format(v, spec) for r in rows]
+
     first = rows[0]
     for k, ax in enumerate("xyz"):
-        line(f"RMS {ax} nominal (mm)", [_mm(first["rms_nominal_m"][k])] * len(rows))
-        line(f"RMS {ax} estimated (mm)", [_mm(r["rms_estimated_m"][k]) for r in rows])
-        line(f"improvement {ax}", [f"{r['improvement_pct'][k]:.1f} %" for r in rows])
-    line("ΣRMS nominal (mm)", [_mm(first["sum_rms_nominal_m"])] * len(rows))
-    line("ΣRMS estimated (mm)", [_mm(r["sum_rms_estimated_m"]) for r in rows])
-    line("ΣRMS improvement", [f"{r['sum_improvement_pct']:.1f} %" for r in rows])
-    line("held-out ΣRMS (mm)", [_mm(r.get("holdout_sum_rms_m")) for r in rows])
-    line("iterations", [str(r["iterations"]) for r in rows])
-    line("converged", ["yes" if r.get("converged") else "no" for r in rows])
-    line("optimality gap", [f"{r['optimality_gap']:.1e}" if r.get("optimality_gap") is not None else "-" for r in rows])
-    line("volume σ max (mm)", [f"{r['volume_uncertainty_mm']['max']:.3f}" if r.get("volume_uncertainty_mm") else "-"
-                               for r in rows])
-    line("evaluations", [str(r["evaluations"]) for r in rows])
-    unit = "mm²" if first.get("final_cost_unit") == "mm^2" else "χ²"
-    line(f"final cost ({unit})", [f"{r['final_cost']:.5g}" if r.get("final_cost") is not None else "-" for r in rows])
-    line("time (ms)", [f"{r['elapsed_s'] * 1e3:.1f}" for r in rows])
-    best = min(rows, key=lambda r: (r.get("holdout_sum_rms_m") is None, r.get("holdout_sum_rms_m") or 0.0,
-                                    r["sum_rms_estimated_m"]))
-    out.append(f"\n{first['n_poses']} poses, parameter set {first['params']}; lowest held-out error: {best['method']}")
-    if first.get("holdout_sum_rms_m") is None:
+        line(f"RMS {ax} nominal (mm)", [_mm(first.rms_nominal_m[k])] * len(rows))
+        line(f"RMS {ax} estimated (mm)", [_mm(r.rms_estimated_m[k]) for r in rows])
+        line(f"improvement {ax}", _percent(r.improvement_pct[k] for r in rows))
+    line("ΣRMS nominal (mm)", [_mm(first.sum_rms_nominal_m)] * len(rows))
+    line("ΣRMS estimated (mm)", [_mm(r.sum_rms_estimated_m) for r in rows])
+    line("ΣRMS improvement", _percent(r.sum_improvement_pct for r in rows))
+    line("held-out ΣRMS (mm)", [_mm(r.holdout_sum_rms_m) for r in rows])
+    line("iterations", [str(r.iterations) for r in rows])
+    line("converged", ["yes" if r.converged else "no" for r in rows])
+    line("optimality gap", each(".1e", lambda r: r.optimality_gap))
+    line("volume σ max (mm)", each(".3f", lambda r: None if r.volume_uncertainty_mm is None
+                                   else r.volume_uncertainty_mm.max))
+    line("evaluations", [str(r.evaluations) for r in rows])
+    unit = "mm²" if first.final_cost_unit == "mm^2" else "χ²"
+    line(f"final cost ({unit})", each(".5g", lambda r: r.final_cost))
+    line("time (ms)", each(".1f", lambda r: None if r.elapsed_s is None else r.elapsed_s * 1e3))
+    best = min(rows, key=lambda r: (r.holdout_sum_rms_m is None, r.holdout_sum_rms_m or 0.0,
+                                    r.sum_rms_estimated_m or 0.0))
+    out.append(f"\n{first.n_poses} poses, parameter set {first.params}; lowest held-out error: {best.method}")
+    if first.holdout_sum_rms_m is None:
         out.append("held-out error not available: too few poses for cross-validation")
     return "\n".join(out)
 
@@ -304,7 +314,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
                           "methods": rows},
                          allow_nan=False))
     else:
-        print(format_comparison(rows))
+        from daq.store.record import FitRecord
+
+        print(format_comparison([FitRecord.model_validate(r) for r in rows]))
     return 0
 
 
