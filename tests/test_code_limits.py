@@ -39,10 +39,12 @@ EDGE_FUNCTIONS = {
                               "Daemon.answer", "Daemon.failed", "_result"),
     "daq/service/requests.py": ("request_id", "parse_request", "_validated"),
     "daq/service/replies.py": ("parse_event",),
-    "armcal/errors.py": ("ArmcalError.wire_detail", "CaptureRefused.wire_detail", "DaemonNotRunning.wire_detail"),
+    "armcal/errors.py": ("ArmcalError.wire_detail", "CaptureRefused.wire_detail", "DaemonNotRunning.wire_detail",
+                         "ArmcalError.rebuilt", "ArmcalError._restore", "CaptureRefused._restore",
+                         "DaemonNotRunning._restore"),
     "calibrate/station.py": ("station_from_mapping", "read_toml"),
     "daq/settings.py": ("load_settings",),
-    "daq/board/events.py": ("LinkEvent.detail",),
+    "daq/board/events.py": ("LinkEvent.detail", "link_event"),
     "daq/board/ports.py": ("SerialPort.to_dict",),
     "daq/cli/board_check_cmd.py": ("_encoder_record", "check_document"),
     "daq/cli/data_cmds.py": ("calibration_document",),
@@ -91,14 +93,15 @@ def _functions(tree: ast.Module) -> list[tuple[str, Function]]:
     return [(name, fn) for name, fn, _ in _walk(tree)[0]]
 
 
-def _walk(tree: ast.Module, dicts_too: bool = True
-          ) -> tuple[list[tuple[str, Function, str]], list[tuple[ast.Subscript, str]]]:
+def _walk(tree: ast.Module, dicts_too: bool = True, aliases: frozenset[str] = frozenset()
+          ) -> tuple[list[tuple[str, Function, str]], list[tuple[ast.expr, str]]]:
     """In one pass: each function (qualified name, node, the outermost function holding it) and,
     with ``dicts_too``, each ``dict[str, Any]`` with the outermost function holding it (else the
-    class whose field it types; "" at module level). Without, expressions are not entered (a
-    function is a statement): the same functions at a fraction of the cost."""
+    class whose field it types; "" at module level), and each use of a name in ``aliases`` (an
+    alias of one). Without, expressions are not entered (a function is a statement): the same
+    functions at a fraction of the cost."""
     functions: list[tuple[str, Function, str]] = []
-    dicts: list[tuple[ast.Subscript, str]] = []
+    dicts: list[tuple[ast.expr, str]] = []
     stack: list[tuple[ast.AST, str, str]] = [(tree, "", "")]
     while stack:
         node, prefix, outer = stack.pop()
@@ -110,7 +113,8 @@ def _walk(tree: ast.Module, dicts_too: bool = True
             elif isinstance(child, ast.ClassDef):
                 stack.append((child, f"{prefix}{child.name}.", outer))
             elif dicts_too or not isinstance(child, ast.expr):
-                if isinstance(child, ast.Subscript) and is_loose_dict(child):
+                if (isinstance(child, ast.Subscript) and is_loose_dict(child)) or (
+                        isinstance(child, ast.Name) and child.id in aliases and isinstance(child.ctx, ast.Load)):
                     dicts.append((child, outer or prefix.removesuffix(".")))  # a class's field: the class
                 stack.append((child, prefix, outer))
     return functions, dicts
@@ -125,19 +129,48 @@ def parameter_count(fn: Function) -> int:
 
 
 def _name(node: ast.expr) -> str:
-    """A name or a dotted attribute as written (``Any``, ``typing.Any``), else ""."""
+    """A name or a dotted attribute as written (``Any``, ``typing.Any``, ``collections.abc.Mapping``), else ""."""
     if isinstance(node, ast.Name):
         return node.id
-    if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name):
-        return f"{node.value.id}.{node.attr}"
+    if isinstance(node, ast.Attribute):
+        head = _name(node.value)
+        return f"{head}.{node.attr}" if head else ""
     return ""
 
 
+LOOSE_MAPPINGS = {f"{prefix}{name}" for name in ("Mapping", "MutableMapping")
+                  for prefix in ("", "typing.", "abc.", "collections.abc.", "t.")} | {"dict", "Dict", "typing.Dict"}
+"""What a ``[str, Any]`` makes an untyped mapping of: ``dict`` and every spelling of a mapping."""
+
+
 def is_loose_dict(node: ast.AST) -> bool:
-    """``dict[str, Any]`` (or ``Dict[str, Any]``, ``typing.Any``), written anywhere."""
-    return (isinstance(node, ast.Subscript) and _name(node.value) in ("dict", "Dict", "typing.Dict")
+    """``dict[str, Any]`` (or ``Dict``, ``Mapping``, ``MutableMapping`` of ``str, Any``, ``typing.Any``),
+    written anywhere."""
+    return (isinstance(node, ast.Subscript) and _name(node.value) in LOOSE_MAPPINGS
             and isinstance(node.slice, ast.Tuple) and len(node.slice.elts) == 2
             and _name(node.slice.elts[0]) == "str" and _name(node.slice.elts[1]) in ("Any", "typing.Any"))
+
+
+TYPE_ALIAS = getattr(ast, "TypeAlias", ())
+"""``type X = ...`` (Python 3.12 on; nothing before)."""
+
+
+def loose_aliases(tree: ast.Module) -> set[str]:
+    """The names a module gives an untyped mapping (``JsonDict = dict[str, Any]``, ``X: TypeAlias = ...``,
+    ``type X = ...``): each use of one is counted as the mapping it stands for."""
+    names = set()
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name):
+            target, value = node.targets[0].id, node.value
+        elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and node.value is not None:
+            target, value = node.target.id, node.value
+        elif isinstance(node, TYPE_ALIAS) and isinstance(node.name, ast.Name):  # Python 3.12 on
+            target, value = node.name.id, node.value
+        else:
+            continue
+        if any(is_loose_dict(n) for n in ast.walk(value)):
+            names.add(target)
+    return names
 
 
 def _is_edge(path: str, where: str) -> bool:
@@ -146,7 +179,7 @@ def _is_edge(path: str, where: str) -> bool:
     return any(where == f or where.startswith(f + ".") for f in EDGE_FUNCTIONS.get(path, ()))
 
 
-MAYBE_LOOSE = re.compile(r"Dict\[|dict\[\s*str")
+MAYBE_LOOSE = re.compile(r"Dict\[|dict\[\s*str|Mapping\[\s*str")
 """A file without this has no ``dict[str, Any]``: its expressions need not be walked."""
 
 
@@ -158,10 +191,17 @@ def _sources() -> list[Path]:
 @cache
 def scan() -> Scan:
     long_functions, many_parameters, loose, edge = [], [], [], []
+    parsed = []
     for source in _sources():
         path = source.relative_to(ROOT).as_posix()
         text = source.read_text(encoding="utf-8")
-        functions, dicts = _walk(ast.parse(text, path), dicts_too=MAYBE_LOOSE.search(text) is not None)
+        parsed.append((path, text, ast.parse(text, path)))
+    # an alias is counted where it is used, in its own module or one importing it
+    aliases = frozenset(name for _, text, tree in parsed if MAYBE_LOOSE.search(text) for name in loose_aliases(tree))
+    uses_alias = re.compile(r"\b(?:" + "|".join(sorted(aliases)) + r")\b") if aliases else None
+    for path, text, tree in parsed:
+        dicts_too = MAYBE_LOOSE.search(text) is not None or (uses_alias is not None and uses_alias.search(text) is not None)
+        functions, dicts = _walk(tree, dicts_too=dicts_too, aliases=aliases)
         for name, fn, _ in functions:
             lines = (fn.end_lineno or fn.lineno) - fn.lineno + 1
             if lines > MAX_FUNCTION_LINES:
@@ -222,6 +262,16 @@ def test_the_scan_finds_what_it_is_meant_to_find():
     functions_found, dicts = _walk(tree)
     assert [where for _, where in sorted(dicts, key=lambda d: d[0].lineno)] == ["A.m", "f"]
     assert sorted(outer for _, _, outer in functions_found) == ["A.m", "f"]
+
+
+def test_another_spelling_or_an_alias_of_a_loose_dict_is_counted_as_one():
+    tree = ast.parse("Json = dict[str, Any]\nRow: TypeAlias = Mapping[str, Any]\nOk = Mapping[str, int]\n"
+                     "def f(a: collections.abc.MutableMapping[str, Any], b: Json) -> Row: ...\n"
+                     "def g(a: Ok, b: dict[str, object]) -> None: ...\n")
+    aliases = loose_aliases(tree)
+    assert aliases == {"Json", "Row"}
+    _, dicts = _walk(tree, aliases=frozenset(aliases))
+    assert sorted(where for _, where in dicts) == ["", "", "f", "f", "f"]
 
 
 # --- the tests' own shape ---------------------------------------------------------------------

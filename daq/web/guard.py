@@ -38,8 +38,9 @@ from collections.abc import Hashable
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
 from daq.display import shown
-from daq.web.security import ASGIApp, Message, Receive, Scope, Send
 
 log = logging.getLogger("armcal.web")
 

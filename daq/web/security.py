@@ -20,10 +20,16 @@ station is shown to it.
 
 from __future__ import annotations
 
-from collections.abc import Awaitable, Callable, MutableMapping
 from http.cookies import CookieError, SimpleCookie
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 from urllib.parse import parse_qsl, quote, urlencode
+
+from starlette.types import (  # the ASGI spec's types, as starlette names them
+    ASGIApp,
+    Receive,
+    Scope,
+    Send,
+)
 
 if TYPE_CHECKING:
     from daq.web.grants import GrantBook
@@ -33,11 +39,6 @@ HEADER = "x-armcal-token"
 QUERY = "token"
 SAFE_METHODS = frozenset({"GET", "HEAD"})
 
-Scope = MutableMapping[str, Any]
-Message = MutableMapping[str, Any]
-Receive = Callable[[], Awaitable[Message]]
-Send = Callable[[Message], Awaitable[None]]
-ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
 
 def _headers(scope: Scope) -> dict[str, str]:
