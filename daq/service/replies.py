@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, JsonValue
 
 from daq.board.events import LinkEvent, link_event
 from daq.service.requests import (
@@ -348,7 +348,7 @@ class BoardEvent(Event):
 
     event: Literal["board"] = "board"
     kind: str
-    detail: dict[str, Any] = Field(default_factory=dict)
+    detail: dict[str, JsonValue] = Field(default_factory=dict)  # the record's fields: JSON values
 
     @classmethod
     def of(cls, record: LinkEvent) -> BoardEvent:
@@ -370,7 +370,7 @@ class ClosingEvent(Event):
 class UnknownEvent(Event):
     """An event this client does not know: its name, and every other member of its line in ``data``."""
 
-    data: dict[str, Any] = Field(default_factory=dict)
+    data: dict[str, JsonValue] = Field(default_factory=dict)  # whatever the line held: JSON values
 
 
 StreamEvent = ReadingEvent | BoardEvent | ClosingEvent | UnknownEvent

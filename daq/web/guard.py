@@ -34,7 +34,7 @@ import math
 import resource
 import time
 from collections import OrderedDict
-from collections.abc import Hashable
+from collections.abc import Hashable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -348,7 +348,7 @@ LOOP_ERROR_EVERY_S = 10.0
 _loop_errors: dict[str, tuple[float, int]] = {}
 
 
-def loop_errors_one_line(loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:
+def loop_errors_one_line(loop: asyncio.AbstractEventLoop, context: Mapping[str, object]) -> None:
     """The event loop's handler of errors no request owns: one line, never a traceback, never a flood."""
     err = context.get("exception")
     words = shown(context.get("message", "event loop error"), 200)
