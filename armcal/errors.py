@@ -168,9 +168,9 @@ class CaptureRefused(InputError):
 
     code = "capture_refused"
 
-    def __init__(self, message: str, detail: dict[str, Any] | None = None, *, remedy: Remedy | None = None):
+    def __init__(self, message: str, detail: Mapping[str, object] | None = None, *, remedy: Remedy | None = None):
         super().__init__(message, remedy=remedy)
-        self.detail = detail or {}
+        self.detail: dict[str, object] = dict(detail or {})
 
     def wire_detail(self) -> dict[str, Any]:
         return dict(self.detail)
@@ -182,7 +182,7 @@ class CaptureRefused(InputError):
     def refusal(self) -> Refusal | None:
         """The refusal's code, or None when there is none this version knows."""
         code = self.detail.get("reason")
-        return Refusal(code) if code in set(Refusal) else None
+        return Refusal(code) if isinstance(code, str) and code in set(Refusal) else None
 
 
 class NotFound(InputError):

@@ -42,7 +42,8 @@ def duplicate_refusal(err: CaptureRefused, repeat_words: str) -> str:
     d = err.detail
     if err.refusal is not Refusal.DUPLICATE or d.get("pose_id") is None:
         return str(err)
-    pid = d["pose_id"]
-    return (f"{d['hole']} at {float(d['height_mm']):g} mm with the elbow {d['elbow']} is already captured at this "
+    pid, h = d["pose_id"], d["height_mm"]
+    height = f"{float(h):g}" if isinstance(h, int | float | str) else str(h)
+    return (f"{d['hole']} at {height} mm with the elbow {d['elbow']} is already captured at this "
             f"station as pose {pid}: take another hole, the other elbow or height, exclude pose {pid} "
             f"('armcal exclude {pid} --reason TEXT'), or {repeat_words} to repeat it on purpose")
