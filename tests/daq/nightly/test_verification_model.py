@@ -55,3 +55,46 @@ def test_a_document_that_is_not_a_verification_result_is_refused():
         VerificationRecord.parse({"n_points": 4, "passed": True})
     with pytest.raises(ValidationError):
         VerificationRecord.parse({**DOCUMENT, "length": {**DOCUMENT["length"], "n_pairs": "many"}})
+
+
+def test_a_verification_with_a_bar_reads_into_the_conformity_section():
+    """From a real result (plate and bar) to the certificate's section, through the record."""
+    import datetime as dt
+
+    import numpy as np
+
+    from calibrate.artefact import POSITIONS, ArtefactConfig
+    from calibrate.bar_test import BarSeating
+    from calibrate.conformity import Temperature
+    from calibrate.mpe import VerificationConfig
+    from calibrate.params import nominal_vector
+    from calibrate.simulate import simulate_bar_seatings
+    from calibrate.station import StationConfig
+    from calibrate.verification import (
+        BarInput,
+        make_points,
+        measured_tips_m,
+        verify,
+        with_conformity,
+    )
+    from daq.nightly.conformity_pages import conformity_html
+
+    station = StationConfig()
+    bar = ArtefactConfig(name="bar-200", length_mm=200.0, U_mm=0.002, certificate="K-1",
+                         calibrated_on=dt.date(2026, 4, 12))
+    p = nominal_vector(station)
+    plan = [(pos.name, e, "up") for pos in POSITIONS for e in "AB"] + [("P1", "A", "up"), ("P1", "B", "up")]
+    counts = simulate_bar_seatings(p, station, 200.0, plan, np.random.default_rng(8), jitter_counts=0.3)
+    seat = tuple(BarSeating(n, e, el, tuple(t)) for (n, e, el), t in zip(plan, measured_tips_m(p, counts, station)))
+    nominal = np.array([[-0.3, -0.14, 0.0], [-0.12, 0.14, 0.08], [-0.3, -0.14, 0.0]])
+    pts = make_points(np.zeros((3, 3)), nominal, p, station, [1, 2, 3], ["A1", "J15", "A1"], [0.0, 80.0, 0.0],
+                      ["up", "up", "up"])
+    pts = [type(q)(q.pose_id, q.hole, q.height_mm, q.elbow, q.nominal_m, q.nominal_m) for q in pts]
+    result = with_conformity(verify(pts, VerificationConfig()), station,
+                             BarInput(bar, seat, Temperature.of(20.0, (18.0, 22.0), 0.3)))
+    v = VerificationRecord.parse(result.to_dict())
+    assert v.bar is not None and [x.position for x in v.bar.positions] == [pos.name for pos in POSITIONS]
+    assert v.conformity is not None and v.conformity.decision == result.conformity.outcome.value
+    page = conformity_html(v)
+    assert "Independent artefact: length bar bar-200, 200.0000 mm at 20 °C (certificate K-1), at 20.0 °C (entered)" in page
+    assert page.count("<tr><td>P") == len(POSITIONS)
