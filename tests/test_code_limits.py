@@ -181,6 +181,8 @@ def _is_edge(path: str, where: str) -> bool:
 
 MAYBE_LOOSE = re.compile(r"Dict\[|dict\[\s*str|Mapping\[\s*str")
 """A file without this has no ``dict[str, Any]``: its expressions need not be walked."""
+MAYBE_ALIAS = re.compile(r"^(?:type\s+)?\w+\s*(?::\s*\w*TypeAlias\s*)?=.*(?:Dict\[|dict\[\s*str|Mapping\[\s*str)", re.M)
+"""A file without this gives no untyped mapping a name at module level: it need not be parsed for aliases."""
 
 
 def _sources() -> list[Path]:
@@ -191,17 +193,14 @@ def _sources() -> list[Path]:
 @cache
 def scan() -> Scan:
     long_functions, many_parameters, loose, edge = [], [], [], []
-    parsed = []
-    for source in _sources():
-        path = source.relative_to(ROOT).as_posix()
-        text = source.read_text(encoding="utf-8")
-        parsed.append((path, text, ast.parse(text, path)))
+    texts = {source.relative_to(ROOT).as_posix(): source.read_text(encoding="utf-8") for source in _sources()}
     # an alias is counted where it is used, in its own module or one importing it
-    aliases = frozenset(name for _, text, tree in parsed if MAYBE_LOOSE.search(text) for name in loose_aliases(tree))
+    aliases = frozenset(name for path, text in texts.items() if MAYBE_ALIAS.search(text)
+                        for name in loose_aliases(ast.parse(text, path)))
     uses_alias = re.compile(r"\b(?:" + "|".join(sorted(aliases)) + r")\b") if aliases else None
-    for path, text, tree in parsed:
+    for path, text in texts.items():
         dicts_too = MAYBE_LOOSE.search(text) is not None or (uses_alias is not None and uses_alias.search(text) is not None)
-        functions, dicts = _walk(tree, dicts_too=dicts_too, aliases=aliases)
+        functions, dicts = _walk(ast.parse(text, path), dicts_too=dicts_too, aliases=aliases)
         for name, fn, _ in functions:
             lines = (fn.end_lineno or fn.lineno) - fn.lineno + 1
             if lines > MAX_FUNCTION_LINES:
@@ -270,6 +269,9 @@ def test_another_spelling_or_an_alias_of_a_loose_dict_is_counted_as_one():
                      "def g(a: Ok, b: dict[str, object]) -> None: ...\n")
     aliases = loose_aliases(tree)
     assert aliases == {"Json", "Row"}
+    assert all(MAYBE_ALIAS.search(text) for text in ("Json = dict[str, Any]", "Row: TypeAlias = Mapping[str, Any]",
+                                                     "type X = typing.Dict[str, Any]"))
+    assert not MAYBE_ALIAS.search("    x = dict[str, Any]()\nOk = Mapping[int, Any]\n")  # not at module level, not str
     _, dicts = _walk(tree, aliases=frozenset(aliases))
     assert sorted(where for _, where in dicts) == ["", "", "f", "f", "f"]
 
