@@ -197,7 +197,7 @@ def one_arm(seed: int, station: StationConfig, mpes: dict[str, VerificationConfi
             for rule in RULES:
                 r = decided(v, station, mpe, rule)
                 assert r.conformity is not None and r.volume is not None
-                u_ratio = float(r.volume["U_ratio"])
+                u_ratio = r.volume.U_ratio
                 ratio, ratio_u = truth_ratios(truths[name], v.est, mpe, r.conformity.U_max_mm, u_ratio)
                 measured_only = not any("lengths exceed" in f or "spread more" in f or "not done" in f
                                         for f in r.failures)
@@ -206,7 +206,7 @@ def one_arm(seed: int, station: StationConfig, mpes: dict[str, VerificationConfi
                 rows.append(Row(name, rule, seed, n_poses, r.conformity.outcome, r.conformity.U_max_mm, u_ratio,
                                 r.repeatability.u_mm if r.repeatability else None, ratio > 1.0 or over, over,
                                 ratio_u <= 1.0 and not over,
-                                ratio, r.volume.get("worst_ratio_k2"), measured_only and bar_ok, guard.passed,
+                                ratio, r.volume.worst_ratio_k2, measured_only and bar_ok, guard.passed,
                                 floors[name]))
     return rows
 

@@ -31,7 +31,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -50,7 +50,7 @@ from calibrate.mpe import VerificationConfig
 from calibrate.station import StationConfig
 
 if TYPE_CHECKING:
-    from calibrate.worst_case import LengthObserved
+    from calibrate.worst_case import LengthObserved, VolumeLengthError
 
 COVERAGE_K = 2.0
 #: figures equal to an MPE within this (mm) are at it, not over it (rounding of m -> mm)
@@ -320,8 +320,7 @@ class VerificationResult:
     u_l_max_mm: float | None = None  # 1-sigma of the worst location's spread
     test_uncertainty: UncertaintyBudget | None = None  # U (k = 2) of E and L: plate, blocks, probing
     guard_band_l_mm: float | None = None  # the guard band of L when it is not guard_band_mm
-    volume: dict[str, Any] | None = None  # calibrate.worst_case.VolumeLengthError.to_dict(): what the test cannot see
-    extra: dict[str, Any] = field(default_factory=dict)
+    volume: VolumeLengthError | None = None  # the prediction over the volume: what the test cannot see
     conformity: ConformityDecision | None = None  # the ISO 14253-1 decision with three outcomes (with_conformity)
     repeatability: Repeatability | None = None  # what the decision's U took for the arm's repeatability
     bar: Any = None  # calibrate.bar_test.BarTest: the independent artefact's length test, when probed
@@ -387,7 +386,7 @@ class VerificationResult:
             "guard_band_mm": self.guard_band_mm,
             "guard_band_l_mm": self.guard_band_mm if self.guard_band_l_mm is None else self.guard_band_l_mm,
             "test_uncertainty": None if self.test_uncertainty is None else self.test_uncertainty.to_dict(),
-            "volume": self.volume,
+            "volume": None if self.volume is None else self.volume.to_dict(),
             "passed": self.passed,
             "failures": list(self.failures),
             "decision": None if self.conformity is None else self.conformity.outcome.value,
@@ -407,7 +406,6 @@ class VerificationResult:
                 {"a": int(a), "b": int(b), "nominal_length_mm": float(ln), "e_mm": float(e)}
                 for a, b, ln, e in zip(lt.i, lt.j, lt.nominal_mm, lt.error_mm)
             ]
-        out.update(self.extra)
         return out
 
 
@@ -548,7 +546,7 @@ def with_volume(result: VerificationResult, params15: np.ndarray, covariance15: 
     failures = list(result.failures)
     if vol.worst_ratio_k2 > 1.0 + EPS_MM:
         failures.append(f"the volume the test did not measure: {vol.describe()}, beyond MPE_E")
-    return dataclasses.replace(result, volume=vol.to_dict(), failures=tuple(failures), passed=not failures)
+    return dataclasses.replace(result, volume=vol, failures=tuple(failures), passed=not failures)
 
 
 def plate_repeatability(points: Sequence[Point]) -> Repeatability | None:
@@ -658,8 +656,7 @@ def with_conformity(result: VerificationResult, station: StationConfig, bar: Bar
         groups.append(tested.test_values())
     vol = result.volume
     if vol is not None:
-        groups.append(volume_value(float(vol["worst_ratio"]), float(vol["worst_ratio_k2"]),
-                                   float(vol.get("worst_length_mm", float("nan"))), mpe))
+        groups.append(volume_value(vol.worst_ratio, vol.worst_ratio_k2, vol.worst_length_mm, mpe))
     unproven = []
     if not result.locations:
         unproven.append("articulation test not done: no location has two points")

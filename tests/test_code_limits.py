@@ -43,6 +43,7 @@ EDGE_FUNCTIONS = {
                          "ArmcalError.rebuilt", "ArmcalError._restore", "CaptureRefused._restore",
                          "DaemonNotRunning._restore"),
     "calibrate/station.py": ("station_from_mapping", "read_toml"),
+    "calibrate/verification.py": ("Point.describe", "UncertaintyBudget.to_dict", "VerificationResult.to_dict"),
     "daq/settings.py": ("load_settings",),
     "daq/board/events.py": ("LinkEvent.detail", "link_event"),
     "daq/board/ports.py": ("SerialPort.to_dict",),

@@ -36,7 +36,9 @@ def cmd_verify(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"format": VERIFY_FORMAT, **out}, allow_nan=False))
     else:
-        print(format_verification(out))
+        from daq.nightly.verification_model import VerificationRecord
+
+        print(format_verification(VerificationRecord.parse(out)))
     return EXIT_CODES[result.conformity.outcome if result.conformity is not None else Conformity.NOT_PROVEN]
 
 

@@ -508,7 +508,7 @@ def _mm3(v: float | None) -> str:
 
 
 def _where(p: PointRef) -> str:
-    return describe_point(p.model_dump(), words=True)
+    return describe_point(p, words=True)
 
 
 def _fig(name: str, images: dict[str, bytes], caption: str, uri) -> str:

@@ -154,6 +154,23 @@ class BarFigures(_Record):
     positions: tuple[BarLength, ...] = ()
 
 
+class MpeFigures(_Record):
+    """The MPEs the result was judged against: ``MPE_E = length_a_mm + L / length_k``, ``MPE_L``."""
+
+    length_a_mm: float
+    length_k: float
+    articulation_mm: float
+
+
+class VolumeFigures(_Record):
+    """The prediction over the volume the test did not measure (:class:`calibrate.worst_case.VolumeLengthError`)."""
+
+    worst_e_mm: float
+    worst_e_k2_mm: float
+    worst_ratio_k2: float
+    where: str
+
+
 class VerificationRecord(_Record):
     """A verification result (``VerificationResult.to_dict()``) as the report reads it."""
 
@@ -170,6 +187,8 @@ class VerificationRecord(_Record):
     conformity: ConformityFigures | None = None
     repeatability: RepeatabilityFigures | None = None
     bar: BarFigures | None = None
+    mpe: MpeFigures | None = None  # None: a result stored without its MPEs
+    volume: VolumeFigures | None = None  # None: no prediction over the volume
 
     @classmethod
     def parse(cls, document: object) -> VerificationRecord:

@@ -10,7 +10,6 @@ come through here).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
 
 import numpy as np
 
@@ -25,6 +24,12 @@ from calibrate.verification import (
     VerificationResult,
     measured_tips_m,
     verify_model,
+)
+from daq.nightly.verification_model import (
+    ConformityFigures,
+    PointRef,
+    RepeatabilityFigures,
+    VerificationRecord,
 )
 from daq.store.storage import Store, StoredCalibration, StoredPose
 
@@ -135,74 +140,82 @@ def bar_of(store: Store, station: StationConfig, params15: np.ndarray, artefact:
                     temperature)
 
 
-def format_verification(r: dict[str, Any]) -> str:
-    """A verification result (``to_dict()``) as a few lines of text."""
-    ln, art, mpe = r["length"], r["articulation"], r["mpe"]
-    lines = [f"verification of the {r['model']} on {r['n_points']} verification points"]
-    w = ln["worst"]
-    lines.append(
-        f"length test: {ln['n_pairs']} pairs, E max {ln['e_max_mm']:.3f} mm, E RMS {ln['e_rms_mm']:.3f} mm; "
-        f"MPE_E = {mpe['length_a_mm']:g} mm + L/{mpe['length_k']:g}"
-    )
-    lines.append(
-        f"  worst pair: {describe_point(w['a'])} - {describe_point(w['b'])}, nominal {w['nominal_length_mm']:.3f} mm, "
-        f"measured {w['measured_length_mm']:.3f} mm, E {w['e_mm']:+.3f} mm (MPE {w['mpe_mm']:.3f} mm)"
-    )
-    if art["worst"] is None:
+def format_verification(r: VerificationRecord) -> str:
+    """A verification result (its ``to_dict()``, parsed) as a few lines of text."""
+    ln, art, mpe = r.length, r.articulation, r.mpe
+    lines = [f"verification of the {r.model} on {r.n_points} verification points"]
+    mpe_e = "" if mpe is None else f"; MPE_E = {mpe.length_a_mm:g} mm + L/{mpe.length_k:g}"
+    w = ln.worst
+    if w is None or ln.e_max_mm is None or ln.e_rms_mm is None:
+        lines.append(f"length test: no pair of locations{mpe_e}")
+    else:
+        lines.append(f"length test: {ln.n_pairs} pairs, E max {ln.e_max_mm:.3f} mm, E RMS {ln.e_rms_mm:.3f} mm{mpe_e}")
+        lines.append(
+            f"  worst pair: {describe_point(w.a)} - {describe_point(w.b)}, nominal {w.nominal_length_mm:.3f} mm, "
+            f"measured {w.measured_length_mm:.3f} mm, E {w.e_mm:+.3f} mm (MPE {w.mpe_mm:.3f} mm)"
+        )
+    wl = art.worst
+    if wl is None or art.l_max_mm is None:
         lines.append("articulation test: no location has two points (take each location in both elbows)")
     else:
-        wl = art["worst"]
+        mpe_l = "" if mpe is None else f"; MPE_L = {mpe.articulation_mm:g} mm"
         lines.append(
-            f"articulation test: {art['n_locations']} locations, L max {art['l_max_mm']:.3f} mm "
-            f"at {wl['hole']} @ {wl['height_mm']:g} mm ({wl['n_points']} points); MPE_L = {mpe['articulation_mm']:g} mm"
+            f"articulation test: {art.n_locations} locations, L max {art.l_max_mm:.3f} mm "
+            f"at {wl.hole} @ {wl.height_mm:g} mm ({wl.n_points} points){mpe_l}"
         )
-    tu = r.get("test_uncertainty")
-    if tu:
-        ul = "-" if tu.get("U_l_mm") is None else f"{tu['U_l_mm']:.3f} mm"
-        lines.append(f"test uncertainty U (k = {tu['k']:g}): E {tu['U_e_mm']:.3f} mm, L {ul} "
-                     "(plate, gauge blocks, probing repeatability)")
-    vol = r.get("volume")
-    if vol:
-        lines.append(
-            f"the volume the test cannot see: predicted worst E {vol['worst_e_mm']:.3f} mm "
-            f"(95 % bound {vol['worst_e_k2_mm']:.3f} mm, {vol['worst_ratio_k2']:.2f} of the MPE, widest at "
-            f"{vol['where']}) beside the measured E max {ln['e_max_mm']:.3f} mm"
-        )
-    if r.get("guard_band_mm"):
-        gl = r.get("guard_band_l_mm", r["guard_band_mm"])
-        lines.append(f"guard band (ISO 14253-1 conformance zone): MPE_E less {r['guard_band_mm']:.3f} mm, "
-                     f"MPE_L less {gl:.3f} mm")
-    else:
-        lines.append("decision rule: simple acceptance (ISO 14253-1); the test uncertainty is not subtracted")
-    verdict = "PASSED" if r["passed"] else "FAILED: " + "; ".join(r["failures"])
+    lines += _uncertainty_lines(r)
+    verdict = "PASSED" if r.passed else "FAILED: " + "; ".join(r.failures)
     lines.append(f"result: {verdict}")
-    conf = r.get("conformity")
-    if conf:
-        lines.append(decision_line(conf, r.get("repeatability")))
+    if r.conformity is not None:
+        lines.append(decision_line(r.conformity, r.repeatability))
     return "\n".join(lines)
 
 
-def decision_line(conf: dict[str, Any], repeat: dict[str, Any] | None) -> str:
-    """The ISO 14253-1 decision (``to_dict()["conformity"]``) in one line."""
+def _uncertainty_lines(r: VerificationRecord) -> list[str]:
+    """The test uncertainty, the volume the test cannot see and the decision rule, in words."""
+    lines = []
+    tu = r.test_uncertainty
+    if tu is not None:
+        ul = "-" if tu.U_l_mm is None else f"{tu.U_l_mm:.3f} mm"
+        lines.append(f"test uncertainty U (k = {tu.k:g}): E {tu.U_e_mm:.3f} mm, L {ul} "
+                     "(plate, gauge blocks, probing repeatability)")
+    vol = r.volume
+    if vol is not None:
+        measured = "" if r.length.e_max_mm is None else f" beside the measured E max {r.length.e_max_mm:.3f} mm"
+        lines.append(
+            f"the volume the test cannot see: predicted worst E {vol.worst_e_mm:.3f} mm "
+            f"(95 % bound {vol.worst_e_k2_mm:.3f} mm, {vol.worst_ratio_k2:.2f} of the MPE, widest at "
+            f"{vol.where}){measured}"
+        )
+    if r.guard_band_mm:
+        lines.append(f"guard band (ISO 14253-1 conformance zone): MPE_E less {r.guard_band_mm:.3f} mm, "
+                     f"MPE_L less {r.guard_band_of_l_mm:.3f} mm")
+    else:
+        lines.append("decision rule: simple acceptance (ISO 14253-1); the test uncertainty is not subtracted")
+    return lines
+
+
+def decision_line(conf: ConformityFigures, repeat: RepeatabilityFigures | None) -> str:
+    """The ISO 14253-1 decision (``to_dict()["conformity"]``, parsed) in one line."""
     from calibrate.conformity import Conformity
 
-    words = Conformity(conf["decision"]).words()
-    g = conf.get("governing")
+    words = Conformity(conf.decision).words()
+    g = conf.governing
     if g is None:
         return f"decision (ISO 14253-1): {words}"
-    rep = "" if repeat is None else f"; repeatability {repeat['u_mm']:.3f} mm (k = 1) from {repeat['source']}"
-    why = "".join(f"; {x}" for x in conf.get("reasons", []))
-    return (f"decision (ISO 14253-1): {words}: governed by the {g['kind']} {g['what']}, {g['value_mm']:.3f} mm "
-            f"against MPE {g['mpe_mm']:.3f} mm, U = {g['U_mm']:.3f} mm (k = 2){rep}{why}")
+    rep = "" if repeat is None else f"; repeatability {repeat.u_mm:.3f} mm (k = 1) from {repeat.source}"
+    why = "".join(f"; {x}" for x in conf.reasons)
+    return (f"decision (ISO 14253-1): {words}: governed by the {g.kind} {g.what}, {g.value_mm:.3f} mm "
+            f"against MPE {g.mpe_mm:.3f} mm, U = {g.U_mm:.3f} mm (k = 2){rep}{why}")
 
 
-def describe_point(p: dict[str, Any], words: bool = False) -> str:
+def describe_point(p: PointRef, words: bool = False) -> str:
     """``J15 @ 80 mm up``, or with ``words`` ``J15 at 80 mm, elbow up (pose 31)``."""
-    tag = p.get("hole") or f"pose {p.get('pose_id')}"
-    if p.get("height_mm") is not None:
-        tag += f" {'at' if words else '@'} {p['height_mm']:g} mm"
-    if p.get("elbow"):
-        tag += f", elbow {p['elbow']}" if words else f" {p['elbow']}"
-    if words and p.get("hole") and p.get("pose_id") is not None:
-        tag += f" (pose {p['pose_id']})"
+    tag = p.hole or f"pose {p.pose_id}"
+    if p.height_mm is not None:
+        tag += f" {'at' if words else '@'} {p.height_mm:g} mm"
+    if p.elbow:
+        tag += f", elbow {p.elbow}" if words else f" {p.elbow}"
+    if words and p.hole and p.pose_id is not None:
+        tag += f" (pose {p.pose_id})"
     return tag

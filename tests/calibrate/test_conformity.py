@@ -174,7 +174,7 @@ def test_the_bar_s_lengths_condition_the_prediction_over_the_volume(bar_seatings
     plate = verify_model(p, poses, STATION, MPE, covariance=cov)
     both = verify_model(p, poses, STATION, MPE, covariance=cov, bar=bar)
     assert plate.volume is not None and both.volume is not None and both.conformity is not None
-    assert plate.volume["n_lengths_observed"] == 0 and both.volume["n_lengths_observed"] == len(POSITIONS)
-    assert both.volume["U_ratio"] < plate.volume["U_ratio"]
+    assert plate.volume.n_lengths_observed == 0 and both.volume.n_lengths_observed == len(POSITIONS)
+    assert both.volume.U_ratio < plate.volume.U_ratio
     kinds = dict(both.conformity.U_by_kind)
     assert kinds["volume prediction"] > 0.0 and "bar length" in kinds and both.bar is not None

@@ -112,10 +112,10 @@ def test_the_decision_rule_fails_what_the_points_cannot_see():
     tags = {"holes": [p[0] for p in plan], "heights_mm": [p[1] for p in plan], "elbows": [p[2] for p in plan]}
     seen = verify_model(NOMINAL, VerificationPoses.of(counts, nominal, **tags), STATION, MPE,
                         covariance=np.zeros((N_PARAMS, N_PARAMS)))
-    assert seen.passed and seen.volume["worst_ratio_k2"] < 1.0
+    assert seen.passed and seen.volume.worst_ratio_k2 < 1.0
     blind_cal = verify_model(NOMINAL, VerificationPoses.of(counts, nominal, **tags), STATION, MPE, covariance=np.outer(v, v))
     assert not any("lengths exceed" in f for f in blind_cal.failures)  # every measured length is fine
-    assert not blind_cal.passed and blind_cal.volume["worst_ratio_k2"] > 1.0
+    assert not blind_cal.passed and blind_cal.volume.worst_ratio_k2 > 1.0
     assert any("the volume the test did not measure" in f for f in blind_cal.failures)
 
 

@@ -25,7 +25,9 @@ DOCUMENT = {
                    "governing": {"kind": "length", "what": "J15-J8", "value_mm": 2.1, "mpe_mm": 3.79, "U_mm": 0.03}},
     "repeatability": {"u_mm": 0.05, "dof": 13, "source": "the articulation test"},
     "bar": None,
-    "volume": {"a key the pages do not read": 1},
+    "volume": {"worst_e_mm": 1.2, "worst_e_k2_mm": 1.6, "worst_ratio_k2": 0.42, "where": "A1 - P16",
+               "a key the pages do not read": 1},
+    "mpe": {"length_a_mm": 3.5, "length_k": 500.0, "articulation_mm": 4.0},
 }
 
 
@@ -39,6 +41,8 @@ def test_every_part_the_pages_state_is_an_attribute():
     assert v.conformity.governing.what == "J15-J8" and v.conformity.reasons == ("the volume",)
     assert v.repeatability is not None and v.repeatability.dof == 13
     assert (v.passed, v.failures, v.bar, v.guard_band_of_l_mm) == (False, ("E 2.1 mm over MPE",), None, 0.1)
+    assert v.volume is not None and (v.volume.worst_e_k2_mm, v.volume.where) == (1.6, "A1 - P16")
+    assert v.mpe is not None and (v.mpe.length_k, v.mpe.articulation_mm) == (500.0, 4.0)
 
 
 def test_a_result_stored_before_a_part_existed_reads_with_that_part_none():
@@ -47,6 +51,7 @@ def test_a_result_stored_before_a_part_existed_reads_with_that_part_none():
     old["articulation"] = DOCUMENT["articulation"]
     v = VerificationRecord.parse(old)
     assert (v.length.pairs, v.test_uncertainty, v.conformity, v.repeatability) == (None, None, None, None)
+    assert (v.volume, v.mpe) == (None, None)
     assert v.guard_band_of_l_mm == 0.0  # the length test's, when L has none of its own
 
 
