@@ -249,8 +249,8 @@ def run_one(arm_seed, name, flow, base_station, mpe, tmp):
                                     for f in v.failures)
             out.update(verified=True, passed=v.passed, passed_measured_only=measured_only,
                        true_fails=true_ratio > 1.0, true_ratio=true_ratio,
-                       predicted_ratio_k2=(v.volume or {}).get("worst_ratio_k2"), e_max=v.e_max_mm,
-                       pred_worst_e=(v.volume or {}).get("worst_e_mm"))
+                       predicted_ratio_k2=None if v.volume is None else v.volume.worst_ratio_k2, e_max=v.e_max_mm,
+                       pred_worst_e=None if v.volume is None else v.volume.worst_e_mm)
     os.unlink(db)
     return out
 
