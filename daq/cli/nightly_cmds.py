@@ -105,8 +105,8 @@ def cmd_calibrations(args: argparse.Namespace) -> int:
     settings = _settings(args)
     with open_store(settings.db, create=False) as store:
         cals = store.calibrations()
-        last = store.last_verifications()
-        trail = store.audit() if args.json else []
+        last = store.verifications.last_of_each()
+        trail = store.audit.rows() if args.json else []
     if args.json:
         print(json.dumps({"format": CALIBRATIONS_FORMAT,
                           "calibrations": [calibration_summary(c, last.get(c.id), trail) for c in cals]},

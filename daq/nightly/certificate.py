@@ -240,8 +240,8 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
     checks, replaced_out = _interim_checks(store, cal.id, replaced["id"])
     v_sha = None if verification is None else hashlib.sha256(
         json.dumps(json_safe(verification), sort_keys=True, allow_nan=False).encode("utf-8")).hexdigest()
-    numbered = (store.certificate_number(cal.id, v_sha, simulated) if issue
-                else store.issued_certificate(cal.id, v_sha, simulated))
+    numbered = (store.certificates.number_for(cal.id, v_sha, simulated) if issue
+                else store.certificates.issued(cal.id, v_sha, simulated))
     return Certificate(
         version=armcal_version(), calibration_id=cal.id, fit_utc=cal.created_utc, station_json=pretty,
         station_sha256=hashlib.sha256(station_json.encode("utf-8")).hexdigest(), mpe=mpe, boards=boards,

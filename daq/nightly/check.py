@@ -109,17 +109,17 @@ def run_check(store: Store, station: StationConfig, session_id: int | None = Non
     value = float(np.sqrt(np.mean(dev**2)))
     k = int(np.argmax(dev))
     worst = f"{pts[k].describe_short()} {dev[k]:.3f} mm from its hole"
-    history = [c.value_mm for c in store.checks(calibration_id=active.id)]
+    history = [c.value_mm for c in store.checks.rows(calibration_id=active.id)]
     verdict = chart_series([*history, value])[-1]
     locations = tuple(sorted({p.describe_short() for p in pts}))
     result = CheckResult(0, active.id, sid, len(pts), locations, value, worst, verdict)
-    cid = store.add_check(result.to_dict(), active.id, sid, "plate", value, verdict.in_control)
+    cid = store.checks.add(result.to_dict(), active.id, sid, "plate", value, verdict.in_control)
     return CheckResult(cid, active.id, sid, len(pts), locations, value, worst, verdict)
 
 
 def chart_of(store: Store, calibration_id: int) -> list[tuple[str, ControlVerdict]]:
     """(date, verdict) of every check made with a calibration: what the report and the web page draw."""
-    checks = store.checks(calibration_id=calibration_id)
+    checks = store.checks.rows(calibration_id=calibration_id)
     verdicts = chart_series([c.value_mm for c in checks])
     return [(c.created_utc, v) for c, v in zip(checks, verdicts)]
 
@@ -128,4 +128,4 @@ def out_of_control_since(store: Store, calibration_id: int) -> list[str]:
     """The journal lines of the checks of a calibration that were out of control (for a banner, a
     certificate's note)."""
     return [f"check {c.id} on {c.created_utc[:10]}: {c.result.get('verdict', {}).get('words', '')}"
-            for c in store.checks(calibration_id=calibration_id) if not c.in_control]
+            for c in store.checks.rows(calibration_id=calibration_id) if not c.in_control]

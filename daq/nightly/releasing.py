@@ -25,7 +25,7 @@ def check_releasable(store: Store, cal: StoredCalibration) -> None:
                          "and active")
     if cal.record.fit.converged is False:
         raise CalibrationError(f"calibration {cal.id} did not converge: it cannot be released")
-    verifications = store.verifications(calibration_id=cal.id)
+    verifications = store.verifications.rows(calibration_id=cal.id)
     if verifications and not verifications[-1].passed:
         v = verifications[-1]
         raise CalibrationError(

@@ -548,8 +548,8 @@ def _store(store: Store, station: StationConfig, record: CalibrationRecord, repo
     )
     both = checked.stored(cid)
     if both is not None and "candidate" in both:
-        store.add_verification(both["candidate"], cid, source="nightly")
-        store.add_verification(both["baseline"], baseline.calibration_id, source="nightly")
+        store.verifications.add(both["candidate"], cid, source="nightly")
+        store.verifications.add(both["baseline"], baseline.calibration_id, source="nightly")
     return cid
 
 

@@ -101,7 +101,7 @@ def verify_calibration(
     if bar is not None:
         result = with_conformity(result, station, bar)
     if record:
-        store.add_verification(result.to_dict(include_pairs=False), result.calibration_id, source=source)
+        store.verifications.add(result.to_dict(include_pairs=False), result.calibration_id, source=source)
     return result
 
 

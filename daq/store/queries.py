@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from calibrate.errors import InputError, StorageError
 from daq.store.names import PURPOSES
-from daq.store.schema import CalibrationHead, StoredPose, StoredSession, StoredVerification
+from daq.store.schema import CalibrationHead, StoredPose, StoredSession
 
 if TYPE_CHECKING:
     import numpy as np
@@ -324,20 +324,6 @@ def iter_heads(store: Store) -> Iterator[CalibrationHead]:
         if page.next_cursor is None:
             return
         cursor = page.next_cursor
-
-
-def last_verifications_of(store: Store, calibration_ids: Sequence[int],
-                          nominal: bool = False) -> dict[int | None, StoredVerification]:
-    """The latest verification of each of these calibrations (and, with ``nominal``, of the
-    nominal arm, key None), on the verifications' calibration index."""
-    from daq.store.storage import Store as _Store
-
-    ids = json.dumps(sorted({int(i) for i in calibration_ids}))
-    rows = store._query(
-        "SELECT * FROM verifications WHERE id IN (SELECT max(id) FROM verifications WHERE calibration_id IN"
-        " (SELECT value FROM json_each(?)) GROUP BY calibration_id)"
-        + (" OR id = (SELECT max(id) FROM verifications WHERE calibration_id IS NULL)" if nominal else ""), (ids,))
-    return {r["calibration_id"]: _Store._verification_row(r) for r in rows}
 
 
 @dataclass(frozen=True)

@@ -63,19 +63,19 @@ API (rows are frozen pydantic models)::
     store.revoke(by="ana", reason="...", calibration_id=None)
                                                    # withdraw (default the active one); the one
                                                    # active before it comes back; -> now active id
-    cert = store.certificate_number(cid, verification_sha256, simulated=False)
+    cert = store.certificates.number_for(cid, verification_sha256, simulated=False)
                                                    # -> StoredCertificate: issued once, then reused;
                                                    # None for a calibration nobody released (a draft)
-    store.issued_certificate(cid, verification_sha256, simulated=False)
+    store.certificates.issued(cid, verification_sha256, simulated=False)
                                                    # -> StoredCertificate | None (a read, no write)
-    store.last_certificate_number() -> int         # 0 when none was issued
-    aid = store.add_audit("note", actor="ana", pose_id=12, reason="seen on the plate map",
+    store.certificates.last_number() -> int         # 0 when none was issued
+    aid = store.audit.add("note", actor="ana", pose_id=12, reason="seen on the plate map",
                           calibration_from=None, calibration_to=None, detail={...})
-    store.audit(action=None, calibration_id=None, pose_id=None) -> list[StoredAudit]
+    store.audit.rows(action=None, calibration_id=None, pose_id=None) -> list[StoredAudit]
                                                    # oldest first; the trail is never changed
-    vid = store.add_verification(result_dict, calibration_id=None, source="verify")
-    store.verifications(calibration_id=...) -> list[StoredVerification]  # oldest first
-    store.last_verifications() -> dict[calibration id or None, StoredVerification]
+    vid = store.verifications.add(result_dict, calibration_id=None, source="verify")
+    store.verifications.rows(calibration_id=...) -> list[StoredVerification]  # oldest first
+    store.verifications.last_of_each() -> dict[calibration id or None, StoredVerification]
 
     with store.transaction():                      # several calls, all or nothing
         ...
@@ -129,6 +129,8 @@ from daq.store.schema import (
     StoredSession,
     StoredVerification,
 )
+from daq.store.tables import AuditTable, CertificatesTable, ChecksTable, VerificationsTable
+from daq.store.tables.base import rowid
 from daq.timestamps import utc_now
 
 __all__ = [
@@ -397,13 +399,6 @@ def _strictly_after(now: str, earlier: str | None) -> str:
     return later.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
-def _rowid(cur: sqlite3.Cursor) -> int:
-    """The id of the row an INSERT just added (sqlite3 types it as optional)."""
-    rowid = cur.lastrowid
-    if rowid is None:
-        raise StorageError("the database did not report the id of the row just stored")
-    return rowid
-
 class Store:
     """A connection to the station's database; see the module docstring."""
 
@@ -420,6 +415,10 @@ class Store:
         self.checkpoint_each_commit = True  # see _settle (benchmarks turn it off to measure its cost)
         self._session_clock: dict[int, float] = {}  # monotonic start of each session this store started
         self.monotonic: Callable[[], float] = time.monotonic  # the clock of session durations (tests: a fake)
+        self.audit = AuditTable(self)
+        self.checks = ChecksTable(self)
+        self.verifications = VerificationsTable(self)
+        self.certificates = CertificatesTable(self)
 
     def check_file(self) -> None:
         """Refuse to write when the database file, its log or its index is no longer the one opened.
@@ -671,6 +670,16 @@ class Store:
             except (sqlite3.Error, UnicodeDecodeError) as err:
                 raise StorageError(f"cannot read database {self.path}: {_damage_words(err)}") from err
 
+    def read_rows(self, sql: str, params: Sequence[Any] = ()) -> list[sqlite3.Row]:
+        """The rows of one read (a table object's; :class:`StorageError` for a damaged file)."""
+        with self._lock:
+            try:
+                cur = self.db.conn.execute(sql, params)
+                cur.row_factory = sqlite3.Row
+                return cur.fetchall()
+            except (sqlite3.Error, UnicodeDecodeError) as err:
+                raise StorageError(f"cannot read database {self.path}: {_damage_words(err)}") from err
+
     # -- sessions
 
     def start_session(
@@ -703,7 +712,7 @@ class Store:
                 (operator, started_utc or utc_now(), board_serial, firmware, station_json, source, temperature_c,
                  probe_id, probe_length_m, login, plate_setup_of(station_json)),
             )
-            sid = _rowid(cur)
+            sid = rowid(cur)
         self._session_clock[sid] = self.monotonic()
         return sid
 
@@ -780,7 +789,7 @@ class Store:
     def _insert_pose(self, conn: sqlite3.Connection, rec: PoseRecord, created_utc: str,
                      session_id: int | None = None) -> int:
         cur = conn.execute(_INSERT_POSE, self._pose_values(rec, created_utc, session_id))
-        return _rowid(cur)
+        return rowid(cur)
 
     @staticmethod
     def _insert_many(conn: sqlite3.Connection, rows: list[list[Any]]) -> range:
@@ -946,7 +955,7 @@ class Store:
                 "UPDATE poses SET excluded = 1, excluded_reason = ?, excluded_utc = ? WHERE id = ?",
                 (reason, utc_now(), pose_id),
             )
-            self.add_audit("exclude", actor=actor, pose_id=pose_id, reason=reason)
+            self.audit.add("exclude", actor=actor, pose_id=pose_id, reason=reason)
 
     def include_pose(self, pose_id: int, actor: str | None = None, reason: str | None = None) -> None:
         """Undo :meth:`exclude_pose` (with its audit row; a pose not excluded is left as it is)."""
@@ -960,7 +969,7 @@ class Store:
                 "UPDATE poses SET excluded = 0, excluded_reason = NULL, excluded_utc = NULL WHERE id = ?",
                 (pose_id,),
             )
-            self.add_audit("include", actor=actor, pose_id=pose_id, reason=reason,
+            self.audit.add("include", actor=actor, pose_id=pose_id, reason=reason,
                            detail={"excluded_reason": row[1]})
 
     def pose(self, pose_id: int) -> StoredPose:
@@ -1150,7 +1159,7 @@ class Store:
                     json_safe(fit.sum_rms_estimated_m), int(bool(activate)), reason, station_json,
                 ),
             )
-            cid = _rowid(cur)
+            cid = rowid(cur)
             if activate:
                 self.set_active(cid, reason=reason, actor=actor)
             return cid
@@ -1164,7 +1173,7 @@ class Store:
                 raise NotFound(f"no calibration with id {calibration_id}")
             before = conn.execute("SELECT id FROM calibrations WHERE active = 1").fetchone()
             now = utc_now()
-            self.add_audit("activate", actor=actor, calibration_from=None if before is None else int(before[0]),
+            self.audit.add("activate", actor=actor, calibration_from=None if before is None else int(before[0]),
                            calibration_to=calibration_id, reason=reason, utc=now)
             conn.execute("UPDATE calibrations SET active = 0 WHERE active = 1")
             conn.execute(
@@ -1244,7 +1253,7 @@ class Store:
             before = self.active_calibration()
             now = _strictly_after(utc_now(), cal.revoked_utc)
             conn.execute("UPDATE calibrations SET released_by = ?, released_utc = ? WHERE id = ?", (by, now, cal.id))
-            self.add_audit("release", actor=by, calibration_from=None if before is None else before.id,
+            self.audit.add("release", actor=by, calibration_from=None if before is None else before.id,
                            calibration_to=cal.id, reason=reason, utc=now, detail=detail)
             self.set_active(cal.id, reason=f"released by {by}" + (f": {reason}" if reason else ""), actor=by)
 
@@ -1286,201 +1295,16 @@ class Store:
             else:
                 active = self.active_calibration()
                 back = None if active is None else active.id
-            self.add_audit("revoke", actor=by, calibration_from=cal.id, calibration_to=back, reason=reason, utc=now,
+            self.audit.add("revoke", actor=by, calibration_from=cal.id, calibration_to=back, reason=reason, utc=now,
                            detail={"was_active": cal.active})
             if cal.active:
                 if back is None:
                     conn.execute("UPDATE calibrations SET active = 0 WHERE id = ?", (cal.id,))
-                    self.add_audit("activate", actor=by, calibration_from=cal.id, calibration_to=None,
+                    self.audit.add("activate", actor=by, calibration_from=cal.id, calibration_to=None,
                                    reason=f"calibration {cal.id} revoked: the nominal arm is in use", utc=now)
                 else:
                     self.set_active(back, reason=f"calibration {cal.id} revoked by {by}: {reason}", actor=by)
             return back
-
-    # -- certificates
-
-    _CERTIFICATE_OF = ("SELECT * FROM certificates WHERE calibration_id IS ? AND verification_sha256 IS ?"
-                       " AND simulated = ? ORDER BY number LIMIT 1")
-
-    @staticmethod
-    def _certificate_row(row: Sequence[Any]) -> StoredCertificate:
-        number, issued, cid, sha, sim = row
-        return StoredCertificate(number=number, issued_utc=issued, calibration_id=cid,
-                                 verification_sha256=sha, simulated=bool(sim))
-
-    def certificate_number(self, calibration_id: int | None, verification_sha256: str | None,
-                           simulated: bool) -> StoredCertificate | None:
-        """The certificate number of this calibration and verification: issued from the
-        station's sequence the first time, the same number every time after.
-
-        A number exists only for a released calibration: for one nobody released
-        (or whose release was revoked) none is issued and this returns the one
-        issued before, if any, else None (its certificate is a draft).  A number
-        is never issued before the release it certifies: its time is the release's
-        or later, whatever the clock says.
-        """
-        key = (calibration_id, verification_sha256, int(bool(simulated)))
-        with self._write() as conn:
-            row = conn.execute(self._CERTIFICATE_OF, key).fetchone()
-            cal = None if calibration_id is None else self.calibration(calibration_id)
-            if row is None and cal is not None and cal.released:
-                conn.execute(
-                    "INSERT INTO certificates (issued_utc, calibration_id, verification_sha256, simulated)"
-                    " VALUES (?, ?, ?, ?)", (max(utc_now(), cal.released_utc or ""), *key),
-                )
-                row = conn.execute("SELECT * FROM certificates WHERE number = last_insert_rowid()").fetchone()
-            return None if row is None else self._certificate_row(row)
-
-    def issued_certificate(self, calibration_id: int | None, verification_sha256: str | None,
-                           simulated: bool) -> StoredCertificate | None:
-        """The number :meth:`certificate_number` issued for this calibration and verification,
-        or None when none was issued yet (a read: nothing is written)."""
-        rows = self._query(self._CERTIFICATE_OF, (calibration_id, verification_sha256, int(bool(simulated))))
-        return None if not rows else self._certificate_row(tuple(rows[0].values()))
-
-    def last_certificate_number(self) -> int:
-        """The station's last issued certificate number (0 when none was issued)."""
-        return int(self._query("SELECT coalesce(max(number), 0) AS n FROM certificates")[0]["n"])
-
-    # -- the audit trail
-
-    def add_audit(
-        self,
-        action: str,
-        *,
-        actor: str | None = None,
-        calibration_from: int | None = None,
-        calibration_to: int | None = None,
-        pose_id: int | None = None,
-        reason: str | None = None,
-        detail: dict[str, Any] | None = None,
-        utc: str | None = None,
-    ) -> int:
-        """Append a row to the audit trail; returns its id.
-
-        Inside :meth:`transaction` it is part of the change it records (both
-        are stored, or neither).
-
-        Parameters
-        ----------
-        action : str
-            A short lowercase word: ``activate``, ``release``, ``revoke``,
-            ``exclude``, ``include``, ...
-        actor : str, optional
-            Who did it (a person's name, or the job that did it).
-        calibration_from, calibration_to : int, optional
-            The calibration active before and after (or the one concerned).
-        pose_id : int, optional
-            The pose concerned.
-        reason : str, optional
-            Why, in the actor's words.
-        detail : dict, optional
-            Anything else worth keeping (JSON; non-finite floats as null).
-        utc : str, optional
-            When (default: now).
-        """
-        if not action or not action.replace("_", "").isalpha() or not action.islower() or not action.isascii():
-            raise ValueError(f"audit action must be a short lowercase word, not {action!r}")
-        try:
-            detail_json = json.dumps(json_safe(detail or {}), allow_nan=False)
-        except (TypeError, ValueError) as err:
-            raise ValueError(f"audit detail is not JSON-able: {err}") from err
-        with self._write() as conn:
-            cur = conn.execute(
-                "INSERT INTO audit (utc, actor, action, calibration_from, calibration_to, pose_id, reason,"
-                " detail_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                (utc or utc_now(), actor, action, calibration_from, calibration_to, pose_id, reason, detail_json),
-            )
-            return _rowid(cur)
-
-    def audit(
-        self, action: str | None = None, calibration_id: int | None = None, pose_id: int | None = None
-    ) -> list[StoredAudit]:
-        """The audit trail, oldest first: all of it, or the rows of one action, of one
-        calibration (as ``calibration_from`` or ``calibration_to``) or of one pose."""
-        where: list[str] = []
-        params: list[Any] = []
-        if action is not None:
-            where.append("action = ?")
-            params.append(action)
-        if calibration_id is not None:
-            where.append("(calibration_from = ? OR calibration_to = ?)")
-            params += [calibration_id, calibration_id]
-        if pose_id is not None:
-            where.append("pose_id = ?")
-            params.append(pose_id)
-        sql = "SELECT * FROM audit" + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY id"
-        return [
-            StoredAudit(id=r["id"], utc=r["utc"], actor=r["actor"], action=r["action"],
-                        calibration_from=r["calibration_from"], calibration_to=r["calibration_to"],
-                        pose_id=r["pose_id"], reason=r["reason"], detail=json.loads(r["detail_json"] or "{}"))
-            for r in self._query(sql, params)
-        ]
-
-    # -- verifications
-
-    def add_verification(self, result: dict[str, Any], calibration_id: int | None, source: str = "verify") -> int:
-        """Store a verification result (``VerificationResult.to_dict()``); returns its id."""
-        safe = json_safe(result)  # non-finite floats as null
-        try:
-            result_json = json.dumps(safe, allow_nan=False)
-        except (TypeError, ValueError) as err:
-            raise ValueError(f"verification result is not JSON-able: {err}") from err
-        length, art = safe.get("length") or {}, safe.get("articulation") or {}
-        with self._write() as conn:
-            cur = conn.execute(
-                "INSERT INTO verifications (created_utc, calibration_id, source, n_points, e_max_mm, l_max_mm,"
-                " passed, result_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                (utc_now(), calibration_id, source, int(safe.get("n_points") or 0),
-                 length.get("e_max_mm"), art.get("l_max_mm"), int(bool(safe.get("passed"))), result_json),
-            )
-            return _rowid(cur)
-
-    @staticmethod
-    def _verification_row(r: dict[str, Any]) -> StoredVerification:
-        return StoredVerification(
-            id=r["id"], created_utc=r["created_utc"], calibration_id=r["calibration_id"], source=r["source"],
-            n_points=r["n_points"], e_max_mm=r["e_max_mm"], l_max_mm=r["l_max_mm"], passed=bool(r["passed"]),
-            result=json.loads(r["result_json"]),
-        )
-
-    def verifications(self, calibration_id: int | None = None, nominal: bool = False) -> list[StoredVerification]:
-        """Stored verifications, oldest first: all, those of one calibration, or (``nominal``) of the nominal arm."""
-        if nominal:
-            rows = self._query("SELECT * FROM verifications WHERE calibration_id IS NULL ORDER BY id")
-        elif calibration_id is not None:
-            rows = self._query("SELECT * FROM verifications WHERE calibration_id = ? ORDER BY id", (calibration_id,))
-        else:
-            rows = self._query("SELECT * FROM verifications ORDER BY id")
-        return [self._verification_row(r) for r in rows]
-
-    def last_verifications(self) -> dict[int | None, StoredVerification]:
-        """The latest verification of each calibration (key None: the nominal arm)."""
-        return {v.calibration_id: v for v in self.verifications()}
-
-    # -- interim checks
-
-    def add_check(self, result: dict[str, Any], calibration_id: int | None, session_id: int | None, kind: str,
-                  value_mm: float, in_control: bool) -> int:
-        """Store an interim check (``armcal check``); returns its id."""
-        result_json = json.dumps(json_safe(result), allow_nan=False)
-        with self._write() as conn:
-            cur = conn.execute(
-                "INSERT INTO checks (created_utc, calibration_id, session_id, kind, value_mm, in_control,"
-                " result_json) VALUES (?, ?, ?, ?, ?, ?, ?)",
-                (utc_now(), calibration_id, session_id, kind, float(value_mm), int(bool(in_control)), result_json),
-            )
-            return _rowid(cur)
-
-    def checks(self, calibration_id: int | None = None) -> list[StoredCheck]:
-        """Stored interim checks, oldest first: all, or those made with one calibration."""
-        if calibration_id is None:
-            rows = self._query("SELECT * FROM checks ORDER BY id")
-        else:
-            rows = self._query("SELECT * FROM checks WHERE calibration_id = ? ORDER BY id", (calibration_id,))
-        return [StoredCheck(id=r["id"], created_utc=r["created_utc"], calibration_id=r["calibration_id"],
-                            session_id=r["session_id"], kind=r["kind"], value_mm=r["value_mm"],
-                            in_control=bool(r["in_control"]), result=json.loads(r["result_json"])) for r in rows]
 
 
 @contextmanager

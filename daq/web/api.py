@@ -449,7 +449,7 @@ class Console:
         def get() -> dict[str, Any]:
             store = self.store()
             page = queries.calibration_heads(store, paging.cursor, paging.limit, paging.newest_first)
-            last = queries.last_verifications_of(store, [c.id for c in page.rows], nominal=True)
+            last = store.verifications.last_of([c.id for c in page.rows], nominal=True)
             nominal = last.get(None)
             return {
                 "calibrations": [calibration_summary(c, last.get(c.id)) for c in page.rows],
@@ -493,7 +493,7 @@ class Console:
         def get() -> Response:
             store = self.store()
             cal = _by_id(lambda: store.calibration(cid))
-            key = (cal.id, cal.activated_utc, store.last_certificate_number())  # a number issued since: anew
+            key = (cal.id, cal.activated_utc, store.certificates.last_number())  # a number issued since: anew
             page = self._certificates.get(key)
             if page is None:
                 from daq.nightly.publish import report_page  # matplotlib: only when asked

@@ -54,7 +54,7 @@ def test_exclude_and_include_across_sessions_with_audit_rows(two_sessions, capsy
     assert "13 calibration poses" in out and "done by cy" in out
     with open_store(db) as store:
         assert store.pose(ids1[0]).excluded and store.pose(ids1[0]).excluded_reason == "probe slipped"
-        rows = store.audit(action="exclude")
+        rows = store.audit.rows(action="exclude")
         assert [(r.pose_id, r.actor, r.reason) for r in rows] == [(ids1[0], "cy", "probe slipped"),
                                                                    (ids2[-1], "cy", "probe slipped")]
     code, out, _ = _run(["poses", "--db", db, "--excluded", "--json"], capsys)
@@ -66,7 +66,7 @@ def test_exclude_and_include_across_sessions_with_audit_rows(two_sessions, capsy
     code, _, err = _run(["include", ids1[0], 999, "--db", db, "--by", "dee"], capsys)
     assert code == 2 and "no pose with id 999" in err
     with open_store(db) as store:
-        assert store.pose(ids1[0]).excluded and store.audit(action="include") == []
+        assert store.pose(ids1[0]).excluded and store.audit.rows(action="include") == []
     code, out, _ = _run(["include", ids1[0], "--db", db, "--by", "dee", "--reason", "it was the other pose"],
                         capsys)
     assert code == 0 and f"included pose {ids1[0]}" in out and "it was excluded: probe slipped" in out
@@ -74,9 +74,9 @@ def test_exclude_and_include_across_sessions_with_audit_rows(two_sessions, capsy
     assert code == 0 and "is not excluded: unchanged" in out
     with open_store(db) as store:
         assert not store.pose(ids1[0]).excluded
-        (row,) = store.audit(action="include")
+        (row,) = store.audit.rows(action="include")
         assert (row.pose_id, row.actor, row.reason) == (ids1[0], "dee", "it was the other pose")
-        assert len(store.audit(action="exclude")) == 2  # nothing rewritten
+        assert len(store.audit.rows(action="exclude")) == 2  # nothing rewritten
 
 
 def test_exclude_needs_a_reason_and_known_ids(two_sessions, capsys):
@@ -90,14 +90,14 @@ def test_exclude_needs_a_reason_and_known_ids(two_sessions, capsys):
         main(["exclude", "x1", "--db", str(db), "--reason", "r"])
     assert stop.value.code == 2
     with open_store(db) as store:
-        assert store.audit(action="exclude") == []
+        assert store.audit.rows(action="exclude") == []
 
 
 def _old_rows(store):
     """``repeat_of`` and ``excluded_by`` as the command found them before: a dict of every reading."""
     from daq.store.names import PURPOSES
 
-    by = {a.pose_id: a.actor for a in store.audit(action="exclude")}
+    by = {a.pose_id: a.actor for a in store.audit.rows(action="exclude")}
     first_of, out = {}, []
     for p in store.iter_poses(include_excluded=True, purpose=None):
         key = (*p.counts, *(round(v * 1e9) for v in p.position_m), PURPOSES.index(p.purpose))

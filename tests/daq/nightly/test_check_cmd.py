@@ -71,7 +71,7 @@ def test_five_checks_set_the_limits_and_a_moved_zero_is_out_of_control(station, 
     assert code == 9 and not out["verdict"]["in_control"] and out["verdict"]["rule"].startswith("Shewhart")
     assert err.startswith("armcal check: OUT OF CONTROL: interim check ") and len(err.strip().splitlines()) == 1
     with open_store(path) as store:
-        checks = store.checks()
+        checks = store.checks.rows()
         assert [c.in_control for c in checks] == [True] * 6 + [False]
         assert [c.value_mm for c in checks[:6]] == pytest.approx(values)
     # an earlier, good session judged again: in the Shewhart limits, but the EWMA remembers the knock

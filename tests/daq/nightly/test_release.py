@@ -65,7 +65,7 @@ def test_a_calibration_goes_into_service_only_when_a_person_releases_it(station,
     assert first["certificate"]["number"] is None and first["certificate"]["draft"]  # no number before release
     assert "DRAFT calibration certificate: not released, no number" in _page_text(folder / "index.html")
     with open_store(db) as store:
-        assert store.active_calibration() is None and store.audit() == []
+        assert store.active_calibration() is None and store.audit.rows() == []
     # it cannot be slipped into service by activate either
     code, _, err = _run(["activate", cid, "--config", cfg], capsys)
     assert code == 2 and "nobody released it" in err and f"armcal release {cid} --by NAME" in err
@@ -79,9 +79,9 @@ def test_a_calibration_goes_into_service_only_when_a_person_releases_it(station,
     with open_store(db) as store:
         cal = store.calibration(cid)
         assert cal.active and cal.released_by == "Ana Lima"
-        rows = [(r.action, r.actor, r.calibration_from, r.calibration_to) for r in store.audit()]
+        rows = [(r.action, r.actor, r.calibration_from, r.calibration_to) for r in store.audit.rows()]
         assert rows == [("release", "Ana Lima", None, cid), ("activate", "Ana Lima", None, cid)]
-        assert store.audit(action="release")[0].reason == "verification passed"
+        assert store.audit.rows(action="release")[0].reason == "verification passed"
     code, out, _ = _run(["calibrations", "--config", cfg, "--json"], capsys)
     (row,) = json.loads(out)["calibrations"]
     assert row["released_by"] == "Ana Lima" and row["released_utc"] == cal.released_utc and row["active"]
@@ -112,10 +112,10 @@ def test_a_calibration_goes_into_service_only_when_a_person_releases_it(station,
     assert f"calibration {second} revoked by Bo Chen" in out and f"active now: calibration {cid}" in out
     with open_store(db) as store:
         assert store.active_calibration().id == cid
-        revoke = store.audit(action="revoke")[-1]
+        revoke = store.audit.rows(action="revoke")[-1]
         assert (revoke.actor, revoke.calibration_from, revoke.calibration_to, revoke.reason) == (
             "Bo Chen", second, cid, "probe was loose")
-        assert [(r.calibration_from, r.calibration_to) for r in store.audit(action="activate")] == [
+        assert [(r.calibration_from, r.calibration_to) for r in store.audit.rows(action="activate")] == [
             (None, cid), (cid, second), (second, cid)]
     code, out, _ = _run(["calibrations", "--config", cfg, "--json"], capsys)
     rows = {r["id"]: r for r in json.loads(out)["calibrations"]}
@@ -123,7 +123,7 @@ def test_a_calibration_goes_into_service_only_when_a_person_releases_it(station,
 
     # a calibration whose latest verification failed is not released
     with open_store(db) as store:
-        store.add_verification({"n_points": 26, "length": {"e_max_mm": 9.5}, "articulation": {"l_max_mm": 8.0},
+        store.verifications.add({"n_points": 26, "length": {"e_max_mm": 9.5}, "articulation": {"l_max_mm": 8.0},
                                 "passed": False}, second)
     code, _, err = _run(["release", second, "--by", "Ana Lima", "--config", cfg], capsys)
     assert code == 3 and "failed its latest verification" in err and "E max 9.500 mm" in err
@@ -138,7 +138,7 @@ def test_auto_keeps_promoting_by_the_rules_and_the_audit_names_the_nightly_job(s
     r = json.loads(out)
     assert r["promoted"] and "awaiting_release" not in r
     with open_store(db) as store:
-        (row,) = store.audit()
+        (row,) = store.audit.rows()
         assert (row.action, row.actor, row.calibration_from, row.calibration_to) == (
             "activate", "nightly", None, r["calibration_id"])
         assert store.calibration(r["calibration_id"]).released_by is None

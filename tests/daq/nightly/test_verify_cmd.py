@@ -205,7 +205,7 @@ def test_nightly_verifies_both_and_blocks_a_candidate_worse_on_verification(db, 
         assert v is not None and v.candidate.model == "candidate" and v.baseline.model == "nominal arm"
         line = first.log_line()
         assert "verification: candidate E max" in line and "nominal arm E max" in line
-        stored = store.verifications()
+        stored = store.verifications.rows()
         assert [(s.calibration_id, s.source) for s in stored] == [(first.calibration_id, "nightly"), (None, "nightly")]
         assert stored[0].result["calibration_id"] == first.calibration_id and stored[1].result["calibration_id"] is None
         assert stored[0].e_max_mm == v.candidate.e_max_mm

@@ -176,12 +176,12 @@ def test_calibration_heads_are_the_calibrations_less_their_pose_ids(tmp_path):
                 cal.id, cal.values, cal.n_poses, cal.active, cal.reason, cal.record)
         active = queries.active_head(s)
         assert active is not None and active.id == full[1].id and active.n_poses == 5000
-        s.add_verification({"n_points": 4, "passed": True, "length": {"e_max_mm": 1.0}}, calibration_id=full[1].id)
-        s.add_verification({"n_points": 4, "passed": False, "length": {"e_max_mm": 2.0}}, calibration_id=full[1].id)
-        s.add_verification({"n_points": 4, "passed": False}, calibration_id=None)
-        last = queries.last_verifications_of(s, [full[0].id, full[1].id], nominal=True)
+        s.verifications.add({"n_points": 4, "passed": True, "length": {"e_max_mm": 1.0}}, calibration_id=full[1].id)
+        s.verifications.add({"n_points": 4, "passed": False, "length": {"e_max_mm": 2.0}}, calibration_id=full[1].id)
+        s.verifications.add({"n_points": 4, "passed": False}, calibration_id=None)
+        last = s.verifications.last_of([full[0].id, full[1].id], nominal=True)
         assert set(last) == {full[1].id, None} and last[full[1].id].e_max_mm == 2.0
-        assert last == {k: v for k, v in s.last_verifications().items() if k in last}
+        assert last == {k: v for k, v in s.verifications.last_of_each().items() if k in last}
         t = queries.trend(s, 2)
         assert [c.id for c in t.calibrations] == [full[1].id, full[2].id] and not t.complete
         assert queries.trend(s, 10).complete

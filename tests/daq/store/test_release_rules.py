@@ -37,16 +37,16 @@ def _calibration(store, pose_ids=(), activate=False) -> int:
 
 def test_a_certificate_number_exists_only_for_a_released_calibration(store):
     automatic = _calibration(store, activate=True)  # in service by the rules, released by nobody
-    assert store.certificate_number(automatic, SHA, simulated=False) is None
-    assert store.certificate_number(None, None, simulated=False) is None  # the nominal arm: nobody released it
-    assert store.last_certificate_number() == 0
+    assert store.certificates.number_for(automatic, SHA, simulated=False) is None
+    assert store.certificates.number_for(None, None, simulated=False) is None  # the nominal arm: nobody released it
+    assert store.certificates.last_number() == 0
     store.release(automatic, by="Ana Lima")
-    issued = store.certificate_number(automatic, SHA, simulated=False)
+    issued = store.certificates.number_for(automatic, SHA, simulated=False)
     cal = store.calibration(automatic)
     assert issued is not None and issued.number == 1 and issued.issued_utc >= cal.released_utc
     store.revoke(by="Bo Chen", reason="probe was loose")
-    assert store.certificate_number(automatic, "cd" * 32, simulated=False) is None  # revoked: no new number
-    assert store.certificate_number(automatic, SHA, simulated=False) == issued  # the one issued stays its own
+    assert store.certificates.number_for(automatic, "cd" * 32, simulated=False) is None  # revoked: no new number
+    assert store.certificates.number_for(automatic, SHA, simulated=False) == issued  # the one issued stays its own
 
 
 def test_a_number_is_never_issued_before_the_release_even_with_the_clock_set_back(store, monkeypatch):
@@ -54,7 +54,7 @@ def test_a_number_is_never_issued_before_the_release_even_with_the_clock_set_bac
     store.release(cid, by="Ana Lima")
     released = store.calibration(cid).released_utc
     monkeypatch.setattr(storage, "utc_now", lambda: "2020-01-01T00:00:00.000000Z")  # NTP stepped it back
-    issued = store.certificate_number(cid, SHA, simulated=False)
+    issued = store.certificates.number_for(cid, SHA, simulated=False)
     assert issued is not None and issued.issued_utc >= released
 
 
@@ -64,9 +64,9 @@ def test_a_release_needs_a_stated_reason_when_its_poses_were_excluded_after_the_
     store.exclude_pose(ids[1], "tip slipped out of the hole", actor="kim")
     with pytest.raises(InputError, match=rf"fitted with 1 pose\(s\) excluded after its fit: {ids[1]} \(tip slipped"):
         store.release(cid, by="Ana Lima")
-    assert not store.calibration(cid).released and store.audit(action="release") == []
+    assert not store.calibration(cid).released and store.audit.rows(action="release") == []
     store.release(cid, by="Ana Lima", reason="one pose of 300: the fit holds without it")
-    (row,) = store.audit(action="release")
+    (row,) = store.audit.rows(action="release")
     assert row.reason == "one pose of 300: the fit holds without it" and row.detail["excluded_after_fit"] == [ids[1]]
 
 
@@ -84,7 +84,7 @@ def test_a_revoked_calibration_goes_back_only_by_an_audited_override(store):
     assert cal.released and not cal.revoked and cal.active
     assert (cal.revoked_by, cal.revoked_utc is not None) == ("Bo Chen", True)  # its revocation stays on record
     assert cal.released_utc > cal.revoked_utc
-    again = store.audit(action="release")[-1]
+    again = store.audit.rows(action="release")[-1]
     assert again.detail["overrides_revocation"] == {"by": "Bo Chen", "utc": cal.revoked_utc}
 
 

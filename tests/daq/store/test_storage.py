@@ -434,38 +434,38 @@ def test_every_activation_is_an_audit_row_from_the_calibration_before(store):
     c1 = _calibrate(store, True, 1.0, "first")
     c2 = _calibrate(store, True, 2.0, "better")
     store.set_active(c1, reason="rollback", actor="ana")
-    rows = store.audit(action="activate")
+    rows = store.audit.rows(action="activate")
     assert [(r.calibration_from, r.calibration_to, r.reason) for r in rows] == [
         (None, c1, "first"), (c1, c2, "better"), (c2, c1, "rollback")]
     assert rows[-1].actor == "ana" and rows[-1].utc.endswith("Z")
-    assert [r.id for r in store.audit(calibration_id=c2)] == [rows[1].id, rows[2].id]
+    assert [r.id for r in store.audit.rows(calibration_id=c2)] == [rows[1].id, rows[2].id]
 
 
 def test_the_audit_trail_is_general_typed_and_never_changed(store):
     pid = store.add_pose(_pose(1))
     with store.transaction():
         store.exclude_pose(pid, "probe slipped", actor="ana")  # writes its own audit row
-        aid = store.add_audit("note", actor="ana", pose_id=pid, reason="seen on the plate map",
+        aid = store.audit.add("note", actor="ana", pose_id=pid, reason="seen on the plate map",
                               detail={"session_id": 3, "spread": float("nan")})
-    excluded, row = store.audit(pose_id=pid)
+    excluded, row = store.audit.rows(pose_id=pid)
     assert (excluded.action, excluded.actor, excluded.pose_id, excluded.reason) == ("exclude", "ana", pid,
                                                                                     "probe slipped")
     assert (row.id, row.action, row.actor, row.pose_id) == (aid, "note", "ana", pid)
     assert row.detail == {"session_id": 3, "spread": None}  # JSON has no NaN
     store.exclude_pose(pid, "again")  # already excluded: its first reason and row stay
-    assert store.pose(pid).excluded_reason == "probe slipped" and len(store.audit(action="exclude")) == 1
-    assert store.audit(action="include") == []
+    assert store.pose(pid).excluded_reason == "probe slipped" and len(store.audit.rows(action="exclude")) == 1
+    assert store.audit.rows(action="include") == []
     for sql in ("DELETE FROM audit", "UPDATE audit SET actor = 'eve'"):
         with pytest.raises(sqlite3.IntegrityError, match="never"):
             store.db.conn.execute(sql)
     with pytest.raises(ValueError, match="lowercase word"):
-        store.add_audit("Drop table")
+        store.audit.add("Drop table")
     with pytest.raises(RuntimeError), store.transaction():  # part of the change it records
         store.include_pose(pid, actor="ana")
         raise RuntimeError("refused")
-    assert store.audit(action="include") == [] and store.pose(pid).excluded
+    assert store.audit.rows(action="include") == [] and store.pose(pid).excluded
     store.include_pose(pid, actor="ben", reason="the slip was in another pose")
-    (back,) = store.audit(action="include")
+    (back,) = store.audit.rows(action="include")
     assert (back.actor, back.reason, back.detail) == ("ben", "the slip was in another pose",
                                                       {"excluded_reason": "probe slipped"})
     assert not store.pose(pid).excluded
@@ -477,20 +477,20 @@ def test_a_release_and_a_revoke_are_audited_and_the_calibration_before_comes_bac
     store.release(c2, by="Ana Lima", reason="verification passed")
     cal = store.calibration(c2)
     assert cal.active and cal.released_by == "Ana Lima" and cal.released_utc.endswith("Z")
-    assert [(r.action, r.actor, r.calibration_from, r.calibration_to) for r in store.audit()][-2:] == [
+    assert [(r.action, r.actor, r.calibration_from, r.calibration_to) for r in store.audit.rows()][-2:] == [
         ("release", "Ana Lima", c1, c2), ("activate", "Ana Lima", c1, c2)]
     assert store.revoke(by="Bo Chen", reason="probe was loose") == c1
     assert store.active_calibration().id == c1
     cal = store.calibration(c2)
     assert not cal.active and cal.revoked_by == "Bo Chen" and cal.released_by == "Ana Lima"
-    revoke = store.audit(action="revoke")[-1]
+    revoke = store.audit.rows(action="revoke")[-1]
     assert (revoke.actor, revoke.calibration_from, revoke.calibration_to, revoke.reason) == (
         "Bo Chen", c2, c1, "probe was loose")
     with pytest.raises(InputError, match="already revoked"):
         store.revoke(by="Bo Chen", reason="again", calibration_id=c2)
     assert store.revoke(by="Bo Chen", reason="plate moved") is None  # nothing left: the nominal arm
     assert store.active_calibration() is None
-    assert store.audit(action="activate")[-1].calibration_to is None
+    assert store.audit.rows(action="activate")[-1].calibration_to is None
 
 
 def test_a_certificate_number_is_issued_once_per_calibration_and_verification(store):
@@ -498,10 +498,10 @@ def test_a_certificate_number_is_issued_once_per_calibration_and_verification(st
     c2 = _calibrate(store, False, 2.0, "second")
     store.release(c1, by="Ana Lima")
     store.release(c2, by="Ana Lima")
-    a = store.certificate_number(c1, "ab" * 32, simulated=True)
-    assert store.certificate_number(c1, "ab" * 32, simulated=True) == a
-    b = store.certificate_number(c1, "cd" * 32, simulated=True)
-    n = store.certificate_number(c2, None, simulated=False)
+    a = store.certificates.number_for(c1, "ab" * 32, simulated=True)
+    assert store.certificates.number_for(c1, "ab" * 32, simulated=True) == a
+    b = store.certificates.number_for(c1, "cd" * 32, simulated=True)
+    n = store.certificates.number_for(c2, None, simulated=False)
     assert (a.number, b.number, n.number) == (1, 2, 3) and a.simulated and not n.simulated
 
 

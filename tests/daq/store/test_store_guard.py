@@ -88,7 +88,7 @@ def test_a_deleted_index_and_a_second_writer_lose_no_exclusion(tmp_path):
     daemon.close()
     with open_store(db) as reopened:
         assert reopened.pose(ids[1]).excluded and reopened.pose_count() == 3
-        assert [a.action for a in reopened.audit(pose_id=ids[1])] == ["exclude"]
+        assert [a.action for a in reopened.audit.rows(pose_id=ids[1])] == ["exclude"]
 
 
 def test_a_database_with_a_second_name_is_refused_under_both(tmp_path):

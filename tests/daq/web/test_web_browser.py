@@ -107,7 +107,7 @@ def test_a_capture_from_the_page_is_stored_and_drawn(station, page):
     page.click('[data-testid="reason-ok"]')
     page.locator(f'tr:not(.excluded)[data-pose="{new.id}"] [data-testid="exclude"]').wait_for(timeout=WAIT_MS)
     with open_store(station.settings.db) as store:
-        trail = [(a.action, a.actor, a.reason) for a in store.audit(pose_id=new.id)]
+        trail = [(a.action, a.actor, a.reason) for a in store.audit.rows(pose_id=new.id)]
         assert not store.pose(new.id).excluded
     assert trail == [("exclude", login, "probe slipped"), ("include", login, "it had not")]
     page.click('[data-testid="tab-station"]')

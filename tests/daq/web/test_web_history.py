@@ -214,7 +214,7 @@ def test_exclude_and_include_with_a_reason_and_an_audit_row_naming_the_login(lab
     status, _, body = call(f"{base}/api/poses/{pid}/include", "POST", {"reason": "it was fine"}, headers)
     assert status == 200 and json.loads(body)["excluded"] is False
     with open_store(db) as store:
-        trail = [(a.action, a.actor, a.reason) for a in store.audit(pose_id=pid)]
+        trail = [(a.action, a.actor, a.reason) for a in store.audit.rows(pose_id=pid)]
         assert not store.pose(pid).excluded
     assert trail == [("exclude", login, "probe slipped"), ("include", login, "it was fine")]
 

@@ -92,7 +92,7 @@ def test_an_exclusion_records_the_login_never_a_name_the_browser_sends(lab):
                            chunks=[b'{"reason": "it had not"}'])
     assert status == 200
     with open_store(lab["db"]) as store:
-        trail = [(a.action, a.actor, a.reason) for a in store.audit(pose_id=pid)]
+        trail = [(a.action, a.actor, a.reason) for a in store.audit.rows(pose_id=pid)]
     assert trail == [("exclude", "lee", "tip slipped"), ("include", "console-user", "it had not")]
 
 

@@ -1,0 +1,21 @@
+"""The station's tables, one object each, reached from a :class:`~daq.store.storage.Store`.
+
+Each module here is the one place for its table's SQL text (sqlite-utils' ``Table`` is
+the model); the store keeps the connection, the transactions, the migrations and the
+file guard:
+
+==========================  ==================  =============================================
+``store.audit``             ``audit``           the trail of who changed what (audit.py)
+``store.checks``            ``checks``          interim checks (checks.py)
+``store.verifications``     ``verifications``   E and L results (verifications.py)
+``store.certificates``      ``certificates``    certificate numbers (certificates.py)
+==========================  ==================  =============================================
+"""
+
+from daq.store.tables.audit import AuditTable
+from daq.store.tables.base import Table
+from daq.store.tables.certificates import CertificatesTable
+from daq.store.tables.checks import ChecksTable
+from daq.store.tables.verifications import VerificationsTable
+
+__all__ = ["AuditTable", "CertificatesTable", "ChecksTable", "Table", "VerificationsTable"]
