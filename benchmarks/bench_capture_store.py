@@ -28,6 +28,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from daq.store.tables import NewSession
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _bench import add_smoke, print_machine, print_table
@@ -44,7 +46,7 @@ def fill(path: Path, n: int, station: StationConfig) -> None:
     plate = station.plate
     locations = [(h, e) for height in plate.heights_mm for h in all_holes(plate, height) for e in ("up", "down")]
     with open_store(path) as store:
-        sid = store.start_session(operator="bench", source="import")
+        sid = store.sessions.start(NewSession(operator="bench", source="import"))
         conn = store.db.conn
         conn.execute("BEGIN IMMEDIATE")
         rows = []
@@ -97,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             with open_store(path) as store:
                 opened_ms = (time.perf_counter() - t0) * 1e3
-                sid = store.start_session(operator="operator")
+                sid = store.sessions.start(NewSession(operator="operator"))
                 new, log_only = [], []
                 for i in range(args.captures):  # interleaved: the load changes both alike
                     store.checkpoint_each_commit = bool(i % 2 == 0)

@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from daq.store.tables import NewSession
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _bench import add_smoke, print_machine, print_table
@@ -57,14 +59,14 @@ def make_db(path: Path, n: int, station: StationConfig) -> None:
     plan = capture_plan(station, n, rng)
     counts, targets = simulate_poses(true, station, plan, rng)
     with open_store(path) as store, store.transaction() as conn:
-        sid = store.start_session(operator="bench", source="import")
+        sid = store.sessions.start(NewSession(operator="bench", source="import"))
         conn.executemany(
             "INSERT INTO poses (session_id, hole, height_mm, x_m, y_m, z_m, elbow, count1, count2, count3,"
             " created_utc) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, '2026-01-01T00:00:00Z')",
             ((sid, h, z, float(t[0]), float(t[1]), float(t[2]), e, int(c[0]), int(c[1]), int(c[2]))
              for (h, z, e), c, t in zip(plan, counts, targets)),
         )
-        store.end_session(sid)
+        store.sessions.end(sid)
     with open_store(path) as store:
         calibrate_and_promote(store, station)
 

@@ -49,6 +49,8 @@ from pathlib import Path
 
 import numpy as np
 
+from daq.store.tables import NewSession
+
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
@@ -100,7 +102,8 @@ def build_store(path: Path, n: int, free: list[Slot], station: StationConfig, re
         done = 0
         while done < n:
             k = min(SESSION_POSES, n - done)
-            sid = store.start_session(operator="bench", source="import", started_utc="2026-01-01T00:00:00Z")
+            sid = store.sessions.start(NewSession(operator="bench", source="import",
+                started_utc="2026-01-01T00:00:00Z"))
             pick = rng.integers(0, len(slots), size=k)
             counts = np.clip(base_counts[pick] + rng.integers(-1, 2, size=(k, 3)), 0, 1023)
             purpose = np.where(rng.random(k) < 0.01, "verification", "calibration")
@@ -111,7 +114,7 @@ def build_store(path: Path, n: int, free: list[Slot], station: StationConfig, re
                     "INSERT INTO poses (session_id, hole, height_mm, x_m, y_m, z_m, elbow, count1, count2, count3,"
                     " purpose, created_utc) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
                 counted(int(conn.execute("SELECT max(id) FROM poses").fetchone()[0]))
-            store.end_session(sid)
+            store.sessions.end(sid)
             done += k
         ids = [r[0] for r in conn.execute("SELECT id FROM poses WHERE excluded = 0 ORDER BY id")]
         out = [int(i) for i in rng.choice(ids, size=max(1, n // 1000), replace=False)]

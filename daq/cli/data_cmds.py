@@ -80,7 +80,7 @@ def cmd_import(args: argparse.Namespace) -> int:
                 temperature_c=args.temperature_c if args.temperature_c is not None
                 else station.environment.temperature_c,
             )
-            earlier = store.repeated_imports(session_id)
+            earlier = store.sessions.repeated_imports(session_id)
             if earlier and not args.again:
                 before = earlier[0]
                 what = (f"{name} was already imported" if before.source_sha256 == poses.sha256 else

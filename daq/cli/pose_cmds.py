@@ -131,7 +131,7 @@ def cmd_poses(args: argparse.Namespace) -> int:
         raise InputError(f"unknown purpose {args.purpose!r} (choose {' or '.join(PURPOSES)})")
     with open_store(settings.db, create=False) as store:
         if args.session is not None:
-            store.session(args.session)  # a clear error for a session that does not exist
+            store.sessions.get(args.session)  # a clear error for a session that does not exist
         which = PoseFilter(session_id=args.session, purpose=args.purpose, excluded="only" if args.excluded else "yes")
         rows = pose_rows(store, which)
         if args.json:

@@ -203,7 +203,7 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
     for sid in sorted({*(k for k in per_session if k is not None),
                        *(p.session_id for p in vpts if p.session_id is not None)}):
         try:
-            s = store.session(sid)
+            s = store.sessions.get(sid)
         except InputError:
             continue
         n_cal = per_session[sid]["n_poses"] if sid in per_session else 0

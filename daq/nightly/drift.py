@@ -56,7 +56,7 @@ def track_drift(store: Store, station: StationConfig) -> DriftFinding:
     active = store.active_calibration()
     if active is None:
         return DriftFinding(None, (), (), ())
-    probes = {s.id: s.probe_id for s in store.sessions()}
+    probes = {s.id: s.probe_id for s in store.sessions.rows()}
     poses = [p for p in store.poses()
              if takes_probe(None if p.session_id is None else probes.get(p.session_id), station)]
     own = set(active.pose_ids)

@@ -212,12 +212,12 @@ def _temperatures_of(poses: PoseColumns, known: dict[int, Any]) -> list[Any]:
 
 def session_temperatures_c(store: Store, poses: PoseColumns | list[StoredPose]) -> list[float | None]:
     """Each pose's session temperature (°C, None: not recorded), for :mod:`calibrate.thermal`."""
-    return _per_pose({s.id: s.temperature_c for s in store.sessions()}, poses)
+    return _per_pose({s.id: s.temperature_c for s in store.sessions.rows()}, poses)
 
 
 def session_plate_setups(store: Store, poses: PoseColumns | list[StoredPose]) -> list[int | None]:
     """Each pose's plate setup (its session's ``plate_setup``; None: not recorded)."""
-    return _per_pose({s.id: s.plate_setup for s in store.sessions()}, poses)
+    return _per_pose({s.id: s.plate_setup for s in store.sessions.rows()}, poses)
 
 
 def sum_rms_m(params15: np.ndarray, counts: np.ndarray, targets_m: np.ndarray, station: StationConfig) -> float:
@@ -416,7 +416,7 @@ def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: O
     poses, other_probes = _poses_of_probe(store, station)
     if only is not None:  # after a drift: the latest poses since it began
         poses = poses.subset(np.isin(poses.ids, np.fromiter(only, dtype=np.int64)))
-    temperatures_c = {sess.id: sess.temperature_c for sess in store.sessions()}
+    temperatures_c = {sess.id: sess.temperature_c for sess in store.sessions.rows()}
     excluded: list[Outlier] = []
     left_out: list[Outlier] = []
     first: _Guarded | None = None

@@ -35,7 +35,7 @@ def verification_poses(store: Store, station: StationConfig | None = None, seati
     pts = [p for p in store.poses(purpose="verification") if (p.artefact is not None) == seatings]
     if station is None:
         return pts
-    probes = {s.id: s.probe_id for s in store.sessions()}
+    probes = {s.id: s.probe_id for s in store.sessions.rows()}
     return probe_in_use(pts, [None if p.session_id is None else probes.get(p.session_id) for p in pts], station)
 
 
@@ -120,7 +120,7 @@ def bar_input(store: Store, station: StationConfig, params15: np.ndarray,
     name = seats[-1].artefact
     seats = [p for p in seats if p.artefact == name]
     tips = measured_tips_m(params15, np.array([p.counts for p in seats], float), station)
-    temps = {s.id: s.temperature_c for s in store.sessions()}
+    temps = {s.id: s.temperature_c for s in store.sessions.rows()}
     entered = [t for p in seats if p.session_id is not None and (t := temps.get(p.session_id)) is not None]
     t_c = (sum(entered) / len(entered)) if entered else station.environment.temperature_c
     temperature = Temperature.of(t_c, station.environment.allowed_temperature_c, ENTERED_TEMPERATURE_U_K)

@@ -86,6 +86,7 @@ from daq.service.requests import (
 from daq.settings import Settings
 from daq.store.queries import active_head, marks, session_pose_count
 from daq.store.storage import PoseRecord, Store, open_store
+from daq.store.tables import NewSession
 
 if TYPE_CHECKING:
     from daq.board.driver import BoardDriver
@@ -325,7 +326,7 @@ class StationService:
             try:
                 if self.session_id is not None:
                     try:
-                        self.store.end_session(self.session_id)
+                        self.store.sessions.end(self.session_id)
                         log.info("session %s ended", self.session_id)
                     except StorageError as err:
                         log.error("session %s end not stored: %s", self.session_id, err)
@@ -453,12 +454,11 @@ class StationService:
         if temperature_c is None:
             temperature_c = self.station.environment.temperature_c
         operator = operator or (None if caller is SERVICE else caller.login)
-        new_id = store.start_session(
-            operator=operator, board_serial=info.get("serial"), firmware=info.get("firmware"),
-            station_json=self.station.model_dump_json(), probe_id=self.station.probe.id,
+        new_id = store.sessions.start(NewSession(operator=operator, board_serial=info.get("serial"),
+            firmware=info.get("firmware"), station_json=self.station.model_dump_json(),
+            probe_id=self.station.probe.id,
             probe_length_m=self.station.probe.nominal_length_m(self.station.arm), temperature_c=temperature_c,
-            login=caller.login,
-        )
+            login=caller.login))
         old_id, self.session_id, self.session_operator = self.session_id, new_id, operator
         self._db_changes += 1
         self.session_temperature_c = temperature_c
@@ -466,7 +466,7 @@ class StationService:
         log.info("session %s started operator=%s login=%s temperature_c=%s", new_id, operator, caller.login,
                  temperature_c)
         if old_id is not None:
-            store.end_session(old_id)
+            store.sessions.end(old_id)
             log.info("session %s ended", old_id)
         return new_id
 
@@ -545,7 +545,7 @@ class StationService:
                 f"the board answering cannot be identified: its serial {shown(serial)} is {problem}: nothing "
                 "stored; one database belongs to one arm and board, told by the board's serial",
                 {"reason": Refusal.UNIDENTIFIED_BOARD, "board_serial": serial})
-        station_serial, first_utc = self._db().claim_board(str(serial))
+        station_serial, first_utc = self._db().board.claim(str(serial))
         if station_serial != serial:
             raise CaptureRefused(
                 f"the board answering is {shown(serial)}, not this station's board {shown(station_serial)} "
@@ -556,7 +556,7 @@ class StationService:
         """Refuse ``what`` on another login's session, unless the caller is the daemon's user or root."""
         if caller.privileged:
             return
-        owner = self._db().session(sid).login
+        owner = self._db().sessions.get(sid).login
         if owner is not None and owner != caller.login:
             raise CaptureRefused(
                 f"session {sid} is {shown(owner)}'s: {caller.login} may {what} only in a session of their own",
@@ -574,7 +574,7 @@ class StationService:
             if self.session_id is None:
                 raise InputError("no capture session is open: the next capture starts one")
             return self.session_id
-        if self._db().session(sid).source != "capture":
+        if self._db().sessions.get(sid).source != "capture":
             raise InputError(f"session {sid} is an import, not a capture session")
         return sid
 
@@ -841,7 +841,7 @@ class StationService:
             for p in poses
         )
         total = store.pose_count()
-        return ListReply(session_id=sid, operator=store.session(sid).operator, poses=rows,
+        return ListReply(session_id=sid, operator=store.sessions.get(sid).operator, poses=rows,
                          session_poses=sum(not p.excluded for p in poses), pose_count=total,
                          **readiness_fields(total, store.location_count()))
 
@@ -904,7 +904,7 @@ class StationService:
         with self.capture_lock:
             sid = self._session_of(req)
             self._check_own(sid, caller, "end a session")
-            self._db().end_session(sid)
+            self._db().sessions.end(sid)
             self._db_changes += 1
             log.info("session %s ended by %s", sid, caller.login)
             if sid == self.session_id:

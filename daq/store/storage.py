@@ -22,18 +22,19 @@ Opening runs SQLite's quick check and refuses a damaged file.
 API (rows are frozen pydantic models)::
 
     store = open_store(path, create=True)          # -> Store; StorageError if unusable
-    sid = store.start_session(operator=None, board_serial=None, firmware=None,
-                              station_json=None, source="capture", temperature_c=None,
-                              probe_id=None, probe_length_m=None)
-    store.end_session(sid)
-    store.session(sid) -> StoredSession;  store.sessions() -> list[StoredSession]
+    sid = store.sessions.start(NewSession(operator=None, board_serial=None, firmware=None,
+                               station_json=None, source="capture", temperature_c=None,
+                               probe_id=None, probe_length_m=None))
+    store.sessions.end(sid)
+    store.sessions.get(sid) -> StoredSession;  store.sessions.rows() -> list[StoredSession]
+    store.board.get() -> (serial, first UTC) | None;  store.board.claim(serial)
 
     pid = store.add_pose(PoseRecord(...))          # committed before it returns
     pids = store.add_poses([PoseRecord(...), ...]) # all or none, one transaction
     sid, pids = store.import_poses(records, operator=None, station_json=None,
                                    source_file=None, source_sha256=None, progress=None)
                                                    # session + poses, all or none
-    store.imports_of(sha256) -> list[StoredSession]  # earlier imports of a file
+    store.sessions.imports_of(sha256) -> list[StoredSession]  # earlier imports of a file
     store.exclude_pose(pid, "wrong hole", actor="ana")  # soft delete, row kept; an audit row
     store.include_pose(pid, actor="ana")           # undo the exclusion; an audit row
     store.pose(pid) -> StoredPose
@@ -106,7 +107,7 @@ from dataclasses import dataclass
 from itertools import chain
 from operator import itemgetter
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from sqlite_utils import Database
 
@@ -131,6 +132,7 @@ from daq.store.schema import (
 )
 from daq.store.tables import AuditTable, CertificatesTable, ChecksTable, VerificationsTable
 from daq.store.tables.base import rowid
+from daq.store.tables.sessions import NewSession, SessionsTable, StationBoardTable
 from daq.timestamps import utc_now
 
 __all__ = [
@@ -157,18 +159,6 @@ _WRITE_HINTS = {
     "SQLITE_READONLY_DBMOVED": "the database file was moved or deleted while in use",
     "SQLITE_CANTOPEN": "a file beside the database (-wal, -shm) cannot be created: is its folder writable?",
 }
-
-
-def plate_setup_of(station_json: str | None) -> int | None:
-    """The plate setup a session's station configuration names (``plate.setup``), or None when the
-    session records no configuration (or one from before the setting: it counts as unrecorded)."""
-    if not station_json:
-        return None
-    try:
-        setup = json.loads(station_json).get("plate", {}).get("setup")
-    except (ValueError, AttributeError):
-        return None
-    return setup if isinstance(setup, int) and not isinstance(setup, bool) and setup >= 1 else None
 
 
 class RowsDigest:
@@ -415,6 +405,8 @@ class Store:
         self.checkpoint_each_commit = True  # see _settle (benchmarks turn it off to measure its cost)
         self._session_clock: dict[int, float] = {}  # monotonic start of each session this store started
         self.monotonic: Callable[[], float] = time.monotonic  # the clock of session durations (tests: a fake)
+        self.sessions = SessionsTable(self)
+        self.board = StationBoardTable(self)
         self.audit = AuditTable(self)
         self.checks = ChecksTable(self)
         self.verifications = VerificationsTable(self)
@@ -680,55 +672,7 @@ class Store:
             except (sqlite3.Error, UnicodeDecodeError) as err:
                 raise StorageError(f"cannot read database {self.path}: {_damage_words(err)}") from err
 
-    # -- sessions
-
-    def start_session(
-        self,
-        operator: str | None = None,
-        board_serial: str | None = None,
-        firmware: str | None = None,
-        station_json: str | None = None,
-        source: Literal["capture", "import"] = "capture",
-        started_utc: str | None = None,
-        temperature_c: float | None = None,
-        probe_id: str | None = None,
-        probe_length_m: float | None = None,
-        login: str | None = None,
-    ) -> int:
-        """Record the start of a session and return its id.
-
-        ``temperature_c``: at capture, °C; the probe its poses are taken with; the plate setup
-        is the one ``station_json`` names (:func:`plate_setup_of`);
-        ``login``: the account that started it (``operator`` is the name it
-        gave, shown beside it).
-        """
-        if source not in ("capture", "import"):
-            raise ValueError(f"source must be 'capture' or 'import', not {source!r}")
-        with self._write() as conn:
-            cur = conn.execute(
-                "INSERT INTO sessions (operator, started_utc, board_serial, firmware, station_json, source,"
-                " temperature_c, probe_id, probe_length_m, login, plate_setup)"
-                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (operator, started_utc or utc_now(), board_serial, firmware, station_json, source, temperature_c,
-                 probe_id, probe_length_m, login, plate_setup_of(station_json)),
-            )
-            sid = rowid(cur)
-        self._session_clock[sid] = self.monotonic()
-        return sid
-
-    def station_board(self) -> tuple[str, str] | None:
-        """``(board serial, first seen UTC)`` of the board this station's poses come from, or None yet."""
-        rows = self._query("SELECT board_serial, first_utc FROM station_board WHERE id = 1")
-        return (str(rows[0]["board_serial"]), str(rows[0]["first_utc"])) if rows else None
-
-    def claim_board(self, board_serial: str) -> tuple[str, str]:
-        """Record ``board_serial`` as the station's board if none is yet; returns the station's board."""
-        with self._write() as conn:
-            conn.execute("INSERT OR IGNORE INTO station_board (id, board_serial, first_utc) VALUES (1, ?, ?)",
-                         (board_serial, utc_now()))
-        found = self.station_board()
-        assert found is not None
-        return found
+    # -- poses
 
     def tags_at(self, hole: str, height_mm: float,
                 purpose: str = "calibration") -> list[tuple[str, float, str, int]]:
@@ -746,34 +690,6 @@ class Store:
             if rows:
                 found.append((hole, float(height_mm), elbow, int(rows[0]["id"])))
         return found
-
-    def end_session(self, session_id: int, ended_utc: str | None = None) -> None:
-        """Record the end of a session, and its duration by the monotonic clock when this store started it.
-
-        The duration does not follow steps of the wall clock, which the UTC start and end do: a clock
-        set back during the session makes the end read before the start (see
-        :attr:`StoredSession.wall_clock_stepped_back`).
-        """
-        started = self._session_clock.pop(session_id, None)
-        duration_s = None if started is None else round(self.monotonic() - started, 3)
-        with self._write() as conn:
-            cur = conn.execute(
-                "UPDATE sessions SET ended_utc = ?, duration_s = ? WHERE id = ?",
-                (ended_utc or utc_now(), duration_s, session_id),
-            )
-            if cur.rowcount == 0:
-                raise NotFound(f"no session with id {session_id}")
-
-    def session(self, session_id: int) -> StoredSession:
-        """The session with this id (InputError if there is none)."""
-        rows = self._query("SELECT * FROM sessions WHERE id = ?", (session_id,))
-        if not rows:
-            raise NotFound(f"no session with id {session_id}")
-        return StoredSession(**rows[0])
-
-    def sessions(self) -> list[StoredSession]:
-        """Every session, oldest first."""
-        return [StoredSession(**r) for r in self._query("SELECT * FROM sessions ORDER BY id")]
 
     # -- poses
 
@@ -866,9 +782,9 @@ class Store:
         (session_id, pose_ids)
         """
         with self._write() as conn:
-            sid = self.start_session(operator=operator, station_json=station_json, source="import",
-                                     temperature_c=temperature_c, probe_id=probe_id,
-                                     probe_length_m=probe_length_m)
+            sid = self.sessions.start(NewSession(operator=operator, station_json=station_json, source="import",
+                                                 temperature_c=temperature_c, probe_id=probe_id,
+                                                 probe_length_m=probe_length_m))
             now = utc_now()
             ids: list[int] = []
             content = RowsDigest()
@@ -888,23 +804,9 @@ class Store:
                 counted(ids[-1] if ids else None)
             report_step(progress, "import", len(ids), unit="rows")
             digest = source_sha256() if callable(source_sha256) else source_sha256
-            conn.execute(
-                "UPDATE sessions SET source_file = ?, source_sha256 = ?, rows_sha256 = ? WHERE id = ?",
-                (source_file, digest, content.hexdigest(), sid),
-            )
-            self.end_session(sid)
+            self.sessions.record_source(sid, source_file, digest, content.hexdigest())
+            self.sessions.end(sid)
         return sid, ids
-
-    def repeated_imports(self, session_id: int) -> list[StoredSession]:
-        """The earlier import sessions that hold what import session ``session_id`` holds: the same
-        file's bytes, or the same poses (:class:`RowsDigest`) under another name, line ending,
-        spacing or row order; oldest first."""
-        this = self.session(session_id)
-        rows = self._query(
-            "SELECT * FROM sessions WHERE id != ? AND source = 'import' AND "
-            "((source_sha256 IS NOT NULL AND source_sha256 = ?) OR (rows_sha256 IS NOT NULL AND rows_sha256 = ?)) "
-            "ORDER BY id", (session_id, this.source_sha256, this.rows_sha256))
-        return [StoredSession(**r) for r in rows]
 
     @contextmanager
     def counting_in_bulk(self) -> Iterator[Callable[[int | None], None]]:
@@ -933,11 +835,6 @@ class Store:
                 counted(int(conn.execute("SELECT coalesce(max(id), 0) FROM poses").fetchone()[0]))
                 recount_locations(conn)
                 conn.execute("DELETE FROM bulk_rows")
-
-    def imports_of(self, source_sha256: str) -> list[StoredSession]:
-        """The import sessions of a file with this SHA-256, oldest first."""
-        rows = self._query("SELECT * FROM sessions WHERE source_sha256 = ? ORDER BY id", (source_sha256,))
-        return [StoredSession(**r) for r in rows]
 
     def exclude_pose(self, pose_id: int, reason: str, actor: str | None = None) -> None:
         """Exclude a pose from calibration (soft delete: the row stays), with its audit row.

@@ -211,4 +211,4 @@ def test_a_whole_calibration_through_the_firmware_with_a_watchdog_reset_and_a_ho
         for row, (counts, _), (hole, _h, elbow) in zip(rows, done, PLAN):
             assert (row.hole, row.elbow) == (hole, elbow) and row.counts == counts
             assert [EncoderWord.decode(w).count for w in (row.word1, row.word2, row.word3)] == list(counts)
-        assert store.session(sid).firmware == "1.0"
+        assert store.sessions.get(sid).firmware == "1.0"

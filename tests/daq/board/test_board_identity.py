@@ -52,7 +52,7 @@ def test_a_board_that_cannot_be_identified_stores_nothing_and_claims_no_station(
                                                  r"(empty|not printable).*: nothing stored") as refused:
             service._check_board()
         assert refused.value.detail["reason"] == "unidentified_board"
-        assert service._db().station_board() is None  # no board claimed the station
+        assert service._db().board.get() is None  # no board claimed the station
     finally:
         service.driver = None
         service.close()

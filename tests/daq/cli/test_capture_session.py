@@ -115,9 +115,9 @@ def test_an_operator_session_at_the_terminal(tmp_path):
             finally:
                 term.close()
             assert daemon.session_id is None  # quit ended it
-            sid = [s for s in daemon.store.sessions() if s.operator == "pat"][-1].id
+            sid = [s for s in daemon.store.sessions.rows() if s.operator == "pat"][-1].id
         with open_store(settings.db) as store:
-            assert store.session(sid).operator == "pat" and store.session(sid).ended_utc
+            assert store.sessions.get(sid).operator == "pat" and store.sessions.get(sid).ended_utc
             rows = store.poses(include_excluded=True, session_id=sid)
             assert [(r.hole, r.height_mm, r.elbow, r.excluded) for r in rows] == [
                 ("C7", 40.0, "up", False), ("H3", 0.0, "down", True)]
@@ -204,7 +204,7 @@ def test_another_clients_session_does_not_take_over_the_operators_undo(tmp_path)
                 term.close()
         with open_store(settings.db) as store:
             poses = {p.id: p for p in store.poses(include_excluded=True)}
-            operators = {s.id: s.operator for s in store.sessions()}
+            operators = {s.id: s.operator for s in store.sessions.rows()}
         assert poses[1].excluded and operators[poses[1].session_id] == "ana"
         assert not poses[2].excluded and operators[poses[2].session_id] == "bo"
         assert not poses[3].excluded and operators[poses[3].session_id] == "ana"

@@ -125,8 +125,8 @@ def test_the_session_at_80_by_24_in_tmux(tmp_path):
                 print("\n".join(["--- unplugged:"] + locals().get("seen_unplugged", [])
                                 + ["--- back:"] + locals().get("seen_back", [])))
                 term.close()
-            sid = [s for s in daemon.store.sessions() if s.operator == "pat"][-1].id
+            sid = [s for s in daemon.store.sessions.rows() if s.operator == "pat"][-1].id
         with open_store(settings.db) as store:
-            assert store.session(sid).ended_utc  # quit ends the session in the database
+            assert store.sessions.get(sid).ended_utc  # quit ends the session in the database
             rows = store.poses(include_excluded=True)
             assert [(r.hole, r.height_mm, r.excluded) for r in rows] == [("C7", 40.0, False), ("H3", 0.0, True)]

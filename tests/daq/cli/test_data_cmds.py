@@ -75,7 +75,7 @@ def test_import_plate_tags_stores_every_row(tmp_path, capsys, sim):
     assert "imported 24 poses" in out and "24 poses stored" in out
     with open_store(db) as s:
         poses = s.poses()
-        session = s.session(poses[0].session_id)
+        session = s.sessions.get(poses[0].session_id)
     assert session.source == "import" and session.operator == "ann"
     assert StationConfig.model_validate_json(session.station_json) == STATION
     assert [p.counts for p in poses] == [tuple(int(v) for v in c) for c in counts]
@@ -140,7 +140,7 @@ def test_a_bad_row_imports_nothing(tmp_path, capsys, body, line, fragment):
     if line > 1:
         assert "nothing was imported" in msg
     with open_store(db) as s:
-        assert s.pose_count(include_excluded=True) == 1 and len(s.sessions()) == 0
+        assert s.pose_count(include_excluded=True) == 1 and len(s.sessions.rows()) == 0
 
 
 @pytest.mark.parametrize("body,fragment", [("", "is empty"), ("  \n", "is empty"), (f"{HEADER}\n", "no rows")])
@@ -492,7 +492,7 @@ def test_the_same_file_is_not_imported_twice_by_mistake(tmp_path, capsys, sim):
     rc, out, _ = _run(capsys, "import", "--db", db, path, "--again")
     assert rc == 0 and "48 poses stored" in out
     with open_store(db) as s:
-        assert [x.source_file for x in s.sessions()] == [str(path)] * 2
+        assert [x.source_file for x in s.sessions.rows()] == [str(path)] * 2
 
 
 def test_the_same_rows_under_another_name_line_ending_or_order_are_refused(tmp_path, capsys, sim):
@@ -507,7 +507,7 @@ def test_the_same_rows_under_another_name_line_ending_or_order_are_refused(tmp_p
     line = _one_line(err)
     assert rc == 2 and out == "" and "already imported from" in line and str(path) in line and "--again" in line
     with open_store(db) as s:
-        assert s.pose_count() == 24 and len(s.sessions()) == 1
+        assert s.pose_count() == 24 and len(s.sessions.rows()) == 1
     rc, _, err = _run(capsys, "import", "--db", db, "--verify", crlf)  # as verification poses: the same readings
     assert rc == 2 and "already imported from" in _one_line(err)
     changed = tmp_path / "changed.csv"  # one reading differs: new poses, imported
@@ -565,7 +565,7 @@ def _store_is_empty(db) -> bool:
     if not db.exists():
         return True
     with open_store(db) as s:
-        return s.pose_count(include_excluded=True) == 0 and s.sessions() == []
+        return s.pose_count(include_excluded=True) == 0 and s.sessions.rows() == []
 
 
 def test_targets_in_millimetres_are_refused_naming_the_line_and_the_unit(tmp_path, capsys):
@@ -664,7 +664,7 @@ def test_import_from_a_pipe_hashes_what_was_read(tmp_path, sim):
                        text=True, timeout=60)
     assert r.returncode == 2 and "already imported" in _one_line(r.stderr)
     with open_store(db) as s:
-        sessions = s.sessions()
+        sessions = s.sessions.rows()
         assert s.pose_count() == 24
     assert [x.source_sha256 for x in sessions] == [hashlib.sha256(t.encode()).hexdigest() for t in (first, second)]
 
@@ -686,7 +686,7 @@ def test_import_from_a_fifo_hashes_what_was_read(tmp_path, sim):
         writer.join(timeout=10)
         assert r.returncode == 0 and "imported 12 poses" in r.stdout, r.stderr
     with open_store(db) as s:
-        assert [x.source_sha256 for x in s.sessions()] == [hashlib.sha256(t.encode()).hexdigest() for t in texts]
+        assert [x.source_sha256 for x in s.sessions.rows()] == [hashlib.sha256(t.encode()).hexdigest() for t in texts]
 
 
 def test_an_unclosed_quote_is_reported_where_it_opened(tmp_path, capsys):

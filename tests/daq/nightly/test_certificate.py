@@ -26,6 +26,7 @@ from daq.nightly.promotion import PromotionPolicy
 from daq.nightly.run import calibrate_and_promote
 from daq.service.capture import verification_plan
 from daq.store.storage import PoseRecord, open_store
+from daq.store.tables import NewSession
 
 STATION = StationConfig()
 
@@ -44,16 +45,17 @@ def station_db(tmp_path_factory):
     path = tmp_path_factory.mktemp("certificate") / "armcal.sqlite"
     true = perturbed_arm(STATION, np.random.default_rng(4))
     with open_store(path) as store:
-        sid = store.start_session(operator="kim", board_serial="SIM0042", firmware="1.4",
-                                  station_json=STATION.model_dump_json(), temperature_c=20.5)
+        sid = store.sessions.start(NewSession(operator="kim", board_serial="SIM0042", firmware="1.4",
+            station_json=STATION.model_dump_json(), temperature_c=20.5))
         store.add_poses(_records(true, capture_plan(STATION, 30, np.random.default_rng(1)), 1, session_id=sid))
         vplan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(STATION)]
         store.add_poses(_records(true, vplan, 2, purpose="verification", session_id=sid))
-        store.end_session(sid)
+        store.sessions.end(sid)
         first = calibrate_and_promote(store, STATION)
         victim = store.poses()[3]
         store.exclude_pose(victim.id, "tip slipped out of the hole")
-        sid2 = store.start_session(operator="lee", board_serial="SIM0042", firmware="1.4", temperature_c=23.5)
+        sid2 = store.sessions.start(NewSession(operator="lee", board_serial="SIM0042", firmware="1.4",
+            temperature_c=23.5))
         store.add_poses(_records(true, capture_plan(STATION, 12, np.random.default_rng(9)), 9, session_id=sid2))
         second = calibrate_and_promote(store, STATION, policy=PromotionPolicy(mode="always"))
         third = calibrate_and_promote(store, STATION, policy=PromotionPolicy(mode="never"))
@@ -313,7 +315,7 @@ def test_the_lab_identities_and_a_manufacturers_mpe_are_on_the_certificate(tmp_p
     path = tmp_path / "armcal.sqlite"
     true = perturbed_arm(STATION, np.random.default_rng(4))
     with open_store(path) as store:
-        sid = store.start_session(operator="kim", board_serial="ENC3-0007", firmware="2.0")
+        sid = store.sessions.start(NewSession(operator="kim", board_serial="ENC3-0007", firmware="2.0"))
         store.add_poses(_records(true, capture_plan(STATION, 24, np.random.default_rng(1)), 1, session_id=sid))
         vplan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(STATION)]
         store.add_poses(_records(true, vplan, 2, purpose="verification", session_id=sid))

@@ -114,7 +114,7 @@ def test_the_other_handlers_answer_through_one_lookup(service):
     assert ask(service, cmd="end") == EndReply(session_id=new.session_id, ended=True)
     assert service.session_id is None
     with open_store(service.settings.db) as store:
-        assert all(s.ended_utc for s in store.sessions())
+        assert all(s.ended_utc for s in store.sessions.rows())
 
 
 def test_every_request_model_has_one_reply_model_and_its_handler_returns_it():
@@ -215,6 +215,6 @@ def test_a_session_takes_the_temperature_given_else_the_configured_one(tmp_path)
         with pytest.raises(InputError, match="temperature_c"):
             ask(svc, cmd="session", operator="ana", temperature_c=float("nan"))
         with open_store(svc.settings.db) as store:
-            assert [s.temperature_c for s in store.sessions()] == [19.5, 30.0]
+            assert [s.temperature_c for s in store.sessions.rows()] == [19.5, 30.0]
     finally:
         svc.close()

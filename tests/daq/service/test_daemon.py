@@ -75,7 +75,7 @@ def test_captures_hole_to_hole_are_stored_exactly(tmp_path):
                 assert row.model_dump() == r["pose"]  # the reply is the committed row
                 assert_row_is_capture(row, counts, hole, height, elbow, settings.station)
                 assert row.session_id == sid
-            session = store.session(sid)
+            session = store.sessions.get(sid)
             assert session.operator == "ana" and session.board_serial == "SIM00001"
             assert session.firmware == "1.4" and session.ended_utc is not None
             assert json.loads(session.station_json)["plate"]["pitch_m"] == 0.02
@@ -97,7 +97,7 @@ def test_the_temperature_at_capture_is_stored_with_its_session_and_checked_again
             with pytest.raises(InputError, match="temperature_c"):
                 client.request("capture", timeout_s=30, hole="B3", height_mm=0.0, temperature_c=293.15)
         with open_store(settings.db) as store:
-            sessions = {s.id: s for s in store.sessions()}
+            sessions = {s.id: s for s in store.sessions.rows()}
             assert sessions[first["session_id"]].temperature_c == 20.5
             assert sessions[warm["session_id"]].temperature_c == 23.5 and sessions[warm["session_id"]].operator == "ana"
             assert [p.session_id for p in store.poses()] == [first["session_id"]] * 2 + [warm["session_id"]]
@@ -496,7 +496,7 @@ def test_a_socket_someone_else_answers_is_not_taken_over(tmp_path):
         finally:
             squatter.close()
         with open_store(settings.db) as store:
-            assert store.sessions() == []
+            assert store.sessions.rows() == []
         with running_daemon(settings), DaemonClient(settings.socket) as client:  # now stale: replaced
             assert client.request("status")["board"]["connected"]
 
@@ -527,4 +527,4 @@ def test_stopping_during_a_capture_stores_nothing_half_done(tmp_path):
         assert len(outcome) == 1 and not isinstance(outcome[0], AssertionError)
         with open_store(settings.db) as store:
             assert store.pose_count(include_excluded=True) == 0
-            assert all(s.ended_utc for s in store.sessions())
+            assert all(s.ended_utc for s in store.sessions.rows())

@@ -72,7 +72,7 @@ armcal = armcal_here  # a client command: in this process, through main()
 
 def sessions(settings):
     with open_store(settings.db) as store:
-        return [(s.id, s.operator, s.ended_utc is not None) for s in store.sessions()]
+        return [(s.id, s.operator, s.ended_utc is not None) for s in store.sessions.rows()]
 
 
 # ------------------------------------------------------------------ request fields
@@ -186,7 +186,7 @@ def test_a_client_closed_while_idle_reconnects_and_the_capture_session_goes_on(t
                 if proc.poll() is None:
                     proc.kill()
                     proc.wait(timeout=10)
-            session_id = [s for s in daemon.store.sessions() if s.operator == "ana"][-1].id  # quit ended it
+            session_id = [s for s in daemon.store.sessions.rows() if s.operator == "ana"][-1].id  # quit ended it
         assert proc.returncode == 0, err
         assert "error:" not in out and out.count("0 pose(s) in this session") == 2
         assert out.count("capture session ") == 1 and f"capture session {session_id} " in out

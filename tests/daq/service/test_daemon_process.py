@@ -102,7 +102,7 @@ def test_serve_notifies_systemd_serves_the_cli_and_stops_cleanly_on_sigterm(tmp_
         assert lines and all(line[0] == "<" and line[2] == ">" for line in lines), err
         assert "\x1b" not in err and "stopping on SIGTERM" in err and "pose 1 stored" in err
         with open_store(settings.db) as store:
-            sessions = store.sessions()
+            sessions = store.sessions.rows()
             assert [s.operator for s in sessions] == ["bo", "cy"]
             assert all(s.ended_utc for s in sessions)
     notify.close()
@@ -331,7 +331,7 @@ def test_a_database_deleted_or_replaced_under_the_daemon_stops_capturing(tmp_pat
     assert err.count("capture not stored") == 2
     # the daemon's WAL is not replayed onto the file put in its place, nor onto a new one
     with open_store(settings.db) as store:
-        assert store.pose_count() == 0 and store.sessions() == []
+        assert store.pose_count() == 0 and store.sessions.rows() == []
 
 
 @pytest.mark.timeout(120)

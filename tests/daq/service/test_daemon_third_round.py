@@ -181,7 +181,7 @@ def test_signals_at_random_moments_always_stop_the_daemon(tmp_path):
             assert "Traceback" not in journal, journal
             assert not settings.socket.exists() or proc.returncode != 0
         with open_store(settings.db) as store:
-            assert all(s.ended_utc is not None for s in store.sessions())
+            assert all(s.ended_utc is not None for s in store.sessions.rows())
 
 
 def test_a_subscriber_whose_queue_stays_full_is_dropped_on_the_fake_clock():
@@ -326,7 +326,7 @@ def test_the_operator_is_the_peers_login_and_undo_and_end_act_on_ones_own_sessio
                            operator="Ana at the arm", settle_timeout_s=10)
             assert got["ok"], got
             sid = got["result"]["session_id"]
-            session = daemon.store.session(sid)
+            session = daemon.store.sessions.get(sid)
             assert (session.login, session.operator) == ("nobody", "Ana at the arm")
             for cmd in ("undo", "end"):
                 other = _as_user(65533, daemon.socket_path, cmd=cmd, session_id=sid)
@@ -352,7 +352,7 @@ def test_a_pose_from_a_board_that_is_not_the_stations_is_refused(tmp_path):
 
     with sim_board(tmp_path, seed=1) as board, running_daemon(settings_for(tmp_path, board)) as daemon:
         serial = daemon.service.board_info()["serial"]
-        daemon.store.claim_board("ENC3-OTHER")  # the station's poses came from another board
+        daemon.store.board.claim("ENC3-OTHER")  # the station's poses came from another board
         with DaemonClient(daemon.socket_path) as client:
             move_to(board, client, "C7", 40, "up")
             with pytest.raises(CaptureRefused) as refused:

@@ -90,7 +90,7 @@ def test_a_filter_out_of_range_is_refused():
 
 
 def test_sessions_page_by_the_same_rules(store):
-    ids = [s.id for s in store.sessions()]
+    ids = [s.id for s in store.sessions.rows()]
     page = session_page(store, None, 2, newest_first=True)
     assert [s.id for s in page.rows] == ids[::-1][:2] and page.next_cursor == ids[-2]
     assert [s.id for s in session_page(store, page.next_cursor, 2, newest_first=True).rows] == ids[::-1][2:4]

@@ -28,6 +28,7 @@ from daq.store.record import (
     ParameterRecord,
 )
 from daq.store.storage import PoseRecord, migrations, open_store
+from daq.store.tables import NewSession
 
 
 def _pose(i: int, **extra) -> PoseRecord:
@@ -82,13 +83,13 @@ def test_add_poses_is_all_or_none(store):
     assert [p.note for p in store.poses(include_excluded=True)] == ["pose 0"]
     with pytest.raises(StorageError):
         store.import_poses([_pose(3), bad], operator="ann")
-    assert store.sessions() == []
+    assert store.sessions.rows() == []
     assert store.pose_count(include_excluded=True) == 1
 
 
 def test_import_poses_makes_an_import_session(store):
     sid, ids = store.import_poses([_pose(1), _pose(2)], operator="ann", station_json="{}")
-    session = store.session(sid)
+    session = store.sessions.get(sid)
     assert session.source == "import" and session.operator == "ann" and session.ended_utc
     assert [p.id for p in store.poses(session_id=sid)] == ids
     assert all(p.session_id == sid for p in store.poses())
@@ -293,10 +294,10 @@ def test_an_older_database_is_upgraded_in_place(tmp_path):
     conn.close()
     with open_store(path) as s:
         assert [m.name for m in migrations.pending(s.db)] == []
-        (session,) = s.sessions()
+        (session,) = s.sessions.rows()
         assert session.source == "capture" and session.source_sha256 is None
         sid, _ = s.import_poses([_pose(1)], source_file="p.csv", source_sha256="ab" * 32)
-        assert [x.id for x in s.imports_of("ab" * 32)] == [sid]
+        assert [x.id for x in s.sessions.imports_of("ab" * 32)] == [sid]
 
 
 def test_the_database_lives_in_the_data_directory_unless_the_config_env_or_db_flag_say(tmp_path, monkeypatch):
@@ -506,10 +507,10 @@ def test_a_certificate_number_is_issued_once_per_calibration_and_verification(st
 
 
 def test_a_session_keeps_its_temperature(store):
-    sid = store.start_session(operator="ana", temperature_c=20.5)
-    assert store.session(sid).temperature_c == 20.5
+    sid = store.sessions.start(NewSession(operator="ana", temperature_c=20.5))
+    assert store.sessions.get(sid).temperature_c == 20.5
     isid, _ = store.import_poses([_pose(1)], temperature_c=19.0)
-    assert store.session(isid).temperature_c == 19.0
+    assert store.sessions.get(isid).temperature_c == 19.0
 
 
 def test_a_session_records_the_plate_setup_its_station_names(store):
@@ -517,22 +518,22 @@ def test_a_session_records_the_plate_setup_its_station_names(store):
 
     first = StationConfig()
     reclamped = first.model_copy(update={"plate": first.plate.model_copy(update={"setup": 2})})
-    sid = store.start_session(operator="ana", station_json=reclamped.model_dump_json())
+    sid = store.sessions.start(NewSession(operator="ana", station_json=reclamped.model_dump_json()))
     isid, _ = store.import_poses([_pose(1)], station_json=first.model_dump_json())
-    bare = store.start_session(operator="ana")
-    older = store.start_session(station_json=json.dumps({"plate": {"rows": 15}}))  # before the setting
-    assert [store.session(i).plate_setup for i in (sid, isid, bare, older)] == [2, 1, None, None]
+    bare = store.sessions.start(NewSession(operator="ana"))
+    older = store.sessions.start(NewSession(station_json=json.dumps({"plate": {"rows": 15}})))  # before the setting
+    assert [store.sessions.get(i).plate_setup for i in (sid, isid, bare, older)] == [2, 1, None, None]
 
 
 def test_a_session_duration_follows_the_monotonic_clock_when_the_wall_clock_steps_back(store):
     ticks = iter([100.0, 130.25, 140.0])
     store.monotonic = lambda: next(ticks)
-    sid = store.start_session(operator="ana", started_utc="2026-12-21T12:00:10.000000Z")
-    store.end_session(sid, ended_utc="2026-12-21T12:00:05.000000Z")  # the clock was set back 35 s meanwhile
-    s = store.session(sid)
+    sid = store.sessions.start(NewSession(operator="ana", started_utc="2026-12-21T12:00:10.000000Z"))
+    store.sessions.end(sid, ended_utc="2026-12-21T12:00:05.000000Z")  # the clock was set back 35 s meanwhile
+    s = store.sessions.get(sid)
     assert s.duration_s == 30.25 and s.wall_clock_stepped_back
-    other = store.start_session(operator="bo")
-    assert store.session(other).duration_s is None and not store.session(other).wall_clock_stepped_back
+    other = store.sessions.start(NewSession(operator="bo"))
+    assert store.sessions.get(other).duration_s is None and not store.sessions.get(other).wall_clock_stepped_back
 
 
 def test_the_certificate_gives_a_session_its_monotonic_duration_and_says_the_clock_stepped_back():
@@ -561,7 +562,7 @@ def test_sessions_record_their_probe_and_poses_their_spreads(tmp_path):
                                                 spread1_counts=1, spread2_counts=0, spread3_counts=4)],
                                     probe_id="probe-B", probe_length_m=0.152)
         store.import_poses([PoseRecord(**{**rec, "elbow": "down"})])
-        assert store.session(sid).probe_id == "probe-B" and store.session(sid).probe_length_m == 0.152
+        assert store.sessions.get(sid).probe_id == "probe-B" and store.sessions.get(sid).probe_length_m == 0.152
         cols = store.pose_columns()
         assert cols.probes == ("probe-B", None) and cols.sessions == (sid, sid + 1)
         assert cols.sd_counts[0].tolist() == [0.5, 0.0, 1.5] and np.all(np.isnan(cols.sd_counts[1]))

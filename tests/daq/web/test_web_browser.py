@@ -86,7 +86,7 @@ def test_a_capture_from_the_page_is_stored_and_drawn(station, page):
     login = page.locator('[data-testid="operator"]').get_attribute("data-login")
     assert new.note == "source: web; shown as ana <b>lab</b>"  # the name typed is only shown
     with open_store(station.settings.db) as store:
-        assert store.session(new.session_id).operator == login  # the token's login is the operator
+        assert store.sessions.get(new.session_id).operator == login  # the token's login is the operator
     page.wait_for_selector('[data-hole="D9"] [data-slot="0-up"][data-state="calibration"]', timeout=WAIT_MS)
     assert page.locator('[data-testid="operator"]').text_content() == f"{login} (ana <b>lab</b>)"
     assert page.locator("header b").count() == 0  # shown as text, never as markup
