@@ -181,7 +181,7 @@ def run_one(arm_seed: int, family: str, flow: str, station: StationConfig, tmp: 
             for part in by_height(capture_plan(station, 24, rng)):
                 add_session(store, station, records(station, true, part, rng))
             first = calibrate_and_promote(store, station)
-            active = store.active_calibration()
+            active = store.calibrations.active()
             if first.promoted and active is not None:
                 before = calibration_values(active, station)
             for pid in store.pose_columns().ids.tolist():

@@ -88,12 +88,12 @@ def week(seed: int, station: StationConfig, rate: float, nights: int, tracking: 
             night = DAY0 + dt.timedelta(days=n)
             store.import_poses(records(true, station, capture_plan(station, NIGHT_POSES, rng), rng, night),
                                probe_id=station.probe.id)
-            before = calibration_values(store.active_calibration(), station)
+            before = calibration_values(store.calibrations.active(), station)
             res = calibrate_and_promote(store, station, track_drift=tracking)
             erng = np.random.default_rng([seed, 99, n])
             ec, et = simulate_poses(true, station, capture_plan(station, 90, erng), erng)
             floor = sum_rms_mm(true, ec, et, station)
-            active = calibration_values(store.active_calibration(), station)
+            active = calibration_values(store.calibrations.active(), station)
             out["ratios"].append(sum_rms_mm(active, ec, et, station) / floor)
             out["reasons"].append(res.reason)
             if n == 1:

@@ -128,14 +128,14 @@ def one_size(n: int, tmp: Path, station: StationConfig, with_baseline: bool, see
     job = runs["job"]
     outcome = json.loads(job.stdout)
     with open_store(copies["job"]) as store:
-        cal = store.calibration(outcome["calibration_id"])
+        cal = store.calibrations.get(outcome["calibration_id"])
     row: list[object] = [f"{n:,}", f"{job.wall_s:.2f}", f"{job.cpu_s:.2f}", f"{job.rss_mb:.0f}",
                          outcome["promotion_code"], _shift(outcome.get("outlier_shift_sigma")), cal.n_poses]
     if not with_baseline:
         return [*row, "-", "-", "-", "-", "-"]
     base = runs["baseline"]
     with open_store(copies["baseline"]) as store:
-        every = store.calibration(json.loads(base.stdout)["calibration_id"])
+        every = store.calibrations.get(json.loads(base.stdout)["calibration_id"])
     cov = every.record.fit.covariance_matrix
     assert cov is not None
     shift = parameter_shift_sigma(np.asarray(every.values), np.asarray(cal.values), cov, np.diag(cov) > 0)

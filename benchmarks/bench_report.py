@@ -151,7 +151,7 @@ def main(argv=None) -> int:
             settings = Settings(db=db)
             results = {}
             with open_store(db) as store:
-                cal = store.active_calibration()
+                cal = store.calibrations.active()
                 assert cal is not None
                 runs = [("new", new_report)] + ([("old", old_report)] if n in args.baseline_sizes else [])
                 stages = ""

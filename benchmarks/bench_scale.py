@@ -132,7 +132,7 @@ def build_store(path: Path, n: int, free: list[Slot], station: StationConfig, re
                     (f"2026-01-0{night + 2}T03:00:00Z", *record_row[:5], kept, len(ids) - len(out),
                      *record_row[5:]))
             last = conn.execute("SELECT max(id) FROM calibrations").fetchone()[0]
-            store.set_active(int(last), reason="bench", actor="bench")
+            store.calibrations.set_active(int(last), reason="bench", actor="bench")
     return time.perf_counter() - t0
 
 

@@ -209,7 +209,7 @@ def run_one(arm_seed, name, flow, base_station, mpe, tmp):
             for part in by_height(capture_plan(station, 24, rng)):
                 add_session(store, station, records(station, true, part, rng))
             first = calibrate_and_promote(store, station)
-            previous = store.active_calibration() if first.promoted else None
+            previous = store.calibrations.active() if first.promoted else None
             if flow == "replace":
                 for pid in store.pose_columns().ids.tolist():
                     store.exclude_pose(int(pid), "the station starts over")
@@ -235,7 +235,7 @@ def run_one(arm_seed, name, flow, base_station, mpe, tmp):
         vol = rep.volume_uncertainty_mm or {}
         out["k2_covers"] = None if vol.get("max_k2") is None else bool(tip_err <= vol["max_k2"])
         out["max1_ratio"] = None if not vol.get("max") else tip_err / vol["max"]
-        active = store.active_calibration()
+        active = store.calibrations.active()
         if active is not None:
             params = calibration_values(active, station)
             cov = active.record.fit.covariance_matrix

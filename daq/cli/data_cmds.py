@@ -150,7 +150,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         if certificates is not None:
             from daq.nightly.publish import publish_nightly
 
-            published = publish_nightly(store, store.calibration(run.calibration_id), settings, certificates,
+            published = publish_nightly(store, store.calibrations.get(run.calibration_id), settings, certificates,
                                         run.verification)
     result = calibration_document(run)
     result["drift"] = None if run.drift is None else run.drift.to_dict()  # docs/nightly.md: drift
@@ -305,9 +305,9 @@ def cmd_predict(args: argparse.Namespace) -> int:
     else:
         with open_store(settings.db, create=False) as store:
             if args.calibration is not None:
-                cal = store.calibration(args.calibration)
+                cal = store.calibrations.get(args.calibration)
             else:
-                active = store.active_calibration()
+                active = store.calibrations.active()
                 if active is None:
                     raise InputError(
                         f"no active calibration in {settings.db}; run 'armcal calibrate' first "

@@ -313,7 +313,7 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
         _say(stream, "nightly calibration (lm, full parameter set, promotion auto):")
         with open_store(db) as store:
             res = calibrate_and_promote(store, station, FitOptions(seed=seed), verification_mpe=settings.verification)
-            cal = store.calibration(res.calibration_id)
+            cal = store.calibrations.get(res.calibration_id)
             validation = _validation(board.true_params, cal.values, station, seed)
             _say(stream, "  " + res.log_line())
             _say(stream)

@@ -71,8 +71,8 @@ def _mm(v: float | None, width: int = 0) -> str:
 def _pick(store: Store, cid: int | None) -> StoredCalibration:
     """The calibration asked for, else the active one, else a clear error."""
     if cid is not None:
-        return store.calibration(cid)
-    cal = store.active_calibration()
+        return store.calibrations.get(cid)
+    cal = store.calibrations.active()
     if cal is None:
         raise InputError(f"no active calibration in {store.path}; give a calibration ID (see armcal calibrations)")
     return cal
@@ -104,7 +104,7 @@ def cmd_calibrations(args: argparse.Namespace) -> int:
 
     settings = _settings(args)
     with open_store(settings.db, create=False) as store:
-        cals = store.calibrations()
+        cals = store.calibrations.rows()
         last = store.verifications.last_of_each()
         trail = store.audit.rows() if args.json else []
     if args.json:
@@ -136,8 +136,8 @@ def cmd_activate(args: argparse.Namespace) -> int:
 
     settings = _settings(args)
     with open_store(settings.db, create=False) as store:
-        before = store.active_calibration()
-        cal = store.calibration(args.id)
+        before = store.calibrations.active()
+        cal = store.calibrations.get(args.id)
         if settings.nightly.promote == "release" and not cal.released:
             state = (f"its release was revoked by {cal.revoked_by}" if cal.revoked else "nobody released it")
             raise InputError(f"calibration {cal.id} cannot be activated: {state}, and this station puts a "
@@ -146,7 +146,7 @@ def cmd_activate(args: argparse.Namespace) -> int:
         reason = args.reason or (
             f"activated by hand (was {'calibration ' + str(before.id) if before else 'none'})"
         )
-        store.set_active(cal.id, reason=reason, actor=default_operator())
+        store.calibrations.set_active(cal.id, reason=reason, actor=default_operator())
     print(f"calibration {cal.id} ({cal.method}, {cal.param_set}, {cal.created_utc[:19]}) is now active; "
           f"before: {'calibration ' + str(before.id) if before else 'none'}")
     return 0
@@ -166,15 +166,15 @@ def cmd_release(args: argparse.Namespace) -> int:
     settings = _settings(args)
     by = args.by.strip()
     with open_store(settings.db, create=False) as store:
-        before = store.active_calibration()
+        before = store.calibrations.active()
         if args.revoke:
             if not args.reason:
                 raise InputError("a revoke needs --reason TEXT: why the calibration is withdrawn")
-            cal = store.calibration(args.id) if args.id is not None else before
+            cal = store.calibrations.get(args.id) if args.id is not None else before
             if cal is None:
                 raise InputError(f"no active calibration in {store.path} to revoke; give a calibration ID")
-            now_active = store.revoke(by=by, reason=args.reason, calibration_id=cal.id)
-            cal = store.calibration(cal.id)
+            now_active = store.calibrations.revoke(by=by, reason=args.reason, calibration_id=cal.id)
+            cal = store.calibrations.get(cal.id)
             out = {"format": RELEASE_FORMAT, "revoked": cal.id, "revoked_by": cal.revoked_by, "revoked_utc": cal.revoked_utc,
                    "active": now_active, "reason": args.reason}
             text = (f"calibration {cal.id} revoked by {shown(by)} at {cal.revoked_utc}; active now: "
@@ -182,10 +182,10 @@ def cmd_release(args: argparse.Namespace) -> int:
         else:
             if args.id is None:
                 raise InputError("give the calibration ID to release (see armcal calibrations)")
-            cal = store.calibration(args.id)
+            cal = store.calibrations.get(args.id)
             check_releasable(store, cal)
-            store.release(cal.id, by=by, reason=args.reason, override_revocation=args.override_revocation)
-            cal = store.calibration(cal.id)
+            store.calibrations.release(cal.id, by=by, reason=args.reason, override_revocation=args.override_revocation)
+            cal = store.calibrations.get(cal.id)
             out = {"format": RELEASE_FORMAT, "released": cal.id, "released_by": cal.released_by, "released_utc": cal.released_utc,
                    "active": cal.id, "before": None if before is None else before.id, "reason": args.reason}
             text = (f"calibration {cal.id} released by {shown(by)} at {cal.released_utc}; it is the active one "
@@ -318,7 +318,7 @@ def _measure_model(args: argparse.Namespace, settings: Settings, client: DaemonC
     if db is None:
         db = client.send(StatusRequest()).daemon.db or str(settings.db)
     with open_store(db, create=False) as store:
-        cal = store.active_calibration()
+        cal = store.calibrations.active()
     if cal is None:
         return nominal_vector(settings.station), None, "nominal (no active calibration)"
 

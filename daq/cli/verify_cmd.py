@@ -26,9 +26,9 @@ def cmd_verify(args: argparse.Namespace) -> int:
         if args.nominal:
             cal = None
         elif args.calibration is not None:
-            cal = store.calibration(args.calibration)
+            cal = store.calibrations.get(args.calibration)
         else:
-            cal = store.active_calibration()
+            cal = store.calibrations.active()
             if cal is None:
                 raise InputError(f"no active calibration in {settings.db}; give --calibration ID or --nominal")
         result = verify_calibration(store, settings.station, mpe, cal, source="verify", artefacts=settings.artefacts)

@@ -281,7 +281,7 @@ def _replaced(store: Any, cal: Any, station: StationConfig, mpe: VerificationCon
     prev = None
     if prev_id is not None:
         try:
-            prev = store.calibration(int(prev_id))
+            prev = store.calibrations.get(int(prev_id))
         except InputError:
             prev = None
     out: dict[str, Any] = {

@@ -97,7 +97,7 @@ def run_check(store: Store, station: StationConfig, session_id: int | None = Non
     """
     from daq.nightly.verify import calibration_values
 
-    active = store.active_calibration()
+    active = store.calibrations.active()
     if active is None:
         raise InputError("no calibration in service: an interim check watches the calibration in service")
     sid, poses = _check_poses(store, station, session_id)

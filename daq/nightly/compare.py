@@ -66,7 +66,7 @@ def compare_methods(counts, targets_m, station, options: FitOptions | None = Non
 def other_histories(store: Store, cal: StoredCalibration) -> dict[str, list[float]]:
     """Best-cost histories of the latest other run of each method on the same poses."""
     out: dict[str, list[float]] = {}
-    for other in reversed(store.calibrations()):
+    for other in reversed(store.calibrations.rows()):
         if other.id == cal.id or other.pose_ids != cal.pose_ids:
             continue
         label = f"{other.method} (calibration {other.id})"

@@ -53,7 +53,7 @@ def track_drift(store: Store, station: StationConfig) -> DriftFinding:
     """Each night since the calibration in service against it, and the drifts the detector names."""
     from daq.nightly.verify import calibration_values, takes_probe
 
-    active = store.active_calibration()
+    active = store.calibrations.active()
     if active is None:
         return DriftFinding(None, (), (), ())
     probes = {s.id: s.probe_id for s in store.sessions.rows()}

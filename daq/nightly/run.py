@@ -79,6 +79,7 @@ from daq.store.record import (
     VerificationSummary,
 )
 from daq.store.storage import PoseColumns, Store, StoredPose
+from daq.store.tables import FittedValues
 
 MIN_POSES = MIN_POSES_TO_FIT  # a fit at all; promotion follows calibration_readiness
 NightlyPromote = Literal["auto", "never", "always", "release"]
@@ -232,7 +233,7 @@ def baseline_on(store: Store, counts: np.ndarray, targets_m: np.ndarray, station
     from daq.nightly.verify import calibration_values
 
     setups = None if plate_setups is None else tuple(plate_setups)
-    active = store.active_calibration()
+    active = store.calibrations.active()
     if active is None:
         nominal = evaluate_params(nominal_vector(station), counts, targets_m, station)
         return ActiveEvaluation("nominal", nominal["sum_rms_m"], residuals_m=nominal["residuals_m"],
@@ -541,11 +542,9 @@ def _store(store: Store, station: StationConfig, record: CalibrationRecord, repo
                                       f"(robust sigma {o.robust_sigma_m * 1e3:.2f} mm); mis-tagged?",
                            actor="nightly calibration")
     assert record.decision is not None
-    cid = store.add_calibration(
-        record, np.asarray(report.estimated, dtype=float), poses.ids.tolist(),
-        method=fit.method, param_set=fit.param_set_name, seed=fit.seed, station_json=station.model_dump_json(),
-        activate=record.decision.promoted, actor=NIGHTLY_ACTOR,
-    )
+    cid = store.calibrations.add(record, FittedValues(np.asarray(report.estimated, dtype=float),
+        poses.ids.tolist(), method=fit.method, param_set=fit.param_set_name, seed=fit.seed,
+        station_json=station.model_dump_json()), activate=record.decision.promoted, actor=NIGHTLY_ACTOR)
     both = checked.stored(cid)
     if both is not None and "candidate" in both:
         store.verifications.add(both["candidate"], cid, source="nightly")
@@ -613,7 +612,7 @@ def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) ->
             pose_ids=[p.id for p in pts], holes=[p.hole for p in pts], heights_mm=[p.height_mm for p in pts],
             elbows=[p.elbow for p in pts],
         )
-        base = verify_calibration(store, station, mpe, store.active_calibration(), poses=pts, record=False)
+        base = verify_calibration(store, station, mpe, store.calibrations.active(), poses=pts, record=False)
     except InputError as err:
         return _Verified(skipped=str(err))
     return _Verified(cand, base)

@@ -8,6 +8,7 @@ without loading the store.
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -223,7 +224,7 @@ class CalibrationHead(_Row):
         return decided
 
     @classmethod
-    def fields_of(cls, r: dict[str, Any]) -> dict[str, Any]:
+    def fields_of(cls, r: Mapping[str, Any]) -> dict[str, Any]:
         """The head's fields from a ``calibrations`` row (its record read and typed)."""
         from pydantic import ValidationError
 
@@ -282,6 +283,15 @@ class StoredCertificate(_Row):
     calibration_id: int | None
     verification_sha256: str | None
     simulated: bool
+
+
+class StoredActivation(_Row):
+    """One switch of the active calibration (promotion, rollback, release or a revoke's return)."""
+
+    id: int
+    calibration_id: int
+    activated_utc: str
+    reason: str | None
 
 
 POSE_COLUMNS: tuple[str, ...] = tuple(PoseRecord.model_fields)  # what a writer supplies

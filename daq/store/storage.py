@@ -46,22 +46,22 @@ API (rows are frozen pydantic models)::
     store.pose_sessions(ids) -> list[dict]         # the sessions of these poses, with counts
     store.pose_count(include_excluded=False, purpose="calibration") -> int
 
-    cid = store.add_calibration(record, values15, pose_ids, method="lm",
-                                param_set="full", seed=0, station_json=None,
-                                activate=True, reason="...")
+    cid = store.calibrations.add(record, FittedValues(values15, pose_ids, method="lm",
+                                 param_set="full", seed=0, station_json=None),
+                                 activate=True, reason="...")
                                                    # record: daq.store.record.CalibrationRecord
-    store.calibrations() -> list[StoredCalibration]   # oldest first
-    store.calibration(cid) -> StoredCalibration
-    store.active_calibration() -> StoredCalibration | None
-    store.set_active(cid, reason="rollback", actor="ana")
+    store.calibrations.rows() -> list[StoredCalibration]   # oldest first
+    store.calibrations.get(cid) -> StoredCalibration
+    store.calibrations.active() -> StoredCalibration | None
+    store.calibrations.set_active(cid, reason="rollback", actor="ana")
                                                    # exactly one row is active; an audit row
-    store.activations() -> list[dict]              # history of set_active
-    store.release(cid, by="ana", reason="...", override_revocation=False)
+    store.calibrations.activations() -> list[StoredActivation]  # history of set_active
+    store.calibrations.release(cid, by="ana", reason="...", override_revocation=False)
                                                    # a person releases it: active, audit rows; a reason
                                                    # needed for poses excluded since its fit, an override
                                                    # (with a reason) for a revoked one
     store.excluded_since_fit(cal) -> list[(pose id, reason)]   # its poses excluded now
-    store.revoke(by="ana", reason="...", calibration_id=None)
+    store.calibrations.revoke(by="ana", reason="...", calibration_id=None)
                                                    # withdraw (default the active one); the one
                                                    # active before it comes back; -> now active id
     cert = store.certificates.number_for(cid, verification_sha256, simulated=False)
@@ -111,14 +111,11 @@ from typing import Any
 
 from sqlite_utils import Database
 
-from calibrate.errors import DatabaseGone, InputError, NotFound, Remedy, StorageError
-from calibrate.json_safe import json_safe
-from calibrate.names import PARAM_NAMES
+from calibrate.errors import DatabaseGone, NotFound, StorageError
 from calibrate.progress import ProgressCallback, report_step
 from daq.store import guard, identity
 from daq.store.migrations import count_rows, migrations, recount_locations
 from daq.store.names import PURPOSES
-from daq.store.record import CalibrationRecord
 from daq.store.schema import (
     POSE_COLUMNS,
     PoseRecord,
@@ -132,6 +129,7 @@ from daq.store.schema import (
 )
 from daq.store.tables import AuditTable, CertificatesTable, ChecksTable, VerificationsTable
 from daq.store.tables.base import rowid
+from daq.store.tables.calibrations import CalibrationsTable
 from daq.store.tables.sessions import NewSession, SessionsTable, StationBoardTable
 from daq.timestamps import utc_now
 
@@ -378,17 +376,6 @@ def _refuse_damaged(path: Path, conn: sqlite3.Connection) -> None:
                            "from a backup; nothing was read or changed")
 
 
-def _strictly_after(now: str, earlier: str | None) -> str:
-    """``now``, or a microsecond after ``earlier`` when the clock reads ``earlier`` or before (stepped back):
-    a release and a revoke are ordered by their times."""
-    if earlier is None or now > earlier:
-        return now
-    from datetime import datetime, timedelta
-
-    later = datetime.fromisoformat(earlier.replace("Z", "+00:00")) + timedelta(microseconds=1)
-    return later.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
-
-
 class Store:
     """A connection to the station's database; see the module docstring."""
 
@@ -407,6 +394,7 @@ class Store:
         self.monotonic: Callable[[], float] = time.monotonic  # the clock of session durations (tests: a fake)
         self.sessions = SessionsTable(self)
         self.board = StationBoardTable(self)
+        self.calibrations = CalibrationsTable(self)
         self.audit = AuditTable(self)
         self.checks = ChecksTable(self)
         self.verifications = VerificationsTable(self)
@@ -630,7 +618,7 @@ class Store:
 
             with store.transaction():
                 store.exclude_pose(pid, "outlier")
-                store.add_calibration(...)
+                store.calibrations.add(...)
         """
         return self._write()
 
@@ -995,214 +983,11 @@ class Store:
                + " AND ".join(where))
         return int(self._query(sql, params)[0]["n"])
 
-    # -- calibrations
-
-    def add_calibration(
-        self,
-        record: CalibrationRecord,
-        values: Iterable[float],
-        pose_ids: Sequence[int],
-        *,
-        method: str,
-        param_set: str,
-        seed: int | None = None,
-        station_json: str | None = None,
-        activate: bool = False,
-        reason: str | None = None,
-        actor: str | None = None,
-    ) -> int:
-        """Store a calibration and, when ``activate``, make it the active one (an audit row by ``actor``).
-
-        Parameters
-        ----------
-        record : CalibrationRecord
-            The fit, the nightly run's fields, the verification and the
-            decision; its fit's ``holdout_sum_rms_m`` and
-            ``sum_rms_estimated_m`` are copied into their own columns.
-            Non-finite floats are stored as null (JSON has no NaN).
-        values : sequence of 15 floats
-            Estimated parameters in ``PARAM_NAMES`` order (deg and m).
-        pose_ids : sequence of int
-            The poses the fit used.
-        activate : bool
-            Promote it: it becomes the only active calibration.
-        reason : str, optional
-            Why it was (or was not) promoted (default: the record's decision's reason).
-
-        Returns
-        -------
-        int
-            The calibration's id.
-        """
-        vals = [float(v) for v in values]
-        if len(vals) != len(PARAM_NAMES):
-            raise ValueError(f"expected {len(PARAM_NAMES)} parameter values, got {len(vals)}")
-        if not isinstance(record, CalibrationRecord):
-            raise TypeError(f"a calibration is stored as a CalibrationRecord, not {type(record).__name__}")
-        if reason is None and record.decision is not None:
-            reason = record.decision.reason
-        record_json = record.model_dump_json()
-        ids = [int(i) for i in pose_ids]
-        fit = record.fit
-        now = utc_now()
-        with self._write() as conn:
-            cur = conn.execute(
-                "INSERT INTO calibrations (created_utc, method, param_set, seed, values_json, report_json,"
-                " pose_ids_json, n_poses, holdout_sum_rms_m, sum_rms_estimated_m, promoted,"
-                " promoted_reason, station_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (
-                    now, method, param_set, seed, json.dumps(dict(zip(PARAM_NAMES, vals))), record_json,
-                    json.dumps(ids), len(ids), json_safe(fit.holdout_sum_rms_m),
-                    json_safe(fit.sum_rms_estimated_m), int(bool(activate)), reason, station_json,
-                ),
-            )
-            cid = rowid(cur)
-            if activate:
-                self.set_active(cid, reason=reason, actor=actor)
-            return cid
-
-    def set_active(self, calibration_id: int, reason: str | None = None, actor: str | None = None) -> None:
-        """Make this calibration the only active one (promotion, rollback or release),
-        and write the switch to the audit trail (``activate``, from the calibration
-        active before to this one, by ``actor``)."""
-        with self._write() as conn:
-            if not conn.execute("SELECT 1 FROM calibrations WHERE id = ?", (calibration_id,)).fetchone():
-                raise NotFound(f"no calibration with id {calibration_id}")
-            before = conn.execute("SELECT id FROM calibrations WHERE active = 1").fetchone()
-            now = utc_now()
-            self.audit.add("activate", actor=actor, calibration_from=None if before is None else int(before[0]),
-                           calibration_to=calibration_id, reason=reason, utc=now)
-            conn.execute("UPDATE calibrations SET active = 0 WHERE active = 1")
-            conn.execute(
-                "UPDATE calibrations SET active = 1, activated_utc = ? WHERE id = ?", (now, calibration_id)
-            )
-            conn.execute(
-                "INSERT INTO activations (calibration_id, activated_utc, reason) VALUES (?, ?, ?)",
-                (calibration_id, now, reason),
-            )
-
-    @staticmethod
-    def _calibration_row(r: dict[str, Any]) -> StoredCalibration:
-        return StoredCalibration(**StoredCalibration.fields_of(r), pose_ids=tuple(json.loads(r["pose_ids_json"])),
-                                 station_json=r["station_json"])
-
-    def calibrations(self) -> list[StoredCalibration]:
-        """Every stored calibration, oldest first."""
-        return [self._calibration_row(r) for r in self._query("SELECT * FROM calibrations ORDER BY id")]
-
-    def calibration(self, calibration_id: int) -> StoredCalibration:
-        """The calibration with this id (InputError if there is none)."""
-        rows = self._query("SELECT * FROM calibrations WHERE id = ?", (calibration_id,))
-        if not rows:
-            raise NotFound(f"no calibration with id {calibration_id}")
-        return self._calibration_row(rows[0])
-
-    def active_calibration(self) -> StoredCalibration | None:
-        """The active calibration, or None when none has been promoted."""
-        rows = self._query("SELECT * FROM calibrations WHERE active = 1")
-        return self._calibration_row(rows[0]) if rows else None
-
-    def activations(self) -> list[dict[str, Any]]:
-        """The history of :meth:`set_active`, oldest first."""
-        return self._query("SELECT * FROM activations ORDER BY id")
-
-
     def excluded_since_fit(self, cal: StoredCalibration) -> list[tuple[int, str | None]]:
         """``(pose id, reason)`` of each pose ``cal`` was fitted with that is excluded now."""
         rows = self._query("SELECT id, excluded_reason FROM poses WHERE excluded = 1 AND id IN"
                            " (SELECT value FROM json_each(?)) ORDER BY id", (json.dumps(list(cal.pose_ids)),))
         return [(int(r["id"]), r["excluded_reason"]) for r in rows]
-
-    def release(self, calibration_id: int, by: str, reason: str | None = None,
-                override_revocation: bool = False) -> None:
-        """A person releases this calibration: it is marked released (by whom, when) and
-        becomes the active one; the release and the activation are two audit rows.
-
-        Refused (:class:`InputError`) for a calibration fitted with poses that
-        were excluded after its fit, unless ``reason`` says why it is released
-        all the same (the poses and the reason are in the release's audit row),
-        and for a revoked one, unless ``override_revocation`` with a ``reason``
-        (audited with the revocation it overrides; its revocation stays on
-        record): a revoked calibration goes back into service by a new fit.
-        """
-        if not by or not by.strip():
-            raise ValueError("a release needs the name of the person who releases it")
-        stated = (reason or "").strip()
-        with self._write() as conn:
-            cal = self.calibration(calibration_id)
-            detail: dict[str, Any] = {"promotion_reason": None if cal.record.decision is None
-                                      else cal.record.decision.reason}
-            if cal.revoked:
-                if not (override_revocation and stated):
-                    raise InputError(
-                        f"calibration {cal.id} was revoked by {cal.revoked_by} at {cal.revoked_utc}: a revoked "
-                        "calibration goes back into service by a new fit", remedy=Remedy.OVERRIDE_REVOCATION)
-                detail["overrides_revocation"] = {"by": cal.revoked_by, "utc": cal.revoked_utc}
-            excluded = self.excluded_since_fit(cal)
-            if excluded and not stated:
-                listed = "; ".join(f"{pid} ({why or 'no reason given'})" for pid, why in excluded[:10])
-                more = f" and {len(excluded) - 10} more" if len(excluded) > 10 else ""
-                raise InputError(
-                    f"calibration {cal.id} was fitted with {len(excluded)} pose(s) excluded after its fit: "
-                    f"{listed}{more}; fit again without them", remedy=Remedy.RELEASE_REASON)
-            if excluded:
-                detail["excluded_after_fit"] = [pid for pid, _ in excluded]
-            before = self.active_calibration()
-            now = _strictly_after(utc_now(), cal.revoked_utc)
-            conn.execute("UPDATE calibrations SET released_by = ?, released_utc = ? WHERE id = ?", (by, now, cal.id))
-            self.audit.add("release", actor=by, calibration_from=None if before is None else before.id,
-                           calibration_to=cal.id, reason=reason, utc=now, detail=detail)
-            self.set_active(cal.id, reason=f"released by {by}" + (f": {reason}" if reason else ""), actor=by)
-
-    def revoke(self, by: str, reason: str, calibration_id: int | None = None) -> int | None:
-        """A person withdraws a calibration from service (default: the active one).
-
-        It is marked revoked (by whom, when).  When it was the active one, the
-        calibration active before it (the latest one activated before it that is
-        not revoked) becomes active again, or none (the nominal arm) when there
-        is no such one.  The revoke, and the activation it causes, are audit rows.
-
-        Returns
-        -------
-        int or None
-            The calibration active now.
-        """
-        if not by or not by.strip():
-            raise ValueError("a revoke needs the name of the person who revokes")
-        with self._write() as conn:
-            if calibration_id is None:
-                active = self.active_calibration()
-                if active is None:
-                    raise InputError("no active calibration to revoke")
-                calibration_id = active.id
-            cal = self.calibration(calibration_id)
-            if cal.revoked:
-                raise InputError(f"calibration {cal.id} was already revoked by {cal.revoked_by} at {cal.revoked_utc}")
-            now = _strictly_after(utc_now(), cal.released_utc)
-            conn.execute("UPDATE calibrations SET revoked_by = ?, revoked_utc = ? WHERE id = ?", (by, now, cal.id))
-            back: int | None = None
-            if cal.active:
-                for row in conn.execute(
-                    "SELECT a.calibration_id FROM activations a JOIN calibrations c ON c.id = a.calibration_id"
-                    " WHERE a.calibration_id != ? AND (c.revoked_utc IS NULL OR c.released_utc > c.revoked_utc)"
-                    " ORDER BY a.id DESC LIMIT 1",
-                    (cal.id,),
-                ):
-                    back = int(row[0])
-            else:
-                active = self.active_calibration()
-                back = None if active is None else active.id
-            self.audit.add("revoke", actor=by, calibration_from=cal.id, calibration_to=back, reason=reason, utc=now,
-                           detail={"was_active": cal.active})
-            if cal.active:
-                if back is None:
-                    conn.execute("UPDATE calibrations SET active = 0 WHERE id = ?", (cal.id,))
-                    self.audit.add("activate", actor=by, calibration_from=cal.id, calibration_to=None,
-                                   reason=f"calibration {cal.id} revoked: the nominal arm is in use", utc=now)
-                else:
-                    self.set_active(back, reason=f"calibration {cal.id} revoked by {by}: {reason}", actor=by)
-            return back
-
 
 @contextmanager
 def _collector_paused() -> Iterator[None]:

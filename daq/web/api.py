@@ -492,7 +492,7 @@ class Console:
 
         def get() -> Response:
             store = self.store()
-            cal = _by_id(lambda: store.calibration(cid))
+            cal = _by_id(lambda: store.calibrations.get(cid))
             key = (cal.id, cal.activated_utc, store.certificates.last_number())  # a number issued since: anew
             page = self._certificates.get(key)
             if page is None:
@@ -607,11 +607,11 @@ class Console:
             from daq.nightly.releasing import check_releasable
 
             store = self.store()
-            before = store.active_calibration()
-            cal = store.calibration(cid)
+            before = store.calibrations.active()
+            cal = store.calibrations.get(cid)
             check_releasable(store, cal)
-            store.release(cal.id, by=who.login, reason=body.reason)
-            cal = store.calibration(cal.id)
+            store.calibrations.release(cal.id, by=who.login, reason=body.reason)
+            cal = store.calibrations.get(cal.id)
             return {"released": cal.id, "released_by": cal.released_by, "released_utc": cal.released_utc,
                     "active": cal.id, "before": None if before is None else before.id, "reason": body.reason}
         return await self._run(run)

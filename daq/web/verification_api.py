@@ -81,7 +81,7 @@ def verification_routes(console: Console) -> list[Route]:
             from daq.nightly.conformity_pages import banner_html
 
             store = console.store()
-            active = store.active_calibration()
+            active = store.calibrations.active()
             locations = [{"hole": h, "height_mm": z} for h, z in check_locations(console.settings.station)]
             bars = [{"name": a.name, "length_mm": a.length_mm,
                      "positions": [p.name for p in fitting_positions(console.settings.station, a.length_mm)]}

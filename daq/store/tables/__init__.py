@@ -7,6 +7,8 @@ file guard:
 ==========================  ==================  =============================================
 ``store.sessions``          ``sessions``        captures and imports (sessions.py)
 ``store.board``             ``station_board``   the station's board (sessions.py)
+``store.calibrations``      ``calibrations``,   fits, the active one, release, revoke
+                            ``activations``     (calibrations.py)
 ``store.audit``             ``audit``           the trail of who changed what (audit.py)
 ``store.checks``            ``checks``          interim checks (checks.py)
 ``store.verifications``     ``verifications``   E and L results (verifications.py)
@@ -16,9 +18,10 @@ file guard:
 
 from daq.store.tables.audit import AuditTable
 from daq.store.tables.base import Table
+from daq.store.tables.calibrations import CalibrationsTable, FittedValues
 from daq.store.tables.certificates import CertificatesTable
 from daq.store.tables.checks import ChecksTable
 from daq.store.tables.sessions import NewSession, SessionsTable, StationBoardTable
 from daq.store.tables.verifications import VerificationsTable
 
-__all__ = ["AuditTable", "CertificatesTable", "ChecksTable", "NewSession", "SessionsTable", "StationBoardTable", "Table", "VerificationsTable"]
+__all__ = ["AuditTable", "CalibrationsTable", "CertificatesTable", "ChecksTable", "FittedValues", "NewSession", "SessionsTable", "StationBoardTable", "Table", "VerificationsTable"]

@@ -38,7 +38,7 @@ class CertificatesTable(Table):
         key = (calibration_id, verification_sha256, int(bool(simulated)))
         with self._write() as conn:
             row = conn.execute(_CERTIFICATE_OF, key).fetchone()
-            cal = None if calibration_id is None else self._store.calibration(calibration_id)
+            cal = None if calibration_id is None else self._store.calibrations.get(calibration_id)
             if row is None and cal is not None and cal.released:
                 conn.execute(
                     "INSERT INTO certificates (issued_utc, calibration_id, verification_sha256, simulated)"

@@ -17,6 +17,7 @@ from calibrate.station import StationConfig
 from daq.cli import main
 from daq.store.record import CalibrationRecord, FitRecord
 from daq.store.storage import PoseRecord, open_store
+from daq.store.tables import FittedValues
 
 STATION = StationConfig()
 HEADER = "count1,count2,count3,hole,height_mm,elbow,note"
@@ -246,8 +247,8 @@ def test_predict_uncertainty_with_a_calibration_uses_its_covariance(imported_db,
 
 def _store_calibration(db, values, activate=True):
     with open_store(db) as s:
-        return s.add_calibration(CalibrationRecord(fit=FitRecord(sum_rms_estimated_m=0.001)), values, [],
-                                 method="lm", param_set="full", activate=activate, reason="test")
+        return s.calibrations.add(CalibrationRecord(fit=FitRecord(sum_rms_estimated_m=0.001)),
+            FittedValues(values, [], method="lm", param_set="full"), activate=activate, reason="test")
 
 
 def test_predict_uses_the_active_calibration_or_the_one_named(tmp_path, capsys, sim):
@@ -332,7 +333,7 @@ def test_calibrate_refuses_too_few_poses(tmp_path, capsys, sim):
     msg = _one_line(err)
     assert rc == 3 and out == "" and "3 poses" in msg and "at least 4" in msg
     with open_store(db) as s:
-        assert s.calibrations() == []
+        assert s.calibrations.rows() == []
 
 
 @pytest.mark.parametrize(
@@ -382,7 +383,7 @@ def test_calibrate_json_stores_and_activates(imported_db, capsys):
     np.testing.assert_allclose(np.sqrt(np.diag(cov)), std, rtol=1e-9)
     assert result["promoted"] is True
     with open_store(imported_db) as s:
-        cal = s.active_calibration()
+        cal = s.calibrations.active()
         assert cal.id == result["calibration_id"] and cal.method == "lm" and cal.param_set == "full"
         assert list(cal.pose_ids) == [i for i in ids if i != ids[5]]
         assert cal.values == pytest.approx([result["parameters"][n]["value"] for n in PARAM_NAMES])
@@ -399,15 +400,15 @@ def test_calibrate_json_stores_and_activates(imported_db, capsys):
     assert second["promotion_reason"].startswith("not promoted: held-out ΣRMS")
     assert f"is not better than active calibration {result['calibration_id']}'s" in second["promotion_reason"]
     with open_store(imported_db) as s:
-        assert s.active_calibration().id == result["calibration_id"] and len(s.calibrations()) == 2
-        assert s.calibration(second["calibration_id"]).seed == 3
+        assert s.calibrations.active().id == result["calibration_id"] and len(s.calibrations.rows()) == 2
+        assert s.calibrations.get(second["calibration_id"]).seed == 3
     # the operator can insist
     rc, out, _ = _run(capsys, "calibrate", "--db", imported_db, "--json", "--method", "pso", "--seed", 3,
                       "--polish", "--promote", "always")
     third = json.loads(out)
     assert rc == 0 and third["promoted"] is True
     with open_store(imported_db) as s:
-        assert s.active_calibration().id == third["calibration_id"]
+        assert s.calibrations.active().id == third["calibration_id"]
 
 
 def test_calibrate_text_report_reads_like_the_paper(imported_db, capsys):
@@ -606,7 +607,7 @@ def test_calibrate_refuses_absurd_stored_targets_in_one_line(tmp_path, sim, bad)
     assert r.returncode == 3 and r.stdout == ""
     assert f"stored pose {pid}" in msg and "no calibration can be fitted" in msg
     with open_store(db) as s:
-        assert s.calibrations() == []
+        assert s.calibrations.rows() == []
 
 
 @pytest.mark.parametrize(

@@ -92,7 +92,7 @@ def test_the_certificate_has_every_section(station_db, second_report, capsys):
     printed = capsys.readouterr().out.strip()
     assert printed == f"armcal {armcal_version()}" and f"software armcal {armcal_version()}" in text
     with open_store(path) as store:
-        cal = store.calibration(second)
+        cal = store.calibrations.get(second)
     assert hashlib.sha256(cal.station_json.encode()).hexdigest() in text
     assert '"counts_per_turn": 1024' in html.unescape(page)  # the configuration itself is on the page
     assert "serial SIM0042, firmware 1.4" in text
@@ -234,8 +234,8 @@ def test_the_certificate_reads_as_an_auditor_reads_it(station_db, second_report,
     released = tmp_path / "released.sqlite"  # a person releases it (on a copy: the other tests read it unreleased)
     shutil.copy(path, released)
     with open_store(released) as store:
-        store.release(second, by="Ana Lima")
-        released_utc = store.calibration(second).released_utc
+        store.calibrations.release(second, by="Ana Lima")
+        released_utc = store.calibrations.get(second).released_utc
     page = _report(released, second, tmp_path / "numbered", capsys)
     facts = {row[0]: row[1] for row in _parsed(page).tables["identity"]}
     with open_store(released) as store:
@@ -293,7 +293,7 @@ def test_the_certificate_reads_as_an_auditor_reads_it(station_db, second_report,
     approval = {row[0]: row[1] for row in doc.tables["approval"]}
     assert approval["state"].startswith("NOT RELEASED by a person: made active by the promotion rules")
     with open_store(path) as store:
-        activated = store.calibration(second).activated_utc
+        activated = store.calibrations.get(second).activated_utc
     due = (datetime.fromisoformat(activated) + timedelta(days=365)).date().isoformat()
     assert approval["next calibration due"] == f"{due} (365 days after it was put in service)"
     assert "counter(page)" in page and "counter(pages)" in page  # page numbers in print

@@ -60,12 +60,12 @@ def test_with_release_a_named_drift_asks_a_person(station_db, tmp_path, capsys):
     path = tmp_path / "release.sqlite"
     shutil.copy(station_db, path)
     with open_store(path) as store:
-        active = store.active_calibration().id
+        active = store.calibrations.active().id
     code = main(["calibrate", "--db", str(path), "--promote", "release", "--json"])
     out, err = capsys.readouterr()
     doc = json.loads(out)
     with open_store(path) as store:
-        assert store.active_calibration().id == active  # nothing in service changed
+        assert store.calibrations.active().id == active  # nothing in service changed
     assert code == 0 and doc["promotion_code"] == "awaiting_release"
     assert doc["promotion_reason"].startswith("awaiting release by a person; the promotion rules recommend it: "
                                               "drift: joint 2 zero moving about +0.")

@@ -36,12 +36,12 @@ def test_first_fit_is_promoted_against_nominal_and_a_rerun_keeps_it(db):
         first = calibrate_and_promote(store, STATION)
         assert first.decision.code is DecisionCode.PROMOTED and first.promoted and first.exit_code == 0
         assert "beats nominal" in first.reason
-        assert store.active_calibration().id == first.calibration_id
+        assert store.calibrations.active().id == first.calibration_id
         again = calibrate_and_promote(store, STATION)
         assert again.decision.code is DecisionCode.NOT_BETTER and not again.promoted and again.exit_code == 0
         assert f"active calibration {first.calibration_id} kept" in again.reason
-        assert store.active_calibration().id == first.calibration_id
-        stored = store.calibration(again.calibration_id)
+        assert store.calibrations.active().id == first.calibration_id
+        stored = store.calibrations.get(again.calibration_id)
         assert not stored.active and stored.record.decision == again.decision
         assert stored.record == again.record and stored.record.history  # kept for the report
     line = again.log_line()
@@ -86,9 +86,9 @@ def test_two_runs_at_once_are_judged_against_the_calibration_active_when_promoti
     assert a.baseline.calibration_id == b.calibration_id and a.record.baseline.calibration_id == b.calibration_id
     assert not a.promoted and f"active calibration {b.calibration_id} kept" in a.reason, a.reason
     with open_store(db) as store:
-        assert store.active_calibration().id == b.calibration_id
-        assert [h["calibration_id"] for h in store.activations()] == [b.calibration_id]
-        assert store.calibration(a.calibration_id).reason == a.reason
+        assert store.calibrations.active().id == b.calibration_id
+        assert [h.calibration_id for h in store.calibrations.activations()] == [b.calibration_id]
+        assert store.calibrations.get(a.calibration_id).reason == a.reason
 
 
 @pytest.mark.timeout(120)
@@ -103,7 +103,7 @@ def test_a_drifted_arm_gets_the_new_calibration(db, true_arm):
         new = calibrate_and_promote(store, STATION)
         assert new.promoted, new.reason
         assert f"active calibration {old.calibration_id}'s" in new.reason
-        assert store.active_calibration().id == new.calibration_id
+        assert store.calibrations.active().id == new.calibration_id
         assert new.baseline.sum_rms_m > new.record.fit.holdout_sum_rms_m
 
 
@@ -119,7 +119,7 @@ def test_a_fit_that_identifies_less_and_does_not_fit_is_refused_for_its_chi2_fir
         assert fewer.decision.code is DecisionCode.IMPROBABLE_FIT and fewer.exit_code == 3
         assert "cause model" in fewer.reason and "no longer identifiable" not in fewer.reason
         assert "cause model" in fewer.log_line()
-        assert store.active_calibration().id == full.calibration_id
+        assert store.calibrations.active().id == full.calibration_id
 
 
 @pytest.mark.timeout(120)
@@ -127,8 +127,8 @@ def test_never_stores_without_promoting(db):
     with open_store(db) as store:
         res = calibrate_and_promote(store, STATION, policy=PromotionPolicy(mode="never"))
         assert res.decision.code is DecisionCode.NOT_REQUESTED and not res.promoted and res.exit_code == 0
-        assert store.active_calibration() is None
-        assert len(store.calibrations()) == 1
+        assert store.calibrations.active() is None
+        assert len(store.calibrations.rows()) == 1
 
 
 def _mis_tag(db):
@@ -149,7 +149,7 @@ def test_an_outlier_blocks_promotion_and_is_named(db):
         assert [o.pose_id for o in res.outliers] == [bad]
         assert res.decision.code is DecisionCode.OUTLIERS and res.exit_code == CalibrationError.exit_code
         assert f"pose {bad} (" in res.reason and "with the outliers excluded" in res.reason
-        assert store.active_calibration() is None
+        assert store.calibrations.active() is None
         assert not store.pose(bad).excluded  # nothing done behind the operator's back
         assert res.record.outliers[0].pose_id == bad
 
@@ -163,7 +163,7 @@ def test_exclude_outliers_soft_excludes_and_refits(db):
         assert res.promoted and res.exit_code == 0
         pose = store.pose(bad)
         assert pose.excluded and "outlier" in pose.excluded_reason
-        cal = store.calibration(res.calibration_id)
+        cal = store.calibrations.get(res.calibration_id)
         assert bad not in cal.pose_ids and cal.n_poses == 23
         assert cal.sum_rms_estimated_m < 2e-3
 
@@ -198,8 +198,8 @@ def test_a_fit_that_did_not_converge_is_stored_not_promoted_and_exits_3(db, caps
     assert "did not converge" in res["promotion_reason"] and "--polish" in res["promotion_reason"]
     assert err.count("\n") == 1 and "did not converge" in err
     with open_store(db) as store:
-        assert store.active_calibration() is None
-        stored = store.calibration(res["calibration_id"])
+        assert store.calibrations.active() is None
+        stored = store.calibrations.get(res["calibration_id"])
         assert stored.reason == res["promotion_reason"] and stored.record.decision.code is DecisionCode.NOT_CONVERGED
 
 
@@ -209,7 +209,7 @@ def test_too_few_poses(tmp_path, true_arm):
         store.import_poses(simulated_records(true_arm, 3, seed=1))
         with pytest.raises(CalibrationError, match=r"3 poses usable.*at least 4"):
             calibrate_and_promote(store, STATION)
-        assert store.calibrations() == []
+        assert store.calibrations.rows() == []
 
 
 # ------------------------------------------------------------------ CLI
@@ -238,10 +238,10 @@ def test_history_rollback_and_export_round_trip(db, capsys, tmp_path):
     code, out, _ = _run(["activate", a, "--db", db], capsys)  # rollback
     assert code == 0 and f"calibration {a}" in out
     with open_store(db) as store:
-        assert store.active_calibration().id == a
-        values = store.calibration(a).values
-        history = store.activations()
-    assert history[-1]["calibration_id"] == a and "by hand" in history[-1]["reason"]
+        assert store.calibrations.active().id == a
+        values = store.calibrations.get(a).values
+        history = store.calibrations.activations()
+    assert history[-1].calibration_id == a and "by hand" in history[-1].reason
 
     code, out, _ = _run(["export", "--db", db], capsys)  # default: the active one
     doc = json.loads(out)
@@ -255,7 +255,7 @@ def test_history_rollback_and_export_round_trip(db, capsys, tmp_path):
     text = target.read_text()
     assert code == 0 and text.splitlines()[0] == "name,unit,value,std,nominal,identified"
     with open_store(db) as store:
-        assert tuple(read_export(text).values()) == store.calibration(b).values
+        assert tuple(read_export(text).values()) == store.calibrations.get(b).values
     assert [line.split(",")[0] for line in text.splitlines()[1:]] == list(PARAM_NAMES)
 
 
@@ -272,7 +272,7 @@ def test_activate_and_export_errors(db, capsys, tmp_path):
 def _db_is_whole(path, n_poses):
     assert path.read_bytes()[:16] == b"SQLite format 3\x00"
     with open_store(path, create=False) as store:
-        assert store.pose_count() == n_poses and store.active_calibration() is not None
+        assert store.pose_count() == n_poses and store.calibrations.active() is not None
 
 
 @pytest.mark.timeout(120)
@@ -346,7 +346,7 @@ def test_compare_runs_every_method_on_the_same_poses(tmp_path, true_arm, capsys,
         assert m["iterations"] > 0 and m["elapsed_s"] > 0
         assert m["final_cost_unit"] == "chi^2"  # the default fit: whitened residuals and priors
     with open_store(path) as store:
-        assert store.calibrations() == []  # compare stores nothing
+        assert store.calibrations.rows() == []  # compare stores nothing
 
     # the table and the flags that reach the fits, on the rows just fitted (no fit again)
     import daq.nightly.compare
@@ -426,7 +426,7 @@ def test_robust_needs_lm_and_excludes_exclusion(db, capsys):
             calibrate_and_promote(store, STATION, FitOptions(method="pso", loss="soft_l1"))
         with pytest.raises(InputError, match="a robust fit and excluding the outliers"):
             calibrate_and_promote(store, STATION, FitOptions(loss="soft_l1"), guard=OutlierGuard(exclude=True))
-        assert store.calibrations() == []
+        assert store.calibrations.rows() == []
     # the command says it with its flags, before it touches the database
     capsys.readouterr()
     assert main(["calibrate", "--db", str(db), "--method", "pso", "--robust"]) == InputError.exit_code
@@ -473,7 +473,7 @@ def test_calibrate_command_exit_codes_json_and_journal_line(db, capsys):
     assert code == 0 and res["promoted"] is False and res["promotion_reason"] == "not promoted: --promote never"
     assert res["promotion_code"] == "not_requested"
     with open_store(db) as store:
-        assert store.active_calibration().id == res["calibration_id"] - 1
+        assert store.calibrations.active().id == res["calibration_id"] - 1
 
     with pytest.raises(SystemExit) as exc:  # argparse refuses the pair
         main(["calibrate", "--db", str(db), "--robust", "--exclude-outliers"])

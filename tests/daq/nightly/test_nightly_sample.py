@@ -45,7 +45,7 @@ def nights(tmp_path_factory):
         for name, guard, db in (("default", OutlierGuard(), path), ("lenient", LENIENT, folder / "lenient.sqlite")):
             with open_store(db) as store:
                 res = calibrate_and_promote(store, STATION, guard=guard)
-                out[name] = (res, store.calibration(res.calibration_id), db)
+                out[name] = (res, store.calibrations.get(res.calibration_id), db)
     finally:
         calibrate.sample.FIT_MAX_POSES = limit
     return out, bad, first_ids

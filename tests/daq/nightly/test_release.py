@@ -65,7 +65,7 @@ def test_a_calibration_goes_into_service_only_when_a_person_releases_it(station,
     assert first["certificate"]["number"] is None and first["certificate"]["draft"]  # no number before release
     assert "DRAFT calibration certificate: not released, no number" in _page_text(folder / "index.html")
     with open_store(db) as store:
-        assert store.active_calibration() is None and store.audit.rows() == []
+        assert store.calibrations.active() is None and store.audit.rows() == []
     # it cannot be slipped into service by activate either
     code, _, err = _run(["activate", cid, "--config", cfg], capsys)
     assert code == 2 and "nobody released it" in err and f"armcal release {cid} --by NAME" in err
@@ -77,7 +77,7 @@ def test_a_calibration_goes_into_service_only_when_a_person_releases_it(station,
     released = json.loads(out)
     assert released["released"] == cid and released["released_by"] == "Ana Lima" and released["before"] is None
     with open_store(db) as store:
-        cal = store.calibration(cid)
+        cal = store.calibrations.get(cid)
         assert cal.active and cal.released_by == "Ana Lima"
         rows = [(r.action, r.actor, r.calibration_from, r.calibration_to) for r in store.audit.rows()]
         assert rows == [("release", "Ana Lima", None, cid), ("activate", "Ana Lima", None, cid)]
@@ -102,7 +102,7 @@ def test_a_calibration_goes_into_service_only_when_a_person_releases_it(station,
     second = json.loads(out)["calibration_id"]
     assert code == 0 and second != cid
     with open_store(db) as store:
-        assert store.active_calibration().id == cid
+        assert store.calibrations.active().id == cid
     assert _run(["release", second, "--by", "Bo Chen", "--config", cfg], capsys)[0] == 0
     code, _, err = _run(["release", "--revoke", "--by", "Bo Chen", "--config", cfg], capsys)
     assert code == 2 and "--reason" in err
@@ -111,7 +111,7 @@ def test_a_calibration_goes_into_service_only_when_a_person_releases_it(station,
     assert code == 0, err
     assert f"calibration {second} revoked by Bo Chen" in out and f"active now: calibration {cid}" in out
     with open_store(db) as store:
-        assert store.active_calibration().id == cid
+        assert store.calibrations.active().id == cid
         revoke = store.audit.rows(action="revoke")[-1]
         assert (revoke.actor, revoke.calibration_from, revoke.calibration_to, revoke.reason) == (
             "Bo Chen", second, cid, "probe was loose")
@@ -141,7 +141,7 @@ def test_auto_keeps_promoting_by_the_rules_and_the_audit_names_the_nightly_job(s
         (row,) = store.audit.rows()
         assert (row.action, row.actor, row.calibration_from, row.calibration_to) == (
             "activate", "nightly", None, r["calibration_id"])
-        assert store.calibration(r["calibration_id"]).released_by is None
+        assert store.calibrations.get(r["calibration_id"]).released_by is None
 
 
 def test_a_release_names_a_person(station, capsys):

@@ -28,7 +28,7 @@ def calibrated_db(tmp_path_factory, true_arm):
     with open_store(path) as store:
         ids = {m: calibrate_and_promote(store, STATION, FitOptions(method=m), PromotionPolicy(mode="never")).calibration_id
                for m in ("lm", "pso")}
-        store.set_active(ids["lm"], reason="test")
+        store.calibrations.set_active(ids["lm"], reason="test")
     return path, ids
 
 
@@ -112,7 +112,7 @@ def test_report_writes_html_and_plots(calibrated_db, lm_report):
     assert "<tr><td>a0</td><td>mm</td><td>-510.0000 mm</td>" in html
     assert "<tr><td>alpha1</td><td>deg</td><td>-90.0000 °</td>" in html
     with open_store(path) as store:
-        cal = store.calibration(ids["lm"])
+        cal = store.calibrations.get(ids["lm"])
     n_unidentified = sum(bool(p.free) and not p.identified for p in cal.record.fit.parameters.values())
     assert n_unidentified >= 1  # alpha3 (and a d) cannot be told apart at this arm
     assert html.count("not identifiable") == n_unidentified
@@ -144,8 +144,8 @@ def test_convergence_plot_has_every_method_on_the_same_poses(calibrated_db, lm_r
                             "qpso (same poses, not stored)", "sapso (same poses, not stored)"]
     assert all(len(h) > 20 and h[-1] <= h[0] for h in hist.values())
     with open_store(path) as store:
-        assert len(store.calibrations()) == 2
-        cal = store.calibration(ids["lm"])
+        assert len(store.calibrations.rows()) == 2
+        cal = store.calibrations.get(ids["lm"])
         poses = [store.pose(i) for i in cal.pose_ids]
         # runs just made (the demo's comparison) are used instead of fitting again
         given = report_histories(store, cal, poses, STATION, fitted={"ga": [3.0, 2.0, 1.0]}, fit_missing=False)
@@ -194,7 +194,7 @@ def test_past_its_limits_the_report_summarises_and_links_every_pose_to_the_csv(c
     full_dir, _ = lm_report  # the active calibration: lm
     settings = Settings(db=path)
     with open_store(path) as store:
-        cal = store.calibration(ids["lm"])
+        cal = store.calibrations.get(ids["lm"])
         small = build_report(store, cal, settings, tmp_path / "small", fit_missing=False,
                              limits=ReportLimits(table_rows=10, worst_rows=5, plot_poses=10, plot_bins=6)).files
     full = {p.name for p in full_dir.iterdir()}
@@ -244,7 +244,7 @@ def test_the_report_warns_of_repeated_identical_readings(tmp_path, true_arm, lm_
     records = simulated_records(true_arm, 24, seed=1)
     with open_store(path) as store:
         store.import_poses(records + [records[0]] * 3)  # one reading stored four times
-        cal = store.calibration(calibrate_and_promote(store, STATION).calibration_id)
+        cal = store.calibrations.get(calibrate_and_promote(store, STATION).calibration_id)
         build_report(store, cal, Settings(db=path), tmp_path / "rep", fit_missing=False)
     page = (tmp_path / "rep" / "index.html").read_text(encoding="utf-8")
     assert "3 of the 27 poses repeat an identical reading" in page and "only 24 distinct readings" in page

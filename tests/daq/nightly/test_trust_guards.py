@@ -43,8 +43,8 @@ def test_a_session_tagged_at_the_wrong_height_is_stored_never_promoted_and_named
         assert not res.promoted and res.exit_code == CalibrationError.exit_code
         assert res.decision.code is DecisionCode.IMPROBABLE_FIT
         assert "session 2 (15 poses)" in res.reason and "40 mm too high" in res.reason
-        assert store.active_calibration() is None
-        gof = store.calibration(res.calibration_id).record.fit.goodness_of_fit
+        assert store.calibrations.active() is None
+        gof = store.calibrations.get(res.calibration_id).record.fit.goodness_of_fit
         assert gof["improbable"] and gof["cause"] == "session_height" and gof["p_value"] < 1e-3
 
 

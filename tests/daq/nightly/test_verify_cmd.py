@@ -95,7 +95,7 @@ def test_a_verification_pose_never_reaches_a_fit(tmp_path, true_arm, capsys, mon
         rb = calibrate_and_promote(b, STATION)
         vids = {p.id for p in b.poses(purpose="verification")}
         assert len(vids) == len(wrong)
-        assert not vids & set(b.calibration(rb.calibration_id).pose_ids)
+        assert not vids & set(b.calibrations.get(rb.calibration_id).pose_ids)
         assert rb.record.fit.n_poses == 24 and rb.outliers == [] and rb.excluded == []
         assert np.allclose(ra.report.estimated, rb.report.estimated)
         assert ra.record.fit.holdout_sum_rms_m == pytest.approx(rb.record.fit.holdout_sum_rms_m)
@@ -223,7 +223,7 @@ def test_nightly_verifies_both_and_blocks_a_candidate_worse_on_verification(db, 
         # the held-out rule alone would have promoted it: the verification rule is what kept calibration 1
         assert decide_promotion(second.report, second.baseline).code is DecisionCode.PROMOTED
         assert "worse than active calibration 1 on the verification points" in second.reason, second.reason
-        assert store.active_calibration().id == first.calibration_id
+        assert store.calibrations.active().id == first.calibration_id
     code, out, _ = _run(["calibrations", "--db", db, "--json"], capsys)
     assert code == 0
     rows = json.loads(out)["calibrations"]

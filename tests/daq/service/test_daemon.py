@@ -29,6 +29,7 @@ from daq.service.ipc import DaemonClient
 from daq.service.replies import ReadingEvent
 from daq.store.record import CalibrationRecord
 from daq.store.storage import open_store
+from daq.store.tables import FittedValues
 from firmware_sim.board import Fault
 
 PLAN = [("B3", 0.0, "up"), ("H12", 40.0, "down"), ("E7", 80.0, "up"), ("I2", 0.0, "down"),
@@ -108,8 +109,8 @@ def test_wrong_hole_and_missing_gauge_block_are_refused_and_force_is_recorded(tm
     with sim_board(tmp_path, seed=4) as board:
         settings = settings_for(tmp_path, board)
         with open_store(settings.db) as store:  # a calibration as good as the true arm
-            cal = store.add_calibration(CalibrationRecord(), board.true_params, [], method="lm", param_set="full",
-                                        activate=True)
+            cal = store.calibrations.add(CalibrationRecord(), FittedValues(board.true_params, [], method="lm",
+                param_set="full"), activate=True)
         with running_daemon(settings) as _, DaemonClient(settings.socket) as client:
             move_to(board, client, "D9", 40, "up")
             with pytest.raises(CaptureRefused, match=r"most likely D9 at 40 mm") as wrong:
@@ -440,7 +441,7 @@ def test_the_nightly_calibration_reads_while_a_session_captures(tmp_path):
         assert all(r["converged"] and r["sum_rms_estimated_m"] < r["sum_rms_nominal_m"] for r in reports)
         with open_store(settings.db) as store:
             assert store.pose_count() == len(plan)
-            assert len(store.calibrations()) == len(results)
+            assert len(store.calibrations.rows()) == len(results)
 
 
 @pytest.mark.timeout(60)

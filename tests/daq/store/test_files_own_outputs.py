@@ -11,6 +11,7 @@ from daq.cli import main
 from daq.store.files import write_atomic
 from daq.store.record import CalibrationRecord, FitRecord
 from daq.store.storage import open_store
+from daq.store.tables import FittedValues
 
 CONFIG = '[armcal]\ndb = "station.sqlite"\nport = "/dev/serial/by-id/usb-ENC3-if00"\n'
 
@@ -19,8 +20,8 @@ CONFIG = '[armcal]\ndb = "station.sqlite"\nport = "/dev/serial/by-id/usb-ENC3-if
 def station(tmp_path):
     db = tmp_path / "station.sqlite"
     with open_store(db) as store:
-        store.add_calibration(CalibrationRecord(fit=FitRecord(method="lm")), [0.0] * 15, [], method="lm",
-                              param_set="full", activate=True)
+        store.calibrations.add(CalibrationRecord(fit=FitRecord(method="lm")), FittedValues([0.0] * 15, [],
+            method="lm", param_set="full"), activate=True)
     config = tmp_path / "armcal.toml"
     config.write_text(CONFIG)
     return db, config

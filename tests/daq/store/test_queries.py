@@ -15,6 +15,7 @@ from daq.store.migrations import LOCATION_KEY
 from daq.store.queries import PoseFilter, pose_page, pose_total, session_page, slot_states
 from daq.store.record import CalibrationRecord, FitRecord
 from daq.store.storage import open_store
+from daq.store.tables import FittedValues
 
 STATION = StationConfig()
 
@@ -166,9 +167,9 @@ def test_calibration_heads_are_the_calibrations_less_their_pose_ids(tmp_path):
     with open_store(tmp_path / "armcal.sqlite") as s:
         for i in range(3):
             record = CalibrationRecord(fit=FitRecord(holdout_sum_rms_m=0.001 * (i + 1), method="lm"))
-            s.add_calibration(record, [0.01 * i] * 15, list(range(1, 5001)), method="lm", param_set="full",
-                              activate=i == 1, reason=f"night {i}")
-        full = s.calibrations()
+            s.calibrations.add(record, FittedValues([0.01 * i] * 15, list(range(1, 5001)), method="lm",
+                param_set="full"), activate=i == 1, reason=f"night {i}")
+        full = s.calibrations.rows()
         heads = queries.calibration_heads(s, None, 2, newest_first=True)
         assert [h.id for h in heads.rows] == [full[2].id, full[1].id] and heads.next_cursor == full[1].id
         for head, cal in zip(queries.iter_heads(s), full, strict=True):

@@ -12,6 +12,7 @@ from daq.store import storage
 from daq.store.record import CalibrationRecord, Decision, DecisionCode, FitRecord
 from daq.store.schema import PoseRecord
 from daq.store.storage import open_store
+from daq.store.tables import FittedValues
 
 SHA = "ab" * 32
 AWAITING = "awaiting release by a person; the promotion rules recommend it: held-out ΣRMS 0.9 mm beats 7.7 mm"
@@ -31,8 +32,8 @@ def _pose(i: int) -> PoseRecord:
 def _calibration(store, pose_ids=(), activate=False) -> int:
     record = CalibrationRecord(fit=FitRecord(holdout_sum_rms_m=0.001, sum_rms_estimated_m=0.0008, method="lm"),
                                decision=Decision(code=DecisionCode.AWAITING_RELEASE, reason=AWAITING))
-    return store.add_calibration(record, [0.0] * 15, list(pose_ids), method="lm", param_set="full",
-                                 activate=activate)
+    return store.calibrations.add(record, FittedValues([0.0] * 15, list(pose_ids), method="lm",
+        param_set="full"), activate=activate)
 
 
 def test_a_certificate_number_exists_only_for_a_released_calibration(store):
@@ -40,19 +41,19 @@ def test_a_certificate_number_exists_only_for_a_released_calibration(store):
     assert store.certificates.number_for(automatic, SHA, simulated=False) is None
     assert store.certificates.number_for(None, None, simulated=False) is None  # the nominal arm: nobody released it
     assert store.certificates.last_number() == 0
-    store.release(automatic, by="Ana Lima")
+    store.calibrations.release(automatic, by="Ana Lima")
     issued = store.certificates.number_for(automatic, SHA, simulated=False)
-    cal = store.calibration(automatic)
+    cal = store.calibrations.get(automatic)
     assert issued is not None and issued.number == 1 and issued.issued_utc >= cal.released_utc
-    store.revoke(by="Bo Chen", reason="probe was loose")
+    store.calibrations.revoke(by="Bo Chen", reason="probe was loose")
     assert store.certificates.number_for(automatic, "cd" * 32, simulated=False) is None  # revoked: no new number
     assert store.certificates.number_for(automatic, SHA, simulated=False) == issued  # the one issued stays its own
 
 
 def test_a_number_is_never_issued_before_the_release_even_with_the_clock_set_back(store, monkeypatch):
     cid = _calibration(store)
-    store.release(cid, by="Ana Lima")
-    released = store.calibration(cid).released_utc
+    store.calibrations.release(cid, by="Ana Lima")
+    released = store.calibrations.get(cid).released_utc
     monkeypatch.setattr(storage, "utc_now", lambda: "2020-01-01T00:00:00.000000Z")  # NTP stepped it back
     issued = store.certificates.number_for(cid, SHA, simulated=False)
     assert issued is not None and issued.issued_utc >= released
@@ -63,24 +64,24 @@ def test_a_release_needs_a_stated_reason_when_its_poses_were_excluded_after_the_
     cid = _calibration(store, ids)
     store.exclude_pose(ids[1], "tip slipped out of the hole", actor="kim")
     with pytest.raises(InputError, match=rf"fitted with 1 pose\(s\) excluded after its fit: {ids[1]} \(tip slipped"):
-        store.release(cid, by="Ana Lima")
-    assert not store.calibration(cid).released and store.audit.rows(action="release") == []
-    store.release(cid, by="Ana Lima", reason="one pose of 300: the fit holds without it")
+        store.calibrations.release(cid, by="Ana Lima")
+    assert not store.calibrations.get(cid).released and store.audit.rows(action="release") == []
+    store.calibrations.release(cid, by="Ana Lima", reason="one pose of 300: the fit holds without it")
     (row,) = store.audit.rows(action="release")
     assert row.reason == "one pose of 300: the fit holds without it" and row.detail["excluded_after_fit"] == [ids[1]]
 
 
 def test_a_revoked_calibration_goes_back_only_by_an_audited_override(store):
     cid = _calibration(store)
-    store.release(cid, by="Ana Lima")
-    store.revoke(by="Bo Chen", reason="probe was loose")
+    store.calibrations.release(cid, by="Ana Lima")
+    store.calibrations.revoke(by="Bo Chen", reason="probe was loose")
     for kwargs in ({}, {"reason": "probe tightened"}, {"override_revocation": True}):
         with pytest.raises(InputError, match=r"was revoked by Bo Chen at .*: a revoked calibration goes back into "
                                              r"service by a new fit; or override its revocation explicitly"):
-            store.release(cid, by="Ana Lima", **kwargs)
-    assert store.calibration(cid).revoked and store.active_calibration() is None
-    store.release(cid, by="Ana Lima", reason="probe tightened, verified again", override_revocation=True)
-    cal = store.calibration(cid)
+            store.calibrations.release(cid, by="Ana Lima", **kwargs)
+    assert store.calibrations.get(cid).revoked and store.calibrations.active() is None
+    store.calibrations.release(cid, by="Ana Lima", reason="probe tightened, verified again", override_revocation=True)
+    cal = store.calibrations.get(cid)
     assert cal.released and not cal.revoked and cal.active
     assert (cal.revoked_by, cal.revoked_utc is not None) == ("Bo Chen", True)  # its revocation stays on record
     assert cal.released_utc > cal.revoked_utc
@@ -90,22 +91,22 @@ def test_a_revoked_calibration_goes_back_only_by_an_audited_override(store):
 
 def test_the_reason_follows_the_state(store):
     cid = _calibration(store)
-    assert store.calibration(cid).reason == AWAITING
-    store.release(cid, by="Ana Lima")
-    cal = store.calibration(cid)
+    assert store.calibrations.get(cid).reason == AWAITING
+    store.calibrations.release(cid, by="Ana Lima")
+    cal = store.calibrations.get(cid)
     assert cal.reason == (f"released by Ana Lima at {cal.released_utc}; the promotion rules recommend it: "
                           "held-out ΣRMS 0.9 mm beats 7.7 mm")
-    store.revoke(by="Bo Chen", reason="probe was loose")
-    assert store.calibration(cid).reason.startswith("revoked by Bo Chen at ")
+    store.calibrations.revoke(by="Bo Chen", reason="probe was loose")
+    assert store.calibrations.get(cid).reason.startswith("revoked by Bo Chen at ")
 
 
 def test_calibrations_json_shows_the_whole_history(tmp_path, capsys):
     db = tmp_path / "station.sqlite"
     with open_store(db) as store:
         cid = _calibration(store)
-        store.release(cid, by="Ana Lima")
-        store.revoke(by="Bo Chen", reason="probe was loose")
-        store.release(cid, by="Ana Lima", reason="probe tightened", override_revocation=True)
+        store.calibrations.release(cid, by="Ana Lima")
+        store.calibrations.revoke(by="Bo Chen", reason="probe was loose")
+        store.calibrations.release(cid, by="Ana Lima", reason="probe tightened", override_revocation=True)
     capsys.readouterr()
     assert main(["calibrations", "--db", str(db), "--json"]) == 0
     (row,) = json.loads(capsys.readouterr().out)["calibrations"]

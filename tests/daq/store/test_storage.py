@@ -28,7 +28,7 @@ from daq.store.record import (
     ParameterRecord,
 )
 from daq.store.storage import PoseRecord, migrations, open_store
-from daq.store.tables import NewSession
+from daq.store.tables import FittedValues, NewSession
 
 
 def _pose(i: int, **extra) -> PoseRecord:
@@ -114,23 +114,21 @@ def test_exclude_and_include_keep_the_row(store):
 
 def _calibrate(store, activate, value=0.0, reason="test"):
     record = CalibrationRecord(fit=FitRecord(holdout_sum_rms_m=0.001, sum_rms_estimated_m=0.0008, method="lm"))
-    return store.add_calibration(
-        record, [value] * 15, [1, 2, 3], method="lm", param_set="full", seed=4,
-        station_json="{}", activate=activate, reason=reason,
-    )
+    return store.calibrations.add(record, FittedValues([value] * 15, [1, 2, 3], method="lm", param_set="full",
+        seed=4, station_json="{}"), activate=activate, reason=reason)
 
 
 def test_only_one_calibration_is_active(store):
-    assert store.active_calibration() is None
+    assert store.calibrations.active() is None
     c1 = _calibrate(store, True, 1.0, "first")
     c2 = _calibrate(store, True, 2.0, "better")
     c3 = _calibrate(store, False, 3.0, "worse")
-    assert store.active_calibration().id == c2
-    store.set_active(c1, reason="rollback")
-    active = [c.id for c in store.calibrations() if c.active]
+    assert store.calibrations.active().id == c2
+    store.calibrations.set_active(c1, reason="rollback")
+    active = [c.id for c in store.calibrations.rows() if c.active]
     assert active == [c1]
-    assert [a["calibration_id"] for a in store.activations()] == [c1, c2, c1]
-    cal = store.calibration(c3)
+    assert [a.calibration_id for a in store.calibrations.activations()] == [c1, c2, c1]
+    cal = store.calibrations.get(c3)
     assert not cal.active and not cal.promoted and cal.reason == "worse"
     assert cal.values == (3.0,) * 15 and list(cal.values_by_name) == list(PARAM_NAMES)
     assert cal.pose_ids == (1, 2, 3) and cal.n_poses == 3 and cal.seed == 4
@@ -138,8 +136,8 @@ def test_only_one_calibration_is_active(store):
     with pytest.raises(sqlite3.IntegrityError):
         store.db.conn.execute("UPDATE calibrations SET active = 1")
     with pytest.raises(InputError):
-        store.set_active(999)
-    assert store.active_calibration().id == c1
+        store.calibrations.set_active(999)
+    assert store.calibrations.active().id == c1
 
 
 @pytest.mark.timeout(60)
@@ -259,16 +257,16 @@ def test_concurrent_first_opens_apply_the_schema_once(tmp_path):
 def test_non_finite_report_numbers_are_stored_as_null(store):
     record = CalibrationRecord(fit=FitRecord(sum_rms_estimated_m=float("nan"),
                                              parameters={"alpha3": ParameterRecord(std=float("inf"))}))
-    cid = store.add_calibration(record, [0.0] * 15, [1], method="lm", param_set="full")
-    cal = store.calibration(cid)
+    cid = store.calibrations.add(record, FittedValues([0.0] * 15, [1], method="lm", param_set="full"))
+    cal = store.calibrations.get(cid)
     assert cal.sum_rms_estimated_m is None and cal.record.fit.parameters["alpha3"].std is None
     stored = json.loads(store.db.conn.execute("SELECT report_json FROM calibrations").fetchone()[0])
     assert stored["fit"]["parameters"]["alpha3"]["std"] is None  # JSON has no NaN or infinity
-    assert not cal.active and store.active_calibration() is None
+    assert not cal.active and store.calibrations.active() is None
     with pytest.raises(ValueError, match="15 parameter values"):
-        store.add_calibration(CalibrationRecord(), [0.0] * 12, [], method="lm", param_set="full")
+        store.calibrations.add(CalibrationRecord(), FittedValues([0.0] * 12, [], method="lm", param_set="full"))
     with pytest.raises(TypeError, match="CalibrationRecord"):
-        store.add_calibration({"method": "lm"}, [0.0] * 15, [], method="lm", param_set="full")
+        store.calibrations.add({"method": "lm"}, FittedValues([0.0] * 15, [], method="lm", param_set="full"))
 
 
 def test_transaction_groups_calls_all_or_nothing(store):
@@ -277,11 +275,11 @@ def test_transaction_groups_calls_all_or_nothing(store):
         store.exclude_pose(pid, "outlier")
         _calibrate(store, True)
         raise RuntimeError("the fit was refused after all")
-    assert not store.pose(pid).excluded and store.calibrations() == []
+    assert not store.pose(pid).excluded and store.calibrations.rows() == []
     with store.transaction():
         store.exclude_pose(pid, "outlier")
         cid = _calibrate(store, True)
-    assert store.pose(pid).excluded and store.active_calibration().id == cid
+    assert store.pose(pid).excluded and store.calibrations.active().id == cid
 
 
 def test_an_older_database_is_upgraded_in_place(tmp_path):
@@ -346,7 +344,7 @@ def test_a_calibration_stored_in_the_old_shape_loads_typed(store):
             " n_poses, holdout_sum_rms_m, sum_rms_estimated_m, promoted, promoted_reason, station_json)"
             " VALUES ('2025-01-01T00:00:00Z', 'lm', 'full', 0, ?, ?, '[1, 2, 3]', 3, 0.003, 0.002, 0, 'old', NULL)",
             (json.dumps({n: 1.0 + i for i, n in enumerate(NAMES)}), json.dumps(old)))
-    (cal,) = store.calibrations()
+    (cal,) = store.calibrations.rows()
     fit = cal.record.fit
     report = fit.report()
     assert report is not None and report.method == "lm" and report.holdout_sum_rms_m == 0.003
@@ -363,9 +361,9 @@ def test_a_calibration_stored_in_the_old_shape_loads_typed(store):
 
 
 def test_a_partial_calibration_record_has_no_typed_fit(store):
-    cid = store.add_calibration(CalibrationRecord(fit=FitRecord(method="lm")), [0.0] * 15, [1], method="lm",
-                                param_set="full")
-    fit = store.calibration(cid).record.fit
+    cid = store.calibrations.add(CalibrationRecord(fit=FitRecord(method="lm")), FittedValues([0.0] * 15, [1],
+        method="lm", param_set="full"))
+    fit = store.calibrations.get(cid).record.fit
     assert fit.report() is None and fit.identified is None and fit.nominal is None and fit.covariance_matrix is None
     assert all(np.isnan(fit.std))
 
@@ -386,7 +384,7 @@ def test_a_calibration_row_of_record_version_1_loads_typed(store):
     row = json.loads((GOLDEN / "calibration_v1.json").read_text())
     old = json.loads(row["report_json"])
     _insert_row(store, row)
-    (cal,) = store.calibrations()
+    (cal,) = store.calibrations.rows()
     rec = cal.record
     assert rec.record_version == 1 and rec.fit.method == "lm" and rec.fit.n_poses == old["n_poses"] == 29
     assert rec.fit.holdout_sum_rms_m == old["holdout_sum_rms_m"] and rec.fit.loss == old["loss"] == "linear"
@@ -408,11 +406,12 @@ def test_a_calibration_row_of_record_version_1_loads_typed(store):
 def test_a_calibration_record_round_trips_through_its_json(store):
     row = json.loads((GOLDEN / "calibration_v1.json").read_text())
     _insert_row(store, row)
-    old = store.calibrations()[0].record
+    old = store.calibrations.rows()[0].record
     record = old.model_copy(update={"record_version": RECORD_VERSION,
                                     "decision": Decision(code=DecisionCode.PROMOTED, reason="promoted: better")})
-    cid = store.add_calibration(record, [0.0] * 15, [1], method="lm", param_set="full", activate=True)
-    again = store.calibration(cid)
+    cid = store.calibrations.add(record, FittedValues([0.0] * 15, [1], method="lm", param_set="full"),
+        activate=True)
+    again = store.calibrations.get(cid)
     assert again.record == CalibrationRecord.model_validate_json(record.model_dump_json()) == record
     assert again.reason == "promoted: better" and again.record.decision.promoted and again.active
     stored = json.loads(store.db.conn.execute("SELECT report_json FROM calibrations WHERE id = ?", (cid,)).fetchone()[0])
@@ -428,13 +427,13 @@ def test_an_unreadable_calibration_record_is_a_storage_error(store):
     row["report_json"] = json.dumps({"record_version": 2, "fit": {"n_poses": "many"}})
     _insert_row(store, row)
     with pytest.raises(StorageError, match="calibration 1: its stored record cannot be read"):
-        store.calibrations()
+        store.calibrations.rows()
 
 
 def test_every_activation_is_an_audit_row_from_the_calibration_before(store):
     c1 = _calibrate(store, True, 1.0, "first")
     c2 = _calibrate(store, True, 2.0, "better")
-    store.set_active(c1, reason="rollback", actor="ana")
+    store.calibrations.set_active(c1, reason="rollback", actor="ana")
     rows = store.audit.rows(action="activate")
     assert [(r.calibration_from, r.calibration_to, r.reason) for r in rows] == [
         (None, c1, "first"), (c1, c2, "better"), (c2, c1, "rollback")]
@@ -475,30 +474,30 @@ def test_the_audit_trail_is_general_typed_and_never_changed(store):
 def test_a_release_and_a_revoke_are_audited_and_the_calibration_before_comes_back(store):
     c1 = _calibrate(store, True, 1.0, "first")
     c2 = _calibrate(store, False, 2.0, "awaiting release")
-    store.release(c2, by="Ana Lima", reason="verification passed")
-    cal = store.calibration(c2)
+    store.calibrations.release(c2, by="Ana Lima", reason="verification passed")
+    cal = store.calibrations.get(c2)
     assert cal.active and cal.released_by == "Ana Lima" and cal.released_utc.endswith("Z")
     assert [(r.action, r.actor, r.calibration_from, r.calibration_to) for r in store.audit.rows()][-2:] == [
         ("release", "Ana Lima", c1, c2), ("activate", "Ana Lima", c1, c2)]
-    assert store.revoke(by="Bo Chen", reason="probe was loose") == c1
-    assert store.active_calibration().id == c1
-    cal = store.calibration(c2)
+    assert store.calibrations.revoke(by="Bo Chen", reason="probe was loose") == c1
+    assert store.calibrations.active().id == c1
+    cal = store.calibrations.get(c2)
     assert not cal.active and cal.revoked_by == "Bo Chen" and cal.released_by == "Ana Lima"
     revoke = store.audit.rows(action="revoke")[-1]
     assert (revoke.actor, revoke.calibration_from, revoke.calibration_to, revoke.reason) == (
         "Bo Chen", c2, c1, "probe was loose")
     with pytest.raises(InputError, match="already revoked"):
-        store.revoke(by="Bo Chen", reason="again", calibration_id=c2)
-    assert store.revoke(by="Bo Chen", reason="plate moved") is None  # nothing left: the nominal arm
-    assert store.active_calibration() is None
+        store.calibrations.revoke(by="Bo Chen", reason="again", calibration_id=c2)
+    assert store.calibrations.revoke(by="Bo Chen", reason="plate moved") is None  # nothing left: the nominal arm
+    assert store.calibrations.active() is None
     assert store.audit.rows(action="activate")[-1].calibration_to is None
 
 
 def test_a_certificate_number_is_issued_once_per_calibration_and_verification(store):
     c1 = _calibrate(store, True, 1.0, "first")
     c2 = _calibrate(store, False, 2.0, "second")
-    store.release(c1, by="Ana Lima")
-    store.release(c2, by="Ana Lima")
+    store.calibrations.release(c1, by="Ana Lima")
+    store.calibrations.release(c2, by="Ana Lima")
     a = store.certificates.number_for(c1, "ab" * 32, simulated=True)
     assert store.certificates.number_for(c1, "ab" * 32, simulated=True) == a
     b = store.certificates.number_for(c1, "cd" * 32, simulated=True)

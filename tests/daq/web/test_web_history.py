@@ -161,8 +161,8 @@ def test_viewing_a_certificate_writes_nothing_and_shows_the_number_once_issued(l
     assert before[1] == 0
     # once a person released it, the report's writing issues the number; the page shows it from then on
     with open_store(db) as store:
-        store.release(cid, by="Ana Lima", reason="the pose excluded after the fit slipped; the fit holds")
-        number = build_report(store, store.calibration(cid), Settings(db=db), tmp_path / "rep",
+        store.calibrations.release(cid, by="Ana Lima", reason="the pose excluded after the fit slipped; the fit holds")
+        number = build_report(store, store.calibrations.get(cid), Settings(db=db), tmp_path / "rep",
                               fit_missing=False).certificate_number
     status, _, body = get(lab, f"/certificate/{cid}", timeout_s=240.0)
     page = body.decode()
@@ -253,14 +253,14 @@ def test_a_login_allowed_to_release_releases_from_the_page(lab):
     base, headers, _, _, db = lab
     with open_store(db) as store:  # a calibration of its own, awaiting release (the lab's is released above)
         cid = calibrate_and_promote(store, STATION, release=True).calibration_id
-        assert not store.calibration(cid).released
+        assert not store.calibrations.get(cid).released
     kim, _ = grant(db.parent / "web-tokens.json", "kim", True, "2026-12-24T10:00:00Z")
     assert call(f"{base}/api/calibrations/{cid}/release", "POST", {"reason": "x"}, headers)[0] == 403
     status, _, body = call(f"{base}/api/calibrations/{cid}/release", "POST", {"reason": "verification passed"},
                            {"x-armcal-token": kim})
     assert status == 200 and json.loads(body)["released_by"] == "kim"
     with open_store(db) as store:
-        cal = store.calibration(cid)
+        cal = store.calibrations.get(cid)
         assert (cal.released_by, cal.active) == ("kim", True)
     status, _, body = call(f"{base}/api/calibrations/{cid}/release", "POST", {}, {"x-armcal-token": kim})
     assert status == 400 and "already released" in json.loads(body)["error"]["message"]
