@@ -44,6 +44,8 @@ from pathlib import Path
 
 import numpy as np
 
+from daq.store.tables import ImportSource
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -112,8 +114,9 @@ def add_session(store, station, recs, temperature_c=None, plate_setup=None):
     """A session of ``recs``; ``plate_setup`` the setup its station configuration records (None: none)."""
     station_json = None if plate_setup is None else station.model_copy(
         update={"plate": station.plate.model_copy(update={"setup": plate_setup})}).model_dump_json()
-    store.import_poses(recs, probe_id=station.probe.id, probe_length_m=station.probe.nominal_length_m(station.arm),
-                       temperature_c=temperature_c, station_json=station_json)
+    store.poses.import_records(recs, ImportSource(probe_id=station.probe.id,
+        probe_length_m=station.probe.nominal_length_m(station.arm), temperature_c=temperature_c,
+        station_json=station_json))
 
 
 def fill(store, family, station, true, rng):
@@ -184,8 +187,8 @@ def run_one(arm_seed: int, family: str, flow: str, station: StationConfig, tmp: 
             active = store.calibrations.active()
             if first.promoted and active is not None:
                 before = calibration_values(active, station)
-            for pid in store.pose_columns().ids.tolist():
-                store.exclude_pose(int(pid), "the station starts over")
+            for pid in store.poses.columns().ids.tolist():
+                store.poses.exclude(int(pid), "the station starts over")
         in_use, enc, cut = fill(store, family, station, true, rng)
         eval_plan = capture_plan(station, 90, np.random.default_rng([arm_seed, 99]))
         ec, et = simulate_poses(in_use, station, eval_plan, np.random.default_rng([arm_seed, 98]), encoder_error=enc)
@@ -201,7 +204,7 @@ def run_one(arm_seed: int, family: str, flow: str, station: StationConfig, tmp: 
         if family == "heat":  # the same poses fitted as if the links did not grow
             from calibrate.fit import run_calibration
 
-            counts, targets = pose_arrays(store.pose_columns())
+            counts, targets = pose_arrays(store.poses.columns())
             raw = run_calibration(counts, targets, station.model_copy(update={"thermal": Thermal()}))
             out["err_uncompensated"] = fresh_error_mm(raw.estimated, ec, et, station)
         if enc is not None:  # what was built, and what the encoder test says of it

@@ -67,16 +67,16 @@ def fill(path: Path, n: int, station: StationConfig) -> None:
 def one_capture(store, session_id: int, i: int, old_way: bool) -> float:
     t0 = time.perf_counter()
     if old_way:
-        taken = [(p.hole, p.height_mm, p.elbow) for p in store.poses() if p.hole and p.elbow]
+        taken = [(p.hole, p.height_mm, p.elbow) for p in store.poses.rows() if p.hole and p.elbow]
     else:
-        taken = store.tags_at("C7", 40.0)
+        taken = store.poses.tags_at("C7", 40.0)
     assert isinstance(taken, list)
-    pid = store.add_pose(PoseRecord(session_id=session_id, hole="C7", height_mm=40.0, x_m=-0.26, y_m=-0.02,
+    pid = store.poses.add(PoseRecord(session_id=session_id, hole="C7", height_mm=40.0, x_m=-0.26, y_m=-0.02,
                                     z_m=0.04, elbow="up", count1=i % 1024, count2=200, count3=300))
-    store.pose(pid)
-    store.poses(session_id=session_id, purpose=None)
-    store.pose_count()
-    store.pose_count(purpose="verification")
+    store.poses.get(pid)
+    store.poses.rows(session_id=session_id, purpose=None)
+    store.poses.count()
+    store.poses.count(purpose="verification")
     return (time.perf_counter() - t0) * 1e3
 
 

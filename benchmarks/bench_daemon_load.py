@@ -207,7 +207,7 @@ def check_database(db: Path, stored: list[dict]) -> dict:
     from daq.store.storage import open_store
 
     with open_store(db, create=False) as store:
-        poses = store.poses(include_excluded=True, purpose=None)
+        poses = store.poses.rows(include_excluded=True, purpose=None)
     by_id = {p.id: p for p in poses}
     lost = sum(1 for s in stored if s["id"] not in by_id or by_id[s["id"]].hole != s["hole"])
     confirmed = {s["id"] for s in stored}

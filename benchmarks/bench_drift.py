@@ -37,6 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from daq.store.tables import ImportSource
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -79,15 +81,15 @@ def week(seed: int, station: StationConfig, rate: float, nights: int, tracking: 
     db = Path(tmp) / f"{seed}-{rate}-{tracking}.sqlite"
     with open_store(db) as store:
         rng = np.random.default_rng([seed, 1])
-        store.import_poses(records(base, station, capture_plan(station, FIRST_POSES, rng), rng, DAY0),
-                           probe_id=station.probe.id)
+        store.poses.import_records(records(base, station, capture_plan(station, FIRST_POSES, rng), rng, DAY0),
+            ImportSource(probe_id=station.probe.id))
         calibrate_and_promote(store, station, track_drift=tracking)
         for n in range(1, nights + 1):
             true = base.copy()
             true[ZERO.start + JOINT - 1] += rate * n  # the joint-2 encoder zero
             night = DAY0 + dt.timedelta(days=n)
-            store.import_poses(records(true, station, capture_plan(station, NIGHT_POSES, rng), rng, night),
-                               probe_id=station.probe.id)
+            store.poses.import_records(records(true, station, capture_plan(station, NIGHT_POSES, rng), rng, night),
+                ImportSource(probe_id=station.probe.id))
             before = calibration_values(store.calibrations.active(), station)
             res = calibrate_and_promote(store, station, track_drift=tracking)
             erng = np.random.default_rng([seed, 99, n])

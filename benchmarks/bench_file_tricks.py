@@ -76,13 +76,13 @@ def _daemon(db: str, pipe, old: bool, n: int) -> None:
         _unguarded()
     store = open_store(db, serving=True)
     store.checkpoint_each_commit = not old
-    ids = [store.add_pose(_pose(i)) for i in range(n)]
+    ids = [store.poses.add(_pose(i)) for i in range(n)]
     pipe.send(ids)
     pipe.recv()  # the trick was played
     refused = 0
     for i in range(n):
         try:
-            ids.append(store.add_pose(_pose(n + i)))
+            ids.append(store.poses.add(_pose(n + i)))
         except StorageError:
             refused += 1
     pipe.send((ids, refused))
@@ -100,7 +100,7 @@ def _exclude(db: Path, path: Path, pose_id: int, old: bool) -> list[int] | None:
             _unguarded()
         try:
             with open_store(path) as store:
-                store.exclude_pose(pose_id, "wrong hole", actor="ana")
+                store.poses.exclude(pose_id, "wrong hole", actor="ana")
             theirs.send([pose_id])
         except StorageError:  # refused: the file is not to be trusted
             theirs.send([])

@@ -36,6 +36,7 @@ import csv, io, sys
 from calibrate.station import StationConfig
 from daq.store import csvio
 from daq.store.storage import PoseRecord, open_store
+from daq.store.tables import ImportSource
 path, db = sys.argv[1], sys.argv[2]
 station = StationConfig()
 text = open(path, encoding="utf-8-sig").read()
@@ -46,7 +47,7 @@ for cells in rows[1:]:
     row = {k: c.strip() for k, c in zip(keys, cells)}
     records.append(PoseRecord(**csvio._pose_from_row(row, station, True, False)))
 with open_store(db) as store:
-    store.import_poses(records, source_file=path)
+    store.poses.import_records(records, ImportSource(source_file=path))
 print(len(records))
 """
 

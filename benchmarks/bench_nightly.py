@@ -119,7 +119,7 @@ def one_size(n: int, tmp: Path, station: StationConfig, with_baseline: bool, see
     """Store ``n`` poses, run the job (and the baseline) on copies of them: the table's row."""
     db = tmp / f"poses{n}.sqlite"
     with open_store(db) as store:
-        store.import_poses(poses(station, n, seed))
+        store.poses.import_records(poses(station, n, seed))
     copies = {label: tmp / f"poses{n}-{label}.sqlite" for label in ("job", "baseline")}
     runs = {}
     for label in ("job", "baseline") if with_baseline else ("job",):  # one at a time, on the same poses

@@ -106,9 +106,9 @@ def old_report(store, cal, settings: Settings, out: Path, fit_missing: bool = Tr
     from daq.nightly.compare import report_histories
     from daq.nightly.report import ReportLimits, report_data, write_report
 
-    poses = PoseColumns.of([store.pose(pid) for pid in cal.pose_ids])
+    poses = PoseColumns.of([store.poses.get(pid) for pid in cal.pose_ids])
     histories = report_histories(store, cal, poses, settings.station, max_poses=UNLIMITED, fit_missing=fit_missing)
-    store.poses(include_excluded=True)  # the certificate's excluded list read every pose as an object
+    store.poses.rows(include_excluded=True)  # the certificate's excluded list read every pose as an object
     cert = gather_certificate(store, cal, settings.station, settings.verification)
     data = report_data(cal, poses, settings.station, histories, certificate=cert)
     write_report(data, settings.station, out, protect=[settings.db],

@@ -109,7 +109,7 @@ def build_store(path: Path, n: int, free: list[Slot], station: StationConfig, re
             purpose = np.where(rng.random(k) < 0.01, "verification", "calibration")
             rows = [(sid, slots[j][0], slots[j][1], *map(float, base_targets[j]), slots[j][2], *map(int, c), str(p),
                      "2026-01-01T00:00:00Z") for j, c, p in zip(pick, counts, purpose)]
-            with store.counting_in_bulk() as counted:  # as an import counts its rows: a chunk at a time
+            with store.poses.counting_in_bulk() as counted:  # as an import counts its rows: a chunk at a time
                 conn.executemany(
                     "INSERT INTO poses (session_id, hole, height_mm, x_m, y_m, z_m, elbow, count1, count2, count3,"
                     " purpose, created_utc) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
@@ -120,7 +120,7 @@ def build_store(path: Path, n: int, free: list[Slot], station: StationConfig, re
         out = [int(i) for i in rng.choice(ids, size=max(1, n // 1000), replace=False)]
         with store.transaction():
             for pid in out:
-                store.exclude_pose(pid, "tip slipped", actor="bench")
+                store.poses.exclude(pid, "tip slipped", actor="bench")
         gone = set(out)
         kept = json.dumps([i for i in ids if i not in gone])
         with store.transaction():
@@ -147,7 +147,7 @@ def fitted_record(tmp: Path, station: StationConfig, n: int = 300) -> tuple:
     plan = capture_plan(station, n, rng)
     counts, targets = simulate_poses(true, station, plan, rng)
     with open_store(tmp / "fit.sqlite") as store:
-        store.import_poses([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2], count1=int(c[0]),
+        store.poses.import_records([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2], count1=int(c[0]),
                                        count2=int(c[1]), count3=int(c[2])) for (h, z, e), c, t in
                             zip(plan, counts, targets)])
         calibrate_and_promote(store, station)

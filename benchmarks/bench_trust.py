@@ -54,6 +54,8 @@ from pathlib import Path
 
 import numpy as np
 
+from daq.store.tables import ImportSource
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -147,8 +149,8 @@ def records(station, true, plan, rng, *, jitter=0.0, spreads=False, shift_z_mm=N
 
 
 def add_session(store, station, recs):
-    store.import_poses(recs, probe_id=station.probe.id,
-                       probe_length_m=station.probe.nominal_length_m(station.arm))
+    store.poses.import_records(recs, ImportSource(probe_id=station.probe.id,
+        probe_length_m=station.probe.nominal_length_m(station.arm)))
 
 
 def by_height(plan):
@@ -211,8 +213,8 @@ def run_one(arm_seed, name, flow, base_station, mpe, tmp):
             first = calibrate_and_promote(store, station)
             previous = store.calibrations.active() if first.promoted else None
             if flow == "replace":
-                for pid in store.pose_columns().ids.tolist():
-                    store.exclude_pose(int(pid), "the station starts over")
+                for pid in store.poses.columns().ids.tolist():
+                    store.poses.exclude(int(pid), "the station starts over")
         station, true = fill(store, name, station, true, rng)
         truth = truth_of(true, station, mpe)
         eval_plan = capture_plan(station, 90, np.random.default_rng([arm_seed, 99]))

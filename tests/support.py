@@ -82,5 +82,5 @@ def simulated_records(true_params: np.ndarray, n: int, seed: int,
 def pose_db(path: Path, true_params: np.ndarray, n: int = 24, seed: int = 1, **kw: Any) -> Path:
     """A station database at ``path`` holding ``n`` imported simulated poses."""
     with open_store(path) as store:
-        store.import_poses(simulated_records(true_params, n, seed, **kw))
+        store.poses.import_records(simulated_records(true_params, n, seed, **kw))
     return path

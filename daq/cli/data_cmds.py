@@ -22,6 +22,7 @@ from calibrate.names import METHODS, PARAM_NAMES, PARAM_SETS
 from daq.cli.options import DB_HELP, add_model_options
 from daq.display import shown
 from daq.numbers import id_arg, seed_arg, temperature_arg
+from daq.store.tables import ImportSource
 
 if TYPE_CHECKING:
     from daq.settings import Settings
@@ -72,14 +73,13 @@ def cmd_import(args: argparse.Namespace) -> int:
         if args.verify:
             records = (r.model_copy(update={"purpose": "verification"}) for r in records)
         with open_store(settings.db) as store, store.transaction(), terminal_progress() as bar:
-            session_id, ids = store.import_poses(
-                records, operator=args.operator,
+            session_id, ids = store.poses.import_records(records, ImportSource(operator=args.operator,
                 station_json=station.model_dump_json(), source_file=source_file,
-                source_sha256=lambda: poses.sha256, probe_id=station.probe.id, progress=bar,
+                source_sha256=lambda: poses.sha256, probe_id=station.probe.id,
                 probe_length_m=station.probe.nominal_length_m(station.arm),
                 temperature_c=args.temperature_c if args.temperature_c is not None
-                else station.environment.temperature_c,
-            )
+                else station.environment.temperature_c),
+                progress=bar)
             earlier = store.sessions.repeated_imports(session_id)
             if earlier and not args.again:
                 before = earlier[0]
@@ -90,8 +90,8 @@ def cmd_import(args: argparse.Namespace) -> int:
                     f"{what} into {settings.db} (session {before.id}, {before.started_utc}); give --again to "
                     "import its poses a second time; nothing was imported"
                 )
-            total = store.pose_count(include_excluded=True, purpose=purpose)
-            kept = store.pose_count(purpose=purpose)
+            total = store.poses.count(include_excluded=True, purpose=purpose)
+            kept = store.poses.count(purpose=purpose)
     excluded = f", {total - kept} of them excluded" if total != kept else ""
     print(
         f"imported {len(ids)} {kind}{'s' if len(ids) != 1 else ''} from {name} "

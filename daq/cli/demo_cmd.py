@@ -327,7 +327,7 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, seed: int = 0, quick: bool = Fal
             _say(stream, format_verification_table(v_nom, v_cal))
             _say(stream)
             _say(stream, "the five methods on the same poses (armcal compare; the paper's Tables 2-9):")
-            counts, targets = pose_arrays([store.pose(pid) for pid in cal.pose_ids])
+            counts, targets = pose_arrays([store.poses.get(pid) for pid in cal.pose_ids])
             with TerminalProgress(enabled=live) as bar:  # on stderr, while the demo speaks on a terminal
                 rows = compare_methods(counts, targets, station, FitOptions(param_set=cal.param_set, seed=seed),
                                        progress=bar)

@@ -284,7 +284,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
     settings = _settings(args)
     with open_store(settings.db, create=False) as store:
-        poses = store.poses()
+        poses = store.poses.rows()
         temperatures = session_temperatures_c(store, poses)
     if len(poses) < MIN_POSES:
         raise CalibrationError(f"{len(poses)} poses usable in {settings.db}; comparing methods needs at least {MIN_POSES}")

@@ -172,19 +172,19 @@ def _change(args: argparse.Namespace, exclude: bool, reason: str | None) -> int:
     ids = list(dict.fromkeys(args.ids))  # each once, in the order given
     lines = []
     with open_store(settings.db, create=False) as store, store.transaction():
-        poses = [store.pose(pid) for pid in ids]  # every id checked before anything changes
+        poses = [store.poses.get(pid) for pid in ids]  # every id checked before anything changes
         for p in poses:
             if exclude and p.excluded:
                 lines.append(f"{_describe(p)} was already excluded ({shown(p.excluded_reason or '', 200)}): unchanged")
             elif not exclude and not p.excluded:
                 lines.append(f"{_describe(p)} is not excluded: unchanged")
             elif exclude:
-                store.exclude_pose(p.id, reason or "", actor=actor)
+                store.poses.exclude(p.id, reason or "", actor=actor)
                 lines.append(f"excluded {_describe(p)}: {shown(reason or '', 200)}")
             else:
-                store.include_pose(p.id, actor=actor, reason=reason)
+                store.poses.include(p.id, actor=actor, reason=reason)
                 lines.append(f"included {_describe(p)} again (it was excluded: {shown(p.excluded_reason or '', 200)})")
-        kept = store.pose_count()
+        kept = store.poses.count()
     print("\n".join(lines))
     print(f"{kept} calibration pose{'s' if kept != 1 else ''} in {settings.db} for the next fit; "
           f"recorded in the audit trail as done by {shown(actor, 64)}")

@@ -155,7 +155,7 @@ class Certificate:
 def used_poses(store: Any, cal: Any) -> PoseColumns:
     """The stored poses a calibration used, as columns in id order (any no longer stored left out;
     what a report shows: no sessions, settle spreads or probes)."""
-    return store.pose_columns(include_excluded=True, purpose=None, ids=cal.pose_ids, extras=False)
+    return store.poses.columns(include_excluded=True, purpose=None, ids=cal.pose_ids, extras=False)
 
 
 def _fitted_station(station_json: str, station: StationConfig) -> StationConfig:
@@ -197,7 +197,7 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
     station_json = cal.station_json or station.model_dump_json()
     pretty = json.dumps(json.loads(station_json), indent=2, sort_keys=True)
     fitted = _fitted_station(station_json, station)
-    per_session = {r["session_id"]: r for r in store.pose_sessions(cal.pose_ids)}  # counted in the database
+    per_session = {r.session_id: r for r in store.poses.sessions_of(cal.pose_ids)}  # counted in the database
     vpts = verification_poses(store)
     sessions = []
     for sid in sorted({*(k for k in per_session if k is not None),
@@ -206,7 +206,7 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
             s = store.sessions.get(sid)
         except InputError:
             continue
-        n_cal = per_session[sid]["n_poses"] if sid in per_session else 0
+        n_cal = per_session[sid].n_poses if sid in per_session else 0
         n_ver = sum(p.session_id == s.id for p in vpts)
         sessions.append({"id": s.id, "source": s.source, "operator": s.operator, "started_utc": s.started_utc,
                          "ended_utc": s.ended_utc, "board_serial": s.board_serial, "firmware": s.firmware,
@@ -219,12 +219,12 @@ def gather_certificate(store: Any, cal: Any, station: StationConfig, mpe: Verifi
     boards = tuple(sorted({(s["board_serial"], s["firmware"]) for s in sessions if s["board_serial"] or s["firmware"]},
                           key=str))
     operators = tuple(sorted({s["operator"] for s in sessions if s["operator"]}))
-    times = sorted([r["first_utc"] for r in per_session.values()] + [r["last_utc"] for r in per_session.values()])
+    times = sorted([r.first_utc for r in per_session.values()] + [r.last_utc for r in per_session.values()])
     used = set(cal.pose_ids)
     excluded = tuple(
         {"id": p.id, "hole": p.hole, "height_mm": p.height_mm, "elbow": p.elbow, "reason": p.excluded_reason,
          "excluded_utc": p.excluded_utc}
-        for p in store.poses(purpose="calibration", only_excluded=True)
+        for p in store.poses.rows(purpose="calibration", only_excluded=True)
         if p.id not in used and p.created_utc <= cal.created_utc
     )
     verification, note = None, None

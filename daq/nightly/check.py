@@ -69,7 +69,7 @@ class CheckResult:
 def _check_poses(store: Store, station: StationConfig, session_id: int | None) -> tuple[int, list[StoredPose]]:
     wanted = {(h, z) for h, z in check_locations(station)}
     by_session: dict[int, list[StoredPose]] = {}
-    for p in store.poses(purpose="verification"):
+    for p in store.poses.rows(purpose="verification"):
         if p.session_id is not None and p.hole is not None and (p.hole, p.height_mm) in wanted:
             by_session.setdefault(p.session_id, []).append(p)
     names = ", ".join(f"{h} @ {z:g} mm" for h, z in sorted(wanted))

@@ -57,7 +57,7 @@ def track_drift(store: Store, station: StationConfig) -> DriftFinding:
     if active is None:
         return DriftFinding(None, (), (), ())
     probes = {s.id: s.probe_id for s in store.sessions.rows()}
-    poses = [p for p in store.poses()
+    poses = [p for p in store.poses.rows()
              if takes_probe(None if p.session_id is None else probes.get(p.session_id), station)]
     own = set(active.pose_ids)
     own_nights = [night_of(p) for p in poses if p.id in own]

@@ -129,7 +129,7 @@ def report_data(
         ``param_set``, ``id``, ``created_utc``, ``active``, ``reason``.
     poses : sequence of daq.store.storage.StoredPose, or PoseColumns
         The poses to show (normally those of ``calibration.pose_ids``; as
-        columns for a large calibration, :meth:`Store.pose_columns`).
+        columns for a large calibration, :meth:`PosesTable.columns <daq.store.tables.poses.PosesTable.columns>`).
     station : StationConfig
         Nominal arm and encoder mounting.
     other_histories : mapping of label to best-cost history, optional

@@ -159,7 +159,7 @@ def _figures(v: VerificationSummary) -> str:
 def pose_arrays(poses: list[StoredPose] | PoseColumns,
                 station: StationConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(counts (N,3) int, targets (N,3) m) of stored poses (a list, or the columns of
-    :meth:`daq.store.storage.Store.pose_columns`).
+    :meth:`daq.store.tables.poses.PosesTable.columns`).
 
     With ``station``, every target is checked first (finite, within the arm's
     reach, on the plate): a database written before targets were checked on
@@ -454,7 +454,7 @@ def _poses_of_probe(store: Store, station: StationConfig) -> tuple[PoseColumns, 
     and how many of other probes were left out."""
     from daq.nightly.verify import takes_probe
 
-    poses = store.pose_columns()  # columns, not 100,000 pose objects
+    poses = store.poses.columns()  # columns, not 100,000 pose objects
     if not poses.probes:
         return poses, 0
     probe_ok = {p: takes_probe(p, station) for p in set(poses.probes)}  # a few probes, a million poses
@@ -538,7 +538,7 @@ def _store(store: Store, station: StationConfig, record: CalibrationRecord, repo
     for o in excluded:
         if o.pose_id is None:  # every stored pose has an id: find_outliers was given them
             continue
-        store.exclude_pose(o.pose_id, f"outlier in nightly calibration: residual {o.residual_m * 1e3:.1f} mm "
+        store.poses.exclude(o.pose_id, f"outlier in nightly calibration: residual {o.residual_m * 1e3:.1f} mm "
                                       f"(robust sigma {o.robust_sigma_m * 1e3:.2f} mm); mis-tagged?",
                            actor="nightly calibration")
     assert record.decision is not None

@@ -32,7 +32,7 @@ from daq.store.storage import Store, StoredCalibration, StoredPose
 def verification_poses(store: Store, station: StationConfig | None = None, seatings: bool = False) -> list[StoredPose]:
     """The verification points: non-excluded verification poses on the plate, in id order; with
     ``station`` only those taken with its probe; with ``seatings`` the bar's seatings instead."""
-    pts = [p for p in store.poses(purpose="verification") if (p.artefact is not None) == seatings]
+    pts = [p for p in store.poses.rows(purpose="verification") if (p.artefact is not None) == seatings]
     if station is None:
         return pts
     probes = {s.id: s.probe_id for s in store.sessions.rows()}

@@ -506,7 +506,7 @@ class StationService:
         sid = self.session_id if session_id is None else session_id
         if sid is None:  # no session open (the last one was ended)
             return []
-        poses = self._db().poses(session_id=sid, purpose=purpose)
+        poses = self._db().poses.rows(session_id=sid, purpose=purpose)
         return [(p.hole, p.height_mm, p.elbow) for p in poses
                 if p.hole and p.height_mm is not None and p.elbow]
 
@@ -520,7 +520,7 @@ class StationService:
             where = plate_hole(self.station.plate, hole, height_mm)
         except InputError:
             return []
-        return list(self._db().tags_at(where.label, where.height_mm))
+        return list(self._db().poses.tags_at(where.label, where.height_mm))
 
     def _check_board(self) -> None:
         """Refuse a pose from a board that is not the station's (one database, one arm, one board).
@@ -716,18 +716,18 @@ class StationService:
                 sd2_counts=stable.joint_sd_counts[1], sd3_counts=stable.joint_sd_counts[2],
                 forced=bool(forced), note=req.note, purpose=req.purpose,
             )
-            pid = store.add_pose(rec)  # committed before the reply says stored
+            pid = store.poses.add(rec)  # committed before the reply says stored
             self._db_changes += 1
-            pose = store.pose(pid)
+            pose = store.poses.get(pid)
         _log_capture(pose, check)
         n_session = session_pose_count(store, self.session_id, purpose=None)
-        total = store.pose_count()
+        total = store.poses.count()
         return CaptureReply(
             pose=pose, predicted_tip_m=float3(check.tip_m),
             distance_mm=round(check.distance_m * 1e3, 3), model=model, likely=LikelyHole.model_validate(likely),
             session_id=self.session_id, session_poses=n_session, pose_count=total,
-            **readiness_fields(total, store.location_count()), purpose=req.purpose,
-            verification_count=store.pose_count(purpose="verification"),
+            **readiness_fields(total, store.poses.location_count()), purpose=req.purpose,
+            verification_count=store.poses.count(purpose="verification"),
             **self._temperature_fields(),
         )
 
@@ -779,17 +779,17 @@ class StationService:
                              window_spread_counts=stable.spread_counts, forced=bool(why), note=req.note,
                              purpose="verification", artefact=target.artefact, artefact_position=target.position,
                              artefact_end=target.end)
-            pose = store.pose(store.add_pose(rec))
+            pose = store.poses.get(store.poses.add(rec))
             self._db_changes += 1
         near = capture.nearest_holes(self.station.plate, tip)[0]
-        total = store.pose_count()
+        total = store.poses.count()
         return CaptureReply(
             pose=pose, predicted_tip_m=tip, distance_mm=round(dist * 1e3, 3), model=model,
             likely=LikelyHole(hole=near.hole.label, height_mm=near.hole.height_mm,
                               distance_mm=round(near.distance_m * 1e3, 2)),
             session_id=self.session_id, session_poses=len(self._taken(purpose=None)), pose_count=total,
-            **readiness_fields(total, store.location_count()), purpose="verification",
-            verification_count=store.pose_count(purpose="verification"), **self._temperature_fields(),
+            **readiness_fields(total, store.poses.location_count()), purpose="verification",
+            verification_count=store.poses.count(purpose="verification"), **self._temperature_fields(),
         )
 
     def _temperature_fields(self) -> dict[str, Any]:
@@ -817,33 +817,33 @@ class StationService:
             store = self._db()
             sid = self._session_of(req)
             self._check_own(sid, caller, "undo")
-            poses = store.poses(session_id=sid, purpose=None)
+            poses = store.poses.rows(session_id=sid, purpose=None)
             if not poses:
                 raise CaptureRefused("nothing to undo: no pose stored in this session",
                                      {"reason": Refusal.NOTHING_TO_UNDO})
             last = poses[-1]
-            store.exclude_pose(last.id, req.reason or "undone by the operator",
+            store.poses.exclude(last.id, req.reason or "undone by the operator",
                                actor=self.session_operator or "capture session")
             self._db_changes += 1
-            pose = store.pose(last.id)
+            pose = store.poses.get(last.id)
             log.info("pose %s undone session=%s by=%s reason=%s", last.id, sid, caller.login,
                      req.reason or "undone by the operator")
-        return UndoReply(pose=pose, session_poses=len(poses) - 1, pose_count=store.pose_count())
+        return UndoReply(pose=pose, session_poses=len(poses) - 1, pose_count=store.poses.count())
 
     def list_poses(self, req: ListRequest) -> ListReply:
         """The poses of this session (undone ones marked), counts and suggestions."""
         store = self._db()
         sid = self._session_of(req)
-        poses = store.poses(include_excluded=True, session_id=sid, purpose=None)
+        poses = store.poses.rows(include_excluded=True, session_id=sid, purpose=None)
         rows = tuple(
             PoseSummary(id=p.id, hole=p.hole, height_mm=p.height_mm, elbow=p.elbow, counts=p.counts,
                         forced=p.forced, excluded=p.excluded, created_utc=p.created_utc, purpose=p.purpose)
             for p in poses
         )
-        total = store.pose_count()
+        total = store.poses.count()
         return ListReply(session_id=sid, operator=store.sessions.get(sid).operator, poses=rows,
                          session_poses=sum(not p.excluded for p in poses), pose_count=total,
-                         **readiness_fields(total, store.location_count()))
+                         **readiness_fields(total, store.poses.location_count()))
 
     def next_poses(self, req: NextRequest) -> NextReply:
         """The poses to take next, planned from every pose of the station and its model."""
@@ -936,10 +936,10 @@ class StationService:
             return cached[2]
         store = self._db()
         cal = active_head(store)
-        total = store.pose_count()
+        total = store.poses.count()
         part = {
             "poses": {"stored": total, "session": session_pose_count(store, self.session_id),
-                      **readiness_fields(total, store.location_count())},
+                      **readiness_fields(total, store.poses.location_count())},
             "calibration": None if cal is None else {
                 "id": cal.id, "created_utc": cal.created_utc, "method": cal.method, "param_set": cal.param_set,
                 "n_poses": cal.n_poses, "holdout_sum_rms_m": cal.holdout_sum_rms_m,

@@ -430,7 +430,7 @@ class Console:
             if cached is not None:
                 return cached
             plan = self.ask_daemon(NextRequest(n=n)).model_dump(mode="json")
-            total, locations = store.pose_count(), store.location_count()
+            total, locations = store.poses.count(), store.poses.location_count()
             r = calibration_readiness(total, locations)  # copies of a pose at one location count once
             plan["readiness"] = {"n_poses": total, "n_locations": locations, "needed": MIN_POSES_TO_CALIBRATE,
                                  "ok": r.ok, "reason": r.reason}
@@ -559,10 +559,10 @@ class Console:
         def change() -> dict[str, Any]:
             store = self.store()
             if action == "exclude":
-                _by_id(lambda: store.exclude_pose(pid, str(body.reason), actor=who.login))
+                _by_id(lambda: store.poses.exclude(pid, str(body.reason), actor=who.login))
             else:
-                _by_id(lambda: store.include_pose(pid, actor=who.login, reason=body.reason))
-            p = store.pose(pid)
+                _by_id(lambda: store.poses.include(pid, actor=who.login, reason=body.reason))
+            p = store.poses.get(pid)
             return {"id": p.id, "excluded": p.excluded, "excluded_reason": p.excluded_reason,
                     "excluded_utc": p.excluded_utc}
         return await self._run(change)

@@ -111,7 +111,7 @@ def test_armcal_plan_json_on_an_empty_and_on_a_filled_station(tmp_path, capsys):
     counts, targets = simulate_poses(true, STATION, taken, np.random.default_rng(2))
     db = tmp_path / "armcal.sqlite"
     with open_store(db) as store:
-        store.import_poses([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2],
+        store.poses.import_records([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2],
                                        count1=int(c[0]), count2=int(c[1]), count3=int(c[2]))
                             for (h, z, e), c, t in zip(taken, counts, targets)])
     assert main(["plan", "--db", str(db), "--n", "4", "--json"]) == 0

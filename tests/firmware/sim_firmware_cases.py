@@ -206,7 +206,7 @@ def test_a_whole_calibration_through_the_firmware_with_a_watchdog_reset_and_a_ho
         sid = daemon.session_id
     assert any(s.flags & 0x02 for s in board.sent)   # OVERRUN went out on the wire
     with open_store(settings.db) as store:
-        rows = store.poses(session_id=sid)
+        rows = store.poses.rows(session_id=sid)
         assert [r.id for r in rows] == [r["pose"]["id"] for _, r in done]
         for row, (counts, _), (hole, _h, elbow) in zip(rows, done, PLAN):
             assert (row.hole, row.elbow) == (hole, elbow) and row.counts == counts

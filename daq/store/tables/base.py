@@ -28,6 +28,16 @@ def rowid(cur: sqlite3.Cursor) -> int:
     return found
 
 
+def damage_words(err: Exception) -> str:
+    """What a failed read says, with what it means when the file is damaged."""
+    if isinstance(err, UnicodeDecodeError):
+        return "a text field is not valid UTF-8: the file is damaged (restore it from a backup)"
+    name = getattr(err, "sqlite_errorname", None) or ""
+    if name.startswith(("SQLITE_CORRUPT", "SQLITE_NOTADB")):
+        return f"{err} (the file is damaged: restore it from a backup)"
+    return str(err)
+
+
 class Table:
     """One table of the station's database, reached as ``store.NAME``.
 

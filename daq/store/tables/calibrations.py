@@ -174,7 +174,7 @@ class CalibrationsTable(Table):
                     f"calibration {cal.id} was revoked by {cal.revoked_by} at {cal.revoked_utc}: a revoked "
                     "calibration goes back into service by a new fit", remedy=Remedy.OVERRIDE_REVOCATION)
             detail["overrides_revocation"] = {"by": cal.revoked_by, "utc": cal.revoked_utc}
-        excluded = self._store.excluded_since_fit(cal)
+        excluded = self._store.poses.excluded_since_fit(cal)
         if excluded and not stated:
             listed = "; ".join(f"{pid} ({why or 'no reason given'})" for pid, why in excluded[:10])
             more = f" and {len(excluded) - 10} more" if len(excluded) > 10 else ""

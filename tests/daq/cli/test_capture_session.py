@@ -118,7 +118,7 @@ def test_an_operator_session_at_the_terminal(tmp_path):
             sid = [s for s in daemon.store.sessions.rows() if s.operator == "pat"][-1].id
         with open_store(settings.db) as store:
             assert store.sessions.get(sid).operator == "pat" and store.sessions.get(sid).ended_utc
-            rows = store.poses(include_excluded=True, session_id=sid)
+            rows = store.poses.rows(include_excluded=True, session_id=sid)
             assert [(r.hole, r.height_mm, r.elbow, r.excluded) for r in rows] == [
                 ("C7", 40.0, "up", False), ("H3", 0.0, "down", True)]
 
@@ -203,7 +203,7 @@ def test_another_clients_session_does_not_take_over_the_operators_undo(tmp_path)
             finally:
                 term.close()
         with open_store(settings.db) as store:
-            poses = {p.id: p for p in store.poses(include_excluded=True)}
+            poses = {p.id: p for p in store.poses.rows(include_excluded=True)}
             operators = {s.id: s.operator for s in store.sessions.rows()}
         assert poses[1].excluded and operators[poses[1].session_id] == "ana"
         assert not poses[2].excluded and operators[poses[2].session_id] == "bo"
@@ -225,7 +225,7 @@ def test_an_idle_connection_the_daemon_closed_does_not_end_the_operators_session
                 move_to(board, client, "B2", 80, "down")
                 term.type("B2 80")
                 term.expect(r"stored pose 1: B2 at 80 mm")
-                assert daemon.store.poses()[0].session_id == int(m.group(1))
+                assert daemon.store.poses.rows()[0].session_id == int(m.group(1))
                 term.type("quit")
                 assert term.proc.wait(timeout=20) == 0
             finally:

@@ -100,7 +100,7 @@ def test_the_session_at_80_by_24_in_tmux(tmp_path):
                 term.wait(r"cancelled H3 0: nothing stored")
                 board.inject(Fault.JITTER, counts=0)
                 time.sleep(1.0)  # longer than the settle window: a late store would show now
-                assert daemon.store.pose_count() == 1
+                assert daemon.store.poses.count() == 1
 
                 # unplug for a few seconds: the toolbar says so, then is live again
                 board.inject(Fault.UNPLUG, seconds=5)
@@ -128,5 +128,5 @@ def test_the_session_at_80_by_24_in_tmux(tmp_path):
             sid = [s for s in daemon.store.sessions.rows() if s.operator == "pat"][-1].id
         with open_store(settings.db) as store:
             assert store.sessions.get(sid).ended_utc  # quit ends the session in the database
-            rows = store.poses(include_excluded=True)
+            rows = store.poses.rows(include_excluded=True)
             assert [(r.hole, r.height_mm, r.excluded) for r in rows] == [("C7", 40.0, False), ("H3", 0.0, True)]

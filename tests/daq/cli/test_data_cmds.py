@@ -75,7 +75,7 @@ def test_import_plate_tags_stores_every_row(tmp_path, capsys, sim):
     assert rc == 0 and err == ""
     assert "imported 24 poses" in out and "24 poses stored" in out
     with open_store(db) as s:
-        poses = s.poses()
+        poses = s.poses.rows()
         session = s.sessions.get(poses[0].session_id)
     assert session.source == "import" and session.operator == "ann"
     assert StationConfig.model_validate_json(session.station_json) == STATION
@@ -95,7 +95,7 @@ def test_import_xyz_columns(tmp_path, capsys):
     db = tmp_path / "db.sqlite"
     assert _run(capsys, "import", "--db", db, path)[0] == 0
     with open_store(db) as s:
-        poses = s.poses()
+        poses = s.poses.rows()
     assert [p.position_m for p in poses] == [(-0.1, 0.02, 0.04), (-0.2, 0.0, 0.0)]
     assert [p.elbow for p in poses] == ["down", None] and poses[0].hole is None
 
@@ -106,7 +106,7 @@ def test_import_uses_armcal_db_from_the_environment(tmp_path, capsys, monkeypatc
     monkeypatch.setenv("ARMCAL_DB", str(db))
     assert _run(capsys, "import", _tag_csv(tmp_path / "p.csv", plan[:5], counts[:5]))[0] == 0
     with open_store(db) as s:
-        assert s.pose_count() == 5
+        assert s.poses.count() == 5
 
 
 GOOD = "512,600,700,C7,40,up,ok"
@@ -131,7 +131,7 @@ GOOD = "512,600,700,C7,40,up,ok"
 def test_a_bad_row_imports_nothing(tmp_path, capsys, body, line, fragment):
     db = tmp_path / "db.sqlite"
     with open_store(db) as s:
-        s.add_pose(PoseRecord(x_m=0, y_m=0, z_m=0, count1=1, count2=2, count3=3))
+        s.poses.add(PoseRecord(x_m=0, y_m=0, z_m=0, count1=1, count2=2, count3=3))
     path = tmp_path / "bad.csv"
     path.write_text(body)
     rc, out, err = _run(capsys, "import", "--db", db, path)
@@ -141,7 +141,7 @@ def test_a_bad_row_imports_nothing(tmp_path, capsys, body, line, fragment):
     if line > 1:
         assert "nothing was imported" in msg
     with open_store(db) as s:
-        assert s.pose_count(include_excluded=True) == 1 and len(s.sessions.rows()) == 0
+        assert s.poses.count(include_excluded=True) == 1 and len(s.sessions.rows()) == 0
 
 
 @pytest.mark.parametrize("body,fragment", [("", "is empty"), ("  \n", "is empty"), (f"{HEADER}\n", "no rows")])
@@ -177,7 +177,7 @@ def test_import_through_the_console_script(tmp_path, sim):
     assert r.returncode == 2 and r.stdout == ""
     assert "line 3" in _one_line(r.stderr) and r.stderr.startswith("armcal import: error:")
     with open_store(db) as s:
-        assert s.pose_count() == 24
+        assert s.poses.count() == 24
 
 
 # ----------------------------------------------------------------- predict
@@ -231,7 +231,7 @@ def test_predict_uncertainty_with_a_calibration_uses_its_covariance(imported_db,
     rc, out, _ = _run(capsys, "calibrate", "--db", imported_db, "--json")
     assert rc == 0
     with open_store(imported_db) as s:
-        poses = s.poses()
+        poses = s.poses.rows()
     counts = np.array([p.counts for p in poses])
     targets = np.array([p.position_m for p in poses])
     path = _counts_csv(tmp_path / "c.csv", counts)
@@ -356,8 +356,8 @@ def test_calibrate_missing_database_is_not_created(tmp_path, capsys):
 
 def test_calibrate_json_stores_and_activates(imported_db, capsys):
     with open_store(imported_db) as s:
-        ids = [p.id for p in s.poses()]
-        s.exclude_pose(ids[5], "test: wrong hole")
+        ids = [p.id for p in s.poses.rows()]
+        s.poses.exclude(ids[5], "test: wrong hole")
     rc, out, err = _run(capsys, "calibrate", "--db", imported_db, "--json")
     # stdout is the JSON object; stderr is the one summary line for the journal
     assert rc == 0 and _one_line(err).startswith("armcal calibrate: calibration ")
@@ -456,7 +456,7 @@ def test_station_and_database_come_from_the_config_file(tmp_path, capsys, monkey
     rc, out, err = _run(capsys, "import", "--config", config, path)
     assert rc == 0 and str(db) in out
     with open_store(db) as s:
-        assert s.poses()[0].z_m == pytest.approx(0.020)
+        assert s.poses.rows()[0].z_m == pytest.approx(0.020)
 
 
 @pytest.mark.timeout(120)
@@ -489,7 +489,7 @@ def test_the_same_file_is_not_imported_twice_by_mistake(tmp_path, capsys, sim):
     rc, out, err = _run(capsys, "import", "--db", db, path)
     assert rc == 2 and out == "" and "already imported" in _one_line(err) and "--again" in err
     with open_store(db) as s:
-        assert s.pose_count() == 24
+        assert s.poses.count() == 24
     rc, out, _ = _run(capsys, "import", "--db", db, path, "--again")
     assert rc == 0 and "48 poses stored" in out
     with open_store(db) as s:
@@ -508,7 +508,7 @@ def test_the_same_rows_under_another_name_line_ending_or_order_are_refused(tmp_p
     line = _one_line(err)
     assert rc == 2 and out == "" and "already imported from" in line and str(path) in line and "--again" in line
     with open_store(db) as s:
-        assert s.pose_count() == 24 and len(s.sessions.rows()) == 1
+        assert s.poses.count() == 24 and len(s.sessions.rows()) == 1
     rc, _, err = _run(capsys, "import", "--db", db, "--verify", crlf)  # as verification poses: the same readings
     assert rc == 2 and "already imported from" in _one_line(err)
     changed = tmp_path / "changed.csv"  # one reading differs: new poses, imported
@@ -566,7 +566,7 @@ def _store_is_empty(db) -> bool:
     if not db.exists():
         return True
     with open_store(db) as s:
-        return s.pose_count(include_excluded=True) == 0 and s.sessions.rows() == []
+        return s.poses.count(include_excluded=True) == 0 and s.sessions.rows() == []
 
 
 def test_targets_in_millimetres_are_refused_naming_the_line_and_the_unit(tmp_path, capsys):
@@ -600,8 +600,8 @@ def test_calibrate_refuses_absurd_stored_targets_in_one_line(tmp_path, sim, bad)
     db = tmp_path / "db.sqlite"
     with open_store(db) as s:  # a database written before targets were checked on import
         for c, t in zip(counts, targets):
-            s.add_pose(PoseRecord(x_m=t[0], y_m=t[1], z_m=t[2], count1=c[0], count2=c[1], count3=c[2]))
-        pid = s.add_pose(PoseRecord(x_m=bad[0], y_m=bad[1], z_m=bad[2], count1=1, count2=2, count3=3))
+            s.poses.add(PoseRecord(x_m=t[0], y_m=t[1], z_m=t[2], count1=c[0], count2=c[1], count3=c[2]))
+        pid = s.poses.add(PoseRecord(x_m=bad[0], y_m=bad[1], z_m=bad[2], count1=1, count2=2, count3=3))
     r = armcal_here("calibrate", "--db", db)  # the refusal's words and exit status: main(), in this process
     msg = _one_line(r.stderr)
     assert r.returncode == 3 and r.stdout == ""
@@ -666,7 +666,7 @@ def test_import_from_a_pipe_hashes_what_was_read(tmp_path, sim):
     assert r.returncode == 2 and "already imported" in _one_line(r.stderr)
     with open_store(db) as s:
         sessions = s.sessions.rows()
-        assert s.pose_count() == 24
+        assert s.poses.count() == 24
     assert [x.source_sha256 for x in sessions] == [hashlib.sha256(t.encode()).hexdigest() for t in (first, second)]
 
 
@@ -709,7 +709,7 @@ def test_a_quoted_note_over_two_lines_is_still_one_row(tmp_path, capsys):
     rc, out, _ = _run(capsys, "import", "--db", db, path, "--again")
     assert rc == 0 and "imported 3 poses" in out
     with open_store(db) as s:
-        assert s.poses()[1].note == 'two\nlines, and "quotes"'
+        assert s.poses.rows()[1].note == 'two\nlines, and "quotes"'
 
 
 def test_a_bad_row_after_the_first_chunk_imports_nothing(tmp_path, capsys, monkeypatch, sim):

@@ -7,6 +7,7 @@ from support import simulated_records
 
 from daq.cli import main
 from daq.store.storage import open_store
+from daq.store.tables import ImportSource
 
 
 def _run(argv, capsys):
@@ -21,8 +22,9 @@ def two_sessions(tmp_path, true_arm):
     path = tmp_path / "armcal.sqlite"
     first = simulated_records(true_arm, 10, seed=1)
     with open_store(path) as store:
-        s1, ids1 = store.import_poses(first, operator="ana")
-        s2, ids2 = store.import_poses([*simulated_records(true_arm, 4, seed=2), first[3]], operator="ben")
+        s1, ids1 = store.poses.import_records(first, ImportSource(operator="ana"))
+        s2, ids2 = store.poses.import_records([*simulated_records(true_arm, 4, seed=2), first[3]],
+            ImportSource(operator="ben"))
     return path, (s1, ids1), (s2, ids2)
 
 
@@ -53,7 +55,7 @@ def test_exclude_and_include_across_sessions_with_audit_rows(two_sessions, capsy
     assert f"excluded pose {ids1[0]} (" in out and f"session {s1}" in out and f"excluded pose {ids2[-1]}" in out
     assert "13 calibration poses" in out and "done by cy" in out
     with open_store(db) as store:
-        assert store.pose(ids1[0]).excluded and store.pose(ids1[0]).excluded_reason == "probe slipped"
+        assert store.poses.get(ids1[0]).excluded and store.poses.get(ids1[0]).excluded_reason == "probe slipped"
         rows = store.audit.rows(action="exclude")
         assert [(r.pose_id, r.actor, r.reason) for r in rows] == [(ids1[0], "cy", "probe slipped"),
                                                                    (ids2[-1], "cy", "probe slipped")]
@@ -66,14 +68,14 @@ def test_exclude_and_include_across_sessions_with_audit_rows(two_sessions, capsy
     code, _, err = _run(["include", ids1[0], 999, "--db", db, "--by", "dee"], capsys)
     assert code == 2 and "no pose with id 999" in err
     with open_store(db) as store:
-        assert store.pose(ids1[0]).excluded and store.audit.rows(action="include") == []
+        assert store.poses.get(ids1[0]).excluded and store.audit.rows(action="include") == []
     code, out, _ = _run(["include", ids1[0], "--db", db, "--by", "dee", "--reason", "it was the other pose"],
                         capsys)
     assert code == 0 and f"included pose {ids1[0]}" in out and "it was excluded: probe slipped" in out
     code, out, _ = _run(["include", ids1[0], "--db", db, "--by", "dee"], capsys)
     assert code == 0 and "is not excluded: unchanged" in out
     with open_store(db) as store:
-        assert not store.pose(ids1[0]).excluded
+        assert not store.poses.get(ids1[0]).excluded
         (row,) = store.audit.rows(action="include")
         assert (row.pose_id, row.actor, row.reason) == (ids1[0], "dee", "it was the other pose")
         assert len(store.audit.rows(action="exclude")) == 2  # nothing rewritten
@@ -99,7 +101,7 @@ def _old_rows(store):
 
     by = {a.pose_id: a.actor for a in store.audit.rows(action="exclude")}
     first_of, out = {}, []
-    for p in store.iter_poses(include_excluded=True, purpose=None):
+    for p in store.poses.iter(include_excluded=True, purpose=None):
         key = (*p.counts, *(round(v * 1e9) for v in p.position_m), PURPOSES.index(p.purpose))
         first = None if p.excluded else first_of.setdefault(key, p.id)
         out.append((p.id, None if first in (None, p.id) else first, by.get(p.id) if p.excluded else None))
@@ -112,8 +114,8 @@ def test_poses_are_read_a_page_at_a_time_as_they_are_printed(two_sessions, monke
 
     db, (_, ids1), (_, ids2) = two_sessions
     with open_store(db) as store:
-        store.exclude_pose(ids1[3], "slipped", actor="ana")  # the repeat's first: the repeat is then the first
-        store.exclude_pose(ids2[0], "slipped", actor="ben")
+        store.poses.exclude(ids1[3], "slipped", actor="ana")  # the repeat's first: the repeat is then the first
+        store.poses.exclude(ids2[0], "slipped", actor="ben")
         pages = []
         real = queries.pose_page
         monkeypatch.setattr(queries, "pose_page", lambda *a, **k: pages.append(1) or real(*a, **k))

@@ -37,8 +37,8 @@ def test_capture_verify_stores_verification_poses_and_may_repeat_a_location(tmp_
             plan = client.request("plan", session_id=daemon.session_id)
             assert len(plan["remaining"]) == len(plan["plan"])  # C7 @ 40 is not in the plan
         with open_store(settings.db) as store:
-            assert [p.purpose for p in store.poses(purpose=None)] == ["calibration", "verification", "verification"]
-            assert store.pose_count() == 1 and store.pose_count(purpose="verification") == 2
+            assert [p.purpose for p in store.poses.rows(purpose=None)] == ["calibration", "verification", "verification"]
+            assert store.poses.count() == 1 and store.poses.count(purpose="verification") == 2
 
 
 @pytest.mark.timeout(120)
@@ -77,4 +77,4 @@ def test_the_session_verify_mode_and_plan(tmp_path):
             finally:
                 term.close()
         with open_store(settings.db) as store:
-            assert [p.purpose for p in store.poses(purpose=None)] == ["verification", "verification", "calibration"]
+            assert [p.purpose for p in store.poses.rows(purpose=None)] == ["verification", "verification", "calibration"]

@@ -47,16 +47,16 @@ def station_db(tmp_path_factory):
     with open_store(path) as store:
         sid = store.sessions.start(NewSession(operator="kim", board_serial="SIM0042", firmware="1.4",
             station_json=STATION.model_dump_json(), temperature_c=20.5))
-        store.add_poses(_records(true, capture_plan(STATION, 30, np.random.default_rng(1)), 1, session_id=sid))
+        store.poses.add_many(_records(true, capture_plan(STATION, 30, np.random.default_rng(1)), 1, session_id=sid))
         vplan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(STATION)]
-        store.add_poses(_records(true, vplan, 2, purpose="verification", session_id=sid))
+        store.poses.add_many(_records(true, vplan, 2, purpose="verification", session_id=sid))
         store.sessions.end(sid)
         first = calibrate_and_promote(store, STATION)
-        victim = store.poses()[3]
-        store.exclude_pose(victim.id, "tip slipped out of the hole")
+        victim = store.poses.rows()[3]
+        store.poses.exclude(victim.id, "tip slipped out of the hole")
         sid2 = store.sessions.start(NewSession(operator="lee", board_serial="SIM0042", firmware="1.4",
             temperature_c=23.5))
-        store.add_poses(_records(true, capture_plan(STATION, 12, np.random.default_rng(9)), 9, session_id=sid2))
+        store.poses.add_many(_records(true, capture_plan(STATION, 12, np.random.default_rng(9)), 9, session_id=sid2))
         second = calibrate_and_promote(store, STATION, policy=PromotionPolicy(mode="always"))
         third = calibrate_and_promote(store, STATION, policy=PromotionPolicy(mode="never"))
     return path, first.calibration_id, second.calibration_id, victim.id, third.calibration_id
@@ -148,7 +148,7 @@ def test_without_verification_points_the_certificate_says_so(tmp_path, capsys):
     path = tmp_path / "armcal.sqlite"
     true = perturbed_arm(STATION, np.random.default_rng(4))
     with open_store(path) as store:
-        store.import_poses(_records(true, capture_plan(STATION, 20, np.random.default_rng(1)), 1))
+        store.poses.import_records(_records(true, capture_plan(STATION, 20, np.random.default_rng(1)), 1))
         cid = calibrate_and_promote(store, STATION).calibration_id
     text = re.sub(r"\s+", " ", re.sub(r"<[^>]+>", " ", _report(path, cid, tmp_path / "r", capsys)))
     assert "Verification: not done — no verification points" in text
@@ -316,9 +316,9 @@ def test_the_lab_identities_and_a_manufacturers_mpe_are_on_the_certificate(tmp_p
     true = perturbed_arm(STATION, np.random.default_rng(4))
     with open_store(path) as store:
         sid = store.sessions.start(NewSession(operator="kim", board_serial="ENC3-0007", firmware="2.0"))
-        store.add_poses(_records(true, capture_plan(STATION, 24, np.random.default_rng(1)), 1, session_id=sid))
+        store.poses.add_many(_records(true, capture_plan(STATION, 24, np.random.default_rng(1)), 1, session_id=sid))
         vplan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(STATION)]
-        store.add_poses(_records(true, vplan, 2, purpose="verification", session_id=sid))
+        store.poses.add_many(_records(true, vplan, 2, purpose="verification", session_id=sid))
         cid = calibrate_and_promote(store, settings.station, policy=PromotionPolicy(mode="never")).calibration_id
     assert main(["report", str(cid), "--db", str(path), "--out", str(tmp_path / "r"), "--no-compare",
                  "--config", str(cfg)]) == 0

@@ -19,7 +19,7 @@ STATION = StationConfig()
 def _check_session(store, true, seed, jitter=0.2):
     plan = [(h, z, "up") for h, z in check_locations(STATION)]
     counts, targets = simulate_poses(true, STATION, plan, np.random.default_rng(seed), jitter)
-    store.import_poses([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2], count1=int(c[0]),
+    store.poses.import_records([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2], count1=int(c[0]),
                                    count2=int(c[1]), count3=int(c[2]), purpose="verification")
                         for (h, z, e), c, t in zip(plan, counts, targets)])
 
@@ -32,7 +32,7 @@ def station(tmp_path_factory):
     plan = capture_plan(STATION, 36, rng)
     counts, targets = simulate_poses(true, STATION, plan, rng)
     with open_store(path) as store:
-        store.import_poses([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2],
+        store.poses.import_records([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2],
                                        count1=int(c[0]), count2=int(c[1]), count3=int(c[2]))
                             for (h, z, e), c, t in zip(plan, counts, targets)])
         assert calibrate_and_promote(store, STATION).promoted

@@ -32,12 +32,12 @@ def station_db(tmp_path_factory):
     true = perturbed_arm(STATION, np.random.default_rng(8))
     path = tmp_path_factory.mktemp("drift") / "station.sqlite"
     with open_store(path) as store:
-        store.import_poses(_records(true, 36, 1, DAY0))
+        store.poses.import_records(_records(true, 36, 1, DAY0))
         first = calibrate_and_promote(store, STATION)
         assert first.promoted and first.drift is not None and not first.drift.named
         moved = true.copy()
         moved[ZERO.start + 1] += 0.5
-        store.import_poses(_records(moved, 24, 2, DAY0 + dt.timedelta(days=1)))
+        store.poses.import_records(_records(moved, 24, 2, DAY0 + dt.timedelta(days=1)))
     return path
 
 

@@ -95,11 +95,11 @@ def test_two_runs_at_once_are_judged_against_the_calibration_active_when_promoti
 def test_a_drifted_arm_gets_the_new_calibration(db, true_arm):
     with open_store(db) as store:
         old = calibrate_and_promote(store, STATION)
-        for p in store.poses():
-            store.exclude_pose(p.id, "before the encoder of joint 2 was remounted")
+        for p in store.poses.rows():
+            store.poses.exclude(p.id, "before the encoder of joint 2 was remounted")
         drifted = true_arm.copy()
         drifted[INDEX["zero2"]] += 0.8
-        store.import_poses(simulated_records(drifted, 24, seed=2))
+        store.poses.import_records(simulated_records(drifted, 24, seed=2))
         new = calibrate_and_promote(store, STATION)
         assert new.promoted, new.reason
         assert f"active calibration {old.calibration_id}'s" in new.reason
@@ -134,10 +134,10 @@ def test_never_stores_without_promoting(db):
 def _mis_tag(db):
     """Re-tag one stored pose as the hole one row up (20 mm off): what a slip looks like."""
     with open_store(db) as store:
-        victim = store.poses()[5]
-        store.exclude_pose(victim.id, "replaced by its mis-tagged copy")
+        victim = store.poses.rows()[5]
+        store.poses.exclude(victim.id, "replaced by its mis-tagged copy")
         rec = PoseRecord(**{k: getattr(victim, k) for k in PoseRecord.model_fields})
-        (new_id,) = store.add_poses([rec.model_copy(update={"y_m": victim.y_m + 0.020, "note": "mis-tag"})])
+        (new_id,) = store.poses.add_many([rec.model_copy(update={"y_m": victim.y_m + 0.020, "note": "mis-tag"})])
     return new_id
 
 
@@ -150,7 +150,7 @@ def test_an_outlier_blocks_promotion_and_is_named(db):
         assert res.decision.code is DecisionCode.OUTLIERS and res.exit_code == CalibrationError.exit_code
         assert f"pose {bad} (" in res.reason and "with the outliers excluded" in res.reason
         assert store.calibrations.active() is None
-        assert not store.pose(bad).excluded  # nothing done behind the operator's back
+        assert not store.poses.get(bad).excluded  # nothing done behind the operator's back
         assert res.record.outliers[0].pose_id == bad
 
 
@@ -161,7 +161,7 @@ def test_exclude_outliers_soft_excludes_and_refits(db):
         res = calibrate_and_promote(store, STATION, guard=OutlierGuard(exclude=True))
         assert [o.pose_id for o in res.excluded] == [bad]
         assert res.promoted and res.exit_code == 0
-        pose = store.pose(bad)
+        pose = store.poses.get(bad)
         assert pose.excluded and "outlier" in pose.excluded_reason
         cal = store.calibrations.get(res.calibration_id)
         assert bad not in cal.pose_ids and cal.n_poses == 23
@@ -176,7 +176,7 @@ def test_robust_fit_flags_but_is_not_blocked(db):
         assert res.record.fit.loss == "soft_l1"
         assert [o.pose_id for o in res.outliers] == [bad]
         assert res.exit_code == 0
-        assert not store.pose(bad).excluded
+        assert not store.poses.get(bad).excluded
 
 
 @pytest.mark.timeout(120)
@@ -206,7 +206,7 @@ def test_a_fit_that_did_not_converge_is_stored_not_promoted_and_exits_3(db, caps
 @pytest.mark.timeout(60)
 def test_too_few_poses(tmp_path, true_arm):
     with open_store(tmp_path / "few.sqlite") as store:
-        store.import_poses(simulated_records(true_arm, 3, seed=1))
+        store.poses.import_records(simulated_records(true_arm, 3, seed=1))
         with pytest.raises(CalibrationError, match=r"3 poses usable.*at least 4"):
             calibrate_and_promote(store, STATION)
         assert store.calibrations.rows() == []
@@ -219,8 +219,8 @@ def test_too_few_poses(tmp_path, true_arm):
 def test_history_rollback_and_export_round_trip(db, capsys, tmp_path):
     with open_store(db) as store:
         a = calibrate_and_promote(store, STATION).calibration_id
-        for p in store.poses()[:4]:
-            store.exclude_pose(p.id, "test")
+        for p in store.poses.rows()[:4]:
+            store.poses.exclude(p.id, "test")
         b = calibrate_and_promote(store, STATION, policy=PromotionPolicy(mode="always")).calibration_id
     code, out, _ = _run(["calibrations", "--db", db, "--json"], capsys)
     doc = json.loads(out)
@@ -272,14 +272,14 @@ def test_activate_and_export_errors(db, capsys, tmp_path):
 def _db_is_whole(path, n_poses):
     assert path.read_bytes()[:16] == b"SQLite format 3\x00"
     with open_store(path, create=False) as store:
-        assert store.pose_count() == n_poses and store.calibrations.active() is not None
+        assert store.poses.count() == n_poses and store.calibrations.active() is not None
 
 
 @pytest.mark.timeout(120)
 def test_export_and_report_never_write_over_a_database_and_keep_a_replaced_file_mode(db, capsys, tmp_path):
     with open_store(db) as store:
         calibrate_and_promote(store, STATION)
-        n = store.pose_count()
+        n = store.poses.count()
     (tmp_path / "link.sqlite").symlink_to(db)
     with open_store(tmp_path / "other.sqlite"):
         pass
@@ -333,7 +333,7 @@ def test_export_and_report_never_write_over_a_database_and_keep_a_replaced_file_
 def test_compare_runs_every_method_on_the_same_poses(tmp_path, true_arm, capsys, monkeypatch):
     path = tmp_path / "c.sqlite"
     with open_store(path) as store:
-        store.import_poses(simulated_records(true_arm, 16, seed=3))
+        store.poses.import_records(simulated_records(true_arm, 16, seed=3))
     code, out, _ = _run(["compare", "--db", path, "--json", "--seed", "2"], capsys)
     doc = json.loads(out)
     assert code == 0 and doc["n_poses"] == 16 and doc["format"] == 1
@@ -383,7 +383,7 @@ def test_measure_once_through_the_daemon(tmp_path):
     board = SimulatedBoard(station=STATION, seed=4, link=tmp_path / "enc3")
     db, sock = tmp_path / "armcal.sqlite", tmp_path / "armcal.sock"
     with open_store(db) as store:
-        store.import_poses(simulated_records(board.true_params, 30, seed=6))
+        store.poses.import_records(simulated_records(board.true_params, 30, seed=6))
         cal_id = calibrate_and_promote(store, STATION).calibration_id
     proc = None
     try:

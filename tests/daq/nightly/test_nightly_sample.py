@@ -32,15 +32,15 @@ def nights(tmp_path_factory):
     recs = simulated_records(perturbed_arm(STATION, np.random.default_rng(11)), LOCATIONS, seed=2) * COPIES
     wrong = recs[0].model_copy(update={k: getattr(recs[1], k) for k in ("hole", "height_mm", "x_m", "y_m", "z_m")})
     with open_store(path) as store:
-        store.import_poses(recs)
-        (bad,) = store.add_poses([wrong])
+        store.poses.import_records(recs)
+        (bad,) = store.poses.add_many([wrong])
     shutil.copyfile(path, folder / "lenient.sqlite")
     limit = calibrate.sample.FIT_MAX_POSES
     calibrate.sample.FIT_MAX_POSES = 2 * LOCATIONS
     out = {}
     try:
         with open_store(path) as store:
-            poses = store.pose_columns()
+            poses = store.poses.columns()
             first_ids = set(poses.ids[fit_sample(poses.targets_m, poses.elbows, 0).rows].tolist())
         for name, guard, db in (("default", OutlierGuard(), path), ("lenient", LENIENT, folder / "lenient.sqlite")):
             with open_store(db) as store:
@@ -66,7 +66,7 @@ def test_a_flagged_pose_among_too_few_blocks_as_ever_whether_it_was_fitted_or_no
     assert res.decision.code is DecisionCode.OUTLIERS and res.exit_code == CalibrationError.exit_code
     assert res.left_out == [] and res.record.left_out_outliers == () and res.record.outlier_shift_sigma is None
     with open_store(db) as store:
-        assert not store.pose(bad).excluded
+        assert not store.poses.get(bad).excluded
 
 
 @pytest.mark.timeout(120)
@@ -80,7 +80,7 @@ def test_one_among_enough_is_left_out_of_the_fit_named_and_the_night_goes_on(nig
     line = res.log_line()
     assert "left out of the fit, not excluded" in line and f"pose {bad} (" in line
     with open_store(db) as store:
-        assert not store.pose(bad).excluded  # the database as it was: a person decides
+        assert not store.poses.get(bad).excluded  # the database as it was: a person decides
 
 
 def test_how_many_flagged_poses_are_few_enough_to_leave_out():

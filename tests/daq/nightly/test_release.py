@@ -14,6 +14,7 @@ from calibrate.station import StationConfig
 from daq.cli import main
 from daq.service.capture import verification_plan
 from daq.store.storage import PoseRecord, open_store
+from daq.store.tables import ImportSource
 
 STATION = StationConfig()
 
@@ -31,10 +32,11 @@ def station(tmp_path, true_arm):
     plan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(STATION)]
     counts, targets = simulate_poses(true_arm, STATION, plan, np.random.default_rng(5))
     with open_store(db) as store:
-        store.import_poses(simulated_records(true_arm, 30, seed=1), temperature_c=20.0)
-        store.import_poses([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2],
+        store.poses.import_records(simulated_records(true_arm, 30, seed=1), ImportSource(temperature_c=20.0))
+        store.poses.import_records([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2],
                                        count1=int(c[0]), count2=int(c[1]), count3=int(c[2]), purpose="verification")
-                            for (h, z, e), c, t in zip(plan, counts, targets)], temperature_c=20.0)
+                            for (h, z, e), c, t in zip(plan, counts, targets)],
+            ImportSource(temperature_c=20.0))
     cfg = tmp_path / "armcal.toml"
     certs = tmp_path / "certificates"
     cfg.write_text(f'[armcal]\ndb = "{db}"\n[nightly]\npromote = "release"\ncertificates_dir = "{certs}"\n')

@@ -146,7 +146,7 @@ def test_convergence_plot_has_every_method_on_the_same_poses(calibrated_db, lm_r
     with open_store(path) as store:
         assert len(store.calibrations.rows()) == 2
         cal = store.calibrations.get(ids["lm"])
-        poses = [store.pose(i) for i in cal.pose_ids]
+        poses = [store.poses.get(i) for i in cal.pose_ids]
         # runs just made (the demo's comparison) are used instead of fitting again
         given = report_histories(store, cal, poses, STATION, fitted={"ga": [3.0, 2.0, 1.0]}, fit_missing=False)
         assert given == {f"pso (calibration {ids['pso']})": hist[f"pso (calibration {ids['pso']})"],
@@ -243,7 +243,7 @@ def test_the_report_warns_of_repeated_identical_readings(tmp_path, true_arm, lm_
     path = tmp_path / "repeats.sqlite"
     records = simulated_records(true_arm, 24, seed=1)
     with open_store(path) as store:
-        store.import_poses(records + [records[0]] * 3)  # one reading stored four times
+        store.poses.import_records(records + [records[0]] * 3)  # one reading stored four times
         cal = store.calibrations.get(calibrate_and_promote(store, STATION).calibration_id)
         build_report(store, cal, Settings(db=path), tmp_path / "rep", fit_missing=False)
     page = (tmp_path / "rep" / "index.html").read_text(encoding="utf-8")

@@ -10,6 +10,7 @@ from calibrate.station import Probe, StationConfig, plate_hole
 from daq.nightly.promotion import DecisionCode, PromotionPolicy
 from daq.nightly.run import calibrate_and_promote
 from daq.store.storage import PoseRecord, open_store
+from daq.store.tables import ImportSource
 
 STATION = StationConfig()
 
@@ -38,7 +39,7 @@ def test_a_session_tagged_at_the_wrong_height_is_stored_never_promoted_and_named
     plan = capture_plan(STATION, 45, np.random.default_rng(1))
     with open_store(tmp_path / "s.sqlite") as store:
         for k, z in enumerate((0.0, 40.0, 80.0)):
-            store.import_poses(records(true_arm, heights(plan, z), k, tag_height=80.0 if z == 40.0 else None))
+            store.poses.import_records(records(true_arm, heights(plan, z), k, tag_height=80.0 if z == 40.0 else None))
         res = calibrate_and_promote(store, STATION, policy=PromotionPolicy(mode="always"))
         assert not res.promoted and res.exit_code == CalibrationError.exit_code
         assert res.decision.code is DecisionCode.IMPROBABLE_FIT
@@ -55,12 +56,12 @@ def test_a_session_that_is_off_is_named_as_that_session_against_a_calibration_in
     plan = capture_plan(STATION, 45, np.random.default_rng(2))
     with open_store(tmp_path / "s.sqlite") as store:
         for k, z in enumerate((0.0, 40.0, 80.0)):
-            store.import_poses(records(true_arm, heights(plan, z), 10 + k))
+            store.poses.import_records(records(true_arm, heights(plan, z), 10 + k))
         assert calibrate_and_promote(store, STATION).promoted
-        for pid in store.pose_columns().ids.tolist():
-            store.exclude_pose(int(pid), "the station starts over")
+        for pid in store.poses.columns().ids.tolist():
+            store.poses.exclude(int(pid), "the station starts over")
         for k, z in enumerate((0.0, 40.0, 80.0)):
-            store.import_poses(records(true_arm, heights(plan, z), 20 + k, tag_height=80.0 if z == 40.0 else None))
+            store.poses.import_records(records(true_arm, heights(plan, z), 20 + k, tag_height=80.0 if z == 40.0 else None))
         res = calibrate_and_promote(store, STATION)
         assert res.decision.code is DecisionCode.IMPROBABLE_FIT and res.exit_code == CalibrationError.exit_code
         line = res.log_line()
@@ -75,10 +76,12 @@ def test_a_fit_never_mixes_probes(tmp_path, true_arm):
     probe_b = Probe(id="probe-B", length_m=STATION.arm.a3_m + 0.002)
     station_b = StationConfig(probe=probe_b)
     with open_store(tmp_path / "s.sqlite") as store:
-        store.import_poses(records(true_arm, plan[:24], 1), probe_id="standard", probe_length_m=STATION.arm.a3_m)
+        store.poses.import_records(records(true_arm, plan[:24], 1), ImportSource(probe_id="standard",
+            probe_length_m=STATION.arm.a3_m))
         first = calibrate_and_promote(store, STATION)
         assert first.promoted
-        store.import_poses(records(longer, plan[24:], 2), probe_id="probe-B", probe_length_m=probe_b.length_m)
+        store.poses.import_records(records(longer, plan[24:], 2), ImportSource(probe_id="probe-B",
+            probe_length_m=probe_b.length_m))
         res = calibrate_and_promote(store, station_b)
         assert res.report.n_poses == 24 and res.record.probe.other_probe_poses_left_out == 24
         assert not res.report.improbable
@@ -92,7 +95,7 @@ def test_a_fit_never_mixes_probes(tmp_path, true_arm):
 def test_repeated_poses_count_once(tmp_path, true_arm):
     plan = capture_plan(STATION, 6, np.random.default_rng(3)) * 4
     with open_store(tmp_path / "s.sqlite") as store:
-        store.import_poses(records(true_arm, plan, 3))
+        store.poses.import_records(records(true_arm, plan, 3))
         res = calibrate_and_promote(store, STATION)
         assert not res.promoted and res.report.n_locations == 6
         # refused by the first rule that applies, each counting locations, not copies
@@ -113,8 +116,8 @@ def test_stored_spreads_weight_the_fit(tmp_path, true_arm):
                                sd1_counts=1.0, sd2_counts=1.0, sd3_counts=1.0,
                                spread1_counts=3, spread2_counts=3, spread3_counts=3))
     with open_store(tmp_path / "s.sqlite") as store:
-        store.import_poses(recs)
-        assert np.all(store.pose_columns().sd_counts == 1.0)
+        store.poses.import_records(recs)
+        assert np.all(store.poses.columns().sd_counts == 1.0)
         res = calibrate_and_promote(store, STATION)
         assert res.report.noise["source"] == "spreads" and not res.report.improbable
         assert res.promoted
@@ -151,9 +154,11 @@ def test_each_pose_carries_its_sessions_plate_setup_to_the_comparison(tmp_path, 
     plan = capture_plan(STATION, 12, np.random.default_rng(3))
     reclamped = STATION.model_copy(update={"plate": STATION.plate.model_copy(update={"setup": 2})})
     with open_store(tmp_path / "s.sqlite") as store:
-        store.import_poses(records(true_arm, plan[:4], 1), station_json=STATION.model_dump_json())
-        store.import_poses(records(true_arm, plan[4:9], 2), station_json=reclamped.model_dump_json())
-        store.import_poses(records(true_arm, plan[9:], 3))  # no configuration recorded
-        poses = store.pose_columns()
+        store.poses.import_records(records(true_arm, plan[:4], 1),
+            ImportSource(station_json=STATION.model_dump_json()))
+        store.poses.import_records(records(true_arm, plan[4:9], 2),
+            ImportSource(station_json=reclamped.model_dump_json()))
+        store.poses.import_records(records(true_arm, plan[9:], 3))  # no configuration recorded
+        poses = store.poses.columns()
         assert session_plate_setups(store, poses) == [1] * 4 + [2] * 5 + [None] * 3
-        assert session_plate_setups(store, store.poses()) == [1] * 4 + [2] * 5 + [None] * 3
+        assert session_plate_setups(store, store.poses.rows()) == [1] * 4 + [2] * 5 + [None] * 3

@@ -47,9 +47,9 @@ def true_arm():
 def db(tmp_path, true_arm):
     path = tmp_path / "armcal.sqlite"
     with open_store(path) as store:
-        store.import_poses(_records(true_arm, capture_plan(STATION, 30, np.random.default_rng(1)), 1))
-        store.import_poses(_records(true_arm, _vplan(), 2, purpose="verification"))
-        store.import_poses(_records(true_arm, REPEATS, 3, purpose="verification"))  # the repeatability
+        store.poses.import_records(_records(true_arm, capture_plan(STATION, 30, np.random.default_rng(1)), 1))
+        store.poses.import_records(_records(true_arm, _vplan(), 2, purpose="verification"))
+        store.poses.import_records(_records(true_arm, REPEATS, 3, purpose="verification"))  # the repeatability
     return path
 
 
@@ -71,9 +71,9 @@ def test_migration_makes_every_earlier_pose_a_calibration_pose(tmp_path):
                  " VALUES (1, 0, 0, 0, 1, 2, 3, '2026-01-01T00:00:00Z')")
     conn.close()
     with open_store(path) as store:
-        (pose,) = store.poses(purpose=None)
+        (pose,) = store.poses.rows(purpose=None)
         assert pose.purpose == "calibration"
-        assert store.poses() == [pose] and store.poses(purpose="verification") == []
+        assert store.poses.rows() == [pose] and store.poses.rows(purpose="verification") == []
         with pytest.raises(sqlite3.IntegrityError):
             store.db.conn.execute("UPDATE poses SET purpose = 'other'")
 
@@ -87,13 +87,13 @@ def test_a_verification_pose_never_reaches_a_fit(tmp_path, true_arm, capsys, mon
              for r in _records(true_arm, _vplan(), 2)]
     for path, extra in ((clean, []), (dirty, wrong)):
         with open_store(path) as store:
-            store.import_poses(cal)
+            store.poses.import_records(cal)
             if extra:
-                store.import_poses(extra)
+                store.poses.import_records(extra)
     with open_store(clean) as a, open_store(dirty) as b:
         ra = calibrate_and_promote(a, STATION)
         rb = calibrate_and_promote(b, STATION)
-        vids = {p.id for p in b.poses(purpose="verification")}
+        vids = {p.id for p in b.poses.rows(purpose="verification")}
         assert len(vids) == len(wrong)
         assert not vids & set(b.calibrations.get(rb.calibration_id).pose_ids)
         assert rb.record.fit.n_poses == 24 and rb.outliers == [] and rb.excluded == []
@@ -101,7 +101,7 @@ def test_a_verification_pose_never_reaches_a_fit(tmp_path, true_arm, capsys, mon
         assert ra.record.fit.holdout_sum_rms_m == pytest.approx(rb.record.fit.holdout_sum_rms_m)
         # with --exclude-outliers nothing of the verification set is touched either
         rc = calibrate_and_promote(b, STATION, policy=PromotionPolicy(mode="never"), guard=OutlierGuard(exclude=True))
-        assert rc.excluded == [] and not any(p.excluded for p in b.poses(purpose="verification"))
+        assert rc.excluded == [] and not any(p.excluded for p in b.poses.rows(purpose="verification"))
     # compare fits the calibration poses alone (what it fits is checked, not the five fits again)
     import daq.nightly.compare
 
@@ -156,7 +156,7 @@ def test_measured_positions_are_what_predict_gives(db, tmp_path, capsys):
     code, out, _ = _run(["verify", "--db", db, "--json"], capsys)
     points = json.loads(out)["points"]
     with open_store(db) as store:
-        poses = {p.id: p for p in store.poses(purpose="verification")}
+        poses = {p.id: p for p in store.poses.rows(purpose="verification")}
     counts_csv = tmp_path / "counts.csv"
     with counts_csv.open("w", newline="") as fh:
         w = csv.writer(fh)
@@ -174,7 +174,7 @@ def test_measured_positions_are_what_predict_gives(db, tmp_path, capsys):
 def test_no_verification_point_is_one_clear_error(tmp_path, true_arm, capsys):
     path = tmp_path / "only-cal.sqlite"
     with open_store(path) as store:
-        store.import_poses(_records(true_arm, capture_plan(STATION, 10, np.random.default_rng(1)), 1))
+        store.poses.import_records(_records(true_arm, capture_plan(STATION, 10, np.random.default_rng(1)), 1))
     code, out, err = _run(["verify", "--db", path, "--nominal"], capsys)
     assert code == 2 and out == "" and "no verification points" in err and len(err.strip().splitlines()) == 1
     code, _, err = _run(["verify", "--db", path], capsys)
@@ -193,7 +193,7 @@ def test_import_verify_stores_verification_poses(tmp_path, true_arm, capsys):
     code, out, _ = _run(["import", "--db", path, "--verify", f], capsys)
     assert code == 0 and "imported 6 verification poses" in out
     with open_store(path) as store:
-        assert store.pose_count() == 0 and store.pose_count(purpose="verification") == 6
+        assert store.poses.count() == 0 and store.poses.count(purpose="verification") == 6
 
 
 @pytest.mark.timeout(180)
@@ -214,9 +214,9 @@ def test_nightly_verifies_both_and_blocks_a_candidate_worse_on_verification(db, 
         # but the plate's true lengths show it is worse
         off = [r.model_copy(update={"x_m": r.x_m * 1.01, "y_m": r.y_m * 1.01, "z_m": r.z_m * 1.01})
                for r in _records(true_arm, capture_plan(STATION, 30, np.random.default_rng(5)), 5)]
-        for p in store.poses():
-            store.exclude_pose(p.id, "replaced")
-        store.import_poses(off)
+        for p in store.poses.rows():
+            store.poses.exclude(p.id, "replaced")
+        store.poses.import_records(off)
         second = calibrate_and_promote(store, STATION)
         assert second.decision.code is DecisionCode.WORSE_ON_VERIFICATION and not second.promoted
         assert second.exit_code == 0  # kept on purpose

@@ -47,7 +47,7 @@ def test_a_bar_seated_through_the_daemon_is_measured_by_verify(tmp_path, capsys)
     plan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(settings.station)][:8]
     counts, targets = simulate_poses(true, settings.station, plan, np.random.default_rng(3))
     with open_store(settings.db) as store:
-        store.import_poses([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2], count1=int(c[0]),
+        store.poses.import_records([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2], count1=int(c[0]),
                                        count2=int(c[1]), count3=int(c[2]), purpose="verification")
                             for (h, z, e), c, t in zip(plan, counts, targets)])
     cfg = tmp_path / "station.toml"

@@ -181,8 +181,8 @@ def test_status_reads_the_database_at_most_once_a_second_and_at_once_after_this_
     clock = [1000.0]
     monkeypatch.setattr(commands, "time", types.SimpleNamespace(monotonic=lambda: clock[0], sleep=time.sleep))
     reads = []
-    real = service.store.pose_count
-    monkeypatch.setattr(service.store, "pose_count", lambda *a, **k: reads.append(1) or real(*a, **k))
+    real = service.store.poses.count
+    monkeypatch.setattr(service.store.poses, "count", lambda *a, **k: reads.append(1) or real(*a, **k))
     first = ask(service, cmd="status")
     for _ in range(5):  # many viewers within the second: one read
         assert ask(service, cmd="status").poses == first.poses
@@ -193,7 +193,7 @@ def test_status_reads_the_database_at_most_once_a_second_and_at_once_after_this_
     ask(service, cmd="session", operator="bo")  # this service wrote: the next status reads again
     assert ask(service, cmd="status").daemon.operator == "bo" and len(reads) == 3
     before = ask(service, cmd="status").poses.stored
-    service.store.import_poses([PoseRecord(hole="C7", height_mm=40.0, x_m=-0.26, y_m=-0.02, z_m=0.04, elbow="up",
+    service.store.poses.import_records([PoseRecord(hole="C7", height_mm=40.0, x_m=-0.26, y_m=-0.02, z_m=0.04, elbow="up",
                                            count1=1, count2=2, count3=3)])  # as another process would
     assert ask(service, cmd="status").poses.stored == before and len(reads) == 3
     clock[0] += commands.STATUS_DB_S + 0.001  # within the second, then seen

@@ -70,7 +70,7 @@ def test_captures_hole_to_hole_are_stored_exactly(tmp_path):
             assert "at least 8 are needed, 4 more" in r["calibration_reason"]
             sid = daemon.session_id
         with open_store(settings.db) as store:
-            rows = store.poses(include_excluded=True)
+            rows = store.poses.rows(include_excluded=True)
             assert [p.id for p in rows] == [r["pose"]["id"] for _, r in taken]
             for row, (counts, r), (hole, height, elbow) in zip(rows, taken, PLAN):
                 assert row.model_dump() == r["pose"]  # the reply is the committed row
@@ -101,7 +101,7 @@ def test_the_temperature_at_capture_is_stored_with_its_session_and_checked_again
             sessions = {s.id: s for s in store.sessions.rows()}
             assert sessions[first["session_id"]].temperature_c == 20.5
             assert sessions[warm["session_id"]].temperature_c == 23.5 and sessions[warm["session_id"]].operator == "ana"
-            assert [p.session_id for p in store.poses()] == [first["session_id"]] * 2 + [warm["session_id"]]
+            assert [p.session_id for p in store.poses.rows()] == [first["session_id"]] * 2 + [warm["session_id"]]
 
 
 @pytest.mark.timeout(90)
@@ -129,7 +129,7 @@ def test_wrong_hole_and_missing_gauge_block_are_refused_and_force_is_recorded(tm
             assert forced["pose"]["forced"] is True and forced["pose"]["status"].startswith("forced: ")
             assert forced["pose"]["note"] == "test"
         with open_store(settings.db) as store:
-            rows = store.poses()
+            rows = store.poses.rows()
             assert len(rows) == 1 and rows[0].forced and rows[0].hole == "G4" and rows[0].height_mm == 40.0
 
 
@@ -147,7 +147,7 @@ def test_before_any_calibration_a_neighbouring_hole_is_refused(tmp_path):
             stored = client.request("capture", timeout_s=30, hole="E8", height_mm=40)
             assert stored["pose"]["hole"] == "E8" and not stored["pose"]["forced"]
         with open_store(settings.db) as store:
-            assert [p.hole for p in store.poses()] == ["E8"]
+            assert [p.hole for p in store.poses.rows()] == ["E8"]
 
 
 @pytest.mark.timeout(90)
@@ -180,7 +180,7 @@ def test_bad_tags_duplicates_and_undo(tmp_path):
             assert planned["n_taken"] == 1 and planned["model"] == "nominal"
             assert all(s["predicted_max_u_mm"] < planned["current_max_u_mm"] for s in nxt)
         with open_store(settings.db) as store:
-            assert store.pose_count() == 1 and store.pose_count(include_excluded=True) == 2
+            assert store.poses.count() == 1 and store.poses.count(include_excluded=True) == 2
 
 
 @pytest.mark.timeout(90)
@@ -254,7 +254,7 @@ def test_a_cancelled_capture_is_never_stored_nor_one_whose_client_left(tmp_path)
             wait_for(lambda: not any(c.capture_busy for c in list(daemon.clients)),
                      what="the abandoned capture to end")
             board.inject(Fault.JITTER, counts=0)
-            assert client.request("list")["poses"] == [] and daemon.store.pose_count() == 0
+            assert client.request("list")["poses"] == [] and daemon.store.poses.count() == 0
 
 
 @pytest.mark.timeout(120)
@@ -277,7 +277,7 @@ def test_unplug_and_board_reset_mid_session_lose_nothing(tmp_path):
             assert st["board"]["events"].get("boot") == 1 and st["poses"]["session"] == 6
             sid = daemon.session_id
         with open_store(settings.db) as store:
-            rows = store.poses(session_id=sid)
+            rows = store.poses.rows(session_id=sid)
             assert len(rows) == 6
             for row, (counts, r), (hole, height, elbow) in zip(rows, done, PLAN):
                 assert row.model_dump() == r["pose"]
@@ -387,7 +387,7 @@ def test_a_stalled_subscriber_loses_events_not_acquisition(tmp_path, monkeypatch
                     live.close()
             finally:
                 stalled.close()
-            assert daemon.store.pose_count() == 1
+            assert daemon.store.poses.count() == 1
 
 
 @pytest.mark.timeout(60)
@@ -440,7 +440,7 @@ def test_the_nightly_calibration_reads_while_a_session_captures(tmp_path):
         assert all(10 <= n <= len(plan) for n in sizes) and sizes == sorted(sizes)
         assert all(r["converged"] and r["sum_rms_estimated_m"] < r["sum_rms_nominal_m"] for r in reports)
         with open_store(settings.db) as store:
-            assert store.pose_count() == len(plan)
+            assert store.poses.count() == len(plan)
             assert len(store.calibrations.rows()) == len(results)
 
 
@@ -527,5 +527,5 @@ def test_stopping_during_a_capture_stores_nothing_half_done(tmp_path):
         worker.join(timeout=20)
         assert len(outcome) == 1 and not isinstance(outcome[0], AssertionError)
         with open_store(settings.db) as store:
-            assert store.pose_count(include_excluded=True) == 0
+            assert store.poses.count(include_excluded=True) == 0
             assert all(s.ended_utc for s in store.sessions.rows())

@@ -199,7 +199,7 @@ def test_kill_9_mid_session_keeps_every_committed_pose_and_no_partial_one(tmp_pa
         with serve_process(settings) as proc:  # the restart takes over the stale socket and lock
             wait_for_socket(proc, settings.socket)
             with open_store(settings.db) as store:
-                rows = store.poses(include_excluded=True)
+                rows = store.poses.rows(include_excluded=True)
                 assert [r.model_dump() for r in rows[:n_acked]] == acked
                 assert n_acked <= len(rows) <= n_acked + 1  # a commit whose reply the kill cut off
                 for row, (hole, height, elbow) in zip(rows, PLAN):
@@ -331,7 +331,7 @@ def test_a_database_deleted_or_replaced_under_the_daemon_stops_capturing(tmp_pat
     assert err.count("capture not stored") == 2
     # the daemon's WAL is not replayed onto the file put in its place, nor onto a new one
     with open_store(settings.db) as store:
-        assert store.pose_count() == 0 and store.sessions.rows() == []
+        assert store.poses.count() == 0 and store.sessions.rows() == []
 
 
 @pytest.mark.timeout(120)
@@ -360,4 +360,4 @@ def test_a_store_that_fails_on_a_full_file_is_logged_and_the_next_one_is_stored(
     assert len(failed) == 1 and failed[0].startswith("<3>capture not stored")
     assert "hole=B3 height_mm=0" in failed[0] and "SQLITE_IOERR_WRITE" in failed[0]
     with open_store(settings.db) as store:
-        assert [p.hole for p in store.poses()] == ["E5", "B3"]
+        assert [p.hole for p in store.poses.rows()] == ["E5", "B3"]

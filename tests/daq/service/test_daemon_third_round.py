@@ -249,7 +249,7 @@ def test_a_capture_waits_for_another_at_most_its_own_timeout(tmp_path):
             assert "still under way after 1 s" in str(refused.value)
         finally:
             daemon.capture_lock.release()
-        assert daemon.store.pose_count(purpose=None) == 0
+        assert daemon.store.poses.count(purpose=None) == 0
 
 
 def test_an_operators_connection_is_evicted_after_every_viewer(tmp_path):
@@ -332,10 +332,10 @@ def test_the_operator_is_the_peers_login_and_undo_and_end_act_on_ones_own_sessio
                 other = _as_user(65533, daemon.socket_path, cmd=cmd, session_id=sid)
                 assert not other["ok"] and other["detail"]["reason"] == "not_your_session", other
                 assert "nobody's" in other["error"]
-            assert daemon.store.pose_count() == 1  # nothing undone by the stranger
+            assert daemon.store.poses.count() == 1  # nothing undone by the stranger
             mine = _as_user(65534, daemon.socket_path, cmd="undo", session_id=sid)
             assert mine["ok"], mine
-            assert daemon.store.pose_count() == 0
+            assert daemon.store.poses.count() == 0
             with DaemonClient(daemon.socket_path) as root_client:  # the service's user or root may end it
                 assert root_client.request("end", session_id=sid)["ended"] is True
         undos = [r.getMessage() for r in caplog.records if "undone" in r.getMessage()]
@@ -359,7 +359,7 @@ def test_a_pose_from_a_board_that_is_not_the_stations_is_refused(tmp_path):
                 client.request("capture", timeout_s=30, hole="C7", height_mm=40, settle_timeout_s=5)
         assert refused.value.detail["reason"] == "wrong_board"
         assert serial in str(refused.value) and "ENC3-OTHER" in str(refused.value)
-        assert daemon.store.pose_count(purpose=None) == 0
+        assert daemon.store.poses.count(purpose=None) == 0
 
 
 @pytest.mark.timeout(120)

@@ -60,7 +60,7 @@ def _damage(data: bytearray, rng: np.random.Generator, kind: str, page: int = 40
 def station_file(tmp_path_factory, true_arm):
     path = tmp_path_factory.mktemp("station") / "station.sqlite"
     with open_store(path) as store:
-        store.import_poses(simulated_records(true_arm, 40, seed=5))
+        store.poses.import_records(simulated_records(true_arm, 40, seed=5))
         store.db.conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
     return path
 

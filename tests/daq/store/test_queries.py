@@ -15,7 +15,7 @@ from daq.store.migrations import LOCATION_KEY
 from daq.store.queries import PoseFilter, pose_page, pose_total, session_page, slot_states
 from daq.store.record import CalibrationRecord, FitRecord
 from daq.store.storage import open_store
-from daq.store.tables import FittedValues
+from daq.store.tables import FittedValues, ImportSource
 
 STATION = StationConfig()
 
@@ -26,13 +26,14 @@ def store(tmp_path_factory, true_arm):
     path = tmp_path_factory.mktemp("queries") / "armcal.sqlite"
     with open_store(path) as s:
         recs = simulated_records(true_arm, 30, seed=11)
-        s.import_poses(recs[:18], operator="ana")
-        s.import_poses([r.model_copy(update={"purpose": "verification"}) for r in recs[18:24]], operator="ben")
+        s.poses.import_records(recs[:18], ImportSource(operator="ana"))
+        s.poses.import_records([r.model_copy(update={"purpose": "verification"}) for r in recs[18:24]],
+            ImportSource(operator="ben"))
         untagged = recs[24].model_copy(update={"hole": None, "height_mm": None, "elbow": None})
-        s.import_poses([*recs[25:], untagged, recs[0]], operator="ana")  # recs[0] again: a repeated reading
-        ids = [p.id for p in s.iter_poses(purpose=None)]
-        s.exclude_pose(ids[3], "tip slipped", actor="ana")
-        s.exclude_pose(ids[20], "wrong block", actor="ana")
+        s.poses.import_records([*recs[25:], untagged, recs[0]], ImportSource(operator="ana"))  # recs[0] again: a repeated reading
+        ids = [p.id for p in s.poses.iter(purpose=None)]
+        s.poses.exclude(ids[3], "tip slipped", actor="ana")
+        s.poses.exclude(ids[20], "wrong block", actor="ana")
         yield s
 
 
@@ -53,7 +54,7 @@ def _walk(store, which, limit, newest_first, between=None):
 def test_pages_give_every_pose_once_in_id_order_whatever_the_filter(store):
     for which in (PoseFilter(), PoseFilter(purpose="verification"), PoseFilter(excluded="only"),
                   PoseFilter(excluded="no", purpose="calibration"), PoseFilter(session_id=1)):
-        everything = [p.id for p in store.iter_poses(include_excluded=which.excluded != "no",
+        everything = [p.id for p in store.poses.iter(include_excluded=which.excluded != "no",
                                                      session_id=which.session_id, purpose=which.purpose,
                                                      only_excluded=which.excluded == "only")]
         for limit in (1, 4, 1000):
@@ -65,12 +66,12 @@ def test_pages_give_every_pose_once_in_id_order_whatever_the_filter(store):
 def test_poses_stored_between_pages_never_shift_a_page(tmp_path, true_arm):
     with open_store(tmp_path / "armcal.sqlite") as s:
         recs = simulated_records(true_arm, 12, seed=5)
-        s.import_poses(recs)
-        before = [p.id for p in s.iter_poses(purpose=None)]
-        capture = lambda i: s.add_pose(recs[i])  # noqa: E731 - one pose stored after each page
+        s.poses.import_records(recs)
+        before = [p.id for p in s.poses.iter(purpose=None)]
+        capture = lambda i: s.poses.add(recs[i])  # noqa: E731 - one pose stored after each page
         # newest first: what is stored meanwhile lands before the first page, never in the walk
         assert _walk(s, PoseFilter(), 5, newest_first=True, between=capture) == before[::-1]
-        now = [p.id for p in s.iter_poses(purpose=None)]
+        now = [p.id for p in s.poses.iter(purpose=None)]
         # oldest first: it lands after the last page read so far, each pose once
         walked = _walk(s, PoseFilter(), 5, newest_first=False, between=capture)
         assert walked == sorted(set(walked)) and walked[:len(now)] == now
@@ -99,7 +100,7 @@ def test_sessions_page_by_the_same_rules(store):
 
 def test_slots_say_what_each_location_holds_as_the_poses_do(store):
     want: dict[tuple, list[int]] = {}
-    for p in store.iter_poses(include_excluded=True, purpose=None):
+    for p in store.poses.iter(include_excluded=True, purpose=None):
         if p.hole and p.elbow and p.height_mm is not None:
             n = want.setdefault((p.hole, p.height_mm, p.elbow), [0, 0, 0])
             n[2 if p.excluded else 0 if p.purpose == "calibration" else 1] += 1
@@ -109,7 +110,7 @@ def test_slots_say_what_each_location_holds_as_the_poses_do(store):
 
 def _old_plan(store, n, candidates):
     """The plan as it was made before: every pose of the station read as an object."""
-    poses = [p for p in store.poses() if p.hole and p.elbow]
+    poses = [p for p in store.poses.rows() if p.hole and p.elbow]
     params, _ = model_of(store, STATION)
     return plan_poses(STATION, params, np.array([p.counts for p in poses], float).reshape(-1, 3),
                       [(p.hole, float(p.height_mm), p.elbow) for p in poses], n=n, candidates=candidates,
@@ -142,14 +143,14 @@ def _same_information(a, b):
 def test_a_plan_kept_up_to_date_equals_one_summed_again(tmp_path, true_arm):
     with open_store(tmp_path / "armcal.sqlite") as s:
         recs = simulated_records(true_arm, 20, seed=8)
-        s.import_poses(recs[:10])
+        s.poses.import_records(recs[:10])
         params, _ = model_of(s, STATION)
         state = taken_state(s, STATION, params)
-        ids = [p.id for p in s.iter_poses()]
-        s.add_poses(recs[10:16])
-        s.exclude_pose(ids[2], "slipped", actor="ana")
-        s.exclude_pose(ids[5], "slipped", actor="ana")
-        s.include_pose(ids[5], actor="ana")
+        ids = [p.id for p in s.poses.iter()]
+        s.poses.add_many(recs[10:16])
+        s.poses.exclude(ids[2], "slipped", actor="ana")
+        s.poses.exclude(ids[5], "slipped", actor="ana")
+        s.poses.include(ids[5], actor="ana")
         kept = taken_state(s, STATION, params, state)
         again = taken_state(s, STATION, params)
         assert kept.marks == again.marks and kept.marks.planned_poses == 15
@@ -191,7 +192,7 @@ def test_calibration_heads_are_the_calibrations_less_their_pose_ids(tmp_path):
 def test_untagged_poses_are_not_planned(store):
     params, _ = model_of(store, STATION)
     state = taken_state(store, STATION, params)
-    assert state.marks.planned_poses == state.taken.n == store.pose_count() - 1  # the untagged pose
+    assert state.marks.planned_poses == state.taken.n == store.poses.count() - 1  # the untagged pose
 
 
 def _grouped(store):
@@ -225,18 +226,18 @@ def test_the_trigger_kept_counts_follow_every_change_and_an_upgrade_fills_them(t
     path = tmp_path / "armcal.sqlite"
     recs = simulated_records(true_arm, 16, seed=9)
     with open_store(path) as s:
-        s.import_poses([*recs[:8], recs[0], recs[1].model_copy(update={"purpose": "verification"})])
-        ids = [p.id for p in s.iter_poses(purpose=None)]
-        s.exclude_pose(ids[2], "slipped", actor="ana")
-        s.exclude_pose(ids[3], "slipped", actor="ana")
-        s.include_pose(ids[3], actor="ana")
+        s.poses.import_records([*recs[:8], recs[0], recs[1].model_copy(update={"purpose": "verification"})])
+        ids = [p.id for p in s.poses.iter(purpose=None)]
+        s.poses.exclude(ids[2], "slipped", actor="ana")
+        s.poses.exclude(ids[3], "slipped", actor="ana")
+        s.poses.include(ids[3], actor="ana")
         with s.transaction() as conn:  # by hand: a tag, a count and a purpose changed
             conn.execute("UPDATE poses SET hole = 'A1', count1 = count1 + 1 WHERE id = ?", (ids[4],))
             conn.execute("UPDATE poses SET purpose = 'verification' WHERE id = ?", (ids[5],))
             conn.execute("UPDATE poses SET hole = NULL WHERE id = ?", (ids[6],))
         assert _kept(s) == _grouped(s)
-        s.add_poses(recs[8:12])
-        s.import_poses(recs[12:])  # counted a chunk at a time, not by the triggers
+        s.poses.add_many(recs[8:12])
+        s.poses.import_records(recs[12:])  # counted a chunk at a time, not by the triggers
         assert _kept(s) == _grouped(s)
         with s.transaction() as conn:  # a database from before the tables: the upgrade fills them
             for name in ("poses_counted_insert", "slot_counts_update", "reading_counts_update"):
@@ -256,11 +257,11 @@ def test_a_bulk_insert_that_fails_midway_leaves_the_counts_right_and_the_trigger
     with open_store(tmp_path / "armcal.sqlite") as s:
         with s.transaction():
             try:
-                with s.counting_in_bulk():
-                    s.add_poses(recs[:3])
+                with s.poses.counting_in_bulk():
+                    s.poses.add_many(recs[:3])
                     raise RuntimeError("a bad row")
             except RuntimeError:
                 pass  # the caller goes on: what it stored is kept
-        s.add_pose(recs[3])  # counted by the triggers again
-        assert _kept(s) == _grouped(s) and s.pose_count() == 4
+        s.poses.add(recs[3])  # counted by the triggers again
+        assert _kept(s) == _grouped(s) and s.poses.count() == 4
         assert s.db.conn.execute("SELECT count(*) FROM bulk_rows").fetchone()[0] == 0

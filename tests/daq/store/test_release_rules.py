@@ -60,9 +60,9 @@ def test_a_number_is_never_issued_before_the_release_even_with_the_clock_set_bac
 
 
 def test_a_release_needs_a_stated_reason_when_its_poses_were_excluded_after_the_fit(store):
-    ids = store.add_poses([_pose(i) for i in range(3)])
+    ids = store.poses.add_many([_pose(i) for i in range(3)])
     cid = _calibration(store, ids)
-    store.exclude_pose(ids[1], "tip slipped out of the hole", actor="kim")
+    store.poses.exclude(ids[1], "tip slipped out of the hole", actor="kim")
     with pytest.raises(InputError, match=rf"fitted with 1 pose\(s\) excluded after its fit: {ids[1]} \(tip slipped"):
         store.calibrations.release(cid, by="Ana Lima")
     assert not store.calibrations.get(cid).released and store.audit.rows(action="release") == []

@@ -28,7 +28,7 @@ from daq.store.record import (
     ParameterRecord,
 )
 from daq.store.storage import PoseRecord, migrations, open_store
-from daq.store.tables import FittedValues, NewSession
+from daq.store.tables import FittedValues, ImportSource, NewSession
 
 
 def _pose(i: int, **extra) -> PoseRecord:
@@ -57,13 +57,13 @@ def test_open_creates_parent_dir_and_wal_schema(tmp_path):
 def test_migrations_are_idempotent_on_reopen(tmp_path):
     path = tmp_path / "db.sqlite"
     with open_store(path) as s:
-        pid = s.add_pose(_pose(1))
+        pid = s.poses.add(_pose(1))
         applied = [m.name for m in migrations.applied(s.db)]
     with open_store(path) as s:
         assert [m.name for m in migrations.applied(s.db)] == applied
         assert migrations.pending(s.db) == []
-        assert s.pose(pid).count1 == 1
-        assert s.pose_count() == 1
+        assert s.poses.get(pid).count1 == 1
+        assert s.poses.count() == 1
 
 
 def test_directory_or_non_database_is_a_storage_error(tmp_path):
@@ -76,40 +76,40 @@ def test_directory_or_non_database_is_a_storage_error(tmp_path):
 
 
 def test_add_poses_is_all_or_none(store):
-    store.add_pose(_pose(0))
+    store.poses.add(_pose(0))
     bad = PoseRecord.model_construct(**{**_pose(9).model_dump(), "count1": -1})
     with pytest.raises(StorageError):
-        store.add_poses([_pose(1), _pose(2), bad])
-    assert [p.note for p in store.poses(include_excluded=True)] == ["pose 0"]
+        store.poses.add_many([_pose(1), _pose(2), bad])
+    assert [p.note for p in store.poses.rows(include_excluded=True)] == ["pose 0"]
     with pytest.raises(StorageError):
-        store.import_poses([_pose(3), bad], operator="ann")
+        store.poses.import_records([_pose(3), bad], ImportSource(operator="ann"))
     assert store.sessions.rows() == []
-    assert store.pose_count(include_excluded=True) == 1
+    assert store.poses.count(include_excluded=True) == 1
 
 
 def test_import_poses_makes_an_import_session(store):
-    sid, ids = store.import_poses([_pose(1), _pose(2)], operator="ann", station_json="{}")
+    sid, ids = store.poses.import_records([_pose(1), _pose(2)], ImportSource(operator="ann", station_json="{}"))
     session = store.sessions.get(sid)
     assert session.source == "import" and session.operator == "ann" and session.ended_utc
-    assert [p.id for p in store.poses(session_id=sid)] == ids
-    assert all(p.session_id == sid for p in store.poses())
+    assert [p.id for p in store.poses.rows(session_id=sid)] == ids
+    assert all(p.session_id == sid for p in store.poses.rows())
 
 
 def test_exclude_and_include_keep_the_row(store):
-    ids = store.add_poses([_pose(i) for i in range(3)])
-    store.exclude_pose(ids[1], "named the wrong hole")
-    assert [p.id for p in store.poses()] == [ids[0], ids[2]]
-    assert store.pose_count() == 2 and store.pose_count(include_excluded=True) == 3
-    p = store.pose(ids[1])
+    ids = store.poses.add_many([_pose(i) for i in range(3)])
+    store.poses.exclude(ids[1], "named the wrong hole")
+    assert [p.id for p in store.poses.rows()] == [ids[0], ids[2]]
+    assert store.poses.count() == 2 and store.poses.count(include_excluded=True) == 3
+    p = store.poses.get(ids[1])
     assert p.excluded and p.excluded_reason == "named the wrong hole" and p.excluded_utc
     assert p.note == "pose 1"
-    store.include_pose(ids[1])
-    assert [p.id for p in store.poses()] == ids and not store.pose(ids[1]).excluded
+    store.poses.include(ids[1])
+    assert [p.id for p in store.poses.rows()] == ids and not store.poses.get(ids[1]).excluded
     with pytest.raises(InputError):
-        store.exclude_pose(999, "x")
+        store.poses.exclude(999, "x")
     with pytest.raises(sqlite3.IntegrityError, match="never deleted"):
         store.db.conn.execute("DELETE FROM poses WHERE id = ?", (ids[0],))
-    assert store.pose_count(include_excluded=True) == 3
+    assert store.poses.count(include_excluded=True) == 3
 
 
 def _calibrate(store, activate, value=0.0, reason="test"):
@@ -145,13 +145,13 @@ def test_reader_reads_while_a_writer_holds_a_transaction(tmp_path):
     path = tmp_path / "db.sqlite"
     writer, reader = open_store(path), open_store(path)
     try:
-        writer.add_pose(_pose(0))
-        with writer._write() as conn:
-            writer._insert_pose(conn, _pose(1), "2026-01-01T00:00:00Z")
+        writer.poses.add(_pose(0))
+        with writer.transaction():
+            writer.poses.add(_pose(1))  # joins the open transaction
             # the write lock is held: a reader still sees the committed state at once
-            assert [p.note for p in reader.poses()] == ["pose 0"]
-            assert reader.pose_count() == 1
-        assert reader.pose_count() == 2
+            assert [p.note for p in reader.poses.rows()] == ["pose 0"]
+            assert reader.poses.count() == 1
+        assert reader.poses.count() == 2
     finally:
         writer.close()
         reader.close()
@@ -163,14 +163,14 @@ def test_a_second_writer_waits_for_the_lock(tmp_path):
     first, second = open_store(path), open_store(path)
     done = []
     try:
-        with first._write() as conn:
-            first._insert_pose(conn, _pose(1), "2026-01-01T00:00:00Z")
-            t = threading.Thread(target=lambda: done.append(second.add_pose(_pose(2))))
+        with first.transaction():
+            first.poses.add(_pose(1))  # joins the open transaction
+            t = threading.Thread(target=lambda: done.append(second.poses.add(_pose(2))))
             t.start()
             time.sleep(0.3)
         t.join(30)
         assert len(done) == 1
-        assert [p.note for p in first.poses()] == ["pose 1", "pose 2"]
+        assert [p.note for p in first.poses.rows()] == ["pose 1", "pose 2"]
     finally:
         first.close()
         second.close()
@@ -187,8 +187,8 @@ _WRITER = textwrap.dedent(
         recs = [PoseRecord(hole="A1", height_mm=0.0, x_m=k * 1e-3, y_m=-k * 1e-3, z_m=0.0,
                            count1=k % 1024, count2=j, count3=(k * 7) % 1024, note=f"{k}:{j}")
                 for j in range(3)]
-        ids = store.add_poses(recs)
-        single = store.add_pose(recs[0].model_copy(update={"note": f"{k}:single"}))
+        ids = store.poses.add_many(recs)
+        single = store.poses.add(recs[0].model_copy(update={"note": f"{k}:single"}))
         print(*ids, single, flush=True)
     """
 )
@@ -213,7 +213,7 @@ def test_kill_9_of_a_writer_loses_no_committed_pose_and_leaves_no_partial_one(tm
         proc.wait(30)
         proc.stdout.close()
     with open_store(path) as s:
-        rows = s.poses(include_excluded=True)
+        rows = s.poses.rows(include_excluded=True)
     by_id = {p.id: p for p in rows}
     assert set(printed) <= set(by_id)
     groups: dict[int, list[str]] = {}
@@ -238,7 +238,7 @@ def test_concurrent_first_opens_apply_the_schema_once(tmp_path):
     def opener():
         try:
             s = open_store(path)
-            results.append(s.pose_count())
+            results.append(s.poses.count())
             s.close()
         except Exception as err:  # noqa: BLE001 - any failure of a thread is reported below
             errors.append(err)
@@ -270,16 +270,16 @@ def test_non_finite_report_numbers_are_stored_as_null(store):
 
 
 def test_transaction_groups_calls_all_or_nothing(store):
-    pid = store.add_pose(_pose(1))
+    pid = store.poses.add(_pose(1))
     with pytest.raises(RuntimeError), store.transaction():
-        store.exclude_pose(pid, "outlier")
+        store.poses.exclude(pid, "outlier")
         _calibrate(store, True)
         raise RuntimeError("the fit was refused after all")
-    assert not store.pose(pid).excluded and store.calibrations.rows() == []
+    assert not store.poses.get(pid).excluded and store.calibrations.rows() == []
     with store.transaction():
-        store.exclude_pose(pid, "outlier")
+        store.poses.exclude(pid, "outlier")
         cid = _calibrate(store, True)
-    assert store.pose(pid).excluded and store.calibrations.active().id == cid
+    assert store.poses.get(pid).excluded and store.calibrations.active().id == cid
 
 
 def test_an_older_database_is_upgraded_in_place(tmp_path):
@@ -294,7 +294,7 @@ def test_an_older_database_is_upgraded_in_place(tmp_path):
         assert [m.name for m in migrations.pending(s.db)] == []
         (session,) = s.sessions.rows()
         assert session.source == "capture" and session.source_sha256 is None
-        sid, _ = s.import_poses([_pose(1)], source_file="p.csv", source_sha256="ab" * 32)
+        sid, _ = s.poses.import_records([_pose(1)], ImportSource(source_file="p.csv", source_sha256="ab" * 32))
         assert [x.id for x in s.sessions.imports_of("ab" * 32)] == [sid]
 
 
@@ -320,13 +320,13 @@ def test_every_stored_time_has_one_format_and_older_rows_still_read(store):
 
     from daq.timestamps import utc_now
 
-    new = store.add_pose(_pose(1, host_utc=utc_now()))
-    store.exclude_pose(new, "bumped")
-    old = store.add_pose(_pose(2, host_utc="2026-01-01T00:00:00.000001+00:00"))  # as older rows hold it
-    pose = store.pose(new)
+    new = store.poses.add(_pose(1, host_utc=utc_now()))
+    store.poses.exclude(new, "bumped")
+    old = store.poses.add(_pose(2, host_utc="2026-01-01T00:00:00.000001+00:00"))  # as older rows hold it
+    pose = store.poses.get(new)
     for text in (pose.host_utc, pose.created_utc, pose.excluded_utc):
         assert text.endswith("Z") and datetime.fromisoformat(text).tzinfo == UTC
-    assert datetime.fromisoformat(store.pose(old).host_utc) == datetime(2026, 1, 1, 0, 0, 0, 1, UTC)
+    assert datetime.fromisoformat(store.poses.get(old).host_utc) == datetime(2026, 1, 1, 0, 0, 0, 1, UTC)
 
 
 def test_a_calibration_stored_in_the_old_shape_loads_typed(store):
@@ -442,9 +442,9 @@ def test_every_activation_is_an_audit_row_from_the_calibration_before(store):
 
 
 def test_the_audit_trail_is_general_typed_and_never_changed(store):
-    pid = store.add_pose(_pose(1))
+    pid = store.poses.add(_pose(1))
     with store.transaction():
-        store.exclude_pose(pid, "probe slipped", actor="ana")  # writes its own audit row
+        store.poses.exclude(pid, "probe slipped", actor="ana")  # writes its own audit row
         aid = store.audit.add("note", actor="ana", pose_id=pid, reason="seen on the plate map",
                               detail={"session_id": 3, "spread": float("nan")})
     excluded, row = store.audit.rows(pose_id=pid)
@@ -452,8 +452,8 @@ def test_the_audit_trail_is_general_typed_and_never_changed(store):
                                                                                     "probe slipped")
     assert (row.id, row.action, row.actor, row.pose_id) == (aid, "note", "ana", pid)
     assert row.detail == {"session_id": 3, "spread": None}  # JSON has no NaN
-    store.exclude_pose(pid, "again")  # already excluded: its first reason and row stay
-    assert store.pose(pid).excluded_reason == "probe slipped" and len(store.audit.rows(action="exclude")) == 1
+    store.poses.exclude(pid, "again")  # already excluded: its first reason and row stay
+    assert store.poses.get(pid).excluded_reason == "probe slipped" and len(store.audit.rows(action="exclude")) == 1
     assert store.audit.rows(action="include") == []
     for sql in ("DELETE FROM audit", "UPDATE audit SET actor = 'eve'"):
         with pytest.raises(sqlite3.IntegrityError, match="never"):
@@ -461,14 +461,14 @@ def test_the_audit_trail_is_general_typed_and_never_changed(store):
     with pytest.raises(ValueError, match="lowercase word"):
         store.audit.add("Drop table")
     with pytest.raises(RuntimeError), store.transaction():  # part of the change it records
-        store.include_pose(pid, actor="ana")
+        store.poses.include(pid, actor="ana")
         raise RuntimeError("refused")
-    assert store.audit.rows(action="include") == [] and store.pose(pid).excluded
-    store.include_pose(pid, actor="ben", reason="the slip was in another pose")
+    assert store.audit.rows(action="include") == [] and store.poses.get(pid).excluded
+    store.poses.include(pid, actor="ben", reason="the slip was in another pose")
     (back,) = store.audit.rows(action="include")
     assert (back.actor, back.reason, back.detail) == ("ben", "the slip was in another pose",
                                                       {"excluded_reason": "probe slipped"})
-    assert not store.pose(pid).excluded
+    assert not store.poses.get(pid).excluded
 
 
 def test_a_release_and_a_revoke_are_audited_and_the_calibration_before_comes_back(store):
@@ -508,7 +508,7 @@ def test_a_certificate_number_is_issued_once_per_calibration_and_verification(st
 def test_a_session_keeps_its_temperature(store):
     sid = store.sessions.start(NewSession(operator="ana", temperature_c=20.5))
     assert store.sessions.get(sid).temperature_c == 20.5
-    isid, _ = store.import_poses([_pose(1)], temperature_c=19.0)
+    isid, _ = store.poses.import_records([_pose(1)], ImportSource(temperature_c=19.0))
     assert store.sessions.get(isid).temperature_c == 19.0
 
 
@@ -518,7 +518,7 @@ def test_a_session_records_the_plate_setup_its_station_names(store):
     first = StationConfig()
     reclamped = first.model_copy(update={"plate": first.plate.model_copy(update={"setup": 2})})
     sid = store.sessions.start(NewSession(operator="ana", station_json=reclamped.model_dump_json()))
-    isid, _ = store.import_poses([_pose(1)], station_json=first.model_dump_json())
+    isid, _ = store.poses.import_records([_pose(1)], ImportSource(station_json=first.model_dump_json()))
     bare = store.sessions.start(NewSession(operator="ana"))
     older = store.sessions.start(NewSession(station_json=json.dumps({"plate": {"rows": 15}})))  # before the setting
     assert [store.sessions.get(i).plate_setup for i in (sid, isid, bare, older)] == [2, 1, None, None]
@@ -547,27 +547,27 @@ def test_the_certificate_gives_a_session_its_monotonic_duration_and_says_the_clo
 def test_copies_of_a_pose_count_once_as_locations(tmp_path):
     rec = {"hole": "A1", "height_mm": 0.0, "x_m": -0.3, "y_m": -0.14, "z_m": 0.0, "elbow": "up", "count1": 1, "count2": 2, "count3": 3}
     with open_store(tmp_path / "a.sqlite") as store:
-        ids = store.import_poses([PoseRecord(**rec), PoseRecord(**rec), PoseRecord(**{**rec, "elbow": "down"}),
+        ids = store.poses.import_records([PoseRecord(**rec), PoseRecord(**rec), PoseRecord(**{**rec, "elbow": "down"}),
                                   PoseRecord(**{**rec, "hole": "B1", "x_m": -0.28})])[1]
-        assert store.pose_count() == 4 and store.location_count() == 3
-        store.exclude_pose(ids[3], "test")
-        assert store.location_count() == 2
+        assert store.poses.count() == 4 and store.poses.location_count() == 3
+        store.poses.exclude(ids[3], "test")
+        assert store.poses.location_count() == 2
 
 
 def test_sessions_record_their_probe_and_poses_their_spreads(tmp_path):
     rec = {"hole": "A1", "height_mm": 0.0, "x_m": -0.3, "y_m": -0.14, "z_m": 0.0, "elbow": "up", "count1": 1, "count2": 2, "count3": 3}
     with open_store(tmp_path / "a.sqlite") as store:
-        sid, _ = store.import_poses([PoseRecord(**rec, sd1_counts=0.5, sd2_counts=0.0, sd3_counts=1.5,
+        sid, _ = store.poses.import_records([PoseRecord(**rec, sd1_counts=0.5, sd2_counts=0.0, sd3_counts=1.5,
                                                 spread1_counts=1, spread2_counts=0, spread3_counts=4)],
-                                    probe_id="probe-B", probe_length_m=0.152)
-        store.import_poses([PoseRecord(**{**rec, "elbow": "down"})])
+            ImportSource(probe_id="probe-B", probe_length_m=0.152))
+        store.poses.import_records([PoseRecord(**{**rec, "elbow": "down"})])
         assert store.sessions.get(sid).probe_id == "probe-B" and store.sessions.get(sid).probe_length_m == 0.152
-        cols = store.pose_columns()
+        cols = store.poses.columns()
         assert cols.probes == ("probe-B", None) and cols.sessions == (sid, sid + 1)
         assert cols.sd_counts[0].tolist() == [0.5, 0.0, 1.5] and np.all(np.isnan(cols.sd_counts[1]))
-        light = store.pose_columns(extras=False)  # what a report reads: the same poses, without the extras
+        light = store.poses.columns(extras=False)  # what a report reads: the same poses, without the extras
         assert light.ids.tolist() == cols.ids.tolist() and np.array_equal(light.counts, cols.counts)
         assert np.array_equal(light.targets_m, cols.targets_m) and light.elbows == cols.elbows
         assert light.holes == cols.holes and light.heights_mm == cols.heights_mm
         assert light.sessions == () and light.sd_counts is None and light.probes == ()
-        assert store.poses()[0].spread3_counts == 4
+        assert store.poses.rows()[0].spread3_counts == 4

@@ -39,7 +39,7 @@ def test_a_confirmed_pose_is_in_the_database_file_itself(tmp_path):
     db = tmp_path / "station.sqlite"
     with open_store(db) as store:
         for i in range(3):
-            store.add_pose(_pose(i))
+            store.poses.add(_pose(i))
             assert _in_the_file_alone(db, tmp_path) == i + 1  # not only in the log
 
 
@@ -47,47 +47,47 @@ def test_a_log_cut_short_under_the_store_loses_no_confirmed_pose(tmp_path, caplo
     db = tmp_path / "station.sqlite"
     store = open_store(db)
     for i in range(5):
-        store.add_pose(_pose(i))
+        store.poses.add(_pose(i))
     os.truncate(str(db) + "-wal", 0)  # truncate -s 0 DB-wal
     with caplog.at_level(logging.WARNING, logger="armcal.store"):
-        store.add_pose(_pose(5))
+        store.poses.add(_pose(5))
     assert "was cut short or rewritten while in use" in caplog.text and "nothing lost" in caplog.text
     assert _in_the_file_alone(db, tmp_path) == 6
     store.close()
     with open_store(db) as reopened:
-        assert reopened.pose_count() == 6 and reopened.integrity_problem() is None
+        assert reopened.poses.count() == 6 and reopened.integrity_problem() is None
 
 
 def test_a_log_cut_short_before_its_checkpoint_refuses_and_names_what_it_lost(tmp_path):
     db = tmp_path / "station.sqlite"
     store = open_store(db)
-    store.add_pose(_pose(0))
+    store.poses.add(_pose(0))
     reader = sqlite3.connect(db, isolation_level=None)
     reader.execute("BEGIN")
     reader.execute("SELECT count(*) FROM poses").fetchone()  # an older snapshot holds the checkpoint back
-    held = store.add_pose(_pose(1))
+    held = store.poses.add(_pose(1))
     os.truncate(str(db) + "-wal", 0)
     reader.execute("COMMIT")
     reader.close()
     with pytest.raises(DatabaseGone, match=rf"cut short .*is lost \(poses {held}\): nothing stored"):
-        store.add_pose(_pose(2))
+        store.poses.add(_pose(2))
     with pytest.raises(DatabaseGone):  # and every write after it
-        store.add_pose(_pose(3))
+        store.poses.add(_pose(3))
     store.close()
 
 
 def test_a_deleted_index_and_a_second_writer_lose_no_exclusion(tmp_path):
     db = tmp_path / "station.sqlite"
     daemon = open_store(db)
-    ids = daemon.add_poses([_pose(i) for i in range(4)])
+    ids = daemon.poses.add_many([_pose(i) for i in range(4)])
     os.unlink(str(db) + "-shm")  # rm DB-shm
     with open_store(db) as second:  # armcal exclude, while the daemon serves
-        second.exclude_pose(ids[1], "wrong hole", actor="ana")
+        second.poses.exclude(ids[1], "wrong hole", actor="ana")
     with pytest.raises(DatabaseGone, match=r"write-ahead log's index .* was deleted while in use"):
-        daemon.add_pose(_pose(9))
+        daemon.poses.add(_pose(9))
     daemon.close()
     with open_store(db) as reopened:
-        assert reopened.pose(ids[1]).excluded and reopened.pose_count() == 3
+        assert reopened.poses.get(ids[1]).excluded and reopened.poses.count() == 3
         assert [a.action for a in reopened.audit.rows(pose_id=ids[1])] == ["exclude"]
 
 
@@ -95,17 +95,17 @@ def test_a_database_with_a_second_name_is_refused_under_both(tmp_path):
     db = tmp_path / "station.sqlite"
     daemon = open_store(db)
     daemon.serve_exclusively()
-    daemon.add_pose(_pose(0))
+    daemon.poses.add(_pose(0))
     other = tmp_path / "copy.sqlite"
     os.link(db, other)
     for name in (other, db):
         with pytest.raises(StorageError, match=r"has 2 names \(a hard link to it exists\): refused"):
             open_store(name, create=False)
     with pytest.raises(StorageError, match="a hard link to it was made"):
-        daemon.add_pose(_pose(1))
+        daemon.poses.add(_pose(1))
     other.unlink()
-    daemon.add_pose(_pose(2))  # the refusal lasts as long as the other name
-    assert daemon.pose_count() == 2
+    daemon.poses.add(_pose(2))  # the refusal lasts as long as the other name
+    assert daemon.poses.count() == 2
     daemon.close()
 
 

@@ -47,15 +47,15 @@ def test_new_empty_and_older_armcal_files_open_and_are_claimed(tmp_path):
     empty = tmp_path / "empty.sqlite"
     empty.touch()
     with open_store(empty) as store:
-        store.add_pose(_pose(0))
+        store.poses.add(_pose(0))
     older = tmp_path / "older.sqlite"
     with open_store(older) as store:
-        store.add_pose(_pose(0))
+        store.poses.add(_pose(0))
         store.db.conn.execute("PRAGMA application_id = 0")  # as armcal wrote it before the id existed
         store.db.conn.execute("PRAGMA user_version = 0")
     for path in (empty, older):
         with open_store(path) as store:
-            assert store.pose_count() == 1
+            assert store.poses.count() == 1
             app_id = store.db.conn.execute("PRAGMA application_id").fetchone()[0]
             nonce = store.db.conn.execute("PRAGMA user_version").fetchone()[0]
         assert app_id == ARMCAL_APPLICATION_ID and nonce != 0
@@ -65,13 +65,13 @@ def test_new_empty_and_older_armcal_files_open_and_are_claimed(tmp_path):
 def test_a_deleted_write_ahead_log_stops_writes_and_keeps_what_was_confirmed(tmp_path):
     db = tmp_path / "station.sqlite"
     store = open_store(db)
-    confirmed = [store.add_pose(_pose(i)) for i in range(5)]
+    confirmed = [store.poses.add(_pose(i)) for i in range(5)]
     os.unlink(str(db) + "-wal")
     with pytest.raises(DatabaseGone, match=r"write-ahead log .* was deleted while in use: nothing stored"):
-        store.add_pose(_pose(9))
+        store.poses.add(_pose(9))
     assert "write-ahead log" in (store.gone or "")
     with pytest.raises(DatabaseGone):  # and every write after it
-        store.add_pose(_pose(10))
+        store.poses.add(_pose(10))
     # a crash now must not lose the five confirmed poses: they were moved into the file itself
     assert _count(db) == len(confirmed)
     store.close()
@@ -81,12 +81,12 @@ def test_a_deleted_write_ahead_log_stops_writes_and_keeps_what_was_confirmed(tmp
 def test_a_replaced_write_ahead_log_stops_writes(tmp_path):
     db = tmp_path / "station.sqlite"
     store = open_store(db)
-    store.add_pose(_pose(0))
+    store.poses.add(_pose(0))
     wal = tmp_path / "station.sqlite-wal"
     shutil.copy(wal, tmp_path / "copy")
     os.replace(tmp_path / "copy", wal)
     with pytest.raises(DatabaseGone, match=r"write-ahead log .* was replaced while in use"):
-        store.add_pose(_pose(1))
+        store.poses.add(_pose(1))
     store.close()
 
 
@@ -95,18 +95,18 @@ def test_a_database_copied_over_in_place_is_noticed_and_the_copy_survives(tmp_pa
     db = tmp_path / "station.sqlite"
     backup = tmp_path / "backup.sqlite"
     with open_store(backup) as b:
-        b.add_poses([_pose(i) for i in range(backup_poses)])
+        b.poses.add_many([_pose(i) for i in range(backup_poses)])
     store = open_store(db)
-    store.add_poses([_pose(i) for i in range(60)])
+    store.poses.add_many([_pose(i) for i in range(60)])
     with open(backup, "rb") as src, open(db, "r+b") as dst:  # cp backup.sqlite station.sqlite
         dst.truncate(0)
         shutil.copyfileobj(src, dst)
     with pytest.raises(DatabaseGone, match=r"overwritten in place|shrank"):
-        store.add_pose(_pose(99))
+        store.poses.add(_pose(99))
     store.close()
     # the backup's poses are what the path holds now, whole
     with open_store(db) as reopened:
-        assert reopened.pose_count() == backup_poses
+        assert reopened.poses.count() == backup_poses
         assert reopened.integrity_problem() is None
     assert list(tmp_path.glob("station.sqlite-wal.orphaned-*"))  # the old log, kept aside, never replayed
 
@@ -114,7 +114,7 @@ def test_a_database_copied_over_in_place_is_noticed_and_the_copy_survives(tmp_pa
 def test_a_damaged_file_fails_the_quick_check(tmp_path):
     db = tmp_path / "station.sqlite"
     with open_store(db) as store:
-        store.add_poses([_pose(i) for i in range(300)])
+        store.poses.add_many([_pose(i) for i in range(300)])
         store.db.conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
         assert store.integrity_problem() is None
     data = bytearray(db.read_bytes())
@@ -130,25 +130,25 @@ def test_a_damaged_file_fails_the_quick_check(tmp_path):
 
 def test_pose_counts_kept_by_triggers_agree_with_the_rows(tmp_path):
     with open_store(tmp_path / "s.sqlite") as store:
-        ids = store.add_poses([_pose(i) for i in range(7)])
-        store.add_pose(_pose(20).model_copy(update={"purpose": "verification"}))
-        store.exclude_pose(ids[0], "wrong hole")
-        store.exclude_pose(ids[1], "wrong hole")
-        store.include_pose(ids[1])
-        store.import_poses([_pose(30), _pose(31)])
+        ids = store.poses.add_many([_pose(i) for i in range(7)])
+        store.poses.add(_pose(20).model_copy(update={"purpose": "verification"}))
+        store.poses.exclude(ids[0], "wrong hole")
+        store.poses.exclude(ids[1], "wrong hole")
+        store.poses.include(ids[1])
+        store.poses.import_records([_pose(30), _pose(31)])
 
         def truth(where):
             return store.db.conn.execute(f"SELECT count(*) FROM poses WHERE {where}").fetchone()[0]
 
-        assert store.pose_count() == truth("excluded = 0 AND purpose = 'calibration'") == 8
-        assert store.pose_count(include_excluded=True) == truth("purpose = 'calibration'") == 9
-        assert store.pose_count(purpose="verification") == 1
-        assert store.pose_count(include_excluded=True, purpose=None) == truth("1") == 10
-        assert store.tags_at("C7", 40.0) == []  # no elbow known: not a location yet
-        upped = store.add_pose(_pose(40).model_copy(update={"elbow": "up"}))
-        assert store.tags_at("C7", 40.0) == [("C7", 40.0, "up", upped)]
-        store.exclude_pose(upped, "undone")
-        assert store.tags_at("C7", 40.0) == [] and store.tags_at("C7", 0.0) == []
+        assert store.poses.count() == truth("excluded = 0 AND purpose = 'calibration'") == 8
+        assert store.poses.count(include_excluded=True) == truth("purpose = 'calibration'") == 9
+        assert store.poses.count(purpose="verification") == 1
+        assert store.poses.count(include_excluded=True, purpose=None) == truth("1") == 10
+        assert store.poses.tags_at("C7", 40.0) == []  # no elbow known: not a location yet
+        upped = store.poses.add(_pose(40).model_copy(update={"elbow": "up"}))
+        assert store.poses.tags_at("C7", 40.0) == [("C7", 40.0, "up", upped)]
+        store.poses.exclude(upped, "undone")
+        assert store.poses.tags_at("C7", 40.0) == [] and store.poses.tags_at("C7", 0.0) == []
 
 
 def test_a_station_written_before_the_counts_existed_gets_them_right(tmp_path):
@@ -166,9 +166,9 @@ def test_a_station_written_before_the_counts_existed_gets_them_right(tmp_path):
     db.conn.commit()
     db.close()
     with open_store(path) as store:
-        assert store.pose_count() == 4 and store.pose_count(include_excluded=True) == 5
-        store.add_pose(_pose(9))
-        assert store.pose_count() == 5
+        assert store.poses.count() == 4 and store.poses.count(include_excluded=True) == 5
+        store.poses.add(_pose(9))
+        assert store.poses.count() == 5
 
 
 def test_location_counts_kept_by_triggers_agree_with_the_rows(tmp_path):
@@ -187,11 +187,11 @@ def test_location_counts_kept_by_triggers_agree_with_the_rows(tmp_path):
             i = int(rng.integers(6))
             rec = _pose(i).model_copy(update={"elbow": ("up", "down", None)[int(rng.integers(3))],
                                               "purpose": ("calibration", "verification")[int(rng.integers(2))]})
-            ids.append(store.add_pose(rec))
+            ids.append(store.poses.add(rec))
             if step % 7 == 3:
-                store.exclude_pose(ids[int(rng.integers(len(ids)))], "undone")
+                store.poses.exclude(ids[int(rng.integers(len(ids)))], "undone")
             if step % 11 == 5:
-                store.include_pose(ids[int(rng.integers(len(ids)))])
+                store.poses.include(ids[int(rng.integers(len(ids)))])
             for purpose in ("calibration", "verification"):
-                assert store.location_count(purpose) == distinct(purpose), (step, purpose)
-        assert store.location_count("calibration") > 0
+                assert store.poses.location_count(purpose) == distinct(purpose), (step, purpose)
+        assert store.poses.location_count("calibration") > 0

@@ -76,7 +76,7 @@ def test_the_printed_url_puts_the_token_in_a_strict_httponly_cookie(station):
 def test_a_change_needs_the_token_in_a_header_not_only_the_cookie(station):
     """A page of another site can make the browser post a form with the cookie, never with the header."""
     with open_store(station.settings.db) as store:
-        before = store.pose_count(purpose=None)
+        before = store.poses.count(purpose=None)
     tag = {"hole": "C7", "height_mm": 40.0}
     for headers in (cookie(station), {**cookie(station), "x-armcal-token": "wrong"}):
         status, _, body = call(station.base + "/api/capture", "POST", tag, headers)
@@ -84,7 +84,7 @@ def test_a_change_needs_the_token_in_a_header_not_only_the_cookie(station):
     status, _, body = call(station.base + "/api/cancel", "POST", {}, cookie(station))
     assert (status, body) == (401, b"")
     with open_store(station.settings.db) as store:
-        assert store.pose_count(purpose=None) == before
+        assert store.poses.count(purpose=None) == before
 
 
 @pytest.mark.timeout(120)
@@ -105,12 +105,12 @@ def test_the_station_lists_every_hole_of_the_plate(station):
 ])
 def test_a_bad_capture_body_is_one_message_and_stores_nothing(station, body, words):
     with open_store(station.settings.db) as store:
-        before = store.pose_count(purpose=None)
+        before = store.poses.count(purpose=None)
     status, _, raw = call(station.base + "/api/capture", "POST", body, both(station))
     err = json.loads(raw)["error"]
     assert status == 400 and words in err["message"] and "\n" not in err["message"]
     with open_store(station.settings.db) as store:
-        assert store.pose_count(purpose=None) == before
+        assert store.poses.count(purpose=None) == before
 
 
 @pytest.mark.timeout(120)
@@ -126,7 +126,7 @@ def test_the_plan_and_the_readiness_rule(station):
     plan = json.loads(raw)
     assert status == 200 and len(plan["plan"]) == 3 and plan["current_max_u_mm"] > 0
     with open_store(station.settings.db) as store:
-        rule = calibration_readiness(store.pose_count(), store.location_count())  # the one rule
+        rule = calibration_readiness(store.poses.count(), store.poses.location_count())  # the one rule
     assert plan["readiness"]["reason"] == rule.reason and plan["readiness"]["ok"] == rule.ok
     assert plan["readiness"]["needed"] == MIN_POSES_TO_CALIBRATE
     for bad in ("0", "31", "%D9%A3", "x", "1_0"):

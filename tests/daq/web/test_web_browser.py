@@ -40,7 +40,7 @@ def page(station, browser):
 
 def poses(station) -> list:
     with open_store(station.settings.db) as store:
-        return store.poses(include_excluded=True, purpose=None)
+        return store.poses.rows(include_excluded=True, purpose=None)
 
 
 def rest(station, hole: str, height_mm: float, elbow: str = "up") -> None:
@@ -108,7 +108,7 @@ def test_a_capture_from_the_page_is_stored_and_drawn(station, page):
     page.locator(f'tr:not(.excluded)[data-pose="{new.id}"] [data-testid="exclude"]').wait_for(timeout=WAIT_MS)
     with open_store(station.settings.db) as store:
         trail = [(a.action, a.actor, a.reason) for a in store.audit.rows(pose_id=new.id)]
-        assert not store.pose(new.id).excluded
+        assert not store.poses.get(new.id).excluded
     assert trail == [("exclude", login, "probe slipped"), ("include", login, "it had not")]
     page.click('[data-testid="tab-station"]')
 

@@ -16,6 +16,7 @@ from daq.nightly.run import calibrate_and_promote
 from daq.service.capture import verification_plan
 from daq.settings import Settings
 from daq.store.storage import PoseRecord, open_store
+from daq.store.tables import ImportSource
 from daq.web.grants import grant
 
 STATION = StationConfig()
@@ -35,12 +36,13 @@ def lab(tmp_path_factory):
     db = tmp / "armcal.sqlite"
     true = perturbed_arm(STATION, np.random.default_rng(4))
     with open_store(db) as store:
-        store.import_poses(_records(true, capture_plan(STATION, 24, np.random.default_rng(1)), 1),
-                           operator="kim <i>x</i>")
+        store.poses.import_records(_records(true, capture_plan(STATION, 24, np.random.default_rng(1)), 1),
+            ImportSource(operator="kim <i>x</i>"))
         vplan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(STATION)]
-        store.import_poses(_records(true, vplan, 2, purpose="verification"), operator="kim")
+        store.poses.import_records(_records(true, vplan, 2, purpose="verification"),
+            ImportSource(operator="kim"))
         cid = calibrate_and_promote(store, STATION).calibration_id
-        store.exclude_pose(store.poses()[0].id, "tip slipped")
+        store.poses.exclude(store.poses.rows()[0].id, "tip slipped")
     settings = Settings(db=db, socket=tmp / "no-daemon.sock")
     proc = start_web(settings, "--port", "0")
     try:
@@ -215,7 +217,7 @@ def test_exclude_and_include_with_a_reason_and_an_audit_row_naming_the_login(lab
     assert status == 200 and json.loads(body)["excluded"] is False
     with open_store(db) as store:
         trail = [(a.action, a.actor, a.reason) for a in store.audit.rows(pose_id=pid)]
-        assert not store.pose(pid).excluded
+        assert not store.poses.get(pid).excluded
     assert trail == [("exclude", login, "probe slipped"), ("include", login, "it was fine")]
 
 

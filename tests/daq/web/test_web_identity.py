@@ -17,6 +17,7 @@ from test_web_bounds import request
 from calibrate.errors import ConfigError, InputError
 from daq.settings import Settings
 from daq.store.storage import PoseRecord, open_store
+from daq.store.tables import ImportSource
 from daq.web.app import make_app
 from daq.web.grants import GrantBook, Identity, grant, read_grants, revoke, token_hash
 from daq.web.security import cookie_header
@@ -30,9 +31,10 @@ def lab(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("identity")
     db = tmp / "armcal.sqlite"
     with open_store(db) as store:
-        store.import_poses([PoseRecord(hole=h, height_mm=0.0, elbow="up", x_m=0.1, y_m=0.2, z_m=0.0,
-                                       count1=1, count2=2, count3=3) for h in ("C7", "D8")], operator="kim")
-        pids = [p.id for p in store.poses()]
+        store.poses.import_records([PoseRecord(hole=h, height_mm=0.0, elbow="up", x_m=0.1, y_m=0.2, z_m=0.0,
+                                       count1=1, count2=2, count3=3) for h in ("C7", "D8")],
+            ImportSource(operator="kim"))
+        pids = [p.id for p in store.poses.rows()]
     tokens = tmp / "web-tokens.json"
     ana, _ = grant(tokens, "ana", True, "2026-12-24T10:00:00Z")
     lee, _ = grant(tokens, "lee", False, "2026-12-24T10:01:00Z")
