@@ -57,12 +57,12 @@ def pose_row(p: StoredPose, repeat_of: int | None, excluded_by: str | None) -> d
 def pose_rows(store: Store, which: PoseFilter, page_size: int = 1000) -> Iterator[dict[str, Any]]:
     """Every pose of ``which`` as :func:`pose_row`, oldest first, read a page at a time as it is asked
     for (a million poses: one page of them in memory, and the first printed before the last is read)."""
-    from daq.store.queries import RepeatFinder, excluded_by, iter_pose_pages
+    from daq.store.queries import RepeatFinder, iter_pose_pages
 
     with RepeatFinder() as repeats:
         for page in iter_pose_pages(store, which, page_size):
             firsts = repeats.page(page)
-            by = excluded_by(store, [p.id for p in page if p.excluded])
+            by = store.audit.excluded_by([p.id for p in page if p.excluded])
             for p, first in zip(page, firsts):
                 yield pose_row(p, first, by.get(p.id))
 

@@ -84,7 +84,7 @@ from daq.service.requests import (
     UndoRequest,
 )
 from daq.settings import Settings
-from daq.store.queries import active_head, marks, session_pose_count
+from daq.store.queries import marks, session_pose_count
 from daq.store.storage import PoseRecord, Store, open_store
 from daq.store.tables import NewSession
 
@@ -386,7 +386,7 @@ class StationService:
         now = time.monotonic()
         if cached and not refresh and now - cached[0] < MODEL_REFRESH_S:
             return cached[1]
-        cal = active_head(self._db())  # without the ids of the poses it was fitted to
+        cal = self._db().calibrations.active_head()  # without the ids of the poses it was fitted to
         s = self.settings
         # the parameter covariance the tip's ± carries (None: the prior, as armcal measure)
         self._model_covariance = cal.record.fit.covariance_matrix if cal is not None else None
@@ -876,7 +876,7 @@ class StationService:
         """Where the active calibration predicts its length error largest (none without one)."""
         from calibrate.worst_case import weak_locations
 
-        cal = active_head(self._db())
+        cal = self._db().calibrations.active_head()
         cov = None if cal is None else cal.record.fit.covariance_matrix
         if cal is None or cov is None:
             return []
@@ -935,7 +935,7 @@ class StationService:
         if cached is not None and cached[1] == changes and now - cached[0] < STATUS_DB_S:
             return cached[2]
         store = self._db()
-        cal = active_head(store)
+        cal = store.calibrations.active_head()
         total = store.poses.count()
         part = {
             "poses": {"stored": total, "session": session_pose_count(store, self.session_id),

@@ -34,11 +34,7 @@ from calibrate.station import StationConfig
 from daq.store.queries import (
     Marks,
     ReadingGroups,
-    active_head,
-    exclusion_changes,
     marks,
-    planned_readings,
-    readings_added,
 )
 
 if TYPE_CHECKING:
@@ -49,7 +45,7 @@ Tag = tuple[str, float, str]
 
 def model_of(store: Store, station: StationConfig) -> tuple[np.ndarray, str]:
     """The active calibration's parameters and name, or the nominal arm's."""
-    cal = active_head(store)
+    cal = store.calibrations.active_head()
     if cal is None:
         return nominal_vector(station), "nominal"
     return np.asarray(cal.values, float), f"calibration {cal.id}"
@@ -105,12 +101,12 @@ def taken_state(store: Store, station: StationConfig, params15: np.ndarray,
                   and now.last_pose_id >= before.marks.last_pose_id and now.last_audit_id >= before.marks.last_audit_id)
         if before is not None and usable:
             then = before.marks
-            state = before.plus(station, readings_added(store, then.last_pose_id, now.last_pose_id), now)
-            state = state.plus(station, exclusion_changes(store, then.last_audit_id, now.last_audit_id,
+            state = before.plus(station, store.poses.readings_added(then.last_pose_id, now.last_pose_id), now)
+            state = state.plus(station, store.audit.exclusion_changes(then.last_audit_id, now.last_audit_id,
                                                           then.last_pose_id), now)
             if state.taken.n == now.planned_poses:
                 return state
-        return fresh.plus(station, planned_readings(store), now)
+        return fresh.plus(station, store.poses.planned_readings(), now)
 
 
 def plan_for_store(store: Store | None, station: StationConfig, n: int = 5,

@@ -30,13 +30,13 @@ from __future__ import annotations
 
 import json
 import sqlite3
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
 from calibrate.errors import InputError, StorageError
 from daq.store.names import PURPOSES
-from daq.store.schema import CalibrationHead, StoredPose, StoredSession
+from daq.store.schema import CalibrationHead, StoredPose
 
 if TYPE_CHECKING:
     import numpy as np
@@ -93,6 +93,13 @@ class Page:
     rows: tuple[Any, ...]
     next_cursor: int | None
 
+    @classmethod
+    def of(cls, rows: Sequence[Any], limit: int, make: Callable[[Any], Any]) -> Page:
+        """The page of ``rows`` read with ``LIMIT limit + 1`` (one more than a page: is there a next?)."""
+        more = len(rows) > limit
+        rows = rows[:limit]
+        return cls(tuple(make(r) for r in rows), int(rows[-1]["id"]) if more else None)
+
 
 def check_page(cursor: int | None, limit: int) -> None:
     """Refuse a cursor or a limit out of range (InputError naming it)."""
@@ -102,69 +109,19 @@ def check_page(cursor: int | None, limit: int) -> None:
         raise InputError(f"limit must be 1..{MAX_PAGE}, not {limit}")
 
 
-def _keyset(terms: list[str], params: list[Any], cursor: int | None, newest_first: bool) -> str:
+def keyset(terms: list[str], params: list[Any], cursor: int | None, newest_first: bool) -> str:
+    """The ``WHERE`` (``terms`` and the cursor's) and ``ORDER BY id`` of one page by a keyset cursor."""
     if cursor is not None:
         terms.append("id < ?" if newest_first else "id > ?")
         params.append(cursor)
     return (" WHERE " + " AND ".join(terms) if terms else "") + f" ORDER BY id {'DESC' if newest_first else 'ASC'}"
 
 
-def _page(store: Store, sql: str, params: list[Any], limit: int, make: Any) -> Page:
-    rows = store._query(f"{sql} LIMIT {int(limit) + 1}", params)
-    more = len(rows) > limit
-    rows = rows[:limit]
-    return Page(tuple(make(r) for r in rows), int(rows[-1]["id"]) if more else None)
-
-
-def pose_page(store: Store, which: PoseFilter, cursor: int | None = None, limit: int = DEFAULT_PAGE,
-              newest_first: bool = False) -> Page:
-    """One page of :class:`StoredPose` (``limit`` of them) after ``cursor`` in id order.
-
-    ``cursor`` is the ``next_cursor`` of the page before (None: the first
-    page); ``newest_first`` pages from the newest pose down.
-    """
-    check_page(cursor, limit)
-    terms, params = which.where()
-    sql = "SELECT * FROM poses" + _keyset(terms, params, cursor, newest_first)
-    return _page(store, sql, params, limit, lambda r: StoredPose(**r))
-
-
-def session_page(store: Store, cursor: int | None = None, limit: int = DEFAULT_PAGE,
-                 newest_first: bool = False) -> Page:
-    """One page of :class:`StoredSession` after ``cursor`` in id order."""
-    check_page(cursor, limit)
-    terms: list[str] = []
-    params: list[Any] = []
-    sql = "SELECT * FROM sessions" + _keyset(terms, params, cursor, newest_first)
-    return _page(store, sql, params, limit, lambda r: StoredSession(**r))
-
-
-def sessions_by_id(store: Store, ids: Iterable[int]) -> dict[int, StoredSession]:
-    """The sessions with these ids (the ones a page of poses names), by id."""
-    wanted = sorted({int(i) for i in ids})
-    if not wanted:
-        return {}
-    rows = store._query("SELECT * FROM sessions WHERE id IN (SELECT value FROM json_each(?))", (json.dumps(wanted),))
-    return {int(r["id"]): StoredSession(**r) for r in rows}
-
-
-def pose_total(store: Store, which: PoseFilter) -> int:
-    """How many poses ``which`` selects: from ``pose_counts`` (kept by triggers) without a session,
-    counted on the session's index with one."""
-    if which.session_id is None:
-        terms, params = which.where()
-        sql = "SELECT coalesce(sum(n), 0) AS n FROM pose_counts" + (" WHERE " + " AND ".join(terms) if terms else "")
-    else:
-        terms, params = which.where()
-        sql = "SELECT count(*) AS n FROM poses WHERE " + " AND ".join(terms)
-    return int(store._query(sql, params)[0]["n"])
-
-
 def session_pose_count(store: Store, session_id: int | None, purpose: str | None = "calibration") -> int:
     """The non-excluded poses of one session (0 for no session), counted on its index."""
     if session_id is None:
         return 0
-    return pose_total(store, PoseFilter(session_id=session_id, purpose=purpose, excluded="no"))
+    return store.poses.total(PoseFilter(session_id=session_id, purpose=purpose, excluded="no"))
 
 
 # -------------------------------------------------------------- the plate's slots
@@ -183,25 +140,7 @@ class SlotState:
     excluded: int
 
 
-def slot_states(store: Store) -> list[SlotState]:
-    """Every tagged slot that holds a pose, with its counts (from ``slot_counts``, kept by triggers:
-    at most a few rows a slot, however many poses)."""
-    rows = store._query(
-        "SELECT hole, height_mm, elbow, sum(CASE WHEN excluded = 0 AND purpose = 'calibration' THEN n ELSE 0 END)"
-        " AS cal, sum(CASE WHEN excluded = 0 AND purpose = 'verification' THEN n ELSE 0 END) AS ver,"
-        " sum(CASE WHEN excluded = 1 THEN n ELSE 0 END) AS exc FROM slot_counts GROUP BY hole, height_mm, elbow"
-        " HAVING sum(n) > 0 ORDER BY hole, height_mm, elbow")
-    return [SlotState(str(r["hole"]), float(r["height_mm"]), str(r["elbow"]), int(r["cal"]), int(r["ver"]),
-                      int(r["exc"])) for r in rows]
-
-
 # -------------------------------------------------------------- what a plan sums
-
-
-PLANNED = ("{p}excluded = 0 AND {p}purpose = 'calibration' AND {p}hole IS NOT NULL AND {p}hole != ''"
-           " AND {p}height_mm IS NOT NULL AND {p}elbow IS NOT NULL")
-"""The poses a plan sums: non-excluded calibration poses tagged with a hole, a height and an elbow
-(``{p}``: the table's prefix); the rows of ``reading_counts``."""
 
 
 @dataclass(frozen=True)
@@ -217,8 +156,8 @@ class ReadingGroups:
         return len(self.n)
 
 
-def _groups(store: Store, sql: str, params: Sequence[Any]) -> ReadingGroups:
-    """Rows ``(count1, count2, count3, hole, height_mm, elbow, n)`` fetched a chunk at a time."""
+def read_groups(store: Store, sql: str, params: Sequence[Any]) -> ReadingGroups:
+    """The rows of a table module's grouping query, rows ``(count1, count2, count3, hole, height_mm, elbow, n)`` fetched a chunk at a time."""
     import numpy as np
 
     counts: list[np.ndarray] = []
@@ -238,37 +177,6 @@ def _groups(store: Store, sql: str, params: Sequence[Any]) -> ReadingGroups:
     return ReadingGroups(np.concatenate(counts), np.concatenate(ns), tuple(tags))
 
 
-_GROUP_COLUMNS = "count1, count2, count3, hole, height_mm, elbow"
-
-
-def planned_readings(store: Store) -> ReadingGroups:
-    """Every pose a plan sums, grouped by identical counts and slot (``reading_counts``, kept by
-    triggers: a row a distinct reading, read without grouping a million poses)."""
-    return _groups(store, f"SELECT {_GROUP_COLUMNS}, n FROM reading_counts WHERE n > 0", ())
-
-
-def readings_added(store: Store, after_id: int, through_id: int) -> ReadingGroups:
-    """The poses a plan sums with ``after_id < id <= through_id``, grouped (a range of the poses' ids)."""
-    return _groups(
-        store,
-        f"SELECT {_GROUP_COLUMNS}, count(*) FROM poses WHERE {PLANNED.format(p='')}"
-        f" AND id > ? AND id <= ? GROUP BY {_GROUP_COLUMNS}", (after_id, through_id))
-
-
-def exclusion_changes(store: Store, after_audit_id: int, through_audit_id: int,
-                      through_pose_id: int) -> ReadingGroups:
-    """The tagged calibration poses with ``id <= through_pose_id`` excluded (n = -1) or included
-    again (n = +1) by the audit rows ``after_audit_id < id <= through_audit_id``, one group an
-    audit row, in order (read from the audit rows' id range: CROSS JOIN keeps it the outer loop)."""
-    tagged = PLANNED.format(p="p.").replace("p.excluded = 0 AND ", "")
-    return _groups(
-        store,
-        f"SELECT {', '.join('p.' + c for c in _GROUP_COLUMNS.split(', '))},"
-        " CASE a.action WHEN 'exclude' THEN -1 ELSE 1 END FROM audit a CROSS JOIN poses p ON p.id = a.pose_id"
-        f" WHERE a.id > ? AND a.id <= ? AND a.action IN ('exclude', 'include') AND p.id <= ? AND {tagged}"
-        " ORDER BY a.id", (after_audit_id, through_audit_id, through_pose_id))
-
-
 @dataclass(frozen=True)
 class Marks:
     """Where the store stands: its last pose id, its last audit row, and how many poses a plan
@@ -280,46 +188,19 @@ class Marks:
 
 
 def marks(store: Store) -> Marks:
-    """The store's :class:`Marks`."""
-    row = store._query(
-        "SELECT (SELECT coalesce(max(id), 0) FROM poses) AS p, (SELECT coalesce(max(id), 0) FROM audit) AS a,"
-        " (SELECT coalesce(sum(n), 0) FROM reading_counts) AS n")[0]
-    return Marks(int(row["p"]), int(row["a"]), int(row["n"]))
+    """The store's :class:`Marks`, read in one snapshot."""
+    with store.snapshot():
+        return Marks(store.poses.last_id(), store.audit.last_id(), store.poses.planned_total())
 
 
 # -------------------------------------------------------------- calibrations
-
-
-_HEAD_COLUMNS = ("id, created_utc, method, param_set, seed, values_json, report_json, n_poses, holdout_sum_rms_m,"
-                 " sum_rms_estimated_m, active, promoted, promoted_reason, activated_utc, released_by, released_utc,"
-                 " revoked_by, revoked_utc")
-
-
-def _head(r: dict[str, Any]) -> CalibrationHead:
-    return CalibrationHead(**CalibrationHead.fields_of(r))
-
-
-def active_head(store: Store) -> CalibrationHead | None:
-    """The active calibration without its pose ids, or None (the nominal arm)."""
-    rows = store._query(f"SELECT {_HEAD_COLUMNS} FROM calibrations WHERE active = 1")
-    return _head(rows[0]) if rows else None
-
-
-def calibration_heads(store: Store, cursor: int | None = None, limit: int = DEFAULT_PAGE,
-                      newest_first: bool = False) -> Page:
-    """One page of :class:`CalibrationHead` after ``cursor`` in id order."""
-    check_page(cursor, limit)
-    terms: list[str] = []
-    params: list[Any] = []
-    sql = f"SELECT {_HEAD_COLUMNS} FROM calibrations" + _keyset(terms, params, cursor, newest_first)
-    return _page(store, sql, params, limit, _head)
 
 
 def iter_heads(store: Store) -> Iterator[CalibrationHead]:
     """Every calibration head, oldest first, a page at a time."""
     cursor: int | None = None
     while True:
-        page = calibration_heads(store, cursor, MAX_PAGE)
+        page = store.calibrations.heads(cursor, MAX_PAGE)
         yield from page.rows
         if page.next_cursor is None:
             return
@@ -352,31 +233,14 @@ class Trend:
 def trend(store: Store, limit: int = DEFAULT_TREND) -> Trend:
     """The newest ``limit`` calibrations and verifications, a few columns each (no record read)."""
     check_page(None, limit)
-    cals = store._query("SELECT id, created_utc, active, holdout_sum_rms_m FROM calibrations ORDER BY id DESC"
-                        f" LIMIT {int(limit) + 1}")
-    vers = store._query("SELECT id, created_utc, calibration_id, e_max_mm, l_max_mm, passed FROM verifications"
-                        f" ORDER BY id DESC LIMIT {int(limit) + 1}")
+    with store.snapshot():
+        cals = store.calibrations.newest_points(limit + 1)
+        vers = store.verifications.newest_points(limit + 1)
     complete = len(cals) <= limit and len(vers) <= limit
-    return Trend(
-        tuple(TrendPoint(id=r["id"], created_utc=r["created_utc"], calibration_id=r["id"], active=bool(r["active"]),
-                         holdout_sum_rms_m=r["holdout_sum_rms_m"]) for r in reversed(cals[:limit])),
-        tuple(TrendPoint(id=r["id"], created_utc=r["created_utc"], calibration_id=r["calibration_id"],
-                         e_max_mm=r["e_max_mm"], l_max_mm=r["l_max_mm"], passed=bool(r["passed"]))
-              for r in reversed(vers[:limit])),
-        complete)
+    return Trend(tuple(reversed(cals[:limit])), tuple(reversed(vers[:limit])), complete)
 
 
 # -------------------------------------------------------------- poses streamed
-
-
-def excluded_by(store: Store, pose_ids: Sequence[int]) -> dict[int, str | None]:
-    """Who made the latest exclusion of each of these poses (from the audit trail, on its pose index)."""
-    if not pose_ids:
-        return {}
-    rows = store._query(
-        "SELECT pose_id, actor FROM audit WHERE id IN (SELECT max(id) FROM audit WHERE action = 'exclude'"
-        " AND pose_id IN (SELECT value FROM json_each(?)) GROUP BY pose_id)", (json.dumps([int(i) for i in pose_ids]),))
-    return {int(r["pose_id"]): r["actor"] for r in rows}
 
 
 class RepeatFinder:
@@ -433,7 +297,7 @@ def iter_pose_pages(store: Store, which: PoseFilter, size: int = MAX_PAGE) -> It
     """Every pose of ``which`` oldest first, one page of ``size`` at a time (one query a page)."""
     cursor: int | None = None
     while True:
-        page = pose_page(store, which, cursor, size)
+        page = store.poses.page(which, cursor, size)
         if page.rows:
             yield page.rows
         if page.next_cursor is None:

@@ -358,8 +358,8 @@ class Console:
 
         def get() -> dict[str, Any]:
             store = self.store()
-            page = queries.pose_page(store, which, paging.cursor, paging.limit, paging.newest_first)
-            sessions = queries.sessions_by_id(store, {p.session_id for p in page.rows if p.session_id is not None})
+            page = store.poses.page(which, paging.cursor, paging.limit, paging.newest_first)
+            sessions = store.sessions.by_id({p.session_id for p in page.rows if p.session_id is not None})
             out = []
             for p in page.rows:
                 s = sessions.get(p.session_id) if p.session_id is not None else None
@@ -371,7 +371,7 @@ class Console:
                     "excluded_reason": p.excluded_reason, "excluded_utc": p.excluded_utc,
                     "created_utc": p.created_utc,
                 })
-            return {"poses": out, "count": len(out), "total": queries.pose_total(store, which),
+            return {"poses": out, "count": len(out), "total": store.poses.total(which),
                     "next_cursor": page.next_cursor, "order": paging.order}
         return await self._run(get)
 
@@ -390,7 +390,7 @@ class Console:
         with self._plan_lock:
             if self._slot_cache is not None and self._slot_cache[0] == mark:
                 return self._slot_cache[1]
-        found = queries.slot_states(store)
+        found = store.poses.slot_states()
         with self._plan_lock:
             self._slot_cache = (mark, found)
         return found
@@ -402,7 +402,7 @@ class Console:
             return paging
 
         def get() -> dict[str, Any]:
-            page = queries.session_page(self.store(), paging.cursor, paging.limit, paging.newest_first)
+            page = self.store().sessions.page(paging.cursor, paging.limit, paging.newest_first)
             return {"sessions": [
                 {"id": s.id, "operator": s.operator, "source": s.source, "started_utc": s.started_utc,
                  "ended_utc": s.ended_utc, "duration_s": s.duration_s,
@@ -422,7 +422,7 @@ class Console:
 
         def get() -> dict[str, Any]:
             store = self.store()
-            active = queries.active_head(store)
+            active = store.calibrations.active_head()
             # the plan changes only with the poses and the model: pages opened meanwhile share it
             key = (n, queries.marks(store), None if active is None else (active.id, active.values))
             with self._plan_lock:
@@ -448,7 +448,7 @@ class Console:
 
         def get() -> dict[str, Any]:
             store = self.store()
-            page = queries.calibration_heads(store, paging.cursor, paging.limit, paging.newest_first)
+            page = store.calibrations.heads(paging.cursor, paging.limit, paging.newest_first)
             last = store.verifications.last_of([c.id for c in page.rows], nominal=True)
             nominal = last.get(None)
             return {

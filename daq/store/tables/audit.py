@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from typing import Any
 
 from calibrate.json_safe import json_safe
+from daq.store.queries import ReadingGroups, read_groups
 from daq.store.schema import StoredAudit
 from daq.store.tables.base import Table, rowid
+from daq.store.tables.poses import GROUP_COLUMNS, PLANNED
 from daq.timestamps import utc_now
 
 
@@ -15,6 +18,7 @@ class AuditTable(Table):
     """``store.audit``: append a row (:meth:`add`), read the trail (:meth:`rows`)."""
 
     OWNS = ("audit",)
+    READS = ("poses",)  # the poses an exclusion changed, in what a plan sums
 
     def add(
         self,
@@ -88,3 +92,29 @@ class AuditTable(Table):
                         pose_id=r["pose_id"], reason=r["reason"], detail=json.loads(r["detail_json"] or "{}"))
             for r in self._read(sql, params)
         ]
+
+    def last_id(self) -> int:
+        """The id of the last audit row (0: none)."""
+        return int(self._read("SELECT coalesce(max(id), 0) AS n FROM audit")[0]["n"])
+
+    def excluded_by(self, pose_ids: Sequence[int]) -> dict[int, str | None]:
+        """Who made the latest exclusion of each of these poses (from the audit trail, on its pose index)."""
+        if not pose_ids:
+            return {}
+        rows = self._read(
+            "SELECT pose_id, actor FROM audit WHERE id IN (SELECT max(id) FROM audit WHERE action = 'exclude'"
+            " AND pose_id IN (SELECT value FROM json_each(?)) GROUP BY pose_id)",
+            (json.dumps([int(i) for i in pose_ids]),))
+        return {int(r["pose_id"]): r["actor"] for r in rows}
+
+    def exclusion_changes(self, after_audit_id: int, through_audit_id: int, through_pose_id: int) -> ReadingGroups:
+        """The tagged calibration poses with ``id <= through_pose_id`` excluded (n = -1) or included
+        again (n = +1) by the audit rows ``after_audit_id < id <= through_audit_id``, one group an
+        audit row, in order (read from the audit rows' id range: CROSS JOIN keeps it the outer loop)."""
+        tagged = PLANNED.format(p="p.").replace("p.excluded = 0 AND ", "")
+        return read_groups(
+            self._store,
+            f"SELECT {', '.join('p.' + c for c in GROUP_COLUMNS.split(', '))},"
+            " CASE a.action WHEN 'exclude' THEN -1 ELSE 1 END FROM audit a CROSS JOIN poses p ON p.id = a.pose_id"
+            f" WHERE a.id > ? AND a.id <= ? AND a.action IN ('exclude', 'include') AND p.id <= ? AND {tagged}"
+            " ORDER BY a.id", (after_audit_id, through_audit_id, through_pose_id))

@@ -13,8 +13,9 @@ from typing import Any
 from calibrate.errors import InputError, NotFound, Remedy
 from calibrate.json_safe import json_safe
 from calibrate.names import PARAM_NAMES
+from daq.store.queries import DEFAULT_PAGE, Page, TrendPoint, check_page, keyset
 from daq.store.record import CalibrationRecord
-from daq.store.schema import StoredActivation, StoredCalibration
+from daq.store.schema import CalibrationHead, StoredActivation, StoredCalibration
 from daq.store.tables.base import Table, rowid
 from daq.timestamps import utc_now
 
@@ -26,6 +27,15 @@ def strictly_after(now: str, earlier: str | None) -> str:
         return now
     later = datetime.fromisoformat(earlier.replace("Z", "+00:00")) + timedelta(microseconds=1)
     return later.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+_HEAD_COLUMNS = ("id, created_utc, method, param_set, seed, values_json, report_json, n_poses, holdout_sum_rms_m,"
+                 " sum_rms_estimated_m, active, promoted, promoted_reason, activated_utc, released_by, released_utc,"
+                 " revoked_by, revoked_utc")
+
+
+def _head(r: sqlite3.Row) -> CalibrationHead:
+    return CalibrationHead(**CalibrationHead.fields_of(dict(zip(r.keys(), r))))
 
 
 @dataclass(frozen=True)
@@ -236,3 +246,25 @@ class CalibrationsTable(Table):
             (cal.id,),
         ).fetchone()
         return None if row is None else int(row[0])
+
+    # -- heads: a calibration without the list of every pose id it was fitted to
+
+    def active_head(self) -> CalibrationHead | None:
+        """The active calibration without its pose ids, or None (the nominal arm)."""
+        rows = self._read(f"SELECT {_HEAD_COLUMNS} FROM calibrations WHERE active = 1")
+        return _head(rows[0]) if rows else None
+
+    def heads(self, cursor: int | None = None, limit: int = DEFAULT_PAGE, newest_first: bool = False) -> Page:
+        """One page of :class:`CalibrationHead` after ``cursor`` in id order."""
+        check_page(cursor, limit)
+        terms: list[str] = []
+        params: list[object] = []
+        sql = f"SELECT {_HEAD_COLUMNS} FROM calibrations" + keyset(terms, params, cursor, newest_first)
+        return Page.of(self._read(f"{sql} LIMIT {int(limit) + 1}", params), limit, _head)
+
+    def newest_points(self, limit: int) -> list[TrendPoint]:
+        """The newest ``limit`` calibrations as trend points (held-out ΣRMS), newest first."""
+        rows = self._read("SELECT id, created_utc, active, holdout_sum_rms_m FROM calibrations ORDER BY id DESC"
+                          f" LIMIT {int(limit)}")
+        return [TrendPoint(id=r["id"], created_utc=r["created_utc"], calibration_id=r["id"], active=bool(r["active"]),
+                           holdout_sum_rms_m=r["holdout_sum_rms_m"]) for r in rows]

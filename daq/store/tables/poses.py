@@ -18,6 +18,16 @@ from calibrate.errors import NotFound, StorageError
 from calibrate.progress import ProgressCallback, report_step
 from daq.store.migrations import count_rows, recount_locations
 from daq.store.names import PURPOSES
+from daq.store.queries import (
+    DEFAULT_PAGE,
+    Page,
+    PoseFilter,
+    ReadingGroups,
+    SlotState,
+    check_page,
+    keyset,
+    read_groups,
+)
 from daq.store.schema import POSE_COLUMNS, PoseRecord, StoredCalibration, StoredPose
 from daq.store.tables.base import Table, damage_words, rowid
 from daq.store.tables.pose_columns import PoseColumns, collector_paused, read_columns
@@ -32,6 +42,11 @@ _INSERT_POSE = (
     f"INSERT INTO poses ({', '.join(_POSE_INSERT_COLUMNS)}) VALUES ({', '.join('?' * len(_POSE_INSERT_COLUMNS))})"
 )
 _LAST_ID = "SELECT coalesce(max(id), 0) FROM poses"
+PLANNED = ("{p}excluded = 0 AND {p}purpose = 'calibration' AND {p}hole IS NOT NULL AND {p}hole != ''"
+           " AND {p}height_mm IS NOT NULL AND {p}elbow IS NOT NULL")
+"""The poses a plan sums: non-excluded calibration poses tagged with a hole, a height and an elbow
+(``{p}``: the table's prefix); the rows of ``reading_counts``."""
+GROUP_COLUMNS = "count1, count2, count3, hole, height_mm, elbow"
 
 
 class RowsDigest:
@@ -138,7 +153,7 @@ def _insert_many(conn: sqlite3.Connection, rows: list[list[Any]]) -> range:
 class PosesTable(Table):
     """``store.poses``: add, import, exclude and include poses; read them as rows, pages or columns; count."""
 
-    OWNS = ("poses", "pose_counts", "location_counts", "bulk_rows")
+    OWNS = ("poses", "pose_counts", "location_counts", "slot_counts", "reading_counts", "bulk_rows")
     READS = ("sessions",)  # a pose's session's probe, in the columns a fit reads
 
     # -- writes
@@ -411,3 +426,58 @@ class PosesTable(Table):
                " || ',' || CAST(round(z_m * 1e6) AS INTEGER) || ',' || coalesce(elbow, '')) AS n FROM poses WHERE "
                "excluded = 0")
         return int(self._read(sql)[0]["n"])
+
+    # -- pages, totals and what a plan sums (any size, the same cost)
+
+    def page(self, which: PoseFilter, cursor: int | None = None, limit: int = DEFAULT_PAGE,
+             newest_first: bool = False) -> Page:
+        """One page of :class:`StoredPose` (``limit`` of them) after ``cursor`` in id order.
+
+        ``cursor`` is the ``next_cursor`` of the page before (None: the first
+        page); ``newest_first`` pages from the newest pose down.
+        """
+        check_page(cursor, limit)
+        terms, params = which.where()
+        sql = "SELECT * FROM poses" + keyset(terms, params, cursor, newest_first)
+        return Page.of(self._read(f"{sql} LIMIT {int(limit) + 1}", params), limit, lambda r: StoredPose(**r))
+
+    def total(self, which: PoseFilter) -> int:
+        """How many poses ``which`` selects: from ``pose_counts`` (kept by triggers) without a session,
+        counted on the session's index with one."""
+        terms, params = which.where()
+        if which.session_id is None:
+            sql = "SELECT coalesce(sum(n), 0) AS n FROM pose_counts" + (" WHERE " + " AND ".join(terms) if terms else "")
+        else:
+            sql = "SELECT count(*) AS n FROM poses WHERE " + " AND ".join(terms)
+        return int(self._read(sql, params)[0]["n"])
+
+    def slot_states(self) -> list[SlotState]:
+        """Every tagged slot that holds a pose, with its counts (from ``slot_counts``, kept by triggers:
+        at most a few rows a slot, however many poses)."""
+        rows = self._read(
+            "SELECT hole, height_mm, elbow, sum(CASE WHEN excluded = 0 AND purpose = 'calibration' THEN n ELSE 0 END)"
+            " AS cal, sum(CASE WHEN excluded = 0 AND purpose = 'verification' THEN n ELSE 0 END) AS ver,"
+            " sum(CASE WHEN excluded = 1 THEN n ELSE 0 END) AS exc FROM slot_counts GROUP BY hole, height_mm, elbow"
+            " HAVING sum(n) > 0 ORDER BY hole, height_mm, elbow")
+        return [SlotState(str(r["hole"]), float(r["height_mm"]), str(r["elbow"]), int(r["cal"]), int(r["ver"]),
+                          int(r["exc"])) for r in rows]
+
+    def planned_readings(self) -> ReadingGroups:
+        """Every pose a plan sums, grouped by identical counts and slot (``reading_counts``, kept by
+        triggers: a row a distinct reading, read without grouping a million poses)."""
+        return read_groups(self._store, f"SELECT {GROUP_COLUMNS}, n FROM reading_counts WHERE n > 0", ())
+
+    def readings_added(self, after_id: int, through_id: int) -> ReadingGroups:
+        """The poses a plan sums with ``after_id < id <= through_id``, grouped (a range of the poses' ids)."""
+        return read_groups(
+            self._store,
+            f"SELECT {GROUP_COLUMNS}, count(*) FROM poses WHERE {PLANNED.format(p='')}"
+            f" AND id > ? AND id <= ? GROUP BY {GROUP_COLUMNS}", (after_id, through_id))
+
+    def last_id(self) -> int:
+        """The id of the last pose stored (0: none)."""
+        return int(self._read("SELECT coalesce(max(id), 0) AS n FROM poses")[0]["n"])
+
+    def planned_total(self) -> int:
+        """How many poses a plan sums (from ``reading_counts``, kept by triggers)."""
+        return int(self._read("SELECT coalesce(sum(n), 0) AS n FROM reading_counts")[0]["n"])

@@ -4,10 +4,12 @@ and the station's board (table ``station_board``): the one board this station's 
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Literal
 
 from calibrate.errors import NotFound
+from daq.store.queries import DEFAULT_PAGE, Page, check_page, keyset
 from daq.store.schema import StoredSession
 from daq.store.tables.base import Table, rowid
 from daq.timestamps import utc_now
@@ -128,6 +130,22 @@ class SessionsTable(Table):
         """The import sessions of a file with this SHA-256, oldest first."""
         rows = self._read("SELECT * FROM sessions WHERE source_sha256 = ? ORDER BY id", (source_sha256,))
         return [StoredSession(**r) for r in rows]
+
+    def page(self, cursor: int | None = None, limit: int = DEFAULT_PAGE, newest_first: bool = False) -> Page:
+        """One page of :class:`StoredSession` after ``cursor`` in id order."""
+        check_page(cursor, limit)
+        terms: list[str] = []
+        params: list[object] = []
+        sql = "SELECT * FROM sessions" + keyset(terms, params, cursor, newest_first)
+        return Page.of(self._read(f"{sql} LIMIT {int(limit) + 1}", params), limit, lambda r: StoredSession(**r))
+
+    def by_id(self, ids: Iterable[int]) -> dict[int, StoredSession]:
+        """The sessions with these ids (the ones a page of poses names), by id."""
+        wanted = sorted({int(i) for i in ids})
+        if not wanted:
+            return {}
+        rows = self._read("SELECT * FROM sessions WHERE id IN (SELECT value FROM json_each(?))", (json.dumps(wanted),))
+        return {int(r["id"]): StoredSession(**r) for r in rows}
 
 
 class StationBoardTable(Table):

@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from calibrate.json_safe import json_safe
+from daq.store.queries import TrendPoint
 from daq.store.schema import StoredVerification
 from daq.store.tables.base import Table, rowid
 from daq.timestamps import utc_now
@@ -68,3 +69,10 @@ class VerificationsTable(Table):
             + (" OR id = (SELECT max(id) FROM verifications WHERE calibration_id IS NULL)" if nominal else ""),
             (ids,))
         return {r["calibration_id"]: verification_of(r) for r in rows}
+
+    def newest_points(self, limit: int) -> list[TrendPoint]:
+        """The newest ``limit`` verifications as trend points (E and L max), newest first."""
+        rows = self._read("SELECT id, created_utc, calibration_id, e_max_mm, l_max_mm, passed FROM verifications"
+                          f" ORDER BY id DESC LIMIT {int(limit)}")
+        return [TrendPoint(id=r["id"], created_utc=r["created_utc"], calibration_id=r["calibration_id"],
+                           e_max_mm=r["e_max_mm"], l_max_mm=r["l_max_mm"], passed=bool(r["passed"])) for r in rows]

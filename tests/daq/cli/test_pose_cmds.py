@@ -117,8 +117,8 @@ def test_poses_are_read_a_page_at_a_time_as_they_are_printed(two_sessions, monke
         store.poses.exclude(ids1[3], "slipped", actor="ana")  # the repeat's first: the repeat is then the first
         store.poses.exclude(ids2[0], "slipped", actor="ben")
         pages = []
-        real = queries.pose_page
-        monkeypatch.setattr(queries, "pose_page", lambda *a, **k: pages.append(1) or real(*a, **k))
+        real = store.poses.page
+        monkeypatch.setattr(store.poses, "page", lambda *a, **k: pages.append(1) or real(*a, **k))
         rows = pose_rows(store, queries.PoseFilter(), page_size=4)
         first = next(rows)
         assert first["id"] == ids1[0] and len(pages) == 1  # one page read for the first row, not all of them

@@ -9,7 +9,6 @@ from calibrate.arm import prior_covariance
 from calibrate.params import nominal_vector
 from calibrate.station import StationConfig
 from daq.nightly.measure import measurement
-from daq.service import commands
 from daq.service.commands import StationService
 from daq.settings import Settings
 from daq.store.record import CalibrationRecord, FitRecord
@@ -21,8 +20,7 @@ COUNTS = (500, 980, 330)
 def _daemon(cal, monkeypatch):
     """A service whose store's calibration in service is ``cal`` (read as the daemon reads it: its head)."""
     service = StationService(Settings(tag_tolerance_mm=1.0, tag_tolerance_nominal_mm=8.0, station=STATION))
-    service.store = SimpleNamespace()
-    monkeypatch.setattr(commands, "active_head", lambda store: cal if store is service.store else None)
+    service.store = SimpleNamespace(calibrations=SimpleNamespace(active_head=lambda: cal))
     return service
 
 

@@ -12,7 +12,7 @@ from calibrate.station import StationConfig
 from daq.service.planning import model_of, taken_state
 from daq.store import queries
 from daq.store.migrations import LOCATION_KEY
-from daq.store.queries import PoseFilter, pose_page, pose_total, session_page, slot_states
+from daq.store.queries import PoseFilter
 from daq.store.record import CalibrationRecord, FitRecord
 from daq.store.storage import open_store
 from daq.store.tables import FittedValues, ImportSource
@@ -41,7 +41,7 @@ def _walk(store, which, limit, newest_first, between=None):
     """Every page of ``which`` in turn; ``between(i)`` runs after page ``i`` (a capture meanwhile)."""
     seen, cursor, i = [], None, 0
     while True:
-        page = pose_page(store, which, cursor, limit, newest_first)
+        page = store.poses.page(which, cursor, limit, newest_first)
         seen += [p.id for p in page.rows]
         assert len(page.rows) <= limit
         if between is not None:
@@ -60,7 +60,7 @@ def test_pages_give_every_pose_once_in_id_order_whatever_the_filter(store):
         for limit in (1, 4, 1000):
             assert _walk(store, which, limit, newest_first=False) == everything
             assert _walk(store, which, limit, newest_first=True) == everything[::-1]
-        assert pose_total(store, which) == len(everything)
+        assert store.poses.total(which) == len(everything)
 
 
 def test_poses_stored_between_pages_never_shift_a_page(tmp_path, true_arm):
@@ -80,9 +80,9 @@ def test_poses_stored_between_pages_never_shift_a_page(tmp_path, true_arm):
 @pytest.mark.parametrize(("cursor", "limit"), [(None, 0), (None, queries.MAX_PAGE + 1), (-1, 10), (2**63, 10)])
 def test_a_page_out_of_bounds_is_refused_naming_it(store, cursor, limit):
     with pytest.raises(InputError, match=r"cursor|limit"):
-        pose_page(store, PoseFilter(), cursor, limit)
+        store.poses.page(PoseFilter(), cursor, limit)
     with pytest.raises(InputError, match=r"cursor|limit"):
-        session_page(store, cursor, limit)
+        store.sessions.page(cursor, limit)
 
 
 def test_a_filter_out_of_range_is_refused():
@@ -93,9 +93,9 @@ def test_a_filter_out_of_range_is_refused():
 
 def test_sessions_page_by_the_same_rules(store):
     ids = [s.id for s in store.sessions.rows()]
-    page = session_page(store, None, 2, newest_first=True)
+    page = store.sessions.page(None, 2, newest_first=True)
     assert [s.id for s in page.rows] == ids[::-1][:2] and page.next_cursor == ids[-2]
-    assert [s.id for s in session_page(store, page.next_cursor, 2, newest_first=True).rows] == ids[::-1][2:4]
+    assert [s.id for s in store.sessions.page(page.next_cursor, 2, newest_first=True).rows] == ids[::-1][2:4]
 
 
 def test_slots_say_what_each_location_holds_as_the_poses_do(store):
@@ -104,7 +104,7 @@ def test_slots_say_what_each_location_holds_as_the_poses_do(store):
         if p.hole and p.elbow and p.height_mm is not None:
             n = want.setdefault((p.hole, p.height_mm, p.elbow), [0, 0, 0])
             n[2 if p.excluded else 0 if p.purpose == "calibration" else 1] += 1
-    got = {(s.hole, s.height_mm, s.elbow): [s.calibration, s.verification, s.excluded] for s in slot_states(store)}
+    got = {(s.hole, s.height_mm, s.elbow): [s.calibration, s.verification, s.excluded] for s in store.poses.slot_states()}
     assert got == want
 
 
@@ -171,12 +171,12 @@ def test_calibration_heads_are_the_calibrations_less_their_pose_ids(tmp_path):
             s.calibrations.add(record, FittedValues([0.01 * i] * 15, list(range(1, 5001)), method="lm",
                 param_set="full"), activate=i == 1, reason=f"night {i}")
         full = s.calibrations.rows()
-        heads = queries.calibration_heads(s, None, 2, newest_first=True)
+        heads = s.calibrations.heads(None, 2, newest_first=True)
         assert [h.id for h in heads.rows] == [full[2].id, full[1].id] and heads.next_cursor == full[1].id
         for head, cal in zip(queries.iter_heads(s), full, strict=True):
             assert (head.id, head.values, head.n_poses, head.active, head.reason, head.record) == (
                 cal.id, cal.values, cal.n_poses, cal.active, cal.reason, cal.record)
-        active = queries.active_head(s)
+        active = s.calibrations.active_head()
         assert active is not None and active.id == full[1].id and active.n_poses == 5000
         s.verifications.add({"n_points": 4, "passed": True, "length": {"e_max_mm": 1.0}}, calibration_id=full[1].id)
         s.verifications.add({"n_points": 4, "passed": False, "length": {"e_max_mm": 2.0}}, calibration_id=full[1].id)
