@@ -14,6 +14,12 @@ peak resident memory (``ru_maxrss`` from ``wait4``) is its own:
 - baseline *csv only*: Python's ``csv.reader`` over the file, nothing checked
   or stored: the floor of any CSV import in Python.
 
+Then the import as it is against the code path it replaced (``--compare-rows``,
+default 200,000 rows; written out here: the per-row count parser, the digest
+that formats every row's place, the per-field row copy and SQLite's default
+page cache), each in its own child process, alternating, the best of two
+each: CPU seconds (user + system), wall seconds and their ratio.
+
 Prints rows/s, peak MB, and the ratios. Targets: 1 M rows in under 400 MB
 and under a minute.
 """
@@ -21,12 +27,13 @@ and under a minute.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import random
 import sys
 import tempfile
 from pathlib import Path
 
-from _bench import add_smoke, armcal_command, print_machine, print_table, run_child
+from _bench import Child, add_smoke, armcal_command, child, print_machine, print_table, run_child
 
 TARGET_MB = 400.0
 TARGET_S = 60.0
@@ -61,6 +68,119 @@ print(n - 1)
 """
 
 
+USE_PATH = r"""
+import sys
+sys.path.insert(0, "benchmarks")
+from bench_import import use_code_path
+from daq.cli import main
+use_code_path(sys.argv[1])
+sys.exit(main(["import", "--db", sys.argv[3], sys.argv[2]]))
+"""
+
+
+def _count_before(row: dict[str, str], col: str, counts_per_turn: int) -> int:
+    """The count parser before: :func:`daq.numbers.parse_int` for every cell."""
+    from daq.numbers import parse_int
+    from daq.store.csvio import _RowError
+
+    text = row[col]
+    if not text:
+        raise _RowError(f"{col} is empty")
+    try:
+        value = parse_int(text)
+    except ValueError:
+        raise _RowError(f"{col} {text!r} is not a whole number (ASCII digits 0-9)") from None
+    if not 0 <= value < counts_per_turn:
+        raise _RowError(f"{col} {value} is outside 0..{counts_per_turn - 1}")
+    return value
+
+
+class _DigestBefore:
+    """The content digest before: every row's place formatted again, the sum reduced at every row."""
+
+    def __init__(self) -> None:
+        self._sum = 0
+        self.rows = 0
+
+    @staticmethod
+    def key(rec) -> bytes:
+        hole = "" if rec.hole is None else rec.hole.strip().upper()
+        height = "" if rec.height_mm is None else f"{rec.height_mm:.6f}"
+        xyz = ",".join(str(round(v * 1e9)) for v in (rec.x_m, rec.y_m, rec.z_m))
+        return f"{hole}|{height}|{rec.elbow or ''}|{xyz}|{rec.count1},{rec.count2},{rec.count3}".encode()
+
+    def add(self, rec) -> None:
+        digest = hashlib.sha256(self.key(rec)).digest()
+        self._sum = (self._sum + int.from_bytes(digest, "big")) % (1 << 256)
+        self.rows += 1
+
+    def hexdigest(self) -> str:
+        return f"{self._sum:064x}"
+
+
+def _pose_values_before(rec, created_utc: str, session_id: int | None = None) -> list:
+    from daq.store.schema import POSE_COLUMNS
+
+    fields = rec.__dict__
+    values = [fields[c] for c in POSE_COLUMNS]
+    if session_id is not None:
+        values[POSE_COLUMNS.index("session_id")] = session_id
+    values.append(created_utc)
+    return values
+
+
+def use_code_path(which: str) -> None:
+    """``before``: the import's code path before (see the module docstring) patched in; ``now``: as it is."""
+    from daq.store import csvio
+    from daq.store.tables import poses
+
+    if which == "before":
+        csvio._count = _count_before
+        poses.RowsDigest = _DigestBefore
+        poses._pose_values = _pose_values_before
+        poses.IMPORT_CACHE_KIB = None
+    elif which != "now":
+        raise SystemExit(f"unknown code path {which!r}")
+
+
+def _in_this_process(which: str, csv_path: Path, db: str) -> Child:
+    """The import by one code path in this process (``--smoke``: no interpreter started), patches undone."""
+    import contextlib
+    import io
+    import time
+
+    from daq.cli import main
+    from daq.store import csvio
+    from daq.store.tables import poses
+
+    saved = (csvio._count, poses.RowsDigest, poses._pose_values, poses.IMPORT_CACHE_KIB)
+    t0, c0 = time.perf_counter(), time.process_time()
+    try:
+        use_code_path(which)
+        with contextlib.redirect_stdout(io.StringIO()) as out:
+            code = main(["import", "--db", db, str(csv_path)])
+    finally:
+        csvio._count, poses.RowsDigest, poses._pose_values, poses.IMPORT_CACHE_KIB = saved
+    return Child(time.perf_counter() - t0, time.process_time() - c0, 0.0, code, out.getvalue())
+
+
+def compare_paths(tmp: str, csv_path: Path, rows: int,
+                  smoke: bool) -> tuple[list[list[object]], dict[str, tuple[float, float]]]:
+    """The import before and now, alternating, each in its own process: table rows and the best
+    (CPU s, wall s) of each path."""
+    best: dict[str, tuple[float, float]] = {}
+    table: list[list[object]] = []
+    for k, which in enumerate(("before", "now") if smoke else ("before", "now", "before", "now")):
+        db = f"{tmp}/{which}{k}.sqlite"
+        ran = (_in_this_process(which, csv_path, db) if smoke
+               else child([sys.executable, "-c", USE_PATH, which, str(csv_path), db]))
+        cpu, wall = best.get(which, (float("inf"), float("inf")))
+        best[which] = (min(cpu, ran.cpu_s), min(wall, ran.wall_s))
+        table.append([f"import, code path {which}", f"{rows:,}", f"{ran.wall_s:.1f}", f"{ran.cpu_s:.1f}",
+                      f"{rows / ran.cpu_s:,.0f}", f"{ran.rss_mb:.1f}"])
+    return table, best
+
+
 def write_csv(path: Path, rows: int, seed: int = 1) -> None:
     rng = random.Random(seed)
     holes = [f"{c}{r}" for c in "ABCDEFGHIJ" for r in range(1, 16)]
@@ -82,12 +202,14 @@ def run(argv: list[str]) -> tuple[float, float, str]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rows", type=int, default=1_000_000, help="rows of the streamed import (default 1,000,000)")
+    ap.add_argument("--compare-rows", type=int, default=200_000,
+                    help="rows of the import run with the code path before and as it is (default 200,000)")
     ap.add_argument("--baseline-rows", type=int, default=250_000,
                     help="rows of the read-all baseline (default 250,000: it needs several GB for 1 M)")
     add_smoke(ap)
     args = ap.parse_args(argv)
     if args.smoke:
-        args.rows = args.baseline_rows = 100  # one streamed import serves as both
+        args.rows = args.baseline_rows = args.compare_rows = 100  # one streamed import serves as both
     print_machine()
     armcal = armcal_command()
     with tempfile.TemporaryDirectory(prefix="armcal-bench-") as tmp:
@@ -117,6 +239,15 @@ def main(argv: list[str] | None = None) -> int:
             results[label] = (n, wall, mb)
             rows.append([label, f"{n:,}", f"{wall:.1f}", f"{n / wall:,.0f}", f"{mb:.1f}", out[:60].replace("|", "/")])
         print_table(["run", "rows", "s", "rows/s", "MB peak", "its output"], rows)
+        mid = Path(tmp) / "compare.csv"
+        write_csv(mid, args.compare_rows, seed=3)
+        paths, best = compare_paths(tmp, mid, args.compare_rows, args.smoke)
+        print_table(["run", "rows", "wall s", "CPU s", "rows per CPU s", "MB peak"], paths)
+    (b_cpu, b_wall), (n_cpu, n_wall) = best["before"], best["now"]
+    print(f"import at {args.compare_rows:,} rows, best of two: CPU {n_cpu:.1f} s now against {b_cpu:.1f} s before "
+          f"({n_cpu / b_cpu:.2f}x), wall {n_wall:.1f} s against {b_wall:.1f} s ({n_wall / b_wall:.2f}x); "
+          f"at 1 M rows that is {n_cpu / args.compare_rows * 1e6:.0f} CPU s now, {b_cpu / args.compare_rows * 1e6:.0f} "
+          "before")
     n, wall, mb = results["armcal import"]
     _, csv_wall, _ = results["csv only"]
     sn, s_wall, s_mb = results["armcal import (baseline rows)"]

@@ -34,7 +34,7 @@ from calibrate.arm import ArmModel
 from calibrate.errors import InputError
 from calibrate.kinematics import float3
 from calibrate.station import PlateHole, StationConfig, plate_hole, target_problem
-from daq.numbers import parse_float, parse_int
+from daq.numbers import MAX_DIGITS, parse_float, parse_int
 from daq.store.storage import PoseRecord
 
 COUNT_COLUMNS = ("count1", "count2", "count3")
@@ -240,10 +240,13 @@ def _count(row: dict[str, str], col: str, counts_per_turn: int) -> int:
     text = row[col]
     if not text:
         raise _RowError(f"{col} is empty")
-    try:
-        value = parse_int(text)
-    except ValueError:
-        raise _RowError(f"{col} {text!r} is not a whole number (ASCII digits 0-9)") from None
+    if text.isascii() and text.isdigit() and len(text) <= MAX_DIGITS:  # what nearly every row holds:
+        value = int(text)  # ASCII digits alone, which parse_int reads the same, at a third of its cost
+    else:
+        try:
+            value = parse_int(text)
+        except ValueError:
+            raise _RowError(f"{col} {text!r} is not a whole number (ASCII digits 0-9)") from None
     if not 0 <= value < counts_per_turn:
         raise _RowError(f"{col} {value} is outside 0..{counts_per_turn - 1}")
     return value

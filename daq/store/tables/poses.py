@@ -12,6 +12,8 @@ import sqlite3
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
+from math import copysign
+from operator import itemgetter
 from typing import Any
 
 from calibrate.errors import NotFound, StorageError
@@ -36,6 +38,12 @@ from daq.timestamps import utc_now
 
 PROGRESS_ROWS = 5_000
 """Rows between two progress steps of an import."""
+IMPORT_CACHE_KIB = 65_536
+"""SQLite's page cache, KiB, while an import inserts (SQLite's default: 2,000 KiB).  The location
+index (hole, height, elbow) takes each new pose at the end of its slot's range: a plate's 900
+slots keep 900 leaf pages busy, more than the default cache holds, so every insert re-read a page
+the one before had pushed out.  64 MiB holds them with room to spare (docs/storage.md, the figure
+in benchmarks/README.md); the cache is SQLite's own memory, given back when the import ends."""
 
 _POSE_INSERT_COLUMNS = (*POSE_COLUMNS, "created_utc")
 _INSERT_POSE = (
@@ -61,20 +69,35 @@ class RowsDigest:
     def __init__(self) -> None:
         self._sum = 0
         self.rows = 0
+        self._places: dict[tuple[object, ...], str] = {}  # a file repeats a few hundred tagged places
 
     @staticmethod
-    def key(rec: PoseRecord) -> bytes:
-        hole = "" if rec.hole is None else rec.hole.strip().upper()
-        height = "" if rec.height_mm is None else f"{rec.height_mm:.6f}"
-        xyz = ",".join(str(round(v * 1e9)) for v in (rec.x_m, rec.y_m, rec.z_m))
-        return f"{hole}|{height}|{rec.elbow or ''}|{xyz}|{rec.count1},{rec.count2},{rec.count3}".encode()
+    def _place(hole: str | None, height_mm: float | None, elbow: str | None, xyz_m: tuple[float, ...]) -> str:
+        """The key's part that says where the pose was taken (all but its counts)."""
+        tag = "" if hole is None else hole.strip().upper()
+        height = "" if height_mm is None else f"{height_mm:.6f}"
+        xyz = ",".join(str(round(v * 1e9)) for v in xyz_m)
+        return f"{tag}|{height}|{elbow or ''}|{xyz}|"
+
+    @classmethod
+    def key(cls, rec: PoseRecord) -> bytes:
+        place = cls._place(rec.hole, rec.height_mm, rec.elbow, (rec.x_m, rec.y_m, rec.z_m))
+        return f"{place}{rec.count1},{rec.count2},{rec.count3}".encode()
 
     def add(self, rec: PoseRecord) -> None:
-        self._sum = (self._sum + int.from_bytes(hashlib.sha256(self.key(rec)).digest(), "big")) % (1 << 256)
+        xyz_m = (rec.x_m, rec.y_m, rec.z_m)
+        # -0.0 == 0.0 as a key, but the height is written with its sign
+        where = (rec.hole, rec.height_mm, rec.height_mm is not None and copysign(1.0, rec.height_mm) < 0,
+                 rec.elbow, *xyz_m)
+        place = self._places.get(where)
+        if place is None:
+            place = self._places[where] = self._place(rec.hole, rec.height_mm, rec.elbow, xyz_m)
+        key = f"{place}{rec.count1},{rec.count2},{rec.count3}".encode()  # = key(rec)
+        self._sum += int.from_bytes(hashlib.sha256(key).digest(), "big")  # reduced modulo 2**256 when read
         self.rows += 1
 
     def hexdigest(self) -> str:
-        return f"{self._sum:064x}"
+        return f"{self._sum % (1 << 256):064x}"
 
 
 @dataclass(frozen=True)
@@ -106,11 +129,14 @@ class PoseSessionSpan:
     last_utc: str | None
 
 
+_FIELDS = itemgetter(*POSE_COLUMNS)
+_SESSION_AT = POSE_COLUMNS.index("session_id")
+
+
 def _pose_values(rec: PoseRecord, created_utc: str, session_id: int | None = None) -> list[Any]:
-    fields = rec.__dict__  # a pydantic model's field values: no model_dump, no getattr, per row
-    values = [fields[c] for c in POSE_COLUMNS]
+    values = list(_FIELDS(rec.__dict__))  # a pydantic model's field values: no model_dump, no getattr, per row
     if session_id is not None:
-        values[POSE_COLUMNS.index("session_id")] = session_id
+        values[_SESSION_AT] = session_id
     values.append(created_utc)
     return values
 
@@ -137,6 +163,20 @@ def _pose_filter(include_excluded: bool, purpose: str | None, session_id: int | 
         params.append(json.dumps([int(i) for i in ids]))
     _purpose_filter(purpose, where, params)
     return where, params
+
+
+@contextmanager
+def _page_cache(conn: sqlite3.Connection, kib: int | None) -> Iterator[None]:
+    """SQLite's page cache at ``kib`` KiB for the block (None: as it is), then as it was."""
+    if kib is None:
+        yield
+        return
+    before = int(conn.execute("PRAGMA cache_size").fetchone()[0])
+    conn.execute(f"PRAGMA cache_size = {-int(kib)}")
+    try:
+        yield
+    finally:
+        conn.execute(f"PRAGMA cache_size = {before}")
 
 
 def _insert_many(conn: sqlite3.Connection, rows: list[list[Any]]) -> range:
@@ -223,7 +263,7 @@ class PosesTable(Table):
         ids: list[int] = []
         content = RowsDigest()
         chunk: list[list[Any]] = []
-        with self.counting_in_bulk() as counted:
+        with _page_cache(conn, IMPORT_CACHE_KIB), self.counting_in_bulk() as counted:
             for r in recs:
                 chunk.append(_pose_values(r, now, session_id=sid))
                 content.add(r)

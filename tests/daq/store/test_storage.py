@@ -571,3 +571,24 @@ def test_sessions_record_their_probe_and_poses_their_spreads(tmp_path):
         assert light.holes == cols.holes and light.heights_mm == cols.heights_mm
         assert light.sessions == () and light.sd_counts is None and light.probes == ()
         assert store.poses.rows()[0].spread3_counts == 4
+
+
+def test_an_imports_content_digest_is_the_sum_of_its_rows_keys_whatever_is_cached():
+    """The digest keeps each tagged place's text once; it must equal the sum of every row's
+    own key's hash (what earlier imports stored), -0.0 and 0.0 heights and a hole's spelling
+    included, in any order."""
+    import hashlib
+
+    from daq.store.tables.poses import RowsDigest
+
+    recs = [PoseRecord(hole=h, height_mm=z, elbow=e, x_m=0.1, y_m=-0.2, z_m=z / 1000, count1=c, count2=7, count3=9)
+            for h in ("C7", " c7", None) for z in (0.0, -0.0, 40.0) for e in ("up", None) for c in (1, 2)]
+    expected = sum(int.from_bytes(hashlib.sha256(RowsDigest.key(r)).digest(), "big") for r in recs) % (1 << 256)
+    forward, backward = RowsDigest(), RowsDigest()
+    for r in recs:
+        forward.add(r)
+    for r in reversed(recs):
+        backward.add(r)
+    assert forward.hexdigest() == backward.hexdigest() == f"{expected:064x}"
+    assert RowsDigest.key(recs[0]) == b"C7|0.000000|up|100000000,-200000000,0|1,7,9"
+    assert RowsDigest.key(recs[4]).startswith(b"C7|-0.000000|up|")  # z = -0.0
