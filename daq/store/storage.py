@@ -233,53 +233,13 @@ def open_store(path: str | Path, create: bool = True, serving: bool = False) -> 
         :mod:`daq.store.guard`), or the schema cannot be applied.
     """
     p = Path(path).expanduser()
-    try:
-        st: os.stat_result | None = p.stat()
-    except FileNotFoundError:
-        st = None
-    except OSError as err:  # a folder on the way that may not be searched, a loop of links, ...
-        raise StorageError(f"cannot reach database {p}: {err.strerror}") from err
-    if st is not None and stat.S_ISDIR(st.st_mode):
-        raise StorageError(f"database path {p} is a directory, not a file")
-    if not create and st is None:
-        raise StorageError(f"database {p} does not exist (import or capture poses first)")
-    guard.check_placement(p, serving)
-    try:
-        p.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise StorageError(f"cannot create the directory for database {p}: {err.strerror}") from err
+    st = _reach(p, create, serving)
     conn = None
     try:
         conn = sqlite3.connect(
             str(p), timeout=BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=False
         )
-        conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
-        if st is not None and _starts_as_sqlite(p):
-            _refuse_damaged(p, conn)  # before anything is read from it or written to it
-        kind, tables = identity.classify(conn)
-        if kind == "foreign":
-            shown_tables = ", ".join(tables[:6]) + (", ..." if len(tables) > 6 else "")
-            raise StorageError(
-                f"{p} is not an armcal database: it holds another program's tables ({shown_tables}); "
-                "nothing was changed in it (give a new file or armcal's own database)")
-        mode = _enter_wal(conn)
-        if str(mode).lower() != "wal":
-            raise StorageError(f"database {p} cannot be put in WAL mode (journal mode is {mode})")
-        conn.execute("PRAGMA synchronous = FULL")
-        conn.execute("PRAGMA foreign_keys = ON")
-        db = Database(conn)
-        conn.execute("BEGIN IMMEDIATE")
-        try:
-            claimed = kind == "empty" or int(conn.execute("PRAGMA user_version").fetchone()[0]) == 0
-            identity.claim(conn)
-            migrations.apply(db)
-            conn.execute("COMMIT")
-        except BaseException:
-            if conn.in_transaction:
-                conn.execute("ROLLBACK")
-            raise
-        if claimed:  # put the header (application id, nonce) into the main file now
-            conn.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+        db = _prepare(p, conn, existed=st is not None)
     except StorageError:
         if conn is not None:
             conn.close()
@@ -297,6 +257,60 @@ def open_store(path: str | Path, create: bool = True, serving: bool = False) -> 
         conn.close()
         raise StorageError(f"cannot open database {p}: {getattr(err, 'strerror', None) or err}") from err
     return Store(p, db, opened)
+
+
+def _reach(p: Path, create: bool, serving: bool) -> os.stat_result | None:
+    """The database file's status (None: not there yet), once the path is one a store may open:
+    not a directory, there unless ``create``, placed where only its owner may change it; its folder made."""
+    try:
+        st: os.stat_result | None = p.stat()
+    except FileNotFoundError:
+        st = None
+    except OSError as err:  # a folder on the way that may not be searched, a loop of links, ...
+        raise StorageError(f"cannot reach database {p}: {err.strerror}") from err
+    if st is not None and stat.S_ISDIR(st.st_mode):
+        raise StorageError(f"database path {p} is a directory, not a file")
+    if not create and st is None:
+        raise StorageError(f"database {p} does not exist (import or capture poses first)")
+    guard.check_placement(p, serving)
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise StorageError(f"cannot create the directory for database {p}: {err.strerror}") from err
+    return st
+
+
+def _prepare(p: Path, conn: sqlite3.Connection, existed: bool) -> Database:
+    """On a fresh connection: refuse a damaged file or another program's, enter WAL mode, and claim
+    and migrate the file in one transaction."""
+    conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
+    if existed and _starts_as_sqlite(p):
+        _refuse_damaged(p, conn)  # before anything is read from it or written to it
+    kind, tables = identity.classify(conn)
+    if kind == "foreign":
+        shown_tables = ", ".join(tables[:6]) + (", ..." if len(tables) > 6 else "")
+        raise StorageError(
+            f"{p} is not an armcal database: it holds another program's tables ({shown_tables}); "
+            "nothing was changed in it (give a new file or armcal's own database)")
+    mode = _enter_wal(conn)
+    if str(mode).lower() != "wal":
+        raise StorageError(f"database {p} cannot be put in WAL mode (journal mode is {mode})")
+    conn.execute("PRAGMA synchronous = FULL")
+    conn.execute("PRAGMA foreign_keys = ON")
+    db = Database(conn)
+    conn.execute("BEGIN IMMEDIATE")
+    try:
+        claimed = kind == "empty" or int(conn.execute("PRAGMA user_version").fetchone()[0]) == 0
+        identity.claim(conn)
+        migrations.apply(db)
+        conn.execute("COMMIT")
+    except BaseException:
+        if conn.in_transaction:
+            conn.execute("ROLLBACK")
+        raise
+    if claimed:  # put the header (application id, nonce) into the main file now
+        conn.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+    return db
 
 
 QUICK_CHECK_EXIT = StorageError.exit_code
@@ -591,15 +605,6 @@ class Store:
             finally:
                 if conn.in_transaction:
                     conn.execute("COMMIT")
-
-    def _query(self, sql: str, params: Sequence[Any] = ()) -> list[dict[str, Any]]:
-        with self._lock:
-            try:
-                cur = self.db.conn.execute(sql, params)
-                names = [d[0] for d in cur.description]
-                return [dict(zip(names, row)) for row in cur.fetchall()]
-            except (sqlite3.Error, UnicodeDecodeError) as err:
-                raise StorageError(f"cannot read database {self.path}: {damage_words(err)}") from err
 
     def read_rows(self, sql: str, params: Sequence[Any] = ()) -> list[sqlite3.Row]:
         """The rows of one read (a table object's; :class:`StorageError` for a damaged file)."""
