@@ -33,7 +33,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from _bench import Child, add_smoke, armcal_command, child, print_machine, print_table, run_child
+from _bench import Child, add_smoke, armcal_command, child, print_machine, print_table
 
 TARGET_MB = 400.0
 TARGET_S = 60.0
@@ -193,12 +193,6 @@ def write_csv(path: Path, rows: int, seed: int = 1) -> None:
             )
 
 
-def run(argv: list[str]) -> tuple[float, float, str]:
-    """(wall s, peak RSS MB, stdout) of one subprocess, its own peak (``wait4``)."""
-    wall, rss_mb, _, out = run_child(argv)
-    return wall, rss_mb, out
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rows", type=int, default=1_000_000, help="rows of the streamed import (default 1,000,000)")
@@ -235,10 +229,12 @@ def main(argv: list[str] | None = None) -> int:
             if small == big and label == "armcal import (baseline rows)":  # the same file: the same run
                 results[label] = results["armcal import"]
                 continue
-            wall, mb, out = run(argv)
+            ran = child(argv)
+            wall, mb, out = ran.wall_s, ran.rss_mb, ran.stdout
             results[label] = (n, wall, mb)
-            rows.append([label, f"{n:,}", f"{wall:.1f}", f"{n / wall:,.0f}", f"{mb:.1f}", out[:60].replace("|", "/")])
-        print_table(["run", "rows", "s", "rows/s", "MB peak", "its output"], rows)
+            rows.append([label, f"{n:,}", f"{wall:.1f}", f"{ran.cpu_s:.1f}", f"{n / wall:,.0f}", f"{mb:.1f}",
+                         out[:60].replace("|", "/")])
+        print_table(["run", "rows", "s", "CPU s", "rows/s", "MB peak", "its output"], rows)
         mid = Path(tmp) / "compare.csv"
         write_csv(mid, args.compare_rows, seed=3)
         paths, best = compare_paths(tmp, mid, args.compare_rows, args.smoke)

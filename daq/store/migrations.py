@@ -324,7 +324,7 @@ def _add_new_row(table: str) -> str:
 def count_rows(conn: Any, after_id: int, through_id: int) -> None:
     """Count the poses ``after_id < id <= through_id`` into every trigger-kept table at once.
 
-    A bulk insert (:meth:`daq.store.storage.Store.import_poses`) marks itself in
+    A bulk insert (:meth:`daq.store.tables.poses.PosesTable.import_records`) marks itself in
     ``bulk_rows``; the insert triggers then leave its rows alone and it calls this
     for each chunk it stored, in the same transaction: a few grouped statements
     a chunk instead of four trigger programs a row (an import of a million rows

@@ -110,7 +110,7 @@ class StoredSession(_Row):
     source: Literal["capture", "import"]
     source_file: str | None = None  # import: the file's name as given
     source_sha256: str | None = None  # import: SHA-256 of the file's bytes
-    rows_sha256: str | None = None  # import: SHA-256 of its poses' content (storage.RowsDigest)
+    rows_sha256: str | None = None  # import: SHA-256 of its poses' content (tables.poses.RowsDigest)
     probe_id: str | None = None  # the probe the session's poses were taken with (None: not recorded)
     probe_length_m: float | None = None  # its nominal length along the last link
     temperature_c: float | None = None  # the room (or arm) temperature at capture, deg C, as entered

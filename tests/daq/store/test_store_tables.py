@@ -66,8 +66,11 @@ def _sql_names() -> dict[Path, list[tuple[int, str]]]:
         for path in sorted((ROOT / top).rglob("*.py")):
             if ".venv" in path.parts:
                 continue
-            tree = ast.parse(path.read_text(encoding="utf-8"))
-            out[path] = [(line, m.group(1)) for line, text in _strings(tree) for m in NAMED.finditer(text)]
+            text = path.read_text(encoding="utf-8")
+            if not NAMED.search(text):  # no SQL-like words at all: nothing to parse
+                out[path] = []
+                continue
+            out[path] = [(line, m.group(1)) for line, s in _strings(ast.parse(text)) for m in NAMED.finditer(s)]
     return out
 
 
