@@ -9,7 +9,7 @@ nominal arm when none is active.  The computation is
 The poses are never read one by one: what a plan needs of them is one
 15 x 15 information matrix and the set of slots taken
 (:class:`calibrate.plan.TakenPoses`), summed in the database by identical
-counts and slot (:func:`daq.store.queries.planned_readings`).  A
+counts and slot (:meth:`daq.store.tables.poses.PosesTable.planned_readings`).  A
 :class:`TakenState` remembers where the store stood (its last pose and last
 audit row); the daemon brings it up to date with the poses stored and the
 exclusions made since (:func:`taken_state`), so a plan after a capture reads

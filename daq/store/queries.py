@@ -1,27 +1,31 @@
-"""Reads that cost the same at a million poses as at a thousand: pages, aggregates, heads.
+"""Reads that cost the same at a million poses as at a thousand: their records, and what is
+composed of the table objects' reads.
 
-The :class:`~daq.store.storage.Store`'s list methods read every row they
+The table objects' list methods (``store.poses.rows()``, ...) read every row they
 select; a station's history grows without end, so what a page, a status or a
-capture asks goes through these instead:
+capture asks goes through these instead (the SQL is each table's own, in
+:mod:`daq.store.tables`; this module holds none):
 
-* :func:`pose_page` / :func:`session_page`: one page of rows by a keyset
-  cursor (the id a page ended at; ``ORDER BY id`` with ``id < cursor`` or
-  ``id > cursor``, never ``OFFSET``), so a page costs one index range however
-  deep it is, and rows stored meanwhile never shift a page (newest first, they
-  land before the first page; oldest first, after the last);
-* :func:`pose_total`: how many poses a filter selects, from the trigger-kept
-  ``pose_counts`` where it can;
-* :func:`slot_states`: what each (hole, height, elbow) of the plate holds, one
-  row a slot (at most 900), from the trigger-kept ``slot_counts``;
-* :func:`planned_readings`: the poses a plan sums, grouped by identical
-  counts and slot (the trigger-kept ``reading_counts``), as compact arrays
-  read a chunk at a time; :func:`readings_added` and
-  :func:`exclusion_changes`: what changed since a mark (a plan kept up to
-  date by the rows added and changed since, not read again);
-* :func:`calibration_heads` / :func:`active_head`: calibrations without the
-  list of every pose id they were fitted to (a million ids for a nightly fit at
-  that size);
-* :func:`session_pose_count`: a session's poses, counted in the database.
+* ``store.poses.page`` / ``store.sessions.page`` / ``store.calibrations.heads``:
+  one :class:`Page` of rows by a keyset cursor (:func:`keyset`: the id a page
+  ended at; ``ORDER BY id`` with ``id < cursor`` or ``id > cursor``, never
+  ``OFFSET``), so a page costs one index range however deep it is, and rows
+  stored meanwhile never shift a page (newest first, they land before the
+  first page; oldest first, after the last); :func:`iter_pose_pages`,
+  :func:`iter_heads` walk them;
+* ``store.poses.total``: how many poses a :class:`PoseFilter` selects, from the
+  trigger-kept ``pose_counts`` where it can; :func:`session_pose_count`;
+* ``store.poses.slot_states``: what each (hole, height, elbow) of the plate
+  holds (:class:`SlotState`, one a slot, at most 900), from ``slot_counts``;
+* ``store.poses.planned_readings``: the poses a plan sums, grouped by identical
+  counts and slot (:class:`ReadingGroups`, from ``reading_counts``), read a
+  chunk at a time (:func:`read_groups`); ``store.poses.readings_added`` and
+  ``store.audit.exclusion_changes``: what changed since a mark
+  (:func:`marks`), so a plan is kept up to date, not read again;
+* ``store.calibrations.heads`` / ``active_head``: calibrations without the list
+  of every pose id they were fitted to; :func:`trend`: the newest
+  calibrations and verifications, a few columns each;
+* :class:`RepeatFinder`: which earlier pose a pose repeats.
 
 Every function takes an open store and returns frozen records or arrays.
 """

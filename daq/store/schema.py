@@ -169,7 +169,7 @@ class StoredCheck(_Row):
 class CalibrationHead(_Row):
     """A stored calibration less the ids of the poses it was fitted to (``n_poses`` says how
     many) and the station it was fitted for: what a list or a status needs
-    (:func:`daq.store.queries.calibration_heads`), without reading a nightly fit's million ids.
+    (:meth:`daq.store.tables.calibrations.CalibrationsTable.heads`), without reading a nightly fit's million ids.
 
     ``record`` is the typed record (:class:`daq.store.record.CalibrationRecord`):
     read ``cal.record.fit.covariance_matrix``, ``cal.record.decision``, ...,
