@@ -22,7 +22,6 @@ from calibrate.names import METHODS, PARAM_NAMES, PARAM_SETS
 from daq.cli.options import DB_HELP, add_model_options
 from daq.display import shown
 from daq.numbers import id_arg, seed_arg, temperature_arg
-from daq.store.tables import ImportSource
 
 if TYPE_CHECKING:
     from daq.settings import Settings
@@ -52,6 +51,7 @@ def cmd_import(args: argparse.Namespace) -> int:
     from daq.cli.progress import terminal_progress
     from daq.store.csvio import STDIN, PoseCsv, source_name
     from daq.store.storage import open_store
+    from daq.store.tables import ImportSource
 
     settings = _settings(args)
     station = settings.station

@@ -358,12 +358,12 @@ class Store:
         self.monotonic: Callable[[], float] = time.monotonic  # the clock of session durations (tests: a fake)
         self.sessions = SessionsTable(self)
         self.board = StationBoardTable(self)
-        self.calibrations = CalibrationsTable(self)
-        self.poses = PosesTable(self)
         self.audit = AuditTable(self)
+        self.poses = PosesTable(self, self.audit, self.sessions)
+        self.calibrations = CalibrationsTable(self, self.audit, self.poses)
         self.checks = ChecksTable(self)
         self.verifications = VerificationsTable(self)
-        self.certificates = CertificatesTable(self)
+        self.certificates = CertificatesTable(self, self.calibrations)
 
     def check_file(self) -> None:
         """Refuse to write when the database file, its log or its index is no longer the one opened.

@@ -7,10 +7,9 @@ from collections.abc import Sequence
 from typing import Any
 
 from calibrate.json_safe import json_safe
-from daq.store.queries import ReadingGroups, read_groups
+from daq.store.pages import GROUP_COLUMNS, PLANNED, ReadingGroups, read_groups
 from daq.store.schema import StoredAudit
 from daq.store.tables.base import Table, rowid
-from daq.store.tables.poses import GROUP_COLUMNS, PLANNED
 from daq.timestamps import utc_now
 
 

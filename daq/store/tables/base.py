@@ -10,14 +10,32 @@ through it (:meth:`Table._read`, :meth:`Table._write`), so that every write is o
 from __future__ import annotations
 
 import sqlite3
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from contextlib import AbstractContextManager
-from typing import TYPE_CHECKING, Any, ClassVar
+from pathlib import Path
+from typing import Any, ClassVar, Protocol
+
+from sqlite_utils import Database
 
 from calibrate.errors import StorageError
 
-if TYPE_CHECKING:
-    from daq.store.storage import Store
+
+class StoreCore(Protocol):
+    """What a table object uses of its :class:`~daq.store.storage.Store` (which it is, structurally):
+    the connection and its lock, the reads and the write transactions, and the session clock.
+    A protocol, so that the tables need not import the store that holds them."""
+
+    path: Path
+    db: Database
+    _lock: Any  # threading.RLock (its type is private to threading)
+    _session_clock: dict[int, float]
+    monotonic: Callable[[], float]
+
+    def read_rows(self, sql: str, params: Sequence[Any] = ()) -> list[sqlite3.Row]: ...
+
+    def transaction(self) -> AbstractContextManager[sqlite3.Connection]: ...
+
+    def _note_unsettled(self, pose_ids: Sequence[int]) -> None: ...
 
 
 def rowid(cur: sqlite3.Cursor) -> int:
@@ -49,7 +67,7 @@ class Table:
     OWNS: ClassVar[tuple[str, ...]] = ()
     READS: ClassVar[tuple[str, ...]] = ()
 
-    def __init__(self, store: Store) -> None:
+    def __init__(self, store: StoreCore) -> None:
         self._store = store
 
     def _read(self, sql: str, params: Sequence[Any] = ()) -> list[sqlite3.Row]:

@@ -13,10 +13,12 @@ from typing import Any
 from calibrate.errors import InputError, NotFound, Remedy
 from calibrate.json_safe import json_safe
 from calibrate.names import PARAM_NAMES
-from daq.store.queries import DEFAULT_PAGE, Page, TrendPoint, check_page, keyset
+from daq.store.pages import DEFAULT_PAGE, Page, TrendPoint, check_page, keyset
 from daq.store.record import CalibrationRecord
 from daq.store.schema import CalibrationHead, StoredActivation, StoredCalibration
-from daq.store.tables.base import Table, rowid
+from daq.store.tables.audit import AuditTable
+from daq.store.tables.base import StoreCore, Table, rowid
+from daq.store.tables.poses import PosesTable
 from daq.timestamps import utc_now
 
 
@@ -61,6 +63,11 @@ class CalibrationsTable(Table):
     """``store.calibrations``: store a fit (:meth:`add`), read them, make one active, release, revoke."""
 
     OWNS = ("calibrations", "activations")
+
+    def __init__(self, store: StoreCore, audit: AuditTable, poses: PosesTable) -> None:
+        super().__init__(store)
+        self._audit = audit  # a switch's, a release's and a revoke's audit rows
+        self._poses = poses  # the poses excluded since a fit
 
     def add(self, record: CalibrationRecord, fitted: FittedValues, *, activate: bool = False,
             reason: str | None = None, actor: str | None = None) -> int:
@@ -118,7 +125,7 @@ class CalibrationsTable(Table):
                 raise NotFound(f"no calibration with id {calibration_id}")
             before = conn.execute("SELECT id FROM calibrations WHERE active = 1").fetchone()
             now = utc_now()
-            self._store.audit.add("activate", actor=actor, calibration_from=None if before is None else int(before[0]),
+            self._audit.add("activate", actor=actor, calibration_from=None if before is None else int(before[0]),
                                   calibration_to=calibration_id, reason=reason, utc=now)
             conn.execute("UPDATE calibrations SET active = 0 WHERE active = 1")
             conn.execute(
@@ -169,7 +176,7 @@ class CalibrationsTable(Table):
             before = self.active()
             now = strictly_after(utc_now(), cal.revoked_utc)
             conn.execute("UPDATE calibrations SET released_by = ?, released_utc = ? WHERE id = ?", (by, now, cal.id))
-            self._store.audit.add("release", actor=by, calibration_from=None if before is None else before.id,
+            self._audit.add("release", actor=by, calibration_from=None if before is None else before.id,
                                   calibration_to=cal.id, reason=reason, utc=now, detail=detail)
             self.set_active(cal.id, reason=f"released by {by}" + (f": {reason}" if reason else ""), actor=by)
 
@@ -184,7 +191,7 @@ class CalibrationsTable(Table):
                     f"calibration {cal.id} was revoked by {cal.revoked_by} at {cal.revoked_utc}: a revoked "
                     "calibration goes back into service by a new fit", remedy=Remedy.OVERRIDE_REVOCATION)
             detail["overrides_revocation"] = {"by": cal.revoked_by, "utc": cal.revoked_utc}
-        excluded = self._store.poses.excluded_since_fit(cal)
+        excluded = self._poses.excluded_since_fit(cal)
         if excluded and not stated:
             listed = "; ".join(f"{pid} ({why or 'no reason given'})" for pid, why in excluded[:10])
             more = f" and {len(excluded) - 10} more" if len(excluded) > 10 else ""
@@ -222,12 +229,12 @@ class CalibrationsTable(Table):
             now = strictly_after(utc_now(), cal.released_utc)
             conn.execute("UPDATE calibrations SET revoked_by = ?, revoked_utc = ? WHERE id = ?", (by, now, cal.id))
             back = self._back_after_revoke(conn, cal)
-            self._store.audit.add("revoke", actor=by, calibration_from=cal.id, calibration_to=back, reason=reason,
+            self._audit.add("revoke", actor=by, calibration_from=cal.id, calibration_to=back, reason=reason,
                                   utc=now, detail={"was_active": cal.active})
             if cal.active:
                 if back is None:
                     conn.execute("UPDATE calibrations SET active = 0 WHERE id = ?", (cal.id,))
-                    self._store.audit.add("activate", actor=by, calibration_from=cal.id, calibration_to=None,
+                    self._audit.add("activate", actor=by, calibration_from=cal.id, calibration_to=None,
                                           reason=f"calibration {cal.id} revoked: the nominal arm is in use", utc=now)
                 else:
                     self.set_active(back, reason=f"calibration {cal.id} revoked by {by}: {reason}", actor=by)

@@ -6,7 +6,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from daq.store.schema import StoredCertificate
-from daq.store.tables.base import Table
+from daq.store.tables.base import StoreCore, Table
+from daq.store.tables.calibrations import CalibrationsTable
 from daq.timestamps import utc_now
 
 _CERTIFICATE_OF = ("SELECT number, issued_utc, calibration_id, verification_sha256, simulated FROM certificates"
@@ -24,6 +25,10 @@ class CertificatesTable(Table):
 
     OWNS = ("certificates",)
 
+    def __init__(self, store: StoreCore, calibrations: CalibrationsTable) -> None:
+        super().__init__(store)
+        self._calibrations = calibrations  # whether, and when, a calibration was released
+
     def number_for(self, calibration_id: int | None, verification_sha256: str | None,
                    simulated: bool) -> StoredCertificate | None:
         """The certificate number of this calibration and verification: issued from the
@@ -38,7 +43,7 @@ class CertificatesTable(Table):
         key = (calibration_id, verification_sha256, int(bool(simulated)))
         with self._write() as conn:
             row = conn.execute(_CERTIFICATE_OF, key).fetchone()
-            cal = None if calibration_id is None else self._store.calibrations.get(calibration_id)
+            cal = None if calibration_id is None else self._calibrations.get(calibration_id)
             if row is None and cal is not None and cal.released:
                 conn.execute(
                     "INSERT INTO certificates (issued_utc, calibration_id, verification_sha256, simulated)"

@@ -20,8 +20,10 @@ from calibrate.errors import NotFound, StorageError
 from calibrate.progress import ProgressCallback, report_step
 from daq.store.migrations import count_rows, recount_locations
 from daq.store.names import PURPOSES
-from daq.store.queries import (
+from daq.store.pages import (
     DEFAULT_PAGE,
+    GROUP_COLUMNS,
+    PLANNED,
     Page,
     PoseFilter,
     ReadingGroups,
@@ -31,9 +33,10 @@ from daq.store.queries import (
     read_groups,
 )
 from daq.store.schema import POSE_COLUMNS, PoseRecord, StoredCalibration, StoredPose
-from daq.store.tables.base import Table, damage_words, rowid
+from daq.store.tables.audit import AuditTable
+from daq.store.tables.base import StoreCore, Table, damage_words, rowid
 from daq.store.tables.pose_columns import PoseColumns, collector_paused, read_columns
-from daq.store.tables.sessions import NewSession
+from daq.store.tables.sessions import NewSession, SessionsTable
 from daq.timestamps import utc_now
 
 PROGRESS_ROWS = 5_000
@@ -50,11 +53,6 @@ _INSERT_POSE = (
     f"INSERT INTO poses ({', '.join(_POSE_INSERT_COLUMNS)}) VALUES ({', '.join('?' * len(_POSE_INSERT_COLUMNS))})"
 )
 _LAST_ID = "SELECT coalesce(max(id), 0) FROM poses"
-PLANNED = ("{p}excluded = 0 AND {p}purpose = 'calibration' AND {p}hole IS NOT NULL AND {p}hole != ''"
-           " AND {p}height_mm IS NOT NULL AND {p}elbow IS NOT NULL")
-"""The poses a plan sums: non-excluded calibration poses tagged with a hole, a height and an elbow
-(``{p}``: the table's prefix); the rows of ``reading_counts``."""
-GROUP_COLUMNS = "count1, count2, count3, hole, height_mm, elbow"
 
 
 class RowsDigest:
@@ -196,6 +194,11 @@ class PosesTable(Table):
     OWNS = ("poses", "pose_counts", "location_counts", "slot_counts", "reading_counts", "bulk_rows")
     READS = ("sessions",)  # a pose's session's probe, in the columns a fit reads
 
+    def __init__(self, store: StoreCore, audit: AuditTable, sessions: SessionsTable) -> None:
+        super().__init__(store)
+        self._audit = audit  # an exclusion's audit row
+        self._sessions = sessions  # an import's session
+
     # -- writes
 
     def add(self, rec: PoseRecord) -> int:
@@ -246,13 +249,13 @@ class PosesTable(Table):
         """
         src = source or ImportSource()
         with self._write() as conn:
-            sid = self._store.sessions.start(NewSession(
+            sid = self._sessions.start(NewSession(
                 operator=src.operator, station_json=src.station_json, source="import",
                 temperature_c=src.temperature_c, probe_id=src.probe_id, probe_length_m=src.probe_length_m))
             ids, content = self._insert_chunks(conn, recs, sid, progress)
             digest = src.source_sha256() if callable(src.source_sha256) else src.source_sha256
-            self._store.sessions.record_source(sid, src.source_file, digest, content.hexdigest())
-            self._store.sessions.end(sid)
+            self._sessions.record_source(sid, src.source_file, digest, content.hexdigest())
+            self._sessions.end(sid)
         return sid, ids
 
     def _insert_chunks(self, conn: sqlite3.Connection, recs: Iterable[PoseRecord], sid: int,
@@ -323,7 +326,7 @@ class PosesTable(Table):
                 "UPDATE poses SET excluded = 1, excluded_reason = ?, excluded_utc = ? WHERE id = ?",
                 (reason, utc_now(), pose_id),
             )
-            self._store.audit.add("exclude", actor=actor, pose_id=pose_id, reason=reason)
+            self._audit.add("exclude", actor=actor, pose_id=pose_id, reason=reason)
 
     def include(self, pose_id: int, actor: str | None = None, reason: str | None = None) -> None:
         """Undo :meth:`exclude` (with its audit row; a pose not excluded is left as it is)."""
@@ -337,7 +340,7 @@ class PosesTable(Table):
                 "UPDATE poses SET excluded = 0, excluded_reason = NULL, excluded_utc = NULL WHERE id = ?",
                 (pose_id,),
             )
-            self._store.audit.add("include", actor=actor, pose_id=pose_id, reason=reason,
+            self._audit.add("include", actor=actor, pose_id=pose_id, reason=reason,
                                   detail={"excluded_reason": row[1]})
 
     # -- reads

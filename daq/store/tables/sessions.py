@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from calibrate.errors import NotFound
-from daq.store.queries import DEFAULT_PAGE, Page, check_page, keyset
+from daq.store.pages import DEFAULT_PAGE, Page, check_page, keyset
 from daq.store.schema import StoredSession
 from daq.store.tables.base import Table, rowid
 from daq.timestamps import utc_now

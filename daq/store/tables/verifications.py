@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from calibrate.json_safe import json_safe
-from daq.store.queries import TrendPoint
+from daq.store.pages import TrendPoint
 from daq.store.schema import StoredVerification
 from daq.store.tables.base import Table, rowid
 from daq.timestamps import utc_now
