@@ -73,13 +73,14 @@ def cmd_import(args: argparse.Namespace) -> int:
         if args.verify:
             records = (r.model_copy(update={"purpose": "verification"}) for r in records)
         with open_store(settings.db) as store, store.transaction(), terminal_progress() as bar:
-            session_id, ids = store.poses.import_records(records, ImportSource(operator=args.operator,
-                station_json=station.model_dump_json(), source_file=source_file,
+            source = ImportSource(
+                operator=args.operator, station_json=station.model_dump_json(), source_file=source_file,
                 source_sha256=lambda: poses.sha256, probe_id=station.probe.id,
                 probe_length_m=station.probe.nominal_length_m(station.arm),
                 temperature_c=args.temperature_c if args.temperature_c is not None
-                else station.environment.temperature_c),
-                progress=bar)
+                else station.environment.temperature_c,
+            )
+            session_id, ids = store.poses.import_records(records, source, progress=bar)
             earlier = store.sessions.repeated_imports(session_id)
             if earlier and not args.again:
                 before = earlier[0]
