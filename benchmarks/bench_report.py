@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from daq.store.tables import NewSession
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _bench import add_smoke, print_machine, print_table
@@ -57,14 +59,14 @@ def make_db(path: Path, n: int, station: StationConfig) -> None:
     plan = capture_plan(station, n, rng)
     counts, targets = simulate_poses(true, station, plan, rng)
     with open_store(path) as store, store.transaction() as conn:
-        sid = store.start_session(operator="bench", source="import")
+        sid = store.sessions.start(NewSession(operator="bench", source="import"))
         conn.executemany(
             "INSERT INTO poses (session_id, hole, height_mm, x_m, y_m, z_m, elbow, count1, count2, count3,"
             " created_utc) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, '2026-01-01T00:00:00Z')",
             ((sid, h, z, float(t[0]), float(t[1]), float(t[2]), e, int(c[0]), int(c[1]), int(c[2]))
              for (h, z, e), c, t in zip(plan, counts, targets)),
         )
-        store.end_session(sid)
+        store.sessions.end(sid)
     with open_store(path) as store:
         calibrate_and_promote(store, station)
 
@@ -105,10 +107,10 @@ def old_report(store, cal, settings: Settings, out: Path, fit_missing: bool = Tr
     from daq.nightly.compare import OtherMethods, report_histories
     from daq.nightly.report import ReportLimits, report_data, write_report
 
-    poses = PoseColumns.of([store.pose(pid) for pid in cal.pose_ids])
+    poses = PoseColumns.of([store.poses.get(pid) for pid in cal.pose_ids])
     histories = report_histories(store, cal, poses, settings.station,
                                  OtherMethods(fit_missing=fit_missing, max_poses=UNLIMITED))
-    store.poses(include_excluded=True)  # the certificate's excluded list read every pose as an object
+    store.poses.rows(include_excluded=True)  # the certificate's excluded list read every pose as an object
     cert = gather_certificate(store, cal, settings.station, settings.verification)
     data = report_data(cal, poses, settings.station, histories, certificate=cert)
     write_report(data, settings.station, out, protect=[settings.db],
@@ -151,7 +153,7 @@ def main(argv=None) -> int:
             settings = Settings(db=db)
             results = {}
             with open_store(db) as store:
-                cal = store.active_calibration()
+                cal = store.calibrations.active()
                 assert cal is not None
                 runs = [("new", new_report)] + ([("old", old_report)] if n in args.baseline_sizes else [])
                 stages = ""

@@ -49,6 +49,8 @@ from pathlib import Path
 
 import numpy as np
 
+from daq.store.tables import NewSession
+
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
@@ -101,24 +103,25 @@ def build_store(path: Path, n: int, free: list[Slot], station: StationConfig, re
         done = 0
         while done < n:
             k = min(SESSION_POSES, n - done)
-            sid = store.start_session(operator="bench", source="import", started_utc="2026-01-01T00:00:00Z")
+            sid = store.sessions.start(NewSession(operator="bench", source="import",
+                started_utc="2026-01-01T00:00:00Z"))
             pick = rng.integers(0, len(slots), size=k)
             counts = np.clip(base_counts[pick] + rng.integers(-1, 2, size=(k, 3)), 0, 1023)
             purpose = np.where(rng.random(k) < 0.01, "verification", "calibration")
             rows = [(sid, slots[j][0], slots[j][1], *map(float, base_targets[j]), slots[j][2], *map(int, c), str(p),
                      "2026-01-01T00:00:00Z") for j, c, p in zip(pick, counts, purpose)]
-            with store.counting_in_bulk() as counted:  # as an import counts its rows: a chunk at a time
+            with store.poses.counting_in_bulk() as counted:  # as an import counts its rows: a chunk at a time
                 conn.executemany(
                     "INSERT INTO poses (session_id, hole, height_mm, x_m, y_m, z_m, elbow, count1, count2, count3,"
                     " purpose, created_utc) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
                 counted(int(conn.execute("SELECT max(id) FROM poses").fetchone()[0]))
-            store.end_session(sid)
+            store.sessions.end(sid)
             done += k
         ids = [r[0] for r in conn.execute("SELECT id FROM poses WHERE excluded = 0 ORDER BY id")]
         out = [int(i) for i in rng.choice(ids, size=max(1, n // 1000), replace=False)]
         with store.transaction():
             for pid in out:
-                store.exclude_pose(pid, "tip slipped", actor="bench")
+                store.poses.exclude(pid, "tip slipped", actor="bench")
         if record_row is None:  # no calibrations (a smoke run of a benchmark that reads only poses)
             return time.perf_counter() - t0
         gone = set(out)
@@ -132,7 +135,7 @@ def build_store(path: Path, n: int, free: list[Slot], station: StationConfig, re
                     (f"2026-01-0{night + 2}T03:00:00Z", *record_row[:5], kept, len(ids) - len(out),
                      *record_row[5:]))
             last = conn.execute("SELECT max(id) FROM calibrations").fetchone()[0]
-            store.set_active(int(last), reason="bench", actor="bench")
+            store.calibrations.set_active(int(last), reason="bench", actor="bench")
     return time.perf_counter() - t0
 
 
@@ -147,7 +150,7 @@ def fitted_record(tmp: Path, station: StationConfig, n: int = 300) -> tuple:
     plan = capture_plan(station, n, rng)
     counts, targets = simulate_poses(true, station, plan, rng)
     with open_store(tmp / "fit.sqlite") as store:
-        store.import_poses([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2], count1=int(c[0]),
+        store.poses.import_records([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2], count1=int(c[0]),
                                        count2=int(c[1]), count3=int(c[2])) for (h, z, e), c, t in
                             zip(plan, counts, targets)])
         calibrate_and_promote(store, station)

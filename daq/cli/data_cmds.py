@@ -53,6 +53,7 @@ def cmd_import(args: argparse.Namespace) -> int:
     from daq.cli.progress import terminal_progress
     from daq.store.csvio import STDIN, PoseCsv, source_name
     from daq.store.storage import open_store
+    from daq.store.tables import ImportSource
 
     settings = _settings(args)
     station = settings.station
@@ -74,15 +75,15 @@ def cmd_import(args: argparse.Namespace) -> int:
         if args.verify:
             records = (r.model_copy(update={"purpose": "verification"}) for r in records)
         with open_store(settings.db) as store, store.transaction(), terminal_progress() as bar:
-            session_id, ids = store.import_poses(
-                records, operator=args.operator,
-                station_json=station.model_dump_json(), source_file=source_file,
-                source_sha256=lambda: poses.sha256, probe_id=station.probe.id, progress=bar,
+            source = ImportSource(
+                operator=args.operator, station_json=station.model_dump_json(), source_file=source_file,
+                source_sha256=lambda: poses.sha256, probe_id=station.probe.id,
                 probe_length_m=station.probe.nominal_length_m(station.arm),
                 temperature_c=args.temperature_c if args.temperature_c is not None
                 else station.environment.temperature_c,
             )
-            earlier = store.repeated_imports(session_id)
+            session_id, ids = store.poses.import_records(records, source, progress=bar)
+            earlier = store.sessions.repeated_imports(session_id)
             if earlier and not args.again:
                 before = earlier[0]
                 what = (f"{name} was already imported" if before.source_sha256 == poses.sha256 else
@@ -92,8 +93,8 @@ def cmd_import(args: argparse.Namespace) -> int:
                     f"{what} into {settings.db} (session {before.id}, {before.started_utc}); give --again to "
                     "import its poses a second time; nothing was imported"
                 )
-            total = store.pose_count(include_excluded=True, purpose=purpose)
-            kept = store.pose_count(purpose=purpose)
+            total = store.poses.count(include_excluded=True, purpose=purpose)
+            kept = store.poses.count(purpose=purpose)
     excluded = f", {total - kept} of them excluded" if total != kept else ""
     print(
         f"imported {len(ids)} {kind}{'s' if len(ids) != 1 else ''} from {name} "
@@ -152,7 +153,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         if certificates is not None:
             from daq.nightly.publish import publish_nightly
 
-            published = publish_nightly(store, store.calibration(run.calibration_id), settings, certificates,
+            published = publish_nightly(store, store.calibrations.get(run.calibration_id), settings, certificates,
                                         run.verification)
     result = calibration_document(run)
     result["drift"] = None if run.drift is None else run.drift.to_dict()  # docs/nightly.md: drift
@@ -314,9 +315,9 @@ def cmd_predict(args: argparse.Namespace) -> int:
     else:
         with open_store(settings.db, create=False) as store:
             if args.calibration is not None:
-                cal = store.calibration(args.calibration)
+                cal = store.calibrations.get(args.calibration)
             else:
-                active = store.active_calibration()
+                active = store.calibrations.active()
                 if active is None:
                     raise InputError(
                         f"no active calibration in {settings.db}; run 'armcal calibrate' first "

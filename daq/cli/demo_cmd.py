@@ -361,7 +361,7 @@ def _calibrate_and_report(run: _DemoRun, true_params: np.ndarray, out: Path) -> 
     with open_store(settings.db) as store:
         res = calibrate_and_promote(store, station, FitOptions(seed=seed),
                                     options=NightlyOptions(verification_mpe=settings.verification))
-        cal = store.calibration(res.calibration_id)
+        cal = store.calibrations.get(res.calibration_id)
         _say(stream, "  " + res.log_line())
         _say(stream)
         _say(stream, format_comparison(res.record.fit, _validation(true_params, cal.values, station, seed)))
@@ -374,7 +374,7 @@ def _calibrate_and_report(run: _DemoRun, true_params: np.ndarray, out: Path) -> 
         _say(stream, format_verification_table(v_nom, v_cal))
         _say(stream)
         _say(stream, "the five methods on the same poses (armcal compare; the paper's Tables 2-9):")
-        counts, targets = pose_arrays([store.pose(pid) for pid in cal.pose_ids])
+        counts, targets = pose_arrays([store.poses.get(pid) for pid in cal.pose_ids])
         with TerminalProgress(enabled=run.live) as bar:  # on stderr, while the demo speaks on a terminal
             rows = compare_methods(counts, targets, station, FitOptions(param_set=cal.param_set, seed=seed),
                                    progress=bar)

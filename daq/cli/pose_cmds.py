@@ -72,12 +72,12 @@ def pose_row(p: StoredPose, repeat_of: int | None, excluded_by: str | None) -> d
 def pose_rows(store: Store, which: PoseFilter, page_size: int = 1000) -> Iterator[PoseRow]:
     """Every pose of ``which`` as a :class:`PoseRow`, oldest first, read a page at a time as it is asked
     for (a million poses: one page of them in memory, and the first printed before the last is read)."""
-    from daq.store.queries import RepeatFinder, excluded_by, iter_pose_pages
+    from daq.store.queries import RepeatFinder, iter_pose_pages
 
     with RepeatFinder() as repeats:
         for page in iter_pose_pages(store, which, page_size):
             firsts = repeats.page(page)
-            by = excluded_by(store, [p.id for p in page if p.excluded])
+            by = store.audit.excluded_by([p.id for p in page if p.excluded])
             for p, first in zip(page, firsts):
                 yield PoseRow(p, first, by.get(p.id) if p.excluded else None)
 
@@ -147,7 +147,7 @@ def cmd_poses(args: argparse.Namespace) -> int:
         raise InputError(f"unknown purpose {args.purpose!r} (choose {' or '.join(PURPOSES)})")
     with open_store(settings.db, create=False) as store:
         if args.session is not None:
-            store.session(args.session)  # a clear error for a session that does not exist
+            store.sessions.get(args.session)  # a clear error for a session that does not exist
         which = PoseFilter(session_id=args.session, purpose=args.purpose, excluded="only" if args.excluded else "yes")
         rows = pose_rows(store, which)
         if args.json:
@@ -188,19 +188,19 @@ def _change(args: argparse.Namespace, exclude: bool, reason: str | None) -> int:
     ids = list(dict.fromkeys(args.ids))  # each once, in the order given
     lines = []
     with open_store(settings.db, create=False) as store, store.transaction():
-        poses = [store.pose(pid) for pid in ids]  # every id checked before anything changes
+        poses = [store.poses.get(pid) for pid in ids]  # every id checked before anything changes
         for p in poses:
             if exclude and p.excluded:
                 lines.append(f"{_describe(p)} was already excluded ({shown(p.excluded_reason or '', 200)}): unchanged")
             elif not exclude and not p.excluded:
                 lines.append(f"{_describe(p)} is not excluded: unchanged")
             elif exclude:
-                store.exclude_pose(p.id, reason or "", actor=actor)
+                store.poses.exclude(p.id, reason or "", actor=actor)
                 lines.append(f"excluded {_describe(p)}: {shown(reason or '', 200)}")
             else:
-                store.include_pose(p.id, actor=actor, reason=reason)
+                store.poses.include(p.id, actor=actor, reason=reason)
                 lines.append(f"included {_describe(p)} again (it was excluded: {shown(p.excluded_reason or '', 200)})")
-        kept = store.pose_count()
+        kept = store.poses.count()
     print("\n".join(lines))
     print(f"{kept} calibration pose{'s' if kept != 1 else ''} in {settings.db} for the next fit; "
           f"recorded in the audit trail as done by {shown(actor, 64)}")

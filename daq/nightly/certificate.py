@@ -225,7 +225,7 @@ class Certificate:
 def used_poses(store: Store, cal: StoredCalibration) -> PoseColumns:
     """The stored poses a calibration used, as columns in id order (any no longer stored left out;
     what a report shows: no sessions, settle spreads or probes)."""
-    return store.pose_columns(include_excluded=True, purpose=None, ids=cal.pose_ids, extras=False)
+    return store.poses.columns(include_excluded=True, purpose=None, ids=cal.pose_ids, extras=False)
 
 
 def _fitted_station(station_json: str, station: StationConfig) -> StationConfig:
@@ -267,16 +267,16 @@ def gather_certificate(store: Store, cal: StoredCalibration, station: StationCon
     station_json = cal.station_json or station.model_dump_json()
     pretty = json.dumps(json.loads(station_json), indent=2, sort_keys=True)
     fitted = _fitted_station(station_json, station)
-    per_session = {r["session_id"]: r for r in store.pose_sessions(cal.pose_ids)}  # counted in the database
+    per_session = {r.session_id: r for r in store.poses.sessions_of(cal.pose_ids)}  # counted in the database
     vpts = verification_poses(store)
     sessions = []
     for sid in sorted({*(k for k in per_session if k is not None),
                        *(p.session_id for p in vpts if p.session_id is not None)}):
         try:
-            s = store.session(sid)
+            s = store.sessions.get(sid)
         except InputError:
             continue
-        n_cal = per_session[sid]["n_poses"] if sid in per_session else 0
+        n_cal = per_session[sid].n_poses if sid in per_session else 0
         n_ver = sum(p.session_id == s.id for p in vpts)
         sessions.append(CertificateSession(
             id=s.id, source=s.source, operator=s.operator, started_utc=s.started_utc, ended_utc=s.ended_utc,
@@ -288,11 +288,11 @@ def gather_certificate(store: Store, cal: StoredCalibration, station: StationCon
     temperatures, env_warnings = _temperatures(sessions, fitted)
     boards = tuple(sorted({(s.board_serial, s.firmware) for s in sessions if s.board_serial or s.firmware}, key=str))
     operators = tuple(sorted({s.operator for s in sessions if s.operator}))
-    times = sorted([r["first_utc"] for r in per_session.values()] + [r["last_utc"] for r in per_session.values()])
+    times = sorted(t for r in per_session.values() for t in (r.first_utc, r.last_utc) if t is not None)
     used = set(cal.pose_ids)
     excluded = tuple(
         ExcludedPose(p.id, p.hole, p.height_mm, p.elbow, p.excluded_reason, p.excluded_utc)
-        for p in store.poses(purpose="calibration", only_excluded=True)
+        for p in store.poses.rows(purpose="calibration", only_excluded=True)
         if p.id not in used and p.created_utc <= cal.created_utc
     )
     document, note = None, None
@@ -309,8 +309,8 @@ def gather_certificate(store: Store, cal: StoredCalibration, station: StationCon
     checks, replaced_out = _interim_checks(store, cal.id, replaced.id)
     v_sha = None if document is None else hashlib.sha256(
         json.dumps(json_safe(document), sort_keys=True, allow_nan=False).encode("utf-8")).hexdigest()
-    numbered = (store.certificate_number(cal.id, v_sha, simulated) if issue
-                else store.issued_certificate(cal.id, v_sha, simulated))
+    numbered = (store.certificates.number_for(cal.id, v_sha, simulated) if issue
+                else store.certificates.issued(cal.id, v_sha, simulated))
     return Certificate(
         version=armcal_version(), calibration_id=cal.id, fit_utc=cal.created_utc, station_json=pretty,
         station_sha256=hashlib.sha256(station_json.encode("utf-8")).hexdigest(), mpe=mpe, boards=boards,
@@ -352,7 +352,7 @@ def _replaced(store: Store, cal: StoredCalibration, station: StationConfig, mpe:
     prev = None
     if prev_id is not None:
         try:
-            prev = store.calibration(int(prev_id))
+            prev = store.calibrations.get(int(prev_id))
         except InputError:
             prev = None
     verification = None

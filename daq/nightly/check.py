@@ -88,7 +88,7 @@ class CheckResult:
 def _check_poses(store: Store, station: StationConfig, session_id: int | None) -> tuple[int, list[StoredPose]]:
     wanted = {(h, z) for h, z in check_locations(station)}
     by_session: dict[int, list[StoredPose]] = {}
-    for p in store.poses(purpose="verification"):
+    for p in store.poses.rows(purpose="verification"):
         if p.session_id is not None and p.hole is not None and (p.hole, p.height_mm) in wanted:
             by_session.setdefault(p.session_id, []).append(p)
     names = ", ".join(f"{h} @ {z:g} mm" for h, z in sorted(wanted))
@@ -116,7 +116,7 @@ def run_check(store: Store, station: StationConfig, session_id: int | None = Non
     """
     from daq.nightly.verify import calibration_values
 
-    active = store.active_calibration()
+    active = store.calibrations.active()
     if active is None:
         raise InputError("no calibration in service: an interim check watches the calibration in service")
     sid, poses = _check_poses(store, station, session_id)
@@ -128,18 +128,18 @@ def run_check(store: Store, station: StationConfig, session_id: int | None = Non
     value = float(np.sqrt(np.mean(dev**2)))
     k = int(np.argmax(dev))
     worst = f"{pts[k].describe_short()} {dev[k]:.3f} mm from its hole"
-    history = [c.value_mm for c in store.checks(calibration_id=active.id) if c.kind == "plate"]
+    history = [c.value_mm for c in store.checks.rows(calibration_id=active.id) if c.kind == "plate"]
     verdict = chart_series([*history, value])[-1]
     locations = tuple(sorted({p.describe_short() for p in pts}))
     result = CheckResult(0, active.id, sid, len(pts), locations, value, worst, verdict)
-    cid = store.add_check(result.to_dict(), active.id, sid, "plate", value, verdict.in_control)
+    cid = store.checks.add(result.to_dict(), active.id, sid, "plate", value, verdict.in_control)
     return CheckResult(cid, active.id, sid, len(pts), locations, value, worst, verdict)
 
 
 def chart_of(store: Store, calibration_id: int, kind: str = "plate") -> list[tuple[str, ControlVerdict]]:
     """(date, verdict) of every check of one kind made with a calibration: what the report and the web
     page draw."""
-    checks = [c for c in store.checks(calibration_id=calibration_id) if c.kind == kind]
+    checks = [c for c in store.checks.rows(calibration_id=calibration_id) if c.kind == kind]
     verdicts = chart_series([c.value_mm for c in checks])
     return [(c.created_utc, v) for c, v in zip(checks, verdicts)]
 
@@ -148,7 +148,7 @@ def out_of_control_since(store: Store, calibration_id: int) -> list[str]:
     """The journal lines of the checks of a calibration that were out of control (for a banner, a
     certificate's note)."""
     return [f"check {c.id} on {c.created_utc[:10]}: {c.result.get('verdict', {}).get('words', '')}"
-            for c in store.checks(calibration_id=calibration_id) if not c.in_control]
+            for c in store.checks.rows(calibration_id=calibration_id) if not c.in_control]
 
 
 def _bar_check_poses(store: Store, station: StationConfig, artefact: ArtefactConfig,
@@ -196,7 +196,7 @@ def run_bar_check(store: Store, station: StationConfig, artefact: ArtefactConfig
     from calibrate.bar_test import bar_repeatability, bar_test
     from daq.nightly.verify import bar_of, calibration_values
 
-    active = store.active_calibration()
+    active = store.calibrations.active()
     if active is None:
         raise InputError("no calibration in service: an interim check watches the calibration in service")
     sid, poses = _bar_check_poses(store, station, artefact, session_id)
@@ -207,9 +207,9 @@ def run_bar_check(store: Store, station: StationConfig, artefact: ArtefactConfig
     value = float(np.sqrt(np.mean(e**2)))
     w = tested.lengths[int(np.argmax(np.abs(e)))]
     worst = f"{artefact.name} in {w.position}, E {w.e_mm:+.3f} mm"
-    history = [c.value_mm for c in store.checks(calibration_id=active.id) if c.kind == "bar"]
+    history = [c.value_mm for c in store.checks.rows(calibration_id=active.id) if c.kind == "bar"]
     verdict = chart_series([*history, value])[-1]
     where = tuple(f"{artefact.name} in {x.position}" for x in tested.lengths)
     result = CheckResult(0, active.id, sid, len(poses), where, value, worst, verdict, "bar")
-    cid = store.add_check(result.to_dict(), active.id, sid, "bar", value, verdict.in_control)
+    cid = store.checks.add(result.to_dict(), active.id, sid, "bar", value, verdict.in_control)
     return dataclasses.replace(result, check_id=cid)

@@ -61,11 +61,11 @@ def track_drift(store: Store, station: StationConfig) -> DriftFinding:
     """Each night since the calibration in service against it, and the drifts the detector names."""
     from daq.nightly.verify import calibration_values, takes_probe
 
-    active = store.active_calibration()
+    active = store.calibrations.active()
     if active is None:
         return DriftFinding(None, (), (), ())
-    probes = {s.id: s.probe_id for s in store.sessions()}
-    poses = [p for p in store.poses()
+    probes = {s.id: s.probe_id for s in store.sessions.rows()}
+    poses = [p for p in store.poses.rows()
              if takes_probe(None if p.session_id is None else probes.get(p.session_id), station)]
     own = set(active.pose_ids)
     plate = _PlateSetups.of(store, active, poses)
@@ -102,7 +102,7 @@ class _PlateSetups:
 
     @classmethod
     def of(cls, store: Store, active: Any, poses: list[StoredPose]) -> _PlateSetups:
-        of_session = {s.id: s.plate_setup for s in store.sessions()}
+        of_session = {s.id: s.plate_setup for s in store.sessions.rows()}
         own = set(active.pose_ids)
         fitted_on = frozenset(s for p in poses if p.id in own
                               if (s := of_session.get(p.session_id or -1)) is not None)

@@ -10,7 +10,7 @@ judge, and stores the calibration with its promotion reason (soft exclusions
 of outlier poses included).  Two runs at once are serialised there: the second
 is judged against what the first promoted.
 
-Only calibration poses are fitted (``store.poses()``); verification poses
+Only calibration poses are fitted (``store.poses.rows()``); verification poses
 never reach a fit.  When there are verification points, the candidate and
 the active calibration (or the nominal arm) are both verified on them
 (:mod:`daq.nightly.verify`): a candidate whose E max or L max is worse than the
@@ -79,6 +79,7 @@ from daq.store.record import (
     VerificationSummary,
 )
 from daq.store.storage import PoseColumns, Store, StoredPose
+from daq.store.tables import FittedValues
 
 if TYPE_CHECKING:
     from calibrate.encoder_model import EncoderTerms
@@ -162,7 +163,7 @@ def _figures(v: VerificationSummary) -> str:
 def pose_arrays(poses: list[StoredPose] | PoseColumns,
                 station: StationConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(counts (N,3) int, targets (N,3) m) of stored poses (a list, or the columns of
-    :meth:`daq.store.storage.Store.pose_columns`).
+    :meth:`daq.store.tables.poses.PosesTable.columns`).
 
     With ``station``, every target is checked first (finite, within the arm's
     reach, on the plate): a database written before targets were checked on
@@ -216,12 +217,12 @@ def _temperatures_of(poses: PoseColumns, known: dict[int, Any]) -> list[Any]:
 
 def session_temperatures_c(store: Store, poses: PoseColumns | list[StoredPose]) -> list[float | None]:
     """Each pose's session temperature (°C, None: not recorded), for :mod:`calibrate.thermal`."""
-    return _per_pose({s.id: s.temperature_c for s in store.sessions()}, poses)
+    return _per_pose({s.id: s.temperature_c for s in store.sessions.rows()}, poses)
 
 
 def session_plate_setups(store: Store, poses: PoseColumns | list[StoredPose]) -> list[int | None]:
     """Each pose's plate setup (its session's ``plate_setup``; None: not recorded)."""
-    return _per_pose({s.id: s.plate_setup for s in store.sessions()}, poses)
+    return _per_pose({s.id: s.plate_setup for s in store.sessions.rows()}, poses)
 
 
 def sum_rms_m(params15: np.ndarray, counts: np.ndarray, targets_m: np.ndarray, station: StationConfig) -> float:
@@ -238,7 +239,7 @@ def baseline_on(store: Store, counts: np.ndarray, targets_m: np.ndarray, station
     from daq.nightly.verify import calibration_values
 
     setups = None if plate_setups is None else tuple(plate_setups)
-    active = store.active_calibration()
+    active = store.calibrations.active()
     params = nominal_vector(station) if active is None else calibration_values(active, station)
     encoder = None if active is None else active.record.fit.encoder
     ev = _evaluated_on_setups(params, counts, targets_m, station, setups, carried, encoder)
@@ -480,8 +481,8 @@ def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: O
     poses, other_probes = _poses_of_probe(store, station)
     if only is not None:  # after a drift: the latest poses since it began
         poses = poses.subset(np.isin(poses.ids, np.fromiter(only, dtype=np.int64)))
-    known = _SessionValues({sess.id: sess.temperature_c for sess in store.sessions()},
-                           {sess.id: sess.plate_setup for sess in store.sessions()})
+    known = _SessionValues({sess.id: sess.temperature_c for sess in store.sessions.rows()},
+                           {sess.id: sess.plate_setup for sess in store.sessions.rows()})
     excluded: list[Outlier] = []
     left_out: list[Outlier] = []
     first: _Guarded | None = None
@@ -518,7 +519,7 @@ def _poses_of_probe(store: Store, station: StationConfig) -> tuple[PoseColumns, 
     and how many of other probes were left out."""
     from daq.nightly.verify import takes_probe
 
-    poses = store.pose_columns()  # columns, not 100,000 pose objects
+    poses = store.poses.columns()  # columns, not 100,000 pose objects
     if not poses.probes:
         return poses, 0
     probe_ok = {p: takes_probe(p, station) for p in set(poses.probes)}  # a few probes, a million poses
@@ -613,18 +614,17 @@ def _store(store: Store, station: StationConfig, record: CalibrationRecord, guar
     for o in guarded.excluded:
         if o.pose_id is None:  # every stored pose has an id: find_outliers was given them
             continue
-        store.exclude_pose(o.pose_id, f"outlier in nightly calibration: residual {o.residual_m * 1e3:.1f} mm "
+        store.poses.exclude(o.pose_id, f"outlier in nightly calibration: residual {o.residual_m * 1e3:.1f} mm "
                                       f"(robust sigma {o.robust_sigma_m * 1e3:.2f} mm); mis-tagged?",
                            actor="nightly calibration")
     assert record.decision is not None
-    cid = store.add_calibration(
-        record, np.asarray(report.estimated, dtype=float), poses.ids.tolist(),
-        method=fit.method, param_set=fit.param_set_name, seed=fit.seed, station_json=station.model_dump_json(),
-        activate=record.decision.promoted, actor=NIGHTLY_ACTOR,
-    )
+    cid = store.calibrations.add(record, FittedValues(
+        np.asarray(report.estimated, dtype=float), poses.ids.tolist(), method=fit.method,
+        param_set=fit.param_set_name, seed=fit.seed, station_json=station.model_dump_json(),
+    ), activate=record.decision.promoted, actor=NIGHTLY_ACTOR)
     if checked.candidate is not None and checked.baseline is not None:
-        store.add_verification(checked.candidate_document(cid), cid, source="nightly")
-        store.add_verification(checked.baseline.to_dict(include_pairs=False), baseline.calibration_id,
+        store.verifications.add(checked.candidate_document(cid), cid, source="nightly")
+        store.verifications.add(checked.baseline.to_dict(include_pairs=False), baseline.calibration_id,
                                source="nightly")
     return cid
 
@@ -689,7 +689,7 @@ def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) ->
     try:
         cand = verify_model(np.asarray(report.estimated, float), poses_of(pts), station, mpe,
                             covariance=np.asarray(report.covariance, float), label="candidate")
-        base = verify_calibration(store, station, mpe, store.active_calibration(), poses=pts, record=False)
+        base = verify_calibration(store, station, mpe, store.calibrations.active(), poses=pts, record=False)
     except InputError as err:
         return NightlyVerification(skipped=str(err))
     return NightlyVerification(cand, base)

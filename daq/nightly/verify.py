@@ -37,10 +37,10 @@ from daq.store.storage import Store, StoredCalibration, StoredPose
 def verification_poses(store: Store, station: StationConfig | None = None, seatings: bool = False) -> list[StoredPose]:
     """The verification points: non-excluded verification poses on the plate, in id order; with
     ``station`` only those taken with its probe; with ``seatings`` the bar's seatings instead."""
-    pts = [p for p in store.poses(purpose="verification") if (p.artefact is not None) == seatings]
+    pts = [p for p in store.poses.rows(purpose="verification") if (p.artefact is not None) == seatings]
     if station is None:
         return pts
-    probes = {s.id: s.probe_id for s in store.sessions()}
+    probes = {s.id: s.probe_id for s in store.sessions.rows()}
     return probe_in_use(pts, [None if p.session_id is None else probes.get(p.session_id) for p in pts], station)
 
 
@@ -98,7 +98,7 @@ def verify_calibration(
     result = verify_model(params, poses_of(pts), station, mpe, covariance=cov,
                           calibration_id=None if calibration is None else calibration.id, label=label, bar=bar)
     if record:
-        store.add_verification(result.to_dict(include_pairs=False), result.calibration_id, source=source)
+        store.verifications.add(result.to_dict(include_pairs=False), result.calibration_id, source=source)
     return result
 
 
@@ -131,7 +131,7 @@ def bar_of(store: Store, station: StationConfig, params15: np.ndarray, artefact:
     from calibrate.conformity import ENTERED_TEMPERATURE_U_K, Temperature
 
     tips = measured_tips_m(params15, np.array([p.counts for p in seats], float), station)
-    temps = {s.id: s.temperature_c for s in store.sessions()}
+    temps = {s.id: s.temperature_c for s in store.sessions.rows()}
     entered = [t for p in seats if p.session_id is not None and (t := temps.get(p.session_id)) is not None]
     t_c = (sum(entered) / len(entered)) if entered else station.environment.temperature_c
     temperature = Temperature.of(t_c, station.environment.allowed_temperature_c, ENTERED_TEMPERATURE_U_K)

@@ -88,8 +88,9 @@ from daq.service.requests import (
     UndoRequest,
 )
 from daq.settings import Settings
-from daq.store.queries import active_head, marks, session_pose_count
+from daq.store.queries import marks, session_pose_count
 from daq.store.storage import PoseRecord, Store, open_store
+from daq.store.tables import NewSession
 
 if TYPE_CHECKING:
     from daq.board.driver import BoardDriver
@@ -349,7 +350,7 @@ class StationService:
             try:
                 if self.session_id is not None:
                     try:
-                        self.store.end_session(self.session_id)
+                        self.store.sessions.end(self.session_id)
                         log.info("session %s ended", self.session_id)
                     except StorageError as err:
                         log.error("session %s end not stored: %s", self.session_id, err)
@@ -409,7 +410,7 @@ class StationService:
         now = time.monotonic()
         if cached and not refresh and now - cached[0] < MODEL_REFRESH_S:
             return cached[1]
-        cal = active_head(self._db())  # without the ids of the poses it was fitted to
+        cal = self._db().calibrations.active_head()  # without the ids of the poses it was fitted to
         s = self.settings
         # the parameter covariance the tip's ± carries (None: the prior, as armcal measure)
         self._model_covariance = cal.record.fit.covariance_matrix if cal is not None else None
@@ -477,13 +478,12 @@ class StationService:
         if temperature_c is None:
             temperature_c = self.station.environment.temperature_c
         operator = operator or (None if caller is SERVICE else caller.login)
-        new_id = store.start_session(
+        new_id = store.sessions.start(NewSession(
             operator=operator, board_serial=None if info is None else str(info.serial),
             firmware=None if info is None else info.firmware,
             station_json=self.station.model_dump_json(), probe_id=self.station.probe.id,
             probe_length_m=self.station.probe.nominal_length_m(self.station.arm), temperature_c=temperature_c,
-            login=caller.login,
-        )
+            login=caller.login))
         old_id, self.session_id, self.session_operator = self.session_id, new_id, operator
         self._db_changes += 1
         self.session_temperature_c = temperature_c
@@ -491,7 +491,7 @@ class StationService:
         log.info("session %s started operator=%s login=%s temperature_c=%s", new_id, operator, caller.login,
                  temperature_c)
         if old_id is not None:
-            store.end_session(old_id)
+            store.sessions.end(old_id)
             log.info("session %s ended", old_id)
         return new_id
 
@@ -531,7 +531,7 @@ class StationService:
         sid = self.session_id if session_id is None else session_id
         if sid is None:  # no session open (the last one was ended)
             return []
-        poses = self._db().poses(session_id=sid, purpose=purpose)
+        poses = self._db().poses.rows(session_id=sid, purpose=purpose)
         return [(p.hole, p.height_mm, p.elbow) for p in poses
                 if p.hole and p.height_mm is not None and p.elbow]
 
@@ -545,7 +545,7 @@ class StationService:
             where = plate_hole(self.station.plate, hole, height_mm)
         except InputError:
             return []
-        return list(self._db().tags_at(where.label, where.height_mm))
+        return list(self._db().poses.tags_at(where.label, where.height_mm))
 
     def _check_board(self) -> None:
         """Refuse a pose from a board that is not the station's (one database, one arm, one board).
@@ -570,7 +570,7 @@ class StationService:
                 f"the board answering cannot be identified: its serial {shown(serial)} is {problem}: nothing "
                 "stored; one database belongs to one arm and board, told by the board's serial",
                 {"reason": Refusal.UNIDENTIFIED_BOARD, "board_serial": serial})
-        station_serial, first_utc = self._db().claim_board(str(serial))
+        station_serial, first_utc = self._db().board.claim(str(serial))
         if station_serial != serial:
             raise CaptureRefused(
                 f"the board answering is {shown(serial)}, not this station's board {shown(station_serial)} "
@@ -581,7 +581,7 @@ class StationService:
         """Refuse ``what`` on another login's session, unless the caller is the daemon's user or root."""
         if caller.privileged:
             return
-        owner = self._db().session(sid).login
+        owner = self._db().sessions.get(sid).login
         if owner is not None and owner != caller.login:
             raise CaptureRefused(
                 f"session {sid} is {shown(owner)}'s: {caller.login} may {what} only in a session of their own",
@@ -599,7 +599,7 @@ class StationService:
             if self.session_id is None:
                 raise InputError("no capture session is open: the next capture starts one")
             return self.session_id
-        if self._db().session(sid).source != "capture":
+        if self._db().sessions.get(sid).source != "capture":
             raise InputError(f"session {sid} is an import, not a capture session")
         return sid
 
@@ -725,18 +725,18 @@ class StationService:
                 self.new_session(operator if operator is not None else self.session_operator, req.temperature_c,
                                  caller)
             rec = self._pose_record(req, target, elbow, stable, forced)
-            pid = store.add_pose(rec)  # committed before the reply says stored
+            pid = store.poses.add(rec)  # committed before the reply says stored
             self._db_changes += 1
-            pose = store.pose(pid)
+            pose = store.poses.get(pid)
         _log_capture(pose, check)
         n_session = session_pose_count(store, self.session_id, purpose=None)
-        total = store.pose_count()
+        total = store.poses.count()
         return CaptureReply(
             pose=pose, predicted_tip_m=float3(check.tip_m),
             distance_mm=round(check.distance_m * 1e3, 3), model=model, likely=LikelyHole.model_validate(likely),
             session_id=self.session_id, session_poses=n_session, pose_count=total,
-            **readiness_fields(total, store.location_count()), purpose=req.purpose,
-            verification_count=store.pose_count(purpose="verification"),
+            **readiness_fields(total, store.poses.location_count()), purpose=req.purpose,
+            verification_count=store.poses.count(purpose="verification"),
             **self._temperature_fields(),
         )
 
@@ -810,17 +810,17 @@ class StationService:
                              window_spread_counts=stable.spread_counts, forced=bool(why), note=req.note,
                              purpose="verification", artefact=target.artefact, artefact_position=target.position,
                              artefact_end=target.end)
-            pose = store.pose(store.add_pose(rec))
+            pose = store.poses.get(store.poses.add(rec))
             self._db_changes += 1
         near = capture.nearest_holes(self.station.plate, tip)[0]
-        total = store.pose_count()
+        total = store.poses.count()
         return CaptureReply(
             pose=pose, predicted_tip_m=tip, distance_mm=round(dist * 1e3, 3), model=model,
             likely=LikelyHole(hole=near.hole.label, height_mm=near.hole.height_mm,
                               distance_mm=round(near.distance_m * 1e3, 2)),
             session_id=self.session_id, session_poses=len(self._taken(purpose=None)), pose_count=total,
-            **readiness_fields(total, store.location_count()), purpose="verification",
-            verification_count=store.pose_count(purpose="verification"), **self._temperature_fields(),
+            **readiness_fields(total, store.poses.location_count()), purpose="verification",
+            verification_count=store.poses.count(purpose="verification"), **self._temperature_fields(),
         )
 
     def _temperature_fields(self) -> TemperatureFields:
@@ -848,33 +848,33 @@ class StationService:
             store = self._db()
             sid = self._session_of(req)
             self._check_own(sid, caller, "undo")
-            poses = store.poses(session_id=sid, purpose=None)
+            poses = store.poses.rows(session_id=sid, purpose=None)
             if not poses:
                 raise CaptureRefused("nothing to undo: no pose stored in this session",
                                      {"reason": Refusal.NOTHING_TO_UNDO})
             last = poses[-1]
-            store.exclude_pose(last.id, req.reason or "undone by the operator",
+            store.poses.exclude(last.id, req.reason or "undone by the operator",
                                actor=self.session_operator or "capture session")
             self._db_changes += 1
-            pose = store.pose(last.id)
+            pose = store.poses.get(last.id)
             log.info("pose %s undone session=%s by=%s reason=%s", last.id, sid, caller.login,
                      req.reason or "undone by the operator")
-        return UndoReply(pose=pose, session_poses=len(poses) - 1, pose_count=store.pose_count())
+        return UndoReply(pose=pose, session_poses=len(poses) - 1, pose_count=store.poses.count())
 
     def list_poses(self, req: ListRequest) -> ListReply:
         """The poses of this session (undone ones marked), counts and suggestions."""
         store = self._db()
         sid = self._session_of(req)
-        poses = store.poses(include_excluded=True, session_id=sid, purpose=None)
+        poses = store.poses.rows(include_excluded=True, session_id=sid, purpose=None)
         rows = tuple(
             PoseSummary(id=p.id, hole=p.hole, height_mm=p.height_mm, elbow=p.elbow, counts=p.counts,
                         forced=p.forced, excluded=p.excluded, created_utc=p.created_utc, purpose=p.purpose)
             for p in poses
         )
-        total = store.pose_count()
-        return ListReply(session_id=sid, operator=store.session(sid).operator, poses=rows,
+        total = store.poses.count()
+        return ListReply(session_id=sid, operator=store.sessions.get(sid).operator, poses=rows,
                          session_poses=sum(not p.excluded for p in poses), pose_count=total,
-                         **readiness_fields(total, store.location_count()))
+                         **readiness_fields(total, store.poses.location_count()))
 
     def next_poses(self, req: NextRequest) -> NextReply:
         """The poses to take next, planned from every pose of the station and its model."""
@@ -907,7 +907,7 @@ class StationService:
         """Where the active calibration predicts its length error largest (none without one)."""
         from calibrate.worst_case import weak_locations
 
-        cal = active_head(self._db())
+        cal = self._db().calibrations.active_head()
         cov = None if cal is None else cal.record.fit.covariance_matrix
         if cal is None or cov is None:
             return []
@@ -935,7 +935,7 @@ class StationService:
         with self.capture_lock:
             sid = self._session_of(req)
             self._check_own(sid, caller, "end a session")
-            self._db().end_session(sid)
+            self._db().sessions.end(sid)
             self._db_changes += 1
             log.info("session %s ended by %s", sid, caller.login)
             if sid == self.session_id:
@@ -966,11 +966,11 @@ class StationService:
         if cached is not None and cached[1] == changes and now - cached[0] < STATUS_DB_S:
             return cached[2]
         store = self._db()
-        cal = active_head(store)
-        total = store.pose_count()
+        cal = store.calibrations.active_head()
+        total = store.poses.count()
         part = StatusFromDatabase(
             poses=PoseStatus(stored=total, session=session_pose_count(store, self.session_id),
-                             **readiness_fields(total, store.location_count())),
+                             **readiness_fields(total, store.poses.location_count())),
             calibration=None if cal is None else CalibrationStatus(
                 id=cal.id, created_utc=cal.created_utc, method=cal.method, param_set=cal.param_set,
                 n_poses=cal.n_poses, holdout_sum_rms_m=cal.holdout_sum_rms_m, activated_utc=cal.activated_utc,

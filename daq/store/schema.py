@@ -8,6 +8,7 @@ without loading the store.
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -109,7 +110,7 @@ class StoredSession(_Row):
     source: Literal["capture", "import"]
     source_file: str | None = None  # import: the file's name as given
     source_sha256: str | None = None  # import: SHA-256 of the file's bytes
-    rows_sha256: str | None = None  # import: SHA-256 of its poses' content (storage.RowsDigest)
+    rows_sha256: str | None = None  # import: SHA-256 of its poses' content (tables.poses.RowsDigest)
     probe_id: str | None = None  # the probe the session's poses were taken with (None: not recorded)
     probe_length_m: float | None = None  # its nominal length along the last link
     temperature_c: float | None = None  # the room (or arm) temperature at capture, deg C, as entered
@@ -168,7 +169,7 @@ class StoredCheck(_Row):
 class CalibrationHead(_Row):
     """A stored calibration less the ids of the poses it was fitted to (``n_poses`` says how
     many) and the station it was fitted for: what a list or a status needs
-    (:func:`daq.store.queries.calibration_heads`), without reading a nightly fit's million ids.
+    (:meth:`daq.store.tables.calibrations.CalibrationsTable.heads`), without reading a nightly fit's million ids.
 
     ``record`` is the typed record (:class:`daq.store.record.CalibrationRecord`):
     read ``cal.record.fit.covariance_matrix``, ``cal.record.decision``, ...,
@@ -223,7 +224,7 @@ class CalibrationHead(_Row):
         return decided
 
     @classmethod
-    def fields_of(cls, r: dict[str, Any]) -> dict[str, Any]:
+    def fields_of(cls, r: Mapping[str, Any]) -> dict[str, Any]:
         """The head's fields from a ``calibrations`` row (its record read and typed)."""
         from pydantic import ValidationError
 
@@ -282,6 +283,15 @@ class StoredCertificate(_Row):
     calibration_id: int | None
     verification_sha256: str | None
     simulated: bool
+
+
+class StoredActivation(_Row):
+    """One switch of the active calibration (promotion, rollback, release or a revoke's return)."""
+
+    id: int
+    calibration_id: int
+    activated_utc: str
+    reason: str | None
 
 
 POSE_COLUMNS: tuple[str, ...] = tuple(PoseRecord.model_fields)  # what a writer supplies

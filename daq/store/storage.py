@@ -22,66 +22,67 @@ Opening runs SQLite's quick check and refuses a damaged file.
 API (rows are frozen pydantic models)::
 
     store = open_store(path, create=True)          # -> Store; StorageError if unusable
-    sid = store.start_session(operator=None, board_serial=None, firmware=None,
-                              station_json=None, source="capture", temperature_c=None,
-                              probe_id=None, probe_length_m=None)
-    store.end_session(sid)
-    store.session(sid) -> StoredSession;  store.sessions() -> list[StoredSession]
+    sid = store.sessions.start(NewSession(operator=None, board_serial=None, firmware=None,
+                               station_json=None, source="capture", temperature_c=None,
+                               probe_id=None, probe_length_m=None))
+    store.sessions.end(sid)
+    store.sessions.get(sid) -> StoredSession;  store.sessions.rows() -> list[StoredSession]
+    store.board.get() -> (serial, first UTC) | None;  store.board.claim(serial)
 
-    pid = store.add_pose(PoseRecord(...))          # committed before it returns
-    pids = store.add_poses([PoseRecord(...), ...]) # all or none, one transaction
-    sid, pids = store.import_poses(records, operator=None, station_json=None,
-                                   source_file=None, source_sha256=None, progress=None)
+    pid = store.poses.add(PoseRecord(...))         # committed before it returns
+    pids = store.poses.add_many([PoseRecord(...), ...])  # all or none, one transaction
+    sid, pids = store.poses.import_records(records, ImportSource(operator=None, station_json=None,
+                                           source_file=None, source_sha256=None), progress=None)
                                                    # session + poses, all or none
-    store.imports_of(sha256) -> list[StoredSession]  # earlier imports of a file
-    store.exclude_pose(pid, "wrong hole", actor="ana")  # soft delete, row kept; an audit row
-    store.include_pose(pid, actor="ana")           # undo the exclusion; an audit row
-    store.pose(pid) -> StoredPose
-    store.poses(include_excluded=False, session_id=None, purpose="calibration", only_excluded=False)
+    store.sessions.imports_of(sha256) -> list[StoredSession]  # earlier imports of a file
+    store.poses.exclude(pid, "wrong hole", actor="ana")  # soft delete, row kept; an audit row
+    store.poses.include(pid, actor="ana")          # undo the exclusion; an audit row
+    store.poses.get(pid) -> StoredPose
+    store.poses.rows(include_excluded=False, session_id=None, purpose="calibration", only_excluded=False)
                                                    # -> list[StoredPose]; purpose None: all
-    store.iter_poses(...)                          # the same, read a page at a time
-    store.pose_columns(include_excluded=False, purpose="calibration", ids=None, extras=True)
+    store.poses.iter(...)                          # the same, read a page at a time
+    store.poses.columns(include_excluded=False, purpose="calibration", ids=None, extras=True)
                                                    # -> PoseColumns (arrays, for fits and reports)
-    store.pose_sessions(ids) -> list[dict]         # the sessions of these poses, with counts
-    store.pose_count(include_excluded=False, purpose="calibration") -> int
+    store.poses.sessions_of(ids) -> list[PoseSessionSpan]  # the sessions of these poses, with counts
+    store.poses.count(include_excluded=False, purpose="calibration") -> int
 
-    cid = store.add_calibration(record, values15, pose_ids, method="lm",
-                                param_set="full", seed=0, station_json=None,
-                                activate=True, reason="...")
+    cid = store.calibrations.add(record, FittedValues(values15, pose_ids, method="lm",
+                                 param_set="full", seed=0, station_json=None),
+                                 activate=True, reason="...")
                                                    # record: daq.store.record.CalibrationRecord
-    store.calibrations() -> list[StoredCalibration]   # oldest first
-    store.calibration(cid) -> StoredCalibration
-    store.active_calibration() -> StoredCalibration | None
-    store.set_active(cid, reason="rollback", actor="ana")
+    store.calibrations.rows() -> list[StoredCalibration]   # oldest first
+    store.calibrations.get(cid) -> StoredCalibration
+    store.calibrations.active() -> StoredCalibration | None
+    store.calibrations.set_active(cid, reason="rollback", actor="ana")
                                                    # exactly one row is active; an audit row
-    store.activations() -> list[dict]              # history of set_active
-    store.release(cid, by="ana", reason="...", override_revocation=False)
+    store.calibrations.activations() -> list[StoredActivation]  # history of set_active
+    store.calibrations.release(cid, by="ana", reason="...", override_revocation=False)
                                                    # a person releases it: active, audit rows; a reason
                                                    # needed for poses excluded since its fit, an override
                                                    # (with a reason) for a revoked one
-    store.excluded_since_fit(cal) -> list[(pose id, reason)]   # its poses excluded now
-    store.revoke(by="ana", reason="...", calibration_id=None)
+    store.poses.excluded_since_fit(cal) -> list[(pose id, reason)]   # its poses excluded now
+    store.calibrations.revoke(by="ana", reason="...", calibration_id=None)
                                                    # withdraw (default the active one); the one
                                                    # active before it comes back; -> now active id
-    cert = store.certificate_number(cid, verification_sha256, simulated=False)
+    cert = store.certificates.number_for(cid, verification_sha256, simulated=False)
                                                    # -> StoredCertificate: issued once, then reused;
                                                    # None for a calibration nobody released (a draft)
-    store.issued_certificate(cid, verification_sha256, simulated=False)
+    store.certificates.issued(cid, verification_sha256, simulated=False)
                                                    # -> StoredCertificate | None (a read, no write)
-    store.last_certificate_number() -> int         # 0 when none was issued
-    aid = store.add_audit("note", actor="ana", pose_id=12, reason="seen on the plate map",
+    store.certificates.last_number() -> int         # 0 when none was issued
+    aid = store.audit.add("note", actor="ana", pose_id=12, reason="seen on the plate map",
                           calibration_from=None, calibration_to=None, detail={...})
-    store.audit(action=None, calibration_id=None, pose_id=None) -> list[StoredAudit]
+    store.audit.rows(action=None, calibration_id=None, pose_id=None) -> list[StoredAudit]
                                                    # oldest first; the trail is never changed
-    vid = store.add_verification(result_dict, calibration_id=None, source="verify")
-    store.verifications(calibration_id=...) -> list[StoredVerification]  # oldest first
-    store.last_verifications() -> dict[calibration id or None, StoredVerification]
+    vid = store.verifications.add(result_dict, calibration_id=None, source="verify")
+    store.verifications.rows(calibration_id=...) -> list[StoredVerification]  # oldest first
+    store.verifications.last_of_each() -> dict[calibration id or None, StoredVerification]
 
     with store.transaction():                      # several calls, all or nothing
         ...
 
 A pose's ``purpose`` is ``"calibration"`` (the default) or ``"verification"``:
-:meth:`Store.poses` returns calibration poses unless asked otherwise, so a
+:meth:`store.poses.rows <daq.store.tables.poses.PosesTable.rows>` returns calibration poses unless asked otherwise, so a
 fit never sees a verification pose.
 
 Poses are never deleted (a trigger refuses ``DELETE``); at most one calibration
@@ -91,35 +92,24 @@ shared between threads; its calls are serialised by a lock.
 
 from __future__ import annotations
 
-import gc
-import hashlib
-import json
 import logging
 import os
 import sqlite3
 import stat
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import AbstractContextManager, contextmanager
-from dataclasses import dataclass
-from itertools import chain
-from operator import itemgetter
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from sqlite_utils import Database
 
-from calibrate.errors import DatabaseGone, InputError, NotFound, Remedy, StorageError
-from calibrate.json_safe import json_safe
-from calibrate.names import PARAM_NAMES
-from calibrate.progress import ProgressCallback, report_step
+from calibrate.errors import DatabaseGone, StorageError
 from daq.store import guard, identity
-from daq.store.migrations import count_rows, migrations, recount_locations
+from daq.store.migrations import migrations
 from daq.store.names import PURPOSES
-from daq.store.record import CalibrationRecord
 from daq.store.schema import (
-    POSE_COLUMNS,
     PoseRecord,
     StoredAudit,
     StoredCalibration,
@@ -129,23 +119,22 @@ from daq.store.schema import (
     StoredSession,
     StoredVerification,
 )
+from daq.store.tables import AuditTable, CertificatesTable, ChecksTable, VerificationsTable
+from daq.store.tables.base import damage_words
+from daq.store.tables.calibrations import CalibrationsTable
+from daq.store.tables.pose_columns import PoseColumns
+from daq.store.tables.poses import PosesTable
+from daq.store.tables.sessions import SessionsTable, StationBoardTable
 from daq.timestamps import utc_now
 
 __all__ = [
-    "BUSY_TIMEOUT_S", "PURPOSES", "PoseRecord", "Store", "StoredAudit", "StoredCalibration", "StoredCertificate", "StoredCheck", "StoredPose", "StoredSession",
+    "BUSY_TIMEOUT_S", "PURPOSES", "PoseColumns", "PoseRecord", "Store", "StoredAudit", "StoredCalibration", "StoredCertificate", "StoredCheck", "StoredPose", "StoredSession",
     "StoredVerification", "migrations", "open_store",
 ]
 
 BUSY_TIMEOUT_S = 10.0
 log = logging.getLogger("armcal.store")
-PROGRESS_ROWS = 5_000
 """Rows between two progress steps of an import."""
-
-_POSE_INSERT_COLUMNS = (*POSE_COLUMNS, "created_utc")
-_INSERT_POSE = (
-    f"INSERT INTO poses ({', '.join(_POSE_INSERT_COLUMNS)}) VALUES ({', '.join('?' * len(_POSE_INSERT_COLUMNS))})"
-)
-
 
 _WRITE_HINTS = {
     "SQLITE_FULL": "the disk is full",
@@ -155,55 +144,6 @@ _WRITE_HINTS = {
     "SQLITE_READONLY_DBMOVED": "the database file was moved or deleted while in use",
     "SQLITE_CANTOPEN": "a file beside the database (-wal, -shm) cannot be created: is its folder writable?",
 }
-
-
-def plate_setup_of(station_json: str | None) -> int | None:
-    """The plate setup a session's station configuration names (``plate.setup``), or None when the
-    session records no configuration (or one from before the setting: it counts as unrecorded)."""
-    if not station_json:
-        return None
-    try:
-        setup = json.loads(station_json).get("plate", {}).get("setup")
-    except (ValueError, AttributeError):
-        return None
-    return setup if isinstance(setup, int) and not isinstance(setup, bool) and setup >= 1 else None
-
-
-class RowsDigest:
-    """A hash of a set of poses by their content, whatever file they came in.
-
-    Each pose is reduced to what it says (its hole tag, height, elbow, target to the nanometre
-    and its three counts) and hashed; the digest is the sum of those hashes modulo 2**256, so
-    the same poses in another order, under another file name, with other line endings or
-    spacing give the same digest, and any changed reading another one.
-    """
-
-    def __init__(self) -> None:
-        self._sum = 0
-        self.rows = 0
-
-    @staticmethod
-    def key(rec: PoseRecord) -> bytes:
-        hole = "" if rec.hole is None else rec.hole.strip().upper()
-        height = "" if rec.height_mm is None else f"{rec.height_mm:.6f}"
-        xyz = ",".join(str(round(v * 1e9)) for v in (rec.x_m, rec.y_m, rec.z_m))
-        return f"{hole}|{height}|{rec.elbow or ''}|{xyz}|{rec.count1},{rec.count2},{rec.count3}".encode()
-
-    def add(self, rec: PoseRecord) -> None:
-        self._sum = (self._sum + int.from_bytes(hashlib.sha256(self.key(rec)).digest(), "big")) % (1 << 256)
-        self.rows += 1
-
-    def hexdigest(self) -> str:
-        return f"{self._sum:064x}"
-
-
-def _damage_words(err: Exception) -> str:
-    if isinstance(err, UnicodeDecodeError):
-        return "a text field is not valid UTF-8: the file is damaged (restore it from a backup)"
-    name = getattr(err, "sqlite_errorname", None) or ""
-    if name.startswith(("SQLITE_CORRUPT", "SQLITE_NOTADB")):
-        return f"{err} (the file is damaged: restore it from a backup)"
-    return str(err)
 
 
 def describe_write_error(err: sqlite3.Error) -> str:
@@ -268,7 +208,9 @@ def _enter_wal(conn: sqlite3.Connection) -> str:
 
 
 def open_store(path: str | Path, create: bool = True, serving: bool = False) -> Store:
-    with guard.holding() as held:  # the checks read the files through descriptors the store then shares
+    """See :func:`_open_store`: the checks read the files through descriptors the store then shares
+    (:class:`daq.store.guard.HeldFiles`)."""
+    with guard.holding() as held:
         return _open_store(path, create, serving, held)
 
 
@@ -298,6 +240,35 @@ def _open_store(path: str | Path, create: bool, serving: bool, held: guard.HeldF
         :mod:`daq.store.guard`), or the schema cannot be applied.
     """
     p = Path(path).expanduser()
+    st = _reach(p, create, serving)
+    conn = None
+    try:
+        conn = sqlite3.connect(
+            str(p), timeout=BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=False
+        )
+        db = _prepare(p, conn, st is not None, held, serving)
+    except StorageError:
+        if conn is not None:
+            conn.close()
+        raise
+    except (sqlite3.DatabaseError, UnicodeDecodeError) as err:  # a damaged file: text that is no text
+        if conn is not None:
+            conn.close()
+        raise StorageError(f"cannot open database {p}: {damage_words(err)}") from err
+    try:
+        opened = guard.FileGuard.capture(p, conn, serving)  # holds the files open until Store.close
+    except StorageError:
+        conn.close()
+        raise
+    except (OSError, sqlite3.Error) as err:
+        conn.close()
+        raise StorageError(f"cannot open database {p}: {getattr(err, 'strerror', None) or err}") from err
+    return Store(p, db, opened)
+
+
+def _reach(p: Path, create: bool, serving: bool) -> os.stat_result | None:
+    """The database file's status (None: not there yet), once the path is one a store may open:
+    not a directory, there unless ``create``, placed where only its owner may change it; its folder made."""
     try:
         st: os.stat_result | None = p.stat()
     except FileNotFoundError:
@@ -313,55 +284,40 @@ def _open_store(path: str | Path, create: bool, serving: bool, held: guard.HeldF
         p.parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise StorageError(f"cannot create the directory for database {p}: {err.strerror}") from err
-    conn = None
+    return st
+
+
+def _prepare(p: Path, conn: sqlite3.Connection, existed: bool, held: guard.HeldFiles, serving: bool) -> Database:
+    """On a fresh connection: refuse a damaged file or another program's, enter WAL mode, and claim
+    and migrate the file in one transaction."""
+    conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
+    if existed and held.starts_as_sqlite(p):
+        _refuse_damaged(p, conn, held, serving)  # before anything is read from it or written to it
+    kind, tables = identity.classify(conn)
+    if kind == "foreign":
+        shown_tables = ", ".join(tables[:6]) + (", ..." if len(tables) > 6 else "")
+        raise StorageError(
+            f"{p} is not an armcal database: it holds another program's tables ({shown_tables}); "
+            "nothing was changed in it (give a new file or armcal's own database)")
+    mode = _enter_wal(conn)
+    if str(mode).lower() != "wal":
+        raise StorageError(f"database {p} cannot be put in WAL mode (journal mode is {mode})")
+    conn.execute("PRAGMA synchronous = FULL")
+    conn.execute("PRAGMA foreign_keys = ON")
+    db = Database(conn)
+    conn.execute("BEGIN IMMEDIATE")
     try:
-        conn = sqlite3.connect(
-            str(p), timeout=BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=False
-        )
-        conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
-        if st is not None and held.starts_as_sqlite(p):
-            _refuse_damaged(p, conn, held, serving)  # before anything is read from it or written to it
-        kind, tables = identity.classify(conn)
-        if kind == "foreign":
-            shown_tables = ", ".join(tables[:6]) + (", ..." if len(tables) > 6 else "")
-            raise StorageError(
-                f"{p} is not an armcal database: it holds another program's tables ({shown_tables}); "
-                "nothing was changed in it (give a new file or armcal's own database)")
-        mode = _enter_wal(conn)
-        if str(mode).lower() != "wal":
-            raise StorageError(f"database {p} cannot be put in WAL mode (journal mode is {mode})")
-        conn.execute("PRAGMA synchronous = FULL")
-        conn.execute("PRAGMA foreign_keys = ON")
-        db = Database(conn)
-        conn.execute("BEGIN IMMEDIATE")
-        try:
-            claimed = kind == "empty" or int(conn.execute("PRAGMA user_version").fetchone()[0]) == 0
-            identity.claim(conn)
-            migrations.apply(db)
-            conn.execute("COMMIT")
-        except BaseException:
-            if conn.in_transaction:
-                conn.execute("ROLLBACK")
-            raise
-        if claimed:  # put the header (application id, nonce) into the main file now
-            conn.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
-    except StorageError:
-        if conn is not None:
-            conn.close()
+        claimed = kind == "empty" or int(conn.execute("PRAGMA user_version").fetchone()[0]) == 0
+        identity.claim(conn)
+        migrations.apply(db)
+        conn.execute("COMMIT")
+    except BaseException:
+        if conn.in_transaction:
+            conn.execute("ROLLBACK")
         raise
-    except (sqlite3.DatabaseError, UnicodeDecodeError) as err:  # a damaged file: text that is no text
-        if conn is not None:
-            conn.close()
-        raise StorageError(f"cannot open database {p}: {_damage_words(err)}") from err
-    try:
-        opened = guard.FileGuard.capture(p, conn, serving)  # holds the files open until Store.close
-    except StorageError:
-        conn.close()
-        raise
-    except (OSError, sqlite3.Error) as err:
-        conn.close()
-        raise StorageError(f"cannot open database {p}: {getattr(err, 'strerror', None) or err}") from err
-    return Store(p, db, opened)
+    if claimed:  # put the header (application id, nonce) into the main file now
+        conn.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+    return db
 
 
 QUICK_CHECK_EXIT = StorageError.exit_code
@@ -386,24 +342,6 @@ def _refuse_damaged(path: Path, conn: sqlite3.Connection, held: guard.HeldFiles,
                            "from a backup; nothing was read or changed")
 
 
-def _strictly_after(now: str, earlier: str | None) -> str:
-    """``now``, or a microsecond after ``earlier`` when the clock reads ``earlier`` or before (stepped back):
-    a release and a revoke are ordered by their times."""
-    if earlier is None or now > earlier:
-        return now
-    from datetime import datetime, timedelta
-
-    later = datetime.fromisoformat(earlier.replace("Z", "+00:00")) + timedelta(microseconds=1)
-    return later.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
-
-
-def _rowid(cur: sqlite3.Cursor) -> int:
-    """The id of the row an INSERT just added (sqlite3 types it as optional)."""
-    rowid = cur.lastrowid
-    if rowid is None:
-        raise StorageError("the database did not report the id of the row just stored")
-    return rowid
-
 class Store:
     """A connection to the station's database; see the module docstring."""
 
@@ -420,6 +358,14 @@ class Store:
         self.checkpoint_each_commit = True  # see _settle (benchmarks turn it off to measure its cost)
         self._session_clock: dict[int, float] = {}  # monotonic start of each session this store started
         self.monotonic: Callable[[], float] = time.monotonic  # the clock of session durations (tests: a fake)
+        self.sessions = SessionsTable(self)
+        self.board = StationBoardTable(self)
+        self.audit = AuditTable(self)
+        self.poses = PosesTable(self, self.audit, self.sessions)
+        self.calibrations = CalibrationsTable(self, self.audit, self.poses)
+        self.checks = ChecksTable(self)
+        self.verifications = VerificationsTable(self)
+        self.certificates = CertificatesTable(self, self.calibrations)
 
     def check_file(self) -> None:
         """Refuse to write when the database file, its log or its index is no longer the one opened.
@@ -638,8 +584,8 @@ class Store:
         Calls made inside the block join it; an exception rolls all of them back::
 
             with store.transaction():
-                store.exclude_pose(pid, "outlier")
-                store.add_calibration(...)
+                store.poses.exclude(pid, "outlier")
+                store.calibrations.add(...)
         """
         return self._write()
 
@@ -655,944 +601,19 @@ class Store:
             try:
                 conn.execute("BEGIN")
             except sqlite3.Error as err:
-                raise StorageError(f"cannot read database {self.path}: {_damage_words(err)}") from err
+                raise StorageError(f"cannot read database {self.path}: {damage_words(err)}") from err
             try:
                 yield conn
             finally:
                 if conn.in_transaction:
                     conn.execute("COMMIT")
 
-    def _query(self, sql: str, params: Sequence[Any] = ()) -> list[dict[str, Any]]:
+    def read_rows(self, sql: str, params: Sequence[Any] = ()) -> list[sqlite3.Row]:
+        """The rows of one read (a table object's; :class:`StorageError` for a damaged file)."""
         with self._lock:
             try:
                 cur = self.db.conn.execute(sql, params)
-                names = [d[0] for d in cur.description]
-                return [dict(zip(names, row)) for row in cur.fetchall()]
+                cur.row_factory = sqlite3.Row
+                return cur.fetchall()
             except (sqlite3.Error, UnicodeDecodeError) as err:
-                raise StorageError(f"cannot read database {self.path}: {_damage_words(err)}") from err
-
-    # -- sessions
-
-    def start_session(
-        self,
-        operator: str | None = None,
-        board_serial: str | None = None,
-        firmware: str | None = None,
-        station_json: str | None = None,
-        source: Literal["capture", "import"] = "capture",
-        started_utc: str | None = None,
-        temperature_c: float | None = None,
-        probe_id: str | None = None,
-        probe_length_m: float | None = None,
-        login: str | None = None,
-    ) -> int:
-        """Record the start of a session and return its id.
-
-        ``temperature_c``: at capture, °C; the probe its poses are taken with; the plate setup
-        is the one ``station_json`` names (:func:`plate_setup_of`);
-        ``login``: the account that started it (``operator`` is the name it
-        gave, shown beside it).
-        """
-        if source not in ("capture", "import"):
-            raise ValueError(f"source must be 'capture' or 'import', not {source!r}")
-        with self._write() as conn:
-            cur = conn.execute(
-                "INSERT INTO sessions (operator, started_utc, board_serial, firmware, station_json, source,"
-                " temperature_c, probe_id, probe_length_m, login, plate_setup)"
-                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (operator, started_utc or utc_now(), board_serial, firmware, station_json, source, temperature_c,
-                 probe_id, probe_length_m, login, plate_setup_of(station_json)),
-            )
-            sid = _rowid(cur)
-        self._session_clock[sid] = self.monotonic()
-        return sid
-
-    def station_board(self) -> tuple[str, str] | None:
-        """``(board serial, first seen UTC)`` of the board this station's poses come from, or None yet."""
-        rows = self._query("SELECT board_serial, first_utc FROM station_board WHERE id = 1")
-        return (str(rows[0]["board_serial"]), str(rows[0]["first_utc"])) if rows else None
-
-    def claim_board(self, board_serial: str) -> tuple[str, str]:
-        """Record ``board_serial`` as the station's board if none is yet; returns the station's board."""
-        with self._write() as conn:
-            conn.execute("INSERT OR IGNORE INTO station_board (id, board_serial, first_utc) VALUES (1, ?, ?)",
-                         (board_serial, utc_now()))
-        found = self.station_board()
-        assert found is not None
-        return found
-
-    def tags_at(self, hole: str, height_mm: float,
-                purpose: str = "calibration") -> list[tuple[str, float, str, int]]:
-        """``(hole, height_mm, elbow, pose id)`` for each elbow with a non-excluded pose at one hole and height.
-
-        What a capture's duplicate check needs (the id names the earlier pose), in
-        two indexed look-ups: the cost does not grow with the number of poses the
-        station holds.
-        """
-        found = []
-        for elbow in ("up", "down"):
-            rows = self._query(
-                "SELECT id FROM poses WHERE hole = ? AND height_mm = ? AND elbow = ? AND excluded = 0"
-                " AND purpose = ? ORDER BY id LIMIT 1", (hole, float(height_mm), elbow, purpose))
-            if rows:
-                found.append((hole, float(height_mm), elbow, int(rows[0]["id"])))
-        return found
-
-    def end_session(self, session_id: int, ended_utc: str | None = None) -> None:
-        """Record the end of a session, and its duration by the monotonic clock when this store started it.
-
-        The duration does not follow steps of the wall clock, which the UTC start and end do: a clock
-        set back during the session makes the end read before the start (see
-        :attr:`StoredSession.wall_clock_stepped_back`).
-        """
-        started = self._session_clock.pop(session_id, None)
-        duration_s = None if started is None else round(self.monotonic() - started, 3)
-        with self._write() as conn:
-            cur = conn.execute(
-                "UPDATE sessions SET ended_utc = ?, duration_s = ? WHERE id = ?",
-                (ended_utc or utc_now(), duration_s, session_id),
-            )
-            if cur.rowcount == 0:
-                raise NotFound(f"no session with id {session_id}")
-
-    def session(self, session_id: int) -> StoredSession:
-        """The session with this id (InputError if there is none)."""
-        rows = self._query("SELECT * FROM sessions WHERE id = ?", (session_id,))
-        if not rows:
-            raise NotFound(f"no session with id {session_id}")
-        return StoredSession(**rows[0])
-
-    def sessions(self) -> list[StoredSession]:
-        """Every session, oldest first."""
-        return [StoredSession(**r) for r in self._query("SELECT * FROM sessions ORDER BY id")]
-
-    # -- poses
-
-    @staticmethod
-    def _pose_values(rec: PoseRecord, created_utc: str, session_id: int | None = None) -> list[Any]:
-        fields = rec.__dict__  # a pydantic model's field values: no model_dump, no getattr, per row
-        values = [fields[c] for c in POSE_COLUMNS]
-        if session_id is not None:
-            values[POSE_COLUMNS.index("session_id")] = session_id
-        values.append(created_utc)
-        return values
-
-    def _insert_pose(self, conn: sqlite3.Connection, rec: PoseRecord, created_utc: str,
-                     session_id: int | None = None) -> int:
-        cur = conn.execute(_INSERT_POSE, self._pose_values(rec, created_utc, session_id))
-        return _rowid(cur)
-
-    @staticmethod
-    def _insert_many(conn: sqlite3.Connection, rows: list[list[Any]]) -> range:
-        """Insert ``rows`` with one ``executemany``; their ids (the write lock is held, so nobody else
-        inserts meanwhile and the ids follow the last one: checked)."""
-        before = int(conn.execute("SELECT coalesce(max(id), 0) FROM poses").fetchone()[0])
-        conn.executemany(_INSERT_POSE, rows)
-        after = int(conn.execute("SELECT coalesce(max(id), 0) FROM poses").fetchone()[0])
-        if after - before != len(rows):
-            raise StorageError(f"{len(rows)} poses stored, but the ids went from {before} to {after}")
-        return range(before + 1, after + 1)
-
-    def add_pose(self, rec: PoseRecord) -> int:
-        """Store one pose in its own transaction; it is on disk when this returns.
-
-        Returns
-        -------
-        int
-            The new pose's id.
-        """
-        with self._write() as conn:
-            pid = self._insert_pose(conn, rec, utc_now())
-        self._note_unsettled([pid])
-        return pid
-
-    def add_poses(self, recs: Iterable[PoseRecord]) -> list[int]:
-        """Store several poses in one transaction: all of them, or none.
-
-        ``recs`` may be a generator: an exception it raises rolls back the
-        poses stored before it.
-        """
-        now = utc_now()
-        with self._write() as conn:
-            ids = [self._insert_pose(conn, r, now) for r in recs]
-        self._note_unsettled(ids)
-        return ids
-
-    def import_poses(
-        self,
-        recs: Iterable[PoseRecord],
-        operator: str | None = None,
-        station_json: str | None = None,
-        source_file: str | None = None,
-        source_sha256: str | Callable[[], str] | None = None,
-        temperature_c: float | None = None,
-        probe_id: str | None = None,
-        probe_length_m: float | None = None,
-        progress: ProgressCallback | None = None,
-    ) -> tuple[int, list[int]]:
-        """Create an ``import`` session holding ``recs``, all in one transaction.
-
-        Parameters
-        ----------
-        recs : iterable of PoseRecord
-            The poses; their ``session_id`` is set to the new session.  A
-            generator is consumed as it goes (a file streamed in chunks); an
-            exception it raises rolls the whole import back.
-        operator, station_json : str, optional
-            Stored with the session.
-        probe_id, probe_length_m : optional
-            The probe the poses were taken with, stored with the session.
-        source_file : str, optional
-            The imported file's name.
-        source_sha256 : str or callable, optional
-            The SHA-256 of the file's bytes (see :meth:`imports_of`), or a
-            function giving it, called once every pose is stored (the hash of
-            a stream is known only once it is read).
-        progress : callable(Step), optional
-            Told the rows stored so far (stage ``import``, unit ``rows``)
-            every :data:`PROGRESS_ROWS` rows and at the end.
-
-        Returns
-        -------
-        (session_id, pose_ids)
-        """
-        with self._write() as conn:
-            sid = self.start_session(operator=operator, station_json=station_json, source="import",
-                                     temperature_c=temperature_c, probe_id=probe_id,
-                                     probe_length_m=probe_length_m)
-            now = utc_now()
-            ids: list[int] = []
-            content = RowsDigest()
-            chunk: list[list[Any]] = []
-            with self.counting_in_bulk() as counted:
-                for r in recs:  # a chunk of rows a statement, counted a chunk at a time
-                    chunk.append(self._pose_values(r, now, session_id=sid))
-                    content.add(r)
-                    if len(chunk) == PROGRESS_ROWS:
-                        ids.extend(self._insert_many(conn, chunk))
-                        chunk.clear()
-                        counted(ids[-1])
-                        if progress is not None:
-                            report_step(progress, "import", len(ids), unit="rows")
-                if chunk:
-                    ids.extend(self._insert_many(conn, chunk))
-                counted(ids[-1] if ids else None)
-            report_step(progress, "import", len(ids), unit="rows")
-            digest = source_sha256() if callable(source_sha256) else source_sha256
-            conn.execute(
-                "UPDATE sessions SET source_file = ?, source_sha256 = ?, rows_sha256 = ? WHERE id = ?",
-                (source_file, digest, content.hexdigest(), sid),
-            )
-            self.end_session(sid)
-        return sid, ids
-
-    def repeated_imports(self, session_id: int) -> list[StoredSession]:
-        """The earlier import sessions that hold what import session ``session_id`` holds: the same
-        file's bytes, or the same poses (:class:`RowsDigest`) under another name, line ending,
-        spacing or row order; oldest first."""
-        this = self.session(session_id)
-        rows = self._query(
-            "SELECT * FROM sessions WHERE id != ? AND source = 'import' AND "
-            "((source_sha256 IS NOT NULL AND source_sha256 = ?) OR (rows_sha256 IS NOT NULL AND rows_sha256 = ?)) "
-            "ORDER BY id", (session_id, this.source_sha256, this.rows_sha256))
-        return [StoredSession(**r) for r in rows]
-
-    @contextmanager
-    def counting_in_bulk(self) -> Iterator[Callable[[int | None], None]]:
-        """Inside a write: poses inserted meanwhile are counted into the trigger-kept tables
-        (``pose_counts``, ``slot_counts``, ...) a chunk at a time, not by a trigger a row.
-
-        Call the function it gives with the id of the last pose stored (None: none
-        since) every few thousand rows; the rows since the last call are counted then
-        (:func:`daq.store.migrations.count_rows`), and those left when the block ends,
-        however it ends (an exception caught inside a transaction that then commits
-        leaves no row uncounted and no trigger switched off).
-        """
-        with self._write() as conn:
-            last = int(conn.execute("SELECT coalesce(max(id), 0) FROM poses").fetchone()[0])
-            conn.execute("INSERT INTO bulk_rows (id) VALUES (1)")
-            done = [last]
-
-            def counted(through_id: int | None) -> None:
-                if through_id is not None and through_id > done[0]:
-                    count_rows(conn, done[0], through_id)
-                    done[0] = through_id
-
-            try:
-                yield counted
-            finally:  # whatever happened, the rows stored are counted and the triggers count again
-                counted(int(conn.execute("SELECT coalesce(max(id), 0) FROM poses").fetchone()[0]))
-                recount_locations(conn)
-                conn.execute("DELETE FROM bulk_rows")
-
-    def imports_of(self, source_sha256: str) -> list[StoredSession]:
-        """The import sessions of a file with this SHA-256, oldest first."""
-        rows = self._query("SELECT * FROM sessions WHERE source_sha256 = ? ORDER BY id", (source_sha256,))
-        return [StoredSession(**r) for r in rows]
-
-    def exclude_pose(self, pose_id: int, reason: str, actor: str | None = None) -> None:
-        """Exclude a pose from calibration (soft delete: the row stays), with its audit row.
-
-        ``actor`` is who excluded it (a person, or the job that did).  A pose
-        already excluded keeps its first reason and gets no second audit row.
-        """
-        with self._write() as conn:
-            row = conn.execute("SELECT excluded FROM poses WHERE id = ?", (pose_id,)).fetchone()
-            if row is None:
-                raise NotFound(f"no pose with id {pose_id}")
-            if row[0]:
-                return
-            conn.execute(
-                "UPDATE poses SET excluded = 1, excluded_reason = ?, excluded_utc = ? WHERE id = ?",
-                (reason, utc_now(), pose_id),
-            )
-            self.add_audit("exclude", actor=actor, pose_id=pose_id, reason=reason)
-
-    def include_pose(self, pose_id: int, actor: str | None = None, reason: str | None = None) -> None:
-        """Undo :meth:`exclude_pose` (with its audit row; a pose not excluded is left as it is)."""
-        with self._write() as conn:
-            row = conn.execute("SELECT excluded, excluded_reason FROM poses WHERE id = ?", (pose_id,)).fetchone()
-            if row is None:
-                raise NotFound(f"no pose with id {pose_id}")
-            if not row[0]:
-                return
-            conn.execute(
-                "UPDATE poses SET excluded = 0, excluded_reason = NULL, excluded_utc = NULL WHERE id = ?",
-                (pose_id,),
-            )
-            self.add_audit("include", actor=actor, pose_id=pose_id, reason=reason,
-                           detail={"excluded_reason": row[1]})
-
-    def pose(self, pose_id: int) -> StoredPose:
-        """The pose with this id, excluded or not (InputError if there is none)."""
-        rows = self._query("SELECT * FROM poses WHERE id = ?", (pose_id,))
-        if not rows:
-            raise NotFound(f"no pose with id {pose_id}")
-        return StoredPose(**rows[0])
-
-    @staticmethod
-    def _purpose_filter(purpose: str | None, where: list[str], params: list[Any]) -> None:
-        if purpose is None:
-            return
-        if purpose not in PURPOSES:
-            raise ValueError(f"purpose must be one of {PURPOSES} or None, not {purpose!r}")
-        where.append("poses.purpose = ?")
-        params.append(purpose)
-
-    def poses(
-        self, include_excluded: bool = False, session_id: int | None = None, purpose: str | None = "calibration",
-        only_excluded: bool = False,
-    ) -> list[StoredPose]:
-        """Stored poses in id order; by default only calibration poses that are not excluded.
-
-        ``purpose`` is ``"calibration"`` (default: what a fit may use),
-        ``"verification"``, or None for every pose; ``only_excluded`` gives
-        the excluded poses alone.
-        """
-        return list(self.iter_poses(include_excluded, session_id, purpose, only_excluded))
-
-    def iter_poses(
-        self, include_excluded: bool = False, session_id: int | None = None, purpose: str | None = "calibration",
-        only_excluded: bool = False, page: int = 5_000,
-    ) -> Iterator[StoredPose]:
-        """The poses of :meth:`poses`, read ``page`` at a time (a million poses in bounded memory)."""
-        where, params = self._pose_filter(include_excluded or only_excluded, purpose, session_id=session_id)
-        if only_excluded:
-            where.append("poses.excluded = 1")
-        sql = "SELECT * FROM poses WHERE " + " AND ".join([*where, "poses.id > ?"]) + f" ORDER BY id LIMIT {int(page)}"
-        last = -1
-        while True:
-            rows = self._query(sql, [*params, last])
-            yield from (StoredPose(**r) for r in rows)
-            if len(rows) < page:
-                return
-            last = rows[-1]["id"]
-
-    def _pose_filter(self, include_excluded: bool, purpose: str | None, session_id: int | None = None,
-                     ids: Sequence[int] | None = None) -> tuple[list[str], list[Any]]:
-        """The WHERE terms and parameters of a selection of poses (``ids``: only these)."""
-        where: list[str] = [] if include_excluded else ["poses.excluded = 0"]
-        params: list[Any] = []
-        if session_id is not None:
-            where.append("poses.session_id = ?")
-            params.append(session_id)
-        if ids is not None:  # one parameter however many ids (SQLite limits the number of parameters)
-            where.append("poses.id IN (SELECT value FROM json_each(?))")
-            params.append(json.dumps([int(i) for i in ids]))
-        self._purpose_filter(purpose, where, params)
-        return where, params
-
-    def pose_columns(self, include_excluded: bool = False, purpose: str | None = "calibration",
-                     ids: Sequence[int] | None = None, extras: bool = True) -> PoseColumns:
-        """The poses a fit needs, as columns (id order; the same selection as
-        :meth:`poses`, or with ``ids`` only those of them): far lighter than
-        :meth:`poses` for a large database (100,000 poses: tens of MB, not hundreds).
-        With ``extras=False`` the sessions, the settle spreads and the probes are
-        left out (a report needs none of them; a third less to read)."""
-        where, params = self._pose_filter(include_excluded, purpose, ids=ids)
-        numbers = ["poses.id", "count1", "count2", "count3", "x_m", "y_m", "z_m"]
-        tags = ["hole", "height_mm", "elbow"]
-        if extras:  # a spread not stored reads as -1 (a spread is never negative), NaN in the columns
-            numbers += [f"ifnull(sd{j}_counts, -1.0)" for j in (1, 2, 3)]
-            tags += ["session_id", "sessions.probe_id"]
-        sql = (f"SELECT {', '.join(numbers + tags)} FROM poses"
-               + (" LEFT JOIN sessions ON sessions.id = poses.session_id" if extras else "")
-               + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY poses.id")
-        with self._lock, _collector_paused():  # a million rows: tuples without cycles, not worth a collector pass
-            try:
-                return _read_columns(self.db.conn.execute(sql, params), len(numbers), len(tags))
-            except (sqlite3.Error, UnicodeDecodeError) as err:
-                raise StorageError(f"cannot read database {self.path}: {_damage_words(err)}") from err
-            except (TypeError, ValueError) as err:  # text where a count or coordinate belongs
-                raise StorageError(f"cannot read database {self.path}: a pose holds a value that is not a "
-                                   f"number ({err}); the file may be damaged: restore it from a backup") from err
-
-    def pose_sessions(self, ids: Sequence[int]) -> list[dict[str, Any]]:
-        """The sessions the poses ``ids`` belong to: ``session_id``, ``n_poses`` (of
-        ``ids``), ``first_utc`` and ``last_utc`` (when taken), in session order."""
-        where, params = self._pose_filter(True, None, ids=ids)
-        return self._query(
-            "SELECT session_id, count(*) AS n_poses, min(coalesce(host_utc, created_utc)) AS first_utc,"
-            " max(coalesce(host_utc, created_utc)) AS last_utc FROM poses WHERE " + " AND ".join(where)
-            + " GROUP BY session_id ORDER BY session_id", params)
-
-    def pose_count(self, include_excluded: bool = False, purpose: str | None = "calibration") -> int:
-        """How many poses are stored (by default calibration poses, not counting excluded ones).
-
-        Read from ``pose_counts``, which triggers keep: the same cost at any size.
-        """
-        self._purpose_filter(purpose, [], [])  # a purpose armcal knows, or None
-        where: list[str] = [] if include_excluded else ["excluded = 0"]
-        params: list[Any] = []
-        if purpose is not None:
-            where.append("purpose = ?")
-            params.append(purpose)
-        sql = "SELECT coalesce(sum(n), 0) AS n FROM pose_counts" + (" WHERE " + " AND ".join(where) if where else "")
-        return int(self._query(sql, params)[0]["n"])
-
-    def location_count(self, purpose: str | None = "calibration") -> int:
-        """How many distinct locations (target and elbow) the non-excluded poses are at: copies of a
-        pose count once (an untagged elbow counts as one, so this never over-counts).
-
-        For one purpose, read from ``location_counts``, which triggers keep (the same cost at any
-        size); over every purpose, counted.
-        """
-        if purpose is not None:
-            self._purpose_filter(purpose, [], [])
-            rows = self._query("SELECT n FROM location_counts WHERE purpose = ?", (purpose,))
-            return int(rows[0]["n"]) if rows else 0
-        where: list[str] = ["excluded = 0"]
-        params: list[Any] = []
-        self._purpose_filter(purpose, where, params)
-        sql = ("SELECT count(DISTINCT CAST(round(x_m * 1e6) AS INTEGER) || ',' || CAST(round(y_m * 1e6) AS INTEGER)"
-               " || ',' || CAST(round(z_m * 1e6) AS INTEGER) || ',' || coalesce(elbow, '')) AS n FROM poses WHERE "
-               + " AND ".join(where))
-        return int(self._query(sql, params)[0]["n"])
-
-    # -- calibrations
-
-    def add_calibration(
-        self,
-        record: CalibrationRecord,
-        values: Iterable[float],
-        pose_ids: Sequence[int],
-        *,
-        method: str,
-        param_set: str,
-        seed: int | None = None,
-        station_json: str | None = None,
-        activate: bool = False,
-        reason: str | None = None,
-        actor: str | None = None,
-    ) -> int:
-        """Store a calibration and, when ``activate``, make it the active one (an audit row by ``actor``).
-
-        Parameters
-        ----------
-        record : CalibrationRecord
-            The fit, the nightly run's fields, the verification and the
-            decision; its fit's ``holdout_sum_rms_m`` and
-            ``sum_rms_estimated_m`` are copied into their own columns.
-            Non-finite floats are stored as null (JSON has no NaN).
-        values : sequence of 15 floats
-            Estimated parameters in ``PARAM_NAMES`` order (deg and m).
-        pose_ids : sequence of int
-            The poses the fit used.
-        activate : bool
-            Promote it: it becomes the only active calibration.
-        reason : str, optional
-            Why it was (or was not) promoted (default: the record's decision's reason).
-
-        Returns
-        -------
-        int
-            The calibration's id.
-        """
-        vals = [float(v) for v in values]
-        if len(vals) != len(PARAM_NAMES):
-            raise ValueError(f"expected {len(PARAM_NAMES)} parameter values, got {len(vals)}")
-        if not isinstance(record, CalibrationRecord):
-            raise TypeError(f"a calibration is stored as a CalibrationRecord, not {type(record).__name__}")
-        if reason is None and record.decision is not None:
-            reason = record.decision.reason
-        record_json = record.model_dump_json()
-        ids = [int(i) for i in pose_ids]
-        fit = record.fit
-        now = utc_now()
-        with self._write() as conn:
-            cur = conn.execute(
-                "INSERT INTO calibrations (created_utc, method, param_set, seed, values_json, report_json,"
-                " pose_ids_json, n_poses, holdout_sum_rms_m, sum_rms_estimated_m, promoted,"
-                " promoted_reason, station_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (
-                    now, method, param_set, seed, json.dumps(dict(zip(PARAM_NAMES, vals))), record_json,
-                    json.dumps(ids), len(ids), json_safe(fit.holdout_sum_rms_m),
-                    json_safe(fit.sum_rms_estimated_m), int(bool(activate)), reason, station_json,
-                ),
-            )
-            cid = _rowid(cur)
-            if activate:
-                self.set_active(cid, reason=reason, actor=actor)
-            return cid
-
-    def set_active(self, calibration_id: int, reason: str | None = None, actor: str | None = None) -> None:
-        """Make this calibration the only active one (promotion, rollback or release),
-        and write the switch to the audit trail (``activate``, from the calibration
-        active before to this one, by ``actor``)."""
-        with self._write() as conn:
-            if not conn.execute("SELECT 1 FROM calibrations WHERE id = ?", (calibration_id,)).fetchone():
-                raise NotFound(f"no calibration with id {calibration_id}")
-            before = conn.execute("SELECT id FROM calibrations WHERE active = 1").fetchone()
-            now = utc_now()
-            self.add_audit("activate", actor=actor, calibration_from=None if before is None else int(before[0]),
-                           calibration_to=calibration_id, reason=reason, utc=now)
-            conn.execute("UPDATE calibrations SET active = 0 WHERE active = 1")
-            conn.execute(
-                "UPDATE calibrations SET active = 1, activated_utc = ? WHERE id = ?", (now, calibration_id)
-            )
-            conn.execute(
-                "INSERT INTO activations (calibration_id, activated_utc, reason) VALUES (?, ?, ?)",
-                (calibration_id, now, reason),
-            )
-
-    @staticmethod
-    def _calibration_row(r: dict[str, Any]) -> StoredCalibration:
-        return StoredCalibration(**StoredCalibration.fields_of(r), pose_ids=tuple(json.loads(r["pose_ids_json"])),
-                                 station_json=r["station_json"])
-
-    def calibrations(self) -> list[StoredCalibration]:
-        """Every stored calibration, oldest first."""
-        return [self._calibration_row(r) for r in self._query("SELECT * FROM calibrations ORDER BY id")]
-
-    def calibration(self, calibration_id: int) -> StoredCalibration:
-        """The calibration with this id (InputError if there is none)."""
-        rows = self._query("SELECT * FROM calibrations WHERE id = ?", (calibration_id,))
-        if not rows:
-            raise NotFound(f"no calibration with id {calibration_id}")
-        return self._calibration_row(rows[0])
-
-    def active_calibration(self) -> StoredCalibration | None:
-        """The active calibration, or None when none has been promoted."""
-        rows = self._query("SELECT * FROM calibrations WHERE active = 1")
-        return self._calibration_row(rows[0]) if rows else None
-
-    def activations(self) -> list[dict[str, Any]]:
-        """The history of :meth:`set_active`, oldest first."""
-        return self._query("SELECT * FROM activations ORDER BY id")
-
-
-    def excluded_since_fit(self, cal: StoredCalibration) -> list[tuple[int, str | None]]:
-        """``(pose id, reason)`` of each pose ``cal`` was fitted with that is excluded now."""
-        rows = self._query("SELECT id, excluded_reason FROM poses WHERE excluded = 1 AND id IN"
-                           " (SELECT value FROM json_each(?)) ORDER BY id", (json.dumps(list(cal.pose_ids)),))
-        return [(int(r["id"]), r["excluded_reason"]) for r in rows]
-
-    def release(self, calibration_id: int, by: str, reason: str | None = None,
-                override_revocation: bool = False) -> None:
-        """A person releases this calibration: it is marked released (by whom, when) and
-        becomes the active one; the release and the activation are two audit rows.
-
-        Refused (:class:`InputError`) for a calibration fitted with poses that
-        were excluded after its fit, unless ``reason`` says why it is released
-        all the same (the poses and the reason are in the release's audit row),
-        and for a revoked one, unless ``override_revocation`` with a ``reason``
-        (audited with the revocation it overrides; its revocation stays on
-        record): a revoked calibration goes back into service by a new fit.
-        """
-        if not by or not by.strip():
-            raise ValueError("a release needs the name of the person who releases it")
-        stated = (reason or "").strip()
-        with self._write() as conn:
-            cal = self.calibration(calibration_id)
-            detail: dict[str, Any] = {"promotion_reason": None if cal.record.decision is None
-                                      else cal.record.decision.reason}
-            if cal.revoked:
-                if not (override_revocation and stated):
-                    raise InputError(
-                        f"calibration {cal.id} was revoked by {cal.revoked_by} at {cal.revoked_utc}: a revoked "
-                        "calibration goes back into service by a new fit", remedy=Remedy.OVERRIDE_REVOCATION)
-                detail["overrides_revocation"] = {"by": cal.revoked_by, "utc": cal.revoked_utc}
-            excluded = self.excluded_since_fit(cal)
-            if excluded and not stated:
-                listed = "; ".join(f"{pid} ({why or 'no reason given'})" for pid, why in excluded[:10])
-                more = f" and {len(excluded) - 10} more" if len(excluded) > 10 else ""
-                raise InputError(
-                    f"calibration {cal.id} was fitted with {len(excluded)} pose(s) excluded after its fit: "
-                    f"{listed}{more}; fit again without them", remedy=Remedy.RELEASE_REASON)
-            if excluded:
-                detail["excluded_after_fit"] = [pid for pid, _ in excluded]
-            before = self.active_calibration()
-            now = _strictly_after(utc_now(), cal.revoked_utc)
-            conn.execute("UPDATE calibrations SET released_by = ?, released_utc = ? WHERE id = ?", (by, now, cal.id))
-            self.add_audit("release", actor=by, calibration_from=None if before is None else before.id,
-                           calibration_to=cal.id, reason=reason, utc=now, detail=detail)
-            self.set_active(cal.id, reason=f"released by {by}" + (f": {reason}" if reason else ""), actor=by)
-
-    def revoke(self, by: str, reason: str, calibration_id: int | None = None) -> int | None:
-        """A person withdraws a calibration from service (default: the active one).
-
-        It is marked revoked (by whom, when).  When it was the active one, the
-        calibration active before it (the latest one activated before it that is
-        not revoked) becomes active again, or none (the nominal arm) when there
-        is no such one.  The revoke, and the activation it causes, are audit rows.
-
-        Returns
-        -------
-        int or None
-            The calibration active now.
-        """
-        if not by or not by.strip():
-            raise ValueError("a revoke needs the name of the person who revokes")
-        with self._write() as conn:
-            if calibration_id is None:
-                active = self.active_calibration()
-                if active is None:
-                    raise InputError("no active calibration to revoke")
-                calibration_id = active.id
-            cal = self.calibration(calibration_id)
-            if cal.revoked:
-                raise InputError(f"calibration {cal.id} was already revoked by {cal.revoked_by} at {cal.revoked_utc}")
-            now = _strictly_after(utc_now(), cal.released_utc)
-            conn.execute("UPDATE calibrations SET revoked_by = ?, revoked_utc = ? WHERE id = ?", (by, now, cal.id))
-            back: int | None = None
-            if cal.active:
-                for row in conn.execute(
-                    "SELECT a.calibration_id FROM activations a JOIN calibrations c ON c.id = a.calibration_id"
-                    " WHERE a.calibration_id != ? AND (c.revoked_utc IS NULL OR c.released_utc > c.revoked_utc)"
-                    " ORDER BY a.id DESC LIMIT 1",
-                    (cal.id,),
-                ):
-                    back = int(row[0])
-            else:
-                active = self.active_calibration()
-                back = None if active is None else active.id
-            self.add_audit("revoke", actor=by, calibration_from=cal.id, calibration_to=back, reason=reason, utc=now,
-                           detail={"was_active": cal.active})
-            if cal.active:
-                if back is None:
-                    conn.execute("UPDATE calibrations SET active = 0 WHERE id = ?", (cal.id,))
-                    self.add_audit("activate", actor=by, calibration_from=cal.id, calibration_to=None,
-                                   reason=f"calibration {cal.id} revoked: the nominal arm is in use", utc=now)
-                else:
-                    self.set_active(back, reason=f"calibration {cal.id} revoked by {by}: {reason}", actor=by)
-            return back
-
-    # -- certificates
-
-    _CERTIFICATE_OF = ("SELECT * FROM certificates WHERE calibration_id IS ? AND verification_sha256 IS ?"
-                       " AND simulated = ? ORDER BY number LIMIT 1")
-
-    @staticmethod
-    def _certificate_row(row: Sequence[Any]) -> StoredCertificate:
-        number, issued, cid, sha, sim = row
-        return StoredCertificate(number=number, issued_utc=issued, calibration_id=cid,
-                                 verification_sha256=sha, simulated=bool(sim))
-
-    def certificate_number(self, calibration_id: int | None, verification_sha256: str | None,
-                           simulated: bool) -> StoredCertificate | None:
-        """The certificate number of this calibration and verification: issued from the
-        station's sequence the first time, the same number every time after.
-
-        A number exists only for a released calibration: for one nobody released
-        (or whose release was revoked) none is issued and this returns the one
-        issued before, if any, else None (its certificate is a draft).  A number
-        is never issued before the release it certifies: its time is the release's
-        or later, whatever the clock says.
-        """
-        key = (calibration_id, verification_sha256, int(bool(simulated)))
-        with self._write() as conn:
-            row = conn.execute(self._CERTIFICATE_OF, key).fetchone()
-            cal = None if calibration_id is None else self.calibration(calibration_id)
-            if row is None and cal is not None and cal.released:
-                conn.execute(
-                    "INSERT INTO certificates (issued_utc, calibration_id, verification_sha256, simulated)"
-                    " VALUES (?, ?, ?, ?)", (max(utc_now(), cal.released_utc or ""), *key),
-                )
-                row = conn.execute("SELECT * FROM certificates WHERE number = last_insert_rowid()").fetchone()
-            return None if row is None else self._certificate_row(row)
-
-    def issued_certificate(self, calibration_id: int | None, verification_sha256: str | None,
-                           simulated: bool) -> StoredCertificate | None:
-        """The number :meth:`certificate_number` issued for this calibration and verification,
-        or None when none was issued yet (a read: nothing is written)."""
-        rows = self._query(self._CERTIFICATE_OF, (calibration_id, verification_sha256, int(bool(simulated))))
-        return None if not rows else self._certificate_row(tuple(rows[0].values()))
-
-    def last_certificate_number(self) -> int:
-        """The station's last issued certificate number (0 when none was issued)."""
-        return int(self._query("SELECT coalesce(max(number), 0) AS n FROM certificates")[0]["n"])
-
-    # -- the audit trail
-
-    def add_audit(
-        self,
-        action: str,
-        *,
-        actor: str | None = None,
-        calibration_from: int | None = None,
-        calibration_to: int | None = None,
-        pose_id: int | None = None,
-        reason: str | None = None,
-        detail: dict[str, Any] | None = None,
-        utc: str | None = None,
-    ) -> int:
-        """Append a row to the audit trail; returns its id.
-
-        Inside :meth:`transaction` it is part of the change it records (both
-        are stored, or neither).
-
-        Parameters
-        ----------
-        action : str
-            A short lowercase word: ``activate``, ``release``, ``revoke``,
-            ``exclude``, ``include``, ...
-        actor : str, optional
-            Who did it (a person's name, or the job that did it).
-        calibration_from, calibration_to : int, optional
-            The calibration active before and after (or the one concerned).
-        pose_id : int, optional
-            The pose concerned.
-        reason : str, optional
-            Why, in the actor's words.
-        detail : dict, optional
-            Anything else worth keeping (JSON; non-finite floats as null).
-        utc : str, optional
-            When (default: now).
-        """
-        if not action or not action.replace("_", "").isalpha() or not action.islower() or not action.isascii():
-            raise ValueError(f"audit action must be a short lowercase word, not {action!r}")
-        try:
-            detail_json = json.dumps(json_safe(detail or {}), allow_nan=False)
-        except (TypeError, ValueError) as err:
-            raise ValueError(f"audit detail is not JSON-able: {err}") from err
-        with self._write() as conn:
-            cur = conn.execute(
-                "INSERT INTO audit (utc, actor, action, calibration_from, calibration_to, pose_id, reason,"
-                " detail_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                (utc or utc_now(), actor, action, calibration_from, calibration_to, pose_id, reason, detail_json),
-            )
-            return _rowid(cur)
-
-    def audit(
-        self, action: str | None = None, calibration_id: int | None = None, pose_id: int | None = None
-    ) -> list[StoredAudit]:
-        """The audit trail, oldest first: all of it, or the rows of one action, of one
-        calibration (as ``calibration_from`` or ``calibration_to``) or of one pose."""
-        where: list[str] = []
-        params: list[Any] = []
-        if action is not None:
-            where.append("action = ?")
-            params.append(action)
-        if calibration_id is not None:
-            where.append("(calibration_from = ? OR calibration_to = ?)")
-            params += [calibration_id, calibration_id]
-        if pose_id is not None:
-            where.append("pose_id = ?")
-            params.append(pose_id)
-        sql = "SELECT * FROM audit" + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY id"
-        return [
-            StoredAudit(id=r["id"], utc=r["utc"], actor=r["actor"], action=r["action"],
-                        calibration_from=r["calibration_from"], calibration_to=r["calibration_to"],
-                        pose_id=r["pose_id"], reason=r["reason"], detail=json.loads(r["detail_json"] or "{}"))
-            for r in self._query(sql, params)
-        ]
-
-    # -- verifications
-
-    def add_verification(self, result: dict[str, Any], calibration_id: int | None, source: str = "verify") -> int:
-        """Store a verification result (``VerificationResult.to_dict()``); returns its id."""
-        safe = json_safe(result)  # non-finite floats as null
-        try:
-            result_json = json.dumps(safe, allow_nan=False)
-        except (TypeError, ValueError) as err:
-            raise ValueError(f"verification result is not JSON-able: {err}") from err
-        length, art = safe.get("length") or {}, safe.get("articulation") or {}
-        with self._write() as conn:
-            cur = conn.execute(
-                "INSERT INTO verifications (created_utc, calibration_id, source, n_points, e_max_mm, l_max_mm,"
-                " passed, result_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                (utc_now(), calibration_id, source, int(safe.get("n_points") or 0),
-                 length.get("e_max_mm"), art.get("l_max_mm"), int(bool(safe.get("passed"))), result_json),
-            )
-            return _rowid(cur)
-
-    @staticmethod
-    def _verification_row(r: dict[str, Any]) -> StoredVerification:
-        return StoredVerification(
-            id=r["id"], created_utc=r["created_utc"], calibration_id=r["calibration_id"], source=r["source"],
-            n_points=r["n_points"], e_max_mm=r["e_max_mm"], l_max_mm=r["l_max_mm"], passed=bool(r["passed"]),
-            result=json.loads(r["result_json"]),
-        )
-
-    def verifications(self, calibration_id: int | None = None, nominal: bool = False) -> list[StoredVerification]:
-        """Stored verifications, oldest first: all, those of one calibration, or (``nominal``) of the nominal arm."""
-        if nominal:
-            rows = self._query("SELECT * FROM verifications WHERE calibration_id IS NULL ORDER BY id")
-        elif calibration_id is not None:
-            rows = self._query("SELECT * FROM verifications WHERE calibration_id = ? ORDER BY id", (calibration_id,))
-        else:
-            rows = self._query("SELECT * FROM verifications ORDER BY id")
-        return [self._verification_row(r) for r in rows]
-
-    def last_verifications(self) -> dict[int | None, StoredVerification]:
-        """The latest verification of each calibration (key None: the nominal arm)."""
-        return {v.calibration_id: v for v in self.verifications()}
-
-    # -- interim checks
-
-    def add_check(self, result: dict[str, Any], calibration_id: int | None, session_id: int | None, kind: str,
-                  value_mm: float, in_control: bool) -> int:
-        """Store an interim check (``armcal check``); returns its id."""
-        result_json = json.dumps(json_safe(result), allow_nan=False)
-        with self._write() as conn:
-            cur = conn.execute(
-                "INSERT INTO checks (created_utc, calibration_id, session_id, kind, value_mm, in_control,"
-                " result_json) VALUES (?, ?, ?, ?, ?, ?, ?)",
-                (utc_now(), calibration_id, session_id, kind, float(value_mm), int(bool(in_control)), result_json),
-            )
-            return _rowid(cur)
-
-    def checks(self, calibration_id: int | None = None) -> list[StoredCheck]:
-        """Stored interim checks, oldest first: all, or those made with one calibration."""
-        if calibration_id is None:
-            rows = self._query("SELECT * FROM checks ORDER BY id")
-        else:
-            rows = self._query("SELECT * FROM checks WHERE calibration_id = ? ORDER BY id", (calibration_id,))
-        return [StoredCheck(id=r["id"], created_utc=r["created_utc"], calibration_id=r["calibration_id"],
-                            session_id=r["session_id"], kind=r["kind"], value_mm=r["value_mm"],
-                            in_control=bool(r["in_control"]), result=json.loads(r["result_json"])) for r in rows]
-
-
-@contextmanager
-def _collector_paused() -> Iterator[None]:
-    """Python's cyclic garbage collector off for a bulk read (on again after, as it was)."""
-    was = gc.isenabled()
-    gc.disable()
-    try:
-        yield
-    finally:
-        if was:
-            gc.enable()
-
-
-_COLUMN_CHUNK = 50_000  # rows fetched at a time into the columns
-
-
-def _read_columns(cursor: sqlite3.Cursor, n_numbers: int, n_tags: int) -> PoseColumns:
-    """The rows of :meth:`Store.pose_columns`'s query (its numbers first, then its tags) as
-    columns, ``_COLUMN_CHUNK`` rows at a time: the numbers straight into one float array, the
-    tags as shared objects (a million poses hold a few hundred distinct holes, heights,
-    elbows, sessions and probes), so that no row outlives its chunk."""
-    import numpy as np
-
-    numbers = itemgetter(slice(0, n_numbers))
-    blocks: list[np.ndarray] = []
-    tags: list[list] = [[] for _ in range(n_tags)]
-    shared: dict[object, object] = {}
-    while rows := cursor.fetchmany(_COLUMN_CHUNK):
-        flat = np.fromiter(chain.from_iterable(map(numbers, rows)), dtype=np.float64, count=len(rows) * n_numbers)
-        blocks.append(flat.reshape(len(rows), n_numbers))
-        for j, column in enumerate(tags):
-            values = list(map(itemgetter(n_numbers + j), rows))
-            column.extend(map(shared.setdefault, values, values))
-        del rows
-    if not blocks:
-        return PoseColumns(np.zeros(0, dtype=np.int64), np.zeros((0, 3), dtype=int), np.zeros((0, 3)), (), (), ())
-    data = np.concatenate(blocks) if len(blocks) > 1 else blocks[0]
-    del blocks
-    base = (data[:, 0].astype(np.int64), data[:, 1:4].astype(np.int64), np.ascontiguousarray(data[:, 4:7]),
-            tuple(tags[0]), tuple(tags[1]), tuple(tags[2]))
-    if n_tags == 3:
-        return PoseColumns(*base)
-    spreads = np.ascontiguousarray(data[:, 7:10])
-    spreads[spreads < 0] = np.nan
-    return PoseColumns(*base, tuple(tags[3]), spreads, tuple(tags[4]))
-
-
-@dataclass(frozen=True)
-class PoseColumns:
-    """Stored poses as columns, for fitting (:meth:`Store.pose_columns`).
-
-    ``ids`` (N,), ``counts`` (N, 3) raw encoder counts, ``targets_m`` (N, 3)
-    known tip positions (m), and per pose ``holes``, ``heights_mm`` and
-    ``elbows`` (None where not tagged), ``sessions`` (session ids),
-    ``sd_counts`` (N, 3) the joints' count standard deviations while the arm
-    settled (NaN where not stored) and ``probes`` (the session's probe id).
-    """
-
-    ids: Any
-    counts: Any
-    targets_m: Any
-    holes: tuple
-    heights_mm: tuple
-    elbows: tuple
-    sessions: tuple = ()
-    sd_counts: Any = None
-    probes: tuple = ()
-
-    def __len__(self) -> int:
-        return len(self.ids)
-
-    @classmethod
-    def of(cls, poses: Sequence[Any]) -> PoseColumns:
-        """The columns of a list of :class:`StoredPose` (or records; a missing id is -1)."""
-        import numpy as np
-
-        return cls(
-            np.array([getattr(p, "id", -1) for p in poses], dtype=np.int64),
-            np.array([p.counts for p in poses], dtype=int).reshape(-1, 3),
-            np.array([p.position_m for p in poses], dtype=float).reshape(-1, 3),
-            tuple(p.hole for p in poses), tuple(p.height_mm for p in poses), tuple(p.elbow for p in poses),
-            tuple(getattr(p, "session_id", None) for p in poses),
-            np.array([[np.nan if v is None else v for v in (getattr(p, f"sd{j}_counts", None) for j in (1, 2, 3))]
-                      for p in poses], dtype=float).reshape(-1, 3),
-        )
-
-    def without(self, pose_ids) -> PoseColumns:
-        """The same columns less the poses ``pose_ids``."""
-        import numpy as np
-
-        keep = ~np.isin(self.ids, np.asarray(list(pose_ids), dtype=np.int64))
-        return self.subset(keep)
-
-    def rows(self, index) -> PoseColumns:
-        """The same columns for the poses at the increasing row indices ``index``."""
-        import numpy as np
-
-        keep = np.zeros(len(self), dtype=bool)
-        keep[np.asarray(index, dtype=np.int64)] = True
-        return self.subset(keep)
-
-    def subset(self, keep) -> PoseColumns:
-        """The same columns for the poses where the boolean mask ``keep`` (N,) is true."""
-        import numpy as np
-
-        keep = np.asarray(keep, dtype=bool)
-        idx = np.flatnonzero(keep)
-
-        def pick(col: tuple) -> tuple:
-            return tuple(col[i] for i in idx) if col else ()
-
-        return PoseColumns(self.ids[keep], self.counts[keep], self.targets_m[keep], pick(self.holes),
-                           pick(self.heights_mm), pick(self.elbows), pick(self.sessions),
-                           None if self.sd_counts is None else self.sd_counts[keep], pick(self.probes))
+                raise StorageError(f"cannot read database {self.path}: {damage_words(err)}") from err

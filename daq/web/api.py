@@ -358,8 +358,8 @@ class Console:
 
         def get() -> dict[str, Any]:
             store = self.store()
-            page = queries.pose_page(store, which, paging.cursor, paging.limit, paging.newest_first)
-            sessions = queries.sessions_by_id(store, {p.session_id for p in page.rows if p.session_id is not None})
+            page = store.poses.page(which, paging.cursor, paging.limit, paging.newest_first)
+            sessions = store.sessions.by_id({p.session_id for p in page.rows if p.session_id is not None})
             out = []
             for p in page.rows:
                 s = sessions.get(p.session_id) if p.session_id is not None else None
@@ -371,7 +371,7 @@ class Console:
                     "excluded_reason": p.excluded_reason, "excluded_utc": p.excluded_utc,
                     "created_utc": p.created_utc,
                 })
-            return {"poses": out, "count": len(out), "total": queries.pose_total(store, which),
+            return {"poses": out, "count": len(out), "total": store.poses.total(which),
                     "next_cursor": page.next_cursor, "order": paging.order}
         return await self._run(get)
 
@@ -390,7 +390,7 @@ class Console:
         with self._plan_lock:
             if self._slot_cache is not None and self._slot_cache[0] == mark:
                 return self._slot_cache[1]
-        found = queries.slot_states(store)
+        found = store.poses.slot_states()
         with self._plan_lock:
             self._slot_cache = (mark, found)
         return found
@@ -402,7 +402,7 @@ class Console:
             return paging
 
         def get() -> dict[str, Any]:
-            page = queries.session_page(self.store(), paging.cursor, paging.limit, paging.newest_first)
+            page = self.store().sessions.page(paging.cursor, paging.limit, paging.newest_first)
             return {"sessions": [
                 {"id": s.id, "operator": s.operator, "source": s.source, "started_utc": s.started_utc,
                  "ended_utc": s.ended_utc, "duration_s": s.duration_s,
@@ -422,7 +422,7 @@ class Console:
 
         def get() -> dict[str, Any]:
             store = self.store()
-            active = queries.active_head(store)
+            active = store.calibrations.active_head()
             # the plan changes only with the poses and the model: pages opened meanwhile share it
             key = (n, queries.marks(store), None if active is None else (active.id, active.values))
             with self._plan_lock:
@@ -430,7 +430,7 @@ class Console:
             if cached is not None:
                 return cached
             plan = self.ask_daemon(NextRequest(n=n)).model_dump(mode="json")
-            total, locations = store.pose_count(), store.location_count()
+            total, locations = store.poses.count(), store.poses.location_count()
             r = calibration_readiness(total, locations)  # copies of a pose at one location count once
             plan["readiness"] = {"n_poses": total, "n_locations": locations, "needed": MIN_POSES_TO_CALIBRATE,
                                  "ok": r.ok, "reason": r.reason}
@@ -448,8 +448,8 @@ class Console:
 
         def get() -> dict[str, Any]:
             store = self.store()
-            page = queries.calibration_heads(store, paging.cursor, paging.limit, paging.newest_first)
-            last = queries.last_verifications_of(store, [c.id for c in page.rows], nominal=True)
+            page = store.calibrations.heads(paging.cursor, paging.limit, paging.newest_first)
+            last = store.verifications.last_of([c.id for c in page.rows], nominal=True)
             nominal = last.get(None)
             return {
                 "calibrations": [calibration_summary(c, last.get(c.id)) for c in page.rows],
@@ -492,8 +492,8 @@ class Console:
 
         def get() -> Response:
             store = self.store()
-            cal = _by_id(lambda: store.calibration(cid))
-            key = (cal.id, cal.activated_utc, store.last_certificate_number())  # a number issued since: anew
+            cal = _by_id(lambda: store.calibrations.get(cid))
+            key = (cal.id, cal.activated_utc, store.certificates.last_number())  # a number issued since: anew
             page = self._certificates.get(key)
             if page is None:
                 from daq.nightly.publish import report_page  # matplotlib: only when asked
@@ -559,10 +559,10 @@ class Console:
         def change() -> dict[str, Any]:
             store = self.store()
             if action == "exclude":
-                _by_id(lambda: store.exclude_pose(pid, str(body.reason), actor=who.login))
+                _by_id(lambda: store.poses.exclude(pid, str(body.reason), actor=who.login))
             else:
-                _by_id(lambda: store.include_pose(pid, actor=who.login, reason=body.reason))
-            p = store.pose(pid)
+                _by_id(lambda: store.poses.include(pid, actor=who.login, reason=body.reason))
+            p = store.poses.get(pid)
             return {"id": p.id, "excluded": p.excluded, "excluded_reason": p.excluded_reason,
                     "excluded_utc": p.excluded_utc}
         return await self._run(change)
@@ -607,11 +607,11 @@ class Console:
             from daq.nightly.releasing import check_releasable
 
             store = self.store()
-            before = store.active_calibration()
-            cal = store.calibration(cid)
+            before = store.calibrations.active()
+            cal = store.calibrations.get(cid)
             check_releasable(store, cal)
-            store.release(cal.id, by=who.login, reason=body.reason)
-            cal = store.calibration(cal.id)
+            store.calibrations.release(cal.id, by=who.login, reason=body.reason)
+            cal = store.calibrations.get(cal.id)
             return {"released": cal.id, "released_by": cal.released_by, "released_utc": cal.released_utc,
                     "active": cal.id, "before": None if before is None else before.id, "reason": body.reason}
         return await self._run(run)

@@ -33,6 +33,7 @@ from daq.nightly.promotion import carried_setups
 from daq.nightly.run import calibrate_and_promote
 from daq.store.record import FitRecord
 from daq.store.storage import PoseRecord, open_store
+from daq.store.tables import ImportSource
 
 STATION = StationConfig()
 TRUE = perturbed_arm(STATION, np.random.default_rng(71))
@@ -218,12 +219,12 @@ def test_a_recorded_re_clamp_is_not_read_as_a_drift_of_joint_1(tmp_path):
     the arm is joint 1's zero to the drift check); the same night with the setup unrecorded is named
     a drift of joint 1."""
     with open_store(tmp_path / "station.sqlite") as store:
-        store.import_poses(_night_records(TRUE, 36, 81, "2026-12-17"), station_json=_on_setup(1))
+        store.poses.import_records(_night_records(TRUE, 36, 81, "2026-12-17"), ImportSource(station_json=_on_setup(1)))
         assert calibrate_and_promote(store, STATION).promoted
         night = _night_records(TRUE, 24, 83, "2026-12-18", PlateSetup(dy_mm=1.0, rotation_deg=0.2))
-        store.import_poses(night, station_json=_on_setup(2))
+        store.poses.import_records(night, ImportSource(station_json=_on_setup(2)))
         assert track_drift(store, STATION).nights == ()
-        store.import_poses(night, station_json=None)  # the same night, its re-clamp not recorded
+        store.poses.import_records(night, ImportSource(station_json=None))  # the same night, its re-clamp not recorded
         (drift,) = track_drift(store, STATION).drifts
         assert drift.joint == 1
 

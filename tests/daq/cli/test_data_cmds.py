@@ -17,6 +17,7 @@ from calibrate.station import StationConfig
 from daq.cli import main
 from daq.store.record import CalibrationRecord, FitRecord
 from daq.store.storage import PoseRecord, open_store
+from daq.store.tables import FittedValues
 
 STATION = StationConfig()
 HEADER = "count1,count2,count3,hole,height_mm,elbow,note"
@@ -74,8 +75,8 @@ def test_import_plate_tags_stores_every_row(tmp_path, capsys, sim):
     assert rc == 0 and err == ""
     assert "imported 24 poses" in out and "24 poses stored" in out
     with open_store(db) as s:
-        poses = s.poses()
-        session = s.session(poses[0].session_id)
+        poses = s.poses.rows()
+        session = s.sessions.get(poses[0].session_id)
     assert session.source == "import" and session.operator == "ann"
     assert StationConfig.model_validate_json(session.station_json) == STATION
     assert [p.counts for p in poses] == [tuple(int(v) for v in c) for c in counts]
@@ -94,7 +95,7 @@ def test_import_xyz_columns(tmp_path, capsys):
     db = tmp_path / "db.sqlite"
     assert _run(capsys, "import", "--db", db, path)[0] == 0
     with open_store(db) as s:
-        poses = s.poses()
+        poses = s.poses.rows()
     assert [p.position_m for p in poses] == [(-0.1, 0.02, 0.04), (-0.2, 0.0, 0.0)]
     assert [p.elbow for p in poses] == ["down", None] and poses[0].hole is None
 
@@ -105,7 +106,7 @@ def test_import_uses_armcal_db_from_the_environment(tmp_path, capsys, monkeypatc
     monkeypatch.setenv("ARMCAL_DB", str(db))
     assert _run(capsys, "import", _tag_csv(tmp_path / "p.csv", plan[:5], counts[:5]))[0] == 0
     with open_store(db) as s:
-        assert s.pose_count() == 5
+        assert s.poses.count() == 5
 
 
 GOOD = "512,600,700,C7,40,up,ok"
@@ -130,7 +131,7 @@ GOOD = "512,600,700,C7,40,up,ok"
 def test_a_bad_row_imports_nothing(tmp_path, capsys, body, line, fragment):
     db = tmp_path / "db.sqlite"
     with open_store(db) as s:
-        s.add_pose(PoseRecord(x_m=0, y_m=0, z_m=0, count1=1, count2=2, count3=3))
+        s.poses.add(PoseRecord(x_m=0, y_m=0, z_m=0, count1=1, count2=2, count3=3))
     path = tmp_path / "bad.csv"
     path.write_text(body)
     rc, out, err = _run(capsys, "import", "--db", db, path)
@@ -140,7 +141,7 @@ def test_a_bad_row_imports_nothing(tmp_path, capsys, body, line, fragment):
     if line > 1:
         assert "nothing was imported" in msg
     with open_store(db) as s:
-        assert s.pose_count(include_excluded=True) == 1 and len(s.sessions()) == 0
+        assert s.poses.count(include_excluded=True) == 1 and len(s.sessions.rows()) == 0
 
 
 @pytest.mark.parametrize("body,fragment", [("", "is empty"), ("  \n", "is empty"), (f"{HEADER}\n", "no rows")])
@@ -176,7 +177,7 @@ def test_import_through_the_console_script(tmp_path, sim):
     assert r.returncode == 2 and r.stdout == ""
     assert "line 3" in _one_line(r.stderr) and r.stderr.startswith("armcal import: error:")
     with open_store(db) as s:
-        assert s.pose_count() == 24
+        assert s.poses.count() == 24
 
 
 # ----------------------------------------------------------------- predict
@@ -230,7 +231,7 @@ def test_predict_uncertainty_with_a_calibration_uses_its_covariance(imported_db,
     rc, out, _ = _run(capsys, "calibrate", "--db", imported_db, "--json")
     assert rc == 0
     with open_store(imported_db) as s:
-        poses = s.poses()
+        poses = s.poses.rows()
     counts = np.array([p.counts for p in poses])
     targets = np.array([p.position_m for p in poses])
     path = _counts_csv(tmp_path / "c.csv", counts)
@@ -246,8 +247,8 @@ def test_predict_uncertainty_with_a_calibration_uses_its_covariance(imported_db,
 
 def _store_calibration(db, values, activate=True):
     with open_store(db) as s:
-        return s.add_calibration(CalibrationRecord(fit=FitRecord(sum_rms_estimated_m=0.001)), values, [],
-                                 method="lm", param_set="full", activate=activate, reason="test")
+        return s.calibrations.add(CalibrationRecord(fit=FitRecord(sum_rms_estimated_m=0.001)),
+            FittedValues(values, [], method="lm", param_set="full"), activate=activate, reason="test")
 
 
 def test_predict_uses_the_active_calibration_or_the_one_named(tmp_path, capsys, sim):
@@ -332,7 +333,7 @@ def test_calibrate_refuses_too_few_poses(tmp_path, capsys, sim):
     msg = _one_line(err)
     assert rc == 3 and out == "" and "3 poses" in msg and "at least 4" in msg
     with open_store(db) as s:
-        assert s.calibrations() == []
+        assert s.calibrations.rows() == []
 
 
 @pytest.mark.parametrize(
@@ -355,8 +356,8 @@ def test_calibrate_missing_database_is_not_created(tmp_path, capsys):
 
 def test_calibrate_json_stores_and_activates(imported_db, capsys):
     with open_store(imported_db) as s:
-        ids = [p.id for p in s.poses()]
-        s.exclude_pose(ids[5], "test: wrong hole")
+        ids = [p.id for p in s.poses.rows()]
+        s.poses.exclude(ids[5], "test: wrong hole")
     rc, out, err = _run(capsys, "calibrate", "--db", imported_db, "--json")
     # stdout is the JSON object; stderr is the one summary line for the journal
     assert rc == 0 and _one_line(err).startswith("armcal calibrate: calibration ")
@@ -382,7 +383,7 @@ def test_calibrate_json_stores_and_activates(imported_db, capsys):
     np.testing.assert_allclose(np.sqrt(np.diag(cov)), std, rtol=1e-9)
     assert result["promoted"] is True
     with open_store(imported_db) as s:
-        cal = s.active_calibration()
+        cal = s.calibrations.active()
         assert cal.id == result["calibration_id"] and cal.method == "lm" and cal.param_set == "full"
         assert list(cal.pose_ids) == [i for i in ids if i != ids[5]]
         assert cal.values == pytest.approx([result["parameters"][n]["value"] for n in PARAM_NAMES])
@@ -399,15 +400,15 @@ def test_calibrate_json_stores_and_activates(imported_db, capsys):
     assert second["promotion_reason"].startswith("not promoted: held-out ΣRMS")
     assert f"is not better than active calibration {result['calibration_id']}'s" in second["promotion_reason"]
     with open_store(imported_db) as s:
-        assert s.active_calibration().id == result["calibration_id"] and len(s.calibrations()) == 2
-        assert s.calibration(second["calibration_id"]).seed == 3
+        assert s.calibrations.active().id == result["calibration_id"] and len(s.calibrations.rows()) == 2
+        assert s.calibrations.get(second["calibration_id"]).seed == 3
     # the operator can insist
     rc, out, _ = _run(capsys, "calibrate", "--db", imported_db, "--json", "--method", "pso", "--seed", 3,
                       "--polish", "--promote", "always")
     third = json.loads(out)
     assert rc == 0 and third["promoted"] is True
     with open_store(imported_db) as s:
-        assert s.active_calibration().id == third["calibration_id"]
+        assert s.calibrations.active().id == third["calibration_id"]
 
 
 def test_calibrate_text_report_reads_like_the_paper(imported_db, capsys):
@@ -455,7 +456,7 @@ def test_station_and_database_come_from_the_config_file(tmp_path, capsys, monkey
     rc, out, err = _run(capsys, "import", "--config", config, path)
     assert rc == 0 and str(db) in out
     with open_store(db) as s:
-        assert s.poses()[0].z_m == pytest.approx(0.020)
+        assert s.poses.rows()[0].z_m == pytest.approx(0.020)
 
 
 @pytest.mark.timeout(120)
@@ -488,11 +489,11 @@ def test_the_same_file_is_not_imported_twice_by_mistake(tmp_path, capsys, sim):
     rc, out, err = _run(capsys, "import", "--db", db, path)
     assert rc == 2 and out == "" and "already imported" in _one_line(err) and "--again" in err
     with open_store(db) as s:
-        assert s.pose_count() == 24
+        assert s.poses.count() == 24
     rc, out, _ = _run(capsys, "import", "--db", db, path, "--again")
     assert rc == 0 and "48 poses stored" in out
     with open_store(db) as s:
-        assert [x.source_file for x in s.sessions()] == [str(path)] * 2
+        assert [x.source_file for x in s.sessions.rows()] == [str(path)] * 2
 
 
 def test_the_same_rows_under_another_name_line_ending_or_order_are_refused(tmp_path, capsys, sim):
@@ -507,7 +508,7 @@ def test_the_same_rows_under_another_name_line_ending_or_order_are_refused(tmp_p
     line = _one_line(err)
     assert rc == 2 and out == "" and "already imported from" in line and str(path) in line and "--again" in line
     with open_store(db) as s:
-        assert s.pose_count() == 24 and len(s.sessions()) == 1
+        assert s.poses.count() == 24 and len(s.sessions.rows()) == 1
     rc, _, err = _run(capsys, "import", "--db", db, "--verify", crlf)  # as verification poses: the same readings
     assert rc == 2 and "already imported from" in _one_line(err)
     changed = tmp_path / "changed.csv"  # one reading differs: new poses, imported
@@ -565,7 +566,7 @@ def _store_is_empty(db) -> bool:
     if not db.exists():
         return True
     with open_store(db) as s:
-        return s.pose_count(include_excluded=True) == 0 and s.sessions() == []
+        return s.poses.count(include_excluded=True) == 0 and s.sessions.rows() == []
 
 
 def test_targets_in_millimetres_are_refused_naming_the_line_and_the_unit(tmp_path, capsys):
@@ -599,14 +600,14 @@ def test_calibrate_refuses_absurd_stored_targets_in_one_line(tmp_path, sim, bad)
     db = tmp_path / "db.sqlite"
     with open_store(db) as s:  # a database written before targets were checked on import
         for c, t in zip(counts, targets):
-            s.add_pose(PoseRecord(x_m=t[0], y_m=t[1], z_m=t[2], count1=c[0], count2=c[1], count3=c[2]))
-        pid = s.add_pose(PoseRecord(x_m=bad[0], y_m=bad[1], z_m=bad[2], count1=1, count2=2, count3=3))
+            s.poses.add(PoseRecord(x_m=t[0], y_m=t[1], z_m=t[2], count1=c[0], count2=c[1], count3=c[2]))
+        pid = s.poses.add(PoseRecord(x_m=bad[0], y_m=bad[1], z_m=bad[2], count1=1, count2=2, count3=3))
     r = armcal_here("calibrate", "--db", db)  # the refusal's words and exit status: main(), in this process
     msg = _one_line(r.stderr)
     assert r.returncode == 3 and r.stdout == ""
     assert f"stored pose {pid}" in msg and "no calibration can be fitted" in msg
     with open_store(db) as s:
-        assert s.calibrations() == []
+        assert s.calibrations.rows() == []
 
 
 @pytest.mark.parametrize(
@@ -664,8 +665,8 @@ def test_import_from_a_pipe_hashes_what_was_read(tmp_path, sim):
                        text=True, timeout=60)
     assert r.returncode == 2 and "already imported" in _one_line(r.stderr)
     with open_store(db) as s:
-        sessions = s.sessions()
-        assert s.pose_count() == 24
+        sessions = s.sessions.rows()
+        assert s.poses.count() == 24
     assert [x.source_sha256 for x in sessions] == [hashlib.sha256(t.encode()).hexdigest() for t in (first, second)]
 
 
@@ -686,7 +687,7 @@ def test_import_from_a_fifo_hashes_what_was_read(tmp_path, sim):
         writer.join(timeout=10)
         assert r.returncode == 0 and "imported 12 poses" in r.stdout, r.stderr
     with open_store(db) as s:
-        assert [x.source_sha256 for x in s.sessions()] == [hashlib.sha256(t.encode()).hexdigest() for t in texts]
+        assert [x.source_sha256 for x in s.sessions.rows()] == [hashlib.sha256(t.encode()).hexdigest() for t in texts]
 
 
 def test_an_unclosed_quote_is_reported_where_it_opened(tmp_path, capsys):
@@ -708,7 +709,7 @@ def test_a_quoted_note_over_two_lines_is_still_one_row(tmp_path, capsys):
     rc, out, _ = _run(capsys, "import", "--db", db, path, "--again")
     assert rc == 0 and "imported 3 poses" in out
     with open_store(db) as s:
-        assert s.poses()[1].note == 'two\nlines, and "quotes"'
+        assert s.poses.rows()[1].note == 'two\nlines, and "quotes"'
 
 
 def test_a_bad_row_after_the_first_chunk_imports_nothing(tmp_path, capsys, monkeypatch, sim):

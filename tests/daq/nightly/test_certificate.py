@@ -26,6 +26,7 @@ from daq.nightly.promotion import PromotionPolicy
 from daq.nightly.run import calibrate_and_promote
 from daq.service.capture import verification_plan
 from daq.store.storage import PoseRecord, open_store
+from daq.store.tables import NewSession
 
 STATION = StationConfig()
 
@@ -44,17 +45,18 @@ def station_db(tmp_path_factory):
     path = tmp_path_factory.mktemp("certificate") / "armcal.sqlite"
     true = perturbed_arm(STATION, np.random.default_rng(4))
     with open_store(path) as store:
-        sid = store.start_session(operator="kim", board_serial="SIM0042", firmware="1.4",
-                                  station_json=STATION.model_dump_json(), temperature_c=20.5)
-        store.add_poses(_records(true, capture_plan(STATION, 30, np.random.default_rng(1)), 1, session_id=sid))
+        sid = store.sessions.start(NewSession(operator="kim", board_serial="SIM0042", firmware="1.4",
+            station_json=STATION.model_dump_json(), temperature_c=20.5))
+        store.poses.add_many(_records(true, capture_plan(STATION, 30, np.random.default_rng(1)), 1, session_id=sid))
         vplan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(STATION)]
-        store.add_poses(_records(true, vplan, 2, purpose="verification", session_id=sid))
-        store.end_session(sid)
+        store.poses.add_many(_records(true, vplan, 2, purpose="verification", session_id=sid))
+        store.sessions.end(sid)
         first = calibrate_and_promote(store, STATION)
-        victim = store.poses()[3]
-        store.exclude_pose(victim.id, "tip slipped out of the hole")
-        sid2 = store.start_session(operator="lee", board_serial="SIM0042", firmware="1.4", temperature_c=23.5)
-        store.add_poses(_records(true, capture_plan(STATION, 12, np.random.default_rng(9)), 9, session_id=sid2))
+        victim = store.poses.rows()[3]
+        store.poses.exclude(victim.id, "tip slipped out of the hole")
+        sid2 = store.sessions.start(NewSession(operator="lee", board_serial="SIM0042", firmware="1.4",
+            temperature_c=23.5))
+        store.poses.add_many(_records(true, capture_plan(STATION, 12, np.random.default_rng(9)), 9, session_id=sid2))
         second = calibrate_and_promote(store, STATION, policy=PromotionPolicy(mode="always"))
         third = calibrate_and_promote(store, STATION, policy=PromotionPolicy(mode="never"))
     return path, first.calibration_id, second.calibration_id, victim.id, third.calibration_id
@@ -90,7 +92,7 @@ def test_the_certificate_has_every_section(station_db, second_report, capsys):
     printed = capsys.readouterr().out.strip()
     assert printed == f"armcal {armcal_version()}" and f"software armcal {armcal_version()}" in text
     with open_store(path) as store:
-        cal = store.calibration(second)
+        cal = store.calibrations.get(second)
     assert hashlib.sha256(cal.station_json.encode()).hexdigest() in text
     assert '"counts_per_turn": 1024' in html.unescape(page)  # the configuration itself is on the page
     assert "serial SIM0042, firmware 1.4" in text
@@ -146,7 +148,7 @@ def test_without_verification_points_the_certificate_says_so(tmp_path, capsys):
     path = tmp_path / "armcal.sqlite"
     true = perturbed_arm(STATION, np.random.default_rng(4))
     with open_store(path) as store:
-        store.import_poses(_records(true, capture_plan(STATION, 20, np.random.default_rng(1)), 1))
+        store.poses.import_records(_records(true, capture_plan(STATION, 20, np.random.default_rng(1)), 1))
         cid = calibrate_and_promote(store, STATION).calibration_id
     text = re.sub(r"\s+", " ", re.sub(r"<[^>]+>", " ", _report(path, cid, tmp_path / "r", capsys)))
     assert "Verification: not done — no verification points" in text
@@ -232,8 +234,8 @@ def test_the_certificate_reads_as_an_auditor_reads_it(station_db, second_report,
     released = tmp_path / "released.sqlite"  # a person releases it (on a copy: the other tests read it unreleased)
     shutil.copy(path, released)
     with open_store(released) as store:
-        store.release(second, by="Ana Lima")
-        released_utc = store.calibration(second).released_utc
+        store.calibrations.release(second, by="Ana Lima")
+        released_utc = store.calibrations.get(second).released_utc
     page = _report(released, second, tmp_path / "numbered", capsys)
     facts = {row[0]: row[1] for row in _parsed(page).tables["identity"]}
     with open_store(released) as store:
@@ -291,7 +293,7 @@ def test_the_certificate_reads_as_an_auditor_reads_it(station_db, second_report,
     approval = {row[0]: row[1] for row in doc.tables["approval"]}
     assert approval["state"].startswith("NOT RELEASED by a person: made active by the promotion rules")
     with open_store(path) as store:
-        activated = store.calibration(second).activated_utc
+        activated = store.calibrations.get(second).activated_utc
     due = (datetime.fromisoformat(activated) + timedelta(days=365)).date().isoformat()
     assert approval["next calibration due"] == f"{due} (365 days after it was put in service)"
     assert "counter(page)" in page and "counter(pages)" in page  # page numbers in print
@@ -313,10 +315,10 @@ def test_the_lab_identities_and_a_manufacturers_mpe_are_on_the_certificate(tmp_p
     path = tmp_path / "armcal.sqlite"
     true = perturbed_arm(STATION, np.random.default_rng(4))
     with open_store(path) as store:
-        sid = store.start_session(operator="kim", board_serial="ENC3-0007", firmware="2.0")
-        store.add_poses(_records(true, capture_plan(STATION, 24, np.random.default_rng(1)), 1, session_id=sid))
+        sid = store.sessions.start(NewSession(operator="kim", board_serial="ENC3-0007", firmware="2.0"))
+        store.poses.add_many(_records(true, capture_plan(STATION, 24, np.random.default_rng(1)), 1, session_id=sid))
         vplan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(STATION)]
-        store.add_poses(_records(true, vplan, 2, purpose="verification", session_id=sid))
+        store.poses.add_many(_records(true, vplan, 2, purpose="verification", session_id=sid))
         cid = calibrate_and_promote(store, settings.station, policy=PromotionPolicy(mode="never")).calibration_id
     assert main(["report", str(cid), "--db", str(path), "--out", str(tmp_path / "r"), "--no-compare",
                  "--config", str(cfg)]) == 0

@@ -19,7 +19,7 @@ STATION = StationConfig()
 def _check_session(store, true, seed, jitter=0.2):
     plan = [(h, z, "up") for h, z in check_locations(STATION)]
     counts, targets = simulate_poses(true, STATION, plan, np.random.default_rng(seed), jitter)
-    store.import_poses([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2], count1=int(c[0]),
+    store.poses.import_records([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2], count1=int(c[0]),
                                    count2=int(c[1]), count3=int(c[2]), purpose="verification")
                         for (h, z, e), c, t in zip(plan, counts, targets)])
 
@@ -32,7 +32,7 @@ def station(tmp_path_factory):
     plan = capture_plan(STATION, 36, rng)
     counts, targets = simulate_poses(true, STATION, plan, rng)
     with open_store(path) as store:
-        store.import_poses([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2],
+        store.poses.import_records([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2],
                                        count1=int(c[0]), count2=int(c[1]), count3=int(c[2]))
                             for (h, z, e), c, t in zip(plan, counts, targets)])
         assert calibrate_and_promote(store, STATION).promoted
@@ -71,7 +71,7 @@ def test_five_checks_set_the_limits_and_a_moved_zero_is_out_of_control(station, 
     assert code == 9 and not out["verdict"]["in_control"] and out["verdict"]["rule"].startswith("Shewhart")
     assert err.startswith("armcal check: OUT OF CONTROL: interim check ") and len(err.strip().splitlines()) == 1
     with open_store(path) as store:
-        checks = store.checks()
+        checks = store.checks.rows()
         assert [c.in_control for c in checks] == [True] * 6 + [False]
         assert [c.value_mm for c in checks[:6]] == pytest.approx(values)
     # an earlier, good session judged again: in the Shewhart limits, but the EWMA remembers the knock
@@ -109,7 +109,7 @@ def _bar_session(store, true, seed, positions=("P1", "P2", "P4"), jitter=0.2):
     plan = [(p, e, "up") for p in positions for e in "AB"]
     counts = simulate_bar_seatings(true, STATION, 200.0, plan, np.random.default_rng(seed), jitter)
     ends = {p: end_points_m(STATION, position(p), 200.0) for p in positions}
-    store.import_poses([PoseRecord(hole=None, height_mm=None, elbow=el, x_m=ends[p]["AB".index(e)][0],
+    store.poses.import_records([PoseRecord(hole=None, height_mm=None, elbow=el, x_m=ends[p]["AB".index(e)][0],
                                    y_m=ends[p]["AB".index(e)][1], z_m=ends[p]["AB".index(e)][2],
                                    count1=int(c[0]), count2=int(c[1]), count3=int(c[2]), purpose="verification",
                                    artefact="bar-200", artefact_position=p, artefact_end=e)
@@ -149,8 +149,8 @@ def test_the_bar_in_three_positions_is_a_check_of_its_own_under_the_same_limits(
     with open_store(db) as store:
         from daq.nightly.check import chart_of, out_of_control_since
 
-        active = store.active_calibration()
-        plate = [c for c in store.checks() if c.kind == "plate"]  # the plate's own chart is untouched
+        active = store.calibrations.active()
+        plate = [c for c in store.checks.rows() if c.kind == "plate"]  # the plate's own chart is untouched
         assert len(chart_of(store, active.id, "bar")) == 6 and len(chart_of(store, active.id)) == len(plate)
         # the banner's and the next certificate's lines: the bar's check with the plate's
         assert len(out_of_control_since(store, active.id)) == 1 + sum(not c.in_control for c in plate)

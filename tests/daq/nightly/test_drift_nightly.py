@@ -32,12 +32,12 @@ def station_db(tmp_path_factory):
     true = perturbed_arm(STATION, np.random.default_rng(8))
     path = tmp_path_factory.mktemp("drift") / "station.sqlite"
     with open_store(path) as store:
-        store.import_poses(_records(true, 36, 1, DAY0))
+        store.poses.import_records(_records(true, 36, 1, DAY0))
         first = calibrate_and_promote(store, STATION)
         assert first.promoted and first.drift is not None and not first.drift.named
         moved = true.copy()
         moved[ZERO.start + 1] += 0.5
-        store.import_poses(_records(moved, 24, 2, DAY0 + dt.timedelta(days=1)))
+        store.poses.import_records(_records(moved, 24, 2, DAY0 + dt.timedelta(days=1)))
     return path
 
 
@@ -60,12 +60,12 @@ def test_with_release_a_named_drift_asks_a_person(station_db, tmp_path, capsys):
     path = tmp_path / "release.sqlite"
     shutil.copy(station_db, path)
     with open_store(path) as store:
-        active = store.active_calibration().id
+        active = store.calibrations.active().id
     code = main(["calibrate", "--db", str(path), "--promote", "release", "--json"])
     out, err = capsys.readouterr()
     doc = json.loads(out)
     with open_store(path) as store:
-        assert store.active_calibration().id == active  # nothing in service changed
+        assert store.calibrations.active().id == active  # nothing in service changed
     assert code == 0 and doc["promotion_code"] == "awaiting_release"
     assert doc["promotion_reason"].startswith("awaiting release by a person; the promotion rules recommend it: "
                                               "drift: joint 2 zero moving about +0.")

@@ -19,10 +19,10 @@ HARMONIC = EncoderHarmonics.one_joint(3, 0.45, 40.0)
 def stored(tmp_path_factory):
     db = tmp_path_factory.mktemp("enc") / "station.sqlite"
     with open_store(db) as store:
-        store.import_poses(simulated_records(TRUE, 60, 92, STATION, encoder_error=HARMONIC))
+        store.poses.import_records(simulated_records(TRUE, 60, 92, STATION, encoder_error=HARMONIC))
         result = calibrate_and_promote(store, STATION)
     with open_store(db, create=False) as store:  # reopened: what a later command reads
-        return result, store.active_calibration()
+        return result, store.calibrations.active()
 
 
 def test_the_nightly_job_stores_the_terms_and_a_reopened_store_gives_them_back(stored):

@@ -14,6 +14,7 @@ from calibrate.station import StationConfig
 from daq.cli import main
 from daq.service.capture import verification_plan
 from daq.store.storage import PoseRecord, open_store
+from daq.store.tables import ImportSource
 
 STATION = StationConfig()
 
@@ -31,10 +32,11 @@ def station(tmp_path, true_arm):
     plan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(STATION)]
     counts, targets = simulate_poses(true_arm, STATION, plan, np.random.default_rng(5))
     with open_store(db) as store:
-        store.import_poses(simulated_records(true_arm, 30, seed=1), temperature_c=20.0)
-        store.import_poses([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2],
+        store.poses.import_records(simulated_records(true_arm, 30, seed=1), ImportSource(temperature_c=20.0))
+        store.poses.import_records([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2],
                                        count1=int(c[0]), count2=int(c[1]), count3=int(c[2]), purpose="verification")
-                            for (h, z, e), c, t in zip(plan, counts, targets)], temperature_c=20.0)
+                            for (h, z, e), c, t in zip(plan, counts, targets)],
+            ImportSource(temperature_c=20.0))
     cfg = tmp_path / "armcal.toml"
     certs = tmp_path / "certificates"
     cfg.write_text(f'[armcal]\ndb = "{db}"\n[nightly]\npromote = "release"\ncertificates_dir = "{certs}"\n')
@@ -65,7 +67,7 @@ def test_a_calibration_goes_into_service_only_when_a_person_releases_it(station,
     assert first["certificate"]["number"] is None and first["certificate"]["draft"]  # no number before release
     assert "DRAFT calibration certificate: not released, no number" in _page_text(folder / "index.html")
     with open_store(db) as store:
-        assert store.active_calibration() is None and store.audit() == []
+        assert store.calibrations.active() is None and store.audit.rows() == []
     # it cannot be slipped into service by activate either
     code, _, err = _run(["activate", cid, "--config", cfg], capsys)
     assert code == 2 and "nobody released it" in err and f"armcal release {cid} --by NAME" in err
@@ -77,11 +79,11 @@ def test_a_calibration_goes_into_service_only_when_a_person_releases_it(station,
     released = json.loads(out)
     assert released["released"] == cid and released["released_by"] == "Ana Lima" and released["before"] is None
     with open_store(db) as store:
-        cal = store.calibration(cid)
+        cal = store.calibrations.get(cid)
         assert cal.active and cal.released_by == "Ana Lima"
-        rows = [(r.action, r.actor, r.calibration_from, r.calibration_to) for r in store.audit()]
+        rows = [(r.action, r.actor, r.calibration_from, r.calibration_to) for r in store.audit.rows()]
         assert rows == [("release", "Ana Lima", None, cid), ("activate", "Ana Lima", None, cid)]
-        assert store.audit(action="release")[0].reason == "verification passed"
+        assert store.audit.rows(action="release")[0].reason == "verification passed"
     code, out, _ = _run(["calibrations", "--config", cfg, "--json"], capsys)
     (row,) = json.loads(out)["calibrations"]
     assert row["released_by"] == "Ana Lima" and row["released_utc"] == cal.released_utc and row["active"]
@@ -102,7 +104,7 @@ def test_a_calibration_goes_into_service_only_when_a_person_releases_it(station,
     second = json.loads(out)["calibration_id"]
     assert code == 0 and second != cid
     with open_store(db) as store:
-        assert store.active_calibration().id == cid
+        assert store.calibrations.active().id == cid
     assert _run(["release", second, "--by", "Bo Chen", "--config", cfg], capsys)[0] == 0
     code, _, err = _run(["release", "--revoke", "--by", "Bo Chen", "--config", cfg], capsys)
     assert code == 2 and "--reason" in err
@@ -111,11 +113,11 @@ def test_a_calibration_goes_into_service_only_when_a_person_releases_it(station,
     assert code == 0, err
     assert f"calibration {second} revoked by Bo Chen" in out and f"active now: calibration {cid}" in out
     with open_store(db) as store:
-        assert store.active_calibration().id == cid
-        revoke = store.audit(action="revoke")[-1]
+        assert store.calibrations.active().id == cid
+        revoke = store.audit.rows(action="revoke")[-1]
         assert (revoke.actor, revoke.calibration_from, revoke.calibration_to, revoke.reason) == (
             "Bo Chen", second, cid, "probe was loose")
-        assert [(r.calibration_from, r.calibration_to) for r in store.audit(action="activate")] == [
+        assert [(r.calibration_from, r.calibration_to) for r in store.audit.rows(action="activate")] == [
             (None, cid), (cid, second), (second, cid)]
     code, out, _ = _run(["calibrations", "--config", cfg, "--json"], capsys)
     rows = {r["id"]: r for r in json.loads(out)["calibrations"]}
@@ -123,7 +125,7 @@ def test_a_calibration_goes_into_service_only_when_a_person_releases_it(station,
 
     # a calibration whose latest verification failed is not released
     with open_store(db) as store:
-        store.add_verification({"n_points": 26, "length": {"e_max_mm": 9.5}, "articulation": {"l_max_mm": 8.0},
+        store.verifications.add({"n_points": 26, "length": {"e_max_mm": 9.5}, "articulation": {"l_max_mm": 8.0},
                                 "passed": False}, second)
     code, _, err = _run(["release", second, "--by", "Ana Lima", "--config", cfg], capsys)
     assert code == 3 and "failed its latest verification" in err and "E max 9.500 mm" in err
@@ -138,10 +140,10 @@ def test_auto_keeps_promoting_by_the_rules_and_the_audit_names_the_nightly_job(s
     r = json.loads(out)
     assert r["promoted"] and "awaiting_release" not in r
     with open_store(db) as store:
-        (row,) = store.audit()
+        (row,) = store.audit.rows()
         assert (row.action, row.actor, row.calibration_from, row.calibration_to) == (
             "activate", "nightly", None, r["calibration_id"])
-        assert store.calibration(r["calibration_id"]).released_by is None
+        assert store.calibrations.get(r["calibration_id"]).released_by is None
 
 
 def test_a_release_names_a_person(station, capsys):

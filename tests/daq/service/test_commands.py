@@ -115,7 +115,7 @@ def test_the_other_handlers_answer_through_one_lookup(service):
     assert ask(service, cmd="end") == EndReply(session_id=new.session_id, ended=True)
     assert service.session_id is None
     with open_store(service.settings.db) as store:
-        assert all(s.ended_utc for s in store.sessions())
+        assert all(s.ended_utc for s in store.sessions.rows())
 
 
 def test_every_request_model_has_one_reply_model_and_its_handler_returns_it():
@@ -182,8 +182,8 @@ def test_status_reads_the_database_at_most_once_a_second_and_at_once_after_this_
     clock = FakeClock(1000.0)
     monkeypatch.setattr(commands, "time", types.SimpleNamespace(monotonic=clock, sleep=time.sleep))
     reads = []
-    real = service.store.pose_count
-    monkeypatch.setattr(service.store, "pose_count", lambda *a, **k: reads.append(1) or real(*a, **k))
+    real = service.store.poses.count
+    monkeypatch.setattr(service.store.poses, "count", lambda *a, **k: reads.append(1) or real(*a, **k))
     first = ask(service, cmd="status")
     for _ in range(5):  # many viewers within the second: one read
         assert ask(service, cmd="status").poses == first.poses
@@ -194,7 +194,7 @@ def test_status_reads_the_database_at_most_once_a_second_and_at_once_after_this_
     ask(service, cmd="session", operator="bo")  # this service wrote: the next status reads again
     assert ask(service, cmd="status").daemon.operator == "bo" and len(reads) == 3
     before = ask(service, cmd="status").poses.stored
-    service.store.import_poses([PoseRecord(hole="C7", height_mm=40.0, x_m=-0.26, y_m=-0.02, z_m=0.04, elbow="up",
+    service.store.poses.import_records([PoseRecord(hole="C7", height_mm=40.0, x_m=-0.26, y_m=-0.02, z_m=0.04, elbow="up",
                                            count1=1, count2=2, count3=3)])  # as another process would
     assert ask(service, cmd="status").poses.stored == before and len(reads) == 3
     clock.advance(commands.STATUS_DB_S + 0.001)  # within the second, then seen
@@ -216,6 +216,6 @@ def test_a_session_takes_the_temperature_given_else_the_configured_one(tmp_path)
         with pytest.raises(InputError, match="temperature_c"):
             ask(svc, cmd="session", operator="ana", temperature_c=float("nan"))
         with open_store(svc.settings.db) as store:
-            assert [s.temperature_c for s in store.sessions()] == [19.5, 30.0]
+            assert [s.temperature_c for s in store.sessions.rows()] == [19.5, 30.0]
     finally:
         svc.close()

@@ -181,7 +181,7 @@ def test_signals_at_random_moments_always_stop_the_daemon(tmp_path):
             assert "Traceback" not in journal, journal
             assert not settings.socket.exists() or proc.returncode != 0
         with open_store(settings.db) as store:
-            assert all(s.ended_utc is not None for s in store.sessions())
+            assert all(s.ended_utc is not None for s in store.sessions.rows())
 
 
 def test_a_subscriber_whose_queue_stays_full_is_dropped_on_the_fake_clock():
@@ -249,7 +249,7 @@ def test_a_capture_waits_for_another_at_most_its_own_timeout(tmp_path):
             assert "still under way after 1 s" in str(refused.value)
         finally:
             daemon.capture_lock.release()
-        assert daemon.store.pose_count(purpose=None) == 0
+        assert daemon.store.poses.count(purpose=None) == 0
 
 
 def test_an_operators_connection_is_evicted_after_every_viewer(tmp_path):
@@ -326,16 +326,16 @@ def test_the_operator_is_the_peers_login_and_undo_and_end_act_on_ones_own_sessio
                            operator="Ana at the arm", settle_timeout_s=10)
             assert got["ok"], got
             sid = got["result"]["session_id"]
-            session = daemon.store.session(sid)
+            session = daemon.store.sessions.get(sid)
             assert (session.login, session.operator) == ("nobody", "Ana at the arm")
             for cmd in ("undo", "end"):
                 other = _as_user(65533, daemon.socket_path, cmd=cmd, session_id=sid)
                 assert not other["ok"] and other["detail"]["reason"] == "not_your_session", other
                 assert "nobody's" in other["error"]
-            assert daemon.store.pose_count() == 1  # nothing undone by the stranger
+            assert daemon.store.poses.count() == 1  # nothing undone by the stranger
             mine = _as_user(65534, daemon.socket_path, cmd="undo", session_id=sid)
             assert mine["ok"], mine
-            assert daemon.store.pose_count() == 0
+            assert daemon.store.poses.count() == 0
             with DaemonClient(daemon.socket_path) as root_client:  # the service's user or root may end it
                 assert root_client.request("end", session_id=sid)["ended"] is True
         undos = [r.getMessage() for r in caplog.records if "undone" in r.getMessage()]
@@ -352,14 +352,14 @@ def test_a_pose_from_a_board_that_is_not_the_stations_is_refused(tmp_path):
 
     with sim_board(tmp_path, seed=1) as board, running_daemon(settings_for(tmp_path, board)) as daemon:
         serial = daemon.service.board_info()["serial"]
-        daemon.store.claim_board("ENC3-OTHER")  # the station's poses came from another board
+        daemon.store.board.claim("ENC3-OTHER")  # the station's poses came from another board
         with DaemonClient(daemon.socket_path) as client:
             move_to(board, client, "C7", 40, "up")
             with pytest.raises(CaptureRefused) as refused:
                 client.request("capture", timeout_s=30, hole="C7", height_mm=40, settle_timeout_s=5)
         assert refused.value.detail["reason"] == "wrong_board"
         assert serial in str(refused.value) and "ENC3-OTHER" in str(refused.value)
-        assert daemon.store.pose_count(purpose=None) == 0
+        assert daemon.store.poses.count(purpose=None) == 0
 
 
 @pytest.mark.timeout(120)

@@ -39,7 +39,7 @@ def sound(tmp_path_factory, true_arm):
     """A station file (40 poses) with nothing in its log, and the offset of a byte whose flip damages it."""
     path = tmp_path_factory.mktemp("sound") / "station.sqlite"
     with open_store(path) as store:
-        store.import_poses(simulated_records(true_arm, 40, seed=9))
+        store.poses.import_records(simulated_records(true_arm, 40, seed=9))
     guard.verdict_path(path).unlink(missing_ok=True)
     return path, damaging_flip(path)
 

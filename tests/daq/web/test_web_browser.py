@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from daq.store.storage import open_store
+from daq.store.tables import FittedValues
 from firmware_sim.faults import Fault
 
 WAIT_MS = 20_000
@@ -40,7 +41,7 @@ def page(station, browser):
 
 def poses(station) -> list:
     with open_store(station.settings.db) as store:
-        return store.poses(include_excluded=True, purpose=None)
+        return store.poses.rows(include_excluded=True, purpose=None)
 
 
 def rest(station, hole: str, height_mm: float, elbow: str = "up") -> None:
@@ -86,7 +87,7 @@ def test_a_capture_from_the_page_is_stored_and_drawn(station, page):
     login = page.locator('[data-testid="operator"]').get_attribute("data-login")
     assert new.note == "source: web; shown as ana <b>lab</b>"  # the name typed is only shown
     with open_store(station.settings.db) as store:
-        assert store.session(new.session_id).operator == login  # the token's login is the operator
+        assert store.sessions.get(new.session_id).operator == login  # the token's login is the operator
     page.wait_for_selector('[data-hole="D9"] [data-slot="0-up"][data-state="calibration"]', timeout=WAIT_MS)
     assert page.locator('[data-testid="operator"]').text_content() == f"{login} (ana <b>lab</b>)"
     assert page.locator("header b").count() == 0  # shown as text, never as markup
@@ -107,8 +108,8 @@ def test_a_capture_from_the_page_is_stored_and_drawn(station, page):
     page.click('[data-testid="reason-ok"]')
     page.locator(f'tr:not(.excluded)[data-pose="{new.id}"] [data-testid="exclude"]').wait_for(timeout=WAIT_MS)
     with open_store(station.settings.db) as store:
-        trail = [(a.action, a.actor, a.reason) for a in store.audit(pose_id=new.id)]
-        assert not store.pose(new.id).excluded
+        trail = [(a.action, a.actor, a.reason) for a in store.audit.rows(pose_id=new.id)]
+        assert not store.poses.get(new.id).excluded
     assert trail == [("exclude", login, "probe slipped"), ("include", login, "it had not")]
     page.click('[data-testid="tab-station"]')
 
@@ -274,24 +275,24 @@ def add_calibrations(station) -> int:
     def add(code: DecisionCode, reason: str, decision: str | None) -> int:
         record = CalibrationRecord(fit=FitRecord(holdout_sum_rms_m=0.00091, sum_rms_estimated_m=0.0008, method="lm"),
                                    decision=Decision(code=code, reason=reason))
-        cid = store.add_calibration(record, values, [p.id for p in store.poses()], method="sapso",
-                                    param_set="full", reason=reason, activate=False)
+        cid = store.calibrations.add(record, FittedValues(values, [p.id for p in store.poses.rows()], method="sapso",
+                                                          param_set="full"), reason=reason, activate=False)
         if decision is not None:
-            store.add_verification({"n_points": 26, "length": {"e_max_mm": 2.512}, "articulation": {"l_max_mm": 1.874},
+            store.verifications.add({"n_points": 26, "length": {"e_max_mm": 2.512}, "articulation": {"l_max_mm": 1.874},
                                     "passed": verdicts[decision], "decision": decision, "U_mm": 0.412}, cid)
         return cid
 
     awaiting = "awaiting release by a person; the promotion rules recommend it: held-out ΣRMS 0.91 mm beats 7.74 mm"
     with open_store(station.settings.db) as store:
         released = add(DecisionCode.AWAITING_RELEASE, awaiting, "conforms")
-        store.release(released, by="Ana Lima", reason="checked against the plate's E4 and J15 at three heights")
+        store.calibrations.release(released, by="Ana Lima", reason="checked against the plate's E4 and J15 at three heights")
         revoked = add(DecisionCode.AWAITING_RELEASE, awaiting, "does_not_conform")
-        store.release(revoked, by="Ana Lima", reason="the night's fit, as the rules recommend")
-        store.revoke(by="Bo Chen", reason=LONG_REASON, calibration_id=revoked)
+        store.calibrations.release(revoked, by="Ana Lima", reason="the night's fit, as the rules recommend")
+        store.calibrations.revoke(by="Bo Chen", reason=LONG_REASON, calibration_id=revoked)
         add(DecisionCode.AWAITING_RELEASE, awaiting + "; " + LONG_REASON, "not_proven")
         add(DecisionCode.VOLUME_NOT_COVERED, "its predicted tip uncertainty over the working volume is 0.93 mm at "
             "J15 80 mm elbow down, over the 0.50 mm limit: take more poses at the plate's far corner (J13–J15)", None)
-        return len(store.calibrations())
+        return len(store.calibrations.rows())
 
 
 @pytest.mark.timeout(180)

@@ -16,6 +16,7 @@ from daq.nightly.run import NightlyOptions, calibrate_and_promote
 from daq.service.capture import verification_plan
 from daq.settings import Settings
 from daq.store.storage import PoseRecord, open_store
+from daq.store.tables import ImportSource
 from daq.web.grants import grant
 
 STATION = StationConfig()
@@ -35,12 +36,13 @@ def lab(tmp_path_factory):
     db = tmp / "armcal.sqlite"
     true = perturbed_arm(STATION, np.random.default_rng(4))
     with open_store(db) as store:
-        store.import_poses(_records(true, capture_plan(STATION, 24, np.random.default_rng(1)), 1),
-                           operator="kim <i>x</i>")
+        store.poses.import_records(_records(true, capture_plan(STATION, 24, np.random.default_rng(1)), 1),
+            ImportSource(operator="kim <i>x</i>"))
         vplan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(STATION)]
-        store.import_poses(_records(true, vplan, 2, purpose="verification"), operator="kim")
+        store.poses.import_records(_records(true, vplan, 2, purpose="verification"),
+            ImportSource(operator="kim"))
         cid = calibrate_and_promote(store, STATION).calibration_id
-        store.exclude_pose(store.poses()[0].id, "tip slipped")
+        store.poses.exclude(store.poses.rows()[0].id, "tip slipped")
     settings = Settings(db=db, socket=tmp / "no-daemon.sock")
     proc = start_web(settings, "--port", "0")
     try:
@@ -162,8 +164,8 @@ def test_viewing_a_certificate_writes_nothing_and_shows_the_number_once_issued(l
     assert before[1] == 0
     # once a person released it, the report's writing issues the number; the page shows it from then on
     with open_store(db) as store:
-        store.release(cid, by="Ana Lima", reason="the pose excluded after the fit slipped; the fit holds")
-        number = build_report(store, store.calibration(cid), Settings(db=db), tmp_path / "rep",
+        store.calibrations.release(cid, by="Ana Lima", reason="the pose excluded after the fit slipped; the fit holds")
+        number = build_report(store, store.calibrations.get(cid), Settings(db=db), tmp_path / "rep",
                               OtherMethods(fit_missing=False)).certificate_number
     status, _, body = get(lab, f"/certificate/{cid}", timeout_s=240.0)
     page = body.decode()
@@ -215,8 +217,8 @@ def test_exclude_and_include_with_a_reason_and_an_audit_row_naming_the_login(lab
     status, _, body = call(f"{base}/api/poses/{pid}/include", "POST", {"reason": "it was fine"}, headers)
     assert status == 200 and json.loads(body)["excluded"] is False
     with open_store(db) as store:
-        trail = [(a.action, a.actor, a.reason) for a in store.audit(pose_id=pid)]
-        assert not store.pose(pid).excluded
+        trail = [(a.action, a.actor, a.reason) for a in store.audit.rows(pose_id=pid)]
+        assert not store.poses.get(pid).excluded
     assert trail == [("exclude", login, "probe slipped"), ("include", login, "it was fine")]
 
 
@@ -258,14 +260,14 @@ def test_a_login_allowed_to_release_releases_from_the_page(lab):
     base, headers, _, _, db = lab
     with open_store(db) as store:  # a calibration of its own, awaiting release (the lab's is released above)
         cid = calibrate_and_promote(store, STATION, options=NightlyOptions(release=True)).calibration_id
-        assert not store.calibration(cid).released
+        assert not store.calibrations.get(cid).released
     kim, _ = grant(db.parent / "web-tokens.json", "kim", True, "2026-12-24T10:00:00Z")
     assert call(f"{base}/api/calibrations/{cid}/release", "POST", {"reason": "x"}, headers)[0] == 403
     status, _, body = call(f"{base}/api/calibrations/{cid}/release", "POST", {"reason": "verification passed"},
                            {"x-armcal-token": kim})
     assert status == 200 and json.loads(body)["released_by"] == "kim"
     with open_store(db) as store:
-        cal = store.calibration(cid)
+        cal = store.calibrations.get(cid)
         assert (cal.released_by, cal.active) == ("kim", True)
     status, _, body = call(f"{base}/api/calibrations/{cid}/release", "POST", {}, {"x-armcal-token": kim})
     assert status == 400 and "already released" in json.loads(body)["error"]["message"]
