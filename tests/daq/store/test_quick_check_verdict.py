@@ -170,7 +170,7 @@ def test_checks_in_a_second_store_leave_the_first_one_s_locks_and_its_log_alone(
     """A daemon's store, a second store of the same file in the same process (its checks read the file),
     then another program's reader that closes: the daemon's log is still there and still its own."""
     with open_store(checked, create=False) as serving:
-        serving.add_pose(PoseRecord(hole="C7", height_mm=40.0, x_m=-0.3, y_m=0.1, z_m=0.04,
+        serving.poses.add(PoseRecord(hole="C7", height_mm=40.0, x_m=-0.3, y_m=0.1, z_m=0.04,
                                     count1=1, count2=2, count3=3))
         open_store(checked, create=False).close()  # a closed descriptor would drop the serving store's locks
         reader = "import sqlite3, sys; c = sqlite3.connect(sys.argv[1]); c.execute('PRAGMA user_version'); c.close()"
