@@ -50,6 +50,7 @@ from calibrate.verification import (
     plate_uncertainty,
 )
 from daq.nightly.conformity_pages import (
+    BAR_CHECKS_PLOT,
     CHECKS_PLOT,
     checks_html,
     conformity_html,
@@ -68,7 +69,7 @@ DRAFT_HEADING = "DRAFT calibration certificate: not released, no number"
 EXCLUDED_ROWS = 200
 """Excluded poses listed on a certificate; past it, how many more."""
 CERTIFICATE_PLOTS = ("verification_length.png", "verification_articulation.png", "uncertainty_map.png",
-                     "correlation.png", CHECKS_PLOT)
+                     "correlation.png", CHECKS_PLOT, BAR_CHECKS_PLOT)
 
 @dataclass(frozen=True)
 class Approval:
@@ -208,6 +209,7 @@ class Certificate:
     checks: tuple[tuple[str, Any], ...] = ()  # (date, calibrate.control.ControlVerdict): the interim checks
     replaced_out_of_control: tuple[str, ...] = ()  # the checks of the calibration it replaced that were out of control
     plate_setups: tuple[PlacementRecord, ...] = ()  # the extra plate setups' placements the fit carried
+    bar_checks: tuple[tuple[str, Any], ...] = ()  # the bar's interim checks, a chart of their own
 
     @property
     def number_text(self) -> str:
@@ -306,7 +308,7 @@ def gather_certificate(store: Store, cal: StoredCalibration, station: StationCon
     ident = np.array(cal.record.fit.identified or (False,) * len(PARAM_NAMES), dtype=bool)
     corr = correlation_matrix(cov, ident) if cov is not None and ident.any() else None
     replaced = _replaced(store, cal, station, mpe, vpts)
-    checks, replaced_out = _interim_checks(store, cal.id, replaced.id)
+    checks, bar_checks, replaced_out = _interim_checks(store, cal.id, replaced.id)
     v_sha = None if document is None else hashlib.sha256(
         json.dumps(json_safe(document), sort_keys=True, allow_nan=False).encode("utf-8")).hexdigest()
     numbered = (store.certificates.number_for(cal.id, v_sha, simulated) if issue
@@ -325,7 +327,7 @@ def gather_certificate(store: Store, cal: StoredCalibration, station: StationCon
         issued_utc="" if numbered is None else numbered.issued_utc, simulated=simulated, fitted_station=fitted,
         temperatures=temperatures, environment_warnings=env_warnings, checks=checks, replaced_out_of_control=replaced_out,
         plate_setups=cal.record.fit.plate_setups,
-        approval=Approval.of(cal, fitted.identity.calibration_interval_days),
+        approval=Approval.of(cal, fitted.identity.calibration_interval_days), bar_checks=bar_checks,
         figures=FitFigures(
             values=tuple(cal.values),
             holdout_txt="—" if cal.holdout_sum_rms_m is None else f"{cal.holdout_sum_rms_m * 1e3:.3f} mm",
@@ -334,13 +336,25 @@ def gather_certificate(store: Store, cal: StoredCalibration, station: StationCon
     )
 
 
+def _checks_html(cert: Certificate, images: dict[str, bytes], uri: Any) -> str:
+    """The certificate's interim checks: the plate's chart and notes, then the bar's when there are any."""
+    plate = checks_html(cert.checks, _fig(CHECKS_PLOT, images, "The interim checks against their control limits.", uri)
+                        if cert.checks else "", cert.replaced_out_of_control,
+                        cert.replaced.label if cert.replaced else None)
+    if not cert.bar_checks:
+        return plate
+    return plate + checks_html(cert.bar_checks, _fig(BAR_CHECKS_PLOT, images, "The bar's interim checks against "
+                                                     "their control limits.", uri), title="Interim checks with the bar")
+
+
 def _interim_checks(store: Store, calibration_id: int, replaced_id: int | None
-                    ) -> tuple[tuple[tuple[str, Any], ...], tuple[str, ...]]:
-    """The chart of a calibration's interim checks, and the checks out of control of the one it replaced."""
+                    ) -> tuple[tuple[tuple[str, Any], ...], tuple[tuple[str, Any], ...], tuple[str, ...]]:
+    """The charts of a calibration's interim checks (the plate's, the bar's), and the checks out of
+    control of the one it replaced."""
     from daq.nightly.check import chart_of, out_of_control_since
 
     out = () if replaced_id is None else tuple(out_of_control_since(store, replaced_id))
-    return tuple(chart_of(store, calibration_id)), out
+    return tuple(chart_of(store, calibration_id)), tuple(chart_of(store, calibration_id, "bar")), out
 
 
 def _replaced(store: Store, cal: StoredCalibration, station: StationConfig, mpe: VerificationConfig,
@@ -480,6 +494,9 @@ def certificate_plots(cert: Certificate, station: StationConfig, png) -> dict[st
         out["correlation.png"] = lambda: png(plot_correlation(corr, cert.correlation_names))
     if cert.checks:
         out[CHECKS_PLOT] = lambda: png(plot_checks(cert.checks))
+    if cert.bar_checks:
+        out[BAR_CHECKS_PLOT] = lambda: png(plot_checks(cert.bar_checks, "bar check value (RMS of the length errors)",
+                                                       "Interim checks with the bar"))
     return out
 
 
@@ -758,13 +775,10 @@ def render_certificate(cert: Certificate, images: dict[str, bytes], uri) -> dict
     sections = {"css": _certificate_css(cert)}
     sections["banner"] = ("<p class=simulated id=simulated>SIMULATED: these data come from a simulated board or the "
                           "demo; this is not a calibration of a real arm.</p>" if cert.simulated else "")
-    checks_fig = (_fig(CHECKS_PLOT, images, "The interim checks against their control limits.", uri)
-                  if cert.checks else "")
     sections["summary"] = "".join((
         _verdict_html(cert), _identity_html(cert), _environment_html(cert), _mpe_html(cert),
         _results_html(cert, images, uri), _test_uncertainty_html(cert), _decision_html(cert), conformity_html(v),
-        checks_html(cert.checks, checks_fig, cert.replaced_out_of_control,
-                    cert.replaced.label if cert.replaced else None),
+        _checks_html(cert, images, uri),
         _deviations_html(cert), _approval_html(cert),
     ))
     sections["model_heading"] = ("<h2>Calibration model and fit details</h2><p>How the calibration was made: the "

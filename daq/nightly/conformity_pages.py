@@ -16,6 +16,7 @@ from daq.nightly.figures import fixed_figure
 from daq.nightly.verification_model import VerificationRecord
 
 CHECKS_PLOT = "interim_checks.png"
+BAR_CHECKS_PLOT = "interim_bar_checks.png"
 
 
 def _esc(v: Any) -> str:
@@ -64,7 +65,7 @@ def conformity_html(v: VerificationRecord | None) -> str:
 
 
 def checks_html(checks: Sequence[tuple[str, ControlVerdict]], figure_html: str, replaced_out: Sequence[str] = (),
-                replaced_label: str | None = None) -> str:
+                replaced_label: str | None = None, title: str = "Interim checks") -> str:
     """The interim checks since the calibration came into service: a note for each out of control,
     and the chart; and a note of the checks of the calibration it replaced that were out of control
     (the first certificate after them)."""
@@ -73,13 +74,13 @@ def checks_html(checks: Sequence[tuple[str, ControlVerdict]], figure_html: str, 
               f"replaced ({_esc(replaced_label or 'the previous one')}) were out of control: "
               + "; ".join(_esc(x) for x in replaced_out) + "</p>")
     if not checks:
-        return ("<section class=keep><h2>Interim checks</h2>" + before + "<p id=interim-checks>No interim check was "
+        return (f"<section class=keep><h2>{_esc(title)}</h2>" + before + "<p id=interim-checks>No interim check was "
                 "made with this calibration (armcal check).</p></section>")
     out = [(when, v) for when, v in checks if not v.in_control]
     note = (f"<p class='verdict fail' id=checks-out-of-control>NOTE: {len(out)} of {len(checks)} interim checks "
             "were out of control: " + "; ".join(f"{_esc(when[:10])}: {_esc(v.words())}" for when, v in out)
             + "</p>") if out else f"<p id=interim-checks>{len(checks)} interim checks, every one in control.</p>"
-    return f"<section class=keep><h2>Interim checks</h2>{before}{note}{figure_html}</section>"
+    return f"<section class=keep><h2>{_esc(title)}</h2>{before}{note}{figure_html}</section>"
 
 
 def banner_html(lines: Sequence[str]) -> str:
@@ -90,7 +91,8 @@ def banner_html(lines: Sequence[str]) -> str:
             + "; ".join(_esc(x) for x in lines) + ". A person decides on recalibration.</div>")
 
 
-def plot_checks(checks: Sequence[tuple[str, ControlVerdict]]) -> Figure:
+def plot_checks(checks: Sequence[tuple[str, ControlVerdict]], label: str = "check value (RMS from the holes)",
+                title: str = "Interim checks") -> Figure:
     """The control chart: every check's value, the Shewhart limits and centre, and the EWMA with its
     limits, checks out of control marked."""
     fig = fixed_figure(8, 3.8, left_in=0.85, right_in=0.2, top_in=0.4, bottom_in=0.9)
@@ -98,7 +100,7 @@ def plot_checks(checks: Sequence[tuple[str, ControlVerdict]]) -> Figure:
     x = np.arange(1, len(checks) + 1)
     values = np.array([v.value_mm for _, v in checks])
     bad = np.array([not v.in_control for _, v in checks], dtype=bool)
-    ax.plot(x, values, "-o", color="tab:blue", ms=4, lw=1, label="check value (RMS from the holes)")
+    ax.plot(x, values, "-o", color="tab:blue", ms=4, lw=1, label=label)
     if bad.any():
         ax.scatter(x[bad], values[bad], s=40, color="tab:red", marker="x", zorder=3, label="out of control")
     judged = [(i + 1, v) for i, (_, v) in enumerate(checks) if v.limits]
@@ -117,5 +119,5 @@ def plot_checks(checks: Sequence[tuple[str, ControlVerdict]]) -> Figure:
     ax.set_ylabel("mm")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7, loc="upper left")
-    ax.set_title("Interim checks: Shewhart limits (dashed, ±3σ) and EWMA limits (dotted)")
+    ax.set_title(f"{title}: Shewhart limits (dashed, ±3σ) and EWMA limits (dotted)")
     return fig

@@ -21,7 +21,7 @@ from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig
 from daq.cli import armcal_version, main
 from daq.nightly.certificate import CERTIFICATE_PLOTS, DRAFT_HEADING, _id_ranges
-from daq.nightly.conformity_pages import CHECKS_PLOT
+from daq.nightly.conformity_pages import BAR_CHECKS_PLOT, CHECKS_PLOT
 from daq.nightly.promotion import PromotionPolicy
 from daq.nightly.run import calibrate_and_promote
 from daq.service.capture import verification_plan
@@ -120,7 +120,7 @@ def test_the_certificate_has_every_section(station_db, second_report, capsys):
     assert "Identified combinations" in text and "d2 + d3 + de" in text
     # it prints cleanly
     assert "@media print" in page and "@page" in page
-    for name in (n for n in CERTIFICATE_PLOTS if n != CHECKS_PLOT):  # no interim check in this station
+    for name in (n for n in CERTIFICATE_PLOTS if n not in (CHECKS_PLOT, BAR_CHECKS_PLOT)):  # no interim check here
         png = folder / name
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
         assert imread(png).shape[0] > 200

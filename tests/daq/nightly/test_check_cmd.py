@@ -96,6 +96,8 @@ def test_the_chart_the_note_and_the_banner_of_checks_out_of_control():
     after = checks_html([], "", ["check 7 on 2026-12-16: ..."], "calibration 1")
     assert "NOTE: interim checks of the calibration this one replaced (calibration 1) were out of control" in after
     assert banner_html([]) == "" and "OUT OF CONTROL: check 7" in banner_html(["check 7 on 2026-12-16: ..."])
+    # the bar's checks: a section and a chart of their own on the certificate
+    assert "<h2>Interim checks with the bar</h2>" in checks_html(checks, "", title="Interim checks with the bar")
 
 
 BAR_CONFIG = '[[artefacts]]\nname = "bar-200"\nlength_mm = 200.0\nU_mm = 0.002\n'
@@ -154,3 +156,17 @@ def test_the_bar_in_three_positions_is_a_check_of_its_own_under_the_same_limits(
         assert len(chart_of(store, active.id, "bar")) == 6 and len(chart_of(store, active.id)) == len(plate)
         # the banner's and the next certificate's lines: the bar's check with the plate's
         assert len(out_of_control_since(store, active.id)) == 1 + sum(not c.in_control for c in plate)
+        # the certificate: the bar's checks in a section and a chart of their own, beside the plate's
+        from calibrate.mpe import VerificationConfig
+        from daq.nightly.certificate import (
+            certificate_plots,
+            gather_certificate,
+            render_certificate,
+        )
+        from daq.nightly.conformity_pages import BAR_CHECKS_PLOT
+
+        cert = gather_certificate(store, active, STATION, VerificationConfig(), issue=False)
+        assert len(cert.bar_checks) == 6 and len(cert.checks) == len(plate)
+        assert BAR_CHECKS_PLOT in certificate_plots(cert, STATION, lambda fig: b"")
+        summary = render_certificate(cert, {}, lambda png: "")["summary"]
+        assert "<h2>Interim checks with the bar</h2>" in summary
