@@ -17,6 +17,7 @@ OUT_OF_CONTROL_EXIT = 9
 
 def cmd_check(args: argparse.Namespace) -> int:
     """Run the interim check; exit 0 in control (or no limits yet), 9 out of control."""
+    from daq.cli.pose_cmds import actor_of
     from daq.nightly.check import run_bar_check, run_check
     from daq.settings import artefact_named, load_settings
     from daq.store.storage import open_store
@@ -25,9 +26,9 @@ def cmd_check(args: argparse.Namespace) -> int:
     bar = None if args.bar is None else artefact_named(settings, args.bar)
     with open_store(settings.db, create=False) as store:
         if bar is None:
-            result = run_check(store, settings.station, args.session)
+            result = run_check(store, settings.station, args.session, actor_of(args))
         else:
-            result = run_bar_check(store, settings.station, bar, args.session)
+            result = run_bar_check(store, settings.station, bar, args.session, actor_of(args))
     if args.json:
         print(json.dumps({"format": CHECK_FORMAT, **result.to_dict()}, allow_nan=False))
     else:
@@ -58,5 +59,6 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
                    help="the session holding the check poses (default: the latest one that holds them)")
     p.add_argument("--bar", metavar="NAME",
                    help="check with the configured bar NAME ([[artefacts]]) in three positions instead of the plate")
+    p.add_argument("--by", metavar="NAME", help="who runs the check, stored with it (default: your login name)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_check)

@@ -33,7 +33,7 @@ if TYPE_CHECKING:
     from daq.store.storage import Store, StoredPose
 
 
-def _actor(args: argparse.Namespace) -> str:
+def actor_of(args: argparse.Namespace) -> str:
     """Who makes the change: ``--by``, else the person behind sudo, else the operator's login name."""
     from daq.settings import default_operator
 
@@ -184,7 +184,7 @@ def _change(args: argparse.Namespace, exclude: bool, reason: str | None) -> int:
     from daq.store.storage import open_store
 
     settings = load_settings(args.config, db=args.db)
-    actor = _actor(args)
+    actor = actor_of(args)
     ids = list(dict.fromkeys(args.ids))  # each once, in the order given
     lines = []
     with open_store(settings.db, create=False) as store, store.transaction():

@@ -73,11 +73,12 @@ class CheckResult:
     worst: str  # the point farthest from its hole
     verdict: ControlVerdict
     kind: Literal["plate", "bar"] = "plate"  # five plate holes, or a bar in three positions (value: RMS of E)
+    by: str | None = None  # who ran it: the CLI's --by or login, the web console's token's login
 
     def to_dict(self) -> dict[str, object]:
         return {"check_id": self.check_id, "calibration_id": self.calibration_id, "session_id": self.session_id,
                 "kind": self.kind, "n_points": self.n_points, "locations": list(self.locations),
-                "value_mm": self.value_mm, "worst": self.worst, "verdict": self.verdict.to_dict()}
+                "value_mm": self.value_mm, "worst": self.worst, "verdict": self.verdict.to_dict(), "by": self.by}
 
     def journal_line(self) -> str:
         what = "" if self.kind == "plate" else " (the bar)"
@@ -105,9 +106,11 @@ def _check_poses(store: Store, station: StationConfig, session_id: int | None) -
     return session_id, poses
 
 
-def run_check(store: Store, station: StationConfig, session_id: int | None = None) -> CheckResult:
+def run_check(store: Store, station: StationConfig, session_id: int | None = None,
+              by: str | None = None) -> CheckResult:
     """Measure the check locations of a session (default: the latest one holding them) with the
-    calibration in service, judge the value against the chart of its earlier checks, store it.
+    calibration in service, judge the value against the chart of its earlier checks, store it
+    (``by``: who ran it, stored with it).
 
     Raises
     ------
@@ -131,9 +134,9 @@ def run_check(store: Store, station: StationConfig, session_id: int | None = Non
     history = [c.value_mm for c in store.checks.rows(calibration_id=active.id) if c.kind == "plate"]
     verdict = chart_series([*history, value])[-1]
     locations = tuple(sorted({p.describe_short() for p in pts}))
-    result = CheckResult(0, active.id, sid, len(pts), locations, value, worst, verdict)
+    result = CheckResult(0, active.id, sid, len(pts), locations, value, worst, verdict, by=by)
     cid = store.checks.add(result.to_dict(), active.id, sid, "plate", value, verdict.in_control)
-    return CheckResult(cid, active.id, sid, len(pts), locations, value, worst, verdict)
+    return dataclasses.replace(result, check_id=cid)
 
 
 def chart_of(store: Store, calibration_id: int, kind: str = "plate") -> list[tuple[str, ControlVerdict]]:
@@ -183,7 +186,7 @@ def _bar_check_poses(store: Store, station: StationConfig, artefact: ArtefactCon
 
 
 def run_bar_check(store: Store, station: StationConfig, artefact: ArtefactConfig,
-                  session_id: int | None = None) -> CheckResult:
+                  session_id: int | None = None, by: str | None = None) -> CheckResult:
     """The bar check: ``artefact``'s seatings of a session (default: the latest one holding three
     positions) measured with the calibration in service; its value the RMS of the positions' length
     errors, judged against the chart of the calibration's earlier bar checks, stored.
@@ -210,6 +213,6 @@ def run_bar_check(store: Store, station: StationConfig, artefact: ArtefactConfig
     history = [c.value_mm for c in store.checks.rows(calibration_id=active.id) if c.kind == "bar"]
     verdict = chart_series([*history, value])[-1]
     where = tuple(f"{artefact.name} in {x.position}" for x in tested.lengths)
-    result = CheckResult(0, active.id, sid, len(poses), where, value, worst, verdict, "bar")
+    result = CheckResult(0, active.id, sid, len(poses), where, value, worst, verdict, "bar", by)
     cid = store.checks.add(result.to_dict(), active.id, sid, "bar", value, verdict.in_control)
     return dataclasses.replace(result, check_id=cid)

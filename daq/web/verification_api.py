@@ -106,18 +106,20 @@ def verification_routes(console: Console) -> list[Route]:
         except ValidationError as err:
             return _bad("check", err)
 
+        who = identity(request)  # the check is the token's login's
+
         def check() -> dict[str, Any]:
             from daq.nightly.check import run_bar_check, run_check
             from daq.settings import artefact_named
 
             station = console.settings.station
             if body.artefact is None:
-                return run_check(console.store(), station, body.session_id).to_dict()
+                return run_check(console.store(), station, body.session_id, who.login).to_dict()
             try:
                 bar = artefact_named(console.settings, body.artefact)
             except ConfigError as err:  # a name the request gives: the request's error, not the config's
                 raise InputError(f"check: {err}") from err
-            return run_bar_check(console.store(), station, bar, body.session_id).to_dict()
+            return run_bar_check(console.store(), station, bar, body.session_id, who.login).to_dict()
         return await _answer(check)
 
     async def seat(request: Request) -> Response:

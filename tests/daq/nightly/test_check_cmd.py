@@ -67,12 +67,14 @@ def test_five_checks_set_the_limits_and_a_moved_zero_is_out_of_control(station, 
     moved[ZERO.start + 1] += 1.5  # an encoder knocked: every length through joint 2 changes
     with open_store(path) as store:
         _check_session(store, moved, 200)
-    code, out, err = _check(path, capsys)
+    code, out, err = _check(path, capsys, "--by", "Ana Lima")
     assert code == 9 and not out["verdict"]["in_control"] and out["verdict"]["rule"].startswith("Shewhart")
+    assert out["by"] == "Ana Lima"
     assert err.startswith("armcal check: OUT OF CONTROL: interim check ") and len(err.strip().splitlines()) == 1
     with open_store(path) as store:
         checks = store.checks.rows()
         assert [c.in_control for c in checks] == [True] * 6 + [False]
+        assert checks[-1].result["by"] == "Ana Lima" and checks[0].result["by"]  # stored with it; a login by default
         assert [c.value_mm for c in checks[:6]] == pytest.approx(values)
     # an earlier, good session judged again: in the Shewhart limits, but the EWMA remembers the knock
     code, out, _ = _check(path, capsys, "--session", "3")

@@ -236,6 +236,7 @@ def test_the_interim_check_from_the_page_and_its_chart(lab):
     status, _, body = call(base + "/api/check", method="POST", body={}, headers=headers)
     result = json.loads(body)
     assert status == 200 and result["session_id"] == 2 and result["n_points"] >= 5  # the verification session
+    assert result["by"] == json.loads(get(lab, "/api/me")[2])["login"]  # the token's login ran it
     assert not result["verdict"]["limits"] and "no control limits yet (0 of 5" in result["verdict"]["words"]
     status, _, body = get(lab, "/api/checks")
     assert [c["verdict"]["value_mm"] for c in json.loads(body)["checks"]] == [result["value_mm"]]
