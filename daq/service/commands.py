@@ -139,8 +139,7 @@ class CaptureJob:
 
 
 Outcome = Reply | Stream | CancelPending | CaptureJob
-"""A reply (a model of :mod:`daq.service.replies`), or a marker the connection acts on."""
-"""What a command returns: the reply's result, or a marker the connection acts on."""
+"""What a command returns: a reply (a model of :mod:`daq.service.replies`), or a marker the connection acts on."""
 
 
 @dataclass(frozen=True)
