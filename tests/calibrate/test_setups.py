@@ -246,7 +246,8 @@ def test_a_re_clamp_and_an_encoder_harmonic_together_are_both_carried():
                     plate_setups=[1] * 45 + [2] * 45)
     rep = run_calibration(np.vstack([c1, c2]), np.vstack([t1, t2]), STATION, FitOptions(holdout=False), tags=tags)
     (placed,) = rep.placements
-    dx, dy, _dz, rot = placed.terms
-    assert dx == pytest.approx(1.0, abs=0.2) and abs(dy) < 0.3 and rot == pytest.approx(0.2, abs=0.08)
+    # each term within 4 of its own standard errors of the true move (20 arms tried: all within 2.0)
+    z = (np.array(placed.terms) - (1.0, 0.0, 0.0, 0.2)) / np.array(placed.std)
+    assert np.all(np.abs(z) <= 4.0), z
     assert rep.encoder_terms is not None and [3, 1] in [list(t) for t in rep.encoder_terms["terms"]]
     assert not rep.goodness_of_fit["fails"]
