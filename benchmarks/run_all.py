@@ -64,8 +64,13 @@ class Run:
 def split_output(text: str) -> tuple[str, list[str], list[str]]:
     """(the ``machine:`` line's text, the markdown tables, the other lines) of a benchmark's output."""
     machine_line, tables, notes, current = "", [], [], []
-    for line in text.splitlines():
+    lines = text.splitlines()
+    for k, line in enumerate(lines):
         if line.startswith("|"):
+            header_next = k + 1 < len(lines) and set(lines[k + 1].strip()) <= set("|-:") and "-" in lines[k + 1]
+            if header_next and len(current) > 1:  # a header row right under a table: a table of its own
+                tables.append("\n".join(current))
+                current = []
             current.append(line)
             continue
         if current:

@@ -28,6 +28,13 @@ def _has_table(text: str) -> bool:
     return any(len(t.splitlines()) >= 3 and set(t.splitlines()[1]) <= set("|-") for t in tables)
 
 
+def test_two_tables_printed_one_under_the_other_are_two_tables():
+    text = "machine: now\n| a | b |\n|---|---|\n| 1 | 2 |\n| c |\n|---|\n| 3 |\nnote"
+    machine, tables, notes = run_all.split_output(text)
+    assert (machine, notes) == ("now", ["note"])
+    assert tables == ["| a | b |\n|---|---|\n| 1 | 2 |", "| c |\n|---|\n| 3 |"]
+
+
 def test_the_convention_finds_the_benchmarks():
     assert "bench_nightly.py" in SCRIPTS and "run_all.py" not in SCRIPTS and "_bench.py" not in SCRIPTS
 
