@@ -26,6 +26,7 @@ import numpy as np
 
 from armcal.errors import CaptureRefused, InputError, Refusal, Remedy
 from calibrate.arm import ArmModel
+from calibrate.encoder_model import EncoderTerms
 from calibrate.ik import ELBOWS
 from calibrate.kinematics import float3, int3
 from calibrate.readiness import calibration_readiness
@@ -451,8 +452,10 @@ def check_position(
     tolerance_m: float,
     model: str = "nominal",
     margin_m: float = math.inf,
+    encoder: EncoderTerms | None = None,
 ) -> PositionCheck:
-    """Predict the tip from ``counts`` with ``params15`` and compare it with ``named``.
+    """Predict the tip from ``counts`` with ``params15`` (and the calibration's ``encoder`` terms)
+    and compare it with ``named``.
 
     The tag is accepted (``ok``) when the predicted tip is within
     ``tolerance_m`` of the named hole and no other hole is nearer to it than
@@ -478,7 +481,7 @@ def check_position(
         How much nearer another hole must be than the named one for the
         tag to be refused even inside the tolerance (default: never).
     """
-    tip = ArmModel.of(params15, station).tip_m(np.asarray(counts, float).reshape(3))
+    tip = ArmModel.of(params15, station, encoder).tip_m(np.asarray(counts, float).reshape(3))
     tip_t = (float(tip[0]), float(tip[1]), float(tip[2]))
     return PositionCheck(
         tip_m=tip_t,
@@ -746,9 +749,11 @@ def seat_target(station: StationConfig, artefact: Any, position_name: str, end: 
 
 
 def seat_problem(station: StationConfig, params15: np.ndarray, counts: Sequence[int], target: SeatTarget,
-                 tolerance_m: float) -> tuple[tuple[float, float, float], float, str | None]:
-    """(predicted tip, its distance from the target's end, why it is refused or None)."""
-    tip = ArmModel.of(params15, station).tip_m(np.asarray(counts, float).reshape(3))
+                 tolerance_m: float, encoder: EncoderTerms | None = None
+                 ) -> tuple[tuple[float, float, float], float, str | None]:
+    """(predicted tip, its distance from the target's end, why it is refused or None); the tip with the
+    calibration's ``encoder`` terms, if any."""
+    tip = ArmModel.of(params15, station, encoder).tip_m(np.asarray(counts, float).reshape(3))
     tip_t = (float(tip[0]), float(tip[1]), float(tip[2]))
     d = math.dist(tip_t, target.end_m)
     if d <= tolerance_m:

@@ -93,6 +93,7 @@ from daq.store.storage import PoseRecord, Store, open_store
 from daq.store.tables import NewSession
 
 if TYPE_CHECKING:
+    from calibrate.encoder_model import EncoderTerms
     from daq.board.driver import BoardDriver
     from daq.enc3.link_stats import Reading
     from daq.store.storage import StoredPose
@@ -294,6 +295,7 @@ class StationService:
         self._status_db: tuple[float, int, StatusFromDatabase] | None = None
         self._db_changes = 0  # this service's writes (captures, undos, sessions): each makes that part old
         self._model_covariance: np.ndarray | None = None  # the active calibration's (None: the prior)
+        self._model_encoder: EncoderTerms | None = None  # the active calibration's encoder terms (None: none)
         # the plan: what the station's poses give it, brought up to date at each ``next``, and the last plan
         self._plan_lock = threading.Lock()
         self._taken_state: TakenState | None = None
@@ -413,6 +415,8 @@ class StationService:
         s = self.settings
         # the parameter covariance the tip's ± carries (None: the prior, as armcal measure)
         self._model_covariance = cal.record.fit.covariance_matrix if cal is not None else None
+        # its encoder terms: the live tip, a capture's position and a seating's are measured with them too
+        self._model_encoder = cal.record.fit.encoder if cal is not None else None
         if cal is not None:
             model = (np.asarray(cal.values, float), f"calibration {cal.id}", s.tag_tolerance_mm / 1000.0)
         else:
@@ -420,8 +424,8 @@ class StationService:
         self._model_cache = (now, model)
         return model
 
-    def _angles_deg(self, params15: np.ndarray, counts: Sequence[int]) -> np.ndarray:
-        return ArmModel.of(params15, self.station).angles_deg(counts)
+    def _angles_deg(self, params15: np.ndarray, counts: Sequence[int], encoder: EncoderTerms | None = None) -> np.ndarray:
+        return ArmModel.of(params15, self.station, encoder).angles_deg(counts)
 
     def reading_reply(self, r: Reading) -> ReadingReply:
         """A reading as ``latest`` and the ``reading`` events send it (:meth:`reading_dict`, typed)."""
@@ -446,11 +450,11 @@ class StationService:
             "angles_deg": None, "tip_m": None, "elbow": None, "tip_u_mm": None,
         }
         if all(r.valid) and not stale:  # a stale reading is not where the arm is: no angles, no tip
-            ang = self._angles_deg(params, r.counts)
+            arm = ArmModel.of(params, self.station, self._model_encoder)
+            ang = arm.angles_deg(r.counts)
             out["angles_deg"] = [round(float(a), 4) for a in ang]
-            out["tip_m"] = [round(float(v), 6) for v in ArmModel.of(params, self.station).tip_from_angles_m(ang)]
+            out["tip_m"] = [round(float(v), 6) for v in arm.tip_from_angles_m(ang)]
             out["elbow"] = str(elbow_of(ang))
-            arm = ArmModel.of(params, self.station)
             u_cal, u_q = reading_uncertainty_m(arm, r.counts, self._model_covariance, self.station)
             out["tip_u_mm"] = round(tip_uncertainty_radius_mm(u_cal, u_q), 3)
         return out
@@ -708,10 +712,10 @@ class StationService:
             target = capture.check_tag(self.station.plate, req.hole, height, elbow, [] if force else taken)
             stable = self.wait_stable(timeout_s, cancel, asked_s)
             params, model, tolerance_m = self.current_model(refresh=True)
-            angles_model = self._angles_deg(params, stable.counts)
+            angles_model = self._angles_deg(params, stable.counts, self._model_encoder)
             seen_elbow: Literal["up", "down"] = "up" if elbow_of(angles_model) == "up" else "down"
             check = capture.check_position(self.station, params, stable.counts, target, tolerance_m, model,
-                                           margin_m=s.tag_nearer_margin_mm / 1000.0)
+                                           margin_m=s.tag_nearer_margin_mm / 1000.0, encoder=self._model_encoder)
             decision = capture.decide_capture(capture.CaptureFacts(
                 target=target, elbow_tagged=elbow, elbow_seen=seen_elbow, force=force, taken=taken, position=check))
             if not decision.stored:
@@ -787,9 +791,11 @@ class StationService:
             self._check_board()
             stable = self.wait_stable(timeout_s, cancel, timeout_s)
             params, model, _ = self.current_model(refresh=True)
-            seen: Literal["up", "down"] = "up" if elbow_of(self._angles_deg(params, stable.counts)) == "up" else "down"
+            encoder = self._model_encoder
+            seen: Literal["up", "down"] = ("up" if elbow_of(self._angles_deg(params, stable.counts, encoder)) == "up"
+                                           else "down")
             tip, dist, why = capture.seat_problem(self.station, params, stable.counts, target,
-                                                  capture.SEAT_TOLERANCE_MM / 1000.0)
+                                                  capture.SEAT_TOLERANCE_MM / 1000.0, encoder)
             if req.elbow is not None and req.elbow != seen:
                 why = why or f"the arm is elbow {seen}, not elbow {req.elbow} as tagged"
             if why and not req.force:

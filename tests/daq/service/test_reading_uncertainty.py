@@ -59,3 +59,28 @@ def test_with_a_calibration_the_toolbar_carries_its_covariance_like_measure(monk
     assert live["tip_u_mm"] == round(_radius_mm(m), 3)
     nominal_live = reading_dict(_daemon(None, monkeypatch), _reading())
     assert live["tip_u_mm"] < nominal_live["tip_u_mm"] / 10
+
+
+def test_a_calibration_with_encoder_terms_draws_the_live_tip_with_them_like_measure(monkeypatch):
+    """The daemon's live tip, its angles and its ± come from the calibration's whole model: its encoder
+    terms too, as armcal measure reads it; a capture's tag check and a seating's tip use the same model."""
+    from calibrate.encoder_model import EncoderTerms
+    from calibrate.station import plate_hole
+    from daq.service import capture
+    from daq.service.capture import SeatTarget
+
+    values = nominal_vector(STATION)
+    cov = prior_covariance(STATION) * 1e-4
+    terms = EncoderTerms(((3, 1),), np.array([0.3, -0.2]), np.eye(2) * 1e-4)
+    fit = FitRecord(covariance=cov.tolist(), encoder_terms=terms.to_dict())
+    cal = SimpleNamespace(id=9, values=values.tolist(), record=CalibrationRecord(fit=fit))
+    live = reading_dict(_daemon(cal, monkeypatch), _reading())
+    m = measurement(COUNTS, values, cov, STATION, "calibration 9", terms)
+    plain = measurement(COUNTS, values, cov, STATION, "calibration 9")
+    assert live["tip_m"] == [round(v, 6) for v in m.tip_m] and m.tip_m != plain.tip_m
+    assert live["tip_u_mm"] == round(_radius_mm(m), 3)
+    hole = plate_hole(STATION.plate, "E8", 40.0)
+    with_terms = capture.check_position(STATION, values, COUNTS, hole, 1.0, encoder=terms)
+    assert with_terms.tip_m == m.tip_m and capture.check_position(STATION, values, COUNTS, hole, 1.0).tip_m == plain.tip_m
+    tip, _, _ = capture.seat_problem(STATION, values, COUNTS, SeatTarget("bar", "P1", "A", hole.position_m), 1.0, terms)
+    assert tip == m.tip_m
