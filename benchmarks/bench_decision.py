@@ -61,6 +61,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _bench import print_machine, print_table
 from bench_trust import Truth
 
+from calibrate.arm import ArmModel
 from calibrate.artefact import POSITION_NAMES, ArtefactConfig
 from calibrate.bar_test import BarSeating
 from calibrate.conformity import Conformity, Temperature
@@ -111,7 +112,7 @@ class Row:
     floor_ratio: float  # the true arm's own worst (|E| + U_q) / MPE_E: its quantisation's share alone
 
 
-def bar_input(true: np.ndarray, est: np.ndarray, station: StationConfig, rng: np.random.Generator,
+def bar_input(true: np.ndarray, est: ArmModel, station: StationConfig, rng: np.random.Generator,
               jitter: float) -> tuple[BarInput, float]:
     """The bar in every position, ends up, two positions' ends seated twice more; and its true length (mm)."""
     t_true = float(rng.uniform(*ROOM_C))
@@ -120,7 +121,7 @@ def bar_input(true: np.ndarray, est: np.ndarray, station: StationConfig, rng: np
     plan = [(p, e, "up") for p in POSITION_NAMES for e in "AB"]
     plan += [(p, e, "up") for p in POSITION_NAMES[:2] for e in "AB"] * 2
     counts = simulate_bar_seatings(true, station, length, plan, rng, jitter)
-    tips = measured_tips_m(est, counts, station)
+    tips = measured_tips_m(est, counts)
     seat = tuple(BarSeating(p, e, el, float3(tip), None, float3(c)) for (p, e, el), tip, c in zip(plan, tips, counts))
     entered = t_true + float(rng.normal(0.0, ENTERED_U_K))
     return BarInput(BAR, seat, Temperature.of(entered, ROOM_C, ENTERED_U_K)), length
@@ -144,6 +145,7 @@ class Verified:
     """One calibration's verification data, decided by each rule."""
 
     est: np.ndarray
+    arm: ArmModel  # est with the fit's encoder terms: what measures
     cov: np.ndarray
     poses: VerificationPoses
     bar: BarInput
@@ -155,22 +157,22 @@ def verified(true: np.ndarray, seed: int, n_poses: int, station: StationConfig, 
     rng = np.random.default_rng([seed, n_poses])
     counts, targets = simulate_poses(true, station, capture_plan(station, n_poses, rng), rng, jitter)
     rep = run_calibration(counts, targets, station, FitOptions(method="lm", seed=seed))
-    est, cov = rep.estimated, rep.covariance
+    est, cov, arm = rep.estimated, rep.covariance, ArmModel.of(rep.estimated, station, rep.encoder)
     vplan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(station, weak_locations(est, cov, station))]
     vplan += vplan[:6:2]  # three locations seated again in the same elbow
     vc, vt = simulate_poses(true, station, vplan, rng, jitter)
     poses = VerificationPoses.of(vc, vt, holes=[p[0] for p in vplan], heights_mm=[p[1] for p in vplan],
                                  elbows=[p[2] for p in vplan])
-    return Verified(est, cov, poses, *bar_input(true, est, station, rng, jitter))
+    return Verified(est, arm, cov, poses, *bar_input(true, arm, station, rng, jitter))
 
 
 def decided(v: Verified, station: StationConfig, mpe: VerificationConfig, rule: str) -> VerificationResult:
     """The verification decided by ``rule``: ``armcal verify``'s (the bar conditions the prediction too), or
     the earlier one (the prediction on the plate's points; the bar a test value only)."""
     if rule == "plate and bar":
-        return verify_model(v.est, v.poses, station, mpe, covariance=v.cov, bar=v.bar)
-    plate = verify_model(v.est, v.poses, station, mpe)
-    return with_conformity(with_volume(plate, v.est, v.cov, v.poses, station), station, v.bar)
+        return verify_model(v.arm, v.poses, station, mpe, covariance=v.cov, bar=v.bar)
+    plate = verify_model(v.arm, v.poses, station, mpe)
+    return with_conformity(with_volume(plate, v.arm, v.cov, v.poses, station), station, v.bar)
 
 
 def reading_over(r: VerificationResult, bar_true_mm: float, mpe: VerificationConfig) -> bool:
@@ -193,7 +195,7 @@ def one_arm(seed: int, station: StationConfig, mpes: dict[str, VerificationConfi
     for n_poses in pose_counts:
         v = verified(true, seed, n_poses, station, jitter)
         for name, mpe in mpes.items():
-            guard = verify_model(v.est, v.poses, station, mpe.model_copy(update={"guard_band": True}))
+            guard = verify_model(v.arm, v.poses, station, mpe.model_copy(update={"guard_band": True}))
             for rule in RULES:
                 r = decided(v, station, mpe, rule)
                 assert r.conformity is not None and r.volume is not None

@@ -20,8 +20,8 @@ import sys
 import numpy as np
 from _bench import add_smoke, print_machine, print_table
 
+from calibrate.arm import ArmModel
 from calibrate.fit import FitOptions, run_calibration
-from calibrate.params import nominal_vector
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig
 from calibrate.verification import VerificationConfig, VerificationPoses, verify_model
@@ -54,9 +54,10 @@ def main(argv: list[str] | None = None) -> int:
             vrng = np.random.default_rng([seed, 11])
             vc, vt = simulate_poses(true, station, plan, vrng, jitter)
             kw = {"holes": [p[0] for p in plan], "heights_mm": [p[1] for p in plan], "elbows": [p[2] for p in plan]}
-            for name, params, held in (("nominal", nominal_vector(station), None),
-                                       ("calibrated", rep.estimated, rep.holdout_sum_rms_m)):
-                r = verify_model(params, VerificationPoses.of(vc, vt, **kw), station, mpe)
+            for name, arm, held in (("nominal", ArmModel.nominal(station), None),
+                                    ("calibrated", ArmModel.of(rep.estimated, station, rep.encoder),
+                                     rep.holdout_sum_rms_m)):
+                r = verify_model(arm, VerificationPoses.of(vc, vt, **kw), station, mpe)
                 ratio_e = float(np.max(np.abs(r.length.error_mm) / mpe.mpe_e_mm(r.length.nominal_mm)))
                 rows.append((name, jitter, r.e_max_mm, ratio_e, r.l_max_mm, r.passed))
                 held_txt = f"{held * 1e3:.3f}" if held is not None else "-"

@@ -140,6 +140,20 @@ class ArmModel:
         return terms_jacobian(self.params, self.angles_deg(c), enc, self.encoder.terms,
                               self.jacobian(c) if jac is None else jac)
 
+    def model_jacobian(self, counts) -> np.ndarray:
+        """(N, 3, 15 + 2m) d tip / d every fitted value at each reading: the 15 parameters' columns
+        (:meth:`jacobian`), then the encoder terms' (:meth:`terms_jacobian`); the columns that
+        :meth:`model_covariance` orders its rows by."""
+        c, _ = self._counts(counts)
+        jac = self.jacobian(c)
+        return jac if self.encoder is None else np.concatenate([jac, self.terms_jacobian(c, jac)], axis=2)
+
+    def model_covariance(self, covariance15) -> np.ndarray:
+        """(15 + 2m, 15 + 2m) the covariance of every fitted value: the 15 parameters'
+        ``covariance15`` (deg and m) with the encoder terms' and their cross-covariance."""
+        cov = np.asarray(covariance15, dtype=float)
+        return cov if self.encoder is None else self.encoder.joint_covariance(cov)
+
     def jacobian_at_angles(self, angles_deg) -> np.ndarray:
         """As :meth:`jacobian`, at joint angles (deg, (N, 3))."""
         return joint_space_jacobian(self.params, np.asarray(angles_deg, float).reshape(-1, 3))
@@ -163,7 +177,7 @@ class ArmModel:
             full = jac
             if self.encoder is not None and counts is not None:  # the terms' share, with their correlations
                 full = np.concatenate([jac, self.terms_jacobian(counts, jac)], axis=2)
-                cov = self.encoder.joint_covariance(cov)
+                cov = self.model_covariance(cov)
             out += np.einsum("nip,pq,nkq->nik", full, cov, full)
         if quantisation:
             out += self.quantisation_covariance_m2(jac=jac)

@@ -47,7 +47,6 @@ import numpy as np
 from calibrate.arm import ArmModel
 from calibrate.kinematics import float3
 from calibrate.params import ZERO
-from calibrate.station import StationConfig
 
 SHEWHART_LIMIT = 3.0
 CUSUM_K = 0.5
@@ -83,13 +82,15 @@ class NightOffsets:
                 "left_night_se_mm": list(self.left_night_se_mm)}
 
 
-def night_offsets(night: dt.date, params15: np.ndarray, covariance15: np.ndarray | None, counts: np.ndarray,
-                  targets_m: np.ndarray, station: StationConfig) -> NightOffsets:
-    """The zero offsets and residual means of one night's poses against the calibration ``params15``."""
-    arm = ArmModel.of(np.asarray(params15, float), station)
+def night_offsets(night: dt.date, arm: ArmModel, covariance15: np.ndarray | None, counts: np.ndarray,
+                  targets_m: np.ndarray) -> NightOffsets:
+    """The zero offsets and residual means of one night's poses against the calibration ``arm`` (its
+    15 parameters and its encoder terms; ``covariance15`` the 15 parameters', the gains then carry
+    the terms' columns too, in :meth:`calibrate.arm.ArmModel.model_covariance`'s order)."""
     c = np.asarray(counts, float).reshape(-1, 3)
     r = (np.asarray(targets_m, float).reshape(-1, 3) - arm.tip_m(c)).reshape(-1)  # (3N,) m
-    jac = arm.jacobian(c).reshape(-1, 15)  # (3N, 15) m per deg or m
+    jac = arm.model_jacobian(c)
+    jac = jac.reshape(-1, jac.shape[2])  # (3N, 15 + 2m) m per deg or m
     jz = jac[:, ZERO]  # (3N, 3) m per deg
     pz = np.linalg.pinv(jz)
     dz = pz @ r
@@ -98,7 +99,7 @@ def night_offsets(night: dt.date, params15: np.ndarray, covariance15: np.ndarray
     cov = s2 * np.linalg.pinv(jz.T @ jz)
     night_se = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     g = pz @ jac
-    cal = None if covariance15 is None else np.asarray(covariance15, float)
+    cal = None if covariance15 is None else arm.model_covariance(covariance15)
     if cal is not None:  # the calibration's own error, as tonight's poses see it in the zeros
         cov = cov + g @ cal @ g.T
     se = np.sqrt(np.clip(np.diag(cov), 0.0, None))
@@ -126,7 +127,7 @@ def _left_means(r: np.ndarray, jac: np.ndarray, jz: np.ndarray, pz: np.ndarray, 
     left = (proj @ r).reshape(-1, 3) * 1e3
     n = len(left)
     night_se = left.std(axis=0, ddof=1) / math.sqrt(n) if n > 1 else np.full(3, np.inf)
-    gain = (proj @ jac).reshape(n, 3, -1).mean(axis=0) * 1e3  # (3, 15) mm per unit
+    gain = (proj @ jac).reshape(n, 3, -1).mean(axis=0) * 1e3  # (3, 15 + 2m) mm per unit
     var = night_se**2
     if cal is not None:
         var = var + np.diag(gain @ cal @ gain.T)
@@ -273,7 +274,8 @@ def detect_drift(nights: Sequence[NightOffsets], calibrated_on: dt.date | None =
     zeros leave drifts tonight (the latest night in alarm; see the module's rule), an empty list when
     none does.  ``calibrated_on``: the date of the calibration the figures are measured against
     (anchors the rate of a drift that began with the first night); ``covariance15`` its covariance
-    (the change between two nights' pose sets carries its error too)."""
+    (the change between two nights' pose sets carries its error too), of every fitted value the
+    nights' gains have columns for (:meth:`calibrate.arm.ArmModel.model_covariance`)."""
     ordered = sorted(nights, key=lambda n: n.night)
     out: list[Drift | MeanDrift] = []
     for j in range(3):

@@ -63,14 +63,16 @@ EPS_MM = 1e-9
 # gives for its counts with the same calibration.
 
 
-def measured_tips_m(params15: np.ndarray, counts: np.ndarray, station: StationConfig) -> np.ndarray:
-    """Tip positions (N, 3) in metres that the model ``params15`` measures for ``counts`` (N, 3)."""
-    return ArmModel.of(params15, station).tip_m(np.asarray(counts, float).reshape(-1, 3))
+def measured_tips_m(arm: ArmModel, counts: np.ndarray) -> np.ndarray:
+    """Tip positions (N, 3) in metres that the model ``arm`` (its 15 parameters and its encoder
+    terms) measures for ``counts`` (N, 3)."""
+    return arm.tip_m(np.asarray(counts, float).reshape(-1, 3))
 
 
-def measured_tips_jacobian(params15: np.ndarray, counts: np.ndarray, station: StationConfig) -> np.ndarray:
-    """d measured tip / d parameters, (N, 3, 15) in m per deg or m per m."""
-    return ArmModel.of(params15, station).jacobian(np.asarray(counts, float).reshape(-1, 3))
+def measured_tips_jacobian(arm: ArmModel, counts: np.ndarray) -> np.ndarray:
+    """d measured tip / d every fitted value, (N, 3, 15 + 2m) in m per deg or m per m: the 15
+    parameters' columns, then the encoder terms' (:meth:`calibrate.arm.ArmModel.model_jacobian`)."""
+    return arm.model_jacobian(np.asarray(counts, float).reshape(-1, 3))
 
 
 # ------------------------------------------------------------------- points
@@ -107,18 +109,17 @@ class Point:
 def make_points(
     counts: np.ndarray,
     nominal_m: np.ndarray,
-    params15: np.ndarray,
-    station: StationConfig,
+    arm: ArmModel,
     pose_ids: Sequence[int | None] | None = None,
     holes: Sequence[str | None] | None = None,
     heights_mm: Sequence[float | None] | None = None,
     elbows: Sequence[str | None] | None = None,
 ) -> list[Point]:
-    """Verification points of poses measured with the model ``params15``."""
+    """Verification points of poses measured with the model ``arm``."""
     c = np.asarray(counts, float).reshape(-1, 3)
     nom = np.asarray(nominal_m, float).reshape(-1, 3)
     n = len(c)
-    meas = measured_tips_m(params15, c, station) if n else np.zeros((0, 3))
+    meas = measured_tips_m(arm, c) if n else np.zeros((0, 3))
     ids = list(pose_ids) if pose_ids is not None else [None] * n
     hs = list(holes) if holes is not None else [None] * n
     zs = list(heights_mm) if heights_mm is not None else [None] * n
@@ -151,10 +152,9 @@ class VerificationPoses:
         return VerificationPoses(np.asarray(counts, float).reshape(-1, 3), np.asarray(nominal_m, float).reshape(-1, 3),
                                  tags(pose_ids), tags(holes), tags(heights_mm), tags(elbows))
 
-    def points(self, params15: np.ndarray, station: StationConfig) -> list[Point]:
-        """:func:`make_points` of these poses with the model ``params15``."""
-        return make_points(self.counts, self.nominal_m, params15, station, self.pose_ids, self.holes,
-                           self.heights_mm, self.elbows)
+    def points(self, arm: ArmModel) -> list[Point]:
+        """:func:`make_points` of these poses with the model ``arm``."""
+        return make_points(self.counts, self.nominal_m, arm, self.pose_ids, self.holes, self.heights_mm, self.elbows)
 
 
 # -------------------------------------------------------------------- tests
@@ -411,8 +411,9 @@ class VerificationResult:
 
 @dataclass(frozen=True)
 class Sensitivity:
-    """What the model's own uncertainty does to the points: ``jacobian`` (N, 3, 15) d measured tip /
-    d parameters and the model's 15x15 ``covariance`` (deg and m)."""
+    """What the model's own uncertainty does to the points: ``jacobian`` (N, 3, P) d measured tip /
+    d every fitted value and the model's P x P ``covariance`` (deg and m): P = 15, or 15 + 2m with
+    encoder terms (:meth:`calibrate.arm.ArmModel.model_jacobian`, ``model_covariance``)."""
 
     jacobian: np.ndarray
     covariance: np.ndarray
@@ -499,7 +500,7 @@ def verify(
 
 
 def verify_model(
-    params15: np.ndarray,
+    arm: ArmModel,
     poses: VerificationPoses,
     station: StationConfig,
     mpe: VerificationConfig,
@@ -509,16 +510,17 @@ def verify_model(
     label: str = "",
     bar: BarInput | None = None,
 ) -> VerificationResult:
-    """:func:`verify` of ``poses`` measured with the model ``params15``, with the test
+    """:func:`verify` of ``poses`` measured with the model ``arm`` (its 15 parameters and its encoder
+    terms; ``covariance`` the 15 parameters', the terms' own from ``arm.encoder``), with the test
     uncertainty of the station's plate and gauge blocks and the probing repeatability;
     the guard band (when ``mpe.guard_band``) is that test uncertainty, U_E on every MPE_E
     and U_L on MPE_L.  With ``covariance``, the prediction over the volume
     (:func:`with_volume`, conditioned on the points and on ``bar``'s lengths too); then the
     ISO 14253-1 decision (:func:`with_conformity`, over ``bar``'s positions too)."""
-    points = poses.points(params15, station)
+    points = poses.points(arm)
     sens = None
     if covariance is not None and len(points):
-        sens = Sensitivity(measured_tips_jacobian(params15, poses.counts, station), np.asarray(covariance, float))
+        sens = Sensitivity(measured_tips_jacobian(arm, poses.counts), arm.model_covariance(covariance))
 
     def budget(pts: Sequence[Point], locations: Sequence[LocationSpread]) -> UncertaintyBudget:
         return verification_uncertainty(pts, locations, station.plate.hole_tolerance_m, station.gauge_blocks.tolerance_m)
@@ -527,12 +529,12 @@ def verify_model(
     result = verify(points, mpe, guard_band_mm=guard, guard_band_l_mm=guard, sensitivity=sens,
                     calibration_id=calibration_id, label=label, uncertainty=budget)
     if covariance is not None and np.all(np.isfinite(covariance)):
-        lengths = None if bar is None else bar_length_observations(bar, params15, station)
-        result = with_volume(result, params15, np.asarray(covariance, float), poses, station, lengths)
+        lengths = None if bar is None else bar_length_observations(bar, arm, station)
+        result = with_volume(result, arm, np.asarray(covariance, float), poses, station, lengths)
     return with_conformity(result, station, bar)
 
 
-def with_volume(result: VerificationResult, params15: np.ndarray, covariance15: np.ndarray, poses: VerificationPoses,
+def with_volume(result: VerificationResult, arm: ArmModel, covariance15: np.ndarray, poses: VerificationPoses,
                 station: StationConfig, lengths: LengthObserved | None = None) -> VerificationResult:
     """The result with the predicted worst length error over the whole volume, conditioned on what
     the verification points (and a bar's ``lengths``) measured
@@ -541,8 +543,8 @@ def with_volume(result: VerificationResult, params15: np.ndarray, covariance15: 
     would not everywhere."""
     from calibrate.worst_case import observed_points, predicted_length_error
 
-    seen = dataclasses.replace(observed_points(params15, poses.counts, poses.nominal_m, station), lengths=lengths)
-    vol = predicted_length_error(params15, covariance15, station, result.mpe, observed=seen)
+    seen = dataclasses.replace(observed_points(arm, poses.counts, poses.nominal_m, station), lengths=lengths)
+    vol = predicted_length_error(arm, covariance15, station, result.mpe, observed=seen)
     failures = list(result.failures)
     if vol.worst_ratio_k2 > 1.0 + EPS_MM:
         failures.append(f"the volume the test did not measure: {vol.describe()}, beyond MPE_E")
@@ -577,7 +579,7 @@ class BarInput:
     temperature: Any  # calibrate.conformity.Temperature
 
 
-def bar_length_observations(bar: BarInput, params15: np.ndarray, station: StationConfig) -> LengthObserved | None:
+def bar_length_observations(bar: BarInput, arm: ArmModel, station: StationConfig) -> LengthObserved | None:
     """The bar's positions as observations of the calibration's error (for the prediction over the
     volume, :func:`calibrate.worst_case.conditioned`): each position whose two ends have seatings with
     counts gives ``measured - L(T) = g (J_B - J_A) dp + noise``, ``g`` the bar's direction and ``J``
@@ -590,7 +592,6 @@ def bar_length_observations(bar: BarInput, params15: np.ndarray, station: Statio
     art = bar.artefact
     nominal_mm = corrected_length_mm(art.length_mm, art.cte_per_k, bar.temperature.t_c)
     _, u_cal, u_th, _ = bar_length_u_mm(nominal_mm, art.U_mm, art.cte_per_k, art.cte_u_per_k, bar.temperature, None)
-    arm = ArmModel.of(params15, station)
     ends: dict[str, dict[str, list[tuple[float, float, float]]]] = {}
     for s in bar.seatings:
         if s.counts is not None:
@@ -599,7 +600,7 @@ def bar_length_observations(bar: BarInput, params15: np.ndarray, station: Statio
     for sides in ends.values():
         if not sides["A"] or not sides["B"]:
             continue
-        ja, jb = arm.jacobian(np.array(sides["A"], float)), arm.jacobian(np.array(sides["B"], float))
+        ja, jb = arm.model_jacobian(np.array(sides["A"], float)), arm.model_jacobian(np.array(sides["B"], float))
         a, b = arm.tip_m(np.array(sides["A"], float)).mean(axis=0), arm.tip_m(np.array(sides["B"], float)).mean(axis=0)
         g = (b - a) / np.linalg.norm(b - a)
         q = arm.quantisation_covariance_m2(jac=ja).mean(axis=0) + arm.quantisation_covariance_m2(jac=jb).mean(axis=0)

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calibrate.arm import quantisation_sigma_deg
+from calibrate.arm import ArmModel, quantisation_sigma_deg
 from calibrate.encoder_model import EncoderTerms, with_terms
 from calibrate.jacobian import joint_space_jacobian
 from calibrate.params import ZERO
@@ -153,7 +153,7 @@ class LengthObserved:
     """Measured lengths (a calibrated bar's positions) as observations of the calibration's error:
     ``measured - calibrated = rows dp + noise``, one scalar each."""
 
-    rows: np.ndarray  # (P, 15) d measured length / d params (m per unit)
+    rows: np.ndarray  # (P, 15 + 2m) d measured length / d every fitted value (m per unit)
     error_m: np.ndarray  # (P,) measured - calibrated length (m)
     noise_m2: np.ndarray  # (P,) each length's own noise variance (quantisation, seating, the bar's U)
 
@@ -163,7 +163,7 @@ class Observed:
     """Verification points as observations of the calibration's error: ``measured - nominal
     = J dp + noise`` at each point."""
 
-    jacobian: np.ndarray  # (N, 3, 15) d measured tip / d params (m per unit)
+    jacobian: np.ndarray  # (N, 3, 15 + 2m) d measured tip / d every fitted value (m per unit)
     residual_m: np.ndarray  # (N, 3) measured - nominal (m)
     noise_m2: np.ndarray  # (N, 3, 3) the points' own noise covariance (quantisation, the plate)
     lengths: LengthObserved | None = None  # measured lengths of a calibrated bar, beside the points
@@ -209,15 +209,18 @@ def conditioned(covariance15: np.ndarray, observed: Observed | None) -> tuple[np
     return gain @ y, 0.5 * (post + post.T)
 
 
-def predicted_length_error(params15: np.ndarray, covariance15: np.ndarray, station: StationConfig, mpe,
+def predicted_length_error(arm: ArmModel, covariance15: np.ndarray, station: StationConfig, mpe,
                            *, quantisation: bool = True, n_samples: int = N_SAMPLES,
                            points: VolumePoints | None = None, observed: Observed | None = None) -> VolumeLengthError:
     """The calibration's predicted worst length error over the volume.
 
     Parameters
     ----------
-    params15, covariance15 : ndarray
-        The calibration and its covariance (deg and m).
+    arm : calibrate.arm.ArmModel
+        The calibration: its 15 parameters and its encoder terms (whose
+        coefficients and covariance join the 15 parameters').
+    covariance15 : ndarray
+        The 15 parameters' covariance (deg and m).
     mpe : calibrate.verification.VerificationConfig
         ``MPE_E(length)``.
     quantisation : bool
@@ -232,13 +235,14 @@ def predicted_length_error(params15: np.ndarray, covariance15: np.ndarray, stati
     """
     pts = volume_points(station) if points is None else points
     rng = np.random.default_rng(SEED)
-    jac = _point_jacobians(params15, station, pts)
+    jac = _point_jacobians(arm.params, station, pts)
+    jac, full = with_terms(arm.params, working_volume(station).angles_deg[pts.index], jac, covariance15, arm.encoder)
     i, j = _pairs(pts)
     d = pts.nominal_m[i] - pts.nominal_m[j]
     length_mm = np.linalg.norm(d, axis=1) * 1e3
     g = d / np.linalg.norm(d, axis=1)[:, None]
-    rows = np.einsum("pk,pkq->pq", g, jac[i] - jac[j])  # (P, 15) m per unit
-    mean, cov = conditioned(covariance15, observed)
+    rows = np.einsum("pk,pkq->pq", g, jac[i] - jac[j])  # (P, 15 + 2m) m per unit
+    mean, cov = conditioned(full, observed)
     lengths = None if observed is None else observed.lengths
     e = np.abs(rows @ (mean[:, None] + _samples(cov, n_samples, rng))) * 1e3  # (P, S) mm
     sigma = np.sqrt(np.maximum(np.einsum("pq,qr,pr->p", rows, cov, rows), 0.0)) * 1e3
@@ -300,14 +304,12 @@ def _tip_draws(n_params: int, n_samples: int) -> np.ndarray:
     return z
 
 
-def observed_points(params15: np.ndarray, counts: np.ndarray, nominal_m: np.ndarray,
+def observed_points(arm: ArmModel, counts: np.ndarray, nominal_m: np.ndarray,
                     station: StationConfig) -> Observed:
-    """Verification points (counts and the holes' centres) as :class:`Observed` for the model ``params15``."""
-    from calibrate.arm import ArmModel
-
-    arm = ArmModel.of(params15, station)
+    """Verification points (counts and the holes' centres) as :class:`Observed` for the model ``arm``
+    (its Jacobian with the encoder terms' columns, :meth:`calibrate.arm.ArmModel.model_jacobian`)."""
     c = np.asarray(counts, float).reshape(-1, 3)
-    jac = arm.jacobian(c)
+    jac = arm.model_jacobian(c)
     noise = arm.quantisation_covariance_m2(jac=jac) + (station.plate.hole_tolerance_m ** 2 / 3.0
                                                       + station.calibration.tip_sigma_m ** 2) * np.eye(3)
     return Observed(jac, arm.tip_m(c) - np.asarray(nominal_m, float).reshape(-1, 3), noise)

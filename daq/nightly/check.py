@@ -117,7 +117,7 @@ def run_check(store: Store, station: StationConfig, session_id: int | None = Non
     InputError
         No calibration in service, or no session with enough check locations.
     """
-    from daq.nightly.verify import calibration_values
+    from daq.nightly.verify import arm_of
 
     active = store.calibrations.active()
     if active is None:
@@ -125,7 +125,7 @@ def run_check(store: Store, station: StationConfig, session_id: int | None = Non
     sid, poses = _check_poses(store, station, session_id)
     counts = np.array([p.counts for p in poses], float)
     nominal = np.array([p.position_m for p in poses], float)
-    pts = make_points(counts, nominal, calibration_values(active, station), station, [p.id for p in poses],
+    pts = make_points(counts, nominal, arm_of(active, station), [p.id for p in poses],
                       [p.hole for p in poses], [p.height_mm for p in poses], [p.elbow for p in poses])
     dev = np.linalg.norm(np.array([q.measured_m for q in pts]) - nominal, axis=1) * 1e3
     value = float(np.sqrt(np.mean(dev**2)))
@@ -197,13 +197,13 @@ def run_bar_check(store: Store, station: StationConfig, artefact: ArtefactConfig
         No calibration in service, or no session with the bar in enough positions.
     """
     from calibrate.bar_test import bar_repeatability, bar_test
-    from daq.nightly.verify import bar_of, calibration_values
+    from daq.nightly.verify import arm_of, bar_of
 
     active = store.calibrations.active()
     if active is None:
         raise InputError("no calibration in service: an interim check watches the calibration in service")
     sid, poses = _bar_check_poses(store, station, artefact, session_id)
-    bar = bar_of(store, station, calibration_values(active, station), artefact, poses)
+    bar = bar_of(store, station, arm_of(active, station), artefact, poses)
     # the check's value is E itself: the MPE the bar test states beside it does not enter it
     tested = bar_test(artefact, bar.seatings, VerificationConfig(), bar.temperature, bar_repeatability(bar.seatings))
     e = np.array([x.e_mm for x in tested.lengths])

@@ -59,7 +59,7 @@ def night_of(pose: StoredPose) -> dt.date:
 
 def track_drift(store: Store, station: StationConfig) -> DriftFinding:
     """Each night since the calibration in service against it, and the drifts the detector names."""
-    from daq.nightly.verify import calibration_values, takes_probe
+    from daq.nightly.verify import arm_of, takes_probe
 
     active = store.calibrations.active()
     if active is None:
@@ -76,7 +76,7 @@ def track_drift(store: Store, station: StationConfig) -> DriftFinding:
     for p in poses:
         if p.id not in own and (calibrated_on is None or night_of(p) > calibrated_on):
             by_night.setdefault(night_of(p), []).append(p)
-    params = calibration_values(active, station)
+    arm = arm_of(active, station)
     cov = active.record.fit.covariance_matrix
     nights = []
     for night in sorted(by_night):
@@ -85,8 +85,8 @@ def track_drift(store: Store, station: StationConfig) -> DriftFinding:
             continue
         counts = np.array([p.counts for p in group], float)
         targets = plate.placed_m(group, station)
-        nights.append(night_offsets(night, params, cov, counts, targets, station))
-    drifts = tuple(detect_drift(nights, calibrated_on, cov))
+        nights.append(night_offsets(night, arm, cov, counts, targets))
+    drifts = tuple(detect_drift(nights, calibrated_on, None if cov is None else arm.model_covariance(cov)))
     since = min((d.since for d in drifts), default=None)
     return DriftFinding(active.id, tuple(nights), drifts, () if since is None else _latest_since(by_night, since))
 

@@ -679,6 +679,7 @@ class NightlyVerification:
 
 def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) -> NightlyVerification:
     """The candidate and the baseline verified on the verification points (none: nothing to verify)."""
+    from calibrate.arm import ArmModel
     from calibrate.verification import VerificationConfig, verify_model
     from daq.nightly.verify import poses_of, verification_poses, verify_calibration
 
@@ -686,8 +687,8 @@ def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) ->
     if not pts:
         return NightlyVerification()
     mpe = mpe or VerificationConfig()
-    try:
-        cand = verify_model(np.asarray(report.estimated, float), poses_of(pts), station, mpe,
+    try:  # the candidate measures with its encoder terms, as it will once in service
+        cand = verify_model(ArmModel.of(report.estimated, station, report.encoder), poses_of(pts), station, mpe,
                             covariance=np.asarray(report.covariance, float), label="candidate")
         base = verify_calibration(store, station, mpe, store.calibrations.active(), poses=pts, record=False)
     except InputError as err:

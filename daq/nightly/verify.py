@@ -10,9 +10,11 @@ come through here).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
+from calibrate.arm import ArmModel
 from calibrate.artefact import ArtefactConfig
 from calibrate.kinematics import float3
 from calibrate.params import INDEX, nominal_vector
@@ -65,13 +67,28 @@ def calibration_values(calibration: StoredCalibration, station: StationConfig) -
     return values
 
 
-def model_of(calibration: StoredCalibration | None, station: StationConfig) -> tuple[np.ndarray, np.ndarray | None, str]:
-    """(params15, covariance or None, label) of a stored calibration (for the probe in use), or of
-    the nominal arm."""
+def arm_of(calibration: StoredCalibration, station: StationConfig) -> ArmModel:
+    """The arm a stored calibration measures with: its 15 values for the probe in use
+    (:func:`calibration_values`) and its encoder terms, as ``armcal measure`` and the daemon read it."""
+    return ArmModel.of(calibration_values(calibration, station), station, calibration.record.fit.encoder)
+
+
+@dataclass(frozen=True)
+class ModelUnderTest:
+    """What a verification measures with: the arm (15 values and encoder terms), the 15 values'
+    covariance (None: the nominal arm, whose error the test alone judges) and its name."""
+
+    arm: ArmModel
+    covariance: np.ndarray | None
+    label: str
+
+
+def model_of(calibration: StoredCalibration | None, station: StationConfig) -> ModelUnderTest:
+    """A stored calibration (for the probe in use, with its encoder terms), or the nominal arm."""
     if calibration is None:
-        return nominal_vector(station), None, "nominal arm"
-    return (calibration_values(calibration, station), calibration.record.fit.covariance_matrix,
-            f"calibration {calibration.id}")
+        return ModelUnderTest(ArmModel.of(nominal_vector(station), station), None, "nominal arm")
+    return ModelUnderTest(arm_of(calibration, station), calibration.record.fit.covariance_matrix,
+                          f"calibration {calibration.id}")
 
 
 def verify_calibration(
@@ -93,10 +110,10 @@ def verify_calibration(
         No verification point, or all of them at one location.
     """
     pts = verification_poses(store, station) if poses is None else poses
-    params, cov, label = model_of(calibration, station)
-    bar = bar_input(store, station, params, artefacts) if artefacts else None
-    result = verify_model(params, poses_of(pts), station, mpe, covariance=cov,
-                          calibration_id=None if calibration is None else calibration.id, label=label, bar=bar)
+    model = model_of(calibration, station)
+    bar = bar_input(store, station, model.arm, artefacts) if artefacts else None
+    result = verify_model(model.arm, poses_of(pts), station, mpe, covariance=model.covariance,
+                          calibration_id=None if calibration is None else calibration.id, label=model.label, bar=bar)
     if record:
         store.verifications.add(result.to_dict(include_pairs=False), result.calibration_id, source=source)
     return result
@@ -110,9 +127,9 @@ def poses_of(pts: Sequence[StoredPose]) -> VerificationPoses:
                                 [p.elbow for p in pts])
 
 
-def bar_input(store: Store, station: StationConfig, params15: np.ndarray,
+def bar_input(store: Store, station: StationConfig, arm: ArmModel,
               artefacts: Sequence[ArtefactConfig]) -> BarInput | None:
-    """The seatings of the bar last probed (one of ``artefacts``) measured with ``params15``, and the
+    """The seatings of the bar last probed (one of ``artefacts``) measured with ``arm``, and the
     test's temperature (its sessions', else the station's; none: the allowed range); None without
     seatings of a configured bar."""
     known = {a.name: a for a in artefacts}
@@ -120,17 +137,17 @@ def bar_input(store: Store, station: StationConfig, params15: np.ndarray,
     if not seats:
         return None
     name = seats[-1].artefact
-    return bar_of(store, station, params15, known[str(name)], [p for p in seats if p.artefact == name])
+    return bar_of(store, station, arm, known[str(name)], [p for p in seats if p.artefact == name])
 
 
-def bar_of(store: Store, station: StationConfig, params15: np.ndarray, artefact: ArtefactConfig,
+def bar_of(store: Store, station: StationConfig, arm: ArmModel, artefact: ArtefactConfig,
            seats: Sequence[StoredPose]) -> BarInput:
-    """The bar ``seats`` (stored seatings of ``artefact``) measured with ``params15``, and the test's
+    """The bar ``seats`` (stored seatings of ``artefact``) measured with ``arm``, and the test's
     temperature (their sessions', else the station's; none: the allowed range)."""
     from calibrate.bar_test import BarSeating
     from calibrate.conformity import ENTERED_TEMPERATURE_U_K, Temperature
 
-    tips = measured_tips_m(params15, np.array([p.counts for p in seats], float), station)
+    tips = measured_tips_m(arm, np.array([p.counts for p in seats], float))
     temps = {s.id: s.temperature_c for s in store.sessions.rows()}
     entered = [t for p in seats if p.session_id is not None and (t := temps.get(p.session_id)) is not None]
     t_c = (sum(entered) / len(entered)) if entered else station.environment.temperature_c

@@ -5,6 +5,7 @@ import datetime as dt
 import numpy as np
 import pytest
 
+from calibrate.arm import ArmModel
 from calibrate.artefact import POSITIONS, ArtefactConfig, end_points_m, fitting_positions, position
 from calibrate.bar_test import BarSeating, bar_repeatability, bar_test
 from calibrate.conformity import (
@@ -114,7 +115,7 @@ def bar_seatings():
     p = nominal_vector(STATION)
     plan = [(pos.name, e, "up") for pos in POSITIONS for e in "AB"] + [("P1", "A", "up"), ("P1", "B", "up")]
     counts = simulate_bar_seatings(p, STATION, 200.0, plan, np.random.default_rng(3), jitter_counts=0.3)
-    tips = measured_tips_m(p, counts, STATION)
+    tips = measured_tips_m(ArmModel.of(p, STATION), counts)
     return p, tuple(BarSeating(n, e, el, tuple(t), None, tuple(float(x) for x in c))
                     for (n, e, el), t, c in zip(plan, tips, counts))
 
@@ -137,7 +138,7 @@ def test_the_verification_decides_over_plate_and_bar(bar_seatings):
     p, seat = bar_seatings
     nominal = np.array([[-0.3, -0.14, 0.0], [-0.12, 0.14, 0.08], [-0.3, -0.14, 0.0]])
     counts = np.zeros((3, 3))
-    pts = make_points(counts, nominal, p, STATION, [1, 2, 3], ["A1", "J15", "A1"], [0.0, 80.0, 0.0],
+    pts = make_points(counts, nominal, ArmModel.of(p, STATION), [1, 2, 3], ["A1", "J15", "A1"], [0.0, 80.0, 0.0],
                       ["up", "up", "up"])
     # measured = nominal, A1 seated twice in one elbow at one place: repeatability zero
     pts = [type(q)(q.pose_id, q.hole, q.height_mm, q.elbow, q.nominal_m, q.nominal_m) for q in pts]
@@ -171,8 +172,8 @@ def test_the_bar_s_lengths_condition_the_prediction_over_the_volume(bar_seatings
                                  elbows=[x[2] for x in plan])
     cov = np.diag(np.full(15, 1e-8))
     bar = BarInput(BAR, seat, Temperature.of(20.0, (18.0, 22.0), 0.3))
-    plate = verify_model(p, poses, STATION, MPE, covariance=cov)
-    both = verify_model(p, poses, STATION, MPE, covariance=cov, bar=bar)
+    plate = verify_model(ArmModel.of(p, STATION), poses, STATION, MPE, covariance=cov)
+    both = verify_model(ArmModel.of(p, STATION), poses, STATION, MPE, covariance=cov, bar=bar)
     assert plate.volume is not None and both.volume is not None and both.conformity is not None
     assert plate.volume.n_lengths_observed == 0 and both.volume.n_lengths_observed == len(POSITIONS)
     assert both.volume.U_ratio < plate.volume.U_ratio

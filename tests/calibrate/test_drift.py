@@ -5,6 +5,7 @@ import datetime as dt
 import numpy as np
 import pytest
 
+from calibrate.arm import ArmModel
 from calibrate.drift import MeanDrift, NightOffsets, detect_drift, night_offsets
 from calibrate.params import INDEX, ZERO
 from calibrate.simulate import capture_plan, perturbed_arm, simulate_poses
@@ -80,12 +81,12 @@ def test_night_offsets_recover_a_zero_moved_since_the_calibration(arm):
     moved = arm.copy()
     moved[ZERO.start + 1] += 0.3
     counts, targets = simulate_poses(moved, STATION, capture_plan(STATION, 24, rng), rng)
-    n = night_offsets(DAY0, arm, None, counts, targets, STATION)
+    n = night_offsets(DAY0, ArmModel.of(arm, STATION), None, counts, targets)
     assert n.n_poses == 24 and n.zero_offset_deg[1] == pytest.approx(0.3, abs=4 * n.zero_se_deg[1])
     assert abs(n.zero_offset_deg[0]) < 4 * n.zero_se_deg[0] and abs(n.zero_offset_deg[2]) < 4 * n.zero_se_deg[2]
     assert n.to_dict()["night"] == "2026-12-17"
     # the calibration's own uncertainty widens the standard errors
-    wider = night_offsets(DAY0, arm, np.eye(15) * 1e-4, counts, targets, STATION)
+    wider = night_offsets(DAY0, ArmModel.of(arm, STATION), np.eye(15) * 1e-4, counts, targets)
     assert all(w > s for w, s in zip(wider.zero_se_deg, n.zero_se_deg))
 
 
@@ -97,7 +98,7 @@ def test_the_residual_means_the_zeros_leave_see_a_moved_plate_the_zeros_cannot_e
         moved = arm.copy()
         moved[param] += delta
         counts, targets = simulate_poses(moved, STATION, capture_plan(STATION, 24, rng), rng)
-        return night_offsets(DAY0, arm, np.eye(15) * 1e-10, counts, targets, STATION)
+        return night_offsets(DAY0, ArmModel.of(arm, STATION), np.eye(15) * 1e-10, counts, targets)
 
     plate = night(INDEX["a0"], 0.5e-3)
     assert all(abs(z) < 3 * se for z, se in zip(plate.zero_offset_deg, plate.zero_se_deg))

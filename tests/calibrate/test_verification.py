@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
+from calibrate.arm import ArmModel
 from calibrate.errors import InputError
-from calibrate.params import nominal_vector
 from calibrate.simulate import perturbed_arm, simulate_poses
 from calibrate.station import StationConfig, plate_hole
 from calibrate.verification import (
@@ -103,9 +103,9 @@ def test_measured_positions_are_the_models_tips_and_the_nominal_arm_fails_on_a_p
     kw = {"holes": [p[0] for p in plan], "heights_mm": [p[1] for p in plan], "elbows": [p[2] for p in plan]}
     default = VerificationConfig()
     # the true arm measures every hole to within the 10-bit quantisation: passes
-    exact = verify_model(true, VerificationPoses.of(counts, targets, **kw), STATION, default)
+    exact = verify_model(ArmModel.of(true, STATION), VerificationPoses.of(counts, targets, **kw), STATION, default)
     assert exact.passed, exact.failures
-    nominal = verify_model(nominal_vector(STATION), VerificationPoses.of(counts, targets, **kw), STATION, default)
+    nominal = verify_model(ArmModel.nominal(STATION), VerificationPoses.of(counts, targets, **kw), STATION, default)
     assert not nominal.passed
     assert nominal.e_max_mm > exact.e_max_mm and nominal.l_max_mm > exact.l_max_mm
 
@@ -144,8 +144,8 @@ def test_the_guard_band_is_the_test_uncertainty_u_e_on_mpe_e_and_u_l_on_mpe_l():
     true = perturbed_arm(STATION, np.random.default_rng(3))
     counts, targets = simulate_poses(true, STATION, plan, np.random.default_rng(0))
     kw = {"holes": [p[0] for p in plan], "heights_mm": [p[1] for p in plan], "elbows": [p[2] for p in plan]}
-    simple = verify_model(true, VerificationPoses.of(counts, targets, **kw), STATION, MPE)
-    guarded = verify_model(true, VerificationPoses.of(counts, targets, **kw), STATION, MPE.model_copy(update={"guard_band": True}))
+    simple = verify_model(ArmModel.of(true, STATION), VerificationPoses.of(counts, targets, **kw), STATION, MPE)
+    guarded = verify_model(ArmModel.of(true, STATION), VerificationPoses.of(counts, targets, **kw), STATION, MPE.model_copy(update={"guard_band": True}))
     budget = guarded.test_uncertainty
     assert simple.guard_band_mm == 0.0 and simple.test_uncertainty == budget  # stated either way
     d = guarded.to_dict()
@@ -154,8 +154,8 @@ def test_the_guard_band_is_the_test_uncertainty_u_e_on_mpe_e_and_u_l_on_mpe_l():
     # an MPE_L just above L passes by simple acceptance and fails inside the conformance zone
     lmax = simple.l_max_mm
     tight = MPE.model_copy(update={"articulation_mm": lmax + budget.U_l_mm / 2, "length_a_mm": 50.0})
-    assert verify_model(true, VerificationPoses.of(counts, targets, **kw), STATION, tight).passed
-    assert not verify_model(true, VerificationPoses.of(counts, targets, **kw), STATION, tight.model_copy(update={"guard_band": True})).passed
+    assert verify_model(ArmModel.of(true, STATION), VerificationPoses.of(counts, targets, **kw), STATION, tight).passed
+    assert not verify_model(ArmModel.of(true, STATION), VerificationPoses.of(counts, targets, **kw), STATION, tight.model_copy(update={"guard_band": True})).passed
 
 
 def test_uncertainty_from_the_covariance_is_the_propagated_distance_sigma():
@@ -166,13 +166,13 @@ def test_uncertainty_from_the_covariance_is_the_propagated_distance_sigma():
     cov[4, 4] = (1e-3) ** 2  # a0 known to 1 mm: moves every point the same, no length changes
     poses = VerificationPoses.of(counts, targets, holes=[p[0] for p in plan], heights_mm=[p[1] for p in plan],
                                  elbows=[p[2] for p in plan])
-    r = verify_model(true, poses, STATION, MPE, covariance=cov)
+    r = verify_model(ArmModel.of(true, STATION), poses, STATION, MPE, covariance=cov)
     assert r.u_e_max_mm == pytest.approx(0.0, abs=1e-9) and r.u_l_max_mm == pytest.approx(0.0, abs=1e-9)
     cov = np.zeros((15, 15))
     cov[6, 6] = (1e-3) ** 2  # a2 to 1 mm: lengths change
     poses = VerificationPoses.of(counts, targets, holes=[p[0] for p in plan], heights_mm=[p[1] for p in plan],
                                  elbows=[p[2] for p in plan])
-    r = verify_model(true, poses, STATION, MPE, covariance=cov)
+    r = verify_model(ArmModel.of(true, STATION), poses, STATION, MPE, covariance=cov)
     assert 0.0 < r.u_e_max_mm < 2.0
 
 

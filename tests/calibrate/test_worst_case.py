@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from calibrate.arm import ArmModel
 from calibrate.gof import chi2_p_value
 from calibrate.params import INDEX, N_PARAMS, nominal_vector
 from calibrate.station import StationConfig
@@ -35,10 +36,10 @@ def test_the_p_value_is_the_chi2_upper_tail():
 
 
 def test_a_certain_calibration_is_bounded_by_quantisation_and_an_uncertain_one_is_not():
-    quiet = predicted_length_error(NOMINAL, np.zeros((N_PARAMS, N_PARAMS)), STATION, MPE)
+    quiet = predicted_length_error(ArmModel.of(NOMINAL, STATION), np.zeros((N_PARAMS, N_PARAMS)), STATION, MPE)
     assert quiet.worst_e_mm == pytest.approx(quiet.worst_e_k2_mm)  # no calibration error: quantisation only
     assert quiet.worst_ratio_k2 < 1.0 and quiet.p_exceed == 0.0
-    loose = predicted_length_error(NOMINAL, one_parameter("a2", 3e-3), STATION, MPE)  # a2 known to 3 mm
+    loose = predicted_length_error(ArmModel.of(NOMINAL, STATION), one_parameter("a2", 3e-3), STATION, MPE)  # a2 known to 3 mm
     assert loose.worst_ratio_k2 > 1.0 and loose.worst_e_k2_mm > loose.worst_e_mm > quiet.worst_e_mm
     assert 0.0 < loose.p_exceed <= 1.0
 
@@ -53,7 +54,7 @@ def test_verification_points_that_saw_the_error_narrow_the_prediction():
     seen = Observed(jac, np.zeros((12, 3)), noise)  # the points measured no error
     mean, post = conditioned(cov, seen)
     assert np.allclose(mean, 0.0) and post[INDEX["a2"], INDEX["a2"]] < 0.01 * cov[INDEX["a2"], INDEX["a2"]]
-    narrowed = predicted_length_error(NOMINAL, cov, STATION, MPE, observed=seen)
+    narrowed = predicted_length_error(ArmModel.of(NOMINAL, STATION), cov, STATION, MPE, observed=seen)
     assert narrowed.worst_ratio_k2 < 1.0
     off = Observed(jac, 2e-3 * jac[:, :, INDEX["a2"]], noise)  # the points saw a2 2 mm off
     mean_off, _ = conditioned(cov, off)
@@ -71,9 +72,9 @@ def test_a_measured_length_conditions_the_prediction_like_the_points_do():
     mean, post = conditioned(cov, Observed(*none, lengths=long))
     assert mean[INDEX["a2"]] == pytest.approx(2e-3, rel=0.01)
     assert post[INDEX["a2"], INDEX["a2"]] < 0.01 * cov[INDEX["a2"], INDEX["a2"]]
-    free = predicted_length_error(NOMINAL, cov, STATION, MPE)
+    free = predicted_length_error(ArmModel.of(NOMINAL, STATION), cov, STATION, MPE)
     read_true = Observed(*none, lengths=LengthObserved(rows, np.zeros(1), long.noise_m2))
-    true = predicted_length_error(NOMINAL, cov, STATION, MPE, observed=read_true)
+    true = predicted_length_error(ArmModel.of(NOMINAL, STATION), cov, STATION, MPE, observed=read_true)
     assert true.U_ratio < 0.1 * free.U_ratio and true.n_lengths_observed == 1 and free.n_lengths_observed == 0
     assert free.to_dict()["U_ratio"] == pytest.approx(free.worst_ratio_k2 - free.worst_ratio)
     assert free.worst_length_mm > 0.0  # a length of the volume (here a short one: the MPE is tightest there)
@@ -103,17 +104,17 @@ def test_the_decision_rule_fails_what_the_points_cannot_see():
 
     plan = [("E8", 40.0, "up"), ("E8", 40.0, "down"), ("F8", 40.0, "up"), ("F8", 40.0, "down")]
     counts, nominal = simulate_poses(NOMINAL, STATION, plan, np.random.default_rng(0))
-    jac = measured_tips_jacobian(NOMINAL, counts, STATION).reshape(-1, N_PARAMS)
+    jac = measured_tips_jacobian(ArmModel.of(NOMINAL, STATION), counts).reshape(-1, N_PARAMS)
     _, _, vt = np.linalg.svd(jac)
     blind = vt[jac.shape[0]:]  # directions the points do not see
     vol = _point_jacobians(NOMINAL, STATION, volume_points(STATION)).reshape(-1, N_PARAMS)
     v = blind[np.argmax(np.linalg.norm(vol @ blind.T, axis=0))]
     v = v * 3e-3 / np.max(np.abs(vol @ v))  # up to 3 mm at the tip somewhere in the volume
     tags = {"holes": [p[0] for p in plan], "heights_mm": [p[1] for p in plan], "elbows": [p[2] for p in plan]}
-    seen = verify_model(NOMINAL, VerificationPoses.of(counts, nominal, **tags), STATION, MPE,
+    seen = verify_model(ArmModel.of(NOMINAL, STATION), VerificationPoses.of(counts, nominal, **tags), STATION, MPE,
                         covariance=np.zeros((N_PARAMS, N_PARAMS)))
     assert seen.passed and seen.volume.worst_ratio_k2 < 1.0
-    blind_cal = verify_model(NOMINAL, VerificationPoses.of(counts, nominal, **tags), STATION, MPE, covariance=np.outer(v, v))
+    blind_cal = verify_model(ArmModel.of(NOMINAL, STATION), VerificationPoses.of(counts, nominal, **tags), STATION, MPE, covariance=np.outer(v, v))
     assert not any("lengths exceed" in f for f in blind_cal.failures)  # every measured length is fine
     assert not blind_cal.passed and blind_cal.volume.worst_ratio_k2 > 1.0
     assert any("the volume the test did not measure" in f for f in blind_cal.failures)

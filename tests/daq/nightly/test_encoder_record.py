@@ -1,5 +1,7 @@
 """A calibration that carries an encoder harmonic: stored with it by the nightly job, reloaded from the database, measured with."""
 
+import datetime as dt
+
 import numpy as np
 import pytest
 from support import simulated_records
@@ -22,11 +24,11 @@ def stored(tmp_path_factory):
         store.poses.import_records(simulated_records(TRUE, 60, 92, STATION, encoder_error=HARMONIC))
         result = calibrate_and_promote(store, STATION)
     with open_store(db, create=False) as store:  # reopened: what a later command reads
-        return result, store.calibrations.active()
+        return result, store.calibrations.active(), db
 
 
 def test_the_nightly_job_stores_the_terms_and_a_reopened_store_gives_them_back(stored):
-    result, active = stored
+    result, active, _ = stored
     assert result.promoted and active is not None
     terms = active.record.fit.encoder
     fitted = result.report.encoder
@@ -38,10 +40,60 @@ def test_the_nightly_job_stores_the_terms_and_a_reopened_store_gives_them_back(s
 
 
 def test_the_stored_model_measures_with_the_terms(stored):
-    _, active = stored
+    _, active, _ = stored
     arm = ArmModel.of(np.asarray(active.values, float), STATION, active.record.fit.encoder)
     plan = capture_plan(STATION, 30, np.random.default_rng(94))
     counts, targets = simulate_poses(TRUE, STATION, plan, np.random.default_rng(95), encoder_error=HARMONIC)
     with_terms = np.linalg.norm(arm.tip_m(counts) - targets, axis=1)
     without = np.linalg.norm(ArmModel.of(arm.params, STATION).tip_m(counts) - targets, axis=1)
     assert np.sqrt(np.mean(with_terms**2)) < np.sqrt(np.mean(without**2))
+
+
+def test_the_verification_and_the_interim_check_measure_with_the_terms(stored):
+    """``armcal verify`` and ``armcal check`` read each point as ``armcal measure`` does: with the
+    calibration's encoder terms (they had measured with its 15 parameters alone)."""
+    from calibrate.mpe import VerificationConfig
+    from daq.nightly.check import check_locations, run_check
+    from daq.nightly.verify import arm_of, verify_calibration
+    from daq.store.storage import PoseRecord
+
+    _, active, db = stored
+    arm = arm_of(active, STATION)
+    plain = ArmModel.of(arm.params, STATION)
+    plan = [(h, z, e) for h, z in check_locations(STATION) for e in ("up", "down")]
+    counts, targets = simulate_poses(TRUE, STATION, plan, np.random.default_rng(96), encoder_error=HARMONIC)
+    with open_store(db) as store:
+        store.poses.import_records([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2],
+                                               count1=int(c[0]), count2=int(c[1]), count3=int(c[2]),
+                                               purpose="verification")
+                                    for (h, z, e), c, t in zip(plan, counts, targets)])
+        result = verify_calibration(store, STATION, VerificationConfig(), active, record=False)
+        check = run_check(store, STATION)
+    measured = np.array([p.measured_m for p in result.points])
+    assert np.allclose(measured, arm.tip_m(counts), rtol=0, atol=1e-12)
+    assert np.max(np.abs(measured - plain.tip_m(counts))) > 1e-5  # the terms move these points by > 10 µm
+    assert result.volume is not None and result.conformity is not None  # the prediction took the terms' columns
+    rms = float(np.sqrt(np.mean(np.sum((arm.tip_m(counts) - targets) ** 2, axis=1)))) * 1e3
+    assert check.n_points == len(plan) and check.value_mm == pytest.approx(rms, rel=1e-9)
+
+
+def test_the_drift_check_reads_the_nights_with_the_terms(stored):
+    """A night's zero offsets against the calibration's whole model: a zero moved 0.3° since is
+    found within its standard error, and the gains carry the terms' columns, judged with their
+    covariance."""
+    from calibrate.drift import detect_drift, night_offsets
+    from calibrate.params import ZERO
+    from daq.nightly.verify import arm_of
+
+    _, active, _ = stored
+    arm = arm_of(active, STATION)
+    moved = TRUE.copy()
+    moved[ZERO.start + 1] += 0.3
+    plan = capture_plan(STATION, 24, np.random.default_rng(97))
+    counts, targets = simulate_poses(moved, STATION, plan, np.random.default_rng(98), encoder_error=HARMONIC)
+    cov = active.record.fit.covariance_matrix
+    night = night_offsets(dt.date(2026, 12, 20), arm, cov, counts, targets)
+    assert night.zero_offset_deg[1] == pytest.approx(0.3, abs=4 * night.zero_se_deg[1])
+    assert len(night.gain[0]) == 15 + arm.encoder.n_coefficients
+    found = detect_drift([night], dt.date(2026, 12, 19), arm.model_covariance(cov))
+    assert [getattr(d, "joint", None) for d in found] == [2]

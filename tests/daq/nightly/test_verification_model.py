@@ -68,6 +68,7 @@ def test_a_verification_with_a_bar_reads_into_the_conformity_section():
 
     import numpy as np
 
+    from calibrate.arm import ArmModel
     from calibrate.artefact import POSITIONS, ArtefactConfig
     from calibrate.bar_test import BarSeating
     from calibrate.conformity import Temperature
@@ -90,9 +91,9 @@ def test_a_verification_with_a_bar_reads_into_the_conformity_section():
     p = nominal_vector(station)
     plan = [(pos.name, e, "up") for pos in POSITIONS for e in "AB"] + [("P1", "A", "up"), ("P1", "B", "up")]
     counts = simulate_bar_seatings(p, station, 200.0, plan, np.random.default_rng(8), jitter_counts=0.3)
-    seat = tuple(BarSeating(n, e, el, tuple(t)) for (n, e, el), t in zip(plan, measured_tips_m(p, counts, station)))
+    seat = tuple(BarSeating(n, e, el, tuple(t)) for (n, e, el), t in zip(plan, measured_tips_m(ArmModel.of(p, station), counts)))
     nominal = np.array([[-0.3, -0.14, 0.0], [-0.12, 0.14, 0.08], [-0.3, -0.14, 0.0]])
-    pts = make_points(np.zeros((3, 3)), nominal, p, station, [1, 2, 3], ["A1", "J15", "A1"], [0.0, 80.0, 0.0],
+    pts = make_points(np.zeros((3, 3)), nominal, ArmModel.of(p, station), [1, 2, 3], ["A1", "J15", "A1"], [0.0, 80.0, 0.0],
                       ["up", "up", "up"])
     pts = [type(q)(q.pose_id, q.hole, q.height_mm, q.elbow, q.nominal_m, q.nominal_m) for q in pts]
     result = with_conformity(verify(pts, VerificationConfig()), station,
