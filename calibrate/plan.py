@@ -40,10 +40,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calibrate.encoder_model import PRIOR_SIGMA_DEG, harmonic_basis
 from calibrate.errors import InputError
 from calibrate.jacobian import joint_space_jacobian
 from calibrate.kinematics import counts_to_angles_deg
-from calibrate.params import IS_ANGLE, ZERO, tolerance_vector
+from calibrate.params import IS_ANGLE, PARAM_NAMES, ZERO, tolerance_vector
 from calibrate.readiness import MIN_POSES_TO_CALIBRATE
 from calibrate.station import StationConfig
 from calibrate.volume import reachable_locations
@@ -456,3 +457,68 @@ def plan_from_taken(station: StationConfig, params15: np.ndarray, taken: TakenPo
         if good > len(out):
             good = None
     return Plan(tuple(out), current, n_taken, stops, good)
+
+
+@dataclass(frozen=True)
+class TermHold:
+    """How well poses hold one encoder term (:mod:`calibrate.encoder_select`): each of its two
+    coefficients' (cos, sin) data fraction ``1 - posterior / prior variance`` with the 15
+    parameters (the station's tolerances as their prior, the fit's) and any plate placements free,
+    and the parameter each coefficient is most correlated with (what absorbs it)."""
+
+    term: tuple[int, int]
+    data_fraction: tuple[float, float]
+    absorbed_by: tuple[str, str]
+    correlation: tuple[float, float]
+
+    @property
+    def held(self) -> float:
+        """The smaller data fraction: what the selection rule compares with its threshold."""
+        return min(self.data_fraction)
+
+
+def whitened_columns(station: StationConfig, params15: np.ndarray, angles_deg: np.ndarray,
+                     terms: Sequence[tuple[int, int]] = (), extra_columns_mm: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3, 15 + 2 m + e) the poses' Jacobian whitened by their readings' noise (a plan's weights,
+    scaled units): the 15 parameters, then each encoder term's cos and sin coefficient (mm per deg),
+    then ``extra_columns_mm`` (N, 3, e) (e.g. plate placements) as given."""
+    p = np.asarray(params15, float)
+    angles = np.asarray(angles_deg, float).reshape(-1, 3)
+    jac, w = _pose_terms(p, angles, station.encoders.counts_per_turn)
+    encoder_deg = (angles - p[ZERO]) * np.asarray(station.encoders.signs, float)  # each encoder's own angle
+    joints = [12 + j - 1 for j, _ in terms for _ in (0, 1)]
+    cols = [jac, jac[:, :, joints] * harmonic_basis(encoder_deg, terms)[:, None, :]]
+    if extra_columns_mm is not None:
+        cols.append(np.asarray(extra_columns_mm, float))
+    return np.einsum("kji,kjp->kip", np.linalg.cholesky(w), np.concatenate(cols, axis=2))
+
+
+def term_prior(station: StationConfig, n_terms: int, n_extra: int = 0) -> np.ndarray:
+    """The prior information of :func:`whitened_columns`' parameters: the station's tolerances (the
+    fit's prior), the encoder prior on each coefficient, none on the extra columns."""
+    n = len(_SCALE) + 2 * n_terms
+    out = np.zeros((n + n_extra, n + n_extra))
+    out[: len(_SCALE), : len(_SCALE)] = _prior(station, "tolerances")
+    out[len(_SCALE): n, len(_SCALE): n] = np.eye(2 * n_terms) / PRIOR_SIGMA_DEG ** 2
+    return out
+
+
+def term_hold(station: StationConfig, params15: np.ndarray, angles_deg: np.ndarray, term: tuple[int, int],
+              placement_columns_mm: np.ndarray | None = None) -> TermHold:
+    """:class:`TermHold` of ``term`` (joint 1..3, harmonic 1..2) at poses of joint angles
+    ``angles_deg`` (N, 3) of the arm ``params15``, their readings weighted as a plan weighs them.
+
+    ``placement_columns_mm`` (N, 3, 4 S): each extra plate setup's placement columns
+    (:func:`calibrate.setups.placement_columns_mm`, zero on the other setups' poses), fitted
+    alongside with no prior, as the fit carries them."""
+    term = (int(term[0]), int(term[1]))
+    whitened = whitened_columns(station, params15, angles_deg, (term,), placement_columns_mm)
+    flat = whitened.reshape(-1, whitened.shape[2])
+    cov = np.linalg.pinv(term_prior(station, 1, flat.shape[1] - len(_SCALE) - 2) + flat.T @ flat)
+    k = len(_SCALE)
+    sd = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    corr = (cov / np.outer(sd, sd))[k: k + 2, :k]
+    top = np.argmax(np.abs(corr), axis=1)
+    frac = 1.0 - np.diag(cov)[k: k + 2] / PRIOR_SIGMA_DEG ** 2
+    return TermHold(term, (float(frac[0]), float(frac[1])), (PARAM_NAMES[top[0]], PARAM_NAMES[top[1]]),
+                    (float(corr[0, top[0]]), float(corr[1, top[1]])))
