@@ -121,7 +121,7 @@ class Outcome:
 #: the planned locations keep this far inside every joint limit (deg) and inside the reach (m, the
 #: last two links this much shorter still reach them), so that a true arm, a few mm off nominal and
 #: before a re-clamped plate 1 mm off its place, still reaches each
-LIMIT_MARGIN_DEG = 2.0
+LIMIT_MARGIN_DEG = 5.0
 REACH_MARGIN_M = 0.004
 
 
