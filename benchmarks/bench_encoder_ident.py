@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -114,6 +115,7 @@ class Outcome:
     found: tuple[bool, bool]  # the harmonic on joint 1, on joint 2: modelled or named
     wrong: tuple[bool, bool]  # ... a term carried, not the harmonic's
     same_joint: tuple[bool, bool]  # ... a term of the harmonic's joint carried (either harmonic)
+    causes: tuple[str, str]  # ... the cause the goodness of fit named ("" none)
     fresh_ratio: float  # ordinary arm: fresh error / the true arm's
     ordinary_terms: int  # ordinary arm: terms carried
 
@@ -282,18 +284,19 @@ def run_one(seed: int, name: str, design: Design) -> Outcome:
     true = perturbed_arm(station, np.random.default_rng(seed))
     layout = layout_of(name, design, rng)
     options = FitOptions(holdout=False)
-    found, wrong, same = [], [], []
+    found, wrong, same, causes = [], [], [], []
     for joint in (1, 2):
         enc = EncoderHarmonics.one_joint(joint, float(rng.uniform(0.3, 0.5)), float(rng.uniform(0.0, 360.0)))
         bad = capture(layout, true, rng, enc)
         rep = run_calibration(bad.counts, bad.targets_m, station, options, tags=bad.tags)
         modelled = rep.encoder is not None and (joint, 1) in rep.encoder.terms
-        found.append(modelled or (rep.goodness_of_fit or {}).get("cause") == "encoder_error")
+        causes.append(str((rep.goodness_of_fit or {}).get("cause") or ""))
+        found.append(modelled or causes[-1] == "encoder_error")
         wrong.append(rep.encoder is not None and not modelled)
         same.append(rep.encoder is not None and any(t[0] == joint for t in rep.encoder.terms))
     plain = capture(layout, true, rng)
     ordinary = run_calibration(plain.counts, plain.targets_m, station, options, tags=plain.tags)
-    return Outcome(seed, name, holds(layout, plain, true, station), (found[0], found[1]), (wrong[0], wrong[1]), (same[0], same[1]),
+    return Outcome(seed, name, holds(layout, plain, true, station), (found[0], found[1]), (wrong[0], wrong[1]), (same[0], same[1]), (causes[0], causes[1]),
                    fresh_ratio(ordinary, true, station, seed),
                    0 if ordinary.encoder is None else len(ordinary.encoder.terms))
 
@@ -330,6 +333,10 @@ def summarise(rows: list[Outcome], layouts: list[str]) -> bool:
               f"{sum(r.wrong[0] for r in sel)} / {sum(r.wrong[1] for r in sel)} | "
               f"{sum(r.same_joint[0] for r in sel)} / {sum(r.same_joint[1] for r in sel)} | "
               f"{np.median(ratios):.3f} ({max(ratios):.3f}) | {sum(r.ordinary_terms for r in sel)} |")
+    for name in layouts:
+        named = Counter(c for r in rows if r.layout == name for c in r.causes if c)
+        if named:
+            print(f"{name}: causes named on the harmonic's fits: {dict(named)}")
     meets = [name for name in layouts if any(r.layout == name for r in rows)
              and all(np.mean([r.found[j] for r in rows if r.layout == name]) >= NAMED_MIN for j in (0, 1))]
     print(f"\nnamed or modelled in at least {NAMED_MIN:.0%} of the arms on joints 1 and 2: "
