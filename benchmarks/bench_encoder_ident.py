@@ -23,8 +23,8 @@ carries as nuisance parameters, :mod:`calibrate.setups`):
 * ``extremes``: the corner and edge-middle holes (A1 A8 A15 E1 E15 J1 J8 J15)
   at every height with both elbows, 48 poses, the rest from the default plan;
 * ``greedy``: the 60 locations of the volume that most lower the variances of
-  joints 1 and 2's first-harmonic coefficients, chosen one at a time (the best
-  one clamping gives, near enough);
+  joints 1 and 2's first-harmonic coefficients, chosen one at a time (one
+  clamping's poses chosen for these terms);
 * ``second-setup``: 30 poses of the default plan, then the plate re-clamped
   100 mm towards the arm and 200 mm along +y (joint 1's angles 12-72 deg
   against -34-34 deg as clamped first; where it really lies 1 mm and 0.2 deg off, as a hand
