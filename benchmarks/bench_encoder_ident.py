@@ -122,9 +122,13 @@ class Outcome:
 
 #: the planned locations keep this far inside every joint limit (deg) and inside the reach (m, the
 #: last two links this much shorter still reach them), so that a true arm, a few mm off nominal and
-#: before a re-clamped plate 1 mm off its place, still reaches each
+#: on a re-clamped plate 1 mm off its place, still reaches each
 LIMIT_MARGIN_DEG = 5.0
 REACH_MARGIN_M = 0.004
+
+
+def _locations(grid: VolumeGrid) -> list[tuple[str, float, str]]:
+    return list(zip(grid.labels, grid.heights_mm.tolist(), grid.elbows))
 
 
 def reachable_with_margin(station: StationConfig) -> VolumeGrid:
@@ -134,8 +138,8 @@ def reachable_with_margin(station: StationConfig) -> VolumeGrid:
     grid = reachable_locations(narrow, nominal_vector(station))
     short = narrow.model_copy(update={"arm": narrow.arm.model_copy(update={
         "a2_m": narrow.arm.a2_m - REACH_MARGIN_M, "a3_m": narrow.arm.a3_m - REACH_MARGIN_M})})
-    inner = set(zip(*(lambda g: (g.labels, g.heights_mm.tolist(), g.elbows))(reachable_locations(short, nominal_vector(short)))))
-    keep = [k for k, loc in enumerate(zip(grid.labels, grid.heights_mm.tolist(), grid.elbows)) if loc in inner]
+    inner = set(_locations(reachable_locations(short, nominal_vector(short))))
+    keep = [k for k, loc in enumerate(_locations(grid)) if loc in inner]
     return VolumeGrid(grid.angles_deg[keep], tuple(grid.labels[k] for k in keep), grid.heights_mm[keep],
                       tuple(grid.elbows[k] for k in keep))
 
