@@ -74,6 +74,7 @@ from calibrate.verification import (
     VerificationConfig,
     VerificationPoses,
     VerificationResult,
+    judged_model,
     measured_tips_m,
     verify_model,
     with_conformity,
@@ -145,7 +146,7 @@ class Verified:
     """One calibration's verification data, decided by each rule."""
 
     est: np.ndarray
-    arm: ArmModel  # est with the fit's encoder terms: what measures
+    arm: ArmModel  # est with the fit's encoder terms (and any unheld harmonic at 0): what measures
     cov: np.ndarray
     poses: VerificationPoses
     bar: BarInput
@@ -157,7 +158,8 @@ def verified(true: np.ndarray, seed: int, n_poses: int, station: StationConfig, 
     rng = np.random.default_rng([seed, n_poses])
     counts, targets = simulate_poses(true, station, capture_plan(station, n_poses, rng), rng, jitter)
     rep = run_calibration(counts, targets, station, FitOptions(method="lm", seed=seed))
-    est, cov, arm = rep.estimated, rep.covariance, ArmModel.of(rep.estimated, station, rep.encoder)
+    est = rep.estimated
+    arm, cov = judged_model(est, rep.covariance, rep.encoder, rep.bound, station)  # as armcal verify judges it
     vplan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(station, weak_locations(est, cov, station))]
     vplan += vplan[:6:2]  # three locations seated again in the same elbow
     vc, vt = simulate_poses(true, station, vplan, rng, jitter)

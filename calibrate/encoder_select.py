@@ -29,7 +29,7 @@ for in the k = 2 bound (:func:`bound_model`).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,6 +42,7 @@ from calibrate.encoder_model import (
     Term,
     term_name,
 )
+from calibrate.errors import InputError
 from calibrate.params import N_PARAMS, ZERO
 from calibrate.problem import SCALE, Problem
 from calibrate.solver_base import SEARCH_SIGMAS, SolverResult
@@ -232,6 +233,21 @@ class BoundModel:
 
     covariance15: np.ndarray
     encoder: EncoderTerms
+
+    def to_dict(self) -> dict:
+        """As the calibration stores it (``covariance`` 15x15 in deg and m, ``encoder_terms``)."""
+        return {"covariance": [[float(v) for v in row] for row in self.covariance15],
+                "encoder_terms": self.encoder.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> BoundModel:
+        """The model from :meth:`to_dict` (a stored calibration's record); an InputError names what
+        does not fit."""
+        try:
+            cov = np.asarray(d["covariance"], float).reshape(N_PARAMS, N_PARAMS)
+        except (KeyError, TypeError, ValueError) as err:
+            raise InputError(f"the calibration's bound model cannot be read: {err}") from err
+        return cls(cov, EncoderTerms.from_dict(d["encoder_terms"]))
 
 
 def bound_model(problem: EncoderProblem, x: np.ndarray, cov_x: np.ndarray, unheld: tuple[Term, ...]) -> BoundModel | None:

@@ -799,6 +799,7 @@ def _report(fit: _Fit, assessment: _Assessment, holdout: tuple[float | None, str
         placements=fit.placements,
         encoder_terms=None if fit.encoder is None else fit.encoder.to_dict(),
         encoder_selection=None if fit.selection is None else fit.selection.to_dict(),
+        bound_model=None if fit.bound is None else fit.bound.to_dict(),
     )
 
 

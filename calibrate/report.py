@@ -108,6 +108,9 @@ class CalibrationReport:
     placements: tuple[Placement, ...] = ()  # the extra plate setups' placements the fit carried (calibrate.setups)
     encoder_terms: dict | None = None  # calibrate.encoder_model.EncoderTerms.to_dict(): None, none carried
     encoder_selection: dict | None = None  # calibrate.encoder_select.Selection.to_dict(): why those terms
+    # the fit's error with the harmonics its poses cannot hold allowed for (calibrate.encoder_select.BoundModel:
+    # "covariance" 15x15, "encoder_terms" the carried terms and the unheld ones at 0): None, no term unheld
+    bound_model: dict | None = None
 
     @property
     def improbable(self) -> bool:
@@ -121,6 +124,15 @@ class CalibrationReport:
         from calibrate.encoder_model import EncoderTerms
 
         return None if not self.encoder_terms else EncoderTerms.from_dict(self.encoder_terms)
+
+    @property
+    def bound(self):
+        """What the k = 2 bound samples and a verification's prediction over the volume carries
+        (:class:`calibrate.encoder_select.BoundModel`): the covariance widened by the harmonics the
+        poses cannot hold, with them at 0; None when no term is unheld (then the fit's own)."""
+        from calibrate.encoder_select import BoundModel
+
+        return None if not self.bound_model else BoundModel.from_dict(self.bound_model)
 
     @property
     def covers_volume(self) -> bool:
@@ -193,6 +205,7 @@ class CalibrationReport:
             "covariance": [_floats(row) for row in self.covariance],
             "encoder_terms": self.encoder_terms,
             "encoder_selection": self.encoder_selection,
+            "bound_model": self.bound_model,
         }
 
     @classmethod
@@ -250,4 +263,5 @@ class CalibrationReport:
             n_locations=d.get("n_locations"), goodness_of_fit=d.get("goodness_of_fit"), noise=d.get("noise"),
             placements=tuple(Placement.of_dict(p) for p in d.get("plate_setups", ())),
             encoder_terms=d.get("encoder_terms"), encoder_selection=d.get("encoder_selection"),
+            bound_model=d.get("bound_model"),
         )

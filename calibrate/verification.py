@@ -50,6 +50,8 @@ from calibrate.mpe import VerificationConfig
 from calibrate.station import StationConfig
 
 if TYPE_CHECKING:
+    from calibrate.encoder_model import EncoderTerms
+    from calibrate.encoder_select import BoundModel
     from calibrate.worst_case import LengthObserved, VolumeLengthError
 
 COVERAGE_K = 2.0
@@ -73,6 +75,19 @@ def measured_tips_jacobian(arm: ArmModel, counts: np.ndarray) -> np.ndarray:
     """d measured tip / d every fitted value, (N, 3, 15 + 2m) in m per deg or m per m: the 15
     parameters' columns, then the encoder terms' (:meth:`calibrate.arm.ArmModel.model_jacobian`)."""
     return arm.model_jacobian(np.asarray(counts, float).reshape(-1, 3))
+
+
+def judged_model(params15: np.ndarray, covariance15: np.ndarray, encoder: EncoderTerms | None,
+                 bound: BoundModel | None, station: StationConfig) -> tuple[ArmModel, np.ndarray]:
+    """(the arm, its covariance) a verification judges a calibration with: its 15 values and encoder
+    terms, and its covariance; when its poses could not hold an encoder's harmonic (``bound``, the
+    record's or report's ``bound``), that harmonic allowed for as its k = 2 bound was: the
+    covariance the fit widened for it, the harmonic at 0 with the datasheet's prior.  The points
+    measure the same (a coefficient of 0 moves no tip); the worst length's U and the prediction
+    over the volume carry the allowance."""
+    if bound is None:
+        return ArmModel.of(params15, station, encoder), np.asarray(covariance15, float)
+    return ArmModel.of(params15, station, bound.encoder), np.asarray(bound.covariance15, float)
 
 
 # ------------------------------------------------------------------- points

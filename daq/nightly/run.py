@@ -679,17 +679,18 @@ class NightlyVerification:
 
 def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) -> NightlyVerification:
     """The candidate and the baseline verified on the verification points (none: nothing to verify)."""
-    from calibrate.arm import ArmModel
-    from calibrate.verification import VerificationConfig, verify_model
+    from calibrate.verification import VerificationConfig, judged_model, verify_model
     from daq.nightly.verify import poses_of, verification_poses, verify_calibration
 
     pts = verification_poses(store, station)  # those taken with the probe in use
     if not pts:
         return NightlyVerification()
     mpe = mpe or VerificationConfig()
-    try:  # the candidate measures with its encoder terms, as it will once in service
-        cand = verify_model(ArmModel.of(report.estimated, station, report.encoder), poses_of(pts), station, mpe,
-                            covariance=np.asarray(report.covariance, float), label="candidate")
+    # the candidate measures with its encoder terms, as it will once in service, and is judged as model_of
+    # judges it once stored (a harmonic its poses cannot hold allowed for)
+    arm, cov = judged_model(report.estimated, report.covariance, report.encoder, report.bound, station)
+    try:
+        cand = verify_model(arm, poses_of(pts), station, mpe, covariance=cov, label="candidate")
         base = verify_calibration(store, station, mpe, store.calibrations.active(), poses=pts, record=False)
     except InputError as err:
         return NightlyVerification(skipped=str(err))

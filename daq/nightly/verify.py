@@ -24,6 +24,7 @@ from calibrate.verification import (
     VerificationConfig,
     VerificationPoses,
     VerificationResult,
+    judged_model,
     measured_tips_m,
     verify_model,
 )
@@ -84,11 +85,17 @@ class ModelUnderTest:
 
 
 def model_of(calibration: StoredCalibration | None, station: StationConfig) -> ModelUnderTest:
-    """A stored calibration (for the probe in use, with its encoder terms), or the nominal arm."""
+    """A stored calibration (for the probe in use, with its encoder terms and any harmonic its
+    poses could not hold allowed for: :func:`calibrate.verification.judged_model`), or the nominal
+    arm."""
     if calibration is None:
         return ModelUnderTest(ArmModel.of(nominal_vector(station), station), None, "nominal arm")
-    return ModelUnderTest(arm_of(calibration, station), calibration.record.fit.covariance_matrix,
-                          f"calibration {calibration.id}")
+    fit = calibration.record.fit
+    cov = fit.covariance_matrix
+    if cov is None:
+        return ModelUnderTest(arm_of(calibration, station), None, f"calibration {calibration.id}")
+    arm, cov = judged_model(calibration_values(calibration, station), cov, fit.encoder, fit.bound, station)
+    return ModelUnderTest(arm, cov, f"calibration {calibration.id}")
 
 
 def verify_calibration(

@@ -38,6 +38,7 @@ if TYPE_CHECKING:
     import numpy as np
 
     from calibrate.encoder_model import EncoderTerms
+    from calibrate.encoder_select import BoundModel
 
 __all__ = [
     "RECORD_VERSION", "BaselineRecord", "CalibrationRecord", "Decision", "DecisionCode", "FitRecord",
@@ -161,6 +162,14 @@ class EncoderTermsRecord(_Record):
     amplitude_phase_deg: tuple[tuple[float, float], ...] = ()
 
 
+class BoundModelRecord(_Record):
+    """The fit's error with the harmonics its poses cannot hold allowed for
+    (:class:`calibrate.encoder_select.BoundModel`, as stored)."""
+
+    covariance: tuple[tuple[float, ...], ...] = ()
+    encoder_terms: EncoderTermsRecord = Field(default_factory=EncoderTermsRecord)
+
+
 class FitRecord(_Record):
     """The fit: :meth:`calibrate.report.CalibrationReport.to_dict`, typed."""
 
@@ -207,6 +216,7 @@ class FitRecord(_Record):
     covariance: tuple[tuple[float | None, ...], ...] | None = None
     encoder_terms: EncoderTermsRecord | None = None  # None: the encoders read exactly (no term carried)
     encoder_selection: dict[str, Any] | None = None  # calibrate.encoder_select.Selection.to_dict()
+    bound_model: BoundModelRecord | None = None  # None: no harmonic unheld (or a record made before)
 
     @property
     def encoder(self) -> EncoderTerms | None:
@@ -216,6 +226,17 @@ class FitRecord(_Record):
         from calibrate.encoder_model import EncoderTerms
 
         return EncoderTerms.from_dict(self.encoder_terms.model_dump())
+
+    @property
+    def bound(self) -> BoundModel | None:
+        """What the k = 2 bound sampled and a verification's prediction over the volume carries: the
+        covariance widened by the harmonics the poses could not hold, with them at 0
+        (:class:`calibrate.encoder_select.BoundModel`); None when none was unheld."""
+        if self.bound_model is None:
+            return None
+        from calibrate.encoder_select import BoundModel
+
+        return BoundModel.from_dict(self.bound_model.model_dump())
 
     # -- the 15 parameters as columns (PARAM_NAMES order)
 

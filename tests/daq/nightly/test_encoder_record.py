@@ -97,3 +97,34 @@ def test_the_drift_check_reads_the_nights_with_the_terms(stored):
     assert len(night.gain[0]) == 15 + arm.encoder.n_coefficients
     found = detect_drift([night], dt.date(2026, 12, 19), arm.model_covariance(cov))
     assert [getattr(d, "joint", None) for d in found] == [2]
+
+
+def test_a_harmonic_the_poses_cannot_hold_is_allowed_for_in_the_verification_as_in_the_bound(stored):
+    """The record keeps the fit's bound model (joints 1 and 2's harmonics, which 60 plate poses
+    cannot hold, at 0 with the datasheet's prior, the covariance widened for them); the verification
+    judges the calibration with it: the same points, a wider prediction over the volume."""
+    from calibrate.mpe import VerificationConfig
+    from calibrate.verification import VerificationPoses, verify_model
+    from daq.nightly.verify import arm_of, model_of
+
+    result, active, _ = stored
+    bound = active.record.fit.bound
+    assert bound is not None and result.report.bound is not None
+    # the carried term first, with its fitted coefficients; then joints 1 and 2's, at 0
+    assert bound.encoder.terms[0] == (3, 1) and {j for j, _ in bound.encoder.terms[1:]} == {1, 2}
+    assert np.allclose(bound.encoder.coefficients_deg[:2], active.record.fit.encoder.coefficients_deg, rtol=0, atol=0)
+    assert not np.any(bound.encoder.coefficients_deg[2:])
+    assert np.allclose(bound.covariance15, result.report.bound.covariance15, rtol=0, atol=1e-18)
+    model = model_of(active, STATION)
+    assert model.covariance is not None and np.allclose(model.covariance, bound.covariance15, rtol=0, atol=0)
+    plan = capture_plan(STATION, 12, np.random.default_rng(99))
+    counts, targets = simulate_poses(TRUE, STATION, plan, np.random.default_rng(100), encoder_error=HARMONIC)
+    fitted = arm_of(active, STATION)
+    assert np.allclose(model.arm.tip_m(counts), fitted.tip_m(counts), rtol=0, atol=1e-15)
+    poses = VerificationPoses.of(counts, targets, holes=[p[0] for p in plan], heights_mm=[p[1] for p in plan],
+                                 elbows=[p[2] for p in plan])
+    judged = verify_model(model.arm, poses, STATION, VerificationConfig(), covariance=model.covariance)
+    plain = verify_model(fitted, poses, STATION, VerificationConfig(), covariance=active.record.fit.covariance_matrix)
+    assert judged.volume is not None and plain.volume is not None
+    assert judged.volume.worst_ratio_k2 > plain.volume.worst_ratio_k2
+    assert judged.length.error_mm.tolist() == plain.length.error_mm.tolist()
