@@ -24,7 +24,7 @@ often the prediction's 95 % bound covers the truth (goal >= 0.95), the false
 ``conforms`` (a conforms whose truth exceeds the MPE; goal 0), the conforms,
 and the bound over the truth (median).
 
-    nice python3 benchmarks/bench_verify_harmonic.py              # 20 arms (about 40 s)
+    nice python3 benchmarks/bench_verify_harmonic.py              # 20 arms (about 15 s)
     nice python3 benchmarks/bench_verify_harmonic.py --smoke      # one arm, the default MPE
 
 It exits 1 when the rule's coverage is under 0.95 or it gives a false conforms.
