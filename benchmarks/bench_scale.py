@@ -1,7 +1,7 @@
 """A station of 1,000,000 poses against one of 1,000, side by side in one run.
 
 Run: ``nice -n 10 python3 benchmarks/bench_scale.py [--sizes 1000 1000000] [--captures 12]``
-(about five minutes at 1 M; ``--smoke``: tiny stores, a few captures, seconds).
+(about five minutes at 1 M; ``--smoke``: one tiny store, two captures, seconds).
 
 For each size a station database is built once (straight SQL inserts of a
 simulated arm's 10-bit readings over every plate slot in import sessions of
@@ -408,16 +408,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sizes", type=int, nargs=2, default=[1000, 1_000_000], metavar=("SMALL", "LARGE"),
                     help="the two station sizes, poses (default 1000 1000000)")
     ap.add_argument("--captures", type=int, default=12, help="captures at each size (default 12)")
-    ap.add_argument("--smoke", action="store_true", help="tiny stores and two captures: a check that it runs")
+    ap.add_argument("--smoke", action="store_true",
+                    help="one tiny store and two captures, its figures in both columns: a check that it runs")
     args = ap.parse_args(argv)
-    if args.smoke:
-        args.sizes, args.captures = [200, 2000], 2
+    if args.smoke:  # one size: the processes' start is what a smoke run pays, and it proves nothing of scale
+        args.sizes, args.captures = [200, 200], 2
     print_machine()
     print(f"bench_scale: sizes {args.sizes[0]:,} and {args.sizes[1]:,} poses, {args.captures} captures each",
           flush=True)
     with tempfile.TemporaryDirectory(prefix="armcal-scale-") as tmp:
         record_row = fitted_record(Path(tmp), StationConfig(), 60 if args.smoke else 300)
-        results = [one_size(n, args, Path(tmp), record_row) for n in args.sizes]
+        results = [one_size(args.sizes[0], args, Path(tmp), record_row)]
+        results.append(results[0] if args.smoke else one_size(args.sizes[1], args, Path(tmp), record_row))
     header, lines, all_met = report(*results)
     print_table(header, lines)
     return 0 if all_met else 1
