@@ -159,7 +159,8 @@ def verified(true: np.ndarray, seed: int, n_poses: int, station: StationConfig, 
     counts, targets = simulate_poses(true, station, capture_plan(station, n_poses, rng), rng, jitter)
     rep = run_calibration(counts, targets, station, FitOptions(method="lm", seed=seed))
     est = rep.estimated
-    arm, cov = judged_model(est, rep.covariance, rep.encoder, rep.bound, station)  # as armcal verify judges it
+    judged = judged_model(est, rep.covariance, rep.encoder, rep.bound, station)  # as armcal verify judges it
+    arm, cov = judged.arm, judged.covariance
     vplan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(station, weak_locations(est, cov, station))]
     vplan += vplan[:6:2]  # three locations seated again in the same elbow
     vc, vt = simulate_poses(true, station, vplan, rng, jitter)

@@ -52,7 +52,7 @@ from calibrate.mpe import VerificationConfig
 from calibrate.params import ZERO
 from calibrate.simulate import EncoderHarmonics, capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig
-from calibrate.verification import VerificationPoses, judged_model, verify_model
+from calibrate.verification import JudgedModel, VerificationPoses, judged_model, verify_model
 from calibrate.worst_case import weak_locations
 from daq.service.capture import verification_plan
 
@@ -85,6 +85,10 @@ def true_ratio(true: np.ndarray, harmonic: EncoderHarmonics, arm: ArmModel, trut
     return float(np.max((np.abs(e) + truth.u_q) / truth.mpe.mpe_e_mm(truth.length_mm)))
 
 
+def _pair(judged: JudgedModel) -> tuple[ArmModel, np.ndarray]:
+    return judged.arm, judged.covariance
+
+
 def one_arm(seed: int, station: StationConfig, mpes: dict[str, VerificationConfig]) -> list[Judged]:
     rng = np.random.default_rng(seed)
     true = perturbed_arm(station, rng)
@@ -93,7 +97,7 @@ def one_arm(seed: int, station: StationConfig, mpes: dict[str, VerificationConfi
     counts, targets = simulate_poses(true, station, capture_plan(station, 60, rng), rng, encoder_error=harmonic)
     rep = run_calibration(counts, targets, station, FitOptions(method="lm", seed=seed))
     models = {RULES[0]: (ArmModel.of(rep.estimated, station, rep.encoder), np.asarray(rep.covariance, float)),
-              RULES[1]: judged_model(rep.estimated, rep.covariance, rep.encoder, rep.bound, station)}
+              RULES[1]: _pair(judged_model(rep.estimated, rep.covariance, rep.encoder, rep.bound, station))}
     weak = weak_locations(rep.estimated, rep.covariance, station)
     plan = [(s.hole, s.height_mm, s.elbow) for s in verification_plan(station, weak)]
     plan += plan[:6:2]  # three locations seated again in the same elbow

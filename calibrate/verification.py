@@ -77,17 +77,39 @@ def measured_tips_jacobian(arm: ArmModel, counts: np.ndarray) -> np.ndarray:
     return arm.model_jacobian(np.asarray(counts, float).reshape(-1, 3))
 
 
+@dataclass(frozen=True)
+class JudgedModel:
+    """What a verification judges a calibration with (:func:`judged_model`): the arm, its
+    covariance (deg and m, 15 x 15) and the encoder terms allowed for (their words)."""
+
+    arm: ArmModel
+    covariance: np.ndarray
+    allowed_for: tuple[str, ...] = ()
+
+
 def judged_model(params15: np.ndarray, covariance15: np.ndarray, encoder: EncoderTerms | None,
-                 bound: BoundModel | None, station: StationConfig) -> tuple[ArmModel, np.ndarray]:
-    """(the arm, its covariance) a verification judges a calibration with: its 15 values and encoder
-    terms, and its covariance; when its poses could not hold an encoder's harmonic (``bound``, the
-    record's or report's ``bound``), that harmonic allowed for as its k = 2 bound was: the
-    covariance the fit widened for it, the harmonic at 0 with the datasheet's prior.  The points
-    measure the same (a coefficient of 0 moves no tip); the worst length's U and the prediction
-    over the volume carry the allowance."""
+                 bound: BoundModel | None, station: StationConfig) -> JudgedModel:
+    """The model a verification judges a calibration with: its 15 values and encoder terms, and
+    its covariance; when its poses could not hold an encoder's harmonic (``bound``, the record's or
+    report's ``bound``), that harmonic allowed for as its k = 2 bound was: the covariance the fit
+    widened for it, the harmonic at 0 with the datasheet's prior.  The points measure the same (a
+    coefficient of 0 moves no tip); the worst length's U and the prediction over the volume carry
+    the allowance (:func:`with_allowance` names it in the result)."""
+    from calibrate.encoder_model import term_name
+
     if bound is None:
-        return ArmModel.of(params15, station, encoder), np.asarray(covariance15, float)
-    return ArmModel.of(params15, station, bound.encoder), np.asarray(bound.covariance15, float)
+        return JudgedModel(ArmModel.of(params15, station, encoder), np.asarray(covariance15, float))
+    carried = set(() if encoder is None else encoder.terms)
+    allowed = tuple(term_name(t) for t in bound.encoder.terms if t not in carried)
+    return JudgedModel(ArmModel.of(params15, station, bound.encoder), np.asarray(bound.covariance15, float), allowed)
+
+
+def with_allowance(result: VerificationResult, allowed_for: Sequence[str]) -> VerificationResult:
+    """The result with its prediction over the volume naming the encoder terms it allowed for
+    (:attr:`JudgedModel.allowed_for`)."""
+    if result.volume is None or not allowed_for:
+        return result
+    return dataclasses.replace(result, volume=dataclasses.replace(result.volume, allowed_for=tuple(allowed_for)))
 
 
 # ------------------------------------------------------------------- points

@@ -99,6 +99,7 @@ class VolumeLengthError:
     n_pairs: int
     worst_length_mm: float = float("nan")  # the length that is most often the worst ratio over the samples
     n_lengths_observed: int = 0  # measured lengths (a bar's positions) the prediction is conditioned on
+    allowed_for: tuple[str, ...] = ()  # the encoder harmonics the calibration could not hold, allowed for
 
     @property
     def U_ratio(self) -> float:
@@ -110,11 +111,17 @@ class VolumeLengthError:
                 "worst_ratio": self.worst_ratio, "worst_ratio_k2": self.worst_ratio_k2,
                 "p_exceed": self.p_exceed, "where": self.where, "n_points": self.n_points,
                 "n_pairs": self.n_pairs, "coverage": COVERAGE, "worst_length_mm": self.worst_length_mm,
-                "U_ratio": self.U_ratio, "n_lengths_observed": self.n_lengths_observed}
+                "U_ratio": self.U_ratio, "n_lengths_observed": self.n_lengths_observed,
+                "allowed_for": list(self.allowed_for)}
 
     def describe(self) -> str:
         return (f"predicted worst E over the volume {self.worst_e_mm:.2f} mm (95 % bound {self.worst_e_k2_mm:.2f} mm, "
-                f"{self.worst_ratio_k2:.2f} of the MPE; widest at {self.where})")
+                f"{self.worst_ratio_k2:.2f} of the MPE; widest at {self.where}{self.allowance_words()})")
+
+    def allowance_words(self) -> str:
+        """``; allowing for joint 1, first harmonic ...`` (what the calibration could not hold), or ''."""
+        return "" if not self.allowed_for else "; allowing for " + ", ".join(self.allowed_for) + \
+            " of the encoders, which the calibration's poses could not hold"
 
 
 def _point_jacobians(params15: np.ndarray, station: StationConfig, pts: VolumePoints) -> np.ndarray:

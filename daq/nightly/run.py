@@ -679,7 +679,12 @@ class NightlyVerification:
 
 def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) -> NightlyVerification:
     """The candidate and the baseline verified on the verification points (none: nothing to verify)."""
-    from calibrate.verification import VerificationConfig, judged_model, verify_model
+    from calibrate.verification import (
+        VerificationConfig,
+        judged_model,
+        verify_model,
+        with_allowance,
+    )
     from daq.nightly.verify import poses_of, verification_poses, verify_calibration
 
     pts = verification_poses(store, station)  # those taken with the probe in use
@@ -688,9 +693,10 @@ def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) ->
     mpe = mpe or VerificationConfig()
     # the candidate measures with its encoder terms, as it will once in service, and is judged as model_of
     # judges it once stored (a harmonic its poses cannot hold allowed for)
-    arm, cov = judged_model(report.estimated, report.covariance, report.encoder, report.bound, station)
+    judged = judged_model(report.estimated, report.covariance, report.encoder, report.bound, station)
     try:
-        cand = verify_model(arm, poses_of(pts), station, mpe, covariance=cov, label="candidate")
+        cand = with_allowance(verify_model(judged.arm, poses_of(pts), station, mpe, covariance=judged.covariance,
+                                           label="candidate"), judged.allowed_for)
         base = verify_calibration(store, station, mpe, store.calibrations.active(), poses=pts, record=False)
     except InputError as err:
         return NightlyVerification(skipped=str(err))

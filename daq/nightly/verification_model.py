@@ -169,6 +169,7 @@ class VolumeFigures(_Record):
     worst_e_k2_mm: float
     worst_ratio_k2: float
     where: str
+    allowed_for: tuple[str, ...] = ()  # the encoder harmonics the calibration could not hold, allowed for
 
 
 class VerificationRecord(_Record):

@@ -27,6 +27,7 @@ from calibrate.verification import (
     judged_model,
     measured_tips_m,
     verify_model,
+    with_allowance,
 )
 from daq.nightly.verification_model import (
     ConformityFigures,
@@ -82,6 +83,7 @@ class ModelUnderTest:
     arm: ArmModel
     covariance: np.ndarray | None
     label: str
+    allowed_for: tuple[str, ...] = ()  # the encoder terms the arm carries at 0, allowed for (their words)
 
 
 def model_of(calibration: StoredCalibration | None, station: StationConfig) -> ModelUnderTest:
@@ -94,8 +96,8 @@ def model_of(calibration: StoredCalibration | None, station: StationConfig) -> M
     cov = fit.covariance_matrix
     if cov is None:
         return ModelUnderTest(arm_of(calibration, station), None, f"calibration {calibration.id}")
-    arm, cov = judged_model(calibration_values(calibration, station), cov, fit.encoder, fit.bound, station)
-    return ModelUnderTest(arm, cov, f"calibration {calibration.id}")
+    judged = judged_model(calibration_values(calibration, station), cov, fit.encoder, fit.bound, station)
+    return ModelUnderTest(judged.arm, judged.covariance, f"calibration {calibration.id}", judged.allowed_for)
 
 
 def verify_calibration(
@@ -121,6 +123,7 @@ def verify_calibration(
     bar = bar_input(store, station, model.arm, artefacts) if artefacts else None
     result = verify_model(model.arm, poses_of(pts), station, mpe, covariance=model.covariance,
                           calibration_id=None if calibration is None else calibration.id, label=model.label, bar=bar)
+    result = with_allowance(result, model.allowed_for)
     if record:
         store.verifications.add(result.to_dict(include_pairs=False), result.calibration_id, source=source)
     return result
@@ -211,6 +214,9 @@ def _uncertainty_lines(r: VerificationRecord) -> list[str]:
             f"(95 % bound {vol.worst_e_k2_mm:.3f} mm, {vol.worst_ratio_k2:.2f} of the MPE, widest at "
             f"{vol.where}){measured}"
         )
+        if vol.allowed_for:
+            lines.append(f"  allowing for the encoders' {', '.join(vol.allowed_for)}, which the calibration's poses "
+                         "could not hold (the datasheet's bound)")
     if r.guard_band_mm:
         lines.append(f"guard band (ISO 14253-1 conformance zone): MPE_E less {r.guard_band_mm:.3f} mm, "
                      f"MPE_L less {r.guard_band_of_l_mm:.3f} mm")

@@ -49,24 +49,35 @@ def test_the_stored_model_measures_with_the_terms(stored):
     assert np.sqrt(np.mean(with_terms**2)) < np.sqrt(np.mean(without**2))
 
 
+def _verification_poses(db):
+    """The check locations in both elbows, read by the true arm with its harmonic, stored once as
+    verification poses (plan, counts, holes' centres)."""
+    from daq.nightly.check import check_locations
+    from daq.store.storage import PoseRecord
+
+    plan = [(h, z, e) for h, z in check_locations(STATION) for e in ("up", "down")]
+    counts, targets = simulate_poses(TRUE, STATION, plan, np.random.default_rng(96), encoder_error=HARMONIC)
+    with open_store(db) as store:
+        if not store.poses.rows(purpose="verification"):
+            store.poses.import_records([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2],
+                                                   count1=int(c[0]), count2=int(c[1]), count3=int(c[2]),
+                                                   purpose="verification")
+                                        for (h, z, e), c, t in zip(plan, counts, targets)])
+    return plan, counts, targets
+
+
 def test_the_verification_and_the_interim_check_measure_with_the_terms(stored):
     """``armcal verify`` and ``armcal check`` read each point as ``armcal measure`` does: with the
     calibration's encoder terms (they had measured with its 15 parameters alone)."""
     from calibrate.mpe import VerificationConfig
-    from daq.nightly.check import check_locations, run_check
+    from daq.nightly.check import run_check
     from daq.nightly.verify import arm_of, verify_calibration
-    from daq.store.storage import PoseRecord
 
     _, active, db = stored
     arm = arm_of(active, STATION)
     plain = ArmModel.of(arm.params, STATION)
-    plan = [(h, z, e) for h, z in check_locations(STATION) for e in ("up", "down")]
-    counts, targets = simulate_poses(TRUE, STATION, plan, np.random.default_rng(96), encoder_error=HARMONIC)
+    plan, counts, targets = _verification_poses(db)
     with open_store(db) as store:
-        store.poses.import_records([PoseRecord(hole=h, height_mm=z, elbow=e, x_m=t[0], y_m=t[1], z_m=t[2],
-                                               count1=int(c[0]), count2=int(c[1]), count3=int(c[2]),
-                                               purpose="verification")
-                                    for (h, z, e), c, t in zip(plan, counts, targets)])
         result = verify_calibration(store, STATION, VerificationConfig(), active, record=False)
         check = run_check(store, STATION)
     measured = np.array([p.measured_m for p in result.points])
@@ -128,3 +139,21 @@ def test_a_harmonic_the_poses_cannot_hold_is_allowed_for_in_the_verification_as_
     assert judged.volume is not None and plain.volume is not None
     assert judged.volume.worst_ratio_k2 > plain.volume.worst_ratio_k2
     assert judged.length.error_mm.tolist() == plain.length.error_mm.tolist()
+
+
+def test_the_verification_says_which_harmonics_it_allowed_for(stored):
+    """``armcal verify``'s text and JSON name the harmonics the prediction allowed for."""
+    from calibrate.mpe import VerificationConfig
+    from daq.nightly.verification_model import VerificationRecord
+    from daq.nightly.verify import format_verification, model_of, verify_calibration
+
+    _, active, db = stored
+    _verification_poses(db)
+    with open_store(db) as store:
+        result = verify_calibration(store, STATION, VerificationConfig(), active, record=False)
+    allowed = model_of(active, STATION).allowed_for
+    assert allowed and all(t.startswith(("joint 1", "joint 2")) for t in allowed)
+    document = result.to_dict(include_pairs=False)
+    assert document["volume"]["allowed_for"] == list(allowed)
+    text = format_verification(VerificationRecord.parse(document))
+    assert f"allowing for the encoders' {', '.join(allowed)}" in text
