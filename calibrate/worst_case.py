@@ -119,9 +119,10 @@ class VolumeLengthError:
                 f"{self.worst_ratio_k2:.2f} of the MPE; widest at {self.where}{self.allowance_words()})")
 
     def allowance_words(self) -> str:
-        """``; allowing for joint 1, first harmonic ...`` (what the calibration could not hold), or ''."""
-        return "" if not self.allowed_for else "; allowing for " + ", ".join(self.allowed_for) + \
-            " of the encoders, which the calibration's poses could not hold"
+        """``; allowing for the encoders' joint 1, first harmonic; ...`` (what the calibration's poses could
+        not hold), or ''."""
+        return "" if not self.allowed_for else ("; allowing for the encoders' " + "; ".join(self.allowed_for)
+                                                 + ", which the calibration's poses could not hold")
 
 
 def _point_jacobians(params15: np.ndarray, station: StationConfig, pts: VolumePoints) -> np.ndarray:

@@ -57,11 +57,16 @@ def conformity_html(v: VerificationRecord | None) -> str:
                    f"{bar.u_thermal_mm:.4f} mm, repeatability {bar.u_repeat_mm:.4f} mm.</p>"
                    "<table id=bar-test><tr><th>position</th><th>seatings A / B</th><th>measured (mm)</th>"
                    f"<th>E (mm)</th><th>MPE_E (mm)</th><th>U (k = 2, mm)</th></tr>{rows}</table>")
+    vol = v.volume
+    allowed = "" if vol is None or not vol.allowed_for else (
+        "<p id=volume-allowance>The prediction over the volume the test did not measure allows for the encoders' "
+        f"{_esc('; '.join(vol.allowed_for))}: the calibration's poses could not hold them, so each is taken at the "
+        "datasheet's bound (its U carries them).</p>")
     return (f"<section class=keep><h2>Decision with three outcomes</h2><p id=conformity>"
             f"{_esc(decision_sentence(v))}</p><p>Conforms: every test value within MPE − U; does not conform: one "
             f"beyond MPE + U; not proven: otherwise. U (k = 2) of each test value is the test's: the plate's holes "
             f"and gauge blocks (or the bar's certificate and temperature) and the arm's repeatability, "
-            f"{rep_txt}.</p>{bar_txt}</section>")
+            f"{rep_txt}.</p>{allowed}{bar_txt}</section>")
 
 
 def checks_html(checks: Sequence[tuple[str, ControlVerdict]], figure_html: str, replaced_out: Sequence[str] = (),

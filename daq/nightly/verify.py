@@ -215,8 +215,8 @@ def _uncertainty_lines(r: VerificationRecord) -> list[str]:
             f"{vol.where}){measured}"
         )
         if vol.allowed_for:
-            lines.append(f"  allowing for the encoders' {', '.join(vol.allowed_for)}, which the calibration's poses "
-                         "could not hold (the datasheet's bound)")
+            lines.append(f"  allowing for the encoders' {'; '.join(vol.allowed_for)} (the calibration's poses could "
+                         "not hold them: taken at the datasheet's bound)")
     if r.guard_band_mm:
         lines.append(f"guard band (ISO 14253-1 conformance zone): MPE_E less {r.guard_band_mm:.3f} mm, "
                      f"MPE_L less {r.guard_band_of_l_mm:.3f} mm")

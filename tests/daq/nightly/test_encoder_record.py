@@ -142,8 +142,11 @@ def test_a_harmonic_the_poses_cannot_hold_is_allowed_for_in_the_verification_as_
 
 
 def test_the_verification_says_which_harmonics_it_allowed_for(stored):
-    """``armcal verify``'s text and JSON name the harmonics the prediction allowed for."""
+    """``armcal verify``'s text and JSON, and the certificate, name the harmonics the prediction allowed for."""
+    import html
+
     from calibrate.mpe import VerificationConfig
+    from daq.nightly.conformity_pages import conformity_html
     from daq.nightly.verification_model import VerificationRecord
     from daq.nightly.verify import format_verification, model_of, verify_calibration
 
@@ -155,5 +158,7 @@ def test_the_verification_says_which_harmonics_it_allowed_for(stored):
     assert allowed and all(t.startswith(("joint 1", "joint 2")) for t in allowed)
     document = result.to_dict(include_pairs=False)
     assert document["volume"]["allowed_for"] == list(allowed)
-    text = format_verification(VerificationRecord.parse(document))
-    assert f"allowing for the encoders' {', '.join(allowed)}" in text
+    record = VerificationRecord.parse(document)
+    assert f"allowing for the encoders' {'; '.join(allowed)}" in format_verification(record)
+    page = conformity_html(record)  # the certificate's decision section
+    assert "id=volume-allowance" in page and html.escape("; ".join(allowed)) in page
