@@ -627,8 +627,8 @@ class Daemon:
 
     def client_figures(self) -> ClientFigures:
         """Clients, subscribers and stream events dropped so far (for ``status``)."""
-        with self._clients_lock:
-            clients = list(self.clients)
+        with self._clients_lock:  # those dropped count no longer, though their threads may not have ended yet
+            clients = [c for c in self.clients if not c.closed.is_set()]
         return ClientFigures(clients=len(clients), subscribers=sum(c.subscribed for c in clients),
                              dropped_events=self.dropped_events)
 
@@ -696,7 +696,8 @@ class Daemon:
     def make_room_for_subscriber(self, newcomer: _Client) -> None:
         """Room for one more subscriber: at the limit the most stalled one goes, else the newcomer is refused."""
         with self._clients_lock:
-            subs = [c for c in self.clients if c.subscribed and c is not newcomer]
+            # a client already dropped holds no place, though its thread may not have forgotten it yet
+            subs = [c for c in self.clients if c.subscribed and not c.closed.is_set() and c is not newcomer]
             if len(subs) < MAX_SUBSCRIBERS:
                 return
             behind = sorted((c for c in subs if c.full_since is not None), key=lambda c: c.full_since or 0.0)

@@ -206,6 +206,38 @@ def test_a_subscriber_whose_queue_stays_full_is_dropped_on_the_fake_clock():
         b.close()
 
 
+def test_a_dropped_subscriber_holds_no_place_before_its_thread_forgets_it(monkeypatch):
+    """The victim a newcomer evicts is closed at once, but its own thread forgets it later: between the
+    two, ``status`` counts it no longer and the limit has room for it (it had read 9 of 8 under load)."""
+    import threading
+    from types import SimpleNamespace
+
+    from daq.service import daemon as daemon_module
+
+    monkeypatch.setattr(daemon_module, "MAX_SUBSCRIBERS", 2)
+
+    class Owner:
+        dropped_events = 0
+
+    pairs = [socket.socketpair() for _ in range(3)]
+    try:
+        subs = [daemon_module._Client(Owner(), a, n) for n, (a, _) in enumerate(pairs)]
+        for c in subs:
+            c.subscribed = True
+        daemon = SimpleNamespace(clients=set(subs[:2]), _clients_lock=threading.Lock(), dropped_events=0)
+        subs[0].full_since = time.monotonic() - 1.0  # behind: it makes room
+        daemon_module.Daemon.make_room_for_subscriber(daemon, subs[2])  # type: ignore[arg-type]
+        assert subs[0].closed.is_set() and subs[0] in daemon.clients  # dropped, not yet forgotten
+        daemon.clients.add(subs[2])
+        assert daemon_module.Daemon.client_figures(daemon).subscribers == 2  # type: ignore[arg-type]
+        daemon_module.Daemon.make_room_for_subscriber(daemon, subs[2])  # type: ignore[arg-type]  # room enough
+        assert not subs[1].closed.is_set() and not subs[2].closed.is_set()
+    finally:
+        for a, b in pairs:
+            a.close()
+            b.close()
+
+
 @pytest.mark.timeout(180)
 def test_subscribers_that_never_read_hold_no_request_place_and_the_operator_is_served(tmp_path, monkeypatch):
     from daq.service import daemon as daemon_module
