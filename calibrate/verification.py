@@ -79,37 +79,43 @@ def measured_tips_jacobian(arm: ArmModel, counts: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class JudgedModel:
-    """What a verification judges a calibration with (:func:`judged_model`): the arm, its
-    covariance (deg and m, 15 x 15) and the encoder terms allowed for (their words)."""
+    """What a verification judges (:func:`judged_model`, :func:`verify_judged`): the arm, its
+    covariance (deg and m, 15 x 15; None: the nominal arm, whose error the test alone judges), the
+    encoder terms it allows for (their words) and its name."""
 
     arm: ArmModel
-    covariance: np.ndarray
+    covariance: np.ndarray | None
     allowed_for: tuple[str, ...] = ()
+    label: str = ""
 
 
 def judged_model(params15: np.ndarray, covariance15: np.ndarray, encoder: EncoderTerms | None,
-                 bound: BoundModel | None, station: StationConfig) -> JudgedModel:
+                 bound: BoundModel | None, station: StationConfig, label: str = "") -> JudgedModel:
     """The model a verification judges a calibration with: its 15 values and encoder terms, and
     its covariance; when its poses could not hold an encoder's harmonic (``bound``, the record's or
     report's ``bound``), that harmonic allowed for as its k = 2 bound was: the covariance the fit
     widened for it, the harmonic at 0 with the datasheet's prior.  The points measure the same (a
     coefficient of 0 moves no tip); the worst length's U and the prediction over the volume carry
-    the allowance (:func:`with_allowance` names it in the result)."""
+    the allowance, and :func:`verify_judged` names it in the result."""
     from calibrate.encoder_model import term_name
 
     if bound is None:
-        return JudgedModel(ArmModel.of(params15, station, encoder), np.asarray(covariance15, float))
+        return JudgedModel(ArmModel.of(params15, station, encoder), np.asarray(covariance15, float), (), label)
     carried = set(() if encoder is None else encoder.terms)
     allowed = tuple(term_name(t) for t in bound.encoder.terms if t not in carried)
-    return JudgedModel(ArmModel.of(params15, station, bound.encoder), np.asarray(bound.covariance15, float), allowed)
+    return JudgedModel(ArmModel.of(params15, station, bound.encoder), np.asarray(bound.covariance15, float),
+                       allowed, label)
 
 
-def with_allowance(result: VerificationResult, allowed_for: Sequence[str]) -> VerificationResult:
-    """The result with its prediction over the volume naming the encoder terms it allowed for
-    (:attr:`JudgedModel.allowed_for`)."""
-    if result.volume is None or not allowed_for:
+def verify_judged(model: JudgedModel, poses: VerificationPoses, station: StationConfig, mpe: VerificationConfig,
+                  *, calibration_id: int | None = None, bar: BarInput | None = None) -> VerificationResult:
+    """:func:`verify_model` of ``model``, its prediction over the volume naming the encoder terms it
+    allowed for (``volume.allowed_for``)."""
+    result = verify_model(model.arm, poses, station, mpe, covariance=model.covariance,
+                          calibration_id=calibration_id, label=model.label, bar=bar)
+    if result.volume is None or not model.allowed_for:
         return result
-    return dataclasses.replace(result, volume=dataclasses.replace(result.volume, allowed_for=tuple(allowed_for)))
+    return dataclasses.replace(result, volume=dataclasses.replace(result.volume, allowed_for=model.allowed_for))
 
 
 # ------------------------------------------------------------------- points

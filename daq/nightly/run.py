@@ -679,12 +679,7 @@ class NightlyVerification:
 
 def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) -> NightlyVerification:
     """The candidate and the baseline verified on the verification points (none: nothing to verify)."""
-    from calibrate.verification import (
-        VerificationConfig,
-        judged_model,
-        verify_model,
-        with_allowance,
-    )
+    from calibrate.verification import VerificationConfig, judged_model, verify_judged
     from daq.nightly.verify import poses_of, verification_poses, verify_calibration
 
     pts = verification_poses(store, station)  # those taken with the probe in use
@@ -693,10 +688,9 @@ def _verify_both(store: Store, station: StationConfig, report: Any, mpe: Any) ->
     mpe = mpe or VerificationConfig()
     # the candidate measures with its encoder terms, as it will once in service, and is judged as model_of
     # judges it once stored (a harmonic its poses cannot hold allowed for)
-    judged = judged_model(report.estimated, report.covariance, report.encoder, report.bound, station)
+    judged = judged_model(report.estimated, report.covariance, report.encoder, report.bound, station, "candidate")
     try:
-        cand = with_allowance(verify_model(judged.arm, poses_of(pts), station, mpe, covariance=judged.covariance,
-                                           label="candidate"), judged.allowed_for)
+        cand = verify_judged(judged, poses_of(pts), station, mpe)
         base = verify_calibration(store, station, mpe, store.calibrations.active(), poses=pts, record=False)
     except InputError as err:
         return NightlyVerification(skipped=str(err))

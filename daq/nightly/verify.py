@@ -10,7 +10,6 @@ come through here).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -21,13 +20,13 @@ from calibrate.params import INDEX, nominal_vector
 from calibrate.station import DEFAULT_PROBE_ID, StationConfig
 from calibrate.verification import (
     BarInput,
+    JudgedModel,
     VerificationConfig,
     VerificationPoses,
     VerificationResult,
     judged_model,
     measured_tips_m,
-    verify_model,
-    with_allowance,
+    verify_judged,
 )
 from daq.nightly.verification_model import (
     ConformityFigures,
@@ -75,29 +74,17 @@ def arm_of(calibration: StoredCalibration, station: StationConfig) -> ArmModel:
     return ArmModel.of(calibration_values(calibration, station), station, calibration.record.fit.encoder)
 
 
-@dataclass(frozen=True)
-class ModelUnderTest:
-    """What a verification measures with: the arm (15 values and encoder terms), the 15 values'
-    covariance (None: the nominal arm, whose error the test alone judges) and its name."""
-
-    arm: ArmModel
-    covariance: np.ndarray | None
-    label: str
-    allowed_for: tuple[str, ...] = ()  # the encoder terms the arm carries at 0, allowed for (their words)
-
-
-def model_of(calibration: StoredCalibration | None, station: StationConfig) -> ModelUnderTest:
-    """A stored calibration (for the probe in use, with its encoder terms and any harmonic its
-    poses could not hold allowed for: :func:`calibrate.verification.judged_model`), or the nominal
-    arm."""
+def model_of(calibration: StoredCalibration | None, station: StationConfig) -> JudgedModel:
+    """What a verification judges: a stored calibration (for the probe in use, with its encoder terms
+    and any harmonic its poses could not hold allowed for: :func:`calibrate.verification.judged_model`),
+    or the nominal arm."""
     if calibration is None:
-        return ModelUnderTest(ArmModel.of(nominal_vector(station), station), None, "nominal arm")
-    fit = calibration.record.fit
+        return JudgedModel(ArmModel.of(nominal_vector(station), station), None, label="nominal arm")
+    fit, label = calibration.record.fit, f"calibration {calibration.id}"
     cov = fit.covariance_matrix
     if cov is None:
-        return ModelUnderTest(arm_of(calibration, station), None, f"calibration {calibration.id}")
-    judged = judged_model(calibration_values(calibration, station), cov, fit.encoder, fit.bound, station)
-    return ModelUnderTest(judged.arm, judged.covariance, f"calibration {calibration.id}", judged.allowed_for)
+        return JudgedModel(arm_of(calibration, station), None, label=label)
+    return judged_model(calibration_values(calibration, station), cov, fit.encoder, fit.bound, station, label)
 
 
 def verify_calibration(
@@ -121,9 +108,8 @@ def verify_calibration(
     pts = verification_poses(store, station) if poses is None else poses
     model = model_of(calibration, station)
     bar = bar_input(store, station, model.arm, artefacts) if artefacts else None
-    result = verify_model(model.arm, poses_of(pts), station, mpe, covariance=model.covariance,
-                          calibration_id=None if calibration is None else calibration.id, label=model.label, bar=bar)
-    result = with_allowance(result, model.allowed_for)
+    result = verify_judged(model, poses_of(pts), station, mpe,
+                           calibration_id=None if calibration is None else calibration.id, bar=bar)
     if record:
         store.verifications.add(result.to_dict(include_pairs=False), result.calibration_id, source=source)
     return result
