@@ -40,10 +40,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calibrate.encoder_model import PRIOR_SIGMA_DEG, harmonic_basis
+from calibrate.encoder_model import PRIOR_SIGMA_DEG, terms_jacobian
 from calibrate.errors import InputError
 from calibrate.jacobian import joint_space_jacobian
-from calibrate.kinematics import counts_to_angles_deg
+from calibrate.kinematics import counts_to_angles_deg, wrap_deg
 from calibrate.params import IS_ANGLE, PARAM_NAMES, ZERO, tolerance_vector
 from calibrate.readiness import MIN_POSES_TO_CALIBRATE
 from calibrate.station import StationConfig
@@ -485,9 +485,8 @@ def whitened_columns(station: StationConfig, params15: np.ndarray, angles_deg: n
     p = np.asarray(params15, float)
     angles = np.asarray(angles_deg, float).reshape(-1, 3)
     jac, w = _pose_terms(p, angles, station.encoders.counts_per_turn)
-    encoder_deg = (angles - p[ZERO]) * np.asarray(station.encoders.signs, float)  # each encoder's own angle
-    joints = [12 + j - 1 for j, _ in terms for _ in (0, 1)]
-    cols = [jac, jac[:, :, joints] * harmonic_basis(encoder_deg, terms)[:, None, :]]
+    encoder_deg = wrap_deg(angles - p[ZERO])  # each encoder's own angle, as ArmModel reads it
+    cols = [jac, terms_jacobian(p, angles, encoder_deg, terms, jac)]  # the zeros' columns are mm per deg
     if extra_columns_mm is not None:
         cols.append(np.asarray(extra_columns_mm, float))
     return np.einsum("kji,kjp->kip", np.linalg.cholesky(w), np.concatenate(cols, axis=2))
