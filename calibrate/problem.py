@@ -150,10 +150,11 @@ class Problem:
         return self.x_of(self.base)
 
     def subset(self, rows: np.ndarray) -> Problem:
-        """The same problem on a subset of the poses (cross-validation folds)."""
+        """The same problem on a subset of the poses (cross-validation folds, a robust fit's
+        inliers), its plate setups' placements with it."""
         return Problem(self.counts[rows], self.targets_m[rows], self.base, self.free_idx, self.signs,
                        self.counts_per_turn, None if self.weights is None else self.weights[rows],
-                       self.prior_sigma)
+                       self.prior_sigma, setups=None if self.setups is None else self.setups.subset(rows))
 
     def x_of(self, params15: np.ndarray) -> np.ndarray:
         """Scaled free parameters (deg, mm) of a 15-vector."""
@@ -264,10 +265,8 @@ class Problem:
             gram = gram.reshape(81, 81)
             mr0 = np.einsum("nij,nj->ni", m, r0)
         out = gram, (basis.T @ mr0).reshape(81), float(np.sum(r0 * mr0)), k0
-        if self.setups is not None:
-            w = None if self.weights is None else self.weights if rows is None else self.weights[rows]
-            terms = self.setups if rows is None else self.setups.subset(rows)
-            return terms.downdate(out, basis, w, r0)
+        if self.setups is not None:  # the whole problem's only: without() refits a fold with placements
+            return self.setups.downdate(out, basis, self.weights, r0)
         return out
 
     @cached_property

@@ -251,3 +251,22 @@ def test_a_re_clamp_and_an_encoder_harmonic_together_are_both_carried():
     assert np.all(np.abs(z) <= 4.0), z
     assert rep.encoder_terms is not None and [3, 1] in [list(t) for t in rep.encoder_terms["terms"]]
     assert not rep.goodness_of_fit["fails"]
+
+
+def test_a_fold_and_a_robust_fit_keep_the_placements(poses):
+    """Every subset of the poses (a cross-validation fold, a robust fit's inliers) carries its plate
+    setups' placements: a fold's held-out poses are judged against the holes where its placement puts
+    them, so a carried re-clamp's held-out error is near the unmoved plate's, not the moved one's."""
+    counts, targets = poses
+    problem = _problem(poses, _terms(targets))
+    rows = np.arange(0, len(PLAN), 2)
+    assert problem.subset(rows).setups is not None and problem.without(rows).setups is not None
+    assert np.array_equal(problem.subset(rows).setups.columns_mm, problem.setups.columns_mm[rows])
+    held = run_calibration(counts, targets, STATION, FitOptions(), tags=_tags([1] * FIRST + [2] * (len(PLAN) - FIRST)))
+    untagged = run_calibration(counts, targets, STATION, FitOptions(), tags=_tags(None))
+    unmoved = run_calibration(*simulate_poses(TRUE, STATION, PLAN, np.random.default_rng(73)), STATION, FitOptions(),
+                              tags=_tags(None))
+    assert held.placements and held.holdout_sum_rms_m is not None
+    assert untagged.holdout_sum_rms_m is not None and unmoved.holdout_sum_rms_m is not None
+    assert held.holdout_sum_rms_m < untagged.holdout_sum_rms_m
+    assert held.holdout_sum_rms_m < 1.1 * unmoved.holdout_sum_rms_m
