@@ -156,13 +156,14 @@ def out_of_control_since(store: Store, calibration_id: int) -> list[str]:
 
 def _bar_check_poses(store: Store, station: StationConfig, artefact: ArtefactConfig,
                      session_id: int | None) -> tuple[int, list[StoredPose]]:
-    """(session, its seatings of ``artefact``): the given session, or the latest one whose seatings
-    hold :data:`MIN_BAR_POSITIONS` positions with both ends."""
+    """(session, its seatings of ``artefact`` in the check's positions, :data:`BAR_CHECK_POSITIONS`):
+    the given session, or the latest one whose seatings hold :data:`MIN_BAR_POSITIONS` of them with
+    both ends.  Seatings in other positions (a whole bar test's) are not the check's."""
     from daq.nightly.verify import verification_poses
 
     by_session: dict[int, list[StoredPose]] = {}
     for p in verification_poses(store, station, seatings=True):
-        if p.artefact == artefact.name and p.session_id is not None:
+        if p.artefact == artefact.name and p.session_id is not None and p.artefact_position in BAR_CHECK_POSITIONS:
             by_session.setdefault(p.session_id, []).append(p)
 
     def complete(poses: Sequence[StoredPose]) -> int:

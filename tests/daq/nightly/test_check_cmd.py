@@ -132,13 +132,15 @@ def test_the_bar_in_three_positions_is_a_check_of_its_own_under_the_same_limits(
     bar = ["--config", str(config), "--bar", "bar-200"]
     code, _, err = _check(db, capsys, "--config", str(config), "--bar", "bar-9")
     assert code == 2 and "no artefact 'bar-9': bar-200" in err
-    with open_store(db) as store:
-        _bar_session(store, true, 300, positions=("P1", "P2"))
-    code, _, err = _check(db, capsys, *bar)
-    assert code == 2 and "no session holds both ends of bar-200 in 3 positions (the check's are P1, P2, P4)" in err
-    for k in range(5):  # the first five set the bar's limits (the plate's checks do not take part)
+    for session in (("P1", "P2"), ("P1", "P3", "P5")):  # too few, and three positions not the check's
         with open_store(db) as store:
-            _bar_session(store, true, 310 + k)
+            _bar_session(store, true, 300, positions=session)
+        code, _, err = _check(db, capsys, *bar)
+        assert code == 2 and "no session holds both ends of bar-200 in 3 positions (the check's are P1, P2, P4)" in err
+    for k in range(5):  # the first five set the bar's limits (the plate's checks do not take part)
+        with open_store(db) as store:  # the last a whole bar test: the check takes its three positions alone
+            _bar_session(store, true, 310 + k, positions=("P1", "P2", "P3", "P4", "P5", "P6", "P7") if k == 4
+                         else ("P1", "P2", "P4"))
         code, out, err = _check(db, capsys, *bar)
         assert code == 0 and out["kind"] == "bar" and out["n_points"] == 6 and err == ""
         assert out["locations"] == ["bar-200 in P1", "bar-200 in P2", "bar-200 in P4"]
