@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from daq.cli.options import DB_HELP
+from daq.cli.options import DB_HELP, person_arg
 from daq.numbers import id_arg
 
 CHECK_FORMAT = 1
@@ -59,6 +59,6 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
                    help="the session holding the check poses (default: the latest one that holds them)")
     p.add_argument("--bar", metavar="NAME",
                    help="check with the configured bar NAME ([[artefacts]]) in three positions instead of the plate")
-    p.add_argument("--by", metavar="NAME", help="who runs the check, stored with it (default: your login name)")
+    p.add_argument("--by", metavar="NAME", type=person_arg, help="who runs the check, stored with it (default: your login name)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_check)

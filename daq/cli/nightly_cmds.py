@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 from calibrate.errors import CalibrationError, InputError, TransportError
 from calibrate.names import PARAM_SETS
-from daq.cli.options import DB_HELP, add_model_options
+from daq.cli.options import DB_HELP, add_model_options, person_arg
 from daq.display import shown
 from daq.numbers import id_arg, seed_arg
 from daq.store.names import EXPORT_FORMATS
@@ -49,16 +49,6 @@ MEASURE_FORMAT = 1
 """The ``format`` of each line of ``armcal measure --json``."""
 RELEASE_FORMAT = 1
 """The ``format`` of ``armcal release --json`` (a release or a revoke)."""
-MAX_PERSON_CHARS = 64
-
-
-def _person(text: str) -> str:
-    """``type=`` of ``--by``: a person's name, printable, not empty."""
-    name = text.strip()
-    if not name or len(name) > MAX_PERSON_CHARS or not name.isprintable():
-        raise argparse.ArgumentTypeError(f"{text!r} is not a person's name (1 to {MAX_PERSON_CHARS} printable "
-                                         "characters)")
-    return name
 
 
 def _settings(args: argparse.Namespace) -> Settings:
@@ -479,7 +469,7 @@ def _register_history(subparsers: argparse._SubParsersAction, common: argparse.A
                               "released; one fitted with poses excluded since needs --reason; a revoked one goes "
                               "back into service by a new fit, or by --override-revocation with --reason.")
     p.add_argument("id", type=id_arg, nargs="?", metavar="ID", help="calibration id (see armcal calibrations)")
-    p.add_argument("--by", required=True, type=_person, metavar="NAME", help="who releases (or revokes)")
+    p.add_argument("--by", required=True, type=person_arg, metavar="NAME", help="who releases (or revokes)")
     p.add_argument("--reason", metavar="TEXT", help="why (kept in the audit trail; needed with --revoke)")
     p.add_argument("--revoke", action="store_true", help="withdraw the calibration instead of releasing it")
     p.add_argument("--override-revocation", action="store_true",

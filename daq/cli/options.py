@@ -23,6 +23,19 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
                    "posteriori); none: the data alone ('--weighting none --prior none' reproduces the paper)")
 
 
+MAX_PERSON_CHARS = 64
+
+
+def person_arg(text: str) -> str:
+    """``type=`` of every ``--by``: a person's name, printable, not empty, at most
+    :data:`MAX_PERSON_CHARS` characters (it is stored and shown on certificates and pages)."""
+    name = text.strip()
+    if not name or len(name) > MAX_PERSON_CHARS or not name.isprintable():
+        raise argparse.ArgumentTypeError(f"{text!r} is not a person's name (1 to {MAX_PERSON_CHARS} printable "
+                                         "characters)")
+    return name
+
+
 def positive_arg(kind: Callable[[str], Any]) -> Callable[[str], Any]:
     """An argparse ``type=``: ``kind(text)`` (``daq.numbers.parse_int``, ``parse_float``), refused unless above 0."""
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, TextIO
 
 from calibrate.errors import InputError
-from daq.cli.options import DB_HELP
+from daq.cli.options import DB_HELP, person_arg
 from daq.display import shown
 from daq.numbers import id_arg
 from daq.store.names import PURPOSES
@@ -236,5 +236,5 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
         p.add_argument("--db", metavar="DB", help=DB_HELP)
         p.add_argument("--reason", required=name == "exclude", metavar="TEXT",
                        help="why (kept in the audit trail)" + (", required" if name == "exclude" else ""))
-        p.add_argument("--by", metavar="NAME", help="who makes the change (default: your login name)")
+        p.add_argument("--by", metavar="NAME", type=person_arg, help="who makes the change (default: your login name)")
         p.set_defaults(func=func)
