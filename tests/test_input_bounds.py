@@ -105,3 +105,25 @@ def test_import_of_a_device_or_an_endless_line_is_one_line(tmp_path, capsys):
     assert main(["import", str(long), "--db", db]) == 2
     err = capsys.readouterr().err
     assert "line 2: longer than" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["sim", "--pose", "A1", "40", "sideways"], "--pose elbow must be up or down, not 'sideways'"),
+    (["sim", "--first-seq", "70000"], "first_seq must be 0..65535"),
+    (["check", "--by", "a\x1b[31mb"], "argument --by: 'a\\x1b[31mb' is not a person's name"),
+    (["exclude", "1", "--by", " "], "argument --by: ' ' is not a person's name"),
+    (["check", "--by", "x" * 65], "is not a person's name (1 to 64 printable characters)"),
+])
+def test_a_refused_sim_or_name_is_one_line_and_leaves_nothing_behind(argv, words, capsys, tmp_path, monkeypatch):
+    monkeypatch.setenv("TMPDIR", str(tmp_path))  # where armcal sim would make its control folder
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", None)
+    db = [] if argv[0] == "sim" else ["--db", str(tmp_path / "x.sqlite")]
+    try:
+        code = main([*argv, *db])
+    except SystemExit as stop:  # argparse's usage error
+        code = stop.code
+    err = capsys.readouterr().err
+    assert code == 2 and words in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert list(tmp_path.iterdir()) == []  # no control folder, no database

@@ -15,6 +15,7 @@ import argparse
 import functools
 import json
 import os
+import shutil
 import signal
 import sys
 import tempfile
@@ -157,6 +158,8 @@ def run_sim(args: argparse.Namespace) -> int:
             pose = (hole, parse_float(height), elbow)
         except ValueError as err:
             raise InputError(f"--pose height: {err}") from err
+        if elbow not in ("up", "down"):
+            raise InputError(f"--pose elbow must be up or down, not {elbow!r}")
     if args.sent_limit < 1:
         raise InputError(f"--sent-limit must be at least 1, not {args.sent_limit}")
     if not args.serial.startswith(SIMULATED_SERIAL_PREFIX):
@@ -167,9 +170,14 @@ def run_sim(args: argparse.Namespace) -> int:
     if not control:
         tmpdir = tempfile.mkdtemp(prefix="armcal-simctl-")
         control = str(Path(tmpdir) / "control.sock")
+    try:  # a board its settings refuse leaves no folder behind
+        board = _board_of(args, settings, control, pose)
+    except BaseException:
+        if tmpdir is not None:
+            shutil.rmtree(tmpdir, ignore_errors=True)
+        raise
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    board = _board_of(args, settings, control, pose)
     try:
         board.set_fault_rates(rates, jitter_counts=jitter)
         board.set_encoders(encoders)
