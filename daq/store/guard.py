@@ -66,7 +66,14 @@ from pathlib import Path
 from typing import Literal
 
 from calibrate.errors import StorageError
-from daq.store.identity import ARMCAL_APPLICATION_ID, header_fields, read_header, shm_path, wal_path
+from daq.store.identity import (
+    ARMCAL_APPLICATION_ID,
+    SQLITE_MAGIC,
+    header_fields,
+    read_header,
+    shm_path,
+    wal_path,
+)
 
 SERVICE_USER_ENV = "ARMCAL_SERVICE_USER"
 DEFAULT_SERVICE_USER = "armcal"
@@ -494,7 +501,6 @@ class ContentDigest:
                 "wal_sha256": self.wal_sha256, "checked_utc": checked_utc}
 
 
-_SQLITE_MAGIC = b"SQLite format 3\x00"
 _EMPTY_SHA256 = "e3b0c44298fc1c149afbf4c8996fb92427ae41e4649b934ca495991b7852b855"
 _READ_BYTES = 1 << 20
 
@@ -548,7 +554,7 @@ class HeldFiles:
     def starts_as_sqlite(self, path: Path) -> bool:
         """Whether ``path`` is a regular file that starts with the SQLite header."""
         try:
-            return os.pread(self.fd(path), 16, 0) == _SQLITE_MAGIC
+            return os.pread(self.fd(path), 16, 0) == SQLITE_MAGIC
         except OSError:
             return False
 
@@ -664,25 +670,44 @@ def remember_passed(path: Path, digest: ContentDigest, serving: bool = False) ->
     return True
 
 
+@dataclass(frozen=True)
+class QuickCheck:
+    """What :func:`quick_check_verdict` found: the verdict, the problem (``failed``), the file SQLite
+    opens (a link to the database followed) and, for a pass whose bytes stayed the same over the
+    check, their digest, for :meth:`remember` once the file is known to be armcal's."""
+
+    verdict: Verdict
+    problem: str | None
+    path: Path
+    digest: ContentDigest | None = None
+    serving: bool = False
+
+    def remember(self) -> bool:
+        """Remember the pass beside the database (:func:`remember_passed`); False when there is none
+        to remember or it cannot be written."""
+        return self.digest is not None and remember_passed(self.path, self.digest, self.serving)
+
+
 def quick_check_verdict(path: Path, quick_check: Callable[[], str | None], held: HeldFiles,
-                        serving: bool = False) -> tuple[Verdict, str | None]:
-    """Run ``quick_check`` on ``path`` unless these very bytes passed it before; (verdict, problem).
+                        serving: bool = False) -> QuickCheck:
+    """Run ``quick_check`` on ``path`` unless these very bytes passed it before.
 
     ``remembered``: the database and its log hold bytes (by SHA-256) that
     passed before, under this SQLite: nothing is run.  Otherwise the check runs;
-    ``passed`` is remembered when the bytes read before it are still the bytes
-    after it (a writer meanwhile leaves it unremembered), ``failed`` carries
-    what the check found.
+    ``passed`` carries the digest to remember when the bytes read before it are
+    still the bytes after it (a writer meanwhile leaves it unremembered), ``failed``
+    what the check found.  A link to the database is followed first, as SQLite
+    follows it: its log and its verdict are the linked file's.
     """
-    before = _digest(path, held)
-    if before is not None and before in remembered_verdicts(path, serving):
-        return "remembered", None
+    real = Path(os.path.realpath(path))
+    before = _digest(real, held)
+    if before is not None and before in remembered_verdicts(real, serving):
+        return QuickCheck("remembered", None, real)
     problem = quick_check()
     if problem is not None:
-        return "failed", problem
-    if before is not None and _digest(path, held) == before:
-        remember_passed(path, before, serving)
-    return "passed", None
+        return QuickCheck("failed", problem, real)
+    same = before is not None and _digest(real, held) == before
+    return QuickCheck("passed", None, real, before if same else None, serving)
 
 
 def _digest(path: Path, held: HeldFiles) -> ContentDigest | None:

@@ -134,7 +134,6 @@ __all__ = [
 
 BUSY_TIMEOUT_S = 10.0
 log = logging.getLogger("armcal.store")
-"""Rows between two progress steps of an import."""
 
 _WRITE_HINTS = {
     "SQLITE_FULL": "the disk is full",
@@ -291,14 +290,17 @@ def _prepare(p: Path, conn: sqlite3.Connection, existed: bool, held: guard.HeldF
     """On a fresh connection: refuse a damaged file or another program's, enter WAL mode, and claim
     and migrate the file in one transaction."""
     conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
+    checked = None
     if existed and held.starts_as_sqlite(p):
-        _refuse_damaged(p, conn, held, serving)  # before anything is read from it or written to it
+        checked = _refuse_damaged(p, conn, held, serving)  # before anything is read from it or written to it
     kind, tables = identity.classify(conn)
     if kind == "foreign":
         shown_tables = ", ".join(tables[:6]) + (", ..." if len(tables) > 6 else "")
         raise StorageError(
             f"{p} is not an armcal database: it holds another program's tables ({shown_tables}); "
             "nothing was changed in it (give a new file or armcal's own database)")
+    if checked is not None:  # armcal's own: its pass is remembered beside it (never beside another program's)
+        checked.remember()
     mode = _enter_wal(conn)
     if str(mode).lower() != "wal":
         raise StorageError(f"database {p} cannot be put in WAL mode (journal mode is {mode})")
@@ -333,13 +335,15 @@ def _quick_check(conn: sqlite3.Connection) -> str | None:
     return None if rows == ["ok"] else "; ".join(str(r) for r in rows)
 
 
-def _refuse_damaged(path: Path, conn: sqlite3.Connection, held: guard.HeldFiles, serving: bool = False) -> None:
+def _refuse_damaged(path: Path, conn: sqlite3.Connection, held: guard.HeldFiles,
+                    serving: bool = False) -> guard.QuickCheck:
     """Refuse, before anything is read or written, a file failing SQLite's quick check (skipped for bytes
-    that passed it before: :func:`daq.store.guard.quick_check_verdict`)."""
-    _, problem = guard.quick_check_verdict(path, lambda: _quick_check(conn), held, serving)
-    if problem:
-        raise StorageError(f"database {path} fails SQLite's integrity check ({problem[:300]}): restore it "
-                           "from a backup; nothing was read or changed")
+    that passed it before: :func:`daq.store.guard.quick_check_verdict`); what it found, otherwise."""
+    checked = guard.quick_check_verdict(path, lambda: _quick_check(conn), held, serving)
+    if checked.problem:
+        raise StorageError(f"database {path} fails SQLite's integrity check ({checked.problem[:300]}): restore "
+                           "it from a backup; nothing was read or changed")
+    return checked
 
 
 class Store:
@@ -529,11 +533,7 @@ class Store:
     def integrity_problem(self) -> str | None:
         """What ``PRAGMA quick_check`` finds wrong with the file, or None when it is sound."""
         with self._lock:
-            try:
-                rows = [r[0] for r in self.db.conn.execute("PRAGMA quick_check(5)").fetchall()]
-            except sqlite3.DatabaseError as err:
-                return str(err)
-        return None if rows == ["ok"] else "; ".join(str(r) for r in rows)
+            return _quick_check(self.db.conn)
 
     def check_integrity(self) -> None:
         """Refuse a database that fails SQLite's quick check (a fit must never read a damaged file).

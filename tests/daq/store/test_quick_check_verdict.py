@@ -128,6 +128,38 @@ def test_a_log_changed_after_the_verdict_is_checked_again_and_refused(checked, c
         writer.close()
 
 
+def test_through_a_link_the_log_and_the_verdict_are_the_linked_file_s(checked, checks, tmp_path):
+    """SQLite follows a link to the database and keeps its log beside the linked file: the verdict is
+    that file's, and a log damaged after it is checked again and refused through the link too."""
+    link = tmp_path / "link.sqlite"
+    link.symlink_to(checked)
+    open_store(link, create=False).close()
+    assert len(checks) == 1 and not guard.verdict_path(link).exists()  # the linked file's own verdict
+    writer = sqlite3.connect(checked, isolation_level=None)
+    try:
+        writer.execute("PRAGMA wal_autocheckpoint = 0")
+        roots = dict(writer.execute("SELECT name, rootpage FROM sqlite_master WHERE type = 'index'"))
+        first, second = sorted(roots)[:2]
+        writer.execute("PRAGMA writable_schema = ON")
+        writer.execute("UPDATE sqlite_master SET rootpage = ? WHERE name = ?", (roots[second], first))
+        assert os.path.getsize(checked.with_name(checked.name + "-wal")) > 0  # the change is in the log alone
+        _refused(link, tmp_path)
+        assert len(checks) == 2
+    finally:
+        writer.close()
+
+
+def test_another_program_s_database_gets_no_verdict_beside_it(tmp_path, checks):
+    other = tmp_path / "places.sqlite"
+    conn = sqlite3.connect(other)
+    conn.execute("CREATE TABLE moz_places (id INTEGER PRIMARY KEY, url TEXT)")
+    conn.commit()
+    conn.close()
+    with pytest.raises(storage.StorageError, match="is not an armcal database"):
+        open_store(other, create=False)
+    assert len(checks) == 1 and sorted(p.name for p in tmp_path.iterdir()) == ["places.sqlite"]
+
+
 def test_a_log_that_grew_is_checked_again_then_remembered(checked, checks):
     writer = sqlite3.connect(checked, isolation_level=None)
     try:
