@@ -41,9 +41,7 @@ from pathlib import Path
 
 from calibrate.errors import InputError
 from daq.store.guard import trusted_uids
-
-SQLITE_MAGIC = b"SQLite format 3\x00"
-"""The first 16 bytes of every SQLite database file."""
+from daq.store.identity import SQLITE_MAGIC
 
 COMPANIONS = ("", "-wal", "-shm", "-journal")
 """Suffixes of the files SQLite keeps next to a database."""

@@ -25,7 +25,7 @@ ARMCAL_APPLICATION_ID = 0x41524D43
 
 MIGRATION_SET = "armcal"
 _HEADER_BYTES = 100
-_MAGIC = b"SQLite format 3\x00"
+SQLITE_MAGIC = b"SQLite format 3\x00"  # every SQLite database file starts with it
 
 Kind = Literal["empty", "armcal", "foreign"]
 
@@ -89,7 +89,7 @@ def read_header(fd: int) -> bytes | None:
 
 def header_fields(header: bytes) -> tuple[int, int] | None:
     """(application id, user version) from a raw header, or None when it is no SQLite header."""
-    if len(header) < _HEADER_BYTES or not header.startswith(_MAGIC):
+    if len(header) < _HEADER_BYTES or not header.startswith(SQLITE_MAGIC):
         return None
     return int.from_bytes(header[68:72], "big"), int.from_bytes(header[60:64], "big")
 

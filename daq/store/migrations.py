@@ -273,7 +273,7 @@ def m007_session_duration(db: Database) -> None:
 
 @migrations()
 def m008_import_rows_hash(db: Database) -> None:
-    """An import's rows by their content (:class:`daq.store.storage.RowsDigest`): the same poses under
+    """An import's rows by their content (:class:`daq.store.tables.poses.RowsDigest`): the same poses under
     another file name, line ending or spacing are known as a repeat, which the bytes' hash misses."""
     db.execute("ALTER TABLE sessions ADD COLUMN rows_sha256 TEXT")
     db.execute("CREATE INDEX idx_sessions_rows_sha256 ON sessions(rows_sha256)")
