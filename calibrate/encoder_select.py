@@ -245,9 +245,10 @@ class BoundModel:
         does not fit."""
         try:
             cov = np.asarray(d["covariance"], float).reshape(N_PARAMS, N_PARAMS)
+            terms = d["encoder_terms"]
         except (KeyError, TypeError, ValueError) as err:
             raise InputError(f"the calibration's bound model cannot be read: {err}") from err
-        return cls(cov, EncoderTerms.from_dict(d["encoder_terms"]))
+        return cls(cov, EncoderTerms.from_dict(terms))
 
 
 def bound_model(problem: EncoderProblem, x: np.ndarray, cov_x: np.ndarray, unheld: tuple[Term, ...]) -> BoundModel | None:

@@ -645,10 +645,13 @@ def bar_length_observations(bar: BarInput, arm: ArmModel, station: StationConfig
             continue
         ja, jb = arm.model_jacobian(np.array(sides["A"], float)), arm.model_jacobian(np.array(sides["B"], float))
         a, b = arm.tip_m(np.array(sides["A"], float)).mean(axis=0), arm.tip_m(np.array(sides["B"], float)).mean(axis=0)
-        g = (b - a) / np.linalg.norm(b - a)
+        measured_m = float(np.linalg.norm(b - a))
+        if not measured_m > 0.0:  # both ends read alike (one cone seated twice): no direction to observe along
+            continue  # (the bar test still reports the position's length error)
+        g = (b - a) / measured_m
         q = arm.quantisation_covariance_m2(jac=ja).mean(axis=0) + arm.quantisation_covariance_m2(jac=jb).mean(axis=0)
         rows.append(g @ (jb.mean(axis=0) - ja.mean(axis=0)))
-        err.append(float(np.linalg.norm(b - a)) - nominal_mm * 1e-3)
+        err.append(measured_m - nominal_mm * 1e-3)
         var.append(float(g @ q @ g) + 2.0 * station.calibration.tip_sigma_m**2 + ((u_cal**2 + u_th**2) * 1e-6))
     if not rows:
         return None

@@ -179,3 +179,18 @@ def test_the_bar_s_lengths_condition_the_prediction_over_the_volume(bar_seatings
     assert both.volume.U_ratio < plate.volume.U_ratio
     kinds = dict(both.conformity.U_by_kind)
     assert kinds["volume prediction"] > 0.0 and "bar length" in kinds and both.bar is not None
+    # a position whose two ends read the same counts (one cone seated twice, tagged A and B) observes no
+    # direction: the prediction leaves it out and the bar test still judges its length
+    same = tuple(BarSeating(s.position, s.end, s.elbow, seat[0].measured_m, None, seat[0].counts)
+                 if s.position == "P1" else s for s in seat)
+    once = verify_model(ArmModel.of(p, STATION), poses, STATION, MPE, covariance=cov, bar=BarInput(BAR, same, bar.temperature))
+    assert once.volume is not None and once.volume.n_lengths_observed == len(POSITIONS) - 1
+    assert once.conformity is not None and once.conformity.outcome is Conformity.DOES_NOT_CONFORM
+    assert once.bar is not None and once.bar.lengths[0].measured_mm == 0.0
+
+
+def test_a_bound_model_record_without_its_terms_is_one_clear_error():
+    from calibrate.encoder_select import BoundModel
+
+    with pytest.raises(InputError, match="the calibration's bound model cannot be read"):
+        BoundModel.from_dict({"covariance": np.eye(15).tolist()})
