@@ -244,6 +244,19 @@ def _cancelled() -> CaptureRefused:
     return CaptureRefused("capture cancelled: nothing stored", {"reason": Refusal.CANCELLED})
 
 
+@dataclass(frozen=True)
+class ServedModel:
+    """The model the daemon measures with: the active calibration's 15 values (or the nominal arm's),
+    its name, the tag tolerance (m), its covariance (None: the prior, as armcal measure) and its
+    encoder terms (the live tip, a capture's position and a seating's are measured with them)."""
+
+    params15: np.ndarray
+    name: str
+    tolerance_m: float
+    covariance: np.ndarray | None = None
+    encoder: EncoderTerms | None = None
+
+
 class StationService:
     """The station behind the daemon's socket: board, readings, database, session, model.
 
@@ -290,12 +303,10 @@ class StationService:
         self._readings_lock = threading.Lock()
         # host monotonic time of the last break in the stream: readings up to it never settle a capture
         self._link_break_s: float | None = None
-        self._model_cache: tuple[float, tuple[np.ndarray, str, float]] | None = None
+        self._model_cache: tuple[float, ServedModel] | None = None
         # status's database part: (monotonic time, changes counted when read, the part)
         self._status_db: tuple[float, int, StatusFromDatabase] | None = None
         self._db_changes = 0  # this service's writes (captures, undos, sessions): each makes that part old
-        self._model_covariance: np.ndarray | None = None  # the active calibration's (None: the prior)
-        self._model_encoder: EncoderTerms | None = None  # the active calibration's encoder terms (None: none)
         # the plan: what the station's poses give it, brought up to date at each ``next``, and the last plan
         self._plan_lock = threading.Lock()
         self._taken_state: TakenState | None = None
@@ -405,22 +416,20 @@ class StationService:
 
     # ------------------------------------------------------------ the model
 
-    def current_model(self, refresh: bool = False) -> tuple[np.ndarray, str, float]:
-        """``(params15, name, tolerance_m)``: the active calibration, or the nominal arm."""
+    def current_model(self, refresh: bool = False) -> ServedModel:
+        """The active calibration, or the nominal arm (:class:`ServedModel`, one record: a
+        calibration activated meanwhile never mixes one's parameters with another's terms)."""
         cached = self._model_cache
         now = time.monotonic()
         if cached and not refresh and now - cached[0] < MODEL_REFRESH_S:
             return cached[1]
         cal = self._db().calibrations.active_head()  # without the ids of the poses it was fitted to
         s = self.settings
-        # the parameter covariance the tip's ± carries (None: the prior, as armcal measure)
-        self._model_covariance = cal.record.fit.covariance_matrix if cal is not None else None
-        # its encoder terms: the live tip, a capture's position and a seating's are measured with them too
-        self._model_encoder = cal.record.fit.encoder if cal is not None else None
         if cal is not None:
-            model = (np.asarray(cal.values, float), f"calibration {cal.id}", s.tag_tolerance_mm / 1000.0)
+            model = ServedModel(np.asarray(cal.values, float), f"calibration {cal.id}", s.tag_tolerance_mm / 1000.0,
+                                cal.record.fit.covariance_matrix, cal.record.fit.encoder)
         else:
-            model = (nominal_vector(self.station), "nominal", s.tag_tolerance_nominal_mm / 1000.0)
+            model = ServedModel(nominal_vector(self.station), "nominal", s.tag_tolerance_nominal_mm / 1000.0)
         self._model_cache = (now, model)
         return model
 
@@ -437,7 +446,7 @@ class StationService:
         ``age_s`` is how long ago it reached the host; one older than the station's
         ``reading_fresh_s`` is ``stale`` and carries its counts but no angles, tip or elbow.
         """
-        params, model, _ = self.current_model()
+        served = self.current_model()
         age_s = round(time.monotonic() - float(r.host_monotonic_s), 3)
         stale = is_stale(age_s, self.settings.reading_fresh_s)
         out: dict[str, Any] = {
@@ -446,16 +455,16 @@ class StationService:
             "valid": [bool(v) for v in r.valid], "reasons": list(r.reasons),
             "warnings": [bool(w) for w in r.warnings], "host_utc": r.host_utc,
             "host_monotonic_s": float(r.host_monotonic_s),
-            "age_s": age_s, "stale": stale, "fresh_limit_s": self.settings.reading_fresh_s, "model": model,
+            "age_s": age_s, "stale": stale, "fresh_limit_s": self.settings.reading_fresh_s, "model": served.name,
             "angles_deg": None, "tip_m": None, "elbow": None, "tip_u_mm": None,
         }
         if all(r.valid) and not stale:  # a stale reading is not where the arm is: no angles, no tip
-            arm = ArmModel.of(params, self.station, self._model_encoder)
+            arm = ArmModel.of(served.params15, self.station, served.encoder)
             ang = arm.angles_deg(r.counts)
             out["angles_deg"] = [round(float(a), 4) for a in ang]
             out["tip_m"] = [round(float(v), 6) for v in arm.tip_from_angles_m(ang)]
             out["elbow"] = str(elbow_of(ang))
-            u_cal, u_q = reading_uncertainty_m(arm, r.counts, self._model_covariance, self.station)
+            u_cal, u_q = reading_uncertainty_m(arm, r.counts, served.covariance, self.station)
             out["tip_u_mm"] = round(tip_uncertainty_radius_mm(u_cal, u_q), 3)
         return out
 
@@ -711,11 +720,12 @@ class StationService:
                                              if req.purpose == "calibration" else [])
             target = capture.check_tag(self.station.plate, req.hole, height, elbow, [] if force else taken)
             stable = self.wait_stable(timeout_s, cancel, asked_s)
-            params, model, tolerance_m = self.current_model(refresh=True)
-            angles_model = self._angles_deg(params, stable.counts, self._model_encoder)
+            served = self.current_model(refresh=True)
+            params, model, tolerance_m = served.params15, served.name, served.tolerance_m
+            angles_model = self._angles_deg(params, stable.counts, served.encoder)
             seen_elbow: Literal["up", "down"] = "up" if elbow_of(angles_model) == "up" else "down"
             check = capture.check_position(self.station, params, stable.counts, target, tolerance_m, model,
-                                           margin_m=s.tag_nearer_margin_mm / 1000.0, encoder=self._model_encoder)
+                                           margin_m=s.tag_nearer_margin_mm / 1000.0, encoder=served.encoder)
             decision = capture.decide_capture(capture.CaptureFacts(
                 target=target, elbow_tagged=elbow, elbow_seen=seen_elbow, force=force, taken=taken, position=check))
             if not decision.stored:
@@ -790,8 +800,8 @@ class StationService:
             store = self._db()
             self._check_board()
             stable = self.wait_stable(timeout_s, cancel, timeout_s)
-            params, model, _ = self.current_model(refresh=True)
-            encoder = self._model_encoder
+            served = self.current_model(refresh=True)
+            params, model, encoder = served.params15, served.name, served.encoder
             seen: Literal["up", "down"] = ("up" if elbow_of(self._angles_deg(params, stable.counts, encoder)) == "up"
                                            else "down")
             tip, dist, why = capture.seat_problem(self.station, params, stable.counts, target,
