@@ -292,7 +292,10 @@ def setup_verdict(new_report: Any, active_eval: ActiveEvaluation) -> str | None:
     (where the old plate, and the arm, still are).  So when the poses come from two or more
     recorded setups, the held-out ΣRMS must also beat the baseline's on the poses of each setup
     that has at least :data:`MIN_SETUP_POSES` of them (docs/calibration.md, "the errors a real
-    arm has", has the figure).
+    arm has", has the figure).  A fit that carries a setup's placement never replaces a
+    calibration in service by itself: the placement takes up part of the arm's error on that
+    setup's poses, which no comparison on them can see (on re-clamped sets 5 of the 8 it would
+    have promoted were worse on fresh poses, docs/calibration.md); a person decides.
     """
     setups, held, base = active_eval.plate_setups, _get(new_report, "holdout_residuals_m"), active_eval.residuals_m
     if setups is None or held is None or base is None:
@@ -302,6 +305,12 @@ def setup_verdict(new_report: Any, active_eval: ActiveEvaluation) -> str | None:
     recorded = sorted({int(k) for k in keys if k >= 1})
     if h.shape != b.shape or len(keys) != len(h) or len(recorded) < 2:
         return None
+    placed = sorted(carried_setups(new_report))
+    if placed and active_eval.calibration_id is not None:
+        return (f"its poses come from {len(recorded)} plate setups and it carries the placement of plate setup "
+                f"{', '.join(str(c) for c in placed)}: a placement takes up part of the arm's own error on its "
+                f"setup's poses, so no comparison on these poses shows it better than {active_eval.label} over the "
+                "volume; kept (a person may put it in service: armcal activate)")
     for setup in recorded:
         rows = keys == setup
         if rows.sum() < MIN_SETUP_POSES:

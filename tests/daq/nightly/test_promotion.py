@@ -256,12 +256,27 @@ def test_a_fit_of_two_plate_setups_must_beat_the_baseline_on_each():
 def test_on_a_carried_setup_and_its_reference_the_words_say_what_the_fit_did():
     report, base, setups, base_rms = _two_setups()
     carried = {**report, "plate_setups": [{"setup": 2, "reference": 1, "n_poses": 40}]}
-    active = ActiveEvaluation("active calibration 3", base_rms, identified=IDENT12, calibration_id=3,
-                              residuals_m=base, plate_setups=setups)
-    d = decide_promotion(carried, active)
+    nominal = ActiveEvaluation("nominal", base_rms, residuals_m=base, plate_setups=setups)
+    d = decide_promotion(carried, nominal)
     assert d.code is DecisionCode.NOT_BETTER and "plate setup 1" in d.reason
     assert "setup 1 is the reference the fit's placements of the others are measured from" in d.reason
+    active = ActiveEvaluation("active calibration 3", base_rms, identified=IDENT12, calibration_id=3,
+                              residuals_m=base, plate_setups=setups)
     assert "a re-clamp it absorbed" in decide_promotion(report, active).reason
+
+
+def test_a_fit_carrying_a_placement_never_replaces_a_calibration_in_service_by_itself():
+    """However much better it looks on its poses: the placement takes up part of the arm's error there."""
+    report, base, setups, _ = _two_setups()
+    better = {**report, "holdout_sum_rms_m": 1e-5, "holdout_residuals_m": np.full_like(base, 1e-6),
+              "plate_setups": [{"setup": 2, "reference": 1, "n_poses": 40}]}
+    active = ActiveEvaluation("active calibration 3", 1.0e-3, identified=IDENT12, calibration_id=3,
+                              residuals_m=base, plate_setups=setups)
+    d = decide_promotion(better, active)
+    assert d.code is DecisionCode.NOT_BETTER and not d.promoted
+    assert "carries the placement of plate setup 2" in d.reason and "armcal activate" in d.reason
+    nominal = ActiveEvaluation("nominal", 1.0e-3, residuals_m=base, plate_setups=setups)
+    assert decide_promotion(better, nominal).promoted  # over the nominal arm the comparison stands
 
 
 def test_a_plate_setup_with_too_few_poses_is_not_compared_on_its_own():
