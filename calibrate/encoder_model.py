@@ -42,7 +42,7 @@ from calibrate.problem import SCALE, Problem, pose_basis_of_angles, tip_coeffici
 CANDIDATES: tuple[tuple[int, int], ...] = tuple((j, h) for j in (1, 2, 3) for h in (1, 2))
 #: the prior's standard deviation of each coefficient (deg): the AS5040 datasheet bounds the
 #: INL of a centred magnet by 0.5 deg, the amplitude ``sqrt(c^2 + s^2)`` of one harmonic; a
-#: coefficient of sigma 0.35 deg gives an amplitude of 0.5 deg at its 1.2-sigma (Rayleigh) point
+#: coefficient of sigma 0.35 deg puts an amplitude of 0.5 deg at 1.43 sigma of its Rayleigh amplitude (its 64th percentile)
 PRIOR_SIGMA_DEG = 0.35
 
 Term = tuple[int, int]

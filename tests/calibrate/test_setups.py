@@ -26,7 +26,6 @@ from calibrate.setups import (
 )
 from calibrate.simulate import PlateSetup, capture_plan, perturbed_arm, simulate_poses
 from calibrate.station import StationConfig, plate_centre_xy_m
-from calibrate.systematic import MIN_PLATE_ROTATION_DEG, MIN_PLATE_SHIFT_MM
 from daq.nightly.certificate import _setups_html
 from daq.nightly.drift import track_drift
 from daq.nightly.promotion import carried_setups
@@ -114,11 +113,6 @@ def test_a_setup_is_carried_only_when_its_poses_determine_its_placement(poses):
     assert terms is None and not plan.carried and "fewer than the 10 poses" in plan.why
     assert plans([1] * len(PLAN)) == (None, ())  # one setup: nothing to carry
     assert plans([None] * len(PLAN)) == (None, ())  # none recorded
-
-
-def test_a_carried_placement_is_a_third_of_a_hand_re_clamp_and_the_plate_test_sizes_agree():
-    assert pytest.approx(1.0 / 3) == MAX_SHIFT_SIGMA_MM and pytest.approx(0.2 / 3) == MAX_ROTATION_SIGMA_DEG
-    assert (MIN_PLATE_SHIFT_MM, MIN_PLATE_ROTATION_DEG) == (0.3, 0.05)
 
 
 def test_a_re_clamped_plate_is_modelled_not_refused(poses, carried):

@@ -36,7 +36,9 @@ def test_the_nightly_job_stores_the_terms_and_a_reopened_store_gives_them_back(s
     assert np.allclose(terms.coefficients_deg, fitted.coefficients_deg, rtol=0, atol=1e-12)
     assert np.allclose(terms.covariance_deg2, fitted.covariance_deg2, rtol=0, atol=1e-15)
     (amplitude, phase), = terms.amplitude_phase_deg()
-    assert amplitude == pytest.approx(0.45, abs=0.1) and abs((phase - 40.0 + 180) % 360 - 180) < 25
+    # judged by the fit's own standard error (within 4), not a margin a seed may or may not leave
+    (amplitude_sd,) = terms.amplitude_std_deg()
+    assert abs(amplitude - 0.45) <= 4 * amplitude_sd and abs((phase - 40.0 + 180) % 360 - 180) < 25
 
 
 def test_the_stored_model_measures_with_the_terms(stored):
