@@ -127,3 +127,15 @@ def test_a_refused_sim_or_name_is_one_line_and_leaves_nothing_behind(argv, words
     err = capsys.readouterr().err
     assert code == 2 and words in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
     assert list(tmp_path.iterdir()) == []  # no control folder, no database
+
+
+def test_a_database_that_is_a_dangling_link_is_one_line(tmp_path, capsys):
+    link = tmp_path / "station.sqlite"
+    link.symlink_to(tmp_path / "gone" / "station.sqlite")
+    rows = tmp_path / "poses.csv"
+    rows.write_text("hole,height_mm,elbow,count1,count2,count3\nC7,0,up,1,2,3\n")
+    code = main(["import", "--db", str(link), str(rows)])
+    err = capsys.readouterr().err
+    assert code == 4 and "is a symbolic link to" in err and "which does not exist" in err, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "gone").exists()

@@ -175,7 +175,13 @@ def file_problem(path: Path, serving: bool = False) -> str | None:
     except OSError as err:
         raise StorageError(f"cannot reach database {path}: {err.strerror}") from err
     if stat.S_ISLNK(st.st_mode):
-        st = os.stat(path)  # a link to the database is followed (SQLite opens the target)
+        try:
+            st = os.stat(path)  # a link to the database is followed (SQLite opens the target)
+        except FileNotFoundError:
+            raise StorageError(f"database {path} is a symbolic link to {os.readlink(path)}, which does not "
+                               "exist: give the database itself, or make the link point at it") from None
+        except OSError as err:
+            raise StorageError(f"cannot reach database {path} through its link: {err.strerror}") from err
     if not stat.S_ISREG(st.st_mode):
         return None  # a folder, a device: open_store and SQLite say what is wrong with it
     if st.st_nlink != 1:
