@@ -481,8 +481,9 @@ def _fit_guarded(store: Store, station: StationConfig, fit: FitOptions, guard: O
     poses, other_probes = _poses_of_probe(store, station)
     if only is not None:  # after a drift: the latest poses since it began
         poses = poses.subset(np.isin(poses.ids, np.fromiter(only, dtype=np.int64)))
-    known = _SessionValues({sess.id: sess.temperature_c for sess in store.sessions.rows()},
-                           {sess.id: sess.plate_setup for sess in store.sessions.rows()})
+    sessions = store.sessions.rows()
+    known = _SessionValues({sess.id: sess.temperature_c for sess in sessions},
+                           {sess.id: sess.plate_setup for sess in sessions})
     excluded: list[Outlier] = []
     left_out: list[Outlier] = []
     first: _Guarded | None = None
