@@ -78,11 +78,13 @@ sys.exit(main(["import", "--db", sys.argv[3], sys.argv[2]]))
 """
 
 
+# The old code's names, bound once by use_code_path("before") as the old modules bound them at import:
+# an import statement in each call would charge the baseline a cost the old code never paid.
+parse_int = _RowError = POSE_COLUMNS = None  # type: ignore[assignment]
+
+
 def _count_before(row: dict[str, str], col: str, counts_per_turn: int) -> int:
     """The count parser before: :func:`daq.numbers.parse_int` for every cell."""
-    from daq.numbers import parse_int
-    from daq.store.csvio import _RowError
-
     text = row[col]
     if not text:
         raise _RowError(f"{col} is empty")
@@ -119,8 +121,6 @@ class _DigestBefore:
 
 
 def _pose_values_before(rec, created_utc: str, session_id: int | None = None) -> list:
-    from daq.store.schema import POSE_COLUMNS
-
     fields = rec.__dict__
     values = [fields[c] for c in POSE_COLUMNS]
     if session_id is not None:
@@ -135,6 +135,11 @@ def use_code_path(which: str) -> None:
     from daq.store.tables import poses
 
     if which == "before":
+        global parse_int, _RowError, POSE_COLUMNS
+        from daq.numbers import parse_int
+        from daq.store.csvio import _RowError
+        from daq.store.schema import POSE_COLUMNS
+
         csvio._count = _count_before
         poses.RowsDigest = _DigestBefore
         poses._pose_values = _pose_values_before
